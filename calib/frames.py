@@ -1,0 +1,168 @@
+"""Frames and angle formulas shared by the whole station (DESIGN.md, "Conventions").
+
+World frame NED (x magnetic north, y east, z down). Probe frame: x along the tool axis,
+z down when the probe lies level at toolface 0. A pose is (azimuth A, inclination I,
+toolface T) in degrees with probe-to-world rotation ``R = Rz(A) · Ry(I) · Rx(T)``;
+positive inclination points the tool axis up.
+
+Every function is vectorised: angles may be scalars or arrays of any (broadcastable)
+shape, vectors are arrays whose last axis has length 3.
+
+Undefined angles: when gravity lies along the tool axis (|I| = 90°) the toolface and the
+azimuth have no meaning; the functions below return NaN for both whenever the cross-axis
+gravity √(Gy²+Gz²) is below ``VERTICAL_TOLERANCE`` × |G| (i.e. within about 6e-8° of
+vertical). Callers that check azimuth use a much wider bound (``qc``, default 80°).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+VERTICAL_TOLERANCE = 1e-9
+
+
+@dataclass(frozen=True)
+class Pose:
+    """One orientation of the probe, in degrees, as the stand's axes define it."""
+
+    azimuth_deg: float
+    inclination_deg: float
+    toolface_deg: float
+
+    def __str__(self) -> str:
+        return (
+            f"AZ {self.azimuth_deg:.3f}° INC {self.inclination_deg:.3f}° "
+            f"TF {self.toolface_deg:.3f}°"
+        )
+
+
+class Attitude(NamedTuple):
+    """Angles computed from sensor vectors (arrays or floats, degrees)."""
+
+    azimuth_deg: NDArray[np.float64]
+    inclination_deg: NDArray[np.float64]
+    toolface_deg: NDArray[np.float64]
+
+
+def rot_x(angle_rad: ArrayLike) -> NDArray[np.float64]:
+    a = np.asarray(angle_rad, dtype=float)
+    c, s = np.cos(a), np.sin(a)
+    one, zero = np.ones_like(a), np.zeros_like(a)
+    return np.stack(
+        [np.stack([one, zero, zero], -1), np.stack([zero, c, -s], -1), np.stack([zero, s, c], -1)],
+        -2,
+    )
+
+
+def rot_y(angle_rad: ArrayLike) -> NDArray[np.float64]:
+    a = np.asarray(angle_rad, dtype=float)
+    c, s = np.cos(a), np.sin(a)
+    one, zero = np.ones_like(a), np.zeros_like(a)
+    return np.stack(
+        [np.stack([c, zero, s], -1), np.stack([zero, one, zero], -1), np.stack([-s, zero, c], -1)],
+        -2,
+    )
+
+
+def rot_z(angle_rad: ArrayLike) -> NDArray[np.float64]:
+    a = np.asarray(angle_rad, dtype=float)
+    c, s = np.cos(a), np.sin(a)
+    one, zero = np.ones_like(a), np.zeros_like(a)
+    return np.stack(
+        [np.stack([c, -s, zero], -1), np.stack([s, c, zero], -1), np.stack([zero, zero, one], -1)],
+        -2,
+    )
+
+
+def rotation_matrix(
+    azimuth_deg: ArrayLike, inclination_deg: ArrayLike, toolface_deg: ArrayLike
+) -> NDArray[np.float64]:
+    """Probe-to-world rotation ``Rz(A)·Ry(I)·Rx(T)``, shape (..., 3, 3)."""
+    a, i, t = np.broadcast_arrays(
+        np.radians(azimuth_deg), np.radians(inclination_deg), np.radians(toolface_deg)
+    )
+    return rot_z(a) @ rot_y(i) @ rot_x(t)
+
+
+def reference_field(dip_deg: ArrayLike, total_field: ArrayLike = 1.0) -> NDArray[np.float64]:
+    """Earth field in the world frame: ``(cos D, 0, sin D)·F`` (dip positive down)."""
+    d = np.radians(np.asarray(dip_deg, dtype=float))
+    f = np.asarray(total_field, dtype=float)
+    return np.stack([np.cos(d) * f, np.zeros_like(d * f), np.sin(d) * f], -1)
+
+
+def gravity_vector(
+    azimuth_deg: ArrayLike, inclination_deg: ArrayLike, toolface_deg: ArrayLike
+) -> NDArray[np.float64]:
+    """Ideal accelerometer output in the probe frame, ``G = Rᵀ·(0,0,1)``, in g."""
+    r = rotation_matrix(azimuth_deg, inclination_deg, toolface_deg)
+    return r[..., 2, :]  # row 2 of R is the third column of Rᵀ
+
+
+def field_vector(
+    azimuth_deg: ArrayLike,
+    inclination_deg: ArrayLike,
+    toolface_deg: ArrayLike,
+    dip_deg: ArrayLike,
+    total_field: ArrayLike = 1.0,
+) -> NDArray[np.float64]:
+    """Ideal magnetometer output in the probe frame, ``B = Rᵀ·(cos D, 0, sin D)·F``."""
+    r = rotation_matrix(azimuth_deg, inclination_deg, toolface_deg)
+    return np.einsum("...ji,...j->...i", r, reference_field(dip_deg, total_field))
+
+
+def inclination_deg(g: ArrayLike) -> NDArray[np.float64]:
+    """``I = atan2(−Gx, √(Gy²+Gz²))``; defined for every non-zero G."""
+    g = np.asarray(g, dtype=float)
+    return np.degrees(np.arctan2(-g[..., 0], np.hypot(g[..., 1], g[..., 2])))
+
+
+def _vertical(g: NDArray[np.float64]) -> NDArray[np.bool_]:
+    return np.hypot(g[..., 1], g[..., 2]) <= VERTICAL_TOLERANCE * np.linalg.norm(g, axis=-1)
+
+
+def toolface_deg(g: ArrayLike) -> NDArray[np.float64]:
+    """``T = atan2(Gy, Gz)`` in [0, 360); NaN when the probe is vertical."""
+    g = np.asarray(g, dtype=float)
+    t = np.mod(np.degrees(np.arctan2(g[..., 1], g[..., 2])), 360.0)
+    return np.where(_vertical(g), np.nan, t)
+
+
+def level_field(g: ArrayLike, b: ArrayLike) -> NDArray[np.float64]:
+    """The field levelled into the horizontal frame: ``H = Ry(I)·Rx(T)·B``."""
+    g = np.asarray(g, dtype=float)
+    b = np.asarray(b, dtype=float)
+    i = np.radians(inclination_deg(g))
+    t = np.arctan2(g[..., 1], g[..., 2])
+    m = rot_y(i) @ rot_x(t)
+    return np.einsum("...ij,...j->...i", m, b)
+
+
+def azimuth_deg(g: ArrayLike, b: ArrayLike) -> NDArray[np.float64]:
+    """``A = atan2(−Hy, Hx)`` with H the levelled field, in [0, 360); NaN when vertical."""
+    g = np.asarray(g, dtype=float)
+    h = level_field(g, b)
+    a = np.mod(np.degrees(np.arctan2(-h[..., 1], h[..., 0])), 360.0)
+    return np.where(_vertical(g), np.nan, a)
+
+
+def attitude(g: ArrayLike, b: ArrayLike) -> Attitude:
+    """Azimuth, inclination and toolface (degrees) from gravity and field vectors."""
+    return Attitude(azimuth_deg(g, b), inclination_deg(g), toolface_deg(g))
+
+
+def wrap_deg(angle_deg: ArrayLike) -> NDArray[np.float64]:
+    """Wrap an angle (difference) into [−180, 180)."""
+    return np.mod(np.asarray(angle_deg, dtype=float) + 180.0, 360.0) - 180.0
+
+
+def dip_deg(g: ArrayLike, b: ArrayLike) -> NDArray[np.float64]:
+    """Dip of the field below the horizontal, from the angle between G and B."""
+    g = np.asarray(g, dtype=float)
+    b = np.asarray(b, dtype=float)
+    cos_to_down = np.sum(g * b, axis=-1) / (np.linalg.norm(g, axis=-1) * np.linalg.norm(b, axis=-1))
+    return 90.0 - np.degrees(np.arccos(np.clip(cos_to_down, -1.0, 1.0)))

@@ -1,0 +1,187 @@
+"""The sensor error model and the calibration coefficients (DESIGN.md, "Sensor error model").
+
+Per sensor ``raw = W·v + b + noise``; the calibration is its inverse
+``v̂ = S·(raw − b)`` with ``S = W⁻¹``. A probe's coefficients are S and b for the
+accelerometer and the magnetometer (24 numbers), plus the reference field and the fit
+statistics. ``to_json``/``from_json`` implement the ``rig-coefficients/1`` format; they
+work on strings and dicts, the callers do the file I/O.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+FORMAT = "rig-coefficients/1"
+
+
+class CoefficientsFormatError(ValueError):
+    """A coefficients document that is not a valid ``rig-coefficients/1`` document."""
+
+
+def _frozen_array(values: ArrayLike, shape: tuple[int, ...], what: str) -> NDArray[np.float64]:
+    try:
+        a = np.array(values, dtype=float)
+    except (TypeError, ValueError) as exc:
+        raise CoefficientsFormatError(f"{what}: expected numbers, got {values!r}") from exc
+    if a.shape != shape:
+        raise CoefficientsFormatError(f"{what}: expected shape {shape}, got {a.shape}")
+    if not np.all(np.isfinite(a)):
+        raise CoefficientsFormatError(f"{what}: contains NaN or infinity")
+    a.setflags(write=False)
+    return a
+
+
+@dataclass(frozen=True, eq=False)
+class SensorCalibration:
+    """``calibrated = matrix · (raw − bias)`` for one 3-axis sensor."""
+
+    matrix: NDArray[np.float64]
+    bias: NDArray[np.float64]
+    unit: str
+
+    def __post_init__(self) -> None:
+        matrix = _frozen_array(self.matrix, (3, 3), f"{self.unit} matrix")
+        object.__setattr__(self, "matrix", matrix)
+        object.__setattr__(self, "bias", _frozen_array(self.bias, (3,), f"{self.unit} bias"))
+        if np.linalg.matrix_rank(matrix) < 3:
+            raise CoefficientsFormatError(f"{self.unit} matrix is singular")
+
+    @classmethod
+    def identity(cls, unit: str) -> SensorCalibration:
+        return cls(np.eye(3), np.zeros(3), unit)
+
+    def apply(self, raw: ArrayLike) -> NDArray[np.float64]:
+        """Calibrate raw readings of shape (..., 3)."""
+        return (np.asarray(raw, dtype=float) - self.bias) @ self.matrix.T
+
+    def invert(self, calibrated: ArrayLike) -> NDArray[np.float64]:
+        """The raw reading that calibrates to ``calibrated`` (the error model ``W·v + b``)."""
+        return np.linalg.solve(self.matrix, np.asarray(calibrated, dtype=float).T).T + self.bias
+
+    def __eq__(self, other: object) -> bool:
+        if not isinstance(other, SensorCalibration):
+            return NotImplemented
+        return (
+            self.unit == other.unit
+            and np.array_equal(self.matrix, other.matrix)
+            and np.array_equal(self.bias, other.bias)
+        )
+
+    __hash__ = None  # type: ignore[assignment]
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"matrix": self.matrix.tolist(), "bias": self.bias.tolist(), "unit": self.unit}
+
+
+@dataclass(frozen=True)
+class ReferenceField:
+    """The local Earth field the magnetometer was calibrated against."""
+
+    dip_deg: float
+    total_field_ut: float | None  # None: the field was normalised to 1 (total unknown)
+
+
+@dataclass(frozen=True)
+class ProbeCoefficients:
+    accelerometer: SensorCalibration
+    magnetometer: SensorCalibration
+    reference: ReferenceField
+    method: str
+    serial: str | None = None
+    fit: Mapping[str, Any] = field(default_factory=dict)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "format": FORMAT,
+            "probe": {"serial": self.serial},
+            "accelerometer": self.accelerometer.to_dict(),
+            "magnetometer": self.magnetometer.to_dict(),
+            "reference": {
+                "dip_deg": self.reference.dip_deg,
+                "total_field_ut": self.reference.total_field_ut,
+            },
+            "method": self.method,
+            "fit": _json_safe(self.fit),
+        }
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), indent=2, allow_nan=False) + "\n"
+
+    @classmethod
+    def from_dict(cls, doc: Any) -> ProbeCoefficients:
+        if not isinstance(doc, Mapping):
+            raise CoefficientsFormatError("expected a JSON object at the top level")
+        fmt = doc.get("format")
+        if fmt != FORMAT:
+            raise CoefficientsFormatError(f"format: expected {FORMAT!r}, got {fmt!r}")
+        sensors = {}
+        for key, unit in (("accelerometer", "g"), ("magnetometer", "uT")):
+            s = _require(doc, key, Mapping, key)
+            sensors[key] = SensorCalibration(
+                _require(s, "matrix", list, f"{key}.matrix"),
+                _require(s, "bias", list, f"{key}.bias"),
+                str(s.get("unit", unit)),
+            )
+        ref = _require(doc, "reference", Mapping, "reference")
+        dip = _require(ref, "dip_deg", (int, float), "reference.dip_deg")
+        total = ref.get("total_field_ut")
+        if total is not None and not isinstance(total, int | float):
+            raise CoefficientsFormatError("reference.total_field_ut: expected a number or null")
+        probe = doc.get("probe") or {}
+        if not isinstance(probe, Mapping):
+            raise CoefficientsFormatError("probe: expected an object")
+        serial = probe.get("serial")
+        if serial is not None and not isinstance(serial, str):
+            raise CoefficientsFormatError("probe.serial: expected a string or null")
+        fit = doc.get("fit", {})
+        if not isinstance(fit, Mapping):
+            raise CoefficientsFormatError("fit: expected an object")
+        return cls(
+            accelerometer=sensors["accelerometer"],
+            magnetometer=sensors["magnetometer"],
+            reference=ReferenceField(float(dip), None if total is None else float(total)),
+            method=str(_require(doc, "method", str, "method")),
+            serial=serial,
+            fit=dict(fit),
+        )
+
+    @classmethod
+    def from_json(cls, text: str) -> ProbeCoefficients:
+        try:
+            doc = json.loads(text)
+        except json.JSONDecodeError as exc:
+            raise CoefficientsFormatError(
+                f"not JSON: {exc.msg} at line {exc.lineno} column {exc.colno}"
+            ) from exc
+        return cls.from_dict(doc)
+
+
+def _require(doc: Mapping[str, Any], key: str, kind: Any, path: str) -> Any:
+    if key not in doc:
+        raise CoefficientsFormatError(f"{path}: missing")
+    value = doc[key]
+    if isinstance(value, bool) or not isinstance(value, kind):
+        raise CoefficientsFormatError(f"{path}: unexpected value {value!r}")
+    return value
+
+
+def _json_safe(value: Any) -> Any:
+    """Fit statistics as plain JSON: arrays to lists, non-finite floats to null."""
+    if isinstance(value, Mapping):
+        return {str(k): _json_safe(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_json_safe(v) for v in value]
+    if isinstance(value, np.ndarray):
+        return _json_safe(value.tolist())
+    if isinstance(value, np.generic):
+        return _json_safe(value.item())
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value

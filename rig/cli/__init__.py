@@ -1,0 +1,35 @@
+"""The ``rig`` command. Each command group lives in its own module beside this one and is
+registered here; a group appears when it does something."""
+
+from __future__ import annotations
+
+import typer
+
+from rig import __version__
+
+app = typer.Typer(
+    name="rig",
+    help="End-of-line calibration station for accelerometer + magnetometer inclinometer probes.",
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+)
+
+
+def _version(value: bool) -> None:
+    if value:
+        typer.echo(f"rig {__version__}")
+        raise typer.Exit()
+
+
+@app.callback()
+def _root(
+    version: bool = typer.Option(
+        False, "--version", callback=_version, is_eager=True, help="Print the version and exit."
+    ),
+) -> None:
+    """End-of-line calibration station for accelerometer + magnetometer inclinometer probes."""
+
+
+def main() -> None:
+    app()

@@ -1,0 +1,248 @@
+"""The station configuration (``station.toml``), validated on load.
+
+Each section is a frozen dataclass; the loader checks every key against the dataclass
+fields (unknown keys, types, choices and ranges) and every error names the file, the key
+path and what was expected. ``StationConfig()`` with no file is the built-in default: the
+simulated bench, so ``rig … --sim`` needs no file at all.
+
+To add a setting, add a field with a default (and ``metadata={"min": …, "max": …}`` for a
+range) to its section: the loader, the defaults and the error messages follow.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import tomllib
+import types
+import typing
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+from rig.errors import ConfigError
+
+DEFAULT_FILE = "<built-in simulated bench>"
+
+
+def _range(lo: float | None = None, hi: float | None = None) -> dict[str, float | None]:
+    return {"min": lo, "max": hi}
+
+
+@dataclass(frozen=True)
+class StandConfig:
+    """How to reach the calibration stand (Modbus)."""
+
+    transport: Literal["tcp", "rtu", "rtu-over-tcp"] = "tcp"
+    host: str = "127.0.0.1"
+    port: int = field(default=502, metadata=_range(0, 65535))
+    serial_port: str = ""  # rtu: e.g. /dev/ttyUSB0
+    baudrate: int = field(default=115200, metadata=_range(1200, 4_000_000))
+    parity: Literal["N", "E", "O"] = "E"
+    stopbits: int = field(default=1, metadata=_range(1, 2))
+    device_id: int = field(default=1, metadata=_range(0, 247))
+    timeout_s: float = field(default=1.0, metadata=_range(0.01, 60))  # per request, wall time
+    retries: int = field(default=3, metadata=_range(0, 20))  # for transient faults only
+    retry_backoff_s: float = field(default=0.05, metadata=_range(0, 10))
+    poll_interval_s: float = field(default=0.05, metadata=_range(0.001, 5))  # clock time
+    # The register map: "RS-3" (built in) or a table describing another stand.
+    map: str | dict[str, Any] = "RS-3"
+
+
+@dataclass(frozen=True)
+class CanConfig:
+    interface: str = "socketcan"  # any python-can interface: socketcan, pcan, kvaser, virtual…
+    channel: str = "can0"
+    bitrate: int = field(default=250_000, metadata=_range(10_000, 1_000_000))
+    node_id: int = field(default=0x21, metadata=_range(1, 127))
+    sdo_timeout_s: float = field(default=1.0, metadata=_range(0.01, 30))
+    heartbeat_timeout_s: float = field(default=2.0, metadata=_range(0.1, 60))
+
+
+@dataclass(frozen=True)
+class SerialConfig:
+    port: str = ""  # e.g. /dev/ttyUSB1
+    baudrate: int = field(default=115200, metadata=_range(1200, 4_000_000))
+    timeout_s: float = field(default=0.5, metadata=_range(0.01, 30))
+    retries: int = field(default=3, metadata=_range(0, 20))
+
+
+@dataclass(frozen=True)
+class ProbeConfig:
+    """How to reach the probe: CANopen on CAN, or the framed serial protocol."""
+
+    interface: Literal["can", "serial"] = "can"
+    sample_rate_hz: int = field(default=100, metadata=_range(10, 200))
+    can: CanConfig = field(default_factory=CanConfig)
+    serial: SerialConfig = field(default_factory=SerialConfig)
+
+
+@dataclass(frozen=True)
+class CaptureConfig:
+    """How each pose is captured."""
+
+    samples_per_pose: int = field(default=100, metadata=_range(2, 100_000))
+    settle_window_samples: int = field(default=20, metadata=_range(3, 10_000))
+    settle_max_s: float = field(default=5.0, metadata=_range(0, 600))
+    retries_per_pose: int = field(default=1, metadata=_range(0, 10))
+
+
+@dataclass(frozen=True)
+class LimitsConfig:
+    """Verification limits (± degrees) and the azimuth-check bound."""
+
+    inclination_deg: float = field(default=0.1, metadata=_range(0, 90))
+    azimuth_deg: float = field(default=1.5, metadata=_range(0, 180))
+    toolface_deg: float = field(default=0.5, metadata=_range(0, 180))
+    azimuth_max_inclination_deg: float = field(default=80.0, metadata=_range(0, 90))
+
+
+@dataclass(frozen=True)
+class FieldConfig:
+    """The local Earth field at the station; unknown values are estimated by the fit."""
+
+    dip_deg: float | None = field(default=None, metadata=_range(-90, 90))
+    total_field_ut: float | None = field(default=None, metadata=_range(1, 200))
+
+
+@dataclass(frozen=True)
+class CalibrationConfig:
+    method: Literal["two-stage", "paper"] = "two-stage"
+    calibration_poses: str = "calibration"  # a pose set name in procedures/posesets, or a path
+    validation_poses: str = "validation"
+
+
+@dataclass(frozen=True)
+class DaemonConfig:
+    host: str = "127.0.0.1"
+    port: int = field(default=8080, metadata=_range(0, 65535))
+    token: str | None = None  # bearer token for requests that change anything
+    auto_start: bool = False
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    """The simulated bench (used with ``--sim``)."""
+
+    time_scale: float = field(default=20.0, metadata=_range(0.01, 1000))
+
+
+@dataclass(frozen=True)
+class StationConfig:
+    name: str = "sim-bench"
+    records_dir: Path = Path("runs")
+    stand: StandConfig = field(default_factory=StandConfig)
+    probe: ProbeConfig = field(default_factory=ProbeConfig)
+    capture: CaptureConfig = field(default_factory=CaptureConfig)
+    limits: LimitsConfig = field(default_factory=LimitsConfig)
+    earth: FieldConfig = field(default_factory=FieldConfig)
+    calibration: CalibrationConfig = field(default_factory=CalibrationConfig)
+    daemon: DaemonConfig = field(default_factory=DaemonConfig)
+    sim: SimConfig = field(default_factory=SimConfig)
+    source: str = field(default=DEFAULT_FILE, metadata={"internal": True})
+
+
+def load(path: str | Path | None) -> StationConfig:
+    """Load and validate ``station.toml``; ``None`` gives the built-in simulated bench."""
+    if path is None:
+        return StationConfig()
+    path = Path(path)
+    where = str(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise ConfigError(where, "", f"cannot read the file ({exc.strerror})") from exc
+    return loads(text, where, base_dir=path.parent)
+
+
+def loads(text: str, where: str = "station.toml", base_dir: Path | None = None) -> StationConfig:
+    try:
+        doc = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(where, "", f"not valid TOML: {exc}") from exc
+    config = _build(StationConfig, doc, "", where)
+    records = config.records_dir
+    if base_dir is not None and not records.is_absolute():
+        records = base_dir / records
+    return dataclasses.replace(config, records_dir=records, source=where)
+
+
+def _build(cls: type, table: Any, path: str, where: str) -> Any:
+    if not isinstance(table, Mapping):
+        raise ConfigError(where, path, f"expected a table, got {_kind(table)}")
+    hints = typing.get_type_hints(cls)
+    known = {f.name: f for f in dataclasses.fields(cls) if not f.metadata.get("internal")}
+    for key in table:
+        if key not in known:
+            raise ConfigError(
+                where, _join(path, key), f"unknown key (expected one of: {', '.join(known)})"
+            )
+    kwargs = {
+        name: _value(hints[name], table[name], _join(path, name), where, f.metadata)
+        for name, f in known.items()
+        if name in table
+    }
+    return cls(**kwargs)
+
+
+def _value(hint: Any, value: Any, path: str, where: str, meta: Mapping[str, Any]) -> Any:
+    origin, args = typing.get_origin(hint), typing.get_args(hint)
+    if origin in (typing.Union, types.UnionType):
+        # TOML has no null: an optional key is simply left out. Try each alternative.
+        alternatives = [a for a in args if a is not type(None)]
+        errors = []
+        for alt in alternatives:
+            try:
+                return _value(alt, value, path, where, meta)
+            except ConfigError as exc:
+                errors.append(exc.problem)
+        raise ConfigError(where, path, " or ".join(errors))
+    if origin is Literal:
+        if value not in args:
+            choices = ", ".join(repr(a) for a in args)
+            raise ConfigError(where, path, f"expected one of {choices}, got {value!r}")
+        return value
+    if dataclasses.is_dataclass(hint):
+        return _build(hint, value, path, where)
+    if origin is dict:
+        if not isinstance(value, Mapping):
+            raise ConfigError(where, path, f"expected a table, got {_kind(value)}")
+        return dict(value)
+    if hint is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(where, path, f"expected true or false, got {_kind(value)}")
+        return value
+    if hint is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(where, path, f"expected an integer, got {_kind(value)}")
+        return _check_range(value, path, where, meta)
+    if hint is float:
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise ConfigError(where, path, f"expected a number, got {_kind(value)}")
+        return _check_range(float(value), path, where, meta)
+    if hint in (str, Path):
+        if not isinstance(value, str):
+            raise ConfigError(where, path, f"expected a string, got {_kind(value)}")
+        return hint(value)
+    raise TypeError(f"config field {path} has an unsupported type {hint!r}")  # a bug, not input
+
+
+def _check_range(value: float, path: str, where: str, meta: Mapping[str, Any]) -> Any:
+    lo, hi = meta.get("min"), meta.get("max")
+    if (lo is not None and value < lo) or (hi is not None and value > hi):
+        raise ConfigError(where, path, f"expected a value in {lo} … {hi}, got {value}")
+    return value
+
+
+def _join(path: str, key: str) -> str:
+    return f"{path}.{key}" if path else key
+
+
+def _kind(value: Any) -> str:
+    if isinstance(value, bool):
+        return f"a boolean ({str(value).lower()})"
+    if isinstance(value, Mapping):
+        return "a table"
+    if isinstance(value, list):
+        return "an array"
+    return f"{type(value).__name__} {value!r}"

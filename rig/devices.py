@@ -1,0 +1,166 @@
+"""What the procedures need from the hardware, as small typed protocols.
+
+A real device driver and a simulated one are interchangeable behind these (as ophyd's
+Movable/Readable): the procedures and the runner only ever see ``Stand`` and ``Probe``.
+The records they return are plain frozen dataclasses.
+"""
+
+from __future__ import annotations
+
+import re
+import threading
+from contextlib import AbstractContextManager
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+from numpy.typing import NDArray
+
+from calib.frames import Pose
+from calib.model import ProbeCoefficients
+from rig.errors import BadInput
+
+# ---------------------------------------------------------------- the stand (Movable)
+
+
+@dataclass(frozen=True)
+class AxisStatus:
+    name: str  # "azimuth", "inclination", "toolface"
+    position_deg: float
+    ready: bool
+    moving: bool
+    in_position: bool
+    homed: bool
+    alarm_code: int  # 0 none
+    alarm: str  # the code's meaning on this stand, "" if none
+    limit_pos: bool
+    limit_neg: bool
+    estop: bool
+
+
+@dataclass(frozen=True)
+class StandStatus:
+    firmware: str  # "major.minor"
+    ready: bool
+    moving: bool
+    alarm: bool
+    estop: bool
+    axes: tuple[AxisStatus, ...]
+
+
+class Stand(Protocol):
+    def check_travel(self, pose: Pose) -> None:
+        """Raise ``PoseOutsideTravel`` (a BadInput) if the stand cannot reach ``pose``."""
+
+    def home(self, cancel: threading.Event | None = None) -> None:
+        """Home all axes and wait until they are homed."""
+
+    def move_to(self, pose: Pose, cancel: threading.Event | None = None) -> Pose:
+        """Start all axes together, wait until in position; return the read-back pose.
+
+        If ``cancel`` is set while moving, the stand is stopped and ``Aborted`` raised.
+        """
+
+    def read_pose(self) -> Pose: ...
+
+    def status(self) -> StandStatus: ...
+
+    def stop(self) -> None:
+        """Decelerate all axes to a stop (safe to call at any time, also when idle)."""
+
+    def emergency_stop(self) -> None: ...
+
+    def reset_alarms(self) -> None: ...
+
+    def close(self) -> None: ...
+
+
+# ---------------------------------------------------------------- the probe (Readable)
+
+SERIAL_PATTERN = re.compile(r"PR-\d{6}")
+
+
+def validate_serial(text: str, source: str = "serial number") -> str:
+    """A probe serial as printed on the housing, ``PR-nnnnnn``; anything else is refused.
+
+    Serials become part of record paths, so this is the only gate they pass through.
+    """
+    if not isinstance(text, str) or not SERIAL_PATTERN.fullmatch(text):
+        raise BadInput(f"{source}: {text!r} is not a probe serial number of the form PR-nnnnnn")
+    return text
+
+
+def serial_from_number(number: int, source: str = "probe 0x1018:04") -> str:
+    """Format the probe's numeric serial (0x1018:04) as PR-nnnnnn, refusing out-of-range ones."""
+    if not isinstance(number, int) or not 0 <= number <= 999_999:
+        raise BadInput(f"{source}: serial number {number!r} is outside 0 … 999999 (PR-nnnnnn)")
+    return f"PR-{number:06d}"
+
+
+@dataclass(frozen=True)
+class ProbeIdentity:
+    serial: str  # validated PR-nnnnnn
+    device_name: str
+    firmware: str
+    device_type: int
+    vendor_id: int
+    product_code: int
+    revision: int
+    acc_counts_per_g: int
+    mag_counts_per_ut: int
+
+
+@dataclass(frozen=True, eq=False)
+class SampleBlock:
+    """Consecutive whole samples from the probe, in raw counts."""
+
+    counter: NDArray[np.int64]  # the probe's sample counter, unwrapped (monotonic)
+    acc: NDArray[np.float64]  # (n, 3) counts
+    mag: NDArray[np.float64]  # (n, 3) counts
+    temperature_c: NDArray[np.float64]  # (n,)
+    host_time_s: NDArray[np.float64]  # (n,) station clock at reception
+    dropped: int  # samples missing inside the block (counter gaps)
+
+    def __len__(self) -> int:
+        return len(self.counter)
+
+
+@dataclass(frozen=True)
+class ActiveCalibration:
+    slot: int  # 0 none, 1 A, 2 B
+    crc: int  # CRC32 of the active block, 0 if none
+    sequence: int  # the active block's sequence number, 0 if none
+    coefficients: ProbeCoefficients | None  # decoded from the active block
+
+
+@dataclass(frozen=True)
+class WriteReport:
+    slot: int
+    sequence: int
+    crc: int
+    previous_slot: int
+    previous_crc: int
+    check_gravity_g: tuple[float, float, float]  # calibrated output read once afterwards
+    check_field_ut: tuple[float, float, float]
+
+
+class SampleStream(Protocol):
+    def read(self, n: int, timeout_s: float) -> SampleBlock:
+        """The next ``n`` whole samples (raises ProbeError on timeout)."""
+
+
+class Probe(Protocol):
+    def identify(self) -> ProbeIdentity: ...
+
+    def stream(self) -> AbstractContextManager[SampleStream]:
+        """Start streaming; the context's exit stops it."""
+
+    def capture(self, n_samples: int) -> SampleBlock:
+        """Start streaming, take ``n_samples`` whole samples, stop."""
+
+    def read_active_calibration(self) -> ActiveCalibration: ...
+
+    def write_calibration(self, coefficients: ProbeCoefficients) -> WriteReport:
+        """Write to the inactive slot, read back, activate, confirm; see the probe datasheet."""
+
+    def close(self) -> None: ...

@@ -1,0 +1,38 @@
+"""The station's error types. Each carries the CLI exit code it maps to.
+
+Exit codes (all commands): 0 pass/success, 1 fail (limits), 2 bad input or config,
+3 device error, 4 aborted.
+"""
+
+from __future__ import annotations
+
+
+class RigError(Exception):
+    exit_code = 3
+
+
+class BadInput(RigError):
+    """Input that the station refuses: a file, an option, a pose set, a probe identity."""
+
+    exit_code = 2
+
+
+class ConfigError(BadInput):
+    """A station config problem, naming the file, the key path and what was expected."""
+
+    def __init__(self, file: str, key_path: str, problem: str) -> None:
+        self.file, self.key_path, self.problem = file, key_path, problem
+        where = f"{file}: {key_path}" if key_path else file
+        super().__init__(f"{where}: {problem}")
+
+
+class DeviceError(RigError):
+    """A device did not do what was asked and retries did not cure it."""
+
+    exit_code = 3
+
+
+class Aborted(RigError):
+    """The operator (Ctrl-C, SIGTERM, API) or the station stopped the run."""
+
+    exit_code = 4

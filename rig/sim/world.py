@@ -1,0 +1,76 @@
+"""The physical world the simulated devices share.
+
+The simulated stand knows where its axes truly are (including repeatability error,
+ringing after a stop and the tilt of the probe mount), which differs from what it reports
+in ACTUAL. The simulated probe must feel the true orientation, so both hold the same
+World: the stand registers itself as the orientation source, the probe asks for the
+gravity and field vectors in its own frame at the current clock time.
+"""
+
+from __future__ import annotations
+
+import threading
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import numpy as np
+from numpy.typing import NDArray
+
+from calib import frames
+from rig.clock import Clock
+
+
+class OrientationSource(Protocol):
+    def true_rotation(self, t: float) -> NDArray[np.float64]:
+        """Probe-to-world rotation (3×3) at clock time ``t``, as the probe really sits."""
+
+
+@dataclass(frozen=True)
+class EarthField:
+    """The local geomagnetic field in the world (magnetic NED) frame."""
+
+    dip_deg: float = 58.0
+    total_field_ut: float = 52.0
+
+    def vector_ut(self) -> NDArray[np.float64]:
+        return frames.reference_field(self.dip_deg, self.total_field_ut)
+
+
+class FixedPose:
+    """An orientation source that never moves (a probe on the bench, without a stand)."""
+
+    def __init__(self, pose: frames.Pose) -> None:
+        self.pose = pose
+
+    def true_rotation(self, t: float) -> NDArray[np.float64]:
+        p = self.pose
+        return frames.rotation_matrix(p.azimuth_deg, p.inclination_deg, p.toolface_deg)
+
+
+@dataclass
+class World:
+    clock: Clock
+    earth: EarthField = field(default_factory=EarthField)
+    # Extra field in the world frame, µT: a steel cabinet or a magnet near the stand.
+    disturbance_ut: NDArray[np.float64] = field(default_factory=lambda: np.zeros(3))
+    source: OrientationSource = field(
+        default_factory=lambda: FixedPose(frames.Pose(0.0, 0.0, 0.0))
+    )
+    lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
+
+    def attach(self, source: OrientationSource) -> None:
+        with self.lock:
+            self.source = source
+
+    def rotation(self, t: float | None = None) -> NDArray[np.float64]:
+        with self.lock:
+            source = self.source
+        return source.true_rotation(self.clock.now() if t is None else t)
+
+    def gravity_probe_g(self, t: float | None = None) -> NDArray[np.float64]:
+        """Gravity as the probe's accelerometer axes feel it, in g."""
+        return self.rotation(t)[2, :]
+
+    def field_probe_ut(self, t: float | None = None) -> NDArray[np.float64]:
+        """The magnetic field in the probe frame, µT, disturbance included."""
+        return self.rotation(t).T @ (self.earth.vector_ut() + self.disturbance_ut)
