@@ -108,7 +108,7 @@ class ProbeCoefficients:
                 "total_field_ut": self.reference.total_field_ut,
             },
             "method": self.method,
-            "fit": _json_safe(self.fit),
+            "fit": json_safe(self.fit),
         }
 
     def to_json(self) -> str:
@@ -172,16 +172,16 @@ def _require(doc: Mapping[str, Any], key: str, kind: Any, path: str) -> Any:
     return value
 
 
-def _json_safe(value: Any) -> Any:
+def json_safe(value: Any) -> Any:
     """Fit statistics as plain JSON: arrays to lists, non-finite floats to null."""
     if isinstance(value, Mapping):
-        return {str(k): _json_safe(v) for k, v in value.items()}
+        return {str(k): json_safe(v) for k, v in value.items()}
     if isinstance(value, list | tuple):
-        return [_json_safe(v) for v in value]
+        return [json_safe(v) for v in value]
     if isinstance(value, np.ndarray):
-        return _json_safe(value.tolist())
+        return json_safe(value.tolist())
     if isinstance(value, np.generic):
-        return _json_safe(value.item())
+        return json_safe(value.item())
     if isinstance(value, float) and not math.isfinite(value):
         return None
     return value
