@@ -1,0 +1,367 @@
+"""The runner: executes one procedure, records every step, and always leaves the station
+safe.
+
+A procedure is a plain function of a ``Context``. Inside it, each step is a ``with
+ctx.step("name") as step:`` block; measurements are declared with their limits where they
+are taken (``step.measure(...)``), as in OpenHTF. The runner owns the run record (plain
+data, ``rig.records``), turns exceptions into the run's outcome, emits structured progress
+events for the CLI and the daemon, and on any exit — pass, fail, error, Ctrl-C, SIGTERM —
+stops the stand before the record is closed.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import getpass
+import importlib.metadata
+import platform
+import socket
+import threading
+import traceback
+from collections.abc import Callable, Iterator, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+from calib.model import json_safe
+from rig import __version__
+from rig.clock import Clock
+from rig.config import StationConfig
+from rig.devices import Probe, ProbeIdentity, Stand
+from rig.errors import Aborted, BadInput, RigError
+from rig.records import RecordStore, RunFiles, new_run_id, utc_now
+
+RUN_STATUSES = ("running", "pass", "fail", "error", "aborted")
+EXIT_CODES = {"pass": 0, "fail": 1, "aborted": Aborted.exit_code}
+_VERSIONED = ("numpy", "scipy", "pymodbus", "python-can", "canopen", "pyserial")
+
+
+@dataclass(frozen=True)
+class Event:
+    """A progress event: ``run_started``, ``step_started``, ``progress``, ``measurement``,
+    ``step_ended``, ``message`` or ``run_ended``; ``data`` is plain JSON-able data."""
+
+    kind: str
+    run_id: str
+    time: str
+    data: Mapping[str, Any]
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"kind": self.kind, "run_id": self.run_id, "time": self.time, "data": self.data}
+
+
+EventSink = Callable[[Event], None]
+
+
+@dataclass(frozen=True)
+class Limit:
+    """An inclusive range; either end may be open."""
+
+    low: float | None = None
+    high: float | None = None
+
+    @classmethod
+    def within(cls, tolerance: float) -> Limit:
+        return cls(-tolerance, tolerance)
+
+    def passes(self, value: float) -> bool:
+        return (self.low is None or value >= self.low) and (self.high is None or value <= self.high)
+
+
+class Step:
+    """One step of a run, as recorded in run.json."""
+
+    def __init__(self, ctx: Context, name: str) -> None:
+        self._ctx = ctx
+        self.name = name
+        self.record: dict[str, Any] = {
+            "name": name,
+            "status": "running",
+            "started_at": utc_now(),
+            "ended_at": None,
+            "duration_s": None,
+            "measurements": [],
+            "data": {},
+            "error": None,
+        }
+        self.failed = False
+
+    def measure(
+        self, name: str, value: float | None, unit: str, limit: Limit | None = None
+    ) -> bool:
+        """Record a measurement; with a limit, an out-of-limit value fails the step.
+        A missing value (None) against a limit fails too: nothing passes unmeasured."""
+        if limit is None:
+            outcome = "info"
+        else:
+            outcome = "pass" if value is not None and limit.passes(value) else "fail"
+        entry = {
+            "name": name,
+            "value": value,
+            "unit": unit,
+            "low": None if limit is None else limit.low,
+            "high": None if limit is None else limit.high,
+            "outcome": outcome,
+        }
+        self.record["measurements"].append(entry)
+        self._ctx.emit("measurement", step=self.name, **entry)
+        if outcome == "fail":
+            self.failed = True
+        return outcome != "fail"
+
+    def fail(self, reason: str) -> None:
+        """Fail the step for a reason that is not a single measurement."""
+        self.failed = True
+        self.record["data"].setdefault("failures", []).append(reason)
+
+
+@dataclass(frozen=True)
+class RunOptions:
+    procedure: str
+    expected_serial: str | None = None  # refuse any other probe
+    method: str | None = None  # calibration method; None: the station config's
+    parent_run: str | None = None  # artifacts come from this earlier run
+    offline: bool = False  # verify: use saved validation captures instead of the stand
+    requested_by: str | None = None  # who asked (the CLI user, an API client)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {k: v for k, v in self.__dict__.items() if v not in (None, False)}
+
+
+@dataclass
+class Context:
+    """What a procedure gets: the devices, the config, the run's files, the cancellation
+    flag, and the results earlier steps left for later ones."""
+
+    config: StationConfig
+    clock: Clock
+    files: RunFiles
+    options: RunOptions
+    cancel: threading.Event
+    emit_event: EventSink
+    stand: Stand | None = None
+    probe: Probe | None = None
+    parent: Mapping[str, Any] | None = None  # the parent run's record, for reruns
+    parent_dir: Path | None = None
+    identity: ProbeIdentity | None = None
+    results: dict[str, Any] = field(default_factory=dict)  # step name → what it produced
+    timing_s: dict[str, float] = field(default_factory=dict)  # where the stand time went
+    _steps: list[Step] = field(default_factory=list)
+
+    @property
+    def run_id(self) -> str:
+        return self.files.run_id
+
+    def emit(self, kind: str, **data: Any) -> None:
+        self.emit_event(Event(kind, self.run_id, utc_now(), json_safe(data)))
+
+    def check_cancel(self) -> None:
+        if self.cancel.is_set():
+            raise Aborted("run aborted by request")
+
+    def add_time(self, what: str, seconds: float) -> None:
+        self.timing_s[what] = self.timing_s.get(what, 0.0) + seconds
+
+    def need_stand(self) -> Stand:
+        if self.stand is None:
+            raise BadInput(f"procedure {self.options.procedure} needs the stand, none is open")
+        return self.stand
+
+    def need_probe(self) -> Probe:
+        if self.probe is None:
+            raise BadInput(f"procedure {self.options.procedure} needs the probe, none is open")
+        return self.probe
+
+    def set_identity(self, identity: ProbeIdentity) -> None:
+        self.identity = identity
+        self.files.record["probe"] = {
+            "serial": identity.serial,
+            "firmware": identity.firmware,
+            "device_name": identity.device_name,
+        }
+        self.files.bind_serial(identity.serial)
+        self.files.save()
+
+    def artifact(self, name: str) -> Path:
+        """An artifact of this run, or else of the run it came from (walking up the chain)."""
+        own = self.files.path(name) if self.files.dir is not None else None
+        if own is not None and own.exists():
+            return own
+        run, run_dir = self.parent, self.parent_dir
+        store = self.files.store
+        while run is not None and run_dir is not None:
+            candidate = run_dir / name
+            if candidate.exists():
+                return candidate
+            grandparent = run.get("parent_run")
+            if grandparent is None:
+                break
+            run_dir = store.find(grandparent)
+            run = store.load(grandparent)
+        raise BadInput(
+            f"{name} not found in run {self.run_id}"
+            + (f" or the runs it came from ({self.options.parent_run} …)" if self.parent else "")
+        )
+
+    @contextlib.contextmanager
+    def step(self, name: str) -> Iterator[Step]:
+        self.check_cancel()
+        step = Step(self, name)
+        self._steps.append(step)
+        self.files.record["steps"].append(step.record)
+        self.emit("step_started", step=name)
+        started = self.clock.now()
+        status: str = "error"
+        try:
+            yield step
+            status = "fail" if step.failed else "pass"
+        except Aborted as exc:
+            status = "aborted"
+            step.record["error"] = {"type": "Aborted", "message": str(exc)}
+            raise
+        except KeyboardInterrupt:
+            status = "aborted"
+            step.record["error"] = {"type": "Aborted", "message": "interrupted (Ctrl-C)"}
+            raise
+        except BaseException as exc:
+            step.record["error"] = {"type": type(exc).__name__, "message": str(exc)}
+            raise
+        finally:
+            step.record.update(
+                status=status, ended_at=utc_now(), duration_s=round(self.clock.now() - started, 3)
+            )
+            step.record["data"] = json_safe(step.record["data"])
+            self.files.save()
+            self.emit("step_ended", step=name, status=status, error=step.record["error"])
+
+    @property
+    def failed(self) -> bool:
+        return any(s.failed for s in self._steps)
+
+
+Procedure = Callable[[Context], None]
+
+
+@dataclass(frozen=True)
+class RunResult:
+    run_id: str
+    status: Literal["pass", "fail", "error", "aborted"]
+    exit_code: int
+    record: Mapping[str, Any]
+    run_dir: Path
+    error: str | None
+
+
+def _versions() -> dict[str, str]:
+    versions = {"rig": __version__, "python": platform.python_version()}
+    for dist in _VERSIONED:
+        with contextlib.suppress(importlib.metadata.PackageNotFoundError):
+            versions[dist] = importlib.metadata.version(dist)
+    return versions
+
+
+def run(
+    procedure: Procedure,
+    options: RunOptions,
+    config: StationConfig,
+    clock: Clock,
+    store: RecordStore,
+    *,
+    stand: Stand | None = None,
+    probe: Probe | None = None,
+    cancel: threading.Event | None = None,
+    on_event: EventSink | None = None,
+    finalize: Callable[[Context], None] | None = None,
+) -> RunResult:
+    """Run ``procedure`` and record it. Never raises for what happens inside the run: the
+    outcome is in the result (and on disk). ``finalize`` runs after the procedure, whatever
+    happened (the report writer)."""
+    parent = parent_dir = None
+    if options.parent_run is not None:
+        parent_dir = store.find(options.parent_run)
+        parent = store.load(options.parent_run)
+    record: dict[str, Any] = {
+        "format": "rig-run/1",
+        "run_id": new_run_id(),
+        "procedure": options.procedure,
+        "parent_run": options.parent_run,
+        "options": options.to_dict(),
+        "status": "running",
+        "started_at": utc_now(),
+        "ended_at": None,
+        "station": {"name": config.name, "config": config.source},
+        "operator": options.requested_by or getpass.getuser(),
+        "host": socket.gethostname(),
+        "versions": _versions(),
+        "probe": dict(parent["probe"]) if parent and parent.get("probe") else None,
+        "steps": [],
+        "summary": {},
+        "timing_s": {},
+        "error": None,
+    }
+    files = store.new_run(record)
+    ctx = Context(
+        config=config,
+        clock=clock,
+        files=files,
+        options=options,
+        cancel=cancel or threading.Event(),
+        emit_event=on_event or (lambda event: None),
+        stand=stand,
+        probe=probe,
+        parent=parent,
+        parent_dir=parent_dir,
+    )
+    if record["probe"]:
+        files.bind_serial(record["probe"]["serial"])
+    started = clock.now()
+    ctx.emit("run_started", procedure=options.procedure, parent_run=options.parent_run)
+    status: str
+    error: BaseException | None = None
+    try:
+        procedure(ctx)
+        status = "fail" if ctx.failed else "pass"
+    except (Aborted, KeyboardInterrupt) as exc:
+        status, error = "aborted", exc
+    except RigError as exc:
+        status, error = "error", exc
+    except Exception as exc:  # a bug: recorded with its traceback, never swallowed silently
+        status, error = "error", exc
+        record["traceback"] = traceback.format_exc()
+    finally:
+        _make_safe(ctx)
+    if error is not None:
+        interrupted = isinstance(error, KeyboardInterrupt)
+        message = str(error) or ("interrupted (Ctrl-C)" if interrupted else type(error).__name__)
+        record["error"] = {"type": type(error).__name__, "message": message}
+    record.update(status=status, ended_at=utc_now())
+    record["summary"]["cycle_time_s"] = round(clock.now() - started, 3)
+    record["timing_s"] = {k: round(v, 3) for k, v in ctx.timing_s.items()}
+    files.bind_serial(ctx.identity.serial if ctx.identity else None)
+    if finalize is not None:
+        try:
+            finalize(ctx)
+        except Exception as exc:  # the record must still be saved
+            record.setdefault("warnings", []).append(f"report not written: {exc}")
+    record["summary"] = json_safe(record["summary"])
+    files.save()
+    ctx.emit("run_ended", status=status, summary=record["summary"], error=record["error"])
+    if status in EXIT_CODES:
+        exit_code = EXIT_CODES[status]
+    else:
+        exit_code = error.exit_code if isinstance(error, RigError) else 3
+    assert files.dir is not None
+    return RunResult(
+        record["run_id"], status, exit_code, record, files.dir,  # type: ignore[arg-type]
+        record["error"]["message"] if record["error"] else None,
+    )
+
+
+def _make_safe(ctx: Context) -> None:
+    """Stop the stand whatever happened; a failure to stop is recorded, not raised."""
+    if ctx.stand is None:
+        return
+    try:
+        ctx.stand.stop()
+    except Exception as exc:
+        ctx.files.record.setdefault("warnings", []).append(f"stand stop failed: {exc}")
