@@ -176,12 +176,16 @@ class RecordStore:
             args.append(status)
         query += " ORDER BY started_at DESC, run_id DESC LIMIT ?"
         args.append(limit)
+        if not self.root.is_dir():
+            return []  # reading never creates a records root
         with self._db() as con:
             return [RunSummary(*row) for row in con.execute(query, args)]
 
     def find(self, run_id: str) -> Path:
         """The directory of a run, from the index."""
         validate_run_id(run_id)
+        if not self.root.is_dir():
+            raise BadInput(f"no run {run_id}: there are no records in {self.root}")
         with self._db() as con:
             row = con.execute("SELECT path FROM runs WHERE run_id = ?", (run_id,)).fetchone()
         if row is None:

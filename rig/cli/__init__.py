@@ -6,6 +6,7 @@ from __future__ import annotations
 import typer
 
 from rig import __version__
+from rig.cli import runs
 
 app = typer.Typer(
     name="rig",
@@ -29,6 +30,9 @@ def _root(
     ),
 ) -> None:
     """End-of-line calibration station for accelerometer + magnetometer inclinometer probes."""
+
+
+app.add_typer(runs.app, name="runs")
 
 
 def main() -> None:

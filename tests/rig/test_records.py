@@ -93,3 +93,11 @@ def test_atomic_write_replaces_whole_file(tmp_path: Path):
     write_atomic(p, "new")
     assert p.read_text() == "new"
     assert [q.name for q in tmp_path.iterdir()] == ["x.json"]  # no temp files left
+
+
+def test_reading_never_creates_the_records_root(tmp_path: Path):
+    store = RecordStore(tmp_path / "nowhere")
+    assert store.list() == []
+    with pytest.raises(BadInput, match="no records"):
+        store.find(new_run_id())
+    assert not (tmp_path / "nowhere").exists()

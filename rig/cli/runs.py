@@ -1,0 +1,102 @@
+"""``rig runs``: list and show the run records."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import typer
+from rich.table import Table
+
+from rig.cli.common import (
+    JSON_OPTION,
+    STATION_OPTION,
+    console,
+    exits_on_error,
+    load_station,
+    print_json,
+)
+from rig.records import RecordStore
+from rig.runner import RUN_STATUSES
+
+app = typer.Typer(help="List and show run records.", no_args_is_help=True)
+
+
+_COLOURS = {"pass": "green", "fail": "red", "error": "red", "aborted": "yellow"}
+
+
+def _fmt(value: float | None, digits: int = 3) -> str:
+    return "—" if value is None else f"{value:.{digits}f}"
+
+
+@app.command("list")
+def list_runs(
+    serial: str = typer.Option(None, "--serial", help="Only this probe (PR-nnnnnn)."),
+    verdict: str = typer.Option(
+        None, "--verdict", help=f"Only runs with this outcome: {', '.join(RUN_STATUSES)}."
+    ),
+    limit: int = typer.Option(50, "--limit", min=1, help="At most this many, newest first."),
+    station: Path = STATION_OPTION,
+    as_json: bool = JSON_OPTION,
+) -> None:
+    """List runs, newest first."""
+    if verdict is not None and verdict not in RUN_STATUSES:
+        expected = ", ".join(RUN_STATUSES)
+        raise typer.BadParameter(f"expected one of {expected}", param_hint="--verdict")
+    config = load_station(station)
+    with exits_on_error():
+        rows = RecordStore(config.records_dir).list(serial=serial, status=verdict, limit=limit)
+    if as_json:
+        print_json([dataclasses.asdict(r) for r in rows])
+        return
+    table = Table("run", "probe", "procedure", "verdict", "started", "INC err°", "AZ err°",
+                  "cycle s", title=f"runs in {config.records_dir}")
+    for r in rows:
+        colour = _COLOURS.get(r.status, "default")
+        table.add_row(
+            r.run_id, r.serial or "—", r.procedure, f"[{colour}]{r.status}[/]", r.started_at,
+            _fmt(r.max_inc_err_deg), _fmt(r.max_az_err_deg), _fmt(r.cycle_time_s, 1),
+        )
+    console.print(table)
+
+
+@app.command("show")
+def show_run(
+    run_id: str = typer.Argument(..., help="The run id (see `rig runs list`)."),
+    station: Path = STATION_OPTION,
+    as_json: bool = JSON_OPTION,
+) -> None:
+    """Show one run: its steps, measurements against limits, and its files."""
+    config = load_station(station)
+    store = RecordStore(config.records_dir)
+    with exits_on_error():
+        run_dir = store.find(run_id)
+        record = store.load(run_id)
+    if as_json:
+        print_json({**record, "run_dir": str(run_dir)})
+        return
+    probe = (record.get("probe") or {}).get("serial", "unidentified")
+    console.print(f"[bold]{record['run_id']}[/]  {record['procedure']}  probe {probe}  "
+                  f"[bold]{record['status'].upper()}[/]")
+    if record.get("parent_run"):
+        console.print(f"from run {record['parent_run']}")
+    if record.get("error"):
+        console.print(f"[red]{record['error']['type']}: {record['error']['message']}[/]")
+    table = Table("step", "status", "s", "measurement", "value", "limits", "")
+    for step in record["steps"]:
+        measurements = step.get("measurements") or [None]
+        for i, m in enumerate(measurements):
+            first = i == 0
+            limits = "" if m is None or (m["low"] is None and m["high"] is None) else (
+                f"{_fmt(m['low'], 4)} … {_fmt(m['high'], 4)}")
+            table.add_row(
+                step["name"] if first else "", step["status"] if first else "",
+                _fmt(step.get("duration_s"), 1) if first else "",
+                "" if m is None else m["name"],
+                "" if m is None else (f"{m['value']:.4g}" if isinstance(m["value"], float)
+                                      else str(m["value"])),
+                limits, "" if m is None or m["outcome"] == "info" else m["outcome"],
+            )
+    console.print(table)
+    for name in sorted(p.name for p in run_dir.iterdir()):
+        console.print(f"  {run_dir / name}")
