@@ -57,6 +57,7 @@ class CanConfig:
     node_id: int = field(default=0x21, metadata=_range(1, 127))
     sdo_timeout_s: float = field(default=1.0, metadata=_range(0.01, 30))
     heartbeat_timeout_s: float = field(default=2.0, metadata=_range(0.1, 60))
+    retries: int = field(default=3, metadata=_range(0, 20))  # SDO timeouts and a busy probe
 
 
 @dataclass(frozen=True)
@@ -121,10 +122,41 @@ class DaemonConfig:
 
 
 @dataclass(frozen=True)
+class ProbeFaults:
+    """Faults the simulated probe injects (``[sim.probe.faults]``); all off by default."""
+
+    drop_rate: float = field(default=0.0, metadata=_range(0, 1))  # streamed frames lost
+    corrupt_rate: float = field(default=0.0, metadata=_range(0, 1))  # serial frames garbled
+    reboot_after_samples: int | None = field(default=None, metadata=_range(1, 10**9))  # once
+    torn_write_bytes: int | None = field(default=None, metadata=_range(0, 119))  # power loss
+    power_off_s: float = field(default=2.0, metadata=_range(0, 3600))  # after it; 0: stays off
+    busy_requests: int = field(default=0, metadata=_range(0, 10**6))  # refused "busy" first
+    serial_number: int | None = field(default=None, metadata=_range(0, 0xFFFF_FFFF))  # 0x1018:04
+
+
+@dataclass(frozen=True)
+class SimProbeConfig:
+    """The simulated INC-3AM (``[sim.probe]``); its errors are drawn from its serial."""
+
+    serial: str = "PR-000123"
+    firmware: str = "2.4.1"
+    acc_noise_mg: float = field(default=0.5, metadata=_range(0, 1000))  # per sample, 1 σ
+    mag_noise_ut: float = field(default=0.05, metadata=_range(0, 100))
+    ambient_c: float = field(default=25.0, metadata=_range(-40, 125))
+    warmup_c: float = field(default=0.0, metadata=_range(-50, 100))  # rise after power-up
+    warmup_tau_s: float = field(default=600.0, metadata=_range(1, 1e6))
+    acc_drift_mg_per_c: float = field(default=0.0, metadata=_range(0, 100))  # bias, per axis
+    mag_drift_ut_per_c: float = field(default=0.0, metadata=_range(0, 100))
+    state_dir: Path = Path(".rig-sim")  # EEPROM images, one file per serial number
+    faults: ProbeFaults = field(default_factory=ProbeFaults)
+
+
+@dataclass(frozen=True)
 class SimConfig:
     """The simulated bench (used with ``--sim``)."""
 
     time_scale: float = field(default=20.0, metadata=_range(0.01, 1000))
+    probe: SimProbeConfig = field(default_factory=SimProbeConfig)
 
 
 @dataclass(frozen=True)
