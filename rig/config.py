@@ -29,6 +29,12 @@ def _range(lo: float | None = None, hi: float | None = None) -> dict[str, float 
     return {"min": lo, "max": hi}
 
 
+def _check_stand_map(value: Any, path: str, where: str) -> None:
+    from rig.stand.map import parse_map  # the map's own parser names the exact key path
+
+    parse_map(value, where, path)
+
+
 @dataclass(frozen=True)
 class StandConfig:
     """How to reach the calibration stand (Modbus)."""
@@ -45,8 +51,10 @@ class StandConfig:
     retries: int = field(default=3, metadata=_range(0, 20))  # for transient faults only
     retry_backoff_s: float = field(default=0.05, metadata=_range(0, 10))
     poll_interval_s: float = field(default=0.05, metadata=_range(0.001, 5))  # clock time
+    # a move may take its trapezoid time + 10 % + INPOS_TIME + this (clock time)
+    settle_timeout_s: float = field(default=3.0, metadata=_range(0, 600))
     # The register map: "RS-3" (built in) or a table describing another stand.
-    map: str | dict[str, Any] = "RS-3"
+    map: str | dict[str, Any] = field(default="RS-3", metadata={"check": _check_stand_map})
 
 
 @dataclass(frozen=True)
@@ -151,12 +159,51 @@ class SimProbeConfig:
     faults: ProbeFaults = field(default_factory=ProbeFaults)
 
 
+_AXIS = Literal["", "azimuth", "inclination", "toolface"]
+
+
+@dataclass(frozen=True)
+class StandFaults:
+    """Faults the simulated stand injects (``[sim.stand.faults]``); all off by default.
+
+    Request faults count every request from the start (or from when faults are set);
+    move faults count moves (a GLOBAL_COMMAND start or an axis COMMAND move)."""
+
+    no_reply_every: int = field(default=0, metadata=_range(0, 10**6))  # 1: never answers
+    exception_every: int = field(default=0, metadata=_range(0, 10**6))  # not executed, instead:
+    exception_code: Literal[1, 2, 3, 4, 5, 6, 7, 8, 10, 11] = 6
+    stall_axis: _AXIS = ""  # jams whenever it reaches stall_at_deg: alarm 2 (stall)
+    stall_at_deg: float = 0.0
+    alarm_axis: _AXIS = ""  # an alarm on this axis during move number alarm_on_move
+    alarm_code: int = field(default=3, metadata=_range(1, 3))  # over-travel, stall, drive fault
+    alarm_on_move: int = field(default=1, metadata=_range(1, 10**6))
+    estop_on_move: int = field(default=0, metadata=_range(0, 10**6))  # 0: never
+    at_fraction: float = field(default=0.5, metadata=_range(0, 1))  # of that move's duration
+
+
+@dataclass(frozen=True)
+class SimStandConfig:
+    """The simulated RS-3 (``[sim.stand]``): its mechanics, as a real stand is imperfect."""
+
+    repeatability_mdeg: float = field(default=3.0, metadata=_range(0, 1000))  # 1 σ per move
+    ringing_mdeg: float = field(default=5.0, metadata=_range(0, 1000))  # after each stop
+    ringing_hz: float = field(default=6.0, metadata=_range(0.1, 100))
+    ringing_decay_s: float = field(default=0.2, metadata=_range(0.001, 10))  # 1/e; gone in ~5×
+    # the probe sits rotated in its mount by this rotation vector (probe frame), degrees
+    mount_tilt_x_deg: float = field(default=0.0, metadata=_range(-10, 10))
+    mount_tilt_y_deg: float = field(default=0.0, metadata=_range(-10, 10))
+    mount_tilt_z_deg: float = field(default=0.0, metadata=_range(-10, 10))
+    seed: int | None = None  # power-up positions and repeatability errors; None: fresh
+    faults: StandFaults = field(default_factory=StandFaults)
+
+
 @dataclass(frozen=True)
 class SimConfig:
     """The simulated bench (used with ``--sim``)."""
 
     time_scale: float = field(default=20.0, metadata=_range(0.01, 1000))
     probe: SimProbeConfig = field(default_factory=SimProbeConfig)
+    stand: SimStandConfig = field(default_factory=SimStandConfig)
 
 
 @dataclass(frozen=True)
@@ -199,6 +246,12 @@ def loads(text: str, where: str = "station.toml", base_dir: Path | None = None) 
     return dataclasses.replace(config, records_dir=records, source=where)
 
 
+def section(cls: type, table: Mapping[str, Any], path: str, where: str = "command line") -> Any:
+    """Validate ``table`` as the section dataclass ``cls``, as the loader would (for
+    command-line options that override a section: errors name ``path`` and ``where``)."""
+    return _build(cls, table, path, where)
+
+
 def _build(cls: type, table: Any, path: str, where: str) -> Any:
     if not isinstance(table, Mapping):
         raise ConfigError(where, path, f"expected a table, got {_kind(table)}")
@@ -214,6 +267,9 @@ def _build(cls: type, table: Any, path: str, where: str) -> Any:
         for name, f in known.items()
         if name in table
     }
+    for name, value in kwargs.items():
+        if check := known[name].metadata.get("check"):  # a value with its own structure
+            check(value, _join(path, name), where)
     return cls(**kwargs)
 
 

@@ -1,0 +1,124 @@
+"""The simulated bench: everything a dry run needs, started together and torn down
+together (a context manager: whatever happens inside, every server stops).
+
+One clock (``ScaledClock``, ``config.sim.time_scale``), one ``World``, and the components
+that serve the simulated devices on real protocols: today the stand (Modbus TCP on
+127.0.0.1, RTU on a pty pair). A component is anything with ``start()`` and ``stop()``;
+they start in list order and stop in reverse. ``bench.config`` is the station config
+pointed at the bench's endpoints, so the real drivers connect to it unchanged.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import Protocol
+
+from rig.clock import ScaledClock
+from rig.config import StandFaults, StationConfig
+from rig.sim.stand import SimStand
+from rig.sim.stand_server import StandServer
+from rig.sim.world import EarthField, World
+from rig.stand.map import parse_map
+
+
+class Component(Protocol):
+    def start(self) -> None: ...
+
+    def stop(self) -> None: ...
+
+
+@dataclass(frozen=True)
+class Endpoint:
+    kind: str  # "modbus-tcp", "modbus-rtu"
+    address: str  # "127.0.0.1:5020", "/dev/pts/4"
+
+    def __str__(self) -> str:
+        return f"{self.kind} {self.address}"
+
+
+class SimBench:
+    def __init__(
+        self,
+        config: StationConfig | None = None,
+        *,
+        modbus_port: int | None = 0,
+        rtu: bool = False,
+        time_scale: float | None = None,
+        stand_faults: StandFaults | None = None,
+    ) -> None:
+        """``modbus_port``: the TCP port (0: a free one; None: no TCP); ``rtu``: also serve
+        RTU on a pty; ``time_scale`` and ``stand_faults`` override the config's ``[sim]``."""
+        self.base_config = config = config or StationConfig()
+        self.clock = ScaledClock(config.sim.time_scale if time_scale is None else time_scale)
+        earth = {k: v for k, v in dataclasses.asdict(config.earth).items() if v is not None}
+        self.world = World(self.clock, earth=EarthField(**earth))
+        settings = config.sim.stand
+        if stand_faults is not None:
+            settings = dataclasses.replace(settings, faults=stand_faults)
+        self.stand = SimStand(self.clock, settings, parse_map(config.stand.map, config.source))
+        self.stand.attach_to(self.world)
+        self.stand_server = StandServer(
+            self.stand,
+            tcp_port=modbus_port,
+            rtu=rtu,
+            device_id=config.stand.device_id,
+            baudrate=config.stand.baudrate,
+        )
+        self.components: list[Component] = [self.stand_server]
+        self._started: list[Component] = []
+
+    def start(self) -> SimBench:
+        try:
+            for component in self.components:
+                component.start()
+                self._started.append(component)
+        except BaseException:
+            self.stop()
+            raise
+        return self
+
+    def stop(self) -> None:
+        while self._started:
+            self._started.pop().stop()
+
+    def __enter__(self) -> SimBench:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    @property
+    def endpoints(self) -> list[Endpoint]:
+        out = []
+        if self.stand_server.tcp_port is not None:
+            out.append(
+                Endpoint("modbus-tcp", f"{self.stand_server.host}:{self.stand_server.tcp_port}")
+            )
+        if self.stand_server.rtu_path is not None:
+            out.append(Endpoint("modbus-rtu", self.stand_server.rtu_path))
+        return out
+
+    @property
+    def config(self) -> StationConfig:
+        """The station config pointed at this bench (Modbus TCP if served, else RTU)."""
+        return self.station_config("tcp" if self.stand_server.tcp_port is not None else "rtu")
+
+    def station_config(self, transport: str) -> StationConfig:
+        base, server = self.base_config, self.stand_server
+        if transport == "tcp":
+            if server.tcp_port is None:
+                raise ValueError("this bench serves no Modbus TCP")
+            stand = dataclasses.replace(
+                base.stand, transport="tcp", host=server.host, port=server.tcp_port
+            )
+        elif transport == "rtu":
+            if server.rtu_path is None:
+                raise ValueError("this bench serves no Modbus RTU")
+            # a pty takes no parity on some kernels: the simulated line runs 8N1
+            stand = dataclasses.replace(
+                base.stand, transport="rtu", serial_port=server.rtu_path, parity="N", stopbits=1
+            )
+        else:
+            raise ValueError(f"unknown transport {transport!r}")
+        return dataclasses.replace(base, stand=stand)
