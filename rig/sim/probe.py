@@ -1,0 +1,46 @@
+"""The simulated INC-3AM probe, on CAN or on a serial line (see ``probe_core``).
+
+``start_sim_probe(world, config.probe, config.sim.probe)`` starts the probe the station
+config asks for and returns it; ``sim.probe_config(config.probe)`` is the station's
+probe config pointing at it (the CAN channel, or the serial pty).
+"""
+
+from __future__ import annotations
+
+from rig.config import ProbeConfig, ProbeFaults, SimProbeConfig
+from rig.sim.probe_can import SimCanProbe
+from rig.sim.probe_core import ProbeStats, SimProbe, with_faults
+from rig.sim.probe_serial import SimSerialProbe
+from rig.sim.world import World
+
+__all__ = [
+    "ProbeFaults",
+    "ProbeStats",
+    "SimCanProbe",
+    "SimProbe",
+    "SimSerialProbe",
+    "start_sim_probe",
+    "with_faults",
+]
+
+
+def start_sim_probe(
+    world: World,
+    probe: ProbeConfig,
+    settings: SimProbeConfig,
+    can_interface: str = "virtual",
+    can_channel: str | None = None,
+) -> SimCanProbe | SimSerialProbe:
+    """The simulated probe on the transport ``probe.interface`` names. On CAN it uses
+    ``can_interface`` (``virtual``: in-process; ``socketcan`` with a vcan channel, or
+    ``udp_multicast``, reach other processes) at the configured bit rate and node id."""
+    if probe.interface == "serial":
+        return SimSerialProbe(world, settings)
+    return SimCanProbe(
+        world,
+        settings,
+        can_interface=can_interface,
+        channel=can_channel,
+        bitrate=probe.can.bitrate,
+        node_id=probe.can.node_id,
+    )

@@ -1,0 +1,510 @@
+"""The simulated INC-3AM, independent of its transport: the hardware (sensors with a
+known truth, EEPROM kept in a file, power), the firmware (the object dictionary of the
+datasheet, sampling, calibration slots) and the fault-injection harness.
+
+``SimProbe`` is the hardware; a front-end subclass (``probe_can.SimCanProbe``,
+``probe_serial.SimSerialProbe``) puts each power-on session's ``ProbeFirmware`` on its
+line. Physics: every sample is taken at its own clock time ``t`` from the shared
+``World`` (``gravity_probe_g(t)``, ``field_probe_ut(t)``), so the stand's ringing and
+repeatability are felt; then the probe's truth ``raw = W·v + b``, temperature drift,
+noise, INTEGER16 rounding and clipping.
+"""
+
+from __future__ import annotations
+
+import collections
+import os
+import random
+import tempfile
+import threading
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+from canopen.objectdictionary import ODVariable
+from canopen.sdo.exceptions import SdoAbortedError
+
+from calib.synthetic import ProbeTruth, draw_probe_truth
+from rig.config import ProbeFaults, SimProbeConfig
+from rig.devices import validate_serial
+from rig.errors import BadInput
+from rig.probe import od as odm
+from rig.probe.block import BLOCK_SIZE, BlockError, CalibrationBlock, block_crc_field, decode_block
+from rig.sim.world import World
+
+INT16 = (-32768, 32767)
+BOOT_TIME_S = 0.1  # clock seconds a reboot keeps the probe silent
+ABORT_NOT_IN_OD = 0x06020000
+ABORT_NO_SUBINDEX = 0x06090011
+ABORT_WRITE_ONLY = 0x06010001
+ABORT_READ_ONLY = 0x06010002
+ABORT_LENGTH = 0x06070010
+ABORT_RANGE = 0x06090030
+ABORT_TOO_HIGH = 0x06090031
+ABORT_TOO_LOW = 0x06090032
+ABORT_NO_RESOURCE = 0x060A0023
+
+
+class PowerLost(Exception):
+    """The simulated supply failed in the middle of a request: there is no answer."""
+
+
+@dataclass(frozen=True)
+class SimSample:
+    counter: int  # 16-bit
+    acc: tuple[int, int, int]
+    mag: tuple[int, int, int]
+    temperature_raw: int  # 0.01 °C
+    t: float  # clock time the sample was taken
+
+
+@dataclass
+class ProbeStats:
+    """What the simulated probe did, for tests and benchmarks (plain counters)."""
+
+    boots: int = 0
+    samples_taken: int = 0
+    samples_streamed: int = 0
+    frames_sent: int = 0
+    frames_dropped: int = 0  # by the drop_rate fault
+    frames_corrupted: int = 0  # by the corrupt_rate fault
+    samples_lost: int = 0  # streamed samples that cannot arrive whole (faults, overflow)
+    requests: int = 0
+    line_overflows: int = 0  # serial: the host did not read, frames had to be discarded
+
+
+class Eeprom:
+    """Two 120-byte slots in a file (erased bytes are 0xFF). Every write replaces the
+    file atomically, so the simulator never leaves a file that a real EEPROM could not."""
+
+    SIZE = 2 * BLOCK_SIZE
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        try:
+            image = path.read_bytes()
+        except FileNotFoundError:
+            image = b"\xff" * self.SIZE
+        except OSError as exc:
+            raise BadInput(f"simulated probe EEPROM {path}: cannot read ({exc.strerror})") from exc
+        if len(image) != self.SIZE:
+            raise BadInput(
+                f"simulated probe EEPROM {path}: {len(image)} bytes, expected {self.SIZE}"
+            )
+        self._image = bytearray(image)
+
+    def slot(self, slot: int) -> bytes:
+        start = (slot - 1) * BLOCK_SIZE
+        return bytes(self._image[start : start + BLOCK_SIZE])
+
+    def write(self, slot: int, data: bytes, torn_after: int | None = None) -> None:
+        """Write a slot; with ``torn_after`` only that many bytes make it (power loss)."""
+        start = (slot - 1) * BLOCK_SIZE
+        n = len(data) if torn_after is None else torn_after
+        self._image[start : start + n] = data[:n]
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=self.path.name, suffix=".tmp", dir=self.path.parent)
+        try:
+            with os.fdopen(fd, "wb") as f:
+                f.write(self._image)
+            os.replace(tmp, self.path)
+        except BaseException:
+            Path(tmp).unlink(missing_ok=True)
+            raise
+
+
+def _abort(code: int) -> SdoAbortedError:
+    return SdoAbortedError(code)
+
+
+class ProbeFirmware:
+    """One power-on session of the INC-3AM: everything in RAM is lost at power-off.
+
+    Object access raises ``SdoAbortedError`` with the datasheet's codes; both
+    front-ends turn that into their own refusal (an SDO abort, an ERROR frame).
+    """
+
+    def __init__(self, hw: SimProbe) -> None:
+        self.hw = hw
+        self.od = odm.load_od(hw.node_id)
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self.alive = True
+        self.streaming = False
+        self.sample_rate_hz = int(self.od[odm.SAMPLE_RATE].default)
+        self.heartbeat_ms = int(self.od[odm.HEARTBEAT_TIME].default)
+        self._boot_t = hw.world.clock.now()
+        self._rng = np.random.default_rng([hw.serial_number, hw.stats.boots])
+        self._counter = hw.counter_start
+        self._blocks: dict[int, CalibrationBlock | None] = {s: self._valid(s) for s in (1, 2)}
+        self.active = self._power_up_slot()
+        self.latest = self._take(self._boot_t)
+        self._thread = threading.Thread(
+            target=self._sampling, name=f"sim probe {hw.serial} sampling", daemon=True
+        )
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def stop(self) -> None:
+        self.alive = False
+        self.streaming = False
+        self._stop.set()
+        if self._thread.is_alive() and self._thread is not threading.current_thread():
+            self._thread.join()
+
+    # ------------------------------------------------------------------ EEPROM slots
+
+    def _valid(self, slot: int) -> CalibrationBlock | None:
+        try:
+            return decode_block(self.hw.eeprom.slot(slot))
+        except BlockError:
+            return None
+
+    def _power_up_slot(self) -> int:
+        """The valid slot with the highest sequence number (A on a tie), 0 if none."""
+        valid = [(b.sequence, -s, s) for s, b in self._blocks.items() if b is not None]
+        return max(valid)[2] if valid else 0
+
+    def _write_slot(self, slot: int, data: bytes) -> None:
+        try:
+            block = decode_block(data)
+        except BlockError:
+            raise _abort(odm.ABORT_BLOCK_REFUSED) from None
+        if block.serial_number != self.hw.reported_serial_number:
+            raise _abort(odm.ABORT_BLOCK_REFUSED)
+        torn_after = self.hw.take_torn_write()
+        if torn_after is not None:
+            self.hw.eeprom.write(slot, data, torn_after)
+            self.alive = False
+            self.streaming = False
+            self.hw.power_loss()
+            raise PowerLost(f"power lost after {torn_after} bytes of a slot write")
+        self.hw.eeprom.write(slot, data)
+        self._blocks[slot] = block
+
+    def _activate(self, slot: int) -> None:
+        if slot not in odm.SLOT_INDEX:
+            raise _abort(ABORT_RANGE)
+        if self._blocks[slot] is None:
+            raise _abort(odm.ABORT_INVALID_SLOT)
+        self.active = slot
+
+    def _calibrated(self) -> tuple[float, ...]:
+        block = self._blocks.get(self.active)
+        if block is None:
+            raise _abort(odm.ABORT_NO_DATA)
+        f32 = np.float32
+        raw = self.latest
+        g = block.acc_matrix.astype(f32) @ (np.array(raw.acc, f32) - block.acc_bias.astype(f32))
+        b = block.mag_matrix.astype(f32) @ (np.array(raw.mag, f32) - block.mag_bias.astype(f32))
+        return (*g.tolist(), *b.tolist())
+
+    # ------------------------------------------------------------------ objects
+
+    def _find(self, index: int, subindex: int) -> ODVariable:
+        if index not in self.od:
+            raise _abort(ABORT_NOT_IN_OD)
+        try:
+            return odm.variable(self.od, index, subindex)
+        except KeyError:
+            raise _abort(ABORT_NO_SUBINDEX) from None
+
+    def read_object(self, index: int, subindex: int) -> bytes:
+        var = self._find(index, subindex)
+        if not var.readable:
+            raise _abort(ABORT_WRITE_ONLY)
+        with self._lock:
+            value = self._value(index, subindex, var)
+        return var.encode_raw(value)
+
+    def _value(self, index: int, subindex: int, var: ODVariable) -> object:
+        s = self.latest
+        if index == odm.RAW and subindex:
+            return (*s.acc, *s.mag, s.temperature_raw, s.counter)[subindex - 1]
+        if index == odm.CALIBRATED and subindex:
+            return self._calibrated()[subindex - 1]
+        dynamic = {
+            (odm.IDENTITY, 4): self.hw.reported_serial_number,
+            (odm.SOFTWARE_VERSION, 0): self.hw.settings.firmware,
+            (odm.HEARTBEAT_TIME, 0): self.heartbeat_ms,
+            (odm.SAMPLE_RATE, 0): self.sample_rate_hz,
+            (odm.ACTIVE_SLOT, 0): self.active,
+        }
+        if (index, subindex) in dynamic:
+            return dynamic[(index, subindex)]
+        if index in (odm.SLOT_A, odm.SLOT_B):
+            return self.hw.eeprom.slot(1 if index == odm.SLOT_A else 2)
+        if index == odm.ACTIVE_CRC:
+            return block_crc_field(self.hw.eeprom.slot(self.active)) if self.active else 0
+        if var.default is None:
+            raise _abort(ABORT_NO_RESOURCE)
+        return var.default
+
+    def write_object(self, index: int, subindex: int, data: bytes) -> None:
+        var = self._find(index, subindex)
+        if not var.writable:
+            raise _abort(ABORT_READ_ONLY)
+        if var.fixed_size and len(data) != len(var) // 8:
+            raise _abort(ABORT_LENGTH)
+        with self._lock:
+            if index in (odm.SLOT_A, odm.SLOT_B):
+                self._write_slot(1 if index == odm.SLOT_A else 2, bytes(data))
+                return
+            value = var.decode_raw(bytes(data))
+            if index == odm.ACTIVE_SLOT:
+                self._activate(value)
+            elif index == odm.SAMPLE_RATE:
+                if value > var.max:
+                    raise _abort(ABORT_TOO_HIGH)
+                if value < var.min:
+                    raise _abort(ABORT_TOO_LOW)
+                self.sample_rate_hz = value
+            elif index == odm.HEARTBEAT_TIME:
+                self.heartbeat_ms = value
+
+    # ------------------------------------------------------------------ sampling
+
+    def _temperature_c(self, t: float) -> float:
+        s = self.hw.settings
+        return s.ambient_c + s.warmup_c * (1.0 - np.exp(-(t - self._boot_t) / s.warmup_tau_s))
+
+    def _take(self, t: float) -> SimSample:
+        hw, s = self.hw, self.hw.settings
+        gravity_g = hw.world.gravity_probe_g(t)
+        field_ut = hw.world.field_probe_ut(t)
+        temperature_c = self._temperature_c(t)
+        warm = temperature_c - s.ambient_c
+        acc = hw.acc_w @ gravity_g + hw.acc_b + hw.acc_drift_counts_per_c * warm
+        mag = hw.mag_w @ field_ut + hw.mag_b + hw.mag_drift_counts_per_c * warm
+        acc = acc + self._rng.normal(0.0, hw.acc_noise_counts, 3)
+        mag = mag + self._rng.normal(0.0, hw.mag_noise_counts, 3)
+        acc_i = np.clip(np.rint(acc), *INT16).astype(int)
+        mag_i = np.clip(np.rint(mag), *INT16).astype(int)
+        temperature_raw = int(np.clip(round(temperature_c * 100), *INT16))
+        return SimSample(
+            self._counter, tuple(acc_i.tolist()), tuple(mag_i.tolist()), temperature_raw, t
+        )
+
+    def _sampling(self) -> None:
+        """Take every sample that is due by now (bursts when the clock runs fast)."""
+        clock = self.hw.world.clock
+        t_next = self._boot_t
+        while not self._stop.is_set():
+            now = clock.now()
+            while t_next <= now and not self._stop.is_set():
+                t_next += 1.0 / self.sample_rate_hz
+                self._counter = (self._counter + 1) % (1 << 16)
+                sample = self._take(t_next)
+                with self._lock:
+                    self.latest = sample
+                self.hw.stats.samples_taken += 1
+                if self.streaming and self.alive and not self.hw.stream_out(sample):
+                    return  # a fault rebooted the probe
+            clock.wait(self._stop, max(t_next - clock.now(), 0.002 * clock.scale))
+
+
+class SimProbe:
+    """The simulated probe's hardware and fault harness; subclasses add the line.
+
+    ``remove()`` takes it off the line (silent: no heartbeat, no answers),
+    ``insert(serial)`` puts it (or another probe) back: it boots pre-operational with
+    streaming off. ``inject(faults)`` arms new faults at any time.
+    """
+
+    interface = ""
+    endpoint = ""
+
+    def __init__(
+        self,
+        world: World,
+        settings: SimProbeConfig | None = None,
+        node_id: int = odm.DEFAULT_NODE_ID,
+        counter_start: int = 0,
+    ) -> None:
+        self.world = world
+        self.settings = settings or SimProbeConfig()
+        self.node_id = node_id
+        self.counter_start = counter_start
+        self.stats = ProbeStats()
+        self.lost_counters: collections.deque[int] = collections.deque(maxlen=1 << 16)
+        self.history: collections.deque[SimSample] = collections.deque(maxlen=1 << 14)
+        self._power = threading.RLock()
+        self._fault_lock = threading.Lock()
+        self.firmware: ProbeFirmware | None = None
+        self._closed = False
+        self._use(self.settings.serial)
+        self.inject(self.settings.faults)
+
+    def _use(self, serial: str) -> None:
+        """Become the probe with this serial: its truth, its drift, its EEPROM file."""
+        s = self.settings
+        self.serial = validate_serial(serial, "[sim.probe] serial")
+        self.serial_number = int(self.serial[3:])
+        self.truth: ProbeTruth = draw_probe_truth(np.random.default_rng(self.serial_number))
+        t = self.truth
+        self.acc_w = t.accelerometer.matrix(t.acc_counts_per_g)
+        self.mag_w = t.magnetometer.matrix(t.mag_counts_per_ut)
+        self.acc_b = np.asarray(t.accelerometer.bias_counts)
+        self.mag_b = np.asarray(t.magnetometer.bias_counts)
+        self.acc_noise_counts = s.acc_noise_mg * 1e-3 * t.acc_counts_per_g
+        self.mag_noise_counts = s.mag_noise_ut * t.mag_counts_per_ut
+        direction = np.random.default_rng([self.serial_number, 1]).uniform(-1.0, 1.0, (2, 3))
+        self.acc_drift_counts_per_c = (
+            direction[0] * s.acc_drift_mg_per_c * 1e-3 * t.acc_counts_per_g
+        )
+        self.mag_drift_counts_per_c = direction[1] * s.mag_drift_ut_per_c * t.mag_counts_per_ut
+        self.eeprom = Eeprom(Path(s.state_dir) / f"{self.serial}.eeprom")
+
+    # ------------------------------------------------------------------ faults
+
+    def inject(self, faults: ProbeFaults) -> None:
+        with self._fault_lock:
+            self.faults = faults
+            self._busy_left = faults.busy_requests
+            self._reboot_left = faults.reboot_after_samples
+            self._torn_after = faults.torn_write_bytes
+            self._fault_rng = random.Random(self.serial_number)
+
+    @property
+    def reported_serial_number(self) -> int:
+        """0x1018:04: the probe's own number unless a fault makes it report another."""
+        override = self.faults.serial_number
+        return self.serial_number if override is None else override
+
+    def busy(self) -> bool:
+        """Count a request from the host; True while the busy fault refuses requests."""
+        self.stats.requests += 1
+        with self._fault_lock:
+            if self._busy_left > 0:
+                self._busy_left -= 1
+                return True
+            return False
+
+    def take_torn_write(self) -> int | None:
+        with self._fault_lock:
+            torn, self._torn_after = self._torn_after, None
+            return torn
+
+    def lose(self, rate: float) -> bool:
+        """Whether this frame falls victim to a fault that strikes with ``rate``."""
+        with self._fault_lock:
+            return rate > 0 and self._fault_rng.random() < rate
+
+    def garble(self, frame: bytes) -> bytes:
+        """The frame with one byte changed (the corrupt_rate fault), or as it was."""
+        if not self.lose(self.faults.corrupt_rate):
+            return frame
+        with self._fault_lock:
+            i = self._fault_rng.randrange(len(frame))
+            flip = self._fault_rng.randrange(1, 256)
+        self.stats.frames_corrupted += 1
+        return frame[:i] + bytes([frame[i] ^ flip]) + frame[i + 1 :]
+
+    def sample_lost(self, sample: SimSample) -> None:
+        """Record that a fault kept ``sample`` from arriving whole (for tests)."""
+        self.stats.samples_lost += 1
+        self.lost_counters.append(sample.counter)
+
+    def stream_out(self, sample: SimSample) -> bool:
+        """Send one streamed sample; False once the mid-capture reboot fault fires."""
+        self.stats.samples_streamed += 1
+        self.history.append(sample)
+        self.emit(sample)
+        with self._fault_lock:
+            if self._reboot_left is None:
+                return True
+            self._reboot_left -= 1
+            if self._reboot_left > 0:
+                return True
+            self._reboot_left = None
+        threading.Thread(target=self.reboot, name="sim probe reboot", daemon=True).start()
+        return False
+
+    def power_loss(self) -> None:
+        """The supply fails now (called from inside a request); it returns after
+        ``power_off_s`` of clock time, or stays off until ``insert()`` if that is 0."""
+        off_s = self.faults.power_off_s
+
+        def cycle() -> None:
+            self.remove()
+            if off_s > 0:
+                self.world.clock.sleep(off_s)
+                with self._power:
+                    if self.firmware is None and not self._closed:
+                        self._power_on()
+
+        threading.Thread(target=cycle, name="sim probe power loss", daemon=True).start()
+
+    # ------------------------------------------------------------------ power
+
+    @property
+    def present(self) -> bool:
+        return self.firmware is not None
+
+    def _power_on(self) -> None:
+        firmware = ProbeFirmware(self)
+        self.stats.boots += 1
+        self.firmware = firmware
+        self._attach(firmware)
+        firmware.start()
+
+    def _power_off(self) -> None:
+        firmware, self.firmware = self.firmware, None
+        if firmware is not None:
+            firmware.stop()
+            self._detach(firmware)
+
+    def insert(self, serial: str | None = None) -> None:
+        """Connect a probe (this one, or the one with ``serial``): it boots."""
+        with self._power:
+            self._power_off()
+            if serial is not None and serial != self.serial:
+                self._use(serial)
+                self.inject(self.faults)
+            self._power_on()
+
+    def remove(self) -> None:
+        """Disconnect the probe: from now on it is silent."""
+        with self._power:
+            self._power_off()
+
+    def reboot(self) -> None:
+        with self._power:
+            self._power_off()
+        self.world.clock.sleep(BOOT_TIME_S)
+        with self._power:
+            if self.firmware is None and not self._closed:
+                self._power_on()
+
+    def close(self) -> None:
+        with self._power:
+            self._closed = True
+            self._power_off()
+        self._close_line()
+
+    def __enter__(self) -> SimProbe:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # ------------------------------------------------------------------ the line
+
+    def emit(self, sample: SimSample) -> None:
+        """Send one streamed sample (the front-end's frames)."""
+        raise NotImplementedError
+
+    def _attach(self, firmware: ProbeFirmware) -> None:
+        raise NotImplementedError
+
+    def _detach(self, firmware: ProbeFirmware) -> None:
+        raise NotImplementedError
+
+    def _close_line(self) -> None:
+        """Release what outlives power cycles (the pty); nothing by default."""
+
+
+def with_faults(settings: SimProbeConfig, **faults: object) -> SimProbeConfig:
+    """``settings`` with some fault fields changed (tests and the CLI)."""
+    return replace(settings, faults=replace(settings.faults, **faults))
