@@ -289,19 +289,23 @@ class ProbeFirmware:
     def _sampling(self) -> None:
         """Take every sample that is due by now (bursts when the clock runs fast)."""
         clock = self.hw.world.clock
-        t_next = self._boot_t
+        # Sample k of the current rate is at t0 + k / rate exactly (no accumulated error);
+        # the boot sample (k = 0) is ``latest`` already.
+        t0, k, rate = self._boot_t, 1, self.sample_rate_hz
         while not self._stop.is_set():
             now = clock.now()
-            while t_next <= now and not self._stop.is_set():
-                t_next += 1.0 / self.sample_rate_hz
+            while (t_next := t0 + k / rate) <= now and not self._stop.is_set():
                 self._counter = (self._counter + 1) % (1 << 16)
                 sample = self._take(t_next)
                 with self._lock:
                     self.latest = sample
+                k += 1
+                if self.sample_rate_hz != rate:  # written through 0x2200
+                    t0, k, rate = t_next, 1, self.sample_rate_hz
                 self.hw.stats.samples_taken += 1
                 if self.streaming and self.alive and not self.hw.stream_out(sample):
                     return  # a fault rebooted the probe
-            clock.wait(self._stop, max(t_next - clock.now(), 0.002 * clock.scale))
+            clock.wait(self._stop, max(t0 + k / rate - clock.now(), 0.002 * clock.scale))
 
 
 class SimProbe:
@@ -359,7 +363,10 @@ class SimProbe:
     # ------------------------------------------------------------------ faults
 
     def inject(self, faults: ProbeFaults) -> None:
+        """Arm ``faults`` (one-shot ones afresh); forget the samples recorded so far."""
         with self._fault_lock:
+            self.lost_counters.clear()
+            self.history.clear()
             self.faults = faults
             self._busy_left = faults.busy_requests
             self._reboot_left = faults.reboot_after_samples

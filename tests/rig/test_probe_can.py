@@ -368,3 +368,12 @@ def test_removed_probe_is_silent_and_another_can_be_inserted(sim, probe):
     assert probe.present(1.5)
     assert probe.identify().serial == "PR-000456"
     assert sim.eeprom.path.name == "PR-000456.eeprom"
+
+
+def test_nmt_stopped_probe_does_not_answer_sdo(sim, probe):
+    node = probe.transport._node
+    node.nmt.send_command(0x02)  # NMT stop
+    with pytest.raises(ProbeTimeout, match=r"no answer within 0\.2 s"):
+        probe.read(odm.DEVICE_TYPE)
+    node.nmt.send_command(0x80)  # back to pre-operational
+    assert probe.read(odm.DEVICE_TYPE) == 0x19A

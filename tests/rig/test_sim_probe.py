@@ -1,0 +1,262 @@
+"""The simulated INC-3AM itself: physics against its truth, EEPROM slots in a file,
+power-up slot choice, torn writes, serial-number safety, presence."""
+
+import dataclasses
+import threading
+
+import numpy as np
+import pytest
+
+from calib import frames
+from calib.frames import Pose
+from rig.clock import ScaledClock
+from rig.config import ProbeFaults, SimProbeConfig
+from rig.devices import validate_serial
+from rig.errors import BadInput
+from rig.probe import od as odm
+from rig.probe.block import block_crc_field, encode_block
+from rig.probe.driver import open_probe
+from rig.sim.probe import SimCanProbe, SimSerialProbe
+from rig.sim.world import FixedPose, World
+
+POSE = Pose(75.0, 20.0, 130.0)
+
+
+class ManualClock:
+    """A clock the test moves by hand (the probe samples exactly up to ``t``)."""
+
+    scale = 1.0
+
+    def __init__(self) -> None:
+        self.t = 0.0
+
+    def now(self) -> float:
+        return self.t
+
+    def sleep(self, seconds: float) -> None:
+        self.t += seconds
+
+    def wait(self, event: threading.Event, seconds: float) -> bool:
+        return event.wait(min(seconds, 0.005))
+
+
+class RecordingPose(FixedPose):
+    """A fixed pose that remembers the clock times the probe asked about."""
+
+    def __init__(self, pose: Pose) -> None:
+        super().__init__(pose)
+        self.times: list[float] = []
+
+    def true_rotation(self, t):
+        self.times.append(t)
+        return super().true_rotation(t)
+
+
+def settings(tmp_path, **changes):
+    return dataclasses.replace(SimProbeConfig(state_dir=tmp_path), **changes)
+
+
+def wait_for_samples(sim, n):
+    """Let the sampling thread catch up with a ManualClock that was moved."""
+    deadline = threading.Event()
+    for _ in range(400):
+        if sim.stats.samples_taken >= n:
+            return
+        deadline.wait(0.005)
+    raise AssertionError(f"{sim.stats.samples_taken} samples taken, expected {n}")
+
+
+def read(sim, index, sub=0):
+    fw = sim.firmware
+    return odm.variable(fw.od, index, sub).decode_raw(fw.read_object(index, sub))
+
+
+def block_for(sim, sequence, written=1_700_000_000):
+    c = sim.truth.coefficients(58.0, 52.0, serial=sim.serial)
+    return encode_block(c, sequence, sim.serial_number, written)
+
+
+# ---------------------------------------------------------------- serial numbers
+
+
+def test_a_user_serial_that_is_not_pr_nnnnnn_is_refused():
+    with pytest.raises(BadInput, match=r"'\.\./\.\./x' is not a probe serial number"):
+        validate_serial("../../x")
+
+
+def test_simulated_probe_refuses_a_path_like_serial_before_touching_files(tmp_path):
+    state = tmp_path / "state"
+    with pytest.raises(BadInput, match=r"\[sim.probe\] serial: '../../x'"):
+        SimSerialProbe(World(ManualClock()), settings(state, serial="../../x"))
+    assert list(tmp_path.rglob("*")) == []
+
+
+def test_insert_refuses_an_invalid_serial_and_keeps_the_probe(tmp_path):
+    with SimSerialProbe(World(ManualClock()), settings(tmp_path)) as sim:
+        with pytest.raises(BadInput):
+            sim.insert("PR-12345")
+        assert sim.serial == "PR-000123"
+
+
+# ---------------------------------------------------------------- physics
+
+
+@pytest.mark.parametrize("kind", ["can", "serial"])
+def test_captured_raw_data_at_a_known_pose_agrees_with_the_truth(tmp_path, kind):
+    world = World(ScaledClock(20.0), source=FixedPose(POSE))
+    make = SimCanProbe if kind == "can" else SimSerialProbe
+    with make(world, settings(tmp_path)) as sim, open_probe(sim.probe_config(), world.clock) as p:
+        block = p.capture(400)
+    g, b = world.gravity_probe_g(), world.field_probe_ut()
+    expected_acc, expected_mag = sim.truth.raw(g, b)
+    sigma_acc = 0.5e-3 * 10_000  # 0.5 mg in counts
+    sigma_mag = 0.05 * 200  # 0.05 µT in counts
+    n = len(block)
+    assert np.all(np.abs(block.acc.mean(0) - expected_acc) < 5 * sigma_acc / np.sqrt(n) + 0.1)
+    assert np.all(np.abs(block.mag.mean(0) - expected_mag) < 5 * sigma_mag / np.sqrt(n) + 0.1)
+    assert np.allclose(block.acc.std(0), sigma_acc, rtol=0.25)
+    assert np.allclose(block.mag.std(0), sigma_mag, rtol=0.25)
+    # And the exact coefficients give the pose back from the averages.
+    c = sim.truth.coefficients(58.0, 52.0)
+    gc, bc = c.accelerometer.apply(block.acc.mean(0)), c.magnetometer.apply(block.mag.mean(0))
+    att = frames.attitude(gc, bc)
+    assert float(att.inclination_deg) == pytest.approx(POSE.inclination_deg, abs=0.02)
+    assert float(att.azimuth_deg) == pytest.approx(POSE.azimuth_deg, abs=0.1)
+
+
+def test_each_sample_is_taken_at_its_own_clock_time(tmp_path):
+    clock = ManualClock()
+    source = RecordingPose(POSE)
+    with SimSerialProbe(World(clock, source=source), settings(tmp_path)) as sim:
+        source.times.clear()
+        clock.t = 0.505
+        wait_for_samples(sim, 50)
+        times = list(source.times)
+    # Gravity and field are both asked for at every sample time, 10 ms apart (100 Hz).
+    assert np.allclose(np.diff(sorted(set(times))), 0.01)
+    assert max(times) == pytest.approx(0.5)
+
+
+def test_outputs_are_rounded_and_clipped_to_integer16(tmp_path):
+    world = World(ManualClock(), source=FixedPose(POSE), disturbance_ut=np.array([0, 0, 400.0]))
+    with SimSerialProbe(world, settings(tmp_path, acc_noise_mg=0, mag_noise_ut=0)) as sim:
+        raw_mag = np.array([read(sim, odm.RAW, i) for i in (4, 5, 6)])
+        _, expected = sim.truth.raw(world.gravity_probe_g(0.0), world.field_probe_ut(0.0))
+    assert np.any(np.abs(expected) > 32767)
+    assert np.array_equal(raw_mag, np.clip(np.rint(expected), -32768, 32767))
+
+
+def test_temperature_warms_up_and_drags_the_biases(tmp_path):
+    clock = ManualClock()
+    s = settings(
+        tmp_path,
+        acc_noise_mg=0,
+        mag_noise_ut=0,
+        warmup_c=10.0,
+        warmup_tau_s=5.0,
+        acc_drift_mg_per_c=1.0,
+    )
+    with SimSerialProbe(World(clock, source=FixedPose(POSE)), s) as sim:
+        acc0 = np.array([read(sim, odm.RAW, i) for i in (1, 2, 3)])
+        assert read(sim, odm.RAW, 7) == 2500
+        clock.t = 10.0
+        wait_for_samples(sim, 1000)
+        warm_c = read(sim, odm.RAW, 7) / 100
+        acc1 = np.array([read(sim, odm.RAW, i) for i in (1, 2, 3)])
+        drift = sim.acc_drift_counts_per_c
+    assert warm_c == pytest.approx(25 + 10 * (1 - np.exp(-2)), abs=0.01)
+    assert np.allclose(acc1 - acc0, drift * (warm_c - 25), atol=1.0)
+    assert np.all(np.abs(drift) <= 10.0) and np.any(np.abs(drift) > 1.0)  # 1 mg/°C per axis
+
+
+def test_calibrated_output_uses_the_active_slot(tmp_path):
+    clock = ManualClock()
+    with SimSerialProbe(World(clock, source=FixedPose(POSE)), settings(tmp_path)) as sim:
+        fw = sim.firmware
+        with pytest.raises(Exception, match=r"0x08000024|No data"):
+            fw.read_object(odm.CALIBRATED, 1)
+        fw.write_object(odm.SLOT_A, 0, block_for(sim, 1))
+        fw.write_object(odm.ACTIVE_SLOT, 0, b"\x01")
+        raw = np.array([read(sim, odm.RAW, i) for i in range(1, 7)], dtype=float)
+        out = np.array([read(sim, odm.CALIBRATED, i) for i in range(1, 7)])
+    c = sim.truth.coefficients(58.0, 52.0)
+    assert np.allclose(out[:3], c.accelerometer.apply(raw[:3]), atol=1e-5)
+    assert np.allclose(out[3:], c.magnetometer.apply(raw[3:]), atol=1e-3)
+    assert np.linalg.norm(out[:3]) == pytest.approx(1.0, abs=0.005)
+
+
+# ---------------------------------------------------------------- EEPROM
+
+
+def test_slots_survive_a_restart_and_power_up_picks_the_highest_sequence(tmp_path):
+    world = World(ManualClock())
+    with SimSerialProbe(world, settings(tmp_path)) as sim:
+        sim.firmware.write_object(odm.SLOT_A, 0, block_for(sim, 5))
+        sim.firmware.write_object(odm.SLOT_B, 0, block_for(sim, 3))
+        sim.firmware.write_object(odm.ACTIVE_SLOT, 0, b"\x02")
+        assert read(sim, odm.ACTIVE_SLOT) == 2
+    with SimSerialProbe(world, settings(tmp_path)) as sim:
+        assert read(sim, odm.ACTIVE_SLOT) == 1  # sequence 5 beats 3
+        assert read(sim, odm.ACTIVE_CRC) == block_crc_field(block_for(sim, 5))
+        sim.firmware.write_object(odm.SLOT_B, 0, block_for(sim, 6))
+    with SimSerialProbe(world, settings(tmp_path)) as sim:
+        assert read(sim, odm.ACTIVE_SLOT) == 2
+    assert (tmp_path / "PR-000123.eeprom").stat().st_size == 240
+
+
+def test_torn_write_leaves_a_partial_slot_and_the_old_one_active(tmp_path):
+    world = World(ManualClock())
+    s = settings(tmp_path, faults=ProbeFaults(power_off_s=0))
+    with SimSerialProbe(world, s) as sim:
+        old = block_for(sim, 1)
+        sim.firmware.write_object(odm.SLOT_A, 0, old)
+        sim.inject(ProbeFaults(torn_write_bytes=45, power_off_s=0))
+        new = block_for(sim, 2)
+        with pytest.raises(Exception, match="power lost after 45 bytes"):
+            sim.firmware.write_object(odm.SLOT_B, 0, new)
+        image = (tmp_path / "PR-000123.eeprom").read_bytes()
+        assert image[:120] == old
+        assert image[120:] == new[:45] + b"\xff" * 75
+        for _ in range(200):  # the power-loss thread takes the probe off
+            if not sim.present:
+                break
+            threading.Event().wait(0.005)
+        assert not sim.present
+        sim.insert()
+        assert read(sim, odm.ACTIVE_SLOT) == 1
+        assert read(sim, odm.ACTIVE_CRC) == block_crc_field(old)
+        with pytest.raises(Exception, match=r"0x08000022|present device state"):
+            sim.firmware.write_object(odm.ACTIVE_SLOT, 0, b"\x02")
+
+
+def test_eeprom_file_of_the_wrong_size_is_refused(tmp_path):
+    (tmp_path / "PR-000123.eeprom").write_bytes(b"\x00" * 100)
+    with pytest.raises(BadInput, match="100 bytes, expected 240"):
+        SimSerialProbe(World(ManualClock()), settings(tmp_path))
+
+
+# ---------------------------------------------------------------- presence
+
+
+def test_remove_and_insert_another_probe(tmp_path):
+    with SimSerialProbe(World(ManualClock()), settings(tmp_path)) as sim:
+        truth = sim.truth
+        sim.remove()
+        assert not sim.present and sim.firmware is None
+        sim.insert("PR-000777")
+        assert sim.present and sim.stats.boots == 2
+        assert read(sim, odm.IDENTITY, 4) == 777
+        assert sim.truth != truth  # another probe, other errors
+        assert sim.eeprom.path == tmp_path / "PR-000777.eeprom"
+
+
+def test_truth_is_drawn_from_the_serial_within_the_bench_bounds(tmp_path):
+    with SimSerialProbe(World(ManualClock()), settings(tmp_path)) as a:
+        b = SimSerialProbe(World(ManualClock()), settings(tmp_path))
+        b.close()
+        assert a.truth == b.truth  # same serial, same probe
+    for sensor in (a.truth.accelerometer, a.truth.magnetometer):
+        assert np.all(np.abs(sensor.scale) <= 0.05)
+        assert np.all(np.abs(sensor.nonorthogonality_deg) <= 2.0)
+        assert np.all(np.abs(sensor.misalignment_deg) <= 3.0)
+        assert np.all(np.abs(sensor.bias_counts) <= 0.05 * 32767)
