@@ -409,7 +409,7 @@ class SimStand:
         if kind == "home":
             ax.homed = False
             generation = ax.generation
-            self._schedule(ax.profile.end_time, lambda te: self._homed(ax, generation))
+            self._schedule(ax.profile.end_time, lambda te: self._homed(ax, generation, te))
         self._schedule_stall(ax)
 
     def _goal(self, ax: _Axis, p: float, kind: str) -> float:
@@ -420,10 +420,13 @@ class SimStand:
         turn = self.map.counts_per_turn
         return p + ((target - p + turn / 2) % turn - turn / 2)
 
-    def _homed(self, ax: _Axis, generation: int) -> None:
+    def _homed(self, ax: _Axis, generation: int, t: float) -> None:
         if ax.generation != generation:
             return  # stopped or superseded before it got there
+        # at the reference mark: the counter starts at 0 (on a continuous axis the mark may
+        # have been reached a whole turn away from the power-up coordinates)
         ax.homed, ax.offset, ax.target = True, 0.0, 0
+        ax.profile = at_rest(t, 0.0)
 
     def _inpos_time(self, ax: _Axis, goal: float) -> float:
         """When IN_POSITION will be set: the last time ACTUAL enters the window, + INPOS_TIME."""

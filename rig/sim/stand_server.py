@@ -15,6 +15,7 @@ from pymodbus.constants import ExcCodes
 from pymodbus.server import ModbusSerialServer, ModbusTcpServer
 from pymodbus.simulator import DataType, SimData, SimDevice
 
+from rig.errors import DeviceError
 from rig.sim.ptypair import PtyPair
 from rig.sim.stand import SimStand, layout
 
@@ -110,7 +111,7 @@ class StandServer:
         self._ready.wait(timeout=30)
         if self._error is not None or not self._ready.is_set():
             self.stop()
-            raise RuntimeError(f"the simulated stand's server did not start: {self._error}")
+            raise DeviceError(f"the simulated stand's server did not start: {self._error}")
 
     def _run(self) -> None:
         loop = asyncio.new_event_loop()
