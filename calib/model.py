@@ -17,11 +17,14 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
+from scipy.spatial.transform import Rotation
+
+from calib.errors import CalibrationError, LeftHandedSensorError
 
 FORMAT = "rig-coefficients/1"
 
 
-class CoefficientsFormatError(ValueError):
+class CoefficientsFormatError(CalibrationError):
     """A coefficients document that is not a valid ``rig-coefficients/1`` document."""
 
 
@@ -78,6 +81,66 @@ class SensorCalibration:
 
     def to_dict(self) -> dict[str, Any]:
         return {"matrix": self.matrix.tolist(), "bias": self.bias.tolist(), "unit": self.unit}
+
+    def decompose(self) -> SensorDecomposition:
+        """The matrix in terms people read: sensitivities, non-orthogonality, misalignment."""
+        return decompose(self.matrix)
+
+
+@dataclass(frozen=True)
+class SensorDecomposition:
+    """``S⁻¹ = W = diag(sensitivity) · T(α, β, γ) · Rᵀ`` exactly (calib.synthetic's model).
+
+    ``sensitivity`` is each axis' raw counts per unit (g, µT, or per unit field when the
+    field is normalised); ``nonorthogonality_deg`` is (α, β, γ): y leans towards x by α,
+    z towards y by β and towards x by γ; ``misalignment_deg`` is the rotation vector of
+    the sensor triad against the probe frame, in degrees.
+    """
+
+    sensitivity: tuple[float, float, float]
+    nonorthogonality_deg: tuple[float, float, float]
+    misalignment_deg: tuple[float, float, float]
+
+    def scale_error(self, nominal_per_unit: float) -> tuple[float, float, float]:
+        """Relative sensitivity error of each axis against the nominal (0.01 is +1 %)."""
+        return tuple(s / nominal_per_unit - 1.0 for s in self.sensitivity)  # type: ignore[return-value]
+
+    def to_dict(self) -> dict[str, list[float]]:
+        return {
+            "sensitivity": list(self.sensitivity),
+            "nonorthogonality_deg": list(self.nonorthogonality_deg),
+            "misalignment_deg": list(self.misalignment_deg),
+        }
+
+
+def decompose(matrix: ArrayLike) -> SensorDecomposition:
+    """Split S (``v = S·(raw − b)``) into scale, non-orthogonality and misalignment.
+
+    ``W = S⁻¹`` factors uniquely as ``L·Q`` with L lower-triangular with a positive
+    diagonal and Q orthogonal (an RQ/LQ decomposition, from the QR of Wᵀ). The row norms
+    of L are the sensitivities, L with unit rows is T(α, β, γ), and ``R = Qᵀ``. No angle
+    is assumed small. A left-handed W (det < 0: an inverted axis) has no such form.
+    """
+    w = np.linalg.inv(np.asarray(matrix, dtype=float))
+    if np.linalg.det(w) <= 0.0:
+        raise LeftHandedSensorError(
+            "the calibration matrix is left-handed (negative determinant): an axis is inverted"
+        )
+    q, r = np.linalg.qr(w.T)
+    signs = np.sign(np.diag(r))
+    lower = r.T * signs  # flip columns of L and rows of Qᵀ together: L·Qᵀ is unchanged
+    rotation = q * signs  # = (signs·Qᵀ)ᵀ, the misalignment R
+    sensitivity = np.linalg.norm(lower, axis=1)
+    t = lower / sensitivity[:, None]
+    alpha = np.arctan2(t[1, 0], t[1, 1])
+    beta = np.arctan2(t[2, 1], t[2, 2])
+    gamma = np.arctan2(t[2, 0], np.hypot(t[2, 1], t[2, 2]))
+    rotvec = Rotation.from_matrix(rotation).as_rotvec(degrees=True)
+    return SensorDecomposition(
+        tuple(float(x) for x in sensitivity),  # type: ignore[arg-type]
+        tuple(float(x) for x in np.degrees([alpha, beta, gamma])),  # type: ignore[arg-type]
+        tuple(float(x) for x in rotvec),  # type: ignore[arg-type]
+    )
 
 
 @dataclass(frozen=True)

@@ -6,7 +6,7 @@ from __future__ import annotations
 import typer
 
 from rig import __version__
-from rig.cli import devices, runs, sim
+from rig.cli import calib, devices, runs, sim
 
 app = typer.Typer(
     name="rig",
@@ -33,6 +33,7 @@ def _root(
 
 
 app.add_typer(runs.app, name="runs")
+app.add_typer(calib.app, name="calib")
 app.add_typer(devices.app, name="devices")
 app.command("sim")(sim.sim)
 

@@ -1,0 +1,473 @@
+"""``captures.csv``: one row per captured pose (DESIGN.md, "File formats").
+
+Columns (header row, any order; extra columns are ignored):
+``pose``, ``azimuth_deg``, ``inclination_deg``, ``toolface_deg`` (the stand's read-back),
+``acc_x`` … ``acc_z``, ``mag_x`` … ``mag_z`` (mean raw counts over the window, may be
+fractional), ``samples`` (how many were averaged); optional ``acc_x_std`` … ``acc_z_std``
+and ``mag_x_std`` … ``mag_z_std`` (sample standard deviations, counts; each sensor's
+three together or not at all), ``temperature_c``, ``t_start``, ``t_end`` (station clock,
+seconds).
+
+- ``read_captures(path)`` validates everything into a frozen ``Captures``; any problem
+  is a ``CapturesError`` naming the file, the line, the pose and the column.
+- ``CaptureLog(path)`` is what a capture procedure writes with: the header once, then
+  one row per pose as it is taken, each flushed and fsynced, so a crash loses at most
+  the pose in progress; ``resume=True`` continues a file after a crash (dropping a
+  half-written last line).
+- ``write_captures(path, captures)`` writes a whole file atomically (temp + rename).
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import math
+import os
+from collections.abc import Callable, Iterable, Iterator, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from types import TracebackType
+
+import numpy as np
+from numpy.typing import NDArray
+
+from calib.frames import Pose
+from rig.devices import SampleBlock
+from rig.errors import BadInput
+from rig.records import write_atomic
+
+POSE_COLUMNS = ("azimuth_deg", "inclination_deg", "toolface_deg")
+ACC_COLUMNS = ("acc_x", "acc_y", "acc_z")
+MAG_COLUMNS = ("mag_x", "mag_y", "mag_z")
+REQUIRED = ("pose", *POSE_COLUMNS, *ACC_COLUMNS, *MAG_COLUMNS, "samples")
+ACC_STD_COLUMNS = tuple(f"{c}_std" for c in ACC_COLUMNS)
+MAG_STD_COLUMNS = tuple(f"{c}_std" for c in MAG_COLUMNS)
+SCALAR_COLUMNS = ("temperature_c", "t_start", "t_end")
+ALL_COLUMNS = REQUIRED + ACC_STD_COLUMNS + MAG_STD_COLUMNS + SCALAR_COLUMNS
+
+# The noise of a mean can never be below the quantisation of INTEGER16 counts (1/√12),
+# even when every sample in the window was the same integer.
+QUANTISATION_STD_COUNTS = 1.0 / math.sqrt(12.0)
+
+
+class CapturesError(BadInput):
+    """A captures file that cannot be read or written as asked."""
+
+
+Triple = tuple[float, float, float]
+
+
+@dataclass(frozen=True)
+class CaptureRow:
+    """One captured pose."""
+
+    pose: str
+    readback: Pose
+    acc: Triple
+    mag: Triple
+    samples: int
+    acc_std: Triple | None = None
+    mag_std: Triple | None = None
+    temperature_c: float | None = None
+    t_start: float | None = None
+    t_end: float | None = None
+
+    @classmethod
+    def from_block(cls, pose: str, readback: Pose, block: SampleBlock) -> CaptureRow:
+        """The row of a pose from its samples: means, standard deviations, times."""
+        if len(block) < 2:
+            raise CapturesError(f"pose {pose!r}: need at least 2 samples, got {len(block)}")
+
+        def triple(a: NDArray) -> Triple:
+            return (float(a[0]), float(a[1]), float(a[2]))
+
+        return cls(
+            pose=pose,
+            readback=readback,
+            acc=triple(block.acc.mean(axis=0)),
+            mag=triple(block.mag.mean(axis=0)),
+            samples=len(block),
+            acc_std=triple(block.acc.std(axis=0, ddof=1)),
+            mag_std=triple(block.mag.std(axis=0, ddof=1)),
+            temperature_c=float(np.mean(block.temperature_c)),
+            t_start=float(block.host_time_s[0]),
+            t_end=float(block.host_time_s[-1]),
+        )
+
+    def values(self) -> dict[str, object]:
+        """Column → value (None where the row has no value)."""
+        p = self.readback
+        out: dict[str, object] = {
+            "pose": self.pose,
+            "azimuth_deg": p.azimuth_deg,
+            "inclination_deg": p.inclination_deg,
+            "toolface_deg": p.toolface_deg,
+            "samples": self.samples,
+            "temperature_c": self.temperature_c,
+            "t_start": self.t_start,
+            "t_end": self.t_end,
+        }
+        for names, triple in (
+            (ACC_COLUMNS, self.acc),
+            (MAG_COLUMNS, self.mag),
+            (ACC_STD_COLUMNS, self.acc_std),
+            (MAG_STD_COLUMNS, self.mag_std),
+        ):
+            for i, name in enumerate(names):
+                out[name] = None if triple is None else triple[i]
+        return out
+
+
+def _frozen(a: NDArray | None) -> NDArray | None:
+    if a is not None:
+        a.setflags(write=False)
+    return a
+
+
+@dataclass(frozen=True, eq=False)
+class Captures:
+    """The captures of a run, as arrays (one row per pose)."""
+
+    pose_ids: tuple[str, ...]
+    poses_deg: NDArray[np.float64]  # (n, 3) read-back azimuth, inclination, toolface
+    acc: NDArray[np.float64]  # (n, 3) mean raw counts
+    mag: NDArray[np.float64]  # (n, 3)
+    samples: NDArray[np.int64]  # (n,)
+    acc_std: NDArray[np.float64] | None = None  # (n, 3) sample std, counts
+    mag_std: NDArray[np.float64] | None = None
+    temperature_c: NDArray[np.float64] | None = None  # (n,)
+    t_start: NDArray[np.float64] | None = None
+    t_end: NDArray[np.float64] | None = None
+    source: str = ""
+
+    def __post_init__(self) -> None:
+        for name in (
+            "poses_deg",
+            "acc",
+            "mag",
+            "samples",
+            "acc_std",
+            "mag_std",
+            "temperature_c",
+            "t_start",
+            "t_end",
+        ):
+            _frozen(getattr(self, name))
+
+    def __len__(self) -> int:
+        return len(self.pose_ids)
+
+    def acc_sigma_counts(self) -> NDArray[np.float64] | None:
+        """Standard error of each accelerometer mean, counts (None without std columns)."""
+        return self._sigma(self.acc_std)
+
+    def mag_sigma_counts(self) -> NDArray[np.float64] | None:
+        return self._sigma(self.mag_std)
+
+    def _sigma(self, std: NDArray | None) -> NDArray | None:
+        if std is None:
+            return None
+        return np.maximum(std, QUANTISATION_STD_COUNTS) / np.sqrt(self.samples)[:, None]
+
+    def rows(self) -> Iterator[CaptureRow]:
+        def t(a: NDArray | None, i: int) -> Triple | None:
+            return None if a is None else (float(a[i, 0]), float(a[i, 1]), float(a[i, 2]))
+
+        def s(a: NDArray | None, i: int) -> float | None:
+            return None if a is None else float(a[i])
+
+        for i, pid in enumerate(self.pose_ids):
+            yield CaptureRow(
+                pid,
+                Pose(*(float(x) for x in self.poses_deg[i])),
+                t(self.acc, i),  # type: ignore[arg-type]
+                t(self.mag, i),  # type: ignore[arg-type]
+                int(self.samples[i]),
+                t(self.acc_std, i),
+                t(self.mag_std, i),
+                s(self.temperature_c, i),
+                s(self.t_start, i),
+                s(self.t_end, i),
+            )
+
+    @classmethod
+    def from_rows(cls, rows: Iterable[CaptureRow], source: str = "") -> Captures:
+        """Arrays from rows; an optional column is kept only if every row has it."""
+        rows = list(rows)
+        if not rows:
+            raise CapturesError(f"{source or 'captures'}: no captured poses")
+
+        def optional(get: Callable[[CaptureRow], object]) -> NDArray | None:
+            values = [get(r) for r in rows]
+            return None if any(v is None for v in values) else np.array(values, dtype=float)
+
+        return cls(
+            pose_ids=tuple(r.pose for r in rows),
+            poses_deg=np.array(
+                [
+                    (r.readback.azimuth_deg, r.readback.inclination_deg, r.readback.toolface_deg)
+                    for r in rows
+                ],
+                dtype=float,
+            ),
+            acc=np.array([r.acc for r in rows], dtype=float),
+            mag=np.array([r.mag for r in rows], dtype=float),
+            samples=np.array([r.samples for r in rows], dtype=np.int64),
+            acc_std=optional(lambda r: r.acc_std),
+            mag_std=optional(lambda r: r.mag_std),
+            temperature_c=optional(lambda r: r.temperature_c),
+            t_start=optional(lambda r: r.t_start),
+            t_end=optional(lambda r: r.t_end),
+            source=source,
+        )
+
+    def columns(self) -> tuple[str, ...]:
+        """The columns this data fills, in the canonical order."""
+        cols = list(REQUIRED)
+        if self.acc_std is not None:
+            cols += ACC_STD_COLUMNS
+        if self.mag_std is not None:
+            cols += MAG_STD_COLUMNS
+        cols += [c for c in SCALAR_COLUMNS if getattr(self, c) is not None]
+        return tuple(cols)
+
+
+# ---------------------------------------------------------------- reading
+
+
+def read_captures(path: str | Path) -> Captures:
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8-sig")  # tolerate the BOM spreadsheets write
+    except OSError as exc:
+        raise CapturesError(f"{path}: cannot read the captures ({exc.strerror})") from exc
+    except UnicodeDecodeError as exc:
+        raise CapturesError(f"{path}: not a UTF-8 text file ({exc.reason})") from exc
+    return parse_captures(text, str(path))
+
+
+def parse_captures(text: str, source: str = "captures.csv") -> Captures:
+    reader = csv.reader(io.StringIO(text, newline=""))
+    header = next(reader, None)
+    if header is None or not any(h.strip() for h in header):
+        raise CapturesError(f"{source}: empty file (expected a header row)")
+    names = [h.strip() for h in header]
+    index: dict[str, int] = {}
+    for i, name in enumerate(names):
+        if name in index and name in ALL_COLUMNS:
+            raise CapturesError(f"{source}: line 1: column {name!r} appears twice")
+        index.setdefault(name, i)
+    missing = [c for c in REQUIRED if c not in index]
+    if missing:
+        raise CapturesError(f"{source}: line 1: missing column(s) {', '.join(missing)}")
+    for group in (ACC_STD_COLUMNS, MAG_STD_COLUMNS):
+        present = [c for c in group if c in index]
+        if present and len(present) < 3:
+            absent = [c for c in group if c not in index]
+            raise CapturesError(
+                f"{source}: line 1: {', '.join(present)} without {', '.join(absent)} "
+                "(a sensor's standard deviations come as all three axes or none)"
+            )
+    rows: list[CaptureRow] = []
+    first_line: dict[str, int] = {}
+    for cells in reader:
+        line = reader.line_num
+        if not any(c.strip() for c in cells):
+            continue  # blank line
+        row = _parse_row(cells, index, len(names), source, line)
+        if row.pose in first_line:
+            raise CapturesError(
+                f"{source}: line {line}: pose {row.pose!r} already captured on line "
+                f"{first_line[row.pose]}"
+            )
+        first_line[row.pose] = line
+        rows.append(row)
+    if not rows:
+        raise CapturesError(f"{source}: no captured poses (only a header)")
+    return Captures.from_rows(rows, source)
+
+
+def _parse_row(
+    cells: list[str], index: dict[str, int], width: int, source: str, line: int
+) -> CaptureRow:
+    def cell(column: str) -> str:
+        i = index[column]
+        if i >= len(cells):
+            raise CapturesError(
+                f"{where}: {column}: missing (the row has {len(cells)} cells, the header {width})"
+            )
+        return cells[i].strip()
+
+    where = f"{source}: line {line}"
+    pose = cell("pose")
+    where = f"{source}: line {line} (pose {pose!r})" if pose else where
+    if not pose:
+        raise CapturesError(f"{where}: pose: empty")
+
+    def number(column: str) -> float:
+        text = cell(column)
+        if not text:
+            raise CapturesError(f"{where}: {column}: empty")
+        try:
+            value = float(text)
+        except ValueError:
+            raise CapturesError(f"{where}: {column}: {text!r} is not a number") from None
+        if not math.isfinite(value):
+            raise CapturesError(f"{where}: {column}: {text!r} is not a finite number")
+        return value
+
+    def triple(columns: Sequence[str]) -> Triple | None:
+        if columns[0] not in index:
+            return None
+        return (number(columns[0]), number(columns[1]), number(columns[2]))
+
+    samples = number("samples")
+    if samples != int(samples) or samples < 1:
+        raise CapturesError(f"{where}: samples: expected a whole number ≥ 1, got {samples:g}")
+    stds = (triple(ACC_STD_COLUMNS), triple(MAG_STD_COLUMNS))
+    for columns, std in zip((ACC_STD_COLUMNS, MAG_STD_COLUMNS), stds, strict=True):
+        if std is not None and min(std) < 0:
+            column = columns[int(np.argmin(std))]
+            raise CapturesError(f"{where}: {column}: a standard deviation cannot be negative")
+    scalars = {c: number(c) if c in index else None for c in SCALAR_COLUMNS}
+    return CaptureRow(
+        pose=pose,
+        readback=Pose(*triple(POSE_COLUMNS)),  # type: ignore[misc]
+        acc=triple(ACC_COLUMNS),  # type: ignore[arg-type]
+        mag=triple(MAG_COLUMNS),  # type: ignore[arg-type]
+        samples=int(samples),
+        acc_std=stds[0],
+        mag_std=stds[1],
+        **scalars,  # type: ignore[arg-type]
+    )
+
+
+# ---------------------------------------------------------------- writing
+
+
+def _cell(value: object) -> str:
+    if isinstance(value, bool):
+        raise ValueError(f"cannot write the boolean {value!r} as a number")
+    if isinstance(value, int | np.integer):
+        return str(int(value))
+    if isinstance(value, float | np.floating):
+        if not math.isfinite(value):
+            raise ValueError(f"cannot write the non-finite value {value!r}")
+        return repr(float(value))  # the shortest text that reads back to the same float
+    return str(value)
+
+
+def _csv_line(cells: Sequence[str]) -> str:
+    out = io.StringIO()
+    csv.writer(out, lineterminator="\n").writerow(cells)
+    return out.getvalue()
+
+
+def _line(values: dict[str, object], columns: Sequence[str]) -> str:
+    missing = [c for c in columns if values.get(c) is None]
+    if missing:
+        raise ValueError(f"pose {values.get('pose')!r}: no value for {', '.join(missing)}")
+    return _csv_line([_cell(values[c]) for c in columns])
+
+
+def _fsync_dir(directory: Path) -> None:
+    fd = os.open(directory, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def write_captures(path: str | Path, captures: Captures) -> None:
+    """Write the whole file atomically: a reader sees the old file or the new one."""
+    path = Path(path)
+    columns = captures.columns()
+    text = _csv_line(columns) + "".join(_line(r.values(), columns) for r in captures.rows())
+    write_atomic(path, text)
+
+
+class CaptureLog:
+    """Appends captured poses to ``captures.csv`` as they are taken, durably.
+
+    The columns are fixed when the log is opened (``with_std``, ``with_temperature``,
+    ``with_times``). A new file gets the header; an existing one is refused unless
+    ``resume=True``, in which case its header must match and a half-written last line (a
+    crash mid-write) is cut off. ``pose_ids`` are the poses already in the file.
+    """
+
+    def __init__(
+        self,
+        path: str | Path,
+        *,
+        with_std: bool = True,
+        with_temperature: bool = True,
+        with_times: bool = True,
+        resume: bool = False,
+    ) -> None:
+        self.path = Path(path)
+        cols = list(REQUIRED)
+        if with_std:
+            cols += ACC_STD_COLUMNS + MAG_STD_COLUMNS
+        if with_temperature:
+            cols.append("temperature_c")
+        if with_times:
+            cols += ["t_start", "t_end"]
+        self.columns: tuple[str, ...] = tuple(cols)
+        self.dropped_partial_line = False
+        self.pose_ids: list[str] = []
+        header = _csv_line(self.columns)
+        exists = self.path.exists() and self.path.stat().st_size > 0
+        if exists and not resume:
+            raise CapturesError(f"{self.path}: already exists (resume it, or choose a new file)")
+        needs_header = not exists or self._recover(header.encode())
+        self._file = open(self.path, "a", encoding="utf-8", newline="")  # noqa: SIM115
+        if needs_header:
+            self._write(header)
+            _fsync_dir(self.path.parent)
+
+    def _recover(self, header: bytes) -> bool:
+        """Check an existing file and cut a half-written last line; True if it needs a header."""
+        data = self.path.read_bytes()
+        if not data.endswith(b"\n"):
+            data = data[: data.rfind(b"\n") + 1]
+            with open(self.path, "r+b") as f:
+                f.truncate(len(data))
+                f.flush()
+                os.fsync(f.fileno())
+            self.dropped_partial_line = True
+        if not data:  # the crash came while writing the header
+            return True
+        if not data.startswith(header):
+            raise CapturesError(
+                f"{self.path}: its header is not the one this log writes "
+                f"({header.decode().strip()!r}); not resuming into it"
+            )
+        if data != header:
+            self.pose_ids = list(parse_captures(data.decode(), str(self.path)).pose_ids)
+        return False
+
+    def _write(self, text: str) -> None:
+        self._file.write(text)
+        self._file.flush()
+        os.fsync(self._file.fileno())
+
+    def append(self, row: CaptureRow) -> None:
+        """Write one pose and make it durable before returning."""
+        if row.pose in self.pose_ids:
+            raise CapturesError(f"{self.path}: pose {row.pose!r} is already in the file")
+        self._write(_line(row.values(), self.columns))
+        self.pose_ids.append(row.pose)
+
+    def close(self) -> None:
+        self._file.close()
+
+    def __enter__(self) -> CaptureLog:
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self.close()

@@ -1,0 +1,459 @@
+"""``rig calib``: fit coefficients from captures, check them, benchmark the methods.
+
+Exit codes: 0 success / pass, 1 fail (``check`` outside limits), 2 bad input (the
+message on stderr, nothing written).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+
+import numpy as np
+import typer
+from rich import box
+from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
+from rich.table import Table
+
+from calib import bench as calib_bench
+from calib import qc
+from calib.errors import CalibrationError
+from calib.fit import METHODS, Nominal
+from calib.fit import fit as fit_coefficients
+from calib.model import ProbeCoefficients, SensorDecomposition
+from calib.synthetic import ACC_COUNTS_PER_G, MAG_COUNTS_PER_UT, draw_probe_truth
+from rig.captures import Captures, read_captures
+from rig.cli.common import (
+    JSON_OPTION,
+    STATION_OPTION,
+    console,
+    err_console,
+    exits_on_error,
+    load_station,
+    print_json,
+)
+from rig.devices import validate_serial
+from rig.errors import BadInput
+from rig.records import write_atomic
+
+app = typer.Typer(
+    help="Fit calibration coefficients from captures, check them, benchmark the methods.",
+    no_args_is_help=True,
+)
+
+CAPTURES_ARGUMENT = typer.Argument(..., help="captures.csv (one row per pose).")
+OUT_OPTION = typer.Option(
+    Path("coefficients.json"), "--out", help="Where to write the coefficients."
+)
+COEFFICIENTS_OPTION = typer.Option(..., "--coefficients", help="coefficients.json to check.")
+
+
+@contextmanager
+def _bad_input() -> Iterator[None]:
+    """The calibrator's refusals are bad input: exit 2 with the message on stderr."""
+    with exits_on_error():
+        try:
+            yield
+        except CalibrationError as exc:
+            raise BadInput(str(exc)) from exc
+
+
+def _fmt(value: float | None, spec: str = ".4f") -> str:
+    return "—" if value is None or not np.isfinite(value) else format(value, spec)
+
+
+# ---------------------------------------------------------------- fit
+
+
+@app.command("fit")
+def fit_command(
+    captures_path: Path = CAPTURES_ARGUMENT,
+    out: Path = OUT_OPTION,
+    method: str = typer.Option(
+        None, "--method", help=f"{' or '.join(METHODS)} (default: the station's, two-stage)."
+    ),
+    dip: float = typer.Option(
+        None, "--dip", help="Local dip, degrees (default: the station's, else estimated)."
+    ),
+    field_ut: float = typer.Option(
+        None,
+        "--field-ut",
+        help="Local total field, µT (default: the station's, else the field is normalised).",
+    ),
+    serial: str = typer.Option(None, "--serial", help="Probe serial PR-nnnnnn to record."),
+    acc_counts_per_g: float = typer.Option(
+        ACC_COUNTS_PER_G, "--acc-counts-per-g", help="Nominal accelerometer sensitivity."
+    ),
+    mag_counts_per_ut: float = typer.Option(
+        MAG_COUNTS_PER_UT, "--mag-counts-per-ut", help="Nominal magnetometer sensitivity."
+    ),
+    no_refine: bool = typer.Option(
+        False, "--no-refine", help="two-stage: stop after stage 2 (no joint refinement)."
+    ),
+    station: Path = STATION_OPTION,
+    as_json: bool = JSON_OPTION,
+) -> None:
+    """Fit the coefficients of a probe from its captures and write coefficients.json."""
+    config = load_station(station)
+    with _bad_input():
+        method = method if method is not None else config.calibration.method
+        if method not in METHODS:
+            raise BadInput(f"--method: expected one of {', '.join(METHODS)}, got {method!r}")
+        if serial is not None:
+            validate_serial(serial, "--serial")
+        dip_deg = dip if dip is not None else config.earth.dip_deg
+        total = field_ut if field_ut is not None else config.earth.total_field_ut
+        captures = read_captures(captures_path)
+        coefficients = fit_coefficients(
+            captures.poses_deg,
+            captures.acc,
+            captures.mag,
+            method=method,  # type: ignore[arg-type]
+            dip_deg=dip_deg,
+            total_field_ut=total,
+            serial=serial,
+            pose_ids=captures.pose_ids,
+            acc_sigma_counts=captures.acc_sigma_counts(),
+            mag_sigma_counts=captures.mag_sigma_counts(),
+            refine=not no_refine,
+            nominal=Nominal(acc_counts_per_g, mag_counts_per_ut if total is not None else None),
+        )
+        decomposition = {
+            "accelerometer": coefficients.accelerometer.decompose(),
+            "magnetometer": coefficients.magnetometer.decompose(),
+        }
+        try:
+            write_atomic(out, coefficients.to_json())
+        except OSError as exc:
+            raise BadInput(f"{out}: cannot write the coefficients ({exc.strerror})") from exc
+    if as_json:
+        print_json(
+            {
+                "out": str(out),
+                "captures": str(captures_path),
+                "decomposition": {k: v.to_dict() for k, v in decomposition.items()},
+                "coefficients": coefficients.to_dict(),
+            }
+        )
+        return
+    nominal = {"accelerometer": acc_counts_per_g, "magnetometer": mag_counts_per_ut}
+    _print_fit(captures, coefficients, decomposition, nominal, out)
+
+
+def _print_fit(
+    captures: Captures,
+    c: ProbeCoefficients,
+    decomposition: dict[str, SensorDecomposition],
+    nominal: dict[str, float],
+    out: Path,
+) -> None:
+    fit = c.fit
+    normalised = c.reference.total_field_ut is None
+    mag_unit = "unit field" if normalised else "µT"
+    title = f"{c.method} calibration of {captures.source} ({len(captures)} poses)"
+    table = Table("", "x", "y", "z", title=title, title_justify="left", box=box.SIMPLE_HEAD)
+    se = fit.get("standard_errors") or {}
+    for name, cal in (("accelerometer", c.accelerometer), ("magnetometer", c.magnetometer)):
+        d = decomposition[name]
+        unit = "g" if name == "accelerometer" else mag_unit
+        table.add_row(f"[bold]{name}[/]")
+        table.add_row("  bias (counts)", *(f"{b:+.2f}" for b in cal.bias))
+        if name in se:
+            table.add_row("  bias std. error (counts)", *(f"{b:.3f}" for b in se[name]["bias"]))
+        table.add_row(f"  sensitivity (counts/{unit})", *(f"{k:.3f}" for k in d.sensitivity))
+        if name == "accelerometer" or not normalised:
+            errors = d.scale_error(nominal[name])
+            table.add_row(
+                f"  scale vs nominal {nominal[name]:g} (%)", *(f"{100 * e:+.3f}" for e in errors)
+            )
+        a, b, g = d.nonorthogonality_deg
+        table.add_row("  non-orthogonality (°)", f"α {a:+.4f}", f"β {b:+.4f}", f"γ {g:+.4f}")
+        table.add_row(
+            "  misalignment (°, rotation vector)", *(f"{m:+.4f}" for m in d.misalignment_deg)
+        )
+    console.print(table)
+
+    r = fit["residuals"]
+    res = Table("at the calibration poses", "rms", "max", title_justify="left")
+    res.add_row("INC error (°)", _fmt(r["rms_inc_err_deg"]), _fmt(r["max_inc_err_deg"]))
+    res.add_row("TF error (°)", _fmt(r["rms_tf_err_deg"]), _fmt(r["max_tf_err_deg"]))
+    res.add_row("AZ error (°)", _fmt(r["rms_az_err_deg"]), _fmt(r["max_az_err_deg"]))
+    res.add_row("| |G| − 1 | (g)", "", _fmt(r["max_gravity_err_g"], ".2e"))
+    res.add_row("| |B| − F | / F", "", _fmt(r["max_field_err_fraction"], ".2e"))
+    res.add_row("dip deviation (°)", "", _fmt(r["max_dip_err_deg"]))
+    console.print(res)
+
+    d = fit["dip"]
+    se_text = f" ± {d['se_deg']:.4f}" if "se_deg" in d else ""
+    field = "normalised" if normalised else f"{c.reference.total_field_ut:g} µT"
+    console.print(
+        f"dip {d['value_deg']:.4f}°{se_text} ({d['source']}; the data alone: "
+        f"{d['from_data_deg']:.4f}°), total field {field}"
+    )
+    g = fit["geometry"]
+    console.print(
+        "geometry: spread "
+        + ", ".join(f"{n} {g[n]['spread']:.2f}" for n in ("accelerometer", "magnetometer"))
+        + "; quadric margin "
+        + ", ".join(f"{n} {g[n]['quadric_margin']:.2f}" for n in ("accelerometer", "magnetometer"))
+    )
+    if "refinement" in fit:
+        ref = fit["refinement"]
+        chi2 = ref["reduced_chi2"]
+        console.print(
+            f"joint refinement: {ref['iterations']} evaluations, condition number "
+            f"{ref['condition_number']:.3g}, reduced χ² accelerometer "
+            f"{chi2['accelerometer']:.3g}, magnetometer {chi2['magnetometer']:.3g}"
+            + ("" if ref["weighted"] else " (unweighted: no std columns)")
+        )
+    console.print(f"wrote [bold]{out}[/]")
+
+
+# ---------------------------------------------------------------- check
+
+
+def _limits(station: Path | None, inc: float | None, az: float | None, tf: float | None):
+    config = load_station(station)
+    known = {f.name for f in dataclasses.fields(qc.Limits)}
+    values = {k: v for k, v in dataclasses.asdict(config.limits).items() if k in known}
+    for name, value in (("inclination_deg", inc), ("azimuth_deg", az), ("toolface_deg", tf)):
+        if value is not None:
+            values[name] = value
+    return qc.Limits(**values)
+
+
+@app.command("check")
+def check_command(
+    captures_path: Path = CAPTURES_ARGUMENT,
+    coefficients_path: Path = COEFFICIENTS_OPTION,
+    inc_limit: float = typer.Option(
+        None, "--inc-limit", min=0, help="± inclination limit, ° (default 0.1)."
+    ),
+    az_limit: float = typer.Option(
+        None, "--az-limit", min=0, help="± azimuth limit, ° (default 1.5)."
+    ),
+    tf_limit: float = typer.Option(
+        None, "--tf-limit", min=0, help="± toolface limit, ° (default 0.5)."
+    ),
+    station: Path = STATION_OPTION,
+    as_json: bool = JSON_OPTION,
+) -> None:
+    """Apply coefficients to captures and compare INC, TF, AZ and the field with limits."""
+    with _bad_input():
+        limits = _limits(station, inc_limit, az_limit, tf_limit)
+        captures = read_captures(captures_path)
+        try:
+            text = coefficients_path.read_text(encoding="utf-8")
+        except OSError as exc:
+            raise BadInput(f"{coefficients_path}: cannot read ({exc.strerror})") from exc
+        except UnicodeDecodeError as exc:
+            raise BadInput(f"{coefficients_path}: not a UTF-8 text file") from exc
+        try:
+            coefficients = ProbeCoefficients.from_json(text)
+        except CalibrationError as exc:
+            raise BadInput(f"{coefficients_path}: {exc}") from exc
+        result = qc.check(
+            coefficients,
+            captures.poses_deg,
+            captures.acc,
+            captures.mag,
+            limits,
+            pose_ids=captures.pose_ids,
+        )
+    if as_json:
+        print_json(
+            {"captures": str(captures_path), "coefficients": str(coefficients_path)}
+            | result.to_dict()
+        )
+    else:
+        _print_check(result, captures, coefficients_path)
+    raise typer.Exit(0 if result.passed else 1)
+
+
+def _print_check(result: qc.CheckResult, captures: Captures, coefficients: Path) -> None:
+    lim = result.limits
+    e = result.errors
+    total = result.total_field_ut
+    table = Table(
+        "pose",
+        "AZ°",
+        "INC°",
+        "TF°",
+        "ΔINC°",
+        "ΔTF°",
+        "ΔAZ°",
+        "|G|−1\nmg",
+        "Δ|B|\n%",
+        "Δdip°",
+        "",
+        title=f"{captures.source} with {coefficients}",
+        title_justify="left",
+        box=box.SIMPLE_HEAD,
+        collapse_padding=True,
+        pad_edge=False,
+    )
+
+    def cell(value: float, limit: float, spec: str = "+.3f", scale: float = 1.0) -> str:
+        if np.isnan(value):
+            return "[dim]skip[/]"
+        text = format(value * scale, spec)
+        return f"[red]{text}[/]" if abs(value) > limit else text
+
+    for i, pid in enumerate(result.pose_ids):
+        az, inc, tf = result.poses_deg[i]
+        field = e.field_err[i] / (total if total is not None else 1.0)
+        table.add_row(
+            pid,
+            f"{az:.1f}",
+            f"{inc:.1f}",
+            f"{tf:.1f}",
+            cell(e.inc_err_deg[i], lim.inclination_deg),
+            cell(e.tf_err_deg[i], lim.toolface_deg),
+            cell(e.az_err_deg[i], lim.azimuth_deg),
+            cell(e.gravity_err_g[i], lim.gravity_g, "+.2f", 1e3),
+            cell(field, lim.field_fraction, "+.3f", 100.0),
+            cell(e.dip_err_deg[i], lim.dip_deg, "+.3f"),
+            "[green]ok[/]" if result.pose_pass[i] else "[red]FAIL[/]",
+        )
+    console.print(table)
+    console.print(
+        f"max |error|: INC {_fmt(result.max_abs('inc_err_deg'))}° (±{lim.inclination_deg:g}), "
+        f"TF {_fmt(result.max_abs('tf_err_deg'))}° (±{lim.toolface_deg:g}), "
+        f"AZ {_fmt(result.max_abs('az_err_deg'))}° (±{lim.azimuth_deg:g}); TF and AZ checked "
+        f"up to |INC| {lim.toolface_max_inclination_deg:g}° and "
+        f"{lim.azimuth_max_inclination_deg:g}°"
+    )
+    for line in result.failures:
+        console.print(f"[red]{line}[/]", highlight=False)
+    colour = "green" if result.passed else "red"
+    console.print(f"verdict: [bold {colour}]{result.verdict.upper()}[/]")
+
+
+# ---------------------------------------------------------------- bench
+
+
+@app.command("bench")
+def bench_command(
+    probes: int = typer.Option(100, "--probes", min=1, help="Simulated probes."),
+    seed: int = typer.Option(0, "--seed", help="Random seed (the run is reproducible)."),
+    poses: str = typer.Option(
+        "calibration", "--poses", help="Calibration pose set: a name or a .toml path."
+    ),
+    timing_captures: int = typer.Option(
+        10_000, "--timing-captures", min=9, help="Captures in the timed fit."
+    ),
+    as_json: bool = JSON_OPTION,
+) -> None:
+    """Monte Carlo benchmark of both methods against the Cramér–Rao bound."""
+    from procedures.posesets import load_pose_set  # the CLI is where rig meets procedures
+
+    with _bad_input():
+        pose_set = load_pose_set(poses)
+        settings = calib_bench.BenchSettings(probes=probes, seed=seed)
+        with Progress(
+            TextColumn("simulated probe {task.completed}/{task.total}"),
+            BarColumn(),
+            TimeRemainingColumn(),
+            console=err_console,
+            transient=True,
+            disable=as_json,
+        ) as progress:
+            task = progress.add_task("bench", total=probes)
+            result = calib_bench.run(
+                pose_set.as_array(),
+                settings,
+                progress=lambda k, n: progress.update(task, completed=k),
+            )
+        timings = _time_fits(timing_captures, settings)
+    doc = result.to_dict() | {
+        "pose_set": pose_set.source,
+        "timing": {"captures": timing_captures, "fit_s": timings},
+    }
+    if as_json:
+        print_json(doc)
+        return
+    _print_bench(result, pose_set.source, timing_captures, timings)
+
+
+def _time_fits(n: int, settings: calib_bench.BenchSettings) -> dict[str, float]:
+    rng = np.random.default_rng(settings.seed + 1)
+    truth = draw_probe_truth(rng)
+    poses = calib_bench.random_poses(rng, n)
+    acc, mag = calib_bench.simulate(
+        truth,
+        poses,
+        settings.dip_deg,
+        settings.total_field_ut,
+        settings.acc_sigma_counts,
+        settings.mag_sigma_counts,
+        rng,
+    )
+    out = {}
+    for method in METHODS:
+        start = time.perf_counter()
+        fit_coefficients(
+            poses,
+            acc,
+            mag,
+            method=method,  # type: ignore[arg-type]
+            total_field_ut=settings.total_field_ut,
+        )
+        out[method] = time.perf_counter() - start
+    return out
+
+
+def _print_bench(
+    result: calib_bench.BenchResult, source: str, n_timing: int, timings: dict[str, float]
+) -> None:
+    s = result.settings
+    console.print(
+        f"{s.probes} simulated probes (seed {s.seed}), calibrated on {result.poses} poses "
+        f"({source}), scored on {result.validation_poses} validation poses; noise per pose "
+        f"{s.acc_noise_g * 1e3:g} mg and {100 * s.mag_noise_fraction:g} % of the "
+        f"{s.total_field_ut:g} µT field, dip {s.dip_deg:g}° (estimated by the fits); "
+        f"TF and AZ scored up to |INC| {s.azimuth_max_inclination_deg:g}°"
+    )
+    table = Table(
+        "method",
+        "",
+        "median",
+        "p95",
+        "max",
+        "rms",
+        "CRB rms",
+        "rms/CRB",
+        "noise-free max",
+        title="|error| on the validation poses (°)",
+        title_justify="left",
+        box=box.SIMPLE_HEAD,
+        collapse_padding=True,
+        pad_edge=False,
+    )
+    for m in result.methods:
+        crb = {"inc": (m.crb_inc_rms_deg, m.inc_ratio), "az": (m.crb_az_rms_deg, m.az_ratio)}
+        for key, stats in (("inc", m.inc), ("tf", m.tf), ("az", m.az)):
+            bound, ratio = crb.get(key, (None, None))
+            table.add_row(
+                m.method if key == "inc" else "",
+                key.upper(),
+                _fmt(stats.median),
+                _fmt(stats.p95),
+                _fmt(stats.max),
+                _fmt(stats.rms),
+                _fmt(bound),
+                _fmt(ratio, ".2f"),
+                _fmt(m.noise_free_max_deg[key], ".1e"),
+            )
+        table.add_section()
+    console.print(table)
+    for m in result.methods:
+        if m.refused:
+            console.print(f"[yellow]{m.method}: {m.refused} fit(s) refused[/]")
+        for line in m.refusals:
+            console.print(f"[yellow]{m.method} refused[/] {line}", highlight=False)
+    console.print(
+        f"fit of {n_timing} captures: " + ", ".join(f"{k} {v:.3f} s" for k, v in timings.items())
+    )

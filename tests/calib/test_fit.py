@@ -1,0 +1,302 @@
+import numpy as np
+import pytest
+
+from calib import bench, frames, qc
+from calib.errors import (
+    CalibrationError,
+    DegenerateGeometryError,
+    FieldMismatchError,
+    InconsistentPoseError,
+    InputDataError,
+    LeftHandedSensorError,
+    SaturatedReadingError,
+)
+from calib.fit import Nominal, fit
+from calib.model import ProbeCoefficients
+from calib.synthetic import (
+    ACC_COUNTS_PER_G,
+    MAG_COUNTS_PER_UT,
+    ProbeTruth,
+    SensorErrors,
+    draw_probe_truth,
+)
+
+DIP, FIELD = 58.0, 52.0
+SIGMA_ACC, SIGMA_MAG = 2.0, 2.08  # counts: 0.2 mg and 0.02 % of 52 µT per pose mean
+
+
+def _errors(c: ProbeCoefficients, truth: ProbeTruth, poses, total=FIELD) -> qc.PoseErrors:
+    acc, mag = bench.simulate(truth, poses, DIP, FIELD)
+    r = frames.rotation_matrix(*np.asarray(poses).T)
+    return qc.pose_errors(
+        c.accelerometer.apply(acc), c.magnetometer.apply(mag), r, c.reference.dip_deg, total
+    )
+
+
+def _max_angle_error(e: qc.PoseErrors) -> float:
+    return float(np.nanmax(np.abs([e.inc_err_deg, e.tf_err_deg, e.az_err_deg])))
+
+
+@pytest.mark.parametrize("misalignment_deg", [3.0, 10.0])
+def test_noise_free_fit_recovers_the_truth_exactly(rng, poses, validation, misalignment_deg):
+    truth = draw_probe_truth(rng, misalignment_deg=misalignment_deg)
+    acc, mag = bench.simulate(truth, poses, DIP, FIELD)
+    c = fit(poses, acc, mag, total_field_ut=FIELD)
+    exact = truth.coefficients(DIP, FIELD)
+    np.testing.assert_allclose(c.accelerometer.matrix, exact.accelerometer.matrix, rtol=1e-9)
+    np.testing.assert_allclose(c.accelerometer.bias, exact.accelerometer.bias, atol=1e-6)
+    np.testing.assert_allclose(c.magnetometer.matrix, exact.magnetometer.matrix, rtol=1e-9)
+    np.testing.assert_allclose(c.magnetometer.bias, exact.magnetometer.bias, atol=1e-6)
+    assert c.reference.dip_deg == pytest.approx(DIP, abs=1e-9)
+    assert _max_angle_error(_errors(c, truth, validation)) <= 1e-6  # target: 0.001°
+    d = c.accelerometer.decompose()
+    np.testing.assert_allclose(d.misalignment_deg, truth.accelerometer.misalignment_deg, atol=1e-7)
+
+
+def test_stage_two_alone_is_exact_without_noise(rng, poses, validation):
+    truth = draw_probe_truth(rng)
+    acc, mag = bench.simulate(truth, poses, DIP, FIELD)
+    c = fit(poses, acc, mag, total_field_ut=FIELD, refine=False)
+    assert c.fit["refined"] is False and "refinement" not in c.fit
+    assert _max_angle_error(_errors(c, truth, validation)) <= 1e-6
+
+
+def test_noisy_fit_is_right_within_its_own_standard_errors(rng, poses):
+    # Over many probes the coefficient errors divided by the reported standard errors
+    # must look like unit normal deviates: the standard errors are honest, not decoration.
+    z = []
+    for _ in range(30):
+        truth = draw_probe_truth(rng)
+        acc, mag = bench.simulate(truth, poses, DIP, FIELD, SIGMA_ACC, SIGMA_MAG, rng)
+        c = fit(poses, acc, mag, total_field_ut=FIELD)
+        exact = truth.coefficients(DIP, FIELD)
+        se = c.fit["standard_errors"]
+        for sensor in ("accelerometer", "magnetometer"):
+            got, want = getattr(c, sensor), getattr(exact, sensor)
+            z.append((got.matrix - want.matrix).ravel() / np.ravel(se[sensor]["matrix"]))
+            z.append((got.bias - want.bias) / np.asarray(se[sensor]["bias"]))
+        z.append([(c.reference.dip_deg - DIP) / c.fit["dip"]["se_deg"]])
+    z = np.concatenate(z)
+    assert 0.8 < np.std(z) < 1.25
+    assert np.max(np.abs(z)) < 5.5
+
+
+def test_noisy_fit_meets_the_accuracy_targets_on_unseen_poses(rng, poses, validation):
+    worst = np.zeros(3)
+    for _ in range(10):
+        truth = draw_probe_truth(rng)
+        acc, mag = bench.simulate(truth, poses, DIP, FIELD, SIGMA_ACC, SIGMA_MAG, rng)
+        e = _errors(fit(poses, acc, mag, total_field_ut=FIELD), truth, validation)
+        keep = np.abs(validation[:, 1]) <= 80
+        worst = np.maximum(
+            worst,
+            [
+                np.nanmax(np.abs(e.inc_err_deg)),
+                np.nanmax(np.abs(e.tf_err_deg[keep])),
+                np.nanmax(np.abs(e.az_err_deg[keep])),
+            ],
+        )
+    assert worst[0] <= 0.03 and worst[1] <= 0.15 and worst[2] <= 0.15
+
+
+def test_weights_from_the_captured_noise_give_a_reduced_chi2_near_one(rng, poses):
+    truth = draw_probe_truth(rng)
+    acc, mag = bench.simulate(truth, poses, DIP, FIELD, SIGMA_ACC, SIGMA_MAG, rng)
+    c = fit(
+        poses,
+        acc,
+        mag,
+        total_field_ut=FIELD,
+        acc_sigma_counts=np.full((24, 3), SIGMA_ACC),
+        mag_sigma_counts=np.full((24, 3), SIGMA_MAG),
+    )
+    chi2 = c.fit["refinement"]["reduced_chi2"]
+    assert 0.4 < chi2["accelerometer"] < 2.0 and 0.4 < chi2["magnetometer"] < 2.0
+    assert c.fit["refinement"]["weighted"] is True
+
+
+def test_given_dip_is_used_and_unknown_field_is_normalised(rng, poses, validation):
+    truth = draw_probe_truth(rng)
+    acc, mag = bench.simulate(truth, poses, DIP, FIELD)
+    c = fit(poses, acc, mag, dip_deg=DIP)
+    assert c.reference.dip_deg == DIP and c.reference.total_field_ut is None
+    assert c.magnetometer.unit == "normalised"
+    assert c.fit["dip"]["source"] == "given"
+    b = c.magnetometer.apply(mag)
+    np.testing.assert_allclose(np.linalg.norm(b, axis=1), 1.0, rtol=1e-9)
+    assert _max_angle_error(_errors(c, truth, validation, total=FIELD)) <= 1e-6
+
+
+def test_fit_block_and_json_round_trip(rng, poses):
+    truth = draw_probe_truth(rng)
+    acc, mag = bench.simulate(truth, poses, DIP, FIELD, SIGMA_ACC, SIGMA_MAG, rng)
+    c = fit(
+        poses,
+        acc,
+        mag,
+        total_field_ut=FIELD,
+        serial="PR-000042",
+        pose_ids=list("ABCDEFGHIJKLMNOPQRSTUVWX"),
+    )
+    for key in (
+        "method",
+        "poses",
+        "dip",
+        "geometry",
+        "residuals",
+        "per_pose",
+        "refinement",
+        "standard_errors",
+        "stage2",
+    ):
+        assert key in c.fit
+    assert c.fit["per_pose"]["pose"][0] == "A"
+    back = ProbeCoefficients.from_json(c.to_json())
+    assert back.accelerometer == c.accelerometer and back.magnetometer == c.magnetometer
+    assert back.serial == "PR-000042" and back.method == "two-stage"
+    assert back.fit["refinement"]["iterations"] == c.fit["refinement"]["iterations"]
+
+
+# ---------------------------------------------------------------- refusals
+
+
+def test_nan_names_the_pose_and_the_column(rng, poses):
+    acc, mag = bench.simulate(draw_probe_truth(rng), poses, DIP, FIELD)
+    mag[4, 1] = np.nan
+    with pytest.raises(InputDataError, match=r"pose 'P5' \(row 5\): mag_y is nan"):
+        fit(poses, acc, mag, pose_ids=[f"P{i + 1}" for i in range(24)])
+
+
+def test_saturated_reading_is_refused(rng, poses):
+    acc, mag = bench.simulate(draw_probe_truth(rng), poses, DIP, FIELD)
+    acc[7, 2] = -32768.0
+    with pytest.raises(SaturatedReadingError, match=r"row 8\): acc_z = -32768 counts .*saturated"):
+        fit(poses, acc, mag)
+
+
+def test_shapes_must_agree(rng, poses):
+    acc, mag = bench.simulate(draw_probe_truth(rng), poses, DIP, FIELD)
+    with pytest.raises(InputDataError, match="24 poses but 23 accelerometer"):
+        fit(poses, acc[:-1], mag)
+    with pytest.raises(InputDataError, match="method"):
+        fit(poses, acc, mag, method="magic")  # type: ignore[arg-type]
+
+
+def test_fewer_poses_than_the_model_needs(rng, poses):
+    acc, mag = bench.simulate(draw_probe_truth(rng), poses[:6], DIP, FIELD)
+    with pytest.raises(InputDataError, match="needs at least 9"):
+        fit(poses[:6], acc, mag)
+
+
+def test_one_toolface_refused_however_many_poses(rng):
+    poses = np.array([(a, i, 90.0) for a in range(0, 360, 30) for i in range(-75, 76, 15)], float)
+    acc, mag = bench.simulate(draw_probe_truth(rng), poses, DIP, FIELD, SIGMA_ACC, SIGMA_MAG, rng)
+    with pytest.raises(DegenerateGeometryError, match=r"accelerometer.*plane"):
+        fit(poses, acc, mag)
+
+
+def test_a_pose_whose_read_back_is_wrong_is_named(rng, poses):
+    acc, mag = bench.simulate(draw_probe_truth(rng), poses, DIP, FIELD, SIGMA_ACC, SIGMA_MAG, rng)
+    lying = poses.copy()
+    lying[10, 2] += 3.0  # the stand reported toolface 3° off what the probe saw
+    ids = [f"C{i + 1:02d}" for i in range(24)]
+    with pytest.raises(InconsistentPoseError, match=r"pose 'C11' \(row 11\)"):
+        fit(lying, acc, mag, total_field_ut=FIELD, pose_ids=ids)
+
+
+def test_a_dip_that_disagrees_with_the_data_is_refused(rng, poses):
+    acc, mag = bench.simulate(draw_probe_truth(rng), poses, DIP, FIELD)
+    with pytest.raises(FieldMismatchError, match=r"dip of 58.00° but the reference dip is 62.00°"):
+        fit(poses, acc, mag, dip_deg=62.0)
+    with pytest.raises(FieldMismatchError, match="dip"):
+        fit(poses, acc, mag, dip_deg=62.0, method="paper")
+
+
+def test_a_total_field_that_disagrees_with_the_nominal_sensitivity_is_refused(rng, poses):
+    acc, mag = bench.simulate(draw_probe_truth(rng), poses, DIP, FIELD)
+    nominal = Nominal(ACC_COUNTS_PER_G, MAG_COUNTS_PER_UT)
+    fit(poses, acc, mag, total_field_ut=FIELD, nominal=nominal)  # the right field passes
+    with pytest.raises(
+        FieldMismatchError, match=r"magnetometer: .*counts/µT against the nominal 200"
+    ):
+        fit(poses, acc, mag, total_field_ut=40.0, nominal=nominal)
+
+
+@pytest.mark.parametrize("sensor", ["accelerometer", "magnetometer"])
+def test_a_left_handed_sensor_is_refused(rng, poses, sensor):
+    good = draw_probe_truth(rng)
+    # a negative sensitivity inverts all three axes: a reflection, not a rotation
+    flipped = (
+        {"acc_counts_per_g": -10_000.0}
+        if sensor == "accelerometer"
+        else {"mag_counts_per_ut": -200.0}
+    )
+    truth = ProbeTruth(good.accelerometer, good.magnetometer, **flipped)
+    acc, mag = bench.simulate(truth, poses, DIP, FIELD)
+    with pytest.raises(LeftHandedSensorError, match=f"{sensor}: the axes form a left-handed"):
+        fit(poses, acc, mag)
+
+
+def test_every_refusal_is_a_value_error():
+    assert issubclass(CalibrationError, ValueError)
+
+
+# ---------------------------------------------------------------- the paper's method
+
+
+def test_paper_method_on_small_errors_behaves_as_the_seed_reports(rng):
+    # The seed's table 1: after calibration INC within 0.1° and AZ within 0.5° at its
+    # poses. With small errors (its assumption) its method does that here too.
+    poses = np.array(
+        [
+            (a, i, t)
+            for i in (-60, -20, 20, 60)
+            for a, t in zip(range(0, 360, 60), range(0, 360, 60), strict=True)
+        ],
+        float,
+    )
+    table1 = np.array(
+        [
+            (0, -90, 0),
+            (90, -60, 0),
+            (180, -30, 0),
+            (270, 0, 0),
+            (0, 0, 0),
+            (90, 30, 0),
+            (180, 60, 0),
+            (270, 90, 0),
+        ],
+        float,
+    )
+    small = {"misalignment_deg": 0.5, "nonorthogonality_deg": 0.5}
+    for _ in range(5):
+        truth = draw_probe_truth(rng, **small)
+        acc, mag = bench.simulate(truth, poses, DIP, FIELD, SIGMA_ACC, SIGMA_MAG, rng)
+        c = fit(poses, acc, mag, method="paper", total_field_ut=FIELD)
+        e = _errors(c, truth, table1)
+        assert np.nanmax(np.abs(e.inc_err_deg)) <= 0.1
+        assert np.nanmax(np.abs(e.az_err_deg)) <= 0.5
+        assert c.method == "paper" and "paper" in c.fit
+
+
+def test_paper_method_cannot_see_a_rotation_about_the_tool_axis(rng, poses, validation):
+    # Inclination is blind to a roll of the accelerometer: the paper leaves it in the
+    # toolface; the two-stage method (against inclination and toolface) removes it.
+    zero = (0.0, 0.0, 0.0)
+    acc_err = SensorErrors(zero, zero, (2.0, 0.0, 0.0), zero)
+    truth = ProbeTruth(acc_err, SensorErrors(zero, zero, zero, zero))
+    acc, mag = bench.simulate(truth, poses, DIP, FIELD)
+    paper_tf = _errors(
+        fit(poses, acc, mag, method="paper", total_field_ut=FIELD), truth, validation
+    )
+    two_stage_tf = _errors(fit(poses, acc, mag, total_field_ut=FIELD), truth, validation)
+    assert np.nanmedian(np.abs(paper_tf.tf_err_deg)) > 1.0
+    assert np.nanmax(np.abs(two_stage_tf.tf_err_deg)) < 1e-6
+
+
+def test_paper_method_is_approximate_on_large_errors_where_two_stage_is_exact(rng, poses):
+    truth = draw_probe_truth(rng, misalignment_deg=3.0, nonorthogonality_deg=2.0)
+    acc, mag = bench.simulate(truth, poses, DIP, FIELD)
+    c = fit(poses, acc, mag, method="paper", total_field_ut=FIELD)
+    e = _errors(c, truth, bench.random_poses(rng, 500))
+    assert np.nanmax(np.abs(e.inc_err_deg)) > 1e-3  # the small-angle approximation shows

@@ -1,0 +1,182 @@
+import json
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from calib import bench
+from calib.frames import Pose
+from calib.model import ProbeCoefficients
+from calib.synthetic import draw_probe_truth
+from procedures.posesets import load_pose_set
+from rig.captures import CaptureRow, Captures, write_captures
+from rig.cli import app
+
+runner = CliRunner()
+DIP, FIELD = 58.0, 52.0
+
+
+def _captures(path, pose_set, truth, rng, noise=True):
+    ps = load_pose_set(pose_set)
+    sig = (2.0, 2.08) if noise else (0.0, 0.0)
+    acc, mag = bench.simulate(truth, ps.as_array(), DIP, FIELD, *sig, rng)
+    rows = [
+        CaptureRow(pid, pose, tuple(acc[i]), tuple(mag[i]), 100, (20.0,) * 3, (20.8,) * 3)
+        for i, (pid, pose) in enumerate(ps)
+    ]
+    write_captures(path, Captures.from_rows(rows))
+    return path
+
+
+@pytest.fixture
+def files(tmp_path):
+    rng = np.random.default_rng(5)
+    truth = draw_probe_truth(rng)
+    cal = _captures(tmp_path / "cal.csv", "calibration", truth, rng)
+    val = _captures(tmp_path / "val.csv", "validation", truth, rng)
+    return tmp_path, cal, val
+
+
+def test_fit_writes_coefficients_and_prints_a_summary(files):
+    tmp, cal, _ = files
+    out = tmp / "coefficients.json"
+    r = runner.invoke(
+        app,
+        ["calib", "fit", str(cal), "--out", str(out), "--field-ut", "52", "--serial", "PR-000123"],
+    )
+    assert r.exit_code == 0, r.output
+    c = ProbeCoefficients.from_json(out.read_text())
+    assert c.serial == "PR-000123" and c.method == "two-stage"
+    assert c.reference.total_field_ut == FIELD and abs(c.reference.dip_deg - DIP) < 0.05
+    for text in (
+        "accelerometer",
+        "magnetometer",
+        "misalignment",
+        "non-orthogonality",
+        "dip",
+        "wrote",
+    ):
+        assert text in r.stdout
+
+
+def test_fit_json_and_paper_method(files):
+    tmp, cal, _ = files
+    out = tmp / "paper.json"
+    r = runner.invoke(
+        app, ["calib", "fit", str(cal), "--out", str(out), "--method", "paper", "--json"]
+    )
+    assert r.exit_code == 0, r.output
+    doc = json.loads(r.stdout)
+    assert doc["out"] == str(out) and doc["coefficients"]["method"] == "paper"
+    assert set(doc["decomposition"]) == {"accelerometer", "magnetometer"}
+    assert json.loads(out.read_text())["format"] == "rig-coefficients/1"
+
+
+def test_fit_refuses_bad_input_with_exit_2_and_writes_nothing(files):
+    tmp, cal, _ = files
+    lines = cal.read_text().splitlines()
+    cells = lines[3].split(",")
+    cells[5] = "oops"
+    lines[3] = ",".join(cells)
+    bad = tmp / "bad.csv"
+    bad.write_text("\n".join(lines) + "\n")
+    out = tmp / "coefficients.json"
+    out.write_text("previous")
+    r = runner.invoke(app, ["calib", "fit", str(bad), "--out", str(out)])
+    assert r.exit_code == 2
+    assert "line 4 (pose 'C03'): acc_y: 'oops' is not a number" in r.stderr
+    assert out.read_text() == "previous"
+
+
+def test_fit_refuses_degenerate_poses_with_exit_2(tmp_path):
+    rng = np.random.default_rng(1)
+    truth = draw_probe_truth(rng)
+    poses = np.array([(a, i, 0.0) for a in range(0, 360, 45) for i in (-60, -20, 20, 60)], float)
+    acc, mag = bench.simulate(truth, poses, DIP, FIELD, 2.0, 2.0, rng)
+    rows = [
+        CaptureRow(f"P{i}", Pose(*map(float, p)), tuple(acc[i]), tuple(mag[i]), 100)
+        for i, p in enumerate(poses)
+    ]
+    path = tmp_path / "flat.csv"
+    write_captures(path, Captures.from_rows(rows))
+    r = runner.invoke(app, ["calib", "fit", str(path), "--out", str(tmp_path / "c.json")])
+    assert r.exit_code == 2 and "only a plane" in r.stderr
+    assert not (tmp_path / "c.json").exists()
+
+
+def test_fit_bad_options(files):
+    tmp, cal, _ = files
+    r = runner.invoke(
+        app, ["calib", "fit", str(cal), "--method", "magic", "--out", str(tmp / "x.json")]
+    )
+    assert r.exit_code == 2 and "--method" in r.stderr
+    r = runner.invoke(
+        app, ["calib", "fit", str(cal), "--serial", "../etc", "--out", str(tmp / "x.json")]
+    )
+    assert r.exit_code == 2 and "PR-nnnnnn" in r.stderr
+    r = runner.invoke(app, ["calib", "fit", str(tmp / "none.csv")])
+    assert r.exit_code == 2 and "cannot read" in r.stderr
+    assert not (tmp / "x.json").exists()
+
+
+def test_check_passes_then_fails_on_tight_limits(files):
+    tmp, cal, val = files
+    out = tmp / "c.json"
+    assert runner.invoke(app, ["calib", "fit", str(cal), "--out", str(out)]).exit_code == 0
+    r = runner.invoke(app, ["calib", "check", str(val), "--coefficients", str(out)])
+    assert r.exit_code == 0, r.output
+    assert "verdict: PASS" in r.stdout and "V16" in r.stdout
+    r = runner.invoke(
+        app,
+        ["calib", "check", str(val), "--coefficients", str(out), "--inc-limit", "0.0001", "--json"],
+    )
+    assert r.exit_code == 1
+    doc = json.loads(r.stdout)
+    assert doc["verdict"] == "fail" and doc["limits"]["inclination_deg"] == 0.0001
+    for key in ("max_inc_err_deg", "max_tf_err_deg", "max_az_err_deg"):
+        assert isinstance(doc[key], float)
+    assert len(doc["poses"]) == 16 and doc["poses"][0]["pose"] == "V01"
+    assert {"inc_err_deg", "tf_err_deg", "az_err_deg", "pass"} <= set(doc["poses"][0])
+
+
+def test_check_bad_coefficients_is_exit_2(files):
+    tmp, _, val = files
+    bad = tmp / "bad.json"
+    bad.write_text(json.dumps({"format": "rig-coefficients/9"}))
+    r = runner.invoke(app, ["calib", "check", str(val), "--coefficients", str(bad)])
+    assert r.exit_code == 2 and "format: expected 'rig-coefficients/1'" in r.stderr
+    r = runner.invoke(app, ["calib", "check", str(val), "--coefficients", str(tmp / "no.json")])
+    assert r.exit_code == 2 and "cannot read" in r.stderr
+
+
+def test_bench_runs_small_and_reports_json():
+    r = runner.invoke(
+        app, ["calib", "bench", "--probes", "1", "--seed", "4", "--timing-captures", "30", "--json"]
+    )
+    assert r.exit_code == 0, r.output
+    doc = json.loads(r.stdout)
+    assert doc["settings"]["probes"] == 1 and doc["settings"]["seed"] == 4
+    assert [m["method"] for m in doc["methods"]] == ["two-stage", "paper"]
+    m = doc["methods"][0]
+    assert {
+        "inc",
+        "tf",
+        "az",
+        "noise_free_max_deg",
+        "crb_inc_rms_deg",
+        "crb_az_rms_deg",
+        "az_rms_over_crb",
+    } <= set(m)
+    assert set(doc["timing"]["fit_s"]) == {"two-stage", "paper"}
+
+
+def test_bench_table_output():
+    r = runner.invoke(app, ["calib", "bench", "--probes", "1", "--timing-captures", "30"])
+    assert r.exit_code == 0, r.output
+    assert "two-stage" in r.stdout and "paper" in r.stdout and "CRB" in r.stdout
+    assert "fit of 30 captures" in r.stdout
+
+
+def test_bench_unknown_pose_set_is_exit_2():
+    r = runner.invoke(app, ["calib", "bench", "--poses", "nope"])
+    assert r.exit_code == 2 and "no such pose set" in r.stderr
