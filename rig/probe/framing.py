@@ -8,6 +8,7 @@ transport and the simulated probe.
 
 from __future__ import annotations
 
+import binascii
 import struct
 from dataclasses import dataclass
 
@@ -44,35 +45,24 @@ class FrameError(ValueError):
 
 
 def crc16_ccitt_false(data: bytes) -> int:
-    """CRC-16/CCITT-FALSE (poly 0x1021, init 0xFFFF): ``b"123456789"`` → 0x29B1."""
-    crc = 0xFFFF
-    for byte in data:
-        crc ^= byte << 8
-        for _ in range(8):
-            crc = ((crc << 1) ^ 0x1021) if crc & 0x8000 else (crc << 1)
-            crc &= 0xFFFF
-    return crc
+    """CRC-16/CCITT-FALSE (poly 0x1021, init 0xFFFF, no reflection): ``b"123456789"`` →
+    0x29B1. The standard library's ``crc_hqx`` is exactly this with init 0xFFFF."""
+    return binascii.crc_hqx(data, 0xFFFF)
 
 
 def cobs_encode(data: bytes) -> bytes:
     """Consistent Overhead Byte Stuffing (canonical form): the result holds no 0x00."""
     out = bytearray()
-    block = bytearray()
-    for i, byte in enumerate(data):
-        if byte == 0:
-            out.append(len(block) + 1)
-            out += block
-            block.clear()
-            continue
-        block.append(byte)
-        if len(block) == 254:
-            out.append(255)
-            out += block
-            block.clear()
-            if i == len(data) - 1:
+    chunks = bytes(data).split(b"\x00")
+    for i, chunk in enumerate(chunks):
+        while len(chunk) >= 254:  # a full block: code 0xFF, no zero implied after it
+            out.append(0xFF)
+            out += chunk[:254]
+            chunk = chunk[254:]
+            if not chunk and i == len(chunks) - 1:
                 return bytes(out)  # a full block that ends the data needs no final code
-    out.append(len(block) + 1)
-    out += block
+        out.append(len(chunk) + 1)
+        out += chunk
     return bytes(out)
 
 

@@ -5,7 +5,8 @@ datasheet, sampling, calibration slots) and the fault-injection harness.
 ``SimProbe`` is the hardware; a front-end subclass (``probe_can.SimCanProbe``,
 ``probe_serial.SimSerialProbe``) puts each power-on session's ``ProbeFirmware`` on its
 line. Physics: every sample is taken at its own clock time ``t`` from the shared
-``World`` (``gravity_probe_g(t)``, ``field_probe_ut(t)``), so the stand's ringing and
+``World`` (``probe_vectors(t)``: ``gravity_probe_g(t)`` and ``field_probe_ut(t)`` from one
+orientation lookup), so the stand's ringing and
 repeatability are felt; then the probe's truth ``raw = W·v + b``, temperature drift,
 noise, INTEGER16 rounding and clipping.
 """
@@ -271,8 +272,7 @@ class ProbeFirmware:
 
     def _take(self, t: float) -> SimSample:
         hw, s = self.hw, self.hw.settings
-        gravity_g = hw.world.gravity_probe_g(t)
-        field_ut = hw.world.field_probe_ut(t)
+        gravity_g, field_ut = hw.world.probe_vectors(t)
         temperature_c = self._temperature_c(t)
         warm = temperature_c - s.ambient_c
         acc = hw.acc_w @ gravity_g + hw.acc_b + hw.acc_drift_counts_per_c * warm

@@ -73,4 +73,15 @@ class World:
 
     def field_probe_ut(self, t: float | None = None) -> NDArray[np.float64]:
         """The magnetic field in the probe frame, µT, disturbance included."""
-        return self.rotation(t).T @ (self.earth.vector_ut() + self.disturbance_ut)
+        return self._field(self.rotation(t))
+
+    def probe_vectors(
+        self, t: float | None = None
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """``(gravity_probe_g(t), field_probe_ut(t))`` from one orientation lookup: the
+        simulated probe asks for both at every sample, and the lookup is the costly part."""
+        r = self.rotation(t)
+        return r[2, :], self._field(r)
+
+    def _field(self, rotation: NDArray[np.float64]) -> NDArray[np.float64]:
+        return rotation.T @ (self.earth.vector_ut() + self.disturbance_ut)

@@ -1,7 +1,5 @@
 """The serial framing: COBS, CRC-16/CCITT-FALSE, frames and resynchronisation."""
 
-import binascii
-
 import pytest
 from hypothesis import given
 from hypothesis import strategies as st
@@ -9,13 +7,23 @@ from hypothesis import strategies as st
 from rig.probe import framing as fr
 
 
+def crc16_bitwise(data: bytes) -> int:
+    """CRC-16/CCITT-FALSE by its definition: poly 0x1021, init 0xFFFF, MSB first."""
+    crc = 0xFFFF
+    for byte in data:
+        crc ^= byte << 8
+        for _ in range(8):
+            crc = ((crc << 1) ^ 0x1021) & 0xFFFF if crc & 0x8000 else (crc << 1) & 0xFFFF
+    return crc
+
+
 def test_crc16_check_value():
-    assert fr.crc16_ccitt_false(b"123456789") == 0x29B1
+    assert fr.crc16_ccitt_false(b"123456789") == 0x29B1 == crc16_bitwise(b"123456789")
 
 
 @given(st.binary(max_size=300))
-def test_crc16_agrees_with_an_independent_implementation(data):
-    assert fr.crc16_ccitt_false(data) == binascii.crc_hqx(data, 0xFFFF)
+def test_crc16_agrees_with_its_definition(data):
+    assert fr.crc16_ccitt_false(data) == crc16_bitwise(data)
 
 
 # The examples of Cheshire & Baker's COBS as usually published.
@@ -48,7 +56,7 @@ def test_cobs_round_trip_has_no_zero(data):
 def test_read_request_bytes():
     """READ 0x1018:04, sequence 1: body 01 01 18 10 04, CRC over it, COBS, delimiter."""
     body = bytes([0x01, 0x01, 0x18, 0x10, 0x04])
-    crc = binascii.crc_hqx(body, 0xFFFF).to_bytes(2, "little")
+    crc = crc16_bitwise(body).to_bytes(2, "little")
     expected = bytes([len(body) + 3]) + body + crc + b"\x00"  # no zero inside: one block
     assert fr.encode_frame(fr.Frame(fr.READ, 1, bytes.fromhex("18 10 04"))) == expected
 
