@@ -42,6 +42,7 @@ from calib.refine import ACC_PARAMS, DIP_PARAM, MAG_PARAMS, RawModel
 from calib.refine import refine as refine_joint
 
 METHODS = ("two-stage", "paper")
+SENSORS = ("accelerometer", "magnetometer")
 Method = Literal["two-stage", "paper"]
 
 
@@ -110,37 +111,104 @@ def fit(
     sig_m = _sigma(mag_sigma_counts, n, "magnetometer standard errors")
     total = 1.0 if total_field_ut is None else float(total_field_ut)
 
-    ell_a = ellipsoid.fit_ellipsoid(obs.acc, "accelerometer")
-    ell_m = ellipsoid.fit_ellipsoid(obs.mag, "magnetometer")
-    for name, ell, raw in (("accelerometer", ell_a, obs.acc), ("magnetometer", ell_m, obs.mag)):
-        _check_radial(obs, name, ell.radial_residuals(raw), tolerances)
-    s0_a, s0_m = ell_a.sphere_map(1.0), ell_m.sphere_map(total)
-    _check_sensitivity("accelerometer", s0_a, nominal.acc_counts_per_g, "g", tolerances)
-    if total_field_ut is not None:
-        _check_sensitivity("magnetometer", s0_m, nominal.mag_counts_per_ut, "µT", tolerances)
-    rotations = obs.rotations()
-    stats: dict[str, Any] = {"method": method, "poses": n}
-    geometry = {
-        "accelerometer": _geometry(ell_a),
-        "magnetometer": _geometry(ell_m),
-    }
-
+    s1 = _stage1(obs, total, total_field_ut is not None, nominal, tolerances)
     if method == "paper":
-        p = paper.fit_paper(
-            ell_a,
-            ell_m,
-            obs.acc,
-            obs.mag,
-            rotations[:, 2, :],
-            rotations[:, 0, :],
-            total,
-            tolerances.azimuth_max_inclination_deg,
-        )
-        s_a, b_a, s_m, b_m = p.acc_matrix, ell_a.center, p.mag_matrix, ell_m.center
-        data_dip = float(np.median(_dip(obs, s_a, b_a, s_m, b_m)))
-        _check_dip(dip_deg, data_dip, tolerances)
-        dip = data_dip if dip_deg is None else float(dip_deg)
-        stats["paper"] = {
+        r = _paper(s1, dip_deg, tolerances)
+    else:
+        r = _two_stage(s1, dip_deg, refine, sig_a, sig_m, tolerances)
+
+    acc = SensorCalibration(r.s_a, r.b_a, "g")
+    mag = SensorCalibration(r.s_m, r.b_m, "uT" if total_field_ut is not None else "normalised")
+    errors = qc.pose_errors(
+        acc.apply(obs.acc),
+        mag.apply(obs.mag),
+        s1.rotations,
+        r.dip_deg,
+        total,
+        qc.Limits(azimuth_max_inclination_deg=tolerances.azimuth_max_inclination_deg),
+    )
+    stats: dict[str, Any] = {"method": method, "poses": n, **r.stats}
+    stats["dip"] = r.dip
+    stats["geometry"] = {
+        "accelerometer": _geometry(s1.acc),
+        "magnetometer": _geometry(s1.mag),
+    }
+    stats["residuals"] = _residual_summary(errors, total)
+    stats["per_pose"] = {
+        "pose": list(obs.pose_ids),
+        "inc_err_deg": errors.inc_err_deg,
+        "tf_err_deg": errors.tf_err_deg,
+        "az_err_deg": errors.az_err_deg,
+    }
+    return ProbeCoefficients(
+        accelerometer=acc,
+        magnetometer=mag,
+        reference=ReferenceField(r.dip_deg, total_field_ut),
+        method=method,
+        serial=serial,
+        fit=stats,
+    )
+
+
+@dataclass(frozen=True, eq=False)
+class _Stage1:
+    obs: Observations
+    acc: ellipsoid.Ellipsoid
+    mag: ellipsoid.Ellipsoid
+    s0_acc: NDArray  # |S₀·(raw − b)| = 1 g
+    s0_mag: NDArray  # |S₀·(raw − b)| = total field
+    total: float
+    rotations: NDArray  # (n, 3, 3) of the poses
+
+
+def _stage1(
+    obs: Observations, total: float, field_known: bool, nominal: Nominal, tol: Tolerances
+) -> _Stage1:
+    acc = ellipsoid.fit_ellipsoid(obs.acc, "accelerometer")
+    mag = ellipsoid.fit_ellipsoid(obs.mag, "magnetometer")
+    for name, ell, raw in (("accelerometer", acc, obs.acc), ("magnetometer", mag, obs.mag)):
+        _check_radial(obs, name, ell.radial_residuals(raw), tol)
+    s0_acc, s0_mag = acc.sphere_map(1.0), mag.sphere_map(total)
+    _check_sensitivity("accelerometer", s0_acc, nominal.acc_counts_per_g, "g", tol)
+    if field_known:
+        _check_sensitivity("magnetometer", s0_mag, nominal.mag_counts_per_ut, "µT", tol)
+    return _Stage1(obs, acc, mag, s0_acc, s0_mag, total, obs.rotations())
+
+
+@dataclass(frozen=True, eq=False)
+class _Result:
+    s_a: NDArray
+    b_a: NDArray
+    s_m: NDArray
+    b_m: NDArray
+    dip_deg: float
+    dip: dict[str, Any]  # the fit block's "dip"
+    stats: dict[str, Any]  # the method's own entries of the fit block
+
+
+def _dip_block(value: float, given: float | None, from_data: float) -> dict[str, Any]:
+    source = "given" if given is not None else "estimated"
+    return {"value_deg": value, "source": source, "from_data_deg": from_data}
+
+
+def _paper(s1: _Stage1, dip_deg: float | None, tol: Tolerances) -> _Result:
+    obs, r = s1.obs, s1.rotations
+    p = paper.fit_paper(
+        s1.acc,
+        s1.mag,
+        obs.acc,
+        obs.mag,
+        r[:, 2, :],
+        r[:, 0, :],
+        s1.total,
+        tol.azimuth_max_inclination_deg,
+    )
+    b_a, b_m = s1.acc.center, s1.mag.center
+    data_dip = float(np.median(_dip(obs, p.acc_matrix, b_a, p.mag_matrix, b_m)))
+    _check_dip(dip_deg, data_dip, tol)
+    dip = data_dip if dip_deg is None else float(dip_deg)
+    stats = {
+        "paper": {
             sensor: {
                 "k": list(shape.k),
                 "alpha_beta_gamma_deg": list(np.degrees([shape.alpha, shape.beta, shape.gamma])),
@@ -155,97 +223,71 @@ def fit(
                 ("magnetometer", p.mag_shape, p.mag_minimax, "azimuth"),
             )
         }
-        dip_block = {"value_deg": dip, "source": "given" if dip_deg is not None else "estimated"}
-        dip_block["from_data_deg"] = data_dip
-    else:
-        u_a = (obs.acc - ell_a.center) @ s0_a.T
-        acc_align = align.align_accelerometer(u_a, rotations[:, 2, :])
-        s_a = acc_align.rotation @ s0_a
-        g_cal = (obs.acc - ell_a.center) @ s_a.T
-        u_m = (obs.mag - ell_m.center) @ (s0_m / total).T
-        free = align.align_magnetometer(u_m, g_cal, rotations, None)
-        _check_dip(dip_deg, free.dip_deg, tolerances)
-        mag_align = (
-            free if dip_deg is None else align.align_magnetometer(u_m, g_cal, rotations, dip_deg)
-        )
-        s_m = mag_align.rotation @ s0_m
-        b_a, b_m = ell_a.center, ell_m.center
-        dip = mag_align.dip_deg
-        stats["stage2"] = {
-            "accelerometer": {
-                "iterations": acc_align.iterations,
-                "rms_residual_deg": acc_align.rms_residual_deg,
-            },
-            "magnetometer": {
-                "iterations": mag_align.iterations,
-                "rms_residual_deg": mag_align.rms_residual_deg,
-            },
-        }
-        dip_block = {"value_deg": dip, "source": "given" if dip_deg is not None else "estimated"}
-        dip_block["from_data_deg"] = free.dip_deg
-        stats["refined"] = refine
-        if refine:
-            model = RawModel.for_rotations(rotations, total, dip_deg)
-            theta0 = model.pack(s_a, b_a, s_m, b_m, dip)
-            ref = refine_joint(model, theta0, obs.acc, obs.mag, sig_a, sig_m)
-            t = ref.theta
-            s_a, b_a = t[0:9].reshape(3, 3), t[9:12]
-            s_m, b_m = t[12:21].reshape(3, 3), t[21:24]
-            se = ref.standard_errors()
-            if dip_deg is None:
-                dip = float(np.degrees(t[DIP_PARAM]))
-                if not -90.0 < dip < 90.0:
-                    raise FitFailedError(
-                        f"joint refinement: the dip went to {dip:.1f}°, outside −90° … 90°; "
-                        "the magnetometer data do not fit a field of any dip"
-                    )
-                dip_block.update(value_deg=dip, se_deg=float(np.degrees(se[DIP_PARAM])))
-            stats["refinement"] = {
-                "iterations": ref.iterations,
-                "condition_number": ref.condition_number,
-                "reduced_chi2": {
-                    "accelerometer": ref.reduced_chi2[0],
-                    "magnetometer": ref.reduced_chi2[1],
-                },
-                "rms_residual_counts": {
-                    "accelerometer": ref.rms_residual_counts[0],
-                    "magnetometer": ref.rms_residual_counts[1],
-                },
-                "weighted": sig_a is not None,
-            }
-            stats["standard_errors"] = {
-                "accelerometer": _se_block(se[ACC_PARAMS]),
-                "magnetometer": _se_block(se[MAG_PARAMS]),
-            }
-        _check_residuals(obs, s_a, b_a, s_m, b_m, total, dip, rotations, tolerances)
-
-    acc = SensorCalibration(s_a, b_a, "g")
-    mag = SensorCalibration(s_m, b_m, "uT" if total_field_ut is not None else "normalised")
-    errors = qc.pose_errors(
-        acc.apply(obs.acc),
-        mag.apply(obs.mag),
-        rotations,
-        dip,
-        total,
-        qc.Limits(azimuth_max_inclination_deg=tolerances.azimuth_max_inclination_deg),
-    )
-    stats["dip"] = dip_block
-    stats["geometry"] = geometry
-    stats["residuals"] = _residual_summary(errors, total)
-    stats["per_pose"] = {
-        "pose": list(obs.pose_ids),
-        "inc_err_deg": errors.inc_err_deg,
-        "tf_err_deg": errors.tf_err_deg,
-        "az_err_deg": errors.az_err_deg,
     }
-    return ProbeCoefficients(
-        accelerometer=acc,
-        magnetometer=mag,
-        reference=ReferenceField(dip, total_field_ut),
-        method=method,
-        serial=serial,
-        fit=stats,
+    return _Result(
+        p.acc_matrix, b_a, p.mag_matrix, b_m, dip, _dip_block(dip, dip_deg, data_dip), stats
     )
+
+
+def _two_stage(
+    s1: _Stage1,
+    dip_deg: float | None,
+    refine: bool,
+    sig_a: NDArray | None,
+    sig_m: NDArray | None,
+    tol: Tolerances,
+) -> _Result:
+    obs, rotations = s1.obs, s1.rotations
+    b_a, b_m = s1.acc.center, s1.mag.center
+    acc_align = align.align_accelerometer((obs.acc - b_a) @ s1.s0_acc.T, rotations[:, 2, :])
+    s_a = acc_align.rotation @ s1.s0_acc
+    g_cal = (obs.acc - b_a) @ s_a.T
+    u_m = (obs.mag - b_m) @ (s1.s0_mag / s1.total).T
+    free = align.align_magnetometer(u_m, g_cal, rotations, None)  # the dip the data show
+    _check_dip(dip_deg, free.dip_deg, tol)
+    mag_align = (
+        free if dip_deg is None else align.align_magnetometer(u_m, g_cal, rotations, dip_deg)
+    )
+    s_m = mag_align.rotation @ s1.s0_mag
+    dip = mag_align.dip_deg
+    dip_block = _dip_block(dip, dip_deg, free.dip_deg)
+    stats: dict[str, Any] = {
+        "stage2": {
+            sensor: {"iterations": a.iterations, "rms_residual_deg": a.rms_residual_deg}
+            for sensor, a in (("accelerometer", acc_align), ("magnetometer", mag_align))
+        },
+        "refined": refine,
+    }
+    if refine:
+        model = RawModel.for_rotations(rotations, s1.total, dip_deg)
+        ref = refine_joint(
+            model, model.pack(s_a, b_a, s_m, b_m, dip), obs.acc, obs.mag, sig_a, sig_m
+        )
+        t = ref.theta
+        s_a, b_a = t[0:9].reshape(3, 3), t[9:12]
+        s_m, b_m = t[12:21].reshape(3, 3), t[21:24]
+        se = ref.standard_errors()
+        if dip_deg is None:
+            dip = float(np.degrees(t[DIP_PARAM]))
+            if not -90.0 < dip < 90.0:
+                raise FitFailedError(
+                    f"joint refinement: the dip went to {dip:.1f}°, outside −90° … 90°; "
+                    "the magnetometer data do not fit a field of any dip"
+                )
+            dip_block.update(value_deg=dip, se_deg=float(np.degrees(se[DIP_PARAM])))
+        stats["refinement"] = {
+            "iterations": ref.iterations,
+            "condition_number": ref.condition_number,
+            "reduced_chi2": dict(zip(SENSORS, ref.reduced_chi2, strict=True)),
+            "rms_residual_counts": dict(zip(SENSORS, ref.rms_residual_counts, strict=True)),
+            "weighted": {"accelerometer": sig_a is not None, "magnetometer": sig_m is not None},
+        }
+        stats["standard_errors"] = {
+            "accelerometer": _se_block(se[ACC_PARAMS]),
+            "magnetometer": _se_block(se[MAG_PARAMS]),
+        }
+    _check_residuals(obs, s_a, b_a, s_m, b_m, s1.total, dip, rotations, tol)
+    return _Result(s_a, b_a, s_m, b_m, dip, dip_block, stats)
 
 
 def _geometry(ell: ellipsoid.Ellipsoid) -> dict[str, float]:

@@ -54,6 +54,7 @@ class RawModel:
     def pack(
         self, s_acc: ArrayLike, b_acc: ArrayLike, s_mag: ArrayLike, b_mag: ArrayLike, dip_deg: float
     ) -> NDArray:
+        """The parameter vector of these coefficients (the dip only if it is estimated)."""
         head = [np.ravel(s_acc), b_acc, np.ravel(s_mag), b_mag]
         tail = [] if self.dip_deg is not None else [[np.radians(dip_deg)]]
         return np.concatenate([np.asarray(x, float) for x in head + tail])
@@ -62,12 +63,9 @@ class RawModel:
         return float(theta[DIP_PARAM]) if self.dip_deg is None else np.radians(self.dip_deg)
 
     def field(self, theta: NDArray) -> NDArray:
+        """The ideal field per pose: ``F·Rᵀ·(cos D, 0, sin D)``; gravity is Rᵀ·(0, 0, 1)."""
         d = self.dip_rad(theta)
-        return self.total_field * (np.cos(d) * self.north + np.sin(d) * self.down)
-
-    @property
-    def down(self) -> NDArray:
-        return self.gravity
+        return self.total_field * (np.cos(d) * self.north + np.sin(d) * self.gravity)
 
     def predict(self, theta: NDArray) -> tuple[NDArray, NDArray]:
         """Raw accelerometer and magnetometer readings, each (n, 3)."""
@@ -90,7 +88,7 @@ class RawModel:
             jac[k, :, :, start + 9 : start + 12] = np.eye(3)
             if start == 12 and self.dip_deg is None:
                 d = theta[DIP_PARAM]
-                dv = self.total_field * (-np.sin(d) * self.north + np.cos(d) * self.down)
+                dv = self.total_field * (-np.sin(d) * self.north + np.cos(d) * self.gravity)
                 jac[k, :, :, DIP_PARAM] = dv @ w.T
         return jac.reshape(6 * n, p)
 

@@ -98,12 +98,16 @@ class CaptureConfig:
 
 @dataclass(frozen=True)
 class LimitsConfig:
-    """Verification limits (± degrees) and the azimuth-check bound."""
+    """Verification limits (± degrees) and the azimuth-check bound (calib.qc.Limits)."""
 
     inclination_deg: float = field(default=0.1, metadata=_range(0, 90))
     azimuth_deg: float = field(default=1.5, metadata=_range(0, 180))
     toolface_deg: float = field(default=0.5, metadata=_range(0, 180))
     azimuth_max_inclination_deg: float = field(default=80.0, metadata=_range(0, 90))
+    toolface_max_inclination_deg: float = field(default=80.0, metadata=_range(0, 90))
+    gravity_g: float = field(default=0.005, metadata=_range(0, 1))  # | |G| − 1 g |
+    field_fraction: float = field(default=0.01, metadata=_range(0, 1))  # | |B| − F | / F
+    dip_deg: float = field(default=0.5, metadata=_range(0, 90))  # against the reference dip
 
 
 @dataclass(frozen=True)

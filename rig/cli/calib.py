@@ -207,7 +207,7 @@ def _print_fit(
             f"joint refinement: {ref['iterations']} evaluations, condition number "
             f"{ref['condition_number']:.3g}, reduced χ² accelerometer "
             f"{chi2['accelerometer']:.3g}, magnetometer {chi2['magnetometer']:.3g}"
-            + ("" if ref["weighted"] else " (unweighted: no std columns)")
+            + ("" if any(ref["weighted"].values()) else " (unweighted: no std columns)")
         )
     console.print(f"wrote [bold]{out}[/]")
 
@@ -215,10 +215,10 @@ def _print_fit(
 # ---------------------------------------------------------------- check
 
 
-def _limits(station: Path | None, inc: float | None, az: float | None, tf: float | None):
-    config = load_station(station)
-    known = {f.name for f in dataclasses.fields(qc.Limits)}
-    values = {k: v for k, v in dataclasses.asdict(config.limits).items() if k in known}
+def _limits(
+    station: Path | None, inc: float | None, az: float | None, tf: float | None
+) -> qc.Limits:
+    values = dataclasses.asdict(load_station(station).limits)  # the same names as qc.Limits
     for name, value in (("inclination_deg", inc), ("azimuth_deg", az), ("toolface_deg", tf)):
         if value is not None:
             values[name] = value

@@ -1,5 +1,6 @@
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
 
 from calib import bench, frames, qc
 from calib.errors import (
@@ -112,7 +113,7 @@ def test_weights_from_the_captured_noise_give_a_reduced_chi2_near_one(rng, poses
     )
     chi2 = c.fit["refinement"]["reduced_chi2"]
     assert 0.4 < chi2["accelerometer"] < 2.0 and 0.4 < chi2["magnetometer"] < 2.0
-    assert c.fit["refinement"]["weighted"] is True
+    assert c.fit["refinement"]["weighted"] == {"accelerometer": True, "magnetometer": True}
 
 
 def test_given_dip_is_used_and_unknown_field_is_normalised(rng, poses, validation):
@@ -300,3 +301,26 @@ def test_paper_method_is_approximate_on_large_errors_where_two_stage_is_exact(rn
     c = fit(poses, acc, mag, method="paper", total_field_ut=FIELD)
     e = _errors(c, truth, bench.random_poses(rng, 500))
     assert np.nanmax(np.abs(e.inc_err_deg)) > 1e-3  # the small-angle approximation shows
+
+
+def test_a_mount_tilt_is_calibrated_in(rng, poses, validation):
+    # The probe sits 1.5° rotated in its mount: both sensors see the stand's poses through
+    # the same fixed rotation. Against the stand's read-back that is a misalignment like
+    # any other, and the fit removes it exactly.
+    tilt = Rotation.from_rotvec(np.radians([1.0, -0.5, 1.0])).as_matrix()
+    truth = draw_probe_truth(rng)
+
+    def captured(p):
+        r = frames.rotation_matrix(*np.asarray(p).T) @ tilt  # the probe's true attitude
+        return truth.raw(r[:, 2, :], np.einsum("nji,j->ni", r, frames.reference_field(DIP, FIELD)))
+
+    c = fit(poses, *captured(poses), total_field_ut=FIELD)
+    acc, mag = captured(validation)
+    e = qc.pose_errors(
+        c.accelerometer.apply(acc),
+        c.magnetometer.apply(mag),
+        frames.rotation_matrix(*validation.T),
+        c.reference.dip_deg,
+        FIELD,
+    )
+    assert _max_angle_error(e) <= 1e-6

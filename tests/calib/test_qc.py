@@ -15,7 +15,7 @@ DIP, FIELD = 58.0, 52.0
 def test_limit_names_and_defaults_match_the_station_config():
     station = dataclasses.asdict(LimitsConfig())
     ours = dataclasses.asdict(qc.Limits())
-    assert {k: ours[k] for k in station} == station  # Limits(**asdict(config.limits)) works
+    assert ours == station  # Limits(**asdict(config.limits)) and back
     assert (ours["inclination_deg"], ours["azimuth_deg"], ours["toolface_deg"]) == (0.1, 1.5, 0.5)
     assert ours["azimuth_max_inclination_deg"] == 80.0
 
@@ -57,7 +57,9 @@ def test_a_misaligned_calibration_fails_at_the_poses_it_breaks(rng):
     assert any(f.startswith("pose 'a' (row 1): TF error") for f in r.failures)
     assert r.max_abs("tf_err_deg") == pytest.approx(1.0, abs=0.01)
     assert list(r.pose_pass) == [False, False, True, True]  # TF skipped where it is undefined
-    loose = qc.check(bad, poses, acc, mag, qc.Limits(toolface_deg=2.0, azimuth_deg=3.0, dip_deg=2.0))
+    loose = qc.check(
+        bad, poses, acc, mag, qc.Limits(toolface_deg=2.0, azimuth_deg=3.0, dip_deg=2.0)
+    )
     assert loose.passed
 
 
