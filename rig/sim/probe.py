@@ -1,7 +1,7 @@
 """The simulated INC-3AM probe, on CAN or on a serial line (see ``probe_core``).
 
-``start_sim_probe(world, config.probe, config.sim.probe)`` starts the probe the station
-config asks for and returns it; ``sim.probe_config(config.probe)`` is the station's
+``make_sim_probe(world, config.probe, config.sim.probe)`` is the probe the station config
+asks for (``start()`` powers it up); ``sim.probe_config(config.probe)`` is the station's
 probe config pointing at it (the CAN channel, or the serial pty).
 """
 
@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from rig.config import ProbeConfig, ProbeFaults, SimProbeConfig
 from rig.sim.probe_can import SimCanProbe
-from rig.sim.probe_core import ProbeStats, SimProbe, with_faults
+from rig.sim.probe_core import ProbeStats, SimProbe
 from rig.sim.probe_serial import SimSerialProbe
 from rig.sim.world import World
 
@@ -19,19 +19,19 @@ __all__ = [
     "SimCanProbe",
     "SimProbe",
     "SimSerialProbe",
-    "start_sim_probe",
-    "with_faults",
+    "make_sim_probe",
 ]
 
 
-def start_sim_probe(
+def make_sim_probe(
     world: World,
     probe: ProbeConfig,
     settings: SimProbeConfig,
     can_interface: str = "virtual",
     can_channel: str | None = None,
 ) -> SimCanProbe | SimSerialProbe:
-    """The simulated probe on the transport ``probe.interface`` names. On CAN it uses
+    """The simulated probe (not yet started) on the transport ``probe.interface`` names.
+    On CAN it uses
     ``can_interface`` (``virtual``: in-process; ``socketcan`` with a vcan channel, or
     ``udp_multicast``, reach other processes) at the configured bit rate and node id."""
     if probe.interface == "serial":

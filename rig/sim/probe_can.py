@@ -21,6 +21,7 @@ from canopen.sdo import SdoServer
 from canopen.sdo.exceptions import SdoAbortedError
 
 from rig.config import ProbeConfig, SimProbeConfig
+from rig.errors import DeviceError
 from rig.probe import od as odm
 from rig.sim.probe_core import PowerLost, ProbeFirmware, SimProbe, SimSample
 from rig.sim.world import World
@@ -103,7 +104,6 @@ class SimCanProbe(SimProbe):
         self._node: _ProbeNode | None = None
         self._cob_ids: tuple[int, int, int] = (0, 0, 0)
         super().__init__(world, settings, node_id, counter_start)
-        self.insert()
 
     def probe_config(self, base: ProbeConfig | None = None) -> ProbeConfig:
         """The station's probe config pointing at this simulated probe."""
@@ -120,7 +120,12 @@ class SimCanProbe(SimProbe):
     def _attach(self, firmware: ProbeFirmware) -> None:
         network = canopen.Network()
         network.NOTIFIER_CYCLE = 0.1
-        network.connect(interface=self.can_interface, channel=self.channel, bitrate=self.bitrate)
+        try:
+            network.connect(
+                interface=self.can_interface, channel=self.channel, bitrate=self.bitrate
+            )
+        except (can.CanError, OSError, ValueError, ImportError) as exc:
+            raise DeviceError(f"simulated probe: cannot open CAN {self.endpoint}: {exc}") from exc
         node = _ProbeNode(firmware, self)
         network[node.id] = node
         network.subscribe(0, lambda can_id, data, t: self._on_nmt(node, data))

@@ -18,7 +18,7 @@ import os
 import random
 import tempfile
 import threading
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -311,9 +311,10 @@ class ProbeFirmware:
 class SimProbe:
     """The simulated probe's hardware and fault harness; subclasses add the line.
 
-    ``remove()`` takes it off the line (silent: no heartbeat, no answers),
-    ``insert(serial)`` puts it (or another probe) back: it boots pre-operational with
-    streaming off. ``inject(faults)`` arms new faults at any time.
+    Created off; ``start()`` (or ``with``) powers it up. ``remove()`` takes it off the
+    line (silent: no heartbeat, no answers), ``insert(serial)`` puts it (or another probe)
+    back: it boots pre-operational with streaming off. ``inject(faults)`` arms new faults
+    at any time.
     """
 
     interface = ""
@@ -484,6 +485,18 @@ class SimProbe:
             if self.firmware is None and not self._closed:
                 self._power_on()
 
+    def start(self) -> SimProbe:
+        """Power the probe up on its line (a bench component: ``start()``/``stop()``)."""
+        with self._power:
+            if self._closed:
+                raise RuntimeError("the simulated probe was closed")
+            if self.firmware is None:
+                self._power_on()
+        return self
+
+    def stop(self) -> None:
+        self.close()
+
     def close(self) -> None:
         with self._power:
             self._closed = True
@@ -491,7 +504,7 @@ class SimProbe:
         self._close_line()
 
     def __enter__(self) -> SimProbe:
-        return self
+        return self.start()
 
     def __exit__(self, *exc: object) -> None:
         self.close()
@@ -511,7 +524,3 @@ class SimProbe:
     def _close_line(self) -> None:
         """Release what outlives power cycles (the pty); nothing by default."""
 
-
-def with_faults(settings: SimProbeConfig, **faults: object) -> SimProbeConfig:
-    """``settings`` with some fault fields changed (tests and the CLI)."""
-    return replace(settings, faults=replace(settings.faults, **faults))

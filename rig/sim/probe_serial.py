@@ -48,7 +48,6 @@ class SimSerialProbe(SimProbe):
         super().__init__(world, settings, node_id, counter_start)
         self._thread = threading.Thread(target=self._serve, name="sim probe serial", daemon=True)
         self._thread.start()
-        self.insert()
 
     def probe_config(self, base: ProbeConfig | None = None) -> ProbeConfig:
         """The station's probe config pointing at this simulated probe."""

@@ -43,7 +43,7 @@ class Bench:
     def __init__(self, state_dir):
         self.world = World(ScaledClock(20.0), source=FixedPose(POSE))
         self.settings = SimProbeConfig(state_dir=state_dir, warmup_c=5.0, warmup_tau_s=60.0)
-        self.sim = SimCanProbe(self.world, self.settings)
+        self.sim = SimCanProbe(self.world, self.settings).start()
         self.probe = open_probe(fast(self.sim.probe_config()), self.world.clock)
 
     def fresh(self, faults=None, counter_start=0, serial=None):

@@ -56,7 +56,7 @@ class Bench:
     def __init__(self, state_dir):
         self.world = make_world()
         self.settings = SimProbeConfig(state_dir=state_dir, warmup_c=5.0, warmup_tau_s=60.0)
-        self.sim = SimSerialProbe(self.world, self.settings)
+        self.sim = SimSerialProbe(self.world, self.settings).start()
         self.probe = open_probe(fast(self.sim.probe_config()), self.world.clock)
 
     def fresh(self, faults=None, serial=None):
