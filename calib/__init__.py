@@ -1,1 +1,10 @@
-"""calib: the pure mathematics of probe calibration (numpy/scipy only; no I/O, no clocks)."""
+"""calib: the pure mathematics of probe calibration (numpy/scipy only; no I/O, no clocks).
+
+- ``frames``: pose ↔ vectors, INC/TF/AZ; ``model``: coefficients, JSON, decomposition of S
+- ``fit.fit``: captures in, ``ProbeCoefficients`` out (two-stage or the seed's method)
+  - ``ellipsoid`` (stage 1), ``align`` (stage 2), ``refine`` (joint refinement),
+    ``paper`` (the seed's small-angle method), ``inputs`` (validation of the arrays)
+- ``qc.check``: coefficients against captured poses and limits, with a verdict
+- ``bench``: Monte Carlo benchmark and Cramér–Rao bound; ``synthetic``: probes with known errors
+- ``errors``: why data are refused (all ``ValueError``)
+"""

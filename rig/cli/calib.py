@@ -230,13 +230,13 @@ def check_command(
     captures_path: Path = CAPTURES_ARGUMENT,
     coefficients_path: Path = COEFFICIENTS_OPTION,
     inc_limit: float = typer.Option(
-        None, "--inc-limit", min=0, help="± inclination limit, ° (default 0.1)."
+        None, "--inc-limit", min=0, help="± inclination limit, ° (default: the station's, 0.1)."
     ),
     az_limit: float = typer.Option(
-        None, "--az-limit", min=0, help="± azimuth limit, ° (default 1.5)."
+        None, "--az-limit", min=0, help="± azimuth limit, ° (default: the station's, 1.5)."
     ),
     tf_limit: float = typer.Option(
-        None, "--tf-limit", min=0, help="± toolface limit, ° (default 0.5)."
+        None, "--tf-limit", min=0, help="± toolface limit, ° (default: the station's, 0.5)."
     ),
     station: Path = STATION_OPTION,
     as_json: bool = JSON_OPTION,
