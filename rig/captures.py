@@ -118,12 +118,6 @@ class CaptureRow:
         return out
 
 
-def _frozen(a: NDArray | None) -> NDArray | None:
-    if a is not None:
-        a.setflags(write=False)
-    return a
-
-
 @dataclass(frozen=True, eq=False)
 class Captures:
     """The captures of a run, as arrays (one row per pose)."""
@@ -141,18 +135,18 @@ class Captures:
     source: str = ""
 
     def __post_init__(self) -> None:
-        for name in (
-            "poses_deg",
-            "acc",
-            "mag",
-            "samples",
-            "acc_std",
-            "mag_std",
-            "temperature_c",
-            "t_start",
-            "t_end",
-        ):
-            _frozen(getattr(self, name))
+        n = len(self.pose_ids)
+        shapes = dict.fromkeys(("poses_deg", "acc", "mag", "acc_std", "mag_std"), (n, 3))
+        shapes |= dict.fromkeys(("samples", "temperature_c", "t_start", "t_end"), (n,))
+        for name, shape in shapes.items():
+            value = getattr(self, name)
+            if value is None:
+                continue
+            a = np.array(value, dtype=np.int64 if name == "samples" else float)  # a copy
+            if a.shape != shape:
+                raise ValueError(f"Captures.{name}: expected shape {shape}, got {a.shape}")
+            a.setflags(write=False)
+            object.__setattr__(self, name, a)
 
     def __len__(self) -> int:
         return len(self.pose_ids)
@@ -426,25 +420,26 @@ class CaptureLog:
             _fsync_dir(self.path.parent)
 
     def _recover(self, header: bytes) -> bool:
-        """Check an existing file and cut a half-written last line; True if it needs a header."""
+        """Check an existing file, then cut a half-written last line; True if it needs a header.
+
+        Nothing is changed in a file that is refused.
+        """
         data = self.path.read_bytes()
-        if not data.endswith(b"\n"):
-            data = data[: data.rfind(b"\n") + 1]
-            with open(self.path, "r+b") as f:
-                f.truncate(len(data))
-                f.flush()
-                os.fsync(f.fileno())
-            self.dropped_partial_line = True
-        if not data:  # the crash came while writing the header
-            return True
-        if not data.startswith(header):
+        complete = data[: data.rfind(b"\n") + 1]
+        if complete and not complete.startswith(header):
             raise CapturesError(
                 f"{self.path}: its header is not the one this log writes "
                 f"({header.decode().strip()!r}); not resuming into it"
             )
-        if data != header:
-            self.pose_ids = list(parse_captures(data.decode(), str(self.path)).pose_ids)
-        return False
+        if complete not in (b"", header):
+            self.pose_ids = list(parse_captures(complete.decode(), str(self.path)).pose_ids)
+        if complete != data:
+            with open(self.path, "r+b") as f:
+                f.truncate(len(complete))
+                f.flush()
+                os.fsync(f.fileno())
+            self.dropped_partial_line = True
+        return not complete  # empty: the crash came while writing the header
 
     def _write(self, text: str) -> None:
         self._file.write(text)

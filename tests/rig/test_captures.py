@@ -100,10 +100,16 @@ def test_columns_in_any_order_and_extra_columns_ignored():
     assert c.acc_sigma_counts() is None
 
 
-def test_arrays_are_read_only():
+def test_arrays_are_read_only_copies():
     c = parse_captures(HEADER + "\nP,0,0,0,1,2,3,4,5,6,10\n")
     with pytest.raises(ValueError, match="read-only"):
         c.acc[0, 0] = 5.0
+    mine = np.zeros((1, 3))
+    d = Captures(("P",), mine, mine, mine, np.array([1]))
+    mine[0, 0] = 1.0  # the caller's array stays theirs
+    assert d.acc[0, 0] == 0.0
+    with pytest.raises(ValueError, match=r"Captures.mag: expected shape \(1, 3\)"):
+        Captures(("P",), mine, mine, np.zeros(3), np.array([1]))
 
 
 @pytest.mark.parametrize(
@@ -200,8 +206,12 @@ def test_log_refuses_an_existing_file_unless_resuming(tmp_path):
         log.append(_row("C01"))
     with pytest.raises(CapturesError, match="already exists"):
         CaptureLog(path, with_std=False, with_temperature=False, with_times=False)
+    with open(path, "a") as f:
+        f.write("C02,1,2")  # and a torn last line
+    before = path.read_bytes()
     with pytest.raises(CapturesError, match="header is not the one this log writes"):
         CaptureLog(path, resume=True)  # with the default (std, temperature, times) columns
+    assert path.read_bytes() == before  # a refused file is left exactly as it was
 
 
 def test_resume_after_a_crash_drops_the_half_written_row(tmp_path):
