@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from calib import bench
+from calib import bench, frames
 from calib.ellipsoid import fit_ellipsoid
 from calib.paper import small_angle_shape, small_rotation
 from calib.synthetic import SensorErrors
@@ -12,8 +12,6 @@ def test_small_angle_shape_formulas_are_exact_for_unit_row_axes(poses):
     # axes of unit rows; the approximation is only in putting them into T_s afterwards.
     e = SensorErrors((0.03, -0.02, 0.04), (1.5, -2.0, 0.7), (2.0, 1.0, -3.0), (100, -50, 20))
     w = e.matrix(10_000.0)
-    from calib import frames
-
     raw = frames.gravity_vector(*poses.T) @ w.T + np.array(e.bias_counts)
     shape = small_angle_shape(fit_ellipsoid(raw, "accelerometer"), 1.0)
     np.testing.assert_allclose(shape.k, 10_000.0 * (1 + np.array(e.scale)), rtol=1e-9)
