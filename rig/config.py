@@ -159,7 +159,7 @@ class SimProbeConfig:
     warmup_tau_s: float = field(default=600.0, metadata=_range(1, 1e6))
     acc_drift_mg_per_c: float = field(default=0.0, metadata=_range(0, 100))  # bias, per axis
     mag_drift_ut_per_c: float = field(default=0.0, metadata=_range(0, 100))
-    state_dir: Path = Path(".rig-sim")  # EEPROM images, one file per serial number
+    state_dir: Path | None = None  # EEPROM images, a file per serial; <records_dir>/.sim-probe
     faults: ProbeFaults = field(default_factory=ProbeFaults)
 
 

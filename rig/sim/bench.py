@@ -2,10 +2,12 @@
 together (a context manager: whatever happens inside, every server stops).
 
 One clock (``ScaledClock``, ``config.sim.time_scale``), one ``World``, and the components
-that serve the simulated devices on real protocols: today the stand (Modbus TCP on
-127.0.0.1, RTU on a pty pair). A component is anything with ``start()`` and ``stop()``;
-they start in list order and stop in reverse. ``bench.config`` is the station config
-pointed at the bench's endpoints, so the real drivers connect to it unchanged.
+that serve the simulated devices on real protocols: the stand (Modbus TCP on 127.0.0.1,
+RTU on a pty pair) and the probe (CANopen on a python-can bus — ``virtual``, in-process,
+by default — or the serial protocol on a pty, as ``probe.interface`` says). A component
+is anything with ``start()`` and ``stop()``; they start in list order and stop in
+reverse. ``bench.config`` is the station config pointed at the bench's endpoints, so the
+real drivers connect to it unchanged.
 """
 
 from __future__ import annotations
@@ -15,7 +17,8 @@ from dataclasses import dataclass
 from typing import Protocol
 
 from rig.clock import ScaledClock
-from rig.config import StandFaults, StationConfig
+from rig.config import ProbeFaults, StandFaults, StationConfig
+from rig.sim.probe import make_sim_probe
 from rig.sim.stand import SimStand
 from rig.sim.stand_server import StandServer
 from rig.sim.world import EarthField, World
@@ -30,7 +33,7 @@ class Component(Protocol):
 
 @dataclass(frozen=True)
 class Endpoint:
-    kind: str  # "modbus-tcp", "modbus-rtu"
+    kind: str  # "modbus-tcp", "modbus-rtu", "probe-can", "probe-serial"
     address: str  # "127.0.0.1:5020", "/dev/pts/4"
 
     def __str__(self) -> str:
@@ -46,9 +49,17 @@ class SimBench:
         rtu: bool = False,
         time_scale: float | None = None,
         stand_faults: StandFaults | None = None,
+        probe_interface: str | None = None,
+        probe_serial: str | None = None,
+        probe_faults: ProbeFaults | None = None,
+        can_interface: str = "virtual",
+        can_channel: str | None = None,
     ) -> None:
         """``modbus_port``: the TCP port (0: a free one; None: no TCP); ``rtu``: also serve
-        RTU on a pty; ``time_scale`` and ``stand_faults`` override the config's ``[sim]``."""
+        RTU on a pty; ``time_scale`` and ``stand_faults`` override the config's ``[sim]``.
+        The probe: ``probe_interface`` ("can" or "serial") overrides ``probe.interface``,
+        ``probe_serial`` and ``probe_faults`` the config's ``[sim.probe]``; on CAN it is
+        served on ``can_interface`` (a python-can interface) and ``can_channel``."""
         self.base_config = config = config or StationConfig()
         self.clock = ScaledClock(config.sim.time_scale if time_scale is None else time_scale)
         earth = {k: v for k, v in dataclasses.asdict(config.earth).items() if v is not None}
@@ -65,7 +76,23 @@ class SimBench:
             device_id=config.stand.device_id,
             baudrate=config.stand.baudrate,
         )
-        self.components: list[Component] = [self.stand_server]
+        probe_settings = config.sim.probe
+        if probe_serial is not None:
+            probe_settings = dataclasses.replace(probe_settings, serial=probe_serial)
+        if probe_faults is not None:
+            probe_settings = dataclasses.replace(probe_settings, faults=probe_faults)
+        self._probe_config = config.probe
+        if probe_interface is not None:
+            self._probe_config = dataclasses.replace(config.probe, interface=probe_interface)
+        self.probe = make_sim_probe(
+            self.world,
+            self._probe_config,
+            probe_settings,
+            config.records_dir,
+            can_interface,
+            can_channel,
+        )
+        self.components: list[Component] = [self.stand_server, self.probe]
         self._started: list[Component] = []
 
     def start(self) -> SimBench:
@@ -100,6 +127,12 @@ class SimBench:
         return out
 
     @property
+    def probe_endpoint(self) -> Endpoint:
+        """Where the simulated probe is: ``probe-can virtual:<channel>`` (a python-can
+        interface and channel) or ``probe-serial /dev/pts/N``."""
+        return Endpoint(f"probe-{self.probe.interface}", self.probe.endpoint)
+
+    @property
     def config(self) -> StationConfig:
         """The station config pointed at this bench (Modbus TCP if served, else RTU)."""
         return self.station_config("tcp" if self.stand_server.tcp_port is not None else "rtu")
@@ -121,4 +154,5 @@ class SimBench:
             )
         else:
             raise ValueError(f"unknown transport {transport!r}")
-        return dataclasses.replace(base, stand=stand)
+        probe = self.probe.probe_config(self._probe_config)
+        return dataclasses.replace(base, stand=stand, probe=probe)

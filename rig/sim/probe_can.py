@@ -88,7 +88,7 @@ class SimCanProbe(SimProbe):
     def __init__(
         self,
         world: World,
-        settings: SimProbeConfig | None = None,
+        settings: SimProbeConfig,
         *,
         can_interface: str = "virtual",
         channel: str | None = None,

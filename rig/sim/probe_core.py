@@ -323,12 +323,12 @@ class SimProbe:
     def __init__(
         self,
         world: World,
-        settings: SimProbeConfig | None = None,
+        settings: SimProbeConfig,
         node_id: int = odm.DEFAULT_NODE_ID,
         counter_start: int = 0,
     ) -> None:
         self.world = world
-        self.settings = settings or SimProbeConfig()
+        self.settings = settings
         self.node_id = node_id
         self.counter_start = counter_start
         self.stats = ProbeStats()
@@ -359,6 +359,8 @@ class SimProbe:
             direction[0] * s.acc_drift_mg_per_c * 1e-3 * t.acc_counts_per_g
         )
         self.mag_drift_counts_per_c = direction[1] * s.mag_drift_ut_per_c * t.mag_counts_per_ut
+        if s.state_dir is None:
+            raise BadInput("[sim.probe] state_dir: not set (SimBench puts it in the records dir)")
         self.eeprom = Eeprom(Path(s.state_dir) / f"{self.serial}.eeprom")
 
     # ------------------------------------------------------------------ faults
@@ -486,11 +488,12 @@ class SimProbe:
                 self._power_on()
 
     def start(self) -> SimProbe:
-        """Power the probe up on its line (a bench component: ``start()``/``stop()``)."""
+        """Open the line and power the probe up (a bench component: ``start()``/``stop()``)."""
         with self._power:
             if self._closed:
                 raise RuntimeError("the simulated probe was closed")
             if self.firmware is None:
+                self._open_line()
                 self._power_on()
         return self
 
@@ -521,6 +524,8 @@ class SimProbe:
     def _detach(self, firmware: ProbeFirmware) -> None:
         raise NotImplementedError
 
-    def _close_line(self) -> None:
-        """Release what outlives power cycles (the pty); nothing by default."""
+    def _open_line(self) -> None:
+        """Create what outlives power cycles (the pty); nothing by default."""
 
+    def _close_line(self) -> None:
+        """Release what ``_open_line`` created."""

@@ -1,8 +1,9 @@
 """The simulated INC-3AM on a serial line: the framed protocol on a pty pair.
 
-The station opens ``endpoint`` (the pty's slave side, e.g. /dev/pts/7) with pyserial,
-exactly as it would open /dev/ttyUSB1. The line outlives power cycles; a probe that is
-off (removed, rebooting) reads and ignores everything and sends nothing.
+The station opens ``endpoint`` (the pty's slave side, e.g. /dev/pts/7, known once
+started) with pyserial, exactly as it would open /dev/ttyUSB1. The line outlives power
+cycles; a probe that is off (removed, rebooting) reads and ignores everything and sends
+nothing.
 """
 
 from __future__ import annotations
@@ -15,7 +16,7 @@ import tty
 
 from canopen.sdo.exceptions import SdoAbortedError
 
-from rig.config import ProbeConfig, SerialConfig, SimProbeConfig
+from rig.config import ProbeConfig, SimProbeConfig
 from rig.probe import framing as fr
 from rig.probe import od as odm
 from rig.sim.probe_core import ABORT_RANGE, PowerLost, ProbeFirmware, SimProbe, SimSample
@@ -31,28 +32,22 @@ class SimSerialProbe(SimProbe):
     def __init__(
         self,
         world: World,
-        settings: SimProbeConfig | None = None,
+        settings: SimProbeConfig,
         *,
         node_id: int = odm.DEFAULT_NODE_ID,
         counter_start: int = 0,
     ) -> None:
-        master, slave = os.openpty()
-        tty.setraw(slave)
-        os.set_blocking(master, False)
-        # Keeping the slave open ourselves keeps the line up while no station has it open.
-        self._master, self._slave = master, slave
-        self.endpoint = os.ttyname(slave)
+        self._master = self._slave = -1
         self._write_lock = threading.Lock()
         self._frames = fr.FrameReader()
         self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
         super().__init__(world, settings, node_id, counter_start)
-        self._thread = threading.Thread(target=self._serve, name="sim probe serial", daemon=True)
-        self._thread.start()
 
     def probe_config(self, base: ProbeConfig | None = None) -> ProbeConfig:
         """The station's probe config pointing at this simulated probe."""
         base = base or ProbeConfig()
-        serial = dataclasses.replace(base.serial or SerialConfig(), port=self.endpoint)
+        serial = dataclasses.replace(base.serial, port=self.endpoint)
         return dataclasses.replace(base, interface="serial", serial=serial)
 
     @property
@@ -147,7 +142,21 @@ class SimSerialProbe(SimProbe):
     def _detach(self, firmware: ProbeFirmware) -> None:
         """Nothing to do: the line stays; the firmware is gone."""
 
+    def _open_line(self) -> None:
+        if self._thread is not None:
+            return
+        master, slave = os.openpty()
+        tty.setraw(slave)
+        os.set_blocking(master, False)
+        # Keeping the slave open ourselves keeps the line up while no station has it open.
+        self._master, self._slave = master, slave
+        self.endpoint = os.ttyname(slave)
+        self._thread = threading.Thread(target=self._serve, name="sim probe serial", daemon=True)
+        self._thread.start()
+
     def _close_line(self) -> None:
+        if self._thread is None:
+            return
         self._stop.set()
         self._thread.join(timeout=1.0)
         for fd in (self._master, self._slave):
