@@ -20,6 +20,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
+from rig.devices import SERIAL_PATTERN
 from rig.errors import ConfigError
 
 DEFAULT_FILE = "<built-in simulated bench>"
@@ -133,6 +134,11 @@ class DaemonConfig:
     auto_start: bool = False
 
 
+def _probe_serial(value: str, path: str, where: str) -> None:
+    if not SERIAL_PATTERN.fullmatch(value):
+        raise ConfigError(where, path, f"expected a probe serial number PR-nnnnnn, got {value!r}")
+
+
 @dataclass(frozen=True)
 class ProbeFaults:
     """Faults the simulated probe injects (``[sim.probe.faults]``); all off by default."""
@@ -150,7 +156,7 @@ class ProbeFaults:
 class SimProbeConfig:
     """The simulated INC-3AM (``[sim.probe]``); its errors are drawn from its serial."""
 
-    serial: str = "PR-000123"
+    serial: str = field(default="PR-000123", metadata={"check": _probe_serial})
     firmware: str = "2.4.1"
     acc_noise_mg: float = field(default=0.5, metadata=_range(0, 1000))  # per sample, 1 σ
     mag_noise_ut: float = field(default=0.05, metadata=_range(0, 100))

@@ -1,8 +1,9 @@
 """``rig sim``: run the simulated bench on its own until Ctrl-C (or SIGTERM).
 
 It prints its endpoints, one per line (``modbus-tcp 127.0.0.1:PORT``, with ``--rtu`` also
-``modbus-rtu /dev/pts/N``), or one JSON line with ``--json``, so that any client — the
-station on another machine, mbpoll, a few lines of pymodbus — can drive it.
+``modbus-rtu /dev/pts/N``, then the probe's: ``probe-serial /dev/pts/M`` or
+``probe-can INTERFACE:CHANNEL``), or one JSON line with ``--json``, so that any client — the
+station on another machine, mbpoll, a few lines of pymodbus or pyserial — can drive it.
 """
 
 from __future__ import annotations
@@ -12,6 +13,7 @@ import json
 import signal
 import sys
 import threading
+import tomllib
 from pathlib import Path
 from typing import Any
 
@@ -19,10 +21,19 @@ import typer
 
 from rig import config as station_config
 from rig.cli.common import JSON_OPTION, STATION_OPTION, err_console, exits_on_error, load_station
-from rig.config import StandFaults, StationConfig
+from rig.config import ProbeFaults, StandFaults, StationConfig
+from rig.devices import validate_serial
 from rig.sim.bench import SimBench
 
 AXES = ("azimuth", "inclination", "toolface")
+PROBE_FAULT_OPTION = typer.Option(
+    None,
+    "--probe-fault",
+    metavar="KEY=VALUE",
+    help="Fault of the simulated probe, repeatable: drop_rate=0.01, corrupt_rate=0.01, "
+    "reboot_after_samples=N, torn_write_bytes=K, power_off_s=S, busy_requests=N, "
+    "serial_number=N (what 0x1018:04 reports).",
+)
 
 
 def sim(
@@ -71,11 +82,38 @@ def sim(
     at_fraction: float = typer.Option(
         None, "--at-fraction", help="How far through that move the alarm or e-stop comes (0.5)."
     ),
+    probe_interface: str = typer.Option(
+        None,
+        "--probe-interface",
+        metavar="can|serial",
+        help="The simulated probe's line (default: the config's probe.interface).",
+    ),
+    probe_serial: str = typer.Option(
+        None,
+        "--probe-serial",
+        metavar="PR-nnnnnn",
+        help="The simulated probe's serial number (its sensor errors are drawn from it).",
+    ),
+    probe_can_interface: str = typer.Option(
+        "virtual",
+        "--probe-can-interface",
+        help="python-can interface of the probe on CAN: virtual is in-process only; "
+        "socketcan with a vcan channel reaches other processes.",
+    ),
+    probe_can_channel: str = typer.Option(
+        None, "--probe-can-channel", help="CAN channel (default: a fresh virtual one)."
+    ),
+    probe_fault: list[str] = PROBE_FAULT_OPTION,
     station: Path = STATION_OPTION,
     as_json: bool = JSON_OPTION,
 ) -> None:
-    """Run the simulated bench (the RS-3 stand) until Ctrl-C, printing its endpoints."""
+    """Run the simulated bench (the RS-3 stand and the INC-3AM probe) until Ctrl-C,
+    printing its endpoints."""
     config = load_station(station)
+    if probe_interface not in (None, "can", "serial"):
+        raise typer.BadParameter(
+            f"expected can or serial, got {probe_interface!r}", param_hint="--probe-interface"
+        )
     overrides: dict[str, Any] = {
         "no_reply_every": no_reply_every,
         "exception_every": exception_every,
@@ -105,8 +143,31 @@ def sim(
             },
             "sim.stand.faults",
         )
+        if probe_serial is not None:
+            validate_serial(probe_serial, "--probe-serial")
+        probe_faults = station_config.section(
+            ProbeFaults,
+            {
+                **{
+                    k: v
+                    for k, v in dataclasses.asdict(config.sim.probe.faults).items()
+                    if v is not None
+                },
+                **_probe_faults(probe_fault or []),
+            },
+            "sim.probe.faults",
+        )
         bench = SimBench(
-            config, modbus_port=modbus_port, rtu=rtu, time_scale=time_scale, stand_faults=faults
+            config,
+            modbus_port=modbus_port,
+            rtu=rtu,
+            time_scale=time_scale,
+            stand_faults=faults,
+            probe_interface=probe_interface,
+            probe_serial=probe_serial,
+            probe_faults=probe_faults,
+            can_interface=probe_can_interface,
+            can_channel=probe_can_channel,
         )
     # SIGTERM ends it as Ctrl-C does (set before the endpoints are out: a script may stop
     # the bench the moment it has read them)
@@ -126,20 +187,26 @@ def sim(
 def _announce(bench: SimBench, config: StationConfig, faults: StandFaults, as_json: bool) -> None:
     if as_json:
         doc = {
-            "endpoints": {e.kind: e.address for e in bench.endpoints},
+            "endpoints": {e.kind: e.address for e in [*bench.endpoints, bench.probe_endpoint]},
             "time_scale": bench.clock.scale,
             "stand_map": bench.stand.map.name,
             "device_id": config.stand.device_id,
+            "probe": {"serial": bench.probe.serial, "node_id": bench.probe.node_id},
         }
         sys.stdout.write(json.dumps(doc) + "\n")
     else:
-        for endpoint in bench.endpoints:
+        for endpoint in [*bench.endpoints, bench.probe_endpoint]:
             sys.stdout.write(f"{endpoint}\n")
     sys.stdout.flush()
+    probe = bench.probe
+    in_process = getattr(probe, "can_interface", None) == "virtual"
     err_console.print(
         f"simulated bench: {bench.stand.map.name} stand, device id "
         f"{config.stand.device_id}, time scale {bench.clock.scale:g}"
         + (f", faults {_describe(faults)}" if faults != StandFaults() else "")
+        + f"; probe {probe.serial} on {probe.interface} {probe.endpoint}"
+        + (" (in this process only)" if in_process else "")
+        + (f", faults {_describe(probe.faults)}" if probe.faults != ProbeFaults() else "")
         + "; Ctrl-C stops it",
         highlight=False,
     )
@@ -174,8 +241,24 @@ def _alarm(text: str) -> tuple[str, int, int]:
     return parts[0], numbers[0], numbers[1] if len(numbers) > 1 else 1
 
 
-def _describe(faults: StandFaults) -> str:
-    default = StandFaults()
+def _probe_faults(items: list[str]) -> dict[str, Any]:
+    """``KEY=VALUE`` options as a table; the values are TOML values (0.01, 40, true)."""
+    table: dict[str, Any] = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        try:
+            if not sep or not key.strip():
+                raise ValueError
+            table[key.strip()] = tomllib.loads(f"v = {value.strip()}")["v"]
+        except (ValueError, tomllib.TOMLDecodeError):
+            raise typer.BadParameter(
+                f"expected KEY=VALUE, got {item!r}", param_hint="--probe-fault"
+            ) from None
+    return table
+
+
+def _describe(faults: StandFaults | ProbeFaults) -> str:
+    default = type(faults)()
     return ", ".join(
         f"{f.name}={getattr(faults, f.name)}"
         for f in dataclasses.fields(faults)

@@ -166,6 +166,8 @@ class SerialTransport:
             )
         except ProbeTimeout:
             return False
+        except SdoAbort:
+            return True  # a refusal ("busy") is an answer: the probe is there
         return True
 
     def read_object(self, index: int, subindex: int) -> bytes:

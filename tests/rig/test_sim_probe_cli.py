@@ -1,0 +1,60 @@
+"""``rig sim`` with the simulated probe: another process reaches it on its pty."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+
+from typer.testing import CliRunner
+
+from rig.cli import app
+from rig.clock import WallClock
+from rig.config import ProbeConfig, SerialConfig
+from rig.probe.driver import open_probe
+
+runner = CliRunner()
+
+
+def test_rig_sim_serves_the_probe_on_a_pty_to_another_process(tmp_path):
+    station = tmp_path / "station.toml"
+    station.write_text(f'records_dir = "{tmp_path / "runs"}"\n')
+    proc = subprocess.Popen(
+        [
+            sys.executable, "-m", "rig", "sim", "--json", "--station", str(station),
+            "--probe-interface", "serial", "--probe-serial", "PR-000321",
+            "--probe-fault", "busy_requests=2",
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env={**os.environ, "COLUMNS": "200"},
+    )  # fmt: skip
+    try:
+        doc = json.loads(proc.stdout.readline())
+        port = doc["endpoints"]["probe-serial"]
+        assert doc["probe"] == {"serial": "PR-000321", "node_id": 0x21}
+        config = ProbeConfig(interface="serial", serial=SerialConfig(port=port, timeout_s=0.5))
+        with open_probe(config, WallClock()) as probe:
+            ident = probe.identify()  # the two "busy" refusals are retried
+            block = probe.capture(20)
+        assert ident.serial == "PR-000321" and ident.firmware == "2.4.1"
+        assert len(block) == 20 and block.dropped == 0
+        proc.send_signal(signal.SIGINT)
+        assert proc.wait(timeout=10) == 0
+        assert "probe PR-000321 on serial" in proc.stderr.read()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+
+
+def test_rig_sim_refuses_a_bad_probe_serial_or_fault():
+    result = runner.invoke(app, ["sim", "--probe-serial", "../../x"])
+    assert result.exit_code == 2 and "'../../x' is not a probe serial number" in result.output
+    result = runner.invoke(app, ["sim", "--probe-fault", "torn_write_bytes=120"])
+    assert result.exit_code == 2 and "sim.probe.faults.torn_write_bytes" in result.output
+    result = runner.invoke(app, ["sim", "--probe-fault", "drop_rate"])
+    assert result.exit_code == 2 and "KEY=VALUE" in result.output
+    result = runner.invoke(app, ["sim", "--probe-interface", "usb"])
+    assert result.exit_code == 2 and "can or serial" in result.output
