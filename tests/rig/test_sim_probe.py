@@ -9,10 +9,11 @@ import pytest
 
 from calib import frames
 from calib.frames import Pose
+from rig import config
 from rig.clock import ScaledClock
 from rig.config import ProbeFaults, SimProbeConfig
 from rig.devices import validate_serial
-from rig.errors import BadInput
+from rig.errors import BadInput, ConfigError
 from rig.probe import od as odm
 from rig.probe.block import block_crc_field, encode_block
 from rig.probe.driver import open_probe
@@ -260,3 +261,8 @@ def test_truth_is_drawn_from_the_serial_within_the_bench_bounds(tmp_path):
         assert np.all(np.abs(sensor.nonorthogonality_deg) <= 2.0)
         assert np.all(np.abs(sensor.misalignment_deg) <= 3.0)
         assert np.all(np.abs(sensor.bias_counts) <= 0.05 * 32767)
+
+
+def test_a_path_like_serial_in_the_station_config_is_refused():
+    with pytest.raises(ConfigError, match=r"sim\.probe\.serial: expected a probe serial"):
+        config.loads('[sim.probe]\nserial = "../../x"\n')
