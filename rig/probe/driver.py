@@ -72,14 +72,15 @@ class ProbeDriver:
 
     def _call(self, transfer: Callable[[], _T]) -> _T:
         """Run one transfer, retrying while the probe answers "busy" (abort 0x08000021)."""
-        for attempt in range(self.transport.retries + 1):
+        attempt = 0
+        while True:
             try:
                 return transfer()
             except SdoAbort as exc:
-                if exc.code != odm.ABORT_BUSY or attempt == self.transport.retries:
+                if exc.code != odm.ABORT_BUSY or attempt >= self.transport.retries:
                     raise
             time.sleep(BUSY_BACKOFF_S * 2**attempt)
-        raise AssertionError("unreachable")
+            attempt += 1
 
     def read_bytes(self, index: int, subindex: int = 0) -> bytes:
         return self._call(lambda: self.transport.read_object(index, subindex))
@@ -166,6 +167,10 @@ class ProbeDriver:
     def capture(self, n_samples: int) -> SampleBlock:
         with self.stream() as samples:
             return samples.read(n_samples)
+
+    def capture_for(self, duration_s: float) -> SampleBlock:
+        """The samples of ``duration_s`` of clock time at the probe's sample rate."""
+        return self.capture(max(1, round(duration_s * self.sample_rate_hz)))
 
     # ------------------------------------------------------------------ calibration
 

@@ -160,10 +160,11 @@ class SerialTransport:
         return reply.payload[fr.OBJECT_REF.size :]
 
     def detect(self, timeout_s: float) -> bool:
+        """An answer to READ 0x1000 within ``timeout_s``, over ``retries + 1`` attempts."""
+        attempts = self.retries + 1
+        ref = fr.OBJECT_REF.pack(DEVICE_TYPE, 0)
         try:
-            self._request(
-                fr.READ, fr.OBJECT_REF.pack(DEVICE_TYPE, 0), fr.READ_OK, "detect", 1, timeout_s
-            )
+            self._request(fr.READ, ref, fr.READ_OK, "detect", attempts, timeout_s / attempts)
         except ProbeTimeout:
             return False
         except SdoAbort:

@@ -39,6 +39,7 @@ class SimSerialProbe(SimProbe):
     ) -> None:
         self._master = self._slave = -1
         self._write_lock = threading.Lock()
+        self._merged = False
         self._frames = fr.FrameReader()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -106,9 +107,12 @@ class SimSerialProbe(SimProbe):
             return None
 
     def _send(self, frame: bytes) -> bool:
-        """Put a frame on the line (the corrupt fault may garble it); True if intact."""
-        data = self.garble(frame)
+        """Put a frame on the line (the corrupt fault may garble it); True if it can arrive:
+        intact, and not run into by a previous frame whose delimiter was garbled."""
         with self._write_lock:
+            data = self.garble(frame)
+            intact = data == frame and not self._merged
+            self._merged = data[-1] != 0  # no delimiter: the next frame runs into this one
             view = memoryview(data)
             while view:
                 try:
@@ -123,7 +127,7 @@ class SimSerialProbe(SimProbe):
                     return False  # the line is closed
                 view = view[written:]
         self.stats.frames_sent += 1
-        return data == frame
+        return intact
 
     def emit(self, sample: SimSample) -> None:
         if self.lose(self.faults.drop_rate):

@@ -17,7 +17,7 @@ from calib.frames import Pose
 from rig.clock import ScaledClock
 from rig.config import ProbeConfig, ProbeFaults, SerialConfig, SimProbeConfig
 from rig.errors import BadInput
-from rig.probe import ProbeTimeout, SdoAbort, WriteBackError
+from rig.probe import ProbeDriver, ProbeTimeout, SdoAbort, WriteBackError
 from rig.probe import framing as fr
 from rig.probe import od as odm
 from rig.probe.block import encode_block
@@ -221,6 +221,18 @@ def test_identity(bench):
     _, probe = bench.fresh(serial="PR-000123")
     ident = probe.identify()
     assert (ident.serial, ident.firmware, ident.device_name) == ("PR-000123", "2.4.1", "INC-3AM")
+
+
+def test_capture_for_a_duration_at_the_configured_rate(bench):
+    sim, probe = bench.fresh()
+    driver = ProbeDriver(probe.transport, bench.world.clock, sample_rate_hz=50)
+    assert sim.firmware.sample_rate_hz == 50
+    block = driver.capture_for(0.8)
+    assert len(block) == 40 and block.dropped == 0
+    driver.write(odm.SAMPLE_RATE, 0, 100)  # leave the module's probe as it found it
+    with pytest.raises(SdoAbort) as info:
+        driver.write(odm.SAMPLE_RATE, 0, 201)
+    assert info.value.code == 0x06090031  # value too high: 10 … 200 Hz
 
 
 def test_streaming_delivers_every_sample_with_its_counter(bench):
