@@ -4,7 +4,7 @@ and serial transports, and the driver that implements ``rig.devices.Probe``.
 ``open_probe(config.probe, clock)`` gives a connected ``ProbeDriver``.
 """
 
-from rig.probe.driver import ProbeDriver, SampleReader, open_probe
+from rig.probe.driver import ProbeDriver, SampleReader, endpoint, open_probe
 from rig.probe.errors import ProbeError, ProbeRebooted, ProbeTimeout, SdoAbort, WriteBackError
 
 __all__ = [
@@ -15,5 +15,6 @@ __all__ = [
     "SampleReader",
     "SdoAbort",
     "WriteBackError",
+    "endpoint",
     "open_probe",
 ]

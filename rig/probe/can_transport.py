@@ -78,7 +78,7 @@ class PdoPairer:
 
 class CanTransport:
     def __init__(self, config: CanConfig, clock: Clock, od: ObjectDictionary | None = None) -> None:
-        self.name = f"CAN {config.interface}:{config.channel} node 0x{config.node_id:02X}"
+        self.name = self.describe(config)
         self.retries = config.retries
         self.samples = SampleQueue()
         self._clock = clock
@@ -103,6 +103,10 @@ class CanTransport:
         self._node.sdo.RESPONSE_TIMEOUT = config.sdo_timeout_s
         self._node.sdo.MAX_RETRIES = config.retries + 1  # attempts, in canopen's terms
         self._node.nmt.add_heartbeat_callback(self._on_heartbeat)
+
+    @staticmethod
+    def describe(config: CanConfig) -> str:
+        return f"CAN {config.interface}:{config.channel} node 0x{config.node_id:02X}"
 
     # ------------------------------------------------------------------ objects
 

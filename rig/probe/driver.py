@@ -369,6 +369,13 @@ def _diff(expected: bytes, got: bytes) -> str:
     return f"first difference at byte {first} (0x{got[first]:02X}, wrote 0x{expected[first]:02X})"
 
 
+def endpoint(config: ProbeConfig) -> str:
+    """Where the config says the probe is: "CAN socketcan:can0 node 0x21", "serial …"."""
+    if config.interface == "can":
+        return CanTransport.describe(config.can)
+    return SerialTransport.describe(config.serial)
+
+
 def open_probe(config: ProbeConfig, clock: Clock) -> ProbeDriver:
     """Connect to the probe the station config describes and check that it is there."""
     transport: Transport

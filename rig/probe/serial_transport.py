@@ -32,7 +32,7 @@ class SerialTransport:
     def __init__(self, config: SerialConfig, clock: Clock) -> None:
         if not config.port:
             raise BadInput("probe.serial.port: no serial port configured (e.g. /dev/ttyUSB1)")
-        self.name = f"serial {config.port}"
+        self.name = self.describe(config)
         self.retries = config.retries
         self.samples = SampleQueue()
         self._timeout_s = config.timeout_s
@@ -60,6 +60,10 @@ class SerialTransport:
         self._port.reset_input_buffer()
         self._thread = threading.Thread(target=self._receive, name=f"rx {self.name}", daemon=True)
         self._thread.start()
+
+    @staticmethod
+    def describe(config: SerialConfig) -> str:
+        return f"serial {config.port}"
 
     @property
     def bad_frames(self) -> int:
