@@ -4,16 +4,22 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import typer
+from rich.progress import Progress
 from rich.table import Table
 
+from calib.frames import Pose, wrap_deg
 from rig.cli.common import (
     JSON_OPTION,
     STATION_OPTION,
     console,
+    err_console,
     exits_on_error,
     load_station,
     print_json,
@@ -22,9 +28,10 @@ from rig.clock import Clock, WallClock
 from rig.config import StationConfig
 from rig.errors import DeviceError
 from rig.sim.bench import SimBench
-from rig.stand.driver import endpoint, open_stand
+from rig.stand.driver import ModbusStand, endpoint, open_stand
+from rig.stand.map import StandMap
 
-app = typer.Typer(help="Check the station's devices.", no_args_is_help=True)
+app = typer.Typer(help="Check and exercise the station's devices.", no_args_is_help=True)
 
 SIM_OPTION = typer.Option(
     False, "--sim", help="Check a simulated bench started for the purpose (no hardware)."
@@ -117,3 +124,122 @@ def print_stand(s: dict[str, Any]) -> None:
 
 def _yes(flag: bool) -> str:
     return "yes" if flag else "no"
+
+
+@app.command("exercise")
+def exercise(
+    moves: int = typer.Option(40, "--moves", min=1, max=100_000, help="How many moves."),
+    sim: bool = SIM_OPTION,
+    time_scale: float = typer.Option(
+        None,
+        "--time-scale",
+        min=0.01,
+        max=1000,
+        help="With --sim: clock seconds per wall second (default: the config's sim.time_scale).",
+    ),
+    station: Path = STATION_OPTION,
+    as_json: bool = JSON_OPTION,
+) -> None:
+    """Exercise the stand: home it, move it through a spread of poses over its travel, and
+    report move times, read-back errors and Modbus requests per move (with --sim also the
+    true positioning error, which only the simulator knows)."""
+    config = load_station(station)
+    with exits_on_error(), contextlib.ExitStack() as stack:
+        clock: Clock = WallClock()
+        truth = None
+        if sim:
+            bench = stack.enter_context(SimBench(config, time_scale=time_scale))
+            config, clock, truth = bench.config, bench.clock, bench.stand.true_pose
+        stand = stack.enter_context(open_stand(config, clock))
+        stack.callback(stand.stop)  # whatever happens (Ctrl-C too), the stand ends at rest
+        result = run_exercise(stand, exercise_poses(moves, stand.map), truth)
+    if as_json:
+        print_json(result)
+        return
+    s = result
+    console.print(
+        f"[bold]stand[/]  {s['endpoint']}  {s['moves']} moves in {s['clock_s']:.1f} s "
+        f"(clock; {s['wall_s']:.1f} s wall), homing {s['homing_s']:.1f} s",
+        highlight=False,
+    )
+    table = Table("", "mean", "max")
+    table.add_row("move time, s", f"{s['move_s']['mean']:.2f}", f"{s['move_s']['max']:.2f}")
+    table.add_row(
+        "requests per move",
+        f"{s['requests_per_move']['mean']:.1f}",
+        f"{s['requests_per_move']['max']}",
+    )
+    table.add_row(
+        "read-back − target, mdeg",
+        f"{s['readback_error_mdeg']['mean']:.1f}",
+        f"{s['readback_error_mdeg']['max']:.1f}",
+    )
+    if "true_error_mdeg" in s:
+        table.add_row(
+            "true − target, mdeg (sim)",
+            f"{s['true_error_mdeg']['mean']:.1f}",
+            f"{s['true_error_mdeg']['max']:.1f}",
+        )
+    console.print(table)
+
+
+def exercise_poses(n: int, stand_map: StandMap) -> list[Pose]:
+    """``n`` poses spread over the travel (golden-ratio steps, so any ``n`` covers it)."""
+    travel = stand_map.axis("inclination").travel_deg or (-90.0, 90.0)
+    lo, hi = max(travel[0], -85.0), min(travel[1], 85.0)
+    phi = (np.sqrt(5.0) - 1.0) / 2.0
+    return [
+        Pose(
+            round((k * 137.508) % 360.0, 3),
+            round(lo + (hi - lo) * ((k * phi) % 1.0), 3),
+            round((k * 222.49) % 360.0, 3),
+        )
+        for k in range(1, n + 1)
+    ]
+
+
+def run_exercise(
+    stand: ModbusStand, poses: list[Pose], truth: Callable[[], Pose] | None = None
+) -> dict[str, Any]:
+    clock = stand.clock
+    wall0, t0 = time.monotonic(), clock.now()
+    stand.home()
+    homing_s = clock.now() - t0
+    move_s, requests, readback, true_error = [], [], [], []
+    with Progress(console=err_console, transient=True) as progress:
+        task = progress.add_task("exercising the stand", total=len(poses))
+        for pose in poses:
+            t, n = clock.now(), stand.requests
+            got = stand.move_to(pose)
+            move_s.append(clock.now() - t)
+            requests.append(stand.requests - n)
+            readback.append(_error_mdeg(got, pose))
+            if truth is not None:
+                true_error.append(_error_mdeg(truth(), pose))
+            progress.advance(task)
+    result: dict[str, Any] = {
+        "endpoint": stand.endpoint,
+        "moves": len(poses),
+        "homing_s": round(homing_s, 3),
+        "clock_s": round(clock.now() - t0, 3),
+        "wall_s": round(time.monotonic() - wall0, 3),
+        "move_s": _stats(move_s),
+        "requests_per_move": _stats(requests),
+        "readback_error_mdeg": _stats(readback),
+    }
+    if truth is not None:
+        result["true_error_mdeg"] = _stats(true_error)
+    return result
+
+
+def _error_mdeg(a: Pose, b: Pose) -> float:
+    d = [
+        wrap_deg(a.azimuth_deg - b.azimuth_deg),
+        a.inclination_deg - b.inclination_deg,
+        wrap_deg(a.toolface_deg - b.toolface_deg),
+    ]
+    return float(np.max(np.abs(d)) * 1000.0)
+
+
+def _stats(values: list[float]) -> dict[str, float]:
+    return {"mean": round(float(np.mean(values)), 3), "max": round(float(np.max(values)), 3)}

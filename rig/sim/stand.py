@@ -52,6 +52,7 @@ FIRMWARE = (2, 3)  # reads back as 2.3
 SPEED_DEG_S, ACCEL_DEG_S2 = 30.0, 60.0  # the datasheet's defaults
 INPOS_WINDOW_DEG, INPOS_TIME_MS = 0.010, 200
 POWER_UP_INCLINATION_DEG = 10.0  # a limited axis powers up somewhere within ± this
+RING_SPAN = 10.0  # decay times after which the ringing is over
 
 
 class _Axis:
@@ -88,7 +89,7 @@ class _Axis:
         total = 0.0
         for start, amplitude in self.rings:
             s = t - start
-            if s >= 0:
+            if 0 <= s < RING_SPAN * decay_s:  # beyond it, e^-10: nothing any sensor sees
                 total += amplitude * math.exp(-s / decay_s) * math.sin(omega * s)
         return total
 
@@ -121,6 +122,7 @@ class SimStand:
         self._sequence = itertools.count()
         self._holding, self._input = layout(stand_map)
         self._faults = settings.faults
+        self._rotation: tuple[tuple[float, float, float], NDArray[np.float64]] | None = None
         self._requests = 0  # counted for the request faults
         self._moves = 0  # counted for the move faults
 
@@ -169,9 +171,19 @@ class SimStand:
         return frames.Pose(a["azimuth"], a["inclination"], a["toolface"])
 
     def true_rotation(self, t: float) -> NDArray[np.float64]:
+        """Probe-to-world rotation: the axes' true angles, then the mount's tilt.
+
+        The probe asks at every sample; while the stand rests the answer does not change,
+        so the last one is kept (read-only: a caller cannot alter what the next one gets)."""
         a = self.true_angles_deg(t)
-        r = frames.rotation_matrix(a["azimuth"], a["inclination"], a["toolface"])
-        return r @ self._tilt
+        angles = (a["azimuth"], a["inclination"], a["toolface"])
+        cached = self._rotation
+        if cached is not None and cached[0] == angles:
+            return cached[1]
+        r = frames.rotation_matrix(*angles) @ self._tilt
+        r.setflags(write=False)
+        self._rotation = (angles, r)
+        return r
 
     def attach_to(self, world: World) -> None:
         world.attach(self)
@@ -445,7 +457,7 @@ class SimStand:
         ax.generation += 1
         ax.inpos_at = None
         # keep rings that have started (they decay on); drop those never reached
-        ax.rings = [(s, a) for s, a in ax.rings if s <= t and t - s < 10 * self._decay_s]
+        ax.rings = [(s, a) for s, a in ax.rings if s <= t and t - s < RING_SPAN * self._decay_s]
 
     def _halt(self, ax: _Axis, t: float) -> None:
         """Stop dead at ``t`` (a stall, a drive fault, the emergency stop)."""

@@ -112,6 +112,7 @@ class ModbusStand:
         self.endpoint = endpoint(config)
         self._client = make_client(config, where)
         self._motion: dict[str, AxisMotion] | None = None
+        self.requests = 0  # requests sent, retries included (for diagnostics)
         if not self._client.connect():
             raise ConnectionLost(f"cannot connect to the stand at {self.endpoint}")
         try:
@@ -468,6 +469,7 @@ class ModbusStand:
         for attempt in range(attempts):
             if attempt:
                 time.sleep(self.config.retry_backoff_s * attempt)
+            self.requests += 1
             try:
                 reply = send()
             except ConnectionException:

@@ -319,6 +319,8 @@ def test_mount_tilt_is_felt_by_the_probe():
     r_stand = frames.rotation_matrix(0.0, 30.0, 90.0)
     tilt = frames.rot_x(np.radians(1.0))
     np.testing.assert_allclose(world.rotation(), r_stand @ tilt, atol=1e-12)
+    with pytest.raises(ValueError, match="read-only"):  # the stand's own copy: not to be altered
+        world.rotation()[0, 0] = 1.0
 
 
 def test_the_world_sees_the_true_angles():

@@ -13,7 +13,9 @@ from pymodbus.client import ModbusSerialClient, ModbusTcpClient
 from typer.testing import CliRunner
 
 from rig.cli import app
+from rig.cli.devices import exercise_poses
 from rig.sim.bench import SimBench
+from rig.stand.map import RS3
 
 runner = CliRunner()
 
@@ -136,3 +138,26 @@ def test_devices_check_when_the_stand_does_not_answer(tmp_path: Path):
     assert result.exit_code == 3
     doc = json.loads(result.output)
     assert not doc["ok"] and "cannot connect to the stand" in doc["stand"]["error"]
+
+
+def test_devices_exercise_sim():
+    result = runner.invoke(
+        app, ["devices", "exercise", "--sim", "--moves", "3", "--time-scale", "100", "--json"]
+    )
+    assert result.exit_code == 0, result.output
+    doc = json.loads(result.stdout)
+    assert doc["moves"] == 3 and doc["endpoint"].startswith("modbus-tcp 127.0.0.1:")
+    assert doc["readback_error_mdeg"]["max"] <= 10  # within INPOS_WINDOW
+    assert 0 < doc["true_error_mdeg"]["max"] < 30  # a few σ of 3 mdeg, plus ringing
+    # per move: 3 axis reads, 3 TARGETs, the start, then at least one poll of each kind
+    assert doc["requests_per_move"]["mean"] >= 11
+    assert doc["move_s"]["max"] > 1.0  # each move takes its real (clock) time
+
+
+def test_exercise_poses_cover_the_travel():
+    poses = exercise_poses(40, RS3)
+    assert len(set(poses)) == 40
+    assert all(-85 <= p.inclination_deg <= 85 for p in poses)
+    inclinations = [p.inclination_deg for p in poses]
+    assert min(inclinations) < -70 and max(inclinations) > 70
+    assert all(0 <= p.azimuth_deg < 360 and 0 <= p.toolface_deg < 360 for p in poses)
