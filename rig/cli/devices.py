@@ -26,7 +26,10 @@ from rig.cli.common import (
 )
 from rig.clock import Clock, WallClock
 from rig.config import StationConfig
-from rig.errors import DeviceError
+from rig.errors import BadInput, DeviceError
+from rig.probe import endpoint as probe_endpoint
+from rig.probe import open_probe
+from rig.probe.od import SLOT_NAMES
 from rig.sim.bench import SimBench
 from rig.stand.driver import ModbusStand, endpoint, open_stand
 from rig.stand.map import StandMap
@@ -53,12 +56,16 @@ def check(
             bench = stack.enter_context(SimBench(config))
             config, clock = bench.config, bench.clock
         # one section per device; each reports {"ok": …, …} and never raises
-        report: dict[str, Any] = {"stand": check_stand(config, clock)}
+        report: dict[str, Any] = {
+            "stand": check_stand(config, clock),
+            "probe": check_probe(config, clock),
+        }
     ok = all(section["ok"] for section in report.values())
     if as_json:
         print_json({"ok": ok, **report})
     else:
         print_stand(report["stand"])
+        print_probe(report["probe"])
     if not ok:
         raise typer.Exit(DeviceError.exit_code)
 
@@ -120,6 +127,48 @@ def print_stand(s: dict[str, Any]) -> None:
             alarm,
         )
     console.print(table)
+
+
+def check_probe(config: StationConfig, clock: Clock) -> dict[str, Any]:
+    """The probe's identity, firmware and active calibration, or why they could not be read
+    (an invalid identity, such as a serial number that is not PR-nnnnnn, included)."""
+    section: dict[str, Any] = {"endpoint": probe_endpoint(config.probe)}
+    try:
+        with open_probe(config.probe, clock) as probe:
+            identity = probe.identify()
+            active = probe.read_active_calibration()
+            section.update(
+                serial=identity.serial,
+                device_name=identity.device_name,
+                firmware=identity.firmware,
+                sample_rate_hz=probe.sample_rate_hz,
+                calibration={
+                    "slot": SLOT_NAMES[active.slot],
+                    "sequence": active.sequence,
+                    "crc": f"0x{active.crc:08X}",
+                },
+                ok=True,
+            )
+    except (DeviceError, BadInput) as exc:
+        section.update(ok=False, error=str(exc))
+    return section
+
+
+def print_probe(p: dict[str, Any]) -> None:
+    if "error" in p:
+        console.print(f"[bold]probe[/]  {p['endpoint']}  [red]{p['error']}[/]", highlight=False)
+        return
+    c = p["calibration"]
+    calibration = (
+        f"calibration slot {c['slot']}, sequence {c['sequence']}, CRC {c['crc']}"
+        if c["slot"] != "none"
+        else "[yellow]no calibration[/]"
+    )
+    console.print(
+        f"[bold]probe[/]  {p['endpoint']}  {p['serial']}  {p['device_name']} firmware "
+        f"{p['firmware']}  {p['sample_rate_hz']} Hz  {calibration}",
+        highlight=False,
+    )
 
 
 def _yes(flag: bool) -> str:

@@ -8,10 +8,12 @@ import sys
 
 from typer.testing import CliRunner
 
+from rig import config
 from rig.cli import app
 from rig.clock import WallClock
 from rig.config import ProbeConfig, SerialConfig
 from rig.probe.driver import open_probe
+from rig.sim.bench import SimBench
 
 runner = CliRunner()
 
@@ -58,3 +60,38 @@ def test_rig_sim_refuses_a_bad_probe_serial_or_fault():
     assert result.exit_code == 2 and "KEY=VALUE" in result.output
     result = runner.invoke(app, ["sim", "--probe-interface", "usb"])
     assert result.exit_code == 2 and "can or serial" in result.output
+
+
+def station_file(tmp_path, extra=""):
+    station = tmp_path / "station.toml"
+    station.write_text(f'records_dir = "{tmp_path / "runs"}"\n{extra}')
+    return station
+
+
+def test_devices_check_reports_the_probe_and_its_active_calibration(tmp_path):
+    station = station_file(tmp_path)
+    result = runner.invoke(app, ["devices", "check", "--sim", "--station", str(station), "--json"])
+    assert result.exit_code == 0, result.output
+    probe = json.loads(result.output)["probe"]
+    assert probe["ok"] and probe["serial"] == "PR-000123" and probe["firmware"] == "2.4.1"
+    assert probe["endpoint"].startswith("CAN virtual:")
+    assert probe["calibration"] == {"slot": "none", "sequence": 0, "crc": "0x00000000"}
+    # Calibrate the simulated probe (its EEPROM lives beside the records), check again.
+    with SimBench(config.load(station)) as bench, open_probe(bench.config.probe, bench.clock) as p:
+        report = p.write_calibration(bench.probe.truth.coefficients(58, 52, serial="PR-000123"))
+    result = runner.invoke(app, ["devices", "check", "--sim", "--station", str(station), "--json"])
+    probe = json.loads(result.output)["probe"]
+    assert probe["calibration"] == {"slot": "A", "sequence": 1, "crc": f"0x{report.crc:08X}"}
+    human = runner.invoke(app, ["devices", "check", "--sim", "--station", str(station)])
+    assert f"calibration slot A, sequence 1, CRC 0x{report.crc:08X}" in " ".join(
+        human.output.split()
+    )
+
+
+def test_devices_check_refuses_a_probe_with_an_invalid_serial(tmp_path):
+    station = station_file(tmp_path, "[sim.probe.faults]\nserial_number = 1234567\n")
+    result = runner.invoke(app, ["devices", "check", "--sim", "--station", str(station), "--json"])
+    assert result.exit_code == 3
+    doc = json.loads(result.output)
+    assert not doc["ok"] and doc["stand"]["ok"] and not doc["probe"]["ok"]
+    assert "serial number 1234567 is outside 0 … 999999" in doc["probe"]["error"]
