@@ -12,6 +12,7 @@ import asyncio
 import threading
 
 from pymodbus.constants import ExcCodes
+from pymodbus.pdu import ModbusPDU
 from pymodbus.server import ModbusSerialServer, ModbusTcpServer
 from pymodbus.simulator import DataType, SimData, SimDevice
 
@@ -24,15 +25,18 @@ class _Wire:
     """One server's hook into the stand: the SimDevice action and the reply filter."""
 
     def __init__(self, stand: SimStand, device_id: int) -> None:
-        self.stand = stand
+        self.stand, self.device_id = stand, device_id
         self.drop_reply = False
+        self.foreign = False  # the request in hand is for another device id
         holding, inputs = layout(stand.map)
         holding_end, input_end = max(holding) + 1, max(inputs) + 1
         bits = [SimData(0, values=[False] * 16, datatype=DataType.BITS)]
         # every address the map uses exists; the action answers the unknown ones with
-        # exception 2 itself, so every request passes through it
+        # exception 2 itself, so every request passes through it. The device takes every
+        # id (0) so that the action can leave requests for other ids unanswered, as a
+        # device on a bus does.
         self.device = SimDevice(
-            id=device_id,
+            id=0,
             simdata=(
                 bits,
                 list(bits),
@@ -53,6 +57,9 @@ class _Wire:
     ) -> ExcCodes | None:
         if values is None and function_code in (6, 16):
             return None  # pymodbus reads back what FC06 wrote, to echo it: leave it be
+        if self.foreign:
+            self.drop_reply = True
+            return None
         code, self.drop_reply = self.stand.request_fate()
         if code:
             return ExcCodes(code)
@@ -70,6 +77,11 @@ class _Wire:
             offset = address - start_address
             registers[offset : offset + count] = result
         return None
+
+    def trace_pdu(self, sending: bool, pdu: ModbusPDU) -> ModbusPDU:
+        if not sending:
+            self.foreign = pdu.dev_id != self.device_id
+        return pdu
 
     def trace_packet(self, sending: bool, data: bytes) -> bytes:
         if sending and self.drop_reply:
@@ -128,7 +140,10 @@ class StandServer:
             if self._want_tcp:
                 wire = _Wire(self.stand, self.device_id)
                 tcp = ModbusTcpServer(
-                    wire.device, address=(self.host, self._tcp_port), trace_packet=wire.trace_packet
+                    wire.device,
+                    address=(self.host, self._tcp_port),
+                    trace_packet=wire.trace_packet,
+                    trace_pdu=wire.trace_pdu,
                 )
                 await tcp.serve_forever(background=True)
                 servers.append(tcp)
@@ -142,6 +157,7 @@ class StandServer:
                     parity="N",
                     stopbits=1,
                     trace_packet=wire.trace_packet,
+                    trace_pdu=wire.trace_pdu,
                 )
                 await rtu.serve_forever(background=True)
                 servers.append(rtu)

@@ -480,7 +480,9 @@ class ModbusStand:
                 )
                 continue
             except ModbusIOException:
-                failure = NoAnswer(what, self.endpoint, self.config.timeout_s, attempts)
+                failure = NoAnswer(
+                    what, self.endpoint, self.config.device_id, self.config.timeout_s, attempts
+                )
                 continue
             except ModbusException as exc:
                 raise BadReply(f"{what}: {exc}") from exc

@@ -19,12 +19,15 @@ class StandError(DeviceError):
 class NoAnswer(StandError):
     """No (valid) answer to a request within the timeout, every attempt."""
 
-    def __init__(self, request: str, endpoint: str, timeout_s: float, attempts: int) -> None:
-        self.request, self.endpoint = request, endpoint
+    def __init__(
+        self, request: str, endpoint: str, device_id: int, timeout_s: float, attempts: int
+    ) -> None:
+        self.request, self.endpoint, self.device_id = request, endpoint, device_id
         self.timeout_s, self.attempts = timeout_s, attempts
         tries = "1 attempt" if attempts == 1 else f"{attempts} attempts"
         super().__init__(
-            f"{request}: no answer from the stand at {endpoint} within {timeout_s:g} s ({tries})"
+            f"{request}: no answer from the stand (device id {device_id}) at {endpoint} "
+            f"within {timeout_s:g} s ({tries})"
         )
 
 

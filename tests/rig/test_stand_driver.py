@@ -160,6 +160,12 @@ def test_a_stand_that_never_answers(bench):
     assert isinstance(err.value, DeviceError) and err.value.exit_code == 3
 
 
+def test_a_wrong_device_id_gets_no_answer(bench):
+    # a device on a bus ignores requests for other ids; so does the simulated stand
+    with pytest.raises(NoAnswer, match=r"read FIRMWARE: no answer from the stand \(device id 2\)"):
+        connect(bench, device_id=2, retries=0)
+
+
 def test_busy_replies_are_retried(bench):
     bench.stand.faults = StandFaults(exception_every=5, exception_code=6)
     with connect(bench, retries=2) as stand:

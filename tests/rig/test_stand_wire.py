@@ -178,7 +178,7 @@ def test_no_answer_at_all():
     finally:
         stand.close()
     assert err.value.attempts == 2
-    assert "no answer from the stand at modbus-tcp 127.0.0.1" in str(err.value)
+    assert "no answer from the stand (device id 1) at modbus-tcp 127.0.0.1" in str(err.value)
 
 
 def test_rtu_framing_with_crc():
