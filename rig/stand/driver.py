@@ -137,19 +137,22 @@ class ModbusStand:
         what = "home the stand"
         _check_cancel(cancel, what)
         self._raise_alarms(self._read_axes(what), what)
-        for axis in self.map.axes:
-            self._command(
-                self._axis_address(axis, "command"),
-                self.map.commands.home,
-                f"{what}: {axis.name} COMMAND home",
-                move=False,
-            )
         motion = self._motion_settings(what)
         timeout_s = max(
             self._travel_time_s(motion[a.name], self._longest_path(a)) for a in self.map.axes
         )
-        self._wait(
-            what, timeout_s, cancel, lambda axes: all(a.homed and not a.moving for a in axes)
+
+        def start() -> None:
+            for axis in self.map.axes:
+                self._command(
+                    self._axis_address(axis, "command"),
+                    self.map.commands.home,
+                    f"{what}: {axis.name} COMMAND home",
+                    move=False,
+                )
+
+        self._motion_to(
+            what, start, timeout_s, cancel, lambda axes: all(a.homed and not a.moving for a in axes)
         )
 
     def move_to(self, pose: Pose, cancel: threading.Event | None = None) -> Pose:
@@ -167,19 +170,24 @@ class ModbusStand:
             self._travel_time_s(motion[a.name], self._path(a, now.position_deg, targets[a.name]))
             for a, now in zip(self.map.axes, before, strict=True)
         )
-        for axis in self.map.axes:
-            self._write(
-                self._axis_address(axis, "target"),
-                self.map.words(targets[axis.name]),
-                f"{what}: write {axis.name} TARGET",
+
+        def start() -> None:
+            for axis in self.map.axes:
+                self._write(
+                    self._axis_address(axis, "target"),
+                    self.map.words(targets[axis.name]),
+                    f"{what}: write {axis.name} TARGET",
+                )
+            self._command(
+                self.map.registers.global_command,
+                self.map.global_commands.start,
+                f"{what}: GLOBAL_COMMAND start",
+                move=True,
             )
-        self._command(
-            self.map.registers.global_command,
-            self.map.global_commands.start,
-            f"{what}: GLOBAL_COMMAND start",
-            move=True,
+
+        final = self._motion_to(
+            what, start, timeout_s, cancel, lambda axes: all(a.in_position for a in axes)
         )
-        final = self._wait(what, timeout_s, cancel, lambda axes: all(a.in_position for a in axes))
         return self._pose(final)
 
     def read_pose(self) -> Pose:
@@ -231,6 +239,25 @@ class ModbusStand:
         self.close()
 
     # ------------------------------------------------------------ polling
+
+    def _motion_to(
+        self,
+        what: str,
+        start: Callable[[], None],
+        timeout_s: float,
+        cancel: threading.Event | None,
+        done: Callable[[tuple[AxisStatus, ...]], bool],
+    ) -> tuple[AxisStatus, ...]:
+        """Start a motion and wait for ``done``; on any failure (Ctrl-C too) the stand is
+        stopped before the error goes on."""
+        try:
+            start()
+            return self._wait(what, timeout_s, cancel, done)
+        except Aborted:
+            raise  # stopped already
+        except (StandError, KeyboardInterrupt):
+            self._stop_after_failure()
+            raise
 
     def _wait(
         self,

@@ -133,6 +133,31 @@ def test_cancel_stops_the_stand(bench):
         assert 30 < status.axes[0].position_deg < 169
 
 
+def test_ctrl_c_during_a_move_stops_the_stand(bench):
+    class CtrlCAt30Degrees:
+        """The bench's clock, but the operator presses Ctrl-C once azimuth passes 30°."""
+
+        scale = bench.clock.scale
+        now, wait = bench.clock.now, bench.clock.wait
+        armed = False
+
+        def sleep(self, seconds: float) -> None:
+            if self.armed and azimuth_beyond(bench, 30.0)():
+                raise KeyboardInterrupt
+            bench.clock.sleep(seconds)
+
+    clock = CtrlCAt30Degrees()
+    with ModbusStand(bench.config.stand, clock) as stand:
+        stand.home()
+        clock.armed = True
+        with pytest.raises(KeyboardInterrupt):
+            stand.move_to(Pose(170.0, 0.0, 0.0))
+    bench.clock.sleep(1.0)
+    with connect(bench) as stand:
+        status = stand.status()
+        assert not status.moving and 30 < status.axes[0].position_deg < 169
+
+
 def test_cancelled_before_the_move_starts(bench):
     with connect(bench) as stand:
         stand.home()

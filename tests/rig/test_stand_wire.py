@@ -80,6 +80,9 @@ def axis_block(actual: int, status: int, alarm: int = 0) -> str:
 
 
 READY_HOMED_INPOS = 0b1101
+# FC03 reply of an axis's holding block: TARGET 0, SPEED 30000, ACCEL 60000, COMMAND 0,
+# INPOS_WINDOW 10, INPOS_TIME 200 (the driver reads it once, for its move timeouts)
+HOLDING = "03 12 00000000 00007530 0000ea60 0000 000a 00c8"
 # FC04 FIRMWARE (0x0002, 1 register) → 0x0203, version 2.3: the first thing the driver asks
 FIRMWARE = ("0001 0000 0006 01 04 0002 0001", "0001 0000 0005 01 04 02 0203")
 
@@ -99,9 +102,7 @@ def test_a_move_on_the_wire_tcp():
         (mbap(3, "0402000006"), mbap(3, axis_block(0, READY_HOMED_INPOS))),
         (mbap(4, "0403000006"), mbap(4, axis_block(0, READY_HOMED_INPOS))),
     ]
-    # SPEED 30000, ACCEL 60000, INPOS_WINDOW 10, INPOS_TIME 200: one FC03 per axis
-    holding = "0312" "00000000" "00007530" "0000ea60" "0000" "000a" "00c8"
-    script += [(mbap(5 + i, f"03{base:04x}0009"), mbap(5 + i, holding))
+    script += [(mbap(5 + i, f"03{base:04x}0009"), mbap(5 + i, HOLDING))
                for i, base in enumerate((0x0100, 0x0200, 0x0300))]
     script += [
         # FC16 TARGET azimuth 90000 = 0x00015F90, upper word first
@@ -134,12 +135,22 @@ def test_busy_because_of_an_alarm_is_an_alarm_not_a_retry():
         (mbap(2, "04 0100 0006"), mbap(2, axis_block(0, 0b0001))),
         (mbap(3, "0402000006"), mbap(3, axis_block(0, 0b0001))),
         (mbap(4, "0403000006"), mbap(4, axis_block(0, 0b0001))),
+    ]
+    script += [(mbap(5 + i, f"03{base:04x}0009"), mbap(5 + i, HOLDING))
+               for i, base in enumerate((0x0100, 0x0200, 0x0300))]
+    script += [
         # FC06 azimuth COMMAND (0x0106) = 2 home → exception 6 (busy): 0x86 0x06
-        ("0005 0000 0006 01 06 0106 0002", "0005 0000 0003 01 86 06"),
+        ("0008 0000 0006 01 06 0106 0002", "0008 0000 0003 01 86 06"),
         # why busy? the driver looks: inclination is in over-travel alarm, limit switch +
-        (mbap(6, "0401000006"), mbap(6, axis_block(0, 0b0001))),
-        (mbap(7, "0402000006"), mbap(7, axis_block(96_000, 0b0011_0000, alarm=1))),
-        (mbap(8, "0403000006"), mbap(8, axis_block(0, 0b0001))),
+        (mbap(9, "0401000006"), mbap(9, axis_block(0, 0b0001))),
+        (mbap(10, "0402000006"), mbap(10, axis_block(96_000, 0b0011_0000, alarm=1))),
+        (mbap(11, "0403000006"), mbap(11, axis_block(0, 0b0001))),
+        # then it makes sure the stand is stopped: GLOBAL_COMMAND 3 is refused (busy)…
+        ("000c 0000 0006 01 06 0010 0003", "000c 0000 0003 01 86 06"),
+        # …because of the alarm, which has halted the axes already: nothing more to do
+        (mbap(13, "0401000006"), mbap(13, axis_block(0, 0b0001))),
+        (mbap(14, "0402000006"), mbap(14, axis_block(96_000, 0b0011_0000, alarm=1))),
+        (mbap(15, "0403000006"), mbap(15, axis_block(0, 0b0001))),
     ]
     stand = ScriptedStand(script)
     try:
