@@ -75,6 +75,12 @@ def write_atomic(path: Path, data: str | bytes) -> None:
         raise
 
 
+def check_artifact_name(name: str) -> str:
+    if not ARTIFACT_PATTERN.fullmatch(name):
+        raise ValueError(f"artifact name {name!r} is not a plain file name")
+    return name
+
+
 @dataclass(frozen=True)
 class RunSummary:
     """One row of the index."""
@@ -225,8 +231,7 @@ class RunFiles:
 
     def path(self, name: str) -> Path:
         """Where an artifact of this run lives (the directory must exist)."""
-        if not ARTIFACT_PATTERN.fullmatch(name):
-            raise ValueError(f"artifact name {name!r} is not a plain file name")
+        check_artifact_name(name)
         if self.dir is None:
             raise RuntimeError("the run directory does not exist before the probe is identified")
         return self.dir / name

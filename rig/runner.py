@@ -29,7 +29,7 @@ from rig.clock import Clock
 from rig.config import StationConfig
 from rig.devices import Probe, ProbeIdentity, Stand
 from rig.errors import Aborted, BadInput, RigError
-from rig.records import RecordStore, RunFiles, new_run_id, utc_now
+from rig.records import RecordStore, RunFiles, check_artifact_name, new_run_id, utc_now
 
 RUN_STATUSES = ("running", "pass", "fail", "error", "aborted")
 EXIT_CODES = {"pass": 0, "fail": 1, "aborted": Aborted.exit_code}
@@ -152,6 +152,13 @@ class Context:
     def run_id(self) -> str:
         return self.files.run_id
 
+    @property
+    def serial(self) -> str | None:
+        """The probe's serial: identified in this run, or known from the run it came from."""
+        if self.identity is not None:
+            return self.identity.serial
+        return (self.files.record.get("probe") or {}).get("serial")
+
     def emit(self, kind: str, **data: Any) -> None:
         self.emit_event(Event(kind, self.run_id, utc_now(), json_safe(data)))
 
@@ -182,22 +189,24 @@ class Context:
         self.files.bind_serial(identity.serial)
         self.files.save()
 
+    def lineage(self) -> Iterator[tuple[Mapping[str, Any], Path]]:
+        """This run's record, then the run it came from, and so on up the chain."""
+        if self.files.dir is not None:
+            yield self.files.record, self.files.dir
+        store, run, run_dir = self.files.store, self.parent, self.parent_dir
+        while run is not None and run_dir is not None:
+            yield run, run_dir
+            parent = run.get("parent_run")
+            if parent is None:
+                return
+            run, run_dir = store.load(parent), store.find(parent)
+
     def artifact(self, name: str) -> Path:
         """An artifact of this run, or else of the run it came from (walking up the chain)."""
-        own = self.files.path(name) if self.files.dir is not None else None
-        if own is not None and own.exists():
-            return own
-        run, run_dir = self.parent, self.parent_dir
-        store = self.files.store
-        while run is not None and run_dir is not None:
-            candidate = run_dir / name
-            if candidate.exists():
-                return candidate
-            grandparent = run.get("parent_run")
-            if grandparent is None:
-                break
-            run_dir = store.find(grandparent)
-            run = store.load(grandparent)
+        check_artifact_name(name)
+        for _, run_dir in self.lineage():
+            if (run_dir / name).exists():
+                return run_dir / name
         raise BadInput(
             f"{name} not found in run {self.run_id}"
             + (f" or the runs it came from ({self.options.parent_run} …)" if self.parent else "")

@@ -1,0 +1,34 @@
+"""Identify: who is in the fixture. Reads the probe's identity (its serial validated before
+it is used anywhere), refuses an unexpected probe, and notes its active calibration."""
+
+from __future__ import annotations
+
+from rig.errors import BadInput
+from rig.runner import Context
+
+
+def identify(ctx: Context) -> None:
+    probe = ctx.need_probe()
+    with ctx.step("identify") as step:
+        identity = probe.identify()
+        # a rerun works on one probe's artifacts: only that probe may be in the fixture
+        parent_serial = ((ctx.parent or {}).get("probe") or {}).get("serial")
+        expected = ctx.options.expected_serial or parent_serial
+        if expected is not None and identity.serial != expected:
+            raise BadInput(
+                f"the probe in the fixture is {identity.serial}, expected {expected}: "
+                "nothing was done to it"
+            )
+        ctx.set_identity(identity)
+        active = probe.read_active_calibration()
+        step.record["data"].update(
+            serial=identity.serial,
+            firmware=identity.firmware,
+            device_name=identity.device_name,
+            acc_counts_per_g=identity.acc_counts_per_g,
+            mag_counts_per_ut=identity.mag_counts_per_ut,
+            active_slot=active.slot,
+            active_sequence=active.sequence,
+            active_crc=f"0x{active.crc:08X}",
+        )
+        ctx.emit("message", text=f"probe {identity.serial}, firmware {identity.firmware}")

@@ -1,0 +1,77 @@
+"""Verify: capture the validation pose set (or take saved validation captures) and check
+the new coefficients on it, applied on the host, against the limits. The verdict decides
+whether anything may be written to the probe."""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+
+from calib import qc
+from calib.model import ProbeCoefficients
+from procedures.capture import capture_pose_set, check_travel
+from procedures.posesets import load_pose_set
+from rig.captures import read_captures
+from rig.errors import BadInput
+from rig.runner import Context, Limit
+
+VALIDATION_FILE = "validation.csv"
+
+
+def coefficients_digest(coefficients: ProbeCoefficients) -> str:
+    """What verification vouches for: the 24 numbers and the reference field."""
+    doc = coefficients.to_dict()
+    essence = {k: doc[k] for k in ("accelerometer", "magnetometer", "reference")}
+    return hashlib.sha256(json.dumps(essence, sort_keys=True).encode()).hexdigest()
+
+
+def run_coefficients(ctx: Context) -> ProbeCoefficients:
+    """The coefficients this run fitted, or else those of the run it came from."""
+    if "coefficients" in ctx.results:
+        return ctx.results["coefficients"]
+    path = ctx.artifact("coefficients.json")
+    try:
+        coefficients = ProbeCoefficients.from_json(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError) as exc:
+        raise BadInput(f"{path}: {exc}") from exc
+    ctx.results["coefficients"] = coefficients
+    return coefficients
+
+
+def verify(ctx: Context) -> None:
+    coefficients = run_coefficients(ctx)
+    limits = qc.Limits(**dataclasses.asdict(ctx.config.limits))
+    if not ctx.options.offline:
+        pose_set = load_pose_set(ctx.config.calibration.validation_poses)
+        check_travel(ctx, pose_set)
+    with ctx.step("verify") as step:
+        if ctx.options.offline:
+            source = ctx.artifact(VALIDATION_FILE)
+        else:
+            capture_pose_set(ctx, step, pose_set, VALIDATION_FILE)
+            source = ctx.files.path(VALIDATION_FILE)
+        caps = read_captures(source)
+        result = qc.check(
+            coefficients, caps.poses_deg, caps.acc, caps.mag, limits, pose_ids=caps.pose_ids
+        )
+        report = result.to_dict()
+        step.record["data"].update(
+            report, captures=str(source), coefficients_sha256=coefficients_digest(coefficients)
+        )
+        for name, unit, limit in (
+            ("max_inc_err_deg", "deg", limits.inclination_deg),
+            ("max_tf_err_deg", "deg", limits.toolface_deg),
+            ("max_az_err_deg", "deg", limits.azimuth_deg),
+            ("max_gravity_err_g", "g", limits.gravity_g),
+            ("max_field_err_fraction", "", limits.field_fraction),
+            ("max_dip_err_deg", "deg", limits.dip_deg),
+        ):
+            step.measure(name, report[name], unit, Limit(high=limit))
+        for failure in result.failures:
+            step.fail(failure)
+        ctx.files.record["summary"].update(
+            {k: report[k] for k in ("max_inc_err_deg", "max_tf_err_deg", "max_az_err_deg")},
+            verification=result.verdict,
+        )
+        ctx.results["verified"] = result.passed

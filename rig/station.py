@@ -1,0 +1,129 @@
+"""The station's devices as plugs: opened together from the config, torn down together
+whatever happens (stand stopped first), and an exclusive lock so that one station is
+driven by one process at a time.
+
+With ``sim=True`` a simulated bench (``rig.sim.bench.SimBench``) is started in-process and
+the real drivers connect to it over the real stacks (Modbus TCP on 127.0.0.1, CANopen on
+python-can's virtual bus or the serial protocol on a pty).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import fcntl
+import json
+import os
+import socket
+import sys
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from rig.clock import Clock, WallClock
+from rig.config import StationConfig
+from rig.errors import BadInput
+from rig.probe import ProbeDriver, open_probe
+from rig.records import utc_now
+from rig.sim.bench import SimBench
+from rig.stand import ModbusStand, open_stand
+
+
+class StationBusy(BadInput):
+    """Another process holds the station."""
+
+
+@dataclass
+class Station:
+    config: StationConfig  # pointed at the simulated bench when there is one
+    clock: Clock
+    stand: ModbusStand | None
+    probe: ProbeDriver | None
+    bench: SimBench | None
+
+
+@contextlib.contextmanager
+def station_lock(config: StationConfig, purpose: str) -> Iterator[Path]:
+    """Hold the station's lock (a flock on ``<records_dir>/station.lock``) for the block.
+
+    A second holder is refused at once with who holds it: pid, host, command, since when.
+    The kernel drops the lock when the process dies, so a crash never leaves it stuck.
+    """
+    root = Path(config.records_dir)
+    root.mkdir(parents=True, exist_ok=True)
+    path = root / "station.lock"
+    fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = _holder(path)
+            raise StationBusy(
+                f"station {config.name!r} is in use by {holder} (lock {path}); "
+                "stop that first or use another station config"
+            ) from None
+        info = {
+            "pid": os.getpid(),
+            "host": socket.gethostname(),
+            "purpose": purpose,
+            "command": " ".join([Path(sys.argv[0]).name, *sys.argv[1:]]),
+            "since": utc_now(),
+        }
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, (json.dumps(info) + "\n").encode(), 0)
+        try:
+            yield path
+        finally:
+            os.ftruncate(fd, 0)
+    finally:
+        os.close(fd)  # releases the flock
+
+
+def _holder(path: Path) -> str:
+    try:
+        info: dict[str, Any] = json.loads(path.read_text() or "{}")
+    except (OSError, json.JSONDecodeError):
+        info = {}
+    if not info:
+        return "another process"
+    return (
+        f"{info.get('purpose', '?')} (pid {info.get('pid', '?')} on {info.get('host', '?')}, "
+        f"`{info.get('command', '?')}`, since {info.get('since', '?')})"
+    )
+
+
+@contextlib.contextmanager
+def open_station(
+    config: StationConfig,
+    *,
+    sim: bool = False,
+    stand: bool = True,
+    probe: bool = True,
+    bench: SimBench | None = None,
+) -> Iterator[Station]:
+    """Open the devices a procedure needs. ``sim``: start a simulated bench for them (or use
+    the running ``bench`` given, as the daemon does). On exit the stand is stopped, then
+    every device closed and the bench (if started here) stopped — also on errors."""
+    with contextlib.ExitStack() as stack:
+        clock: Clock = WallClock()
+        if bench is None and sim:
+            bench = stack.enter_context(SimBench(config))
+        if bench is not None:
+            config = dataclasses.replace(bench.config, records_dir=config.records_dir)
+            clock = bench.clock
+        the_stand = the_probe = None
+        if stand:
+            the_stand = open_stand(config, clock)
+            stack.callback(the_stand.close)
+            stack.callback(_stop_quietly, the_stand)
+        if probe:
+            the_probe = open_probe(config.probe, clock)
+            stack.callback(the_probe.close)
+        yield Station(config, clock, the_stand, the_probe, bench)
+
+
+def _stop_quietly(stand: ModbusStand) -> None:
+    # teardown must reach close() even when the stand no longer answers
+    with contextlib.suppress(Exception):
+        stand.stop()
