@@ -6,6 +6,7 @@ and whether it works on the artifacts of an earlier run (``--run RUN_ID``).
 
 from __future__ import annotations
 
+import threading
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Literal
@@ -16,7 +17,14 @@ from procedures.fit import fit
 from procedures.identify import identify
 from procedures.verify import verify
 from procedures.write import write
-from rig.runner import Context, RunOptions
+from rig import runner
+from rig.clock import Clock, WallClock
+from rig.config import StationConfig
+from rig.errors import BadInput
+from rig.records import RecordStore
+from rig.report import write_report
+from rig.runner import Context, EventSink, RunOptions, RunResult
+from rig.station import Station, open_station, station_lock
 
 
 def _then(*steps: Callable[[Context], None]) -> Callable[[Context], None]:
@@ -64,3 +72,46 @@ PROCEDURES = {
                       "required"),
     )
 }
+
+
+def get(name: str) -> ProcedureInfo:
+    if name not in PROCEDURES:
+        raise BadInput(f"unknown procedure {name!r} (expected one of: {', '.join(PROCEDURES)})")
+    return PROCEDURES[name]
+
+
+def execute(
+    options: RunOptions,
+    config: StationConfig,
+    *,
+    sim: bool = False,
+    station: Station | None = None,
+    cancel: threading.Event | None = None,
+    on_event: EventSink | None = None,
+) -> RunResult:
+    """Run one procedure as `rig run`, `rig eol` and the daemon do: check the options, open
+    the devices it needs (or use the open ``station``, as the daemon does), run and record
+    it, write the report. Without an open station, the station lock is held throughout."""
+    info = get(options.procedure)
+    if info.parent == "required" and options.parent_run is None:
+        raise BadInput(f"procedure {info.name} works on an earlier run: give --run RUN_ID")
+    if info.parent == "none" and options.parent_run is not None:
+        raise BadInput(f"procedure {info.name} does not take an earlier run (--run)")
+    needs_stand, needs_probe = info.devices(options)
+    store = RecordStore(config.records_dir)
+
+    def go(config: StationConfig, clock: Clock, st: Station | None) -> RunResult:
+        return runner.run(
+            info.run, options, config, clock, store,
+            stand=st.stand if st and needs_stand else None,
+            probe=st.probe if st and needs_probe else None,
+            cancel=cancel, on_event=on_event, finalize=write_report,
+        )
+
+    if station is not None:
+        return go(station.config, station.clock, station)
+    with station_lock(config, f"rig {info.name}"):
+        if not (needs_stand or needs_probe):
+            return go(config, WallClock(), None)
+        with open_station(config, sim=sim, stand=needs_stand, probe=needs_probe) as st:
+            return go(st.config, st.clock, st)

@@ -41,6 +41,7 @@ def _measure(step, coefficients: ProbeCoefficients) -> None:
     dip = stats.get("dip", {})
     step.measure("dip_deg", dip.get("value_deg"), "deg")
     refinement = stats.get("refinement") or {}
-    if refinement:
-        step.measure("reduced_chi2", refinement.get("reduced_chi2"), "")
-        step.measure("condition_number", refinement.get("condition_number"), "")
+    for sensor, chi2 in (refinement.get("reduced_chi2") or {}).items():
+        step.measure(f"reduced_chi2_{sensor}", chi2, "")
+    if "condition_number" in refinement:
+        step.measure("condition_number", refinement["condition_number"], "")

@@ -6,6 +6,7 @@ coefficients, the steps and where the time went. Built from the plain run record
 from __future__ import annotations
 
 import html
+import json
 import math
 from collections.abc import Mapping, Sequence
 from typing import Any
@@ -40,11 +41,17 @@ def _num(value: Any, digits: int = 3) -> str:
 def error_chart(
     title: str, labels: Sequence[str], errors: Sequence[float | None], limit: float, unit: str
 ) -> str:
-    """A bar chart (inline SVG) of per-pose errors with the ±limit band; None is 'skipped'."""
+    """A bar chart (inline SVG) of per-pose errors with the ±limit band; None is 'skipped'.
+
+    The scale follows the errors, so small ones stay visible; a limit beyond the scale is
+    said in the title (the whole plot then lies inside the band)."""
     width, height, pad_l, pad_b, pad_t = 720, 220, 56, 46, 26
     n = max(len(errors), 1)
     finite = [abs(e) for e in errors if e is not None and math.isfinite(e)]
-    top = max([limit * 1.25, *finite]) if finite else limit * 1.25
+    worst = max(finite, default=0.0)
+    top = max(worst * 1.25, limit * 0.02) if worst * 1.25 < limit else max(limit, worst) * 1.25
+    if finite:
+        title += f" — max {worst:.4g}{unit}, {100 * worst / limit:.0f} % of the limit"
     plot_w, plot_h = width - pad_l - 10, height - pad_b - pad_t
     mid = pad_t + plot_h / 2
 
@@ -56,15 +63,16 @@ def error_chart(
         f'<svg xmlns="http://www.w3.org/2000/svg" viewBox="0 0 {width} {height}" '
         f'role="img" aria-label="{_esc(title)}">',
         f'<text x="{pad_l}" y="16" font-size="13" font-weight="bold">{_esc(title)}</text>',
-        f'<rect x="{pad_l}" y="{y(limit):.1f}" width="{plot_w}" '
-        f'height="{y(-limit) - y(limit):.1f}" fill="#e6f4ea"/>',
+        f'<rect x="{pad_l}" y="{y(min(limit, top)):.1f}" width="{plot_w}" '
+        f'height="{y(-min(limit, top)) - y(min(limit, top)):.1f}" fill="#e6f4ea"/>',
     ]
-    for v, dash in ((limit, "4 3"), (-limit, "4 3"), (0.0, "")):
+    lines = ((limit, "4 3"), (-limit, "4 3"), (0.0, "")) if limit <= top else ((0.0, ""),)
+    for v, dash in lines:
         parts.append(
             f'<line x1="{pad_l}" x2="{pad_l + plot_w}" y1="{y(v):.1f}" y2="{y(v):.1f}" '
             f'stroke="{"#1b7f3b" if v else "#555"}" stroke-dasharray="{dash}"/>'
         )
-    for v in (top, limit, 0.0, -limit, -top):
+    for v in (top, 0.0, -top, *((limit, -limit) if limit <= top else ())):
         parts.append(
             f'<text x="{pad_l - 4}" y="{y(v) + 4:.1f}" font-size="10" text-anchor="end">'
             f"{v:+.3g}</text>"
@@ -95,6 +103,12 @@ def error_chart(
         )
     parts.append("</svg>")
     return "".join(parts)
+
+
+def _summary_value(key: str, value: Any) -> str:
+    if key.endswith("crc") and isinstance(value, int):
+        return f"0x{value:08X}"
+    return _num(value, 4) if isinstance(value, float) else _esc(value)
 
 
 def _table(header: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
@@ -138,8 +152,7 @@ def render(record: Mapping[str, Any], coefficients: Mapping[str, Any] | None = N
     if verify and verify.get("data", {}).get("poses"):
         out.append(_verification(verify["data"]))
     if summary:
-        rows = [[_esc(k), _num(v, 4) if isinstance(v, float) else _esc(v)]
-                for k, v in summary.items()]
+        rows = [[_esc(k), _summary_value(k, v)] for k, v in summary.items()]
         out += ["<h2>Summary</h2>", _table(["", "value"], rows)]
     timing = record.get("timing_s") or {}
     if timing:
@@ -211,3 +224,13 @@ def _coefficients(doc: Mapping[str, Any]) -> str:
         + f"<p>calibrated = S · (raw − b); method {_esc(doc.get('method'))}; reference dip "
         f"{_num(ref.get('dip_deg'), 2)}°, total field {_num(ref.get('total_field_ut'), 2)} µT</p>"
     )
+
+
+def write_report(ctx: Any) -> None:
+    """The runner's ``finalize`` hook: render the record into the run's report.html."""
+    coefficients = None
+    path = ctx.files.path("coefficients.json")
+    if path.exists():
+        coefficients = json.loads(path.read_text(encoding="utf-8"))
+    ctx.files.record["report"] = "report.html"
+    ctx.files.write("report.html", render(ctx.files.record, coefficients))

@@ -6,7 +6,7 @@ from __future__ import annotations
 import typer
 
 from rig import __version__
-from rig.cli import calib, devices, runs, sim
+from rig.cli import calib, devices, run, runs, sim
 
 app = typer.Typer(
     name="rig",
@@ -32,6 +32,9 @@ def _root(
     """End-of-line calibration station for accelerometer + magnetometer inclinometer probes."""
 
 
+app.command("eol")(run.eol)
+app.command("run")(run.run)
+app.command("procedures")(run.list_procedures)
 app.add_typer(runs.app, name="runs")
 app.add_typer(calib.app, name="calib")
 app.add_typer(devices.app, name="devices")

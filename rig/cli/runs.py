@@ -6,6 +6,7 @@ import dataclasses
 from pathlib import Path
 
 import typer
+from rich import box
 from rich.table import Table
 
 from rig.cli.common import (
@@ -49,12 +50,16 @@ def list_runs(
     if as_json:
         print_json([dataclasses.asdict(r) for r in rows])
         return
-    table = Table("run", "probe", "procedure", "verdict", "started", "INC err°", "AZ err°",
-                  "cycle s", title=f"runs in {config.records_dir}")
+    # the run id starts with its UTC date and time, so it is the "started" column too
+    table = Table(title=f"runs in {config.records_dir}", box=box.SIMPLE_HEAD, pad_edge=False, collapse_padding=True)
+    for name, width in (("run", 22), ("probe", 9), ("procedure", 9), ("verdict", 7)):
+        table.add_column(name, no_wrap=True, min_width=width)
+    for name in ("INC°", "AZ°", "cycle s"):
+        table.add_column(name, justify="right", no_wrap=True, min_width=5)
     for r in rows:
         colour = _COLOURS.get(r.status, "default")
         table.add_row(
-            r.run_id, r.serial or "—", r.procedure, f"[{colour}]{r.status}[/]", r.started_at,
+            r.run_id, r.serial or "—", r.procedure, f"[{colour}]{r.status}[/]",
             _fmt(r.max_inc_err_deg), _fmt(r.max_az_err_deg), _fmt(r.cycle_time_s, 1),
         )
     console.print(table)
@@ -82,7 +87,10 @@ def show_run(
         console.print(f"from run {record['parent_run']}")
     if record.get("error"):
         console.print(f"[red]{record['error']['type']}: {record['error']['message']}[/]")
-    table = Table("step", "status", "s", "measurement", "value", "limits", "")
+    table = Table("step", "status", "s")
+    table.add_column("measurement", no_wrap=True)
+    for name in ("value", "limits", ""):
+        table.add_column(name, no_wrap=True)
     for step in record["steps"]:
         measurements = step.get("measurements") or [None]
         for i, m in enumerate(measurements):
