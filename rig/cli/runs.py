@@ -51,7 +51,12 @@ def list_runs(
         print_json([dataclasses.asdict(r) for r in rows])
         return
     # the run id starts with its UTC date and time, so it is the "started" column too
-    table = Table(title=f"runs in {config.records_dir}", box=box.SIMPLE_HEAD, pad_edge=False, collapse_padding=True)
+    table = Table(
+        title=f"runs in {config.records_dir}",
+        box=box.SIMPLE_HEAD,
+        pad_edge=False,
+        collapse_padding=True,
+    )
     for name, width in (("run", 22), ("probe", 9), ("procedure", 9), ("verdict", 7)):
         table.add_column(name, no_wrap=True, min_width=width)
     for name in ("INC°", "AZ°", "cycle s"):
