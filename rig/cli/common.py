@@ -39,7 +39,7 @@ def exits_on_error() -> Iterator[None]:
     try:
         yield
     except RigError as exc:
-        err_console.print(f"[bold red]error:[/] {exc}", highlight=False)
+        err_console.print(f"[bold red]error:[/] {exc}", highlight=False, soft_wrap=True)
         raise typer.Exit(exc.exit_code) from None
 
 
