@@ -37,6 +37,13 @@ def _then(*steps: Callable[[Context], None]) -> Callable[[Context], None]:
     return run
 
 
+def _verify_again(ctx: Context) -> None:
+    # offline it is pure computation on saved captures: no probe to identify
+    if not ctx.options.offline:
+        identify(ctx)
+    verify(ctx)
+
+
 @dataclass(frozen=True)
 class ProcedureInfo:
     name: str
@@ -63,7 +70,7 @@ PROCEDURES = {
                       "capture the calibration pose set into captures.csv", True, True, "none"),
         ProcedureInfo("fit", fit, "fit coefficients to the captures of --run (no devices)",
                       False, False, "required"),
-        ProcedureInfo("verify", _then(identify, verify),
+        ProcedureInfo("verify", _verify_again,
                       "verify the coefficients of --run on the validation poses "
                       "(--offline: on its saved validation captures, no devices)",
                       True, True, "required"),

@@ -1,0 +1,208 @@
+"""End to end on the simulated bench, through the real stacks: Modbus TCP to the simulated
+stand, CANopen on python-can's virtual bus or the serial protocol on a pty to the simulated
+probe. Each EOL takes ~10 s of wall time (time scale 20)."""
+
+import dataclasses
+import json
+import threading
+
+import numpy as np
+import pytest
+
+import procedures
+from calib.frames import wrap_deg
+from calib.model import ProbeCoefficients
+from rig.captures import read_captures
+from rig.config import StandFaults, StationConfig
+from rig.records import RecordStore
+from rig.runner import RunOptions
+from rig.station import open_station
+
+
+def _config(tmp_path, interface="can"):
+    c = StationConfig()
+    return dataclasses.replace(
+        c, records_dir=tmp_path, probe=dataclasses.replace(c.probe, interface=interface)
+    )
+
+
+def _pose_distance_deg(a, b) -> float:
+    return max(
+        abs(wrap_deg(a.azimuth_deg - b.azimuth_deg)),
+        abs(a.inclination_deg - b.inclination_deg),
+        abs(wrap_deg(a.toolface_deg - b.toolface_deg)),
+    )
+
+
+def _captured(event, k: int) -> bool:
+    """The event that says pose k of the calibration set has been captured."""
+    return event.kind == "progress" and event.data["step"] == "capture" and event.data["k"] == k
+
+
+def _stand_moving(bench) -> bool:
+    return bool(bench.stand.read_input(0x0000, 1)[0] & 0b10)  # STAND_STATUS bit 1
+
+
+@pytest.mark.parametrize("interface", ["can", "serial"])
+def test_eol_passes_and_the_coefficients_are_in_the_eeprom(tmp_path, interface):
+    config = _config(tmp_path, interface)
+    events = []
+    with open_station(config, sim=True) as station:
+        result = procedures.execute(
+            RunOptions("eol"), config, station=station, on_event=events.append
+        )
+        assert result.status == "pass", result.error
+        active = station.probe.read_active_calibration()
+    assert result.exit_code == 0
+    summary = result.record["summary"]
+    # the accuracy the issue asks of a dry run with default noise and stand repeatability
+    assert summary["max_inc_err_deg"] <= 0.03
+    assert summary["max_az_err_deg"] <= 0.2
+    assert summary["coefficients_written"] is True
+    assert active.crc == summary["coefficients_crc"]
+    written = ProbeCoefficients.from_json((result.run_dir / "coefficients.json").read_text())
+    # the EEPROM holds REAL32: equal to the fitted numbers within float32 rounding
+    np.testing.assert_allclose(active.coefficients.accelerometer.matrix,
+                               written.accelerometer.matrix, rtol=1e-6)
+    np.testing.assert_allclose(active.coefficients.magnetometer.bias,
+                               written.magnetometer.bias, rtol=1e-6)
+    # the record: steps in order, captures of both pose sets, a report
+    assert [s["name"] for s in result.record["steps"]] == [
+        "identify", "capture", "fit", "verify", "write"]
+    assert len(read_captures(result.run_dir / "captures.csv")) == 24
+    assert len(read_captures(result.run_dir / "validation.csv")) == 16
+    assert "PASS" in (result.run_dir / "report.html").read_text()
+    assert summary["cycle_time_s"] > 60  # stand time as on hardware, not the wall time
+    assert set(result.record["timing_s"]) >= {"moves", "settling", "sampling"}
+    progress = [e for e in events if e.kind == "progress" and e.data["step"] == "capture"]
+    assert progress[-1].data["k"] == progress[-1].data["n"] == 24
+    (row,) = RecordStore(tmp_path).list(serial="PR-000123")
+    assert row.status == "pass" and row.coefficients_crc == active.crc
+
+
+def test_disturbed_magnetometer_fails_verification_and_nothing_is_written(tmp_path):
+    config = _config(tmp_path)
+    with open_station(config, sim=True) as station:
+        before = station.probe.read_active_calibration()
+
+        def steel_trolley_arrives(event):
+            # a steel trolley parked beside the stand during validation: 8 µT east
+            if event.kind == "step_started" and event.data["step"] == "verify":
+                station.bench.world.disturbance_ut = np.array([0.0, 8.0, 0.0])
+
+        result = procedures.execute(
+            RunOptions("eol"), config, station=station, on_event=steel_trolley_arrives
+        )
+        after = station.probe.read_active_calibration()
+    assert (result.status, result.exit_code) == ("fail", 1)
+    assert [s["name"] for s in result.record["steps"]] == [
+        "identify", "capture", "fit", "verify"]
+    verify = result.record["steps"][-1]
+    assert verify["status"] == "fail"
+    assert any("AZ error" in f for f in verify["data"]["failures"])
+    assert result.record["summary"]["coefficients_written"] is False
+    assert (after.slot, after.crc) == (before.slot, before.crc)
+    assert not (result.run_dir / "report.html").read_text().count("PASS")
+
+
+def test_abort_mid_capture_stops_the_stand_and_keeps_the_captures(tmp_path):
+    config = _config(tmp_path)
+    cancel = threading.Event()
+    eeprom = tmp_path / ".sim-probe" / "PR-000123.eeprom"
+
+    def abort_during_the_sixth_move(event):
+        if _captured(event, 5):
+            threading.Timer(0.05, cancel.set).start()  # ~1 s of stand time into the move
+
+    with open_station(config, sim=True) as station:
+        result = procedures.execute(
+            RunOptions("eol"), config, station=station, cancel=cancel,
+            on_event=abort_during_the_sixth_move,
+        )
+        bench = station.bench
+        bench.clock.sleep(1.0)  # longer than a stop from full speed takes (0.5 s)
+        assert not _stand_moving(bench)
+        rest = bench.stand.true_pose()
+        bench.clock.sleep(1.0)
+        later = bench.stand.true_pose()
+    # stopped for good (only the dying ringing moves it), and short of the sixth pose
+    assert _pose_distance_deg(later, rest) < 0.01
+    target = dict(procedures.posesets.load_pose_set("calibration"))["C06"]
+    assert _pose_distance_deg(rest, target) > 0.1
+    assert (result.status, result.exit_code) == ("aborted", 4)
+    on_disk = json.loads((result.run_dir / "run.json").read_text())
+    assert on_disk["status"] == "aborted"
+    assert on_disk["steps"][-1]["name"] == "capture"
+    assert on_disk["steps"][-1]["status"] == "aborted"
+    assert 5 <= len(read_captures(result.run_dir / "captures.csv")) < 24
+    assert not eeprom.exists()  # never written: the probe keeps what it had
+
+
+def test_a_stand_that_stops_answering_ends_the_run_as_a_device_error(tmp_path):
+    config = _config(tmp_path)
+
+    with open_station(config, sim=True) as station:
+        def stand_goes_silent(event):
+            if _captured(event, 3):
+                station.bench.stand.faults = StandFaults(no_reply_every=1)
+
+        result = procedures.execute(
+            RunOptions("eol"), config, station=station, on_event=stand_goes_silent
+        )
+    assert (result.status, result.exit_code) == ("error", 3)
+    assert "no answer from the stand" in result.error
+    assert result.record["error"]["type"] == "NoAnswer"
+    assert len(read_captures(result.run_dir / "captures.csv")) == 3
+
+
+def test_each_procedure_reruns_from_a_saved_run(tmp_path):
+    config = _config(tmp_path)
+    with open_station(config, sim=True) as station:
+        def run(procedure, **kw):
+            return procedures.execute(RunOptions(procedure, **kw), config, station=station)
+
+        eol = run("eol")
+        assert eol.status == "pass", eol.error
+        # refit the saved captures with the seed's method: a new run naming its parent
+        refit = run("fit", parent_run=eol.run_id, method="paper")
+        assert refit.status == "pass", refit.error
+        assert refit.record["parent_run"] == eol.run_id
+        paper = json.loads((refit.run_dir / "coefficients.json").read_text())
+        assert paper["method"] == "paper"
+        assert not (refit.run_dir / "captures.csv").exists()  # used from the parent
+        # re-verify the refit offline, on the EOL's saved validation captures
+        offline = run("verify", parent_run=refit.run_id, offline=True)
+        assert offline.status in ("pass", "fail")
+        assert offline.record["steps"][0]["data"]["captures"].endswith(
+            f"{eol.run_id}/validation.csv")
+        # coefficients that were not verified in their own lineage are never written (the
+        # offline verify above is a child of the refit, not one of its ancestors)
+        refused = run("write", parent_run=refit.run_id)
+        assert (refused.status, refused.exit_code) == ("error", 2)
+        assert "not passed verification" in refused.error
+        assert station.probe.read_active_calibration().crc == eol.record["summary"][
+            "coefficients_crc"]
+        # re-verify the EOL's coefficients on the stand, then rewrite them from that run
+        verify = run("verify", parent_run=eol.run_id)
+        assert verify.status == "pass", verify.error
+        assert [s["name"] for s in verify.record["steps"]] == ["identify", "verify"]
+        rewrite = run("write", parent_run=verify.run_id)
+        assert rewrite.status == "pass", rewrite.error
+        assert rewrite.record["steps"][-1]["data"]["verified_in_run"] == verify.run_id
+        active = station.probe.read_active_calibration()
+        assert active.crc == rewrite.record["summary"]["coefficients_crc"]
+        assert active.sequence == 2  # the EOL wrote sequence 1; the rewrite replaced it
+        ident = run("identify")
+        assert ident.record["steps"][0]["data"]["active_crc"] == f"0x{active.crc:08X}"
+    parents = {r.run_id: r.parent_run for r in RecordStore(tmp_path).list()}
+    assert parents[rewrite.run_id] == verify.run_id and parents[verify.run_id] == eol.run_id
+
+
+def test_rerun_refuses_another_probe(tmp_path):
+    config = _config(tmp_path)
+    with open_station(config, sim=True) as station:
+        result = procedures.execute(
+            RunOptions("identify", expected_serial="PR-999999"), config, station=station
+        )
+    assert (result.status, result.exit_code) == ("error", 2)
+    assert "PR-000123, expected PR-999999" in result.error
