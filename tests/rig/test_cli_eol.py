@@ -1,0 +1,97 @@
+"""`rig eol`, `rig run`, `rig runs` as a user runs them: real processes, real signals."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from rig import config
+from rig.station import station_lock
+
+RIG = [sys.executable, "-m", "rig"]
+
+
+def rig(*args, cwd: Path, timeout=120) -> subprocess.CompletedProcess:
+    return subprocess.run([*RIG, *args], cwd=cwd, capture_output=True, text=True,
+                          timeout=timeout)
+
+
+def test_sim_eol_json_then_list_show_and_refit(tmp_path):
+    out = rig("eol", "--sim", "--json", cwd=tmp_path)
+    assert out.returncode == 0, out.stderr
+    doc = json.loads(out.stdout)
+    for key in ("run_id", "serial", "verdict", "max_inc_err_deg", "max_tf_err_deg",
+                "max_az_err_deg", "cycle_time_s", "coefficients_written", "coefficients_crc",
+                "run_dir"):
+        assert key in doc
+    assert doc["verdict"] == "pass" and doc["serial"] == "PR-000123"
+    assert doc["coefficients_written"] is True and isinstance(doc["coefficients_crc"], int)
+    assert Path(tmp_path / doc["run_dir"], "report.html").exists()
+
+    listed = json.loads(rig("runs", "list", "--json", cwd=tmp_path).stdout)
+    assert [r["run_id"] for r in listed] == [doc["run_id"]]
+    shown = rig("runs", "show", doc["run_id"], cwd=tmp_path)
+    assert shown.returncode == 0 and "max_az_err_deg" in shown.stdout
+
+    refit = rig("run", "fit", "--run", doc["run_id"], "--method", "paper", "--json",
+                cwd=tmp_path)
+    assert refit.returncode == 0, refit.stderr
+    refit_doc = json.loads(refit.stdout)
+    assert refit_doc["parent_run"] == doc["run_id"] and refit_doc["verdict"] == "pass"
+    by_verdict = json.loads(rig("runs", "list", "--verdict", "pass", "--json",
+                                cwd=tmp_path).stdout)
+    assert {r["procedure"] for r in by_verdict} == {"eol", "fit"}
+
+
+def test_ctrl_c_aborts_safely_with_exit_4(tmp_path):
+    proc = subprocess.Popen([*RIG, "eol", "--sim", "--json"], cwd=tmp_path,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 60
+    captures = None
+    while time.monotonic() < deadline:  # wait until two poses are on disk
+        found = list(tmp_path.glob("runs/PR-*/*/captures.csv"))
+        if found and found[0].read_text().count("\n") >= 3:
+            captures = found[0]
+            break
+        time.sleep(0.05)
+    assert captures is not None, "the capture never started"
+    proc.send_signal(signal.SIGINT)
+    stdout, stderr = proc.communicate(timeout=60)
+    assert proc.returncode == 4, stderr
+    doc = json.loads(stdout)
+    assert doc["verdict"] == "aborted" and doc["coefficients_written"] is False
+    record = json.loads((captures.parent / "run.json").read_text())
+    assert record["status"] == "aborted"
+    assert captures.read_text().count("\n") >= 3  # what was captured is kept
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["eol", "--sim", "--serial", "../../x"], "not a probe serial number"),
+        (["run", "fit"], "give --run RUN_ID"),
+        (["run", "nope"], "unknown procedure 'nope'"),
+        (["run", "fit", "--run", "../../etc"], "is not of the form"),
+        (["eol", "--sim", "--method", "magic"], "two-stage, paper"),
+        (["eol", "--sim", "--probe", "usb"], "expected can or serial"),
+    ],
+)
+def test_bad_input_exits_2_and_creates_nothing(tmp_path, args, message):
+    out = rig(*args, cwd=tmp_path)
+    assert out.returncode == 2
+    assert message in out.stderr
+    assert not (tmp_path / "runs").exists() or not list((tmp_path / "runs").glob("PR-*"))
+
+
+def test_a_held_station_is_refused_with_who_holds_it(tmp_path):
+    station = tmp_path / "station.toml"
+    station.write_text('name = "EOL-2"\nrecords_dir = "records"\n')
+    with station_lock(config.load(station), "rig serve"):
+        out = rig("eol", "--sim", "--station", str(station), cwd=tmp_path)
+    assert out.returncode == 2
+    assert "is in use by rig serve" in out.stderr and f"pid {os.getpid()}" in out.stderr
