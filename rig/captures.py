@@ -34,7 +34,7 @@ from numpy.typing import NDArray
 from calib.frames import Pose
 from rig.devices import SampleBlock
 from rig.errors import BadInput
-from rig.records import write_atomic
+from rig.records import fsync_dir, write_atomic
 
 POSE_COLUMNS = ("azimuth_deg", "inclination_deg", "toolface_deg")
 ACC_COLUMNS = ("acc_x", "acc_y", "acc_z")
@@ -364,14 +364,6 @@ def _line(values: dict[str, object], columns: Sequence[str]) -> str:
     return _csv_line([_cell(values[c]) for c in columns])
 
 
-def _fsync_dir(directory: Path) -> None:
-    fd = os.open(directory, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
 def write_captures(path: str | Path, captures: Captures) -> None:
     """Write the whole file atomically: a reader sees the old file or the new one."""
     path = Path(path)
@@ -417,7 +409,7 @@ class CaptureLog:
         self._file = open(self.path, "a", encoding="utf-8", newline="")  # noqa: SIM115
         if needs_header:
             self._write(header)
-            _fsync_dir(self.path.parent)
+            fsync_dir(self.path.parent)
 
     def _recover(self, header: bytes) -> bool:
         """Check an existing file, then cut a half-written last line; True if it needs a header.

@@ -167,7 +167,11 @@ class Context:
             raise Aborted("run aborted by request")
 
     def add_time(self, what: str, seconds: float) -> None:
+        """Account stand time to the run and to the step in progress."""
         self.timing_s[what] = self.timing_s.get(what, 0.0) + seconds
+        if self._steps and self._steps[-1].record["status"] == "running":
+            timing = self._steps[-1].record.setdefault("timing_s", {})
+            timing[what] = round(timing.get(what, 0.0) + seconds, 3)
 
     def need_stand(self) -> Stand:
         if self.stand is None:
