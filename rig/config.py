@@ -344,3 +344,47 @@ def _kind(value: Any) -> str:
     if isinstance(value, list):
         return "an array"
     return f"{type(value).__name__} {value!r}"
+
+
+def to_toml(config: StationConfig) -> str:
+    """The effective configuration as station.toml text (unset optional keys commented
+    out), so a user sees every setting and its current value; ``loads`` reads it back."""
+    lines: list[str] = []
+    _emit(config, "", lines)
+    return "\n".join(lines).strip() + "\n"
+
+
+def _emit(section: Any, path: str, lines: list[str]) -> None:
+    tables = []
+    if path:
+        lines += ["", f"[{path}]"]
+    for f in dataclasses.fields(section):
+        if f.metadata.get("internal"):
+            continue
+        value = getattr(section, f.name)
+        if dataclasses.is_dataclass(value) or isinstance(value, dict):
+            tables.append((f.name, value))
+        elif value is None:
+            lines.append(f"# {f.name} =  (not set)")
+        else:
+            lines.append(f"{f.name} = {_toml_value(value)}")
+    for name, value in tables:
+        sub = _join(path, name)
+        if isinstance(value, dict):
+            lines += ["", f"[{sub}]"]
+            lines += [f"{k} = {_toml_value(v)}" for k, v in value.items()]
+        else:
+            _emit(value, sub, lines)
+
+
+def _toml_value(value: Any) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, int | float):
+        return repr(value)
+    if isinstance(value, list | tuple):
+        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
+    if isinstance(value, Mapping):
+        return "{ " + ", ".join(f"{k} = {_toml_value(v)}" for k, v in value.items()) + " }"
+    text = str(value).replace("\\", "\\\\").replace('"', '\\"')
+    return f'"{text}"'

@@ -6,7 +6,7 @@ from __future__ import annotations
 import typer
 
 from rig import __version__
-from rig.cli import calib, devices, run, runs, sim
+from rig.cli import calib, config, devices, run, runs, sim
 
 app = typer.Typer(
     name="rig",
@@ -36,6 +36,7 @@ app.command("eol")(run.eol)
 app.command("run")(run.run)
 app.command("procedures")(run.list_procedures)
 app.add_typer(runs.app, name="runs")
+app.add_typer(config.app, name="config")
 app.add_typer(calib.app, name="calib")
 app.add_typer(devices.app, name="devices")
 app.command("sim")(sim.sim)

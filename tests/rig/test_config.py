@@ -1,3 +1,4 @@
+import dataclasses
 from pathlib import Path
 
 import pytest
@@ -71,3 +72,27 @@ def test_invalid_toml_and_missing_file(tmp_path: Path):
         config.load(f)
     with pytest.raises(ConfigError, match="cannot read"):
         config.load(tmp_path / "nope.toml")
+
+
+def test_effective_config_round_trips_through_toml(tmp_path: Path):
+    f = tmp_path / "station.toml"
+    f.write_text('name = "EOL-7"\n[limits]\nazimuth_deg = 1.0\n[earth]\ndip_deg = 58.5\n')
+    c = config.load(f)
+    text = config.to_toml(c)
+    assert 'name = "EOL-7"' in text and "azimuth_deg = 1.0" in text
+    assert "# total_field_ut =  (not set)" in text
+    again = config.loads(text, "again.toml")
+    assert dataclasses.replace(again, source=c.source) == c
+
+
+def test_rig_config_show(tmp_path: Path):
+    from typer.testing import CliRunner
+
+    from rig.cli import app
+
+    f = tmp_path / "station.toml"
+    f.write_text("[stand]\nport = 'x'\n")
+    bad = CliRunner().invoke(app, ["config", "show", "--station", str(f)])
+    assert bad.exit_code == 2 and "stand.port: expected an integer" in bad.stderr
+    good = CliRunner().invoke(app, ["config", "show"])
+    assert good.exit_code == 0 and "[sim.stand.faults]" in good.stdout

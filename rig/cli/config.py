@@ -1,0 +1,21 @@
+"""``rig config``: validate a station config and show every setting's effective value."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import typer
+
+from rig.cli.common import STATION_OPTION, err_console, load_station
+from rig.config import to_toml
+
+app = typer.Typer(help="Validate and show the station config.", no_args_is_help=True)
+
+
+@app.command("show")
+def show(station: Path = STATION_OPTION) -> None:
+    """Validate the station config (exit 2 naming the file, key and problem if it is
+    wrong) and print it whole, defaults included, as station.toml text."""
+    config = load_station(station)
+    err_console.print(f"[green]{config.source}: valid[/]", highlight=False, soft_wrap=True)
+    typer.echo(to_toml(config), nl=False)
