@@ -9,6 +9,7 @@ from rig import __version__
 from rig.cli import calib, config, devices, run, runs, sim
 
 app = typer.Typer(
+    rich_markup_mode="markdown",
     name="rig",
     help="End-of-line calibration station for accelerometer + magnetometer inclinometer probes.",
     no_args_is_help=True,

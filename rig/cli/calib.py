@@ -29,6 +29,7 @@ from rig.captures import Captures, read_captures
 from rig.cli.common import (
     JSON_OPTION,
     STATION_OPTION,
+    command_group,
     console,
     err_console,
     exits_on_error,
@@ -39,9 +40,8 @@ from rig.devices import validate_serial
 from rig.errors import BadInput
 from rig.records import write_atomic
 
-app = typer.Typer(
-    help="Fit calibration coefficients from captures, check them, benchmark the methods.",
-    no_args_is_help=True,
+app = command_group(
+    "Fit calibration coefficients from captures, check them, benchmark the methods."
 )
 
 CAPTURES_ARGUMENT = typer.Argument(..., help="captures.csv (one row per pose).")

@@ -28,6 +28,11 @@ STATION_OPTION = typer.Option(
 JSON_OPTION = typer.Option(False, "--json", help="Print one JSON object for machines.")
 
 
+def command_group(help: str) -> typer.Typer:
+    """A ``rig`` command group; markdown help, so docstrings wrap as prose."""
+    return typer.Typer(help=help, no_args_is_help=True, rich_markup_mode="markdown")
+
+
 def load_station(path: Path | None) -> station_config.StationConfig:
     with exits_on_error():
         return station_config.load(path)

@@ -6,10 +6,10 @@ from pathlib import Path
 
 import typer
 
-from rig.cli.common import STATION_OPTION, err_console, load_station
+from rig.cli.common import STATION_OPTION, command_group, err_console, load_station
 from rig.config import to_toml
 
-app = typer.Typer(help="Validate and show the station config.", no_args_is_help=True)
+app = command_group("Validate and show the station config.")
 
 
 @app.command("show")

@@ -18,6 +18,7 @@ from calib.frames import Pose, wrap_deg
 from rig.cli.common import (
     JSON_OPTION,
     STATION_OPTION,
+    command_group,
     console,
     err_console,
     exits_on_error,
@@ -34,7 +35,7 @@ from rig.sim.bench import SimBench
 from rig.stand.driver import ModbusStand, endpoint, open_stand
 from rig.stand.map import StandMap
 
-app = typer.Typer(help="Check and exercise the station's devices.", no_args_is_help=True)
+app = command_group("Check and exercise the station's devices.")
 
 SIM_OPTION = typer.Option(
     False, "--sim", help="Check a simulated bench started for the purpose (no hardware)."

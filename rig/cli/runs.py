@@ -12,6 +12,7 @@ from rich.table import Table
 from rig.cli.common import (
     JSON_OPTION,
     STATION_OPTION,
+    command_group,
     console,
     exits_on_error,
     load_station,
@@ -20,7 +21,7 @@ from rig.cli.common import (
 from rig.records import RecordStore
 from rig.runner import RUN_STATUSES
 
-app = typer.Typer(help="List and show run records.", no_args_is_help=True)
+app = command_group("List and show run records.")
 
 
 _COLOURS = {"pass": "green", "fail": "red", "error": "red", "aborted": "yellow"}
