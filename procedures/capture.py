@@ -72,6 +72,8 @@ def wait_until_still(ctx: Context, samples: SampleStream) -> tuple[bool, float]:
     """Read settle windows until two in a row agree, or the maximum wait has passed.
     Returns (settled, seconds waited)."""
     cfg = ctx.config.capture
+    if cfg.settle_max_s == 0:
+        return True, 0.0  # settle detection switched off: in position is enough
     started = ctx.clock.now()
     previous = samples.read(cfg.settle_window_samples)
     while True:
