@@ -9,6 +9,7 @@ file at once, so a crash loses at most the pose in progress.
 
 from __future__ import annotations
 
+import contextlib
 import math
 from dataclasses import dataclass
 
@@ -16,7 +17,7 @@ import numpy as np
 
 from calib.frames import Pose, wrap_deg
 from procedures.posesets import PoseSet, load_pose_set
-from rig.captures import CaptureLog, CaptureRow
+from rig.captures import CaptureLog, CaptureRow, SampleLog
 from rig.devices import SampleBlock, SampleStream
 from rig.errors import BadInput, DeviceError
 from rig.runner import Context, Step
@@ -108,8 +109,10 @@ def check_travel(ctx: Context, *pose_sets: PoseSet) -> None:
                 raise BadInput(f"pose set {pose_set.source}, pose {pid}: {exc}") from exc
 
 
-def capture_pose(ctx: Context, step: Step, pid: str, pose: Pose) -> CaptureRow:
-    """One pose, retried on dropped samples or movement."""
+def capture_pose(
+    ctx: Context, step: Step, pid: str, pose: Pose
+) -> tuple[CaptureRow, SampleBlock]:
+    """One pose, retried on dropped samples or movement: its row and its samples."""
     stand, probe, clock = ctx.need_stand(), ctx.need_probe(), ctx.clock
     cfg = ctx.config.capture
     problems: list[str] = []
@@ -142,7 +145,7 @@ def capture_pose(ctx: Context, step: Step, pid: str, pose: Pose) -> CaptureRow:
         if moved > STAND_STILL_DEG:
             problems.append(f"the stand moved {moved:.3f}° during the window")
         if not problems:
-            return CaptureRow.from_block(pid, readback, block)
+            return CaptureRow.from_block(pid, readback, block), block
         step.record["data"].setdefault("retries", []).append(
             {"pose": pid, "attempt": attempt + 1, "problems": problems}
         )
@@ -153,16 +156,25 @@ def capture_pose(ctx: Context, step: Step, pid: str, pose: Pose) -> CaptureRow:
     )
 
 
-def capture_pose_set(ctx: Context, step: Step, pose_set: PoseSet, filename: str) -> None:
-    """Capture every pose of a set into ``filename`` of this run, reporting progress."""
+def capture_pose_set(
+    ctx: Context, step: Step, pose_set: PoseSet, filename: str, samples_file: str
+) -> None:
+    """Capture every pose of a set into ``filename`` of this run (and, with
+    ``capture.keep_samples``, every raw sample into ``samples_file``), reporting progress."""
     ensure_homed(ctx)
     n = len(pose_set)
     started = ctx.clock.now()
     step.record["data"].update(pose_set=pose_set.name, source=pose_set.source, poses=n)
-    with CaptureLog(ctx.files.path(filename)) as log:
+    keep = ctx.config.capture.keep_samples
+    with contextlib.ExitStack() as files:
+        log = files.enter_context(CaptureLog(ctx.files.path(filename)))
+        samples = files.enter_context(SampleLog(ctx.files.path(samples_file))) if keep else None
         for k, (pid, pose) in enumerate(pose_set, start=1):
             _progress(ctx, step, started, k - 1, n, pid)
-            log.append(capture_pose(ctx, step, pid, pose))
+            row, block = capture_pose(ctx, step, pid, pose)
+            log.append(row)
+            if samples is not None:
+                samples.append(pid, block)
             _progress(ctx, step, started, k, n, pid)
     step.measure("poses_captured", n, "poses")
 
@@ -182,4 +194,4 @@ def capture(ctx: Context) -> None:
     pose_set = load_pose_set(ctx.config.calibration.calibration_poses)
     check_travel(ctx, pose_set)
     with ctx.step("capture") as step:
-        capture_pose_set(ctx, step, pose_set, "captures.csv")
+        capture_pose_set(ctx, step, pose_set, "captures.csv", "samples.csv")

@@ -49,7 +49,7 @@ def verify(ctx: Context) -> None:
         if ctx.options.offline:
             source = ctx.artifact(VALIDATION_FILE)
         else:
-            capture_pose_set(ctx, step, pose_set, VALIDATION_FILE)
+            capture_pose_set(ctx, step, pose_set, VALIDATION_FILE, "validation-samples.csv")
             source = ctx.files.path(VALIDATION_FILE)
         caps = read_captures(source)
         result = qc.check(

@@ -458,3 +458,44 @@ class CaptureLog:
         tb: TracebackType | None,
     ) -> None:
         self.close()
+
+
+SAMPLE_COLUMNS = ("pose", "counter", "host_time_s", *ACC_COLUMNS, *MAG_COLUMNS, "temperature_c")
+
+
+class SampleLog:
+    """Keeps the raw samples behind each captured pose (``samples.csv`` beside
+    ``captures.csv``, DESIGN.md): one row per sample with its pose, appended and fsynced per
+    pose like the captures themselves."""
+
+    def __init__(self, path: str | Path) -> None:
+        self.path = Path(path)
+        if self.path.exists():
+            raise CapturesError(f"{self.path}: already exists")
+        self._file = open(self.path, "w", encoding="utf-8", newline="")  # noqa: SIM115
+        self._write(_csv_line(SAMPLE_COLUMNS))
+
+    def _write(self, text: str) -> None:
+        self._file.write(text)
+        self._file.flush()
+        os.fsync(self._file.fileno())
+
+    def append(self, pose: str, block: SampleBlock) -> None:
+        rows = np.column_stack(
+            [block.counter, block.host_time_s, block.acc, block.mag, block.temperature_c]
+        )
+        def cell(v: float) -> str:
+            return "" if not math.isfinite(v) else _cell(v)  # a sample without temperature
+
+        self._write(
+            "".join(_csv_line([pose, str(int(r[0])), *(cell(v) for v in r[1:])]) for r in rows)
+        )
+
+    def close(self) -> None:
+        self._file.close()
+
+    def __enter__(self) -> SampleLog:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()

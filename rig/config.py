@@ -95,6 +95,7 @@ class CaptureConfig:
     settle_window_samples: int = field(default=20, metadata=_range(3, 10_000))
     settle_max_s: float = field(default=5.0, metadata=_range(0, 600))
     retries_per_pose: int = field(default=1, metadata=_range(0, 10))
+    keep_samples: bool = False  # also keep every raw sample (samples.csv beside the captures)
 
 
 @dataclass(frozen=True)
@@ -128,10 +129,14 @@ class CalibrationConfig:
 
 @dataclass(frozen=True)
 class DaemonConfig:
+    """`rig serve` (``[daemon]``)."""
+
     host: str = "127.0.0.1"
     port: int = field(default=8080, metadata=_range(0, 65535))
     token: str | None = None  # bearer token for requests that change anything
-    auto_start: bool = False
+    auto_start: bool = False  # a probe newly seen in the fixture starts the EOL
+    probe_poll_s: float = field(default=1.0, metadata=_range(0.05, 60))  # fixture look, idle
+    sse_keepalive_s: float = field(default=15.0, metadata=_range(0.1, 300))  # event stream
 
 
 def _probe_serial(value: str, path: str, where: str) -> None:

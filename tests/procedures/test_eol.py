@@ -19,10 +19,11 @@ from rig.runner import RunOptions
 from rig.station import open_station
 
 
-def _config(tmp_path, interface="can"):
+def _config(tmp_path, interface="can", keep_samples=False):
     c = StationConfig()
     return dataclasses.replace(
-        c, records_dir=tmp_path, probe=dataclasses.replace(c.probe, interface=interface)
+        c, records_dir=tmp_path, probe=dataclasses.replace(c.probe, interface=interface),
+        capture=dataclasses.replace(c.capture, keep_samples=keep_samples),
     )
 
 
@@ -45,7 +46,8 @@ def _stand_moving(bench) -> bool:
 
 @pytest.mark.parametrize("interface", ["can", "serial"])
 def test_eol_passes_and_the_coefficients_are_in_the_eeprom(tmp_path, interface):
-    config = _config(tmp_path, interface)
+    keep_samples = interface == "serial"  # once is enough to see the raw samples kept
+    config = _config(tmp_path, interface, keep_samples)
     events = []
     with open_station(config, sim=True) as station:
         result = procedures.execute(
@@ -72,6 +74,10 @@ def test_eol_passes_and_the_coefficients_are_in_the_eeprom(tmp_path, interface):
     assert len(read_captures(result.run_dir / "captures.csv")) == 24
     assert len(read_captures(result.run_dir / "validation.csv")) == 16
     assert "PASS" in (result.run_dir / "report.html").read_text()
+    if keep_samples:
+        lines = (result.run_dir / "samples.csv").read_text().splitlines()
+        assert len(lines) == 1 + 24 * config.capture.samples_per_pose
+        assert (result.run_dir / "validation-samples.csv").exists()
     assert summary["cycle_time_s"] > 60  # stand time as on hardware, not the wall time
     assert set(result.record["timing_s"]) >= {"moves", "settling", "sampling"}
     progress = [e for e in events if e.kind == "progress" and e.data["step"] == "capture"]

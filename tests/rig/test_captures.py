@@ -1,3 +1,5 @@
+import csv
+
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -7,10 +9,12 @@ from calib.frames import Pose
 from rig.captures import (
     QUANTISATION_STD_COUNTS,
     REQUIRED,
+    SAMPLE_COLUMNS,
     CaptureLog,
     CaptureRow,
     Captures,
     CapturesError,
+    SampleLog,
     parse_captures,
     read_captures,
     write_captures,
@@ -238,3 +242,24 @@ def test_resume_after_a_crash_in_the_header(tmp_path):
         assert log.dropped_partial_line and log.pose_ids == []
         log.append(_row("C01"))
     assert read_captures(path).pose_ids == ("C01",)
+
+
+def test_sample_log_keeps_every_sample_with_its_pose(tmp_path):
+    n = 4
+    block = SampleBlock(
+        counter=np.arange(65534, 65534 + n), acc=np.arange(3 * n, dtype=float).reshape(n, 3),
+        mag=-np.arange(3 * n, dtype=float).reshape(n, 3),
+        temperature_c=np.array([25.0, 25.01, np.nan, 25.02]),
+        host_time_s=np.array([0.0, 0.01, 0.02, 0.03]), dropped=0,
+    )
+    path = tmp_path / "samples.csv"
+    with SampleLog(path) as log:
+        log.append("C01", block)
+        log.append("C02", block)
+    rows = list(csv.DictReader(path.open()))
+    assert tuple(rows[0]) == SAMPLE_COLUMNS
+    assert [r["pose"] for r in rows] == ["C01"] * n + ["C02"] * n
+    assert rows[1]["counter"] == "65535" and rows[1]["acc_y"] == "4.0"
+    assert rows[2]["temperature_c"] == ""  # a sample without a temperature frame
+    with pytest.raises(CapturesError, match="already exists"):
+        SampleLog(path)
