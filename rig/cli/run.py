@@ -42,6 +42,9 @@ SERIAL_OPTION = typer.Option(
 PROBE_OPTION = typer.Option(
     None, "--probe", help="How to reach the probe: can or serial (default: the station config)."
 )
+OPERATOR_OPTION = typer.Option(
+    None, "--operator", help="Who runs it, for the record (default: the login name)."
+)
 METHOD_OPTION = typer.Option(
     None, "--method", help="Calibration method: two-stage or paper (default: the station config)."
 )
@@ -188,6 +191,7 @@ def eol(
     serial: str = SERIAL_OPTION,
     probe: str = PROBE_OPTION,
     method: str = METHOD_OPTION,
+    operator: str = OPERATOR_OPTION,
     as_json: bool = JSON_OPTION,
 ) -> None:
     """The whole end-of-line calibration of the probe in the fixture:
@@ -195,7 +199,9 @@ def eol(
     config = _with_probe_interface(load_station(station), probe)
     with exits_on_error():
         expected = None if serial is None else validate_serial(serial, "--serial")
-    options = RunOptions("eol", expected_serial=expected, method=_check_method(method))
+    options = RunOptions(
+        "eol", expected_serial=expected, method=_check_method(method), requested_by=operator
+    )
     _launch(options, config, sim, as_json)
 
 
@@ -210,6 +216,7 @@ def run(
     offline: bool = typer.Option(
         False, "--offline", help="verify: use the saved validation captures, no devices."
     ),
+    operator: str = OPERATOR_OPTION,
     as_json: bool = JSON_OPTION,
 ) -> None:
     """Run one procedure alone. fit, verify and write take an earlier run's artifacts
@@ -223,6 +230,7 @@ def run(
             method=_check_method(method),
             parent_run=None if run_id is None else validate_run_id(run_id),
             offline=offline,
+            requested_by=operator,
         )
     _launch(options, config, sim, as_json)
 
