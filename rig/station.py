@@ -101,10 +101,13 @@ def open_station(
     stand: bool = True,
     probe: bool = True,
     bench: SimBench | None = None,
+    require_probe: bool = True,
 ) -> Iterator[Station]:
     """Open the devices a procedure needs. ``sim``: start a simulated bench for them (or use
-    the running ``bench`` given, as the daemon does). On exit the stand is stopped, then
-    every device closed and the bench (if started here) stopped — also on errors."""
+    the running ``bench`` given, as the daemon does). ``require_probe=False`` opens the
+    probe's line even when no probe answers yet (the daemon's empty fixture). On exit the
+    stand is stopped, then every device closed and the bench (if started here) stopped —
+    also on errors."""
     with contextlib.ExitStack() as stack:
         clock: Clock = WallClock()
         if bench is None and sim:
@@ -118,7 +121,7 @@ def open_station(
             stack.callback(the_stand.close)
             stack.callback(_stop_quietly, the_stand)
         if probe:
-            the_probe = open_probe(config.probe, clock)
+            the_probe = open_probe(config.probe, clock, require_present=require_probe)
             stack.callback(the_probe.close)
         yield Station(config, clock, the_stand, the_probe, bench)
 

@@ -53,14 +53,23 @@ class ProbeDriver:
         sample_rate_hz: int | None = None,
         od: ObjectDictionary | None = None,
         unix_time: Callable[[], float] = time.time,
+        *,
+        probe_present: bool = True,
     ) -> None:
+        """``probe_present=False``: no probe on the line yet (a daemon's empty fixture);
+        the sample rate is then set when the probe first streams."""
         self.transport = transport
         self._clock = clock
         self._od = od or odm.load_od()
         self._unix_time = unix_time
         self._wanted_rate_hz = sample_rate_hz
         self._streaming = False
-        self.sample_rate_hz = self._apply_sample_rate()
+        if probe_present:
+            self.sample_rate_hz = self._apply_sample_rate()
+        elif sample_rate_hz is None:
+            raise ValueError("a driver opened before the probe is there needs its sample rate")
+        else:
+            self.sample_rate_hz = sample_rate_hz
 
     def __enter__(self) -> ProbeDriver:
         return self
@@ -376,16 +385,29 @@ def endpoint(config: ProbeConfig) -> str:
     return SerialTransport.describe(config.serial)
 
 
-def open_probe(config: ProbeConfig, clock: Clock) -> ProbeDriver:
-    """Connect to the probe the station config describes and check that it is there."""
+def detect_timeout_s(config: ProbeConfig) -> float:
+    """How long to listen before a probe counts as absent (wall seconds): the heartbeat
+    timeout on CAN, every attempt of one request on serial."""
+    if config.interface == "can":
+        return config.can.heartbeat_timeout_s
+    return config.serial.timeout_s * (config.serial.retries + 1)
+
+
+def open_probe(config: ProbeConfig, clock: Clock, *, require_present: bool = True) -> ProbeDriver:
+    """Connect to the probe the station config describes and check that it is there.
+    ``require_present=False`` opens the line even with no probe on it (``present()`` then
+    tells when one arrives), as the daemon does with an empty fixture."""
     transport: Transport
     if config.interface == "can":
         transport = CanTransport(config.can, clock)
-        timeout_s, how = config.can.heartbeat_timeout_s, "no heartbeat"
+        how = "no heartbeat"
     else:
         transport = SerialTransport(config.serial, clock)
-        timeout_s, how = config.serial.timeout_s * (config.serial.retries + 1), "no answer"
+        how = "no answer"
+    timeout_s = detect_timeout_s(config)
     try:
+        if not require_present:
+            return ProbeDriver(transport, clock, config.sample_rate_hz, probe_present=False)
         if not transport.detect(timeout_s):
             raise ProbeTimeout(
                 f"{transport.name}: no probe found ({how} within {timeout_s:g} s): "

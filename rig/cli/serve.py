@@ -1,0 +1,133 @@
+"""``rig serve``: the station daemon — the HTTP API, the live event stream and the operator
+page, over the station it holds for its whole life (see ``rig.daemon``)."""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import os
+import signal
+import socket
+from pathlib import Path
+
+import typer
+import uvicorn
+
+from rig.cli.common import STATION_OPTION, err_console, exits_on_error, load_station
+from rig.daemon import StationService, create_app
+from rig.daemon.auth import check_bind, is_loopback, resolve_token
+from rig.errors import BadInput
+
+LOG_LEVELS = ("critical", "error", "warning", "info", "debug")
+
+
+class DaemonServer(uvicorn.Server):
+    """uvicorn, with the station shut down first when it is asked to stop: the run in
+    progress is aborted and recorded and the event streams end, so that uvicorn's wait
+    for open connections ends too (an event stream never would by itself)."""
+
+    def __init__(self, config: uvicorn.Config, service: StationService) -> None:
+        super().__init__(config)
+        self.service = service
+
+    async def shutdown(self, sockets: list[socket.socket] | None = None) -> None:
+        await asyncio.to_thread(self.service.shut_down)
+        await super().shutdown(sockets)
+
+
+def listen(host: str, port: int) -> socket.socket:
+    """A listening socket on ``host:port`` (port 0: a free one), or a clear error."""
+    try:
+        infos = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM, flags=socket.AI_PASSIVE)
+    except socket.gaierror as exc:
+        raise BadInput(f"cannot listen on {host}: {exc.strerror}") from None
+    family, kind, proto, _, address = infos[0]
+    sock = socket.socket(family, kind, proto)
+    try:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        sock.bind(address)
+        sock.listen(128)
+    except OSError as exc:
+        sock.close()
+        raise BadInput(f"cannot listen on {host}:{port}: {exc.strerror}") from None
+    return sock
+
+
+def url_of(sock: socket.socket) -> str:
+    host, port = sock.getsockname()[:2]
+    return f"http://{f'[{host}]' if ':' in host else host}:{port}/"
+
+
+def serve(
+    station: Path = STATION_OPTION,
+    sim: bool = typer.Option(
+        False, "--sim",
+        help="Serve a simulated bench in-process. Its fixture starts empty: insert a probe "
+        "from the page or with POST /api/sim/probe.",
+    ),
+    host: str = typer.Option(
+        None, "--host", help="Address to listen on (default: [daemon] host, 127.0.0.1)."
+    ),
+    port: int = typer.Option(
+        None, "--port", min=0, max=65535,
+        help="Port to listen on (default: [daemon] port, 8080; 0: any free port).",
+    ),
+    auto_start: bool = typer.Option(
+        None, "--auto-start/--no-auto-start",
+        help="Start the EOL when a probe is put in (default: [daemon] auto_start).",
+    ),
+    log_level: str = typer.Option("info", "--log-level", help=f"One of {', '.join(LOG_LEVELS)}."),
+) -> None:
+    """Run the station daemon: it holds the station (a second `rig serve` or `rig eol` is
+    refused), watches the fixture, runs one procedure at a time, and serves the API
+    (/openapi.json), the event stream (/api/events) and the operator page (/).
+    SIGTERM or Ctrl-C stop it cleanly: a run in progress is aborted and recorded."""
+    if log_level not in LOG_LEVELS:
+        expected = ", ".join(LOG_LEVELS)
+        raise typer.BadParameter(f"expected one of {expected}", param_hint="--log-level")
+    config = load_station(station)
+    host = config.daemon.host if host is None else host
+    port = config.daemon.port if port is None else port
+    # the daemon's own log at the level asked; the libraries' chatter only from warnings up
+    logging.basicConfig(level=logging.WARNING, format="%(levelname)s:     %(name)s: %(message)s")
+    logging.getLogger("rig").setLevel(log_level.upper())
+    with exits_on_error():
+        token = resolve_token(config.daemon.token, os.environ)
+        check_bind(host, token)
+        sock = listen(host, port)
+        service = StationService(config, sim=sim, token=token, auto_start=auto_start)
+        try:
+            service.start()
+        except BaseException:
+            sock.close()
+            raise
+    try:
+        url = url_of(sock)
+        typer.echo(f"rig serve: listening on {url}", err=False)
+        notes = [
+            f"station {config.name!r}" + (" (simulated bench)" if sim else ""),
+            f"records {config.records_dir}",
+            "auto start on" if service.auto_start else "auto start off",
+            "token required to change anything" if token else "no token (loopback only)",
+        ]
+        err_console.print("; ".join(notes), highlight=False)
+        if token is None and is_loopback(host):
+            err_console.print(
+                "[yellow]anyone on this machine can start and abort runs: set RIG_TOKEN to "
+                "require a token[/]", highlight=False,
+            )
+        server = DaemonServer(
+            uvicorn.Config(create_app(service), log_level=log_level, lifespan="on"), service
+        )
+        # uvicorn hands SIGTERM on after its shutdown; by then the station is closed and
+        # the process ends normally (exit 0) instead of dying of the signal
+        previous = signal.signal(signal.SIGTERM, lambda signum, frame: None)
+        try:
+            with contextlib.suppress(KeyboardInterrupt):  # Ctrl-C is handed on the same way
+                server.run(sockets=[sock])
+        finally:
+            signal.signal(signal.SIGTERM, previous)
+    finally:
+        service.close()
+        sock.close()

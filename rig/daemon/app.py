@@ -1,0 +1,307 @@
+"""The daemon's HTTP API and operator page (FastAPI), over a ``StationService``.
+
+    GET  /api/status                station state, probe, devices, current run, last result
+    GET  /api/procedures            what can be started
+    POST /api/runs                  start a procedure → 202 {"run_id": …}        (token)
+    GET  /api/runs                  the records, newest first (?serial=&verdict=&limit=)
+    GET  /api/runs/{id}             a run record (run.json)
+    GET  /api/runs/{id}/report      its HTML report
+    POST /api/runs/{id}/abort       abort the active run → 202                   (token)
+    GET  /api/events                server-sent events: the runner's and the daemon's
+    POST /api/sim/probe             --sim only: insert or remove a simulated probe (token)
+    GET  /openapi.json              this API, described
+    GET  /                          the operator page
+
+Errors answer ``{"detail": "<what is wrong>"}``: 401 without the token, 404 unknown run,
+409 busy (naming the active run) or no probe, 422 bad request, 503 devices unavailable.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+from collections.abc import AsyncIterator
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+from fastapi import Depends, FastAPI, Header, Query, Request
+from fastapi.encoders import jsonable_encoder
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import FileResponse, JSONResponse, StreamingResponse
+from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
+from fastapi.staticfiles import StaticFiles
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+from starlette.concurrency import run_in_threadpool
+
+import procedures
+from calib.fit import METHODS
+from rig import __version__
+from rig.daemon.auth import token_matches
+from rig.daemon.events import sse_stream
+from rig.daemon.service import DaemonError, NotFound, StationService, Unauthorized
+from rig.devices import SERIAL_PATTERN
+from rig.errors import BadInput
+from rig.records import RUN_ID_PATTERN, validate_run_id
+from rig.runner import RUN_STATUSES, RunOptions
+
+STATIC = Path(__file__).parent / "static"
+PAGE_POLICY = (
+    "default-src 'self'; img-src 'self' data:; object-src 'none'; base-uri 'none'; "
+    "frame-ancestors 'none'"
+)
+REPORT_POLICY = "default-src 'none'; style-src 'unsafe-inline'; img-src data:"
+BEARER = HTTPBearer(
+    auto_error=False, description="The station token (RIG_TOKEN or [daemon] token)."
+)
+
+
+def _serial(value: str | None) -> str | None:
+    if value is not None and not SERIAL_PATTERN.fullmatch(value):
+        raise ValueError(f"{value!r} is not a probe serial number of the form PR-nnnnnn")
+    return value
+
+
+class StartRun(BaseModel):
+    """A procedure to start, with the options `rig run` takes."""
+
+    model_config = ConfigDict(extra="forbid", strict=True)
+
+    procedure: str = Field(description=f"One of: {', '.join(procedures.PROCEDURES)}.")
+    serial: str | None = Field(None, description="Refuse any probe but this one (PR-nnnnnn).")
+    method: Literal[METHODS] | None = Field(  # type: ignore[valid-type]
+        None, description="Calibration method (default: the station config's)."
+    )
+    parent_run: str | None = Field(
+        None, description="fit, verify, write: work on the artifacts of this earlier run."
+    )
+    offline: bool = Field(False, description="verify: on the saved validation captures.")
+    requested_by: str | None = Field(
+        None, min_length=1, max_length=64, description="Who asks (recorded as the operator)."
+    )
+
+    @field_validator("procedure")
+    @classmethod
+    def _known(cls, value: str) -> str:
+        if value not in procedures.PROCEDURES:
+            known = ", ".join(procedures.PROCEDURES)
+            raise ValueError(f"unknown procedure {value!r} (expected one of: {known})")
+        return value
+
+    @field_validator("serial")
+    @classmethod
+    def _serial(cls, value: str | None) -> str | None:
+        return _serial(value)
+
+    @field_validator("parent_run")
+    @classmethod
+    def _run_id(cls, value: str | None) -> str | None:
+        if value is not None and not RUN_ID_PATTERN.fullmatch(value):
+            raise ValueError(f"run id {value!r} is not of the form YYYYMMDD-HHMMSS-xxxxxx")
+        return value
+
+    @field_validator("requested_by")
+    @classmethod
+    def _printable(cls, value: str | None) -> str | None:
+        if value is not None and not value.isprintable():
+            raise ValueError("must be printable text")
+        return value
+
+    @model_validator(mode="after")
+    def _parent(self) -> StartRun:
+        info = procedures.PROCEDURES[self.procedure]
+        if info.parent == "required" and self.parent_run is None:
+            raise ValueError(f"procedure {self.procedure} works on an earlier run: give parent_run")
+        if info.parent == "none" and self.parent_run is not None:
+            raise ValueError(f"procedure {self.procedure} does not take an earlier run")
+        if self.offline and self.procedure != "verify":
+            raise ValueError("offline applies to verify only")
+        return self
+
+    def options(self, client: str) -> RunOptions:
+        return RunOptions(
+            self.procedure,
+            expected_serial=self.serial,
+            method=self.method,
+            parent_run=self.parent_run,
+            offline=self.offline,
+            requested_by=self.requested_by or f"API client {client}",
+        )
+
+
+class Started(BaseModel):
+    run_id: str
+    procedure: str
+    record: str
+    report: str
+
+
+class SimProbe(BaseModel):
+    """Put a probe into the simulated fixture, or take it out."""
+
+    model_config = ConfigDict(extra="forbid", strict=True)
+
+    action: Literal["insert", "remove"]
+    serial: str | None = Field(
+        None, description="insert: this probe instead of the one there was (PR-nnnnnn)."
+    )
+
+    @field_validator("serial")
+    @classmethod
+    def _serial(cls, value: str | None) -> str | None:
+        return _serial(value)
+
+
+def _message(errors: list[Any]) -> str:
+    """FastAPI's validation errors as one line: "body.serial: '../x' is not a …"."""
+    parts = []
+    for e in errors:
+        where = ".".join(str(p) for p in e.get("loc", ()))
+        text = str(e.get("msg", "invalid")).removeprefix("Value error, ")
+        parts.append(f"{where}: {text}" if where else text)
+    return "; ".join(parts)
+
+
+def create_app(service: StationService) -> FastAPI:
+    """The application over ``service``; its lifespan starts the service (if the caller
+    has not) and closes it on shutdown (the run aborted, the devices closed, the lock
+    released)."""
+
+    @contextlib.asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        await run_in_threadpool(service.start)
+        try:
+            yield
+        finally:
+            await run_in_threadpool(service.close)
+
+    app = FastAPI(
+        title="rig station daemon",
+        version=__version__,
+        summary="End-of-line calibration station: status, runs, reports, live events.",
+        lifespan=lifespan,
+        docs_url=None,  # Swagger UI loads from a CDN; the line has no Internet
+        redoc_url=None,
+    )
+    def authorized(
+        credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(BEARER)],
+    ) -> None:
+        if service.token is None:
+            return
+        given = None if credentials is None else credentials.credentials
+        if not token_matches(given, service.token):
+            raise Unauthorized(
+                "this request needs the station token: Authorization: Bearer <token>"
+                if given is None else "wrong token"
+            )
+
+    @app.exception_handler(DaemonError)
+    async def _daemon_error(request: Request, exc: DaemonError) -> JSONResponse:
+        headers = {"WWW-Authenticate": "Bearer"} if exc.status_code == 401 else None
+        body = {"detail": str(exc), **exc.extra}
+        return JSONResponse(body, status_code=exc.status_code, headers=headers)
+
+    @app.exception_handler(BadInput)
+    async def _bad_input(request: Request, exc: BadInput) -> JSONResponse:
+        return JSONResponse({"detail": str(exc)}, status_code=422)
+
+    @app.exception_handler(RequestValidationError)
+    async def _invalid(request: Request, exc: RequestValidationError) -> JSONResponse:
+        errors = jsonable_encoder(exc.errors(), custom_encoder={Exception: str})
+        return JSONResponse({"detail": _message(errors), "errors": errors}, status_code=422)
+
+    # ------------------------------------------------------------------ reading
+
+    @app.get("/api/status", summary="Station state, probe, devices, current run, last result")
+    def status() -> dict[str, Any]:
+        return service.status()
+
+    @app.get("/api/procedures", summary="The procedures that can be started")
+    def list_procedures() -> list[dict[str, Any]]:
+        return [
+            {"name": p.name, "summary": p.summary, "stand": p.stand, "probe": p.probe,
+             "needs_parent_run": p.parent == "required"}
+            for p in procedures.PROCEDURES.values()
+        ]
+
+    @app.get("/api/runs", summary="Run records, newest first (as `rig runs list`)")
+    def list_runs(
+        serial: Annotated[str | None, Query(description="Only this probe (PR-nnnnnn).")] = None,
+        verdict: Annotated[
+            Literal[RUN_STATUSES] | None, Query(description="Only runs with this outcome.")  # type: ignore[valid-type]
+        ] = None,
+        limit: Annotated[int, Query(ge=1, le=1000)] = 50,
+    ) -> list[dict[str, Any]]:
+        rows = service.store.list(serial=serial, status=verdict, limit=limit)
+        return [{**dataclasses.asdict(r), "report": f"/api/runs/{r.run_id}/report"} for r in rows]
+
+    @app.get("/api/runs/{run_id}", summary="One run record (run.json)")
+    def get_run(run_id: str) -> dict[str, Any]:
+        return service.record(validate_run_id(run_id))
+
+    @app.get("/api/runs/{run_id}/report", summary="The run's HTML report",
+             response_class=FileResponse)
+    def get_report(run_id: str) -> FileResponse:
+        run_dir = _run_dir(service, validate_run_id(run_id))
+        path = run_dir / "report.html"
+        if not path.is_file():
+            raise NotFound(f"run {run_id} has no report yet (it is written as the run ends)")
+        return FileResponse(path, media_type="text/html",
+                            headers={"Content-Security-Policy": REPORT_POLICY})
+
+    @app.get("/api/events", summary="Server-sent events: runner progress and station state",
+             response_class=StreamingResponse)
+    async def events(
+        last_event_id: Annotated[str | None, Header()] = None,
+    ) -> StreamingResponse:
+        last = int(last_event_id) if last_event_id and last_event_id.isdigit() else None
+        stream = sse_stream(
+            service.hub, service.status, last, service.config.daemon.sse_keepalive_s
+        )
+        return StreamingResponse(
+            stream,
+            media_type="text/event-stream",
+            headers={"Cache-Control": "no-store", "X-Accel-Buffering": "no"},
+        )
+
+    # ------------------------------------------------------------------ changing
+
+    @app.post("/api/runs", status_code=202, dependencies=[Depends(authorized)],
+              summary="Start a procedure (eol or any single one); one run at a time")
+    def start_run(body: StartRun, request: Request) -> Started:
+        client = request.client.host if request.client else "unknown"
+        run_id = service.start_run(body.options(client))
+        return Started(run_id=run_id, procedure=body.procedure, record=f"/api/runs/{run_id}",
+                       report=f"/api/runs/{run_id}/report")
+
+    @app.post("/api/runs/{run_id}/abort", status_code=202, dependencies=[Depends(authorized)],
+              summary="Abort the active run: the stand stops, the run is recorded as aborted")
+    def abort_run(run_id: str) -> dict[str, str]:
+        return {"run_id": service.abort(validate_run_id(run_id)), "status": "aborting"}
+
+    @app.post("/api/sim/probe", dependencies=[Depends(authorized)],
+              summary="--sim only: insert or remove the simulated probe")
+    def sim_probe(body: SimProbe) -> dict[str, Any]:
+        return service.sim_probe(body.action, body.serial)
+
+    # ------------------------------------------------------------------ the page
+
+    @app.get("/", include_in_schema=False)
+    def page() -> FileResponse:
+        return FileResponse(STATIC / "index.html", media_type="text/html",
+                            headers={"Content-Security-Policy": PAGE_POLICY,
+                                     "Cache-Control": "no-cache"})
+
+    app.mount("/static", StaticFiles(directory=STATIC), name="static")
+    return app
+
+
+def _run_dir(service: StationService, run_id: str) -> Path:
+    """The run's directory from the index, refused if it would lie outside the records."""
+    try:
+        run_dir = service.store.find(run_id)
+    except BadInput as exc:
+        raise NotFound(str(exc)) from None
+    root = service.store.root.resolve()
+    if not run_dir.resolve().is_relative_to(root):
+        raise NotFound(f"run {run_id}: its index entry points outside {root}")
+    return run_dir

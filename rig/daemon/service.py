@@ -1,0 +1,571 @@
+"""The station service that `rig serve` runs: it owns the station for its whole life (the
+station lock, the simulated bench with ``--sim``, the devices), watches the fixture for
+probes, and runs one procedure at a time — through ``procedures.execute``, exactly as
+`rig eol` and `rig run` do, with the daemon's open devices.
+
+Threads: the probe watcher polls the fixture while the station is idle; each run has its
+own thread; the HTTP server's threads call ``start``, ``abort`` and ``status``. State that
+they share is guarded by one lock and published to ``hub`` (the SSE fan-out) as it
+changes. The state shown to people is derived from the facts (``_state``), never stored
+beside them, so the two cannot disagree.
+
+Auto start: with ``auto_start``, a probe newly seen in the fixture starts the EOL with
+``expected_serial`` set to the serial seen. Any run on a probe marks that insertion as
+handled: the next auto start needs the probe removed, or a different serial in the
+fixture, so a probe is never calibrated twice by accident. A probe already in the
+fixture when the daemon starts counts as handled too (it may be the one calibrated just
+before a restart): start it by hand, or insert it again.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import logging
+import threading
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+import procedures
+from rig import __version__
+from rig.config import StationConfig
+from rig.daemon.devices import Devices
+from rig.daemon.events import EventHub
+from rig.devices import ProbeIdentity
+from rig.errors import DeviceError, RigError
+from rig.probe.driver import ProbeDriver, detect_timeout_s
+from rig.probe.errors import ProbeTimeout
+from rig.records import RecordStore, utc_now
+from rig.runner import Event, RunOptions, RunResult
+from rig.sim.bench import SimBench
+from rig.station import station_lock
+
+log = logging.getLogger("rig.daemon")
+
+AUTO_START_BY = "rig serve (auto start)"
+START_TIMEOUT_S = 60.0  # wall: for the devices to be free and the run's first event
+SHUTDOWN_WAIT_S = 30.0  # wall: for an aborted run to stop the stand and be recorded
+STATES = (
+    "starting", "waiting-for-probe", "ready", "running", "aborting", "finished",
+    "device-error", "stopping",
+)  # fmt: skip
+
+
+class DaemonError(Exception):
+    """A request the daemon refuses; ``status_code`` is its HTTP status."""
+
+    status_code = 500
+
+    def __init__(self, message: str, **extra: Any) -> None:
+        super().__init__(message)
+        self.extra = extra
+
+
+class Unauthorized(DaemonError):
+    status_code = 401
+
+
+class Busy(DaemonError):
+    status_code = 409
+
+
+class NotReady(DaemonError):
+    status_code = 409
+
+
+class NotFound(DaemonError):
+    status_code = 404
+
+
+class Unavailable(DaemonError):
+    status_code = 503
+
+
+@dataclass
+class Fixture:
+    """What the watcher knows of the fixture. ``present`` None: not looked yet."""
+
+    present: bool | None = None
+    serial: str | None = None
+    firmware: str | None = None
+    error: str | None = None  # the probe answers but could not be identified
+    since: str | None = None
+    handled: bool = False  # no auto start for this insertion (it was run, or was there at start)
+    ran: str | None = None  # the last run on this insertion
+    note: str | None = None
+
+    def to_dict(self) -> dict[str, Any]:
+        return {k: v for k, v in dataclasses.asdict(self).items() if k != "handled"}
+
+
+@dataclass(frozen=True)
+class Seen:
+    """One look at the fixture."""
+
+    present: bool
+    identity: ProbeIdentity | None = None
+    error: str | None = None
+
+
+@dataclass
+class ActiveRun:
+    options: RunOptions
+    needs_stand: bool
+    needs_probe: bool
+    cancel: threading.Event = field(default_factory=threading.Event)
+    started: threading.Event = field(default_factory=threading.Event)  # run id known, or failed
+    run_id: str | None = None
+    started_at: str | None = None
+    step: str | None = None
+    progress: dict[str, Any] | None = None
+    message: str | None = None
+    start_error: BaseException | None = None
+    thread: threading.Thread | None = None
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "run_id": self.run_id,
+            "procedure": self.options.procedure,
+            "options": self.options.to_dict(),
+            "started_at": self.started_at,
+            "step": self.step,
+            "progress": self.progress,
+            "message": self.message,
+            "aborting": self.cancel.is_set(),
+        }
+
+
+def failure_reason(record: Mapping[str, Any]) -> str | None:
+    """Why a run did not pass, in a line: its error, or the limits it missed."""
+    if record.get("error"):
+        return record["error"].get("message") or record["error"].get("type")
+    if record.get("status") != "fail":
+        return None
+    missed, failures = [], []
+    for step in record.get("steps", []):
+        for m in step.get("measurements", []):
+            if m.get("outcome") == "fail":
+                missed.append(f"{step['name']}: {m['name']} {_limit_text(m)}")
+        failures += (step.get("data") or {}).get("failures", [])
+    return "; ".join((missed or failures)[:3]) or "a limit was not met"
+
+
+def _limit_text(m: Mapping[str, Any]) -> str:
+    value, unit, low, high = m.get("value"), m.get("unit") or "", m.get("low"), m.get("high")
+    shown = "not measured" if value is None else f"{value:.4g}{' ' + unit if unit else ''}"
+    if low is not None and high is not None:
+        return f"{shown}, outside {low:g} … {high:g}"
+    return f"{shown} > {high:g}" if high is not None else f"{shown} < {low:g}"
+
+
+def result_summary(result: RunResult) -> dict[str, Any]:
+    record, summary = result.record, result.record.get("summary") or {}
+    return {
+        "run_id": result.run_id,
+        "procedure": record.get("procedure"),
+        "status": result.status,
+        "serial": (record.get("probe") or {}).get("serial"),
+        "reason": failure_reason(record),
+        "started_at": record.get("started_at"),
+        "ended_at": record.get("ended_at"),
+        **{
+            k: summary.get(k)
+            for k in (
+                "max_inc_err_deg", "max_tf_err_deg", "max_az_err_deg", "cycle_time_s",
+                "coefficients_written", "coefficients_crc",
+            )
+        },
+        "report": f"/api/runs/{result.run_id}/report",
+    }
+
+
+class StationService:
+    def __init__(
+        self,
+        config: StationConfig,
+        *,
+        sim: bool = False,
+        token: str | None = None,
+        auto_start: bool | None = None,
+        hub: EventHub | None = None,
+    ) -> None:
+        self.config = config
+        self.sim = sim
+        self.token = token
+        self.auto_start = config.daemon.auto_start if auto_start is None else auto_start
+        self.hub = hub or EventHub()
+        self.store = RecordStore(config.records_dir)
+        self.bench: SimBench | None = None
+        self.devices: Devices | None = None
+        self.started_at = utc_now()
+        self._lock = threading.RLock()
+        self._stack = contextlib.ExitStack()
+        self._fixture = Fixture()
+        self._active: ActiveRun | None = None
+        self._last: dict[str, Any] | None = None
+        self._looked = False  # the watcher has seen the fixture once
+        self._started = self._stopping = self._closed = False
+        self._wake = threading.Event()  # the watcher looks again at once
+        self._watcher: threading.Thread | None = None
+
+    # ------------------------------------------------------------ life
+
+    def start(self) -> StationService:
+        """Take the station lock (refused, naming the holder, if another `rig serve` or
+        `rig eol` has it), start the simulated bench with an empty fixture (``sim``), open
+        the devices (one that is down is reported and retried), start the watcher."""
+        with self._lock:
+            if self._started:
+                return self
+            self._started = True
+        try:
+            self._stack.enter_context(station_lock(self.config, "rig serve"))
+            if self.sim:
+                self.bench = self._stack.enter_context(SimBench(self.config))
+                self.bench.probe.remove()  # on the line, probes are put in after start-up
+            devices = Devices(self.config, self.bench)
+            self._stack.callback(self._close_devices, devices)
+            with devices.lock:
+                devices.open_missing(force=True)
+            self.devices = devices
+            self._watcher = threading.Thread(
+                target=self._watch, name="rig serve: probe watcher", daemon=True
+            )
+            self._watcher.start()
+        except BaseException:
+            self._stack.close()
+            raise
+        log.info("station %s: devices %s", self.config.name, devices.status())
+        self._publish_status()
+        return self
+
+    def shut_down(self, timeout_s: float = SHUTDOWN_WAIT_S) -> None:
+        """Refuse new runs, abort the one in progress and wait (bounded) until it is
+        recorded, then end the event streams. Safe to call more than once."""
+        with self._lock:
+            first = not self._stopping
+            self._stopping = True
+            active = self._active
+            if active is not None:
+                active.cancel.set()
+        self._wake.set()
+        if first:
+            self._publish_status()
+        if active is not None and active.thread is not None:
+            if first:
+                log.warning("stopping: aborting run %s", active.run_id)
+            active.thread.join(timeout_s)
+            if active.thread.is_alive():
+                log.error("run %s did not end within %g s of the abort", active.run_id, timeout_s)
+        self.hub.close()
+
+    def close(self) -> None:
+        """Shut down, then close the devices (the stand stopped first), stop the
+        simulated bench and release the station lock."""
+        self.shut_down()
+        with self._lock:
+            if self._closed:
+                return
+            self._closed = True
+        if self._watcher is not None:
+            self._watcher.join(self._probe_timeout_s() + 5.0)
+        self._stack.close()
+
+    def _close_devices(self, devices: Devices) -> None:
+        held = devices.lock.acquire(timeout=10.0)  # a run that would not end must not hang us
+        try:
+            devices.close_all("the daemon stopped")
+        finally:
+            if held:
+                devices.lock.release()
+
+    # ------------------------------------------------------------ status
+
+    def _state(self) -> str:
+        f, devices = self._fixture, self.devices
+        if self._stopping:
+            return "stopping"
+        if devices is None:
+            return "starting"
+        if self._active is not None:
+            return "aborting" if self._active.cancel.is_set() else "running"
+        if devices.missing(stand=True, probe=True):
+            return "device-error"
+        if f.present is None:
+            return "starting"
+        if not f.present:
+            return "waiting-for-probe"
+        return "finished" if f.ran is not None else "ready"
+
+    def status(self) -> dict[str, Any]:
+        with self._lock:
+            return {
+                "state": self._state(),
+                "station": self.config.name,
+                "sim": self.sim,
+                "auto_start": self.auto_start,
+                "token_required": self.token is not None,
+                "probe": self._fixture.to_dict(),
+                "devices": self.devices.status() if self.devices else {},
+                "run": self._active.to_dict() if self._active else None,
+                "last_result": self._last,
+                "since": self.started_at,
+                "version": __version__,
+            }
+
+    def _publish_status(self) -> None:
+        self.hub.publish("status", self.status())
+
+    def record(self, run_id: str) -> dict[str, Any]:
+        """A run's record: from disk, or for the run in progress before it has a
+        directory (its probe not identified yet), what the daemon knows of it."""
+        with self._lock:
+            active = self._active
+            if active is not None and active.run_id == run_id:
+                with contextlib.suppress(RigError):
+                    return self.store.load(run_id)
+                return {**active.to_dict(), "status": "running", "steps": []}
+        try:
+            return self.store.load(run_id)
+        except RigError as exc:
+            raise NotFound(str(exc)) from None
+
+    # ------------------------------------------------------------ runs
+
+    def start_run(self, options: RunOptions) -> str:
+        """Start a procedure; returns its run id once the run has begun (its record
+        exists). Refused while another run is active (``Busy``, naming it), while the
+        daemon stops, without a probe for a procedure that needs one, or when a device it
+        needs cannot be opened (``Unavailable``, saying why)."""
+        info = procedures.get(options.procedure)
+        needs_stand, needs_probe = info.devices(options)
+        with self._lock:
+            if self._stopping or self.devices is None:
+                raise Unavailable("the daemon is stopping" if self._stopping else "starting up")
+            if self._active is not None:
+                a = self._active
+                what = f"run {a.run_id}" if a.run_id else "a run"
+                raise Busy(
+                    f"{what} ({a.options.procedure}"
+                    + (f", step {a.step}" if a.step else "")
+                    + ") is active: abort it or wait until it ends",
+                    run_id=a.run_id, procedure=a.options.procedure,
+                )
+            if needs_probe and not self._fixture.present:
+                raise NotReady(f"no probe in the fixture: {info.name} needs one")
+            active = ActiveRun(options, needs_stand, needs_probe)
+            self._active = active
+            if needs_probe:
+                self._fixture.handled = True
+            active.thread = threading.Thread(
+                target=self._run, args=(active,), name=f"rig serve: {info.name}", daemon=True
+            )
+            active.thread.start()
+        if not active.started.wait(START_TIMEOUT_S):
+            active.cancel.set()
+            raise Unavailable(f"the run did not begin within {START_TIMEOUT_S:g} s; cancelled")
+        if active.start_error is not None:
+            raise active.start_error
+        assert active.run_id is not None
+        return active.run_id
+
+    def _run(self, active: ActiveRun) -> None:
+        result: RunResult | None = None
+        devices = self.devices
+        assert devices is not None
+        uses_devices = active.needs_stand or active.needs_probe
+        try:
+            with devices.lock if uses_devices else contextlib.nullcontext():
+                if uses_devices:
+                    devices.open_missing(force=True)
+                    problems = devices.missing(active.needs_stand, active.needs_probe)
+                    if problems:
+                        raise Unavailable("; ".join(problems))
+                result = procedures.execute(
+                    active.options,
+                    devices.config,
+                    station=devices.station(),
+                    cancel=active.cancel,
+                    on_event=lambda event: self._on_event(active, event),
+                )
+        except BaseException as exc:  # before the run began: the request fails with it
+            if active.run_id is None:
+                active.start_error = exc
+            else:
+                log.exception("run %s", active.run_id)
+        finally:
+            self._finish(active, result)
+
+    def _on_event(self, active: ActiveRun, event: Event) -> None:
+        """The runner's events (on the run's thread): noted for the status, published.
+        Nothing here may break the run."""
+        try:
+            data = event.data
+            with self._lock:
+                if event.kind == "run_started":
+                    active.run_id, active.started_at = event.run_id, event.time
+                elif event.kind == "step_started":
+                    active.step, active.progress, active.message = data.get("step"), None, None
+                elif event.kind == "progress":
+                    active.progress = dict(data)
+                elif event.kind == "message":
+                    active.message = data.get("text")
+            self.hub.publish(event.kind, event.to_dict())
+            if event.kind == "run_started":
+                log.info("run %s: %s started", event.run_id, active.options.procedure)
+                active.started.set()
+                self._publish_status()
+        except Exception:
+            log.exception("publishing event %s", event.kind)
+
+    def _finish(self, active: ActiveRun, result: RunResult | None) -> None:
+        devices = self.devices
+        assert devices is not None
+        with self._lock:
+            if self._active is active:
+                self._active = None
+            if result is not None:
+                self._last = result_summary(result)
+                serial = self._last["serial"]
+                f = self._fixture
+                if active.needs_probe and f.present and f.serial in (None, serial):
+                    f.serial = serial or f.serial
+                    f.ran, f.handled = result.run_id, True
+        active.started.set()
+        if result is not None:
+            log.info("run %s: %s %s%s", result.run_id, result.record["procedure"],
+                     result.status, f" ({result.error})" if result.error else "")
+            if result.status == "error" and result.exit_code == DeviceError.exit_code:
+                # the devices may be in any state: open them afresh before the next run
+                with devices.lock:
+                    devices.close_all(f"closed after the device error of run {result.run_id}")
+        self._publish_status()
+        self._wake.set()
+
+    def abort(self, run_id: str) -> str:
+        """Ask the active run to abort (the runner stops the stand and records it)."""
+        with self._lock:
+            active = self._active
+            if active is not None and active.run_id == run_id:
+                active.cancel.set()
+                log.warning("run %s: abort requested", run_id)
+            else:
+                active = None
+        if active is None:
+            try:
+                status = self.store.load(run_id).get("status")
+            except RigError:
+                raise NotFound(f"no run {run_id}") from None
+            raise Busy(f"run {run_id} is not running (it ended: {status})", run_id=run_id)
+        self._publish_status()
+        return run_id
+
+    # ------------------------------------------------------------ the fixture
+
+    def _probe_timeout_s(self) -> float:
+        return detect_timeout_s(self.config.probe)
+
+    def _watch(self) -> None:
+        while not self._stopping:
+            try:
+                self._poll()
+            except Exception:  # the watcher must outlive anything one look can do
+                log.exception("probe watcher")
+            self._wake.wait(self.config.daemon.probe_poll_s)
+            self._wake.clear()
+
+    def _poll(self) -> None:
+        devices = self.devices
+        assert devices is not None
+        with self._lock:
+            if self._active is not None or self._stopping:
+                return
+        if not devices.lock.acquire(blocking=False):
+            return  # a run has the devices
+        try:
+            changed = devices.open_missing()
+            changed |= devices.check_stand()
+            seen = None if devices.probe is None else self._look(devices.probe)
+        finally:
+            devices.lock.release()
+        serial = self._observe(seen, changed)
+        if serial is not None:
+            try:
+                options = RunOptions("eol", expected_serial=serial, requested_by=AUTO_START_BY)
+                self.start_run(options)
+            except (DaemonError, RigError) as exc:
+                log.warning("auto start for %s refused: %s", serial, exc)
+
+    def _look(self, probe: ProbeDriver) -> Seen:
+        try:
+            if not probe.present(self._probe_timeout_s()):
+                return Seen(False)
+            return Seen(True, identity=probe.identify())
+        except ProbeTimeout:
+            return Seen(False)  # its last heartbeat is recent, but it no longer answers
+        except Exception as exc:  # it answers, but not as an INC-3AM with a valid serial
+            return Seen(True, error=str(exc) or type(exc).__name__)
+
+    def _observe(self, seen: Seen | None, changed: bool) -> str | None:
+        """Update the fixture from one look; returns a serial to auto-start, if any."""
+        events: list[tuple[str, dict[str, Any]]] = []
+        with self._lock:
+            f = self._fixture
+            if seen is not None:
+                at_start, self._looked = not self._looked, True
+                serial = seen.identity.serial if seen.identity else None
+                if not seen.present:
+                    if f.present:
+                        events.append(("probe_removed", {"serial": f.serial, "time": utc_now()}))
+                    changed |= f.present is not False
+                    self._fixture = f = Fixture(present=False)
+                elif not f.present or (serial and f.serial and serial != f.serial):
+                    self._fixture = f = Fixture(
+                        present=True,
+                        serial=serial,
+                        firmware=seen.identity.firmware if seen.identity else None,
+                        error=seen.error,
+                        since=utc_now(),
+                        handled=at_start,
+                        note="in the fixture when the daemon started: no auto start"
+                        if at_start and self.auto_start else None,
+                    )
+                    events.append(("probe_inserted", {"serial": serial, "time": f.since}))
+                    changed = True
+                elif (serial or f.serial, seen.error) != (f.serial, f.error):
+                    f.serial, f.error = serial or f.serial, seen.error
+                    if seen.identity:
+                        f.firmware = seen.identity.firmware
+                    changed = True
+            auto = (
+                self.auto_start
+                and f.present
+                and f.serial is not None
+                and f.error is None
+                and not f.handled
+                and self._active is None
+                and not self._stopping
+            )
+        for kind, data in events:
+            log.info("%s %s", kind.replace("_", " "), data["serial"] or "(unidentified)")
+            self.hub.publish(kind, data)
+        if changed:
+            self._publish_status()
+        return f.serial if auto else None
+
+    def sim_probe(self, action: str, serial: str | None = None) -> dict[str, Any]:
+        """Put a probe into the simulated fixture (``serial``: another probe), or take it
+        out, as a person at the bench would; the watcher notices as it would on the line."""
+        if self.bench is None:
+            raise NotFound("this daemon drives real devices: there is no simulated probe")
+        probe = self.bench.probe
+        if action == "insert":
+            if probe.present:
+                raise NotReady(f"probe {probe.serial} is in the simulated fixture: remove it first")
+            probe.insert(serial)
+        else:
+            probe.remove()
+        log.info("simulator: probe %s %s", probe.serial, "inserted" if probe.present else "removed")
+        self._wake.set()
+        return {"action": action, "serial": probe.serial, "present": probe.present}

@@ -1,0 +1,400 @@
+"""The station daemon's API, in-process (FastAPI's TestClient) against the simulated bench,
+through the real stacks (Modbus TCP, CANopen on python-can's virtual bus). An EOL takes
+~6 s of wall time here: time scale 40 with the probe at 50 Hz keeps the probe's wall-time
+throughput at that of the default dry run (100 Hz at scale 20)."""
+
+import dataclasses
+import json
+import time
+import warnings
+
+import pytest
+from starlette.exceptions import StarletteDeprecationWarning
+
+from rig.config import DaemonConfig, StandFaults, StationConfig
+from rig.daemon import StationService, create_app
+from rig.daemon.service import failure_reason
+from rig.records import RecordStore
+from rig.station import StationBusy, station_lock
+
+with warnings.catch_warnings():
+    warnings.simplefilter("ignore", StarletteDeprecationWarning)  # "install httpx2"
+    from fastapi.testclient import TestClient
+
+TOKEN = "test-token-0123456789"
+AUTH = {"Authorization": f"Bearer {TOKEN}"}
+WAIT_S = 60.0  # wall: the longest anything here may take (an EOL is ~6 s)
+
+
+def fast_config(tmp_path, stand_timeout_s=1.0, **daemon) -> StationConfig:
+    c = StationConfig()
+    return dataclasses.replace(
+        c,
+        records_dir=tmp_path,
+        stand=dataclasses.replace(c.stand, timeout_s=stand_timeout_s),
+        probe=dataclasses.replace(
+            c.probe, sample_rate_hz=50,
+            can=dataclasses.replace(c.probe.can, heartbeat_timeout_s=1.0),
+        ),
+        capture=dataclasses.replace(c.capture, samples_per_pose=50, settle_window_samples=10),
+        sim=dataclasses.replace(c.sim, time_scale=40.0),
+        daemon=DaemonConfig(probe_poll_s=0.1, sse_keepalive_s=0.5, **daemon),
+    )
+
+
+@pytest.fixture
+def served(tmp_path):
+    service = StationService(fast_config(tmp_path), sim=True, token=TOKEN)
+    with TestClient(create_app(service)) as client:
+        yield service, client
+
+
+@pytest.fixture(scope="module")
+def idle(tmp_path_factory):
+    """One daemon for the tests of requests it refuses (they change nothing)."""
+    service = StationService(fast_config(tmp_path_factory.mktemp("idle")), sim=True, token=TOKEN)
+    with TestClient(create_app(service)) as client:
+        yield service, client
+
+
+def wait_for(client, predicate, what, timeout_s=WAIT_S):
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        status = client.get("/api/status").json()
+        if predicate(status):
+            return status
+        time.sleep(0.05)
+    raise AssertionError(f"timed out waiting for {what}; status: {status}")
+
+
+def insert_probe(client, serial=None):
+    r = client.post("/api/sim/probe", json={"action": "insert", "serial": serial}, headers=AUTH)
+    assert r.status_code == 200, r.text
+    return wait_for(client, lambda s: s["state"] == "ready", "the probe to be seen")
+
+
+def sse(response, timeout_s=WAIT_S):
+    """(event name, data) from an SSE response; the keep-alives bound each wait."""
+    deadline = time.monotonic() + timeout_s
+    kind, data = None, []
+    for line in response.iter_lines():
+        assert time.monotonic() < deadline, "the event stream went on too long"
+        if line == "":
+            if data:
+                yield kind, json.loads("\n".join(data))
+            kind, data = None, []
+        elif line.startswith("event:"):
+            kind = line[6:].strip()
+        elif line.startswith("data:"):
+            data.append(line[5:].strip())
+
+
+def stand_moving(bench) -> bool:
+    return bool(bench.stand.read_input(0x0000, 1)[0] & 0b10)  # STAND_STATUS bit 1
+
+
+# ---------------------------------------------------------------------- a whole EOL
+
+
+def test_an_eol_started_through_the_api_streams_to_its_end_and_files_its_record(served):
+    _, client = served
+    insert_probe(client)
+    with client.stream("GET", "/api/events") as stream:
+        assert stream.headers["content-type"].startswith("text/event-stream")
+        events = sse(stream)
+        kind, first = next(events)
+        assert kind == "status" and first["state"] == "ready"
+        r = client.post("/api/runs", json={"procedure": "eol"}, headers=AUTH)
+        assert r.status_code == 202, r.text
+        run_id = r.json()["run_id"]
+        seen = []
+        for kind, data in events:
+            seen.append((kind, data))
+            if kind == "run_ended":
+                break
+    runner_events = [(k, d) for k, d in seen if k not in ("status",)]
+    assert runner_events[0][0] == "run_started" and runner_events[0][1]["run_id"] == run_id
+    assert all(d["run_id"] == run_id for _, d in runner_events)
+    steps = [d["data"]["step"] for k, d in runner_events if k == "step_started"]
+    assert steps == ["identify", "capture", "fit", "verify", "write"]
+    progress = [d["data"] for k, d in runner_events if k == "progress"]
+    capture = [p for p in progress if p["step"] == "capture"]
+    assert [p["k"] for p in capture] == sorted(p["k"] for p in capture)
+    assert capture[-1]["k"] == capture[-1]["n"] == 24
+    assert all(p["eta_wall_s"] is not None for p in capture[1:])
+    ended = runner_events[-1][1]["data"]
+    assert ended["status"] == "pass" and ended["summary"]["coefficients_written"] is True
+    running = [d for k, d in seen if k == "status" and d["state"] == "running"]
+    assert running and running[0]["run"]["run_id"] == run_id
+
+    record = client.get(f"/api/runs/{run_id}").json()
+    assert record["status"] == "pass" and record["probe"]["serial"] == "PR-000123"
+    assert record["operator"].startswith("API client")
+    report = client.get(f"/api/runs/{run_id}/report")
+    assert report.status_code == 200 and report.headers["content-type"].startswith("text/html")
+    assert run_id in report.text and "script-src" not in report.headers["content-security-policy"]
+    listed = client.get("/api/runs", params={"serial": "PR-000123", "verdict": "pass"}).json()
+    assert [r["run_id"] for r in listed] == [run_id]
+    assert listed[0]["report"] == f"/api/runs/{run_id}/report"
+
+    status = wait_for(client, lambda s: s["run"] is None, "the run to be finished")
+    assert status["state"] == "finished"
+    assert status["last_result"]["run_id"] == run_id
+    assert status["last_result"]["status"] == "pass"
+    assert status["probe"] == {**status["probe"], "serial": "PR-000123", "ran": run_id}
+
+
+def test_openapi_describes_the_paths_the_line_relies_on(idle):
+    _, client = idle
+    doc = client.get("/openapi.json").json()
+    for path, method in [
+        ("/api/status", "get"), ("/api/runs", "post"), ("/api/runs", "get"),
+        ("/api/runs/{run_id}", "get"), ("/api/runs/{run_id}/report", "get"),
+        ("/api/runs/{run_id}/abort", "post"), ("/api/events", "get"),
+    ]:
+        assert method in doc["paths"][path], (path, method)
+    assert doc["paths"]["/api/runs"]["post"]["security"]  # the token, documented
+    assert "procedure" in doc["components"]["schemas"]["StartRun"]["required"]
+
+
+# ---------------------------------------------------------------------- abort, busy
+
+
+def test_abort_mid_run_stops_the_stand_records_the_run_aborted_and_writes_nothing(served, tmp_path):
+    service, client = served
+    insert_probe(client)
+    eeprom = tmp_path / ".sim-probe" / "PR-000123.eeprom"
+    with client.stream("GET", "/api/events") as stream:
+        events = sse(stream)
+        run_id = client.post("/api/runs", json={"procedure": "eol"}, headers=AUTH).json()["run_id"]
+        for kind, data in events:
+            if kind == "progress" and data["data"]["step"] == "capture" and data["data"]["k"] >= 3:
+                break
+        busy = client.post("/api/runs", json={"procedure": "identify"}, headers=AUTH)
+        assert busy.status_code == 409
+        assert run_id in busy.json()["detail"] and busy.json()["run_id"] == run_id
+        r = client.post(f"/api/runs/{run_id}/abort", headers=AUTH)
+        assert r.status_code == 202 and r.json() == {"run_id": run_id, "status": "aborting"}
+        ended = next(d for k, d in events if k == "run_ended")
+    assert ended["data"]["status"] == "aborted"
+    bench = service.bench
+    bench.clock.sleep(1.0)  # longer than a stop from full speed takes
+    assert not stand_moving(bench)
+    rest = bench.stand.true_pose()
+    bench.clock.sleep(1.0)
+    assert abs(bench.stand.true_pose().inclination_deg - rest.inclination_deg) < 0.01
+    record = client.get(f"/api/runs/{run_id}").json()
+    assert record["status"] == "aborted" and record["steps"][-1]["status"] == "aborted"
+    assert not eeprom.exists()  # the probe keeps the calibration it came with
+    status = wait_for(client, lambda s: s["run"] is None, "the run to be finished")
+    assert status["last_result"]["status"] == "aborted"
+    again = client.post(f"/api/runs/{run_id}/abort", headers=AUTH)
+    assert again.status_code == 409 and "not running" in again.json()["detail"]
+    unknown = client.post("/api/runs/20200101-000000-abcdef/abort", headers=AUTH)
+    assert unknown.status_code == 404
+
+
+def test_a_run_that_needs_a_probe_is_refused_while_the_fixture_is_empty(idle):
+    _, client = idle
+    wait_for(client, lambda s: s["state"] == "waiting-for-probe", "the empty fixture")
+    r = client.post("/api/runs", json={"procedure": "eol"}, headers=AUTH)
+    assert r.status_code == 409 and "no probe in the fixture" in r.json()["detail"]
+    assert client.get("/api/runs").json() == []
+
+
+@pytest.fixture
+def quick_to_fail(tmp_path):
+    """A daemon whose stand driver gives up quickly on a silent stand."""
+    service = StationService(fast_config(tmp_path, stand_timeout_s=0.3), sim=True, token=TOKEN)
+    with TestClient(create_app(service)) as client:
+        yield service, client
+
+
+def test_after_a_device_error_the_status_says_why_and_the_next_run_reopens_the_devices(
+    quick_to_fail,
+):
+    service, client = quick_to_fail
+    insert_probe(client)
+    with client.stream("GET", "/api/events") as stream:
+        events = sse(stream)
+        client.post("/api/runs", json={"procedure": "eol"}, headers=AUTH)
+        for kind, data in events:
+            if kind == "progress" and data["data"]["step"] == "capture" and data["data"]["k"] == 2:
+                service.bench.stand.faults = StandFaults(no_reply_every=1)
+            if kind == "run_ended":
+                break
+    assert data["data"]["status"] == "error"
+    status = wait_for(client, lambda s: s["run"] is None, "the run to be finished")
+    assert status["last_result"]["status"] == "error"
+    assert "no answer from the stand" in status["last_result"]["reason"]
+    service.bench.stand.faults = StandFaults()  # the stand is back
+    with client.stream("GET", "/api/events") as stream:
+        events = sse(stream)
+        r = client.post("/api/runs", json={"procedure": "eol"}, headers=AUTH)
+        assert r.status_code == 202, r.text
+        for kind, data in events:
+            if kind == "progress" and data["data"]["step"] == "capture" and data["data"]["k"] >= 1:
+                break  # the stand moved a pose: it works again
+        client.post(f"/api/runs/{r.json()['run_id']}/abort", headers=AUTH)
+        assert next(d for k, d in events if k == "run_ended")["data"]["status"] == "aborted"
+    assert client.get("/api/status").json()["devices"]["stand"]["ok"] is True
+
+
+# ---------------------------------------------------------------------- auth, validation
+
+
+@pytest.mark.parametrize(
+    "headers",
+    [{}, {"Authorization": "Bearer wrong-token-0123456789"}, {"Authorization": f"Basic {TOKEN}"},
+     {"Authorization": f"Bearer {TOKEN}x"}],
+    ids=["none", "wrong", "not-bearer", "longer"],
+)
+def test_requests_that_change_anything_need_the_token(idle, headers):
+    service, client = idle
+    for path, body in [
+        ("/api/runs", {"procedure": "eol"}),
+        ("/api/runs/20200101-000000-abcdef/abort", None),
+        ("/api/sim/probe", {"action": "insert"}),
+    ]:
+        r = client.post(path, json=body, headers=headers)
+        assert r.status_code == 401, (path, r.text)
+        assert r.headers["www-authenticate"] == "Bearer" and "token" in r.json()["detail"]
+    status = client.get("/api/status").json()  # reading needs none
+    assert status["token_required"] is True and status["run"] is None
+    assert not service.bench.probe.present  # the refused insert did nothing
+
+
+@pytest.mark.parametrize(
+    ("body", "hint"),
+    [
+        ("not json", "JSON"),
+        ([], "object"),
+        ({}, "procedure: Field required"),
+        ({"procedure": "calibrate-everything"}, "unknown procedure 'calibrate-everything'"),
+        ({"procedure": "eol", "serial": "../../x"}, "'../../x' is not a probe serial number"),
+        ({"procedure": "eol", "serail": "PR-000123"}, "serail: Extra inputs"),
+        ({"procedure": "eol", "method": "guess"}, "method"),
+        ({"procedure": "fit"}, "works on an earlier run: give parent_run"),
+        ({"procedure": "fit", "parent_run": "../../etc"}, "is not of the form YYYYMMDD"),
+        ({"procedure": "eol", "parent_run": "20200101-000000-abcdef"}, "does not take"),
+        ({"procedure": "verify", "parent_run": "20200101-000000-abcdef", "offline": "yes"},
+         "offline"),
+        ({"procedure": "eol", "requested_by": "x" * 65}, "requested_by"),
+    ],
+)
+def test_malformed_bodies_get_422_with_a_message(idle, body, hint):
+    _, client = idle
+    if isinstance(body, str):
+        headers = {**AUTH, "Content-Type": "application/json"}
+        r = client.post("/api/runs", content=body, headers=headers)
+    else:
+        r = client.post("/api/runs", json=body, headers=AUTH)
+    assert r.status_code == 422, r.text
+    assert hint in r.json()["detail"]
+    assert client.get("/api/runs").json() == []  # nothing was started
+
+
+def test_a_parent_run_that_does_not_exist_is_refused_before_anything_runs(idle):
+    _, client = idle
+    r = client.post("/api/runs", json={"procedure": "fit", "parent_run": "20200101-000000-abcdef"},
+                    headers=AUTH)
+    assert r.status_code == 422 and "no run 20200101-000000-abcdef" in r.json()["detail"]
+    assert client.get("/api/status").json()["run"] is None
+
+
+@pytest.mark.parametrize(
+    ("path", "status", "hint"),
+    [
+        ("/api/runs/not-a-run", 422, "run id 'not-a-run' is not of the form"),
+        ("/api/runs/..%2F..%2Fetc%2Fpasswd", 404, "Not Found"),  # no route takes a '/'
+        ("/api/runs/%2E%2E/report", 422, "run id '..' is not of the form"),
+        ("/api/runs/20200101-000000-abcdef", 404, "no run 20200101-000000-abcdef"),
+        ("/api/runs/20200101-000000-abcdef/report", 404, "no run"),
+        ("/api/runs?serial=../x", 422, "'../x' is not a probe serial number"),
+        ("/api/runs?verdict=great", 422, "verdict"),
+        ("/api/runs?limit=0", 422, "limit"),
+    ],
+)
+def test_bad_run_ids_and_filters_are_refused_with_a_message(idle, path, status, hint):
+    _, client = idle
+    r = client.get(path)
+    assert r.status_code == status, r.text
+    assert hint in r.json()["detail"]
+
+
+def test_the_simulator_refuses_a_second_probe_and_a_bad_serial(served):
+    _, client = served
+    insert_probe(client, "PR-000456")
+    r = client.post("/api/sim/probe", json={"action": "insert"}, headers=AUTH)
+    assert r.status_code == 409 and "remove it first" in r.json()["detail"]
+    r = client.post("/api/sim/probe", json={"action": "insert", "serial": "PR-1"}, headers=AUTH)
+    assert r.status_code == 422
+    assert client.get("/api/status").json()["probe"]["serial"] == "PR-000456"
+
+
+# ---------------------------------------------------------------------- the station
+
+
+def test_the_station_is_locked_while_the_daemon_serves(tmp_path):
+    config = fast_config(tmp_path)
+    service = StationService(config, sim=True)
+    with TestClient(create_app(service)):
+        with (
+            pytest.raises(StationBusy, match=r"in use by rig serve \(pid \d+"),
+            station_lock(config, "rig eol"),
+        ):
+            pass
+        with pytest.raises(StationBusy):
+            StationService(config, sim=True).start()
+    with station_lock(config, "rig eol"):  # released on shutdown
+        pass
+
+
+def test_auto_start_runs_the_eol_once_per_insertion(tmp_path):
+    service = StationService(fast_config(tmp_path), sim=True, token=TOKEN, auto_start=True)
+    with TestClient(create_app(service)) as client:
+        wait_for(client, lambda s: s["state"] == "waiting-for-probe", "the empty fixture")
+        with client.stream("GET", "/api/events") as stream:
+            events = sse(stream)
+            client.post("/api/sim/probe", json={"action": "insert"}, headers=AUTH)
+            inserted = next(d for k, d in events if k == "probe_inserted")
+            assert inserted["serial"] == "PR-000123"
+            started = next(d for k, d in events if k == "run_started")
+            ended = next(d for k, d in events if k == "run_ended")
+        assert ended["data"]["status"] == "pass"
+        first = client.get(f"/api/runs/{started['run_id']}").json()
+        assert first["options"]["expected_serial"] == "PR-000123"
+        assert first["operator"] == "rig serve (auto start)"
+        time.sleep(5 * service.config.daemon.probe_poll_s)  # many looks at the same probe
+        status = client.get("/api/status").json()
+        assert status["state"] == "finished" and status["run"] is None
+        assert len(RecordStore(tmp_path).list()) == 1  # not calibrated twice
+        client.post("/api/sim/probe", json={"action": "remove"}, headers=AUTH)
+        wait_for(client, lambda s: s["state"] == "waiting-for-probe", "the removal")
+        with client.stream("GET", "/api/events") as stream:
+            events = sse(stream)
+            client.post("/api/sim/probe", json={"action": "insert", "serial": "PR-000124"},
+                        headers=AUTH)
+            second = next(d for k, d in events if k == "run_started")
+            client.post(f"/api/runs/{second['run_id']}/abort", headers=AUTH)
+            assert next(d for k, d in events if k == "run_ended")["data"]["status"] == "aborted"
+        assert client.get(f"/api/runs/{second['run_id']}").json()["options"][
+            "expected_serial"] == "PR-000124"
+
+
+def test_failure_reason_names_the_missed_limits_or_the_error():
+    record = {
+        "status": "fail", "error": None,
+        "steps": [{"name": "verify", "measurements": [
+            {"name": "max_inc_err_deg", "value": 0.01, "unit": "deg", "low": None,
+             "high": 0.1, "outcome": "pass"},
+            {"name": "max_az_err_deg", "value": 2.345, "unit": "deg", "low": None,
+             "high": 1.5, "outcome": "fail"},
+        ], "data": {"failures": ["azimuth error 2.3° at V03"]}}],
+    }
+    assert failure_reason(record) == "verify: max_az_err_deg 2.345 deg > 1.5"
+    record["steps"][0]["measurements"][1]["outcome"] = "pass"
+    assert failure_reason(record) == "azimuth error 2.3° at V03"
+    assert failure_reason({"status": "error", "error": {"type": "NoAnswer", "message": "silent"}}) \
+        == "silent"
+    assert failure_reason({"status": "pass", "error": None, "steps": []}) is None
