@@ -407,8 +407,8 @@ class StationService:
                     active.run_id, active.started_at = event.run_id, event.time
                 elif event.kind == "step_started":
                     active.step, active.progress, active.message = data.get("step"), None, None
-                elif event.kind == "progress":
-                    active.progress = dict(data)
+                elif event.kind == "progress":  # a message stands until the next pose
+                    active.progress, active.message = dict(data), None
                 elif event.kind == "message":
                     active.message = data.get("text")
             self.hub.publish(event.kind, event.to_dict())

@@ -207,7 +207,10 @@ function connect() {
     etaAt = null;
   });
   on("progress", (e) => {
-    if (status && status.run) status.run.progress = e.data;
+    if (status && status.run) {
+      status.run.progress = e.data;
+      status.run.message = null;  // a message stands until the next pose is done
+    }
     etaAt = e.data.eta_wall_s === null ? null : {wall_s: e.data.eta_wall_s, at: Date.now()};
   });
   on("message", (e) => {

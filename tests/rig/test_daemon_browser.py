@@ -1,0 +1,170 @@
+"""The operator page in a real headless browser: Debian's Chromium driven by Playwright
+(never a downloaded browser), against `rig serve --sim` started as a process on a free
+loopback port — then stopped with SIGTERM in the middle of a run, as systemd would."""
+
+import json
+import os
+import queue
+import re
+import shutil
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+from playwright.sync_api import expect, sync_playwright
+
+from rig import config as station_config
+from rig.records import RecordStore
+from rig.station import station_lock
+
+TOKEN = "browser-test-token-0123456789"
+CHROMIUM_FLAGS = [
+    "--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
+    "--disable-component-update", "--disable-sync", "--no-first-run",
+]
+# as in test_daemon: an EOL in ~6 s of wall time at the default dry run's probe throughput
+STATION_TOML = """\
+records_dir = "records"
+[probe]
+sample_rate_hz = 50
+[probe.can]
+heartbeat_timeout_s = 1.0
+[capture]
+samples_per_pose = 50
+settle_window_samples = 10
+[daemon]
+probe_poll_s = 0.1
+sse_keepalive_s = 1.0
+[sim]
+time_scale = 40.0
+"""
+
+
+def chromium() -> str:
+    path = shutil.which("chromium") or "/usr/bin/chromium"
+    if not Path(path).exists():
+        pytest.fail(
+            "Chromium is needed for the operator page test and was not found "
+            "(Debian/Ubuntu: apt-get install chromium)"
+        )
+    return path
+
+
+class Daemon:
+    """`python -m rig serve --sim` as a child process."""
+
+    def __init__(self, tmp_path: Path) -> None:
+        self.station = tmp_path / "station.toml"
+        self.station.write_text(STATION_TOML)
+        self.log = tmp_path / "serve.log"
+        self._lines: queue.Queue[str] = queue.Queue()
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "rig", "serve", "--sim", "--port", "0",
+             "--station", str(self.station)],
+            stdout=subprocess.PIPE, stderr=self.log.open("w"), text=True,
+            env={**os.environ, "RIG_TOKEN": TOKEN}, cwd=tmp_path,
+        )
+        threading.Thread(target=self._read, daemon=True).start()
+        self.url = self._wait_for_url()
+
+    def _read(self) -> None:
+        for line in self.proc.stdout:
+            self._lines.put(line)
+
+    def _wait_for_url(self, timeout_s: float = 60.0) -> str:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            try:
+                line = self._lines.get(timeout=0.2)
+            except queue.Empty:
+                if self.proc.poll() is not None:
+                    break
+                continue
+            if m := re.search(r"listening on (http://\S+)", line):
+                return m.group(1)
+        raise AssertionError(f"rig serve did not start:\n{self.log.read_text()}")
+
+    def stop(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.wait(10)
+
+
+@pytest.fixture
+def daemon(tmp_path):
+    d = Daemon(tmp_path)
+    try:
+        yield d
+    finally:
+        d.stop()
+
+
+def wait_for_pose(page, above: int, timeout_s: float = 30.0) -> int:
+    """Wait until the page shows "pose k of 24" with k > ``above``; returns k. (Polled from
+    here: the page's Content-Security-Policy rightly forbids evaluating strings.)"""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        m = re.search(r"pose (\d+) of 24", page.locator("#detail").inner_text())
+        if m and int(m.group(1)) > above:
+            return int(m.group(1))
+        time.sleep(0.02)
+    raise AssertionError(f"the page never showed a pose above {above} of 24")
+
+
+def test_the_operator_page_runs_an_eol_live_to_pass_and_sigterm_aborts_a_run(daemon, tmp_path):
+    executable = chromium()
+    with sync_playwright() as pw:
+        browser = pw.chromium.launch(executable_path=executable, args=CHROMIUM_FLAGS)
+        try:
+            page = browser.new_page(viewport={"width": 1024, "height": 768})  # a tablet
+            page.goto(daemon.url)
+            expect(page.locator("#link")).to_have_text("live")
+            expect(page.locator("#state")).to_have_text("INSERT PROBE", timeout=15_000)
+            expect(page.locator("#start")).to_be_disabled()
+
+            # a person puts a probe in (the simulator), and gives the token once
+            page.click("#sim-insert")
+            expect(page.locator("#token-dialog")).to_be_visible()
+            page.fill("#token", TOKEN)
+            page.click("#token-ok")
+            expect(page.locator("#state")).to_have_text("READY", timeout=15_000)
+            expect(page.locator("#probe")).to_have_text("PR-000123")
+
+            page.click("#start")
+            expect(page.locator("#state")).to_have_text("RUNNING", timeout=15_000)
+            expect(page.locator("#detail")).to_contain_text("capture · pose", timeout=15_000)
+            first = wait_for_pose(page, above=0)
+            wait_for_pose(page, above=first)  # it moves by itself, live from the event stream
+            expect(page.locator("#detail")).to_contain_text("left")
+            expect(page.locator("#abort")).to_be_enabled()
+
+            expect(page.locator("#state")).to_have_text("PASS", timeout=60_000)
+            expect(page.locator("#detail")).to_have_text("PR-000123 · remove the probe")
+            first_row = page.locator("#runs tr").first
+            expect(first_row).to_contain_text("PASS")
+            expect(first_row).to_contain_text("PR-000123")
+            href = first_row.locator("a").get_attribute("href")
+            run_id = re.fullmatch(r"/api/runs/(\S+)/report", href).group(1)
+            report = page.request.get(daemon.url.rstrip("/") + href)
+            assert report.ok and run_id in report.text()
+
+            # the end of the shift: a second run, stopped by SIGTERM part-way
+            page.click("#start")
+            expect(page.locator("#token-dialog")).not_to_be_visible()  # the token was kept
+            expect(page.locator("#detail")).to_contain_text("capture · pose", timeout=15_000)
+        finally:
+            daemon.proc.send_signal(signal.SIGTERM)
+            browser.close()
+    assert daemon.proc.wait(60) == 0, daemon.log.read_text()
+    config = station_config.load(daemon.station)
+    runs = RecordStore(config.records_dir).list()
+    assert [r.status for r in runs] == ["aborted", "pass"]
+    aborted = json.loads((config.records_dir / runs[0].path / "run.json").read_text())
+    assert aborted["steps"][-1]["status"] == "aborted" and aborted["error"]["type"] == "Aborted"
+    with station_lock(config, "rig eol"):  # the daemon released the station
+        pass
+    assert "aborting run" in daemon.log.read_text()
