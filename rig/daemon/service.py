@@ -311,6 +311,7 @@ class StationService:
                 "run": self._active.to_dict() if self._active else None,
                 "last_result": self._last,
                 "since": self.started_at,
+                "event_clients": self.hub.subscribers,
                 "version": __version__,
             }
 
@@ -340,9 +341,17 @@ class StationService:
         needs cannot be opened (``Unavailable``, saying why)."""
         info = procedures.get(options.procedure)
         needs_stand, needs_probe = info.devices(options)
+        devices = self.devices
+        if self._stopping or devices is None:
+            raise Unavailable("the daemon is stopping" if self._stopping else "starting up")
+        if devices.missing(needs_stand, needs_probe):
+            with devices.lock:  # try now rather than at the watcher's next attempt
+                devices.open_missing(force=True)
+            if problems := devices.missing(needs_stand, needs_probe):
+                raise Unavailable("; ".join(problems))
         with self._lock:
-            if self._stopping or self.devices is None:
-                raise Unavailable("the daemon is stopping" if self._stopping else "starting up")
+            if self._stopping:
+                raise Unavailable("the daemon is stopping")
             if self._active is not None:
                 a = self._active
                 what = f"run {a.run_id}" if a.run_id else "a run"
@@ -352,6 +361,8 @@ class StationService:
                     + ") is active: abort it or wait until it ends",
                     run_id=a.run_id, procedure=a.options.procedure,
                 )
+            if needs_probe and self._fixture.present is None:
+                raise NotReady("the fixture has not been looked at yet: try again in a moment")
             if needs_probe and not self._fixture.present:
                 raise NotReady(f"no probe in the fixture: {info.name} needs one")
             active = ActiveRun(options, needs_stand, needs_probe)

@@ -5,6 +5,7 @@ throughput at that of the default dry run (100 Hz at scale 20)."""
 
 import dataclasses
 import json
+import socket
 import time
 import warnings
 
@@ -13,7 +14,8 @@ from starlette.exceptions import StarletteDeprecationWarning
 
 from rig.config import DaemonConfig, StandFaults, StationConfig
 from rig.daemon import StationService, create_app
-from rig.daemon.service import failure_reason
+from rig.daemon.service import Seen, failure_reason
+from rig.devices import ProbeIdentity
 from rig.records import RecordStore
 from rig.station import StationBusy, station_lock
 
@@ -398,3 +400,51 @@ def test_failure_reason_names_the_missed_limits_or_the_error():
     assert failure_reason({"status": "error", "error": {"type": "NoAnswer", "message": "silent"}}) \
         == "silent"
     assert failure_reason({"status": "pass", "error": None, "steps": []}) is None
+
+
+def test_auto_start_decisions_per_look_at_the_fixture(tmp_path):
+    service = StationService(fast_config(tmp_path), auto_start=True)  # not started: no devices
+
+    def look(serial=None, present=True, error=None):
+        identity = None if serial is None else ProbeIdentity(
+            serial, "INC-3AM", "2.4.1", 0x19A, 1, 2, 3, 10000, 200)
+        return service._observe(Seen(present, identity, error), changed=False)
+
+    assert look("PR-000001") is None  # there when the daemon started: it may be done already
+    assert "no auto start" in service.status()["probe"]["note"]
+    assert look(present=False) is None
+    assert look(error="device type 0x1 is not an INC-3AM") is None  # answers, not identified
+    assert look("PR-000001") == "PR-000001"  # identified now: a new insertion, not yet run
+    service._fixture.handled = True  # (as a run marks it)
+    assert look("PR-000001") is None  # the same probe, still there: never twice
+    assert look("PR-000002") == "PR-000002"  # another probe took its place
+    service.auto_start = False
+    assert look(present=False) is None and look("PR-000003") is None  # the operator starts
+
+
+def test_devices_that_cannot_be_opened_are_reported_and_runs_refused_with_why(tmp_path):
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        closed_port = s.getsockname()[1]  # nothing listens there once this is closed
+    c = StationConfig()
+    config = dataclasses.replace(
+        c,
+        records_dir=tmp_path,
+        stand=dataclasses.replace(c.stand, port=closed_port, timeout_s=0.2),
+        probe=dataclasses.replace(
+            c.probe, interface="serial",
+            serial=dataclasses.replace(c.probe.serial, port=str(tmp_path / "no-such-tty")),
+        ),
+    )
+    service = StationService(config, token=TOKEN)
+    with TestClient(create_app(service)) as client:
+        status = client.get("/api/status").json()
+        assert status["state"] == "device-error"
+        assert "cannot connect to the stand" in status["devices"]["stand"]["error"]
+        assert "no-such-tty" in status["devices"]["probe"]["error"]
+        r = client.post("/api/runs", json={"procedure": "eol"}, headers=AUTH)
+        assert r.status_code == 503
+        assert "the stand (modbus-tcp 127.0.0.1:" in r.json()["detail"]
+        assert "cannot connect" in r.json()["detail"]
+        sim = client.post("/api/sim/probe", json={"action": "insert"}, headers=AUTH)
+        assert sim.status_code == 404 and "no simulated probe" in sim.json()["detail"]
