@@ -56,17 +56,9 @@ class SensorCalibration:
         if np.linalg.matrix_rank(matrix) < 3:
             raise CoefficientsFormatError(f"{self.unit} matrix is singular")
 
-    @classmethod
-    def identity(cls, unit: str) -> SensorCalibration:
-        return cls(np.eye(3), np.zeros(3), unit)
-
     def apply(self, raw: ArrayLike) -> NDArray[np.float64]:
         """Calibrate raw readings of shape (..., 3)."""
         return (np.asarray(raw, dtype=float) - self.bias) @ self.matrix.T
-
-    def invert(self, calibrated: ArrayLike) -> NDArray[np.float64]:
-        """The raw reading that calibrates to ``calibrated`` (the error model ``W·v + b``)."""
-        return np.linalg.solve(self.matrix, np.asarray(calibrated, dtype=float).T).T + self.bias
 
     def __eq__(self, other: object) -> bool:
         if not isinstance(other, SensorCalibration):

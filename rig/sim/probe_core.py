@@ -5,7 +5,7 @@ datasheet, sampling, calibration slots) and the fault-injection harness.
 ``SimProbe`` is the hardware; a front-end subclass (``probe_can.SimCanProbe``,
 ``probe_serial.SimSerialProbe``) puts each power-on session's ``ProbeFirmware`` on its
 line. Physics: every sample is taken at its own clock time ``t`` from the shared
-``World`` (``probe_vectors(t)``: ``gravity_probe_g(t)`` and ``field_probe_ut(t)`` from one
+``World`` (``probe_vectors(t)``: gravity and field in the probe frame from one
 orientation lookup), so the stand's ringing and
 repeatability are felt; then the probe's truth ``raw = W·v + b``, temperature drift,
 noise, INTEGER16 rounding and clipping.

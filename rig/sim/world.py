@@ -67,21 +67,11 @@ class World:
             source = self.source
         return source.true_rotation(self.clock.now() if t is None else t)
 
-    def gravity_probe_g(self, t: float | None = None) -> NDArray[np.float64]:
-        """Gravity as the probe's accelerometer axes feel it, in g."""
-        return self.rotation(t)[2, :]
-
-    def field_probe_ut(self, t: float | None = None) -> NDArray[np.float64]:
-        """The magnetic field in the probe frame, µT, disturbance included."""
-        return self._field(self.rotation(t))
-
     def probe_vectors(
         self, t: float | None = None
     ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-        """``(gravity_probe_g(t), field_probe_ut(t))`` from one orientation lookup: the
-        simulated probe asks for both at every sample, and the lookup is the costly part."""
+        """What the probe's sensor axes feel at clock time ``t``: gravity (g) and the
+        magnetic field (µT, disturbance included), from one orientation lookup (the
+        simulated probe asks at every sample, and the lookup is the costly part)."""
         r = self.rotation(t)
-        return r[2, :], self._field(r)
-
-    def _field(self, rotation: NDArray[np.float64]) -> NDArray[np.float64]:
-        return rotation.T @ (self.earth.vector_ut() + self.disturbance_ut)
+        return r[2, :], r.T @ (self.earth.vector_ut() + self.disturbance_ut)

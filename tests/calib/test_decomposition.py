@@ -30,7 +30,7 @@ def test_decomposition_is_the_exact_inverse_of_the_error_model(scale, nonorth, m
 
 
 def test_identity_has_nothing_to_report():
-    d = SensorCalibration.identity("g").decompose()
+    d = SensorCalibration(np.eye(3), np.zeros(3), "g").decompose()
     assert d.sensitivity == pytest.approx((1, 1, 1))
     assert d.nonorthogonality_deg == pytest.approx((0, 0, 0), abs=1e-12)
     assert d.misalignment_deg == pytest.approx((0, 0, 0), abs=1e-12)

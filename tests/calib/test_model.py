@@ -24,11 +24,11 @@ def _coefficients() -> ProbeCoefficients:
     )
 
 
-def test_apply_and_invert_are_inverse():
+def test_apply_is_matrix_times_raw_minus_bias_for_many_readings():
     cal = _coefficients().accelerometer
     raw = np.random.default_rng(1).normal(size=(10, 3))
-    np.testing.assert_allclose(cal.invert(cal.apply(raw)), raw, atol=1e-12)
-    np.testing.assert_allclose(cal.apply(raw[0]), cal.matrix @ (raw[0] - cal.bias))
+    expected = np.array([cal.matrix @ (r - cal.bias) for r in raw])
+    np.testing.assert_allclose(cal.apply(raw), expected, atol=1e-12)
 
 
 def test_json_round_trip():

@@ -108,7 +108,7 @@ def test_captured_raw_data_at_a_known_pose_agrees_with_the_truth(tmp_path, kind)
     make = SimCanProbe if kind == "can" else SimSerialProbe
     with make(world, settings(tmp_path)) as sim, open_probe(sim.probe_config(), world.clock) as p:
         block = p.capture(400)
-    g, b = world.gravity_probe_g(), world.field_probe_ut()
+    g, b = world.probe_vectors()
     expected_acc, expected_mag = sim.truth.raw(g, b)
     sigma_acc = 0.5e-3 * 10_000  # 0.5 mg in counts
     sigma_mag = 0.05 * 200  # 0.05 µT in counts
@@ -142,7 +142,7 @@ def test_outputs_are_rounded_and_clipped_to_integer16(tmp_path):
     world = World(ManualClock(), source=FixedPose(POSE), disturbance_ut=np.array([0, 0, 400.0]))
     with SimSerialProbe(world, settings(tmp_path, acc_noise_mg=0, mag_noise_ut=0)) as sim:
         raw_mag = np.array([read(sim, odm.RAW, i) for i in (4, 5, 6)])
-        _, expected = sim.truth.raw(world.gravity_probe_g(0.0), world.field_probe_ut(0.0))
+        _, expected = sim.truth.raw(*world.probe_vectors(0.0))
     assert np.any(np.abs(expected) > 32767)
     assert np.array_equal(raw_mag, np.clip(np.rint(expected), -32768, 32767))
 

@@ -311,7 +311,7 @@ def test_mount_tilt_is_felt_by_the_probe():
     world = World(clock)
     stand.attach_to(world)
     home_all(clock, stand)
-    g = world.gravity_probe_g()
+    g, _ = world.probe_vectors()
     # level, toolface 0, but the probe sits rolled by 1° in its mount
     assert frames.toolface_deg(g) == pytest.approx(1.0, abs=1e-9)
     move(stand, inc=30_000, tf=90_000)
@@ -333,5 +333,5 @@ def test_the_world_sees_the_true_angles():
     true = stand.true_pose()
     reported = [actual(stand, b) / 1000 for b in (AZ, INC, TF)]
     assert [true.azimuth_deg, true.inclination_deg, true.toolface_deg] != reported
-    g = world.gravity_probe_g()
+    g, _ = world.probe_vectors()
     assert frames.inclination_deg(g) == pytest.approx(true.inclination_deg, abs=1e-9)
