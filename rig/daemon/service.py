@@ -575,6 +575,10 @@ class StationService:
             if probe.present:
                 raise NotReady(f"probe {probe.serial} is in the simulated fixture: remove it first")
             probe.insert(serial)
+            with self._lock:
+                # the daemon emptied the simulated fixture itself: a probe seen at its first
+                # look was put in after start-up, so it is not "in the fixture at start"
+                self._looked = True
         else:
             probe.remove()
         log.info("simulator: probe %s %s", probe.serial, "inserted" if probe.present else "removed")
