@@ -1,4 +1,4 @@
-"""Run records: one directory per run, plain data, plus an SQLite index for search.
+"""The local store: one directory per run, plain data, plus an SQLite index for search.
 
 Layout (DESIGN.md, "Run records")::
 
@@ -11,85 +11,33 @@ Layout (DESIGN.md, "Run records")::
 status, measurements and limits, and the summary. It is rewritten atomically (temp file +
 rename) at every step boundary, so a crash leaves the last consistent state on disk. The
 index is derived data: ``RecordStore.reindex()`` rebuilds it from the run.json files.
-
-Serial numbers and run ids become path components only after validation.
 """
 
 from __future__ import annotations
 
 import contextlib
 import json
-import os
-import re
-import secrets
 import sqlite3
-import tempfile
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
-from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
 from rig.devices import validate_serial
 from rig.errors import BadInput
-
-RUN_FORMAT = "rig-run/1"
-RUN_ID_PATTERN = re.compile(r"\d{8}-\d{6}-[0-9a-f]{6}")
-ARTIFACT_PATTERN = re.compile(r"[a-z0-9][a-z0-9_.-]{0,63}")
-UNIDENTIFIED = "unidentified"
+from rig.records.files import (
+    RUN_FORMAT,
+    UNIDENTIFIED,
+    check_artifact_name,
+    validate_run_id,
+    write_atomic,
+)
 
 _COLUMNS = (
     "run_id", "serial", "procedure", "status", "started_at", "ended_at", "station",
     "parent_run", "path", "max_inc_err_deg", "max_tf_err_deg", "max_az_err_deg",
     "cycle_time_s", "coefficients_crc",
 )  # fmt: skip
-
-
-def utc_now() -> str:
-    return datetime.now(UTC).isoformat(timespec="milliseconds").replace("+00:00", "Z")
-
-
-def new_run_id() -> str:
-    return f"{datetime.now(UTC):%Y%m%d-%H%M%S}-{secrets.token_hex(3)}"
-
-
-def validate_run_id(text: str) -> str:
-    if not isinstance(text, str) or not RUN_ID_PATTERN.fullmatch(text):
-        raise BadInput(f"run id {text!r} is not of the form YYYYMMDD-HHMMSS-xxxxxx")
-    return text
-
-
-def fsync_dir(directory: Path) -> None:
-    """Make a rename or a new file in ``directory`` survive a power cut."""
-    fd = os.open(directory, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
-def write_atomic(path: Path, data: str | bytes) -> None:
-    """Write a whole file so that readers see the old or the new content, never a mix,
-    and so that the new content survives a power cut once this returns."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data.encode("utf-8") if isinstance(data, str) else data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-        fsync_dir(path.parent)
-    except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(tmp)
-        raise
-
-
-def check_artifact_name(name: str) -> str:
-    if not ARTIFACT_PATTERN.fullmatch(name):
-        raise ValueError(f"artifact name {name!r} is not a plain file name")
-    return name
 
 
 @dataclass(frozen=True)
