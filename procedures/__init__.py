@@ -7,7 +7,7 @@ and whether it works on the artifacts of an earlier run (``--run RUN_ID``).
 from __future__ import annotations
 
 import threading
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Literal
 
@@ -20,8 +20,9 @@ from procedures.write import write
 from rig import runner
 from rig.clock import Clock, WallClock
 from rig.config import StationConfig
+from rig.devices import Probe
 from rig.errors import BadInput
-from rig.records import RecordStore
+from rig.records import Interrupted, RecordStore, check_probe, reconcile
 from rig.report import write_report
 from rig.runner import Context, EventSink, RunOptions, RunResult
 from rig.station import Station, open_station, station_lock
@@ -95,10 +96,13 @@ def execute(
     station: Station | None = None,
     cancel: threading.Event | None = None,
     on_event: EventSink | None = None,
+    on_note: Callable[[str], None] | None = None,
 ) -> RunResult:
     """Run one procedure as `rig run`, `rig eol` and the daemon do: check the options, open
     the devices it needs (or use the open ``station``, as the daemon does), run and record
-    it, write the report. Without an open station, the station lock is held throughout."""
+    it, write the report. Without an open station, the station lock is held throughout and
+    the records are reconciled first (runs a killed process left become ``interrupted``);
+    ``on_note`` hears what that found, a line each."""
     info = get(options.procedure)
     if info.parent == "required" and options.parent_run is None:
         raise BadInput(f"procedure {info.name} works on an earlier run: give --run RUN_ID")
@@ -117,8 +121,29 @@ def execute(
 
     if station is not None:
         return go(station.config, station.clock, station)
+    note = on_note or (lambda text: None)
     with station_lock(config, f"rig {info.name}"):
+        found = reconcile(store, by=f"rig {info.name}")
+        for line in found.notes():
+            note(line)
         if not (needs_stand or needs_probe):
             return go(config, WallClock(), None)
         with open_station(config, sim=sim, stand=needs_stand, probe=needs_probe) as st:
+            if found.interrupted and st.probe is not None:
+                _check_probe(store, found.interrupted, st.probe, f"rig {info.name}", note)
             return go(st.config, st.clock, st)
+
+
+def _check_probe(
+    store: RecordStore,
+    interrupted: Sequence[Interrupted],
+    probe: Probe,
+    by: str,
+    note: Callable[[str], None],
+) -> None:
+    # what the probe says is a note on an old record: it must never stop the new run
+    try:
+        for line in check_probe(store, interrupted, probe, by):
+            note(line)
+    except Exception as exc:
+        note(f"could not read the probe's active calibration for the interrupted runs: {exc}")

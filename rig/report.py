@@ -23,7 +23,10 @@ th { background: #f3f3f3 }
 svg { max-width: 100%; height: auto }
 .fail { color: #b3261e; font-weight: bold }
 """
-_COLOURS = {"pass": "#1b7f3b", "fail": "#b3261e", "error": "#b3261e", "aborted": "#8a5a00"}
+_COLOURS = {
+    "pass": "#1b7f3b", "fail": "#b3261e", "error": "#b3261e", "aborted": "#8a5a00",
+    "interrupted": "#8a5a00",
+}  # fmt: skip
 
 
 def _esc(value: Any) -> str:

@@ -29,10 +29,17 @@ from rig.clock import Clock
 from rig.config import StationConfig
 from rig.devices import Probe, ProbeIdentity, Stand
 from rig.errors import Aborted, BadInput, RigError
-from rig.records import RecordStore, RunFiles, check_artifact_name, new_run_id, utc_now
+from rig.records import RUN_STATUSES as RUN_STATUSES  # re-exported: the records' statuses
+from rig.records import (
+    RecordStore,
+    RunFiles,
+    check_artifact_name,
+    new_run_id,
+    utc_now,
+)
 
-RUN_STATUSES = ("running", "pass", "fail", "error", "aborted")
-EXIT_CODES = {"pass": 0, "fail": 1, "aborted": Aborted.exit_code}
+# a run found interrupted (its process died) exits as an aborted one would have
+EXIT_CODES = {"pass": 0, "fail": 1, "aborted": Aborted.exit_code, "interrupted": Aborted.exit_code}
 _VERSIONED = ("numpy", "scipy", "pymodbus", "python-can", "canopen", "pyserial")
 
 
@@ -222,6 +229,7 @@ class Context:
         step = Step(self, name)
         self._steps.append(step)
         self.files.record["steps"].append(step.record)
+        self.files.save()  # so a record left by a killed run says which step it was in
         self.emit("step_started", step=name)
         started = self.clock.now()
         status: str = "error"

@@ -16,6 +16,7 @@ from typing import Any
 import typer
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 from rich.table import Table
+from rich.text import Text
 
 import procedures
 from calib.fit import METHODS
@@ -119,16 +120,25 @@ def _launch(options: RunOptions, config: StationConfig, sim: bool, as_json: bool
     view = None if as_json else ProgressView()
     with exits_on_error(), cancel_on_signals() as cancel:
         if view is None:
-            result = procedures.execute(options, config, sim=sim, cancel=cancel)
+            result = procedures.execute(
+                options, config, sim=sim, cancel=cancel, on_note=_print_note
+            )
         else:
             with view.progress:
-                result = procedures.execute(options, config, sim=sim, cancel=cancel, on_event=view)
+                result = procedures.execute(
+                    options, config, sim=sim, cancel=cancel, on_event=view, on_note=_print_note
+                )
     wall_s = time.monotonic() - started
     if as_json:
         print_json(_result_json(result, wall_s))
     else:
         _print_result(result, config, wall_s)
     raise typer.Exit(result.exit_code)
+
+
+def _print_note(text: str) -> None:
+    """What reconciling the records found (on stderr, so --json output stays one object)."""
+    err_console.print(Text(f"records: {text}", style="yellow"), soft_wrap=True)
 
 
 def _result_json(result: RunResult, wall_s: float) -> dict[str, Any]:
@@ -156,7 +166,7 @@ def _result_json(result: RunResult, wall_s: float) -> dict[str, Any]:
 
 def _print_result(result: RunResult, config: StationConfig, wall_s: float) -> None:
     doc = _result_json(result, wall_s)
-    colour = {"pass": "green", "fail": "red", "error": "red", "aborted": "yellow"}[result.status]
+    colour = {"pass": "green", "fail": "red", "error": "red"}.get(result.status, "yellow")
     console.print(
         f"[bold {colour}]{result.status.upper()}[/]  {doc['procedure']}  probe "
         f"{doc['serial'] or 'unidentified'}  run {result.run_id}"

@@ -8,12 +8,14 @@ from pathlib import Path
 import typer
 from rich import box
 from rich.table import Table
+from rich.text import Text
 
 from rig.cli.common import (
     JSON_OPTION,
     STATION_OPTION,
     command_group,
     console,
+    err_console,
     exits_on_error,
     load_station,
     print_json,
@@ -24,7 +26,9 @@ from rig.runner import RUN_STATUSES
 app = command_group("List and show run records.")
 
 
-_COLOURS = {"pass": "green", "fail": "red", "error": "red", "aborted": "yellow"}
+_COLOURS = {
+    "pass": "green", "fail": "red", "error": "red", "aborted": "yellow", "interrupted": "yellow",
+}  # fmt: skip
 
 
 def _fmt(value: float | None, digits: int = 3) -> str:
@@ -46,8 +50,11 @@ def list_runs(
         expected = ", ".join(RUN_STATUSES)
         raise typer.BadParameter(f"expected one of {expected}", param_hint="--verdict")
     config = load_station(station)
+    store = RecordStore(config.records_dir)
     with exits_on_error():
-        rows = RecordStore(config.records_dir).list(serial=serial, status=verdict, limit=limit)
+        rows = store.list(serial=serial, status=verdict, limit=limit)
+    for _, reason in store.skipped():  # named every time until someone deals with it
+        err_console.print(Text(f"record skipped: {reason}", style="yellow"), soft_wrap=True)
     if as_json:
         print_json([dataclasses.asdict(r) for r in rows])
         return

@@ -36,7 +36,7 @@ from rig.devices import ProbeIdentity
 from rig.errors import DeviceError, RigError
 from rig.probe.driver import ProbeDriver, detect_timeout_s
 from rig.probe.errors import ProbeTimeout
-from rig.records import RecordStore, utc_now
+from rig.records import Interrupted, RecordStore, check_probe, reconcile, utc_now
 from rig.runner import Event, RunOptions, RunResult
 from rig.sim.bench import SimBench
 from rig.station import station_lock
@@ -208,6 +208,7 @@ class StationService:
         self._started = self._stopping = self._closed = False
         self._wake = threading.Event()  # the watcher looks again at once
         self._watcher: threading.Thread | None = None
+        self._interrupted: list[Interrupted] = []  # their probe not looked at yet
 
     # ------------------------------------------------------------ life
 
@@ -221,6 +222,10 @@ class StationService:
             self._started = True
         try:
             self._stack.enter_context(station_lock(self.config, "rig serve"))
+            found = reconcile(self.store, by="rig serve")
+            for line in found.notes():
+                log.warning("records: %s", line)
+            self._interrupted = list(found.interrupted)
             if self.sim:
                 self.bench = self._stack.enter_context(SimBench(self.config))
                 self.bench.probe.remove()  # on the line, probes are put in after start-up
@@ -498,6 +503,8 @@ class StationService:
             changed = devices.open_missing()
             changed |= devices.check_stand()
             seen = None if devices.probe is None else self._look(devices.probe)
+            if seen is not None and seen.identity is not None:
+                self._check_interrupted(devices.probe, seen.identity.serial)
         finally:
             devices.lock.release()
         serial = self._observe(seen, changed)
@@ -507,6 +514,19 @@ class StationService:
                 self.start_run(options)
             except (DaemonError, RigError) as exc:
                 log.warning("auto start for %s refused: %s", serial, exc)
+
+    def _check_interrupted(self, probe: ProbeDriver, serial: str) -> None:
+        """The first time the probe of an interrupted run is in the fixture, record what
+        its active calibration is now (never in the way of the watcher's work)."""
+        mine = [r for r in self._interrupted if r.serial == serial]
+        if not mine:
+            return
+        self._interrupted = [r for r in self._interrupted if r.serial != serial]
+        try:
+            for line in check_probe(self.store, mine, probe, "rig serve"):
+                log.warning("records: %s", line)
+        except Exception as exc:
+            log.warning("records: could not read the active calibration of %s: %s", serial, exc)
 
     def _look(self, probe: ProbeDriver) -> Seen:
         try:

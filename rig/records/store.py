@@ -10,13 +10,16 @@ Layout (DESIGN.md, "Run records")::
 ``run.json`` is the test record: who, what, when, versions, station, each step with its
 status, measurements and limits, and the summary. It is rewritten atomically (temp file +
 rename) at every step boundary, so a crash leaves the last consistent state on disk. The
-index is derived data: ``RecordStore.reindex()`` rebuilds it from the run.json files.
+index is derived data that follows the files: ``RecordStore.sync()`` re-reads the run.json
+files that changed since they were indexed (one that cannot be read is skipped and named,
+never the end of the others) and ``reindex()`` rebuilds it.
 """
 
 from __future__ import annotations
 
 import contextlib
 import json
+import os
 import sqlite3
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
@@ -26,18 +29,53 @@ from typing import Any
 from rig.devices import validate_serial
 from rig.errors import BadInput
 from rig.records.files import (
-    RUN_FORMAT,
     UNIDENTIFIED,
     check_artifact_name,
     validate_run_id,
     write_atomic,
 )
+from rig.records.record import BadRecord, read_run
 
 _COLUMNS = (
     "run_id", "serial", "procedure", "status", "started_at", "ended_at", "station",
     "parent_run", "path", "max_inc_err_deg", "max_tf_err_deg", "max_az_err_deg",
     "cycle_time_s", "coefficients_crc",
 )  # fmt: skip
+_RUNS_TABLE = (
+    "CREATE TABLE runs (run_id TEXT PRIMARY KEY, serial TEXT, procedure TEXT, status TEXT,"
+    " started_at TEXT, ended_at TEXT, station TEXT, parent_run TEXT, path TEXT UNIQUE,"
+    " max_inc_err_deg REAL, max_tf_err_deg REAL, max_az_err_deg REAL, cycle_time_s REAL,"
+    " coefficients_crc INTEGER)"
+)
+# what each run.json looked like when it was indexed (or why it was skipped: ``bad``)
+_SOURCES_TABLE = (
+    "CREATE TABLE sources (path TEXT PRIMARY KEY, inode INTEGER, mtime_ns INTEGER,"
+    " size INTEGER, run_id TEXT, bad TEXT)"
+)
+_SOURCES_COLUMNS = ("path", "inode", "mtime_ns", "size", "run_id", "bad")
+
+
+def _columns(con: sqlite3.Connection, table: str) -> tuple[str, ...]:
+    return tuple(row[1] for row in con.execute(f"PRAGMA table_info({table})"))
+
+
+def _stamp(st: os.stat_result) -> tuple[int, int, int]:
+    # every atomic rewrite is a new inode, so a rewrite within one mtime tick is seen too
+    return st.st_ino, st.st_mtime_ns, st.st_size
+
+
+def _is_current(con: sqlite3.Connection) -> bool:
+    return _columns(con, "runs") == _COLUMNS and _columns(con, "sources") == _SOURCES_COLUMNS
+
+
+@dataclass(frozen=True)
+class IndexSync:
+    """What bringing the index up to date did."""
+
+    indexed: int  # runs in the index now
+    updated: tuple[str, ...]  # run ids (re)read from new or changed files
+    removed: tuple[str, ...]  # run ids whose files are gone
+    bad: tuple[tuple[str, str], ...]  # (run directory, why) of the records skipped
 
 
 @dataclass(frozen=True)
@@ -72,34 +110,89 @@ class RecordStore:
     @contextlib.contextmanager
     def _db(self) -> Iterator[sqlite3.Connection]:
         self.root.mkdir(parents=True, exist_ok=True)
-        fresh = not self.db_path.exists()
         con = sqlite3.connect(self.db_path, timeout=10)
         try:
-            con.execute(
-                "CREATE TABLE IF NOT EXISTS runs (run_id TEXT PRIMARY KEY, serial TEXT,"
-                " procedure TEXT, status TEXT, started_at TEXT, ended_at TEXT, station TEXT,"
-                " parent_run TEXT, path TEXT, max_inc_err_deg REAL, max_tf_err_deg REAL,"
-                " max_az_err_deg REAL, cycle_time_s REAL, coefficients_crc INTEGER)"
-            )
-            con.execute("CREATE INDEX IF NOT EXISTS runs_serial ON runs(serial)")
-            if fresh:
-                self._fill(con)
+            if not _is_current(con):
+                self._rebuild(con)
             yield con
             con.commit()
         finally:
             con.close()
 
-    def _fill(self, con: sqlite3.Connection) -> None:
-        for run_json in sorted(self.root.glob("*/*/run.json")):
-            try:
-                record = json.loads(run_json.read_text(encoding="utf-8"))
-            except (OSError, json.JSONDecodeError):
-                continue  # a damaged record is left on disk for a person to inspect
-            if record.get("format") == RUN_FORMAT:
-                self._upsert(con, record, run_json.parent)
+    def _rebuild(self, con: sqlite3.Connection) -> None:
+        """A new index, or one from an older rig (derived data): built from the run.json
+        files, under the write lock so that two processes do not build it at once."""
+        con.execute("BEGIN IMMEDIATE")
+        if not _is_current(con):
+            con.execute("DROP TABLE IF EXISTS runs")
+            con.execute("DROP TABLE IF EXISTS sources")
+            con.execute(_RUNS_TABLE)
+            con.execute("CREATE INDEX runs_serial ON runs(serial)")
+            con.execute("CREATE INDEX runs_status ON runs(status)")
+            con.execute(_SOURCES_TABLE)
+            self._sync(con)
+        con.commit()
 
-    def _upsert(self, con: sqlite3.Connection, record: Mapping[str, Any], run_dir: Path) -> None:
+    def _sync(self, con: sqlite3.Connection) -> IndexSync:
+        """Make the index say what the run.json files say. A file whose inode, mtime and
+        size are those last indexed is not read again; a bad one is skipped, named, and its row (if
+        any) dropped; the rows of files that are gone are dropped."""
+        known = {
+            row[0]: row[1:]
+            for row in con.execute("SELECT path, inode, mtime_ns, size, run_id, bad FROM sources")
+        }
+        paths = dict(con.execute("SELECT run_id, path FROM runs"))
+        seen: set[str] = set()
+        updated: list[str] = []
+        bad: list[tuple[str, str]] = []
+        for run_json in sorted(self.root.glob("*/*/run.json")):
+            run_dir = run_json.parent
+            rel = run_dir.relative_to(self.root).as_posix()
+            try:
+                st = run_json.stat()
+            except OSError:
+                continue  # it went while we looked
+            seen.add(rel)
+            stamp = _stamp(st)
+            previous = known.get(rel)
+            if previous is not None and previous[:3] == stamp:
+                if previous[4] is not None:
+                    bad.append((rel, previous[4]))
+                continue
+            try:
+                record = read_run(run_json, run_dir=run_dir)
+                other = paths.get(record["run_id"])
+                if other not in (None, rel) and (self.root / other / "run.json").exists():
+                    stamp = (None, None, None)  # looked at again until the duplicate is gone
+                    raise BadRecord(f"{run_json}: run {record['run_id']} is also in {other}/")
+            except BadRecord as exc:
+                con.execute("DELETE FROM runs WHERE path = ?", (rel,))
+                con.execute(
+                    "INSERT OR REPLACE INTO sources VALUES (?, ?, ?, ?, NULL, ?)",
+                    (rel, *stamp, str(exc)),
+                )
+                bad.append((rel, str(exc)))
+                continue
+            self._upsert(con, record, run_dir, stamp)
+            paths[record["run_id"]] = rel
+            updated.append(record["run_id"])
+        removed = []
+        for rel in set(known) - seen:
+            removed += [r for (r,) in con.execute("SELECT run_id FROM runs WHERE path = ?", (rel,))]
+            con.execute("DELETE FROM runs WHERE path = ?", (rel,))
+            con.execute("DELETE FROM sources WHERE path = ?", (rel,))
+        count = con.execute("SELECT COUNT(*) FROM runs").fetchone()[0]
+        return IndexSync(count, tuple(updated), tuple(sorted(removed)), tuple(bad))
+
+    def _upsert(
+        self,
+        con: sqlite3.Connection,
+        record: Mapping[str, Any],
+        run_dir: Path,
+        stamp: tuple[int | None, int | None, int | None],
+    ) -> None:
         summary = record.get("summary") or {}
+        rel = run_dir.relative_to(self.root).as_posix()
         row = {
             "run_id": record["run_id"],
             "serial": (record.get("probe") or {}).get("serial"),
@@ -109,7 +202,7 @@ class RecordStore:
             "ended_at": record.get("ended_at"),
             "station": (record.get("station") or {}).get("name"),
             "parent_run": record.get("parent_run"),
-            "path": str(run_dir.relative_to(self.root)),
+            "path": rel,
             **{k: summary.get(k) for k in _COLUMNS[9:]},
         }
         con.execute(
@@ -117,22 +210,44 @@ class RecordStore:
             f" VALUES ({', '.join('?' * len(_COLUMNS))})",
             [row[c] for c in _COLUMNS],
         )
+        con.execute(
+            "INSERT OR REPLACE INTO sources VALUES (?, ?, ?, ?, ?, NULL)",
+            (rel, *stamp, row["run_id"]),
+        )
 
     def index(self, record: Mapping[str, Any], run_dir: Path) -> None:
+        """Index a record just written to ``run_dir``/run.json."""
+        stamp = _stamp((run_dir / "run.json").stat())
         with self._db() as con:
-            self._upsert(con, record, run_dir)
+            self._upsert(con, record, run_dir, stamp)
+
+    def sync(self) -> IndexSync:
+        """Bring the index up to date with the files (see ``_sync``)."""
+        with self._db() as con:
+            con.execute("BEGIN IMMEDIATE")
+            return self._sync(con)
 
     def reindex(self) -> int:
         """Rebuild the index from the run.json files; returns the number of runs."""
         with self._db() as con:
+            con.execute("BEGIN IMMEDIATE")
             con.execute("DELETE FROM runs")
-            self._fill(con)
-            return con.execute("SELECT COUNT(*) FROM runs").fetchone()[0]
+            con.execute("DELETE FROM sources")
+            return self._sync(con).indexed
+
+    def skipped(self) -> list[tuple[str, str]]:
+        """The records the index skipped: (run directory, why)."""
+        if not self.db_path.exists():
+            return []
+        with self._db() as con:
+            return list(
+                con.execute("SELECT path, bad FROM sources WHERE bad IS NOT NULL ORDER BY path")
+            )
 
     def list(
         self, serial: str | None = None, status: str | None = None, limit: int = 100
     ) -> list[RunSummary]:
-        query, args = "SELECT * FROM runs WHERE 1=1", []
+        query, args = f"SELECT {', '.join(_COLUMNS)} FROM runs WHERE 1=1", []
         if serial is not None:
             query += " AND serial = ?"
             args.append(validate_serial(serial, "--serial"))
@@ -158,12 +273,9 @@ class RecordStore:
         return self.root / row[0]
 
     def load(self, run_id: str) -> dict[str, Any]:
-        """The run.json of a run."""
-        path = self.find(run_id) / "run.json"
-        try:
-            return json.loads(path.read_text(encoding="utf-8"))
-        except (OSError, json.JSONDecodeError) as exc:
-            raise BadInput(f"{path}: cannot read the run record ({exc})") from exc
+        """The run.json of a run, checked (``BadRecord`` if it is damaged)."""
+        run_dir = self.find(run_id)
+        return read_run(run_dir / "run.json", run_dir=run_dir)
 
     # -------------------------------------------------------------- runs
 

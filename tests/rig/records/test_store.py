@@ -16,6 +16,7 @@ def _record(run_id, serial="PR-000001", status="pass", started="2026-12-13T10:00
         "started_at": started,
         "probe": {"serial": serial} if serial else None,
         "station": {"name": "sim"},
+        "steps": [],
         "summary": {"max_inc_err_deg": 0.01, "cycle_time_s": 120.0},
     }
 
@@ -93,6 +94,7 @@ def test_atomic_write_replaces_whole_file(tmp_path: Path):
     write_atomic(p, "new")
     assert p.read_text() == "new"
     assert [q.name for q in tmp_path.iterdir()] == ["x.json"]  # no temp files left
+    assert p.stat().st_mode & 0o777 == 0o644  # records are read by other people
 
 
 def test_reading_never_creates_the_records_root(tmp_path: Path):

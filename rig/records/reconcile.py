@@ -1,0 +1,201 @@
+"""Reconcile the records with what happened while nobody was looking.
+
+A run's process can die without closing its record (SIGKILL, a crash, a power cut): its
+run.json then says ``running`` for ever, and the index may lag the file it was about to
+follow. The next process that takes the station lock (`rig eol`, `rig run`, `rig serve`)
+calls ``reconcile`` before anything else. Holding the lock proves that no run of this
+station is in progress any more, so every run still ``running`` lost its holder: it
+becomes ``interrupted``, with what its files show (the step it was in, whether a write to
+the probe's EEPROM had begun, the poses captured). When the probe of such a run is in the
+fixture, ``check_probe`` adds what its active calibration block is now.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+from collections.abc import Sequence
+from dataclasses import dataclass
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+from rig.devices import Probe
+from rig.records.files import utc_now, write_atomic
+from rig.records.record import BadRecord, read_run
+from rig.records.store import IndexSync, RecordStore
+from rig.report import render
+
+CAPTURE_FILES = ("captures.csv", "validation.csv")
+_LIMIT = 1_000_000
+
+
+@dataclass(frozen=True)
+class Interrupted:
+    run_id: str
+    serial: str | None
+    procedure: str
+    step: str | None  # the step in progress when it stopped (None: between steps)
+    write_began: bool  # a write step began and did not end: the EEPROM may have changed
+    run_dir: Path
+
+    def note(self) -> str:
+        where = f"in step {self.step}" if self.step else "between steps"
+        text = (
+            f"run {self.run_id} ({self.procedure}, probe {self.serial or 'unidentified'}) "
+            f"never ended ({where}): recorded as interrupted"
+        )
+        if self.write_began:
+            text += "; its write to the probe had begun: check the probe's active calibration"
+        return text
+
+
+@dataclass(frozen=True)
+class Reconciliation:
+    interrupted: tuple[Interrupted, ...]
+    index: IndexSync
+
+    def notes(self) -> list[str]:
+        """What a person should hear about, one line each."""
+        lines = [r.note() for r in self.interrupted]
+        lines += [f"record skipped: {reason}" for _, reason in self.index.bad]
+        return lines
+
+
+def reconcile(store: RecordStore, by: str) -> Reconciliation:
+    """Bring the index up to date with the files, then close every run left ``running``
+    as ``interrupted``. Call it only while holding the station lock. ``by`` names who
+    found them (`rig eol`, `rig serve`)."""
+    if not store.root.is_dir():
+        return Reconciliation((), IndexSync(0, (), (), ()))
+    index = store.sync()
+    found = []
+    for row in store.list(status="running", limit=_LIMIT):
+        run_dir = store.root / row.path
+        try:
+            record = read_run(run_dir / "run.json", run_dir=run_dir)
+        except BadRecord:
+            continue  # it changed since the sync; the next start looks again
+        if record["status"] == "running":
+            found.append(_close(store, record, run_dir, by))
+    return Reconciliation(tuple(found), index)
+
+
+def _close(store: RecordStore, record: dict[str, Any], run_dir: Path, by: str) -> Interrupted:
+    now = utc_now()
+    last_written = datetime.fromtimestamp((run_dir / "run.json").stat().st_mtime, UTC)
+    found = (
+        f"the run stopped without ending (killed, crashed or lost power); {by} found it at {now}"
+    )
+    step = None
+    for s in record["steps"]:
+        if s["status"] == "running":
+            step = s["name"]
+            s["status"] = "interrupted"
+            s["error"] = {"type": "Interrupted", "message": found}
+    write_began = any(
+        s["name"] == "write" and s["status"] == "interrupted" for s in record["steps"]
+    )
+    record["status"] = "interrupted"
+    message = found + (f", in step {step}" if step else ", between steps")
+    if write_began:
+        message += "; its write to the probe's EEPROM had begun"
+    record["error"] = {"type": "Interrupted", "message": message}
+    record["interrupted"] = {
+        "found_at": now,
+        "found_by": by,
+        "last_written_at": _iso(last_written),
+        "step": step,
+        "write_step": "began, did not end" if write_began else _write_state(record),
+        "captured_poses": {
+            name: _rows(run_dir / name) for name in CAPTURE_FILES if (run_dir / name).exists()
+        },
+        "files": sorted(p.name for p in run_dir.iterdir() if not p.name.startswith(".")),
+    }
+    _save(store, record, run_dir)
+    return Interrupted(
+        record["run_id"],
+        (record.get("probe") or {}).get("serial"),
+        record["procedure"],
+        step,
+        write_began,
+        run_dir,
+    )
+
+
+def check_probe(
+    store: RecordStore, interrupted: Sequence[Interrupted], probe: Probe, by: str
+) -> list[str]:
+    """For the interrupted runs of the probe in the fixture, record what its active
+    calibration block is now against the one it had when the run identified it. Returns a
+    line per run for the person at the station."""
+    serial = probe.identify().serial
+    mine = [r for r in interrupted if r.serial == serial]
+    if not mine:
+        return []
+    active = probe.read_active_calibration()
+    now_crc = f"0x{active.crc:08X}"
+    lines = []
+    for r in mine:
+        try:
+            record = read_run(r.run_dir / "run.json", run_dir=r.run_dir)
+        except BadRecord:
+            continue
+        before = next(
+            (
+                (s.get("data") or {}).get("active_crc")
+                for s in record["steps"]
+                if s["name"] == "identify" and s["status"] == "pass"
+            ),
+            None,
+        )
+        if before is None:
+            note = f"probe {serial} has the calibration {now_crc} active now"
+        elif before == now_crc:
+            note = f"probe {serial} still has the calibration it had before the run ({now_crc})"
+        else:
+            note = (
+                f"probe {serial} has another calibration active ({now_crc}) than before the "
+                f"run ({before})"
+            )
+        record.setdefault("interrupted", {})["probe_after"] = {
+            "checked_at": utc_now(),
+            "checked_by": by,
+            "active_slot": active.slot,
+            "active_sequence": active.sequence,
+            "active_crc": now_crc,
+            "crc_before_run": before,
+            "same_as_before": None if before is None else before == now_crc,
+            "note": note,
+        }
+        _save(store, record, r.run_dir)
+        lines.append(f"run {r.run_id}: {note}")
+    return lines
+
+
+def _write_state(record: dict[str, Any]) -> str:
+    ended = [s["status"] for s in record["steps"] if s["name"] == "write"]
+    return f"ended: {ended[-1]}" if ended else "not begun"
+
+
+def _save(store: RecordStore, record: dict[str, Any], run_dir: Path) -> None:
+    """The report redrawn with the verdict, then the record and its index row."""
+    coefficients = None
+    with contextlib.suppress(OSError, ValueError, RecursionError):  # drawn without them
+        coefficients = json.loads((run_dir / "coefficients.json").read_text(encoding="utf-8"))
+    try:
+        write_atomic(run_dir / "report.html", render(record, coefficients))
+        record["report"] = "report.html"
+    except Exception as exc:  # the record matters more than its report
+        record.setdefault("warnings", []).append(f"report not written: {exc}")
+    write_atomic(run_dir / "run.json", json.dumps(record, indent=2, default=str) + "\n")
+    store.index(record, run_dir)
+
+
+def _rows(path: Path) -> int:
+    with path.open("rb") as f:
+        return max(sum(1 for line in f if line.strip()) - 1, 0)  # less the header
+
+
+def _iso(t: datetime) -> str:
+    return t.isoformat(timespec="milliseconds").replace("+00:00", "Z")

@@ -1,0 +1,269 @@
+"""Reconciling the records on the next start: runs a killed process left ``running`` become
+``interrupted`` with what their files show, the index follows the files, and bad records
+are skipped and named without losing the good ones (issue 12, item 3 and finding M4)."""
+
+import json
+import signal
+import subprocess
+import sys
+import time
+
+from rig.config import StationConfig
+from rig.records import RecordStore, check_probe, new_run_id, reconcile, write_atomic
+from rig.station import open_station
+
+RIG = [sys.executable, "-m", "rig"]
+
+
+def _record(run_id, serial="PR-000001", status="pass", steps=(), started="2026-12-13T10:00Z"):
+    return {
+        "format": "rig-run/1",
+        "run_id": run_id,
+        "procedure": "eol",
+        "status": status,
+        "started_at": started,
+        "ended_at": None,
+        "probe": {"serial": serial} if serial else None,
+        "station": {"name": "sim"},
+        "steps": [{"name": n, "status": s, "measurements": [], "data": d} for n, s, d in steps],
+        "summary": {"max_inc_err_deg": 0.01},
+        "error": None,
+    }
+
+
+def _store_with(tmp_path, *records) -> RecordStore:
+    store = RecordStore(tmp_path)
+    for record in records:
+        files = store.new_run(record)
+        files.bind_serial((record.get("probe") or {}).get("serial"))
+        files.save()
+    return store
+
+
+def _run_json(store, run_id):
+    return json.loads((store.find(run_id) / "run.json").read_text())
+
+
+# ------------------------------------------------------------------ the index follows files
+
+
+def test_the_index_follows_a_run_json_written_after_its_last_index_update(tmp_path):
+    # a SIGKILL between writing run.json and updating runs.db leaves them disagreeing
+    record = _record(new_run_id(), status="running")
+    store = _store_with(tmp_path, record)
+    run_dir = store.find(record["run_id"])
+    write_atomic(run_dir / "run.json", json.dumps({**record, "status": "pass"}))
+    assert store.list()[0].status == "running"  # the index alone does not know
+    sync = store.sync()
+    assert sync.updated == (record["run_id"],)
+    assert [r.status for r in store.list()] == ["pass"]
+    assert store.sync().updated == ()  # unchanged files are not read again
+
+
+def test_the_index_drops_runs_whose_files_are_gone(tmp_path):
+    a, b = _record(new_run_id()), _record(new_run_id(), serial="PR-000002")
+    store = _store_with(tmp_path, a, b)
+    (store.find(b["run_id"]) / "run.json").unlink()
+    assert store.sync().removed == (b["run_id"],)
+    assert [r.run_id for r in store.list()] == [a["run_id"]]
+
+
+def test_an_index_of_an_older_layout_is_rebuilt_from_the_files(tmp_path):
+    import sqlite3
+
+    record = _record(new_run_id())
+    store = _store_with(tmp_path, record)
+    with sqlite3.connect(store.db_path) as con:
+        con.execute("DROP TABLE sources")
+        con.execute("UPDATE runs SET status = 'fail'")
+    assert [(r.run_id, r.status) for r in store.list()] == [(record["run_id"], "pass")]
+
+
+# ------------------------------------------------------------------ bad records (M4)
+
+
+def _bad_files():
+    deep = "[" * 100_000 + "]" * 100_000
+    return {
+        "format-only": '{"format": "rig-run/1"}',
+        "nested": '{"format": "rig-run/1", "x": ' + deep + "}",
+        "huge": '{"format": "rig-run/1", "pad": "' + "x" * (17 * 1024 * 1024) + '"}',
+        "not-json": '{"format": "rig-run/1", ',
+        "not-utf8": b'{"format": "rig-run/1", "procedure": "\xff"}',
+        "digits": '{"format": "rig-run/1", "n": ' + "9" * 5000 + "}",
+        "array": "[1, 2, 3]",
+    }
+
+
+def test_bad_records_are_skipped_and_named_and_the_good_ones_kept(tmp_path):
+    good = [_record(new_run_id()), _record(new_run_id(), serial="PR-000002")]
+    store = _store_with(tmp_path, *good)
+    for name, content in _bad_files().items():
+        path = tmp_path / "PR-000009" / f"bad-{name}"
+        path.mkdir(parents=True)
+        (path / "run.json").write_bytes(content if isinstance(content, bytes) else content.encode())
+    wrong_types = _record(new_run_id(), serial="PR-000003")
+    wrong_types["summary"]["max_inc_err_deg"] = "0.01"
+    _store_with(tmp_path, wrong_types)  # indexed as written; its next reading refuses it
+    (store.find(wrong_types["run_id"]) / "run.json").write_text(json.dumps(wrong_types))
+    misfiled = _record(new_run_id(), serial="PR-000004")
+    (tmp_path / "PR-000005" / misfiled["run_id"]).mkdir(parents=True)
+    (tmp_path / "PR-000005" / misfiled["run_id"] / "run.json").write_text(json.dumps(misfiled))
+
+    assert store.reindex() == 2
+    assert {r.run_id for r in store.list()} == {r["run_id"] for r in good}
+    reasons = dict(store.skipped())
+    assert len(reasons) == len(_bad_files()) + 2
+    assert "run_id is missing" in reasons["PR-000009/bad-format-only"]
+    assert "nested" in reasons["PR-000009/bad-nested"]
+    assert "MiB" in reasons["PR-000009/bad-huge"]
+    assert "not valid JSON" in reasons["PR-000009/bad-not-json"]
+    assert "not UTF-8" in reasons["PR-000009/bad-not-utf8"]
+    assert "not valid JSON" in reasons["PR-000009/bad-digits"]
+    assert "expected a JSON object" in reasons["PR-000009/bad-array"]
+    assert "max_inc_err_deg is '0.01'" in reasons[f"PR-000003/{wrong_types['run_id']}"]
+    assert "filed under PR-000005/" in reasons[f"PR-000005/{misfiled['run_id']}"]
+    for path, reason in reasons.items():
+        assert reason.startswith(str(tmp_path / path / "run.json"))  # names the file
+    # a fresh index (runs.db lost) comes back with the same good runs
+    store.db_path.unlink()
+    assert {r.run_id for r in store.list()} == {r["run_id"] for r in good}
+
+
+def test_a_copied_run_directory_is_a_duplicate_not_a_second_run(tmp_path):
+    record = _record(new_run_id())
+    store = _store_with(tmp_path, record)
+    copy = tmp_path / "PR-000001" / "copy"
+    copy.mkdir()
+    (copy / "run.json").write_text(json.dumps(record))  # also its id mismatches the folder
+    assert store.sync().bad[0][0] == "PR-000001/copy"
+    assert [r.path for r in store.list()] == [f"PR-000001/{record['run_id']}"]
+
+
+def test_rig_runs_list_shows_the_good_runs_and_names_the_bad(tmp_path):
+    station = tmp_path / "station.toml"
+    station.write_text('records_dir = "runs"\n')
+    good = _record(new_run_id())
+    _store_with(tmp_path / "runs", good)
+    bad = tmp_path / "runs" / "PR-000001" / "20261213-100000-abcdef"
+    bad.mkdir()
+    (bad / "run.json").write_text('{"format": "rig-run/1"}')
+    RecordStore(tmp_path / "runs").sync()
+    out = subprocess.run([*RIG, "runs", "list", "--json", "--station", str(station)],
+                         capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    assert [r["run_id"] for r in json.loads(out.stdout)] == [good["run_id"]]
+    assert "record skipped" in out.stderr and "20261213-100000-abcdef" in out.stderr
+
+
+# ------------------------------------------------------------------ interrupted runs
+
+
+def test_a_run_left_running_becomes_interrupted_with_what_its_files_show(tmp_path):
+    record = _record(new_run_id(), status="running", steps=[
+        ("identify", "pass", {"active_crc": "0x00000000"}), ("capture", "running", {})])
+    other = _record(new_run_id(), serial="PR-000002")
+    store = _store_with(tmp_path, record, other)
+    run_dir = store.find(record["run_id"])
+    (run_dir / "captures.csv").write_text("pose,acc_x\nC01,1\nC02,2\nC03,3\n")
+
+    found = reconcile(store, by="rig eol")
+
+    (r,) = found.interrupted
+    assert (r.run_id, r.step, r.write_began) == (record["run_id"], "capture", False)
+    doc = _run_json(store, record["run_id"])
+    assert doc["status"] == "interrupted"
+    assert [s["status"] for s in doc["steps"]] == ["pass", "interrupted"]
+    assert doc["error"]["type"] == "Interrupted" and "in step capture" in doc["error"]["message"]
+    info = doc["interrupted"]
+    assert info["found_by"] == "rig eol" and info["step"] == "capture"
+    assert info["captured_poses"] == {"captures.csv": 3}
+    assert info["write_step"] == "not begun"
+    assert "INTERRUPTED" in (run_dir / "report.html").read_text()
+    assert {row.run_id: row.status for row in store.list()} == {
+        record["run_id"]: "interrupted", other["run_id"]: "pass"}
+    assert "recorded as interrupted" in found.notes()[0]
+    assert reconcile(store, by="rig eol").interrupted == ()  # once only
+    assert _run_json(store, other["run_id"])["status"] == "pass"  # ended runs untouched
+
+
+def test_a_write_that_began_is_said_and_the_probe_active_block_recorded(tmp_path):
+    config = StationConfig(records_dir=tmp_path)
+    with open_station(config, sim=True, stand=False) as st:
+        serial = st.probe.identify().serial
+        crc_now = f"0x{st.probe.read_active_calibration().crc:08X}"
+        steps = [("identify", "pass", {"active_crc": crc_now}), ("verify", "pass", {}),
+                 ("write", "running", {})]
+        same = _record(new_run_id(), serial=serial, status="running", steps=steps)
+        steps = [("identify", "pass", {"active_crc": "0x12345678"}), ("write", "running", {})]
+        changed = _record(new_run_id(), serial=serial, status="running", steps=steps)
+        elsewhere = _record(new_run_id(), serial="PR-000777", status="running")
+        store = _store_with(tmp_path, same, changed, elsewhere)
+
+        found = reconcile(store, by="rig eol")
+        assert {r.run_id: r.write_began for r in found.interrupted} == {
+            same["run_id"]: True, changed["run_id"]: True, elsewhere["run_id"]: False}
+        assert "its write to the probe had begun" in " ".join(found.notes())
+        lines = check_probe(store, found.interrupted, st.probe, "rig eol")
+
+    assert len(lines) == 2  # not the run of the probe that is not in the fixture
+    after = _run_json(store, same["run_id"])["interrupted"]["probe_after"]
+    assert after["same_as_before"] is True and after["active_crc"] == crc_now
+    assert "still has the calibration it had before" in after["note"]
+    after = _run_json(store, changed["run_id"])["interrupted"]["probe_after"]
+    assert after["same_as_before"] is False and after["crc_before_run"] == "0x12345678"
+    assert _run_json(store, same["run_id"])["interrupted"]["write_step"] == "began, did not end"
+    assert "probe_after" not in _run_json(store, elsewhere["run_id"])["interrupted"]
+
+
+def _wait_for(predicate, what, timeout_s=60.0):
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        found = predicate()
+        if found:
+            return found
+        time.sleep(0.05)
+    raise AssertionError(f"timed out waiting for {what}")
+
+
+def test_a_killed_eol_is_interrupted_at_the_next_start_with_the_probe_checked(tmp_path):
+    proc = subprocess.Popen([*RIG, "eol", "--sim", "--json"], cwd=tmp_path,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+    def two_poses():
+        found = list(tmp_path.glob("runs/PR-*/*/captures.csv"))
+        return found[0] if found and found[0].read_text().count("\n") >= 3 else None
+
+    try:
+        captures = _wait_for(two_poses, "two captured poses")
+    finally:
+        proc.send_signal(signal.SIGKILL)
+        proc.communicate(timeout=60)
+    run_dir = captures.parent
+    assert json.loads((run_dir / "run.json").read_text())["status"] == "running"
+
+    out = subprocess.run([*RIG, "run", "identify", "--sim", "--json"], cwd=tmp_path,
+                         capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert f"run {run_dir.name} (eol, probe PR-000123) never ended (in step capture)" in out.stderr
+    assert "still has the calibration it had before the run" in out.stderr
+    doc = json.loads((run_dir / "run.json").read_text())
+    assert doc["status"] == "interrupted"
+    assert doc["interrupted"]["captured_poses"]["captures.csv"] >= 2
+    assert doc["interrupted"]["probe_after"]["same_as_before"] is True
+    listed = subprocess.run([*RIG, "runs", "list", "--verdict", "interrupted", "--json"],
+                            cwd=tmp_path, capture_output=True, text=True, timeout=60)
+    assert [r["run_id"] for r in json.loads(listed.stdout)] == [run_dir.name]
+
+
+def test_the_daemon_reconciles_when_it_starts(tmp_path):
+    from rig.daemon import StationService
+
+    record = _record(new_run_id(), status="running", steps=[("capture", "running", {})])
+    store = _store_with(tmp_path, record)
+    service = StationService(StationConfig(records_dir=tmp_path), sim=True)
+    service.start()
+    try:
+        assert _run_json(store, record["run_id"])["interrupted"]["found_by"] == "rig serve"
+    finally:
+        service.close()
