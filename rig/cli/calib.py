@@ -17,6 +17,7 @@ import typer
 from rich import box
 from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 from rich.table import Table
+from rich.text import Text
 
 from calib import bench as calib_bench
 from calib import qc
@@ -29,12 +30,15 @@ from rig.captures import Captures, read_captures
 from rig.cli.common import (
     JSON_OPTION,
     STATION_OPTION,
+    cell,
     command_group,
     console,
     err_console,
     exits_on_error,
     load_station,
     print_json,
+    say,
+    text,
 )
 from rig.devices import validate_serial
 from rig.errors import BadInput
@@ -153,63 +157,67 @@ def _print_fit(
     fit = c.fit
     normalised = c.reference.total_field_ut is None
     mag_unit = "unit field" if normalised else "µT"
-    title = f"{c.method} calibration of {captures.source} ({len(captures)} poses)"
+    title = text("{} calibration of {} ({} poses)", c.method, captures.source, len(captures))
     table = Table("", "x", "y", "z", title=title, title_justify="left", box=box.SIMPLE_HEAD)
     se = fit.get("standard_errors") or {}
     for name, cal in (("accelerometer", c.accelerometer), ("magnetometer", c.magnetometer)):
         d = decomposition[name]
         unit = "g" if name == "accelerometer" else mag_unit
-        table.add_row(f"[bold]{name}[/]")
-        table.add_row("  bias (counts)", *(f"{b:+.2f}" for b in cal.bias))
+        rows = [("  bias (counts)", *(f"{b:+.2f}" for b in cal.bias))]
         if name in se:
-            table.add_row("  bias std. error (counts)", *(f"{b:.3f}" for b in se[name]["bias"]))
-        table.add_row(f"  sensitivity (counts/{unit})", *(f"{k:.3f}" for k in d.sensitivity))
+            rows.append(("  bias std. error (counts)", *(f"{b:.3f}" for b in se[name]["bias"])))
+        rows.append((f"  sensitivity (counts/{unit})", *(f"{k:.3f}" for k in d.sensitivity)))
         if name == "accelerometer" or not normalised:
             errors = d.scale_error(nominal[name])
-            table.add_row(
-                f"  scale vs nominal {nominal[name]:g} (%)", *(f"{100 * e:+.3f}" for e in errors)
+            rows.append(
+                (f"  scale vs nominal {nominal[name]:g} (%)", *(f"{100 * e:+.3f}" for e in errors))
             )
         a, b, g = d.nonorthogonality_deg
-        table.add_row("  non-orthogonality (°)", f"α {a:+.4f}", f"β {b:+.4f}", f"γ {g:+.4f}")
-        table.add_row(
-            "  misalignment (°, rotation vector)", *(f"{m:+.4f}" for m in d.misalignment_deg)
+        rows.append(("  non-orthogonality (°)", f"α {a:+.4f}", f"β {b:+.4f}", f"γ {g:+.4f}"))
+        rows.append(
+            ("  misalignment (°, rotation vector)", *(f"{m:+.4f}" for m in d.misalignment_deg))
         )
+        table.add_row(text("[bold]{}[/]", name))
+        for row in rows:
+            table.add_row(*map(cell, row))
     console.print(table)
 
     r = fit["residuals"]
     res = Table("at the calibration poses", "rms", "max", title_justify="left")
-    res.add_row("INC error (°)", _fmt(r["rms_inc_err_deg"]), _fmt(r["max_inc_err_deg"]))
-    res.add_row("TF error (°)", _fmt(r["rms_tf_err_deg"]), _fmt(r["max_tf_err_deg"]))
-    res.add_row("AZ error (°)", _fmt(r["rms_az_err_deg"]), _fmt(r["max_az_err_deg"]))
-    res.add_row("| |G| − 1 | (g)", "", _fmt(r["max_gravity_err_g"], ".2e"))
-    res.add_row("| |B| − F | / F", "", _fmt(r["max_field_err_fraction"], ".2e"))
-    res.add_row("dip deviation (°)", "", _fmt(r["max_dip_err_deg"]))
+    for row in (
+        ("INC error (°)", _fmt(r["rms_inc_err_deg"]), _fmt(r["max_inc_err_deg"])),
+        ("TF error (°)", _fmt(r["rms_tf_err_deg"]), _fmt(r["max_tf_err_deg"])),
+        ("AZ error (°)", _fmt(r["rms_az_err_deg"]), _fmt(r["max_az_err_deg"])),
+        ("| |G| − 1 | (g)", "", _fmt(r["max_gravity_err_g"], ".2e")),
+        ("| |B| − F | / F", "", _fmt(r["max_field_err_fraction"], ".2e")),
+        ("dip deviation (°)", "", _fmt(r["max_dip_err_deg"])),
+    ):
+        res.add_row(*map(cell, row))
     console.print(res)
 
     d = fit["dip"]
     se_text = f" ± {d['se_deg']:.4f}" if "se_deg" in d else ""
     field = "normalised" if normalised else f"{c.reference.total_field_ut:g} µT"
-    console.print(
-        f"dip {d['value_deg']:.4f}°{se_text} ({d['source']}; the data alone: "
-        f"{d['from_data_deg']:.4f}°), total field {field}"
+    say(
+        "dip {}°{} ({}; the data alone: {}°), total field {}", f"{d['value_deg']:.4f}", se_text,
+        d["source"], f"{d['from_data_deg']:.4f}", field,
     )
     g = fit["geometry"]
-    console.print(
-        "geometry: spread "
-        + ", ".join(f"{n} {g[n]['spread']:.2f}" for n in ("accelerometer", "magnetometer"))
-        + "; quadric margin "
-        + ", ".join(f"{n} {g[n]['quadric_margin']:.2f}" for n in ("accelerometer", "magnetometer"))
+    say(
+        "geometry: spread {}; quadric margin {}",
+        ", ".join(f"{n} {g[n]['spread']:.2f}" for n in ("accelerometer", "magnetometer")),
+        ", ".join(f"{n} {g[n]['quadric_margin']:.2f}" for n in ("accelerometer", "magnetometer")),
     )
     if "refinement" in fit:
         ref = fit["refinement"]
         chi2 = ref["reduced_chi2"]
-        console.print(
-            f"joint refinement: {ref['iterations']} evaluations, condition number "
-            f"{ref['condition_number']:.3g}, reduced χ² accelerometer "
-            f"{chi2['accelerometer']:.3g}, magnetometer {chi2['magnetometer']:.3g}"
-            + ("" if any(ref["weighted"].values()) else " (unweighted: no std columns)")
+        say(
+            "joint refinement: {} evaluations, condition number {}, reduced χ² accelerometer "
+            "{}, magnetometer {}{}", ref["iterations"], f"{ref['condition_number']:.3g}",
+            f"{chi2['accelerometer']:.3g}", f"{chi2['magnetometer']:.3g}",
+            "" if any(ref["weighted"].values()) else " (unweighted: no std columns)",
         )
-    console.print(f"wrote [bold]{out}[/]")
+    say("wrote [bold]{}[/]", out)
 
 
 # ---------------------------------------------------------------- check
@@ -289,47 +297,47 @@ def _print_check(result: qc.CheckResult, captures: Captures, coefficients: Path)
         "Δ|B|\n%",
         "Δdip°",
         "",
-        title=f"{captures.source} with {coefficients}",
+        title=text("{} with {}", captures.source, coefficients),
         title_justify="left",
         box=box.SIMPLE_HEAD,
         collapse_padding=True,
         pad_edge=False,
     )
 
-    def cell(value: float, limit: float, spec: str = "+.3f", scale: float = 1.0) -> str:
+    def error(value: float, limit: float, spec: str = "+.3f", scale: float = 1.0) -> Text:
         if np.isnan(value):
-            return "[dim]skip[/]"
-        text = format(value * scale, spec)
-        return f"[red]{text}[/]" if abs(value) > limit else text
+            return text("[dim]skip[/]")
+        return text("[red]{}[/]" if abs(value) > limit else "{}", format(value * scale, spec))
 
     for i, pid in enumerate(result.pose_ids):
         az, inc, tf = result.poses_deg[i]
         field = e.field_err[i] / (total if total is not None else 1.0)
         table.add_row(
-            pid,
-            f"{az:.1f}",
-            f"{inc:.1f}",
-            f"{tf:.1f}",
-            cell(e.inc_err_deg[i], lim.inclination_deg),
-            cell(e.tf_err_deg[i], lim.toolface_deg),
-            cell(e.az_err_deg[i], lim.azimuth_deg),
-            cell(e.gravity_err_g[i], lim.gravity_g, "+.2f", 1e3),
-            cell(field, lim.field_fraction, "+.3f", 100.0),
-            cell(e.dip_err_deg[i], lim.dip_deg, "+.3f"),
-            "[green]ok[/]" if result.pose_pass[i] else "[red]FAIL[/]",
+            cell(pid),
+            cell(f"{az:.1f}"),
+            cell(f"{inc:.1f}"),
+            cell(f"{tf:.1f}"),
+            error(e.inc_err_deg[i], lim.inclination_deg),
+            error(e.tf_err_deg[i], lim.toolface_deg),
+            error(e.az_err_deg[i], lim.azimuth_deg),
+            error(e.gravity_err_g[i], lim.gravity_g, "+.2f", 1e3),
+            error(field, lim.field_fraction, "+.3f", 100.0),
+            error(e.dip_err_deg[i], lim.dip_deg, "+.3f"),
+            text("[green]ok[/]" if result.pose_pass[i] else "[red]FAIL[/]"),
         )
     console.print(table)
-    console.print(
-        f"max |error|: INC {_fmt(result.max_abs('inc_err_deg'))}° (±{lim.inclination_deg:g}), "
-        f"TF {_fmt(result.max_abs('tf_err_deg'))}° (±{lim.toolface_deg:g}), "
-        f"AZ {_fmt(result.max_abs('az_err_deg'))}° (±{lim.azimuth_deg:g}); TF and AZ checked "
-        f"up to |INC| {lim.toolface_max_inclination_deg:g}° and "
-        f"{lim.azimuth_max_inclination_deg:g}°"
+    say(
+        "max |error|: INC {}° (±{}), TF {}° (±{}), AZ {}° (±{}); TF and AZ checked up to "
+        "|INC| {}° and {}°",
+        _fmt(result.max_abs("inc_err_deg")), f"{lim.inclination_deg:g}",
+        _fmt(result.max_abs("tf_err_deg")), f"{lim.toolface_deg:g}",
+        _fmt(result.max_abs("az_err_deg")), f"{lim.azimuth_deg:g}",
+        f"{lim.toolface_max_inclination_deg:g}", f"{lim.azimuth_max_inclination_deg:g}",
     )
     for line in result.failures:
-        console.print(f"[red]{line}[/]", highlight=False)
+        say("[red]{}[/]", line)
     colour = "green" if result.passed else "red"
-    console.print(f"verdict: [bold {colour}]{result.verdict.upper()}[/]")
+    say(f"verdict: [bold {colour}]{{}}[/]", result.verdict.upper())
 
 
 # ---------------------------------------------------------------- bench
@@ -409,12 +417,13 @@ def _print_bench(
     result: calib_bench.BenchResult, source: str, n_timing: int, timings: dict[str, float]
 ) -> None:
     s = result.settings
-    console.print(
-        f"{s.probes} simulated probes (seed {s.seed}), calibrated on {result.poses} poses "
-        f"({source}), scored on {result.validation_poses} validation poses; noise per pose "
-        f"{s.acc_noise_g * 1e3:g} mg and {100 * s.mag_noise_fraction:g} % of the "
-        f"{s.total_field_ut:g} µT field, dip {s.dip_deg:g}° (estimated by the fits); "
-        f"TF and AZ scored up to |INC| {s.azimuth_max_inclination_deg:g}°"
+    say(
+        "{} simulated probes (seed {}), calibrated on {} poses ({}), scored on {} validation "
+        "poses; noise per pose {} mg and {} % of the {} µT field, dip {}° (estimated by the "
+        "fits); TF and AZ scored up to |INC| {}°",
+        s.probes, s.seed, result.poses, source, result.validation_poses,
+        f"{s.acc_noise_g * 1e3:g}", f"{100 * s.mag_noise_fraction:g}", f"{s.total_field_ut:g}",
+        f"{s.dip_deg:g}", f"{s.azimuth_max_inclination_deg:g}",
     )
     table = Table(
         "method",
@@ -436,7 +445,7 @@ def _print_bench(
         crb = {"inc": (m.crb_inc_rms_deg, m.inc_ratio), "az": (m.crb_az_rms_deg, m.az_ratio)}
         for key, stats in (("inc", m.inc), ("tf", m.tf), ("az", m.az)):
             bound, ratio = crb.get(key, (None, None))
-            table.add_row(
+            table.add_row(*map(cell, (
                 m.method if key == "inc" else "",
                 key.upper(),
                 _fmt(stats.median),
@@ -446,14 +455,12 @@ def _print_bench(
                 _fmt(bound),
                 _fmt(ratio, ".2f"),
                 _fmt(m.noise_free_max_deg[key], ".1e"),
-            )
+            )))
         table.add_section()
     console.print(table)
     for m in result.methods:
         if m.refused:
-            console.print(f"[yellow]{m.method}: {m.refused} fit(s) refused[/]")
+            say("[yellow]{}: {} fit(s) refused[/]", m.method, m.refused)
         for line in m.refusals:
-            console.print(f"[yellow]{m.method} refused[/] {line}", highlight=False)
-    console.print(
-        f"fit of {n_timing} captures: " + ", ".join(f"{k} {v:.3f} s" for k, v in timings.items())
-    )
+            say("[yellow]{} refused[/] {}", m.method, line)
+    say("fit of {} captures: {}", n_timing, ", ".join(f"{k} {v:.3f} s" for k, v in timings.items()))

@@ -18,12 +18,15 @@ from calib.frames import Pose, wrap_deg
 from rig.cli.common import (
     JSON_OPTION,
     STATION_OPTION,
+    cell,
     command_group,
     console,
     err_console,
     exits_on_error,
     load_station,
     print_json,
+    say,
+    text,
 )
 from rig.clock import Clock, WallClock
 from rig.config import StationConfig
@@ -98,9 +101,9 @@ def check_stand(config: StationConfig, clock: Clock) -> dict[str, Any]:
 
 def print_stand(s: dict[str, Any]) -> None:
     if "error" in s:
-        console.print(f"[bold]stand[/]  {s['endpoint']}  [red]{s['error']}[/]", highlight=False)
+        say("[bold]stand[/]  {}  [red]{}[/]", s["endpoint"], s["error"])
         return
-    state = ", ".join(
+    state = ", ".join(  # our own markup only
         [
             "ready" if s["ready"] else "[red]not ready[/]",
             "moving" if s["moving"] else "not moving",
@@ -110,21 +113,18 @@ def print_stand(s: dict[str, Any]) -> None:
             "heartbeat ticking" if s["heartbeat"] == "ticking" else "[red]heartbeat stopped[/]",
         ]
     )
-    console.print(
-        f"[bold]stand[/]  {s['endpoint']}  map {s['map']}  firmware {s['firmware']}  {state}",
-        highlight=False,
-    )
+    say(f"[bold]stand[/]  {{}}  map {{}}  firmware {{}}  {state}", s["endpoint"], s["map"],
+        s["firmware"])
     table = Table("axis", "position", "homed", "in position", "moving", "limits", "alarm")
     for a in s["axes"]:
         limits = " ".join(n for n, on in (("+", a["limit_pos"]), ("−", a["limit_neg"])) if on)
-        alarm = f"[red]{a['alarm_code']} {a['alarm']}[/]" if a["alarm_code"] or a["alarm"] else "—"
+        alarm = (
+            text("[red]{} {}[/]", a["alarm_code"], a["alarm"])
+            if a["alarm_code"] or a["alarm"] else cell("—")
+        )
         table.add_row(
-            a["name"],
-            f"{a['position_deg']:.3f}°",
-            _yes(a["homed"]),
-            _yes(a["in_position"]),
-            _yes(a["moving"]),
-            limits or "—",
+            *map(cell, (a["name"], f"{a['position_deg']:.3f}°", _yes(a["homed"]),
+                        _yes(a["in_position"]), _yes(a["moving"]), limits or "—")),
             alarm,
         )
     console.print(table)
@@ -157,19 +157,17 @@ def check_probe(config: StationConfig, clock: Clock) -> dict[str, Any]:
 
 def print_probe(p: dict[str, Any]) -> None:
     if "error" in p:
-        console.print(f"[bold]probe[/]  {p['endpoint']}  [red]{p['error']}[/]", highlight=False)
+        say("[bold]probe[/]  {}  [red]{}[/]", p["endpoint"], p["error"])
         return
     c = p["calibration"]
     calibration = (
-        f"calibration slot {c['slot']}, sequence {c['sequence']}, CRC {c['crc']}"
+        text("calibration slot {}, sequence {}, CRC {}", c["slot"], c["sequence"], c["crc"])
         if c["slot"] != "none"
-        else "[yellow]no calibration[/]"
+        else text("[yellow]no calibration[/]")
     )
-    console.print(
-        f"[bold]probe[/]  {p['endpoint']}  {p['serial']}  {p['device_name']} firmware "
-        f"{p['firmware']}  {p['sample_rate_hz']} Hz  {calibration}",
-        highlight=False,
-    )
+    line = text("[bold]probe[/]  {}  {}  {} firmware {}  {} Hz  ", p["endpoint"], p["serial"],
+                p["device_name"], p["firmware"], p["sample_rate_hz"])
+    console.print(line.append_text(calibration), highlight=False)
 
 
 def _yes(flag: bool) -> str:
@@ -207,29 +205,23 @@ def exercise(
         print_json(result)
         return
     s = result
-    console.print(
-        f"[bold]stand[/]  {s['endpoint']}  {s['moves']} moves in {s['clock_s']:.1f} s "
-        f"(clock; {s['wall_s']:.1f} s wall), homing {s['homing_s']:.1f} s",
-        highlight=False,
+    say(
+        "[bold]stand[/]  {}  {} moves in {} s (clock; {} s wall), homing {} s", s["endpoint"],
+        s["moves"], f"{s['clock_s']:.1f}", f"{s['wall_s']:.1f}", f"{s['homing_s']:.1f}",
     )
-    table = Table("", "mean", "max")
-    table.add_row("move time, s", f"{s['move_s']['mean']:.2f}", f"{s['move_s']['max']:.2f}")
-    table.add_row(
-        "requests per move",
-        f"{s['requests_per_move']['mean']:.1f}",
-        f"{s['requests_per_move']['max']}",
-    )
-    table.add_row(
-        "read-back − target, mdeg",
-        f"{s['readback_error_mdeg']['mean']:.1f}",
-        f"{s['readback_error_mdeg']['max']:.1f}",
-    )
+    rows = [
+        ("move time, s", f"{s['move_s']['mean']:.2f}", f"{s['move_s']['max']:.2f}"),
+        ("requests per move", f"{s['requests_per_move']['mean']:.1f}",
+         f"{s['requests_per_move']['max']}"),
+        ("read-back − target, mdeg", f"{s['readback_error_mdeg']['mean']:.1f}",
+         f"{s['readback_error_mdeg']['max']:.1f}"),
+    ]
     if "true_error_mdeg" in s:
-        table.add_row(
-            "true − target, mdeg (sim)",
-            f"{s['true_error_mdeg']['mean']:.1f}",
-            f"{s['true_error_mdeg']['max']:.1f}",
-        )
+        rows.append(("true − target, mdeg (sim)", f"{s['true_error_mdeg']['mean']:.1f}",
+                     f"{s['true_error_mdeg']['max']:.1f}"))
+    table = Table("", "mean", "max")
+    for row in rows:
+        table.add_row(*map(cell, row))
     console.print(table)
 
 

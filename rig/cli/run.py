@@ -14,19 +14,24 @@ from pathlib import Path
 from typing import Any
 
 import typer
+from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 from rich.table import Table
+from rich.text import Text
 
 import procedures
 from calib.fit import METHODS
 from rig.cli.common import (
     JSON_OPTION,
     STATION_OPTION,
+    cell,
     console,
     err_console,
     exits_on_error,
     load_station,
     print_json,
+    say,
+    text,
 )
 from rig.config import StationConfig
 from rig.devices import validate_serial
@@ -60,7 +65,7 @@ def cancel_on_signals() -> Iterator[threading.Event]:
         if cancel.is_set():
             raise KeyboardInterrupt
         cancel.set()
-        err_console.print(f"[yellow]{signal.Signals(signum).name}: aborting the run safely…[/]")
+        say("[yellow]{}: aborting the run safely…[/]", signal.Signals(signum).name, err=True)
 
     previous = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
@@ -73,10 +78,11 @@ def cancel_on_signals() -> Iterator[threading.Event]:
 class ProgressView:
     """Shows the runner's events: a bar per capture (pose k of n, time left), step lines."""
 
-    def __init__(self) -> None:
+    def __init__(self, console: Console = err_console) -> None:
         self.progress = Progress(
-            TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
-            TextColumn("{task.fields[pose]}"), TimeRemainingColumn(), console=err_console,
+            TextColumn("{task.description}", markup=False), BarColumn(), MofNCompleteColumn(),
+            TextColumn("{task.fields[pose]}", markup=False), TimeRemainingColumn(),
+            console=console,
             transient=False,
         )
         self.tasks: dict[str, Any] = {}
@@ -91,13 +97,17 @@ class ProgressView:
                 )
             self.progress.update(task, completed=data["k"], pose=data["pose"])
         elif event.kind == "step_started":
-            self.progress.console.print(f"[bold]▶ {data['step']}[/]")
+            self.print(text("[bold]▶ {}[/]", data["step"]))
         elif event.kind == "step_ended" and data["status"] != "pass":
             colour = "yellow" if data["status"] == "aborted" else "red"
             reason = (data.get("error") or {}).get("message", "")
-            self.progress.console.print(f"[{colour}]  {data['step']}: {data['status']}[/] {reason}")
+            line = text(f"[{colour}]  {{}}: {{}}[/] {{}}", data["step"], data["status"], reason)
+            self.print(line)
         elif event.kind == "message":
-            self.progress.console.print(f"  {data['text']}")
+            self.print(text("  {}", data["text"]))
+
+    def print(self, line: Text) -> None:
+        self.progress.console.print(line, highlight=False)
 
 
 def _with_probe_interface(config: StationConfig, interface: str | None) -> StationConfig:
@@ -157,12 +167,12 @@ def _result_json(result: RunResult, wall_s: float) -> dict[str, Any]:
 def _print_result(result: RunResult, config: StationConfig, wall_s: float) -> None:
     doc = _result_json(result, wall_s)
     colour = {"pass": "green", "fail": "red", "error": "red", "aborted": "yellow"}[result.status]
-    console.print(
-        f"[bold {colour}]{result.status.upper()}[/]  {doc['procedure']}  probe "
-        f"{doc['serial'] or 'unidentified'}  run {result.run_id}"
+    say(
+        f"[bold {colour}]{{}}[/]  {{}}  probe {{}}  run {{}}",
+        result.status.upper(), doc["procedure"], doc["serial"] or "unidentified", result.run_id,
     )
     if result.error:
-        console.print(f"[{colour}]{result.error}[/]")
+        say(f"[{colour}]{{}}[/]", result.error)
     limits = config.limits
     table = Table("", "max error", "limit", show_header=True, box=None)
     for name, key, limit in (
@@ -172,17 +182,21 @@ def _print_result(result: RunResult, config: StationConfig, wall_s: float) -> No
     ):
         if doc[key] is not None:
             ok = doc[key] <= limit
-            table.add_row(name, f"[{'green' if ok else 'red'}]{doc[key]:.4f}°[/]", f"±{limit:g}°")
+            table.add_row(
+                name, text(f"[{'green' if ok else 'red'}]{{}}°[/]", f"{doc[key]:.4f}"),
+                cell(f"±{limit:g}°"),
+            )
     if table.row_count:
         console.print(table)
     if doc["cycle_time_s"] is not None:
         where = ", ".join(f"{k} {v:.1f} s" for k, v in (doc["timing_s"] or {}).items())
-        console.print(f"cycle time {doc['cycle_time_s']:.1f} s ({where}); wall {wall_s:.1f} s")
+        say("cycle time {} s ({}); wall {} s", f"{doc['cycle_time_s']:.1f}", where, f"{wall_s:.1f}")
     if result.record["procedure"] in ("eol", "write"):
         written = (f"written, CRC 0x{doc['coefficients_crc']:08X}" if doc["coefficients_written"]
                    else "NOT written: the probe keeps its previous calibration")
-        console.print(f"coefficients {written}")
-    console.print(f"record {result.run_dir}\nreport {doc['report']}")
+        say("coefficients {}", written)
+    say("record {}", result.run_dir)
+    say("report {}", doc["report"])
 
 
 def eol(
@@ -250,5 +264,6 @@ def list_procedures(as_json: bool = JSON_OPTION) -> None:
     table = Table("procedure", "what it does", "devices", "--run")
     for r in rows:
         devices = " + ".join(d for d in ("stand", "probe") if r[d]) or "none"
-        table.add_row(r["name"], r["summary"], devices, "required" if r["needs_run"] else "")
+        table.add_row(*map(cell, (r["name"], r["summary"], devices,
+                                  "required" if r["needs_run"] else "")))
     console.print(table)

@@ -12,11 +12,14 @@ from rich.table import Table
 from rig.cli.common import (
     JSON_OPTION,
     STATION_OPTION,
+    cell,
     command_group,
     console,
     exits_on_error,
     load_station,
     print_json,
+    say,
+    text,
 )
 from rig.records import RecordStore
 from rig.runner import RUN_STATUSES
@@ -53,7 +56,7 @@ def list_runs(
         return
     # the run id starts with its UTC date and time, so it is the "started" column too
     table = Table(
-        title=f"runs in {config.records_dir}",
+        title=text("runs in {}", config.records_dir),
         box=box.SIMPLE_HEAD,
         pad_edge=False,
         collapse_padding=True,
@@ -65,8 +68,10 @@ def list_runs(
     for r in rows:
         colour = _COLOURS.get(r.status, "default")
         table.add_row(
-            r.run_id, r.serial or "—", r.procedure, f"[{colour}]{r.status}[/]",
-            _fmt(r.max_inc_err_deg), _fmt(r.max_az_err_deg), _fmt(r.cycle_time_s, 1),
+            cell(r.run_id), cell(r.serial or "—"), cell(r.procedure),
+            text(f"[{colour}]{{}}[/]", r.status),
+            *map(cell, (_fmt(r.max_inc_err_deg), _fmt(r.max_az_err_deg),
+                        _fmt(r.cycle_time_s, 1))),
         )
     console.print(table)
 
@@ -87,12 +92,12 @@ def show_run(
         print_json({**record, "run_dir": str(run_dir)})
         return
     probe = (record.get("probe") or {}).get("serial", "unidentified")
-    console.print(f"[bold]{record['run_id']}[/]  {record['procedure']}  probe {probe}  "
-                  f"[bold]{record['status'].upper()}[/]")
+    say("[bold]{}[/]  {}  probe {}  [bold]{}[/]", record["run_id"], record["procedure"], probe,
+        str(record["status"]).upper())
     if record.get("parent_run"):
-        console.print(f"from run {record['parent_run']}")
+        say("from run {}", record["parent_run"])
     if record.get("error"):
-        console.print(f"[red]{record['error']['type']}: {record['error']['message']}[/]")
+        say("[red]{}: {}[/]", record["error"].get("type"), record["error"].get("message"))
     table = Table("step", "status", "s")
     table.add_column("measurement", no_wrap=True)
     for name in ("value", "limits", ""):
@@ -103,14 +108,14 @@ def show_run(
             first = i == 0
             limits = "" if m is None or (m["low"] is None and m["high"] is None) else (
                 f"{_fmt(m['low'], 4)} … {_fmt(m['high'], 4)}")
-            table.add_row(
+            table.add_row(*map(cell, (
                 step["name"] if first else "", step["status"] if first else "",
                 _fmt(step.get("duration_s"), 1) if first else "",
                 "" if m is None else m["name"],
                 "" if m is None else (f"{m['value']:.4g}" if isinstance(m["value"], float)
                                       else str(m["value"])),
                 limits, "" if m is None or m["outcome"] == "info" else m["outcome"],
-            )
+            )))
     console.print(table)
     for name in sorted(p.name for p in run_dir.iterdir()):
-        console.print(f"  {run_dir / name}")
+        say("  {}", run_dir / name)

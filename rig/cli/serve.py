@@ -14,7 +14,7 @@ from pathlib import Path
 import typer
 import uvicorn
 
-from rig.cli.common import STATION_OPTION, err_console, exits_on_error, load_station
+from rig.cli.common import STATION_OPTION, exits_on_error, load_station, say
 from rig.daemon import StationService, create_app
 from rig.daemon.auth import check_bind, is_loopback, resolve_token
 from rig.errors import BadInput
@@ -111,12 +111,10 @@ def serve(
             "auto start on" if service.auto_start else "auto start off",
             "token required to change anything" if token else "no token (loopback only)",
         ]
-        err_console.print("; ".join(notes), highlight=False)
+        say("{}", "; ".join(notes), err=True)
         if token is None and is_loopback(host):
-            err_console.print(
-                "[yellow]anyone on this machine can start and abort runs: set RIG_TOKEN to "
-                "require a token[/]", highlight=False,
-            )
+            say("[yellow]anyone on this machine can start and abort runs: set RIG_TOKEN to "
+                "require a token[/]", err=True)
         server = DaemonServer(
             uvicorn.Config(create_app(service), log_level=log_level, lifespan="on"), service
         )

@@ -20,7 +20,7 @@ from typing import Any
 import typer
 
 from rig import config as station_config
-from rig.cli.common import JSON_OPTION, STATION_OPTION, err_console, exits_on_error, load_station
+from rig.cli.common import JSON_OPTION, STATION_OPTION, exits_on_error, load_station, say
 from rig.config import ProbeFaults, StandFaults, StationConfig
 from rig.devices import validate_serial
 from rig.sim.bench import SimBench
@@ -200,7 +200,8 @@ def _announce(bench: SimBench, config: StationConfig, faults: StandFaults, as_js
     sys.stdout.flush()
     probe = bench.probe
     in_process = getattr(probe, "can_interface", None) == "virtual"
-    err_console.print(
+    say(
+        "{}",
         f"simulated bench: {bench.stand.map.name} stand, device id "
         f"{config.stand.device_id}, time scale {bench.clock.scale:g}"
         + (f", faults {_describe(faults)}" if faults != StandFaults() else "")
@@ -208,7 +209,7 @@ def _announce(bench: SimBench, config: StationConfig, faults: StandFaults, as_js
         + (" (in this process only)" if in_process else "")
         + (f", faults {_describe(probe.faults)}" if probe.faults != ProbeFaults() else "")
         + "; Ctrl-C stops it",
-        highlight=False,
+        err=True,
     )
 
 
