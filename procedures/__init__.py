@@ -6,6 +6,7 @@ and whether it works on the artifacts of an earlier run (``--run RUN_ID``).
 
 from __future__ import annotations
 
+import contextlib
 import threading
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -21,10 +22,10 @@ from rig import runner
 from rig.clock import Clock, WallClock
 from rig.config import StationConfig
 from rig.devices import Probe
-from rig.errors import BadInput
+from rig.errors import BadInput, RigError
 from rig.records import Interrupted, RecordStore, check_probe, reconcile
 from rig.report import write_report
-from rig.runner import Context, EventSink, RunOptions, RunResult
+from rig.runner import Context, EventSink, Procedure, RunOptions, RunResult
 from rig.station import Station, open_station, station_lock
 
 
@@ -111,9 +112,11 @@ def execute(
     needs_stand, needs_probe = info.devices(options)
     store = RecordStore(config.records_dir)
 
-    def go(config: StationConfig, clock: Clock, st: Station | None) -> RunResult:
+    def go(
+        config: StationConfig, clock: Clock, st: Station | None, procedure: Procedure = info.run
+    ) -> RunResult:
         return runner.run(
-            info.run, options, config, clock, store,
+            procedure, options, config, clock, store,
             stand=st.stand if st and needs_stand else None,
             probe=st.probe if st and needs_probe else None,
             cancel=cancel, on_event=on_event, finalize=write_report,
@@ -128,10 +131,25 @@ def execute(
             note(line)
         if not (needs_stand or needs_probe):
             return go(config, WallClock(), None)
-        with open_station(config, sim=sim, stand=needs_stand, probe=needs_probe) as st:
+        with contextlib.ExitStack() as stack:
+            try:
+                st = stack.enter_context(
+                    open_station(config, sim=sim, stand=needs_stand, probe=needs_probe)
+                )
+            except (RigError, KeyboardInterrupt) as exc:
+                # every attempt is a record: one whose devices would not open says why
+                return go(config, WallClock(), None, _could_not_open(exc))
             if found.interrupted and st.probe is not None:
                 _check_probe(store, found.interrupted, st.probe, f"rig {info.name}", note)
             return go(st.config, st.clock, st)
+
+
+def _could_not_open(error: BaseException) -> Procedure:
+    def run(ctx: Context) -> None:
+        with ctx.step("open devices"):
+            raise error
+
+    return run
 
 
 def _check_probe(

@@ -164,7 +164,7 @@ def capture_pose_set(
     ensure_homed(ctx)
     n = len(pose_set)
     started = ctx.clock.now()
-    step.record["data"].update(pose_set=pose_set.name, source=pose_set.source, poses=n)
+    step.record["data"].update(pose_set=pose_set.name, source=pose_set.source, poses_planned=n)
     keep = ctx.config.capture.keep_samples
     with contextlib.ExitStack() as files:
         log = files.enter_context(CaptureLog(ctx.files.path(filename)))

@@ -13,6 +13,7 @@ import numpy as np
 
 from procedures.verify import coefficients_digest, run_coefficients
 from rig.errors import BadInput
+from rig.interrupts import critical
 from rig.runner import Context, Limit
 
 # The sanity reading is one sample at rest: |G| within 1 % of 1 g (its noise is 0.05 %).
@@ -49,13 +50,17 @@ def write(ctx: Context) -> None:
                 f"fixture is {serial}: nothing was written"
             )
         step.record["data"]["verified_in_run"] = verified[0]
-        report = probe.write_calibration(coefficients)
-        step.record["data"].update(
-            {k: v for k, v in dataclasses.asdict(report).items() if not k.endswith("crc")},
-            crc=f"0x{report.crc:08X}",
-            previous_crc=f"0x{report.previous_crc:08X}",
-        )
-        ctx.files.record["summary"].update(coefficients_written=True, coefficients_crc=report.crc)
+        # an interrupt waits until the probe and the record agree on what was written
+        with critical("writing the calibration into the probe's EEPROM"):
+            report = probe.write_calibration(coefficients)
+            step.record["data"].update(
+                {k: v for k, v in dataclasses.asdict(report).items() if not k.endswith("crc")},
+                crc=f"0x{report.crc:08X}",
+                previous_crc=f"0x{report.previous_crc:08X}",
+            )
+            ctx.files.record["summary"].update(
+                coefficients_written=True, coefficients_crc=report.crc
+            )
         gravity = float(np.linalg.norm(report.check_gravity_g))
         step.measure(
             "check_gravity_g", gravity, "g", Limit(1 - SANITY_GRAVITY_G, 1 + SANITY_GRAVITY_G)

@@ -152,7 +152,9 @@ def render(record: Mapping[str, Any], coefficients: Mapping[str, Any] | None = N
         ),
     ]
     verify = _step(record, "verify")
-    if verify and verify.get("data", {}).get("poses"):
+    poses = (verify or {}).get("data", {}).get("poses")
+    # a verify step that ended before its check (an error mid-capture) has no per-pose list
+    if isinstance(poses, list) and poses and all(isinstance(p, Mapping) for p in poses):
         out.append(_verification(verify["data"]))
     if summary:
         rows = [[_esc(k), _summary_value(k, v)] for k, v in summary.items()]

@@ -29,6 +29,7 @@ from rig.clock import Clock
 from rig.config import StationConfig
 from rig.devices import Probe, ProbeIdentity, Stand
 from rig.errors import Aborted, BadInput, RigError
+from rig.interrupts import critical, interruptible
 from rig.records import RUN_STATUSES as RUN_STATUSES  # re-exported: the records' statuses
 from rig.records import (
     RecordStore,
@@ -252,7 +253,8 @@ class Context:
                 status=status, ended_at=utc_now(), duration_s=round(self.clock.now() - started, 3)
             )
             step.record["data"] = json_safe(step.record["data"])
-            self.files.save()
+            with critical("saving the record"):
+                self.files.save()
             self.emit("step_ended", step=name, status=status, error=step.record["error"])
 
     @property
@@ -297,6 +299,27 @@ def run(
     """Run ``procedure`` and record it. Never raises for what happens inside the run: the
     outcome is in the result (and on disk). ``finalize`` runs after the procedure, whatever
     happened (the report writer)."""
+    # The record keeping is a critical section: an interrupt (a second Ctrl-C or
+    # SIGTERM) cuts the procedure, never the writing of run.json and the index, and the
+    # result is returned whatever comes meanwhile.
+    with critical("recording the run", interrupt_after=False):
+        return _run(procedure, options, config, clock, store, stand=stand, probe=probe,
+                    cancel=cancel, on_event=on_event, finalize=finalize)
+
+
+def _run(
+    procedure: Procedure,
+    options: RunOptions,
+    config: StationConfig,
+    clock: Clock,
+    store: RecordStore,
+    *,
+    stand: Stand | None,
+    probe: Probe | None,
+    cancel: threading.Event | None,
+    on_event: EventSink | None,
+    finalize: Callable[[Context], None] | None,
+) -> RunResult:
     parent = parent_dir = None
     if options.parent_run is not None:
         parent_dir = store.find(options.parent_run)
@@ -340,7 +363,8 @@ def run(
     status: str
     error: BaseException | None = None
     try:
-        procedure(ctx)
+        with interruptible():
+            procedure(ctx)
         status = "fail" if ctx.failed else "pass"
     except (Aborted, KeyboardInterrupt) as exc:
         status, error = "aborted", exc
@@ -376,6 +400,8 @@ def run(
         record["run_id"], status, exit_code, record, files.dir,  # type: ignore[arg-type]
         record["error"]["message"] if record["error"] else None,
     )
+
+
 
 
 def _make_safe(ctx: Context) -> None:

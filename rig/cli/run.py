@@ -35,6 +35,8 @@ from rig.cli.common import (
 )
 from rig.config import StationConfig
 from rig.devices import validate_serial
+from rig.errors import RigError
+from rig.interrupts import critical, interrupt
 from rig.records import validate_run_id
 from rig.runner import Event, RunOptions, RunResult
 
@@ -58,14 +60,18 @@ METHOD_OPTION = typer.Option(
 @contextlib.contextmanager
 def cancel_on_signals() -> Iterator[threading.Event]:
     """Ctrl-C and SIGTERM ask the run to abort safely (the stand is stopped, the run
-    recorded); a second Ctrl-C interrupts at once."""
+    recorded); a second one interrupts at once — except the EEPROM write and the record
+    keeping, which finish first (``rig.interrupts``)."""
     cancel = threading.Event()
 
     def handler(signum: int, frame: Any) -> None:
+        name = signal.Signals(signum).name
         if cancel.is_set():
-            raise KeyboardInterrupt
+            finishing = interrupt()  # raises KeyboardInterrupt unless it must wait
+            say("[yellow]{}: {} first…[/]", name, finishing, err=True)
+            return
         cancel.set()
-        say("[yellow]{}: aborting the run safely…[/]", signal.Signals(signum).name, err=True)
+        say("[yellow]{}: aborting the run safely…[/]", name, err=True)
 
     previous = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
@@ -127,22 +133,41 @@ def _check_method(method: str | None) -> str | None:
 def _launch(options: RunOptions, config: StationConfig, sim: bool, as_json: bool) -> None:
     started = time.monotonic()
     view = None if as_json else ProgressView()
-    with exits_on_error(), cancel_on_signals() as cancel:
-        if view is None:
-            result = procedures.execute(
-                options, config, sim=sim, cancel=cancel, on_note=_print_note
-            )
-        else:
-            with view.progress:
+    with cancel_on_signals() as cancel:
+        try:
+            if view is None:
                 result = procedures.execute(
-                    options, config, sim=sim, cancel=cancel, on_event=view, on_note=_print_note
+                    options, config, sim=sim, cancel=cancel, on_note=_print_note
                 )
-    wall_s = time.monotonic() - started
-    if as_json:
-        print_json(_result_json(result, wall_s))
-    else:
-        _print_result(result, config, wall_s)
+            else:
+                with view.progress:
+                    result = procedures.execute(
+                        options, config, sim=sim, cancel=cancel, on_event=view,
+                        on_note=_print_note,
+                    )
+        except RigError as exc:  # refused before a run began (options, a busy station)
+            if as_json:
+                print_json(_refusal_json(options, exc))
+                raise typer.Exit(exc.exit_code) from None
+            with exits_on_error():
+                raise
+        # the outcome is printed whole: the run is over, an interrupt now changes nothing
+        with critical("printing the outcome", interrupt_after=False):
+            wall_s = time.monotonic() - started
+            if as_json:
+                print_json(_result_json(result, wall_s))
+            else:
+                _print_result(result, config, wall_s)
     raise typer.Exit(result.exit_code)
+
+
+def _refusal_json(options: RunOptions, error: RigError) -> dict[str, Any]:
+    """The --json answer when no run began (no run id, nothing written)."""
+    return {
+        "run_id": None, "procedure": options.procedure, "serial": None, "verdict": "error",
+        "exit_code": error.exit_code, "error": str(error), "coefficients_written": False,
+        "parent_run": options.parent_run,
+    }
 
 
 def _print_note(line: str) -> None:

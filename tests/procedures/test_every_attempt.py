@@ -1,0 +1,64 @@
+"""Every attempt leaves a record, a report and a --json answer: a device that fails at
+open (issue 12.5), a verify that errors mid-capture (12.4), a refusal before any run."""
+
+import json
+import subprocess
+import sys
+
+from rig import report
+
+RIG = [sys.executable, "-m", "rig"]
+
+
+def rig(*args, cwd):
+    return subprocess.run([*RIG, *args], cwd=cwd, capture_output=True, text=True, timeout=180)
+
+
+def test_devices_that_fail_at_open_still_give_a_record_and_a_json_answer(tmp_path):
+    station = tmp_path / "station.toml"
+    station.write_text(
+        '[stand]\ntimeout_s = 0.05\nretries = 0\n'
+        "[sim.stand.faults]\nno_reply_every = 1\n"
+    )
+    out = rig("eol", "--sim", "--station", str(station), "--json", cwd=tmp_path)
+    assert out.returncode == 3, out.stderr
+    doc = json.loads(out.stdout)
+    assert doc["verdict"] == "error" and doc["exit_code"] == 3
+    assert "no answer" in doc["error"] and doc["coefficients_written"] is False
+    record = json.loads((tmp_path / doc["run_dir"] / "run.json").read_text())
+    assert record["status"] == "error" and record["run_id"] == doc["run_id"]
+    assert [s["name"] for s in record["steps"]] == ["open devices"]
+    assert (tmp_path / doc["report"]).exists()
+    listed = json.loads(rig("runs", "list", "--station", str(station), "--json",
+                            cwd=tmp_path).stdout)
+    assert [(r["run_id"], r["status"]) for r in listed] == [(doc["run_id"], "error")]
+
+
+def test_a_refusal_before_any_run_is_a_json_answer_too(tmp_path):
+    out = rig("run", "fit", "--json", cwd=tmp_path)
+    assert out.returncode == 2
+    doc = json.loads(out.stdout)
+    assert doc["run_id"] is None and doc["verdict"] == "error" and doc["exit_code"] == 2
+    assert "give --run RUN_ID" in doc["error"]
+
+
+def test_a_verify_that_errors_mid_capture_still_gets_its_report(tmp_path):
+    # the stand's emergency stop at move 25: after the 24 calibration poses, verify's first
+    station = tmp_path / "station.toml"
+    station.write_text("[sim.stand.faults]\nestop_on_move = 25\n")
+    out = rig("eol", "--sim", "--station", str(station), "--json", cwd=tmp_path)
+    doc = json.loads(out.stdout)
+    assert doc["verdict"] == "error", out.stderr
+    record = json.loads((tmp_path / doc["run_dir"] / "run.json").read_text())
+    assert record["steps"][-1]["name"] == "verify"
+    assert "warnings" not in record, record.get("warnings")
+    page = (tmp_path / doc["report"]).read_text()
+    assert "ERROR" in page and "verify" in page
+
+
+def test_the_report_of_an_old_record_with_a_pose_count_renders():
+    record = {"run_id": "20260101-000000-abcdef", "procedure": "eol", "status": "error",
+              "steps": [{"name": "verify", "status": "error", "data": {"poses": 16},
+                         "error": {"type": "StandError", "message": "emergency stop"}}],
+              "error": {"type": "StandError", "message": "emergency stop"}}
+    assert "emergency stop" in report.render(record)
