@@ -127,6 +127,16 @@ class CalibrationConfig:
     validation_poses: str = "validation"
 
 
+def _check_hosts(value: tuple[str, ...], path: str, where: str) -> None:
+    from rig.daemon.guard import normal_host
+
+    for i, host in enumerate(value):
+        if normal_host(host) is None:
+            raise ConfigError(
+                where, f"{path}[{i}]", f"expected a host name or an IP address, got {host!r}"
+            )
+
+
 @dataclass(frozen=True)
 class DaemonConfig:
     """`rig serve` (``[daemon]``)."""
@@ -134,6 +144,9 @@ class DaemonConfig:
     host: str = "127.0.0.1"
     port: int = field(default=8080, metadata=_range(0, 65535))
     token: str | None = None  # bearer token for requests that change anything
+    # the names and addresses clients reach the daemon by, besides loopback and `host`
+    # (a Host header naming anything else is refused: DNS rebinding)
+    allowed_hosts: tuple[str, ...] = field(default=(), metadata={"check": _check_hosts})
     auto_start: bool = False  # a probe newly seen in the fixture starts the EOL
     probe_poll_s: float = field(default=1.0, metadata=_range(0.05, 60))  # fixture look, idle
     sse_keepalive_s: float = field(default=15.0, metadata=_range(0.1, 300))  # event stream
@@ -307,6 +320,10 @@ def _value(hint: Any, value: Any, path: str, where: str, meta: Mapping[str, Any]
         return value
     if dataclasses.is_dataclass(hint):
         return _build(hint, value, path, where)
+    if origin is tuple and args[1:] == (...,):
+        if not isinstance(value, list):
+            raise ConfigError(where, path, f"expected an array, got {_kind(value)}")
+        return tuple(_value(args[0], v, f"{path}[{i}]", where, meta) for i, v in enumerate(value))
     if origin is dict:
         if not isinstance(value, Mapping):
             raise ConfigError(where, path, f"expected a table, got {_kind(value)}")

@@ -17,6 +17,7 @@ import uvicorn
 from rig.cli.common import STATION_OPTION, exits_on_error, load_station, say
 from rig.daemon import StationService, create_app
 from rig.daemon.auth import check_bind, is_loopback, resolve_token
+from rig.daemon.guard import allowed_hosts
 from rig.errors import BadInput
 
 LOG_LEVELS = ("critical", "error", "warning", "info", "debug")
@@ -110,13 +111,17 @@ def serve(
             f"records {config.records_dir}",
             "auto start on" if service.auto_start else "auto start off",
             "token required to change anything" if token else "no token (loopback only)",
+            "clients may name it "
+            + ", ".join(sorted(allowed_hosts(host, config.daemon.allowed_hosts))),
         ]
         say("{}", "; ".join(notes), err=True)
         if token is None and is_loopback(host):
             say("[yellow]anyone on this machine can start and abort runs: set RIG_TOKEN to "
                 "require a token[/]", err=True)
         server = DaemonServer(
-            uvicorn.Config(create_app(service), log_level=log_level, lifespan="on"), service
+            uvicorn.Config(create_app(service, listen_host=host), log_level=log_level,
+                           lifespan="on"),
+            service,
         )
         # uvicorn hands SIGTERM on after its shutdown; by then the station is closed and
         # the process ends normally (exit 0) instead of dying of the signal

@@ -20,7 +20,8 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
-from collections.abc import AsyncIterator
+import re
+from collections.abc import AsyncIterator, Mapping
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
@@ -38,7 +39,8 @@ from calib.fit import METHODS
 from rig import __version__
 from rig.daemon.auth import token_matches
 from rig.daemon.events import sse_stream
-from rig.daemon.service import DaemonError, NotFound, StationService, Unauthorized
+from rig.daemon.guard import Guard, allowed_hosts
+from rig.daemon.service import BadRequest, DaemonError, NotFound, StationService, Unauthorized
 from rig.devices import SERIAL_PATTERN
 from rig.errors import BadInput
 from rig.records import RUN_ID_PATTERN, validate_run_id
@@ -49,7 +51,11 @@ PAGE_POLICY = (
     "default-src 'self'; img-src 'self' data:; object-src 'none'; base-uri 'none'; "
     "frame-ancestors 'none'"
 )
-REPORT_POLICY = "default-src 'none'; style-src 'unsafe-inline'; img-src data:"
+REPORT_POLICY = (
+    "default-src 'none'; style-src 'unsafe-inline'; img-src data:; frame-ancestors 'none'"
+)
+EVENT_ID = re.compile(r"[0-9]{1,18}")  # ASCII digits (str.isdigit takes "²" and "١")
+MAX_ERRORS = 20  # validation errors answered per request
 BEARER = HTTPBearer(
     auto_error=False, description="The station token (RIG_TOKEN or [daemon] token)."
 )
@@ -161,10 +167,25 @@ def _message(errors: list[Any]) -> str:
     return "; ".join(parts)
 
 
-def create_app(service: StationService) -> FastAPI:
+def _clip(text: str, limit: int = 200) -> str:
+    return text if len(text) <= limit else f"{text[:limit]}… ({len(text)} characters)"
+
+
+def _without_input(error: Mapping[str, Any]) -> dict[str, Any]:
+    """A validation error as the client may see it: where, what, why — never the input
+    itself (which may be megabytes), and each part clipped."""
+    return {
+        "loc": [_clip(str(p), 64) if isinstance(p, str) else p for p in error.get("loc", ())][:8],
+        "msg": _clip(str(error.get("msg", "invalid"))),
+        "type": str(error.get("type", "")),
+    }
+
+
+def create_app(service: StationService, *, listen_host: str | None = None) -> FastAPI:
     """The application over ``service``; its lifespan starts the service (if the caller
     has not) and closes it on shutdown (the run aborted, the devices closed, the lock
-    released)."""
+    released). Requests pass ``rig.daemon.guard`` first: ``Host`` one of loopback,
+    ``listen_host`` (default ``[daemon] host``) and ``[daemon] allowed_hosts``."""
 
     @contextlib.asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
@@ -182,6 +203,15 @@ def create_app(service: StationService) -> FastAPI:
         docs_url=None,  # Swagger UI loads from a CDN; the line has no Internet
         redoc_url=None,
     )
+    daemon = service.config.daemon
+    app.add_middleware(
+        Guard,
+        hosts=allowed_hosts(listen_host or daemon.host, daemon.allowed_hosts),
+        token=lambda: service.token,
+    )
+
+    # The guard checks the token before the body is read; this declares it in the API
+    # description (and checks it again).
     def authorized(
         credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(BEARER)],
     ) -> None:
@@ -202,11 +232,14 @@ def create_app(service: StationService) -> FastAPI:
 
     @app.exception_handler(BadInput)
     async def _bad_input(request: Request, exc: BadInput) -> JSONResponse:
-        return JSONResponse({"detail": str(exc)}, status_code=422)
+        # where the records are on this machine is not the client's business
+        detail = str(exc).replace(str(service.store.root), "<records>")
+        return JSONResponse({"detail": detail}, status_code=422)
 
     @app.exception_handler(RequestValidationError)
     async def _invalid(request: Request, exc: RequestValidationError) -> JSONResponse:
-        errors = jsonable_encoder(exc.errors(), custom_encoder={Exception: str})
+        errors = [_without_input(e) for e in exc.errors()[:MAX_ERRORS]]
+        errors = jsonable_encoder(errors, custom_encoder={Exception: str})
         return JSONResponse({"detail": _message(errors), "errors": errors}, status_code=422)
 
     # ------------------------------------------------------------------ reading
@@ -253,7 +286,11 @@ def create_app(service: StationService) -> FastAPI:
     async def events(
         last_event_id: Annotated[str | None, Header()] = None,
     ) -> StreamingResponse:
-        last = int(last_event_id) if last_event_id and last_event_id.isdigit() else None
+        last = None
+        if last_event_id is not None:
+            if not EVENT_ID.fullmatch(last_event_id):
+                raise BadRequest("Last-Event-ID: expected the number of an event this daemon sent")
+            last = int(last_event_id)
         stream = sse_stream(
             service.hub, service.status, last, service.config.daemon.sse_keepalive_s
         )
@@ -299,9 +336,8 @@ def _run_dir(service: StationService, run_id: str) -> Path:
     """The run's directory from the index, refused if it would lie outside the records."""
     try:
         run_dir = service.store.find(run_id)
-    except BadInput as exc:
-        raise NotFound(str(exc)) from None
-    root = service.store.root.resolve()
-    if not run_dir.resolve().is_relative_to(root):
-        raise NotFound(f"run {run_id}: its index entry points outside {root}")
+    except BadInput:
+        raise NotFound(f"no run {run_id}") from None  # the records' path is not for clients
+    if not run_dir.resolve().is_relative_to(service.store.root.resolve()):
+        raise NotFound(f"run {run_id}: its index entry points outside the records")
     return run_dir

@@ -41,8 +41,8 @@ class Client:
     def request(self, conn, method: str, path: str, body: dict | None = None):
         headers = {"Authorization": f"Bearer {TOKEN}"}
         data = None
-        if body is not None:
-            data, headers["Content-Type"] = json.dumps(body).encode(), "application/json"
+        if method != "GET":
+            data, headers["Content-Type"] = json.dumps(body or {}).encode(), "application/json"
         conn.request(method, path, body=data, headers=headers)
         response = conn.getresponse()
         return response.status, json.loads(response.read() or b"null")

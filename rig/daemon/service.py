@@ -62,6 +62,10 @@ class DaemonError(Exception):
         self.extra = extra
 
 
+class BadRequest(DaemonError):
+    status_code = 400
+
+
 class Unauthorized(DaemonError):
     status_code = 401
 
@@ -334,8 +338,8 @@ class StationService:
                 return {**active.to_dict(), "status": "running", "steps": []}
         try:
             return self.store.load(run_id)
-        except RigError as exc:
-            raise NotFound(str(exc)) from None
+        except RigError:
+            raise NotFound(f"no run {run_id}") from None  # the records' path is not for clients
 
     # ------------------------------------------------------------ runs
 

@@ -1,8 +1,14 @@
 """Text from users, files and devices is data: every terminal path prints it literally
 (rich markup, emoji codes and control characters included), never interprets it."""
 
+import contextlib
 import io
 import json
+import signal
+import subprocess
+import sys
+import time
+import urllib.request
 
 import numpy as np
 import pytest
@@ -125,3 +131,30 @@ def test_runs_show_prints_a_record_literally(tmp_path):
     r = runner.invoke(app, ["runs", "show", "20260101-000000-abcdef", "--station", str(station)])
     assert r.exit_code == 0, r.output
     assert "[/x] [bold]no answer" in r.output and "[/m]" in r.output and "[/v]" in r.output
+
+
+def test_rig_serve_with_a_markup_station_name_starts_and_stops(tmp_path):
+    station = tmp_path / "station.toml"
+    station.write_text('name = "[/] [bold]x"\n')
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "rig", "serve", "--sim", "--port", "0", "--station", str(station)],
+        cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )
+    try:
+        url = proc.stdout.readline().split("listening on ")[1].strip()
+        notes = proc.stderr.readline()
+        while notes and "(simulated bench)" not in notes:
+            notes = proc.stderr.readline()
+        assert "station '[/] [bold]x' (simulated bench)" in notes
+        for _ in range(600):  # serving: it answers (and has its SIGTERM handler)
+            with contextlib.suppress(OSError):
+                status = json.loads(urllib.request.urlopen(url + "api/status", timeout=5).read())
+                break
+            time.sleep(0.05)
+        assert status["station"] == "[/] [bold]x"
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(60) == 0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(10)

@@ -25,6 +25,7 @@ with warnings.catch_warnings():
 
 TOKEN = "test-token-0123456789"
 AUTH = {"Authorization": f"Bearer {TOKEN}"}
+BASE = "http://127.0.0.1"  # the daemon answers only to the names it is reached by
 WAIT_S = 60.0  # wall: the longest anything here may take (an EOL is ~6 s)
 
 
@@ -47,7 +48,7 @@ def fast_config(tmp_path, stand_timeout_s=1.0, **daemon) -> StationConfig:
 @pytest.fixture
 def served(tmp_path):
     service = StationService(fast_config(tmp_path), sim=True, token=TOKEN)
-    with TestClient(create_app(service)) as client:
+    with TestClient(create_app(service), base_url=BASE) as client:
         yield service, client
 
 
@@ -55,7 +56,7 @@ def served(tmp_path):
 def idle(tmp_path_factory):
     """One daemon for the tests of requests it refuses (they change nothing)."""
     service = StationService(fast_config(tmp_path_factory.mktemp("idle")), sim=True, token=TOKEN)
-    with TestClient(create_app(service)) as client:
+    with TestClient(create_app(service), base_url=BASE) as client:
         yield service, client
 
 
@@ -175,7 +176,7 @@ def test_abort_mid_run_stops_the_stand_records_the_run_aborted_and_writes_nothin
         busy = client.post("/api/runs", json={"procedure": "identify"}, headers=AUTH)
         assert busy.status_code == 409
         assert run_id in busy.json()["detail"] and busy.json()["run_id"] == run_id
-        r = client.post(f"/api/runs/{run_id}/abort", headers=AUTH)
+        r = client.post(f"/api/runs/{run_id}/abort", json={}, headers=AUTH)
         assert r.status_code == 202 and r.json() == {"run_id": run_id, "status": "aborting"}
         ended = next(d for k, d in events if k == "run_ended")
     assert ended["data"]["status"] == "aborted"
@@ -190,9 +191,9 @@ def test_abort_mid_run_stops_the_stand_records_the_run_aborted_and_writes_nothin
     assert not eeprom.exists()  # the probe keeps the calibration it came with
     status = wait_for(client, lambda s: s["run"] is None, "the run to be finished")
     assert status["last_result"]["status"] == "aborted"
-    again = client.post(f"/api/runs/{run_id}/abort", headers=AUTH)
+    again = client.post(f"/api/runs/{run_id}/abort", json={}, headers=AUTH)
     assert again.status_code == 409 and "not running" in again.json()["detail"]
-    unknown = client.post("/api/runs/20200101-000000-abcdef/abort", headers=AUTH)
+    unknown = client.post("/api/runs/20200101-000000-abcdef/abort", json={}, headers=AUTH)
     assert unknown.status_code == 404
 
 
@@ -208,7 +209,7 @@ def test_a_run_that_needs_a_probe_is_refused_while_the_fixture_is_empty(idle):
 def quick_to_fail(tmp_path):
     """A daemon whose stand driver gives up quickly on a silent stand."""
     service = StationService(fast_config(tmp_path, stand_timeout_s=0.3), sim=True, token=TOKEN)
-    with TestClient(create_app(service)) as client:
+    with TestClient(create_app(service), base_url=BASE) as client:
         yield service, client
 
 
@@ -237,7 +238,7 @@ def test_after_a_device_error_the_status_says_why_and_the_next_run_reopens_the_d
         for kind, data in events:
             if kind == "progress" and data["data"]["step"] == "capture" and data["data"]["k"] >= 1:
                 break  # the stand moved a pose: it works again
-        client.post(f"/api/runs/{r.json()['run_id']}/abort", headers=AUTH)
+        client.post(f"/api/runs/{r.json()['run_id']}/abort", json={}, headers=AUTH)
         assert next(d for k, d in events if k == "run_ended")["data"]["status"] == "aborted"
     assert client.get("/api/status").json()["devices"]["stand"]["ok"] is True
 
@@ -255,7 +256,7 @@ def test_requests_that_change_anything_need_the_token(idle, headers):
     service, client = idle
     for path, body in [
         ("/api/runs", {"procedure": "eol"}),
-        ("/api/runs/20200101-000000-abcdef/abort", None),
+        ("/api/runs/20200101-000000-abcdef/abort", {}),
         ("/api/sim/probe", {"action": "insert"}),
     ]:
         r = client.post(path, json=body, headers=headers)
@@ -340,7 +341,7 @@ def test_the_simulator_refuses_a_second_probe_and_a_bad_serial(served):
 def test_the_station_is_locked_while_the_daemon_serves(tmp_path):
     config = fast_config(tmp_path)
     service = StationService(config, sim=True)
-    with TestClient(create_app(service)):
+    with TestClient(create_app(service), base_url=BASE):
         with (
             pytest.raises(StationBusy, match=r"in use by rig serve \(pid \d+"),
             station_lock(config, "rig eol"),
@@ -354,7 +355,7 @@ def test_the_station_is_locked_while_the_daemon_serves(tmp_path):
 
 def test_auto_start_runs_the_eol_once_per_insertion(tmp_path):
     service = StationService(fast_config(tmp_path), sim=True, token=TOKEN, auto_start=True)
-    with TestClient(create_app(service)) as client:
+    with TestClient(create_app(service), base_url=BASE) as client:
         wait_for(client, lambda s: s["state"] == "waiting-for-probe", "the empty fixture")
         with client.stream("GET", "/api/events") as stream:
             events = sse(stream)
@@ -378,7 +379,7 @@ def test_auto_start_runs_the_eol_once_per_insertion(tmp_path):
             client.post("/api/sim/probe", json={"action": "insert", "serial": "PR-000124"},
                         headers=AUTH)
             second = next(d for k, d in events if k == "run_started")
-            client.post(f"/api/runs/{second['run_id']}/abort", headers=AUTH)
+            client.post(f"/api/runs/{second['run_id']}/abort", json={}, headers=AUTH)
             assert next(d for k, d in events if k == "run_ended")["data"]["status"] == "aborted"
         assert client.get(f"/api/runs/{second['run_id']}").json()["options"][
             "expected_serial"] == "PR-000124"
@@ -437,7 +438,7 @@ def test_devices_that_cannot_be_opened_are_reported_and_runs_refused_with_why(tm
         ),
     )
     service = StationService(config, token=TOKEN)
-    with TestClient(create_app(service)) as client:
+    with TestClient(create_app(service), base_url=BASE) as client:
         status = client.get("/api/status").json()
         assert status["state"] == "device-error"
         assert "cannot connect to the stand" in status["devices"]["stand"]["error"]

@@ -1,0 +1,178 @@
+"""What every request to the daemon passes before the API sees it (a plain ASGI
+middleware, so nothing has been parsed yet):
+
+1. **Host.** The ``Host`` header must name the daemon as its clients reach it — loopback
+   (``localhost``, ``127.0.0.1``, ``::1``), the address it listens on, and the names in
+   ``[daemon] allowed_hosts`` — else 400. A web page elsewhere cannot then reach the
+   daemon through a name it made resolve to this machine (DNS rebinding).
+2. For every request that changes anything (any method but GET, HEAD and OPTIONS):
+   **the token** (when one is configured) before a byte of the body is read, else 401;
+   **``Content-Type: application/json``**, else 415 (a form or a ``text/plain`` POST that
+   a browser sends cross-origin without asking never qualifies); a body of at most
+   ``MAX_BODY_BYTES``, else 413 — read here, bounded, and handed on.
+3. Every answer gets ``X-Content-Type-Options: nosniff``, ``X-Frame-Options: DENY``,
+   ``Referrer-Policy: no-referrer`` and, unless the route set its own, a
+   ``Content-Security-Policy`` that allows nothing and no framing.
+"""
+
+from __future__ import annotations
+
+import ipaddress
+import json
+import re
+from collections.abc import Awaitable, Callable, Iterable, MutableMapping
+from typing import Any
+
+from rig.daemon.auth import token_matches
+
+Scope = MutableMapping[str, Any]
+Message = MutableMapping[str, Any]
+Receive = Callable[[], Awaitable[Message]]
+Send = Callable[[Message], Awaitable[None]]
+ASGIApp = Callable[[Scope, Receive, Send], Awaitable[None]]
+
+MAX_BODY_BYTES = 64 * 1024  # the largest request the API takes is a few hundred bytes
+READING = frozenset({"GET", "HEAD", "OPTIONS"})
+LOOPBACK_NAMES = ("localhost", "127.0.0.1", "::1")
+API_POLICY = "default-src 'none'; frame-ancestors 'none'"
+SECURITY_HEADERS = (
+    (b"x-content-type-options", b"nosniff"),
+    (b"x-frame-options", b"DENY"),
+    (b"referrer-policy", b"no-referrer"),
+)
+_NAME = re.compile(r"[a-z0-9]([a-z0-9-]{0,62}[a-z0-9])?(\.[a-z0-9]([a-z0-9-]{0,62}[a-z0-9])?)*")
+
+
+def normal_host(text: str) -> str | None:
+    """A host name or address in the one form ``Host`` headers are compared in (lower
+    case, no trailing dot, IPv6 compressed without brackets); None if it is neither."""
+    name = text.strip().lower().removesuffix(".")
+    if name.startswith("[") and name.endswith("]"):
+        name = name[1:-1]
+    try:
+        return str(ipaddress.ip_address(name))
+    except ValueError:
+        pass
+    return name if len(name) <= 253 and _NAME.fullmatch(name) else None
+
+
+def host_of(header: str | None) -> str | None:
+    """The host part of a ``Host`` header (``name``, ``name:port``, ``[v6]:port``)."""
+    m = re.fullmatch(r"(\[[^\]]*\]|[^:\[\]]*)(:\d{1,5})?", header or "")
+    return normal_host(m.group(1)) if m and m.group(1) else None
+
+
+def allowed_hosts(listen_host: str, configured: Iterable[str]) -> frozenset[str]:
+    """Loopback, the address the daemon listens on (unless it is a wildcard), and the
+    configured names."""
+    names = {*LOOPBACK_NAMES, *configured}
+    listen = normal_host(listen_host)
+    if listen is not None and listen not in ("0.0.0.0", "::"):
+        names.add(listen)
+    return frozenset(n for n in map(normal_host, names) if n is not None)
+
+
+def _bearer(authorization: str | None) -> str | None:
+    scheme, _, credentials = (authorization or "").partition(" ")
+    return credentials.strip() if scheme.lower() == "bearer" and credentials.strip() else None
+
+
+class Guard:
+    def __init__(
+        self, app: ASGIApp, *, hosts: frozenset[str], token: Callable[[], str | None],
+        max_body_bytes: int = MAX_BODY_BYTES,
+    ) -> None:
+        self.app, self.hosts, self.token, self.max_body_bytes = app, hosts, token, max_body_bytes
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        headers = {k.decode("latin-1"): v.decode("latin-1") for k, v in scope["headers"]}
+        send = _with_security_headers(send)
+        if host_of(headers.get("host")) not in self.hosts:
+            await _answer(send, 400, "this daemon is not reached by that name (Host header); "
+                          "add it to [daemon] allowed_hosts if it is one of the station's")
+            return
+        if scope["method"] not in READING:
+            refusal = self._refusal(headers)
+            if refusal is not None:
+                await _answer(send, *refusal)
+                return
+            body = await self._body(receive, headers)
+            if body is None:
+                await _answer(send, 413, f"a request body is at most {self.max_body_bytes} bytes")
+                return
+            receive = _replay(body, receive)
+        await self.app(scope, receive, send)
+
+    def _refusal(self, headers: dict[str, str]) -> tuple[int, str, dict[str, str]] | None:
+        token = self.token()
+        given = _bearer(headers.get("authorization"))
+        if token is not None and not token_matches(given, token):
+            message = ("this request needs the station token: Authorization: Bearer <token>"
+                       if given is None else "wrong token")
+            return 401, message, {"www-authenticate": "Bearer"}
+        media_type = headers.get("content-type", "").partition(";")[0].strip().lower()
+        if media_type != "application/json":
+            return 415, "a request that changes anything must be Content-Type: application/json", {}
+        length = headers.get("content-length")
+        if length is not None and not re.fullmatch(r"\d{1,18}", length.strip()):
+            return 400, "Content-Length is not a number", {}
+        if length is not None and int(length) > self.max_body_bytes:
+            return 413, f"a request body is at most {self.max_body_bytes} bytes", {}
+        return None
+
+    async def _body(self, receive: Receive, headers: dict[str, str]) -> bytes | None:
+        """The whole body, or None once it exceeds the limit (nothing more is read)."""
+        chunks, size = [], 0
+        while True:
+            message = await receive()
+            if message["type"] != "http.request":
+                break  # the client went away; the app sees an empty body and the disconnect
+            chunk = message.get("body", b"")
+            size += len(chunk)
+            if size > self.max_body_bytes:
+                return None
+            chunks.append(chunk)
+            if not message.get("more_body", False):
+                break
+        return b"".join(chunks)
+
+
+def _replay(body: bytes, receive: Receive) -> Receive:
+    """The body read already, then what the client does next (its disconnect)."""
+    sent = False
+
+    async def replay() -> Message:
+        nonlocal sent
+        if sent:
+            return await receive()
+        sent = True
+        return {"type": "http.request", "body": body, "more_body": False}
+
+    return replay
+
+
+def _with_security_headers(send: Send) -> Send:
+    async def wrapped(message: Message) -> None:
+        if message["type"] == "http.response.start":
+            headers = list(message.get("headers", []))
+            present = {k.lower() for k, _ in headers}
+            headers += [(k, v) for k, v in SECURITY_HEADERS if k not in present]
+            if b"content-security-policy" not in present:
+                headers.append((b"content-security-policy", API_POLICY.encode()))
+            message["headers"] = headers
+        await send(message)
+
+    return wrapped
+
+
+async def _answer(
+    send: Send, status: int, detail: str, extra: dict[str, str] | None = None
+) -> None:
+    body = json.dumps({"detail": detail}).encode()
+    headers = [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode())]
+    headers += [(k.encode(), v.encode()) for k, v in (extra or {}).items()]
+    await send({"type": "http.response.start", "status": status, "headers": headers})
+    await send({"type": "http.response.body", "body": body})
