@@ -18,6 +18,7 @@ from numpy.typing import NDArray
 
 from calib.frames import Pose
 from calib.model import ProbeCoefficients
+from calib.tour import StandKinematics
 from rig.errors import BadInput
 
 # ---------------------------------------------------------------- the stand (Movable)
@@ -64,6 +65,9 @@ class Stand(Protocol):
     def read_pose(self) -> Pose: ...
 
     def status(self) -> StandStatus: ...
+
+    def kinematics(self) -> StandKinematics:
+        """The axes' speed, acceleration and in-position settings and travel, for tours."""
 
     def stop(self) -> None:
         """Decelerate all axes to a stop (safe to call at any time, also when idle)."""

@@ -42,15 +42,13 @@ from calib import frames
 from rig.clock import Clock
 from rig.config import SimStandConfig, StandFaults
 from rig.sim.world import World
-from rig.stand.map import RS3, AxisMap, StandMap
+from rig.stand.map import RS3, RS3_SETTINGS, AxisMap, StandMap
 from rig.stand.motion import Profile, at_rest, plan_move, plan_stop
 
 OVER_TRAVEL, STALL, DRIVE_FAULT, ESTOP = 1, 2, 3, 4  # the RS-3's alarm codes
 ILLEGAL_ADDRESS, ILLEGAL_VALUE, BUSY = 2, 3, 6
 
 FIRMWARE = (2, 3)  # reads back as 2.3
-SPEED_DEG_S, ACCEL_DEG_S2 = 30.0, 60.0  # the datasheet's defaults
-INPOS_WINDOW_DEG, INPOS_TIME_MS = 0.010, 200
 POWER_UP_INCLINATION_DEG = 10.0  # a limited axis powers up somewhere within ± this
 RING_SPAN = 10.0  # decay times after which the ringing is over
 
@@ -65,10 +63,10 @@ class _Axis:
         unit = stand_map.unit_deg
         self.spec = spec
         self.target = 0
-        self.speed = round(SPEED_DEG_S / unit)
-        self.accel = round(ACCEL_DEG_S2 / unit)
-        self.inpos_window = round(INPOS_WINDOW_DEG / unit)
-        self.inpos_time = INPOS_TIME_MS  # ms, as the register holds it
+        self.speed = round(RS3_SETTINGS.speed_deg_s / unit)  # the datasheet's defaults
+        self.accel = round(RS3_SETTINGS.accel_deg_s2 / unit)
+        self.inpos_window = round(RS3_SETTINGS.inpos_window_deg / unit)
+        self.inpos_time = round(RS3_SETTINGS.inpos_time_s * 1000)  # ms, as the register holds it
         self.profile: Profile = at_rest(0.0, power_up)
         self.offset = power_up  # ACTUAL = position − offset: 0 at power-up
         self.homed = False

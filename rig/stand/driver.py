@@ -27,7 +27,9 @@ from pymodbus.client import ModbusSerialClient, ModbusTcpClient
 from pymodbus.exceptions import ConnectionException, ModbusException, ModbusIOException
 from pymodbus.pdu import ModbusPDU
 
+from calib import tour
 from calib.frames import Pose
+from calib.tour import trapezoid_time_s
 from rig.clock import Clock
 from rig.config import StandConfig, StationConfig
 from rig.devices import AxisStatus, StandStatus
@@ -44,8 +46,7 @@ from rig.stand.errors import (
     StandAlarm,
     StandError,
 )
-from rig.stand.map import RS3, AxisMap, StandMap, parse_map
-from rig.stand.motion import trapezoid_time_s
+from rig.stand.map import RS3, AxisMap, AxisSettings, StandMap, kinematics, parse_map
 
 # pymodbus logs every failed request (with a frame dump) at ERROR; this driver turns each
 # failure into a typed error instead. Its records still reach any handler the application
@@ -132,6 +133,18 @@ class ModbusStand:
                 axis.travel_deg[0] <= value <= axis.travel_deg[1]
             ):
                 raise PoseOutsideTravel(axis.name, value, axis.travel_deg)
+
+    def kinematics(self) -> tour.StandKinematics:
+        """The stand's axes as calib.tour models them: SPEED, ACCEL, INPOS_WINDOW and
+        INPOS_TIME as the stand holds them now, the travel of its map."""
+        unit = self.map.unit_deg
+        settings = {
+            name: AxisSettings(
+                m.speed * unit, m.accel * unit, m.inpos_window * unit, m.inpos_time_s
+            )
+            for name, m in self._motion_settings("read the motion settings").items()
+        }
+        return kinematics(self.map, settings)
 
     def home(self, cancel: threading.Event | None = None) -> None:
         what = "home the stand"

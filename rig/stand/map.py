@@ -19,6 +19,7 @@ from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
+from calib import tour
 from rig.errors import ConfigError
 
 AXIS_NAMES = ("azimuth", "inclination", "toolface")
@@ -239,6 +240,38 @@ RS3 = StandMap(
     ),
 )
 BUILT_IN = {"RS-3": RS3}
+
+
+@dataclass(frozen=True)
+class AxisSettings:
+    """An axis's SPEED, ACCEL, INPOS_WINDOW and INPOS_TIME in degrees and seconds."""
+
+    speed_deg_s: float = 30.0
+    accel_deg_s2: float = 60.0
+    inpos_window_deg: float = 0.010
+    inpos_time_s: float = 0.2
+
+
+RS3_SETTINGS = AxisSettings()  # the datasheet's power-up values, every axis
+
+
+def kinematics(
+    stand_map: StandMap, settings: Mapping[str, AxisSettings] | AxisSettings = RS3_SETTINGS
+) -> tour.StandKinematics:
+    """The stand as ``calib.tour`` sees it: its axes' settings (one for all, or by axis
+    name) and the map's travel; home is 0 on every axis."""
+    axes = {}
+    for axis in stand_map.axes:
+        s = settings if isinstance(settings, AxisSettings) else settings[axis.name]
+        axes[axis.name] = tour.AxisKinematics(
+            s.speed_deg_s,
+            s.accel_deg_s2,
+            s.inpos_window_deg,
+            s.inpos_time_s,
+            axis.continuous,
+            axis.travel_deg,
+        )
+    return tour.StandKinematics(axes["azimuth"], axes["inclination"], axes["toolface"])
 
 
 # ---------------------------------------------------------------- the config table

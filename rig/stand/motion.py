@@ -1,8 +1,10 @@
 """Trapezoidal motion profiles of one stand axis: pure functions of time.
 
-The simulated stand moves its axes along these profiles, and the driver uses the same
-formula to know how long a move may take. Units are whatever the caller uses
-consistently (the stand's position counts, counts/s, counts/s²); times are clock seconds.
+The simulated stand moves its axes along these profiles. How long a move takes (the
+driver's timeout, the tours of ``rig posesets``, the cycle-time bound) is
+``calib.tour.trapezoid_time_s``, the same trapezoid; the tests hold these profiles to it.
+Units are whatever the caller uses consistently (the stand's position counts, counts/s,
+counts/s²); times are clock seconds.
 
 A profile is a sequence of constant-acceleration segments that ends at rest. A move may
 start with the axis already moving (a new target while it travels, or a stop): then the
@@ -13,16 +15,6 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-
-
-def trapezoid_time_s(distance: float, speed: float, accel: float) -> float:
-    """Duration of a rest-to-rest move over ``distance`` with maximum ``speed`` and ``accel``."""
-    d = abs(distance)
-    if d == 0:
-        return 0.0
-    if d >= speed * speed / accel:  # reaches full speed: accelerate, cruise, decelerate
-        return d / speed + speed / accel
-    return 2.0 * math.sqrt(d / accel)  # a triangle: never reaches full speed
 
 
 @dataclass(frozen=True)

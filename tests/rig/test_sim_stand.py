@@ -8,12 +8,12 @@ import threading
 import numpy as np
 import pytest
 
-from calib import frames
+from calib import frames, tour
+from calib.tour import trapezoid_time_s
 from rig.config import SimStandConfig, StandFaults
 from rig.sim.stand import SimStand
 from rig.sim.world import World
 from rig.stand.map import RS3
-from rig.stand.motion import trapezoid_time_s
 
 AZ, INC, TF = 0x0100, 0x0200, 0x0300
 TARGET, SPEED, ACCEL, COMMAND, WINDOW, INPOS_TIME = 0, 2, 4, 6, 7, 8
@@ -136,6 +136,35 @@ def test_trapezoid_and_in_position_timing():
     # the next move clears it
     move(stand, az=90_000)
     assert not status(stand, AZ) & IN_POSITION
+
+
+@pytest.mark.parametrize(
+    "target",
+    [(90.0, 0.0, 0.0), (170.0, -30.0, 10.0), (350.0, 75.0, 200.0), (0.004, 0.015, 0.0)],
+)
+def test_the_kinematic_model_of_tours_is_when_the_stand_is_in_position(target):
+    """calib.tour's move time (the cycle-time bound, the designed tours) is the instant the
+    simulated RS-3 has every axis IN_POSITION."""
+    clock, stand = make()
+    home_all(clock, stand)
+    t0 = clock.t
+    move(stand, **{k: round(v * 1000) for k, v in zip(("az", "inc", "tf"), target, strict=True)})
+    done = float(tour.move_time_s([0.0, 0.0, 0.0], target, tour_kinematics(stand)))
+    clock.t = t0 + done - 0.002
+    assert not all(status(stand, b) & IN_POSITION for b in (AZ, INC, TF))
+    clock.t = t0 + done + 0.002
+    assert all(status(stand, b) & IN_POSITION for b in (AZ, INC, TF))
+
+
+def tour_kinematics(stand):
+    """The sim's registers as calib.tour's plain numbers."""
+    speed = RS3.value(stand.read_holding(AZ + SPEED, 2), signed=False) / 1000
+    accel = RS3.value(stand.read_holding(AZ + ACCEL, 2), signed=False) / 1000
+    window = stand.read_holding(AZ + WINDOW, 1)[0] / 1000
+    inpos = stand.read_holding(AZ + INPOS_TIME, 1)[0] / 1000
+    ax = tour.AxisKinematics(speed, accel, window, inpos, continuous=True)
+    limited = tour.AxisKinematics(speed, accel, window, inpos, travel_deg=(-95.0, 95.0))
+    return tour.StandKinematics(ax, limited, ax)
 
 
 def test_axes_started_together_move_at_once():

@@ -21,7 +21,7 @@ from rig.stand.errors import (
     PoseOutsideTravel,
     StandAlarm,
 )
-from rig.stand.map import RS3
+from rig.stand.map import RS3, RS3_SETTINGS, kinematics
 
 TIME_SCALE = 50.0
 INC_TARGET = 0x0200
@@ -71,6 +71,15 @@ def test_home_move_and_read_back(bench):
         # the stand is not perfect: truly it is a few mdeg off, not exactly where it says
         true = bench.stand.true_pose()
         assert close_to(true, target, 0.03) and true != pose
+
+
+def test_the_stand_reports_its_kinematics_for_tours(bench):
+    with connect(bench) as stand:
+        kin = stand.kinematics()
+    assert kin == kinematics(RS3, RS3_SETTINGS)  # the simulated RS-3 powers up as its datasheet
+    assert kin.inclination.travel_deg == (-95.0, 95.0) and kin.azimuth.continuous
+    assert (kin.toolface.speed_deg_s, kin.toolface.accel_deg_s2) == (30.0, 60.0)
+    assert (kin.toolface.inpos_window_deg, kin.toolface.inpos_time_s) == (0.01, 0.2)
 
 
 def test_continuous_axes_take_targets_modulo_360(bench):

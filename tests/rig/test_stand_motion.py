@@ -7,7 +7,8 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from rig.stand.motion import plan_move, plan_stop, trapezoid_time_s
+from calib.tour import trapezoid_time_s
+from rig.stand.motion import plan_move, plan_stop
 
 positions = st.floats(-400_000, 400_000)
 speeds = st.floats(100, 100_000)
