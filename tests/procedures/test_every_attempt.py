@@ -43,9 +43,10 @@ def test_a_refusal_before_any_run_is_a_json_answer_too(tmp_path):
 
 
 def test_a_verify_that_errors_mid_capture_still_gets_its_report(tmp_path):
-    # the stand's emergency stop at move 25: after the 24 calibration poses, verify's first
+    # the emergency stop at move 30 (the repro): 24 calibration poses (and any
+    # retries), then verify's sixth
     station = tmp_path / "station.toml"
-    station.write_text("[sim.stand.faults]\nestop_on_move = 25\n")
+    station.write_text("[sim.stand.faults]\nestop_on_move = 30\n")
     out = rig("eol", "--sim", "--station", str(station), "--json", cwd=tmp_path)
     doc = json.loads(out.stdout)
     assert doc["verdict"] == "error", out.stderr
