@@ -171,6 +171,8 @@ class SimProbeConfig:
     acc_drift_mg_per_c: float = field(default=0.0, metadata=_range(0, 100))  # bias, per axis
     mag_drift_ut_per_c: float = field(default=0.0, metadata=_range(0, 100))
     state_dir: Path | None = None  # EEPROM images, a file per serial; <records_dir>/.sim-probe
+    # clock time a request takes, wire and probe (charged on the in-process virtual clock)
+    reply_latency_s: float = field(default=0.001, metadata=_range(0, 1))
     faults: ProbeFaults = field(default_factory=ProbeFaults)
 
 
@@ -209,6 +211,8 @@ class SimStandConfig:
     mount_tilt_y_deg: float = field(default=0.0, metadata=_range(-10, 10))
     mount_tilt_z_deg: float = field(default=0.0, metadata=_range(-10, 10))
     seed: int | None = None  # power-up positions and repeatability errors; None: fresh
+    # clock time a request takes, wire and stand (charged on the in-process virtual clock)
+    reply_latency_s: float = field(default=0.002, metadata=_range(0, 1))
     faults: StandFaults = field(default_factory=StandFaults)
 
 
@@ -216,7 +220,9 @@ class SimStandConfig:
 class SimConfig:
     """The simulated bench (used with ``--sim``)."""
 
-    time_scale: float = field(default=20.0, metadata=_range(0.01, 1000))
+    # dry runs: clock seconds per wall second at most (0: as fast as the host can); the
+    # clock time a run takes does not depend on it
+    time_scale: float = field(default=20.0, metadata=_range(0, 1000))
     probe: SimProbeConfig = field(default_factory=SimProbeConfig)
     stand: SimStandConfig = field(default_factory=SimStandConfig)
 

@@ -112,14 +112,15 @@ class ProbeIdentity:
 
 @dataclass(frozen=True, eq=False)
 class SampleBlock:
-    """Consecutive whole samples from the probe, in raw counts."""
+    """The whole samples of consecutive sample periods, in raw counts (a period whose
+    sample was lost has none: ``dropped`` counts them)."""
 
     counter: NDArray[np.int64]  # the probe's sample counter, unwrapped (monotonic)
     acc: NDArray[np.float64]  # (n, 3) counts
     mag: NDArray[np.float64]  # (n, 3) counts
     temperature_c: NDArray[np.float64]  # (n,)
     host_time_s: NDArray[np.float64]  # (n,) station clock at reception
-    dropped: int  # samples missing inside the block (counter gaps)
+    dropped: int  # sample periods of the block whose sample did not arrive
 
     def __len__(self) -> int:
         return len(self.counter)
@@ -145,8 +146,8 @@ class WriteReport:
 
 
 class SampleStream(Protocol):
-    def read(self, n: int, timeout_s: float) -> SampleBlock:
-        """The next ``n`` whole samples (raises ProbeError on timeout)."""
+    def read(self, n: int, timeout_s: float | None = None) -> SampleBlock:
+        """The samples of the next ``n`` sample periods (raises ProbeError on timeout)."""
 
 
 class Probe(Protocol):

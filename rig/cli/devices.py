@@ -183,9 +183,10 @@ def exercise(
     time_scale: float = typer.Option(
         None,
         "--time-scale",
-        min=0.01,
+        min=0,
         max=1000,
-        help="With --sim: clock seconds per wall second (default: the config's sim.time_scale).",
+        help="With --sim: clock seconds per wall second at most, 0 unpaced (default: the "
+        "config's sim.time_scale).",
     ),
     station: Path = STATION_OPTION,
     as_json: bool = JSON_OPTION,

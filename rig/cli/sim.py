@@ -21,6 +21,7 @@ import typer
 
 from rig import config as station_config
 from rig.cli.common import JSON_OPTION, STATION_OPTION, err_console, exits_on_error, load_station
+from rig.clock import ScaledClock
 from rig.config import ProbeFaults, StandFaults, StationConfig
 from rig.devices import validate_serial
 from rig.sim.bench import SimBench
@@ -161,7 +162,7 @@ def sim(
             config,
             modbus_port=modbus_port,
             rtu=rtu,
-            time_scale=time_scale,
+            clock=ScaledClock(time_scale),  # other processes keep their own clocks: wall time
             stand_faults=faults,
             probe_interface=probe_interface,
             probe_serial=probe_serial,

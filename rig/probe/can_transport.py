@@ -137,6 +137,8 @@ class CanTransport:
             except SdoCommunicationError as exc:
                 what = f"{self.name}: SDO {odm.where(index, subindex)}"
                 if "No SDO response" in str(exc):
+                    sdo = self._node.sdo
+                    self._clock.spent(sdo.RESPONSE_TIMEOUT * sdo.MAX_RETRIES)
                     raise ProbeTimeout(
                         f"{what}: no answer within {self._node.sdo.RESPONSE_TIMEOUT} s "
                         f"({self._node.sdo.MAX_RETRIES} attempts)"
@@ -209,6 +211,7 @@ class CanTransport:
             whole = self._pairer.feed(kind, counter, value)
         for c, acc, mag, temperature in whole:
             self.samples.put(RawSample(c, acc, mag, temperature, self._clock.now()))
+        self.samples.saw(counter)
 
     def _on_heartbeat(self, state: int) -> None:
         self._last_heartbeat = time.monotonic()

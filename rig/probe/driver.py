@@ -89,6 +89,7 @@ class ProbeDriver:
                 if exc.code != odm.ABORT_BUSY or attempt >= self.transport.retries:
                     raise
             time.sleep(BUSY_BACKOFF_S * 2**attempt)
+            self._clock.spent(BUSY_BACKOFF_S * 2**attempt)
             attempt += 1
 
     def read_bytes(self, index: int, subindex: int = 0) -> bytes:
@@ -164,6 +165,10 @@ class ProbeDriver:
         try:
             self.transport.start_stream()
             try:
+                # The stream is on; every sample up to the latest one now is older than it
+                # (buffered, in flight, taken before the stand got there): never used.
+                base = self.read(odm.RAW, 8)
+                self.transport.samples.start(base, self._clock.now(), self.sample_rate_hz)
                 yield SampleReader(self)
             except BaseException:
                 with contextlib.suppress(ProbeError):
@@ -226,17 +231,21 @@ class SampleReader:
         self._driver = driver
 
     def default_timeout_s(self, n: int) -> float:
-        """Clock seconds: the samples' own time and a margin of at least 2 s of wall time."""
+        """Clock seconds: the samples' own time and a margin of 2 s (on a wall-time clock,
+        at least 2 s of wall time; a virtual clock waits for late samples by itself)."""
         clock = self._driver._clock
-        return n / self._driver.sample_rate_hz * 1.5 + 2.0 * max(1.0, clock.scale)
+        margin = 2.0 if clock.virtual else 2.0 * max(1.0, clock.scale)
+        return n / self._driver.sample_rate_hz * 1.5 + margin
 
     def read(self, n: int, timeout_s: float | None = None) -> SampleBlock:
+        """The samples of the next ``n`` sample periods; ``dropped`` counts the periods
+        whose sample did not arrive."""
         if n < 1:
             raise BadInput(f"sample count must be at least 1, got {n}")
         driver = self._driver
         timeout_s = self.default_timeout_s(n) if timeout_s is None else timeout_s
         try:
-            items = driver.transport.samples.take(n, timeout_s, driver._clock)
+            items, _ = driver.transport.samples.take(n, timeout_s, driver._clock)
         except ProbeTimeout as exc:
             raise ProbeTimeout(f"{driver.transport.name}: {exc}") from None
         counter = np.array([c for c, _ in items], dtype=np.int64)
@@ -246,11 +255,11 @@ class SampleReader:
         ]
         return SampleBlock(
             counter=counter,
-            acc=np.array([s.acc for s in samples], dtype=float),
-            mag=np.array([s.mag for s in samples], dtype=float),
+            acc=np.array([s.acc for s in samples], dtype=float).reshape(-1, 3),
+            mag=np.array([s.mag for s in samples], dtype=float).reshape(-1, 3),
             temperature_c=np.array(temperature, dtype=float),
             host_time_s=np.array([s.host_time_s for s in samples], dtype=float),
-            dropped=int(counter[-1] - counter[0]) - (n - 1),
+            dropped=n - len(samples),
         )
 
 

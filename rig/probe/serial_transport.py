@@ -125,6 +125,7 @@ class SerialTransport:
                     raise ProbeError(f"{self.name}: {what}: writing failed: {exc}") from exc
                 reply = self._await(seq, timeout_s)
                 if reply is None:
+                    self._clock.spent(timeout_s)  # what waiting for it takes
                     continue
                 if reply.type == fr.ERROR:
                     raise self._abort(reply, what)

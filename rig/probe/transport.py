@@ -53,50 +53,99 @@ class Transport(Protocol):
 class SampleQueue:
     """Whole samples between the receiving thread and the reader, counters unwrapped.
 
+    A stream's samples count from ``start(base, …)``: ``base`` is the counter of the
+    probe's latest sample once the stream was on (read from 0x2000:08), so every sample up
+    to it — buffered in the OS or the bus, in flight from an earlier stream, taken before
+    the stand reached the pose — is stale and never delivered (``stale`` counts them).
     Unwrapping happens on arrival, so a gap is measured against the previous sample
-    received whatever the reader does; a reader that falls ``maxlen`` samples behind
-    loses the oldest ones, which then show up as counter gaps (never silently).
+    received whatever the reader does; a reader that falls ``maxlen`` samples behind loses
+    the oldest ones, which then show up as gaps (never silently).
+
+    ``take(n)`` delivers the samples of the next ``n`` sample periods (counters), however
+    many of them arrived: a dropped sample leaves its slot empty.
     """
 
     def __init__(self, maxlen: int = 1 << 15) -> None:
         self._items: collections.deque[tuple[int, RawSample]] = collections.deque()
         self._maxlen = maxlen
         self._cond = threading.Condition()
-        self._last: int | None = None
-        self._unwrapped = 0
+        self._early: list[RawSample] = []  # arrived before start(): sorted out by it
+        self._started = False
+        self._fresh = False  # a sample of this stream has arrived
+        self._last = 0  # the last counter accepted (16-bit) …
+        self._unwrapped = 0  # … and unwrapped
+        self._seen = 0  # the highest unwrapped counter any frame has shown
+        self._next = 0  # the first counter of the next window
+        self._base = 0
+        self._t_on = 0.0
+        self._period_s = 0.01
         self._error: ProbeError | None = None
         self.overflowed = 0
         self.duplicates = 0
+        self.stale = 0
 
     def reset(self) -> None:
+        """Forget everything: a stream is about to start."""
         with self._cond:
             self._items.clear()
-            self._last = None
+            self._early.clear()
+            self._started = self._fresh = False
             self._error = None
+
+    def start(self, base: int, t_on: float, rate_hz: float) -> None:
+        """The stream is on: samples after counter ``base`` (its latest sample at clock time
+        ``t_on``) are this stream's, one every 1 / ``rate_hz`` of clock time."""
+        with self._cond:
+            self._started, self._fresh = True, False
+            self._last = self._unwrapped = self._seen = self._base = base % COUNTER_MODULO
+            self._next = self._base + 1
+            self._t_on, self._period_s = t_on, 1.0 / rate_hz
+            early, self._early = self._early, []
+            for sample in early:
+                self._accept(sample)
+            self._cond.notify_all()
 
     def put(self, sample: RawSample) -> None:
         with self._cond:
-            if self._last is None:
-                self._unwrapped = sample.counter
-            else:
-                step = (sample.counter - self._last) % COUNTER_MODULO
-                if step == 0:
-                    self.duplicates += 1
-                    return
-                if step >= COUNTER_MODULO // 2:
-                    self._error = ProbeError(
-                        f"sample counter went back from {self._last} to {sample.counter}: "
-                        "the probe restarted its counter (rebooted?)"
-                    )
-                    self._cond.notify_all()
-                    return
-                self._unwrapped += step
-            self._last = sample.counter
-            self._items.append((self._unwrapped, sample))
-            if len(self._items) > self._maxlen:
-                self._items.popleft()
-                self.overflowed += 1
+            if not self._started:
+                if len(self._early) < self._maxlen:
+                    self._early.append(sample)
+                return
+            self._accept(sample)
             self._cond.notify_all()
+
+    def saw(self, counter: int) -> None:
+        """A frame of the sample with this counter arrived (whole or not): every sample
+        before it has arrived or is lost (the probe sends in order)."""
+        with self._cond:
+            if self._started:
+                step = (counter - self._last) % COUNTER_MODULO
+                if 0 < step < COUNTER_MODULO // 2:
+                    self._seen = max(self._seen, self._unwrapped + step)
+                    self._cond.notify_all()
+
+    def _accept(self, sample: RawSample) -> None:
+        step = (sample.counter - self._last) % COUNTER_MODULO
+        if not self._fresh and (step == 0 or step >= COUNTER_MODULO // 2):
+            self.stale += 1  # taken before this stream began
+            return
+        if step == 0:
+            self.duplicates += 1
+            return
+        if step >= COUNTER_MODULO // 2:
+            self._error = ProbeError(
+                f"sample counter went back from {self._last} to {sample.counter}: "
+                "the probe restarted its counter (rebooted?)"
+            )
+            return
+        self._fresh = True
+        self._unwrapped += step
+        self._last = sample.counter
+        self._seen = max(self._seen, self._unwrapped)
+        self._items.append((self._unwrapped, sample))
+        if len(self._items) > self._maxlen:
+            self._items.popleft()
+            self.overflowed += 1
 
     def fail(self, error: ProbeError) -> None:
         """Wake the reader with ``error`` (the probe rebooted, the line died…)."""
@@ -104,20 +153,57 @@ class SampleQueue:
             self._error = error
             self._cond.notify_all()
 
-    def take(self, n: int, timeout_s: float, clock: Clock) -> list[tuple[int, RawSample]]:
-        """The next ``n`` samples (unwrapped counter, sample), waiting up to ``timeout_s``
-        of clock time. Samples that arrived before an error are still delivered; once
-        they run short, the error (or ``ProbeTimeout``) is raised."""
-        deadline = clock.now() + timeout_s
+    def _due(self, counter: int) -> float:
+        """Clock time by which the sample with this (unwrapped) counter has been taken."""
+        return self._t_on + (counter - self._base) * self._period_s + 1e-6
+
+    def take(
+        self, n: int, timeout_s: float, clock: Clock
+    ) -> tuple[list[tuple[int, RawSample]], int]:
+        """The samples of the next ``n`` sample periods as (unwrapped counter, sample), and
+        the counter of the first period; waits up to ``timeout_s`` of clock time.
+
+        It waits until a frame shows the last period is over (a frame of its sample, or of
+        a later one): first until that sample is due (on a virtual clock the wait then
+        takes the same clock time however fast the samples travel); if it was lost, one
+        period more (the next sample shows it) while samples keep coming, else until the
+        timeout. Samples that arrived before an error are still delivered; once they run
+        short, the error (or ``ProbeTimeout``) is raised."""
         with self._cond:
-            while len(self._items) < n:
+            if not self._started:
+                raise ProbeError("no stream: the samples are taken between start() and stop")
+            first, top = self._next, self._next + n - 1
+            deadline = clock.now() + timeout_s
+            after = top  # the sample whose time is waited for
+            until = self._due(after)
+
+            def ready() -> bool:
+                return self._seen >= top or self._error is not None
+
+            while self._seen < top:
                 if self._error is not None:
                     raise self._error
-                remaining = deadline - clock.now()
-                if remaining <= 0:
+                if clock.now() >= deadline:
+                    arrived = sum(1 for c, _ in self._items if first <= c <= top)
                     raise ProbeTimeout(
-                        f"{len(self._items)} of {n} samples arrived within {timeout_s:.1f} s "
+                        f"{arrived} of {n} samples arrived within {timeout_s:.1f} s "
                         "(is the probe streaming?)"
                     )
-                self._cond.wait(min(remaining / clock.scale, 0.25))
-            return [self._items.popleft() for _ in range(n)]
+                if clock.wait_for(self._cond, ready, min(until, deadline)):
+                    continue
+                if clock.now() < min(until, deadline):
+                    continue
+                # due, and nothing shows the window is over: a sample lost while the
+                # others keep coming (look one period further), or a stream that stopped
+                if self._seen >= after - 2:
+                    after += 1
+                    until = self._due(after)
+                else:
+                    until = deadline
+            window = []
+            while self._items and self._items[0][0] <= top:
+                item = self._items.popleft()
+                if item[0] >= first:
+                    window.append(item)
+            self._next = top + 1
+            return window, first

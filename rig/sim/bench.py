@@ -1,13 +1,19 @@
 """The simulated bench: everything a dry run needs, started together and torn down
 together (a context manager: whatever happens inside, every server stops).
 
-One clock (``ScaledClock``, ``config.sim.time_scale``), one ``World``, and the components
+One clock, one ``World``, and the components
 that serve the simulated devices on real protocols: the stand (Modbus TCP on 127.0.0.1,
 RTU on a pty pair) and the probe (CANopen on a python-can bus — ``virtual``, in-process,
 by default — or the serial protocol on a pty, as ``probe.interface`` says). A component
 is anything with ``start()`` and ``stop()``; they start in list order and stop in
 reverse. ``bench.config`` is the station config pointed at the bench's endpoints, so the
 real drivers connect to it unchanged.
+
+The clock: in-process (``rig eol --sim``, ``rig serve --sim``, the tests) a
+``VirtualClock`` paced by ``config.sim.time_scale`` (0: unpaced), whose time passes only
+while the station waits; the station uses ``bench.clock``, the simulated devices its
+``devices`` view. A bench served to other processes (``rig sim``) is given a
+``ScaledClock``: those processes keep their own clocks, so it has to run on wall time.
 """
 
 from __future__ import annotations
@@ -16,7 +22,7 @@ import dataclasses
 from dataclasses import dataclass
 from typing import Protocol
 
-from rig.clock import ScaledClock
+from rig.clock import Clock, VirtualClock
 from rig.config import ProbeFaults, StandFaults, StationConfig
 from rig.sim.probe import make_sim_probe
 from rig.sim.stand import SimStand
@@ -54,20 +60,26 @@ class SimBench:
         probe_faults: ProbeFaults | None = None,
         can_interface: str = "virtual",
         can_channel: str | None = None,
+        clock: Clock | None = None,
     ) -> None:
         """``modbus_port``: the TCP port (0: a free one; None: no TCP); ``rtu``: also serve
         RTU on a pty; ``time_scale`` and ``stand_faults`` override the config's ``[sim]``.
         The probe: ``probe_interface`` ("can" or "serial") overrides ``probe.interface``,
         ``probe_serial`` and ``probe_faults`` the config's ``[sim.probe]``; on CAN it is
-        served on ``can_interface`` (a python-can interface) and ``can_channel``."""
+        served on ``can_interface`` (a python-can interface) and ``can_channel``. ``clock``:
+        the bench's clock (default: a ``VirtualClock`` paced by the time scale)."""
         self.base_config = config = config or StationConfig()
-        self.clock = ScaledClock(config.sim.time_scale if time_scale is None else time_scale)
+        if clock is None:
+            clock = VirtualClock(config.sim.time_scale if time_scale is None else time_scale)
+        self.clock = clock
+        # the devices follow the station's time; on a wall-time clock they share it
+        devices_clock = clock.devices if isinstance(clock, VirtualClock) else clock
         earth = {k: v for k, v in dataclasses.asdict(config.earth).items() if v is not None}
-        self.world = World(self.clock, earth=EarthField(**earth))
+        self.world = World(devices_clock, earth=EarthField(**earth))
         settings = config.sim.stand
         if stand_faults is not None:
             settings = dataclasses.replace(settings, faults=stand_faults)
-        self.stand = SimStand(self.clock, settings, parse_map(config.stand.map, config.source))
+        self.stand = SimStand(devices_clock, settings, parse_map(config.stand.map, config.source))
         self.stand.attach_to(self.world)
         self.stand_server = StandServer(
             self.stand,

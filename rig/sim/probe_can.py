@@ -48,6 +48,7 @@ class _ProbeSdoServer(SdoServer):
     def on_request(self, can_id: int, data: bytearray, timestamp: float) -> None:
         if not self._answering():
             return
+        self._probe_node.hw.reply_delay()
         if data[0] & 0xE0 in _SDO_INITIATE and self._probe_node.hw.busy():
             _, self._index, self._subindex = struct.unpack_from("<BHB", data)
             self.abort(odm.ABORT_BUSY)
@@ -149,7 +150,7 @@ class SimCanProbe(SimProbe):
         if command in (NMT_RESET_NODE, NMT_RESET_COMMUNICATION):
             threading.Thread(target=self.reboot, name="sim probe NMT reset", daemon=True).start()
             return
-        node.firmware.streaming = node.nmt.state == "OPERATIONAL"  # already updated by canopen
+        node.firmware.set_streaming(node.nmt.state == "OPERATIONAL")  # updated by canopen
 
     def emit(self, sample: SimSample) -> None:
         network = self._network

@@ -128,10 +128,10 @@ class ProbeFirmware:
     def __init__(self, hw: SimProbe) -> None:
         self.hw = hw
         self.od = odm.load_od(hw.node_id)
-        self._lock = threading.Lock()
+        self._lock = threading.RLock()
         self._stop = threading.Event()
         self.alive = True
-        self.streaming = False
+        self._streaming = False
         self.sample_rate_hz = int(self.od[odm.SAMPLE_RATE].default)
         self.heartbeat_ms = int(self.od[odm.HEARTBEAT_TIME].default)
         self._boot_t = hw.world.clock.now()
@@ -140,6 +140,9 @@ class ProbeFirmware:
         self._blocks: dict[int, CalibrationBlock | None] = {s: self._valid(s) for s in (1, 2)}
         self.active = self._power_up_slot()
         self.latest = self._take(self._boot_t)
+        # sample k of the current rate is at t0 + k / rate exactly (no accumulated error);
+        # the boot sample (k = 0) is ``latest`` already
+        self._t0, self._k, self._rate = self._boot_t, 1, self.sample_rate_hz
         self._thread = threading.Thread(
             target=self._sampling, name=f"sim probe {hw.serial} sampling", daemon=True
         )
@@ -149,7 +152,7 @@ class ProbeFirmware:
 
     def stop(self) -> None:
         self.alive = False
-        self.streaming = False
+        self._streaming = False
         self._stop.set()
         if self._thread.is_alive() and self._thread is not threading.current_thread():
             self._thread.join()
@@ -178,7 +181,7 @@ class ProbeFirmware:
         if torn_after is not None:
             self.hw.eeprom.write(slot, data, torn_after)
             self.alive = False
-            self.streaming = False
+            self._streaming = False
             self.hw.power_loss()
             raise PowerLost(f"power lost after {torn_after} bytes of a slot write")
         self.hw.eeprom.write(slot, data)
@@ -216,6 +219,7 @@ class ProbeFirmware:
         if not var.readable:
             raise _abort(ABORT_WRITE_ONLY)
         with self._lock:
+            self.catch_up()  # the values of now, however late the sampling thread is
             value = self._value(index, subindex, var)
         return var.encode_raw(value)
 
@@ -249,6 +253,7 @@ class ProbeFirmware:
         if var.fixed_size and len(data) != len(var) // 8:
             raise _abort(ABORT_LENGTH)
         with self._lock:
+            self.catch_up()  # what was due came before this write
             if index in (odm.SLOT_A, odm.SLOT_B):
                 self._write_slot(1 if index == odm.SLOT_A else 2, bytes(data))
                 return
@@ -286,26 +291,45 @@ class ProbeFirmware:
             self._counter, tuple(acc_i.tolist()), tuple(mag_i.tolist()), temperature_raw, t
         )
 
+    @property
+    def streaming(self) -> bool:
+        return self._streaming
+
+    def set_streaming(self, on: bool) -> None:
+        """Start or stop streaming now: every sample taken before now is decided (sent or
+        not) as the stream was when it was taken, however late the sampling thread is."""
+        with self._lock:
+            self.catch_up()
+            self._streaming = on and self.alive
+
+    def catch_up(self) -> bool:
+        """Take every sample that is due by now, streaming those taken while streaming is
+        on; False once a fault rebooted the probe. Called with the lock held."""
+        now = self.hw.world.clock.now()
+        while self.alive and (t := self._t0 + self._k / self._rate) <= now:
+            self._counter = (self._counter + 1) % (1 << 16)
+            self.latest = self._take(t)
+            self._k += 1
+            if self.sample_rate_hz != self._rate:  # written through 0x2200
+                self._t0, self._k, self._rate = t, 1, self.sample_rate_hz
+            self.hw.stats.samples_taken += 1
+            if self._streaming and not self.hw.stream_out(self.latest):
+                self.alive = self._streaming = False  # a fault rebooted the probe
+        return self.alive
+
     def _sampling(self) -> None:
-        """Take every sample that is due by now (bursts when the clock runs fast)."""
+        """Take the samples as they fall due (bursts when the thread runs late; each is
+        taken at its own clock time all the same)."""
         clock = self.hw.world.clock
-        # Sample k of the current rate is at t0 + k / rate exactly (no accumulated error);
-        # the boot sample (k = 0) is ``latest`` already.
-        t0, k, rate = self._boot_t, 1, self.sample_rate_hz
         while not self._stop.is_set():
-            now = clock.now()
-            while (t_next := t0 + k / rate) <= now and not self._stop.is_set():
-                self._counter = (self._counter + 1) % (1 << 16)
-                sample = self._take(t_next)
-                with self._lock:
-                    self.latest = sample
-                k += 1
-                if self.sample_rate_hz != rate:  # written through 0x2200
-                    t0, k, rate = t_next, 1, self.sample_rate_hz
-                self.hw.stats.samples_taken += 1
-                if self.streaming and self.alive and not self.hw.stream_out(sample):
-                    return  # a fault rebooted the probe
-            clock.wait(self._stop, max(t0 + k / rate - clock.now(), 0.002 * clock.scale))
+            with self._lock:
+                if not self.catch_up():
+                    return
+                due = self._t0 + self._k / self._rate
+            if clock.virtual:
+                clock.wait_until(self._stop, due)
+            else:  # no more than one wake-up per 2 ms of wall time
+                clock.wait(self._stop, max(due - clock.now(), 0.002 * clock.scale))
 
 
 class SimProbe:
@@ -390,6 +414,13 @@ class SimProbe:
                 self._busy_left -= 1
                 return True
             return False
+
+    def reply_delay(self) -> None:
+        """The clock time one request takes on the line and in the probe: charged on a
+        virtual clock (on a wall-time clock the host's own latency is the real one)."""
+        clock = self.world.clock
+        if clock.virtual and self.settings.reply_latency_s:
+            clock.sleep(self.settings.reply_latency_s)
 
     def take_torn_write(self) -> int | None:
         with self._fault_lock:

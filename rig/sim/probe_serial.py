@@ -76,6 +76,7 @@ class SimSerialProbe(SimProbe):
         firmware = self.firmware
         if firmware is None or not firmware.alive:
             return  # off: silence
+        self.reply_delay()
         reply = self._answer(firmware, frame)
         if reply is not None and firmware.alive:
             self._send(fr.encode_frame(reply))
@@ -97,7 +98,7 @@ class SimSerialProbe(SimProbe):
             if frame.type == fr.STREAM:
                 if payload not in (b"\x00", b"\x01"):
                     raise SdoAbortedError(ABORT_RANGE)
-                firmware.streaming = payload == b"\x01"
+                firmware.set_streaming(payload == b"\x01")
                 return fr.Frame(fr.STREAM_OK, frame.seq, payload)
             raise SdoAbortedError(ABORT_UNKNOWN_COMMAND)
         except SdoAbortedError as exc:

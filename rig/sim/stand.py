@@ -138,6 +138,12 @@ class SimStand:
         with self._lock:
             self._faults, self._requests, self._moves = faults, 0, 0
 
+    def reply_delay(self) -> None:
+        """The clock time one request takes on the wire and in the stand: charged on a
+        virtual clock (on a wall-time clock the host's own latency is the real one)."""
+        if self.clock.virtual and self.settings.reply_latency_s:
+            self.clock.sleep(self.settings.reply_latency_s)
+
     def request_fate(self) -> tuple[int, bool]:
         """For the next request: (exception code to answer instead, 0 if none; drop reply)."""
         with self._lock:

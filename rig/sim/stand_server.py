@@ -60,6 +60,7 @@ class _Wire:
         if self.foreign:
             self.drop_reply = True
             return None
+        self.stand.reply_delay()
         code, self.drop_reply = self.stand.request_fate()
         if code:
             return ExcCodes(code)

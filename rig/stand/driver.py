@@ -496,6 +496,7 @@ class ModbusStand:
         for attempt in range(attempts):
             if attempt:
                 time.sleep(self.config.retry_backoff_s * attempt)
+                self.clock.spent(self.config.retry_backoff_s * attempt)
             self.requests += 1
             try:
                 reply = send()
@@ -507,6 +508,7 @@ class ModbusStand:
                 )
                 continue
             except ModbusIOException:
+                self.clock.spent(self.config.timeout_s)  # what waiting for it takes
                 failure = NoAnswer(
                     what, self.endpoint, self.config.device_id, self.config.timeout_s, attempts
                 )

@@ -1,6 +1,6 @@
 """End to end on the simulated bench, through the real stacks: Modbus TCP to the simulated
 stand, CANopen on python-can's virtual bus or the serial protocol on a pty to the simulated
-probe. Each EOL takes ~10 s of wall time (time scale 20)."""
+probe. The bench runs unpaced (the virtual clock advances only while the station waits)."""
 
 import dataclasses
 import json
@@ -24,6 +24,8 @@ def _config(tmp_path, interface="can", keep_samples=False):
     return dataclasses.replace(
         c, records_dir=tmp_path, probe=dataclasses.replace(c.probe, interface=interface),
         capture=dataclasses.replace(c.capture, keep_samples=keep_samples),
+        stand=dataclasses.replace(c.stand, timeout_s=0.2),  # wall time a lost reply costs
+        sim=dataclasses.replace(c.sim, time_scale=0.0),  # unpaced: as fast as the host can
     )
 
 
@@ -116,11 +118,13 @@ def test_abort_mid_capture_stops_the_stand_and_keeps_the_captures(tmp_path):
     cancel = threading.Event()
     eeprom = tmp_path / ".sim-probe" / "PR-000123.eeprom"
 
-    def abort_during_the_sixth_move(event):
-        if _captured(event, 5):
-            threading.Timer(0.05, cancel.set).start()  # ~1 s of stand time into the move
-
     with open_station(config, sim=True) as station:
+        clock = station.bench.clock
+
+        def abort_during_the_sixth_move(event):
+            if _captured(event, 5):
+                clock.at(clock.now() + 1.0, cancel.set)  # 1 s of stand time into the move
+
         result = procedures.execute(
             RunOptions("eol"), config, station=station, cancel=cancel,
             on_event=abort_during_the_sixth_move,

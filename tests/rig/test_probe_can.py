@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from calib.frames import Pose
-from rig.clock import ScaledClock
+from rig.clock import VirtualClock
 from rig.config import CanConfig, ProbeConfig, ProbeFaults, SimProbeConfig
 from rig.errors import BadInput
 from rig.probe import ProbeRebooted, ProbeTimeout, SdoAbort, WriteBackError
@@ -41,10 +41,11 @@ class Bench:
     serials = itertools.count(100_001)
 
     def __init__(self, state_dir):
-        self.world = World(ScaledClock(20.0), source=FixedPose(POSE))
+        self.clock = VirtualClock()
+        self.world = World(self.clock.devices, source=FixedPose(POSE))
         self.settings = SimProbeConfig(state_dir=state_dir, warmup_c=5.0, warmup_tau_s=60.0)
         self.sim = SimCanProbe(self.world, self.settings).start()
-        self.probe = open_probe(fast(self.sim.probe_config()), self.world.clock)
+        self.probe = open_probe(fast(self.sim.probe_config()), self.clock)
 
     def fresh(self, faults=None, counter_start=0, serial=None):
         self.sim.inject(faults or ProbeFaults())
@@ -63,8 +64,8 @@ def bench(tmp_path_factory):
 
 
 @pytest.fixture
-def world(bench):
-    return bench.world
+def clock(bench):
+    return bench.clock
 
 
 @pytest.fixture
@@ -143,7 +144,7 @@ def test_sdo_frames_are_byte_exact(bench):
     ]
 
 
-def test_abort_from_a_scripted_node_has_code_and_meaning(world):
+def test_abort_from_a_scripted_node_has_code_and_meaning(clock):
     """A scripted node (not the simulator) answers every request with an abort."""
     channel = "test-scripted-abort"
     node = can.Bus(interface="virtual", channel=channel)
@@ -167,7 +168,7 @@ def test_abort_from_a_scripted_node_has_code_and_meaning(world):
     thread = threading.Thread(target=answer)
     thread.start()
     transport = CanTransport(
-        CanConfig(interface="virtual", channel=channel, sdo_timeout_s=0.3), world.clock
+        CanConfig(interface="virtual", channel=channel, sdo_timeout_s=0.3), clock
     )
     try:
         with pytest.raises(SdoAbort) as info:
@@ -182,12 +183,12 @@ def test_abort_from_a_scripted_node_has_code_and_meaning(world):
     assert "0x1018:04" in str(info.value)
 
 
-def test_no_heartbeat_no_probe(world):
+def test_no_heartbeat_no_probe(clock):
     config = ProbeConfig(
         can=CanConfig(interface="virtual", channel="test-empty-bus", heartbeat_timeout_s=0.3)
     )
     with pytest.raises(ProbeTimeout, match=r"no heartbeat within 0\.3 s"):
-        open_probe(config, world.clock)
+        open_probe(config, clock)
 
 
 def test_invalid_serial_from_the_probe_is_refused_before_use(bench):
@@ -243,6 +244,7 @@ def test_dropped_frames_are_detected_from_counter_gaps(bench):
     missing = set(range(first, last + 1)) - {int(c) for c in block.counter}
     assert missing == {c for c in lost if first < c < last}
     assert block.dropped == len(missing) > 0
+    assert len(block) + block.dropped == 400  # the samples of 400 sample periods
     assert sim.stats.frames_dropped > block.dropped  # some were TPDO3s: samples still whole
 
 

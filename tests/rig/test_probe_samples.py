@@ -1,67 +1,144 @@
 """Counter unwrapping, gap counting and TPDO pairing (pure, no bus)."""
 
+import threading
+import time
+
 import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from rig.clock import ScaledClock
+from rig.clock import ScaledClock, VirtualClock
 from rig.probe.can_transport import ACC, MAG, TEMPERATURE, PdoPairer
 from rig.probe.errors import ProbeError, ProbeRebooted, ProbeTimeout
 from rig.probe.transport import RawSample, SampleQueue
 
 CLOCK = ScaledClock(1000.0)
+RATE_HZ = 100
 
 
 def sample(counter: int) -> RawSample:
     return RawSample(counter % 65536, (counter, 0, 0), (0, 0, 0), 2500, 0.0)
 
 
+def started(base: int, clock=CLOCK) -> SampleQueue:
+    """A queue whose stream began after the sample with counter ``base``."""
+    queue = SampleQueue()
+    queue.start(base, clock.now(), RATE_HZ)
+    return queue
+
+
+def counters(window) -> list[int]:
+    items, _ = window
+    return [c for c, _ in items]
+
+
 @given(st.integers(0, 65535), st.lists(st.integers(1, 300), min_size=1, max_size=400))
 def test_unwrapping_across_the_16_bit_wrap(start, steps):
-    queue = SampleQueue()
-    counters = [start]
+    queue = started(start - 1)
+    sent = [start]
     for step in steps:
-        counters.append(counters[-1] + step)
-    for c in counters:
+        sent.append(sent[-1] + step)
+    for c in sent:
         queue.put(sample(c))
-    got = [c for c, _ in queue.take(len(counters), 1.0, CLOCK)]
-    assert got == counters  # the unwrapped counters keep the true gaps
+    got = counters(queue.take(sent[-1] - start + 1, 1.0, CLOCK))
+    assert [c - got[0] for c in got] == [c - start for c in sent]  # the true gaps kept
+
+
+def test_a_window_is_periods_and_a_dropped_sample_leaves_its_slot_empty():
+    queue = started(99)
+    for c in (100, 101, 103, 104, 105):  # 102 was lost
+        queue.put(sample(c))
+    items, first = queue.take(4, 1.0, CLOCK)
+    assert first == 100 and [c for c, _ in items] == [100, 101, 103]
+    assert counters(queue.take(2, 1.0, CLOCK)) == [104, 105]
+
+
+def test_a_lost_last_sample_is_seen_from_the_next_one():
+    queue = started(9)
+    for c in (10, 11, 13):  # 12, the window's last, was lost
+        queue.put(sample(c))
+    assert counters(queue.take(3, 1.0, CLOCK)) == [10, 11]
+
+
+def test_a_partial_frame_shows_the_samples_before_it_are_over():
+    queue = started(9)
+    queue.put(sample(10))
+    queue.saw(12)  # a frame of sample 12 (whose other frames may still come)
+    assert counters(queue.take(2, 1.0, CLOCK)) == [10]
+
+
+def test_samples_from_before_the_stream_are_never_delivered():
+    # Buffered in the OS or the bus, or in flight from the previous pose's stream: the
+    # probe's latest sample when the stream was on was 500, so these are all older.
+    queue = SampleQueue()
+    for c in (496, 497, 498):
+        queue.put(sample(c))  # arrived before the stream's start was confirmed
+    queue.start(500, CLOCK.now(), RATE_HZ)
+    for c in (499, 500, 501, 502):  # the last two are the stream's own
+        queue.put(sample(c))
+    assert counters(queue.take(2, 1.0, CLOCK)) == [501, 502]
+    assert queue.stale == 5
+
+
+def test_stale_samples_across_the_wrap():
+    queue = started(3)
+    for c in (65534, 65535, 0, 3, 4, 5):
+        queue.put(sample(c))
+    assert counters(queue.take(2, 1.0, CLOCK)) == [4, 5]
 
 
 def test_duplicates_are_ignored_and_a_backward_jump_is_an_error():
-    queue = SampleQueue()
+    queue = started(9)
     for c in (10, 11, 11, 12):
         queue.put(sample(c))
     assert queue.duplicates == 1
-    assert [c for c, _ in queue.take(3, 1.0, CLOCK)] == [10, 11, 12]
+    assert counters(queue.take(3, 1.0, CLOCK)) == [10, 11, 12]
     queue.put(sample(3))  # the counter restarted
     with pytest.raises(ProbeError, match="went back from 12 to 3"):
         queue.take(1, 1.0, CLOCK)
 
 
 def test_take_times_out_and_keeps_what_arrived():
-    queue = SampleQueue()
+    queue = started(0)
     queue.put(sample(1))
     with pytest.raises(ProbeTimeout, match="1 of 2 samples"):
         queue.take(2, 0.5, CLOCK)
-    assert [c for c, _ in queue.take(1, 0.5, CLOCK)] == [1]
+    assert counters(queue.take(1, 0.5, CLOCK)) == [1]
 
 
 def test_samples_before_a_failure_are_delivered_then_the_failure():
-    queue = SampleQueue()
+    queue = started(0)
     queue.put(sample(1))
     queue.fail(ProbeRebooted("rebooted"))
-    assert len(queue.take(1, 0.5, CLOCK)) == 1
+    assert len(queue.take(1, 0.5, CLOCK)[0]) == 1
     with pytest.raises(ProbeRebooted):
         queue.take(1, 0.5, CLOCK)
 
 
 def test_overflow_drops_the_oldest_which_then_shows_as_a_gap():
     queue = SampleQueue(maxlen=4)
+    queue.start(65535, CLOCK.now(), RATE_HZ)
     for c in range(10):
         queue.put(sample(c))
     assert queue.overflowed == 6
-    assert [c for c, _ in queue.take(4, 0.5, CLOCK)] == [6, 7, 8, 9]
+    assert counters(queue.take(10, 0.5, CLOCK)) == [65536 + c for c in (6, 7, 8, 9)]
+
+
+def test_on_a_virtual_clock_a_window_takes_its_own_time_however_late_the_samples():
+    clock = VirtualClock()
+    queue = started(0, clock)
+    t0 = clock.now()
+
+    def deliver_late():
+        time.sleep(0.2)  # the bus thread is slow (a loaded host)
+        for c in range(1, 51):
+            queue.put(sample(c))
+
+    thread = threading.Thread(target=deliver_late)
+    thread.start()
+    assert len(queue.take(50, 5.0, clock)[0]) == 50
+    thread.join()
+    assert clock.now() - t0 == pytest.approx(50 / RATE_HZ, abs=1e-5)
 
 
 def test_pairer_pairs_by_counter_with_temperature():

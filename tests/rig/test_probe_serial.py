@@ -14,7 +14,7 @@ import pytest
 import serial
 
 from calib.frames import Pose
-from rig.clock import ScaledClock
+from rig.clock import ScaledClock, VirtualClock
 from rig.config import ProbeConfig, ProbeFaults, SerialConfig, SimProbeConfig
 from rig.errors import BadInput
 from rig.probe import ProbeDriver, ProbeTimeout, SdoAbort, WriteBackError
@@ -44,8 +44,6 @@ def fast(config: ProbeConfig) -> ProbeConfig:
     )
 
 
-def make_world():
-    return World(ScaledClock(20.0), source=FixedPose(POSE))
 
 
 class Bench:
@@ -54,10 +52,11 @@ class Bench:
     serials = itertools.count(200_001)
 
     def __init__(self, state_dir):
-        self.world = make_world()
+        self.clock = VirtualClock()
+        self.world = World(self.clock.devices, source=FixedPose(POSE))
         self.settings = SimProbeConfig(state_dir=state_dir, warmup_c=5.0, warmup_tau_s=60.0)
         self.sim = SimSerialProbe(self.world, self.settings).start()
-        self.probe = open_probe(fast(self.sim.probe_config()), self.world.clock)
+        self.probe = open_probe(fast(self.sim.probe_config()), self.clock)
 
     def fresh(self, faults=None, serial=None):
         self.sim.inject(faults or ProbeFaults())
@@ -106,20 +105,22 @@ class Line:
 
 @pytest.fixture
 def sim_line(tmp_path):
-    with SimSerialProbe(make_world(), SimProbeConfig(state_dir=tmp_path)) as sim:
+    world = World(VirtualClock().devices, source=FixedPose(POSE))
+    with SimSerialProbe(world, SimProbeConfig(state_dir=tmp_path)) as sim:
         line = Line(sim.endpoint)
         yield sim, line
         line.close()
 
 
 def test_sim_answers_byte_exact(sim_line):
-    _, line = sim_line
+    sim, line = sim_line
     line.send(READ_SERIAL_SEQ1)
     assert line.frame() == READ_OK_SERIAL_123
     line.send(WRITE_ACTIVE_B_SEQ2)
     assert line.frame() == ERROR_INVALID_SLOT_SEQ2
     line.send(STREAM_ON_SEQ4)
     assert line.frame() == STREAM_OK_ON_SEQ4
+    sim.world.clock.sleep(0.01)  # the test is the station: one sample period passes
     sample = fr.decode_frame(line.frame()[:-1])
     assert (sample.type, sample.seq, len(sample.payload)) == (fr.SAMPLE, 0, 16)
 
@@ -225,7 +226,7 @@ def test_identity(bench):
 
 def test_capture_for_a_duration_at_the_configured_rate(bench):
     sim, probe = bench.fresh()
-    driver = ProbeDriver(probe.transport, bench.world.clock, sample_rate_hz=50)
+    driver = ProbeDriver(probe.transport, bench.clock, sample_rate_hz=50)
     assert sim.firmware.sample_rate_hz == 50
     block = driver.capture_for(0.8)
     assert len(block) == 40 and block.dropped == 0
@@ -257,6 +258,7 @@ def test_lost_and_corrupted_samples_are_counted_as_dropped(bench, faults):
     missing = set(range(first, last + 1)) - {int(c) for c in block.counter}
     assert missing == {c for c in lost if first < c < last}
     assert block.dropped == len(missing) > 0
+    assert len(block) + block.dropped == 400  # the samples of 400 sample periods
 
 
 def test_reboot_mid_capture_times_out_and_the_probe_recovers(bench):

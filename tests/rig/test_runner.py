@@ -4,7 +4,7 @@ import threading
 import pytest
 
 from rig import runner
-from rig.clock import ScaledClock
+from rig.clock import VirtualClock
 from rig.config import StationConfig
 from rig.devices import ProbeIdentity
 from rig.errors import BadInput, DeviceError
@@ -28,7 +28,7 @@ def _run(procedure, tmp_path, **kw):
     events = []
     stand = StopRecorder()
     result = runner.run(
-        procedure, RunOptions("test"), StationConfig(), ScaledClock(1000.0),
+        procedure, RunOptions("test"), StationConfig(), VirtualClock(),
         RecordStore(tmp_path), stand=stand, on_event=events.append, **kw,
     )
     return result, events, stand
@@ -121,7 +121,7 @@ def test_rerun_finds_artifacts_of_the_parent(tmp_path):
 
     store = RecordStore(tmp_path)
     result = runner.run(second, RunOptions("fit", parent_run=parent.run_id), StationConfig(),
-                        ScaledClock(1000.0), store)
+                        VirtualClock(), store)
     assert result.status == "pass"
     assert seen["path"] == parent.run_dir / "captures.csv"
     assert result.record["parent_run"] == parent.run_id

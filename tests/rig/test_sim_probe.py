@@ -10,7 +10,7 @@ import pytest
 from calib import frames
 from calib.frames import Pose
 from rig import config
-from rig.clock import ScaledClock
+from rig.clock import VirtualClock
 from rig.config import ProbeFaults, SimProbeConfig
 from rig.devices import validate_serial
 from rig.errors import BadInput, ConfigError
@@ -27,6 +27,7 @@ class ManualClock:
     """A clock the test moves by hand (the probe samples exactly up to ``t``)."""
 
     scale = 1.0
+    virtual = False
 
     def __init__(self) -> None:
         self.t = 0.0
@@ -104,9 +105,10 @@ def test_insert_refuses_an_invalid_serial_and_keeps_the_probe(tmp_path):
 
 @pytest.mark.parametrize("kind", ["can", "serial"])
 def test_captured_raw_data_at_a_known_pose_agrees_with_the_truth(tmp_path, kind):
-    world = World(ScaledClock(20.0), source=FixedPose(POSE))
+    clock = VirtualClock()
+    world = World(clock.devices, source=FixedPose(POSE))
     make = SimCanProbe if kind == "can" else SimSerialProbe
-    with make(world, settings(tmp_path)) as sim, open_probe(sim.probe_config(), world.clock) as p:
+    with make(world, settings(tmp_path)) as sim, open_probe(sim.probe_config(), clock) as p:
         block = p.capture(400)
     g, b = world.probe_vectors()
     expected_acc, expected_mag = sim.truth.raw(g, b)
@@ -136,6 +138,24 @@ def test_each_sample_is_taken_at_its_own_clock_time(tmp_path):
     # Gravity and field are both asked for at every sample time, 10 ms apart (100 Hz).
     assert np.allclose(np.diff(sorted(set(times))), 0.01)
     assert max(times) == pytest.approx(0.5)
+
+
+def test_a_sample_taken_while_the_stream_was_off_is_never_sent_however_late_the_thread(
+    tmp_path,
+):
+    clock = VirtualClock()
+    with SimSerialProbe(World(clock.devices, source=FixedPose(POSE)), settings(tmp_path)) as sim:
+        fw = sim.firmware
+        with fw._lock:  # the sampling thread stalls (a loaded host) …
+            clock.sleep(1.0)  # … while 100 samples fall due with the stream off
+            on_at = clock.now()
+            fw.set_streaming(True)
+        clock.sleep(0.2)
+        with fw._lock:
+            fw.catch_up()
+            fw.set_streaming(False)
+        times = [s.t for s in sim.history]
+    assert len(times) == 20 and min(times) > on_at  # only the stream's own 0.2 s
 
 
 def test_outputs_are_rounded_and_clipped_to_integer16(tmp_path):

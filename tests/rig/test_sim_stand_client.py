@@ -20,8 +20,9 @@ from rig.stand.map import RS3
 runner = CliRunner()
 
 
-def drive_azimuth_by_the_datasheet(client, target_mdeg: int) -> int:
-    """Home axis 1, move it to ``target_mdeg``, wait for IN_POSITION; return ACTUAL."""
+def drive_azimuth_by_the_datasheet(client, target_mdeg: int, pause=lambda: time.sleep(0.005)):
+    """Home axis 1, move it to ``target_mdeg``, wait for IN_POSITION (``pause`` between
+    polls); return ACTUAL."""
 
     def status() -> int:
         return client.read_input_registers(0x0102, count=1, device_id=1).registers[0]
@@ -30,25 +31,28 @@ def drive_azimuth_by_the_datasheet(client, target_mdeg: int) -> int:
     deadline = time.monotonic() + 20
     while not status() & 0b1000:  # HOMED
         assert time.monotonic() < deadline, "never homed"
-        time.sleep(0.005)
+        pause()
     words = [(target_mdeg >> 16) & 0xFFFF, target_mdeg & 0xFFFF]  # int32, upper word first
     assert not client.write_registers(0x0100, words, device_id=1).isError()  # TARGET
     assert not client.write_register(0x0106, 1, device_id=1).isError()  # COMMAND 1: move
     deadline = time.monotonic() + 20
     while not status() & 0b100:  # IN_POSITION
         assert time.monotonic() < deadline, "never in position"
-        time.sleep(0.005)
+        pause()
     hi, lo = client.read_input_registers(0x0100, count=2, device_id=1).registers  # ACTUAL
     return (hi << 16) | lo
 
 
 def test_a_plain_pymodbus_client_drives_the_stand():
-    with SimBench(time_scale=20) as bench:
+    with SimBench(time_scale=0) as bench:
         host, port = bench.endpoints[0].address.split(":")
         client = ModbusTcpClient(host, port=int(port), timeout=1)
         try:
             assert client.connect()
-            actual = drive_azimuth_by_the_datasheet(client, 123_456)
+            # in-process, the client is the station: its waits are the bench's clock's
+            actual = drive_azimuth_by_the_datasheet(
+                client, 123_456, pause=lambda: bench.clock.sleep(0.05)
+            )
             assert abs(actual - 123_456) <= 10  # INPOS_WINDOW
             firmware = client.read_input_registers(0x0002, count=1, device_id=1).registers[0]
             assert firmware == 0x0203

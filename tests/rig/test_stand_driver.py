@@ -23,7 +23,7 @@ from rig.stand.errors import (
 )
 from rig.stand.map import RS3
 
-TIME_SCALE = 50.0
+TIME_SCALE = 0.0  # unpaced: the clock runs only while the station waits
 INC_TARGET = 0x0200
 
 
@@ -101,21 +101,6 @@ def test_a_move_before_homing(bench):
     assert "home the stand first" in str(err.value)
 
 
-def when(condition, then) -> threading.Thread:
-    """Do ``then`` as soon as ``condition`` holds (checked every millisecond of wall time)."""
-
-    def watch() -> None:
-        for _ in range(10_000):  # ten seconds at most
-            if condition():
-                then()
-                return
-            threading.Event().wait(0.001)
-
-    watcher = threading.Thread(target=watch, daemon=True)
-    watcher.start()
-    return watcher
-
-
 def azimuth_beyond(bench, deg):
     return lambda: RS3.value(bench.stand.read_input(0x0100, 2)) >= deg * 1000
 
@@ -124,7 +109,7 @@ def test_cancel_stops_the_stand(bench):
     with connect(bench) as stand:
         stand.home()
         cancel = threading.Event()
-        when(azimuth_beyond(bench, 30.0), cancel.set)
+        bench.clock.at(bench.clock.now() + 2.0, cancel.set)  # 2 s into the move: at 52.5°
         with pytest.raises(Aborted, match="stopped"):
             stand.move_to(Pose(170.0, 0.0, 0.0), cancel)
         bench.clock.sleep(1.0)  # braking at 60 °/s² from 30 °/s takes 0.5 s
@@ -137,9 +122,10 @@ def test_ctrl_c_during_a_move_stops_the_stand(bench):
     class CtrlCAt30Degrees:
         """The bench's clock, but the operator presses Ctrl-C once azimuth passes 30°."""
 
-        scale = bench.clock.scale
-        now, wait = bench.clock.now, bench.clock.wait
         armed = False
+
+        def __getattr__(self, name):
+            return getattr(bench.clock, name)
 
         def sleep(self, seconds: float) -> None:
             if self.armed and azimuth_beyond(bench, 30.0)():
@@ -255,20 +241,17 @@ def test_emergency_stop_during_a_move(bench):
 def test_emergency_stop_from_the_station(bench):
     with connect(bench) as stand:
         stand.home()
-        done: list[BaseException] = []
 
-        def move() -> None:
-            try:
-                stand.move_to(Pose(180.0, 60.0, 180.0))
-            except BaseException as exc:
-                done.append(exc)
+        def emergency_stop() -> None:  # another part of the station, on its own connection
+            with connect(bench) as other:
+                other.emergency_stop()
 
-        mover = threading.Thread(target=move)
-        mover.start()
-        when(azimuth_beyond(bench, 20.0), stand.emergency_stop).join(timeout=10)
-        mover.join(timeout=10)
-        assert len(done) == 1 and isinstance(done[0], StandAlarm)
+        bench.clock.at(bench.clock.now() + 1.5, emergency_stop)  # 1.5 s in: at 30°
+        with pytest.raises(StandAlarm):
+            stand.move_to(Pose(180.0, 60.0, 180.0))
         assert all(a.estop for a in stand.status().axes)
+        travelled = abs((stand.read_pose().azimuth_deg + 180) % 360 - 180)
+        assert 20 < travelled < 45  # stopped where it was
 
 
 def test_move_timeout_stops_the_stand(bench):
