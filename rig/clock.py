@@ -126,7 +126,7 @@ class VirtualClock:
     furthest target pending — at once when unpaced, at ``scale`` clock seconds per wall
     second when paced — and stops when no one waits (a station that computes, or waits in
     wall time for a reply, sees the clock stand still). A timer set with ``at`` runs in
-    the thread that advances past its time, the clock held at that time until it returns.
+    the station's wait that reaches its time, which stops there for it.
     """
 
     virtual = True
@@ -139,22 +139,27 @@ class VirtualClock:
         self._cond = threading.Condition()
         self._t = float(start_s)  # clock time at ``_wall`` (when nothing runs: now)
         self._wall = time.monotonic()
-        self._targets: list[float] = []  # what the waiters in progress wait for
+        self._targets: list[float] = []  # what the station's waits in progress wait for
+        self._device_targets: list[float] = []  # the devices' own delays in progress
+        self._held = 0  # timers' actions running: the station's time stands meanwhile
         self._timers: list[tuple[float, int, Callable[[], None]]] = []
-        self._held = 0  # timers' actions running: time stands at their time meanwhile
         self._sequence = itertools.count()
         self.devices = DeviceClock(self)
 
     # -------------------------------------------------------------- under the lock
 
     def _limit(self) -> float:
-        """How far time may run now: the furthest target, held at the next timer (and
-        while a timer's action runs)."""
-        if not self._targets or self._held:
-            return self._t
-        limit = max(self._targets)
-        if self._timers:
-            limit = min(limit, max(self._timers[0][0], self._t))
+        """How far time may run now: the furthest target (the station's held at the next
+        timer, which a station's wait has to run, and while its action runs; a device's
+        delay passes it)."""
+        limit = self._t
+        if self._targets and not self._held:
+            station = max(self._targets)
+            if self._timers:
+                station = min(station, max(self._timers[0][0], self._t))
+            limit = max(limit, station)
+        if self._device_targets:
+            limit = max(limit, *self._device_targets)
         return limit
 
     def _now(self) -> float:
@@ -169,22 +174,23 @@ class VirtualClock:
         """Fix the time reached before what it runs towards changes."""
         self._t, self._wall = self._now(), time.monotonic()
 
-    def _advance(self, target: float, event: threading.Event | None) -> bool:
+    def _advance(self, target: float, event: threading.Event | None, device: bool = False) -> bool:
         if event is not None and event.is_set():
             return True
+        targets = self._device_targets if device else self._targets
         self._rebase()
-        self._targets.append(target)
+        targets.append(target)
         self._cond.notify_all()
-        early = held = False  # ended by the event; right after a timer (at its time)
+        early = after_timer = False  # ended by the event; right after a timer's action
         try:
             while True:
                 if event is not None and event.is_set():
                     early = True
                     return True
-                held = False
+                after_timer = False
                 now = self._now()
-                if self._timers and self._timers[0][0] <= now:
-                    self._rebase()  # at the timer's time, held there while it runs
+                if not device and self._timers and self._timers[0][0] <= now:
+                    self._rebase()  # at the timer's time
                     _, _, action = heapq.heappop(self._timers)
                     self._held += 1
                     self._cond.release()
@@ -194,7 +200,7 @@ class VirtualClock:
                         self._cond.acquire()
                         self._held -= 1
                         self._wall = time.monotonic()
-                    held = True
+                    after_timer = True
                     continue
                 if now >= target:
                     return False
@@ -202,8 +208,9 @@ class VirtualClock:
                 self._cond.wait(max(min(wall_s, EVENT_POLL_S), 1e-4))
         finally:
             # an event ends the wait where time was then (unpaced: where it last stood)
-            stop = self._t if early and (held or math.isinf(self.scale)) else self._now()
-            self._targets.remove(target)
+            held = early and (after_timer or math.isinf(self.scale))
+            stop = self._t if held else self._now()
+            targets.remove(target)
             self._t, self._wall = stop, time.monotonic()
             self._cond.notify_all()
 
@@ -252,8 +259,9 @@ class VirtualClock:
         self.sleep(seconds)
 
     def at(self, t: float, action: Callable[[], None]) -> None:
-        """Run ``action`` when the clock reaches ``t`` (in the thread that advances it
-        there; time stands at ``t`` until it returns): an event at an exact stand time."""
+        """Run ``action`` when the clock reaches ``t``: in the station's wait that reaches
+        it, which stops there for it (an event at an exact stand time; if a device's delay
+        passes ``t``, in the station's next wait)."""
         with self._cond:
             heapq.heappush(self._timers, (t, next(self._sequence), action))
             self._cond.notify_all()
@@ -280,7 +288,9 @@ class DeviceClock:
         return self.clock.now()
 
     def sleep(self, seconds: float) -> None:
-        self.clock.sleep(seconds)
+        clock = self.clock
+        with clock._cond:
+            clock._advance(clock._now() + max(0.0, seconds), None, device=True)
 
     def wait(self, event: threading.Event, seconds: float) -> bool:
         clock = self.clock
