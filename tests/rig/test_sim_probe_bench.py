@@ -19,7 +19,7 @@ def station(tmp_path) -> StationConfig:
 
 
 def test_probe_on_can_feels_the_stand(tmp_path):
-    with SimBench(station(tmp_path), time_scale=50.0) as bench:
+    with SimBench(station(tmp_path), time_scale=0) as bench:
         assert bench.probe_endpoint.kind == "probe-can"
         assert bench.config.probe.can.channel == bench.probe.channel
         with (
