@@ -1,7 +1,13 @@
 """Write: put verified coefficients into the probe's EEPROM (inactive slot, read back byte
 for byte, activate, confirm the CRC, one sanity reading). Refused unless these very
 coefficients passed verification in this run or the run they came from, and unless they
-were fitted for the probe in the fixture."""
+were fitted for the probe in the fixture.
+
+|G| with the new coefficients is measured before anything is written (the probe's own
+samples, calibrated on the host), so a unit that fails it keeps its EEPROM untouched. Any
+failure of the write-back itself is rolled back by the driver (the previous calibration
+active, also after a power-up) and the record says what was put back.
+"""
 
 from __future__ import annotations
 
@@ -12,11 +18,15 @@ from typing import Any
 import numpy as np
 
 from procedures.verify import coefficients_digest, run_coefficients
+from rig.devices import Rollback
 from rig.errors import BadInput
+from rig.probe.errors import WriteBackError
 from rig.runner import Context, Limit
 
-# The sanity reading is one sample at rest: |G| within 1 % of 1 g (its noise is 0.05 %).
+# The sanity reading before the write: the mean of SANITY_SAMPLES samples at rest,
+# calibrated with the new coefficients, |G| within 1 % of 1 g.
 SANITY_GRAVITY_G = 0.01
+SANITY_SAMPLES = 20
 
 
 def _passed_verification(ctx: Context, digest: str) -> tuple[str, Mapping[str, Any]] | None:
@@ -49,14 +59,29 @@ def write(ctx: Context) -> None:
                 f"fixture is {serial}: nothing was written"
             )
         step.record["data"]["verified_in_run"] = verified[0]
-        report = probe.write_calibration(coefficients)
+        at_rest = probe.capture(SANITY_SAMPLES)
+        gravity = float(np.linalg.norm(coefficients.accelerometer.apply(at_rest.acc.mean(axis=0))))
+        if not step.measure(
+            "check_gravity_g", gravity, "g", Limit(1 - SANITY_GRAVITY_G, 1 + SANITY_GRAVITY_G)
+        ):
+            ctx.emit("message", text="|G| with the new coefficients is off: nothing was written")
+            return
+        try:
+            report = probe.write_calibration(coefficients)
+        except WriteBackError as exc:
+            if exc.rollback is not None:
+                step.record["data"]["rollback"] = _rollback(exc.rollback)
+            raise
         step.record["data"].update(
             {k: v for k, v in dataclasses.asdict(report).items() if not k.endswith("crc")},
             crc=f"0x{report.crc:08X}",
             previous_crc=f"0x{report.previous_crc:08X}",
         )
         ctx.files.record["summary"].update(coefficients_written=True, coefficients_crc=report.crc)
-        gravity = float(np.linalg.norm(report.check_gravity_g))
-        step.measure(
-            "check_gravity_g", gravity, "g", Limit(1 - SANITY_GRAVITY_G, 1 + SANITY_GRAVITY_G)
-        )
+
+
+def _rollback(rollback: Rollback) -> dict[str, object]:
+    doc = dataclasses.asdict(rollback)
+    if rollback.active_crc is not None:
+        doc["active_crc"] = f"0x{rollback.active_crc:08X}"
+    return doc

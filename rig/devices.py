@@ -140,8 +140,26 @@ class WriteReport:
     crc: int
     previous_slot: int
     previous_crc: int
-    check_gravity_g: tuple[float, float, float]  # calibrated output read once afterwards
+    check_gravity_g: tuple[float, float, float]  # 0x2001 afterwards, for one raw sample
     check_field_ut: tuple[float, float, float]
+    check_counter: int  # that sample's counter (0x2000:08)
+
+
+@dataclass(frozen=True)
+class Rollback:
+    """What a failed calibration write left on the probe, after putting things back.
+
+    ``ok``: the previous calibration (or, on a probe that had none, the nominal block
+    that stands for it) is active now AND is what the probe activates at its next
+    power-up. ``changed``: the failed write had changed the EEPROM or the active slot.
+    ``active_slot``/``active_crc``: what the probe reported afterwards (None: unreadable).
+    """
+
+    ok: bool
+    changed: bool
+    action: str  # what was done, in words
+    active_slot: int | None = None
+    active_crc: int | None = None
 
 
 class SampleStream(Protocol):

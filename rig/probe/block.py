@@ -109,6 +109,49 @@ def encode_block(
     return body + _CRC.pack(crc32(body))
 
 
+def nominal_block(
+    serial_number: int, acc_counts_per_g: float, mag_counts_per_ut: float, written_unix_s: int
+) -> bytes:
+    """The block of an uncalibrated probe: its nominal sensitivities (0x2100), no bias,
+    sequence 0 (any real calibration supersedes it). What a rejected first calibration is
+    replaced with, since the INC-3AM cannot erase a slot or deactivate a calibration."""
+    if not (acc_counts_per_g > 0 and mag_counts_per_ut > 0):
+        raise BlockError("nominal sensitivities must be positive")
+    nominal = ProbeCoefficients(
+        accelerometer=SensorCalibration(np.eye(3) / acc_counts_per_g, np.zeros(3), "g"),
+        magnetometer=SensorCalibration(np.eye(3) / mag_counts_per_ut, np.zeros(3), "uT"),
+        reference=ReferenceField(math.nan, None),
+        method="nominal",
+    )
+    return encode_block(nominal, 0, serial_number, written_unix_s)
+
+
+def with_sequence(data: bytes, sequence: int) -> bytes:
+    """A valid block with another sequence number (its CRC recomputed)."""
+    decode_block(data)
+    body = data[:8] + struct.pack("<I", _u32(sequence, "sequence number")) + data[12:-4]
+    return body + _CRC.pack(crc32(body))
+
+
+def power_up_slot(slots: dict[int, bytes]) -> int | None:
+    """The slot the INC-3AM activates at power-up, by the datasheet: the valid block with
+    the highest sequence number; 0 if none is valid; None if two different valid blocks
+    share the highest sequence (the datasheet does not say which wins)."""
+    valid = {}
+    for slot, data in slots.items():
+        try:
+            valid[slot] = decode_block(data).sequence
+        except BlockError:
+            continue
+    if not valid:
+        return 0
+    best = max(valid.values())
+    winners = [s for s, seq in valid.items() if seq == best]
+    if len({bytes(slots[s]) for s in winners}) > 1:
+        return None
+    return min(winners)
+
+
 def block_crc_field(data: bytes) -> int:
     """The CRC stored in a block's last four bytes (not checked)."""
     return _CRC.unpack_from(data, BLOCK_SIZE - 4)[0]

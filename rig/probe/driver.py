@@ -16,6 +16,7 @@ from typing import Any, TypeVar
 
 import numpy as np
 from canopen.objectdictionary import ObjectDictionary
+from numpy.typing import NDArray
 
 from calib.model import ProbeCoefficients
 from rig.clock import Clock
@@ -23,13 +24,24 @@ from rig.config import ProbeConfig
 from rig.devices import (
     ActiveCalibration,
     ProbeIdentity,
+    Rollback,
     SampleBlock,
     WriteReport,
     serial_from_number,
 )
 from rig.errors import BadInput
 from rig.probe import od as odm
-from rig.probe.block import BlockError, CalibrationBlock, crc32, decode_block, encode_block
+from rig.probe.block import (
+    BlockError,
+    CalibrationBlock,
+    block_crc_field,
+    crc32,
+    decode_block,
+    encode_block,
+    nominal_block,
+    power_up_slot,
+    with_sequence,
+)
 from rig.probe.can_transport import CanTransport
 from rig.probe.errors import ProbeError, ProbeTimeout, SdoAbort, WriteBackError
 from rig.probe.serial_transport import SerialTransport
@@ -38,10 +50,12 @@ from rig.probe.transport import Transport
 _T = TypeVar("_T")
 
 # The sanity check after activation: the probe's calibrated output (0x2001) must be what
-# the written block gives for its raw output (0x2000), and gravity must be about 1 g.
-CHECK_GRAVITY_TOLERANCE_G = 0.02
-CHECK_FIELD_TOLERANCE_UT = 1.0
+# the written block gives for the same sample's raw output (0x2000) — they differ by float32
+# rounding only — and gravity must be about 1 g.
+CHECK_GRAVITY_TOLERANCE_G = 1e-3
+CHECK_FIELD_TOLERANCE_UT = 0.05
 CHECK_GRAVITY_NORM_G = (0.9, 1.1)
+SAME_SAMPLE_ATTEMPTS = 5
 BUSY_BACKOFF_S = 0.05  # wall time, doubled on each retry
 
 
@@ -255,36 +269,46 @@ class SampleReader:
 
 
 class _WriteBack:
-    """One calibration write, as the datasheet prescribes, each step named in errors."""
+    """One calibration write, as the datasheet prescribes, each step named in errors.
+
+    From the first byte written on, any failure is rolled back so that the previous
+    calibration is active now AND after the next power-up (which activates the valid slot
+    with the highest sequence): re-activating the previous slot is not enough, the
+    rejected block must not stay valid with a higher sequence. The slot written is given
+    back what it held, if that was a valid older block, else a copy of the previous block
+    one sequence lower; a probe that had no calibration gets the nominal block (the
+    INC-3AM can neither erase a slot nor deactivate one). ``Rollback`` says what was done
+    and whether the result was confirmed.
+    """
 
     def __init__(self, driver: ProbeDriver, coefficients: ProbeCoefficients) -> None:
         self.driver, self.coefficients = driver, coefficients
-        self.previous: ActiveCalibration | None = None
+        self.name = driver.transport.name
 
     @contextlib.contextmanager
-    def step(self, name: str, roll_back: bool = False) -> Iterator[None]:
+    def step(self, name: str) -> Iterator[None]:
         try:
             yield
         except (WriteBackError, BadInput):
             raise
         except ProbeError as exc:
-            restored, note = self.restore() if roll_back else (None, "")
-            raise WriteBackError(name, f"{exc}{note}", restored) from exc
+            raise WriteBackError(name, str(exc)) from exc
 
     def run(self) -> WriteReport:
-        d, name = self.driver, self.driver.transport.name
+        d = self.driver
         with self.step("identify"):
-            serial = d.identify().serial
+            identity = d.identify()
+        serial = identity.serial
         if self.coefficients.serial != serial:
             raise BadInput(
                 f"calibration write-back refused at step 'check serial': the coefficients are "
                 f"for {self.coefficients.serial or 'no probe serial'}, the probe is {serial}"
             )
         with self.step("read active calibration"):
-            self.previous = d.read_active_calibration()
-        previous = self.previous
-        target = 2 if previous.slot == 1 else 1
-        label = f"slot {odm.SLOT_NAMES[target]}"
+            previous = d.read_active_calibration()
+            target = 2 if previous.slot == 1 else 1
+            slots = {s: d.read_bytes(odm.SLOT_INDEX[s]) for s in odm.SLOT_INDEX}
+        self.identity, self.previous, self.target, self.before = identity, previous, target, slots
         try:
             block = encode_block(
                 self.coefficients, previous.sequence + 1, int(serial[3:]), int(d._unix_time())
@@ -293,26 +317,32 @@ class _WriteBack:
             raise BadInput(
                 f"calibration write-back refused at step 'encode block': {exc}"
             ) from None
-        crc = crc32(block[:-4])
-        with self.step(f"write {label}"):
+        crc, label = crc32(block[:-4]), f"slot {odm.SLOT_NAMES[target]}"
+        stage = f"write {label}"
+        try:
             d._call(lambda: d.transport.write_object(odm.SLOT_INDEX[target], 0, block))
-        with self.step(f"read back {label}"):
+            stage = f"read back {label}"
             back = d.read_bytes(odm.SLOT_INDEX[target])
             if back != block:
                 raise ProbeError(
-                    f"{name}: {label} reads back different bytes: {_diff(block, back)}"
+                    f"{self.name}: {label} reads back different bytes: {_diff(block, back)}"
                 )
-        with self.step(f"activate {label}", roll_back=True):
+            stage = f"activate {label}"
             d.write(odm.ACTIVE_SLOT, 0, target)
-        with self.step("confirm active CRC", roll_back=True):
+            stage = "confirm active CRC"
             active_slot, active_crc = d.read(odm.ACTIVE_SLOT), d.read(odm.ACTIVE_CRC)
             if (active_slot, active_crc) != (target, crc):
                 raise ProbeError(
-                    f"{name}: active slot {active_slot} CRC 0x{active_crc:08X}, expected "
+                    f"{self.name}: active slot {active_slot} CRC 0x{active_crc:08X}, expected "
                     f"{target} CRC 0x{crc:08X}"
                 )
-        with self.step("sanity check", roll_back=True):
-            gravity_g, field_ut = self.sanity_check(decode_block(block))
+            stage = "sanity check"
+            counter, gravity_g, field_ut = self.sanity_check(decode_block(block))
+        except Exception as exc:
+            raise WriteBackError(stage, str(exc), self.roll_back()) from exc
+        except BaseException:
+            self.roll_back()  # Ctrl-C, SystemExit: the probe is put back all the same
+            raise
         return WriteReport(
             slot=target,
             sequence=previous.sequence + 1,
@@ -321,12 +351,37 @@ class _WriteBack:
             previous_crc=previous.crc,
             check_gravity_g=gravity_g,
             check_field_ut=field_ut,
+            check_counter=counter,
         )
 
-    def sanity_check(self, block: CalibrationBlock) -> tuple[tuple[float, ...], tuple[float, ...]]:
-        d, name = self.driver, self.driver.transport.name
-        raw = np.array([d.read(odm.RAW, i) for i in range(1, 7)], dtype=float)
-        out = np.array([d.read(odm.CALIBRATED, i) for i in range(1, 7)], dtype=float)
+    def same_sample(self) -> tuple[int, NDArray[np.float64], NDArray[np.float64]]:
+        """Raw (0x2000) and calibrated (0x2001) output of one sample: the counter read
+        before and after the twelve reads must agree. The probe samples at its slowest
+        rate meanwhile, so that the reads fit in one sample period."""
+        d = self.driver
+        rate = d.read(odm.SAMPLE_RATE)
+        slowest = int(odm.variable(d._od, odm.SAMPLE_RATE, 0).min)
+        d.write(odm.SAMPLE_RATE, 0, slowest)
+        try:
+            for _ in range(SAME_SAMPLE_ATTEMPTS):
+                counter = d.read(odm.RAW, 8)
+                raw = [d.read(odm.RAW, i) for i in range(1, 7)]
+                out = [d.read(odm.CALIBRATED, i) for i in range(1, 7)]
+                if d.read(odm.RAW, 8) == counter:
+                    return counter, np.array(raw, dtype=float), np.array(out, dtype=float)
+        finally:
+            d.write(odm.SAMPLE_RATE, 0, rate)
+        raise ProbeError(
+            f"{self.name}: the probe took a new sample during each of {SAME_SAMPLE_ATTEMPTS} "
+            "readings of 0x2000 and 0x2001 at its slowest rate"
+        )
+
+    def sanity_check(
+        self, block: CalibrationBlock
+    ) -> tuple[int, tuple[float, ...], tuple[float, ...]]:
+        """The probe's calibrated output must be what the written block gives for the same
+        raw sample (the firmware uses the block as the station does), and about 1 g."""
+        counter, raw, out = self.same_sample()
         gravity, field = out[:3], out[3:]
         expected_g = block.acc_matrix @ (raw[:3] - block.acc_bias)
         expected_b = block.mag_matrix @ (raw[3:] - block.mag_bias)
@@ -339,36 +394,81 @@ class _WriteBack:
                 problems.append(f"|gravity| is {np.linalg.norm(gravity):.4f} g, not about 1 g")
             if np.max(np.abs(gravity - expected_g)) > CHECK_GRAVITY_TOLERANCE_G:
                 problems.append(
-                    f"gravity {np.round(gravity, 4).tolist()} g differs from the block's "
-                    f"{np.round(expected_g, 4).tolist()} g for raw {raw[:3].tolist()}"
+                    f"gravity {np.round(gravity, 5).tolist()} g differs from the block's "
+                    f"{np.round(expected_g, 5).tolist()} g for raw {raw[:3].tolist()}"
                 )
             if np.max(np.abs(field - expected_b)) > CHECK_FIELD_TOLERANCE_UT:
                 problems.append(
-                    f"field {np.round(field, 2).tolist()} µT differs from the block's "
-                    f"{np.round(expected_b, 2).tolist()} µT for raw {raw[3:].tolist()}"
+                    f"field {np.round(field, 3).tolist()} µT differs from the block's "
+                    f"{np.round(expected_b, 3).tolist()} µT for raw {raw[3:].tolist()}"
                 )
         if problems:
-            raise ProbeError(f"{name}: calibrated output 0x2001: " + "; ".join(problems))
-        return tuple(gravity.tolist()), tuple(field.tolist())
-
-    def restore(self) -> tuple[bool | None, str]:
-        """Put the previous calibration back after a failed activation step."""
-        d, previous = self.driver, self.previous
-        assert previous is not None
-        try:
-            state = (d.read(odm.ACTIVE_SLOT), d.read(odm.ACTIVE_CRC))
-            if state == (previous.slot, previous.crc):
-                return None, ""  # the failed step changed nothing
-            if previous.slot == 0:
-                return False, "; the probe had no calibration before, so none can be re-activated"
-            d.write(odm.ACTIVE_SLOT, 0, previous.slot)
-            restored = (d.read(odm.ACTIVE_SLOT), d.read(odm.ACTIVE_CRC)) == (
-                previous.slot,
-                previous.crc,
+            raise ProbeError(
+                f"{self.name}: calibrated output 0x2001 (sample {counter}): " + "; ".join(problems)
             )
+        return counter, tuple(gravity.tolist()), tuple(field.tolist())
+
+    def replacement(self) -> tuple[bytes, str]:
+        """What the written slot gets back, and the words for it."""
+        previous, label = self.previous, f"slot {odm.SLOT_NAMES[self.target]}"
+        if previous.slot == 0:
+            identity = self.identity
+            return nominal_block(
+                int(identity.serial[3:]), identity.acc_counts_per_g, identity.mag_counts_per_ut,
+                int(self.driver._unix_time()),
+            ), f"{label} rewritten with the nominal block (the probe had no calibration)"
+        displaced = self.before[self.target]
+        with contextlib.suppress(BlockError):
+            old = decode_block(displaced)
+            if old.sequence < previous.sequence and old.serial_number == int(
+                self.identity.serial[3:]
+            ):
+                return displaced, f"{label} given back the block it held"
+        kept = odm.SLOT_NAMES[previous.slot]
+        if previous.sequence == 0:
+            return self.before[previous.slot], f"{label} rewritten with a copy of slot {kept}"
+        return with_sequence(self.before[previous.slot], previous.sequence - 1), (
+            f"{label} rewritten with slot {kept}'s block, one sequence lower"
+        )
+
+    def roll_back(self) -> Rollback:
+        """Make the previous calibration the active one, now and at the next power-up."""
+        d, previous, target = self.driver, self.previous, self.target
+        index = odm.SLOT_INDEX[target]
+        actions: list[str] = []
+        changed = False
+        try:
+            now = d.read_bytes(index)
+            keep = now == self.before[target] or power_up_slot({target: now}) == 0
+            if not keep:  # the rejected block (or one like it) would win at power-up
+                changed = True
+                data, what = self.replacement()
+                d._call(lambda: d.transport.write_object(index, 0, data))
+                if d.read_bytes(index) != data:
+                    raise ProbeError(f"{self.name}: slot {odm.SLOT_NAMES[target]} reads back "
+                                     "different bytes after the rollback")
+                actions.append(what)
+            want = previous.slot if previous.slot else (0 if keep else target)
+            slots = {s: self.before[s] for s in odm.SLOT_INDEX} | {target: d.read_bytes(index)}
+            want_crc = block_crc_field(slots[want]) if want else 0
+            if (d.read(odm.ACTIVE_SLOT), d.read(odm.ACTIVE_CRC)) != (want, want_crc):
+                changed = True
+                d.write(odm.ACTIVE_SLOT, 0, want)
+                actions.append(f"slot {odm.SLOT_NAMES[want]} re-activated")
+            active = (d.read(odm.ACTIVE_SLOT), d.read(odm.ACTIVE_CRC))
+            boot = power_up_slot(slots)
+            boot_crc = block_crc_field(slots[boot]) if boot else 0
+            ok = active == (want, want_crc) and boot is not None and boot_crc == want_crc
         except ProbeError as exc:
-            return False, f"; re-activating: {exc}"
-        return restored, ""
+            return Rollback(False, True, "; ".join([*actions, f"rollback: {exc}"]))
+        if not actions:
+            action = "nothing had changed: the previous calibration is still active"
+        else:
+            action = "; ".join(actions) + (
+                ": the previous calibration is active, also after a power-up"
+                if previous.slot else ": the probe stays uncalibrated"
+            )
+        return Rollback(ok, changed, action, *active)
 
 
 def _diff(expected: bytes, got: bytes) -> str:

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 from canopen.sdo.exceptions import SdoAbortedError
 
+from rig.devices import Rollback
 from rig.errors import DeviceError
 
 
@@ -42,14 +43,14 @@ class SdoAbort(ProbeError):
 
 
 class WriteBackError(ProbeError):
-    """Writing a calibration failed at ``step``; the previous calibration is still active
-    (``restored`` says whether it had to be re-activated, ``None`` if it never changed)."""
+    """Writing a calibration failed at ``step``; ``rollback`` says what was put back (None:
+    the failure came before anything could change)."""
 
-    def __init__(self, step: str, problem: str, restored: bool | None = None) -> None:
-        self.step, self.problem, self.restored = step, problem, restored
+    def __init__(self, step: str, problem: str, rollback: Rollback | None = None) -> None:
+        self.step, self.problem, self.rollback = step, problem, rollback
         note = ""
-        if restored is True:
-            note = "; the previous calibration was re-activated"
-        elif restored is False:
-            note = "; re-activating the previous calibration FAILED, check the probe"
+        if rollback is not None:
+            note = f"; {rollback.action}"
+            if not rollback.ok:
+                note += " — the previous calibration could NOT be confirmed, check the probe"
         super().__init__(f"calibration write-back failed at step '{step}': {problem}{note}")

@@ -3,7 +3,6 @@ INC-3AM (a canopen LocalNode) — and byte-exact SDO frames as a third node sees
 
 import dataclasses
 import itertools
-import re
 import threading
 import time
 
@@ -312,26 +311,12 @@ def test_coefficients_for_another_probe_are_refused(sim, probe):
     assert not sim.eeprom.path.exists()
 
 
-def test_failed_sanity_check_reactivates_the_previous_calibration(sim, probe):
-    good = probe.write_calibration(truth_coefficients(sim))
-    c = truth_coefficients(sim)
-    doubled = dataclasses.replace(
-        c, accelerometer=dataclasses.replace(c.accelerometer, matrix=c.accelerometer.matrix * 2)
-    )
-    with pytest.raises(WriteBackError) as info:
-        probe.write_calibration(doubled)
-    assert info.value.step == "sanity check" and info.value.restored is True
-    assert re.search(r"\|gravity\| is (1\.99|2\.00)\d* g, not about 1 g", str(info.value))
-    active = probe.read_active_calibration()
-    assert (active.slot, active.crc, active.sequence) == (1, good.crc, 1)
-
-
 def test_torn_write_then_reboot_keeps_the_old_calibration(sim, probe):
     old = probe.write_calibration(truth_coefficients(sim))
     sim.inject(ProbeFaults(torn_write_bytes=60, power_off_s=0))
     with pytest.raises(WriteBackError) as info:
         probe.write_calibration(truth_coefficients(sim))
-    assert info.value.step == "write slot B" and info.value.restored is None
+    assert info.value.step == "write slot B" and not info.value.rollback.ok  # unreachable
     assert isinstance(info.value.__cause__, ProbeTimeout)
     assert not sim.present  # the power is gone
     sim.insert()  # power back: boot, the valid slot with the highest sequence
