@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
@@ -22,6 +23,9 @@ from scipy.spatial.transform import Rotation
 from calib.errors import CalibrationError, LeftHandedSensorError
 
 FORMAT = "rig-coefficients/1"
+MAX_JSON_CHARS = 1024 * 1024  # a coefficients document is a few kilobytes
+SERIAL_PATTERN = re.compile(r"PR-[0-9]{6}")  # as printed on the housing; ASCII digits only
+_F64_MAX = float(np.finfo(np.float64).max)
 
 
 class CoefficientsFormatError(CalibrationError):
@@ -171,51 +175,78 @@ class ProbeCoefficients:
 
     @classmethod
     def from_dict(cls, doc: Any) -> ProbeCoefficients:
+        """Validate a ``rig-coefficients/1`` document: every number a real JSON number
+        (not a boolean, not NaN or infinite), the dip within ±90°, the field positive, the
+        serial ``PR-nnnnnn`` or null; anything else is a ``CoefficientsFormatError``."""
         if not isinstance(doc, Mapping):
             raise CoefficientsFormatError("expected a JSON object at the top level")
         fmt = doc.get("format")
         if fmt != FORMAT:
-            raise CoefficientsFormatError(f"format: expected {FORMAT!r}, got {fmt!r}")
+            raise CoefficientsFormatError(f"format: expected {FORMAT!r}, got {_clip(fmt)}")
         sensors = {}
         for key, unit in (("accelerometer", "g"), ("magnetometer", "uT")):
             s = _require(doc, key, Mapping, key)
+            unit = s.get("unit", unit)
+            if not isinstance(unit, str) or not 0 < len(unit) <= 16:
+                raise CoefficientsFormatError(f"{key}.unit: expected a unit, got {_clip(unit)}")
             sensors[key] = SensorCalibration(
-                _require(s, "matrix", list, f"{key}.matrix"),
-                _require(s, "bias", list, f"{key}.bias"),
-                str(s.get("unit", unit)),
+                _numbers(_require(s, "matrix", list, f"{key}.matrix"), (3, 3), f"{key}.matrix"),
+                _numbers(_require(s, "bias", list, f"{key}.bias"), (3,), f"{key}.bias"),
+                unit,
             )
         ref = _require(doc, "reference", Mapping, "reference")
-        dip = _require(ref, "dip_deg", (int, float), "reference.dip_deg")
+        dip = _number(_require(ref, "dip_deg", (int, float), "reference.dip_deg"),
+                      "reference.dip_deg", -90.0, 90.0)
         total = ref.get("total_field_ut")
-        if total is not None and not isinstance(total, int | float):
-            raise CoefficientsFormatError("reference.total_field_ut: expected a number or null")
+        if total is not None:
+            total = _number(total, "reference.total_field_ut", 1e-9, 1e6)
         probe = doc.get("probe") or {}
         if not isinstance(probe, Mapping):
             raise CoefficientsFormatError("probe: expected an object")
         serial = probe.get("serial")
-        if serial is not None and not isinstance(serial, str):
-            raise CoefficientsFormatError("probe.serial: expected a string or null")
+        if serial is not None and not (
+            isinstance(serial, str) and SERIAL_PATTERN.fullmatch(serial)
+        ):
+            raise CoefficientsFormatError(
+                f"probe.serial: expected a serial number PR-nnnnnn or null, got {_clip(serial)}"
+            )
         fit = doc.get("fit", {})
         if not isinstance(fit, Mapping):
             raise CoefficientsFormatError("fit: expected an object")
+        method = _require(doc, "method", str, "method")
+        if not 0 < len(method) <= 64:
+            raise CoefficientsFormatError(f"method: expected a method name, got {_clip(method)}")
         return cls(
             accelerometer=sensors["accelerometer"],
             magnetometer=sensors["magnetometer"],
-            reference=ReferenceField(float(dip), None if total is None else float(total)),
-            method=str(_require(doc, "method", str, "method")),
+            reference=ReferenceField(dip, total),
+            method=method,
             serial=serial,
             fit=dict(fit),
         )
 
     @classmethod
     def from_json(cls, text: str) -> ProbeCoefficients:
+        if len(text) > MAX_JSON_CHARS:
+            raise CoefficientsFormatError(
+                f"{len(text)} characters: larger than any coefficients document"
+            )
         try:
             doc = json.loads(text)
         except json.JSONDecodeError as exc:
             raise CoefficientsFormatError(
                 f"not JSON: {exc.msg} at line {exc.lineno} column {exc.colno}"
             ) from exc
+        except RecursionError:
+            raise CoefficientsFormatError("not a coefficients document: nested too deep") from None
+        except ValueError as exc:  # an integer of thousands of digits
+            raise CoefficientsFormatError(f"not JSON the station reads: {exc}") from None
         return cls.from_dict(doc)
+
+
+def _clip(value: Any, limit: int = 60) -> str:
+    text = repr(value)
+    return text if len(text) <= limit else f"{text[:limit]}… ({len(text)} characters)"
 
 
 def _require(doc: Mapping[str, Any], key: str, kind: Any, path: str) -> Any:
@@ -223,8 +254,36 @@ def _require(doc: Mapping[str, Any], key: str, kind: Any, path: str) -> Any:
         raise CoefficientsFormatError(f"{path}: missing")
     value = doc[key]
     if isinstance(value, bool) or not isinstance(value, kind):
-        raise CoefficientsFormatError(f"{path}: unexpected value {value!r}")
+        raise CoefficientsFormatError(f"{path}: unexpected value {_clip(value)}")
     return value
+
+
+def _number(value: Any, path: str, lo: float, hi: float) -> float:
+    """A JSON number (not a boolean) as a float within [lo, hi]."""
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise CoefficientsFormatError(f"{path}: expected a number, got {_clip(value)}")
+    if isinstance(value, int) and abs(value) > 2**1000:
+        raise CoefficientsFormatError(f"{path}: {_clip(value)} is too large")
+    number = float(value)
+    if not lo <= number <= hi:  # NaN and infinity ("1e999") too
+        raise CoefficientsFormatError(f"{path}: {_clip(value)} is outside {lo:g} … {hi:g}")
+    return number
+
+
+def _numbers(values: list[Any], shape: tuple[int, ...], path: str) -> list[Any]:
+    """Nested lists of JSON numbers of ``shape`` (each finite; no booleans)."""
+    if len(values) != shape[0]:
+        raise CoefficientsFormatError(f"{path}: expected shape {shape}, got {len(values)} entries")
+    out = []
+    for i, v in enumerate(values):
+        where = f"{path}[{i}]"
+        if len(shape) > 1:
+            if not isinstance(v, list):
+                raise CoefficientsFormatError(f"{where}: expected a list, got {_clip(v)}")
+            out.append(_numbers(v, shape[1:], where))
+        else:
+            out.append(_number(v, where, -_F64_MAX, _F64_MAX))
+    return out
 
 
 def json_safe(value: Any) -> Any:

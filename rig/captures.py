@@ -23,6 +23,7 @@ import csv
 import io
 import math
 import os
+import re
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -48,6 +49,26 @@ ALL_COLUMNS = REQUIRED + ACC_STD_COLUMNS + MAG_STD_COLUMNS + SCALAR_COLUMNS
 # The noise of a mean can never be below the quantisation of INTEGER16 counts (1/√12),
 # even when every sample in the window was the same integer.
 QUANTISATION_STD_COUNTS = 1.0 / math.sqrt(12.0)
+
+# What a captures file can hold: a few thousand poses are a big calibration; a file over
+# these bounds is refused before it is parsed (it would take minutes and gigabytes).
+MAX_FILE_BYTES = 32 * 1024 * 1024
+MAX_ROWS = 100_000
+MAX_SAMPLES = 10**9  # samples averaged in one pose
+# A number as the station writes it: ASCII digits, no "1_000" (float() reads that), no
+# Arabic-Indic or full-width digits, no "nan"/"inf".
+NUMBER = re.compile(r"[+-]?([0-9]+(\.[0-9]*)?|\.[0-9]+)([eE][+-]?[0-9]{1,3})?")
+# How large each column's values can be: degrees, INTEGER16 counts (means and sample
+# standard deviations), °C, clock seconds, samples (a sign or a fraction is checked apart).
+BOUNDS = {
+    **dict.fromkeys(POSE_COLUMNS, (-1e4, 1e4)),
+    **dict.fromkeys(ACC_COLUMNS + MAG_COLUMNS, (-32768.0, 32767.0)),
+    **dict.fromkeys(ACC_STD_COLUMNS + MAG_STD_COLUMNS, (-65535.0, 65535.0)),
+    "temperature_c": (-273.15, 1000.0),
+    "t_start": (-1e12, 1e12),
+    "t_end": (-1e12, 1e12),
+    "samples": (-MAX_SAMPLES, MAX_SAMPLES),
+}
 
 
 class CapturesError(BadInput):
@@ -232,15 +253,30 @@ class Captures:
 def read_captures(path: str | Path) -> Captures:
     path = Path(path)
     try:
-        text = path.read_text(encoding="utf-8-sig")  # tolerate the BOM spreadsheets write
+        with path.open("rb") as f:
+            data = f.read(MAX_FILE_BYTES + 1)
     except OSError as exc:
         raise CapturesError(f"{path}: cannot read the captures ({exc.strerror})") from exc
+    if len(data) > MAX_FILE_BYTES:
+        raise CapturesError(
+            f"{path}: more than {MAX_FILE_BYTES // (1024 * 1024)} MiB, larger than any "
+            f"captures file (at most {MAX_ROWS} poses)"
+        )
+    try:
+        text = data.decode("utf-8-sig")  # tolerate the BOM spreadsheets write
     except UnicodeDecodeError as exc:
         raise CapturesError(f"{path}: not a UTF-8 text file ({exc.reason})") from exc
     return parse_captures(text, str(path))
 
 
 def parse_captures(text: str, source: str = "captures.csv") -> Captures:
+    try:
+        return _parse(text, source)
+    except csv.Error as exc:  # e.g. a quoted field longer than the csv module takes
+        raise CapturesError(f"{source}: not a CSV file the station reads ({exc})") from None
+
+
+def _parse(text: str, source: str) -> Captures:
     reader = csv.reader(io.StringIO(text, newline=""))
     header = next(reader, None)
     if header is None or not any(h.strip() for h in header):
@@ -268,6 +304,8 @@ def parse_captures(text: str, source: str = "captures.csv") -> Captures:
         line = reader.line_num
         if not any(c.strip() for c in cells):
             continue  # blank line
+        if len(rows) >= MAX_ROWS:
+            raise CapturesError(f"{source}: line {line}: more than {MAX_ROWS} poses")
         row = _parse_row(cells, index, len(names), source, line)
         if row.pose in first_line:
             raise CapturesError(
@@ -302,12 +340,16 @@ def _parse_row(
         text = cell(column)
         if not text:
             raise CapturesError(f"{where}: {column}: empty")
-        try:
-            value = float(text)
-        except ValueError:
-            raise CapturesError(f"{where}: {column}: {text!r} is not a number") from None
-        if not math.isfinite(value):
-            raise CapturesError(f"{where}: {column}: {text!r} is not a finite number")
+        if not NUMBER.fullmatch(text):
+            finite = text.lower().lstrip("+-") not in ("nan", "inf", "infinity")
+            what = "a number" if finite else "a finite number"
+            raise CapturesError(f"{where}: {column}: {_clip(text)!r} is not {what}")
+        value = float(text)
+        lo, hi = BOUNDS[column]
+        if not lo <= value <= hi:  # also inf: "1e999"
+            raise CapturesError(
+                f"{where}: {column}: {_clip(text)} is outside {lo:g} … {hi:g}"
+            )
         return value
 
     def triple(columns: Sequence[str]) -> Triple | None:
@@ -334,6 +376,10 @@ def _parse_row(
         mag_std=stds[1],
         **scalars,  # type: ignore[arg-type]
     )
+
+
+def _clip(text: str, limit: int = 40) -> str:
+    return text if len(text) <= limit else f"{text[:limit]}… ({len(text)} characters)"
 
 
 # ---------------------------------------------------------------- writing

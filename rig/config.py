@@ -12,6 +12,7 @@ range) to its section: the loader, the defaults and the error messages follow.
 from __future__ import annotations
 
 import dataclasses
+import math
 import tomllib
 import types
 import typing
@@ -24,6 +25,7 @@ from rig.devices import SERIAL_PATTERN
 from rig.errors import ConfigError
 
 DEFAULT_FILE = "<built-in simulated bench>"
+MAX_FILE_BYTES = 1024 * 1024  # a station config is a few kilobytes
 
 
 def _range(lo: float | None = None, hi: float | None = None) -> dict[str, float | None]:
@@ -203,7 +205,7 @@ class StandFaults:
     exception_every: int = field(default=0, metadata=_range(0, 10**6))  # not executed, instead:
     exception_code: Literal[1, 2, 3, 4, 5, 6, 7, 8, 10, 11] = 6
     stall_axis: _AXIS = ""  # jams whenever it reaches stall_at_deg: alarm 2 (stall)
-    stall_at_deg: float = 0.0
+    stall_at_deg: float = field(default=0.0, metadata=_range(-1e6, 1e6))
     alarm_axis: _AXIS = ""  # an alarm on this axis during move number alarm_on_move
     alarm_code: int = field(default=3, metadata=_range(1, 3))  # over-travel, stall, drive fault
     alarm_on_move: int = field(default=1, metadata=_range(1, 10**6))
@@ -223,7 +225,8 @@ class SimStandConfig:
     mount_tilt_x_deg: float = field(default=0.0, metadata=_range(-10, 10))
     mount_tilt_y_deg: float = field(default=0.0, metadata=_range(-10, 10))
     mount_tilt_z_deg: float = field(default=0.0, metadata=_range(-10, 10))
-    seed: int | None = None  # power-up positions and repeatability errors; None: fresh
+    # power-up positions and repeatability errors; None: fresh
+    seed: int | None = field(default=None, metadata=_range(0, 2**63 - 1))
     # clock time a request takes, wire and stand (charged on the in-process virtual clock)
     reply_latency_s: float = field(default=0.002, metadata=_range(0, 1))
     faults: StandFaults = field(default_factory=StandFaults)
@@ -262,10 +265,23 @@ def load(path: str | Path | None) -> StationConfig:
     path = Path(path)
     where = str(path)
     try:
-        text = path.read_text(encoding="utf-8")
+        with path.open("rb") as f:
+            data = f.read(MAX_FILE_BYTES + 1)
     except OSError as exc:
         raise ConfigError(where, "", f"cannot read the file ({exc.strerror})") from exc
-    return loads(text, where, base_dir=path.parent)
+    if len(data) > MAX_FILE_BYTES:
+        raise ConfigError(
+            where, "", f"more than {MAX_FILE_BYTES // 1024} KiB: not a station config"
+        )
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise ConfigError(where, "", f"not UTF-8 text (byte {exc.start})") from None
+    config = loads(text, where, base_dir=path.parent)
+    records = config.records_dir
+    if records.exists() and not records.is_dir():
+        raise ConfigError(where, "records_dir", f"{records} exists and is not a directory")
+    return config
 
 
 def loads(text: str, where: str = "station.toml", base_dir: Path | None = None) -> StationConfig:
@@ -273,6 +289,8 @@ def loads(text: str, where: str = "station.toml", base_dir: Path | None = None) 
         doc = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(where, "", f"not valid TOML: {exc}") from exc
+    except RecursionError:
+        raise ConfigError(where, "", "not valid TOML: nested too deeply") from None
     config = _build(StationConfig, doc, "", where)
     records = config.records_dir
     if base_dir is not None and not records.is_absolute():
@@ -345,6 +363,10 @@ def _value(hint: Any, value: Any, path: str, where: str, meta: Mapping[str, Any]
     if hint is float:
         if isinstance(value, bool) or not isinstance(value, int | float):
             raise ConfigError(where, path, f"expected a number, got {_kind(value)}")
+        if isinstance(value, int) and abs(value) > 2**53:  # float() would round or overflow
+            raise ConfigError(where, path, f"expected a number, got {value} (too large)")
+        if not math.isfinite(value):
+            raise ConfigError(where, path, f"expected a finite number, got {value}")
         return _check_range(float(value), path, where, meta)
     if hint in (str, Path):
         if not isinstance(value, str):

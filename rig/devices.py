@@ -7,7 +7,6 @@ The records they return are plain frozen dataclasses.
 
 from __future__ import annotations
 
-import re
 import threading
 from contextlib import AbstractContextManager
 from dataclasses import dataclass
@@ -17,7 +16,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from calib.frames import Pose
-from calib.model import ProbeCoefficients
+from calib.model import SERIAL_PATTERN, ProbeCoefficients
 from calib.tour import StandKinematics
 from rig.errors import BadInput
 
@@ -81,7 +80,6 @@ class Stand(Protocol):
 
 # ---------------------------------------------------------------- the probe (Readable)
 
-SERIAL_PATTERN = re.compile(r"PR-\d{6}")
 
 
 def validate_serial(text: str, source: str = "serial number") -> str:

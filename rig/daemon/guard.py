@@ -58,7 +58,7 @@ def normal_host(text: str) -> str | None:
 
 def host_of(header: str | None) -> str | None:
     """The host part of a ``Host`` header (``name``, ``name:port``, ``[v6]:port``)."""
-    m = re.fullmatch(r"(\[[^\]]*\]|[^:\[\]]*)(:\d{1,5})?", header or "")
+    m = re.fullmatch(r"(\[[^\]]*\]|[^:\[\]]*)(:[0-9]{1,5})?", header or "")
     return normal_host(m.group(1)) if m and m.group(1) else None
 
 
@@ -117,7 +117,7 @@ class Guard:
         if media_type != "application/json":
             return 415, "a request that changes anything must be Content-Type: application/json", {}
         length = headers.get("content-length")
-        if length is not None and not re.fullmatch(r"\d{1,18}", length.strip()):
+        if length is not None and not re.fullmatch(r"[0-9]{1,18}", length.strip()):
             return 400, "Content-Length is not a number", {}
         if length is not None and int(length) > self.max_body_bytes:
             return 413, f"a request body is at most {self.max_body_bytes} bytes", {}

@@ -26,6 +26,9 @@ from rig.probe.od import DEVICE_TYPE, where
 from rig.probe.transport import RawSample, SampleQueue
 
 _READ_CHUNK_TIMEOUT_S = 0.02
+# Replies waiting for their request: one request is in flight at a time, so a handful is
+# plenty; a line that floods answers nobody asked for loses its oldest, never our memory.
+REPLY_QUEUE_SIZE = 64
 
 
 class SerialTransport:
@@ -38,7 +41,7 @@ class SerialTransport:
         self._timeout_s = config.timeout_s
         self._clock = clock
         self._lock = threading.Lock()  # one request at a time
-        self._replies: queue.Queue[fr.Frame] = queue.Queue()
+        self._replies: queue.Queue[fr.Frame] = queue.Queue(REPLY_QUEUE_SIZE)
         self._reader = fr.FrameReader()
         self._seq = 0
         self._streaming = False
@@ -85,8 +88,14 @@ class SerialTransport:
 
     def _dispatch(self, frame: fr.Frame) -> None:
         if frame.type != fr.SAMPLE:
-            self._replies.put(frame)
-            return
+            while True:  # only this thread puts: once the oldest is out, there is room
+                try:
+                    self._replies.put_nowait(frame)
+                    return
+                except queue.Full:
+                    with contextlib.suppress(queue.Empty):
+                        self._replies.get_nowait()
+                        self.stale_replies += 1
         if not self._streaming or len(frame.payload) != fr.SAMPLE_PAYLOAD.size:
             self.unexpected_samples += 1
             return

@@ -18,7 +18,7 @@ from pathlib import Path
 from rig.errors import BadInput
 
 RUN_FORMAT = "rig-run/1"
-RUN_ID_PATTERN = re.compile(r"\d{8}-\d{6}-[0-9a-f]{6}")
+RUN_ID_PATTERN = re.compile(r"[0-9]{8}-[0-9]{6}-[0-9a-f]{6}")  # ASCII: \d takes "１"
 ARTIFACT_PATTERN = re.compile(r"[a-z0-9][a-z0-9_.-]{0,63}")
 UNIDENTIFIED = "unidentified"
 

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import re
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from typing import Any, Literal
@@ -425,7 +426,8 @@ class _Parser:
             raise self.fail(path, f'expected a table of code = "meaning", got {_kind(value)}')
         out = {}
         for key, text in value.items():
-            if not (isinstance(key, str) and key.isdigit() and 0 < int(key) <= 0xFFFF):
+            if not (isinstance(key, str) and re.fullmatch(r"[0-9]{1,5}", key)
+                    and 0 < int(key) <= 0xFFFF):
                 raise self.fail(f"{path}.{key}", "expected a code 1 … 65535 as the key")
             out[int(key)] = self.string(text, f"{path}.{key}")
         return out

@@ -54,7 +54,7 @@ def test_unknown_format_refused():
     [
         (lambda d: d.pop("magnetometer"), "magnetometer: missing"),
         (lambda d: d["accelerometer"].update(matrix=[[1, 0], [0, 1]]), "shape"),
-        (lambda d: d["accelerometer"].update(bias=[0, "x", 0]), "expected numbers"),
+        (lambda d: d["accelerometer"].update(bias=[0, "x", 0]), r"bias\[1\]: expected a number"),
         (lambda d: d["magnetometer"].update(matrix=[[0] * 3] * 3), "singular"),
         (lambda d: d["reference"].update(dip_deg="58"), "reference.dip_deg"),
     ],

@@ -14,7 +14,7 @@ import pytest
 import serial
 
 from calib.frames import Pose
-from rig.clock import ScaledClock, VirtualClock
+from rig.clock import ScaledClock, VirtualClock, WallClock
 from rig.config import ProbeConfig, ProbeFaults, SerialConfig, SimProbeConfig
 from rig.errors import BadInput
 from rig.probe import ProbeDriver, ProbeTimeout, SdoAbort, WriteBackError
@@ -22,8 +22,9 @@ from rig.probe import framing as fr
 from rig.probe import od as odm
 from rig.probe.block import encode_block
 from rig.probe.driver import open_probe
-from rig.probe.serial_transport import SerialTransport
+from rig.probe.serial_transport import REPLY_QUEUE_SIZE, SerialTransport
 from rig.sim.probe import SimSerialProbe
+from rig.sim.ptypair import PtyPair
 from rig.sim.world import FixedPose, World
 
 POSE = Pose(120.0, -35.0, 200.0)
@@ -292,3 +293,22 @@ def test_write_calibration_and_torn_write(bench):
     active = probe.read_active_calibration()
     assert (active.slot, active.crc, active.sequence) == (1, old.crc, 1)
     assert probe.read_bytes(odm.SLOT_B)[10:] == b"\xff" * 110
+
+
+def test_a_flood_of_answers_nobody_asked_for_stays_bounded():
+    """A line that streams stale READ_OK frames (a confused probe, a loop-back) costs at
+    most REPLY_QUEUE_SIZE frames of memory; the oldest are dropped and counted."""
+    flood = 50 * REPLY_QUEUE_SIZE
+    frame = fr.encode_frame(fr.Frame(fr.READ_OK, 7, fr.OBJECT_REF.pack(0x1000, 0) + b"\0" * 4))
+    with PtyPair() as pair:
+        transport = SerialTransport(SerialConfig(port=pair.client_path), WallClock())
+        try:
+            with open(pair.device_path, "wb", buffering=0) as device:
+                device.write(frame * flood)
+            deadline = time.monotonic() + 30
+            while transport.stale_replies < flood - REPLY_QUEUE_SIZE:
+                assert time.monotonic() < deadline, transport.stale_replies
+                time.sleep(0.01)
+            assert transport._replies.qsize() <= REPLY_QUEUE_SIZE
+        finally:
+            transport.close()
