@@ -170,6 +170,8 @@ class ProbeFaults:
     power_off_s: float = field(default=2.0, metadata=_range(0, 3600))  # after it; 0: stays off
     busy_requests: int = field(default=0, metadata=_range(0, 10**6))  # refused "busy" first
     serial_number: int | None = field(default=None, metadata=_range(0, 0xFFFF_FFFF))  # 0x1018:04
+    # 0x2001's gravity x reads this much off: the sanity check after a write fails
+    calibrated_offset_g: float = field(default=0.0, metadata=_range(-10, 10))
 
 
 @dataclass(frozen=True)

@@ -51,9 +51,14 @@ def station_lock(config: StationConfig, purpose: str) -> Iterator[Path]:
     The kernel drops the lock when the process dies, so a crash never leaves it stuck.
     """
     root = Path(config.records_dir)
-    root.mkdir(parents=True, exist_ok=True)
     path = root / "station.lock"
-    fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        root.mkdir(parents=True, exist_ok=True)
+        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+    except OSError as exc:
+        raise BadInput(
+            f"records_dir {root}: cannot hold the station's records there ({exc.strerror})"
+        ) from None
     try:
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)

@@ -21,6 +21,7 @@ from rich.text import Text
 
 import procedures
 from calib.fit import METHODS
+from rig import config as station_config
 from rig.cli.common import (
     JSON_OPTION,
     STATION_OPTION,
@@ -28,7 +29,6 @@ from rig.cli.common import (
     console,
     err_console,
     exits_on_error,
-    load_station,
     print_json,
     say,
     text,
@@ -130,11 +130,25 @@ def _check_method(method: str | None) -> str | None:
     return method
 
 
+@contextlib.contextmanager
+def _refusals(procedure: str, as_json: bool) -> Iterator[None]:
+    """A request refused before any run began (a bad config or option, a busy station):
+    the error and its exit code — with --json, also one answer object."""
+    try:
+        yield
+    except RigError as exc:
+        if as_json:
+            print_json(_refusal_json(procedure, exc))
+            raise typer.Exit(exc.exit_code) from None
+        with exits_on_error():
+            raise
+
+
 def _launch(options: RunOptions, config: StationConfig, sim: bool, as_json: bool) -> None:
     started = time.monotonic()
     view = None if as_json else ProgressView()
     with cancel_on_signals() as cancel:
-        try:
+        with _refusals(options.procedure, as_json):
             if view is None:
                 result = procedures.execute(
                     options, config, sim=sim, cancel=cancel, on_note=_print_note
@@ -145,12 +159,6 @@ def _launch(options: RunOptions, config: StationConfig, sim: bool, as_json: bool
                         options, config, sim=sim, cancel=cancel, on_event=view,
                         on_note=_print_note,
                     )
-        except RigError as exc:  # refused before a run began (options, a busy station)
-            if as_json:
-                print_json(_refusal_json(options, exc))
-                raise typer.Exit(exc.exit_code) from None
-            with exits_on_error():
-                raise
         # the outcome is printed whole: the run is over, an interrupt now changes nothing
         with critical("printing the outcome", interrupt_after=False):
             wall_s = time.monotonic() - started
@@ -161,18 +169,17 @@ def _launch(options: RunOptions, config: StationConfig, sim: bool, as_json: bool
     raise typer.Exit(result.exit_code)
 
 
-def _refusal_json(options: RunOptions, error: RigError) -> dict[str, Any]:
-    """The --json answer when no run began (no run id, nothing written)."""
-    return {
-        "run_id": None, "procedure": options.procedure, "serial": None, "verdict": "error",
-        "exit_code": error.exit_code, "error": str(error), "coefficients_written": False,
-        "parent_run": options.parent_run,
-    }
-
-
 def _print_note(line: str) -> None:
     """What reconciling the records found (on stderr, so --json output stays one object)."""
     say("[yellow]records: {}[/]", line, err=True, soft_wrap=True)
+
+
+def _refusal_json(procedure: str, error: RigError) -> dict[str, Any]:
+    """The --json answer when no run began (no run id, nothing written)."""
+    return {
+        "run_id": None, "procedure": procedure, "serial": None, "verdict": "error",
+        "exit_code": error.exit_code, "error": str(error), "coefficients_written": False,
+    }
 
 
 def _result_json(result: RunResult, wall_s: float) -> dict[str, Any]:
@@ -244,8 +251,8 @@ def eol(
 ) -> None:
     """The whole end-of-line calibration of the probe in the fixture:
     identify → capture → fit → verify → write, recorded with a report."""
-    config = _with_probe_interface(load_station(station), probe)
-    with exits_on_error():
+    with _refusals("eol", as_json):
+        config = _with_probe_interface(station_config.load(station), probe)
         expected = None if serial is None else validate_serial(serial, "--serial")
     options = RunOptions(
         "eol", expected_serial=expected, method=_check_method(method), requested_by=operator
@@ -269,8 +276,8 @@ def run(
 ) -> None:
     """Run one procedure alone. fit, verify and write take an earlier run's artifacts
     (--run) and make a new run that names the run it came from."""
-    config = _with_probe_interface(load_station(station), probe)
-    with exits_on_error():
+    with _refusals(procedure, as_json):
+        config = _with_probe_interface(station_config.load(station), probe)
         procedures.get(procedure)
         options = RunOptions(
             procedure,

@@ -33,7 +33,7 @@ PROBE_FAULT_OPTION = typer.Option(
     metavar="KEY=VALUE",
     help="Fault of the simulated probe, repeatable: drop_rate=0.01, corrupt_rate=0.01, "
     "reboot_after_samples=N, torn_write_bytes=K, power_off_s=S, busy_requests=N, "
-    "serial_number=N (what 0x1018:04 reports).",
+    "serial_number=N (what 0x1018:04 reports), calibrated_offset_g=G (0x2001 off by G).",
 )
 
 

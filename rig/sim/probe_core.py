@@ -202,6 +202,7 @@ class ProbeFirmware:
         raw = self.latest
         g = block.acc_matrix.astype(f32) @ (np.array(raw.acc, f32) - block.acc_bias.astype(f32))
         b = block.mag_matrix.astype(f32) @ (np.array(raw.mag, f32) - block.mag_bias.astype(f32))
+        g[0] += f32(self.hw.faults.calibrated_offset_g)  # a firmware that misapplies the block
         return (*g.tolist(), *b.tolist())
 
     # ------------------------------------------------------------------ objects

@@ -42,6 +42,15 @@ def test_a_refusal_before_any_run_is_a_json_answer_too(tmp_path):
     assert "give --run RUN_ID" in doc["error"]
 
 
+def test_a_bad_station_config_is_a_json_answer_too(tmp_path):
+    station = tmp_path / "station.toml"
+    station.write_text("[stand]\ntimeout_s = nan\n")
+    out = rig("eol", "--sim", "--station", str(station), "--json", cwd=tmp_path)
+    assert out.returncode == 2
+    doc = json.loads(out.stdout)
+    assert doc["run_id"] is None and "stand.timeout_s: expected a finite number" in doc["error"]
+
+
 def test_a_verify_that_errors_mid_capture_still_gets_its_report(tmp_path):
     # the emergency stop at move 30 (the repro): 24 calibration poses (and any
     # retries), then verify's sixth
