@@ -6,5 +6,8 @@
     ``paper`` (the seed's small-angle method), ``inputs`` (validation of the arrays)
 - ``qc.check``: coefficients against captured poses and limits, with a verdict
 - ``bench``: Monte Carlo benchmark and Cramér–Rao bound; ``synthetic``: probes with known errors
+- ``design``: pose sets for information (Fisher information, Cramér–Rao bound over the
+  orientation space, I/D-optimal exchange, blind directions of a validation set);
+  ``tour``: the stand's kinematics, tour times and least-time visiting orders
 - ``errors``: why data are refused (all ``ValueError``)
 """

@@ -191,7 +191,7 @@ def _progress(ctx: Context, step: Step, started: float, done: int, n: int, pid: 
 
 def capture(ctx: Context) -> None:
     """Capture the calibration pose set into captures.csv."""
-    pose_set = load_pose_set(ctx.config.calibration.calibration_poses)
+    pose_set = load_pose_set(ctx.config.calibration.calibration_poses, "calibration")
     check_travel(ctx, pose_set)
     with ctx.step("capture") as step:
         capture_pose_set(ctx, step, pose_set, "captures.csv", "samples.csv")

@@ -18,7 +18,11 @@ from rig.runner import Context
 
 def eol(ctx: Context) -> None:
     poses = ctx.config.calibration
-    check_travel(ctx, load_pose_set(poses.calibration_poses), load_pose_set(poses.validation_poses))
+    check_travel(
+        ctx,
+        load_pose_set(poses.calibration_poses, "calibration"),
+        load_pose_set(poses.validation_poses, "validation"),
+    )
     ctx.files.record["summary"].update(coefficients_written=False, coefficients_crc=None)
     identify(ctx)
     capture(ctx)

@@ -43,7 +43,7 @@ def verify(ctx: Context) -> None:
     coefficients = run_coefficients(ctx)
     limits = qc.Limits(**dataclasses.asdict(ctx.config.limits))
     if not ctx.options.offline:
-        pose_set = load_pose_set(ctx.config.calibration.validation_poses)
+        pose_set = load_pose_set(ctx.config.calibration.validation_poses, "validation")
         check_travel(ctx, pose_set)
     with ctx.step("verify") as step:
         if ctx.options.offline:

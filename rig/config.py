@@ -123,8 +123,10 @@ class FieldConfig:
 @dataclass(frozen=True)
 class CalibrationConfig:
     method: Literal["two-stage", "paper"] = "two-stage"
-    calibration_poses: str = "calibration"  # a pose set name in procedures/posesets, or a path
-    validation_poses: str = "validation"
+    # a pose set name in procedures/posesets, or a path; of a file whose poses have roles,
+    # the poses of that role
+    calibration_poses: str = "default"
+    validation_poses: str = "default"
 
 
 @dataclass(frozen=True)

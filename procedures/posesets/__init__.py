@@ -1,13 +1,30 @@
 """Pose sets: the orientations a procedure moves the probe through, as data files.
 
-``load_pose_set("calibration")`` loads ``procedures/posesets/calibration.toml``;
-``load_pose_set("path/to/mine.toml")`` loads any file. The format is described in the
-header of ``calibration.toml``. Anything malformed is refused with an error that names
-the file, the pose and the key; nothing is guessed.
+``load_pose_set("default")`` loads ``procedures/posesets/default.toml``;
+``load_pose_set("path/to/mine.toml")`` loads any file; ``load_pose_set(x, "validation")``
+only the poses of that role. Anything malformed is refused with an error that names the
+file, the pose and the key; nothing is guessed.
+
+The format (``rig-poseset/1``, TOML):
+
+- ``name`` (text; default: the file name without ``.toml``), ``description`` (text);
+- ``poses``: an array of tables in the order the stand visits them, each with ``id``
+  (text, unique in the file), ``azimuth_deg`` (−360 … 360, taken modulo 360),
+  ``inclination_deg`` (−90 … 90, positive: tool axis up), ``toolface_deg`` (−360 … 360)
+  and, optionally, ``role`` (``"calibration"`` or ``"validation"``): a file whose poses
+  have roles holds both sets of one EOL in the order of its one tour; then every pose
+  needs a role. A file without roles is one set, for whichever role names it;
+- ``[design]``, optional, what the set was designed for (``rig posesets design`` writes
+  it, ``rig posesets show`` uses it): ``samples = { calibration = N, validation = M }``
+  (samples per pose) and ``sample_rate_hz``.
+
+Unknown keys are refused, so a typo cannot silently drop a value. Whether the stand can
+reach each pose is checked against the stand itself when a procedure runs.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import re
 import tomllib
@@ -24,8 +41,11 @@ from calib.frames import Pose
 from rig.errors import BadInput
 
 _NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]*")
-_TOP_KEYS = ("name", "description", "poses")
+_TOP_KEYS = ("name", "description", "poses", "design")
 _POSE_KEYS = ("id", "azimuth_deg", "inclination_deg", "toolface_deg")
+_OPTIONAL_POSE_KEYS = ("role",)
+ROLES = ("calibration", "validation")
+_DESIGN_KEYS = ("samples", "sample_rate_hz")
 _RANGES = {
     "azimuth_deg": (-360.0, 360.0),
     "inclination_deg": (-90.0, 90.0),
@@ -43,6 +63,9 @@ class PoseSet:
     description: str
     poses: tuple[tuple[str, Pose], ...]  # (id, pose) in visiting order
     source: str  # the file it came from
+    roles: tuple[str, ...] | None = None  # per pose, when the file holds both sets
+    samples: Mapping[str, int] | None = None  # [design] samples per pose, by role
+    sample_rate_hz: float | None = None  # [design]
 
     def __len__(self) -> int:
         return len(self.poses)
@@ -53,6 +76,17 @@ class PoseSet:
     @property
     def ids(self) -> tuple[str, ...]:
         return tuple(pid for pid, _ in self.poses)
+
+    def role(self, role: str) -> PoseSet:
+        """The poses of one role, in visiting order (all of them if the file has no roles)."""
+        if role not in ROLES:
+            raise ValueError(f"role: expected one of {ROLES}, got {role!r}")
+        if self.roles is None:
+            return self
+        poses = tuple(p for p, r in zip(self.poses, self.roles, strict=True) if r == role)
+        if not poses:
+            raise PoseSetError(f"{self.source}: no {role} poses (every pose has another role)")
+        return dataclasses.replace(self, poses=poses, roles=None)
 
     def as_array(self) -> NDArray[np.float64]:
         """(n, 3): azimuth, inclination, toolface in degrees (calib's ``poses_deg``)."""
@@ -68,8 +102,14 @@ def available_pose_sets() -> tuple[str, ...]:
     return tuple(sorted(p.name[:-5] for p in here.iterdir() if p.name.endswith(".toml")))
 
 
-def load_pose_set(name_or_path: str | Path) -> PoseSet:
-    """A shipped pose set by name, or a pose-set file by path."""
+def load_pose_set(name_or_path: str | Path, role: str | None = None) -> PoseSet:
+    """A shipped pose set by name, or a pose-set file by path; with ``role``, only the
+    poses of that role."""
+    pose_set = _load(name_or_path)
+    return pose_set if role is None else pose_set.role(role)
+
+
+def _load(name_or_path: str | Path) -> PoseSet:
     text_or_path = str(name_or_path)
     if isinstance(name_or_path, Path) or "/" in text_or_path or text_or_path.endswith(".toml"):
         path = Path(name_or_path)
@@ -108,6 +148,7 @@ def parse_pose_set(text: str, source: str, default_name: str) -> PoseSet:
     if not isinstance(raw, list) or not raw:
         raise PoseSetError(f"{source}: poses: expected a non-empty array of pose tables")
     poses: list[tuple[str, Pose]] = []
+    roles: list[str | None] = []
     seen: dict[str, int] = {}
     for index, entry in enumerate(raw):
         where = f"{source}: poses[{index}]"
@@ -116,10 +157,9 @@ def parse_pose_set(text: str, source: str, default_name: str) -> PoseSet:
         if "id" in entry and isinstance(entry["id"], str):
             where += f" (id {entry['id']!r})"
         for key in entry:
-            if key not in _POSE_KEYS:
-                raise PoseSetError(
-                    f"{where}: {key}: unknown key (expected one of: {', '.join(_POSE_KEYS)})"
-                )
+            if key not in _POSE_KEYS + _OPTIONAL_POSE_KEYS:
+                known = ", ".join(_POSE_KEYS + _OPTIONAL_POSE_KEYS)
+                raise PoseSetError(f"{where}: {key}: unknown key (expected one of: {known})")
         for key in _POSE_KEYS:
             if key not in entry:
                 raise PoseSetError(f"{where}: {key}: missing")
@@ -129,7 +169,61 @@ def parse_pose_set(text: str, source: str, default_name: str) -> PoseSet:
         seen[pid] = index
         values = [_angle(entry[key], where, key) for key in _POSE_KEYS[1:]]
         poses.append((pid, Pose(*values)))
-    return PoseSet(name, description, tuple(poses), source)
+        role = entry.get("role")
+        if role is not None and role not in ROLES:
+            raise PoseSetError(
+                f"{where}: role: expected one of {', '.join(map(repr, ROLES))}, got {role!r}"
+            )
+        if index and (role is None) != (roles[0] is None):
+            first = "has a role" if roles[0] is not None else "has none"
+            raise PoseSetError(
+                f"{where}: role: {'missing' if role is None else 'given'}, but poses[0] "
+                f"{first} (give every pose a role, or none)"
+            )
+        roles.append(role)
+    samples, rate = _design(doc.get("design", {}), f"{source}: design")
+    return PoseSet(
+        name,
+        description,
+        tuple(poses),
+        source,
+        None if roles[0] is None else tuple(r for r in roles if r is not None),
+        samples,
+        rate,
+    )
+
+
+def _design(value: Any, where: str) -> tuple[dict[str, int] | None, float | None]:
+    if not isinstance(value, Mapping):
+        raise PoseSetError(f"{where}: expected a table")
+    for key in value:
+        if key not in _DESIGN_KEYS:
+            raise PoseSetError(
+                f"{where}.{key}: unknown key (expected one of: {', '.join(_DESIGN_KEYS)})"
+            )
+    samples = value.get("samples")
+    if samples is not None:
+        if not isinstance(samples, Mapping) or not samples:
+            raise PoseSetError(f"{where}.samples: expected a table of samples per role")
+        for role, n in samples.items():
+            if role not in ROLES:
+                raise PoseSetError(
+                    f"{where}.samples.{role}: unknown role (expected one of: {', '.join(ROLES)})"
+                )
+            if isinstance(n, bool) or not isinstance(n, int) or not 1 <= n <= 100_000:
+                raise PoseSetError(
+                    f"{where}.samples.{role}: expected a whole number in 1 … 100000, got {n!r}"
+                )
+        samples = dict(samples)
+    rate = value.get("sample_rate_hz")
+    if rate is not None and (
+        isinstance(rate, bool)
+        or not isinstance(rate, int | float)
+        or not math.isfinite(rate)
+        or not 0 < rate <= 100_000
+    ):
+        raise PoseSetError(f"{where}.sample_rate_hz: expected a number in 0 … 100000, got {rate!r}")
+    return samples, None if rate is None else float(rate)
 
 
 def _text(value: Any, where: str, key: str, allow_empty: bool = False) -> str:

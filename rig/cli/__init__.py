@@ -6,7 +6,7 @@ from __future__ import annotations
 import typer
 
 from rig import __version__
-from rig.cli import calib, config, devices, run, runs, serve, sim
+from rig.cli import calib, config, devices, posesets, run, runs, serve, sim
 
 app = typer.Typer(
     rich_markup_mode="markdown",
@@ -40,6 +40,7 @@ app.add_typer(runs.app, name="runs")
 app.add_typer(config.app, name="config")
 app.add_typer(calib.app, name="calib")
 app.add_typer(devices.app, name="devices")
+app.add_typer(posesets.app, name="posesets")
 app.command("sim")(sim.sim)
 app.command("serve")(serve.serve)
 

@@ -348,7 +348,10 @@ def bench_command(
     probes: int = typer.Option(100, "--probes", min=1, help="Simulated probes."),
     seed: int = typer.Option(0, "--seed", help="Random seed (the run is reproducible)."),
     poses: str = typer.Option(
-        "calibration", "--poses", help="Calibration pose set: a name or a .toml path."
+        "default",
+        "--poses",
+        help="Calibration pose set: a name or a .toml path (of a file with roles, its "
+        "calibration poses).",
     ),
     timing_captures: int = typer.Option(
         10_000, "--timing-captures", min=9, help="Captures in the timed fit."
@@ -359,7 +362,7 @@ def bench_command(
     from procedures.posesets import load_pose_set  # the CLI is where rig meets procedures
 
     with _bad_input():
-        pose_set = load_pose_set(poses)
+        pose_set = load_pose_set(poses, "calibration")
         settings = calib_bench.BenchSettings(probes=probes, seed=seed)
         with Progress(
             TextColumn("simulated probe {task.completed}/{task.total}"),

@@ -133,14 +133,17 @@ def test_abort_mid_capture_stops_the_stand_and_keeps_the_captures(tmp_path):
         later = bench.stand.true_pose()
     # stopped for good (only the dying ringing moves it), and short of the sixth pose
     assert _pose_distance_deg(later, rest) < 0.01
-    target = dict(procedures.posesets.load_pose_set("calibration"))["C06"]
+    calibration = procedures.posesets.load_pose_set(
+        config.calibration.calibration_poses, "calibration"
+    )
+    target = dict(calibration)["C06"]
     assert _pose_distance_deg(rest, target) > 0.1
     assert (result.status, result.exit_code) == ("aborted", 4)
     on_disk = json.loads((result.run_dir / "run.json").read_text())
     assert on_disk["status"] == "aborted"
     assert on_disk["steps"][-1]["name"] == "capture"
     assert on_disk["steps"][-1]["status"] == "aborted"
-    assert 5 <= len(read_captures(result.run_dir / "captures.csv")) < 24
+    assert 5 <= len(read_captures(result.run_dir / "captures.csv")) < len(calibration)
     assert not eeprom.exists()  # never written: the probe keeps what it had
 
 

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from calib import frames
+from calib import design, frames, tour
 from calib.ellipsoid import fit_ellipsoid
 from procedures.posesets import (
     PoseSetError,
@@ -10,23 +10,41 @@ from procedures.posesets import (
     parse_pose_set,
 )
 from rig.errors import BadInput
+from rig.stand.map import RS3, kinematics
 
 RS3_INCLINATION_TRAVEL_DEG = 95.0
 
 
-def test_default_calibration_set_is_shipped_and_fit_for_the_fit():
-    ps = load_pose_set("calibration")
-    assert ps.name == "calibration" and len(ps) >= 24
-    assert len(set(ps.ids)) == len(ps)
+def test_the_default_sets_are_one_tour_with_both_roles_fit_for_the_fit():
+    ps = load_pose_set("default")
+    assert ps.name == "default" and ps.roles is not None
+    cal, val = ps.role("calibration"), ps.role("validation")
+    assert len(cal) == 10 and len(val) == 8 and len(cal) + len(val) == len(ps)
+    assert ps.samples == {"calibration": 50, "validation": 10}
     p = ps.as_array()
     assert np.all(np.abs(p[:, 1]) <= RS3_INCLINATION_TRAVEL_DEG)
-    # the geometry both ellipsoids need, for any probe (it is affine-invariant)
-    g = frames.gravity_vector(*p.T)
-    b = frames.field_vector(*p.T, 58.0)
-    for vectors in (g, b):
+    # the geometry both ellipsoids need, for any probe (it is affine-invariant), with the
+    # design's margin over what the fit refuses
+    c = cal.as_array()
+    for vectors in (frames.gravity_vector(*c.T), frames.field_vector(*c.T, 58.0)):
         geometry = fit_ellipsoid(vectors, "sensor").geometry
-        assert geometry.spread > 0.3 and geometry.quadric_margin > 0.3
-    assert "calibration" in available_pose_sets()
+        assert geometry.spread > design.MIN_SPREAD
+        assert geometry.quadric_margin > design.MIN_QUADRIC_MARGIN
+    # validation sees orientations the fit never saw, and has no blind direction
+    apart = design.orientation_distance_deg(val.as_array()[:, None], c[None])
+    assert apart.min() >= 15.0 - 1e-9
+    assert not design.blind_directions(val.as_array()).blind
+    # the file's order is the least-time tour from home
+    kin = kinematics(RS3)
+    assert tour.tour_time(p, kin).moves_s == pytest.approx(tour.best_order(p, kin).moves_s)
+
+
+def test_todays_sets_are_kept_by_name():
+    assert {"default", "calibration-24", "validation-16"} <= set(available_pose_sets())
+    cal, val = load_pose_set("calibration-24"), load_pose_set("validation-16")
+    assert (len(cal), len(val)) == (24, 16) and cal.roles is None
+    assert cal.role("validation") is cal  # a set without roles serves whichever names it
+    assert load_pose_set("calibration-24", "calibration").poses == cal.poses
 
 
 def test_a_pose_set_loads_from_a_path(tmp_path):
@@ -60,12 +78,54 @@ def _pose(**kw):
         (['{ id = "P1", azimuth_deg = 0, inclination_deg = 0 }'], r"toolface_deg: missing"),
         ([_pose(id="")], r"id: expected non-empty text"),
         ([], r"poses: expected a non-empty array"),
+        ([_pose(role="both")], r"role: expected one of 'calibration', 'validation', got 'both'"),
+        (
+            [_pose(role="calibration"), _pose(id="P2")],
+            r"poses\[1\] \(id 'P2'\): role: missing, but poses\[0\] has a role",
+        ),
+        ([_pose(), _pose(id="P2", role="validation")], r"role: given, but poses\[0\] has none"),
     ],
 )
 def test_malformed_pose_sets_name_the_file_pose_and_key(poses, message):
     text = "poses = [\n" + ",\n".join(poses) + "\n]\n"
     with pytest.raises(PoseSetError, match=rf"^my.toml: .*{message}"):
         parse_pose_set(text, "my.toml", "my")
+
+
+def test_roles_split_one_tour_into_its_sets():
+    poses = [
+        _pose(id="C1", role="calibration"),
+        _pose(id="V1", role="validation", azimuth_deg=90),
+        _pose(id="C2", role="calibration", inclination_deg=45),
+    ]
+    text = "poses = [\n" + ",\n".join(poses) + "\n]\n[design]\n"
+    text += "samples = { calibration = 50, validation = 10 }\nsample_rate_hz = 100\n"
+    ps = parse_pose_set(text, "t.toml", "t")
+    assert ps.roles == ("calibration", "validation", "calibration")
+    assert ps.role("calibration").ids == ("C1", "C2") and ps.role("validation").ids == ("V1",)
+    assert ps.role("validation").samples == {"calibration": 50, "validation": 10}
+    only = parse_pose_set("poses = [" + _pose(role="calibration") + "]", "c.toml", "c")
+    with pytest.raises(PoseSetError, match=r"^c\.toml: no validation poses"):
+        only.role("validation")
+
+
+@pytest.mark.parametrize(
+    ("design", "message"),
+    [
+        ("[design]\ncolour = 1", r"design.colour: unknown key"),
+        ("[design]\nsamples = { calibration = 0 }", r"design.samples.calibration: expected a"),
+        ("[design]\nsamples = { other = 5 }", r"design.samples.other: unknown role"),
+        ("[design]\nsamples = 5", r"design.samples: expected a table"),
+        ("[design]\nsample_rate_hz = -1", r"design.sample_rate_hz: expected a number in 0"),
+        ("design = 3", r"design: expected a table"),
+    ],
+)
+def test_a_malformed_design_table_is_refused(design, message):
+    text = f"poses = [{_pose()}]\n{design}\n"
+    if design.startswith("design ="):
+        text = f"{design}\nposes = [{_pose()}]\n"
+    with pytest.raises(PoseSetError, match=rf"^d.toml: {message}"):
+        parse_pose_set(text, "d.toml", "d")
 
 
 def test_other_file_problems():

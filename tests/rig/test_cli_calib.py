@@ -32,8 +32,8 @@ def _captures(path, pose_set, truth, rng, noise=True):
 def files(tmp_path):
     rng = np.random.default_rng(5)
     truth = draw_probe_truth(rng)
-    cal = _captures(tmp_path / "cal.csv", "calibration", truth, rng)
-    val = _captures(tmp_path / "val.csv", "validation", truth, rng)
+    cal = _captures(tmp_path / "cal.csv", "calibration-24", truth, rng)
+    val = _captures(tmp_path / "val.csv", "validation-16", truth, rng)
     return tmp_path, cal, val
 
 

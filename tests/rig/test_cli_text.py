@@ -66,7 +66,7 @@ def test_progress_view_prints_pose_ids_and_messages_literally():
 
 
 def _captures(path, pose_ids):
-    ps = load_pose_set("calibration")
+    ps = load_pose_set("calibration-24")
     rng = np.random.default_rng(3)
     acc, mag = bench.simulate(draw_probe_truth(rng), ps.as_array(), 58.0, 52.0, 2.0, 2.08, rng)
     rows = [
