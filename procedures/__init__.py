@@ -53,6 +53,17 @@ class ProcedureInfo:
     probe: bool  # needs the probe
     parent: Literal["none", "required"]  # works on an earlier run's artifacts
 
+    def inputs(self, options: RunOptions) -> tuple[str, ...]:
+        """The artifacts this procedure takes from the run it works on (or its parents)."""
+        if self.name == "fit":
+            return ("captures.csv",)
+        if self.name == "verify":
+            return ("coefficients.json", "validation.csv") if options.offline else (
+                "coefficients.json",)
+        if self.name == "write":
+            return ("coefficients.json",)
+        return ()
+
     def devices(self, options: RunOptions) -> tuple[bool, bool]:
         """(stand, probe) this procedure needs with these options."""
         if self.name == "verify" and options.offline:
@@ -87,6 +98,25 @@ def get(name: str) -> ProcedureInfo:
     return PROCEDURES[name]
 
 
+def check_inputs(info: ProcedureInfo, options: RunOptions, store: RecordStore) -> None:
+    """Refuse, before any run is recorded, a rerun whose earlier run (with the runs it came
+    from) lacks what the procedure works on: there is nothing to do."""
+    names = info.inputs(options)
+    if not names or options.parent_run is None:
+        return
+    dirs, run_id, seen = [], options.parent_run, set()
+    while run_id is not None and run_id not in seen:
+        seen.add(run_id)
+        dirs.append(store.find(run_id))
+        run_id = store.load(run_id).get("parent_run")
+    missing = [n for n in names if not any((d / n).exists() for d in dirs)]
+    if missing:
+        raise BadInput(
+            f"run {options.parent_run} (and the runs it came from) has no "
+            f"{' and no '.join(missing)}: nothing to {info.name}"
+        )
+
+
 def execute(
     options: RunOptions,
     config: StationConfig,
@@ -106,6 +136,7 @@ def execute(
         raise BadInput(f"procedure {info.name} does not take an earlier run (--run)")
     needs_stand, needs_probe = info.devices(options)
     store = RecordStore(config.records_dir)
+    check_inputs(info, options, store)
 
     def go(config: StationConfig, clock: Clock, st: Station | None) -> RunResult:
         return runner.run(

@@ -31,6 +31,25 @@ def fit(ctx: Context) -> None:
         ctx.files.write("coefficients.json", coefficients.to_json())
         ctx.results["coefficients"] = coefficients
         _measure(step, coefficients)
+        ctx.emit("message", text=describe(coefficients, len(caps)))
+
+
+def describe(coefficients: ProbeCoefficients, poses: int) -> str:
+    """What fit was made, in a line: method, poses, residuals, dip."""
+    stats = coefficients.fit
+    r = stats.get("residuals", {})
+
+    def deg(key: str) -> str:
+        value = r.get(key)
+        return "—" if value is None else f"{value:.2g}°"
+
+    dip = stats.get("dip", {})
+    se = f" ± {dip['se_deg']:.2g}°" if dip.get("se_deg") is not None else ""
+    where = f"; dip {dip['value_deg']:.3f}°{se} ({dip.get('source', 'given')})" if dip else ""
+    return (
+        f"{coefficients.method} fit of {poses} poses: residuals (rms) INC {deg('rms_inc_err_deg')},"
+        f" TF {deg('rms_tf_err_deg')}, AZ {deg('rms_az_err_deg')}{where}"
+    )
 
 
 def _measure(step, coefficients: ProbeCoefficients) -> None:

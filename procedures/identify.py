@@ -15,6 +15,8 @@ def identify(ctx: Context) -> None:
         parent_serial = ((ctx.parent or {}).get("probe") or {}).get("serial")
         expected = ctx.options.expected_serial or parent_serial
         if expected is not None and identity.serial != expected:
+            ctx.set_identity(identity)  # it was read: the refusal is filed under this probe
+            step.record["data"].update(serial=identity.serial, expected_serial=expected)
             raise BadInput(
                 f"the probe in the fixture is {identity.serial}, expected {expected}: "
                 "nothing was done to it"

@@ -13,6 +13,7 @@ import numpy as np
 
 from procedures.verify import coefficients_digest, run_coefficients
 from rig.errors import BadInput
+from rig.probe.od import SLOT_NAMES
 from rig.runner import Context, Limit
 
 # The sanity reading is one sample at rest: |G| within 1 % of 1 g (its noise is 0.05 %).
@@ -56,6 +57,9 @@ def write(ctx: Context) -> None:
             previous_crc=f"0x{report.previous_crc:08X}",
         )
         ctx.files.record["summary"].update(coefficients_written=True, coefficients_crc=report.crc)
+        slot = SLOT_NAMES.get(report.slot, report.slot)
+        ctx.emit("message", text=f"written to EEPROM slot {slot} (sequence {report.sequence}), "
+                 f"read back byte for byte, active; CRC 0x{report.crc:08X}")
         gravity = float(np.linalg.norm(report.check_gravity_g))
         step.measure(
             "check_gravity_g", gravity, "g", Limit(1 - SANITY_GRAVITY_G, 1 + SANITY_GRAVITY_G)

@@ -12,6 +12,7 @@ range) to its section: the loader, the defaults and the error messages follow.
 from __future__ import annotations
 
 import dataclasses
+import os
 import tomllib
 import types
 import typing
@@ -24,6 +25,15 @@ from rig.devices import SERIAL_PATTERN
 from rig.errors import ConfigError
 
 DEFAULT_FILE = "<built-in simulated bench>"
+
+
+def default_records_dir() -> Path:
+    """Where runs are recorded when the station config does not say (``records_dir``): a
+    per-user data directory that does not depend on where the command is run —
+    ``$XDG_DATA_HOME/rig/runs``, else ``~/.local/share/rig/runs``."""
+    base = os.environ.get("XDG_DATA_HOME", "")
+    root = Path(base) if os.path.isabs(base) else Path.home() / ".local" / "share"
+    return root / "rig" / "runs"
 
 
 def _range(lo: float | None = None, hi: float | None = None) -> dict[str, float | None]:
@@ -224,7 +234,7 @@ class SimConfig:
 @dataclass(frozen=True)
 class StationConfig:
     name: str = "sim-bench"
-    records_dir: Path = Path("runs")
+    records_dir: Path = field(default_factory=default_records_dir)
     stand: StandConfig = field(default_factory=StandConfig)
     probe: ProbeConfig = field(default_factory=ProbeConfig)
     capture: CaptureConfig = field(default_factory=CaptureConfig)

@@ -37,12 +37,19 @@ RUN_FORMAT = "rig-run/1"
 RUN_ID_PATTERN = re.compile(r"\d{8}-\d{6}-[0-9a-f]{6}")
 ARTIFACT_PATTERN = re.compile(r"[a-z0-9][a-z0-9_.-]{0,63}")
 UNIDENTIFIED = "unidentified"
+FILE_MODE = 0o644
 
 _COLUMNS = (
     "run_id", "serial", "procedure", "status", "started_at", "ended_at", "station",
     "parent_run", "path", "max_inc_err_deg", "max_tf_err_deg", "max_az_err_deg",
-    "cycle_time_s", "coefficients_crc",
+    "cycle_time_s", "coefficients_crc", "reason",
 )  # fmt: skip
+_SCHEMA = (
+    "CREATE TABLE runs (run_id TEXT PRIMARY KEY, serial TEXT, procedure TEXT, status TEXT,"
+    " started_at TEXT, ended_at TEXT, station TEXT, parent_run TEXT, path TEXT,"
+    " max_inc_err_deg REAL, max_tf_err_deg REAL, max_az_err_deg REAL, cycle_time_s REAL,"
+    " coefficients_crc INTEGER, reason TEXT)"
+)
 
 
 def utc_now() -> str:
@@ -74,6 +81,7 @@ def write_atomic(path: Path, data: str | bytes) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
+        os.fchmod(fd, FILE_MODE)  # mkstemp makes it 0600: records are read by others (QA)
         with os.fdopen(fd, "wb") as f:
             f.write(data.encode("utf-8") if isinstance(data, str) else data)
             f.flush()
@@ -110,6 +118,7 @@ class RunSummary:
     max_az_err_deg: float | None
     cycle_time_s: float | None
     coefficients_crc: int | None
+    reason: str | None  # why it did not pass, in words (rig.reasons)
 
 
 class RecordStore:
@@ -124,22 +133,29 @@ class RecordStore:
     @contextlib.contextmanager
     def _db(self) -> Iterator[sqlite3.Connection]:
         self.root.mkdir(parents=True, exist_ok=True)
-        fresh = not self.db_path.exists()
         con = sqlite3.connect(self.db_path, timeout=10)
         try:
-            con.execute(
-                "CREATE TABLE IF NOT EXISTS runs (run_id TEXT PRIMARY KEY, serial TEXT,"
-                " procedure TEXT, status TEXT, started_at TEXT, ended_at TEXT, station TEXT,"
-                " parent_run TEXT, path TEXT, max_inc_err_deg REAL, max_tf_err_deg REAL,"
-                " max_az_err_deg REAL, cycle_time_s REAL, coefficients_crc INTEGER)"
-            )
-            con.execute("CREATE INDEX IF NOT EXISTS runs_serial ON runs(serial)")
-            if fresh:
-                self._fill(con)
+            if self._columns(con) != _COLUMNS:
+                self._rebuild(con)
             yield con
             con.commit()
         finally:
             con.close()
+
+    @staticmethod
+    def _columns(con: sqlite3.Connection) -> tuple[str, ...]:
+        return tuple(row[1] for row in con.execute("PRAGMA table_info(runs)"))
+
+    def _rebuild(self, con: sqlite3.Connection) -> None:
+        """A new index, or one from an older rig (derived data): built from the run.json
+        files, under the write lock so that two processes do not build it at once."""
+        con.execute("BEGIN IMMEDIATE")
+        if self._columns(con) != _COLUMNS:
+            con.execute("DROP TABLE IF EXISTS runs")
+            con.execute(_SCHEMA)
+            con.execute("CREATE INDEX runs_serial ON runs(serial)")
+            self._fill(con)
+        con.commit()
 
     def _fill(self, con: sqlite3.Connection) -> None:
         for run_json in sorted(self.root.glob("*/*/run.json")):

@@ -24,7 +24,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 from calib.model import json_safe
-from rig import __version__
+from rig import __version__, reasons
 from rig.clock import Clock
 from rig.config import StationConfig
 from rig.devices import Probe, ProbeIdentity, Stand
@@ -346,8 +346,11 @@ def run(
     if error is not None:
         interrupted = isinstance(error, KeyboardInterrupt)
         message = str(error) or ("interrupted (Ctrl-C)" if interrupted else type(error).__name__)
-        record["error"] = {"type": type(error).__name__, "message": message}
+        record["error"] = {
+            "type": type(error).__name__, "message": message, "exit_code": _exit_code(status, error)
+        }
     record.update(status=status, ended_at=utc_now())
+    record["summary"]["reason"] = reasons.reason(record)
     record["summary"]["cycle_time_s"] = round(clock.now() - started, 3)
     record["timing_s"] = {k: round(v, 3) for k, v in ctx.timing_s.items()}
     files.bind_serial(ctx.identity.serial if ctx.identity else None)
@@ -359,15 +362,17 @@ def run(
     record["summary"] = json_safe(record["summary"])
     files.save()
     ctx.emit("run_ended", status=status, summary=record["summary"], error=record["error"])
-    if status in EXIT_CODES:
-        exit_code = EXIT_CODES[status]
-    else:
-        exit_code = error.exit_code if isinstance(error, RigError) else 3
     assert files.dir is not None
     return RunResult(
-        record["run_id"], status, exit_code, record, files.dir,  # type: ignore[arg-type]
+        record["run_id"], status, _exit_code(status, error), record, files.dir,  # type: ignore[arg-type]
         record["error"]["message"] if record["error"] else None,
     )
+
+
+def _exit_code(status: str, error: BaseException | None) -> int:
+    if status in EXIT_CODES:
+        return EXIT_CODES[status]
+    return error.exit_code if isinstance(error, RigError) else 3
 
 
 def _make_safe(ctx: Context) -> None:

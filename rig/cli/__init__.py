@@ -7,9 +7,9 @@ import typer
 
 from rig import __version__
 from rig.cli import calib, config, devices, run, runs, serve, sim
+from rig.cli.common import RigTyper
 
-app = typer.Typer(
-    rich_markup_mode="markdown",
+app = RigTyper(
     name="rig",
     help="End-of-line calibration station for accelerometer + magnetometer inclinometer probes.",
     no_args_is_help=True,

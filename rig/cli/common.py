@@ -1,9 +1,11 @@
-"""What the command modules share: loading the station config, reporting errors with the
-right exit code, JSON output."""
+"""What the command modules share: the consoles, loading the station config, reporting
+errors (one style, with the right exit code), JSON output, and the command classes that
+make every command's help and usage errors look the same."""
 
 from __future__ import annotations
 
 import json
+import os
 import sys
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
@@ -12,6 +14,10 @@ from typing import Any, TypeVar
 
 import typer
 from rich.console import Console
+from rich.text import Text
+from typer._click import Context, Parameter  # typer ≥ 0.29 runs on its own copy of click
+from typer._click.exceptions import ClickException, NoArgsIsHelpError, UsageError
+from typer.core import TyperCommand, TyperGroup, TyperOption
 
 from calib.model import json_safe
 from rig import config as station_config
@@ -19,8 +25,22 @@ from rig.errors import RigError
 
 T = TypeVar("T")
 
-console = Console()
-err_console = Console(stderr=True)
+# Piped output is never wrapped at 80 columns: lines are as long as their sentence.
+PIPE_WIDTH = 200
+
+
+def _console(stderr: bool = False) -> Console:
+    """A console for data: no automatic highlighting (a serial's digits are not coloured
+    one by one), no wrapping of long lines when the output is not a terminal."""
+    out = Console(stderr=stderr, highlight=False, soft_wrap=False)
+    if not out.is_terminal and "COLUMNS" not in os.environ:
+        out.width = PIPE_WIDTH
+        out.soft_wrap = True
+    return out
+
+
+console = _console()
+err_console = _console(stderr=True)
 
 STATION_OPTION = typer.Option(
     None, "--station", help="Station config (station.toml); default: the built-in simulated bench."
@@ -28,9 +48,62 @@ STATION_OPTION = typer.Option(
 JSON_OPTION = typer.Option(False, "--json", help="Print one JSON object for machines.")
 
 
+def print_error(message: str) -> None:
+    """The one error style of every command: ``error: <message>`` on stderr, the message
+    printed as it is (never read as markup), on one line however long."""
+    err_console.print(Text.assemble(("error: ", "bold red"), message), soft_wrap=True)
+
+
+class _FlagsWithoutMetavar:
+    """An on/off flag takes no value, so its help shows none (typer would show <bool>)."""
+
+    def get_params(self, ctx: Context) -> list[Parameter]:
+        params = super().get_params(ctx)  # type: ignore[misc]
+        for param in params:
+            if isinstance(param, TyperOption) and param.is_flag and param.metavar is None:
+                param.metavar = ""
+        return params
+
+
+class RigCommand(_FlagsWithoutMetavar, TyperCommand):
+    pass
+
+
+class RigGroup(_FlagsWithoutMetavar, TyperGroup):
+    def main(self, *args: Any, standalone_mode: bool = True, **kwargs: Any) -> Any:
+        """Usage errors in the same style as the station's errors (not a box)."""
+        if not standalone_mode:
+            return super().main(*args, standalone_mode=False, **kwargs)
+        try:
+            code = super().main(*args, standalone_mode=False, **kwargs)
+        except NoArgsIsHelpError as exc:
+            sys.exit(exc.exit_code)  # typer has printed the help
+        except ClickException as exc:
+            hint = ""
+            if isinstance(exc, UsageError) and exc.ctx is not None:
+                hint = f" (see: {exc.ctx.command_path} --help)"
+            print_error(exc.format_message() + hint)
+            sys.exit(exc.exit_code)
+        except typer.Abort:
+            print_error("aborted")
+            sys.exit(1)
+        sys.exit(code if isinstance(code, int) else 0)
+
+
+class RigTyper(typer.Typer):
+    """typer.Typer whose commands are ``RigCommand``s."""
+
+    def __init__(self, **kwargs: Any) -> None:
+        super().__init__(cls=RigGroup, rich_markup_mode="markdown", **kwargs)
+
+    def command(self, *args: Any, **kwargs: Any) -> Any:
+        kwargs.setdefault("cls", RigCommand)
+        return super().command(*args, **kwargs)
+
+
 def command_group(help: str) -> typer.Typer:
     """A ``rig`` command group; markdown help, so docstrings wrap as prose."""
-    return typer.Typer(help=help, no_args_is_help=True, rich_markup_mode="markdown")
+    return RigTyper(help=help, no_args_is_help=True)
 
 
 def load_station(path: Path | None) -> station_config.StationConfig:
@@ -44,7 +117,7 @@ def exits_on_error() -> Iterator[None]:
     try:
         yield
     except RigError as exc:
-        err_console.print(f"[bold red]error:[/] {exc}", highlight=False, soft_wrap=True)
+        print_error(str(exc))
         raise typer.Exit(exc.exit_code) from None
 
 

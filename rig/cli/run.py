@@ -16,9 +16,11 @@ from typing import Any
 import typer
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 from rich.table import Table
+from rich.text import Text
 
 import procedures
 from calib.fit import METHODS
+from rig import reasons
 from rig.cli.common import (
     JSON_OPTION,
     STATION_OPTION,
@@ -60,7 +62,9 @@ def cancel_on_signals() -> Iterator[threading.Event]:
         if cancel.is_set():
             raise KeyboardInterrupt
         cancel.set()
-        err_console.print(f"[yellow]{signal.Signals(signum).name}: aborting the run safely…[/]")
+        err_console.print(
+            Text(f"{signal.Signals(signum).name}: aborting the run safely…", style="yellow")
+        )
 
     previous = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
@@ -70,16 +74,25 @@ def cancel_on_signals() -> Iterator[threading.Event]:
             signal.signal(s, h)
 
 
+STATUS_STYLES = {"pass": "green", "fail": "red", "error": "red", "aborted": "yellow"}
+
+
 class ProgressView:
-    """Shows the runner's events: a bar per capture (pose k of n, time left), step lines."""
+    """Shows the runner's events as they come: a line when a step starts, its messages,
+    a bar while a pose set is captured (pose k of n, time left) that is cleared when the
+    capture ends, and a line when a step does not pass. Everything from the run (pose
+    ids, messages) is printed as plain text, never read as markup."""
 
     def __init__(self) -> None:
         self.progress = Progress(
-            TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
-            TextColumn("{task.fields[pose]}"), TimeRemainingColumn(), console=err_console,
-            transient=False,
+            TextColumn("{task.description}", markup=False), BarColumn(), MofNCompleteColumn(),
+            TextColumn("{task.fields[pose]}", markup=False), TimeRemainingColumn(),
+            console=err_console, transient=True,
         )
         self.tasks: dict[str, Any] = {}
+
+    def say(self, *parts: str | tuple[str, str]) -> None:
+        self.progress.console.print(Text.assemble(*parts), soft_wrap=True)
 
     def __call__(self, event: Event) -> None:
         data = event.data
@@ -87,17 +100,23 @@ class ProgressView:
             task = self.tasks.get(data["step"])
             if task is None:
                 task = self.tasks[data["step"]] = self.progress.add_task(
-                    f"{data['step']:>8}", total=data["n"], pose=""
+                    f"  {data['step']}", total=data["n"], pose=""
                 )
-            self.progress.update(task, completed=data["k"], pose=data["pose"])
+            self.progress.update(task, completed=data["k"], pose=str(data["pose"]))
         elif event.kind == "step_started":
-            self.progress.console.print(f"[bold]▶ {data['step']}[/]")
-        elif event.kind == "step_ended" and data["status"] != "pass":
-            colour = "yellow" if data["status"] == "aborted" else "red"
-            reason = (data.get("error") or {}).get("message", "")
-            self.progress.console.print(f"[{colour}]  {data['step']}: {data['status']}[/] {reason}")
+            self.say(("▶ ", "bold"), (str(data["step"]), "bold"))
+        elif event.kind == "step_ended":
+            task = self.tasks.pop(data["step"], None)
+            if task is not None:
+                self.progress.remove_task(task)
+            if data["status"] != "pass":
+                message = (data.get("error") or {}).get("message") or ""
+                self.say(
+                    (f"  {data['step']}: {data['status']}", STATUS_STYLES.get(data["status"], "")),
+                    f" — {message}" if message else "",
+                )
         elif event.kind == "message":
-            self.progress.console.print(f"  {data['text']}")
+            self.say(f"  {data['text']}")
 
 
 def _with_probe_interface(config: StationConfig, interface: str | None) -> StationConfig:
@@ -121,7 +140,7 @@ def _launch(options: RunOptions, config: StationConfig, sim: bool, as_json: bool
         if view is None:
             result = procedures.execute(options, config, sim=sim, cancel=cancel)
         else:
-            with view.progress:
+            with view.progress if err_console.is_terminal else contextlib.nullcontext():
                 result = procedures.execute(options, config, sim=sim, cancel=cancel, on_event=view)
     wall_s = time.monotonic() - started
     if as_json:
@@ -140,6 +159,8 @@ def _result_json(result: RunResult, wall_s: float) -> dict[str, Any]:
         "verdict": result.status,
         "exit_code": result.exit_code,
         "error": result.error,
+        "reason": summary.get("reason"),
+        "instruction": reasons.instruction(result.record),
         "max_inc_err_deg": summary.get("max_inc_err_deg"),
         "max_tf_err_deg": summary.get("max_tf_err_deg"),
         "max_az_err_deg": summary.get("max_az_err_deg"),
@@ -156,13 +177,16 @@ def _result_json(result: RunResult, wall_s: float) -> dict[str, Any]:
 
 def _print_result(result: RunResult, config: StationConfig, wall_s: float) -> None:
     doc = _result_json(result, wall_s)
-    colour = {"pass": "green", "fail": "red", "error": "red", "aborted": "yellow"}[result.status]
-    console.print(
-        f"[bold {colour}]{result.status.upper()}[/]  {doc['procedure']}  probe "
-        f"{doc['serial'] or 'unidentified'}  run {result.run_id}"
-    )
-    if result.error:
-        console.print(f"[{colour}]{result.error}[/]")
+    style = STATUS_STYLES[result.status]
+    say = console.print
+    say(Text.assemble(
+        (result.status.upper(), f"bold {style}"), f"  {doc['procedure']}  probe ",
+        doc["serial"] or "unidentified", f"  run {result.run_id}",
+    ))
+    if doc["reason"]:
+        say(Text(doc["reason"], style=style), soft_wrap=True)
+    if doc["instruction"]:
+        say(Text(doc["instruction"]), soft_wrap=True)
     limits = config.limits
     table = Table("", "max error", "limit", show_header=True, box=None)
     for name, key, limit in (
@@ -172,17 +196,22 @@ def _print_result(result: RunResult, config: StationConfig, wall_s: float) -> No
     ):
         if doc[key] is not None:
             ok = doc[key] <= limit
-            table.add_row(name, f"[{'green' if ok else 'red'}]{doc[key]:.4f}°[/]", f"±{limit:g}°")
+            table.add_row(name, Text(f"{doc[key]:.4f}°", "green" if ok else "red"), f"±{limit:g}°")
     if table.row_count:
-        console.print(table)
-    if doc["cycle_time_s"] is not None:
-        where = ", ".join(f"{k} {v:.1f} s" for k, v in (doc["timing_s"] or {}).items())
-        console.print(f"cycle time {doc['cycle_time_s']:.1f} s ({where}); wall {wall_s:.1f} s")
+        say(table)
+    if doc["timing_s"]:  # stand time: none for a procedure without devices
+        where = ", ".join(f"{k} {v:.1f} s" for k, v in doc["timing_s"].items())
+        say(f"cycle time {doc['cycle_time_s']:.1f} s ({where}); wall {wall_s:.1f} s",
+            soft_wrap=True)
+    else:
+        say(f"wall time {wall_s:.1f} s")
     if result.record["procedure"] in ("eol", "write"):
         written = (f"written, CRC 0x{doc['coefficients_crc']:08X}" if doc["coefficients_written"]
                    else "NOT written: the probe keeps its previous calibration")
-        console.print(f"coefficients {written}")
-    console.print(f"record {result.run_dir}\nreport {doc['report']}")
+        say(f"coefficients {written}")
+    if (result.run_dir / "coefficients.json").exists() and result.record["procedure"] == "fit":
+        say(Text(f"coefficients {result.run_dir / 'coefficients.json'}"), soft_wrap=True)
+    say(Text(f"record {result.run_dir}\nreport {doc['report']}"), soft_wrap=True)
 
 
 def eol(

@@ -8,7 +8,9 @@ from pathlib import Path
 import typer
 from rich import box
 from rich.table import Table
+from rich.text import Text
 
+from rig import reasons
 from rig.cli.common import (
     JSON_OPTION,
     STATION_OPTION,
@@ -53,22 +55,27 @@ def list_runs(
         return
     # the run id starts with its UTC date and time, so it is the "started" column too
     table = Table(
-        title=f"runs in {config.records_dir}",
-        box=box.SIMPLE_HEAD,
-        pad_edge=False,
-        collapse_padding=True,
+        title=Text(f"runs in {config.records_dir}"), title_justify="left", box=None,
+        pad_edge=False, padding=(0, 1, 0, 0), header_style="bold underline",
     )
-    for name, width in (("run", 22), ("probe", 9), ("procedure", 9), ("verdict", 7)):
+    for name, width in (("run", 22), ("probe", 9), ("procedure", 9), ("verdict", 8)):
         table.add_column(name, no_wrap=True, min_width=width)
-    for name in ("INC°", "AZ°", "cycle s"):
-        table.add_column(name, justify="right", no_wrap=True, min_width=5)
+    for name in ("INC°", "TF°", "AZ°", "cycle s"):
+        table.add_column(name, justify="right", no_wrap=True, min_width=6)
+    # why a run did not pass goes under the table, numbered: a column would not fit 80
+    notes: list[str] = []
     for r in rows:
-        colour = _COLOURS.get(r.status, "default")
+        verdict = Text(r.status, _COLOURS.get(r.status, ""))
+        if r.reason:
+            notes.append(r.reason)
+            verdict.append(f" ({len(notes)})")
         table.add_row(
-            r.run_id, r.serial or "—", r.procedure, f"[{colour}]{r.status}[/]",
-            _fmt(r.max_inc_err_deg), _fmt(r.max_az_err_deg), _fmt(r.cycle_time_s, 1),
+            r.run_id, r.serial or "—", r.procedure, verdict, _fmt(r.max_inc_err_deg),
+            _fmt(r.max_tf_err_deg), _fmt(r.max_az_err_deg), _fmt(r.cycle_time_s, 1),
         )
     console.print(table)
+    for i, note in enumerate(notes, start=1):
+        console.print(Text(f"({i}) {note}"), soft_wrap=True)
 
 
 @app.command("show")
@@ -86,31 +93,42 @@ def show_run(
     if as_json:
         print_json({**record, "run_dir": str(run_dir)})
         return
-    probe = (record.get("probe") or {}).get("serial", "unidentified")
-    console.print(f"[bold]{record['run_id']}[/]  {record['procedure']}  probe {probe}  "
-                  f"[bold]{record['status'].upper()}[/]")
+    probe = (record.get("probe") or {}).get("serial") or "unidentified"
+    status = record["status"]
+    console.print(Text.assemble(
+        (record["run_id"], "bold"), f"  {record['procedure']}  probe {probe}  ",
+        (status.upper(), f"bold {_COLOURS.get(status, '')}"),
+    ))
     if record.get("parent_run"):
         console.print(f"from run {record['parent_run']}")
-    if record.get("error"):
-        console.print(f"[red]{record['error']['type']}: {record['error']['message']}[/]")
-    table = Table("step", "status", "s")
-    table.add_column("measurement", no_wrap=True)
-    for name in ("value", "limits", ""):
-        table.add_column(name, no_wrap=True)
+    why = (record.get("summary") or {}).get("reason") or reasons.reason(record)
+    if why:
+        console.print(Text(why, _COLOURS.get(status, "")), soft_wrap=True)
+    if todo := reasons.instruction(record):
+        console.print(Text(todo), soft_wrap=True)
+    # one row per step (name, status, stand time) and its measurements indented under it,
+    # so nothing is cut on a narrow terminal: a long measurement name wraps
+    table = Table(box=box.SIMPLE_HEAD, pad_edge=False, show_header=True)
+    table.add_column("step · measurement", ratio=1, min_width=16)
+    table.add_column("value", no_wrap=True, justify="right")
+    table.add_column("limit", no_wrap=True)
+    table.add_column("", no_wrap=True)
     for step in record["steps"]:
-        measurements = step.get("measurements") or [None]
-        for i, m in enumerate(measurements):
-            first = i == 0
-            limits = "" if m is None or (m["low"] is None and m["high"] is None) else (
-                f"{_fmt(m['low'], 4)} … {_fmt(m['high'], 4)}")
+        seconds = step.get("duration_s")
+        table.add_row(
+            Text.assemble((step["name"], "bold"), f"  {step['status']}"
+                          + ("" if seconds is None else f"  {seconds:.1f} s")),
+            "", "", "",
+        )
+        for m in step.get("measurements") or []:
+            unit = "fraction" if m["name"].endswith("_fraction") else m.get("unit") or ""
             table.add_row(
-                step["name"] if first else "", step["status"] if first else "",
-                _fmt(step.get("duration_s"), 1) if first else "",
-                "" if m is None else m["name"],
-                "" if m is None else (f"{m['value']:.4g}" if isinstance(m["value"], float)
-                                      else str(m["value"])),
-                limits, "" if m is None or m["outcome"] == "info" else m["outcome"],
+                Text(f"  {reasons.words(m['name'])}"),
+                reasons.number(m["value"], unit, digits=4),
+                reasons.limit_text(m["low"], m["high"], unit),
+                "" if m["outcome"] == "info"
+                else Text(m["outcome"], _COLOURS.get(m["outcome"], "")),
             )
     console.print(table)
     for name in sorted(p.name for p in run_dir.iterdir()):
-        console.print(f"  {run_dir / name}")
+        console.print(Text(f"  {run_dir / name}"), soft_wrap=True)

@@ -23,12 +23,11 @@ import contextlib
 import dataclasses
 import logging
 import threading
-from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
 import procedures
-from rig import __version__
+from rig import __version__, reasons
 from rig.config import StationConfig
 from rig.daemon.devices import Devices
 from rig.daemon.events import EventHub
@@ -136,29 +135,6 @@ class ActiveRun:
         }
 
 
-def failure_reason(record: Mapping[str, Any]) -> str | None:
-    """Why a run did not pass, in a line: its error, or the limits it missed."""
-    if record.get("error"):
-        return record["error"].get("message") or record["error"].get("type")
-    if record.get("status") != "fail":
-        return None
-    missed, failures = [], []
-    for step in record.get("steps", []):
-        for m in step.get("measurements", []):
-            if m.get("outcome") == "fail":
-                missed.append(f"{step['name']}: {m['name']} {_limit_text(m)}")
-        failures += (step.get("data") or {}).get("failures", [])
-    return "; ".join((missed or failures)[:3]) or "a limit was not met"
-
-
-def _limit_text(m: Mapping[str, Any]) -> str:
-    value, unit, low, high = m.get("value"), m.get("unit") or "", m.get("low"), m.get("high")
-    shown = "not measured" if value is None else f"{value:.4g}{' ' + unit if unit else ''}"
-    if low is not None and high is not None:
-        return f"{shown}, outside {low:g} … {high:g}"
-    return f"{shown} > {high:g}" if high is not None else f"{shown} < {low:g}"
-
-
 def result_summary(result: RunResult) -> dict[str, Any]:
     record, summary = result.record, result.record.get("summary") or {}
     return {
@@ -166,7 +142,8 @@ def result_summary(result: RunResult) -> dict[str, Any]:
         "procedure": record.get("procedure"),
         "status": result.status,
         "serial": (record.get("probe") or {}).get("serial"),
-        "reason": failure_reason(record),
+        "reason": summary.get("reason"),
+        "instruction": reasons.instruction(record),
         "started_at": record.get("started_at"),
         "ended_at": record.get("ended_at"),
         **{

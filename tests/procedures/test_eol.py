@@ -14,6 +14,7 @@ from calib.frames import wrap_deg
 from calib.model import ProbeCoefficients
 from rig.captures import read_captures
 from rig.config import StandFaults, StationConfig
+from rig.errors import BadInput
 from rig.records import RecordStore
 from rig.runner import RunOptions
 from rig.station import open_station
@@ -212,3 +213,22 @@ def test_rerun_refuses_another_probe(tmp_path):
         )
     assert (result.status, result.exit_code) == ("error", 2)
     assert "PR-000123, expected PR-999999" in result.error
+    # the probe was read: the refusal is filed under its serial, with the reason in words
+    assert result.run_dir.parent == tmp_path / "PR-000123"
+    assert result.record["summary"]["reason"] == result.error
+    row = RecordStore(tmp_path).list(serial="PR-000123")[0]
+    assert (row.run_id, row.reason) == (result.run_id, result.error)
+
+
+def test_a_rerun_with_nothing_to_work_on_is_refused_before_any_run(tmp_path):
+    config = _config(tmp_path)
+    with open_station(config, sim=True) as station:
+        ident = procedures.execute(RunOptions("identify"), config, station=station)
+        for procedure, offline, missing in (
+            ("verify", True, "no coefficients.json and no validation.csv: nothing to verify"),
+            ("fit", False, "no captures.csv: nothing to fit"),
+        ):
+            with pytest.raises(BadInput, match=missing):
+                procedures.execute(RunOptions(procedure, parent_run=ident.run_id,
+                                              offline=offline), config, station=station)
+    assert [r.run_id for r in RecordStore(tmp_path).list()] == [ident.run_id]

@@ -21,10 +21,17 @@ def rig(*args, cwd: Path, timeout=120) -> subprocess.CompletedProcess:
                           timeout=timeout)
 
 
-def test_sim_eol_json_then_list_show_and_refit(tmp_path):
+def test_sim_eol_json_then_list_show_and_refit(tmp_path, records_home):
     out = rig("eol", "--sim", "--json", cwd=tmp_path)
     assert out.returncode == 0, out.stderr
     doc = json.loads(out.stdout)
+    # without --station the records go to the per-user data directory, not ./runs
+    run_dir = Path(doc["run_dir"])
+    assert run_dir.parent.parent == records_home / "rig" / "runs"
+    assert not (tmp_path / "runs").exists()
+    for name in ("run.json", "report.html", "coefficients.json", "captures.csv"):
+        assert (run_dir / name).stat().st_mode & 0o777 == 0o644, name  # QA reads them
+    assert doc["reason"] is None
     for key in ("run_id", "serial", "verdict", "max_inc_err_deg", "max_tf_err_deg",
                 "max_az_err_deg", "cycle_time_s", "coefficients_written", "coefficients_crc",
                 "run_dir"):
@@ -35,8 +42,11 @@ def test_sim_eol_json_then_list_show_and_refit(tmp_path):
 
     listed = json.loads(rig("runs", "list", "--json", cwd=tmp_path).stdout)
     assert [r["run_id"] for r in listed] == [doc["run_id"]]
-    shown = rig("runs", "show", doc["run_id"], cwd=tmp_path)
-    assert shown.returncode == 0 and "max_az_err_deg" in shown.stdout
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    shown = rig("runs", "show", doc["run_id"], cwd=elsewhere)
+    assert shown.returncode == 0 and "max azimuth error" in shown.stdout
+    assert "max_az_err_deg" not in shown.stdout and "True" not in shown.stdout
 
     refit = rig("run", "fit", "--run", doc["run_id"], "--method", "paper", "--json",
                 cwd=tmp_path)
@@ -48,13 +58,13 @@ def test_sim_eol_json_then_list_show_and_refit(tmp_path):
     assert {r["procedure"] for r in by_verdict} == {"eol", "fit"}
 
 
-def test_ctrl_c_aborts_safely_with_exit_4(tmp_path):
+def test_ctrl_c_aborts_safely_with_exit_4(tmp_path, records_home):
     proc = subprocess.Popen([*RIG, "eol", "--sim", "--json"], cwd=tmp_path,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     deadline = time.monotonic() + 60
     captures = None
     while time.monotonic() < deadline:  # wait until two poses are on disk
-        found = list(tmp_path.glob("runs/PR-*/*/captures.csv"))
+        found = list(records_home.glob("rig/runs/PR-*/*/captures.csv"))
         if found and found[0].read_text().count("\n") >= 3:
             captures = found[0]
             break
@@ -81,11 +91,12 @@ def test_ctrl_c_aborts_safely_with_exit_4(tmp_path):
         (["eol", "--sim", "--probe", "usb"], "expected can or serial"),
     ],
 )
-def test_bad_input_exits_2_and_creates_nothing(tmp_path, args, message):
+def test_bad_input_exits_2_and_creates_nothing(tmp_path, records_home, args, message):
     out = rig(*args, cwd=tmp_path)
     assert out.returncode == 2
-    assert message in out.stderr
-    assert not (tmp_path / "runs").exists() or not list((tmp_path / "runs").glob("PR-*"))
+    assert message in out.stderr and out.stderr.startswith("error: ")
+    runs = records_home / "rig" / "runs"
+    assert not runs.exists() or not list(runs.glob("PR-*"))
 
 
 def test_a_held_station_is_refused_with_who_holds_it(tmp_path):

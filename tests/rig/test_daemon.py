@@ -14,7 +14,7 @@ from starlette.exceptions import StarletteDeprecationWarning
 
 from rig.config import DaemonConfig, StandFaults, StationConfig
 from rig.daemon import StationService, create_app
-from rig.daemon.service import Seen, failure_reason
+from rig.daemon.service import Seen
 from rig.devices import ProbeIdentity
 from rig.records import RecordStore
 from rig.station import StationBusy, station_lock
@@ -382,24 +382,6 @@ def test_auto_start_runs_the_eol_once_per_insertion(tmp_path):
             assert next(d for k, d in events if k == "run_ended")["data"]["status"] == "aborted"
         assert client.get(f"/api/runs/{second['run_id']}").json()["options"][
             "expected_serial"] == "PR-000124"
-
-
-def test_failure_reason_names_the_missed_limits_or_the_error():
-    record = {
-        "status": "fail", "error": None,
-        "steps": [{"name": "verify", "measurements": [
-            {"name": "max_inc_err_deg", "value": 0.01, "unit": "deg", "low": None,
-             "high": 0.1, "outcome": "pass"},
-            {"name": "max_az_err_deg", "value": 2.345, "unit": "deg", "low": None,
-             "high": 1.5, "outcome": "fail"},
-        ], "data": {"failures": ["azimuth error 2.3° at V03"]}}],
-    }
-    assert failure_reason(record) == "verify: max_az_err_deg 2.345 deg > 1.5"
-    record["steps"][0]["measurements"][1]["outcome"] = "pass"
-    assert failure_reason(record) == "azimuth error 2.3° at V03"
-    assert failure_reason({"status": "error", "error": {"type": "NoAnswer", "message": "silent"}}) \
-        == "silent"
-    assert failure_reason({"status": "pass", "error": None, "steps": []}) is None
 
 
 def test_auto_start_decisions_per_look_at_the_fixture(tmp_path):

@@ -1,0 +1,173 @@
+"""Why a run did not pass, in one sentence an operator acts on, and what to do with the unit.
+
+Built from the plain run record only, so the terminal, the operator page, `rig runs`, the
+report, ``--json`` and the API all say the same words (the runner stores the sentence in
+``summary.reason``). A limits failure names the quantity, the value, the pose and the
+limit ("azimuth error 0.21° at pose V07 exceeds ±0.15°"), never a code name; an error or
+an abort is its message, which the station's errors already write for people.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from typing import Any
+
+# per-pose quantities of the verify step: (key in a pose, limit key, words, unit)
+POSE_CHECKS = (
+    ("inc_err_deg", "inclination_deg", "inclination error", "°"),
+    ("tf_err_deg", "toolface_deg", "toolface error", "°"),
+    ("az_err_deg", "azimuth_deg", "azimuth error", "°"),
+    ("gravity_err_g", "gravity_g", "|G| error", " g"),
+    ("field_err_fraction", "field_fraction", "|B| error", ""),
+    ("dip_err_deg", "dip_deg", "dip error", "°"),
+)
+
+# measurement names → what a person calls them
+MEASUREMENT_WORDS = {
+    "max_inc_err_deg": "max inclination error",
+    "max_tf_err_deg": "max toolface error",
+    "max_az_err_deg": "max azimuth error",
+    "max_gravity_err_g": "max |G| error",
+    "max_field_err_fraction": "max |B| error",
+    "max_dip_err_deg": "max dip error",
+    "check_gravity_g": "|G| read after the write",
+    "poses_captured": "poses captured",
+    "fit_rms_inc_err_deg": "fit residual INC (rms)",
+    "fit_rms_tf_err_deg": "fit residual TF (rms)",
+    "fit_rms_az_err_deg": "fit residual AZ (rms)",
+    "dip_deg": "dip",
+    "reduced_chi2_accelerometer": "reduced χ² acc.",
+    "reduced_chi2_magnetometer": "reduced χ² mag.",
+    "condition_number": "fit condition number",
+}
+
+UNIT_SYMBOLS = {"deg": "°", "g": " g", "poses": " poses", "": ""}
+
+
+def words(name: str) -> str:
+    """A measurement's name as people say it (an unknown name is shown with spaces)."""
+    return MEASUREMENT_WORDS.get(name, name.replace("_", " "))
+
+
+def number(value: float | None, unit: str = "", digits: int = 3) -> str:
+    """A value as people read it: ``digits`` significant digits, its unit; a fraction of
+    the field as a percentage."""
+    if value is None or (isinstance(value, float) and not math.isfinite(value)):
+        return "—"
+    if unit == "fraction":
+        return f"{100 * value:.{digits}g} %"
+    if isinstance(value, int) and not isinstance(value, bool):
+        return f"{value}{UNIT_SYMBOLS.get(unit, ' ' + unit)}"
+    return f"{value:.{digits}g}{UNIT_SYMBOLS.get(unit, ' ' + unit)}"
+
+
+def limit_text(low: float | None, high: float | None, unit: str = "") -> str:
+    """"±0.1°", "≤ 0.005 g", "0.99 … 1.01 g"."""
+
+    def fmt(v: float) -> str:
+        if unit == "fraction":
+            return f"{100 * v:g} %"
+        return f"{v:g}{UNIT_SYMBOLS.get(unit, ' ' + unit)}"
+
+    if low is not None and high is not None:
+        if math.isclose(low, -high):
+            return f"±{fmt(high)}"
+        return f"{low:g} … {fmt(high)}"
+    if high is not None:
+        return f"≤ {fmt(high)}"
+    if low is not None:
+        return f"≥ {fmt(low)}"
+    return ""
+
+
+def _step(record: Mapping[str, Any], status: str) -> Mapping[str, Any] | None:
+    return next((s for s in record.get("steps", []) if s.get("status") == status), None)
+
+
+def pose_violations(data: Mapping[str, Any]) -> list[tuple[float, str]]:
+    """The verify step's out-of-limit values, worst first (by how far past its limit):
+    (|value| / limit, sentence)."""
+    limits = data.get("limits") or {}
+    found = []
+    for pose in data.get("poses") or []:
+        for key, limit_key, what, unit in POSE_CHECKS:
+            value, limit = pose.get(key), limits.get(limit_key)
+            if value is None or limit is None or not math.isfinite(value) or abs(value) <= limit:
+                continue
+            if key == "field_err_fraction":
+                shown, bound = f"{100 * value:+.3g} %", f"±{100 * limit:g} %"
+            else:
+                shown, bound = f"{value:+.3g}{unit}", f"±{limit:g}{unit}"
+            ratio = abs(value) / limit if limit > 0 else math.inf
+            found.append((ratio, f"{what} {shown} at pose {pose.get('pose')} exceeds {bound}"))
+    found.sort(key=lambda item: -item[0])
+    return found
+
+
+def _measurement_sentence(m: Mapping[str, Any]) -> str:
+    unit = "fraction" if m.get("name", "").endswith("_fraction") else m.get("unit") or ""
+    what = words(m.get("name", ""))
+    if m.get("value") is None:
+        return f"{what} was not measured"
+    bound = limit_text(m.get("low"), m.get("high"), unit)
+    return f"{what} {number(m['value'], unit)} is outside {bound}"
+
+
+def _and_more(sentence: str, more: int) -> str:
+    if more <= 0:
+        return sentence
+    return f"{sentence} (and {more} more out of limits)"
+
+
+def reason(record: Mapping[str, Any]) -> str | None:
+    """One sentence: why this run did not pass; None for a pass (or a run in progress)."""
+    status = record.get("status")
+    error = record.get("error") or {}
+    if status in ("error", "aborted"):
+        message = error.get("message") or error.get("type") or status
+        if record.get("traceback"):  # not one of the station's errors: a bug
+            step = _step(record, "error")
+            where = f" in step {step['name']}" if step else ""
+            return f"internal error{where} ({error.get('type')}: {message}): tell the line engineer"
+        return message
+    if status != "fail":
+        return None
+    step = _step(record, "fail")
+    if step is None:
+        return "a limit was not met"
+    data = step.get("data") or {}
+    violations = pose_violations(data)
+    missed = [m for m in step.get("measurements") or [] if m.get("outcome") == "fail"]
+    if violations:
+        return _and_more(violations[0][1], len(violations) - 1)
+    failures = list(data.get("failures") or [])
+    if missed:
+        return _and_more(_measurement_sentence(missed[0]), len(missed) - 1 + len(failures))
+    if failures:
+        return _and_more(failures[0], len(failures) - 1)
+    return f"step {step.get('name')} failed"
+
+
+def instruction(record: Mapping[str, Any]) -> str | None:
+    """What the operator does with the unit now."""
+    status = record.get("status")
+    summary = record.get("summary") or {}
+    written = summary.get("coefficients_written")
+    if status == "pass":
+        return "calibrated: remove the probe" if written else None
+    if status == "fail":
+        if written:
+            return "set the probe aside for the line engineer: its new calibration failed the check"
+        return "set the probe aside for rework: it keeps its previous calibration"
+    if status == "aborted":
+        return "nothing was written to the probe: start again when ready"
+    if status == "error":
+        code = (record.get("error") or {}).get("exit_code")
+        if code == 2:
+            return "nothing was done to the probe: correct what the message says, then start again"
+        if record.get("traceback"):
+            return "nothing was written to the probe: tell the line engineer"
+        return "check the stand and the probe connections, then start again"
+    return None
+
