@@ -31,7 +31,11 @@ def test_every_command_in_the_table_exists(command):
     assert result.exit_code == 0, result.output
 
 
-def test_quick_start_commands_are_the_ones_ci_runs():
+def test_quick_start_is_two_commands_and_ci_runs_the_same_test_command():
     ci = (Path(__file__).parent.parent / ".ci" / "run").read_text()
-    assert "rig eol --sim" in README and "python -m pytest" in README
-    assert "python -m pytest" in ci
+    quick = README.split("## Quick start", 1)[1]
+    setup, tests = re.search(r"```sh\n(.*?)```", quick, re.S).group(1).strip().splitlines()
+    assert setup.startswith("python3 -m venv .venv") and setup.endswith("rig eol --sim")
+    assert tests == ".venv/bin/python -m pytest"
+    assert tests in ci.splitlines()  # the very same line
+    assert setup.split(" && .venv/bin/rig")[0] in ci
