@@ -21,6 +21,7 @@ from rig import runner
 from rig.clock import Clock, WallClock
 from rig.config import StationConfig
 from rig.errors import BadInput
+from rig.prompts import Prompts
 from rig.records import RecordStore
 from rig.report import write_report
 from rig.runner import Context, EventSink, RunOptions, RunResult
@@ -52,6 +53,7 @@ class ProcedureInfo:
     stand: bool  # needs the stand
     probe: bool  # needs the probe
     parent: Literal["none", "required"]  # works on an earlier run's artifacts
+    steps: tuple[str, ...]  # the steps it records, in order (for "step k of n")
 
     def inputs(self, options: RunOptions) -> tuple[str, ...]:
         """The artifacts this procedure takes from the run it works on (or its parents)."""
@@ -74,20 +76,22 @@ class ProcedureInfo:
 PROCEDURES = {
     p.name: p
     for p in (
-        ProcedureInfo("eol", eol, "identify → capture → fit → verify → write", True, True, "none"),
+        ProcedureInfo("eol", eol, "identify → capture → fit → verify → write", True, True, "none",
+                      ("identify", "capture", "fit", "verify", "write")),
         ProcedureInfo("identify", identify, "read the probe's identity and active calibration",
-                      False, True, "none"),
+                      False, True, "none", ("identify",)),
         ProcedureInfo("capture", _then(identify, capture),
-                      "capture the calibration pose set into captures.csv", True, True, "none"),
+                      "capture the calibration pose set into captures.csv", True, True, "none",
+                      ("identify", "capture")),
         ProcedureInfo("fit", fit, "fit coefficients to the captures of --run (no devices)",
-                      False, False, "required"),
+                      False, False, "required", ("fit",)),
         ProcedureInfo("verify", _verify_again,
                       "verify the coefficients of --run on the validation poses "
                       "(--offline: on its saved validation captures, no devices)",
-                      True, True, "required"),
+                      True, True, "required", ("identify", "verify")),
         ProcedureInfo("write", _then(identify, write),
                       "write the verified coefficients of --run to the probe", False, True,
-                      "required"),
+                      "required", ("identify", "write")),
     )
 }
 
@@ -125,10 +129,13 @@ def execute(
     station: Station | None = None,
     cancel: threading.Event | None = None,
     on_event: EventSink | None = None,
+    prompts: Prompts | None = None,
 ) -> RunResult:
     """Run one procedure as `rig run`, `rig eol` and the daemon do: check the options, open
     the devices it needs (or use the open ``station``, as the daemon does), run and record
-    it, write the report. Without an open station, the station lock is held throughout."""
+    it, write the report. Without an open station, the station lock is held throughout.
+    ``prompts`` is where the front end answers the operator prompts; on a simulated bench
+    an answered prompt also runs the bench's fixture action for it."""
     info = get(options.procedure)
     if info.parent == "required" and options.parent_run is None:
         raise BadInput(f"procedure {info.name} works on an earlier run: give --run RUN_ID")
@@ -138,12 +145,16 @@ def execute(
     store = RecordStore(config.records_dir)
     check_inputs(info, options, store)
 
+    questions = prompts or Prompts()
+
     def go(config: StationConfig, clock: Clock, st: Station | None) -> RunResult:
+        if st is not None and st.bench is not None:
+            questions.on_answer(st.bench.prompt_answered)
         return runner.run(
             info.run, options, config, clock, store,
             stand=st.stand if st and needs_stand else None,
             probe=st.probe if st and needs_probe else None,
-            cancel=cancel, on_event=on_event, finalize=write_report,
+            cancel=cancel, on_event=on_event, finalize=write_report, prompts=questions,
         )
 
     if station is not None:

@@ -88,6 +88,18 @@ def wait_until_still(ctx: Context, samples: SampleStream) -> tuple[bool, float]:
         previous = current
 
 
+def confirm_seated(ctx: Context) -> None:
+    """With ``[operator] confirm_seated``: before the stand first moves in a run, the
+    operator confirms the probe is seated and clamped."""
+    if not ctx.config.operator.confirm_seated or ctx.results.get("seated"):
+        return
+    ctx.ask(
+        "Seat the probe in the fixture, close the clamp, then confirm", ("seated",),
+        key="seat-probe",
+    )
+    ctx.results["seated"] = True
+
+
 def ensure_homed(ctx: Context) -> None:
     stand = ctx.need_stand()
     if all(axis.homed for axis in stand.status().axes):
@@ -161,6 +173,7 @@ def capture_pose_set(
 ) -> None:
     """Capture every pose of a set into ``filename`` of this run (and, with
     ``capture.keep_samples``, every raw sample into ``samples_file``), reporting progress."""
+    confirm_seated(ctx)
     ensure_homed(ctx)
     n = len(pose_set)
     started = ctx.clock.now()

@@ -3,6 +3,7 @@ it is used anywhere), refuses an unexpected probe, and notes its active calibrat
 
 from __future__ import annotations
 
+from rig.devices import SERIAL_PATTERN, SerialUnreadable
 from rig.errors import BadInput
 from rig.runner import Context
 
@@ -10,7 +11,18 @@ from rig.runner import Context
 def identify(ctx: Context) -> None:
     probe = ctx.need_probe()
     with ctx.step("identify") as step:
-        identity = probe.identify()
+        try:
+            identity = probe.identify()
+            source = "probe"
+        except SerialUnreadable as exc:
+            if not ctx.config.operator.scan_unreadable_serial:
+                raise
+            label = ctx.ask(
+                f"The probe's serial number cannot be read ({exc}): scan the label on the probe",
+                key="scan-serial", pattern=SERIAL_PATTERN.pattern, placeholder="PR-nnnnnn",
+            )
+            identity = probe.identify(label_serial=label)
+            source = "label"
         # a rerun works on one probe's artifacts: only that probe may be in the fixture
         parent_serial = ((ctx.parent or {}).get("probe") or {}).get("serial")
         expected = ctx.options.expected_serial or parent_serial
@@ -25,6 +37,7 @@ def identify(ctx: Context) -> None:
         active = probe.read_active_calibration()
         step.record["data"].update(
             serial=identity.serial,
+            serial_from=source,
             firmware=identity.firmware,
             device_name=identity.device_name,
             acc_counts_per_g=identity.acc_counts_per_g,

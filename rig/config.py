@@ -149,6 +149,15 @@ class DaemonConfig:
     sse_keepalive_s: float = field(default=15.0, metadata=_range(0.1, 300))  # event stream
 
 
+@dataclass(frozen=True)
+class OperatorConfig:
+    """What the station asks of the person at it (``[operator]``)."""
+
+    confirm_seated: bool = False  # ask "seat the probe and confirm" before the stand moves
+    scan_unreadable_serial: bool = True  # a probe whose serial cannot be read: scan the label
+    prompt_timeout_s: float = field(default=600.0, metadata=_range(0, 86400))  # 0: no limit
+
+
 def _probe_serial(value: str, path: str, where: str) -> None:
     if not SERIAL_PATTERN.fullmatch(value):
         raise ConfigError(where, path, f"expected a probe serial number PR-nnnnnn, got {value!r}")
@@ -242,6 +251,7 @@ class StationConfig:
     earth: FieldConfig = field(default_factory=FieldConfig)
     calibration: CalibrationConfig = field(default_factory=CalibrationConfig)
     daemon: DaemonConfig = field(default_factory=DaemonConfig)
+    operator: OperatorConfig = field(default_factory=OperatorConfig)
     sim: SimConfig = field(default_factory=SimConfig)
     source: str = field(default=DEFAULT_FILE, metadata={"internal": True})
 

@@ -90,10 +90,16 @@ def validate_serial(text: str, source: str = "serial number") -> str:
     return text
 
 
+class SerialUnreadable(BadInput):
+    """The probe answers, but its serial number is not a valid PR-nnnnnn."""
+
+
 def serial_from_number(number: int, source: str = "probe 0x1018:04") -> str:
     """Format the probe's numeric serial (0x1018:04) as PR-nnnnnn, refusing out-of-range ones."""
     if not isinstance(number, int) or not 0 <= number <= 999_999:
-        raise BadInput(f"{source}: serial number {number!r} is outside 0 … 999999 (PR-nnnnnn)")
+        raise SerialUnreadable(
+            f"{source}: serial number {number!r} is outside 0 … 999999 (PR-nnnnnn)"
+        )
     return f"PR-{number:06d}"
 
 
@@ -150,7 +156,9 @@ class SampleStream(Protocol):
 
 
 class Probe(Protocol):
-    def identify(self) -> ProbeIdentity: ...
+    def identify(self, label_serial: str | None = None) -> ProbeIdentity:
+        """The probe's identity; ``label_serial`` (validated) stands in for a serial number
+        the probe cannot give (``SerialUnreadable`` without it)."""
 
     def stream(self) -> AbstractContextManager[SampleStream]:
         """Start streaming; the context's exit stops it."""

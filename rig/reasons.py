@@ -88,9 +88,11 @@ def _step(record: Mapping[str, Any], status: str) -> Mapping[str, Any] | None:
 def pose_violations(data: Mapping[str, Any]) -> list[tuple[float, str]]:
     """The verify step's out-of-limit values, worst first (by how far past its limit):
     (|value| / limit, sentence)."""
-    limits = data.get("limits") or {}
-    found = []
-    for pose in data.get("poses") or []:
+    limits, poses = data.get("limits") or {}, data.get("poses")
+    found: list[tuple[float, str]] = []
+    if not isinstance(limits, Mapping) or not isinstance(poses, list):
+        return found
+    for pose in poses:
         for key, limit_key, what, unit in POSE_CHECKS:
             value, limit = pose.get(key), limits.get(limit_key)
             if value is None or limit is None or not math.isfinite(value) or abs(value) <= limit:

@@ -18,7 +18,7 @@ import platform
 import socket
 import threading
 import traceback
-from collections.abc import Callable, Iterator, Mapping
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -29,6 +29,7 @@ from rig.clock import Clock
 from rig.config import StationConfig
 from rig.devices import Probe, ProbeIdentity, Stand
 from rig.errors import Aborted, BadInput, RigError
+from rig.prompts import Prompt, Prompts, PromptTimeout
 from rig.records import RecordStore, RunFiles, check_artifact_name, new_run_id, utc_now
 
 RUN_STATUSES = ("running", "pass", "fail", "error", "aborted")
@@ -39,7 +40,8 @@ _VERSIONED = ("numpy", "scipy", "pymodbus", "python-can", "canopen", "pyserial")
 @dataclass(frozen=True)
 class Event:
     """A progress event: ``run_started``, ``step_started``, ``progress``, ``measurement``,
-    ``step_ended``, ``message`` or ``run_ended``; ``data`` is plain JSON-able data."""
+    ``step_ended``, ``message``, ``prompt`` (a question to the operator), ``prompt_ended``
+    (its answer, or why there was none) or ``run_ended``; ``data`` is plain JSON-able data."""
 
     kind: str
     run_id: str
@@ -139,6 +141,7 @@ class Context:
     options: RunOptions
     cancel: threading.Event
     emit_event: EventSink
+    prompts: Prompts = field(default_factory=Prompts)  # questions to the operator
     stand: Stand | None = None
     probe: Probe | None = None
     parent: Mapping[str, Any] | None = None  # the parent run's record, for reruns
@@ -165,6 +168,46 @@ class Context:
     def check_cancel(self) -> None:
         if self.cancel.is_set():
             raise Aborted("run aborted by request")
+
+    def ask(
+        self,
+        message: str,
+        choices: Sequence[str] = ("OK",),
+        *,
+        key: str,
+        pattern: str | None = None,
+        placeholder: str | None = None,
+        timeout_s: float | None = None,
+    ) -> str:
+        """Ask the operator and wait for the answer: one of ``choices`` (the first is the
+        one that confirms), or with ``pattern`` (and no choices) a typed answer matching
+        it. ``key`` names what is asked ("seat-probe"). Waits up to ``timeout_s`` (default
+        ``[operator] prompt_timeout_s``), then aborts the run (``PromptTimeout``); an abort
+        of the run ends the wait too. The question, who answered and what are recorded
+        (``prompts`` in run.json) and emitted (``prompt``, ``prompt_ended``)."""
+        self.check_cancel()
+        timeout = self.config.operator.prompt_timeout_s if timeout_s is None else timeout_s
+        prompt = Prompt(
+            self.prompts.next_id(), key, message, tuple(choices) if pattern is None else (),
+            pattern, placeholder, timeout or None,
+        )
+        step = self._steps[-1].name if self._steps and self._steps[-1].record[
+            "status"] == "running" else None
+        entry: dict[str, Any] = {**prompt.to_dict(), "step": step, "asked_at": utc_now()}
+        self.files.record.setdefault("prompts", []).append(entry)
+        try:
+            answer, by = self.prompts.wait(
+                prompt, self.cancel, lambda: self.emit("prompt", **entry)
+            )
+        except Aborted as exc:
+            outcome = "timeout" if isinstance(exc, PromptTimeout) else "aborted"
+            entry.update(outcome=outcome, answered_at=utc_now())
+            self.emit("prompt_ended", id=prompt.id, key=key, outcome=outcome, answer=None, by=None)
+            raise
+        entry.update(outcome="answered", answer=answer, by=by, answered_at=utc_now())
+        self.emit("prompt_ended", id=prompt.id, key=key, outcome="answered", answer=answer, by=by)
+        self.files.save()
+        return answer
 
     def add_time(self, what: str, seconds: float) -> None:
         """Account stand time to the run and to the step in progress."""
@@ -285,6 +328,7 @@ def run(
     cancel: threading.Event | None = None,
     on_event: EventSink | None = None,
     finalize: Callable[[Context], None] | None = None,
+    prompts: Prompts | None = None,
 ) -> RunResult:
     """Run ``procedure`` and record it. Never raises for what happens inside the run: the
     outcome is in the result (and on disk). ``finalize`` runs after the procedure, whatever
@@ -320,6 +364,7 @@ def run(
         options=options,
         cancel=cancel or threading.Event(),
         emit_event=on_event or (lambda event: None),
+        prompts=prompts or Prompts(),
         stand=stand,
         probe=probe,
         parent=parent,

@@ -7,9 +7,10 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import signal
+import sys
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -28,10 +29,13 @@ from rig.cli.common import (
     err_console,
     exits_on_error,
     load_station,
+    print_error,
     print_json,
 )
 from rig.config import StationConfig
 from rig.devices import validate_serial
+from rig.errors import BadInput
+from rig.prompts import Prompts
 from rig.records import validate_run_id
 from rig.runner import Event, RunOptions, RunResult
 
@@ -90,6 +94,15 @@ class ProgressView:
             console=err_console, transient=True,
         )
         self.tasks: dict[str, Any] = {}
+        self.live = False  # the bars are on screen (only on a terminal)
+
+    def pause(self) -> None:
+        if self.live:
+            self.progress.stop()
+
+    def resume(self) -> None:
+        if self.live:
+            self.progress.start()
 
     def say(self, *parts: str | tuple[str, str]) -> None:
         self.progress.console.print(Text.assemble(*parts), soft_wrap=True)
@@ -117,6 +130,77 @@ class ProgressView:
                 )
         elif event.kind == "message":
             self.say(f"  {data['text']}")
+        elif event.kind == "prompt_ended":
+            if data["outcome"] == "answered":
+                self.say(f"  answered {data['answer']} ({data['by']})")
+            else:
+                self.say((f"  no answer: {data['outcome']}", "yellow"))
+
+
+class TerminalAnswers:
+    """Answers the operator prompts at the terminal: shows the question (the live bars
+    paused), reads the answer from standard input — a choice by its name, its number or
+    the start of its name, or typed text; ``abort`` aborts the run — and hands it to the
+    run. One reader thread for the whole command, started at the first question."""
+
+    def __init__(self, prompts: Prompts, cancel: threading.Event, view: ProgressView | None):
+        self.prompts, self.cancel, self.view = prompts, cancel, view
+        self._reader: threading.Thread | None = None
+
+    def __call__(self, event: Event) -> None:
+        if event.kind == "prompt":
+            self._show(event.data)
+        elif event.kind == "prompt_ended" and self.view is not None:
+            self.view.resume()
+        if self.view is not None:
+            self.view(event)
+
+    def _show(self, data: Any) -> None:
+        if self.view is not None:
+            self.view.pause()
+        choices = data.get("choices") or []
+        offer = (
+            ", ".join(f"{i}) {c}" for i, c in enumerate(choices, start=1))
+            if choices else f"type it ({data.get('placeholder') or 'text'})"
+        )
+        err_console.print(Text.assemble(("? ", "bold cyan"), (str(data["message"]), "bold")),
+                          soft_wrap=True)
+        err_console.print(Text(f"  {offer}; abort: abort the run"), soft_wrap=True)
+        if self._reader is None:
+            self._reader = threading.Thread(target=self._read, name="prompt answers",
+                                            daemon=True)
+            self._reader.start()
+
+    def _read(self) -> None:
+        while True:
+            line = sys.stdin.readline()
+            prompt = self.prompts.pending()
+            if line == "":
+                if prompt is not None:
+                    print_error("standard input is closed: nobody can answer; aborting the run")
+                    self.cancel.set()
+                return
+            if prompt is None:
+                continue
+            text = line.strip()
+            if text.lower() == "abort":
+                self.cancel.set()
+                continue
+            try:
+                self.prompts.answer(prompt.id, _choice(text, prompt.choices), "terminal")
+            except BadInput as exc:
+                print_error(str(exc))
+
+
+def _choice(text: str, choices: Sequence[str]) -> str:
+    """What the operator typed as one of the choices: its number, its name or the start of
+    it (when only one choice starts so); anything else is passed on to be refused."""
+    if not choices:
+        return text
+    if text.isdigit() and 1 <= int(text) <= len(choices):
+        return choices[int(text) - 1]
+    starting = [c for c in choices if c.lower().startswith(text.lower())] if text else []
+    return starting[0] if len(starting) == 1 else text
 
 
 def _with_probe_interface(config: StationConfig, interface: str | None) -> StationConfig:
@@ -136,12 +220,16 @@ def _check_method(method: str | None) -> str | None:
 def _launch(options: RunOptions, config: StationConfig, sim: bool, as_json: bool) -> None:
     started = time.monotonic()
     view = None if as_json else ProgressView()
+    prompts = Prompts()
     with exits_on_error(), cancel_on_signals() as cancel:
-        if view is None:
-            result = procedures.execute(options, config, sim=sim, cancel=cancel)
-        else:
-            with view.progress if err_console.is_terminal else contextlib.nullcontext():
-                result = procedures.execute(options, config, sim=sim, cancel=cancel, on_event=view)
+        answers = TerminalAnswers(prompts, cancel, view)
+        live = view is not None and err_console.is_terminal
+        with view.progress if live else contextlib.nullcontext():  # type: ignore[union-attr]
+            if view is not None:
+                view.live = live
+            result = procedures.execute(
+                options, config, sim=sim, cancel=cancel, on_event=answers, prompts=prompts
+            )
     wall_s = time.monotonic() - started
     if as_json:
         print_json(_result_json(result, wall_s))

@@ -7,6 +7,7 @@
     GET  /api/runs/{id}             a run record (run.json)
     GET  /api/runs/{id}/report      its HTML report
     POST /api/runs/{id}/abort       abort the active run → 202                   (token)
+    POST /api/runs/{id}/prompts/{p} answer the run's question to the operator    (token)
     GET  /api/events                server-sent events: the runner's and the daemon's
     POST /api/sim/probe             --sim only: insert or remove a simulated probe (token)
     GET  /openapi.json              this API, described
@@ -133,6 +134,22 @@ class Started(BaseModel):
     procedure: str
     record: str
     report: str
+
+
+class Answer(BaseModel):
+    """The operator's answer to a prompt: one of its choices, or the text it asks for."""
+
+    model_config = ConfigDict(extra="forbid", strict=True)
+
+    answer: str = Field(max_length=200)
+    by: str | None = Field(None, min_length=1, max_length=64, description="Who answers.")
+
+    @field_validator("by")
+    @classmethod
+    def _printable(cls, value: str | None) -> str | None:
+        if value is not None and not value.isprintable():
+            raise ValueError("must be printable text")
+        return value
 
 
 class SimProbe(BaseModel):
@@ -277,6 +294,16 @@ def create_app(service: StationService) -> FastAPI:
               summary="Abort the active run: the stand stops, the run is recorded as aborted")
     def abort_run(run_id: str) -> dict[str, str]:
         return {"run_id": service.abort(validate_run_id(run_id)), "status": "aborting"}
+
+    @app.post("/api/runs/{run_id}/prompts/{prompt_id}", dependencies=[Depends(authorized)],
+              summary="Answer the question the active run asks the operator")
+    def answer_prompt(
+        run_id: str, prompt_id: str, body: Answer, request: Request
+    ) -> dict[str, str]:
+        client = request.client.host if request.client else "unknown"
+        by = body.by or f"API client {client}"
+        answer = service.answer(validate_run_id(run_id), prompt_id, body.answer, by)
+        return {"run_id": run_id, "prompt_id": prompt_id, "answer": answer, "by": by}
 
     @app.post("/api/sim/probe", dependencies=[Depends(authorized)],
               summary="--sim only: insert or remove the simulated probe")

@@ -23,6 +23,7 @@ import contextlib
 import dataclasses
 import logging
 import threading
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -35,6 +36,7 @@ from rig.devices import ProbeIdentity
 from rig.errors import DeviceError, RigError
 from rig.probe.driver import ProbeDriver, detect_timeout_s
 from rig.probe.errors import ProbeTimeout
+from rig.prompts import Prompts
 from rig.records import RecordStore, utc_now
 from rig.runner import Event, RunOptions, RunResult
 from rig.sim.bench import SimBench
@@ -119,6 +121,8 @@ class ActiveRun:
     step: str | None = None
     progress: dict[str, Any] | None = None
     message: str | None = None
+    prompt: dict[str, Any] | None = None  # the question waiting for the operator
+    prompts: Prompts = field(default_factory=Prompts)
     start_error: BaseException | None = None
     thread: threading.Thread | None = None
 
@@ -131,8 +135,18 @@ class ActiveRun:
             "step": self.step,
             "progress": self.progress,
             "message": self.message,
+            "prompt": self.prompt,
+            "steps": list(procedures.get(self.options.procedure).steps),
             "aborting": self.cancel.is_set(),
         }
+
+
+def _prompt_line(kind: str, data: Mapping[str, Any]) -> str:
+    if kind == "prompt":
+        return f"asks the operator: {data.get('message')}"
+    if data.get("outcome") == "answered":
+        return f"answered {data.get('answer')!r} ({data.get('by')})"
+    return f"prompt ended without an answer ({data.get('outcome')})"
 
 
 def result_summary(result: RunResult) -> dict[str, Any]:
@@ -376,6 +390,7 @@ class StationService:
                     station=devices.station(),
                     cancel=active.cancel,
                     on_event=lambda event: self._on_event(active, event),
+                    prompts=active.prompts,
                 )
         except BaseException as exc:  # before the run began: the request fails with it
             if active.run_id is None:
@@ -399,7 +414,14 @@ class StationService:
                     active.progress, active.message = dict(data), None
                 elif event.kind == "message":
                     active.message = data.get("text")
+                elif event.kind == "prompt":
+                    active.prompt = dict(data)
+                elif event.kind == "prompt_ended":
+                    active.prompt = None
             self.hub.publish(event.kind, event.to_dict())
+            if event.kind in ("prompt", "prompt_ended"):
+                log.info("run %s: %s", event.run_id, _prompt_line(event.kind, data))
+                self._publish_status()
             if event.kind == "run_started":
                 log.info("run %s: %s started", event.run_id, active.options.procedure)
                 active.started.set()
@@ -430,6 +452,19 @@ class StationService:
                     devices.close_all(f"closed after the device error of run {result.run_id}")
         self._publish_status()
         self._wake.set()
+
+    def answer(self, run_id: str, prompt_id: str, answer: Any, by: str) -> str:
+        """Answer the active run's question to the operator; refused (NotFound) for a run
+        that is not active or a question it is not asking, (BadInput) for an answer that
+        is not one it takes."""
+        with self._lock:
+            active = self._active
+        if active is None or active.run_id != run_id:
+            raise NotFound(f"run {run_id} is not running: it asks nothing")
+        pending = active.prompts.pending()
+        if pending is None or pending.id != prompt_id:
+            raise NotFound(f"run {run_id} is not asking prompt {prompt_id}")
+        return active.prompts.answer(prompt_id, answer, by)
 
     def abort(self, run_id: str) -> str:
         """Ask the active run to abort (the runner stops the stand and records it)."""

@@ -24,8 +24,10 @@ from rig.devices import (
     ActiveCalibration,
     ProbeIdentity,
     SampleBlock,
+    SerialUnreadable,
     WriteReport,
     serial_from_number,
+    validate_serial,
 )
 from rig.errors import BadInput
 from rig.probe import od as odm
@@ -129,14 +131,23 @@ class ProbeDriver:
 
     # ------------------------------------------------------------------ identity
 
-    def identify(self) -> ProbeIdentity:
+    def identify(self, label_serial: str | None = None) -> ProbeIdentity:
+        """The probe's identity. Its serial number is refused (``SerialUnreadable``) unless it
+        is a valid PR-nnnnnn; ``label_serial``, the one on its label, then stands in."""
         device_type = self.read(odm.DEVICE_TYPE)
         if device_type != odm.INC3AM_DEVICE_TYPE:
             raise BadInput(
                 f"{self.transport.name}: device type 0x{device_type:08X} is not an INC-3AM "
                 f"(0x{odm.INC3AM_DEVICE_TYPE:08X})"
             )
-        serial = serial_from_number(self.read(odm.IDENTITY, 4), f"{self.transport.name} 0x1018:04")
+        try:
+            serial = serial_from_number(
+                self.read(odm.IDENTITY, 4), f"{self.transport.name} 0x1018:04"
+            )
+        except SerialUnreadable:
+            if label_serial is None:
+                raise
+            serial = validate_serial(label_serial, "the serial on the label")
         return ProbeIdentity(
             serial=serial,
             device_name=self._text(odm.DEVICE_NAME),

@@ -13,11 +13,13 @@ real drivers connect to it unchanged.
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Protocol
 
 from rig.clock import ScaledClock
 from rig.config import ProbeFaults, StandFaults, StationConfig
+from rig.prompts import Prompt
 from rig.sim.probe import make_sim_probe
 from rig.sim.stand import SimStand
 from rig.sim.stand_server import StandServer
@@ -94,6 +96,19 @@ class SimBench:
         )
         self.components: list[Component] = [self.stand_server, self.probe]
         self._started: list[Component] = []
+        # what the operator's hands do when a prompt with this key is confirmed (answered
+        # with its first choice): e.g. qualification asks to turn the probe in its seat
+        self.fixture_actions: dict[str, Callable[[], None]] = {
+            "turn-probe-180": lambda: self.stand.turn_probe_in_seat(180.0),
+        }
+        self.actions_done: list[str] = []
+
+    def prompt_answered(self, prompt: Prompt, answer: str) -> None:
+        """The runner's answer hook: a confirmed prompt runs its fixture action."""
+        action = self.fixture_actions.get(prompt.key)
+        if action is not None and prompt.choices and answer == prompt.choices[0]:
+            action()
+            self.actions_done.append(prompt.key)
 
     def start(self) -> SimBench:
         try:

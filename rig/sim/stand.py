@@ -185,6 +185,13 @@ class SimStand:
         self._rotation = (angles, r)
         return r
 
+    def turn_probe_in_seat(self, degrees: float) -> None:
+        """The operator turns the probe about its own axis in the mount (by hand)."""
+        with self._lock:
+            turn = Rotation.from_rotvec([math.radians(degrees), 0.0, 0.0]).as_matrix()
+            self._tilt = self._tilt @ turn
+            self._rotation = None
+
     def attach_to(self, world: World) -> None:
         world.attach(self)
 

@@ -11,9 +11,16 @@ let etaAt = null;      // {wall_s, at}: the step's time left when the last progr
 // ------------------------------------------------------------------ formatting
 
 function clock(iso) {
+  // the station's locale ([daemon] locale, else the browser's), always 24 h
   if (!iso) return "";
-  const d = new Date(iso);
-  return d.toLocaleTimeString([], {hour: "2-digit", minute: "2-digit"});
+  const locale = (status && status.locale) || undefined;
+  return new Date(iso).toLocaleTimeString(locale, {
+    hour: "2-digit", minute: "2-digit", hourCycle: "h23"});
+}
+
+function localDate(d) {
+  const pad = (n) => String(n).padStart(2, "0");
+  return `${d.getFullYear()}-${pad(d.getMonth() + 1)}-${pad(d.getDate())}`;
 }
 
 function duration(seconds) {
@@ -42,81 +49,182 @@ function timeLeft() {
   return ` · ${duration(left)} left`;
 }
 
+function elapsed(run) {
+  return run && run.started_at ? ` · ${duration((Date.now() - Date.parse(run.started_at)) / 1000)} elapsed` : "";
+}
+
+function stepOf(run) {
+  // "step 2 of 5 · capture"
+  const step = (run && run.step) || "starting";
+  const steps = (run && run.steps) || [];
+  const k = steps.indexOf(step);
+  return k < 0 ? step : `step ${k + 1} of ${steps.length} · ${step}`;
+}
+
+function errorsAgainstLimits(last) {
+  // "INC 0.007° / ±0.1° · TF 0.010° / ±0.5° · AZ 0.019° / ±1.5°"
+  const limits = (status && status.limits) || {};
+  const parts = [];
+  for (const [name, key, limit] of [["INC", "max_inc_err_deg", "inclination_deg"],
+                                    ["TF", "max_tf_err_deg", "toolface_deg"],
+                                    ["AZ", "max_az_err_deg", "azimuth_deg"]]) {
+    const v = last[key];
+    if (v === null || v === undefined) continue;
+    const over = limits[limit] !== undefined && v > limits[limit];
+    parts.push(`${name} ${v.toFixed(3)}°${limits[limit] !== undefined ? ` / ±${limits[limit]}°` : ""}${over ? " ✗" : ""}`);
+  }
+  return parts.join(" · ");
+}
+
 function view(s) {
-  // what the panel says: [css class, big word, detail line, reason line]
+  // what the panel says: [css class, big word, detail line, reason line, instruction]
   const run = s.run, last = s.last_result, probe = s.probe || {};
   switch (s.state) {
     case "running": {
       const p = run && run.progress;
-      const step = (run && run.step) || "starting";
-      const detail = p && p.step === step
-        ? `${step} · pose ${p.k} of ${p.n}${timeLeft()}` : step;
-      return ["running", "RUNNING", detail, (run && run.message) || ""];
+      const detail = p && p.step === run.step
+        ? `${stepOf(run)} · pose ${p.k} of ${p.n}${timeLeft()}` : stepOf(run);
+      return ["running", "RUNNING", detail + elapsed(run), (run && run.message) || "", ""];
     }
     case "aborting":
-      return ["aborting", "ABORTING", "stopping the stand…", ""];
+      return ["aborting", "ABORTING", "stopping the stand…", "", ""];
     case "finished":
       return [last.status, last.status.toUpperCase(),
-              `${last.serial || "probe"} · remove the probe`, last.reason || ""];
+              `${last.serial || "probe"}${errorsAgainstLimits(last) ? " · " + errorsAgainstLimits(last) : ""}`,
+              last.reason || "", last.instruction || "remove the probe"];
     case "ready":
       return ["idle", "READY", s.auto_start && !probe.note ? "starting…" : "press Start",
-              probe.error || probe.note || ""];
+              probe.error || probe.note || "", ""];
     case "waiting-for-probe":
       return ["idle", "INSERT PROBE",
               s.auto_start ? "the calibration starts by itself" : "then press Start",
-              last ? `last: ${last.serial || ""} ${last.status.toUpperCase()}` : ""];
+              last ? `last: ${last.serial || ""} ${last.status.toUpperCase()}` : "", ""];
     case "device-error": {
       const problems = Object.entries(s.devices)
         .filter(([, d]) => !d.ok).map(([name, d]) => `${name}: ${d.error || "not open"}`);
-      return ["device-error", "DEVICE ERROR", "retrying…", problems.join(" · ")];
+      return ["device-error", "DEVICE ERROR", "retrying…", problems.join(" · "), ""];
     }
     default:
-      return ["idle", s.state.toUpperCase(), "", ""];
+      return ["idle", s.state.toUpperCase(), "", "", ""];
   }
 }
 
 function render() {
   if (!status) return;
-  const [cls, word, detail, reason] = view(status);
+  const [cls, word, detail, reason, instruction] = view(status);
   $("panel").className = `panel ${cls}`;
   $("state").textContent = word;
   $("detail").textContent = detail;
   $("reason").textContent = reason;
+  $("instruction").textContent = instruction;
+  $("instruction").hidden = !instruction;
   const p = status.run && status.run.progress;
   $("bar").hidden = !(status.state === "running" && p);
   if (p) $("bar-fill").style.width = `${(100 * p.k) / p.n}%`;
   $("station").textContent = status.station + (status.sim ? " (simulated bench)" : "");
   $("probe").textContent = (status.probe && status.probe.serial) ||
     (status.probe && status.probe.present ? "unidentified" : "—");
-  $("start").disabled = !["ready", "finished"].includes(status.state);
+  // a finished unit is taken out first: Start waits for the next probe
+  $("start").disabled = status.state !== "ready";
   $("abort").disabled = status.state !== "running";
   $("sim").hidden = !status.sim;
+  renderPrompt();
+}
+
+// ------------------------------------------------------------------ operator prompts
+
+let shownPrompt = null;  // the id of the question the dialog shows
+
+function renderPrompt() {
+  const prompt = status && status.run && status.run.prompt;
+  const dialog = $("prompt-dialog");
+  if (!prompt) {
+    if (dialog.open) dialog.close();
+    shownPrompt = null;
+    return;
+  }
+  if (shownPrompt === prompt.id && dialog.open) return;
+  shownPrompt = prompt.id;
+  $("prompt-message").textContent = prompt.message;
+  $("prompt-error").textContent = "";
+  const choices = $("prompt-choices");
+  choices.replaceChildren();
+  for (const choice of prompt.choices || []) {
+    const button = document.createElement("button");
+    button.type = "button";
+    button.className = "choice";
+    button.textContent = choice;
+    button.onclick = () => answer(prompt, choice);
+    choices.append(button);
+  }
+  const typed = !(prompt.choices || []).length;
+  $("prompt-form").hidden = !typed;
+  if (typed) {
+    $("prompt-text").value = "";
+    $("prompt-text").placeholder = prompt.placeholder || "";
+    $("prompt-form").onsubmit = (e) => {
+      e.preventDefault();
+      answer(prompt, $("prompt-text").value.trim());
+    };
+  }
+  if (!dialog.open) dialog.showModal();
+  if (typed) $("prompt-text").focus();
+}
+
+async function answer(prompt, text) {
+  const run = status && status.run;
+  if (!run) return;
+  const doc = await send(`/api/runs/${run.run_id}/prompts/${prompt.id}`,
+                         {answer: text, by: "operator page"});
+  if (!doc) $("prompt-error").textContent = $("notice").textContent;
 }
 
 // ------------------------------------------------------------------ results
 
+async function loadTally() {
+  // today's units (not procedures) and their first-pass yield, from the station's stats
+  const response = await fetch(`/api/stats?since=${localDate(new Date())}`);
+  if (!response.ok) return;
+  const st = await response.json();
+  const pct = (x) => x === null ? "—" : `${Math.round(100 * x)} %`;
+  $("tally").textContent = st.units
+    ? `today: ${st.units} unit${st.units === 1 ? "" : "s"} · ${st.passed} passed · ` +
+      `first-pass yield ${pct(st.first_pass_yield)}` : "today: no units yet";
+}
+
+function runningRow(body) {
+  // the run in progress heads the table, before it has a record to list
+  const run = status && status.run;
+  if (!run || !run.run_id) return null;
+  const row = body.insertRow();
+  row.className = "running-row";
+  cell(row, clock(run.started_at));
+  cell(row, (status.probe && status.probe.serial) || "—");
+  cell(row, run.procedure);
+  cell(row, "RUNNING", "v-running");
+  cell(row, "", "num");
+  cell(row, "", "num");
+  cell(row, "", "num");
+  cell(row, "");
+  return run.run_id;
+}
+
 async function loadResults() {
-  const response = await fetch("/api/runs?limit=200");
+  loadTally();
+  const response = await fetch(`/api/runs?limit=${RESULT_ROWS + 1}`);
   if (!response.ok) return;
   const runs = await response.json();
-  const today = new Date().toDateString();
-  const counts = {};
-  for (const r of runs) {
-    if (new Date(r.started_at).toDateString() === today) {
-      counts[r.status] = (counts[r.status] || 0) + 1;
-    }
-  }
-  $("tally").textContent = Object.keys(counts).length
-    ? "today: " + Object.entries(counts).map(([k, n]) => `${n} ${k}`).join(" · ") : "";
   const body = $("runs");
   body.replaceChildren();
-  for (const r of runs.slice(0, RESULT_ROWS)) {
+  const active = runningRow(body);
+  for (const r of runs.filter((r) => r.run_id !== active).slice(0, RESULT_ROWS)) {
     const row = body.insertRow();
     cell(row, clock(r.started_at));
     cell(row, r.serial || "—");
     cell(row, r.procedure);
     cell(row, r.status.toUpperCase(), `v-${r.status}`);
     cell(row, degrees(r.max_inc_err_deg), "num");
+    cell(row, degrees(r.max_tf_err_deg), "num");
     cell(row, degrees(r.max_az_err_deg), "num");
     const link = document.createElement("a");
     link.href = r.report;
@@ -174,6 +282,7 @@ $("sim-insert").onclick = () => {
   send("/api/sim/probe", {action: "insert", serial: $("sim-serial").value.trim()});
 };
 $("sim-remove").onclick = () => send("/api/sim/probe", {action: "remove"});
+$("prompt-abort").onclick = () => $("abort").onclick();
 
 // ------------------------------------------------------------------ live events
 
@@ -198,6 +307,7 @@ function connect() {
     if (wasRunning && !s.run) loadResults();
   });
   on("run_started", () => loadResults());
+  on("step_ended", (e) => { if (e.data.step === "identify") loadResults(); });
   on("step_started", (e) => {
     if (status && status.run) {
       status.run.step = e.data.step;
@@ -215,6 +325,12 @@ function connect() {
   });
   on("message", (e) => {
     if (status && status.run) status.run.message = e.data.text;
+  });
+  on("prompt", (e) => {
+    if (status && status.run) status.run.prompt = e.data;
+  });
+  on("prompt_ended", () => {
+    if (status && status.run) status.run.prompt = null;
   });
   on("overflow", () => {});  // the stream ends; EventSource reconnects and catches up
 }
