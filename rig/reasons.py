@@ -57,7 +57,9 @@ def number(value: float | None, unit: str = "", digits: int = 3) -> str:
         return "—"
     if unit == "fraction":
         return f"{100 * value:.{digits}g} %"
-    if isinstance(value, int) and not isinstance(value, bool):
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        return str(value)  # not a number: shown as it is
+    if isinstance(value, int):
         return f"{value}{UNIT_SYMBOLS.get(unit, ' ' + unit)}"
     return f"{value:.{digits}g}{UNIT_SYMBOLS.get(unit, ' ' + unit)}"
 
@@ -126,7 +128,7 @@ def reason(record: Mapping[str, Any]) -> str | None:
     """One sentence: why this run did not pass; None for a pass (or a run in progress)."""
     status = record.get("status")
     error = record.get("error") or {}
-    if status in ("error", "aborted"):
+    if status in ("error", "aborted", "interrupted"):
         message = error.get("message") or error.get("type") or status
         if record.get("traceback"):  # not one of the station's errors: a bug
             step = _step(record, "error")
@@ -164,6 +166,8 @@ def instruction(record: Mapping[str, Any]) -> str | None:
         return "set the probe aside for rework: it keeps its previous calibration"
     if status == "aborted":
         return "nothing was written to the probe: start again when ready"
+    if status == "interrupted":
+        return "check the probe's active calibration (rig run identify), then start again"
     if status == "error":
         code = (record.get("error") or {}).get("exit_code")
         if code == 2:

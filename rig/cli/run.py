@@ -15,9 +15,9 @@ from pathlib import Path
 from typing import Any
 
 import typer
+from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 from rich.table import Table
-from rich.text import Text
 
 import procedures
 from calib.fit import METHODS
@@ -25,12 +25,15 @@ from rig import reasons
 from rig.cli.common import (
     JSON_OPTION,
     STATION_OPTION,
+    cell,
     console,
     err_console,
     exits_on_error,
     load_station,
     print_error,
     print_json,
+    say,
+    text,
 )
 from rig.config import StationConfig
 from rig.devices import validate_serial
@@ -66,9 +69,7 @@ def cancel_on_signals() -> Iterator[threading.Event]:
         if cancel.is_set():
             raise KeyboardInterrupt
         cancel.set()
-        err_console.print(
-            Text(f"{signal.Signals(signum).name}: aborting the run safely…", style="yellow")
-        )
+        say("[yellow]{}: aborting the run safely…[/]", signal.Signals(signum).name, err=True)
 
     previous = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
@@ -78,7 +79,9 @@ def cancel_on_signals() -> Iterator[threading.Event]:
             signal.signal(s, h)
 
 
-STATUS_STYLES = {"pass": "green", "fail": "red", "error": "red", "aborted": "yellow"}
+STATUS_STYLES = {
+    "pass": "green", "fail": "red", "error": "red", "aborted": "yellow", "interrupted": "yellow",
+}  # fmt: skip
 
 
 class ProgressView:
@@ -87,11 +90,11 @@ class ProgressView:
     capture ends, and a line when a step does not pass. Everything from the run (pose
     ids, messages) is printed as plain text, never read as markup."""
 
-    def __init__(self) -> None:
+    def __init__(self, console: Console = err_console) -> None:
         self.progress = Progress(
             TextColumn("{task.description}", markup=False), BarColumn(), MofNCompleteColumn(),
             TextColumn("{task.fields[pose]}", markup=False), TimeRemainingColumn(),
-            console=err_console, transient=True,
+            console=console, transient=True,
         )
         self.tasks: dict[str, Any] = {}
         self.live = False  # the bars are on screen (only on a terminal)
@@ -104,8 +107,8 @@ class ProgressView:
         if self.live:
             self.progress.start()
 
-    def say(self, *parts: str | tuple[str, str]) -> None:
-        self.progress.console.print(Text.assemble(*parts), soft_wrap=True)
+    def say(self, template: str, *values: object) -> None:
+        self.progress.console.print(text(template, *values), highlight=False, soft_wrap=True)
 
     def __call__(self, event: Event) -> None:
         data = event.data
@@ -117,24 +120,23 @@ class ProgressView:
                 )
             self.progress.update(task, completed=data["k"], pose=str(data["pose"]))
         elif event.kind == "step_started":
-            self.say(("▶ ", "bold"), (str(data["step"]), "bold"))
+            self.say("[bold]▶ {}[/]", data["step"])
         elif event.kind == "step_ended":
             task = self.tasks.pop(data["step"], None)
             if task is not None:
                 self.progress.remove_task(task)
             if data["status"] != "pass":
                 message = (data.get("error") or {}).get("message") or ""
-                self.say(
-                    (f"  {data['step']}: {data['status']}", STATUS_STYLES.get(data["status"], "")),
-                    f" — {message}" if message else "",
-                )
+                colour = STATUS_STYLES.get(data["status"], "default")
+                self.say(f"[{colour}]  {{}}: {{}}[/]{{}}", data["step"], data["status"],
+                         f" — {message}" if message else "")
         elif event.kind == "message":
-            self.say(f"  {data['text']}")
+            self.say("  {}", data["text"])
         elif event.kind == "prompt_ended":
             if data["outcome"] == "answered":
-                self.say(f"  answered {data['answer']} ({data['by']})")
+                self.say("  answered {} ({})", data["answer"], data["by"])
             else:
-                self.say((f"  no answer: {data['outcome']}", "yellow"))
+                self.say("[yellow]  no answer: {}[/]", data["outcome"])
 
 
 class TerminalAnswers:
@@ -163,9 +165,8 @@ class TerminalAnswers:
             ", ".join(f"{i}) {c}" for i, c in enumerate(choices, start=1))
             if choices else f"type it ({data.get('placeholder') or 'text'})"
         )
-        err_console.print(Text.assemble(("? ", "bold cyan"), (str(data["message"]), "bold")),
-                          soft_wrap=True)
-        err_console.print(Text(f"  {offer}; abort: abort the run"), soft_wrap=True)
+        say("[bold cyan]?[/] [bold]{}[/]", data["message"], err=True, soft_wrap=True)
+        say("  {}; abort: abort the run", offer, err=True, soft_wrap=True)
         if self._reader is None:
             self._reader = threading.Thread(target=self._read, name="prompt answers",
                                             daemon=True)
@@ -182,12 +183,12 @@ class TerminalAnswers:
                 return
             if prompt is None:
                 continue
-            text = line.strip()
-            if text.lower() == "abort":
+            typed = line.strip()
+            if typed.lower() == "abort":
                 self.cancel.set()
                 continue
             try:
-                self.prompts.answer(prompt.id, _choice(text, prompt.choices), "terminal")
+                self.prompts.answer(prompt.id, _choice(typed, prompt.choices), "terminal")
             except BadInput as exc:
                 print_error(str(exc))
 
@@ -228,7 +229,8 @@ def _launch(options: RunOptions, config: StationConfig, sim: bool, as_json: bool
             if view is not None:
                 view.live = live
             result = procedures.execute(
-                options, config, sim=sim, cancel=cancel, on_event=answers, prompts=prompts
+                options, config, sim=sim, cancel=cancel, on_event=answers, prompts=prompts,
+                on_note=_print_note,
             )
     wall_s = time.monotonic() - started
     if as_json:
@@ -236,6 +238,11 @@ def _launch(options: RunOptions, config: StationConfig, sim: bool, as_json: bool
     else:
         _print_result(result, config, wall_s)
     raise typer.Exit(result.exit_code)
+
+
+def _print_note(line: str) -> None:
+    """What reconciling the records found (on stderr, so --json output stays one object)."""
+    say("[yellow]records: {}[/]", line, err=True, soft_wrap=True)
 
 
 def _result_json(result: RunResult, wall_s: float) -> dict[str, Any]:
@@ -265,16 +272,15 @@ def _result_json(result: RunResult, wall_s: float) -> dict[str, Any]:
 
 def _print_result(result: RunResult, config: StationConfig, wall_s: float) -> None:
     doc = _result_json(result, wall_s)
-    style = STATUS_STYLES[result.status]
-    say = console.print
-    say(Text.assemble(
-        (result.status.upper(), f"bold {style}"), f"  {doc['procedure']}  probe ",
-        doc["serial"] or "unidentified", f"  run {result.run_id}",
-    ))
+    colour = STATUS_STYLES.get(result.status, "yellow")
+    say(
+        f"[bold {colour}]{{}}[/]  {{}}  probe {{}}  run {{}}",
+        result.status.upper(), doc["procedure"], doc["serial"] or "unidentified", result.run_id,
+    )
     if doc["reason"]:
-        say(Text(doc["reason"], style=style), soft_wrap=True)
+        say(f"[{colour}]{{}}[/]", doc["reason"], soft_wrap=True)
     if doc["instruction"]:
-        say(Text(doc["instruction"]), soft_wrap=True)
+        say("{}", doc["instruction"], soft_wrap=True)
     limits = config.limits
     table = Table("", "max error", "limit", show_header=True, box=None)
     for name, key, limit in (
@@ -284,22 +290,26 @@ def _print_result(result: RunResult, config: StationConfig, wall_s: float) -> No
     ):
         if doc[key] is not None:
             ok = doc[key] <= limit
-            table.add_row(name, Text(f"{doc[key]:.4f}°", "green" if ok else "red"), f"±{limit:g}°")
+            table.add_row(
+                name, text(f"[{'green' if ok else 'red'}]{{}}°[/]", f"{doc[key]:.4f}"),
+                cell(f"±{limit:g}°"),
+            )
     if table.row_count:
-        say(table)
+        console.print(table)
     if doc["timing_s"]:  # stand time: none for a procedure without devices
         where = ", ".join(f"{k} {v:.1f} s" for k, v in doc["timing_s"].items())
-        say(f"cycle time {doc['cycle_time_s']:.1f} s ({where}); wall {wall_s:.1f} s",
-            soft_wrap=True)
+        say("cycle time {} s ({}); wall {} s", f"{doc['cycle_time_s']:.1f}", where,
+            f"{wall_s:.1f}", soft_wrap=True)
     else:
-        say(f"wall time {wall_s:.1f} s")
+        say("wall time {} s", f"{wall_s:.1f}")
     if result.record["procedure"] in ("eol", "write"):
         written = (f"written, CRC 0x{doc['coefficients_crc']:08X}" if doc["coefficients_written"]
                    else "NOT written: the probe keeps its previous calibration")
-        say(f"coefficients {written}")
+        say("coefficients {}", written)
     if (result.run_dir / "coefficients.json").exists() and result.record["procedure"] == "fit":
-        say(Text(f"coefficients {result.run_dir / 'coefficients.json'}"), soft_wrap=True)
-    say(Text(f"record {result.run_dir}\nreport {doc['report']}"), soft_wrap=True)
+        say("coefficients {}", result.run_dir / "coefficients.json", soft_wrap=True)
+    say("record {}", result.run_dir, soft_wrap=True)
+    say("report {}", doc["report"], soft_wrap=True)
 
 
 def eol(
@@ -367,5 +377,6 @@ def list_procedures(as_json: bool = JSON_OPTION) -> None:
     table = Table("procedure", "what it does", "devices", "--run")
     for r in rows:
         devices = " + ".join(d for d in ("stand", "probe") if r[d]) or "none"
-        table.add_row(r["name"], r["summary"], devices, "required" if r["needs_run"] else "")
+        table.add_row(*map(cell, (r["name"], r["summary"], devices,
+                                  "required" if r["needs_run"] else "")))
     console.print(table)

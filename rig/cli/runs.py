@@ -8,17 +8,19 @@ from pathlib import Path
 import typer
 from rich import box
 from rich.table import Table
-from rich.text import Text
 
 from rig import reasons
 from rig.cli.common import (
     JSON_OPTION,
     STATION_OPTION,
+    cell,
     command_group,
     console,
     exits_on_error,
     load_station,
     print_json,
+    say,
+    text,
 )
 from rig.records import RecordStore
 from rig.runner import RUN_STATUSES
@@ -26,7 +28,9 @@ from rig.runner import RUN_STATUSES
 app = command_group("List and show run records.")
 
 
-_COLOURS = {"pass": "green", "fail": "red", "error": "red", "aborted": "yellow"}
+_COLOURS = {
+    "pass": "green", "fail": "red", "error": "red", "aborted": "yellow", "interrupted": "yellow",
+}  # fmt: skip
 
 
 def _fmt(value: float | None, digits: int = 3) -> str:
@@ -48,14 +52,17 @@ def list_runs(
         expected = ", ".join(RUN_STATUSES)
         raise typer.BadParameter(f"expected one of {expected}", param_hint="--verdict")
     config = load_station(station)
+    store = RecordStore(config.records_dir)
     with exits_on_error():
-        rows = RecordStore(config.records_dir).list(serial=serial, status=verdict, limit=limit)
+        rows = store.list(serial=serial, status=verdict, limit=limit)
+    for _, reason in store.skipped():  # named every time until someone deals with it
+        say("[yellow]record skipped: {}[/]", reason, err=True, soft_wrap=True)
     if as_json:
         print_json([dataclasses.asdict(r) for r in rows])
         return
     # the run id starts with its UTC date and time, so it is the "started" column too
     table = Table(
-        title=Text(f"runs in {config.records_dir}"), title_justify="left", box=None,
+        title=text("runs in {}", config.records_dir), title_justify="left", box=None,
         pad_edge=False, padding=(0, 1, 0, 0), header_style="bold underline",
     )
     for name, width in (("run", 22), ("probe", 9), ("procedure", 9), ("verdict", 8)):
@@ -65,17 +72,18 @@ def list_runs(
     # why a run did not pass goes under the table, numbered: a column would not fit 80
     notes: list[str] = []
     for r in rows:
-        verdict = Text(r.status, _COLOURS.get(r.status, ""))
         if r.reason:
             notes.append(r.reason)
-            verdict.append(f" ({len(notes)})")
+        note = f" ({len(notes)})" if r.reason else ""
         table.add_row(
-            r.run_id, r.serial or "—", r.procedure, verdict, _fmt(r.max_inc_err_deg),
-            _fmt(r.max_tf_err_deg), _fmt(r.max_az_err_deg), _fmt(r.cycle_time_s, 1),
+            cell(r.run_id), cell(r.serial or "—"), cell(r.procedure),
+            text(f"[{_COLOURS.get(r.status, 'default')}]{{}}[/]{{}}", r.status, note),
+            *map(cell, (_fmt(r.max_inc_err_deg), _fmt(r.max_tf_err_deg),
+                        _fmt(r.max_az_err_deg), _fmt(r.cycle_time_s, 1))),
         )
     console.print(table)
     for i, note in enumerate(notes, start=1):
-        console.print(Text(f"({i}) {note}"), soft_wrap=True)
+        say("({}) {}", i, note, soft_wrap=True)
 
 
 @app.command("show")
@@ -95,17 +103,16 @@ def show_run(
         return
     probe = (record.get("probe") or {}).get("serial") or "unidentified"
     status = record["status"]
-    console.print(Text.assemble(
-        (record["run_id"], "bold"), f"  {record['procedure']}  probe {probe}  ",
-        (status.upper(), f"bold {_COLOURS.get(status, '')}"),
-    ))
+    colour = _COLOURS.get(status, "default")
+    say(f"[bold]{{}}[/]  {{}}  probe {{}}  [bold {colour}]{{}}[/]", record["run_id"],
+        record["procedure"], probe, str(status).upper())
     if record.get("parent_run"):
-        console.print(f"from run {record['parent_run']}")
+        say("from run {}", record["parent_run"])
     why = (record.get("summary") or {}).get("reason") or reasons.reason(record)
     if why:
-        console.print(Text(why, _COLOURS.get(status, "")), soft_wrap=True)
+        say(f"[{colour}]{{}}[/]", why, soft_wrap=True)
     if todo := reasons.instruction(record):
-        console.print(Text(todo), soft_wrap=True)
+        say("{}", todo, soft_wrap=True)
     # one row per step (name, status, stand time) and its measurements indented under it,
     # so nothing is cut on a narrow terminal: a long measurement name wraps
     table = Table(box=box.SIMPLE_HEAD, pad_edge=False, show_header=True)
@@ -116,19 +123,19 @@ def show_run(
     for step in record["steps"]:
         seconds = step.get("duration_s")
         table.add_row(
-            Text.assemble((step["name"], "bold"), f"  {step['status']}"
-                          + ("" if seconds is None else f"  {seconds:.1f} s")),
+            text("[bold]{}[/]  {}{}", step["name"], step["status"],
+                 "" if seconds is None else f"  {seconds:.1f} s"),
             "", "", "",
         )
         for m in step.get("measurements") or []:
             unit = "fraction" if m["name"].endswith("_fraction") else m.get("unit") or ""
+            outcome = "" if m["outcome"] == "info" else m["outcome"]
             table.add_row(
-                Text(f"  {reasons.words(m['name'])}"),
-                reasons.number(m["value"], unit, digits=4),
-                reasons.limit_text(m["low"], m["high"], unit),
-                "" if m["outcome"] == "info"
-                else Text(m["outcome"], _COLOURS.get(m["outcome"], "")),
+                cell(f"  {reasons.words(m['name'])}"),
+                cell(reasons.number(m["value"], unit, digits=4)),
+                cell(reasons.limit_text(m["low"], m["high"], unit)),
+                text(f"[{_COLOURS.get(outcome, 'default')}]{{}}[/]", outcome),
             )
     console.print(table)
     for name in sorted(p.name for p in run_dir.iterdir()):
-        console.print(Text(f"  {run_dir / name}"), soft_wrap=True)
+        say("  {}", run_dir / name, soft_wrap=True)
