@@ -430,3 +430,30 @@ def test_devices_that_cannot_be_opened_are_reported_and_runs_refused_with_why(tm
         assert "cannot connect" in r.json()["detail"]
         sim = client.post("/api/sim/probe", json={"action": "insert"}, headers=AUTH)
         assert sim.status_code == 404 and "no simulated probe" in sim.json()["detail"]
+
+
+def test_a_prompt_is_in_the_status_and_answered_through_the_api(tmp_path):
+    config = fast_config(tmp_path)
+    config = dataclasses.replace(config, operator=dataclasses.replace(
+        config.operator, confirm_seated=True))
+    service = StationService(config, sim=True, token=TOKEN)
+    with TestClient(create_app(service)) as client:
+        insert_probe(client)
+        run_id = client.post("/api/runs", json={"procedure": "capture"}, headers=AUTH).json()[
+            "run_id"]
+        status = wait_for(client, lambda s: (s["run"] or {}).get("prompt"), "the question")
+        prompt = status["run"]["prompt"]
+        assert prompt["key"] == "seat-probe" and prompt["choices"] == ["seated"]
+        assert status["run"]["steps"] == ["identify", "capture"]
+        url = f"/api/runs/{run_id}/prompts/{prompt['id']}"
+        assert client.post(url, json={"answer": "yes"}).status_code == 401  # token needed
+        wrong = client.post(url, json={"answer": "[/x]"}, headers=AUTH)
+        assert wrong.status_code == 422 and "'[/x]' is not one of seated" in wrong.json()["detail"]
+        assert client.post(f"/api/runs/{run_id}/prompts/7", json={"answer": "seated"},
+                           headers=AUTH).status_code == 404
+        ok = client.post(url, json={"answer": "seated", "by": "ann"}, headers=AUTH)
+        assert ok.status_code == 200 and ok.json()["by"] == "ann"
+        done = wait_for(client, lambda s: s["state"] == "finished", "the run to end")
+        assert done["last_result"]["status"] == "pass"
+        record = client.get(f"/api/runs/{run_id}").json()
+        assert record["prompts"][0]["answer"] == "seated" and record["prompts"][0]["by"] == "ann"
