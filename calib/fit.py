@@ -37,7 +37,12 @@ from calib.errors import (
     InputDataError,
 )
 from calib.inputs import INTEGER16_LIMIT, Observations, observations
-from calib.model import ProbeCoefficients, ReferenceField, SensorCalibration
+from calib.model import (
+    ProbeCoefficients,
+    ReferenceField,
+    SensorCalibration,
+    decomposition_errors,
+)
 from calib.refine import ACC_PARAMS, DIP_PARAM, MAG_PARAMS, RawModel
 from calib.refine import refine as refine_joint
 
@@ -139,6 +144,14 @@ def fit(
         "inc_err_deg": errors.inc_err_deg,
         "tf_err_deg": errors.tf_err_deg,
         "az_err_deg": errors.az_err_deg,
+        "gravity_err_g": errors.gravity_err_g,
+        "field_err_fraction": errors.field_err / total,
+    }
+    # the matrices in terms people read, with standard errors when the refinement gave them
+    se = stats.pop("decomposition_standard_errors", {})
+    stats["decomposition"] = {
+        name: {**cal.decompose().to_dict(), "standard_errors": se.get(name)}
+        for name, cal in (("accelerometer", acc), ("magnetometer", mag))
     }
     return ProbeCoefficients(
         accelerometer=acc,
@@ -285,6 +298,11 @@ def _two_stage(
         stats["standard_errors"] = {
             "accelerometer": _se_block(se[ACC_PARAMS]),
             "magnetometer": _se_block(se[MAG_PARAMS]),
+        }
+        stats["decomposition_standard_errors"] = {
+            sensor: decomposition_errors(t[i : i + 9].reshape(3, 3),
+                                         ref.covariance[i : i + 9, i : i + 9]).to_dict()
+            for sensor, i in (("accelerometer", 0), ("magnetometer", 12))
         }
     _check_residuals(obs, s_a, b_a, s_m, b_m, s1.total, dip, rotations, tol)
     return _Result(s_a, b_a, s_m, b_m, dip, dip_block, stats)

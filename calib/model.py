@@ -135,6 +135,29 @@ def decompose(matrix: ArrayLike) -> SensorDecomposition:
     )
 
 
+def decomposition_errors(matrix: ArrayLike, covariance: ArrayLike) -> SensorDecomposition:
+    """Standard errors of ``decompose(matrix)`` from the 9×9 covariance of the matrix's
+    elements (row-major), by linear propagation; the Jacobian is taken by central
+    differences (the decomposition is smooth away from a singular matrix)."""
+    m = np.asarray(matrix, dtype=float).ravel()
+    cov = np.asarray(covariance, dtype=float)
+    if cov.shape != (9, 9):
+        raise ValueError(f"expected a 9×9 covariance, got shape {cov.shape}")
+
+    def flat(x: NDArray[np.float64]) -> NDArray[np.float64]:
+        d = decompose(x.reshape(3, 3))
+        return np.array([*d.sensitivity, *d.nonorthogonality_deg, *d.misalignment_deg])
+
+    h = 1e-6 * float(np.max(np.abs(m)))
+    jac = np.column_stack([(flat(m + h * e) - flat(m - h * e)) / (2 * h) for e in np.eye(9)])
+    se = np.sqrt(np.clip(np.einsum("ij,jk,ik->i", jac, cov, jac), 0.0, None))
+    return SensorDecomposition(
+        tuple(float(x) for x in se[0:3]),  # type: ignore[arg-type]
+        tuple(float(x) for x in se[3:6]),  # type: ignore[arg-type]
+        tuple(float(x) for x in se[6:9]),  # type: ignore[arg-type]
+    )
+
+
 @dataclass(frozen=True)
 class ReferenceField:
     """The local Earth field the magnetometer was calibrated against."""

@@ -10,6 +10,8 @@ file at once, so a crash loses at most the pose in progress.
 from __future__ import annotations
 
 import contextlib
+import hashlib
+import json
 import math
 from dataclasses import dataclass
 
@@ -21,6 +23,7 @@ from rig.captures import CaptureLog, CaptureRow, SampleLog
 from rig.devices import SampleBlock, SampleStream
 from rig.errors import BadInput, DeviceError
 from rig.runner import Context, Step
+from rig.stand.driver import endpoint
 
 # Two windows whose means differ by more than this many standard errors are "moving".
 # Six channels are tested at once, so 4σ keeps false alarms on a still probe below 0.04 %.
@@ -86,6 +89,26 @@ def wait_until_still(ctx: Context, samples: SampleStream) -> tuple[bool, float]:
         if waited >= cfg.settle_max_s:
             return False, waited
         previous = current
+
+
+def pose_set_digest(pose_set: PoseSet) -> str:
+    """Which poses were visited, as a SHA-256 of their ids and angles in visiting order
+    (the same poses give the same digest whatever file or name they came from)."""
+    rows = [[pid, p.azimuth_deg, p.inclination_deg, p.toolface_deg] for pid, p in pose_set]
+    return hashlib.sha256(json.dumps(rows).encode()).hexdigest()
+
+
+def note_stand(ctx: Context) -> None:
+    """Record which stand the run used (map, firmware, where it is reached), once."""
+    if "stand" in ctx.files.record:
+        return
+    stand_map = ctx.config.stand.map
+    ctx.files.record["stand"] = {
+        "map": stand_map if isinstance(stand_map, str) else stand_map.get("name", "custom"),
+        "firmware": ctx.need_stand().status().firmware,
+        "endpoint": endpoint(ctx.config.stand),
+        "device_id": ctx.config.stand.device_id,
+    }
 
 
 def confirm_seated(ctx: Context) -> None:
@@ -177,7 +200,11 @@ def capture_pose_set(
     ensure_homed(ctx)
     n = len(pose_set)
     started = ctx.clock.now()
-    step.record["data"].update(pose_set=pose_set.name, source=pose_set.source, poses=n)
+    step.record["data"].update(
+        pose_set=pose_set.name, source=pose_set.source, poses=n,
+        pose_set_sha256=pose_set_digest(pose_set),
+    )
+    note_stand(ctx)
     keep = ctx.config.capture.keep_samples
     with contextlib.ExitStack() as files:
         log = files.enter_context(CaptureLog(ctx.files.path(filename)))

@@ -12,6 +12,7 @@ range) to its section: the loader, the defaults and the error messages follow.
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import os
 import tomllib
 import types
@@ -254,6 +255,8 @@ class StationConfig:
     operator: OperatorConfig = field(default_factory=OperatorConfig)
     sim: SimConfig = field(default_factory=SimConfig)
     source: str = field(default=DEFAULT_FILE, metadata={"internal": True})
+    # SHA-256 of the file's text: which version of the config a run used (None: built in)
+    source_sha256: str | None = field(default=None, metadata={"internal": True})
 
 
 def load(path: str | Path | None) -> StationConfig:
@@ -278,7 +281,8 @@ def loads(text: str, where: str = "station.toml", base_dir: Path | None = None) 
     records = config.records_dir
     if base_dir is not None and not records.is_absolute():
         records = base_dir / records
-    return dataclasses.replace(config, records_dir=records, source=where)
+    digest = hashlib.sha256(text.encode("utf-8")).hexdigest()
+    return dataclasses.replace(config, records_dir=records, source=where, source_sha256=digest)
 
 
 def section(cls: type, table: Mapping[str, Any], path: str, where: str = "command line") -> Any:

@@ -354,7 +354,9 @@ def run(
         "status": "running",
         "started_at": utc_now(),
         "ended_at": None,
-        "station": {"name": config.name, "config": config.source},
+        "station": {
+            "name": config.name, "config": config.source, "config_sha256": config.source_sha256,
+        },
         "operator": options.requested_by or getpass.getuser(),
         "host": socket.gethostname(),
         "versions": _versions(),

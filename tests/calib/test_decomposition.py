@@ -4,7 +4,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from calib.errors import CalibrationError, LeftHandedSensorError
-from calib.model import SensorCalibration, decompose
+from calib.model import SensorCalibration, decompose, decomposition_errors
 from calib.synthetic import SensorErrors
 
 small = st.floats(-0.2, 0.2)
@@ -55,3 +55,23 @@ def test_to_dict_is_plain_json_data():
     doc = d.decompose().to_dict()
     assert set(doc) == {"sensitivity", "nonorthogonality_deg", "misalignment_deg"}
     assert all(isinstance(x, float) for v in doc.values() for x in v)
+
+
+def test_decomposition_standard_errors_match_a_monte_carlo_of_the_matrix():
+    # a realistic accelerometer matrix and a correlated covariance of its 9 elements
+    e = SensorErrors((0.03, -0.02, 0.01), (1.5, -0.8, 0.6), (2.0, -1.0, 3.0), (0, 0, 0))
+    m = e.calibration(10_000.0, "g").matrix
+    rng = np.random.default_rng(7)
+    a = rng.normal(size=(9, 9))
+    cov = (a @ a.T) * (2e-8 * np.abs(m).max()) ** 2 / 9
+    se = decomposition_errors(m, cov)
+    draws = rng.multivariate_normal(m.ravel(), cov, size=4000)
+    values = np.array([
+        [*d.sensitivity, *d.nonorthogonality_deg, *d.misalignment_deg]
+        for d in (decompose(x.reshape(3, 3)) for x in draws)
+    ])
+    expected = np.array([*se.sensitivity, *se.nonorthogonality_deg, *se.misalignment_deg])
+    # the sample std of 4000 draws is within ~3.5 % of the truth (3 σ of its own error)
+    np.testing.assert_allclose(values.std(axis=0, ddof=1), expected, rtol=0.04)
+    zero = decomposition_errors(m, np.zeros((9, 9)))
+    assert zero.sensitivity == (0.0, 0.0, 0.0)

@@ -1,4 +1,5 @@
 import dataclasses
+import hashlib
 from pathlib import Path
 
 import pytest
@@ -82,7 +83,9 @@ def test_effective_config_round_trips_through_toml(tmp_path: Path):
     assert 'name = "EOL-7"' in text and "azimuth_deg = 1.0" in text
     assert "# total_field_ut =  (not set)" in text
     again = config.loads(text, "again.toml")
-    assert dataclasses.replace(again, source=c.source) == c
+    assert dataclasses.replace(again, source=c.source, source_sha256=c.source_sha256) == c
+    # which version of the file a run used: the SHA-256 of its text
+    assert c.source_sha256 == hashlib.sha256(f.read_bytes()).hexdigest() != again.source_sha256
 
 
 def test_rig_config_show(tmp_path: Path):

@@ -1,45 +1,120 @@
+"""The report a quality department archives per unit: reason, identities, limits, plots
+with their limit lines, the coefficients in words; self-contained and escaped."""
+
 import re
 
-from rig import report
+from rig import charts, report
 
 
 def _record(status="fail"):
     poses = [
         {"pose": "V01", "azimuth_deg": 0, "inclination_deg": -90, "toolface_deg": 0,
-         "inc_err_deg": 0.01, "tf_err_deg": None, "az_err_deg": None},
-        {"pose": "V02", "azimuth_deg": 90, "inclination_deg": -60, "toolface_deg": 0,
-         "inc_err_deg": -0.02, "tf_err_deg": 0.1, "az_err_deg": 2.5},
+         "inc_err_deg": 0.01, "tf_err_deg": None, "az_err_deg": None, "gravity_err_g": 0.0001,
+         "field_err_fraction": 0.002, "dip_err_deg": 0.01, "pass": True},
+        {"pose": "[/V02]", "azimuth_deg": 90, "inclination_deg": -60, "toolface_deg": 0,
+         "inc_err_deg": -0.02, "tf_err_deg": 0.1, "az_err_deg": 2.5, "gravity_err_g": -0.0002,
+         "field_err_fraction": 0.001, "dip_err_deg": -0.02, "pass": False},
     ]
+    limits = {"inclination_deg": 0.1, "azimuth_deg": 1.5, "toolface_deg": 0.5,
+              "gravity_g": 0.005, "field_fraction": 0.01, "dip_deg": 0.5,
+              "azimuth_max_inclination_deg": 80.0}
     return {
         "run_id": "20261213-101010-abcdef", "procedure": "eol", "status": status,
-        "probe": {"serial": "PR-000042"}, "station": {"name": "sim"},
-        "error": {"type": "X", "message": "azimuth <out> of limits"},
-        "steps": [{"name": "verify", "status": "fail", "duration_s": 12.0, "error": None,
-                   "data": {"poses": poses, "limits": {"inclination_deg": 0.1,
-                                                        "azimuth_deg": 1.5,
-                                                        "toolface_deg": 0.5}}}],
-        "summary": {"max_az_err_deg": 2.5, "cycle_time_s": 150.2},
+        "probe": {"serial": "PR-000042", "firmware": "2.4.1", "device_name": "INC-3AM"},
+        "host": "station-pc-<7>", "operator": "ann",
+        "station": {"name": "EOL-1", "config": "/etc/rig/station.toml",
+                    "config_sha256": "ab" * 32},
+        "stand": {"map": "RS-3", "firmware": "2.3", "endpoint": "modbus-tcp 10.0.0.5:502",
+                  "device_id": 1},
+        "error": None,
+        "steps": [
+            {"name": "identify", "status": "pass", "duration_s": 0.2, "error": None,
+             "data": {"active_slot": 1, "active_sequence": 4, "active_crc": "0x1234ABCD",
+                      "acc_counts_per_g": 10000, "mag_counts_per_ut": 200}},
+            {"name": "capture", "status": "pass", "duration_s": 90.0, "error": None,
+             "data": {"pose_set": "calibration", "poses": 24, "pose_set_sha256": "cd" * 32}},
+            {"name": "verify", "status": "fail", "duration_s": 12.0, "error": None,
+             "measurements": [{"name": "max_az_err_deg", "value": 2.5, "unit": "deg",
+                               "low": None, "high": 1.5, "outcome": "fail"}],
+             "data": {"poses": poses, "limits": limits, "pose_set": "validation",
+                      "pose_set_sha256": "ef" * 32, "max_dip_err_deg": 0.02,
+                      "failures": ["pose V02: AZ error +2.5° outside ±1.5°"]}},
+        ],
+        "summary": {"max_az_err_deg": 2.5, "cycle_time_s": 150.2,
+                    "coefficients_written": False},
         "timing_s": {"moves": 100.0, "settling": 20.0, "sampling": 30.0},
+        "prompts": [{"message": "Seat the probe [now]", "answer": "seated", "by": "terminal",
+                     "outcome": "answered", "step": "capture"}],
+        "versions": {"rig": "0.1.0"},
     }
 
 
-def test_report_shows_verdict_plots_and_failing_cells():
-    page = report.render(_record(), {
-        "accelerometer": {"matrix": [[1, 0, 0], [0, 1, 0], [0, 0, 1]], "bias": [1, 2, 3],
-                          "unit": "g"},
-        "method": "two-stage", "reference": {"dip_deg": 58.0, "total_field_ut": 52.0},
-    })
-    assert ">FAIL<" in page and "PR-000042" in page
-    assert page.count("<svg") == 3  # INC, AZ and TF charts
-    assert "azimuth &lt;out&gt; of limits" in page  # escaped, never raw HTML from a record
-    # the AZ bar of V02 is outside ±1.5 and drawn red; the skipped V01 says n/a
-    assert re.search(r'fill="#b3261e"><title>V02: \+2\.5000', page)
-    assert "n/a" in page
-    assert '<span class="fail">2.5000</span>' in page
-    assert "Where the stand time went" in page and "67 %" in page
+COEFFICIENTS = {
+    "accelerometer": {"matrix": [[1e-4, 0, 0], [0, 1e-4, 0], [0, 0, 1e-4]], "bias": [1, 2, 3],
+                      "unit": "g"},
+    "magnetometer": {"matrix": [[5e-3, 0, 0], [0, 5e-3, 0], [0, 0, 5e-3]], "bias": [0, 0, 0],
+                     "unit": "uT"},
+    "method": "two-stage", "reference": {"dip_deg": 58.0, "total_field_ut": 52.0},
+    "fit": {
+        "method": "two-stage", "poses": 2, "residuals": {"rms_inc_err_deg": 0.004},
+        "standard_errors": {"accelerometer": {"bias": [0.1, 0.1, 0.1]}},
+        "decomposition": {"accelerometer": {
+            "sensitivity": [10100.0, 9900.0, 10000.0],
+            "nonorthogonality_deg": [0.1, -0.2, 0.3], "misalignment_deg": [1.0, 2.0, 3.0],
+            "standard_errors": {"sensitivity": [1.0, 1.0, 1.0],
+                                "nonorthogonality_deg": [0.01, 0.01, 0.01],
+                                "misalignment_deg": [0.02, 0.02, 0.02]}}},
+        "per_pose": {"pose": ["C01", "C02"], "inc_err_deg": [0.001, -0.002],
+                     "tf_err_deg": [0.0, 0.001], "az_err_deg": [0.01, -0.01]},
+    },
+}
 
 
-def test_chart_clamps_large_errors_into_the_plot():
-    svg = report.error_chart("t", ["a", "b"], [100.0, -0.01], 0.1, "°")
+def test_the_report_is_what_gets_archived_per_unit():
+    page = report.render(_record(), COEFFICIENTS)
+    assert 'class="verdict v-fail">FAIL<' in page
+    # the reason in words, and what to do with the unit
+    assert "azimuth error +2.5° at pose [/V02] exceeds ±1.5°" in page
+    assert "set the probe aside for rework" in page
+    # identities: probe model and firmware, host, stand, config and pose sets with hashes
+    for text in ("INC-3AM · firmware 2.4.1", "station-pc-&lt;7&gt;", "RS-3 · firmware 2.3",
+                 "/etc/rig/station.toml", "abababababab…", "calibration (24 poses)",
+                 "validation (2 poses)", "slot A, sequence 4, CRC 0x1234ABCD"):
+        assert text in page, text
+    # the limits table has |G|, |B| and dip; the per-pose table their columns and a verdict
+    for text in ("|G| − 1 g", "(|B| − F) / F", "dip", "|G| err mg", "|B| err %", "dip err °"):
+        assert html_escaped(text) in page, text
+    assert '<span class="fail">FAIL</span>' in page and '<span class="pass">pass</span>' in page
+    # the coefficients people read: scale %, non-orthogonality, misalignment with errors
+    assert "scale error vs nominal 10000 (%)" in page and "+1.000 ± 0.010" in page
+    assert "+1.0000 ± 0.0200" in page and "non-orthogonality" in page
+    assert "Seat the probe [now]" in page
+    # no code names or Python booleans shown to people
+    assert "max_az_err_deg" not in page and "True" not in page and "False" not in page
+    # self-contained: nothing loaded from outside, no scripts
+    assert "<script" not in page and "http" not in page.replace("http://www.w3.org/2000/svg", "")
+    assert "@page { size: A4" in page and "@media print" in page
+
+
+def html_escaped(text):
+    return text.replace("&", "&amp;").replace("<", "&lt;").replace(">", "&gt;")
+
+
+def test_charts_always_show_their_limit_lines():
+    # errors far inside the limit: the axis still reaches past ±limit
+    svg = charts.bars("t", ["a", "b"], [0.001, -0.002], 0.1, "°")
+    assert "+0.1° limit" in svg and "−0.1° limit" in svg
+    ticks = [float(t) for t in re.findall(r'text-anchor="end" fill="#1d1f21">(-?[0-9.]+)<', svg)]
+    assert max(ticks) >= 0.1 and min(ticks) <= -0.1
+    # and errors far outside are clipped into the plot, drawn red
+    svg = charts.bars("t", ["a", "b"], [100.0, -0.01], 0.1, "°")
     heights = [float(h) for h in re.findall(r'height="([0-9.]+)" fill="#(?:b3261e|1b7f3b)"', svg)]
-    assert max(heights) <= 220
+    assert max(heights) <= 230 and 'fill="#b3261e"><title>a: +100' in svg
+
+
+def test_a_run_without_verification_still_reports_its_reason():
+    record = {"run_id": "20261213-101010-abcdef", "procedure": "identify", "status": "error",
+              "error": {"type": "BadInput", "message": "probe <PR-1> [x]", "exit_code": 2},
+              "steps": [], "summary": {}}
+    page = report.render(record)
+    assert "probe &lt;PR-1&gt; [x]" in page and "ERROR" in page and "<svg" not in page
