@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+from datetime import UTC, datetime
 from pathlib import Path
 
 import typer
@@ -22,10 +23,10 @@ from rig.cli.common import (
     say,
     text,
 )
-from rig.records import RecordStore
+from rig.records import RecordStore, stats
 from rig.runner import RUN_STATUSES
 
-app = command_group("List and show run records.")
+app = command_group("List and show run records, and their trends across units.")
 
 
 _COLOURS = {
@@ -139,3 +140,79 @@ def show_run(
     console.print(table)
     for name in sorted(p.name for p in run_dir.iterdir()):
         say("  {}", run_dir / name, soft_wrap=True)
+
+
+def _since(value: str | None) -> str | None:
+    """--since as the ISO UTC text the records are ordered by (a date: from its midnight)."""
+    if value is None:
+        return None
+    try:
+        moment = datetime.fromisoformat(value.replace("Z", "+00:00"))
+    except ValueError:
+        raise typer.BadParameter(
+            f"{value!r} is not a date (YYYY-MM-DD) or an ISO date and time", param_hint="--since"
+        ) from None
+    if moment.tzinfo is not None:
+        moment = moment.astimezone(UTC).replace(tzinfo=None)
+    return moment.isoformat(timespec="milliseconds")
+
+
+def _pct(x: float | None) -> str:
+    return "—" if x is None else f"{100 * x:.1f} %"
+
+
+@app.command("stats")
+def stats_command(
+    since: str = typer.Option(None, "--since", help="Only runs started on or after this date "
+                              "(YYYY-MM-DD, UTC) or ISO date and time."),
+    serial_prefix: str = typer.Option(None, "--serial-prefix",
+                                      help="Only probes whose serial starts so (PR-0001)."),
+    station: Path = STATION_OPTION,
+    as_json: bool = JSON_OPTION,
+) -> None:
+    """Trends across units (SPC): units calibrated, first-pass and final yield, each
+    verification measurement against its limit with Cp/Cpk, and individuals control
+    charts of the max errors, key coefficients and stand offsets in time order."""
+    config = load_station(station)
+    start = _since(since)
+    with exits_on_error():
+        found = RecordStore(config.records_dir).eol_runs(start, serial_prefix)
+    result = stats.compute([stats.run_point(r, c) for r, c in found])
+    if as_json:
+        print_json(result.to_dict())
+        return
+    y = result.yields
+    say("[bold]{}[/] unit{} with an EOL ({} runs; {} ended in an error or abort)", y.units,
+        "" if y.units == 1 else "s", y.runs, y.not_concluded)
+    say("calibrated {} · first-pass yield [bold]{}[/] ({} of {}) · final yield [bold]{}[/]",
+        y.calibrated, _pct(y.first_pass_yield), y.passed_first, y.with_verdict,
+        _pct(y.final_yield))
+    table = Table(title=cell("verification measurements against their limits"),
+                  title_justify="left", box=box.SIMPLE_HEAD, pad_edge=False)
+    for name in ("measurement", "n", "mean", "σ", "limit", "Cp", "Cpk", "out of control"):
+        table.add_column(name, justify="left" if name == "measurement" else "right")
+    for m in (*result.max_errors, *result.pose_errors):
+        c = m.capability
+        limit = "—" if c.high is None else (f"±{c.high:.4g}" if c.low is not None
+                                            else f"≤ {c.high:.4g}")
+        beyond = "" if m.chart is None else str(len(m.chart.out_of_control))
+        table.add_row(*map(cell, (f"{m.words} ({m.unit})", c.n, _g(c.mean), _g(c.sd), limit,
+                                  _g(c.cp, 3), _g(c.cpk, 3), beyond)))
+    if table.row_count:
+        console.print(table)
+    charts = Table(title=cell("control charts (individuals, in time order)"),
+                   title_justify="left", box=box.SIMPLE_HEAD, pad_edge=False)
+    for name in ("quantity", "n", "centre", "LCL", "UCL", "last", "out of control"):
+        charts.add_column(name, justify="left" if name == "quantity" else "right")
+    for name, chart in (*[(m.words, m.chart) for m in result.max_errors if m.chart],
+                        *result.coefficients, *result.stand_offsets):
+        charts.add_row(*map(cell, (name, len(chart.values), _g(chart.centre), _g(chart.lcl),
+                                   _g(chart.ucl), _g(chart.values[-1] if chart.values else None),
+                                   ", ".join(chart.run_ids[i] for i in chart.out_of_control)
+                                   or "none")))
+    if charts.row_count:
+        console.print(charts)
+
+
+def _g(value: float | None, digits: int = 4) -> str:
+    return "—" if value is None else f"{value:.{digits}g}"

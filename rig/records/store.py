@@ -262,6 +262,39 @@ class RecordStore:
         with self._db() as con:
             return [RunSummary(*row) for row in con.execute(query, args)]
 
+    def eol_runs(
+        self, since: str | None = None, serial_prefix: str | None = None
+    ) -> list[tuple[dict[str, Any], dict[str, Any] | None]]:
+        """The EOL runs (run.json, coefficients.json or None) started on or after ``since``
+        (an ISO date or time, UTC) of serials starting with ``serial_prefix``, oldest
+        first: what the trends (rig.records.stats) are computed from. A damaged record is
+        left out (the index names it)."""
+        query, args = "SELECT path FROM runs WHERE procedure = 'eol'", []
+        if since is not None:
+            query += " AND started_at >= ?"
+            args.append(since)
+        if serial_prefix:
+            query += " AND serial LIKE ? ESCAPE '\\'"
+            escaped = serial_prefix.replace("\\", "\\\\").replace("%", "\\%").replace("_", "\\_")
+            args.append(escaped + "%")
+        query += " ORDER BY started_at, run_id"
+        if not self.root.is_dir():
+            return []
+        with self._db() as con:
+            paths = [row[0] for row in con.execute(query, args)]
+        out = []
+        for rel in paths:
+            run_dir = self.root / rel
+            try:
+                record = read_run(run_dir / "run.json", run_dir=run_dir)
+            except BadRecord:
+                continue
+            coefficients = None
+            with contextlib.suppress(OSError, ValueError):
+                coefficients = json.loads((run_dir / "coefficients.json").read_text("utf-8"))
+            out.append((record, coefficients))
+        return out
+
     def find(self, run_id: str) -> Path:
         """The directory of a run, from the index."""
         validate_run_id(run_id)

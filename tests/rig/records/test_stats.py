@@ -1,0 +1,118 @@
+"""Trends across units: yields, capability and individuals charts against hand-worked
+truth, and the numbers a run contributes taken from its record."""
+
+import math
+
+import numpy as np
+import pytest
+
+from rig.records.stats import (
+    RunPoint,
+    capability,
+    compute,
+    individuals_chart,
+    run_point,
+    yields,
+)
+
+
+def _p(serial, status, t, procedure="eol", **kw):
+    return RunPoint(f"2026010{t}-000000-abcdef", serial, procedure, status,
+                    f"2026-01-0{t}T00:00:00Z", **kw)
+
+
+def test_yields_count_units_by_their_first_and_last_verdict():
+    points = [
+        _p("PR-000001", "pass", 1),                      # first pass
+        _p("PR-000002", "fail", 2), _p("PR-000002", "pass", 3),   # passed on rework
+        _p("PR-000003", "error", 1), _p("PR-000003", "fail", 4),  # the error is no verdict
+        _p("PR-000004", "aborted", 5),                   # a unit with no verdict yet
+        _p("PR-000001", "pass", 6, procedure="verify"),  # not an EOL
+    ]
+    y = yields(points)
+    assert (y.units, y.with_verdict, y.calibrated) == (4, 3, 2)
+    assert (y.passed_first, y.passed_last) == (1, 2)
+    assert y.first_pass_yield == pytest.approx(1 / 3) and y.final_yield == pytest.approx(2 / 3)
+    assert (y.runs, y.not_concluded) == (6, 2)
+    assert yields([]).first_pass_yield is None
+
+
+def test_capability_against_one_and_two_sided_limits():
+    values = [1.0, 2.0, 3.0, 4.0, 5.0]  # mean 3, sample sd √2.5
+    sd = math.sqrt(2.5)
+    one = capability(values, None, 9.0)
+    assert (one.mean, one.cp) == (3.0, None) and one.cpk == pytest.approx(6.0 / (3 * sd))
+    two = capability(values, -6.0, 6.0)
+    assert two.cp == pytest.approx(12.0 / (6 * sd)) and two.cpk == pytest.approx(3.0 / (3 * sd))
+    assert capability([1.0], None, 2.0).cpk is None and capability([2.0, 2.0], 0, 3).cpk is None
+    # a normal process centred at a third of the limit: Cpk within the sampling error of truth
+    rng = np.random.default_rng(1)
+    c = capability(list(rng.normal(1.0, 0.5, 20000)), -3.0, 3.0)
+    assert c.cp == pytest.approx(2.0, rel=0.02) and c.cpk == pytest.approx(4 / 3, rel=0.02)
+
+
+def test_individuals_chart_limits_from_the_moving_range_and_what_lies_beyond():
+    values = [10.0, 12.0, 11.0, 13.0, 12.0, 30.0]
+    chart = individuals_chart(values, [f"r{i}" for i in range(6)])
+    mr = np.mean(np.abs(np.diff(values)))
+    assert chart.centre == pytest.approx(np.mean(values))
+    assert chart.sigma == pytest.approx(mr / 1.128)
+    assert chart.ucl == pytest.approx(np.mean(values) + 3 * mr / 1.128)
+    assert chart.out_of_control == (5,)  # 30 lies beyond the UCL of 27.4
+    steady = individuals_chart([10.0, 10.1] * 10 + [11.0])
+    assert steady.out_of_control == (20,)
+    assert individuals_chart([]).centre is None and individuals_chart([1.0]).ucl is None
+
+
+def _record(serial="PR-000001", az=0.02, started="2026-01-01T00:00:00Z"):
+    return {
+        "run_id": "20260101-000000-abcdef", "procedure": "eol", "status": "pass",
+        "started_at": started, "probe": {"serial": serial},
+        "steps": [
+            {"name": "identify", "data": {"acc_counts_per_g": 10000, "mag_counts_per_ut": 200}},
+            {"name": "verify", "measurements": [
+                {"name": "max_az_err_deg", "value": az, "unit": "deg", "low": None, "high": 1.5,
+                 "outcome": "pass"},
+                {"name": "poses_captured", "value": 2, "unit": "poses"}],
+             "data": {"limits": {"azimuth_deg": 1.5, "inclination_deg": 0.1},
+                      "poses": [{"az_err_deg": az, "inc_err_deg": 0.01},
+                                {"az_err_deg": -az / 2, "inc_err_deg": None}]}},
+        ],
+    }
+
+
+COEFFICIENTS = {
+    "accelerometer": {"bias": [1.0, 2.0, 3.0]}, "magnetometer": {"bias": [4.0, 5.0, 6.0]},
+    "reference": {"dip_deg": 58.0, "total_field_ut": None},
+    "fit": {"decomposition": {"accelerometer": {"sensitivity": [10100.0, 9900.0, 10000.0],
+                                                "misalignment_deg": [3.0, 4.0, 0.0]}},
+            "stand": {"estimated": True, "azimuth_zero_deg": 0.5, "azimuth_zero_se_deg": 0.01,
+                      "inclination_zero_deg": -0.02}},
+}
+
+
+def test_a_run_contributes_its_errors_coefficients_and_stand_offsets():
+    p = run_point(_record(), COEFFICIENTS)
+    assert p.max_errors == {"max_az_err_deg": 0.02}
+    assert p.pose_errors == {"az_err_deg": [0.02, -0.01], "inc_err_deg": [0.01]}
+    assert p.limits["azimuth_deg"] == 1.5
+    assert p.coefficients["acc bias z (counts)"] == 3.0
+    assert p.coefficients["acc scale error x (%)"] == pytest.approx(1.0)
+    assert p.coefficients["acc misalignment (°)"] == pytest.approx(5.0)
+    assert "mag scale error x (%)" not in p.coefficients  # the field was normalised
+    assert p.stand_offsets == {"azimuth zero (°)": 0.5, "inclination zero (°)": -0.02}
+    assert run_point(_record(), None).coefficients == {}
+
+
+def test_compute_orders_runs_in_time_and_charts_each_quantity():
+    points = [run_point(_record(az=az, started=f"2026-01-0{i}T00:00:00Z"), COEFFICIENTS)
+              for i, az in ((3, 0.03), (1, 0.01), (2, 0.02))]
+    s = compute(points)
+    az = next(m for m in s.max_errors if m.name == "max_az_err_deg")
+    assert az.chart.values == (0.01, 0.02, 0.03)  # in time order
+    assert az.capability.high == 1.5 and az.capability.n == 3
+    pose = next(m for m in s.pose_errors if m.name == "az_err_deg")
+    assert (pose.capability.low, pose.capability.high, pose.capability.n) == (-1.5, 1.5, 6)
+    assert dict(s.stand_offsets)["azimuth zero (°)"].values == (0.5, 0.5, 0.5)
+    doc = s.to_dict()
+    assert doc["yields"]["units"] == 1 and doc["since"] == "2026-01-01T00:00:00Z"
