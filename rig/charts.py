@@ -302,12 +302,13 @@ def histogram(
                 high is None or lo + i * width <= high)
             out.append(f'<rect x="{x0 + 0.5:.1f}" y="{f.y(c):.1f}" width="{x1 - x0 - 1:.1f}" '
                        f'height="{f.y(0) - f.y(c):.1f}" fill="{PALETTE[0] if inside else RED}"/>')
-    for v, label in ((low, "low limit"), (high, "high limit")):
+    for v, label, side in ((low, "low limit", 1), (high, "high limit", -1)):
         if v is not None:
             x = f.x(v)
+            anchor = "start" if side > 0 else "end"
             out.append(f'<line x1="{x:.1f}" x2="{x:.1f}" y1="{f.top}" y2="{f.top + f.h}" '
                        f'stroke="{RED}" stroke-width="1.3" stroke-dasharray="5 3"/>')
-            out.append(f'<text x="{x + 3:.1f}" y="{f.top + 11}" font-size="9.5" fill="{RED}">'
-                       f"{_esc(label)} {v:g}</text>")
+            out.append(f'<text x="{x + 3 * side:.1f}" y="{f.top + 11}" font-size="9.5" '
+                       f'text-anchor="{anchor}" fill="{RED}">{_esc(label)} {v:g}</text>')
     out.append("</svg>")
     return "".join(out)

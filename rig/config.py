@@ -14,6 +14,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import os
+import re
 import tomllib
 import types
 import typing
@@ -138,6 +139,11 @@ class CalibrationConfig:
     validation_poses: str = "validation"
 
 
+def _check_locale(value: str, path: str, where: str) -> None:
+    if value and not re.fullmatch(r"[A-Za-z]{2,3}(-[A-Za-z0-9]{2,8})*", value):
+        raise ConfigError(where, path, f"expected a language tag (en-GB, de-DE), got {value!r}")
+
+
 @dataclass(frozen=True)
 class DaemonConfig:
     """`rig serve` (``[daemon]``)."""
@@ -148,6 +154,8 @@ class DaemonConfig:
     auto_start: bool = False  # a probe newly seen in the fixture starts the EOL
     probe_poll_s: float = field(default=1.0, metadata=_range(0.05, 60))  # fixture look, idle
     sse_keepalive_s: float = field(default=15.0, metadata=_range(0.1, 300))  # event stream
+    # how the operator page writes times (BCP 47, e.g. "de-DE"; empty: the browser's), 24 h
+    locale: str = field(default="", metadata={"check": _check_locale})
 
 
 @dataclass(frozen=True)

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import dataclasses
-from datetime import UTC, datetime
 from pathlib import Path
 
 import typer
@@ -142,21 +141,6 @@ def show_run(
         say("  {}", run_dir / name, soft_wrap=True)
 
 
-def _since(value: str | None) -> str | None:
-    """--since as the ISO UTC text the records are ordered by (a date: from its midnight)."""
-    if value is None:
-        return None
-    try:
-        moment = datetime.fromisoformat(value.replace("Z", "+00:00"))
-    except ValueError:
-        raise typer.BadParameter(
-            f"{value!r} is not a date (YYYY-MM-DD) or an ISO date and time", param_hint="--since"
-        ) from None
-    if moment.tzinfo is not None:
-        moment = moment.astimezone(UTC).replace(tzinfo=None)
-    return moment.isoformat(timespec="milliseconds")
-
-
 def _pct(x: float | None) -> str:
     return "—" if x is None else f"{100 * x:.1f} %"
 
@@ -174,8 +158,8 @@ def stats_command(
     verification measurement against its limit with Cp/Cpk, and individuals control
     charts of the max errors, key coefficients and stand offsets in time order."""
     config = load_station(station)
-    start = _since(since)
     with exits_on_error():
+        start = None if since is None else stats.since_text(since, "--since")
         found = RecordStore(config.records_dir).eol_runs(start, serial_prefix)
     result = stats.compute([stats.run_point(r, c) for r, c in found])
     if as_json:

@@ -8,10 +8,12 @@
     GET  /api/runs/{id}/report      its HTML report
     POST /api/runs/{id}/abort       abort the active run → 202                   (token)
     POST /api/runs/{id}/prompts/{p} answer the run's question to the operator    (token)
+    GET  /api/stats                 trends across units (?since=&serial_prefix=)
     GET  /api/events                server-sent events: the runner's and the daemon's
     POST /api/sim/probe             --sim only: insert or remove a simulated probe (token)
     GET  /openapi.json              this API, described
     GET  /                          the operator page
+    GET  /stats                     the trends page
 
 Errors answer ``{"detail": "<what is wrong>"}``: 401 without the token, 404 unknown run,
 409 busy (naming the active run) or no probe, 422 bad request, 503 devices unavailable.
@@ -28,7 +30,7 @@ from typing import Annotated, Any, Literal
 from fastapi import Depends, FastAPI, Header, Query, Request
 from fastapi.encoders import jsonable_encoder
 from fastapi.exceptions import RequestValidationError
-from fastapi.responses import FileResponse, JSONResponse, StreamingResponse
+from fastapi.responses import FileResponse, HTMLResponse, JSONResponse, StreamingResponse
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from fastapi.staticfiles import StaticFiles
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
@@ -40,12 +42,15 @@ from rig import __version__
 from rig.daemon.auth import token_matches
 from rig.daemon.events import sse_stream
 from rig.daemon.service import DaemonError, NotFound, StationService, Unauthorized
+from rig.daemon.stats_page import render as render_stats
 from rig.devices import SERIAL_PATTERN
 from rig.errors import BadInput
 from rig.records import RUN_ID_PATTERN, validate_run_id
+from rig.records.stats import POSE_ERRORS
 from rig.runner import RUN_STATUSES, RunOptions
 
 STATIC = Path(__file__).parent / "static"
+SERIAL_PREFIX = r"^[A-Za-z0-9-]{0,16}$"  # the start of a serial: PR-0001
 PAGE_POLICY = (
     "default-src 'self'; img-src 'self' data:; object-src 'none'; base-uri 'none'; "
     "frame-ancestors 'none'"
@@ -250,6 +255,26 @@ def create_app(service: StationService) -> FastAPI:
     ) -> list[dict[str, Any]]:
         rows = service.store.list(serial=serial, status=verdict, limit=limit)
         return [{**dataclasses.asdict(r), "report": f"/api/runs/{r.run_id}/report"} for r in rows]
+
+    @app.get("/api/stats", summary="Trends across units (as `rig runs stats --json`)")
+    def get_stats(
+        since: Annotated[str | None, Query(description="From this date (UTC) or time.")] = None,
+        serial_prefix: Annotated[str | None, Query(pattern=SERIAL_PREFIX)] = None,
+    ) -> dict[str, Any]:
+        result, _ = service.trends(since, serial_prefix)
+        return result.to_dict()
+
+    @app.get("/stats", include_in_schema=False)
+    def stats_page(
+        since: Annotated[str | None, Query()] = None,
+        serial_prefix: Annotated[str | None, Query(pattern=SERIAL_PREFIX)] = None,
+    ) -> HTMLResponse:
+        result, points = service.trends(since or None, serial_prefix or None)
+        pooled = {name: [v for p in points for v in p.pose_errors.get(name, ())]
+                  for name, *_ in POSE_ERRORS}
+        page = render_stats(result, service.config.name, pooled, since, serial_prefix)
+        return HTMLResponse(page, headers={"Content-Security-Policy": REPORT_POLICY,
+                                           "Cache-Control": "no-cache"})
 
     @app.get("/api/runs/{run_id}", summary="One run record (run.json)")
     def get_run(run_id: str) -> dict[str, Any]:

@@ -37,7 +37,7 @@ from rig.errors import DeviceError, RigError
 from rig.probe.driver import ProbeDriver, detect_timeout_s
 from rig.probe.errors import ProbeTimeout
 from rig.prompts import Prompts
-from rig.records import Interrupted, RecordStore, check_probe, reconcile, utc_now
+from rig.records import Interrupted, RecordStore, check_probe, reconcile, stats, utc_now
 from rig.runner import Event, RunOptions, RunResult
 from rig.sim.bench import SimBench
 from rig.station import station_lock
@@ -307,12 +307,22 @@ class StationService:
                 "run": self._active.to_dict() if self._active else None,
                 "last_result": self._last,
                 "since": self.started_at,
+                "locale": self.config.daemon.locale,
+                "limits": dataclasses.asdict(self.config.limits),
                 "event_clients": self.hub.subscribers,
                 "version": __version__,
             }
 
     def _publish_status(self) -> None:
         self.hub.publish("status", self.status())
+
+    def trends(
+        self, since: str | None = None, serial_prefix: str | None = None
+    ) -> tuple[stats.Stats, list[stats.RunPoint]]:
+        """The trends across units of this station's records (rig runs stats)."""
+        start = None if since is None else stats.since_text(since, "since")
+        points = [stats.run_point(r, c) for r, c in self.store.eol_runs(start, serial_prefix)]
+        return stats.compute(points), points
 
     def record(self, run_id: str) -> dict[str, Any]:
         """A run's record: from disk, or for the run in progress before it has a

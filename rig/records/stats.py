@@ -25,7 +25,10 @@ import itertools
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass, field
+from datetime import UTC, datetime
 from typing import Any
+
+from rig.errors import BadInput
 
 D2 = 1.128  # the expected range of two normal values, in σ
 
@@ -126,6 +129,20 @@ def stand_offsets(doc: Mapping[str, Any]) -> dict[str, float]:
         for key, v in stand.items()
         if key.endswith("_deg") and not key.endswith("_se_deg") and _finite(v)
     }
+
+
+def since_text(value: str, where: str = "since") -> str:
+    """A date (YYYY-MM-DD, from its midnight UTC) or an ISO date and time as the UTC text
+    the records are ordered by; anything else is refused (BadInput, naming ``where``)."""
+    try:
+        moment = datetime.fromisoformat(value.replace("Z", "+00:00"))
+    except (TypeError, ValueError):
+        raise BadInput(
+            f"{where}: {value!r} is not a date (YYYY-MM-DD) or an ISO date and time"
+        ) from None
+    if moment.tzinfo is not None:
+        moment = moment.astimezone(UTC).replace(tzinfo=None)
+    return moment.isoformat(timespec="milliseconds")
 
 
 # ------------------------------------------------------------------ the statistics

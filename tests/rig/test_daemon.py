@@ -457,3 +457,16 @@ def test_a_prompt_is_in_the_status_and_answered_through_the_api(tmp_path):
         assert done["last_result"]["status"] == "pass"
         record = client.get(f"/api/runs/{run_id}").json()
         assert record["prompts"][0]["answer"] == "seated" and record["prompts"][0]["by"] == "ann"
+
+
+def test_trends_as_json_and_as_a_self_contained_page(idle):
+    _, client = idle
+    empty = client.get("/api/stats").json()
+    assert empty["yields"]["units"] == 0 and empty["max_errors"] == []
+    page = client.get("/stats?since=2026-01-01&serial_prefix=PR-0")
+    assert page.status_code == 200 and "first-pass yield" in page.text
+    assert "<script" not in page.text and page.headers["content-security-policy"].startswith(
+        "default-src 'none'")
+    assert client.get("/api/stats?since=someday").status_code == 422
+    assert client.get("/api/stats?serial_prefix=%25x").status_code == 422
+    assert client.get("/api/status").json()["limits"]["azimuth_deg"] == 1.5

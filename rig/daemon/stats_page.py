@@ -1,0 +1,144 @@
+"""The daemon's /stats page: the trends across units (rig.records.stats) for the quality
+engineer, as one self-contained HTML page (inline SVG charts, no scripts) with a filter
+form that reloads it."""
+
+from __future__ import annotations
+
+import html
+from collections.abc import Sequence
+
+from rig import charts
+from rig.charts import HLine, Series
+from rig.records.stats import ControlChart, Measurement, Stats
+
+_STYLE = """
+body { font-family: system-ui, -apple-system, "Segoe UI", Roboto, sans-serif; margin: 0;
+       color: #1d1f21; background: #f4f5f7 }
+header { background: #1d1f21; color: #fff; padding: .6rem 1.2rem; display: flex; gap: 1.5rem;
+         align-items: baseline; font-size: 1.3rem }
+header a { color: #9ec1ff } main { max-width: 1200px; margin: 0 auto; padding: 1rem 1.2rem }
+form { display: flex; gap: .8rem; flex-wrap: wrap; align-items: end; margin-bottom: 1rem }
+label { display: flex; flex-direction: column; font-size: .9rem; color: #444 }
+input, button { font-size: 1.1rem; padding: .3em .5em }
+.tiles { display: grid; grid-template-columns: repeat(auto-fit, minmax(170px, 1fr)); gap: .8rem }
+.tile { background: #fff; border-radius: .6rem; padding: .6rem .9rem; box-shadow: 0 1px 2px #0002 }
+.tile b { display: block; font-size: 2rem } .tile span { color: #555 }
+h2 { margin: 1.4rem 0 .4rem; font-size: 1.3rem }
+.grid { display: grid; grid-template-columns: repeat(auto-fit, minmax(460px, 1fr)); gap: .8rem }
+figure { background: #fff; margin: 0; padding: .4rem .6rem; border-radius: .6rem;
+         box-shadow: 0 1px 2px #0002 }
+figcaption { font-size: .92rem; color: #333 } svg.chart { width: 100%; height: auto }
+.bad { color: #b3261e; font-weight: 700 } .good { color: #1b7f3b; font-weight: 700 }
+p.none { color: #555 }
+"""
+
+
+def _esc(value: object) -> str:
+    return html.escape("—" if value is None else str(value), quote=True)
+
+
+def _pct(x: float | None) -> str:
+    return "—" if x is None else f"{100 * x:.1f} %"
+
+
+def _cpk(value: float | None) -> str:
+    if value is None:
+        return "—"
+    cls = "good" if value >= 1.33 else "bad" if value < 1.0 else ""
+    return f'<span class="{cls}">{value:.2f}</span>'
+
+
+def _ticks(chart: ControlChart) -> list[tuple[float, str]]:
+    n = len(chart.values)
+    step = max(1, n // 6)
+    return [(i, chart.started_at[i][5:16].replace("T", " ")) for i in range(0, n, step)]
+
+
+def control_chart(title: str, chart: ControlChart, limit: float | None = None) -> str:
+    lines = []
+    if chart.centre is not None:
+        lines.append(HLine(chart.centre, f"centre {chart.centre:.4g}", charts.GREY, ""))
+    if chart.ucl is not None and chart.lcl is not None:
+        lines += [HLine(chart.ucl, f"UCL {chart.ucl:.4g}", charts.PALETTE[2]),
+                  HLine(chart.lcl, f"LCL {chart.lcl:.4g}", charts.PALETTE[2])]
+    if limit is not None:
+        lines.append(HLine(limit, f"limit {limit:g}"))
+    flag = None if chart.ucl is None else (chart.lcl, chart.ucl)
+    return charts.plot(
+        title, [Series(title, list(range(len(chart.values))), list(chart.values), line=True)],
+        x_label="units in time order (UTC)", y_label=title.split(" (")[-1].rstrip(")")
+        if "(" in title else "", lines=lines, x_ticks=_ticks(chart),
+        x_range=(-0.5, max(len(chart.values) - 0.5, 0.5)), flag=flag, height=210,
+    )
+
+
+def _measurement(m: Measurement, values: Sequence[float]) -> str:
+    c = m.capability
+    caption = (f"{_esc(m.words)} ({_esc(m.unit)}): n {c.n}, mean {_esc(_g(c.mean))}, "
+               f"σ {_esc(_g(c.sd))}, Cp {_cpk(c.cp) if c.cp is not None else '—'}, "
+               f"Cpk {_cpk(c.cpk)}")
+    svg = charts.histogram(f"{m.words} ({m.unit})", values, m.unit, c.low, c.high)
+    return f"<figure>{svg}<figcaption>{caption}</figcaption></figure>"
+
+
+def _g(value: float | None) -> str:
+    return "—" if value is None else f"{value:.4g}"
+
+
+def render(
+    stats: Stats,
+    station: str,
+    pose_values: dict[str, list[float]],
+    since: str | None,
+    serial_prefix: str | None,
+) -> str:
+    """The page; ``pose_values``: the pooled signed per-pose errors by name (the
+    histograms of the two-sided measurements)."""
+    y = stats.yields
+    out = [
+        "<!doctype html><html lang=en><head><meta charset=utf-8>",
+        '<meta name="viewport" content="width=device-width, initial-scale=1">',
+        f"<title>rig · trends · {_esc(station)}</title><style>{_STYLE}</style></head><body>",
+        f'<header><b>rig</b><span>trends across units · {_esc(station)}</span>'
+        '<a href="/">operator page</a></header><main>',
+        '<form method="get" action="/stats">'
+        f'<label>since (date, UTC)<input name="since" value="{_esc(since or "")}" '
+        'placeholder="YYYY-MM-DD"></label>'
+        f'<label>serial starts with<input name="serial_prefix" '
+        f'value="{_esc(serial_prefix or "")}" placeholder="PR-0001"></label>'
+        "<button>Show</button></form>",
+        '<section class="tiles">',
+        *(f'<div class="tile"><b>{_esc(v)}</b><span>{_esc(k)}</span></div>' for k, v in (
+            ("units", y.units), ("calibrated", y.calibrated),
+            ("first-pass yield", _pct(y.first_pass_yield)), ("final yield", _pct(y.final_yield)),
+            ("EOL runs", y.runs), ("errors and aborts", y.not_concluded),
+        )),
+        "</section>",
+    ]
+    if not stats.max_errors:
+        out.append("<p class=none>No verified EOL runs in this window yet.</p>")
+    else:
+        out.append("<h2>Largest errors per unit against their limits</h2><section class=grid>")
+        for m in stats.max_errors:
+            out.append(_measurement(m, m.chart.values if m.chart else ()))
+        out.append("</section><h2>Errors at each validation pose (all units)</h2>"
+                   "<section class=grid>")
+        for m in stats.pose_errors:
+            out.append(_measurement(m, pose_values.get(m.name, [])))
+        out.append("</section><h2>Control charts: largest errors</h2><section class=grid>")
+        for m in stats.max_errors:
+            if m.chart is not None:
+                svg = control_chart(f"{m.words} ({m.unit})", m.chart, m.capability.high)
+                out.append(f"<figure>{svg}</figure>")
+        out.append("</section>")
+    for heading, group in (("Control charts: key coefficients", stats.coefficients),
+                           ("Stand offsets per run", stats.stand_offsets)):
+        if group:
+            out.append(f"<h2>{_esc(heading)}</h2><section class=grid>")
+            out += [f"<figure>{control_chart(name, chart)}</figure>" for name, chart in group]
+            out.append("</section>")
+    if not stats.stand_offsets:
+        out.append("<h2>Stand offsets per run</h2><p class=none>Not estimated by these runs' "
+                   "fits.</p>")
+    out.append("</main></body></html>")
+    return "\n".join(out)
