@@ -57,9 +57,9 @@ def chromium() -> str:
 class Daemon:
     """`python -m rig serve --sim` as a child process."""
 
-    def __init__(self, tmp_path: Path) -> None:
+    def __init__(self, tmp_path: Path, extra: str = "") -> None:
         self.station = tmp_path / "station.toml"
-        self.station.write_text(STATION_TOML)
+        self.station.write_text(STATION_TOML + extra)
         self.log = tmp_path / "serve.log"
         self._lines: queue.Queue[str] = queue.Queue()
         self.proc = subprocess.Popen(
@@ -143,7 +143,11 @@ def test_the_operator_page_runs_an_eol_live_to_pass_and_sigterm_aborts_a_run(dae
             expect(page.locator("#abort")).to_be_enabled()
 
             expect(page.locator("#state")).to_have_text("PASS", timeout=60_000)
-            expect(page.locator("#detail")).to_have_text("PR-000123 · remove the probe")
+            # the max errors against their limits, and what to do with the unit
+            expect(page.locator("#detail")).to_contain_text("PR-000123 · INC ")
+            expect(page.locator("#detail")).to_contain_text("/ ±0.1° · TF ")
+            expect(page.locator("#instruction")).to_have_text("calibrated: remove the probe")
+            expect(page.locator("#start")).to_be_disabled()  # the next probe first
             first_row = page.locator("#runs tr").first
             expect(first_row).to_contain_text("PASS")
             expect(first_row).to_contain_text("PR-000123")
@@ -152,10 +156,18 @@ def test_the_operator_page_runs_an_eol_live_to_pass_and_sigterm_aborts_a_run(dae
             report = page.request.get(daemon.url.rstrip("/") + href)
             assert report.ok and run_id in report.text()
 
-            # the end of the shift: a second run, stopped by SIGTERM part-way
+            # the end of the shift: the probe out and in again, a second run, stopped by
+            # SIGTERM part-way; the run in progress heads the results
+            page.click("#sim-remove")
+            expect(page.locator("#state")).to_have_text("INSERT PROBE", timeout=15_000)
+            page.click("#sim-insert")
+            expect(page.locator("#state")).to_have_text("READY", timeout=15_000)
             page.click("#start")
             expect(page.locator("#token-dialog")).not_to_be_visible()  # the token was kept
             expect(page.locator("#detail")).to_contain_text("capture · pose", timeout=15_000)
+            expect(page.locator("#detail")).to_contain_text("step 2 of 5 · capture")
+            expect(page.locator("#detail")).to_contain_text("elapsed")
+            expect(page.locator("#runs tr").first).to_contain_text("RUNNING")
         finally:
             daemon.proc.send_signal(signal.SIGTERM)
             browser.close()
@@ -168,3 +180,51 @@ def test_the_operator_page_runs_an_eol_live_to_pass_and_sigterm_aborts_a_run(dae
     with station_lock(config, "rig eol"):  # the daemon released the station
         pass
     assert "aborting run" in daemon.log.read_text()
+
+
+@pytest.fixture
+def asking_daemon(tmp_path):
+    d = Daemon(tmp_path, "[operator]\nconfirm_seated = true\n")
+    try:
+        yield d
+    finally:
+        d.stop()
+
+
+def test_a_prompt_is_answered_on_the_page_and_the_trends_page_shows(asking_daemon, tmp_path):
+    executable = chromium()
+    daemon = asking_daemon
+    with sync_playwright() as pw:
+        browser = pw.chromium.launch(executable_path=executable, args=CHROMIUM_FLAGS)
+        try:
+            page = browser.new_page(viewport={"width": 1024, "height": 768})
+            page.goto(daemon.url)
+            expect(page.locator("#state")).to_have_text("INSERT PROBE", timeout=15_000)
+            page.click("#sim-insert")
+            page.fill("#token", TOKEN)
+            page.click("#token-ok")
+            expect(page.locator("#state")).to_have_text("READY", timeout=15_000)
+            page.click("#start")
+            # the station asks before the stand moves: a dialog with big buttons
+            dialog = page.locator("#prompt-dialog")
+            expect(dialog).to_be_visible(timeout=15_000)
+            expect(page.locator("#prompt-message")).to_contain_text("Seat the probe")
+            button = page.locator("#prompt-choices button", has_text="seated")
+            assert button.bounding_box()["height"] >= 60  # pressed with gloves on
+            button.click()
+            expect(dialog).not_to_be_visible(timeout=15_000)
+            expect(page.locator("#detail")).to_contain_text("capture · pose", timeout=15_000)
+            page.click("#abort")
+            expect(page.locator("#state")).to_have_text("ABORTED", timeout=30_000)
+
+            trends = browser.new_page(viewport={"width": 1280, "height": 900})
+            trends.goto(daemon.url + "stats")
+            expect(trends.locator("body")).to_contain_text("first-pass yield")
+            expect(trends.locator(".tile").first).to_contain_text("units")
+        finally:
+            browser.close()
+    config = station_config.load(daemon.station)
+    run = RecordStore(config.records_dir).list()[0]
+    record = json.loads((config.records_dir / run.path / "run.json").read_text())
+    assert record["prompts"][0]["answer"] == "seated"
+    assert record["prompts"][0]["by"] == "operator page"
