@@ -110,8 +110,11 @@ class Prompts:
             return str(self._count)
 
     def pending(self) -> Prompt | None:
+        """The question waiting for an answer (not one answered a moment ago)."""
         with self._lock:
-            return next(iter(self._waiting.values())).prompt if self._waiting else None
+            return next(
+                (w.prompt for w in self._waiting.values() if not w.answered.is_set()), None
+            )
 
     def answer(self, prompt_id: str, answer: Any, by: str) -> str:
         """Answer a waiting prompt (from any thread). Refused (BadInput) when no such

@@ -148,6 +148,7 @@ class TerminalAnswers:
     def __init__(self, prompts: Prompts, cancel: threading.Event, view: ProgressView | None):
         self.prompts, self.cancel, self.view = prompts, cancel, view
         self._reader: threading.Thread | None = None
+        self._closed = threading.Event()  # standard input is at its end
 
     def __call__(self, event: Event) -> None:
         if event.kind == "prompt":
@@ -167,6 +168,8 @@ class TerminalAnswers:
         )
         say("[bold cyan]?[/] [bold]{}[/]", data["message"], err=True, soft_wrap=True)
         say("  {}; abort: abort the run", offer, err=True, soft_wrap=True)
+        if self._closed.is_set():
+            self._nobody()
         if self._reader is None:
             self._reader = threading.Thread(target=self._read, name="prompt answers",
                                             daemon=True)
@@ -175,12 +178,12 @@ class TerminalAnswers:
     def _read(self) -> None:
         while True:
             line = sys.stdin.readline()
-            prompt = self.prompts.pending()
             if line == "":
-                if prompt is not None:
-                    print_error("standard input is closed: nobody can answer; aborting the run")
-                    self.cancel.set()
+                self._closed.set()
+                if self.prompts.pending() is not None:
+                    self._nobody()
                 return
+            prompt = self.prompts.pending()
             if prompt is None:
                 continue
             typed = line.strip()
@@ -191,6 +194,10 @@ class TerminalAnswers:
                 self.prompts.answer(prompt.id, _choice(typed, prompt.choices), "terminal")
             except BadInput as exc:
                 print_error(str(exc))
+
+    def _nobody(self) -> None:
+        print_error("standard input is closed: nobody can answer; aborting the run")
+        self.cancel.set()
 
 
 def _choice(text: str, choices: Sequence[str]) -> str:

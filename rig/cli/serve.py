@@ -116,7 +116,10 @@ def serve(
             say("[yellow]anyone on this machine can start and abort runs: set RIG_TOKEN to "
                 "require a token[/]", err=True)
         server = DaemonServer(
-            uvicorn.Config(create_app(service), log_level=log_level, lifespan="on"), service
+            # each request in the log only when debugging: at info the station's own lines
+            uvicorn.Config(create_app(service), log_level=log_level, lifespan="on",
+                           access_log=log_level == "debug"),
+            service,
         )
         # uvicorn hands SIGTERM on after its shutdown; by then the station is closed and
         # the process ends normally (exit 0) instead of dying of the signal

@@ -141,6 +141,19 @@ class ActiveRun:
         }
 
 
+def devices_line(devices: Mapping[str, Mapping[str, Any]]) -> str:
+    """The devices in a line a person reads: "stand at modbus-tcp …: ok (firmware 2.3);
+    probe at probe-can …: not available (no heartbeat)"."""
+    parts = []
+    for name, d in devices.items():
+        if d.get("ok"):
+            state = "ok" + (f" (firmware {d['firmware']})" if d.get("firmware") else "")
+        else:
+            state = f"not available ({d.get('error') or 'not opened yet'})"
+        parts.append(f"{name} at {d.get('endpoint')}: {state}")
+    return "; ".join(parts)
+
+
 def _prompt_line(kind: str, data: Mapping[str, Any]) -> str:
     if kind == "prompt":
         return f"asks the operator: {data.get('message')}"
@@ -232,7 +245,7 @@ class StationService:
         except BaseException:
             self._stack.close()
             raise
-        log.info("station %s: devices %s", self.config.name, devices.status())
+        log.info("station %s: %s", self.config.name, devices_line(devices.status()))
         self._publish_status()
         return self
 
