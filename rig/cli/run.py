@@ -12,7 +12,7 @@ import threading
 import time
 from collections.abc import Iterator, Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, TextIO
 
 import typer
 from rich.console import Console
@@ -145,8 +145,12 @@ class TerminalAnswers:
     the start of its name, or typed text; ``abort`` aborts the run — and hands it to the
     run. One reader thread for the whole command, started at the first question."""
 
-    def __init__(self, prompts: Prompts, cancel: threading.Event, view: ProgressView | None):
+    def __init__(
+        self, prompts: Prompts, cancel: threading.Event, view: ProgressView | None,
+        stdin: TextIO | None = None,
+    ) -> None:
         self.prompts, self.cancel, self.view = prompts, cancel, view
+        self.stdin = stdin
         self._reader: threading.Thread | None = None
         self._closed = threading.Event()  # standard input is at its end
 
@@ -177,7 +181,7 @@ class TerminalAnswers:
 
     def _read(self) -> None:
         while True:
-            line = sys.stdin.readline()
+            line = (self.stdin or sys.stdin).readline()
             if line == "":
                 self._closed.set()
                 if self.prompts.pending() is not None:

@@ -1,0 +1,84 @@
+"""What people see at the terminal: one error style, flags without placeholders, reasons
+and prompts printed literally (brackets and all), a table that fits 80 columns."""
+
+import io
+import json
+import threading
+
+import pytest
+from typer.testing import CliRunner
+
+from rig.cli import app
+from rig.cli.run import TerminalAnswers, _choice
+from rig.errors import Aborted
+from rig.prompts import Prompt, Prompts
+from rig.records import RecordStore
+
+runner = CliRunner()
+
+
+def test_usage_errors_have_the_one_error_style_and_flags_no_placeholder():
+    r = runner.invoke(app, ["eol", "--probe", "usb"])
+    assert r.exit_code == 2
+    assert r.output.startswith("error: ") and "╭" not in r.output
+    assert "(see: rig eol --help)" in r.output
+    help_text = runner.invoke(app, ["eol", "--help"], env={"COLUMNS": "120"}).output
+    assert "--sim" in help_text and "<bool>" not in help_text
+
+
+def _record(run_id, status, reason, serial="PR-000123"):
+    return {
+        "format": "rig-run/1", "run_id": run_id, "procedure": "eol", "status": status,
+        "started_at": f"2026-01-01T00:00:0{run_id[-1]}Z", "ended_at": None,
+        "probe": {"serial": serial}, "station": {"name": "[/s]"}, "parent_run": None,
+        "summary": {"reason": reason, "max_inc_err_deg": 0.01, "max_tf_err_deg": 0.2,
+                    "max_az_err_deg": 1.9, "cycle_time_s": 170.0},
+        "steps": [{"name": "verify", "status": status, "duration_s": 70.0,
+                   "measurements": [{"name": "max_az_err_deg", "value": 1.9, "unit": "deg",
+                                     "low": None, "high": 1.5, "outcome": "fail"}]}],
+        "error": None,
+    }
+
+
+def test_runs_list_and_show_give_the_reason_in_words_literally(tmp_path):
+    store = RecordStore(tmp_path / "runs")
+    for run_id, status, reason in (("20260101-000000-aaaaa1", "pass", None),
+                                   ("20260101-000000-aaaaa2", "fail", "azimuth [/x] at V07")):
+        d = store.root / "PR-000123" / run_id
+        d.mkdir(parents=True)
+        (d / "run.json").write_text(json.dumps(_record(run_id, status, reason)))
+    store.sync()
+    station = tmp_path / "station.toml"
+    station.write_text(f'records_dir = "{store.root}"\n')
+    r = runner.invoke(app, ["runs", "list", "--station", str(station)], env={"COLUMNS": "80"})
+    assert r.exit_code == 0, r.output
+    lines = r.output.splitlines()
+    assert all(len(line) <= 80 for line in lines), r.output
+    assert "TF°" in r.output and "0.200" in r.output  # the toolface column
+    assert "fail (1)" in r.output and "(1) azimuth [/x] at V07" in r.output
+    r = runner.invoke(app, ["runs", "show", "20260101-000000-aaaaa2", "--station", str(station)],
+                      env={"COLUMNS": "60"})
+    assert r.exit_code == 0, r.output
+    assert "azimuth [/x] at V07" in r.output
+    assert "set the probe aside for rework" in r.output
+    assert "max azimuth error" in r.output and "max_az_err_deg" not in r.output
+    assert "verify  fail  70.0 s" in r.output  # the step's name is never cut
+
+
+def test_a_prompt_at_the_terminal_prints_its_text_literally(capsys):
+    prompts, cancel = Prompts(), threading.Event()
+    prompt = Prompt("1", "seat-probe", "Seat [/x] [bold]now", ("[red]ok", "no"))
+    # nobody at the terminal (standard input at its end): the question aborts the run
+    answers = TerminalAnswers(prompts, cancel, None, stdin=io.StringIO(""))
+    with pytest.raises(Aborted):
+        prompts.wait(prompt, cancel, lambda: answers._show(prompt.to_dict()))
+    err = capsys.readouterr().err
+    assert "Seat [/x] [bold]now" in err and "1) [red]ok, 2) no" in err
+    assert "nobody can answer" in err and cancel.is_set()
+
+
+def test_an_answer_typed_as_a_number_a_name_or_its_start():
+    choices = ("seated", "skip")
+    assert [_choice(t, choices) for t in ("1", "seated", "se", "sk", "s", "x")] == [
+        "seated", "seated", "seated", "skip", "s", "x"]
+    assert _choice("PR-000555", ()) == "PR-000555"
