@@ -201,7 +201,7 @@ def capture_pose_set(
     n = len(pose_set)
     started = ctx.clock.now()
     step.record["data"].update(
-        pose_set=pose_set.name, source=pose_set.source, poses=n,
+        pose_set=pose_set.name, source=pose_set.source, poses_planned=n,
         pose_set_sha256=pose_set_digest(pose_set),
     )
     note_stand(ctx)

@@ -148,7 +148,9 @@ def render(
     ]
     verify = _step(record, "verify")
     vdata = (verify or {}).get("data") or {}
-    if isinstance(vdata.get("poses"), list) and vdata["poses"]:
+    poses = vdata.get("poses")
+    # a verify step that ended before its check (an error mid-capture) has no per-pose list
+    if isinstance(poses, list) and poses and all(isinstance(p, Mapping) for p in poses):
         out += [_limits(verify), _verification(vdata)]
     fit = (coefficients or {}).get("fit") or {}
     if fit.get("per_pose"):
@@ -219,7 +221,7 @@ def _slot(slot: Any) -> str:
 def _pose_set(data: Mapping[str, Any]) -> str:
     if not data.get("pose_set"):
         return "—"
-    poses = data.get("poses")  # the verify step keeps its per-pose results under this key
+    poses = data.get("poses_planned", data.get("poses"))  # verify: its per-pose results
     count = len(poses) if isinstance(poses, list) else poses
     return (f"{_esc(data['pose_set'])} ({_esc(count)} poses) · "
             f"{_short(data.get('pose_set_sha256'))}")
