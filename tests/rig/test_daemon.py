@@ -438,7 +438,7 @@ def test_a_prompt_is_in_the_status_and_answered_through_the_api(tmp_path):
     config = dataclasses.replace(config, operator=dataclasses.replace(
         config.operator, confirm_seated=True))
     service = StationService(config, sim=True, token=TOKEN)
-    with TestClient(create_app(service)) as client:
+    with TestClient(create_app(service), base_url=BASE) as client:
         insert_probe(client)
         run_id = client.post("/api/runs", json={"procedure": "capture"}, headers=AUTH).json()[
             "run_id"]

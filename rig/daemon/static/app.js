@@ -18,9 +18,10 @@ function clock(iso) {
     hour: "2-digit", minute: "2-digit", hourCycle: "h23"});
 }
 
-function localDate(d) {
-  const pad = (n) => String(n).padStart(2, "0");
-  return `${d.getFullYear()}-${pad(d.getMonth() + 1)}-${pad(d.getDate())}`;
+function startOfToday() {
+  // local midnight as a UTC instant: the records are ordered by UTC times
+  const now = new Date();
+  return new Date(now.getFullYear(), now.getMonth(), now.getDate()).toISOString();
 }
 
 function duration(seconds) {
@@ -183,7 +184,7 @@ async function answer(prompt, text) {
 
 async function loadTally() {
   // today's units (not procedures) and their first-pass yield, from the station's stats
-  const response = await fetch(`/api/stats?since=${localDate(new Date())}`);
+  const response = await fetch(`/api/stats?since=${encodeURIComponent(startOfToday())}`);
   if (!response.ok) return;
   const st = await response.json();
   const pct = (x) => x === null ? "—" : `${Math.round(100 * x)} %`;
