@@ -94,10 +94,16 @@ def validate_serial(text: str, source: str = "serial number") -> str:
     return text
 
 
+class SerialUnreadable(BadInput):
+    """The probe answers, but its serial number is not a valid PR-nnnnnn."""
+
+
 def serial_from_number(number: int, source: str = "probe 0x1018:04") -> str:
     """Format the probe's numeric serial (0x1018:04) as PR-nnnnnn, refusing out-of-range ones."""
     if not isinstance(number, int) or not 0 <= number <= 999_999:
-        raise BadInput(f"{source}: serial number {number!r} is outside 0 … 999999 (PR-nnnnnn)")
+        raise SerialUnreadable(
+            f"{source}: serial number {number!r} is outside 0 … 999999 (PR-nnnnnn)"
+        )
     return f"PR-{number:06d}"
 
 
@@ -116,14 +122,15 @@ class ProbeIdentity:
 
 @dataclass(frozen=True, eq=False)
 class SampleBlock:
-    """Consecutive whole samples from the probe, in raw counts."""
+    """The whole samples of consecutive sample periods, in raw counts (a period whose
+    sample was lost has none: ``dropped`` counts them)."""
 
     counter: NDArray[np.int64]  # the probe's sample counter, unwrapped (monotonic)
     acc: NDArray[np.float64]  # (n, 3) counts
     mag: NDArray[np.float64]  # (n, 3) counts
     temperature_c: NDArray[np.float64]  # (n,)
     host_time_s: NDArray[np.float64]  # (n,) station clock at reception
-    dropped: int  # samples missing inside the block (counter gaps)
+    dropped: int  # sample periods of the block whose sample did not arrive
 
     def __len__(self) -> int:
         return len(self.counter)
@@ -149,12 +156,14 @@ class WriteReport:
 
 
 class SampleStream(Protocol):
-    def read(self, n: int, timeout_s: float) -> SampleBlock:
-        """The next ``n`` whole samples (raises ProbeError on timeout)."""
+    def read(self, n: int, timeout_s: float | None = None) -> SampleBlock:
+        """The samples of the next ``n`` sample periods (raises ProbeError on timeout)."""
 
 
 class Probe(Protocol):
-    def identify(self) -> ProbeIdentity: ...
+    def identify(self, label_serial: str | None = None) -> ProbeIdentity:
+        """The probe's identity; ``label_serial`` (validated) stands in for a serial number
+        the probe cannot give (``SerialUnreadable`` without it)."""
 
     def stream(self) -> AbstractContextManager[SampleStream]:
         """Start streaming; the context's exit stops it."""

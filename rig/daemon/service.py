@@ -28,7 +28,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import procedures
-from rig import __version__
+from rig import __version__, reasons
 from rig.config import StationConfig
 from rig.daemon.devices import Devices
 from rig.daemon.events import EventHub
@@ -36,7 +36,8 @@ from rig.devices import ProbeIdentity
 from rig.errors import DeviceError, RigError
 from rig.probe.driver import ProbeDriver, detect_timeout_s
 from rig.probe.errors import ProbeTimeout
-from rig.records import Interrupted, RecordStore, check_probe, reconcile, utc_now
+from rig.prompts import Prompts
+from rig.records import Interrupted, RecordStore, check_probe, reconcile, stats, utc_now
 from rig.runner import Event, RunOptions, RunResult
 from rig.sim.bench import SimBench
 from rig.station import station_lock
@@ -60,6 +61,10 @@ class DaemonError(Exception):
     def __init__(self, message: str, **extra: Any) -> None:
         super().__init__(message)
         self.extra = extra
+
+
+class BadRequest(DaemonError):
+    status_code = 400
 
 
 class Unauthorized(DaemonError):
@@ -120,6 +125,8 @@ class ActiveRun:
     step: str | None = None
     progress: dict[str, Any] | None = None
     message: str | None = None
+    prompt: dict[str, Any] | None = None  # the question waiting for the operator
+    prompts: Prompts = field(default_factory=Prompts)
     start_error: BaseException | None = None
     thread: threading.Thread | None = None
 
@@ -132,31 +139,31 @@ class ActiveRun:
             "step": self.step,
             "progress": self.progress,
             "message": self.message,
+            "prompt": self.prompt,
+            "steps": list(procedures.get(self.options.procedure).steps),
             "aborting": self.cancel.is_set(),
         }
 
 
-def failure_reason(record: Mapping[str, Any]) -> str | None:
-    """Why a run did not pass, in a line: its error, or the limits it missed."""
-    if record.get("error"):
-        return record["error"].get("message") or record["error"].get("type")
-    if record.get("status") != "fail":
-        return None
-    missed, failures = [], []
-    for step in record.get("steps", []):
-        for m in step.get("measurements", []):
-            if m.get("outcome") == "fail":
-                missed.append(f"{step['name']}: {m['name']} {_limit_text(m)}")
-        failures += (step.get("data") or {}).get("failures", [])
-    return "; ".join((missed or failures)[:3]) or "a limit was not met"
+def devices_line(devices: Mapping[str, Mapping[str, Any]]) -> str:
+    """The devices in a line a person reads: "stand at modbus-tcp …: ok (firmware 2.3);
+    probe at probe-can …: not available (no heartbeat)"."""
+    parts = []
+    for name, d in devices.items():
+        if d.get("ok"):
+            state = "ok" + (f" (firmware {d['firmware']})" if d.get("firmware") else "")
+        else:
+            state = f"not available ({d.get('error') or 'not opened yet'})"
+        parts.append(f"{name} at {d.get('endpoint')}: {state}")
+    return "; ".join(parts)
 
 
-def _limit_text(m: Mapping[str, Any]) -> str:
-    value, unit, low, high = m.get("value"), m.get("unit") or "", m.get("low"), m.get("high")
-    shown = "not measured" if value is None else f"{value:.4g}{' ' + unit if unit else ''}"
-    if low is not None and high is not None:
-        return f"{shown}, outside {low:g} … {high:g}"
-    return f"{shown} > {high:g}" if high is not None else f"{shown} < {low:g}"
+def _prompt_line(kind: str, data: Mapping[str, Any]) -> str:
+    if kind == "prompt":
+        return f"asks the operator: {data.get('message')}"
+    if data.get("outcome") == "answered":
+        return f"answered {data.get('answer')!r} ({data.get('by')})"
+    return f"prompt ended without an answer ({data.get('outcome')})"
 
 
 def result_summary(result: RunResult) -> dict[str, Any]:
@@ -166,7 +173,8 @@ def result_summary(result: RunResult) -> dict[str, Any]:
         "procedure": record.get("procedure"),
         "status": result.status,
         "serial": (record.get("probe") or {}).get("serial"),
-        "reason": failure_reason(record),
+        "reason": summary.get("reason"),
+        "instruction": reasons.instruction(record),
         "started_at": record.get("started_at"),
         "ended_at": record.get("ended_at"),
         **{
@@ -241,7 +249,7 @@ class StationService:
         except BaseException:
             self._stack.close()
             raise
-        log.info("station %s: devices %s", self.config.name, devices.status())
+        log.info("station %s: %s", self.config.name, devices_line(devices.status()))
         self._publish_status()
         return self
 
@@ -316,12 +324,22 @@ class StationService:
                 "run": self._active.to_dict() if self._active else None,
                 "last_result": self._last,
                 "since": self.started_at,
+                "locale": self.config.daemon.locale,
+                "limits": dataclasses.asdict(self.config.limits),
                 "event_clients": self.hub.subscribers,
                 "version": __version__,
             }
 
     def _publish_status(self) -> None:
         self.hub.publish("status", self.status())
+
+    def trends(
+        self, since: str | None = None, serial_prefix: str | None = None
+    ) -> tuple[stats.Stats, list[stats.RunPoint]]:
+        """The trends across units of this station's records (rig runs stats)."""
+        start = None if since is None else stats.since_text(since, "since")
+        points = [stats.run_point(r, c) for r, c in self.store.eol_runs(start, serial_prefix)]
+        return stats.compute(points), points
 
     def record(self, run_id: str) -> dict[str, Any]:
         """A run's record: from disk, or for the run in progress before it has a
@@ -334,8 +352,8 @@ class StationService:
                 return {**active.to_dict(), "status": "running", "steps": []}
         try:
             return self.store.load(run_id)
-        except RigError as exc:
-            raise NotFound(str(exc)) from None
+        except RigError:
+            raise NotFound(f"no run {run_id}") from None  # the records' path is not for clients
 
     # ------------------------------------------------------------ runs
 
@@ -404,6 +422,7 @@ class StationService:
                     station=devices.station(),
                     cancel=active.cancel,
                     on_event=lambda event: self._on_event(active, event),
+                    prompts=active.prompts,
                 )
         except BaseException as exc:  # before the run began: the request fails with it
             if active.run_id is None:
@@ -427,7 +446,14 @@ class StationService:
                     active.progress, active.message = dict(data), None
                 elif event.kind == "message":
                     active.message = data.get("text")
+                elif event.kind == "prompt":
+                    active.prompt = dict(data)
+                elif event.kind == "prompt_ended":
+                    active.prompt = None
             self.hub.publish(event.kind, event.to_dict())
+            if event.kind in ("prompt", "prompt_ended"):
+                log.info("run %s: %s", event.run_id, _prompt_line(event.kind, data))
+                self._publish_status()
             if event.kind == "run_started":
                 log.info("run %s: %s started", event.run_id, active.options.procedure)
                 active.started.set()
@@ -458,6 +484,19 @@ class StationService:
                     devices.close_all(f"closed after the device error of run {result.run_id}")
         self._publish_status()
         self._wake.set()
+
+    def answer(self, run_id: str, prompt_id: str, answer: Any, by: str) -> str:
+        """Answer the active run's question to the operator; refused (NotFound) for a run
+        that is not active or a question it is not asking, (BadInput) for an answer that
+        is not one it takes."""
+        with self._lock:
+            active = self._active
+        if active is None or active.run_id != run_id:
+            raise NotFound(f"run {run_id} is not running: it asks nothing")
+        pending = active.prompts.pending()
+        if pending is None or pending.id != prompt_id:
+            raise NotFound(f"run {run_id} is not asking prompt {prompt_id}")
+        return active.prompts.answer(prompt_id, answer, by)
 
     def abort(self, run_id: str) -> str:
         """Ask the active run to abort (the runner stops the stand and records it)."""

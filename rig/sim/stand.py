@@ -136,6 +136,12 @@ class SimStand:
         with self._lock:
             self._faults, self._requests, self._moves = faults, 0, 0
 
+    def reply_delay(self) -> None:
+        """The clock time one request takes on the wire and in the stand: charged on a
+        virtual clock (on a wall-time clock the host's own latency is the real one)."""
+        if self.clock.virtual and self.settings.reply_latency_s:
+            self.clock.sleep(self.settings.reply_latency_s)
+
     def request_fate(self) -> tuple[int, bool]:
         """For the next request: (exception code to answer instead, 0 if none; drop reply)."""
         with self._lock:
@@ -182,6 +188,13 @@ class SimStand:
         r.setflags(write=False)
         self._rotation = (angles, r)
         return r
+
+    def turn_probe_in_seat(self, degrees: float) -> None:
+        """The operator turns the probe about its own axis in the mount (by hand)."""
+        with self._lock:
+            turn = Rotation.from_rotvec([math.radians(degrees), 0.0, 0.0]).as_matrix()
+            self._tilt = self._tilt @ turn
+            self._rotation = None
 
     def attach_to(self, world: World) -> None:
         world.attach(self)

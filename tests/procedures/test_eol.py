@@ -1,6 +1,6 @@
 """End to end on the simulated bench, through the real stacks: Modbus TCP to the simulated
 stand, CANopen on python-can's virtual bus or the serial protocol on a pty to the simulated
-probe. Each EOL takes ~10 s of wall time (time scale 20)."""
+probe. The bench runs unpaced (the virtual clock advances only while the station waits)."""
 
 import dataclasses
 import json
@@ -14,6 +14,7 @@ from calib.frames import wrap_deg
 from calib.model import ProbeCoefficients
 from rig.captures import read_captures
 from rig.config import StandFaults, StationConfig
+from rig.errors import BadInput
 from rig.records import RecordStore
 from rig.runner import RunOptions
 from rig.station import open_station
@@ -24,6 +25,8 @@ def _config(tmp_path, interface="can", keep_samples=False):
     return dataclasses.replace(
         c, records_dir=tmp_path, probe=dataclasses.replace(c.probe, interface=interface),
         capture=dataclasses.replace(c.capture, keep_samples=keep_samples),
+        stand=dataclasses.replace(c.stand, timeout_s=0.2),  # wall time a lost reply costs
+        sim=dataclasses.replace(c.sim, time_scale=0.0),  # unpaced: as fast as the host can
     )
 
 
@@ -116,11 +119,13 @@ def test_abort_mid_capture_stops_the_stand_and_keeps_the_captures(tmp_path):
     cancel = threading.Event()
     eeprom = tmp_path / ".sim-probe" / "PR-000123.eeprom"
 
-    def abort_during_the_sixth_move(event):
-        if _captured(event, 5):
-            threading.Timer(0.05, cancel.set).start()  # ~1 s of stand time into the move
-
     with open_station(config, sim=True) as station:
+        clock = station.bench.clock
+
+        def abort_during_the_sixth_move(event):
+            if _captured(event, 5):
+                clock.at(clock.now() + 1.0, cancel.set)  # 1 s of stand time into the move
+
         result = procedures.execute(
             RunOptions("eol"), config, station=station, cancel=cancel,
             on_event=abort_during_the_sixth_move,
@@ -215,3 +220,22 @@ def test_rerun_refuses_another_probe(tmp_path):
         )
     assert (result.status, result.exit_code) == ("error", 2)
     assert "PR-000123, expected PR-999999" in result.error
+    # the probe was read: the refusal is filed under its serial, with the reason in words
+    assert result.run_dir.parent == tmp_path / "PR-000123"
+    assert result.record["summary"]["reason"] == result.error
+    row = RecordStore(tmp_path).list(serial="PR-000123")[0]
+    assert (row.run_id, row.reason) == (result.run_id, result.error)
+
+
+def test_a_rerun_with_nothing_to_work_on_is_refused_before_any_run(tmp_path):
+    config = _config(tmp_path)
+    with open_station(config, sim=True) as station:
+        ident = procedures.execute(RunOptions("identify"), config, station=station)
+        for procedure, offline, missing in (
+            ("verify", True, "no coefficients.json and no validation.csv: nothing to verify"),
+            ("fit", False, "no captures.csv: nothing to fit"),
+        ):
+            with pytest.raises(BadInput, match=missing):
+                procedures.execute(RunOptions(procedure, parent_run=ident.run_id,
+                                              offline=offline), config, station=station)
+    assert [r.run_id for r in RecordStore(tmp_path).list()] == [ident.run_id]

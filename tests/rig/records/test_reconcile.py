@@ -226,12 +226,14 @@ def _wait_for(predicate, what, timeout_s=60.0):
     raise AssertionError(f"timed out waiting for {what}")
 
 
-def test_a_killed_eol_is_interrupted_at_the_next_start_with_the_probe_checked(tmp_path):
+def test_a_killed_eol_is_interrupted_at_the_next_start_with_the_probe_checked(
+    tmp_path, records_home
+):
     proc = subprocess.Popen([*RIG, "eol", "--sim", "--json"], cwd=tmp_path,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
     def two_poses():
-        found = list(tmp_path.glob("runs/PR-*/*/captures.csv"))
+        found = list(records_home.glob("rig/runs/PR-*/*/captures.csv"))
         return found[0] if found and found[0].read_text().count("\n") >= 3 else None
 
     try:
