@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 import procedures
+from calib import tour
 from calib.frames import wrap_deg
 from calib.model import ProbeCoefficients
 from rig.captures import read_captures
@@ -17,6 +18,7 @@ from rig.config import StandFaults, StationConfig
 from rig.errors import BadInput
 from rig.records import RecordStore
 from rig.runner import RunOptions
+from rig.stand.map import RS3, kinematics
 from rig.station import open_station
 
 
@@ -74,17 +76,25 @@ def test_eol_passes_and_the_coefficients_are_in_the_eeprom(tmp_path, interface):
     # the record: steps in order, captures of both pose sets, a report
     assert [s["name"] for s in result.record["steps"]] == [
         "identify", "capture", "fit", "verify", "write"]
-    assert len(read_captures(result.run_dir / "captures.csv")) == 24
-    assert len(read_captures(result.run_dir / "validation.csv")) == 16
+    sets = config.calibration
+    calibration = procedures.posesets.load_pose_set(sets.calibration_poses, "calibration")
+    validation = procedures.posesets.load_pose_set(sets.validation_poses, "validation")
+    assert len(read_captures(result.run_dir / "captures.csv")) == len(calibration)
+    assert len(read_captures(result.run_dir / "validation.csv")) == len(validation)
     assert "PASS" in (result.run_dir / "report.html").read_text()
     if keep_samples:
         lines = (result.run_dir / "samples.csv").read_text().splitlines()
-        assert len(lines) == 1 + 24 * config.capture.samples_per_pose
+        assert len(lines) == 1 + len(calibration) * config.capture.samples_per_pose
         assert (result.run_dir / "validation-samples.csv").exists()
-    assert summary["cycle_time_s"] > 60  # stand time as on hardware, not the wall time
+    # stand time as on hardware, not the wall time: never below the kinematic bound
+    kin = kinematics(RS3)
+    poses = np.vstack([calibration.as_array(), validation.as_array()])
+    dwell = config.capture.samples_per_pose / config.probe.sample_rate_hz
+    bound = tour.best_order(poses, kin).moves_s + len(poses) * dwell
+    assert summary["cycle_time_s"] >= bound
     assert set(result.record["timing_s"]) >= {"moves", "settling", "sampling"}
     progress = [e for e in events if e.kind == "progress" and e.data["step"] == "capture"]
-    assert progress[-1].data["k"] == progress[-1].data["n"] == 24
+    assert progress[-1].data["k"] == progress[-1].data["n"] == len(calibration)
     (row,) = RecordStore(tmp_path).list(serial="PR-000123")
     assert row.status == "pass" and row.coefficients_crc == active.crc
 
@@ -124,7 +134,8 @@ def test_abort_mid_capture_stops_the_stand_and_keeps_the_captures(tmp_path):
 
         def abort_during_the_sixth_move(event):
             if _captured(event, 5):
-                clock.at(clock.now() + 1.0, cancel.set)  # 1 s of stand time into the move
+                # early in the move (the default set's moves take 1–4 s): far from its pose
+                clock.at(clock.now() + 0.25, cancel.set)
 
         result = procedures.execute(
             RunOptions("eol"), config, station=station, cancel=cancel,

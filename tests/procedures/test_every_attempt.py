@@ -5,6 +5,7 @@ import json
 import subprocess
 import sys
 
+from procedures.posesets import load_pose_set
 from rig import report
 
 RIG = [sys.executable, "-m", "rig"]
@@ -43,10 +44,11 @@ def test_a_refusal_before_any_run_is_a_json_answer_too(tmp_path):
 
 
 def test_a_verify_that_errors_mid_capture_still_gets_its_report(tmp_path):
-    # the emergency stop at move 30 (the repro): 24 calibration poses (and any
-    # retries), then verify's sixth
+    # the emergency stop during verify's sixth move (the repro: move 30 with 24
+    # calibration poses), after the default calibration poses (and any retries)
+    moves = len(load_pose_set("default", "calibration")) + 6
     station = tmp_path / "station.toml"
-    station.write_text("[sim.stand.faults]\nestop_on_move = 30\n")
+    station.write_text(f"[sim.stand.faults]\nestop_on_move = {moves}\n")
     out = rig("eol", "--sim", "--station", str(station), "--json", cwd=tmp_path)
     doc = json.loads(out.stdout)
     assert doc["verdict"] == "error", out.stderr

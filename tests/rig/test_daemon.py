@@ -12,6 +12,7 @@ import warnings
 import pytest
 from starlette.exceptions import StarletteDeprecationWarning
 
+from procedures.posesets import load_pose_set
 from rig.config import DaemonConfig, StandFaults, StationConfig
 from rig.daemon import StationService, create_app
 from rig.daemon.service import Seen
@@ -123,7 +124,8 @@ def test_an_eol_started_through_the_api_streams_to_its_end_and_files_its_record(
     progress = [d["data"] for k, d in runner_events if k == "progress"]
     capture = [p for p in progress if p["step"] == "capture"]
     assert [p["k"] for p in capture] == sorted(p["k"] for p in capture)
-    assert capture[-1]["k"] == capture[-1]["n"] == 24
+    n = len(load_pose_set(StationConfig().calibration.calibration_poses, "calibration"))
+    assert capture[-1]["k"] == capture[-1]["n"] == n
     assert all(p["eta_wall_s"] is not None for p in capture[1:])
     ended = runner_events[-1][1]["data"]
     assert ended["status"] == "pass" and ended["summary"]["coefficients_written"] is True
