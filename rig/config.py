@@ -12,7 +12,10 @@ range) to its section: the loader, the defaults and the error messages follow.
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import math
+import os
+import re
 import tomllib
 import types
 import typing
@@ -26,6 +29,15 @@ from rig.errors import ConfigError
 
 DEFAULT_FILE = "<built-in simulated bench>"
 MAX_FILE_BYTES = 1024 * 1024  # a station config is a few kilobytes
+
+
+def default_records_dir() -> Path:
+    """Where runs are recorded when the station config does not say (``records_dir``): a
+    per-user data directory that does not depend on where the command is run —
+    ``$XDG_DATA_HOME/rig/runs``, else ``~/.local/share/rig/runs``."""
+    base = os.environ.get("XDG_DATA_HOME", "")
+    root = Path(base) if os.path.isabs(base) else Path.home() / ".local" / "share"
+    return root / "rig" / "runs"
 
 
 def _range(lo: float | None = None, hi: float | None = None) -> dict[str, float | None]:
@@ -125,8 +137,15 @@ class FieldConfig:
 @dataclass(frozen=True)
 class CalibrationConfig:
     method: Literal["two-stage", "paper"] = "two-stage"
-    calibration_poses: str = "calibration"  # a pose set name in procedures/posesets, or a path
-    validation_poses: str = "validation"
+    # a pose set name in procedures/posesets, or a path; of a file whose poses have roles,
+    # the poses of that role
+    calibration_poses: str = "default"
+    validation_poses: str = "default"
+
+
+def _check_locale(value: str, path: str, where: str) -> None:
+    if value and not re.fullmatch(r"[A-Za-z]{2,3}(-[A-Za-z0-9]{2,8})*", value):
+        raise ConfigError(where, path, f"expected a language tag (en-GB, de-DE), got {value!r}")
 
 
 def _check_hosts(value: tuple[str, ...], path: str, where: str) -> None:
@@ -152,6 +171,17 @@ class DaemonConfig:
     auto_start: bool = False  # a probe newly seen in the fixture starts the EOL
     probe_poll_s: float = field(default=1.0, metadata=_range(0.05, 60))  # fixture look, idle
     sse_keepalive_s: float = field(default=15.0, metadata=_range(0.1, 300))  # event stream
+    # how the operator page writes times (BCP 47, e.g. "de-DE"; empty: the browser's), 24 h
+    locale: str = field(default="", metadata={"check": _check_locale})
+
+
+@dataclass(frozen=True)
+class OperatorConfig:
+    """What the station asks of the person at it (``[operator]``)."""
+
+    confirm_seated: bool = False  # ask "seat the probe and confirm" before the stand moves
+    scan_unreadable_serial: bool = True  # a probe whose serial cannot be read: scan the label
+    prompt_timeout_s: float = field(default=600.0, metadata=_range(0, 86400))  # 0: no limit
 
 
 def _probe_serial(value: str, path: str, where: str) -> None:
@@ -248,7 +278,7 @@ class SimConfig:
 @dataclass(frozen=True)
 class StationConfig:
     name: str = "sim-bench"
-    records_dir: Path = Path("runs")
+    records_dir: Path = field(default_factory=default_records_dir)
     stand: StandConfig = field(default_factory=StandConfig)
     probe: ProbeConfig = field(default_factory=ProbeConfig)
     capture: CaptureConfig = field(default_factory=CaptureConfig)
@@ -256,8 +286,11 @@ class StationConfig:
     earth: FieldConfig = field(default_factory=FieldConfig)
     calibration: CalibrationConfig = field(default_factory=CalibrationConfig)
     daemon: DaemonConfig = field(default_factory=DaemonConfig)
+    operator: OperatorConfig = field(default_factory=OperatorConfig)
     sim: SimConfig = field(default_factory=SimConfig)
     source: str = field(default=DEFAULT_FILE, metadata={"internal": True})
+    # SHA-256 of the file's text: which version of the config a run used (None: built in)
+    source_sha256: str | None = field(default=None, metadata={"internal": True})
 
 
 def load(path: str | Path | None) -> StationConfig:
@@ -297,7 +330,8 @@ def loads(text: str, where: str = "station.toml", base_dir: Path | None = None) 
     records = config.records_dir
     if base_dir is not None and not records.is_absolute():
         records = base_dir / records
-    return dataclasses.replace(config, records_dir=records, source=where)
+    digest = hashlib.sha256(text.encode("utf-8")).hexdigest()
+    return dataclasses.replace(config, records_dir=records, source=where, source_sha256=digest)
 
 
 def section(cls: type, table: Mapping[str, Any], path: str, where: str = "command line") -> Any:

@@ -18,18 +18,19 @@ import platform
 import socket
 import threading
 import traceback
-from collections.abc import Callable, Iterator, Mapping
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
 from calib.model import json_safe
-from rig import __version__
+from rig import __version__, reasons
 from rig.clock import Clock
 from rig.config import StationConfig
 from rig.devices import Probe, ProbeIdentity, Stand
 from rig.errors import Aborted, BadInput, RigError
 from rig.interrupts import critical, interruptible
+from rig.prompts import Prompt, Prompts, PromptTimeout
 from rig.records import RUN_STATUSES as RUN_STATUSES  # re-exported: the records' statuses
 from rig.records import (
     RecordStore,
@@ -47,7 +48,8 @@ _VERSIONED = ("numpy", "scipy", "pymodbus", "python-can", "canopen", "pyserial")
 @dataclass(frozen=True)
 class Event:
     """A progress event: ``run_started``, ``step_started``, ``progress``, ``measurement``,
-    ``step_ended``, ``message`` or ``run_ended``; ``data`` is plain JSON-able data."""
+    ``step_ended``, ``message``, ``prompt`` (a question to the operator), ``prompt_ended``
+    (its answer, or why there was none) or ``run_ended``; ``data`` is plain JSON-able data."""
 
     kind: str
     run_id: str
@@ -147,6 +149,7 @@ class Context:
     options: RunOptions
     cancel: threading.Event
     emit_event: EventSink
+    prompts: Prompts = field(default_factory=Prompts)  # questions to the operator
     stand: Stand | None = None
     probe: Probe | None = None
     parent: Mapping[str, Any] | None = None  # the parent run's record, for reruns
@@ -173,6 +176,46 @@ class Context:
     def check_cancel(self) -> None:
         if self.cancel.is_set():
             raise Aborted("run aborted by request")
+
+    def ask(
+        self,
+        message: str,
+        choices: Sequence[str] = ("OK",),
+        *,
+        key: str,
+        pattern: str | None = None,
+        placeholder: str | None = None,
+        timeout_s: float | None = None,
+    ) -> str:
+        """Ask the operator and wait for the answer: one of ``choices`` (the first is the
+        one that confirms), or with ``pattern`` (and no choices) a typed answer matching
+        it. ``key`` names what is asked ("seat-probe"). Waits up to ``timeout_s`` (default
+        ``[operator] prompt_timeout_s``), then aborts the run (``PromptTimeout``); an abort
+        of the run ends the wait too. The question, who answered and what are recorded
+        (``prompts`` in run.json) and emitted (``prompt``, ``prompt_ended``)."""
+        self.check_cancel()
+        timeout = self.config.operator.prompt_timeout_s if timeout_s is None else timeout_s
+        prompt = Prompt(
+            self.prompts.next_id(), key, message, tuple(choices) if pattern is None else (),
+            pattern, placeholder, timeout or None,
+        )
+        step = self._steps[-1].name if self._steps and self._steps[-1].record[
+            "status"] == "running" else None
+        entry: dict[str, Any] = {**prompt.to_dict(), "step": step, "asked_at": utc_now()}
+        self.files.record.setdefault("prompts", []).append(entry)
+        try:
+            answer, by = self.prompts.wait(
+                prompt, self.cancel, lambda: self.emit("prompt", **entry)
+            )
+        except Aborted as exc:
+            outcome = "timeout" if isinstance(exc, PromptTimeout) else "aborted"
+            entry.update(outcome=outcome, answered_at=utc_now())
+            self.emit("prompt_ended", id=prompt.id, key=key, outcome=outcome, answer=None, by=None)
+            raise
+        entry.update(outcome="answered", answer=answer, by=by, answered_at=utc_now())
+        self.emit("prompt_ended", id=prompt.id, key=key, outcome="answered", answer=answer, by=by)
+        self.files.save()
+        return answer
 
     def add_time(self, what: str, seconds: float) -> None:
         """Account stand time to the run and to the step in progress."""
@@ -295,6 +338,7 @@ def run(
     cancel: threading.Event | None = None,
     on_event: EventSink | None = None,
     finalize: Callable[[Context], None] | None = None,
+    prompts: Prompts | None = None,
 ) -> RunResult:
     """Run ``procedure`` and record it. Never raises for what happens inside the run: the
     outcome is in the result (and on disk). ``finalize`` runs after the procedure, whatever
@@ -304,7 +348,7 @@ def run(
     # result is returned whatever comes meanwhile.
     with critical("recording the run", interrupt_after=False):
         return _run(procedure, options, config, clock, store, stand=stand, probe=probe,
-                    cancel=cancel, on_event=on_event, finalize=finalize)
+                    cancel=cancel, on_event=on_event, finalize=finalize, prompts=prompts)
 
 
 def _run(
@@ -319,6 +363,7 @@ def _run(
     cancel: threading.Event | None,
     on_event: EventSink | None,
     finalize: Callable[[Context], None] | None,
+    prompts: Prompts | None,
 ) -> RunResult:
     parent = parent_dir = None
     if options.parent_run is not None:
@@ -333,7 +378,9 @@ def _run(
         "status": "running",
         "started_at": utc_now(),
         "ended_at": None,
-        "station": {"name": config.name, "config": config.source},
+        "station": {
+            "name": config.name, "config": config.source, "config_sha256": config.source_sha256,
+        },
         "operator": options.requested_by or getpass.getuser(),
         "host": socket.gethostname(),
         "versions": _versions(),
@@ -351,6 +398,7 @@ def _run(
         options=options,
         cancel=cancel or threading.Event(),
         emit_event=on_event or (lambda event: None),
+        prompts=prompts or Prompts(),
         stand=stand,
         probe=probe,
         parent=parent,
@@ -378,8 +426,11 @@ def _run(
     if error is not None:
         interrupted = isinstance(error, KeyboardInterrupt)
         message = str(error) or ("interrupted (Ctrl-C)" if interrupted else type(error).__name__)
-        record["error"] = {"type": type(error).__name__, "message": message}
+        record["error"] = {
+            "type": type(error).__name__, "message": message, "exit_code": _exit_code(status, error)
+        }
     record.update(status=status, ended_at=utc_now())
+    record["summary"]["reason"] = reasons.reason(record)
     record["summary"]["cycle_time_s"] = round(clock.now() - started, 3)
     record["timing_s"] = {k: round(v, 3) for k, v in ctx.timing_s.items()}
     files.bind_serial(ctx.identity.serial if ctx.identity else None)
@@ -391,17 +442,17 @@ def _run(
     record["summary"] = json_safe(record["summary"])
     files.save()
     ctx.emit("run_ended", status=status, summary=record["summary"], error=record["error"])
-    if status in EXIT_CODES:
-        exit_code = EXIT_CODES[status]
-    else:
-        exit_code = error.exit_code if isinstance(error, RigError) else 3
     assert files.dir is not None
     return RunResult(
-        record["run_id"], status, exit_code, record, files.dir,  # type: ignore[arg-type]
+        record["run_id"], status, _exit_code(status, error), record, files.dir,  # type: ignore[arg-type]
         record["error"]["message"] if record["error"] else None,
     )
 
 
+def _exit_code(status: str, error: BaseException | None) -> int:
+    if status in EXIT_CODES:
+        return EXIT_CODES[status]
+    return error.exit_code if isinstance(error, RigError) else 3
 
 
 def _make_safe(ctx: Context) -> None:

@@ -7,10 +7,13 @@
     GET  /api/runs/{id}             a run record (run.json)
     GET  /api/runs/{id}/report      its HTML report
     POST /api/runs/{id}/abort       abort the active run → 202                   (token)
+    POST /api/runs/{id}/prompts/{p} answer the run's question to the operator    (token)
+    GET  /api/stats                 trends across units (?since=&serial_prefix=)
     GET  /api/events                server-sent events: the runner's and the daemon's
     POST /api/sim/probe             --sim only: insert or remove a simulated probe (token)
     GET  /openapi.json              this API, described
     GET  /                          the operator page
+    GET  /stats                     the trends page
 
 Errors answer ``{"detail": "<what is wrong>"}``: 401 without the token, 404 unknown run,
 409 busy (naming the active run) or no probe, 422 bad request, 503 devices unavailable.
@@ -28,7 +31,7 @@ from typing import Annotated, Any, Literal
 from fastapi import Depends, FastAPI, Header, Query, Request
 from fastapi.encoders import jsonable_encoder
 from fastapi.exceptions import RequestValidationError
-from fastapi.responses import FileResponse, JSONResponse, StreamingResponse
+from fastapi.responses import FileResponse, HTMLResponse, JSONResponse, StreamingResponse
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from fastapi.staticfiles import StaticFiles
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
@@ -41,12 +44,15 @@ from rig.daemon.auth import token_matches
 from rig.daemon.events import sse_stream
 from rig.daemon.guard import Guard, allowed_hosts
 from rig.daemon.service import BadRequest, DaemonError, NotFound, StationService, Unauthorized
+from rig.daemon.stats_page import render as render_stats
 from rig.devices import SERIAL_PATTERN
 from rig.errors import BadInput
 from rig.records import RUN_ID_PATTERN, validate_run_id
+from rig.records.stats import POSE_ERRORS
 from rig.runner import RUN_STATUSES, RunOptions
 
 STATIC = Path(__file__).parent / "static"
+SERIAL_PREFIX = r"^[A-Za-z0-9-]{0,16}$"  # the start of a serial: PR-0001
 PAGE_POLICY = (
     "default-src 'self'; img-src 'self' data:; object-src 'none'; base-uri 'none'; "
     "frame-ancestors 'none'"
@@ -139,6 +145,22 @@ class Started(BaseModel):
     procedure: str
     record: str
     report: str
+
+
+class Answer(BaseModel):
+    """The operator's answer to a prompt: one of its choices, or the text it asks for."""
+
+    model_config = ConfigDict(extra="forbid", strict=True)
+
+    answer: str = Field(max_length=200)
+    by: str | None = Field(None, min_length=1, max_length=64, description="Who answers.")
+
+    @field_validator("by")
+    @classmethod
+    def _printable(cls, value: str | None) -> str | None:
+        if value is not None and not value.isprintable():
+            raise ValueError("must be printable text")
+        return value
 
 
 class SimProbe(BaseModel):
@@ -267,6 +289,26 @@ def create_app(service: StationService, *, listen_host: str | None = None) -> Fa
         rows = service.store.list(serial=serial, status=verdict, limit=limit)
         return [{**dataclasses.asdict(r), "report": f"/api/runs/{r.run_id}/report"} for r in rows]
 
+    @app.get("/api/stats", summary="Trends across units (as `rig runs stats --json`)")
+    def get_stats(
+        since: Annotated[str | None, Query(description="From this date (UTC) or time.")] = None,
+        serial_prefix: Annotated[str | None, Query(pattern=SERIAL_PREFIX)] = None,
+    ) -> dict[str, Any]:
+        result, _ = service.trends(since, serial_prefix)
+        return result.to_dict()
+
+    @app.get("/stats", include_in_schema=False)
+    def stats_page(
+        since: Annotated[str | None, Query()] = None,
+        serial_prefix: Annotated[str | None, Query(pattern=SERIAL_PREFIX)] = None,
+    ) -> HTMLResponse:
+        result, points = service.trends(since or None, serial_prefix or None)
+        pooled = {name: [v for p in points for v in p.pose_errors.get(name, ())]
+                  for name, *_ in POSE_ERRORS}
+        page = render_stats(result, service.config.name, pooled, since, serial_prefix)
+        return HTMLResponse(page, headers={"Content-Security-Policy": REPORT_POLICY,
+                                           "Cache-Control": "no-cache"})
+
     @app.get("/api/runs/{run_id}", summary="One run record (run.json)")
     def get_run(run_id: str) -> dict[str, Any]:
         return service.record(validate_run_id(run_id))
@@ -314,6 +356,16 @@ def create_app(service: StationService, *, listen_host: str | None = None) -> Fa
               summary="Abort the active run: the stand stops, the run is recorded as aborted")
     def abort_run(run_id: str) -> dict[str, str]:
         return {"run_id": service.abort(validate_run_id(run_id)), "status": "aborting"}
+
+    @app.post("/api/runs/{run_id}/prompts/{prompt_id}", dependencies=[Depends(authorized)],
+              summary="Answer the question the active run asks the operator")
+    def answer_prompt(
+        run_id: str, prompt_id: str, body: Answer, request: Request
+    ) -> dict[str, str]:
+        client = request.client.host if request.client else "unknown"
+        by = body.by or f"API client {client}"
+        answer = service.answer(validate_run_id(run_id), prompt_id, body.answer, by)
+        return {"run_id": run_id, "prompt_id": prompt_id, "answer": answer, "by": by}
 
     @app.post("/api/sim/probe", dependencies=[Depends(authorized)],
               summary="--sim only: insert or remove the simulated probe")

@@ -101,6 +101,7 @@ def _close(store: RecordStore, record: dict[str, Any], run_dir: Path, by: str) -
     if write_began:
         message += "; its write to the probe's EEPROM had begun"
     record["error"] = {"type": "Interrupted", "message": message}
+    record.setdefault("summary", {})["reason"] = message  # as rig.reasons words it
     record["interrupted"] = {
         "found_at": now,
         "found_by": by,

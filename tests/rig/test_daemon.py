@@ -12,9 +12,10 @@ import warnings
 import pytest
 from starlette.exceptions import StarletteDeprecationWarning
 
+from procedures.posesets import load_pose_set
 from rig.config import DaemonConfig, StandFaults, StationConfig
 from rig.daemon import StationService, create_app
-from rig.daemon.service import Seen, failure_reason
+from rig.daemon.service import Seen
 from rig.devices import ProbeIdentity
 from rig.records import RecordStore
 from rig.station import StationBusy, station_lock
@@ -123,7 +124,8 @@ def test_an_eol_started_through_the_api_streams_to_its_end_and_files_its_record(
     progress = [d["data"] for k, d in runner_events if k == "progress"]
     capture = [p for p in progress if p["step"] == "capture"]
     assert [p["k"] for p in capture] == sorted(p["k"] for p in capture)
-    assert capture[-1]["k"] == capture[-1]["n"] == 24
+    n = len(load_pose_set(StationConfig().calibration.calibration_poses, "calibration"))
+    assert capture[-1]["k"] == capture[-1]["n"] == n
     assert all(p["eta_wall_s"] is not None for p in capture[1:])
     ended = runner_events[-1][1]["data"]
     assert ended["status"] == "pass" and ended["summary"]["coefficients_written"] is True
@@ -385,24 +387,6 @@ def test_auto_start_runs_the_eol_once_per_insertion(tmp_path):
             "expected_serial"] == "PR-000124"
 
 
-def test_failure_reason_names_the_missed_limits_or_the_error():
-    record = {
-        "status": "fail", "error": None,
-        "steps": [{"name": "verify", "measurements": [
-            {"name": "max_inc_err_deg", "value": 0.01, "unit": "deg", "low": None,
-             "high": 0.1, "outcome": "pass"},
-            {"name": "max_az_err_deg", "value": 2.345, "unit": "deg", "low": None,
-             "high": 1.5, "outcome": "fail"},
-        ], "data": {"failures": ["azimuth error 2.3° at V03"]}}],
-    }
-    assert failure_reason(record) == "verify: max_az_err_deg 2.345 deg > 1.5"
-    record["steps"][0]["measurements"][1]["outcome"] = "pass"
-    assert failure_reason(record) == "azimuth error 2.3° at V03"
-    assert failure_reason({"status": "error", "error": {"type": "NoAnswer", "message": "silent"}}) \
-        == "silent"
-    assert failure_reason({"status": "pass", "error": None, "steps": []}) is None
-
-
 def test_auto_start_decisions_per_look_at_the_fixture(tmp_path):
     service = StationService(fast_config(tmp_path), auto_start=True)  # not started: no devices
 
@@ -449,3 +433,43 @@ def test_devices_that_cannot_be_opened_are_reported_and_runs_refused_with_why(tm
         assert "cannot connect" in r.json()["detail"]
         sim = client.post("/api/sim/probe", json={"action": "insert"}, headers=AUTH)
         assert sim.status_code == 404 and "no simulated probe" in sim.json()["detail"]
+
+
+def test_a_prompt_is_in_the_status_and_answered_through_the_api(tmp_path):
+    config = fast_config(tmp_path)
+    config = dataclasses.replace(config, operator=dataclasses.replace(
+        config.operator, confirm_seated=True))
+    service = StationService(config, sim=True, token=TOKEN)
+    with TestClient(create_app(service), base_url=BASE) as client:
+        insert_probe(client)
+        run_id = client.post("/api/runs", json={"procedure": "capture"}, headers=AUTH).json()[
+            "run_id"]
+        status = wait_for(client, lambda s: (s["run"] or {}).get("prompt"), "the question")
+        prompt = status["run"]["prompt"]
+        assert prompt["key"] == "seat-probe" and prompt["choices"] == ["seated"]
+        assert status["run"]["steps"] == ["identify", "capture"]
+        url = f"/api/runs/{run_id}/prompts/{prompt['id']}"
+        assert client.post(url, json={"answer": "yes"}).status_code == 401  # token needed
+        wrong = client.post(url, json={"answer": "[/x]"}, headers=AUTH)
+        assert wrong.status_code == 422 and "'[/x]' is not one of seated" in wrong.json()["detail"]
+        assert client.post(f"/api/runs/{run_id}/prompts/7", json={"answer": "seated"},
+                           headers=AUTH).status_code == 404
+        ok = client.post(url, json={"answer": "seated", "by": "ann"}, headers=AUTH)
+        assert ok.status_code == 200 and ok.json()["by"] == "ann"
+        done = wait_for(client, lambda s: s["state"] == "finished", "the run to end")
+        assert done["last_result"]["status"] == "pass"
+        record = client.get(f"/api/runs/{run_id}").json()
+        assert record["prompts"][0]["answer"] == "seated" and record["prompts"][0]["by"] == "ann"
+
+
+def test_trends_as_json_and_as_a_self_contained_page(idle):
+    _, client = idle
+    empty = client.get("/api/stats").json()
+    assert empty["yields"]["units"] == 0 and empty["max_errors"] == []
+    page = client.get("/stats?since=2026-01-01&serial_prefix=PR-0")
+    assert page.status_code == 200 and "first-pass yield" in page.text
+    assert "<script" not in page.text and page.headers["content-security-policy"].startswith(
+        "default-src 'none'")
+    assert client.get("/api/stats?since=someday").status_code == 422
+    assert client.get("/api/stats?serial_prefix=%25x").status_code == 422
+    assert client.get("/api/status").json()["limits"]["azimuth_deg"] == 1.5
