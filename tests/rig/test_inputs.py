@@ -111,7 +111,7 @@ def test_coefficients_json_that_is_no_document_is_a_clear_error(text, message):
 
 
 def test_calib_check_with_a_hostile_coefficients_file_exits_2_without_a_traceback(tmp_path):
-    ps = load_pose_set("validation")
+    ps = load_pose_set("validation-16")
     rng = np.random.default_rng(3)
     acc, mag = bench.simulate(draw_probe_truth(rng), ps.as_array(), 58.0, 52.0, 2.0, 2.0, rng)
     cal = tmp_path / "val.csv"
