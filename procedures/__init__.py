@@ -109,7 +109,7 @@ def execute(
     if info.parent == "none" and options.parent_run is not None:
         raise BadInput(f"procedure {info.name} does not take an earlier run (--run)")
     needs_stand, needs_probe = info.devices(options)
-    store = RecordStore(config.records_dir)
+    store = RecordStore.of(config)  # with a central store, saves queue the run too
 
     def go(config: StationConfig, clock: Clock, st: Station | None) -> RunResult:
         return runner.run(

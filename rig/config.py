@@ -12,6 +12,7 @@ range) to its section: the loader, the defaults and the error messages follow.
 from __future__ import annotations
 
 import dataclasses
+import os
 import tomllib
 import types
 import typing
@@ -133,10 +134,43 @@ class DaemonConfig:
 
     host: str = "127.0.0.1"
     port: int = field(default=8080, metadata=_range(0, 65535))
-    token: str | None = None  # bearer token for requests that change anything
+    # bearer token for requests that change anything
+    token: str | None = field(default=None, metadata={"secret": lambda value: "********"})
     auto_start: bool = False  # a probe newly seen in the fixture starts the EOL
     probe_poll_s: float = field(default=1.0, metadata=_range(0.05, 60))  # fixture look, idle
     sse_keepalive_s: float = field(default=15.0, metadata=_range(0.1, 300))  # event stream
+
+
+def _central_url(value: str, path: str, where: str) -> None:
+    from rig.records.central import check_url  # psycopg is imported only when it is needed
+
+    check_url(value, path, where)
+
+
+def _mask_url(value: str) -> str:
+    from rig.records.central import mask_url
+
+    return mask_url(value)
+
+
+@dataclass(frozen=True)
+class RecordsConfig:
+    """The central store the station forwards its records to (``[records]``). The records
+    on the station's disk stay the source of truth; PostgreSQL gets a copy when it can."""
+
+    # postgresql://user:password@host:5432/db?sslmode=verify-full&sslrootcert=… (any libpq
+    # URL or "key=value" string); RIG_DATABASE_URL, when set, takes its place
+    central: str | None = field(
+        default=None, metadata={"check": _central_url, "secret": _mask_url}
+    )
+    connect_timeout_s: int = field(default=5, metadata=_range(2, 120))  # libpq: whole seconds
+    statement_timeout_s: float = field(default=15.0, metadata=_range(0.1, 3600))  # per statement
+    sync_interval_s: float = field(default=30.0, metadata=_range(1, 86400))  # rig serve, retry
+    sync_budget_s: float = field(default=300.0, metadata=_range(1, 86400))  # one sync at most
+    batch_runs: int = field(default=50, metadata=_range(1, 1000))  # runs per transaction
+
+
+DATABASE_URL_ENV = "RIG_DATABASE_URL"
 
 
 def _probe_serial(value: str, path: str, where: str) -> None:
@@ -232,21 +266,33 @@ class StationConfig:
     earth: FieldConfig = field(default_factory=FieldConfig)
     calibration: CalibrationConfig = field(default_factory=CalibrationConfig)
     daemon: DaemonConfig = field(default_factory=DaemonConfig)
+    records: RecordsConfig = field(default_factory=RecordsConfig)
     sim: SimConfig = field(default_factory=SimConfig)
     source: str = field(default=DEFAULT_FILE, metadata={"internal": True})
 
 
 def load(path: str | Path | None) -> StationConfig:
-    """Load and validate ``station.toml``; ``None`` gives the built-in simulated bench."""
+    """Load and validate ``station.toml``; ``None`` gives the built-in simulated bench.
+    ``RIG_DATABASE_URL``, when set, is the central store whatever the file says."""
     if path is None:
-        return StationConfig()
-    path = Path(path)
-    where = str(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except OSError as exc:
-        raise ConfigError(where, "", f"cannot read the file ({exc.strerror})") from exc
-    return loads(text, where, base_dir=path.parent)
+        config = StationConfig()
+    else:
+        path = Path(path)
+        where = str(path)
+        try:
+            text = path.read_text(encoding="utf-8")
+        except OSError as exc:
+            raise ConfigError(where, "", f"cannot read the file ({exc.strerror})") from exc
+        config = loads(text, where, base_dir=path.parent)
+    return with_environment(config, os.environ)
+
+
+def with_environment(config: StationConfig, environ: Mapping[str, str]) -> StationConfig:
+    url = environ.get(DATABASE_URL_ENV, "")
+    if not url:
+        return config
+    _central_url(url, "records.central", DATABASE_URL_ENV)
+    return dataclasses.replace(config, records=dataclasses.replace(config.records, central=url))
 
 
 def loads(text: str, where: str = "station.toml", base_dir: Path | None = None) -> StationConfig:
@@ -353,7 +399,8 @@ def _kind(value: Any) -> str:
 
 def to_toml(config: StationConfig) -> str:
     """The effective configuration as station.toml text (unset optional keys commented
-    out), so a user sees every setting and its current value; ``loads`` reads it back."""
+    out, secrets masked), so a user sees every setting and its current value; ``loads``
+    reads it back."""
     lines: list[str] = []
     _emit(config, "", lines)
     return "\n".join(lines).strip() + "\n"
@@ -371,6 +418,8 @@ def _emit(section: Any, path: str, lines: list[str]) -> None:
             tables.append((f.name, value))
         elif value is None:
             lines.append(f"# {f.name} =  (not set)")
+        elif mask := f.metadata.get("secret"):  # shown, never its credentials
+            lines.append(f"{f.name} = {_toml_value(mask(value))}")
         else:
             lines.append(f"{f.name} = {_toml_value(value)}")
     for name, value in tables:

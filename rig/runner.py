@@ -273,7 +273,8 @@ class RunResult:
     error: str | None
 
 
-def _versions() -> dict[str, str]:
+def software_versions() -> dict[str, str]:
+    """What a record (and the central store's station row) says this station runs."""
     versions = {"rig": __version__, "python": platform.python_version()}
     for dist in _VERSIONED:
         with contextlib.suppress(importlib.metadata.PackageNotFoundError):
@@ -313,7 +314,7 @@ def run(
         "station": {"name": config.name, "config": config.source},
         "operator": options.requested_by or getpass.getuser(),
         "host": socket.gethostname(),
-        "versions": _versions(),
+        "versions": software_versions(),
         "probe": dict(parent["probe"]) if parent and parent.get("probe") else None,
         "steps": [],
         "summary": {},

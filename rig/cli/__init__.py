@@ -6,7 +6,7 @@ from __future__ import annotations
 import typer
 
 from rig import __version__
-from rig.cli import calib, config, devices, run, runs, serve, sim
+from rig.cli import calib, config, devices, probes, records, run, runs, serve, sim
 
 app = typer.Typer(
     rich_markup_mode="markdown",
@@ -37,6 +37,8 @@ app.command("eol")(run.eol)
 app.command("run")(run.run)
 app.command("procedures")(run.list_procedures)
 app.add_typer(runs.app, name="runs")
+app.add_typer(records.app, name="records")
+app.add_typer(probes.app, name="probes")
 app.add_typer(config.app, name="config")
 app.add_typer(calib.app, name="calib")
 app.add_typer(devices.app, name="devices")

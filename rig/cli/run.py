@@ -36,6 +36,7 @@ from rig.cli.common import (
 from rig.config import StationConfig
 from rig.devices import validate_serial
 from rig.records import validate_run_id
+from rig.records.outbox import spawn_background_sync
 from rig.runner import Event, RunOptions, RunResult
 
 SIM_OPTION = typer.Option(
@@ -124,7 +125,9 @@ def _check_method(method: str | None) -> str | None:
     return method
 
 
-def _launch(options: RunOptions, config: StationConfig, sim: bool, as_json: bool) -> None:
+def _launch(
+    options: RunOptions, config: StationConfig, sim: bool, as_json: bool, station: Path | None
+) -> None:
     started = time.monotonic()
     view = None if as_json else ProgressView()
     with exits_on_error(), cancel_on_signals() as cancel:
@@ -142,6 +145,8 @@ def _launch(options: RunOptions, config: StationConfig, sim: bool, as_json: bool
         print_json(_result_json(result, wall_s))
     else:
         _print_result(result, config, wall_s)
+    # the central store gets the run from a process of its own; this one exits at once
+    spawn_background_sync(config, station)
     raise typer.Exit(result.exit_code)
 
 
@@ -225,7 +230,7 @@ def eol(
     options = RunOptions(
         "eol", expected_serial=expected, method=_check_method(method), requested_by=operator
     )
-    _launch(options, config, sim, as_json)
+    _launch(options, config, sim, as_json, station)
 
 
 def run(
@@ -255,7 +260,7 @@ def run(
             offline=offline,
             requested_by=operator,
         )
-    _launch(options, config, sim, as_json)
+    _launch(options, config, sim, as_json, station)
 
 
 def list_procedures(as_json: bool = JSON_OPTION) -> None:

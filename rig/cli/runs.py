@@ -21,6 +21,7 @@ from rig.cli.common import (
     say,
     text,
 )
+from rig.cli.records import CENTRAL_OPTION, central_record, central_runs
 from rig.records import RecordStore
 from rig.runner import RUN_STATUSES
 
@@ -43,29 +44,36 @@ def list_runs(
         None, "--verdict", help=f"Only runs with this outcome: {', '.join(RUN_STATUSES)}."
     ),
     limit: int = typer.Option(50, "--limit", min=1, help="At most this many, newest first."),
+    central: bool = CENTRAL_OPTION,
     station: Path = STATION_OPTION,
     as_json: bool = JSON_OPTION,
 ) -> None:
-    """List runs, newest first."""
+    """List runs, newest first (--central: the whole line's)."""
     if verdict is not None and verdict not in RUN_STATUSES:
         expected = ", ".join(RUN_STATUSES)
         raise typer.BadParameter(f"expected one of {expected}", param_hint="--verdict")
     config = load_station(station)
-    store = RecordStore(config.records_dir)
-    with exits_on_error():
-        rows = store.list(serial=serial, status=verdict, limit=limit)
-    for _, reason in store.skipped():  # named every time until someone deals with it
-        say("[yellow]record skipped: {}[/]", reason, err=True, soft_wrap=True)
+    if central:
+        rows, where = central_runs(config, serial=serial, status=verdict, limit=limit)
+    else:
+        store = RecordStore(config.records_dir)
+        with exits_on_error():
+            rows = store.list(serial=serial, status=verdict, limit=limit)
+        for _, reason in store.skipped():  # named every time until someone deals with it
+            say("[yellow]record skipped: {}[/]", reason, err=True, soft_wrap=True)
+        where = str(config.records_dir)
     if as_json:
         print_json([dataclasses.asdict(r) for r in rows])
         return
     # the run id starts with its UTC date and time, so it is the "started" column too
     table = Table(
-        title=text("runs in {}", config.records_dir),
+        title=text("runs in {}", where),
         box=box.SIMPLE_HEAD,
         pad_edge=False,
         collapse_padding=True,
     )
+    if central:
+        table.add_column("station", no_wrap=True)
     for name, width in (("run", 22), ("probe", 9), ("procedure", 9), ("verdict", 7)):
         table.add_column(name, no_wrap=True, min_width=width)
     for name in ("INC°", "AZ°", "cycle s"):
@@ -73,6 +81,7 @@ def list_runs(
     for r in rows:
         colour = _COLOURS.get(r.status, "default")
         table.add_row(
+            *([cell(r.station)] if central else []),
             cell(r.run_id), cell(r.serial or "—"), cell(r.procedure),
             text(f"[{colour}]{{}}[/]", r.status),
             *map(cell, (_fmt(r.max_inc_err_deg), _fmt(r.max_az_err_deg),
@@ -84,17 +93,24 @@ def list_runs(
 @app.command("show")
 def show_run(
     run_id: str = typer.Argument(..., help="The run id (see `rig runs list`)."),
+    central: bool = CENTRAL_OPTION,
     station: Path = STATION_OPTION,
     as_json: bool = JSON_OPTION,
 ) -> None:
-    """Show one run: its steps, measurements against limits, and its files."""
+    """Show one run: its steps, measurements against limits, and its files (--central:
+    any station's run, from the central store)."""
     config = load_station(station)
-    store = RecordStore(config.records_dir)
-    with exits_on_error():
-        run_dir = store.find(run_id)
-        record = store.load(run_id)
+    run_dir = None
+    if central:
+        record, filed_at = central_record(config, run_id)
+    else:
+        store = RecordStore(config.records_dir)
+        with exits_on_error():
+            run_dir = store.find(run_id)
+            record = store.load(run_id)
+        filed_at = str(run_dir)
     if as_json:
-        print_json({**record, "run_dir": str(run_dir)})
+        print_json({**record, "run_dir": filed_at})
         return
     probe = (record.get("probe") or {}).get("serial", "unidentified")
     say("[bold]{}[/]  {}  probe {}  [bold]{}[/]", record["run_id"], record["procedure"], probe,
@@ -122,5 +138,8 @@ def show_run(
                 limits, "" if m is None or m["outcome"] == "info" else m["outcome"],
             )))
     console.print(table)
+    if run_dir is None:
+        say("filed at {}", filed_at)
+        return
     for name in sorted(p.name for p in run_dir.iterdir()):
         say("  {}", run_dir / name)

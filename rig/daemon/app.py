@@ -8,6 +8,7 @@
     GET  /api/runs/{id}/report      its HTML report
     POST /api/runs/{id}/abort       abort the active run → 202                   (token)
     GET  /api/events                server-sent events: the runner's and the daemon's
+    GET  /metrics                   the station in the Prometheus text format
     POST /api/sim/probe             --sim only: insert or remove a simulated probe (token)
     GET  /openapi.json              this API, described
     GET  /                          the operator page
@@ -27,7 +28,7 @@ from typing import Annotated, Any, Literal
 from fastapi import Depends, FastAPI, Header, Query, Request
 from fastapi.encoders import jsonable_encoder
 from fastapi.exceptions import RequestValidationError
-from fastapi.responses import FileResponse, JSONResponse, StreamingResponse
+from fastapi.responses import FileResponse, JSONResponse, Response, StreamingResponse
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from fastapi.staticfiles import StaticFiles
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
@@ -38,6 +39,7 @@ from calib.fit import METHODS
 from rig import __version__
 from rig.daemon.auth import token_matches
 from rig.daemon.events import sse_stream
+from rig.daemon.metrics import CONTENT_TYPE as METRICS_CONTENT_TYPE
 from rig.daemon.service import DaemonError, NotFound, StationService, Unauthorized
 from rig.devices import SERIAL_PATTERN
 from rig.errors import BadInput
@@ -210,6 +212,11 @@ def create_app(service: StationService) -> FastAPI:
         return JSONResponse({"detail": _message(errors), "errors": errors}, status_code=422)
 
     # ------------------------------------------------------------------ reading
+
+    @app.get("/metrics", summary="The station in the Prometheus text format",
+             response_class=Response)
+    def metrics() -> Response:
+        return Response(service.metrics.render(), media_type=METRICS_CONTENT_TYPE)
 
     @app.get("/api/status", summary="Station state, probe, devices, current run, last result")
     def status() -> dict[str, Any]:

@@ -13,6 +13,7 @@ import contextlib
 import dataclasses
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -49,9 +50,15 @@ class _Plug:
 
 
 class Devices:
-    def __init__(self, config: StationConfig, bench: SimBench | None) -> None:
+    def __init__(
+        self,
+        config: StationConfig,
+        bench: SimBench | None,
+        on_error: Callable[[str, BaseException], None] | None = None,
+    ) -> None:
         self._config = config
         self._bench = bench
+        self._on_error = on_error or (lambda device, exc: None)  # for the metrics
         # what the runs see: pointed at the simulated bench when there is one
         self.config = (
             dataclasses.replace(bench.config, records_dir=config.records_dir) if bench else config
@@ -114,6 +121,7 @@ class Devices:
         except Exception as exc:  # any failure to open is a device that is down, said why
             stack.close()
             plug.error = str(exc) or type(exc).__name__
+            self._on_error(plug.name, exc)
             return plug.error != before
         plug.stack, plug.error = stack, None
         if plug.name == "stand":
@@ -148,6 +156,7 @@ class Devices:
         try:
             status = plug.device.status()
         except Exception as exc:
+            self._on_error("stand", exc)
             self.close("stand", f"stopped answering: {exc}")
             return True
         plug.detail = {

@@ -25,13 +25,14 @@ import logging
 import threading
 from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import procedures
 from rig import __version__
 from rig.config import StationConfig
 from rig.daemon.devices import Devices
 from rig.daemon.events import EventHub
+from rig.daemon.metrics import StationMetrics
 from rig.devices import ProbeIdentity
 from rig.errors import DeviceError, RigError
 from rig.probe.driver import ProbeDriver, detect_timeout_s
@@ -40,6 +41,9 @@ from rig.records import Interrupted, RecordStore, check_probe, reconcile, utc_no
 from rig.runner import Event, RunOptions, RunResult
 from rig.sim.bench import SimBench
 from rig.station import station_lock
+
+if TYPE_CHECKING:
+    from rig.records.sync import BackgroundSync
 
 log = logging.getLogger("rig.daemon")
 
@@ -195,7 +199,9 @@ class StationService:
         self.token = token
         self.auto_start = config.daemon.auto_start if auto_start is None else auto_start
         self.hub = hub or EventHub()
-        self.store = RecordStore(config.records_dir)
+        self.store = RecordStore.of(config)  # with a central store, saves queue runs
+        self.metrics = StationMetrics(self)
+        self.sync: BackgroundSync | None = None
         self.bench: SimBench | None = None
         self.devices: Devices | None = None
         self.started_at = utc_now()
@@ -226,10 +232,15 @@ class StationService:
             for line in found.notes():
                 log.warning("records: %s", line)
             self._interrupted = list(found.interrupted)
+            if self.config.records.central:
+                from rig.records.sync import BackgroundSync  # psycopg only when it is used
+
+                self.sync = BackgroundSync(self.config).start()
+                self._stack.callback(self.sync.close)
             if self.sim:
                 self.bench = self._stack.enter_context(SimBench(self.config))
                 self.bench.probe.remove()  # on the line, probes are put in after start-up
-            devices = Devices(self.config, self.bench)
+            devices = Devices(self.config, self.bench, on_error=self.metrics.device_failed)
             self._stack.callback(self._close_devices, devices)
             with devices.lock:
                 devices.open_missing(force=True)
@@ -319,6 +330,14 @@ class StationService:
                 "event_clients": self.hub.subscribers,
                 "version": __version__,
             }
+
+    def probe_present(self) -> bool:
+        with self._lock:
+            return bool(self._fixture.present)
+
+    def run_active(self) -> bool:
+        with self._lock:
+            return self._active is not None
 
     def _publish_status(self) -> None:
         self.hub.publish("status", self.status())
@@ -428,6 +447,8 @@ class StationService:
                 elif event.kind == "message":
                     active.message = data.get("text")
             self.hub.publish(event.kind, event.to_dict())
+            if event.kind == "step_ended" and self.sync is not None:
+                self.sync.wake()  # a long run reaches the central store step by step
             if event.kind == "run_started":
                 log.info("run %s: %s started", event.run_id, active.options.procedure)
                 active.started.set()
@@ -452,7 +473,14 @@ class StationService:
         if result is not None:
             log.info("run %s: %s %s%s", result.run_id, result.record["procedure"],
                      result.status, f" ({result.error})" if result.error else "")
-            if result.status == "error" and result.exit_code == DeviceError.exit_code:
+            device_error = result.status == "error" and result.exit_code == DeviceError.exit_code
+            try:
+                self.metrics.observe_run(result.record, device_error)
+            except Exception:  # metrics never break the daemon
+                log.exception("metrics of run %s", result.run_id)
+            if self.sync is not None:
+                self.sync.wake()
+            if device_error:
                 # the devices may be in any state: open them afresh before the next run
                 with devices.lock:
                     devices.close_all(f"closed after the device error of run {result.run_id}")

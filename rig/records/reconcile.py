@@ -78,6 +78,7 @@ def reconcile(store: RecordStore, by: str) -> Reconciliation:
             continue  # it changed since the sync; the next start looks again
         if record["status"] == "running":
             found.append(_close(store, record, run_dir, by))
+    store.catch_up()  # the central store gets what it has not seen (with an outbox)
     return Reconciliation(tuple(found), index)
 
 
@@ -188,6 +189,7 @@ def _save(store: RecordStore, record: dict[str, Any], run_dir: Path) -> None:
         record["report"] = "report.html"
     except Exception as exc:  # the record matters more than its report
         record.setdefault("warnings", []).append(f"report not written: {exc}")
+    record["revision"] = (record.get("revision") or 0) + 1
     write_atomic(run_dir / "run.json", json.dumps(record, indent=2, default=str) + "\n")
     store.index(record, run_dir)
 

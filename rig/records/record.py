@@ -11,6 +11,7 @@ from __future__ import annotations
 import json
 import math
 from collections.abc import Mapping
+from datetime import datetime
 from pathlib import Path
 from typing import Any
 
@@ -74,6 +75,15 @@ class _Wrong(Exception):
     pass
 
 
+def check_record(doc: Any, where: str) -> dict[str, Any]:
+    """``doc`` if it is a run record readers can rely on, else ``BadRecord``."""
+    try:
+        check_run(doc)
+    except _Wrong as exc:
+        raise BadRecord(f"{where}: {exc}") from None
+    return doc
+
+
 def check_run(doc: Any) -> None:
     """Check the fields readers rely on; raises ``_Wrong`` saying which one and why."""
     _check_depth(doc)
@@ -87,8 +97,10 @@ def check_run(doc: Any) -> None:
     _get(doc, "procedure", str)
     if _get(doc, "status", str) not in RUN_STATUSES:
         raise _Wrong(f"status {_show(doc['status'])}, expected one of {', '.join(RUN_STATUSES)}")
-    _get(doc, "started_at", str)
-    _get(doc, "ended_at", str, optional=True)
+    for name, optional in (("started_at", False), ("ended_at", True)):
+        value = _get(doc, name, str, optional=optional)
+        if value is not None and not _is_time(value):
+            raise _Wrong(f"{name} {_show(value)} is not an ISO 8601 date and time")
     parent = _get(doc, "parent_run", str, optional=True)
     if parent is not None and not RUN_ID_PATTERN.fullmatch(parent):
         raise _Wrong(f"parent_run {_show(parent)} is not a run id")
@@ -162,6 +174,14 @@ def _check_depth(doc: Any) -> None:
             stack.extend((v, depth + 1) for v in value.values())
         elif isinstance(value, list):
             stack.extend((v, depth + 1) for v in value)
+
+
+def _is_time(value: str) -> bool:
+    try:
+        datetime.fromisoformat(value)
+    except ValueError:
+        return False
+    return True
 
 
 def _is_int(value: Any) -> bool:

@@ -19,12 +19,13 @@ from __future__ import annotations
 
 import contextlib
 import json
+import logging
 import os
 import sqlite3
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from rig.devices import validate_serial
 from rig.errors import BadInput
@@ -34,7 +35,13 @@ from rig.records.files import (
     validate_run_id,
     write_atomic,
 )
+from rig.records.outbox import Outbox
 from rig.records.record import BadRecord, read_run
+
+if TYPE_CHECKING:
+    from rig.config import StationConfig
+
+log = logging.getLogger("rig.records")
 
 _COLUMNS = (
     "run_id", "serial", "procedure", "status", "started_at", "ended_at", "station",
@@ -50,9 +57,9 @@ _RUNS_TABLE = (
 # what each run.json looked like when it was indexed (or why it was skipped: ``bad``)
 _SOURCES_TABLE = (
     "CREATE TABLE sources (path TEXT PRIMARY KEY, inode INTEGER, mtime_ns INTEGER,"
-    " size INTEGER, run_id TEXT, bad TEXT)"
+    " size INTEGER, run_id TEXT, bad TEXT, revision INTEGER)"
 )
-_SOURCES_COLUMNS = ("path", "inode", "mtime_ns", "size", "run_id", "bad")
+_SOURCES_COLUMNS = ("path", "inode", "mtime_ns", "size", "run_id", "bad", "revision")
 
 
 def _columns(con: sqlite3.Connection, table: str) -> tuple[str, ...]:
@@ -99,11 +106,19 @@ class RunSummary:
 
 
 class RecordStore:
-    """The records root: creates run directories, keeps the index, finds runs."""
+    """The records root: creates run directories, keeps the index, finds runs. With an
+    ``outbox``, every save of a run also queues it for the central store."""
 
-    def __init__(self, root: Path) -> None:
+    def __init__(self, root: Path, outbox: Outbox | None = None) -> None:
         self.root = Path(root)
         self.db_path = self.root / "runs.db"
+        self.outbox = outbox
+
+    @classmethod
+    def of(cls, config: StationConfig) -> RecordStore:
+        """A station's records; with a central store, every save also queues the run."""
+        root = Path(config.records_dir)
+        return cls(root, Outbox(root) if config.records.central else None)
 
     # -------------------------------------------------------------- index
 
@@ -168,7 +183,7 @@ class RecordStore:
             except BadRecord as exc:
                 con.execute("DELETE FROM runs WHERE path = ?", (rel,))
                 con.execute(
-                    "INSERT OR REPLACE INTO sources VALUES (?, ?, ?, ?, NULL, ?)",
+                    "INSERT OR REPLACE INTO sources VALUES (?, ?, ?, ?, NULL, ?, NULL)",
                     (rel, *stamp, str(exc)),
                 )
                 bad.append((rel, str(exc)))
@@ -211,8 +226,8 @@ class RecordStore:
             [row[c] for c in _COLUMNS],
         )
         con.execute(
-            "INSERT OR REPLACE INTO sources VALUES (?, ?, ?, ?, ?, NULL)",
-            (rel, *stamp, row["run_id"]),
+            "INSERT OR REPLACE INTO sources VALUES (?, ?, ?, ?, ?, NULL, ?)",
+            (rel, *stamp, row["run_id"], record.get("revision") or 0),
         )
 
     def index(self, record: Mapping[str, Any], run_dir: Path) -> None:
@@ -220,6 +235,17 @@ class RecordStore:
         stamp = _stamp((run_dir / "run.json").stat())
         with self._db() as con:
             self._upsert(con, record, run_dir, stamp)
+        if self.outbox is not None:
+            rel = run_dir.relative_to(self.root).as_posix()
+            try:
+                self.outbox.enqueue(record["run_id"], rel, record.get("revision") or 0)
+            except sqlite3.Error as exc:  # never the run's problem: catch_up queues it later
+                log.warning(
+                    "%s: run %s not queued for the central store: %s",
+                    self.outbox.path,
+                    record["run_id"],
+                    exc,
+                )
 
     def sync(self) -> IndexSync:
         """Bring the index up to date with the files (see ``_sync``)."""
@@ -234,6 +260,20 @@ class RecordStore:
             con.execute("DELETE FROM runs")
             con.execute("DELETE FROM sources")
             return self._sync(con).indexed
+
+    def revisions(self) -> dict[str, tuple[str, int]]:
+        """run id → (its directory, the revision of its run.json) for every indexed run."""
+        if not self.root.is_dir():
+            return {}
+        with self._db() as con:
+            rows = con.execute(
+                "SELECT run_id, path, coalesce(revision, 0) FROM sources WHERE run_id IS NOT NULL"
+            ).fetchall()
+        return {run_id: (path, revision) for run_id, path, revision in rows}
+
+    def catch_up(self) -> int:
+        """Queue for the central store what it has not acknowledged (no outbox: nothing)."""
+        return 0 if self.outbox is None else self.outbox.catch_up(self.revisions())
 
     def skipped(self) -> list[tuple[str, str]]:
         """The records the index skipped: (run directory, why)."""
@@ -313,8 +353,10 @@ class RunFiles:
         return path
 
     def save(self) -> None:
-        """Write run.json atomically and update the index."""
+        """Write run.json atomically (its ``revision`` counts the saves) and update the
+        index (and the outbox)."""
         if self.dir is None:
             return  # nothing on disk yet; the runner saves again once there is a place
+        self.record["revision"] = (self.record.get("revision") or 0) + 1
         write_atomic(self.path("run.json"), json.dumps(self.record, indent=2, default=str) + "\n")
         self.store.index(self.record, self.dir)
