@@ -33,6 +33,7 @@ from psycopg.types.json import Jsonb
 from rig import __version__
 from rig.config import DATABASE_URL_ENV, StationConfig
 from rig.errors import BadInput, ConfigError, RigError
+from rig.records.record import BadRecord
 
 SCHEMA_TABLE = "rig_schema"
 _MIGRATION_FILE = re.compile(r"(\d{4})_([a-z0-9_]+)\.sql")
@@ -275,6 +276,9 @@ def run_payload(
     ``read_run``) flattened into the rows of runs, steps, measurements, coefficients."""
     record = _clean(record)
     run_id = record["run_id"]
+    for name in ("started_at", "ended_at"):
+        if record.get(name) is not None and _time(record[name]) is None:
+            raise BadRecord(f"run {run_id}: {name} {record[name]!r} is not an ISO 8601 time")
     summary = record.get("summary") or {}
     probe = record.get("probe") or {}
     error = record.get("error") or {}

@@ -1,7 +1,8 @@
 """A throwaway PostgreSQL server for the tests and the sync benchmark: Debian's server
 binaries (``/usr/lib/postgresql/<version>/bin``), a cluster in a temporary directory,
 reachable on a Unix socket only (no TCP), trust authentication, no fsync (it is thrown
-away, and the tests kill the server, never the machine). As root it runs as the ``postgres`` user (initdb refuses root).
+away, and the tests kill the server, never the machine). As root it runs as the
+``postgres`` user (initdb refuses root).
 
 Not for production: a station's central store is the line's own PostgreSQL.
 """

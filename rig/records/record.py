@@ -11,7 +11,6 @@ from __future__ import annotations
 import json
 import math
 from collections.abc import Mapping
-from datetime import datetime
 from pathlib import Path
 from typing import Any
 
@@ -97,10 +96,8 @@ def check_run(doc: Any) -> None:
     _get(doc, "procedure", str)
     if _get(doc, "status", str) not in RUN_STATUSES:
         raise _Wrong(f"status {_show(doc['status'])}, expected one of {', '.join(RUN_STATUSES)}")
-    for name, optional in (("started_at", False), ("ended_at", True)):
-        value = _get(doc, name, str, optional=optional)
-        if value is not None and not _is_time(value):
-            raise _Wrong(f"{name} {_show(value)} is not an ISO 8601 date and time")
+    _get(doc, "started_at", str)  # ISO 8601 from the runner; the central store insists
+    _get(doc, "ended_at", str, optional=True)
     parent = _get(doc, "parent_run", str, optional=True)
     if parent is not None and not RUN_ID_PATTERN.fullmatch(parent):
         raise _Wrong(f"parent_run {_show(parent)} is not a run id")
@@ -174,14 +171,6 @@ def _check_depth(doc: Any) -> None:
             stack.extend((v, depth + 1) for v in value.values())
         elif isinstance(value, list):
             stack.extend((v, depth + 1) for v in value)
-
-
-def _is_time(value: str) -> bool:
-    try:
-        datetime.fromisoformat(value)
-    except ValueError:
-        return False
-    return True
 
 
 def _is_int(value: Any) -> bool:
