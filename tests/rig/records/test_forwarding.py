@@ -20,7 +20,7 @@ from rig.config import RecordsConfig
 from rig.daemon import StationService, create_app
 from rig.records import central
 from rig.records.central import Settings
-from tests.rig.test_daemon import AUTH, TOKEN, fast_config, insert_probe, wait_for
+from tests.rig.test_daemon import AUTH, BASE, TOKEN, fast_config, insert_probe, wait_for
 
 with warnings.catch_warnings():
     warnings.simplefilter("ignore", StarletteDeprecationWarning)
@@ -66,7 +66,7 @@ def test_the_daemon_runs_with_the_store_down_and_its_backlog_drains_when_it_is_b
     service = StationService(config, sim=True, token=TOKEN)
     pg_cluster.stop()  # the central store is down before the shift starts
     try:
-        with TestClient(create_app(service)) as client:
+        with TestClient(create_app(service), base_url=BASE) as client:
             metrics = client.get("/metrics")
             assert metrics.status_code == 200
             assert metrics.headers["content-type"].startswith("text/plain")
