@@ -23,6 +23,7 @@ from rig.clock import Clock, WallClock
 from rig.config import StationConfig
 from rig.devices import Probe
 from rig.errors import BadInput, RigError
+from rig.prompts import Prompts
 from rig.records import Interrupted, RecordStore, check_probe, reconcile
 from rig.report import write_report
 from rig.runner import Context, EventSink, Procedure, RunOptions, RunResult
@@ -54,6 +55,18 @@ class ProcedureInfo:
     stand: bool  # needs the stand
     probe: bool  # needs the probe
     parent: Literal["none", "required"]  # works on an earlier run's artifacts
+    steps: tuple[str, ...]  # the steps it records, in order (for "step k of n")
+
+    def inputs(self, options: RunOptions) -> tuple[str, ...]:
+        """The artifacts this procedure takes from the run it works on (or its parents)."""
+        if self.name == "fit":
+            return ("captures.csv",)
+        if self.name == "verify":
+            return ("coefficients.json", "validation.csv") if options.offline else (
+                "coefficients.json",)
+        if self.name == "write":
+            return ("coefficients.json",)
+        return ()
 
     def devices(self, options: RunOptions) -> tuple[bool, bool]:
         """(stand, probe) this procedure needs with these options."""
@@ -65,20 +78,22 @@ class ProcedureInfo:
 PROCEDURES = {
     p.name: p
     for p in (
-        ProcedureInfo("eol", eol, "identify → capture → fit → verify → write", True, True, "none"),
+        ProcedureInfo("eol", eol, "identify → capture → fit → verify → write", True, True, "none",
+                      ("identify", "capture", "fit", "verify", "write")),
         ProcedureInfo("identify", identify, "read the probe's identity and active calibration",
-                      False, True, "none"),
+                      False, True, "none", ("identify",)),
         ProcedureInfo("capture", _then(identify, capture),
-                      "capture the calibration pose set into captures.csv", True, True, "none"),
+                      "capture the calibration pose set into captures.csv", True, True, "none",
+                      ("identify", "capture")),
         ProcedureInfo("fit", fit, "fit coefficients to the captures of --run (no devices)",
-                      False, False, "required"),
+                      False, False, "required", ("fit",)),
         ProcedureInfo("verify", _verify_again,
                       "verify the coefficients of --run on the validation poses "
                       "(--offline: on its saved validation captures, no devices)",
-                      True, True, "required"),
+                      True, True, "required", ("identify", "verify")),
         ProcedureInfo("write", _then(identify, write),
                       "write the verified coefficients of --run to the probe", False, True,
-                      "required"),
+                      "required", ("identify", "write")),
     )
 }
 
@@ -87,6 +102,25 @@ def get(name: str) -> ProcedureInfo:
     if name not in PROCEDURES:
         raise BadInput(f"unknown procedure {name!r} (expected one of: {', '.join(PROCEDURES)})")
     return PROCEDURES[name]
+
+
+def check_inputs(info: ProcedureInfo, options: RunOptions, store: RecordStore) -> None:
+    """Refuse, before any run is recorded, a rerun whose earlier run (with the runs it came
+    from) lacks what the procedure works on: there is nothing to do."""
+    names = info.inputs(options)
+    if not names or options.parent_run is None:
+        return
+    dirs, run_id, seen = [], options.parent_run, set()
+    while run_id is not None and run_id not in seen:
+        seen.add(run_id)
+        dirs.append(store.find(run_id))
+        run_id = store.load(run_id).get("parent_run")
+    missing = [n for n in names if not any((d / n).exists() for d in dirs)]
+    if missing:
+        raise BadInput(
+            f"run {options.parent_run} (and the runs it came from) has no "
+            f"{' and no '.join(missing)}: nothing to {info.name}"
+        )
 
 
 def execute(
@@ -98,12 +132,15 @@ def execute(
     cancel: threading.Event | None = None,
     on_event: EventSink | None = None,
     on_note: Callable[[str], None] | None = None,
+    prompts: Prompts | None = None,
 ) -> RunResult:
     """Run one procedure as `rig run`, `rig eol` and the daemon do: check the options, open
     the devices it needs (or use the open ``station``, as the daemon does), run and record
     it, write the report. Without an open station, the station lock is held throughout and
     the records are reconciled first (runs a killed process left become ``interrupted``);
-    ``on_note`` hears what that found, a line each."""
+    ``on_note`` hears what that found, a line each. ``prompts`` is where the front end
+    answers the operator prompts; on a simulated bench an answered prompt also runs the
+    bench's fixture action for it."""
     info = get(options.procedure)
     if info.parent == "required" and options.parent_run is None:
         raise BadInput(f"procedure {info.name} works on an earlier run: give --run RUN_ID")
@@ -111,15 +148,20 @@ def execute(
         raise BadInput(f"procedure {info.name} does not take an earlier run (--run)")
     needs_stand, needs_probe = info.devices(options)
     store = RecordStore.of(config)  # with a central store, saves queue the run too
+    check_inputs(info, options, store)
+
+    questions = prompts or Prompts()
 
     def go(
         config: StationConfig, clock: Clock, st: Station | None, procedure: Procedure = info.run
     ) -> RunResult:
+        if st is not None and st.bench is not None:
+            questions.on_answer(st.bench.prompt_answered)
         return runner.run(
             procedure, options, config, clock, store,
             stand=st.stand if st and needs_stand else None,
             probe=st.probe if st and needs_probe else None,
-            cancel=cancel, on_event=on_event, finalize=write_report,
+            cancel=cancel, on_event=on_event, finalize=write_report, prompts=questions,
         )
 
     if station is not None:

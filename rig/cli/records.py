@@ -4,6 +4,7 @@ store's schema up to date (``migrate``)."""
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import signal
 from datetime import UTC, datetime
@@ -244,6 +245,24 @@ def central_record(config: StationConfig, run_id: str) -> tuple[dict[str, Any], 
         record, station, path = found
         checked = check_record(record, f"run {run_id} in the central store")
     return checked, f"{station}:{path}"
+
+
+def central_eol_runs(
+    config: StationConfig, since: str | None, serial_prefix: str | None
+) -> list[tuple[dict[str, Any], dict[str, Any] | None]]:
+    """The line's EOL runs for the trends (as ``RecordStore.eol_runs`` gives the local
+    ones); a record the central store holds damaged is left out, as locally."""
+    from rig.records import central
+
+    settings = central_settings(config)
+    with exits_on_error(), central.connect(settings) as conn:
+        central.check_schema(conn, settings.shown, writing=False)
+        rows = read_central(settings, central.eol_runs, conn, since, serial_prefix)
+    out = []
+    for record, coefficients in rows:
+        with contextlib.suppress(BadInput):
+            out.append((check_record(record, "the central store"), coefficients))
+    return out
 
 
 def read_central(settings: Any, read: Any, *args: Any, **kwargs: Any) -> Any:

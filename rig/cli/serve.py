@@ -119,8 +119,9 @@ def serve(
             say("[yellow]anyone on this machine can start and abort runs: set RIG_TOKEN to "
                 "require a token[/]", err=True)
         server = DaemonServer(
+            # each request in the log only when debugging: at info the station's own lines
             uvicorn.Config(create_app(service, listen_host=host), log_level=log_level,
-                           lifespan="on"),
+                           lifespan="on", access_log=log_level == "debug"),
             service,
         )
         # uvicorn hands SIGTERM on after its shutdown; by then the station is closed and

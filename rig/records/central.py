@@ -521,3 +521,27 @@ def probe_history(conn: psycopg.Connection[Any], serial: str) -> dict[str, Any] 
         runs = cur.fetchall()
     conn.rollback()
     return {**probe, "runs": runs}
+
+
+def eol_runs(
+    conn: psycopg.Connection[Any], since: str | None = None, serial_prefix: str | None = None
+) -> list[tuple[dict[str, Any], dict[str, Any] | None]]:
+    """The line's EOL runs as the trends take them (``rig.records.stats.run_point``):
+    (run.json, coefficients.json or None), oldest first; as ``RecordStore.eol_runs``."""
+    query = (
+        "SELECT r.record, c.document FROM runs r LEFT JOIN coefficients c USING (run_id)"
+        " WHERE r.procedure = 'eol'"
+    )
+    args: list[Any] = []
+    if since is not None:
+        query += " AND r.started_at >= %s::timestamp AT TIME ZONE 'UTC'"
+        args.append(since)
+    if serial_prefix:
+        query += " AND starts_with(r.serial, %s)"
+        args.append(serial_prefix)
+    query += " ORDER BY r.started_at, r.run_id"
+    with conn.cursor() as cur:
+        cur.execute(query, args)
+        rows = cur.fetchall()
+    conn.rollback()
+    return [(record, document) for record, document in rows]
