@@ -111,6 +111,12 @@ def test_runs_are_pushed_and_read_back_whole(tmp_path, pg_url):
     assert {r["run_id"] for r in runs_of_probe} == {
         r.run_id for r in store.list(serial=serial)}
     assert all(r["station"] == "EOL-1" for r in runs_of_probe)
+    # the trends of the line are the same functions over the same runs
+    local_stats = rig("runs", "stats", "--json", "--station", str(f))
+    line_stats = rig("runs", "stats", "--central", "--json", "--station", str(f))
+    assert line_stats.returncode == 0, line_stats.stderr
+    assert json.loads(line_stats.stdout) == json.loads(local_stats.stdout)
+    assert json.loads(line_stats.stdout)["yields"]["runs"] == 12
 
 
 def test_a_changed_run_replaces_its_rows_and_an_older_revision_never_wins(tmp_path, pg_url):
