@@ -6,7 +6,7 @@ from __future__ import annotations
 import typer
 
 from rig import __version__
-from rig.cli import calib, config, devices, probes, records, run, runs, serve, sim
+from rig.cli import calib, config, devices, posesets, probes, records, run, runs, serve, sim
 from rig.cli.common import RigTyper
 
 app = RigTyper(
@@ -42,6 +42,7 @@ app.add_typer(probes.app, name="probes")
 app.add_typer(config.app, name="config")
 app.add_typer(calib.app, name="calib")
 app.add_typer(devices.app, name="devices")
+app.add_typer(posesets.app, name="posesets")
 app.command("sim")(sim.sim)
 app.command("serve")(serve.serve)
 
