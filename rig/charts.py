@@ -277,6 +277,7 @@ def histogram(
     high: float | None,
     bins: int = 20,
     height: int = 220,
+    counted: str = "count",
 ) -> str:
     """How values are distributed against their limits (``low``/``high``, either may be
     open): the axis spans the data and the limits."""
@@ -293,7 +294,7 @@ def histogram(
         counts[min(int((v - lo) / width), bins - 1)] += 1
     f = _Frame((lo, hi), (0, max(counts, default=1) * 1.15 or 1), height)
     out = _open(title, height)
-    out += _axes(f, unit, "units", [(v, _tick_text(v)) for v in nice_ticks(lo, hi, 8)],
+    out += _axes(f, unit, counted, [(v, _tick_text(v)) for v in nice_ticks(lo, hi, 8)],
                  [t for t in nice_ticks(0, f.y1) if t == int(t)])
     for i, c in enumerate(counts):
         if c:

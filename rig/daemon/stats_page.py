@@ -54,15 +54,13 @@ def _ticks(chart: ControlChart) -> list[tuple[float, str]]:
     return [(i, chart.started_at[i][5:16].replace("T", " ")) for i in range(0, n, step)]
 
 
-def control_chart(title: str, chart: ControlChart, limit: float | None = None) -> str:
+def control_chart(title: str, chart: ControlChart) -> str:
     lines = []
     if chart.centre is not None:
         lines.append(HLine(chart.centre, f"centre {chart.centre:.4g}", charts.GREY, ""))
     if chart.ucl is not None and chart.lcl is not None:
         lines += [HLine(chart.ucl, f"UCL {chart.ucl:.4g}", charts.PALETTE[2]),
                   HLine(chart.lcl, f"LCL {chart.lcl:.4g}", charts.PALETTE[2])]
-    if limit is not None:
-        lines.append(HLine(limit, f"limit {limit:g}"))
     flag = None if chart.ucl is None else (chart.lcl, chart.ucl)
     return charts.plot(
         title, [Series(title, list(range(len(chart.values))), list(chart.values), line=True)],
@@ -77,7 +75,9 @@ def _measurement(m: Measurement, values: Sequence[float]) -> str:
     caption = (f"{_esc(m.words)} ({_esc(m.unit)}): n {c.n}, mean {_esc(_g(c.mean))}, "
                f"σ {_esc(_g(c.sd))}, Cp {_cpk(c.cp) if c.cp is not None else '—'}, "
                f"Cpk {_cpk(c.cpk)}")
-    svg = charts.histogram(f"{m.words} ({m.unit})", values, m.unit, c.low, c.high)
+    counted = "runs" if m.chart is not None else "poses"
+    svg = charts.histogram(f"{m.words} ({m.unit})", values, m.unit, c.low, c.high,
+                           counted=counted)
     return f"<figure>{svg}<figcaption>{caption}</figcaption></figure>"
 
 
@@ -128,7 +128,8 @@ def render(
         out.append("</section><h2>Control charts: largest errors</h2><section class=grid>")
         for m in stats.max_errors:
             if m.chart is not None:
-                svg = control_chart(f"{m.words} ({m.unit})", m.chart, m.capability.high)
+                # the control limits only: the spec limit is on the histogram above
+                svg = control_chart(f"{m.words} ({m.unit})", m.chart)
                 out.append(f"<figure>{svg}</figure>")
         out.append("</section>")
     for heading, group in (("Control charts: key coefficients", stats.coefficients),

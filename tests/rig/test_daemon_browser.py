@@ -148,6 +148,8 @@ def test_the_operator_page_runs_an_eol_live_to_pass_and_sigterm_aborts_a_run(dae
             expect(page.locator("#detail")).to_contain_text("/ ±0.1° · TF ")
             expect(page.locator("#instruction")).to_have_text("calibrated: remove the probe")
             expect(page.locator("#start")).to_be_disabled()  # the next probe first
+            expect(page.locator("#tally")).to_contain_text("today: 1 unit · 1 calibrated")
+            expect(page.locator("#tally")).to_contain_text("first-pass yield 100 %")
             first_row = page.locator("#runs tr").first
             expect(first_row).to_contain_text("PASS")
             expect(first_row).to_contain_text("PR-000123")
@@ -211,6 +213,7 @@ def test_a_prompt_is_answered_on_the_page_and_the_trends_page_shows(asking_daemo
             expect(page.locator("#prompt-message")).to_contain_text("Seat the probe")
             button = page.locator("#prompt-choices button", has_text="seated")
             assert button.bounding_box()["height"] >= 60  # pressed with gloves on
+            expect(page.locator("#prompt-text")).not_to_be_visible()  # choices, not typing
             button.click()
             expect(dialog).not_to_be_visible(timeout=15_000)
             expect(page.locator("#detail")).to_contain_text("capture · pose", timeout=15_000)

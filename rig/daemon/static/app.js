@@ -186,11 +186,11 @@ async function loadTally() {
   // today's units (not procedures) and their first-pass yield, from the station's stats
   const response = await fetch(`/api/stats?since=${encodeURIComponent(startOfToday())}`);
   if (!response.ok) return;
-  const st = await response.json();
+  const y = (await response.json()).yields;
   const pct = (x) => x === null ? "—" : `${Math.round(100 * x)} %`;
-  $("tally").textContent = st.units
-    ? `today: ${st.units} unit${st.units === 1 ? "" : "s"} · ${st.passed} passed · ` +
-      `first-pass yield ${pct(st.first_pass_yield)}` : "today: no units yet";
+  $("tally").textContent = y.units
+    ? `today: ${y.units} unit${y.units === 1 ? "" : "s"} · ${y.calibrated} calibrated · ` +
+      `first-pass yield ${pct(y.first_pass_yield)}` : "today: no units yet";
 }
 
 function runningRow(body) {
