@@ -318,7 +318,8 @@ class RunResult:
     error: str | None
 
 
-def _versions() -> dict[str, str]:
+def software_versions() -> dict[str, str]:
+    """What a record (and the central store's station row) says this station runs."""
     versions = {"rig": __version__, "python": platform.python_version()}
     for dist in _VERSIONED:
         with contextlib.suppress(importlib.metadata.PackageNotFoundError):
@@ -383,7 +384,7 @@ def _run(
         },
         "operator": options.requested_by or getpass.getuser(),
         "host": socket.gethostname(),
-        "versions": _versions(),
+        "versions": software_versions(),
         "probe": dict(parent["probe"]) if parent and parent.get("probe") else None,
         "steps": [],
         "summary": {},

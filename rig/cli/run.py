@@ -41,6 +41,7 @@ from rig.errors import BadInput, RigError
 from rig.interrupts import critical, interrupt
 from rig.prompts import Prompts
 from rig.records import validate_run_id
+from rig.records.outbox import spawn_background_sync
 from rig.runner import Event, RunOptions, RunResult
 
 SIM_OPTION = typer.Option(
@@ -248,7 +249,9 @@ def _refusals(procedure: str, as_json: bool) -> Iterator[None]:
             raise
 
 
-def _launch(options: RunOptions, config: StationConfig, sim: bool, as_json: bool) -> None:
+def _launch(
+    options: RunOptions, config: StationConfig, sim: bool, as_json: bool, station: Path | None
+) -> None:
     started = time.monotonic()
     view = None if as_json else ProgressView()
     prompts = Prompts()
@@ -270,6 +273,8 @@ def _launch(options: RunOptions, config: StationConfig, sim: bool, as_json: bool
                 print_json(_result_json(result, wall_s))
             else:
                 _print_result(result, config, wall_s)
+    # the central store gets the run from a process of its own; this one exits at once
+    spawn_background_sync(config, station)
     raise typer.Exit(result.exit_code)
 
 
@@ -371,7 +376,7 @@ def eol(
     options = RunOptions(
         "eol", expected_serial=expected, method=_check_method(method), requested_by=operator
     )
-    _launch(options, config, sim, as_json)
+    _launch(options, config, sim, as_json, station)
 
 
 def run(
@@ -401,7 +406,7 @@ def run(
             offline=offline,
             requested_by=operator,
         )
-    _launch(options, config, sim, as_json)
+    _launch(options, config, sim, as_json, station)
 
 
 def list_procedures(as_json: bool = JSON_OPTION) -> None:

@@ -10,6 +10,7 @@
     POST /api/runs/{id}/prompts/{p} answer the run's question to the operator    (token)
     GET  /api/stats                 trends across units (?since=&serial_prefix=)
     GET  /api/events                server-sent events: the runner's and the daemon's
+    GET  /metrics                   the station in the Prometheus text format
     POST /api/sim/probe             --sim only: insert or remove a simulated probe (token)
     GET  /openapi.json              this API, described
     GET  /                          the operator page
@@ -31,7 +32,13 @@ from typing import Annotated, Any, Literal
 from fastapi import Depends, FastAPI, Header, Query, Request
 from fastapi.encoders import jsonable_encoder
 from fastapi.exceptions import RequestValidationError
-from fastapi.responses import FileResponse, HTMLResponse, JSONResponse, StreamingResponse
+from fastapi.responses import (
+    FileResponse,
+    HTMLResponse,
+    JSONResponse,
+    Response,
+    StreamingResponse,
+)
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from fastapi.staticfiles import StaticFiles
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
@@ -43,6 +50,7 @@ from rig import __version__
 from rig.daemon.auth import token_matches
 from rig.daemon.events import sse_stream
 from rig.daemon.guard import Guard, allowed_hosts
+from rig.daemon.metrics import CONTENT_TYPE as METRICS_CONTENT_TYPE
 from rig.daemon.service import BadRequest, DaemonError, NotFound, StationService, Unauthorized
 from rig.daemon.stats_page import render as render_stats
 from rig.devices import SERIAL_PATTERN
@@ -265,6 +273,11 @@ def create_app(service: StationService, *, listen_host: str | None = None) -> Fa
         return JSONResponse({"detail": _message(errors), "errors": errors}, status_code=422)
 
     # ------------------------------------------------------------------ reading
+
+    @app.get("/metrics", summary="The station in the Prometheus text format",
+             response_class=Response)
+    def metrics() -> Response:
+        return Response(service.metrics.render(), media_type=METRICS_CONTENT_TYPE)
 
     @app.get("/api/status", summary="Station state, probe, devices, current run, last result")
     def status() -> dict[str, Any]:

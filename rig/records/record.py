@@ -74,6 +74,15 @@ class _Wrong(Exception):
     pass
 
 
+def check_record(doc: Any, where: str) -> dict[str, Any]:
+    """``doc`` if it is a run record readers can rely on, else ``BadRecord``."""
+    try:
+        check_run(doc)
+    except _Wrong as exc:
+        raise BadRecord(f"{where}: {exc}") from None
+    return doc
+
+
 def check_run(doc: Any) -> None:
     """Check the fields readers rely on; raises ``_Wrong`` saying which one and why."""
     _check_depth(doc)
@@ -87,7 +96,7 @@ def check_run(doc: Any) -> None:
     _get(doc, "procedure", str)
     if _get(doc, "status", str) not in RUN_STATUSES:
         raise _Wrong(f"status {_show(doc['status'])}, expected one of {', '.join(RUN_STATUSES)}")
-    _get(doc, "started_at", str)
+    _get(doc, "started_at", str)  # ISO 8601 from the runner; the central store insists
     _get(doc, "ended_at", str, optional=True)
     parent = _get(doc, "parent_run", str, optional=True)
     if parent is not None and not RUN_ID_PATTERN.fullmatch(parent):
