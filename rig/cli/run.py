@@ -37,7 +37,7 @@ from rig.cli.common import (
 )
 from rig.config import StationConfig
 from rig.devices import validate_serial
-from rig.errors import BadInput, RigError
+from rig.errors import Aborted, BadInput, RigError
 from rig.interrupts import critical, interrupt
 from rig.prompts import Prompts
 from rig.records import validate_run_id
@@ -237,8 +237,8 @@ def _check_method(method: str | None) -> str | None:
 
 @contextlib.contextmanager
 def _refusals(procedure: str, as_json: bool) -> Iterator[None]:
-    """A request refused before any run began (a bad config or option, a busy station):
-    the error and its exit code — with --json, also one answer object."""
+    """A request refused before any run began (a bad config or option, a busy station),
+    or interrupted then: the error and its exit code — with --json, also one answer."""
     try:
         yield
     except RigError as exc:
@@ -247,32 +247,39 @@ def _refusals(procedure: str, as_json: bool) -> Iterator[None]:
             raise typer.Exit(exc.exit_code) from None
         with exits_on_error():
             raise
+    except KeyboardInterrupt:
+        error = Aborted("interrupted before the run began: nothing was done")
+        if as_json:
+            print_json(_refusal_json(procedure, error) | {"verdict": "aborted"})
+        else:
+            print_error(error)
+        raise typer.Exit(error.exit_code) from None
 
 
 def _launch(
-    options: RunOptions, config: StationConfig, sim: bool, as_json: bool, station: Path | None
+    options: RunOptions, config: StationConfig, sim: bool, as_json: bool, station: Path | None,
+    cancel: threading.Event,
 ) -> None:
     started = time.monotonic()
     view = None if as_json else ProgressView()
     prompts = Prompts()
-    with cancel_on_signals() as cancel:
-        answers = TerminalAnswers(prompts, cancel, view)
-        live = view is not None and err_console.is_terminal
-        progress = view.progress if live else contextlib.nullcontext()  # type: ignore[union-attr]
-        with _refusals(options.procedure, as_json), progress:
-            if view is not None:
-                view.live = live
-            result = procedures.execute(
-                options, config, sim=sim, cancel=cancel, on_event=answers,
-                prompts=prompts, on_note=_print_note,
-            )
-        # the outcome is printed whole: the run is over, an interrupt now changes nothing
-        with critical("printing the outcome", interrupt_after=False):
-            wall_s = time.monotonic() - started
-            if as_json:
-                print_json(_result_json(result, wall_s))
-            else:
-                _print_result(result, config, wall_s)
+    answers = TerminalAnswers(prompts, cancel, view)
+    live = view is not None and err_console.is_terminal
+    progress = view.progress if live else contextlib.nullcontext()  # type: ignore[union-attr]
+    with _refusals(options.procedure, as_json), progress:
+        if view is not None:
+            view.live = live
+        result = procedures.execute(
+            options, config, sim=sim, cancel=cancel, on_event=answers,
+            prompts=prompts, on_note=_print_note,
+        )
+    # the outcome is printed whole: the run is over, an interrupt now changes nothing
+    with critical("printing the outcome", interrupt_after=False):
+        wall_s = time.monotonic() - started
+        if as_json:
+            print_json(_result_json(result, wall_s))
+        else:
+            _print_result(result, config, wall_s)
     # the central store gets the run from a process of its own; this one exits at once
     spawn_background_sync(config, station)
     raise typer.Exit(result.exit_code)
@@ -370,13 +377,14 @@ def eol(
 ) -> None:
     """The whole end-of-line calibration of the probe in the fixture:
     identify → capture → fit → verify → write, recorded with a report."""
-    with _refusals("eol", as_json):
-        config = _with_probe_interface(station_config.load(station), probe)
-        expected = None if serial is None else validate_serial(serial, "--serial")
-    options = RunOptions(
-        "eol", expected_serial=expected, method=_check_method(method), requested_by=operator
-    )
-    _launch(options, config, sim, as_json, station)
+    with cancel_on_signals() as cancel:  # from the start: an attempt is always answered
+        with _refusals("eol", as_json):
+            config = _with_probe_interface(station_config.load(station), probe)
+            expected = None if serial is None else validate_serial(serial, "--serial")
+        options = RunOptions(
+            "eol", expected_serial=expected, method=_check_method(method), requested_by=operator
+        )
+        _launch(options, config, sim, as_json, station, cancel)
 
 
 def run(
@@ -395,18 +403,19 @@ def run(
 ) -> None:
     """Run one procedure alone. fit, verify and write take an earlier run's artifacts
     (--run) and make a new run that names the run it came from."""
-    with _refusals(procedure, as_json):
-        config = _with_probe_interface(station_config.load(station), probe)
-        procedures.get(procedure)
-        options = RunOptions(
-            procedure,
-            expected_serial=None if serial is None else validate_serial(serial, "--serial"),
-            method=_check_method(method),
-            parent_run=None if run_id is None else validate_run_id(run_id),
-            offline=offline,
-            requested_by=operator,
-        )
-    _launch(options, config, sim, as_json, station)
+    with cancel_on_signals() as cancel:  # from the start: an attempt is always answered
+        with _refusals(procedure, as_json):
+            config = _with_probe_interface(station_config.load(station), probe)
+            procedures.get(procedure)
+            options = RunOptions(
+                procedure,
+                expected_serial=None if serial is None else validate_serial(serial, "--serial"),
+                method=_check_method(method),
+                parent_run=None if run_id is None else validate_run_id(run_id),
+                offline=offline,
+                requested_by=operator,
+            )
+        _launch(options, config, sim, as_json, station, cancel)
 
 
 def list_procedures(as_json: bool = JSON_OPTION) -> None:

@@ -451,7 +451,10 @@ def main() -> None:
         root.mkdir(parents=True, exist_ok=True)
         campaign = Campaign(root.resolve(), args.seed)
         for k in range(args.runs):
+            seen = len(campaign.violations)
             campaign.run(k)
+            for v in campaign.violations[seen:]:
+                print(f"violation: {v}", file=sys.stderr, flush=True)
             if (k + 1) % 10 == 0:
                 print(f"{k + 1} runs, {len(campaign.violations)} violations, "
                       f"{time.monotonic() - started:.0f} s", file=sys.stderr, flush=True)

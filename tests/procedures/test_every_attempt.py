@@ -2,6 +2,7 @@
 open (issue 12.5), a verify that errors mid-capture (12.4), a refusal before any run."""
 
 import json
+import signal
 import subprocess
 import sys
 
@@ -74,3 +75,32 @@ def test_the_report_of_an_old_record_with_a_pose_count_renders():
                          "error": {"type": "StandError", "message": "emergency stop"}}],
               "error": {"type": "StandError", "message": "emergency stop"}}
     assert "emergency stop" in report.render(record)
+
+
+def test_an_interrupt_while_rig_loads_is_exit_4_and_a_json_answer(monkeypatch, capsys):
+    import pytest
+
+    from rig import __main__ as entry
+
+    monkeypatch.setattr("sys.argv", ["rig", "eol", "--sim", "--json"])
+    with pytest.raises(SystemExit) as info:
+        entry._interrupted(signal.SIGINT, None)
+    assert info.value.code == 4
+    out = capsys.readouterr()
+    assert json.loads(out.out)["verdict"] == "aborted" and "Traceback" not in out.err
+
+
+def test_an_interrupt_before_the_run_began_is_exit_4_and_a_json_answer(monkeypatch):
+    from typer.testing import CliRunner
+
+    from rig import config
+    from rig.cli import app
+
+    def interrupted(path):
+        raise KeyboardInterrupt  # a second Ctrl-C while the config loads
+
+    monkeypatch.setattr(config, "load", interrupted)
+    r = CliRunner().invoke(app, ["eol", "--sim", "--json"])
+    assert r.exit_code == 4 and "Traceback" not in r.output
+    doc = json.loads(r.stdout)
+    assert doc["verdict"] == "aborted" and doc["run_id"] is None
