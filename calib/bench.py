@@ -23,7 +23,7 @@ from numpy.typing import ArrayLike, NDArray
 from calib import frames, qc
 from calib.errors import CalibrationError
 from calib.fit import METHODS, Nominal, fit
-from calib.refine import RawModel
+from calib.refine import PoseNoise, RawModel, fisher_information
 from calib.synthetic import ACC_COUNTS_PER_G, MAG_COUNTS_PER_UT, ProbeTruth, draw_probe_truth
 
 
@@ -36,6 +36,7 @@ class BenchSettings:
     acc_noise_g: float = 0.2e-3  # per-pose mean, 1σ per axis
     mag_noise_fraction: float = 2e-4  # of the total field, per-pose mean, 1σ per axis
     azimuth_max_inclination_deg: float = 80.0  # TF and AZ scored up to this |inclination|
+    stand_repeatability_deg: float = 0.0  # 1σ per axis and move, simulated and modelled
 
     @property
     def acc_sigma_counts(self) -> float:
@@ -90,10 +91,19 @@ def simulate(
     return acc, mag
 
 
-def _truth_theta(model: RawModel, truth: ProbeTruth, dip_deg: float) -> NDArray:
-    c = truth.coefficients(dip_deg, model.total_field)
+def truth_theta(
+    truth: ProbeTruth,
+    dip_deg: float,
+    total_field_ut: float,
+    azimuth_zero_deg: float = 0.0,
+    inclination_zero_deg: float = 0.0,
+) -> NDArray:
+    """The joint model's parameters (calib.refine) of a probe on a stand with offsets."""
+    c = truth.coefficients(dip_deg, total_field_ut)
     a, m = c.accelerometer, c.magnetometer
-    return model.pack(a.matrix, a.bias, m.matrix, m.bias, dip_deg)
+    return RawModel.pack(
+        a.matrix, a.bias, m.matrix, m.bias, dip_deg, azimuth_zero_deg, inclination_zero_deg
+    )
 
 
 def _angles(theta: NDArray, acc: NDArray, mag: NDArray) -> tuple[NDArray, NDArray]:
@@ -110,30 +120,28 @@ def cramer_rao(
 ) -> tuple[NDArray, NDArray]:
     """Lower bounds of the variance (deg²) of the INC and AZ error at each validation pose.
 
-    The Fisher information of the calibration captures, ``JᵀJ/σ²`` with J the Jacobian of
-    the raw readings with respect to the 24 coefficients and the dip (estimated, as the
-    fits do), inverted and projected onto the gradient of each validation angle.
+    The Fisher information of the calibration captures (calib.refine.fisher_information)
+    about the 24 coefficients, the dip and the stand's two zero offsets (all estimated, as
+    the fits do), inverted and projected onto the gradient of each validation angle.
     """
     p = np.asarray(poses_deg, float)
-    model = RawModel.for_rotations(
-        frames.rotation_matrix(*p.T), settings.total_field_ut, dip_deg=None
+    theta = truth_theta(truth, settings.dip_deg, settings.total_field_ut)
+    noise = PoseNoise.of(
+        len(p), settings.acc_sigma_counts, settings.mag_sigma_counts,
+        settings.stand_repeatability_deg,
     )
-    theta = _truth_theta(model, truth, settings.dip_deg)
-    jac = model.jacobian(theta)
-    n = len(p)
-    jac[: 3 * n] /= settings.acc_sigma_counts
-    jac[3 * n :] /= settings.mag_sigma_counts
-    scale = 1.0 / np.linalg.norm(jac, axis=0)
-    cov = np.linalg.inv((jac * scale).T @ (jac * scale)) * scale[:, None] * scale[None, :]
+    info = fisher_information(p, theta, settings.total_field_ut, noise)
+    scale = 1.0 / np.sqrt(np.diag(info))
+    cov = np.linalg.inv(info * scale[:, None] * scale[None, :]) * scale[:, None] * scale[None, :]
 
     v = np.asarray(validation_deg, float)
     acc, mag = simulate(truth, v, settings.dip_deg, settings.total_field_ut)
-    grads_inc = np.zeros((len(v), model.n_params))
+    grads_inc = np.zeros((len(v), len(theta)))
     grads_az = np.zeros_like(grads_inc)
-    steps = np.full(model.n_params, 1e-3)  # biases, counts
+    steps = np.full(len(theta), 1e-3)  # biases, counts
     steps[0:9] = 1e-6 * np.linalg.norm(theta[0:9])
     steps[12:21] = 1e-6 * np.linalg.norm(theta[12:21])
-    steps[24:] = 1e-6  # dip, rad
+    steps[24:] = 1e-6  # dip and the stand's offsets, rad: the coefficients do not see them
     for j, h in enumerate(steps):
         up, down = theta.copy(), theta.copy()
         up[j] += h

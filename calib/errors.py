@@ -6,9 +6,19 @@ All are ``ValueError`` subclasses (bad input, never a bug), so a caller can catc
 
 from __future__ import annotations
 
+from collections.abc import Mapping
+from typing import Any
+
 
 class CalibrationError(ValueError):
-    """The data cannot support a calibration, or a coefficients document is invalid."""
+    """The data cannot support a calibration, or a coefficients document is invalid.
+
+    ``details``: what the calibrator found, as plain data for a record (e.g. the
+    consistency block of the fit: every inconsistent pose with its cause)."""
+
+    def __init__(self, message: str, details: Mapping[str, Any] | None = None) -> None:
+        super().__init__(message)
+        self.details: Mapping[str, Any] = details or {}
 
 
 class InputDataError(CalibrationError):
@@ -36,7 +46,23 @@ class FieldMismatchError(CalibrationError):
 
 
 class InconsistentPoseError(CalibrationError):
-    """A pose whose readings disagree with the others: it moved, slipped or was disturbed."""
+    """Poses whose readings disagree with the others beyond their noise; ``findings``
+    names each (calib.consistency.PoseFinding): a recapture may cure them."""
+
+    def __init__(
+        self, message: str, findings: tuple = (), details: Mapping[str, Any] | None = None
+    ) -> None:
+        super().__init__(message, details)
+        self.findings = findings
+
+
+class ProbeMovedError(CalibrationError):
+    """The probe turned in its seat part-way through the captures (a change point):
+    no recapture of single poses can cure it."""
+
+
+class MisfitError(CalibrationError):
+    """The captures as a whole do not fit the model within their noise (the χ² gate)."""
 
 
 class FitFailedError(CalibrationError):

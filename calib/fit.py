@@ -1,23 +1,37 @@
 """Captures in, coefficients out: the calibrator's entry point.
 
-``fit(poses_deg, acc_raw, mag_raw, method=...)`` validates the data, runs stage 1 (the
-ellipsoid of each sensor, calib.ellipsoid), then either
+``fit(poses_deg, acc_raw, mag_raw, method=...)`` validates the data and then, whatever
+the method:
 
-- ``"two-stage"`` (default): stage 2, the exact rotation of each sensor against the
-  poses (calib.align), and the joint refinement of all coefficients and the dip by
-  least squares on the raw readings (calib.refine; ``refine=False`` stops after stage 2);
+1. starts the joint model (calib.refine): from stage 1 (the ellipsoid of each sensor,
+   calib.ellipsoid) and stage 2 (the exact rotation of each sensor against the poses,
+   calib.align) when the readings determine the ellipsoids, else directly from the poses
+   (``direct_start``: e.g. toolfaces only at multiples of 90°, which no ellipsoid fit
+   can resolve but the stand's poses do);
+2. refuses a pose set only when the joint problem itself is singular (its whitened,
+   column-equilibrated Jacobian), naming what it cannot determine;
+3. fits all 24 coefficients, the field's direction in the stand's frame (dip and the
+   stand's azimuth zero against magnetic north) and the stand's inclination zero by
+   maximum likelihood, and screens the captures in units of their noise
+   (calib.consistency): every inconsistent pose named with its cause, a probe that
+   turned in its seat part-way, the χ² of the whole fit against its noise;
+4. checks the sensors against their nominal sensitivities (object 0x2100) and the site's
+   reference field: the dip is always estimated, and a given dip or total field is a
+   check with a tolerance, never a constraint;
+
+and returns ``ProbeCoefficients`` from the method asked for:
+
+- ``"two-stage"`` (default): the joint fit's coefficients (``refine=False``: stage 2's,
+  against the poses corrected by the joint fit's stand offsets);
 - ``"paper"``: the seed's small-angle decomposition and minimax angles (calib.paper),
+  against the same corrected poses, refused when its optimiser did not converge or its
+  own residuals at the calibration poses are beyond ``paper_max_error_deg`` (it cannot
+  represent a large misalignment, e.g. a sensor mounted 180° round).
 
-and returns ``ProbeCoefficients`` whose ``fit`` mapping holds the statistics: the
-geometry of the data, residuals, per-pose angle errors at the calibration poses,
-condition numbers, iterations, the coefficients' standard errors and the dip.
-
-The data are refused (a ``calib.errors.CalibrationError``) when they cannot support a
-fit: NaN or saturated readings, too few poses, poses that do not span enough
-orientations for a sensor's ellipsoid, readings that are not on an ellipsoid, a
-left-handed sensor, a pose whose readings disagree with the rest, or a magnetometer that
-disagrees with the reference field (the dip given against the dip the data show, or the
-sensitivity against the nominal one when that is given).
+The ``fit`` mapping holds the statistics: the dip and the stand's offsets with standard
+errors and correlations, the screening, residuals and per-pose errors at the (corrected)
+calibration poses, condition numbers, iterations, the coefficients' standard errors and
+covariance (which calib.uncertainty propagates into the verdict).
 """
 
 from __future__ import annotations
@@ -29,21 +43,41 @@ from typing import Any, Literal
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from calib import align, ellipsoid, frames, paper, qc
+from calib import align, consistency, ellipsoid, frames, paper, qc
 from calib.errors import (
+    DegenerateGeometryError,
     FieldMismatchError,
     FitFailedError,
     InconsistentPoseError,
     InputDataError,
+    LeftHandedSensorError,
+    MisfitError,
+    NotAnEllipsoidError,
+    ProbeMovedError,
 )
 from calib.inputs import INTEGER16_LIMIT, Observations, observations
 from calib.model import ProbeCoefficients, ReferenceField, SensorCalibration
-from calib.refine import ACC_PARAMS, DIP_PARAM, MAG_PARAMS, RawModel
-from calib.refine import refine as refine_joint
+from calib.refine import (
+    ACC_PARAMS,
+    AZIMUTH_ZERO_PARAM,
+    DIP_PARAM,
+    INCLINATION_ZERO_PARAM,
+    MAG_PARAMS,
+    N_PARAMS,
+    PARAMETER_NAMES,
+    PoseNoise,
+    RawModel,
+    direct_start,
+    whitening,
+)
 
 METHODS = ("two-stage", "paper")
 SENSORS = ("accelerometer", "magnetometer")
 Method = Literal["two-stage", "paper"]
+# The joint problem is singular when its whitened, column-equilibrated Jacobian has a
+# condition number above this: a well spread pose set scores 2–5, a degenerate one 1e15.
+MAX_CONDITION_NUMBER = 1e6
+MIN_DIRECTION_SPREAD = 1e-3  # of the ideal vectors' covariance (1/3 when spread evenly)
 
 
 @dataclass(frozen=True)
@@ -51,12 +85,15 @@ class Tolerances:
     """When the calibrator refuses data rather than fit it."""
 
     saturation_counts: float = INTEGER16_LIMIT  # |raw| at or above: saturated
-    # A pose whose calibrated vector is farther than this from its reference (arc, or the
-    # same fraction of the magnitude) did not see what the others saw.
-    max_pose_residual_deg: float = 0.5
-    dip_tolerance_deg: float = 1.0  # given dip against the dip the data show
-    sensitivity_tolerance: float = 0.10  # fitted against nominal sensitivity (fraction)
+    false_alarm_probability: float = consistency.DEFAULT_FALSE_ALARM  # of each test
+    stand_repeatability_deg: float = 0.003  # 1σ of each axis' true angle per move
+    dip_tolerance_deg: float = 0.25  # the estimated dip against a given reference dip
+    # the total field the magnetometer shows through its nominal sensitivity, against a
+    # given reference total field (fraction): the probe type's sensitivity spread
+    total_field_tolerance_fraction: float = 0.10
+    sensitivity_tolerance: float = 0.10  # the accelerometer against its nominal (fraction)
     azimuth_max_inclination_deg: float = 80.0  # for reporting and the paper's objective
+    paper_max_error_deg: float = 1.0  # the paper's own INC and AZ error at its poses
 
 
 @dataclass(frozen=True)
@@ -65,6 +102,14 @@ class Nominal:
 
     acc_counts_per_g: float | None = None
     mag_counts_per_ut: float | None = None
+
+
+@dataclass(frozen=True)
+class StandOffsets:
+    """The stand's zero offsets, when known (e.g. from qualification): held, not fitted."""
+
+    azimuth_zero_deg: float = 0.0
+    inclination_zero_deg: float = 0.0
 
 
 def _sigma(values: ArrayLike | None, n: int, name: str) -> NDArray | None:
@@ -88,6 +133,9 @@ def fit(
     pose_ids: Sequence[str] | None = None,
     acc_sigma_counts: ArrayLike | None = None,
     mag_sigma_counts: ArrayLike | None = None,
+    order: Sequence[int] | None = None,
+    exclude: Sequence[str] = (),
+    stand_offsets: StandOffsets | None = None,
     refine: bool = True,
     nominal: Nominal = Nominal(),
     tolerances: Tolerances = Tolerances(),
@@ -96,8 +144,11 @@ def fit(
 
     ``poses_deg`` (n, 3): the stand's read-back azimuth, inclination, toolface;
     ``acc_raw``, ``mag_raw`` (n, 3): mean raw counts per pose; ``*_sigma_counts``: the
-    standard error of each mean (sample std / √samples), to weight the refinement.
-    ``dip_deg`` None: estimated; ``total_field_ut`` None: the field is normalised to 1.
+    standard error of each mean (sample std / √samples); without both, the noise is
+    estimated from the residuals. ``dip_deg``: the site's reference dip, checked against
+    the estimate; ``total_field_ut`` None: the field is normalised to 1. ``order``: the
+    rows in capture order (default: as given), for the change-point test; ``exclude``:
+    pose ids left out; ``stand_offsets``: held at these values instead of fitted.
     """
     if method not in METHODS:
         raise InputDataError(f"method: expected one of {', '.join(METHODS)}, got {method!r}")
@@ -109,185 +160,474 @@ def fit(
     n = len(obs)
     sig_a = _sigma(acc_sigma_counts, n, "accelerometer standard errors")
     sig_m = _sigma(mag_sigma_counts, n, "magnetometer standard errors")
+    rank = _capture_order(order, n)
+    keep = _kept_rows(obs, exclude)
+    if len(keep) < n:
+        obs = Observations(
+            tuple(obs.pose_ids[i] for i in keep), obs.poses_deg[keep], obs.acc[keep], obs.mag[keep]
+        )
+        sig_a = None if sig_a is None else sig_a[keep]
+        sig_m = None if sig_m is None else sig_m[keep]
+        rank = rank[keep]
+        n = len(keep)
+    capture_order = np.argsort(rank, kind="stable")
     total = 1.0 if total_field_ut is None else float(total_field_ut)
 
-    s1 = _stage1(obs, total, total_field_ut is not None, nominal, tolerances)
+    start = _start(obs, total)
+    joint = _joint(obs, start, total, sig_a, sig_m, capture_order, stand_offsets, tolerances)
+    th = joint.theta
+    s_a, b_a = th[0:9].reshape(3, 3), th[9:12]
+    s_m, b_m = th[12:21].reshape(3, 3), th[21:24]
+    for sensor, s in (("accelerometer", s_a), ("magnetometer", s_m)):
+        if np.linalg.det(s) < 0:
+            raise LeftHandedSensorError(
+                f"{sensor}: the axes form a left-handed triad (a reflection fits the poses, "
+                "no rotation does): an axis is wired or mounted inverted"
+            )
+    field_block = _check_field(s_a, s_m, joint, dip_deg, total_field_ut, nominal, tolerances)
+    corrected = obs.poses_deg + np.array(
+        [np.degrees(th[AZIMUTH_ZERO_PARAM]), np.degrees(th[INCLINATION_ZERO_PARAM]), 0.0]
+    )
+    dip = float(np.degrees(th[DIP_PARAM]))
+    stats: dict[str, Any] = {"method": method, "poses": n, "excluded": list(exclude)}
     if method == "paper":
-        r = _paper(s1, dip_deg, tolerances)
-    else:
-        r = _two_stage(s1, dip_deg, refine, sig_a, sig_m, tolerances)
+        s_a, b_a, s_m, b_m, stats["paper"] = _paper(obs, corrected, start, total, tolerances)
+    elif not refine:
+        s_a, b_a, s_m, b_m, stats["stage2"] = _stage2_corrected(obs, corrected, start, total)
+    stats["refined"] = method == "two-stage" and refine
+    if start.ellipsoids is not None:
+        stats["geometry"] = {
+            k: _geometry(e) for k, e in zip(SENSORS, start.ellipsoids, strict=True)
+        }
+    stats["start"] = start.kind
+    stats.update(joint.stats)
+    stats["dip"] = field_block.pop("dip")
+    stats["field"] = field_block
 
-    acc = SensorCalibration(r.s_a, r.b_a, "g")
-    mag = SensorCalibration(r.s_m, r.b_m, "uT" if total_field_ut is not None else "normalised")
+    acc = SensorCalibration(s_a, b_a, "g")
+    mag = SensorCalibration(s_m, b_m, "uT" if total_field_ut is not None else "normalised")
+    rotations = frames.rotation_matrix(*corrected.T)
     errors = qc.pose_errors(
         acc.apply(obs.acc),
         mag.apply(obs.mag),
-        s1.rotations,
-        r.dip_deg,
+        rotations,
+        dip,
         total,
         qc.Limits(azimuth_max_inclination_deg=tolerances.azimuth_max_inclination_deg),
     )
-    stats: dict[str, Any] = {"method": method, "poses": n, **r.stats}
-    stats["dip"] = r.dip
-    stats["geometry"] = {
-        "accelerometer": _geometry(s1.acc),
-        "magnetometer": _geometry(s1.mag),
-    }
     stats["residuals"] = _residual_summary(errors, total)
     stats["per_pose"] = {
         "pose": list(obs.pose_ids),
         "inc_err_deg": errors.inc_err_deg,
         "tf_err_deg": errors.tf_err_deg,
         "az_err_deg": errors.az_err_deg,
+        "consistency_sigma": joint.pose_sigma,
     }
+    if not stats["refined"]:  # the joint fit's covariance is not that of these numbers
+        stats.pop("covariance")
+        stats.pop("standard_errors")
     return ProbeCoefficients(
         accelerometer=acc,
         magnetometer=mag,
-        reference=ReferenceField(r.dip_deg, total_field_ut),
+        reference=ReferenceField(dip, total_field_ut),
         method=method,
         serial=serial,
         fit=stats,
     )
 
 
+def _capture_order(order: Sequence[int] | None, n: int) -> NDArray:
+    """Each row's rank in capture order."""
+    if order is None:
+        return np.arange(n)
+    o = np.asarray(order)
+    if o.shape != (n,) or sorted(o.tolist()) != list(range(n)):
+        raise InputDataError(f"capture order: expected a permutation of the {n} rows")
+    rank = np.empty(n, int)
+    rank[o] = np.arange(n)
+    return rank
+
+
+def _kept_rows(obs: Observations, exclude: Sequence[str]) -> NDArray:
+    unknown = [p for p in exclude if p not in obs.pose_ids]
+    if unknown:
+        raise InputDataError(
+            f"exclude: no pose {', '.join(repr(p) for p in unknown)} in the captures"
+        )
+    return np.array([i for i, p in enumerate(obs.pose_ids) if p not in set(exclude)], int)
+
+
+# ---------------------------------------------------------------- the start
+
+
 @dataclass(frozen=True, eq=False)
-class _Stage1:
-    obs: Observations
-    acc: ellipsoid.Ellipsoid
-    mag: ellipsoid.Ellipsoid
-    s0_acc: NDArray  # |S₀·(raw − b)| = 1 g
-    s0_mag: NDArray  # |S₀·(raw − b)| = total field
-    total: float
-    rotations: NDArray  # (n, 3, 3) of the poses
+class _Start:
+    theta: NDArray  # (27) the joint model's start
+    kind: str  # "stages" or "direct"
+    ellipsoids: tuple[ellipsoid.Ellipsoid, ellipsoid.Ellipsoid] | None
+    ellipsoid_problem: str | None  # why there are none
 
 
-def _stage1(
-    obs: Observations, total: float, field_known: bool, nominal: Nominal, tol: Tolerances
-) -> _Stage1:
-    acc = ellipsoid.fit_ellipsoid(obs.acc, "accelerometer")
-    mag = ellipsoid.fit_ellipsoid(obs.mag, "magnetometer")
-    for name, ell, raw in (("accelerometer", acc, obs.acc), ("magnetometer", mag, obs.mag)):
-        _check_radial(obs, name, ell.radial_residuals(raw), tol)
-    s0_acc, s0_mag = acc.sphere_map(1.0), mag.sphere_map(total)
-    _check_sensitivity("accelerometer", s0_acc, nominal.acc_counts_per_g, "g", tol)
-    if field_known:
-        _check_sensitivity("magnetometer", s0_mag, nominal.mag_counts_per_ut, "µT", tol)
-    return _Stage1(obs, acc, mag, s0_acc, s0_mag, total, obs.rotations())
+def _start(obs: Observations, total: float) -> _Start:
+    try:
+        ells = (
+            ellipsoid.fit_ellipsoid(obs.acc, "accelerometer"),
+            ellipsoid.fit_ellipsoid(obs.mag, "magnetometer"),
+        )
+    except (DegenerateGeometryError, NotAnEllipsoidError) as exc:
+        try:
+            theta = direct_start(obs.poses_deg, obs.acc, obs.mag, total)
+        except np.linalg.LinAlgError:
+            raise _degenerate(obs, total, None) from None
+        return _Start(theta, "direct", None, str(exc))
+    s = _stage2(obs, obs.poses_deg, ells, total)
+    return _Start(RawModel.pack(*s[:4], s[4]), "stages", ells, None)
 
 
-@dataclass(frozen=True, eq=False)
-class _Result:
-    s_a: NDArray
-    b_a: NDArray
-    s_m: NDArray
-    b_m: NDArray
-    dip_deg: float
-    dip: dict[str, Any]  # the fit block's "dip"
-    stats: dict[str, Any]  # the method's own entries of the fit block
-
-
-def _dip_block(value: float, given: float | None, from_data: float) -> dict[str, Any]:
-    source = "given" if given is not None else "estimated"
-    return {"value_deg": value, "source": source, "from_data_deg": from_data}
-
-
-def _paper(s1: _Stage1, dip_deg: float | None, tol: Tolerances) -> _Result:
-    obs, r = s1.obs, s1.rotations
-    p = paper.fit_paper(
-        s1.acc,
-        s1.mag,
-        obs.acc,
-        obs.mag,
-        r[:, 2, :],
-        r[:, 0, :],
-        s1.total,
-        tol.azimuth_max_inclination_deg,
-    )
-    b_a, b_m = s1.acc.center, s1.mag.center
-    data_dip = float(np.median(_dip(obs, p.acc_matrix, b_a, p.mag_matrix, b_m)))
-    _check_dip(dip_deg, data_dip, tol)
-    dip = data_dip if dip_deg is None else float(dip_deg)
+def _stage2(
+    obs: Observations, poses_deg: NDArray, ells: tuple, total: float
+) -> tuple[NDArray, NDArray, NDArray, NDArray, float, dict]:
+    """Stage 2 on stage 1: each sensor's rotation against these poses (and the dip)."""
+    acc_e, mag_e = ells
+    rotations = frames.rotation_matrix(*poses_deg.T)
+    s0_acc, s0_mag = acc_e.sphere_map(1.0), mag_e.sphere_map(total)
+    b_a, b_m = acc_e.center, mag_e.center
+    acc_align = align.align_accelerometer((obs.acc - b_a) @ s0_acc.T, rotations[:, 2, :])
+    s_a = acc_align.rotation @ s0_acc
+    g_cal = (obs.acc - b_a) @ s_a.T
+    u_m = (obs.mag - b_m) @ (s0_mag / total).T
+    mag_align = align.align_magnetometer(u_m, g_cal, rotations, None)
+    s_m = mag_align.rotation @ s0_mag
     stats = {
-        "paper": {
-            sensor: {
-                "k": list(shape.k),
-                "alpha_beta_gamma_deg": list(np.degrees([shape.alpha, shape.beta, shape.gamma])),
-                "phi_theta_delta_deg": list(np.degrees(mm.angles_rad)),
-                "minimax_max_error_deg": mm.max_error_deg,
-                "objective": objective,
-                "iterations": mm.iterations,
-                "converged": mm.converged,
-            }
-            for sensor, shape, mm, objective in (
-                ("accelerometer", p.acc_shape, p.acc_minimax, "inclination"),
-                ("magnetometer", p.mag_shape, p.mag_minimax, "azimuth"),
-            )
-        }
+        sensor: {"iterations": a.iterations, "rms_residual_deg": a.rms_residual_deg}
+        for sensor, a in (("accelerometer", acc_align), ("magnetometer", mag_align))
     }
-    return _Result(
-        p.acc_matrix, b_a, p.mag_matrix, b_m, dip, _dip_block(dip, dip_deg, data_dip), stats
-    )
+    return s_a, b_a, s_m, b_m, float(mag_align.dip_deg), stats
 
 
-def _two_stage(
-    s1: _Stage1,
-    dip_deg: float | None,
-    refine: bool,
+def _stage2_corrected(
+    obs: Observations, corrected: NDArray, start: _Start, total: float
+) -> tuple[NDArray, NDArray, NDArray, NDArray, dict]:
+    if start.ellipsoids is None:
+        raise DegenerateGeometryError(
+            f"stage 2 alone needs each sensor's ellipsoid, and {start.ellipsoid_problem}; "
+            "fit with the joint refinement instead"
+        )
+    s_a, b_a, s_m, b_m, _, stats = _stage2(obs, corrected, start.ellipsoids, total)
+    return s_a, b_a, s_m, b_m, stats
+
+
+# ---------------------------------------------------------------- the joint fit
+
+
+@dataclass(frozen=True, eq=False)
+class _Joint:
+    theta: NDArray
+    dip_se_deg: float
+    stats: dict[str, Any]
+    pose_sigma: list[float | None]
+    screening: consistency.Screening
+
+
+def _joint(
+    obs: Observations,
+    start: _Start,
+    total: float,
     sig_a: NDArray | None,
     sig_m: NDArray | None,
+    capture_order: NDArray,
+    offsets: StandOffsets | None,
     tol: Tolerances,
-) -> _Result:
-    obs, rotations = s1.obs, s1.rotations
-    b_a, b_m = s1.acc.center, s1.mag.center
-    acc_align = align.align_accelerometer((obs.acc - b_a) @ s1.s0_acc.T, rotations[:, 2, :])
-    s_a = acc_align.rotation @ s1.s0_acc
-    g_cal = (obs.acc - b_a) @ s_a.T
-    u_m = (obs.mag - b_m) @ (s1.s0_mag / s1.total).T
-    free = align.align_magnetometer(u_m, g_cal, rotations, None)  # the dip the data show
-    _check_dip(dip_deg, free.dip_deg, tol)
-    mag_align = (
-        free if dip_deg is None else align.align_magnetometer(u_m, g_cal, rotations, dip_deg)
+) -> _Joint:
+    n = len(obs)
+    model = RawModel.for_poses(obs.poses_deg, total)
+    observed = np.hstack([obs.acc, obs.mag])
+    theta0 = start.theta.copy()
+    free = np.ones(N_PARAMS, bool)
+    if offsets is not None:
+        free[[AZIMUTH_ZERO_PARAM, INCLINATION_ZERO_PARAM]] = False
+        theta0[AZIMUTH_ZERO_PARAM] = np.radians(offsets.azimuth_zero_deg)
+        theta0[INCLINATION_ZERO_PARAM] = np.radians(offsets.inclination_zero_deg)
+    noise_known = sig_a is not None and sig_m is not None
+    noise = (
+        PoseNoise.of(n, sig_a, sig_m, tol.stand_repeatability_deg) if noise_known else None
     )
-    s_m = mag_align.rotation @ s1.s0_mag
-    dip = mag_align.dip_deg
-    dip_block = _dip_block(dip, dip_deg, free.dip_deg)
-    stats: dict[str, Any] = {
-        "stage2": {
-            sensor: {"iterations": a.iterations, "rms_residual_deg": a.rms_residual_deg}
-            for sensor, a in (("accelerometer", acc_align), ("magnetometer", mag_align))
-        },
-        "refined": refine,
-    }
-    if refine:
-        model = RawModel.for_rotations(rotations, s1.total, dip_deg)
-        ref = refine_joint(
-            model, model.pack(s_a, b_a, s_m, b_m, dip), obs.acc, obs.mag, sig_a, sig_m
+    _check_identifiable(obs, model, theta0, free, total)
+    s = consistency.screen(
+        model,
+        theta0,
+        observed,
+        obs.pose_ids,
+        noise,
+        free,
+        order=capture_order,
+        false_alarm=tol.false_alarm_probability,
+    )
+    details = {"consistency": s.to_dict()}
+    if s.change_point is not None:
+        raise ProbeMovedError(s.change_point.message, details)
+    if s.findings:
+        if len(s.findings) >= max(1, n // 4):
+            names = ", ".join(f.pose for f in s.findings)
+            raise InconsistentPoseError(
+                f"{len(s.findings)} of {n} poses disagree with the others ({names}): too "
+                "many to trust the rest — check that the probe sits firmly in its mount and "
+                "that nothing magnetic is near the stand, then calibrate it again",
+                s.findings,
+                details,
+            )
+        raise InconsistentPoseError(" ".join(f.message for f in s.findings), s.findings, details)
+    r = s.refinement
+    if not s.chi2_passed:
+        raise MisfitError(
+            f"the captures as a whole do not fit within their noise (χ² {r.chi2:.0f} for "
+            f"{r.dof} degrees of freedom, limit {s.chi2_limit:.0f} at a false-alarm "
+            f"probability of {s.false_alarm:g}): the probe is noisier than its std columns "
+            "say, the stand repeats worse than the configured stand_repeatability_deg, or "
+            "the probe drifted during the captures; check the stand and the probe's warm-up",
+            details,
         )
-        t = ref.theta
-        s_a, b_a = t[0:9].reshape(3, 3), t[9:12]
-        s_m, b_m = t[12:21].reshape(3, 3), t[21:24]
-        se = ref.standard_errors()
-        if dip_deg is None:
-            dip = float(np.degrees(t[DIP_PARAM]))
-            if not -90.0 < dip < 90.0:
-                raise FitFailedError(
-                    f"joint refinement: the dip went to {dip:.1f}°, outside −90° … 90°; "
-                    "the magnetometer data do not fit a field of any dip"
-                )
-            dip_block.update(value_deg=dip, se_deg=float(np.degrees(se[DIP_PARAM])))
-        stats["refinement"] = {
-            "iterations": ref.iterations,
-            "condition_number": ref.condition_number,
-            "reduced_chi2": dict(zip(SENSORS, ref.reduced_chi2, strict=True)),
-            "rms_residual_counts": dict(zip(SENSORS, ref.rms_residual_counts, strict=True)),
+    pose_sigma = [
+        None if not np.isfinite(t) else consistency.sigmas(t, 6)
+        for t in consistency.deletion_statistics(r)
+    ]
+    se = r.standard_errors()
+    stats: dict[str, Any] = {
+        "consistency": details["consistency"],
+        "stand": _stand_block(r.theta, r.covariance, offsets is None),
+        "refinement": {
+            "iterations": r.iterations,
+            "condition_number": r.condition_number,
+            "chi2": r.chi2,
+            "dof": r.dof,
+            "reduced_chi2": dict(zip(SENSORS, r.reduced_chi2, strict=True)),
+            "rms_residual_counts": dict(zip(SENSORS, r.rms_residual_counts, strict=True)),
             "weighted": {"accelerometer": sig_a is not None, "magnetometer": sig_m is not None},
-        }
-        stats["standard_errors"] = {
+        },
+        "standard_errors": {
             "accelerometer": _se_block(se[ACC_PARAMS]),
             "magnetometer": _se_block(se[MAG_PARAMS]),
+        },
+        "covariance": {
+            "parameters": [PARAMETER_NAMES[i] for i in np.flatnonzero(r.free[:N_PARAMS])],
+            "matrix": r.covariance[np.ix_(r.free[:N_PARAMS], r.free[:N_PARAMS])],
+            "units": "counts, and radians for the angles",
+        },
+    }
+    return _Joint(r.theta[:N_PARAMS], float(np.degrees(se[DIP_PARAM])), stats, pose_sigma, s)
+
+
+def _stand_block(theta: NDArray, cov: NDArray, estimated: bool) -> dict[str, Any]:
+    se = np.sqrt(np.diag(cov))
+    block: dict[str, Any] = {"estimated": estimated}
+    offsets = (("azimuth_zero", AZIMUTH_ZERO_PARAM), ("inclination_zero", INCLINATION_ZERO_PARAM))
+    for key, k in offsets:
+        block[f"{key}_deg"] = float(np.degrees(theta[k]))
+        block[f"{key}_se_deg"] = float(np.degrees(se[k])) if estimated else None
+    if estimated:
+        unit = np.where(se > 0, se, 1.0)
+        corr = cov / np.outer(unit, unit)
+        a, i, d = AZIMUTH_ZERO_PARAM, INCLINATION_ZERO_PARAM, DIP_PARAM
+        block["correlation"] = {
+            "azimuth_zero_inclination_zero": float(corr[a, i]),
+            "azimuth_zero_dip": float(corr[a, d]),
+            "inclination_zero_dip": float(corr[i, d]),
         }
-    _check_residuals(obs, s_a, b_a, s_m, b_m, s1.total, dip, rotations, tol)
-    return _Result(s_a, b_a, s_m, b_m, dip, dip_block, stats)
+        for key, k in offsets:
+            c = np.abs(corr[k, :24])
+            j = int(np.argmax(c))
+            block["correlation"][f"{key}_max_coefficient"] = {
+                "parameter": PARAMETER_NAMES[j], "correlation": float(corr[k, j])
+            }
+    return block
+
+
+_GROUPS = (
+    (ACC_PARAMS, "the accelerometer's calibration"),
+    (MAG_PARAMS, "the magnetometer's calibration"),
+    (slice(DIP_PARAM, DIP_PARAM + 1), "the dip"),
+    (slice(AZIMUTH_ZERO_PARAM, AZIMUTH_ZERO_PARAM + 1), "the stand's azimuth zero"),
+    (slice(INCLINATION_ZERO_PARAM, INCLINATION_ZERO_PARAM + 1), "the stand's inclination zero"),
+)
+
+
+def _check_identifiable(
+    obs: Observations, model: RawModel, theta: NDArray, free: NDArray, total: float
+) -> None:
+    """Refuse a pose set for which the joint problem is singular, naming what it cannot
+    determine (the parameters of its null space) and what the poses lack."""
+    n = len(obs)
+    jac = model.jacobian(theta)[:, :, free]
+    white = whitening(model.covariance(theta, PoseNoise.of(n, 1.0, 1.0)))
+    j = np.einsum("nij,njp->nip", white, jac).reshape(6 * n, -1)
+    norms = np.linalg.norm(j, axis=0)
+    _, sv, vt = np.linalg.svd(j / np.where(norms > 0, norms, 1.0), full_matrices=False)
+    null = np.flatnonzero(sv < sv[0] / MAX_CONDITION_NUMBER)
+    if not len(null) and np.all(norms > 0):
+        return
+    weight = np.zeros(N_PARAMS)
+    weight[free] = np.max(np.abs(vt[null]), axis=0) if len(null) else 0.0
+    weight[np.flatnonzero(free)[norms == 0]] = 1.0
+    names = [words for group, words in _GROUPS if np.max(weight[group]) > 0.1]
+    raise _degenerate(obs, total, " and ".join(names) or "the calibration")
+
+
+def _degenerate(obs: Observations, total: float, what: str | None) -> DegenerateGeometryError:
+    """The refusal of a singular pose set: ``what`` it cannot determine (None: the sensor
+    whose ideal vectors do not spread) and what the poses lack."""
+    model = RawModel.for_poses(obs.poses_deg, total)
+    g, b = model.vectors(RawModel.pack(np.eye(3), np.zeros(3), np.eye(3), np.zeros(3), 60.0))
+    if what is None:
+        what = (
+            "the accelerometer's calibration"
+            if _spread(g) < MIN_DIRECTION_SPREAD
+            else "the magnetometer's calibration"
+        )
+    if _spread(g) < MIN_DIRECTION_SPREAD:
+        hint = (
+            "the poses turn gravity through one plane of the probe only (e.g. all at one "
+            "toolface, one inclination, or toolfaces 180° apart): add poses at other "
+            "toolfaces and inclinations"
+        )
+    elif _spread(b) < MIN_DIRECTION_SPREAD:
+        hint = (
+            "the poses turn the magnetic field through one plane of the probe only: add "
+            "poses at other azimuths"
+        )
+    else:
+        hint = "add poses at other azimuths, inclinations and toolfaces"
+    return DegenerateGeometryError(f"the poses do not determine {what}: {hint}")
+
+
+def _spread(v: NDArray) -> float:
+    eig = np.linalg.eigvalsh(np.cov(v, rowvar=False, bias=True))
+    return float(eig[0] / max(eig[-1], 1e-300))
+
+
+# ---------------------------------------------------------------- checks
+
+
+def _check_field(
+    s_a: NDArray,
+    s_m: NDArray,
+    joint: _Joint,
+    dip_ref: float | None,
+    total_ref: float | None,
+    nominal: Nominal,
+    tol: Tolerances,
+) -> dict[str, Any]:
+    """The sensors against their nominal sensitivity and the field against the site's
+    reference: the dip estimated against a given dip, the total field the magnetometer
+    shows through its nominal sensitivity against a given total field."""
+    k_acc = _counts_per_unit(s_a)
+    if nominal.acc_counts_per_g is not None:
+        ratio = k_acc / nominal.acc_counts_per_g
+        if abs(ratio - 1.0) > tol.sensitivity_tolerance:
+            raise FieldMismatchError(
+                f"accelerometer: the readings give {k_acc:.1f} counts/g against the nominal "
+                f"{nominal.acc_counts_per_g:g} ({100 * (ratio - 1):+.1f} %, tolerance "
+                f"±{100 * tol.sensitivity_tolerance:g} %): the sensor is not the nominal type "
+                "or is faulty"
+            )
+    dip = float(np.degrees(joint.theta[DIP_PARAM]))
+    if not -90.0 < dip < 90.0:
+        raise FitFailedError(
+            f"the dip went to {dip:.1f}°, outside −90° … 90°: the magnetometer data do not "
+            "fit a field of any dip"
+        )
+    if dip_ref is not None and abs(dip - dip_ref) > tol.dip_tolerance_deg:
+        raise FieldMismatchError(
+            f"magnetometer: the data show a dip of {dip:.2f}° but the reference dip is "
+            f"{dip_ref:.2f}° (tolerance ±{tol.dip_tolerance_deg:g}°): the reference field is "
+            "wrong for this site, or the field at the stand is disturbed"
+        )
+    k_mag = _counts_per_unit(s_m)  # per µT when the total field is given, else per unit field
+    shown = None
+    if nominal.mag_counts_per_ut is not None:
+        shown = k_mag * (total_ref or 1.0) / nominal.mag_counts_per_ut
+        off = None if total_ref is None else shown / total_ref - 1.0
+        if off is not None and abs(off) > tol.total_field_tolerance_fraction:
+            raise FieldMismatchError(
+                f"magnetometer: through its nominal sensitivity ({nominal.mag_counts_per_ut:g} "
+                f"counts/µT) the probe sees a total field of {shown:.1f} µT but the reference "
+                f"total field is {total_ref:g} µT ({100 * off:+.1f} %, "
+                f"tolerance ±{100 * tol.total_field_tolerance_fraction:g} %): the reference "
+                "field is wrong for this site, or the field at the stand is disturbed, or the "
+                "magnetometer is not the nominal type"
+            )
+    return {
+        "dip": {
+            "value_deg": dip,
+            "se_deg": joint.dip_se_deg,
+            "source": "estimated",
+            "reference_deg": dip_ref,
+            "difference_deg": None if dip_ref is None else dip - dip_ref,
+            "tolerance_deg": tol.dip_tolerance_deg,
+        },
+        "total_field_ut": total_ref,
+        "from_nominal_sensitivity_ut": shown,
+        "tolerance_fraction": tol.total_field_tolerance_fraction,
+        "accelerometer_counts_per_g": k_acc,
+        "magnetometer_counts_per_unit": k_mag,
+    }
+
+
+def _counts_per_unit(s: NDArray) -> float:
+    return float(np.cbrt(abs(np.linalg.det(np.linalg.inv(s)))))
+
+
+# ---------------------------------------------------------------- the paper's method
+
+
+def _paper(
+    obs: Observations, corrected: NDArray, start: _Start, total: float, tol: Tolerances
+) -> tuple[NDArray, NDArray, NDArray, NDArray, dict]:
+    if start.ellipsoids is None:
+        raise DegenerateGeometryError(
+            f"the paper's method needs each sensor's ellipsoid, and {start.ellipsoid_problem}; "
+            "use the two-stage method"
+        )
+    acc_e, mag_e = start.ellipsoids
+    r = frames.rotation_matrix(*corrected.T)
+    p = paper.fit_paper(
+        acc_e, mag_e, obs.acc, obs.mag, r[:, 2, :], r[:, 0, :], total,
+        tol.azimuth_max_inclination_deg,
+    )
+    for sensor, mm, what in (
+        ("accelerometer", p.acc_minimax, "inclination"),
+        ("magnetometer", p.mag_minimax, "azimuth"),
+    ):
+        if not mm.converged:
+            raise FitFailedError(
+                f"{sensor}: the paper's minimax optimiser did not converge (its largest "
+                f"{what} error {mm.max_error_deg:.2f}°); use the two-stage method"
+            )
+        if mm.max_error_deg > tol.paper_max_error_deg:
+            raise FitFailedError(
+                f"{sensor}: the paper's method leaves a {what} error of "
+                f"{mm.max_error_deg:.2f}° at its own calibration poses (limit "
+                f"{tol.paper_max_error_deg:g}°): its small-angle model cannot represent this "
+                "sensor's misalignment (mounted rotated?); use the two-stage method"
+            )
+    stats = {
+        sensor: {
+            "k": list(shape.k),
+            "alpha_beta_gamma_deg": list(np.degrees([shape.alpha, shape.beta, shape.gamma])),
+            "phi_theta_delta_deg": list(np.degrees(mm.angles_rad)),
+            "minimax_max_error_deg": mm.max_error_deg,
+            "objective": objective,
+            "iterations": mm.iterations,
+            "converged": mm.converged,
+        }
+        for sensor, shape, mm, objective in (
+            ("accelerometer", p.acc_shape, p.acc_minimax, "inclination"),
+            ("magnetometer", p.mag_shape, p.mag_minimax, "azimuth"),
+        )
+    }
+    return p.acc_matrix, acc_e.center, p.mag_matrix, mag_e.center, stats
+
+
+# ---------------------------------------------------------------- statistics
 
 
 def _geometry(ell: ellipsoid.Ellipsoid) -> dict[str, float]:
@@ -300,10 +640,6 @@ def _geometry(ell: ellipsoid.Ellipsoid) -> dict[str, float]:
 
 def _se_block(se: NDArray) -> dict[str, list]:
     return {"matrix": se[:9].reshape(3, 3).tolist(), "bias": se[9:12].tolist()}
-
-
-def _dip(obs: Observations, s_a: NDArray, b_a: NDArray, s_m: NDArray, b_m: NDArray) -> NDArray:
-    return frames.dip_deg((obs.acc - b_a) @ s_a.T, (obs.mag - b_m) @ s_m.T)
 
 
 def _residual_summary(e: qc.PoseErrors, total: float) -> dict[str, Any]:
@@ -327,76 +663,3 @@ def _residual_summary(e: qc.PoseErrors, total: float) -> dict[str, Any]:
         "max_dip_err_deg": peak(e.dip_err_deg),
     }
 
-
-def _check_radial(obs: Observations, sensor: str, residual: NDArray, tol: Tolerances) -> None:
-    limit = np.radians(tol.max_pose_residual_deg)
-    worst = int(np.argmax(np.abs(residual)))
-    if abs(residual[worst]) > limit:
-        raise InconsistentPoseError(
-            f"{obs.where(worst)}: the {sensor} reading is {100 * residual[worst]:+.2f} % off "
-            f"the ellipsoid of the other poses (limit ±{100 * limit:.2f} %): the probe moved "
-            "or was disturbed during this pose, or the reading is wrong; recapture it"
-        )
-
-
-def _check_sensitivity(
-    sensor: str, s0: NDArray, nominal: float | None, unit: str, tol: Tolerances
-) -> None:
-    if nominal is None:
-        return
-    k = float(np.cbrt(abs(np.linalg.det(np.linalg.inv(s0)))))  # mean counts per unit
-    if abs(k / nominal - 1.0) > tol.sensitivity_tolerance:
-        what = (
-            "the reference total field is wrong for this site, or the field is disturbed"
-            if sensor == "magnetometer"
-            else "the sensor is not the nominal type or is faulty"
-        )
-        raise FieldMismatchError(
-            f"{sensor}: the readings give {k:.1f} counts/{unit} against the nominal "
-            f"{nominal:g} ({100 * (k / nominal - 1):+.1f} %, tolerance "
-            f"±{100 * tol.sensitivity_tolerance:g} %): {what}"
-        )
-
-
-def _check_dip(given: float | None, from_data: float, tol: Tolerances) -> None:
-    if given is not None and abs(from_data - given) > tol.dip_tolerance_deg:
-        raise FieldMismatchError(
-            f"magnetometer: the data show a dip of {from_data:.2f}° but the reference dip is "
-            f"{given:.2f}° (tolerance ±{tol.dip_tolerance_deg:g}°): the reference field is "
-            "wrong for this site, or the field at the stand is disturbed"
-        )
-
-
-def _check_residuals(
-    obs: Observations,
-    s_a: NDArray,
-    b_a: NDArray,
-    s_m: NDArray,
-    b_m: NDArray,
-    total: float,
-    dip: float,
-    rotations: NDArray,
-    tol: Tolerances,
-) -> None:
-    limit = np.radians(tol.max_pose_residual_deg)
-    g_ref = rotations[:, 2, :]
-    d = np.radians(dip)
-    b_ref = total * (np.cos(d) * rotations[:, 0, :] + np.sin(d) * g_ref)
-    for sensor, cal, ref in (
-        ("accelerometer", (obs.acc - b_a) @ s_a.T, g_ref),
-        ("magnetometer", (obs.mag - b_m) @ s_m.T, b_ref),
-    ):
-        misfit = np.linalg.norm(cal - ref, axis=1) / np.linalg.norm(ref, axis=1)
-        worst = int(np.argmax(misfit))
-        if misfit[worst] > limit:
-            cos = np.sum(cal[worst] * ref[worst]) / (
-                np.linalg.norm(cal[worst]) * np.linalg.norm(ref[worst])
-            )
-            angle = np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
-            raise InconsistentPoseError(
-                f"{obs.where(worst)}: the {sensor} reading is {angle:.2f}° (and "
-                f"{100 * (np.linalg.norm(cal[worst]) / np.linalg.norm(ref[worst]) - 1):+.2f} % "
-                f"in magnitude) away from what the calibration of all poses predicts (limit "
-                f"{tol.max_pose_residual_deg:g}°): the stand's read-back does not match the "
-                "probe's orientation at this pose, or the field was disturbed; recapture it"
-            )

@@ -82,6 +82,8 @@ class Minimax:
     angles_rad: tuple[float, float, float]  # φ, θ, δ
     max_error_deg: float
     iterations: int
+    # SLSQP's status 0, or 8 ("positive directional derivative for linesearch"): at the
+    # kink of a minimax optimum no descent direction is left, which is where it stops
     converged: bool
 
 
@@ -111,7 +113,7 @@ def minimax_angles(error_deg: Callable[[NDArray], NDArray], sensor: str) -> Mini
         (float(x[0]), float(x[1]), float(x[2])),
         float(np.max(np.abs(errors(x)))),
         int(result.nit),
-        bool(result.success),
+        int(result.status) in (0, 8),
     )
 
 

@@ -1,24 +1,32 @@
 """Checks: what a calibration gives at known poses, against limits, with a verdict.
 
 Per pose: the inclination, toolface and azimuth errors against the stand's read-back
-(toolface and azimuth skipped above a configurable |inclination|, where they are
-undefined or meaningless), ``|G| − 1 g``, ``|B| −`` the reference total field and the dip
-deviation. ``Limits`` has the same field names and defaults as the station config's
-``[limits]`` section, so ``Limits(**dataclasses.asdict(config.limits))`` works.
+corrected by the stand's zero offsets that the coefficients' own fit estimated (else a
+0.5° azimuth zero would show as a 0.5° error), with toolface and azimuth skipped above a
+configurable |inclination| where they are undefined or meaningless; ``|G| − 1 g``,
+``|B| −`` the reference total field and the dip deviation. Each error comes with its
+expanded uncertainty (k = 2, calib.uncertainty) and is decided by the rule of
+``Limits.decision`` ("simple" or "guarded"); the result also holds the probability that
+the calibrated probe exceeds the INC, TF and AZ limits anywhere in orientation space.
+
+``Limits`` has the same field names and defaults as the station config's ``[limits]``
+section, so ``Limits(**dataclasses.asdict(config.limits))`` works (the stand-offset
+limits are the fit step's, carried here so that the two stay one list).
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from calib import frames
+from calib import frames, uncertainty
 from calib.errors import InputDataError
 from calib.inputs import INTEGER16_LIMIT, observations
 from calib.model import ProbeCoefficients
+from calib.uncertainty import COVERAGE_FACTOR, DECISION_RULES, Decision
 
 
 @dataclass(frozen=True)
@@ -33,9 +41,20 @@ class Limits:
     gravity_g: float = 0.005  # | |G| − 1 g |
     field_fraction: float = 0.01  # | |B| − F | / F
     dip_deg: float = 0.5  # against the coefficients' reference dip
+    decision: Decision = "simple"  # or "guarded": |error| + U ≤ limit (calib.uncertainty)
+    # the fit step's: the stand's azimuth zero against magnetic north, its inclination zero
+    stand_azimuth_zero_deg: float = 1.0
+    stand_inclination_zero_deg: float = 0.25
 
     def __post_init__(self) -> None:
         for name, value in asdict(self).items():
+            if name == "decision":
+                if value not in DECISION_RULES:
+                    raise InputDataError(
+                        f"limit decision: expected one of {', '.join(DECISION_RULES)}, "
+                        f"got {value!r}"
+                    )
+                continue
             if not (isinstance(value, int | float) and np.isfinite(value) and value >= 0):
                 raise InputDataError(f"limit {name}: expected a number ≥ 0, got {value!r}")
 
@@ -85,15 +104,32 @@ def _max_abs(x: NDArray) -> float | None:
     return float(x.max()) if len(x) else None
 
 
+# (name in the report, PoseErrors field, the Limits field, unit)
+QUANTITIES = (
+    ("inc", "inc_err_deg", "inclination_deg", "°"),
+    ("tf", "tf_err_deg", "toolface_deg", "°"),
+    ("az", "az_err_deg", "azimuth_deg", "°"),
+    ("gravity", "gravity_err_g", "gravity_g", " g"),
+    ("field", "field_err", "field_fraction", " of the field"),
+    ("dip", "dip_err_deg", "dip_deg", "°"),
+)
+_LABELS = {"inc": "INC", "tf": "TF", "az": "AZ", "gravity": "|G|", "field": "|B|", "dip": "dip"}
+
+
 @dataclass(frozen=True, eq=False)
 class CheckResult:
     pose_ids: tuple[str, ...]
-    poses_deg: NDArray[np.float64]
+    poses_deg: NDArray[np.float64]  # the stand's read-back
     errors: PoseErrors
     limits: Limits
     total_field_ut: float | None
     pose_pass: NDArray[np.bool_]
-    failures: tuple[str, ...]  # one line per failed pose and quantity
+    failures: tuple[str, ...]  # one sentence per failed pose and quantity
+    # (n, 6) expanded uncertainty (k = 2) of INC, TF, AZ (°), |G| (g), |B| (fraction), dip
+    expanded_uncertainty: NDArray[np.float64]
+    stand_offsets_deg: tuple[float, float]  # azimuth zero, inclination zero applied
+    uncertainty_sources: tuple[str, ...]
+    exceedance: dict = field(default_factory=dict)
 
     @property
     def verdict(self) -> str:
@@ -105,7 +141,25 @@ class CheckResult:
 
     def max_abs(self, name: str) -> float | None:
         """Largest |error| of one PoseErrors field over the checked poses."""
-        return _max_abs(getattr(self.errors, name))
+        return _max_abs(self._relative(name))
+
+    def _relative(self, name: str) -> NDArray:
+        e = getattr(self.errors, name)
+        if name == "field_err":
+            return e / (self.total_field_ut if self.total_field_ut is not None else 1.0)
+        return e
+
+    def max_with_uncertainty(self, name: str) -> float | None:
+        """Largest |error| + U of one quantity ("inc", "tf", …) over the checked poses."""
+        col = [q[0] for q in QUANTITIES].index(name)
+        e = np.abs(self._relative(QUANTITIES[col][1]))
+        return _max_abs(e + self.expanded_uncertainty[:, col])
+
+    def max_uncertainty(self, name: str) -> float | None:
+        """Largest U of one quantity over the poses where it is checked."""
+        col = [q[0] for q in QUANTITIES].index(name)
+        e = self._relative(QUANTITIES[col][1])
+        return _max_abs(np.where(np.isnan(e), np.nan, self.expanded_uncertainty[:, col]))
 
     def to_dict(self) -> dict:
         e = self.errors
@@ -130,20 +184,30 @@ class CheckResult:
                     "field_err_ut": field if fu is not None else None,
                     "field_err_fraction": field / fu if fu is not None else field,
                     "dip_err_deg": num(e.dip_err_deg[i]),
+                    **{
+                        f"{q}_u": float(self.expanded_uncertainty[i, k])
+                        for k, (q, *_) in enumerate(QUANTITIES)
+                    },
                     "pass": bool(self.pose_pass[i]),
                 }
             )
-        field_max = self.max_abs("field_err")
         return {
             "verdict": self.verdict,
             "max_inc_err_deg": self.max_abs("inc_err_deg"),
             "max_tf_err_deg": self.max_abs("tf_err_deg"),
             "max_az_err_deg": self.max_abs("az_err_deg"),
             "max_gravity_err_g": self.max_abs("gravity_err_g"),
-            "max_field_err_fraction": (
-                None if field_max is None else field_max / (fu if fu is not None else 1.0)
-            ),
+            "max_field_err_fraction": self.max_abs("field_err"),
             "max_dip_err_deg": self.max_abs("dip_err_deg"),
+            "decision": self.limits.decision,
+            "coverage_factor": COVERAGE_FACTOR,
+            "uncertainty_sources": list(self.uncertainty_sources),
+            "max_u": {q: self.max_uncertainty(q) for q, *_ in QUANTITIES},
+            "max_err_plus_u": {q: self.max_with_uncertainty(q) for q, *_ in QUANTITIES},
+            "stand_offsets_applied_deg": dict(
+                zip(("azimuth_zero", "inclination_zero"), self.stand_offsets_deg, strict=True)
+            ),
+            "exceedance": self.exceedance,
             "limits": asdict(self.limits),
             "failures": list(self.failures),
             "poses": poses,
@@ -158,31 +222,73 @@ def check(
     limits: Limits = Limits(),
     pose_ids: Sequence[str] | None = None,
     saturation_counts: float = INTEGER16_LIMIT,
+    *,
+    acc_sigma_counts: ArrayLike | None = None,
+    mag_sigma_counts: ArrayLike | None = None,
+    stand_repeatability_deg: float = 0.0,
+    exceedance: bool = True,
 ) -> CheckResult:
-    """Apply the coefficients to captured readings and compare with the poses and limits."""
+    """Apply the coefficients to captured readings and compare with the poses (corrected
+    by the coefficients' own stand offsets) and the limits. ``*_sigma_counts``: the
+    standard errors of the readings (n, 3), for their share of the uncertainty;
+    ``exceedance``: also the chance of exceeding INC, TF, AZ anywhere (needs the fit's
+    covariance in ``coefficients.fit``)."""
     obs = observations(poses_deg, acc_raw, mag_raw, pose_ids, saturation_counts)
     ref = coefficients.reference
     total = 1.0 if ref.total_field_ut is None else ref.total_field_ut
-    g = coefficients.accelerometer.apply(obs.acc)
-    b = coefficients.magnetometer.apply(obs.mag)
-    e = pose_errors(g, b, obs.rotations(), ref.dip_deg, total, limits)
-    tests = (
-        ("INC", e.inc_err_deg, limits.inclination_deg, "°"),
-        ("TF", e.tf_err_deg, limits.toolface_deg, "°"),
-        ("AZ", e.az_err_deg, limits.azimuth_deg, "°"),
-        ("|G|", e.gravity_err_g, limits.gravity_g, " g"),
-        ("|B|", e.field_err / total, limits.field_fraction, " of the field"),
-        ("dip", e.dip_err_deg, limits.dip_deg, "°"),
+    a, m = coefficients.accelerometer, coefficients.magnetometer
+    state = uncertainty.fit_state(
+        a.matrix, a.bias, m.matrix, m.bias, ref.dip_deg, total, coefficients.fit
+    )
+    offsets = state.offsets_deg
+    corrected = obs.poses_deg + np.array([offsets[0], offsets[1], 0.0])
+    g = a.apply(obs.acc)
+    b = m.apply(obs.mag)
+    e = pose_errors(g, b, frames.rotation_matrix(*corrected.T), ref.dip_deg, total, limits)
+    sigma = None
+    if acc_sigma_counts is not None and mag_sigma_counts is not None:
+        sigma = np.hstack([np.asarray(acc_sigma_counts, float), np.asarray(mag_sigma_counts)])
+    u = COVERAGE_FACTOR * uncertainty.standard_uncertainty(
+        state, np.hstack([obs.acc, obs.mag]), obs.poses_deg, sigma, stand_repeatability_deg
+    )
+    sources = tuple(
+        name
+        for name, present in (
+            ("the fit's covariance", state.has_covariance),
+            ("the validation captures' noise", sigma is not None),
+            ("the stand's repeatability", stand_repeatability_deg > 0),
+        )
+        if present
     )
     ok = np.ones(len(obs), dtype=bool)
     failures = []
+    rule = limits.decision
     for i in range(len(obs)):
-        for name, err, limit, unit in tests:
-            if not np.isnan(err[i]) and abs(err[i]) > limit:
-                ok[i] = False
+        for k, (q, attr, lim_name, unit) in enumerate(QUANTITIES):
+            err = getattr(e, attr)[i] / (total if attr == "field_err" else 1.0)
+            limit = getattr(limits, lim_name)
+            if uncertainty.conforms(err, u[i, k], limit, rule):
+                continue
+            ok[i] = False
+            name = _LABELS[q]
+            if rule == "simple":
                 failures.append(
-                    f"{obs.where(i)}: {name} error {err[i]:+.4g}{unit} outside ±{limit:g}{unit}"
+                    f"{obs.where(i)}: {name} error {err:+.4g}{unit} outside ±{limit:g}{unit}"
                 )
+            else:
+                failures.append(
+                    f"{obs.where(i)}: {name} error {err:+.4g}{unit} with its uncertainty "
+                    f"±{u[i, k]:.2g}{unit} (k = 2) is not inside ±{limit:g}{unit} "
+                    "(guarded decision)"
+                )
+    chances = {}
+    if exceedance:
+        chances = uncertainty.exceedance(
+            state,
+            {"inc": limits.inclination_deg, "tf": limits.toolface_deg, "az": limits.azimuth_deg},
+            limits.azimuth_max_inclination_deg,
+        )
     return CheckResult(
-        obs.pose_ids, obs.poses_deg, e, limits, ref.total_field_ut, ok, tuple(failures)
+        obs.pose_ids, obs.poses_deg, e, limits, ref.total_field_ut, ok, tuple(failures),
+        u, offsets, sources, chances,
     )

@@ -1,16 +1,35 @@
-"""Joint refinement: all 24 coefficients (and the dip) by least squares on the raw readings.
+"""The joint model: every coefficient, the field's direction and the stand's zero offsets,
+fitted together by maximum likelihood on the raw readings.
 
-The model is the sensor error model itself: the reading of pose i is
-``raw_i = S⁻¹·v_i + b + noise`` with v_i the pose's ideal gravity or field vector. The
-residuals are in raw counts, divided by the noise of each mean when it is known, so the
-solution is the maximum-likelihood estimate for Gaussian noise on the averaged readings,
-and the Jacobian gives the coefficients' covariance (and the Cramér–Rao bound that
-calib.bench compares against). The parameters are the stored numbers themselves (the
-entries of S and b), so their standard errors are those of the coefficients file.
+The model is the sensor error model itself, seen through the stand: the reading of pose i
+is ``raw_i = S⁻¹·v_i + b + noise``, where v_i is the ideal gravity or field vector at the
+pose the probe truly had, and the stand's read-back (A, I, T) is wrong by fixed zero
+offsets of its axes:
 
-The two sensors share no parameter (the dip belongs to the magnetometer), so the
-Jacobian is block-diagonal and the covariance of each sensor is scaled by its own
-residual variance.
+- ``azimuth_zero``: the magnetic azimuth the probe has when the stand reads azimuth 0
+  (the stand's azimuth zero against magnetic north); with the dip it is the direction
+  of the field in the stand's frame;
+- ``inclination_zero``: the true inclination when the stand reads inclination 0;
+- a toolface zero offset is a rotation about the tool axis common to both sensors: it is
+  their misalignment, absorbed in S (the calibrated toolface is the stand's).
+
+So ``R = Rz(A + azimuth_zero) · Ry(I + inclination_zero) · Rx(T)``, gravity ``Rᵀ·(0,0,1)``
+and the field ``F·Rᵀ·(cos D, 0, sin D)``, exactly, with no small-angle approximation. The
+calibrated azimuth stays referenced to magnetic north.
+
+Parameters (``PARAMETER_NAMES``): ``[S_acc (9, row-major), b_acc (3), S_mag (9),
+b_mag (3), dip, azimuth_zero, inclination_zero]``, angles in radians; any of them can be
+held fixed. A model built with ``slip`` adds three more: the rotation vector (probe
+frame, radians) by which the probe turned in its seat before the poses it marks (the
+change-point hypothesis of calib.consistency).
+
+The noise of a pose (``PoseNoise``) is the noise of each averaged reading plus the stand's
+repeatability: the true angles of each move scatter about the read-back, which moves both
+sensors' readings together. Each pose's six readings are whitened by the Cholesky factor
+of their 6×6 covariance, so the solution is the maximum-likelihood estimate for Gaussian
+noise, its covariance is the inverse Fisher information (``fisher_information``: the
+Cramér–Rao bound, which calib.bench and pose-set design use), and the residuals are in
+units of the noise.
 """
 
 from __future__ import annotations
@@ -20,157 +39,388 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.optimize import least_squares
+from scipy.spatial.transform import Rotation
 
+from calib import frames
 from calib.errors import FitFailedError
 
 ACC_PARAMS = slice(0, 12)
 MAG_PARAMS = slice(12, 24)
 DIP_PARAM = 24
+AZIMUTH_ZERO_PARAM = 25
+INCLINATION_ZERO_PARAM = 26
+N_PARAMS = 27
+SLIP_PARAMS = slice(27, 30)
+
+PARAMETER_NAMES: tuple[str, ...] = (
+    *(f"{s}.{k}" for s in ("accelerometer", "magnetometer") for k in (
+        *(f"matrix[{i}][{j}]" for i in range(3) for j in range(3)),
+        *(f"bias[{i}]" for i in range(3)),
+    )),
+    "dip",
+    "azimuth_zero",
+    "inclination_zero",
+)
+
+_SKEW = np.array(
+    [
+        [[0.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]],  # about x
+        [[0.0, 0.0, 1.0], [0.0, 0.0, 0.0], [-1.0, 0.0, 0.0]],  # about y
+        [[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 0.0]],  # about z
+    ]
+)
+
+
+def _skew(v: NDArray) -> NDArray:
+    """[v]× for vectors (..., 3): ``[v]× · w = v × w``."""
+    return np.einsum("kij,...k->...ij", _SKEW, v)
+
+
+def _right_jacobian(rotvec: NDArray) -> NDArray:
+    """J_r of SO(3) for the rotation vector θ: ``Exp(θ + δ) ≈ Exp(θ)·Exp(J_r·δ)``."""
+    phi = float(np.linalg.norm(rotvec))
+    k = _skew(rotvec)
+    if phi < 1e-8:
+        return np.eye(3) - 0.5 * k
+    return (
+        np.eye(3)
+        - (1.0 - np.cos(phi)) / phi**2 * k
+        + (phi - np.sin(phi)) / phi**3 * (k @ k)
+    )
+
+
+@dataclass(frozen=True, eq=False)
+class PoseNoise:
+    """The noise of each pose's readings: 1σ of each averaged reading (counts, (n, 3) per
+    sensor) and of each stand axis' true angle about its read-back (radians: azimuth,
+    inclination, toolface)."""
+
+    acc_counts: NDArray[np.float64]
+    mag_counts: NDArray[np.float64]
+    stand_rad: NDArray[np.float64]
+
+    @classmethod
+    def of(
+        cls, n: int, acc_counts: ArrayLike, mag_counts: ArrayLike, stand_deg: ArrayLike = 0.0
+    ) -> PoseNoise:
+        """Scalars or (n, 3) arrays for the sensors, a scalar or three values for the stand."""
+        return cls(
+            np.broadcast_to(np.asarray(acc_counts, float), (n, 3)),
+            np.broadcast_to(np.asarray(mag_counts, float), (n, 3)),
+            np.broadcast_to(np.radians(np.asarray(stand_deg, float)), (3,)),
+        )
+
+    def take(self, rows: NDArray) -> PoseNoise:
+        return PoseNoise(self.acc_counts[rows], self.mag_counts[rows], self.stand_rad)
 
 
 @dataclass(frozen=True, eq=False)
 class RawModel:
-    """Predicted raw readings of a set of poses as a function of the parameter vector.
+    """Predicted raw readings of a set of poses as a function of the parameter vector."""
 
-    Parameters: ``[S_acc (9, row-major), b_acc (3), S_mag (9), b_mag (3)]`` and, when the
-    dip is estimated, ``dip`` in radians at index 24.
-    """
-
-    gravity: NDArray[np.float64]  # (n, 3) ideal accelerometer output, g
-    north: NDArray[np.float64]  # (n, 3) Rᵀ·(1, 0, 0) per pose
+    poses_rad: NDArray[np.float64]  # (n, 3) the stand's read-back A, I, T
     total_field: float  # µT, or 1 when normalised
-    dip_deg: float | None  # None: a parameter
+    slip: NDArray[np.bool_] | None = None  # poses taken after the probe turned in its seat
 
     @classmethod
-    def for_rotations(
-        cls, rotations: NDArray, total_field: float, dip_deg: float | None
-    ) -> RawModel:
-        return cls(rotations[:, 2, :], rotations[:, 0, :], total_field, dip_deg)
+    def for_poses(cls, poses_deg: ArrayLike, total_field: float) -> RawModel:
+        return cls(np.radians(np.asarray(poses_deg, float)), float(total_field))
+
+    def __len__(self) -> int:
+        return len(self.poses_rad)
 
     @property
     def n_params(self) -> int:
-        return 24 if self.dip_deg is not None else 25
+        return N_PARAMS if self.slip is None else N_PARAMS + 3
 
+    def take(self, rows: NDArray) -> RawModel:
+        """The model of a subset of the poses."""
+        slip = None if self.slip is None else self.slip[rows]
+        return RawModel(self.poses_rad[rows], self.total_field, slip)
+
+    def with_slip(self, after: NDArray[np.bool_]) -> RawModel:
+        return RawModel(self.poses_rad, self.total_field, np.asarray(after, bool))
+
+    @staticmethod
     def pack(
-        self, s_acc: ArrayLike, b_acc: ArrayLike, s_mag: ArrayLike, b_mag: ArrayLike, dip_deg: float
-    ) -> NDArray:
-        """The parameter vector of these coefficients (the dip only if it is estimated)."""
-        head = [np.ravel(s_acc), b_acc, np.ravel(s_mag), b_mag]
-        tail = [] if self.dip_deg is not None else [[np.radians(dip_deg)]]
-        return np.concatenate([np.asarray(x, float) for x in head + tail])
+        s_acc: ArrayLike,
+        b_acc: ArrayLike,
+        s_mag: ArrayLike,
+        b_mag: ArrayLike,
+        dip_deg: float,
+        azimuth_zero_deg: float = 0.0,
+        inclination_zero_deg: float = 0.0,
+    ) -> NDArray[np.float64]:
+        """The parameter vector (27) of these coefficients, field direction and offsets."""
+        angles = np.radians([dip_deg, azimuth_zero_deg, inclination_zero_deg])
+        parts = [np.ravel(s_acc), b_acc, np.ravel(s_mag), b_mag, angles]
+        return np.concatenate([np.asarray(x, float) for x in parts])
 
-    def dip_rad(self, theta: NDArray) -> float:
-        return float(theta[DIP_PARAM]) if self.dip_deg is None else np.radians(self.dip_deg)
+    def _angles(self, theta: NDArray) -> tuple[NDArray, NDArray, NDArray]:
+        a, i, t = self.poses_rad.T
+        return a + theta[AZIMUTH_ZERO_PARAM], i + theta[INCLINATION_ZERO_PARAM], t
 
-    def field(self, theta: NDArray) -> NDArray:
-        """The ideal field per pose: ``F·Rᵀ·(cos D, 0, sin D)``; gravity is Rᵀ·(0, 0, 1)."""
-        d = self.dip_rad(theta)
-        return self.total_field * (np.cos(d) * self.north + np.sin(d) * self.gravity)
+    def _slip_rotation(self, theta: NDArray) -> NDArray | None:
+        if self.slip is None:
+            return None
+        return Rotation.from_rotvec(theta[SLIP_PARAMS]).as_matrix()
 
-    def predict(self, theta: NDArray) -> tuple[NDArray, NDArray]:
-        """Raw accelerometer and magnetometer readings, each (n, 3)."""
-        wa = np.linalg.inv(theta[0:9].reshape(3, 3))
-        wm = np.linalg.inv(theta[12:21].reshape(3, 3))
-        return (
-            self.gravity @ wa.T + theta[9:12],
-            self.field(theta) @ wm.T + theta[21:24],
-        )
+    def vectors(self, theta: NDArray) -> tuple[NDArray, NDArray]:
+        """The ideal gravity (g) and field vectors (n, 3) the probe's frame sees."""
+        a, i, t = self._angles(theta)
+        r = frames.rot_z(a) @ frames.rot_y(i) @ frames.rot_x(t)
+        d = theta[DIP_PARAM]
+        g = r[:, 2, :]
+        b = self.total_field * (np.cos(d) * r[:, 0, :] + np.sin(d) * g)
+        turn = self._slip_rotation(theta)
+        if turn is not None:
+            # turned in its seat by M (probe frame): R_true = R·M, so v_true = Mᵀ·v
+            g = np.where(self.slip[:, None], g @ turn, g)
+            b = np.where(self.slip[:, None], b @ turn, b)
+        return g, b
 
-    def jacobian(self, theta: NDArray) -> NDArray:
-        """d(predicted raw)/dθ, (6n, p): the accelerometer rows, then the magnetometer rows."""
-        n, p = len(self.gravity), self.n_params
-        jac = np.zeros((2, n, 3, p))
-        for k, (start, vectors) in enumerate(((0, self.gravity), (12, self.field(theta)))):
-            w = np.linalg.inv(theta[start : start + 9].reshape(3, 3))
-            y = vectors @ w.T
+    @staticmethod
+    def matrices(theta: NDArray) -> tuple[NDArray, NDArray]:
+        """W = S⁻¹ of the accelerometer and the magnetometer."""
+        return np.linalg.inv(theta[0:9].reshape(3, 3)), np.linalg.inv(theta[12:21].reshape(3, 3))
+
+    def predict(self, theta: NDArray) -> NDArray[np.float64]:
+        """Raw readings (n, 6): accelerometer x, y, z then magnetometer x, y, z."""
+        g, b = self.vectors(theta)
+        wa, wm = self.matrices(theta)
+        return np.hstack([g @ wa.T + theta[9:12], b @ wm.T + theta[21:24]])
+
+    def _vector_derivatives(self, theta: NDArray) -> NDArray:
+        """d(g, b)/d(A, I, T, D): (n, 4, 6), in the probe frame before W."""
+        a, i, t = self._angles(theta)
+        rz, ry, rx = frames.rot_z(a), frames.rot_y(i), frames.rot_x(t)
+        kx, ky, kz = _SKEW
+        d_r = np.stack([rz @ kz @ ry @ rx, rz @ ry @ ky @ rx, rz @ ry @ rx @ kx], axis=1)
+        r = rz @ ry @ rx
+        d = theta[DIP_PARAM]
+        f = self.total_field
+        m = f * np.array([np.cos(d), 0.0, np.sin(d)])
+        m_dip = f * np.array([-np.sin(d), 0.0, np.cos(d)])
+        out = np.zeros((len(self), 4, 6))
+        out[:, :3, :3] = d_r[:, :, 2, :]  # (dR/dα)ᵀ·ẑ
+        out[:, :3, 3:] = np.einsum("najk,j->nak", d_r, m)  # (dR/dα)ᵀ·m
+        out[:, 3, 3:] = np.einsum("njk,j->nk", r, m_dip)
+        turn = self._slip_rotation(theta)
+        if turn is not None:
+            turned = out.reshape(len(self), 4, 2, 3) @ turn
+            out = np.where(self.slip[:, None, None], turned.reshape(len(self), 4, 6), out)
+        return out
+
+    def pose_derivatives(self, theta: NDArray) -> NDArray[np.float64]:
+        """d(predicted raw)/d(the pose's true A, I, T): (n, 3, 6)."""
+        dv = self._vector_derivatives(theta)[:, :3, :]
+        wa, wm = self.matrices(theta)
+        return np.concatenate([dv[..., :3] @ wa.T, dv[..., 3:] @ wm.T], axis=-1)
+
+    def jacobian(self, theta: NDArray) -> NDArray[np.float64]:
+        """d(predicted raw)/dθ: (n, 6, p)."""
+        n, p = len(self), self.n_params
+        g, b = self.vectors(theta)
+        wa, wm = self.matrices(theta)
+        jac = np.zeros((n, 6, p))
+        for rows, start, w, v in ((slice(0, 3), 0, wa, g), (slice(3, 6), 12, wm, b)):
+            y = v @ w.T
             # d(S⁻¹)/dS_kl = −S⁻¹·E_kl·S⁻¹, so d(pred_ij)/dS_kl = −W_jk·y_il
-            jac[k, :, :, start : start + 9] = -np.einsum("jk,il->ijkl", w, y).reshape(n, 3, 9)
-            jac[k, :, :, start + 9 : start + 12] = np.eye(3)
-            if start == 12 and self.dip_deg is None:
-                d = theta[DIP_PARAM]
-                dv = self.total_field * (-np.sin(d) * self.north + np.cos(d) * self.gravity)
-                jac[k, :, :, DIP_PARAM] = dv @ w.T
-        return jac.reshape(6 * n, p)
+            jac[:, rows, start : start + 9] = -np.einsum("jk,il->ijkl", w, y).reshape(n, 3, 9)
+            jac[:, rows, start + 9 : start + 12] = np.eye(3)
+        dv = self._vector_derivatives(theta)
+        w_dv = np.concatenate([dv[..., :3] @ wa.T, dv[..., 3:] @ wm.T], axis=-1)  # (n, 4, 6)
+        jac[:, :, DIP_PARAM] = w_dv[:, 3]
+        jac[:, :, AZIMUTH_ZERO_PARAM] = w_dv[:, 0]
+        jac[:, :, INCLINATION_ZERO_PARAM] = w_dv[:, 1]
+        if self.slip is not None:
+            # Exp(θ + δ) = Exp(θ)·Exp(J_r(θ)·δ), and a further turn ω moves v by [v]×·ω
+            rows, jr = self.slip, _right_jacobian(theta[SLIP_PARAMS])
+            jac[rows, 0:3, SLIP_PARAMS] = wa @ _skew(g[rows]) @ jr
+            jac[rows, 3:6, SLIP_PARAMS] = wm @ _skew(b[rows]) @ jr
+        return jac
+
+    def covariance(self, theta: NDArray, noise: PoseNoise) -> NDArray[np.float64]:
+        """The 6×6 covariance of each pose's readings (n, 6, 6): sensor noise plus the
+        stand's repeatability, which moves both sensors together."""
+        var = np.hstack([noise.acc_counts, noise.mag_counts]) ** 2
+        cov = np.zeros((len(self), 6, 6))
+        cov[:, range(6), range(6)] = var
+        d = self.pose_derivatives(theta) * noise.stand_rad[None, :, None]
+        return cov + np.einsum("nai,naj->nij", d, d)
+
+
+def whitening(cov: NDArray) -> NDArray[np.float64]:
+    """Per pose ``L⁻¹`` with ``L·Lᵀ = cov``: whitened residuals are ``L⁻¹·e``, (n, 6, 6)."""
+    return np.linalg.inv(np.linalg.cholesky(cov))
+
+
+def fisher_information(
+    poses_deg: ArrayLike,
+    theta: ArrayLike,
+    total_field: float,
+    noise: PoseNoise,
+    free: ArrayLike | None = None,
+) -> NDArray[np.float64]:
+    """The Fisher information of captures at ``poses_deg`` about the parameters ``theta``
+    (27: ``RawModel.pack``; angles in radians): ``Σᵢ Jᵢᵀ·Σᵢ⁻¹·Jᵢ``, (27, 27), or only the
+    rows and columns of the parameters ``free`` (a boolean mask or indices) marks as
+    estimated. Its inverse is the Cramér–Rao bound of the joint fit (``refine``)."""
+    model = RawModel.for_poses(poses_deg, total_field)
+    th = np.asarray(theta, float)
+    jac = model.jacobian(th)
+    if free is not None:
+        jac = jac[:, :, np.arange(N_PARAMS)[np.asarray(free)]]
+    white = np.einsum("nij,njp->nip", whitening(model.covariance(th, noise)), jac)
+    return np.einsum("nip,niq->pq", white, white)
 
 
 @dataclass(frozen=True, eq=False)
 class Refinement:
     theta: NDArray[np.float64]
-    covariance: NDArray[np.float64]  # of theta, in the units of theta (dip in rad²)
+    covariance: NDArray[np.float64]  # of theta (zero rows/columns for fixed parameters)
+    free: NDArray[np.bool_]
     iterations: int
-    condition_number: float  # of the column-equilibrated, weighted Jacobian
-    reduced_chi2: tuple[float, float]  # accelerometer, magnetometer
+    condition_number: float  # of the column-equilibrated, whitened Jacobian
+    chi2: float  # Σ whitened residual², over all readings
+    dof: int  # readings − estimated parameters
+    reduced_chi2: tuple[float, float]  # accelerometer, magnetometer (each alone)
     rms_residual_counts: tuple[float, float]
+    whitened_residuals: NDArray[np.float64]  # (n, 6)
+    whitened_jacobian: NDArray[np.float64]  # (n, 6, free parameters)
+    pose_covariance: NDArray[np.float64]  # (n, 6, 6) the noise model at the solution
 
     def standard_errors(self) -> NDArray[np.float64]:
         return np.sqrt(np.diag(self.covariance))
 
 
+def _inverse_normal(jac: NDArray) -> tuple[NDArray, float]:
+    """(JᵀJ)⁻¹ by the SVD of the column-equilibrated J, and its condition number."""
+    scale = 1.0 / np.linalg.norm(jac, axis=0)
+    _, sv, vt = np.linalg.svd(jac * scale, full_matrices=False)
+    inv = (scale[:, None] * (vt.T / sv**2) @ vt) * scale[None, :]
+    return inv, float(sv[0] / sv[-1])
+
+
 def refine(
     model: RawModel,
     theta0: NDArray,
-    acc_raw: NDArray,
-    mag_raw: NDArray,
-    acc_sigma: NDArray | None = None,
-    mag_sigma: NDArray | None = None,
+    observed: NDArray,
+    noise: PoseNoise,
+    free: NDArray[np.bool_] | None = None,
+    noise_known: bool = True,
 ) -> Refinement:
-    """Least squares from ``theta0`` (stages 1 and 2); sigmas are per reading, (n, 3) counts.
+    """Least squares from ``theta0``: ``observed`` raw readings (n, 6), ``free`` the
+    parameters to estimate (the others stay at their ``theta0`` values; default all).
 
-    Without sigmas the residuals are unweighted and each sensor's noise is estimated from
-    its residuals; with them, the covariance is scaled up (never down) by the reduced χ²,
-    so an optimistic noise estimate cannot make the standard errors optimistic.
+    The noise model is evaluated at ``theta0`` (it depends on S only through the stand's
+    repeatability, a second-order effect). With ``noise_known`` the covariance is scaled
+    up (never down) by the reduced χ², so an optimistic noise model cannot make the
+    standard errors optimistic; else (a noise estimated from these residuals) it is
+    scaled by it.
     """
-    weights = 1.0 / np.concatenate(
-        [
-            (np.ones_like(acc_raw) if acc_sigma is None else acc_sigma).ravel(),
-            (np.ones_like(mag_raw) if mag_sigma is None else mag_sigma).ravel(),
-        ]
-    )
-    observed = np.concatenate([acc_raw.ravel(), mag_raw.ravel()])
-    n = len(acc_raw)
+    p = model.n_params
+    free = np.ones(p, bool) if free is None else np.asarray(free, bool)
+    theta0 = np.asarray(theta0, float)
+    white = whitening(model.covariance(theta0, noise))
+    n = len(model)
 
-    def residuals(theta: NDArray) -> NDArray:
-        pa, pm = model.predict(theta)
-        return (np.concatenate([pa.ravel(), pm.ravel()]) - observed) * weights
+    def full(x: NDArray) -> NDArray:
+        theta = theta0.copy()
+        theta[free] = x
+        return theta
 
-    def jacobian(theta: NDArray) -> NDArray:
-        jac = model.jacobian(theta)
-        jac *= weights[:, None]
-        return jac
+    def residuals(x: NDArray) -> NDArray:
+        e = model.predict(full(x)) - observed
+        return np.einsum("nij,nj->ni", white, e).ravel()
+
+    def jacobian(x: NDArray) -> NDArray:
+        jac = model.jacobian(full(x))[:, :, free]
+        return np.einsum("nij,njp->nip", white, jac).reshape(6 * n, -1)
 
     try:
-        result = least_squares(residuals, theta0, jac=jacobian, method="lm", x_scale="jac")
+        result = least_squares(
+            residuals, theta0[free], jac=jacobian, method="lm", x_scale="jac"
+        )
     except np.linalg.LinAlgError as exc:
         raise FitFailedError(
-            f"joint refinement: a calibration matrix became singular ({exc})"
+            f"the joint fit failed: a calibration matrix became singular ({exc})"
         ) from exc
     if not result.success or not np.all(np.isfinite(result.x)):
-        raise FitFailedError(f"joint refinement did not converge ({result.message})")
-    theta = result.x
-    jac = jacobian(theta)
-    scale = 1.0 / np.linalg.norm(jac, axis=0)
-    _, sv, vt = np.linalg.svd(jac * scale, full_matrices=False)
-    cov = (scale[:, None] * (vt.T / sv**2) @ vt) * scale[None, :]
-    r = result.fun
-    p_acc, p_mag = 12, model.n_params - 12
-    chi2 = (
-        float(r[: 3 * n] @ r[: 3 * n]) / max(3 * n - p_acc, 1),
-        float(r[3 * n :] @ r[3 * n :]) / max(3 * n - p_mag, 1),
+        raise FitFailedError(f"the joint fit did not converge ({result.message})")
+    theta = full(result.x)
+    jac = jacobian(result.x)
+    inv, condition = _inverse_normal(jac)
+    r = result.fun.reshape(n, 6)
+    cov_model = model.covariance(theta, noise)
+    e = model.predict(theta) - observed
+    chi2_sensor = []
+    for rows in (slice(0, 3), slice(3, 6)):
+        w = whitening(cov_model[:, rows, rows])
+        z = np.einsum("nij,nj->ni", w, e[:, rows])
+        chi2_sensor.append(float(np.sum(z**2)))
+    n_acc = int(np.sum(free[ACC_PARAMS]))
+    n_mag = int(np.sum(free)) - n_acc
+    reduced = (
+        chi2_sensor[0] / max(3 * n - n_acc, 1),
+        chi2_sensor[1] / max(3 * n - n_mag, 1),
     )
-    factors = [chi2[0] if acc_sigma is None else max(1.0, chi2[0])]
-    factors.append(chi2[1] if mag_sigma is None else max(1.0, chi2[1]))
-    f = np.full(model.n_params, factors[1])
+    dof = 6 * n - int(np.sum(free))
+    factors = np.array(reduced) if not noise_known else np.maximum(1.0, reduced)
+    f = np.full(p, factors[1])
     f[ACC_PARAMS] = factors[0]
-    cov = cov * np.sqrt(f[:, None] * f[None, :])
-    pa, pm = model.predict(theta)
+    f[INCLINATION_ZERO_PARAM] = factors.max()  # seen by both sensors
+    f = f[free]
+    cov = np.zeros((p, p))
+    cov[np.ix_(free, free)] = inv * np.sqrt(f[:, None] * f[None, :])
     return Refinement(
-        theta,
-        cov,
-        int(result.nfev),
-        float(sv[0] / sv[-1]),
-        chi2,
-        (
-            float(np.sqrt(np.mean((pa - acc_raw) ** 2))),
-            float(np.sqrt(np.mean((pm - mag_raw) ** 2))),
+        theta=theta,
+        covariance=cov,
+        free=free,
+        iterations=int(result.nfev),
+        condition_number=condition,
+        chi2=float(np.sum(r**2)),
+        dof=dof,
+        reduced_chi2=reduced,
+        rms_residual_counts=(
+            float(np.sqrt(np.mean(e[:, :3] ** 2))),
+            float(np.sqrt(np.mean(e[:, 3:] ** 2))),
         ),
+        whitened_residuals=r,
+        whitened_jacobian=jac.reshape(n, 6, -1),
+        pose_covariance=cov_model,
     )
+
+
+def direct_start(
+    poses_deg: ArrayLike, acc_raw: ArrayLike, mag_raw: ArrayLike, total_field: float
+) -> NDArray[np.float64]:
+    """A start for ``refine`` from the poses alone, whether or not the readings determine
+    an ellipsoid: ``raw = W·v + b`` is linear in W and b for known v, solved by least
+    squares, the accelerometer's at once and the magnetometer's for each dip on a 1° grid
+    (keeping the best); the stand's offsets start at zero.
+
+    Raises ``numpy.linalg.LinAlgError`` when a W is singular (the poses do not span three
+    directions): the caller refuses such a pose set.
+    """
+    model = RawModel.for_poses(poses_deg, total_field)
+    theta = np.zeros(N_PARAMS)
+    acc, mag = np.asarray(acc_raw, float), np.asarray(mag_raw, float)
+
+    def solve(v: NDArray, raw: NDArray) -> tuple[NDArray, NDArray, float]:
+        design = np.hstack([v, np.ones((len(v), 1))])
+        x, *_ = np.linalg.lstsq(design, raw, rcond=None)
+        return x[:3].T, x[3], float(np.sum((design @ x - raw) ** 2))
+
+    g, _ = model.vectors(theta)
+    w_a, b_a, _ = solve(g, acc)
+    best = None
+    for dip in np.radians(np.arange(-89.0, 90.0, 1.0)):
+        theta[DIP_PARAM] = dip
+        _, b = model.vectors(theta)
+        w_m, b_m, cost = solve(b, mag)
+        if best is None or cost < best[0]:
+            best = (cost, w_m, b_m, dip)
+    _, w_m, b_m, dip = best
+    s_a, s_m = np.linalg.inv(w_a), np.linalg.inv(w_m)
+    return RawModel.pack(s_a, b_a, s_m, b_m, np.degrees(dip))

@@ -1,0 +1,504 @@
+"""Consistency of captures in units of their noise: which poses disagree, and why.
+
+The joint fit (calib.refine) whitens every pose's six readings by their noise, so each
+pose's residual can be tested against what noise alone would give. ``screen`` finds every
+inconsistent pose, not only the worst, by greedy exclusion with deletion statistics:
+
+- the statistic of pose i is its residual as predicted by the fit of all the other poses,
+  ``tᵢ = eᵢᵀ·(I − Hᵢᵢ)⁻¹·eᵢ`` in whitened units (H the hat matrix), χ² with 6 degrees of
+  freedom when the pose is consistent, whatever its leverage;
+- a probe that turned in its seat part-way (a change point in capture order) is one
+  hypothesis among the others: three more parameters, a rotation of every later pose,
+  with its likelihood-ratio statistic (χ², 3 degrees of freedom);
+- each step takes the hypothesis with the smallest p-value, Bonferroni-corrected for the
+  number of candidates, while it is below the false-alarm probability α; then the fit is
+  repeated without the pose (or with the turn), and so on;
+- excluded poses that the final fit predicts within the noise are let back in (a good
+  pose may look bad next to a bad one), and the whole fit is gated on its χ²;
+- each excluded pose is explained: the accelerometer, the magnetometer or both disagree;
+  whether a wrong stand read-back (an error of its angles, fitted) explains the residual,
+  or only the magnetometer's does not fit (a disturbance of the field).
+
+When the captures carry no noise (no ``*_std`` columns) each sensor's noise is estimated
+from the residuals robustly (the median absolute deviation of the leverage-corrected
+residuals), the per-pose tests use it, and the χ² gate does not apply.
+
+With clean data the chance that anything is flagged is about 3α (the three tests), so the
+default α = 1e-4 refuses a clean probe about 3 times in 10,000.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.special import gammaln, ndtri_exp
+from scipy.stats import chi2 as chi2_dist
+
+from calib.refine import N_PARAMS, PoseNoise, RawModel, Refinement, refine
+
+DEFAULT_FALSE_ALARM = 1e-4
+# A pose's residual is "explained" by a hypothesis (a read-back error, one sensor alone)
+# when what is left of it is this likely as noise.
+EXPLAINED_P = 0.01
+# Below this no estimated noise is believed: the mean of 100,000 INTEGER16 samples.
+NOISE_FLOOR_COUNTS = 1e-3
+MAD_TO_SIGMA = 1.4826
+AXES = ("azimuth", "inclination", "toolface")
+SENSORS = ("accelerometer", "magnetometer")
+
+Cause = Literal["read-back", "magnetic", "accelerometer", "disturbed"]
+
+
+def sigmas(chi2: float, dof: int) -> float:
+    """The χ² as the equivalent normal deviate: ``z`` with ``P(|Z| > z)`` its p-value."""
+    log_p = float(chi2_dist.logsf(chi2, dof))
+    if not np.isfinite(log_p):  # far in the tail: the leading term of the χ² tail
+        log_p = -chi2 / 2 + (dof / 2 - 1) * np.log(chi2 / 2) - float(gammaln(dof / 2))
+    log_p -= np.log(2.0)
+    if log_p < -700.0:  # beyond ndtri_exp: the Mills-ratio asymptote
+        y = -2.0 * log_p
+        return float(np.sqrt(y - np.log(y) - np.log(2.0 * np.pi)))
+    return float(-ndtri_exp(log_p))
+
+
+@dataclass(frozen=True)
+class PoseFinding:
+    """One inconsistent pose: which sensor, how far out, and the likely cause."""
+
+    pose: str
+    row: int  # 0-based row in the captures
+    sensor: Literal["accelerometer", "magnetometer", "both"]
+    sigma: float  # both sensors together, as an equivalent normal deviate
+    sensor_sigma: tuple[float, float]  # accelerometer, magnetometer alone
+    cause: Cause
+    readback_error_deg: tuple[float, float, float]  # the (A, I, T) error that fits best
+    message: str  # one sentence for the operator
+
+    def to_dict(self) -> dict:
+        return {
+            "pose": self.pose,
+            "row": self.row + 1,
+            "sensor": self.sensor,
+            "sigma": self.sigma,
+            "accelerometer_sigma": self.sensor_sigma[0],
+            "magnetometer_sigma": self.sensor_sigma[1],
+            "cause": self.cause,
+            "readback_error_deg": dict(zip(AXES, self.readback_error_deg, strict=True)),
+            "message": self.message,
+        }
+
+
+@dataclass(frozen=True)
+class ChangePoint:
+    """The probe turned in its seat between two poses (in capture order)."""
+
+    before: str  # the last pose before the turn
+    after: str  # the first pose after it
+    poses_after: int
+    rotation_deg: tuple[float, float, float]  # rotation vector in the probe frame
+    sigma: float
+    message: str
+
+    @property
+    def angle_deg(self) -> float:
+        return float(np.linalg.norm(self.rotation_deg))
+
+    def to_dict(self) -> dict:
+        return {
+            "before": self.before,
+            "after": self.after,
+            "poses_after": self.poses_after,
+            "rotation_deg": list(self.rotation_deg),
+            "angle_deg": self.angle_deg,
+            "sigma": self.sigma,
+            "message": self.message,
+        }
+
+
+@dataclass(frozen=True, eq=False)
+class Screening:
+    """The outcome: the fit of the consistent poses and what was found."""
+
+    refinement: Refinement  # of ``model`` on the retained rows
+    model: RawModel
+    retained: NDArray[np.int64]  # rows of the captures the final fit uses
+    findings: tuple[PoseFinding, ...]
+    change_point: ChangePoint | None
+    noise: PoseNoise  # of all rows, as used (captured, or estimated)
+    noise_known: bool
+    false_alarm: float
+    chi2_limit: float | None  # the gate (None when the noise was estimated)
+    estimated_sigma_counts: tuple[float, float] | None = None
+    excluded_given: tuple[str, ...] = field(default=())
+
+    @property
+    def chi2_p_value(self) -> float:
+        r = self.refinement
+        return float(chi2_dist.sf(r.chi2, r.dof))
+
+    @property
+    def chi2_passed(self) -> bool:
+        return self.chi2_limit is None or self.refinement.chi2 <= self.chi2_limit
+
+    @property
+    def consistent(self) -> bool:
+        return not self.findings and self.change_point is None and self.chi2_passed
+
+    def to_dict(self) -> dict:
+        r = self.refinement
+        return {
+            "false_alarm_probability": self.false_alarm,
+            "noise": "captured" if self.noise_known else "estimated from the residuals",
+            "estimated_sigma_counts": (
+                None
+                if self.estimated_sigma_counts is None
+                else dict(zip(SENSORS, self.estimated_sigma_counts, strict=True))
+            ),
+            "stand_repeatability_deg": list(np.degrees(self.noise.stand_rad)),
+            "chi2": r.chi2,
+            "dof": r.dof,
+            "chi2_limit": self.chi2_limit,
+            "chi2_p_value": self.chi2_p_value,
+            "chi2_passed": self.chi2_passed,
+            "poses_used": len(self.retained),
+            "inconsistent_poses": [f.to_dict() for f in self.findings],
+            "change_point": None if self.change_point is None else self.change_point.to_dict(),
+        }
+
+
+# ---------------------------------------------------------------- statistics
+
+
+def _hat_blocks(r: Refinement) -> NDArray:
+    """Hᵢᵢ (n, 6, 6) of the whitened Jacobian."""
+    n, _, q = r.whitened_jacobian.shape
+    u, _, _ = np.linalg.svd(r.whitened_jacobian.reshape(6 * n, q), full_matrices=False)
+    u = u.reshape(n, 6, q)
+    return np.einsum("nip,njp->nij", u, u)
+
+
+def deletion_statistics(r: Refinement) -> NDArray[np.float64]:
+    """Per pose ``tᵢ = wᵢᵀ·(I − Hᵢᵢ)⁻¹·wᵢ``: χ²(6) when consistent (NaN when the fit
+    depends on the pose alone, so that nothing else can check it)."""
+    h = _hat_blocks(r)
+    w = r.whitened_residuals
+    out = np.full(len(w), np.nan)
+    for i in range(len(w)):
+        m = np.eye(6) - h[i]
+        if np.linalg.cond(m) < 1e8:
+            out[i] = float(w[i] @ np.linalg.solve(m, w[i]))
+    return out
+
+
+def _slip_columns(model: RawModel, theta: NDArray, white: NDArray) -> NDArray:
+    """Whitened d(pred)/d(a turn of the probe in its seat), for every pose: (n, 6, 3)."""
+    turned = model.with_slip(np.ones(len(model), bool))
+    jac = turned.jacobian(np.concatenate([theta[:N_PARAMS], np.zeros(3)]))[:, :, N_PARAMS:]
+    return np.einsum("nij,njk->nik", white, jac)
+
+
+def change_point_statistics(
+    model: RawModel, r: Refinement, order: NDArray
+) -> tuple[NDArray, NDArray]:
+    """For each candidate k (in capture order, at least two poses on either side) the
+    score statistic of "the probe turned before the k-th pose" (χ²(3) when it did not)
+    and the turn (rotation vector, rad) it suggests; (m,) and (m, 3), NaN elsewhere."""
+    n = len(model)
+    white = np.linalg.inv(np.linalg.cholesky(r.pose_covariance))
+    x_all = _slip_columns(model, r.theta, white)
+    q = r.whitened_jacobian.shape[2]
+    u, _, _ = np.linalg.svd(r.whitened_jacobian.reshape(6 * n, q), full_matrices=False)
+    u = u.reshape(n, 6, q)
+    w = r.whitened_residuals
+    stats = np.full(n, np.nan)
+    turns = np.full((n, 3), np.nan)
+    for k in range(2, n - 1):
+        after = order[k:]
+        x = x_all[after]
+        xr = np.einsum("nik,ni->k", x, w[after])
+        xu = np.einsum("nik,nip->kp", x, u[after])
+        m = np.einsum("nik,nil->kl", x, x) - xu @ xu.T
+        try:
+            turn = np.linalg.solve(m, xr)
+        except np.linalg.LinAlgError:
+            continue
+        stats[k] = float(xr @ turn)
+        turns[k] = turn
+    return stats, turns
+
+
+def estimate_noise(
+    model: RawModel, theta0: NDArray, observed: NDArray, free: NDArray
+) -> tuple[float, float]:
+    """Each sensor's noise (counts, 1σ per axis) from an unweighted fit: the median
+    absolute deviation of the residuals, each divided by √(1 − its leverage)."""
+    n = len(model)
+    r = refine(model, theta0, observed, PoseNoise.of(n, 1.0, 1.0), free, noise_known=False)
+    q = r.whitened_jacobian.shape[2]
+    u, _, _ = np.linalg.svd(r.whitened_jacobian.reshape(6 * n, q), full_matrices=False)
+    lev = np.sum(u**2, axis=1).reshape(n, 6)
+    z = r.whitened_residuals / np.sqrt(np.clip(1.0 - lev, 1e-6, None))
+    out = []
+    for cols in (slice(0, 3), slice(3, 6)):
+        mad = float(np.median(np.abs(z[:, cols])))
+        out.append(max(MAD_TO_SIGMA * mad, NOISE_FLOOR_COUNTS))
+    return out[0], out[1]
+
+
+# ---------------------------------------------------------------- diagnosis
+
+
+def _axis_words(delta_deg: NDArray) -> str:
+    """What was wrong with the stand's read-back (it read ``true − delta``), in words: its
+    dominant axis, or all three."""
+    wrong = -np.asarray(delta_deg)
+    size = np.abs(wrong)
+    k = int(np.argmax(size))
+    if size[k] ** 2 >= 0.8 * float(np.sum(size**2)):
+        return f"the stand's {AXES[k]} read-back were {size[k]:.2f}° too {_high(wrong[k])}"
+    parts = ", ".join(f"{AXES[i]} {wrong[i]:+.2f}°" for i in range(3))
+    return f"the stand's read-back were off by {parts}"
+
+
+def _high(value: float) -> str:
+    return "high" if value > 0 else "low"
+
+
+def diagnose(
+    pid: str,
+    row: int,
+    residual: NDArray,
+    covariance: NDArray,
+    pose_derivative: NDArray,
+) -> PoseFinding:
+    """Why pose ``pid`` disagrees, from its prediction residual (observed − predicted, 6),
+    that residual's covariance (noise + the fit's own uncertainty, 6×6) and d(raw)/d(A, I, T)
+    at the pose (3, 6)."""
+    e = residual
+    vinv = np.linalg.inv(covariance)
+    t = float(e @ vinv @ e)
+    t_s = []
+    for cols in (slice(0, 3), slice(3, 6)):
+        c = covariance[cols, cols]
+        t_s.append(float(e[cols] @ np.linalg.solve(c, e[cols])))
+    p_s = [float(chi2_dist.sf(x, 3)) for x in t_s]
+    # the stand's angles that explain the readings best (the probe's true pose − read-back)
+    d = pose_derivative.T  # (6, 3)
+    a = d.T @ vinv @ d
+    delta = np.linalg.solve(a, d.T @ vinv @ e)
+    left = e - d @ delta
+    p_rot = float(chi2_dist.sf(float(left @ vinv @ left), 3))
+    delta_deg = np.degrees(delta)
+    acc_ok, mag_ok = p_s[0] >= 1e-3, p_s[1] >= 1e-3
+    sensor: Literal["accelerometer", "magnetometer", "both"] = (
+        "magnetometer" if acc_ok and not mag_ok else
+        "accelerometer" if mag_ok and not acc_ok else "both"
+    )
+    sigma = sigmas(t, 6)
+    z = (sigmas(t_s[0], 3), sigmas(t_s[1], 3))
+    where = f"pose {pid}"
+    cause: Cause
+    if sensor == "magnetometer":
+        cause = "magnetic"
+        also = (
+            f", or the stand's azimuth read-back was {abs(delta_deg[0]):.2f}° off"
+            if p_rot >= EXPLAINED_P
+            else ""
+        )
+        message = (
+            f"{where}: the magnetometer disagrees with the other poses by {z[1]:.1f} σ while "
+            f"the accelerometer agrees — a magnetic disturbance at this pose{also}; "
+            "recapture it"
+        )
+    elif p_rot >= EXPLAINED_P:
+        cause = "read-back"
+        message = (
+            f"{where}: the {_sensor_words(sensor)} by {sigma:.1f} σ, as if "
+            f"{_axis_words(delta_deg)} — the stand's read-back was likely wrong; recapture it"
+        )
+    elif sensor == "accelerometer":
+        cause = "accelerometer"
+        message = (
+            f"{where}: the accelerometer disagrees with the other poses by {z[0]:.1f} σ while "
+            "the magnetometer agrees — the probe was likely knocked or vibrating during "
+            "this pose; recapture it"
+        )
+    else:
+        cause = "disturbed"
+        message = (
+            f"{where}: both sensors disagree with the other poses by {sigma:.1f} σ in a way "
+            "no error of the stand's angles explains — the probe likely moved during this "
+            "pose or the field was disturbed; recapture it"
+        )
+    return PoseFinding(
+        pid, row, sensor, sigma, z, cause, tuple(float(x) for x in delta_deg), message
+    )
+
+
+def _sensor_words(sensor: str) -> str:
+    if sensor == "both":
+        return "accelerometer and the magnetometer disagree with the other poses"
+    return f"{sensor} disagrees with the other poses"
+
+
+# ---------------------------------------------------------------- the screening
+
+
+def _fit(
+    model: RawModel,
+    theta0: NDArray,
+    observed: NDArray,
+    noise: PoseNoise,
+    free: NDArray,
+    noise_known: bool,
+    rows: NDArray,
+) -> Refinement:
+    return refine(
+        model.take(rows), theta0, observed[rows], noise.take(rows), free, noise_known
+    )
+
+
+def screen(
+    model: RawModel,
+    theta0: NDArray,
+    observed: NDArray,
+    pose_ids: Sequence[str],
+    noise: PoseNoise | None,
+    free: NDArray[np.bool_],
+    *,
+    order: NDArray | None = None,
+    false_alarm: float = DEFAULT_FALSE_ALARM,
+    max_excluded: int | None = None,
+) -> Screening:
+    """Fit, find every inconsistent pose and a change point, explain each, gate on χ².
+
+    ``observed`` (n, 6) raw readings; ``noise`` None: estimated from the residuals;
+    ``order`` the capture order of the rows (default: row order); ``max_excluded``
+    (default n // 4) how many poses may be excluded before giving up (then the findings
+    so far are returned: the data as a whole cannot be trusted).
+    """
+    n = len(model)
+    order = np.arange(n) if order is None else np.asarray(order)
+    limit = max(1, n // 4) if max_excluded is None else max_excluded
+    noise_known = noise is not None
+    estimated = None
+    if noise is None:
+        estimated = estimate_noise(model, theta0, observed, free)
+        noise = PoseNoise.of(n, estimated[0], estimated[1])
+    excluded: list[int] = []
+    slip_at: int | None = None  # position in capture order of the first turned pose
+    base_free = free
+
+    def current_model() -> tuple[RawModel, NDArray, NDArray]:
+        if slip_at is None:
+            return model, base_free, theta
+        after = np.zeros(n, bool)
+        after[order[slip_at:]] = True
+        th = theta if len(theta) > N_PARAMS else np.concatenate([theta, np.zeros(3)])
+        return model.with_slip(after), np.concatenate([base_free, [True] * 3]), th
+
+    theta = np.asarray(theta0, float)
+    while True:
+        rows = np.array([i for i in range(n) if i not in excluded])
+        m, fr, th = current_model()
+        r = _fit(m, th, observed, noise, fr, noise_known, rows)
+        theta = r.theta
+        if len(excluded) >= limit:
+            break
+        t = deletion_statistics(r)
+        p_pose = chi2_dist.sf(t, 6) * len(rows)
+        best_pose = int(np.nanargmin(p_pose)) if np.any(np.isfinite(p_pose)) else None
+        best = (p_pose[best_pose], "pose", best_pose) if best_pose is not None else None
+        if slip_at is None:
+            kept_order = np.array([i for i in order if i not in excluded])
+            local = {row: j for j, row in enumerate(rows)}
+            stats, _ = change_point_statistics(
+                model.take(rows), r, np.array([local[i] for i in kept_order])
+            )
+            candidates = int(np.sum(np.isfinite(stats)))
+            if candidates:
+                k = int(np.nanargmax(stats))
+                p_slip = float(chi2_dist.sf(stats[k], 3)) * candidates
+                if best is None or p_slip < best[0]:
+                    # position k among the retained rows, in capture order
+                    best = (p_slip, "slip", int(kept_order[k]))
+        if best is None or not best[0] < false_alarm:
+            break
+        if best[1] == "pose":
+            excluded.append(int(rows[best[2]]))
+        else:
+            slip_at = int(np.flatnonzero(order == best[2])[0])
+    # let back in what the final fit predicts within the noise
+    m, fr, th = current_model()
+    readmit = [
+        i for i in excluded
+        if chi2_dist.sf(_prediction(m, r, observed, noise, fr, i)[2], 6) * n >= false_alarm
+    ]
+    if readmit:
+        excluded = [i for i in excluded if i not in readmit]
+        rows = np.array([i for i in range(n) if i not in excluded])
+        r = _fit(m, theta, observed, noise, fr, noise_known, rows)
+        theta = r.theta
+    findings = []
+    for i in sorted(excluded, key=lambda i: int(np.flatnonzero(order == i)[0])):
+        e, cov, _ = _prediction(m, r, observed, noise, fr, i)
+        deriv = m.take(np.array([i])).pose_derivatives(r.theta)[0]
+        findings.append(diagnose(str(pose_ids[i]), i, e, cov, deriv))
+    change = None
+    if slip_at is not None:
+        change = _change_point(m, r, order, slip_at, pose_ids)
+    gate = None if not noise_known else float(chi2_dist.isf(false_alarm, r.dof))
+    return Screening(
+        refinement=r,
+        model=m.take(rows),
+        retained=rows,
+        findings=tuple(findings),
+        change_point=change,
+        noise=noise,
+        noise_known=noise_known,
+        false_alarm=false_alarm,
+        chi2_limit=gate,
+        estimated_sigma_counts=estimated,
+    )
+
+
+def _prediction(
+    model: RawModel,
+    r: Refinement,
+    observed: NDArray,
+    noise: PoseNoise,
+    free: NDArray,
+    row: int,
+) -> tuple[NDArray, NDArray, float]:
+    """The residual of a pose the fit did not use (observed − predicted), its covariance
+    (the pose's noise and the fit's uncertainty) and its χ²."""
+    one = model.take(np.array([row]))
+    e = observed[row] - one.predict(r.theta)[0]
+    jac = one.jacobian(r.theta)[0][:, free]
+    cov = one.covariance(r.theta, noise.take(np.array([row])))[0]
+    cov = cov + jac @ r.covariance[np.ix_(free, free)] @ jac.T
+    return e, cov, float(e @ np.linalg.solve(cov, e))
+
+
+def _change_point(
+    model: RawModel, r: Refinement, order: NDArray, at: int, pose_ids: Sequence[str]
+) -> ChangePoint:
+    from calib.refine import SLIP_PARAMS
+
+    turn = r.theta[SLIP_PARAMS]
+    cov = r.covariance[SLIP_PARAMS, SLIP_PARAMS]
+    t = float(turn @ np.linalg.solve(cov, turn))
+    sigma = sigmas(t, 3)
+    before, after = str(pose_ids[order[at - 1]]), str(pose_ids[order[at]])
+    deg = tuple(float(x) for x in np.degrees(turn))
+    angle = float(np.linalg.norm(deg))
+    message = (
+        f"the probe turned {angle:.2f}° in its seat between poses {before} and {after} "
+        f"(the {len(order) - at} poses from {after} on disagree with those before by "
+        f"{sigma:.1f} σ): reseat the probe and calibrate it again"
+    )
+    return ChangePoint(before, after, len(order) - at, deg, sigma, message)  # type: ignore[arg-type]

@@ -1,0 +1,288 @@
+"""Uncertainty in the verdict: expanded uncertainties of the verification errors, the
+decision rule, and the chance that the calibrated probe exceeds a limit anywhere.
+
+The error of a verification quantity at a validation pose (INC, TF, AZ, |G|, |B|, dip)
+is a function of the fit's parameters θ (the coefficients, the dip, the stand's offsets
+that correct the read-back), of the pose's averaged raw readings and of the stand's true
+angles. Its standard uncertainty ``u`` combines, to first order (GUM), the fit's
+covariance of θ, the validation capture's own noise (std / √samples per reading) and
+the stand's repeatability (per axis and move); the expanded uncertainty is ``U = k·u``
+with k = 2 (about 95 %).
+
+Decision rules (after ISO 14253-1 and JCGM 106, for a tolerance ±L):
+
+- ``"simple"``: conforms when ``|error| ≤ L`` (shared risk: the uncertainty is reported
+  but does not move the acceptance limit);
+- ``"guarded"``: conforms only when ``|error| + U ≤ L`` (the acceptance zone shrunk by U:
+  conformance proven at about 97.5 %, one-sided; a good probe may be rejected, a bad one
+  is rarely accepted).
+
+``exceedance`` answers a different question: given the fit's covariance alone, how
+likely is it that the calibrated probe's error exceeds each limit somewhere in the whole
+orientation space, not only at the validation poses? With δ ~ N(0, Σ) the coefficients'
+estimation error, the error at orientation q is ``G(q)·δ`` (G the gradient of the
+calibrated angle with respect to the 24 coefficients); the probability that
+``max_q |G(q)·δ| > L`` over a dense grid is estimated by Monte Carlo draws of δ, and
+bounded above by the union bound ``Σ_q 2·Φ(−L/σ_q)``; the bound is reported when too few
+draws exceed the limit to estimate it.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any, Literal
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+from scipy.stats import norm
+
+from calib import frames
+from calib.refine import (
+    AZIMUTH_ZERO_PARAM,
+    DIP_PARAM,
+    INCLINATION_ZERO_PARAM,
+    N_PARAMS,
+    PARAMETER_NAMES,
+    RawModel,
+)
+
+COVERAGE_FACTOR = 2.0
+DECISION_RULES = ("simple", "guarded")
+Decision = Literal["simple", "guarded"]
+QUANTITIES = ("inc", "tf", "az", "gravity", "field", "dip")  # the columns of ``errors``
+MIN_EXCEEDING_DRAWS = 20  # fewer: report the union bound instead of the estimate
+
+
+@dataclass(frozen=True, eq=False)
+class FitState:
+    """The parameters of a fit (27, calib.refine) and their covariance (27×27; zero
+    where a parameter was held or no covariance is known)."""
+
+    theta: NDArray[np.float64]
+    covariance: NDArray[np.float64]
+    total_field: float
+    has_covariance: bool
+
+    @property
+    def offsets_deg(self) -> tuple[float, float]:
+        return (
+            float(np.degrees(self.theta[AZIMUTH_ZERO_PARAM])),
+            float(np.degrees(self.theta[INCLINATION_ZERO_PARAM])),
+        )
+
+
+def fit_state(
+    acc_matrix: ArrayLike,
+    acc_bias: ArrayLike,
+    mag_matrix: ArrayLike,
+    mag_bias: ArrayLike,
+    dip_deg: float,
+    total_field: float,
+    fit: Mapping[str, Any],
+) -> FitState:
+    """The state of a coefficients document: the 24 numbers, its reference dip, the
+    stand's offsets of its ``fit`` block (0 when absent) and its covariance (if any)."""
+    stand = fit.get("stand") or {}
+    theta = RawModel.pack(
+        acc_matrix,
+        acc_bias,
+        mag_matrix,
+        mag_bias,
+        dip_deg,
+        _number(stand.get("azimuth_zero_deg")),
+        _number(stand.get("inclination_zero_deg")),
+    )
+    cov = np.zeros((N_PARAMS, N_PARAMS))
+    block = fit.get("covariance")
+    has = False
+    if isinstance(block, Mapping):
+        names = block.get("parameters")
+        matrix = np.asarray(block.get("matrix"), dtype=float)
+        if (
+            isinstance(names, list)
+            and all(n in PARAMETER_NAMES for n in names)
+            and matrix.shape == (len(names), len(names))
+            and np.all(np.isfinite(matrix))
+        ):
+            idx = [PARAMETER_NAMES.index(n) for n in names]
+            cov[np.ix_(idx, idx)] = matrix
+            has = True
+    return FitState(theta, cov, total_field, has)
+
+
+def _number(value: Any) -> float:
+    return float(value) if isinstance(value, int | float) and np.isfinite(value) else 0.0
+
+
+def errors(
+    theta: NDArray, raw: NDArray, poses_deg: NDArray, total_field: float
+) -> NDArray[np.float64]:
+    """Verification errors (n, 6) — INC, TF, AZ (°), |G| − 1 (g), (|B| − F)/F, dip − D
+    (°) — of raw readings (n, 6) at read-back poses corrected by θ's stand offsets."""
+    s_a, b_a = theta[0:9].reshape(3, 3), theta[9:12]
+    s_m, b_m = theta[12:21].reshape(3, 3), theta[21:24]
+    g = (raw[:, :3] - b_a) @ s_a.T
+    b = (raw[:, 3:] - b_m) @ s_m.T
+    p = poses_deg + np.degrees([theta[AZIMUTH_ZERO_PARAM], theta[INCLINATION_ZERO_PARAM], 0.0])
+    r = frames.rotation_matrix(*p.T)
+    g_ref, north = r[:, 2, :], r[:, 0, :]
+    att = frames.attitude(g, b)
+    return np.column_stack(
+        [
+            att.inclination_deg - frames.inclination_deg(g_ref),
+            frames.wrap_deg(att.toolface_deg - frames.toolface_deg(g_ref)),
+            frames.wrap_deg(att.azimuth_deg - frames.azimuth_deg(g_ref, north)),
+            np.linalg.norm(g, axis=1) - 1.0,
+            np.linalg.norm(b, axis=1) / total_field - 1.0,
+            frames.dip_deg(g, b) - np.degrees(theta[DIP_PARAM]),
+        ]
+    )
+
+
+def _steps(theta: NDArray) -> NDArray:
+    steps = np.full(N_PARAMS, 1e-3)  # biases, counts
+    steps[0:9] = 1e-6 * np.linalg.norm(theta[0:9])
+    steps[12:21] = 1e-6 * np.linalg.norm(theta[12:21])
+    steps[DIP_PARAM:] = 1e-7  # radians
+    return steps
+
+
+def _wrapped_difference(up: NDArray, down: NDArray) -> NDArray:
+    d = up - down
+    d[:, 1:3] = frames.wrap_deg(d[:, 1:3])  # TF and AZ
+    return d
+
+
+def standard_uncertainty(
+    state: FitState,
+    raw: ArrayLike,
+    poses_deg: ArrayLike,
+    raw_sigma: ArrayLike | None,
+    stand_repeatability_deg: float,
+) -> NDArray[np.float64]:
+    """u of each verification error (n, 6), from the fit's covariance, the readings'
+    standard errors ``raw_sigma`` (n, 6 counts; None: not known, left out) and the stand's
+    repeatability (1σ per axis and move)."""
+    raw = np.asarray(raw, float)
+    poses = np.asarray(poses_deg, float)
+    th = state.theta
+    var = np.zeros((len(raw), 6))
+    if state.has_covariance:
+        grads = np.zeros((len(raw), 6, N_PARAMS))
+        for k, h in enumerate(_steps(th)):
+            up, down = th.copy(), th.copy()
+            up[k] += h
+            down[k] -= h
+            grads[:, :, k] = _wrapped_difference(
+                errors(up, raw, poses, state.total_field),
+                errors(down, raw, poses, state.total_field),
+            ) / (2 * h)
+        var += np.einsum("nqi,ij,nqj->nq", grads, state.covariance, grads)
+    if raw_sigma is not None:
+        sig = np.asarray(raw_sigma, float)
+        for c in range(6):
+            h = np.zeros_like(raw)
+            h[:, c] = 1e-3
+            d = _wrapped_difference(
+                errors(th, raw + h, poses, state.total_field),
+                errors(th, raw - h, poses, state.total_field),
+            ) / 2e-3
+            var += (d * sig[:, c : c + 1]) ** 2
+    if stand_repeatability_deg > 0:
+        for a in range(3):
+            h = np.zeros_like(poses)
+            h[:, a] = 1e-4
+            d = _wrapped_difference(
+                errors(th, raw, poses + h, state.total_field),
+                errors(th, raw, poses - h, state.total_field),
+            ) / 2e-4
+            var += (d * stand_repeatability_deg) ** 2
+    return np.sqrt(var)
+
+
+def conforms(error: ArrayLike, expanded: ArrayLike, limit: float, rule: Decision) -> NDArray:
+    """Per value: inside ±limit by the decision rule (NaN errors, not checked, conform)."""
+    e = np.abs(np.asarray(error, float))
+    u = np.asarray(expanded, float)
+    margin = e if rule == "simple" else e + u
+    return np.isnan(e) | (margin <= limit)
+
+
+# ---------------------------------------------------------------- the whole orientation space
+
+
+def orientation_grid() -> NDArray[np.float64]:
+    """2736 orientations: azimuth and toolface every 30°, inclination every 10° (±90°)."""
+    a, i, t = np.meshgrid(
+        np.arange(0.0, 360.0, 30.0),
+        np.arange(-90.0, 90.1, 10.0),
+        np.arange(0.0, 360.0, 30.0),
+        indexing="ij",
+    )
+    return np.column_stack([a.ravel(), i.ravel(), t.ravel()])
+
+
+def _angle_gradients(
+    theta: NDArray, grid: NDArray, total_field: float, max_inclination_deg: float
+) -> dict[str, NDArray]:
+    """d(calibrated INC, TF, AZ)/d(the 24 coefficients) at the grid orientations, for the
+    probe as fitted (its raw readings predicted by θ): (m, 24) each, steep rows dropped
+    for TF and AZ."""
+    raw = RawModel.for_poses(grid, total_field).predict(theta)
+    steep = np.abs(grid[:, 1]) > max_inclination_deg
+    steps = _steps(theta)[:24]
+    grads = np.zeros((len(grid), 3, 24))
+    for k, h in enumerate(steps):
+        up, down = theta.copy(), theta.copy()
+        up[k] += h
+        down[k] -= h
+        d = _wrapped_difference(
+            errors(up, raw, grid, total_field), errors(down, raw, grid, total_field)
+        )
+        grads[:, :, k] = d[:, :3] / (2 * h)
+    out = {"inc": grads[:, 0]}
+    for name, col in (("tf", 1), ("az", 2)):
+        g = grads[~steep, col]
+        out[name] = g[np.all(np.isfinite(g), axis=1)]
+    return out
+
+
+def exceedance(
+    state: FitState,
+    limits_deg: Mapping[str, float],
+    max_inclination_deg: float = 80.0,
+    draws: int = 4000,
+    seed: int = 0,
+    grid: NDArray | None = None,
+) -> dict[str, dict[str, Any]]:
+    """Per quantity ("inc", "tf", "az" → its ± limit, degrees): the probability that the
+    calibrated probe's error exceeds the limit anywhere on the grid (TF and AZ up to
+    ``max_inclination_deg``), from the fit's covariance of the coefficients."""
+    if not state.has_covariance:
+        return {}
+    grid = orientation_grid() if grid is None else grid
+    grads = _angle_gradients(state.theta, grid, state.total_field, max_inclination_deg)
+    cov = state.covariance[:24, :24]
+    eig, vec = np.linalg.eigh(cov)
+    root = vec * np.sqrt(np.clip(eig, 0.0, None))  # cov = root·rootᵀ
+    z = np.random.default_rng(seed).standard_normal((24, draws))
+    out: dict[str, dict[str, Any]] = {}
+    for name, limit in limits_deg.items():
+        g = grads[name]
+        sigma = np.sqrt(np.einsum("mi,ij,mj->m", g, cov, g))
+        e = (g @ root) @ z  # (m, draws)
+        exceeding = int(np.sum(np.max(np.abs(e), axis=0) > limit))
+        bound = float(min(1.0, np.sum(2.0 * norm.sf(limit / np.maximum(sigma, 1e-300)))))
+        estimated = exceeding >= MIN_EXCEEDING_DRAWS
+        out[name] = {
+            "limit_deg": float(limit),
+            "probability": exceeding / draws if estimated else bound,
+            "method": "monte carlo" if estimated else "union bound (an upper bound)",
+            "union_bound": bound,
+            "draws": draws,
+            "draws_exceeding": exceeding,
+            "max_sigma_deg": float(np.max(sigma)),
+            "orientations": len(g),
+        }
+    return out
