@@ -22,7 +22,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from calib import frames, qc
 from calib.errors import CalibrationError
-from calib.fit import METHODS, Nominal, fit
+from calib.fit import METHODS, Nominal, Tolerances, fit
 from calib.refine import PoseNoise, RawModel, fisher_information
 from calib.synthetic import ACC_COUNTS_PER_G, MAG_COUNTS_PER_UT, ProbeTruth, draw_probe_truth
 
@@ -89,6 +89,41 @@ def simulate(
         acc = acc + rng.normal(0.0, acc_sigma_counts, acc.shape)
         mag = mag + rng.normal(0.0, mag_sigma_counts, mag.shape)
     return acc, mag
+
+
+def capture(
+    truth: ProbeTruth,
+    readback_deg: ArrayLike,
+    settings: BenchSettings,
+    rng: np.random.Generator,
+    azimuth_zero_deg: float = 0.0,
+    inclination_zero_deg: float = 0.0,
+) -> tuple[NDArray, NDArray, NDArray]:
+    """Noisy mean readings of a probe at poses the stand reads back as ``readback_deg``:
+    the true poses are off by the stand's zero offsets and its repeatability (each axis,
+    each move). Returns acc, mag and the true poses."""
+    true = np.asarray(readback_deg, float) + np.array(
+        [azimuth_zero_deg, inclination_zero_deg, 0.0]
+    )
+    if settings.stand_repeatability_deg:
+        true = true + rng.normal(0.0, settings.stand_repeatability_deg, true.shape)
+    acc, mag = simulate(
+        truth, true, settings.dip_deg, settings.total_field_ut,
+        settings.acc_sigma_counts, settings.mag_sigma_counts, rng,
+    )
+    return acc, mag, true
+
+
+def fit_options(settings: BenchSettings, n: int) -> dict:
+    """What the bench tells the fit of n captures: their noise (as std columns would),
+    the site's total field, the probe's nominal sensitivities, the stand's repeatability."""
+    return {
+        "total_field_ut": settings.total_field_ut,
+        "acc_sigma_counts": np.full((n, 3), settings.acc_sigma_counts),
+        "mag_sigma_counts": np.full((n, 3), settings.mag_sigma_counts),
+        "nominal": Nominal(ACC_COUNTS_PER_G, MAG_COUNTS_PER_UT),
+        "tolerances": Tolerances(stand_repeatability_deg=settings.stand_repeatability_deg),
+    }
 
 
 def truth_theta(
@@ -241,33 +276,23 @@ def run(
     )
     rng = np.random.default_rng(settings.seed)
     nominal = Nominal(ACC_COUNTS_PER_G, MAG_COUNTS_PER_UT)
+    options = fit_options(settings, len(poses))
     errors = {m: {"noisy": [], "clean": []} for m in methods}
     refusals: dict[str, list[str]] = {m: [] for m in methods}
     var_inc, var_az = [], []
     for k in range(settings.probes):
         truth = draw_probe_truth(rng)
         clean = simulate(truth, poses, settings.dip_deg, settings.total_field_ut)
-        noisy = simulate(
-            truth,
-            poses,
-            settings.dip_deg,
-            settings.total_field_ut,
-            settings.acc_sigma_counts,
-            settings.mag_sigma_counts,
-            rng,
-        )
+        noisy = capture(truth, poses, settings, rng)[:2]
         va, vm = simulate(truth, grid, settings.dip_deg, settings.total_field_ut)
         for method in methods:
             for kind, (acc, mag) in (("noisy", noisy), ("clean", clean)):
+                # noise-free captures carry no noise: the fit estimates it (as ~0)
+                kwargs = options if kind == "noisy" else {
+                    "total_field_ut": settings.total_field_ut, "nominal": nominal
+                }
                 try:
-                    c = fit(
-                        poses,
-                        acc,
-                        mag,
-                        method=method,  # type: ignore[arg-type]
-                        total_field_ut=settings.total_field_ut,
-                        nominal=nominal,
-                    )
+                    c = fit(poses, acc, mag, method=method, **kwargs)  # type: ignore[arg-type]
                 except CalibrationError as exc:
                     refusals[method].append(f"probe {k} ({kind}): {exc}")
                     continue

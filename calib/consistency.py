@@ -31,10 +31,10 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 from scipy.special import gammaln, ndtri_exp
 from scipy.stats import chi2 as chi2_dist
 
@@ -53,16 +53,20 @@ SENSORS = ("accelerometer", "magnetometer")
 Cause = Literal["read-back", "magnetic", "accelerometer", "disturbed"]
 
 
-def sigmas(chi2: float, dof: int) -> float:
-    """The χ² as the equivalent normal deviate: ``z`` with ``P(|Z| > z)`` its p-value."""
-    log_p = float(chi2_dist.logsf(chi2, dof))
-    if not np.isfinite(log_p):  # far in the tail: the leading term of the χ² tail
-        log_p = -chi2 / 2 + (dof / 2 - 1) * np.log(chi2 / 2) - float(gammaln(dof / 2))
-    log_p -= np.log(2.0)
-    if log_p < -700.0:  # beyond ndtri_exp: the Mills-ratio asymptote
+def sigmas(chi2: ArrayLike, dof: int) -> Any:
+    """The χ² as the equivalent normal deviate: ``z`` with ``P(|Z| > z)`` its p-value
+    (a float for a float, an array for an array)."""
+    t = np.asarray(chi2, float)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        log_p = chi2_dist.logsf(t, dof)
+        # far in the tail: the leading term of the χ² tail
+        tail = -t / 2 + (dof / 2 - 1) * np.log(t / 2) - float(gammaln(dof / 2))
+        log_p = np.where(np.isfinite(log_p), log_p, tail) - np.log(2.0)
         y = -2.0 * log_p
-        return float(np.sqrt(y - np.log(y) - np.log(2.0 * np.pi)))
-    return float(-ndtri_exp(log_p))
+        # beyond ndtri_exp's range: the Mills-ratio asymptote
+        far = np.sqrt(np.abs(y - np.log(y) - np.log(2.0 * np.pi)))
+        z = np.where(log_p < -700.0, far, -ndtri_exp(np.maximum(log_p, -700.0)))
+    return float(z) if np.ndim(z) == 0 else z
 
 
 @dataclass(frozen=True)
@@ -174,23 +178,21 @@ class Screening:
 
 
 def _hat_blocks(r: Refinement) -> NDArray:
-    """Hᵢᵢ (n, 6, 6) of the whitened Jacobian."""
-    n, _, q = r.whitened_jacobian.shape
-    u, _, _ = np.linalg.svd(r.whitened_jacobian.reshape(6 * n, q), full_matrices=False)
-    u = u.reshape(n, 6, q)
-    return np.einsum("nip,njp->nij", u, u)
+    """Hᵢᵢ = Uᵢ·Uᵢᵀ (n, 6, 6) of the whitened Jacobian."""
+    u = r.hat_basis
+    return u @ np.swapaxes(u, 1, 2)
 
 
 def deletion_statistics(r: Refinement) -> NDArray[np.float64]:
     """Per pose ``tᵢ = wᵢᵀ·(I − Hᵢᵢ)⁻¹·wᵢ``: χ²(6) when consistent (NaN when the fit
     depends on the pose alone, so that nothing else can check it)."""
-    h = _hat_blocks(r)
+    m = np.eye(6) - _hat_blocks(r)
     w = r.whitened_residuals
+    testable = np.linalg.cond(m) < 1e8
     out = np.full(len(w), np.nan)
-    for i in range(len(w)):
-        m = np.eye(6) - h[i]
-        if np.linalg.cond(m) < 1e8:
-            out[i] = float(w[i] @ np.linalg.solve(m, w[i]))
+    if np.any(testable):
+        x = np.linalg.solve(m[testable], w[testable][:, :, None])[:, :, 0]
+        out[testable] = np.sum(w[testable] * x, axis=1)
     return out
 
 
@@ -198,7 +200,7 @@ def _slip_columns(model: RawModel, theta: NDArray, white: NDArray) -> NDArray:
     """Whitened d(pred)/d(a turn of the probe in its seat), for every pose: (n, 6, 3)."""
     turned = model.with_slip(np.ones(len(model), bool))
     jac = turned.jacobian(np.concatenate([theta[:N_PARAMS], np.zeros(3)]))[:, :, N_PARAMS:]
-    return np.einsum("nij,njk->nik", white, jac)
+    return white @ jac
 
 
 def change_point_statistics(
@@ -210,24 +212,25 @@ def change_point_statistics(
     n = len(model)
     white = np.linalg.inv(np.linalg.cholesky(r.pose_covariance))
     x_all = _slip_columns(model, r.theta, white)
-    q = r.whitened_jacobian.shape[2]
-    u, _, _ = np.linalg.svd(r.whitened_jacobian.reshape(6 * n, q), full_matrices=False)
-    u = u.reshape(n, 6, q)
-    w = r.whitened_residuals
+    u = r.hat_basis[order]
+    w = r.whitened_residuals[order]
+    x = x_all[order]
+
+    def tail_sums(a: NDArray) -> NDArray:  # over the poses from the k-th on, for every k
+        return np.cumsum(a[::-1], axis=0)[::-1]
+
+    # Xᵀ(I − H)·w and Xᵀ(I − H)·X, with H = U·Uᵀ
+    xu = tail_sums(np.swapaxes(x, 1, 2) @ u)
+    xr = tail_sums(np.einsum("nik,ni->nk", x, w)) - xu @ np.einsum("nip,ni->p", u, w)
+    m = tail_sums(np.swapaxes(x, 1, 2) @ x) - xu @ np.swapaxes(xu, 1, 2)
     stats = np.full(n, np.nan)
     turns = np.full((n, 3), np.nan)
-    for k in range(2, n - 1):
-        after = order[k:]
-        x = x_all[after]
-        xr = np.einsum("nik,ni->k", x, w[after])
-        xu = np.einsum("nik,nip->kp", x, u[after])
-        m = np.einsum("nik,nil->kl", x, x) - xu @ xu.T
-        try:
-            turn = np.linalg.solve(m, xr)
-        except np.linalg.LinAlgError:
-            continue
-        stats[k] = float(xr @ turn)
-        turns[k] = turn
+    ks = np.arange(2, n - 1)
+    ok = ks[np.linalg.cond(m[ks]) < 1e12] if len(ks) else ks
+    if len(ok):
+        t = np.linalg.solve(m[ok], xr[ok][:, :, None])[:, :, 0]
+        stats[ok] = np.sum(xr[ok] * t, axis=1)
+        turns[ok] = t
     return stats, turns
 
 
@@ -238,9 +241,7 @@ def estimate_noise(
     absolute deviation of the residuals, each divided by √(1 − its leverage)."""
     n = len(model)
     r = refine(model, theta0, observed, PoseNoise.of(n, 1.0, 1.0), free, noise_known=False)
-    q = r.whitened_jacobian.shape[2]
-    u, _, _ = np.linalg.svd(r.whitened_jacobian.reshape(6 * n, q), full_matrices=False)
-    lev = np.sum(u**2, axis=1).reshape(n, 6)
+    lev = np.sum(r.hat_basis**2, axis=2)
     z = r.whitened_residuals / np.sqrt(np.clip(1.0 - lev, 1e-6, None))
     out = []
     for cols in (slice(0, 3), slice(3, 6)):

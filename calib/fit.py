@@ -387,10 +387,8 @@ def _joint(
             "the probe drifted during the captures; check the stand and the probe's warm-up",
             details,
         )
-    pose_sigma = [
-        None if not np.isfinite(t) else consistency.sigmas(t, 6)
-        for t in consistency.deletion_statistics(r)
-    ]
+    t = consistency.deletion_statistics(r)
+    pose_sigma = [None if not np.isfinite(z) else float(z) for z in consistency.sigmas(t, 6)]
     se = r.standard_errors()
     stats: dict[str, Any] = {
         "consistency": details["consistency"],
@@ -459,9 +457,11 @@ def _check_identifiable(
     n = len(obs)
     jac = model.jacobian(theta)[:, :, free]
     white = whitening(model.covariance(theta, PoseNoise.of(n, 1.0, 1.0)))
-    j = np.einsum("nij,njp->nip", white, jac).reshape(6 * n, -1)
+    j = (white @ jac).reshape(6 * n, -1)
     norms = np.linalg.norm(j, axis=0)
-    _, sv, vt = np.linalg.svd(j / np.where(norms > 0, norms, 1.0), full_matrices=False)
+    jn = j / np.where(norms > 0, norms, 1.0)
+    eig, vec = np.linalg.eigh(jn.T @ jn)  # the squares of J's singular values, ascending
+    sv, vt = np.sqrt(np.clip(eig[::-1], 0.0, None)), vec[:, ::-1].T
     null = np.flatnonzero(sv < sv[0] / MAX_CONDITION_NUMBER)
     if not len(null) and np.all(norms > 0):
         return
@@ -597,10 +597,10 @@ def _paper(
         ("accelerometer", p.acc_minimax, "inclination"),
         ("magnetometer", p.mag_minimax, "azimuth"),
     ):
-        if not mm.converged:
+        if mm.failed:
             raise FitFailedError(
-                f"{sensor}: the paper's minimax optimiser did not converge (its largest "
-                f"{what} error {mm.max_error_deg:.2f}°); use the two-stage method"
+                f"{sensor}: the paper's minimax optimiser failed ({mm.message}); use the "
+                "two-stage method"
             )
         if mm.max_error_deg > tol.paper_max_error_deg:
             raise FitFailedError(
@@ -618,6 +618,7 @@ def _paper(
             "objective": objective,
             "iterations": mm.iterations,
             "converged": mm.converged,
+            "optimiser": mm.message,
         }
         for sensor, shape, mm, objective in (
             ("accelerometer", p.acc_shape, p.acc_minimax, "inclination"),

@@ -85,6 +85,10 @@ class Minimax:
     # SLSQP's status 0, or 8 ("positive directional derivative for linesearch"): at the
     # kink of a minimax optimum no descent direction is left, which is where it stops
     converged: bool
+    # SLSQP failed outright (incompatible constraints, a singular matrix): not even the
+    # iteration limit (9), where it may cycle about the kink with a usable answer
+    failed: bool = False
+    message: str = ""
 
 
 def minimax_angles(error_deg: Callable[[NDArray], NDArray], sensor: str) -> Minimax:
@@ -114,6 +118,8 @@ def minimax_angles(error_deg: Callable[[NDArray], NDArray], sensor: str) -> Mini
         float(np.max(np.abs(errors(x)))),
         int(result.nit),
         int(result.status) in (0, 8),
+        int(result.status) not in (0, 8, 9),
+        str(result.message),
     )
 
 

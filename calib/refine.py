@@ -226,7 +226,8 @@ class RawModel:
         for rows, start, w, v in ((slice(0, 3), 0, wa, g), (slice(3, 6), 12, wm, b)):
             y = v @ w.T
             # d(S⁻¹)/dS_kl = −S⁻¹·E_kl·S⁻¹, so d(pred_ij)/dS_kl = −W_jk·y_il
-            jac[:, rows, start : start + 9] = -np.einsum("jk,il->ijkl", w, y).reshape(n, 3, 9)
+            d_s = w[None, :, :, None] * y[:, None, None, :]
+            jac[:, rows, start : start + 9] = -d_s.reshape(n, 3, 9)
             jac[:, rows, start + 9 : start + 12] = np.eye(3)
         dv = self._vector_derivatives(theta)
         w_dv = np.concatenate([dv[..., :3] @ wa.T, dv[..., 3:] @ wm.T], axis=-1)  # (n, 4, 6)
@@ -247,7 +248,7 @@ class RawModel:
         cov = np.zeros((len(self), 6, 6))
         cov[:, range(6), range(6)] = var
         d = self.pose_derivatives(theta) * noise.stand_rad[None, :, None]
-        return cov + np.einsum("nai,naj->nij", d, d)
+        return cov + np.swapaxes(d, 1, 2) @ d
 
 
 def whitening(cov: NDArray) -> NDArray[np.float64]:
@@ -271,8 +272,8 @@ def fisher_information(
     jac = model.jacobian(th)
     if free is not None:
         jac = jac[:, :, np.arange(N_PARAMS)[np.asarray(free)]]
-    white = np.einsum("nij,njp->nip", whitening(model.covariance(th, noise)), jac)
-    return np.einsum("nip,niq->pq", white, white)
+    white = (whitening(model.covariance(th, noise)) @ jac).reshape(-1, jac.shape[2])
+    return white.T @ white
 
 
 @dataclass(frozen=True, eq=False)
@@ -288,18 +289,22 @@ class Refinement:
     rms_residual_counts: tuple[float, float]
     whitened_residuals: NDArray[np.float64]  # (n, 6)
     whitened_jacobian: NDArray[np.float64]  # (n, 6, free parameters)
+    hat_basis: NDArray[np.float64]  # (n, 6, free) orthonormal columns U: H = U·Uᵀ
     pose_covariance: NDArray[np.float64]  # (n, 6, 6) the noise model at the solution
 
     def standard_errors(self) -> NDArray[np.float64]:
         return np.sqrt(np.diag(self.covariance))
 
 
-def _inverse_normal(jac: NDArray) -> tuple[NDArray, float]:
-    """(JᵀJ)⁻¹ by the SVD of the column-equilibrated J, and its condition number."""
+def _inverse_normal(jac: NDArray) -> tuple[NDArray, NDArray, float]:
+    """(JᵀJ)⁻¹ and an orthonormal basis U of J's columns (``H = U·Uᵀ``), both from the
+    column-equilibrated normal matrix, and the condition number of the equilibrated J
+    (2–5 for a good pose set, so squaring it costs no accuracy)."""
     scale = 1.0 / np.linalg.norm(jac, axis=0)
-    _, sv, vt = np.linalg.svd(jac * scale, full_matrices=False)
-    inv = (scale[:, None] * (vt.T / sv**2) @ vt) * scale[None, :]
-    return inv, float(sv[0] / sv[-1])
+    jn = jac * scale
+    eig, vec = np.linalg.eigh(jn.T @ jn)
+    inv = (scale[:, None] * (vec / eig) @ vec.T) * scale[None, :]
+    return inv, jn @ (vec / np.sqrt(eig)), float(np.sqrt(eig[-1] / eig[0]))
 
 
 def refine(
@@ -336,7 +341,7 @@ def refine(
 
     def jacobian(x: NDArray) -> NDArray:
         jac = model.jacobian(full(x))[:, :, free]
-        return np.einsum("nij,njp->nip", white, jac).reshape(6 * n, -1)
+        return (white @ jac).reshape(6 * n, -1)
 
     try:
         result = least_squares(
@@ -350,7 +355,7 @@ def refine(
         raise FitFailedError(f"the joint fit did not converge ({result.message})")
     theta = full(result.x)
     jac = jacobian(result.x)
-    inv, condition = _inverse_normal(jac)
+    inv, basis, condition = _inverse_normal(jac)
     r = result.fun.reshape(n, 6)
     cov_model = model.covariance(theta, noise)
     e = model.predict(theta) - observed
@@ -388,6 +393,7 @@ def refine(
         ),
         whitened_residuals=r,
         whitened_jacobian=jac.reshape(n, 6, -1),
+        hat_basis=basis.reshape(n, 6, -1),
         pose_covariance=cov_model,
     )
 

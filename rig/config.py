@@ -110,14 +110,24 @@ class LimitsConfig:
     gravity_g: float = field(default=0.005, metadata=_range(0, 1))  # | |G| − 1 g |
     field_fraction: float = field(default=0.01, metadata=_range(0, 1))  # | |B| − F | / F
     dip_deg: float = field(default=0.5, metadata=_range(0, 90))  # against the reference dip
+    # "simple": |error| ≤ limit; "guarded": |error| + U ≤ limit (U expanded, k = 2)
+    decision: Literal["simple", "guarded"] = "simple"
+    # the fit step's limits on the stand's zero offsets the fit estimates
+    stand_azimuth_zero_deg: float = field(default=1.0, metadata=_range(0, 180))
+    stand_inclination_zero_deg: float = field(default=0.25, metadata=_range(0, 90))
 
 
 @dataclass(frozen=True)
 class FieldConfig:
-    """The local Earth field at the station; unknown values are estimated by the fit."""
+    """The local Earth field at the station. The dip is always estimated by the fit; a
+    dip or total field given here is a check of the fit, with these tolerances."""
 
     dip_deg: float | None = field(default=None, metadata=_range(-90, 90))
     total_field_ut: float | None = field(default=None, metadata=_range(1, 200))
+    dip_tolerance_deg: float = field(default=0.25, metadata=_range(0, 90))
+    # the total field the probe shows through its nominal sensitivity (0x2100) against
+    # total_field_ut, as a fraction: the probe type's sensitivity spread
+    total_field_tolerance_fraction: float = field(default=0.10, metadata=_range(0, 1))
 
 
 @dataclass(frozen=True)
@@ -125,6 +135,13 @@ class CalibrationConfig:
     method: Literal["two-stage", "paper"] = "two-stage"
     calibration_poses: str = "calibration"  # a pose set name in procedures/posesets, or a path
     validation_poses: str = "validation"
+    # each consistency test of the fit (a pose, a change point, the χ² of the whole fit)
+    # fires on clean captures with this probability
+    false_alarm_probability: float = field(default=1e-4, metadata=_range(1e-12, 0.1))
+    # 1σ of each stand axis' true angle about its read-back, per move (the noise model)
+    stand_repeatability_deg: float = field(default=0.003, metadata=_range(0, 1))
+    # times the EOL recaptures the poses the fit names inconsistent and fits again
+    recaptures: int = field(default=2, metadata=_range(0, 10))
 
 
 @dataclass(frozen=True)

@@ -19,6 +19,7 @@ from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 from rich.table import Table
 
 from calib import bench as calib_bench
+from calib import faults as calib_faults
 from calib import qc
 from calib.errors import CalibrationError
 from calib.fit import METHODS, Nominal
@@ -337,7 +338,9 @@ def _print_check(result: qc.CheckResult, captures: Captures, coefficients: Path)
 
 @app.command("bench")
 def bench_command(
-    probes: int = typer.Option(100, "--probes", min=1, help="Simulated probes."),
+    probes: int = typer.Option(
+        None, "--probes", min=1, help="Simulated probes (default 100; --faults: 1000)."
+    ),
     seed: int = typer.Option(0, "--seed", help="Random seed (the run is reproducible)."),
     poses: str = typer.Option(
         "calibration", "--poses", help="Calibration pose set: a name or a .toml path."
@@ -345,13 +348,28 @@ def bench_command(
     timing_captures: int = typer.Option(
         10_000, "--timing-captures", min=9, help="Captures in the timed fit."
     ),
+    faults: bool = typer.Option(
+        False,
+        "--faults",
+        help="The fault campaign instead: misreads, slips in the seat, magnetic "
+        "disturbances, wrong reference field, stand offsets; --probes clean probes per "
+        "clean case (default 1000).",
+    ),
+    fault_probes: int = typer.Option(
+        200, "--fault-probes", min=1, help="--faults: probes per faulty case."
+    ),
     as_json: bool = JSON_OPTION,
 ) -> None:
-    """Monte Carlo benchmark of both methods against the Cramér–Rao bound."""
+    """Monte Carlo benchmark of both methods against the Cramér–Rao bound, or (--faults)
+    of how the calibrator handles the faults a line meets."""
     from procedures.posesets import load_pose_set  # the CLI is where rig meets procedures
 
+    if faults:
+        _fault_campaign(poses, seed, probes, fault_probes, as_json)
+        return
     with _bad_input():
         pose_set = load_pose_set(poses)
+        probes = probes if probes is not None else 100
         settings = calib_bench.BenchSettings(probes=probes, seed=seed)
         with Progress(
             TextColumn("simulated probe {task.completed}/{task.total}"),
@@ -376,6 +394,85 @@ def bench_command(
         print_json(doc)
         return
     _print_bench(result, pose_set.source, timing_captures, timings)
+
+
+def _fault_campaign(
+    poses: str, seed: int, probes: int | None, fault_probes: int, as_json: bool
+) -> None:
+    from procedures.posesets import load_pose_set
+
+    with _bad_input():
+        pose_set = load_pose_set(poses)
+        settings = calib_bench.BenchSettings(seed=seed, stand_repeatability_deg=0.003)
+        cases = calib_faults.default_faults()
+        clean = probes if probes is not None else 1000
+        with Progress(
+            TextColumn("simulated probe {task.completed}/{task.total}"),
+            BarColumn(),
+            TimeRemainingColumn(),
+            console=err_console,
+            transient=True,
+            disable=as_json,
+        ) as progress:
+            task = progress.add_task("faults", total=1)
+            results = calib_faults.run_campaign(
+                pose_set.as_array(),
+                cases,
+                settings,
+                clean_probes=clean,
+                fault_probes=fault_probes,
+                progress=lambda k, n: progress.update(task, completed=k, total=n),
+            )
+    rows = [r.to_dict() for r in results]
+    if as_json:
+        print_json(
+            {
+                "pose_set": pose_set.source,
+                "settings": dataclasses.asdict(settings),
+                "bad_inc_deg": calib_faults.BAD_INC_DEG,
+                "bad_az_deg": calib_faults.BAD_AZ_DEG,
+                "cases": rows,
+            }
+        )
+        return
+    s = settings
+    console.print(
+        f"fault campaign on {len(pose_set)} poses ({pose_set.source}), seed {s.seed}: noise "
+        f"per pose {s.acc_noise_g * 1e3:g} mg and {100 * s.mag_noise_fraction:g} % of the "
+        f"{s.total_field_ut:g} µT field, stand repeatability {s.stand_repeatability_deg:g}° "
+        f"per axis; bad = max INC > {calib_faults.BAD_INC_DEG:g}° or AZ > "
+        f"{calib_faults.BAD_AZ_DEG:g}° on {len(calib_bench.validation_grid())} unseen poses; "
+        "named poses recaptured up to 2 times; +offsets: the stand's azimuth zero 0.5° off "
+        "magnetic north, its inclination zero 0.1°",
+        highlight=False,
+    )
+    table = Table(
+        "case", "n", "refused\n1st fit", "named", "refused\nfinally", "bad",
+        "max\nINC°", "max\nAZ°", "AZ rms\n/CRB",
+        title="the calibrator against the faults a line meets (clean rows: false refusals)",
+        title_justify="left", box=box.SIMPLE_HEAD, collapse_padding=True, pad_edge=False,
+    )
+    table.columns[0].no_wrap = True
+    for column in table.columns[2:5]:
+        column.min_width = 6
+
+    def pct(x: float | None) -> str:
+        return "—" if x is None else f"{100 * x:.1f}%"
+
+    for r in rows:
+        first = r["detection_rate"]
+        table.add_row(
+            r["fault"],
+            str(r["probes"]),
+            pct(first if first is not None else r["false_refusal_rate_first_fit"]),
+            pct(r["named_rate"]),
+            pct(r["refusal_rate_after_recapture"]),
+            str(r["silently_bad"]),
+            _fmt(r["max_inc_err_deg"], ".3f"),
+            _fmt(r["max_az_err_deg"], ".3f"),
+            _fmt(r["az_rms_over_crb"], ".2f"),
+        )
+    console.print(table)
 
 
 def _time_fits(n: int, settings: calib_bench.BenchSettings) -> dict[str, float]:

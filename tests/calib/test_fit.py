@@ -7,6 +7,7 @@ from calib.errors import (
     CalibrationError,
     DegenerateGeometryError,
     FieldMismatchError,
+    FitFailedError,
     InconsistentPoseError,
     InputDataError,
     LeftHandedSensorError,
@@ -58,7 +59,8 @@ def test_stage_two_alone_is_exact_without_noise(rng, poses, validation):
     truth = draw_probe_truth(rng)
     acc, mag = bench.simulate(truth, poses, DIP, FIELD)
     c = fit(poses, acc, mag, total_field_ut=FIELD, refine=False)
-    assert c.fit["refined"] is False and "refinement" not in c.fit
+    # the joint fit still screens the data, but its covariance is not of these numbers
+    assert c.fit["refined"] is False and "stage2" in c.fit and "covariance" not in c.fit
     assert _max_angle_error(_errors(c, truth, validation)) <= 1e-6
 
 
@@ -116,13 +118,16 @@ def test_weights_from_the_captured_noise_give_a_reduced_chi2_near_one(rng, poses
     assert c.fit["refinement"]["weighted"] == {"accelerometer": True, "magnetometer": True}
 
 
-def test_given_dip_is_used_and_unknown_field_is_normalised(rng, poses, validation):
+def test_given_dip_is_a_check_and_unknown_field_is_normalised(rng, poses, validation):
     truth = draw_probe_truth(rng)
     acc, mag = bench.simulate(truth, poses, DIP, FIELD)
-    c = fit(poses, acc, mag, dip_deg=DIP)
-    assert c.reference.dip_deg == DIP and c.reference.total_field_ut is None
+    c = fit(poses, acc, mag, dip_deg=DIP + 0.2)  # within the ±0.25° tolerance
+    assert c.reference.dip_deg == pytest.approx(DIP, abs=1e-9)  # estimated all the same
+    assert c.reference.total_field_ut is None
     assert c.magnetometer.unit == "normalised"
-    assert c.fit["dip"]["source"] == "given"
+    d = c.fit["dip"]
+    assert d["source"] == "estimated" and d["reference_deg"] == DIP + 0.2
+    assert d["difference_deg"] == pytest.approx(-0.2, abs=1e-9)
     b = c.magnetometer.apply(mag)
     np.testing.assert_allclose(np.linalg.norm(b, axis=1), 1.0, rtol=1e-9)
     assert _max_angle_error(_errors(c, truth, validation, total=FIELD)) <= 1e-6
@@ -148,7 +153,10 @@ def test_fit_block_and_json_round_trip(rng, poses):
         "per_pose",
         "refinement",
         "standard_errors",
-        "stage2",
+        "covariance",
+        "consistency",
+        "stand",
+        "field",
     ):
         assert key in c.fit
     assert c.fit["per_pose"]["pose"][0] == "A"
@@ -192,8 +200,37 @@ def test_fewer_poses_than_the_model_needs(rng, poses):
 def test_one_toolface_refused_however_many_poses(rng):
     poses = np.array([(a, i, 90.0) for a in range(0, 360, 30) for i in range(-75, 76, 15)], float)
     acc, mag = bench.simulate(draw_probe_truth(rng), poses, DIP, FIELD, SIGMA_ACC, SIGMA_MAG, rng)
-    with pytest.raises(DegenerateGeometryError, match=r"accelerometer.*plane"):
+    with pytest.raises(
+        DegenerateGeometryError,
+        match=r"do not determine the accelerometer's calibration.*gravity through one plane",
+    ):
         fit(poses, acc, mag)
+    for method in ("paper", "two-stage"):
+        with pytest.raises(DegenerateGeometryError):
+            fit(poses, acc, mag, method=method, refine=False)  # type: ignore[arg-type]
+
+
+def test_one_inclination_ring_refused_naming_what_is_missing(rng):
+    poses = np.array([(a, 20.0, t) for a in range(0, 360, 30) for t in range(0, 360, 45)], float)
+    acc, mag = bench.simulate(draw_probe_truth(rng), poses, DIP, FIELD, SIGMA_ACC, SIGMA_MAG, rng)
+    with pytest.raises(DegenerateGeometryError, match="accelerometer's calibration"):
+        fit(poses, acc, mag, total_field_ut=FIELD)
+
+
+def test_the_90_degree_toolface_grid_fits_exactly(rng, validation):
+    # toolfaces only at 0/90/180/270°: gravity lies on the quadric gy·gz = 0 for every
+    # pose, so no ellipsoid fit can resolve it, but the poses determine the joint model
+    poses = np.array(
+        [(a, i, t) for i in (-60, -20, 20, 60) for a in (0, 120, 240) for t in (0, 90, 180, 270)],
+        float,
+    )
+    truth = draw_probe_truth(rng)
+    acc, mag = bench.simulate(truth, poses, DIP, FIELD)
+    c = fit(poses, acc, mag, total_field_ut=FIELD)
+    assert c.fit["start"] == "direct" and "geometry" not in c.fit
+    assert _max_angle_error(_errors(c, truth, validation)) <= 1e-6
+    with pytest.raises(DegenerateGeometryError, match="ellipsoid"):
+        fit(poses, acc, mag, total_field_ut=FIELD, method="paper")
 
 
 def test_a_pose_whose_read_back_is_wrong_is_named(rng, poses):
@@ -201,26 +238,38 @@ def test_a_pose_whose_read_back_is_wrong_is_named(rng, poses):
     lying = poses.copy()
     lying[10, 2] += 3.0  # the stand reported toolface 3° off what the probe saw
     ids = [f"C{i + 1:02d}" for i in range(24)]
-    with pytest.raises(InconsistentPoseError, match=r"pose 'C11' \(row 11\)"):
+    with pytest.raises(InconsistentPoseError, match=r"pose C11: .* toolface read-back") as e:
         fit(lying, acc, mag, total_field_ut=FIELD, pose_ids=ids)
+    assert [f.pose for f in e.value.findings] == ["C11"]
+    # an engineer may refit without it
+    c = fit(lying, acc, mag, total_field_ut=FIELD, pose_ids=ids, exclude=["C11"])
+    assert c.fit["poses"] == 23 and c.fit["excluded"] == ["C11"]
+    with pytest.raises(InputDataError, match="no pose 'C99'"):
+        fit(lying, acc, mag, pose_ids=ids, exclude=["C99"])
 
 
 def test_a_dip_that_disagrees_with_the_data_is_refused(rng, poses):
     acc, mag = bench.simulate(draw_probe_truth(rng), poses, DIP, FIELD)
-    with pytest.raises(FieldMismatchError, match=r"dip of 58.00° but the reference dip is 62.00°"):
-        fit(poses, acc, mag, dip_deg=62.0)
+    with pytest.raises(FieldMismatchError, match=r"dip of 58.00° but the reference dip is 58.30°"):
+        fit(poses, acc, mag, dip_deg=58.3)
     with pytest.raises(FieldMismatchError, match="dip"):
-        fit(poses, acc, mag, dip_deg=62.0, method="paper")
+        fit(poses, acc, mag, dip_deg=58.3, method="paper")
 
 
 def test_a_total_field_that_disagrees_with_the_nominal_sensitivity_is_refused(rng, poses):
-    acc, mag = bench.simulate(draw_probe_truth(rng), poses, DIP, FIELD)
+    truth = draw_probe_truth(rng, scale_fraction=0.03)
+    acc, mag = bench.simulate(truth, poses, DIP, FIELD)
     nominal = Nominal(ACC_COUNTS_PER_G, MAG_COUNTS_PER_UT)
-    fit(poses, acc, mag, total_field_ut=FIELD, nominal=nominal)  # the right field passes
+    c = fit(poses, acc, mag, total_field_ut=FIELD, nominal=nominal)  # the right field passes
+    assert c.fit["field"]["from_nominal_sensitivity_ut"] == pytest.approx(FIELD, rel=0.03)
     with pytest.raises(
-        FieldMismatchError, match=r"magnetometer: .*counts/µT against the nominal 200"
+        FieldMismatchError,
+        match=r"magnetometer: .* total field of 5\d\.\d µT but the reference total field is 33.8",
     ):
-        fit(poses, acc, mag, total_field_ut=40.0, nominal=nominal)
+        fit(poses, acc, mag, total_field_ut=FIELD * 0.65, nominal=nominal)  # 35 % wrong
+    # without a reference the field the probe shows is reported
+    c = fit(poses, acc, mag, nominal=nominal)
+    assert c.fit["field"]["from_nominal_sensitivity_ut"] == pytest.approx(FIELD, rel=0.03)
 
 
 @pytest.mark.parametrize("sensor", ["accelerometer", "magnetometer"])
@@ -234,8 +283,9 @@ def test_a_left_handed_sensor_is_refused(rng, poses, sensor):
     )
     truth = ProbeTruth(good.accelerometer, good.magnetometer, **flipped)
     acc, mag = bench.simulate(truth, poses, DIP, FIELD)
-    with pytest.raises(LeftHandedSensorError, match=f"{sensor}: the axes form a left-handed"):
-        fit(poses, acc, mag)
+    for method in ("two-stage", "paper"):
+        with pytest.raises(LeftHandedSensorError, match=f"{sensor}: the axes form a left-handed"):
+            fit(poses, acc, mag, method=method)  # type: ignore[arg-type]
 
 
 def test_every_refusal_is_a_value_error():
@@ -278,6 +328,29 @@ def test_paper_method_on_small_errors_behaves_as_the_seed_reports(rng):
         assert np.nanmax(np.abs(e.inc_err_deg)) <= 0.1
         assert np.nanmax(np.abs(e.az_err_deg)) <= 0.5
         assert c.method == "paper" and "paper" in c.fit
+
+
+def test_paper_method_refuses_a_magnetometer_mounted_half_a_turn_round(rng, poses, validation):
+    # a proper rotation (det +1) of 180° about the tool axis: the two-stage method
+    # calibrates it in; the paper's small angles cannot, so it is refused, not accepted
+    # with a 180° azimuth error
+    good = draw_probe_truth(rng)
+    m = good.magnetometer
+    turned = SensorErrors(m.scale, m.nonorthogonality_deg, (180.0, 0.0, 0.0), m.bias_counts)
+    truth = ProbeTruth(good.accelerometer, turned)
+    acc, mag = bench.simulate(truth, poses, DIP, FIELD, SIGMA_ACC, SIGMA_MAG, rng)
+    c = fit(poses, acc, mag, total_field_ut=FIELD)
+    assert np.nanmax(np.abs(_errors(c, truth, validation).az_err_deg)) < 0.2
+    with pytest.raises(FitFailedError, match=r"magnetometer: the paper's method leaves an? az"):
+        fit(poses, acc, mag, total_field_ut=FIELD, method="paper")
+
+
+def test_paper_method_gets_the_same_consistency_refusals(rng, poses):
+    acc, mag = bench.simulate(draw_probe_truth(rng), poses, DIP, FIELD, SIGMA_ACC, SIGMA_MAG, rng)
+    lying = poses.copy()
+    lying[3, 1] += 0.5
+    with pytest.raises(InconsistentPoseError, match="pose 4: .*inclination read-back"):
+        fit(lying, acc, mag, total_field_ut=FIELD, method="paper")
 
 
 def test_paper_method_cannot_see_a_rotation_about_the_tool_axis(rng, poses, validation):

@@ -1,0 +1,374 @@
+"""Faults a line meets, on synthetic captures, and the campaign that measures how the
+calibrator handles them (``rig calib bench --faults``).
+
+Fault kinds (``Fault``):
+
+- ``misread``: the stand reads one pose back wrong by ``size`` degrees on one axis (the
+  probe was where it should be);
+- ``slip``: the probe turns ``size`` degrees in its seat (about a random axis) before the
+  k-th pose, k drawn from the middle half of the tour, and stays turned;
+- ``disturbance``: a magnetic disturbance of ``size`` µT (random direction) at one pose;
+- ``dip`` / ``field``: the station's reference dip given ``size`` degrees wrong, or its
+  total field wrong by the fraction ``size``;
+- ``clean``: none; any of them on a stand whose zero offsets are ``offsets_deg``.
+
+For each simulated probe (``calib.synthetic``) the campaign captures the calibration
+poses with the fault, noise on each mean and the stand's repeatability, fits, and when
+the fit names inconsistent poses recaptures them (fresh noise, the one-off fault gone,
+a turn in the seat still there) and fits again, up to ``recaptures`` times — as the EOL
+does. Each accepted fit is scored on the bench's validation grid against the probe's
+truth (azimuth against magnetic north). Per case it reports the detection rate (the fit
+refused the faulty captures), how often the refusal named the right pose or change
+point, the rate of silently bad coefficients (accepted, and outside the accuracy targets
+``BAD_INC_DEG`` / ``BAD_AZ_DEG``), the false refusal rate on clean probes and the
+accuracy of what was accepted, after healing.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field, replace
+from typing import Any, Literal
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.spatial.transform import Rotation
+
+from calib import frames, qc
+from calib.bench import (
+    BenchSettings,
+    cramer_rao,
+    fit_options,
+    simulate,
+    validation_grid,
+)
+from calib.errors import (
+    CalibrationError,
+    FieldMismatchError,
+    InconsistentPoseError,
+    ProbeMovedError,
+)
+from calib.fit import fit
+from calib.synthetic import ProbeTruth, draw_probe_truth
+
+BAD_INC_DEG = 0.03  # the clean-data accuracy targets: beyond them, coefficients are bad
+BAD_AZ_DEG = 0.15
+AXES = ("azimuth", "inclination", "toolface")
+
+Kind = Literal["clean", "misread", "slip", "disturbance", "dip", "field"]
+
+
+@dataclass(frozen=True)
+class Fault:
+    kind: Kind = "clean"
+    size: float = 0.0  # degrees (misread, slip, dip), µT (disturbance), fraction (field)
+    axis: str = ""  # misread: azimuth, inclination or toolface
+    offsets_deg: tuple[float, float] = (0.0, 0.0)  # the stand's azimuth and inclination zero
+
+    @property
+    def label(self) -> str:
+        """Short: "misread INC 0.1°", "slip 0.2°, offsets 0.5°/0.1°", …"""
+        axis = {"azimuth": "AZ", "inclination": "INC", "toolface": "TF"}.get(self.axis, "")
+        text = {
+            "clean": "clean",
+            "misread": f"misread {axis} {self.size:g}°",
+            "slip": f"slip {self.size:g}°",
+            "disturbance": f"disturbance {self.size:g} µT",
+            "dip": f"dip given {self.size:+g}° off",
+            "field": f"field given {100 * self.size:+g} %",
+        }[self.kind]
+        if any(self.offsets_deg):
+            text += " +offsets"
+        return text
+
+
+@dataclass(frozen=True, eq=False)
+class FaultyCapture:
+    asked_deg: NDArray[np.float64]  # the poses of the set
+    readback_deg: NDArray[np.float64]  # what the stand reported
+    acc: NDArray[np.float64]
+    mag: NDArray[np.float64]
+    offsets_deg: tuple[float, float]  # the stand's azimuth and inclination zero
+    where: int | None  # the faulty pose, or the first pose after a turn in the seat
+    turn: NDArray[np.float64]  # (3, 3) the turn in the seat of the poses from ``where`` on
+
+
+def readings(
+    truth: ProbeTruth,
+    rotations: NDArray,
+    settings: BenchSettings,
+    disturbance_ut: NDArray,
+    rng: np.random.Generator,
+) -> tuple[NDArray, NDArray]:
+    """Mean raw readings at true attitudes (n, 3, 3), with a world-frame field disturbance
+    per pose, and the bench's noise on each mean."""
+    field_world = frames.reference_field(settings.dip_deg, settings.total_field_ut)
+    g = rotations[:, 2, :]
+    b = np.einsum("nji,nj->ni", rotations, field_world + disturbance_ut)
+    acc, mag = truth.raw(g, b)
+    acc = acc + rng.normal(0.0, settings.acc_sigma_counts, acc.shape)
+    mag = mag + rng.normal(0.0, settings.mag_sigma_counts, mag.shape)
+    return acc, mag
+
+
+def _attitudes(
+    asked: NDArray, offsets: tuple[float, float], settings: BenchSettings, rng: np.random.Generator
+) -> NDArray:
+    true = asked + np.array([*offsets, 0.0])
+    if settings.stand_repeatability_deg:
+        true = true + rng.normal(0.0, settings.stand_repeatability_deg, true.shape)
+    return frames.rotation_matrix(*true.T)
+
+
+def faulty_capture(
+    truth: ProbeTruth,
+    poses_deg: NDArray,
+    fault: Fault,
+    settings: BenchSettings,
+    rng: np.random.Generator,
+) -> FaultyCapture:
+    """The captures of ``poses_deg`` with ``fault`` (and the stand's offsets and
+    repeatability)."""
+    n = len(poses_deg)
+    asked = np.array(poses_deg, float)
+    readback = asked.copy()
+    disturbance = np.zeros((n, 3))
+    turn = np.eye(3)
+    where = None
+    if fault.kind in ("misread", "disturbance"):
+        where = int(rng.integers(n))
+    if fault.kind == "misread":
+        readback[where, AXES.index(fault.axis)] += fault.size * rng.choice([-1.0, 1.0])
+    elif fault.kind == "disturbance":
+        disturbance[where] = fault.size * _unit(rng)
+    elif fault.kind == "slip":
+        where = int(rng.integers(n // 4, 3 * n // 4 + 1))
+        turn = Rotation.from_rotvec(np.radians(fault.size) * _unit(rng)).as_matrix()
+    rotations = _attitudes(asked, fault.offsets_deg, settings, rng)
+    if fault.kind == "slip":
+        rotations[where:] = rotations[where:] @ turn
+    acc, mag = readings(truth, rotations, settings, disturbance, rng)
+    return FaultyCapture(asked, readback, acc, mag, fault.offsets_deg, where, turn)
+
+
+def _unit(rng: np.random.Generator) -> NDArray:
+    v = rng.normal(size=3)
+    return v / np.linalg.norm(v)
+
+
+def recapture(
+    truth: ProbeTruth,
+    cap: FaultyCapture,
+    rows: Sequence[int],
+    settings: BenchSettings,
+    rng: np.random.Generator,
+) -> FaultyCapture:
+    """The named rows captured again: a one-off fault is gone (the stand reads back
+    right, the disturbance has passed), a turn in the seat stays."""
+    rows = np.asarray(rows, int)
+    r = _attitudes(cap.asked_deg[rows], cap.offsets_deg, settings, rng)
+    if cap.where is not None:
+        after = rows >= cap.where
+        r[after] = r[after] @ cap.turn
+    acc, mag = readings(truth, r, settings, np.zeros((len(rows), 3)), rng)
+    readback, new_acc, new_mag = cap.readback_deg.copy(), cap.acc.copy(), cap.mag.copy()
+    readback[rows] = cap.asked_deg[rows]
+    new_acc[rows], new_mag[rows] = acc, mag
+    return replace(cap, readback_deg=readback, acc=new_acc, mag=new_mag)
+
+
+# ---------------------------------------------------------------- the campaign
+
+
+def default_faults() -> tuple[Fault, ...]:
+    """The campaign of ``rig calib bench --faults``: every kind at sizes around the
+    thresholds that matter (a misread or a slip of 0.1° must never pass silently)."""
+    offsets = (0.5, 0.1)
+    return (
+        Fault("clean"),
+        Fault("clean", offsets_deg=offsets),
+        *(Fault("misread", s, "inclination") for s in (0.05, 0.1, 0.3, 1.0)),
+        *(Fault("misread", s, "azimuth") for s in (0.1, 0.3, 1.0)),
+        *(Fault("misread", s, "toolface") for s in (0.1, 0.3)),
+        *(Fault("slip", s) for s in (0.05, 0.1, 0.2, 0.5)),
+        Fault("slip", 0.2, offsets_deg=offsets),
+        *(Fault("disturbance", s) for s in (0.2, 0.5, 2.0)),
+        Fault("dip", 0.3),
+        Fault("field", -0.35),
+    )
+
+
+@dataclass
+class CaseResult:
+    fault: Fault
+    probes: int = 0
+    refused_first: int = 0  # the first fit refused the captures
+    named_first: int = 0  # … naming the faulty pose, the turn or the field
+    refused: int = 0  # still refused after the recaptures
+    healed: int = 0  # refused at first, accepted after recapturing the named poses
+    accepted: int = 0
+    accepted_bad: int = 0  # accepted with coefficients outside the accuracy targets
+    max_inc_deg: float = 0.0  # of the accepted probes, on the validation grid
+    max_az_deg: float = 0.0
+    az_sum_sq: float = 0.0
+    inc_sum_sq: float = 0.0
+    points_az: int = 0
+    points_inc: int = 0
+    crb_var_az: list[float] = field(default_factory=list)
+    crb_var_inc: list[float] = field(default_factory=list)
+    reasons: dict[str, int] = field(default_factory=dict)
+    examples: list[str] = field(default_factory=list)
+
+    def to_dict(self) -> dict[str, Any]:
+        n = max(self.probes, 1)
+        faulty = self.fault.kind != "clean"
+        rms_az = np.sqrt(self.az_sum_sq / self.points_az) if self.points_az else None
+        rms_inc = np.sqrt(self.inc_sum_sq / self.points_inc) if self.points_inc else None
+        crb_az = float(np.sqrt(np.mean(self.crb_var_az))) if self.crb_var_az else None
+        crb_inc = float(np.sqrt(np.mean(self.crb_var_inc))) if self.crb_var_inc else None
+        return {
+            "fault": self.fault.label,
+            "kind": self.fault.kind,
+            "size": self.fault.size,
+            "axis": self.fault.axis,
+            "stand_offsets_deg": list(self.fault.offsets_deg),
+            "probes": self.probes,
+            "detection_rate": self.refused_first / n if faulty else None,
+            "named_rate": self.named_first / n if faulty else None,
+            "false_refusal_rate_first_fit": None if faulty else self.refused_first / n,
+            "refusal_rate_after_recapture": self.refused / n,
+            "healed_rate": self.healed / n,
+            "silently_bad_rate": self.accepted_bad / n,
+            "silently_bad": self.accepted_bad,
+            "accepted": self.accepted,
+            "max_inc_err_deg": self.max_inc_deg if self.accepted else None,
+            "max_az_err_deg": self.max_az_deg if self.accepted else None,
+            "rms_inc_err_deg": rms_inc,
+            "rms_az_err_deg": rms_az,
+            "crb_rms_inc_deg": crb_inc,
+            "crb_rms_az_deg": crb_az,
+            "inc_rms_over_crb": None if not (crb_inc and rms_inc) else rms_inc / crb_inc,
+            "az_rms_over_crb": None if not (crb_az and rms_az) else rms_az / crb_az,
+            "refusals": dict(self.reasons),
+            "examples": list(self.examples),
+        }
+
+
+def _named(fault: Fault, cap: FaultyCapture, exc: CalibrationError, ids: Sequence[str]) -> bool:
+    if fault.kind in ("misread", "disturbance"):
+        return isinstance(exc, InconsistentPoseError) and any(
+            f.row == cap.where for f in exc.findings
+        )
+    if fault.kind == "slip":
+        change = (exc.details.get("consistency") or {}).get("change_point")
+        return isinstance(exc, ProbeMovedError) and change is not None and abs(
+            ids.index(change["after"]) - int(cap.where)  # type: ignore[arg-type]
+        ) <= 1
+    return fault.kind in ("dip", "field") and isinstance(exc, FieldMismatchError)
+
+
+def run_case(
+    poses_deg: NDArray,
+    fault: Fault,
+    probes: int,
+    settings: BenchSettings,
+    rng: np.random.Generator,
+    recaptures: int = 2,
+    crb: bool = False,
+    progress: Callable[[], None] | None = None,
+) -> CaseResult:
+    """``probes`` simulated probes with one fault, fitted and healed as the EOL does."""
+    poses = np.asarray(poses_deg, float)
+    n = len(poses)
+    ids = [f"P{i + 1:02d}" for i in range(n)]
+    grid = validation_grid()
+    rotations = frames.rotation_matrix(*grid.T)
+    keep = np.abs(grid[:, 1]) <= settings.azimuth_max_inclination_deg
+    options = fit_options(settings, n)
+    if fault.kind == "field":
+        options["total_field_ut"] = settings.total_field_ut * (1.0 + fault.size)
+    dip_ref = settings.dip_deg + (fault.size if fault.kind == "dip" else 0.0)
+    out = CaseResult(fault)
+    for _ in range(probes):
+        truth = draw_probe_truth(rng)
+        cap = faulty_capture(truth, poses, fault, settings, rng)
+        coefficients = None
+        first: CalibrationError | None = None
+        last: CalibrationError | None = None
+        for round_ in range(recaptures + 1):
+            try:
+                coefficients = fit(
+                    cap.readback_deg, cap.acc, cap.mag, dip_deg=dip_ref, pose_ids=ids, **options
+                )
+                break
+            except CalibrationError as exc:
+                first = exc if first is None else first
+                last = exc
+                if not isinstance(exc, InconsistentPoseError) or round_ == recaptures:
+                    break
+                cap = recapture(truth, cap, [f.row for f in exc.findings], settings, rng)
+        out.probes += 1
+        if first is not None:
+            out.refused_first += 1
+            out.named_first += _named(fault, cap, first, ids)
+        if coefficients is None:
+            out.refused += 1
+            name = type(last).__name__
+            out.reasons[name] = out.reasons.get(name, 0) + 1
+            if len(out.examples) < 3:
+                out.examples.append(str(last))
+        else:
+            out.accepted += 1
+            out.healed += first is not None
+            va, vm = simulate(truth, grid, settings.dip_deg, settings.total_field_ut)
+            e = qc.pose_errors(
+                coefficients.accelerometer.apply(va),
+                coefficients.magnetometer.apply(vm),
+                rotations,
+                coefficients.reference.dip_deg,
+                settings.total_field_ut,
+            )
+            inc, az = np.abs(e.inc_err_deg), np.abs(e.az_err_deg[keep])
+            out.max_inc_deg = max(out.max_inc_deg, float(inc.max()))
+            out.max_az_deg = max(out.max_az_deg, float(az.max()))
+            out.inc_sum_sq += float(np.sum(inc**2))
+            out.az_sum_sq += float(np.sum(az**2))
+            out.points_inc += len(inc)
+            out.points_az += len(az)
+            out.accepted_bad += bool(inc.max() > BAD_INC_DEG or az.max() > BAD_AZ_DEG)
+            if crb:
+                vi, vz = cramer_rao(truth, poses, grid, settings)
+                out.crb_var_inc.append(float(np.mean(vi)))
+                out.crb_var_az.append(float(np.mean(vz[keep])))
+        if progress is not None:
+            progress()
+    return out
+
+
+def run_campaign(
+    poses_deg: NDArray,
+    faults: Sequence[Fault] = (),
+    settings: BenchSettings | None = None,
+    clean_probes: int = 1000,
+    fault_probes: int = 200,
+    recaptures: int = 2,
+    progress: Callable[[int, int], None] | None = None,
+) -> list[CaseResult]:
+    """Every case of ``faults`` (default: ``default_faults()``); clean cases with
+    ``clean_probes`` probes and their Cramér–Rao bound, the others ``fault_probes``."""
+    settings = settings or BenchSettings(stand_repeatability_deg=0.003)
+    faults = tuple(faults) or default_faults()
+    rng = np.random.default_rng(settings.seed)
+    sizes = [clean_probes if f.kind == "clean" else fault_probes for f in faults]
+    total, done = sum(sizes), 0
+
+    def tick() -> None:
+        nonlocal done
+        done += 1
+        if progress is not None:
+            progress(done, total)
+
+    return [
+        run_case(poses_deg, f, n, settings, rng, recaptures, crb=f.kind == "clean", progress=tick)
+        for f, n in zip(faults, sizes, strict=True)
+    ]
