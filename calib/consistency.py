@@ -15,6 +15,9 @@ inconsistent pose, not only the worst, by greedy exclusion with deletion statist
   repeated without the pose (or with the turn), and so on;
 - excluded poses that the final fit predicts within the noise are let back in (a good
   pose may look bad next to a bad one), and the whole fit is gated on its χ²;
+- so is the median of the kept poses' statistics (against the distribution of the median
+  of n χ²(6) values): noise larger than the captures say inflates every pose alike, and
+  is then reported as such rather than as a list of "bad" poses;
 - each excluded pose is explained: the accelerometer, the magnetometer or both disagree;
   whether a wrong stand read-back (an error of its angles, fitted) explains the residual,
   or only the magnetometer's does not fit (a disturbance of the field).
@@ -30,12 +33,14 @@ default α = 1e-4 refuses a clean probe about 3 times in 10,000.
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any, Literal
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
+from scipy.optimize import brentq
 from scipy.special import gammaln, ndtri_exp
+from scipy.stats import binom
 from scipy.stats import chi2 as chi2_dist
 
 from calib.refine import N_PARAMS, PoseNoise, RawModel, Refinement, refine
@@ -53,15 +58,21 @@ SENSORS = ("accelerometer", "magnetometer")
 Cause = Literal["read-back", "magnetic", "accelerometer", "disturbed"]
 
 
-def sigmas(chi2: ArrayLike, dof: int) -> Any:
-    """The χ² as the equivalent normal deviate: ``z`` with ``P(|Z| > z)`` its p-value
-    (a float for a float, an array for an array)."""
+def log_sf(chi2: ArrayLike, dof: int) -> NDArray[np.float64]:
+    """log P(χ²(dof) > chi2), finite far into the tail (where scipy's underflows to −∞,
+    the leading term of the tail), so that gross faults still rank by size."""
     t = np.asarray(chi2, float)
     with np.errstate(divide="ignore", invalid="ignore"):
         log_p = chi2_dist.logsf(t, dof)
-        # far in the tail: the leading term of the χ² tail
         tail = -t / 2 + (dof / 2 - 1) * np.log(t / 2) - float(gammaln(dof / 2))
-        log_p = np.where(np.isfinite(log_p), log_p, tail) - np.log(2.0)
+    return np.where(np.isfinite(log_p), log_p, tail)
+
+
+def sigmas(chi2: ArrayLike, dof: int) -> Any:
+    """The χ² as the equivalent normal deviate: ``z`` with ``P(|Z| > z)`` its p-value
+    (a float for a float, an array for an array)."""
+    log_p = log_sf(chi2, dof) - np.log(2.0)
+    with np.errstate(divide="ignore", invalid="ignore"):
         y = -2.0 * log_p
         # beyond ndtri_exp's range: the Mills-ratio asymptote
         far = np.sqrt(np.abs(y - np.log(y) - np.log(2.0 * np.pi)))
@@ -137,7 +148,8 @@ class Screening:
     false_alarm: float
     chi2_limit: float | None  # the gate (None when the noise was estimated)
     estimated_sigma_counts: tuple[float, float] | None = None
-    excluded_given: tuple[str, ...] = field(default=())
+    median_chi2: float | None = None  # of the kept poses' statistics
+    median_limit: float | None = None  # its gate (None when the noise was estimated)
 
     @property
     def chi2_p_value(self) -> float:
@@ -145,7 +157,13 @@ class Screening:
         return float(chi2_dist.sf(r.chi2, r.dof))
 
     @property
+    def median_passed(self) -> bool:
+        return self.median_limit is None or self.median_chi2 <= self.median_limit  # type: ignore[operator]
+
+    @property
     def chi2_passed(self) -> bool:
+        if not self.median_passed:
+            return False
         return self.chi2_limit is None or self.refinement.chi2 <= self.chi2_limit
 
     @property
@@ -168,6 +186,8 @@ class Screening:
             "chi2_limit": self.chi2_limit,
             "chi2_p_value": self.chi2_p_value,
             "chi2_passed": self.chi2_passed,
+            "median_pose_chi2": self.median_chi2,
+            "median_pose_chi2_limit": self.median_limit,
             "poses_used": len(self.retained),
             "inconsistent_poses": [f.to_dict() for f in self.findings],
             "change_point": None if self.change_point is None else self.change_point.to_dict(),
@@ -194,6 +214,14 @@ def deletion_statistics(r: Refinement) -> NDArray[np.float64]:
         x = np.linalg.solve(m[testable], w[testable][:, :, None])[:, :, 0]
         out[testable] = np.sum(w[testable] * x, axis=1)
     return out
+
+
+def median_limit(n: int, dof: int, false_alarm: float) -> float:
+    """c with P(the ⌈n/2⌉-th smallest of n χ²(dof) values > c) = ``false_alarm``: the
+    k-th order statistic exceeds c when fewer than k values are below it."""
+    k = (n + 1) // 2
+    p = brentq(lambda q: binom.cdf(k - 1, n, q) - false_alarm, 1e-12, 1 - 1e-12)
+    return float(chi2_dist.ppf(p, dof))
 
 
 def _slip_columns(model: RawModel, theta: NDArray, white: NDArray) -> NDArray:
@@ -410,10 +438,12 @@ def screen(
         theta = r.theta
         if len(excluded) >= limit:
             break
+        # p-values compared as logarithms: a gross fault underflows any p-value to 0
         t = deletion_statistics(r)
-        p_pose = chi2_dist.sf(t, 6) * len(rows)
-        best_pose = int(np.nanargmin(p_pose)) if np.any(np.isfinite(p_pose)) else None
-        best = (p_pose[best_pose], "pose", best_pose) if best_pose is not None else None
+        log_p = np.where(np.isfinite(t), log_sf(np.nan_to_num(t), 6), np.nan)
+        log_p += np.log(len(rows))
+        best_pose = int(np.nanargmin(log_p)) if np.any(np.isfinite(log_p)) else None
+        best = (log_p[best_pose], "pose", best_pose) if best_pose is not None else None
         if slip_at is None:
             kept_order = np.array([i for i in order if i not in excluded])
             local = {row: j for j, row in enumerate(rows)}
@@ -423,11 +453,11 @@ def screen(
             candidates = int(np.sum(np.isfinite(stats)))
             if candidates:
                 k = int(np.nanargmax(stats))
-                p_slip = float(chi2_dist.sf(stats[k], 3)) * candidates
+                p_slip = float(log_sf(stats[k], 3)) + np.log(candidates)
                 if best is None or p_slip < best[0]:
                     # position k among the retained rows, in capture order
                     best = (p_slip, "slip", int(kept_order[k]))
-        if best is None or not best[0] < false_alarm:
+        if best is None or not best[0] < np.log(false_alarm):
             break
         if best[1] == "pose":
             excluded.append(int(rows[best[2]]))
@@ -452,7 +482,14 @@ def screen(
     change = None
     if slip_at is not None:
         change = _change_point(m, r, order, slip_at, pose_ids)
-    gate = None if not noise_known else float(chi2_dist.isf(false_alarm, r.dof))
+    gate = median = limit_median = None
+    if noise_known:
+        gate = float(chi2_dist.isf(false_alarm, r.dof))
+        t = deletion_statistics(r)
+        t = t[np.isfinite(t)]
+        if len(t):
+            median = float(np.sort(t)[(len(t) + 1) // 2 - 1])
+            limit_median = median_limit(len(t), 6, false_alarm)
     return Screening(
         refinement=r,
         model=m.take(rows),
@@ -464,6 +501,8 @@ def screen(
         false_alarm=false_alarm,
         chi2_limit=gate,
         estimated_sigma_counts=estimated,
+        median_chi2=median,
+        median_limit=limit_median,
     )
 
 

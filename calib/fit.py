@@ -364,6 +364,17 @@ def _joint(
         false_alarm=tol.false_alarm_probability,
     )
     details = {"consistency": s.to_dict()}
+    r = s.refinement
+    if not s.median_passed:
+        raise MisfitError(
+            f"the captures scatter more than their noise allows at most poses (the median "
+            f"pose is {consistency.sigmas(s.median_chi2, 6):.1f} σ out): the probe is noisier "
+            "than its std columns say, the stand repeats worse than the configured "
+            "stand_repeatability_deg, the probe drifted during the captures, or many poses "
+            "were disturbed; check the stand, the probe's warm-up and the surroundings, then "
+            "calibrate it again",
+            details,
+        )
     if s.change_point is not None:
         raise ProbeMovedError(s.change_point.message, details)
     if s.findings:
@@ -377,7 +388,6 @@ def _joint(
                 details,
             )
         raise InconsistentPoseError(" ".join(f.message for f in s.findings), s.findings, details)
-    r = s.refinement
     if not s.chi2_passed:
         raise MisfitError(
             f"the captures as a whole do not fit within their noise (χ² {r.chi2:.0f} for "

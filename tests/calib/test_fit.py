@@ -349,7 +349,7 @@ def test_paper_method_gets_the_same_consistency_refusals(rng, poses):
     acc, mag = bench.simulate(draw_probe_truth(rng), poses, DIP, FIELD, SIGMA_ACC, SIGMA_MAG, rng)
     lying = poses.copy()
     lying[3, 1] += 0.5
-    with pytest.raises(InconsistentPoseError, match="pose 4: .*inclination read-back"):
+    with pytest.raises(InconsistentPoseError, match=r"pose 4: .*inclination read-back"):
         fit(lying, acc, mag, total_field_ut=FIELD, method="paper")
 
 

@@ -109,8 +109,8 @@ def test_whitening_gives_unit_covariance(rng):
     a = rng.normal(size=(4, 6, 6))
     cov = a @ np.swapaxes(a, 1, 2) + 0.1 * np.eye(6)
     w = whitening(cov)
-    np.testing.assert_allclose(w @ cov @ np.swapaxes(w, 1, 2), np.broadcast_to(np.eye(6), cov.shape),
-                               atol=1e-9)
+    unit = np.broadcast_to(np.eye(6), cov.shape)
+    np.testing.assert_allclose(w @ cov @ np.swapaxes(w, 1, 2), unit, atol=1e-9)
 
 
 def test_direct_start_needs_no_ellipsoid_and_the_fit_from_it_is_exact(rng):
@@ -120,7 +120,7 @@ def test_direct_start_needs_no_ellipsoid_and_the_fit_from_it_is_exact(rng):
         float,
     )
     truth = draw_probe_truth(rng)
-    acc, mag = bench.simulate(truth, poses + [0.4, -0.1, 0.0], DIP, FIELD)
+    acc, mag = bench.simulate(truth, poses + np.array([0.4, -0.1, 0.0]), DIP, FIELD)
     theta0 = direct_start(poses, acc, mag, FIELD)
     exact = bench.truth_theta(truth, DIP, FIELD, 0.4, -0.1)
     assert abs(np.degrees(theta0[24]) - DIP) < 2.0  # the dip grid's step, about
