@@ -38,11 +38,12 @@ from typing import Any, Literal
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from scipy.optimize import brentq
+from scipy.optimize import brentq, least_squares
 from scipy.special import gammaln, ndtri_exp
 from scipy.stats import binom
 from scipy.stats import chi2 as chi2_dist
 
+from calib import frames
 from calib.refine import N_PARAMS, PoseNoise, RawModel, Refinement, refine
 
 DEFAULT_FALSE_ALARM = 1e-4
@@ -293,8 +294,39 @@ def _axis_words(delta_deg: NDArray) -> str:
     return f"the stand's read-back were off by {parts}"
 
 
+def _wrapped_deg(x: NDArray) -> NDArray:
+    return np.degrees(np.angle(np.exp(1j * np.asarray(x, float))))
+
+
 def _high(value: float) -> str:
     return "high" if value > 0 else "low"
+
+
+def readback_error(
+    model: RawModel, theta: NDArray, observed: NDArray, covariance: NDArray
+) -> tuple[NDArray, float]:
+    """The error of a pose's read-back (A, I, T, rad) that explains its readings best, and
+    the χ² left (3 degrees of freedom): exact, however large the error. ``model`` is the
+    one pose's, ``observed`` its six readings, ``covariance`` their covariance (6×6)."""
+    s_a, b_a = theta[0:9].reshape(3, 3), theta[9:12]
+    s_m, b_m = theta[12:21].reshape(3, 3), theta[21:24]
+    g = s_a @ (observed[:3] - b_a)
+    b = s_m @ (observed[3:] - b_m)
+    seen = np.radians([frames.azimuth_deg(g, b), frames.inclination_deg(g), frames.toolface_deg(g)])
+    g0, b0 = model.vectors(theta)
+    expected = np.radians(
+        [frames.azimuth_deg(g0[0], b0[0]), frames.inclination_deg(g0[0]),
+         frames.toolface_deg(g0[0])]
+    )
+    start = np.angle(np.exp(1j * np.nan_to_num(seen - expected)))
+    white = np.linalg.inv(np.linalg.cholesky(covariance))
+
+    def residual(delta: NDArray) -> NDArray:
+        moved = RawModel(model.poses_rad + delta[None, :], model.total_field, model.slip)
+        return white @ (moved.predict(theta)[0] - observed)
+
+    result = least_squares(residual, start, method="lm")
+    return result.x, float(np.sum(result.fun**2))
 
 
 def diagnose(
@@ -302,11 +334,13 @@ def diagnose(
     row: int,
     residual: NDArray,
     covariance: NDArray,
-    pose_derivative: NDArray,
+    model: RawModel,
+    theta: NDArray,
+    observed: NDArray,
 ) -> PoseFinding:
     """Why pose ``pid`` disagrees, from its prediction residual (observed − predicted, 6),
-    that residual's covariance (noise + the fit's own uncertainty, 6×6) and d(raw)/d(A, I, T)
-    at the pose (3, 6)."""
+    that residual's covariance (noise + the fit's own uncertainty, 6×6), the pose's model
+    and readings (to fit the read-back error that would explain them)."""
     e = residual
     vinv = np.linalg.inv(covariance)
     t = float(e @ vinv @ e)
@@ -316,12 +350,9 @@ def diagnose(
         t_s.append(float(e[cols] @ np.linalg.solve(c, e[cols])))
     p_s = [float(chi2_dist.sf(x, 3)) for x in t_s]
     # the stand's angles that explain the readings best (the probe's true pose − read-back)
-    d = pose_derivative.T  # (6, 3)
-    a = d.T @ vinv @ d
-    delta = np.linalg.solve(a, d.T @ vinv @ e)
-    left = e - d @ delta
-    p_rot = float(chi2_dist.sf(float(left @ vinv @ left), 3))
-    delta_deg = np.degrees(delta)
+    delta, left = readback_error(model, theta, observed, covariance)
+    p_rot = float(chi2_dist.sf(left, 3))
+    delta_deg = _wrapped_deg(delta)
     acc_ok, mag_ok = p_s[0] >= 1e-3, p_s[1] >= 1e-3
     sensor: Literal["accelerometer", "magnetometer", "both"] = (
         "magnetometer" if acc_ok and not mag_ok else
@@ -391,6 +422,128 @@ def _fit(
     )
 
 
+GROSS_REDUCED_CHI2 = 25.0  # above: the least-squares fit is wrecked; try a robust one too
+
+
+def _slip_model(
+    model: RawModel, free: NDArray, order: NDArray, slip_at: int | None
+) -> tuple[RawModel, NDArray]:
+    """The model with the poses from capture position ``slip_at`` on turned, and its free
+    parameters."""
+    if slip_at is None:
+        return model, free
+    after = np.zeros(len(model), bool)
+    after[order[slip_at:]] = True
+    return model.with_slip(after), np.concatenate([free, [True] * 3])
+
+
+def _greedy(
+    model: RawModel,
+    r: Refinement,
+    observed: NDArray,
+    noise: PoseNoise,
+    free: NDArray,
+    noise_known: bool,
+    order: NDArray,
+    excluded: list[int],
+    limit: int,
+    false_alarm: float,
+) -> tuple[list[int], int | None, Refinement]:
+    """From the fit ``r`` without ``excluded``: exclude a pose or add a turn in the seat,
+    whichever is most significant, while one is; returns what was left out, where the
+    turn is (capture position) and the last fit."""
+    n = len(model)
+    excluded = list(excluded)
+    slip_at: int | None = None
+    while len(excluded) < limit:
+        rows = np.array([i for i in range(n) if i not in excluded])
+        # p-values compared as logarithms: a gross fault underflows any p-value to 0
+        t = deletion_statistics(r)
+        log_p = np.where(np.isfinite(t), log_sf(np.nan_to_num(t), 6), np.nan)
+        log_p += np.log(len(rows))
+        best_pose = int(np.nanargmin(log_p)) if np.any(np.isfinite(log_p)) else None
+        best = (log_p[best_pose], "pose", best_pose) if best_pose is not None else None
+        if slip_at is None:
+            kept_order = np.array([i for i in order if i not in excluded])
+            local = {row: j for j, row in enumerate(rows)}
+            stats, _ = change_point_statistics(
+                model.take(rows), r, np.array([local[i] for i in kept_order])
+            )
+            candidates = int(np.sum(np.isfinite(stats)))
+            if candidates:
+                k = int(np.nanargmax(stats))
+                p_slip = float(log_sf(stats[k], 3)) + np.log(candidates)
+                # a turn must explain significantly more than leaving out the worst pose:
+                # a fault near the end is one bad pose, not a turn of the last few
+                worst = float(t[best_pose]) if best_pose is not None else 0.0
+                better = stats[k] - worst > float(chi2_dist.isf(false_alarm, 3))
+                if better and (best is None or p_slip < best[0]):
+                    best = (p_slip, "slip", int(kept_order[k]))
+        if best is None or not best[0] < np.log(false_alarm):
+            break
+        if best[1] == "pose":
+            excluded.append(int(rows[best[2]]))
+        else:
+            slip_at = int(np.flatnonzero(order == best[2])[0])
+        if slip_at is not None:
+            # a "turn" of fewer than two kept poses (or after fewer than two) is not one:
+            # those poses are simply out
+            kept = [i for i in order if i not in excluded]
+            after = [i for i in kept if int(np.flatnonzero(order == i)[0]) >= slip_at]
+            if len(after) < 2 or len(kept) - len(after) < 2:
+                excluded += after if len(after) < 2 else [i for i in kept if i not in after]
+                slip_at = None
+        m, fr = _slip_model(model, free, order, slip_at)
+        th = np.concatenate([r.theta[:N_PARAMS], r.theta[N_PARAMS:] if m.slip is not None
+                             and len(r.theta) > N_PARAMS else np.zeros(m.n_params - N_PARAMS)])
+        rows = np.array([i for i in range(n) if i not in excluded])
+        r = _fit(m, th, observed, noise, fr, noise_known, rows)
+    return excluded, slip_at, r
+
+
+def _penalised(path: tuple[list[int], int | None, Refinement], n: int, alpha: float) -> float:
+    """χ² of a path's final fit plus what its explanations cost: each excluded pose and
+    a turn in the seat at the threshold it had to pass."""
+    excluded, slip_at, r = path
+    cost = len(excluded) * float(chi2_dist.isf(alpha / n, 6))
+    if slip_at is not None:
+        cost += float(chi2_dist.isf(alpha / n, 3))
+    return r.chi2 + cost
+
+
+def _far_out(
+    model: RawModel,
+    r: Refinement,
+    observed: NDArray,
+    noise: PoseNoise,
+    free: NDArray,
+    noise_known: bool,
+    false_alarm: float,
+    rounds: int = 10,
+) -> list[int]:
+    """The poses a robust fit (iteratively reweighted, Huber weights on each pose's
+    whitened distance) puts beyond the per-pose threshold, worst first."""
+    n = len(model)
+    c = np.sqrt(float(chi2_dist.isf(0.01, 6)))
+    theta = r.theta
+    d = np.sqrt(np.sum(r.whitened_residuals**2, axis=1))
+    for _ in range(rounds):
+        w = np.minimum(1.0, c / np.maximum(d, 1e-12))
+        scaled = PoseNoise(
+            noise.acc_counts / np.sqrt(w)[:, None],
+            noise.mag_counts / np.sqrt(w)[:, None],
+            noise.stand_rad,
+        )
+        rr = refine(model, theta, observed, scaled, free, noise_known)
+        theta = rr.theta
+        e = model.predict(theta) - observed
+        white = np.linalg.inv(np.linalg.cholesky(model.covariance(theta, noise)))
+        d = np.sqrt(np.sum(np.einsum("nij,nj->ni", white, e) ** 2, axis=1))
+    limit = float(chi2_dist.isf(false_alarm / n, 6))
+    far = np.flatnonzero(d**2 > limit)
+    return [int(i) for i in far[np.argsort(-d[far])]]
+
+
 def screen(
     model: RawModel,
     theta0: NDArray,
@@ -418,53 +571,24 @@ def screen(
     if noise is None:
         estimated = estimate_noise(model, theta0, observed, free)
         noise = PoseNoise.of(n, estimated[0], estimated[1])
-    excluded: list[int] = []
-    slip_at: int | None = None  # position in capture order of the first turned pose
-    base_free = free
-
-    def current_model() -> tuple[RawModel, NDArray, NDArray]:
-        if slip_at is None:
-            return model, base_free, theta
-        after = np.zeros(n, bool)
-        after[order[slip_at:]] = True
-        th = theta if len(theta) > N_PARAMS else np.concatenate([theta, np.zeros(3)])
-        return model.with_slip(after), np.concatenate([base_free, [True] * 3]), th
-
     theta = np.asarray(theta0, float)
-    while True:
-        rows = np.array([i for i in range(n) if i not in excluded])
-        m, fr, th = current_model()
-        r = _fit(m, th, observed, noise, fr, noise_known, rows)
-        theta = r.theta
-        if len(excluded) >= limit:
-            break
-        # p-values compared as logarithms: a gross fault underflows any p-value to 0
-        t = deletion_statistics(r)
-        log_p = np.where(np.isfinite(t), log_sf(np.nan_to_num(t), 6), np.nan)
-        log_p += np.log(len(rows))
-        best_pose = int(np.nanargmin(log_p)) if np.any(np.isfinite(log_p)) else None
-        best = (log_p[best_pose], "pose", best_pose) if best_pose is not None else None
-        if slip_at is None:
-            kept_order = np.array([i for i in order if i not in excluded])
-            local = {row: j for j, row in enumerate(rows)}
-            stats, _ = change_point_statistics(
-                model.take(rows), r, np.array([local[i] for i in kept_order])
-            )
-            candidates = int(np.sum(np.isfinite(stats)))
-            if candidates:
-                k = int(np.nanargmax(stats))
-                p_slip = float(log_sf(stats[k], 3)) + np.log(candidates)
-                if best is None or p_slip < best[0]:
-                    # position k among the retained rows, in capture order
-                    best = (p_slip, "slip", int(kept_order[k]))
-        if best is None or not best[0] < np.log(false_alarm):
-            break
-        if best[1] == "pose":
-            excluded.append(int(rows[best[2]]))
-        else:
-            slip_at = int(np.flatnonzero(order == best[2])[0])
+    first = _fit(model, theta, observed, noise, free, noise_known, np.arange(n))
+    paths = [_greedy(model, first, observed, noise, free, noise_known, order, [], limit,
+                     false_alarm)]
+    if first.chi2 / max(first.dof, 1) > GROSS_REDUCED_CHI2:
+        # a gross fault wrecks the least-squares fit and every statistic linearised about
+        # it: start again from a robust fit, without the poses it puts far out
+        far = _far_out(model, first, observed, noise, free, noise_known, false_alarm)
+        if far and len(far) < limit:
+            start = _fit(model, first.theta, observed, noise, free, noise_known,
+                         np.array([i for i in range(n) if i not in far]))
+            paths.append(_greedy(model, start, observed, noise, free, noise_known, order,
+                                 far, limit, false_alarm))
+    excluded, slip_at, r = min(paths, key=lambda p: _penalised(p, n, false_alarm))
+    theta = r.theta
+    m, fr = _slip_model(model, free, order, slip_at)
+    rows = np.array([i for i in range(n) if i not in excluded])
     # let back in what the final fit predicts within the noise
-    m, fr, th = current_model()
     readmit = [
         i for i in excluded
         if chi2_dist.sf(_prediction(m, r, observed, noise, fr, i)[2], 6) * n >= false_alarm
@@ -477,8 +601,8 @@ def screen(
     findings = []
     for i in sorted(excluded, key=lambda i: int(np.flatnonzero(order == i)[0])):
         e, cov, _ = _prediction(m, r, observed, noise, fr, i)
-        deriv = m.take(np.array([i])).pose_derivatives(r.theta)[0]
-        findings.append(diagnose(str(pose_ids[i]), i, e, cov, deriv))
+        one = m.take(np.array([i]))
+        findings.append(diagnose(str(pose_ids[i]), i, e, cov, one, r.theta, observed[i]))
     change = None
     if slip_at is not None:
         change = _change_point(m, r, order, slip_at, pose_ids)

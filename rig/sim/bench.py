@@ -62,7 +62,10 @@ class SimBench:
         served on ``can_interface`` (a python-can interface) and ``can_channel``."""
         self.base_config = config = config or StationConfig()
         self.clock = ScaledClock(config.sim.time_scale if time_scale is None else time_scale)
-        earth = {k: v for k, v in dataclasses.asdict(config.earth).items() if v is not None}
+        site = config.earth  # the simulated site is the station's reference field, when given
+        earth = {
+            k: v for k in ("dip_deg", "total_field_ut") if (v := getattr(site, k)) is not None
+        }
         self.world = World(self.clock, earth=EarthField(**earth))
         settings = config.sim.stand
         if stand_faults is not None:
