@@ -144,6 +144,16 @@ class CalibrationConfig:
     recaptures: int = field(default=2, metadata=_range(0, 10))
 
 
+def _check_hosts(value: tuple[str, ...], path: str, where: str) -> None:
+    from rig.daemon.guard import normal_host
+
+    for i, host in enumerate(value):
+        if normal_host(host) is None:
+            raise ConfigError(
+                where, f"{path}[{i}]", f"expected a host name or an IP address, got {host!r}"
+            )
+
+
 @dataclass(frozen=True)
 class DaemonConfig:
     """`rig serve` (``[daemon]``)."""
@@ -151,6 +161,9 @@ class DaemonConfig:
     host: str = "127.0.0.1"
     port: int = field(default=8080, metadata=_range(0, 65535))
     token: str | None = None  # bearer token for requests that change anything
+    # the names and addresses clients reach the daemon by, besides loopback and `host`
+    # (a Host header naming anything else is refused: DNS rebinding)
+    allowed_hosts: tuple[str, ...] = field(default=(), metadata={"check": _check_hosts})
     auto_start: bool = False  # a probe newly seen in the fixture starts the EOL
     probe_poll_s: float = field(default=1.0, metadata=_range(0.05, 60))  # fixture look, idle
     sse_keepalive_s: float = field(default=15.0, metadata=_range(0.1, 300))  # event stream
@@ -188,6 +201,8 @@ class SimProbeConfig:
     acc_drift_mg_per_c: float = field(default=0.0, metadata=_range(0, 100))  # bias, per axis
     mag_drift_ut_per_c: float = field(default=0.0, metadata=_range(0, 100))
     state_dir: Path | None = None  # EEPROM images, a file per serial; <records_dir>/.sim-probe
+    # clock time a request takes, wire and probe (charged on the in-process virtual clock)
+    reply_latency_s: float = field(default=0.001, metadata=_range(0, 1))
     faults: ProbeFaults = field(default_factory=ProbeFaults)
 
 
@@ -226,6 +241,8 @@ class SimStandConfig:
     mount_tilt_y_deg: float = field(default=0.0, metadata=_range(-10, 10))
     mount_tilt_z_deg: float = field(default=0.0, metadata=_range(-10, 10))
     seed: int | None = None  # power-up positions and repeatability errors; None: fresh
+    # clock time a request takes, wire and stand (charged on the in-process virtual clock)
+    reply_latency_s: float = field(default=0.002, metadata=_range(0, 1))
     faults: StandFaults = field(default_factory=StandFaults)
 
 
@@ -233,7 +250,9 @@ class SimStandConfig:
 class SimConfig:
     """The simulated bench (used with ``--sim``)."""
 
-    time_scale: float = field(default=20.0, metadata=_range(0.01, 1000))
+    # dry runs: clock seconds per wall second at most (0: as fast as the host can); the
+    # clock time a run takes does not depend on it
+    time_scale: float = field(default=20.0, metadata=_range(0, 1000))
     probe: SimProbeConfig = field(default_factory=SimProbeConfig)
     stand: SimStandConfig = field(default_factory=SimStandConfig)
 
@@ -324,6 +343,10 @@ def _value(hint: Any, value: Any, path: str, where: str, meta: Mapping[str, Any]
         return value
     if dataclasses.is_dataclass(hint):
         return _build(hint, value, path, where)
+    if origin is tuple and args[1:] == (...,):
+        if not isinstance(value, list):
+            raise ConfigError(where, path, f"expected an array, got {_kind(value)}")
+        return tuple(_value(args[0], v, f"{path}[{i}]", where, meta) for i, v in enumerate(value))
     if origin is dict:
         if not isinstance(value, Mapping):
             raise ConfigError(where, path, f"expected a table, got {_kind(value)}")
