@@ -92,7 +92,12 @@ class PoseFinding:
     sensor_sigma: tuple[float, float]  # accelerometer, magnetometer alone
     cause: Cause
     readback_error_deg: tuple[float, float, float]  # the (A, I, T) error that fits best
-    message: str  # one sentence for the operator
+    observation: str  # what is wrong and its likely cause, in the operator's words
+
+    @property
+    def message(self) -> str:
+        """One sentence for the operator: the observation and what to do."""
+        return f"{self.observation}; recapture it"
 
     def to_dict(self) -> dict:
         return {
@@ -104,6 +109,7 @@ class PoseFinding:
             "magnetometer_sigma": self.sensor_sigma[1],
             "cause": self.cause,
             "readback_error_deg": dict(zip(AXES, self.readback_error_deg, strict=True)),
+            "observation": self.observation,
             "message": self.message,
         }
 
@@ -371,28 +377,27 @@ def diagnose(
         )
         message = (
             f"{where}: the magnetometer disagrees with the other poses by {z[1]:.1f} σ while "
-            f"the accelerometer agrees — a magnetic disturbance at this pose{also}; "
-            "recapture it"
+            f"the accelerometer agrees — a magnetic disturbance at this pose{also}"
         )
     elif p_rot >= EXPLAINED_P:
         cause = "read-back"
         message = (
             f"{where}: the {_sensor_words(sensor)} by {sigma:.1f} σ, as if "
-            f"{_axis_words(delta_deg)} — the stand's read-back was likely wrong; recapture it"
+            f"{_axis_words(delta_deg)} — the stand's read-back was likely wrong"
         )
     elif sensor == "accelerometer":
         cause = "accelerometer"
         message = (
             f"{where}: the accelerometer disagrees with the other poses by {z[0]:.1f} σ while "
             "the magnetometer agrees — the probe was likely knocked or vibrating during "
-            "this pose; recapture it"
+            "this pose"
         )
     else:
         cause = "disturbed"
         message = (
             f"{where}: both sensors disagree with the other poses by {sigma:.1f} σ in a way "
             "no error of the stand's angles explains — the probe likely moved during this "
-            "pose or the field was disturbed; recapture it"
+            "pose or the field was disturbed"
         )
     return PoseFinding(
         pid, row, sensor, sigma, z, cause, tuple(float(x) for x in delta_deg), message

@@ -479,7 +479,8 @@ def _check_identifiable(
     weight[free] = np.max(np.abs(vt[null]), axis=0) if len(null) else 0.0
     weight[np.flatnonzero(free)[norms == 0]] = 1.0
     names = [words for group, words in _GROUPS if np.max(weight[group]) > 0.1]
-    raise _degenerate(obs, total, " and ".join(names) or "the calibration")
+    what = " and ".join([", ".join(names[:-1]), names[-1]] if len(names) > 1 else names)
+    raise _degenerate(obs, total, what or "the calibration")
 
 
 def _degenerate(obs: Observations, total: float, what: str | None) -> DegenerateGeometryError:

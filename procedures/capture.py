@@ -195,3 +195,17 @@ def capture(ctx: Context) -> None:
     check_travel(ctx, pose_set)
     with ctx.step("capture") as step:
         capture_pose_set(ctx, step, pose_set, "captures.csv", "samples.csv")
+
+
+def recapture(ctx: Context, step: Step, pose_set: PoseSet, ids: list[str], filename: str) -> None:
+    """Capture the poses ``ids`` of ``pose_set`` again, into ``filename`` of this run (the
+    fit named them inconsistent); their rows take the place of the first captures."""
+    poses = dict(pose_set.poses)
+    ensure_homed(ctx)
+    started = ctx.clock.now()
+    with CaptureLog(ctx.files.path(filename)) as log:
+        for k, pid in enumerate(ids, start=1):
+            _progress(ctx, step, started, k - 1, len(ids), pid)
+            row, _ = capture_pose(ctx, step, pid, poses[pid])
+            log.append(row)
+            _progress(ctx, step, started, k, len(ids), pid)

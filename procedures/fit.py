@@ -1,45 +1,208 @@
-"""Fit: the two-stage calibration (or the seed's method) on the captures of this run, or of
-the run it came from. Data the calibrator refuses fail the step with the reason: such a
-probe cannot be calibrated as it is."""
+"""Fit: the calibration of the captures of this run (or of the run it came from), screened
+for consistency in units of their noise (calib.fit).
+
+In an EOL (the stand and the probe at hand) poses the fit names inconsistent — a wrong
+read-back, a magnetic disturbance, a knock — are captured again (``[calibration]
+recaptures`` rounds, each into ``recaptures-N.csv``, whose rows take the place of the
+first captures) and the fit repeated. A pose that stays inconsistent, a probe that
+turned in its seat part-way, or data the calibrator refuses for any other reason fail
+the step with the reason; nothing is fitted, so nothing can be written.
+
+The nominal sensitivities the fit checks against are the probe's own (object 0x2100,
+read in identify, or recorded by the identify of the run it came from).
+"""
 
 from __future__ import annotations
 
-from calib.errors import CalibrationError
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from calib.errors import CalibrationError, InconsistentPoseError
+from calib.fit import Nominal, Tolerances
 from calib.fit import fit as fit_coefficients
 from calib.model import ProbeCoefficients
-from rig.captures import read_captures
-from rig.runner import Context
+from procedures.capture import recapture
+from procedures.posesets import load_pose_set
+from rig.captures import Captures, overlay, read_captures
+from rig.config import StationConfig
+from rig.runner import Context, Limit, Step
+
+RECAPTURES = "recaptures-{}.csv"
+
+
+def tolerances(config: StationConfig) -> Tolerances:
+    """The calibrator's tolerances from the station config."""
+    return Tolerances(
+        false_alarm_probability=config.calibration.false_alarm_probability,
+        stand_repeatability_deg=config.calibration.stand_repeatability_deg,
+        dip_tolerance_deg=config.earth.dip_tolerance_deg,
+        total_field_tolerance_fraction=config.earth.total_field_tolerance_fraction,
+        azimuth_max_inclination_deg=config.limits.azimuth_max_inclination_deg,
+    )
+
+
+def fit_captures(
+    caps: Captures,
+    config: StationConfig,
+    method: str,
+    *,
+    serial: str | None,
+    nominal: Nominal,
+    exclude: Sequence[str] = (),
+    dip_deg: float | None = None,
+    total_field_ut: float | None = None,
+    refine: bool = True,
+) -> ProbeCoefficients:
+    """calib.fit on a captures file with the station's reference field and tolerances
+    (``dip_deg`` and ``total_field_ut`` override the station's ``[earth]``)."""
+    earth = config.earth
+    return fit_coefficients(
+        caps.poses_deg,
+        caps.acc,
+        caps.mag,
+        method=method,  # type: ignore[arg-type]
+        dip_deg=dip_deg if dip_deg is not None else earth.dip_deg,
+        total_field_ut=total_field_ut if total_field_ut is not None else earth.total_field_ut,
+        serial=serial,
+        pose_ids=caps.pose_ids,
+        acc_sigma_counts=caps.acc_sigma_counts(),
+        mag_sigma_counts=caps.mag_sigma_counts(),
+        order=caps.capture_order(),
+        exclude=exclude,
+        refine=refine,
+        nominal=nominal,
+        tolerances=tolerances(config),
+    )
+
+
+def _nominal(ctx: Context) -> Nominal:
+    if ctx.identity is not None:
+        return Nominal(ctx.identity.acc_counts_per_g, ctx.identity.mag_counts_per_ut)
+    for record, _ in ctx.lineage():
+        for step in record.get("steps", []):
+            data = step.get("data") or {}
+            if step.get("name") == "identify" and "acc_counts_per_g" in data:
+                return Nominal(data.get("acc_counts_per_g"), data.get("mag_counts_per_ut"))
+    return Nominal()
+
+
+def _captures(path: Path) -> tuple[Captures, list[str]]:
+    """The captures of a run with its recaptures in place, and the recapture files used."""
+    caps = read_captures(path)
+    used = []
+    k = 1
+    while (again := path.parent / RECAPTURES.format(k)).exists():
+        caps = overlay(caps, read_captures(again))
+        used.append(again.name)
+        k += 1
+    return caps, used
 
 
 def fit(ctx: Context) -> None:
     with ctx.step("fit") as step:
         captures_path = ctx.artifact("captures.csv")
-        caps = read_captures(captures_path)
         method = ctx.options.method or ctx.config.calibration.method
-        earth = ctx.config.earth
-        step.record["data"].update(captures=str(captures_path), method=method, poses=len(caps))
-        try:
-            coefficients = fit_coefficients(
-                caps.poses_deg, caps.acc, caps.mag, method=method,
-                dip_deg=earth.dip_deg, total_field_ut=earth.total_field_ut, serial=ctx.serial,
-                pose_ids=caps.pose_ids,
-                acc_sigma_counts=caps.acc_sigma_counts(), mag_sigma_counts=caps.mag_sigma_counts(),
-            )
-        except CalibrationError as exc:
-            step.fail(f"the captures cannot be calibrated: {exc}")
-            return
+        can_recapture = ctx.stand is not None and ctx.probe is not None
+        rounds = ctx.config.calibration.recaptures if can_recapture else 0
+        data = step.record["data"]
+        data.update(captures=str(captures_path), method=method, attempts=[])
+        nominal = _nominal(ctx)
+        for attempt in range(rounds + 1):
+            caps, used = _captures(captures_path)
+            data.update(poses=len(caps), recaptures=used)
+            try:
+                coefficients = fit_captures(
+                    caps, ctx.config, method, serial=ctx.serial, nominal=nominal
+                )
+            except InconsistentPoseError as exc:
+                data["attempts"].append(_attempt(exc))
+                ids = [f.pose for f in exc.findings]
+                if attempt < rounds and 0 < len(ids) < len(caps) // 4:
+                    ctx.emit("message", text=f"recapturing {', '.join(ids)}: {exc}")
+                    pose_set = load_pose_set(ctx.config.calibration.calibration_poses)
+                    recapture(ctx, step, pose_set, ids, RECAPTURES.format(len(used) + 1))
+                    continue
+                _refuse(step, exc, attempt)
+                return
+            except CalibrationError as exc:
+                data["attempts"].append(_attempt(exc))
+                _refuse(step, exc, attempt)
+                return
+            break
+        data["recaptured"] = sorted({p for a in data["attempts"] for p in a["poses"]})
         ctx.files.write("coefficients.json", coefficients.to_json())
         ctx.results["coefficients"] = coefficients
-        _measure(step, coefficients)
+        _measure(step, coefficients, ctx.config, len(data["recaptured"]))
 
 
-def _measure(step, coefficients: ProbeCoefficients) -> None:
+def _attempt(exc: CalibrationError) -> dict[str, Any]:
+    return {
+        "refusal": type(exc).__name__,
+        "reason": str(exc),
+        "poses": [f.pose for f in getattr(exc, "findings", ())],
+        "consistency": exc.details.get("consistency"),
+    }
+
+
+def _refuse(step: Step, exc: CalibrationError, recaptures: int) -> None:
+    """Fail the fit with one sentence per reason, in the operator's words."""
+    findings = getattr(exc, "findings", ())
+    if findings and recaptures:
+        for f in findings:
+            step.fail(
+                f"{f.observation}, still after {recaptures} recapture"
+                f"{'s' if recaptures > 1 else ''}: nothing was written; check the stand and "
+                "its surroundings, then calibrate the probe again"
+            )
+    elif findings:
+        for f in findings:
+            step.fail(f"{f.observation}: recapture it (rig run eol, or refit without it)")
+    else:
+        step.fail(f"the captures cannot be calibrated: {exc}")
+
+
+def _measure(
+    step: Step, coefficients: ProbeCoefficients, config: StationConfig, recaptured: int
+) -> None:
     stats = coefficients.fit
     residuals = stats.get("residuals", {})
     for name in ("rms_inc_err_deg", "rms_tf_err_deg", "rms_az_err_deg"):
         step.measure(f"fit_{name}", residuals.get(name), "deg")
     dip = stats.get("dip", {})
-    step.measure("dip_deg", dip.get("value_deg"), "deg")
+    ref, tol = dip.get("reference_deg"), dip.get("tolerance_deg")
+    step.measure(
+        "dip_deg", dip.get("value_deg"), "deg",
+        None if ref is None else Limit(ref - tol, ref + tol),
+    )
+    step.measure("dip_se_deg", dip.get("se_deg"), "deg")
+    field = stats.get("field", {})
+    total, frac = field.get("total_field_ut"), field.get("tolerance_fraction")
+    shown = field.get("from_nominal_sensitivity_ut")
+    if shown is not None:
+        step.measure(
+            "total_field_from_nominal_ut", shown, "uT",
+            None if total is None else Limit(total * (1 - frac), total * (1 + frac)),
+        )
+    stand = stats.get("stand", {})
+    if stand.get("estimated"):
+        limits = config.limits
+        for name, limit in (
+            ("azimuth_zero", limits.stand_azimuth_zero_deg),
+            ("inclination_zero", limits.stand_inclination_zero_deg),
+        ):
+            step.measure(f"stand_{name}_deg", stand[f"{name}_deg"], "deg", Limit.within(limit))
+            step.measure(f"stand_{name}_se_deg", stand[f"{name}_se_deg"], "deg")
+    consistency = stats.get("consistency", {})
+    gate = consistency.get("chi2_limit")
+    step.measure(
+        "consistency_chi2", consistency.get("chi2"), "",
+        None if gate is None else Limit(high=gate),
+    )
+    step.measure("consistency_dof", consistency.get("dof"), "")
+    sigmas = [s for s in (stats.get("per_pose") or {}).get("consistency_sigma", []) if s]
+    step.measure("max_pose_sigma", max(sigmas) if sigmas else None, "")
+    step.measure("poses_recaptured", recaptured, "poses")
     refinement = stats.get("refinement") or {}
     for sensor, chi2 in (refinement.get("reduced_chi2") or {}).items():
         step.measure(f"reduced_chi2_{sensor}", chi2, "")

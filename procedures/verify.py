@@ -1,6 +1,10 @@
 """Verify: capture the validation pose set (or take saved validation captures) and check
-the new coefficients on it, applied on the host, against the limits. The verdict decides
-whether anything may be written to the probe."""
+the new coefficients on it, applied on the host, against the stand's read-back corrected
+by the coefficients' own stand offsets and against the limits, each error with its
+expanded uncertainty (k = 2: the fit's covariance, the validation captures' noise, the
+stand's repeatability) and decided by ``[limits] decision`` (calib.qc, calib.uncertainty).
+The verdict decides whether anything may be written to the probe. Also measured: the
+probability that the calibrated probe exceeds each limit anywhere in orientation space."""
 
 from __future__ import annotations
 
@@ -53,21 +57,33 @@ def verify(ctx: Context) -> None:
             source = ctx.files.path(VALIDATION_FILE)
         caps = read_captures(source)
         result = qc.check(
-            coefficients, caps.poses_deg, caps.acc, caps.mag, limits, pose_ids=caps.pose_ids
+            coefficients, caps.poses_deg, caps.acc, caps.mag, limits, pose_ids=caps.pose_ids,
+            acc_sigma_counts=caps.acc_sigma_counts(), mag_sigma_counts=caps.mag_sigma_counts(),
+            stand_repeatability_deg=ctx.config.calibration.stand_repeatability_deg,
         )
         report = result.to_dict()
         step.record["data"].update(
             report, captures=str(source), coefficients_sha256=coefficients_digest(coefficients)
         )
-        for name, unit, limit in (
-            ("max_inc_err_deg", "deg", limits.inclination_deg),
-            ("max_tf_err_deg", "deg", limits.toolface_deg),
-            ("max_az_err_deg", "deg", limits.azimuth_deg),
-            ("max_gravity_err_g", "g", limits.gravity_g),
-            ("max_field_err_fraction", "", limits.field_fraction),
-            ("max_dip_err_deg", "deg", limits.dip_deg),
+        guarded = limits.decision == "guarded"
+        for q, name, unit, limit in (
+            ("inc", "max_inc_err_deg", "deg", limits.inclination_deg),
+            ("tf", "max_tf_err_deg", "deg", limits.toolface_deg),
+            ("az", "max_az_err_deg", "deg", limits.azimuth_deg),
+            ("gravity", "max_gravity_err_g", "g", limits.gravity_g),
+            ("field", "max_field_err_fraction", "", limits.field_fraction),
+            ("dip", "max_dip_err_deg", "deg", limits.dip_deg),
         ):
             step.measure(name, report[name], unit, Limit(high=limit))
+            # the expanded uncertainty (k = 2) of the worst pose, and |error| + U: the
+            # guarded decision's measurement
+            step.measure(f"max_{q}_u", report["max_u"][q], unit)
+            step.measure(
+                f"max_{q}_err_plus_u", report["max_err_plus_u"][q], unit,
+                Limit(high=limit) if guarded else None,
+            )
+        for q, chance in report["exceedance"].items():
+            step.measure(f"p_exceed_{q}", chance["probability"], "")
         for failure in result.failures:
             step.fail(failure)
         ctx.files.record["summary"].update(

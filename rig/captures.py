@@ -15,6 +15,8 @@ seconds).
   the pose in progress; ``resume=True`` continues a file after a crash (dropping a
   half-written last line).
 - ``write_captures(path, captures)`` writes a whole file atomically (temp + rename).
+- ``overlay(captures, recaptured)``: the captures with the poses captured again in their
+  place (the EOL recaptures poses the fit finds inconsistent, into ``recaptures-N.csv``).
 """
 
 from __future__ import annotations
@@ -215,6 +217,12 @@ class Captures:
             source=source,
         )
 
+    def capture_order(self) -> NDArray[np.int64]:
+        """The rows in the order they were taken: by ``t_start`` when the file has it."""
+        if self.t_start is None:
+            return np.arange(len(self))
+        return np.argsort(self.t_start, kind="stable")
+
     def columns(self) -> tuple[str, ...]:
         """The columns this data fills, in the canonical order."""
         cols = list(REQUIRED)
@@ -224,6 +232,19 @@ class Captures:
             cols += MAG_STD_COLUMNS
         cols += [c for c in SCALAR_COLUMNS if getattr(self, c) is not None]
         return tuple(cols)
+
+
+def overlay(captures: Captures, recaptured: Captures) -> Captures:
+    """``captures`` with each pose of ``recaptured`` in place of its first capture."""
+    newer = {r.pose: r for r in recaptured.rows()}
+    unknown = [p for p in newer if p not in captures.pose_ids]
+    if unknown:
+        raise CapturesError(
+            f"{recaptured.source}: pose {unknown[0]!r} was recaptured but is not in "
+            f"{captures.source}"
+        )
+    rows = [newer.get(r.pose, r) for r in captures.rows()]
+    return Captures.from_rows(rows, captures.source)
 
 
 # ---------------------------------------------------------------- reading

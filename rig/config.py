@@ -226,6 +226,24 @@ class StandFaults:
     alarm_on_move: int = field(default=1, metadata=_range(1, 10**6))
     estop_on_move: int = field(default=0, metadata=_range(0, 10**6))  # 0: never
     at_fraction: float = field(default=0.5, metadata=_range(0, 1))  # of that move's duration
+    # during move number readback_error_on_move (until the next), this axis' encoder reads
+    # readback_error_deg more than the axis truly is: ACTUAL is the target, the probe is
+    # not there (0: never)
+    readback_error_on_move: int = field(default=0, metadata=_range(0, 10**6))
+    readback_error_axis: _AXIS = "inclination"
+    readback_error_deg: float = field(default=0.0, metadata=_range(-180, 180))
+    # at the start of move number slip_on_move the probe turns in its seat by this rotation
+    # vector (probe frame, degrees) and stays turned (0: never)
+    slip_on_move: int = field(default=0, metadata=_range(0, 10**6))
+    slip_x_deg: float = field(default=0.0, metadata=_range(-10, 10))
+    slip_y_deg: float = field(default=0.0, metadata=_range(-10, 10))
+    slip_z_deg: float = field(default=0.0, metadata=_range(-10, 10))
+    # during these moves (from each one's start to the next move) an extra magnetic field
+    # (world frame: north, east, down, µT) is at the stand: steel or a current near it
+    disturbance_on_moves: tuple[int, ...] = field(default=(), metadata=_range(1, 10**6))
+    disturbance_north_ut: float = field(default=0.0, metadata=_range(-100, 100))
+    disturbance_east_ut: float = field(default=0.0, metadata=_range(-100, 100))
+    disturbance_down_ut: float = field(default=0.0, metadata=_range(-100, 100))
 
 
 @dataclass(frozen=True)
@@ -240,6 +258,10 @@ class SimStandConfig:
     mount_tilt_x_deg: float = field(default=0.0, metadata=_range(-10, 10))
     mount_tilt_y_deg: float = field(default=0.0, metadata=_range(-10, 10))
     mount_tilt_z_deg: float = field(default=0.0, metadata=_range(-10, 10))
+    # the stand's zero offsets: the magnetic azimuth (and the true inclination) the probe
+    # has when the stand reads 0; ACTUAL never shows them, the probe feels them
+    azimuth_zero_deg: float = field(default=0.0, metadata=_range(-180, 180))
+    inclination_zero_deg: float = field(default=0.0, metadata=_range(-10, 10))
     seed: int | None = None  # power-up positions and repeatability errors; None: fresh
     # clock time a request takes, wire and stand (charged on the in-process virtual clock)
     reply_latency_s: float = field(default=0.002, metadata=_range(0, 1))

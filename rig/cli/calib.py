@@ -22,7 +22,7 @@ from rich.text import Text
 from calib import bench as calib_bench
 from calib import faults as calib_faults
 from calib import qc
-from calib.errors import CalibrationError
+from calib.errors import CalibrationError, InconsistentPoseError
 from calib.fit import METHODS, Nominal
 from calib.fit import fit as fit_coefficients
 from calib.model import ProbeCoefficients, SensorDecomposition
@@ -98,10 +98,20 @@ def fit_command(
     no_refine: bool = typer.Option(
         False, "--no-refine", help="two-stage: stop after stage 2 (no joint refinement)."
     ),
+    exclude: str = typer.Option(
+        None, "--exclude", help="Pose ids to leave out, comma-separated (e.g. C05,C11)."
+    ),
     station: Path = STATION_OPTION,
     as_json: bool = JSON_OPTION,
 ) -> None:
-    """Fit the coefficients of a probe from its captures and write coefficients.json."""
+    """Fit the coefficients of a probe from its captures and write coefficients.json.
+
+    The captures are screened in units of their noise first: inconsistent poses (each
+    named with its likely cause) or a probe that turned in its seat are refused with exit
+    2 and nothing written; `--exclude` refits without the poses named. The dip is always
+    estimated; `--dip` and `--field-ut` (or the station's `[earth]`) are checks of it."""
+    from procedures.fit import fit_captures  # the CLI is where rig meets procedures
+
     config = load_station(station)
     with _bad_input():
         method = method if method is not None else config.calibration.method
@@ -109,23 +119,20 @@ def fit_command(
             raise BadInput(f"--method: expected one of {', '.join(METHODS)}, got {method!r}")
         if serial is not None:
             validate_serial(serial, "--serial")
-        dip_deg = dip if dip is not None else config.earth.dip_deg
-        total = field_ut if field_ut is not None else config.earth.total_field_ut
+        left_out = [p.strip() for p in exclude.split(",") if p.strip()] if exclude else []
         captures = read_captures(captures_path)
-        coefficients = fit_coefficients(
-            captures.poses_deg,
-            captures.acc,
-            captures.mag,
-            method=method,  # type: ignore[arg-type]
-            dip_deg=dip_deg,
-            total_field_ut=total,
-            serial=serial,
-            pose_ids=captures.pose_ids,
-            acc_sigma_counts=captures.acc_sigma_counts(),
-            mag_sigma_counts=captures.mag_sigma_counts(),
-            refine=not no_refine,
-            nominal=Nominal(acc_counts_per_g, mag_counts_per_ut if total is not None else None),
-        )
+        total = field_ut if field_ut is not None else config.earth.total_field_ut
+        try:
+            coefficients = fit_captures(
+                captures, config, method, serial=serial,
+                nominal=Nominal(acc_counts_per_g, mag_counts_per_ut),
+                exclude=left_out, dip_deg=dip, total_field_ut=total, refine=not no_refine,
+            )
+        except InconsistentPoseError as exc:
+            ids = ",".join(f.pose for f in exc.findings)
+            raise BadInput(
+                f"{exc} (to fit without them: rig calib fit {captures_path} --exclude {ids})"
+            ) from exc
         decomposition = {
             "accelerometer": coefficients.accelerometer.decompose(),
             "magnetometer": coefficients.magnetometer.decompose(),
@@ -197,23 +204,67 @@ def _print_fit(
     console.print(res)
 
     d = fit["dip"]
-    se_text = f" ± {d['se_deg']:.4f}" if "se_deg" in d else ""
     field = "normalised" if normalised else f"{c.reference.total_field_ut:g} µT"
-    say(
-        "dip {}°{} ({}; the data alone: {}°), total field {}", f"{d['value_deg']:.4f}", se_text,
-        d["source"], f"{d['from_data_deg']:.4f}", field,
+    reference = (
+        ""
+        if d.get("reference_deg") is None
+        else f"; the station's {d['reference_deg']:g}°, {d['difference_deg']:+.3f}° off "
+        f"(tolerance ±{d['tolerance_deg']:g}°)"
     )
-    g = fit["geometry"]
-    say(
-        "geometry: spread {}; quadric margin {}",
-        ", ".join(f"{n} {g[n]['spread']:.2f}" for n in ("accelerometer", "magnetometer")),
-        ", ".join(f"{n} {g[n]['quadric_margin']:.2f}" for n in ("accelerometer", "magnetometer")),
-    )
+    say("dip {}° ± {} (estimated{}), total field {}", f"{d['value_deg']:.4f}",
+        f"{d['se_deg']:.4f}", reference, field)
+    shown = (fit.get("field") or {}).get("from_nominal_sensitivity_ut")
+    if shown is not None:
+        say("through its nominal sensitivity the magnetometer sees a total field of {} µT",
+            f"{shown:.2f}")
+    st = fit.get("stand") or {}
+    if st.get("estimated"):
+        corr = st["correlation"]
+        say(
+            "stand: azimuth zero {}° ± {} against magnetic north, inclination zero {}° ± {} "
+            "(their correlation {}; with the dip {} and {})",
+            f"{st['azimuth_zero_deg']:+.4f}", f"{st['azimuth_zero_se_deg']:.4f}",
+            f"{st['inclination_zero_deg']:+.4f}", f"{st['inclination_zero_se_deg']:.4f}",
+            f"{corr['azimuth_zero_inclination_zero']:+.2f}", f"{corr['azimuth_zero_dip']:+.2f}",
+            f"{corr['inclination_zero_dip']:+.2f}",
+        )
+    elif st:
+        say("stand: azimuth zero {}°, inclination zero {}° (given, not fitted)",
+            f"{st['azimuth_zero_deg']:+.4f}", f"{st['inclination_zero_deg']:+.4f}")
+    cons = fit.get("consistency") or {}
+    sigmas = [s for s in fit["per_pose"].get("consistency_sigma", []) if s is not None]
+    worst = f"{max(sigmas):.1f} σ" if sigmas else "—"
+    if cons.get("chi2_limit") is not None:
+        say(
+            "consistency: χ² {} for {} degrees of freedom (limit {} at a false-alarm "
+            "probability of {}); every pose within its noise (the worst {})",
+            f"{cons['chi2']:.1f}", cons["dof"], f"{cons['chi2_limit']:.1f}",
+            f"{cons['false_alarm_probability']:g}", worst,
+        )
+    elif cons:
+        est = cons.get("estimated_sigma_counts") or {}
+        say(
+            "consistency: no std columns, noise estimated from the residuals (accelerometer "
+            "{} counts, magnetometer {}); every pose within it (the worst {})",
+            f"{est.get('accelerometer', float('nan')):.2f}",
+            f"{est.get('magnetometer', float('nan')):.2f}", worst,
+        )
+    if "geometry" in fit:
+        g = fit["geometry"]
+        say(
+            "geometry: spread {}; quadric margin {}",
+            ", ".join(f"{n} {g[n]['spread']:.2f}" for n in ("accelerometer", "magnetometer")),
+            ", ".join(
+                f"{n} {g[n]['quadric_margin']:.2f}" for n in ("accelerometer", "magnetometer")
+            ),
+        )
+    else:
+        say("geometry: the readings determine no ellipsoid; the fit started from the poses")
     if "refinement" in fit:
         ref = fit["refinement"]
         chi2 = ref["reduced_chi2"]
         say(
-            "joint refinement: {} evaluations, condition number {}, reduced χ² accelerometer "
+            "joint fit: {} evaluations, condition number {}, reduced χ² accelerometer "
             "{}, magnetometer {}{}", ref["iterations"], f"{ref['condition_number']:.3g}",
             f"{chi2['accelerometer']:.3g}", f"{chi2['magnetometer']:.3g}",
             "" if any(ref["weighted"].values()) else " (unweighted: no std columns)",
@@ -271,6 +322,9 @@ def check_command(
             captures.mag,
             limits,
             pose_ids=captures.pose_ids,
+            acc_sigma_counts=captures.acc_sigma_counts(),
+            mag_sigma_counts=captures.mag_sigma_counts(),
+            stand_repeatability_deg=load_station(station).calibration.stand_repeatability_deg,
         )
     if as_json:
         print_json(
@@ -335,6 +389,25 @@ def _print_check(result: qc.CheckResult, captures: Captures, coefficients: Path)
         _fmt(result.max_abs("az_err_deg")), f"{lim.azimuth_deg:g}",
         f"{lim.toolface_max_inclination_deg:g}", f"{lim.azimuth_max_inclination_deg:g}",
     )
+    say(
+        "expanded uncertainty (k = 2) at the worst pose: INC ±{}°, TF ±{}°, AZ ±{}° (from {}); "
+        "{} decision{}",
+        _fmt(result.max_uncertainty("inc")), _fmt(result.max_uncertainty("tf")),
+        _fmt(result.max_uncertainty("az")), ", ".join(result.uncertainty_sources) or "nothing",
+        lim.decision, " (pass only if |error| + U ≤ limit)" if lim.decision == "guarded" else "",
+    )
+    off = result.stand_offsets_deg
+    say("read-back corrected by the fit's stand offsets: azimuth zero {}°, inclination zero {}°",
+        f"{off[0]:+.4f}", f"{off[1]:+.4f}")
+    if result.exceedance:
+        say(
+            "chance that the probe exceeds a limit anywhere in orientation space: {}",
+            ", ".join(
+                f"{q.upper()} {x['probability']:.2g}"
+                + (" (at most)" if x["method"].startswith("union") else "")
+                for q, x in result.exceedance.items()
+            ),
+        )
     for line in result.failures:
         say("[red]{}[/]", line)
     colour = "green" if result.passed else "red"

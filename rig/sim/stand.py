@@ -13,7 +13,12 @@ move will meet are scheduled when it starts). Imperfections, as a real stand has
 - repeatability: each move ends a random error (``repeatability_mdeg``, 1 σ) away from
   ACTUAL; the true angle differs from what the stand reports;
 - the probe mount's tilt: a fixed rotation between the stand's last axis and the probe;
+- the stand's zero offsets (``azimuth_zero_deg``, ``inclination_zero_deg``): the stand's
+  frame against magnetic north and gravity, which the probe feels and ACTUAL never shows;
 - power-up positions unknown: ACTUAL reads 0 until the axis is homed to its reference;
+- faults of the measurement (``StandFaults``): one move read back wrong on one axis, the
+  probe turning in its seat at a move and staying turned, a magnetic disturbance at the
+  stand during chosen moves (through the World);
 - over-travel, stall and drive-fault alarms, and the emergency stop. Any alarm halts its
   axis at once and brakes the others (so a stop refused with exception 6 during an alarm,
   as the datasheet has it, is never needed).
@@ -120,9 +125,12 @@ class SimStand:
         self._sequence = itertools.count()
         self._holding, self._input = layout(stand_map)
         self._faults = settings.faults
-        self._rotation: tuple[tuple[float, float, float], NDArray[np.float64]] | None = None
+        self._rotation: tuple[tuple[float, float, float], NDArray, NDArray] | None = None
         self._requests = 0  # counted for the request faults
         self._moves = 0  # counted for the move faults
+        self._world: World | None = None
+        self._disturbing: NDArray[np.float64] | None = None  # the field added to the World
+        self._zero = (settings.azimuth_zero_deg, settings.inclination_zero_deg)
 
     # ------------------------------------------------------------ faults
 
@@ -159,11 +167,15 @@ class SimStand:
             t = self.clock.now() if t is None else t
             self._advance(t)
             unit = self.map.unit_deg
+            f = self._faults
+            misread = f.readback_error_on_move and f.readback_error_on_move == self._moves
             return {
                 ax.spec.name: (
                     ax.profile.position(t) + ax.repeat(t) + ax.ring(t, self._decay_s, self._omega)
                 )
                 * unit
+                # the encoder that servo and read-back share is off: the axis truly is too
+                - (f.readback_error_deg if misread and ax.spec.name == f.readback_error_axis else 0)
                 for ax in self.axes
             }
 
@@ -180,17 +192,22 @@ class SimStand:
         The probe asks at every sample; while the stand rests the answer does not change,
         so the last one is kept (read-only: a caller cannot alter what the next one gets)."""
         a = self.true_angles_deg(t)
-        angles = (a["azimuth"], a["inclination"], a["toolface"])
+        angles = (
+            a["azimuth"] + self._zero[0], a["inclination"] + self._zero[1], a["toolface"]
+        )
+        with self._lock:
+            tilt = self._tilt
         cached = self._rotation
-        if cached is not None and cached[0] == angles:
+        if cached is not None and cached[0] == angles and cached[2] is tilt:
             return cached[1]
-        r = frames.rotation_matrix(*angles) @ self._tilt
+        r = frames.rotation_matrix(*angles) @ tilt
         r.setflags(write=False)
-        self._rotation = (angles, r)
+        self._rotation = (angles, r, tilt)
         return r
 
     def attach_to(self, world: World) -> None:
         world.attach(self)
+        self._world = world
 
     # ------------------------------------------------------------ registers
 
@@ -387,6 +404,25 @@ class SimStand:
         if f.estop_on_move == n:
             longest = max((ax.profile for ax in axes), key=lambda p: p.end_time)
             self._at_fraction(longest, self._emergency_stop)
+        if f.slip_on_move == n:
+            turn = np.radians([f.slip_x_deg, f.slip_y_deg, f.slip_z_deg])
+            self._tilt = self._tilt @ Rotation.from_rotvec(turn).as_matrix()
+        self._disturb(n in f.disturbance_on_moves)
+
+    def _disturb(self, on: bool) -> None:
+        """Add the faults' field to the World's during the moves they name (and take it
+        away again after), leaving whatever else disturbs the World alone."""
+        world, f = self._world, self._faults
+        if world is None:
+            return
+        field = np.array([f.disturbance_north_ut, f.disturbance_east_ut, f.disturbance_down_ut])
+        with world.lock:
+            if self._disturbing is not None:
+                world.disturbance_ut = world.disturbance_ut - self._disturbing
+                self._disturbing = None
+            if on:
+                world.disturbance_ut = world.disturbance_ut + field
+                self._disturbing = field
 
     def _at_fraction(self, profile: Profile, apply: Callable[[float], None]) -> None:
         at = profile.t0 + self._faults.at_fraction * (profile.end_time - profile.t0)

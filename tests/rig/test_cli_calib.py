@@ -100,7 +100,7 @@ def test_fit_refuses_degenerate_poses_with_exit_2(tmp_path):
     path = tmp_path / "flat.csv"
     write_captures(path, Captures.from_rows(rows))
     r = runner.invoke(app, ["calib", "fit", str(path), "--out", str(tmp_path / "c.json")])
-    assert r.exit_code == 2 and "only a plane" in r.stderr
+    assert r.exit_code == 2 and "gravity through one plane" in r.stderr
     assert not (tmp_path / "c.json").exists()
 
 
