@@ -180,3 +180,51 @@ def test_bench_table_output():
 def test_bench_unknown_pose_set_is_exit_2():
     r = runner.invoke(app, ["calib", "bench", "--poses", "nope"])
     assert r.exit_code == 2 and "no such pose set" in r.stderr
+
+
+def test_fit_names_inconsistent_poses_with_exit_2_and_exclude_refits_without_them(files):
+    tmp, cal, _ = files
+    lines = cal.read_text().splitlines()
+    header = lines[0].split(",")
+    cells = lines[5].split(",")  # C05
+    col = header.index("inclination_deg")
+    cells[col] = str(float(cells[col]) + 0.4)  # the stand read it back 0.4° off
+    lines[5] = ",".join(cells)
+    bad = tmp / "misread.csv"
+    bad.write_text("\n".join(lines) + "\n")
+    out = tmp / "c.json"
+    r = runner.invoke(app, ["calib", "fit", str(bad), "--out", str(out)])
+    assert r.exit_code == 2 and not out.exists()
+    assert "pose C05: the accelerometer and the magnetometer disagree" in r.stderr
+    assert "inclination read-back" in r.stderr and "--exclude C05" in r.stderr
+    r = runner.invoke(app, ["calib", "fit", str(bad), "--out", str(out), "--exclude", "C05"])
+    assert r.exit_code == 0, r.output
+    doc = json.loads(out.read_text())
+    assert doc["fit"]["excluded"] == ["C05"] and doc["fit"]["poses"] == 23
+    assert "stand: azimuth zero" in r.stdout and "consistency: χ²" in r.stdout
+    r = runner.invoke(app, ["calib", "fit", str(bad), "--out", str(out), "--exclude", "C99"])
+    assert r.exit_code == 2 and "no pose 'C99'" in r.stderr
+
+
+def test_check_reports_uncertainty_and_the_guarded_decision(files, tmp_path):
+    tmp, cal, val = files
+    out = tmp / "c.json"
+    assert runner.invoke(app, ["calib", "fit", str(cal), "--out", str(out)]).exit_code == 0
+    r = runner.invoke(app, ["calib", "check", str(val), "--coefficients", str(out)])
+    assert r.exit_code == 0, r.output
+    assert "expanded uncertainty (k = 2)" in r.stdout and "simple decision" in r.stdout
+    assert "anywhere in orientation space" in r.stdout
+    args = ["calib", "check", str(val), "--coefficients", str(out)]
+    simple = json.loads(runner.invoke(app, [*args, "--json"]).stdout)
+    limit = simple["max_inc_err_deg"] + 1e-4  # just outside the worst error
+    station = tmp_path / "station.toml"
+    station.write_text(f'[limits]\ninclination_deg = {limit}\ndecision = "guarded"\n')
+    r = runner.invoke(
+        app, ["calib", "check", str(val), "--coefficients", str(out), "--station", str(station),
+              "--json"],
+    )
+    doc = json.loads(r.stdout)
+    assert doc["decision"] == "guarded"
+    # the guarded rule fails a probe whose error is inside the limit but not by U
+    assert doc["max_inc_err_deg"] < limit < doc["max_err_plus_u"]["inc"]
+    assert r.exit_code == 1 and any("(guarded decision)" in f for f in doc["failures"])

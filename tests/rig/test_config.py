@@ -54,6 +54,13 @@ dip_deg = 58.2
         ("limits = 3", "limits", "expected a table"),
         ("[earth]\ndip_deg = 'steep'", "earth.dip_deg", "expected a number"),
         ("[daemon]\nauto_start = 1", "daemon.auto_start", "expected true or false"),
+        ("[limits]\ndecision = 'lenient'", "limits.decision", "'simple', 'guarded'"),
+        ("[calibration]\nfalse_alarm_probability = 0.5", "calibration.false_alarm_probability",
+         "1e-12 … 0.1"),
+        ("[calibration]\nrecaptures = -1", "calibration.recaptures", "0 … 10"),
+        ("[earth]\ndip_tolerance_deg = -0.1", "earth.dip_tolerance_deg", "0 … 90"),
+        ("[sim.stand.faults]\ndisturbance_on_moves = [3, 0]",
+         "sim.stand.faults.disturbance_on_moves[1]", "1 … 1000000"),
     ],
 )
 def test_errors_name_file_key_and_expectation(tmp_path: Path, text, key, problem):

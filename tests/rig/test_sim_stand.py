@@ -7,6 +7,7 @@ import threading
 
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
 
 from calib import frames, tour
 from calib.tour import trapezoid_time_s
@@ -364,3 +365,71 @@ def test_the_world_sees_the_true_angles():
     assert [true.azimuth_deg, true.inclination_deg, true.toolface_deg] != reported
     g, _ = world.probe_vectors()
     assert frames.inclination_deg(g) == pytest.approx(true.inclination_deg, abs=1e-9)
+
+
+def _settle(clock, stand, **targets):
+    move(stand, **targets)
+    clock.t += 6.0
+
+
+def test_zero_offsets_are_felt_by_the_probe_and_never_read_back():
+    clock, stand = make(azimuth_zero_deg=0.5, inclination_zero_deg=0.1)
+    world = World(clock)
+    stand.attach_to(world)
+    home_all(clock, stand)
+    _settle(clock, stand, az=30_000, inc=20_000, tf=40_000)
+    assert [actual(stand, b) for b in (AZ, INC, TF)] == [30_000, 20_000, 40_000]
+    np.testing.assert_allclose(
+        world.rotation(), frames.rotation_matrix(30.5, 20.1, 40.0), atol=1e-12
+    )
+
+
+def test_a_read_back_error_on_one_move_only():
+    clock, stand = make(
+        faults=StandFaults(
+            readback_error_on_move=2, readback_error_axis="inclination", readback_error_deg=0.3
+        )
+    )
+    home_all(clock, stand)
+    truly = []
+    for k in range(3):
+        _settle(clock, stand, inc=10_000 * (k + 1))
+        assert actual(stand, INC) == 10_000 * (k + 1)  # the encoder says: there
+        assert status(stand, INC) & IN_POSITION
+        truly.append(stand.true_angles_deg()["inclination"] - 10.0 * (k + 1))
+    np.testing.assert_allclose(truly, [0.0, -0.3, 0.0], atol=1e-9)  # move 2: 0.3° short
+
+
+def test_a_slip_in_the_seat_stays():
+    turn = (0.2, -0.1, 0.05)
+    clock, stand = make(
+        faults=StandFaults(slip_on_move=2, slip_x_deg=turn[0], slip_y_deg=turn[1],
+                           slip_z_deg=turn[2])
+    )
+    world = World(clock)
+    stand.attach_to(world)
+    home_all(clock, stand)
+    for k in range(4):
+        _settle(clock, stand, az=20_000 * k, inc=15_000)
+        r_stand = frames.rotation_matrix(20.0 * k, 15.0, 0.0)
+        if k == 0:  # move 1
+            np.testing.assert_allclose(world.rotation(), r_stand, atol=1e-12)
+    m = Rotation.from_rotvec(np.radians(turn)).as_matrix()
+    np.testing.assert_allclose(world.rotation(), r_stand @ m, atol=1e-12)  # still, at move 4
+
+
+def test_a_magnetic_disturbance_during_chosen_moves():
+    clock, stand = make(
+        faults=StandFaults(disturbance_on_moves=(2, 3), disturbance_east_ut=1.5)
+    )
+    world = World(clock)
+    world.disturbance_ut = np.array([0.0, 0.0, 0.2])  # something else, left alone
+    stand.attach_to(world)
+    home_all(clock, stand)
+    seen = []
+    for k in range(4):
+        _settle(clock, stand, az=10_000 * k)
+        seen.append(world.disturbance_ut.copy())
+    np.testing.assert_allclose(
+        seen, [[0, 0, 0.2], [0, 1.5, 0.2], [0, 1.5, 0.2], [0, 0, 0.2]], atol=1e-12
+    )
