@@ -2,9 +2,13 @@
 
 - ``frames``: pose ↔ vectors, INC/TF/AZ; ``model``: coefficients, JSON, decomposition of S
 - ``fit.fit``: captures in, ``ProbeCoefficients`` out (two-stage or the seed's method)
-  - ``ellipsoid`` (stage 1), ``align`` (stage 2), ``refine`` (joint refinement),
+  - ``ellipsoid`` (stage 1), ``align`` (stage 2), ``refine`` (the joint model: all
+    coefficients, the field's direction and the stand's zero offsets; its Fisher
+    information), ``consistency`` (every inconsistent pose, change points, the χ² gate),
     ``paper`` (the seed's small-angle method), ``inputs`` (validation of the arrays)
-- ``qc.check``: coefficients against captured poses and limits, with a verdict
-- ``bench``: Monte Carlo benchmark and Cramér–Rao bound; ``synthetic``: probes with known errors
+- ``qc.check``: coefficients against captured poses and limits, with a verdict;
+  ``uncertainty``: expanded uncertainties, decision rules, exceedance anywhere
+- ``bench``: Monte Carlo benchmark and Cramér–Rao bound; ``faults``: the fault campaign;
+  ``synthetic``: probes with known errors
 - ``errors``: why data are refused (all ``ValueError``)
 """

@@ -78,3 +78,34 @@ def test_other_file_problems():
     with pytest.raises(PoseSetError, match="cannot read"):
         load_pose_set("/no/such/dir/set.toml")
     assert issubclass(PoseSetError, BadInput)
+
+
+@pytest.mark.parametrize("name", sorted(available_pose_sets()))
+def test_the_stand_offsets_are_identifiable_on_every_shipped_set(name):
+    # from the Fisher information of the joint model (calib.refine) at the bench's noise
+    # and the sim stand's repeatability, for a few random probes: the stand's azimuth and
+    # inclination zero are determined, and not confused with the dip, each other or any
+    # single coefficient
+    from calib import bench
+    from calib.refine import (
+        AZIMUTH_ZERO_PARAM,
+        DIP_PARAM,
+        INCLINATION_ZERO_PARAM,
+        PoseNoise,
+        fisher_information,
+    )
+    from calib.synthetic import draw_probe_truth
+
+    p = load_pose_set(name).as_array()
+    rng = np.random.default_rng(0)
+    a, i = AZIMUTH_ZERO_PARAM, INCLINATION_ZERO_PARAM
+    for _ in range(5):
+        theta = bench.truth_theta(draw_probe_truth(rng), 58.0, 52.0)
+        info = fisher_information(p, theta, 52.0, PoseNoise.of(len(p), 2.0, 2.08, 0.003))
+        cov = np.linalg.inv(info)
+        se = np.sqrt(np.diag(cov))
+        corr = cov / np.outer(se, se)
+        assert np.degrees(se[a]) < 0.02 and np.degrees(se[i]) < 0.01
+        assert abs(corr[a, i]) < 0.3 and abs(corr[a, DIP_PARAM]) < 0.3
+        assert abs(corr[i, DIP_PARAM]) < 0.3
+        assert np.abs(corr[[a, i], :24]).max() < 0.8
