@@ -366,7 +366,8 @@ def _value(hint: Any, value: Any, path: str, where: str, meta: Mapping[str, Any]
     if dataclasses.is_dataclass(hint):
         return _build(hint, value, path, where)
     if origin is tuple and args[1:] == (...,):
-        if not isinstance(value, list):
+        # a TOML array, or the tuple a validated section already holds (revalidated)
+        if not isinstance(value, list | tuple):
             raise ConfigError(where, path, f"expected an array, got {_kind(value)}")
         return tuple(_value(args[0], v, f"{path}[{i}]", where, meta) for i, v in enumerate(value))
     if origin is dict:
