@@ -10,5 +10,8 @@
   ``uncertainty``: expanded uncertainties, decision rules, exceedance anywhere
 - ``bench``: Monte Carlo benchmark and Cramér–Rao bound; ``faults``: the fault campaign;
   ``synthetic``: probes with known errors
+- ``design``: pose sets for information (Fisher information, Cramér–Rao bound over the
+  orientation space, I/D-optimal exchange, blind directions of a validation set);
+  ``tour``: the stand's kinematics, tour times and least-time visiting orders
 - ``errors``: why data are refused (all ``ValueError``)
 """

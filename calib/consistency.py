@@ -157,6 +157,7 @@ class Screening:
     estimated_sigma_counts: tuple[float, float] | None = None
     median_chi2: float | None = None  # of the kept poses' statistics
     median_limit: float | None = None  # its gate (None when the noise was estimated)
+    too_many: bool = False  # more poses were out than may be excluded: the data are suspect
 
     @property
     def chi2_p_value(self) -> float:
@@ -196,6 +197,7 @@ class Screening:
             "median_pose_chi2": self.median_chi2,
             "median_pose_chi2_limit": self.median_limit,
             "poses_used": len(self.retained),
+            "too_many": self.too_many,
             "inconsistent_poses": [f.to_dict() for f in self.findings],
             "change_point": None if self.change_point is None else self.change_point.to_dict(),
         }
@@ -427,6 +429,7 @@ def _fit(
     )
 
 
+TOO_MANY_RATIO = 5.0  # the least excluded pose's χ² against the kept poses' median
 GROSS_REDUCED_CHI2 = 25.0  # above: the least-squares fit is wrecked; try a robust one too
 
 
@@ -453,14 +456,15 @@ def _greedy(
     excluded: list[int],
     limit: int,
     false_alarm: float,
-) -> tuple[list[int], int | None, Refinement]:
+) -> tuple[list[int], int | None, Refinement, bool]:
     """From the fit ``r`` without ``excluded``: exclude a pose or add a turn in the seat,
-    whichever is most significant, while one is; returns what was left out, where the
-    turn is (capture position) and the last fit."""
+    whichever is most significant, while one is and at most ``limit`` poses are out;
+    returns what was left out, where the turn is (capture position), the last fit, and
+    whether yet another explanation was wanted past the limit."""
     n = len(model)
     excluded = list(excluded)
     slip_at: int | None = None
-    while len(excluded) < limit:
+    while True:
         rows = np.array([i for i in range(n) if i not in excluded])
         # p-values compared as logarithms: a gross fault underflows any p-value to 0
         t = deletion_statistics(r)
@@ -485,7 +489,9 @@ def _greedy(
                 if better and (best is None or p_slip < best[0]):
                     best = (p_slip, "slip", int(kept_order[k]))
         if best is None or not best[0] < np.log(false_alarm):
-            break
+            return excluded, slip_at, r, False
+        if best[1] == "pose" and len(excluded) >= limit:
+            return excluded, slip_at, r, True
         if best[1] == "pose":
             excluded.append(int(rows[best[2]]))
         else:
@@ -503,13 +509,15 @@ def _greedy(
                              and len(r.theta) > N_PARAMS else np.zeros(m.n_params - N_PARAMS)])
         rows = np.array([i for i in range(n) if i not in excluded])
         r = _fit(m, th, observed, noise, fr, noise_known, rows)
-    return excluded, slip_at, r
 
 
-def _penalised(path: tuple[list[int], int | None, Refinement], n: int, alpha: float) -> float:
+def _penalised(path: tuple, n: int, alpha: float) -> float:
     """χ² of a path's final fit plus what its explanations cost: each excluded pose and
-    a turn in the seat at the threshold it had to pass."""
-    excluded, slip_at, r = path
+    a turn in the seat at the threshold it had to pass (a path that ran out of
+    exclusions last)."""
+    excluded, slip_at, r, too_many = path
+    if too_many:
+        return np.inf
     cost = len(excluded) * float(chi2_dist.isf(alpha / n, 6))
     if slip_at is not None:
         cost += float(chi2_dist.isf(alpha / n, 3))
@@ -565,12 +573,12 @@ def screen(
 
     ``observed`` (n, 6) raw readings; ``noise`` None: estimated from the residuals;
     ``order`` the capture order of the rows (default: row order); ``max_excluded``
-    (default n // 4) how many poses may be excluded before giving up (then the findings
-    so far are returned: the data as a whole cannot be trusted).
+    (default n // 4, at least 2) how many poses may be excluded (``too_many`` says more
+    were out: the data as a whole cannot be trusted).
     """
     n = len(model)
     order = np.arange(n) if order is None else np.asarray(order)
-    limit = max(1, n // 4) if max_excluded is None else max_excluded
+    limit = max(2, n // 4) if max_excluded is None else max_excluded
     noise_known = noise is not None
     estimated = None
     if noise is None:
@@ -584,12 +592,15 @@ def screen(
         # a gross fault wrecks the least-squares fit and every statistic linearised about
         # it: start again from a robust fit, without the poses it puts far out
         far = _far_out(model, first, observed, noise, free, noise_known, false_alarm)
-        if far and len(far) < limit:
+        if far and len(far) <= limit:
             start = _fit(model, first.theta, observed, noise, free, noise_known,
                          np.array([i for i in range(n) if i not in far]))
             paths.append(_greedy(model, start, observed, noise, free, noise_known, order,
                                  far, limit, false_alarm))
-    excluded, slip_at, r = min(paths, key=lambda p: _penalised(p, n, false_alarm))
+    best = min(paths, key=lambda p: _penalised(p, n, false_alarm))
+    if not np.isfinite(_penalised(best, n, false_alarm)):
+        best = paths[0]
+    excluded, slip_at, r, too_many = best
     theta = r.theta
     m, fr = _slip_model(model, free, order, slip_at)
     rows = np.array([i for i in range(n) if i not in excluded])
@@ -619,6 +630,11 @@ def screen(
         if len(t):
             median = float(np.sort(t)[(len(t) + 1) // 2 - 1])
             limit_median = median_limit(len(t), 6, false_alarm)
+    if too_many and median is not None and excluded:
+        # out of exclusions: many bad poses stand out from the rest by far; noise larger
+        # than the captures say lifts every pose alike (then the median gate speaks)
+        least = min(_prediction(m, r, observed, noise, fr, i)[2] for i in excluded)
+        too_many = least > TOO_MANY_RATIO * median
     return Screening(
         refinement=r,
         model=m.take(rows),
@@ -632,6 +648,7 @@ def screen(
         estimated_sigma_counts=estimated,
         median_chi2=median,
         median_limit=limit_median,
+        too_many=too_many,
     )
 
 

@@ -47,13 +47,19 @@ class FieldMismatchError(CalibrationError):
 
 class InconsistentPoseError(CalibrationError):
     """Poses whose readings disagree with the others beyond their noise; ``findings``
-    names each (calib.consistency.PoseFinding): a recapture may cure them."""
+    names each (calib.consistency.PoseFinding): a recapture may cure them, unless there
+    were more than may be left out (``recapturable`` False)."""
 
     def __init__(
-        self, message: str, findings: tuple = (), details: Mapping[str, Any] | None = None
+        self,
+        message: str,
+        findings: tuple = (),
+        details: Mapping[str, Any] | None = None,
+        recapturable: bool = True,
     ) -> None:
         super().__init__(message, details)
         self.findings = findings
+        self.recapturable = recapturable
 
 
 class ProbeMovedError(CalibrationError):

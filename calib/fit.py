@@ -56,7 +56,12 @@ from calib.errors import (
     ProbeMovedError,
 )
 from calib.inputs import INTEGER16_LIMIT, Observations, observations
-from calib.model import ProbeCoefficients, ReferenceField, SensorCalibration
+from calib.model import (
+    ProbeCoefficients,
+    ReferenceField,
+    SensorCalibration,
+    decomposition_errors,
+)
 from calib.refine import (
     ACC_PARAMS,
     AZIMUTH_ZERO_PARAM,
@@ -221,7 +226,23 @@ def fit(
         "inc_err_deg": errors.inc_err_deg,
         "tf_err_deg": errors.tf_err_deg,
         "az_err_deg": errors.az_err_deg,
+        "gravity_err_g": errors.gravity_err_g,
+        "field_err_fraction": errors.field_err / total,
         "consistency_sigma": joint.pose_sigma,
+    }
+    # the matrices in terms people read, with standard errors when the joint fit's
+    # covariance is that of these numbers
+    refined = stats["refined"]
+    stats["decomposition"] = {
+        name: {
+            **cal.decompose().to_dict(),
+            "standard_errors": (
+                decomposition_errors(cal.matrix, joint.covariance[i : i + 9, i : i + 9]).to_dict()
+                if refined
+                else None
+            ),
+        }
+        for name, cal, i in (("accelerometer", acc, 0), ("magnetometer", mag, 12))
     }
     if not stats["refined"]:  # the joint fit's covariance is not that of these numbers
         stats.pop("covariance")
@@ -323,6 +344,7 @@ def _stage2_corrected(
 @dataclass(frozen=True, eq=False)
 class _Joint:
     theta: NDArray
+    covariance: NDArray  # (27, 27) of theta
     dip_se_deg: float
     stats: dict[str, Any]
     pose_sigma: list[float | None]
@@ -365,6 +387,16 @@ def _joint(
     )
     details = {"consistency": s.to_dict()}
     r = s.refinement
+    if s.too_many:
+        names = ", ".join(f.pose for f in s.findings)
+        raise InconsistentPoseError(
+            f"more than {len(s.findings)} of {n} poses disagree with the others ({names} "
+            "and more): too many to trust the rest — check that the probe sits firmly in "
+            "its mount and that nothing magnetic is near the stand, then calibrate it again",
+            s.findings,
+            details,
+            recapturable=False,
+        )
     if not s.median_passed:
         raise MisfitError(
             f"the captures scatter more than their noise allows at most poses (the median "
@@ -378,15 +410,6 @@ def _joint(
     if s.change_point is not None:
         raise ProbeMovedError(s.change_point.message, details)
     if s.findings:
-        if len(s.findings) >= max(1, n // 4):
-            names = ", ".join(f.pose for f in s.findings)
-            raise InconsistentPoseError(
-                f"{len(s.findings)} of {n} poses disagree with the others ({names}): too "
-                "many to trust the rest — check that the probe sits firmly in its mount and "
-                "that nothing magnetic is near the stand, then calibrate it again",
-                s.findings,
-                details,
-            )
         raise InconsistentPoseError(" ".join(f.message for f in s.findings), s.findings, details)
     if not s.chi2_passed:
         raise MisfitError(
@@ -422,7 +445,10 @@ def _joint(
             "units": "counts, and radians for the angles",
         },
     }
-    return _Joint(r.theta[:N_PARAMS], float(np.degrees(se[DIP_PARAM])), stats, pose_sigma, s)
+    return _Joint(
+        r.theta[:N_PARAMS], r.covariance[:N_PARAMS, :N_PARAMS],
+        float(np.degrees(se[DIP_PARAM])), stats, pose_sigma, s,
+    )
 
 
 def _stand_block(theta: NDArray, cov: NDArray, estimated: bool) -> dict[str, Any]:

@@ -12,6 +12,9 @@ range) to its section: the loader, the defaults and the error messages follow.
 from __future__ import annotations
 
 import dataclasses
+import hashlib
+import os
+import re
 import tomllib
 import types
 import typing
@@ -24,6 +27,15 @@ from rig.devices import SERIAL_PATTERN
 from rig.errors import ConfigError
 
 DEFAULT_FILE = "<built-in simulated bench>"
+
+
+def default_records_dir() -> Path:
+    """Where runs are recorded when the station config does not say (``records_dir``): a
+    per-user data directory that does not depend on where the command is run —
+    ``$XDG_DATA_HOME/rig/runs``, else ``~/.local/share/rig/runs``."""
+    base = os.environ.get("XDG_DATA_HOME", "")
+    root = Path(base) if os.path.isabs(base) else Path.home() / ".local" / "share"
+    return root / "rig" / "runs"
 
 
 def _range(lo: float | None = None, hi: float | None = None) -> dict[str, float | None]:
@@ -133,8 +145,10 @@ class FieldConfig:
 @dataclass(frozen=True)
 class CalibrationConfig:
     method: Literal["two-stage", "paper"] = "two-stage"
-    calibration_poses: str = "calibration"  # a pose set name in procedures/posesets, or a path
-    validation_poses: str = "validation"
+    # a pose set name in procedures/posesets, or a path; of a file whose poses have roles,
+    # the poses of that role
+    calibration_poses: str = "default"
+    validation_poses: str = "default"
     # each consistency test of the fit (a pose, a change point, the χ² of the whole fit)
     # fires on clean captures with this probability
     false_alarm_probability: float = field(default=1e-4, metadata=_range(1e-12, 0.1))
@@ -142,6 +156,11 @@ class CalibrationConfig:
     stand_repeatability_deg: float = field(default=0.003, metadata=_range(0, 1))
     # times the EOL recaptures the poses the fit names inconsistent and fits again
     recaptures: int = field(default=2, metadata=_range(0, 10))
+
+
+def _check_locale(value: str, path: str, where: str) -> None:
+    if value and not re.fullmatch(r"[A-Za-z]{2,3}(-[A-Za-z0-9]{2,8})*", value):
+        raise ConfigError(where, path, f"expected a language tag (en-GB, de-DE), got {value!r}")
 
 
 def _check_hosts(value: tuple[str, ...], path: str, where: str) -> None:
@@ -160,13 +179,57 @@ class DaemonConfig:
 
     host: str = "127.0.0.1"
     port: int = field(default=8080, metadata=_range(0, 65535))
-    token: str | None = None  # bearer token for requests that change anything
+    # bearer token for requests that change anything
+    token: str | None = field(default=None, metadata={"secret": lambda value: "********"})
     # the names and addresses clients reach the daemon by, besides loopback and `host`
     # (a Host header naming anything else is refused: DNS rebinding)
     allowed_hosts: tuple[str, ...] = field(default=(), metadata={"check": _check_hosts})
     auto_start: bool = False  # a probe newly seen in the fixture starts the EOL
     probe_poll_s: float = field(default=1.0, metadata=_range(0.05, 60))  # fixture look, idle
     sse_keepalive_s: float = field(default=15.0, metadata=_range(0.1, 300))  # event stream
+    # how the operator page writes times (BCP 47, e.g. "de-DE"; empty: the browser's), 24 h
+    locale: str = field(default="", metadata={"check": _check_locale})
+
+
+@dataclass(frozen=True)
+class OperatorConfig:
+    """What the station asks of the person at it (``[operator]``)."""
+
+    confirm_seated: bool = False  # ask "seat the probe and confirm" before the stand moves
+    scan_unreadable_serial: bool = True  # a probe whose serial cannot be read: scan the label
+    prompt_timeout_s: float = field(default=600.0, metadata=_range(0, 86400))  # 0: no limit
+
+
+def _central_url(value: str, path: str, where: str) -> None:
+    from rig.records.central import check_url  # psycopg is imported only when it is needed
+
+    check_url(value, path, where)
+
+
+def _mask_url(value: str) -> str:
+    from rig.records.central import mask_url
+
+    return mask_url(value)
+
+
+@dataclass(frozen=True)
+class RecordsConfig:
+    """The central store the station forwards its records to (``[records]``). The records
+    on the station's disk stay the source of truth; PostgreSQL gets a copy when it can."""
+
+    # postgresql://user:password@host:5432/db?sslmode=verify-full&sslrootcert=… (any libpq
+    # URL or "key=value" string); RIG_DATABASE_URL, when set, takes its place
+    central: str | None = field(
+        default=None, metadata={"check": _central_url, "secret": _mask_url}
+    )
+    connect_timeout_s: int = field(default=5, metadata=_range(2, 120))  # libpq: whole seconds
+    statement_timeout_s: float = field(default=15.0, metadata=_range(0.1, 3600))  # per statement
+    sync_interval_s: float = field(default=30.0, metadata=_range(1, 86400))  # rig serve, retry
+    sync_budget_s: float = field(default=300.0, metadata=_range(1, 86400))  # one sync at most
+    batch_runs: int = field(default=50, metadata=_range(1, 1000))  # runs per transaction
+
+
+DATABASE_URL_ENV = "RIG_DATABASE_URL"
 
 
 def _probe_serial(value: str, path: str, where: str) -> None:
@@ -282,7 +345,7 @@ class SimConfig:
 @dataclass(frozen=True)
 class StationConfig:
     name: str = "sim-bench"
-    records_dir: Path = Path("runs")
+    records_dir: Path = field(default_factory=default_records_dir)
     stand: StandConfig = field(default_factory=StandConfig)
     probe: ProbeConfig = field(default_factory=ProbeConfig)
     capture: CaptureConfig = field(default_factory=CaptureConfig)
@@ -290,21 +353,36 @@ class StationConfig:
     earth: FieldConfig = field(default_factory=FieldConfig)
     calibration: CalibrationConfig = field(default_factory=CalibrationConfig)
     daemon: DaemonConfig = field(default_factory=DaemonConfig)
+    operator: OperatorConfig = field(default_factory=OperatorConfig)
+    records: RecordsConfig = field(default_factory=RecordsConfig)
     sim: SimConfig = field(default_factory=SimConfig)
     source: str = field(default=DEFAULT_FILE, metadata={"internal": True})
+    # SHA-256 of the file's text: which version of the config a run used (None: built in)
+    source_sha256: str | None = field(default=None, metadata={"internal": True})
 
 
 def load(path: str | Path | None) -> StationConfig:
-    """Load and validate ``station.toml``; ``None`` gives the built-in simulated bench."""
+    """Load and validate ``station.toml``; ``None`` gives the built-in simulated bench.
+    ``RIG_DATABASE_URL``, when set, is the central store whatever the file says."""
     if path is None:
-        return StationConfig()
-    path = Path(path)
-    where = str(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except OSError as exc:
-        raise ConfigError(where, "", f"cannot read the file ({exc.strerror})") from exc
-    return loads(text, where, base_dir=path.parent)
+        config = StationConfig()
+    else:
+        path = Path(path)
+        where = str(path)
+        try:
+            text = path.read_text(encoding="utf-8")
+        except OSError as exc:
+            raise ConfigError(where, "", f"cannot read the file ({exc.strerror})") from exc
+        config = loads(text, where, base_dir=path.parent)
+    return with_environment(config, os.environ)
+
+
+def with_environment(config: StationConfig, environ: Mapping[str, str]) -> StationConfig:
+    url = environ.get(DATABASE_URL_ENV, "")
+    if not url:
+        return config
+    _central_url(url, "records.central", DATABASE_URL_ENV)
+    return dataclasses.replace(config, records=dataclasses.replace(config.records, central=url))
 
 
 def loads(text: str, where: str = "station.toml", base_dir: Path | None = None) -> StationConfig:
@@ -316,7 +394,8 @@ def loads(text: str, where: str = "station.toml", base_dir: Path | None = None) 
     records = config.records_dir
     if base_dir is not None and not records.is_absolute():
         records = base_dir / records
-    return dataclasses.replace(config, records_dir=records, source=where)
+    digest = hashlib.sha256(text.encode("utf-8")).hexdigest()
+    return dataclasses.replace(config, records_dir=records, source=where, source_sha256=digest)
 
 
 def section(cls: type, table: Mapping[str, Any], path: str, where: str = "command line") -> Any:
@@ -416,7 +495,8 @@ def _kind(value: Any) -> str:
 
 def to_toml(config: StationConfig) -> str:
     """The effective configuration as station.toml text (unset optional keys commented
-    out), so a user sees every setting and its current value; ``loads`` reads it back."""
+    out, secrets masked), so a user sees every setting and its current value; ``loads``
+    reads it back."""
     lines: list[str] = []
     _emit(config, "", lines)
     return "\n".join(lines).strip() + "\n"
@@ -434,6 +514,8 @@ def _emit(section: Any, path: str, lines: list[str]) -> None:
             tables.append((f.name, value))
         elif value is None:
             lines.append(f"# {f.name} =  (not set)")
+        elif mask := f.metadata.get("secret"):  # shown, never its credentials
+            lines.append(f"{f.name} = {_toml_value(mask(value))}")
         else:
             lines.append(f"{f.name} = {_toml_value(value)}")
     for name, value in tables:

@@ -6,10 +6,10 @@ from __future__ import annotations
 import typer
 
 from rig import __version__
-from rig.cli import calib, config, devices, run, runs, serve, sim
+from rig.cli import calib, config, devices, posesets, probes, records, run, runs, serve, sim
+from rig.cli.common import RigTyper
 
-app = typer.Typer(
-    rich_markup_mode="markdown",
+app = RigTyper(
     name="rig",
     help="End-of-line calibration station for accelerometer + magnetometer inclinometer probes.",
     no_args_is_help=True,
@@ -37,9 +37,12 @@ app.command("eol")(run.eol)
 app.command("run")(run.run)
 app.command("procedures")(run.list_procedures)
 app.add_typer(runs.app, name="runs")
+app.add_typer(records.app, name="records")
+app.add_typer(probes.app, name="probes")
 app.add_typer(config.app, name="config")
 app.add_typer(calib.app, name="calib")
 app.add_typer(devices.app, name="devices")
+app.add_typer(posesets.app, name="posesets")
 app.command("sim")(sim.sim)
 app.command("serve")(serve.serve)
 

@@ -424,7 +424,10 @@ def bench_command(
     ),
     seed: int = typer.Option(0, "--seed", help="Random seed (the run is reproducible)."),
     poses: str = typer.Option(
-        "calibration", "--poses", help="Calibration pose set: a name or a .toml path."
+        "default",
+        "--poses",
+        help="Calibration pose set: a name or a .toml path (of a file with roles, its "
+        "calibration poses).",
     ),
     timing_captures: int = typer.Option(
         10_000, "--timing-captures", min=9, help="Captures in the timed fit."
@@ -449,7 +452,7 @@ def bench_command(
         _fault_campaign(poses, seed, probes, fault_probes, as_json)
         return
     with _bad_input():
-        pose_set = load_pose_set(poses)
+        pose_set = load_pose_set(poses, "calibration")
         probes = probes if probes is not None else 100
         settings = calib_bench.BenchSettings(probes=probes, seed=seed)
         with Progress(
@@ -483,7 +486,7 @@ def _fault_campaign(
     from procedures.posesets import load_pose_set
 
     with _bad_input():
-        pose_set = load_pose_set(poses)
+        pose_set = load_pose_set(poses, "calibration")
         settings = calib_bench.BenchSettings(seed=seed, stand_repeatability_deg=0.003)
         cases = calib_faults.default_faults()
         clean = probes if probes is not None else 1000

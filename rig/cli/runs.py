@@ -9,6 +9,7 @@ import typer
 from rich import box
 from rich.table import Table
 
+from rig import reasons
 from rig.cli.common import (
     JSON_OPTION,
     STATION_OPTION,
@@ -21,10 +22,11 @@ from rig.cli.common import (
     say,
     text,
 )
-from rig.records import RecordStore
+from rig.cli.records import CENTRAL_OPTION, central_eol_runs, central_record, central_runs
+from rig.records import RecordStore, stats
 from rig.runner import RUN_STATUSES
 
-app = command_group("List and show run records.")
+app = command_group("List and show run records, and their trends across units.")
 
 
 _COLOURS = {
@@ -43,84 +45,183 @@ def list_runs(
         None, "--verdict", help=f"Only runs with this outcome: {', '.join(RUN_STATUSES)}."
     ),
     limit: int = typer.Option(50, "--limit", min=1, help="At most this many, newest first."),
+    central: bool = CENTRAL_OPTION,
     station: Path = STATION_OPTION,
     as_json: bool = JSON_OPTION,
 ) -> None:
-    """List runs, newest first."""
+    """List runs, newest first (--central: the whole line's)."""
     if verdict is not None and verdict not in RUN_STATUSES:
         expected = ", ".join(RUN_STATUSES)
         raise typer.BadParameter(f"expected one of {expected}", param_hint="--verdict")
     config = load_station(station)
-    store = RecordStore(config.records_dir)
-    with exits_on_error():
-        rows = store.list(serial=serial, status=verdict, limit=limit)
-    for _, reason in store.skipped():  # named every time until someone deals with it
-        say("[yellow]record skipped: {}[/]", reason, err=True, soft_wrap=True)
+    if central:
+        rows, where = central_runs(config, serial=serial, status=verdict, limit=limit)
+    else:
+        store = RecordStore(config.records_dir)
+        with exits_on_error():
+            rows = store.list(serial=serial, status=verdict, limit=limit)
+        for _, reason in store.skipped():  # named every time until someone deals with it
+            say("[yellow]record skipped: {}[/]", reason, err=True, soft_wrap=True)
+        where = str(config.records_dir)
     if as_json:
         print_json([dataclasses.asdict(r) for r in rows])
         return
     # the run id starts with its UTC date and time, so it is the "started" column too
     table = Table(
-        title=text("runs in {}", config.records_dir),
-        box=box.SIMPLE_HEAD,
-        pad_edge=False,
-        collapse_padding=True,
+        title=text("runs in {}", where), title_justify="left", box=None,
+        pad_edge=False, padding=(0, 1, 0, 0), header_style="bold underline",
     )
-    for name, width in (("run", 22), ("probe", 9), ("procedure", 9), ("verdict", 7)):
+    if central:
+        table.add_column("station", no_wrap=True)
+    for name, width in (("run", 22), ("probe", 9), ("procedure", 9), ("verdict", 8)):
         table.add_column(name, no_wrap=True, min_width=width)
-    for name in ("INC°", "AZ°", "cycle s"):
-        table.add_column(name, justify="right", no_wrap=True, min_width=5)
+    for name in ("INC°", "TF°", "AZ°", "cycle s"):
+        table.add_column(name, justify="right", no_wrap=True, min_width=6)
+    # why a run did not pass goes under the table, numbered: a column would not fit 80
+    notes: list[str] = []
     for r in rows:
-        colour = _COLOURS.get(r.status, "default")
+        if r.reason:
+            notes.append(r.reason)
+        note = f" ({len(notes)})" if r.reason else ""
         table.add_row(
+            *([cell(r.station)] if central else []),
             cell(r.run_id), cell(r.serial or "—"), cell(r.procedure),
-            text(f"[{colour}]{{}}[/]", r.status),
-            *map(cell, (_fmt(r.max_inc_err_deg), _fmt(r.max_az_err_deg),
-                        _fmt(r.cycle_time_s, 1))),
+            text(f"[{_COLOURS.get(r.status, 'default')}]{{}}[/]{{}}", r.status, note),
+            *map(cell, (_fmt(r.max_inc_err_deg), _fmt(r.max_tf_err_deg),
+                        _fmt(r.max_az_err_deg), _fmt(r.cycle_time_s, 1))),
         )
     console.print(table)
+    for i, note in enumerate(notes, start=1):
+        say("({}) {}", i, note, soft_wrap=True)
 
 
 @app.command("show")
 def show_run(
     run_id: str = typer.Argument(..., help="The run id (see `rig runs list`)."),
+    central: bool = CENTRAL_OPTION,
     station: Path = STATION_OPTION,
     as_json: bool = JSON_OPTION,
 ) -> None:
-    """Show one run: its steps, measurements against limits, and its files."""
+    """Show one run: its steps, measurements against limits, and its files (--central:
+    any station's run, from the central store)."""
     config = load_station(station)
-    store = RecordStore(config.records_dir)
-    with exits_on_error():
-        run_dir = store.find(run_id)
-        record = store.load(run_id)
+    run_dir = None
+    if central:
+        record, filed_at = central_record(config, run_id)
+    else:
+        store = RecordStore(config.records_dir)
+        with exits_on_error():
+            run_dir = store.find(run_id)
+            record = store.load(run_id)
+        filed_at = str(run_dir)
     if as_json:
-        print_json({**record, "run_dir": str(run_dir)})
+        print_json({**record, "run_dir": filed_at})
         return
-    probe = (record.get("probe") or {}).get("serial", "unidentified")
-    say("[bold]{}[/]  {}  probe {}  [bold]{}[/]", record["run_id"], record["procedure"], probe,
-        str(record["status"]).upper())
+    probe = (record.get("probe") or {}).get("serial") or "unidentified"
+    status = record["status"]
+    colour = _COLOURS.get(status, "default")
+    say(f"[bold]{{}}[/]  {{}}  probe {{}}  [bold {colour}]{{}}[/]", record["run_id"],
+        record["procedure"], probe, str(status).upper())
     if record.get("parent_run"):
         say("from run {}", record["parent_run"])
-    if record.get("error"):
-        say("[red]{}: {}[/]", record["error"].get("type"), record["error"].get("message"))
-    table = Table("step", "status", "s")
-    table.add_column("measurement", no_wrap=True)
-    for name in ("value", "limits", ""):
-        table.add_column(name, no_wrap=True)
+    why = (record.get("summary") or {}).get("reason") or reasons.reason(record)
+    if why:
+        say(f"[{colour}]{{}}[/]", why, soft_wrap=True)
+    if todo := reasons.instruction(record):
+        say("{}", todo, soft_wrap=True)
+    # one row per step (name, status, stand time) and its measurements indented under it,
+    # so nothing is cut on a narrow terminal: a long measurement name wraps
+    table = Table(box=box.SIMPLE_HEAD, pad_edge=False, show_header=True)
+    table.add_column("step · measurement", ratio=1, min_width=16)
+    table.add_column("value", no_wrap=True, justify="right")
+    table.add_column("limit", no_wrap=True)
+    table.add_column("", no_wrap=True)
     for step in record["steps"]:
-        measurements = step.get("measurements") or [None]
-        for i, m in enumerate(measurements):
-            first = i == 0
-            limits = "" if m is None or (m["low"] is None and m["high"] is None) else (
-                f"{_fmt(m['low'], 4)} … {_fmt(m['high'], 4)}")
-            table.add_row(*map(cell, (
-                step["name"] if first else "", step["status"] if first else "",
-                _fmt(step.get("duration_s"), 1) if first else "",
-                "" if m is None else m["name"],
-                "" if m is None else (f"{m['value']:.4g}" if isinstance(m["value"], float)
-                                      else str(m["value"])),
-                limits, "" if m is None or m["outcome"] == "info" else m["outcome"],
-            )))
+        seconds = step.get("duration_s")
+        table.add_row(
+            text("[bold]{}[/]  {}{}", step["name"], step["status"],
+                 "" if seconds is None else f"  {seconds:.1f} s"),
+            "", "", "",
+        )
+        for m in step.get("measurements") or []:
+            unit = "fraction" if m["name"].endswith("_fraction") else m.get("unit") or ""
+            outcome = "" if m["outcome"] == "info" else m["outcome"]
+            table.add_row(
+                cell(f"  {reasons.words(m['name'])}"),
+                cell(reasons.number(m["value"], unit, digits=4)),
+                cell(reasons.limit_text(m["low"], m["high"], unit)),
+                text(f"[{_COLOURS.get(outcome, 'default')}]{{}}[/]", outcome),
+            )
     console.print(table)
+    if run_dir is None:
+        say("filed at {}", filed_at)
+        return
     for name in sorted(p.name for p in run_dir.iterdir()):
-        say("  {}", run_dir / name)
+        say("  {}", run_dir / name, soft_wrap=True)
+
+
+def _pct(x: float | None) -> str:
+    return "—" if x is None else f"{100 * x:.1f} %"
+
+
+@app.command("stats")
+def stats_command(
+    since: str = typer.Option(None, "--since", help="Only runs started on or after this date "
+                              "(YYYY-MM-DD, UTC) or ISO date and time."),
+    serial_prefix: str = typer.Option(None, "--serial-prefix",
+                                      help="Only probes whose serial starts so (PR-0001)."),
+    central: bool = CENTRAL_OPTION,
+    station: Path = STATION_OPTION,
+    as_json: bool = JSON_OPTION,
+) -> None:
+    """Trends across units (SPC): units calibrated, first-pass and final yield, each
+    verification measurement against its limit with Cp/Cpk, and individuals control
+    charts of the max errors, key coefficients and stand offsets in time order
+    (--central: across the whole line)."""
+    config = load_station(station)
+    with exits_on_error():
+        start = None if since is None else stats.since_text(since, "--since")
+    if central:
+        found = central_eol_runs(config, start, serial_prefix)
+    else:
+        with exits_on_error():
+            found = RecordStore(config.records_dir).eol_runs(start, serial_prefix)
+    result = stats.compute([stats.run_point(r, c) for r, c in found])
+    if as_json:
+        print_json(result.to_dict())
+        return
+    y = result.yields
+    say("[bold]{}[/] unit{} with an EOL ({} runs; {} ended in an error or abort)", y.units,
+        "" if y.units == 1 else "s", y.runs, y.not_concluded)
+    say("calibrated {} · first-pass yield [bold]{}[/] ({} of {}) · final yield [bold]{}[/]",
+        y.calibrated, _pct(y.first_pass_yield), y.passed_first, y.with_verdict,
+        _pct(y.final_yield))
+    table = Table(title=cell("verification measurements against their limits"),
+                  title_justify="left", box=box.SIMPLE_HEAD, pad_edge=False)
+    for name in ("measurement", "n", "mean", "σ", "limit", "Cp", "Cpk", "out of control"):
+        table.add_column(name, justify="left" if name == "measurement" else "right")
+    for m in (*result.max_errors, *result.pose_errors):
+        c = m.capability
+        limit = "—" if c.high is None else (f"±{c.high:.4g}" if c.low is not None
+                                            else f"≤ {c.high:.4g}")
+        beyond = "" if m.chart is None else str(len(m.chart.out_of_control))
+        table.add_row(*map(cell, (f"{m.words} ({m.unit})", c.n, _g(c.mean), _g(c.sd), limit,
+                                  _g(c.cp, 3), _g(c.cpk, 3), beyond)))
+    if table.row_count:
+        console.print(table)
+    charts = Table(title=cell("control charts (individuals, in time order)"),
+                   title_justify="left", box=box.SIMPLE_HEAD, pad_edge=False)
+    for name in ("quantity", "n", "centre", "LCL", "UCL", "last", "out of control"):
+        charts.add_column(name, justify="left" if name == "quantity" else "right")
+    for name, chart in (*[(m.words, m.chart) for m in result.max_errors if m.chart],
+                        *result.coefficients, *result.stand_offsets):
+        charts.add_row(*map(cell, (name, len(chart.values), _g(chart.centre), _g(chart.lcl),
+                                   _g(chart.ucl), _g(chart.values[-1] if chart.values else None),
+                                   ", ".join(chart.run_ids[i] for i in chart.out_of_control)
+                                   or "none")))
+    if charts.row_count:
+        console.print(charts)
+
+
+def _g(value: float | None, digits: int = 4) -> str:
+    return "—" if value is None else f"{value:.{digits}g}"

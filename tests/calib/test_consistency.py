@@ -147,10 +147,16 @@ def test_the_chi2_gate_refuses_captures_noisier_than_they_say(rng, poses):
     assert block["dof"] == 6 * 24 - N_PARAMS
 
 
-def test_too_many_bad_poses_are_not_excluded_one_by_one(rng, poses):
+def test_many_bad_poses_are_all_named_and_too_many_are_refused_as_such(rng, poses):
     truth = draw_probe_truth(rng)
     cap = faults.faulty_capture(truth, poses, faults.Fault(), SETTINGS, rng)
+    options = bench.fit_options(SETTINGS, 24)
     mag = cap.mag.copy()
     mag[::4] += rng.normal(0.0, 80.0, mag[::4].shape)  # a quarter of the poses disturbed
-    with pytest.raises(InconsistentPoseError, match=r"of 24 poses disagree .* too many"):
-        fit(cap.readback_deg, cap.acc, mag, pose_ids=IDS, **bench.fit_options(SETTINGS, 24))
+    with pytest.raises(InconsistentPoseError) as e:
+        fit(cap.readback_deg, cap.acc, mag, pose_ids=IDS, **options)
+    assert [f.pose for f in e.value.findings] == IDS[::4] and e.value.recapturable
+    mag[2] += 100.0  # and one more
+    with pytest.raises(InconsistentPoseError, match=r"more than 6 of 24 poses .* too many") as e:
+        fit(cap.readback_deg, cap.acc, mag, pose_ids=IDS, **options)
+    assert not e.value.recapturable and e.value.details["consistency"]["too_many"]

@@ -10,12 +10,15 @@ import numpy as np
 import pytest
 
 import procedures
+from calib import tour
 from calib.frames import wrap_deg
 from calib.model import ProbeCoefficients
 from rig.captures import read_captures
 from rig.config import StandFaults, StationConfig
+from rig.errors import BadInput
 from rig.records import RecordStore
 from rig.runner import RunOptions
+from rig.stand.map import RS3, kinematics
 from rig.station import open_station
 
 
@@ -73,17 +76,25 @@ def test_eol_passes_and_the_coefficients_are_in_the_eeprom(tmp_path, interface):
     # the record: steps in order, captures of both pose sets, a report
     assert [s["name"] for s in result.record["steps"]] == [
         "identify", "capture", "fit", "verify", "write"]
-    assert len(read_captures(result.run_dir / "captures.csv")) == 24
-    assert len(read_captures(result.run_dir / "validation.csv")) == 16
+    sets = config.calibration
+    calibration = procedures.posesets.load_pose_set(sets.calibration_poses, "calibration")
+    validation = procedures.posesets.load_pose_set(sets.validation_poses, "validation")
+    assert len(read_captures(result.run_dir / "captures.csv")) == len(calibration)
+    assert len(read_captures(result.run_dir / "validation.csv")) == len(validation)
     assert "PASS" in (result.run_dir / "report.html").read_text()
     if keep_samples:
         lines = (result.run_dir / "samples.csv").read_text().splitlines()
-        assert len(lines) == 1 + 24 * config.capture.samples_per_pose
+        assert len(lines) == 1 + len(calibration) * config.capture.samples_per_pose
         assert (result.run_dir / "validation-samples.csv").exists()
-    assert summary["cycle_time_s"] > 60  # stand time as on hardware, not the wall time
+    # stand time as on hardware, not the wall time: never below the kinematic bound
+    kin = kinematics(RS3)
+    poses = np.vstack([calibration.as_array(), validation.as_array()])
+    dwell = config.capture.samples_per_pose / config.probe.sample_rate_hz
+    bound = tour.best_order(poses, kin).moves_s + len(poses) * dwell
+    assert summary["cycle_time_s"] >= bound
     assert set(result.record["timing_s"]) >= {"moves", "settling", "sampling"}
     progress = [e for e in events if e.kind == "progress" and e.data["step"] == "capture"]
-    assert progress[-1].data["k"] == progress[-1].data["n"] == 24
+    assert progress[-1].data["k"] == progress[-1].data["n"] == len(calibration)
     (row,) = RecordStore(tmp_path).list(serial="PR-000123")
     assert row.status == "pass" and row.coefficients_crc == active.crc
 
@@ -123,7 +134,8 @@ def test_abort_mid_capture_stops_the_stand_and_keeps_the_captures(tmp_path):
 
         def abort_during_the_sixth_move(event):
             if _captured(event, 5):
-                clock.at(clock.now() + 1.0, cancel.set)  # 1 s of stand time into the move
+                # early in the move (the default set's moves take 1–4 s): far from its pose
+                clock.at(clock.now() + 0.25, cancel.set)
 
         result = procedures.execute(
             RunOptions("eol"), config, station=station, cancel=cancel,
@@ -137,14 +149,17 @@ def test_abort_mid_capture_stops_the_stand_and_keeps_the_captures(tmp_path):
         later = bench.stand.true_pose()
     # stopped for good (only the dying ringing moves it), and short of the sixth pose
     assert _pose_distance_deg(later, rest) < 0.01
-    target = dict(procedures.posesets.load_pose_set("calibration"))["C06"]
+    calibration = procedures.posesets.load_pose_set(
+        config.calibration.calibration_poses, "calibration"
+    )
+    target = dict(calibration)["C06"]
     assert _pose_distance_deg(rest, target) > 0.1
     assert (result.status, result.exit_code) == ("aborted", 4)
     on_disk = json.loads((result.run_dir / "run.json").read_text())
     assert on_disk["status"] == "aborted"
     assert on_disk["steps"][-1]["name"] == "capture"
     assert on_disk["steps"][-1]["status"] == "aborted"
-    assert 5 <= len(read_captures(result.run_dir / "captures.csv")) < 24
+    assert 5 <= len(read_captures(result.run_dir / "captures.csv")) < len(calibration)
     assert not eeprom.exists()  # never written: the probe keeps what it had
 
 
@@ -216,3 +231,22 @@ def test_rerun_refuses_another_probe(tmp_path):
         )
     assert (result.status, result.exit_code) == ("error", 2)
     assert "PR-000123, expected PR-999999" in result.error
+    # the probe was read: the refusal is filed under its serial, with the reason in words
+    assert result.run_dir.parent == tmp_path / "PR-000123"
+    assert result.record["summary"]["reason"] == result.error
+    row = RecordStore(tmp_path).list(serial="PR-000123")[0]
+    assert (row.run_id, row.reason) == (result.run_id, result.error)
+
+
+def test_a_rerun_with_nothing_to_work_on_is_refused_before_any_run(tmp_path):
+    config = _config(tmp_path)
+    with open_station(config, sim=True) as station:
+        ident = procedures.execute(RunOptions("identify"), config, station=station)
+        for procedure, offline, missing in (
+            ("verify", True, "no coefficients.json and no validation.csv: nothing to verify"),
+            ("fit", False, "no captures.csv: nothing to fit"),
+        ):
+            with pytest.raises(BadInput, match=missing):
+                procedures.execute(RunOptions(procedure, parent_run=ident.run_id,
+                                              offline=offline), config, station=station)
+    assert [r.run_id for r in RecordStore(tmp_path).list()] == [ident.run_id]

@@ -63,24 +63,24 @@ def _accuracy(result, truth) -> tuple[float, float]:
 
 @pytest.mark.parametrize("interface", ["can", "serial"])
 def test_one_off_faults_are_recaptured_and_the_probe_passes(tmp_path, interface):
-    # the stand reads pose C11 back 0.3° off in inclination, once; on CAN also a
-    # magnetic disturbance at C07 (steel passing by)
-    disturbed = (7,) if interface == "can" else ()
+    # the stand reads pose C05 back 0.3° off in inclination, once; on CAN also a
+    # magnetic disturbance at C03 (steel passing by); calibration pose k is move k
+    disturbed = (3,) if interface == "can" else ()
     faults = StandFaults(
-        readback_error_on_move=11, readback_error_deg=0.3,
+        readback_error_on_move=5, readback_error_deg=0.3,
         disturbance_on_moves=disturbed, disturbance_east_ut=1.0,
     )
     result, truth, _, after = _eol(_config(tmp_path, interface, faults))
     assert result.status == "pass", result.record["steps"]
     fit = _step(result, "fit")
     (first,) = fit["data"]["attempts"]
-    named = ["C07", "C11"] if disturbed else ["C11"]
+    named = ["C03", "C05"] if disturbed else ["C05"]
     assert first["refusal"] == "InconsistentPoseError" and first["poses"] == named
     found = {f["pose"]: f for f in first["consistency"]["inconsistent_poses"]}
-    assert found["C11"]["cause"] == "read-back"
-    assert "inclination read-back were 0.3" in found["C11"]["message"]
+    assert found["C05"]["cause"] == "read-back"
+    assert "inclination read-back were 0.3" in found["C05"]["message"]
     if disturbed:
-        assert found["C07"]["sensor"] == "magnetometer" and found["C07"]["cause"] == "magnetic"
+        assert found["C03"]["sensor"] == "magnetometer" and found["C03"]["cause"] == "magnetic"
     assert fit["data"]["recaptured"] == named
     assert fit["data"]["recaptures"] == ["recaptures-1.csv"]
     assert read_captures(result.run_dir / "recaptures-1.csv").pose_ids == tuple(named)
@@ -92,13 +92,13 @@ def test_one_off_faults_are_recaptured_and_the_probe_passes(tmp_path, interface)
 
 
 def test_a_probe_that_turns_in_its_seat_fails_the_fit_and_nothing_is_written(tmp_path):
-    faults = StandFaults(slip_on_move=13, slip_x_deg=0.15, slip_y_deg=-0.1)
+    faults = StandFaults(slip_on_move=6, slip_x_deg=0.15, slip_y_deg=-0.1)
     result, _, before, after = _eol(_config(tmp_path, "serial", faults))
     assert (result.status, result.exit_code) == ("fail", 1)
     assert [s["name"] for s in result.record["steps"]] == ["identify", "capture", "fit"]
     fit = _step(result, "fit")
     (reason,) = fit["data"]["failures"]
-    assert "the probe turned 0.1" in reason and "between poses C12 and C13" in reason
+    assert "the probe turned 0.1" in reason and "between poses C05 and C06" in reason
     assert "reseat the probe" in reason
     assert not (result.run_dir / "coefficients.json").exists()
     assert not (result.run_dir / "recaptures-1.csv").exists()  # a turn is not recaptured
@@ -127,14 +127,14 @@ def test_the_stand_s_zero_offsets_are_estimated_and_the_probe_passes(tmp_path):
 
 
 def test_a_disturbance_that_stays_fails_the_fit_naming_the_pose(tmp_path):
-    # at the pose's place on every visit (the recaptures are moves 25 and 26)
-    faults = StandFaults(disturbance_on_moves=(7, 25, 26), disturbance_east_ut=1.0)
+    # at the pose's place on every visit (the recaptures are moves 11 and 12)
+    faults = StandFaults(disturbance_on_moves=(3, 11, 12), disturbance_east_ut=1.0)
     result, _, before, after = _eol(_config(tmp_path, "can", faults))
     assert (result.status, result.exit_code) == ("fail", 1)
     fit = _step(result, "fit")
-    assert [a["poses"] for a in fit["data"]["attempts"]] == [["C07"]] * 3
+    assert [a["poses"] for a in fit["data"]["attempts"]] == [["C03"]] * 3
     (reason,) = fit["data"]["failures"]
-    assert reason.startswith("pose C07: the magnetometer disagrees")
+    assert reason.startswith("pose C03: the magnetometer disagrees")
     assert "still after 2 recaptures: nothing was written" in reason
     assert not (result.run_dir / "coefficients.json").exists()
     assert (after.slot, after.crc) == (before.slot, before.crc)
