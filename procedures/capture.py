@@ -1,10 +1,19 @@
-"""Capture: move the probe through a pose set and record the averaged readings.
+"""Capture: move the probe through a tour of poses and record the averaged readings.
 
-For each pose: move (all axes together) and wait in position; wait until the probe's
-own readings are still (settle detection from the data, up to a maximum wait); average a
-window of samples; check the window (no dropped samples, no movement in the data or on
-the stand) and retry the pose once if it is not clean; append the pose to the captures
-file at once, so a crash loses at most the pose in progress.
+One tour visits every pose of the run, each with its role (``procedures.tour``): an EOL
+takes its calibration and its validation poses in one visit of the stand. For each pose:
+move (all axes together) and wait in position; start the probe's stream (nothing taken
+before it is used: the driver drops every sample up to the probe's latest one once the
+stream is on); average a window of the role's samples (``capture.samples_per_pose``,
+``capture.validation_samples_per_pose``). Stillness is judged inside the window (its two
+halves agree within the noise); only when the data show movement is there a separate
+settle wait (two settle windows that agree, at most ``capture.settle_max_s``), and the
+window is taken again. A window may miss up to ``capture.max_drop_fraction`` of its
+samples (a missing sample does not bias a still pose). A pose that is not clean — moved,
+too many drops, the stand moved — is retried (``capture.retries_per_pose``), else the step
+fails naming the pose. Each pose is appended to its role's captures file at once, so a
+crash loses at most the pose in progress. The stand time goes to ``moves``,
+``in_position``, ``settling`` and ``sampling``; the rest of the run is ``host``.
 """
 
 from __future__ import annotations
@@ -15,8 +24,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from calib import tour as kinematic
 from calib.frames import Pose, wrap_deg
 from procedures.posesets import PoseSet, load_pose_set
+from procedures.tour import CALIBRATION, VALIDATION, Stop, plan_tour, pose_array
 from rig.captures import CaptureLog, CaptureRow, SampleLog
 from rig.devices import SampleBlock, SampleStream
 from rig.errors import BadInput, DeviceError
@@ -30,6 +41,13 @@ STILL_SIGMAS = 4.0
 QUANTISATION_COUNTS = 1.0 / math.sqrt(12.0)
 # The stand's read-back may move by less than its in-position window (10 mdeg on the RS-3).
 STAND_STILL_DEG = 0.01
+# Stillness is judged from the halves of a window: at least two samples in each.
+MIN_WINDOW_SAMPLES = 4
+# Where each role's captures go (the file names of the records).
+FILES = {
+    CALIBRATION: ("captures.csv", "samples.csv"),
+    VALIDATION: ("validation.csv", "validation-samples.csv"),
+}
 
 
 class CaptureFailed(DeviceError):
@@ -44,6 +62,8 @@ class Stillness:
 
 def stillness(first: SampleBlock, second: SampleBlock) -> Stillness:
     """Do two consecutive windows of samples agree, channel by channel, within the noise?"""
+    if min(len(first), len(second)) < 2:
+        return Stillness(False, math.inf)  # too few samples to tell
     a = np.hstack([first.acc, first.mag])
     b = np.hstack([second.acc, second.mag])
     var = a.var(axis=0, ddof=1) / len(a) + b.var(axis=0, ddof=1) / len(b)
@@ -54,6 +74,8 @@ def stillness(first: SampleBlock, second: SampleBlock) -> Stillness:
 
 def window_stillness(block: SampleBlock) -> Stillness:
     """Is one averaging window still within itself (its two halves agree)?"""
+    if len(block) < MIN_WINDOW_SAMPLES:
+        return Stillness(False, math.inf)  # too few samples to tell
     half = len(block) // 2
     return stillness(_slice(block, 0, half), _slice(block, half, len(block)))
 
@@ -109,34 +131,46 @@ def check_travel(ctx: Context, *pose_sets: PoseSet) -> None:
                 raise BadInput(f"pose set {pose_set.source}, pose {pid}: {exc}") from exc
 
 
+def samples_for(ctx: Context, role: str) -> int:
+    """How many samples a pose of this role averages."""
+    cfg = ctx.config.capture
+    return cfg.validation_samples_per_pose if role == VALIDATION else cfg.samples_per_pose
+
+
 def capture_pose(
-    ctx: Context, step: Step, pid: str, pose: Pose
+    ctx: Context, step: Step, pid: str, pose: Pose, samples: int | None = None
 ) -> tuple[CaptureRow, SampleBlock]:
-    """One pose, retried on dropped samples or movement: its row and its samples."""
+    """One pose (``samples`` per window, default the calibration's), retried when its window
+    is not clean: its row and its samples."""
     stand, probe, clock = ctx.need_stand(), ctx.need_probe(), ctx.clock
     cfg = ctx.config.capture
+    n = cfg.samples_per_pose if samples is None else samples
     problems: list[str] = []
     for attempt in range(cfg.retries_per_pose + 1):
         ctx.check_cancel()
-        t0 = clock.now()
+        ctx.check_budget()
         readback = stand.move_to(pose, ctx.cancel)
-        t1 = clock.now()
-        ctx.add_time("moves", t1 - t0)
-        with probe.stream() as samples:
-            settled, _ = wait_until_still(ctx, samples)
-            t2 = clock.now()
-            ctx.add_time("settling", t2 - t1)
-            block = samples.read(cfg.samples_per_pose)
-            ctx.add_time("sampling", clock.now() - t2)
+        move = stand.last_move
+        if move is not None:
+            ctx.add_time("moves", move.travel_s)
+            ctx.add_time("in_position", move.in_position_s)
+            ctx.count_move(move.requests)
+        settled = True
+        with probe.stream() as stream:
+            t0 = clock.now()
+            block = stream.read(n)
+            window = window_stillness(block)
+            if window.still or len(block) < MIN_WINDOW_SAMPLES:
+                ctx.add_time("sampling", clock.now() - t0)
+            else:  # the data show movement: settle, then take the window again
+                settled, _ = wait_until_still(ctx, stream)
+                t1 = clock.now()
+                ctx.add_time("settling", t1 - t0)
+                block = stream.read(n)
+                window = window_stillness(block)
+                ctx.add_time("sampling", clock.now() - t1)
         after = stand.read_pose()
-        problems = []
-        if not settled:
-            problems.append(f"readings not still after {cfg.settle_max_s:g} s")
-        if block.dropped:
-            problems.append(f"{block.dropped} samples dropped")
-        window = window_stillness(block)
-        if not window.still:
-            problems.append(f"readings moved during the window ({window.worst_sigmas:.1f} σ)")
+        problems = window_problems(ctx, block, n, window, settled)
         moved = max(
             abs(wrap_deg(after.azimuth_deg - readback.azimuth_deg)),
             abs(after.inclination_deg - readback.inclination_deg),
@@ -156,42 +190,115 @@ def capture_pose(
     )
 
 
-def capture_pose_set(
-    ctx: Context, step: Step, pose_set: PoseSet, filename: str, samples_file: str
-) -> None:
-    """Capture every pose of a set into ``filename`` of this run (and, with
-    ``capture.keep_samples``, every raw sample into ``samples_file``), reporting progress."""
-    ensure_homed(ctx)
-    n = len(pose_set)
+def window_problems(
+    ctx: Context, block: SampleBlock, n: int, window: Stillness, settled: bool
+) -> list[str]:
+    """What makes a window of ``n`` sample periods unfit to average (empty: fit)."""
+    cfg = ctx.config.capture
+    problems = []
+    if not settled:
+        problems.append(f"readings not still after {cfg.settle_max_s:g} s")
+    if block.dropped > cfg.max_drop_fraction * n:
+        problems.append(
+            f"{block.dropped} of {n} samples dropped (more than "
+            f"{cfg.max_drop_fraction:.0%}, capture.max_drop_fraction)"
+        )
+    if len(block) < MIN_WINDOW_SAMPLES:
+        problems.append(f"only {len(block)} samples arrived")
+    elif not window.still:
+        problems.append(f"readings moved during the window ({window.worst_sigmas:.1f} σ)")
+    return problems
+
+
+def capture_tour(ctx: Context, step: Step, stops: tuple[Stop, ...]) -> None:
+    """Capture every stop of a tour into its role's file of this run (and, with
+    ``capture.keep_samples``, every raw sample beside it), reporting progress."""
+    n = len(stops)
     started = ctx.clock.now()
-    step.record["data"].update(pose_set=pose_set.name, source=pose_set.source, poses=n)
+    roles = sorted({s.role for s in stops}, key=(CALIBRATION, VALIDATION).index)
+    step.record["data"].update(
+        poses=n,
+        roles={r: sum(s.role == r for s in stops) for r in roles},
+        tour=[[s.role, s.pose_id] for s in stops],
+    )
+    rate = getattr(ctx.need_probe(), "sample_rate_hz", None)
+    start = ctx.need_stand().read_pose()
     keep = ctx.config.capture.keep_samples
     with contextlib.ExitStack() as files:
-        log = files.enter_context(CaptureLog(ctx.files.path(filename)))
-        samples = files.enter_context(SampleLog(ctx.files.path(samples_file))) if keep else None
-        for k, (pid, pose) in enumerate(pose_set, start=1):
-            _progress(ctx, step, started, k - 1, n, pid)
-            row, block = capture_pose(ctx, step, pid, pose)
-            log.append(row)
-            if samples is not None:
-                samples.append(pid, block)
-            _progress(ctx, step, started, k, n, pid)
-    step.measure("poses_captured", n, "poses")
+        logs = {r: files.enter_context(CaptureLog(ctx.files.path(FILES[r][0]))) for r in roles}
+        raw = {
+            r: files.enter_context(SampleLog(ctx.files.path(FILES[r][1]))) if keep else None
+            for r in roles
+        }
+        for k, stop in enumerate(stops, start=1):
+            _progress(ctx, step, started, k - 1, n, stop)
+            n_samples = samples_for(ctx, stop.role)
+            row, block = capture_pose(ctx, step, stop.pose_id, stop.pose, n_samples)
+            logs[stop.role].append(row)
+            if raw[stop.role] is not None:
+                raw[stop.role].append(stop.pose_id, block)
+            _progress(ctx, step, started, k, n, stop)
+    for r in roles:
+        step.measure(f"{r}_poses_captured", sum(s.role == r for s in stops), "poses")
+    if rate:
+        _kinematic_bound(ctx, step, stops, start, rate)
 
 
-def _progress(ctx: Context, step: Step, started: float, done: int, n: int, pid: str) -> None:
+def _kinematic_bound(
+    ctx: Context, step: Step, stops: tuple[Stop, ...], start: Pose, rate_hz: float
+) -> None:
+    """The least stand time of these poses in this order (calib.tour: trapezoid moves at the
+    stand's speed and acceleration, its in-position window and time, the samples)."""
+    dwell = [samples_for(ctx, s.role) / rate_hz for s in stops]
+    bound = kinematic.tour_time(
+        pose_array([s.pose for s in stops]), ctx.need_stand().kinematics(), dwell,
+        pose_array([start])[0],
+    )
+    step.measure("kinematic_bound_s", round(bound.total_s, 3), "s")
+    summary = ctx.files.record["summary"]
+    summary["kinematic_bound_s"] = round(summary.get("kinematic_bound_s", 0.0) + bound.total_s, 3)
+
+
+def _progress(ctx: Context, step: Step, started: float, done: int, n: int, stop: Stop) -> None:
     """Pose ``done`` of ``n``; time left in clock seconds (what the stand needs) and in wall
     seconds (what the operator waits), from the average time per pose so far."""
     eta_s = None if done == 0 else (ctx.clock.now() - started) / done * (n - done)
     ctx.emit(
-        "progress", step=step.name, k=done, n=n, pose=pid, eta_s=eta_s,
-        eta_wall_s=None if eta_s is None else eta_s / ctx.clock.scale,
+        "progress", step=step.name, k=done, n=n, pose=stop.pose_id, role=stop.role,
+        eta_s=eta_s, eta_wall_s=None if eta_s is None else eta_s / ctx.clock.scale,
     )
+
+
+def pose_sets(ctx: Context, *roles: str) -> dict[str, PoseSet]:
+    """The station's pose sets of these roles, checked against the stand's travel."""
+    names = {
+        CALIBRATION: ctx.config.calibration.calibration_poses,
+        VALIDATION: ctx.config.calibration.validation_poses,
+    }
+    sets = {role: load_pose_set(names[role]) for role in roles}
+    check_travel(ctx, *sets.values())
+    return sets
+
+
+def tour_of(ctx: Context, sets: dict[str, PoseSet]) -> tuple[Stop, ...]:
+    """The tour of these sets from where the (homed) stand is."""
+    stand = ctx.need_stand()
+    return plan_tour(sets, stand.kinematics(), stand.read_pose())
 
 
 def capture(ctx: Context) -> None:
     """Capture the calibration pose set into captures.csv."""
-    pose_set = load_pose_set(ctx.config.calibration.calibration_poses)
-    check_travel(ctx, pose_set)
+    sets = pose_sets(ctx, CALIBRATION)
     with ctx.step("capture") as step:
-        capture_pose_set(ctx, step, pose_set, "captures.csv", "samples.csv")
+        ensure_homed(ctx)
+        capture_tour(ctx, step, tour_of(ctx, sets))
+
+
+def capture_all(ctx: Context) -> None:
+    """Capture the calibration and the validation poses in one tour (captures.csv and
+    validation.csv); verify then judges the validation captures after the fit."""
+    sets = pose_sets(ctx, CALIBRATION, VALIDATION)
+    with ctx.step("capture") as step:
+        ensure_homed(ctx)
+        capture_tour(ctx, step, tour_of(ctx, sets))
+    ctx.results["validation_captured"] = ctx.files.path(FILES[VALIDATION][0])

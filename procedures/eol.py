@@ -1,4 +1,6 @@
-"""The end-of-line calibration of one probe: identify → capture → fit → verify → write.
+"""The end-of-line calibration of one probe: identify → capture (calibration and
+validation poses in one tour) → fit → verify (the validation captures against the new
+coefficients) → write.
 
 Both pose sets are checked against the stand's travel before anything moves. Nothing is
 written unless verification passed; a probe that fails is left with the calibration it
@@ -7,21 +9,20 @@ came with.
 
 from __future__ import annotations
 
-from procedures.capture import capture, check_travel
+from procedures.capture import capture_all, pose_sets
 from procedures.fit import fit
 from procedures.identify import identify
-from procedures.posesets import load_pose_set
+from procedures.tour import CALIBRATION, VALIDATION
 from procedures.verify import verify
 from procedures.write import write
 from rig.runner import Context
 
 
 def eol(ctx: Context) -> None:
-    poses = ctx.config.calibration
-    check_travel(ctx, load_pose_set(poses.calibration_poses), load_pose_set(poses.validation_poses))
+    pose_sets(ctx, CALIBRATION, VALIDATION)  # refused before anything moves
     ctx.files.record["summary"].update(coefficients_written=False, coefficients_crc=None)
     identify(ctx)
-    capture(ctx)
+    capture_all(ctx)
     fit(ctx)
     if ctx.failed:
         return

@@ -1,6 +1,7 @@
-"""Verify: capture the validation pose set (or take saved validation captures) and check
-the new coefficients on it, applied on the host, against the limits. The verdict decides
-whether anything may be written to the probe."""
+"""Verify: check the new coefficients, applied on the host, against the limits on the
+validation captures — those this run took in its tour (an EOL), or saved ones of the run
+it came from (``--offline``), or else captured now (a rerun on the stand). The verdict
+decides whether anything may be written to the probe."""
 
 from __future__ import annotations
 
@@ -10,8 +11,8 @@ import json
 
 from calib import qc
 from calib.model import ProbeCoefficients
-from procedures.capture import capture_pose_set, check_travel
-from procedures.posesets import load_pose_set
+from procedures.capture import capture_tour, ensure_homed, pose_sets, tour_of
+from procedures.tour import VALIDATION
 from rig.captures import read_captures
 from rig.errors import BadInput
 from rig.runner import Context, Limit
@@ -42,14 +43,17 @@ def run_coefficients(ctx: Context) -> ProbeCoefficients:
 def verify(ctx: Context) -> None:
     coefficients = run_coefficients(ctx)
     limits = qc.Limits(**dataclasses.asdict(ctx.config.limits))
-    if not ctx.options.offline:
-        pose_set = load_pose_set(ctx.config.calibration.validation_poses)
-        check_travel(ctx, pose_set)
+    captured = ctx.results.get("validation_captured")
+    on_stand = captured is None and not ctx.options.offline
+    sets = pose_sets(ctx, VALIDATION) if on_stand else {}
     with ctx.step("verify") as step:
-        if ctx.options.offline:
+        if captured is not None:
+            source = captured
+        elif ctx.options.offline:
             source = ctx.artifact(VALIDATION_FILE)
         else:
-            capture_pose_set(ctx, step, pose_set, VALIDATION_FILE, "validation-samples.csv")
+            ensure_homed(ctx)
+            capture_tour(ctx, step, tour_of(ctx, sets))
             source = ctx.files.path(VALIDATION_FILE)
         caps = read_captures(source)
         result = qc.check(

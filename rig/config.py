@@ -51,6 +51,8 @@ class StandConfig:
     timeout_s: float = field(default=1.0, metadata=_range(0.01, 60))  # per request, wall time
     retries: int = field(default=3, metadata=_range(0, 20))  # for transient faults only
     retry_backoff_s: float = field(default=0.05, metadata=_range(0, 10))
+    # more failed requests than this fraction of the last 50 ends the run: a limping stand
+    max_error_rate: float = field(default=0.2, metadata=_range(0, 1))
     poll_interval_s: float = field(default=0.05, metadata=_range(0.001, 5))  # clock time
     # a move may take its trapezoid time + 10 % + INPOS_TIME + this (clock time)
     settle_timeout_s: float = field(default=3.0, metadata=_range(0, 600))
@@ -87,14 +89,30 @@ class ProbeConfig:
     serial: SerialConfig = field(default_factory=SerialConfig)
 
 
+def _window_samples(value: int, path: str, where: str) -> None:
+    if value < 4:
+        raise ConfigError(
+            where, path, f"{value} samples can never pass: stillness is judged from the two "
+            "halves of the window, so it takes at least 4 (2 per half)"
+        )
+
+
+_SAMPLES = {**_range(1, 100_000), "check": _window_samples}
+
+
 @dataclass(frozen=True)
 class CaptureConfig:
     """How each pose is captured."""
 
-    samples_per_pose: int = field(default=100, metadata=_range(2, 100_000))
+    samples_per_pose: int = field(default=50, metadata=_SAMPLES)  # a calibration pose
+    validation_samples_per_pose: int = field(default=20, metadata=_SAMPLES)
     settle_window_samples: int = field(default=20, metadata=_range(3, 10_000))
     settle_max_s: float = field(default=5.0, metadata=_range(0, 600))
     retries_per_pose: int = field(default=1, metadata=_range(0, 10))
+    # a window may miss this fraction of its samples (a missing sample biases nothing)
+    max_drop_fraction: float = field(default=0.05, metadata=_range(0, 0.5))
+    # stand time a whole run may take before it ends as an error (0: no limit)
+    run_budget_s: float = field(default=900.0, metadata=_range(0, 86_400))
     keep_samples: bool = False  # also keep every raw sample (samples.csv beside the captures)
 
 

@@ -49,7 +49,18 @@ class StandStatus:
     axes: tuple[AxisStatus, ...]
 
 
+@dataclass(frozen=True)
+class MoveReport:
+    """How the last move went, in clock time."""
+
+    travel_s: float  # from the start command until the stand was seen at rest
+    in_position_s: float  # then until every axis was seen in position
+    requests: int  # Modbus requests it took (before, during and after; retries included)
+
+
 class Stand(Protocol):
+    last_move: MoveReport | None  # the last move_to that reached its pose
+
     def check_travel(self, pose: Pose) -> None:
         """Raise ``PoseOutsideTravel`` (a BadInput) if the stand cannot reach ``pose``."""
 
@@ -155,6 +166,8 @@ class SampleStream(Protocol):
 
 
 class Probe(Protocol):
+    sample_rate_hz: int  # of its stream
+
     def identify(self) -> ProbeIdentity: ...
 
     def stream(self) -> AbstractContextManager[SampleStream]:

@@ -28,7 +28,7 @@ from rig import __version__
 from rig.clock import Clock
 from rig.config import StationConfig
 from rig.devices import Probe, ProbeIdentity, Stand
-from rig.errors import Aborted, BadInput, RigError
+from rig.errors import Aborted, BadInput, DeviceError, RigError
 from rig.records import RUN_STATUSES as RUN_STATUSES  # re-exported: the records' statuses
 from rig.records import (
     RecordStore,
@@ -41,6 +41,10 @@ from rig.records import (
 # a run found interrupted (its process died) exits as an aborted one would have
 EXIT_CODES = {"pass": 0, "fail": 1, "aborted": Aborted.exit_code, "interrupted": Aborted.exit_code}
 _VERSIONED = ("numpy", "scipy", "pymodbus", "python-can", "canopen", "pyserial")
+
+
+class RunBudgetExceeded(DeviceError):
+    """The run took more stand time than its budget allows (a limping stand or probe)."""
 
 
 @dataclass(frozen=True)
@@ -153,6 +157,7 @@ class Context:
     identity: ProbeIdentity | None = None
     results: dict[str, Any] = field(default_factory=dict)  # step name → what it produced
     timing_s: dict[str, float] = field(default_factory=dict)  # where the stand time went
+    started_s: float = 0.0  # clock time the run began
     _steps: list[Step] = field(default_factory=list)
 
     @property
@@ -172,6 +177,24 @@ class Context:
     def check_cancel(self) -> None:
         if self.cancel.is_set():
             raise Aborted("run aborted by request")
+
+    def check_budget(self) -> None:
+        """End a run that has used more stand time than ``capture.run_budget_s`` allows."""
+        budget = self.config.capture.run_budget_s
+        used = self.clock.now() - self.started_s
+        if budget and used > budget:
+            raise RunBudgetExceeded(
+                f"the run has used {used:.0f} s of stand time, more than its budget of "
+                f"{budget:g} s (capture.run_budget_s): the stand or the probe is too slow "
+                "or too unreliable (see the retries of the capture)"
+            )
+
+    def count_move(self, requests: int) -> None:
+        """One stand move and the Modbus requests it took, in the run's summary."""
+        s = self.files.record["summary"]
+        s["stand_moves"] = s.get("stand_moves", 0) + 1
+        s["modbus_requests"] = s.get("modbus_requests", 0) + requests
+        s["modbus_requests_per_move"] = round(s["modbus_requests"] / s["stand_moves"], 1)
 
     def add_time(self, what: str, seconds: float) -> None:
         """Account stand time to the run and to the step in progress."""
@@ -335,7 +358,7 @@ def run(
     )
     if record["probe"]:
         files.bind_serial(record["probe"]["serial"])
-    started = clock.now()
+    started = ctx.started_s = clock.now()
     ctx.emit("run_started", procedure=options.procedure, parent_run=options.parent_run)
     status: str
     error: BaseException | None = None
@@ -356,7 +379,10 @@ def run(
         message = str(error) or ("interrupted (Ctrl-C)" if interrupted else type(error).__name__)
         record["error"] = {"type": type(error).__name__, "message": message}
     record.update(status=status, ended_at=utc_now())
-    record["summary"]["cycle_time_s"] = round(clock.now() - started, 3)
+    cycle_s = clock.now() - started
+    record["summary"]["cycle_time_s"] = round(cycle_s, 3)
+    if ctx.timing_s:  # the rest: requests, streams starting, identity, write-back
+        ctx.timing_s["host"] = max(0.0, cycle_s - sum(ctx.timing_s.values()))
     record["timing_s"] = {k: round(v, 3) for k, v in ctx.timing_s.items()}
     files.bind_serial(ctx.identity.serial if ctx.identity else None)
     if finalize is not None:

@@ -163,6 +163,8 @@ def _result_json(result: RunResult, wall_s: float) -> dict[str, Any]:
         "max_tf_err_deg": summary.get("max_tf_err_deg"),
         "max_az_err_deg": summary.get("max_az_err_deg"),
         "cycle_time_s": summary.get("cycle_time_s"),
+        "kinematic_bound_s": summary.get("kinematic_bound_s"),
+        "modbus_requests_per_move": summary.get("modbus_requests_per_move"),
         "wall_time_s": round(wall_s, 2),
         "timing_s": result.record.get("timing_s"),
         "coefficients_written": summary.get("coefficients_written", False),

@@ -8,12 +8,18 @@ Timing: request timeouts and retry back-off are wall time (``stand.timeout_s``,
 ``stand.retry_backoff_s``); polling and move timeouts are clock time, so a dry run on a
 time-scaled simulated bench takes the time it would take on hardware, only faster.
 
-On the wire, a poll while the axes travel is one FC04 read of STAND_STATUS; once nothing
-moves, one FC04 read per axis block (ACTUAL … VELOCITY) until every axis is in position.
+On the wire, a move is one FC04 read per axis block (ACTUAL … VELOCITY) to know where it
+starts, the TARGET writes and GLOBAL_COMMAND start. The driver knows from the stand's
+settings (``calib.tour``) when the move should end and when every axis should be in
+position: it looks at STAND_STATUS (one FC04 read) when the travel should be over — and
+every ``SUPERVISE_S`` of a longer move, for alarms — then reads the axis blocks when they
+should be in position; whatever is not done yet is polled every ``stand.poll_interval_s``.
+A homing, whose length is unknown, is polled throughout.
 """
 
 from __future__ import annotations
 
+import collections
 import contextlib
 import logging
 import math
@@ -32,7 +38,7 @@ from calib.frames import Pose
 from calib.tour import trapezoid_time_s
 from rig.clock import Clock
 from rig.config import StandConfig, StationConfig
-from rig.devices import AxisStatus, StandStatus
+from rig.devices import AxisStatus, MoveReport, StandStatus
 from rig.errors import Aborted, ConfigError
 from rig.stand.errors import (
     AxisAlarm,
@@ -45,6 +51,7 @@ from rig.stand.errors import (
     PoseOutsideTravel,
     StandAlarm,
     StandError,
+    StandLimping,
 )
 from rig.stand.map import RS3, AxisMap, AxisSettings, StandMap, kinematics, parse_map
 
@@ -56,6 +63,13 @@ logging.getLogger("pymodbus").addHandler(logging.NullHandler())
 BUSY = 6
 TRANSIENT_EXCEPTIONS = frozenset({5, 6, 11})  # acknowledge, busy, gateway target no answer
 MOVE_TIME_MARGIN = 1.1  # the move timeout allows 10 % more than the trapezoid takes
+SUPERVISE_S = 0.5  # clock s: a long move is looked at (STAND_STATUS) at least this often
+# stand.max_error_rate is judged over the last ERROR_WINDOW requests, once there are
+# ERROR_MIN_REQUESTS of them
+ERROR_WINDOW, ERROR_MIN_REQUESTS = 50, 20
+# clock s after the predicted end of a move's travel or in-position wait before looking:
+# the encoder's ringing and rounding move the predicted instants by a few ms
+EXPECT_MARGIN_S = 0.005
 
 
 def endpoint(config: StandConfig) -> str:
@@ -114,6 +128,8 @@ class ModbusStand:
         self._client = make_client(config, where)
         self._motion: dict[str, AxisMotion] | None = None
         self.requests = 0  # requests sent, retries included (for diagnostics)
+        self.last_move: MoveReport | None = None
+        self._outcomes: collections.deque[bool] = collections.deque(maxlen=ERROR_WINDOW)
         if not self._client.connect():
             raise ConnectionLost(f"cannot connect to the stand at {self.endpoint}")
         try:
@@ -172,6 +188,7 @@ class ModbusStand:
         self.check_travel(pose)
         what = f"move to {pose}"
         _check_cancel(cancel, what)
+        requests = self.requests
         targets = {a.name: self._target_counts(a, _angle(pose, a)) for a in self.map.axes}
         before = self._read_axes(what)
         self._raise_alarms(before, what)
@@ -182,6 +199,11 @@ class ModbusStand:
         timeout_s = max(
             self._travel_time_s(motion[a.name], self._path(a, now.position_deg, targets[a.name]))
             for a, now in zip(self.map.axes, before, strict=True)
+        )
+        expected = tour.move_times(
+            [a.position_deg for a in before],
+            [self.map.to_deg(targets[a.name]) for a in self.map.axes],
+            self.kinematics(),
         )
 
         def start() -> None:
@@ -198,9 +220,13 @@ class ModbusStand:
                 move=True,
             )
 
-        final = self._motion_to(
-            what, start, timeout_s, cancel, lambda axes: all(a.in_position for a in axes)
+        self.last_move = None
+        final, started, stopped = self._motion_to(
+            what, start, timeout_s, cancel, lambda axes: all(a.in_position for a in axes),
+            expected=(float(expected.travel_s), float(expected.done_s)),
         )
+        done = self.clock.now()
+        self.last_move = MoveReport(stopped - started, done - stopped, self.requests - requests)
         return self._pose(final)
 
     def read_pose(self) -> Pose:
@@ -260,12 +286,14 @@ class ModbusStand:
         timeout_s: float,
         cancel: threading.Event | None,
         done: Callable[[tuple[AxisStatus, ...]], bool],
-    ) -> tuple[AxisStatus, ...]:
-        """Start a motion and wait for ``done``; on any failure (Ctrl-C too) the stand is
-        stopped before the error goes on."""
+        expected: tuple[float, float] | None = None,
+    ) -> tuple[tuple[AxisStatus, ...], float, float]:
+        """Start a motion and wait for ``done``: (the axes then, when it started, when it was
+        seen at rest). On any failure (Ctrl-C too) the stand is stopped before the error
+        goes on."""
         try:
             start()
-            return self._wait(what, timeout_s, cancel, done)
+            return self._wait(what, timeout_s, cancel, done, expected)
         except Aborted:
             raise  # stopped already
         except (StandError, KeyboardInterrupt):
@@ -278,23 +306,44 @@ class ModbusStand:
         timeout_s: float,
         cancel: threading.Event | None,
         done: Callable[[tuple[AxisStatus, ...]], bool],
-    ) -> tuple[AxisStatus, ...]:
+        expected: tuple[float, float] | None = None,
+    ) -> tuple[tuple[AxisStatus, ...], float, float]:
+        """Wait for ``done``. ``expected``: when, from now, the travel should be over and the
+        axes in position (then the stand is looked at then, and every ``SUPERVISE_S`` of a
+        longer travel; without it, every poll interval)."""
         bits = self.map.stand_status_bits
-        deadline = self.clock.now() + timeout_s
+        started = self.clock.now()
+        deadline = started + timeout_s
+        travel_end, in_position = (
+            (started + expected[0], started + expected[1]) if expected else (started, started)
+        )
+        stopped: float | None = None  # when the stand was seen at rest
         while True:
-            self._pause(cancel, what)
-            word = self._read_input(self.map.registers.stand_status, 1, what)[0]
-            if _bit(word, bits.alarm) or _bit(word, bits.estop):
-                axes = self._read_axes(what)
-                self._raise_alarms(axes, what)
-                raise StandAlarm(
-                    [AxisAlarm("stand", 0, "STAND_STATUS reports an alarm, no axis does")], what
-                )
-            if not _bit(word, bits.moving):
+            now = self.clock.now()
+            look = travel_end if stopped is None else in_position
+            if now < look + EXPECT_MARGIN_S * (expected is not None):
+                pause = min(look + EXPECT_MARGIN_S - now, SUPERVISE_S)
+            else:
+                pause = self.config.poll_interval_s
+            self._pause(cancel, what, max(pause, 0.0))
+            if stopped is None:
+                word = self._read_input(self.map.registers.stand_status, 1, what)[0]
+                if _bit(word, bits.alarm) or _bit(word, bits.estop):
+                    axes = self._read_axes(what)
+                    self._raise_alarms(axes, what)
+                    raise StandAlarm(
+                        [AxisAlarm("stand", 0, "STAND_STATUS reports an alarm, no axis does")],
+                        what,
+                    )
+                if not _bit(word, bits.moving):
+                    stopped = self.clock.now()
+            if stopped is not None and self.clock.now() >= in_position:
                 axes = self._read_axes(what)
                 self._raise_alarms(axes, what)
                 if done(axes):
-                    return axes
+                    return axes, started, stopped
+                if any(a.moving for a in axes):
+                    stopped = None  # it moves again (an axis was not there yet)
             if self.clock.now() >= deadline:
                 self._stop_after_failure()
                 axes = self._read_axes(what)
@@ -308,8 +357,7 @@ class ModbusStand:
                     f"{what}: not done within {timeout_s:.1f} s (stand stopped): {where}"
                 )
 
-    def _pause(self, cancel: threading.Event | None, what: str) -> None:
-        interval = self.config.poll_interval_s
+    def _pause(self, cancel: threading.Event | None, what: str, interval: float) -> None:
         if cancel is None:
             self.clock.sleep(interval)
         elif self.clock.wait(cancel, interval):
@@ -519,16 +567,19 @@ class ModbusStand:
                     f"{what}: lost the connection to the stand at "
                     f"{self.endpoint} and could not reopen it"
                 )
+                self._failed(what, "the connection was lost")
                 continue
             except ModbusIOException:
                 self.clock.spent(self.config.timeout_s)  # what waiting for it takes
                 failure = NoAnswer(
                     what, self.endpoint, self.config.device_id, self.config.timeout_s, attempts
                 )
+                self._failed(what, "no answer")
                 continue
             except ModbusException as exc:
                 raise BadReply(f"{what}: {exc}") from exc
             if not reply.isError():
+                self._outcomes.append(True)
                 return reply
             code = int(reply.exception_code)
             error = ExceptionReply(what, code, self.map.exception_meaning(code))
@@ -537,8 +588,20 @@ class ModbusStand:
             if code not in TRANSIENT_EXCEPTIONS:
                 raise error
             failure = error
+            self._failed(what, f"exception {code}")
         assert failure is not None
         raise failure
+
+    def _failed(self, what: str, how: str) -> None:
+        """Count a failed attempt; a stand that fails too often ends the run."""
+        self._outcomes.append(False)
+        failed, n = self._outcomes.count(False), len(self._outcomes)
+        if n >= ERROR_MIN_REQUESTS and failed > self.config.max_error_rate * n:
+            raise StandLimping(
+                f"{what}: {how}; {failed} of the last {n} requests to the stand at "
+                f"{self.endpoint} failed, more than stand.max_error_rate "
+                f"({self.config.max_error_rate:.0%}): the stand or its link is unreliable"
+            )
 
 
 def open_stand(config: StationConfig, clock: Clock) -> ModbusStand:

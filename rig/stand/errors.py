@@ -31,6 +31,11 @@ class NoAnswer(StandError):
         )
 
 
+class StandLimping(StandError):
+    """Too many of the last requests failed (no answer, busy, connection lost), even if the
+    retries got each one through: the run would limp on without end."""
+
+
 class ConnectionLost(StandError):
     """The connection to the stand cannot be opened, or broke and could not be reopened."""
 

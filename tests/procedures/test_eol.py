@@ -13,7 +13,7 @@ import procedures
 from calib.frames import wrap_deg
 from calib.model import ProbeCoefficients
 from rig.captures import read_captures
-from rig.config import StandFaults, StationConfig
+from rig.config import ProbeFaults, StandFaults, StationConfig
 from rig.records import RecordStore
 from rig.runner import RunOptions
 from rig.station import open_station
@@ -38,8 +38,17 @@ def _pose_distance_deg(a, b) -> float:
 
 
 def _captured(event, k: int) -> bool:
-    """The event that says pose k of the calibration set has been captured."""
+    """The event that says pose k of the tour has been captured (or that pose k + 1 is
+    next: the two come together)."""
     return event.kind == "progress" and event.data["step"] == "capture" and event.data["k"] == k
+
+
+def _rows(run_dir) -> int:
+    """Poses captured in the run, both roles."""
+    return sum(
+        len(read_captures(run_dir / name)) for name in ("captures.csv", "validation.csv")
+        if (run_dir / name).exists()
+    )
 
 
 def _stand_moving(bench) -> bool:
@@ -70,20 +79,34 @@ def test_eol_passes_and_the_coefficients_are_in_the_eeprom(tmp_path, interface):
                                written.accelerometer.matrix, rtol=1e-6)
     np.testing.assert_allclose(active.coefficients.magnetometer.bias,
                                written.magnetometer.bias, rtol=1e-6)
-    # the record: steps in order, captures of both pose sets, a report
-    assert [s["name"] for s in result.record["steps"]] == [
-        "identify", "capture", "fit", "verify", "write"]
+    # the record: steps in order, captures of both pose sets (one tour), a report
+    steps = result.record["steps"]
+    assert [s["name"] for s in steps] == ["identify", "capture", "fit", "verify", "write"]
     assert len(read_captures(result.run_dir / "captures.csv")) == 24
     assert len(read_captures(result.run_dir / "validation.csv")) == 16
+    tour = steps[1]["data"]["tour"]
+    assert len(tour) == 40 and steps[1]["data"]["roles"] == {"calibration": 24, "validation": 16}
+    roles = [role for role, _ in tour]
+    assert roles != sorted(roles)  # interleaved for the shortest tour, not set after set
+    assert steps[3]["data"]["captures"] == str(result.run_dir / "validation.csv")
+    assert "timing_s" not in steps[3]  # verify judged what the tour took: no stand time
     assert "PASS" in (result.run_dir / "report.html").read_text()
     if keep_samples:
         lines = (result.run_dir / "samples.csv").read_text().splitlines()
         assert len(lines) == 1 + 24 * config.capture.samples_per_pose
-        assert (result.run_dir / "validation-samples.csv").exists()
+        lines = (result.run_dir / "validation-samples.csv").read_text().splitlines()
+        assert len(lines) == 1 + 16 * config.capture.validation_samples_per_pose
+    # where the stand time went: every second of the cycle is in one share
     assert summary["cycle_time_s"] > 60  # stand time as on hardware, not the wall time
-    assert set(result.record["timing_s"]) >= {"moves", "settling", "sampling"}
+    timing = result.record["timing_s"]
+    assert set(timing) >= {"moves", "in_position", "sampling", "host"}
+    assert sum(timing.values()) == pytest.approx(summary["cycle_time_s"], abs=0.01)
+    bound = summary["kinematic_bound_s"]
+    assert bound < summary["cycle_time_s"] - timing.get("homing", 0) < 1.1 * bound
+    assert summary["stand_moves"] == 40 and 0 < summary["modbus_requests_per_move"] < 30
     progress = [e for e in events if e.kind == "progress" and e.data["step"] == "capture"]
-    assert progress[-1].data["k"] == progress[-1].data["n"] == 24
+    assert progress[-1].data["k"] == progress[-1].data["n"] == 40
+    assert {e.data["role"] for e in progress} == {"calibration", "validation"}
     (row,) = RecordStore(tmp_path).list(serial="PR-000123")
     assert row.status == "pass" and row.coefficients_crc == active.crc
 
@@ -93,13 +116,16 @@ def test_disturbed_magnetometer_fails_verification_and_nothing_is_written(tmp_pa
     with open_station(config, sim=True) as station:
         before = station.probe.read_active_calibration()
 
-        def steel_trolley_arrives(event):
-            # a steel trolley parked beside the stand during validation: 8 µT east
-            if event.kind == "step_started" and event.data["step"] == "verify":
-                station.bench.world.disturbance_ut = np.array([0.0, 8.0, 0.0])
+        def steel_trolley_at_the_validation_poses(event):
+            # a steel trolley beside the stand (8 µT east) whenever a validation pose is
+            # taken, and only then: the fit never sees it
+            if event.kind == "progress":
+                east = 8.0 if event.data["role"] == "validation" else 0.0
+                station.bench.world.disturbance_ut = np.array([0.0, east, 0.0])
 
         result = procedures.execute(
-            RunOptions("eol"), config, station=station, on_event=steel_trolley_arrives
+            RunOptions("eol"), config, station=station,
+            on_event=steel_trolley_at_the_validation_poses,
         )
         after = station.probe.read_active_calibration()
     assert (result.status, result.exit_code) == ("fail", 1)
@@ -121,8 +147,11 @@ def test_abort_mid_capture_stops_the_stand_and_keeps_the_captures(tmp_path):
     with open_station(config, sim=True) as station:
         clock = station.bench.clock
 
+        sixth = []
+
         def abort_during_the_sixth_move(event):
             if _captured(event, 5):
+                sixth.append((event.data["role"], event.data["pose"]))
                 clock.at(clock.now() + 1.0, cancel.set)  # 1 s of stand time into the move
 
         result = procedures.execute(
@@ -137,14 +166,15 @@ def test_abort_mid_capture_stops_the_stand_and_keeps_the_captures(tmp_path):
         later = bench.stand.true_pose()
     # stopped for good (only the dying ringing moves it), and short of the sixth pose
     assert _pose_distance_deg(later, rest) < 0.01
-    target = dict(procedures.posesets.load_pose_set("calibration"))["C06"]
+    role, pid = sixth[-1]  # the pose after the fifth: the one the stand was moving to
+    target = dict(procedures.posesets.load_pose_set(role))[pid]
     assert _pose_distance_deg(rest, target) > 0.1
     assert (result.status, result.exit_code) == ("aborted", 4)
     on_disk = json.loads((result.run_dir / "run.json").read_text())
     assert on_disk["status"] == "aborted"
     assert on_disk["steps"][-1]["name"] == "capture"
     assert on_disk["steps"][-1]["status"] == "aborted"
-    assert 5 <= len(read_captures(result.run_dir / "captures.csv")) < 24
+    assert _rows(result.run_dir) == 5
     assert not eeprom.exists()  # never written: the probe keeps what it had
 
 
@@ -162,7 +192,7 @@ def test_a_stand_that_stops_answering_ends_the_run_as_a_device_error(tmp_path):
     assert (result.status, result.exit_code) == ("error", 3)
     assert "no answer from the stand" in result.error
     assert result.record["error"]["type"] == "NoAnswer"
-    assert len(read_captures(result.run_dir / "captures.csv")) == 3
+    assert _rows(result.run_dir) == 3
 
 
 def test_each_procedure_reruns_from_a_saved_run(tmp_path):
@@ -216,3 +246,45 @@ def test_rerun_refuses_another_probe(tmp_path):
         )
     assert (result.status, result.exit_code) == ("error", 2)
     assert "PR-000123, expected PR-999999" in result.error
+
+
+def _with(config, *, stand_faults=None, probe_faults=None, **capture):
+    sim = config.sim
+    if stand_faults is not None:
+        sim = dataclasses.replace(sim, stand=dataclasses.replace(sim.stand, faults=stand_faults))
+    if probe_faults is not None:
+        sim = dataclasses.replace(sim, probe=dataclasses.replace(sim.probe, faults=probe_faults))
+    return dataclasses.replace(
+        config, sim=sim, capture=dataclasses.replace(config.capture, **capture)
+    )
+
+
+def test_a_few_dropped_samples_do_not_stop_the_run(tmp_path):
+    # ~1 % of the samples lost (a TPDO1 or TPDO2 of 0.5 % of the frames): four windows in
+    # ten miss one; a missing sample does not bias a still pose, so they are kept
+    config = _with(_config(tmp_path), probe_faults=ProbeFaults(drop_rate=0.005))
+    result = procedures.execute(RunOptions("eol"), config, sim=True)
+    assert result.status == "pass", result.error
+    n = config.capture.samples_per_pose
+    samples = read_captures(result.run_dir / "captures.csv").samples
+    assert samples.min() < n  # windows with a drop were kept …
+    assert samples.min() >= (1 - config.capture.max_drop_fraction) * n  # … within the limit
+
+
+def test_a_limping_stand_ends_the_run_with_the_reason(tmp_path):
+    # every other reply lost: each request gets through on a retry, the run would limp on
+    config = _with(_config(tmp_path), stand_faults=StandFaults(no_reply_every=2))
+    result = procedures.execute(RunOptions("eol"), config, sim=True)
+    assert (result.status, result.exit_code) == ("error", 3)
+    assert result.record["error"]["type"] == "StandLimping"
+    assert "of the last" in result.error and "stand.max_error_rate" in result.error
+
+
+def test_a_run_over_its_stand_time_budget_ends_with_the_reason(tmp_path):
+    config = _with(_config(tmp_path), run_budget_s=30.0)
+    result = procedures.execute(RunOptions("eol"), config, sim=True)
+    assert (result.status, result.exit_code) == ("error", 3)
+    assert result.record["error"]["type"] == "RunBudgetExceeded"
+    assert "capture.run_budget_s" in result.error
+    assert 30.0 < result.record["summary"]["cycle_time_s"] < 40.0  # ended at the next pose
+    assert _rows(result.run_dir) > 5

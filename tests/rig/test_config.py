@@ -54,6 +54,13 @@ dip_deg = 58.2
         ("limits = 3", "limits", "expected a table"),
         ("[earth]\ndip_deg = 'steep'", "earth.dip_deg", "expected a number"),
         ("[daemon]\nauto_start = 1", "daemon.auto_start", "expected true or false"),
+        # stillness is judged from the halves of a window: fewer than 4 can never pass
+        ("[capture]\nsamples_per_pose = 2", "capture.samples_per_pose", "can never pass"),
+        ("[capture]\nsamples_per_pose = 3", "capture.samples_per_pose", "at least 4"),
+        ("[capture]\nvalidation_samples_per_pose = 3", "capture.validation_samples_per_pose",
+         "can never pass"),
+        ("[capture]\nmax_drop_fraction = 0.9", "capture.max_drop_fraction", "0 … 0.5"),
+        ("[sim]\ntime_scale = -1", "sim.time_scale", "0 … 1000"),
     ],
 )
 def test_errors_name_file_key_and_expectation(tmp_path: Path, text, key, problem):

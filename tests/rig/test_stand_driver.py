@@ -164,7 +164,7 @@ def test_cancelled_before_the_move_starts(bench):
 
 
 def test_lost_replies_are_retried(bench):
-    with connect(bench, retries=2, poll_interval_s=0.2) as stand:
+    with connect(bench, retries=2, poll_interval_s=0.2, max_error_rate=1.0) as stand:
         stand.home()
         bench.stand.faults = StandFaults(no_reply_every=3)
         pose = stand.move_to(Pose(30.0, 30.0, 30.0))
