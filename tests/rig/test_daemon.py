@@ -122,7 +122,7 @@ def test_an_eol_started_through_the_api_streams_to_its_end_and_files_its_record(
     progress = [d["data"] for k, d in runner_events if k == "progress"]
     capture = [p for p in progress if p["step"] == "capture"]
     assert [p["k"] for p in capture] == sorted(p["k"] for p in capture)
-    assert capture[-1]["k"] == capture[-1]["n"] == 24
+    assert capture[-1]["k"] == capture[-1]["n"] == 40  # one tour: 24 calibration, 16 validation
     assert all(p["eta_wall_s"] is not None for p in capture[1:])
     ended = runner_events[-1][1]["data"]
     assert ended["status"] == "pass" and ended["summary"]["coefficients_written"] is True

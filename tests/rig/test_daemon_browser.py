@@ -104,15 +104,15 @@ def daemon(tmp_path):
 
 
 def wait_for_pose(page, above: int, timeout_s: float = 30.0) -> int:
-    """Wait until the page shows "pose k of 24" with k > ``above``; returns k. (Polled from
+    """Wait until the page shows "pose k of 40" with k > ``above``; returns k. (Polled from
     here: the page's Content-Security-Policy rightly forbids evaluating strings.)"""
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
-        m = re.search(r"pose (\d+) of 24", page.locator("#detail").inner_text())
+        m = re.search(r"pose (\d+) of 40", page.locator("#detail").inner_text())
         if m and int(m.group(1)) > above:
             return int(m.group(1))
         time.sleep(0.02)
-    raise AssertionError(f"the page never showed a pose above {above} of 24")
+    raise AssertionError(f"the page never showed a pose above {above} of 40")
 
 
 def test_the_operator_page_runs_an_eol_live_to_pass_and_sigterm_aborts_a_run(daemon, tmp_path):

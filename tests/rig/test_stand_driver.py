@@ -82,6 +82,20 @@ def test_the_stand_reports_its_kinematics_for_tours(bench):
     assert (kin.toolface.inpos_window_deg, kin.toolface.inpos_time_s) == (0.01, 0.2)
 
 
+def test_a_move_is_looked_at_when_it_should_be_over_not_polled_throughout(bench):
+    with connect(bench) as stand:
+        stand.home()
+        stand.move_to(Pose(90.0, 0.0, 0.0))  # azimuth 90° at 30 °/s, 60 °/s²: 3.5 s
+        move = stand.last_move
+    # seen at rest just after the trapezoid ends, in position INPOS_TIME (0.2 s) after the
+    # axis entered its 10 mdeg window, 18 ms before the end (clock time)
+    assert 3.5 <= move.travel_s < 3.5 + 0.02
+    assert 0.2 - 0.02 <= move.in_position_s < 0.2
+    # where it starts (3), TARGETs and start (4), a look every 0.5 s of travel (7) and at
+    # its end, then the axes in position (3)
+    assert move.requests <= 3 + 4 + 8 + 3
+
+
 def test_continuous_axes_take_targets_modulo_360(bench):
     with connect(bench) as stand:
         stand.home()
@@ -188,7 +202,7 @@ def test_a_wrong_device_id_gets_no_answer(bench):
 
 def test_busy_replies_are_retried(bench):
     bench.stand.faults = StandFaults(exception_every=5, exception_code=6)
-    with connect(bench, retries=2) as stand:
+    with connect(bench, retries=2, max_error_rate=1.0) as stand:
         stand.home()
         assert close_to(stand.move_to(Pose(45.0, 5.0, 5.0)), Pose(45.0, 5.0, 5.0), 0.010)
 
