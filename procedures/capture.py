@@ -19,6 +19,8 @@ crash loses at most the pose in progress. The stand time goes to ``moves``,
 from __future__ import annotations
 
 import contextlib
+import hashlib
+import json
 import math
 from dataclasses import dataclass
 
@@ -32,6 +34,7 @@ from rig.captures import CaptureLog, CaptureRow, SampleLog
 from rig.devices import SampleBlock, SampleStream
 from rig.errors import BadInput, DeviceError
 from rig.runner import Context, Step
+from rig.stand.driver import endpoint
 
 # Two windows whose means differ by more than this many standard errors are "moving".
 # Six channels are tested at once, so 4σ keeps false alarms on a still probe below 0.04 %.
@@ -108,6 +111,39 @@ def wait_until_still(ctx: Context, samples: SampleStream) -> tuple[bool, float]:
         if waited >= cfg.settle_max_s:
             return False, waited
         previous = current
+
+
+def pose_set_digest(pose_set: PoseSet) -> str:
+    """Which poses a set has, as a SHA-256 of their ids and angles in the set's order
+    (the same poses give the same digest whatever file or name they came from; the order
+    a run visited them in is its capture step's ``tour``)."""
+    rows = [[pid, p.azimuth_deg, p.inclination_deg, p.toolface_deg] for pid, p in pose_set]
+    return hashlib.sha256(json.dumps(rows).encode()).hexdigest()
+
+
+def note_stand(ctx: Context) -> None:
+    """Record which stand the run used (map, firmware, where it is reached), once."""
+    if "stand" in ctx.files.record:
+        return
+    stand_map = ctx.config.stand.map
+    ctx.files.record["stand"] = {
+        "map": stand_map if isinstance(stand_map, str) else stand_map.get("name", "custom"),
+        "firmware": ctx.need_stand().status().firmware,
+        "endpoint": endpoint(ctx.config.stand),
+        "device_id": ctx.config.stand.device_id,
+    }
+
+
+def confirm_seated(ctx: Context) -> None:
+    """With ``[operator] confirm_seated``: before the stand first moves in a run, the
+    operator confirms the probe is seated and clamped."""
+    if not ctx.config.operator.confirm_seated or ctx.results.get("seated"):
+        return
+    ctx.ask(
+        "Seat the probe in the fixture, close the clamp, then confirm", ("seated",),
+        key="seat-probe",
+    )
+    ctx.results["seated"] = True
 
 
 def ensure_homed(ctx: Context) -> None:
@@ -280,18 +316,30 @@ def pose_sets(ctx: Context, *roles: str) -> dict[str, PoseSet]:
     return sets
 
 
-def tour_of(ctx: Context, sets: dict[str, PoseSet]) -> tuple[Stop, ...]:
-    """The tour of these sets from where the (homed) stand is."""
+def capture_sets(ctx: Context, step: Step, sets: dict[str, PoseSet]) -> None:
+    """Capture every pose of these sets (role → set) in one tour from where the stand is
+    once homed (the operator confirming the probe is seated first, if asked to)."""
+    confirm_seated(ctx)
+    ensure_homed(ctx)
+    note_stand(ctx)
+    info = {
+        role: {
+            "pose_set": pose_set.name, "source": pose_set.source, "poses_planned": len(pose_set),
+            "pose_set_sha256": pose_set_digest(pose_set),
+        }
+        for role, pose_set in sets.items()
+    }
+    ctx.results["pose_sets"] = info
+    step.record["data"].update(info[next(iter(info))], pose_sets=info)
     stand = ctx.need_stand()
-    return plan_tour(sets, stand.kinematics(), stand.read_pose())
+    capture_tour(ctx, step, plan_tour(sets, stand.kinematics(), stand.read_pose()))
 
 
 def capture(ctx: Context) -> None:
     """Capture the calibration pose set into captures.csv."""
     sets = pose_sets(ctx, CALIBRATION)
     with ctx.step("capture") as step:
-        ensure_homed(ctx)
-        capture_tour(ctx, step, tour_of(ctx, sets))
+        capture_sets(ctx, step, sets)
 
 
 def capture_all(ctx: Context) -> None:
@@ -299,6 +347,5 @@ def capture_all(ctx: Context) -> None:
     validation.csv); verify then judges the validation captures after the fit."""
     sets = pose_sets(ctx, CALIBRATION, VALIDATION)
     with ctx.step("capture") as step:
-        ensure_homed(ctx)
-        capture_tour(ctx, step, tour_of(ctx, sets))
+        capture_sets(ctx, step, sets)
     ctx.results["validation_captured"] = ctx.files.path(FILES[VALIDATION][0])

@@ -11,7 +11,7 @@ import json
 
 from calib import qc
 from calib.model import ProbeCoefficients
-from procedures.capture import capture_tour, ensure_homed, pose_sets, tour_of
+from procedures.capture import capture_sets, pose_sets
 from procedures.tour import VALIDATION
 from rig.captures import read_captures
 from rig.errors import BadInput
@@ -49,11 +49,11 @@ def verify(ctx: Context) -> None:
     with ctx.step("verify") as step:
         if captured is not None:
             source = captured
+            step.record["data"].update(ctx.results["pose_sets"][VALIDATION])
         elif ctx.options.offline:
             source = ctx.artifact(VALIDATION_FILE)
         else:
-            ensure_homed(ctx)
-            capture_tour(ctx, step, tour_of(ctx, sets))
+            capture_sets(ctx, step, sets)
             source = ctx.files.path(VALIDATION_FILE)
         caps = read_captures(source)
         result = qc.check(

@@ -7,20 +7,21 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import signal
+import sys
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, TextIO
 
 import typer
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 from rich.table import Table
-from rich.text import Text
 
 import procedures
 from calib.fit import METHODS
+from rig import reasons
 from rig.cli.common import (
     JSON_OPTION,
     STATION_OPTION,
@@ -29,12 +30,16 @@ from rig.cli.common import (
     err_console,
     exits_on_error,
     load_station,
+    print_error,
     print_json,
     say,
     text,
 )
 from rig.config import StationConfig
 from rig.devices import validate_serial
+from rig.errors import BadInput, RigError
+from rig.interrupts import critical, interrupt
+from rig.prompts import Prompts
 from rig.records import validate_run_id
 from rig.runner import Event, RunOptions, RunResult
 
@@ -58,14 +63,18 @@ METHOD_OPTION = typer.Option(
 @contextlib.contextmanager
 def cancel_on_signals() -> Iterator[threading.Event]:
     """Ctrl-C and SIGTERM ask the run to abort safely (the stand is stopped, the run
-    recorded); a second Ctrl-C interrupts at once."""
+    recorded); a second one interrupts at once — except the EEPROM write and the record
+    keeping, which finish first (``rig.interrupts``)."""
     cancel = threading.Event()
 
     def handler(signum: int, frame: Any) -> None:
+        name = signal.Signals(signum).name
         if cancel.is_set():
-            raise KeyboardInterrupt
+            finishing = interrupt()  # raises KeyboardInterrupt unless it must wait
+            say("[yellow]{}: {} first…[/]", name, finishing, err=True)
+            return
         cancel.set()
-        say("[yellow]{}: aborting the run safely…[/]", signal.Signals(signum).name, err=True)
+        say("[yellow]{}: aborting the run safely…[/]", name, err=True)
 
     previous = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
@@ -75,17 +84,36 @@ def cancel_on_signals() -> Iterator[threading.Event]:
             signal.signal(s, h)
 
 
+STATUS_STYLES = {
+    "pass": "green", "fail": "red", "error": "red", "aborted": "yellow", "interrupted": "yellow",
+}  # fmt: skip
+
+
 class ProgressView:
-    """Shows the runner's events: a bar per capture (pose k of n, time left), step lines."""
+    """Shows the runner's events as they come: a line when a step starts, its messages,
+    a bar while a pose set is captured (pose k of n, time left) that is cleared when the
+    capture ends, and a line when a step does not pass. Everything from the run (pose
+    ids, messages) is printed as plain text, never read as markup."""
 
     def __init__(self, console: Console = err_console) -> None:
         self.progress = Progress(
             TextColumn("{task.description}", markup=False), BarColumn(), MofNCompleteColumn(),
             TextColumn("{task.fields[pose]}", markup=False), TimeRemainingColumn(),
-            console=console,
-            transient=False,
+            console=console, transient=True,
         )
         self.tasks: dict[str, Any] = {}
+        self.live = False  # the bars are on screen (only on a terminal)
+
+    def pause(self) -> None:
+        if self.live:
+            self.progress.stop()
+
+    def resume(self) -> None:
+        if self.live:
+            self.progress.start()
+
+    def say(self, template: str, *values: object) -> None:
+        self.progress.console.print(text(template, *values), highlight=False, soft_wrap=True)
 
     def __call__(self, event: Event) -> None:
         data = event.data
@@ -93,21 +121,103 @@ class ProgressView:
             task = self.tasks.get(data["step"])
             if task is None:
                 task = self.tasks[data["step"]] = self.progress.add_task(
-                    f"{data['step']:>8}", total=data["n"], pose=""
+                    f"  {data['step']}", total=data["n"], pose=""
                 )
-            self.progress.update(task, completed=data["k"], pose=data["pose"])
+            self.progress.update(task, completed=data["k"], pose=str(data["pose"]))
         elif event.kind == "step_started":
-            self.print(text("[bold]▶ {}[/]", data["step"]))
-        elif event.kind == "step_ended" and data["status"] != "pass":
-            colour = "yellow" if data["status"] == "aborted" else "red"
-            reason = (data.get("error") or {}).get("message", "")
-            line = text(f"[{colour}]  {{}}: {{}}[/] {{}}", data["step"], data["status"], reason)
-            self.print(line)
+            self.say("[bold]▶ {}[/]", data["step"])
+        elif event.kind == "step_ended":
+            task = self.tasks.pop(data["step"], None)
+            if task is not None:
+                self.progress.remove_task(task)
+            if data["status"] != "pass":
+                message = (data.get("error") or {}).get("message") or ""
+                colour = STATUS_STYLES.get(data["status"], "default")
+                self.say(f"[{colour}]  {{}}: {{}}[/]{{}}", data["step"], data["status"],
+                         f" — {message}" if message else "")
         elif event.kind == "message":
-            self.print(text("  {}", data["text"]))
+            self.say("  {}", data["text"])
+        elif event.kind == "prompt_ended":
+            if data["outcome"] == "answered":
+                self.say("  answered {} ({})", data["answer"], data["by"])
+            else:
+                self.say("[yellow]  no answer: {}[/]", data["outcome"])
 
-    def print(self, line: Text) -> None:
-        self.progress.console.print(line, highlight=False)
+
+class TerminalAnswers:
+    """Answers the operator prompts at the terminal: shows the question (the live bars
+    paused), reads the answer from standard input — a choice by its name, its number or
+    the start of its name, or typed text; ``abort`` aborts the run — and hands it to the
+    run. One reader thread for the whole command, started at the first question."""
+
+    def __init__(
+        self, prompts: Prompts, cancel: threading.Event, view: ProgressView | None,
+        stdin: TextIO | None = None,
+    ) -> None:
+        self.prompts, self.cancel, self.view = prompts, cancel, view
+        self.stdin = stdin
+        self._reader: threading.Thread | None = None
+        self._closed = threading.Event()  # standard input is at its end
+
+    def __call__(self, event: Event) -> None:
+        if event.kind == "prompt":
+            self._show(event.data)
+        elif event.kind == "prompt_ended" and self.view is not None:
+            self.view.resume()
+        if self.view is not None:
+            self.view(event)
+
+    def _show(self, data: Any) -> None:
+        if self.view is not None:
+            self.view.pause()
+        choices = data.get("choices") or []
+        offer = (
+            ", ".join(f"{i}) {c}" for i, c in enumerate(choices, start=1))
+            if choices else f"type it ({data.get('placeholder') or 'text'})"
+        )
+        say("[bold cyan]?[/] [bold]{}[/]", data["message"], err=True, soft_wrap=True)
+        say("  {}; abort: abort the run", offer, err=True, soft_wrap=True)
+        if self._closed.is_set():
+            self._nobody()
+        if self._reader is None:
+            self._reader = threading.Thread(target=self._read, name="prompt answers",
+                                            daemon=True)
+            self._reader.start()
+
+    def _read(self) -> None:
+        while True:
+            line = (self.stdin or sys.stdin).readline()
+            if line == "":
+                self._closed.set()
+                if self.prompts.pending() is not None:
+                    self._nobody()
+                return
+            prompt = self.prompts.pending()
+            if prompt is None:
+                continue
+            typed = line.strip()
+            if typed.lower() == "abort":
+                self.cancel.set()
+                continue
+            try:
+                self.prompts.answer(prompt.id, _choice(typed, prompt.choices), "terminal")
+            except BadInput as exc:
+                print_error(str(exc))
+
+    def _nobody(self) -> None:
+        print_error("standard input is closed: nobody can answer; aborting the run")
+        self.cancel.set()
+
+
+def _choice(text: str, choices: Sequence[str]) -> str:
+    """What the operator typed as one of the choices: its number, its name or the start of
+    it (when only one choice starts so); anything else is passed on to be refused."""
+    if not choices:
+        return text
+    if text.isdigit() and 1 <= int(text) <= len(choices):
+        return choices[int(text) - 1]
+    starting = [c for c in choices if c.lower().startswith(text.lower())] if text else []
+    return starting[0] if len(starting) == 1 else text
 
 
 def _with_probe_interface(config: StationConfig, interface: str | None) -> StationConfig:
@@ -127,22 +237,42 @@ def _check_method(method: str | None) -> str | None:
 def _launch(options: RunOptions, config: StationConfig, sim: bool, as_json: bool) -> None:
     started = time.monotonic()
     view = None if as_json else ProgressView()
-    with exits_on_error(), cancel_on_signals() as cancel:
-        if view is None:
-            result = procedures.execute(
-                options, config, sim=sim, cancel=cancel, on_note=_print_note
-            )
-        else:
-            with view.progress:
+    prompts = Prompts()
+    with cancel_on_signals() as cancel:
+        answers = TerminalAnswers(prompts, cancel, view)
+        live = view is not None and err_console.is_terminal
+        try:
+            with view.progress if live else contextlib.nullcontext():  # type: ignore[union-attr]
+                if view is not None:
+                    view.live = live
                 result = procedures.execute(
-                    options, config, sim=sim, cancel=cancel, on_event=view, on_note=_print_note
+                    options, config, sim=sim, cancel=cancel, on_event=answers,
+                    prompts=prompts, on_note=_print_note,
                 )
-    wall_s = time.monotonic() - started
-    if as_json:
-        print_json(_result_json(result, wall_s))
-    else:
-        _print_result(result, config, wall_s)
+        except RigError as exc:  # refused before a run began (options, a busy station)
+            if as_json:
+                print_json(_refusal_json(options, exc))
+                raise typer.Exit(exc.exit_code) from None
+            with exits_on_error():
+                raise
+        # the outcome is printed whole: the run is over, an interrupt now changes nothing
+        with critical("printing the outcome", interrupt_after=False):
+            wall_s = time.monotonic() - started
+            if as_json:
+                print_json(_result_json(result, wall_s))
+            else:
+                _print_result(result, config, wall_s)
     raise typer.Exit(result.exit_code)
+
+
+def _refusal_json(options: RunOptions, error: RigError) -> dict[str, Any]:
+    """The --json answer when no run began (no run id, nothing written)."""
+    return {
+        "run_id": None, "procedure": options.procedure, "serial": None, "verdict": "error",
+        "exit_code": error.exit_code, "error": str(error), "reason": str(error),
+        "coefficients_written": False,
+        "parent_run": options.parent_run,
+    }
 
 
 def _print_note(line: str) -> None:
@@ -159,6 +289,8 @@ def _result_json(result: RunResult, wall_s: float) -> dict[str, Any]:
         "verdict": result.status,
         "exit_code": result.exit_code,
         "error": result.error,
+        "reason": summary.get("reason"),
+        "instruction": reasons.instruction(result.record),
         "max_inc_err_deg": summary.get("max_inc_err_deg"),
         "max_tf_err_deg": summary.get("max_tf_err_deg"),
         "max_az_err_deg": summary.get("max_az_err_deg"),
@@ -177,13 +309,15 @@ def _result_json(result: RunResult, wall_s: float) -> dict[str, Any]:
 
 def _print_result(result: RunResult, config: StationConfig, wall_s: float) -> None:
     doc = _result_json(result, wall_s)
-    colour = {"pass": "green", "fail": "red", "error": "red"}.get(result.status, "yellow")
+    colour = STATUS_STYLES.get(result.status, "yellow")
     say(
         f"[bold {colour}]{{}}[/]  {{}}  probe {{}}  run {{}}",
         result.status.upper(), doc["procedure"], doc["serial"] or "unidentified", result.run_id,
     )
-    if result.error:
-        say(f"[{colour}]{{}}[/]", result.error)
+    if doc["reason"]:
+        say(f"[{colour}]{{}}[/]", doc["reason"], soft_wrap=True)
+    if doc["instruction"]:
+        say("{}", doc["instruction"], soft_wrap=True)
     limits = config.limits
     table = Table("", "max error", "limit", show_header=True, box=None)
     for name, key, limit in (
@@ -199,15 +333,20 @@ def _print_result(result: RunResult, config: StationConfig, wall_s: float) -> No
             )
     if table.row_count:
         console.print(table)
-    if doc["cycle_time_s"] is not None:
-        where = ", ".join(f"{k} {v:.1f} s" for k, v in (doc["timing_s"] or {}).items())
-        say("cycle time {} s ({}); wall {} s", f"{doc['cycle_time_s']:.1f}", where, f"{wall_s:.1f}")
+    if doc["timing_s"]:  # stand time: none for a procedure without devices
+        where = ", ".join(f"{k} {v:.1f} s" for k, v in doc["timing_s"].items())
+        say("cycle time {} s ({}); wall {} s", f"{doc['cycle_time_s']:.1f}", where,
+            f"{wall_s:.1f}", soft_wrap=True)
+    else:
+        say("wall time {} s", f"{wall_s:.1f}")
     if result.record["procedure"] in ("eol", "write"):
         written = (f"written, CRC 0x{doc['coefficients_crc']:08X}" if doc["coefficients_written"]
                    else "NOT written: the probe keeps its previous calibration")
         say("coefficients {}", written)
-    say("record {}", result.run_dir)
-    say("report {}", doc["report"])
+    if (result.run_dir / "coefficients.json").exists() and result.record["procedure"] == "fit":
+        say("coefficients {}", result.run_dir / "coefficients.json", soft_wrap=True)
+    say("record {}", result.run_dir, soft_wrap=True)
+    say("report {}", doc["report"], soft_wrap=True)
 
 
 def eol(

@@ -7,10 +7,13 @@
     GET  /api/runs/{id}             a run record (run.json)
     GET  /api/runs/{id}/report      its HTML report
     POST /api/runs/{id}/abort       abort the active run → 202                   (token)
+    POST /api/runs/{id}/prompts/{p} answer the run's question to the operator    (token)
+    GET  /api/stats                 trends across units (?since=&serial_prefix=)
     GET  /api/events                server-sent events: the runner's and the daemon's
     POST /api/sim/probe             --sim only: insert or remove a simulated probe (token)
     GET  /openapi.json              this API, described
     GET  /                          the operator page
+    GET  /stats                     the trends page
 
 Errors answer ``{"detail": "<what is wrong>"}``: 401 without the token, 404 unknown run,
 409 busy (naming the active run) or no probe, 422 bad request, 503 devices unavailable.
@@ -20,14 +23,15 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
-from collections.abc import AsyncIterator
+import re
+from collections.abc import AsyncIterator, Mapping
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
 from fastapi import Depends, FastAPI, Header, Query, Request
 from fastapi.encoders import jsonable_encoder
 from fastapi.exceptions import RequestValidationError
-from fastapi.responses import FileResponse, JSONResponse, StreamingResponse
+from fastapi.responses import FileResponse, HTMLResponse, JSONResponse, StreamingResponse
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from fastapi.staticfiles import StaticFiles
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
@@ -38,18 +42,26 @@ from calib.fit import METHODS
 from rig import __version__
 from rig.daemon.auth import token_matches
 from rig.daemon.events import sse_stream
-from rig.daemon.service import DaemonError, NotFound, StationService, Unauthorized
+from rig.daemon.guard import Guard, allowed_hosts
+from rig.daemon.service import BadRequest, DaemonError, NotFound, StationService, Unauthorized
+from rig.daemon.stats_page import render as render_stats
 from rig.devices import SERIAL_PATTERN
 from rig.errors import BadInput
 from rig.records import RUN_ID_PATTERN, validate_run_id
+from rig.records.stats import POSE_ERRORS
 from rig.runner import RUN_STATUSES, RunOptions
 
 STATIC = Path(__file__).parent / "static"
+SERIAL_PREFIX = r"^[A-Za-z0-9-]{0,16}$"  # the start of a serial: PR-0001
 PAGE_POLICY = (
     "default-src 'self'; img-src 'self' data:; object-src 'none'; base-uri 'none'; "
     "frame-ancestors 'none'"
 )
-REPORT_POLICY = "default-src 'none'; style-src 'unsafe-inline'; img-src data:"
+REPORT_POLICY = (
+    "default-src 'none'; style-src 'unsafe-inline'; img-src data:; frame-ancestors 'none'"
+)
+EVENT_ID = re.compile(r"[0-9]{1,18}")  # ASCII digits (str.isdigit takes "²" and "١")
+MAX_ERRORS = 20  # validation errors answered per request
 BEARER = HTTPBearer(
     auto_error=False, description="The station token (RIG_TOKEN or [daemon] token)."
 )
@@ -135,6 +147,22 @@ class Started(BaseModel):
     report: str
 
 
+class Answer(BaseModel):
+    """The operator's answer to a prompt: one of its choices, or the text it asks for."""
+
+    model_config = ConfigDict(extra="forbid", strict=True)
+
+    answer: str = Field(max_length=200)
+    by: str | None = Field(None, min_length=1, max_length=64, description="Who answers.")
+
+    @field_validator("by")
+    @classmethod
+    def _printable(cls, value: str | None) -> str | None:
+        if value is not None and not value.isprintable():
+            raise ValueError("must be printable text")
+        return value
+
+
 class SimProbe(BaseModel):
     """Put a probe into the simulated fixture, or take it out."""
 
@@ -161,10 +189,25 @@ def _message(errors: list[Any]) -> str:
     return "; ".join(parts)
 
 
-def create_app(service: StationService) -> FastAPI:
+def _clip(text: str, limit: int = 200) -> str:
+    return text if len(text) <= limit else f"{text[:limit]}… ({len(text)} characters)"
+
+
+def _without_input(error: Mapping[str, Any]) -> dict[str, Any]:
+    """A validation error as the client may see it: where, what, why — never the input
+    itself (which may be megabytes), and each part clipped."""
+    return {
+        "loc": [_clip(str(p), 64) if isinstance(p, str) else p for p in error.get("loc", ())][:8],
+        "msg": _clip(str(error.get("msg", "invalid"))),
+        "type": str(error.get("type", "")),
+    }
+
+
+def create_app(service: StationService, *, listen_host: str | None = None) -> FastAPI:
     """The application over ``service``; its lifespan starts the service (if the caller
     has not) and closes it on shutdown (the run aborted, the devices closed, the lock
-    released)."""
+    released). Requests pass ``rig.daemon.guard`` first: ``Host`` one of loopback,
+    ``listen_host`` (default ``[daemon] host``) and ``[daemon] allowed_hosts``."""
 
     @contextlib.asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
@@ -182,6 +225,15 @@ def create_app(service: StationService) -> FastAPI:
         docs_url=None,  # Swagger UI loads from a CDN; the line has no Internet
         redoc_url=None,
     )
+    daemon = service.config.daemon
+    app.add_middleware(
+        Guard,
+        hosts=allowed_hosts(listen_host or daemon.host, daemon.allowed_hosts),
+        token=lambda: service.token,
+    )
+
+    # The guard checks the token before the body is read; this declares it in the API
+    # description (and checks it again).
     def authorized(
         credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(BEARER)],
     ) -> None:
@@ -202,11 +254,14 @@ def create_app(service: StationService) -> FastAPI:
 
     @app.exception_handler(BadInput)
     async def _bad_input(request: Request, exc: BadInput) -> JSONResponse:
-        return JSONResponse({"detail": str(exc)}, status_code=422)
+        # where the records are on this machine is not the client's business
+        detail = str(exc).replace(str(service.store.root), "<records>")
+        return JSONResponse({"detail": detail}, status_code=422)
 
     @app.exception_handler(RequestValidationError)
     async def _invalid(request: Request, exc: RequestValidationError) -> JSONResponse:
-        errors = jsonable_encoder(exc.errors(), custom_encoder={Exception: str})
+        errors = [_without_input(e) for e in exc.errors()[:MAX_ERRORS]]
+        errors = jsonable_encoder(errors, custom_encoder={Exception: str})
         return JSONResponse({"detail": _message(errors), "errors": errors}, status_code=422)
 
     # ------------------------------------------------------------------ reading
@@ -234,6 +289,26 @@ def create_app(service: StationService) -> FastAPI:
         rows = service.store.list(serial=serial, status=verdict, limit=limit)
         return [{**dataclasses.asdict(r), "report": f"/api/runs/{r.run_id}/report"} for r in rows]
 
+    @app.get("/api/stats", summary="Trends across units (as `rig runs stats --json`)")
+    def get_stats(
+        since: Annotated[str | None, Query(description="From this date (UTC) or time.")] = None,
+        serial_prefix: Annotated[str | None, Query(pattern=SERIAL_PREFIX)] = None,
+    ) -> dict[str, Any]:
+        result, _ = service.trends(since, serial_prefix)
+        return result.to_dict()
+
+    @app.get("/stats", include_in_schema=False)
+    def stats_page(
+        since: Annotated[str | None, Query()] = None,
+        serial_prefix: Annotated[str | None, Query(pattern=SERIAL_PREFIX)] = None,
+    ) -> HTMLResponse:
+        result, points = service.trends(since or None, serial_prefix or None)
+        pooled = {name: [v for p in points for v in p.pose_errors.get(name, ())]
+                  for name, *_ in POSE_ERRORS}
+        page = render_stats(result, service.config.name, pooled, since, serial_prefix)
+        return HTMLResponse(page, headers={"Content-Security-Policy": REPORT_POLICY,
+                                           "Cache-Control": "no-cache"})
+
     @app.get("/api/runs/{run_id}", summary="One run record (run.json)")
     def get_run(run_id: str) -> dict[str, Any]:
         return service.record(validate_run_id(run_id))
@@ -253,7 +328,11 @@ def create_app(service: StationService) -> FastAPI:
     async def events(
         last_event_id: Annotated[str | None, Header()] = None,
     ) -> StreamingResponse:
-        last = int(last_event_id) if last_event_id and last_event_id.isdigit() else None
+        last = None
+        if last_event_id is not None:
+            if not EVENT_ID.fullmatch(last_event_id):
+                raise BadRequest("Last-Event-ID: expected the number of an event this daemon sent")
+            last = int(last_event_id)
         stream = sse_stream(
             service.hub, service.status, last, service.config.daemon.sse_keepalive_s
         )
@@ -278,6 +357,16 @@ def create_app(service: StationService) -> FastAPI:
     def abort_run(run_id: str) -> dict[str, str]:
         return {"run_id": service.abort(validate_run_id(run_id)), "status": "aborting"}
 
+    @app.post("/api/runs/{run_id}/prompts/{prompt_id}", dependencies=[Depends(authorized)],
+              summary="Answer the question the active run asks the operator")
+    def answer_prompt(
+        run_id: str, prompt_id: str, body: Answer, request: Request
+    ) -> dict[str, str]:
+        client = request.client.host if request.client else "unknown"
+        by = body.by or f"API client {client}"
+        answer = service.answer(validate_run_id(run_id), prompt_id, body.answer, by)
+        return {"run_id": run_id, "prompt_id": prompt_id, "answer": answer, "by": by}
+
     @app.post("/api/sim/probe", dependencies=[Depends(authorized)],
               summary="--sim only: insert or remove the simulated probe")
     def sim_probe(body: SimProbe) -> dict[str, Any]:
@@ -299,9 +388,8 @@ def _run_dir(service: StationService, run_id: str) -> Path:
     """The run's directory from the index, refused if it would lie outside the records."""
     try:
         run_dir = service.store.find(run_id)
-    except BadInput as exc:
-        raise NotFound(str(exc)) from None
-    root = service.store.root.resolve()
-    if not run_dir.resolve().is_relative_to(root):
-        raise NotFound(f"run {run_id}: its index entry points outside {root}")
+    except BadInput:
+        raise NotFound(f"no run {run_id}") from None  # the records' path is not for clients
+    if not run_dir.resolve().is_relative_to(service.store.root.resolve()):
+        raise NotFound(f"run {run_id}: its index entry points outside the records")
     return run_dir

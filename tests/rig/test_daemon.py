@@ -14,7 +14,7 @@ from starlette.exceptions import StarletteDeprecationWarning
 
 from rig.config import DaemonConfig, StandFaults, StationConfig
 from rig.daemon import StationService, create_app
-from rig.daemon.service import Seen, failure_reason
+from rig.daemon.service import Seen
 from rig.devices import ProbeIdentity
 from rig.records import RecordStore
 from rig.station import StationBusy, station_lock
@@ -25,6 +25,7 @@ with warnings.catch_warnings():
 
 TOKEN = "test-token-0123456789"
 AUTH = {"Authorization": f"Bearer {TOKEN}"}
+BASE = "http://127.0.0.1"  # the daemon answers only to the names it is reached by
 WAIT_S = 60.0  # wall: the longest anything here may take (an EOL is ~6 s)
 
 
@@ -47,7 +48,7 @@ def fast_config(tmp_path, stand_timeout_s=1.0, **daemon) -> StationConfig:
 @pytest.fixture
 def served(tmp_path):
     service = StationService(fast_config(tmp_path), sim=True, token=TOKEN)
-    with TestClient(create_app(service)) as client:
+    with TestClient(create_app(service), base_url=BASE) as client:
         yield service, client
 
 
@@ -55,7 +56,7 @@ def served(tmp_path):
 def idle(tmp_path_factory):
     """One daemon for the tests of requests it refuses (they change nothing)."""
     service = StationService(fast_config(tmp_path_factory.mktemp("idle")), sim=True, token=TOKEN)
-    with TestClient(create_app(service)) as client:
+    with TestClient(create_app(service), base_url=BASE) as client:
         yield service, client
 
 
@@ -175,7 +176,7 @@ def test_abort_mid_run_stops_the_stand_records_the_run_aborted_and_writes_nothin
         busy = client.post("/api/runs", json={"procedure": "identify"}, headers=AUTH)
         assert busy.status_code == 409
         assert run_id in busy.json()["detail"] and busy.json()["run_id"] == run_id
-        r = client.post(f"/api/runs/{run_id}/abort", headers=AUTH)
+        r = client.post(f"/api/runs/{run_id}/abort", json={}, headers=AUTH)
         assert r.status_code == 202 and r.json() == {"run_id": run_id, "status": "aborting"}
         ended = next(d for k, d in events if k == "run_ended")
     assert ended["data"]["status"] == "aborted"
@@ -190,9 +191,9 @@ def test_abort_mid_run_stops_the_stand_records_the_run_aborted_and_writes_nothin
     assert not eeprom.exists()  # the probe keeps the calibration it came with
     status = wait_for(client, lambda s: s["run"] is None, "the run to be finished")
     assert status["last_result"]["status"] == "aborted"
-    again = client.post(f"/api/runs/{run_id}/abort", headers=AUTH)
+    again = client.post(f"/api/runs/{run_id}/abort", json={}, headers=AUTH)
     assert again.status_code == 409 and "not running" in again.json()["detail"]
-    unknown = client.post("/api/runs/20200101-000000-abcdef/abort", headers=AUTH)
+    unknown = client.post("/api/runs/20200101-000000-abcdef/abort", json={}, headers=AUTH)
     assert unknown.status_code == 404
 
 
@@ -208,7 +209,7 @@ def test_a_run_that_needs_a_probe_is_refused_while_the_fixture_is_empty(idle):
 def quick_to_fail(tmp_path):
     """A daemon whose stand driver gives up quickly on a silent stand."""
     service = StationService(fast_config(tmp_path, stand_timeout_s=0.3), sim=True, token=TOKEN)
-    with TestClient(create_app(service)) as client:
+    with TestClient(create_app(service), base_url=BASE) as client:
         yield service, client
 
 
@@ -237,7 +238,7 @@ def test_after_a_device_error_the_status_says_why_and_the_next_run_reopens_the_d
         for kind, data in events:
             if kind == "progress" and data["data"]["step"] == "capture" and data["data"]["k"] >= 1:
                 break  # the stand moved a pose: it works again
-        client.post(f"/api/runs/{r.json()['run_id']}/abort", headers=AUTH)
+        client.post(f"/api/runs/{r.json()['run_id']}/abort", json={}, headers=AUTH)
         assert next(d for k, d in events if k == "run_ended")["data"]["status"] == "aborted"
     assert client.get("/api/status").json()["devices"]["stand"]["ok"] is True
 
@@ -255,7 +256,7 @@ def test_requests_that_change_anything_need_the_token(idle, headers):
     service, client = idle
     for path, body in [
         ("/api/runs", {"procedure": "eol"}),
-        ("/api/runs/20200101-000000-abcdef/abort", None),
+        ("/api/runs/20200101-000000-abcdef/abort", {}),
         ("/api/sim/probe", {"action": "insert"}),
     ]:
         r = client.post(path, json=body, headers=headers)
@@ -340,7 +341,7 @@ def test_the_simulator_refuses_a_second_probe_and_a_bad_serial(served):
 def test_the_station_is_locked_while_the_daemon_serves(tmp_path):
     config = fast_config(tmp_path)
     service = StationService(config, sim=True)
-    with TestClient(create_app(service)):
+    with TestClient(create_app(service), base_url=BASE):
         with (
             pytest.raises(StationBusy, match=r"in use by rig serve \(pid \d+"),
             station_lock(config, "rig eol"),
@@ -354,7 +355,7 @@ def test_the_station_is_locked_while_the_daemon_serves(tmp_path):
 
 def test_auto_start_runs_the_eol_once_per_insertion(tmp_path):
     service = StationService(fast_config(tmp_path), sim=True, token=TOKEN, auto_start=True)
-    with TestClient(create_app(service)) as client:
+    with TestClient(create_app(service), base_url=BASE) as client:
         wait_for(client, lambda s: s["state"] == "waiting-for-probe", "the empty fixture")
         with client.stream("GET", "/api/events") as stream:
             events = sse(stream)
@@ -378,28 +379,10 @@ def test_auto_start_runs_the_eol_once_per_insertion(tmp_path):
             client.post("/api/sim/probe", json={"action": "insert", "serial": "PR-000124"},
                         headers=AUTH)
             second = next(d for k, d in events if k == "run_started")
-            client.post(f"/api/runs/{second['run_id']}/abort", headers=AUTH)
+            client.post(f"/api/runs/{second['run_id']}/abort", json={}, headers=AUTH)
             assert next(d for k, d in events if k == "run_ended")["data"]["status"] == "aborted"
         assert client.get(f"/api/runs/{second['run_id']}").json()["options"][
             "expected_serial"] == "PR-000124"
-
-
-def test_failure_reason_names_the_missed_limits_or_the_error():
-    record = {
-        "status": "fail", "error": None,
-        "steps": [{"name": "verify", "measurements": [
-            {"name": "max_inc_err_deg", "value": 0.01, "unit": "deg", "low": None,
-             "high": 0.1, "outcome": "pass"},
-            {"name": "max_az_err_deg", "value": 2.345, "unit": "deg", "low": None,
-             "high": 1.5, "outcome": "fail"},
-        ], "data": {"failures": ["azimuth error 2.3° at V03"]}}],
-    }
-    assert failure_reason(record) == "verify: max_az_err_deg 2.345 deg > 1.5"
-    record["steps"][0]["measurements"][1]["outcome"] = "pass"
-    assert failure_reason(record) == "azimuth error 2.3° at V03"
-    assert failure_reason({"status": "error", "error": {"type": "NoAnswer", "message": "silent"}}) \
-        == "silent"
-    assert failure_reason({"status": "pass", "error": None, "steps": []}) is None
 
 
 def test_auto_start_decisions_per_look_at_the_fixture(tmp_path):
@@ -437,7 +420,7 @@ def test_devices_that_cannot_be_opened_are_reported_and_runs_refused_with_why(tm
         ),
     )
     service = StationService(config, token=TOKEN)
-    with TestClient(create_app(service)) as client:
+    with TestClient(create_app(service), base_url=BASE) as client:
         status = client.get("/api/status").json()
         assert status["state"] == "device-error"
         assert "cannot connect to the stand" in status["devices"]["stand"]["error"]
@@ -448,3 +431,43 @@ def test_devices_that_cannot_be_opened_are_reported_and_runs_refused_with_why(tm
         assert "cannot connect" in r.json()["detail"]
         sim = client.post("/api/sim/probe", json={"action": "insert"}, headers=AUTH)
         assert sim.status_code == 404 and "no simulated probe" in sim.json()["detail"]
+
+
+def test_a_prompt_is_in_the_status_and_answered_through_the_api(tmp_path):
+    config = fast_config(tmp_path)
+    config = dataclasses.replace(config, operator=dataclasses.replace(
+        config.operator, confirm_seated=True))
+    service = StationService(config, sim=True, token=TOKEN)
+    with TestClient(create_app(service), base_url=BASE) as client:
+        insert_probe(client)
+        run_id = client.post("/api/runs", json={"procedure": "capture"}, headers=AUTH).json()[
+            "run_id"]
+        status = wait_for(client, lambda s: (s["run"] or {}).get("prompt"), "the question")
+        prompt = status["run"]["prompt"]
+        assert prompt["key"] == "seat-probe" and prompt["choices"] == ["seated"]
+        assert status["run"]["steps"] == ["identify", "capture"]
+        url = f"/api/runs/{run_id}/prompts/{prompt['id']}"
+        assert client.post(url, json={"answer": "yes"}).status_code == 401  # token needed
+        wrong = client.post(url, json={"answer": "[/x]"}, headers=AUTH)
+        assert wrong.status_code == 422 and "'[/x]' is not one of seated" in wrong.json()["detail"]
+        assert client.post(f"/api/runs/{run_id}/prompts/7", json={"answer": "seated"},
+                           headers=AUTH).status_code == 404
+        ok = client.post(url, json={"answer": "seated", "by": "ann"}, headers=AUTH)
+        assert ok.status_code == 200 and ok.json()["by"] == "ann"
+        done = wait_for(client, lambda s: s["state"] == "finished", "the run to end")
+        assert done["last_result"]["status"] == "pass"
+        record = client.get(f"/api/runs/{run_id}").json()
+        assert record["prompts"][0]["answer"] == "seated" and record["prompts"][0]["by"] == "ann"
+
+
+def test_trends_as_json_and_as_a_self_contained_page(idle):
+    _, client = idle
+    empty = client.get("/api/stats").json()
+    assert empty["yields"]["units"] == 0 and empty["max_errors"] == []
+    page = client.get("/stats?since=2026-01-01&serial_prefix=PR-0")
+    assert page.status_code == 200 and "first-pass yield" in page.text
+    assert "<script" not in page.text and page.headers["content-security-policy"].startswith(
+        "default-src 'none'")
+    assert client.get("/api/stats?since=someday").status_code == 422
+    assert client.get("/api/stats?serial_prefix=%25x").status_code == 422
+    assert client.get("/api/status").json()["limits"]["azimuth_deg"] == 1.5
