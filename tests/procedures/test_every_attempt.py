@@ -43,11 +43,17 @@ def test_a_refusal_before_any_run_is_a_json_answer_too(tmp_path):
 
 
 def test_a_verify_that_errors_mid_capture_still_gets_its_report(tmp_path):
-    # the emergency stop at move 30 (the repro): 24 calibration poses (and any
-    # retries), then verify's sixth
+    # the repro was an emergency stop at move 30 of an EOL, in verify's capture;
+    # an EOL now takes its validation poses in its one tour, so a verify captures only
+    # when rerun on the stand: its sixth move meets the emergency stop
     station = tmp_path / "station.toml"
-    station.write_text("[sim.stand.faults]\nestop_on_move = 30\n")
-    out = rig("eol", "--sim", "--station", str(station), "--json", cwd=tmp_path)
+    station.write_text("[sim]\ntime_scale = 0\n")
+    eol = json.loads(rig("eol", "--sim", "--station", str(station), "--json",
+                         cwd=tmp_path).stdout)
+    assert eol["verdict"] == "pass", eol
+    station.write_text("[sim]\ntime_scale = 0\n[sim.stand.faults]\nestop_on_move = 6\n")
+    out = rig("run", "verify", "--run", eol["run_id"], "--sim", "--station", str(station),
+              "--json", cwd=tmp_path)
     doc = json.loads(out.stdout)
     assert doc["verdict"] == "error", out.stderr
     record = json.loads((tmp_path / doc["run_dir"] / "run.json").read_text())
