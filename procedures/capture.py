@@ -29,7 +29,7 @@ import numpy as np
 from calib import tour as kinematic
 from calib.frames import Pose, wrap_deg
 from procedures.posesets import PoseSet, load_pose_set
-from procedures.tour import CALIBRATION, VALIDATION, Stop, plan_tour, pose_array
+from procedures.tour import CALIBRATION, VALIDATION, Stop, file_tour, plan_tour, pose_array
 from rig.captures import CaptureLog, CaptureRow, SampleLog
 from rig.devices import SampleBlock, SampleStream
 from rig.errors import BadInput, DeviceError
@@ -311,9 +311,25 @@ def pose_sets(ctx: Context, *roles: str) -> dict[str, PoseSet]:
         CALIBRATION: ctx.config.calibration.calibration_poses,
         VALIDATION: ctx.config.calibration.validation_poses,
     }
-    sets = {role: load_pose_set(names[role]) for role in roles}
+    sets = {role: load_pose_set(names[role], role) for role in roles}
     check_travel(ctx, *sets.values())
     return sets
+
+
+def plan(ctx: Context, sets: dict[str, PoseSet]) -> tuple[Stop, ...]:
+    """The tour of these sets from where the stand is: a pose-set file that holds them all
+    (with roles) gives its own order; otherwise it is planned with the stand's kinematics."""
+    stand = ctx.need_stand()
+    start = stand.read_pose()
+    names = {
+        CALIBRATION: ctx.config.calibration.calibration_poses,
+        VALIDATION: ctx.config.calibration.validation_poses,
+    }
+    if len({names[role] for role in sets}) == 1:
+        whole = load_pose_set(names[next(iter(sets))])
+        if whole.roles is not None:
+            return file_tour(whole, tuple(sets), stand.kinematics(), start)
+    return plan_tour(sets, stand.kinematics(), start)
 
 
 def capture_sets(ctx: Context, step: Step, sets: dict[str, PoseSet]) -> None:
@@ -331,8 +347,7 @@ def capture_sets(ctx: Context, step: Step, sets: dict[str, PoseSet]) -> None:
     }
     ctx.results["pose_sets"] = info
     step.record["data"].update(info[next(iter(info))], pose_sets=info)
-    stand = ctx.need_stand()
-    capture_tour(ctx, step, plan_tour(sets, stand.kinematics(), stand.read_pose()))
+    capture_tour(ctx, step, plan(ctx, sets))
 
 
 def capture(ctx: Context) -> None:

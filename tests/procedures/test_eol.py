@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 import procedures
+from calib import tour
 from calib.frames import wrap_deg
 from calib.model import ProbeCoefficients
 from rig.captures import read_captures
@@ -17,6 +18,7 @@ from rig.config import ProbeFaults, StandFaults, StationConfig
 from rig.errors import BadInput
 from rig.records import RecordStore
 from rig.runner import RunOptions
+from rig.stand.map import RS3, kinematics
 from rig.station import open_station
 
 
@@ -83,30 +85,43 @@ def test_eol_passes_and_the_coefficients_are_in_the_eeprom(tmp_path, interface):
     # the record: steps in order, captures of both pose sets (one tour), a report
     steps = result.record["steps"]
     assert [s["name"] for s in steps] == ["identify", "capture", "fit", "verify", "write"]
-    assert len(read_captures(result.run_dir / "captures.csv")) == 24
-    assert len(read_captures(result.run_dir / "validation.csv")) == 16
-    tour = steps[1]["data"]["tour"]
-    assert len(tour) == 40 and steps[1]["data"]["roles"] == {"calibration": 24, "validation": 16}
-    roles = [role for role, _ in tour]
-    assert roles != sorted(roles)  # interleaved for the shortest tour, not set after set
+    sets = config.calibration
+    calibration = procedures.posesets.load_pose_set(sets.calibration_poses, "calibration")
+    validation = procedures.posesets.load_pose_set(sets.validation_poses, "validation")
+    n_cal, n_val = len(calibration), len(validation)
+    assert len(read_captures(result.run_dir / "captures.csv")) == n_cal
+    assert len(read_captures(result.run_dir / "validation.csv")) == n_val
+    tour_taken = steps[1]["data"]["tour"]
+    assert len(tour_taken) == n_cal + n_val
+    assert steps[1]["data"]["roles"] == {"calibration": n_cal, "validation": n_val}
+    roles = [role for role, _ in tour_taken]
+    assert roles != sorted(roles)  # interleaved for a short tour, not set after set
     assert steps[3]["data"]["captures"] == str(result.run_dir / "validation.csv")
     assert "timing_s" not in steps[3]  # verify judged what the tour took: no stand time
     assert "PASS" in (result.run_dir / "report.html").read_text()
     if keep_samples:
         lines = (result.run_dir / "samples.csv").read_text().splitlines()
-        assert len(lines) == 1 + 24 * config.capture.samples_per_pose
+        assert len(lines) == 1 + n_cal * config.capture.samples_per_pose
         lines = (result.run_dir / "validation-samples.csv").read_text().splitlines()
-        assert len(lines) == 1 + 16 * config.capture.validation_samples_per_pose
+        assert len(lines) == 1 + n_val * config.capture.validation_samples_per_pose
     # where the stand time went: every second of the cycle is in one share
-    assert summary["cycle_time_s"] > 60  # stand time as on hardware, not the wall time
     timing = result.record["timing_s"]
     assert set(timing) >= {"moves", "in_position", "sampling", "host"}
     assert sum(timing.values()) == pytest.approx(summary["cycle_time_s"], abs=0.01)
+    # stand time as on hardware, not the wall time: never below the kinematic bound of the
+    # poses in the order visited, which no order beats
+    rate = config.probe.sample_rate_hz
+    dwell = (n_cal * config.capture.samples_per_pose
+             + n_val * config.capture.validation_samples_per_pose) / rate
+    poses = np.vstack([calibration.as_array(), validation.as_array()])
+    best = tour.best_order(poses, kinematics(RS3)).moves_s + dwell
     bound = summary["kinematic_bound_s"]
-    assert bound < summary["cycle_time_s"] - timing.get("homing", 0) < 1.1 * bound
-    assert summary["stand_moves"] == 40 and 0 < summary["modbus_requests_per_move"] < 30
+    assert best <= bound + 1e-6
+    assert bound <= summary["cycle_time_s"] - timing.get("homing", 0) < 1.1 * bound
+    assert summary["stand_moves"] == n_cal + n_val
+    assert 0 < summary["modbus_requests_per_move"] < 30
     progress = [e for e in events if e.kind == "progress" and e.data["step"] == "capture"]
-    assert progress[-1].data["k"] == progress[-1].data["n"] == 40
+    assert progress[-1].data["k"] == progress[-1].data["n"] == n_cal + n_val
     assert {e.data["role"] for e in progress} == {"calibration", "validation"}
     (row,) = RecordStore(tmp_path).list(serial="PR-000123")
     assert row.status == "pass" and row.coefficients_crc == active.crc
@@ -153,7 +168,8 @@ def test_abort_mid_capture_stops_the_stand_and_keeps_the_captures(tmp_path):
         def abort_during_the_sixth_move(event):
             if _captured(event, 5):
                 sixth.append((event.data["role"], event.data["pose"]))
-                clock.at(clock.now() + 1.0, cancel.set)  # 1 s of stand time into the move
+                # early in the move (the default set's moves take 1–4 s): far from its pose
+                clock.at(clock.now() + 0.25, cancel.set)
 
         result = procedures.execute(
             RunOptions("eol"), config, station=station, cancel=cancel,
@@ -168,7 +184,8 @@ def test_abort_mid_capture_stops_the_stand_and_keeps_the_captures(tmp_path):
     # stopped for good (only the dying ringing moves it), and short of the sixth pose
     assert _pose_distance_deg(later, rest) < 0.01
     role, pid = sixth[-1]  # the pose after the fifth: the one the stand was moving to
-    target = dict(procedures.posesets.load_pose_set(role))[pid]
+    target = dict(procedures.posesets.load_pose_set(config.calibration.calibration_poses,
+                                                    role))[pid]
     assert _pose_distance_deg(rest, target) > 0.1
     assert (result.status, result.exit_code) == ("aborted", 4)
     on_disk = json.loads((result.run_dir / "run.json").read_text())

@@ -12,6 +12,7 @@ import warnings
 import pytest
 from starlette.exceptions import StarletteDeprecationWarning
 
+from procedures.posesets import load_pose_set
 from rig.config import DaemonConfig, StandFaults, StationConfig
 from rig.daemon import StationService, create_app
 from rig.daemon.service import Seen
@@ -123,7 +124,10 @@ def test_an_eol_started_through_the_api_streams_to_its_end_and_files_its_record(
     progress = [d["data"] for k, d in runner_events if k == "progress"]
     capture = [p for p in progress if p["step"] == "capture"]
     assert [p["k"] for p in capture] == sorted(p["k"] for p in capture)
-    assert capture[-1]["k"] == capture[-1]["n"] == 40  # one tour: 24 calibration, 16 validation
+    sets = StationConfig().calibration
+    n = sum(len(load_pose_set(name, role)) for name, role in (
+        (sets.calibration_poses, "calibration"), (sets.validation_poses, "validation")))
+    assert capture[-1]["k"] == capture[-1]["n"] == n  # one tour: both roles
     assert all(p["eta_wall_s"] is not None for p in capture[1:])
     ended = runner_events[-1][1]["data"]
     assert ended["status"] == "pass" and ended["summary"]["coefficients_written"] is True
