@@ -5,7 +5,6 @@ import json
 import subprocess
 import sys
 
-from procedures.posesets import load_pose_set
 from rig import report
 
 RIG = [sys.executable, "-m", "rig"]
