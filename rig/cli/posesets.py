@@ -75,6 +75,7 @@ class _Station:
     limits: design.Limits
     sample_rate_hz: float
     samples_per_pose: int
+    validation_samples_per_pose: int
 
 
 def _station(
@@ -108,8 +109,10 @@ def _station(
         dip_deg=lim.dip_deg,
         azimuth_max_inclination_deg=lim.azimuth_max_inclination_deg,
     )
+    capture = config.capture
     return _Station(
-        kin, noise, limits, float(config.probe.sample_rate_hz), config.capture.samples_per_pose
+        kin, noise, limits, float(config.probe.sample_rate_hz), capture.samples_per_pose,
+        capture.validation_samples_per_pose,
     )
 
 
@@ -350,7 +353,9 @@ def show_command(
         help="Samples per calibration pose (default: the file's, else capture.samples_per_pose).",
     ),
     validation_samples: int = typer.Option(
-        None, "--validation-samples", min=1, help="Samples per validation pose (same defaults)."
+        None, "--validation-samples", min=1,
+        help="Samples per validation pose (default: the file's, else "
+        "capture.validation_samples_per_pose).",
     ),
     station: Path = STATION_OPTION,
     speed: float = SPEED_OPTION,
@@ -401,7 +406,7 @@ def show_command(
             raise BadInput(f"{first.source}: no calibration poses (use --as calibration)")
         sampling = design.Sampling(
             samples or designed.get("calibration", st.samples_per_pose),
-            validation_samples or designed.get("validation", st.samples_per_pose),
+            validation_samples or designed.get("validation", st.validation_samples_per_pose),
             first.sample_rate_hz or st.sample_rate_hz,
         )
         result = design.assess(p, tuple(roles), st.kin, sampling, st.noise, limits=st.limits)

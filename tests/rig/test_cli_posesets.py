@@ -10,6 +10,7 @@ from typer.testing import CliRunner
 from calib import tour
 from procedures.posesets import load_pose_set
 from rig.cli import app
+from rig.config import StationConfig
 from rig.stand.map import RS3, kinematics
 
 runner = CliRunner()
@@ -71,11 +72,13 @@ def test_show_a_calibration_set_with_a_separate_validation_set(tmp_path):
     assert r.exit_code == 0, r.output
     doc = json.loads(r.stdout)
     assert doc["counts"] == {"calibration": 16, "validation": 4}
-    assert doc["samples"]["calibration"] == 20 and doc["samples"]["validation"] == 100
+    validation_samples = StationConfig().capture.validation_samples_per_pose
+    assert doc["samples"]["calibration"] == 20
+    assert doc["samples"]["validation"] == validation_samples  # capture's, as the file has none
     p = np.array(
         [[x["azimuth_deg"], x["inclination_deg"], x["toolface_deg"]] for x in doc["poses"]]
     )
-    dwell = [0.2] * 16 + [1.0] * 4
+    dwell = [0.2] * 16 + [validation_samples / 100] * 4
     assert doc["tour"]["total_s"] == pytest.approx(
         tour.tour_time(p, kinematics(RS3), dwell).total_s
     )
