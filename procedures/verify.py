@@ -1,10 +1,12 @@
-"""Verify: capture the validation pose set (or take saved validation captures) and check
-the new coefficients on it, applied on the host, against the stand's read-back corrected
-by the coefficients' own stand offsets and against the limits, each error with its
-expanded uncertainty (k = 2: the fit's covariance, the validation captures' noise, the
-stand's repeatability) and decided by ``[limits] decision`` (calib.qc, calib.uncertainty).
-The verdict decides whether anything may be written to the probe. Also measured: the
-probability that the calibrated probe exceeds each limit anywhere in orientation space."""
+"""Verify: check the new coefficients, applied on the host, on the validation captures —
+those this run took in its tour (an EOL), or saved ones of the run it came from
+(``--offline``), or else captured now (a rerun on the stand) — against the stand's
+read-back corrected by the coefficients' own stand offsets and against the limits, each
+error with its expanded uncertainty (k = 2: the fit's covariance, the validation
+captures' noise, the stand's repeatability) and decided by ``[limits] decision``
+(calib.qc, calib.uncertainty). The verdict decides whether anything may be written to
+the probe. Also measured: the probability that the calibrated probe exceeds each limit
+anywhere in orientation space."""
 
 from __future__ import annotations
 
@@ -14,8 +16,8 @@ import json
 
 from calib import qc
 from calib.model import ProbeCoefficients
-from procedures.capture import capture_pose_set, check_travel
-from procedures.posesets import load_pose_set
+from procedures.capture import capture_sets, pose_sets
+from procedures.tour import VALIDATION
 from rig.captures import read_captures
 from rig.errors import BadInput
 from rig.runner import Context, Limit
@@ -46,14 +48,17 @@ def run_coefficients(ctx: Context) -> ProbeCoefficients:
 def verify(ctx: Context) -> None:
     coefficients = run_coefficients(ctx)
     limits = qc.Limits(**dataclasses.asdict(ctx.config.limits))
-    if not ctx.options.offline:
-        pose_set = load_pose_set(ctx.config.calibration.validation_poses, "validation")
-        check_travel(ctx, pose_set)
+    captured = ctx.results.get("validation_captured")
+    on_stand = captured is None and not ctx.options.offline
+    sets = pose_sets(ctx, VALIDATION) if on_stand else {}
     with ctx.step("verify") as step:
-        if ctx.options.offline:
+        if captured is not None:
+            source = captured
+            step.record["data"].update(ctx.results["pose_sets"][VALIDATION])
+        elif ctx.options.offline:
             source = ctx.artifact(VALIDATION_FILE)
         else:
-            capture_pose_set(ctx, step, pose_set, VALIDATION_FILE, "validation-samples.csv")
+            capture_sets(ctx, step, sets)
             source = ctx.files.path(VALIDATION_FILE)
         caps = read_captures(source)
         result = qc.check(

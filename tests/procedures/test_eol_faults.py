@@ -11,10 +11,19 @@ import pytest
 import procedures
 from calib import bench, frames, qc
 from calib.model import ProbeCoefficients
+from procedures.posesets import load_pose_set
 from rig.captures import read_captures
 from rig.config import SimStandConfig, StandFaults, StationConfig
 from rig.runner import RunOptions
 from rig.station import open_station
+
+# the EOL's one tour from home: the default set's file order, calibration and validation
+# poses interleaved; the stand counts its moves from power-up (homing is not a move)
+TOUR = [pid for pid, _ in load_pose_set("default").poses]
+
+
+def move_of(pid: str) -> int:
+    return TOUR.index(pid) + 1
 
 
 def _config(tmp_path, interface="can", faults=None, **stand):
@@ -64,14 +73,15 @@ def _accuracy(result, truth) -> tuple[float, float]:
 @pytest.mark.parametrize("interface", ["can", "serial"])
 def test_one_off_faults_are_recaptured_and_the_probe_passes(tmp_path, interface):
     # the stand reads pose C05 back 0.3° off in inclination, once; on CAN also a
-    # magnetic disturbance at C03 (steel passing by); calibration pose k is move k
-    disturbed = (3,) if interface == "can" else ()
+    # magnetic disturbance at C03 (steel passing by)
+    disturbed = (move_of("C03"),) if interface == "can" else ()
     faults = StandFaults(
-        readback_error_on_move=5, readback_error_deg=0.3,
+        readback_error_on_move=move_of("C05"), readback_error_deg=0.3,
         disturbance_on_moves=disturbed, disturbance_east_ut=1.0,
     )
     result, truth, _, after = _eol(_config(tmp_path, interface, faults))
     assert result.status == "pass", result.record["steps"]
+    assert [pid for _, pid in _step(result, "capture")["data"]["tour"]] == TOUR
     fit = _step(result, "fit")
     (first,) = fit["data"]["attempts"]
     named = ["C03", "C05"] if disturbed else ["C05"]
@@ -92,10 +102,11 @@ def test_one_off_faults_are_recaptured_and_the_probe_passes(tmp_path, interface)
 
 
 def test_a_probe_that_turns_in_its_seat_fails_the_fit_and_nothing_is_written(tmp_path):
-    faults = StandFaults(slip_on_move=6, slip_x_deg=0.15, slip_y_deg=-0.1)
+    faults = StandFaults(slip_on_move=move_of("C06"), slip_x_deg=0.15, slip_y_deg=-0.1)
     result, _, before, after = _eol(_config(tmp_path, "serial", faults))
     assert (result.status, result.exit_code) == ("fail", 1)
     assert [s["name"] for s in result.record["steps"]] == ["identify", "capture", "fit"]
+    assert [pid for _, pid in _step(result, "capture")["data"]["tour"]] == TOUR
     fit = _step(result, "fit")
     (reason,) = fit["data"]["failures"]
     assert "the probe turned 0.1" in reason and "between poses C05 and C06" in reason
@@ -127,8 +138,11 @@ def test_the_stand_s_zero_offsets_are_estimated_and_the_probe_passes(tmp_path):
 
 
 def test_a_disturbance_that_stays_fails_the_fit_naming_the_pose(tmp_path):
-    # at the pose's place on every visit (the recaptures are moves 11 and 12)
-    faults = StandFaults(disturbance_on_moves=(3, 11, 12), disturbance_east_ut=1.0)
+    # at the pose's place on every visit (the recaptures come after the tour)
+    n = len(TOUR)
+    faults = StandFaults(
+        disturbance_on_moves=(move_of("C03"), n + 1, n + 2), disturbance_east_ut=1.0
+    )
     result, _, before, after = _eol(_config(tmp_path, "can", faults))
     assert (result.status, result.exit_code) == ("fail", 1)
     fit = _step(result, "fit")

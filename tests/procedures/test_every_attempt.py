@@ -5,7 +5,6 @@ import json
 import subprocess
 import sys
 
-from procedures.posesets import load_pose_set
 from rig import report
 
 RIG = [sys.executable, "-m", "rig"]
@@ -43,13 +42,27 @@ def test_a_refusal_before_any_run_is_a_json_answer_too(tmp_path):
     assert "give --run RUN_ID" in doc["error"]
 
 
-def test_a_verify_that_errors_mid_capture_still_gets_its_report(tmp_path):
-    # the emergency stop during verify's sixth move (the repro: move 30 with 24
-    # calibration poses), after the default calibration poses (and any retries)
-    moves = len(load_pose_set("default", "calibration")) + 6
+def test_a_bad_station_config_is_a_json_answer_too(tmp_path):
     station = tmp_path / "station.toml"
-    station.write_text(f"[sim.stand.faults]\nestop_on_move = {moves}\n")
+    station.write_text("[stand]\ntimeout_s = nan\n")
     out = rig("eol", "--sim", "--station", str(station), "--json", cwd=tmp_path)
+    assert out.returncode == 2
+    doc = json.loads(out.stdout)
+    assert doc["run_id"] is None and "stand.timeout_s: expected a finite number" in doc["error"]
+
+
+def test_a_verify_that_errors_mid_capture_still_gets_its_report(tmp_path):
+    # the repro was an emergency stop at move 30 of an EOL, in verify's capture;
+    # an EOL now takes its validation poses in its one tour, so a verify captures only
+    # when rerun on the stand: its sixth move meets the emergency stop
+    station = tmp_path / "station.toml"
+    station.write_text("[sim]\ntime_scale = 0\n")
+    eol = json.loads(rig("eol", "--sim", "--station", str(station), "--json",
+                         cwd=tmp_path).stdout)
+    assert eol["verdict"] == "pass", eol
+    station.write_text("[sim]\ntime_scale = 0\n[sim.stand.faults]\nestop_on_move = 6\n")
+    out = rig("run", "verify", "--run", eol["run_id"], "--sim", "--station", str(station),
+              "--json", cwd=tmp_path)
     doc = json.loads(out.stdout)
     assert doc["verdict"] == "error", out.stderr
     record = json.loads((tmp_path / doc["run_dir"] / "run.json").read_text())
