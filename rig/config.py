@@ -65,6 +65,8 @@ class StandConfig:
     timeout_s: float = field(default=1.0, metadata=_range(0.01, 60))  # per request, wall time
     retries: int = field(default=3, metadata=_range(0, 20))  # for transient faults only
     retry_backoff_s: float = field(default=0.05, metadata=_range(0, 10))
+    # more failed requests than this fraction of the last 50 ends the run: a limping stand
+    max_error_rate: float = field(default=0.2, metadata=_range(0, 1))
     poll_interval_s: float = field(default=0.05, metadata=_range(0.001, 5))  # clock time
     # a move may take its trapezoid time + 10 % + INPOS_TIME + this (clock time)
     settle_timeout_s: float = field(default=3.0, metadata=_range(0, 600))
@@ -101,14 +103,30 @@ class ProbeConfig:
     serial: SerialConfig = field(default_factory=SerialConfig)
 
 
+def _window_samples(value: int, path: str, where: str) -> None:
+    if value < 4:
+        raise ConfigError(
+            where, path, f"{value} samples can never pass: stillness is judged from the two "
+            "halves of the window, so it takes at least 4 (2 per half)"
+        )
+
+
+_SAMPLES = {**_range(1, 100_000), "check": _window_samples}
+
+
 @dataclass(frozen=True)
 class CaptureConfig:
     """How each pose is captured."""
 
-    samples_per_pose: int = field(default=100, metadata=_range(2, 100_000))
+    samples_per_pose: int = field(default=50, metadata=_SAMPLES)  # a calibration pose
+    validation_samples_per_pose: int = field(default=20, metadata=_SAMPLES)
     settle_window_samples: int = field(default=20, metadata=_range(3, 10_000))
     settle_max_s: float = field(default=5.0, metadata=_range(0, 600))
     retries_per_pose: int = field(default=1, metadata=_range(0, 10))
+    # a window may miss this fraction of its samples (a missing sample biases nothing)
+    max_drop_fraction: float = field(default=0.05, metadata=_range(0, 0.5))
+    # stand time a whole run may take before it ends as an error (0: no limit)
+    run_budget_s: float = field(default=900.0, metadata=_range(0, 86_400))
     keep_samples: bool = False  # also keep every raw sample (samples.csv beside the captures)
 
 
@@ -124,14 +142,24 @@ class LimitsConfig:
     gravity_g: float = field(default=0.005, metadata=_range(0, 1))  # | |G| − 1 g |
     field_fraction: float = field(default=0.01, metadata=_range(0, 1))  # | |B| − F | / F
     dip_deg: float = field(default=0.5, metadata=_range(0, 90))  # against the reference dip
+    # "simple": |error| ≤ limit; "guarded": |error| + U ≤ limit (U expanded, k = 2)
+    decision: Literal["simple", "guarded"] = "simple"
+    # the fit step's limits on the stand's zero offsets the fit estimates
+    stand_azimuth_zero_deg: float = field(default=1.0, metadata=_range(0, 180))
+    stand_inclination_zero_deg: float = field(default=0.25, metadata=_range(0, 90))
 
 
 @dataclass(frozen=True)
 class FieldConfig:
-    """The local Earth field at the station; unknown values are estimated by the fit."""
+    """The local Earth field at the station. The dip is always estimated by the fit; a
+    dip or total field given here is a check of the fit, with these tolerances."""
 
     dip_deg: float | None = field(default=None, metadata=_range(-90, 90))
     total_field_ut: float | None = field(default=None, metadata=_range(1, 200))
+    dip_tolerance_deg: float = field(default=0.25, metadata=_range(0, 90))
+    # the total field the probe shows through its nominal sensitivity (0x2100) against
+    # total_field_ut, as a fraction: the probe type's sensitivity spread
+    total_field_tolerance_fraction: float = field(default=0.10, metadata=_range(0, 1))
 
 
 @dataclass(frozen=True)
@@ -141,6 +169,13 @@ class CalibrationConfig:
     # the poses of that role
     calibration_poses: str = "default"
     validation_poses: str = "default"
+    # each consistency test of the fit (a pose, a change point, the χ² of the whole fit)
+    # fires on clean captures with this probability
+    false_alarm_probability: float = field(default=1e-4, metadata=_range(1e-12, 0.1))
+    # 1σ of each stand axis' true angle about its read-back, per move (the noise model)
+    stand_repeatability_deg: float = field(default=0.003, metadata=_range(0, 1))
+    # times the EOL recaptures the poses the fit names inconsistent and fits again
+    recaptures: int = field(default=2, metadata=_range(0, 10))
 
 
 def _check_locale(value: str, path: str, where: str) -> None:
@@ -276,6 +311,24 @@ class StandFaults:
     alarm_on_move: int = field(default=1, metadata=_range(1, 10**6))
     estop_on_move: int = field(default=0, metadata=_range(0, 10**6))  # 0: never
     at_fraction: float = field(default=0.5, metadata=_range(0, 1))  # of that move's duration
+    # during move number readback_error_on_move (until the next), this axis' encoder reads
+    # readback_error_deg more than the axis truly is: ACTUAL is the target, the probe is
+    # not there (0: never)
+    readback_error_on_move: int = field(default=0, metadata=_range(0, 10**6))
+    readback_error_axis: _AXIS = "inclination"
+    readback_error_deg: float = field(default=0.0, metadata=_range(-180, 180))
+    # at the start of move number slip_on_move the probe turns in its seat by this rotation
+    # vector (probe frame, degrees) and stays turned (0: never)
+    slip_on_move: int = field(default=0, metadata=_range(0, 10**6))
+    slip_x_deg: float = field(default=0.0, metadata=_range(-10, 10))
+    slip_y_deg: float = field(default=0.0, metadata=_range(-10, 10))
+    slip_z_deg: float = field(default=0.0, metadata=_range(-10, 10))
+    # during these moves (from each one's start to the next move) an extra magnetic field
+    # (world frame: north, east, down, µT) is at the stand: steel or a current near it
+    disturbance_on_moves: tuple[int, ...] = field(default=(), metadata=_range(1, 10**6))
+    disturbance_north_ut: float = field(default=0.0, metadata=_range(-100, 100))
+    disturbance_east_ut: float = field(default=0.0, metadata=_range(-100, 100))
+    disturbance_down_ut: float = field(default=0.0, metadata=_range(-100, 100))
 
 
 @dataclass(frozen=True)
@@ -290,6 +343,10 @@ class SimStandConfig:
     mount_tilt_x_deg: float = field(default=0.0, metadata=_range(-10, 10))
     mount_tilt_y_deg: float = field(default=0.0, metadata=_range(-10, 10))
     mount_tilt_z_deg: float = field(default=0.0, metadata=_range(-10, 10))
+    # the stand's zero offsets: the magnetic azimuth (and the true inclination) the probe
+    # has when the stand reads 0; ACTUAL never shows them, the probe feels them
+    azimuth_zero_deg: float = field(default=0.0, metadata=_range(-180, 180))
+    inclination_zero_deg: float = field(default=0.0, metadata=_range(-10, 10))
     # power-up positions and repeatability errors; None: fresh
     seed: int | None = field(default=None, metadata=_range(0, 2**63 - 1))
     # clock time a request takes, wire and stand (charged on the in-process virtual clock)
@@ -425,7 +482,8 @@ def _value(hint: Any, value: Any, path: str, where: str, meta: Mapping[str, Any]
     if dataclasses.is_dataclass(hint):
         return _build(hint, value, path, where)
     if origin is tuple and args[1:] == (...,):
-        if not isinstance(value, list):
+        # a TOML array, or the tuple a validated section already holds (revalidated)
+        if not isinstance(value, list | tuple):
             raise ConfigError(where, path, f"expected an array, got {_kind(value)}")
         return tuple(_value(args[0], v, f"{path}[{i}]", where, meta) for i, v in enumerate(value))
     if origin is dict:
