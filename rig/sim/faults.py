@@ -326,8 +326,9 @@ class Campaign:
 
     def _check_files(self, where: str, run_dir: Path, killed: bool) -> None:
         record = json.loads((run_dir / "run.json").read_text())
-        steps = {st["name"]: st for st in record["steps"]}
-        for name, step in (("captures.csv", "capture"), ("validation.csv", "verify")):
+        capture = next((st for st in record["steps"] if st["name"] == "capture"), {})
+        planned = (capture.get("data") or {}).get("pose_sets") or {}
+        for name, role in (("captures.csv", "calibration"), ("validation.csv", "validation")):
             path = run_dir / name
             if not path.exists():
                 continue
@@ -340,10 +341,10 @@ class Campaign:
                 except CapturesError as exc:
                     self.violations.append(f"{where}: {name} does not parse: {exc}")
                     continue
-            st = steps.get(step) or {}
-            planned = (st.get("data") or {}).get("poses_planned")
-            if st.get("status") in ("pass", "fail") and planned and rows != planned:
-                self.violations.append(f"{where}: {name} has {rows} of {planned} poses")
+            n = (planned.get(role) or {}).get("poses_planned")
+            if capture.get("status") in ("pass", "fail") and n and rows != n:
+                self.violations.append(f"{where}: {name} has {rows} of {n} poses")
+            self.tally["captures files checked"] += 1
         if not killed and not (run_dir / "report.html").exists():
             self.violations.append(f"{where}: no report")
 
