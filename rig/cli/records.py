@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
-import signal
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
@@ -52,10 +51,6 @@ def sync(
     budget_s: float = typer.Option(
         None, "--budget", min=1.0, help="Stop after this many seconds (default: sync_budget_s)."
     ),
-    background: bool = typer.Option(
-        False, "--background", hidden=True,
-        help="As started after rig eol: quiet, never waits for another sync, ends by itself.",
-    ),
     as_json: bool = JSON_OPTION,
 ) -> None:
     """Push the runs the central store has not acknowledged yet. Exit 0 when nothing is
@@ -66,20 +61,13 @@ def sync(
     from rig.records import sync as records_sync
 
     budget = config.records.sync_budget_s if budget_s is None else budget_s
-    if background:
-        # a watchdog past the budget and every timeout: this process never lingers
-        limit = budget + config.records.connect_timeout_s + 2 * config.records.statement_timeout_s
-        signal.alarm(max(1, round(limit)))
     store = RecordStore.of(config)
     with exits_on_error():
         if every_run:
             Outbox(store.root).requeue_all()
-        if not background:
-            store.sync()  # the index follows the files, so catch_up sees every run
+        store.sync()  # the index follows the files, so catch_up sees every run
         store.catch_up()
-    result = records_sync.sync(config, budget_s=budget, wait=not background)
-    if background:
-        raise typer.Exit(0)
+    result = records_sync.sync(config, budget_s=budget)
     if as_json:
         print_json({"central": settings.shown, **result.to_dict()})
     else:

@@ -274,7 +274,6 @@ def run_payload(
 ) -> dict[str, Any]:
     """One run as ``rig_push_run`` takes it: the record (already checked by
     ``read_run``) flattened into the rows of runs, steps, measurements, coefficients."""
-    record = _clean(record)
     run_id = record["run_id"]
     for name in ("started_at", "ended_at"):
         if record.get(name) is not None and _time(record[name]) is None:
@@ -369,7 +368,7 @@ def _coefficient_row(
         "total_field_ut": _float(ref.get("total_field_ut")),
         "written": written,
         "eeprom_crc": crc if written else None,
-        "document": _clean(doc),
+        "document": doc,
     }
 
 
@@ -400,15 +399,28 @@ def push(conn: psycopg.Connection[Any], payloads: Sequence[Mapping[str, Any]]) -
 
 
 def _dumps(value: Any) -> str:
-    return json.dumps(value, allow_nan=False, separators=(",", ":"))
+    """JSON PostgreSQL's jsonb accepts. Most runs are already (one pass, in C); a run with
+    a NaN, a NUL or a lone surrogate somewhere is cleaned first."""
+    try:
+        text = json.dumps(value, allow_nan=False, ensure_ascii=False, separators=(",", ":"))
+        text.encode("utf-8")  # a lone surrogate cannot be sent
+    except (ValueError, UnicodeEncodeError):
+        text = ""
+    if not text or "\\u0000" in text:
+        text = json.dumps(_clean(value), allow_nan=False, ensure_ascii=False,
+                          separators=(",", ":"))  # fmt: skip
+    return text
 
 
 def _clean(value: Any) -> Any:
     """JSON PostgreSQL accepts: no NUL or lone surrogates in text (jsonb refuses them), no
     NaN or infinity (JSON has none: null)."""
     if isinstance(value, str):
-        if "\x00" in value or any("\ud800" <= c <= "\udfff" for c in value):
-            value = value.replace("\x00", "\ufffd").encode("utf-8", "replace").decode("utf-8")
+        value = value.replace("\x00", "\ufffd")
+        try:
+            value.encode("utf-8")
+        except UnicodeEncodeError:
+            value = value.encode("utf-8", "replace").decode("utf-8")
         return value
     if isinstance(value, float):
         return value if math.isfinite(value) else None

@@ -14,9 +14,11 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import shutil
 import sqlite3
 import subprocess
 import sys
+import threading
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -65,21 +67,29 @@ class Outbox:
     def __init__(self, root: Path) -> None:
         self.root = Path(root)
         self.path = self.root / "outbox.db"
+        self._local = threading.local()  # a connection per thread, kept open
 
     @contextlib.contextmanager
     def _db(self) -> Iterator[sqlite3.Connection]:
-        self.root.mkdir(parents=True, exist_ok=True)
-        # short local writes only: a sync never holds the write lock across the network
-        con = sqlite3.connect(self.path, timeout=10)
-        try:
+        # short local writes only: a sync never holds the write lock across the network.
+        # The connection stays open: closing the last one checkpoints the WAL (an fsync),
+        # which an enqueue at every save of a run must not pay.
+        con = getattr(self._local, "con", None)
+        if con is None:
+            self.root.mkdir(parents=True, exist_ok=True)
+            con = sqlite3.connect(self.path, timeout=10)
             con.execute("PRAGMA journal_mode=WAL")  # readers never wait for the writer
             con.execute("PRAGMA synchronous=NORMAL")  # a lost entry is found by catch_up
             for statement in _SCHEMA:
                 con.execute(statement)
+            con.commit()
+            self._local.con = con
+        try:
             yield con
             con.commit()
-        finally:
-            con.close()
+        except BaseException:
+            con.rollback()
+            raise
 
     def enqueue(self, run_id: str, path: str, revision: int) -> None:
         with self._db() as con:
@@ -185,12 +195,14 @@ class Outbox:
 
 
 def spawn_background_sync(config: StationConfig, station_file: Path | None) -> bool:
-    """After `rig eol`/`rig run`: start ``rig records sync --background`` detached (its own
-    session, no terminal, output in nobody's way) and return at once. False if it could
-    not be started — the backlog then waits for the next sync."""
+    """After `rig eol`/`rig run`: start ``python -m rig.records.sync`` detached (its own
+    session, no terminal, output in nobody's way; it loads less than `rig` does) at the
+    lowest CPU priority, so the next calibration never waits for it, and return at once.
+    False if it could not be started — the backlog then waits for the next sync."""
     if not config.records.central:
         return False
-    args = [sys.executable, "-m", "rig", "records", "sync", "--background"]
+    nice = [found, "-n", "19"] if (found := shutil.which("nice")) else []
+    args = [*nice, sys.executable, "-m", "rig.records.sync"]
     if station_file is not None:
         args += ["--station", str(Path(station_file).resolve())]
     try:

@@ -162,15 +162,13 @@ def _get(
 
 
 def _check_depth(doc: Any) -> None:
-    stack = [(doc, 1)]
+    stack = [(doc, 1)] if isinstance(doc, dict | list) else []
     while stack:
         value, depth = stack.pop()
         if depth > MAX_DEPTH:
             raise _Wrong(f"nested more than {MAX_DEPTH} levels deep")
-        if isinstance(value, dict):
-            stack.extend((v, depth + 1) for v in value.values())
-        elif isinstance(value, list):
-            stack.extend((v, depth + 1) for v in value)
+        children = value.values() if isinstance(value, dict) else value
+        stack.extend((v, depth + 1) for v in children if isinstance(v, dict | list))
 
 
 def _is_int(value: Any) -> bool:

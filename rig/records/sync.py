@@ -2,8 +2,9 @@
 
 Who syncs: `rig serve` in a background thread (``BackgroundSync``: woken when a step or a
 run ends, every ``sync_interval_s`` otherwise, backing off while the store is down);
-`rig eol` and `rig run` start a detached ``rig records sync --background`` process once
-their run is recorded and exit without waiting for it (``outbox.spawn_background_sync``);
+`rig eol` and `rig run` start a detached ``python -m rig.records.sync`` (``background``)
+once their run is recorded and exit without waiting for it
+(``outbox.spawn_background_sync``);
 `rig records sync` by hand. One sync at a time per records directory (a lock file), each
 bounded by ``sync_budget_s``; every network wait is bounded by libpq's connect timeout and
 the server's statement timeout, and a down, slow or refusing store leaves the backlog
@@ -18,6 +19,8 @@ import fcntl
 import json
 import logging
 import os
+import signal
+import sys
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -280,3 +283,28 @@ class BackgroundSync:
                 self.last = SyncResult(error="internal error (see the log)")
             failed = self.last.error is not None
             wait_s = min(max(wait_s, interval / 2) * 2, 10 * interval) if failed else interval
+
+
+def background(argv: list[str]) -> int:
+    """``python -m rig.records.sync [--station FILE]``: the sync `rig eol` and `rig run`
+    leave behind them. Quiet (what happened is in the outbox: `rig records status`), never
+    waits for another sync, and ends by itself: a watchdog past the budget and every
+    timeout ends even a sync stuck on the network."""
+    from rig import config as station_config
+
+    station = Path(argv[1]) if len(argv) == 2 and argv[0] == "--station" else None
+    try:
+        config = station_config.load(station)
+    except RigError as exc:
+        log.warning("records sync: %s", exc)
+        return exc.exit_code
+    r = config.records
+    signal.alarm(max(1, round(r.sync_budget_s + r.connect_timeout_s + 2 * r.statement_timeout_s)))
+    store = RecordStore.of(config)
+    store.catch_up()
+    result = sync(config, wait=False)
+    return result.error_exit_code if result.error else 0
+
+
+if __name__ == "__main__":
+    sys.exit(background(sys.argv[1:]))

@@ -149,6 +149,28 @@ def test_a_changed_run_replaces_its_rows_and_an_older_revision_never_wins(tmp_pa
         assert conn.execute("SELECT status FROM runs").fetchall() == [("interrupted",)]
 
 
+def test_text_and_numbers_jsonb_refuses_are_cleaned_not_fatal(tmp_path, pg_url):
+    config = station(tmp_path, "EOL-1", pg_url)
+    migrated(config)
+    store = RecordStore.of(config)
+    run_id, _ = make_runs(store, 2)
+    path = store.find(run_id) / "run.json"
+    text = path.read_text().replace('"line-operator"', '"op\\u0000\\ud800"')
+    record = json.loads(text)
+    record["steps"][3]["data"]["poses"][0]["inc_err_deg"] = float("nan")
+    record["steps"][2]["measurements"][0]["name"] = "rms\x00"
+    path.write_text(json.dumps(record))  # NaN, NUL and a lone surrogate, as a file may hold
+    store.sync()
+    result = sync(config)
+    assert (result.error, result.failed, result.inserted) == (None, [], 2)
+    with psycopg.connect(pg_url) as conn:
+        operator, nan, name = conn.execute(
+            "SELECT operator, record->'steps'->3->'data'->'poses'->0->'inc_err_deg',"
+            " (SELECT name FROM measurements m WHERE m.run_id = r.run_id AND step = 'fit'"
+            "  AND position = 0) FROM runs r WHERE run_id = %s", (run_id,)).fetchone()
+    assert operator == "op\ufffd?" and nan is None and name == "rms\ufffd"
+
+
 # ------------------------------------------------------------------ the server killed
 
 
