@@ -184,13 +184,13 @@ class OperatorConfig:
 
 
 def _central_url(value: str, path: str, where: str) -> None:
-    from rig.records.central import check_url  # psycopg is imported only when it is needed
+    from rig.records.url import check_url_shape  # libpq checks it whole where it is used
 
-    check_url(value, path, where)
+    check_url_shape(value, path, where)
 
 
 def _mask_url(value: str) -> str:
-    from rig.records.central import mask_url
+    from rig.records.url import mask_url
 
     return mask_url(value)
 
@@ -210,6 +210,8 @@ class RecordsConfig:
     sync_interval_s: float = field(default=30.0, metadata=_range(1, 86400))  # rig serve, retry
     sync_budget_s: float = field(default=300.0, metadata=_range(1, 86400))  # one sync at most
     batch_runs: int = field(default=50, metadata=_range(1, 1000))  # runs per transaction
+    # where ``central`` came from, for the errors libpq finds in it
+    central_from: str = field(default="", metadata={"internal": True})
 
 
 DATABASE_URL_ENV = "RIG_DATABASE_URL"
@@ -343,7 +345,8 @@ def with_environment(config: StationConfig, environ: Mapping[str, str]) -> Stati
     if not url:
         return config
     _central_url(url, "records.central", DATABASE_URL_ENV)
-    return dataclasses.replace(config, records=dataclasses.replace(config.records, central=url))
+    records = dataclasses.replace(config.records, central=url, central_from=DATABASE_URL_ENV)
+    return dataclasses.replace(config, records=records)
 
 
 def loads(text: str, where: str = "station.toml", base_dir: Path | None = None) -> StationConfig:

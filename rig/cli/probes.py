@@ -8,7 +8,6 @@ from pathlib import Path
 from typing import Any
 
 import typer
-from rich import box
 from rich.table import Table
 
 from rig.cli.common import (
@@ -54,8 +53,9 @@ def show(
     say("[bold]{}[/]  firmware {}  first seen {}  last seen {} at {}", serial,
         doc.get("firmware") or "—", doc.get("first_seen_at") or "—",
         doc.get("last_seen_at") or "—", doc.get("last_station") or "—")  # fmt: skip
-    table = Table(title=text("{} runs in {}", len(runs), where), box=box.SIMPLE_HEAD,
-                  pad_edge=False, collapse_padding=True)  # fmt: skip
+    table = Table(title=text("{} runs in {}", len(runs), where), title_justify="left",
+                  box=None, pad_edge=False, padding=(0, 1, 0, 0),
+                  header_style="bold underline")  # fmt: skip
     for name in ("run", "station", "procedure", "verdict"):
         table.add_column(name, no_wrap=True)
     for name in ("INC°", "AZ°", "written CRC"):

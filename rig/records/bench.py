@@ -60,9 +60,6 @@ class DelayProxy:
         self._stop = threading.Event()
         threading.Thread(target=self._accept, daemon=True).start()
 
-    def url(self, dbname: str) -> str:
-        return f"postgresql://rig_admin@/{dbname}?host={self.directory}&port={PORT}"
-
     def _accept(self) -> None:
         while not self._stop.is_set():
             try:
@@ -183,23 +180,49 @@ def _eol(station: Path) -> tuple[float, float, int]:
 
 
 @contextlib.contextmanager
+def _proxy(target: Path, directory: Path, delay_s: float | None) -> Iterator[str]:
+    """A ``DelayProxy`` in a process of its own (its work is not the EOL's CPU time)."""
+    delay = "hung" if delay_s is None else str(delay_s)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "rig.records.bench", "--proxy", str(target), str(directory), delay],
+        stdin=subprocess.PIPE,
+    )
+    socket_file = directory / f".s.PGSQL.{PORT}"
+    deadline = time.monotonic() + 30
+    while not socket_file.exists():
+        if time.monotonic() > deadline or proc.poll() is not None:
+            raise RuntimeError("the proxy did not start")
+        time.sleep(0.02)
+    try:
+        yield f"postgresql://rig_admin@/bench_eol?host={directory}&port={PORT}"
+    finally:
+        proc.stdin.close()  # type: ignore[union-attr]
+        proc.wait(30)
+
+
+def _serve_proxy(target: str, directory: str, delay: str) -> None:
+    proxy = DelayProxy(Path(target), Path(directory), None if delay == "hung" else float(delay))
+    sys.stdin.read()  # until the benchmark closes it
+    proxy.close()
+
+
+@contextlib.contextmanager
 def _conditions(cluster: Cluster, base: Path, latency_s: float) -> Iterator[dict[str, Path]]:
     url = cluster.create_database("bench_eol")
     _migrate(url)
-    slow = DelayProxy(cluster.socket_dir / f".s.PGSQL.{PORT}", base / "slow-proxy", latency_s)
-    hung = DelayProxy(cluster.socket_dir / f".s.PGSQL.{PORT}", base / "hung-proxy", None)
-    try:
+    target = cluster.socket_dir / f".s.PGSQL.{PORT}"
+    with (
+        _proxy(target, base / "slow-proxy", latency_s) as slow_url,
+        _proxy(target, base / "hung-proxy", None) as hung_url,
+    ):
         yield {
             "none": _station_file(base / "none", "EOL-none", None),
             "up": _station_file(base / "up", "EOL-up", url),
             "down": _station_file(base / "down", "EOL-down",
                                   f"postgresql://rig_admin@/x?host={base}/nothing&port={PORT}"),
-            "hung": _station_file(base / "hung", "EOL-hung", hung.url("bench_eol")),
-            "slow": _station_file(base / "slow", "EOL-slow", slow.url("bench_eol")),
+            "hung": _station_file(base / "hung", "EOL-hung", hung_url),
+            "slow": _station_file(base / "slow", "EOL-slow", slow_url),
         }  # fmt: skip
-    finally:
-        slow.close()
-        hung.close()
 
 
 def eol_overhead(cluster: Cluster, base: Path, eols: int, latency_s: float) -> dict[str, Any]:
@@ -329,6 +352,9 @@ def import_cost_s() -> float:
 
 
 def main() -> None:
+    if sys.argv[1:2] == ["--proxy"]:
+        _serve_proxy(*sys.argv[2:5])
+        return
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--runs", type=int, default=1000, help="backlog for the throughput")
     parser.add_argument("--batch", type=int, default=50, help="runs per transaction")

@@ -34,11 +34,11 @@ from rig import __version__
 from rig.config import DATABASE_URL_ENV, StationConfig
 from rig.errors import BadInput, ConfigError, RigError
 from rig.records.record import BadRecord
+from rig.records.url import check_url_shape, mask_url
 
 SCHEMA_TABLE = "rig_schema"
 _MIGRATION_FILE = re.compile(r"(\d{4})_([a-z0-9_]+)\.sql")
 _MIGRATE_LOCK = 0x72696753  # pg_advisory_xact_lock key: one migrator at a time ("rigS")
-_SECRET_KEYS = ("password", "sslpassword")
 
 
 class CentralUnavailable(RigError):
@@ -54,22 +54,9 @@ class SchemaMismatch(BadInput):
 # ------------------------------------------------------------------ the connection
 
 
-def mask_url(text: str) -> str:
-    """``text`` with every password in it (URL userinfo, ``password=`` in a query or a
-    ``key=value`` string) replaced by ``***``: safe to print or log."""
-    text = re.sub(r"(://[^:/?#@\s]*:)[^@/?#\s]*@", r"\1***@", text)
-    keys = "|".join(_SECRET_KEYS)
-    text = re.sub(rf"(?i)(\b(?:{keys})\s*=\s*)('(?:[^'\\]|\\.)*'|[^\s&]*)", r"\1***", text)
-    return text
-
-
 def check_url(value: str, path: str, where: str) -> None:
     """Refuse a central-store URL libpq cannot parse (naming the key, never the password)."""
-    if "://" in value and not re.match(r"postgres(ql)?://", value):
-        scheme = value.split("://", 1)[0]
-        raise ConfigError(
-            where, path, f"expected a postgresql:// URL or libpq key=value string, not {scheme}://"
-        )
+    check_url_shape(value, path, where)
     try:
         libpq_conninfo.conninfo_to_dict(value)
     except psycopg.Error as exc:
@@ -126,6 +113,7 @@ class Settings:
                 f"station {config.name!r} has no central store: set [records] central in its "
                 f"station.toml, or {DATABASE_URL_ENV}"
             )
+        check_url(r.central, "records.central", r.central_from or config.source)
         return cls(r.central, r.connect_timeout_s, r.statement_timeout_s, f"rig {config.name}"[:63])
 
 

@@ -123,8 +123,6 @@ def sync(
         outbox.note_sync(error=result.error)
     result.backlog = outbox.backlog()
     result.seconds = time.monotonic() - started
-    if result.error:
-        log.warning("records sync: %s (%d runs wait)", result.error, result.backlog)
     return result
 
 
@@ -282,6 +280,8 @@ class BackgroundSync:
                 log.exception("records sync")
                 self.last = SyncResult(error="internal error (see the log)")
             failed = self.last.error is not None
+            if failed:
+                log.warning("records sync: %s (%d runs wait)", self.last.error, self.last.backlog)
             wait_s = min(max(wait_s, interval / 2) * 2, 10 * interval) if failed else interval
 
 

@@ -44,3 +44,23 @@ def test_saves_queue_runs_only_with_a_central_store_and_catch_up_finds_the_rest(
     assert store.catch_up() == 0 and store.outbox.backlog() == 0
     store.outbox.requeue_all()  # a new central store: everything again
     assert store.catch_up() == 4
+
+
+def test_a_calibration_never_loads_the_postgresql_client(tmp_path):
+    # rig eol's path with a central store configured: config, the CLI, the procedures, the
+    # store with its outbox, the spawn of the background sync — none of it needs psycopg
+    import subprocess
+    import sys
+
+    station = tmp_path / "station.toml"
+    station.write_text('[records]\ncentral = "postgresql://rig:pw@db.line/line"\n')
+    code = (
+        "import sys; from rig import config; import rig.cli, procedures;"
+        " from rig.records import RecordStore, reconcile;"
+        f" c = config.load({str(station)!r}); reconcile(RecordStore.of(c), 'test');"
+        " print('psycopg' in sys.modules)"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         timeout=120, cwd=tmp_path)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "False"
