@@ -15,6 +15,8 @@ seconds).
   the pose in progress; ``resume=True`` continues a file after a crash (dropping a
   half-written last line).
 - ``write_captures(path, captures)`` writes a whole file atomically (temp + rename).
+- ``overlay(captures, recaptured)``: the captures with the poses captured again in their
+  place (the EOL recaptures poses the fit finds inconsistent, into ``recaptures-N.csv``).
 """
 
 from __future__ import annotations
@@ -23,6 +25,7 @@ import csv
 import io
 import math
 import os
+import re
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -48,6 +51,26 @@ ALL_COLUMNS = REQUIRED + ACC_STD_COLUMNS + MAG_STD_COLUMNS + SCALAR_COLUMNS
 # The noise of a mean can never be below the quantisation of INTEGER16 counts (1/√12),
 # even when every sample in the window was the same integer.
 QUANTISATION_STD_COUNTS = 1.0 / math.sqrt(12.0)
+
+# What a captures file can hold: a few thousand poses are a big calibration; a file over
+# these bounds is refused before it is parsed (it would take minutes and gigabytes).
+MAX_FILE_BYTES = 32 * 1024 * 1024
+MAX_ROWS = 100_000
+MAX_SAMPLES = 10**9  # samples averaged in one pose
+# A number as the station writes it: ASCII digits, no "1_000" (float() reads that), no
+# Arabic-Indic or full-width digits, no "nan"/"inf".
+NUMBER = re.compile(r"[+-]?([0-9]+(\.[0-9]*)?|\.[0-9]+)([eE][+-]?[0-9]{1,3})?")
+# How large each column's values can be: degrees, INTEGER16 counts (means and sample
+# standard deviations), °C, clock seconds, samples (a sign or a fraction is checked apart).
+BOUNDS = {
+    **dict.fromkeys(POSE_COLUMNS, (-1e4, 1e4)),
+    **dict.fromkeys(ACC_COLUMNS + MAG_COLUMNS, (-32768.0, 32767.0)),
+    **dict.fromkeys(ACC_STD_COLUMNS + MAG_STD_COLUMNS, (-65535.0, 65535.0)),
+    "temperature_c": (-273.15, 1000.0),
+    "t_start": (-1e12, 1e12),
+    "t_end": (-1e12, 1e12),
+    "samples": (-MAX_SAMPLES, MAX_SAMPLES),
+}
 
 
 class CapturesError(BadInput):
@@ -215,6 +238,12 @@ class Captures:
             source=source,
         )
 
+    def capture_order(self) -> NDArray[np.int64]:
+        """The rows in the order they were taken: by ``t_start`` when the file has it."""
+        if self.t_start is None:
+            return np.arange(len(self))
+        return np.argsort(self.t_start, kind="stable")
+
     def columns(self) -> tuple[str, ...]:
         """The columns this data fills, in the canonical order."""
         cols = list(REQUIRED)
@@ -226,21 +255,49 @@ class Captures:
         return tuple(cols)
 
 
+def overlay(captures: Captures, recaptured: Captures) -> Captures:
+    """``captures`` with each pose of ``recaptured`` in place of its first capture."""
+    newer = {r.pose: r for r in recaptured.rows()}
+    unknown = [p for p in newer if p not in captures.pose_ids]
+    if unknown:
+        raise CapturesError(
+            f"{recaptured.source}: pose {unknown[0]!r} was recaptured but is not in "
+            f"{captures.source}"
+        )
+    rows = [newer.get(r.pose, r) for r in captures.rows()]
+    return Captures.from_rows(rows, captures.source)
+
+
 # ---------------------------------------------------------------- reading
 
 
 def read_captures(path: str | Path) -> Captures:
     path = Path(path)
     try:
-        text = path.read_text(encoding="utf-8-sig")  # tolerate the BOM spreadsheets write
+        with path.open("rb") as f:
+            data = f.read(MAX_FILE_BYTES + 1)
     except OSError as exc:
         raise CapturesError(f"{path}: cannot read the captures ({exc.strerror})") from exc
+    if len(data) > MAX_FILE_BYTES:
+        raise CapturesError(
+            f"{path}: more than {MAX_FILE_BYTES // (1024 * 1024)} MiB, larger than any "
+            f"captures file (at most {MAX_ROWS} poses)"
+        )
+    try:
+        text = data.decode("utf-8-sig")  # tolerate the BOM spreadsheets write
     except UnicodeDecodeError as exc:
         raise CapturesError(f"{path}: not a UTF-8 text file ({exc.reason})") from exc
     return parse_captures(text, str(path))
 
 
 def parse_captures(text: str, source: str = "captures.csv") -> Captures:
+    try:
+        return _parse(text, source)
+    except csv.Error as exc:  # e.g. a quoted field longer than the csv module takes
+        raise CapturesError(f"{source}: not a CSV file the station reads ({exc})") from None
+
+
+def _parse(text: str, source: str) -> Captures:
     reader = csv.reader(io.StringIO(text, newline=""))
     header = next(reader, None)
     if header is None or not any(h.strip() for h in header):
@@ -268,6 +325,8 @@ def parse_captures(text: str, source: str = "captures.csv") -> Captures:
         line = reader.line_num
         if not any(c.strip() for c in cells):
             continue  # blank line
+        if len(rows) >= MAX_ROWS:
+            raise CapturesError(f"{source}: line {line}: more than {MAX_ROWS} poses")
         row = _parse_row(cells, index, len(names), source, line)
         if row.pose in first_line:
             raise CapturesError(
@@ -302,12 +361,16 @@ def _parse_row(
         text = cell(column)
         if not text:
             raise CapturesError(f"{where}: {column}: empty")
-        try:
-            value = float(text)
-        except ValueError:
-            raise CapturesError(f"{where}: {column}: {text!r} is not a number") from None
-        if not math.isfinite(value):
-            raise CapturesError(f"{where}: {column}: {text!r} is not a finite number")
+        if not NUMBER.fullmatch(text):
+            finite = text.lower().lstrip("+-") not in ("nan", "inf", "infinity")
+            what = "a number" if finite else "a finite number"
+            raise CapturesError(f"{where}: {column}: {_clip(text)!r} is not {what}")
+        value = float(text)
+        lo, hi = BOUNDS[column]
+        if not lo <= value <= hi:  # also inf: "1e999"
+            raise CapturesError(
+                f"{where}: {column}: {_clip(text)} is outside {lo:g} … {hi:g}"
+            )
         return value
 
     def triple(columns: Sequence[str]) -> Triple | None:
@@ -334,6 +397,10 @@ def _parse_row(
         mag_std=stds[1],
         **scalars,  # type: ignore[arg-type]
     )
+
+
+def _clip(text: str, limit: int = 40) -> str:
+    return text if len(text) <= limit else f"{text[:limit]}… ({len(text)} characters)"
 
 
 # ---------------------------------------------------------------- writing

@@ -7,7 +7,6 @@ The records they return are plain frozen dataclasses.
 
 from __future__ import annotations
 
-import re
 import threading
 from contextlib import AbstractContextManager
 from dataclasses import dataclass
@@ -17,7 +16,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from calib.frames import Pose
-from calib.model import ProbeCoefficients
+from calib.model import SERIAL_PATTERN, ProbeCoefficients
 from calib.tour import StandKinematics
 from rig.errors import BadInput
 
@@ -49,7 +48,18 @@ class StandStatus:
     axes: tuple[AxisStatus, ...]
 
 
+@dataclass(frozen=True)
+class MoveReport:
+    """How the last move went, in clock time."""
+
+    travel_s: float  # from the start command until the stand was seen at rest
+    in_position_s: float  # then until every axis was seen in position
+    requests: int  # Modbus requests it took (before, during and after; retries included)
+
+
 class Stand(Protocol):
+    last_move: MoveReport | None  # the last move_to that reached its pose
+
     def check_travel(self, pose: Pose) -> None:
         """Raise ``PoseOutsideTravel`` (a BadInput) if the stand cannot reach ``pose``."""
 
@@ -81,7 +91,6 @@ class Stand(Protocol):
 
 # ---------------------------------------------------------------- the probe (Readable)
 
-SERIAL_PATTERN = re.compile(r"PR-\d{6}")
 
 
 def validate_serial(text: str, source: str = "serial number") -> str:
@@ -151,8 +160,26 @@ class WriteReport:
     crc: int
     previous_slot: int
     previous_crc: int
-    check_gravity_g: tuple[float, float, float]  # calibrated output read once afterwards
+    check_gravity_g: tuple[float, float, float]  # 0x2001 afterwards, for one raw sample
     check_field_ut: tuple[float, float, float]
+    check_counter: int  # that sample's counter (0x2000:08)
+
+
+@dataclass(frozen=True)
+class Rollback:
+    """What a failed calibration write left on the probe, after putting things back.
+
+    ``ok``: the previous calibration (or, on a probe that had none, the nominal block
+    that stands for it) is active now AND is what the probe activates at its next
+    power-up. ``changed``: the failed write had changed the EEPROM or the active slot.
+    ``active_slot``/``active_crc``: what the probe reported afterwards (None: unreadable).
+    """
+
+    ok: bool
+    changed: bool
+    action: str  # what was done, in words
+    active_slot: int | None = None
+    active_crc: int | None = None
 
 
 class SampleStream(Protocol):
@@ -161,6 +188,8 @@ class SampleStream(Protocol):
 
 
 class Probe(Protocol):
+    sample_rate_hz: int  # of its stream
+
     def identify(self, label_serial: str | None = None) -> ProbeIdentity:
         """The probe's identity; ``label_serial`` (validated) stands in for a serial number
         the probe cannot give (``SerialUnreadable`` without it)."""

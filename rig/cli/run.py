@@ -21,6 +21,7 @@ from rich.table import Table
 
 import procedures
 from calib.fit import METHODS
+from rig import config as station_config
 from rig import reasons
 from rig.cli.common import (
     JSON_OPTION,
@@ -29,7 +30,6 @@ from rig.cli.common import (
     console,
     err_console,
     exits_on_error,
-    load_station,
     print_error,
     print_json,
     say,
@@ -235,6 +235,20 @@ def _check_method(method: str | None) -> str | None:
     return method
 
 
+@contextlib.contextmanager
+def _refusals(procedure: str, as_json: bool) -> Iterator[None]:
+    """A request refused before any run began (a bad config or option, a busy station):
+    the error and its exit code — with --json, also one answer object."""
+    try:
+        yield
+    except RigError as exc:
+        if as_json:
+            print_json(_refusal_json(procedure, exc))
+            raise typer.Exit(exc.exit_code) from None
+        with exits_on_error():
+            raise
+
+
 def _launch(
     options: RunOptions, config: StationConfig, sim: bool, as_json: bool, station: Path | None
 ) -> None:
@@ -244,20 +258,14 @@ def _launch(
     with cancel_on_signals() as cancel:
         answers = TerminalAnswers(prompts, cancel, view)
         live = view is not None and err_console.is_terminal
-        try:
-            with view.progress if live else contextlib.nullcontext():  # type: ignore[union-attr]
-                if view is not None:
-                    view.live = live
-                result = procedures.execute(
-                    options, config, sim=sim, cancel=cancel, on_event=answers,
-                    prompts=prompts, on_note=_print_note,
-                )
-        except RigError as exc:  # refused before a run began (options, a busy station)
-            if as_json:
-                print_json(_refusal_json(options, exc))
-                raise typer.Exit(exc.exit_code) from None
-            with exits_on_error():
-                raise
+        progress = view.progress if live else contextlib.nullcontext()  # type: ignore[union-attr]
+        with _refusals(options.procedure, as_json), progress:
+            if view is not None:
+                view.live = live
+            result = procedures.execute(
+                options, config, sim=sim, cancel=cancel, on_event=answers,
+                prompts=prompts, on_note=_print_note,
+            )
         # the outcome is printed whole: the run is over, an interrupt now changes nothing
         with critical("printing the outcome", interrupt_after=False):
             wall_s = time.monotonic() - started
@@ -270,19 +278,18 @@ def _launch(
     raise typer.Exit(result.exit_code)
 
 
-def _refusal_json(options: RunOptions, error: RigError) -> dict[str, Any]:
-    """The --json answer when no run began (no run id, nothing written)."""
-    return {
-        "run_id": None, "procedure": options.procedure, "serial": None, "verdict": "error",
-        "exit_code": error.exit_code, "error": str(error), "reason": str(error),
-        "coefficients_written": False,
-        "parent_run": options.parent_run,
-    }
-
-
 def _print_note(line: str) -> None:
     """What reconciling the records found (on stderr, so --json output stays one object)."""
     say("[yellow]records: {}[/]", line, err=True, soft_wrap=True)
+
+
+def _refusal_json(procedure: str, error: RigError) -> dict[str, Any]:
+    """The --json answer when no run began (no run id, nothing written)."""
+    return {
+        "run_id": None, "procedure": procedure, "serial": None, "verdict": "error",
+        "exit_code": error.exit_code, "error": str(error), "reason": str(error),
+        "coefficients_written": False,
+    }
 
 
 def _result_json(result: RunResult, wall_s: float) -> dict[str, Any]:
@@ -300,6 +307,8 @@ def _result_json(result: RunResult, wall_s: float) -> dict[str, Any]:
         "max_tf_err_deg": summary.get("max_tf_err_deg"),
         "max_az_err_deg": summary.get("max_az_err_deg"),
         "cycle_time_s": summary.get("cycle_time_s"),
+        "kinematic_bound_s": summary.get("kinematic_bound_s"),
+        "modbus_requests_per_move": summary.get("modbus_requests_per_move"),
         "wall_time_s": round(wall_s, 2),
         "timing_s": result.record.get("timing_s"),
         "coefficients_written": summary.get("coefficients_written", False),
@@ -363,8 +372,8 @@ def eol(
 ) -> None:
     """The whole end-of-line calibration of the probe in the fixture:
     identify → capture → fit → verify → write, recorded with a report."""
-    config = _with_probe_interface(load_station(station), probe)
-    with exits_on_error():
+    with _refusals("eol", as_json):
+        config = _with_probe_interface(station_config.load(station), probe)
         expected = None if serial is None else validate_serial(serial, "--serial")
     options = RunOptions(
         "eol", expected_serial=expected, method=_check_method(method), requested_by=operator
@@ -388,8 +397,8 @@ def run(
 ) -> None:
     """Run one procedure alone. fit, verify and write take an earlier run's artifacts
     (--run) and make a new run that names the run it came from."""
-    config = _with_probe_interface(load_station(station), probe)
-    with exits_on_error():
+    with _refusals(procedure, as_json):
+        config = _with_probe_interface(station_config.load(station), probe)
         procedures.get(procedure)
         options = RunOptions(
             procedure,

@@ -33,7 +33,8 @@ def ideal_probe():
 
 def test_the_bound_is_the_benchmarks_bound_for_an_ideal_probe():
     """Two computations of the Cramér–Rao bound — this one analytic at a nominal probe in
-    normalised units, the benchmark's by finite differences in counts — must agree."""
+    normalised units, the benchmark's by finite differences in counts — must agree (both
+    with the dip and the stand's offsets estimated, as the fit does)."""
     settings = bench.BenchSettings()
     noise = design.Noise(
         acc_g=settings.acc_noise_g,
@@ -44,7 +45,7 @@ def test_the_bound_is_the_benchmarks_bound_for_an_ideal_probe():
     )
     where = bench.validation_grid()[::37]
     sigma, singular = design.output_sigma(
-        CALIBRATION, 1, where, noise, design.JointModel(dip=True, stand_offsets=False)
+        CALIBRATION, 1, where, noise, design.JointModel(dip=True, stand_offsets=True)
     )
     var_inc, var_az = bench.cramer_rao(ideal_probe(), CALIBRATION, where, settings)
     assert not singular
