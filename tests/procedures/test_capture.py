@@ -1,10 +1,19 @@
 """Settle and movement detection from the data itself."""
 
+import contextlib
+import dataclasses
+
 import numpy as np
 import pytest
 
-from procedures.capture import STILL_SIGMAS, stillness, window_stillness
-from rig.devices import SampleBlock
+from calib.frames import Pose
+from procedures.capture import STILL_SIGMAS, capture_pose, stillness, window_stillness
+from rig import runner
+from rig.clock import VirtualClock
+from rig.config import StationConfig
+from rig.devices import MoveReport, SampleBlock
+from rig.records import RecordStore
+from rig.runner import RunOptions
 
 
 def _block(rng, n, drift_counts_per_sample=0.0, noise=5.0, start=0):
@@ -48,3 +57,100 @@ def test_a_constant_reading_is_still_not_a_division_by_zero(value):
     flat = SampleBlock(np.arange(n), np.full((n, 3), value), np.full((n, 3), value),
                        np.full(n, 25.0), np.arange(n) / 100, 0)
     assert window_stillness(flat).still
+
+
+# ---------------------------------------------------------------- a pose, with scripted devices
+
+
+class ScriptedStand:
+    """A stand that is always where it was sent (each move 2 s of travel, 0.2 s more to be
+    in position), on the station's clock."""
+
+    def __init__(self, clock):
+        self.clock, self.pose, self.last_move, self.moves = clock, Pose(0, 0, 0), None, 0
+
+    def move_to(self, pose, cancel=None):
+        self.clock.sleep(2.2)
+        self.pose, self.moves = pose, self.moves + 1
+        self.last_move = MoveReport(2.0, 0.2, 11)
+        return pose
+
+    def read_pose(self):
+        return self.pose
+
+    def stop(self):
+        pass
+
+
+class ScriptedProbe:
+    """A probe whose windows are given in advance (each takes its samples' time)."""
+
+    sample_rate_hz = 100
+
+    def __init__(self, clock, windows):
+        self.clock, self.windows = clock, list(windows)
+
+    @contextlib.contextmanager
+    def stream(self):
+        yield self
+
+    def read(self, n, timeout_s=None):
+        self.clock.sleep(n / self.sample_rate_hz)
+        block = self.windows.pop(0)
+        assert len(block) + block.dropped == n
+        return block
+
+
+def _with_drops(block, dropped):
+    keep = slice(dropped, None)
+    return SampleBlock(block.counter[keep], block.acc[keep], block.mag[keep],
+                       block.temperature_c[keep], block.host_time_s[keep], dropped)
+
+
+def _capture_one(tmp_path, windows, **capture):
+    config = StationConfig()
+    config = dataclasses.replace(config, capture=dataclasses.replace(config.capture, **capture))
+    clock = VirtualClock()
+    stand, probe = ScriptedStand(clock), ScriptedProbe(clock, windows)
+    out = {}
+
+    def procedure(ctx):
+        with ctx.step("capture") as step:
+            out["row"], _ = capture_pose(ctx, step, "P1", Pose(10, 20, 30), 100)
+
+    result = runner.run(procedure, RunOptions("capture"), config, clock, RecordStore(tmp_path),
+                        stand=stand, probe=probe)
+    return result, out.get("row"), probe, stand
+
+
+def test_a_still_window_is_taken_at_once_without_a_settle_wait(tmp_path):
+    rng = np.random.default_rng(3)
+    result, row, probe, _ = _capture_one(tmp_path, [_block(rng, 100)])
+    assert result.status == "pass" and row.samples == 100 and not probe.windows
+    timing = result.record["timing_s"]
+    assert timing["sampling"] == pytest.approx(1.0) and "settling" not in timing
+    assert timing["moves"] == 2.0 and timing["in_position"] == pytest.approx(0.2)
+
+
+def test_a_window_that_moved_waits_until_still_then_is_taken_again(tmp_path):
+    rng = np.random.default_rng(4)
+    moving = _block(rng, 100, drift_counts_per_sample=0.5)
+    settle = [_block(rng, 20), _block(rng, 20)]  # two settle windows that agree
+    still = _block(rng, 100)
+    result, row, probe, stand = _capture_one(tmp_path, [moving, *settle, still])
+    assert result.status == "pass" and not probe.windows and stand.moves == 1
+    assert row.acc == pytest.approx(tuple(still.acc.mean(axis=0)))  # the still window's
+    timing = result.record["timing_s"]
+    assert timing["settling"] == pytest.approx(1.0 + 0.4)  # the moved window and the wait
+    assert timing["sampling"] == pytest.approx(1.0)
+
+
+def test_a_window_may_miss_a_few_samples_but_not_more(tmp_path):
+    rng = np.random.default_rng(5)
+    few = _with_drops(_block(rng, 100), 4)  # 4 % missing: within capture.max_drop_fraction
+    result, row, _, _ = _capture_one(tmp_path, [few])
+    assert result.status == "pass" and row.samples == 96
+    many = [_with_drops(_block(rng, 100), 6), _with_drops(_block(rng, 100), 7)]
+    result, row, _, stand = _capture_one(tmp_path, many)
+    assert (result.status, row, stand.moves) == ("error", None, 2)  # retried once, then
+    assert "7 of 100 samples dropped (more than 5%" in result.error
