@@ -177,10 +177,9 @@ def orientation_distance_deg(a_deg: ArrayLike, b_deg: ArrayLike) -> NDArray[np.f
 
 
 def _nominal(poses_deg: NDArray, noise: Noise) -> tuple[RawModel, NDArray]:
-    rot = frames.rotation_matrix(*poses_deg.T)
-    model = RawModel.for_rotations(rot, 1.0, dip_deg=None)
+    model = RawModel.for_poses(poses_deg, 1.0)
     eye = np.eye(3)
-    return model, model.pack(eye, np.zeros(3), eye, np.zeros(3), noise.dip_deg)
+    return model, RawModel.pack(eye, np.zeros(3), eye, np.zeros(3), noise.dip_deg)
 
 
 def _readings(poses_deg: NDArray, noise: Noise) -> NDArray:
@@ -206,13 +205,9 @@ def pose_jacobians(poses_deg: ArrayLike, noise: Noise, model: JointModel) -> NDA
     """(n, 6, p): d(readings of each pose)/d(parameters) at the nominal probe."""
     p = np.asarray(poses_deg, float).reshape(-1, 3)
     raw_model, theta = _nominal(p, noise)
-    n = len(p)
-    jac = raw_model.jacobian(theta)  # (6n, 25): accelerometer rows, then magnetometer rows
-    per_pose = np.concatenate(
-        [jac[: 3 * n].reshape(n, 3, -1), jac[3 * n :].reshape(n, 3, -1)], axis=1
-    )
-    if not model.dip:
-        per_pose = per_pose[:, :, :24]
+    # (n, 6, 27): the 24 coefficients, the dip, then the offsets (per radian; here per
+    # degree, below)
+    per_pose = raw_model.jacobian(theta)[:, :, : 25 if model.dip else 24]
     if model.stand_offsets:
         # a zero offset adds to every pose's azimuth (inclination) alike
         per_pose = np.concatenate([per_pose, pose_derivatives(p, noise)[:, :, :2]], axis=2)
