@@ -28,7 +28,11 @@ def _config(tmp_path, interface="can", keep_samples=False):
         c, records_dir=tmp_path, probe=dataclasses.replace(c.probe, interface=interface),
         capture=dataclasses.replace(c.capture, keep_samples=keep_samples),
         stand=dataclasses.replace(c.stand, timeout_s=0.2),  # wall time a lost reply costs
-        sim=dataclasses.replace(c.sim, time_scale=0.0),  # unpaced: as fast as the host can
+        # unpaced (as fast as the host can); the stand's power-up and repeatability drawn
+        # from a seed: on the virtual clock every run of a test is then the same run
+        sim=dataclasses.replace(
+            c.sim, time_scale=0.0, stand=dataclasses.replace(c.sim.stand, seed=11)
+        ),
     )
 
 
