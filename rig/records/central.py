@@ -34,11 +34,11 @@ from rig import __version__
 from rig.config import DATABASE_URL_ENV, StationConfig
 from rig.errors import BadInput, ConfigError, RigError
 from rig.records.record import BadRecord
+from rig.records.url import check_url_shape, mask_url
 
 SCHEMA_TABLE = "rig_schema"
 _MIGRATION_FILE = re.compile(r"(\d{4})_([a-z0-9_]+)\.sql")
 _MIGRATE_LOCK = 0x72696753  # pg_advisory_xact_lock key: one migrator at a time ("rigS")
-_SECRET_KEYS = ("password", "sslpassword")
 
 
 class CentralUnavailable(RigError):
@@ -54,22 +54,9 @@ class SchemaMismatch(BadInput):
 # ------------------------------------------------------------------ the connection
 
 
-def mask_url(text: str) -> str:
-    """``text`` with every password in it (URL userinfo, ``password=`` in a query or a
-    ``key=value`` string) replaced by ``***``: safe to print or log."""
-    text = re.sub(r"(://[^:/?#@\s]*:)[^@/?#\s]*@", r"\1***@", text)
-    keys = "|".join(_SECRET_KEYS)
-    text = re.sub(rf"(?i)(\b(?:{keys})\s*=\s*)('(?:[^'\\]|\\.)*'|[^\s&]*)", r"\1***", text)
-    return text
-
-
 def check_url(value: str, path: str, where: str) -> None:
     """Refuse a central-store URL libpq cannot parse (naming the key, never the password)."""
-    if "://" in value and not re.match(r"postgres(ql)?://", value):
-        scheme = value.split("://", 1)[0]
-        raise ConfigError(
-            where, path, f"expected a postgresql:// URL or libpq key=value string, not {scheme}://"
-        )
+    check_url_shape(value, path, where)
     try:
         libpq_conninfo.conninfo_to_dict(value)
     except psycopg.Error as exc:
@@ -126,6 +113,7 @@ class Settings:
                 f"station {config.name!r} has no central store: set [records] central in its "
                 f"station.toml, or {DATABASE_URL_ENV}"
             )
+        check_url(r.central, "records.central", r.central_from or config.source)
         return cls(r.central, r.connect_timeout_s, r.statement_timeout_s, f"rig {config.name}"[:63])
 
 
@@ -274,7 +262,6 @@ def run_payload(
 ) -> dict[str, Any]:
     """One run as ``rig_push_run`` takes it: the record (already checked by
     ``read_run``) flattened into the rows of runs, steps, measurements, coefficients."""
-    record = _clean(record)
     run_id = record["run_id"]
     for name in ("started_at", "ended_at"):
         if record.get(name) is not None and _time(record[name]) is None:
@@ -369,7 +356,7 @@ def _coefficient_row(
         "total_field_ut": _float(ref.get("total_field_ut")),
         "written": written,
         "eeprom_crc": crc if written else None,
-        "document": _clean(doc),
+        "document": doc,
     }
 
 
@@ -400,15 +387,28 @@ def push(conn: psycopg.Connection[Any], payloads: Sequence[Mapping[str, Any]]) -
 
 
 def _dumps(value: Any) -> str:
-    return json.dumps(value, allow_nan=False, separators=(",", ":"))
+    """JSON PostgreSQL's jsonb accepts. Most runs are already (one pass, in C); a run with
+    a NaN, a NUL or a lone surrogate somewhere is cleaned first."""
+    try:
+        text = json.dumps(value, allow_nan=False, ensure_ascii=False, separators=(",", ":"))
+        text.encode("utf-8")  # a lone surrogate cannot be sent
+    except (ValueError, UnicodeEncodeError):
+        text = ""
+    if not text or "\\u0000" in text:
+        text = json.dumps(_clean(value), allow_nan=False, ensure_ascii=False,
+                          separators=(",", ":"))  # fmt: skip
+    return text
 
 
 def _clean(value: Any) -> Any:
     """JSON PostgreSQL accepts: no NUL or lone surrogates in text (jsonb refuses them), no
     NaN or infinity (JSON has none: null)."""
     if isinstance(value, str):
-        if "\x00" in value or any("\ud800" <= c <= "\udfff" for c in value):
-            value = value.replace("\x00", "\ufffd").encode("utf-8", "replace").decode("utf-8")
+        value = value.replace("\x00", "\ufffd")
+        try:
+            value.encode("utf-8")
+        except UnicodeEncodeError:
+            value = value.encode("utf-8", "replace").decode("utf-8")
         return value
     if isinstance(value, float):
         return value if math.isfinite(value) else None
