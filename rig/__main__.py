@@ -4,7 +4,8 @@ Ctrl-C or SIGTERM while the command is still loading (its imports take a moment)
 with exit code 4 and a line saying so — and, for `rig eol` and `rig run` with `--json`, the
 one JSON answer they always give — instead of a traceback or death by the signal. Once it
 is loaded the usual handling is back, and the commands that need more install their own
-(a run aborts safely).
+(a run aborts safely); once the command has given its outcome, the process exits with its
+exit code whatever signal comes while Python shuts down.
 """
 
 import json
@@ -29,7 +30,11 @@ def main() -> None:
 
     for signum, handler in usual.items():
         signal.signal(signum, handler)
-    cli()
+    try:
+        cli()
+    finally:  # the outcome is out and its exit code set: a signal now would only blur them
+        for signum in usual:
+            signal.signal(signum, signal.SIG_IGN)
 
 
 if __name__ == "__main__":
