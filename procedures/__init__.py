@@ -23,6 +23,7 @@ from rig.clock import Clock, WallClock
 from rig.config import StationConfig
 from rig.devices import Probe
 from rig.errors import BadInput, RigError
+from rig.interrupts import interruptible
 from rig.prompts import Prompts
 from rig.records import Interrupted, RecordStore, check_probe, reconcile
 from rig.report import write_report
@@ -175,9 +176,10 @@ def execute(
             return go(config, WallClock(), None)
         with contextlib.ExitStack() as stack:
             try:
-                st = stack.enter_context(
-                    open_station(config, sim=sim, stand=needs_stand, probe=needs_probe)
-                )
+                with interruptible():  # a second Ctrl-C need not wait for a device's timeout
+                    st = stack.enter_context(
+                        open_station(config, sim=sim, stand=needs_stand, probe=needs_probe)
+                    )
             except (RigError, KeyboardInterrupt) as exc:
                 # every attempt is a record: one whose devices would not open says why
                 return go(config, WallClock(), None, _could_not_open(exc))

@@ -14,6 +14,8 @@ import sys
 
 
 def _interrupted(signum: int, frame: object) -> None:
+    for s in (signal.SIGINT, signal.SIGTERM):  # one answer, however many signals come
+        signal.signal(s, signal.SIG_IGN)
     args = sys.argv[1:]
     if args[:1] in (["eol"], ["run"]) and "--json" in args:
         answer = {"run_id": None, "verdict": "aborted", "exit_code": 4,

@@ -266,15 +266,19 @@ def _launch(
     answers = TerminalAnswers(prompts, cancel, view)
     live = view is not None and err_console.is_terminal
     progress = view.progress if live else contextlib.nullcontext()  # type: ignore[union-attr]
-    with _refusals(options.procedure, as_json), progress:
-        if view is not None:
-            view.live = live
-        result = procedures.execute(
-            options, config, sim=sim, cancel=cancel, on_event=answers,
-            prompts=prompts, on_note=_print_note,
-        )
-    # the outcome is printed whole: the run is over, an interrupt now changes nothing
-    with critical("printing the outcome", interrupt_after=False):
+    # From here to the printed outcome an interrupt cuts only what may be cut (opening the
+    # devices, the procedure itself); the records, the teardown and the outcome finish.
+    with (
+        _refusals(options.procedure, as_json),
+        critical("recording the run", interrupt_after=False),
+    ):
+        with progress:
+            if view is not None:
+                view.live = live
+            result = procedures.execute(
+                options, config, sim=sim, cancel=cancel, on_event=answers,
+                prompts=prompts, on_note=_print_note,
+            )
         wall_s = time.monotonic() - started
         if as_json:
             print_json(_result_json(result, wall_s))

@@ -295,9 +295,12 @@ class Campaign:
         if code not in EXIT_OF.get(verdict, ()) or doc.get("exit_code") != code:
             self.violations.append(f"{where}: verdict {verdict}, exit_code "
                                    f"{doc.get('exit_code')}, process exit {code}")
-        if s.refused:
-            if doc.get("run_id") is not None or run_dir is not None or code != 2:
-                self.violations.append(f"{where}: a refused config made a run (exit {code})")
+        if s.refused and (doc.get("run_id") is not None or code != 2):
+            self.violations.append(f"{where}: a refused config made a run (exit {code})")
+        if doc.get("run_id") is None:  # refused or interrupted before any run began
+            if run_dir is not None:
+                self.violations.append(f"{where}: the answer names no run, yet it made "
+                                       f"{run_dir.name}")
             return None
         if run_dir is None or doc.get("run_id") != run_dir.name:
             self.violations.append(f"{where}: the answer's run {doc.get('run_id')} is not the "
