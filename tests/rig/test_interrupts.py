@@ -93,3 +93,29 @@ def test_signals_during_the_final_save_cannot_cut_it(tmp_path):
     result, record = _run(tmp_path, passes, finalize=report)
     assert result.status == "pass" and result.exit_code == 0
     assert record["status"] == "pass" and _index_status(tmp_path, result.run_id) == "pass"
+
+
+def test_signals_while_the_devices_close_after_a_run_keep_its_outcome(tmp_path, monkeypatch):
+    """The teardown after the run (devices closed, the simulated bench stopped) happens
+    inside procedures.execute, after the record is closed: an interrupt there must not turn
+    the outcome into "interrupted before the run began"."""
+    from typer.testing import CliRunner
+
+    import procedures
+    from rig.cli import app
+
+    config = StationConfig(records_dir=tmp_path)
+
+    def execute(options, config_, **kwargs):
+        def passes(ctx):
+            with ctx.step("identify"):
+                pass
+
+        result = run(passes, options, config, WallClock(), RecordStore(tmp_path))
+        two_signals()  # while the devices close
+        return result
+
+    monkeypatch.setattr(procedures, "execute", execute)
+    r = CliRunner().invoke(app, ["eol", "--json"])
+    doc = json.loads(r.stdout)
+    assert r.exit_code == 0 and doc["verdict"] == "pass" and doc["run_id"] is not None
