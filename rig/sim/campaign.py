@@ -409,11 +409,11 @@ class Campaign:
                 self.violations.append(f"{where}: run.json {record['status']}, index {indexed}")
             if not (run_dir / "report.html").exists():
                 self.violations.append(f"{where}: no report")
-            changed = record.get("interrupted", {}).get("probe_after", {}).get("same_as_before")
-            began = record.get("interrupted", {}).get("write_began")
-            if changed is False and not began:
+            after = record.get("interrupted", {}).get("probe_after", {})
+            wrote = any(st["name"] == "write" for st in record["steps"])
+            if after.get("same_as_before") is False and not wrote:
                 self.violations.append(f"{where}: its probe's calibration changed, yet its "
-                                       "record says no write began")
+                                       "record has no write step")
         self.killed.clear()
 
     # ------------------------------------------------------------------ the end
