@@ -221,6 +221,38 @@ def _probe_serial(value: str, path: str, where: str) -> None:
 
 
 @dataclass(frozen=True)
+class QualificationConfig:
+    """Station qualification with a master probe (``[qualification]``, `rig qualify`).
+
+    With ``master_serial`` set the station requires it: an EOL runs only on a passing
+    qualification younger than ``max_age_h`` (else refused, or with ``on_stale = "warn"``
+    run with a warning). Without it an EOL applies a valid qualification when there is one
+    and runs as before when there is none."""
+
+    master_serial: str | None = field(default=None, metadata={"check": _probe_serial})
+    # the master probe's certificate: its coefficients against its housing (a
+    # rig-coefficients/1 file; relative: to the station config); --sim makes one
+    certificate: Path | None = None
+    max_age_h: float = field(default=24.0, metadata=_range(0.01, 8760))
+    on_stale: Literal["refuse", "warn"] = "refuse"  # stale, failed or no qualification
+    poses: str = "default"  # the pose set captured in each orientation (all its poses)
+    revisits: int = field(default=4, metadata=_range(0, 100))  # poses visited again, per half
+    # samples averaged per pose (None: [capture] samples_per_pose)
+    samples_per_pose: int | None = field(default=None, metadata=_range(2, 100_000))
+    # limits of a passing qualification
+    max_tilt_deg: float = field(default=1.0, metadata=_range(0, 10))  # the seat's tilt
+    max_tilt_se_deg: float = field(default=0.01, metadata=_range(0, 10))  # its standard error
+    turn_tolerance_deg: float = field(default=10.0, metadata=_range(0, 90))  # 180° ± this
+    max_repeatability_mdeg: float = field(default=10.0, metadata=_range(0, 1000))  # per axis
+    # the master probe against its certificate: the largest error anywhere
+    drift_inclination_deg: float = field(default=0.02, metadata=_range(0, 90))
+    drift_toolface_deg: float = field(default=0.1, metadata=_range(0, 180))
+    drift_azimuth_deg: float = field(default=0.1, metadata=_range(0, 180))
+    # gauge study (rig qualify --repeat N): repeatability of a measurement over its tolerance
+    grr_limit_percent: float = field(default=10.0, metadata=_range(0, 100))
+
+
+@dataclass(frozen=True)
 class ProbeFaults:
     """Faults the simulated probe injects (``[sim.probe.faults]``); all off by default."""
 
@@ -316,6 +348,7 @@ class StationConfig:
     daemon: DaemonConfig = field(default_factory=DaemonConfig)
     operator: OperatorConfig = field(default_factory=OperatorConfig)
     records: RecordsConfig = field(default_factory=RecordsConfig)
+    qualification: QualificationConfig = field(default_factory=QualificationConfig)
     sim: SimConfig = field(default_factory=SimConfig)
     source: str = field(default=DEFAULT_FILE, metadata={"internal": True})
     # SHA-256 of the file's text: which version of the config a run used (None: built in)
@@ -353,10 +386,16 @@ def loads(text: str, where: str = "station.toml", base_dir: Path | None = None) 
         raise ConfigError(where, "", f"not valid TOML: {exc}") from exc
     config = _build(StationConfig, doc, "", where)
     records = config.records_dir
+    certificate = config.qualification.certificate
     if base_dir is not None and not records.is_absolute():
         records = base_dir / records
+    if base_dir is not None and certificate is not None and not certificate.is_absolute():
+        certificate = base_dir / certificate
     digest = hashlib.sha256(text.encode("utf-8")).hexdigest()
-    return dataclasses.replace(config, records_dir=records, source=where, source_sha256=digest)
+    return dataclasses.replace(
+        config, records_dir=records, source=where, source_sha256=digest,
+        qualification=dataclasses.replace(config.qualification, certificate=certificate),
+    )
 
 
 def section(cls: type, table: Mapping[str, Any], path: str, where: str = "command line") -> Any:

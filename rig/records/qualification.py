@@ -1,0 +1,288 @@
+"""The station's qualification: its history beside the records, and what it says now.
+
+Every finished qualification (`rig qualify`, pass or fail) leaves one document,
+``<records_dir>/qualification/<run id>.json`` (``rig-qualification/1``), written once and
+never rewritten: the history is the directory. The station's state is its latest one:
+
+- ``valid``: it passed and is younger than ``[qualification] max_age_h``;
+- ``stale``: it passed longer ago (or is dated in the future: the clock is wrong);
+- ``failed``: it failed — the station is out of its limits until qualified again;
+- ``none``: there is none.
+
+The correction an EOL applies (the seat's tilt) is the latest qualification's when it
+passed, stale or not; a failed one applies none. With ``[qualification] master_serial``
+set the station *requires* a valid one: otherwise the EOL is refused, or with
+``on_stale = "warn"`` it runs with the reason as a warning. Without it the EOL applies a
+passing qualification if there is one and warns about a stale or failed one.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+from numpy.typing import NDArray
+
+from calib.seat import swing
+from rig.config import QualificationConfig, StationConfig
+from rig.errors import BadInput
+from rig.records.files import validate_run_id, write_atomic
+
+FORMAT = "rig-qualification/1"
+DIRECTORY = "qualification"
+MAX_DOCUMENT_BYTES = 1 << 20
+MAX_TILT_DEG = 10.0  # a document claiming more is not a seat's tilt
+FUTURE_SLACK_H = 0.1  # clocks disagree by minutes; a qualification hours ahead is an error
+
+State = Literal["valid", "stale", "failed", "none"]
+
+
+class NotQualified(BadInput):
+    """The station's qualification does not allow this run (stale, failed or none)."""
+
+
+class BadQualification(ValueError):
+    """A qualification document that cannot be used, with what is wrong with it."""
+
+
+@dataclass(frozen=True)
+class Qualification:
+    """One finished qualification, as its document says."""
+
+    run_id: str
+    station: str
+    qualified_at: datetime  # when it ended, UTC
+    verdict: Literal["pass", "fail"]
+    reason: str | None  # why it failed
+    master_serial: str
+    seat_tilt_deg: tuple[float, float]  # about the probe's y and z axes
+    seat_tilt_se_deg: tuple[float, float]
+    document: Mapping[str, Any] = field(repr=False, compare=False, default_factory=dict)
+
+    @property
+    def passed(self) -> bool:
+        return self.verdict == "pass"
+
+    def seat_matrix(self) -> NDArray[np.float64]:
+        """The correction: the seat's tilt as a rotation (calib.seat.swing)."""
+        return swing(np.radians(self.seat_tilt_deg))
+
+    def summary(self) -> dict[str, Any]:
+        return {
+            "run_id": self.run_id,
+            "verdict": self.verdict,
+            "qualified_at": _iso(self.qualified_at),
+            "master_serial": self.master_serial,
+            "seat_tilt_deg": list(self.seat_tilt_deg),
+            "seat_tilt_se_deg": list(self.seat_tilt_se_deg),
+        }
+
+    @classmethod
+    def from_dict(cls, doc: Any) -> Qualification:
+        if not isinstance(doc, Mapping):
+            raise BadQualification("expected a JSON object")
+        if doc.get("format") != FORMAT:
+            raise BadQualification(f"format: expected {FORMAT!r}, got {doc.get('format')!r}")
+        try:
+            run_id = validate_run_id(doc.get("run_id"))
+        except BadInput as exc:
+            raise BadQualification(f"run_id: {exc}") from None
+        verdict = doc.get("verdict")
+        if verdict not in ("pass", "fail"):
+            raise BadQualification(f"verdict: expected 'pass' or 'fail', got {verdict!r}")
+        seat = doc.get("seat")
+        if not isinstance(seat, Mapping):
+            raise BadQualification("seat: expected an object")
+        return cls(
+            run_id=run_id,
+            station=_text(doc, "station"),
+            qualified_at=_time(doc.get("qualified_at")),
+            verdict=verdict,
+            reason=doc.get("reason") if isinstance(doc.get("reason"), str) else None,
+            master_serial=_text(doc.get("master") or {}, "serial", "master.serial"),
+            seat_tilt_deg=_pair(seat, "tilt_deg", verdict == "pass"),
+            seat_tilt_se_deg=_pair(seat, "tilt_se_deg", verdict == "pass"),
+            document=doc,
+        )
+
+
+def _iso(t: datetime) -> str:
+    return t.astimezone(UTC).isoformat(timespec="seconds").replace("+00:00", "Z")
+
+
+def _text(doc: Mapping[str, Any], key: str, path: str | None = None) -> str:
+    value = doc.get(key) if isinstance(doc, Mapping) else None
+    if not isinstance(value, str) or not value:
+        raise BadQualification(f"{path or key}: expected text, got {value!r}")
+    return value
+
+
+def _time(value: Any) -> datetime:
+    if not isinstance(value, str):
+        raise BadQualification(f"qualified_at: expected an ISO time, got {value!r}")
+    try:
+        t = datetime.fromisoformat(value.replace("Z", "+00:00"))
+    except ValueError:
+        raise BadQualification(f"qualified_at: not an ISO time: {value!r}") from None
+    if t.tzinfo is None:
+        raise BadQualification(f"qualified_at: no time zone in {value!r}")
+    return t.astimezone(UTC)
+
+
+def _pair(seat: Mapping[str, Any], key: str, required: bool) -> tuple[float, float]:
+    value = seat.get(key)
+    if value is None and not required:  # a failed qualification may have measured nothing
+        return (math.nan, math.nan)
+    if (
+        not isinstance(value, list)
+        or len(value) != 2
+        or not all(isinstance(v, int | float) and not isinstance(v, bool) for v in value)
+        or not all(math.isfinite(v) and abs(v) <= MAX_TILT_DEG for v in value)
+    ):
+        raise BadQualification(
+            f"seat.{key}: expected two finite angles within ±{MAX_TILT_DEG:g}°, got {value!r}"
+        )
+    return (float(value[0]), float(value[1]))
+
+
+# ---------------------------------------------------------------- the files
+
+
+def directory(records_dir: Path) -> Path:
+    return Path(records_dir) / DIRECTORY
+
+
+def save(records_dir: Path, document: Mapping[str, Any]) -> Path:
+    """File a finished qualification (checked as a reader would), once: a document for
+    the same run is never replaced."""
+    q = Qualification.from_dict(document)
+    path = directory(records_dir) / f"{q.run_id}.json"
+    if path.exists():
+        raise BadInput(f"{path}: a qualification is filed for run {q.run_id} already")
+    write_atomic(path, json.dumps(document, indent=2, allow_nan=False) + "\n")
+    return path
+
+
+def history(records_dir: Path) -> tuple[list[Qualification], list[tuple[str, str]]]:
+    """Every qualification filed, oldest first, and the files that could not be read
+    (name, what is wrong) — skipped, never the end of the others."""
+    found, bad = [], []
+    folder = directory(records_dir)
+    if not folder.is_dir():
+        return [], []
+    for path in sorted(folder.glob("*.json")):
+        try:
+            if path.stat().st_size > MAX_DOCUMENT_BYTES:
+                raise BadQualification(f"over {MAX_DOCUMENT_BYTES} bytes")
+            q = Qualification.from_dict(json.loads(path.read_text(encoding="utf-8")))
+            if f"{q.run_id}.json" != path.name:
+                raise BadQualification(f"filed as {path.name} but it is run {q.run_id}")
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError, BadQualification) as exc:
+            bad.append((str(path), str(exc)))
+            continue
+        found.append(q)
+    found.sort(key=lambda q: (q.qualified_at, q.run_id))
+    return found, bad
+
+
+# ---------------------------------------------------------------- the state
+
+
+@dataclass(frozen=True)
+class QualificationState:
+    """What the station's qualification allows now, and the correction it gives."""
+
+    station: str
+    required: bool  # [qualification] master_serial is set
+    on_stale: Literal["refuse", "warn"]
+    max_age_h: float
+    state: State
+    latest: Qualification | None
+    applied: Qualification | None  # whose correction an EOL applies
+    age_h: float | None
+    reason: str | None  # why the state is not valid, in words an operator acts on
+    skipped: tuple[tuple[str, str], ...] = ()
+
+    @property
+    def refused(self) -> bool:
+        """An EOL may not run."""
+        return self.required and self.state != "valid" and self.on_stale == "refuse"
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "state": self.state,
+            "required": self.required,
+            "on_stale": self.on_stale,
+            "max_age_h": self.max_age_h,
+            "age_h": None if self.age_h is None else round(self.age_h, 3),
+            "run_id": self.latest.run_id if self.latest else None,
+            "qualified_at": _iso(self.latest.qualified_at) if self.latest else None,
+            "applied": self.applied.summary() if self.applied else None,
+            "reason": self.reason,
+        }
+
+
+def assess(
+    qualifications: Sequence[Qualification],
+    settings: QualificationConfig,
+    station: str,
+    now: datetime,
+) -> QualificationState:
+    """The station's state from its qualifications (of this station only) at ``now``."""
+    own = [q for q in qualifications if q.station == station]
+    latest = own[-1] if own else None
+    applied = latest if latest is not None and latest.passed else None
+    how = _how(settings)
+    age_h = None
+    if latest is None:
+        state: State = "none"
+        reason = f"station {station} has not been qualified: {how}"
+    else:
+        age_h = (now - latest.qualified_at).total_seconds() / 3600.0
+        when = f"run {latest.run_id}, {_iso(latest.qualified_at)}"
+        if not latest.passed:
+            state = "failed"
+            why = f": {latest.reason}" if latest.reason else ""
+            reason = (f"station {station} failed its last qualification ({when}){why}; "
+                      f"correct that, then {how}")
+        elif age_h < -FUTURE_SLACK_H:
+            state = "stale"
+            reason = (f"station {station}'s qualification ({when}) is dated {-age_h:.1f} h in "
+                      f"the future: check the station's clock, then {how}")
+        elif age_h > settings.max_age_h:
+            state = "stale"
+            reason = (f"station {station}'s qualification ({when}) is {age_h:.1f} h old, "
+                      f"over the {settings.max_age_h:g} h allowed ([qualification] "
+                      f"max_age_h): {how}")
+        else:
+            state, reason = "valid", None
+    return QualificationState(
+        station=station,
+        required=settings.master_serial is not None,
+        on_stale=settings.on_stale,
+        max_age_h=settings.max_age_h,
+        state=state,
+        latest=latest,
+        applied=applied,
+        age_h=age_h,
+        reason=reason,
+    )
+
+
+def _how(settings: QualificationConfig) -> str:
+    master = f" {settings.master_serial}" if settings.master_serial else ""
+    return f"qualify it with the master probe{master} (rig qualify)"
+
+
+def station_state(config: StationConfig, now: datetime | None = None) -> QualificationState:
+    """The state of the station ``config`` describes, from its records directory."""
+    found, bad = history(config.records_dir)
+    state = assess(found, config.qualification, config.name, now or datetime.now(UTC))
+    return dataclasses.replace(state, skipped=tuple(bad))
