@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import math
 import os
 import re
 import tomllib
@@ -27,6 +28,7 @@ from rig.devices import SERIAL_PATTERN
 from rig.errors import ConfigError
 
 DEFAULT_FILE = "<built-in simulated bench>"
+MAX_FILE_BYTES = 1024 * 1024  # a station config is a few kilobytes
 
 
 def default_records_dir() -> Path:
@@ -63,6 +65,8 @@ class StandConfig:
     timeout_s: float = field(default=1.0, metadata=_range(0.01, 60))  # per request, wall time
     retries: int = field(default=3, metadata=_range(0, 20))  # for transient faults only
     retry_backoff_s: float = field(default=0.05, metadata=_range(0, 10))
+    # more failed requests than this fraction of the last 50 ends the run: a limping stand
+    max_error_rate: float = field(default=0.2, metadata=_range(0, 1))
     poll_interval_s: float = field(default=0.05, metadata=_range(0.001, 5))  # clock time
     # a move may take its trapezoid time + 10 % + INPOS_TIME + this (clock time)
     settle_timeout_s: float = field(default=3.0, metadata=_range(0, 600))
@@ -99,14 +103,30 @@ class ProbeConfig:
     serial: SerialConfig = field(default_factory=SerialConfig)
 
 
+def _window_samples(value: int, path: str, where: str) -> None:
+    if value < 4:
+        raise ConfigError(
+            where, path, f"{value} samples can never pass: stillness is judged from the two "
+            "halves of the window, so it takes at least 4 (2 per half)"
+        )
+
+
+_SAMPLES = {**_range(1, 100_000), "check": _window_samples}
+
+
 @dataclass(frozen=True)
 class CaptureConfig:
     """How each pose is captured."""
 
-    samples_per_pose: int = field(default=100, metadata=_range(2, 100_000))
+    samples_per_pose: int = field(default=50, metadata=_SAMPLES)  # a calibration pose
+    validation_samples_per_pose: int = field(default=20, metadata=_SAMPLES)
     settle_window_samples: int = field(default=20, metadata=_range(3, 10_000))
     settle_max_s: float = field(default=5.0, metadata=_range(0, 600))
     retries_per_pose: int = field(default=1, metadata=_range(0, 10))
+    # a window may miss this fraction of its samples (a missing sample biases nothing)
+    max_drop_fraction: float = field(default=0.05, metadata=_range(0, 0.5))
+    # stand time a whole run may take before it ends as an error (0: no limit)
+    run_budget_s: float = field(default=900.0, metadata=_range(0, 86_400))
     keep_samples: bool = False  # also keep every raw sample (samples.csv beside the captures)
 
 
@@ -263,6 +283,8 @@ class ProbeFaults:
     power_off_s: float = field(default=2.0, metadata=_range(0, 3600))  # after it; 0: stays off
     busy_requests: int = field(default=0, metadata=_range(0, 10**6))  # refused "busy" first
     serial_number: int | None = field(default=None, metadata=_range(0, 0xFFFF_FFFF))  # 0x1018:04
+    # 0x2001's gravity x reads this much off: the sanity check after a write fails
+    calibrated_offset_g: float = field(default=0.0, metadata=_range(-10, 10))
 
 
 @dataclass(frozen=True)
@@ -298,7 +320,7 @@ class StandFaults:
     exception_every: int = field(default=0, metadata=_range(0, 10**6))  # not executed, instead:
     exception_code: Literal[1, 2, 3, 4, 5, 6, 7, 8, 10, 11] = 6
     stall_axis: _AXIS = ""  # jams whenever it reaches stall_at_deg: alarm 2 (stall)
-    stall_at_deg: float = 0.0
+    stall_at_deg: float = field(default=0.0, metadata=_range(-1e6, 1e6))
     alarm_axis: _AXIS = ""  # an alarm on this axis during move number alarm_on_move
     alarm_code: int = field(default=3, metadata=_range(1, 3))  # over-travel, stall, drive fault
     alarm_on_move: int = field(default=1, metadata=_range(1, 10**6))
@@ -318,7 +340,8 @@ class SimStandConfig:
     mount_tilt_x_deg: float = field(default=0.0, metadata=_range(-10, 10))
     mount_tilt_y_deg: float = field(default=0.0, metadata=_range(-10, 10))
     mount_tilt_z_deg: float = field(default=0.0, metadata=_range(-10, 10))
-    seed: int | None = None  # power-up positions and repeatability errors; None: fresh
+    # power-up positions and repeatability errors; None: fresh
+    seed: int | None = field(default=None, metadata=_range(0, 2**63 - 1))
     # clock time a request takes, wire and stand (charged on the in-process virtual clock)
     reply_latency_s: float = field(default=0.002, metadata=_range(0, 1))
     faults: StandFaults = field(default_factory=StandFaults)
@@ -364,10 +387,22 @@ def load(path: str | Path | None) -> StationConfig:
         path = Path(path)
         where = str(path)
         try:
-            text = path.read_text(encoding="utf-8")
+            with path.open("rb") as f:
+                data = f.read(MAX_FILE_BYTES + 1)
         except OSError as exc:
             raise ConfigError(where, "", f"cannot read the file ({exc.strerror})") from exc
+        if len(data) > MAX_FILE_BYTES:
+            raise ConfigError(
+                where, "", f"more than {MAX_FILE_BYTES // 1024} KiB: not a station config"
+            )
+        try:
+            text = data.decode("utf-8")
+        except UnicodeDecodeError as exc:
+            raise ConfigError(where, "", f"not UTF-8 text (byte {exc.start})") from None
         config = loads(text, where, base_dir=path.parent)
+        records = config.records_dir
+        if records.exists() and not records.is_dir():
+            raise ConfigError(where, "records_dir", f"{records} exists and is not a directory")
     return with_environment(config, os.environ)
 
 
@@ -384,6 +419,8 @@ def loads(text: str, where: str = "station.toml", base_dir: Path | None = None) 
         doc = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(where, "", f"not valid TOML: {exc}") from exc
+    except RecursionError:
+        raise ConfigError(where, "", "not valid TOML: nested too deeply") from None
     config = _build(StationConfig, doc, "", where)
     records = config.records_dir
     certificate = config.qualification.certificate
@@ -463,6 +500,10 @@ def _value(hint: Any, value: Any, path: str, where: str, meta: Mapping[str, Any]
     if hint is float:
         if isinstance(value, bool) or not isinstance(value, int | float):
             raise ConfigError(where, path, f"expected a number, got {_kind(value)}")
+        if isinstance(value, int) and abs(value) > 2**53:  # float() would round or overflow
+            raise ConfigError(where, path, f"expected a number, got {value} (too large)")
+        if not math.isfinite(value):
+            raise ConfigError(where, path, f"expected a finite number, got {value}")
         return _check_range(float(value), path, where, meta)
     if hint in (str, Path):
         if not isinstance(value, str):
