@@ -32,6 +32,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.spatial.transform import Rotation
+from scipy.stats import chi2
 
 from calib import frames
 from calib.errors import DegenerateGeometryError, InputDataError
@@ -188,6 +189,11 @@ class Reversal:
     @property
     def dip_deg(self) -> float:
         return float(np.degrees(self.theta[DIP_PARAM]))
+
+    def chi2_limit(self, false_alarm: float) -> float:
+        """The χ² of the fit that clean captures exceed with probability ``false_alarm``
+        (a probe that moved in its seat during a half, a disturbed pose: more)."""
+        return float(chi2.isf(false_alarm, self.refinement.dof))
 
     def housing_coefficients(self) -> tuple[NDArray, NDArray, NDArray, NDArray]:
         """The master probe's coefficients against its housing (rolled by the seat's

@@ -246,9 +246,16 @@ def window_problems(
     return problems
 
 
-def capture_tour(ctx: Context, step: Step, stops: tuple[Stop, ...]) -> None:
-    """Capture every stop of a tour into its role's file of this run (and, with
-    ``capture.keep_samples``, every raw sample beside it), reporting progress."""
+def capture_tour(
+    ctx: Context,
+    step: Step,
+    stops: tuple[Stop, ...],
+    files: dict[str, tuple[str, str]] = FILES,
+    samples: int | None = None,
+) -> None:
+    """Capture every stop of a tour into its role's file of this run (``files``: role →
+    captures file, samples file; and, with ``capture.keep_samples``, every raw sample
+    beside it), reporting progress. ``samples``: per pose, instead of the role's."""
     n = len(stops)
     started = ctx.clock.now()
     roles = sorted({s.role for s in stops}, key=(CALIBRATION, VALIDATION).index)
@@ -260,15 +267,15 @@ def capture_tour(ctx: Context, step: Step, stops: tuple[Stop, ...]) -> None:
     rate = getattr(ctx.need_probe(), "sample_rate_hz", None)
     start = ctx.need_stand().read_pose()
     keep = ctx.config.capture.keep_samples
-    with contextlib.ExitStack() as files:
-        logs = {r: files.enter_context(CaptureLog(ctx.files.path(FILES[r][0]))) for r in roles}
+    with contextlib.ExitStack() as stack:
+        logs = {r: stack.enter_context(CaptureLog(ctx.files.path(files[r][0]))) for r in roles}
         raw = {
-            r: files.enter_context(SampleLog(ctx.files.path(FILES[r][1]))) if keep else None
+            r: stack.enter_context(SampleLog(ctx.files.path(files[r][1]))) if keep else None
             for r in roles
         }
         for k, stop in enumerate(stops, start=1):
             _progress(ctx, step, started, k - 1, n, stop)
-            n_samples = samples_for(ctx, stop.role)
+            n_samples = samples or samples_for(ctx, stop.role)
             row, block = capture_pose(ctx, step, stop.pose_id, stop.pose, n_samples)
             logs[stop.role].append(row)
             if raw[stop.role] is not None:
@@ -277,15 +284,16 @@ def capture_tour(ctx: Context, step: Step, stops: tuple[Stop, ...]) -> None:
     for r in roles:
         step.measure(f"{r}_poses_captured", sum(s.role == r for s in stops), "poses")
     if rate:
-        _kinematic_bound(ctx, step, stops, start, rate)
+        _kinematic_bound(ctx, step, stops, start, rate, samples)
 
 
 def _kinematic_bound(
-    ctx: Context, step: Step, stops: tuple[Stop, ...], start: Pose, rate_hz: float
+    ctx: Context, step: Step, stops: tuple[Stop, ...], start: Pose, rate_hz: float,
+    samples: int | None = None,
 ) -> None:
     """The least stand time of these poses in this order (calib.tour: trapezoid moves at the
     stand's speed and acceleration, its in-position window and time, the samples)."""
-    dwell = [samples_for(ctx, s.role) / rate_hz for s in stops]
+    dwell = [(samples or samples_for(ctx, s.role)) / rate_hz for s in stops]
     bound = kinematic.tour_time(
         pose_array([s.pose for s in stops]), ctx.need_stand().kinematics(), dwell,
         pose_array([start])[0],

@@ -8,7 +8,9 @@ from rig.errors import BadInput
 from rig.runner import Context
 
 
-def identify(ctx: Context) -> None:
+def identify(ctx: Context, expected_serial: str | None = None) -> None:
+    """Read who is in the fixture; refuse any probe but ``expected_serial`` (or the run's
+    ``--serial``, or the probe of the run it came from)."""
     probe = ctx.need_probe()
     with ctx.step("identify") as step:
         try:
@@ -25,7 +27,7 @@ def identify(ctx: Context) -> None:
             source = "label"
         # a rerun works on one probe's artifacts: only that probe may be in the fixture
         parent_serial = ((ctx.parent or {}).get("probe") or {}).get("serial")
-        expected = ctx.options.expected_serial or parent_serial
+        expected = expected_serial or ctx.options.expected_serial or parent_serial
         if expected is not None and identity.serial != expected:
             ctx.set_identity(identity)  # it was read: the refusal is filed under this probe
             step.record["data"].update(serial=identity.serial, expected_serial=expected)

@@ -662,6 +662,7 @@ class StationService:
             if probe.present:
                 raise NotReady(f"probe {probe.serial} is in the simulated fixture: remove it first")
             probe.insert(serial)
+            self.bench.stand.seat_probe()
             with self._lock:
                 # the daemon emptied the simulated fixture itself: a probe seen at its first
                 # look was put in after start-up, so it is not "in the fixture at start"

@@ -10,11 +10,19 @@ from __future__ import annotations
 import dataclasses
 from pathlib import Path
 
+import numpy as np
+
+from calib.model import ProbeCoefficients
+from calib.synthetic import draw_probe_truth
 from rig.config import ProbeConfig, ProbeFaults, SimProbeConfig
+from rig.devices import validate_serial
 from rig.sim.probe_can import SimCanProbe
 from rig.sim.probe_core import ProbeStats, SimProbe
 from rig.sim.probe_serial import SimSerialProbe
-from rig.sim.world import World
+from rig.sim.world import EarthField, World
+
+# The simulated station's master probe (rig qualify --sim), when the config names none.
+SIM_MASTER_SERIAL = "PR-000900"
 
 __all__ = [
     "ProbeFaults",
@@ -22,6 +30,7 @@ __all__ = [
     "SimCanProbe",
     "SimProbe",
     "SimSerialProbe",
+    "certificate",
     "make_sim_probe",
 ]
 
@@ -49,4 +58,17 @@ def make_sim_probe(
         channel=can_channel,
         bitrate=probe.can.bitrate,
         node_id=probe.can.node_id,
+    )
+
+
+def certificate(serial: str, earth: EarthField) -> ProbeCoefficients:
+    """A simulated probe's certificate: its exact coefficients against its housing (the
+    truth its errors are drawn from, ``SimProbe.truth``), as a calibration lab would issue
+    them for a master probe."""
+    number = int(validate_serial(serial, "master probe serial")[3:])
+    truth = draw_probe_truth(np.random.default_rng(number))
+    exact = truth.coefficients(earth.dip_deg, earth.total_field_ut, serial)
+    return ProbeCoefficients(
+        exact.accelerometer, exact.magnetometer, exact.reference, "certificate", serial,
+        {"issued_by": "the simulated calibration lab (rig --sim)"},
     )

@@ -110,11 +110,12 @@ class SimStand:
         self._ring_amplitude = settings.ringing_mdeg * 1e-3 / unit
         self._decay_s = settings.ringing_decay_s
         self._omega = 2.0 * math.pi * settings.ringing_hz
-        self._tilt = Rotation.from_rotvec(
+        self._seat = Rotation.from_rotvec(
             np.radians(
                 [settings.mount_tilt_x_deg, settings.mount_tilt_y_deg, settings.mount_tilt_z_deg]
             )
         ).as_matrix()
+        self._tilt = self._seat  # the seat, and how the probe sits in it
         self.axes = [_Axis(spec, stand_map, self._power_up(spec)) for spec in stand_map.axes]
         self._events: list[tuple[float, int, Callable[[float], None]]] = []
         self._sequence = itertools.count()
@@ -190,10 +191,18 @@ class SimStand:
         return r
 
     def turn_probe_in_seat(self, degrees: float) -> None:
-        """The operator turns the probe about its own axis in the mount (by hand)."""
+        """The operator turns the probe about its own axis in the mount (by hand): the seat
+        stays as it is, the probe (and its own misalignment) turns with its housing."""
         with self._lock:
             turn = Rotation.from_rotvec([math.radians(degrees), 0.0, 0.0]).as_matrix()
             self._tilt = self._tilt @ turn
+            self._rotation = None
+
+    def seat_probe(self) -> None:
+        """A probe put into the seat sits as the seat holds it (not as the last one was
+        turned)."""
+        with self._lock:
+            self._tilt = self._seat
             self._rotation = None
 
     def attach_to(self, world: World) -> None:

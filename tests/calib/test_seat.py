@@ -99,6 +99,7 @@ def test_roll_reversal_is_exact_without_noise(seed, ty, tz, twist, turn, az0, in
     np.testing.assert_allclose(s_a, rolled @ exact.accelerometer.matrix, atol=1e-10)
     np.testing.assert_allclose(s_m, rolled @ exact.magnetometer.matrix, atol=1e-10)
     np.testing.assert_allclose(b_a, exact.accelerometer.bias, atol=1e-6)
+    np.testing.assert_allclose(b_m, exact.magnetometer.bias, atol=1e-6)
 
 
 def test_a_probe_hardly_turned_still_shows_how_far_it_was_turned(rng):
