@@ -16,6 +16,7 @@ from procedures.capture import capture
 from procedures.eol import eol
 from procedures.fit import fit
 from procedures.identify import identify
+from procedures.qualify import qualify, simulated_master
 from procedures.verify import verify
 from procedures.write import write
 from rig import runner
@@ -94,8 +95,15 @@ PROCEDURES = {
         ProcedureInfo("write", _then(identify, write),
                       "write the verified coefficients of --run to the probe", False, True,
                       "required", ("identify", "write")),
+        ProcedureInfo("qualify", qualify,
+                      "qualify the station with its master probe: the seat's tilt by roll "
+                      "reversal, the stand's offsets and repeatability, the master against "
+                      "its certificate", True, True, "none",
+                      ("identify", "capture", "turn", "capture-turned", "qualify")),
     )
 }
+# procedures of the station's master probe: on a simulated bench, the simulator's master
+MASTER_PROCEDURES = ("qualify",)
 
 
 def get(name: str) -> ProcedureInfo:
@@ -165,7 +173,12 @@ def execute(
         )
 
     if station is not None:
-        return go(station.config, station.clock, station)
+        config = station.config
+        if station.bench is not None and info.name in MASTER_PROCEDURES:
+            config = simulated_master(config)
+        return go(config, station.clock, station)
+    if sim and info.name in MASTER_PROCEDURES:
+        config = simulated_master(config)
     note = on_note or (lambda text: None)
     with station_lock(config, f"rig {info.name}"):
         found = reconcile(store, by=f"rig {info.name}")

@@ -40,6 +40,25 @@ MEASUREMENT_WORDS = {
     "reduced_chi2_accelerometer": "reduced χ² acc.",
     "reduced_chi2_magnetometer": "reduced χ² mag.",
     "condition_number": "fit condition number",
+    # the qualification (procedures/qualify.py)
+    "seat_tilt_y_deg": "seat tilt about y",
+    "seat_tilt_z_deg": "seat tilt about z",
+    "seat_tilt_deg": "seat tilt",
+    "seat_tilt_se_deg": "seat tilt's standard error",
+    "turn_deg": "turn of the probe in its seat",
+    "stand_azimuth_zero_deg": "stand's azimuth zero",
+    "stand_inclination_zero_deg": "stand's inclination zero",
+    "qualification_chi2": "qualification fit χ²",
+    "stand_repeatability_azimuth_mdeg": "stand repeatability, azimuth",
+    "stand_repeatability_inclination_mdeg": "stand repeatability, inclination",
+    "stand_repeatability_toolface_mdeg": "stand repeatability, toolface",
+    "toolface_zero_deg": "seat's toolface zero",
+    "drift_max_inc_err_deg": "master's INC error against its certificate",
+    "drift_max_tf_err_deg": "master's TF error against its certificate",
+    "drift_max_az_err_deg": "master's AZ error against its certificate",
+    "drift_acc_bias_mg": "master's accelerometer bias drift",
+    "drift_acc_matrix_fraction": "master's accelerometer matrix drift",
+    "drift_mag_matrix_fraction": "master's magnetometer matrix drift",
 }
 
 UNIT_SYMBOLS = {"deg": "°", "g": " g", "poses": " poses", "": ""}

@@ -136,6 +136,7 @@ class RunOptions:
     method: str | None = None  # calibration method; None: the station config's
     parent_run: str | None = None  # artifacts come from this earlier run
     offline: bool = False  # verify: use saved validation captures instead of the stand
+    repeat: int | None = None  # gauge: how many times the EOL is repeated
     requested_by: str | None = None  # who asked (the CLI user, an API client)
 
     def to_dict(self) -> dict[str, Any]:

@@ -6,7 +6,19 @@ from __future__ import annotations
 import typer
 
 from rig import __version__
-from rig.cli import calib, config, devices, posesets, probes, records, run, runs, serve, sim
+from rig.cli import (
+    calib,
+    config,
+    devices,
+    posesets,
+    probes,
+    qualify,
+    records,
+    run,
+    runs,
+    serve,
+    sim,
+)
 from rig.cli.common import RigTyper
 
 app = RigTyper(
@@ -35,6 +47,7 @@ def _root(
 
 app.command("eol")(run.eol)
 app.command("run")(run.run)
+app.command("qualify")(qualify.qualify)
 app.command("procedures")(run.list_procedures)
 app.add_typer(runs.app, name="runs")
 app.add_typer(records.app, name="records")

@@ -312,6 +312,8 @@ def _result_json(result: RunResult, wall_s: float) -> dict[str, Any]:
         "wall_time_s": round(wall_s, 2),
         "timing_s": result.record.get("timing_s"),
         "coefficients_written": summary.get("coefficients_written", False),
+        "qualification": result.record.get("qualification")
+        or summary.get("qualification"),
         "coefficients_crc": summary.get("coefficients_crc"),
         "parent_run": result.record.get("parent_run"),
         "run_dir": str(result.run_dir),
@@ -345,6 +347,8 @@ def _print_result(result: RunResult, config: StationConfig, wall_s: float) -> No
             )
     if table.row_count:
         console.print(table)
+    if result.record["procedure"] in ("qualify", "gauge"):
+        _print_measurements(result.record)
     if doc["timing_s"]:  # stand time: none for a procedure without devices
         where = ", ".join(f"{k} {v:.1f} s" for k, v in doc["timing_s"].items())
         say("cycle time {} s ({}); wall {} s", f"{doc['cycle_time_s']:.1f}", where,
@@ -359,6 +363,26 @@ def _print_result(result: RunResult, config: StationConfig, wall_s: float) -> No
         say("coefficients {}", result.run_dir / "coefficients.json", soft_wrap=True)
     say("record {}", result.run_dir, soft_wrap=True)
     say("report {}", doc["report"], soft_wrap=True)
+
+
+def _print_measurements(record: dict[str, Any]) -> None:
+    """The last step's measurements, against their limits (a qualification, a gauge study)."""
+    steps = record.get("steps") or []
+    if not steps:
+        return
+    table = Table("", "value", "limit", "", show_header=True, box=None)
+    for m in steps[-1].get("measurements") or []:
+        unit = "fraction" if m["name"].endswith("_fraction") else m.get("unit") or ""
+        ok = m.get("outcome")
+        colour = {"pass": "green", "fail": "red"}.get(ok, "default")
+        table.add_row(
+            cell(reasons.words(m["name"])),
+            text(f"[{colour}]{{}}[/]", reasons.number(m.get("value"), unit, 4)),
+            cell(reasons.limit_text(m.get("low"), m.get("high"), unit)),
+            cell("" if ok == "info" else ok),
+        )
+    if table.row_count:
+        console.print(table)
 
 
 def eol(

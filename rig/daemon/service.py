@@ -39,6 +39,7 @@ from rig.probe.driver import ProbeDriver, detect_timeout_s
 from rig.probe.errors import ProbeTimeout
 from rig.prompts import Prompts
 from rig.records import Interrupted, RecordStore, check_probe, reconcile, stats, utc_now
+from rig.records.qualification import station_state
 from rig.runner import Event, RunOptions, RunResult
 from rig.sim.bench import SimBench
 from rig.station import station_lock
@@ -337,6 +338,7 @@ class StationService:
                 "since": self.started_at,
                 "locale": self.config.daemon.locale,
                 "limits": dataclasses.asdict(self.config.limits),
+                "qualification": station_state(self.config).to_dict(),
                 "event_clients": self.hub.subscribers,
                 "version": __version__,
             }

@@ -255,14 +255,18 @@ def migrate(conn: psycopg.Connection[Any], shown: str, applied_by: str) -> Migra
 # ------------------------------------------------------------------ pushing runs
 
 
-def station_payload(name: str, versions: Mapping[str, str]) -> dict[str, Any]:
-    """The pushing station as the ``stations`` table holds it (as it is now)."""
+def station_payload(
+    name: str, versions: Mapping[str, str], qualification: Mapping[str, Any] | None = None
+) -> dict[str, Any]:
+    """The pushing station as the ``stations`` table holds it (as it is now):
+    ``qualification`` is its state (rig.records.qualification, ``to_dict``), null while it
+    has never been qualified."""
     return {
         "name": name,
         "host": socket.gethostname(),
         "rig_version": __version__,
         "software": dict(versions),
-        "qualification": None,  # station qualification is not built yet
+        "qualification": dict(qualification) if qualification else None,
     }
 
 

@@ -170,26 +170,53 @@ def save(records_dir: Path, document: Mapping[str, Any]) -> Path:
     return path
 
 
+def read(path: Path) -> Qualification:
+    """One filed qualification (``BadQualification`` saying what is wrong)."""
+    try:
+        if path.stat().st_size > MAX_DOCUMENT_BYTES:
+            raise BadQualification(f"over {MAX_DOCUMENT_BYTES} bytes")
+        q = Qualification.from_dict(json.loads(path.read_text(encoding="utf-8")))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise BadQualification(str(exc)) from None
+    if f"{q.run_id}.json" != path.name:
+        raise BadQualification(f"filed as {path.name} but it is run {q.run_id}")
+    return q
+
+
+def _files(records_dir: Path) -> list[Path]:
+    """The filed documents, oldest first (a run id begins with its UTC start time)."""
+    folder = directory(records_dir)
+    return sorted(folder.glob("*.json")) if folder.is_dir() else []
+
+
 def history(records_dir: Path) -> tuple[list[Qualification], list[tuple[str, str]]]:
     """Every qualification filed, oldest first, and the files that could not be read
     (name, what is wrong) — skipped, never the end of the others."""
     found, bad = [], []
-    folder = directory(records_dir)
-    if not folder.is_dir():
-        return [], []
-    for path in sorted(folder.glob("*.json")):
+    for path in _files(records_dir):
         try:
-            if path.stat().st_size > MAX_DOCUMENT_BYTES:
-                raise BadQualification(f"over {MAX_DOCUMENT_BYTES} bytes")
-            q = Qualification.from_dict(json.loads(path.read_text(encoding="utf-8")))
-            if f"{q.run_id}.json" != path.name:
-                raise BadQualification(f"filed as {path.name} but it is run {q.run_id}")
-        except (OSError, UnicodeDecodeError, json.JSONDecodeError, BadQualification) as exc:
+            found.append(read(path))
+        except BadQualification as exc:
             bad.append((str(path), str(exc)))
-            continue
-        found.append(q)
     found.sort(key=lambda q: (q.qualified_at, q.run_id))
     return found, bad
+
+
+def latest(
+    records_dir: Path, station: str
+) -> tuple[Qualification | None, list[tuple[str, str]]]:
+    """The station's latest qualification (reading from the newest file back until one of
+    this station's), and the files skipped on the way."""
+    bad = []
+    for path in reversed(_files(records_dir)):
+        try:
+            q = read(path)
+        except BadQualification as exc:
+            bad.append((str(path), str(exc)))
+            continue
+        if q.station == station:
+            return q, bad
+    return None, bad
 
 
 # ---------------------------------------------------------------- the state
@@ -283,6 +310,7 @@ def _how(settings: QualificationConfig) -> str:
 
 def station_state(config: StationConfig, now: datetime | None = None) -> QualificationState:
     """The state of the station ``config`` describes, from its records directory."""
-    found, bad = history(config.records_dir)
-    state = assess(found, config.qualification, config.name, now or datetime.now(UTC))
+    last, bad = latest(config.records_dir, config.name)
+    state = assess([last] if last else [], config.qualification, config.name,
+                   now or datetime.now(UTC))
     return dataclasses.replace(state, skipped=tuple(bad))

@@ -33,6 +33,7 @@ from rig.errors import RigError
 from rig.records import central
 from rig.records.central import CentralUnavailable, SchemaMismatch, Settings
 from rig.records.outbox import Entry, Outbox
+from rig.records.qualification import station_state
 from rig.records.record import BadRecord, read_run
 from rig.records.store import RecordStore
 from rig.runner import software_versions
@@ -110,7 +111,9 @@ def sync(
         try:
             with central.connect(config_settings) as conn:
                 central.check_schema(conn, config_settings.shown, writing=True)
-                station = central.station_payload(config.name, software_versions())
+                station = central.station_payload(
+                    config.name, software_versions(), _qualification(config)
+                )
                 _drain(conn, store, outbox, station, config, result, deadline, on_batch, stop)
         except (CentralUnavailable, SchemaMismatch) as exc:
             result.error, result.error_exit_code = str(exc), exc.exit_code
@@ -123,6 +126,16 @@ def sync(
     if result.error:
         log.warning("records sync: %s (%d runs wait)", result.error, result.backlog)
     return result
+
+
+def _qualification(config: StationConfig) -> dict[str, Any] | None:
+    """The station's qualification in force for its row in the central store (null when
+    it has none; a records directory that cannot be read says nothing)."""
+    try:
+        state = station_state(config)
+    except OSError:
+        return None
+    return None if state.latest is None else state.to_dict()
 
 
 def _drain(

@@ -127,9 +127,30 @@ function render() {
     (status.probe && status.probe.present ? "unidentified" : "—");
   // a finished unit is taken out first: Start waits for the next probe
   $("start").disabled = status.state !== "ready";
+  $("qualify").disabled = status.state !== "ready" && status.state !== "finished";
   $("abort").disabled = status.state !== "running";
+  renderQualification(status.qualification);
   $("sim").hidden = !status.sim;
   renderPrompt();
+}
+
+function renderQualification(q) {
+  // the station's qualification: why an EOL is refused (or warned), or how old it is
+  const banner = $("qualification");
+  if (!q || (q.state === "none" && !q.required)) {
+    banner.hidden = true;
+    return;
+  }
+  banner.hidden = false;
+  const refused = q.required && q.state !== "valid" && q.on_stale === "refuse";
+  banner.className = `qualification ${q.state === "valid" ? "ok" : refused ? "refused" : "warn"}`;
+  if (q.state === "valid") {
+    banner.textContent = `station qualified ${duration(3600 * q.age_h)} ago` +
+      ` (run ${q.run_id}) · valid for ${q.max_age_h} h`;
+  } else {
+    banner.textContent = `${refused ? "NOT QUALIFIED: the EOL is refused" : "qualification"}` +
+      ` — ${q.reason}`;
+  }
 }
 
 // ------------------------------------------------------------------ operator prompts
@@ -273,6 +294,9 @@ async function send(path, body) {
 
 $("start").onclick = () => {
   send("/api/runs", {procedure: "eol", requested_by: "operator page"});
+};
+$("qualify").onclick = () => {
+  send("/api/runs", {procedure: "qualify", requested_by: "operator page"});
 };
 $("abort").onclick = () => {
   if (status && status.run && status.run.run_id) {
