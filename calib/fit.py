@@ -75,6 +75,7 @@ from calib.refine import (
     direct_start,
     whitening,
 )
+from calib.seat import as_seat, housing_parameters
 
 METHODS = ("two-stage", "paper")
 SENSORS = ("accelerometer", "magnetometer")
@@ -141,6 +142,7 @@ def fit(
     order: Sequence[int] | None = None,
     exclude: Sequence[str] = (),
     stand_offsets: StandOffsets | None = None,
+    seat: ArrayLike | None = None,
     refine: bool = True,
     nominal: Nominal = Nominal(),
     tolerances: Tolerances = Tolerances(),
@@ -153,8 +155,12 @@ def fit(
     estimated from the residuals. ``dip_deg``: the site's reference dip, checked against
     the estimate; ``total_field_ut`` None: the field is normalised to 1. ``order``: the
     rows in capture order (default: as given), for the change-point test; ``exclude``:
-    pose ids left out; ``stand_offsets``: held at these values instead of fitted.
+    pose ids left out; ``stand_offsets``: held at these values instead of fitted;
+    ``seat``: the known rotation of the probe's seat on the stand (calib.seat, from the
+    station's qualification) — the probe sits at ``R(read-back) · seat``, and the
+    coefficients come out against its housing rather than against the seat.
     """
+    seat_matrix = None if seat is None else as_seat(seat, "seat")
     if method not in METHODS:
         raise InputDataError(f"method: expected one of {', '.join(METHODS)}, got {method!r}")
     if dip_deg is not None and not (np.isfinite(dip_deg) and -90.0 < dip_deg < 90.0):
@@ -209,9 +215,19 @@ def fit(
     stats["dip"] = field_block.pop("dip")
     stats["field"] = field_block
 
+    rotations = frames.rotation_matrix(*corrected.T)
+    covariance = joint.covariance
+    if seat_matrix is not None:
+        # a fixed rotation on the probe's side is part of every fitted S: the fit against
+        # the seat, S_fit = seat·S, holds the coefficients against the housing exactly
+        s_a, s_m = seat_matrix.T @ s_a, seat_matrix.T @ s_m
+        rotations = rotations @ seat_matrix
+        t = housing_parameters(seat_matrix)
+        covariance = t @ covariance @ t.T
+        _housing_statistics(stats, covariance)
+        stats["seat"] = {"matrix": seat_matrix, "coefficients": "against the probe's housing"}
     acc = SensorCalibration(s_a, b_a, "g")
     mag = SensorCalibration(s_m, b_m, "uT" if total_field_ut is not None else "normalised")
-    rotations = frames.rotation_matrix(*corrected.T)
     errors = qc.pose_errors(
         acc.apply(obs.acc),
         mag.apply(obs.mag),
@@ -237,7 +253,7 @@ def fit(
         name: {
             **cal.decompose().to_dict(),
             "standard_errors": (
-                decomposition_errors(cal.matrix, joint.covariance[i : i + 9, i : i + 9]).to_dict()
+                decomposition_errors(cal.matrix, covariance[i : i + 9, i : i + 9]).to_dict()
                 if refined
                 else None
             ),
@@ -255,6 +271,19 @@ def fit(
         serial=serial,
         fit=stats,
     )
+
+
+def _housing_statistics(stats: dict[str, Any], covariance: NDArray) -> None:
+    """The joint fit's standard errors and covariance of the coefficients against the
+    housing (``covariance``, 27×27) in place of those against the seat."""
+    se = np.sqrt(np.diag(covariance))
+    stats["standard_errors"] = {
+        "accelerometer": _se_block(se[ACC_PARAMS]),
+        "magnetometer": _se_block(se[MAG_PARAMS]),
+    }
+    block = stats["covariance"]
+    idx = [PARAMETER_NAMES.index(name) for name in block["parameters"]]
+    block["matrix"] = covariance[np.ix_(idx, idx)]
 
 
 def _capture_order(order: Sequence[int] | None, n: int) -> NDArray:

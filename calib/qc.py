@@ -130,6 +130,7 @@ class CheckResult:
     stand_offsets_deg: tuple[float, float]  # azimuth zero, inclination zero applied
     uncertainty_sources: tuple[str, ...]
     exceedance: dict = field(default_factory=dict)
+    seat_corrected: bool = False  # the coefficients' seat (fit.seat) applied to the poses
 
     @property
     def verdict(self) -> str:
@@ -208,6 +209,7 @@ class CheckResult:
                 zip(("azimuth_zero", "inclination_zero"), self.stand_offsets_deg, strict=True)
             ),
             "exceedance": self.exceedance,
+            "seat_corrected": self.seat_corrected,
             "limits": asdict(self.limits),
             "failures": list(self.failures),
             "poses": poses,
@@ -244,7 +246,10 @@ def check(
     corrected = obs.poses_deg + np.array([offsets[0], offsets[1], 0.0])
     g = a.apply(obs.acc)
     b = m.apply(obs.mag)
-    e = pose_errors(g, b, frames.rotation_matrix(*corrected.T), ref.dip_deg, total, limits)
+    rotations = frames.rotation_matrix(*corrected.T)
+    if state.seat is not None:  # fitted in a known seat: the probe sat at R·seat
+        rotations = rotations @ state.seat
+    e = pose_errors(g, b, rotations, ref.dip_deg, total, limits)
     sigma = None
     if acc_sigma_counts is not None and mag_sigma_counts is not None:
         sigma = np.hstack([np.asarray(acc_sigma_counts, float), np.asarray(mag_sigma_counts)])
@@ -290,5 +295,5 @@ def check(
         )
     return CheckResult(
         obs.pose_ids, obs.poses_deg, e, limits, ref.total_field_ut, ok, tuple(failures),
-        u, offsets, sources, chances,
+        u, offsets, sources, chances, state.seat is not None,
     )

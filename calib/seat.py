@@ -40,6 +40,7 @@ from calib.refine import (
     AZIMUTH_ZERO_PARAM,
     DIP_PARAM,
     INCLINATION_ZERO_PARAM,
+    N_PARAMS,
     SLIP_PARAMS,
     PoseNoise,
     RawModel,
@@ -92,6 +93,31 @@ def turn_axis(rotvec: ArrayLike) -> tuple[NDArray[np.float64], float]:
     if u[0] < 0:
         u, angle = -u, 2.0 * np.pi - angle
     return u, angle
+
+
+def as_seat(matrix: ArrayLike, what: str = "seat") -> NDArray[np.float64]:
+    """A seat's rotation (3×3), checked: orthonormal and right-handed."""
+    m = np.asarray(matrix, dtype=float)
+    if (
+        m.shape != (3, 3)
+        or not np.all(np.isfinite(m))
+        or not np.allclose(m @ m.T, np.eye(3), atol=1e-9)
+        or np.linalg.det(m) <= 0
+    ):
+        raise InputDataError(f"{what}: expected a rotation matrix (3×3, orthonormal, det +1)")
+    return m
+
+
+def housing_parameters(seat: ArrayLike) -> NDArray[np.float64]:
+    """The linear map (27×27) of the joint model's θ (calib.refine) from coefficients
+    against the seat to coefficients against the housing: each sensor's S (row-major) to
+    ``seatᵀ·S``; the biases, the dip and the stand's offsets unchanged."""
+    m = as_seat(seat)
+    t = np.eye(N_PARAMS)
+    block = np.kron(m.T, np.eye(3))  # (seatᵀ·S)[i, j] = Σ_k seat[k, i]·S[k, j]
+    t[0:9, 0:9] = block
+    t[12:21, 12:21] = block
+    return t
 
 
 def nearest_rotation(matrix: ArrayLike) -> NDArray[np.float64]:
@@ -312,6 +338,7 @@ def certificate_drift(
     dip_deg: float,
     azimuth_max_inclination_deg: float = 80.0,
     poses_deg: ArrayLike = DRIFT_POSES_DEG,
+    field_scale_known: bool = True,
 ) -> Drift:
     """How far the master probe has drifted from its certificate, from a reversal's θ
     (and its covariance, for the toolface zero's standard error).
@@ -319,7 +346,9 @@ def certificate_drift(
     The probe now (its coefficients against the housing, the seat's twist removed) is
     made to read ideal gravity and field at ``poses_deg``; the certificate's coefficients
     applied to those readings give its errors today, in INC, TF and AZ (AZ and TF up to
-    ``azimuth_max_inclination_deg``). The field's scale does not enter the angles.
+    ``azimuth_max_inclination_deg``). The field's scale does not enter the angles; without
+    ``field_scale_known`` (a fit to the normalised field) the magnetometer's matrix drift
+    is told without its overall scale.
     """
     th = np.asarray(theta, float)
     cov = np.asarray(covariance, float)
@@ -345,6 +374,8 @@ def certificate_drift(
     tf = np.where(steep, np.nan, frames.wrap_deg(now.toolface_deg - poses[:, 2]))
     inc = now.inclination_deg - poses[:, 1]
     eye = np.eye(3)
+    mag_ratio = s_m @ np.linalg.inv(c.s_mag)
+    mag_scale = 1.0 if field_scale_known else float(np.cbrt(np.linalg.det(mag_ratio)))
     return Drift(
         toolface_zero_deg=float(np.degrees(roll[0])),
         toolface_zero_se_deg=float(np.degrees(np.sqrt(var[0, 0]))),
@@ -354,7 +385,7 @@ def certificate_drift(
         acc_bias_drift_g=c.s_acc @ (b_a - c.b_acc),
         mag_bias_drift=c.s_mag @ (b_m - c.b_mag),
         acc_matrix_drift=float(np.linalg.norm(s_a @ np.linalg.inv(c.s_acc) - eye, 2)),
-        mag_matrix_drift=float(np.linalg.norm(s_m @ np.linalg.inv(c.s_mag) - eye, 2)),
+        mag_matrix_drift=float(np.linalg.norm(mag_ratio / mag_scale - eye, 2)),
     )
 
 

@@ -38,6 +38,7 @@ from numpy.typing import ArrayLike, NDArray
 from scipy.stats import norm
 
 from calib import frames
+from calib.errors import InputDataError
 from calib.refine import (
     AZIMUTH_ZERO_PARAM,
     DIP_PARAM,
@@ -46,6 +47,7 @@ from calib.refine import (
     PARAMETER_NAMES,
     RawModel,
 )
+from calib.seat import as_seat
 
 COVERAGE_FACTOR = 2.0
 DECISION_RULES = ("simple", "guarded")
@@ -63,6 +65,9 @@ class FitState:
     covariance: NDArray[np.float64]
     total_field: float
     has_covariance: bool
+    # the seat the coefficients were fitted in (``fit.seat``): the probe sat at
+    # R(read-back)·seat, its coefficients are against its housing; None: against the stand
+    seat: NDArray[np.float64] | None = None
 
     @property
     def offsets_deg(self) -> tuple[float, float]:
@@ -82,8 +87,15 @@ def fit_state(
     fit: Mapping[str, Any],
 ) -> FitState:
     """The state of a coefficients document: the 24 numbers, its reference dip, the
-    stand's offsets of its ``fit`` block (0 when absent) and its covariance (if any)."""
+    stand's offsets of its ``fit`` block (0 when absent), its covariance (if any) and the
+    seat it was fitted in (``fit.seat.matrix``, if any)."""
     stand = fit.get("stand") or {}
+    seat = fit.get("seat")
+    seat_matrix = None
+    if seat is not None:
+        if not isinstance(seat, Mapping) or "matrix" not in seat:
+            raise InputDataError("fit.seat: expected an object with the seat's matrix")
+        seat_matrix = as_seat(seat["matrix"], "fit.seat.matrix")
     theta = RawModel.pack(
         acc_matrix,
         acc_bias,
@@ -108,7 +120,7 @@ def fit_state(
             idx = [PARAMETER_NAMES.index(n) for n in names]
             cov[np.ix_(idx, idx)] = matrix
             has = True
-    return FitState(theta, cov, total_field, has)
+    return FitState(theta, cov, total_field, has, seat_matrix)
 
 
 def _number(value: Any) -> float:
@@ -116,16 +128,20 @@ def _number(value: Any) -> float:
 
 
 def errors(
-    theta: NDArray, raw: NDArray, poses_deg: NDArray, total_field: float
+    theta: NDArray, raw: NDArray, poses_deg: NDArray, total_field: float,
+    seat: NDArray | None = None,
 ) -> NDArray[np.float64]:
     """Verification errors (n, 6) — INC, TF, AZ (°), |G| − 1 (g), (|B| − F)/F, dip − D
-    (°) — of raw readings (n, 6) at read-back poses corrected by θ's stand offsets."""
+    (°) — of raw readings (n, 6) at read-back poses corrected by θ's stand offsets (and
+    the seat's rotation: the probe at R·seat)."""
     s_a, b_a = theta[0:9].reshape(3, 3), theta[9:12]
     s_m, b_m = theta[12:21].reshape(3, 3), theta[21:24]
     g = (raw[:, :3] - b_a) @ s_a.T
     b = (raw[:, 3:] - b_m) @ s_m.T
     p = poses_deg + np.degrees([theta[AZIMUTH_ZERO_PARAM], theta[INCLINATION_ZERO_PARAM], 0.0])
     r = frames.rotation_matrix(*p.T)
+    if seat is not None:
+        r = r @ seat
     g_ref, north = r[:, 2, :], r[:, 0, :]
     att = frames.attitude(g, b)
     return np.column_stack(
@@ -175,8 +191,8 @@ def standard_uncertainty(
             up[k] += h
             down[k] -= h
             grads[:, :, k] = _wrapped_difference(
-                errors(up, raw, poses, state.total_field),
-                errors(down, raw, poses, state.total_field),
+                errors(up, raw, poses, state.total_field, state.seat),
+                errors(down, raw, poses, state.total_field, state.seat),
             ) / (2 * h)
         var += np.einsum("nqi,ij,nqj->nq", grads, state.covariance, grads)
     if raw_sigma is not None:
@@ -185,8 +201,8 @@ def standard_uncertainty(
             h = np.zeros_like(raw)
             h[:, c] = 1e-3
             d = _wrapped_difference(
-                errors(th, raw + h, poses, state.total_field),
-                errors(th, raw - h, poses, state.total_field),
+                errors(th, raw + h, poses, state.total_field, state.seat),
+                errors(th, raw - h, poses, state.total_field, state.seat),
             ) / 2e-3
             var += (d * sig[:, c : c + 1]) ** 2
     if stand_repeatability_deg > 0:
@@ -194,8 +210,8 @@ def standard_uncertainty(
             h = np.zeros_like(poses)
             h[:, a] = 1e-4
             d = _wrapped_difference(
-                errors(th, raw, poses + h, state.total_field),
-                errors(th, raw, poses - h, state.total_field),
+                errors(th, raw, poses + h, state.total_field, state.seat),
+                errors(th, raw, poses - h, state.total_field, state.seat),
             ) / 2e-4
             var += (d * stand_repeatability_deg) ** 2
     return np.sqrt(var)

@@ -15,6 +15,7 @@ from typing import Literal
 from procedures.capture import capture
 from procedures.eol import eol
 from procedures.fit import fit
+from procedures.gauge import gauge
 from procedures.identify import identify
 from procedures.qualify import qualify, simulated_master
 from procedures.verify import verify
@@ -69,6 +70,13 @@ class ProcedureInfo:
             return ("coefficients.json",)
         return ()
 
+    def step_names(self, options: RunOptions) -> tuple[str, ...]:
+        """The steps a run with these options records, in order."""
+        if self.name == "gauge":
+            repeats = tuple(f"repeat-{k}" for k in range(1, (options.repeat or 0) + 1))
+            return ("identify", *repeats, "gauge")
+        return self.steps
+
     def devices(self, options: RunOptions) -> tuple[bool, bool]:
         """(stand, probe) this procedure needs with these options."""
         if self.name == "verify" and options.offline:
@@ -100,10 +108,14 @@ PROCEDURES = {
                       "reversal, the stand's offsets and repeatability, the master against "
                       "its certificate", True, True, "none",
                       ("identify", "capture", "turn", "capture-turned", "qualify")),
+        ProcedureInfo("gauge", gauge,
+                      "gauge study: the master probe's EOL --repeat N times, nothing "
+                      "written; the repeatability of each verification measurement (%GRR)",
+                      True, True, "none", ("identify", "repeat-k", "gauge")),
     )
 }
 # procedures of the station's master probe: on a simulated bench, the simulator's master
-MASTER_PROCEDURES = ("qualify",)
+MASTER_PROCEDURES = ("qualify", "gauge")
 
 
 def get(name: str) -> ProcedureInfo:

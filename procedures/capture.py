@@ -340,9 +340,13 @@ def plan(ctx: Context, sets: dict[str, PoseSet]) -> tuple[Stop, ...]:
     return plan_tour(sets, stand.kinematics(), start)
 
 
-def capture_sets(ctx: Context, step: Step, sets: dict[str, PoseSet]) -> None:
+def capture_sets(
+    ctx: Context, step: Step, sets: dict[str, PoseSet],
+    files: dict[str, tuple[str, str]] = FILES,
+) -> None:
     """Capture every pose of these sets (role → set) in one tour from where the stand is
-    once homed (the operator confirming the probe is seated first, if asked to)."""
+    once homed (the operator confirming the probe is seated first, if asked to), into
+    ``files`` (role → captures file, samples file)."""
     confirm_seated(ctx)
     ensure_homed(ctx)
     note_stand(ctx)
@@ -355,7 +359,7 @@ def capture_sets(ctx: Context, step: Step, sets: dict[str, PoseSet]) -> None:
     }
     ctx.results["pose_sets"] = info
     step.record["data"].update(info[next(iter(info))], pose_sets=info)
-    capture_tour(ctx, step, plan(ctx, sets))
+    capture_tour(ctx, step, plan(ctx, sets), files)
 
 
 def capture(ctx: Context) -> None:

@@ -14,6 +14,7 @@ read in identify, or recorded by the identify of the run it came from).
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -26,6 +27,7 @@ from procedures.capture import recapture
 from procedures.posesets import load_pose_set
 from rig.captures import Captures, overlay, read_captures
 from rig.config import StationConfig
+from rig.records.qualification import SeatCorrection
 from rig.runner import Context, Limit, Step
 
 RECAPTURES = "recaptures-{}.csv"
@@ -53,11 +55,14 @@ def fit_captures(
     dip_deg: float | None = None,
     total_field_ut: float | None = None,
     refine: bool = True,
+    seat: SeatCorrection | None = None,
 ) -> ProbeCoefficients:
     """calib.fit on a captures file with the station's reference field and tolerances
-    (``dip_deg`` and ``total_field_ut`` override the station's ``[earth]``)."""
+    (``dip_deg`` and ``total_field_ut`` override the station's ``[earth]``); with the
+    station's ``seat`` correction the coefficients are against the probe's housing and
+    their ``fit.seat`` names the qualification it came from."""
     earth = config.earth
-    return fit_coefficients(
+    coefficients = fit_coefficients(
         caps.poses_deg,
         caps.acc,
         caps.mag,
@@ -73,10 +78,28 @@ def fit_captures(
         refine=refine,
         nominal=nominal,
         tolerances=tolerances(config),
+        seat=None if seat is None else seat.matrix(),
     )
+    if seat is None:
+        return coefficients
+    stats = dict(coefficients.fit)
+    stats["seat"] = {**stats["seat"], **seat.to_dict()}
+    return dataclasses.replace(coefficients, fit=stats)
 
 
-def _nominal(ctx: Context) -> Nominal:
+def seat_correction(ctx: Context) -> SeatCorrection | None:
+    """The seat correction of this run's captures: the one its EOL took from the station's
+    qualification, or the one the run that captured them applied (a refit)."""
+    if "seat" in ctx.results:
+        return SeatCorrection.of(ctx.results["seat"])
+    for record, _ in ctx.lineage():
+        if "qualification" in record:
+            return SeatCorrection.from_record(record)
+    return None
+
+
+def probe_nominal(ctx: Context) -> Nominal:
+    """The probe's nominal sensitivities: read in identify, or by the run it came from."""
     if ctx.identity is not None:
         return Nominal(ctx.identity.acc_counts_per_g, ctx.identity.mag_counts_per_ut)
     for record, _ in ctx.lineage():
@@ -107,13 +130,16 @@ def fit(ctx: Context) -> None:
         rounds = ctx.config.calibration.recaptures if can_recapture else 0
         data = step.record["data"]
         data.update(captures=str(captures_path), method=method, attempts=[])
-        nominal = _nominal(ctx)
+        nominal = probe_nominal(ctx)
+        seat = seat_correction(ctx)
+        if seat is not None:
+            data["seat"] = seat.to_dict()
         for attempt in range(rounds + 1):
             caps, used = _captures(captures_path)
             data.update(poses=len(caps), recaptures=used)
             try:
                 coefficients = fit_captures(
-                    caps, ctx.config, method, serial=ctx.serial, nominal=nominal
+                    caps, ctx.config, method, serial=ctx.serial, nominal=nominal, seat=seat
                 )
             except InconsistentPoseError as exc:
                 data["attempts"].append(_attempt(exc))

@@ -310,7 +310,8 @@ def _measure(
         certificate.magnetometer.matrix, certificate.magnetometer.bias,
     )
     drift = certificate_drift(r.theta, r.covariance, cert, rev.dip_deg,
-                              config.limits.azimuth_max_inclination_deg)
+                              config.limits.azimuth_max_inclination_deg,
+                              field_scale_known=config.earth.total_field_ut is not None)
     step.measure("toolface_zero_deg", drift.toolface_zero_deg, "deg")
     step.measure("drift_max_inc_err_deg", drift.max_inc_err_deg, "deg",
                  Limit(high=q.drift_inclination_deg))

@@ -273,9 +273,10 @@ class QualificationConfig:
     max_age_h: float = field(default=24.0, metadata=_range(0.01, 8760))
     on_stale: Literal["refuse", "warn"] = "refuse"  # stale, failed or no qualification
     poses: str = "default"  # the pose set captured in each orientation (all its poses)
-    revisits: int = field(default=4, metadata=_range(0, 100))  # poses visited again, per half
-    # samples averaged per pose (None: [capture] samples_per_pose)
-    samples_per_pose: int | None = field(default=None, metadata=_range(2, 100_000))
+    revisits: int = field(default=6, metadata=_range(0, 100))  # poses visited again, per half
+    # samples averaged per pose: the stand's repeatability (3 mdeg) is measured against
+    # the noise of the averages (0.5 mg per sample: 2 mdeg of INC at 200)
+    samples_per_pose: int = field(default=200, metadata=_range(4, 100_000))
     # limits of a passing qualification
     max_tilt_deg: float = field(default=1.0, metadata=_range(0, 10))  # the seat's tilt
     max_tilt_se_deg: float = field(default=0.01, metadata=_range(0, 10))  # its standard error

@@ -59,6 +59,15 @@ MEASUREMENT_WORDS = {
     "drift_acc_bias_mg": "master's accelerometer bias drift",
     "drift_acc_matrix_fraction": "master's accelerometer matrix drift",
     "drift_mag_matrix_fraction": "master's magnetometer matrix drift",
+    # the gauge study (procedures/gauge.py)
+    **{f"grr_{q}_percent": f"%GRR of the {w} error" for q, w in (
+        ("inc", "INC"), ("tf", "TF"), ("az", "AZ"), ("gravity", "|G|"), ("field", "|B|"),
+        ("dip", "dip"))},
+    **{f"repeatability_{k}": f"repeatability of the {w} error" for k, w in (
+        ("inc_err_deg", "INC"), ("tf_err_deg", "TF"), ("az_err_deg", "AZ"),
+        ("gravity_err_g", "|G|"), ("field_err_fraction", "|B|"), ("dip_err_deg", "dip"),
+        ("max_inc_err_deg", "largest INC"), ("max_tf_err_deg", "largest TF"),
+        ("max_az_err_deg", "largest AZ"))},
 }
 
 UNIT_SYMBOLS = {"deg": "°", "g": " g", "poses": " poses", "": ""}
@@ -177,6 +186,8 @@ def instruction(record: Mapping[str, Any]) -> str | None:
     status = record.get("status")
     summary = record.get("summary") or {}
     written = summary.get("coefficients_written")
+    if record.get("procedure") in ("qualify", "gauge") and status in ("pass", "fail"):
+        return _station_instruction(record)
     if status == "pass":
         return "calibrated: remove the probe" if written else None
     if status == "fail":
@@ -196,3 +207,17 @@ def instruction(record: Mapping[str, Any]) -> str | None:
         return "check the stand and the probe connections, then start again"
     return None
 
+
+
+def _station_instruction(record: Mapping[str, Any]) -> str:
+    """What to do after a qualification or a gauge study (the unit is the station)."""
+    passed = record.get("status") == "pass"
+    if record.get("procedure") == "qualify":
+        if passed:
+            return "the station is qualified: remove the master probe"
+        return ("the station is not qualified (EOLs are refused where it is required): "
+                "correct what the reason says, then qualify it again")
+    if passed:
+        return "the station's verification is repeatable enough: remove the master probe"
+    return ("the station's verification is not repeatable enough for its limits: improve the "
+            "stand or the captures (more samples), then study it again")

@@ -47,7 +47,7 @@ def _root(
 
 app.command("eol")(run.eol)
 app.command("run")(run.run)
-app.command("qualify")(qualify.qualify)
+app.add_typer(qualify.app, name="qualify")
 app.command("procedures")(run.list_procedures)
 app.add_typer(runs.app, name="runs")
 app.add_typer(records.app, name="records")

@@ -1,6 +1,7 @@
-"""``rig qualify``: qualify the station with its master probe (procedure ``qualify``), run a
-gauge study (``--repeat N``: procedure ``gauge``), or say what the station's qualification
-allows now (``--status``)."""
+"""``rig qualify``: qualify the station with its master probe (procedure ``qualify``), or run
+a gauge study (``--repeat N``: procedure ``gauge``); ``rig qualify status``: what the
+station's qualification allows now; ``rig qualify bench``: seat tilts on the simulated
+bench, recovered and corrected."""
 
 from __future__ import annotations
 
@@ -12,8 +13,10 @@ from rich.table import Table
 from rig.cli.common import (
     JSON_OPTION,
     STATION_OPTION,
+    RigTyper,
     cell,
     console,
+    exits_on_error,
     load_station,
     print_json,
     say,
@@ -25,22 +28,27 @@ from rig.cli.run import (
     _launch,
     _with_probe_interface,
 )
+from rig.config import StationConfig
 from rig.records import qualification as station_qualification
 from rig.runner import RunOptions
 
 _STATE_STYLES = {"valid": "green", "stale": "yellow", "failed": "red", "none": "yellow"}
 
+app = RigTyper(
+    help="Qualify the station with its master probe; its state; a gauge study.",
+    invoke_without_command=True,
+)
 
+
+@app.callback()
 def qualify(
+    ctx: typer.Context,
     sim: bool = SIM_OPTION,
     station: Path = STATION_OPTION,
     repeat: int = typer.Option(
         None, "--repeat", min=2, max=100,
         help="Gauge study: the master probe's EOL N times, nothing written; the "
              "repeatability of each verification measurement against its tolerance (%GRR).",
-    ),
-    status: bool = typer.Option(
-        False, "--status", help="Say what the station's qualification allows now; run nothing."
     ),
     probe: str = PROBE_OPTION,
     operator: str = OPERATOR_OPTION,
@@ -51,10 +59,9 @@ def qualify(
     turned 180° in its seat half-way, the operator is asked), the stand's zero offsets and
     repeatability, the master probe against its certificate — each against its limit. A
     passing qualification becomes the station's correction for every later EOL."""
-    config = _with_probe_interface(load_station(station), probe)
-    if status:
-        _status(config, as_json)
+    if ctx.invoked_subcommand is not None:
         return
+    config = _with_probe_interface(load_station(station), probe)
     if repeat is not None:
         options = RunOptions("gauge", repeat=repeat, requested_by=operator)
     else:
@@ -62,9 +69,14 @@ def qualify(
     _launch(options, config, sim, as_json, station)
 
 
-def _status(config, as_json: bool) -> None:
-    state = station_qualification.station_state(config)
-    found, _ = station_qualification.history(config.records_dir)
+@app.command("status")
+def status(station: Path = STATION_OPTION, as_json: bool = JSON_OPTION) -> None:
+    """What the station's qualification allows now (exit 0 valid, 1 otherwise), its
+    correction and its latest qualifications."""
+    config = load_station(station)
+    with exits_on_error():
+        state = station_qualification.station_state(config)
+        found, _ = station_qualification.history(config.records_dir)
     own = [q for q in found if q.station == config.name]
     if as_json:
         print_json(state.to_dict() | {
@@ -72,24 +84,65 @@ def _status(config, as_json: bool) -> None:
             "skipped": [{"file": f, "problem": p} for f, p in state.skipped],
         })
     else:
-        colour = _STATE_STYLES[state.state]
-        required = "required" if state.required else "not required (no [qualification] master)"
-        say(f"[bold {colour}]{{}}[/]  station {{}}: qualification {{}}", state.state.upper(),
-            config.name, required)
-        if state.reason:
-            say(f"[{colour}]{{}}[/]", state.reason, soft_wrap=True)
-        if state.applied is not None:
-            tilt = state.applied.seat_tilt_deg
-            say("correction: seat tilt {} / {} (about y / z), from run {}",
-                f"{tilt[0]:+.4f}°", f"{tilt[1]:+.4f}°", state.applied.run_id)
-        if own:
-            table = Table("run", "qualified at", "verdict", "master", "tilt y", "tilt z")
-            for q in own[-10:]:
-                table.add_row(*map(cell, (
-                    q.run_id, q.summary()["qualified_at"], q.verdict, q.master_serial,
-                    f"{q.seat_tilt_deg[0]:+.4f}°", f"{q.seat_tilt_deg[1]:+.4f}°",
-                )))
-            console.print(table)
-        for path, problem in state.skipped:
-            say("[yellow]skipped {}: {}[/]", path, problem, err=True)
+        _print_status(config, state, own)
     raise typer.Exit(0 if state.state == "valid" else 1)
+
+
+def _print_status(
+    config: StationConfig,
+    state: station_qualification.QualificationState,
+    own: list[station_qualification.Qualification],
+) -> None:
+    colour = _STATE_STYLES[state.state]
+    required = "required" if state.required else "not required (no [qualification] master)"
+    say(f"[bold {colour}]{{}}[/]  station {{}}: qualification {{}}", state.state.upper(),
+        config.name, required)
+    if state.reason:
+        say(f"[{colour}]{{}}[/]", state.reason, soft_wrap=True)
+    if state.applied is not None:
+        tilt = state.applied.seat_tilt_deg
+        say("correction: seat tilt {} / {} (about y / z), from run {}",
+            f"{tilt[0]:+.4f}°", f"{tilt[1]:+.4f}°", state.applied.run_id)
+    if own:
+        table = Table("run", "qualified at", "verdict", "master", "tilt y", "tilt z")
+        for q in own[-10:]:
+            table.add_row(*map(cell, (
+                q.run_id, q.summary()["qualified_at"], q.verdict, q.master_serial,
+                f"{q.seat_tilt_deg[0]:+.4f}°", f"{q.seat_tilt_deg[1]:+.4f}°",
+            )))
+        console.print(table)
+    for path, problem in state.skipped:
+        say("[yellow]skipped {}: {}[/]", path, problem, err=True)
+
+
+@app.command("bench")
+def bench(
+    tilts: str = typer.Option(
+        "0.05,0.1,0.2,0.35,0.5", "--tilts", help="Seat tilts to try, degrees (comma-separated)."
+    ),
+    seed: int = typer.Option(0, "--seed", help="Where each tilt points, and the stand's draws."),
+    as_json: bool = JSON_OPTION,
+) -> None:
+    """On the simulated bench, for each seat tilt (pointing a random way across the tool
+    axis): qualify the station with the master probe, and calibrate a probe in that seat
+    before and after; the recovered tilt against the simulator's, each EOL's accuracy
+    against the probe's housing (its true errors, over 1728 orientations), the stand time."""
+    from procedures.qualify_bench import run_bench  # the CLI is where rig meets procedures
+
+    with exits_on_error():
+        values = [float(t) for t in tilts.split(",") if t.strip()]
+        rows = run_bench(values, seed)
+    if as_json:
+        print_json({"tilts": rows})
+        return
+    table = Table("tilt °", "recovered °", "error °", "se °", "INC before", "INC after",
+                  "AZ before", "AZ after", "TF after", "qualify s", "EOL s")
+    for r in rows:
+        table.add_row(*map(cell, (
+            f"{r['tilt_deg']:.3f}", f"{r['recovered_deg']:.4f}", f"{r['tilt_error_deg']:.4f}",
+            f"{r['tilt_se_deg']:.4f}", f"{r['before']['max_inc_err_deg']:.4f}",
+            f"{r['after']['max_inc_err_deg']:.4f}", f"{r['before']['max_az_err_deg']:.3f}",
+            f"{r['after']['max_az_err_deg']:.3f}", f"{r['after']['max_tf_err_deg']:.3f}",
+            f"{r['qualify_stand_time_s']:.1f}", f"{r['eol_stand_time_s']:.1f}",
+        )))
+    console.print(table)

@@ -95,6 +95,9 @@ class StartRun(BaseModel):
         None, description="fit, verify, write: work on the artifacts of this earlier run."
     )
     offline: bool = Field(False, description="verify: on the saved validation captures.")
+    repeat: int | None = Field(
+        None, ge=2, le=100, description="gauge: how many times the EOL is repeated."
+    )
     requested_by: str | None = Field(
         None, min_length=1, max_length=64, description="Who asks (recorded as the operator)."
     )
@@ -135,6 +138,8 @@ class StartRun(BaseModel):
             raise ValueError(f"procedure {self.procedure} does not take an earlier run")
         if self.offline and self.procedure != "verify":
             raise ValueError("offline applies to verify only")
+        if (self.repeat is not None) != (self.procedure == "gauge"):
+            raise ValueError("repeat (2 … 100) is given with procedure gauge, and only with it")
         return self
 
     def options(self, client: str) -> RunOptions:
@@ -144,6 +149,7 @@ class StartRun(BaseModel):
             method=self.method,
             parent_run=self.parent_run,
             offline=self.offline,
+            repeat=self.repeat,
             requested_by=self.requested_by or f"API client {client}",
         )
 

@@ -145,7 +145,7 @@ class ActiveRun:
             "progress": self.progress,
             "message": self.message,
             "prompt": self.prompt,
-            "steps": list(procedures.get(self.options.procedure).steps),
+            "steps": list(procedures.get(self.options.procedure).step_names(self.options)),
             "aborting": self.cancel.is_set(),
         }
 

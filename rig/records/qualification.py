@@ -152,6 +152,37 @@ def _pair(seat: Mapping[str, Any], key: str, required: bool) -> tuple[float, flo
     return (float(value[0]), float(value[1]))
 
 
+@dataclass(frozen=True)
+class SeatCorrection:
+    """The correction an EOL applies: the seat's tilt, from one qualification."""
+
+    tilt_deg: tuple[float, float]
+    qualification: str  # the run id of the qualification it comes from
+
+    @classmethod
+    def of(cls, q: Qualification) -> SeatCorrection:
+        return cls(q.seat_tilt_deg, q.run_id)
+
+    @classmethod
+    def from_record(cls, record: Mapping[str, Any]) -> SeatCorrection | None:
+        """The correction a run's record says it applied (``qualification.applied``)."""
+        applied = (record.get("qualification") or {}).get("applied")
+        if not isinstance(applied, Mapping):
+            return None
+        try:
+            tilt = _pair(applied, "seat_tilt_deg", True)
+            run_id = validate_run_id(applied.get("run_id"))
+        except (BadQualification, BadInput) as exc:
+            raise BadInput(f"run {record.get('run_id')}: qualification.applied: {exc}") from None
+        return cls(tilt, run_id)
+
+    def matrix(self) -> NDArray[np.float64]:
+        return swing(np.radians(self.tilt_deg))
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"tilt_deg": list(self.tilt_deg), "qualification": self.qualification}
+
+
 # ---------------------------------------------------------------- the files
 
 

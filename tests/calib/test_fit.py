@@ -1,8 +1,8 @@
 import numpy as np
 import pytest
-from scipy.spatial.transform import Rotation
 
 from calib import bench, frames, qc
+from calib import seat as calib_seat
 from calib.errors import (
     CalibrationError,
     DegenerateGeometryError,
@@ -376,24 +376,53 @@ def test_paper_method_is_approximate_on_large_errors_where_two_stage_is_exact(rn
     assert np.nanmax(np.abs(e.inc_err_deg)) > 1e-3  # the small-angle approximation shows
 
 
-def test_a_mount_tilt_is_calibrated_in(rng, poses, validation):
-    # The probe sits 1.5° rotated in its mount: both sensors see the stand's poses through
-    # the same fixed rotation. Against the stand's read-back that is a misalignment like
-    # any other, and the fit removes it exactly.
-    tilt = Rotation.from_rotvec(np.radians([1.0, -0.5, 1.0])).as_matrix()
+def test_a_seat_tilt_is_calibrated_in_unless_the_seat_is_known(rng, poses, validation):
+    # The probe sits in a seat tilted 0.2° / -0.3° across its axis and turned 0.5° about it:
+    # both sensors see the stand's poses through the same fixed rotation. One mounting
+    # cannot tell it from the probe's own misalignment: against the stand the fit absorbs
+    # it exactly, and against the probe's housing the probe is then off by the tilt.
+    seat = calib_seat.swing(np.radians([0.2, -0.3])) @ frames.rot_x(np.radians(0.5))
     truth = draw_probe_truth(rng)
 
     def captured(p):
-        r = frames.rotation_matrix(*np.asarray(p).T) @ tilt  # the probe's true attitude
+        r = frames.rotation_matrix(*np.asarray(p).T) @ seat  # the probe's true attitude
         return truth.raw(r[:, 2, :], np.einsum("nji,j->ni", r, frames.reference_field(DIP, FIELD)))
 
-    c = fit(poses, *captured(poses), total_field_ut=FIELD)
+    blind = fit(poses, *captured(poses), total_field_ut=FIELD)
     acc, mag = captured(validation)
     e = qc.pose_errors(
-        c.accelerometer.apply(acc),
-        c.magnetometer.apply(mag),
+        blind.accelerometer.apply(acc),
+        blind.magnetometer.apply(mag),
         frames.rotation_matrix(*validation.T),
-        c.reference.dip_deg,
+        blind.reference.dip_deg,
         FIELD,
     )
-    assert _max_angle_error(e) <= 1e-6
+    assert _max_angle_error(e) <= 1e-6  # every check against the stand passes
+    housing = _errors(blind, truth, validation)
+    assert np.nanmax(np.abs(housing.inc_err_deg)) > 0.3  # the tilt is in the coefficients
+
+    # The seat known (the station's qualification): the coefficients are against the
+    # housing, exactly, up to the seat's turn about the tool axis (a toolface zero)
+    known = fit(poses, *captured(poses), total_field_ut=FIELD, seat=calib_seat.swing(
+        np.radians([0.2, -0.3])))
+    housing = _errors(known, truth, validation)
+    assert np.nanmax(np.abs(housing.inc_err_deg)) <= 1e-9
+    assert np.nanmax(np.abs(housing.az_err_deg)) <= 1e-8
+    # (its toolface is the seat's: the housing's less the seat's turn)
+    np.testing.assert_allclose(housing.tf_err_deg[~np.isnan(housing.tf_err_deg)], -0.5,
+                               atol=1e-8)
+    # verification against the stand corrected by the seat (qc reads fit.seat), passes
+    check = qc.check(known, validation, acc, mag, exceedance=False)
+    assert check.seat_corrected and check.passed
+    assert check.max_abs("inc_err_deg") <= 1e-9 and check.max_abs("az_err_deg") <= 1e-8
+    # the standard errors against the housing are the same numbers turned by the seat
+    se_blind = np.asarray(blind.fit["standard_errors"]["accelerometer"]["matrix"])
+    se_known = np.asarray(known.fit["standard_errors"]["accelerometer"]["matrix"])
+    assert np.linalg.norm(se_known) == pytest.approx(np.linalg.norm(se_blind), rel=0.02)
+
+
+def test_a_seat_that_is_not_a_rotation_is_refused(poses, rng):
+    truth = draw_probe_truth(rng)
+    acc, mag = bench.simulate(truth, poses, DIP, FIELD)
+    with pytest.raises(InputDataError, match="seat: expected a rotation"):
+        fit(poses, acc, mag, total_field_ut=FIELD, seat=np.diag([1.0, 1.0, 1.01]))

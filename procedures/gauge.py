@@ -1,0 +1,147 @@
+"""Gauge study (`rig qualify --repeat N`): how repeatable the station's verification is.
+
+The master probe's EOL, N times over, as the station runs it (its qualification consulted,
+the seat corrected) but never written: each repetition (``repeat-k``) captures both pose
+sets in one tour (``captures-k.csv``, ``validation-k.csv``), fits (``coefficients-k.json``)
+and verifies against the limits. Then (``gauge``) for each verification measurement —
+the INC, TF, AZ, |G|, |B| and dip errors at each validation pose — its repeatability σ
+(pooled within poses over the repetitions, calib.gauge) and ``%GRR = 100·6σ / (2·limit)``
+against ``[qualification] grr_limit_percent`` (10 % by default, the usual bound of an
+acceptable measurement system). The largest errors of each repetition are reported too.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from calib import gauge as msa
+from calib import qc
+from calib.errors import CalibrationError
+from procedures.capture import capture_sets, pose_sets
+from procedures.fit import fit_captures, probe_nominal, seat_correction
+from procedures.identify import identify
+from procedures.qualify import station_correction
+from procedures.tour import CALIBRATION, VALIDATION
+from procedures.verify import coefficients_digest
+from rig.captures import read_captures
+from rig.errors import BadInput
+from rig.runner import Context, Limit, Step
+
+# (short name, per-pose key in a verification, the limit's key, the unit of both)
+MEASUREMENTS = (
+    ("inc", "inc_err_deg", "inclination_deg", "deg"),
+    ("tf", "tf_err_deg", "toolface_deg", "deg"),
+    ("az", "az_err_deg", "azimuth_deg", "deg"),
+    ("gravity", "gravity_err_g", "gravity_g", "g"),
+    ("field", "field_err_fraction", "field_fraction", "fraction"),
+    ("dip", "dip_err_deg", "dip_deg", "deg"),
+)
+MAXIMA = ("max_inc_err_deg", "max_tf_err_deg", "max_az_err_deg")
+
+
+def repetitions(ctx: Context) -> int:
+    n = ctx.options.repeat
+    if n is None or n < 2:
+        raise BadInput("a gauge study repeats the EOL at least twice (--repeat N, N ≥ 2)")
+    return n
+
+
+def gauge(ctx: Context) -> None:
+    n = repetitions(ctx)
+    serial = ctx.config.qualification.master_serial
+    if serial is None:
+        raise BadInput(
+            f"{ctx.config.source}: [qualification] master_serial not set: a gauge study runs "
+            "on the station's master probe (or use --sim)"
+        )
+    station_correction(ctx)  # as an EOL would run
+    sets = pose_sets(ctx, CALIBRATION, VALIDATION)
+    ctx.files.record["summary"].update(coefficients_written=False, repetitions=n)
+    identify(ctx, expected_serial=serial)
+    runs = []
+    for k in range(1, n + 1):
+        with ctx.step(f"repeat-{k}") as step:
+            runs.append(_repeat(ctx, step, sets, k))
+    with ctx.step("gauge") as step:
+        _study(ctx, step, [r for r in runs if r is not None])
+
+
+def _repeat(ctx: Context, step: Step, sets: dict, k: int) -> dict | None:
+    """One EOL without the write: its verification (per-pose errors), or None if it could
+    not be calibrated (the step fails with the reason)."""
+    files = {
+        CALIBRATION: (f"captures-{k}.csv", f"samples-{k}.csv"),
+        VALIDATION: (f"validation-{k}.csv", f"validation-samples-{k}.csv"),
+    }
+    capture_sets(ctx, step, sets, files)
+    caps = read_captures(ctx.files.path(files[CALIBRATION][0]))
+    val = read_captures(ctx.files.path(files[VALIDATION][0]))
+    method = ctx.options.method or ctx.config.calibration.method
+    try:
+        coefficients = fit_captures(caps, ctx.config, method, serial=ctx.serial,
+                                    nominal=probe_nominal(ctx), seat=seat_correction(ctx))
+    except CalibrationError as exc:
+        step.fail(f"repetition {k}: the captures cannot be calibrated: {exc}")
+        return None
+    ctx.files.write(f"coefficients-{k}.json", coefficients.to_json())
+    limits = qc.Limits(**dataclasses.asdict(ctx.config.limits))
+    result = qc.check(
+        coefficients, val.poses_deg, val.acc, val.mag, limits, pose_ids=val.pose_ids,
+        acc_sigma_counts=val.acc_sigma_counts(), mag_sigma_counts=val.mag_sigma_counts(),
+        stand_repeatability_deg=ctx.config.calibration.stand_repeatability_deg,
+        exceedance=False,
+    )
+    report = result.to_dict()
+    step.record["data"].update(
+        verdict=report["verdict"], poses=report["poses"], limits=report["limits"],
+        coefficients_sha256=coefficients_digest(coefficients),
+    )
+    for _, name, limit_key, unit in MEASUREMENTS:  # as verify measures them
+        key = f"max_{name}"
+        step.measure(key, report[key], "" if unit == "fraction" else unit,
+                     Limit(high=getattr(limits, limit_key)))
+    for failure in result.failures:
+        step.fail(f"repetition {k}: {failure}")
+    return report
+
+
+def _study(ctx: Context, step: Step, reports: list[dict]) -> None:
+    """Each measurement's repeatability over the repetitions, and its %GRR."""
+    q = ctx.config.qualification
+    limits = ctx.config.limits
+    if len(reports) < 2:
+        step.fail(f"only {len(reports)} repetition(s) could be verified: no repeatability")
+        return
+    poses = [p["pose"] for p in reports[0]["poses"]]
+    study: dict[str, dict] = {}
+    for name, key, limit_key, unit in MEASUREMENTS:
+        values = np.array([
+            [_value(report, pid, key) for pid in poses] for report in reports
+        ], dtype=float)
+        r = msa.repeatability(values)
+        width = 2.0 * getattr(limits, limit_key)
+        grr = msa.grr_percent(r.sigma, width)
+        step.measure(f"repeatability_{key}", None if np.isnan(r.sigma) else r.sigma, unit)
+        step.measure(f"grr_{name}_percent", grr, "%", Limit(high=q.grr_limit_percent))
+        study[key] = {"sigma": r.sigma, "dof": r.dof, "tolerance": width, "grr_percent": grr,
+                      "unit": unit}
+    for key in MAXIMA:
+        r = msa.repeatability([[rep[key]] for rep in reports])
+        step.measure(f"repeatability_{key}", r.sigma, "deg")
+        study[key] = {"sigma": r.sigma, "dof": r.dof,
+                      "values": [rep[key] for rep in reports]}
+    step.record["data"].update(repetitions=len(reports), pose_ids=poses, study=study,
+                               grr_limit_percent=q.grr_limit_percent)
+    ctx.files.record["summary"]["gauge"] = {
+        k: v["grr_percent"] for k, v in study.items() if "grr_percent" in v
+    }
+
+
+def _value(report: dict, pose_id: str, key: str) -> float:
+    for p in report["poses"]:
+        if p["pose"] == pose_id:
+            value = p.get(key)
+            return np.nan if value is None else float(value)
+    return np.nan
