@@ -35,7 +35,7 @@ from scipy.spatial.transform import Rotation
 from scipy.stats import chi2
 
 from calib import frames
-from calib.errors import DegenerateGeometryError, InputDataError
+from calib.errors import CalibrationError, DegenerateGeometryError, InputDataError
 from calib.refine import (
     AZIMUTH_ZERO_PARAM,
     DIP_PARAM,
@@ -50,6 +50,20 @@ from calib.refine import (
 )
 
 X_AXIS = np.array([1.0, 0.0, 0.0])
+# A turn this small leaves its axis (the seat's tilt) undetermined: nothing is fitted.
+MIN_TURN_DEG = 20.0
+
+
+class NotTurnedError(CalibrationError):
+    """The probe was not turned in its seat between the halves (or hardly)."""
+
+    def __init__(self, turn_deg: float) -> None:
+        super().__init__(
+            f"the probe turned {turn_deg:.1f}° in its seat between the two halves: too "
+            f"little (under {MIN_TURN_DEG:g}°) to tell the seat's tilt",
+            {"turn_deg": turn_deg},
+        )
+        self.turn_deg = turn_deg
 _STEP_RAD = 1e-7  # numerical derivatives of smooth functions of rotations
 
 
@@ -252,7 +266,8 @@ def roll_reversal(
     ``poses_deg`` (n, 3): the stand's read-back; ``acc_raw``, ``mag_raw`` (n, 3): mean raw
     counts; ``turned`` (n,): the poses captured after the turn; ``total_field``: µT, or 1
     when normalised; ``noise``: each pose's (calib.refine). Each half must determine the
-    coefficients on its own (the start), both halves together determine the turn.
+    coefficients on its own (the start), both halves together determine the turn; a turn
+    under ``MIN_TURN_DEG`` is refused (``NotTurnedError``).
     """
     poses = np.asarray(poses_deg, float)
     acc, mag = np.asarray(acc_raw, float), np.asarray(mag_raw, float)
@@ -275,6 +290,8 @@ def roll_reversal(
         + later[12:21].reshape(3, 3) @ np.linalg.inv(before[12:21].reshape(3, 3))
     )
     u, angle = turn_axis(Rotation.from_matrix(p).as_rotvec())
+    if min(angle, 2 * np.pi - angle) < np.radians(MIN_TURN_DEG):
+        raise NotTurnedError(float(np.degrees(angle if angle < np.pi else angle - 2 * np.pi)))
     model = RawModel.for_poses(poses, total_field).with_slip(after)
     theta0 = np.concatenate([before, angle * u])
     r = refine(model, theta0, np.hstack([acc, mag]), noise)

@@ -42,6 +42,7 @@ from calib.model import CoefficientsFormatError, ProbeCoefficients
 from calib.refine import SLIP_PARAMS, PoseNoise
 from calib.seat import (
     Certificate,
+    NotTurnedError,
     Reversal,
     attitude_noise_deg,
     certificate_drift,
@@ -265,6 +266,10 @@ def assess(
     }
     try:
         rev = roll_reversal(poses, acc, mag, after, total, noise)
+    except NotTurnedError as exc:  # the turn is what was measured
+        step.measure("turn_deg", exc.turn_deg, "deg",
+                     Limit(180.0 - q.turn_tolerance_deg, 180.0 + q.turn_tolerance_deg))
+        document["seat"] = {"turn_deg": exc.turn_deg}
     except CalibrationError as exc:
         step.fail(f"the qualification captures cannot be fitted: {exc}")
     else:
@@ -285,12 +290,13 @@ def _measure(
 ) -> dict[str, Any]:
     config, q = ctx.config, ctx.config.qualification
     tilt, se = rev.tilt.tilt_deg, rev.tilt.se_deg
+    # first what the rest needs: the probe turned half-way round in its seat
+    step.measure("turn_deg", rev.turn_deg, "deg",
+                 Limit(180.0 - q.turn_tolerance_deg, 180.0 + q.turn_tolerance_deg))
     step.measure("seat_tilt_y_deg", float(tilt[0]), "deg")
     step.measure("seat_tilt_z_deg", float(tilt[1]), "deg")
     step.measure("seat_tilt_deg", rev.tilt.magnitude_deg, "deg", Limit(high=q.max_tilt_deg))
     step.measure("seat_tilt_se_deg", float(se.max()), "deg", Limit(high=q.max_tilt_se_deg))
-    step.measure("turn_deg", rev.turn_deg, "deg",
-                 Limit(180.0 - q.turn_tolerance_deg, 180.0 + q.turn_tolerance_deg))
     az0, az0_se, inc0, inc0_se = rev.stand_offsets_deg()
     step.measure("stand_azimuth_zero_deg", az0, "deg",
                  Limit.within(config.limits.stand_azimuth_zero_deg))

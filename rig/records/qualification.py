@@ -137,9 +137,18 @@ def _time(value: Any) -> datetime:
 
 
 def _pair(seat: Mapping[str, Any], key: str, required: bool) -> tuple[float, float]:
-    value = seat.get(key)
-    if value is None and not required:  # a failed qualification may have measured nothing
+    """Two angles; a failed qualification's are never used (it may have measured nothing,
+    or nonsense): unreadable ones are NaN."""
+    try:
+        return _angles(seat, key)
+    except BadQualification:
+        if required:
+            raise
         return (math.nan, math.nan)
+
+
+def _angles(seat: Mapping[str, Any], key: str) -> tuple[float, float]:
+    value = seat.get(key)
     if (
         not isinstance(value, list)
         or len(value) != 2
@@ -299,9 +308,10 @@ def assess(
     applied = latest if latest is not None and latest.passed else None
     how = _how(settings)
     age_h = None
-    if latest is None:
+    required = settings.master_serial is not None
+    if latest is None:  # a station that does not require one runs as it always has
         state: State = "none"
-        reason = f"station {station} has not been qualified: {how}"
+        reason = f"station {station} has not been qualified: {how}" if required else None
     else:
         age_h = (now - latest.qualified_at).total_seconds() / 3600.0
         when = f"run {latest.run_id}, {_iso(latest.qualified_at)}"
@@ -323,7 +333,7 @@ def assess(
             state, reason = "valid", None
     return QualificationState(
         station=station,
-        required=settings.master_serial is not None,
+        required=required,
         on_stale=settings.on_stale,
         max_age_h=settings.max_age_h,
         state=state,

@@ -102,10 +102,12 @@ def test_roll_reversal_is_exact_without_noise(seed, ty, tz, twist, turn, az0, in
     np.testing.assert_allclose(b_m, exact.magnetometer.bias, atol=1e-6)
 
 
-def test_a_probe_hardly_turned_still_shows_how_far_it_was_turned(rng):
+def test_a_turn_of_a_quarter_still_shows_the_tilt(rng):
+    # any turn well away from 0 determines its axis; 180° is merely the best
     truth = draw_probe_truth(rng)
-    r = _reversal(truth, ring_poses(), _seat([0.2, 0.0]), 3.0)
-    assert r.turn_deg == pytest.approx(3.0, abs=1e-6)  # the procedure refuses such a turn
+    r = _reversal(truth, ring_poses(), _seat([0.2, -0.1]), 90.0)
+    assert r.turn_deg == pytest.approx(90.0, abs=1e-6)
+    np.testing.assert_allclose(r.tilt.tilt_deg, [0.2, -0.1], atol=1e-7)
 
 
 def test_the_tilt_is_within_its_standard_error_with_noise():
@@ -215,3 +217,10 @@ def test_attitude_noise_is_what_noisy_readings_give(rng):
     np.testing.assert_allclose(measured, predicted, rtol=0.06)
     assert predicted[0, 1] == pytest.approx(
         np.degrees(sigma_a / ACC_COUNTS_PER_G), rel=0.1)  # INC: about σ / counts per g
+
+
+def test_a_probe_not_turned_is_refused_with_the_turn_it_had(rng):
+    truth = draw_probe_truth(rng)
+    with pytest.raises(seat.NotTurnedError, match=r"turned 3\.0°") as caught:
+        _reversal(truth, ring_poses(), _seat([0.2, 0.0]), 3.0)
+    assert caught.value.turn_deg == pytest.approx(3.0, abs=1e-6)
