@@ -152,6 +152,10 @@ def render(
     # a verify step that ended before its check (an error mid-capture) has no per-pose list
     if isinstance(poses, list) and poses and all(isinstance(p, Mapping) for p in poses):
         out += [_limits(verify), _verification(vdata)]
+    if record.get("procedure") == "qualify":
+        out.append(_qualification(record))
+    if record.get("procedure") == "gauge":
+        out.append(_gauge(record))
     fit = (coefficients or {}).get("fit") or {}
     if fit.get("per_pose"):
         out.append(_fit(fit, vdata.get("limits") or {}))
@@ -199,6 +203,8 @@ def _identity(record: Mapping[str, Any], coefficients: Mapping[str, Any] | None)
         ("cycle time", f"{_num(summary.get('cycle_time_s'), 1)} s of stand time"),
         ("from run", _esc(record.get("parent_run") or "—")),
     ]
+    if "qualification" in record:
+        unit.append(("station's qualification", _qualification_used(record["qualification"])))
     where = [
         ("station", _esc(station.get("name"))),
         ("host", _esc(record.get("host"))),
@@ -212,6 +218,70 @@ def _identity(record: Mapping[str, Any], coefficients: Mapping[str, Any] | None)
         ("rig", _esc((record.get("versions") or {}).get("rig"))),
     ]
     return (f"<h2>Unit and station</h2><div class=cols>{_kv(unit)}{_kv(where)}</div>")
+
+
+def _qualification_used(q: Mapping[str, Any]) -> str:
+    """Which qualification an EOL ran on, and the correction it applied."""
+    state = str(q.get("state"))
+    applied = q.get("applied") or {}
+    text = f"{_esc(state)} (run {_esc(q.get('run_id'))})" if q.get("run_id") else _esc(state)
+    tilt = applied.get("seat_tilt_deg")
+    if tilt:
+        text += (f" · seat tilt {_num(tilt[0], 4)}° / {_num(tilt[1], 4)}° corrected "
+                 f"(run {_esc(applied.get('run_id'))})")
+    else:
+        text += " · no correction"
+    if q.get("reason"):
+        text += f' · <span class="fail">{_esc(q["reason"])}</span>'
+    return text
+
+
+def _measurements(step: Mapping[str, Any], title: str) -> str:
+    """A step's measurements against their limits, as the limits table of a unit."""
+    rows = []
+    for m in step.get("measurements") or []:
+        unit = "fraction" if m["name"].endswith("_fraction") else m.get("unit") or ""
+        outcome = m.get("outcome")
+        rows.append([
+            _esc(reasons.words(m["name"])), _esc(reasons.number(m.get("value"), unit, 4)),
+            _esc(reasons.limit_text(m.get("low"), m.get("high"), unit)),
+            "" if outcome == "info" else _outcome(outcome == "pass"),
+        ])
+    failures = (step.get("data") or {}).get("failures") or []
+    note = "".join(f'<p class="fail">{_esc(f)}</p>' for f in failures)
+    return f"<h2>{_esc(title)}</h2>" + _table(["", "value", "limit", ""], rows) + note
+
+
+def _qualification(record: Mapping[str, Any]) -> str:
+    """A qualification run: what it measured against its limits, and what it found."""
+    step = _step(record, "qualify")
+    if step is None:
+        return ""
+    out = [_measurements(step, "The station's qualification")]
+    data = step.get("data") or {}
+    if data.get("filed"):
+        out.append(f"<p class=muted>filed as the station's qualification: "
+                   f"{_esc(data['filed'])}</p>")
+    return "".join(out)
+
+
+def _gauge(record: Mapping[str, Any]) -> str:
+    """A gauge study: each measurement's repeatability over the repetitions and its %GRR,
+    and the largest errors of each repetition."""
+    step = _step(record, "gauge")
+    if step is None:
+        return ""
+    out = [_measurements(step, "Gauge study: repeatability against the tolerance")]
+    repeats = [s for s in record.get("steps", []) if s["name"].startswith("repeat-")]
+    rows = []
+    for s in repeats:
+        m = {x["name"]: x.get("value") for x in s.get("measurements") or []}
+        rows.append([_esc(s["name"]), _esc(s["status"]),
+                     *(_num(m.get(k), 4) for k in ("max_inc_err_deg", "max_tf_err_deg",
+                                                   "max_az_err_deg"))])
+    out.append("<h2>Repetitions</h2>" + _table(
+        ["repetition", "status", "max INC °", "max TF °", "max AZ °"], rows, text_columns=2))
+    return "".join(out)
 
 
 def _slot(slot: Any) -> str:

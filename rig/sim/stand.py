@@ -214,6 +214,11 @@ class SimStand:
             self._tilt = self._tilt @ turn
             self._rotation = None
 
+    def mount_rotation(self) -> NDArray[np.float64]:
+        """How the probe sits now: the seat, and any turn it was given in it (a copy)."""
+        with self._lock:
+            return self._tilt.copy()
+
     def seat_probe(self) -> None:
         """A probe put into the seat sits as the seat holds it (not as the last one was
         turned)."""

@@ -353,6 +353,17 @@ def test_mount_tilt_is_felt_by_the_probe():
         world.rotation()[0, 0] = 1.0
 
 
+def test_a_probe_turned_in_its_seat_turns_its_housing_not_the_seat():
+    _, stand = make(mount_tilt_y_deg=0.2)
+    seat = Rotation.from_rotvec(np.radians([0.0, 0.2, 0.0])).as_matrix()
+    stand.turn_probe_in_seat(180.0)
+    # the probe's own axes turn about its tool axis; the seat's tilt stays where it was
+    np.testing.assert_allclose(stand.mount_rotation(), seat @ frames.rot_x(np.pi), atol=1e-15)
+    np.testing.assert_allclose(stand.mount_rotation() @ [1, 0, 0], seat @ [1, 0, 0], atol=1e-15)
+    stand.seat_probe()  # the next probe put in sits as the seat holds it
+    np.testing.assert_allclose(stand.mount_rotation(), seat, atol=1e-15)
+
+
 def test_the_world_sees_the_true_angles():
     clock, stand = make(repeatability_mdeg=3.0)
     world = World(clock)

@@ -1,0 +1,56 @@
+"""`rig qualify` and `rig qualify status` as a user runs them, and `rig eol` on a station
+that requires a qualification: real processes, the operator's answer typed at the
+terminal."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+from rig.sim.probe import SIM_MASTER_SERIAL, certificate
+from rig.sim.world import EarthField
+
+RIG = [sys.executable, "-m", "rig"]
+
+
+def rig(*args, cwd: Path, stdin: str = "", timeout=180) -> subprocess.CompletedProcess:
+    return subprocess.run([*RIG, *args], cwd=cwd, capture_output=True, text=True,
+                          input=stdin, timeout=timeout)
+
+
+def test_a_required_qualification_refuses_the_eol_until_the_station_is_qualified(tmp_path):
+    (tmp_path / "master.json").write_text(
+        certificate(SIM_MASTER_SERIAL, EarthField()).to_json())
+    (tmp_path / "station.toml").write_text(f"""
+name = "EOL-C"
+records_dir = "runs"
+[qualification]
+master_serial = "{SIM_MASTER_SERIAL}"
+certificate = "master.json"
+samples_per_pose = 20
+revisits = 2
+[sim]
+time_scale = 0.0
+[sim.stand]
+mount_tilt_z_deg = 0.3
+""")
+    station = ("--station", "station.toml")
+    status = rig("qualify", "status", *station, "--json", cwd=tmp_path)
+    assert status.returncode == 1
+    assert json.loads(status.stdout)["state"] == "none"
+
+    refused = rig("eol", "--sim", *station, cwd=tmp_path)
+    assert refused.returncode == 2
+    assert "has not been qualified" in refused.stdout and "rig qualify" in refused.stdout
+
+    done = rig("qualify", "--sim", *station, "--json", cwd=tmp_path, stdin="turned\n")
+    assert done.returncode == 0, done.stderr
+    doc = json.loads(done.stdout)
+    assert doc["verdict"] == "pass" and doc["serial"] == SIM_MASTER_SERIAL
+    assert abs(doc["qualification"]["seat_tilt_deg"][1] - 0.3) < 0.02
+    assert "Turn the master probe" in done.stderr  # asked at the terminal
+
+    status = rig("qualify", "status", *station, cwd=tmp_path)
+    assert status.returncode == 0, status.stdout
+    assert "VALID" in status.stdout and doc["run_id"] in status.stdout
+    assert (tmp_path / "runs" / "qualification" / f"{doc['run_id']}.json").exists()

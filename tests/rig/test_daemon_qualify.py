@@ -1,0 +1,84 @@
+"""The daemon and the station's qualification: the status says what it allows, an EOL on a
+stale one is refused with the reason, a qualification runs through the API (the operator
+turns the probe when the page asks) and then qualifies the station."""
+
+import dataclasses
+from datetime import UTC, datetime, timedelta
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from rig.daemon import StationService, create_app
+from rig.records import qualification as station
+from rig.sim.probe import SIM_MASTER_SERIAL, certificate
+from rig.sim.world import EarthField
+from tests.rig.test_daemon import AUTH, BASE, TOKEN, TestClient, fast_config, insert_probe, wait_for
+
+
+def _config(tmp_path):
+    c = fast_config(tmp_path)
+    cert = tmp_path / "master.json"
+    cert.write_text(certificate(SIM_MASTER_SERIAL, EarthField()).to_json())
+    return dataclasses.replace(
+        c, name="EOL-D",
+        qualification=dataclasses.replace(
+            c.qualification, master_serial=SIM_MASTER_SERIAL, certificate=cert,
+            samples_per_pose=20, revisits=2,
+        ),
+        sim=dataclasses.replace(c.sim, stand=dataclasses.replace(
+            c.sim.stand, mount_tilt_y_deg=0.2)),
+    )
+
+
+def test_a_stale_station_refuses_the_eol_then_qualifies_through_the_api(tmp_path):
+    config = _config(tmp_path)
+    old = datetime.now(UTC) - timedelta(hours=30)
+    station.save(tmp_path, {
+        "format": station.FORMAT, "run_id": f"{old:%Y%m%d-%H%M%S}-0abcde", "station": "EOL-D",
+        "qualified_at": old.isoformat(), "verdict": "pass", "master": {"serial": "PR-000900"},
+        "seat": {"tilt_deg": [0.0, 0.0], "tilt_se_deg": [0.001, 0.001]},
+    })
+    service = StationService(config, sim=True, token=TOKEN)
+    with TestClient(create_app(service), base_url=BASE) as client:
+        status = insert_probe(client)
+        q = status["qualification"]
+        assert q["state"] == "stale" and q["required"] and "30.0 h old" in q["reason"]
+        r = client.post("/api/runs", json={"procedure": "eol"}, headers=AUTH)
+        assert r.status_code == 202, r.text
+        refused = r.json()["run_id"]
+        done = wait_for(client, lambda s: (s["last_result"] or {}).get("run_id") == refused,
+                        "the refused EOL")
+        assert done["state"] == "ready"  # the probe was not touched: Start stays offered
+        assert done["last_result"]["status"] == "error"
+        assert "h old" in done["last_result"]["reason"]
+        assert client.get(f"/api/runs/{r.json()['run_id']}").json()["steps"] == []
+
+        # the operator puts the master probe in and qualifies the station from the page
+        client.post("/api/sim/probe", json={"action": "remove"}, headers=AUTH)
+        wait_for(client, lambda s: s["state"] == "waiting-for-probe", "the empty fixture")
+        insert_probe(client, SIM_MASTER_SERIAL)
+        r = client.post("/api/runs", json={"procedure": "qualify"}, headers=AUTH)
+        assert r.status_code == 202, r.text
+        run_id = r.json()["run_id"]
+        asking = wait_for(client, lambda s: (s.get("run") or {}).get("prompt"), "the prompt")
+        prompt = asking["run"]["prompt"]
+        assert prompt["key"] == "turn-probe-180" and asking["run"]["step"] == "turn"
+        assert asking["run"]["steps"] == ["identify", "capture", "turn", "capture-turned",
+                                          "qualify"]
+        r = client.post(f"/api/runs/{run_id}/prompts/{prompt['id']}",
+                        json={"answer": "turned", "by": "test"}, headers=AUTH)
+        assert r.status_code == 200, r.text
+        done = wait_for(client, lambda s: (s["last_result"] or {}).get("run_id") == run_id,
+                        "the qualification")
+        assert done["last_result"]["status"] == "pass", done["last_result"]
+        assert done["qualification"]["state"] == "valid"
+        assert done["qualification"]["run_id"] == run_id
+        tilt = done["qualification"]["applied"]["seat_tilt_deg"]
+        assert abs(tilt[0] - 0.2) < 0.02 and abs(tilt[1]) < 0.02
+        # the next probe sits in the seat as the seat holds it, not turned like the master
+        assert service.bench.actions_done == ["turn-probe-180"]
+        client.post("/api/sim/probe", json={"action": "remove"}, headers=AUTH)
+        wait_for(client, lambda s: s["state"] == "waiting-for-probe", "the empty fixture")
+        insert_probe(client)
+        seat = Rotation.from_rotvec(np.radians([0.0, 0.2, 0.0])).as_matrix()
+        np.testing.assert_allclose(service.bench.stand.mount_rotation(), seat, atol=1e-15)
