@@ -2,6 +2,11 @@
 validation poses in one tour) → fit → verify (the validation captures against the new
 coefficients) → write.
 
+First the station's qualification is consulted (procedures.qualify.station_correction):
+refused when a required one is stale, failed or missing, before anything is touched; a
+passing one's seat tilt is corrected in the fit, so the coefficients are against the
+probe's housing.
+
 Both pose sets are checked against the stand's travel before anything moves. Nothing is
 written unless verification passed; a probe that fails is left with the calibration it
 came with.
