@@ -13,5 +13,8 @@
 - ``design``: pose sets for information (Fisher information, Cramér–Rao bound over the
   orientation space, I/D-optimal exchange, blind directions of a validation set);
   ``tour``: the stand's kinematics, tour times and least-time visiting orders
+- ``seat``: the seat's tilt by roll reversal (the station's qualification), the master
+  probe against its certificate, the stand's repeatability from revisits; ``gauge``:
+  repeatability against a tolerance (%GRR)
 - ``errors``: why data are refused (all ``ValueError``)
 """

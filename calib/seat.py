@@ -31,6 +31,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
+from scipy.optimize import brentq, minimize_scalar
 from scipy.spatial.transform import Rotation
 from scipy.stats import chi2
 
@@ -414,9 +415,36 @@ class Repeatability:
     """The stand's repeatability per axis (azimuth, inclination, toolface), 1σ of one
     move's true angle, degrees: from poses visited twice, the sensors' noise taken out."""
 
-    sigma_deg: NDArray[np.float64]  # (3,)
-    spread_deg: NDArray[np.float64]  # (3,) the same with the sensors' noise left in
+    sigma_deg: NDArray[np.float64]  # (3,) maximum likelihood, ≥ 0
+    upper_deg: NDArray[np.float64]  # (3,) its one-sided 95 % upper bound (profile likelihood)
+    spread_deg: NDArray[np.float64]  # (3,) rms(Δ)/√2: the same with the noise left in
     pairs: NDArray[np.int64]  # (3,) revisits that measured each axis
+
+
+UPPER_BOUND_DELTA = chi2.ppf(0.90, 1) / 2  # one-sided 95 %: the likelihood 1.35 lower
+
+
+def _repeat_sigma(d: NDArray, noise2: NDArray) -> tuple[float, float]:
+    """σ ≥ 0 maximising the likelihood of differences ``d`` ~ N(0, 2σ² + noise2), and
+    the σ above it where the likelihood has fallen by ``UPPER_BOUND_DELTA``."""
+
+    def nll(s: float) -> float:
+        v = 2 * s * s + noise2
+        if np.any(v <= 0):  # no noise and no spread: impossible unless every d is 0
+            return float("inf")
+        return float(np.sum(np.log(v) + d * d / v)) / 2
+
+    top = float(np.sqrt(np.max(d * d))) + 1e-12
+    best = minimize_scalar(nll, bounds=(0.0, top), method="bounded",
+                           options={"xatol": top * 1e-9})
+    s, floor = float(best.x), float(best.fun)
+    if nll(0.0) <= floor:
+        s, floor = 0.0, nll(0.0)
+    hi = max(2 * s, top)
+    while nll(hi) - floor < UPPER_BOUND_DELTA:
+        hi *= 2
+    upper = brentq(lambda x: nll(x) - floor - UPPER_BOUND_DELTA, s, hi, xtol=top * 1e-9)
+    return s, float(upper)
 
 
 def revisit_repeatability(
@@ -428,7 +456,8 @@ def revisit_repeatability(
     """From the probe's attitude errors against the stand's read-back at k poses visited
     twice ((k, 3): azimuth, inclination, toolface; NaN where an axis is not seen), and the
     1σ of each error from the sensors' noise: each difference of two visits is two moves'
-    repeatability errors and two noises, so ``σ² = mean(Δ²)/2 − mean(noise²)``."""
+    repeatability errors and two noises, ``Δ ~ N(0, 2σ² + n₁² + n₂²)``; σ by maximum
+    likelihood, so the poses the sensors see an axis best count most."""
     e1, e2 = np.asarray(first_err_deg, float), np.asarray(second_err_deg, float)
     if e1.shape != e2.shape or e1.ndim != 2 or e1.shape[1] != 3:
         raise InputDataError("revisits: expected two (k, 3) arrays of errors")
@@ -436,13 +465,15 @@ def revisit_repeatability(
     n1 = np.zeros_like(e1) if first_noise_deg is None else np.asarray(first_noise_deg, float)
     n2 = np.zeros_like(e2) if second_noise_deg is None else np.asarray(second_noise_deg, float)
     ok = np.isfinite(d) & np.isfinite(n1) & np.isfinite(n2)
-    pairs = ok.sum(axis=0)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        spread2 = np.where(ok, d**2, 0.0).sum(axis=0) / (2 * pairs)
-        noise2 = np.where(ok, (n1**2 + n2**2) / 2, 0.0).sum(axis=0) / pairs
-    spread2 = np.where(pairs > 0, spread2, np.nan)
-    sigma2 = np.where(pairs > 0, np.maximum(spread2 - noise2, 0.0), np.nan)
-    return Repeatability(np.sqrt(sigma2), np.sqrt(spread2), pairs.astype(np.int64))
+    sigma, upper, spread = np.full(3, np.nan), np.full(3, np.nan), np.full(3, np.nan)
+    for axis in range(3):
+        rows = ok[:, axis]
+        if not rows.any():
+            continue
+        da = d[rows, axis]
+        spread[axis] = np.sqrt(np.mean(da**2) / 2)
+        sigma[axis], upper[axis] = _repeat_sigma(da, n1[rows, axis] ** 2 + n2[rows, axis] ** 2)
+    return Repeatability(sigma, upper, spread, ok.sum(axis=0).astype(np.int64))
 
 
 def attitude_noise_deg(

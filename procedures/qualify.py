@@ -73,6 +73,7 @@ TURNED = {CALIBRATION: ("captures-turned.csv", "samples-turned.csv")}
 DOCUMENT = "qualification.json"
 TURN_POSE = Pose(0.0, 0.0, 0.0)  # level, where a person turns the probe in its seat
 REVISIT_SUFFIX = ".2"  # the second visit of pose C01 is C01.2
+REVISIT_MAX_INCLINATION_DEG = 45.0
 
 
 # ---------------------------------------------------------------- the master probe
@@ -162,7 +163,9 @@ def station_correction(ctx: Context) -> None:
 
 def _stops(ctx: Context, pose_set: PoseSet, revisits: int) -> tuple[Stop, ...]:
     """Every pose of the set in one tour from where the stand is (a file's own order when it
-    has roles), then its first ``revisits`` poses again."""
+    has roles), then ``revisits`` of its poses again: the first ones of the tour within
+    ±``REVISIT_MAX_INCLINATION_DEG`` (where the probe sees all three axes well), and if
+    there are too few, the least steep of the others."""
     stand = ctx.need_stand()
     start = stand.read_pose()
     if pose_set.roles is not None:
@@ -170,8 +173,14 @@ def _stops(ctx: Context, pose_set: PoseSet, revisits: int) -> tuple[Stop, ...]:
     else:
         tour = plan_tour({CALIBRATION: pose_set}, stand.kinematics(), start)
     stops = tuple(Stop(CALIBRATION, s.pose_id, s.pose) for s in tour)
-    again = tuple(Stop(CALIBRATION, s.pose_id + REVISIT_SUFFIX, s.pose)
-                  for s in stops[: min(revisits, len(stops))])
+
+    def preference(k: int) -> tuple[float, int]:  # level enough first, in tour order
+        steep = abs(stops[k].pose.inclination_deg)
+        return (0.0 if steep <= REVISIT_MAX_INCLINATION_DEG else steep, k)
+
+    chosen = sorted(sorted(range(len(stops)), key=preference)[:revisits])
+    again = tuple(Stop(CALIBRATION, stops[k].pose_id + REVISIT_SUFFIX, stops[k].pose)
+                  for k in chosen)
     return stops + again
 
 
@@ -344,6 +353,7 @@ def _measure(
             "azimuth_zero_deg": az0, "azimuth_zero_se_deg": az0_se,
             "inclination_zero_deg": inc0, "inclination_zero_se_deg": inc0_se,
             "repeatability_mdeg": _axes(repeat.sigma_deg * 1000.0),
+            "repeatability_upper_mdeg": _axes(repeat.upper_deg * 1000.0),
             "spread_mdeg": _axes(repeat.spread_deg * 1000.0),
             "revisit_pairs": _axes(repeat.pairs),
         },

@@ -22,6 +22,7 @@ from rig import __version__
 from rig.errors import DeviceError
 from rig.probe.errors import ProbeError
 from rig.records.outbox import Outbox
+from rig.records.qualification import station_state
 from rig.stand.errors import StandError
 
 if TYPE_CHECKING:
@@ -120,6 +121,17 @@ class _Live(Collector):
         yield GaugeMetricFamily("rig_event_stream_clients",
                                 "Clients connected to the event stream (/api/events).",
                                 value=float(s.hub.subscribers))
+        q = station_state(s.config)
+        yield GaugeMetricFamily(
+            "rig_qualification_valid",
+            "1 while the station's qualification is valid (passed, not stale), else 0.",
+            value=1.0 if q.state == "valid" else 0.0,
+        )  # fmt: skip
+        yield GaugeMetricFamily(
+            "rig_qualification_age_hours",
+            "Hours since the station's latest qualification (NaN: none).",
+            value=math.nan if q.age_h is None else q.age_h,
+        )  # fmt: skip
         yield GaugeMetricFamily(
             "rig_sync_configured", "1 when the station forwards its records to a central store.",
             value=0.0 if self.outbox is None else 1.0,

@@ -176,24 +176,47 @@ def test_a_bias_drift_shows_as_the_inclination_error_it_makes(rng):
 
 def test_revisits_measure_the_stands_repeatability_without_the_sensors_noise():
     rng = np.random.default_rng(3)
-    k, stand, noise = 4000, np.array([0.003, 0.002, 0.004]), np.array([0.002, 0.001, 0.003])
+    k, stand = 4000, np.array([0.003, 0.002, 0.004])
+    # each pose's own noise (a steep pose sees azimuth badly), the same at both visits
+    noise = rng.uniform(0.5, 3.0, (k, 1)) * np.array([0.002, 0.001, 0.003])
     offset = rng.normal(0, 0.05, (k, 3))  # each pose's error, the same at both visits
 
     def visit():
-        return offset + rng.normal(0, stand, (k, 3)) + rng.normal(0, noise, (k, 3))
+        return offset + rng.normal(0, stand, (k, 3)) + rng.normal(0, noise)
 
-    r = seat.revisit_repeatability(visit(), visit(), np.tile(noise, (k, 1)),
-                                   np.tile(noise, (k, 1)))
-    np.testing.assert_allclose(r.sigma_deg, stand, rtol=0.08)
-    np.testing.assert_allclose(r.spread_deg, np.hypot(stand, noise), rtol=0.05)
+    r = seat.revisit_repeatability(visit(), visit(), noise, noise)
+    np.testing.assert_allclose(r.sigma_deg, stand, rtol=0.1)
+    assert np.all(r.sigma_deg < r.upper_deg) and np.all(r.upper_deg < 1.1 * stand)
     assert list(r.pairs) == [k, k, k]
+
+
+def test_without_noise_the_repeatability_is_the_spread_of_the_revisits():
+    d = np.array([[0.004, 0.002, -0.006], [-0.002, 0.002, 0.006]])
+    r = seat.revisit_repeatability(np.zeros_like(d), d)
+    np.testing.assert_allclose(r.sigma_deg, np.sqrt(np.mean(d**2, axis=0) / 2), rtol=1e-6)
+
+
+def test_the_upper_bound_covers_the_repeatability_at_least_95_percent_of_the_time():
+    # 300 small studies of 12 pairs each: the bound is at or above the stand's 3 mdeg in
+    # about 95 % of them when the stand dominates, in more when the noise does (the data
+    # cannot exclude much then)
+    rng = np.random.default_rng(11)
+    stand = 0.003
+    for noise_deg, low, high in ((0.001, 0.91, 0.99), (0.007, 0.95, 1.0)):
+        noise = np.full((12, 3), noise_deg)
+        covered = 0
+        for _ in range(300):
+            d = rng.normal(0, np.sqrt(2 * stand**2 + 2 * noise**2))
+            r = seat.revisit_repeatability(np.zeros_like(d), d, noise, noise)
+            covered += int(r.upper_deg[0] >= stand)
+        assert low <= covered / 300 <= high, (noise_deg, covered)
 
 
 def test_an_axis_no_revisit_sees_is_not_measured():
     e = np.array([[np.nan, 0.01, np.nan], [np.nan, 0.02, np.nan]])
     r = seat.revisit_repeatability(e, e + 0.001)
     assert np.isnan(r.sigma_deg[0]) and np.isnan(r.sigma_deg[2])
-    assert r.sigma_deg[1] == pytest.approx(0.001 / np.sqrt(2))
+    assert r.sigma_deg[1] == pytest.approx(0.001 / np.sqrt(2), rel=1e-6)
     assert list(r.pairs) == [0, 2, 0]
 
 

@@ -29,6 +29,7 @@ master_serial = "{SIM_MASTER_SERIAL}"
 certificate = "master.json"
 samples_per_pose = 20
 revisits = 2
+max_repeatability_mdeg = 100.0   # not measurable at 20 samples: the flow is tested here
 [sim]
 time_scale = 0.0
 [sim.stand]
@@ -44,7 +45,7 @@ mount_tilt_z_deg = 0.3
     assert "has not been qualified" in refused.stdout and "rig qualify" in refused.stdout
 
     done = rig("qualify", "--sim", *station, "--json", cwd=tmp_path, stdin="turned\n")
-    assert done.returncode == 0, done.stderr
+    assert done.returncode == 0, done.stdout + done.stderr
     doc = json.loads(done.stdout)
     assert doc["verdict"] == "pass" and doc["serial"] == SIM_MASTER_SERIAL
     assert abs(doc["qualification"]["seat_tilt_deg"][1] - 0.3) < 0.02

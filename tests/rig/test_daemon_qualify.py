@@ -15,6 +15,11 @@ from rig.sim.world import EarthField
 from tests.rig.test_daemon import AUTH, BASE, TOKEN, TestClient, fast_config, insert_probe, wait_for
 
 
+def _metric(text, name):
+    line = next(x for x in text.splitlines() if x.startswith(name + " "))
+    return float(line.split()[1])
+
+
 def _config(tmp_path):
     c = fast_config(tmp_path)
     cert = tmp_path / "master.json"
@@ -24,6 +29,7 @@ def _config(tmp_path):
         qualification=dataclasses.replace(
             c.qualification, master_serial=SIM_MASTER_SERIAL, certificate=cert,
             samples_per_pose=20, revisits=2,
+            max_repeatability_mdeg=100.0,  # not measurable at 20 samples: the flow is tested
         ),
         sim=dataclasses.replace(c.sim, stand=dataclasses.replace(
             c.sim.stand, mount_tilt_y_deg=0.2)),
@@ -43,6 +49,9 @@ def test_a_stale_station_refuses_the_eol_then_qualifies_through_the_api(tmp_path
         status = insert_probe(client)
         q = status["qualification"]
         assert q["state"] == "stale" and q["required"] and "30.0 h old" in q["reason"]
+        metrics = client.get("/metrics").text
+        assert _metric(metrics, "rig_qualification_valid") == 0.0
+        assert 29.9 < _metric(metrics, "rig_qualification_age_hours") < 30.5
         r = client.post("/api/runs", json={"procedure": "eol"}, headers=AUTH)
         assert r.status_code == 202, r.text
         refused = r.json()["run_id"]
@@ -72,6 +81,7 @@ def test_a_stale_station_refuses_the_eol_then_qualifies_through_the_api(tmp_path
                         "the qualification")
         assert done["last_result"]["status"] == "pass", done["last_result"]
         assert done["qualification"]["state"] == "valid"
+        assert _metric(client.get("/metrics").text, "rig_qualification_valid") == 1.0
         assert done["qualification"]["run_id"] == run_id
         tilt = done["qualification"]["applied"]["seat_tilt_deg"]
         assert abs(tilt[0] - 0.2) < 0.02 and abs(tilt[1]) < 0.02
