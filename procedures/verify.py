@@ -1,6 +1,12 @@
-"""Verify: capture the validation pose set (or take saved validation captures) and check
-the new coefficients on it, applied on the host, against the limits. The verdict decides
-whether anything may be written to the probe."""
+"""Verify: check the new coefficients, applied on the host, on the validation captures —
+those this run took in its tour (an EOL), or saved ones of the run it came from
+(``--offline``), or else captured now (a rerun on the stand) — against the stand's
+read-back corrected by the coefficients' own stand offsets and against the limits, each
+error with its expanded uncertainty (k = 2: the fit's covariance, the validation
+captures' noise, the stand's repeatability) and decided by ``[limits] decision``
+(calib.qc, calib.uncertainty). The verdict decides whether anything may be written to
+the probe. Also measured: the probability that the calibrated probe exceeds each limit
+anywhere in orientation space."""
 
 from __future__ import annotations
 
@@ -10,8 +16,8 @@ import json
 
 from calib import qc
 from calib.model import ProbeCoefficients
-from procedures.capture import capture_pose_set, check_travel
-from procedures.posesets import load_pose_set
+from procedures.capture import capture_sets, pose_sets
+from procedures.tour import VALIDATION
 from rig.captures import read_captures
 from rig.errors import BadInput
 from rig.runner import Context, Limit
@@ -42,32 +48,47 @@ def run_coefficients(ctx: Context) -> ProbeCoefficients:
 def verify(ctx: Context) -> None:
     coefficients = run_coefficients(ctx)
     limits = qc.Limits(**dataclasses.asdict(ctx.config.limits))
-    if not ctx.options.offline:
-        pose_set = load_pose_set(ctx.config.calibration.validation_poses, "validation")
-        check_travel(ctx, pose_set)
+    captured = ctx.results.get("validation_captured")
+    on_stand = captured is None and not ctx.options.offline
+    sets = pose_sets(ctx, VALIDATION) if on_stand else {}
     with ctx.step("verify") as step:
-        if ctx.options.offline:
+        if captured is not None:
+            source = captured
+            step.record["data"].update(ctx.results["pose_sets"][VALIDATION])
+        elif ctx.options.offline:
             source = ctx.artifact(VALIDATION_FILE)
         else:
-            capture_pose_set(ctx, step, pose_set, VALIDATION_FILE, "validation-samples.csv")
+            capture_sets(ctx, step, sets)
             source = ctx.files.path(VALIDATION_FILE)
         caps = read_captures(source)
         result = qc.check(
-            coefficients, caps.poses_deg, caps.acc, caps.mag, limits, pose_ids=caps.pose_ids
+            coefficients, caps.poses_deg, caps.acc, caps.mag, limits, pose_ids=caps.pose_ids,
+            acc_sigma_counts=caps.acc_sigma_counts(), mag_sigma_counts=caps.mag_sigma_counts(),
+            stand_repeatability_deg=ctx.config.calibration.stand_repeatability_deg,
         )
         report = result.to_dict()
         step.record["data"].update(
             report, captures=str(source), coefficients_sha256=coefficients_digest(coefficients)
         )
-        for name, unit, limit in (
-            ("max_inc_err_deg", "deg", limits.inclination_deg),
-            ("max_tf_err_deg", "deg", limits.toolface_deg),
-            ("max_az_err_deg", "deg", limits.azimuth_deg),
-            ("max_gravity_err_g", "g", limits.gravity_g),
-            ("max_field_err_fraction", "", limits.field_fraction),
-            ("max_dip_err_deg", "deg", limits.dip_deg),
+        guarded = limits.decision == "guarded"
+        for q, name, unit, limit in (
+            ("inc", "max_inc_err_deg", "deg", limits.inclination_deg),
+            ("tf", "max_tf_err_deg", "deg", limits.toolface_deg),
+            ("az", "max_az_err_deg", "deg", limits.azimuth_deg),
+            ("gravity", "max_gravity_err_g", "g", limits.gravity_g),
+            ("field", "max_field_err_fraction", "", limits.field_fraction),
+            ("dip", "max_dip_err_deg", "deg", limits.dip_deg),
         ):
             step.measure(name, report[name], unit, Limit(high=limit))
+            # the expanded uncertainty (k = 2) of the worst pose, and |error| + U: the
+            # guarded decision's measurement
+            step.measure(f"max_{q}_u", report["max_u"][q], unit)
+            step.measure(
+                f"max_{q}_err_plus_u", report["max_err_plus_u"][q], unit,
+                Limit(high=limit) if guarded else None,
+            )
+        for q, chance in report["exceedance"].items():
+            step.measure(f"p_exceed_{q}", chance["probability"], "")
         for failure in result.failures:
             step.fail(failure)
         ctx.files.record["summary"].update(

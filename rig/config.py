@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import math
 import os
 import re
 import tomllib
@@ -27,6 +28,7 @@ from rig.devices import SERIAL_PATTERN
 from rig.errors import ConfigError
 
 DEFAULT_FILE = "<built-in simulated bench>"
+MAX_FILE_BYTES = 1024 * 1024  # a station config is a few kilobytes
 
 
 def default_records_dir() -> Path:
@@ -63,6 +65,8 @@ class StandConfig:
     timeout_s: float = field(default=1.0, metadata=_range(0.01, 60))  # per request, wall time
     retries: int = field(default=3, metadata=_range(0, 20))  # for transient faults only
     retry_backoff_s: float = field(default=0.05, metadata=_range(0, 10))
+    # more failed requests than this fraction of the last 50 ends the run: a limping stand
+    max_error_rate: float = field(default=0.2, metadata=_range(0, 1))
     poll_interval_s: float = field(default=0.05, metadata=_range(0.001, 5))  # clock time
     # a move may take its trapezoid time + 10 % + INPOS_TIME + this (clock time)
     settle_timeout_s: float = field(default=3.0, metadata=_range(0, 600))
@@ -99,14 +103,30 @@ class ProbeConfig:
     serial: SerialConfig = field(default_factory=SerialConfig)
 
 
+def _window_samples(value: int, path: str, where: str) -> None:
+    if value < 4:
+        raise ConfigError(
+            where, path, f"{value} samples can never pass: stillness is judged from the two "
+            "halves of the window, so it takes at least 4 (2 per half)"
+        )
+
+
+_SAMPLES = {**_range(1, 100_000), "check": _window_samples}
+
+
 @dataclass(frozen=True)
 class CaptureConfig:
     """How each pose is captured."""
 
-    samples_per_pose: int = field(default=100, metadata=_range(2, 100_000))
+    samples_per_pose: int = field(default=50, metadata=_SAMPLES)  # a calibration pose
+    validation_samples_per_pose: int = field(default=20, metadata=_SAMPLES)
     settle_window_samples: int = field(default=20, metadata=_range(3, 10_000))
     settle_max_s: float = field(default=5.0, metadata=_range(0, 600))
     retries_per_pose: int = field(default=1, metadata=_range(0, 10))
+    # a window may miss this fraction of its samples (a missing sample biases nothing)
+    max_drop_fraction: float = field(default=0.05, metadata=_range(0, 0.5))
+    # stand time a whole run may take before it ends as an error (0: no limit)
+    run_budget_s: float = field(default=900.0, metadata=_range(0, 86_400))
     keep_samples: bool = False  # also keep every raw sample (samples.csv beside the captures)
 
 
@@ -122,14 +142,24 @@ class LimitsConfig:
     gravity_g: float = field(default=0.005, metadata=_range(0, 1))  # | |G| − 1 g |
     field_fraction: float = field(default=0.01, metadata=_range(0, 1))  # | |B| − F | / F
     dip_deg: float = field(default=0.5, metadata=_range(0, 90))  # against the reference dip
+    # "simple": |error| ≤ limit; "guarded": |error| + U ≤ limit (U expanded, k = 2)
+    decision: Literal["simple", "guarded"] = "simple"
+    # the fit step's limits on the stand's zero offsets the fit estimates
+    stand_azimuth_zero_deg: float = field(default=1.0, metadata=_range(0, 180))
+    stand_inclination_zero_deg: float = field(default=0.25, metadata=_range(0, 90))
 
 
 @dataclass(frozen=True)
 class FieldConfig:
-    """The local Earth field at the station; unknown values are estimated by the fit."""
+    """The local Earth field at the station. The dip is always estimated by the fit; a
+    dip or total field given here is a check of the fit, with these tolerances."""
 
     dip_deg: float | None = field(default=None, metadata=_range(-90, 90))
     total_field_ut: float | None = field(default=None, metadata=_range(1, 200))
+    dip_tolerance_deg: float = field(default=0.25, metadata=_range(0, 90))
+    # the total field the probe shows through its nominal sensitivity (0x2100) against
+    # total_field_ut, as a fraction: the probe type's sensitivity spread
+    total_field_tolerance_fraction: float = field(default=0.10, metadata=_range(0, 1))
 
 
 @dataclass(frozen=True)
@@ -139,6 +169,13 @@ class CalibrationConfig:
     # the poses of that role
     calibration_poses: str = "default"
     validation_poses: str = "default"
+    # each consistency test of the fit (a pose, a change point, the χ² of the whole fit)
+    # fires on clean captures with this probability
+    false_alarm_probability: float = field(default=1e-4, metadata=_range(1e-12, 0.1))
+    # 1σ of each stand axis' true angle about its read-back, per move (the noise model)
+    stand_repeatability_deg: float = field(default=0.003, metadata=_range(0, 1))
+    # times the EOL recaptures the poses the fit names inconsistent and fits again
+    recaptures: int = field(default=2, metadata=_range(0, 10))
 
 
 def _check_locale(value: str, path: str, where: str) -> None:
@@ -162,7 +199,8 @@ class DaemonConfig:
 
     host: str = "127.0.0.1"
     port: int = field(default=8080, metadata=_range(0, 65535))
-    token: str | None = None  # bearer token for requests that change anything
+    # bearer token for requests that change anything
+    token: str | None = field(default=None, metadata={"secret": lambda value: "********"})
     # the names and addresses clients reach the daemon by, besides loopback and `host`
     # (a Host header naming anything else is refused: DNS rebinding)
     allowed_hosts: tuple[str, ...] = field(default=(), metadata={"check": _check_hosts})
@@ -182,6 +220,38 @@ class OperatorConfig:
     prompt_timeout_s: float = field(default=600.0, metadata=_range(0, 86400))  # 0: no limit
 
 
+def _central_url(value: str, path: str, where: str) -> None:
+    from rig.records.central import check_url  # psycopg is imported only when it is needed
+
+    check_url(value, path, where)
+
+
+def _mask_url(value: str) -> str:
+    from rig.records.central import mask_url
+
+    return mask_url(value)
+
+
+@dataclass(frozen=True)
+class RecordsConfig:
+    """The central store the station forwards its records to (``[records]``). The records
+    on the station's disk stay the source of truth; PostgreSQL gets a copy when it can."""
+
+    # postgresql://user:password@host:5432/db?sslmode=verify-full&sslrootcert=… (any libpq
+    # URL or "key=value" string); RIG_DATABASE_URL, when set, takes its place
+    central: str | None = field(
+        default=None, metadata={"check": _central_url, "secret": _mask_url}
+    )
+    connect_timeout_s: int = field(default=5, metadata=_range(2, 120))  # libpq: whole seconds
+    statement_timeout_s: float = field(default=15.0, metadata=_range(0.1, 3600))  # per statement
+    sync_interval_s: float = field(default=30.0, metadata=_range(1, 86400))  # rig serve, retry
+    sync_budget_s: float = field(default=300.0, metadata=_range(1, 86400))  # one sync at most
+    batch_runs: int = field(default=50, metadata=_range(1, 1000))  # runs per transaction
+
+
+DATABASE_URL_ENV = "RIG_DATABASE_URL"
+
+
 def _probe_serial(value: str, path: str, where: str) -> None:
     if not SERIAL_PATTERN.fullmatch(value):
         raise ConfigError(where, path, f"expected a probe serial number PR-nnnnnn, got {value!r}")
@@ -198,6 +268,8 @@ class ProbeFaults:
     power_off_s: float = field(default=2.0, metadata=_range(0, 3600))  # after it; 0: stays off
     busy_requests: int = field(default=0, metadata=_range(0, 10**6))  # refused "busy" first
     serial_number: int | None = field(default=None, metadata=_range(0, 0xFFFF_FFFF))  # 0x1018:04
+    # 0x2001's gravity x reads this much off: the sanity check after a write fails
+    calibrated_offset_g: float = field(default=0.0, metadata=_range(-10, 10))
 
 
 @dataclass(frozen=True)
@@ -233,12 +305,30 @@ class StandFaults:
     exception_every: int = field(default=0, metadata=_range(0, 10**6))  # not executed, instead:
     exception_code: Literal[1, 2, 3, 4, 5, 6, 7, 8, 10, 11] = 6
     stall_axis: _AXIS = ""  # jams whenever it reaches stall_at_deg: alarm 2 (stall)
-    stall_at_deg: float = 0.0
+    stall_at_deg: float = field(default=0.0, metadata=_range(-1e6, 1e6))
     alarm_axis: _AXIS = ""  # an alarm on this axis during move number alarm_on_move
     alarm_code: int = field(default=3, metadata=_range(1, 3))  # over-travel, stall, drive fault
     alarm_on_move: int = field(default=1, metadata=_range(1, 10**6))
     estop_on_move: int = field(default=0, metadata=_range(0, 10**6))  # 0: never
     at_fraction: float = field(default=0.5, metadata=_range(0, 1))  # of that move's duration
+    # during move number readback_error_on_move (until the next), this axis' encoder reads
+    # readback_error_deg more than the axis truly is: ACTUAL is the target, the probe is
+    # not there (0: never)
+    readback_error_on_move: int = field(default=0, metadata=_range(0, 10**6))
+    readback_error_axis: _AXIS = "inclination"
+    readback_error_deg: float = field(default=0.0, metadata=_range(-180, 180))
+    # at the start of move number slip_on_move the probe turns in its seat by this rotation
+    # vector (probe frame, degrees) and stays turned (0: never)
+    slip_on_move: int = field(default=0, metadata=_range(0, 10**6))
+    slip_x_deg: float = field(default=0.0, metadata=_range(-10, 10))
+    slip_y_deg: float = field(default=0.0, metadata=_range(-10, 10))
+    slip_z_deg: float = field(default=0.0, metadata=_range(-10, 10))
+    # during these moves (from each one's start to the next move) an extra magnetic field
+    # (world frame: north, east, down, µT) is at the stand: steel or a current near it
+    disturbance_on_moves: tuple[int, ...] = field(default=(), metadata=_range(1, 10**6))
+    disturbance_north_ut: float = field(default=0.0, metadata=_range(-100, 100))
+    disturbance_east_ut: float = field(default=0.0, metadata=_range(-100, 100))
+    disturbance_down_ut: float = field(default=0.0, metadata=_range(-100, 100))
 
 
 @dataclass(frozen=True)
@@ -253,7 +343,12 @@ class SimStandConfig:
     mount_tilt_x_deg: float = field(default=0.0, metadata=_range(-10, 10))
     mount_tilt_y_deg: float = field(default=0.0, metadata=_range(-10, 10))
     mount_tilt_z_deg: float = field(default=0.0, metadata=_range(-10, 10))
-    seed: int | None = None  # power-up positions and repeatability errors; None: fresh
+    # the stand's zero offsets: the magnetic azimuth (and the true inclination) the probe
+    # has when the stand reads 0; ACTUAL never shows them, the probe feels them
+    azimuth_zero_deg: float = field(default=0.0, metadata=_range(-180, 180))
+    inclination_zero_deg: float = field(default=0.0, metadata=_range(-10, 10))
+    # power-up positions and repeatability errors; None: fresh
+    seed: int | None = field(default=None, metadata=_range(0, 2**63 - 1))
     # clock time a request takes, wire and stand (charged on the in-process virtual clock)
     reply_latency_s: float = field(default=0.002, metadata=_range(0, 1))
     faults: StandFaults = field(default_factory=StandFaults)
@@ -282,6 +377,7 @@ class StationConfig:
     calibration: CalibrationConfig = field(default_factory=CalibrationConfig)
     daemon: DaemonConfig = field(default_factory=DaemonConfig)
     operator: OperatorConfig = field(default_factory=OperatorConfig)
+    records: RecordsConfig = field(default_factory=RecordsConfig)
     sim: SimConfig = field(default_factory=SimConfig)
     source: str = field(default=DEFAULT_FILE, metadata={"internal": True})
     # SHA-256 of the file's text: which version of the config a run used (None: built in)
@@ -289,16 +385,39 @@ class StationConfig:
 
 
 def load(path: str | Path | None) -> StationConfig:
-    """Load and validate ``station.toml``; ``None`` gives the built-in simulated bench."""
+    """Load and validate ``station.toml``; ``None`` gives the built-in simulated bench.
+    ``RIG_DATABASE_URL``, when set, is the central store whatever the file says."""
     if path is None:
-        return StationConfig()
-    path = Path(path)
-    where = str(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except OSError as exc:
-        raise ConfigError(where, "", f"cannot read the file ({exc.strerror})") from exc
-    return loads(text, where, base_dir=path.parent)
+        config = StationConfig()
+    else:
+        path = Path(path)
+        where = str(path)
+        try:
+            with path.open("rb") as f:
+                data = f.read(MAX_FILE_BYTES + 1)
+        except OSError as exc:
+            raise ConfigError(where, "", f"cannot read the file ({exc.strerror})") from exc
+        if len(data) > MAX_FILE_BYTES:
+            raise ConfigError(
+                where, "", f"more than {MAX_FILE_BYTES // 1024} KiB: not a station config"
+            )
+        try:
+            text = data.decode("utf-8")
+        except UnicodeDecodeError as exc:
+            raise ConfigError(where, "", f"not UTF-8 text (byte {exc.start})") from None
+        config = loads(text, where, base_dir=path.parent)
+        records = config.records_dir
+        if records.exists() and not records.is_dir():
+            raise ConfigError(where, "records_dir", f"{records} exists and is not a directory")
+    return with_environment(config, os.environ)
+
+
+def with_environment(config: StationConfig, environ: Mapping[str, str]) -> StationConfig:
+    url = environ.get(DATABASE_URL_ENV, "")
+    if not url:
+        return config
+    _central_url(url, "records.central", DATABASE_URL_ENV)
+    return dataclasses.replace(config, records=dataclasses.replace(config.records, central=url))
 
 
 def loads(text: str, where: str = "station.toml", base_dir: Path | None = None) -> StationConfig:
@@ -306,6 +425,8 @@ def loads(text: str, where: str = "station.toml", base_dir: Path | None = None) 
         doc = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(where, "", f"not valid TOML: {exc}") from exc
+    except RecursionError:
+        raise ConfigError(where, "", "not valid TOML: nested too deeply") from None
     config = _build(StationConfig, doc, "", where)
     records = config.records_dir
     if base_dir is not None and not records.is_absolute():
@@ -361,7 +482,8 @@ def _value(hint: Any, value: Any, path: str, where: str, meta: Mapping[str, Any]
     if dataclasses.is_dataclass(hint):
         return _build(hint, value, path, where)
     if origin is tuple and args[1:] == (...,):
-        if not isinstance(value, list):
+        # a TOML array, or the tuple a validated section already holds (revalidated)
+        if not isinstance(value, list | tuple):
             raise ConfigError(where, path, f"expected an array, got {_kind(value)}")
         return tuple(_value(args[0], v, f"{path}[{i}]", where, meta) for i, v in enumerate(value))
     if origin is dict:
@@ -379,6 +501,10 @@ def _value(hint: Any, value: Any, path: str, where: str, meta: Mapping[str, Any]
     if hint is float:
         if isinstance(value, bool) or not isinstance(value, int | float):
             raise ConfigError(where, path, f"expected a number, got {_kind(value)}")
+        if isinstance(value, int) and abs(value) > 2**53:  # float() would round or overflow
+            raise ConfigError(where, path, f"expected a number, got {value} (too large)")
+        if not math.isfinite(value):
+            raise ConfigError(where, path, f"expected a finite number, got {value}")
         return _check_range(float(value), path, where, meta)
     if hint in (str, Path):
         if not isinstance(value, str):
@@ -410,7 +536,8 @@ def _kind(value: Any) -> str:
 
 def to_toml(config: StationConfig) -> str:
     """The effective configuration as station.toml text (unset optional keys commented
-    out), so a user sees every setting and its current value; ``loads`` reads it back."""
+    out, secrets masked), so a user sees every setting and its current value; ``loads``
+    reads it back."""
     lines: list[str] = []
     _emit(config, "", lines)
     return "\n".join(lines).strip() + "\n"
@@ -428,6 +555,8 @@ def _emit(section: Any, path: str, lines: list[str]) -> None:
             tables.append((f.name, value))
         elif value is None:
             lines.append(f"# {f.name} =  (not set)")
+        elif mask := f.metadata.get("secret"):  # shown, never its credentials
+            lines.append(f"{f.name} = {_toml_value(mask(value))}")
         else:
             lines.append(f"{f.name} = {_toml_value(value)}")
     for name, value in tables:

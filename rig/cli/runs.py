@@ -22,6 +22,7 @@ from rig.cli.common import (
     say,
     text,
 )
+from rig.cli.records import CENTRAL_OPTION, central_eol_runs, central_record, central_runs
 from rig.records import RecordStore, stats
 from rig.runner import RUN_STATUSES
 
@@ -44,27 +45,34 @@ def list_runs(
         None, "--verdict", help=f"Only runs with this outcome: {', '.join(RUN_STATUSES)}."
     ),
     limit: int = typer.Option(50, "--limit", min=1, help="At most this many, newest first."),
+    central: bool = CENTRAL_OPTION,
     station: Path = STATION_OPTION,
     as_json: bool = JSON_OPTION,
 ) -> None:
-    """List runs, newest first."""
+    """List runs, newest first (--central: the whole line's)."""
     if verdict is not None and verdict not in RUN_STATUSES:
         expected = ", ".join(RUN_STATUSES)
         raise typer.BadParameter(f"expected one of {expected}", param_hint="--verdict")
     config = load_station(station)
-    store = RecordStore(config.records_dir)
-    with exits_on_error():
-        rows = store.list(serial=serial, status=verdict, limit=limit)
-    for _, reason in store.skipped():  # named every time until someone deals with it
-        say("[yellow]record skipped: {}[/]", reason, err=True, soft_wrap=True)
+    if central:
+        rows, where = central_runs(config, serial=serial, status=verdict, limit=limit)
+    else:
+        store = RecordStore(config.records_dir)
+        with exits_on_error():
+            rows = store.list(serial=serial, status=verdict, limit=limit)
+        for _, reason in store.skipped():  # named every time until someone deals with it
+            say("[yellow]record skipped: {}[/]", reason, err=True, soft_wrap=True)
+        where = str(config.records_dir)
     if as_json:
         print_json([dataclasses.asdict(r) for r in rows])
         return
     # the run id starts with its UTC date and time, so it is the "started" column too
     table = Table(
-        title=text("runs in {}", config.records_dir), title_justify="left", box=None,
+        title=text("runs in {}", where), title_justify="left", box=None,
         pad_edge=False, padding=(0, 1, 0, 0), header_style="bold underline",
     )
+    if central:
+        table.add_column("station", no_wrap=True)
     for name, width in (("run", 22), ("probe", 9), ("procedure", 9), ("verdict", 8)):
         table.add_column(name, no_wrap=True, min_width=width)
     for name in ("INC°", "TF°", "AZ°", "cycle s"):
@@ -76,6 +84,7 @@ def list_runs(
             notes.append(r.reason)
         note = f" ({len(notes)})" if r.reason else ""
         table.add_row(
+            *([cell(r.station)] if central else []),
             cell(r.run_id), cell(r.serial or "—"), cell(r.procedure),
             text(f"[{_COLOURS.get(r.status, 'default')}]{{}}[/]{{}}", r.status, note),
             *map(cell, (_fmt(r.max_inc_err_deg), _fmt(r.max_tf_err_deg),
@@ -89,17 +98,24 @@ def list_runs(
 @app.command("show")
 def show_run(
     run_id: str = typer.Argument(..., help="The run id (see `rig runs list`)."),
+    central: bool = CENTRAL_OPTION,
     station: Path = STATION_OPTION,
     as_json: bool = JSON_OPTION,
 ) -> None:
-    """Show one run: its steps, measurements against limits, and its files."""
+    """Show one run: its steps, measurements against limits, and its files (--central:
+    any station's run, from the central store)."""
     config = load_station(station)
-    store = RecordStore(config.records_dir)
-    with exits_on_error():
-        run_dir = store.find(run_id)
-        record = store.load(run_id)
+    run_dir = None
+    if central:
+        record, filed_at = central_record(config, run_id)
+    else:
+        store = RecordStore(config.records_dir)
+        with exits_on_error():
+            run_dir = store.find(run_id)
+            record = store.load(run_id)
+        filed_at = str(run_dir)
     if as_json:
-        print_json({**record, "run_dir": str(run_dir)})
+        print_json({**record, "run_dir": filed_at})
         return
     probe = (record.get("probe") or {}).get("serial") or "unidentified"
     status = record["status"]
@@ -137,6 +153,9 @@ def show_run(
                 text(f"[{_COLOURS.get(outcome, 'default')}]{{}}[/]", outcome),
             )
     console.print(table)
+    if run_dir is None:
+        say("filed at {}", filed_at)
+        return
     for name in sorted(p.name for p in run_dir.iterdir()):
         say("  {}", run_dir / name, soft_wrap=True)
 
@@ -151,16 +170,22 @@ def stats_command(
                               "(YYYY-MM-DD, UTC) or ISO date and time."),
     serial_prefix: str = typer.Option(None, "--serial-prefix",
                                       help="Only probes whose serial starts so (PR-0001)."),
+    central: bool = CENTRAL_OPTION,
     station: Path = STATION_OPTION,
     as_json: bool = JSON_OPTION,
 ) -> None:
     """Trends across units (SPC): units calibrated, first-pass and final yield, each
     verification measurement against its limit with Cp/Cpk, and individuals control
-    charts of the max errors, key coefficients and stand offsets in time order."""
+    charts of the max errors, key coefficients and stand offsets in time order
+    (--central: across the whole line)."""
     config = load_station(station)
     with exits_on_error():
         start = None if since is None else stats.since_text(since, "--since")
-        found = RecordStore(config.records_dir).eol_runs(start, serial_prefix)
+    if central:
+        found = central_eol_runs(config, start, serial_prefix)
+    else:
+        with exits_on_error():
+            found = RecordStore(config.records_dir).eol_runs(start, serial_prefix)
     result = stats.compute([stats.run_point(r, c) for r, c in found])
     if as_json:
         print_json(result.to_dict())

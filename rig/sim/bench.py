@@ -76,7 +76,10 @@ class SimBench:
         self.clock = clock
         # the devices follow the station's time; on a wall-time clock they share it
         devices_clock = clock.devices if isinstance(clock, VirtualClock) else clock
-        earth = {k: v for k, v in dataclasses.asdict(config.earth).items() if v is not None}
+        site = config.earth  # the simulated site is the station's reference field, when given
+        earth = {
+            k: v for k in ("dip_deg", "total_field_ut") if (v := getattr(site, k)) is not None
+        }
         self.world = World(devices_clock, earth=EarthField(**earth))
         settings = config.sim.stand
         if stand_faults is not None:
