@@ -53,7 +53,13 @@ from numpy.typing import ArrayLike, NDArray
 from scipy.optimize import linprog
 
 from calib import ellipsoid, frames, tour
-from calib.refine import RawModel
+from calib.refine import (
+    AZIMUTH_ZERO_PARAM,
+    DIP_PARAM,
+    INCLINATION_ZERO_PARAM,
+    PoseNoise,
+    RawModel,
+)
 
 OUTPUTS = ("inc", "tf", "az", "gravity", "field", "dip")
 OUTPUT_UNITS = {"inc": "°", "tf": "°", "az": "°", "gravity": "g", "field": "of F", "dip": "°"}
@@ -189,43 +195,38 @@ def _readings(poses_deg: NDArray, noise: Noise) -> NDArray:
     return np.hstack([g, b])
 
 
-def pose_derivatives(poses_deg: ArrayLike, noise: Noise) -> NDArray[np.float64]:
-    """(n, 6, 3): d(readings)/d(azimuth, inclination, toolface), per degree."""
-    p = np.asarray(poses_deg, float).reshape(-1, 3)
-    h = 1e-4
-    out = np.empty((len(p), 6, 3))
-    for k in range(3):
-        step = np.zeros(3)
-        step[k] = h
-        out[:, :, k] = (_readings(p + step, noise) - _readings(p - step, noise)) / (2 * h)
-    return out
-
-
 def pose_jacobians(poses_deg: ArrayLike, noise: Noise, model: JointModel) -> NDArray:
-    """(n, 6, p): d(readings of each pose)/d(parameters) at the nominal probe."""
+    """(n, 6, p): d(readings of each pose)/d(parameters) at the nominal probe
+    (``calib.refine``'s joint model; the stand offsets per degree, the dip per radian)."""
     p = np.asarray(poses_deg, float).reshape(-1, 3)
     raw_model, theta = _nominal(p, noise)
-    # (n, 6, 27): the 24 coefficients, the dip, then the offsets (per radian; here per
-    # degree, below)
-    per_pose = raw_model.jacobian(theta)[:, :, : 25 if model.dip else 24]
+    jac = raw_model.jacobian(theta)  # (n, 6, 27): coefficients, dip, offsets (per radian)
+    columns = list(range(24)) + ([DIP_PARAM] if model.dip else [])
+    per_pose = jac[:, :, columns]
     if model.stand_offsets:
-        # a zero offset adds to every pose's azimuth (inclination) alike
-        per_pose = np.concatenate([per_pose, pose_derivatives(p, noise)[:, :, :2]], axis=2)
+        offsets = jac[:, :, [AZIMUTH_ZERO_PARAM, INCLINATION_ZERO_PARAM]] * (np.pi / 180.0)
+        per_pose = np.concatenate([per_pose, offsets], axis=2)
     return per_pose
 
 
 def reading_covariance(
     poses_deg: ArrayLike, samples: ArrayLike, noise: Noise
 ) -> NDArray[np.float64]:
-    """(n, 6, 6): covariance of each pose's mean readings (normalised units)."""
+    """(n, 6, 6): covariance of each pose's mean readings (normalised units): the sensors'
+    noise over the samples and the stand's repeatability (``calib.refine``'s model)."""
     p = np.asarray(poses_deg, float).reshape(-1, 3)
     n_s = np.broadcast_to(np.asarray(samples, float), (len(p),))
     if np.any(n_s < 1):
         raise ValueError("every pose needs at least one sample")
-    sensor = np.array([noise.acc_g] * 3 + [noise.mag_ut / noise.total_field_ut] * 3) ** 2
-    cov = sensor[None, :, None] * np.eye(6)[None] / n_s[:, None, None]
-    d = pose_derivatives(p, noise)
-    return cov + noise.stand_deg**2 * np.einsum("nik,njk->nij", d, d)
+    raw_model, theta = _nominal(p, noise)
+    root = np.sqrt(n_s)[:, None]
+    pose_noise = PoseNoise.of(
+        len(p),
+        noise.acc_g / root,
+        noise.mag_ut / noise.total_field_ut / root,
+        noise.stand_deg,
+    )
+    return raw_model.covariance(theta, pose_noise)
 
 
 def whitened_jacobians(

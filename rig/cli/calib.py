@@ -41,6 +41,7 @@ from rig.cli.common import (
     say,
     text,
 )
+from rig.config import SimProbeConfig
 from rig.devices import validate_serial
 from rig.errors import BadInput
 from rig.records import write_atomic
@@ -442,19 +443,34 @@ def bench_command(
     fault_probes: int = typer.Option(
         200, "--fault-probes", min=1, help="--faults: probes per faulty case."
     ),
+    samples: int = typer.Option(
+        None,
+        "--samples",
+        min=1,
+        max=100_000,
+        help="Noise per pose of this many samples of the simulated probe ([sim.probe] "
+        "acc_noise_mg, mag_noise_ut per sample); default 0.2 mg and 0.02 % of the field.",
+    ),
+    stand_mdeg: float = typer.Option(
+        None,
+        "--stand-repeatability-mdeg",
+        min=0.0,
+        help="The stand's repeatability, 1σ per axis and move (default 0; --faults: 3).",
+    ),
     as_json: bool = JSON_OPTION,
 ) -> None:
     """Monte Carlo benchmark of both methods against the Cramér–Rao bound, or (--faults)
     of how the calibrator handles the faults a line meets."""
     from procedures.posesets import load_pose_set  # the CLI is where rig meets procedures
 
+    noise = _bench_noise(samples, stand_mdeg, 3.0 if faults else 0.0)
     if faults:
-        _fault_campaign(poses, seed, probes, fault_probes, as_json)
+        _fault_campaign(poses, seed, probes, fault_probes, noise, as_json)
         return
     with _bad_input():
         pose_set = load_pose_set(poses, "calibration")
         probes = probes if probes is not None else 100
-        settings = calib_bench.BenchSettings(probes=probes, seed=seed)
+        settings = calib_bench.BenchSettings(probes=probes, seed=seed, **noise)
         with Progress(
             TextColumn("simulated probe {task.completed}/{task.total}"),
             BarColumn(),
@@ -480,14 +496,34 @@ def bench_command(
     _print_bench(result, pose_set.source, timing_captures, timings)
 
 
+def _bench_noise(
+    samples: int | None, stand_mdeg: float | None, default_stand_mdeg: float
+) -> dict[str, float]:
+    """BenchSettings' noise: per pose, from ``samples`` of the simulated probe if given."""
+    noise = {
+        "stand_repeatability_deg": (default_stand_mdeg if stand_mdeg is None else stand_mdeg)
+        * 1e-3
+    }
+    if samples is not None:
+        probe, field_ut = SimProbeConfig(), calib_bench.BenchSettings().total_field_ut
+        noise["acc_noise_g"] = probe.acc_noise_mg * 1e-3 / np.sqrt(samples)
+        noise["mag_noise_fraction"] = probe.mag_noise_ut / field_ut / np.sqrt(samples)
+    return noise
+
+
 def _fault_campaign(
-    poses: str, seed: int, probes: int | None, fault_probes: int, as_json: bool
+    poses: str,
+    seed: int,
+    probes: int | None,
+    fault_probes: int,
+    noise: dict[str, float],
+    as_json: bool,
 ) -> None:
     from procedures.posesets import load_pose_set
 
     with _bad_input():
         pose_set = load_pose_set(poses, "calibration")
-        settings = calib_bench.BenchSettings(seed=seed, stand_repeatability_deg=0.003)
+        settings = calib_bench.BenchSettings(seed=seed, **noise)
         cases = calib_faults.default_faults()
         clean = probes if probes is not None else 1000
         with Progress(
@@ -592,10 +628,11 @@ def _print_bench(
     s = result.settings
     say(
         "{} simulated probes (seed {}), calibrated on {} poses ({}), scored on {} validation "
-        "poses; noise per pose {} mg and {} % of the {} µT field, dip {}° (estimated by the "
-        "fits); TF and AZ scored up to |INC| {}°",
+        "poses; noise per pose {} mg and {} % of the {} µT field, stand repeatability {} mdeg, "
+        "dip {}° (estimated by the fits); TF and AZ scored up to |INC| {}°",
         s.probes, s.seed, result.poses, source, result.validation_poses,
-        f"{s.acc_noise_g * 1e3:g}", f"{100 * s.mag_noise_fraction:g}", f"{s.total_field_ut:g}",
+        f"{s.acc_noise_g * 1e3:.3g}", f"{100 * s.mag_noise_fraction:.3g}",
+        f"{s.total_field_ut:g}", f"{s.stand_repeatability_deg * 1e3:g}",
         f"{s.dip_deg:g}", f"{s.azimuth_max_inclination_deg:g}",
     )
     table = Table(

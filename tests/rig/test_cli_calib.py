@@ -170,6 +170,17 @@ def test_bench_runs_small_and_reports_json():
     assert set(doc["timing"]["fit_s"]) == {"two-stage", "paper"}
 
 
+def test_bench_noise_of_the_simulated_probe_and_stand():
+    r = runner.invoke(app, ["calib", "bench", "--probes", "1", "--samples", "50",
+                            "--stand-repeatability-mdeg", "3", "--timing-captures", "30",
+                            "--json"])  # fmt: skip
+    assert r.exit_code == 0, r.output
+    s = json.loads(r.stdout)["settings"]
+    assert s["acc_noise_g"] == pytest.approx(0.5e-3 / 50**0.5)  # [sim.probe] per sample
+    assert s["mag_noise_fraction"] == pytest.approx(0.05 / 52.0 / 50**0.5)
+    assert s["stand_repeatability_deg"] == pytest.approx(0.003)
+
+
 def test_bench_table_output():
     r = runner.invoke(app, ["calib", "bench", "--probes", "1", "--timing-captures", "30"])
     assert r.exit_code == 0, r.output
