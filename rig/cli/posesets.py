@@ -111,7 +111,11 @@ def _station(
     )
     capture = config.capture
     return _Station(
-        kin, noise, limits, float(config.probe.sample_rate_hz), capture.samples_per_pose,
+        kin,
+        noise,
+        limits,
+        float(config.probe.sample_rate_hz),
+        capture.samples_per_pose,
         capture.validation_samples_per_pose,
     )
 
@@ -171,10 +175,18 @@ def design_command(
         "informative design that fits.",
     ),
     samples: int = typer.Option(
-        50, "--samples", min=1, max=100_000, help="Samples per calibration pose."
+        None,
+        "--samples",
+        min=1,
+        max=100_000,
+        help="Samples per calibration pose (default: capture.samples_per_pose).",
     ),
     validation_samples: int = typer.Option(
-        10, "--validation-samples", min=1, max=100_000, help="Samples per validation pose."
+        None,
+        "--validation-samples",
+        min=1,
+        max=100_000,
+        help="Samples per validation pose (default: capture.validation_samples_per_pose).",
     ),
     criterion: str = typer.Option(
         "i", "--criterion", help="i: I-optimal (mean CRB of INC and AZ); d: D-optimal."
@@ -214,7 +226,11 @@ def design_command(
         if not set_name.strip():
             raise BadInput("--name: expected non-empty text")
         st = _station(config, speed, accel, window, inpos, acc_noise_mg, mag_noise_ut, stand_mdeg)
-        sampling = design.Sampling(samples, validation_samples, st.sample_rate_hz)
+        sampling = design.Sampling(
+            samples or st.samples_per_pose,
+            validation_samples or st.validation_samples_per_pose,
+            st.sample_rate_hz,
+        )
         settings = design.DesignSettings(
             calibration_poses=calibration_poses,
             validation_poses=validation_poses,
@@ -350,12 +366,13 @@ def show_command(
         None,
         "--samples",
         min=1,
-        help="Samples per calibration pose (default: the file's, else capture.samples_per_pose).",
+        help="Samples per calibration pose (default: the station's capture.samples_per_pose).",
     ),
     validation_samples: int = typer.Option(
-        None, "--validation-samples", min=1,
-        help="Samples per validation pose (default: the file's, else "
-        "capture.validation_samples_per_pose).",
+        None,
+        "--validation-samples",
+        min=1,
+        help="Samples per validation pose (default: capture.validation_samples_per_pose).",
     ),
     station: Path = STATION_OPTION,
     speed: float = SPEED_OPTION,
@@ -405,16 +422,29 @@ def show_command(
         if "calibration" not in roles:
             raise BadInput(f"{first.source}: no calibration poses (use --as calibration)")
         sampling = design.Sampling(
-            samples or designed.get("calibration", st.samples_per_pose),
-            validation_samples or designed.get("validation", st.validation_samples_per_pose),
-            first.sample_rate_hz or st.sample_rate_hz,
+            samples or st.samples_per_pose,
+            validation_samples or st.validation_samples_per_pose,
+            st.sample_rate_hz,
         )
         result = design.assess(p, tuple(roles), st.kin, sampling, st.noise, limits=st.limits)
     doc = _assessment_doc(first.name, first.source, result, sampling, ids)
+    doc["designed_samples"] = designed or None
     if as_json:
         print_json(doc)
         return
     say("[bold]{}[/] — {} ({})", first.name, first.description, first.source, soft_wrap=True)
+    if designed and (
+        designed.get("calibration") != sampling.calibration
+        or designed.get("validation") != sampling.validation
+    ):
+        say(
+            "designed for {} / {} samples per pose; shown at {} / {} (the station's or the "
+            "options')",
+            designed.get("calibration", "—"),
+            designed.get("validation", "—"),
+            sampling.calibration,
+            sampling.validation,
+        )
     _print_assessment(doc, result)
 
 

@@ -34,9 +34,13 @@ def test_design_writes_a_pose_set_that_loads_with_both_roles_in_its_tour(designe
     assert ps.name == "[bold]x[/bold]"
     assert ps.roles.count("calibration") == 8 and ps.roles.count("validation") == 6
     assert len(ps.role("calibration")) == 8 and ps.role("validation").ids[0].startswith("V")
-    assert ps.samples == {"calibration": 50, "validation": 10} and ps.sample_rate_hz == 100
+    # designed for the station's samples per pose (capture.*samples_per_pose)
+    capture = StationConfig().capture
+    n = {"calibration": capture.samples_per_pose,
+         "validation": capture.validation_samples_per_pose}  # fmt: skip
+    assert ps.samples == n and ps.sample_rate_hz == 100
     # the reported tour is the file's order from home, and no order is faster
-    dwell = [0.5 if r == "calibration" else 0.1 for r in ps.roles]
+    dwell = [n[r] / 100 for r in ps.roles]
     t = tour.tour_time(ps.as_array(), kinematics(RS3), dwell)
     assert doc["tour"]["total_s"] == pytest.approx(t.total_s)
     assert doc["tour"]["least_exact"] and doc["tour"]["least_total_s"] == pytest.approx(t.total_s)
@@ -74,7 +78,7 @@ def test_show_a_calibration_set_with_a_separate_validation_set(tmp_path):
     assert doc["counts"] == {"calibration": 16, "validation": 4}
     validation_samples = StationConfig().capture.validation_samples_per_pose
     assert doc["samples"]["calibration"] == 20
-    assert doc["samples"]["validation"] == validation_samples  # capture's, as the file has none
+    assert doc["samples"]["validation"] == validation_samples  # the station's capture
     p = np.array(
         [[x["azimuth_deg"], x["inclination_deg"], x["toolface_deg"]] for x in doc["poses"]]
     )
@@ -91,6 +95,19 @@ def _set(poses, prefix):
         for k, (a, i, t) in enumerate(poses)
     )
     return f"poses = [\n{rows}\n]\n"
+
+
+def test_show_uses_the_stations_samples_and_says_what_the_file_was_designed_for(tmp_path):
+    station = tmp_path / "station.toml"
+    station.write_text("[capture]\nsamples_per_pose = 30\nvalidation_samples_per_pose = 5\n")
+    r = runner.invoke(app, ["posesets", "show", "default", "--station", str(station), "--json"])
+    assert r.exit_code == 0, r.output
+    doc = json.loads(r.stdout)
+    assert doc["samples"]["calibration"] == 30 and doc["samples"]["validation"] == 5
+    assert doc["designed_samples"] == load_pose_set("default").samples
+    assert doc["tour"]["sampling_s"] == pytest.approx((10 * 30 + 8 * 5) / 100)
+    r = runner.invoke(app, ["posesets", "show", "default", "--station", str(station)])
+    assert "designed for 50 / 10 samples per pose; shown at 30 / 5" in " ".join(r.output.split())
 
 
 def test_list_names_the_shipped_sets():
