@@ -10,6 +10,7 @@ from pathlib import Path
 import typer
 from rich.table import Table
 
+from rig import config as station_config
 from rig.cli.common import (
     JSON_OPTION,
     STATION_OPTION,
@@ -26,7 +27,9 @@ from rig.cli.run import (
     PROBE_OPTION,
     SIM_OPTION,
     _launch,
+    _refusals,
     _with_probe_interface,
+    cancel_on_signals,
 )
 from rig.config import StationConfig
 from rig.records import qualification as station_qualification
@@ -61,12 +64,12 @@ def qualify(
     passing qualification becomes the station's correction for every later EOL."""
     if ctx.invoked_subcommand is not None:
         return
-    config = _with_probe_interface(load_station(station), probe)
-    if repeat is not None:
-        options = RunOptions("gauge", repeat=repeat, requested_by=operator)
-    else:
-        options = RunOptions("qualify", requested_by=operator)
-    _launch(options, config, sim, as_json, station)
+    procedure = "qualify" if repeat is None else "gauge"
+    with cancel_on_signals() as cancel:  # from the start: an attempt is always answered
+        with _refusals(procedure, as_json):
+            config = _with_probe_interface(station_config.load(station), probe)
+        options = RunOptions(procedure, repeat=repeat, requested_by=operator)
+        _launch(options, config, sim, as_json, station, cancel)
 
 
 @app.command("status")

@@ -95,7 +95,8 @@ def test_the_qualification_recovers_the_seats_tilt_within_its_standard_error(qua
     # filed as the station's, never to be rewritten; the station is qualified now
     filed = config.records_dir / "qualification" / f"{result.run_id}.json"
     assert json.loads(filed.read_text()) == doc
-    assert (result.run_dir / "report.html").exists()
+    report = (result.run_dir / "report.html").read_text()
+    assert "The station&#x27;s qualification" in report and "seat tilt about y" in report
 
 
 def test_after_it_an_eol_in_that_seat_is_accurate_against_the_housing(qualified):
@@ -221,6 +222,7 @@ def test_a_gauge_study_repeats_the_masters_eol_and_writes_nothing(tmp_path):
     assert all(m["high"] == 100.0 and m["outcome"] == "pass" for m in grr.values())
     sigma = study["data"]["study"]["inc_err_deg"]["sigma"]
     assert grr["grr_inc_percent"]["value"] == pytest.approx(100 * 6 * sigma / 0.2)
+    assert "%GRR of the INC error" in (result.run_dir / "report.html").read_text()
     for k in (1, 2):  # each repetition corrected by the station's seat, none written
         c = ProbeCoefficients.from_json((result.run_dir / f"coefficients-{k}.json").read_text())
         assert c.fit["seat"]["tilt_deg"] == list(TILT_DEG)
