@@ -5,9 +5,21 @@
 - ``store``: the local store, one directory per run and the SQLite index (``runs.db``)
   that follows the files;
 - ``reconcile``: at start, under the station lock, runs left ``running`` by a process that
-  died become ``interrupted`` and the index catches up with the files.
+  died become ``interrupted`` and the index catches up with the files;
+- ``stats``: the trends across units (SPC), pure functions of run data;
 
-Every public name is importable from ``rig.records`` itself.
+and the line's central store (PostgreSQL), store and forward:
+- ``outbox``: what the station owes the central store (``outbox.db``), queued at every save;
+- ``url``: the store's URL, masked for showing and checked without loading psycopg;
+- ``central``: the connection, the schema and its ``migrations/`` (SQL data files), the
+  push of runs and the reads of the line;
+- ``sync``: pushing the outbox, off every calibration's path (the daemon's thread, the
+  detached ``python -m rig.records.sync`` after `rig eol`);
+- ``pgcluster``, ``synthetic``, ``bench``: a throwaway PostgreSQL, runs made fast, and the
+  sync benchmark (``python -m rig.records.bench``), for the tests and the measurements.
+
+The names below are importable from ``rig.records`` itself; the central-store modules
+are imported by name (they load psycopg, which a calibration never needs).
 """
 
 from rig.records.files import (
