@@ -7,6 +7,8 @@
 - ``reconcile``: at start, under the station lock, runs left ``running`` by a process that
   died become ``interrupted`` and the index catches up with the files;
 - ``stats``: the trends across units (SPC), pure functions of run data;
+- ``qualification``: the station's qualifications beside the runs, and what the latest
+  allows (the correction an EOL applies, or why it is refused);
 
 and the line's central store (PostgreSQL), store and forward:
 - ``outbox``: what the station owes the central store (``outbox.db``), queued at every save;
