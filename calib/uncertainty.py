@@ -228,19 +228,25 @@ def _angle_gradients(
 ) -> dict[str, NDArray]:
     """d(calibrated INC, TF, AZ)/d(the 24 coefficients) at the grid orientations, for the
     probe as fitted (its raw readings predicted by θ): (m, 24) each, steep rows dropped
-    for TF and AZ."""
+    for TF and AZ. The reference does not move with the coefficients: only the
+    calibrated angles are differenced."""
     raw = RawModel.for_poses(grid, total_field).predict(theta)
     steep = np.abs(grid[:, 1]) > max_inclination_deg
-    steps = _steps(theta)[:24]
+
+    def angles(th: NDArray) -> NDArray:
+        g = (raw[:, :3] - th[9:12]) @ th[0:9].reshape(3, 3).T
+        b = (raw[:, 3:] - th[21:24]) @ th[12:21].reshape(3, 3).T
+        att = frames.attitude(g, b)
+        return np.column_stack([att.inclination_deg, att.toolface_deg, att.azimuth_deg])
+
     grads = np.zeros((len(grid), 3, 24))
-    for k, h in enumerate(steps):
+    for k, h in enumerate(_steps(theta)[:24]):
         up, down = theta.copy(), theta.copy()
         up[k] += h
         down[k] -= h
-        d = _wrapped_difference(
-            errors(up, raw, grid, total_field), errors(down, raw, grid, total_field)
-        )
-        grads[:, :, k] = d[:, :3] / (2 * h)
+        d = angles(up) - angles(down)
+        d[:, 1:] = frames.wrap_deg(d[:, 1:])
+        grads[:, :, k] = d / (2 * h)
     out = {"inc": grads[:, 0]}
     for name, col in (("tf", 1), ("az", 2)):
         g = grads[~steep, col]
@@ -271,8 +277,11 @@ def exceedance(
     for name, limit in limits_deg.items():
         g = grads[name]
         sigma = np.sqrt(np.einsum("mi,ij,mj->m", g, cov, g))
-        e = (g @ root) @ z  # (m, draws)
-        exceeding = int(np.sum(np.max(np.abs(e), axis=0) > limit))
+        gr = g @ root
+        worst = np.concatenate(  # the largest |error| of each draw, in chunks of draws
+            [np.max(np.abs(gr @ z[:, k : k + 500]), axis=0) for k in range(0, draws, 500)]
+        )
+        exceeding = int(np.sum(worst > limit))
         bound = float(min(1.0, np.sum(2.0 * norm.sf(limit / np.maximum(sigma, 1e-300)))))
         estimated = exceeding >= MIN_EXCEEDING_DRAWS
         out[name] = {

@@ -177,7 +177,10 @@ def _refuse(step: Step, exc: CalibrationError, recaptures: int) -> None:
             )
     elif findings:
         for f in findings:
-            step.fail(f"{f.observation}: recapture it (rig run eol, or refit without it)")
+            step.fail(
+                f"{f.observation}: recapture it (rig eol), or fit the captures without it "
+                f"(rig calib fit captures.csv --exclude {f.pose})"
+            )
     else:
         step.fail(f"the captures cannot be calibrated: {exc}")
 

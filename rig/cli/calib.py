@@ -165,7 +165,11 @@ def _print_fit(
     fit = c.fit
     normalised = c.reference.total_field_ut is None
     mag_unit = "unit field" if normalised else "µT"
-    title = text("{} calibration of {} ({} poses)", c.method, captures.source, len(captures))
+    left_out = fit.get("excluded") or []
+    title = text(
+        "{} calibration of {} ({} poses{})", c.method, captures.source, fit.get("poses"),
+        f", without {', '.join(left_out)}" if left_out else "",
+    )
     table = Table("", "x", "y", "z", title=title, title_justify="left", box=box.SIMPLE_HEAD)
     se = fit.get("standard_errors") or {}
     for name, cal in (("accelerometer", c.accelerometer), ("magnetometer", c.magnetometer)):
