@@ -11,8 +11,15 @@ inconsistent pose, not only the worst, by greedy exclusion with deletion statist
   hypothesis among the others: three more parameters, a rotation of every later pose,
   with its likelihood-ratio statistic (χ², 3 degrees of freedom);
 - each step takes the hypothesis with the smallest p-value, Bonferroni-corrected for the
-  number of candidates, while it is below the false-alarm probability α; then the fit is
-  repeated without the pose (or with the turn), and so on;
+  number of candidates, while it is below the false-alarm probability α (a turn must
+  also explain clearly more than leaving out the worst pose); then the fit is repeated
+  without the pose (or with the turn), and so on, at most n // 4 poses (at least 2):
+  more than that is "too many" (unless they stand out no more than noise underestimated
+  alike everywhere would make them: then the median gate below speaks);
+- a gross fault (the reduced χ² of the first fit above 25) wrecks the least-squares fit
+  and every statistic linearised about it: then the search also starts from a robust
+  fit (Huber weights per pose) without the poses it puts far out, and the explanation
+  with the smaller χ² plus its cost (each explanation at the threshold it passed) wins;
 - excluded poses that the final fit predicts within the noise are let back in (a good
   pose may look bad next to a bad one), and the whole fit is gated on its χ²;
 - so is the median of the kept poses' statistics (against the distribution of the median
@@ -26,8 +33,9 @@ When the captures carry no noise (no ``*_std`` columns) each sensor's noise is e
 from the residuals robustly (the median absolute deviation of the leverage-corrected
 residuals), the per-pose tests use it, and the χ² gate does not apply.
 
-With clean data the chance that anything is flagged is about 3α (the three tests), so the
-default α = 1e-4 refuses a clean probe about 3 times in 10,000.
+With clean data the chance that anything is flagged is about 4α (a pose, a turn, the χ²
+and the median gates), so the default α = 1e-4 refuses a clean probe about 4 times in
+10,000 (``rig calib bench --faults`` measures it).
 """
 
 from __future__ import annotations
