@@ -22,9 +22,10 @@ inconsistent pose, not only the worst, by greedy exclusion with deletion statist
   with the smaller χ² plus its cost (each explanation at the threshold it passed) wins;
 - excluded poses that the final fit predicts within the noise are let back in (a good
   pose may look bad next to a bad one), and the whole fit is gated on its χ²;
-- so is the median of the kept poses' statistics (against the distribution of the median
-  of n χ²(6) values): noise larger than the captures say inflates every pose alike, and
-  is then reported as such rather than as a list of "bad" poses;
+- when anything was found, the median of the kept poses' statistics is gated too
+  (against the distribution of the median of n χ²(6) values): noise larger than the
+  captures say inflates every pose alike, and is then reported as such rather than as a
+  list of "bad" poses;
 - each excluded pose is explained: the accelerometer, the magnetometer or both disagree;
   whether a wrong stand read-back (an error of its angles, fitted) explains the residual,
   or only the magnetometer's does not fit (a disturbance of the field).
@@ -33,9 +34,9 @@ When the captures carry no noise (no ``*_std`` columns) each sensor's noise is e
 from the residuals robustly (the median absolute deviation of the leverage-corrected
 residuals), the per-pose tests use it, and the χ² gate does not apply.
 
-With clean data the chance that anything is flagged is about 4α (a pose, a turn, the χ²
-and the median gates), so the default α = 1e-4 refuses a clean probe about 4 times in
-10,000 (``rig calib bench --faults`` measures it).
+With clean data the chance that anything is flagged is about 3α (a pose, a turn, the χ²
+gate), so the default α = 1e-4 refuses a clean probe about 3 times in 10,000 (``rig
+calib bench --faults`` measures it).
 """
 
 from __future__ import annotations
@@ -178,13 +179,12 @@ class Screening:
 
     @property
     def chi2_passed(self) -> bool:
-        if not self.median_passed:
-            return False
         return self.chi2_limit is None or self.refinement.chi2 <= self.chi2_limit
 
     @property
     def consistent(self) -> bool:
-        return not self.findings and self.change_point is None and self.chi2_passed
+        found = bool(self.findings) or self.change_point is not None or self.too_many
+        return not found and self.chi2_passed
 
     def to_dict(self) -> dict:
         r = self.refinement

@@ -218,6 +218,7 @@ class CaseResult:
     crb_var_inc: list[float] = field(default_factory=list)
     reasons: dict[str, int] = field(default_factory=dict)
     examples: list[str] = field(default_factory=list)
+    bad_examples: list[dict[str, Any]] = field(default_factory=list)  # what was accepted
 
     def to_dict(self) -> dict[str, Any]:
         n = max(self.probes, 1)
@@ -251,6 +252,7 @@ class CaseResult:
             "az_rms_over_crb": None if not (crb_az and rms_az) else rms_az / crb_az,
             "refusals": dict(self.reasons),
             "examples": list(self.examples),
+            "bad_examples": list(self.bad_examples),
         }
 
 
@@ -335,7 +337,18 @@ def run_case(
             out.az_sum_sq += float(np.sum(az**2))
             out.points_inc += len(inc)
             out.points_az += len(az)
-            out.accepted_bad += bool(inc.max() > BAD_INC_DEG or az.max() > BAD_AZ_DEG)
+            bad = bool(inc.max() > BAD_INC_DEG or az.max() > BAD_AZ_DEG)
+            out.accepted_bad += bad
+            if bad and len(out.bad_examples) < 5:
+                out.bad_examples.append(
+                    {
+                        "max_inc_err_deg": float(inc.max()),
+                        "max_az_err_deg": float(az.max()),
+                        "faulty_row": cap.where,
+                        "first_refusal": None if first is None else str(first),
+                        "chi2": coefficients.fit["consistency"]["chi2"],
+                    }
+                )
             if crb:
                 vi, vz = cramer_rao(truth, poses, grid, settings)
                 out.crb_var_inc.append(float(np.mean(vi)))

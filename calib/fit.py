@@ -397,7 +397,7 @@ def _joint(
             details,
             recapturable=False,
         )
-    if not s.median_passed:
+    if (s.findings or s.change_point is not None) and not s.median_passed:
         raise MisfitError(
             f"the captures scatter more than their noise allows at most poses (the median "
             f"pose is {consistency.sigmas(s.median_chi2, 6):.1f} σ out): the probe is noisier "
