@@ -39,6 +39,7 @@ from rig.probe.driver import ProbeDriver, detect_timeout_s
 from rig.probe.errors import ProbeTimeout
 from rig.prompts import Prompts
 from rig.records import Interrupted, RecordStore, check_probe, reconcile, stats, utc_now
+from rig.records.qualification import station_state
 from rig.runner import Event, RunOptions, RunResult
 from rig.sim.bench import SimBench
 from rig.station import station_lock
@@ -144,7 +145,7 @@ class ActiveRun:
             "progress": self.progress,
             "message": self.message,
             "prompt": self.prompt,
-            "steps": list(procedures.get(self.options.procedure).steps),
+            "steps": list(procedures.get(self.options.procedure).step_names(self.options)),
             "aborting": self.cancel.is_set(),
         }
 
@@ -337,6 +338,7 @@ class StationService:
                 "since": self.started_at,
                 "locale": self.config.daemon.locale,
                 "limits": dataclasses.asdict(self.config.limits),
+                "qualification": station_state(self.config).to_dict(),
                 "event_clients": self.hub.subscribers,
                 "version": __version__,
             }
@@ -662,6 +664,7 @@ class StationService:
             if probe.present:
                 raise NotReady(f"probe {probe.serial} is in the simulated fixture: remove it first")
             probe.insert(serial)
+            self.bench.stand.seat_probe()
             with self._lock:
                 # the daemon emptied the simulated fixture itself: a probe seen at its first
                 # look was put in after start-up, so it is not "in the fixture at start"
