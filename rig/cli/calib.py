@@ -547,28 +547,32 @@ def _fault_campaign(
                 fault_probes=fault_probes,
                 progress=lambda k, n: progress.update(task, completed=k, total=n),
             )
-    rows = [r.to_dict() for r in results]
+    doc = {
+        "pose_set": pose_set.source,
+        "poses": len(pose_set),
+        "settings": dataclasses.asdict(settings),
+        "bad_inc_deg": calib_faults.BAD_INC_DEG,
+        "bad_az_deg": calib_faults.BAD_AZ_DEG,
+        "cases": [r.to_dict() for r in results],
+    }
     if as_json:
-        print_json(
-            {
-                "pose_set": pose_set.source,
-                "settings": dataclasses.asdict(settings),
-                "bad_inc_deg": calib_faults.BAD_INC_DEG,
-                "bad_az_deg": calib_faults.BAD_AZ_DEG,
-                "cases": rows,
-            }
-        )
+        print_json(doc)
         return
-    s = settings
-    console.print(
-        f"fault campaign on {len(pose_set)} poses ({pose_set.source}), seed {s.seed}: noise "
-        f"per pose {s.acc_noise_g * 1e3:g} mg and {100 * s.mag_noise_fraction:g} % of the "
-        f"{s.total_field_ut:g} µT field, stand repeatability {s.stand_repeatability_deg:g}° "
-        f"per axis; bad = max INC > {calib_faults.BAD_INC_DEG:g}° or AZ > "
-        f"{calib_faults.BAD_AZ_DEG:g}° on {len(calib_bench.validation_grid())} unseen poses; "
-        "named poses recaptured up to 2 times; +offsets: the stand's azimuth zero 0.5° off "
-        "magnetic north, its inclination zero 0.1°",
-        highlight=False,
+    print_campaign(doc)
+
+
+def print_campaign(doc: dict) -> None:
+    """The fault campaign's table, from its ``--json`` document."""
+    s, rows = doc["settings"], doc["cases"]
+    say(
+        "fault campaign on {} poses ({}), seed {}: noise per pose {} mg and {} % of the {} µT "
+        "field, stand repeatability {}° per axis; bad = max INC > {}° or AZ > {}° on {} unseen "
+        "poses; named poses recaptured up to 2 times; +offsets: the stand's azimuth zero 0.5° "
+        "off magnetic north, its inclination zero 0.1°",
+        doc["poses"], doc["pose_set"], s["seed"], f"{s['acc_noise_g'] * 1e3:.3g}",
+        f"{100 * s['mag_noise_fraction']:.3g}", f"{s['total_field_ut']:g}",
+        f"{s['stand_repeatability_deg']:g}", f"{doc['bad_inc_deg']:g}", f"{doc['bad_az_deg']:g}",
+        len(calib_bench.validation_grid()),
     )
     table = Table(
         "case", "n", "refused\n1st fit", "named", "refused\nfinally", "bad",
