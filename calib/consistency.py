@@ -22,10 +22,10 @@ inconsistent pose, not only the worst, by greedy exclusion with deletion statist
   with the smaller χ² plus its cost (each explanation at the threshold it passed) wins;
 - excluded poses that the final fit predicts within the noise are let back in (a good
   pose may look bad next to a bad one), and the whole fit is gated on its χ²;
-- when anything was found, the median of the kept poses' statistics is gated too
-  (against the distribution of the median of n χ²(6) values): noise larger than the
-  captures say inflates every pose alike, and is then reported as such rather than as a
-  list of "bad" poses;
+- the χ² gate is of the poses kept: noise larger than the captures say inflates every
+  pose alike, and is then reported as such rather than as a list of "bad" poses (the
+  median of the kept poses' statistics, against the distribution of the median of n
+  χ²(6) values, is reported beside it);
 - each excluded pose is explained: the accelerometer, the magnetometer or both disagree;
   whether a wrong stand read-back (an error of its angles, fitted) explains the residual,
   or only the magnetometer's does not fit (a disturbance of the field).

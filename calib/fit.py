@@ -397,29 +397,20 @@ def _joint(
             details,
             recapturable=False,
         )
-    if (s.findings or s.change_point is not None) and not s.median_passed:
+    if not s.chi2_passed:  # of the poses kept: what is left is not noise either
         raise MisfitError(
-            f"the captures scatter more than their noise allows at most poses (the median "
-            f"pose is {consistency.sigmas(s.median_chi2, 6):.1f} σ out): the probe is noisier "
-            "than its std columns say, the stand repeats worse than the configured "
-            "stand_repeatability_deg, the probe drifted during the captures, or many poses "
-            "were disturbed; check the stand, the probe's warm-up and the surroundings, then "
-            "calibrate it again",
+            f"the captures as a whole do not fit within their noise (χ² {r.chi2:.0f} for "
+            f"{r.dof} degrees of freedom, limit {s.chi2_limit:.0f} at a false-alarm "
+            f"probability of {s.false_alarm:g}): the probe is noisier than its std columns "
+            "say, the stand repeats worse than the configured stand_repeatability_deg, the "
+            "probe drifted during the captures, or many poses were disturbed; check the "
+            "stand, the probe's warm-up and the surroundings, then calibrate it again",
             details,
         )
     if s.change_point is not None:
         raise ProbeMovedError(s.change_point.message, details)
     if s.findings:
         raise InconsistentPoseError(" ".join(f.message for f in s.findings), s.findings, details)
-    if not s.chi2_passed:
-        raise MisfitError(
-            f"the captures as a whole do not fit within their noise (χ² {r.chi2:.0f} for "
-            f"{r.dof} degrees of freedom, limit {s.chi2_limit:.0f} at a false-alarm "
-            f"probability of {s.false_alarm:g}): the probe is noisier than its std columns "
-            "say, the stand repeats worse than the configured stand_repeatability_deg, or "
-            "the probe drifted during the captures; check the stand and the probe's warm-up",
-            details,
-        )
     t = consistency.deletion_statistics(r)
     pose_sigma = [None if not np.isfinite(z) else float(z) for z in consistency.sigmas(t, 6)]
     se = r.standard_errors()

@@ -139,7 +139,7 @@ def test_the_chi2_gate_refuses_captures_noisier_than_they_say(rng, poses):
     options["acc_sigma_counts"] = options["acc_sigma_counts"] / 2.5
     options["mag_sigma_counts"] = options["mag_sigma_counts"] / 2.5
     options["tolerances"] = Tolerances(stand_repeatability_deg=0.0)
-    with pytest.raises(MisfitError, match=r"scatter more than their noise allows at most poses"):
+    with pytest.raises(MisfitError, match=r"as a whole do not fit within their noise \(χ²"):
         fit(cap.readback_deg, cap.acc, cap.mag, pose_ids=IDS, **options)
     c = _fit(cap)  # told the truth about its noise, the same captures pass the gate
     block = c.fit["consistency"]
