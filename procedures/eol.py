@@ -2,6 +2,11 @@
 validation poses in one tour) → fit → verify (the validation captures against the new
 coefficients) → write.
 
+First the station's qualification is consulted (procedures.qualify.station_correction):
+refused when a required one is stale, failed or missing, before anything is touched; a
+passing one's seat tilt is corrected in the fit, so the coefficients are against the
+probe's housing.
+
 Both pose sets are checked against the stand's travel before anything moves. Nothing is
 written unless verification passed; a probe that fails is left with the calibration it
 came with.
@@ -12,6 +17,7 @@ from __future__ import annotations
 from procedures.capture import capture_all, pose_sets
 from procedures.fit import fit
 from procedures.identify import identify
+from procedures.qualify import station_correction
 from procedures.tour import CALIBRATION, VALIDATION
 from procedures.verify import verify
 from procedures.write import write
@@ -19,6 +25,7 @@ from rig.runner import Context
 
 
 def eol(ctx: Context) -> None:
+    station_correction(ctx)  # a station whose qualification does not allow it: refused
     pose_sets(ctx, CALIBRATION, VALIDATION)  # refused before anything moves
     ctx.files.record["summary"].update(coefficients_written=False, coefficients_crc=None)
     identify(ctx)
