@@ -87,8 +87,16 @@ def test_an_interrupt_while_rig_loads_is_exit_4_and_a_json_answer(monkeypatch, c
     from rig import __main__ as entry
 
     monkeypatch.setattr("sys.argv", ["rig", "eol", "--sim", "--json"])
-    with pytest.raises(SystemExit) as info:
-        entry._interrupted(signal.SIGINT, None)
+    # the handler ignores further signals; this test's process (and every process it
+    # starts later: ignored signals are inherited) must get its handlers back
+    usual = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        with pytest.raises(SystemExit) as info:
+            entry._interrupted(signal.SIGINT, None)
+        assert signal.getsignal(signal.SIGINT) == signal.SIG_IGN  # one answer, however many
+    finally:
+        for signum, handler in usual.items():
+            signal.signal(signum, handler)
     assert info.value.code == 4
     out = capsys.readouterr()
     assert json.loads(out.out)["verdict"] == "aborted" and "Traceback" not in out.err
