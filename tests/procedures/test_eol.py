@@ -305,7 +305,7 @@ def test_a_few_dropped_samples_do_not_stop_the_run(tmp_path):
     # ten miss one; a missing sample does not bias a still pose, so they are kept
     config = _with(_config(tmp_path), probe_faults=ProbeFaults(drop_rate=0.005))
     result = procedures.execute(RunOptions("eol"), config, sim=True)
-    assert result.status == "pass", result.error
+    assert result.status == "pass", result.record["steps"]
     n = config.capture.samples_per_pose
     samples = read_captures(result.run_dir / "captures.csv").samples
     assert samples.min() < n  # windows with a drop were kept …
