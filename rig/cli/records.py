@@ -33,6 +33,17 @@ app = command_group("The station's records and the line's central store (Postgre
 CENTRAL_OPTION = typer.Option(
     False, "--central", help="The whole line's, from the central store ([records] central)."
 )
+STATION_NAME_OPTION = typer.Option(
+    None, "--station-name", help="With --central: only this station's runs (its config's name)."
+)
+
+
+def central_only(station_name: str | None, central: bool) -> None:
+    """``--station-name`` picks a station of the line: it means nothing without --central
+    (the local records are this station's)."""
+    if station_name is not None and not central:
+        raise typer.BadParameter("needs --central (the local records are this station's "
+                                 "own)", param_hint="--station-name")
 
 
 def central_settings(config: StationConfig) -> Any:
@@ -201,7 +212,12 @@ def migrate(station: Path = STATION_OPTION, as_json: bool = JSON_OPTION) -> None
 
 
 def central_runs(
-    config: StationConfig, *, serial: str | None, status: str | None, limit: int
+    config: StationConfig,
+    *,
+    serial: str | None,
+    status: str | None,
+    limit: int,
+    station_name: str | None = None,
 ) -> tuple[list[RunSummary], str]:
     """The line's runs from the central store, as the index's rows; and where they are."""
     from rig.records import central
@@ -213,7 +229,7 @@ def central_runs(
         with central.connect(settings) as conn:
             central.check_schema(conn, settings.shown, writing=False)
             rows = read_central(settings, central.list_runs, conn, serial=serial, status=status,
-                            limit=limit)  # fmt: skip
+                                station=station_name, limit=limit)  # fmt: skip
     return [_summary(row) for row in rows], f"the central store {settings.shown}"
 
 
@@ -236,7 +252,10 @@ def central_record(config: StationConfig, run_id: str) -> tuple[dict[str, Any], 
 
 
 def central_eol_runs(
-    config: StationConfig, since: str | None, serial_prefix: str | None
+    config: StationConfig,
+    since: str | None,
+    serial_prefix: str | None,
+    station_name: str | None = None,
 ) -> list[tuple[dict[str, Any], dict[str, Any] | None]]:
     """The line's EOL runs for the trends (as ``RecordStore.eol_runs`` gives the local
     ones); a record the central store holds damaged is left out, as locally."""
@@ -245,7 +264,7 @@ def central_eol_runs(
     settings = central_settings(config)
     with exits_on_error(), central.connect(settings) as conn:
         central.check_schema(conn, settings.shown, writing=False)
-        rows = read_central(settings, central.eol_runs, conn, since, serial_prefix)
+        rows = read_central(settings, central.eol_runs, conn, since, serial_prefix, station_name)
     out = []
     for record, coefficients in rows:
         with contextlib.suppress(BadInput):

@@ -22,7 +22,14 @@ from rig.cli.common import (
     say,
     text,
 )
-from rig.cli.records import CENTRAL_OPTION, central_eol_runs, central_record, central_runs
+from rig.cli.records import (
+    CENTRAL_OPTION,
+    STATION_NAME_OPTION,
+    central_eol_runs,
+    central_only,
+    central_record,
+    central_runs,
+)
 from rig.records import RecordStore, stats
 from rig.runner import RUN_STATUSES
 
@@ -46,6 +53,7 @@ def list_runs(
     ),
     limit: int = typer.Option(50, "--limit", min=1, help="At most this many, newest first."),
     central: bool = CENTRAL_OPTION,
+    station_name: str = STATION_NAME_OPTION,
     station: Path = STATION_OPTION,
     as_json: bool = JSON_OPTION,
 ) -> None:
@@ -53,9 +61,11 @@ def list_runs(
     if verdict is not None and verdict not in RUN_STATUSES:
         expected = ", ".join(RUN_STATUSES)
         raise typer.BadParameter(f"expected one of {expected}", param_hint="--verdict")
+    central_only(station_name, central)
     config = load_station(station)
     if central:
-        rows, where = central_runs(config, serial=serial, status=verdict, limit=limit)
+        rows, where = central_runs(config, serial=serial, status=verdict, limit=limit,
+                                   station_name=station_name)
     else:
         store = RecordStore(config.records_dir)
         with exits_on_error():
@@ -171,18 +181,20 @@ def stats_command(
     serial_prefix: str = typer.Option(None, "--serial-prefix",
                                       help="Only probes whose serial starts so (PR-0001)."),
     central: bool = CENTRAL_OPTION,
+    station_name: str = STATION_NAME_OPTION,
     station: Path = STATION_OPTION,
     as_json: bool = JSON_OPTION,
 ) -> None:
     """Trends across units (SPC): units calibrated, first-pass and final yield, each
     verification measurement against its limit with Cp/Cpk, and individuals control
     charts of the max errors, key coefficients and stand offsets in time order
-    (--central: across the whole line)."""
+    (--central: across the whole line; --station-name: one station of it)."""
+    central_only(station_name, central)
     config = load_station(station)
     with exits_on_error():
         start = None if since is None else stats.since_text(since, "--since")
     if central:
-        found = central_eol_runs(config, start, serial_prefix)
+        found = central_eol_runs(config, start, serial_prefix, station_name)
     else:
         with exits_on_error():
             found = RecordStore(config.records_dir).eol_runs(start, serial_prefix)

@@ -528,10 +528,14 @@ def probe_history(conn: psycopg.Connection[Any], serial: str) -> dict[str, Any] 
 
 
 def eol_runs(
-    conn: psycopg.Connection[Any], since: str | None = None, serial_prefix: str | None = None
+    conn: psycopg.Connection[Any],
+    since: str | None = None,
+    serial_prefix: str | None = None,
+    station: str | None = None,
 ) -> list[tuple[dict[str, Any], dict[str, Any] | None]]:
-    """The line's EOL runs as the trends take them (``rig.records.stats.run_point``):
-    (run.json, coefficients.json or None), oldest first; as ``RecordStore.eol_runs``."""
+    """The line's EOL runs (of one station, when named) as the trends take them
+    (``rig.records.stats.run_point``): (run.json, coefficients.json or None), oldest
+    first; as ``RecordStore.eol_runs``."""
     query = (
         "SELECT r.record, c.document FROM runs r LEFT JOIN coefficients c USING (run_id)"
         " WHERE r.procedure = 'eol'"
@@ -543,6 +547,9 @@ def eol_runs(
     if serial_prefix:
         query += " AND starts_with(r.serial, %s)"
         args.append(serial_prefix)
+    if station is not None:
+        query += " AND r.station = %s"
+        args.append(station)
     query += " ORDER BY r.started_at, r.run_id"
     with conn.cursor() as cur:
         cur.execute(query, args)

@@ -272,6 +272,22 @@ def test_two_stations_sync_concurrently_and_a_foreign_run_id_is_refused(tmp_path
     status = rig("records", "status", "--json", "--station", str(station_file(two)))
     doc = json.loads(status.stdout)
     assert doc["backlog"] == 1 and doc["errors"][0]["run_id"] == ids[0][0]
+    # one station of the line: its runs, its trends
+    f = str(station_file(one))
+    listed = rig("runs", "list", "--central", "--station-name", "EOL-2", "--limit", "100",
+                 "--json", "--station", f)
+    assert listed.returncode == 0, listed.stderr
+    assert {r["run_id"] for r in json.loads(listed.stdout)} == set(ids[1])
+    line = json.loads(rig("runs", "stats", "--central", "--json", "--station", f).stdout)
+    mine = json.loads(rig("runs", "stats", "--central", "--station-name", "EOL-2", "--json",
+                          "--station", f).stdout)
+    eol = [r for r in stores[1].list(limit=1000) if r.procedure == "eol" and r.run_id in ids[1]]
+    assert mine["yields"]["runs"] == len(eol) < line["yields"]["runs"]
+    unknown = rig("runs", "list", "--central", "--station-name", "EOL-9", "--json",
+                  "--station", f)
+    assert unknown.returncode == 0 and json.loads(unknown.stdout) == []
+    local = rig("runs", "list", "--station-name", "EOL-2", "--station", f)
+    assert local.returncode == 2 and "needs --central" in local.stderr
 
 
 # ------------------------------------------------------------------ schema versions
