@@ -231,3 +231,45 @@ def test_a_prompt_is_answered_on_the_page_and_the_trends_page_shows(asking_daemo
     record = json.loads((config.records_dir / run.path / "run.json").read_text())
     assert record["prompts"][0]["answer"] == "seated"
     assert record["prompts"][0]["by"] == "operator page"
+
+
+@pytest.fixture
+def unqualified_daemon(tmp_path):
+    d = Daemon(tmp_path, '[qualification]\nmaster_serial = "PR-000900"\n')
+    try:
+        yield d
+    finally:
+        d.stop()
+
+
+def test_an_unqualified_station_says_so_and_is_qualified_from_the_page(unqualified_daemon):
+    executable = chromium()
+    daemon = unqualified_daemon
+    with sync_playwright() as pw:
+        browser = pw.chromium.launch(executable_path=executable, args=CHROMIUM_FLAGS)
+        try:
+            page = browser.new_page(viewport={"width": 1024, "height": 768})
+            page.goto(daemon.url)
+            banner = page.locator("#qualification")
+            expect(banner).to_contain_text("NOT QUALIFIED: the EOL is refused", timeout=15_000)
+            expect(banner).to_have_class(re.compile(r"\brefused\b"))
+            page.fill("#sim-serial", "PR-000900")  # the station's master probe
+            page.click("#sim-insert")
+            page.fill("#token", TOKEN)
+            page.click("#token-ok")
+            expect(page.locator("#state")).to_have_text("READY", timeout=15_000)
+            expect(page.locator("#qualify")).to_be_enabled()
+            page.click("#qualify")
+            # half-way the operator turns the master in its seat and says so on the page
+            expect(page.locator("#prompt-message")).to_contain_text("180°", timeout=60_000)
+            page.locator("#prompt-choices button", has_text="turned").click()
+            expect(page.locator("#state")).to_have_text("PASS", timeout=120_000)
+            expect(banner).to_contain_text("station qualified", timeout=15_000)
+            expect(banner).to_have_class(re.compile(r"\bok\b"))
+        finally:
+            browser.close()
+    config = station_config.load(daemon.station)
+    (run,) = RecordStore(config.records_dir).list()
+    assert (run.procedure, run.serial, run.status) == ("qualify", "PR-000900", "pass")
+    states = list((config.records_dir / "qualification").glob("*.json"))
+    assert [p.stem for p in states] == [run.run_id]
