@@ -359,7 +359,7 @@ class StationService:
     ) -> tuple[stats.Stats, list[stats.RunPoint]]:
         """The trends across units of this station's records (rig runs stats)."""
         start = None if since is None else stats.since_text(since, "since")
-        points = [stats.run_point(r, c) for r, c in self.store.eol_runs(start, serial_prefix)]
+        points = self.store.eol_points(start, serial_prefix)
         return stats.compute(points), points
 
     def record(self, run_id: str) -> dict[str, Any]:

@@ -29,6 +29,7 @@ from typing import TYPE_CHECKING, Any
 
 from rig.devices import validate_serial
 from rig.errors import BadInput
+from rig.records import stats
 from rig.records.files import (
     UNIDENTIFIED,
     check_artifact_name,
@@ -69,6 +70,30 @@ def _columns(con: sqlite3.Connection, table: str) -> tuple[str, ...]:
 def _stamp(st: os.stat_result) -> tuple[int, int, int]:
     # every atomic rewrite is a new inode, so a rewrite within one mtime tick is seen too
     return st.st_ino, st.st_mtime_ns, st.st_size
+
+
+def _files_stamp(run_dir: Path) -> tuple[int, ...]:
+    """The stamps of a run's run.json and coefficients.json (zeros for a missing one)."""
+    out: tuple[int, ...] = ()
+    for name in ("run.json", "coefficients.json"):
+        try:
+            out += _stamp((run_dir / name).stat())
+        except OSError:
+            out += (0, 0, 0)
+    return out
+
+
+def _read_eol(run_dir: Path) -> tuple[dict[str, Any], dict[str, Any] | None] | None:
+    """A run's run.json (checked) and coefficients.json (None if missing or unreadable);
+    None for a damaged record (the index names it)."""
+    try:
+        record = read_run(run_dir / "run.json", run_dir=run_dir)
+    except BadRecord:
+        return None
+    coefficients = None
+    with contextlib.suppress(OSError, ValueError):
+        coefficients = json.loads((run_dir / "coefficients.json").read_text("utf-8"))
+    return record, coefficients
 
 
 def _is_current(con: sqlite3.Connection) -> bool:
@@ -114,6 +139,8 @@ class RecordStore:
         self.root = Path(root)
         self.db_path = self.root / "runs.db"
         self.outbox = outbox
+        # eol_points: each run's trend point with the stamp of the files it was read from
+        self._points: dict[Path, tuple[tuple[int, ...], stats.RunPoint]] = {}
 
     @classmethod
     def of(cls, config: StationConfig) -> RecordStore:
@@ -309,6 +336,33 @@ class RecordStore:
         (an ISO date or time, UTC) of serials starting with ``serial_prefix``, oldest
         first: what the trends (rig.records.stats) are computed from. A damaged record is
         left out (the index names it)."""
+        out = []
+        for run_dir in self._eol_dirs(since, serial_prefix):
+            pair = _read_eol(run_dir)
+            if pair is not None:
+                out.append(pair)
+        return out
+
+    def eol_points(
+        self, since: str | None = None, serial_prefix: str | None = None
+    ) -> list[stats.RunPoint]:
+        """The trend points of ``eol_runs`` (``stats.run_point`` of each); a run whose
+        files have not changed since this store last read them is not read again, so the
+        daemon's /stats stays quick on a year of records."""
+        out = []
+        for run_dir in self._eol_dirs(since, serial_prefix):
+            stamp = _files_stamp(run_dir)
+            known = self._points.get(run_dir)
+            if known is None or known[0] != stamp:
+                pair = _read_eol(run_dir)
+                if pair is None:
+                    self._points.pop(run_dir, None)
+                    continue
+                known = self._points[run_dir] = (stamp, stats.run_point(*pair))
+            out.append(known[1])
+        return out
+
+    def _eol_dirs(self, since: str | None, serial_prefix: str | None) -> list[Path]:
         query, args = "SELECT path FROM runs WHERE procedure = 'eol'", []
         if since is not None:
             query += " AND started_at >= ?"
@@ -321,19 +375,7 @@ class RecordStore:
         if not self.root.is_dir():
             return []
         with self._db() as con:
-            paths = [row[0] for row in con.execute(query, args)]
-        out = []
-        for rel in paths:
-            run_dir = self.root / rel
-            try:
-                record = read_run(run_dir / "run.json", run_dir=run_dir)
-            except BadRecord:
-                continue
-            coefficients = None
-            with contextlib.suppress(OSError, ValueError):
-                coefficients = json.loads((run_dir / "coefficients.json").read_text("utf-8"))
-            out.append((record, coefficients))
-        return out
+            return [self.root / row[0] for row in con.execute(query, args)]
 
     def find(self, run_id: str) -> Path:
         """The directory of a run, from the index."""

@@ -116,3 +116,39 @@ def test_compute_orders_runs_in_time_and_charts_each_quantity():
     assert dict(s.stand_offsets)["azimuth zero (°)"].values == (0.5, 0.5, 0.5)
     doc = s.to_dict()
     assert doc["yields"]["units"] == 1 and doc["since"] == "2026-01-01T00:00:00Z"
+
+
+def test_the_store_reads_each_run_for_the_trends_once_until_its_files_change(
+    tmp_path, monkeypatch
+):
+    from rig.records import store as store_module
+    from rig.records import RecordStore
+    from rig.records.stats import run_point
+    from rig.records.synthetic import make_runs
+
+    store = RecordStore(tmp_path / "runs")
+    ids = make_runs(store, 6, serials=3)
+    reads = []
+    real = store_module.read_run
+    monkeypatch.setattr(store_module, "read_run", lambda p, **kw: reads.append(p) or real(p, **kw))
+
+    first = store.eol_points()
+    assert first == [run_point(r, c) for r, c in store.eol_runs()]  # the same points
+    assert len(reads) == 12 and len(first) == 6  # eol_points and eol_runs: six each
+    reads.clear()
+    assert store.eol_points() == first and reads == []  # nothing changed: nothing read
+
+    # a run filed again (e.g. reconciled) is read again, and only it
+    files = store.new_run(store.load(ids[2]))
+    files.dir = store.find(ids[2])
+    assert first[2].status == "pass"
+    files.record["status"] = "fail"
+    files.save()
+    reads.clear()
+    again = store.eol_points()
+    assert reads == [files.dir / "run.json"]
+    assert again[2].status == "fail" and again[:2] == first[:2]
+    # a run whose record is gone drops out
+    (store.find(ids[4]) / "run.json").unlink()
+    store.sync()
+    assert [p.run_id for p in store.eol_points()] == [i for i in ids if i != ids[4]]
