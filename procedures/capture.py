@@ -215,7 +215,10 @@ def capture_pose(
         if moved > STAND_STILL_DEG:
             problems.append(f"the stand moved {moved:.3f}° during the window")
         if not problems:
-            return CaptureRow.from_block(pid, readback, block), block
+            # the read-back after the window: at in-position the stand still rings (a few
+            # mdeg, signed by the move's direction, so a bias); by the window's end it has
+            # died away, and the window's mean is where the stand came to rest
+            return CaptureRow.from_block(pid, after, block), block
         step.record["data"].setdefault("retries", []).append(
             {"pose": pid, "attempt": attempt + 1, "problems": problems}
         )

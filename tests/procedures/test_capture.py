@@ -154,3 +154,29 @@ def test_a_window_may_miss_a_few_samples_but_not_more(tmp_path):
     result, row, _, stand = _capture_one(tmp_path, many)
     assert (result.status, row, stand.moves) == ("error", None, 2)  # retried once, then
     assert "7 of 100 samples dropped (more than 5%" in result.error
+
+
+class RingingStand(ScriptedStand):
+    """In position while it still rings: the read-back at that moment is 4 mdeg off where
+    the stand comes to rest during the window (as the RS-3's encoder sees its ringing)."""
+
+    def move_to(self, pose, cancel=None):
+        super().move_to(pose, cancel)
+        return Pose(pose.azimuth_deg + 0.004, pose.inclination_deg - 0.004, pose.toolface_deg)
+
+
+def test_a_pose_is_recorded_where_the_stand_rested_during_its_window(tmp_path):
+    config = StationConfig()
+    clock = VirtualClock()
+    stand = RingingStand(clock)
+    probe = ScriptedProbe(clock, [_block(np.random.default_rng(6), 100)])
+    out = {}
+
+    def procedure(ctx):
+        with ctx.step("capture") as step:
+            out["row"], _ = capture_pose(ctx, step, "P1", Pose(10, 20, 30), 100)
+
+    result = runner.run(procedure, RunOptions("capture"), config, clock, RecordStore(tmp_path),
+                        stand=stand, probe=probe)
+    assert result.status == "pass"
+    assert out["row"].readback == Pose(10, 20, 30)  # read after the window, not at in-position

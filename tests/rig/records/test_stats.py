@@ -121,8 +121,8 @@ def test_compute_orders_runs_in_time_and_charts_each_quantity():
 def test_the_store_reads_each_run_for_the_trends_once_until_its_files_change(
     tmp_path, monkeypatch
 ):
-    from rig.records import store as store_module
     from rig.records import RecordStore
+    from rig.records import store as store_module
     from rig.records.stats import run_point
     from rig.records.synthetic import make_runs
 
