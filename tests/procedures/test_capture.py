@@ -107,11 +107,11 @@ def _with_drops(block, dropped):
                        block.temperature_c[keep], block.host_time_s[keep], dropped)
 
 
-def _capture_one(tmp_path, windows, **capture):
+def _capture_one(tmp_path, windows, stand_type=None, **capture):
     config = StationConfig()
     config = dataclasses.replace(config, capture=dataclasses.replace(config.capture, **capture))
     clock = VirtualClock()
-    stand, probe = ScriptedStand(clock), ScriptedProbe(clock, windows)
+    stand, probe = (stand_type or ScriptedStand)(clock), ScriptedProbe(clock, windows)
     out = {}
 
     def procedure(ctx):
@@ -166,17 +166,7 @@ class RingingStand(ScriptedStand):
 
 
 def test_a_pose_is_recorded_where_the_stand_rested_during_its_window(tmp_path):
-    config = StationConfig()
-    clock = VirtualClock()
-    stand = RingingStand(clock)
-    probe = ScriptedProbe(clock, [_block(np.random.default_rng(6), 100)])
-    out = {}
-
-    def procedure(ctx):
-        with ctx.step("capture") as step:
-            out["row"], _ = capture_pose(ctx, step, "P1", Pose(10, 20, 30), 100)
-
-    result = runner.run(procedure, RunOptions("capture"), config, clock, RecordStore(tmp_path),
-                        stand=stand, probe=probe)
+    windows = [_block(np.random.default_rng(6), 100)]
+    result, row, _, _ = _capture_one(tmp_path, windows, RingingStand)
     assert result.status == "pass"
-    assert out["row"].readback == Pose(10, 20, 30)  # read after the window, not at in-position
+    assert row.readback == Pose(10, 20, 30)  # read after the window, not at in-position
