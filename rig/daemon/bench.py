@@ -11,12 +11,14 @@ of the standard library, measuring
 from __future__ import annotations
 
 import argparse
+import contextlib
 import http.client
 import json
 import statistics
 import tempfile
 import threading
 import time
+from collections.abc import Iterator
 from dataclasses import replace
 from pathlib import Path
 from urllib.parse import urlsplit
@@ -81,6 +83,26 @@ class EventReader(threading.Thread):
                     raise TimeoutError(f"no {kind} event within {timeout_s} s")
 
 
+@contextlib.contextmanager
+def serving(service: StationService) -> Iterator[Client]:
+    """``service`` (started) served on a free loopback port in a thread, as ``rig serve``
+    serves it; a client of it. On leaving, the server stops and the service closes."""
+    sock = listen("127.0.0.1", 0)
+    server = DaemonServer(
+        uvicorn.Config(create_app(service), log_level="warning", lifespan="on"), service
+    )
+    thread = threading.Thread(target=server.run, kwargs={"sockets": [sock]}, daemon=True)
+    thread.start()
+    try:
+        while not server.started:
+            time.sleep(0.01)
+        yield Client(url_of(sock))
+    finally:
+        server.should_exit = True
+        thread.join(60)
+        service.close()
+
+
 def latencies_ms(client: Client, n: int) -> list[float]:
     conn, out = client.connection(), []
     for _ in range(n):
@@ -106,17 +128,7 @@ def main() -> None:
     args = parser.parse_args()
     with tempfile.TemporaryDirectory() as records:
         config = replace(StationConfig(), records_dir=Path(records))
-        service = StationService(config, sim=True, token=TOKEN).start()
-        sock = listen("127.0.0.1", 0)
-        server = DaemonServer(
-            uvicorn.Config(create_app(service), log_level="warning", lifespan="on"), service
-        )
-        thread = threading.Thread(target=server.run, kwargs={"sockets": [sock]}, daemon=True)
-        thread.start()
-        while not server.started:
-            time.sleep(0.01)
-        client = Client(url_of(sock))
-        try:
+        with serving(StationService(config, sim=True, token=TOKEN).start()) as client:
             print(f"time scale {config.sim.time_scale:g}, probe over {config.probe.interface}")
             print(f"GET /api/status, idle:        {summary(latencies_ms(client, args.requests))}")
             conn = client.connection()
@@ -144,10 +156,6 @@ def main() -> None:
                     f"cycle {ended['data']['summary']['cycle_time_s']:.1f} s of stand time)"
                 )
             print(f"GET /api/status, during EOL:  {summary(busy)}")
-        finally:
-            server.should_exit = True
-            thread.join(60)
-            service.close()
 
 
 if __name__ == "__main__":

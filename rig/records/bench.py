@@ -262,29 +262,16 @@ def eol_overhead(cluster: Cluster, base: Path, eols: int, latency_s: float) -> d
 
 
 def scrape(records: Path, n: int) -> dict[str, Any]:
-    import uvicorn
-
-    from rig.cli.serve import DaemonServer, listen, url_of
-    from rig.daemon import StationService, create_app
-    from rig.daemon.bench import Client, summary
+    from rig.daemon import StationService
+    from rig.daemon.bench import serving, summary
 
     url = f"postgresql://rig_admin@/x?host={records}/nothing&port={PORT}"  # down: it waits
     Outbox(records).requeue_all()  # the worst case: the whole backlog owed
     RecordStore(records, Outbox(records)).catch_up()
     config = replace(StationConfig(), records_dir=records,
                      records=RecordsConfig(central=url, sync_interval_s=3600))  # fmt: skip
-    service = StationService(config, sim=True).start()
-    sock = listen("127.0.0.1", 0)
-    server = DaemonServer(
-        uvicorn.Config(create_app(service), log_level="warning", lifespan="on"), service
-    )
-    thread = threading.Thread(target=server.run, kwargs={"sockets": [sock]}, daemon=True)
-    thread.start()
-    while not server.started:
-        time.sleep(0.01)
-    client = Client(url_of(sock))
     times, size = [], 0
-    try:
+    with serving(StationService(config, sim=True).start()) as client:
         conn = client.connection()
         for _ in range(n):
             t0 = time.perf_counter()
@@ -295,10 +282,6 @@ def scrape(records: Path, n: int) -> dict[str, Any]:
             assert response.status == 200, body
             size = len(body)
         conn.close()
-    finally:
-        server.should_exit = True
-        thread.join(60)
-        service.close()
     backlog = Outbox(records).backlog()
     return {"scrapes": n, "bytes": size, "backlog": backlog, "summary": summary(times)}
 
