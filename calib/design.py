@@ -53,6 +53,7 @@ from numpy.typing import ArrayLike, NDArray
 from scipy.optimize import linprog
 
 from calib import ellipsoid, frames, tour
+from calib.qc import QUANTITIES, Limits
 from calib.refine import (
     AZIMUTH_ZERO_PARAM,
     DIP_PARAM,
@@ -114,27 +115,15 @@ class Targets:
         return {k: 1.0 / v**2 for k, v in pairs if v}
 
 
-@dataclass(frozen=True)
-class Limits:
-    """The verification limits (as ``calib.qc.Limits``; the field as a fraction)."""
+_LIMIT_FIELDS = {name: limit for name, _, limit, _ in QUANTITIES}
 
-    inc_deg: float = 0.1
-    tf_deg: float = 0.5
-    az_deg: float = 1.5
-    gravity_g: float = 0.005
-    field_fraction: float = 0.01
-    dip_deg: float = 0.5
-    azimuth_max_inclination_deg: float = 80.0
 
-    def of(self, output: str) -> float:
-        return {
-            "inc": self.inc_deg,
-            "tf": self.tf_deg,
-            "az": self.az_deg,
-            "gravity": self.gravity_g,
-            "field": self.field_fraction,
-            "dip": self.dip_deg,
-        }[output]
+DEFAULT_LIMITS = Limits()
+
+
+def limit_of(limits: Limits, output: str) -> float:
+    """The verification limit of an output ("inc", "tf", "az", "gravity", "field", "dip")."""
+    return float(getattr(limits, _LIMIT_FIELDS[output]))
 
 
 # ---------------------------------------------------------------- grids
@@ -634,7 +623,7 @@ def validation_rows(
             row[:24] = grad[i, k]
             if name in shifts:
                 row[shifts[name]] = -1.0
-            rows.append(row / limits.of(name))
+            rows.append(row / limit_of(limits, name))
             which.append((i, name))
     return np.array(rows).reshape(-1, 27), which
 
@@ -648,7 +637,7 @@ def _validation_problem_rows(candidates: NDArray, noise: Noise, limits: Limits) 
     for name, col in (("az", 24), ("inc", 25), ("dip", 26)):
         u[:, col, OUTPUTS.index(name)] = -1.0
     for k, name in enumerate(OUTPUTS):
-        u[:, :, k] /= limits.of(name)
+        u[:, :, k] /= limit_of(limits, name)
     u[~np.repeat(defined[:, None, :], 27, axis=1)] = 0.0
     return u
 
@@ -663,7 +652,7 @@ def _validation_matrix(noise: Noise, limits: Limits, grid: tuple[NDArray, NDArra
     for k, name in enumerate(OUTPUTS):
         wk = np.where(defined[:, k], w, 0.0)
         wk = wk / wk.sum()
-        g = grad[:, k] / limits.of(name)
+        g = grad[:, k] / limit_of(limits, name)
         m[:24, :24] += np.einsum("n,np,nq->pq", wk, g, g)
     return m
 
@@ -706,7 +695,7 @@ class BlindReport:
 def blind_directions(
     validation_deg: ArrayLike,
     noise: Noise = Noise(),
-    limits: Limits = Limits(),
+    limits: Limits = DEFAULT_LIMITS,
     grid: NDArray | None = None,
     starts: int = 8,
 ) -> BlindReport:
@@ -764,7 +753,7 @@ def blind_directions(
                 value, error = float(abs(effect[at])), res.x * np.sign(effect[at])
             if value > best_value:
                 best_value, best_at, best_error = value, int(keep[at]), error
-        limit = limits.of(name)
+        limit = limit_of(limits, name)
         out[name] = BlindOutput(
             best_value,
             best_value / limit,
@@ -793,7 +782,7 @@ class DesignSettings:
     validation_poses: int = 8
     criterion: str = "i"  # "i" (I-optimal) or "d" (D-optimal)
     targets: Targets = Targets()
-    limits: Limits = Limits()
+    limits: Limits = DEFAULT_LIMITS
     # the exchange weighs log(tour time) against log(criterion) by each of these in turn
     # (higher weights find more compact tours); the result is the attempt with the least
     # criterion × time, or, within a time budget, the least criterion that fits
@@ -850,7 +839,7 @@ def assess(
     sampling: Sampling,
     noise: Noise = Noise(),
     model: JointModel = JointModel(),
-    limits: Limits = Limits(),
+    limits: Limits = DEFAULT_LIMITS,
 ) -> Assessment:
     """CRB, blind directions, coverage and tour time of a pose set as it stands."""
     p = np.asarray(poses_deg, float).reshape(-1, 3)

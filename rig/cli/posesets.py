@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import json
 import textwrap
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
@@ -20,7 +20,7 @@ from rich import box
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
-from calib import design, tour
+from calib import design, qc, tour
 from rig.cli.common import (
     JSON_OPTION,
     STATION_OPTION,
@@ -72,7 +72,7 @@ STAND_NOISE_OPTION = typer.Option(
 class _Station:
     kin: tour.StandKinematics
     noise: design.Noise
-    limits: design.Limits
+    limits: qc.Limits
     sample_rate_hz: float
     samples_per_pose: int
     validation_samples_per_pose: int
@@ -99,16 +99,7 @@ def _station(
         dip_deg=config.earth.dip_deg if config.earth.dip_deg is not None else world.dip_deg,
         total_field_ut=config.earth.total_field_ut or world.total_field_ut,
     )
-    lim = config.limits
-    limits = design.Limits(
-        inc_deg=lim.inclination_deg,
-        tf_deg=lim.toolface_deg,
-        az_deg=lim.azimuth_deg,
-        gravity_g=lim.gravity_g,
-        field_fraction=lim.field_fraction,
-        dip_deg=lim.dip_deg,
-        azimuth_max_inclination_deg=lim.azimuth_max_inclination_deg,
-    )
+    limits = qc.Limits(**asdict(config.limits))
     capture = config.capture
     return _Station(
         kin,

@@ -129,14 +129,14 @@ def test_a_validation_set_of_level_poses_is_blind():
     report = design.blind_directions(level)
     assert "inc" in report.blind and report.outputs["inc"].unbounded
     # and the direction it names is one that no validation measurement sees
-    rows, _ = design.validation_rows(level, design.Noise(), design.Limits())
+    rows, _ = design.validation_rows(level, design.Noise(), qc.Limits())
     assert np.abs(rows @ report.outputs["inc"].error).max() < 1e-9
 
 
 def test_the_worst_blind_error_passes_verification_and_is_that_large_where_it_says():
     """Apply the error the analysis reports to an ideal probe (scaled small, so the
     linearisation holds) and check it with the verification's own formulas."""
-    noise, limits = design.Noise(), design.Limits()
+    noise, limits = design.Noise(), qc.Limits()
     report = design.blind_directions(VALIDATION, noise, limits)
     assert not report.blind
     eps = 1e-3
@@ -166,7 +166,7 @@ def test_the_worst_blind_error_passes_verification_and_is_that_large_where_it_sa
         at_validation = errors(VALIDATION)
         for k, values in at_validation.items():
             v = values[~np.isnan(values)]
-            assert np.all(np.abs(v) <= eps * limits.of(k) * 1.01), (name, k)
+            assert np.all(np.abs(v) <= eps * design.limit_of(limits, k) * 1.01), (name, k)
         # the fit's own offsets and dip are not in the probe: its errors are against the truth
         there = errors(out.pose_deg)[name] + {"inc": d[25], "az": d[24], "dip": d[26]}[name]
         assert abs(float(there[0])) == pytest.approx(eps * out.worst, rel=0.02), name
