@@ -120,3 +120,123 @@ class ProbeTruth:
 def draw_probe_truth(rng: np.random.Generator, **bounds: float) -> ProbeTruth:
     """A probe with both sensors' errors drawn by ``draw_sensor_errors(rng, **bounds)``."""
     return ProbeTruth(draw_sensor_errors(rng, **bounds), draw_sensor_errors(rng, **bounds))
+
+
+# ---------------------------------------------------------------- temperature
+
+
+@dataclass(frozen=True)
+class SensorDrift:
+    """How one sensor's errors move with its temperature about a reference: row k−1 of
+    each is the coefficient of (T − T_ref)^k, per axis — bias in counts, scale relative
+    (1e-4 is 100 ppm), misalignment as a rotation vector in degrees. Smooth by
+    construction (a polynomial, as the datasheet says)."""
+
+    bias_counts: tuple[tuple[float, float, float], ...] = ()
+    scale: tuple[tuple[float, float, float], ...] = ()
+    misalignment_deg: tuple[tuple[float, float, float], ...] = ()
+
+    def _sum(self, terms: tuple, dt: NDArray) -> NDArray:
+        out = np.zeros((len(dt), 3))
+        for k, row in enumerate(terms, start=1):
+            out += dt[:, None] ** k * np.asarray(row, float)
+        return out
+
+    def matrices(
+        self, errors: SensorErrors, counts_per_unit: float, dt: NDArray
+    ) -> tuple[NDArray, NDArray]:
+        """W (n, 3, 3) and b (n, 3) at temperature offsets ``dt`` (°C from the reference)."""
+        scale = np.asarray(errors.scale) + self._sum(self.scale, dt)
+        rotvec = np.asarray(errors.misalignment_deg) + self._sum(self.misalignment_deg, dt)
+        t = nonorthogonality_matrix(*errors.nonorthogonality_deg)
+        r = Rotation.from_rotvec(np.radians(rotvec)).as_matrix()
+        d = counts_per_unit * (1.0 + scale)
+        w = d[:, :, None] * t[None] @ np.swapaxes(r, 1, 2)
+        return w, np.asarray(errors.bias_counts) + self._sum(self.bias_counts, dt)
+
+
+@dataclass(frozen=True)
+class ThermalTruth:
+    """A probe whose errors at every temperature are known exactly."""
+
+    probe: ProbeTruth
+    accelerometer: SensorDrift = SensorDrift()
+    magnetometer: SensorDrift = SensorDrift()
+    reference_c: float = 25.0
+
+    def raw(
+        self, gravity_g: ArrayLike, field_ut: ArrayLike, temperature_c: ArrayLike
+    ) -> tuple[NDArray, NDArray]:
+        """Noise-free raw counts of physical vectors (n, 3) at temperatures (n,)."""
+        g = np.atleast_2d(np.asarray(gravity_g, float))
+        f = np.atleast_2d(np.asarray(field_ut, float))
+        dt = np.broadcast_to(np.asarray(temperature_c, float) - self.reference_c, (len(g),))
+        p = self.probe
+        wa, ba = self.accelerometer.matrices(p.accelerometer, p.acc_counts_per_g, dt)
+        wm, bm = self.magnetometer.matrices(p.magnetometer, p.mag_counts_per_ut, dt)
+        return np.einsum("nij,nj->ni", wa, g) + ba, np.einsum("nij,nj->ni", wm, f) + bm
+
+    def coefficients_at(self, temperature_c: float) -> ProbeCoefficients:
+        """The exact layout-1 coefficients of this probe at one temperature."""
+        p = self.probe
+        dt = np.array([temperature_c - self.reference_c])
+        wa, ba = self.accelerometer.matrices(p.accelerometer, p.acc_counts_per_g, dt)
+        wm, bm = self.magnetometer.matrices(p.magnetometer, p.mag_counts_per_ut, dt)
+        return ProbeCoefficients(
+            accelerometer=SensorCalibration(np.linalg.inv(wa[0]), ba[0], "g"),
+            magnetometer=SensorCalibration(np.linalg.inv(wm[0]), bm[0], "uT"),
+            reference=ReferenceField(np.nan, None),
+            method="truth",
+        )
+
+
+@dataclass(frozen=True)
+class DriftBounds:
+    """Bounds of the linear temperature coefficients drawn for each sensor (typical MEMS
+    accelerometer and fluxgate figures), and of the curvature: the quadratic and cubic
+    terms move each quantity by up to ``curvature`` of what the linear term moves it over
+    ``span_c``."""
+
+    acc_bias_mg_per_c: float = 0.05
+    mag_bias_nt_per_c: float = 5.0
+    acc_scale_ppm_per_c: float = 100.0
+    mag_scale_ppm_per_c: float = 200.0
+    misalignment_mdeg_per_c: float = 1.0
+    curvature: float = 0.3
+    span_c: float = 80.0
+
+
+def draw_drift(
+    rng: np.random.Generator, bias_counts_per_c: float, scale_per_c: float,
+    misalignment_deg_per_c: float, curvature: float, span_c: float,
+) -> SensorDrift:
+    """A sensor's drift: each linear coefficient uniform within ± its bound (drawn first,
+    so a probe's linear drift does not depend on the curvature), the quadratic and cubic
+    terms within ± curvature of the linear bound over the span."""
+    bounds = (bias_counts_per_c, scale_per_c, misalignment_deg_per_c)
+    linear = [rng.uniform(-1.0, 1.0, 3) * bound for bound in bounds]
+    out = []
+    for bound, first in zip(bounds, linear, strict=True):
+        higher = rng.uniform(-1.0, 1.0, (2, 3)) * curvature * bound
+        rows = (first, higher[0] / span_c, higher[1] / span_c**2)
+        out.append(tuple(tuple(float(x) for x in r) for r in rows))
+    return SensorDrift(*out)
+
+
+def draw_thermal_truth(
+    rng: np.random.Generator, bounds: DriftBounds = DriftBounds(), reference_c: float = 25.0,
+    probe: ProbeTruth | None = None,
+) -> ThermalTruth:
+    """A probe (drawn by ``draw_probe_truth`` unless given) with drifts within ``bounds``."""
+    probe = probe if probe is not None else draw_probe_truth(rng)
+    acc = draw_drift(
+        rng, bounds.acc_bias_mg_per_c * 1e-3 * probe.acc_counts_per_g,
+        bounds.acc_scale_ppm_per_c * 1e-6, bounds.misalignment_mdeg_per_c * 1e-3,
+        bounds.curvature, bounds.span_c,
+    )
+    mag = draw_drift(
+        rng, bounds.mag_bias_nt_per_c * 1e-3 * probe.mag_counts_per_ut,
+        bounds.mag_scale_ppm_per_c * 1e-6, bounds.misalignment_mdeg_per_c * 1e-3,
+        bounds.curvature, bounds.span_c,
+    )
+    return ThermalTruth(probe, acc, mag, reference_c)

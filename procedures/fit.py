@@ -23,6 +23,7 @@ from calib.errors import CalibrationError, InconsistentPoseError
 from calib.fit import Nominal, Tolerances
 from calib.fit import fit as fit_coefficients
 from calib.model import ProbeCoefficients
+from calib.thermal import ThermalCoefficients, fit_thermal
 from procedures.capture import recapture
 from procedures.posesets import load_pose_set
 from rig.captures import Captures, overlay, read_captures
@@ -85,6 +86,41 @@ def fit_captures(
     stats = dict(coefficients.fit)
     stats["seat"] = {**stats["seat"], **seat.to_dict()}
     return dataclasses.replace(coefficients, fit=stats)
+
+
+def fit_thermal_captures(
+    caps: Captures,
+    config: StationConfig,
+    order: int | str,
+    *,
+    serial: str | None,
+    nominal: Nominal,
+    dip_deg: float | None = None,
+    total_field_ut: float | None = None,
+) -> ThermalCoefficients:
+    """calib.thermal on a captures file of a temperature calibration (``temperature_c`` on
+    every row), with the station's reference field and tolerances: ``rig-coefficients/2``."""
+    if caps.temperature_c is None:
+        raise CalibrationError(
+            f"{caps.source}: no temperature_c column; a temperature calibration needs the "
+            "probe's temperature on every row"
+        )
+    earth = config.earth
+    return fit_thermal(
+        caps.poses_deg,
+        caps.acc,
+        caps.mag,
+        caps.temperature_c,
+        order,
+        dip_deg=dip_deg if dip_deg is not None else earth.dip_deg,
+        total_field_ut=total_field_ut if total_field_ut is not None else earth.total_field_ut,
+        serial=serial,
+        pose_ids=caps.pose_ids,
+        acc_sigma_counts=caps.acc_sigma_counts(),
+        mag_sigma_counts=caps.mag_sigma_counts(),
+        nominal=nominal,
+        tolerances=tolerances(config),
+    )
 
 
 def seat_correction(ctx: Context) -> SeatCorrection | None:

@@ -27,6 +27,7 @@ from calib.fit import METHODS, Nominal
 from calib.fit import fit as fit_coefficients
 from calib.model import ProbeCoefficients, SensorDecomposition
 from calib.synthetic import ACC_COUNTS_PER_G, MAG_COUNTS_PER_UT, draw_probe_truth
+from calib.thermal import ThermalCoefficients, check_thermal, load_coefficients
 from rig.captures import Captures, read_captures
 from rig.cli.common import (
     JSON_OPTION,
@@ -41,7 +42,7 @@ from rig.cli.common import (
     say,
     text,
 )
-from rig.config import SimProbeConfig
+from rig.config import SimProbeConfig, StationConfig
 from rig.devices import validate_serial
 from rig.errors import BadInput
 from rig.records import write_atomic
@@ -102,6 +103,13 @@ def fit_command(
     exclude: str = typer.Option(
         None, "--exclude", help="Pose ids to leave out, comma-separated (e.g. C05,C11)."
     ),
+    temperature_order: str = typer.Option(
+        None,
+        "--temperature-order",
+        help="auto, 0, 1, 2 or 3: a temperature calibration (temperature_c on every row, "
+        "several plateaus): the coefficients as polynomials of this order in temperature "
+        "(auto: chosen by the data), written as rig-coefficients/2.",
+    ),
     station: Path = STATION_OPTION,
     as_json: bool = JSON_OPTION,
 ) -> None:
@@ -114,6 +122,12 @@ def fit_command(
     from procedures.fit import fit_captures  # the CLI is where rig meets procedures
 
     config = load_station(station)
+    if temperature_order is not None:
+        _fit_thermal(
+            captures_path, out, temperature_order, dip, field_ut, serial,
+            Nominal(acc_counts_per_g, mag_counts_per_ut), config, as_json,
+        )
+        return
     with _bad_input():
         method = method if method is not None else config.calibration.method
         if method not in METHODS:
@@ -154,6 +168,79 @@ def fit_command(
         return
     nominal = {"accelerometer": acc_counts_per_g, "magnetometer": mag_counts_per_ut}
     _print_fit(captures, coefficients, decomposition, nominal, out)
+
+
+def _fit_thermal(
+    captures_path: Path, out: Path, order_text: str, dip: float | None,
+    field_ut: float | None, serial: str | None, nominal: Nominal, config: StationConfig,
+    as_json: bool,
+) -> None:
+    from procedures.fit import fit_thermal_captures
+
+    with _bad_input():
+        order = _temperature_order(order_text, "--temperature-order")
+        if serial is not None:
+            validate_serial(serial, "--serial")
+        captures = read_captures(captures_path)
+        total = field_ut if field_ut is not None else config.earth.total_field_ut
+        coefficients = fit_thermal_captures(
+            captures, config, order, serial=serial, nominal=nominal, dip_deg=dip,
+            total_field_ut=total,
+        )
+        try:
+            write_atomic(out, coefficients.to_json())
+        except OSError as exc:
+            raise BadInput(f"{out}: cannot write the coefficients ({exc.strerror})") from exc
+    if as_json:
+        print_json({"out": str(out), "captures": str(captures_path),
+                    "coefficients": coefficients.to_dict()})
+        return
+    print_thermal_fit(coefficients, text("{}", captures.source))
+    say("written: {}", str(out))
+
+
+def _temperature_order(value: str, where: str) -> int | str:
+    if value == "auto":
+        return value
+    if value in ("0", "1", "2", "3"):
+        return int(value)
+    raise BadInput(f"{where}: expected auto, 0, 1, 2 or 3, got {value!r}")
+
+
+def print_thermal_fit(c: ThermalCoefficients, source: Text) -> None:
+    """The order chosen, and the residuals against temperature (rig calib fit, rig thermal)."""
+    fit = c.fit
+    sel = fit.get("order_selection") or {}
+    say(
+        "temperature calibration of {}: order {} ({}), T0 {} °C, range {} … {} °C, "
+        "{} plateaus, {} poses",
+        source, c.order, sel.get("mode", "?"), f"{c.reference_c:g}", f"{c.min_c:.1f}",
+        f"{c.max_c:.1f}", fit.get("plateaus"), fit.get("poses"),
+    )
+    if sel.get("candidates"):
+        say(
+            "order test (F-test against the highest, keep the lowest with p > {}): {}",
+            f"{sel['significance']:g}",
+            ", ".join(f"K={s['order']} p={s['p_against_highest']:.3g}" for s in sel["candidates"]),
+        )
+    table = Table("plateau °C", "poses", "INC rms°", "INC max°", "AZ rms°", "AZ max°",
+                  "TF max°", "whitened rms acc/mag", title="residuals against temperature",
+                  title_justify="left", box=box.SIMPLE_HEAD)
+    for row in fit.get("residuals_vs_temperature") or []:
+        w = row["whitened_rms"]
+        table.add_row(
+            cell(f"{row['temperature_c']:.1f}"), cell(str(row["poses"])),
+            cell(_fmt(row["rms_inc_err_deg"])), cell(_fmt(row["max_inc_err_deg"])),
+            cell(_fmt(row["rms_az_err_deg"])), cell(_fmt(row["max_az_err_deg"])),
+            cell(_fmt(row["max_tf_err_deg"])),
+            cell(f"{w['accelerometer']:.2f} / {w['magnetometer']:.2f}"),
+        )
+    console.print(table)
+    stand = fit.get("stand") or {}
+    say("dip {}°, stand azimuth zero {}°, inclination zero {}°",
+        _fmt((fit.get("dip") or {}).get("value_deg"), ".3f"),
+        _fmt(stand.get("azimuth_zero_deg"), "+.4f"),
+        _fmt(stand.get("inclination_zero_deg"), "+.4f"))
 
 
 def _print_fit(
@@ -317,28 +404,59 @@ def check_command(
         except UnicodeDecodeError as exc:
             raise BadInput(f"{coefficients_path}: not a UTF-8 text file") from exc
         try:
-            coefficients = ProbeCoefficients.from_json(text)
+            coefficients = load_coefficients(text)
         except CalibrationError as exc:
             raise BadInput(f"{coefficients_path}: {exc}") from exc
-        result = qc.check(
-            coefficients,
-            captures.poses_deg,
-            captures.acc,
-            captures.mag,
-            limits,
-            pose_ids=captures.pose_ids,
-            acc_sigma_counts=captures.acc_sigma_counts(),
-            mag_sigma_counts=captures.mag_sigma_counts(),
-            stand_repeatability_deg=load_station(station).calibration.stand_repeatability_deg,
-        )
+        repeatability = load_station(station).calibration.stand_repeatability_deg
+        if isinstance(coefficients, ThermalCoefficients):
+            if captures.temperature_c is None:
+                raise BadInput(
+                    f"{captures_path}: no temperature_c column; {coefficients_path} is "
+                    "temperature-compensated (rig-coefficients/2), so each row is judged at "
+                    "its own temperature"
+                )
+            thermal_result = check_thermal(
+                coefficients, captures.poses_deg, captures.acc, captures.mag,
+                captures.temperature_c, limits, captures.pose_ids,
+                acc_sigma_counts=captures.acc_sigma_counts(),
+                mag_sigma_counts=captures.mag_sigma_counts(),
+                stand_repeatability_deg=repeatability,
+            )
+            result = thermal_result.result
+        else:
+            thermal_result = None
+            result = qc.check(
+                coefficients,
+                captures.poses_deg,
+                captures.acc,
+                captures.mag,
+                limits,
+                pose_ids=captures.pose_ids,
+                acc_sigma_counts=captures.acc_sigma_counts(),
+                mag_sigma_counts=captures.mag_sigma_counts(),
+                stand_repeatability_deg=repeatability,
+            )
     if as_json:
-        print_json(
-            {"captures": str(captures_path), "coefficients": str(coefficients_path)}
-            | result.to_dict()
-        )
+        doc = result.to_dict() if thermal_result is None else thermal_result.to_dict()
+        print_json({"captures": str(captures_path), "coefficients": str(coefficients_path)} | doc)
     else:
         _print_check(result, captures, coefficients_path)
+        if thermal_result is not None:
+            _print_per_temperature(thermal_result.per_temperature())
     raise typer.Exit(0 if result.passed else 1)
+
+
+def _print_per_temperature(rows: list[dict]) -> None:
+    table = Table("°C", "poses", "INC max°", "AZ max°", "TF max°", "", title="per temperature",
+                  title_justify="left", box=box.SIMPLE_HEAD)
+    for r in rows:
+        table.add_row(
+            cell(f"{r['temperature_c']:.1f}"), cell(str(r["poses"])),
+            cell(_fmt(r["max_inc_err_deg"])), cell(_fmt(r["max_az_err_deg"])),
+            cell(_fmt(r["max_tf_err_deg"])),
+            text("[green]ok[/]" if r["pass"] else "[red]FAIL[/]"),
+        )
+    console.print(table)
 
 
 def _print_check(result: qc.CheckResult, captures: Captures, coefficients: Path) -> None:
