@@ -42,7 +42,7 @@ calib bench --faults`` measures it).
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any, Literal
 
 import numpy as np
@@ -53,7 +53,9 @@ from scipy.stats import binom
 from scipy.stats import chi2 as chi2_dist
 
 from calib import frames
+from calib.errors import CalibrationError
 from calib.refine import N_PARAMS, PoseNoise, RawModel, Refinement, refine
+from calib.stand import StandGeometry
 
 DEFAULT_FALSE_ALARM = 1e-4
 # A pose's residual is "explained" by a hypothesis (a read-back error, one sensor alone)
@@ -338,7 +340,7 @@ def readback_error(
     white = np.linalg.inv(np.linalg.cholesky(covariance))
 
     def residual(delta: NDArray) -> NDArray:
-        moved = RawModel(model.poses_rad + delta[None, :], model.total_field, model.slip)
+        moved = model.with_poses(model.poses_rad + delta[None, :])
         return white @ (moved.predict(theta)[0] - observed)
 
     result = least_squares(residual, start, method="lm")
@@ -696,3 +698,134 @@ def _change_point(
         f"{sigma:.1f} σ): reseat the probe and calibrate it again"
     )
     return ChangePoint(before, after, len(order) - at, deg, sigma, message)  # type: ignore[arg-type]
+
+
+# ---------------------------------------------------------------- the stand's geometry
+
+# what each geometry term is, in the operator's words (value in degrees or ppm)
+_GEOMETRY_WORDS = (
+    "the inclination axis {:+.3f}° off perpendicular to the azimuth axis",
+    "the toolface axis {:+.3f}° off perpendicular to the inclination axis",
+    "the azimuth encoder's scale {:+.0f} ppm off",
+    "the inclination encoder's scale {:+.0f} ppm off",
+    "the toolface encoder's scale {:+.0f} ppm off",
+)
+
+
+@dataclass(frozen=True, eq=False)
+class StandFinding:
+    """The stand's geometry as a probe's captures show it, against the geometry the fit
+    held (the station's qualification, or the ideal stand)."""
+
+    estimate: NDArray[np.float64]  # (5) calib.stand's vector: radians, fractions
+    held: NDArray[np.float64]  # (5)
+    covariance: NDArray[np.float64]  # (5, 5) of estimate − held (both uncertainties)
+    statistic: float  # the difference's Wald χ² (5 degrees of freedom)
+    false_alarm: float
+    refinement: Refinement  # the fit with the geometry free
+    chi2_limit: float  # that fit's χ² gate
+    qualified: bool  # the held geometry is a qualification's
+
+    @property
+    def sigma(self) -> float:
+        return float(sigmas(self.statistic, len(self.estimate)))
+
+    @property
+    def significant(self) -> bool:
+        return bool(chi2_dist.sf(self.statistic, len(self.estimate)) < self.false_alarm)
+
+    @property
+    def fits(self) -> bool:
+        """The captures fit within their noise once the geometry is free."""
+        return self.refinement.chi2 <= self.chi2_limit
+
+    def cost(self) -> float:
+        """χ² of the fit plus what the five terms cost (as calib.consistency's paths)."""
+        return self.refinement.chi2 + float(chi2_dist.isf(self.false_alarm, len(self.estimate)))
+
+    def terms(self) -> list[str]:
+        """The terms that differ (beyond 3 σ), the largest first, in words."""
+        d = self.estimate - self.held
+        se = np.sqrt(np.diag(self.covariance))
+        z = np.abs(d) / np.where(se > 0, se, np.inf)
+        shown = np.where(np.arange(len(d)) < 2, np.degrees(d), 1e6 * d)
+        out = [(z[k], _GEOMETRY_WORDS[k].format(shown[k])) for k in range(len(d)) if z[k] > 3]
+        return [text for _, text in sorted(out, reverse=True)]
+
+    @property
+    def message(self) -> str:
+        terms = self.terms() or ["its geometry"]
+        against = "its qualification" if self.qualified else "the ideal stand the fit assumes"
+        return (
+            f"the stand no longer matches its qualification: its captures show "
+            f"{', '.join(terms)} (against {against}, {self.sigma:.1f} σ) — "
+            "qualify the station (rig qualify), then calibrate the probe again"
+            if self.qualified else
+            f"the stand is not the ideal stand the fit assumes (no qualification applied): "
+            f"its captures show {', '.join(terms)} ({self.sigma:.1f} σ) — qualify the "
+            "station (rig qualify), then calibrate the probe again"
+        )
+
+    def to_dict(self) -> dict[str, Any]:
+        se = np.sqrt(np.diag(self.covariance))
+        return {
+            "estimate": StandGeometry.of_vector(self.estimate).to_dict(),
+            "held": StandGeometry.of_vector(self.held).to_dict(),
+            "difference_se": StandGeometry.of_vector(se).to_dict(),
+            "sigma": self.sigma,
+            "significant": self.significant,
+            "chi2": self.refinement.chi2,
+            "chi2_limit": self.chi2_limit,
+            "qualified": self.qualified,
+        }
+
+
+def stand_geometry_test(
+    model: RawModel,
+    theta: NDArray,
+    observed: NDArray,
+    noise: PoseNoise,
+    free: NDArray,
+    rows: NDArray,
+    held_covariance: NDArray | None = None,
+    false_alarm: float = DEFAULT_FALSE_ALARM,
+    qualified: bool = False,
+) -> StandFinding | None:
+    """The fit of ``rows`` with the stand's geometry free as well (from ``theta``, 27), its
+    geometry against the one ``model`` holds (with that one's ``held_covariance``); None
+    when these poses do not determine the geometry (or the fit fails)."""
+    free_model = replace(model, fit_geometry=True)
+    held = np.asarray(model.geometry, float)
+    th = np.concatenate([np.asarray(theta, float)[:N_PARAMS], held])
+    fr = np.concatenate([np.asarray(free, bool)[:N_PARAMS], np.ones(len(held), bool)])
+    try:
+        r = _fit(free_model, th, observed, noise, fr, True, rows)
+    except (CalibrationError, np.linalg.LinAlgError):
+        return None
+    if not np.isfinite(r.condition_number) or r.condition_number > MAX_GEOMETRY_CONDITION:
+        return None
+    g = free_model.geometry_params
+    d = r.theta[g] - held
+    cov = r.covariance[g, g] + (0.0 if held_covariance is None else held_covariance)
+    try:
+        t = float(d @ np.linalg.solve(cov, d))
+    except np.linalg.LinAlgError:
+        return None
+    return StandFinding(
+        r.theta[g], held, cov, t, false_alarm, r, float(chi2_dist.isf(false_alarm, r.dof)),
+        qualified,
+    )
+
+
+MAX_GEOMETRY_CONDITION = 1e5  # beyond: these poses do not determine the stand's geometry
+
+
+def screening_cost(s: Screening) -> float:
+    """A screening's χ² plus what its explanations cost (``_penalised``'s terms)."""
+    if s.too_many:
+        return np.inf
+    n = len(s.noise.acc_counts)
+    cost = len(s.findings) * float(chi2_dist.isf(s.false_alarm / n, 6))
+    if s.change_point is not None:
+        cost += float(chi2_dist.isf(s.false_alarm / n, 3))
+    return s.refinement.chi2 + cost

@@ -67,6 +67,12 @@ class ProbeMovedError(CalibrationError):
     no recapture of single poses can cure it."""
 
 
+class StandGeometryError(CalibrationError):
+    """The captures show a stand whose geometry (axis perpendicularity, encoder scale) is
+    not the one the fit held: the station's qualification no longer holds (or there is
+    none). Neither the probe nor its seat is at fault."""
+
+
 class MisfitError(CalibrationError):
     """The captures as a whole do not fit the model within their noise (the χ² gate)."""
 

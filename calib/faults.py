@@ -10,6 +10,10 @@ Fault kinds (``Fault``):
 - ``disturbance``: a magnetic disturbance of ``size`` µT (random direction) at one pose;
 - ``dip`` / ``field``: the station's reference dip given ``size`` degrees wrong, or its
   total field wrong by the fraction ``size``;
+- ``stand``: the stand's geometry off (calib.stand: an axis not perpendicular to the one
+  before it, an encoder's scale): on a station whose qualification measured it
+  (``qualified``: the fit holds the geometry, measured with a qualification's standard
+  errors, ``QUALIFICATION_SE``) or on one without (the fit holds the ideal stand);
 - ``clean``: none; any of them on a stand whose zero offsets are ``offsets_deg``.
 
 For each simulated probe (``calib.synthetic``) the campaign captures the calibration
@@ -47,15 +51,21 @@ from calib.errors import (
     FieldMismatchError,
     InconsistentPoseError,
     ProbeMovedError,
+    StandGeometryError,
 )
-from calib.fit import fit
+from calib.fit import KnownGeometry, fit
+from calib.stand import IDEAL, StandGeometry
+from calib.stand import rotation as stand_rotation
 from calib.synthetic import ProbeTruth, draw_probe_truth
 
 BAD_INC_DEG = 0.03  # the clean-data accuracy targets: beyond them, coefficients are bad
 BAD_AZ_DEG = 0.15
 AXES = ("azimuth", "inclination", "toolface")
 
-Kind = Literal["clean", "misread", "slip", "disturbance", "dip", "field"]
+Kind = Literal["clean", "misread", "slip", "disturbance", "dip", "field", "stand"]
+# 1σ of a qualification's geometry (`rig qualify` on the default pose set, 200 samples per
+# pose, both halves): the inclination and toolface axis tilts (degrees), the encoder scales
+QUALIFICATION_SE = (0.001, 0.001, (20.0, 10.0, 10.0))
 
 
 @dataclass(frozen=True)
@@ -64,11 +74,26 @@ class Fault:
     size: float = 0.0  # degrees (misread, slip, dip), µT (disturbance), fraction (field)
     axis: str = ""  # misread: azimuth, inclination or toolface
     offsets_deg: tuple[float, float] = (0.0, 0.0)  # the stand's azimuth and inclination zero
+    geometry: StandGeometry = IDEAL  # stand: the stand's true geometry
+    qualified: bool = False  # stand: the fit holds the geometry a qualification measured
+
+    @property
+    def faulty(self) -> bool:
+        """A fault the fit should refuse (a qualified stand's probes are good ones)."""
+        return self.kind != "clean" and not (self.kind == "stand" and self.qualified)
 
     @property
     def label(self) -> str:
         """Short: "misread INC 0.1°", "slip 0.2°, offsets 0.5°/0.1°", …"""
         axis = {"azimuth": "AZ", "inclination": "INC", "toolface": "TF"}.get(self.axis, "")
+        if self.kind == "stand":
+            g = self.geometry
+            what = (f"INC axis tilt {g.inclination_axis_tilt_deg:g}°"
+                    if g.inclination_axis_tilt_deg else
+                    f"TF axis tilt {g.toolface_axis_tilt_deg:g}°"
+                    if g.toolface_axis_tilt_deg else
+                    f"{axis} encoder {max(g.encoder_scale_ppm, key=abs) / 1e4:g} %")
+            return f"stand {what}, {'qualified' if self.qualified else 'unqualified'}"
         text = {
             "clean": "clean",
             "misread": f"misread {axis} {self.size:g}°",
@@ -91,6 +116,7 @@ class FaultyCapture:
     offsets_deg: tuple[float, float]  # the stand's azimuth and inclination zero
     where: int | None  # the faulty pose, or the first pose after a turn in the seat
     turn: NDArray[np.float64]  # (3, 3) the turn in the seat of the poses from ``where`` on
+    geometry: StandGeometry = IDEAL  # the stand's true geometry
 
 
 def readings(
@@ -112,12 +138,16 @@ def readings(
 
 
 def _attitudes(
-    asked: NDArray, offsets: tuple[float, float], settings: BenchSettings, rng: np.random.Generator
+    asked: NDArray,
+    offsets: tuple[float, float],
+    settings: BenchSettings,
+    rng: np.random.Generator,
+    geometry: StandGeometry = IDEAL,
 ) -> NDArray:
-    true = asked + np.array([*offsets, 0.0])
+    moved = np.array(asked, float)
     if settings.stand_repeatability_deg:
-        true = true + rng.normal(0.0, settings.stand_repeatability_deg, true.shape)
-    return frames.rotation_matrix(*true.T)
+        moved = moved + rng.normal(0.0, settings.stand_repeatability_deg, moved.shape)
+    return stand_rotation(moved, geometry, *offsets)
 
 
 def faulty_capture(
@@ -144,11 +174,13 @@ def faulty_capture(
     elif fault.kind == "slip":
         where = int(rng.integers(n // 4, 3 * n // 4 + 1))
         turn = Rotation.from_rotvec(np.radians(fault.size) * _unit(rng)).as_matrix()
-    rotations = _attitudes(asked, fault.offsets_deg, settings, rng)
+    rotations = _attitudes(asked, fault.offsets_deg, settings, rng, fault.geometry)
     if fault.kind == "slip":
         rotations[where:] = rotations[where:] @ turn
     acc, mag = readings(truth, rotations, settings, disturbance, rng)
-    return FaultyCapture(asked, readback, acc, mag, fault.offsets_deg, where, turn)
+    return FaultyCapture(
+        asked, readback, acc, mag, fault.offsets_deg, where, turn, fault.geometry
+    )
 
 
 def _unit(rng: np.random.Generator) -> NDArray:
@@ -166,7 +198,7 @@ def recapture(
     """The named rows captured again: a one-off fault is gone (the stand reads back
     right, the disturbance has passed), a turn in the seat stays."""
     rows = np.asarray(rows, int)
-    r = _attitudes(cap.asked_deg[rows], cap.offsets_deg, settings, rng)
+    r = _attitudes(cap.asked_deg[rows], cap.offsets_deg, settings, rng, cap.geometry)
     if cap.where is not None:
         after = rows >= cap.where
         r[after] = r[after] @ cap.turn
@@ -195,7 +227,31 @@ def default_faults() -> tuple[Fault, ...]:
         *(Fault("disturbance", s) for s in (0.2, 0.5, 2.0)),
         Fault("dip", 0.3),
         Fault("field", -0.35),
+        *stand_faults(),
     )
+
+
+def stand_faults() -> tuple[Fault, ...]:
+    """The stand's geometry off, on a qualified station and on one without."""
+    geometries = (
+        *(StandGeometry(inclination_axis_tilt_deg=t) for t in (0.05, 0.2)),
+        *(StandGeometry(toolface_axis_tilt_deg=t) for t in (0.05, 0.2)),
+        *(StandGeometry(encoder_scale_ppm=tuple(500.0 * (a == k) for a in range(3)))
+          for k in range(3)),
+    )
+    axes = ("", "", "", "", *AXES)
+    return tuple(
+        Fault("stand", axis=axis, geometry=g, qualified=q)
+        for q in (True, False) for g, axis in zip(geometries, axes, strict=True)
+    )
+
+
+def qualified_geometry(true: StandGeometry, rng: np.random.Generator) -> KnownGeometry:
+    """What a qualification measured of the stand: the truth within its standard errors."""
+    tilt_inc, tilt_tf, scale = QUALIFICATION_SE
+    se = StandGeometry(tilt_inc, tilt_tf, scale).vector()  # type: ignore[arg-type]
+    measured = true.vector() + rng.normal(0.0, se)
+    return KnownGeometry(StandGeometry.of_vector(measured), np.diag(se**2), True)
 
 
 @dataclass
@@ -222,7 +278,7 @@ class CaseResult:
 
     def to_dict(self) -> dict[str, Any]:
         n = max(self.probes, 1)
-        faulty = self.fault.kind != "clean"
+        faulty = self.fault.faulty
         rms_az = np.sqrt(self.az_sum_sq / self.points_az) if self.points_az else None
         rms_inc = np.sqrt(self.inc_sum_sq / self.points_inc) if self.points_inc else None
         crb_az = float(np.sqrt(np.mean(self.crb_var_az))) if self.crb_var_az else None
@@ -266,6 +322,8 @@ def _named(fault: Fault, cap: FaultyCapture, exc: CalibrationError, ids: Sequenc
         return isinstance(exc, ProbeMovedError) and change is not None and abs(
             ids.index(change["after"]) - int(cap.where)  # type: ignore[arg-type]
         ) <= 1
+    if fault.kind == "stand":
+        return isinstance(exc, StandGeometryError)
     return fault.kind in ("dip", "field") and isinstance(exc, FieldMismatchError)
 
 
@@ -293,6 +351,8 @@ def run_case(
     out = CaseResult(fault)
     for _ in range(probes):
         truth = draw_probe_truth(rng)
+        if fault.kind == "stand" and fault.qualified:
+            options["stand"] = qualified_geometry(fault.geometry, rng)
         cap = faulty_capture(truth, poses, fault, settings, rng)
         coefficients = None
         first: CalibrationError | None = None
@@ -372,7 +432,7 @@ def run_campaign(
     settings = settings or BenchSettings(stand_repeatability_deg=0.003)
     faults = tuple(faults) or default_faults()
     rng = np.random.default_rng(settings.seed)
-    sizes = [clean_probes if f.kind == "clean" else fault_probes for f in faults]
+    sizes = [fault_probes if f.faulty else clean_probes for f in faults]
     total, done = sum(sizes), 0
 
     def tick() -> None:
@@ -382,6 +442,6 @@ def run_campaign(
             progress(done, total)
 
     return [
-        run_case(poses_deg, f, n, settings, rng, recaptures, crb=f.kind == "clean", progress=tick)
+        run_case(poses_deg, f, n, settings, rng, recaptures, crb=not f.faulty, progress=tick)
         for f, n in zip(faults, sizes, strict=True)
     ]

@@ -37,7 +37,7 @@ covariance (which calib.uncertainty propagates into the verdict).
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, Literal
 
 import numpy as np
@@ -54,6 +54,7 @@ from calib.errors import (
     MisfitError,
     NotAnEllipsoidError,
     ProbeMovedError,
+    StandGeometryError,
 )
 from calib.inputs import INTEGER16_LIMIT, Observations, observations
 from calib.model import (
@@ -76,6 +77,8 @@ from calib.refine import (
     whitening,
 )
 from calib.seat import as_seat, housing_parameters
+from calib.stand import StandGeometry
+from calib.stand import rotation as stand_rotation
 
 METHODS = ("two-stage", "paper")
 SENSORS = ("accelerometer", "magnetometer")
@@ -118,6 +121,17 @@ class StandOffsets:
     inclination_zero_deg: float = 0.0
 
 
+@dataclass(frozen=True, eq=False)
+class KnownGeometry:
+    """The stand's geometry the fit holds (calib.stand): a qualification's, with its
+    covariance (5×5, of ``StandGeometry.vector``), or the ideal stand's (``qualified``
+    False)."""
+
+    geometry: StandGeometry = field(default_factory=StandGeometry)
+    covariance: NDArray[np.float64] | None = None
+    qualified: bool = False
+
+
 def _sigma(values: ArrayLike | None, n: int, name: str) -> NDArray | None:
     if values is None:
         return None
@@ -143,6 +157,7 @@ def fit(
     exclude: Sequence[str] = (),
     stand_offsets: StandOffsets | None = None,
     seat: ArrayLike | None = None,
+    stand: KnownGeometry = KnownGeometry(),
     refine: bool = True,
     nominal: Nominal = Nominal(),
     tolerances: Tolerances = Tolerances(),
@@ -158,7 +173,10 @@ def fit(
     pose ids left out; ``stand_offsets``: held at these values instead of fitted;
     ``seat``: the known rotation of the probe's seat on the stand (calib.seat, from the
     station's qualification) — the probe sits at ``R(read-back) · seat``, and the
-    coefficients come out against its housing rather than against the seat.
+    coefficients come out against its housing rather than against the seat. ``stand``:
+    the stand's geometry (calib.stand) the joint fit holds — with the captures' noise
+    known, the fit also estimates it from the captures and refuses
+    (``StandGeometryError``) when the two differ or the captures fit only with their own.
     """
     seat_matrix = None if seat is None else as_seat(seat, "seat")
     if method not in METHODS:
@@ -185,7 +203,9 @@ def fit(
     total = 1.0 if total_field_ut is None else float(total_field_ut)
 
     start = _start(obs, total)
-    joint = _joint(obs, start, total, sig_a, sig_m, capture_order, stand_offsets, tolerances)
+    joint = _joint(
+        obs, start, total, sig_a, sig_m, capture_order, stand_offsets, stand, tolerances
+    )
     th = joint.theta
     s_a, b_a = th[0:9].reshape(3, 3), th[9:12]
     s_m, b_m = th[12:21].reshape(3, 3), th[21:24]
@@ -215,7 +235,9 @@ def fit(
     stats["dip"] = field_block.pop("dip")
     stats["field"] = field_block
 
-    rotations = frames.rotation_matrix(*corrected.T)
+    rotations = stand_rotation(
+        obs.poses_deg, stand.geometry, *np.degrees(th[[AZIMUTH_ZERO_PARAM, INCLINATION_ZERO_PARAM]])
+    )
     covariance = joint.covariance
     if seat_matrix is not None:
         # a fixed rotation on the probe's side is part of every fitted S: the fit against
@@ -388,10 +410,11 @@ def _joint(
     sig_m: NDArray | None,
     capture_order: NDArray,
     offsets: StandOffsets | None,
+    stand: KnownGeometry,
     tol: Tolerances,
 ) -> _Joint:
     n = len(obs)
-    model = RawModel.for_poses(obs.poses_deg, total)
+    model = RawModel.for_poses(obs.poses_deg, total, stand.geometry.vector())
     observed = np.hstack([obs.acc, obs.mag])
     theta0 = start.theta.copy()
     free = np.ones(N_PARAMS, bool)
@@ -414,8 +437,23 @@ def _joint(
         order=capture_order,
         false_alarm=tol.false_alarm_probability,
     )
-    details = {"consistency": s.to_dict()}
+    details: dict[str, Any] = {"consistency": s.to_dict()}
     r = s.refinement
+    geometry = None
+    if noise_known:
+        # the stand's geometry as these captures show it: with the poses the screening
+        # kept when it found nothing, else with all of them (a stand off its geometry
+        # puts every pose a little off, which the screening reads as many things)
+        rows = np.arange(n) if not s.consistent else s.retained
+        geometry = consistency.stand_geometry_test(
+            model, r.theta, observed, noise, free, rows, stand.covariance,
+            tol.false_alarm_probability, stand.qualified,
+        )
+    if geometry is not None:
+        details["consistency"]["stand_geometry"] = geometry.to_dict()
+        stand_wins = geometry.fits and geometry.cost() < consistency.screening_cost(s)
+        if geometry.significant and (s.consistent or stand_wins):
+            raise StandGeometryError(geometry.message, details)
     if s.too_many:
         names = ", ".join(f.pose for f in s.findings)
         raise InconsistentPoseError(
@@ -445,7 +483,14 @@ def _joint(
     se = r.standard_errors()
     stats: dict[str, Any] = {
         "consistency": details["consistency"],
-        "stand": _stand_block(r.theta, r.covariance, offsets is None),
+        "stand": {
+            **_stand_block(r.theta, r.covariance, offsets is None),
+            "geometry": {
+                "held": stand.geometry.to_dict(),
+                "qualified": stand.qualified,
+                "test": None if geometry is None else geometry.to_dict(),
+            },
+        },
         "refinement": {
             "iterations": r.iterations,
             "condition_number": r.condition_number,

@@ -34,15 +34,16 @@ units of the noise.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
-from calib import frames
+from calib import stand
 from calib.errors import FitFailedError
+from calib.stand import N_GEOMETRY
 
 ACC_PARAMS = slice(0, 12)
 MAG_PARAMS = slice(12, 24)
@@ -116,30 +117,57 @@ class PoseNoise:
 
 @dataclass(frozen=True, eq=False)
 class RawModel:
-    """Predicted raw readings of a set of poses as a function of the parameter vector."""
+    """Predicted raw readings of a set of poses as a function of the parameter vector.
+
+    The stand's geometry (calib.stand) is held at ``geometry`` (five numbers: radians,
+    then fractions), or with ``fit_geometry`` estimated as five more parameters (after the
+    turn's, ``geometry_params``); with ``seat_field`` three more follow: a field fixed to
+    the seat (in the frame of the stand's last axis, the unit of ``total_field``), which a
+    probe turned in its seat sees turned (``seat_field_params``).
+    """
 
     poses_rad: NDArray[np.float64]  # (n, 3) the stand's read-back A, I, T
     total_field: float  # µT, or 1 when normalised
     slip: NDArray[np.bool_] | None = None  # poses taken after the probe turned in its seat
+    geometry: NDArray[np.float64] = field(default_factory=lambda: np.zeros(N_GEOMETRY))
+    fit_geometry: bool = False
+    seat_field: bool = False
 
     @classmethod
-    def for_poses(cls, poses_deg: ArrayLike, total_field: float) -> RawModel:
-        return cls(np.radians(np.asarray(poses_deg, float)), float(total_field))
+    def for_poses(
+        cls, poses_deg: ArrayLike, total_field: float, geometry: ArrayLike | None = None
+    ) -> RawModel:
+        g = np.zeros(N_GEOMETRY) if geometry is None else np.asarray(geometry, float)
+        return cls(np.radians(np.asarray(poses_deg, float)), float(total_field), geometry=g)
 
     def __len__(self) -> int:
         return len(self.poses_rad)
 
     @property
     def n_params(self) -> int:
-        return N_PARAMS if self.slip is None else N_PARAMS + 3
+        return (N_PARAMS + 3 * (self.slip is not None) + N_GEOMETRY * self.fit_geometry
+                + 3 * self.seat_field)
+
+    @property
+    def geometry_params(self) -> slice:
+        start = N_PARAMS + 3 * (self.slip is not None)
+        return slice(start, start + N_GEOMETRY * self.fit_geometry)
+
+    @property
+    def seat_field_params(self) -> slice:
+        start = self.geometry_params.stop
+        return slice(start, start + 3 * self.seat_field)
 
     def take(self, rows: NDArray) -> RawModel:
         """The model of a subset of the poses."""
         slip = None if self.slip is None else self.slip[rows]
-        return RawModel(self.poses_rad[rows], self.total_field, slip)
+        return replace(self, poses_rad=self.poses_rad[rows], slip=slip)
 
     def with_slip(self, after: NDArray[np.bool_]) -> RawModel:
-        return RawModel(self.poses_rad, self.total_field, np.asarray(after, bool))
+        return replace(self, slip=np.asarray(after, bool))
+
+    def with_poses(self, poses_rad: NDArray) -> RawModel:
+        return replace(self, poses_rad=poses_rad)
 
     @staticmethod
     def pack(
@@ -156,28 +184,39 @@ class RawModel:
         parts = [np.ravel(s_acc), b_acc, np.ravel(s_mag), b_mag, angles]
         return np.concatenate([np.asarray(x, float) for x in parts])
 
-    def _angles(self, theta: NDArray) -> tuple[NDArray, NDArray, NDArray]:
-        a, i, t = self.poses_rad.T
-        return a + theta[AZIMUTH_ZERO_PARAM], i + theta[INCLINATION_ZERO_PARAM], t
+    def stand_geometry(self, theta: NDArray) -> NDArray[np.float64]:
+        """The five geometry numbers at ``theta``: estimated, or held."""
+        return theta[self.geometry_params] if self.fit_geometry else self.geometry
 
     def _slip_rotation(self, theta: NDArray) -> NDArray | None:
         if self.slip is None:
             return None
         return Rotation.from_rotvec(theta[SLIP_PARAMS]).as_matrix()
 
+    def _rotations(self, theta: NDArray) -> tuple[NDArray, NDArray]:
+        return stand.rotation_derivatives(
+            self.poses_rad, self.stand_geometry(theta),
+            theta[AZIMUTH_ZERO_PARAM], theta[INCLINATION_ZERO_PARAM],
+        )
+
+    def _turned(self, v: NDArray, theta: NDArray) -> NDArray:
+        """Vectors (n, …, 3) of the stand's last frame as the probe sees them after a turn in
+        its seat (R_true = R·M, so v_true = Mᵀ·v)."""
+        turn = self._slip_rotation(theta)
+        if turn is None:
+            return v
+        mask = self.slip.reshape((-1,) + (1,) * (v.ndim - 1))
+        return np.where(mask, v @ turn, v)
+
     def vectors(self, theta: NDArray) -> tuple[NDArray, NDArray]:
         """The ideal gravity (g) and field vectors (n, 3) the probe's frame sees."""
-        a, i, t = self._angles(theta)
-        r = frames.rot_z(a) @ frames.rot_y(i) @ frames.rot_x(t)
+        r, _ = self._rotations(theta)
         d = theta[DIP_PARAM]
         g = r[:, 2, :]
         b = self.total_field * (np.cos(d) * r[:, 0, :] + np.sin(d) * g)
-        turn = self._slip_rotation(theta)
-        if turn is not None:
-            # turned in its seat by M (probe frame): R_true = R·M, so v_true = Mᵀ·v
-            g = np.where(self.slip[:, None], g @ turn, g)
-            b = np.where(self.slip[:, None], b @ turn, b)
-        return g, b
+        if self.seat_field:
+            b = b + theta[self.seat_field_params]
+        return self._turned(g, theta), self._turned(b, theta)
 
     @staticmethod
     def matrices(theta: NDArray) -> tuple[NDArray, NDArray]:
@@ -191,25 +230,20 @@ class RawModel:
         return np.hstack([g @ wa.T + theta[9:12], b @ wm.T + theta[21:24]])
 
     def _vector_derivatives(self, theta: NDArray) -> NDArray:
-        """d(g, b)/d(A, I, T, D): (n, 4, 6), in the probe frame before W."""
-        a, i, t = self._angles(theta)
-        rz, ry, rx = frames.rot_z(a), frames.rot_y(i), frames.rot_x(t)
-        kx, ky, kz = _SKEW
-        d_r = np.stack([rz @ kz @ ry @ rx, rz @ ry @ ky @ rx, rz @ ry @ rx @ kx], axis=1)
-        r = rz @ ry @ rx
+        """d(g, b)/d(A, I, T, D, the two axis tilts): (n, 6, 6), in the probe frame
+        before W (A, I, T: the effective angles, zero offsets and scale included)."""
+        r, d_r = self._rotations(theta)
         d = theta[DIP_PARAM]
         f = self.total_field
         m = f * np.array([np.cos(d), 0.0, np.sin(d)])
         m_dip = f * np.array([-np.sin(d), 0.0, np.cos(d)])
-        out = np.zeros((len(self), 4, 6))
-        out[:, :3, :3] = d_r[:, :, 2, :]  # (dR/dα)ᵀ·ẑ
-        out[:, :3, 3:] = np.einsum("najk,j->nak", d_r, m)  # (dR/dα)ᵀ·m
+        out = np.zeros((len(self), 6, 6))
+        rows = [0, 1, 2, 4, 5]
+        out[:, rows, :3] = d_r[:, :, 2, :]  # (dR/dα)ᵀ·ẑ
+        out[:, rows, 3:] = np.einsum("najk,j->nak", d_r, m)  # (dR/dα)ᵀ·m
         out[:, 3, 3:] = np.einsum("njk,j->nk", r, m_dip)
-        turn = self._slip_rotation(theta)
-        if turn is not None:
-            turned = out.reshape(len(self), 4, 2, 3) @ turn
-            out = np.where(self.slip[:, None, None], turned.reshape(len(self), 4, 6), out)
-        return out
+        turned = self._turned(out.reshape(len(self), 6, 2, 3), theta)
+        return turned.reshape(len(self), 6, 6)
 
     def pose_derivatives(self, theta: NDArray) -> NDArray[np.float64]:
         """d(predicted raw)/d(the pose's true A, I, T): (n, 3, 6)."""
@@ -230,7 +264,7 @@ class RawModel:
             jac[:, rows, start : start + 9] = -d_s.reshape(n, 3, 9)
             jac[:, rows, start + 9 : start + 12] = np.eye(3)
         dv = self._vector_derivatives(theta)
-        w_dv = np.concatenate([dv[..., :3] @ wa.T, dv[..., 3:] @ wm.T], axis=-1)  # (n, 4, 6)
+        w_dv = np.concatenate([dv[..., :3] @ wa.T, dv[..., 3:] @ wm.T], axis=-1)  # (n, 6, 6)
         jac[:, :, DIP_PARAM] = w_dv[:, 3]
         jac[:, :, AZIMUTH_ZERO_PARAM] = w_dv[:, 0]
         jac[:, :, INCLINATION_ZERO_PARAM] = w_dv[:, 1]
@@ -239,6 +273,16 @@ class RawModel:
             rows, jr = self.slip, _right_jacobian(theta[SLIP_PARAMS])
             jac[rows, 0:3, SLIP_PARAMS] = wa @ _skew(g[rows]) @ jr
             jac[rows, 3:6, SLIP_PARAMS] = wm @ _skew(b[rows]) @ jr
+        if self.fit_geometry:
+            k = self.geometry_params.start
+            jac[:, :, k] = w_dv[:, 4]
+            jac[:, :, k + 1] = w_dv[:, 5]
+            for axis in range(3):  # a scale error moves each angle by (read-back) · k
+                jac[:, :, k + 2 + axis] = w_dv[:, axis] * self.poses_rad[:, axis, None]
+        if self.seat_field:
+            eye = self._turned(np.broadcast_to(np.eye(3), (n, 3, 3)).copy(), theta)
+            # d(b)/dh: row j of eye is db/dh_j; the magnetometer's reading is W·b
+            jac[:, 3:6, self.seat_field_params] = np.swapaxes(eye @ wm.T, 1, 2)
         return jac
 
     def covariance(self, theta: NDArray, noise: PoseNoise) -> NDArray[np.float64]:
