@@ -50,13 +50,22 @@ def _tick_text(v: float) -> str:
 
 @dataclass(frozen=True)
 class Series:
-    """Points to draw: ``ys`` against ``xs`` (None: a gap), joined when ``line``."""
+    """Points to draw: ``ys`` against ``xs`` (None: a gap), joined when ``line``.
+
+    ``titles``: each point's tooltip (what run it is), ``links``: where clicking it goes
+    (its report), ``bad``: points drawn red whatever ``flag`` says. ``step``: drawn as a
+    dashed step line through the points (a limit that may change from one run to the
+    next), no markers."""
 
     name: str
     xs: Sequence[float]
     ys: Sequence[float | None]
     colour: str = PALETTE[0]
     line: bool = False
+    titles: Sequence[str] | None = None
+    links: Sequence[str | None] | None = None
+    bad: Sequence[bool] | None = None
+    step: bool = False
 
 
 @dataclass(frozen=True)
@@ -180,10 +189,12 @@ def plot(
     x_range: tuple[float, float] | None = None,
     x_ticks: Sequence[tuple[float, str]] | None = None,
     flag: tuple[float, float] | None = None,
+    markers: Sequence[tuple[float, str]] = (),
     height: int = 240,
 ) -> str:
     """Points (and lines) of one or more series, with reference lines and a band; points
-    outside ``flag`` (low, high) are drawn red."""
+    outside ``flag`` (low, high) are drawn red; ``markers``: labelled vertical lines (where
+    something changed)."""
     xs = [x for s in series for x in s.xs if _finite(x)]
     if x_range is None:
         lo, hi = (min(xs), max(xs)) if xs else (0.0, 1.0)
@@ -196,8 +207,11 @@ def plot(
         x_ticks = [(v, _tick_text(v)) for v in nice_ticks(*x_range, count=8)]
     out = _open(title, height) + _band(f, band)
     out += _axes(f, x_label, y_label, x_ticks, nice_ticks(f.y0, f.y1))
-    out += _hlines(f, lines) + _legend(series, height)
+    out += _hlines(f, lines) + _vlines(f, markers) + _legend(series, height)
     for s in series:
+        if s.step:
+            out += _steps(f, s)
+            continue
         points = []
         for x, y in zip(s.xs, s.ys, strict=True):
             if not (_finite(x) and _finite(y)):
@@ -215,19 +229,54 @@ def plot(
                     run = []
                 else:
                     run.append(f"{p[0]:.1f},{p[1]:.1f}")
-        for p in points:
+        for i, p in enumerate(points):
             if p is None:
                 continue
             px, py, y, clipped = p
-            bad = flag is not None and not flag[0] <= y <= flag[1]
+            bad = (flag is not None and not flag[0] <= y <= flag[1]) or bool(
+                s.bad and s.bad[i])
             colour = RED if bad else s.colour
-            shape = (f'<path d="M{px - 4:.1f},{py:.1f} l4,-5 l4,5 z" fill="{colour}"/>'
-                     if clipped else
+            title = f"<title>{_esc(s.titles[i])}</title>" if s.titles else ""
+            shape = (f'<path d="M{px - 4:.1f},{py:.1f} l4,-5 l4,5 z" fill="{colour}">'
+                     f"{title}</path>" if clipped else
                      f'<circle cx="{px:.1f}" cy="{py:.1f}" r="{3.4 if bad else 2.8}" '
-                     f'fill="{colour}"/>')
-            out.append(shape)
+                     f'fill="{colour}">{title}</circle>')
+            link = s.links[i] if s.links else None
+            out.append(f'<a href="{_esc(link)}">{shape}</a>' if link else shape)
     out.append("</svg>")
     return "".join(out)
+
+
+def _steps(f: _Frame, s: Series) -> list[str]:
+    """A dashed step line: each point's value held from half-way to its neighbours."""
+    out, run = [], []
+    xs = list(s.xs)
+    for i, (x, y) in enumerate(zip(xs, s.ys, strict=True)):
+        if not (_finite(x) and _finite(y)):
+            if len(run) > 1:
+                out.append(run)
+            run = []
+            continue
+        half_l = (x - xs[i - 1]) / 2 if i > 0 and _finite(xs[i - 1]) else 0.5
+        half_r = (xs[i + 1] - x) / 2 if i + 1 < len(xs) and _finite(xs[i + 1]) else 0.5
+        py = f.clip_y(y)[0]
+        run += [f"{f.x(x - half_l):.1f},{py:.1f}", f"{f.x(x + half_r):.1f},{py:.1f}"]
+    if len(run) > 1:
+        out.append(run)
+    return [f'<polyline points="{" ".join(r)}" fill="none" stroke="{s.colour}" '
+            f'stroke-width="1.3" stroke-dasharray="5 3"><title>{_esc(s.name)}</title>'
+            "</polyline>" for r in out]
+
+
+def _vlines(f: _Frame, markers: Sequence[tuple[float, str]]) -> list[str]:
+    out = []
+    for x_value, label in markers:
+        x = f.x(x_value)
+        out.append(f'<line x1="{x:.1f}" x2="{x:.1f}" y1="{f.top}" y2="{f.top + f.h}" '
+                   f'stroke="{INK}" stroke-width="1" stroke-dasharray="2 2"/>')
+        out.append(f'<text x="{x + 3:.1f}" y="{f.top + 10}" font-size="9.5" '
+                   f'fill="{INK}">{_esc(label)}</text>')
+    return out
 
 
 def bars(

@@ -210,17 +210,27 @@ def stats_command(
         _pct(y.final_yield))
     table = Table(title=cell("verification measurements against their limits"),
                   title_justify="left", box=box.SIMPLE_HEAD, pad_edge=False)
-    for name in ("measurement", "n", "mean", "σ", "limit", "Cp", "Cpk", "out of control"):
+    for name in ("measurement", "n", "units", "mean", "σ", "limit", "Cp", "Cpk (95 % CI)",
+                 "out of control"):
         table.add_column(name, justify="left" if name == "measurement" else "right")
     for m in (*result.max_errors, *result.pose_errors):
         c = m.capability
         limit = "—" if c.high is None else (f"±{c.high:.4g}" if c.low is not None
                                             else f"≤ {c.high:.4g}")
         beyond = "" if m.chart is None else str(len(m.chart.out_of_control))
-        table.add_row(*map(cell, (f"{m.words} ({m.unit})", c.n, _g(c.mean), _g(c.sd), limit,
-                                  _g(c.cp, 3), _g(c.cpk, 3), beyond)))
+        table.add_row(*map(cell, (f"{m.words} ({m.unit})", c.n, c.units, _g(c.mean), _g(c.sd),
+                                  limit, _g(c.cp, 3), _cpk(c), beyond)))
     if table.row_count:
         console.print(table)
+        few = [m.words for m in result.max_errors if not m.capability.enough]
+        if few:
+            say("[yellow]Cpk from fewer than {} units is not judged (too few units):[/] {}",
+                stats.MIN_UNITS, ", ".join(few), soft_wrap=True)
+        for m in (*result.max_errors, *result.pose_errors):
+            if m.capability.other_limits:
+                say("{}: {} earlier run{} judged against another limit left out of Cp/Cpk",
+                    m.words, m.capability.other_limits,
+                    "" if m.capability.other_limits == 1 else "s", soft_wrap=True)
     charts = Table(title=cell("control charts (individuals, in time order)"),
                    title_justify="left", box=box.SIMPLE_HEAD, pad_edge=False)
     for name in ("quantity", "n", "centre", "LCL", "UCL", "last", "out of control"):
@@ -233,6 +243,16 @@ def stats_command(
                                    or "none")))
     if charts.row_count:
         console.print(charts)
+
+
+def _cpk(c: stats.Capability) -> str:
+    """"1.42 (0.98 … 1.86)", and "too few units" under ``stats.MIN_UNITS``."""
+    if c.cpk is None:
+        return "—"
+    shown = f"{c.cpk:.3g}"
+    if c.cpk_low is not None and c.cpk_high is not None:
+        shown += f" ({c.cpk_low:.3g} … {c.cpk_high:.3g})"
+    return shown if c.enough else f"{shown} too few units"
 
 
 def _g(value: float | None, digits: int = 4) -> str:

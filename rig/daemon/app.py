@@ -56,7 +56,7 @@ from rig.daemon.stats_page import render as render_stats
 from rig.devices import SERIAL_PATTERN
 from rig.errors import BadInput
 from rig.records import RUN_ID_PATTERN, validate_run_id
-from rig.records.stats import POSE_ERRORS
+from rig.records.stats import pooled_pose_errors
 from rig.runner import RUN_STATUSES, RunOptions
 
 STATIC = Path(__file__).parent / "static"
@@ -322,8 +322,7 @@ def create_app(service: StationService, *, listen_host: str | None = None) -> Fa
         serial_prefix: Annotated[str | None, Query(pattern=SERIAL_PREFIX)] = None,
     ) -> HTMLResponse:
         result, points = service.trends(since or None, serial_prefix or None)
-        pooled = {name: [v for p in points for v in p.pose_errors.get(name, ())]
-                  for name, *_ in POSE_ERRORS}
+        pooled = pooled_pose_errors(points)
         page = render_stats(result, service.config.name, pooled, since, serial_prefix)
         return HTMLResponse(page, headers={"Content-Security-Policy": REPORT_POLICY,
                                            "Cache-Control": "no-cache"})

@@ -9,7 +9,7 @@ from collections.abc import Sequence
 
 from rig import charts
 from rig.charts import HLine, Series
-from rig.records.stats import ControlChart, Measurement, Stats
+from rig.records.stats import MIN_UNITS, Capability, ControlChart, Measurement, Stats
 
 _STYLE = """
 body { font-family: system-ui, -apple-system, "Segoe UI", Roboto, sans-serif; margin: 0;
@@ -29,6 +29,7 @@ figure { background: #fff; margin: 0; padding: .4rem .6rem; border-radius: .6rem
          box-shadow: 0 1px 2px #0002 }
 figcaption { font-size: .92rem; color: #333 } svg.chart { width: 100%; height: auto }
 .bad { color: #b3261e; font-weight: 700 } .good { color: #1b7f3b; font-weight: 700 }
+.few { color: #555 }
 p.none { color: #555 }
 """
 
@@ -41,20 +42,52 @@ def _pct(x: float | None) -> str:
     return "—" if x is None else f"{100 * x:.1f} %"
 
 
-def _cpk(value: float | None) -> str:
-    if value is None:
+def _cpk(c: Capability) -> str:
+    """A Cpk with its 95 % interval; judged (green ≥ 1.33, red < 1) only from enough units."""
+    if c.cpk is None:
         return "—"
-    cls = "good" if value >= 1.33 else "bad" if value < 1.0 else ""
-    return f'<span class="{cls}">{value:.2f}</span>'
+    shown = f"{c.cpk:.2f}"
+    if c.cpk_low is not None and c.cpk_high is not None:
+        shown += f" (95 % CI {c.cpk_low:.2f} … {c.cpk_high:.2f})"
+    if not c.enough:
+        return (f'<span class="few">{shown} · too few units ({c.units} &lt; {MIN_UNITS}): '
+                "not judged</span>")
+    cls = "good" if c.cpk_low is not None and c.cpk_low >= 1.33 else (
+        "bad" if c.cpk < 1.0 else "")
+    return f'<span class="{cls}">{shown}</span>'
+
+
+def _cp(value: float | None) -> str:
+    return "—" if value is None else f"{value:.2f}"
 
 
 def _ticks(chart: ControlChart) -> list[tuple[float, str]]:
+    """About six time labels, each printed once: a label equal to the one before it (runs in
+    the same minute) is left out; within one day only the time is printed."""
     n = len(chart.values)
+    days = {t[:10] for t in chart.started_at if t}
+    cut = slice(11, 16) if len(days) <= 1 else slice(5, 16)
     step = max(1, n // 6)
-    return [(i, chart.started_at[i][5:16].replace("T", " ")) for i in range(0, n, step)]
+    out: list[tuple[float, str]] = []
+    for i in range(0, n, step):
+        label = chart.started_at[i][cut].replace("T", " ")
+        if label and (not out or out[-1][1] != label):
+            out.append((i, label))
+    return out
 
 
-def control_chart(title: str, chart: ControlChart) -> str:
+def _point_title(chart: ControlChart, i: int, unit: str) -> str:
+    limit = chart.limits[i] if i < len(chart.limits) else None
+    judged = "" if limit is None else f" · limit ≤ {limit:g}{unit}" + (
+        " · PAST ITS LIMIT" if i in chart.beyond_limit else "")
+    return (f"run {chart.run_ids[i]} · {chart.started_at[i].replace('T', ' ')[:19]} UTC · "
+            f"{chart.values[i]:.4g}{unit}{judged}")
+
+
+def control_chart(title: str, chart: ControlChart, unit: str = "") -> str:
+    """An individuals chart; each point names its run (tooltip, link to its report). A
+    largest error's chart also draws the limit each run was judged against (a dashed red
+    step), the points past their own limit red, and a marker where the limit changed."""
     lines = []
     if chart.centre is not None:
         lines.append(HLine(chart.centre, f"centre {chart.centre:.4g}", charts.GREY, ""))
@@ -62,23 +95,54 @@ def control_chart(title: str, chart: ControlChart) -> str:
         lines += [HLine(chart.ucl, f"UCL {chart.ucl:.4g}", charts.PALETTE[2]),
                   HLine(chart.lcl, f"LCL {chart.lcl:.4g}", charts.PALETTE[2])]
     flag = None if chart.ucl is None else (chart.lcl, chart.ucl)
+    xs = list(range(len(chart.values)))
+    shown_unit = "" if unit in ("", "of F") else unit
+    series = [Series(
+        title, xs, list(chart.values), line=True,
+        titles=[_point_title(chart, i, shown_unit) for i in xs],
+        links=[f"/api/runs/{run_id}/report" for run_id in chart.run_ids],
+        bad=[i in chart.beyond_limit for i in xs],
+    )]
+    markers = []
+    if any(v is not None for v in chart.limits):
+        series.append(Series("limit of each run", xs, list(chart.limits), colour=charts.RED,
+                             step=True))
+        markers = [(i - 0.5, f"limit {_limit(chart.limits[i - 1])} → "
+                             f"{_limit(chart.limits[i])}") for i in chart.limit_changes]
     return charts.plot(
-        title, [Series(title, list(range(len(chart.values))), list(chart.values), line=True)],
+        title, series,
         x_label="units in time order (UTC)", y_label=title.split(" (")[-1].rstrip(")")
         if "(" in title else "", lines=lines, x_ticks=_ticks(chart),
-        x_range=(-0.5, max(len(chart.values) - 0.5, 0.5)), flag=flag, height=210,
+        x_range=(-0.5, max(len(chart.values) - 0.5, 0.5)), flag=flag, markers=markers,
+        height=210,
     )
+
+
+def _limit(value: float | None) -> str:
+    return "none" if value is None else f"≤ {value:g}"
 
 
 def _measurement(m: Measurement, values: Sequence[float]) -> str:
     c = m.capability
-    caption = (f"{_esc(m.words)} ({_esc(m.unit)}): n {c.n}, mean {_esc(_g(c.mean))}, "
-               f"σ {_esc(_g(c.sd))}, Cp {_cpk(c.cp) if c.cp is not None else '—'}, "
-               f"Cpk {_cpk(c.cpk)}")
+    caption = (f"{_esc(m.words)} ({_esc(m.unit)}): n {c.n} from {c.units} unit"
+               f"{'' if c.units == 1 else 's'}, mean {_esc(_g(c.mean))}, "
+               f"σ {_esc(_g(c.sd))}, Cp {_cp(c.cp)}, Cpk {_cpk(c)}")
+    if c.other_limits:
+        caption += (f"; {c.other_limits} earlier run{'' if c.other_limits == 1 else 's'} "
+                    "judged against another limit left out (see the control chart)")
     counted = "runs" if m.chart is not None else "poses"
     svg = charts.histogram(f"{m.words} ({m.unit})", values, m.unit, c.low, c.high,
                            counted=counted)
     return f"<figure>{svg}<figcaption>{caption}</figcaption></figure>"
+
+
+def _judged_against(m: Measurement) -> list[float]:
+    """The largest errors of the runs judged against the capability's limit."""
+    if m.chart is None:
+        return []
+    limits = m.chart.limits or (m.capability.high,) * len(m.chart.values)
+    return [v for v, lim in zip(m.chart.values, limits, strict=True)
+            if lim == m.capability.high]
 
 
 def _g(value: float | None) -> str:
@@ -120,7 +184,7 @@ def render(
     else:
         out.append("<h2>Largest errors per unit against their limits</h2><section class=grid>")
         for m in stats.max_errors:
-            out.append(_measurement(m, m.chart.values if m.chart else ()))
+            out.append(_measurement(m, _judged_against(m)))
         out.append("</section><h2>Errors at each validation pose (all units)</h2>"
                    "<section class=grid>")
         for m in stats.pose_errors:
@@ -128,8 +192,8 @@ def render(
         out.append("</section><h2>Control charts: largest errors</h2><section class=grid>")
         for m in stats.max_errors:
             if m.chart is not None:
-                # the control limits only: the spec limit is on the histogram above
-                svg = control_chart(f"{m.words} ({m.unit})", m.chart)
+                # the control limits, and the limit each run was judged against
+                svg = control_chart(f"{m.words} ({m.unit})", m.chart, m.unit)
                 out.append(f"<figure>{svg}</figure>")
         out.append("</section>")
     for heading, group in (("Control charts: key coefficients", stats.coefficients),

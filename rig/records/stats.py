@@ -14,9 +14,16 @@ Definitions (the README says them too):
 - capability, for a one-sided limit (the largest error of a run, ≤ its limit):
   Cpk = (limit − mean) / 3σ, no Cp; for a two-sided ±limit (the signed error at each
   validation pose, pooled): Cp = 2·limit / 6σ, Cpk = (limit − |mean|) / 3σ; σ is the
-  sample standard deviation; fewer than two values give none;
+  sample standard deviation; fewer than two values give none. Capability is of the runs
+  judged against the latest run's limit (a run judged against another limit says nothing
+  about capability against this one); its 95 % interval is Bissell's,
+  Cpk ± 1.96·√(1/(9n) + Cpk²/(2(n − 1))), and under ``MIN_UNITS`` units it is shown as
+  "too few units" (a Cpk from a handful of units is mostly noise);
 - individuals (X) chart: centre = mean, σ̂ = mean moving range / 1.128 (d₂ for n = 2),
-  control limits centre ± 3σ̂; a point beyond them is out of control.
+  control limits centre ± 3σ̂, bounded where the quantity is (a largest error is never
+  negative: LCL ≥ 0); a point beyond them is out of control. Each point of a largest
+  error carries the limit its own run was judged against (``limits``), the points past
+  it (``beyond_limit``) and where that limit changed (``limit_changes``).
 """
 
 from __future__ import annotations
@@ -24,13 +31,15 @@ from __future__ import annotations
 import itertools
 import math
 from collections.abc import Mapping, Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from datetime import UTC, datetime
 from typing import Any
 
 from rig.errors import BadInput
 
 D2 = 1.128  # the expected range of two normal values, in σ
+MIN_UNITS = 25  # fewer units than this: a Cpk is shown as "too few units"
+Z95 = 1.959964  # the two-sided 95 % normal quantile
 
 # the largest errors of a run's verification, with the limit key that bounds them
 MAX_ERRORS = (
@@ -93,10 +102,21 @@ def run_point(record: Mapping[str, Any], coefficients: Mapping[str, Any] | None)
         started_at=str(record.get("started_at") or ""),
         max_errors=max_errors,
         pose_errors={k: v for k, v in pose_errors.items() if v},
-        limits={k: v for k, v in (data.get("limits") or {}).items() if _finite(v)},
+        limits=_limits(verify or {}),
         coefficients=key_coefficients(coefficients, nominal) if coefficients else {},
         stand_offsets=stand_offsets(coefficients) if coefficients else {},
     )
+
+
+def _limits(verify: Mapping[str, Any]) -> dict[str, float]:
+    """The limits the run was judged against: its verify data's ``limits``, else the
+    high limit of each largest-error measurement (an older record's only copy)."""
+    keys = {name: key for name, key, *_ in MAX_ERRORS}
+    out = {m_key: m["high"] for m in verify.get("measurements") or []
+           if (m_key := keys.get(m.get("name"))) and _finite(m.get("high"))}
+    data = verify.get("data") or {}
+    out.update({k: v for k, v in (data.get("limits") or {}).items() if _finite(v)})
+    return out
 
 
 def key_coefficients(doc: Mapping[str, Any], nominal: Mapping[str, Any]) -> dict[str, float]:
@@ -182,30 +202,47 @@ def yields(points: Sequence[RunPoint]) -> Yields:
 
 @dataclass(frozen=True)
 class Capability:
-    n: int
+    n: int  # values
     mean: float | None
     sd: float | None
     low: float | None
     high: float | None
     cp: float | None
     cpk: float | None
+    cpk_low: float | None = None  # its 95 % confidence interval (Bissell)
+    cpk_high: float | None = None
+    units: int | None = None  # the probes the values come from (None: not counted)
+    enough: bool = False  # at least MIN_UNITS units: the Cpk may be judged
+    other_limits: int = 0  # runs left out: they were judged against another limit
 
 
-def capability(values: Sequence[float], low: float | None, high: float | None) -> Capability:
-    """Cp/Cpk of ``values`` against ``low``/``high`` (either may be open)."""
+def cpk_interval(cpk: float, n: int, z: float = Z95) -> tuple[float, float]:
+    """Bissell's approximate confidence interval of a Cpk estimated from ``n`` values."""
+    half = z * math.sqrt(1.0 / (9.0 * n) + cpk * cpk / (2.0 * (n - 1)))
+    return cpk - half, cpk + half
+
+
+def capability(values: Sequence[float], low: float | None, high: float | None,
+               units: int | None = None) -> Capability:
+    """Cp/Cpk of ``values`` against ``low``/``high`` (either may be open), from ``units``
+    probes (default: one per value)."""
     x = [float(v) for v in values if _finite(v)]
     n = len(x)
+    units = n if units is None else units
+    enough = units >= MIN_UNITS
     if n < 2:
-        return Capability(n, x[0] if x else None, None, low, high, None, None)
+        return Capability(n, x[0] if x else None, None, low, high, None, None,
+                          units=units, enough=enough)
     mean = sum(x) / n
     sd = math.sqrt(sum((v - mean) ** 2 for v in x) / (n - 1))
     if sd == 0.0:
-        return Capability(n, mean, sd, low, high, None, None)
+        return Capability(n, mean, sd, low, high, None, None, units=units, enough=enough)
     sides = [s for s in ((high - mean) if high is not None else None,
                          (mean - low) if low is not None else None) if s is not None]
     cpk = min(sides) / (3 * sd) if sides else None
     cp = (high - low) / (6 * sd) if low is not None and high is not None else None
-    return Capability(n, mean, sd, low, high, cp, cpk)
+    interval = cpk_interval(cpk, n) if cpk is not None else (None, None)
+    return Capability(n, mean, sd, low, high, cp, cpk, *interval, units=units, enough=enough)
 
 
 @dataclass(frozen=True)
@@ -220,24 +257,44 @@ class ControlChart:
     ucl: float | None
     lcl: float | None
     out_of_control: tuple[int, ...]  # indices of points beyond the control limits
+    # the largest errors: the limit each point's own run was judged against (None: none)
+    limits: tuple[float | None, ...] = ()
+    beyond_limit: tuple[int, ...] = ()  # indices of points past their own run's limit
+    limit_changes: tuple[int, ...] = ()  # indices of points whose limit differs from the last
 
 
 def individuals_chart(
-    values: Sequence[float], run_ids: Sequence[str] = (), started_at: Sequence[str] = ()
+    values: Sequence[float],
+    run_ids: Sequence[str] = (),
+    started_at: Sequence[str] = (),
+    *,
+    lower_bound: float | None = None,
+    limits: Sequence[float | None] = (),
 ) -> ControlChart:
+    """The chart of ``values`` in time order; ``lower_bound``: where the quantity ends (the
+    LCL is not drawn below it); ``limits``: each point's own (one-sided, high) limit."""
     x = [float(v) for v in values]
     ids = tuple(run_ids) or tuple(str(i) for i in range(len(x)))
     times = tuple(started_at) or ("",) * len(x)
+    own = tuple(limits)
+    judged = {
+        "limits": own,
+        "beyond_limit": tuple(i for i, (v, lim) in enumerate(zip(x, own, strict=False))
+                              if lim is not None and v > lim),
+        "limit_changes": tuple(i for i in range(1, len(own)) if own[i] != own[i - 1]),
+    }
     if not x:
-        return ControlChart(ids, times, (), None, None, None, None, ())
+        return ControlChart(ids, times, (), None, None, None, None, (), **judged)
     centre = sum(x) / len(x)
     if len(x) < 2:
-        return ControlChart(ids, times, tuple(x), centre, None, None, None, ())
+        return ControlChart(ids, times, tuple(x), centre, None, None, None, (), **judged)
     mr = [abs(b - a) for a, b in itertools.pairwise(x)]
     sigma = sum(mr) / len(mr) / D2
     ucl, lcl = centre + 3 * sigma, centre - 3 * sigma
+    if lower_bound is not None:
+        lcl = max(lcl, lower_bound)
     beyond = tuple(i for i, v in enumerate(x) if v > ucl or v < lcl) if sigma > 0 else ()
-    return ControlChart(ids, times, tuple(x), centre, sigma, ucl, lcl, beyond)
+    return ControlChart(ids, times, tuple(x), centre, sigma, ucl, lcl, beyond, **judged)
 
 
 @dataclass(frozen=True)
@@ -268,7 +325,9 @@ class Stats:
 
 def compute(points: Sequence[RunPoint]) -> Stats:
     """The trends of the EOL runs among ``points`` (the max errors and coefficients of the
-    runs that reached verification, in time order)."""
+    runs that reached verification, in time order). Capability is against the latest
+    run's limit, of the runs judged against that limit; the charts show every run against
+    its own."""
     ordered = sorted(points, key=_order)
     eol = [p for p in ordered if p.procedure == "eol"]
     verified = [p for p in eol if p.max_errors]
@@ -278,20 +337,29 @@ def compute(points: Sequence[RunPoint]) -> Stats:
         runs = [p for p in verified if name in p.max_errors]
         if not runs:
             continue
-        values = [p.max_errors[name] for p in runs]
+        limit = latest_limits.get(limit_key)
+        same = _same_limit(runs, limit_key, limit)
         max_errors.append(Measurement(
-            name, words, unit, capability(values, None, latest_limits.get(limit_key)),
-            individuals_chart(values, [p.run_id for p in runs], [p.started_at for p in runs]),
+            name, words, unit,
+            _judged(capability([p.max_errors[name] for p in same], None, limit,
+                               units=_units(same)), len(runs) - len(same)),
+            individuals_chart([p.max_errors[name] for p in runs], [p.run_id for p in runs],
+                              [p.started_at for p in runs], lower_bound=0.0,
+                              limits=[p.limits.get(limit_key) for p in runs]),
         ))
     pose_errors = []
     for name, limit_key, words, unit in POSE_ERRORS:
-        values = [v for p in verified for v in p.pose_errors.get(name, ())]
-        if not values:
+        runs = [p for p in verified if p.pose_errors.get(name)]
+        if not runs:
             continue
         limit = latest_limits.get(limit_key)
+        same = _same_limit(runs, limit_key, limit)
+        values = [v for p in same for v in p.pose_errors[name]]
         pose_errors.append(Measurement(
             name, words, unit,
-            capability(values, None if limit is None else -limit, limit), None,
+            _judged(capability(values, None if limit is None else -limit, limit,
+                               units=_units(same)), len(runs) - len(same)),
+            None,
         ))
     return Stats(
         runs=len(ordered),
@@ -303,6 +371,30 @@ def compute(points: Sequence[RunPoint]) -> Stats:
         coefficients=_charts(eol, "coefficients"),
         stand_offsets=_charts(eol, "stand_offsets"),
     )
+
+
+def pooled_pose_errors(points: Sequence[RunPoint]) -> dict[str, list[float]]:
+    """The signed per-pose errors by name, pooled over the verified EOL runs judged against
+    the latest run's limit: the values of ``compute``'s per-pose capability."""
+    verified = [p for p in sorted(points, key=_order) if p.procedure == "eol" and p.max_errors]
+    latest = verified[-1].limits if verified else {}
+    return {
+        name: [v for p in _same_limit(verified, key, latest.get(key))
+               for v in p.pose_errors.get(name, ())]
+        for name, key, *_ in POSE_ERRORS
+    }
+
+
+def _same_limit(points: Sequence[RunPoint], key: str, limit: float | None) -> list[RunPoint]:
+    return [p for p in points if p.limits.get(key) == limit]
+
+
+def _units(points: Sequence[RunPoint]) -> int:
+    return len({p.serial or p.run_id for p in points})
+
+
+def _judged(c: Capability, other_limits: int) -> Capability:
+    return replace(c, other_limits=other_limits)
 
 
 def _charts(points: Sequence[RunPoint], attribute: str) -> tuple[tuple[str, ControlChart], ...]:

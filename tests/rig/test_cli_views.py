@@ -82,3 +82,20 @@ def test_an_answer_typed_as_a_number_a_name_or_its_start():
     assert [_choice(t, choices) for t in ("1", "seated", "se", "sk", "s", "x")] == [
         "seated", "seated", "seated", "skip", "s", "x"]
     assert _choice("PR-000555", ()) == "PR-000555"
+
+
+def test_runs_stats_prints_cpk_with_its_interval_and_too_few_units(tmp_path):
+    from rig.records.synthetic import make_runs
+
+    store = RecordStore(tmp_path / "runs")
+    make_runs(store, 8, serials=4)
+    station = tmp_path / "station.toml"
+    station.write_text(f'records_dir = "{store.root}"\n')
+    r = runner.invoke(app, ["runs", "stats", "--station", str(station)], env={"COLUMNS": "200"})
+    assert r.exit_code == 0, r.output
+    assert "Cpk (95 % CI)" in r.output and "too few units" in r.output
+    assert "Cpk from fewer than 25 units is not judged" in r.output
+    doc = json.loads(runner.invoke(app, ["runs", "stats", "--json", "--station",
+                                         str(station)]).output)
+    c = doc["max_errors"][0]["capability"]
+    assert c["cpk_low"] < c["cpk"] < c["cpk_high"] and c["enough"] is False

@@ -152,3 +152,60 @@ def test_the_store_reads_each_run_for_the_trends_once_until_its_files_change(
     (store.find(ids[4]) / "run.json").unlink()
     store.sync()
     assert [p.run_id for p in store.eol_points()] == [i for i in ids if i != ids[4]]
+
+
+def test_cpk_carries_bissells_interval_and_is_not_judged_from_too_few_units():
+    values = [1.0, 2.0, 3.0, 4.0, 5.0]
+    c = capability(values, None, 9.0)
+    half = 1.959964 * math.sqrt(1 / 45 + c.cpk**2 / 8)
+    assert (c.cpk_low, c.cpk_high) == (pytest.approx(c.cpk - half), pytest.approx(c.cpk + half))
+    assert c.units == 5 and not c.enough
+    assert capability(values * 5, None, 9.0).enough  # 25 values, one unit each
+    assert not capability(values * 5, None, 9.0, units=3).enough  # 25 poses of 3 units
+    # the interval covers the true Cpk about 95 % of the time (normal, n = 30)
+    rng = np.random.default_rng(7)
+    true_cpk = (3.0 - 1.0) / (3 * 0.5)
+    covered = 0
+    for _ in range(400):
+        d = capability(list(rng.normal(1.0, 0.5, 30)), None, 3.0)
+        covered += d.cpk_low <= true_cpk <= d.cpk_high
+    assert 0.91 <= covered / 400 <= 0.99
+
+
+def test_control_limits_stop_where_the_quantity_does():
+    values = [0.001, 0.02, 0.002, 0.03, 0.001]  # wide moving range: centre − 3σ̂ < 0
+    free = individuals_chart(values)
+    bounded = individuals_chart(values, lower_bound=0.0)
+    assert free.lcl < 0 and bounded.lcl == 0.0 and bounded.ucl == free.ucl
+
+
+def _run(i, inc, limit, serial=None):
+    record = _record(serial or f"PR-{i:06d}", started=f"2026-01-{i:02d}T00:00:00Z")
+    record["run_id"] = f"202601{i:02d}-000000-abcdef"
+    verify = record["steps"][1]
+    verify["measurements"] = [{"name": "max_inc_err_deg", "value": inc, "unit": "deg",
+                               "low": None, "high": limit, "outcome": "pass"}]
+    verify["data"]["limits"] = {"inclination_deg": limit}
+    verify["data"]["poses"] = [{"inc_err_deg": inc}, {"inc_err_deg": -inc}]
+    return run_point(record, None)
+
+
+def test_each_run_is_judged_against_its_own_limits_and_a_change_is_marked():
+    # three runs judged against ±0.005°, then the limit opened to ±0.1°
+    points = [_run(1, 0.004, 0.005), _run(2, 0.006, 0.005), _run(3, 0.003, 0.005),
+              _run(4, 0.02, 0.1), _run(5, 0.03, 0.1)]
+    s = compute(points)
+    inc = next(m for m in s.max_errors if m.name == "max_inc_err_deg")
+    assert inc.chart.limits == (0.005, 0.005, 0.005, 0.1, 0.1)
+    assert inc.chart.beyond_limit == (1,)  # 0.006 > its own 0.005; 0.02 is inside 0.1
+    assert inc.chart.limit_changes == (3,)
+    assert inc.chart.lcl >= 0.0  # a largest error is never negative
+    # capability against the latest limit, of the runs judged against it only
+    assert inc.capability.high == 0.1 and inc.capability.n == 2
+    assert inc.capability.other_limits == 3 and inc.capability.units == 2
+    pose = next(m for m in s.pose_errors if m.name == "inc_err_deg")
+    assert pose.capability.n == 4 and pose.capability.other_limits == 3
+    from rig.records.stats import pooled_pose_errors
+    assert sorted(pooled_pose_errors(points)["inc_err_deg"]) == [-0.03, -0.02, 0.02, 0.03]
+    doc = s.to_dict()["max_errors"][0]
+    assert doc["chart"]["limit_changes"] == [3] and doc["capability"]["enough"] is False
