@@ -23,6 +23,9 @@ POSE_CHECKS = (
     ("dip_err_deg", "dip_deg", "dip error", "°"),
 )
 
+_QUANTITY_WORDS = (("inc", "INC"), ("tf", "TF"), ("az", "AZ"), ("gravity", "|G|"),
+                   ("field", "|B|"), ("dip", "dip"))
+
 # measurement names → what a person calls them
 MEASUREMENT_WORDS = {
     "max_inc_err_deg": "max inclination error",
@@ -40,6 +43,25 @@ MEASUREMENT_WORDS = {
     "reduced_chi2_accelerometer": "reduced χ² acc.",
     "reduced_chi2_magnetometer": "reduced χ² mag.",
     "condition_number": "fit condition number",
+    # the verification's uncertainty (procedures/verify.py)
+    **{f"max_{q}_u": f"largest expanded uncertainty U (k = 2) of the {w} error"
+       for q, w in _QUANTITY_WORDS},
+    **{f"max_{q}_err_plus_u": f"max {w} error + U (the guarded decision's measure)"
+       for q, w in _QUANTITY_WORDS},
+    **{f"p_exceed_{q}": f"chance the {w} error exceeds its limit somewhere"
+       for q, w in _QUANTITY_WORDS},
+    # the capture and the fit
+    "calibration_poses_captured": "calibration poses captured",
+    "validation_poses_captured": "validation poses captured",
+    "kinematic_bound_s": "least stand time of the tour",
+    "dip_se_deg": "dip's standard error",
+    "total_field_from_nominal_ut": "total field from the nominal sensitivity",
+    "stand_azimuth_zero_se_deg": "stand's azimuth zero, standard error",
+    "stand_inclination_zero_se_deg": "stand's inclination zero, standard error",
+    "consistency_chi2": "captures' consistency χ²",
+    "consistency_dof": "captures' consistency degrees of freedom",
+    "max_pose_sigma": "largest pose inconsistency (σ)",
+    "poses_recaptured": "poses captured again",
     # the qualification (procedures/qualify.py)
     "seat_tilt_y_deg": "seat tilt about y",
     "seat_tilt_z_deg": "seat tilt about z",
@@ -70,7 +92,20 @@ MEASUREMENT_WORDS = {
         ("max_az_err_deg", "largest AZ"))},
 }
 
-UNIT_SYMBOLS = {"deg": "°", "g": " g", "poses": " poses", "": ""}
+UNIT_SYMBOLS = {"deg": "°", "g": " g", "poses": " poses", "uT": " µT", "": ""}
+# the |B| measurements are fractions of the field whatever unit their record gives
+FRACTION_NAMES = ("max_field_u", "max_field_err_plus_u")
+
+
+def unit_of(m: Mapping[str, Any]) -> str:
+    """The unit a measurement is shown in: a fraction of the field as such (older records
+    give those no unit), a chance as a probability."""
+    name = str(m.get("name", ""))
+    if name.endswith("_fraction") or name in FRACTION_NAMES:
+        return "fraction"
+    if name.startswith("p_exceed_"):
+        return "probability"
+    return m.get("unit") or ""
 
 
 def words(name: str) -> str:
@@ -85,6 +120,8 @@ def number(value: float | None, unit: str = "", digits: int = 3) -> str:
         return "—"
     if unit == "fraction":
         return f"{100 * value:.{digits}g} %"
+    if unit == "probability" and isinstance(value, int | float):
+        return "< 0.0001 %" if 0 <= value < 1e-6 else f"{100 * value:.{digits}g} %"
     if isinstance(value, bool) or not isinstance(value, int | float):
         return str(value)  # not a number: shown as it is
     if isinstance(value, int):
@@ -138,7 +175,7 @@ def pose_violations(data: Mapping[str, Any]) -> list[tuple[float, str]]:
 
 
 def _measurement_sentence(m: Mapping[str, Any]) -> str:
-    unit = "fraction" if m.get("name", "").endswith("_fraction") else m.get("unit") or ""
+    unit = unit_of(m)
     what = words(m.get("name", ""))
     if m.get("value") is None:
         return f"{what} was not measured"

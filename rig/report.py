@@ -240,7 +240,7 @@ def _measurements(step: Mapping[str, Any], title: str) -> str:
     """A step's measurements against their limits, as the limits table of a unit."""
     rows = []
     for m in step.get("measurements") or []:
-        unit = "fraction" if m["name"].endswith("_fraction") else m.get("unit") or ""
+        unit = reasons.unit_of(m)
         outcome = m.get("outcome")
         rows.append([
             _esc(reasons.words(m["name"])), _esc(reasons.number(m.get("value"), unit, 4)),

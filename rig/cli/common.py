@@ -90,6 +90,11 @@ def text(template: str, *values: object) -> Text:
     return out
 
 
+def plural(n: int, word: str, words: str | None = None) -> str:
+    """"1 run", "2 runs" (``words``: an irregular plural)."""
+    return f"{n} {word if n == 1 else words or word + 's'}"
+
+
 def cell(value: object) -> Text:
     """A table cell (or a title) holding ``value`` as plain text."""
     return text("{}", value)

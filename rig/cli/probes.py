@@ -18,6 +18,7 @@ from rig.cli.common import (
     console,
     exits_on_error,
     load_station,
+    plural,
     print_json,
     say,
     text,
@@ -25,7 +26,7 @@ from rig.cli.common import (
 from rig.cli.records import central_settings, read_central
 from rig.cli.runs import _COLOURS, _fmt
 from rig.devices import validate_serial
-from rig.errors import BadInput
+from rig.errors import BadInput, RigError
 from rig.records import RecordStore
 
 app = command_group("A probe's history across the line.")
@@ -53,7 +54,7 @@ def show(
     say("[bold]{}[/]  firmware {}  first seen {}  last seen {} at {}", serial,
         doc.get("firmware") or "—", doc.get("first_seen_at") or "—",
         doc.get("last_seen_at") or "—", doc.get("last_station") or "—")  # fmt: skip
-    table = Table(title=text("{} runs in {}", len(runs), where), title_justify="left",
+    table = Table(title=text("{} in {}", plural(len(runs), "run"), where), title_justify="left",
                   box=None, pad_edge=False, padding=(0, 1, 0, 0),
                   header_style="bold underline")  # fmt: skip
     for name in ("run", "station", "procedure", "verdict"):
@@ -89,14 +90,29 @@ def _central(config: Any, serial: str) -> tuple[dict[str, Any], str]:
 
 def _local(config: Any, serial: str) -> dict[str, Any]:
     with exits_on_error():
-        rows = RecordStore(config.records_dir).list(serial=serial, limit=1_000_000)
+        store = RecordStore(config.records_dir)
+        rows = store.list(serial=serial, limit=1_000_000)
         if not rows:
             raise BadInput(f"probe {serial} has no runs in {config.records_dir}")
+        firmware = _firmware(store, rows)
     runs = [
         {**dataclasses.asdict(r), "coefficients_written": r.coefficients_crc is not None}
         for r in reversed(rows)
     ]
     return {
-        "serial": serial, "firmware": None, "first_seen_at": runs[0]["started_at"],
+        "serial": serial, "firmware": firmware, "first_seen_at": runs[0]["started_at"],
         "last_seen_at": runs[-1]["started_at"], "last_station": runs[-1]["station"], "runs": runs,
     }  # fmt: skip
+
+
+def _firmware(store: RecordStore, rows: list[Any]) -> str | None:
+    """The firmware the newest run that identified the probe read from it (the index has
+    no firmware column: it is in run.json)."""
+    for r in rows:  # newest first
+        try:
+            firmware = (store.load(r.run_id).get("probe") or {}).get("firmware")
+        except RigError:
+            continue  # a damaged record: the next one may say
+        if isinstance(firmware, str) and firmware:
+            return firmware
+    return None

@@ -18,6 +18,7 @@ from rig.cli.common import (
     command_group,
     exits_on_error,
     load_station,
+    plural,
     print_json,
     say,
 )
@@ -84,15 +85,15 @@ def sync(
     else:
         colour = "red" if result.error or result.failed else "green"
         say(
-            f"[{colour}]pushed {{}} runs[/] ({{}} new, {{}} updated, {{}} unchanged) in {{}} s; "
+            f"[{colour}]pushed {{}}[/] ({{}} new, {{}} updated, {{}} unchanged) in {{}} s; "
             "{} still queued",
-            result.pushed, result.inserted, result.updated, result.unchanged,
+            plural(result.pushed, "run"), result.inserted, result.updated, result.unchanged,
             f"{result.seconds:.1f}", result.backlog,
         )  # fmt: skip
         for run_id, why in result.failed:
             say("[red]run {} refused:[/] {}", run_id, why, err=True, soft_wrap=True)
         if result.dropped:
-            say("{} queued runs had no files any more (forgotten)", result.dropped)
+            say("{} had no files any more (forgotten)", plural(result.dropped, "queued run"))
         if result.error:
             say("[bold red]error:[/] {}", result.error, err=True, soft_wrap=True)
     if result.error:
@@ -136,12 +137,13 @@ def status(
         print_json(doc)
         return
     if doc["central"] is None:
-        say("[yellow]no central store[/] ([records] central or RIG_DATABASE_URL not set)")
+        say("[yellow]no central store[/] ({} central or RIG_DATABASE_URL not set)", "[records]")
     else:
         say("central store {}", doc["central"])
     say(
-        "backlog [bold]{}[/] runs ({} refused), oldest queued {}; {} runs acknowledged",
-        found.backlog, found.failing, found.oldest_queued_at or "—", found.pushed,
+        "backlog [bold]{}[/] ({} refused), oldest queued {}; {} acknowledged",
+        plural(found.backlog, "run"), found.failing, found.oldest_queued_at or "—",
+        plural(found.pushed, "run"),
     )  # fmt: skip
     age = doc["last_success_age_s"]
     say("last sync that reached the store: {}", "never" if age is None else
@@ -156,8 +158,10 @@ def status(
         if c.get("error"):
             say("[red]check:[/] {}", c["error"], soft_wrap=True)
         else:
-            say("schema version {} (this rig writes {}); {} runs of {} there",
-                c["schema_version"], c["rig_schema_version"], c["station_runs"], config.name)
+            say("schema version {} (this rig writes {}); {} of {} there",
+                c["schema_version"], c["rig_schema_version"],
+                "no runs" if c["station_runs"] is None else plural(c["station_runs"], "run"),
+                config.name)
 
 
 def _check(config: StationConfig, settings: Any) -> dict[str, Any]:

@@ -383,7 +383,7 @@ def _print_measurements(record: dict[str, Any]) -> None:
         return
     table = Table("", "value", "limit", "", show_header=True, box=None)
     for m in steps[-1].get("measurements") or []:
-        unit = "fraction" if m["name"].endswith("_fraction") else m.get("unit") or ""
+        unit = reasons.unit_of(m)
         ok = m.get("outcome")
         colour = {"pass": "green", "fail": "red"}.get(ok, "default")
         table.add_row(

@@ -18,6 +18,7 @@ from rig.cli.common import (
     console,
     exits_on_error,
     load_station,
+    plural,
     print_json,
     say,
     text,
@@ -154,7 +155,7 @@ def show_run(
             "", "", "",
         )
         for m in step.get("measurements") or []:
-            unit = "fraction" if m["name"].endswith("_fraction") else m.get("unit") or ""
+            unit = reasons.unit_of(m)
             outcome = "" if m["outcome"] == "info" else m["outcome"]
             table.add_row(
                 cell(f"  {reasons.words(m['name'])}"),
@@ -203,8 +204,8 @@ def stats_command(
         print_json(result.to_dict())
         return
     y = result.yields
-    say("[bold]{}[/] unit{} with an EOL ({} runs; {} ended in an error or abort)", y.units,
-        "" if y.units == 1 else "s", y.runs, y.not_concluded)
+    say("[bold]{}[/] unit{} with an EOL ({}; {} ended in an error or abort)", y.units,
+        "" if y.units == 1 else "s", plural(y.runs, "EOL run"), y.not_concluded)
     say("calibrated {} · first-pass yield [bold]{}[/] ({} of {}) · final yield [bold]{}[/]",
         y.calibrated, _pct(y.first_pass_yield), y.passed_first, y.with_verdict,
         _pct(y.final_yield))

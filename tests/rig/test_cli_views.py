@@ -99,3 +99,94 @@ def test_runs_stats_prints_cpk_with_its_interval_and_too_few_units(tmp_path):
                                          str(station)]).output)
     c = doc["max_errors"][0]["capability"]
     assert c["cpk_low"] < c["cpk"] < c["cpk_high"] and c["enough"] is False
+
+
+def test_probes_show_the_firmware_its_runs_read_and_count_runs_in_words(tmp_path):
+    from rig.records.synthetic import make_runs
+
+    store = RecordStore(tmp_path / "runs")
+    make_runs(store, 1, serials=1)
+    serial = store.list()[0].serial
+    station = tmp_path / "station.toml"
+    station.write_text(f'records_dir = "{store.root}"\n')
+    r = runner.invoke(app, ["probes", "show", serial, "--station", str(station)],
+                      env={"COLUMNS": "200"})
+    assert r.exit_code == 0, r.output
+    assert "firmware 2.4.1" in r.output and "1 run in" in r.output and "1 runs" not in r.output
+    doc = json.loads(runner.invoke(app, ["probes", "show", serial, "--json", "--station",
+                                         str(station)]).output)
+    assert doc["firmware"] == "2.4.1"
+
+
+def test_records_status_prints_its_bracketed_key_literally(tmp_path):
+    station = tmp_path / "station.toml"
+    station.write_text(f'records_dir = "{tmp_path / "runs"}"\n')
+    r = runner.invoke(app, ["records", "status", "--station", str(station)],
+                      env={"COLUMNS": "200", "RIG_DATABASE_URL": ""})
+    assert r.exit_code == 0, r.output
+    assert "no central store ([records] central or RIG_DATABASE_URL not set)" in r.output
+    assert "backlog 0 runs" in r.output and "0 runs acknowledged" in r.output
+
+
+def test_every_cli_template_is_markup_or_literal_text():
+    """An audit: a bracketed word in a template that is not a style would vanish (rich reads
+    it as a tag): such text goes into a {} field."""
+    import ast
+    import pathlib
+    import re
+
+    from rich.errors import StyleSyntaxError
+    from rich.style import Style
+
+    def template(node):
+        if isinstance(node, ast.Constant) and isinstance(node.value, str):
+            return node.value
+        if isinstance(node, ast.JoinedStr):
+            return "".join(v.value if isinstance(v, ast.Constant) else "red" for v in node.values)
+        return None
+
+    root = pathlib.Path(__file__).parents[2] / "rig"
+    bad = []
+    for path in sorted(root.rglob("*.py")):
+        for node in ast.walk(ast.parse(path.read_text())):
+            name = isinstance(node, ast.Call) and node.args and (
+                getattr(node.func, "id", None) or getattr(node.func, "attr", None))
+            if name not in ("say", "text"):
+                continue
+            t = template(node.args[0])
+            for tag in re.findall(r"(?<!\\)\[([^\[\]/][^\[\]]*)\]", t or ""):
+                try:
+                    Style.parse(tag)
+                except StyleSyntaxError:
+                    bad.append(f"{path.name}:{node.lineno}: [{tag}]")
+    assert bad == []
+
+
+def test_runs_show_names_every_verification_measurement_with_its_unit(tmp_path):
+    store = RecordStore(tmp_path / "runs")
+    record = _record("20260101-000000-aaaaa3", "pass", None)
+    record["steps"][0]["measurements"] += [
+        {"name": "max_inc_err_plus_u", "value": 0.0123, "unit": "deg", "low": None,
+         "high": None, "outcome": "info"},
+        {"name": "p_exceed_inc", "value": 1.444e-109, "unit": "", "low": None, "high": None,
+         "outcome": "info"},
+        {"name": "max_field_u", "value": 0.000545, "unit": "", "low": None, "high": None,
+         "outcome": "info"},
+    ]
+    d = store.root / "PR-000123" / record["run_id"]
+    d.mkdir(parents=True)
+    (d / "run.json").write_text(json.dumps(record))
+    store.sync()
+    station = tmp_path / "station.toml"
+    station.write_text(f'records_dir = "{store.root}"\n')
+    r = runner.invoke(app, ["runs", "show", record["run_id"], "--station", str(station)],
+                      env={"COLUMNS": "200"})
+    assert r.exit_code == 0, r.output
+    assert "max INC error + U (the guarded decision's measure)" in r.output
+    assert "0.0123°" in r.output
+    assert "chance the INC error exceeds its limit somewhere" in r.output
+    assert "< 0.0001 %" in r.output and "e-109" not in r.output
+    assert "largest expanded uncertainty U (k = 2) of the |B| error" in r.output
+    assert "0.0545 %" in r.output
+    for raw in ("max inc err plus u", "p exceed inc", "max field u"):
+        assert raw not in r.output
