@@ -233,6 +233,10 @@ def stats_command(
                                    or "none")))
     if charts.row_count:
         console.print(charts)
+    for signal in result.signals:
+        say("[yellow]signal[/] {}: {}", signal.message, ", ".join(signal.run_ids))
+    if result.seat_warning:
+        say("[bold red]{}[/]", result.seat_warning)
 
 
 def _g(value: float | None, digits: int = 4) -> str:

@@ -27,6 +27,7 @@ h2 { margin: 1.4rem 0 .4rem; font-size: 1.3rem }
 .grid { display: grid; grid-template-columns: repeat(auto-fit, minmax(460px, 1fr)); gap: .8rem }
 figure { background: #fff; margin: 0; padding: .4rem .6rem; border-radius: .6rem;
          box-shadow: 0 1px 2px #0002 }
+.warn { background: #fde2e1; color: #8a1c17; padding: .6rem .9rem; border-radius: .6rem }
 figcaption { font-size: .92rem; color: #333 } svg.chart { width: 100%; height: auto }
 .bad { color: #b3261e; font-weight: 700 } .good { color: #1b7f3b; font-weight: 700 }
 p.none { color: #555 }
@@ -115,6 +116,13 @@ def render(
         )),
         "</section>",
     ]
+    if stats.seat_warning:
+        out.append(f"<p class=warn><b>{_esc(stats.seat_warning)}</b></p>")
+    if stats.signals:
+        out.append("<h2>Signals of the run rules</h2><ul>")
+        out += [f"<li>{_esc(s.message)}: {_esc(', '.join(s.run_ids))}</li>"
+                for s in stats.signals]
+        out.append("</ul>")
     if not stats.max_errors:
         out.append("<p class=none>No verified EOL runs in this window yet.</p>")
     else:

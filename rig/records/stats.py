@@ -16,11 +16,22 @@ Definitions (the README says them too):
   validation pose, pooled): Cp = 2·limit / 6σ, Cpk = (limit − |mean|) / 3σ; σ is the
   sample standard deviation; fewer than two values give none;
 - individuals (X) chart: centre = mean, σ̂ = mean moving range / 1.128 (d₂ for n = 2),
-  control limits centre ± 3σ̂; a point beyond them is out of control.
+  control limits centre ± 3σ̂; a point beyond them is out of control;
+- run rules (Western Electric) on each chart, in σ̂ of the chart: 1 a point beyond 3σ̂;
+  2 two of three in a row beyond 2σ̂ on one side; 3 four of five in a row beyond 1σ̂ on
+  one side; 4 eight in a row on one side of the centre. A rule that fires is a
+  ``Signal`` naming the chart, the rule and the runs since the shift (from the first run
+  of the rule's window back to where the values crossed the centre to that side);
+- the seat's watch (``seat_shift``, "rule 0"): iron in the seat adds one constant field
+  in the probe's frame, which every probe's fit takes for its own bias, so the three
+  magnetometer bias charts shift together; a change-point test of their joint mean (χ²
+  with 3 degrees of freedom, false-alarm probability 1e-3 over the window) dates it, and
+  ``seat_warning`` says it.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import math
 from collections.abc import Mapping, Sequence
@@ -220,10 +231,112 @@ class ControlChart:
     ucl: float | None
     lcl: float | None
     out_of_control: tuple[int, ...]  # indices of points beyond the control limits
+    signals: tuple[Signal, ...] = ()  # the run rules that fire (named when it is charted)
+
+
+@dataclass(frozen=True)
+class Signal:
+    """A run rule that fired on a control chart."""
+
+    chart: str
+    rule: int  # Western Electric rule 1–4
+    words: str  # the rule in words
+    side: str  # "high" or "low"
+    since_run: str  # the first run of the shift
+    run_ids: tuple[str, ...]  # the runs since the shift, in time order
+    sustained: bool  # a shift of several runs (rules 2–4), not one point out
+    message: str
+
+    @classmethod
+    def of(cls, chart: str, rule: int, words: str, side: str, ids: Sequence[str]) -> Signal:
+        n = len(ids)
+        message = (f"{chart or 'chart'}: {words} ({side}, rule {rule}) since run {ids[0]} "
+                   f"({n} run{'s' if n != 1 else ''})")
+        return cls(chart, rule, words, side, ids[0], tuple(ids), rule > 1, message)
+
+
+# rule → (points in the window, how many of them, beyond how many σ̂, words)
+RUN_RULES = (
+    (1, 1, 1, 3.0, "a point beyond 3σ"),
+    (2, 3, 2, 2.0, "2 of 3 in a row beyond 2σ on one side"),
+    (3, 5, 4, 1.0, "4 of 5 in a row beyond 1σ on one side"),
+    (4, 8, 8, 0.0, "8 in a row on one side of the centre"),
+)
+
+
+def run_rules(chart: ControlChart, name: str = "") -> tuple[Signal, ...]:
+    """The Western Electric rules on an individuals chart: for each rule and side, the
+    first window where it fires (the shift is then dated back to where the values last
+    crossed the centre to that side), at most one signal per rule and side."""
+    if chart.sigma is None or not chart.sigma > 0 or chart.centre is None:
+        return ()
+    z = [(v - chart.centre) / chart.sigma for v in chart.values]
+    out = []
+    for rule, window, need, beyond, words in RUN_RULES:
+        for side, sign in (("high", 1.0), ("low", -1.0)):
+            for end in range(window - 1, len(z)):
+                part = [sign * v for v in z[end - window + 1 : end + 1]]
+                hits = [i for i, v in enumerate(part) if v > beyond]
+                if len(hits) < need or (rule == 1 and part[-1] <= beyond):
+                    continue
+                first = end - window + 1 + hits[0]
+                while first > 0 and sign * z[first - 1] > 0:
+                    first -= 1
+                ids = chart.run_ids[first:]
+                out.append(Signal.of(name, rule, words, side, ids))
+                break
+    return tuple(out)
+
+
+SEAT_FALSE_ALARM = 1e-3  # of the seat's shift test over a whole window
+SEAT_MIN_RUNS = 3  # a shift is of at least this many runs (one odd probe is not a seat)
+SEAT_CHARTS = tuple(f"mag bias {axis} (counts)" for axis in "xyz")
+
+
+def seat_shift(charts: Mapping[str, ControlChart]) -> Signal | None:
+    """Have the magnetometer biases of the probes calibrated here shifted together since
+    some run? Iron in the seat adds one field in the probe's frame to every probe's bias.
+    For each candidate first run s (at least ``SEAT_MIN_RUNS`` after it, as many before),
+    T_s = Σ_axes (mean after − mean before)² / (σ̂²·(1/m + 1/(N − m))), χ²(3) when nothing
+    shifted (σ̂ each chart's, from its moving range); the largest T_s, Bonferroni-corrected
+    over the candidates, against ``SEAT_FALSE_ALARM``."""
+    from scipy.stats import chi2
+
+    found = [charts[name] for name in SEAT_CHARTS if name in charts]
+    if len(found) < 3 or len({c.run_ids for c in found}) != 1:
+        return None
+    ids = found[0].run_ids
+    n = len(ids)
+    if any(c.sigma is None or not c.sigma > 0 for c in found):
+        return None
+    z = [[v / c.sigma for v in c.values] for c in found]  # type: ignore[operator]
+    candidates = range(SEAT_MIN_RUNS, n - SEAT_MIN_RUNS + 1)
+    best, at = 0.0, None
+    for start in candidates:
+        m = n - start
+        t = sum((sum(a[start:]) / m - sum(a[:start]) / start) ** 2 for a in z)
+        t /= 1.0 / m + 1.0 / start
+        if t > best:
+            best, at = t, start
+    if at is None or chi2.sf(best, 3) * len(candidates) >= SEAT_FALSE_ALARM:
+        return None
+    words = "the magnetometer's biases shifted together"
+    return Signal.of("mag bias (x, y, z)", 0, words, "shift", ids[at:])
+
+
+def seat_warning(shift: Signal | None) -> str | None:
+    """What the operator and the next EOLs are told when the magnetometer biases have
+    shifted (None when they have not)."""
+    if shift is None:
+        return None
+    return (f"the seat may be magnetised since run {shift.since_run} (the magnetometer "
+            f"biases of the {len(shift.run_ids)} probes since then shifted together): "
+            "qualify the station")
 
 
 def individuals_chart(
-    values: Sequence[float], run_ids: Sequence[str] = (), started_at: Sequence[str] = ()
+    values: Sequence[float], run_ids: Sequence[str] = (), started_at: Sequence[str] = (),
+    name: str = "",
 ) -> ControlChart:
     x = [float(v) for v in values]
     ids = tuple(run_ids) or tuple(str(i) for i in range(len(x)))
@@ -237,7 +350,8 @@ def individuals_chart(
     sigma = sum(mr) / len(mr) / D2
     ucl, lcl = centre + 3 * sigma, centre - 3 * sigma
     beyond = tuple(i for i, v in enumerate(x) if v > ucl or v < lcl) if sigma > 0 else ()
-    return ControlChart(ids, times, tuple(x), centre, sigma, ucl, lcl, beyond)
+    chart = ControlChart(ids, times, tuple(x), centre, sigma, ucl, lcl, beyond)
+    return dataclasses.replace(chart, signals=run_rules(chart, name))
 
 
 @dataclass(frozen=True)
@@ -261,6 +375,8 @@ class Stats:
     pose_errors: tuple[Measurement, ...]
     coefficients: tuple[tuple[str, ControlChart], ...]
     stand_offsets: tuple[tuple[str, ControlChart], ...]
+    signals: tuple[Signal, ...] = ()  # of every chart, in chart order
+    seat_warning: str | None = None
 
     def to_dict(self) -> dict[str, Any]:
         return _plain(asdict(self))
@@ -281,7 +397,8 @@ def compute(points: Sequence[RunPoint]) -> Stats:
         values = [p.max_errors[name] for p in runs]
         max_errors.append(Measurement(
             name, words, unit, capability(values, None, latest_limits.get(limit_key)),
-            individuals_chart(values, [p.run_id for p in runs], [p.started_at for p in runs]),
+            individuals_chart(values, [p.run_id for p in runs], [p.started_at for p in runs],
+                              words),
         ))
     pose_errors = []
     for name, limit_key, words, unit in POSE_ERRORS:
@@ -293,6 +410,11 @@ def compute(points: Sequence[RunPoint]) -> Stats:
             name, words, unit,
             capability(values, None if limit is None else -limit, limit), None,
         ))
+    coefficients = _charts(eol, "coefficients")
+    offsets = _charts(eol, "stand_offsets")
+    charts = [m.chart for m in max_errors if m.chart] + [c for _, c in (*coefficients, *offsets)]
+    shift = seat_shift(dict(coefficients))
+    signals = tuple(s for c in charts for s in c.signals) + ((shift,) if shift else ())
     return Stats(
         runs=len(ordered),
         since=ordered[0].started_at if ordered else None,
@@ -300,8 +422,10 @@ def compute(points: Sequence[RunPoint]) -> Stats:
         yields=yields(ordered),
         max_errors=tuple(max_errors),
         pose_errors=tuple(pose_errors),
-        coefficients=_charts(eol, "coefficients"),
-        stand_offsets=_charts(eol, "stand_offsets"),
+        coefficients=coefficients,
+        stand_offsets=offsets,
+        signals=signals,
+        seat_warning=seat_warning(shift),
     )
 
 
@@ -314,7 +438,7 @@ def _charts(points: Sequence[RunPoint], attribute: str) -> tuple[tuple[str, Cont
         runs = [p for p in points if name in getattr(p, attribute)]
         out.append((name, individuals_chart([getattr(p, attribute)[name] for p in runs],
                                             [p.run_id for p in runs],
-                                            [p.started_at for p in runs])))
+                                            [p.started_at for p in runs], name)))
     return tuple(out)
 
 

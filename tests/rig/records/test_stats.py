@@ -152,3 +152,63 @@ def test_the_store_reads_each_run_for_the_trends_once_until_its_files_change(
     (store.find(ids[4]) / "run.json").unlink()
     store.sync()
     assert [p.run_id for p in store.eol_points()] == [i for i in ids if i != ids[4]]
+
+
+def test_run_rules_name_the_chart_the_rule_and_the_runs_since_the_shift():
+    ids = [f"r{i:02d}" for i in range(30)]
+    rng = np.random.default_rng(3)
+    values = list(rng.normal(0.0, 1.0, 20)) + list(rng.normal(4.0, 1.0, 10))
+    chart = individuals_chart(values, ids, name="acc bias x (counts)")
+    sustained = [s for s in chart.signals if s.sustained and s.side == "high"]
+    assert sustained, chart.signals
+    first = min(int(s.since_run[1:]) for s in sustained)
+    assert 18 <= first <= 22  # dated back to where the values crossed to the high side
+    assert all(s.chart == "acc bias x (counts)" and s.run_ids[-1] == "r29" for s in sustained)
+    assert f"rule {sustained[0].rule}" in sustained[0].message
+    # rule 4 alone: eight in a row just above the centre, none beyond 1σ
+    flat = individuals_chart([0.0, 1.0] * 10 + [0.6] * 8, [f"s{i}" for i in range(28)])
+    assert {s.rule for s in flat.signals} == {4}
+    assert flat.signals[0].since_run == "s19"  # s19 (1.0) is above the centre (0.53) too
+    assert individuals_chart([1.0] * 5).signals == ()  # no spread: no rule applies
+
+
+def _seat_points(shift_counts, before=30, after=10, spread=946.0, seed=0):
+    """EOL runs whose magnetometer biases are those of random probes (uniform, the sim's
+    spread), plus a seat field's ``shift_counts`` on every axis from run ``before`` on."""
+    rng = np.random.default_rng(seed)
+    points = []
+    for i in range(before + after):
+        bias = rng.uniform(-1.0, 1.0, 3) * spread * math.sqrt(3)
+        if i >= before:
+            bias = bias + shift_counts
+        coefficients = {f"mag bias {a} (counts)": float(b)
+                        for a, b in zip("xyz", bias, strict=True)}
+        points.append(RunPoint(f"run{i:03d}", f"PR-{i:06d}", "eol", "pass",
+                               f"2026-01-01T00:{i // 60:02d}:{i % 60:02d}Z",
+                               coefficients=coefficients))
+    return points
+
+
+def test_a_seat_field_after_qualification_warns_within_ten_probes_naming_the_run():
+    # 1.5 σ of the probes' own bias spread (946 counts: about 7 µT at 200 counts/µT)
+    for seed in range(5):
+        stats = compute(_seat_points(1.5 * 946.0, seed=seed))
+        assert stats.seat_warning is not None, seed
+        since = stats.seat_warning.split("since run ")[1].split(" ")[0]
+        assert 27 <= int(since[3:]) <= 31, stats.seat_warning
+        assert "qualify the station" in stats.seat_warning
+        seat = [s for s in stats.signals if s.rule == 0]
+        assert seat and seat[0].run_ids[-1] == "run039"
+    quiet = [compute(_seat_points(0.0, seed=s)).seat_warning for s in range(20)]
+    assert sum(w is not None for w in quiet) <= 1
+    assert "seat_warning" in compute(_seat_points(0.0)).to_dict()
+
+
+def test_the_stats_page_shows_the_seat_warning_and_the_signals():
+    from rig.daemon.stats_page import render
+
+    page = render(compute(_seat_points(2.0 * 946.0)), "station-1", {}, None, None)
+    assert "the seat may be magnetised since run run0" in page and "qualify the station" in page
+    assert "Signals of the run rules" in page
+    assert "seat may be magnetised" not in render(compute(_seat_points(0.0, seed=2)),
+                                                   "station-1", {}, None, None)
