@@ -18,11 +18,9 @@ from typing import Any
 import numpy as np
 
 from procedures.verify import coefficients_digest, run_coefficients
-from rig.devices import Rollback
+from rig.devices import Rollback, WriteBackError
 from rig.errors import BadInput
 from rig.interrupts import critical
-from rig.probe.errors import WriteBackError
-from rig.probe.od import SLOT_NAMES
 from rig.runner import Context, Limit
 
 # The sanity reading before the write: the mean of SANITY_SAMPLES samples at rest,
@@ -84,7 +82,7 @@ def write(ctx: Context) -> None:
             ctx.files.record["summary"].update(
                 coefficients_written=True, coefficients_crc=report.crc
             )
-        slot = SLOT_NAMES.get(report.slot, report.slot)
+        slot = probe.capabilities.slot_name(report.slot)
         ctx.emit("message", text=f"written to EEPROM slot {slot} (sequence {report.sequence}), "
                  f"read back byte for byte, active; CRC 0x{report.crc:08X}")
 

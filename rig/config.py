@@ -50,10 +50,25 @@ def _check_stand_map(value: Any, path: str, where: str) -> None:
     parse_map(value, where, path)
 
 
+def _driver_name(value: str, path: str, where: str) -> None:
+    if not re.fullmatch(r"[a-z][a-z0-9_-]{0,31}", value):
+        raise ConfigError(
+            where, path, f"expected a driver name (lower-case letters, digits, - and _), "
+            f"got {value!r}"
+        )
+
+
+# A section with a ``driver`` key and a ``settings`` field: the driver's own table
+# ([probe.NAME], [stand.NAME]) is validated by the driver's schema (rig.drivers).
+_DRIVER_TABLE = {"internal": True, "driver_table": True}
+
+
 @dataclass(frozen=True)
 class StandConfig:
-    """How to reach the calibration stand (Modbus)."""
+    """How to reach the calibration stand: the driver (``rig.stands``), by default the
+    built-in Modbus one, whose settings are the keys below."""
 
+    driver: str = field(default="modbus", metadata={"check": _driver_name})
     transport: Literal["tcp", "rtu", "rtu-over-tcp"] = "tcp"
     host: str = "127.0.0.1"
     port: int = field(default=502, metadata=_range(0, 65535))
@@ -72,6 +87,8 @@ class StandConfig:
     settle_timeout_s: float = field(default=3.0, metadata=_range(0, 600))
     # The register map: "RS-3" (built in) or a table describing another stand.
     map: str | dict[str, Any] = field(default="RS-3", metadata={"check": _check_stand_map})
+    # a plugin driver's [stand.NAME], validated by its schema (None: it has none)
+    settings: Any = field(default=None, metadata=_DRIVER_TABLE)
 
 
 @dataclass(frozen=True)
@@ -95,12 +112,16 @@ class SerialConfig:
 
 @dataclass(frozen=True)
 class ProbeConfig:
-    """How to reach the probe: CANopen on CAN, or the framed serial protocol."""
+    """The probe: its driver (``rig.probes``), by default the built-in INC-3AM, whose
+    settings are ``interface`` (CANopen on CAN, or the framed serial protocol), ``can`` and
+    ``serial``; a plugin driver's settings are its own table, ``[probe.NAME]``."""
 
+    driver: str = field(default="inc3am", metadata={"check": _driver_name})
     interface: Literal["can", "serial"] = "can"
     sample_rate_hz: int = field(default=100, metadata=_range(10, 200))
     can: CanConfig = field(default_factory=CanConfig)
     serial: SerialConfig = field(default_factory=SerialConfig)
+    settings: Any = field(default=None, metadata=_DRIVER_TABLE)
 
 
 def _window_samples(value: int, path: str, where: str) -> None:
@@ -488,7 +509,11 @@ def _build(cls: type, table: Any, path: str, where: str) -> Any:
     if not isinstance(table, Mapping):
         raise ConfigError(where, path, f"expected a table, got {_kind(table)}")
     hints = typing.get_type_hints(cls)
-    known = {f.name: f for f in dataclasses.fields(cls) if not f.metadata.get("internal")}
+    fields = dataclasses.fields(cls)
+    known = {f.name: f for f in fields if not f.metadata.get("internal")}
+    driver_table = next((f.name for f in fields if f.metadata.get("driver_table")), None)
+    if driver_table is not None:
+        table, settings = _driver_settings(cls, table, path, where)
     for key in table:
         if key not in known:
             raise ConfigError(
@@ -502,7 +527,41 @@ def _build(cls: type, table: Any, path: str, where: str) -> Any:
     for name, value in kwargs.items():
         if check := known[name].metadata.get("check"):  # a value with its own structure
             check(value, _join(path, name), where)
+    if driver_table is not None:
+        kwargs[driver_table] = settings
     return cls(**kwargs)
+
+
+def _driver_settings(
+    cls: type, table: Mapping[str, Any], path: str, where: str
+) -> tuple[Mapping[str, Any], Any]:
+    """Split the driver's own table off ``table`` and validate it by the driver's schema
+    (the driver is loaded through its entry point only when the section names one)."""
+    from rig import drivers
+
+    if "driver" not in table:
+        return table, None
+    name = table["driver"]
+    key = _join(path, "driver")
+    if not isinstance(name, str):
+        raise ConfigError(where, key, f"expected a string, got {_kind(name)}")
+    _driver_name(name, key, where)
+    group = drivers.PROBE_GROUP if cls is ProbeConfig else drivers.STAND_GROUP
+    try:
+        plugin = drivers.find(group, name, f"{where}: {key}")
+    except drivers.DriverMissing as exc:
+        raise ConfigError(where, key, str(exc).removeprefix(f"{where}: {key}: ")) from None
+    own = {f.name for f in dataclasses.fields(cls)}
+    if name in own:
+        raise ConfigError(where, key, f"a driver cannot be called {name!r}: that is a key")
+    rest = {k: v for k, v in table.items() if k != name}
+    if plugin.settings is None:
+        if name in table:
+            raise ConfigError(
+                where, _join(path, name), f"driver {name!r} has no settings table of its own"
+            )
+        return rest, None
+    return rest, _build(plugin.settings, table.get(name, {}), _join(path, name), where)
 
 
 def _value(hint: Any, value: Any, path: str, where: str, meta: Mapping[str, Any]) -> Any:
@@ -591,6 +650,9 @@ def _emit(section: Any, path: str, lines: list[str]) -> None:
     if path:
         lines += ["", f"[{path}]"]
     for f in dataclasses.fields(section):
+        if f.metadata.get("driver_table") and getattr(section, f.name) is not None:
+            tables.append((section.driver, getattr(section, f.name)))  # [probe.NAME]
+            continue
         if f.metadata.get("internal"):
             continue
         value = getattr(section, f.name)

@@ -1,13 +1,38 @@
-"""What the procedures need from the hardware, as small typed protocols.
+"""What the procedures need from the hardware, as small typed protocols: the contract a
+driver implements (the driver author's reference).
 
 A real device driver and a simulated one are interchangeable behind these (as ophyd's
 Movable/Readable): the procedures and the runner only ever see ``Stand`` and ``Probe``.
-The records they return are plain frozen dataclasses.
+The records they return are plain frozen dataclasses. A driver is a plugin (``rig.drivers``:
+entry points ``rig.probes`` / ``rig.stands``); ``rig devices conform`` checks a driver
+against the clauses below, each by its number (P1 …, S1 …).
+
+General rules, for every method of both protocols:
+
+- **Errors.** A device that does not answer, answers nonsense or fails what was asked
+  raises a ``DeviceError`` (exit 3; ``ProbeError`` / ``ProbeTimeout`` / ``WriteBackError``
+  for probes, ``rig.stand.errors.StandError`` for stands) whose message says what failed
+  and where (the endpoint). Untrusted input — a pose outside travel, an identity that is not
+  valid, coefficients for another probe — raises ``BadInput`` (exit 2) before anything is
+  sent. ``Aborted`` (exit 4) only on cancel. Nothing else escapes (no ``OSError``,
+  ``KeyError``, library exceptions): the station maps these three kinds to exit codes and
+  records.
+- **Time.** Every wait is bounded. Waits on the device (polling, sample windows, settle
+  timeouts) are measured on the station's ``Clock`` given to the driver (virtual on the
+  simulated bench: use ``clock.sleep``/``clock.wait_for``, never ``time.sleep``); request
+  timeouts on the wire may be wall time.
+- **Threads.** The station calls a device from one thread at a time (the daemon holds a
+  lock), except ``Stand.stop``/``emergency_stop`` which may come from any thread at any
+  time. A driver's own receiving threads are its business, and ``close`` ends them.
+- **close.** Always safe: idempotent, after any error, while streaming or moving, with the
+  device gone. Afterwards the driver holds nothing: its port, socket or bus is closed and
+  its threads have ended (the kit checks the process's file descriptors and threads).
 """
 
 from __future__ import annotations
 
 import threading
+from collections.abc import Mapping
 from contextlib import AbstractContextManager
 from dataclasses import dataclass
 from typing import Protocol
@@ -18,7 +43,7 @@ from numpy.typing import NDArray
 from calib.frames import Pose
 from calib.model import SERIAL_PATTERN, ProbeCoefficients
 from calib.tour import StandKinematics
-from rig.errors import BadInput
+from rig.errors import BadInput, DeviceError
 
 # ---------------------------------------------------------------- the stand (Movable)
 
@@ -58,21 +83,32 @@ class MoveReport:
 
 
 class Stand(Protocol):
-    last_move: MoveReport | None  # the last move_to that reached its pose
+    """The calibration stand. Angles are degrees, in the stand's axes as ``calib.frames``
+    defines them (azimuth and toolface wrap at 360°, inclination 0° vertical, +90°
+    horizontal). The station moves it pose by pose and captures at rest."""
+
+    last_move: MoveReport | None  # the last move_to that reached its pose (None: none yet)
 
     def check_travel(self, pose: Pose) -> None:
-        """Raise ``PoseOutsideTravel`` (a BadInput) if the stand cannot reach ``pose``."""
+        """Raise ``PoseOutsideTravel`` (a BadInput) if the stand cannot reach ``pose``;
+        nothing moves. (S3) The station checks a whole pose set before the first move."""
 
     def home(self, cancel: threading.Event | None = None) -> None:
-        """Home all axes and wait until they are homed."""
+        """Home all axes and wait until they are homed (bounded: a homing that does not end
+        raises). ``cancel`` as for ``move_to``."""
 
     def move_to(self, pose: Pose, cancel: threading.Event | None = None) -> Pose:
-        """Start all axes together, wait until in position; return the read-back pose.
+        """Start all axes together, wait until every axis is in position and at rest;
+        return the read-back pose (degrees, within the in-position window of ``pose``: S1).
 
-        If ``cancel`` is set while moving, the stand is stopped and ``Aborted`` raised.
+        (S2) If ``cancel`` is set while moving, the stand is stopped and ``Aborted`` raised
+        within one poll interval plus the stop's deceleration (clock time). An alarm,
+        e-stop or a move that overruns its time raises a ``StandError`` after stopping.
+        The station captures right after it returns: the probe must be where it says.
         """
 
-    def read_pose(self) -> Pose: ...
+    def read_pose(self) -> Pose:
+        """Where the encoders are now, degrees (S1)."""
 
     def status(self) -> StandStatus: ...
 
@@ -80,16 +116,59 @@ class Stand(Protocol):
         """The axes' speed, acceleration and in-position settings and travel, for tours."""
 
     def stop(self) -> None:
-        """Decelerate all axes to a stop (safe to call at any time, also when idle)."""
+        """Decelerate all axes to a stop (safe to call at any time, also when idle, from
+        any thread). The station calls it on every teardown before ``close``."""
 
     def emergency_stop(self) -> None: ...
 
     def reset_alarms(self) -> None: ...
 
-    def close(self) -> None: ...
+    def close(self) -> None:
+        """Release the connection (S5; see the module's rules for ``close``)."""
 
 
 # ---------------------------------------------------------------- the probe (Readable)
+
+class ProbeError(DeviceError):
+    """The probe did not do what was asked, or answered something that makes no sense."""
+
+
+class ProbeTimeout(ProbeError):
+    """No answer (or no samples) from the probe in time, retries included."""
+
+
+class WriteBackError(ProbeError):
+    """Writing a calibration failed at ``step``; ``rollback`` says what was put back (None:
+    the failure came before anything could change)."""
+
+    def __init__(self, step: str, problem: str, rollback: Rollback | None = None) -> None:
+        self.step, self.problem, self.rollback = step, problem, rollback
+        note = ""
+        if rollback is not None:
+            note = f"; {rollback.action}"
+            if not rollback.ok:
+                note += " — the previous calibration could NOT be confirmed, check the probe"
+        super().__init__(f"calibration write-back failed at step '{step}': {problem}{note}")
+
+
+# The coefficient layouts a probe can hold (``ProbeCapabilities.layouts``): "constant" is
+# ``calibrated = matrix · (raw − bias)``; "temperature-polynomial" adds the bias's and the
+# scale's dependence on temperature (rig.probe.block layout 2).
+LAYOUT_CONSTANT = "constant"
+LAYOUT_TEMPERATURE_POLYNOMIAL = "temperature-polynomial"
+LAYOUTS = (LAYOUT_CONSTANT, LAYOUT_TEMPERATURE_POLYNOMIAL)
+
+
+@dataclass(frozen=True)
+class ProbeCapabilities:
+    """What a probe family is and can hold, from its driver (no I/O)."""
+
+    model: str  # "INC-3AM"
+    layouts: tuple[str, ...]  # the coefficient layouts write_calibration can store (LAYOUTS)
+    slots: Mapping[int, str]  # the names of ActiveCalibration.slot's values: {0: "none", …}
+
+    def slot_name(self, slot: int) -> str:
+        return self.slots.get(slot, str(slot))
 
 
 
@@ -184,25 +263,59 @@ class Rollback:
 
 class SampleStream(Protocol):
     def read(self, n: int, timeout_s: float | None = None) -> SampleBlock:
-        """The samples of the next ``n`` sample periods (raises ProbeError on timeout)."""
+        """The samples of the next ``n`` sample periods after the previous read (P2):
+        ``counter`` consecutive but for the periods lost (``dropped``), never a sample
+        taken before the stream started or before the previous window ended. Returns
+        after about ``n / sample_rate_hz`` of clock time; raises ``ProbeTimeout`` when the
+        samples do not come within ``timeout_s`` (default: their own time and a margin) —
+        this bound is how a capture is cancelled (P3: the runner checks its cancel between
+        windows, so a read must never wait unbounded). ``BadInput`` for ``n < 1``."""
 
 
 class Probe(Protocol):
-    sample_rate_hz: int  # of its stream
+    """The probe under calibration (or the master probe).
+
+    Units and frames (P1): ``SampleBlock.acc`` and ``mag`` are raw counts in the PROBE's
+    sensor frame (x, y along the housing, z along its axis, pointing down-hole), with
+    ``identity.acc_counts_per_g`` and ``mag_counts_per_ut`` the nominal sensitivities, so
+    that a level probe (stand at inclination 0) reads about +1 g on z, and the field's
+    magnitude is the site's total field. The fit, the verification and the write-back all
+    rest on this: counts that are not counts (mg, g), or a flipped axis, calibrate wrong.
+    """
+
+    sample_rate_hz: int  # of its stream, Hz
+    capabilities: ProbeCapabilities
 
     def identify(self, label_serial: str | None = None) -> ProbeIdentity:
-        """The probe's identity; ``label_serial`` (validated) stands in for a serial number
-        the probe cannot give (``SerialUnreadable`` without it)."""
+        """The probe's identity, its serial validated (``validate_serial``): the serial
+        names the records, so an invalid one is ``SerialUnreadable`` (a BadInput);
+        ``label_serial`` (validated) then stands in for it. A device of another family is
+        ``BadInput``. No probe: ``ProbeTimeout`` (P4)."""
 
     def stream(self) -> AbstractContextManager[SampleStream]:
-        """Start streaming; the context's exit stops it."""
+        """Start streaming; the context's exit stops it (also on an exception). One stream
+        at a time: a second is ``ProbeError``."""
 
     def capture(self, n_samples: int) -> SampleBlock:
-        """Start streaming, take ``n_samples`` whole samples, stop."""
+        """Start streaming, take the samples of ``n_samples`` periods, stop."""
 
-    def read_active_calibration(self) -> ActiveCalibration: ...
+    def read_active_calibration(self) -> ActiveCalibration:
+        """What the probe applies now, decoded (``slot`` 0 and ``coefficients`` None: no
+        calibration). A stored calibration that does not decode is ``ProbeError``."""
 
     def write_calibration(self, coefficients: ProbeCoefficients) -> WriteReport:
-        """Write to the inactive slot, read back, activate, confirm; see the probe datasheet."""
+        """Store ``coefficients`` and make them the active calibration, read back byte for
+        byte and confirmed (P5). Refused with ``BadInput`` before anything is written when
+        they are for another serial or cannot be stored (e.g. a layout not in
+        ``capabilities.layouts``). A failure after the first byte is written is rolled
+        back — the previous calibration active now and after a power-up — and raised as
+        ``WriteBackError`` with its ``Rollback``. The station writes only coefficients
+        that passed verification in the same run, inside a section Ctrl-C cannot cut."""
 
-    def close(self) -> None: ...
+    def present(self, timeout_s: float) -> bool:
+        """Whether a probe answers on the line within ``timeout_s`` (wall time); never
+        raises for an absent probe. The daemon's fixture watch: a driver opened with
+        ``require_present=False`` is asked this until a probe is put in."""
+
+    def close(self) -> None:
+        """Stop any stream and release the line (P6; the module's rules for ``close``)."""

@@ -2,9 +2,11 @@
 whatever happens (stand stopped first), and an exclusive lock so that one station is
 driven by one process at a time.
 
-With ``sim=True`` a simulated bench (``rig.sim.bench.SimBench``) is started in-process and
-the real drivers connect to it over the real stacks (Modbus TCP on 127.0.0.1, CANopen on
-python-can's virtual bus or the serial protocol on a pty).
+The drivers are the ones the config names (``[probe] driver``, ``[stand] driver``),
+found through their entry points (``rig.drivers``). With ``sim=True`` a simulated bench
+(``rig.sim.bench.SimBench``) is started in-process and the real drivers connect to it over
+the real stacks (Modbus TCP on 127.0.0.1, CANopen on python-can's virtual bus or a serial
+protocol on a pty).
 """
 
 from __future__ import annotations
@@ -21,13 +23,13 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from rig import drivers
 from rig.clock import Clock, WallClock
 from rig.config import StationConfig
+from rig.devices import Probe, Stand
 from rig.errors import BadInput
-from rig.probe import ProbeDriver, open_probe
 from rig.records import utc_now
 from rig.sim.bench import SimBench
-from rig.stand import ModbusStand, open_stand
 
 
 class StationBusy(BadInput):
@@ -38,8 +40,8 @@ class StationBusy(BadInput):
 class Station:
     config: StationConfig  # pointed at the simulated bench when there is one
     clock: Clock
-    stand: ModbusStand | None
-    probe: ProbeDriver | None
+    stand: Stand | None
+    probe: Probe | None
     bench: SimBench | None
 
 
@@ -126,12 +128,31 @@ def open_station(
             stack.callback(the_stand.close)
             stack.callback(_stop_quietly, the_stand)
         if probe:
-            the_probe = open_probe(config.probe, clock, require_present=require_probe)
+            the_probe = open_probe(config, clock, require_present=require_probe)
             stack.callback(the_probe.close)
         yield Station(config, clock, the_stand, the_probe, bench)
 
 
-def _stop_quietly(stand: ModbusStand) -> None:
+def open_stand(config: StationConfig, clock: Clock) -> Stand:
+    """The stand through its driver's entry point (``[stand] driver``)."""
+    return drivers.stand(config.stand.driver).open(config, clock)
+
+
+def open_probe(config: StationConfig, clock: Clock, *, require_present: bool = True) -> Probe:
+    """The probe through its driver's entry point (``[probe] driver``)."""
+    plugin = drivers.probe(config.probe.driver)
+    return plugin.open(config.probe, clock, require_present=require_present)
+
+
+def probe_endpoint(config: StationConfig) -> str:
+    return drivers.probe(config.probe.driver).endpoint(config.probe)
+
+
+def stand_endpoint(config: StationConfig) -> str:
+    return drivers.stand(config.stand.driver).endpoint(config.stand)
+
+
+def _stop_quietly(stand: Stand) -> None:
     # teardown must reach close() even when the stand no longer answers
     with contextlib.suppress(Exception):
         stand.stop()

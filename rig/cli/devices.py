@@ -15,6 +15,7 @@ from rich.progress import Progress
 from rich.table import Table
 
 from calib.frames import Pose, wrap_deg
+from rig import drivers
 from rig.cli.common import (
     JSON_OPTION,
     STATION_OPTION,
@@ -31,12 +32,11 @@ from rig.cli.common import (
 from rig.clock import Clock, WallClock
 from rig.config import StationConfig
 from rig.errors import BadInput, DeviceError
-from rig.probe import endpoint as probe_endpoint
-from rig.probe import open_probe
-from rig.probe.od import SLOT_NAMES
 from rig.sim.bench import SimBench
-from rig.stand.driver import ModbusStand, endpoint, open_stand
+from rig.stand.driver import ModbusStand
+from rig.stand.driver import open_stand as open_modbus_stand
 from rig.stand.map import StandMap
+from rig.station import open_probe, open_stand, probe_endpoint, stand_endpoint
 
 app = command_group("Check and exercise the station's devices.")
 
@@ -76,15 +76,17 @@ def check(
 
 def check_stand(config: StationConfig, clock: Clock) -> dict[str, Any]:
     """The stand's identity and state, or why it could not be read."""
-    section: dict[str, Any] = {"endpoint": endpoint(config.stand)}
+    section: dict[str, Any] = {"endpoint": stand_endpoint(config)}
     try:
-        with open_stand(config, clock) as stand:
+        with contextlib.closing(open_stand(config, clock)) as stand:
             status = stand.status()
-            beat = stand.heartbeat()
-            clock.sleep(3 * stand.map.heartbeat_period_s)
-            ticking = stand.heartbeat() != beat
+            ticking = True  # a stand without a heartbeat register answers or fails
+            if isinstance(stand, ModbusStand):
+                beat = stand.heartbeat()
+                clock.sleep(3 * stand.map.heartbeat_period_s)
+                ticking = stand.heartbeat() != beat
             section.update(
-                map=stand.map.name,
+                map=stand.map.name if isinstance(stand, ModbusStand) else config.stand.driver,
                 firmware=status.firmware,
                 heartbeat="ticking" if ticking else "stopped",
                 ready=status.ready,
@@ -133,9 +135,9 @@ def print_stand(s: dict[str, Any]) -> None:
 def check_probe(config: StationConfig, clock: Clock) -> dict[str, Any]:
     """The probe's identity, firmware and active calibration, or why they could not be read
     (an invalid identity, such as a serial number that is not PR-nnnnnn, included)."""
-    section: dict[str, Any] = {"endpoint": probe_endpoint(config.probe)}
+    section: dict[str, Any] = {"endpoint": probe_endpoint(config)}
     try:
-        with open_probe(config.probe, clock) as probe:
+        with contextlib.closing(open_probe(config, clock)) as probe:
             identity = probe.identify()
             active = probe.read_active_calibration()
             section.update(
@@ -144,7 +146,7 @@ def check_probe(config: StationConfig, clock: Clock) -> dict[str, Any]:
                 firmware=identity.firmware,
                 sample_rate_hz=probe.sample_rate_hz,
                 calibration={
-                    "slot": SLOT_NAMES[active.slot],
+                    "slot": probe.capabilities.slot_name(active.slot),
                     "sequence": active.sequence,
                     "crc": f"0x{active.crc:08X}",
                 },
@@ -199,7 +201,7 @@ def exercise(
         if sim:
             bench = stack.enter_context(SimBench(config, time_scale=time_scale))
             config, clock, truth = bench.config, bench.clock, bench.stand.true_pose
-        stand = stack.enter_context(open_stand(config, clock))
+        stand = stack.enter_context(open_modbus_stand(config, clock))
         stack.callback(stand.stop)  # whatever happens (Ctrl-C too), the stand ends at rest
         result = run_exercise(stand, exercise_poses(moves, stand.map), truth)
     if as_json:
@@ -286,3 +288,41 @@ def _error_mdeg(a: Pose, b: Pose) -> float:
 
 def _stats(values: list[float]) -> dict[str, float]:
     return {"mean": round(float(np.mean(values)), 3), "max": round(float(np.max(values)), 3)}
+
+
+@app.command("drivers")
+def list_drivers(as_json: bool = JSON_OPTION) -> None:
+    """The probe and stand drivers installed (entry points rig.probes and rig.stands), the
+    package and version each comes from, and whether it loads. Exit 2 if one fails."""
+    rows = []
+    for group in (drivers.PROBE_GROUP, drivers.STAND_GROUP):
+        for name, entry in sorted(drivers.installed(group).items()):
+            row: dict[str, Any] = {
+                "kind": drivers.KIND[group], "name": name, "package": entry.package,
+                "version": entry.version, "entry_point": entry.value, "ok": True,
+            }
+            try:
+                plugin = drivers.find(group, name, "rig devices drivers")
+                # the Modbus stand's simulator is the bench's own RS-3
+                simulated = hasattr(plugin, "simulate") or (
+                    group == drivers.STAND_GROUP and name == drivers.DEFAULT_STAND
+                )
+                row.update(title=plugin.title, simulator=simulated)
+            except BadInput as exc:
+                row.update(ok=False, error=str(exc))
+            if entry.note:
+                row["note"] = entry.note
+            rows.append(row)
+    ok = all(r["ok"] for r in rows)
+    if as_json:
+        print_json({"ok": ok, "drivers": rows})
+    else:
+        table = Table("kind", "name", "package", "version", "simulator", "what")
+        for r in rows:
+            what = (text("[red]{}[/]", r["error"]) if not r["ok"]
+                    else cell(r["title"] + (f" ({r['note']})" if "note" in r else "")))
+            table.add_row(*map(cell, (r["kind"], r["name"], r["package"], r["version"],
+                                      _yes(r.get("simulator", False)))), what)
+        console.print(table)
+    if not ok:
+        raise typer.Exit(BadInput.exit_code)

@@ -19,12 +19,9 @@ from typing import Any
 
 from rig.clock import Clock, WallClock
 from rig.config import StationConfig
-from rig.probe import ProbeDriver
-from rig.probe.driver import endpoint as probe_endpoint
+from rig.devices import Probe, Stand
 from rig.sim.bench import SimBench
-from rig.stand import ModbusStand
-from rig.stand.driver import endpoint as stand_endpoint
-from rig.station import Station, open_station
+from rig.station import Station, open_station, probe_endpoint, stand_endpoint
 
 REOPEN_INTERVAL_S = 5.0  # wall seconds between attempts to open a device that is down
 HEALTH_INTERVAL_S = 5.0  # wall seconds between checks of an idle stand
@@ -66,17 +63,17 @@ class Devices:
         self.clock: Clock = bench.clock if bench else WallClock()
         self.lock = threading.Lock()
         self._plugs = {
-            "stand": _Plug("stand", stand_endpoint(self.config.stand)),
-            "probe": _Plug("probe", probe_endpoint(self.config.probe)),
+            "stand": _Plug("stand", stand_endpoint(self.config)),
+            "probe": _Plug("probe", probe_endpoint(self.config)),
         }
         self._last_health = 0.0
 
     @property
-    def stand(self) -> ModbusStand | None:
+    def stand(self) -> Stand | None:
         return self._plugs["stand"].device
 
     @property
-    def probe(self) -> ProbeDriver | None:
+    def probe(self) -> Probe | None:
         return self._plugs["probe"].device
 
     def station(self) -> Station:
@@ -126,7 +123,7 @@ class Devices:
         plug.stack, plug.error = stack, None
         if plug.name == "stand":
             plug.device = station.stand
-            plug.detail = {"firmware": station.stand.firmware}
+            plug.detail = {"firmware": getattr(station.stand, "firmware", "")}
         else:
             plug.device = station.probe
         return True

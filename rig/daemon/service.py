@@ -28,15 +28,13 @@ from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
 import procedures
-from rig import __version__, reasons
+from rig import __version__, drivers, reasons
 from rig.config import StationConfig
 from rig.daemon.devices import Devices
 from rig.daemon.events import EventHub
 from rig.daemon.metrics import StationMetrics
-from rig.devices import ProbeIdentity
+from rig.devices import Probe, ProbeIdentity, ProbeTimeout
 from rig.errors import DeviceError, RigError
-from rig.probe.driver import ProbeDriver, detect_timeout_s
-from rig.probe.errors import ProbeTimeout
 from rig.prompts import Prompts
 from rig.records import Interrupted, RecordStore, check_probe, reconcile, stats, utc_now
 from rig.records.qualification import station_state
@@ -549,7 +547,7 @@ class StationService:
     # ------------------------------------------------------------ the fixture
 
     def _probe_timeout_s(self) -> float:
-        return detect_timeout_s(self.config.probe)
+        return drivers.probe(self.config.probe.driver).detect_timeout_s(self.config.probe)
 
     def _watch(self) -> None:
         while not self._stopping:
@@ -584,7 +582,7 @@ class StationService:
             except (DaemonError, RigError) as exc:
                 log.warning("auto start for %s refused: %s", serial, exc)
 
-    def _check_interrupted(self, probe: ProbeDriver, serial: str) -> None:
+    def _check_interrupted(self, probe: Probe, serial: str) -> None:
         """The first time the probe of an interrupted run is in the fixture, record what
         its active calibration is now (never in the way of the watcher's work)."""
         mine = [r for r in self._interrupted if r.serial == serial]
@@ -597,14 +595,14 @@ class StationService:
         except Exception as exc:
             log.warning("records: could not read the active calibration of %s: %s", serial, exc)
 
-    def _look(self, probe: ProbeDriver) -> Seen:
+    def _look(self, probe: Probe) -> Seen:
         try:
             if not probe.present(self._probe_timeout_s()):
                 return Seen(False)
             return Seen(True, identity=probe.identify())
         except ProbeTimeout:
             return Seen(False)  # its last heartbeat is recent, but it no longer answers
-        except Exception as exc:  # it answers, but not as an INC-3AM with a valid serial
+        except Exception as exc:  # it answers, but not as its driver's probe with a valid serial
             return Seen(True, error=str(exc) or type(exc).__name__)
 
     def _observe(self, seen: Seen | None, changed: bool) -> str | None:

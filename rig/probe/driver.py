@@ -22,7 +22,9 @@ from calib.model import ProbeCoefficients
 from rig.clock import Clock
 from rig.config import ProbeConfig
 from rig.devices import (
+    LAYOUT_CONSTANT,
     ActiveCalibration,
+    ProbeCapabilities,
     ProbeIdentity,
     Rollback,
     SampleBlock,
@@ -60,8 +62,12 @@ CHECK_GRAVITY_NORM_G = (0.9, 1.1)
 SAME_SAMPLE_ATTEMPTS = 5
 BUSY_BACKOFF_S = 0.05  # wall time, doubled on each retry
 
+CAPABILITIES = ProbeCapabilities("INC-3AM", (LAYOUT_CONSTANT,), odm.SLOT_NAMES)
+
 
 class ProbeDriver:
+    capabilities = CAPABILITIES
+
     def __init__(
         self,
         transport: Transport,

@@ -8,21 +8,16 @@ from __future__ import annotations
 
 from canopen.sdo.exceptions import SdoAbortedError
 
-from rig.devices import Rollback
-from rig.errors import DeviceError
+from rig.devices import ProbeError, ProbeTimeout, WriteBackError
+
+__all__ = [
+    "ProbeError", "ProbeRebooted", "ProbeTimeout", "SdoAbort", "WriteBackError", "abort_meaning"
+]
 
 
 def abort_meaning(code: int) -> str:
     """The CiA 301 meaning of an SDO abort code (both transports use these codes)."""
     return SdoAbortedError.CODES.get(code, "unknown abort code")
-
-
-class ProbeError(DeviceError):
-    """The probe did not do what was asked, or answered something that makes no sense."""
-
-
-class ProbeTimeout(ProbeError):
-    """No answer (or no samples) from the probe in time, retries included."""
 
 
 class ProbeRebooted(ProbeError):
@@ -40,17 +35,3 @@ class SdoAbort(ProbeError):
             f"{what}probe refused 0x{index:04X}:{subindex:02X} with abort code "
             f"0x{code:08X} ({self.meaning})"
         )
-
-
-class WriteBackError(ProbeError):
-    """Writing a calibration failed at ``step``; ``rollback`` says what was put back (None:
-    the failure came before anything could change)."""
-
-    def __init__(self, step: str, problem: str, rollback: Rollback | None = None) -> None:
-        self.step, self.problem, self.rollback = step, problem, rollback
-        note = ""
-        if rollback is not None:
-            note = f"; {rollback.action}"
-            if not rollback.ok:
-                note += " — the previous calibration could NOT be confirmed, check the probe"
-        super().__init__(f"calibration write-back failed at step '{step}': {problem}{note}")

@@ -23,10 +23,11 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Protocol
 
+from rig import drivers
 from rig.clock import Clock, VirtualClock
 from rig.config import ProbeFaults, StandFaults, StationConfig
+from rig.errors import BadInput
 from rig.prompts import Prompt
-from rig.sim.probe import make_sim_probe
 from rig.sim.stand import SimStand
 from rig.sim.stand_server import StandServer
 from rig.sim.world import EarthField, World
@@ -81,6 +82,11 @@ class SimBench:
             k: v for k in ("dip_deg", "total_field_ut") if (v := getattr(site, k)) is not None
         }
         self.world = World(devices_clock, earth=EarthField(**earth))
+        if config.stand.driver != drivers.DEFAULT_STAND:
+            raise BadInput(
+                f"stand driver {config.stand.driver!r}: the simulated bench simulates the "
+                f"{drivers.DEFAULT_STAND!r} stand only; run this stand without --sim"
+            )
         settings = config.sim.stand
         if stand_faults is not None:
             settings = dataclasses.replace(settings, faults=stand_faults)
@@ -101,13 +107,15 @@ class SimBench:
         self._probe_config = config.probe
         if probe_interface is not None:
             self._probe_config = dataclasses.replace(config.probe, interface=probe_interface)
-        self.probe = make_sim_probe(
-            self.world,
-            self._probe_config,
-            probe_settings,
-            config.records_dir,
-            can_interface,
-            can_channel,
+        # the probe's simulator is its driver's (rig.drivers: the plugin's simulate())
+        plugin = drivers.probe(self._probe_config.driver)
+        simulate = drivers.simulator(plugin, "probe")
+        sim_config = dataclasses.replace(
+            config, probe=self._probe_config,
+            sim=dataclasses.replace(config.sim, probe=probe_settings),
+        )
+        self.probe = simulate(
+            self.world, sim_config, can_interface=can_interface, can_channel=can_channel
         )
         self.components: list[Component] = [self.stand_server, self.probe]
         self._started: list[Component] = []
