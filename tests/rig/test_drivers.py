@@ -93,7 +93,7 @@ def test_a_missing_driver_names_the_package_to_install(tmp_path: Path):
     assert "installed: inc3am" in message and "pip install rig-probe-nmea9" in message
     result = runner.invoke(app, ["config", "show", "--station", str(f)])
     assert result.exit_code == 2 and "rig-probe-nmea9" in result.output
-    with pytest.raises(ConfigError, match="no stand driver 'xy' .*rig-stand-xy"):
+    with pytest.raises(ConfigError, match=r"no stand driver 'xy' .*rig-stand-xy"):
         config.loads('[stand]\ndriver = "xy"\n')
     with pytest.raises(ConfigError, match="expected a driver name"):
         config.loads('[probe]\ndriver = "../evil"\n')
