@@ -23,6 +23,7 @@ from numpy.typing import ArrayLike, NDArray
 from calib import frames, qc
 from calib.errors import CalibrationError
 from calib.fit import METHODS, Nominal, Tolerances, fit
+from calib.model import ProbeCoefficients
 from calib.refine import PoseNoise, RawModel, fisher_information
 from calib.synthetic import ACC_COUNTS_PER_G, MAG_COUNTS_PER_UT, ProbeTruth, draw_probe_truth
 
@@ -50,13 +51,9 @@ class BenchSettings:
 def validation_grid() -> NDArray[np.float64]:
     """3312 poses: azimuth and toolface every 30° (offset 15° and 10°), inclination every 8°
     from −88° to 88°, so none coincides with a calibration pose on a round-number grid."""
-    a, i, t = np.meshgrid(
-        np.arange(15.0, 360.0, 30.0),
-        np.linspace(-88.0, 88.0, 23),
-        np.arange(10.0, 360.0, 30.0),
-        indexing="ij",
+    return frames.orientation_grid(
+        30.0, 8.0, 30.0, max_inclination_deg=88.0, az_offset_deg=15.0, tf_offset_deg=10.0
     )
-    return np.column_stack([a.ravel(), i.ravel(), t.ravel()])
 
 
 def random_poses(rng: np.random.Generator, n: int) -> NDArray[np.float64]:
@@ -89,6 +86,28 @@ def simulate(
         acc = acc + rng.normal(0.0, acc_sigma_counts, acc.shape)
         mag = mag + rng.normal(0.0, mag_sigma_counts, mag.shape)
     return acc, mag
+
+
+def truth_errors(
+    coefficients: ProbeCoefficients,
+    truth: ProbeTruth,
+    poses_deg: ArrayLike,
+    dip_deg: float,
+    total_field_ut: float,
+    limits: qc.Limits = qc.Limits(),
+) -> qc.PoseErrors:
+    """The errors of coefficients against a probe's truth at poses (noise-free readings,
+    azimuth against magnetic north): what the probe reads once it leaves the stand."""
+    p = np.asarray(poses_deg, float)
+    acc, mag = simulate(truth, p, dip_deg, total_field_ut)
+    return qc.pose_errors(
+        coefficients.accelerometer.apply(acc),
+        coefficients.magnetometer.apply(mag),
+        frames.rotation_matrix(*p.T),
+        coefficients.reference.dip_deg,
+        total_field_ut,
+        limits,
+    )
 
 
 def capture(
@@ -269,7 +288,6 @@ def run(
     """The benchmark on one calibration pose set; ``progress(k, n)`` after each probe."""
     poses = np.asarray(poses_deg, float)
     grid = validation_grid()
-    rotations = frames.rotation_matrix(*grid.T)
     limits = qc.Limits(
         azimuth_max_inclination_deg=settings.azimuth_max_inclination_deg,
         toolface_max_inclination_deg=settings.azimuth_max_inclination_deg,
@@ -284,7 +302,6 @@ def run(
         truth = draw_probe_truth(rng)
         clean = simulate(truth, poses, settings.dip_deg, settings.total_field_ut)
         noisy = capture(truth, poses, settings, rng)[:2]
-        va, vm = simulate(truth, grid, settings.dip_deg, settings.total_field_ut)
         for method in methods:
             for kind, (acc, mag) in (("noisy", noisy), ("clean", clean)):
                 # noise-free captures carry no noise: the fit estimates it (as ~0)
@@ -296,13 +313,8 @@ def run(
                 except CalibrationError as exc:
                     refusals[method].append(f"probe {k} ({kind}): {exc}")
                     continue
-                e = qc.pose_errors(
-                    c.accelerometer.apply(va),
-                    c.magnetometer.apply(vm),
-                    rotations,
-                    c.reference.dip_deg,
-                    settings.total_field_ut,
-                    limits,
+                e = truth_errors(
+                    c, truth, grid, settings.dip_deg, settings.total_field_ut, limits
                 )
                 errors[method][kind].append((e.inc_err_deg, e.tf_err_deg, e.az_err_deg))
         vi, vz = cramer_rao(truth, poses, grid, settings)

@@ -34,12 +34,12 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.spatial.transform import Rotation
 
-from calib import frames, qc
+from calib import frames
 from calib.bench import (
     BenchSettings,
     cramer_rao,
     fit_options,
-    simulate,
+    truth_errors,
     validation_grid,
 )
 from calib.errors import (
@@ -284,7 +284,6 @@ def run_case(
     n = len(poses)
     ids = [f"P{i + 1:02d}" for i in range(n)]
     grid = validation_grid()
-    rotations = frames.rotation_matrix(*grid.T)
     keep = np.abs(grid[:, 1]) <= settings.azimuth_max_inclination_deg
     options = fit_options(settings, n)
     if fault.kind == "field":
@@ -322,14 +321,7 @@ def run_case(
         else:
             out.accepted += 1
             out.healed += first is not None
-            va, vm = simulate(truth, grid, settings.dip_deg, settings.total_field_ut)
-            e = qc.pose_errors(
-                coefficients.accelerometer.apply(va),
-                coefficients.magnetometer.apply(vm),
-                rotations,
-                coefficients.reference.dip_deg,
-                settings.total_field_ut,
-            )
+            e = truth_errors(coefficients, truth, grid, settings.dip_deg, settings.total_field_ut)
             inc, az = np.abs(e.inc_err_deg), np.abs(e.az_err_deg[keep])
             out.max_inc_deg = max(out.max_inc_deg, float(inc.max()))
             out.max_az_deg = max(out.max_az_deg, float(az.max()))

@@ -88,6 +88,30 @@ def rotation_matrix(
     return rot_z(a) @ rot_y(i) @ rot_x(t)
 
 
+def orientation_grid(
+    step_az_deg: float,
+    step_inc_deg: float,
+    step_tf_deg: float,
+    *,
+    max_inclination_deg: float = 90.0,
+    az_offset_deg: float = 0.0,
+    tf_offset_deg: float = 0.0,
+) -> NDArray[np.float64]:
+    """(n, 3) poses on a grid over the orientation space: azimuth and toolface every step
+    from their offsets, inclination every step from −max to +max inclusive."""
+    a, i, t = np.meshgrid(
+        np.arange(az_offset_deg, 360.0, step_az_deg),
+        np.linspace(
+            -max_inclination_deg,
+            max_inclination_deg,
+            round(2 * max_inclination_deg / step_inc_deg) + 1,
+        ),
+        np.arange(tf_offset_deg, 360.0, step_tf_deg),
+        indexing="ij",
+    )
+    return np.column_stack([a.ravel(), i.ravel(), t.ravel()])
+
+
 def reference_field(dip_deg: ArrayLike, total_field: ArrayLike = 1.0) -> NDArray[np.float64]:
     """Earth field in the world frame: ``(cos D, 0, sin D)·F`` (dip positive down)."""
     d = np.radians(np.asarray(dip_deg, dtype=float))

@@ -228,17 +228,6 @@ def conforms(error: ArrayLike, expanded: ArrayLike, limit: float, rule: Decision
 # ---------------------------------------------------------------- the whole orientation space
 
 
-def orientation_grid() -> NDArray[np.float64]:
-    """2736 orientations: azimuth and toolface every 30°, inclination every 10° (±90°)."""
-    a, i, t = np.meshgrid(
-        np.arange(0.0, 360.0, 30.0),
-        np.arange(-90.0, 90.1, 10.0),
-        np.arange(0.0, 360.0, 30.0),
-        indexing="ij",
-    )
-    return np.column_stack([a.ravel(), i.ravel(), t.ravel()])
-
-
 def _angle_gradients(
     theta: NDArray, grid: NDArray, total_field: float, max_inclination_deg: float
 ) -> dict[str, NDArray]:
@@ -283,7 +272,7 @@ def exceedance(
     ``max_inclination_deg``), from the fit's covariance of the coefficients."""
     if not state.has_covariance:
         return {}
-    grid = orientation_grid() if grid is None else grid
+    grid = frames.orientation_grid(30.0, 10.0, 30.0) if grid is None else grid
     grads = _angle_gradients(state.theta, grid, state.total_field, max_inclination_deg)
     cov = state.covariance[:24, :24]
     eig, vec = np.linalg.eigh(cov)

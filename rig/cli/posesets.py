@@ -20,7 +20,7 @@ from rich import box
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
-from calib import design, qc, tour
+from calib import design, information, qc, tour
 from rig.cli.common import (
     JSON_OPTION,
     STATION_OPTION,
@@ -71,7 +71,7 @@ STAND_NOISE_OPTION = typer.Option(
 @dataclass(frozen=True)
 class _Station:
     kin: tour.StandKinematics
-    noise: design.Noise
+    noise: information.Noise
     limits: qc.Limits
     sample_rate_hz: float
     samples_per_pose: int
@@ -92,7 +92,7 @@ def _station(
     kin = kinematics(stand_map, AxisSettings(speed, accel, window, inpos))
     world = EarthField()  # the simulated site
     sim = config.sim
-    noise = design.Noise(
+    noise = information.Noise(
         acc_g=(sim.probe.acc_noise_mg if acc_noise_mg is None else acc_noise_mg) * 1e-3,
         mag_ut=sim.probe.mag_noise_ut if mag_noise_ut is None else mag_noise_ut,
         stand_deg=(sim.stand.repeatability_mdeg if stand_mdeg is None else stand_mdeg) * 1e-3,
@@ -247,7 +247,7 @@ def design_command(
 
             try:
                 result = design.design(
-                    st.kin, sampling, st.noise, design.JointModel(), settings, budget_s, report
+                    st.kin, sampling, st.noise, information.JointModel(), settings, budget_s, report
                 )
             except ValueError as exc:  # a budget no design meets, too few candidates
                 raise BadInput(str(exc)) from exc
@@ -537,7 +537,7 @@ def _print_assessment(doc: dict, result: design.Assessment) -> None:
     table = Table("", "rms", "max", "worst at (AZ, INC, TF)", box=box.SIMPLE_HEAD, pad_edge=False)
     for key, label in _LABELS.items():
         b = doc["crb_deg"][key]
-        unit = design.OUTPUT_UNITS[key]
+        unit = information.OUTPUT_UNITS[key]
         table.add_row(
             label, _value(b["rms"], unit), _value(b["max"], unit), _where(b["worst_pose_deg"])
         )
@@ -555,7 +555,7 @@ def _print_assessment(doc: dict, result: design.Assessment) -> None:
         for key, label in _LABELS.items():
             b = doc["blind"][key]
             ratio = b["over_limit"]
-            worst = _value(b["worst"], design.OUTPUT_UNITS[key])
+            worst = _value(b["worst"], information.OUTPUT_UNITS[key])
             table.add_row(
                 label,
                 worst if ratio is not None else f"[red]{worst}[/]",

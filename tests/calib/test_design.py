@@ -5,7 +5,7 @@ verification's own formulas, and a small design end to end."""
 import numpy as np
 import pytest
 
-from calib import bench, design, ellipsoid, frames, qc, tour
+from calib import bench, blind, design, ellipsoid, frames, information, qc, tour
 from calib.synthetic import ProbeTruth, SensorErrors
 
 AX = tour.AxisKinematics(30.0, 60.0, 0.01, 0.2, continuous=True)
@@ -36,7 +36,7 @@ def test_the_bound_is_the_benchmarks_bound_for_an_ideal_probe():
     normalised units, the benchmark's by finite differences in counts — must agree (both
     with the dip and the stand's offsets estimated, as the fit does)."""
     settings = bench.BenchSettings()
-    noise = design.Noise(
+    noise = information.Noise(
         acc_g=settings.acc_noise_g,
         mag_ut=settings.mag_noise_fraction * settings.total_field_ut,
         stand_deg=0.0,
@@ -44,8 +44,8 @@ def test_the_bound_is_the_benchmarks_bound_for_an_ideal_probe():
         total_field_ut=settings.total_field_ut,
     )
     where = bench.validation_grid()[::37]
-    sigma, singular = design.output_sigma(
-        CALIBRATION, 1, where, noise, design.JointModel(dip=True, stand_offsets=True)
+    sigma, singular = information.output_sigma(
+        CALIBRATION, 1, where, noise, information.JointModel(dip=True, stand_offsets=True)
     )
     var_inc, var_az = bench.cramer_rao(ideal_probe(), CALIBRATION, where, settings)
     assert not singular
@@ -55,31 +55,31 @@ def test_the_bound_is_the_benchmarks_bound_for_an_ideal_probe():
 
 
 def test_more_samples_and_more_parameters_move_the_bound_the_right_way():
-    noise, grid = design.Noise(stand_deg=0.0), design.orientation_grid(30.0, 15.0, 45.0)
-    model = design.JointModel()
+    noise, grid = information.Noise(stand_deg=0.0), information.weighted_grid(30.0, 15.0, 45.0)
+    model = information.JointModel()
 
     def inc_rms(poses, samples, noise=noise, model=model):
-        return design.crb(poses, samples, noise, model, grid=grid).outputs["inc"].rms
+        return information.crb(poses, samples, noise, model, grid=grid).outputs["inc"].rms
 
     many = inc_rms(CALIBRATION, 100)
     assert many == pytest.approx(inc_rms(CALIBRATION, 25) / 2, rel=1e-6)  # 1/√samples
-    assert inc_rms(CALIBRATION, 100, design.Noise()) > many  # the stand's repeatability
+    assert inc_rms(CALIBRATION, 100, information.Noise()) > many  # the stand's repeatability
     # estimating the stand's offsets costs information
-    assert inc_rms(CALIBRATION, 100, model=design.JointModel(stand_offsets=False)) < many
+    assert inc_rms(CALIBRATION, 100, model=information.JointModel(stand_offsets=False)) < many
     flat = CALIBRATION.copy()
     flat[:, 1] = 0.0  # level poses only: gravity never leaves the probe's y–z plane
-    assert design.crb(flat, 100, noise, grid=grid).rank_deficient
+    assert information.crb(flat, 100, noise, grid=grid).rank_deficient
 
 
 def test_the_stand_repeatability_term_is_the_covariance_of_perturbed_poses():
     rng = np.random.default_rng(3)
     poses = VALIDATION[:3]
     sigma_deg = 0.5
-    noise = design.Noise(acc_g=0.0, mag_ut=0.0, stand_deg=sigma_deg)
-    model_cov = design.reading_covariance(poses, 1, noise)
+    noise = information.Noise(acc_g=0.0, mag_ut=0.0, stand_deg=sigma_deg)
+    model_cov = information.reading_covariance(poses, 1, noise)
     for k, pose in enumerate(poses):
         shaken = pose + rng.normal(0.0, sigma_deg, (20_000, 3))
-        readings = design._readings(shaken, noise)
+        readings = information._readings(shaken, noise)
         observed = np.cov(readings.T)
         assert np.abs(observed - model_cov[k]).max() < 0.03 * np.abs(model_cov[k]).max()
 
@@ -87,12 +87,16 @@ def test_the_stand_repeatability_term_is_the_covariance_of_perturbed_poses():
 @pytest.mark.parametrize("criterion", ["i", "d"])
 def test_rank_updates_score_every_candidate_as_a_direct_computation_does(criterion):
     rng = np.random.default_rng(1)
-    noise, model = design.Noise(), design.JointModel()
+    noise, model = information.Noise(), information.JointModel()
     cand = bench.random_poses(rng, 30)
-    u = design.whitened_jacobians(cand, 50, noise, model)
-    m = design.criterion_matrix(noise, model, design.Targets()) if criterion == "i" else None
+    u = information.whitened_jacobians(cand, 50, noise, model)
+    m = (
+        information.criterion_matrix(noise, model, information.Targets())
+        if criterion == "i"
+        else None
+    )
     problem = design._Problem(u, m, np.ones(30, bool), 1.0)
-    info = design.information(CALIBRATION, 50, noise, model)
+    info = information.information(CALIBRATION, 50, noise, model)
     fast = problem.added(info)
     direct = [problem.value(info + u[c] @ u[c].T) for c in range(30)]
     np.testing.assert_allclose(fast, direct, rtol=1e-7)
@@ -126,18 +130,18 @@ def test_the_batched_quadric_margin_is_the_ellipsoid_fits():
 
 def test_a_validation_set_of_level_poses_is_blind():
     level = np.array([[a, 0.0, 0.0] for a in range(0, 360, 45)])
-    report = design.blind_directions(level)
+    report = blind.blind_directions(level)
     assert "inc" in report.blind and report.outputs["inc"].unbounded
     # and the direction it names is one that no validation measurement sees
-    rows, _ = design.validation_rows(level, design.Noise(), qc.Limits())
+    rows, _ = blind.validation_rows(level, information.Noise(), qc.Limits())
     assert np.abs(rows @ report.outputs["inc"].error).max() < 1e-9
 
 
 def test_the_worst_blind_error_passes_verification_and_is_that_large_where_it_says():
     """Apply the error the analysis reports to an ideal probe (scaled small, so the
     linearisation holds) and check it with the verification's own formulas."""
-    noise, limits = design.Noise(), qc.Limits()
-    report = design.blind_directions(VALIDATION, noise, limits)
+    noise, limits = information.Noise(), qc.Limits()
+    report = blind.blind_directions(VALIDATION, noise, limits)
     assert not report.blind
     eps = 1e-3
     for name in ("inc", "az", "dip"):
@@ -166,7 +170,7 @@ def test_the_worst_blind_error_passes_verification_and_is_that_large_where_it_sa
         at_validation = errors(VALIDATION)
         for k, values in at_validation.items():
             v = values[~np.isnan(values)]
-            assert np.all(np.abs(v) <= eps * design.limit_of(limits, k) * 1.01), (name, k)
+            assert np.all(np.abs(v) <= eps * information.limit_of(limits, k) * 1.01), (name, k)
         # the fit's own offsets and dip are not in the probe: its errors are against the truth
         there = errors(out.pose_deg)[name] + {"inc": d[25], "az": d[24], "dip": d[26]}[name]
         assert abs(float(there[0])) == pytest.approx(eps * out.worst, rel=0.02), name
@@ -187,7 +191,7 @@ def test_a_small_design_end_to_end():
     assert a.roles.count("calibration") == 8 and a.roles.count("validation") == 6
     assert RS3.reachable(a.poses_deg).all()
     cal, val = a.poses_deg[a.indices("calibration")], a.poses_deg[a.indices("validation")]
-    apart = design.orientation_distance_deg(val[:, None, :], cal[None, :, :])
+    apart = information.orientation_distance_deg(val[:, None, :], cal[None, :, :])
     assert apart.min() >= settings.min_separation_deg - 1e-9
     assert not a.crb.rank_deficient and a.blind is not None and not a.blind.blind
     for vectors in (frames.gravity_vector(*cal.T), frames.field_vector(*cal.T, 58.0)):

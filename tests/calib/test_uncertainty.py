@@ -3,7 +3,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from calib import bench, qc, uncertainty
+from calib import bench, frames, qc, uncertainty
 from calib.fit import fit
 from calib.model import ProbeCoefficients
 from calib.synthetic import draw_probe_truth
@@ -103,7 +103,7 @@ def test_exceedance_anywhere_in_orientation_space(rng, poses):
     state = uncertainty.fit_state(a.matrix, a.bias, m.matrix, m.bias, c.reference.dip_deg,
                                   FIELD, c.fit)
     assert state.has_covariance
-    grid = uncertainty.orientation_grid()[::7]
+    grid = frames.orientation_grid(30.0, 10.0, 30.0)[::7]
     base = uncertainty.exceedance(state, {"inc": 1.0}, grid=grid, draws=500)["inc"]
     sigma = base["max_sigma_deg"]
     assert 0.001 < sigma < 0.02  # the INC error's standard uncertainty, at its worst

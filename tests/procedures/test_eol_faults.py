@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 import procedures
-from calib import bench, frames, qc
+from calib import bench
 from calib.model import ProbeCoefficients
 from procedures.posesets import load_pose_set
 from rig.captures import read_captures
@@ -61,12 +61,7 @@ def _accuracy(result, truth) -> tuple[float, float]:
     """Max INC and AZ error of the written coefficients against the probe's truth, on
     unseen orientations, azimuth against magnetic north."""
     c = ProbeCoefficients.from_json((result.run_dir / "coefficients.json").read_text())
-    grid = bench.validation_grid()[::7]
-    acc, mag = bench.simulate(truth, grid, 58.0, 52.0)
-    e = qc.pose_errors(
-        c.accelerometer.apply(acc), c.magnetometer.apply(mag), frames.rotation_matrix(*grid.T),
-        c.reference.dip_deg, 1.0,
-    )
+    e = bench.truth_errors(c, truth, bench.validation_grid()[::7], 58.0, 52.0)
     return float(np.nanmax(np.abs(e.inc_err_deg))), float(np.nanmax(np.abs(e.az_err_deg)))
 
 

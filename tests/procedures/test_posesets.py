@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from calib import design, frames, tour
+from calib import blind, design, frames, information, tour
 from calib.ellipsoid import fit_ellipsoid
 from procedures.posesets import (
     PoseSetError,
@@ -31,9 +31,9 @@ def test_the_default_sets_are_one_tour_with_both_roles_fit_for_the_fit():
         assert geometry.spread > design.MIN_SPREAD
         assert geometry.quadric_margin > design.MIN_QUADRIC_MARGIN
     # validation sees orientations the fit never saw, and has no blind direction
-    apart = design.orientation_distance_deg(val.as_array()[:, None], c[None])
+    apart = information.orientation_distance_deg(val.as_array()[:, None], c[None])
     assert apart.min() >= 15.0 - 1e-9
-    assert not design.blind_directions(val.as_array()).blind
+    assert not blind.blind_directions(val.as_array()).blind
     # the file's order is the least-time tour from home
     kin = kinematics(RS3)
     assert tour.tour_time(p, kin).moves_s == pytest.approx(tour.best_order(p, kin).moves_s)

@@ -19,6 +19,7 @@ from rig.daemon.service import Seen
 from rig.devices import ProbeIdentity
 from rig.records import RecordStore
 from rig.station import StationBusy, station_lock
+from tests.helpers import poll_until
 
 with warnings.catch_warnings():
     warnings.simplefilter("ignore", StarletteDeprecationWarning)  # "install httpx2"
@@ -62,13 +63,10 @@ def idle(tmp_path_factory):
 
 
 def wait_for(client, predicate, what, timeout_s=WAIT_S):
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        status = client.get("/api/status").json()
-        if predicate(status):
-            return status
-        time.sleep(0.05)
-    raise AssertionError(f"timed out waiting for {what}; status: {status}")
+    """The daemon's status once ``predicate`` holds for it."""
+    return poll_until(
+        lambda: client.get("/api/status").json(), what, accept=predicate, timeout_s=timeout_s
+    )
 
 
 def insert_probe(client, serial=None):

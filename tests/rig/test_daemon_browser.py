@@ -20,6 +20,7 @@ from playwright.sync_api import expect, sync_playwright
 from rig import config as station_config
 from rig.records import RecordStore
 from rig.station import station_lock
+from tests.helpers import poll_until
 
 TOKEN = "browser-test-token-0123456789"
 CHROMIUM_FLAGS = [
@@ -106,13 +107,15 @@ def daemon(tmp_path):
 def wait_for_pose(page, above: int, timeout_s: float = 30.0) -> int:
     """Wait until the page shows "pose k of n" with k > ``above``; returns k. (Polled from
     here: the page's Content-Security-Policy rightly forbids evaluating strings.)"""
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
+
+    def pose():
         m = re.search(r"pose (\d+) of (\d+)", page.locator("#detail").inner_text())
-        if m and int(m.group(1)) > above:
-            return int(m.group(1))
-        time.sleep(0.02)
-    raise AssertionError(f"the page never showed a pose above {above}")
+        return int(m.group(1)) if m else 0
+
+    return poll_until(
+        pose, f"the page to show a pose above {above}", accept=lambda k: k > above,
+        timeout_s=timeout_s, every_s=0.02,
+    )
 
 
 def test_the_operator_page_runs_an_eol_live_to_pass_and_sigterm_aborts_a_run(daemon, tmp_path):

@@ -6,11 +6,11 @@ import json
 import signal
 import subprocess
 import sys
-import time
 
 from rig.config import StationConfig
 from rig.records import RecordStore, check_probe, new_run_id, reconcile, write_atomic
 from rig.station import open_station
+from tests.helpers import poll_until
 
 RIG = [sys.executable, "-m", "rig"]
 
@@ -216,16 +216,6 @@ def test_a_write_that_began_is_said_and_the_probe_active_block_recorded(tmp_path
     assert "probe_after" not in _run_json(store, elsewhere["run_id"])["interrupted"]
 
 
-def _wait_for(predicate, what, timeout_s=60.0):
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        found = predicate()
-        if found:
-            return found
-        time.sleep(0.05)
-    raise AssertionError(f"timed out waiting for {what}")
-
-
 def test_a_killed_eol_is_interrupted_at_the_next_start_with_the_probe_checked(
     tmp_path, records_home
 ):
@@ -237,7 +227,7 @@ def test_a_killed_eol_is_interrupted_at_the_next_start_with_the_probe_checked(
         return found[0] if found and found[0].read_text().count("\n") >= 3 else None
 
     try:
-        captures = _wait_for(two_poses, "two captured poses")
+        captures = poll_until(two_poses, "two captured poses")
     finally:
         proc.send_signal(signal.SIGKILL)
         proc.communicate(timeout=60)
