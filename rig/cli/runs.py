@@ -18,6 +18,7 @@ from rig.cli.common import (
     console,
     exits_on_error,
     load_station,
+    plural,
     print_json,
     say,
     text,
@@ -154,7 +155,7 @@ def show_run(
             "", "", "",
         )
         for m in step.get("measurements") or []:
-            unit = "fraction" if m["name"].endswith("_fraction") else m.get("unit") or ""
+            unit = reasons.unit_of(m)
             outcome = "" if m["outcome"] == "info" else m["outcome"]
             table.add_row(
                 cell(f"  {reasons.words(m['name'])}"),
@@ -203,24 +204,34 @@ def stats_command(
         print_json(result.to_dict())
         return
     y = result.yields
-    say("[bold]{}[/] unit{} with an EOL ({} runs; {} ended in an error or abort)", y.units,
-        "" if y.units == 1 else "s", y.runs, y.not_concluded)
+    say("[bold]{}[/] unit{} with an EOL ({}; {} ended in an error or abort)", y.units,
+        "" if y.units == 1 else "s", plural(y.runs, "EOL run"), y.not_concluded)
     say("calibrated {} · first-pass yield [bold]{}[/] ({} of {}) · final yield [bold]{}[/]",
         y.calibrated, _pct(y.first_pass_yield), y.passed_first, y.with_verdict,
         _pct(y.final_yield))
     table = Table(title=cell("verification measurements against their limits"),
                   title_justify="left", box=box.SIMPLE_HEAD, pad_edge=False)
-    for name in ("measurement", "n", "mean", "σ", "limit", "Cp", "Cpk", "out of control"):
+    for name in ("measurement", "n", "units", "mean", "σ", "limit", "Cp", "Cpk (95 % CI)",
+                 "out of control"):
         table.add_column(name, justify="left" if name == "measurement" else "right")
     for m in (*result.max_errors, *result.pose_errors):
         c = m.capability
         limit = "—" if c.high is None else (f"±{c.high:.4g}" if c.low is not None
                                             else f"≤ {c.high:.4g}")
         beyond = "" if m.chart is None else str(len(m.chart.out_of_control))
-        table.add_row(*map(cell, (f"{m.words} ({m.unit})", c.n, _g(c.mean), _g(c.sd), limit,
-                                  _g(c.cp, 3), _g(c.cpk, 3), beyond)))
+        table.add_row(*map(cell, (f"{m.words} ({m.unit})", c.n, c.units, _g(c.mean), _g(c.sd),
+                                  limit, _g(c.cp, 3), _cpk(c), beyond)))
     if table.row_count:
         console.print(table)
+        few = [m.words for m in result.max_errors if not m.capability.enough]
+        if few:
+            say("[yellow]Cpk from fewer than {} units is not judged (too few units):[/] {}",
+                stats.MIN_UNITS, ", ".join(few), soft_wrap=True)
+        for m in (*result.max_errors, *result.pose_errors):
+            if m.capability.other_limits:
+                say("{}: {} earlier run{} judged against another limit left out of Cp/Cpk",
+                    m.words, m.capability.other_limits,
+                    "" if m.capability.other_limits == 1 else "s", soft_wrap=True)
     charts = Table(title=cell("control charts (individuals, in time order)"),
                    title_justify="left", box=box.SIMPLE_HEAD, pad_edge=False)
     for name in ("quantity", "n", "centre", "LCL", "UCL", "last", "out of control"):
@@ -233,6 +244,20 @@ def stats_command(
                                    or "none")))
     if charts.row_count:
         console.print(charts)
+    for signal in result.signals:
+        say("[yellow]signal[/] {}: {}", signal.message, ", ".join(signal.run_ids))
+    if result.seat_warning:
+        say("[bold red]{}[/]", result.seat_warning)
+
+
+def _cpk(c: stats.Capability) -> str:
+    """"1.42 (0.98 … 1.86)", and "too few units" under ``stats.MIN_UNITS``."""
+    if c.cpk is None:
+        return "—"
+    shown = f"{c.cpk:.3g}"
+    if c.cpk_low is not None and c.cpk_high is not None:
+        shown += f" ({c.cpk_low:.3g} … {c.cpk_high:.3g})"
+    return shown if c.enough else f"{shown} too few units"
 
 
 def _g(value: float | None, digits: int = 4) -> str:
