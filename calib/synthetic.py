@@ -137,10 +137,10 @@ class SensorDrift:
     misalignment_deg: tuple[tuple[float, float, float], ...] = ()
 
     def _sum(self, terms: tuple, dt: NDArray) -> NDArray:
-        out = np.zeros((len(dt), 3))
-        for k, row in enumerate(terms, start=1):
-            out += dt[:, None] ** k * np.asarray(row, float)
-        return out
+        if not terms:
+            return np.zeros((len(dt), 3))
+        powers = dt[:, None] ** np.arange(1, len(terms) + 1)
+        return powers @ np.asarray(terms, float)
 
     def matrices(
         self, errors: SensorErrors, counts_per_unit: float, dt: NDArray
@@ -149,10 +149,22 @@ class SensorDrift:
         scale = np.asarray(errors.scale) + self._sum(self.scale, dt)
         rotvec = np.asarray(errors.misalignment_deg) + self._sum(self.misalignment_deg, dt)
         t = nonorthogonality_matrix(*errors.nonorthogonality_deg)
-        r = Rotation.from_rotvec(np.radians(rotvec)).as_matrix()
         d = counts_per_unit * (1.0 + scale)
-        w = d[:, :, None] * t[None] @ np.swapaxes(r, 1, 2)
+        w = d[:, :, None] * t[None] @ np.swapaxes(_rotations(np.radians(rotvec)), 1, 2)
         return w, np.asarray(errors.bias_counts) + self._sum(self.bias_counts, dt)
+
+
+def _rotations(rotvec: NDArray) -> NDArray:
+    """Rodrigues' formula for rotation vectors (n, 3): the matrices (n, 3, 3) (as
+    scipy's Rotation.from_rotvec, without its per-call overhead: the simulated probe asks
+    at every change of its temperature)."""
+    theta = np.linalg.norm(rotvec, axis=1)
+    safe = np.where(theta > 0, theta, 1.0)
+    x, y, z = (rotvec / safe[:, None]).T
+    zero = np.zeros_like(x)
+    k = np.stack([zero, -z, y, z, zero, -x, -y, x, zero], axis=1).reshape(-1, 3, 3)
+    s, c = np.sin(theta)[:, None, None], (1.0 - np.cos(theta))[:, None, None]
+    return np.eye(3) + s * k + c * (k @ k)
 
 
 @dataclass(frozen=True)

@@ -333,14 +333,25 @@ class SimProbeConfig:
     """The simulated INC-3AM (``[sim.probe]``); its errors are drawn from its serial."""
 
     serial: str = field(default="PR-000123", metadata={"check": _probe_serial})
-    firmware: str = "2.4.1"
+    firmware: str = "2.5.0"  # 2.5: takes layout-2 (temperature) blocks; "2.4.1" does not
     acc_noise_mg: float = field(default=0.5, metadata=_range(0, 1000))  # per sample, 1 σ
     mag_noise_ut: float = field(default=0.05, metadata=_range(0, 100))
     ambient_c: float = field(default=25.0, metadata=_range(-40, 125))
     warmup_c: float = field(default=0.0, metadata=_range(-50, 100))  # rise after power-up
     warmup_tau_s: float = field(default=600.0, metadata=_range(1, 1e6))
-    acc_drift_mg_per_c: float = field(default=0.0, metadata=_range(0, 100))  # bias, per axis
-    mag_drift_ut_per_c: float = field(default=0.0, metadata=_range(0, 100))
+    # the sensors against their temperature T, about ambient_c (at ambient they are the
+    # serial's drawn truth): each axis' bias, scale and the triad's misalignment move by up
+    # to these per °C, plus quadratic and cubic terms of up to drift_curvature of that over
+    # 80 °C (smooth: a cubic, as the datasheet says), drawn from the serial
+    acc_drift_mg_per_c: float = field(default=0.05, metadata=_range(0, 100))  # bias, per axis
+    mag_drift_ut_per_c: float = field(default=0.005, metadata=_range(0, 100))
+    acc_scale_ppm_per_c: float = field(default=100.0, metadata=_range(0, 10_000))
+    mag_scale_ppm_per_c: float = field(default=200.0, metadata=_range(0, 10_000))
+    misalignment_mdeg_per_c: float = field(default=1.0, metadata=_range(0, 1000))
+    drift_curvature: float = field(default=0.3, metadata=_range(0, 1))
+    # the probe's own temperature follows the air around it (room: ambient_c; a simulated
+    # sleeve's air) with this time constant; warmup_c is its self-heating on top
+    thermal_tau_s: float = field(default=420.0, metadata=_range(1, 1e5))
     state_dir: Path | None = None  # EEPROM images, a file per serial; <records_dir>/.sim-probe
     # clock time a request takes, wire and probe (charged on the in-process virtual clock)
     reply_latency_s: float = field(default=0.001, metadata=_range(0, 1))

@@ -42,6 +42,7 @@ from numpy.typing import NDArray
 
 from calib.frames import Pose
 from calib.model import SERIAL_PATTERN, ProbeCoefficients
+from calib.thermal import ThermalCoefficients
 from calib.tour import StandKinematics
 from rig.errors import BadInput, DeviceError
 
@@ -229,7 +230,8 @@ class ActiveCalibration:
     slot: int  # 0 none, 1 A, 2 B
     crc: int  # CRC32 of the active block, 0 if none
     sequence: int  # the active block's sequence number, 0 if none
-    coefficients: ProbeCoefficients | None  # decoded from the active block
+    coefficients: ProbeCoefficients | None  # decoded from the active block (layout 2: at T0)
+    thermal: ThermalCoefficients | None = None  # a layout-2 block: its polynomials
 
 
 @dataclass(frozen=True)
@@ -303,7 +305,13 @@ class Probe(Protocol):
         """What the probe applies now, decoded (``slot`` 0 and ``coefficients`` None: no
         calibration). A stored calibration that does not decode is ``ProbeError``."""
 
-    def write_calibration(self, coefficients: ProbeCoefficients) -> WriteReport:
+    def accepts_layout(self, layout: str) -> bool:
+        """Whether the probe at hand (its firmware, not only its family) can store
+        coefficients of ``layout`` (one of ``capabilities.layouts``)."""
+
+    def write_calibration(
+        self, coefficients: ProbeCoefficients | ThermalCoefficients
+    ) -> WriteReport:
         """Store ``coefficients`` and make them the active calibration, read back byte for
         byte and confirmed (P5). Refused with ``BadInput`` before anything is written when
         they are for another serial or cannot be stored (e.g. a layout not in

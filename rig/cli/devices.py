@@ -149,7 +149,18 @@ def check_probe(config: StationConfig, clock: Clock) -> dict[str, Any]:
                     "slot": probe.capabilities.slot_name(active.slot),
                     "sequence": active.sequence,
                     "crc": f"0x{active.crc:08X}",
+                    "layout": 2 if active.thermal is not None else 1 if active.slot else None,
+                    "temperature": None if active.thermal is None else {
+                        "reference_c": active.thermal.reference_c,
+                        "min_c": active.thermal.min_c,
+                        "max_c": active.thermal.max_c,
+                        "order": active.thermal.order,
+                    },
                 },
+                layouts_accepted=[
+                    layout for layout in probe.capabilities.layouts
+                    if probe.accepts_layout(layout)
+                ],
                 ok=True,
             )
     except (DeviceError, BadInput) as exc:
@@ -167,6 +178,12 @@ def print_probe(p: dict[str, Any]) -> None:
         if c["slot"] != "none"
         else text("[yellow]no calibration[/]")
     )
+    t = c.get("temperature")
+    if t is not None:
+        calibration.append_text(text(
+            ", layout 2: order {} in temperature about {} °C over {} … {} °C", t["order"],
+            f"{t['reference_c']:g}", f"{t['min_c']:g}", f"{t['max_c']:g}",
+        ))
     line = text("[bold]probe[/]  {}  {}  {} firmware {}  {} Hz  ", p["endpoint"], p["serial"],
                 p["device_name"], p["firmware"], p["sample_rate_hz"])
     console.print(line.append_text(calibration), highlight=False)

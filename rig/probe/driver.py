@@ -19,10 +19,12 @@ from canopen.objectdictionary import ObjectDictionary
 from numpy.typing import NDArray
 
 from calib.model import ProbeCoefficients
+from calib.thermal import ThermalCoefficients
 from rig.clock import Clock
 from rig.config import ProbeConfig
 from rig.devices import (
     LAYOUT_CONSTANT,
+    LAYOUT_TEMPERATURE_POLYNOMIAL,
     ActiveCalibration,
     ProbeCapabilities,
     ProbeIdentity,
@@ -36,6 +38,7 @@ from rig.devices import (
 from rig.errors import BadInput
 from rig.probe import od as odm
 from rig.probe.block import (
+    BLOCK_SIZE,
     BlockError,
     CalibrationBlock,
     block_crc_field,
@@ -62,7 +65,10 @@ CHECK_GRAVITY_NORM_G = (0.9, 1.1)
 SAME_SAMPLE_ATTEMPTS = 5
 BUSY_BACKOFF_S = 0.05  # wall time, doubled on each retry
 
-CAPABILITIES = ProbeCapabilities("INC-3AM", (LAYOUT_CONSTANT,), odm.SLOT_NAMES)
+# layout 2 needs firmware 2.5 (0x2304 says 424): ``accepts_layout`` asks the probe at hand
+CAPABILITIES = ProbeCapabilities(
+    "INC-3AM", (LAYOUT_CONSTANT, LAYOUT_TEMPERATURE_POLYNOMIAL), odm.SLOT_NAMES
+)
 
 
 class ProbeDriver:
@@ -245,10 +251,29 @@ class ProbeDriver:
                 f"{block.serial_number}, this probe is {serial}"
             )
         return ActiveCalibration(
-            slot, crc, block.sequence, block.coefficients(serial, f"probe EEPROM {label}")
+            slot, crc, block.sequence, block.coefficients(serial, f"probe EEPROM {label}"),
+            block.thermal_coefficients(serial),
         )
 
-    def write_calibration(self, coefficients: ProbeCoefficients) -> WriteReport:
+    def largest_block(self) -> int:
+        """0x2304: the bytes a slot of this probe's firmware accepts (120 before 2.5, 424
+        from 2.5); a firmware without the object is one before 2.5."""
+        try:
+            return int(self.read(odm.LARGEST_BLOCK))
+        except SdoAbort as exc:
+            if exc.code in (0x06020000, 0x06090011):  # no such object: older firmware
+                return BLOCK_SIZE
+            raise
+
+    def accepts_layout(self, layout: str) -> bool:
+        """Whether the probe at hand can store coefficients of ``layout`` (LAYOUTS)."""
+        if layout == LAYOUT_CONSTANT:
+            return True
+        return layout == LAYOUT_TEMPERATURE_POLYNOMIAL and self.largest_block() > BLOCK_SIZE
+
+    def write_calibration(
+        self, coefficients: ProbeCoefficients | ThermalCoefficients
+    ) -> WriteReport:
         return _WriteBack(self, coefficients).run()
 
     def close(self) -> None:
@@ -307,7 +332,9 @@ class _WriteBack:
     and whether the result was confirmed.
     """
 
-    def __init__(self, driver: ProbeDriver, coefficients: ProbeCoefficients) -> None:
+    def __init__(
+        self, driver: ProbeDriver, coefficients: ProbeCoefficients | ThermalCoefficients
+    ) -> None:
         self.driver, self.coefficients = driver, coefficients
         self.name = driver.transport.name
 
@@ -343,6 +370,16 @@ class _WriteBack:
             raise BadInput(
                 f"calibration write-back refused at step 'encode block': {exc}"
             ) from None
+        if len(block) > BLOCK_SIZE:
+            with self.step("read largest block"):
+                largest = d.largest_block()
+            if len(block) > largest:
+                raise BadInput(
+                    f"calibration write-back refused at step 'check layout': firmware "
+                    f"{identity.firmware} takes blocks of up to {largest} bytes (0x2304), so "
+                    f"it cannot hold this {len(block)}-byte layout-2 (temperature) block; "
+                    "firmware 2.5 or later is needed"
+                )
         crc, label = crc32(block[:-4]), f"slot {odm.SLOT_NAMES[target]}"
         stage = f"write {label}"
         try:
@@ -380,10 +417,10 @@ class _WriteBack:
             check_counter=counter,
         )
 
-    def same_sample(self) -> tuple[int, NDArray[np.float64], NDArray[np.float64]]:
-        """Raw (0x2000) and calibrated (0x2001) output of one sample: the counter read
-        before and after the twelve reads must agree. The probe samples at its slowest
-        rate meanwhile, so that the reads fit in one sample period."""
+    def same_sample(self) -> tuple[int, NDArray[np.float64], NDArray[np.float64], float]:
+        """Raw (0x2000) and calibrated (0x2001) output and the temperature (°C) of one
+        sample: the counter read before and after the reads must agree. The probe samples
+        at its slowest rate meanwhile, so that the reads fit in one sample period."""
         d = self.driver
         rate = d.read(odm.SAMPLE_RATE)
         slowest = int(odm.variable(d._od, odm.SAMPLE_RATE, 0).min)
@@ -391,10 +428,13 @@ class _WriteBack:
         try:
             for _ in range(SAME_SAMPLE_ATTEMPTS):
                 counter = d.read(odm.RAW, 8)
-                raw = [d.read(odm.RAW, i) for i in range(1, 7)]
+                raw = [d.read(odm.RAW, i) for i in range(1, 8)]
                 out = [d.read(odm.CALIBRATED, i) for i in range(1, 7)]
                 if d.read(odm.RAW, 8) == counter:
-                    return counter, np.array(raw, dtype=float), np.array(out, dtype=float)
+                    return (
+                        counter, np.array(raw[:6], dtype=float), np.array(out, dtype=float),
+                        raw[6] / 100.0,
+                    )
         finally:
             d.write(odm.SAMPLE_RATE, 0, rate)
         raise ProbeError(
@@ -406,11 +446,13 @@ class _WriteBack:
         self, block: CalibrationBlock
     ) -> tuple[int, tuple[float, ...], tuple[float, ...]]:
         """The probe's calibrated output must be what the written block gives for the same
-        raw sample (the firmware uses the block as the station does), and about 1 g."""
-        counter, raw, out = self.same_sample()
+        raw sample (the firmware uses the block as the station does: layout 2 at the
+        sample's temperature), and about 1 g."""
+        counter, raw, out, temperature_c = self.same_sample()
         gravity, field = out[:3], out[3:]
-        expected_g = block.acc_matrix @ (raw[:3] - block.acc_bias)
-        expected_b = block.mag_matrix @ (raw[3:] - block.mag_bias)
+        c = block.numbers_at(temperature_c)
+        expected_g = c[0:9].reshape(3, 3) @ (raw[:3] - c[9:12])
+        expected_b = c[12:21].reshape(3, 3) @ (raw[3:] - c[21:24])
         problems = []
         if not np.all(np.isfinite(out)):
             problems.append(f"0x2001 is not finite: {out.tolist()}")

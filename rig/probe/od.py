@@ -29,6 +29,7 @@ SLOT_A = 0x2300
 SLOT_B = 0x2301
 ACTIVE_SLOT = 0x2302  # 0 none, 1 A, 2 B
 ACTIVE_CRC = 0x2303
+LARGEST_BLOCK = 0x2304  # bytes a slot accepts: 120 before firmware 2.5, 424 from 2.5
 
 INC3AM_DEVICE_TYPE = 0x0000019A  # CiA 410 inclinometer
 SLOT_INDEX = {1: SLOT_A, 2: SLOT_B}

@@ -24,17 +24,36 @@ from pathlib import Path
 import numpy as np
 from canopen.objectdictionary import ODVariable
 from canopen.sdo.exceptions import SdoAbortedError
+from numpy.polynomial import chebyshev
+from numpy.typing import NDArray
 
-from calib.synthetic import ProbeTruth, draw_probe_truth
+from calib.synthetic import (
+    DriftBounds,
+    ProbeTruth,
+    SensorDrift,
+    ThermalTruth,
+    draw_drift,
+    draw_probe_truth,
+)
 from rig.config import ProbeFaults, SimProbeConfig
 from rig.devices import validate_serial
 from rig.errors import BadInput
 from rig.probe import od as odm
-from rig.probe.block import BLOCK_SIZE, BlockError, CalibrationBlock, block_crc_field, decode_block
+from rig.probe.block import (
+    BLOCK_SIZE,
+    MAX_BLOCK_SIZE,
+    BlockError,
+    CalibrationBlock,
+    block_crc_field,
+    block_size,
+    decode_block,
+    largest_block,
+)
 from rig.sim.world import World
 
 INT16 = (-32768, 32767)
 BOOT_TIME_S = 0.1  # clock seconds a reboot keeps the probe silent
+TRUTH_RANGE_C = (-40.0, 175.0)  # the sensors' truth is defined (and held flat beyond)
 ABORT_NOT_IN_OD = 0x06020000
 ABORT_NO_SUBINDEX = 0x06090011
 ABORT_WRITE_ONLY = 0x06010001
@@ -75,10 +94,13 @@ class ProbeStats:
 
 
 class Eeprom:
-    """Two 120-byte slots in a file (erased bytes are 0xFF). Every write replaces the
-    file atomically, so the simulator never leaves a file that a real EEPROM could not."""
+    """Two slots of 424 bytes (the largest block) in a file, erased bytes 0xFF; a file of
+    two 120-byte slots (before layout 2) is read as such. Every write replaces the file
+    atomically, so the simulator never leaves a file that a real EEPROM could not."""
 
-    SIZE = 2 * BLOCK_SIZE
+    SLOT = MAX_BLOCK_SIZE
+    SIZE = 2 * SLOT
+    LEGACY_SIZE = 2 * BLOCK_SIZE
 
     def __init__(self, path: Path) -> None:
         self.path = path
@@ -88,6 +110,9 @@ class Eeprom:
             image = b"\xff" * self.SIZE
         except OSError as exc:
             raise BadInput(f"simulated probe EEPROM {path}: cannot read ({exc.strerror})") from exc
+        if len(image) == self.LEGACY_SIZE:
+            pad = b"\xff" * (self.SLOT - BLOCK_SIZE)
+            image = image[:BLOCK_SIZE] + pad + image[BLOCK_SIZE:] + pad
         if len(image) != self.SIZE:
             raise BadInput(
                 f"simulated probe EEPROM {path}: {len(image)} bytes, expected {self.SIZE}"
@@ -95,12 +120,14 @@ class Eeprom:
         self._image = bytearray(image)
 
     def slot(self, slot: int) -> bytes:
-        start = (slot - 1) * BLOCK_SIZE
-        return bytes(self._image[start : start + BLOCK_SIZE])
+        """The slot's block: as many bytes as its header says (120 when it says nothing)."""
+        start = (slot - 1) * self.SLOT
+        region = bytes(self._image[start : start + self.SLOT])
+        return region[: block_size(region)]
 
     def write(self, slot: int, data: bytes, torn_after: int | None = None) -> None:
         """Write a slot; with ``torn_after`` only that many bytes make it (power loss)."""
-        start = (slot - 1) * BLOCK_SIZE
+        start = (slot - 1) * self.SLOT
         n = len(data) if torn_after is None else torn_after
         self._image[start : start + n] = data[:n]
         self.path.parent.mkdir(parents=True, exist_ok=True)
@@ -171,6 +198,8 @@ class ProbeFirmware:
         return max(valid)[2] if valid else 0
 
     def _write_slot(self, slot: int, data: bytes) -> None:
+        if len(data) > largest_block(self.hw.settings.firmware):
+            raise _abort(ABORT_RANGE)  # a layout-2 block on firmware before 2.5
         try:
             block = decode_block(data)
         except BlockError:
@@ -200,8 +229,10 @@ class ProbeFirmware:
             raise _abort(odm.ABORT_NO_DATA)
         f32 = np.float32
         raw = self.latest
-        g = block.acc_matrix.astype(f32) @ (np.array(raw.acc, f32) - block.acc_bias.astype(f32))
-        b = block.mag_matrix.astype(f32) @ (np.array(raw.mag, f32) - block.mag_bias.astype(f32))
+        # layout 2: the polynomials at the sample's own temperature (clamped), in REAL32
+        c = block.numbers_at(raw.temperature_raw / 100.0).astype(f32)
+        g = c[0:9].reshape(3, 3) @ (np.array(raw.acc, f32) - c[9:12])
+        b = c[12:21].reshape(3, 3) @ (np.array(raw.mag, f32) - c[21:24])
         g[0] += f32(self.hw.faults.calibrated_offset_g)  # a firmware that misapplies the block
         return (*g.tolist(), *b.tolist())
 
@@ -236,6 +267,7 @@ class ProbeFirmware:
             (odm.HEARTBEAT_TIME, 0): self.heartbeat_ms,
             (odm.SAMPLE_RATE, 0): self.sample_rate_hz,
             (odm.ACTIVE_SLOT, 0): self.active,
+            (odm.LARGEST_BLOCK, 0): largest_block(self.hw.settings.firmware),
         }
         if (index, subindex) in dynamic:
             return dynamic[(index, subindex)]
@@ -273,16 +305,18 @@ class ProbeFirmware:
     # ------------------------------------------------------------------ sampling
 
     def _temperature_c(self, t: float) -> float:
+        """The body's temperature (following the air) plus the self-heating since boot."""
         s = self.hw.settings
-        return s.ambient_c + s.warmup_c * (1.0 - np.exp(-(t - self._boot_t) / s.warmup_tau_s))
+        heating = s.warmup_c * (1.0 - np.exp(-(t - self._boot_t) / s.warmup_tau_s))
+        return self.hw.body_temperature_c(t) + heating
 
     def _take(self, t: float) -> SimSample:
-        hw, s = self.hw, self.hw.settings
+        hw = self.hw
         gravity_g, field_ut = hw.world.probe_vectors(t)
         temperature_c = self._temperature_c(t)
-        warm = temperature_c - s.ambient_c
-        acc = hw.acc_w @ gravity_g + hw.acc_b + hw.acc_drift_counts_per_c * warm
-        mag = hw.mag_w @ field_ut + hw.mag_b + hw.mag_drift_counts_per_c * warm
+        acc_w, acc_b, mag_w, mag_b = hw.sensors_at(temperature_c)
+        acc = acc_w @ gravity_g + acc_b
+        mag = mag_w @ field_ut + mag_b
         acc = acc + self._rng.normal(0.0, hw.acc_noise_counts, 3)
         mag = mag + self._rng.normal(0.0, hw.mag_noise_counts, 3)
         acc_i = np.clip(np.rint(acc), *INT16).astype(int)
@@ -307,6 +341,14 @@ class ProbeFirmware:
         """Take every sample that is due by now, streaming those taken while streaming is
         on; False once a fault rebooted the probe. Called with the lock held."""
         now = self.hw.world.clock.now()
+        if not self._streaming and self.sample_rate_hz == self._rate:
+            # nobody sees the samples in between (only the latest is read): skip to the
+            # last one due, its counter as if each had been taken (hours of soak are cheap)
+            skip = int(np.floor((now - self._t0) * self._rate)) - self._k
+            if skip > 0:
+                self._counter = (self._counter + skip) % (1 << 16)
+                self._k += skip
+                self.hw.stats.samples_taken += skip
         while self.alive and (t := self._t0 + self._k / self._rate) <= now:
             self._counter = (self._counter + 1) % (1 << 16)
             self.latest = self._take(t)
@@ -384,9 +426,78 @@ class SimProbe:
             direction[0] * s.acc_drift_mg_per_c * 1e-3 * t.acc_counts_per_g
         )
         self.mag_drift_counts_per_c = direction[1] * s.mag_drift_ut_per_c * t.mag_counts_per_ut
+        self.thermal_truth = self._thermal_truth()
+        self._sensors = self._sensor_polynomial()
+        self._sensors_cache: tuple[int, tuple] | None = None
+        self._body: tuple[float, float] | None = None  # (clock time, °C)
         if s.state_dir is None:
             raise BadInput("[sim.probe] state_dir: not set (SimBench puts it in the records dir)")
         self.eeprom = Eeprom(Path(s.state_dir) / f"{self.serial}.eeprom")
+
+    def _thermal_truth(self) -> ThermalTruth:
+        """The sensors against temperature (``[sim.probe]``'s drift keys), about ambient:
+        the linear bias as drawn before (so a probe's bias drift keeps its direction), the
+        scale, misalignment and curvature drawn from the serial's second stream."""
+        s, t = self.settings, self.truth
+        rng = np.random.default_rng([self.serial_number, 2])
+        bounds = DriftBounds(
+            acc_scale_ppm_per_c=s.acc_scale_ppm_per_c, mag_scale_ppm_per_c=s.mag_scale_ppm_per_c,
+            misalignment_mdeg_per_c=s.misalignment_mdeg_per_c, curvature=s.drift_curvature,
+        )
+        drifts = []
+        for linear, bias_bound, scale in (
+            (self.acc_drift_counts_per_c, s.acc_drift_mg_per_c * 1e-3 * t.acc_counts_per_g,
+             bounds.acc_scale_ppm_per_c),
+            (self.mag_drift_counts_per_c, s.mag_drift_ut_per_c * t.mag_counts_per_ut,
+             bounds.mag_scale_ppm_per_c),
+        ):
+            d = draw_drift(rng, bias_bound, scale * 1e-6, bounds.misalignment_mdeg_per_c * 1e-3,
+                           bounds.curvature, bounds.span_c)
+            bias = (tuple(float(x) for x in linear), *d.bias_counts[1:])
+            drifts.append(SensorDrift(bias, d.scale, d.misalignment_deg))
+        return ThermalTruth(t, drifts[0], drifts[1], s.ambient_c)
+
+    def _sensor_polynomial(self) -> NDArray[np.float64]:
+        """The 24 numbers of W and b against temperature as one Chebyshev series of degree
+        10 over the rated −40 … 175 °C (the truth to ~1e-12 of itself, at a fraction of
+        its cost: the probe evaluates it whenever its temperature changes)."""
+        p, th = self.truth, self.thermal_truth
+        lo, hi = TRUTH_RANGE_C
+        x = np.cos(np.pi * (np.arange(40) + 0.5) / 40)  # Chebyshev nodes on [−1, 1]
+        dt = 0.5 * (lo + hi) + 0.5 * (hi - lo) * x - th.reference_c
+        wa, ba = th.accelerometer.matrices(p.accelerometer, p.acc_counts_per_g, dt)
+        wm, bm = th.magnetometer.matrices(p.magnetometer, p.mag_counts_per_ut, dt)
+        values = np.hstack([wa.reshape(-1, 9), ba, wm.reshape(-1, 9), bm])
+        return chebyshev.chebfit(x, values, 10)  # (11, 24)
+
+    def sensors_at(self, temperature_c: float) -> tuple:
+        """W and b of both sensors at a temperature, to the probe's own 0.01 °C (kept
+        while it stays there: it changes slowly)."""
+        key = round(temperature_c * 100)
+        cached = self._sensors_cache
+        if cached is None or cached[0] != key:
+            lo, hi = TRUTH_RANGE_C
+            x = (2.0 * min(max(key / 100, lo), hi) - lo - hi) / (hi - lo)
+            v = chebyshev.chebval(x, self._sensors)
+            parts = (v[0:9].reshape(3, 3), v[9:12], v[12:21].reshape(3, 3), v[21:24])
+            cached = self._sensors_cache = (key, parts)
+        return cached[1]
+
+    def body_temperature_c(self, t: float) -> float:
+        """The probe's body, following the air around it with ``thermal_tau_s`` (first
+        order, stepped at most 1 s at a time from where it was last asked)."""
+        s = self.settings
+        with self._fault_lock:
+            if self._body is None:
+                self._body = (t, self.world.air_temperature_c(t, s.ambient_c))
+            t_body, temp = self._body
+            while t_body < t:
+                step = min(1.0, t - t_body)
+                air = self.world.air_temperature_c(t_body + 0.5 * step, s.ambient_c)
+                temp = air + (temp - air) * float(np.exp(-step / s.thermal_tau_s))
+                t_body += step
+            self._body = (max(t_body, self._body[0]), temp)
+            return temp
 
     # ------------------------------------------------------------------ faults
 

@@ -25,6 +25,11 @@ class OrientationSource(Protocol):
         """Probe-to-world rotation (3×3) at clock time ``t``, as the probe really sits."""
 
 
+class AirSource(Protocol):
+    def air_temperature_c(self, t: float) -> float:
+        """The air temperature around the probe at clock time ``t`` (a thermal sleeve)."""
+
+
 @dataclass(frozen=True)
 class EarthField:
     """The local geomagnetic field in the world (magnetic NED) frame."""
@@ -57,10 +62,21 @@ class World:
         default_factory=lambda: FixedPose(frames.Pose(0.0, 0.0, 0.0))
     )
     lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
+    air: AirSource | None = None  # a simulated thermal sleeve around the probe; None: room
 
     def attach(self, source: OrientationSource) -> None:
         with self.lock:
             self.source = source
+
+    def attach_air(self, air: AirSource | None) -> None:
+        with self.lock:
+            self.air = air
+
+    def air_temperature_c(self, t: float, room_c: float) -> float:
+        """The air at the probe at clock time ``t``: the sleeve's, or the room's."""
+        with self.lock:
+            air = self.air
+        return room_c if air is None else air.air_temperature_c(t)
 
     def rotation(self, t: float | None = None) -> NDArray[np.float64]:
         with self.lock:

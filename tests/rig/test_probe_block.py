@@ -99,7 +99,7 @@ GOOD = encode_block(SIMPLE, 7, 123, 1_600_000_000)
         (GOOD + b"\x00", "120 bytes, got 121"),
         (b"\xff" * 120, "empty"),
         (_with(GOOD, 0, b"ICAX"), "magic"),
-        (_with(GOOD, 4, b"\x02\x00"), "layout version is 2"),
+        (_with(GOOD, 4, b"\x02\x00"), "temperature range|layout-2"),
         (_with(GOOD, 6, b"\x5f\x00"), "payload length is 95"),
         (_with(GOOD, 20, b"\x00\x00\xc0\x7f"), "NaN"),
         (_with(GOOD, 30, b"\x01", fix_crc=False), "CRC"),

@@ -100,7 +100,7 @@ def test_identity(bench):
     _, probe = bench.fresh(serial="PR-000123")
     ident = probe.identify()
     assert ident.serial == "PR-000123"
-    assert ident.device_name == "INC-3AM" and ident.firmware == "2.4.1"
+    assert ident.device_name == "INC-3AM" and ident.firmware == "2.5.0"
     assert ident.device_type == 0x19A
     assert (ident.acc_counts_per_g, ident.mag_counts_per_ut) == (10000, 200)
     assert (ident.vendor_id, ident.product_code, ident.revision) == (0x4D2, 3, 0x00020004)

@@ -222,7 +222,7 @@ def test_station_retries_with_the_same_sequence_then_times_out(probe_line):
 def test_identity(bench):
     _, probe = bench.fresh(serial="PR-000123")
     ident = probe.identify()
-    assert (ident.serial, ident.firmware, ident.device_name) == ("PR-000123", "2.4.1", "INC-3AM")
+    assert (ident.serial, ident.firmware, ident.device_name) == ("PR-000123", "2.5.0", "INC-3AM")
 
 
 def test_capture_for_a_duration_at_the_configured_rate(bench):

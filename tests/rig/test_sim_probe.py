@@ -176,6 +176,9 @@ def test_temperature_warms_up_and_drags_the_biases(tmp_path):
         warmup_c=10.0,
         warmup_tau_s=5.0,
         acc_drift_mg_per_c=1.0,
+        acc_scale_ppm_per_c=0.0,  # the bias alone moves
+        misalignment_mdeg_per_c=0.0,
+        drift_curvature=0.0,
     )
     with SimSerialProbe(World(clock, source=FixedPose(POSE)), s) as sim:
         acc0 = np.array([read(sim, odm.RAW, i) for i in (1, 2, 3)])
@@ -222,7 +225,7 @@ def test_slots_survive_a_restart_and_power_up_picks_the_highest_sequence(tmp_pat
         sim.firmware.write_object(odm.SLOT_B, 0, block_for(sim, 6))
     with SimSerialProbe(world, settings(tmp_path)) as sim:
         assert read(sim, odm.ACTIVE_SLOT) == 2
-    assert (tmp_path / "PR-000123.eeprom").stat().st_size == 240
+    assert (tmp_path / "PR-000123.eeprom").stat().st_size == 2 * 424  # two layout-2 slots
 
 
 def test_torn_write_leaves_a_partial_slot_and_the_old_one_active(tmp_path):
@@ -236,8 +239,8 @@ def test_torn_write_leaves_a_partial_slot_and_the_old_one_active(tmp_path):
         with pytest.raises(Exception, match="power lost after 45 bytes"):
             sim.firmware.write_object(odm.SLOT_B, 0, new)
         image = (tmp_path / "PR-000123.eeprom").read_bytes()
-        assert image[:120] == old
-        assert image[120:] == new[:45] + b"\xff" * 75
+        assert image[:120] == old and image[120:424] == b"\xff" * 304
+        assert image[424:] == new[:45] + b"\xff" * (424 - 45)
         for _ in range(200):  # the power-loss thread takes the probe off
             if not sim.present:
                 break
@@ -252,8 +255,18 @@ def test_torn_write_leaves_a_partial_slot_and_the_old_one_active(tmp_path):
 
 def test_eeprom_file_of_the_wrong_size_is_refused(tmp_path):
     (tmp_path / "PR-000123.eeprom").write_bytes(b"\x00" * 100)
-    with pytest.raises(BadInput, match="100 bytes, expected 240"):
+    with pytest.raises(BadInput, match="100 bytes, expected 848"):
         SimSerialProbe(World(ManualClock()), settings(tmp_path))
+
+
+def test_eeprom_file_of_two_layout_1_slots_is_read(tmp_path):
+    world = World(ManualClock())
+    with SimSerialProbe(world, settings(tmp_path)) as sim:
+        block = block_for(sim, 3)
+    (tmp_path / "PR-000123.eeprom").write_bytes(b"\xff" * 120 + block)  # a file from before
+    with SimSerialProbe(World(ManualClock()), settings(tmp_path)) as sim:
+        assert read(sim, odm.ACTIVE_SLOT) == 2
+        assert read(sim, odm.ACTIVE_CRC) == block_crc_field(block)
 
 
 # ---------------------------------------------------------------- presence

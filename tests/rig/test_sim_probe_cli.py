@@ -40,7 +40,7 @@ def test_rig_sim_serves_the_probe_on_a_pty_to_another_process(tmp_path):
         with open_probe(config, WallClock()) as probe:
             ident = probe.identify()  # the two "busy" refusals are retried
             block = probe.capture(20)
-        assert ident.serial == "PR-000321" and ident.firmware == "2.4.1"
+        assert ident.serial == "PR-000321" and ident.firmware == "2.5.0"
         assert len(block) == 20 and block.dropped == 0
         proc.send_signal(signal.SIGINT)
         assert proc.wait(timeout=10) == 0
@@ -73,15 +73,20 @@ def test_devices_check_reports_the_probe_and_its_active_calibration(tmp_path):
     result = runner.invoke(app, ["devices", "check", "--sim", "--station", str(station), "--json"])
     assert result.exit_code == 0, result.output
     probe = json.loads(result.output)["probe"]
-    assert probe["ok"] and probe["serial"] == "PR-000123" and probe["firmware"] == "2.4.1"
+    assert probe["ok"] and probe["serial"] == "PR-000123" and probe["firmware"] == "2.5.0"
     assert probe["endpoint"].startswith("CAN virtual:")
-    assert probe["calibration"] == {"slot": "none", "sequence": 0, "crc": "0x00000000"}
+    assert probe["calibration"] == {
+        "slot": "none", "sequence": 0, "crc": "0x00000000", "layout": None, "temperature": None
+    }
+    assert probe["layouts_accepted"] == ["constant", "temperature-polynomial"]  # firmware 2.5
     # Calibrate the simulated probe (its EEPROM lives beside the records), check again.
     with SimBench(config.load(station)) as bench, open_probe(bench.config.probe, bench.clock) as p:
         report = p.write_calibration(bench.probe.truth.coefficients(58, 52, serial="PR-000123"))
     result = runner.invoke(app, ["devices", "check", "--sim", "--station", str(station), "--json"])
     probe = json.loads(result.output)["probe"]
-    assert probe["calibration"] == {"slot": "A", "sequence": 1, "crc": f"0x{report.crc:08X}"}
+    assert probe["calibration"] == {
+        "slot": "A", "sequence": 1, "crc": f"0x{report.crc:08X}", "layout": 1, "temperature": None
+    }
     human = runner.invoke(app, ["devices", "check", "--sim", "--station", str(station)])
     assert f"calibration slot A, sequence 1, CRC 0x{report.crc:08X}" in " ".join(
         human.output.split()
