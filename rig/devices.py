@@ -313,9 +313,10 @@ class Probe(Protocol):
         that passed verification in the same run, inside a section Ctrl-C cannot cut."""
 
     def present(self, timeout_s: float) -> bool:
-        """Whether a probe answers on the line within ``timeout_s`` (wall time); never
-        raises for an absent probe. The daemon's fixture watch: a driver opened with
-        ``require_present=False`` is asked this until a probe is put in."""
+        """Whether a probe was heard on the line within the last ``timeout_s`` or answers
+        within the next (wall time); never raises for an absent probe. The daemon's
+        fixture watch: a driver opened with ``require_present=False`` is asked this until
+        a probe is put in."""
 
     def close(self) -> None:
         """Stop any stream and release the line (P6; the module's rules for ``close``)."""

@@ -326,3 +326,70 @@ def list_drivers(as_json: bool = JSON_OPTION) -> None:
         console.print(table)
     if not ok:
         raise typer.Exit(BadInput.exit_code)
+
+
+@app.command("conform")
+def conform(
+    sim: bool = typer.Option(
+        False, "--sim", help="Run the kit against the driver's own simulator (no hardware)."
+    ),
+    probe_driver: str = typer.Option(
+        None, "--probe-driver", help="The probe driver to check (default: the config's)."
+    ),
+    stand_driver: str = typer.Option(
+        None, "--stand-driver", help="The stand driver to check (default: the config's)."
+    ),
+    allow_write: bool = typer.Option(
+        False, "--allow-write",
+        help="On hardware: also write a calibration into the probe (it stays written).",
+    ),
+    station: Path = STATION_OPTION,
+    as_json: bool = JSON_OPTION,
+) -> None:
+    """Run the driver contract (rig.devices) against a probe driver and a stand driver and
+    report each clause with its evidence. With only --probe-driver (or --stand-driver) just
+    that one. Exit 0 if every clause passes, 1 if one fails."""
+    from rig import conform as kit
+
+    config = load_station(station)
+    targets = []
+    if probe_driver or not stand_driver:
+        targets.append(("probe", probe_driver or config.probe.driver))
+    if stand_driver or not probe_driver:
+        targets.append(("stand", stand_driver or config.stand.driver))
+    reports = []
+    with exits_on_error():
+        for kind, name in targets:
+            plugin = drivers.find(
+                drivers.PROBE_GROUP if kind == "probe" else drivers.STAND_GROUP, name,
+                f"--{kind}-driver",
+            )
+            cfg = _with_driver(config, kind, name, plugin)
+            run = kit.conform_probe if kind == "probe" else kit.conform_stand
+            reports.append(run(plugin, cfg, sim=sim, allow_write=allow_write))
+    ok = all(r.ok for r in reports)
+    if as_json:
+        print_json({"ok": ok, "reports": [r.to_dict() for r in reports]})
+    else:
+        for r in reports:
+            verdict = "[green]conforms[/]" if r.ok else "[red]does not conform[/]"
+            say(f"[bold]{{}} driver {{}}[/] on {{}}: {verdict}", r.kind, r.driver, r.target)
+            table = Table("clause", "", "evidence")
+            colour = {"pass": "green", "fail": "red", "skip": "yellow"}
+            for c in r.clauses:
+                table.add_row(cell(f"{c.id} {c.title}"),
+                              text(f"[{colour[c.status]}]{{}}[/]", c.status), cell(c.evidence))
+            console.print(table)
+    if not ok:
+        raise typer.Exit(1)
+
+
+def _with_driver(config: StationConfig, kind: str, name: str, plugin: Any) -> StationConfig:
+    """The config with ``name`` as its probe (stand) driver; the driver's own settings as
+    the config gives them when it names that driver, else the driver's defaults."""
+    section = config.probe if kind == "probe" else config.stand
+    if section.driver == name:
+        return config
+    settings = plugin.settings() if plugin.settings is not None else None
+    section = dataclasses.replace(section, driver=name, settings=settings)
+    return dataclasses.replace(config, **{kind: section})

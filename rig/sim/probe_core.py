@@ -14,6 +14,7 @@ noise, INTEGER16 rounding and clipping.
 from __future__ import annotations
 
 import collections
+import dataclasses
 import os
 import random
 import tempfile
@@ -400,6 +401,12 @@ class SimProbe:
             self._reboot_left = faults.reboot_after_samples
             self._torn_after = faults.torn_write_bytes
             self._fault_rng = random.Random(self.serial_number)
+
+    def fail_writes(self, on: bool) -> None:
+        """While on, a calibration write is stored and activated but 0x2001 then misapplies
+        it, so the write's sanity check fails and the driver must roll it back (the
+        conformance kit's rollback case, ``rig.drivers.SimProbeDevice``)."""
+        self.inject(dataclasses.replace(self.faults, calibrated_offset_g=0.05 if on else 0.0))
 
     @property
     def reported_serial_number(self) -> int:
