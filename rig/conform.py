@@ -165,8 +165,19 @@ def _snapshot() -> tuple[dict[str, str], set[int]]:
     return fds, {t.ident for t in threading.enumerate() if t.ident is not None}
 
 
-def _leaks(before: tuple[dict[str, str], set[int]]) -> list[str]:
-    """What is open now and was not in ``before`` (waiting a little for it to go)."""
+def _simulator_modules(bench: Any) -> frozenset[str]:
+    """The modules of the simulated probe's classes: threads it starts (a probe that boots
+    again starts its sampling anew) are the simulator's, not the driver's."""
+    if bench is None:
+        return frozenset()
+    return frozenset(c.__module__ for c in type(bench.probe).__mro__)
+
+
+def _leaks(
+    before: tuple[dict[str, str], set[int]], ignore: frozenset[str] = frozenset()
+) -> list[str]:
+    """What is open now and was not in ``before`` (waiting a little for it to go); threads
+    running code of the ``ignore`` modules aside."""
     deadline = time.monotonic() + RELEASE_WAIT_S
     while True:
         fds, _ = _snapshot()
@@ -178,6 +189,7 @@ def _leaks(before: tuple[dict[str, str], set[int]]) -> list[str]:
         new_threads = sorted(
             f"thread {t.name!r}" for t in threading.enumerate()
             if t.ident not in before[1] and t.is_alive() and not t.name.startswith("conform")
+            and getattr(getattr(t, "_target", None), "__module__", None) not in ignore
         )
         if not (new_fds or new_threads) or time.monotonic() > deadline:
             return new_fds + new_threads
@@ -244,6 +256,7 @@ def conform_probe(
                 stack.callback(stand.close)
                 _guarded(stand.home, "stand home()")
 
+        before = _snapshot()
         probe: Probe | None = None
         with contextlib.suppress(Exception):
             probe = open_probe()
@@ -261,9 +274,8 @@ def conform_probe(
         run.clause("P4", "errors of the documented kinds", lambda: _errors(probe, bench, state))
         run.clause("P5", "write-back: read back, active, rolled back on failure",
                    lambda: _write_back(probe, bench, state, hold, allow_write))
-        _close_quietly(probe)
         run.clause("P6", "close always releases the line",
-                   lambda: _releases(open_probe, probe_config))
+                   lambda: _releases(probe, before, open_probe, _simulator_modules(bench)))
     return Report("probe", plugin.name, target, tuple(run.clauses))
 
 
@@ -530,22 +542,35 @@ def _write_back(probe: Probe, bench: Any, state: dict[str, Any],
     return "; ".join([*evidence, "the previous calibration is active again"])
 
 
-def _releases(open_probe: Callable[[], Probe], config: Any) -> str:
+def _closes(probe: Probe, what: str) -> None:
+    try:
+        _guarded(probe.close, f"close() {what}", 20.0)
+        _guarded(probe.close, "close() again", 20.0)
+    except (_Hung, DeviceError) as exc:
+        raise ClauseFailed(f"close() must always succeed: {exc}") from None
+
+
+def _releases(
+    probe: Probe, before: tuple[dict[str, str], set[int]], open_probe: Callable[[], Probe],
+    simulator: frozenset[str],
+) -> str:
+    """The driver the other clauses used, closed; then one closed while it streams."""
+    _closes(probe, "after use")
+    leaks = _leaks(before, simulator)
+    _require(not leaks, "after close() the driver still holds: " + "; ".join(leaks))
     before = _snapshot()
     probe = open_probe()
     stream = _guarded(probe.stream, "stream()")
     reader = _guarded(stream.__enter__, "stream().__enter__()")
     _guarded(lambda: reader.read(5), "read(5)")
-    try:
-        _guarded(probe.close, "close() while streaming", 20.0)
-        _guarded(probe.close, "close() again", 20.0)
-    except (_Hung, DeviceError) as exc:
-        raise ClauseFailed(f"close() must always succeed: {exc}") from None
+    _closes(probe, "while streaming")
     with contextlib.suppress(Exception):
         stream.__exit__(None, None, None)
-    leaks = _leaks(before)
-    _require(not leaks, "after close() the driver still holds: " + "; ".join(leaks))
-    return "opened, streaming, closed twice: no descriptor or thread left behind"
+    leaks = _leaks(before, simulator)
+    _require(not leaks, "after close() while streaming the driver still holds: "
+             + "; ".join(leaks))
+    return ("closed after use, and opened, streaming, closed twice: no descriptor or thread "
+            "left behind")
 
 
 # ---------------------------------------------------------------- the stand
@@ -597,7 +622,7 @@ def _angle_error(a: Pose, b: Pose) -> float:
 
 
 def _stand_units(stand: Stand, bench: Any) -> str:
-    _guarded(stand.home, "home()")
+    _homed(stand)
     got = _guarded(lambda: stand.move_to(STAND_POSE), f"move_to({STAND_POSE})")
     _require(isinstance(got, Pose), f"move_to returned {got!r}, not a Pose")
     _require(_angle_error(got, STAND_POSE) <= READBACK_TOLERANCE_DEG,
@@ -614,7 +639,14 @@ def _stand_units(stand: Stand, bench: Any) -> str:
     return evidence
 
 
+def _homed(stand: Stand) -> None:
+    status = _guarded(stand.status, "status()")
+    if not all(a.homed for a in status.axes):
+        _guarded(stand.home, "home()")
+
+
 def _stand_cancel(stand: Stand, clock: Clock) -> str:
+    _homed(stand)
     cancel = threading.Event()
     far = Pose(300.0, -60.0, 10.0)
     clock_at: dict[str, float] = {}
