@@ -5,9 +5,14 @@ the seat corrected) but never written: each repetition (``repeat-k``) captures b
 sets in one tour (``captures-k.csv``, ``validation-k.csv``), fits (``coefficients-k.json``)
 and verifies against the limits. Then (``gauge``) for each verification measurement —
 the INC, TF, AZ, |G|, |B| and dip errors at each validation pose — its repeatability σ
-(pooled within poses over the repetitions, calib.gauge) and ``%GRR = 100·6σ / (2·limit)``
-against ``[qualification] grr_limit_percent`` (10 % by default, the usual bound of an
-acceptable measurement system). The largest errors of each repetition are reported too.
+(pooled within poses over the repetitions, calib.gauge), ``%GRR = 100·6σ / (2·limit)``
+with its AIAG MSA category (≤ 10 % acceptable, 10–30 % conditionally acceptable, > 30 %
+unacceptable) and the number of distinct categories, each %GRR against ``[qualification]
+grr_limit_percent`` (30 % by default: a conditionally acceptable station runs, an
+unacceptable one is refused). The station's category is its worst measurement's; it is in
+the record's summary (``msa``) and filed beside the qualifications
+(rig.records.qualification ``save_gauge``), where the station's state shows it. The
+largest errors of each repetition are reported too.
 """
 
 from __future__ import annotations
@@ -27,6 +32,8 @@ from procedures.tour import CALIBRATION, VALIDATION
 from procedures.verify import coefficients_digest
 from rig.captures import read_captures
 from rig.errors import BadInput
+from rig.records import qualification as station
+from rig.records import utc_now
 from rig.runner import Context, Limit, Step
 
 # (short name, per-pose key in a verification, the limit's key, the unit of both)
@@ -112,7 +119,7 @@ def _study(ctx: Context, step: Step, reports: list[dict]) -> None:
     q = ctx.config.qualification
     limits = ctx.config.limits
     if len(reports) < 2:
-        step.fail(f"only {len(reports)} repetition(s) could be verified: no repeatability")
+        step.fail(f"only {len(reports)} of the repetitions could be verified: no repeatability")
         return
     poses = [p["pose"] for p in reports[0]["poses"]]
     study: dict[str, dict] = {}
@@ -123,20 +130,51 @@ def _study(ctx: Context, step: Step, reports: list[dict]) -> None:
         r = msa.repeatability(values)
         width = 2.0 * getattr(limits, limit_key)
         grr = msa.grr_percent(r.sigma, width)
+        ndc = msa.distinct_categories(values, r.sigma)
         step.measure(f"repeatability_{key}", None if np.isnan(r.sigma) else r.sigma, unit)
         step.measure(f"grr_{name}_percent", grr, "%", Limit(high=q.grr_limit_percent))
+        step.measure(f"ndc_{name}", ndc, "")
         study[key] = {"sigma": r.sigma, "dof": r.dof, "tolerance": width, "grr_percent": grr,
-                      "unit": unit}
+                      "category": msa.category(grr), "ndc": ndc, "unit": unit}
     for key in MAXIMA:
         r = msa.repeatability([[rep[key]] for rep in reports])
         step.measure(f"repeatability_{key}", r.sigma, "deg")
         study[key] = {"sigma": r.sigma, "dof": r.dof,
                       "values": [rep[key] for rep in reports]}
+    judged = {k: v for k, v in study.items() if "grr_percent" in v}
+    category = msa.worst_category([v["category"] for v in judged.values()])
     step.record["data"].update(repetitions=len(reports), pose_ids=poses, study=study,
-                               grr_limit_percent=q.grr_limit_percent)
-    ctx.files.record["summary"]["gauge"] = {
-        k: v["grr_percent"] for k, v in study.items() if "grr_percent" in v
+                               grr_limit_percent=q.grr_limit_percent, category=category)
+    summary = ctx.files.record["summary"]
+    summary["gauge"] = {k: v["grr_percent"] for k, v in judged.items()}
+    summary["msa"] = {
+        "category": category, "grr_limit_percent": q.grr_limit_percent,
+        "quantities": {k: {f: v[f] for f in ("grr_percent", "category", "ndc")}
+                       for k, v in judged.items()},
     }
+    path = station.save_gauge(ctx.config.records_dir, {
+        "format": station.GAUGE_FORMAT, "run_id": ctx.run_id, "station": ctx.config.name,
+        "studied_at": utc_now(), "master_serial": ctx.serial, "repetitions": len(reports),
+        "verdict": "fail" if step.failed else "pass",
+        **summary["msa"],
+    })
+    step.record["data"]["filed"] = str(path)
+    ctx.emit("message", text=describe(summary["msa"]))
+
+
+def describe(msa_summary: dict) -> str:
+    """The study's finding in a line: "measurement system conditionally acceptable (AIAG
+    MSA): worst %GRR INC 23.1 % (refused over 30 %)"."""
+    quantities = msa_summary["quantities"]
+    known = {k: v for k, v in quantities.items() if v["grr_percent"] is not None}
+    if not known:
+        return "measurement system not judged: no %GRR could be measured"
+    worst = max(known, key=lambda k: known[k]["grr_percent"])
+    label = next(n for n, key, *_ in MEASUREMENTS if key == worst).upper().replace(
+        "GRAVITY", "|G|").replace("FIELD", "|B|").replace("DIP", "dip")
+    return (f"measurement system {msa_summary['category']} (AIAG MSA): worst %GRR {label} "
+            f"{known[worst]['grr_percent']:.1f} % (refused over "
+            f"{msa_summary['grr_limit_percent']:g} %)")
 
 
 def _value(report: dict, pose_id: str, key: str) -> float:

@@ -310,7 +310,7 @@ class QualificationConfig:
     drift_toolface_deg: float = field(default=0.1, metadata=_range(0, 180))
     drift_azimuth_deg: float = field(default=0.1, metadata=_range(0, 180))
     # gauge study (rig qualify --repeat N): repeatability of a measurement over its tolerance
-    grr_limit_percent: float = field(default=10.0, metadata=_range(0, 100))
+    grr_limit_percent: float = field(default=30.0, metadata=_range(0, 100))  # AIAG: > 30 % refused
 
 
 @dataclass(frozen=True)

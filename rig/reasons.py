@@ -85,6 +85,7 @@ MEASUREMENT_WORDS = {
     **{f"grr_{q}_percent": f"%GRR of the {w} error" for q, w in (
         ("inc", "INC"), ("tf", "TF"), ("az", "AZ"), ("gravity", "|G|"), ("field", "|B|"),
         ("dip", "dip"))},
+    **{f"ndc_{q}": f"distinct categories of the {w} error (ndc)" for q, w in _QUANTITY_WORDS},
     **{f"repeatability_{k}": f"repeatability of the {w} error" for k, w in (
         ("inc_err_deg", "INC"), ("tf_err_deg", "TF"), ("az_err_deg", "AZ"),
         ("gravity_err_g", "|G|"), ("field_err_fraction", "|B|"), ("dip_err_deg", "dip"),

@@ -272,6 +272,9 @@ def _gauge(record: Mapping[str, Any]) -> str:
     if step is None:
         return ""
     out = [_measurements(step, "Gauge study: repeatability against the tolerance")]
+    data = step.get("data") or {}
+    if "category" in data:
+        out.append(_msa(data))
     repeats = [s for s in record.get("steps", []) if s["name"].startswith("repeat-")]
     rows = []
     for s in repeats:
@@ -282,6 +285,26 @@ def _gauge(record: Mapping[str, Any]) -> str:
     out.append("<h2>Repetitions</h2>" + _table(
         ["repetition", "status", "max INC °", "max TF °", "max AZ °"], rows, text_columns=2))
     return "".join(out)
+
+
+def _msa(data: Mapping[str, Any]) -> str:
+    """The study judged as AIAG MSA does: each quantity's %GRR, its category and ndc, and
+    the station's category (its worst quantity's)."""
+    rows = []
+    for key, q in (data.get("study") or {}).items():
+        if "grr_percent" not in q:
+            continue
+        rows.append([_esc(reasons.words(f"repeatability_{key}").replace("repeatability of ",
+                                                                         "")),
+                     _num(q.get("grr_percent"), 3), _esc(q.get("category") or "—"),
+                     _esc("—" if q.get("ndc") is None else q["ndc"])])
+    category = data.get("category") or "not judged"
+    return (f"<h2>Measurement system (AIAG MSA): {_esc(category)}</h2>"
+            f"<p>%GRR ≤ 10 % acceptable, 10–30 % conditionally acceptable, over 30 % "
+            f"unacceptable; this station refuses over {_esc(data.get('grr_limit_percent'))} "
+            "% ([qualification] grr_limit_percent). ndc: the number of distinct categories "
+            "of poses the measurement tells apart.</p>"
+            + _table(["quantity", "%GRR", "category", "ndc"], rows, text_columns=1))
 
 
 def _slot(slot: Any) -> str:

@@ -5,6 +5,7 @@ bench, recovered and corrected."""
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 
 import typer
@@ -61,7 +62,8 @@ def qualify(
     certificate; --sim: the simulator's): the seat's tilt by roll reversal (the probe is
     turned 180° in its seat half-way, the operator is asked), the stand's zero offsets and
     repeatability, the master probe against its certificate — each against its limit. A
-    passing qualification becomes the station's correction for every later EOL."""
+    passing qualification becomes the station's correction for every later EOL. With --sim
+    and standard input not a terminal, the simulated operator answers (unattended)."""
     if ctx.invoked_subcommand is not None:
         return
     procedure = "qualify" if repeat is None else "gauge"
@@ -69,7 +71,10 @@ def qualify(
         with _refusals(procedure, as_json):
             config = _with_probe_interface(station_config.load(station), probe)
         options = RunOptions(procedure, repeat=repeat, requested_by=operator)
-        _launch(options, config, sim, as_json, station, cancel)
+        # on the simulated bench without a person at a terminal (a script, CI, a pipe) the
+        # simulated operator turns the master; at a terminal the person is asked
+        unattended = sim and not sys.stdin.isatty()
+        _launch(options, config, sim, as_json, station, cancel, unattended=unattended)
 
 
 @app.command("status")
@@ -106,6 +111,13 @@ def _print_status(
         tilt = state.applied.seat_tilt_deg
         say("correction: seat tilt {} / {} (about y / z), from run {}",
             f"{tilt[0]:+.4f}°", f"{tilt[1]:+.4f}°", state.applied.run_id)
+    if state.gauge is not None:
+        g = state.gauge
+        worst = max((q.get("grr_percent") or 0.0 for q in g["quantities"].values()),
+                    default=None)
+        say("measurement system (AIAG MSA): [bold]{}[/], worst %GRR {}, from the gauge study "
+            "of run {} ({})", g["category"] or "not judged",
+            "—" if worst is None else f"{worst:.1f} %", g["run_id"], g["studied_at"])
     if own:
         table = Table("run", "qualified at", "verdict", "master", "tilt y", "tilt z")
         for q in own[-10:]:

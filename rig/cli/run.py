@@ -153,10 +153,11 @@ class TerminalAnswers:
 
     def __init__(
         self, prompts: Prompts, cancel: threading.Event, view: ProgressView | None,
-        stdin: TextIO | None = None,
+        stdin: TextIO | None = None, answered_by: str | None = None,
     ) -> None:
         self.prompts, self.cancel, self.view = prompts, cancel, view
         self.stdin = stdin
+        self.answered_by = answered_by  # someone else answers (the simulated operator)
         self._reader: threading.Thread | None = None
         self._closed = threading.Event()  # standard input is at its end
 
@@ -177,6 +178,9 @@ class TerminalAnswers:
             if choices else f"type it ({data.get('placeholder') or 'text'})"
         )
         say("[bold cyan]?[/] [bold]{}[/]", data["message"], err=True, soft_wrap=True)
+        if self.answered_by is not None:
+            say("  answered by the {}", self.answered_by, err=True, soft_wrap=True)
+            return
         say("  {}; abort: abort the run", offer, err=True, soft_wrap=True)
         if self._closed.is_set():
             self._nobody()
@@ -258,12 +262,19 @@ def _refusals(procedure: str, as_json: bool) -> Iterator[None]:
 
 def _launch(
     options: RunOptions, config: StationConfig, sim: bool, as_json: bool, station: Path | None,
-    cancel: threading.Event,
+    cancel: threading.Event, unattended: bool = False,
 ) -> None:
+    """Run ``options`` and print the outcome; ``unattended`` (a simulated bench only): the
+    simulated operator answers the prompts (and its hands do what they ask)."""
     started = time.monotonic()
     view = None if as_json else ProgressView()
     prompts = Prompts()
-    answers = TerminalAnswers(prompts, cancel, view)
+    if unattended:
+        from rig.sim.operator import SimOperator
+
+        SimOperator(prompts)
+    answers = TerminalAnswers(prompts, cancel, view,
+                              answered_by="simulated operator" if unattended else None)
     live = view is not None and err_console.is_terminal
     progress = view.progress if live else contextlib.nullcontext()  # type: ignore[union-attr]
     # From here to the printed outcome an interrupt cuts only what may be cut (opening the

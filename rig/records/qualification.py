@@ -37,6 +37,9 @@ from rig.records.files import validate_run_id, write_atomic
 
 FORMAT = "rig-qualification/1"
 DIRECTORY = "qualification"
+GAUGE_FORMAT = "rig-gauge/1"  # a gauge study's finding, in DIRECTORY/gauge/<run id>.json
+GAUGE_DIRECTORY = "gauge"
+MSA_CATEGORIES = ("acceptable", "conditionally acceptable", "unacceptable")
 MAX_DOCUMENT_BYTES = 1 << 20
 MAX_TILT_DEG = 10.0  # a document claiming more is not a seat's tilt
 FUTURE_SLACK_H = 0.1  # clocks disagree by minutes; a qualification hours ahead is an error
@@ -276,6 +279,7 @@ class QualificationState:
     age_h: float | None
     reason: str | None  # why the state is not valid, in words an operator acts on
     skipped: tuple[tuple[str, str], ...] = ()
+    gauge: Mapping[str, Any] | None = None  # the latest gauge study's finding (gauge_summary)
 
     @property
     def refused(self) -> bool:
@@ -293,6 +297,7 @@ class QualificationState:
             "qualified_at": _iso(self.latest.qualified_at) if self.latest else None,
             "applied": self.applied.summary() if self.applied else None,
             "reason": self.reason,
+            "gauge": dict(self.gauge) if self.gauge else None,
         }
 
 
@@ -350,8 +355,75 @@ def _how(settings: QualificationConfig) -> str:
 
 
 def station_state(config: StationConfig, now: datetime | None = None) -> QualificationState:
-    """The state of the station ``config`` describes, from its records directory."""
+    """The state of the station ``config`` describes, from its records directory, with
+    its latest gauge study's finding."""
     last, bad = latest(config.records_dir, config.name)
     state = assess([last] if last else [], config.qualification, config.name,
                    now or datetime.now(UTC))
-    return dataclasses.replace(state, skipped=tuple(bad))
+    gauge, bad_gauges = latest_gauge(config.records_dir, config.name)
+    return dataclasses.replace(state, skipped=tuple(bad + bad_gauges), gauge=gauge)
+
+
+# ---------------------------------------------------------------- gauge studies
+
+
+def gauge_summary(doc: Any) -> dict[str, Any]:
+    """A filed gauge study as the station's state shows it (``BadQualification`` saying
+    what is wrong): its run, when, the station's AIAG MSA category, and per quantity its
+    %GRR, category and number of distinct categories."""
+    if not isinstance(doc, Mapping):
+        raise BadQualification("expected a JSON object")
+    if doc.get("format") != GAUGE_FORMAT:
+        raise BadQualification(f"format: expected {GAUGE_FORMAT!r}, got {doc.get('format')!r}")
+    try:
+        run_id = validate_run_id(doc.get("run_id"))
+    except BadInput as exc:
+        raise BadQualification(f"run_id: {exc}") from None
+    category = doc.get("category")
+    if category is not None and category not in MSA_CATEGORIES:
+        raise BadQualification(f"category: expected one of {MSA_CATEGORIES}, got {category!r}")
+    quantities = doc.get("quantities")
+    if not isinstance(quantities, Mapping):
+        raise BadQualification("quantities: expected an object")
+    _time(doc.get("studied_at"))
+    return {
+        "run_id": run_id,
+        "station": _text(doc, "station"),
+        "studied_at": doc["studied_at"],
+        "verdict": doc.get("verdict"),
+        "category": category,
+        "grr_limit_percent": doc.get("grr_limit_percent"),
+        "quantities": {str(k): dict(v) for k, v in quantities.items()
+                       if isinstance(v, Mapping)},
+    }
+
+
+def save_gauge(records_dir: Path, document: Mapping[str, Any]) -> Path:
+    """File a gauge study's finding (checked as a reader would), once."""
+    found = gauge_summary(document)
+    path = directory(records_dir) / GAUGE_DIRECTORY / f"{found['run_id']}.json"
+    if path.exists():
+        raise BadInput(f"{path}: a gauge study is filed for run {found['run_id']} already")
+    write_atomic(path, json.dumps(document, indent=2, allow_nan=False) + "\n")
+    return path
+
+
+def latest_gauge(
+    records_dir: Path, station: str
+) -> tuple[dict[str, Any] | None, list[tuple[str, str]]]:
+    """The station's latest gauge study (its ``gauge_summary``), and the files skipped."""
+    folder = directory(records_dir) / GAUGE_DIRECTORY
+    bad = []
+    for path in reversed(sorted(folder.glob("*.json")) if folder.is_dir() else []):
+        try:
+            if path.stat().st_size > MAX_DOCUMENT_BYTES:
+                raise BadQualification(f"over {MAX_DOCUMENT_BYTES} bytes")
+            found = gauge_summary(json.loads(path.read_text(encoding="utf-8")))
+            if f"{found['run_id']}.json" != path.name:
+                raise BadQualification(f"filed as {path.name} but it is run {found['run_id']}")
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError, BadQualification) as exc:
+            bad.append((str(path), str(exc)))
+            continue
+        if found["station"] == station:
+            return found, bad
+    return None, bad

@@ -34,3 +34,27 @@ def test_nothing_repeated_measures_nothing():
 def test_grr_is_six_sigma_over_the_tolerance_band():
     assert gauge.grr_percent(0.002, 0.2) == pytest.approx(6.0)
     assert gauge.grr_percent(0.002, 0.0) is None
+
+
+def test_aiag_categories_of_a_grr():
+    assert [gauge.category(v) for v in (3.0, 10.0, 10.01, 30.0, 30.5, None)] == [
+        "acceptable", "acceptable", "conditionally acceptable", "conditionally acceptable",
+        "unacceptable", None]
+    assert gauge.worst_category(["acceptable", None, "conditionally acceptable"]) == (
+        "conditionally acceptable")
+    assert gauge.worst_category([None]) is None
+
+
+def test_distinct_categories_from_the_parts_spread_against_the_gauges():
+    rng = np.random.default_rng(11)
+    sigma, parts = 0.004, 0.02
+    # 200 repetitions at 40 poses: the pose means' spread is the parts' (σ/√200 is small)
+    values = rng.normal(0, parts, 40)[None, :] + rng.normal(0, sigma, (200, 40))
+    r = gauge.repeatability(values)
+    assert gauge.part_sigma(values, r.sigma) == pytest.approx(parts, rel=0.25)
+    assert gauge.distinct_categories(values, r.sigma) in range(5, 10)  # ⌊1.41 · 5⌋ = 7
+    # poses that do not differ: one category, the parts' spread all noise
+    flat = rng.normal(0, sigma, (5, 12))
+    assert gauge.distinct_categories(flat, gauge.repeatability(flat).sigma) <= 2
+    exact = np.array([[0.0, 1.0], [0.0, 1.0]])  # no repeat spread: nothing to divide by
+    assert gauge.distinct_categories(exact, 0.0) is None

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 import procedures
+from calib import gauge as gauge_msa
 from calib.model import ProbeCoefficients
 from calib.synthetic import draw_probe_truth
 from procedures.qualify import master, simulated_master, station_correction
@@ -223,6 +224,20 @@ def test_a_gauge_study_repeats_the_masters_eol_and_writes_nothing(tmp_path):
     sigma = study["data"]["study"]["inc_err_deg"]["sigma"]
     assert grr["grr_inc_percent"]["value"] == pytest.approx(100 * 6 * sigma / 0.2)
     assert "%GRR of the INC error" in (result.run_dir / "report.html").read_text()
+    # judged as AIAG MSA does: a category per quantity and for the station, and the ndc
+    msa = result.record["summary"]["msa"]
+    inc = msa["quantities"]["inc_err_deg"]
+    assert inc["category"] == gauge_msa.category(inc["grr_percent"])
+    assert msa["category"] == gauge_msa.worst_category(
+        [q["category"] for q in msa["quantities"].values()])
+    assert isinstance(inc["ndc"], int) and inc["ndc"] >= 1
+    assert {m["name"] for m in study["measurements"]} >= {"ndc_inc", "ndc_az"}
+    assert f"Measurement system (AIAG MSA): {msa['category']}" in (
+        result.run_dir / "report.html").read_text()
+    # filed beside the qualifications: the station's state shows it
+    shown = station.station_state(config).to_dict()["gauge"]
+    assert shown["run_id"] == result.run_id and shown["category"] == msa["category"]
+    assert shown["quantities"]["inc_err_deg"]["grr_percent"] == inc["grr_percent"]
     for k in (1, 2):  # each repetition corrected by the station's seat, none written
         c = ProbeCoefficients.from_json((result.run_dir / f"coefficients-{k}.json").read_text())
         assert c.fit["seat"]["tilt_deg"] == list(TILT_DEG)

@@ -55,3 +55,35 @@ mount_tilt_z_deg = 0.3
     assert status.returncode == 0, status.stdout
     assert "VALID" in status.stdout and doc["run_id"] in status.stdout
     assert (tmp_path / "runs" / "qualification" / f"{doc['run_id']}.json").exists()
+
+
+def test_qualify_sim_runs_unattended_when_stdin_is_not_a_terminal(tmp_path):
+    """The README's own example in a script: nobody at a terminal, the simulated operator
+    turns the master; then a gauge study judged as AIAG MSA does."""
+    (tmp_path / "station.toml").write_text("""
+name = "EOL-U"
+records_dir = "runs"
+[qualification]
+samples_per_pose = 20
+revisits = 2
+max_repeatability_mdeg = 100.0
+[sim]
+time_scale = 0.0
+""")
+    station = ("--station", "station.toml")
+    done = subprocess.run([*RIG, "qualify", "--sim", *station], cwd=tmp_path,
+                          capture_output=True, text=True, stdin=subprocess.DEVNULL, timeout=300)
+    assert done.returncode == 0, done.stdout + done.stderr
+    assert "Turn the master probe" in done.stderr
+    assert "answered by the simulated operator" in done.stderr
+    assert "nobody can answer" not in done.stderr
+    study = subprocess.run([*RIG, "qualify", "--sim", "--repeat", "2", *station, "--json"],
+                           cwd=tmp_path, capture_output=True, text=True,
+                           stdin=subprocess.DEVNULL, timeout=300)
+    assert study.returncode in (0, 1), study.stdout + study.stderr
+    status = rig("qualify", "status", *station, "--json", cwd=tmp_path)
+    gauge = json.loads(status.stdout)["gauge"]
+    assert gauge["category"] in ("acceptable", "conditionally acceptable", "unacceptable")
+    assert gauge["grr_limit_percent"] == 30.0
+    shown = rig("qualify", "status", *station, cwd=tmp_path)
+    assert f"measurement system (AIAG MSA): {gauge['category']}" in shown.stdout
