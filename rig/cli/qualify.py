@@ -130,7 +130,7 @@ def bench(
     axis): qualify the station with the master probe, and calibrate a probe in that seat
     before and after; the recovered tilt against the simulator's, each EOL's accuracy
     against the probe's housing (its true errors, over 1728 orientations), the stand time."""
-    from procedures.qualify_bench import run_bench  # the CLI is where rig meets procedures
+    from rig.bench.qualify import run_bench  # the CLI is where rig meets procedures
 
     with exits_on_error():
         values = [float(t) for t in tilts.split(",") if t.strip()]

@@ -17,8 +17,8 @@ and the line's central store (PostgreSQL), store and forward:
   push of runs and the reads of the line;
 - ``sync``: pushing the outbox, off every calibration's path (the daemon's thread, the
   detached ``python -m rig.records.sync`` after `rig eol`);
-- ``pgcluster``, ``synthetic``, ``bench``: a throwaway PostgreSQL, runs made fast, and the
-  sync benchmark (``python -m rig.records.bench``), for the tests and the measurements.
+- ``pgcluster``, ``synthetic``: a throwaway PostgreSQL and runs made fast, for the tests
+  and the benchmarks (``rig.bench.records`` measures the sync).
 
 The names below are importable from ``rig.records`` itself; the central-store modules
 are imported by name (they load psycopg, which a calibration never needs).

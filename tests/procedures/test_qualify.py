@@ -13,8 +13,8 @@ import procedures
 from calib.model import ProbeCoefficients
 from calib.synthetic import draw_probe_truth
 from procedures.qualify import master, simulated_master, station_correction
-from procedures.qualify_bench import housing_accuracy
 from rig import runner
+from rig.bench.qualify import housing_accuracy
 from rig.clock import WallClock
 from rig.config import StationConfig
 from rig.errors import BadInput

@@ -1,8 +1,8 @@
-"""A smoke test of the fault campaign (`python -m rig.sim.campaign`, a benchmark): it runs,
+"""A smoke test of the fault campaign (`python -m rig.bench.campaign`, a benchmark): it runs,
 checks and reports — here two short runs: one killed with SIGKILL, one that refuses the
 probe in the fixture (and so first reconciles the killed one)."""
 
-from rig.sim.campaign import Campaign, Scenario, report
+from rig.bench.campaign import Campaign, Scenario, report
 
 
 def test_the_campaign_runs_checks_and_reports(tmp_path, capsys):

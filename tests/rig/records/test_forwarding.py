@@ -3,7 +3,7 @@
 never fails a run — the backlog grows and drains when the store is back (a real
 PostgreSQL). The runs here are `identify` (a second of wall time, no capture): what is
 tested is the forwarding, the same for every procedure; the EOL's added time with the
-store up, down and slow is measured by ``python -m rig.records.bench``."""
+store up, down and slow is measured by ``python -m rig.bench.records``."""
 
 import dataclasses
 import json

@@ -1,4 +1,4 @@
-"""What the central store costs and how fast it takes runs: ``python -m rig.records.bench``.
+"""What the central store costs and how fast it takes runs: ``python -m rig.bench.records``.
 
 A throwaway PostgreSQL (``rig.records.pgcluster``: Debian's server binaries, a Unix
 socket, no TCP) and, for a slow or hung store, a proxy on a Unix socket in front of it
@@ -184,7 +184,7 @@ def _proxy(target: Path, directory: Path, delay_s: float | None) -> Iterator[str
     """A ``DelayProxy`` in a process of its own (its work is not the EOL's CPU time)."""
     delay = "hung" if delay_s is None else str(delay_s)
     proc = subprocess.Popen(
-        [sys.executable, "-m", "rig.records.bench", "--proxy", str(target), str(directory), delay],
+        [sys.executable, "-m", "rig.bench.records", "--proxy", str(target), str(directory), delay],
         stdin=subprocess.PIPE,
     )
     socket_file = directory / f".s.PGSQL.{PORT}"
@@ -262,8 +262,8 @@ def eol_overhead(cluster: Cluster, base: Path, eols: int, latency_s: float) -> d
 
 
 def scrape(records: Path, n: int) -> dict[str, Any]:
+    from rig.bench.daemon import serving, summary
     from rig.daemon import StationService
-    from rig.daemon.bench import serving, summary
 
     url = f"postgresql://rig_admin@/x?host={records}/nothing&port={PORT}"  # down: it waits
     Outbox(records).requeue_all()  # the worst case: the whole backlog owed

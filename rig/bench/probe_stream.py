@@ -1,6 +1,6 @@
 """Throughput of the probe stack against the simulated INC-3AM (a benchmark, not a test).
 
-    python -m rig.sim.probe_bench --interface can --time-scale 20 --rate 100 --samples 4000
+    python -m rig.bench.probe_stream --interface can --time-scale 20 --rate 100 --samples 4000
 
 Runs the real driver against the simulated probe on the chosen line and reports, per
 capture, the wall-clock sample rate the station received, the samples dropped (counter

@@ -1,7 +1,7 @@
 """Cycle time of `rig eol --sim` at several paces and under host load (a benchmark, not a
 test).
 
-    python -m rig.sim.cycle_bench --scales 0,1,20 --load 0,2
+    python -m rig.bench.cycle --scales 0,1,20 --load 0,2
 
 Each case runs ``rig eol --sim --json`` in its own process on the same simulated bench
 (``[sim.stand] seed`` fixed, so the stand powers up in the same place and repeats the same

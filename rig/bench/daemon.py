@@ -1,4 +1,4 @@
-"""How fast the daemon answers, on the default simulated bench: ``python -m rig.daemon.bench``.
+"""How fast the daemon answers, on the default simulated bench: ``python -m rig.bench.daemon``.
 
 A real uvicorn server on a free loopback port (as `rig serve --sim` runs it) and a client
 of the standard library, measuring

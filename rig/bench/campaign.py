@@ -1,5 +1,5 @@
 """The station's fault campaign: many simulated EOLs with random faults, each checked
-against the station's invariants — ``python -m rig.sim.campaign [--runs N] [--seed S]``.
+against the station's invariants — ``python -m rig.bench.campaign [--runs N] [--seed S]``.
 
 A benchmark, not a test. Each run is ``rig eol --sim --json`` as a user runs it (its own
 process; one records directory for the whole campaign, so each probe's EEPROM carries over
