@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import json
 import math
-import re
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
@@ -21,10 +20,10 @@ from numpy.typing import ArrayLike, NDArray
 from scipy.spatial.transform import Rotation
 
 from calib.errors import CalibrationError, LeftHandedSensorError
+from calib.serial import SERIAL_PATTERN as SERIAL_PATTERN  # re-exported
 
 FORMAT = "rig-coefficients/1"
 MAX_JSON_CHARS = 1024 * 1024  # a coefficients document is a few kilobytes
-SERIAL_PATTERN = re.compile(r"PR-[0-9]{6}")  # as printed on the housing; ASCII digits only
 _F64_MAX = float(np.finfo(np.float64).max)
 
 

@@ -35,15 +35,18 @@ import threading
 from collections.abc import Mapping
 from contextlib import AbstractContextManager
 from dataclasses import dataclass
-from typing import Protocol
+from typing import TYPE_CHECKING, Protocol
 
-import numpy as np
-from numpy.typing import NDArray
-
-from calib.frames import Pose
-from calib.model import SERIAL_PATTERN, ProbeCoefficients
-from calib.tour import StandKinematics
+from calib.serial import SERIAL_PATTERN
 from rig.errors import BadInput, DeviceError
+
+if TYPE_CHECKING:  # only named here: importing the contract loads no numerics
+    import numpy as np
+    from numpy.typing import NDArray
+
+    from calib.frames import Pose
+    from calib.model import ProbeCoefficients
+    from calib.tour import StandKinematics
 
 # ---------------------------------------------------------------- the stand (Movable)
 

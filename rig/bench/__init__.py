@@ -10,7 +10,8 @@ CLI commands that run a benchmark and the tests of the benchmarks themselves.
 - ``records``: what the central store costs and how fast it takes runs;
 - ``daemon``: how fast the daemon answers, served in a real uvicorn;
 - ``campaign``: the station's fault campaign against its invariants;
-- ``qualify``: seat tilts through qualification and EOL (``rig qualify bench``).
+- ``qualify``: seat tilts through qualification and EOL (``rig qualify bench``);
+- ``startup``: how long `rig`'s light commands take to start, against a bare Python.
 
 The calibrator's own Monte Carlo and fault campaign are pure math and stay in ``calib``
 (``calib.bench``, ``calib.faults``, run by ``rig calib bench``).

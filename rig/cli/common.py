@@ -28,7 +28,6 @@ from typer._click import Context, Parameter  # typer ≥ 0.29 runs on its own co
 from typer._click.exceptions import ClickException, NoArgsIsHelpError, UsageError
 from typer.core import TyperCommand, TyperGroup, TyperOption
 
-from calib.model import json_safe
 from rig import config as station_config
 from rig.errors import RigError
 
@@ -186,4 +185,6 @@ def guarded(fn: Callable[[], T]) -> T:
 
 
 def print_json(doc: Any) -> None:
+    from calib.model import json_safe  # numpy: only for the commands that print JSON
+
     sys.stdout.write(json.dumps(json_safe(doc), indent=2, allow_nan=False) + "\n")

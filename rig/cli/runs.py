@@ -31,8 +31,7 @@ from rig.cli.records import (
     central_record,
     central_runs,
 )
-from rig.records import RecordStore, stats
-from rig.runner import RUN_STATUSES
+from rig.records import RUN_STATUSES, RecordStore, stats
 
 app = command_group("List and show run records, and their trends across units.")
 
