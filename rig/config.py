@@ -92,6 +92,28 @@ class StandConfig:
 
 
 @dataclass(frozen=True)
+class SleeveConfig:
+    """How to reach the thermal sleeve TS-150 (thermal-sleeve-modbus.md): on the stand's
+    RS-485 bus as device 2, or Modbus TCP. ``present = false``: the station has none."""
+
+    present: bool = False
+    transport: Literal["tcp", "rtu", "rtu-over-tcp"] = "tcp"
+    host: str = "127.0.0.1"
+    port: int = field(default=502, metadata=_range(0, 65535))
+    serial_port: str = ""  # rtu: the stand's RS-485 port, e.g. /dev/ttyUSB0
+    baudrate: int = field(default=115200, metadata=_range(1200, 4_000_000))
+    parity: Literal["N", "E", "O"] = "E"
+    stopbits: int = field(default=1, metadata=_range(1, 2))
+    device_id: int = field(default=2, metadata=_range(0, 247))
+    timeout_s: float = field(default=1.0, metadata=_range(0.01, 60))  # per request, wall time
+    retries: int = field(default=3, metadata=_range(0, 20))  # no answer, busy
+    retry_backoff_s: float = field(default=0.05, metadata=_range(0, 10))
+    # the station talks to the sleeve at least this often while it runs (clock time): well
+    # inside the sleeve's own 30 s watchdog, which holds it off when the station is silent
+    keepalive_s: float = field(default=10.0, metadata=_range(0.1, 25))
+
+
+@dataclass(frozen=True)
 class CanConfig:
     interface: str = "socketcan"  # any python-can interface: socketcan, pcan, kvaser, virtual…
     channel: str = "can0"
@@ -422,6 +444,64 @@ class SimStandConfig:
 
 
 @dataclass(frozen=True)
+class SleeveFaults:
+    """Faults the simulated sleeve injects (``[sim.sleeve.faults]``), at clock times after
+    its first COMMAND 1 (run); 0: never."""
+
+    alarm_code: int = field(default=0, metadata=_range(0, 5))  # 2 heater, 3 cooler, 4 sensor
+    alarm_after_s: float = field(default=0.0, metadata=_range(0, 1e6))
+    silent_after_s: float = field(default=0.0, metadata=_range(0, 1e6))  # stops answering
+    # the heater or cooler gives only this fraction of its rate (a weak sleeve: the probe
+    # never gets to the plateau); 1: as rated
+    power_fraction: float = field(default=1.0, metadata=_range(0, 1))
+
+
+@dataclass(frozen=True)
+class SimSleeveConfig:
+    """The simulated TS-150 (``[sim.sleeve]``): its air and its limits, as the sheet says;
+    held off, its air goes to the room's, ``[sim.probe] ambient_c``."""
+
+    firmware: str = "1.3"
+    max_heat_c_per_min: float = field(default=5.0, metadata=_range(0.1, 100))
+    max_cool_c_per_min: float = field(default=2.0, metadata=_range(0.1, 100))
+    air_lag_s: float = field(default=60.0, metadata=_range(1, 3600))
+    # held off, the air drifts back to the room with this time constant
+    passive_tau_s: float = field(default=1800.0, metadata=_range(1, 1e6))
+    watchdog_s: float = field(default=30.0, metadata=_range(1, 3600))
+    reply_latency_s: float = field(default=0.002, metadata=_range(0, 1))
+    faults: SleeveFaults = field(default_factory=SleeveFaults)
+
+
+@dataclass(frozen=True)
+class ThermalConfig:
+    """Temperature calibration in the sleeve (``rig thermal``, ``[thermal]``)."""
+
+    points_c: tuple[float, ...] = field(
+        default=(-10.0, 25.0, 60.0, 95.0, 130.0, 150.0), metadata=_range(-40, 175)
+    )
+    # where the validation poses are toured (default: between the plateaus)
+    validation_points_c: tuple[float, ...] = field(
+        default=(5.0, 80.0, 140.0), metadata=_range(-40, 175)
+    )
+    order: Literal["auto", "0", "1", "2", "3"] = "auto"  # of the polynomials in temperature
+    # the probe has soaked when its own temperature is within this of the plateau and
+    # changes by less than soak_rate_c_per_min; a soak that takes longer than soak_max_min
+    # stops the run
+    soak_tolerance_c: float = field(default=0.5, metadata=_range(0.01, 20))
+    soak_rate_c_per_min: float = field(default=0.05, metadata=_range(0.001, 10))
+    soak_max_min: float = field(default=90.0, metadata=_range(1, 1440))
+    soak_poll_s: float = field(default=20.0, metadata=_range(0.1, 600))  # clock time
+    # the air may overshoot the plateau by this to bring the probe there sooner (the probe
+    # lags the air); 0: the setpoint is the plateau
+    overdrive_c: float = field(default=0.0, metadata=_range(0, 30))
+    # where the sleeve is brought before it is switched off, and the tolerance of it
+    safe_c: float = field(default=40.0, metadata=_range(-40, 60))
+    safe_tolerance_c: float = field(default=5.0, metadata=_range(0.1, 50))
+    safe_max_min: float = field(default=60.0, metadata=_range(0, 1440))
+    band_c: float = field(default=0.5, metadata=_range(0.01, 10))  # the sleeve's BAND
+
+
+@dataclass(frozen=True)
 class SimConfig:
     """The simulated bench (used with ``--sim``)."""
 
@@ -430,6 +510,7 @@ class SimConfig:
     time_scale: float = field(default=20.0, metadata=_range(0, 1000))
     probe: SimProbeConfig = field(default_factory=SimProbeConfig)
     stand: SimStandConfig = field(default_factory=SimStandConfig)
+    sleeve: SimSleeveConfig = field(default_factory=SimSleeveConfig)
 
 
 @dataclass(frozen=True)
@@ -438,6 +519,7 @@ class StationConfig:
     records_dir: Path = field(default_factory=default_records_dir)
     stand: StandConfig = field(default_factory=StandConfig)
     probe: ProbeConfig = field(default_factory=ProbeConfig)
+    sleeve: SleeveConfig = field(default_factory=SleeveConfig)
     capture: CaptureConfig = field(default_factory=CaptureConfig)
     limits: LimitsConfig = field(default_factory=LimitsConfig)
     earth: FieldConfig = field(default_factory=FieldConfig)
@@ -446,6 +528,7 @@ class StationConfig:
     operator: OperatorConfig = field(default_factory=OperatorConfig)
     records: RecordsConfig = field(default_factory=RecordsConfig)
     qualification: QualificationConfig = field(default_factory=QualificationConfig)
+    thermal: ThermalConfig = field(default_factory=ThermalConfig)
     sim: SimConfig = field(default_factory=SimConfig)
     source: str = field(default=DEFAULT_FILE, metadata={"internal": True})
     # SHA-256 of the file's text: which version of the config a run used (None: built in)

@@ -33,7 +33,9 @@ from rig.clock import Clock, WallClock
 from rig.config import StationConfig
 from rig.errors import BadInput, DeviceError
 from rig.sim.bench import SimBench
+from rig.sleeve import SleeveError, open_sleeve
 from rig.stand.driver import ModbusStand
+from rig.stand.driver import endpoint as stand_modbus_endpoint
 from rig.stand.driver import open_stand as open_modbus_stand
 from rig.stand.map import StandMap
 from rig.station import open_probe, open_stand, probe_endpoint, stand_endpoint
@@ -64,12 +66,16 @@ def check(
             "stand": check_stand(config, clock),
             "probe": check_probe(config, clock),
         }
+        if config.sleeve.present:
+            report["sleeve"] = check_sleeve(config, clock)
     ok = all(section["ok"] for section in report.values())
     if as_json:
         print_json({"ok": ok, **report})
     else:
         print_stand(report["stand"])
         print_probe(report["probe"])
+        if "sleeve" in report:
+            print_sleeve(report["sleeve"])
     if not ok:
         raise typer.Exit(DeviceError.exit_code)
 
@@ -168,6 +174,42 @@ def check_probe(config: StationConfig, clock: Clock) -> dict[str, Any]:
     return section
 
 
+def check_sleeve(config: StationConfig, clock: Clock) -> dict[str, Any]:
+    """The thermal sleeve's firmware, limits and state, or why they could not be read; ok
+    when it answers, holds no alarm and stands closed."""
+    section: dict[str, Any] = {"endpoint": sleeve_endpoint(config)}
+    try:
+        with open_sleeve(config, clock) as sleeve:
+            status = sleeve.status()
+            section.update(status.to_dict())
+            section["ok"] = not status.alarm and not status.open
+    except DeviceError as exc:
+        section.update(ok=False, error=str(exc))
+    return section
+
+
+def sleeve_endpoint(config: StationConfig) -> str:
+    return f"{stand_modbus_endpoint(config.sleeve)} device {config.sleeve.device_id}"
+
+
+def print_sleeve(s: dict[str, Any]) -> None:
+    if "error" in s:
+        say("[bold]sleeve[/]  {}  [red]{}[/]", s["endpoint"], s["error"])
+        return
+    state = text(
+        "air {} °C, setpoint {} °C, {}{}{}", f"{s['air_c']:.2f}", f"{s['setpoint_c']:.2f}",
+        "running" if s["running"] else "held off",
+        ", at setpoint" if s["at_setpoint"] else "", ", OPEN" if s["open"] else "",
+    )
+    alarm = (
+        text("  [red]alarm {} ({})[/]", s["alarm"], s["alarm_text"]) if s["alarm"] else text("")
+    )
+    line = text("[bold]sleeve[/]  {}  TS-150 firmware {}  heats {} °C/min, cools {} °C/min  ",
+                s["endpoint"], s["firmware"], f"{s['max_heat_c_per_min']:g}",
+                f"{s['max_cool_c_per_min']:g}")
+    console.print(line.append_text(state).append_text(alarm), highlight=False)
+
+
 def print_probe(p: dict[str, Any]) -> None:
     if "error" in p:
         say("[bold]probe[/]  {}  [red]{}[/]", p["endpoint"], p["error"])
@@ -205,13 +247,22 @@ def exercise(
         help="With --sim: clock seconds per wall second at most, 0 unpaced (default: the "
         "config's sim.time_scale).",
     ),
+    sleeve_step: float = typer.Option(
+        None, "--sleeve", min=1, max=100,
+        help="Exercise the thermal sleeve instead: up by this many °C from its air and back "
+        "down, reporting its heating and cooling rates and times to setpoint; it is held "
+        "off at the end whatever happens.",
+    ),
     station: Path = STATION_OPTION,
     as_json: bool = JSON_OPTION,
 ) -> None:
     """Exercise the stand: home it, move it through a spread of poses over its travel, and
     report move times, read-back errors and Modbus requests per move (with --sim also the
-    true positioning error, which only the simulator knows)."""
+    true positioning error, which only the simulator knows). With --sleeve, the sleeve."""
     config = load_station(station)
+    if sleeve_step is not None:
+        _exercise_sleeve(config, sleeve_step, sim, time_scale, as_json)
+        return
     with exits_on_error(), contextlib.ExitStack() as stack:
         clock: Clock = WallClock()
         truth = None
@@ -243,6 +294,70 @@ def exercise(
     for row in rows:
         table.add_row(*map(cell, row))
     console.print(table)
+
+
+def _exercise_sleeve(
+    config: StationConfig, step_c: float, sim: bool, time_scale: float | None, as_json: bool
+) -> None:
+    with exits_on_error(), contextlib.ExitStack() as stack:
+        clock: Clock = WallClock()
+        if sim:  # unpaced unless asked: a sleeve takes minutes of clock time per degree
+            bench = stack.enter_context(SimBench(config, time_scale=time_scale or 0.0))
+            config, clock = bench.config, bench.clock
+        sleeve = stack.enter_context(open_sleeve(config, clock))
+        stack.callback(sleeve.hold_off)  # whatever happens (Ctrl-C too), the sleeve ends off
+        result = run_sleeve_exercise(sleeve, clock, step_c, config.thermal.band_c)
+    if as_json:
+        print_json(result)
+        return
+    say("[bold]sleeve[/]  {}  TS-150 firmware {}", result["endpoint"], result["firmware"])
+    table = Table("", "from °C", "to °C", "to setpoint, s", "mean rate °C/min", "rated °C/min")
+    for leg in result["legs"]:
+        table.add_row(*map(cell, (leg["leg"], f"{leg['from_c']:.2f}", f"{leg['to_c']:.2f}",
+                                  f"{leg['to_setpoint_s']:.0f}", f"{leg['rate_c_per_min']:.2f}",
+                                  f"{leg['rated_c_per_min']:g}")))
+    console.print(table)
+    say("held off at the end: {}", _yes(not result["running_at_end"]))
+
+
+def run_sleeve_exercise(sleeve: Any, clock: Clock, step_c: float, band_c: float,
+                        poll_s: float = 5.0, limit_s: float = 7200.0) -> dict[str, Any]:
+    """Up by ``step_c`` and back, each leg until the sleeve says "at setpoint" (its air:
+    within BAND for 60 s); the sleeve is held off at the end."""
+    start = sleeve.check("exercise the sleeve").air_c
+    sleeve.set_band(band_c)
+    sleeve.set_ramp(0.0)
+    legs = []
+    try:
+        for leg, target, rated in (("heat", start + step_c, sleeve.max_heat_c_per_min),
+                                   ("cool", start, sleeve.max_cool_c_per_min)):
+            from_c, t0 = sleeve.air_c(), clock.now()
+            sleeve.set_setpoint(target)
+            sleeve.run()
+            reached = None
+            while clock.now() - t0 < limit_s:
+                s = sleeve.check(f"exercise the sleeve ({leg} to {target:g} °C)")
+                if reached is None and abs(s.air_c - target) <= band_c:
+                    reached = clock.now() - t0
+                if s.at_setpoint:
+                    break
+                clock.sleep(poll_s)
+            else:
+                raise SleeveError(
+                    f"exercise the sleeve: not at {target:g} °C within {limit_s:g} s"
+                )
+            legs.append({
+                "leg": leg, "from_c": from_c, "to_c": s.air_c,
+                "to_setpoint_s": round(clock.now() - t0, 1),
+                "rate_c_per_min": abs(s.air_c - from_c) / max(reached or 1.0, 1.0) * 60.0,
+                "rated_c_per_min": rated,
+            })
+    finally:
+        sleeve.hold_off()
+    return {
+        "endpoint": sleeve.endpoint, "firmware": sleeve.firmware, "legs": legs,
+        "running_at_end": sleeve.status().running,
+    }
 
 
 def exercise_poses(n: int, stand_map: StandMap) -> list[Pose]:

@@ -28,6 +28,7 @@ from rig.clock import Clock, VirtualClock
 from rig.config import ProbeFaults, StandFaults, StationConfig
 from rig.errors import BadInput
 from rig.prompts import Prompt
+from rig.sim.sleeve import SimSleeve
 from rig.sim.stand import SimStand
 from rig.sim.stand_server import StandServer
 from rig.sim.world import EarthField, World
@@ -117,7 +118,14 @@ class SimBench:
         self.probe = simulate(
             self.world, sim_config, can_interface=can_interface, can_channel=can_channel
         )
-        self.components: list[Component] = [self.stand_server, self.probe]
+        # the thermal sleeve around the probe's seat (its air is what the probe feels), on
+        # Modbus TCP as device 2 of its own server
+        self.sleeve = SimSleeve(devices_clock, config.sim.sleeve, config.sim.probe.ambient_c)
+        self.sleeve.attach_to(self.world)
+        self.sleeve_server = StandServer(
+            self.sleeve, tcp_port=0, device_id=config.sleeve.device_id
+        )
+        self.components: list[Component] = [self.stand_server, self.sleeve_server, self.probe]
         self._started: list[Component] = []
         # what the operator's hands do when a prompt with this key is confirmed (answered
         # with its first choice): e.g. qualification asks to turn the probe in its seat
@@ -162,6 +170,10 @@ class SimBench:
             )
         if self.stand_server.rtu_path is not None:
             out.append(Endpoint("modbus-rtu", self.stand_server.rtu_path))
+        if self.sleeve_server.tcp_port is not None:
+            out.append(Endpoint(
+                "sleeve-modbus-tcp", f"{self.sleeve_server.host}:{self.sleeve_server.tcp_port}"
+            ))
         return out
 
     @property
@@ -193,4 +205,8 @@ class SimBench:
         else:
             raise ValueError(f"unknown transport {transport!r}")
         probe = self.probe.probe_config(self._probe_config)
-        return dataclasses.replace(base, stand=stand, probe=probe)
+        sleeve = dataclasses.replace(
+            base.sleeve, present=True, transport="tcp", host=self.sleeve_server.host,
+            port=self.sleeve_server.tcp_port or 0,
+        )
+        return dataclasses.replace(base, stand=stand, probe=probe, sleeve=sleeve)

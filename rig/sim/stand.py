@@ -145,6 +145,11 @@ class SimStand:
         with self._lock:
             self._faults, self._requests, self._moves = faults, 0, 0
 
+    def register_extents(self) -> tuple[int, int]:
+        """One past the highest holding and input register address of the map."""
+        holding, inputs = layout(self.map)
+        return max(holding) + 1, max(inputs) + 1
+
     def reply_delay(self) -> None:
         """The clock time one request takes on the wire and in the stand: charged on a
         virtual clock (on a wall-time clock the host's own latency is the real one)."""

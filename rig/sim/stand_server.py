@@ -1,4 +1,5 @@
-"""The simulated stand on the wire: pymodbus servers, Modbus TCP and/or RTU on a pty pair.
+"""The simulated stand (or sleeve) on the wire: pymodbus servers, Modbus TCP and/or RTU on
+a pty pair.
 
 A pymodbus ``SimDevice`` holds a register block for every address of the map; its action
 hook passes each request to the ``SimStand`` (which answers unknown addresses with
@@ -10,6 +11,7 @@ from __future__ import annotations
 
 import asyncio
 import threading
+from typing import Protocol
 
 from pymodbus.constants import ExcCodes
 from pymodbus.pdu import ModbusPDU
@@ -18,18 +20,28 @@ from pymodbus.simulator import DataType, SimData, SimDevice
 
 from rig.errors import DeviceError
 from rig.sim.ptypair import PtyPair
-from rig.sim.stand import SimStand, layout
+from rig.sim.stand import SimStand
+
+
+class SimRegisters(Protocol):
+    """A simulated Modbus device as the server serves it (``SimStand``, ``SimSleeve``)."""
+
+    def register_extents(self) -> tuple[int, int]: ...
+    def reply_delay(self) -> None: ...
+    def request_fate(self) -> tuple[int, bool]: ...
+    def read_input(self, address: int, count: int) -> list[int] | int: ...
+    def read_holding(self, address: int, count: int) -> list[int] | int: ...
+    def write(self, address: int, values: list[int]) -> int | None: ...
 
 
 class _Wire:
-    """One server's hook into the stand: the SimDevice action and the reply filter."""
+    """One server's hook into the device: the SimDevice action and the reply filter."""
 
-    def __init__(self, stand: SimStand, device_id: int) -> None:
+    def __init__(self, stand: SimRegisters, device_id: int) -> None:
         self.stand, self.device_id = stand, device_id
         self.drop_reply = False
         self.foreign = False  # the request in hand is for another device id
-        holding, inputs = layout(stand.map)
-        holding_end, input_end = max(holding) + 1, max(inputs) + 1
+        holding_end, input_end = stand.register_extents()
         bits = [SimData(0, values=[False] * 16, datatype=DataType.BITS)]
         # every address the map uses exists; the action answers the unknown ones with
         # exception 2 itself, so every request passes through it. The device takes every
@@ -97,7 +109,7 @@ class StandServer:
 
     def __init__(
         self,
-        stand: SimStand,
+        stand: SimStand | SimRegisters,
         *,
         host: str = "127.0.0.1",
         tcp_port: int | None = 0,

@@ -37,7 +37,7 @@ from calib import tour
 from calib.frames import Pose
 from calib.tour import trapezoid_time_s
 from rig.clock import Clock
-from rig.config import StandConfig, StationConfig
+from rig.config import SleeveConfig, StandConfig, StationConfig
 from rig.devices import AxisStatus, MoveReport, StandStatus
 from rig.errors import Aborted, ConfigError
 from rig.stand.errors import (
@@ -72,7 +72,7 @@ ERROR_WINDOW, ERROR_MIN_REQUESTS = 50, 20
 EXPECT_MARGIN_S = 0.005
 
 
-def endpoint(config: StandConfig) -> str:
+def endpoint(config: StandConfig | SleeveConfig) -> str:
     """How the stand is reached, for messages: ``modbus-tcp 127.0.0.1:502``."""
     if config.transport == "rtu":
         frame = f"8{config.parity}{config.stopbits}"
@@ -82,7 +82,7 @@ def endpoint(config: StandConfig) -> str:
 
 
 def make_client(
-    config: StandConfig, where: str = "station config"
+    config: StandConfig | SleeveConfig, where: str = "station config", section: str = "stand"
 ) -> ModbusTcpClient | ModbusSerialClient:
     # retries=0: this driver retries itself, knowing which faults are transient
     common = {"timeout": config.timeout_s, "retries": 0}
@@ -91,7 +91,7 @@ def make_client(
     if config.transport == "rtu-over-tcp":
         return ModbusTcpClient(config.host, port=config.port, framer=FramerType.RTU, **common)
     if not config.serial_port:
-        raise ConfigError(where, "stand.serial_port", "transport 'rtu' needs a serial port")
+        raise ConfigError(where, f"{section}.serial_port", "transport 'rtu' needs a serial port")
     return ModbusSerialClient(
         config.serial_port,
         baudrate=config.baudrate,
