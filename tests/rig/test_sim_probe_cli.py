@@ -6,6 +6,7 @@ import signal
 import subprocess
 import sys
 
+import pytest
 from typer.testing import CliRunner
 
 from rig import config
@@ -100,3 +101,21 @@ def test_devices_check_refuses_a_probe_with_an_invalid_serial(tmp_path):
     doc = json.loads(result.output)
     assert not doc["ok"] and doc["stand"]["ok"] and not doc["probe"]["ok"]
     assert "serial number 1234567 is outside 0 … 999999" in doc["probe"]["error"]
+
+
+def test_devices_check_and_exercise_cover_the_sleeve(tmp_path):
+    station = station_file(tmp_path)
+    result = runner.invoke(app, ["devices", "check", "--sim", "--station", str(station), "--json"])
+    assert result.exit_code == 0, result.output
+    sleeve = json.loads(result.output)["sleeve"]
+    assert sleeve["ok"] and sleeve["firmware"] == "1.3" and not sleeve["running"]
+    assert sleeve["endpoint"].startswith("modbus-tcp 127.0.0.1:") and sleeve["air_c"] == 25.0
+    result = runner.invoke(app, ["devices", "exercise", "--sim", "--sleeve", "10", "--station",
+                                 str(station), "--json"])
+    assert result.exit_code == 0, result.output
+    doc = json.loads(result.output)
+    heat, cool = doc["legs"]
+    assert heat["to_c"] == pytest.approx(35.0, abs=0.5) and cool["to_c"] == pytest.approx(
+        25.0, abs=0.5
+    )
+    assert heat["rate_c_per_min"] <= heat["rated_c_per_min"] and not doc["running_at_end"]
