@@ -387,6 +387,44 @@ class StandFaults:
     disturbance_down_ut: float = field(default=0.0, metadata=_range(-100, 100))
 
 
+def _components(n: int) -> Any:
+    """A check that an array has exactly ``n`` components (a vector of the simulator)."""
+
+    def check(value: tuple, path: str, where: str) -> None:
+        if len(value) != n:
+            raise ConfigError(where, path, f"expected {n} components, got {len(value)}")
+
+    return check
+
+
+@dataclass(frozen=True)
+class SimEncoderScale:
+    """Each encoder's scale error, ppm (``[sim.stand.geometry.encoder_scale_ppm]``): the
+    axis truly turns the read-back angle × (1 + ppm·10⁻⁶) (continuous axes as read, 0 …
+    360°)."""
+
+    azimuth: float = field(default=0.0, metadata=_range(-1e5, 1e5))
+    inclination: float = field(default=0.0, metadata=_range(-1e5, 1e5))
+    toolface: float = field(default=0.0, metadata=_range(-1e5, 1e5))
+
+
+@dataclass(frozen=True)
+class SimStandGeometry:
+    """The simulated stand's geometry (``[sim.stand.geometry]``, calib.stand): the small
+    rotation between the azimuth and the inclination axis (about x: the inclination axis
+    off perpendicular to the azimuth axis; about z: an azimuth zero), the one between the
+    inclination and the toolface axis (about y: an inclination zero; about z: the toolface
+    axis off perpendicular to the inclination axis), degrees, and the encoders' scale."""
+
+    inclination_axis_tilt_deg: tuple[float, ...] = field(
+        default=(0.0, 0.0), metadata={"check": _components(2), **_range(-5, 5)}
+    )
+    toolface_axis_tilt_deg: tuple[float, ...] = field(
+        default=(0.0, 0.0), metadata={"check": _components(2), **_range(-5, 5)}
+    )
+    encoder_scale_ppm: SimEncoderScale = field(default_factory=SimEncoderScale)
+
+
 @dataclass(frozen=True)
 class SimStandConfig:
     """The simulated RS-3 (``[sim.stand]``): its mechanics, as a real stand is imperfect."""
@@ -403,6 +441,13 @@ class SimStandConfig:
     # has when the stand reads 0; ACTUAL never shows them, the probe feels them
     azimuth_zero_deg: float = field(default=0.0, metadata=_range(-180, 180))
     inclination_zero_deg: float = field(default=0.0, metadata=_range(-10, 10))
+    geometry: SimStandGeometry = field(default_factory=SimStandGeometry)
+    # a magnetised seat: the field it adds (µT) in the frame of a probe as the seat holds
+    # it; fixed to the seat, it turns with the stand's axes (a probe turned by hand in the
+    # seat sees it turned)
+    seat_field_ut: tuple[float, ...] = field(
+        default=(0.0, 0.0, 0.0), metadata={"check": _components(3), **_range(-100, 100)}
+    )
     # power-up positions and repeatability errors; None: fresh
     seed: int | None = field(default=None, metadata=_range(0, 2**63 - 1))
     # clock time a request takes, wire and stand (charged on the in-process virtual clock)

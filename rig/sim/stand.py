@@ -15,6 +15,11 @@ move will meet are scheduled when it starts). Imperfections, as a real stand has
 - the probe mount's tilt: a fixed rotation between the stand's last axis and the probe;
 - the stand's zero offsets (``azimuth_zero_deg``, ``inclination_zero_deg``): the stand's
   frame against magnetic north and gravity, which the probe feels and ACTUAL never shows;
+- its geometry (``[sim.stand.geometry]``, calib.stand): the small rotations between
+  successive axes and the encoders' scale errors (each axis truly turns its read-back ×
+  (1 + ppm·10⁻⁶));
+- a magnetised seat (``seat_field_ut``): a field fixed to the seat, which the probe
+  feels turning with the stand's axes (and turned, once the probe is turned in the seat);
 - power-up positions unknown: ACTUAL reads 0 until the axis is homed to its reference;
 - faults of the measurement (``StandFaults``): one move read back wrong on one axis, the
   probe turning in its seat at a move and staying turned, a magnetic disturbance at the
@@ -132,6 +137,17 @@ class SimStand:
         self._world: World | None = None
         self._disturbing: NDArray[np.float64] | None = None  # the field added to the World
         self._zero = (settings.azimuth_zero_deg, settings.inclination_zero_deg)
+        g = settings.geometry
+        tilt_1 = np.radians(g.inclination_axis_tilt_deg)
+        tilt_2 = np.radians(g.toolface_axis_tilt_deg)
+        self._joints = (  # between azimuth and inclination, inclination and toolface
+            Rotation.from_rotvec([tilt_1[0], 0.0, tilt_1[1]]).as_matrix(),
+            Rotation.from_rotvec([0.0, tilt_2[0], tilt_2[1]]).as_matrix(),
+        )
+        scale = g.encoder_scale_ppm
+        self._scale = {"azimuth": scale.azimuth * 1e-6, "inclination": scale.inclination * 1e-6,
+                       "toolface": scale.toolface * 1e-6}
+        self._seat_field = np.asarray(settings.seat_field_ut, float)
 
     # ------------------------------------------------------------ faults
 
@@ -173,6 +189,8 @@ class SimStand:
             return {
                 ax.spec.name: (
                     ax.profile.position(t) + ax.repeat(t) + ax.ring(t, self._decay_s, self._omega)
+                    # an encoder's scale error: the axis turns its read-back × (1 + k)
+                    + self._scale.get(ax.spec.name, 0.0) * self._actual(ax, t)
                 )
                 * unit
                 # the encoder that servo and read-back share is off: the axis truly is too
@@ -188,7 +206,8 @@ class SimStand:
         return frames.Pose(a["azimuth"], a["inclination"], a["toolface"])
 
     def true_rotation(self, t: float) -> NDArray[np.float64]:
-        """Probe-to-world rotation: the axes' true angles, then the mount's tilt.
+        """Probe-to-world rotation: the axes' true angles through the stand's geometry,
+        then the mount's tilt.
 
         The probe asks at every sample; while the stand rests the answer does not change,
         so the last one is kept (read-only: a caller cannot alter what the next one gets)."""
@@ -201,10 +220,18 @@ class SimStand:
         cached = self._rotation
         if cached is not None and cached[0] == angles and cached[2] is tilt:
             return cached[1]
-        r = frames.rotation_matrix(*angles) @ tilt
+        a, i, x = np.radians(angles)
+        j1, j2 = self._joints
+        r = frames.rot_z(a) @ j1 @ frames.rot_y(i) @ j2 @ frames.rot_x(x) @ tilt
         r.setflags(write=False)
         self._rotation = (angles, r, tilt)
         return r
+
+    def seat_field_ut(self) -> NDArray[np.float64]:
+        """The field the seat adds, in the probe's frame as it sits now (µT): fixed to the
+        seat, so a probe turned in the seat sees it turned."""
+        with self._lock:
+            return self._tilt.T @ self._seat @ self._seat_field
 
     def turn_probe_in_seat(self, degrees: float) -> None:
         """The operator turns the probe about its own axis in the mount (by hand): the seat

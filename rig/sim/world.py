@@ -73,5 +73,9 @@ class World:
         """What the probe's sensor axes feel at clock time ``t``: gravity (g) and the
         magnetic field (µT, disturbance included), from one orientation lookup (the
         simulated probe asks at every sample, and the lookup is the costly part)."""
-        r = self.rotation(t)
-        return r[2, :], r.T @ (self.earth.vector_ut() + self.disturbance_ut)
+        with self.lock:
+            source = self.source
+        r = source.true_rotation(self.clock.now() if t is None else t)
+        b = r.T @ (self.earth.vector_ut() + self.disturbance_ut)
+        seat = getattr(source, "seat_field_ut", None)  # a stand's seat may be magnetised
+        return r[2, :], b if seat is None else b + seat()

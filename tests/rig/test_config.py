@@ -113,3 +113,21 @@ def test_rig_config_show(tmp_path: Path):
     assert bad.exit_code == 2 and "stand.port: expected an integer" in bad.stderr
     good = CliRunner().invoke(app, ["config", "show"])
     assert good.exit_code == 0 and "[sim.stand.faults]" in good.stdout
+
+
+def test_the_simulated_stands_geometry_and_seat_field():
+    c = config.loads(
+        "[sim.stand]\nseat_field_ut = [0.3, 0, -0.1]\n[sim.stand.geometry]\n"
+        "inclination_axis_tilt_deg = [0.05, 0]\ntoolface_axis_tilt_deg = [0, 0.1]\n"
+        "[sim.stand.geometry.encoder_scale_ppm]\ninclination = 500\n",
+        "station.toml",
+    )
+    g = c.sim.stand.geometry
+    assert g.inclination_axis_tilt_deg == (0.05, 0.0) and g.toolface_axis_tilt_deg == (0.0, 0.1)
+    assert g.encoder_scale_ppm.inclination == 500.0 and g.encoder_scale_ppm.azimuth == 0.0
+    assert c.sim.stand.seat_field_ut == (0.3, 0.0, -0.1)
+    assert config.loads(config.to_toml(c), "again.toml").sim.stand == c.sim.stand
+    with pytest.raises(ConfigError, match=r"inclination_axis_tilt_deg.*expected 2 components"):
+        config.loads("[sim.stand.geometry]\ninclination_axis_tilt_deg = [0.1]\n", "s.toml")
+    with pytest.raises(ConfigError, match=r"seat_field_ut\[1\].*expected a value in"):
+        config.loads("[sim.stand]\nseat_field_ut = [0, 1000, 0]\n", "s.toml")

@@ -3,6 +3,7 @@ IN_POSITION, ringing, repeatability, mount tilt, alarms, e-stop and exception co
 
 A hand-turned clock makes every instant exact; the wire is tested elsewhere."""
 
+import dataclasses
 import threading
 
 import numpy as np
@@ -444,3 +445,41 @@ def test_a_magnetic_disturbance_during_chosen_moves():
     np.testing.assert_allclose(
         seen, [[0, 0, 0.2], [0, 1.5, 0.2], [0, 1.5, 0.2], [0, 0, 0.2]], atol=1e-12
     )
+
+
+def test_the_stands_geometry_is_felt_by_the_probe_as_calib_stand_models_it():
+    from rig.config import SimEncoderScale, SimStandGeometry
+
+    geometry = SimStandGeometry(
+        inclination_axis_tilt_deg=(0.1, 0.05), toolface_axis_tilt_deg=(-0.04, 0.2),
+        encoder_scale_ppm=SimEncoderScale(azimuth=500.0, inclination=-300.0, toolface=200.0),
+    )
+    clock, stand = make(geometry=geometry, azimuth_zero_deg=0.5)
+    world = World(clock)
+    stand.attach_to(world)
+    home_all(clock, stand)
+    j1 = Rotation.from_rotvec(np.radians([0.1, 0.0, 0.05]))
+    j2 = Rotation.from_rotvec(np.radians([0.0, -0.04, 0.2]))
+    for az, inc, tf in ((300_000, 60_000, 200_000), (10_000, -80_000, 350_000)):
+        _settle(clock, stand, az=az, inc=inc, tf=tf)
+        read = np.array([az, inc, tf]) / 1000.0
+        assert [actual(stand, b) for b in (AZ, INC, TF)] == [az, inc, tf]  # never read back
+        a, i, t = np.radians(read * (1 + np.array([500.0, -300.0, 200.0]) * 1e-6))
+        expected = (frames.rot_z(a + np.radians(0.5)) @ j1.as_matrix() @ frames.rot_y(i)
+                    @ j2.as_matrix() @ frames.rot_x(t))
+        np.testing.assert_allclose(world.rotation(), expected, atol=1e-12)
+
+
+def test_a_magnetised_seat_turns_with_the_stand_and_stays_with_the_seat():
+    clock, stand = make(seat_field_ut=(0.2, 0.3, -0.1))
+    world = World(clock)
+    world.earth = dataclasses.replace(world.earth, total_field_ut=0.0)  # the seat alone
+    stand.attach_to(world)
+    home_all(clock, stand)
+    for tf in (0, 90_000, 200_000):
+        _settle(clock, stand, inc=30_000, tf=tf)
+        _, b = world.probe_vectors()
+        np.testing.assert_allclose(b, [0.2, 0.3, -0.1], atol=1e-12)  # the probe's frame
+    stand.turn_probe_in_seat(180.0)  # roll reversal: the seat's field does not turn along
+    _, b = world.probe_vectors()
+    np.testing.assert_allclose(b, [0.2, -0.3, 0.1], atol=1e-12)
