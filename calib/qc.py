@@ -22,7 +22,7 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from calib import frames, uncertainty
+from calib import frames, stand, uncertainty
 from calib.errors import InputDataError
 from calib.inputs import INTEGER16_LIMIT, observations
 from calib.model import ProbeCoefficients
@@ -242,11 +242,10 @@ def check(
     state = uncertainty.fit_state(
         a.matrix, a.bias, m.matrix, m.bias, ref.dip_deg, total, coefficients.fit
     )
-    offsets = state.offsets_deg
-    corrected = obs.poses_deg + np.array([offsets[0], offsets[1], 0.0])
     g = a.apply(obs.acc)
     b = m.apply(obs.mag)
-    rotations = frames.rotation_matrix(*corrected.T)
+    # the probe's true attitude: the read-back through the stand the fit held
+    rotations = stand.rotation(obs.poses_deg, state.geometry, *state.offsets_deg)
     if state.seat is not None:  # fitted in a known seat: the probe sat at R·seat
         rotations = rotations @ state.seat
     e = pose_errors(g, b, rotations, ref.dip_deg, total, limits)
@@ -295,5 +294,5 @@ def check(
         )
     return CheckResult(
         obs.pose_ids, obs.poses_deg, e, limits, ref.total_field_ut, ok, tuple(failures),
-        u, offsets, sources, chances, state.seat is not None,
+        u, state.offsets_deg, sources, chances, state.seat is not None,
     )

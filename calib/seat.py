@@ -27,7 +27,7 @@ certificate coefficients.
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -213,6 +213,33 @@ class Reversal:
     turn_deg: float  # the angle the probe was turned, about its own axis
     turn_se_deg: float
     axis: NDArray[np.float64]  # u: the seated probe's axis in the stand's frame
+    model: RawModel | None = None  # the joint model of both halves (geometry, seat field)
+
+    @property
+    def geometry(self) -> NDArray[np.float64] | None:
+        """The stand's geometry (calib.stand's five numbers), when it was estimated."""
+        if self.model is None or not self.model.fit_geometry:
+            return None
+        return self.theta[self.model.geometry_params]
+
+    @property
+    def geometry_covariance(self) -> NDArray[np.float64] | None:
+        if self.model is None or not self.model.fit_geometry:
+            return None
+        g = self.model.geometry_params
+        return self.refinement.covariance[g, g]
+
+    @property
+    def seat_field(self) -> tuple[NDArray[np.float64], NDArray[np.float64]] | None:
+        """The field fixed to the seat across the probe's axis, as the turn shows it (the
+        frame of the stand's last axis, the unit of the field; the part along the axis
+        ``axis`` stays with the probe's own bias: no turn about it can show it, only the
+        certificate), and its covariance."""
+        if self.model is None or not self.model.seat_field:
+            return None
+        h = self.model.seat_field_params
+        across = np.eye(3) - np.outer(self.axis, self.axis)
+        return across @ self.theta[h], across @ self.refinement.covariance[h, h] @ across.T
 
     @property
     def theta(self) -> NDArray[np.float64]:
@@ -261,6 +288,8 @@ def roll_reversal(
     turned: ArrayLike,
     total_field: float,
     noise: PoseNoise,
+    fit_geometry: bool = True,
+    seat_field: bool = True,
 ) -> Reversal:
     """The seat's tilt from captures before and after the probe was turned in its seat.
 
@@ -268,7 +297,10 @@ def roll_reversal(
     counts; ``turned`` (n,): the poses captured after the turn; ``total_field``: µT, or 1
     when normalised; ``noise``: each pose's (calib.refine). Each half must determine the
     coefficients on its own (the start), both halves together determine the turn; a turn
-    under ``MIN_TURN_DEG`` is refused (``NotTurnedError``).
+    under ``MIN_TURN_DEG`` is refused (``NotTurnedError``). With ``fit_geometry`` the
+    stand's geometry (calib.stand) is estimated too; with ``seat_field`` the field fixed to
+    the seat across the tool axis (the turn shows it: it stays with the seat while the
+    probe's own bias turns with the probe).
     """
     poses = np.asarray(poses_deg, float)
     acc, mag = np.asarray(acc_raw, float), np.asarray(mag_raw, float)
@@ -293,16 +325,20 @@ def roll_reversal(
     u, angle = turn_axis(Rotation.from_matrix(p).as_rotvec())
     if min(angle, 2 * np.pi - angle) < np.radians(MIN_TURN_DEG):
         raise NotTurnedError(float(np.degrees(angle if angle < np.pi else angle - 2 * np.pi)))
-    model = RawModel.for_poses(poses, total_field).with_slip(after)
-    theta0 = np.concatenate([before, angle * u])
-    r = refine(model, theta0, np.hstack([acc, mag]), noise)
+    model = replace(RawModel.for_poses(poses, total_field).with_slip(after),
+                    fit_geometry=fit_geometry, seat_field=seat_field)
+    theta0 = np.concatenate([before, angle * u, np.zeros(model.n_params - N_PARAMS - 3)])
+    free = np.ones(model.n_params, bool)
+    if seat_field:  # along the tool axis the seat's field is the probe's bias, in both halves
+        free[model.seat_field_params.start] = False
+    r = refine(model, theta0, np.hstack([acc, mag]), noise, free)
     rho = r.theta[SLIP_PARAMS]
     cov_rho = r.covariance[SLIP_PARAMS, SLIP_PARAMS]
     tilt, cov_tilt = _propagate(_tilt_of_turn, rho, cov_rho)
     axis, turn = turn_axis(rho)
     turn_se = float(np.sqrt(axis @ cov_rho @ axis))  # d|ρ|/dρ = ρ/|ρ|
     return Reversal(r, SeatTilt(tilt, cov_tilt), float(np.degrees(turn)),
-                    float(np.degrees(turn_se)), axis)
+                    float(np.degrees(turn_se)), axis, model)
 
 
 # ---------------------------------------------------------------- the certificate

@@ -30,14 +30,14 @@ draws exceed the limit to estimate it.
 from __future__ import annotations
 
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, Literal
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.stats import norm
 
-from calib import frames
+from calib import frames, stand
 from calib.errors import InputDataError
 from calib.refine import (
     AZIMUTH_ZERO_PARAM,
@@ -48,6 +48,7 @@ from calib.refine import (
     RawModel,
 )
 from calib.seat import as_seat
+from calib.stand import N_GEOMETRY, StandGeometry
 
 COVERAGE_FACTOR = 2.0
 DECISION_RULES = ("simple", "guarded")
@@ -68,6 +69,8 @@ class FitState:
     # the seat the coefficients were fitted in (``fit.seat``): the probe sat at
     # R(read-back)·seat, its coefficients are against its housing; None: against the stand
     seat: NDArray[np.float64] | None = None
+    # the stand's geometry the fit held (``fit.stand.geometry.held``, calib.stand's five)
+    geometry: NDArray[np.float64] = field(default_factory=lambda: np.zeros(N_GEOMETRY))
 
     @property
     def offsets_deg(self) -> tuple[float, float]:
@@ -120,7 +123,10 @@ def fit_state(
             idx = [PARAMETER_NAMES.index(n) for n in names]
             cov[np.ix_(idx, idx)] = matrix
             has = True
-    return FitState(theta, cov, total_field, has, seat_matrix)
+    held = (stand.get("geometry") or {}).get("held") if isinstance(stand, Mapping) else None
+    geometry = (np.zeros(N_GEOMETRY) if held is None
+                else StandGeometry.from_dict(held, "fit.stand.geometry.held").vector())
+    return FitState(theta, cov, total_field, has, seat_matrix, geometry)
 
 
 def _number(value: Any) -> float:
@@ -129,17 +135,20 @@ def _number(value: Any) -> float:
 
 def errors(
     theta: NDArray, raw: NDArray, poses_deg: NDArray, total_field: float,
-    seat: NDArray | None = None,
+    seat: NDArray | None = None, geometry: NDArray | None = None,
 ) -> NDArray[np.float64]:
     """Verification errors (n, 6) — INC, TF, AZ (°), |G| − 1 (g), (|B| − F)/F, dip − D
-    (°) — of raw readings (n, 6) at read-back poses corrected by θ's stand offsets (and
-    the seat's rotation: the probe at R·seat)."""
+    (°) — of raw readings (n, 6) at read-back poses corrected by θ's stand offsets and the
+    stand's ``geometry`` (calib.stand; None: the ideal stand), and the seat's rotation (the
+    probe at R·seat)."""
     s_a, b_a = theta[0:9].reshape(3, 3), theta[9:12]
     s_m, b_m = theta[12:21].reshape(3, 3), theta[21:24]
     g = (raw[:, :3] - b_a) @ s_a.T
     b = (raw[:, 3:] - b_m) @ s_m.T
-    p = poses_deg + np.degrees([theta[AZIMUTH_ZERO_PARAM], theta[INCLINATION_ZERO_PARAM], 0.0])
-    r = frames.rotation_matrix(*p.T)
+    r = stand.rotation(
+        poses_deg, np.zeros(N_GEOMETRY) if geometry is None else geometry,
+        *np.degrees([theta[AZIMUTH_ZERO_PARAM], theta[INCLINATION_ZERO_PARAM]]),
+    )
     if seat is not None:
         r = r @ seat
     g_ref, north = r[:, 2, :], r[:, 0, :]
@@ -191,8 +200,8 @@ def standard_uncertainty(
             up[k] += h
             down[k] -= h
             grads[:, :, k] = _wrapped_difference(
-                errors(up, raw, poses, state.total_field, state.seat),
-                errors(down, raw, poses, state.total_field, state.seat),
+                errors(up, raw, poses, state.total_field, state.seat, state.geometry),
+                errors(down, raw, poses, state.total_field, state.seat, state.geometry),
             ) / (2 * h)
         var += np.einsum("nqi,ij,nqj->nq", grads, state.covariance, grads)
     if raw_sigma is not None:
@@ -201,8 +210,8 @@ def standard_uncertainty(
             h = np.zeros_like(raw)
             h[:, c] = 1e-3
             d = _wrapped_difference(
-                errors(th, raw + h, poses, state.total_field, state.seat),
-                errors(th, raw - h, poses, state.total_field, state.seat),
+                errors(th, raw + h, poses, state.total_field, state.seat, state.geometry),
+                errors(th, raw - h, poses, state.total_field, state.seat, state.geometry),
             ) / 2e-3
             var += (d * sig[:, c : c + 1]) ** 2
     if stand_repeatability_deg > 0:
@@ -210,8 +219,8 @@ def standard_uncertainty(
             h = np.zeros_like(poses)
             h[:, a] = 1e-4
             d = _wrapped_difference(
-                errors(th, raw, poses + h, state.total_field, state.seat),
-                errors(th, raw, poses - h, state.total_field, state.seat),
+                errors(th, raw, poses + h, state.total_field, state.seat, state.geometry),
+                errors(th, raw, poses - h, state.total_field, state.seat, state.geometry),
             ) / 2e-4
             var += (d * stand_repeatability_deg) ** 2
     return np.sqrt(var)

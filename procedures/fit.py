@@ -20,7 +20,7 @@ from pathlib import Path
 from typing import Any
 
 from calib.errors import CalibrationError, InconsistentPoseError
-from calib.fit import Nominal, Tolerances
+from calib.fit import KnownGeometry, Nominal, Tolerances
 from calib.fit import fit as fit_coefficients
 from calib.model import ProbeCoefficients
 from procedures.capture import recapture
@@ -60,7 +60,8 @@ def fit_captures(
     """calib.fit on a captures file with the station's reference field and tolerances
     (``dip_deg`` and ``total_field_ut`` override the station's ``[earth]``); with the
     station's ``seat`` correction the coefficients are against the probe's housing and
-    their ``fit.seat`` names the qualification it came from."""
+    their ``fit.seat`` names the qualification it came from; the stand's geometry that
+    qualification measured is held by the fit (calib.stand), else the ideal stand's."""
     earth = config.earth
     coefficients = fit_coefficients(
         caps.poses_deg,
@@ -79,6 +80,7 @@ def fit_captures(
         nominal=nominal,
         tolerances=tolerances(config),
         seat=None if seat is None else seat.matrix(),
+        stand=KnownGeometry() if seat is None else seat.known_geometry(),
     )
     if seat is None:
         return coefficients

@@ -35,13 +35,14 @@ from typing import Any
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from calib import frames, qc
+from calib import qc
 from calib.errors import CalibrationError
 from calib.frames import Pose
 from calib.model import CoefficientsFormatError, ProbeCoefficients
 from calib.refine import SLIP_PARAMS, PoseNoise
 from calib.seat import (
     Certificate,
+    Drift,
     NotTurnedError,
     Reversal,
     attitude_noise_deg,
@@ -49,6 +50,8 @@ from calib.seat import (
     revisit_repeatability,
     roll_reversal,
 )
+from calib.stand import StandGeometry
+from calib.stand import rotation as stand_rotation
 from procedures.capture import (
     capture_tour,
     check_travel,
@@ -62,7 +65,7 @@ from procedures.posesets import PoseSet, load_pose_set
 from procedures.tour import CALIBRATION, ROLES, Stop, file_tour, plan_tour
 from rig import reasons
 from rig.captures import Captures, read_captures
-from rig.config import StationConfig
+from rig.config import QualificationConfig, StationConfig
 from rig.errors import BadInput
 from rig.records import qualification as station
 from rig.records import utc_now, write_atomic
@@ -327,6 +330,10 @@ def _measure(
     drift = certificate_drift(r.theta, r.covariance, cert, rev.dip_deg,
                               config.limits.azimuth_max_inclination_deg,
                               field_scale_known=config.earth.total_field_ut is not None)
+    stand_doc = _measure_stand(step, rev)
+    seat_field = _measure_seat_field(
+        step, rev, drift, cert, certificate.reference.total_field_ut is not None, q
+    )
     step.measure("toolface_zero_deg", drift.toolface_zero_deg, "deg")
     step.measure("drift_max_inc_err_deg", drift.max_inc_err_deg, "deg",
                  Limit(high=q.drift_inclination_deg))
@@ -348,8 +355,10 @@ def _measure(
             "turn_se_deg": rev.turn_se_deg,
             "toolface_zero_deg": drift.toolface_zero_deg,
             "toolface_zero_se_deg": drift.toolface_zero_se_deg,
+            **seat_field,
         },
         "stand": {
+            **stand_doc,
             "azimuth_zero_deg": az0, "azimuth_zero_se_deg": az0_se,
             "inclination_zero_deg": inc0, "inclination_zero_se_deg": inc0_se,
             "repeatability_mdeg": _axes(repeat.sigma_deg * 1000.0),
@@ -375,6 +384,54 @@ def _measure(
     }
 
 
+def _measure_stand(step: Step, rev: Reversal) -> dict[str, Any]:
+    """The stand's geometry (calib.stand) the reversal estimated: measured (no limits:
+    every EOL corrects it), and its document (values, standard errors, covariance)."""
+    g, cov = rev.geometry, rev.geometry_covariance
+    if g is None or cov is None:
+        return {}
+    geometry, se = StandGeometry.of_vector(g), StandGeometry.of_vector(np.sqrt(np.diag(cov)))
+    step.measure("stand_inclination_axis_tilt_deg", geometry.inclination_axis_tilt_deg, "deg")
+    step.measure("stand_toolface_axis_tilt_deg", geometry.toolface_axis_tilt_deg, "deg")
+    for axis, ppm in zip(("azimuth", "inclination", "toolface"), geometry.encoder_scale_ppm,
+                         strict=True):
+        step.measure(f"stand_encoder_scale_{axis}_ppm", ppm, "ppm")
+    return {"geometry": geometry.to_dict(), "geometry_se": se.to_dict(),
+            "geometry_covariance": cov.tolist()}
+
+
+def _measure_seat_field(
+    step: Step, rev: Reversal, drift: Drift, cert: Certificate, certified_ut: bool,
+    q: QualificationConfig,
+) -> dict[str, Any]:
+    """The field the seat adds, in the probe's frame: across the probe's axis from the turn
+    (it stays with the seat, the probe's own bias turns with the probe), along it from the
+    master's magnetometer bias against its certificate. The turn's part is taken into the
+    certificate's frame and unit through the master's magnetometer (raw counts W·h, then
+    the certificate's S), so it is in µT when the certificate is (``certified_ut``), and then
+    judged against ``[qualification] max_seat_field_nt`` (else told as a fraction of the
+    certificate's field, unjudged)."""
+    found = rev.seat_field
+    if found is None:
+        return {}
+    across, cov = found
+    to_cert = cert.s_mag @ np.linalg.inv(rev.theta[12:21].reshape(3, 3))
+    field = to_cert @ across + np.array([drift.mag_bias_drift[0], 0.0, 0.0])
+    cov_field = to_cert @ cov @ to_cert.T
+    # along the axis: the magnetometer bias' variance, through the certificate's S
+    cov_field[0, 0] += (cert.s_mag @ rev.refinement.covariance[21:24, 21:24] @ cert.s_mag.T)[0, 0]
+    se = np.sqrt(np.diag(cov_field))
+    if not certified_ut:
+        step.measure("seat_field_fraction", float(np.linalg.norm(field)), "fraction")
+        return {"field": field.tolist(), "field_se": se.tolist(),
+                "field_unit": "the certificate's field"}
+    nt = field * 1000.0
+    step.measure("seat_field_nt", float(np.linalg.norm(nt)), "nT",
+                 Limit(high=q.max_seat_field_nt))
+    return {"field_nt": nt.tolist(), "field_se_nt": (se * 1e3).tolist(),
+            "field_frame": "the probe's, as the seat holds it (hard iron)"}
+
+
 def _axes(values: Any) -> dict[str, float | int | None]:
     out = {}
     for axis, v in zip(("azimuth", "inclination", "toolface"), values, strict=True):
@@ -393,8 +450,8 @@ def _repeatability(rev: Reversal, first: Captures, turned: Captures):
     turn = Rotation.from_rotvec(th[SLIP_PARAMS]).as_matrix()
     pairs_1, pairs_2, noise_1, noise_2 = [], [], [], []
     for caps, slipped in ((first, False), (turned, True)):
-        r = frames.rotation_matrix(caps.poses_deg[:, 0] + az0, caps.poses_deg[:, 1] + inc0,
-                                   caps.poses_deg[:, 2])
+        geometry = rev.geometry if rev.geometry is not None else np.zeros(5)
+        r = stand_rotation(caps.poses_deg, geometry, az0, inc0)
         if slipped:
             r = r @ turn
         g, b = caps.acc @ s_a.T - b_a @ s_a.T, caps.mag @ s_m.T - b_m @ s_m.T

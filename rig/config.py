@@ -309,6 +309,9 @@ class QualificationConfig:
     drift_inclination_deg: float = field(default=0.02, metadata=_range(0, 90))
     drift_toolface_deg: float = field(default=0.1, metadata=_range(0, 180))
     drift_azimuth_deg: float = field(default=0.1, metadata=_range(0, 180))
+    # the field a magnetised seat adds, in the probe's frame (hard iron, |vector|): every
+    # probe calibrated in the seat takes it for its own bias (0.1 µT: ~0.3° of AZ)
+    max_seat_field_nt: float = field(default=50.0, metadata=_range(0, 1e5))
     # gauge study (rig qualify --repeat N): repeatability of a measurement over its tolerance
     grr_limit_percent: float = field(default=10.0, metadata=_range(0, 100))
 

@@ -81,6 +81,12 @@ MEASUREMENT_WORDS = {
     "drift_acc_bias_mg": "master's accelerometer bias drift",
     "drift_acc_matrix_fraction": "master's accelerometer matrix drift",
     "drift_mag_matrix_fraction": "master's magnetometer matrix drift",
+    "seat_field_nt": "magnetic field of the seat (a magnetised seat or clamp)",
+    "seat_field_fraction": "magnetic field of the seat, as a fraction of the field",
+    "stand_inclination_axis_tilt_deg": "stand's inclination axis off perpendicular",
+    "stand_toolface_axis_tilt_deg": "stand's toolface axis off perpendicular",
+    **{f"stand_encoder_scale_{a}_ppm": f"stand's {a} encoder scale error"
+       for a in ("azimuth", "inclination", "toolface")},
     # the gauge study (procedures/gauge.py)
     **{f"grr_{q}_percent": f"%GRR of the {w} error" for q, w in (
         ("inc", "INC"), ("tf", "TF"), ("az", "AZ"), ("gravity", "|G|"), ("field", "|B|"),

@@ -7,6 +7,7 @@ message on stderr, nothing written).
 from __future__ import annotations
 
 import dataclasses
+import json
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -45,6 +46,7 @@ from rig.config import SimProbeConfig
 from rig.devices import validate_serial
 from rig.errors import BadInput
 from rig.records import write_atomic
+from rig.records.qualification import BadQualification, Qualification, SeatCorrection
 
 app = command_group(
     "Fit calibration coefficients from captures, check them, benchmark the methods."
@@ -72,6 +74,13 @@ def _fmt(value: float | None, spec: str = ".4f") -> str:
 
 
 # ---------------------------------------------------------------- fit
+
+
+STAND_OPTION = typer.Option(
+    None, "--stand", help="A qualification's document (rig-qualification/1, e.g. the "
+    "run's qualification.json): its seat tilt and stand geometry are corrected, and the "
+    "captures are checked against that geometry.",
+)
 
 
 @app.command("fit")
@@ -102,6 +111,7 @@ def fit_command(
     exclude: str = typer.Option(
         None, "--exclude", help="Pose ids to leave out, comma-separated (e.g. C05,C11)."
     ),
+    stand: Path = STAND_OPTION,
     station: Path = STATION_OPTION,
     as_json: bool = JSON_OPTION,
 ) -> None:
@@ -123,11 +133,13 @@ def fit_command(
         left_out = [p.strip() for p in exclude.split(",") if p.strip()] if exclude else []
         captures = read_captures(captures_path)
         total = field_ut if field_ut is not None else config.earth.total_field_ut
+        seat = None if stand is None else _qualified_stand(stand)
         try:
             coefficients = fit_captures(
                 captures, config, method, serial=serial,
                 nominal=Nominal(acc_counts_per_g, mag_counts_per_ut),
                 exclude=left_out, dip_deg=dip, total_field_ut=total, refine=not no_refine,
+                seat=seat,
             )
         except InconsistentPoseError as exc:
             ids = ",".join(f.pose for f in exc.findings)
@@ -154,6 +166,21 @@ def fit_command(
         return
     nominal = {"accelerometer": acc_counts_per_g, "magnetometer": mag_counts_per_ut}
     _print_fit(captures, coefficients, decomposition, nominal, out)
+
+
+def _qualified_stand(path: Path) -> SeatCorrection:
+    """The seat and stand a qualification's document measured (a passing one)."""
+    try:
+        doc = json.loads(path.read_text(encoding="utf-8"))
+        q = Qualification.from_dict(doc)
+    except OSError as exc:
+        raise BadInput(f"--stand {path}: cannot read it ({exc.strerror})") from exc
+    except (UnicodeDecodeError, json.JSONDecodeError, BadQualification) as exc:
+        raise BadInput(f"--stand {path}: not a qualification document: {exc}") from exc
+    if not q.passed:
+        raise BadInput(f"--stand {path}: qualification {q.run_id} failed; its corrections "
+                       "are not to be used")
+    return SeatCorrection.of(q)
 
 
 def _print_fit(

@@ -30,7 +30,10 @@ from typing import Any, Literal
 import numpy as np
 from numpy.typing import NDArray
 
+from calib.errors import InputDataError
+from calib.fit import KnownGeometry
 from calib.seat import swing
+from calib.stand import N_GEOMETRY, StandGeometry
 from rig.config import QualificationConfig, StationConfig
 from rig.errors import BadInput
 from rig.records.files import validate_run_id, write_atomic
@@ -65,6 +68,9 @@ class Qualification:
     seat_tilt_deg: tuple[float, float]  # about the probe's y and z axes
     seat_tilt_se_deg: tuple[float, float]
     document: Mapping[str, Any] = field(repr=False, compare=False, default_factory=dict)
+    # the stand's geometry it measured (None: a qualification from before it was measured)
+    stand_geometry: StandGeometry | None = None
+    stand_geometry_covariance: tuple[tuple[float, ...], ...] | None = None
 
     @property
     def passed(self) -> bool:
@@ -75,7 +81,7 @@ class Qualification:
         return swing(np.radians(self.seat_tilt_deg))
 
     def summary(self) -> dict[str, Any]:
-        return {
+        out = {
             "run_id": self.run_id,
             "verdict": self.verdict,
             "qualified_at": _iso(self.qualified_at),
@@ -83,6 +89,10 @@ class Qualification:
             "seat_tilt_deg": list(self.seat_tilt_deg),
             "seat_tilt_se_deg": list(self.seat_tilt_se_deg),
         }
+        if self.stand_geometry is not None:
+            out["stand_geometry"] = self.stand_geometry.to_dict()
+            out["stand_geometry_covariance"] = [list(r) for r in self.stand_geometry_covariance]
+        return out
 
     @classmethod
     def from_dict(cls, doc: Any) -> Qualification:
@@ -100,6 +110,8 @@ class Qualification:
         seat = doc.get("seat")
         if not isinstance(seat, Mapping):
             raise BadQualification("seat: expected an object")
+        stand = doc.get("stand") if isinstance(doc.get("stand"), Mapping) else {}
+        geometry = stand_geometry(stand, "stand") if verdict == "pass" else (None, None)
         return cls(
             run_id=run_id,
             station=_text(doc, "station"),
@@ -110,7 +122,41 @@ class Qualification:
             seat_tilt_deg=_pair(seat, "tilt_deg", verdict == "pass"),
             seat_tilt_se_deg=_pair(seat, "tilt_se_deg", verdict == "pass"),
             document=doc,
+            stand_geometry=geometry[0],
+            stand_geometry_covariance=geometry[1],
         )
+
+
+def stand_geometry(
+    doc: Mapping[str, Any], where: str, prefix: str = ""
+) -> tuple[StandGeometry | None, tuple[tuple[float, ...], ...] | None]:
+    """The stand's geometry and its covariance from a qualification's ``stand`` block (or a
+    record's ``applied`` with ``prefix`` "stand_"); (None, None) when it has none."""
+    g = doc.get(f"{prefix}geometry")
+    if g is None:
+        return None, None
+    try:
+        geometry = StandGeometry.from_dict(g, f"{where}.{prefix}geometry")
+    except InputDataError as exc:
+        raise BadQualification(str(exc)) from None
+    cov = doc.get(f"{prefix}geometry_covariance")
+    rows = cov if isinstance(cov, list) and len(cov) == N_GEOMETRY else None
+    if rows is None or not all(
+        isinstance(r, list) and len(r) == N_GEOMETRY
+        and all(isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
+                for v in r)
+        for r in rows
+    ):
+        raise BadQualification(
+            f"{where}.{prefix}geometry_covariance: expected {N_GEOMETRY}×{N_GEOMETRY} "
+            f"finite numbers, got {cov!r:.80}"
+        )
+    matrix = np.array(rows, float)
+    if not np.allclose(matrix, matrix.T) or np.any(np.linalg.eigvalsh(matrix) < -1e-30):
+        raise BadQualification(
+            f"{where}.{prefix}geometry_covariance: not a covariance (symmetric, ≥ 0)"
+        )
+    return geometry, tuple(tuple(float(v) for v in r) for r in rows)
 
 
 def _iso(t: datetime) -> str:
@@ -163,14 +209,23 @@ def _angles(seat: Mapping[str, Any], key: str) -> tuple[float, float]:
 
 @dataclass(frozen=True)
 class SeatCorrection:
-    """The correction an EOL applies: the seat's tilt, from one qualification."""
+    """The correction an EOL applies: the seat's tilt and the stand's geometry, from one
+    qualification."""
 
     tilt_deg: tuple[float, float]
     qualification: str  # the run id of the qualification it comes from
+    geometry: StandGeometry | None = None  # None: that qualification did not measure it
+    geometry_covariance: tuple[tuple[float, ...], ...] | None = None
 
     @classmethod
     def of(cls, q: Qualification) -> SeatCorrection:
-        return cls(q.seat_tilt_deg, q.run_id)
+        return cls(q.seat_tilt_deg, q.run_id, q.stand_geometry, q.stand_geometry_covariance)
+
+    def known_geometry(self) -> KnownGeometry:
+        """The stand's geometry the fit holds (the ideal stand when none was measured)."""
+        if self.geometry is None:
+            return KnownGeometry()
+        return KnownGeometry(self.geometry, np.array(self.geometry_covariance, float), True)
 
     @classmethod
     def from_record(cls, record: Mapping[str, Any]) -> SeatCorrection | None:
@@ -181,15 +236,19 @@ class SeatCorrection:
         try:
             tilt = _pair(applied, "seat_tilt_deg", True)
             run_id = validate_run_id(applied.get("run_id"))
+            geometry, cov = stand_geometry(applied, "applied", "stand_")
         except (BadQualification, BadInput) as exc:
             raise BadInput(f"run {record.get('run_id')}: qualification.applied: {exc}") from None
-        return cls(tilt, run_id)
+        return cls(tilt, run_id, geometry, cov)
 
     def matrix(self) -> NDArray[np.float64]:
         return swing(np.radians(self.tilt_deg))
 
     def to_dict(self) -> dict[str, Any]:
-        return {"tilt_deg": list(self.tilt_deg), "qualification": self.qualification}
+        out: dict[str, Any] = {"tilt_deg": list(self.tilt_deg), "qualification": self.qualification}
+        if self.geometry is not None:
+            out["stand_geometry"] = self.geometry.to_dict()
+        return out
 
 
 # ---------------------------------------------------------------- the files

@@ -247,3 +247,42 @@ def test_a_probe_not_turned_is_refused_with_the_turn_it_had(rng):
     with pytest.raises(seat.NotTurnedError, match=r"turned 3\.0°") as caught:
         _reversal(truth, ring_poses(), _seat([0.2, 0.0]), 3.0)
     assert caught.value.turn_deg == pytest.approx(3.0, abs=1e-6)
+
+
+# ---------------------------------------------------------------- the stand and the seat's field
+
+
+def test_the_reversal_measures_the_stands_geometry_and_the_seats_field_exactly(rng, poses):
+    """A stand off its geometry and a magnetised seat (its field fixed to the seat, so the
+    turned probe sees it turned): the joint fit of both halves recovers the geometry, the
+    seat's tilt and the field across the tool axis, exactly without noise."""
+    from calib.stand import StandGeometry, rotation
+
+    truth = draw_probe_truth(rng)
+    geometry = StandGeometry(0.1, -0.08, (400.0, -300.0, 250.0))
+    m = _seat([0.3, -0.2], 1.5)
+    field_seat = np.array([0.2, 0.3, -0.25])  # µT, in the frame of the stand's last axis
+    acc, mag = [], []
+    for turn in (0.0, 178.0):
+        mount = m @ frames.rot_x(np.radians(turn))
+        r_stand = rotation(poses, geometry, 0.3, -0.1)
+        r = r_stand @ mount
+        b = np.einsum("nji,j->ni", r, frames.reference_field(DIP, FIELD)) + field_seat @ mount
+        a_, m_ = truth.raw(r[:, 2, :], b)
+        acc.append(a_)
+        mag.append(m_)
+    turned = np.repeat([False, True], len(poses))
+    noise = PoseNoise.of(2 * len(poses), 1e-3, 1e-3)
+    rev = seat.roll_reversal(np.vstack([poses, poses]), np.vstack(acc), np.vstack(mag), turned,
+                             FIELD, noise)
+    np.testing.assert_allclose(rev.geometry, geometry.vector(), atol=1e-10)
+    np.testing.assert_allclose(rev.tilt.tilt_deg, [0.3, -0.2], atol=1e-9)
+    h, _ = rev.seat_field
+    u = m @ seat.X_AXIS  # along the probe's axis the field is not seen by the turn
+    np.testing.assert_allclose(rev.axis, u, atol=1e-10)
+    np.testing.assert_allclose(h, field_seat - (field_seat @ u) * u, atol=1e-9)
+    assert rev.refinement.chi2 < 1e-10
+    # without the field in the model the halves disagree
+    plain = seat.roll_reversal(np.vstack([poses, poses]), np.vstack(acc), np.vstack(mag), turned,
+                               FIELD, noise, seat_field=False)
+    assert plain.refinement.chi2 > 1e6

@@ -226,3 +226,77 @@ def test_a_gauge_study_repeats_the_masters_eol_and_writes_nothing(tmp_path):
     for k in (1, 2):  # each repetition corrected by the station's seat, none written
         c = ProbeCoefficients.from_json((result.run_dir / f"coefficients-{k}.json").read_text())
         assert c.fit["seat"]["tilt_deg"] == list(TILT_DEG)
+
+
+# ---------------------------------------------------------------- the stand's geometry, the seat
+
+GEOMETRY = {"inclination_axis_tilt_deg": (0.1, 0.0), "toolface_axis_tilt_deg": (0.0, 0.08)}
+SCALE_PPM = 500.0  # the inclination encoder
+
+
+def _with_stand(config, **stand):
+    from rig.config import SimEncoderScale, SimStandGeometry
+
+    geometry = SimStandGeometry(**GEOMETRY,
+                                encoder_scale_ppm=SimEncoderScale(inclination=SCALE_PPM))
+    sim_stand = dataclasses.replace(config.sim.stand, geometry=geometry, **stand)
+    return dataclasses.replace(config, sim=dataclasses.replace(config.sim, stand=sim_stand))
+
+
+@pytest.fixture(scope="module")
+def off_stand(tmp_path_factory):
+    """A stand whose axes are 0.1° / 0.08° off perpendicular and whose inclination encoder
+    is 0.05 % off: an EOL before its qualification, the qualification, an EOL after."""
+    defaults = StationConfig().qualification
+    config = _with_stand(_config(tmp_path_factory.mktemp("station") / "runs",
+                                 samples_per_pose=defaults.samples_per_pose,
+                                 revisits=defaults.revisits, master_serial=None))
+    before, _ = _execute(RunOptions("eol"), config, sim=True)
+    qualification, _ = _execute(RunOptions("qualify"), config, sim=True)
+    after, _ = _execute(RunOptions("eol"), config, sim=True)
+    return config, before, qualification, after
+
+
+def test_an_unqualified_stand_off_its_geometry_is_refused_naming_the_stand(off_stand):
+    _, before, _, _ = off_stand
+    assert before.status == "fail"
+    reason = before.record["summary"]["reason"]
+    assert "qualify the station" in reason and "reseat" not in reason, reason
+
+
+def test_the_qualification_measures_the_stands_geometry_and_every_eol_corrects_it(off_stand):
+    _, _, qualification, after = off_stand
+    assert qualification.status == "pass", qualification.record["summary"].get("reason")
+    doc = json.loads((qualification.run_dir / "qualification.json").read_text())
+    g, se = doc["stand"]["geometry"], doc["stand"]["geometry_se"]
+    assert g["inclination_axis_tilt_deg"] == pytest.approx(0.1, abs=4 * se[
+        "inclination_axis_tilt_deg"])
+    assert g["toolface_axis_tilt_deg"] == pytest.approx(0.08, abs=4 * se["toolface_axis_tilt_deg"])
+    assert se["inclination_axis_tilt_deg"] < 0.003
+    ppm, ppm_se = g["encoder_scale_ppm"], se["encoder_scale_ppm"]
+    assert ppm["inclination"] == pytest.approx(SCALE_PPM, abs=4 * ppm_se["inclination"])
+    for axis in ("azimuth", "toolface"):
+        assert abs(ppm[axis]) <= 4 * ppm_se[axis]
+    assert after.status == "pass", after.record["summary"].get("reason")
+    coefficients = ProbeCoefficients.from_json((after.run_dir / "coefficients.json").read_text())
+    assert coefficients.fit["stand"]["geometry"]["qualified"] is True
+    serial = after.record["probe"]["serial"]
+    accuracy = housing_accuracy(coefficients, draw_probe_truth(np.random.default_rng(
+        int(serial[3:]))))
+    assert accuracy["max_inc_err_deg"] <= 0.03, accuracy
+    assert accuracy["max_az_err_deg"] <= 0.15, accuracy
+
+
+def test_a_magnetised_seat_fails_the_qualification_naming_the_seat(tmp_path):
+    defaults = StationConfig().qualification
+    config = _config(tmp_path / "runs", samples_per_pose=defaults.samples_per_pose,
+                     revisits=defaults.revisits)
+    config = dataclasses.replace(config, sim=dataclasses.replace(
+        config.sim, stand=dataclasses.replace(config.sim.stand, seat_field_ut=(0.1, 0.2, -0.2))))
+    result, _ = _execute(RunOptions("qualify"), config, sim=True)
+    assert result.status == "fail"
+    assert "field of the seat" in result.record["summary"]["reason"]
+    doc = json.loads((result.run_dir / "qualification.json").read_text())
+    field, se = np.array(doc["seat"]["field_nt"]), np.array(doc["seat"]["field_se_nt"])
+    np.testing.assert_allclose(field, [100.0, 200.0, -200.0], atol=4 * se.max() + 5.0)
+    assert station.station_state(config).state == "failed"
