@@ -313,7 +313,7 @@ class QualificationConfig:
     # probe calibrated in the seat takes it for its own bias (0.1 µT: ~0.3° of AZ)
     max_seat_field_nt: float = field(default=50.0, metadata=_range(0, 1e5))
     # gauge study (rig qualify --repeat N): repeatability of a measurement over its tolerance
-    grr_limit_percent: float = field(default=10.0, metadata=_range(0, 100))
+    grr_limit_percent: float = field(default=30.0, metadata=_range(0, 100))  # AIAG: > 30 % refused
 
 
 @dataclass(frozen=True)

@@ -35,15 +35,18 @@ import threading
 from collections.abc import Mapping
 from contextlib import AbstractContextManager
 from dataclasses import dataclass
-from typing import Protocol
+from typing import TYPE_CHECKING, Protocol
 
-import numpy as np
-from numpy.typing import NDArray
-
-from calib.frames import Pose
-from calib.model import SERIAL_PATTERN, ProbeCoefficients
-from calib.tour import StandKinematics
+from calib.serial import SERIAL_PATTERN
 from rig.errors import BadInput, DeviceError
+
+if TYPE_CHECKING:  # only named here: importing the contract loads no numerics
+    import numpy as np
+    from numpy.typing import NDArray
+
+    from calib.frames import Pose
+    from calib.model import ProbeCoefficients
+    from calib.tour import StandKinematics
 
 # ---------------------------------------------------------------- the stand (Movable)
 
@@ -313,9 +316,10 @@ class Probe(Protocol):
         that passed verification in the same run, inside a section Ctrl-C cannot cut."""
 
     def present(self, timeout_s: float) -> bool:
-        """Whether a probe answers on the line within ``timeout_s`` (wall time); never
-        raises for an absent probe. The daemon's fixture watch: a driver opened with
-        ``require_present=False`` is asked this until a probe is put in."""
+        """Whether a probe was heard on the line within the last ``timeout_s`` or answers
+        within the next (wall time); never raises for an absent probe. The daemon's
+        fixture watch: a driver opened with ``require_present=False`` is asked this until
+        a probe is put in."""
 
     def close(self) -> None:
         """Stop any stream and release the line (P6; the module's rules for ``close``)."""
