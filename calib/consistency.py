@@ -167,6 +167,7 @@ class Screening:
     median_chi2: float | None = None  # of the kept poses' statistics
     median_limit: float | None = None  # its gate (None when the noise was estimated)
     too_many: bool = False  # more poses were out than may be excluded: the data are suspect
+    order: NDArray[np.int64] | None = None  # the rows in capture order
 
     @property
     def chi2_p_value(self) -> float:
@@ -184,7 +185,7 @@ class Screening:
     @property
     def consistent(self) -> bool:
         found = bool(self.findings) or self.change_point is not None or self.too_many
-        return not found and self.chi2_passed
+        return not found and self.chi2_passed and self.median_passed
 
     def to_dict(self) -> dict:
         r = self.refinement
@@ -204,6 +205,7 @@ class Screening:
             "chi2_passed": self.chi2_passed,
             "median_pose_chi2": self.median_chi2,
             "median_pose_chi2_limit": self.median_limit,
+            "median_passed": self.median_passed,
             "poses_used": len(self.retained),
             "too_many": self.too_many,
             "inconsistent_poses": [f.to_dict() for f in self.findings],
@@ -277,6 +279,35 @@ def change_point_statistics(
         stats[ok] = np.sum(xr[ok] * t, axis=1)
         turns[ok] = t
     return stats, turns
+
+
+def temperature_statistic(r: Refinement, temperature_c: ArrayLike) -> tuple[float, int]:
+    """Do the residuals follow the probe's temperature? The score statistic of six more
+    parameters — each reading's bias changing linearly with the temperature of its pose
+    (°C from the tour's mean) — against the fit ``r`` (its rows' temperatures given):
+    χ²(6) when they do not follow it; and its degrees of freedom (0: no temperature
+    spread to test)."""
+    t = np.asarray(temperature_c, float)
+    dt = t - t.mean()
+    if not np.ptp(t) > 0:
+        return 0.0, 0
+    white = np.linalg.inv(np.linalg.cholesky(r.pose_covariance))
+    x = white * dt[:, None, None]  # whitened d(pred)/d(the six drift rates): (n, 6, 6)
+    u, w = r.hat_basis, r.whitened_residuals
+    xu = np.einsum("nik,nip->kp", x, u)
+    xr = np.einsum("nik,ni->k", x, w) - xu @ np.einsum("nip,ni->p", u, w)
+    m = np.einsum("nik,nil->kl", x, x) - xu @ xu.T
+    if np.linalg.cond(m) > 1e12:
+        return 0.0, 0
+    return float(xr @ np.linalg.solve(m, xr)), 6
+
+
+def worst_poses(r: Refinement, rows: NDArray, pose_ids: Sequence[str], k: int = 3) -> list[str]:
+    """The ``k`` poses whose readings the fit ``r`` (of ``rows``) predicts worst: what a
+    refusal of the whole fit points at (never none)."""
+    t = deletion_statistics(r)
+    order = np.argsort(-np.nan_to_num(t, nan=np.inf))
+    return [str(pose_ids[rows[i]]) for i in order[:k]]
 
 
 def estimate_noise(
@@ -638,6 +669,8 @@ def screen(
         if len(t):
             median = float(np.sort(t)[(len(t) + 1) // 2 - 1])
             limit_median = median_limit(len(t), 6, false_alarm)
+    if too_many and not excluded:
+        too_many = False  # every pose was let back in: the χ² and median gates speak
     if too_many and median is not None and excluded:
         # out of exclusions: many bad poses stand out from the rest by far; noise larger
         # than the captures say lifts every pose alike (then the median gate speaks)
@@ -657,6 +690,7 @@ def screen(
         median_chi2=median,
         median_limit=limit_median,
         too_many=too_many,
+        order=order,
     )
 
 

@@ -43,8 +43,9 @@ from typing import Any, Literal
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from calib import align, consistency, ellipsoid, frames, paper, qc
+from calib import align, consistency, ellipsoid, frames, noise, paper, qc
 from calib.errors import (
+    CAUSES,
     DegenerateGeometryError,
     FieldMismatchError,
     FitFailedError,
@@ -139,6 +140,10 @@ def fit(
     pose_ids: Sequence[str] | None = None,
     acc_sigma_counts: ArrayLike | None = None,
     mag_sigma_counts: ArrayLike | None = None,
+    acc_std_counts: ArrayLike | None = None,
+    mag_std_counts: ArrayLike | None = None,
+    expected_std_counts: tuple[float | None, float | None] = (None, None),
+    temperature_c: ArrayLike | None = None,
     order: Sequence[int] | None = None,
     exclude: Sequence[str] = (),
     stand_offsets: StandOffsets | None = None,
@@ -152,7 +157,11 @@ def fit(
     ``poses_deg`` (n, 3): the stand's read-back azimuth, inclination, toolface;
     ``acc_raw``, ``mag_raw`` (n, 3): mean raw counts per pose; ``*_sigma_counts``: the
     standard error of each mean (sample std / √samples); without both, the noise is
-    estimated from the residuals. ``dip_deg``: the site's reference dip, checked against
+    estimated from the residuals; ``*_std_counts`` (n, 3): the sample std of each pose's
+    samples, to find stuck, clipped and noisy axes (calib.noise.axis_faults; against each
+    other and ``expected_std_counts``, the per-sample noise each sensor should have);
+    ``temperature_c`` (n,): the probe's temperature at each pose, to tell a misfit that
+    follows it. ``dip_deg``: the site's reference dip, checked against
     the estimate; ``total_field_ut`` None: the field is normalised to 1. ``order``: the
     rows in capture order (default: as given), for the change-point test; ``exclude``:
     pose ids left out; ``stand_offsets``: held at these values instead of fitted;
@@ -173,6 +182,13 @@ def fit(
     sig_m = _sigma(mag_sigma_counts, n, "magnetometer standard errors")
     rank = _capture_order(order, n)
     keep = _kept_rows(obs, exclude)
+    temps = None if temperature_c is None else np.asarray(temperature_c, float)[keep]
+    if acc_std_counts is not None and mag_std_counts is not None:
+        stds = [np.asarray(x, float)[keep] for x in (acc_std_counts, mag_std_counts)]
+        means = [obs.acc[keep], obs.mag[keep]]
+        found = noise.axis_faults(*stds, *means, expected_std_counts)
+        if found:
+            raise noise.axis_refusal(found, [obs.pose_ids[i] for i in keep], means)
     if len(keep) < n:
         obs = Observations(
             tuple(obs.pose_ids[i] for i in keep), obs.poses_deg[keep], obs.acc[keep], obs.mag[keep]
@@ -185,7 +201,8 @@ def fit(
     total = 1.0 if total_field_ut is None else float(total_field_ut)
 
     start = _start(obs, total)
-    joint = _joint(obs, start, total, sig_a, sig_m, capture_order, stand_offsets, tolerances)
+    joint = _joint(obs, start, total, sig_a, sig_m, capture_order, stand_offsets, tolerances,
+                   temps)
     th = joint.theta
     s_a, b_a = th[0:9].reshape(3, 3), th[9:12]
     s_m, b_m = th[12:21].reshape(3, 3), th[21:24]
@@ -389,6 +406,7 @@ def _joint(
     capture_order: NDArray,
     offsets: StandOffsets | None,
     tol: Tolerances,
+    temperature_c: NDArray | None = None,
 ) -> _Joint:
     n = len(obs)
     model = RawModel.for_poses(obs.poses_deg, total)
@@ -414,32 +432,9 @@ def _joint(
         order=capture_order,
         false_alarm=tol.false_alarm_probability,
     )
-    details = {"consistency": s.to_dict()}
+    details: dict[str, Any] = {"consistency": s.to_dict()}
     r = s.refinement
-    if s.too_many:
-        names = ", ".join(f.pose for f in s.findings)
-        raise InconsistentPoseError(
-            f"more than {len(s.findings)} of {n} poses disagree with the others ({names} "
-            "and more): too many to trust the rest — check that the probe sits firmly in "
-            "its mount and that nothing magnetic is near the stand, then calibrate it again",
-            s.findings,
-            details,
-            recapturable=False,
-        )
-    if not s.chi2_passed:  # of the poses kept: what is left is not noise either
-        raise MisfitError(
-            f"the captures as a whole do not fit within their noise (χ² {r.chi2:.0f} for "
-            f"{r.dof} degrees of freedom, limit {s.chi2_limit:.0f} at a false-alarm "
-            f"probability of {s.false_alarm:g}): the probe is noisier than its std columns "
-            "say, the stand repeats worse than the configured stand_repeatability_deg, the "
-            "probe drifted during the captures, or many poses were disturbed; check the "
-            "stand, the probe's warm-up and the surroundings, then calibrate it again",
-            details,
-        )
-    if s.change_point is not None:
-        raise ProbeMovedError(s.change_point.message, details)
-    if s.findings:
-        raise InconsistentPoseError(" ".join(f.message for f in s.findings), s.findings, details)
+    _refuse(s, n, obs.pose_ids, details, temperature_c)
     t = consistency.deletion_statistics(r)
     pose_sigma = [None if not np.isfinite(z) else float(z) for z in consistency.sigmas(t, 6)]
     se = r.standard_errors()
@@ -469,6 +464,93 @@ def _joint(
         r.theta[:N_PARAMS], r.covariance[:N_PARAMS, :N_PARAMS],
         float(np.degrees(se[DIP_PARAM])), stats, pose_sigma, s,
     )
+
+
+# a pose finding's cause (calib.consistency) as the refusal names it
+FINDING_CAUSES = {
+    "read-back": "stand read-back",
+    "magnetic": "magnetic disturbance",
+    "accelerometer": "vibration",
+    "disturbed": "vibration",
+}
+
+
+def _refuse(
+    s: consistency.Screening,
+    n: int,
+    pose_ids: Sequence[str],
+    details: dict[str, Any],
+    temperature_c: NDArray | None,
+) -> None:
+    """Raise the refusal of a screening that did not pass, naming the poses it means, the
+    likely cause (calib.errors.CAUSES) and what to do; nothing when it passed."""
+    r = s.refinement
+    findings = [f.pose for f in s.findings]
+    if s.too_many:
+        names = ", ".join(findings)
+        details.update(cause=_finding_cause(s), poses=findings)
+        raise InconsistentPoseError(
+            f"more than {len(findings)} of {n} poses disagree with the others ({names} "
+            "and more): too many to trust the rest — check that the probe sits firmly in "
+            "its mount and that nothing magnetic is near the stand, then calibrate it again",
+            s.findings,
+            details,
+            recapturable=False,
+        )
+    if not s.chi2_passed or not s.median_passed:
+        # of the poses kept: what is left is not noise either
+        worst = consistency.worst_poses(r, s.retained, pose_ids)
+        follows = None
+        if temperature_c is not None:
+            t, dof = consistency.temperature_statistic(r, temperature_c[s.retained])
+            if dof and consistency.log_sf(t, dof) < np.log(s.false_alarm):
+                span = float(np.ptp(temperature_c[s.retained]))
+                follows = (t, span)
+        gate = (f"χ² {r.chi2:.0f} for {r.dof} degrees of freedom, limit {s.chi2_limit:.0f}"
+                if not s.chi2_passed else
+                f"the median pose's χ² {s.median_chi2:.1f}, limit {s.median_limit:.1f}")
+        where = f"worst at poses {', '.join(worst)}"
+        if follows is not None:
+            details.update(cause="temperature", poses=worst,
+                           temperature={"span_c": follows[1], "sigma": consistency.sigmas(
+                               follows[0], 6)})
+            raise MisfitError(
+                f"the captures as a whole do not fit within their noise ({gate} at a "
+                f"false-alarm probability of {s.false_alarm:g}; {where}) and the residuals "
+                f"follow the probe's temperature, which moved {follows[1]:.2f} °C during the "
+                f"tour ({consistency.sigmas(follows[0], 6):.1f} σ): "
+                + CAUSES["temperature"],
+                details,
+            )
+        details.update(cause="vibration", poses=worst)
+        raise MisfitError(
+            f"the captures as a whole do not fit within their noise ({gate} at a "
+            f"false-alarm probability of {s.false_alarm:g}; {where}), alike at every pose: "
+            "the probe or the stand vibrates more slowly than a pose's window can show, the "
+            "stand repeats worse than the configured stand_repeatability_deg, or the probe "
+            "drifted during the captures; " + CAUSES["vibration"],
+            details,
+        )
+    if s.change_point is not None:
+        c = s.change_point
+        after = [str(p) for p in pose_ids if str(p) in _after(s, pose_ids, c.after)]
+        details.update(cause="seat turn", poses=after)
+        raise ProbeMovedError(c.message, details)
+    if s.findings:
+        details.update(cause=_finding_cause(s), poses=findings)
+        raise InconsistentPoseError(" ".join(f.message for f in s.findings), s.findings, details)
+
+
+def _finding_cause(s: consistency.Screening) -> str:
+    """The cause most of the findings share (the worst one's on a tie)."""
+    causes = [FINDING_CAUSES[f.cause] for f in sorted(s.findings, key=lambda f: -f.sigma)]
+    return max(causes, key=causes.count) if causes else "vibration"
+
+
+def _after(s: consistency.Screening, pose_ids: Sequence[str], first: str) -> set[str]:
+    """The poses captured from ``first`` on (the screening's capture order)."""
+    order = [str(pose_ids[i]) for i in s.order]
+    return set(order[order.index(first):])
 
 
 def _stand_block(theta: NDArray, cov: NDArray, estimated: bool) -> dict[str, Any]:

@@ -73,6 +73,10 @@ def fit_captures(
         pose_ids=caps.pose_ids,
         acc_sigma_counts=caps.acc_sigma_counts(),
         mag_sigma_counts=caps.mag_sigma_counts(),
+        acc_std_counts=caps.acc_std,
+        mag_std_counts=caps.mag_std,
+        expected_std_counts=expected_noise(config, nominal),
+        temperature_c=caps.temperature_c,
         order=caps.capture_order(),
         exclude=exclude,
         refine=refine,
@@ -85,6 +89,19 @@ def fit_captures(
     stats = dict(coefficients.fit)
     stats["seat"] = {**stats["seat"], **seat.to_dict()}
     return dataclasses.replace(coefficients, fit=stats)
+
+
+def expected_noise(
+    config: StationConfig, nominal: Nominal
+) -> tuple[float | None, float | None]:
+    """Each sensor's expected per-sample noise in counts ([calibration] expected_*_noise
+    through the probe's nominal sensitivities), None where unknown."""
+    cal = config.calibration
+    acc = (cal.expected_acc_noise_mg * 1e-3 * nominal.acc_counts_per_g
+           if cal.expected_acc_noise_mg and nominal.acc_counts_per_g else None)
+    mag = (cal.expected_mag_noise_ut * nominal.mag_counts_per_ut
+           if cal.expected_mag_noise_ut and nominal.mag_counts_per_ut else None)
+    return acc, mag
 
 
 def seat_correction(ctx: Context) -> SeatCorrection | None:
@@ -186,13 +203,15 @@ def _attempt(exc: CalibrationError) -> dict[str, Any]:
     return {
         "refusal": type(exc).__name__,
         "reason": str(exc),
-        "poses": [f.pose for f in getattr(exc, "findings", ())],
+        "cause": exc.cause,
+        "poses": list(exc.poses) or [f.pose for f in getattr(exc, "findings", ())],
         "consistency": exc.details.get("consistency"),
     }
 
 
 def _refuse(step: Step, exc: CalibrationError, recaptures: int) -> None:
     """Fail the fit with one sentence per reason, in the operator's words."""
+    step.record["data"].update(cause=exc.cause, refused_poses=list(exc.poses))
     findings = getattr(exc, "findings", ())
     if findings and recaptures:
         for f in findings:

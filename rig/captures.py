@@ -5,8 +5,10 @@ Columns (header row, any order; extra columns are ignored):
 ``acc_x`` … ``acc_z``, ``mag_x`` … ``mag_z`` (mean raw counts over the window, may be
 fractional), ``samples`` (how many were averaged); optional ``acc_x_std`` … ``acc_z_std``
 and ``mag_x_std`` … ``mag_z_std`` (sample standard deviations, counts; each sensor's
-three together or not at all), ``temperature_c``, ``t_start``, ``t_end`` (station clock,
-seconds).
+three together or not at all), ``acc_effective_samples`` and ``mag_effective_samples``
+(the standard error of each mean is its std over √ of these: the samples' autocorrelation
+taken into account, ``calib.noise``; without them, ``samples``), ``temperature_c``,
+``t_start``, ``t_end`` (station clock, seconds).
 
 - ``read_captures(path)`` validates everything into a frozen ``Captures``; any problem
   is a ``CapturesError`` naming the file, the line, the pose and the column.
@@ -35,6 +37,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from calib.frames import Pose
+from calib.noise import variance_factor
 from rig.devices import SampleBlock
 from rig.errors import BadInput
 from rig.records import fsync_dir, write_atomic
@@ -45,7 +48,8 @@ MAG_COLUMNS = ("mag_x", "mag_y", "mag_z")
 REQUIRED = ("pose", *POSE_COLUMNS, *ACC_COLUMNS, *MAG_COLUMNS, "samples")
 ACC_STD_COLUMNS = tuple(f"{c}_std" for c in ACC_COLUMNS)
 MAG_STD_COLUMNS = tuple(f"{c}_std" for c in MAG_COLUMNS)
-SCALAR_COLUMNS = ("temperature_c", "t_start", "t_end")
+EFFECTIVE_COLUMNS = ("acc_effective_samples", "mag_effective_samples")
+SCALAR_COLUMNS = (*EFFECTIVE_COLUMNS, "temperature_c", "t_start", "t_end")
 ALL_COLUMNS = REQUIRED + ACC_STD_COLUMNS + MAG_STD_COLUMNS + SCALAR_COLUMNS
 
 # The noise of a mean can never be below the quantisation of INTEGER16 counts (1/√12),
@@ -67,6 +71,7 @@ BOUNDS = {
     **dict.fromkeys(ACC_COLUMNS + MAG_COLUMNS, (-32768.0, 32767.0)),
     **dict.fromkeys(ACC_STD_COLUMNS + MAG_STD_COLUMNS, (-65535.0, 65535.0)),
     "temperature_c": (-273.15, 1000.0),
+    **dict.fromkeys(EFFECTIVE_COLUMNS, (0.0, MAX_SAMPLES)),
     "t_start": (-1e12, 1e12),
     "t_end": (-1e12, 1e12),
     "samples": (-MAX_SAMPLES, MAX_SAMPLES),
@@ -91,19 +96,27 @@ class CaptureRow:
     samples: int
     acc_std: Triple | None = None
     mag_std: Triple | None = None
+    acc_effective_samples: float | None = None
+    mag_effective_samples: float | None = None
     temperature_c: float | None = None
     t_start: float | None = None
     t_end: float | None = None
 
     @classmethod
     def from_block(cls, pose: str, readback: Pose, block: SampleBlock) -> CaptureRow:
-        """The row of a pose from its samples: means, standard deviations, times."""
+        """The row of a pose from its samples: means, standard deviations, the effective
+        sample size of each sensor's mean (from the samples' autocorrelation), times."""
         if len(block) < 2:
             raise CapturesError(f"pose {pose!r}: need at least 2 samples, got {len(block)}")
 
         def triple(a: NDArray) -> Triple:
             return (float(a[0]), float(a[1]), float(a[2]))
 
+        n = len(block)
+        # Var(mean) = σ²·f/n and E[s²] = σ²·(n − f)/(n − 1): std/√(effective) is the
+        # standard error of the mean, std the plain sample std
+        f = [variance_factor(x) for x in (block.acc, block.mag)]
+        effective = [float(np.clip(n * (n - k) / ((n - 1) * k), 1.0, n)) for k in f]
         return cls(
             pose=pose,
             readback=readback,
@@ -112,6 +125,8 @@ class CaptureRow:
             samples=len(block),
             acc_std=triple(block.acc.std(axis=0, ddof=1)),
             mag_std=triple(block.mag.std(axis=0, ddof=1)),
+            acc_effective_samples=effective[0],
+            mag_effective_samples=effective[1],
             temperature_c=float(np.mean(block.temperature_c)),
             t_start=float(block.host_time_s[0]),
             t_end=float(block.host_time_s[-1]),
@@ -126,6 +141,8 @@ class CaptureRow:
             "inclination_deg": p.inclination_deg,
             "toolface_deg": p.toolface_deg,
             "samples": self.samples,
+            "acc_effective_samples": self.acc_effective_samples,
+            "mag_effective_samples": self.mag_effective_samples,
             "temperature_c": self.temperature_c,
             "t_start": self.t_start,
             "t_end": self.t_end,
@@ -152,6 +169,8 @@ class Captures:
     samples: NDArray[np.int64]  # (n,)
     acc_std: NDArray[np.float64] | None = None  # (n, 3) sample std, counts
     mag_std: NDArray[np.float64] | None = None
+    acc_effective_samples: NDArray[np.float64] | None = None  # (n,) see the module doc
+    mag_effective_samples: NDArray[np.float64] | None = None
     temperature_c: NDArray[np.float64] | None = None  # (n,)
     t_start: NDArray[np.float64] | None = None
     t_end: NDArray[np.float64] | None = None
@@ -160,7 +179,7 @@ class Captures:
     def __post_init__(self) -> None:
         n = len(self.pose_ids)
         shapes = dict.fromkeys(("poses_deg", "acc", "mag", "acc_std", "mag_std"), (n, 3))
-        shapes |= dict.fromkeys(("samples", "temperature_c", "t_start", "t_end"), (n,))
+        shapes |= dict.fromkeys(("samples", *SCALAR_COLUMNS), (n,))
         for name, shape in shapes.items():
             value = getattr(self, name)
             if value is None:
@@ -175,16 +194,18 @@ class Captures:
         return len(self.pose_ids)
 
     def acc_sigma_counts(self) -> NDArray[np.float64] | None:
-        """Standard error of each accelerometer mean, counts (None without std columns)."""
-        return self._sigma(self.acc_std)
+        """Standard error of each accelerometer mean, counts (None without std columns):
+        std/√(effective samples), or std/√samples without that column."""
+        return self._sigma(self.acc_std, self.acc_effective_samples)
 
     def mag_sigma_counts(self) -> NDArray[np.float64] | None:
-        return self._sigma(self.mag_std)
+        return self._sigma(self.mag_std, self.mag_effective_samples)
 
-    def _sigma(self, std: NDArray | None) -> NDArray | None:
+    def _sigma(self, std: NDArray | None, effective: NDArray | None) -> NDArray | None:
         if std is None:
             return None
-        return np.maximum(std, QUANTISATION_STD_COUNTS) / np.sqrt(self.samples)[:, None]
+        n = self.samples if effective is None else np.minimum(effective, self.samples)
+        return np.maximum(std, QUANTISATION_STD_COUNTS) / np.sqrt(np.maximum(n, 1.0))[:, None]
 
     def rows(self) -> Iterator[CaptureRow]:
         def t(a: NDArray | None, i: int) -> Triple | None:
@@ -202,6 +223,8 @@ class Captures:
                 int(self.samples[i]),
                 t(self.acc_std, i),
                 t(self.mag_std, i),
+                s(self.acc_effective_samples, i),
+                s(self.mag_effective_samples, i),
                 s(self.temperature_c, i),
                 s(self.t_start, i),
                 s(self.t_end, i),
@@ -232,6 +255,8 @@ class Captures:
             samples=np.array([r.samples for r in rows], dtype=np.int64),
             acc_std=optional(lambda r: r.acc_std),
             mag_std=optional(lambda r: r.mag_std),
+            acc_effective_samples=optional(lambda r: r.acc_effective_samples),
+            mag_effective_samples=optional(lambda r: r.mag_effective_samples),
             temperature_c=optional(lambda r: r.temperature_c),
             t_start=optional(lambda r: r.t_start),
             t_end=optional(lambda r: r.t_end),
@@ -460,7 +485,7 @@ class CaptureLog:
         self.path = Path(path)
         cols = list(REQUIRED)
         if with_std:
-            cols += ACC_STD_COLUMNS + MAG_STD_COLUMNS
+            cols += ACC_STD_COLUMNS + MAG_STD_COLUMNS + EFFECTIVE_COLUMNS
         if with_temperature:
             cols.append("temperature_c")
         if with_times:

@@ -197,6 +197,11 @@ class CalibrationConfig:
     stand_repeatability_deg: float = field(default=0.003, metadata=_range(0, 1))
     # times the EOL recaptures the poses the fit names inconsistent and fits again
     recaptures: int = field(default=2, metadata=_range(0, 10))
+    # the probe model's per-sample noise (1σ per axis; 0: unknown): an axis noisier than
+    # calib.noise.NOISY_RATIO times this is refused, as one that noisy against its sensor's
+    # other axes always is
+    expected_acc_noise_mg: float = field(default=0.0, metadata=_range(0, 1000))
+    expected_mag_noise_ut: float = field(default=0.0, metadata=_range(0, 100))
 
 
 def _check_locale(value: str, path: str, where: str) -> None:
@@ -328,6 +333,9 @@ class ProbeFaults:
     calibrated_offset_g: float = field(default=0.0, metadata=_range(-10, 10))
 
 
+_CHANNEL = Literal["", "acc_x", "acc_y", "acc_z", "mag_x", "mag_y", "mag_z"]
+
+
 @dataclass(frozen=True)
 class SimProbeConfig:
     """The simulated INC-3AM (``[sim.probe]``); its errors are drawn from its serial."""
@@ -341,6 +349,16 @@ class SimProbeConfig:
     warmup_tau_s: float = field(default=600.0, metadata=_range(1, 1e6))
     acc_drift_mg_per_c: float = field(default=0.0, metadata=_range(0, 100))  # bias, per axis
     mag_drift_ut_per_c: float = field(default=0.0, metadata=_range(0, 100))
+    # vibration: time-correlated noise on the accelerometer (1σ per axis, g-frame mg),
+    # an Ornstein–Uhlenbeck process of this correlation time (0: off)
+    vibration_mg: float = field(default=0.0, metadata=_range(0, 1000))
+    vibration_correlation_s: float = field(default=0.05, metadata=_range(1e-4, 1e4))
+    # an axis that reads stuck_counts whatever it sees, or one noisy_factor times as noisy
+    # ("acc_x" … "mag_z"; "": none)
+    stuck_axis: _CHANNEL = ""
+    stuck_counts: int = field(default=0, metadata=_range(-32768, 32767))
+    noisy_axis: _CHANNEL = ""
+    noisy_factor: float = field(default=10.0, metadata=_range(1, 1e4))
     state_dir: Path | None = None  # EEPROM images, a file per serial; <records_dir>/.sim-probe
     # clock time a request takes, wire and probe (charged on the in-process virtual clock)
     reply_latency_s: float = field(default=0.001, metadata=_range(0, 1))

@@ -109,7 +109,8 @@ def fit_command(
 
     The captures are screened in units of their noise first: inconsistent poses (each
     named with its likely cause) or a probe that turned in its seat are refused with exit
-    2 and nothing written; `--exclude` refits without the poses named. The dip is always
+    2 and nothing written (with --json, the refusal as one object: reason, cause, poses,
+    action); `--exclude` refits without the poses named. The dip is always
     estimated; `--dip` and `--field-ut` (or the station's `[earth]`) are checks of it."""
     from procedures.fit import fit_captures  # the CLI is where rig meets procedures
 
@@ -129,11 +130,16 @@ def fit_command(
                 nominal=Nominal(acc_counts_per_g, mag_counts_per_ut),
                 exclude=left_out, dip_deg=dip, total_field_ut=total, refine=not no_refine,
             )
-        except InconsistentPoseError as exc:
-            ids = ",".join(f.pose for f in exc.findings)
-            raise BadInput(
-                f"{exc} (to fit without them: rig calib fit {captures_path} --exclude {ids})"
-            ) from exc
+        except CalibrationError as exc:
+            if as_json:  # one object on stdout, also on a refusal
+                print_json({"out": None, "captures": str(captures_path), "refused": True,
+                            "exit_code": 2, **exc.to_dict()})
+            ids = ",".join(exc.poses)
+            if isinstance(exc, InconsistentPoseError) and ids and exc.recapturable:
+                raise BadInput(
+                    f"{exc} (to fit without them: rig calib fit {captures_path} --exclude {ids})"
+                ) from exc
+            raise
         decomposition = {
             "accelerometer": coefficients.accelerometer.decompose(),
             "magnetometer": coefficients.magnetometer.decompose(),

@@ -137,6 +137,7 @@ class ProbeFirmware:
         self._boot_t = hw.world.clock.now()
         self._rng = np.random.default_rng([hw.serial_number, hw.stats.boots])
         self._counter = hw.counter_start
+        self._vib, self._vib_t = np.zeros(3), None
         self._blocks: dict[int, CalibrationBlock | None] = {s: self._valid(s) for s in (1, 2)}
         self.active = self._power_up_slot()
         self.latest = self._take(self._boot_t)
@@ -276,6 +277,19 @@ class ProbeFirmware:
         s = self.hw.settings
         return s.ambient_c + s.warmup_c * (1.0 - np.exp(-(t - self._boot_t) / s.warmup_tau_s))
 
+    def _vibration_g(self, t: float) -> np.ndarray:
+        """The vibration at ``t`` (g, probe frame): an Ornstein–Uhlenbeck process,
+        stationary from the first sample, of 1σ ``vibration_mg`` per axis."""
+        s = self.hw.settings
+        sigma = s.vibration_mg * 1e-3
+        if self._vib_t is None:
+            self._vib = self._rng.normal(0.0, sigma, 3)
+        else:
+            rho = np.exp(-max(t - self._vib_t, 0.0) / s.vibration_correlation_s)
+            self._vib = rho * self._vib + np.sqrt(1.0 - rho**2) * self._rng.normal(0.0, sigma, 3)
+        self._vib_t = t
+        return self._vib
+
     def _take(self, t: float) -> SimSample:
         hw, s = self.hw, self.hw.settings
         gravity_g, field_ut = hw.world.probe_vectors(t)
@@ -283,10 +297,14 @@ class ProbeFirmware:
         warm = temperature_c - s.ambient_c
         acc = hw.acc_w @ gravity_g + hw.acc_b + hw.acc_drift_counts_per_c * warm
         mag = hw.mag_w @ field_ut + hw.mag_b + hw.mag_drift_counts_per_c * warm
-        acc = acc + self._rng.normal(0.0, hw.acc_noise_counts, 3)
-        mag = mag + self._rng.normal(0.0, hw.mag_noise_counts, 3)
-        acc_i = np.clip(np.rint(acc), *INT16).astype(int)
-        mag_i = np.clip(np.rint(mag), *INT16).astype(int)
+        if s.vibration_mg:
+            acc = acc + hw.acc_w @ self._vibration_g(t)
+        noise = self._rng.normal(0.0, 1.0, 6) * hw.noise_counts
+        raw = np.concatenate([acc, mag]) + noise
+        if hw.stuck_channel is not None:
+            raw[hw.stuck_channel] = s.stuck_counts
+        acc_i = np.clip(np.rint(raw[:3]), *INT16).astype(int)
+        mag_i = np.clip(np.rint(raw[3:]), *INT16).astype(int)
         temperature_raw = int(np.clip(round(temperature_c * 100), *INT16))
         return SimSample(
             self._counter, tuple(acc_i.tolist()), tuple(mag_i.tolist()), temperature_raw, t
@@ -379,6 +397,11 @@ class SimProbe:
         self.mag_b = np.asarray(t.magnetometer.bias_counts)
         self.acc_noise_counts = s.acc_noise_mg * 1e-3 * t.acc_counts_per_g
         self.mag_noise_counts = s.mag_noise_ut * t.mag_counts_per_ut
+        channels = ("acc_x", "acc_y", "acc_z", "mag_x", "mag_y", "mag_z")
+        self.noise_counts = np.repeat([self.acc_noise_counts, self.mag_noise_counts], 3)
+        if s.noisy_axis:
+            self.noise_counts[channels.index(s.noisy_axis)] *= s.noisy_factor
+        self.stuck_channel = channels.index(s.stuck_axis) if s.stuck_axis else None
         direction = np.random.default_rng([self.serial_number, 1]).uniform(-1.0, 1.0, (2, 3))
         self.acc_drift_counts_per_c = (
             direction[0] * s.acc_drift_mg_per_c * 1e-3 * t.acc_counts_per_g
