@@ -9,7 +9,6 @@ from __future__ import annotations
 from collections.abc import Mapping
 from typing import Any
 
-
 # The likely causes a refusal names (``details["cause"]``), each with what to do.
 CAUSES: dict[str, str] = {
     "stand geometry": "the stand no longer matches its qualification: qualify the station",
@@ -102,6 +101,12 @@ class InconsistentPoseError(CalibrationError):
 class ProbeMovedError(CalibrationError):
     """The probe turned in its seat part-way through the captures (a change point):
     no recapture of single poses can cure it."""
+
+
+class StandGeometryError(CalibrationError):
+    """The captures show a stand whose geometry (axis perpendicularity, encoder scale) is
+    not the one the fit held: the station's qualification no longer holds (or there is
+    none). Neither the probe nor its seat is at fault."""
 
 
 class MisfitError(CalibrationError):
