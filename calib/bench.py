@@ -38,6 +38,7 @@ class BenchSettings:
     mag_noise_fraction: float = 2e-4  # of the total field, per-pose mean, 1σ per axis
     azimuth_max_inclination_deg: float = 80.0  # TF and AZ scored up to this |inclination|
     stand_repeatability_deg: float = 0.0  # 1σ per axis and move, simulated and modelled
+    samples_per_pose: int = 50  # behind each mean, where samples are simulated (calib.faults)
 
     @property
     def acc_sigma_counts(self) -> float:

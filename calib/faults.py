@@ -14,7 +14,19 @@ Fault kinds (``Fault``):
   before it, an encoder's scale): on a station whose qualification measured it
   (``qualified``: the fit holds the geometry, measured with a qualification's standard
   errors, ``QUALIFICATION_SE``) or on one without (the fit holds the ideal stand);
+- the probe's own noise, simulated sample by sample (``BenchSettings.samples_per_pose``,
+  each pose's mean, sample std and standard error as the station computes them,
+  calib.noise): ``vibration`` — the accelerometer's pose means scatter ``size`` times
+  their independent-sample error (time-correlated noise, an AR(1) of correlation
+  ``VIBRATION_CORRELATION_SAMPLES``), which the probe should pass; ``stuck`` — the
+  ``axis`` (``acc_x`` … ``mag_z``) reads one value; ``clipped`` — it is clipped at a rail
+  a quarter of the poses are beyond; ``noisy`` — it is ``size`` times as noisy;
+  ``temperature`` — the probe warms by ``size`` °C over the tour, its biases drifting
+  (``DRIFT_MG_PER_C``, ``DRIFT_UT_PER_C``, random directions);
 - ``clean``: none; any of them on a stand whose zero offsets are ``offsets_deg``.
+
+Each case also scores the refusals: whether the first names the right cause
+(``EXPECTED_CAUSE``) and how many name no pose (only a wrong reference field has none).
 
 For each simulated probe (``calib.synthetic``) the campaign captures the calibration
 poses with the fault, noise on each mean and the stand's repeatability, fits, and when
@@ -54,6 +66,12 @@ from calib.errors import (
     StandGeometryError,
 )
 from calib.fit import KnownGeometry, fit
+from calib.noise import (
+    ar1_variance_factor,
+    mean_standard_error,
+    pooled_effective_samples,
+    variance_factor,
+)
 from calib.stand import IDEAL, StandGeometry
 from calib.stand import rotation as stand_rotation
 from calib.synthetic import ProbeTruth, draw_probe_truth
@@ -62,7 +80,23 @@ BAD_INC_DEG = 0.03  # the clean-data accuracy targets: beyond them, coefficients
 BAD_AZ_DEG = 0.15
 AXES = ("azimuth", "inclination", "toolface")
 
-Kind = Literal["clean", "misread", "slip", "disturbance", "dip", "field", "stand"]
+Kind = Literal[
+    "clean", "misread", "slip", "disturbance", "dip", "field", "stand",
+    "vibration", "stuck", "clipped", "noisy", "temperature",
+]
+SAMPLED = ("vibration", "stuck", "clipped", "noisy", "temperature")
+CHANNELS = ("acc_x", "acc_y", "acc_z", "mag_x", "mag_y", "mag_z")
+VIBRATION_CORRELATION_SAMPLES = 5.0  # e^(-1/5) from one sample to the next
+DRIFT_MG_PER_C = 0.2  # the temperature fault's bias drift, per axis
+DRIFT_UT_PER_C = 0.02
+# the cause a refusal of each fault should name (calib.errors.CAUSES; None: the reference
+# field's refusal, FieldMismatchError, which names no pose)
+EXPECTED_CAUSE = {
+    "misread": "stand read-back", "slip": "seat turn", "disturbance": "magnetic disturbance",
+    "stand": "stand geometry", "vibration": "vibration", "stuck": "stuck axis",
+    "clipped": "clipped axis", "noisy": "noisy axis", "temperature": "temperature",
+    "dip": None, "field": None,
+}
 # 1σ of a qualification's geometry (`rig qualify` on the default pose set, 200 samples per
 # pose, both halves): the inclination and toolface axis tilts (degrees), the encoder scales
 QUALIFICATION_SE = (0.001, 0.001, (20.0, 10.0, 10.0))
@@ -79,8 +113,10 @@ class Fault:
 
     @property
     def faulty(self) -> bool:
-        """A fault the fit should refuse (a qualified stand's probes are good ones)."""
-        return self.kind != "clean" and not (self.kind == "stand" and self.qualified)
+        """A fault the fit should refuse (a qualified stand's probes are good ones, so are
+        those of a vibrating stand: their noise is what the captures say)."""
+        return self.kind not in ("clean", "vibration") and not (
+            self.kind == "stand" and self.qualified)
 
     @property
     def label(self) -> str:
@@ -101,6 +137,11 @@ class Fault:
             "disturbance": f"disturbance {self.size:g} µT",
             "dip": f"dip given {self.size:+g}° off",
             "field": f"field given {100 * self.size:+g} %",
+            "vibration": f"vibration {self.size:g}× the error",
+            "stuck": f"stuck {self.axis}",
+            "clipped": f"clipped {self.axis}",
+            "noisy": f"noisy {self.axis} {self.size:g}×",
+            "temperature": f"warming {self.size:g} °C",
         }[self.kind]
         if any(self.offsets_deg):
             text += " +offsets"
@@ -117,6 +158,67 @@ class FaultyCapture:
     where: int | None  # the faulty pose, or the first pose after a turn in the seat
     turn: NDArray[np.float64]  # (3, 3) the turn in the seat of the poses from ``where`` on
     geometry: StandGeometry = IDEAL  # the stand's true geometry
+    # sampled kinds: each pose's sample std (n, 3), standard error of its mean (n, 3) and
+    # the probe's temperature (n,)
+    acc_std: NDArray[np.float64] | None = None
+    mag_std: NDArray[np.float64] | None = None
+    acc_se: NDArray[np.float64] | None = None
+    mag_se: NDArray[np.float64] | None = None
+    temperature_c: NDArray[np.float64] | None = None
+
+
+def sampled_readings(
+    truth: ProbeTruth,
+    rotations: NDArray,
+    settings: BenchSettings,
+    fault: Fault,
+    temperature_c: NDArray,
+    rng: np.random.Generator,
+) -> tuple[NDArray, ...]:
+    """Each pose's samples at true attitudes (n, 3, 3), with the fault of the probe's own
+    noise, rounded to counts as the probe sends them; returns each sensor's means, sample
+    std and standard error of the mean (std/√(effective samples), calib.noise)."""
+    m = settings.samples_per_pose
+    field_world = frames.reference_field(settings.dip_deg, settings.total_field_ut)
+    g = rotations[:, 2, :]
+    b = np.einsum("nji,j->ni", rotations, field_world)
+    acc, mag = truth.raw(g, b)
+    base = np.hstack([acc, mag])
+    n = len(base)
+    if fault.kind == "temperature":
+        warm = (temperature_c - temperature_c[0])[:, None]
+        direction = rng.uniform(-1.0, 1.0, (2, 3))
+        base[:, :3] += warm * direction[0] * DRIFT_MG_PER_C * 1e-3 * truth.acc_counts_per_g
+        base[:, 3:] += warm * direction[1] * DRIFT_UT_PER_C * truth.mag_counts_per_ut
+    sigma = np.repeat([settings.acc_sigma_counts, settings.mag_sigma_counts], 3) * np.sqrt(m)
+    k = CHANNELS.index(fault.axis) if fault.kind in ("stuck", "clipped", "noisy") else None
+    if fault.kind == "noisy":
+        sigma[k] *= fault.size
+    x = base[:, None, :] + rng.normal(size=(n, m, 6)) * sigma
+    if fault.kind == "vibration":
+        phi = float(np.exp(-1.0 / VIBRATION_CORRELATION_SAMPLES))
+        f = ar1_variance_factor(phi, m)
+        # pose means scatter size× σ/√m: σ_v²·f + σ² = size²·σ²
+        sv = sigma[:3] * np.sqrt((fault.size**2 - 1.0) / f)
+        e = rng.normal(size=(n, m, 3))
+        v = np.empty_like(e)
+        v[:, 0] = e[:, 0]
+        for j in range(1, m):
+            v[:, j] = phi * v[:, j - 1] + np.sqrt(1.0 - phi**2) * e[:, j]
+        x[:, :, :3] += v * sv
+    x = np.rint(x)
+    if fault.kind == "stuck":
+        x[:, :, k] = np.rint(base[0, k])
+    elif fault.kind == "clipped":
+        x[:, :, k] = np.minimum(x[:, :, k], np.rint(np.percentile(base[:, k], 75)))
+    mean, std = x.mean(axis=1), x.std(axis=1, ddof=1)
+    se = np.empty_like(std)
+
+    for cols in (slice(0, 3), slice(3, 6)):
+        f = np.array([variance_factor(x[i, :, cols]) for i in range(n)])
+        effective = pooled_effective_samples(np.clip(m * (m - f) / ((m - 1) * f), 1.0, m), m)
+        se[:, cols] = mean_standard_error(std[:, cols], m, effective[:, None])
+    return mean[:, :3], mean[:, 3:], std[:, :3], std[:, 3:], se[:, :3], se[:, 3:]
 
 
 def readings(
@@ -177,6 +279,12 @@ def faulty_capture(
     rotations = _attitudes(asked, fault.offsets_deg, settings, rng, fault.geometry)
     if fault.kind == "slip":
         rotations[where:] = rotations[where:] @ turn
+    if fault.kind in SAMPLED:
+        temps = 25.0 + (fault.size if fault.kind == "temperature" else 0.0) * np.linspace(
+            0.0, 1.0, n)
+        acc, mag, *noise = sampled_readings(truth, rotations, settings, fault, temps, rng)
+        return FaultyCapture(asked, readback, acc, mag, fault.offsets_deg, where, turn,
+                             fault.geometry, *noise, temps)
     acc, mag = readings(truth, rotations, settings, disturbance, rng)
     return FaultyCapture(
         asked, readback, acc, mag, fault.offsets_deg, where, turn, fault.geometry
@@ -194,14 +302,27 @@ def recapture(
     rows: Sequence[int],
     settings: BenchSettings,
     rng: np.random.Generator,
+    fault: Fault = Fault(),
 ) -> FaultyCapture:
     """The named rows captured again: a one-off fault is gone (the stand reads back
-    right, the disturbance has passed), a turn in the seat stays."""
+    right, the disturbance has passed), a turn in the seat stays, so does a fault of the
+    probe's own noise (``fault``)."""
     rows = np.asarray(rows, int)
     r = _attitudes(cap.asked_deg[rows], cap.offsets_deg, settings, rng, cap.geometry)
     if cap.where is not None:
         after = rows >= cap.where
         r[after] = r[after] @ cap.turn
+    if cap.acc_std is not None and cap.temperature_c is not None:
+        got = sampled_readings(truth, r, settings, fault, cap.temperature_c[rows], rng)
+        arrays = [a.copy() for a in (cap.acc, cap.mag, cap.acc_std, cap.mag_std, cap.acc_se,
+                                     cap.mag_se)]
+        for a, new in zip(arrays, got, strict=True):
+            a[rows] = new
+        readback = cap.readback_deg.copy()
+        readback[rows] = cap.asked_deg[rows]
+        return replace(cap, readback_deg=readback, acc=arrays[0], mag=arrays[1],
+                       acc_std=arrays[2], mag_std=arrays[3], acc_se=arrays[4],
+                       mag_se=arrays[5])
     acc, mag = readings(truth, r, settings, np.zeros((len(rows), 3)), rng)
     readback, new_acc, new_mag = cap.readback_deg.copy(), cap.acc.copy(), cap.mag.copy()
     readback[rows] = cap.asked_deg[rows]
@@ -228,6 +349,20 @@ def default_faults() -> tuple[Fault, ...]:
         Fault("dip", 0.3),
         Fault("field", -0.35),
         *stand_faults(),
+        *noise_faults(),
+    )
+
+
+def noise_faults() -> tuple[Fault, ...]:
+    """The probe's own noise: vibration, a stuck, clipped or noisy axis, warming."""
+    return (
+        Fault("vibration", 3.0),
+        Fault("stuck", axis="mag_y"),
+        Fault("stuck", axis="acc_z"),
+        Fault("clipped", axis="mag_x"),
+        Fault("noisy", 10.0, axis="mag_z"),
+        Fault("noisy", 10.0, axis="acc_x"),
+        Fault("temperature", 5.0),
     )
 
 
@@ -273,6 +408,9 @@ class CaseResult:
     crb_var_az: list[float] = field(default_factory=list)
     crb_var_inc: list[float] = field(default_factory=list)
     reasons: dict[str, int] = field(default_factory=dict)
+    causes: dict[str, int] = field(default_factory=dict)  # of the first refusals
+    cause_right: int = 0  # first refusals naming the expected cause
+    no_poses: int = 0  # refusals (any round) that name no pose, the field's aside
     examples: list[str] = field(default_factory=list)
     bad_examples: list[dict[str, Any]] = field(default_factory=list)  # what was accepted
 
@@ -307,6 +445,11 @@ class CaseResult:
             "inc_rms_over_crb": None if not (crb_inc and rms_inc) else rms_inc / crb_inc,
             "az_rms_over_crb": None if not (crb_az and rms_az) else rms_az / crb_az,
             "refusals": dict(self.reasons),
+            "causes": dict(self.causes),
+            "cause_right": self.cause_right,
+            "cause_right_rate": (self.cause_right / self.refused_first
+                                 if self.refused_first and faulty else None),
+            "refusals_naming_no_pose": self.no_poses,
             "examples": list(self.examples),
             "bad_examples": list(self.bad_examples),
         }
@@ -324,7 +467,19 @@ def _named(fault: Fault, cap: FaultyCapture, exc: CalibrationError, ids: Sequenc
         ) <= 1
     if fault.kind == "stand":
         return isinstance(exc, StandGeometryError)
+    if fault.kind in SAMPLED:
+        return exc.cause == EXPECTED_CAUSE[fault.kind]
     return fault.kind in ("dip", "field") and isinstance(exc, FieldMismatchError)
+
+
+def _noise_options(cap: FaultyCapture) -> dict[str, Any]:
+    """What the fit is told of sampled captures: their standard errors, sample std and
+    temperatures, as from a captures file."""
+    return {
+        "acc_sigma_counts": cap.acc_se, "mag_sigma_counts": cap.mag_se,
+        "acc_std_counts": cap.acc_std, "mag_std_counts": cap.mag_std,
+        "temperature_c": cap.temperature_c,
+    }
 
 
 def run_case(
@@ -348,6 +503,7 @@ def run_case(
         options["total_field_ut"] = settings.total_field_ut * (1.0 + fault.size)
     dip_ref = settings.dip_deg + (fault.size if fault.kind == "dip" else 0.0)
     out = CaseResult(fault)
+    base_options = dict(options)
     for _ in range(probes):
         truth = draw_probe_truth(rng)
         if fault.kind == "stand" and fault.qualified:
@@ -357,6 +513,9 @@ def run_case(
         first: CalibrationError | None = None
         last: CalibrationError | None = None
         for round_ in range(recaptures + 1):
+            if cap.acc_se is not None:
+                options = base_options | _noise_options(cap) | (
+                    {"stand": options["stand"]} if "stand" in options else {})
             try:
                 coefficients = fit(
                     cap.readback_deg, cap.acc, cap.mag, dip_deg=dip_ref, pose_ids=ids, **options
@@ -365,13 +524,19 @@ def run_case(
             except CalibrationError as exc:
                 first = exc if first is None else first
                 last = exc
+                out.no_poses += not exc.poses and not isinstance(exc, FieldMismatchError)
                 if not isinstance(exc, InconsistentPoseError) or round_ == recaptures:
                     break
-                cap = recapture(truth, cap, [f.row for f in exc.findings], settings, rng)
+                cap = recapture(truth, cap, [f.row for f in exc.findings], settings, rng, fault)
         out.probes += 1
         if first is not None:
             out.refused_first += 1
             out.named_first += _named(fault, cap, first, ids)
+            cause = first.cause or type(first).__name__
+            out.causes[cause] = out.causes.get(cause, 0) + 1
+            expected = EXPECTED_CAUSE.get(fault.kind)
+            out.cause_right += (first.cause == expected if expected is not None
+                                else isinstance(first, FieldMismatchError))
         if coefficients is None:
             out.refused += 1
             name = type(last).__name__

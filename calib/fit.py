@@ -77,6 +77,7 @@ from calib.refine import (
     direct_start,
     whitening,
 )
+from calib.refine import refine as refine_joint
 from calib.seat import as_seat, housing_parameters
 from calib.stand import StandGeometry
 from calib.stand import rotation as stand_rotation
@@ -473,7 +474,14 @@ def _joint(
             details.update(cause="stand geometry",
                            poses=consistency.worst_poses(r, s.retained, obs.pose_ids))
             raise StandGeometryError(geometry.message, details)
-    _refuse(s, n, obs.pose_ids, details, temperature_c)
+    temperature = None
+    if temperature_c is not None and noise is not None and np.ptp(temperature_c) > 0:
+        # does the probe's temperature explain the captures better than what the
+        # screening found? judged on the fit of every pose (drift spares none)
+        everything = refine_joint(model, r.theta[:N_PARAMS], observed, noise, free, True)
+        t, dof = consistency.temperature_statistic(everything, temperature_c)
+        temperature = (t, float(np.ptp(temperature_c))) if dof else None
+    _refuse(s, n, obs.pose_ids, details, temperature)
     t = consistency.deletion_statistics(r)
     pose_sigma = [None if not np.isfinite(z) else float(z) for z in consistency.sigmas(t, 6)]
     se = r.standard_errors()
@@ -526,12 +534,34 @@ def _refuse(
     n: int,
     pose_ids: Sequence[str],
     details: dict[str, Any],
-    temperature_c: NDArray | None,
+    temperature: tuple[float, float] | None,
 ) -> None:
     """Raise the refusal of a screening that did not pass, naming the poses it means, the
-    likely cause (calib.errors.CAUSES) and what to do; nothing when it passed."""
+    likely cause (calib.errors.CAUSES) and what to do; nothing when it passed.
+    ``temperature``: the score statistic (χ²(6)) of biases that follow the probe's
+    temperature, on the fit of every pose, and the temperature's span (°C)."""
     r = s.refinement
     findings = [f.pose for f in s.findings]
+    if s.consistent:
+        return
+    worst = consistency.worst_poses(r, s.retained, pose_ids)
+    if temperature is not None:
+        t, span = temperature
+        z = consistency.sigmas(t, 6)
+        # what else the screening found, as strongly: the worst pose, the turn
+        rival = max([f.sigma for f in s.findings]
+                    + ([s.change_point.sigma] if s.change_point is not None else [0.0]))
+        misfit = not s.findings and s.change_point is None and not s.too_many
+        level = 0.01 if misfit else s.false_alarm  # a misfit is already established
+        if consistency.log_sf(t, 6) < np.log(level) and z > rival:
+            details.update(cause="temperature", poses=findings or worst,
+                           temperature={"span_c": span, "sigma": z})
+            raise MisfitError(
+                f"the residuals follow the probe's temperature, which moved {span:.2f} °C "
+                f"during the tour ({z:.1f} σ; worst at poses "
+                f"{', '.join(findings or worst)}): " + CAUSES["temperature"],
+                details,
+            )
     if s.too_many:
         names = ", ".join(findings)
         details.update(cause=_finding_cause(s), poses=findings)
@@ -545,29 +575,10 @@ def _refuse(
         )
     if not s.chi2_passed or not s.median_passed:
         # of the poses kept: what is left is not noise either
-        worst = consistency.worst_poses(r, s.retained, pose_ids)
-        follows = None
-        if temperature_c is not None:
-            t, dof = consistency.temperature_statistic(r, temperature_c[s.retained])
-            if dof and consistency.log_sf(t, dof) < np.log(s.false_alarm):
-                span = float(np.ptp(temperature_c[s.retained]))
-                follows = (t, span)
         gate = (f"χ² {r.chi2:.0f} for {r.dof} degrees of freedom, limit {s.chi2_limit:.0f}"
                 if not s.chi2_passed else
                 f"the median pose's χ² {s.median_chi2:.1f}, limit {s.median_limit:.1f}")
         where = f"worst at poses {', '.join(worst)}"
-        if follows is not None:
-            details.update(cause="temperature", poses=worst,
-                           temperature={"span_c": follows[1], "sigma": consistency.sigmas(
-                               follows[0], 6)})
-            raise MisfitError(
-                f"the captures as a whole do not fit within their noise ({gate} at a "
-                f"false-alarm probability of {s.false_alarm:g}; {where}) and the residuals "
-                f"follow the probe's temperature, which moved {follows[1]:.2f} °C during the "
-                f"tour ({consistency.sigmas(follows[0], 6):.1f} σ): "
-                + CAUSES["temperature"],
-                details,
-            )
         details.update(cause="vibration", poses=worst)
         raise MisfitError(
             f"the captures as a whole do not fit within their noise ({gate} at a "

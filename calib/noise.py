@@ -42,6 +42,7 @@ NOISY_RATIO = 4.0
 # sensor with noise of a count or more never gives that over a window.
 STILL_STD_COUNTS = 0.05
 STUCK_FRACTION = 0.5  # of the poses with no noise: the axis is stuck
+QUANTISATION_STD_COUNTS = 1.0 / np.sqrt(12.0)  # of INTEGER16 counts
 MAX_F = 1e4  # at most this variance factor (n/f ≥ 1 sample for any window in use)
 
 
@@ -99,6 +100,34 @@ def window_noise(samples: ArrayLike, group: int = 1) -> WindowNoise:
                    for j in range(0, x.shape[1], group)], group)
     std = s * np.sqrt((n - 1) / np.maximum(n - f, 1.0))
     return WindowNoise(std, std * np.sqrt(f / n), n / f)
+
+
+def mean_standard_error(std: ArrayLike, samples: ArrayLike, effective: ArrayLike) -> NDArray:
+    """The standard error of a window's mean from its sample std (counts), its samples and
+    its effective samples (``n(n − f)/((n − 1)f)``, so that std/√effective is the
+    error): widened, when the samples were correlated, by √(ν/(ν − 2)) with ν = 2·effective
+    — an error estimated from a correlated window rests on few independent values, and
+    a χ² of means weighted by it would be that much too large on average. Never below
+    the quantisation of INTEGER16 counts."""
+    std = np.maximum(np.asarray(std, float), QUANTISATION_STD_COUNTS)
+    n = np.asarray(samples, float)
+    eff = np.clip(np.asarray(effective, float), 1.0, n)
+    nu = 2.0 * eff
+    widen = np.where(eff < n - 1e-9, nu / np.maximum(nu - 2.0, 1.0), 1.0)
+    return std * np.sqrt(widen / eff)
+
+
+def pooled_effective_samples(effective: ArrayLike, samples: ArrayLike) -> NDArray:
+    """Each pose's effective samples with the correlation of the whole tour: the vibration
+    of a stand is the same at every pose, and one window's estimate of it is noisy, so
+    each pose's variance factor f is taken as the larger of its own, when that stands
+    out, and the median of the tour's; an independent window stays as it is."""
+    eff = np.asarray(effective, float)
+    n = np.broadcast_to(np.asarray(samples, float), eff.shape)
+    f = n * n / (eff * (n - 1) + n)  # from eff = n(n − f)/((n − 1)f)
+    tour = float(np.median(f))
+    pooled = np.where(f > 2.0 * tour, f, tour)
+    return np.clip(n * (n - pooled) / ((n - 1) * pooled), 1.0, n)
 
 
 # ---------------------------------------------------------------- axes that are not sensors

@@ -6,9 +6,10 @@ Columns (header row, any order; extra columns are ignored):
 fractional), ``samples`` (how many were averaged); optional ``acc_x_std`` … ``acc_z_std``
 and ``mag_x_std`` … ``mag_z_std`` (sample standard deviations, counts; each sensor's
 three together or not at all), ``acc_effective_samples`` and ``mag_effective_samples``
-(the standard error of each mean is its std over √ of these: the samples' autocorrelation
-taken into account, ``calib.noise``; without them, ``samples``), ``temperature_c``,
-``t_start``, ``t_end`` (station clock, seconds).
+(the standard error of each mean is its std over √ of these — the samples'
+autocorrelation taken into account, pooled over the poses of the file and widened for
+the few independent values it rests on, ``calib.noise`` — without them, over
+√samples), ``temperature_c``, ``t_start``, ``t_end`` (station clock, seconds).
 
 - ``read_captures(path)`` validates everything into a frozen ``Captures``; any problem
   is a ``CapturesError`` naming the file, the line, the pose and the column.
@@ -37,7 +38,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from calib.frames import Pose
-from calib.noise import variance_factor
+from calib.noise import mean_standard_error, pooled_effective_samples, variance_factor
 from rig.devices import SampleBlock
 from rig.errors import BadInput
 from rig.records import fsync_dir, write_atomic
@@ -204,8 +205,10 @@ class Captures:
     def _sigma(self, std: NDArray | None, effective: NDArray | None) -> NDArray | None:
         if std is None:
             return None
-        n = self.samples if effective is None else np.minimum(effective, self.samples)
-        return np.maximum(std, QUANTISATION_STD_COUNTS) / np.sqrt(np.maximum(n, 1.0))[:, None]
+        if effective is None:
+            return np.maximum(std, QUANTISATION_STD_COUNTS) / np.sqrt(self.samples)[:, None]
+        pooled = pooled_effective_samples(effective, self.samples)  # the tour's vibration
+        return mean_standard_error(std, self.samples[:, None], pooled[:, None])
 
     def rows(self) -> Iterator[CaptureRow]:
         def t(a: NDArray | None, i: int) -> Triple | None:

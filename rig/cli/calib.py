@@ -565,7 +565,8 @@ def bench_command(
         False,
         "--faults",
         help="The fault campaign instead: misreads, slips in the seat, magnetic "
-        "disturbances, wrong reference field, stand offsets; --probes clean probes per "
+        "disturbances, the stand's geometry, vibration, stuck, clipped and noisy axes, a "
+        "warming probe, wrong reference field, stand offsets; --probes clean probes per "
         "clean case (default 1000).",
     ),
     fault_probes: int = typer.Option(
@@ -699,13 +700,13 @@ def print_campaign(doc: dict) -> None:
         len(calib_bench.validation_grid()),
     )
     table = Table(
-        "case", "n", "refused\n1st fit", "named", "refused\nfinally", "bad",
-        "max\nINC°", "max\nAZ°", "AZ rms\n/CRB",
+        "case", "n", "refused\n1st fit", "named", "right\ncause", "refused\nfinally", "bad",
+        "max\nINC°", "max\nAZ°", "AZ rms\n/CRB", "no\npose",
         title="the calibrator against the faults a line meets (clean rows: false refusals)",
         title_justify="left", box=box.SIMPLE_HEAD, collapse_padding=True, pad_edge=False,
     )
     table.columns[0].no_wrap = True
-    for column in table.columns[2:5]:
+    for column in table.columns[2:6]:
         column.min_width = 6
 
     def pct(x: float | None) -> str:
@@ -718,13 +719,23 @@ def print_campaign(doc: dict) -> None:
             str(r["probes"]),
             pct(first if first is not None else r["false_refusal_rate_first_fit"]),
             pct(r["named_rate"]),
+            pct(r["cause_right_rate"]),
             pct(r["refusal_rate_after_recapture"]),
             str(r["silently_bad"]),
             _fmt(r["max_inc_err_deg"], ".3f"),
             _fmt(r["max_az_err_deg"], ".3f"),
             _fmt(r["az_rms_over_crb"], ".2f"),
+            str(r["refusals_naming_no_pose"]),
         )
     console.print(table)
+    faulty = [r for r in rows if r["detection_rate"] is not None and r["cause_right_rate"]
+              is not None]
+    refused = sum(round(r["detection_rate"] * r["probes"]) for r in faulty)
+    right = sum(r["cause_right"] for r in faulty)
+    if refused:
+        say("the refusals of faulty captures named the right cause {} of {} times ({}); {} "
+            "refusals named no pose", right, refused, pct(right / refused),
+            sum(r["refusals_naming_no_pose"] for r in rows))
 
 
 def _time_fits(n: int, settings: calib_bench.BenchSettings) -> dict[str, float]:

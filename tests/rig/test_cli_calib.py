@@ -239,3 +239,38 @@ def test_check_reports_uncertainty_and_the_guarded_decision(files, tmp_path):
     # the guarded rule fails a probe whose error is inside the limit but not by U
     assert doc["max_inc_err_deg"] < limit < doc["max_err_plus_u"]["inc"]
     assert r.exit_code == 1 and any("(guarded decision)" in f for f in doc["failures"])
+
+
+def test_fit_json_prints_one_object_also_on_a_refusal(tmp_path):
+    rng = np.random.default_rng(8)
+    truth = draw_probe_truth(rng)
+    ps = load_pose_set("calibration-24")
+    acc, mag = bench.simulate(truth, ps.as_array(), DIP, FIELD, 2.0, 2.08, rng)
+    mag_std = np.full((len(ps), 3), 20.8)
+    mag_std[:, 1] = 0.0  # the magnetometer's y axis is stuck
+    mag[:, 1] = 1234.0
+    rows = [CaptureRow(pid, pose, tuple(acc[i]), tuple(mag[i]), 100, (20.0,) * 3,
+                       tuple(mag_std[i])) for i, (pid, pose) in enumerate(ps)]
+    path = tmp_path / "stuck.csv"
+    write_captures(path, Captures.from_rows(rows))
+    r = runner.invoke(app, ["calib", "fit", str(path), "--out", str(tmp_path / "c.json"),
+                            "--json"])
+    assert r.exit_code == 2
+    doc = json.loads(r.stdout)  # one object on stdout, and nothing else there
+    assert doc["refused"] is True and doc["refusal"] == "SensorAxisError"
+    assert doc["cause"] == "stuck axis" and len(doc["poses"]) == len(ps)
+    assert "magnetometer y axis is stuck" in doc["reason"] and doc["action"]
+    assert "magnetic disturbance" not in doc["reason"]
+    assert not (tmp_path / "c.json").exists()
+    # a pose the fit names: the object names it, and so does the --exclude hint
+    acc, mag = bench.simulate(truth, ps.as_array(), DIP, FIELD, 2.0, 2.08, rng)
+    acc[4, 2] += 60.0  # 6 mg at the fifth pose: knocked
+    rows = [CaptureRow(pid, pose, tuple(acc[i]), tuple(mag[i]), 100, (20.0,) * 3,
+                       (20.8,) * 3) for i, (pid, pose) in enumerate(ps)]
+    write_captures(path, Captures.from_rows(rows))
+    r = runner.invoke(app, ["calib", "fit", str(path), "--out", str(tmp_path / "c.json"),
+                            "--json"])
+    assert r.exit_code == 2
+    doc = json.loads(r.stdout)
+    assert doc["refusal"] == "InconsistentPoseError" and doc["poses"] == [ps.poses[4][0]]
+    assert doc["cause"] == "vibration" and f"--exclude {ps.poses[4][0]}" in r.stderr

@@ -286,3 +286,33 @@ def test_truth_is_drawn_from_the_serial_within_the_bench_bounds(tmp_path):
 def test_a_path_like_serial_in_the_station_config_is_refused():
     with pytest.raises(ConfigError, match=r"sim\.probe\.serial: expected a probe serial"):
         config.loads('[sim.probe]\nserial = "../../x"\n')
+
+
+def _samples(sim, n=400, rate=100.0):
+    """The raw samples the probe's physics takes at n sample times (no stream needed)."""
+    s = [sim.firmware._take(k / rate) for k in range(1, n + 1)]
+    return np.array([x.acc for x in s], float), np.array([x.mag for x in s], float)
+
+
+def test_vibration_stuck_and_noisy_axes_of_the_simulated_probe(tmp_path):
+    from calib.noise import variance_factor
+
+    world = World(ManualClock(), source=FixedPose(POSE))
+    with SimSerialProbe(world, settings(tmp_path)) as sim:
+        acc, _ = _samples(sim)
+    assert variance_factor(acc[:50]) == 1.0  # white noise: independent samples
+    s = settings(tmp_path, vibration_mg=2.0, vibration_correlation_s=0.05,
+                 stuck_axis="mag_y", stuck_counts=1234, noisy_axis="acc_x", noisy_factor=10.0)
+    with SimSerialProbe(World(ManualClock(), source=FixedPose(POSE)), s) as sim:
+        acc_v, mag_v = _samples(sim)
+        noise = sim.acc_noise_counts
+    assert np.all(mag_v[:, 1] == 1234) and mag_v[:, 0].std() > 1.0
+    # acc x: 10× the white noise (and the vibration); y, z: white and vibration only
+    vib = 2e-3 * 10_000 * 1.1  # 2 mg through a sensitivity within ±5 % (and misalignment)
+    assert acc_v[:, 0].std() > 8 * noise
+    assert acc_v[:, 1].std() < np.hypot(noise, vib) * 1.3
+    # time-correlated: ρ = e^(-0.01/0.05) = 0.82 from one sample to the next
+    y = acc_v[:, 1] - acc_v[:, 1].mean()
+    r1 = float(y[:-1] @ y[1:] / (y @ y))
+    assert 0.5 < r1 < 0.9
+    assert variance_factor(acc_v[:50, 1:]) > 3.0
