@@ -83,7 +83,7 @@ def write(ctx: Context) -> None:
                 coefficients_written=True, coefficients_crc=report.crc
             )
         slot = probe.capabilities.slot_name(report.slot)
-        ctx.emit("message", text=f"written to EEPROM slot {slot} (sequence {report.sequence}), "
+        ctx.emit("message", text=f"written to the probe, slot {slot} (sequence {report.sequence}), "
                  f"read back byte for byte, active; CRC 0x{report.crc:08X}")
 
 

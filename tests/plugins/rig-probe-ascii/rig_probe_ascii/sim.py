@@ -1,0 +1,267 @@
+"""The simulated ASCII-9, served on a real serial line: a pty pair (``rig.sim.ptypair``), the
+simulator's end opened with pyserial exactly as the station opens its own.
+
+The physics is the bench's: every sample is taken at its own clock time from the shared
+``World`` (``probe_vectors(t)``: what the probe's axes feel as the simulated stand holds
+it), through the probe's truth drawn from its serial (``calib.synthetic``), plus noise.
+Its non-volatile memory (active and backup calibration) is a JSON file per serial in the
+state directory, written atomically; the staging area is RAM.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import tempfile
+import threading
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import serial
+
+from calib.synthetic import ProbeTruth, draw_sensor_errors
+from rig.config import ProbeConfig, SimProbeConfig
+from rig.devices import validate_serial
+from rig.sim.ptypair import PtyPair
+from rig.sim.world import World
+from rig_probe_ascii import protocol as pr
+from rig_probe_ascii.driver import MODEL
+
+ACC_COUNTS_PER_G = 4000
+MAG_COUNTS_PER_UT = 50
+FULL_SCALE_G, FULL_SCALE_UT = 3.2, 160.0  # what the sensors span: their bias is ±5 % of it
+RATES_HZ = (10, 200)
+FIRMWARE = "1.3.0"
+FAULT_OFFSET_G = 0.05  # fail_writes: the calibrated output misapplies the calibration
+
+
+class SimAsciiProbe:
+    """A ``rig.drivers.SimProbeDevice``: ``start()``/``stop()`` with the bench."""
+
+    interface = "serial"
+
+    def __init__(self, world: World, settings: SimProbeConfig, state_dir: Path) -> None:
+        self.world, self.settings = world, settings
+        self.serial = validate_serial(settings.serial, "[sim.probe] serial")
+        number = int(self.serial[3:])
+        rng = np.random.default_rng([number, 9])
+        self.truth = ProbeTruth(
+            draw_sensor_errors(rng, full_scale_counts=FULL_SCALE_G * ACC_COUNTS_PER_G),
+            draw_sensor_errors(rng, full_scale_counts=FULL_SCALE_UT * MAG_COUNTS_PER_UT),
+            ACC_COUNTS_PER_G, MAG_COUNTS_PER_UT,
+        )
+        self._noise = np.random.default_rng([number, 10])
+        self.memory_path = Path(state_dir) / f"{self.serial}.ascii9.json"
+        self.endpoint = ""
+        self._lock = threading.RLock()
+        self._stop = threading.Event()
+        self._threads: list[threading.Thread] = []
+        self._pair: PtyPair | None = None
+        self._port: serial.Serial | None = None
+        self.present = True
+        self.failing_writes = False
+        self._boot()
+
+    # ------------------------------------------------------------------ state
+
+    def _boot(self) -> None:
+        """Power-up: RAM is lost (rate, streaming, staging), the counter restarts."""
+        self.rate_hz = 100
+        self.streaming = False
+        self.staged: pr.Calibration | None = None
+        self.counter = 0
+        self._t0 = self.world.clock.now()
+        self._k = 0
+        self.latest = self._take(self._t0)
+        self._k = 1
+
+    def _load(self) -> dict[str, pr.Calibration | None]:
+        try:
+            doc = json.loads(self.memory_path.read_text())
+        except FileNotFoundError:
+            return {"active": None, "backup": None}
+        return {k: pr.Calibration.parse(v) if v else None for k, v in doc.items()}
+
+    def _save(self, memory: dict[str, pr.Calibration | None]) -> None:
+        doc = {k: v.fields() if v else None for k, v in memory.items()}
+        self.memory_path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=self.memory_path.parent, suffix=".tmp")
+        with os.fdopen(fd, "w") as f:
+            json.dump(doc, f)
+        os.replace(tmp, self.memory_path)
+
+    def _take(self, t: float) -> tuple[int, np.ndarray, np.ndarray, int]:
+        gravity_g, field_ut = self.world.probe_vectors(t)
+        acc, mag = self.truth.raw(gravity_g, field_ut)
+        s = self.settings
+        acc = acc + self._noise.normal(0.0, s.acc_noise_mg * 1e-3 * ACC_COUNTS_PER_G, 3)
+        mag = mag + self._noise.normal(0.0, s.mag_noise_ut * MAG_COUNTS_PER_UT, 3)
+        return self.counter, np.rint(acc), np.rint(mag), round(s.ambient_c * 100)
+
+    def _catch_up(self) -> None:
+        """Take every sample due by now, each at its own time; stream those while on."""
+        now = self.world.clock.now()
+        while (t := self._t0 + self._k / self.rate_hz) <= now:
+            self.counter = (self.counter + 1) % pr.COUNTER_MODULO
+            self.latest = self._take(t)
+            self._k += 1
+            if self.streaming and self.present:
+                c, acc, mag, temp = self.latest
+                self._send("S", c, *(int(x) for x in acc), *(int(x) for x in mag), temp)
+
+    # ------------------------------------------------------------------ the line
+
+    def _send(self, *fields: object) -> None:
+        if self._port is not None:
+            with contextlib.suppress(serial.SerialException, OSError):
+                self._port.write(pr.encode(*fields))
+
+    def _sampling(self) -> None:
+        clock = self.world.clock
+        while not self._stop.is_set():
+            with self._lock:
+                self._catch_up()
+                due = self._t0 + self._k / self.rate_hz
+            if clock.virtual:
+                clock.wait_until(self._stop, due)
+            else:
+                clock.wait(self._stop, max(due - clock.now(), 0.002 * clock.scale))
+
+    def _serve(self) -> None:
+        reader = pr.LineReader()
+        port = self._port
+        assert port is not None
+        while not self._stop.is_set():
+            try:
+                data = port.read(max(1, port.in_waiting))
+            except (serial.SerialException, OSError, TypeError):
+                return
+            for fields in reader.feed(data) if data else ():
+                if not self.present:
+                    continue  # off the line: silence
+                if self.world.clock.virtual and self.settings.reply_latency_s:
+                    self.world.clock.sleep(self.settings.reply_latency_s)
+                with self._lock:
+                    self._catch_up()  # what was due came before this command
+                    reply = self._answer(fields)
+                self._send(*reply)
+
+    def _answer(self, fields: list[str]) -> list[Any]:
+        word, args = fields[0], fields[1:]
+        try:
+            return [word, *self._command(word, args)]
+        except _Refused as exc:
+            return ["ERR", word, str(exc)]
+
+    def _command(self, word: str, args: list[str]) -> list[Any]:
+        if word == "ID" and not args:
+            return [self.serial, MODEL, FIRMWARE, ACC_COUNTS_PER_G, MAG_COUNTS_PER_UT]
+        if word == "RATE":
+            if args:
+                rate = _integer(args)
+                if not RATES_HZ[0] <= rate <= RATES_HZ[1]:
+                    raise _Refused("RANGE")
+                # from the latest sample on, one every 1 / rate
+                self._t0 = self._t0 + (self._k - 1) / self.rate_hz
+                self._k, self.rate_hz = 1, rate
+            return [self.rate_hz]
+        if word == "STREAM" and args in (["0"], ["1"]):
+            self.streaming = args == ["1"]
+            return args
+        if word == "LAST" and not args:
+            return [self.latest[0]]
+        if word == "OUT" and not args:
+            active = self._load()["active"]
+            if active is None:
+                raise _Refused("NOCAL")
+            c, acc, mag, _ = self.latest
+            g, b = active.apply(acc, mag)
+            if self.failing_writes:
+                g = g + np.array([FAULT_OFFSET_G, 0.0, 0.0])
+            return [c, *(int(x) for x in acc), *(int(x) for x in mag),
+                    *(pr.number(float(x)) for x in (*g, *b))]
+        if word in ("CAL", "STAGED") and not args:
+            cal = self._load()["active"] if word == "CAL" else self.staged
+            return cal.fields() if cal else [0]
+        if word == "STAGE":
+            try:
+                cal = pr.Calibration.parse(args)
+            except pr.LineError:
+                raise _Refused("CRC") from None
+            self.staged = cal
+            return [cal.sequence, cal.crc]
+        if word == "COMMIT" and len(args) == 1:
+            memory = self._load()
+            if memory["active"] is not None and memory["active"].crc == args[0]:
+                return [memory["active"].sequence, args[0]]  # again: already done
+            if self.staged is None or self.staged.crc != args[0]:
+                raise _Refused("NOSTAGE")
+            self._save({"active": self.staged, "backup": memory["active"]})
+            return [self.staged.sequence, self.staged.crc]
+        if word == "REVERT" and len(args) == 1:
+            memory = self._load()
+            active = memory["active"]
+            if active is not None and active.crc == args[0]:
+                memory = {"active": memory["backup"], "backup": None}
+                self._save(memory)
+            now = memory["active"]
+            return [now.sequence, now.crc] if now else [0]
+        raise _Refused("BADCMD")
+
+    # ------------------------------------------------------------------ the bench's
+
+    def start(self) -> SimAsciiProbe:
+        self._pair = PtyPair("sim ascii probe line")
+        self.endpoint = self._pair.client_path
+        self._port = serial.Serial(self._pair.device_path, baudrate=115200, timeout=0.05)
+        for target, name in ((self._serve, "serve"), (self._sampling, "sampling")):
+            thread = threading.Thread(target=target, name=f"sim ascii probe {name}",
+                                      daemon=True)
+            thread.start()
+            self._threads.append(thread)
+        return self
+
+    def stop(self) -> None:
+        self._stop.set()
+        for thread in self._threads:
+            thread.join(timeout=2.0)
+        if self._port is not None:
+            self._port.close()
+        if self._pair is not None:
+            self._pair.close()
+
+    def probe_config(self, base: ProbeConfig) -> ProbeConfig:
+        import dataclasses
+
+        from rig_probe_ascii.driver import AsciiSettings
+
+        settings = base.settings if isinstance(base.settings, AsciiSettings) else AsciiSettings()
+        return dataclasses.replace(
+            base, driver="ascii", settings=dataclasses.replace(settings, port=self.endpoint)
+        )
+
+    def remove(self) -> None:
+        with self._lock:
+            self.present = False
+
+    def insert(self, serial_number: str | None = None) -> None:
+        with self._lock:
+            self.present = True
+            self._boot()
+
+    def fail_writes(self, on: bool) -> None:
+        self.failing_writes = on
+
+
+class _Refused(Exception):
+    """A command the probe answers with $ERR,<word>,<code>."""
+
+
+def _integer(args: list[str]) -> int:
+    try:
+        (value,) = (int(a) for a in args)
+    except ValueError:
+        raise _Refused("BADARG") from None
+    return value
