@@ -90,7 +90,8 @@ def test_a_missing_driver_names_the_package_to_install(tmp_path: Path):
         config.load(f)
     message = str(err.value)
     assert message.startswith(f"{f}: probe.driver: no probe driver 'nmea9' is installed")
-    assert "installed: inc3am" in message and "pip install rig-probe-nmea9" in message
+    installed = message.split("(installed: ", 1)[1].split(")")[0].split(", ")
+    assert "inc3am" in installed and "pip install rig-probe-nmea9" in message
     result = runner.invoke(app, ["config", "show", "--station", str(f)])
     assert result.exit_code == 2 and "rig-probe-nmea9" in result.output
     with pytest.raises(ConfigError, match=r"no stand driver 'xy' .*rig-stand-xy"):
