@@ -15,7 +15,7 @@ the method:
    maximum likelihood, and screens the captures in units of their noise
    (calib.consistency): every inconsistent pose named with its cause, a probe that
    turned in its seat part-way, the χ² of the whole fit against its noise;
-4. checks the sensors against their nominal sensitivities (object 0x2100) and the site's
+4. checks the sensors against their nominal sensitivities (the probe's identity) and the site's
    reference field: the dip is always estimated, and a given dip or total field is a
    check with a tolerance, never a constraint;
 
@@ -107,7 +107,7 @@ class Tolerances:
 
 @dataclass(frozen=True)
 class Nominal:
-    """The probe's nominal sensitivities (object 0x2100), to check the fit against."""
+    """The probe's nominal sensitivities (from its identity), to check the fit against."""
 
     acc_counts_per_g: float | None = None
     mag_counts_per_ut: float | None = None

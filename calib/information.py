@@ -44,7 +44,8 @@ _STEEP_SKIPPED = ("tf", "az")
 
 @dataclass(frozen=True)
 class Noise:
-    """What the captures are made of. Defaults: the simulated INC-3AM on the RS-3."""
+    """What the captures are made of. Defaults: the simulated bench's default probe and
+    stand."""
 
     acc_g: float = 0.5e-3  # per sample, 1σ per axis
     mag_ut: float = 0.05  # per sample, 1σ per axis

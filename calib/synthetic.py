@@ -27,7 +27,7 @@ from scipy.spatial.transform import Rotation
 
 from calib.model import ProbeCoefficients, ReferenceField, SensorCalibration
 
-ACC_COUNTS_PER_G = 10_000  # the INC-3AM's nominal sensitivities (0x2100)
+ACC_COUNTS_PER_G = 10_000  # the simulated bench's default probe's nominal sensitivities
 MAG_COUNTS_PER_UT = 200
 FULL_SCALE_COUNTS = 32_767  # INTEGER16 outputs
 

@@ -34,7 +34,7 @@ from rig.captures import CaptureLog, CaptureRow, SampleLog
 from rig.devices import SampleBlock, SampleStream
 from rig.errors import BadInput, DeviceError
 from rig.runner import Context, Step
-from rig.stand.driver import endpoint
+from rig.station import stand_endpoint
 
 # Two windows whose means differ by more than this many standard errors are "moving".
 # Six channels are tested at once, so 4σ keeps false alarms on a still probe below 0.04 %.
@@ -129,7 +129,7 @@ def note_stand(ctx: Context) -> None:
     ctx.files.record["stand"] = {
         "map": stand_map if isinstance(stand_map, str) else stand_map.get("name", "custom"),
         "firmware": ctx.need_stand().status().firmware,
-        "endpoint": endpoint(ctx.config.stand),
+        "endpoint": stand_endpoint(ctx.config),
         "device_id": ctx.config.stand.device_id,
     }
 

@@ -8,8 +8,8 @@ first captures) and the fit repeated. A pose that stays inconsistent, a probe th
 turned in its seat part-way, or data the calibrator refuses for any other reason fail
 the step with the reason; nothing is fitted, so nothing can be written.
 
-The nominal sensitivities the fit checks against are the probe's own (object 0x2100,
-read in identify, or recorded by the identify of the run it came from).
+The nominal sensitivities the fit checks against are the probe's own (its identity, read
+in identify, or recorded by the identify of the run it came from).
 """
 
 from __future__ import annotations

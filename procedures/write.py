@@ -1,10 +1,12 @@
-"""Write: put verified coefficients into the probe's EEPROM (inactive slot, read back byte
-for byte, activate, confirm the CRC, one sanity reading). Refused unless these very
+"""Write: put verified coefficients into the probe through its driver, which stores them
+(e.g. in an inactive EEPROM slot), reads them back byte for byte, activates and confirms
+them and takes one sanity reading (``rig.devices.Probe.write_calibration``).
+Refused unless these very
 coefficients passed verification in this run or the run they came from, and unless they
 were fitted for the probe in the fixture.
 
 |G| with the new coefficients is measured before anything is written (the probe's own
-samples, calibrated on the host), so a unit that fails it keeps its EEPROM untouched. Any
+samples, calibrated on the host), so a unit that fails it keeps its memory untouched. Any
 failure of the write-back itself is rolled back by the driver (the previous calibration
 active, also after a power-up) and the record says what was put back.
 """
@@ -67,7 +69,7 @@ def write(ctx: Context) -> None:
             ctx.emit("message", text="|G| with the new coefficients is off: nothing was written")
             return
         # an interrupt waits until the probe and the record agree on what was written
-        with critical("writing the calibration into the probe's EEPROM"):
+        with critical("writing the calibration into the probe"):
             try:
                 report = probe.write_calibration(coefficients)
             except WriteBackError as exc:

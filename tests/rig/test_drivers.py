@@ -160,3 +160,16 @@ def test_the_station_opens_the_probe_through_its_entry_point(monkeypatch, tmp_pa
     with open_station(cfg, sim=True, stand=False) as station:
         assert station.probe.identify().serial == "PR-000123"
     assert opened == ["can"]
+
+
+def test_neither_procedures_nor_calib_name_a_probe_family():
+    root = Path(__file__).parents[2]
+    named = [
+        f"{path.relative_to(root)}:{n}"
+        for folder in ("procedures", "calib")
+        for path in sorted((root / folder).rglob("*"))
+        if path.is_file() and path.suffix in (".py", ".toml")
+        for n, line in enumerate(path.read_text().splitlines(), 1)
+        if "inc-3am" in line.lower() or "inc3am" in line.lower() or "rig.probe." in line
+    ]
+    assert named == []
