@@ -219,6 +219,11 @@ class CalibrationConfig:
     stand_repeatability_deg: float = field(default=0.003, metadata=_range(0, 1))
     # times the EOL recaptures the poses the fit names inconsistent and fits again
     recaptures: int = field(default=2, metadata=_range(0, 10))
+    # the probe model's per-sample noise (1σ per axis; 0: unknown): an axis noisier than
+    # calib.noise.NOISY_RATIO times this is refused, as one that noisy against its sensor's
+    # other axes always is
+    expected_acc_noise_mg: float = field(default=0.0, metadata=_range(0, 1000))
+    expected_mag_noise_ut: float = field(default=0.0, metadata=_range(0, 100))
 
 
 def _check_locale(value: str, path: str, where: str) -> None:
@@ -331,6 +336,9 @@ class QualificationConfig:
     drift_inclination_deg: float = field(default=0.02, metadata=_range(0, 90))
     drift_toolface_deg: float = field(default=0.1, metadata=_range(0, 180))
     drift_azimuth_deg: float = field(default=0.1, metadata=_range(0, 180))
+    # the field a magnetised seat adds, in the probe's frame (hard iron, |vector|): every
+    # probe calibrated in the seat takes it for its own bias (0.1 µT: ~0.3° of AZ)
+    max_seat_field_nt: float = field(default=50.0, metadata=_range(0, 1e5))
     # gauge study (rig qualify --repeat N): repeatability of a measurement over its tolerance
     grr_limit_percent: float = field(default=30.0, metadata=_range(0, 100))  # AIAG: > 30 % refused
 
@@ -348,6 +356,9 @@ class ProbeFaults:
     serial_number: int | None = field(default=None, metadata=_range(0, 0xFFFF_FFFF))  # 0x1018:04
     # 0x2001's gravity x reads this much off: the sanity check after a write fails
     calibrated_offset_g: float = field(default=0.0, metadata=_range(-10, 10))
+
+
+_CHANNEL = Literal["", "acc_x", "acc_y", "acc_z", "mag_x", "mag_y", "mag_z"]
 
 
 @dataclass(frozen=True)
@@ -374,6 +385,16 @@ class SimProbeConfig:
     # the probe's own temperature follows the air around it (room: ambient_c; a simulated
     # sleeve's air) with this time constant; warmup_c is its self-heating on top
     thermal_tau_s: float = field(default=420.0, metadata=_range(1, 1e5))
+    # vibration: time-correlated noise on the accelerometer (1σ per axis, g-frame mg),
+    # an Ornstein–Uhlenbeck process of this correlation time (0: off)
+    vibration_mg: float = field(default=0.0, metadata=_range(0, 1000))
+    vibration_correlation_s: float = field(default=0.05, metadata=_range(1e-4, 1e4))
+    # an axis that reads stuck_counts whatever it sees, or one noisy_factor times as noisy
+    # ("acc_x" … "mag_z"; "": none)
+    stuck_axis: _CHANNEL = ""
+    stuck_counts: int = field(default=0, metadata=_range(-32768, 32767))
+    noisy_axis: _CHANNEL = ""
+    noisy_factor: float = field(default=10.0, metadata=_range(1, 1e4))
     state_dir: Path | None = None  # EEPROM images, a file per serial; <records_dir>/.sim-probe
     # clock time a request takes, wire and probe (charged on the in-process virtual clock)
     reply_latency_s: float = field(default=0.001, metadata=_range(0, 1))
@@ -420,6 +441,44 @@ class StandFaults:
     disturbance_down_ut: float = field(default=0.0, metadata=_range(-100, 100))
 
 
+def _components(n: int) -> Any:
+    """A check that an array has exactly ``n`` components (a vector of the simulator)."""
+
+    def check(value: tuple, path: str, where: str) -> None:
+        if len(value) != n:
+            raise ConfigError(where, path, f"expected {n} components, got {len(value)}")
+
+    return check
+
+
+@dataclass(frozen=True)
+class SimEncoderScale:
+    """Each encoder's scale error, ppm (``[sim.stand.geometry.encoder_scale_ppm]``): the
+    axis truly turns the read-back angle × (1 + ppm·10⁻⁶) (continuous axes as read, 0 …
+    360°)."""
+
+    azimuth: float = field(default=0.0, metadata=_range(-1e5, 1e5))
+    inclination: float = field(default=0.0, metadata=_range(-1e5, 1e5))
+    toolface: float = field(default=0.0, metadata=_range(-1e5, 1e5))
+
+
+@dataclass(frozen=True)
+class SimStandGeometry:
+    """The simulated stand's geometry (``[sim.stand.geometry]``, calib.stand): the small
+    rotation between the azimuth and the inclination axis (about x: the inclination axis
+    off perpendicular to the azimuth axis; about z: an azimuth zero), the one between the
+    inclination and the toolface axis (about y: an inclination zero; about z: the toolface
+    axis off perpendicular to the inclination axis), degrees, and the encoders' scale."""
+
+    inclination_axis_tilt_deg: tuple[float, ...] = field(
+        default=(0.0, 0.0), metadata={"check": _components(2), **_range(-5, 5)}
+    )
+    toolface_axis_tilt_deg: tuple[float, ...] = field(
+        default=(0.0, 0.0), metadata={"check": _components(2), **_range(-5, 5)}
+    )
+    encoder_scale_ppm: SimEncoderScale = field(default_factory=SimEncoderScale)
+
+
 @dataclass(frozen=True)
 class SimStandConfig:
     """The simulated RS-3 (``[sim.stand]``): its mechanics, as a real stand is imperfect."""
@@ -436,6 +495,13 @@ class SimStandConfig:
     # has when the stand reads 0; ACTUAL never shows them, the probe feels them
     azimuth_zero_deg: float = field(default=0.0, metadata=_range(-180, 180))
     inclination_zero_deg: float = field(default=0.0, metadata=_range(-10, 10))
+    geometry: SimStandGeometry = field(default_factory=SimStandGeometry)
+    # a magnetised seat: the field it adds (µT) in the frame of a probe as the seat holds
+    # it; fixed to the seat, it turns with the stand's axes (a probe turned by hand in the
+    # seat sees it turned)
+    seat_field_ut: tuple[float, ...] = field(
+        default=(0.0, 0.0, 0.0), metadata={"check": _components(3), **_range(-100, 100)}
+    )
     # power-up positions and repeatability errors; None: fresh
     seed: int | None = field(default=None, metadata=_range(0, 2**63 - 1))
     # clock time a request takes, wire and stand (charged on the in-process virtual clock)

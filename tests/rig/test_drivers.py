@@ -90,7 +90,8 @@ def test_a_missing_driver_names_the_package_to_install(tmp_path: Path):
         config.load(f)
     message = str(err.value)
     assert message.startswith(f"{f}: probe.driver: no probe driver 'nmea9' is installed")
-    assert "installed: inc3am" in message and "pip install rig-probe-nmea9" in message
+    installed = message.split("(installed: ", 1)[1].split(")")[0].split(", ")
+    assert "inc3am" in installed and "pip install rig-probe-nmea9" in message
     result = runner.invoke(app, ["config", "show", "--station", str(f)])
     assert result.exit_code == 2 and "rig-probe-nmea9" in result.output
     with pytest.raises(ConfigError, match=r"no stand driver 'xy' .*rig-stand-xy"):
@@ -159,3 +160,16 @@ def test_the_station_opens_the_probe_through_its_entry_point(monkeypatch, tmp_pa
     with open_station(cfg, sim=True, stand=False) as station:
         assert station.probe.identify().serial == "PR-000123"
     assert opened == ["can"]
+
+
+def test_neither_procedures_nor_calib_name_a_probe_family():
+    root = Path(__file__).parents[2]
+    named = [
+        f"{path.relative_to(root)}:{n}"
+        for folder in ("procedures", "calib")
+        for path in sorted((root / folder).rglob("*"))
+        if path.is_file() and path.suffix in (".py", ".toml")
+        for n, line in enumerate(path.read_text().splitlines(), 1)
+        if "inc-3am" in line.lower() or "inc3am" in line.lower() or "rig.probe." in line
+    ]
+    assert named == []
