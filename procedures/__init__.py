@@ -18,6 +18,7 @@ from procedures.fit import fit
 from procedures.gauge import gauge
 from procedures.identify import identify
 from procedures.qualify import qualify, simulated_master
+from procedures.thermal import thermal
 from procedures.verify import verify
 from procedures.write import write
 from rig import runner
@@ -113,6 +114,13 @@ PROCEDURES = {
                       "gauge study: the master probe's EOL --repeat N times, nothing "
                       "written; the repeatability of each verification measurement (%GRR)",
                       True, True, "none", ("identify", "repeat-k", "gauge")),
+        ProcedureInfo("thermal", thermal,
+                      "temperature calibration in the thermal sleeve: a tour at each "
+                      "temperature → fit polynomials → verify at each validation "
+                      "temperature → write a layout-2 block; the sleeve left off",
+                      True, True, "none",
+                      ("identify", "firmware", "plateau T", "validate T", "fit", "verify",
+                       "write")),
     )
 }
 # procedures of the station's master probe: on a simulated bench, the simulator's master

@@ -565,6 +565,8 @@ class ThermalConfig:
     safe_tolerance_c: float = field(default=5.0, metadata=_range(0.1, 50))
     safe_max_min: float = field(default=60.0, metadata=_range(0, 1440))
     band_c: float = field(default=0.5, metadata=_range(0.01, 10))  # the sleeve's BAND
+    # the probe's thermal time constant (the datasheet: 5 … 10 min), for the time bound
+    probe_tau_s: float = field(default=420.0, metadata=_range(1, 1e5))
 
 
 @dataclass(frozen=True)

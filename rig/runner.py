@@ -184,9 +184,10 @@ class Context:
             raise Aborted("run aborted by request")
 
     def check_budget(self) -> None:
-        """End a run that has used more stand time than ``capture.run_budget_s`` allows."""
+        """End a run that has used more stand time than ``capture.run_budget_s`` allows
+        (the thermal sleeve's soaks, ``chamber`` time, are not the stand's)."""
         budget = self.config.capture.run_budget_s
-        used = self.clock.now() - self.started_s
+        used = self.clock.now() - self.started_s - self.timing_s.get("chamber", 0.0)
         if budget and used > budget:
             raise RunBudgetExceeded(
                 f"the run has used {used:.0f} s of stand time, more than its budget of "

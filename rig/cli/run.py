@@ -428,6 +428,34 @@ def eol(
         _launch(options, config, sim, as_json, station, cancel)
 
 
+def thermal(
+    sim: bool = SIM_OPTION,
+    station: Path = STATION_OPTION,
+    serial: str = SERIAL_OPTION,
+    probe: str = PROBE_OPTION,
+    time_scale: float = typer.Option(
+        None, "--time-scale", min=0, max=1000,
+        help="With --sim: clock seconds per wall second at most (default 0: unpaced; the "
+        "chamber takes hours of clock time).",
+    ),
+    operator: str = OPERATOR_OPTION,
+    as_json: bool = JSON_OPTION,
+) -> None:
+    """Temperature calibration of the probe in the thermal sleeve: a tour at each
+    temperature of [thermal], the coefficients as polynomials in temperature, verified at
+    each validation temperature, written as a layout-2 block; the sleeve is left off."""
+    with cancel_on_signals() as cancel:
+        with _refusals("thermal", as_json):
+            config = _with_probe_interface(station_config.load(station), probe)
+            expected = None if serial is None else validate_serial(serial, "--serial")
+            if sim:
+                config = dataclasses.replace(config, sim=dataclasses.replace(
+                    config.sim, time_scale=time_scale or 0.0
+                ))
+        options = RunOptions("thermal", expected_serial=expected, requested_by=operator)
+        _launch(options, config, sim, as_json, station, cancel)
+
+
 def run(
     procedure: str = typer.Argument(..., help="One of `rig procedures`."),
     run_id: str = typer.Option(None, "--run", help="Work on the artifacts of this earlier run."),

@@ -161,6 +161,11 @@ class CanTransport:
     def stop_stream(self) -> None:
         self._streaming = False
         self._nmt(NMT_ENTER_PRE_OPERATIONAL)
+        # one SDO round trip after the NMT frame: the probe has taken the command when it
+        # answers (the bus keeps the order), so a probe left streaming cannot flood the bus
+        # with a long wait's samples (a simulated one, on a virtual clock that jumps)
+        with contextlib.suppress(ProbeError):
+            self.read_object(odm.HEARTBEAT_TIME, 0)
 
     def _nmt(self, command: int) -> None:
         try:

@@ -228,6 +228,8 @@ class SimSleeve:
             return ILLEGAL_ADDRESS
         with self._lock:
             self._advance(self.clock.now())
+            if self._fault_at(self.settings.faults.silent_after_s):
+                return None  # a silent sleeve never heard it (request_fate drops the reply)
             for offset, value in enumerate(values):
                 code = self._write_one(address + offset, value)
                 if code:

@@ -1,0 +1,118 @@
+"""rig thermal end to end on the simulated bench (stand, probe over CAN, sleeve over Modbus
+TCP), unpaced on the virtual clock: hours of chamber time in seconds of wall time. Every
+refusal and fault leaves the sleeve off and the probe's previous calibration active."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+import procedures
+from calib.thermal import ThermalCoefficients
+from procedures.thermal import plan_points, ramp_s
+from procedures.tour import CALIBRATION, VALIDATION
+from rig.captures import read_captures
+from rig.config import SimSleeveConfig, SleeveFaults, StationConfig, ThermalConfig
+from rig.runner import RunOptions
+from rig.station import open_station
+
+
+def _config(tmp_path, firmware="2.5.0", faults=None, **thermal):
+    c = StationConfig()
+    probe = dataclasses.replace(c.sim.probe, firmware=firmware, thermal_tau_s=60.0)
+    sim = dataclasses.replace(
+        c.sim, time_scale=0.0, probe=probe,
+        sleeve=SimSleeveConfig(faults=faults or SleeveFaults()),
+    )
+    settings = {"points_c": (10.0, 40.0, 70.0), "validation_points_c": (25.0, 55.0),
+                "soak_poll_s": 10.0, "probe_tau_s": 60.0, **thermal}
+    return dataclasses.replace(
+        c, records_dir=tmp_path, sim=sim, thermal=ThermalConfig(**settings)
+    )
+
+
+def _thermal(config, first_calibration=True):
+    with open_station(config, sim=True) as station:
+        bench = station.bench
+        if first_calibration:  # a probe with a (layout-1) calibration already
+            truth = bench.probe.truth.coefficients(58.0, 52.0, serial=bench.probe.serial)
+            station.probe.write_calibration(truth)
+        before = station.probe.read_active_calibration()
+        result = procedures.execute(RunOptions("thermal"), config, station=station)
+        bench.clock.sleep(31.0)  # a silent sleeve's own watchdog has had its 30 s
+        after = station.probe.read_active_calibration()
+        running = bench.sleeve.air_temperature_c(bench.clock.now()) and bench.sleeve.running
+    return result, before, after, running, bench
+
+
+def _step(result, name):
+    return next(s for s in result.record["steps"] if s["name"] == name)
+
+
+def test_plan_sweeps_the_cheaper_way():
+    up = plan_points((-10.0, 25.0, 150.0), (80.0,), 25.0, 40.0, 5.0, 2.0)
+    assert [p.temperature_c for p in up] == [-10.0, 25.0, 80.0, 150.0]
+    assert [p.role for p in up] == [CALIBRATION, CALIBRATION, VALIDATION, CALIBRATION]
+    # from a hot sleeve, down first
+    down = plan_points((-10.0, 25.0, 150.0), (), 150.0, 140.0, 5.0, 2.0)
+    assert [p.temperature_c for p in down] == [150.0, 25.0, -10.0]
+    assert ramp_s(25.0, -10.0, 5.0, 2.0) == pytest.approx(35 / 2 * 60)
+
+
+def test_a_temperature_calibration_writes_a_layout_2_block_and_leaves_the_sleeve_off(tmp_path):
+    result, before, after, running, _ = _thermal(_config(tmp_path))
+    assert result.status == "pass", result.error
+    assert before.thermal is None and after.thermal is not None  # layout 2 active now
+    assert after.crc == result.record["summary"]["coefficients_crc"] != before.crc
+    assert not running and result.record["sleeve_left"]["off"] is True
+    names = [s["name"] for s in result.record["steps"]]
+    assert names == ["identify", "firmware", "plateau 10 °C", "validate 25 °C", "plateau 40 °C",
+                     "validate 55 °C", "plateau 70 °C", "fit", "verify", "write"]
+    run_dir = tmp_path / "PR-000123" / result.run_id
+    caps = read_captures(run_dir / "captures.csv")
+    assert caps.temperature_c is not None and len(caps) == 30
+    # each row at its plateau, within the soak tolerance
+    for plateau in (10.0, 40.0, 70.0):
+        rows = [t for pid, t in zip(caps.pose_ids, caps.temperature_c, strict=True)
+                if pid.endswith(f"@{plateau:g}")]
+        assert len(rows) == 10 and np.all(np.abs(np.array(rows) - plateau) <= 0.5)
+    coefficients = ThermalCoefficients.from_json((run_dir / "coefficients.json").read_text())
+    np.testing.assert_allclose(after.thermal.terms, coefficients.terms, rtol=1e-6)
+    verify = _step(result, "verify")
+    assert [round(t["temperature_c"]) for t in verify["data"]["per_temperature"]] == [25, 55]
+    thermal = result.record["summary"]["thermal"]
+    assert len(thermal["temperatures"]) == 5 and thermal["soak_bound_s"] > 0
+    assert 0.5 < thermal["soak_over_bound"] < 2.0
+
+
+def test_old_firmware_is_refused_before_the_sleeve_runs(tmp_path):
+    result, before, after, running, bench = _thermal(_config(tmp_path, firmware="2.4.1"))
+    assert result.status == "error" and "layout-2" in result.error and "2.4.1" in result.error
+    assert _step(result, "firmware")["status"] == "error"
+    assert after == before and not running and bench.sleeve.stats.commands == 0
+
+
+def test_a_sleeve_alarm_stops_the_run_and_leaves_it_off(tmp_path):
+    faults = SleeveFaults(alarm_code=2, alarm_after_s=600.0)
+    result, before, after, running, _ = _thermal(_config(tmp_path, faults=faults))
+    assert result.status == "error" and "alarm 2 (heater fault)" in result.error
+    assert after == before and not running
+    assert result.record["sleeve_left"]["alarm"] == 2
+
+
+def test_a_silent_sleeve_stops_the_run_and_its_watchdog_holds_it_off(tmp_path):
+    faults = SleeveFaults(silent_after_s=600.0)
+    result, before, after, running, bench = _thermal(_config(tmp_path, faults=faults))
+    assert result.status == "error" and "does not answer" in result.error
+    assert after == before and not running and bench.sleeve.stats.watchdog_trips == 1
+    assert result.record["sleeve_left"]["off"] is None  # it could not be told: its watchdog
+
+
+def test_a_probe_that_never_soaks_stops_the_run(tmp_path):
+    faults = SleeveFaults(power_fraction=0.02)  # a sleeve that barely heats or cools
+    config = _config(tmp_path, faults=faults, soak_max_min=20.0)
+    result, before, after, running, _ = _thermal(config)
+    assert result.status == "error" and "thermal.soak_max_min" in result.error
+    step = _step(result, "plateau 10 °C")
+    assert step["status"] == "error" and step["data"]["soak_trace"]
+    assert after == before and not running
