@@ -100,7 +100,8 @@ def plan_points(
 
     def cost(order: list[float]) -> float:
         path = [start_c, *order, safe_c]
-        return sum(ramp_s(a, b, heat_c_per_min, cool_c_per_min) for a, b in itertools.pairwise(path))
+        legs = itertools.pairwise(path)
+        return sum(ramp_s(a, b, heat_c_per_min, cool_c_per_min) for a, b in legs)
 
     best = min((ascending, ascending[::-1]), key=cost)
     return tuple(Point(t, roles[t]) for t in best)
