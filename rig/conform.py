@@ -309,10 +309,15 @@ def _identity(probe: Probe, state: dict[str, Any]) -> str:
     _require(caps.slot_name(0) != "0", "capabilities.slots names no slot 0 (no calibration)")
     rate = probe.sample_rate_hz
     _require(isinstance(rate, int) and rate > 0, f"sample_rate_hz is {rate!r}")
+    accepted = [x for x in caps.layouts if _guarded(lambda x=x: probe.accepts_layout(x),
+                                                     "accepts_layout()")]
+    _require(LAYOUT_CONSTANT in accepted,
+             f"accepts_layout({LAYOUT_CONSTANT!r}) is False: the probe can hold nothing")
     state["identity"] = identity
     return (f"{caps.model} {identity.serial} firmware {identity.firmware}, "
             f"{identity.acc_counts_per_g} counts/g, {identity.mag_counts_per_ut} counts/µT, "
-            f"{rate} Hz, layouts {', '.join(caps.layouts)}")
+            f"{rate} Hz, layouts {', '.join(caps.layouts)} (this one accepts "
+            f"{', '.join(accepted)})")
 
 
 def _mean(probe: Probe, n: int = 40) -> tuple[np.ndarray, np.ndarray, SampleBlock]:

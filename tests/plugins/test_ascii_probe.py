@@ -78,6 +78,8 @@ def test_a_failed_first_write_leaves_the_probe_uncalibrated(tmp_path):
     with SimBench(_config(tmp_path)) as bench:
         probe = open_probe(bench.config, bench.clock)
         try:
+            assert probe.accepts_layout("constant")
+            assert not probe.accepts_layout("temperature-polynomial")
             block = probe.capture(20)
             acc, mag = block.acc.mean(axis=0), block.mag.mean(axis=0)
             coefficients = conform._coefficients(probe.identify(), acc, mag, "PR-000123")

@@ -257,7 +257,15 @@ class AsciiProbe:
         return ActiveCalibration(1, int(cal.crc, 16), cal.sequence,
                                  _coefficients(cal, self.identify().serial))
 
+    def accepts_layout(self, layout: str) -> bool:
+        return layout in CAPABILITIES.layouts  # every ASCII-9 firmware: constant only
+
     def write_calibration(self, coefficients: ProbeCoefficients) -> WriteReport:
+        if not isinstance(coefficients, ProbeCoefficients):  # e.g. calib.thermal's
+            raise BadInput(
+                f"{self.line.name}: the {MODEL} holds constant coefficients only "
+                f"(layouts {', '.join(CAPABILITIES.layouts)}): nothing was written"
+            )
         return _WriteBack(self, coefficients).run()
 
     def close(self) -> None:
