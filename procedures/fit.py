@@ -20,7 +20,7 @@ from pathlib import Path
 from typing import Any
 
 from calib.errors import CalibrationError, InconsistentPoseError
-from calib.fit import Nominal, Tolerances
+from calib.fit import KnownGeometry, Nominal, Tolerances
 from calib.fit import fit as fit_coefficients
 from calib.model import ProbeCoefficients
 from calib.thermal import ThermalCoefficients, fit_thermal
@@ -61,7 +61,8 @@ def fit_captures(
     """calib.fit on a captures file with the station's reference field and tolerances
     (``dip_deg`` and ``total_field_ut`` override the station's ``[earth]``); with the
     station's ``seat`` correction the coefficients are against the probe's housing and
-    their ``fit.seat`` names the qualification it came from."""
+    their ``fit.seat`` names the qualification it came from; the stand's geometry that
+    qualification measured is held by the fit (calib.stand), else the ideal stand's."""
     earth = config.earth
     coefficients = fit_coefficients(
         caps.poses_deg,
@@ -74,18 +75,36 @@ def fit_captures(
         pose_ids=caps.pose_ids,
         acc_sigma_counts=caps.acc_sigma_counts(),
         mag_sigma_counts=caps.mag_sigma_counts(),
+        acc_std_counts=caps.acc_std,
+        mag_std_counts=caps.mag_std,
+        expected_std_counts=expected_noise(config, nominal),
+        temperature_c=caps.temperature_c,
         order=caps.capture_order(),
         exclude=exclude,
         refine=refine,
         nominal=nominal,
         tolerances=tolerances(config),
         seat=None if seat is None else seat.matrix(),
+        stand=KnownGeometry() if seat is None else seat.known_geometry(),
     )
     if seat is None:
         return coefficients
     stats = dict(coefficients.fit)
     stats["seat"] = {**stats["seat"], **seat.to_dict()}
     return dataclasses.replace(coefficients, fit=stats)
+
+
+def expected_noise(
+    config: StationConfig, nominal: Nominal
+) -> tuple[float | None, float | None]:
+    """Each sensor's expected per-sample noise in counts ([calibration] expected_*_noise
+    through the probe's nominal sensitivities), None where unknown."""
+    cal = config.calibration
+    acc = (cal.expected_acc_noise_mg * 1e-3 * nominal.acc_counts_per_g
+           if cal.expected_acc_noise_mg and nominal.acc_counts_per_g else None)
+    mag = (cal.expected_mag_noise_ut * nominal.mag_counts_per_ut
+           if cal.expected_mag_noise_ut and nominal.mag_counts_per_ut else None)
+    return acc, mag
 
 
 def fit_thermal_captures(
@@ -222,13 +241,15 @@ def _attempt(exc: CalibrationError) -> dict[str, Any]:
     return {
         "refusal": type(exc).__name__,
         "reason": str(exc),
-        "poses": [f.pose for f in getattr(exc, "findings", ())],
+        "cause": exc.cause,
+        "poses": list(exc.poses) or [f.pose for f in getattr(exc, "findings", ())],
         "consistency": exc.details.get("consistency"),
     }
 
 
 def _refuse(step: Step, exc: CalibrationError, recaptures: int) -> None:
     """Fail the fit with one sentence per reason, in the operator's words."""
+    step.record["data"].update(cause=exc.cause, refused_poses=list(exc.poses))
     findings = getattr(exc, "findings", ())
     if findings and recaptures:
         for f in findings:

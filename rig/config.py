@@ -92,6 +92,28 @@ class StandConfig:
 
 
 @dataclass(frozen=True)
+class SleeveConfig:
+    """How to reach the thermal sleeve TS-150 (thermal-sleeve-modbus.md): on the stand's
+    RS-485 bus as device 2, or Modbus TCP. ``present = false``: the station has none."""
+
+    present: bool = False
+    transport: Literal["tcp", "rtu", "rtu-over-tcp"] = "tcp"
+    host: str = "127.0.0.1"
+    port: int = field(default=502, metadata=_range(0, 65535))
+    serial_port: str = ""  # rtu: the stand's RS-485 port, e.g. /dev/ttyUSB0
+    baudrate: int = field(default=115200, metadata=_range(1200, 4_000_000))
+    parity: Literal["N", "E", "O"] = "E"
+    stopbits: int = field(default=1, metadata=_range(1, 2))
+    device_id: int = field(default=2, metadata=_range(0, 247))
+    timeout_s: float = field(default=1.0, metadata=_range(0.01, 60))  # per request, wall time
+    retries: int = field(default=3, metadata=_range(0, 20))  # no answer, busy
+    retry_backoff_s: float = field(default=0.05, metadata=_range(0, 10))
+    # the station talks to the sleeve at least this often while it runs (clock time): well
+    # inside the sleeve's own 30 s watchdog, which holds it off when the station is silent
+    keepalive_s: float = field(default=10.0, metadata=_range(0.1, 25))
+
+
+@dataclass(frozen=True)
 class CanConfig:
     interface: str = "socketcan"  # any python-can interface: socketcan, pcan, kvaser, virtual…
     channel: str = "can0"
@@ -197,6 +219,11 @@ class CalibrationConfig:
     stand_repeatability_deg: float = field(default=0.003, metadata=_range(0, 1))
     # times the EOL recaptures the poses the fit names inconsistent and fits again
     recaptures: int = field(default=2, metadata=_range(0, 10))
+    # the probe model's per-sample noise (1σ per axis; 0: unknown): an axis noisier than
+    # calib.noise.NOISY_RATIO times this is refused, as one that noisy against its sensor's
+    # other axes always is
+    expected_acc_noise_mg: float = field(default=0.0, metadata=_range(0, 1000))
+    expected_mag_noise_ut: float = field(default=0.0, metadata=_range(0, 100))
 
 
 def _check_locale(value: str, path: str, where: str) -> None:
@@ -309,6 +336,9 @@ class QualificationConfig:
     drift_inclination_deg: float = field(default=0.02, metadata=_range(0, 90))
     drift_toolface_deg: float = field(default=0.1, metadata=_range(0, 180))
     drift_azimuth_deg: float = field(default=0.1, metadata=_range(0, 180))
+    # the field a magnetised seat adds, in the probe's frame (hard iron, |vector|): every
+    # probe calibrated in the seat takes it for its own bias (0.1 µT: ~0.3° of AZ)
+    max_seat_field_nt: float = field(default=50.0, metadata=_range(0, 1e5))
     # gauge study (rig qualify --repeat N): repeatability of a measurement over its tolerance
     grr_limit_percent: float = field(default=30.0, metadata=_range(0, 100))  # AIAG: > 30 % refused
 
@@ -326,6 +356,9 @@ class ProbeFaults:
     serial_number: int | None = field(default=None, metadata=_range(0, 0xFFFF_FFFF))  # 0x1018:04
     # 0x2001's gravity x reads this much off: the sanity check after a write fails
     calibrated_offset_g: float = field(default=0.0, metadata=_range(-10, 10))
+
+
+_CHANNEL = Literal["", "acc_x", "acc_y", "acc_z", "mag_x", "mag_y", "mag_z"]
 
 
 @dataclass(frozen=True)
@@ -352,6 +385,16 @@ class SimProbeConfig:
     # the probe's own temperature follows the air around it (room: ambient_c; a simulated
     # sleeve's air) with this time constant; warmup_c is its self-heating on top
     thermal_tau_s: float = field(default=420.0, metadata=_range(1, 1e5))
+    # vibration: time-correlated noise on the accelerometer (1σ per axis, g-frame mg),
+    # an Ornstein–Uhlenbeck process of this correlation time (0: off)
+    vibration_mg: float = field(default=0.0, metadata=_range(0, 1000))
+    vibration_correlation_s: float = field(default=0.05, metadata=_range(1e-4, 1e4))
+    # an axis that reads stuck_counts whatever it sees, or one noisy_factor times as noisy
+    # ("acc_x" … "mag_z"; "": none)
+    stuck_axis: _CHANNEL = ""
+    stuck_counts: int = field(default=0, metadata=_range(-32768, 32767))
+    noisy_axis: _CHANNEL = ""
+    noisy_factor: float = field(default=10.0, metadata=_range(1, 1e4))
     state_dir: Path | None = None  # EEPROM images, a file per serial; <records_dir>/.sim-probe
     # clock time a request takes, wire and probe (charged on the in-process virtual clock)
     reply_latency_s: float = field(default=0.001, metadata=_range(0, 1))
@@ -398,6 +441,44 @@ class StandFaults:
     disturbance_down_ut: float = field(default=0.0, metadata=_range(-100, 100))
 
 
+def _components(n: int) -> Any:
+    """A check that an array has exactly ``n`` components (a vector of the simulator)."""
+
+    def check(value: tuple, path: str, where: str) -> None:
+        if len(value) != n:
+            raise ConfigError(where, path, f"expected {n} components, got {len(value)}")
+
+    return check
+
+
+@dataclass(frozen=True)
+class SimEncoderScale:
+    """Each encoder's scale error, ppm (``[sim.stand.geometry.encoder_scale_ppm]``): the
+    axis truly turns the read-back angle × (1 + ppm·10⁻⁶) (continuous axes as read, 0 …
+    360°)."""
+
+    azimuth: float = field(default=0.0, metadata=_range(-1e5, 1e5))
+    inclination: float = field(default=0.0, metadata=_range(-1e5, 1e5))
+    toolface: float = field(default=0.0, metadata=_range(-1e5, 1e5))
+
+
+@dataclass(frozen=True)
+class SimStandGeometry:
+    """The simulated stand's geometry (``[sim.stand.geometry]``, calib.stand): the small
+    rotation between the azimuth and the inclination axis (about x: the inclination axis
+    off perpendicular to the azimuth axis; about z: an azimuth zero), the one between the
+    inclination and the toolface axis (about y: an inclination zero; about z: the toolface
+    axis off perpendicular to the inclination axis), degrees, and the encoders' scale."""
+
+    inclination_axis_tilt_deg: tuple[float, ...] = field(
+        default=(0.0, 0.0), metadata={"check": _components(2), **_range(-5, 5)}
+    )
+    toolface_axis_tilt_deg: tuple[float, ...] = field(
+        default=(0.0, 0.0), metadata={"check": _components(2), **_range(-5, 5)}
+    )
+    encoder_scale_ppm: SimEncoderScale = field(default_factory=SimEncoderScale)
+
+
 @dataclass(frozen=True)
 class SimStandConfig:
     """The simulated RS-3 (``[sim.stand]``): its mechanics, as a real stand is imperfect."""
@@ -414,11 +495,76 @@ class SimStandConfig:
     # has when the stand reads 0; ACTUAL never shows them, the probe feels them
     azimuth_zero_deg: float = field(default=0.0, metadata=_range(-180, 180))
     inclination_zero_deg: float = field(default=0.0, metadata=_range(-10, 10))
+    geometry: SimStandGeometry = field(default_factory=SimStandGeometry)
+    # a magnetised seat: the field it adds (µT) in the frame of a probe as the seat holds
+    # it; fixed to the seat, it turns with the stand's axes (a probe turned by hand in the
+    # seat sees it turned)
+    seat_field_ut: tuple[float, ...] = field(
+        default=(0.0, 0.0, 0.0), metadata={"check": _components(3), **_range(-100, 100)}
+    )
     # power-up positions and repeatability errors; None: fresh
     seed: int | None = field(default=None, metadata=_range(0, 2**63 - 1))
     # clock time a request takes, wire and stand (charged on the in-process virtual clock)
     reply_latency_s: float = field(default=0.002, metadata=_range(0, 1))
     faults: StandFaults = field(default_factory=StandFaults)
+
+
+@dataclass(frozen=True)
+class SleeveFaults:
+    """Faults the simulated sleeve injects (``[sim.sleeve.faults]``), at clock times after
+    its first COMMAND 1 (run); 0: never."""
+
+    alarm_code: int = field(default=0, metadata=_range(0, 5))  # 2 heater, 3 cooler, 4 sensor
+    alarm_after_s: float = field(default=0.0, metadata=_range(0, 1e6))
+    silent_after_s: float = field(default=0.0, metadata=_range(0, 1e6))  # stops answering
+    # the heater or cooler gives only this fraction of its rate (a weak sleeve: the probe
+    # never gets to the plateau); 1: as rated
+    power_fraction: float = field(default=1.0, metadata=_range(0, 1))
+
+
+@dataclass(frozen=True)
+class SimSleeveConfig:
+    """The simulated TS-150 (``[sim.sleeve]``): its air and its limits, as the sheet says;
+    held off, its air goes to the room's, ``[sim.probe] ambient_c``."""
+
+    firmware: str = "1.3"
+    max_heat_c_per_min: float = field(default=5.0, metadata=_range(0.1, 100))
+    max_cool_c_per_min: float = field(default=2.0, metadata=_range(0.1, 100))
+    air_lag_s: float = field(default=60.0, metadata=_range(1, 3600))
+    # held off, the air drifts back to the room with this time constant
+    passive_tau_s: float = field(default=1800.0, metadata=_range(1, 1e6))
+    watchdog_s: float = field(default=30.0, metadata=_range(1, 3600))
+    reply_latency_s: float = field(default=0.002, metadata=_range(0, 1))
+    faults: SleeveFaults = field(default_factory=SleeveFaults)
+
+
+@dataclass(frozen=True)
+class ThermalConfig:
+    """Temperature calibration in the sleeve (``rig thermal``, ``[thermal]``)."""
+
+    points_c: tuple[float, ...] = field(
+        default=(-10.0, 25.0, 60.0, 95.0, 130.0, 150.0), metadata=_range(-40, 175)
+    )
+    # where the validation poses are toured (default: between the plateaus)
+    validation_points_c: tuple[float, ...] = field(
+        default=(5.0, 80.0, 140.0), metadata=_range(-40, 175)
+    )
+    order: Literal["auto", "0", "1", "2", "3"] = "auto"  # of the polynomials in temperature
+    # the probe has soaked when its own temperature is within this of the plateau and
+    # changes by less than soak_rate_c_per_min; a soak that takes longer than soak_max_min
+    # stops the run
+    soak_tolerance_c: float = field(default=0.5, metadata=_range(0.01, 20))
+    soak_rate_c_per_min: float = field(default=0.05, metadata=_range(0.001, 10))
+    soak_max_min: float = field(default=90.0, metadata=_range(1, 1440))
+    soak_poll_s: float = field(default=20.0, metadata=_range(0.1, 600))  # clock time
+    # the air may overshoot the plateau by this to bring the probe there sooner (the probe
+    # lags the air); 0: the setpoint is the plateau
+    overdrive_c: float = field(default=0.0, metadata=_range(0, 30))
+    # where the sleeve is brought before it is switched off, and the tolerance of it
+    safe_c: float = field(default=40.0, metadata=_range(-40, 60))
+    safe_tolerance_c: float = field(default=5.0, metadata=_range(0.1, 50))
+    safe_max_min: float = field(default=60.0, metadata=_range(0, 1440))
+    band_c: float = field(default=0.5, metadata=_range(0.01, 10))  # the sleeve's BAND
 
 
 @dataclass(frozen=True)
@@ -430,6 +576,7 @@ class SimConfig:
     time_scale: float = field(default=20.0, metadata=_range(0, 1000))
     probe: SimProbeConfig = field(default_factory=SimProbeConfig)
     stand: SimStandConfig = field(default_factory=SimStandConfig)
+    sleeve: SimSleeveConfig = field(default_factory=SimSleeveConfig)
 
 
 @dataclass(frozen=True)
@@ -438,6 +585,7 @@ class StationConfig:
     records_dir: Path = field(default_factory=default_records_dir)
     stand: StandConfig = field(default_factory=StandConfig)
     probe: ProbeConfig = field(default_factory=ProbeConfig)
+    sleeve: SleeveConfig = field(default_factory=SleeveConfig)
     capture: CaptureConfig = field(default_factory=CaptureConfig)
     limits: LimitsConfig = field(default_factory=LimitsConfig)
     earth: FieldConfig = field(default_factory=FieldConfig)
@@ -446,6 +594,7 @@ class StationConfig:
     operator: OperatorConfig = field(default_factory=OperatorConfig)
     records: RecordsConfig = field(default_factory=RecordsConfig)
     qualification: QualificationConfig = field(default_factory=QualificationConfig)
+    thermal: ThermalConfig = field(default_factory=ThermalConfig)
     sim: SimConfig = field(default_factory=SimConfig)
     source: str = field(default=DEFAULT_FILE, metadata={"internal": True})
     # SHA-256 of the file's text: which version of the config a run used (None: built in)
