@@ -214,11 +214,13 @@ def _sim_bench(config: StationConfig) -> Iterator[Any]:
 
 def conform_probe(
     plugin: Any, config: StationConfig, *, sim: bool = False, allow_write: bool = False,
-    only: Collection[str] | None = None,
+    only: Collection[str] | None = None, clock: Clock | None = None,
 ) -> Report:
     """Run the probe clauses (P0 … P6) against the driver ``plugin`` (a ``rig.probes``
-    plugin object) on its simulator (``sim``) or on the probe ``config`` describes."""
+    plugin object) on its simulator (``sim``) or on the probe ``config`` describes (on
+    ``clock``, the wall clock by default)."""
     run = _Run(only)
+    given_clock = clock
     with contextlib.ExitStack() as stack:
         # the kit makes the probe go silent on purpose: its stack's log lines are noise
         for name in ("canopen", "can"):
@@ -226,7 +228,7 @@ def conform_probe(
             stack.callback(logger.setLevel, logger.level)
             logger.setLevel(logging.CRITICAL)
         bench = None
-        clock: Clock = WallClock()
+        clock = given_clock or WallClock()
         stand = None
         if sim:
             bench = stack.enter_context(_sim_bench(config))
@@ -407,12 +409,12 @@ def _timeout(probe: Probe, clock: Clock, bench: Any) -> str:
             except ProbeTimeout as exc:
                 took = clock.now() - t0
                 _require(took <= TIMEOUT_S + TIMEOUT_MARGIN_S,
-                         f"the read raised ProbeTimeout after {took:.2f} s of clock time; "
-                         f"asked for {TIMEOUT_S} s")
+                         f"the read ignores its timeout_s={TIMEOUT_S}: it raised ProbeTimeout "
+                         f"after {took:.2f} s of clock time")
                 return (f"silent probe: read(20, timeout_s={TIMEOUT_S}) raised ProbeTimeout "
                         f"after {took:.2f} s (clock): {exc}")
             except _Hung as exc:
-                raise ClauseFailed(f"the read ignores its timeout: {exc}") from None
+                raise ClauseFailed(f"the read ignores its timeout_s={TIMEOUT_S}: {exc}") from None
             except Exception as exc:
                 raise ClauseFailed(
                     f"a silent probe's read raised {type(exc).__name__} ({exc}), not ProbeTimeout"

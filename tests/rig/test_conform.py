@@ -131,7 +131,8 @@ def test_a_read_that_ignores_its_timeout_fails_p3():
     )
     p3 = _by_id(report)["P3"]
     assert p3.status == "fail"
-    assert "raised ProbeTimeout after 60" in p3.evidence and "asked for 1.0 s" in p3.evidence
+    # it ends in ProbeTimeout after 60 s of clock time, or the kit's watchdog gives up first
+    assert p3.evidence.startswith("the read ignores its timeout_s=1.0: ")
 
 
 class _LeaksPort(_Wrapped):
@@ -179,3 +180,28 @@ def test_rig_devices_conform_reports_json_and_exit_codes(tmp_path):
     assert doc["ok"] and [r["kind"] for r in doc["reports"]] == ["stand"]
     result = runner.invoke(app, ["devices", "conform", "--sim", "--probe-driver", "nope"])
     assert result.exit_code == 2 and "no probe driver 'nope'" in result.output
+
+
+def test_on_hardware_the_kit_is_read_only_unless_allowed(tmp_path):
+    """Without --sim the kit drives what the config points at (here a simulated bench
+    started by the test, as if it were hardware): the stand holds the probe level, and the
+    clauses that need the simulator or a write are skipped, saying why."""
+    from rig.sim.bench import SimBench
+
+    base = dataclasses.replace(StationConfig(), records_dir=tmp_path)
+    with SimBench(base) as bench:
+        plugin = drivers.probe("inc3am")
+        report = conform.conform_probe(plugin, bench.config, clock=bench.clock)
+        status = {c.id: c.status for c in report.clauses}
+        assert status == {"P0": "pass", "P1": "pass", "P2": "pass", "P3": "skip",
+                          "P4": "pass", "P5": "skip", "P6": "pass"}, report.to_dict()
+        assert report.ok and report.target.startswith("CAN virtual:")
+        clauses = _by_id(report)
+        assert "read-only on hardware (--allow-write" in clauses["P5"].evidence
+        assert "at AZ 0.000° INC 0.000° TF 0.000°" in clauses["P1"].evidence  # the stand's
+        assert bench.stand.true_pose().inclination_deg == pytest.approx(0.0, abs=0.05)
+        assert bench.probe.stats.boots == 1  # never made to go silent
+        written = conform.conform_probe(plugin, bench.config, allow_write=True, only={"P5"},
+                                        clock=bench.clock)
+        assert _by_id(written)["P5"].status == "pass"
+        assert "(no simulator: the rollback not tried)" in _by_id(written)["P5"].evidence
