@@ -192,7 +192,8 @@ def _announce(bench: SimBench, config: StationConfig, faults: StandFaults, as_js
             "time_scale": bench.clock.scale,
             "stand_map": bench.stand.map.name,
             "device_id": config.stand.device_id,
-            "probe": {"serial": bench.probe.serial, "node_id": bench.probe.node_id},
+            "probe": {"serial": bench.probe.serial,
+                      "node_id": getattr(bench.probe, "node_id", None)},
         }
         sys.stdout.write(json.dumps(doc) + "\n")
     else:
@@ -208,7 +209,8 @@ def _announce(bench: SimBench, config: StationConfig, faults: StandFaults, as_js
         + (f", faults {_describe(faults)}" if faults != StandFaults() else "")
         + f"; probe {probe.serial} on {probe.interface} {probe.endpoint}"
         + (" (in this process only)" if in_process else "")
-        + (f", faults {_describe(probe.faults)}" if probe.faults != ProbeFaults() else "")
+        + (f", faults {_describe(probe.faults)}"
+           if getattr(probe, "faults", ProbeFaults()) != ProbeFaults() else "")
         + "; Ctrl-C stops it",
         err=True,
     )

@@ -44,16 +44,8 @@ class SimAsciiProbe:
 
     def __init__(self, world: World, settings: SimProbeConfig, state_dir: Path) -> None:
         self.world, self.settings = world, settings
-        self.serial = validate_serial(settings.serial, "[sim.probe] serial")
-        number = int(self.serial[3:])
-        rng = np.random.default_rng([number, 9])
-        self.truth = ProbeTruth(
-            draw_sensor_errors(rng, full_scale_counts=FULL_SCALE_G * ACC_COUNTS_PER_G),
-            draw_sensor_errors(rng, full_scale_counts=FULL_SCALE_UT * MAG_COUNTS_PER_UT),
-            ACC_COUNTS_PER_G, MAG_COUNTS_PER_UT,
-        )
-        self._noise = np.random.default_rng([number, 10])
-        self.memory_path = Path(state_dir) / f"{self.serial}.ascii9.json"
+        self._state_dir = Path(state_dir)
+        self._use(settings.serial)
         self.endpoint = ""
         self._lock = threading.RLock()
         self._stop = threading.Event()
@@ -65,6 +57,19 @@ class SimAsciiProbe:
         self._boot()
 
     # ------------------------------------------------------------------ state
+
+    def _use(self, serial_number: str) -> None:
+        """Become the probe with this serial: its truth and its memory file."""
+        self.serial = validate_serial(serial_number, "[sim.probe] serial")
+        number = int(self.serial[3:])
+        rng = np.random.default_rng([number, 9])
+        self.truth = ProbeTruth(
+            draw_sensor_errors(rng, full_scale_counts=FULL_SCALE_G * ACC_COUNTS_PER_G),
+            draw_sensor_errors(rng, full_scale_counts=FULL_SCALE_UT * MAG_COUNTS_PER_UT),
+            ACC_COUNTS_PER_G, MAG_COUNTS_PER_UT,
+        )
+        self._noise = np.random.default_rng([number, 10])
+        self.memory_path = self._state_dir / f"{self.serial}.ascii9.json"
 
     def _boot(self) -> None:
         """Power-up: RAM is lost (rate, streaming, staging), the counter restarts."""
@@ -247,7 +252,10 @@ class SimAsciiProbe:
             self.present = False
 
     def insert(self, serial_number: str | None = None) -> None:
+        """Put the probe (or the one with ``serial_number``) on the line: it boots."""
         with self._lock:
+            if serial_number is not None and serial_number != self.serial:
+                self._use(serial_number)
             self.present = True
             self._boot()
 
