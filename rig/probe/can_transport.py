@@ -11,6 +11,7 @@ same counter have arrived; TPDO3 adds its temperature.
 from __future__ import annotations
 
 import contextlib
+import queue
 import struct
 import threading
 import time
@@ -123,29 +124,50 @@ class CanTransport:
         return True
 
     def read_object(self, index: int, subindex: int) -> bytes:
-        return self._sdo(index, subindex, lambda: bytes(self._node.sdo.upload(index, subindex)))
+        return self._sdo(
+            index, subindex, lambda: bytes(self._node.sdo.upload(index, subindex)), again=True
+        )
 
     def write_object(self, index: int, subindex: int, data: bytes) -> None:
         self._sdo(index, subindex, lambda: self._node.sdo.download(index, subindex, data))
 
-    def _sdo(self, index: int, subindex: int, transfer: Callable[[], _T]) -> _T:
+    def _resynced(self, transfer: Callable[[], _T], again: bool) -> _T:
+        """One SDO transfer, clear of stale answers. canopen resends a request whose answer
+        is late; when both answers come, the second waits in the queue and is taken for
+        the next request's (another object's value, or an answer of another kind), which
+        happens only on a slow host. Whatever is queued is drained; a read (``again``) is
+        taken again, a write is not repeated (its effect is unknown: the caller reads
+        back)."""
         with self._lock:
             try:
                 return transfer()
-            except SdoAbortedError as exc:
-                raise SdoAbort(index, subindex, exc.code, self.name) from None
             except SdoCommunicationError as exc:
-                what = f"{self.name}: SDO {odm.where(index, subindex)}"
                 if "No SDO response" in str(exc):
-                    sdo = self._node.sdo
-                    self._clock.spent(sdo.RESPONSE_TIMEOUT * sdo.MAX_RETRIES)
-                    raise ProbeTimeout(
-                        f"{what}: no answer within {self._node.sdo.RESPONSE_TIMEOUT} s "
-                        f"({self._node.sdo.MAX_RETRIES} attempts)"
-                    ) from None
-                raise ProbeError(f"{what}: {exc}") from None
-            except can.CanError as exc:
-                raise ProbeError(f"{self.name}: sending on the bus failed: {exc}") from exc
+                    raise
+                self._node.sdo.responses = queue.Queue()
+                if not again:
+                    raise
+                return transfer()
+
+    def _sdo(
+        self, index: int, subindex: int, transfer: Callable[[], _T], again: bool = False
+    ) -> _T:
+        try:
+            return self._resynced(transfer, again)
+        except SdoAbortedError as exc:
+            raise SdoAbort(index, subindex, exc.code, self.name) from None
+        except SdoCommunicationError as exc:
+            what = f"{self.name}: SDO {odm.where(index, subindex)}"
+            if "No SDO response" in str(exc):
+                sdo = self._node.sdo
+                self._clock.spent(sdo.RESPONSE_TIMEOUT * sdo.MAX_RETRIES)
+                raise ProbeTimeout(
+                    f"{what}: no answer within {self._node.sdo.RESPONSE_TIMEOUT} s "
+                    f"({self._node.sdo.MAX_RETRIES} attempts)"
+                ) from None
+            raise ProbeError(f"{what}: {exc}") from None
+        except can.CanError as exc:
+            raise ProbeError(f"{self.name}: sending on the bus failed: {exc}") from exc
 
     # ------------------------------------------------------------------ streaming
 
@@ -171,8 +193,7 @@ class CanTransport:
     def _setup_pdos(self) -> None:
         """Read the TPDO configuration from the probe and check it is the datasheet's."""
         try:
-            with self._lock:
-                self._node.tpdo.read()
+            self._resynced(self._node.tpdo.read, again=True)
         except SdoAbortedError as exc:
             raise ProbeError(f"{self.name}: reading the TPDO configuration: {exc}") from None
         except SdoCommunicationError as exc:

@@ -14,7 +14,7 @@ from calib.frames import Pose
 from rig.clock import VirtualClock
 from rig.config import CanConfig, ProbeConfig, ProbeFaults, SimProbeConfig
 from rig.errors import BadInput
-from rig.probe import ProbeRebooted, ProbeTimeout, SdoAbort, WriteBackError
+from rig.probe import ProbeError, ProbeRebooted, ProbeTimeout, SdoAbort, WriteBackError
 from rig.probe import od as odm
 from rig.probe.block import BlockError, decode_block, encode_block
 from rig.probe.can_transport import CanTransport
@@ -141,6 +141,43 @@ def test_sdo_frames_are_byte_exact(bench):
         (0x621, h("2f 02 23 00 02 00 00 00")),
         (0x5A1, h("80 02 23 00 22 00 00 08")),
     ]
+
+
+def _stale_answer_first(sdo, monkeypatch) -> list[bytes]:
+    """Make the next request meet a stale answer (an upload of 0x2200:00) queued before its
+    own: what canopen's resend of a late request leaves behind on a slow host. Returns the
+    requests sent from then on."""
+    send = sdo.send_request
+    stale = [bytes([0x43, 0x00, 0x22, 0x00, 1, 2, 3, 4])]
+    sent = []
+
+    def send_after_the_stale_answer(request):
+        if stale:
+            sdo.responses.put(stale.pop())
+        sent.append(bytes(request))
+        send(request)
+
+    monkeypatch.setattr(sdo, "send_request", send_after_the_stale_answer)
+    return sent
+
+
+def test_a_stale_sdo_answer_is_drained_and_a_read_taken_again(bench, monkeypatch):
+    _, probe = bench.fresh()
+    _stale_answer_first(probe.transport._node.sdo, monkeypatch)
+    vendor = probe.transport.read_object(0x1018, 1)
+    assert int.from_bytes(vendor, "little") == 0x4D2
+
+
+def test_a_write_that_meets_a_stale_answer_is_not_repeated_and_the_next_read_is_right(
+    bench, monkeypatch
+):
+    _, probe = bench.fresh()
+    sent = _stale_answer_first(probe.transport._node.sdo, monkeypatch)
+    with pytest.raises(ProbeError, match=r"SDO 0x1017:00"):
+        probe.transport.write_object(0x1017, 0, (1000).to_bytes(2, "little"))
+    downloads = [r for r in sent if r[0] == 0x2B and r[1:3] == bytes([0x17, 0x10])]
+    assert len(downloads) == 1  # the write's effect is unknown: never sent twice
+    assert int.from_bytes(probe.transport.read_object(0x1018, 1), "little") == 0x4D2
 
 
 def test_abort_from_a_scripted_node_has_code_and_meaning(clock):
