@@ -17,7 +17,7 @@ from __future__ import annotations
 from procedures.capture import capture_all, pose_sets
 from procedures.fit import fit
 from procedures.identify import identify
-from procedures.qualify import station_correction
+from procedures.qualify import reference_equipment, station_correction
 from procedures.tour import CALIBRATION, VALIDATION
 from procedures.verify import verify
 from procedures.write import write
@@ -25,6 +25,7 @@ from rig.runner import Context
 
 
 def eol(ctx: Context) -> None:
+    reference_equipment(ctx)  # a due date that has passed: warned, or refused
     station_correction(ctx)  # a station whose qualification does not allow it: refused
     pose_sets(ctx, CALIBRATION, VALIDATION)  # refused before anything moves
     ctx.files.record["summary"].update(coefficients_written=False, coefficients_crc=None)

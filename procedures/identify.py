@@ -37,6 +37,7 @@ def identify(ctx: Context, expected_serial: str | None = None) -> None:
             )
         ctx.set_identity(identity)
         active = probe.read_active_calibration()
+        ctx.results["as_found"] = active  # verify judges it too: the "as found" results
         step.record["data"].update(
             serial=identity.serial,
             serial_from=source,

@@ -26,7 +26,9 @@ N times without writing and judges the repeatability of every verification measu
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import datetime
 import hashlib
 import json
 from pathlib import Path
@@ -134,6 +136,43 @@ def master(config: StationConfig) -> tuple[str, ProbeCoefficients, Path]:
 
 
 # ---------------------------------------------------------------- the EOL's side
+
+
+def reference_equipment(ctx: Context) -> None:
+    """Before an EOL touches anything: the reference equipment the certificate names
+    (``[station]``, the master probe of ``[qualification]``), recorded as
+    ``reference_equipment``. A calibration due date that has passed is a warning, or with
+    ``[station] on_overdue = "refuse"`` the EOL is refused."""
+    info, q = ctx.config.station, ctx.config.qualification
+    today = datetime.datetime.now(datetime.UTC).date()
+    certificate = None if q.certificate is None else Path(q.certificate)
+    digest = None
+    if certificate is not None:
+        with contextlib.suppress(OSError):
+            digest = hashlib.sha256(certificate.read_bytes()).hexdigest()
+    overdue = [
+        f"the {what} was due for calibration on {due.isoformat()}"
+        for what, due in (("stand", info.stand_calibration_due),
+                          ("master probe", info.master_calibration_due))
+        if due is not None and today > due
+    ]
+    ctx.files.record["reference_equipment"] = {
+        "stand_asset": info.stand_asset or None,
+        "stand_calibration_due": None if info.stand_calibration_due is None
+        else info.stand_calibration_due.isoformat(),
+        "master_serial": q.master_serial,
+        "master_certificate": None if certificate is None else str(certificate),
+        "master_certificate_sha256": digest,
+        "master_calibration_due": None if info.master_calibration_due is None
+        else info.master_calibration_due.isoformat(),
+        "overdue": overdue,
+    }
+    if overdue and info.on_overdue == "refuse":
+        raise BadInput("; ".join(overdue) + " ([station] on_overdue = \"refuse\"): "
+                       "nothing was done to the probe")
+    for problem in overdue:
+        ctx.files.record.setdefault("warnings", []).append(problem)
+        ctx.emit("message", text=f"warning: {problem}")
 
 
 def station_correction(ctx: Context) -> None:

@@ -13,12 +13,14 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+from typing import Any
 
 from calib import qc
+from calib.errors import CalibrationError
 from calib.model import ProbeCoefficients
 from procedures.capture import capture_sets, pose_sets
 from procedures.tour import VALIDATION
-from rig.captures import read_captures
+from rig.captures import Captures, read_captures
 from rig.errors import BadInput
 from rig.runner import Context, Limit
 
@@ -43,6 +45,40 @@ def run_coefficients(ctx: Context) -> ProbeCoefficients:
         raise BadInput(f"{path}: {exc}") from exc
     ctx.results["coefficients"] = coefficients
     return coefficients
+
+
+def _as_found(
+    ctx: Context, coefficients: ProbeCoefficients, caps: Captures, limits: qc.Limits
+) -> dict[str, Any] | None:
+    """The calibration the probe came with (read at identify), judged on this run's
+    validation captures against the same limits and decision rule: the certificate's "as
+    found". The block stores no reference field and no stand offsets: it is judged
+    against this run's (the same site, the same stand), so the two results differ only by
+    the coefficients. None when identify did not run in this run."""
+    active = ctx.results.get("as_found")
+    if active is None:
+        return None
+    if active.coefficients is None:
+        return {"verdict": None, "slot": 0, "note": "the probe had no calibration"}
+    fit = {k: coefficients.fit[k] for k in ("stand", "seat") if k in coefficients.fit}
+    found = dataclasses.replace(
+        active.coefficients, reference=coefficients.reference, fit=fit
+    )
+    where = {"slot": active.slot, "sequence": active.sequence, "crc": f"0x{active.crc:08X}"}
+    try:
+        result = qc.check(
+            found, caps.poses_deg, caps.acc, caps.mag, limits, pose_ids=caps.pose_ids,
+            acc_sigma_counts=caps.acc_sigma_counts(), mag_sigma_counts=caps.mag_sigma_counts(),
+            stand_repeatability_deg=ctx.config.calibration.stand_repeatability_deg,
+            exceedance=False,
+        )
+    except CalibrationError as exc:
+        return {"verdict": None, **where, "note": f"could not be judged: {exc}"}
+    report = result.to_dict()
+    keep = ("verdict", "max_inc_err_deg", "max_tf_err_deg", "max_az_err_deg",
+            "max_gravity_err_g", "max_field_err_fraction", "max_dip_err_deg", "decision",
+            "max_u", "max_err_plus_u", "failures", "poses")
+    return {**where, **{k: report[k] for k in keep}}
 
 
 def verify(ctx: Context) -> None:
@@ -91,6 +127,10 @@ def verify(ctx: Context) -> None:
             step.measure(f"p_exceed_{q}", chance["probability"], "")
         for failure in result.failures:
             step.fail(failure)
+        as_found = _as_found(ctx, coefficients, caps, limits)
+        if as_found is not None:
+            step.record["data"]["as_found"] = as_found
+            ctx.files.record["summary"]["as_found"] = as_found.get("verdict")
         ctx.files.record["summary"].update(
             {k: report[k] for k in ("max_inc_err_deg", "max_tf_err_deg", "max_az_err_deg")},
             verification=result.verdict,

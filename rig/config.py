@@ -11,7 +11,9 @@ range) to its section: the loader, the defaults and the error messages follow.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import datetime
 import hashlib
 import math
 import os
@@ -218,6 +220,35 @@ class OperatorConfig:
     confirm_seated: bool = False  # ask "seat the probe and confirm" before the stand moves
     scan_unreadable_serial: bool = True  # a probe whose serial cannot be read: scan the label
     prompt_timeout_s: float = field(default=600.0, metadata=_range(0, 86400))  # 0: no limit
+    # a run starts only with the operator named (the page's badge or name, the API's
+    # requested_by); without it the page and the API name "operator page" / the client
+    require_identity: bool = False
+
+
+@dataclass(frozen=True)
+class StationInfoConfig:
+    """The station's reference equipment, as its calibration certificates name it
+    (``[station]``): the stand's asset number and calibration due date, the master
+    probe's (``[qualification] master_serial`` and ``certificate``) due date. A date that
+    has passed is a warning on the certificate, or with ``on_overdue = "refuse"`` the EOL
+    is refused before anything moves."""
+
+    stand_asset: str = ""  # the stand's asset or inventory number
+    stand_calibration_due: datetime.date | None = None  # YYYY-MM-DD (a TOML date)
+    master_calibration_due: datetime.date | None = None
+    on_overdue: Literal["warn", "refuse"] = "warn"
+
+
+@dataclass(frozen=True)
+class QualityConfig:
+    """What the quality department signs (``[quality]``)."""
+
+    # a passed EOL's certificate is "awaiting release" until a second, named person
+    # releases it (`rig runs release`, the operator page)
+    require_release: bool = False
+    # certificate.pdf beside report.html: "auto" with Chromium when one is found,
+    # "off", or the path of a Chromium-compatible browser
+    pdf: str = "auto"
 
 
 def _central_url(value: str, path: str, where: str) -> None:
@@ -414,6 +445,8 @@ class StationConfig:
     operator: OperatorConfig = field(default_factory=OperatorConfig)
     records: RecordsConfig = field(default_factory=RecordsConfig)
     qualification: QualificationConfig = field(default_factory=QualificationConfig)
+    station: StationInfoConfig = field(default_factory=StationInfoConfig)
+    quality: QualityConfig = field(default_factory=QualityConfig)
     sim: SimConfig = field(default_factory=SimConfig)
     source: str = field(default=DEFAULT_FILE, metadata={"internal": True})
     # SHA-256 of the file's text: which version of the config a run used (None: built in)
@@ -549,6 +582,13 @@ def _value(hint: Any, value: Any, path: str, where: str, meta: Mapping[str, Any]
         if not math.isfinite(value):
             raise ConfigError(where, path, f"expected a finite number, got {value}")
         return _check_range(float(value), path, where, meta)
+    if hint is datetime.date:
+        if isinstance(value, datetime.date) and not isinstance(value, datetime.datetime):
+            return value
+        if isinstance(value, str):
+            with contextlib.suppress(ValueError):
+                return datetime.date.fromisoformat(value)
+        raise ConfigError(where, path, f"expected a date YYYY-MM-DD, got {_kind(value)}")
     if hint in (str, Path):
         if not isinstance(value, str):
             raise ConfigError(where, path, f"expected a string, got {_kind(value)}")
@@ -612,6 +652,8 @@ def _emit(section: Any, path: str, lines: list[str]) -> None:
 
 
 def _toml_value(value: Any) -> str:
+    if isinstance(value, datetime.date):
+        return value.isoformat()  # a TOML date
     if isinstance(value, bool):
         return "true" if value else "false"
     if isinstance(value, int | float):

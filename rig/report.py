@@ -18,7 +18,12 @@ from __future__ import annotations
 import html
 import json
 import math
-from collections.abc import Mapping, Sequence
+import os
+import shutil
+import subprocess
+import tempfile
+from collections.abc import Callable, Mapping, Sequence
+from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from rig import charts, reasons
@@ -27,6 +32,7 @@ from rig.errors import BadInput
 
 if TYPE_CHECKING:  # rig.captures imports rig.records, which renders reports: no cycle
     from rig.captures import Captures
+    from rig.records import RunFiles
 
 _STYLE = """
 :root { --pass: #1b7f3b; --fail: #b3261e; --aborted: #8a5a00; --ink: #1d1f21; }
@@ -50,7 +56,11 @@ table.kv td { text-align: left }
 .muted { color: #666 } .cols { display: grid; grid-template-columns: 1fr 1fr; gap: 0 1.5em }
 svg.chart { width: 100%; height: auto; display: block; margin: .2em 0 .8em }
 svg.chart, table.kv, tr { break-inside: avoid }
-@page { size: A4; margin: 12mm 11mm 14mm }
+code.hash { font-size: .85em; word-break: break-all }
+.cert { border: 2px solid var(--ink); padding: .4em .8em; margin: 0 0 1em }
+.cert h1 { margin: 0 } .cert .no { font-size: 1.1em; font-weight: 700 }
+.warn { color: var(--aborted); font-weight: 700 }
+@page { size: A4; margin: 16mm 11mm 16mm }
 @media print {
   body { margin: 0; max-width: none; padding: 0; font-size: 10.5px }
   h2 { break-after: avoid }
@@ -117,13 +127,75 @@ def _step(record: Mapping[str, Any], name: str) -> Mapping[str, Any] | None:
 
 
 def _short(digest: str | None) -> str:
-    return "—" if not digest else f'<span title="{_esc(digest)}">{_esc(digest[:12])}…</span>'
+    """A digest in full (a certificate names exactly what it used), breaking anywhere."""
+    return "—" if not digest else f"<code class=hash>{_esc(digest)}</code>"
 
 
 def _outcome(ok: bool | None) -> str:
     if ok is None:
         return ""
     return '<span class="pass">pass</span>' if ok else '<span class="fail">FAIL</span>'
+
+
+CERTIFIED = ("eol", "verify")  # procedures whose concluded runs are certificates
+_QUANTITIES = (  # (key of max_u, measurement, limit key, words, unit)
+    ("inc", "max_inc_err_deg", "inclination_deg", "inclination (INC)", "deg"),
+    ("tf", "max_tf_err_deg", "toolface_deg", "toolface (TF)", "deg"),
+    ("az", "max_az_err_deg", "azimuth_deg", "azimuth (AZ)", "deg"),
+    ("gravity", "max_gravity_err_g", "gravity_g", "|G| − 1 g", "g"),
+    ("field", "max_field_err_fraction", "field_fraction", "(|B| − F) / F", "fraction"),
+    ("dip", "max_dip_err_deg", "dip_deg", "dip", "deg"),
+)
+DECISION_RULES = {
+    "simple": "simple acceptance (ILAC-G8:09/2019, 4.2.1; shared risk): a result conforms "
+              "when its error is within the limit; its expanded uncertainty is stated, not "
+              "subtracted",
+    "guarded": "guarded acceptance (ILAC-G8:09/2019, 4.2.2; guard band w = U): a result "
+               "conforms when |error| + U is within the limit, so the probability of a "
+               "false accept is below 2.5 %",
+}
+
+
+def certificate_number(record: Mapping[str, Any]) -> str:
+    """Unique across the line: the station's name and the run id (unique on a station)."""
+    station = (record.get("station") or {}).get("name") or "station"
+    return f"{station}-{record.get('run_id')}"
+
+
+def is_certificate(record: Mapping[str, Any]) -> bool:
+    """A concluded EOL or verification with per-pose results is a calibration certificate;
+    any other run has a report."""
+    verify = _step(record, "verify")
+    poses = ((verify or {}).get("data") or {}).get("poses")
+    return (record.get("procedure") in CERTIFIED and record.get("status") in ("pass", "fail")
+            and isinstance(poses, list) and bool(poses))
+
+
+def _css_string(value: Any) -> str:
+    """Text as a CSS string literal (the page boxes' content): quotes, backslashes,
+    control characters and angle brackets escaped, so it can end neither the string nor
+    the style element."""
+    out = []
+    for ch in str(value):
+        if ch.isalnum() or ch in " -_.:/·#()+,":
+            out.append(ch)
+        else:
+            out.append(f"\\{ord(ch):x} ")
+    return '"' + "".join(out) + '"'
+
+
+def _page_boxes(title: str, serial: str) -> str:
+    """Every printed page names the document and the probe and says "page k of n" (CSS
+    page margin boxes: Chromium ≥ 131 prints them; the browser's own header and footer
+    give way to them)."""
+    font = "font: 8.5px system-ui, sans-serif; color: #333"
+    return (
+        "@page { "
+        f"@top-left {{ content: {_css_string(title)}; {font} }} "
+        f"@top-right {{ content: {_css_string('probe ' + serial)}; {font} }} "
+        f'@bottom-right {{ content: "page " counter(page) " of " counter(pages); {font} }} '
+        "}"
+    )
 
 
 def render(
@@ -135,17 +207,27 @@ def render(
     status = str(record.get("status", "running"))
     serial = (record.get("probe") or {}).get("serial") or "unidentified"
     why, todo = reasons.reason(record), reasons.instruction(record)
+    certificate = is_certificate(record)
+    number = certificate_number(record)
+    title = (f"Calibration certificate {number}" if certificate
+             else f"Run report {number}")
     out = [
         "<!doctype html><html lang=en><head><meta charset=utf-8>",
         f"<title>{_esc(serial)} {_esc(record.get('run_id'))} {_esc(status.upper())}</title>",
-        f"<style>{_STYLE}</style></head><body>",
+        f"<style>{_STYLE}{_page_boxes(title, serial)}</style></head><body>",
+    ]
+    if certificate:
+        out.append(_certificate_head(record, number))
+    out += [
         f"<h1>Probe {_esc(serial)} — {_esc(record.get('procedure'))} "
         f"<span class=muted>run {_esc(record.get('run_id'))}</span></h1>",
         f'<div class=head><div class="verdict v-{_esc(status)}">{_esc(status.upper())}</div>'
         f"<div>{f'<div class=reason>{_esc(why)}</div>' if why else ''}"
         f"{f'<div class=todo>{_esc(todo)}</div>' if todo else ''}</div></div>",
-        _identity(record, coefficients),
     ]
+    if certificate:
+        out.append(_certificate(record, coefficients, captures, validation))
+    out.append(_identity(record, coefficients))
     verify = _step(record, "verify")
     vdata = (verify or {}).get("data") or {}
     poses = vdata.get("poses")
@@ -168,8 +250,198 @@ def render(
         out.append(_prompts(record["prompts"]))
     out.append(_steps(record))
     versions = ", ".join(f"{k} {v}" for k, v in (record.get("versions") or {}).items())
-    out += [f"<p class=muted><small>{_esc(versions)}</small></p>", "</body></html>"]
+    out.append(f"<p class=muted><small>{_esc(versions)}</small></p>")
+    if certificate:
+        out.append("<p class=muted><small>The results relate only to the item calibrated, "
+                   "at the time of its calibration. This certificate may be reproduced in "
+                   f"full only. End of certificate {_esc(number)}.</small></p>")
+    out.append("</body></html>")
     return "\n".join(out)
+
+
+def _certificate_head(record: Mapping[str, Any], number: str) -> str:
+    station = record.get("station") or {}
+    release = record.get("release") or {}
+    state = release.get("state")
+    if state == "awaiting":
+        released = ('<div class="fail">AWAITING RELEASE: not valid until a second person '
+                    "releases it (rig runs release)</div>")
+    elif state == "released":
+        released = (f"<div>released by <b>{_esc(release.get('by'))}</b> at "
+                    f"{_esc(release.get('at'))} (UTC)</div>")
+    else:
+        released = ""
+    return (
+        "<div class=cert><h1>Calibration certificate</h1>"
+        f"<div class=no>No. {_esc(number)}</div>"
+        f"<div>issued by calibration station {_esc(station.get('name'))} "
+        f"(host {_esc(record.get('host'))}) · calibrated {_esc(record.get('started_at'))} … "
+        f"{_esc(record.get('ended_at'))} (UTC) · performed by "
+        f"<b>{_esc(record.get('operator'))}</b></div>{released}</div>"
+    )
+
+
+def _conforms(value: float | None, plus_u: float | None, limit: float | None,
+              rule: str) -> bool | None:
+    if limit is None or value is None:
+        return None
+    if rule == "guarded":
+        return plus_u is not None and plus_u <= limit
+    return value <= limit
+
+
+def _results(data: Mapping[str, Any], limits: Mapping[str, Any], rule: str
+             ) -> list[str]:
+    """One result's cells per quantity: largest |error|, largest U (k = 2), conformity."""
+    rows = []
+    for q, name, limit_key, _, unit in _QUANTITIES:
+        value = data.get(name)
+        u = (data.get("max_u") or {}).get(q)
+        plus = (data.get("max_err_plus_u") or {}).get(q)
+        rows.append([_esc(reasons.number(value, unit, 4)), _esc(reasons.number(u, unit, 4)),
+                     _outcome(_conforms(value, plus, limits.get(limit_key), rule))])
+    return rows
+
+
+def _certificate(
+    record: Mapping[str, Any], coefficients: Mapping[str, Any] | None,
+    captures: Captures | None, validation: Captures | None,
+) -> str:
+    """What ISO/IEC 17025 7.8 asks of a calibration certificate, first: the item and its
+    condition, the results as found and as left with their uncertainty and the decision
+    rule, the reference equipment, the conditions, the software and configuration, and
+    who performed and released it."""
+    probe = record.get("probe") or {}
+    vdata = (_step(record, "verify") or {}).get("data") or {}
+    ident = (_step(record, "identify") or {}).get("data") or {}
+    limits = vdata.get("limits") or {}
+    rule = str(vdata.get("decision") or limits.get("decision") or "simple")
+    found = vdata.get("as_found")
+    if found is None:
+        condition = "not judged in this run (no identification of the probe)"
+    elif found.get("slot") == 0:
+        condition = "received without a calibration (no active calibration block)"
+    else:
+        condition = (f"received with calibration slot {_esc(_slot(found.get('slot')))}, "
+                     f"sequence {_esc(found.get('sequence'))}, CRC {_esc(found.get('crc'))}")
+        if found.get("verdict"):
+            condition += (" — as found: " + _outcome(found["verdict"] == "pass")
+                          + " against the limits below")
+        elif found.get("note"):
+            condition += f" — {_esc(found['note'])}"
+    item = _kv([
+        ("item", f"inclinometer probe {_esc(probe.get('device_name'))}, serial "
+                 f"<b>{_esc(probe.get('serial'))}</b>"
+                 + (" (scanned from its label)" if ident.get("serial_from") == "label" else "")),
+        ("firmware", _esc(probe.get("firmware"))),
+        ("condition as received", condition),
+        ("method", f"multi-pose calibration on a motorised stand, "
+                   f"{_esc((coefficients or {}).get('method') or '—')} fit; verification at "
+                   f"{_esc(len(vdata.get('poses') or []))} validation poses"),
+    ])
+    rows = []
+    as_left = _results(vdata, limits, rule)
+    as_found = _results(found, limits, rule) if found and found.get("verdict") else None
+    for i, (_, _, limit_key, words, unit) in enumerate(_QUANTITIES):
+        limit = limits.get(limit_key)
+        if limit is None:
+            continue
+        rows.append([_esc(words), _esc(reasons.limit_text(-limit, limit, unit)),
+                     *(as_found[i] if as_found else ["—", "—", ""]), *as_left[i]])
+    results = _table(
+        ["quantity", "limit", "as found: largest |error|", "U (k = 2)", "",
+         "as left: largest |error|", "U (k = 2)", ""], rows)
+    sources = vdata.get("uncertainty_sources") or []
+    skip = limits.get("azimuth_max_inclination_deg")
+    notes = (
+        f"<p>Decision rule: {_esc(DECISION_RULES.get(rule, rule))} ([limits] decision = "
+        f"{_esc(rule)}). U is the expanded uncertainty with coverage factor k = "
+        f"{_num(vdata.get('coverage_factor', 2), 0)} (about 95 % coverage), from "
+        f"{_esc(', '.join(sources) or 'no stated source')}; the largest |error| and the "
+        "largest U may be at different poses, conformity is judged pose by pose."
+        + (f" TF and AZ are not judged above |INC| {skip:g}°." if skip is not None else "")
+        + "</p>"
+    )
+    return ("<section><h2>Item calibrated</h2>" + item
+            + "<h2>Results: as found and as left</h2>" + results + notes
+            + _reference_equipment(record) + _conditions(captures, validation)
+            + _software(record, vdata) + _people(record) + "</section>")
+
+
+def _due(value: str | None, overdue: Sequence[str], what: str) -> str:
+    if not value:
+        return "—"
+    late = any(what in o for o in overdue)
+    return (f'<span class="warn">{_esc(value)} — OVERDUE</span>' if late
+            else _esc(value))
+
+
+def _reference_equipment(record: Mapping[str, Any]) -> str:
+    ref = record.get("reference_equipment") or {}
+    stand = record.get("stand") or {}
+    q = record.get("qualification") or {}
+    overdue = ref.get("overdue") or []
+    rows = [
+        ("stand", "—" if not stand else f"{_esc(stand.get('map'))}, firmware "
+                  f"{_esc(stand.get('firmware'))} at {_esc(stand.get('endpoint'))}"),
+        ("stand asset number", _esc(ref.get("stand_asset"))),
+        ("stand calibration due", _due(ref.get("stand_calibration_due"), overdue, "stand")),
+        ("master probe", _esc(ref.get("master_serial"))),
+        ("master probe's certificate", "—" if not ref.get("master_certificate") else
+         f"{_esc(ref['master_certificate'])} · {_short(ref.get('master_certificate_sha256'))}"),
+        ("master probe calibration due",
+         _due(ref.get("master_calibration_due"), overdue, "master probe")),
+        ("station qualification", _qualification_used(q) if q else "—"),
+    ]
+    warning = "".join(f'<p class="warn">{_esc(o)}</p>' for o in overdue)
+    return "<h2>Reference equipment and traceability</h2>" + _kv(rows) + warning
+
+
+def _range_c(caps: Captures | None) -> str:
+    if caps is None or caps.temperature_c is None or not len(caps.temperature_c):
+        return "not measured"
+    values = [float(v) for v in caps.temperature_c]
+    return f"{min(values):.1f} … {max(values):.1f} °C ({len(values)} poses)"
+
+
+def _conditions(captures: Captures | None, validation: Captures | None) -> str:
+    return "<h2>Conditions</h2>" + _kv([
+        ("probe temperature, calibration poses", _esc(_range_c(captures))),
+        ("probe temperature, validation poses", _esc(_range_c(validation))),
+    ])
+
+
+def _software(record: Mapping[str, Any], vdata: Mapping[str, Any]) -> str:
+    station = record.get("station") or {}
+    cal = (_step(record, "capture") or {}).get("data") or {}
+    rows = [(f"{name}", _esc(version)) for name, version in
+            (record.get("versions") or {}).items()]
+    rows += [
+        ("station config", f"{_esc(station.get('config'))} · "
+                           f"SHA-256 {_short(station.get('config_sha256'))}"),
+        ("calibration poses", _pose_set(cal)),
+        ("validation poses", _pose_set(vdata)),
+        ("coefficients verified", f"SHA-256 {_short(vdata.get('coefficients_sha256'))}"),
+    ]
+    return "<h2>Software and configuration</h2>" + _kv(rows)
+
+
+def _people(record: Mapping[str, Any]) -> str:
+    release = record.get("release") or {}
+    answered = sorted({str(p.get("by")) for p in record.get("prompts") or [] if p.get("by")})
+    rows = [
+        ("performed by", _esc(record.get("operator"))),
+        ("prompts answered by", _esc(", ".join(answered) or "—")),
+        ("released by", "not required ([quality] require_release = false)" if not release
+         else f"{_esc(release.get('by'))} at {_esc(release.get('at'))}"
+         if release.get("state") == "released" else '<span class="fail">awaiting release</span>'),
+    ]
+    trail = [[_esc(t.get("at")), _esc(t.get("action")), _esc(t.get("by")), _esc(t.get("reason"))]
+             for t in release.get("trail") or []]
+    out = "<h2>Performed and released</h2>" + _kv(rows)
+    if trail:
+        out += _table(["time (UTC)", "action", "by", "reason"], trail, text_columns=4)
+    return out
 
 
 def _identity(record: Mapping[str, Any], coefficients: Mapping[str, Any] | None) -> str:
@@ -198,6 +470,9 @@ def _identity(record: Mapping[str, Any], coefficients: Mapping[str, Any] | None)
          else "—"),
         ("method", _esc((coefficients or {}).get("method") or "—")),
         ("operator", _esc(record.get("operator"))),
+        *([("aborted by", f"{_esc(record['abort'].get('by') or 'nobody')}: "
+                          f"{_esc(record['abort'].get('reason'))}")]
+          if isinstance(record.get("abort"), Mapping) else []),
         ("started · ended (UTC)", f"{_esc(record.get('started_at'))} · "
                                   f"{_esc(record.get('ended_at'))}"),
         ("cycle time", f"{_num(summary.get('cycle_time_s'), 1)} s of stand time"),
@@ -564,16 +839,89 @@ def _read(path: Any) -> Captures | None:
 def write_report(ctx: Any) -> None:
     """The runner's ``finalize`` hook: render the record into the run's report.html (the
     captures of this run, or of the run it came from)."""
+    write_files(ctx.files, ctx.artifact, ctx.config.quality.pdf)
+
+
+def rewrite_report(files: RunFiles, pdf: str = "off") -> None:
+    """Render the report of a run that has ended again (after a release), its artifacts
+    from its own directory or the runs it came from."""
+    store = files.store
+
+    def artifact(name: str) -> Path:
+        record: Mapping[str, Any] | None = files.record
+        run_dir = files.dir
+        while record is not None and run_dir is not None:
+            if (run_dir / name).exists():
+                return run_dir / name
+            parent = record.get("parent_run")
+            if parent is None:
+                break
+            run_dir, record = store.find(parent), store.load(parent)
+        raise BadInput(f"{name} not found in run {files.run_id} or the runs it came from")
+
+    write_files(files, artifact, pdf)
+
+
+def write_files(files: RunFiles, artifact: Callable[[str], Path], pdf: str = "off") -> None:
+    """report.html of the record in ``files`` (and certificate.pdf, with a renderer)."""
     coefficients = None
-    path = ctx.files.path("coefficients.json")
+    path = files.path("coefficients.json")
     if path.exists():
         coefficients = json.loads(path.read_text(encoding="utf-8"))
     found = {}
     for name in ("captures.csv", "validation.csv"):
         try:
-            found[name] = _read(ctx.artifact(name))
+            found[name] = _read(artifact(name))
         except BadInput:  # not in this run's lineage: the report has no temperature
             found[name] = None
-    ctx.files.record["report"] = "report.html"
-    ctx.files.write("report.html", render(
-        ctx.files.record, coefficients, found["captures.csv"], found["validation.csv"]))
+    files.record["report"] = "report.html"
+    report = files.write("report.html", render(
+        files.record, coefficients, found["captures.csv"], found["validation.csv"]))
+    browser = pdf_renderer(pdf)
+    if browser is not None and is_certificate(files.record):
+        try:
+            print_pdf(report, files.path("certificate.pdf"), browser)
+            files.record["certificate"] = "certificate.pdf"
+        except BadInput as exc:  # the HTML report stands; its print stylesheet does it
+            files.record.setdefault("warnings", []).append(str(exc))
+
+
+_BROWSERS = ("chromium", "chromium-browser", "google-chrome", "google-chrome-stable")
+PDF_TIMEOUT_S = 120.0  # wall: Chromium starting on a loaded station PC
+
+
+def pdf_renderer(setting: str) -> str | None:
+    """The browser that prints certificates to PDF: ``[quality] pdf`` "off" (none),
+    "auto" (Chromium on the PATH, if any) or a path."""
+    if setting == "off":
+        return None
+    if setting == "auto":
+        return next((found for name in _BROWSERS if (found := shutil.which(name))), None)
+    return setting
+
+
+def print_pdf(html_path: Path, pdf_path: Path, browser: str) -> Path:
+    """Print ``html_path`` to ``pdf_path`` with headless Chromium (A4 and the page boxes
+    from the report's own print stylesheet; nothing loaded from anywhere). ``BadInput``
+    naming the browser when it fails."""
+    partial = pdf_path.with_name(pdf_path.name + ".part")
+    with tempfile.TemporaryDirectory(prefix="rig-pdf-") as profile:
+        command = [
+            browser, "--headless", "--disable-gpu", "--no-first-run", "--disable-extensions",
+            "--no-pdf-header-footer", f"--user-data-dir={profile}",
+            f"--print-to-pdf={partial}", html_path.resolve().as_uri(),
+        ]
+        if os.geteuid() == 0:  # Chromium refuses root without it (a container, CI)
+            command.insert(1, "--no-sandbox")
+        try:
+            done = subprocess.run(command, capture_output=True, timeout=PDF_TIMEOUT_S,
+                                  check=False)
+        except (OSError, subprocess.TimeoutExpired) as exc:
+            raise BadInput(f"certificate.pdf not written: {browser}: {exc}") from None
+    if done.returncode != 0 or not partial.exists() or partial.stat().st_size == 0:
+        partial.unlink(missing_ok=True)
+        tail = done.stderr.decode("utf-8", "replace").strip().splitlines()[-1:] or [""]
+        raise BadInput(f"certificate.pdf not written: {browser} exited {done.returncode} "
+                       f"{tail[0][:200]}")
+    os.replace(partial, pdf_path)
+    return pdf_path

@@ -67,6 +67,24 @@ class Event:
 EventSink = Callable[[Event], None]
 
 
+class Cancel(threading.Event):
+    """A run's cancellation flag that also says who asked for the abort and why (a plain
+    ``threading.Event`` works too: the abort is then the operator's, for the reason the
+    run gives)."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.by: str | None = None
+        self.reason: str | None = None
+        self.at: str | None = None
+
+    def request(self, by: str | None, reason: str | None) -> None:
+        """Ask the run to abort; the first request is the one recorded."""
+        if not self.is_set():
+            self.by, self.reason, self.at = by, reason, utc_now()
+        self.set()
+
+
 @dataclass(frozen=True)
 class Limit:
     """An inclusive range; either end may be open."""
@@ -454,7 +472,11 @@ def _run(
         record["error"] = {
             "type": type(error).__name__, "message": message, "exit_code": _exit_code(status, error)
         }
+    if status == "aborted":
+        record["abort"] = _abort(ctx.cancel, record, record["error"]["message"])
     record.update(status=status, ended_at=utc_now())
+    if status == "pass" and options.procedure == "eol" and config.quality.require_release:
+        hold(record)
     record["summary"]["reason"] = reasons.reason(record)
     cycle_s = clock.now() - started
     record["summary"]["cycle_time_s"] = round(cycle_s, 3)
@@ -475,6 +497,27 @@ def _run(
         record["run_id"], status, _exit_code(status, error), record, files.dir,  # type: ignore[arg-type]
         record["error"]["message"] if record["error"] else None,
     )
+
+
+def _abort(cancel: threading.Event, record: Mapping[str, Any], message: str) -> dict[str, Any]:
+    """Who aborted the run and why: the request's (``Cancel``), else the operator's (a
+    Ctrl-C) or nobody's (no answer in time)."""
+    by = getattr(cancel, "by", None)
+    if by is None and cancel.is_set():
+        by = record.get("operator")
+    return {"by": by, "reason": getattr(cancel, "reason", None) or message,
+            "at": getattr(cancel, "at", None) or utc_now()}
+
+
+def hold(record: dict[str, Any]) -> None:
+    """A passed EOL's certificate awaits release by a second person (``[quality]
+    require_release``): the audit trail starts with the hold."""
+    record["release"] = {
+        "state": "awaiting", "trail": [
+            {"action": "held", "by": "rig", "at": utc_now(),
+             "reason": "[quality] require_release: released by a second, named person"}],
+    }
+    record["summary"]["release"] = "awaiting"
 
 
 def _exit_code(status: str, error: BaseException | None) -> int:

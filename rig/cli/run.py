@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import getpass
 import signal
 import sys
 import threading
@@ -42,7 +43,7 @@ from rig.interrupts import critical, interrupt
 from rig.prompts import Prompts
 from rig.records import validate_run_id
 from rig.records.outbox import spawn_background_sync
-from rig.runner import Event, RunOptions, RunResult
+from rig.runner import Cancel, Event, RunOptions, RunResult
 
 SIM_OPTION = typer.Option(
     False, "--sim", help="Run against a simulated bench in-process (no hardware needed)."
@@ -66,7 +67,7 @@ def cancel_on_signals() -> Iterator[threading.Event]:
     """Ctrl-C and SIGTERM ask the run to abort safely (the stand is stopped, the run
     recorded); a second one interrupts at once — except the EEPROM write and the record
     keeping, which finish first (``rig.interrupts``)."""
-    cancel = threading.Event()
+    cancel = Cancel()
 
     def handler(signum: int, frame: Any) -> None:
         name = signal.Signals(signum).name
@@ -74,7 +75,9 @@ def cancel_on_signals() -> Iterator[threading.Event]:
             finishing = interrupt()  # raises KeyboardInterrupt unless it must wait
             say("[yellow]{}: {} first…[/]", name, finishing, err=True)
             return
-        cancel.set()
+        # Ctrl-C is the operator's at the terminal; SIGTERM comes from the system
+        cancel.request(None if signum == signal.SIGINT else "system",
+                       f"{'Ctrl-C' if signum == signal.SIGINT else name} at the station")
         say("[yellow]{}: aborting the run safely…[/]", name, err=True)
 
     previous = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
@@ -153,10 +156,11 @@ class TerminalAnswers:
 
     def __init__(
         self, prompts: Prompts, cancel: threading.Event, view: ProgressView | None,
-        stdin: TextIO | None = None,
+        stdin: TextIO | None = None, operator: str = "terminal",
     ) -> None:
         self.prompts, self.cancel, self.view = prompts, cancel, view
         self.stdin = stdin
+        self.operator = operator  # who answers at this terminal, for the record
         self._reader: threading.Thread | None = None
         self._closed = threading.Event()  # standard input is at its end
 
@@ -198,16 +202,24 @@ class TerminalAnswers:
                 continue
             typed = line.strip()
             if typed.lower() == "abort":
-                self.cancel.set()
+                _request(self.cancel, self.operator, "aborted at the terminal")
                 continue
             try:
-                self.prompts.answer(prompt.id, _choice(typed, prompt.choices), "terminal")
+                self.prompts.answer(prompt.id, _choice(typed, prompt.choices), self.operator)
             except BadInput as exc:
                 print_error(str(exc))
 
     def _nobody(self) -> None:
         print_error("standard input is closed: nobody can answer; aborting the run")
-        self.cancel.set()
+        _request(self.cancel, "nobody", "standard input closed: nobody could answer")
+
+
+def _request(cancel: threading.Event, by: str | None, reason: str) -> None:
+    """Abort the run, saying who and why when the flag can hold it (``Cancel``)."""
+    if isinstance(cancel, Cancel):
+        cancel.request(by, reason)
+    else:
+        cancel.set()
 
 
 def _choice(text: str, choices: Sequence[str]) -> str:
@@ -219,6 +231,13 @@ def _choice(text: str, choices: Sequence[str]) -> str:
         return choices[int(text) - 1]
     starting = [c for c in choices if c.lower().startswith(text.lower())] if text else []
     return starting[0] if len(starting) == 1 else text
+
+
+def _operator(name: str | None) -> str:
+    """Who runs it: ``--operator``, else the login name."""
+    from rig.records.release import check_name
+
+    return getpass.getuser() if name is None else check_name(name, "--operator")
 
 
 def _with_probe_interface(config: StationConfig, interface: str | None) -> StationConfig:
@@ -263,7 +282,7 @@ def _launch(
     started = time.monotonic()
     view = None if as_json else ProgressView()
     prompts = Prompts()
-    answers = TerminalAnswers(prompts, cancel, view)
+    answers = TerminalAnswers(prompts, cancel, view, operator=options.requested_by or "terminal")
     live = view is not None and err_console.is_terminal
     progress = view.progress if live else contextlib.nullcontext()  # type: ignore[union-attr]
     # From here to the printed outcome an interrupt cuts only what may be cut (opening the
@@ -411,9 +430,10 @@ def eol(
         with _refusals("eol", as_json):
             config = _with_probe_interface(station_config.load(station), probe)
             expected = None if serial is None else validate_serial(serial, "--serial")
-        options = RunOptions(
-            "eol", expected_serial=expected, method=_check_method(method), requested_by=operator
-        )
+            options = RunOptions(
+                "eol", expected_serial=expected, method=_check_method(method),
+                requested_by=_operator(operator),
+            )
         _launch(options, config, sim, as_json, station, cancel)
 
 
@@ -443,7 +463,7 @@ def run(
                 method=_check_method(method),
                 parent_run=None if run_id is None else validate_run_id(run_id),
                 offline=offline,
-                requested_by=operator,
+                requested_by=_operator(operator),
             )
         _launch(options, config, sim, as_json, station, cancel)
 

@@ -90,9 +90,11 @@ def list_runs(
     # why a run did not pass goes under the table, numbered: a column would not fit 80
     notes: list[str] = []
     for r in rows:
-        if r.reason:
-            notes.append(r.reason)
-        note = f" ({len(notes)})" if r.reason else ""
+        why = r.reason or ("its certificate awaits release: rig runs release "
+                           f"{r.run_id} --by NAME --reason …" if r.release == "awaiting" else None)
+        if why:
+            notes.append(why)
+        note = f" ({len(notes)})" if why else ""
         table.add_row(
             *([cell(r.station)] if central else []),
             cell(r.run_id), cell(r.serial or "—"), cell(r.procedure),
@@ -168,6 +170,32 @@ def show_run(
         return
     for name in sorted(p.name for p in run_dir.iterdir()):
         say("  {}", run_dir / name, soft_wrap=True)
+
+
+@app.command("release")
+def release_run(
+    run_id: str = typer.Argument(..., help="The run whose certificate awaits release."),
+    by: str = typer.Option(..., "--by", help="Who releases it (not who performed it)."),
+    reason: str = typer.Option(..., "--reason", help="Why, for the audit trail."),
+    station: Path = STATION_OPTION,
+    as_json: bool = JSON_OPTION,
+) -> None:
+    """Release a passed EOL's certificate held "awaiting release" ([quality]
+    require_release): a second, named person, with a reason; recorded in the run's audit
+    trail (and the central store's copy), the report rendered again."""
+    from rig.records.release import release
+    from rig.report import rewrite_report
+
+    config = load_station(station)
+    store = RecordStore.of(config)
+    with exits_on_error():
+        record = release(store, run_id, by, reason,
+                         lambda files: rewrite_report(files, config.quality.pdf))
+    if as_json:
+        print_json(record["release"])
+        return
+    say("[green]released[/] certificate of run {} (probe {}) by {}", run_id,
+        (record.get("probe") or {}).get("serial") or "unidentified", record["release"]["by"])
 
 
 def _pct(x: float | None) -> str:

@@ -6,7 +6,9 @@
     GET  /api/runs                  the records, newest first (?serial=&verdict=&limit=)
     GET  /api/runs/{id}             a run record (run.json)
     GET  /api/runs/{id}/report      its HTML report
-    POST /api/runs/{id}/abort       abort the active run → 202                   (token)
+    POST /api/runs/{id}/abort       abort the active run → 202 (?by, reason)     (token)
+    POST /api/runs/{id}/release     release a certificate awaiting release       (token)
+    POST /api/operator              identify the operator at the station         (token)
     POST /api/runs/{id}/prompts/{p} answer the run's question to the operator    (token)
     GET  /api/stats                 trends across units (?since=&serial_prefix=)
     GET  /api/events                server-sent events: the runner's and the daemon's
@@ -99,7 +101,10 @@ class StartRun(BaseModel):
         None, ge=2, le=100, description="gauge: how many times the EOL is repeated."
     )
     requested_by: str | None = Field(
-        None, min_length=1, max_length=64, description="Who asks (recorded as the operator)."
+        None, min_length=1, max_length=64,
+        description="Who runs it (recorded as the operator; default: the operator "
+        "identified at the station, else the API client; required with [operator] "
+        "require_identity when nobody is identified).",
     )
 
     @field_validator("procedure")
@@ -142,7 +147,7 @@ class StartRun(BaseModel):
             raise ValueError("repeat (2 … 100) is given with procedure gauge, and only with it")
         return self
 
-    def options(self, client: str) -> RunOptions:
+    def options(self, operator: str) -> RunOptions:
         return RunOptions(
             self.procedure,
             expected_serial=self.serial,
@@ -150,7 +155,7 @@ class StartRun(BaseModel):
             parent_run=self.parent_run,
             offline=self.offline,
             repeat=self.repeat,
-            requested_by=self.requested_by or f"API client {client}",
+            requested_by=operator,
         )
 
 
@@ -175,6 +180,54 @@ class Answer(BaseModel):
         if value is not None and not value.isprintable():
             raise ValueError("must be printable text")
         return value
+
+
+def _name(value: str | None) -> str | None:
+    if value is not None and (not value.isprintable() or not value.strip()):
+        raise ValueError("must be printable text, not blank")
+    return value
+
+
+class Abort(BaseModel):
+    """Who aborts the run and why (both optional: the operator at the station, "aborted
+    from the daemon")."""
+
+    model_config = ConfigDict(extra="forbid", strict=True)
+
+    by: str | None = Field(None, min_length=1, max_length=64)
+    reason: str | None = Field(None, min_length=1, max_length=500)
+
+    @field_validator("by", "reason")
+    @classmethod
+    def _printable(cls, value: str | None) -> str | None:
+        return _name(value)
+
+
+class Operator(BaseModel):
+    """The operator at the station: a badge scanned or a name typed (null: signed out)."""
+
+    model_config = ConfigDict(extra="forbid", strict=True)
+
+    name: str | None = Field(..., min_length=1, max_length=64)
+
+    @field_validator("name")
+    @classmethod
+    def _printable(cls, value: str | None) -> str | None:
+        return _name(value)
+
+
+class Release(BaseModel):
+    """A second, named person releases a held certificate, with a reason."""
+
+    model_config = ConfigDict(extra="forbid", strict=True)
+
+    by: str = Field(min_length=1, max_length=64)
+    reason: str = Field(min_length=1, max_length=500)
+
+    @field_validator("by", "reason")
+    @classmethod
+    def _printable(cls, value: str | None) -> str | None:
+        return _name(value)
 
 
 class SimProbe(BaseModel):
@@ -367,14 +420,28 @@ def create_app(service: StationService, *, listen_host: str | None = None) -> Fa
               summary="Start a procedure (eol or any single one); one run at a time")
     def start_run(body: StartRun, request: Request) -> Started:
         client = request.client.host if request.client else "unknown"
-        run_id = service.start_run(body.options(client))
+        run_id = service.start_run(body.options(service.who(body.requested_by, client)))
         return Started(run_id=run_id, procedure=body.procedure, record=f"/api/runs/{run_id}",
                        report=f"/api/runs/{run_id}/report")
 
     @app.post("/api/runs/{run_id}/abort", status_code=202, dependencies=[Depends(authorized)],
               summary="Abort the active run: the stand stops, the run is recorded as aborted")
-    def abort_run(run_id: str) -> dict[str, str]:
-        return {"run_id": service.abort(validate_run_id(run_id)), "status": "aborting"}
+    def abort_run(run_id: str, request: Request, body: Abort | None = None) -> dict[str, str]:
+        body = body or Abort()
+        client = request.client.host if request.client else "unknown"
+        by = body.by or service.operator() or f"API client {client}"
+        return {"run_id": service.abort(validate_run_id(run_id), by, body.reason),
+                "status": "aborting", "by": by}
+
+    @app.post("/api/operator", dependencies=[Depends(authorized)],
+              summary="Identify the operator at the station (a badge or a name; null: sign out)")
+    def identify(body: Operator) -> dict[str, Any]:
+        return service.identify(body.name)
+
+    @app.post("/api/runs/{run_id}/release", dependencies=[Depends(authorized)],
+              summary="Release a certificate awaiting release ([quality] require_release)")
+    def release_run(run_id: str, body: Release) -> dict[str, Any]:
+        return service.release(validate_run_id(run_id), body.by, body.reason)
 
     @app.post("/api/runs/{run_id}/prompts/{prompt_id}", dependencies=[Depends(authorized)],
               summary="Answer the question the active run asks the operator")
@@ -382,7 +449,7 @@ def create_app(service: StationService, *, listen_host: str | None = None) -> Fa
         run_id: str, prompt_id: str, body: Answer, request: Request
     ) -> dict[str, str]:
         client = request.client.host if request.client else "unknown"
-        by = body.by or f"API client {client}"
+        by = service.who(body.by, client)
         answer = service.answer(validate_run_id(run_id), prompt_id, body.answer, by)
         return {"run_id": run_id, "prompt_id": prompt_id, "answer": answer, "by": by}
 

@@ -40,7 +40,8 @@ from rig.probe.errors import ProbeTimeout
 from rig.prompts import Prompts
 from rig.records import Interrupted, RecordStore, check_probe, reconcile, stats, utc_now
 from rig.records.qualification import station_state
-from rig.runner import Event, RunOptions, RunResult
+from rig.records.release import check_name
+from rig.runner import Cancel, Event, RunOptions, RunResult
 from rig.sim.bench import SimBench
 from rig.station import station_lock
 
@@ -123,7 +124,7 @@ class ActiveRun:
     options: RunOptions
     needs_stand: bool
     needs_probe: bool
-    cancel: threading.Event = field(default_factory=threading.Event)
+    cancel: Cancel = field(default_factory=Cancel)
     started: threading.Event = field(default_factory=threading.Event)  # run id known, or failed
     run_id: str | None = None
     started_at: str | None = None
@@ -186,7 +187,7 @@ def result_summary(result: RunResult) -> dict[str, Any]:
             k: summary.get(k)
             for k in (
                 "max_inc_err_deg", "max_tf_err_deg", "max_az_err_deg", "cycle_time_s",
-                "coefficients_written", "coefficients_crc",
+                "coefficients_written", "coefficients_crc", "release",
             )
         },
         "report": f"/api/runs/{result.run_id}/report",
@@ -224,6 +225,7 @@ class StationService:
         self._wake = threading.Event()  # the watcher looks again at once
         self._watcher: threading.Thread | None = None
         self._interrupted: list[Interrupted] = []  # their probe not looked at yet
+        self._operator: dict[str, Any] | None = None  # who identified at the page
 
     # ------------------------------------------------------------ life
 
@@ -273,7 +275,7 @@ class StationService:
             self._stopping = True
             active = self._active
             if active is not None:
-                active.cancel.set()
+                active.cancel.request("rig serve", "the daemon stopped")
         self._wake.set()
         if first:
             self._publish_status()
@@ -339,6 +341,9 @@ class StationService:
                 "locale": self.config.daemon.locale,
                 "limits": dataclasses.asdict(self.config.limits),
                 "qualification": station_state(self.config).to_dict(),
+                "operator": {**(self._operator or {"name": None, "since": None}),
+                             "required": self.config.operator.require_identity},
+                "require_release": self.config.quality.require_release,
                 "event_clients": self.hub.subscribers,
                 "version": __version__,
             }
@@ -375,6 +380,55 @@ class StationService:
             return self.store.load(run_id)
         except RigError:
             raise NotFound(f"no run {run_id}") from None  # the records' path is not for clients
+
+    # ------------------------------------------------------------ people
+
+    def identify(self, name: str | None) -> dict[str, Any]:
+        """The operator at the station (a badge scanned or a name typed at the page), who
+        runs, answers and aborts are recorded as when no one else is named; None: signed
+        out."""
+        with self._lock:
+            if name is None:
+                self._operator = None
+            else:
+                self._operator = {"name": check_name(name, "operator"), "since": utc_now()}
+            log.info("operator: %s", name or "signed out")
+            who = dict(self._operator or {"name": None, "since": None})
+        self._publish_status()
+        return who
+
+    def operator(self) -> str | None:
+        with self._lock:
+            return None if self._operator is None else self._operator["name"]
+
+    def who(self, named: str | None, client: str) -> str:
+        """Who does something: the name given, else the operator at the station, else the
+        API client — refused (``NotReady``) with ``[operator] require_identity``."""
+        if named is not None:
+            return check_name(named, "by")
+        if (operator := self.operator()) is not None:
+            return operator
+        if self.config.operator.require_identity:
+            raise NotReady("identify first: scan your badge or type your name "
+                           "([operator] require_identity)")
+        return f"API client {client}"
+
+    def release(self, run_id: str, by: str, reason: str) -> dict[str, Any]:
+        """Release a held certificate (rig.records.release), its report rendered again."""
+        from rig.records.release import release
+        from rig.report import rewrite_report
+
+        with self._lock:
+            active = self._active
+        if active is not None and active.run_id == run_id:
+            raise Busy(f"run {run_id} is still running", run_id=run_id)
+        record = release(self.store, run_id, by, reason,
+                         lambda files: rewrite_report(files, self.config.quality.pdf))
+        with self._lock:
+            if self._last is not None and self._last.get("run_id") == run_id:
+                self._last["release"] = "released"
+        self._publish_status()
+        return record["release"]
 
     # ------------------------------------------------------------ runs
 
@@ -418,7 +472,7 @@ class StationService:
             )
             active.thread.start()
         if not active.started.wait(START_TIMEOUT_S):
-            active.cancel.set()
+            active.cancel.request("rig serve", f"did not begin within {START_TIMEOUT_S:g} s")
             raise Unavailable(f"the run did not begin within {START_TIMEOUT_S:g} s; cancelled")
         if active.start_error is not None:
             raise active.start_error
@@ -528,13 +582,14 @@ class StationService:
             raise NotFound(f"run {run_id} is not asking prompt {prompt_id}")
         return active.prompts.answer(prompt_id, answer, by)
 
-    def abort(self, run_id: str) -> str:
-        """Ask the active run to abort (the runner stops the stand and records it)."""
+    def abort(self, run_id: str, by: str | None = None, reason: str | None = None) -> str:
+        """Ask the active run to abort (the runner stops the stand and records it, with
+        who asked and why)."""
         with self._lock:
             active = self._active
             if active is not None and active.run_id == run_id:
-                active.cancel.set()
-                log.warning("run %s: abort requested", run_id)
+                active.cancel.request(by, reason or "aborted from the daemon")
+                log.warning("run %s: abort requested by %s", run_id, by)
             else:
                 active = None
         if active is None:
@@ -579,7 +634,11 @@ class StationService:
         serial = self._observe(seen, changed)
         if serial is not None:
             try:
-                options = RunOptions("eol", expected_serial=serial, requested_by=AUTO_START_BY)
+                by = self.operator()
+                if by is None and self.config.operator.require_identity:
+                    raise NotReady("nobody has identified at the station")
+                options = RunOptions("eol", expected_serial=serial,
+                                     requested_by=by or AUTO_START_BY)
                 self.start_run(options)
             except (DaemonError, RigError) as exc:
                 log.warning("auto start for %s refused: %s", serial, exc)

@@ -47,13 +47,13 @@ log = logging.getLogger("rig.records")
 _COLUMNS = (
     "run_id", "serial", "procedure", "status", "started_at", "ended_at", "station",
     "parent_run", "path", "max_inc_err_deg", "max_tf_err_deg", "max_az_err_deg",
-    "cycle_time_s", "coefficients_crc", "reason",
+    "cycle_time_s", "coefficients_crc", "reason", "release",
 )  # fmt: skip
 _RUNS_TABLE = (
     "CREATE TABLE runs (run_id TEXT PRIMARY KEY, serial TEXT, procedure TEXT, status TEXT,"
     " started_at TEXT, ended_at TEXT, station TEXT, parent_run TEXT, path TEXT UNIQUE,"
     " max_inc_err_deg REAL, max_tf_err_deg REAL, max_az_err_deg REAL, cycle_time_s REAL,"
-    " coefficients_crc INTEGER, reason TEXT)"
+    " coefficients_crc INTEGER, reason TEXT, release TEXT)"
 )
 # what each run.json looked like when it was indexed (or why it was skipped: ``bad``)
 _SOURCES_TABLE = (
@@ -129,6 +129,7 @@ class RunSummary:
     cycle_time_s: float | None
     coefficients_crc: int | None
     reason: str | None  # why it did not pass, in words (rig.reasons)
+    release: str | None = None  # the certificate ([quality] require_release): awaiting, released
 
 
 class RecordStore:

@@ -180,8 +180,10 @@ def test_abort_mid_run_stops_the_stand_records_the_run_aborted_and_writes_nothin
         busy = client.post("/api/runs", json={"procedure": "identify"}, headers=AUTH)
         assert busy.status_code == 409
         assert run_id in busy.json()["detail"] and busy.json()["run_id"] == run_id
-        r = client.post(f"/api/runs/{run_id}/abort", json={}, headers=AUTH)
-        assert r.status_code == 202 and r.json() == {"run_id": run_id, "status": "aborting"}
+        r = client.post(f"/api/runs/{run_id}/abort", headers=AUTH,
+                        json={"by": "Cy Tran", "reason": "probe cable loose"})
+        assert r.status_code == 202
+        assert r.json() == {"run_id": run_id, "status": "aborting", "by": "Cy Tran"}
         ended = next(d for k, d in events if k == "run_ended")
     assert ended["data"]["status"] == "aborted"
     bench = service.bench
@@ -192,6 +194,7 @@ def test_abort_mid_run_stops_the_stand_records_the_run_aborted_and_writes_nothin
     assert abs(bench.stand.true_pose().inclination_deg - rest.inclination_deg) < 0.01
     record = client.get(f"/api/runs/{run_id}").json()
     assert record["status"] == "aborted" and record["steps"][-1]["status"] == "aborted"
+    assert record["abort"]["by"] == "Cy Tran" and record["abort"]["reason"] == "probe cable loose"
     assert not eeprom.exists()  # the probe keeps the calibration it came with
     status = wait_for(client, lambda s: s["run"] is None, "the run to be finished")
     assert status["last_result"]["status"] == "aborted"

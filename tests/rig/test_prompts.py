@@ -2,6 +2,7 @@
 terminal, the API), the run goes on; no answer in time or an abort ends the run safely."""
 
 import dataclasses
+import getpass
 import json
 import subprocess
 import sys
@@ -148,11 +149,18 @@ def test_rig_eol_asks_at_the_terminal(tmp_path):
     station.write_text(f'records_dir = "{tmp_path / "runs"}"\n[operator]\nconfirm_seated = true\n'
                        "[capture]\nsamples_per_pose = 20\nsettle_window_samples = 5\n")
     cmd = [sys.executable, "-m", "rig", "run", "capture", "--sim", "--station", str(station)]
-    out = subprocess.run(cmd, input="sea\n", capture_output=True, text=True, timeout=120)
+    named = [*cmd, "--operator", "Dee Park"]
+    out = subprocess.run(named, input="sea\n", capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
     assert "Seat the probe in the fixture" in out.stderr
-    assert "answered seated (terminal)" in out.stderr
+    # the answer is the operator's, named as --operator names them
+    assert "answered seated (Dee Park)" in out.stderr
     # nobody at the terminal (standard input closed): the run is aborted, exit 4
     out = subprocess.run(cmd, input="", capture_output=True, text=True, timeout=120)
     assert out.returncode == 4, out.stderr
     assert "standard input is closed" in out.stderr
+    runs = sorted((tmp_path / "runs" / "PR-000123").iterdir())
+    aborted = json.loads((runs[-1] / "run.json").read_text())
+    assert aborted["operator"] == getpass.getuser()  # by default: the login name
+    assert aborted["abort"]["by"] == "nobody"
+    assert "standard input closed" in aborted["abort"]["reason"]

@@ -78,7 +78,7 @@ def test_the_report_is_what_gets_archived_per_unit():
     assert "set the probe aside for rework" in page
     # identities: probe model and firmware, host, stand, config and pose sets with hashes
     for text in ("INC-3AM · firmware 2.4.1", "station-pc-&lt;7&gt;", "RS-3 · firmware 2.3",
-                 "/etc/rig/station.toml", "abababababab…", "calibration (24 poses)",
+                 "/etc/rig/station.toml", "ab" * 32, "calibration (24 poses)",
                  "validation (2 poses)", "slot A, sequence 4, CRC 0x1234ABCD"):
         assert text in page, text
     # the limits table has |G|, |B| and dip; the per-pose table their columns and a verdict

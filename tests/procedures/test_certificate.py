@@ -1,0 +1,177 @@
+"""The calibration certificate (ISO/IEC 17025 7.8) an EOL files: as found and as left
+with their uncertainty and decision rule, the reference equipment with its due dates,
+the people, the release by a second person, and certificate.pdf printed by Chromium with
+the certificate number, the serial and "page k of n" on every page."""
+
+import dataclasses
+import datetime
+import json
+import shutil
+import unicodedata
+from pathlib import Path
+
+import pypdf
+import pytest
+
+import procedures
+from calib import qc
+from calib.model import ProbeCoefficients
+from rig import report
+from rig.captures import read_captures
+from rig.config import QualityConfig, StationConfig, StationInfoConfig
+from rig.errors import BadInput
+from rig.records import RecordStore
+from rig.records.release import release
+from rig.runner import RunOptions
+
+
+def _config(tmp_path, **sections):
+    c = StationConfig()
+    return dataclasses.replace(
+        c, name="EOL-3", records_dir=tmp_path,
+        sim=dataclasses.replace(c.sim, time_scale=0.0,
+                                stand=dataclasses.replace(c.sim.stand, seed=5)),
+        **sections,
+    )
+
+
+def _step(record, name):
+    return next(s for s in record["steps"] if s["name"] == name)
+
+
+def test_as_found_is_the_previous_calibration_judged_on_this_runs_captures(tmp_path):
+    config = _config(tmp_path)
+    first = procedures.execute(RunOptions("eol", requested_by="Ann"), config, sim=True)
+    assert first.status == "pass", first.error
+    found = _step(first.record, "verify")["data"]["as_found"]
+    assert found == {"verdict": None, "slot": 0, "note": "the probe had no calibration"}
+
+    second = procedures.execute(RunOptions("eol", requested_by="Ann"), config, sim=True)
+    assert second.status == "pass", second.error
+    data = _step(second.record, "verify")["data"]
+    found = data["as_found"]
+    # the block the first run wrote is the one the second found in the probe
+    assert found["crc"] == f"0x{first.record['summary']['coefficients_crc']:08X}"
+    assert found["verdict"] == "pass" and second.record["summary"]["as_found"] == "pass"
+    # truth: the first run's coefficients, against this run's stand offsets and reference,
+    # on this run's validation captures and limits (the EEPROM holds them as float32)
+    mine = json.loads((second.run_dir / "coefficients.json").read_text())["fit"]
+    doc = json.loads((first.run_dir / "coefficients.json").read_text())
+    doc["reference"] = json.loads((second.run_dir / "coefficients.json").read_text())[
+        "reference"]
+    doc["fit"] = {k: mine[k] for k in ("stand", "seat") if k in mine}
+    caps = read_captures(second.run_dir / "validation.csv")
+    truth = qc.check(ProbeCoefficients.from_dict(doc), caps.poses_deg, caps.acc, caps.mag,
+                     qc.Limits(**dataclasses.asdict(config.limits)), exceedance=False)
+    for key in ("max_inc_err_deg", "max_tf_err_deg", "max_az_err_deg"):
+        assert found[key] == pytest.approx(truth.to_dict()[key], abs=2e-4), key
+    assert found["max_u"]["inc"] > 0 and len(found["poses"]) == len(data["poses"])
+
+    page = (second.run_dir / "report.html").read_text()
+    assert "Calibration certificate" in page and "as found: largest |error|" in page
+    assert f"No. EOL-3-{second.run_id}" in page
+    assert "simple acceptance (ILAC-G8" in page and "k = 2" in page
+    assert config_digest(second.record) in page  # the hashes in full
+    assert "performed by" in page and "Ann" in page
+    # the page boxes: number and serial top, "page k of n" at the foot of every page
+    assert f'content: "Calibration certificate EOL-3-{second.run_id}"' in page
+    assert 'counter(page) " of " counter(pages)' in page
+
+
+def config_digest(record):
+    return _step(record, "verify")["data"]["coefficients_sha256"]
+
+
+def test_a_guarded_decision_is_stated_and_applied_as_found_and_as_left(tmp_path):
+    c = StationConfig()
+    config = _config(tmp_path, limits=dataclasses.replace(c.limits, decision="guarded"))
+    result = procedures.execute(RunOptions("eol"), config, sim=True)
+    page = (result.run_dir / "report.html").read_text()
+    assert "guarded acceptance (ILAC-G8" in page and "[limits] decision = guarded" in page
+
+
+def test_reference_equipment_overdue_is_a_warning_or_a_refusal(tmp_path):
+    yesterday = datetime.datetime.now(datetime.UTC).date() - datetime.timedelta(days=1)
+    info = StationInfoConfig(stand_asset="ST-0042", stand_calibration_due=yesterday,
+                             master_calibration_due=yesterday + datetime.timedelta(days=400))
+    result = procedures.execute(RunOptions("eol"), _config(tmp_path / "a", station=info),
+                                sim=True)
+    assert result.status == "pass"
+    ref = result.record["reference_equipment"]
+    assert ref["stand_asset"] == "ST-0042" and ref["stand_calibration_due"] == str(yesterday)
+    assert ref["overdue"] == [f"the stand was due for calibration on {yesterday}"]
+    assert ref["overdue"][0] in result.record["warnings"]
+    page = (result.run_dir / "report.html").read_text()
+    assert f"{yesterday} — OVERDUE" in page and "ST-0042" in page
+
+    refusing = dataclasses.replace(info, on_overdue="refuse")
+    result = procedures.execute(RunOptions("eol"), _config(tmp_path / "b", station=refusing),
+                                sim=True)
+    assert (result.status, result.exit_code) == ("error", 2)
+    assert "on_overdue" in result.error and result.record["steps"] == []  # nothing moved
+
+
+def test_a_held_certificate_is_released_by_a_second_named_person(tmp_path):
+    config = _config(tmp_path, quality=QualityConfig(require_release=True))
+    result = procedures.execute(RunOptions("eol", requested_by="Ann"), config, sim=True)
+    assert result.status == "pass"
+    assert result.record["release"]["state"] == "awaiting"
+    assert "AWAITING RELEASE" in (result.run_dir / "report.html").read_text()
+    store = RecordStore(tmp_path)
+    assert store.list()[0].release == "awaiting"
+    with pytest.raises(BadInput, match="performed by Ann: a second person"):
+        release(store, result.run_id, " ann ", "looks fine")
+    with pytest.raises(BadInput, match="--reason"):
+        release(store, result.run_id, "Bob", " ")
+    before = json.loads((result.run_dir / "run.json").read_text())["revision"]
+    record = release(store, result.run_id, "Bob", "results reviewed",
+                     lambda files: report.rewrite_report(files))
+    saved = json.loads((result.run_dir / "run.json").read_text())
+    assert saved == record and saved["revision"] == before + 1
+    assert saved["release"]["state"] == "released" and saved["release"]["by"] == "Bob"
+    assert [t["action"] for t in saved["release"]["trail"]] == ["held", "released"]
+    assert saved["release"]["trail"][1]["reason"] == "results reviewed"
+    assert store.list()[0].release == "released"
+    page = (result.run_dir / "report.html").read_text()
+    assert "AWAITING RELEASE" not in page and "released by <b>Bob</b>" in page
+    with pytest.raises(BadInput, match="awaits no release"):
+        release(store, result.run_id, "Cy", "again")
+    # a failed or unheld run is never "released"
+    other = procedures.execute(RunOptions("identify"), config, sim=True)
+    with pytest.raises(BadInput, match="not held"):
+        release(store, other.run_id, "Bob", "x")
+
+
+def _pages_text(pdf: Path) -> list[str]:
+    pages = pypdf.PdfReader(pdf).pages
+    # NFKC: Chromium sets "fi" as a ligature
+    return [unicodedata.normalize("NFKC", p.extract_text()) for p in pages]
+
+
+def test_certificate_pdf_has_number_serial_and_page_k_of_n_on_every_page(tmp_path):
+    browser = shutil.which("chromium") or "/usr/bin/chromium"
+    if not Path(browser).exists():
+        pytest.fail("Chromium is needed to print certificate.pdf (apt-get install chromium)")
+    config = _config(tmp_path, quality=QualityConfig(pdf=browser))
+    result = procedures.execute(RunOptions("eol"), config, sim=True)
+    assert result.status == "pass", result.error
+    assert result.record["certificate"] == "certificate.pdf"
+    pages = _pages_text(result.run_dir / "certificate.pdf")
+    n = len(pages)
+    assert n >= 3  # a certificate, its results and the per-pose detail
+    for k, text in enumerate(pages, start=1):
+        assert f"Calibration certificate EOL-3-{result.run_id}" in text, k
+        assert "probe PR-000123" in text, k
+        assert f"page {k} of {n}" in text, k
+    assert f"End of certificate EOL-3-{result.run_id}" in " ".join(pages[-1].split()).replace(
+        "- ", "-")  # a line may break after a hyphen
+
+
+def test_a_broken_renderer_leaves_the_html_certificate_and_says_why(tmp_path):
+    missing = tmp_path / "no-such-browser"
+    config = _config(tmp_path / "runs", quality=QualityConfig(pdf=str(missing)))
+    result = procedures.execute(RunOptions("eol"), config, sim=True)
+    assert result.status == "pass"
+    assert not (result.run_dir / "certificate.pdf").exists()
+    assert (result.run_dir / "report.html").exists()
+    assert any("certificate.pdf not written" in w for w in result.record["warnings"])
