@@ -269,7 +269,7 @@ class QualityConfig:
     require_release: bool = False
     # certificate.pdf beside report.html: "auto" with Chromium when one is found,
     # "off", or the path of a Chromium-compatible browser
-    pdf: str = "auto"
+    pdf: str = "off"
 
 
 def _central_url(value: str, path: str, where: str) -> None:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import sys
 from pathlib import Path
 
 import typer
@@ -31,7 +32,8 @@ from rig.cli.records import (
     central_record,
     central_runs,
 )
-from rig.records import RecordStore, stats
+from rig.errors import BadInput
+from rig.records import RecordStore, stats, write_atomic
 from rig.runner import RUN_STATUSES
 
 app = command_group("List and show run records, and their trends across units.")
@@ -171,6 +173,55 @@ def show_run(
         return
     for name in sorted(p.name for p in run_dir.iterdir()):
         say("  {}", run_dir / name, soft_wrap=True)
+
+
+EXPORT_OUT = typer.Option(..., "--out", help="The CSV file to write (- : standard output).")
+
+
+@app.command("export")
+def export_command(
+    what: str = typer.Option(..., "--what", help="runs, poses (validation poses) or "
+                             "coefficients: one row of each per EOL run."),
+    out: Path = EXPORT_OUT,
+    fmt: str = typer.Option("csv", "--format", help="csv (the only format)."),
+    since: str = typer.Option(None, "--since", help="Only runs started on or after this date "
+                              "(YYYY-MM-DD, UTC) or ISO date and time."),
+    serial_prefix: str = typer.Option(None, "--serial-prefix",
+                                      help="Only probes whose serial starts so (PR-0001)."),
+    central: bool = CENTRAL_OPTION,
+    station_name: str = STATION_NAME_OPTION,
+    station: Path = STATION_OPTION,
+) -> None:
+    """The EOL runs as CSV, for a spreadsheet or a statistics package: one row per run,
+    per validation pose or per coefficient, each column's unit in its header (--central:
+    the whole line's; --station-name: one station of it)."""
+    from rig.records import export
+
+    central_only(station_name, central)
+    if fmt != "csv":
+        raise typer.BadParameter("expected csv", param_hint="--format")
+    config = load_station(station)
+    with exits_on_error():
+        export.check_what(what)
+        start = None if since is None else stats.since_text(since, "--since")
+    if central:
+        found = central_eol_runs(config, start, serial_prefix, station_name)
+    else:
+        with exits_on_error():
+            found = RecordStore(config.records_dir).eol_runs(start, serial_prefix)
+    table = export.ROWS[what](found)
+    text_out = export.to_csv(table, what)
+    if str(out) == "-":
+        sys.stdout.write(text_out)
+        return
+    with exits_on_error():
+        try:
+            write_atomic(out, text_out.encode("utf-8"))
+        except OSError as exc:
+            raise BadInput(f"--out {out}: cannot write it ({exc.strerror or exc})") from None
+    rows = len(table)
+    say("{} {} row{} of {} EOL run{} → {}", rows, what, "" if rows == 1 else "s", len(found),
+        "" if len(found) == 1 else "s", out, soft_wrap=True)
 
 
 @app.command("release")

@@ -11,6 +11,7 @@
     POST /api/operator              identify the operator at the station         (token)
     POST /api/runs/{id}/prompts/{p} answer the run's question to the operator    (token)
     GET  /api/stats                 trends across units (?since=&serial_prefix=)
+    GET  /api/export.csv            the EOL runs as CSV (?what=runs|poses|coefficients&since=…)
     GET  /api/events                server-sent events: the runner's and the daemon's
     GET  /metrics                   the station in the Prometheus text format
     POST /api/sim/probe             --sim only: insert or remove a simulated probe (token)
@@ -57,7 +58,7 @@ from rig.daemon.service import BadRequest, DaemonError, NotFound, StationService
 from rig.daemon.stats_page import render as render_stats
 from rig.devices import SERIAL_PATTERN
 from rig.errors import BadInput
-from rig.records import RUN_ID_PATTERN, validate_run_id
+from rig.records import RUN_ID_PATTERN, export, stats, validate_run_id
 from rig.records.stats import pooled_pose_errors
 from rig.runner import RUN_STATUSES, RunOptions
 
@@ -368,6 +369,22 @@ def create_app(service: StationService, *, listen_host: str | None = None) -> Fa
     ) -> dict[str, Any]:
         result, _ = service.trends(since, serial_prefix)
         return result.to_dict()
+
+    @app.get("/api/export.csv", summary="The EOL runs as CSV (as `rig runs export`)",
+             response_class=Response)
+    def export_csv(
+        what: Annotated[Literal["runs", "poses", "coefficients"], Query(
+            description="One row per run, per validation pose or per coefficient.")] = "runs",
+        since: Annotated[str | None, Query(description="From this date (UTC) or time.")] = None,
+        serial_prefix: Annotated[str | None, Query(pattern=SERIAL_PREFIX)] = None,
+    ) -> Response:
+        start = None if not since else stats.since_text(since, "since")
+        runs = service.store.eol_runs(start, serial_prefix or None)
+        name = f"{service.config.name}-{what}.csv"
+        safe = re.sub(r"[^A-Za-z0-9._-]", "_", name)  # the station's name is the user's text
+        return Response(export.export(runs, what), media_type="text/csv; charset=utf-8",
+                        headers={"Content-Disposition": f'attachment; filename="{safe}"',
+                                 "Cache-Control": "no-cache"})
 
     @app.get("/stats", include_in_schema=False)
     def stats_page(

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import html
 from collections.abc import Sequence
+from urllib.parse import urlencode
 
 from rig import charts
 from rig.charts import HLine, Series
@@ -150,6 +151,16 @@ def _g(value: float | None) -> str:
     return "—" if value is None else f"{value:.4g}"
 
 
+def _downloads(since: str | None, serial_prefix: str | None) -> str:
+    """Links to the same runs as CSV (/api/export.csv), for a spreadsheet."""
+    query = urlencode({k: v for k, v in (("since", since), ("serial_prefix", serial_prefix))
+                       if v})
+    links = " · ".join(
+        f'<a href="/api/export.csv?what={what}{"&amp;" + _esc(query) if query else ""}" '
+        f'download>{what}</a>' for what in ("runs", "poses", "coefficients"))
+    return f"<p class=downloads>Download as CSV: {links}</p>"
+
+
 def render(
     stats: Stats,
     station: str,
@@ -172,6 +183,7 @@ def render(
         f'<label>serial starts with<input name="serial_prefix" '
         f'value="{_esc(serial_prefix or "")}" placeholder="PR-0001"></label>'
         "<button>Show</button></form>",
+        _downloads(since, serial_prefix),
         '<section class="tiles">',
         *(f'<div class="tile"><b>{_esc(v)}</b><span>{_esc(k)}</span></div>' for k, v in (
             ("units", y.units), ("calibrated", y.calibrated),

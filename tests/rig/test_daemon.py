@@ -476,3 +476,71 @@ def test_trends_as_json_and_as_a_self_contained_page(idle):
     assert client.get("/api/stats?since=someday").status_code == 422
     assert client.get("/api/stats?serial_prefix=%25x").status_code == 422
     assert client.get("/api/status").json()["limits"]["azimuth_deg"] == 1.5
+
+
+def test_an_unnamed_start_is_refused_with_require_identity_and_release_goes_through_the_api(
+    tmp_path,
+):
+    c = fast_config(tmp_path)
+    config = dataclasses.replace(
+        c, operator=dataclasses.replace(c.operator, require_identity=True),
+        quality=dataclasses.replace(c.quality, require_release=True),
+    )
+    service = StationService(config, sim=True, token=TOKEN)
+    with TestClient(create_app(service), base_url=BASE) as client:
+        insert_probe(client)
+        wait_for(client, lambda s: s["state"] == "ready", "the probe to be seen")
+        refused = client.post("/api/runs", json={"procedure": "eol"}, headers=AUTH)
+        assert refused.status_code == 409 and "identify first" in refused.json()["detail"]
+        assert client.post("/api/operator", json={"name": "Ann"}).status_code == 401
+        blank = client.post("/api/operator", json={"name": "  "}, headers=AUTH)
+        assert blank.status_code == 422
+        who = client.post("/api/operator", json={"name": "Ann Lee"}, headers=AUTH).json()
+        assert who["name"] == "Ann Lee" and who["since"]
+        status = client.get("/api/status").json()
+        assert status["operator"]["name"] == "Ann Lee" and status["operator"]["required"]
+        run_id = client.post("/api/runs", json={"procedure": "eol"}, headers=AUTH).json()[
+            "run_id"]
+        done = wait_for(client, lambda s: s["state"] == "finished", "the run to end")
+        assert done["last_result"]["status"] == "pass"
+        assert done["last_result"]["release"] == "awaiting"
+        record = client.get(f"/api/runs/{run_id}").json()
+        assert record["operator"] == "Ann Lee" and record["release"]["state"] == "awaiting"
+        assert client.get("/api/runs").json()[0]["release"] == "awaiting"
+
+        url = f"/api/runs/{run_id}/release"
+        body = {"by": "Ann Lee", "reason": "ok"}
+        assert client.post(url, json=body).status_code == 401
+        mine = client.post(url, json=body, headers=AUTH)
+        assert mine.status_code == 422 and "a second person" in mine.json()["detail"]
+        assert client.post(url, json={"by": "Raj"}, headers=AUTH).status_code == 422
+        ok = client.post(url, json={"by": "Raj", "reason": "reviewed"}, headers=AUTH)
+        assert ok.status_code == 200 and ok.json()["state"] == "released"
+        assert client.get("/api/status").json()["last_result"]["release"] == "released"
+        report = client.get(f"/api/runs/{run_id}/report").text
+        assert "released by <b>Raj</b>" in report and "AWAITING RELEASE" not in report
+        again = client.post(url, json={"by": "Raj", "reason": "again"}, headers=AUTH)
+        assert again.status_code == 422 and "awaits no release" in again.json()["detail"]
+        unknown = client.post("/api/runs/20200101-000000-abcdef/release", headers=AUTH,
+                              json={"by": "Raj", "reason": "x"})
+        assert unknown.status_code == 422
+
+        # the same run as CSV, as `rig runs export` writes it
+        runs = client.get("/api/export.csv?what=runs")
+        assert runs.status_code == 200 and runs.headers["content-type"].startswith("text/csv")
+        assert "attachment" in runs.headers["content-disposition"]
+        lines = runs.text.splitlines()
+        assert lines[0].startswith("run_id,station,serial,started_at [UTC],status")
+        assert len(lines) == 2 and run_id in lines[1] and "Raj" in lines[1]
+        poses = client.get("/api/export.csv?what=poses&since=2020-01-01").text.splitlines()
+        assert len(poses) == 1 + len(record["steps"][-2]["data"]["poses"])
+        assert client.get("/api/export.csv?what=all").status_code == 422
+        assert client.get("/api/export.csv?since=someday").status_code == 422
+        page = client.get("/stats").text
+        assert 'href="/api/export.csv?what=poses"' in page
+
+        # signed out: nobody is named, so nothing starts
+        assert client.post("/api/operator", json={"name": None}, headers=AUTH).json()[
+            "name"] is None
+        insert = client.post("/api/runs", json={"procedure": "identify"}, headers=AUTH)
+        assert insert.status_code == 409

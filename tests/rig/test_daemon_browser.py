@@ -209,6 +209,10 @@ def test_a_prompt_is_answered_on_the_page_and_the_trends_page_shows(asking_daemo
             page.fill("#token", TOKEN)
             page.click("#token-ok")
             expect(page.locator("#state")).to_have_text("READY", timeout=15_000)
+            # the operator scans a badge (the scanner types it and presses Enter)
+            page.fill("#operator", "Eve Ross")
+            page.press("#operator", "Enter")
+            expect(page.locator("#who-name")).to_have_text("operator Eve Ross")
             page.click("#start")
             # the station asks before the stand moves: a dialog with big buttons
             dialog = page.locator("#prompt-dialog")
@@ -233,7 +237,68 @@ def test_a_prompt_is_answered_on_the_page_and_the_trends_page_shows(asking_daemo
     run = RecordStore(config.records_dir).list()[0]
     record = json.loads((config.records_dir / run.path / "run.json").read_text())
     assert record["prompts"][0]["answer"] == "seated"
-    assert record["prompts"][0]["by"] == "operator page"
+    # who ran it, answered and aborted is the person who identified at the page
+    assert record["operator"] == "Eve Ross"
+    assert record["prompts"][0]["by"] == "Eve Ross"
+    assert record["abort"]["by"] == "Eve Ross"
+    assert record["abort"]["reason"] == "aborted on the operator page"
+
+
+@pytest.fixture
+def signing_daemon(tmp_path):
+    d = Daemon(tmp_path, "[operator]\nrequire_identity = true\n[quality]\nrequire_release = true\n")
+    try:
+        yield d
+    finally:
+        d.stop()
+
+
+def test_nobody_unnamed_starts_and_a_second_person_releases_on_the_page(signing_daemon):
+    executable = chromium()
+    daemon = signing_daemon
+    with sync_playwright() as pw:
+        browser = pw.chromium.launch(executable_path=executable, args=CHROMIUM_FLAGS)
+        try:
+            page = browser.new_page(viewport={"width": 1024, "height": 768})
+            page.goto(daemon.url)
+            expect(page.locator("#state")).to_have_text("INSERT PROBE", timeout=15_000)
+            page.click("#sim-insert")
+            page.fill("#token", TOKEN)
+            page.click("#token-ok")
+            expect(page.locator("#state")).to_have_text("READY", timeout=15_000)
+            expect(page.locator("#who")).to_have_class(re.compile(r"\bmissing\b"))
+            expect(page.locator("#start")).to_be_disabled()  # nobody is named yet
+            page.fill("#operator", "Ann Lee")
+            page.click("#who-ok")
+            expect(page.locator("#start")).to_be_enabled()
+            page.click("#start")
+            expect(page.locator("#state")).to_have_text("PASS", timeout=90_000)
+            row = page.locator("#runs tr").first
+            expect(row).to_contain_text("certificate (awaiting release)")
+            # the one who performed it cannot release it
+            row.locator("button.release").click()
+            page.fill("#release-by", "Ann Lee")
+            page.fill("#release-reason", "mine")
+            page.click("#release-ok")
+            expect(page.locator("#release-error")).to_contain_text("a second person")
+            page.fill("#release-by", "Raj Patel")
+            page.fill("#release-reason", "results reviewed")
+            page.click("#release-ok")
+            expect(page.locator("#release-dialog")).not_to_be_visible()
+            expect(page.locator("#runs tr").first.locator("a")).to_have_text("report",
+                                                                             timeout=15_000)
+            href = page.locator("#runs tr").first.locator("a").get_attribute("href")
+            certificate = page.request.get(daemon.url.rstrip("/") + href).text()
+            assert "released by <b>Raj Patel</b>" in certificate
+        finally:
+            browser.close()
+    config = station_config.load(daemon.station)
+    (run,) = RecordStore(config.records_dir).list()
+    record = json.loads((config.records_dir / run.path / "run.json").read_text())
+    assert record["operator"] == "Ann Lee" and run.release == "released"
+    trail = record["release"]["trail"]
+    assert [(t["action"], t["by"]) for t in trail] == [("held", "rig"), ("released", "Raj Patel")]
+    assert trail[1]["reason"] == "results reviewed"
 
 
 @pytest.fixture

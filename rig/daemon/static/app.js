@@ -125,14 +125,46 @@ function render() {
   $("station").textContent = status.station + (status.sim ? " (simulated bench)" : "");
   $("probe").textContent = (status.probe && status.probe.serial) ||
     (status.probe && status.probe.present ? "unidentified" : "—");
-  // a finished unit is taken out first: Start waits for the next probe
-  $("start").disabled = status.state !== "ready";
+  // a finished unit is taken out first: Start waits for the next probe; with
+  // [operator] require_identity, for someone to be named too
+  const unnamed = !operatorName() && status.operator && status.operator.required;
+  $("start").disabled = status.state !== "ready" || unnamed;
   $("qualify").disabled = status.state !== "ready" && status.state !== "finished";
   $("abort").disabled = status.state !== "running";
   renderQualification(status.qualification);
   $("sim").hidden = !status.sim;
+  renderOperator();
   renderPrompt();
 }
+
+// ------------------------------------------------------------------ who is at the station
+
+function operatorName() {
+  return (status && status.operator && status.operator.name) || null;
+}
+
+function renderOperator() {
+  const name = operatorName();
+  $("who-name").textContent = name ? `operator ${name}` : "";
+  $("operator").hidden = !!name;
+  $("who-ok").hidden = !!name;
+  $("who-out").hidden = !name;
+  $("who").classList.toggle("missing", !name && !!(status.operator && status.operator.required));
+}
+
+function named(doc, key) {
+  // the operator's name with a request (none: the daemon names the client, or refuses)
+  const name = operatorName();
+  return name ? {...doc, [key]: name} : doc;
+}
+
+$("who").onsubmit = async (e) => {
+  e.preventDefault();
+  const name = $("operator").value.trim();
+  if (!name) return;
+  if (await send("/api/operator", {name})) $("operator").value = "";
+};
+$("who-out").onclick = () => send("/api/operator", {name: null});
 
 function renderQualification(q) {
   // the station's qualification: why an EOL is refused (or warned), or how old it is
@@ -197,7 +229,7 @@ async function answer(prompt, text) {
   const run = status && status.run;
   if (!run) return;
   const doc = await send(`/api/runs/${run.run_id}/prompts/${prompt.id}`,
-                         {answer: text, by: "operator page"});
+                         named({answer: text}, "by"));
   if (!doc) $("prompt-error").textContent = $("notice").textContent;
 }
 
@@ -251,9 +283,45 @@ async function loadResults() {
     const link = document.createElement("a");
     link.href = r.report;
     link.target = "_blank";
-    link.textContent = "report";
-    if (r.status !== "running") row.insertCell().append(link); else cell(row, "");
+    link.textContent = r.release === "awaiting" ? "certificate (awaiting release)" : "report";
+    if (r.status !== "running") {
+      const td = row.insertCell();
+      td.append(link);
+      if (r.release === "awaiting") td.append(" ", releaseButton(r));
+    } else {
+      cell(row, "");
+    }
   }
+}
+
+function releaseButton(r) {
+  // a second person releases a held certificate: their name and why
+  const button = document.createElement("button");
+  button.type = "button";
+  button.className = "release";
+  button.textContent = "Release";
+  button.onclick = () => {
+    const dialog = $("release-dialog");
+    $("release-what").textContent =
+      `Release the certificate of ${r.serial || "the probe"}, run ${r.run_id}`;
+    $("release-by").value = "";
+    $("release-reason").value = "";
+    $("release-error").textContent = "";
+    $("release-form").onsubmit = async (e) => {
+      if (e.submitter && e.submitter.value === "cancel") return;
+      e.preventDefault();
+      const doc = await send(`/api/runs/${r.run_id}/release`, {
+        by: $("release-by").value.trim(), reason: $("release-reason").value.trim()});
+      if (!doc) {
+        $("release-error").textContent = $("notice").textContent;
+        return;
+      }
+      dialog.close();
+      loadResults();
+    };
+    dialog.showModal();
+  };
+  return button;
 }
 
 // ------------------------------------------------------------------ requests
@@ -293,14 +361,15 @@ async function send(path, body) {
 }
 
 $("start").onclick = () => {
-  send("/api/runs", {procedure: "eol", requested_by: "operator page"});
+  send("/api/runs", named({procedure: "eol"}, "requested_by"));
 };
 $("qualify").onclick = () => {
-  send("/api/runs", {procedure: "qualify", requested_by: "operator page"});
+  send("/api/runs", named({procedure: "qualify"}, "requested_by"));
 };
 $("abort").onclick = () => {
   if (status && status.run && status.run.run_id) {
-    send(`/api/runs/${status.run.run_id}/abort`, {});
+    send(`/api/runs/${status.run.run_id}/abort`,
+         named({reason: "aborted on the operator page"}, "by"));
   }
 };
 $("sim-insert").onclick = () => {
