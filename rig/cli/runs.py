@@ -33,8 +33,7 @@ from rig.cli.records import (
     central_runs,
 )
 from rig.errors import BadInput
-from rig.records import RecordStore, stats, write_atomic
-from rig.runner import RUN_STATUSES
+from rig.records import RUN_STATUSES, RecordStore, stats, write_atomic
 
 app = command_group("List and show run records, and their trends across units.")
 
