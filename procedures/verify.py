@@ -65,6 +65,8 @@ def _as_found(
         active.coefficients, reference=coefficients.reference, fit=fit
     )
     where = {"slot": active.slot, "sequence": active.sequence, "crc": f"0x{active.crc:08X}"}
+    if getattr(active, "thermal", None) is not None:  # a layout-2 block: judged at its T0
+        where["note"] = "a temperature-compensated block, judged with its coefficients at T0"
     try:
         result = qc.check(
             found, caps.poses_deg, caps.acc, caps.mag, limits, pose_ids=caps.pose_ids,
