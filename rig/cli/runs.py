@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import sys
 from pathlib import Path
 
 import typer
@@ -31,7 +32,8 @@ from rig.cli.records import (
     central_record,
     central_runs,
 )
-from rig.records import RUN_STATUSES, RecordStore, stats
+from rig.errors import BadInput
+from rig.records import RUN_STATUSES, RecordStore, stats, write_atomic
 
 app = command_group("List and show run records, and their trends across units.")
 
@@ -90,9 +92,11 @@ def list_runs(
     # why a run did not pass goes under the table, numbered: a column would not fit 80
     notes: list[str] = []
     for r in rows:
-        if r.reason:
-            notes.append(r.reason)
-        note = f" ({len(notes)})" if r.reason else ""
+        why = r.reason or ("its certificate awaits release: rig runs release "
+                           f"{r.run_id} --by NAME --reason …" if r.release == "awaiting" else None)
+        if why:
+            notes.append(why)
+        note = f" ({len(notes)})" if why else ""
         table.add_row(
             *([cell(r.station)] if central else []),
             cell(r.run_id), cell(r.serial or "—"), cell(r.procedure),
@@ -168,6 +172,81 @@ def show_run(
         return
     for name in sorted(p.name for p in run_dir.iterdir()):
         say("  {}", run_dir / name, soft_wrap=True)
+
+
+EXPORT_OUT = typer.Option(..., "--out", help="The CSV file to write (- : standard output).")
+
+
+@app.command("export")
+def export_command(
+    what: str = typer.Option(..., "--what", help="runs, poses (validation poses) or "
+                             "coefficients: one row of each per EOL run."),
+    out: Path = EXPORT_OUT,
+    fmt: str = typer.Option("csv", "--format", help="csv (the only format)."),
+    since: str = typer.Option(None, "--since", help="Only runs started on or after this date "
+                              "(YYYY-MM-DD, UTC) or ISO date and time."),
+    serial_prefix: str = typer.Option(None, "--serial-prefix",
+                                      help="Only probes whose serial starts so (PR-0001)."),
+    central: bool = CENTRAL_OPTION,
+    station_name: str = STATION_NAME_OPTION,
+    station: Path = STATION_OPTION,
+) -> None:
+    """The EOL runs as CSV, for a spreadsheet or a statistics package: one row per run,
+    per validation pose or per coefficient, each column's unit in its header (--central:
+    the whole line's; --station-name: one station of it)."""
+    from rig.records import export
+
+    central_only(station_name, central)
+    if fmt != "csv":
+        raise typer.BadParameter("expected csv", param_hint="--format")
+    config = load_station(station)
+    with exits_on_error():
+        export.check_what(what)
+        start = None if since is None else stats.since_text(since, "--since")
+    if central:
+        found = central_eol_runs(config, start, serial_prefix, station_name)
+    else:
+        with exits_on_error():
+            found = RecordStore(config.records_dir).eol_runs(start, serial_prefix)
+    table = export.ROWS[what](found)
+    text_out = export.to_csv(table, what)
+    if str(out) == "-":
+        sys.stdout.write(text_out)
+        return
+    with exits_on_error():
+        try:
+            write_atomic(out, text_out.encode("utf-8"))
+        except OSError as exc:
+            raise BadInput(f"--out {out}: cannot write it ({exc.strerror or exc})") from None
+    rows = len(table)
+    say("{} {} row{} of {} EOL run{} → {}", rows, what, "" if rows == 1 else "s", len(found),
+        "" if len(found) == 1 else "s", out, soft_wrap=True)
+
+
+@app.command("release")
+def release_run(
+    run_id: str = typer.Argument(..., help="The run whose certificate awaits release."),
+    by: str = typer.Option(..., "--by", help="Who releases it (not who performed it)."),
+    reason: str = typer.Option(..., "--reason", help="Why, for the audit trail."),
+    station: Path = STATION_OPTION,
+    as_json: bool = JSON_OPTION,
+) -> None:
+    """Release a passed EOL's certificate held "awaiting release" ([quality]
+    require_release): a second, named person, with a reason; recorded in the run's audit
+    trail (and the central store's copy), the report rendered again."""
+    from rig.records.release import release
+    from rig.report import rewrite_report
+
+    config = load_station(station)
+    store = RecordStore.of(config)
+    with exits_on_error():
+        record = release(store, run_id, by, reason,
+                         lambda files: rewrite_report(files, config.quality.pdf))
+    if as_json:
+        print_json(record["release"])
+        return
+    say("[green]released[/] certificate of run {} (probe {}) by {}", run_id,
+        (record.get("probe") or {}).get("serial") or "unidentified", record["release"]["by"])
 
 
 def _pct(x: float | None) -> str:
