@@ -9,6 +9,7 @@ import pytest
 from calib import frames
 from calib.frames import Pose
 from rig.config import StationConfig
+from rig.probe.block import largest_block
 from rig.probe.driver import open_probe
 from rig.sim.bench import SimBench
 from rig.stand.driver import open_stand
@@ -49,9 +50,11 @@ def test_probe_on_serial_and_its_eeprom_beside_the_records(tmp_path):
         assert bench.config.probe.interface == "serial"
         assert bench.config.probe.serial.port == endpoint.address
         with open_probe(bench.config.probe, bench.clock) as probe:
-            assert probe.identify().serial == "PR-000042"
+            identity = probe.identify()
+            assert identity.serial == "PR-000042"
+            firmware = identity.firmware
             coefficients = bench.probe.truth.coefficients(58.0, 52.0, serial="PR-000042")
             report = probe.write_calibration(coefficients)
     assert report.slot == 1
     image = tmp_path / "runs" / ".sim-probe" / "PR-000042.eeprom"
-    assert image.stat().st_size == 240
+    assert image.stat().st_size == 2 * largest_block(firmware)  # two slots, each the largest
