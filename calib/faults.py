@@ -42,6 +42,7 @@ accuracy of what was accepted, after healing.
 
 from __future__ import annotations
 
+import typing
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
 from typing import Any, Literal
@@ -84,6 +85,7 @@ Kind = Literal[
     "clean", "misread", "slip", "disturbance", "dip", "field", "stand",
     "vibration", "stuck", "clipped", "noisy", "temperature",
 ]
+KINDS: tuple[str, ...] = typing.get_args(Kind)
 SAMPLED = ("vibration", "stuck", "clipped", "noisy", "temperature")
 CHANNELS = ("acc_x", "acc_y", "acc_z", "mag_x", "mag_y", "mag_z")
 VIBRATION_CORRELATION_SAMPLES = 5.0  # e^(-1/5) from one sample to the next

@@ -599,6 +599,10 @@ def bench_command(
     fault_probes: int = typer.Option(
         200, "--fault-probes", min=1, help="--faults: probes per faulty case."
     ),
+    kinds: str = typer.Option(
+        None, "--kinds", help="--faults: only the cases of these kinds, comma-separated "
+        f"({', '.join(calib_faults.KINDS)}; a qualified stand's cases count as clean).",
+    ),
     samples: int = typer.Option(
         None,
         "--samples",
@@ -621,7 +625,7 @@ def bench_command(
 
     noise = _bench_noise(samples, stand_mdeg, 3.0 if faults else 0.0)
     if faults:
-        _fault_campaign(poses, seed, probes, fault_probes, noise, as_json)
+        _fault_campaign(poses, seed, probes, fault_probes, noise, as_json, kinds)
         return
     with _bad_input():
         pose_set = load_pose_set(poses, "calibration")
@@ -674,6 +678,7 @@ def _fault_campaign(
     fault_probes: int,
     noise: dict[str, float],
     as_json: bool,
+    kinds: str | None = None,
 ) -> None:
     from procedures.posesets import load_pose_set
 
@@ -681,6 +686,13 @@ def _fault_campaign(
         pose_set = load_pose_set(poses, "calibration")
         settings = calib_bench.BenchSettings(seed=seed, **noise)
         cases = calib_faults.default_faults()
+        if kinds is not None:
+            wanted = {k.strip() for k in kinds.split(",") if k.strip()}
+            unknown = sorted(wanted - set(calib_faults.KINDS))
+            if unknown:
+                raise BadInput(f"--kinds: no fault kind {', '.join(map(repr, unknown))} "
+                               f"(expected {', '.join(calib_faults.KINDS)})")
+            cases = tuple(c for c in cases if c.kind in wanted)
         clean = probes if probes is not None else 1000
         with Progress(
             TextColumn("simulated probe {task.completed}/{task.total}"),
