@@ -21,7 +21,7 @@ cannot see.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -35,6 +35,11 @@ from calib.refine import (
     PoseNoise,
     RawModel,
 )
+from calib.stand import N_GEOMETRY
+from calib.stand import NAMES as GEOMETRY_NAMES
+
+# the geometry's columns per degree (the tilts) and per 1000 ppm (the scales)
+GEOMETRY_UNITS = np.array([np.pi / 180.0, np.pi / 180.0, 1e-3, 1e-3, 1e-3])
 
 OUTPUTS = ("inc", "tf", "az", "gravity", "field", "dip")
 OUTPUT_UNITS = {"inc": "°", "tf": "°", "az": "°", "gravity": "g", "field": "of F", "dip": "°"}
@@ -60,6 +65,8 @@ class JointModel:
 
     dip: bool = True
     stand_offsets: bool = True  # the stand's azimuth zero (against north) and inclination zero
+    # the stand's geometry (calib.stand: two axis tilts per degree, three scales per 1000 ppm)
+    stand_geometry: bool = False
 
     @property
     def names(self) -> tuple[str, ...]:
@@ -69,6 +76,8 @@ class JointModel:
             names.append("dip")
         if self.stand_offsets:
             names += ["azimuth_zero", "inclination_zero"]
+        if self.stand_geometry:
+            names += list(GEOMETRY_NAMES)
         return tuple(names)
 
     @property
@@ -148,6 +157,10 @@ def pose_jacobians(poses_deg: ArrayLike, noise: Noise, model: JointModel) -> NDA
     if model.stand_offsets:
         offsets = jac[:, :, [AZIMUTH_ZERO_PARAM, INCLINATION_ZERO_PARAM]] * (np.pi / 180.0)
         per_pose = np.concatenate([per_pose, offsets], axis=2)
+    if model.stand_geometry:
+        free = replace(raw_model, fit_geometry=True)
+        g = free.jacobian(np.concatenate([theta, np.zeros(N_GEOMETRY)]))[:, :, free.geometry_params]
+        per_pose = np.concatenate([per_pose, g * GEOMETRY_UNITS], axis=2)
     return per_pose
 
 

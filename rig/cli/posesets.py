@@ -194,6 +194,13 @@ def design_command(
         help="Candidate poses every this many degrees of azimuth and toolface (inclination "
         "every 15°).",
     ),
+    stand_geometry: bool = typer.Option(
+        False,
+        "--stand-geometry",
+        help="The stand's geometry (axis tilts, encoder scales) estimated too, as rig "
+        "qualify does: poses that determine it beside the coefficients (a qualification "
+        "pose set, [qualification] poses).",
+    ),
     station: Path = STATION_OPTION,
     speed: float = SPEED_OPTION,
     accel: float = ACCEL_OPTION,
@@ -247,15 +254,18 @@ def design_command(
 
             try:
                 result = design.design(
-                    st.kin, sampling, st.noise, information.JointModel(), settings, budget_s, report
+                    st.kin, sampling, st.noise,
+                    information.JointModel(stand_geometry=stand_geometry), settings, budget_s,
+                    report,
                 )
             except ValueError as exc:  # a budget no design meets, too few candidates
                 raise BadInput(str(exc)) from exc
         from procedures.posesets import parse_pose_set
 
         made_with = (
-            f"{calibration_poses} + {validation_poses} poses, criterion {criterion}, "
-            f"seed {seed}, starts {starts}"
+            f"{calibration_poses} + {validation_poses} poses, criterion {criterion}"
+            + (", with the stand's geometry" if stand_geometry else "")
+            + f", seed {seed}, starts {starts}"
             + ("" if budget_s is None else f", budget {budget_s:g} s")
             + f"; axes {speed:g} °/s, {accel:g} °/s², in position {window * 1e3:g} mdeg for "
             f"{inpos:g} s; noise {st.noise.acc_g * 1e3:g} mg, {st.noise.mag_ut:g} µT per "

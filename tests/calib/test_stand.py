@@ -164,3 +164,20 @@ def test_geometry_documents_round_trip_and_bad_ones_are_named():
         StandGeometry.from_dict({"encoder_scale_ppm": {"azimuth": float("nan")}})
     with pytest.raises(InputDataError, match="inclination_axis_tilt_deg"):
         StandGeometry.from_dict({"inclination_axis_tilt_deg": 45.0})
+
+
+def test_pose_set_design_can_count_the_geometry_as_estimated(poses):
+    from calib import information
+
+    noise = information.Noise()
+    plain = information.information(poses, 50, noise, information.JointModel())
+    model = information.JointModel(stand_geometry=True)
+    info = information.information(poses, 50, noise, model)
+    assert model.n_params == plain.shape[0] + 5 and info.shape == (model.n_params,) * 2
+    np.testing.assert_allclose(info[:-5, :-5], plain, rtol=1e-12, atol=1e-9)
+    # the ring poses determine the geometry: the joint problem stays regular
+    assert np.all(np.linalg.eigvalsh(info) > 0)
+    # estimating more can only lose information about the coefficients
+    cov_plain = np.linalg.inv(plain)[:24, :24]
+    cov_geometry = np.linalg.inv(info)[:24, :24]
+    assert np.all(np.diag(cov_geometry) >= np.diag(cov_plain) * (1 - 1e-9))
