@@ -588,9 +588,6 @@ class ThermalConfig:
     soak_rate_c_per_min: float = field(default=0.05, metadata=_range(0.001, 10))
     soak_max_min: float = field(default=90.0, metadata=_range(1, 1440))
     soak_poll_s: float = field(default=20.0, metadata=_range(0.1, 600))  # clock time
-    # the air may overshoot the plateau by this to bring the probe there sooner (the probe
-    # lags the air); 0: the setpoint is the plateau
-    overdrive_c: float = field(default=0.0, metadata=_range(0, 30))
     # where the sleeve is brought before it is switched off, and the tolerance of it
     safe_c: float = field(default=40.0, metadata=_range(-40, 60))
     safe_tolerance_c: float = field(default=5.0, metadata=_range(0.1, 50))
