@@ -46,6 +46,9 @@ QUANTISATION_COUNTS = 1.0 / math.sqrt(12.0)
 STAND_STILL_DEG = 0.01
 # Stillness is judged from the halves of a window: at least two samples in each.
 MIN_WINDOW_SAMPLES = 4
+# The probe's temperature rate is judged over at least this much clock time (its raw
+# resolution is 0.01 °C: over 30 s that is 0.02 °C/min).
+THERMAL_SPAN_S = 30.0
 # Where each role's captures go (the file names of the records).
 FILES = {
     CALIBRATION: ("captures.csv", "samples.csv"),
@@ -167,6 +170,55 @@ def check_travel(ctx: Context, *pose_sets: PoseSet) -> None:
                 raise BadInput(f"pose set {pose_set.source}, pose {pid}: {exc}") from exc
 
 
+def temperature_rate_c_per_min(times_s: list[float], temps_c: list[float]) -> float | None:
+    """The least-squares slope of the temperature over the last ``THERMAL_SPAN_S`` of
+    clock time (°C per minute), None while less than that has been seen."""
+    t, y = np.asarray(times_s, float), np.asarray(temps_c, float)
+    if len(t) < 2 or t[-1] - t[0] < THERMAL_SPAN_S:
+        return None
+    keep = t >= t[-1] - THERMAL_SPAN_S
+    keep[-2:] = True
+    slope = np.polyfit(t[keep], y[keep], 1)[0] if np.ptp(t[keep]) > 0 else 0.0
+    return float(slope * 60.0)
+
+
+def wait_for_temperature(ctx: Context, step: Step, before: str, rate: float) -> None:
+    """The probe's temperature moves faster than ``capture.max_temperature_rate_c_per_min``:
+    read its samples until it does not, within what is left of the run's thermal budget
+    (``capture.thermal_wait_max_s``); recorded in the step's ``thermal_waits``."""
+    cfg = ctx.config.capture
+    data = step.record["data"]
+    left = cfg.thermal_wait_max_s - sum(w["waited_s"] for w in data.get("thermal_waits", []))
+    if left <= 0:
+        return
+    ctx.emit("message", text=f"the probe's temperature moves {rate:+.2f} °C/min: waiting "
+                             f"(at most {left:.0f} s) before pose {before}")
+    started = ctx.clock.now()
+    times: list[float] = []
+    temps: list[float] = []
+    now_rate: float | None = rate
+    with ctx.need_probe().stream() as stream:
+        while True:
+            ctx.check_cancel()
+            block = stream.read(ctx.config.capture.settle_window_samples)
+            if len(block):
+                times.append(float(np.mean(block.host_time_s)))
+                temps.append(float(np.mean(block.temperature_c)))
+            measured = temperature_rate_c_per_min(times, temps)
+            now_rate = measured if measured is not None else now_rate
+            waited = ctx.clock.now() - started
+            if measured is not None and abs(measured) <= cfg.max_temperature_rate_c_per_min:
+                break
+            if waited >= left:
+                break
+    ctx.add_time("settling", waited)
+    data.setdefault("thermal_waits", []).append({
+        "before_pose": before, "rate_c_per_min": rate, "waited_s": round(waited, 3),
+        "rate_after_c_per_min": now_rate,
+        "settled": now_rate is not None and abs(now_rate) <= cfg.max_temperature_rate_c_per_min,
+    })
+
+
 def samples_for(ctx: Context, role: str) -> int:
     """How many samples a pose of this role averages."""
     cfg = ctx.config.capture
@@ -270,22 +322,37 @@ def capture_tour(
     rate = getattr(ctx.need_probe(), "sample_rate_hz", None)
     start = ctx.need_stand().read_pose()
     keep = ctx.config.capture.keep_samples
+    temps: list[float | None] = []
     with contextlib.ExitStack() as stack:
         logs = {r: stack.enter_context(CaptureLog(ctx.files.path(files[r][0]))) for r in roles}
         raw = {
             r: stack.enter_context(SampleLog(ctx.files.path(files[r][1]))) if keep else None
             for r in roles
         }
+        seen_t: list[float] = []
+        seen_c: list[float] = []
+        limit = ctx.config.capture.max_temperature_rate_c_per_min
         for k, stop in enumerate(stops, start=1):
             _progress(ctx, step, started, k - 1, n, stop)
+            warming = temperature_rate_c_per_min(seen_t, seen_c)
+            if limit > 0 and warming is not None and abs(warming) > limit:
+                wait_for_temperature(ctx, step, stop.pose_id, warming)
+                seen_t, seen_c = [], []  # judged afresh from here
             n_samples = samples or samples_for(ctx, stop.role)
             row, block = capture_pose(ctx, step, stop.pose_id, stop.pose, n_samples)
+            if row.temperature_c is not None and row.t_start is not None:
+                seen_t.append((row.t_start + (row.t_end or row.t_start)) / 2)
+                seen_c.append(row.temperature_c)
+            temps.append(row.temperature_c)
             logs[stop.role].append(row)
             if raw[stop.role] is not None:
                 raw[stop.role].append(stop.pose_id, block)
             _progress(ctx, step, started, k, n, stop)
     for r in roles:
         step.measure(f"{r}_poses_captured", sum(s.role == r for s in stops), "poses")
+    known = [t for t in temps if t is not None]
+    if known:  # how far the probe's temperature moved over the captures
+        step.measure("temperature_span_c", round(max(known) - min(known), 3), "°C")
     if rate:
         _kinematic_bound(ctx, step, stops, start, rate, samples)
 

@@ -5,7 +5,9 @@ coefficients) → write.
 First the station's qualification is consulted (procedures.qualify.station_correction):
 refused when a required one is stale, failed or missing, before anything is touched; a
 passing one's seat tilt is corrected in the fit, so the coefficients are against the
-probe's housing.
+probe's housing. The seat's watch (rig.records.seat_watch) warns, in the record and to the
+operator, when the magnetometer biases of the probes calibrated since have shifted
+together.
 
 Both pose sets are checked against the stand's travel before anything moves. Nothing is
 written unless verification passed; a probe that fails is left with the calibration it
@@ -21,11 +23,16 @@ from procedures.qualify import station_correction
 from procedures.tour import CALIBRATION, VALIDATION
 from procedures.verify import verify
 from procedures.write import write
+from rig.records.seat_watch import seat_warning
 from rig.runner import Context
 
 
 def eol(ctx: Context) -> None:
     station_correction(ctx)  # a station whose qualification does not allow it: refused
+    seat = seat_warning(ctx.config)  # the probes calibrated here since it: the seat's watch
+    if seat:
+        ctx.files.record.setdefault("warnings", []).append(seat)
+        ctx.emit("message", text=f"warning: {seat}")
     pose_sets(ctx, CALIBRATION, VALIDATION)  # refused before anything moves
     ctx.files.record["summary"].update(coefficients_written=False, coefficients_crc=None)
     identify(ctx)

@@ -149,6 +149,10 @@ class CaptureConfig:
     # stand time a whole run may take before it ends as an error (0: no limit)
     run_budget_s: float = field(default=900.0, metadata=_range(0, 86_400))
     keep_samples: bool = False  # also keep every raw sample (samples.csv beside the captures)
+    # before a pose, when the probe's temperature (over the poses just captured) moves faster
+    # than this, wait until it does not, for at most thermal_wait_max_s per run (0: never)
+    max_temperature_rate_c_per_min: float = field(default=0.2, metadata=_range(0, 100))
+    thermal_wait_max_s: float = field(default=120.0, metadata=_range(0, 86_400))
 
 
 @dataclass(frozen=True)

@@ -38,6 +38,7 @@ from rig.errors import DeviceError, RigError
 from rig.prompts import Prompts
 from rig.records import Interrupted, RecordStore, check_probe, reconcile, stats, utc_now
 from rig.records.qualification import station_state
+from rig.records.seat_watch import seat_warning
 from rig.runner import Event, RunOptions, RunResult
 from rig.sim.bench import SimBench
 from rig.station import station_lock
@@ -217,6 +218,7 @@ class StationService:
         self._fixture = Fixture()
         self._active: ActiveRun | None = None
         self._last: dict[str, Any] | None = None
+        self._seat_warning = seat_warning(config)  # again after each run
         self._looked = False  # the watcher has seen the fixture once
         self._started = self._stopping = self._closed = False
         self._wake = threading.Event()  # the watcher looks again at once
@@ -337,6 +339,7 @@ class StationService:
                 "locale": self.config.daemon.locale,
                 "limits": dataclasses.asdict(self.config.limits),
                 "qualification": station_state(self.config).to_dict(),
+                "seat_warning": self._seat_warning,
                 "event_clients": self.hub.subscribers,
                 "version": __version__,
             }
@@ -500,6 +503,7 @@ class StationService:
             log.info("run %s: %s %s%s", result.run_id, result.record["procedure"],
                      result.status, f" ({result.error})" if result.error else "")
             device_error = result.status == "error" and result.exit_code == DeviceError.exit_code
+            self._seat_warning = seat_warning(self.config)
             try:
                 self.metrics.observe_run(result.record, device_error)
             except Exception:  # metrics never break the daemon

@@ -329,3 +329,20 @@ def test_a_run_over_its_stand_time_budget_ends_with_the_reason(tmp_path):
     assert "capture.run_budget_s" in result.error
     assert 30.0 < result.record["summary"]["cycle_time_s"] < 40.0  # ended at the next pose
     assert _rows(result.run_dir) > 5
+
+
+def test_a_warming_probe_is_waited_for_and_the_temperature_span_recorded(tmp_path):
+    # 10 °C of self-heating with a 60 s time constant: 10 °C/min at power-up, below the
+    # 0.2 °C/min of [capture] max_temperature_rate_c_per_min after about 4 minutes
+    config = _with(_config(tmp_path), thermal_wait_max_s=400.0)
+    config = dataclasses.replace(config, sim=dataclasses.replace(
+        config.sim, probe=dataclasses.replace(config.sim.probe, warmup_c=10.0,
+                                              warmup_tau_s=60.0)))
+    result = procedures.execute(RunOptions("eol"), config, sim=True)
+    capture = next(s for s in result.record["steps"] if s["name"] == "capture")
+    waits = capture["data"]["thermal_waits"]
+    assert len(waits) == 1 and waits[0]["settled"], waits
+    assert abs(waits[0]["rate_c_per_min"]) > 0.2 >= abs(waits[0]["rate_after_c_per_min"])
+    assert 60.0 < waits[0]["waited_s"] <= 400.0
+    span = next(m for m in capture["measurements"] if m["name"] == "temperature_span_c")
+    assert span["unit"] == "°C" and 0.0 < span["value"] < 10.0

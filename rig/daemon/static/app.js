@@ -129,14 +129,21 @@ function render() {
   $("start").disabled = status.state !== "ready";
   $("qualify").disabled = status.state !== "ready" && status.state !== "finished";
   $("abort").disabled = status.state !== "running";
-  renderQualification(status.qualification);
+  renderQualification(status.qualification, status.seat_warning);
   $("sim").hidden = !status.sim;
   renderPrompt();
 }
 
-function renderQualification(q) {
-  // the station's qualification: why an EOL is refused (or warned), or how old it is
+function renderQualification(q, seatWarning) {
+  // the station's qualification: why an EOL is refused (or warned), or how old it is;
+  // the seat's watch between qualifications (the magnetometer biases shifted) on top
   const banner = $("qualification");
+  if (seatWarning) {
+    banner.hidden = false;
+    banner.className = "qualification warn";
+    banner.textContent = seatWarning;
+    return;
+  }
   if (!q || (q.state === "none" && !q.required)) {
     banner.hidden = true;
     return;

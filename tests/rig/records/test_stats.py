@@ -267,3 +267,28 @@ def test_the_stats_page_shows_the_seat_warning_and_the_signals():
     assert "Signals of the run rules" in page
     assert "seat may be magnetised" not in render(compute(_seat_points(0.0, seed=2)),
                                                    "station-1", {}, None, None)
+
+
+def test_the_seat_watch_reads_the_records_since_the_last_qualification(tmp_path):
+    import dataclasses
+    import json
+    from datetime import UTC, datetime
+
+    from rig.config import StationConfig
+    from rig.records import RecordStore
+    from rig.records.seat_watch import seat_warning
+    from rig.records.synthetic import make_runs
+
+    config = dataclasses.replace(StationConfig(), records_dir=tmp_path / "runs")
+    store = RecordStore(config.records_dir)
+    make_runs(store, 30, serials=30)
+    assert seat_warning(config) is None
+    later = make_runs(store, 10, serials=30, seed=1, start=datetime(2026, 12, 2, 6, tzinfo=UTC))
+    for run_id in later:  # a seat field of 2.5 µT in the probe's frame: 500 counts each axis
+        path = store.find(run_id) / "coefficients.json"
+        doc = json.loads(path.read_text())
+        doc["magnetometer"]["bias"] = [b + 500.0 for b in doc["magnetometer"]["bias"]]
+        path.write_text(json.dumps(doc))
+    warning = seat_warning(config)
+    assert warning is not None and warning.endswith("qualify the station")
+    assert f"since run {later[0]}" in warning
