@@ -19,7 +19,7 @@ from __future__ import annotations
 from procedures.capture import capture_all, pose_sets
 from procedures.fit import fit
 from procedures.identify import identify
-from procedures.qualify import station_correction
+from procedures.qualify import reference_equipment, station_correction
 from procedures.tour import CALIBRATION, VALIDATION
 from procedures.verify import verify
 from procedures.write import write
@@ -28,6 +28,7 @@ from rig.runner import Context
 
 
 def eol(ctx: Context) -> None:
+    reference_equipment(ctx)  # a due date that has passed: warned, or refused
     station_correction(ctx)  # a station whose qualification does not allow it: refused
     seat = seat_warning(ctx.config)  # the probes calibrated here since it: the seat's watch
     if seat:
