@@ -909,6 +909,25 @@ def write_files(files: RunFiles, artifact: Callable[[str], Path], pdf: str = "of
             files.record.setdefault("warnings", []).append(str(exc))
 
 
+def certificate_pdf(run_dir: Path, record: Mapping[str, Any], setting: str) -> Path:
+    """The run's certificate.pdf, printed now from its report.html when it has none (or
+    an older one): ``BadInput`` for a run that is not a certificate or without a browser
+    (``[quality] pdf``; "off" still finds Chromium on the PATH when asked)."""
+    if not is_certificate(record):
+        raise BadInput(f"run {record.get('run_id')} is not a calibration certificate "
+                       "(only a concluded EOL or verification is)")
+    html_path, pdf_path = run_dir / "report.html", run_dir / "certificate.pdf"
+    if not html_path.is_file():
+        raise BadInput(f"run {record.get('run_id')} has no report.html")
+    if pdf_path.is_file() and pdf_path.stat().st_mtime_ns >= html_path.stat().st_mtime_ns:
+        return pdf_path
+    browser = pdf_renderer("auto" if setting == "off" else setting)
+    if browser is None:
+        raise BadInput("no PDF renderer: install Chromium or set [quality] pdf to a "
+                       "browser's path (or print report.html from a browser)")
+    return print_pdf(html_path, pdf_path, browser)
+
+
 _BROWSERS = ("chromium", "chromium-browser", "google-chrome", "google-chrome-stable")
 PDF_TIMEOUT_S = 120.0  # wall: Chromium starting on a loaded station PC
 

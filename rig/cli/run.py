@@ -361,6 +361,10 @@ def _result_json(result: RunResult, wall_s: float) -> dict[str, Any]:
         "parent_run": result.record.get("parent_run"),
         "run_dir": str(result.run_dir),
         "report": str(result.run_dir / "report.html"),
+        "certificate": str(result.run_dir / "certificate.pdf")
+        if result.record.get("certificate") else None,
+        "operator": result.record.get("operator"),
+        "release": summary.get("release"),
     }
 
 
@@ -406,6 +410,11 @@ def _print_result(result: RunResult, config: StationConfig, wall_s: float) -> No
         say("coefficients {}", result.run_dir / "coefficients.json", soft_wrap=True)
     say("record {}", result.run_dir, soft_wrap=True)
     say("report {}", doc["report"], soft_wrap=True)
+    if doc["certificate"]:
+        say("certificate {}", doc["certificate"], soft_wrap=True)
+    if doc["release"] == "awaiting":
+        say("[yellow]the certificate awaits release by a second person[/]: rig runs release {} "
+            "--by NAME --reason …", result.run_id, soft_wrap=True)
 
 
 def _print_measurements(record: dict[str, Any]) -> None:

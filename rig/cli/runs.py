@@ -143,6 +143,7 @@ def show_run(
         say(f"[{colour}]{{}}[/]", why, soft_wrap=True)
     if todo := reasons.instruction(record):
         say("{}", todo, soft_wrap=True)
+    _people(record)
     # one row per step (name, status, stand time) and its measurements indented under it,
     # so nothing is cut on a narrow terminal: a long measurement name wraps
     table = Table(box=box.SIMPLE_HEAD, pad_edge=False, show_header=True)
@@ -223,6 +224,24 @@ def export_command(
         "" if len(found) == 1 else "s", out, soft_wrap=True)
 
 
+@app.command("certificate")
+def certificate_command(
+    run_id: str = typer.Argument(..., help="An EOL's run id."),
+    station: Path = STATION_OPTION,
+) -> None:
+    """Print the run's calibration certificate to certificate.pdf beside its report
+    (headless Chromium: [quality] pdf, else the one on the PATH); kept when it is newer
+    than the report."""
+    from rig.report import certificate_pdf
+
+    config = load_station(station)
+    store = RecordStore(config.records_dir)
+    with exits_on_error():
+        run_dir = store.find(run_id)
+        path = certificate_pdf(run_dir, store.load(run_id), config.quality.pdf)
+    say("certificate {}", path, soft_wrap=True)
+
+
 @app.command("release")
 def release_run(
     run_id: str = typer.Argument(..., help="The run whose certificate awaits release."),
@@ -251,6 +270,23 @@ def release_run(
 
 def _pct(x: float | None) -> str:
     return "—" if x is None else f"{100 * x:.1f} %"
+
+
+def _people(record: dict) -> None:
+    """Who performed it, who aborted it and why, and the certificate's release."""
+    say("operator {}", record.get("operator") or "—", soft_wrap=True)
+    abort = record.get("abort")
+    if isinstance(abort, dict):
+        say("[yellow]aborted by {}: {}[/]", abort.get("by") or "nobody",
+            abort.get("reason") or "", soft_wrap=True)
+    release = record.get("release")
+    if isinstance(release, dict):
+        if release.get("state") == "released":
+            say("[green]certificate released by {} at {}[/]", release.get("by"),
+                release.get("at"), soft_wrap=True)
+        else:
+            say("[yellow]certificate awaiting release[/]: rig runs release {} --by NAME "
+                "--reason …", record["run_id"], soft_wrap=True)
 
 
 @app.command("stats")

@@ -5,7 +5,8 @@
     POST /api/runs                  start a procedure → 202 {"run_id": …}        (token)
     GET  /api/runs                  the records, newest first (?serial=&verdict=&limit=)
     GET  /api/runs/{id}             a run record (run.json)
-    GET  /api/runs/{id}/report      its HTML report
+    GET  /api/runs/{id}/report      its HTML report (an EOL's: its calibration certificate)
+    GET  /api/runs/{id}/certificate.pdf   the certificate as PDF
     POST /api/runs/{id}/abort       abort the active run → 202 (?by, reason)     (token)
     POST /api/runs/{id}/release     release a certificate awaiting release       (token)
     POST /api/operator              identify the operator at the station         (token)
@@ -410,6 +411,20 @@ def create_app(service: StationService, *, listen_host: str | None = None) -> Fa
             raise NotFound(f"run {run_id} has no report yet (it is written as the run ends)")
         return FileResponse(path, media_type="text/html",
                             headers={"Content-Security-Policy": REPORT_POLICY})
+
+    @app.get("/api/runs/{run_id}/certificate.pdf", summary="The run's certificate as PDF "
+             "(printed by Chromium on the station when it has none)",
+             response_class=FileResponse)
+    def get_certificate(run_id: str) -> FileResponse:
+        from rig.report import certificate_pdf
+
+        run_dir = _run_dir(service, validate_run_id(run_id))
+        record = service.record(run_id)
+        if record.get("status") == "running":
+            raise NotFound(f"run {run_id} has no certificate yet (it is written as the run ends)")
+        path = certificate_pdf(run_dir, record, service.config.quality.pdf)
+        return FileResponse(path, media_type="application/pdf",
+                            filename=f"certificate-{run_id}.pdf")
 
     @app.get("/api/events", summary="Server-sent events: runner progress and station state",
              response_class=StreamingResponse)

@@ -175,3 +175,26 @@ def test_a_broken_renderer_leaves_the_html_certificate_and_says_why(tmp_path):
     assert not (result.run_dir / "certificate.pdf").exists()
     assert (result.run_dir / "report.html").exists()
     assert any("certificate.pdf not written" in w for w in result.record["warnings"])
+
+
+def test_rig_runs_certificate_prints_one_on_demand_and_refuses_what_is_no_certificate(
+    tmp_path,
+):
+    from typer.testing import CliRunner
+
+    from rig.cli import app
+
+    station = tmp_path / "station.toml"
+    station.write_text('name = "EOL-3"\nrecords_dir = "runs"\n[sim]\ntime_scale = 0\n')
+    config = _config(tmp_path / "runs")
+    result = procedures.execute(RunOptions("eol"), config, sim=True)
+    assert not (result.run_dir / "certificate.pdf").exists()  # [quality] pdf = "off"
+    out = CliRunner().invoke(app, ["runs", "certificate", result.run_id, "--station",
+                                   str(station)])
+    assert out.exit_code == 0, out.output
+    pages = _pages_text(result.run_dir / "certificate.pdf")
+    assert f"page 1 of {len(pages)}" in pages[0]
+    other = procedures.execute(RunOptions("identify"), config, sim=True)
+    out = CliRunner().invoke(app, ["runs", "certificate", other.run_id, "--station",
+                                   str(station)])
+    assert out.exit_code == 2 and "is not a calibration certificate" in out.output

@@ -539,6 +539,12 @@ def test_an_unnamed_start_is_refused_with_require_identity_and_release_goes_thro
         page = client.get("/stats").text
         assert 'href="/api/export.csv?what=poses"' in page
 
+        # the certificate as PDF, printed on demand by the station's Chromium
+        pdf = client.get(f"/api/runs/{run_id}/certificate.pdf")
+        assert pdf.status_code == 200 and pdf.headers["content-type"] == "application/pdf"
+        assert pdf.content.startswith(b"%PDF-")
+        assert (service.store.find(run_id) / "certificate.pdf").read_bytes() == pdf.content
+
         # signed out: nobody is named, so nothing starts
         assert client.post("/api/operator", json={"name": None}, headers=AUTH).json()[
             "name"] is None
