@@ -230,6 +230,10 @@ class DaemonConfig:
     sse_keepalive_s: float = field(default=15.0, metadata=_range(0.1, 300))  # event stream
     # how the operator page writes times (BCP 47, e.g. "de-DE"; empty: the browser's), 24 h
     locale: str = field(default="", metadata={"check": _check_locale})
+    # the sound the operator page plays when a run ends: "verdict" (a rising chime for a
+    # pass, a low double tone for a fail, a long low tone for an error or abort), "beep"
+    # (one tone whatever the outcome), "off"
+    end_sound: Literal["verdict", "beep", "off"] = "verdict"
 
 
 @dataclass(frozen=True)

@@ -237,13 +237,53 @@ def instruction(record: Mapping[str, Any]) -> str | None:
     if status == "interrupted":
         return "check the probe's active calibration (rig run identify), then start again"
     if status == "error":
-        code = (record.get("error") or {}).get("exit_code")
-        if code == 2:
+        error = record.get("error") or {}
+        if error.get("exit_code") == 2:
             return "nothing was done to the probe: correct what the message says, then start again"
         if record.get("traceback"):
             return "nothing was written to the probe: tell the line engineer"
-        return "check the stand and the probe connections, then start again"
+        return device_instruction(error)
     return None
+
+
+# the stand's errors and the probe's, by type name (records written before run.json named
+# the device in error.device)
+_STAND_ERRORS = ("StandError", "NoAnswer", "StandLimping", "ConnectionLost", "ExceptionReply",
+                 "BadReply", "StandAlarm", "NotHomed", "MoveTimeout")
+
+
+def device_instruction(error: Mapping[str, Any]) -> str:
+    """What the operator does after a device error: what its cause asks for first (an
+    emergency stop: release it), then start again; "call maintenance" when the operator
+    cannot clear it."""
+    alarms = error.get("alarms") if isinstance(error.get("alarms"), list) else []
+    kind = str(error.get("type") or "")
+    said = " ".join(str(a.get("meaning", "")) for a in alarms if isinstance(a, Mapping))
+    if not alarms and kind == "StandAlarm":
+        said = str(error.get("message") or "")  # an older record: the meanings are in it
+    said = said.lower()
+    axis = next((str(a.get("axis")) for a in alarms if isinstance(a, Mapping)), "")
+    the_axis = f"the {axis} axis" if axis and axis != "stand" else "the stand"
+    if "emergency stop" in said:
+        return ("release the emergency stop and reset the stand's alarm, then start again "
+                "(the run stopped with the stand)")
+    if "over-travel" in said:
+        return (f"{the_axis} ran onto a limit switch: move it back off the switch and reset "
+                "the stand's alarm, then start again; if it happens again, call maintenance")
+    if "stall" in said:
+        return (f"check that nothing blocks {the_axis} and the probe is clamped, reset the "
+                "stand's alarm, then start again; if it happens again, call maintenance")
+    if alarms or kind == "StandAlarm":
+        return f"call maintenance: {the_axis} is in alarm ({said or 'see the reason'})"
+    device = error.get("device") or ("stand" if kind in _STAND_ERRORS else
+                                     "probe" if kind.startswith("Probe") else None)
+    if device == "stand":
+        return ("check that the stand is powered and its cable to the station is plugged in, "
+                "then start again; if it happens again, call maintenance")
+    if device == "probe":
+        return ("check the probe's cable and that the probe sits in the fixture, then start "
+                "again; if it happens again, call maintenance")
+    return "call maintenance: the station could not finish the run (see the reason)"
 
 
 

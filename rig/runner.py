@@ -27,7 +27,7 @@ from calib.model import json_safe
 from rig import __version__, reasons
 from rig.clock import Clock
 from rig.config import StationConfig
-from rig.devices import Probe, ProbeIdentity, Stand
+from rig.devices import Probe, ProbeError, ProbeIdentity, Stand
 from rig.errors import Aborted, BadInput, DeviceError, RigError
 from rig.interrupts import critical, interruptible
 from rig.prompts import Prompt, Prompts, PromptTimeout
@@ -452,7 +452,8 @@ def _run(
         interrupted = isinstance(error, KeyboardInterrupt)
         message = str(error) or ("interrupted (Ctrl-C)" if interrupted else type(error).__name__)
         record["error"] = {
-            "type": type(error).__name__, "message": message, "exit_code": _exit_code(status, error)
+            "type": type(error).__name__, "message": message,
+            "exit_code": _exit_code(status, error), **_cause(error),
         }
     record.update(status=status, ended_at=utc_now())
     record["summary"]["reason"] = reasons.reason(record)
@@ -475,6 +476,22 @@ def _run(
         record["run_id"], status, _exit_code(status, error), record, files.dir,  # type: ignore[arg-type]
         record["error"]["message"] if record["error"] else None,
     )
+
+
+def _cause(error: BaseException) -> dict[str, Any]:
+    """What the operator's instruction follows (rig.reasons.instruction): which device
+    failed, and a stand's alarms (axis, code, meaning) when it is in alarm."""
+    from rig.stand.errors import StandError
+
+    cause: dict[str, Any] = {}
+    if isinstance(error, StandError):
+        cause["device"] = "stand"
+    elif isinstance(error, ProbeError):
+        cause["device"] = "probe"
+    alarms = getattr(error, "alarms", None)
+    if isinstance(alarms, tuple) and alarms:
+        cause["alarms"] = [{"axis": a.axis, "code": a.code, "meaning": a.meaning} for a in alarms]
+    return cause
 
 
 def _exit_code(status: str, error: BaseException | None) -> int:

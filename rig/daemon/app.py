@@ -17,7 +17,8 @@
     GET  /stats                     the trends page
 
 Errors answer ``{"detail": "<what is wrong>"}``: 401 without the token, 404 unknown run,
-409 busy (naming the active run) or no probe, 422 bad request, 503 devices unavailable.
+409 busy (naming the active run), no probe, or a probe with a verdict already (``again``),
+422 bad request, 503 devices unavailable.
 """
 
 from __future__ import annotations
@@ -100,6 +101,10 @@ class StartRun(BaseModel):
     )
     requested_by: str | None = Field(
         None, min_length=1, max_length=64, description="Who asks (recorded as the operator)."
+    )
+    again: bool = Field(
+        False, description="eol, write: run on the probe in the fixture although its last run "
+        "in this insertion reached a verdict (pass or fail); refused (409) without it."
     )
 
     @field_validator("procedure")
@@ -366,7 +371,7 @@ def create_app(service: StationService, *, listen_host: str | None = None) -> Fa
               summary="Start a procedure (eol or any single one); one run at a time")
     def start_run(body: StartRun, request: Request) -> Started:
         client = request.client.host if request.client else "unknown"
-        run_id = service.start_run(body.options(client))
+        run_id = service.start_run(body.options(client), again=body.again)
         return Started(run_id=run_id, procedure=body.procedure, record=f"/api/runs/{run_id}",
                        report=f"/api/runs/{run_id}/report")
 

@@ -15,6 +15,11 @@ handled: the next auto start needs the probe removed, or a different serial in t
 fixture, so a probe is never calibrated twice by accident. A probe already in the
 fixture when the daemon starts counts as handled too (it may be the one calibrated just
 before a restart): start it by hand, or insert it again.
+
+Started by hand, the same holds: a procedure that writes to the probe (``WRITING``) is
+refused on a probe whose last run in this insertion reached a verdict (pass or fail)
+unless the request says ``again`` — the operator page asks the operator first. After an
+error or an abort it may start again at once (that is what the instruction says).
 """
 
 from __future__ import annotations
@@ -23,6 +28,7 @@ import contextlib
 import dataclasses
 import logging
 import threading
+import time
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
@@ -50,6 +56,8 @@ log = logging.getLogger("rig.daemon")
 AUTO_START_BY = "rig serve (auto start)"
 START_TIMEOUT_S = 60.0  # wall: for the devices to be free and the run's first event
 SHUTDOWN_WAIT_S = 30.0  # wall: for an aborted run to stop the stand and be recorded
+WRITING = ("eol", "write")  # procedures that change the probe's calibration
+VERDICTS = ("pass", "fail")  # a run that judged the unit
 STATES = (
     "starting", "waiting-for-probe", "ready", "running", "aborting", "finished",
     "device-error", "stopping",
@@ -101,6 +109,7 @@ class Fixture:
     since: str | None = None
     handled: bool = False  # no auto start for this insertion (it was run, or was there at start)
     ran: str | None = None  # the last run on this insertion
+    ran_status: str | None = None  # how it ended
     note: str | None = None
 
     def to_dict(self) -> dict[str, Any]:
@@ -129,9 +138,17 @@ class ActiveRun:
     progress: dict[str, Any] | None = None
     message: str | None = None
     prompt: dict[str, Any] | None = None  # the question waiting for the operator
+    prompt_deadline: float | None = None  # time.monotonic() when it times out (None: never)
     prompts: Prompts = field(default_factory=Prompts)
     start_error: BaseException | None = None
     thread: threading.Thread | None = None
+
+    def _prompt(self) -> dict[str, Any] | None:
+        """The waiting question, with the seconds left to answer it (``left_s``)."""
+        if self.prompt is None or self.prompt_deadline is None:
+            return self.prompt
+        left_s = max(0.0, self.prompt_deadline - time.monotonic())
+        return {**self.prompt, "left_s": round(left_s, 1)}
 
     def to_dict(self) -> dict[str, Any]:
         return {
@@ -142,7 +159,7 @@ class ActiveRun:
             "step": self.step,
             "progress": self.progress,
             "message": self.message,
-            "prompt": self.prompt,
+            "prompt": self._prompt(),
             "steps": list(procedures.get(self.options.procedure).step_names(self.options)),
             "aborting": self.cancel.is_set(),
         }
@@ -335,6 +352,7 @@ class StationService:
                 "last_result": self._last,
                 "since": self.started_at,
                 "locale": self.config.daemon.locale,
+                "end_sound": self.config.daemon.end_sound,
                 "limits": dataclasses.asdict(self.config.limits),
                 "qualification": station_state(self.config).to_dict(),
                 "event_clients": self.hub.subscribers,
@@ -376,11 +394,13 @@ class StationService:
 
     # ------------------------------------------------------------ runs
 
-    def start_run(self, options: RunOptions) -> str:
+    def start_run(self, options: RunOptions, again: bool = False) -> str:
         """Start a procedure; returns its run id once the run has begun (its record
         exists). Refused while another run is active (``Busy``, naming it), while the
-        daemon stops, without a probe for a procedure that needs one, or when a device it
-        needs cannot be opened (``Unavailable``, saying why)."""
+        daemon stops, without a probe for a procedure that needs one, for a procedure that
+        writes to a probe whose last run in this insertion reached a verdict unless
+        ``again`` (``NotReady``), or when a device it needs cannot be opened
+        (``Unavailable``, saying why)."""
         info = procedures.get(options.procedure)
         needs_stand, needs_probe = info.devices(options)
         devices = self.devices
@@ -407,6 +427,12 @@ class StationService:
                 raise NotReady("the fixture has not been looked at yet: try again in a moment")
             if needs_probe and not self._fixture.present:
                 raise NotReady(f"no probe in the fixture: {info.name} needs one")
+            f = self._fixture
+            if info.name in WRITING and f.ran_status in VERDICTS and not again:
+                raise NotReady(
+                    f"probe {f.serial or '(unidentified)'} has a verdict already (run {f.ran}: "
+                    f"{f.ran_status}): remove it, or start with again = true to calibrate it "
+                    "again", run_id=f.ran, status=f.ran_status)
             active = ActiveRun(options, needs_stand, needs_probe)
             self._active = active
             if needs_probe:
@@ -467,8 +493,10 @@ class StationService:
                     active.message = data.get("text")
                 elif event.kind == "prompt":
                     active.prompt = dict(data)
+                    timeout = data.get("timeout_s")
+                    active.prompt_deadline = None if not timeout else time.monotonic() + timeout
                 elif event.kind == "prompt_ended":
-                    active.prompt = None
+                    active.prompt = active.prompt_deadline = None
             self.hub.publish(event.kind, event.to_dict())
             if event.kind == "step_ended" and self.sync is not None:
                 self.sync.wake()  # a long run reaches the central store step by step
@@ -494,7 +522,7 @@ class StationService:
                 f = self._fixture
                 if active.needs_probe and f.present and f.serial in (None, serial):
                     f.serial = serial or f.serial
-                    f.ran, f.handled = result.run_id, True
+                    f.ran, f.ran_status, f.handled = result.run_id, result.status, True
         active.started.set()
         if result is not None:
             log.info("run %s: %s %s%s", result.run_id, result.record["procedure"],

@@ -148,6 +148,18 @@ def test_an_eol_started_through_the_api_streams_to_its_end_and_files_its_record(
     assert status["last_result"]["status"] == "pass"
     assert status["probe"] == {**status["probe"], "serial": "PR-000123", "ran": run_id}
 
+    # the probe has a verdict: a second EOL only when the operator says so (the page asks)
+    again = client.post("/api/runs", json={"procedure": "eol"}, headers=AUTH)
+    assert again.status_code == 409 and "has a verdict already" in again.json()["detail"]
+    assert again.json()["run_id"] == run_id and again.json()["status"] == "pass"
+    assert client.post("/api/runs", json={"procedure": "write", "parent_run": run_id},
+                       headers=AUTH).status_code == 409
+    r = client.post("/api/runs", json={"procedure": "eol", "again": True}, headers=AUTH)
+    assert r.status_code == 202, r.text
+    client.post(f"/api/runs/{r.json()['run_id']}/abort", json={}, headers=AUTH)
+    status = wait_for(client, lambda s: s["run"] is None, "the second run to end")
+    assert status["last_result"]["status"] == "aborted"
+
 
 def test_openapi_describes_the_paths_the_line_relies_on(idle):
     _, client = idle
@@ -447,6 +459,7 @@ def test_a_prompt_is_in_the_status_and_answered_through_the_api(tmp_path):
         status = wait_for(client, lambda s: (s["run"] or {}).get("prompt"), "the question")
         prompt = status["run"]["prompt"]
         assert prompt["key"] == "seat-probe" and prompt["choices"] == ["seated"]
+        assert 0 < prompt["left_s"] <= prompt["timeout_s"] == 600.0  # the time left to answer
         assert status["run"]["steps"] == ["identify", "capture"]
         url = f"/api/runs/{run_id}/prompts/{prompt['id']}"
         assert client.post(url, json={"answer": "yes"}).status_code == 401  # token needed

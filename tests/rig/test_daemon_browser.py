@@ -150,7 +150,15 @@ def test_the_operator_page_runs_an_eol_live_to_pass_and_sigterm_aborts_a_run(dae
             expect(page.locator("#detail")).to_contain_text("PR-000123 · INC ")
             expect(page.locator("#detail")).to_contain_text("/ ±0.1° · TF ")
             expect(page.locator("#instruction")).to_have_text("calibrated: remove the probe")
-            expect(page.locator("#start")).to_be_disabled()  # the next probe first
+            # a verdict: the next probe, or this one again only when the operator says so
+            expect(page.locator("#start")).to_have_text("Calibrate again…")
+            page.click("#start")
+            expect(page.locator("#again-dialog")).to_be_visible()
+            expect(page.locator("#again-message")).to_contain_text("PR-000123 has a verdict")
+            page.click("#again-dialog button[value=cancel]")
+            expect(page.locator("#again-dialog")).not_to_be_visible()
+            expect(page.locator("#state")).to_have_text("PASS")  # nothing started
+            assert page.locator("body").get_attribute("data-end-sound") == "verdict:pass"
             expect(page.locator("#tally")).to_contain_text("today: 1 unit · 1 calibrated")
             expect(page.locator("#tally")).to_contain_text("first-pass yield 100 %")
             first_row = page.locator("#runs tr").first
@@ -214,6 +222,9 @@ def test_a_prompt_is_answered_on_the_page_and_the_trends_page_shows(asking_daemo
             dialog = page.locator("#prompt-dialog")
             expect(dialog).to_be_visible(timeout=15_000)
             expect(page.locator("#prompt-message")).to_contain_text("Seat the probe")
+            # how long the operator has (600 s by default), counting down
+            expect(page.locator("#prompt-left")).to_contain_text(
+                re.compile(r"^(10:00|9:[0-5][0-9]) left to answer, then the run is aborted$"))
             button = page.locator("#prompt-choices button", has_text="seated")
             assert button.bounding_box()["height"] >= 60  # pressed with gloves on
             expect(page.locator("#prompt-text")).not_to_be_visible()  # choices, not typing
@@ -276,3 +287,48 @@ def test_an_unqualified_station_says_so_and_is_qualified_from_the_page(unqualifi
     assert (run.procedure, run.serial, run.status) == ("qualify", "PR-000900", "pass")
     states = list((config.records_dir / "qualification").glob("*.json"))
     assert [p.stem for p in states] == [run.run_id]
+
+
+@pytest.fixture
+def estop_daemon(tmp_path):
+    d = Daemon(tmp_path, "[sim.stand.faults]\nestop_on_move = 3\n")
+    try:
+        yield d
+    finally:
+        d.stop()
+
+
+def test_an_emergency_stop_is_an_error_in_its_own_colour_and_the_way_back(estop_daemon):
+    daemon = estop_daemon
+    with sync_playwright() as pw:
+        browser = pw.chromium.launch(executable_path=chromium(), args=CHROMIUM_FLAGS)
+        try:
+            page = browser.new_page(viewport={"width": 1024, "height": 768})
+            page.goto(daemon.url)
+            expect(page.locator("#state")).to_have_text("INSERT PROBE", timeout=15_000)
+            page.click("#sim-insert")
+            page.fill("#token", TOKEN)
+            page.click("#token-ok")
+            expect(page.locator("#state")).to_have_text("READY", timeout=15_000)
+            page.click("#start")
+            expect(page.locator("#state")).to_have_text("ERROR", timeout=60_000)
+            # not FAIL's words nor its red: the station's problem, and what to do first
+            expect(page.locator("#detail")).to_contain_text("a station problem, not the unit's")
+            expect(page.locator("#reason")).to_contain_text("emergency stop")
+            expect(page.locator("#instruction")).to_contain_text(
+                re.compile(r"^release the emergency stop"))
+            panel = page.locator("#panel")
+            expect(panel).to_have_css("background-color", "rgb(106, 27, 154)")
+            expect(page.locator("#runs tr").first.locator(".v-error")).to_have_css(
+                "color", "rgb(106, 27, 154)")
+            assert page.locator("body").get_attribute("data-end-sound") == "verdict:error"
+            # the instruction says start again, and Start does (the API agrees: no verdict)
+            expect(page.locator("#start")).to_have_text("Start again")
+            expect(page.locator("#start")).to_be_enabled()
+            page.click("#start")
+            expect(page.locator("#again-dialog")).not_to_be_visible()
+            # a second run began (nobody reset the simulated stand's alarm: it ends as well)
+            expect(page.locator("#runs tr")).to_have_count(2, timeout=30_000)
+            expect(page.locator("#notice")).to_have_text("")
+        finally:
+            browser.close()

@@ -83,3 +83,48 @@ def test_numbers_and_limits_read_as_people_write_them():
     assert limit_text(-0.1, 0.1, "deg") == "±0.1°"
     assert limit_text(None, 0.005, "g") == "≤ 0.005 g"
     assert limit_text(None, 0.01, "fraction") == "≤ 1 %"
+
+
+def _device_error(**error):
+    return {"status": "error", "error": {"exit_code": 3, **error}}
+
+
+def test_a_device_errors_instruction_follows_its_cause():
+    estop = _device_error(type="StandAlarm", device="stand", message="…", alarms=[
+        {"axis": "azimuth", "code": 4, "meaning": "emergency stop"}])
+    assert instruction(estop).startswith("release the emergency stop")
+    # a record from before error.alarms: the meaning is read from the message
+    old = _device_error(type="StandAlarm", message="move to AZ 330.000°: stand alarm — "
+                        "azimuth: alarm 4 (emergency stop)")
+    assert instruction(old).startswith("release the emergency stop")
+    travel = _device_error(type="StandAlarm", alarms=[
+        {"axis": "inclination", "code": 1, "meaning": "over-travel"}])
+    assert "the inclination axis ran onto a limit switch" in instruction(travel)
+    drive = _device_error(type="StandAlarm", alarms=[
+        {"axis": "toolface", "code": 3, "meaning": "drive fault"}])
+    assert instruction(drive).startswith("call maintenance: the toolface axis is in alarm")
+    wire = _device_error(type="NoAnswer", device="stand", message="no answer from the stand")
+    assert "the stand is powered and its cable" in instruction(wire)
+    probe = _device_error(type="ProbeTimeout", message="no heartbeat")
+    assert "the probe's cable" in instruction(probe)
+    for record in (estop, travel, drive, wire, probe):
+        assert "check the stand and the probe connections" not in instruction(record)
+
+
+def test_an_emergency_stop_on_the_simulated_stand_is_recorded_with_its_alarm(tmp_path):
+    import dataclasses
+
+    import procedures
+    from rig.config import StandFaults, StationConfig
+    from rig.runner import RunOptions
+
+    config = StationConfig(records_dir=tmp_path / "runs")
+    sim = dataclasses.replace(config.sim, time_scale=0.0, stand=dataclasses.replace(
+        config.sim.stand, faults=StandFaults(estop_on_move=2)))
+    result = procedures.execute(RunOptions("eol"), dataclasses.replace(config, sim=sim),
+                                sim=True)
+    assert result.status == "error"
+    error = result.record["error"]
+    assert error["device"] == "stand"
+    assert any(a["meaning"] == "emergency stop" for a in error["alarms"])
+    assert instruction(result.record).startswith("release the emergency stop")

@@ -77,6 +77,16 @@ function errorsAgainstLimits(last) {
   return parts.join(" · ");
 }
 
+// FAIL judges the unit (rework it); ERROR is the station's (call maintenance if the
+// instruction does not clear it): their own words and colours
+const VERDICT_WORDS = {pass: "PASS", fail: "FAIL", error: "ERROR", aborted: "ABORTED",
+                       interrupted: "INTERRUPTED"};
+const VERDICT_MEANS = {
+  fail: "the unit failed its check",
+  error: "a station problem, not the unit's: it was not judged",
+  aborted: "stopped: the unit was not judged",
+};
+
 function view(s) {
   // what the panel says: [css class, big word, detail line, reason line, instruction]
   const run = s.run, last = s.last_result, probe = s.probe || {};
@@ -90,8 +100,9 @@ function view(s) {
     case "aborting":
       return ["aborting", "ABORTING", "stopping the stand…", "", ""];
     case "finished":
-      return [last.status, last.status.toUpperCase(),
-              `${last.serial || "probe"}${errorsAgainstLimits(last) ? " · " + errorsAgainstLimits(last) : ""}`,
+      return [last.status, VERDICT_WORDS[last.status] || last.status.toUpperCase(),
+              `${last.serial || "probe"}${errorsAgainstLimits(last) ? " · " + errorsAgainstLimits(last) : ""}` +
+              (VERDICT_MEANS[last.status] ? ` · ${VERDICT_MEANS[last.status]}` : ""),
               last.reason || "", last.instruction || "remove the probe"];
     case "ready":
       return ["idle", "READY", s.auto_start && !probe.note ? "starting…" : "press Start",
@@ -103,7 +114,8 @@ function view(s) {
     case "device-error": {
       const problems = Object.entries(s.devices)
         .filter(([, d]) => !d.ok).map(([name, d]) => `${name}: ${d.error || "not open"}`);
-      return ["device-error", "DEVICE ERROR", "retrying…", problems.join(" · "), ""];
+      return ["device-error", "DEVICE ERROR", "retrying… · the station, not the unit",
+              problems.join(" · "), "if it does not clear, call maintenance"];
     }
     default:
       return ["idle", s.state.toUpperCase(), "", "", ""];
@@ -125,13 +137,23 @@ function render() {
   $("station").textContent = status.station + (status.sim ? " (simulated bench)" : "");
   $("probe").textContent = (status.probe && status.probe.serial) ||
     (status.probe && status.probe.present ? "unidentified" : "—");
-  // a finished unit is taken out first: Start waits for the next probe
-  $("start").disabled = status.state !== "ready";
+  // after a verdict the unit is taken out, or calibrated again only when the operator says so
+  // (the API refuses without "again"); after an error or an abort it may start again
+  const again = startAgain(status);
+  $("start").textContent = again === null ? "Start" : again ? "Calibrate again…" : "Start again";
+  $("start").disabled = status.state !== "ready" && status.state !== "finished";
   $("qualify").disabled = status.state !== "ready" && status.state !== "finished";
   $("abort").disabled = status.state !== "running";
   renderQualification(status.qualification);
   $("sim").hidden = !status.sim;
   renderPrompt();
+  renderPromptLeft();
+}
+
+function startAgain(s) {
+  // null: a first start; true: the unit has a verdict (ask first); false: start again
+  if (s.state !== "finished" || !s.last_result) return null;
+  return ["pass", "fail"].includes(s.last_result.status);
 }
 
 function renderQualification(q) {
@@ -156,6 +178,20 @@ function renderQualification(q) {
 // ------------------------------------------------------------------ operator prompts
 
 let shownPrompt = null;  // the id of the question the dialog shows
+let promptDeadline = null;  // {id, at}: when the shown question times out (browser clock)
+
+function renderPromptLeft() {
+  // the time left to answer, counted down between status updates
+  const prompt = status && status.run && status.run.prompt;
+  const left = $("prompt-left");
+  if (!prompt || !promptDeadline || promptDeadline.id !== prompt.id) {
+    left.textContent = "";
+    return;
+  }
+  const seconds = (promptDeadline.at - Date.now()) / 1000;
+  left.textContent = `${duration(seconds)} left to answer, then the run is aborted`;
+  left.className = seconds < 60 ? "prompt-left urgent" : "prompt-left";
+}
 
 function renderPrompt() {
   const prompt = status && status.run && status.run.prompt;
@@ -293,9 +329,24 @@ async function send(path, body) {
 }
 
 $("start").onclick = () => {
-  send("/api/runs", {procedure: "eol", requested_by: "operator page"});
+  unlockSound();
+  const again = status ? startAgain(status) : null;
+  if (!again) {
+    send("/api/runs", {procedure: "eol", requested_by: "operator page"});
+    return;
+  }
+  const last = status.last_result;
+  $("again-message").textContent = `${last.serial || "This probe"} has a verdict already ` +
+    `(${last.status.toUpperCase()}, run ${last.run_id}). Calibrate it again?`;
+  $("again-dialog").showModal();
+};
+$("again-dialog").onclose = () => {
+  if ($("again-dialog").returnValue === "again") {
+    send("/api/runs", {procedure: "eol", requested_by: "operator page", again: true});
+  }
 };
 $("qualify").onclick = () => {
+  unlockSound();
   send("/api/runs", {procedure: "qualify", requested_by: "operator page"});
 };
 $("abort").onclick = () => {
@@ -308,6 +359,42 @@ $("sim-insert").onclick = () => {
 };
 $("sim-remove").onclick = () => send("/api/sim/probe", {action: "remove"});
 $("prompt-abort").onclick = () => $("abort").onclick();
+
+// ------------------------------------------------------------------ the end-of-run sound
+
+let audio = null;  // browsers let a page play sound once a person has pressed something
+
+function unlockSound() {
+  if (!audio && window.AudioContext) audio = new AudioContext();
+  if (audio && audio.state === "suspended") audio.resume();
+}
+document.addEventListener("pointerdown", unlockSound);
+
+// [daemon] end_sound: "verdict" (the outcome in tones), "beep" (one tone), "off"
+const TONES = {  // [frequency Hz, start s, length s]
+  pass: [[660, 0, 0.15], [880, 0.17, 0.3]],
+  fail: [[330, 0, 0.25], [330, 0.35, 0.25]],
+  other: [[220, 0, 0.7]],
+  beep: [[660, 0, 0.3]],
+};
+
+function endSound(outcome) {
+  const how = (status && status.end_sound) || "verdict";
+  if (how === "off") return;
+  const tones = how === "beep" ? TONES.beep : TONES[outcome] || TONES.other;
+  // what was played, for whoever checks the page (and its tests)
+  document.body.dataset.endSound = `${how}:${outcome}`;
+  if (!audio && window.AudioContext) audio = new AudioContext();
+  if (!audio) return;
+  for (const [frequency, start, length] of tones) {
+    const osc = audio.createOscillator(), gain = audio.createGain();
+    osc.frequency.value = frequency;
+    gain.gain.value = 0.25;
+    osc.connect(gain).connect(audio.destination);
+    osc.start(audio.currentTime + start);
+    osc.stop(audio.currentTime + start + length);
+  }
+}
 
 // ------------------------------------------------------------------ live events
 
@@ -329,7 +416,16 @@ function connect() {
     const wasRunning = status && status.run;
     status = s;
     if (!s.run) etaAt = null;
-    if (wasRunning && !s.run) loadResults();
+    const prompt = s.run && s.run.prompt;
+    if (prompt && typeof prompt.left_s === "number") {
+      promptDeadline = {id: prompt.id, at: Date.now() + 1000 * prompt.left_s};
+    } else if (!prompt) {
+      promptDeadline = null;
+    }
+    if (wasRunning && !s.run) {
+      loadResults();
+      if (s.last_result) endSound(s.last_result.status);
+    }
   });
   on("run_started", () => loadResults());
   on("step_ended", (e) => { if (e.data.step === "identify") loadResults(); });
