@@ -7,6 +7,7 @@ message on stderr, nothing written).
 from __future__ import annotations
 
 import dataclasses
+import json
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -46,6 +47,7 @@ from rig.config import SimProbeConfig, StationConfig
 from rig.devices import validate_serial
 from rig.errors import BadInput
 from rig.records import write_atomic
+from rig.records.qualification import BadQualification, Qualification, SeatCorrection
 
 app = command_group(
     "Fit calibration coefficients from captures, check them, benchmark the methods."
@@ -73,6 +75,13 @@ def _fmt(value: float | None, spec: str = ".4f") -> str:
 
 
 # ---------------------------------------------------------------- fit
+
+
+STAND_OPTION = typer.Option(
+    None, "--stand", help="A qualification's document (rig-qualification/1, e.g. the "
+    "run's qualification.json): its seat tilt and stand geometry are corrected, and the "
+    "captures are checked against that geometry.",
+)
 
 
 @app.command("fit")
@@ -103,6 +112,7 @@ def fit_command(
     exclude: str = typer.Option(
         None, "--exclude", help="Pose ids to leave out, comma-separated (e.g. C05,C11)."
     ),
+    stand: Path = STAND_OPTION,
     temperature_order: str = typer.Option(
         None,
         "--temperature-order",
@@ -117,7 +127,8 @@ def fit_command(
 
     The captures are screened in units of their noise first: inconsistent poses (each
     named with its likely cause) or a probe that turned in its seat are refused with exit
-    2 and nothing written; `--exclude` refits without the poses named. The dip is always
+    2 and nothing written (with --json, the refusal as one object: reason, cause, poses,
+    action); `--exclude` refits without the poses named. The dip is always
     estimated; `--dip` and `--field-ut` (or the station's `[earth]`) are checks of it."""
     from procedures.fit import fit_captures  # the CLI is where rig meets procedures
 
@@ -137,17 +148,24 @@ def fit_command(
         left_out = [p.strip() for p in exclude.split(",") if p.strip()] if exclude else []
         captures = read_captures(captures_path)
         total = field_ut if field_ut is not None else config.earth.total_field_ut
+        seat = None if stand is None else _qualified_stand(stand)
         try:
             coefficients = fit_captures(
                 captures, config, method, serial=serial,
                 nominal=Nominal(acc_counts_per_g, mag_counts_per_ut),
                 exclude=left_out, dip_deg=dip, total_field_ut=total, refine=not no_refine,
+                seat=seat,
             )
-        except InconsistentPoseError as exc:
-            ids = ",".join(f.pose for f in exc.findings)
-            raise BadInput(
-                f"{exc} (to fit without them: rig calib fit {captures_path} --exclude {ids})"
-            ) from exc
+        except CalibrationError as exc:
+            if as_json:  # one object on stdout, also on a refusal
+                print_json({"out": None, "captures": str(captures_path), "refused": True,
+                            "exit_code": 2, **exc.to_dict()})
+            ids = ",".join(exc.poses)
+            if isinstance(exc, InconsistentPoseError) and ids and exc.recapturable:
+                raise BadInput(
+                    f"{exc} (to fit without them: rig calib fit {captures_path} --exclude {ids})"
+                ) from exc
+            raise
         decomposition = {
             "accelerometer": coefficients.accelerometer.decompose(),
             "magnetometer": coefficients.magnetometer.decompose(),
@@ -168,6 +186,21 @@ def fit_command(
         return
     nominal = {"accelerometer": acc_counts_per_g, "magnetometer": mag_counts_per_ut}
     _print_fit(captures, coefficients, decomposition, nominal, out)
+
+
+def _qualified_stand(path: Path) -> SeatCorrection:
+    """The seat and stand a qualification's document measured (a passing one)."""
+    try:
+        doc = json.loads(path.read_text(encoding="utf-8"))
+        q = Qualification.from_dict(doc)
+    except OSError as exc:
+        raise BadInput(f"--stand {path}: cannot read it ({exc.strerror})") from exc
+    except (UnicodeDecodeError, json.JSONDecodeError, BadQualification) as exc:
+        raise BadInput(f"--stand {path}: not a qualification document: {exc}") from exc
+    if not q.passed:
+        raise BadInput(f"--stand {path}: qualification {q.run_id} failed; its corrections "
+                       "are not to be used")
+    return SeatCorrection.of(q)
 
 
 def _fit_thermal(
@@ -559,7 +592,8 @@ def bench_command(
         False,
         "--faults",
         help="The fault campaign instead: misreads, slips in the seat, magnetic "
-        "disturbances, wrong reference field, stand offsets; --probes clean probes per "
+        "disturbances, the stand's geometry, vibration, stuck, clipped and noisy axes, a "
+        "warming probe, wrong reference field, stand offsets; --probes clean probes per "
         "clean case (default 1000).",
     ),
     fault_probes: int = typer.Option(
@@ -693,13 +727,13 @@ def print_campaign(doc: dict) -> None:
         len(calib_bench.validation_grid()),
     )
     table = Table(
-        "case", "n", "refused\n1st fit", "named", "refused\nfinally", "bad",
-        "max\nINC°", "max\nAZ°", "AZ rms\n/CRB",
+        "case", "n", "refused\n1st fit", "named", "right\ncause", "refused\nfinally", "bad",
+        "max\nINC°", "max\nAZ°", "AZ rms\n/CRB", "no\npose",
         title="the calibrator against the faults a line meets (clean rows: false refusals)",
         title_justify="left", box=box.SIMPLE_HEAD, collapse_padding=True, pad_edge=False,
     )
     table.columns[0].no_wrap = True
-    for column in table.columns[2:5]:
+    for column in table.columns[2:6]:
         column.min_width = 6
 
     def pct(x: float | None) -> str:
@@ -712,13 +746,23 @@ def print_campaign(doc: dict) -> None:
             str(r["probes"]),
             pct(first if first is not None else r["false_refusal_rate_first_fit"]),
             pct(r["named_rate"]),
+            pct(r["cause_right_rate"]),
             pct(r["refusal_rate_after_recapture"]),
             str(r["silently_bad"]),
             _fmt(r["max_inc_err_deg"], ".3f"),
             _fmt(r["max_az_err_deg"], ".3f"),
             _fmt(r["az_rms_over_crb"], ".2f"),
+            str(r["refusals_naming_no_pose"]),
         )
     console.print(table)
+    faulty = [r for r in rows if r["detection_rate"] is not None and r["cause_right_rate"]
+              is not None]
+    refused = sum(round(r["detection_rate"] * r["probes"]) for r in faulty)
+    right = sum(r["cause_right"] for r in faulty)
+    if refused:
+        say("the refusals of faulty captures named the right cause {} of {} times ({}); {} "
+            "refusals named no pose", right, refused, pct(right / refused),
+            sum(r["refusals_naming_no_pose"] for r in rows))
 
 
 def _time_fits(n: int, settings: calib_bench.BenchSettings) -> dict[str, float]:
