@@ -138,14 +138,17 @@ function render() {
   $("probe").textContent = (status.probe && status.probe.serial) ||
     (status.probe && status.probe.present ? "unidentified" : "—");
   // after a verdict the unit is taken out, or calibrated again only when the operator says so
-  // (the API refuses without "again"); after an error or an abort it may start again
+  // (the API refuses without "again"); after an error or an abort it may start again; with
+  // [operator] require_identity, Start waits for someone to be named too
   const again = startAgain(status);
+  const unnamed = !operatorName() && status.operator && status.operator.required;
   $("start").textContent = again === null ? "Start" : again ? "Calibrate again…" : "Start again";
-  $("start").disabled = status.state !== "ready" && status.state !== "finished";
+  $("start").disabled = (status.state !== "ready" && status.state !== "finished") || unnamed;
   $("qualify").disabled = status.state !== "ready" && status.state !== "finished";
   $("abort").disabled = status.state !== "running";
   renderQualification(status.qualification);
   $("sim").hidden = !status.sim;
+  renderOperator();
   renderPrompt();
   renderPromptLeft();
 }
@@ -155,6 +158,35 @@ function startAgain(s) {
   if (s.state !== "finished" || !s.last_result) return null;
   return ["pass", "fail"].includes(s.last_result.status);
 }
+
+// ------------------------------------------------------------------ who is at the station
+
+function operatorName() {
+  return (status && status.operator && status.operator.name) || null;
+}
+
+function renderOperator() {
+  const name = operatorName();
+  $("who-name").textContent = name ? `operator ${name}` : "";
+  $("operator").hidden = !!name;
+  $("who-ok").hidden = !!name;
+  $("who-out").hidden = !name;
+  $("who").classList.toggle("missing", !name && !!(status.operator && status.operator.required));
+}
+
+function named(doc, key) {
+  // the operator's name with a request (none: the daemon names the client, or refuses)
+  const name = operatorName();
+  return name ? {...doc, [key]: name} : doc;
+}
+
+$("who").onsubmit = async (e) => {
+  e.preventDefault();
+  const name = $("operator").value.trim();
+  if (!name) return;
+  if (await send("/api/operator", {name})) $("operator").value = "";
+};
+$("who-out").onclick = () => send("/api/operator", {name: null});
 
 function renderQualification(q) {
   // the station's qualification: why an EOL is refused (or warned), or how old it is
@@ -233,7 +265,7 @@ async function answer(prompt, text) {
   const run = status && status.run;
   if (!run) return;
   const doc = await send(`/api/runs/${run.run_id}/prompts/${prompt.id}`,
-                         {answer: text, by: "operator page"});
+                         named({answer: text}, "by"));
   if (!doc) $("prompt-error").textContent = $("notice").textContent;
 }
 
@@ -287,9 +319,45 @@ async function loadResults() {
     const link = document.createElement("a");
     link.href = r.report;
     link.target = "_blank";
-    link.textContent = "report";
-    if (r.status !== "running") row.insertCell().append(link); else cell(row, "");
+    link.textContent = r.release === "awaiting" ? "certificate (awaiting release)" : "report";
+    if (r.status !== "running") {
+      const td = row.insertCell();
+      td.append(link);
+      if (r.release === "awaiting") td.append(" ", releaseButton(r));
+    } else {
+      cell(row, "");
+    }
   }
+}
+
+function releaseButton(r) {
+  // a second person releases a held certificate: their name and why
+  const button = document.createElement("button");
+  button.type = "button";
+  button.className = "release";
+  button.textContent = "Release";
+  button.onclick = () => {
+    const dialog = $("release-dialog");
+    $("release-what").textContent =
+      `Release the certificate of ${r.serial || "the probe"}, run ${r.run_id}`;
+    $("release-by").value = "";
+    $("release-reason").value = "";
+    $("release-error").textContent = "";
+    $("release-form").onsubmit = async (e) => {
+      if (e.submitter && e.submitter.value === "cancel") return;
+      e.preventDefault();
+      const doc = await send(`/api/runs/${r.run_id}/release`, {
+        by: $("release-by").value.trim(), reason: $("release-reason").value.trim()});
+      if (!doc) {
+        $("release-error").textContent = $("notice").textContent;
+        return;
+      }
+      dialog.close();
+      loadResults();
+    };
+    dialog.showModal();
+  };
+  return button;
 }
 
 // ------------------------------------------------------------------ requests
@@ -332,7 +400,7 @@ $("start").onclick = () => {
   unlockSound();
   const again = status ? startAgain(status) : null;
   if (!again) {
-    send("/api/runs", {procedure: "eol", requested_by: "operator page"});
+    send("/api/runs", named({procedure: "eol"}, "requested_by"));
     return;
   }
   const last = status.last_result;
@@ -342,16 +410,17 @@ $("start").onclick = () => {
 };
 $("again-dialog").onclose = () => {
   if ($("again-dialog").returnValue === "again") {
-    send("/api/runs", {procedure: "eol", requested_by: "operator page", again: true});
+    send("/api/runs", named({procedure: "eol", again: true}, "requested_by"));
   }
 };
 $("qualify").onclick = () => {
   unlockSound();
-  send("/api/runs", {procedure: "qualify", requested_by: "operator page"});
+  send("/api/runs", named({procedure: "qualify"}, "requested_by"));
 };
 $("abort").onclick = () => {
   if (status && status.run && status.run.run_id) {
-    send(`/api/runs/${status.run.run_id}/abort`, {});
+    send(`/api/runs/${status.run.run_id}/abort`,
+         named({reason: "aborted on the operator page"}, "by"));
   }
 };
 $("sim-insert").onclick = () => {
