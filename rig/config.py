@@ -173,6 +173,10 @@ class CaptureConfig:
     # stand time a whole run may take before it ends as an error (0: no limit)
     run_budget_s: float = field(default=900.0, metadata=_range(0, 86_400))
     keep_samples: bool = False  # also keep every raw sample (samples.csv beside the captures)
+    # before a pose, when the probe's temperature (over the poses just captured) moves faster
+    # than this, wait until it does not, for at most thermal_wait_max_s per run (0: never)
+    max_temperature_rate_c_per_min: float = field(default=0.2, metadata=_range(0, 100))
+    thermal_wait_max_s: float = field(default=120.0, metadata=_range(0, 86_400))
 
 
 @dataclass(frozen=True)
@@ -259,6 +263,10 @@ class DaemonConfig:
     sse_keepalive_s: float = field(default=15.0, metadata=_range(0.1, 300))  # event stream
     # how the operator page writes times (BCP 47, e.g. "de-DE"; empty: the browser's), 24 h
     locale: str = field(default="", metadata={"check": _check_locale})
+    # the sound the operator page plays when a run ends: "verdict" (a rising chime for a
+    # pass, a low double tone for a fail, a long low tone for an error or abort), "beep"
+    # (one tone whatever the outcome), "off"
+    end_sound: Literal["verdict", "beep", "off"] = "verdict"
 
 
 @dataclass(frozen=True)
