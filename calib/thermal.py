@@ -56,6 +56,7 @@ from calib.refine import (
     AZIMUTH_ZERO_PARAM,
     DIP_PARAM,
     INCLINATION_ZERO_PARAM,
+    N_PARAMS,
     PoseNoise,
     RawModel,
     Refinement,
@@ -507,11 +508,11 @@ def fit_thermal(
     total = 1.0 if total_field_ut is None else float(total_field_ut)
 
     noise_known = sig["acc"] is not None and sig["mag"] is not None
-    singles = [
-        _plateau_start(obs, temps, np.flatnonzero(labels == p), total, sig, tolerances,
-                       stand_offsets)
-        for p in range(n_plateaus)
-    ]
+    singles: list[tuple[NDArray, Refinement]] = []
+    for p in range(n_plateaus):  # each from its neighbour's solution (one direct start)
+        previous = singles[-1][1].theta[:N_PARAMS] if singles else None
+        singles.append(_plateau_start(obs, temps, np.flatnonzero(labels == p), total, sig,
+                                      tolerances, stand_offsets, previous))
     if noise_known:
         acc_sig, mag_sig = sig["acc"], sig["mag"]
     else:  # the plateaus' own residuals, pooled: each sensor's noise as the data show it
@@ -590,15 +591,21 @@ def _check_field(sol: _Solution, scale_c: float, dip_ref: float | None,
 
 def _plateau_start(
     obs: Any, temps: NDArray, rows: NDArray, total: float, sig: dict, tol: Tolerances,
-    offsets: StandOffsets | None,
+    offsets: StandOffsets | None, start: NDArray | None = None, seed: NDArray | None = None,
 ) -> tuple[NDArray, Refinement]:
-    """One plateau fitted alone (calib.refine from its direct start): the thermal fit's
-    start, refused when the plateau's poses cannot determine a calibration."""
+    """One plateau fitted alone (calib.refine from ``start``, a neighbouring plateau's
+    solution, or else from its direct start): the thermal fit's start, refused when the
+    plateau's poses cannot determine a calibration."""
+    if start is not None:
+        try:
+            return _plateau_start(obs, temps, rows, total, sig, tol, offsets, seed=start)
+        except FitFailedError:
+            pass  # too far from the neighbour: start afresh
     t = np.mean
     poses, acc, mag = obs.poses_deg[rows], obs.acc[rows], obs.mag[rows]
     where = f"the plateau at {t(temps[rows]):.1f} °C ({len(rows)} poses)"
     try:
-        theta0 = direct_start(poses, acc, mag, total)
+        theta0 = direct_start(poses, acc, mag, total) if seed is None else seed.copy()
         free = np.ones(len(theta0), bool)
         if offsets is not None:
             free[[AZIMUTH_ZERO_PARAM, INCLINATION_ZERO_PARAM]] = False

@@ -599,6 +599,15 @@ def bench_command(
     fault_probes: int = typer.Option(
         200, "--fault-probes", min=1, help="--faults: probes per faulty case."
     ),
+    thermal: bool = typer.Option(
+        False,
+        "--thermal",
+        help="The temperature calibration instead: probes with realistic temperature "
+        "drifts captured at the [thermal] plateaus; the worst INC/AZ/TF error anywhere in "
+        "the range with the order chosen by the data, with order 0 and with a room-"
+        "temperature calibration, and the residual bias and scale against the ISCWSA MWD "
+        "1σ terms (default 200 probes).",
+    ),
     kinds: str = typer.Option(
         None, "--kinds", help="--faults: only the cases of these kinds, comma-separated "
         f"({', '.join(calib_faults.KINDS)}; a qualified stand's cases count as clean).",
@@ -624,6 +633,9 @@ def bench_command(
     from procedures.posesets import load_pose_set  # the CLI is where rig meets procedures
 
     noise = _bench_noise(samples, stand_mdeg, 3.0 if faults else 0.0)
+    if thermal:
+        _thermal_bench(poses, seed, probes or 200, as_json)
+        return
     if faults:
         _fault_campaign(poses, seed, probes, fault_probes, noise, as_json, kinds)
         return
@@ -654,6 +666,50 @@ def bench_command(
         print_json(doc)
         return
     _print_bench(result, pose_set.source, timing_captures, timings)
+
+
+def _thermal_bench(poses: str, seed: int, probes: int, as_json: bool) -> None:
+    from calib import thermal_bench
+    from procedures.posesets import load_pose_set
+
+    with _bad_input():
+        pose_set = load_pose_set(poses, "calibration")
+        settings = thermal_bench.ThermalBenchSettings(probes=probes, seed=seed)
+        with Progress(
+            TextColumn("simulated probe {task.completed}/{task.total}"), BarColumn(),
+            TimeRemainingColumn(), console=err_console, transient=True, disable=as_json,
+        ) as progress:
+            task = progress.add_task("bench", total=probes)
+            result = thermal_bench.run_thermal(
+                pose_set.as_array(), settings,
+                progress=lambda k, n: progress.update(task, completed=k),
+            )
+    doc = result.to_dict() | {"pose_set": pose_set.source}
+    if as_json:
+        print_json(doc)
+        return
+    say("temperature calibration bench: {} probes, {} poses at each of {} °C; scored on {} "
+        "poses at {} … {} °C every {} °C", probes, result.poses,
+        ", ".join(f"{t:g}" for t in settings.plateaus_c), result.score_poses,
+        f"{result.score_temperatures_c[0]:g}", f"{result.score_temperatures_c[-1]:g}",
+        f"{settings.score_step_c:g}")
+    table = Table("method", "max INC°", "max AZ°", "max TF°", "p95 INC°", "p95 AZ°",
+                  "acc bias m/s²", "acc scale", "mag bias nT", "mag scale", "within ISCWSA",
+                  "refused", box=box.SIMPLE_HEAD)
+    for m in result.methods:
+        table.add_row(*map(cell, (
+            m.method, f"{m.max_inc_err_deg:.4f}", f"{m.max_az_err_deg:.3f}",
+            f"{m.max_tf_err_deg:.3f}", f"{m.p95_inc_err_deg:.4f}", f"{m.p95_az_err_deg:.3f}",
+            f"{m.max_acc_bias_m_per_s2:.4f}", f"{m.max_acc_scale:.5f}",
+            f"{m.max_mag_bias_nt:.1f}", f"{m.max_mag_scale:.5f}",
+            f"{100 * m.within_iscwsa_fraction['all']:.0f} %", str(m.refused),
+        )))
+    console.print(table)
+    say("ISCWSA MWD 1σ: accelerometer bias {} m/s², scale {}; magnetometer bias {} nT, "
+        "scale {} (worst axis and temperature of each probe); orders chosen: {}",
+        f"{thermal_bench.ISCWSA_ACC_BIAS_M_PER_S2:g}", f"{thermal_bench.ISCWSA_ACC_SCALE:g}",
+        f"{thermal_bench.ISCWSA_MAG_BIAS_NT:g}", f"{thermal_bench.ISCWSA_MAG_SCALE:g}",
+        ", ".join(f"{k}: {v}" for k, v in sorted(result.orders.items())))
 
 
 def _bench_noise(
