@@ -638,7 +638,10 @@ def _verification(data: Mapping[str, Any]) -> str:
         if value is None:
             return "—"
         bad = limit is not None and abs(value) > limit
-        return f'<span class="{"fail" if bad else ""}">{value * scale:+.{digits}f}</span>'
+        u = p.get(f"{key.split('_')[0]}_u")  # its expanded uncertainty (k = 2)
+        spread = "" if u is None else f"<br><small class=muted>± {u * scale:.{digits}f}</small>"
+        return (f'<span class="{"fail" if bad else ""}">{value * scale:+.{digits}f}</span>'
+                + spread)
 
     rows = [
         [
@@ -654,6 +657,7 @@ def _verification(data: Mapping[str, Any]) -> str:
     parts.append(_table(
         ["pose", "AZ °", "INC °", "TF °", "INC err °", "TF err °", "AZ err °", "|G| err mg",
          "|B| err %", "dip err °", ""], rows))
+    parts.append("<p class=muted>Under each error: its expanded uncertainty U (k = 2).</p>")
     return "<section>" + "".join(parts) + "</section>"
 
 

@@ -198,3 +198,18 @@ def test_rig_runs_certificate_prints_one_on_demand_and_refuses_what_is_no_certif
     out = CliRunner().invoke(app, ["runs", "certificate", other.run_id, "--station",
                                    str(station)])
     assert out.exit_code == 2 and "is not a calibration certificate" in out.output
+
+
+def test_due_dates_are_toml_dates_or_iso_text_and_a_bad_one_is_named():
+    from rig import config as station_config
+    from rig.errors import ConfigError
+
+    c = station_config.loads('[station]\nstand_calibration_due = 2027-03-31\n'
+                             'master_calibration_due = "2027-06-30"\n')
+    assert c.station.stand_calibration_due == datetime.date(2027, 3, 31)
+    assert c.station.master_calibration_due == datetime.date(2027, 6, 30)
+    again = station_config.loads(station_config.to_toml(c))
+    assert again.station == c.station  # rig config show prints what loads back
+    for bad in ('"2027-13-01"', "2027-03-31T10:00:00", "20270331"):
+        with pytest.raises(ConfigError, match="station.stand_calibration_due: expected a date"):
+            station_config.loads(f"[station]\nstand_calibration_due = {bad}\n")

@@ -59,7 +59,7 @@ def test_sim_eol_json_then_list_show_and_refit(tmp_path, records_home):
 
 
 def test_ctrl_c_aborts_safely_with_exit_4(tmp_path, records_home):
-    proc = subprocess.Popen([*RIG, "eol", "--sim", "--json"], cwd=tmp_path,
+    proc = subprocess.Popen([*RIG, "eol", "--sim", "--json", "--operator", "Lu Chen"], cwd=tmp_path,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     deadline = time.monotonic() + 60
     captures = None
@@ -77,6 +77,9 @@ def test_ctrl_c_aborts_safely_with_exit_4(tmp_path, records_home):
     assert doc["verdict"] == "aborted" and doc["coefficients_written"] is False
     record = json.loads((captures.parent / "run.json").read_text())
     assert record["status"] == "aborted"
+    # a Ctrl-C at the terminal is the operator's
+    assert record["abort"]["by"] == "Lu Chen" and record["operator"] == "Lu Chen"
+    assert record["abort"]["reason"] == "Ctrl-C at the station"
     assert captures.read_text().count("\n") >= 3  # what was captured is kept
 
 
