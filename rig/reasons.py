@@ -301,6 +301,11 @@ def _station_instruction(record: Mapping[str, Any]) -> str:
             return "the station is qualified: remove the master probe"
         return ("the station is not qualified (EOLs are refused where it is required): "
                 "correct what the reason says, then qualify it again")
+    category = ((record.get("summary") or {}).get("msa") or {}).get("category")
+    if passed and category == "conditionally acceptable":
+        return ("the station's measurement system is conditionally acceptable (AIAG MSA: a "
+                "%GRR over 10 %): it may calibrate; improve the stand or the captures when you "
+                "can, and remove the master probe")
     if passed:
         return "the station's verification is repeatable enough: remove the master probe"
     return ("the station's verification is not repeatable enough for its limits: improve the "

@@ -128,3 +128,13 @@ def test_an_emergency_stop_on_the_simulated_stand_is_recorded_with_its_alarm(tmp
     assert error["device"] == "stand"
     assert any(a["meaning"] == "emergency stop" for a in error["alarms"])
     assert instruction(result.record).startswith("release the emergency stop")
+
+
+def test_a_gauge_study_says_which_aiag_category_the_station_is_in():
+    def study(category):
+        return {"procedure": "gauge", "status": "pass",
+                "summary": {"msa": {"category": category}}}
+
+    assert "conditionally acceptable" in instruction(study("conditionally acceptable"))
+    assert instruction(study("acceptable")) == (
+        "the station's verification is repeatable enough: remove the master probe")
