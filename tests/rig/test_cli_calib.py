@@ -274,3 +274,47 @@ def test_fit_json_prints_one_object_also_on_a_refusal(tmp_path):
     doc = json.loads(r.stdout)
     assert doc["refusal"] == "InconsistentPoseError" and doc["poses"] == [ps.poses[4][0]]
     assert doc["cause"] == "vibration" and f"--exclude {ps.poses[4][0]}" in r.stderr
+
+
+def test_fit_with_a_qualifications_stand_geometry(tmp_path):
+    """Captures on a stand whose inclination axis is 0.1° off perpendicular: refused
+    naming the stand, and fitted with --stand, the qualification that measured it."""
+    from calib.faults import readings
+    from calib.stand import StandGeometry, rotation
+
+    rng = np.random.default_rng(7)
+    truth = draw_probe_truth(rng)
+    ps = load_pose_set("calibration-24")
+    geometry = StandGeometry(inclination_axis_tilt_deg=0.1)
+    settings = bench.BenchSettings()
+    acc, mag = readings(truth, rotation(ps.as_array(), geometry), settings,
+                        np.zeros((len(ps), 3)), rng)
+    rows = [
+        CaptureRow(pid, pose, tuple(acc[i]), tuple(mag[i]), 100, (20.0,) * 3, (20.8,) * 3)
+        for i, (pid, pose) in enumerate(ps)
+    ]
+    cal = tmp_path / "cal.csv"
+    write_captures(cal, Captures.from_rows(rows))
+    out = tmp_path / "coefficients.json"
+    r = runner.invoke(app, ["calib", "fit", str(cal), "--out", str(out), "--field-ut", "52"])
+    assert r.exit_code == 2 and "qualify the station" in r.output and "reseat" not in r.output
+    assert not out.exists()
+    doc = {
+        "format": "rig-qualification/1", "run_id": "20261221-120000-abcdef", "station": "S",
+        "qualified_at": "2026-12-21T12:00:00Z", "verdict": "pass", "reason": None,
+        "master": {"serial": "PR-000900"},
+        "seat": {"tilt_deg": [0.0, 0.0], "tilt_se_deg": [0.0005, 0.0005]},
+        "stand": {"geometry": geometry.to_dict(),
+                  "geometry_covariance": (np.eye(5) * 1e-10).tolist()},
+    }
+    q = tmp_path / "qualification.json"
+    q.write_text(json.dumps(doc))
+    r = runner.invoke(app, ["calib", "fit", str(cal), "--out", str(out), "--field-ut", "52",
+                            "--stand", str(q), "--json"])
+    assert r.exit_code == 0, r.output
+    held = json.loads(r.stdout)["coefficients"]["fit"]["stand"]["geometry"]
+    assert held["qualified"] and held["held"]["inclination_axis_tilt_deg"] == 0.1
+    doc["stand"]["geometry_covariance"] = [[0.0]]
+    q.write_text(json.dumps(doc))
+    r = runner.invoke(app, ["calib", "fit", str(cal), "--out", str(out), "--stand", str(q)])
+    assert r.exit_code == 2 and "geometry_covariance" in r.output
