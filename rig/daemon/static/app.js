@@ -146,7 +146,7 @@ function render() {
   $("start").disabled = (status.state !== "ready" && status.state !== "finished") || unnamed;
   $("qualify").disabled = status.state !== "ready" && status.state !== "finished";
   $("abort").disabled = status.state !== "running";
-  renderQualification(status.qualification);
+  renderQualification(status.qualification, status.seat_warning);
   $("sim").hidden = !status.sim;
   renderOperator();
   renderPrompt();
@@ -188,9 +188,16 @@ $("who").onsubmit = async (e) => {
 };
 $("who-out").onclick = () => send("/api/operator", {name: null});
 
-function renderQualification(q) {
-  // the station's qualification: why an EOL is refused (or warned), or how old it is
+function renderQualification(q, seatWarning) {
+  // the station's qualification: why an EOL is refused (or warned), or how old it is;
+  // the seat's watch between qualifications (the magnetometer biases shifted) on top
   const banner = $("qualification");
+  if (seatWarning) {
+    banner.hidden = false;
+    banner.className = "qualification warn";
+    banner.textContent = seatWarning;
+    return;
+  }
   if (!q || (q.state === "none" && !q.required)) {
     banner.hidden = true;
     return;
