@@ -395,5 +395,11 @@ def test_an_emergency_stop_is_an_error_in_its_own_colour_and_the_way_back(estop_
             # a second run began (nobody reset the simulated stand's alarm: it ends as well)
             expect(page.locator("#runs tr")).to_have_count(2, timeout=30_000)
             expect(page.locator("#notice")).to_have_text("")
+            # the next probe: the idle stand's status still says the emergency stop is pressed
+            expect(page.locator("#state")).not_to_have_text("RUNNING", timeout=30_000)
+            page.click("#sim-remove")
+            expect(page.locator("#state")).to_have_text("INSERT PROBE", timeout=15_000)
+            expect(page.locator("#instruction")).to_contain_text(
+                "the emergency stop is pressed: release it", timeout=15_000)
         finally:
             browser.close()

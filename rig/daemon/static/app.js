@@ -122,9 +122,26 @@ function view(s) {
   }
 }
 
+function standWarning(s) {
+  // what the idle stand's own status says must be done before the next run
+  const stand = (s.devices || {}).stand || {};
+  if (stand.estop) {
+    return "the emergency stop is pressed: release it and reset the stand's alarm before the next run";
+  }
+  if (stand.alarm) {
+    const which = (stand.alarms || []).join(", ");
+    return `the stand is in alarm${which ? ` (${which})` : ""}: reset it before the next run`;
+  }
+  return "";
+}
+
 function render() {
   if (!status) return;
-  const [cls, word, detail, reason, instruction] = view(status);
+  const [cls, word, detail, reason, said] = view(status);
+  const warning = ["ready", "waiting-for-probe", "finished"].includes(status.state)
+    ? standWarning(status) : "";
+  const instruction = warning && !said.startsWith("release the emergency stop")
+    ? (said ? `${warning} · then ${said}` : warning) : said;
   $("panel").className = `panel ${cls}`;
   $("state").textContent = word;
   $("detail").textContent = detail;
