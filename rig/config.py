@@ -596,14 +596,13 @@ class ThermalConfig:
     soak_rate_c_per_min: float = field(default=0.05, metadata=_range(0.001, 10))
     soak_max_min: float = field(default=90.0, metadata=_range(1, 1440))
     soak_poll_s: float = field(default=20.0, metadata=_range(0.1, 600))  # clock time
-    # the air may overshoot the plateau by this to bring the probe there sooner (the probe
-    # lags the air); 0: the setpoint is the plateau
-    overdrive_c: float = field(default=0.0, metadata=_range(0, 30))
     # where the sleeve is brought before it is switched off, and the tolerance of it
     safe_c: float = field(default=40.0, metadata=_range(-40, 60))
     safe_tolerance_c: float = field(default=5.0, metadata=_range(0.1, 50))
     safe_max_min: float = field(default=60.0, metadata=_range(0, 1440))
     band_c: float = field(default=0.5, metadata=_range(0.01, 10))  # the sleeve's BAND
+    # the probe's thermal time constant (the datasheet: 5 … 10 min), for the time bound
+    probe_tau_s: float = field(default=420.0, metadata=_range(1, 1e5))
 
 
 @dataclass(frozen=True)
