@@ -122,9 +122,26 @@ function view(s) {
   }
 }
 
+function standWarning(s) {
+  // what the idle stand's own status says must be done before the next run
+  const stand = (s.devices || {}).stand || {};
+  if (stand.estop) {
+    return "the emergency stop is pressed: release it and reset the stand's alarm before the next run";
+  }
+  if (stand.alarm) {
+    const which = (stand.alarms || []).join(", ");
+    return `the stand is in alarm${which ? ` (${which})` : ""}: reset it before the next run`;
+  }
+  return "";
+}
+
 function render() {
   if (!status) return;
-  const [cls, word, detail, reason, instruction] = view(status);
+  const [cls, word, detail, reason, said] = view(status);
+  const warning = ["ready", "waiting-for-probe", "finished"].includes(status.state)
+    ? standWarning(status) : "";
+  const instruction = warning && !said.startsWith("release the emergency stop")
+    ? (said ? `${warning} · then ${said}` : warning) : said;
   $("panel").className = `panel ${cls}`;
   $("state").textContent = word;
   $("detail").textContent = detail;
@@ -146,7 +163,7 @@ function render() {
   $("start").disabled = (status.state !== "ready" && status.state !== "finished") || unnamed;
   $("qualify").disabled = status.state !== "ready" && status.state !== "finished";
   $("abort").disabled = status.state !== "running";
-  renderQualification(status.qualification);
+  renderQualification(status.qualification, status.seat_warning);
   $("sim").hidden = !status.sim;
   renderOperator();
   renderPrompt();
@@ -188,9 +205,16 @@ $("who").onsubmit = async (e) => {
 };
 $("who-out").onclick = () => send("/api/operator", {name: null});
 
-function renderQualification(q) {
-  // the station's qualification: why an EOL is refused (or warned), or how old it is
+function renderQualification(q, seatWarning) {
+  // the station's qualification: why an EOL is refused (or warned), or how old it is;
+  // the seat's watch between qualifications (the magnetometer biases shifted) on top
   const banner = $("qualification");
+  if (seatWarning) {
+    banner.hidden = false;
+    banner.className = "qualification warn";
+    banner.textContent = seatWarning;
+    return;
+  }
   if (!q || (q.state === "none" && !q.required)) {
     banner.hidden = true;
     return;
