@@ -211,5 +211,5 @@ def test_due_dates_are_toml_dates_or_iso_text_and_a_bad_one_is_named():
     again = station_config.loads(station_config.to_toml(c))
     assert again.station == c.station  # rig config show prints what loads back
     for bad in ('"2027-13-01"', "2027-03-31T10:00:00", "20270331"):
-        with pytest.raises(ConfigError, match="station.stand_calibration_due: expected a date"):
+        with pytest.raises(ConfigError, match=r"station\.stand_calibration_due: expected a date"):
             station_config.loads(f"[station]\nstand_calibration_due = {bad}\n")
