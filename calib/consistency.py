@@ -814,6 +814,9 @@ class StandFinding:
         }
 
 
+MAX_GEOMETRY_CONDITION = 1e5  # beyond: these poses do not determine the stand's geometry
+
+
 def stand_geometry_test(
     model: RawModel,
     theta: NDArray,
@@ -850,8 +853,6 @@ def stand_geometry_test(
         qualified,
     )
 
-
-MAX_GEOMETRY_CONDITION = 1e5  # beyond: these poses do not determine the stand's geometry
 
 
 def screening_cost(s: Screening) -> float:
