@@ -23,6 +23,9 @@ Fault kinds (``Fault``):
   a quarter of the poses are beyond; ``noisy`` — it is ``size`` times as noisy;
   ``temperature`` — the probe warms by ``size`` °C over the tour, its biases drifting
   (``DRIFT_MG_PER_C``, ``DRIFT_UT_PER_C``, random directions);
+- ``seat``: a magnetised seat, a field of ``size`` µT (random direction) fixed in the
+  probe's frame at every pose: no EOL can tell it from the probe's own bias (only the
+  qualification can, ``rig qualify``), so what it passes is silently bad;
 - ``clean``: none; any of them on a stand whose zero offsets are ``offsets_deg``.
 
 Each case also scores the refusals: whether the first names the right cause
@@ -82,7 +85,7 @@ BAD_AZ_DEG = 0.15
 AXES = ("azimuth", "inclination", "toolface")
 
 Kind = Literal[
-    "clean", "misread", "slip", "disturbance", "dip", "field", "stand",
+    "clean", "misread", "slip", "disturbance", "dip", "field", "stand", "seat",
     "vibration", "stuck", "clipped", "noisy", "temperature",
 ]
 KINDS: tuple[str, ...] = typing.get_args(Kind)
@@ -97,7 +100,7 @@ EXPECTED_CAUSE = {
     "misread": "stand read-back", "slip": "seat turn", "disturbance": "magnetic disturbance",
     "stand": "stand geometry", "vibration": "vibration", "stuck": "stuck axis",
     "clipped": "clipped axis", "noisy": "noisy axis", "temperature": "temperature",
-    "dip": None, "field": None,
+    "dip": None, "field": None, "seat": "magnetic seat",
 }
 # 1σ of a qualification's geometry (`rig qualify` on the default pose set, 200 samples per
 # pose, both halves): the inclination and toolface axis tilts (degrees), the encoder scales
@@ -144,6 +147,7 @@ class Fault:
             "clipped": f"clipped {self.axis}",
             "noisy": f"noisy {self.axis} {self.size:g}×",
             "temperature": f"warming {self.size:g} °C",
+            "seat": f"magnetised seat {self.size:g} µT",
         }[self.kind]
         if any(self.offsets_deg):
             text += " +offsets"
@@ -160,6 +164,7 @@ class FaultyCapture:
     where: int | None  # the faulty pose, or the first pose after a turn in the seat
     turn: NDArray[np.float64]  # (3, 3) the turn in the seat of the poses from ``where`` on
     geometry: StandGeometry = IDEAL  # the stand's true geometry
+    seat_field_ut: NDArray[np.float64] | None = None  # seat: the field fixed to the seat
     # sampled kinds: each pose's sample std (n, 3), standard error of its mean (n, 3) and
     # the probe's temperature (n,)
     acc_std: NDArray[np.float64] | None = None
@@ -281,6 +286,10 @@ def faulty_capture(
     rotations = _attitudes(asked, fault.offsets_deg, settings, rng, fault.geometry)
     if fault.kind == "slip":
         rotations[where:] = rotations[where:] @ turn
+    seat = None
+    if fault.kind == "seat":  # fixed to the seat: the same field in the probe's frame
+        seat = fault.size * _unit(rng)
+        disturbance = rotations @ seat
     if fault.kind in SAMPLED:
         temps = 25.0 + (fault.size if fault.kind == "temperature" else 0.0) * np.linspace(
             0.0, 1.0, n)
@@ -289,7 +298,7 @@ def faulty_capture(
                              fault.geometry, *noise, temps)
     acc, mag = readings(truth, rotations, settings, disturbance, rng)
     return FaultyCapture(
-        asked, readback, acc, mag, fault.offsets_deg, where, turn, fault.geometry
+        asked, readback, acc, mag, fault.offsets_deg, where, turn, fault.geometry, seat
     )
 
 
@@ -325,7 +334,8 @@ def recapture(
         return replace(cap, readback_deg=readback, acc=arrays[0], mag=arrays[1],
                        acc_std=arrays[2], mag_std=arrays[3], acc_se=arrays[4],
                        mag_se=arrays[5])
-    acc, mag = readings(truth, r, settings, np.zeros((len(rows), 3)), rng)
+    seat = np.zeros((len(rows), 3)) if cap.seat_field_ut is None else r @ cap.seat_field_ut
+    acc, mag = readings(truth, r, settings, seat, rng)
     readback, new_acc, new_mag = cap.readback_deg.copy(), cap.acc.copy(), cap.mag.copy()
     readback[rows] = cap.asked_deg[rows]
     new_acc[rows], new_mag[rows] = acc, mag
@@ -351,6 +361,7 @@ def default_faults() -> tuple[Fault, ...]:
         Fault("dip", 0.3),
         Fault("field", -0.35),
         *stand_faults(),
+        *(Fault("seat", s) for s in (0.3, 1.0)),
         *noise_faults(),
     )
 

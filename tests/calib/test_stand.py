@@ -181,3 +181,25 @@ def test_pose_set_design_can_count_the_geometry_as_estimated(poses):
     cov_plain = np.linalg.inv(plain)[:24, :24]
     cov_geometry = np.linalg.inv(info)[:24, :24]
     assert np.all(np.diag(cov_geometry) >= np.diag(cov_plain) * (1 - 1e-9))
+
+
+def test_the_fault_campaign_shows_a_magnetised_seat_passing_silently_and_a_stand_named():
+    """What only a qualification can see (a field fixed to the seat) passes an EOL with
+    bad coefficients; a stand off its geometry is refused as the stand on a station
+    without qualification and accepted, accurate, on one with."""
+    from calib import faults
+
+    poses = np.array([
+        ((r * 90 + k * 60) % 360, inc, (k * 60 + r * 30) % 360)
+        for r, inc in enumerate((-60, -20, 20, 60)) for k in range(6)
+    ], float)
+    s = bench.BenchSettings(stand_repeatability_deg=0.003)
+    rng = np.random.default_rng(1)
+    seat = faults.run_case(poses, faults.Fault("seat", 1.0), 2, s, rng).to_dict()
+    assert seat["accepted"] == 2 and seat["silently_bad"] == 2
+    tilt = StandGeometry(inclination_axis_tilt_deg=0.2)
+    off = faults.run_case(poses, faults.Fault("stand", geometry=tilt), 2, s, rng).to_dict()
+    assert off["refusal_rate_after_recapture"] == 1.0 and off["cause_right"] == 2
+    fine = faults.run_case(poses, faults.Fault("stand", geometry=tilt, qualified=True), 2, s,
+                           rng).to_dict()
+    assert fine["accepted"] == 2 and fine["silently_bad"] == 0
