@@ -27,6 +27,28 @@ General rules, for every method of both protocols:
 - **close.** Always safe: idempotent, after any error, while streaming or moving, with the
   device gone. Afterwards the driver holds nothing: its port, socket or bus is closed and
   its threads have ended (the kit checks the process's file descriptors and threads).
+
+What the station does with each answer:
+
+- ``Probe.identify``: the serial names the run's records and is checked against the run's
+  expected serial; the nominal sensitivities are what the fit checks the sensors against
+  (and what the conformance kit reads counts through); the rest is recorded.
+- ``Probe.stream`` / ``SampleStream.read``: each window's samples are averaged into one
+  capture row (counts); ``dropped`` against ``capture.max_drop_fraction`` and the
+  stillness of the window's two halves decide whether the pose is captured again; the
+  temperature goes into the row (a temperature calibration fits against it).
+- ``Probe.read_active_calibration``: recorded in the identify step, and read again when an
+  interrupted run's probe comes back, to say what it holds.
+- ``Probe.write_calibration``: its ``WriteReport`` is the write step's record (slot named
+  by ``capabilities.slot_name``); a ``WriteBackError``'s ``Rollback`` is recorded too, and
+  the run ends as a device error.
+- ``Stand.move_to``: the returned read-back is the pose of the capture row (the window's
+  ``read_pose`` after it checks that nothing moved); ``last_move`` is the cycle-time
+  account; ``kinematics`` plans the tour; ``check_travel`` vets a pose set before the first
+  move; ``status`` is what ``rig devices check`` and the daemon's health check show;
+  ``stop`` ends every teardown.
+- Any ``DeviceError`` ends the run with exit 3 and the error's text as its reason;
+  ``BadInput`` with exit 2, nothing changed; ``Aborted`` with exit 4.
 """
 
 from __future__ import annotations

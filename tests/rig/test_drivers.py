@@ -173,3 +173,28 @@ def test_neither_procedures_nor_calib_name_a_probe_family():
         if "inc-3am" in line.lower() or "inc3am" in line.lower() or "rig.probe." in line
     ]
     assert named == []
+
+
+def test_a_stand_drivers_own_table(monkeypatch):
+    @dataclass(frozen=True)
+    class GantrySettings:
+        host: str = "10.0.0.9"
+
+    class Gantry:
+        name, title, settings = "gantry", "a gantry stand", GantrySettings
+
+        def endpoint(self, cfg):
+            return f"gantry {cfg.settings.host}"
+
+        def open(self, cfg, clock):
+            raise NotImplementedError
+
+    _install(monkeypatch, drivers.STAND_GROUP, "gantry", lambda: Gantry(), "rig-stand-gantry")
+    c = config.loads('[stand]\ndriver = "gantry"\n[stand.gantry]\nhost = "10.0.0.7"\n')
+    assert c.stand.settings == GantrySettings("10.0.0.7")
+    from rig.station import stand_endpoint
+
+    assert stand_endpoint(c) == "gantry 10.0.0.7"
+    assert "[stand.gantry]\nhost = \"10.0.0.7\"" in config.to_toml(c)
+    with pytest.raises(ConfigError, match=r"stand\.gantry\.port: unknown key"):
+        config.loads('[stand]\ndriver = "gantry"\n[stand.gantry]\nport = 1\n')
