@@ -114,3 +114,30 @@ def test_rig_eol_calibrates_it_end_to_end(tmp_path):
     assert identify["data"]["acc_counts_per_g"] == 4000
     memory = json.loads((tmp_path / "runs" / ".sim-probe" / "PR-000123.ascii9.json").read_text())
     assert int(memory["active"][-1], 16) == doc["coefficients_crc"]
+
+
+def test_the_daemon_watches_its_fixture_and_calibrates_it(tmp_path):
+    """`rig serve --sim` with the ASCII-9: the fixture watch (present, identify) and an EOL
+    through the API, on the driver's own simulator."""
+    from rig.daemon import StationService, create_app
+    from tests.rig.test_daemon import AUTH, BASE, TOKEN, TestClient, fast_config, wait_for
+
+    base = fast_config(tmp_path)
+    config = dataclasses.replace(base, probe=dataclasses.replace(
+        base.probe, driver="ascii", settings=drivers.probe("ascii").settings()))
+    service = StationService(config, sim=True, token=TOKEN)
+    with TestClient(create_app(service), base_url=BASE) as client:
+        wait_for(client, lambda s: s["state"] == "waiting-for-probe", "the empty fixture")
+        r = client.post("/api/sim/probe", json={"action": "insert", "serial": "PR-000321"},
+                        headers=AUTH)
+        assert r.status_code == 200, r.text
+        status = wait_for(client, lambda s: s["state"] == "ready", "the probe to be seen")
+        assert status["probe"]["serial"] == "PR-000321"
+        r = client.post("/api/runs", json={"procedure": "eol"}, headers=AUTH)
+        assert r.status_code == 202, r.text
+        run_id = r.json()["run_id"]
+        status = wait_for(client, lambda s: s["run"] is None, "the run to end", timeout_s=120)
+        assert status["state"] == "finished"
+        assert status["last_result"]["run_id"] == run_id
+        assert status["last_result"]["status"] == "pass", status["last_result"]
+        assert status["probe"]["serial"] == "PR-000321" and status["probe"]["ran"] == run_id
