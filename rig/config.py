@@ -173,6 +173,10 @@ class CaptureConfig:
     # stand time a whole run may take before it ends as an error (0: no limit)
     run_budget_s: float = field(default=900.0, metadata=_range(0, 86_400))
     keep_samples: bool = False  # also keep every raw sample (samples.csv beside the captures)
+    # before a pose, when the probe's temperature (over the poses just captured) moves faster
+    # than this, wait until it does not, for at most thermal_wait_max_s per run (0: never)
+    max_temperature_rate_c_per_min: float = field(default=0.2, metadata=_range(0, 100))
+    thermal_wait_max_s: float = field(default=120.0, metadata=_range(0, 86_400))
 
 
 @dataclass(frozen=True)
@@ -259,6 +263,10 @@ class DaemonConfig:
     sse_keepalive_s: float = field(default=15.0, metadata=_range(0.1, 300))  # event stream
     # how the operator page writes times (BCP 47, e.g. "de-DE"; empty: the browser's), 24 h
     locale: str = field(default="", metadata={"check": _check_locale})
+    # the sound the operator page plays when a run ends: "verdict" (a rising chime for a
+    # pass, a low double tone for a fail, a long low tone for an error or abort), "beep"
+    # (one tone whatever the outcome), "off"
+    end_sound: Literal["verdict", "beep", "off"] = "verdict"
 
 
 @dataclass(frozen=True)
@@ -588,14 +596,13 @@ class ThermalConfig:
     soak_rate_c_per_min: float = field(default=0.05, metadata=_range(0.001, 10))
     soak_max_min: float = field(default=90.0, metadata=_range(1, 1440))
     soak_poll_s: float = field(default=20.0, metadata=_range(0.1, 600))  # clock time
-    # the air may overshoot the plateau by this to bring the probe there sooner (the probe
-    # lags the air); 0: the setpoint is the plateau
-    overdrive_c: float = field(default=0.0, metadata=_range(0, 30))
     # where the sleeve is brought before it is switched off, and the tolerance of it
     safe_c: float = field(default=40.0, metadata=_range(-40, 60))
     safe_tolerance_c: float = field(default=5.0, metadata=_range(0.1, 50))
     safe_max_min: float = field(default=60.0, metadata=_range(0, 1440))
     band_c: float = field(default=0.5, metadata=_range(0.01, 10))  # the sleeve's BAND
+    # the probe's thermal time constant (the datasheet: 5 … 10 min), for the time bound
+    probe_tau_s: float = field(default=420.0, metadata=_range(1, 1e5))
 
 
 @dataclass(frozen=True)

@@ -361,6 +361,10 @@ def _result_json(result: RunResult, wall_s: float) -> dict[str, Any]:
         "parent_run": result.record.get("parent_run"),
         "run_dir": str(result.run_dir),
         "report": str(result.run_dir / "report.html"),
+        "certificate": str(result.run_dir / "certificate.pdf")
+        if result.record.get("certificate") else None,
+        "operator": result.record.get("operator"),
+        "release": summary.get("release"),
     }
 
 
@@ -406,6 +410,11 @@ def _print_result(result: RunResult, config: StationConfig, wall_s: float) -> No
         say("coefficients {}", result.run_dir / "coefficients.json", soft_wrap=True)
     say("record {}", result.run_dir, soft_wrap=True)
     say("report {}", doc["report"], soft_wrap=True)
+    if doc["certificate"]:
+        say("certificate {}", doc["certificate"], soft_wrap=True)
+    if doc["release"] == "awaiting":
+        say("[yellow]the certificate awaits release by a second person[/]: rig runs release {} "
+            "--by NAME --reason …", result.run_id, soft_wrap=True)
 
 
 def _print_measurements(record: dict[str, Any]) -> None:
@@ -447,6 +456,34 @@ def eol(
                 "eol", expected_serial=expected, method=_check_method(method),
                 requested_by=_operator(operator),
             )
+        _launch(options, config, sim, as_json, station, cancel)
+
+
+def thermal(
+    sim: bool = SIM_OPTION,
+    station: Path = STATION_OPTION,
+    serial: str = SERIAL_OPTION,
+    probe: str = PROBE_OPTION,
+    time_scale: float = typer.Option(
+        None, "--time-scale", min=0, max=1000,
+        help="With --sim: clock seconds per wall second at most (default 0: unpaced; the "
+        "chamber takes hours of clock time).",
+    ),
+    operator: str = OPERATOR_OPTION,
+    as_json: bool = JSON_OPTION,
+) -> None:
+    """Temperature calibration of the probe in the thermal sleeve: a tour at each
+    temperature of [thermal], the coefficients as polynomials in temperature, verified at
+    each validation temperature, written as a layout-2 block; the sleeve is left off."""
+    with cancel_on_signals() as cancel:
+        with _refusals("thermal", as_json):
+            config = _with_probe_interface(station_config.load(station), probe)
+            expected = None if serial is None else validate_serial(serial, "--serial")
+            if sim:
+                config = dataclasses.replace(config, sim=dataclasses.replace(
+                    config.sim, time_scale=time_scale or 0.0
+                ))
+        options = RunOptions("thermal", expected_serial=expected, requested_by=operator)
         _launch(options, config, sim, as_json, station, cancel)
 
 

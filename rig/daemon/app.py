@@ -5,7 +5,8 @@
     POST /api/runs                  start a procedure → 202 {"run_id": …}        (token)
     GET  /api/runs                  the records, newest first (?serial=&verdict=&limit=)
     GET  /api/runs/{id}             a run record (run.json)
-    GET  /api/runs/{id}/report      its HTML report
+    GET  /api/runs/{id}/report      its HTML report (an EOL's: its calibration certificate)
+    GET  /api/runs/{id}/certificate.pdf   the certificate as PDF
     POST /api/runs/{id}/abort       abort the active run → 202 (?by, reason)     (token)
     POST /api/runs/{id}/release     release a certificate awaiting release       (token)
     POST /api/operator              identify the operator at the station         (token)
@@ -20,7 +21,8 @@
     GET  /stats                     the trends page
 
 Errors answer ``{"detail": "<what is wrong>"}``: 401 without the token, 404 unknown run,
-409 busy (naming the active run) or no probe, 422 bad request, 503 devices unavailable.
+409 busy (naming the active run), no probe, or a probe with a verdict already (``again``),
+422 bad request, 503 devices unavailable.
 """
 
 from __future__ import annotations
@@ -106,6 +108,10 @@ class StartRun(BaseModel):
         description="Who runs it (recorded as the operator; default: the operator "
         "identified at the station, else the API client; required with [operator] "
         "require_identity when nobody is identified).",
+    )
+    again: bool = Field(
+        False, description="eol, write: run on the probe in the fixture although its last run "
+        "in this insertion reached a verdict (pass or fail); refused (409) without it."
     )
 
     @field_validator("procedure")
@@ -411,6 +417,20 @@ def create_app(service: StationService, *, listen_host: str | None = None) -> Fa
         return FileResponse(path, media_type="text/html",
                             headers={"Content-Security-Policy": REPORT_POLICY})
 
+    @app.get("/api/runs/{run_id}/certificate.pdf", summary="The run's certificate as PDF "
+             "(printed by Chromium on the station when it has none)",
+             response_class=FileResponse)
+    def get_certificate(run_id: str) -> FileResponse:
+        from rig.report import certificate_pdf
+
+        run_dir = _run_dir(service, validate_run_id(run_id))
+        record = service.record(run_id)
+        if record.get("status") == "running":
+            raise NotFound(f"run {run_id} has no certificate yet (it is written as the run ends)")
+        path = certificate_pdf(run_dir, record, service.config.quality.pdf)
+        return FileResponse(path, media_type="application/pdf",
+                            filename=f"certificate-{run_id}.pdf")
+
     @app.get("/api/events", summary="Server-sent events: runner progress and station state",
              response_class=StreamingResponse)
     async def events(
@@ -436,7 +456,8 @@ def create_app(service: StationService, *, listen_host: str | None = None) -> Fa
               summary="Start a procedure (eol or any single one); one run at a time")
     def start_run(body: StartRun, request: Request) -> Started:
         client = request.client.host if request.client else "unknown"
-        run_id = service.start_run(body.options(service.who(body.requested_by, client)))
+        run_id = service.start_run(body.options(service.who(body.requested_by, client)),
+                                   again=body.again)
         return Started(run_id=run_id, procedure=body.procedure, record=f"/api/runs/{run_id}",
                        report=f"/api/runs/{run_id}/report")
 
