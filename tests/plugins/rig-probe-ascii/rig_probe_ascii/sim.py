@@ -10,7 +10,6 @@ state directory, written atomically; the staging area is RAM.
 
 from __future__ import annotations
 
-import contextlib
 import json
 import os
 import tempfile
@@ -34,6 +33,7 @@ MAG_COUNTS_PER_UT = 50
 FULL_SCALE_G, FULL_SCALE_UT = 3.2, 160.0  # what the sensors span: their bias is ±5 % of it
 RATES_HZ = (10, 200)
 FIRMWARE = "1.3.0"
+WRITE_STALL_S = 0.5  # wall time the host may leave the line unread before lines are lost
 FAULT_OFFSET_G = 0.05  # fail_writes: the calibrated output misapplies the calibration
 
 
@@ -51,6 +51,8 @@ class SimAsciiProbe:
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
         self._pair: PtyPair | None = None
+        self._write_lock = threading.Lock()
+        self.lines_lost = 0
         self._port: serial.Serial | None = None
         self.present = True
         self.failing_writes = False
@@ -105,30 +107,44 @@ class SimAsciiProbe:
         mag = mag + self._noise.normal(0.0, s.mag_noise_ut * MAG_COUNTS_PER_UT, 3)
         return self.counter, np.rint(acc), np.rint(mag), round(s.ambient_c * 100)
 
-    def _catch_up(self) -> None:
-        """Take every sample due by now, each at its own time; stream those while on."""
+    def _catch_up(self) -> list[bytes]:
+        """Take every sample due by now, each at its own time; the lines of those taken
+        while streaming, to send (outside the lock: the line may be slow)."""
         now = self.world.clock.now()
+        lines = []
         while (t := self._t0 + self._k / self.rate_hz) <= now:
             self.counter = (self.counter + 1) % pr.COUNTER_MODULO
             self.latest = self._take(t)
             self._k += 1
             if self.streaming and self.present:
                 c, acc, mag, temp = self.latest
-                self._send("S", c, *(int(x) for x in acc), *(int(x) for x in mag), temp)
+                lines.append(pr.encode("S", c, *(int(x) for x in acc),
+                                       *(int(x) for x in mag), temp))
+        return lines
 
     # ------------------------------------------------------------------ the line
 
-    def _send(self, *fields: object) -> None:
-        if self._port is not None:
-            with contextlib.suppress(serial.SerialException, OSError):
-                self._port.write(pr.encode(*fields))
+    def _send(self, *lines: bytes) -> None:
+        """Put lines on the line; a host that does not read for WRITE_STALL_S loses them
+        (as a real UART's buffer overflows), it never stalls the probe's answers for long."""
+        if self._port is None or not lines:
+            return
+        with self._write_lock:
+            for line in lines:
+                try:
+                    self._port.write(line)
+                except serial.SerialTimeoutException:
+                    self.lines_lost += 1
+                except (serial.SerialException, OSError):
+                    return
 
     def _sampling(self) -> None:
         clock = self.world.clock
         while not self._stop.is_set():
             with self._lock:
-                self._catch_up()
+                lines = self._catch_up()
                 due = self._t0 + self._k / self.rate_hz
+            self._send(*lines)
             if clock.virtual:
                 clock.wait_until(self._stop, due)
             else:
@@ -149,9 +165,9 @@ class SimAsciiProbe:
                 if self.world.clock.virtual and self.settings.reply_latency_s:
                     self.world.clock.sleep(self.settings.reply_latency_s)
                 with self._lock:
-                    self._catch_up()  # what was due came before this command
+                    lines = self._catch_up()  # what was due came before this command
                     reply = self._answer(fields)
-                self._send(*reply)
+                self._send(*lines, pr.encode(*reply))
 
     def _answer(self, fields: list[str]) -> list[Any]:
         word, args = fields[0], fields[1:]
@@ -220,7 +236,8 @@ class SimAsciiProbe:
     def start(self) -> SimAsciiProbe:
         self._pair = PtyPair("sim ascii probe line")
         self.endpoint = self._pair.client_path
-        self._port = serial.Serial(self._pair.device_path, baudrate=115200, timeout=0.05)
+        self._port = serial.Serial(self._pair.device_path, baudrate=115200, timeout=0.05,
+                                   write_timeout=WRITE_STALL_S)
         for target, name in ((self._serve, "serve"), (self._sampling, "sampling")):
             thread = threading.Thread(target=target, name=f"sim ascii probe {name}",
                                       daemon=True)
