@@ -238,6 +238,8 @@ def render(
         out.append(_qualification(record))
     if record.get("procedure") == "gauge":
         out.append(_gauge(record))
+    if record.get("procedure") == "thermal":
+        out.append(_thermal(record))
     fit = (coefficients or {}).get("fit") or {}
     if fit.get("per_pose"):
         out.append(_fit(fit, vdata.get("limits") or {}))
@@ -525,6 +527,70 @@ def _measurements(step: Mapping[str, Any], title: str) -> str:
     failures = (step.get("data") or {}).get("failures") or []
     note = "".join(f'<p class="fail">{_esc(f)}</p>' for f in failures)
     return f"<h2>{_esc(title)}</h2>" + _table(["", "value", "limit", ""], rows) + note
+
+
+def _thermal(record: Mapping[str, Any]) -> str:
+    """A temperature calibration: errors per validation temperature, the coefficients
+    against temperature, and the chamber time of each temperature against its bound."""
+    out = ["<h2>Temperature calibration</h2>"]
+    vstep = _step(record, "verify") or {}
+    verify = (vstep.get("data") or {}).get("per_temperature") or []
+    limits = {}
+    for m in vstep.get("measurements") or []:
+        for quantity in ("inc", "az"):
+            if m["name"].startswith(f"max_{quantity}_err_deg_at_") and m.get("high") is not None:
+                limits[f"{quantity.upper()} limit"] = float(m["high"])
+    if verify:
+        ts = [float(r["temperature_c"]) for r in verify]
+        out.append(charts.plot(
+            "Largest verification error at each validation temperature",
+            [Series("INC °", ts, [r.get("max_inc_err_deg") for r in verify], charts.PALETTE[0],
+                    line=True),
+             Series("AZ °", ts, [r.get("max_az_err_deg") for r in verify], charts.PALETTE[1],
+                    line=True),
+             Series("TF °", ts, [r.get("max_tf_err_deg") for r in verify], charts.PALETTE[2],
+                    line=True)],
+            x_label="probe temperature, °C", y_label="|error|, °",
+            lines=[HLine(v, k) for k, v in limits.items()],
+        ))
+        out.append(_table(
+            ("°C", "poses", "max INC °", "max AZ °", "max TF °", ""),
+            [(_num(r["temperature_c"], 1), str(r["poses"]), _num(r.get("max_inc_err_deg"), 4),
+              _num(r.get("max_az_err_deg"), 3), _num(r.get("max_tf_err_deg"), 3),
+              _outcome(r.get("pass"))) for r in verify],
+        ))
+    fit = ((_step(record, "fit") or {}).get("data") or {}).get("coefficients_vs_temperature")
+    if fit:
+        ts = [float(t) for t in fit["temperature_c"]]
+        for key, title, unit in (
+            ("acc_bias_counts", "Accelerometer bias against temperature", "counts"),
+            ("mag_bias_counts", "Magnetometer bias against temperature", "counts"),
+        ):
+            rows = fit[key]
+            out.append(charts.plot(
+                title,
+                [Series(axis, ts, [float(r[i]) for r in rows], charts.PALETTE[i], line=True)
+                 for i, axis in enumerate("xyz")],
+                x_label="probe temperature, °C", y_label=unit,
+            ))
+    chamber = ((record.get("summary") or {}).get("thermal") or {})
+    if chamber.get("temperatures"):
+        out.append(_table(
+            ("°C", "role", "probe °C", "soak s", "bound s", "tour s"),
+            [(_num(c["temperature_c"], 1), _esc(c["role"]), _num(c["probe_c"], 2),
+              _num(c["soak_s"], 0), _num(c["bound_s"], 0), _num(c["tour_s"], 0))
+             for c in chamber["temperatures"]],
+        ))
+        out.append(f"<p>chamber time {_num(chamber.get('chamber_s'), 0)} s; soaks "
+                   f"{_num(chamber.get('soak_s'), 0)} s against a bound of "
+                   f"{_num(chamber.get('soak_bound_s'), 0)} s (ratio "
+                   f"{_num(chamber.get('soak_over_bound'), 3)})</p>")
+    left = record.get("sleeve_left") or {}
+    if left:
+        off = {True: "off", False: "NOT off", None: "not answering (its watchdog holds it off)"}
+        out.append(f"<p>the sleeve was left {_esc(off.get(left.get('off'), '?'))} at "
+                   f"{_num(left.get('air_c'), 1)} °C</p>")
+    return "\n".join(out)
 
 
 def _qualification(record: Mapping[str, Any]) -> str:
