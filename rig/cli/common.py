@@ -89,6 +89,14 @@ def text(template: str, *values: object) -> Text:
     return out
 
 
+# a run's outcome in the terminal: FAIL judges the unit (red), ERROR is the station's
+# (magenta, as the operator page's purple), never the same colour
+STATUS_STYLES = {
+    "pass": "green", "fail": "red", "error": "magenta", "aborted": "yellow",
+    "interrupted": "yellow",
+}
+
+
 def plural(n: int, word: str, words: str | None = None) -> str:
     """"1 run", "2 runs" (``words``: an irregular plural)."""
     return f"{n} {word if n == 1 else words or word + 's'}"

@@ -13,6 +13,7 @@ from rich.table import Table
 from rig.cli.common import (
     JSON_OPTION,
     STATION_OPTION,
+    STATUS_STYLES,
     cell,
     command_group,
     console,
@@ -24,7 +25,7 @@ from rig.cli.common import (
     text,
 )
 from rig.cli.records import central_settings, read_central
-from rig.cli.runs import _COLOURS, _fmt
+from rig.cli.runs import _fmt
 from rig.devices import validate_serial
 from rig.errors import BadInput, RigError
 from rig.records import RecordStore
@@ -62,7 +63,7 @@ def show(
     for name in ("INC°", "AZ°", "written CRC"):
         table.add_column(name, justify="right", no_wrap=True)
     for r in runs:
-        colour = _COLOURS.get(r["status"], "default")
+        colour = STATUS_STYLES.get(r["status"], "default")
         crc = r.get("coefficients_crc")
         written = f"0x{crc:08X}" if r.get("coefficients_written") and crc is not None else ""
         table.add_row(

@@ -27,6 +27,7 @@ from rig import reasons
 from rig.cli.common import (
     JSON_OPTION,
     STATION_OPTION,
+    STATUS_STYLES,
     cell,
     console,
     err_console,
@@ -87,10 +88,6 @@ def cancel_on_signals() -> Iterator[threading.Event]:
         for s, h in previous.items():
             signal.signal(s, h)
 
-
-STATUS_STYLES = {
-    "pass": "green", "fail": "red", "error": "red", "aborted": "yellow", "interrupted": "yellow",
-}  # fmt: skip
 
 
 class ProgressView:

@@ -14,6 +14,7 @@ from rig import reasons
 from rig.cli.common import (
     JSON_OPTION,
     STATION_OPTION,
+    STATUS_STYLES,
     cell,
     command_group,
     console,
@@ -36,11 +37,6 @@ from rig.errors import BadInput
 from rig.records import RUN_STATUSES, RecordStore, stats, write_atomic
 
 app = command_group("List and show run records, and their trends across units.")
-
-
-_COLOURS = {
-    "pass": "green", "fail": "red", "error": "red", "aborted": "yellow", "interrupted": "yellow",
-}  # fmt: skip
 
 
 def _fmt(value: float | None, digits: int = 3) -> str:
@@ -100,7 +96,7 @@ def list_runs(
         table.add_row(
             *([cell(r.station)] if central else []),
             cell(r.run_id), cell(r.serial or "—"), cell(r.procedure),
-            text(f"[{_COLOURS.get(r.status, 'default')}]{{}}[/]{{}}", r.status, note),
+            text(f"[{STATUS_STYLES.get(r.status, 'default')}]{{}}[/]{{}}", r.status, note),
             *map(cell, (_fmt(r.max_inc_err_deg), _fmt(r.max_tf_err_deg),
                         _fmt(r.max_az_err_deg), _fmt(r.cycle_time_s, 1))),
         )
@@ -133,7 +129,7 @@ def show_run(
         return
     probe = (record.get("probe") or {}).get("serial") or "unidentified"
     status = record["status"]
-    colour = _COLOURS.get(status, "default")
+    colour = STATUS_STYLES.get(status, "default")
     say(f"[bold]{{}}[/]  {{}}  probe {{}}  [bold {colour}]{{}}[/]", record["run_id"],
         record["procedure"], probe, str(status).upper())
     if record.get("parent_run"):
@@ -165,7 +161,7 @@ def show_run(
                 cell(f"  {reasons.words(m['name'])}"),
                 cell(reasons.number(m["value"], unit, digits=4)),
                 cell(reasons.limit_text(m["low"], m["high"], unit)),
-                text(f"[{_COLOURS.get(outcome, 'default')}]{{}}[/]", outcome),
+                text(f"[{STATUS_STYLES.get(outcome, 'default')}]{{}}[/]", outcome),
             )
     console.print(table)
     if run_dir is None:

@@ -190,3 +190,11 @@ def test_runs_show_names_every_verification_measurement_with_its_unit(tmp_path):
     assert "0.0545 %" in r.output
     for raw in ("max inc err plus u", "p exceed inc", "max field u"):
         assert raw not in r.output
+
+
+def test_error_and_fail_have_their_own_colours_at_the_terminal():
+    from rig.cli.common import STATUS_STYLES
+
+    # one map for rig eol's outcome, rig runs list/show and rig probes show
+    assert STATUS_STYLES["fail"] == "red" and STATUS_STYLES["error"] == "magenta"
+    assert len(set(STATUS_STYLES.values()) - {"yellow"}) == 3
