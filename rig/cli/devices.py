@@ -480,7 +480,9 @@ def conform(
 ) -> None:
     """Run the driver contract (rig.devices) against a probe driver and a stand driver and
     report each clause with its evidence. With only --probe-driver (or --stand-driver) just
-    that one. Exit 0 if every clause passes, 1 if one fails."""
+    that one. On hardware nothing is written unless --allow-write, but the stand moves: it is
+    homed and holds the probe level, and the stand's own clauses move it through its
+    travel. Exit 0 if every clause passes, 1 if one fails."""
     from rig import conform as kit
 
     config = load_station(station)
