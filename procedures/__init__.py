@@ -28,6 +28,14 @@ from rig.errors import BadInput, RigError
 from rig.interrupts import interruptible
 from rig.prompts import Prompts
 from rig.records import Interrupted, RecordStore, check_probe, reconcile
+from rig.records.files import (
+    SimulatedDisk,
+    check_free_space,
+    simulate_clock_step,
+    simulate_disk,
+)
+from rig.records.journal import Journal
+from rig.records.reconcile import recover_journal
 from rig.report import write_report
 from rig.runner import Context, EventSink, Procedure, RunOptions, RunResult
 from rig.station import Station, open_station, station_lock
@@ -169,6 +177,12 @@ def execute(
         raise BadInput(f"procedure {info.name} does not take an earlier run (--run)")
     needs_stand, needs_probe = info.devices(options)
     store = RecordStore.of(config)  # with a central store, saves queue the run too
+    if sim or (station is not None and station.bench is not None):
+        _simulate_records(config)
+    # refused before anything is done: a run whose records have no room
+    check_free_space(store.root, int(config.records.min_free_mb * 1e6),
+                     config.records.min_free_inodes)
+    Journal(store.root).prepare()  # where the outcome goes if the disk fills meanwhile
     check_inputs(info, options, store)
 
     questions = prompts or Prompts()
@@ -185,7 +199,9 @@ def execute(
             cancel=cancel, on_event=on_event, finalize=write_report, prompts=questions,
         )
 
-    if station is not None:
+    if station is not None:  # the daemon: it holds the lock and reconciled at its start
+        for line in recover_journal(store, "rig serve"):
+            (on_note or (lambda text: None))(line)
         config = station.config
         if station.bench is not None and info.name in MASTER_PROCEDURES:
             config = simulated_master(config)
@@ -211,6 +227,18 @@ def execute(
             if found.interrupted and st.probe is not None:
                 _check_probe(store, found.interrupted, st.probe, f"rig {info.name}", note)
             return go(st.config, st.clock, st)
+
+
+def _simulate_records(config: StationConfig) -> None:
+    """The simulated bench's records faults (``[sim.records]``): a disk that fills, a
+    wall clock stepped."""
+    faults = config.sim.records
+    disk = None
+    if faults.free_mb is not None or faults.full_at is not None:
+        free = 2**62 if faults.free_mb is None else int(faults.free_mb * 1e6)
+        disk = SimulatedDisk(free, faults.full_at)
+    simulate_disk(disk)
+    simulate_clock_step(faults.clock_step_s)
 
 
 def _could_not_open(error: BaseException) -> Procedure:

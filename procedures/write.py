@@ -70,12 +70,22 @@ def write(ctx: Context) -> None:
             return
         # an interrupt waits until the probe and the record agree on what was written
         with critical("writing the calibration into the probe's EEPROM"):
+            # on disk before the EEPROM changes: a record left by a killed run says so
+            data = step.record["data"]
+            data["eeprom"] = "writing"
+            ctx.files.save()
             try:
                 report = probe.write_calibration(coefficients)
             except WriteBackError as exc:
+                data["eeprom"] = _after_failure(exc.rollback)
                 if exc.rollback is not None:
-                    step.record["data"]["rollback"] = _rollback(exc.rollback)
+                    data["rollback"] = _rollback(exc.rollback)
                 raise
+            except Exception:
+                # refused before the first write (the probe's serial, the block): untouched
+                data["eeprom"] = "untouched"
+                raise
+            data["eeprom"] = "written"
             step.record["data"].update(
                 {k: v for k, v in dataclasses.asdict(report).items() if not k.endswith("crc")},
                 crc=f"0x{report.crc:08X}",
@@ -87,6 +97,15 @@ def write(ctx: Context) -> None:
         slot = SLOT_NAMES.get(report.slot, report.slot)
         ctx.emit("message", text=f"written to EEPROM slot {slot} (sequence {report.sequence}), "
                  f"read back byte for byte, active; CRC 0x{report.crc:08X}")
+
+
+def _after_failure(rollback: Rollback | None) -> str:
+    """What a failed write-back left in the EEPROM, from the driver's own account."""
+    if rollback is None:
+        return "untouched"  # it failed before anything could change
+    if not rollback.ok:
+        return "unknown"
+    return "restored" if rollback.changed else "untouched"
 
 
 def _rollback(rollback: Rollback) -> dict[str, object]:

@@ -21,6 +21,7 @@ seconds).
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import io
 import math
@@ -38,6 +39,7 @@ from calib.frames import Pose
 from rig.devices import SampleBlock
 from rig.errors import BadInput
 from rig.records import fsync_dir, write_atomic
+from rig.records.files import consume, records_io
 
 POSE_COLUMNS = ("azimuth_deg", "inclination_deg", "toolface_deg")
 ACC_COLUMNS = ("acc_x", "acc_y", "acc_z")
@@ -473,10 +475,12 @@ class CaptureLog:
         if exists and not resume:
             raise CapturesError(f"{self.path}: already exists (resume it, or choose a new file)")
         needs_header = not exists or self._recover(header.encode())
-        self._file = open(self.path, "a", encoding="utf-8", newline="")  # noqa: SIM115
+        with records_io(self.path, "open"):
+            self._file = open(self.path, "a", encoding="utf-8", newline="")  # noqa: SIM115
         if needs_header:
             self._write(header)
-            fsync_dir(self.path.parent)
+            with records_io(self.path.parent, "sync"):
+                fsync_dir(self.path.parent)
 
     def _recover(self, header: bytes) -> bool:
         """Check an existing file, then cut a half-written last line; True if it needs a header.
@@ -501,9 +505,11 @@ class CaptureLog:
         return not complete  # empty: the crash came while writing the header
 
     def _write(self, text: str) -> None:
-        self._file.write(text)
-        self._file.flush()
-        os.fsync(self._file.fileno())
+        with records_io(self.path):
+            consume(self.path, len(text))
+            self._file.write(text)
+            self._file.flush()
+            os.fsync(self._file.fileno())
 
     def append(self, row: CaptureRow) -> None:
         """Write one pose and make it durable before returning."""
@@ -513,7 +519,10 @@ class CaptureLog:
         self.pose_ids.append(row.pose)
 
     def close(self) -> None:
-        self._file.close()
+        # every line was fsynced as it came; a close that fails only re-tries one whose
+        # write already failed (and was raised)
+        with contextlib.suppress(OSError):
+            self._file.close()
 
     def __enter__(self) -> CaptureLog:
         return self
@@ -539,13 +548,16 @@ class SampleLog:
         self.path = Path(path)
         if self.path.exists():
             raise CapturesError(f"{self.path}: already exists")
-        self._file = open(self.path, "w", encoding="utf-8", newline="")  # noqa: SIM115
+        with records_io(self.path, "open"):
+            self._file = open(self.path, "w", encoding="utf-8", newline="")  # noqa: SIM115
         self._write(_csv_line(SAMPLE_COLUMNS))
 
     def _write(self, text: str) -> None:
-        self._file.write(text)
-        self._file.flush()
-        os.fsync(self._file.fileno())
+        with records_io(self.path):
+            consume(self.path, len(text))
+            self._file.write(text)
+            self._file.flush()
+            os.fsync(self._file.fileno())
 
     def append(self, pose: str, block: SampleBlock) -> None:
         rows = np.column_stack(
@@ -559,7 +571,10 @@ class SampleLog:
         )
 
     def close(self) -> None:
-        self._file.close()
+        # every line was fsynced as it came; a close that fails only re-tries one whose
+        # write already failed (and was raised)
+        with contextlib.suppress(OSError):
+            self._file.close()
 
     def __enter__(self) -> SampleLog:
         return self

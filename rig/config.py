@@ -247,6 +247,9 @@ class RecordsConfig:
     sync_interval_s: float = field(default=30.0, metadata=_range(1, 86400))  # rig serve, retry
     sync_budget_s: float = field(default=300.0, metadata=_range(1, 86400))  # one sync at most
     batch_runs: int = field(default=50, metadata=_range(1, 1000))  # runs per transaction
+    # a run starts only with this much room for its records (a run takes ~0.2 MB, 7 inodes)
+    min_free_mb: float = field(default=50.0, metadata=_range(0, 1_000_000))
+    min_free_inodes: int = field(default=200, metadata=_range(0, 10**9))
     # where ``central`` came from, for the errors libpq finds in it
     central_from: str = field(default="", metadata={"internal": True})
 
@@ -390,6 +393,18 @@ class SimStandConfig:
 
 
 @dataclass(frozen=True)
+class SimRecordsConfig:
+    """Faults of the records' disk and clock on a simulated bench (``[sim.records]``): the
+    records go to the real ``records_dir``, through a disk that has ``free_mb`` left (0:
+    full before the run) or fills when the step ``full_at`` starts ("capture") or ends
+    ("write:end"), and a wall clock stepped by ``clock_step_s`` (negative: back)."""
+
+    free_mb: float | None = field(default=None, metadata=_range(0, 1_000_000))
+    full_at: str | None = None
+    clock_step_s: float = field(default=0.0, metadata=_range(-10 * 365 * 86400, 10 * 365 * 86400))
+
+
+@dataclass(frozen=True)
 class SimConfig:
     """The simulated bench (used with ``--sim``)."""
 
@@ -398,6 +413,7 @@ class SimConfig:
     time_scale: float = field(default=20.0, metadata=_range(0, 1000))
     probe: SimProbeConfig = field(default_factory=SimProbeConfig)
     stand: SimStandConfig = field(default_factory=SimStandConfig)
+    records: SimRecordsConfig = field(default_factory=SimRecordsConfig)
 
 
 @dataclass(frozen=True)

@@ -36,3 +36,14 @@ class Aborted(RigError):
     """The operator (Ctrl-C, SIGTERM, API) or the station stopped the run."""
 
     exit_code = 4
+
+
+class RecordsError(RigError, OSError):
+    """The run's records could not be written (a full disk, no inodes left, a read-only or
+    lost file system). Still an ``OSError`` for the code that handles those; the run it
+    ends is an error of the station (exit 3), never a traceback."""
+
+    exit_code = 3
+
+    def __str__(self) -> str:
+        return self.strerror or super().__str__()

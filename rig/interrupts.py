@@ -16,10 +16,33 @@ import threading
 from collections.abc import Iterator
 
 
+class SignalInterrupt(KeyboardInterrupt):
+    """An interrupt by a signal (the second SIGINT or SIGTERM of a run); its text names the
+    signal, so the record says which one ended the run."""
+
+
+class Cancel(threading.Event):
+    """A run's cancellation flag that also says why it was set ("SIGTERM", "an API
+    request from 10.0.0.7"): the abort names it."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.reason: str | None = None
+
+    def cancel(self, reason: str) -> None:
+        if not self.is_set():
+            self.reason = reason
+        self.set()
+
+
+def interrupted_by(signal_name: str) -> SignalInterrupt:
+    return SignalInterrupt(f"interrupted by {signal_name} (a second one: the run was cut)")
+
+
 class _State:
     def __init__(self) -> None:
         self.sections: list[str] = []  # what the open sections protect, outermost first
-        self.pending = False  # an interrupt came during a section
+        self.pending: str | None = None  # the signal that came during a section
 
 
 _state = _State()
@@ -46,9 +69,9 @@ def critical(what: str, *, interrupt_after: bool = True) -> Iterator[None]:
     finally:
         _state.sections.pop()
         if not _state.sections and _state.pending:
-            _state.pending = False
+            pending, _state.pending = _state.pending, None
             if interrupt_after and not leaving:
-                raise KeyboardInterrupt
+                raise interrupted_by(pending)
 
 
 @contextlib.contextmanager
@@ -62,17 +85,18 @@ def interruptible() -> Iterator[None]:
     outer, _state.sections = _state.sections, []
     try:
         if _state.pending:
-            _state.pending = False
-            raise KeyboardInterrupt
+            pending, _state.pending = _state.pending, None
+            raise interrupted_by(pending)
         yield
     finally:
         _state.sections = outer
 
 
-def interrupt() -> str | None:
-    """What a signal handler calls to interrupt: raises ``KeyboardInterrupt`` at once,
-    or, inside a critical section, defers it and returns what is being finished."""
+def interrupt(signal_name: str = "SIGINT") -> str | None:
+    """What a signal handler calls to interrupt: raises ``SignalInterrupt`` (a
+    ``KeyboardInterrupt`` naming the signal) at once, or, inside a critical section, defers
+    it and returns what is being finished."""
     if _on_main_thread() and _state.sections:
-        _state.pending = True
+        _state.pending = signal_name
         return _state.sections[-1]
-    raise KeyboardInterrupt
+    raise interrupted_by(signal_name)

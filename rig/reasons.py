@@ -181,32 +181,70 @@ def reason(record: Mapping[str, Any]) -> str | None:
     return f"step {step.get('name')} failed"
 
 
+PROBE_STATES = ("untouched", "written", "restored", "unknown")
+
+
+def probe_state(record: Mapping[str, Any]) -> str:
+    """What the probe's EEPROM holds after this run, from the write step's own account:
+    ``untouched`` (nothing was written), ``written`` (this run's calibration, read back
+    and active), ``restored`` (a failed write was rolled back to the previous calibration)
+    or ``unknown`` (a write began and did not end in one of these: check the probe)."""
+    if (record.get("summary") or {}).get("coefficients_written"):
+        return "written"
+    state = "untouched"
+    for step in record.get("steps") or []:
+        if step.get("name") != "write":
+            continue
+        data = step.get("data") or {}
+        eeprom = data.get("eeprom")
+        if eeprom in ("written", "restored", "unknown"):
+            state = eeprom
+        elif eeprom == "writing" or (eeprom is None and step.get("status") in (
+                "running", "interrupted")):
+            state = "unknown"  # the write may have begun and nothing says how it ended
+    return state
+
+
 def instruction(record: Mapping[str, Any]) -> str | None:
-    """What the operator does with the unit now."""
+    """What the operator does with the unit now: from what its EEPROM holds, whatever
+    ended the run."""
     status = record.get("status")
     summary = record.get("summary") or {}
-    written = summary.get("coefficients_written")
+    state = probe_state(record)
     if record.get("procedure") in ("qualify", "gauge") and status in ("pass", "fail"):
         return _station_instruction(record)
     if status == "pass":
-        return "calibrated: remove the probe" if written else None
+        return "calibrated: remove the probe" if state == "written" else None
     if status == "fail":
-        if written:
+        if state == "written":
             return "set the probe aside for the line engineer: its new calibration failed the check"
         return "set the probe aside for rework: it keeps its previous calibration"
+    if status not in ("aborted", "interrupted", "error"):
+        return None
+    if state == "written":
+        crc = summary.get("coefficients_crc")
+        which = f" (CRC 0x{crc:08X})" if isinstance(crc, int) else ""
+        return (f"the probe holds this run's new calibration{which}, written and read back, "
+                "but the run did not end normally: set it aside for the line engineer")
+    if state == "unknown":
+        return ("the probe's calibration is not known (its write did not end cleanly): check "
+                "its active calibration (rig run identify) before it leaves the station")
+    if state == "restored":
+        return ("the write failed and the probe's previous calibration was put back: check "
+                "the stand and the probe connections, then start again")
     if status == "aborted":
         return "nothing was written to the probe: start again when ready"
     if status == "interrupted":
-        return "check the probe's active calibration (rig run identify), then start again"
-    if status == "error":
-        code = (record.get("error") or {}).get("exit_code")
-        if code == 2:
-            return "nothing was done to the probe: correct what the message says, then start again"
-        if record.get("traceback"):
-            return "nothing was written to the probe: tell the line engineer"
-        return "check the stand and the probe connections, then start again"
-    return None
-
+        return "nothing was written to the probe: start again when ready"
+    code = (record.get("error") or {}).get("exit_code")
+    if (record.get("error") or {}).get("type") == "RecordsError":
+        return ("nothing was written to the probe; the records disk is full or failing: free "
+                "space on it (or tell the line engineer), then start again")
+    if code == 2:
+        return "nothing was done to the probe: correct what the message says, then start again"
+    if record.get("traceback"):
+        return "nothing was written to the probe: tell the line engineer"
+    return "nothing was written to the probe: check the stand and the probe connections, then start again"
 
 
 def _station_instruction(record: Mapping[str, Any]) -> str:

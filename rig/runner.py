@@ -28,7 +28,7 @@ from rig import __version__, reasons
 from rig.clock import Clock
 from rig.config import StationConfig
 from rig.devices import Probe, ProbeIdentity, Stand
-from rig.errors import Aborted, BadInput, DeviceError, RigError
+from rig.errors import Aborted, BadInput, DeviceError, RecordsError, RigError
 from rig.interrupts import critical, interruptible
 from rig.prompts import Prompt, Prompts, PromptTimeout
 from rig.records import RUN_STATUSES as RUN_STATUSES  # re-exported: the records' statuses
@@ -39,6 +39,7 @@ from rig.records import (
     new_run_id,
     utc_now,
 )
+from rig.records.journal import Journal
 
 # a run found interrupted (its process died) exits as an aborted one would have
 EXIT_CODES = {"pass": 0, "fail": 1, "aborted": Aborted.exit_code, "interrupted": Aborted.exit_code}
@@ -181,7 +182,8 @@ class Context:
 
     def check_cancel(self) -> None:
         if self.cancel.is_set():
-            raise Aborted("run aborted by request")
+            reason = getattr(self.cancel, "reason", None)
+            raise Aborted(f"run aborted by {reason}" if reason else "run aborted by request")
 
     def check_budget(self) -> None:
         """End a run that has used more stand time than ``capture.run_budget_s`` allows."""
@@ -297,20 +299,22 @@ class Context:
         step = Step(self, name)
         self._steps.append(step)
         self.files.record["steps"].append(step.record)
-        self.files.save()  # so a record left by a killed run says which step it was in
-        self.emit("step_started", step=name)
         started = self.clock.now()
         status: str = "error"
+        leaving = True  # an exception is leaving the step
         try:
+            self.files.save()  # so a record left by a killed run says which step it was in
+            self.emit("step_started", step=name)
             yield step
             status = "fail" if step.failed else "pass"
+            leaving = False
         except Aborted as exc:
             status = "aborted"
             step.record["error"] = {"type": "Aborted", "message": str(exc)}
             raise
-        except KeyboardInterrupt:
+        except KeyboardInterrupt as exc:
             status = "aborted"
-            step.record["error"] = {"type": "Aborted", "message": "interrupted (Ctrl-C)"}
+            step.record["error"] = {"type": "Aborted", "message": _interrupt_text(exc)}
             raise
         except BaseException as exc:
             step.record["error"] = {"type": type(exc).__name__, "message": str(exc)}
@@ -321,7 +325,13 @@ class Context:
             )
             step.record["data"] = json_safe(step.record["data"])
             with critical("saving the record"):
-                self.files.save()
+                try:
+                    self.files.save()
+                except RecordsError:
+                    if not leaving:
+                        raise
+                    # the step's own exception ends the run; the runner's last save
+                    # meets the full disk again and keeps the record in the journal
             self.emit("step_ended", step=name, status=status, error=step.record["error"])
 
     @property
@@ -449,32 +459,72 @@ def _run(
     finally:
         _make_safe(ctx)
     if error is not None:
-        interrupted = isinstance(error, KeyboardInterrupt)
-        message = str(error) or ("interrupted (Ctrl-C)" if interrupted else type(error).__name__)
+        if isinstance(error, KeyboardInterrupt):
+            message = _interrupt_text(error)
+        else:
+            message = str(error) or type(error).__name__
         record["error"] = {
             "type": type(error).__name__, "message": message, "exit_code": _exit_code(status, error)
         }
     record.update(status=status, ended_at=utc_now())
-    record["summary"]["reason"] = reasons.reason(record)
+    _close_summary(record)
     cycle_s = clock.now() - started
     record["summary"]["cycle_time_s"] = round(cycle_s, 3)
     if ctx.timing_s:  # the rest: requests, streams starting, identity, write-back
         ctx.timing_s["host"] = max(0.0, cycle_s - sum(ctx.timing_s.values()))
     record["timing_s"] = {k: round(v, 3) for k, v in ctx.timing_s.items()}
-    files.bind_serial(ctx.identity.serial if ctx.identity else None)
-    if finalize is not None:
-        try:
-            finalize(ctx)
-        except Exception as exc:  # the record must still be saved
-            record.setdefault("warnings", []).append(f"report not written: {exc}")
-    record["summary"] = json_safe(record["summary"])
-    files.save()
+    serial = ctx.identity.serial if ctx.identity else (record.get("probe") or {}).get("serial")
+    try:
+        files.bind_serial(serial)
+        if finalize is not None:
+            try:
+                finalize(ctx)
+            except Exception as exc:  # the record must still be saved
+                record.setdefault("warnings", []).append(f"report not written: {exc}")
+        record["summary"] = json_safe(record["summary"])
+        files.save()
+    except RecordsError as exc:
+        status, error = "error", exc
+        _unsaved(ctx, exc)
     ctx.emit("run_ended", status=status, summary=record["summary"], error=record["error"])
-    assert files.dir is not None
     return RunResult(
-        record["run_id"], status, _exit_code(status, error), record, files.dir,  # type: ignore[arg-type]
-        record["error"]["message"] if record["error"] else None,
+        record["run_id"], status, _exit_code(status, error), record,  # type: ignore[arg-type]
+        files.intended_dir(serial), record["error"]["message"] if record["error"] else None,
     )
+
+
+def _close_summary(record: dict[str, Any]) -> None:
+    """The closed run's reason and what its probe holds now (``rig.reasons``)."""
+    record["summary"]["reason"] = reasons.reason(record)
+    record["summary"]["probe_calibration"] = reasons.probe_state(record)
+
+
+def _unsaved(ctx: Context, exc: RecordsError) -> None:
+    """The run's last save failed (a full disk): it ends as an error of the station, its
+    outcome kept in the journal for the next start to write as its record (and printed)."""
+    record = ctx.files.record
+    outcome = record["status"]
+    kept = Journal(ctx.files.store.root)
+    before = record.get("error") or {}
+    record["summary"]["outcome_before_save_failed"] = outcome
+    record["status"] = "error"
+    message = f"the run's record could not be saved ({exc})"
+    if before.get("type") != "RecordsError":
+        message += f"; it ended {outcome}" + (f" ({before['message']})" if before else "")
+    record["error"] = {"type": "RecordsError", "message": message, "exit_code": exc.exit_code}
+    _close_summary(record)
+    if kept.keep(json_safe(record)):
+        record["error"]["message"] += (
+            f"; its record is kept in {kept.path} until the next start writes it"
+        )
+    else:
+        record["error"]["message"] += "; it could not be kept on disk: this is its only account"
+    record["summary"]["reason"] = record["error"]["message"]
+
+
+def _interrupt_text(exc: KeyboardInterrupt) -> str:
+    # a signal the CLI handles names itself (rig.interrupts); a bare one is a Ctrl-C
+    return str(exc) or "interrupted (Ctrl-C)"
 
 
 def _exit_code(status: str, error: BaseException | None) -> int:

@@ -38,7 +38,7 @@ from rig.cli.common import (
 from rig.config import StationConfig
 from rig.devices import validate_serial
 from rig.errors import Aborted, BadInput, RigError
-from rig.interrupts import critical, interrupt
+from rig.interrupts import Cancel, critical, interrupt
 from rig.prompts import Prompts
 from rig.records import validate_run_id
 from rig.records.outbox import spawn_background_sync
@@ -62,19 +62,19 @@ METHOD_OPTION = typer.Option(
 
 
 @contextlib.contextmanager
-def cancel_on_signals() -> Iterator[threading.Event]:
+def cancel_on_signals() -> Iterator[Cancel]:
     """Ctrl-C and SIGTERM ask the run to abort safely (the stand is stopped, the run
     recorded); a second one interrupts at once — except the EEPROM write and the record
     keeping, which finish first (``rig.interrupts``)."""
-    cancel = threading.Event()
+    cancel = Cancel()
 
     def handler(signum: int, frame: Any) -> None:
         name = signal.Signals(signum).name
         if cancel.is_set():
-            finishing = interrupt()  # raises KeyboardInterrupt unless it must wait
+            finishing = interrupt(name)  # raises KeyboardInterrupt unless it must wait
             say("[yellow]{}: {} first…[/]", name, finishing, err=True)
             return
-        cancel.set()
+        cancel.cancel(name)
         say("[yellow]{}: aborting the run safely…[/]", name, err=True)
 
     previous = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
@@ -198,7 +198,7 @@ class TerminalAnswers:
                 continue
             typed = line.strip()
             if typed.lower() == "abort":
-                self.cancel.set()
+                _cancel(self.cancel, "the operator at the terminal")
                 continue
             try:
                 self.prompts.answer(prompt.id, _choice(typed, prompt.choices), "terminal")
@@ -207,7 +207,14 @@ class TerminalAnswers:
 
     def _nobody(self) -> None:
         print_error("standard input is closed: nobody can answer; aborting the run")
-        self.cancel.set()
+        _cancel(self.cancel, "standard input closed: nobody could answer")
+
+
+def _cancel(cancel: threading.Event, reason: str) -> None:
+    if isinstance(cancel, Cancel):
+        cancel.cancel(reason)
+    else:
+        cancel.set()
 
 
 def _choice(text: str, choices: Sequence[str]) -> str:
@@ -323,6 +330,7 @@ def _result_json(result: RunResult, wall_s: float) -> dict[str, Any]:
         "wall_time_s": round(wall_s, 2),
         "timing_s": result.record.get("timing_s"),
         "coefficients_written": summary.get("coefficients_written", False),
+        "probe_calibration": reasons.probe_state(result.record),
         "qualification": result.record.get("qualification")
         or summary.get("qualification"),
         "coefficients_crc": summary.get("coefficients_crc"),
@@ -367,13 +375,24 @@ def _print_result(result: RunResult, config: StationConfig, wall_s: float) -> No
     else:
         say("wall time {} s", f"{wall_s:.1f}")
     if result.record["procedure"] in ("eol", "write"):
-        written = (f"written, CRC 0x{doc['coefficients_crc']:08X}" if doc["coefficients_written"]
-                   else "NOT written: the probe keeps its previous calibration")
-        say("coefficients {}", written)
+        say("coefficients {}", _probe_words(doc))
     if (result.run_dir / "coefficients.json").exists() and result.record["procedure"] == "fit":
         say("coefficients {}", result.run_dir / "coefficients.json", soft_wrap=True)
     say("record {}", result.run_dir, soft_wrap=True)
     say("report {}", doc["report"], soft_wrap=True)
+
+
+def _probe_words(doc: dict[str, Any]) -> str:
+    """What the probe's EEPROM holds after the run, in words (``reasons.probe_state``)."""
+    state = doc["probe_calibration"]
+    if state == "written":
+        crc = doc["coefficients_crc"]
+        return "written" + (f", CRC 0x{crc:08X}" if isinstance(crc, int) else "")
+    if state == "restored":
+        return "NOT written: the failed write was rolled back to the previous calibration"
+    if state == "unknown":
+        return "UNKNOWN: the write did not end cleanly; check the probe (rig run identify)"
+    return "NOT written: the probe keeps its previous calibration"
 
 
 def _print_measurements(record: dict[str, Any]) -> None:

@@ -35,6 +35,7 @@ from rig.daemon.events import EventHub
 from rig.daemon.metrics import StationMetrics
 from rig.devices import ProbeIdentity
 from rig.errors import DeviceError, RigError
+from rig.interrupts import Cancel
 from rig.probe.driver import ProbeDriver, detect_timeout_s
 from rig.probe.errors import ProbeTimeout
 from rig.prompts import Prompts
@@ -123,7 +124,7 @@ class ActiveRun:
     options: RunOptions
     needs_stand: bool
     needs_probe: bool
-    cancel: threading.Event = field(default_factory=threading.Event)
+    cancel: Cancel = field(default_factory=Cancel)
     started: threading.Event = field(default_factory=threading.Event)  # run id known, or failed
     run_id: str | None = None
     started_at: str | None = None
@@ -273,7 +274,7 @@ class StationService:
             self._stopping = True
             active = self._active
             if active is not None:
-                active.cancel.set()
+                active.cancel.cancel("the daemon stopping")
         self._wake.set()
         if first:
             self._publish_status()
@@ -418,7 +419,7 @@ class StationService:
             )
             active.thread.start()
         if not active.started.wait(START_TIMEOUT_S):
-            active.cancel.set()
+            active.cancel.cancel("the run did not begin in time")
             raise Unavailable(f"the run did not begin within {START_TIMEOUT_S:g} s; cancelled")
         if active.start_error is not None:
             raise active.start_error
@@ -533,7 +534,7 @@ class StationService:
         with self._lock:
             active = self._active
             if active is not None and active.run_id == run_id:
-                active.cancel.set()
+                active.cancel.cancel("an abort request from the API")
                 log.warning("run %s: abort requested", run_id)
             else:
                 active = None

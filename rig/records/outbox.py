@@ -19,12 +19,12 @@ import sqlite3
 import subprocess
 import sys
 import threading
-from collections.abc import Iterator, Mapping
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from rig.records.files import utc_now
+from rig.records.files import set_aside, sqlite_damaged, utc_now
 
 if TYPE_CHECKING:
     from rig.config import StationConfig
@@ -68,6 +68,9 @@ class Outbox:
         self.root = Path(root)
         self.path = self.root / "outbox.db"
         self._local = threading.local()  # a connection per thread, kept open
+        self._checking = threading.Lock()
+        self._checked = False  # the file was looked at (``_check``)
+        self.warn: Callable[[str], None] = lambda text: log.warning("%s", text)
 
     @contextlib.contextmanager
     def _db(self) -> Iterator[sqlite3.Connection]:
@@ -77,6 +80,7 @@ class Outbox:
         con = getattr(self._local, "con", None)
         if con is None:
             self.root.mkdir(parents=True, exist_ok=True)
+            self._check()
             con = sqlite3.connect(self.path, timeout=10)
             con.execute("PRAGMA journal_mode=WAL")  # readers never wait for the writer
             con.execute("PRAGMA synchronous=NORMAL")  # a lost entry is found by catch_up
@@ -90,6 +94,20 @@ class Outbox:
         except BaseException:
             con.rollback()
             raise
+
+    def _check(self) -> None:
+        """An outbox that cannot be read is moved aside (named in a warning) and started
+        anew: the next catch-up queues every run again, which the store's idempotent
+        upsert takes as it is."""
+        with self._checking:
+            if self._checked:
+                return
+            why = sqlite_damaged(self.path)
+            if why is not None:
+                moved = set_aside(self.path, why)
+                self.warn(f"the outbox {self.path} could not be read ({why}): moved aside to "
+                          f"{moved.name}; every run is queued for the central store again")
+            self._checked = True
 
     def enqueue(self, run_id: str, path: str, revision: int) -> None:
         with self._db() as con:

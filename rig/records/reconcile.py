@@ -21,8 +21,15 @@ from pathlib import Path
 from typing import Any
 
 from rig.devices import Probe
-from rig.records.files import utc_now, write_atomic
-from rig.records.record import BadRecord, read_run
+from rig.records.files import (
+    UNIDENTIFIED,
+    records_io,
+    utc_now,
+    validate_run_id,
+    write_atomic,
+)
+from rig.records.journal import Journal
+from rig.records.record import BadRecord, check_record, read_run
 from rig.records.store import IndexSync, RecordStore
 from rig.report import render
 
@@ -54,20 +61,24 @@ class Interrupted:
 class Reconciliation:
     interrupted: tuple[Interrupted, ...]
     index: IndexSync
+    warnings: tuple[str, ...] = ()  # damaged index files set aside, a journal turned into a record
 
     def notes(self) -> list[str]:
         """What a person should hear about, one line each."""
-        lines = [r.note() for r in self.interrupted]
+        lines = list(self.warnings)
+        lines += [r.note() for r in self.interrupted]
         lines += [f"record skipped: {reason}" for _, reason in self.index.bad]
         return lines
 
 
 def reconcile(store: RecordStore, by: str) -> Reconciliation:
-    """Bring the index up to date with the files, then close every run left ``running``
-    as ``interrupted``. Call it only while holding the station lock. ``by`` names who
-    found them (`rig eol`, `rig serve`)."""
+    """Turn a record kept in the journal (its save failed) into its run.json, bring the
+    index up to date with the files (a damaged index or outbox is set aside and rebuilt),
+    then close every run left ``running`` as ``interrupted``. Call it only while holding
+    the station lock. ``by`` names who found them (`rig eol`, `rig serve`)."""
     if not store.root.is_dir():
         return Reconciliation((), IndexSync(0, (), (), ()))
+    recovered = recover_journal(store, by)
     index = store.sync()
     found = []
     for row in store.list(status="running", limit=_LIMIT):
@@ -79,7 +90,50 @@ def reconcile(store: RecordStore, by: str) -> Reconciliation:
         if record["status"] == "running":
             found.append(_close(store, record, run_dir, by))
     store.catch_up()  # the central store gets what it has not seen (with an outbox)
-    return Reconciliation(tuple(found), index)
+    return Reconciliation(tuple(found), index, tuple(recovered + store.warnings))
+
+
+def recover_journal(store: RecordStore, by: str) -> list[str]:
+    """The record of a run whose last save failed (kept in the journal) becomes its
+    run.json — over the one on disk, which is older — and the journal is emptied. A
+    journal that still cannot be turned into a record (the disk is still full) stays, and
+    ``RecordsError`` says why."""
+    journal = Journal(store.root)
+    kept = journal.read()
+    if kept is None:
+        return []
+    try:
+        kept = check_record(kept, f"{journal.path}")
+    except BadRecord as exc:
+        journal.clear()
+        return [f"the journal held no usable record ({exc}): emptied"]
+    run_id = validate_run_id(kept["run_id"])
+    serial = (kept.get("probe") or {}).get("serial")
+    run_dir = store.root / (serial or UNIDENTIFIED) / run_id
+    record = kept
+    try:
+        on_disk = read_run(run_dir / "run.json", run_dir=run_dir)
+    except BadRecord:
+        on_disk = None
+    if kept.pop("journal_trimmed", False) and on_disk is not None:
+        # the journal kept the steps without their data: the data is the disk's
+        steps = on_disk.get("steps") or []
+        merged = []
+        for i, step in enumerate(kept.get("steps") or []):
+            base = steps[i] if i < len(steps) and steps[i].get("name") == step.get("name") else {}
+            merged.append({**base, **step})
+        record = {**on_disk, **kept, "steps": merged}
+    record["revision"] = max(kept.get("revision") or 0,
+                             (on_disk or {}).get("revision") or 0) + 1
+    note = (f"run {run_id}: its last save failed ({(kept.get('error') or {}).get('message')}); "
+            f"its record was kept in the journal and written as its run.json by {by} at "
+            f"{utc_now()}")
+    record.setdefault("warnings", []).append(note)
+    with records_io(run_dir, "make the run directory"):
+        run_dir.mkdir(parents=True, exist_ok=True)
+    _save(store, record, run_dir)
+    journal.clear()
+    return [note]
 
 
 def _close(store: RecordStore, record: dict[str, Any], run_dir: Path, by: str) -> Interrupted:

@@ -18,6 +18,7 @@ never the end of the others) and ``reindex()`` rebuilds it.
 from __future__ import annotations
 
 import contextlib
+import errno
 import json
 import logging
 import os
@@ -28,11 +29,16 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from rig.devices import validate_serial
-from rig.errors import BadInput
+from rig.errors import BadInput, RecordsError
 from rig.records import stats
 from rig.records.files import (
     UNIDENTIFIED,
+    before_save,
     check_artifact_name,
+    consume,
+    records_io,
+    set_aside,
+    sqlite_damaged,
     validate_run_id,
     write_atomic,
 )
@@ -139,6 +145,10 @@ class RecordStore:
         self.root = Path(root)
         self.db_path = self.root / "runs.db"
         self.outbox = outbox
+        self._checked = False  # the index file was looked at (``_check_index``)
+        self.warnings: list[str] = []  # damaged files set aside, for the person at the station
+        if outbox is not None:
+            outbox.warn = self.warn
         # eol_points: each run's trend point with the stamp of the files it was read from
         self._points: dict[Path, tuple[tuple[int, ...], stats.RunPoint]] = {}
 
@@ -153,14 +163,37 @@ class RecordStore:
     @contextlib.contextmanager
     def _db(self) -> Iterator[sqlite3.Connection]:
         self.root.mkdir(parents=True, exist_ok=True)
+        if not self._checked:
+            self._check_index()
         con = sqlite3.connect(self.db_path, timeout=10)
         try:
             if not _is_current(con):
                 self._rebuild(con)
             yield con
             con.commit()
+        except sqlite3.DatabaseError as exc:
+            if isinstance(exc, sqlite3.OperationalError):
+                raise
+            self._checked = False  # damaged meanwhile: looked at again on the next use
+            raise RecordsError(errno.EIO, f"the index {self.db_path} is damaged ({exc}); "
+                               "it is rebuilt from the run records on the next use") from exc
         finally:
             con.close()
+
+    def _check_index(self) -> None:
+        """The index is a cache of the run records: one that cannot be read is moved
+        aside (named in a warning) and rebuilt from them."""
+        why = sqlite_damaged(self.db_path)
+        if why is not None:
+            moved = set_aside(self.db_path, why)
+            self.warn(f"the index {self.db_path} could not be read ({why}): moved aside to "
+                      f"{moved.name}, rebuilt from the run records")
+        self._checked = True
+
+    def warn(self, text: str) -> None:
+        """A warning for the person at the station (reconcile hands them on)."""
+        log.warning("%s", text)
+        self.warnings.append(text)
 
     def _rebuild(self, con: sqlite3.Connection) -> None:
         """A new index, or one from an older rig (derived data): built from the run.json
@@ -259,10 +292,15 @@ class RecordStore:
         )
 
     def index(self, record: Mapping[str, Any], run_dir: Path) -> None:
-        """Index a record just written to ``run_dir``/run.json."""
+        """Index a record just written to ``run_dir``/run.json (``RecordsError`` if the
+        index cannot take it: a full disk)."""
         stamp = _stamp((run_dir / "run.json").stat())
-        with self._db() as con:
-            self._upsert(con, record, run_dir, stamp)
+        try:
+            with self._db() as con:
+                self._upsert(con, record, run_dir, stamp)
+        except sqlite3.OperationalError as exc:  # "database or disk is full", read-only
+            raise RecordsError(errno.EIO, f"cannot index run {record['run_id']} in "
+                               f"{self.db_path}: {exc}") from exc
         if self.outbox is not None:
             rel = run_dir.relative_to(self.root).as_posix()
             try:
@@ -411,10 +449,19 @@ class RunFiles:
 
     def bind_serial(self, serial: str | None) -> Path:
         if self.dir is None:
-            folder = UNIDENTIFIED if serial is None else validate_serial(serial)
-            self.dir = self.store.root / folder / self.run_id
-            self.dir.mkdir(parents=True, exist_ok=False)
+            where = self.intended_dir(serial)
+            with records_io(where, "make the run directory"):
+                consume(where, 4096)  # a directory block (a full simulated disk has none)
+                where.mkdir(parents=True, exist_ok=False)
+            self.dir = where
         return self.dir
+
+    def intended_dir(self, serial: str | None) -> Path:
+        """Where this run's files are (or would be, once its directory can be made)."""
+        if self.dir is not None:
+            return self.dir
+        folder = UNIDENTIFIED if serial is None else validate_serial(serial)
+        return self.store.root / folder / self.run_id
 
     def path(self, name: str) -> Path:
         """Where an artifact of this run lives (the directory must exist)."""
@@ -433,6 +480,7 @@ class RunFiles:
         index (and the outbox)."""
         if self.dir is None:
             return  # nothing on disk yet; the runner saves again once there is a place
+        before_save(self.record)
         self.record["revision"] = (self.record.get("revision") or 0) + 1
         write_atomic(self.path("run.json"), json.dumps(self.record, indent=2, default=str) + "\n")
         self.store.index(self.record, self.dir)

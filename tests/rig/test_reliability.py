@@ -1,0 +1,187 @@
+"""Issue 20: the operator is never told a wrong thing, a full disk or a broken index file
+never loses an outcome.
+
+The full disk is the project's own: ``[sim.records]`` puts a disk that fills under the
+records' atomic writes and appends (``rig.records.files.consume``), so a save fails with
+ENOSPC where a real disk would; the signals are real (``signal.raise_signal``)."""
+
+import json
+import signal
+import sqlite3
+
+import pytest
+
+import procedures
+from rig import config as station_config
+from rig import reasons
+from rig.cli.run import cancel_on_signals
+from rig.errors import BadInput
+from rig.probe.driver import ProbeDriver
+from rig.records import RecordStore, files, reconcile
+from rig.records.journal import Journal
+from rig.records.outbox import Outbox
+from rig.runner import RunOptions
+
+
+@pytest.fixture(autouse=True)
+def real_disk():
+    yield
+    files.simulate_disk(None)
+    files.simulate_clock_step(0)
+
+
+def station(tmp_path, extra=""):
+    text = f'records_dir = "{tmp_path / "records"}"\n[sim]\ntime_scale = 0\n{extra}'
+    return station_config.loads(text, "station.toml")
+
+
+def eol(config, **kwargs):
+    return procedures.execute(RunOptions("eol"), config, sim=True, **kwargs)
+
+
+def on_disk(result):
+    return json.loads((result.run_dir / "run.json").read_text())
+
+
+# ------------------------------------------------------------------ 1: the truth about the probe
+
+def test_two_sigterms_during_the_write_say_the_probe_holds_the_new_calibration(
+        tmp_path, monkeypatch):
+    real = ProbeDriver.write_calibration
+
+    def interrupted_write(self, coefficients):
+        signal.raise_signal(signal.SIGTERM)  # the first asks for a safe abort
+        signal.raise_signal(signal.SIGTERM)  # the second waits for the write to end
+        return real(self, coefficients)
+
+    monkeypatch.setattr(ProbeDriver, "write_calibration", interrupted_write)
+    with cancel_on_signals() as cancel:
+        result = eol(station(tmp_path), cancel=cancel)
+    record = on_disk(result)
+    assert result.status == "aborted" and record["status"] == "aborted"
+    assert record["summary"]["coefficients_written"] is True
+    assert record["summary"]["probe_calibration"] == "written"
+    words = reasons.instruction(record)
+    assert "holds this run's new calibration" in words and "nothing was written" not in words
+    assert f"0x{record['summary']['coefficients_crc']:08X}" in words
+    assert "SIGTERM" in record["error"]["message"] and "Ctrl-C" not in record["error"]["message"]
+    assert record["steps"][-1]["data"]["eeprom"] == "written"
+
+
+def test_a_first_signal_names_itself_in_the_abort(tmp_path):
+    from rig.interrupts import Cancel
+
+    cancel = Cancel()
+    cancel.cancel("SIGTERM")
+    result = eol(station(tmp_path), cancel=cancel)
+    assert result.status == "aborted" and result.error == "run aborted by SIGTERM"
+    assert reasons.instruction(result.record) == \
+        "nothing was written to the probe: start again when ready"
+
+
+@pytest.mark.parametrize(("data", "state"), [
+    ({"eeprom": "writing"}, "unknown"),
+    ({"eeprom": "restored", "rollback": {"ok": True, "changed": True}}, "restored"),
+    ({"eeprom": "unknown", "rollback": {"ok": False, "changed": True}}, "unknown"),
+    ({"eeprom": "untouched"}, "untouched"),
+])
+def test_what_the_probe_holds_comes_from_the_write_steps_own_account(data, state):
+    for status in ("error", "aborted", "interrupted"):
+        record = {"status": status, "summary": {"coefficients_written": False},
+                  "error": {"type": "WriteBackError", "message": "x", "exit_code": 3},
+                  "steps": [{"name": "write", "status": status, "data": data}]}
+        assert reasons.probe_state(record) == state
+        words = reasons.instruction(record)
+        if state == "unknown":
+            assert "not known" in words and "rig run identify" in words
+        elif state == "restored":
+            assert "previous calibration was put back" in words
+        else:
+            assert "nothing" in words
+
+
+# ------------------------------------------------------------------ 2: a full disk
+
+def test_a_full_disk_before_the_run_is_refused_naming_the_directory(tmp_path):
+    config = station(tmp_path, "[sim.records]\nfree_mb = 1\n")
+    with pytest.raises(BadInput, match="not enough room") as caught:
+        eol(config)
+    assert str(tmp_path / "records") in str(caught.value) and caught.value.exit_code == 2
+    assert not list((tmp_path / "records").glob("*/*/run.json"))  # nothing was done
+
+
+@pytest.mark.parametrize("full_at", [
+    "identify", "capture", "fit:end", "verify", "write", "write:end",
+])
+def test_a_disk_that_fills_at_any_step_ends_the_run_as_an_error_and_keeps_its_outcome(
+        tmp_path, full_at):
+    config = station(tmp_path, f'[sim.records]\nfull_at = "{full_at}"\n')
+    result = eol(config)
+    assert result.status == "error" and result.exit_code == 3
+    record = result.record
+    assert "traceback" not in record
+    assert "could not be saved" in record["error"]["message"]
+    assert "No space left on device" in record["error"]["message"]
+    written = full_at == "write:end"
+    assert record["summary"]["probe_calibration"] == ("written" if written else "untouched")
+    words = reasons.instruction(record)
+    assert ("holds this run's new calibration" in words) == written
+    # the record the disk did not take is in the journal, and the next start writes it
+    kept = Journal(tmp_path / "records").read()
+    assert kept is not None and kept["run_id"] == result.run_id and kept["status"] == "error"
+    files.simulate_disk(None)  # room again
+    store = RecordStore(tmp_path / "records")
+    found = reconcile(store, by="the next start")
+    assert any("kept in the journal" in line for line in found.notes())
+    saved = on_disk(result)
+    assert saved["status"] == "error"
+    assert saved["summary"]["outcome_before_save_failed"] in ("pass", "error")
+    assert saved["summary"]["probe_calibration"] == record["summary"]["probe_calibration"]
+    assert store.list()[0].status == "error"
+    assert Journal(tmp_path / "records").read() is None
+
+
+def test_the_cli_gives_exit_3_and_the_outcome_never_a_traceback(tmp_path):
+    import subprocess
+    import sys
+
+    toml = tmp_path / "station.toml"
+    toml.write_text(f'records_dir = "{tmp_path / "records"}"\n[sim]\ntime_scale = 0\n'
+                    '[sim.records]\nfull_at = "write:end"\n')
+    out = subprocess.run([sys.executable, "-m", "rig", "eol", "--sim", "--station", str(toml),
+                          "--json"], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 3 and "Traceback" not in out.stderr
+    doc = json.loads(out.stdout)
+    assert doc["verdict"] == "error" and doc["coefficients_written"] is True
+    assert doc["probe_calibration"] == "written" and "new calibration" in doc["instruction"]
+
+
+# ------------------------------------------------------------------ 4: index files are caches
+
+@pytest.mark.parametrize("damage", ["garbage", "truncated"])
+def test_a_damaged_index_and_outbox_are_set_aside_and_rebuilt(tmp_path, damage):
+    config = station(tmp_path)
+    first = eol(config)
+    assert first.status == "pass"
+    root = tmp_path / "records"
+    outbox = Outbox(root)
+    outbox.done({first.run_id: first.record["revision"]})  # the central store has it
+    outbox._local.con.close()  # as the process that wrote it would, at its exit
+    for name in ("runs.db", "outbox.db"):
+        path = root / name
+        if damage == "garbage":
+            path.write_bytes(b"this is not a database" * 100)
+        else:
+            data = path.read_bytes()
+            path.write_bytes(data[: len(data) // 3])
+    store = RecordStore(root, Outbox(root))
+    found = reconcile(store, by="rig eol")
+    notes = "\n".join(found.notes())
+    assert "runs.db could not be read" in notes and "outbox.db could not be read" in notes
+    assert len(list(root.glob("runs.db.damaged-*"))) == 1
+    assert len(list(root.glob("outbox.db.damaged-*"))) == 1
+    assert [r.run_id for r in store.list()] == [first.run_id]  # rebuilt from run.json
+    # the run the store had is owed again (its upsert is idempotent)
+    assert [e.run_id for e in store.outbox.pending(10)] == [first.run_id]
+    with sqlite3.connect(root / "runs.db") as con:
+        assert con.execute("PRAGMA quick_check").fetchone() == ("ok",)
