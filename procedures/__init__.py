@@ -209,7 +209,7 @@ def execute(
     if sim and info.name in MASTER_PROCEDURES:
         config = simulated_master(config)
     note = on_note or (lambda text: None)
-    with station_lock(config, f"rig {info.name}"):
+    with station_lock(config, f"rig {info.name}", devices=not sim):
         found = reconcile(store, by=f"rig {info.name}")
         for line in found.notes():
             note(line)

@@ -244,7 +244,8 @@ def instruction(record: Mapping[str, Any]) -> str | None:
         return "nothing was done to the probe: correct what the message says, then start again"
     if record.get("traceback"):
         return "nothing was written to the probe: tell the line engineer"
-    return "nothing was written to the probe: check the stand and the probe connections, then start again"
+    return ("nothing was written to the probe: check the stand and the probe connections, "
+            "then start again")
 
 
 def _station_instruction(record: Mapping[str, Any]) -> str:

@@ -404,14 +404,18 @@ def _run(
     if options.parent_run is not None:
         parent_dir = store.find(options.parent_run)
         parent = store.load(options.parent_run)
+    started_at = utc_now()
+    # the station's count orders its runs whatever its clock says (rig.records.stats)
+    sequence, clock_warning = store.next_sequence(started_at)
     record: dict[str, Any] = {
         "format": "rig-run/1",
         "run_id": new_run_id(),
+        "sequence": sequence,
         "procedure": options.procedure,
         "parent_run": options.parent_run,
         "options": options.to_dict(),
         "status": "running",
-        "started_at": utc_now(),
+        "started_at": started_at,
         "ended_at": None,
         "station": {
             "name": config.name, "config": config.source, "config_sha256": config.source_sha256,
@@ -425,6 +429,8 @@ def _run(
         "timing_s": {},
         "error": None,
     }
+    if clock_warning is not None:
+        record["warnings"] = [clock_warning]
     files = store.new_run(record)
     ctx = Context(
         config=config,

@@ -12,10 +12,12 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import fcntl
+import hashlib
 import json
 import os
 import socket
 import sys
+import tempfile
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -43,29 +45,90 @@ class Station:
     bench: SimBench | None
 
 
+def device_keys(config: StationConfig) -> list[str]:
+    """The devices a station config drives, as the words that name them: the stand's
+    address and the probe's interface (two configs that name one bench share them)."""
+    stand, probe = config.stand, config.probe
+    if stand.transport == "rtu":
+        keys = [f"stand on {stand.serial_port}"]
+    else:
+        keys = [f"stand at {stand.host}:{stand.port}"]
+    if probe.interface == "can":
+        keys.append(f"probe on {probe.can.interface} {probe.can.channel} node {probe.can.node_id}")
+    else:
+        keys.append(f"probe on {probe.serial.port}")
+    return keys
+
+
+LOCK_DIR_ENV = "RIG_LOCK_DIR"
+
+
+def lock_dir() -> Path:
+    """Where the device locks live: ``$RIG_LOCK_DIR``, else ``/run/lock/rig`` (shared by
+    every service and user, unlike a private /tmp), else the temporary directory's
+    ``rig-locks``."""
+    if os.environ.get(LOCK_DIR_ENV):
+        return Path(os.environ[LOCK_DIR_ENV])
+    run_lock = Path("/run/lock")
+    base = run_lock if run_lock.is_dir() and os.access(run_lock, os.W_OK) else Path(
+        tempfile.gettempdir())
+    return base / ("rig" if base == run_lock else "rig-locks")
+
+
 @contextlib.contextmanager
-def station_lock(config: StationConfig, purpose: str) -> Iterator[Path]:
-    """Hold the station's lock (a flock on ``<records_dir>/station.lock``) for the block.
+def station_lock(
+    config: StationConfig, purpose: str, *, devices: bool = True
+) -> Iterator[Path]:
+    """Hold the station's lock (a flock on ``<records_dir>/station.lock``) for the block,
+    and with ``devices`` one per device it drives (``lock_dir()``, see ``device_keys``): two
+    configs with different records directories cannot drive one bench at once. A
+    simulated bench's devices are its own (``devices=False``).
 
     A second holder is refused at once with who holds it: pid, host, command, since when.
     The kernel drops the lock when the process dies, so a crash never leaves it stuck.
     """
     root = Path(config.records_dir)
-    path = root / "station.lock"
+    with contextlib.ExitStack() as stack:
+        try:
+            root.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise BadInput(
+                f"records_dir {root}: cannot hold the station's records there ({exc.strerror})"
+            ) from None
+        path = stack.enter_context(
+            _flock(root / "station.lock", purpose, f"station {config.name!r}", shared=False))
+        if devices:
+            where = lock_dir()
+            try:
+                where.mkdir(parents=True, exist_ok=True)
+                with contextlib.suppress(OSError):
+                    os.chmod(where, 0o1777)  # every user's rig takes its locks here
+            except OSError as exc:
+                raise BadInput(f"device locks {where}: cannot make it ({exc.strerror})") from None
+            for key in device_keys(config):
+                name = hashlib.sha256(key.encode()).hexdigest()[:16]
+                stack.enter_context(_flock(where / f"{name}.lock", purpose, f"the {key}"))
+        yield path
+
+
+@contextlib.contextmanager
+def _flock(path: Path, purpose: str, what: str, *, shared: bool = True) -> Iterator[Path]:
+    """An exclusive flock on ``path`` holding who has it; ``shared``: a lock file every
+    user's rig may take (a device lock), else the records' owner's."""
     try:
-        root.mkdir(parents=True, exist_ok=True)
-        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o666 if shared else 0o644)
+        if shared:
+            with contextlib.suppress(OSError):
+                os.fchmod(fd, 0o666)
     except OSError as exc:
-        raise BadInput(
-            f"records_dir {root}: cannot hold the station's records there ({exc.strerror})"
-        ) from None
+        raise BadInput(f"{path}: cannot make the lock for {what} ({exc.strerror})") from None
     try:
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
             holder = _holder(path)
             raise StationBusy(
-                f"station {config.name!r} is in use by {holder} (lock {path}); "
+                f"{what} is in use by {holder} (lock {path}); "
                 "stop that first or use another station config"
             ) from None
         info = {

@@ -1,5 +1,6 @@
 """Shared by all tests: records that a command files by default (no ``records_dir`` in the
-station config) go to a per-user data directory; here it is the test's own."""
+station config) go to a per-user data directory, and the device locks to /run/lock/rig;
+here both are the test's own."""
 
 import pytest
 
@@ -10,4 +11,6 @@ def records_home(tmp_path, monkeypatch):
     directory is ``records_home / "rig" / "runs"``."""
     home = tmp_path / "xdg-data"
     monkeypatch.setenv("XDG_DATA_HOME", str(home))
+    # the device locks too: tests beside each other on one machine drive no shared bench
+    monkeypatch.setenv("RIG_LOCK_DIR", str(tmp_path / "device-locks"))
     return home

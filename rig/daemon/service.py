@@ -237,7 +237,7 @@ class StationService:
                 return self
             self._started = True
         try:
-            self._stack.enter_context(station_lock(self.config, "rig serve"))
+            self._stack.enter_context(station_lock(self.config, "rig serve", devices=not self.sim))
             found = reconcile(self.store, by="rig serve")
             for line in found.notes():
                 log.warning("records: %s", line)

@@ -93,6 +93,9 @@ def check_run(doc: Any) -> None:
     run_id = _get(doc, "run_id", str)
     if not RUN_ID_PATTERN.fullmatch(run_id):
         raise _Wrong(f"run_id {_show(run_id)} is not of the form YYYYMMDD-HHMMSS-xxxxxx")
+    sequence = doc.get("sequence")
+    if sequence is not None and not (_is_int(sequence) and sequence >= 0):
+        raise _Wrong(f"sequence is {_show(sequence)}, expected a run number or null")
     _get(doc, "procedure", str)
     if _get(doc, "status", str) not in RUN_STATUSES:
         raise _Wrong(f"status {_show(doc['status'])}, expected one of {', '.join(RUN_STATUSES)}")

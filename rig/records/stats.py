@@ -66,6 +66,10 @@ class RunPoint:
     limits: Mapping[str, float] = field(default_factory=dict)  # the [limits] of the run
     coefficients: Mapping[str, float] = field(default_factory=dict)  # key coefficients
     stand_offsets: Mapping[str, float] = field(default_factory=dict)  # when estimated
+    # the station's own count of its runs (run.json ``sequence``): the order of a station's
+    # runs whatever its wall clock said (None: a run from before it was counted)
+    sequence: int | None = None
+    station: str | None = None
 
 
 def _finite(v: Any) -> bool:
@@ -96,7 +100,13 @@ def run_point(record: Mapping[str, Any], coefficients: Mapping[str, Any] | None)
         limits={k: v for k, v in (data.get("limits") or {}).items() if _finite(v)},
         coefficients=key_coefficients(coefficients, nominal) if coefficients else {},
         stand_offsets=stand_offsets(coefficients) if coefficients else {},
+        sequence=record["sequence"] if _is_count(record.get("sequence")) else None,
+        station=(record.get("station") or {}).get("name"),
     )
+
+
+def _is_count(v: Any) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool) and v >= 0
 
 
 def key_coefficients(doc: Mapping[str, Any], nominal: Mapping[str, Any]) -> dict[str, float]:
@@ -137,8 +147,10 @@ def since_text(value: str, where: str = "since") -> str:
     try:
         moment = datetime.fromisoformat(value.replace("Z", "+00:00"))
     except (TypeError, ValueError):
+        shown = repr(value) if len(str(value)) <= 40 else (
+            f"{str(value)[:40]!r}… ({len(str(value))} characters)")
         raise BadInput(
-            f"{where}: {value!r} is not a date (YYYY-MM-DD) or an ISO date and time"
+            f"{where}: {shown} is not a date (YYYY-MM-DD) or an ISO date and time"
         ) from None
     if moment.tzinfo is not None:
         moment = moment.astimezone(UTC).replace(tzinfo=None)
@@ -162,7 +174,7 @@ class Yields:
 
 
 def yields(points: Sequence[RunPoint]) -> Yields:
-    eol = sorted((p for p in points if p.procedure == "eol" and p.serial), key=_order)
+    eol = in_order([p for p in points if p.procedure == "eol" and p.serial])
     verdicts: dict[str, list[str]] = {}
     for p in eol:
         if p.status in ("pass", "fail"):
@@ -269,7 +281,7 @@ class Stats:
 def compute(points: Sequence[RunPoint]) -> Stats:
     """The trends of the EOL runs among ``points`` (the max errors and coefficients of the
     runs that reached verification, in time order)."""
-    ordered = sorted(points, key=_order)
+    ordered = in_order(points)
     eol = [p for p in ordered if p.procedure == "eol"]
     verified = [p for p in eol if p.max_errors]
     latest_limits = verified[-1].limits if verified else {}
@@ -318,8 +330,15 @@ def _charts(points: Sequence[RunPoint], attribute: str) -> tuple[tuple[str, Cont
     return tuple(out)
 
 
-def _order(p: RunPoint) -> tuple[str, str]:
-    return (p.started_at, p.run_id)
+def in_order(points: Sequence[RunPoint]) -> list[RunPoint]:
+    """The runs in the order they happened: one station's by its sequence number (a clock
+    that stepped back does not swap them; the uncounted runs from before come first), a
+    line's by their start time."""
+    one_station = len({p.station for p in points}) <= 1
+    if one_station and any(p.sequence is not None for p in points):
+        return sorted(points, key=lambda p: (p.sequence is not None, p.sequence or 0,
+                                             p.started_at, p.run_id))
+    return sorted(points, key=lambda p: (p.started_at, p.run_id))
 
 
 def _plain(value: Any) -> Any:

@@ -49,17 +49,18 @@ if TYPE_CHECKING:
     from rig.config import StationConfig
 
 log = logging.getLogger("rig.records")
+SEQUENCE_NAME = "sequence"  # the station's count of its runs
 
 _COLUMNS = (
     "run_id", "serial", "procedure", "status", "started_at", "ended_at", "station",
     "parent_run", "path", "max_inc_err_deg", "max_tf_err_deg", "max_az_err_deg",
-    "cycle_time_s", "coefficients_crc", "reason",
+    "cycle_time_s", "coefficients_crc", "reason", "sequence",
 )  # fmt: skip
 _RUNS_TABLE = (
     "CREATE TABLE runs (run_id TEXT PRIMARY KEY, serial TEXT, procedure TEXT, status TEXT,"
     " started_at TEXT, ended_at TEXT, station TEXT, parent_run TEXT, path TEXT UNIQUE,"
     " max_inc_err_deg REAL, max_tf_err_deg REAL, max_az_err_deg REAL, cycle_time_s REAL,"
-    " coefficients_crc INTEGER, reason TEXT)"
+    " coefficients_crc INTEGER, reason TEXT, sequence INTEGER)"
 )
 # what each run.json looked like when it was indexed (or why it was skipped: ``bad``)
 _SOURCES_TABLE = (
@@ -67,6 +68,10 @@ _SOURCES_TABLE = (
     " size INTEGER, run_id TEXT, bad TEXT, revision INTEGER)"
 )
 _SOURCES_COLUMNS = ("path", "inode", "mtime_ns", "size", "run_id", "bad", "revision")
+
+
+def _is_count(v: Any) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool) and v >= 0
 
 
 def _columns(con: sqlite3.Connection, table: str) -> tuple[str, ...]:
@@ -135,6 +140,7 @@ class RunSummary:
     cycle_time_s: float | None
     coefficients_crc: int | None
     reason: str | None  # why it did not pass, in words (rig.reasons)
+    sequence: int | None = None  # the station's count of its runs (None: before it counted)
 
 
 class RecordStore:
@@ -280,6 +286,7 @@ class RecordStore:
             "parent_run": record.get("parent_run"),
             "path": rel,
             **{k: summary.get(k) for k in _COLUMNS[9:]},
+            "sequence": record.get("sequence") if _is_count(record.get("sequence")) else None,
         }
         con.execute(
             f"INSERT OR REPLACE INTO runs ({', '.join(_COLUMNS)})"
@@ -327,6 +334,31 @@ class RecordStore:
             con.execute("DELETE FROM sources")
             return self._sync(con).indexed
 
+    def next_sequence(self, started_at: str) -> tuple[int, str | None]:
+        """The next run's number in this station's count (one more than any run's so far,
+        from ``<records>/sequence`` and the index, so losing either loses nothing), and a
+        warning if ``started_at`` is before the last run's start (the clock stepped
+        back). Call it holding the station lock."""
+        path = self.root / SEQUENCE_NAME
+        last, last_started = 0, None
+        with contextlib.suppress(OSError, ValueError, TypeError):
+            doc = json.loads(path.read_text("utf-8"))
+            last, last_started = int(doc["last"]), doc.get("started_at")
+        if self.root.is_dir():
+            with contextlib.suppress(sqlite3.Error, RecordsError):
+                with self._db() as con:
+                    row = con.execute("SELECT max(sequence) FROM runs").fetchone()
+                if row and row[0] is not None and row[0] > last:
+                    last, last_started = row[0], None
+        number = last + 1
+        write_atomic(path, json.dumps({"last": number, "started_at": started_at}) + "\n")
+        warning = None
+        if isinstance(last_started, str) and started_at < last_started:
+            warning = (f"the station's clock stepped back: this run started at {started_at}, "
+                       f"before the previous run (number {last}) at {last_started}; the runs "
+                       "are ordered by their numbers, not by the clock")
+        return number, warning
+
     def revisions(self) -> dict[str, tuple[str, int]]:
         """run id → (its directory, the revision of its run.json) for every indexed run."""
         if not self.root.is_dir():
@@ -360,7 +392,8 @@ class RecordStore:
         if status is not None:
             query += " AND status = ?"
             args.append(status)
-        query += " ORDER BY started_at DESC, run_id DESC LIMIT ?"
+        # the station's count orders its runs, whatever its clock said (uncounted: older)
+        query += " ORDER BY sequence IS NULL, sequence DESC, started_at DESC, run_id DESC LIMIT ?"
         args.append(limit)
         if not self.root.is_dir():
             return []  # reading never creates a records root
@@ -409,7 +442,7 @@ class RecordStore:
             query += " AND serial LIKE ? ESCAPE '\\'"
             escaped = serial_prefix.replace("\\", "\\\\").replace("%", "\\%").replace("_", "\\_")
             args.append(escaped + "%")
-        query += " ORDER BY started_at, run_id"
+        query += " ORDER BY sequence IS NOT NULL, sequence, started_at, run_id"
         if not self.root.is_dir():
             return []
         with self._db() as con:

@@ -185,3 +185,60 @@ def test_a_damaged_index_and_outbox_are_set_aside_and_rebuilt(tmp_path, damage):
     assert [e.run_id for e in store.outbox.pending(10)] == [first.run_id]
     with sqlite3.connect(root / "runs.db") as con:
         assert con.execute("PRAGMA quick_check").fetchone() == ("ok",)
+
+
+# ------------------------------------------------------------------ 7: the lock per device, the 422
+
+def test_two_configs_with_other_records_dirs_cannot_drive_one_bench(tmp_path):
+    from rig.station import StationBusy, station_lock
+
+    one = station_config.loads(f'records_dir = "{tmp_path / "a"}"\n')
+    other = station_config.loads(f'records_dir = "{tmp_path / "b"}"\n[stand]\nport = 502\n')
+    elsewhere = station_config.loads(f'records_dir = "{tmp_path / "c"}"\n[stand]\nport = 5020\n'
+                                     '[probe.can]\nchannel = "can1"\n')
+    with station_lock(one, "rig serve"):
+        with (
+            pytest.raises(StationBusy, match=r"stand at 127\.0\.0\.1:502 is in use by rig serve"),
+            station_lock(other, "rig eol"),
+        ):
+            pass
+        with station_lock(elsewhere, "rig eol"):  # another bench: its own devices
+            pass
+        with station_lock(other, "rig eol", devices=False):  # a simulated bench of its own
+            pass
+    with station_lock(other, "rig eol"):  # released with the first
+        pass
+
+
+def test_a_bad_since_is_refused_with_a_clipped_echo():
+    from rig.records.stats import since_text
+
+    with pytest.raises(BadInput) as caught:
+        since_text("x" * 100_000)
+    assert len(str(caught.value)) < 200 and "100000 characters" in str(caught.value)
+
+
+# ------------------------------------------------------------------ 5: time
+
+def test_a_clock_that_steps_back_swaps_no_runs_and_is_a_warning(tmp_path):
+    from rig.records import stats
+
+    fail = eol(station(tmp_path, "[limits]\ninclination_deg = 0.0005\n"))
+    assert fail.status == "fail"
+    # the rework, on a station whose clock stepped back a day
+    rework = eol(station(tmp_path, "[sim.records]\nclock_step_s = -86400\n"))
+    assert rework.status == "pass"
+    assert rework.record["started_at"] < fail.record["started_at"]  # the clock says before
+    assert rework.record["sequence"] == fail.record["sequence"] + 1
+    assert any("clock stepped back" in w for w in on_disk(rework)["warnings"])
+    store = RecordStore(tmp_path / "records")
+    assert [r.run_id for r in store.list()] == [rework.run_id, fail.run_id]
+    assert [r.sequence for r in store.list()] == [2, 1]
+    result = stats.compute(store.eol_points())
+    assert result.yields.first_pass_yield == 0.0 and result.yields.final_yield == 1.0
+    chart = result.max_errors[0].chart
+    assert list(chart.run_ids) == [fail.run_id, rework.run_id]
+    # the count survives a lost sequence file and a rebuilt index
+    (tmp_path / "records" / "sequence").unlink()
+    store.reindex()
+    assert store.next_sequence("2026-01-01T00:00:00.000Z")[0] == 3
