@@ -60,14 +60,31 @@ class Scenario:
     toml: dict[str, dict[str, Any]] = field(default_factory=dict)
     args: list[str] = field(default_factory=list)
     action: str | None = None  # sigint, sigterm, double-sigint, double-sigterm, kill
-    at_write: bool = False  # act when the write step begins (else after delay_s)
+    at_step: str | None = None  # act when this step begins (else after delay_s)
     delay_s: float = 0.0
     refused: bool = False  # the config is invalid: refused before any run
+    damage: str | None = None  # index files damaged before the run (see DAMAGES)
+
+    @property
+    def at_write(self) -> bool:
+        return self.at_step == "write"
+
+
+STEPS = ("identify", "capture", "fit", "verify", "write")
+# what is done to the station's index files before a run: each is a cache the run must
+# rebuild (runs.db from the run records, the sequence from the index) without a crash
+DAMAGES = ("runs.db garbage", "runs.db truncated", "sequence garbage",
+           "runs.db and sequence garbage", "journal garbage")
+
+
+def _step_at(rng: random.Random) -> str:
+    return rng.choices(STEPS, [2, 3, 1, 1, 3])[0]
 
 
 def draw(rng: random.Random) -> Scenario:
-    kind = rng.choices(["clean", "stand", "probe", "operator", "config", "kill"],
-                       [8, 17, 25, 17, 13, 20])[0]
+    kind = rng.choices(
+        ["clean", "stand", "probe", "operator", "config", "kill", "disk", "index", "clock"],
+        [4, 10, 14, 16, 7, 14, 18, 9, 8])[0]
     s = Scenario(kind, kind)
     axis = rng.choice(["azimuth", "inclination", "toolface"])
     move = rng.randint(1, 45)
@@ -102,7 +119,9 @@ def draw(rng: random.Random) -> Scenario:
         ])
         if s.action is None:
             s.args = ["--serial", "PR-999999"]
-        s.at_write = rng.random() < 0.4
+        elif rng.random() < 0.7:  # at the start of a step, else at a random moment
+            s.at_step = _step_at(rng)
+            s.name += f" at {s.at_step}"
         s.delay_s = rng.uniform(0.3, 9.0)
     elif kind == "config":
         s.name, s.toml, s.refused = rng.choice([
@@ -118,11 +137,27 @@ def draw(rng: random.Random) -> Scenario:
         ])
     elif kind == "kill":
         s.name, s.action = "SIGKILL", "kill"
-        s.at_write = rng.random() < 0.4
+        if rng.random() < 0.4:
+            s.at_step = "write"
         s.delay_s = rng.uniform(0.2, 9.0)
         if rng.random() < 0.3:  # a write that fails and is being rolled back
             s.toml["sim.probe.faults"] = {"calibrated_offset_g": 0.05}
             s.name = "SIGKILL, misapplied block"
+    elif kind == "disk":  # the records disk fills: before the run, or as a step starts/ends
+        if rng.random() < 0.1:
+            s.name, s.refused = "full before the run", True
+            s.toml["sim.records"] = {"free_mb": rng.choice([0.0, 1.0])}
+        else:
+            step = _step_at(rng)
+            full_at = step + rng.choice(["", ":end"])
+            s.name = f"full at {full_at}"
+            s.toml["sim.records"] = {"full_at": full_at}
+    elif kind == "index":
+        s.damage = s.name = rng.choice(DAMAGES)
+    elif kind == "clock":
+        step_s = rng.choice([-86400.0, -3600.0, -30.0, 3600.0])
+        s.name = f"clock {step_s:+g} s"
+        s.toml["sim.records"] = {"clock_step_s": step_s}
     if rng.random() < 0.25 and "probe" not in s.toml:
         s.toml["probe"] = {"interface": "serial"}
     return s
@@ -196,6 +231,10 @@ class Campaign:
         self.expected: dict[str, int] = {}  # serial → CRC its next power-up must show
         self.tally: collections.Counter[str] = collections.Counter()  # what was checked
         self.killed: list[tuple[int, Path]] = []  # runs to check once reconciled
+        # runs whose last save failed (a full disk): checked once the next start has
+        # turned their journal into the record — (k, run dir, the JSON answer)
+        self.journaled: list[tuple[int, Path, dict[str, Any]]] = []
+        self.last_run: tuple[int, str] | None = None  # (sequence, started_at) of the last run
         self.checked = 0
 
     # ------------------------------------------------------------------ one run
@@ -208,6 +247,7 @@ class Campaign:
         eeprom = self.records / ".sim-probe" / f"{serial}.eeprom"
         _, previous, _ = power_up_block(eeprom)
         before = set(self._run_dirs())
+        damaged = self._damage(s.damage) if s.damage else 0
         cmd = [sys.executable, "-m", "rig", "eol", "--sim", "--station", str(station), "--json",
                *s.args]
         proc = subprocess.Popen(cmd, cwd=self.root, stdout=subprocess.PIPE,
@@ -234,26 +274,37 @@ class Campaign:
             self.violations.append(f"{where}: {len(new)} run directories for one attempt")
         if run_dir is not None:  # it got as far as its record: it reconciled the killed ones
             self._check_reconciled(k)
-        written_crc = None
+        if s.damage:
+            self._check_damage(where, s.damage, damaged, err, run_dir)
+        written_crc, doc = None, None
+        journaled = False
         if not killed:
-            written_crc = self._check_answer(where, s, proc.returncode, out, run_dir)
+            doc = _answer(out)
+            journaled = bool(doc and doc.get("verdict") == "error"
+                             and "could not be saved" in (doc.get("error") or ""))
+            written_crc = self._check_answer(where, s, proc.returncode, out, run_dir, journaled)
         if run_dir is not None:
-            self._check_files(where, run_dir, killed)
+            self._check_files(where, run_dir, killed or journaled)
             self._check_identify(where, run_dir, serial)
+            self._check_sequence(where, s, run_dir)
         self._check_eeprom(where, eeprom, serial, previous, written_crc, killed, run_dir)
+        if doc is not None and doc.get("run_id") is not None:
+            self._check_truth(where, doc, eeprom, previous)
         if killed and run_dir is not None:
             self.killed.append((k, run_dir))
+        if journaled and run_dir is not None and doc is not None:
+            self.journaled.append((k, run_dir, doc))
 
     def _run_dirs(self) -> list[Path]:
         return [p.parent for p in self.records.glob("*/*/run.json")]
 
     def _act(self, proc: subprocess.Popen[str], s: Scenario, before: set[Path]) -> None:
-        deadline = time.monotonic() + (RUN_TIMEOUT_S if s.at_write else s.delay_s)
+        deadline = time.monotonic() + (RUN_TIMEOUT_S if s.at_step else s.delay_s)
         while proc.poll() is None and time.monotonic() < deadline:
-            if s.at_write and self._writing(before):
+            if s.at_step and self._in_step(before, s.at_step):
                 time.sleep(self.rng.uniform(0.0, 0.02))
                 break
-            time.sleep(0.002 if s.at_write else 0.02)
+            time.sleep(0.002 if s.at_step else 0.02)
         if proc.poll() is not None:
             return
         if s.action == "kill":
@@ -266,15 +317,31 @@ class Campaign:
             if proc.poll() is None:
                 proc.send_signal(signum)
 
-    def _writing(self, before: set[Path]) -> bool:
+    def _in_step(self, before: set[Path], name: str) -> bool:
         for run_dir in set(self._run_dirs()) - before:
             try:
                 steps = json.loads((run_dir / "run.json").read_text())["steps"]
             except (OSError, ValueError, KeyError):
                 continue
-            if any(st["name"] == "write" for st in steps):
+            if any(st["name"] == name for st in steps):
                 return True
         return False
+
+    def _damage(self, damage: str) -> int:
+        """Damage the index files as ``damage`` says; returns how many runs.db were set
+        aside before (the run must set this one aside too)."""
+        db, sequence = self.records / "runs.db", self.records / "sequence"
+        if "runs.db" in damage and db.exists():
+            if "truncated" in damage:
+                data = db.read_bytes()
+                db.write_bytes(data[: max(len(data) // 3, 100)])
+            else:
+                db.write_bytes(b"\x00garbage, not a database\n" * 400)
+        if "sequence" in damage:
+            sequence.write_bytes(b"{\"last\": \"ten\"")
+        if "journal" in damage and not self.journaled:  # never a record it still holds
+            (self.records / "journal").write_bytes(os.urandom(4096))
+        return len(list(self.records.glob("runs.db.damaged-*")))
 
     # ------------------------------------------------------------------ checks
 
@@ -282,10 +349,12 @@ class Campaign:
         self.violations.append(f"run {k} ({s.kind}: {s.name}): {what}")
 
     def _check_answer(
-        self, where: str, s: Scenario, code: int, out: str, run_dir: Path | None
+        self, where: str, s: Scenario, code: int, out: str, run_dir: Path | None,
+        journaled: bool = False,
     ) -> int | None:
-        """The JSON answer against the exit code, run.json and the index; returns the CRC
-        the answer says was written (None: nothing)."""
+        """The JSON answer against the exit code, run.json and the index (a run whose last
+        save failed: once the next start has written its record, ``_check_reconciled``);
+        returns the CRC the answer says was written (None: nothing)."""
         try:
             doc = json.loads(out)
         except ValueError:
@@ -306,6 +375,14 @@ class Campaign:
             self.violations.append(f"{where}: the answer's run {doc.get('run_id')} is not the "
                                    f"record on disk ({run_dir})")
             return None
+        if journaled:
+            if code != 3:
+                self.violations.append(f"{where}: a failed save exited {code}, not 3")
+            if s.kind != "disk":
+                self.violations.append(f"{where}: a save failed without a full disk: "
+                                       f"{doc.get('error')}")
+            self.tally["failed saves kept in the journal"] += 1
+            return doc.get("coefficients_crc") if doc.get("coefficients_written") else None
         record = json.loads((run_dir / "run.json").read_text())
         indexed = self._indexed(run_dir.name)
         if not (record["status"] == verdict == indexed):
@@ -399,7 +476,78 @@ class Campaign:
             self.violations.append(f"{where}: did not write, yet the probe powers up with "
                                    f"0x{crc:08X} instead of its previous 0x{previous:08X}")
 
+    def _check_truth(self, where: str, doc: dict[str, Any], eeprom: Path, previous: int) -> None:
+        """What the operator is told about the probe is what its EEPROM holds."""
+        _, crc, block = power_up_block(eeprom)
+        state, words = doc.get("probe_calibration"), doc.get("instruction") or ""
+        changed = not (crc == previous or (previous == 0 and is_nominal(block)))
+        self.tally["answers checked against the EEPROM"] += 1
+        if state == "written":
+            if doc.get("coefficients_crc") != crc:
+                self.violations.append(f"{where}: told the probe holds this run's calibration, "
+                                       f"it powers up with 0x{crc:08X}")
+        elif state in ("untouched", "restored") and changed:
+            self.violations.append(f"{where}: told the probe keeps its calibration ({state}), "
+                                   f"it powers up with 0x{crc:08X}, not 0x{previous:08X}")
+        elif state not in ("untouched", "restored", "unknown"):
+            self.violations.append(f"{where}: probe_calibration {state!r} in the answer")
+        if changed and "nothing was written" in words:
+            self.violations.append(f"{where}: told {words!r}, yet the probe changed")
+
+    def _check_sequence(self, where: str, s: Scenario, run_dir: Path) -> None:
+        """Each run has the next number of the station's count; one that starts before the
+        previous run (a clock stepped back) says so in its record."""
+        try:
+            record = json.loads((run_dir / "run.json").read_text())
+        except (OSError, ValueError):
+            return  # a run killed before its first save
+        number, started = record.get("sequence"), record.get("started_at")
+        if not isinstance(number, int):
+            self.violations.append(f"{where}: run.json has no sequence number ({number!r})")
+            return
+        if self.last_run is not None:
+            last, last_started = self.last_run
+            if number <= last:
+                self.violations.append(f"{where}: sequence {number} after {last}")
+            warned = any("clock stepped back" in w for w in record.get("warnings") or [])
+            lost = s.damage is not None and "sequence" in s.damage  # the previous start is lost
+            if started < last_started and not warned and not lost:
+                self.violations.append(f"{where}: started {started}, before the previous run "
+                                       f"({last_started}), and no warning says so")
+            if started < last_started:
+                self.tally["clock steps back seen"] += 1
+        self.tally["sequence numbers checked"] += 1
+        self.last_run = (number, started)
+
+    def _check_damage(
+        self, where: str, damage: str, before: int, err: str, run_dir: Path | None
+    ) -> None:
+        """A damaged index file was set aside, named, and rebuilt (the run went on)."""
+        self.tally["damaged index files"] += 1
+        if "runs.db" in damage:
+            after = len(list(self.records.glob("runs.db.damaged-*")))
+            if after != before + 1 or "could not be read" not in err:
+                self.violations.append(f"{where}: the damaged runs.db was not set aside and "
+                                       f"named ({after - before} set aside)")
+        if run_dir is None:
+            self.violations.append(f"{where}: a damaged {damage} stopped the run")
+
     def _check_reconciled(self, k: int) -> None:
+        for j, run_dir, doc in self.journaled:
+            where = f"run {j} (its save failed; its journal written by run {k})"
+            record = json.loads((run_dir / "run.json").read_text())
+            indexed = self._indexed(run_dir.name)
+            if not (record["status"] == "error" == indexed):
+                self.violations.append(f"{where}: run.json {record['status']}, index {indexed}")
+            state = (record.get("summary") or {}).get("probe_calibration")
+            if state != doc.get("probe_calibration"):
+                self.violations.append(f"{where}: its record says the probe is {state}, the "
+                                       f"answer said {doc.get('probe_calibration')}")
+            if not (run_dir / "report.html").exists():
+                self.violations.append(f"{where}: no report")
+            self.tally["journals written as records"] += 1
+        self.journaled.clear()
+
         for j, run_dir in self.killed:
             record = json.loads((run_dir / "run.json").read_text())
             indexed = self._indexed(run_dir.name)
@@ -433,6 +581,14 @@ class Campaign:
             if want is not None and seen != f"0x{want:08X}":
                 self.violations.append(f"{serial}: powered up at the end with {seen}, the "
                                        f"EEPROM says 0x{want:08X}")
+
+
+def _answer(out: str) -> dict[str, Any] | None:
+    try:
+        doc = json.loads(out)
+    except ValueError:
+        return None
+    return doc if isinstance(doc, dict) else None
 
 
 def _verdict(out: str) -> str | None:

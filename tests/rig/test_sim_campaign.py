@@ -16,3 +16,22 @@ def test_the_campaign_runs_checks_and_reports(tmp_path, capsys):
     report(campaign, type("Args", (), {"seed": 0})(), 1.0)
     shown = capsys.readouterr().out
     assert "2 runs checked" in shown and "violations: 0" in shown
+
+
+def test_the_campaign_checks_full_disks_damaged_indexes_and_clock_steps(tmp_path):
+    """Issue 20's faults: a disk that fills after the write (the outcome kept in the journal
+    and written as the record by the next run), a damaged runs.db and sequence file, a
+    clock stepped back a day."""
+    campaign = Campaign(tmp_path, seed=0)
+    campaign.run(0, Scenario("disk", "full at write:end",
+                             toml={"sim.records": {"full_at": "write:end"}}), "PR-000123")
+    assert campaign.journaled and campaign.tally["failed saves kept in the journal"] == 1
+    campaign.run(1, Scenario("index", "runs.db and sequence garbage",
+                             damage="runs.db and sequence garbage"), "PR-000123")
+    assert campaign.tally["journals written as records"] == 1
+    campaign.run(2, Scenario("clock", "clock -86400 s",
+                             toml={"sim.records": {"clock_step_s": -86400.0}}), "PR-000123")
+    assert campaign.violations == []
+    assert campaign.tally["clock steps back seen"] == 1
+    assert campaign.tally["answers checked against the EEPROM"] == 3
+    assert campaign.tally["sequence numbers checked"] == 3
