@@ -331,6 +331,7 @@ class Campaign:
         """Damage the index files as ``damage`` says; returns how many runs.db were set
         aside before (the run must set this one aside too)."""
         db, sequence = self.records / "runs.db", self.records / "sequence"
+        self.records.mkdir(parents=True, exist_ok=True)
         if "runs.db" in damage and db.exists():
             if "truncated" in damage:
                 data = db.read_bytes()
