@@ -207,6 +207,14 @@ class DaemonConfig:
     auto_start: bool = False  # a probe newly seen in the fixture starts the EOL
     probe_poll_s: float = field(default=1.0, metadata=_range(0.05, 60))  # fixture look, idle
     sse_keepalive_s: float = field(default=15.0, metadata=_range(0.1, 300))  # event stream
+    # event-stream clients at once (over it: 503); each holds a socket for its life
+    max_event_clients: int = field(default=64, metadata=_range(1, 10_000))
+    # file descriptors kept free for the runs' records: a request that would eat into
+    # them is refused (503), so no number of clients can make a record unsavable
+    reserved_fds: int = field(default=128, metadata=_range(16, 100_000))
+    # reading (status, runs, reports, events, the page) from another machine without the
+    # token; off: only loopback reads without it
+    public_reads: bool = False
     # how the operator page writes times (BCP 47, e.g. "de-DE"; empty: the browser's), 24 h
     locale: str = field(default="", metadata={"check": _check_locale})
 

@@ -17,7 +17,7 @@ import uvicorn
 from rig.cli.common import STATION_OPTION, exits_on_error, load_station, say
 from rig.daemon import StationService, create_app
 from rig.daemon.auth import check_bind, is_loopback, resolve_token
-from rig.daemon.guard import allowed_hosts
+from rig.daemon.guard import allowed_hosts, raise_fd_limit
 from rig.errors import BadInput
 
 LOG_LEVELS = ("critical", "error", "warning", "info", "debug")
@@ -96,6 +96,7 @@ def serve(
     with exits_on_error():
         token = resolve_token(config.daemon.token, os.environ)
         check_bind(host, token)
+        fd_limit = raise_fd_limit()  # event-stream clients must never starve the records
         sock = listen(host, port)
         service = StationService(config, sim=sim, token=token, auto_start=auto_start)
         try:
@@ -108,6 +109,7 @@ def serve(
         typer.echo(f"rig serve: listening on {url}", err=False)
         notes = [
             f"station {config.name!r}" + (" (simulated bench)" if sim else ""),
+            f"open files up to {fd_limit}",
             f"records {config.records_dir}",
             "auto start on" if service.auto_start else "auto start off",
             "token required to change anything" if token else "no token (loopback only)",

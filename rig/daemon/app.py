@@ -48,10 +48,17 @@ import procedures
 from calib.fit import METHODS
 from rig import __version__
 from rig.daemon.auth import token_matches
-from rig.daemon.events import sse_stream
+from rig.daemon.events import HubFull, sse_stream
 from rig.daemon.guard import Guard, allowed_hosts
 from rig.daemon.metrics import CONTENT_TYPE as METRICS_CONTENT_TYPE
-from rig.daemon.service import BadRequest, DaemonError, NotFound, StationService, Unauthorized
+from rig.daemon.service import (
+    BadRequest,
+    DaemonError,
+    NotFound,
+    StationService,
+    Unauthorized,
+    Unavailable,
+)
 from rig.daemon.stats_page import render as render_stats
 from rig.devices import SERIAL_PATTERN
 from rig.errors import BadInput
@@ -244,6 +251,8 @@ def create_app(service: StationService, *, listen_host: str | None = None) -> Fa
         Guard,
         hosts=allowed_hosts(listen_host or daemon.host, daemon.allowed_hosts),
         token=lambda: service.token,
+        public_reads=daemon.public_reads,
+        reserved_fds=daemon.reserved_fds,
     )
 
     # The guard checks the token before the body is read; this declares it in the API
@@ -262,7 +271,9 @@ def create_app(service: StationService, *, listen_host: str | None = None) -> Fa
 
     @app.exception_handler(DaemonError)
     async def _daemon_error(request: Request, exc: DaemonError) -> JSONResponse:
-        headers = {"WWW-Authenticate": "Bearer"} if exc.status_code == 401 else None
+        headers = {"WWW-Authenticate": "Bearer"} if exc.status_code == 401 else {}
+        if "retry_after_s" in exc.extra:
+            headers["Retry-After"] = str(exc.extra["retry_after_s"])
         body = {"detail": str(exc), **exc.extra}
         return JSONResponse(body, status_code=exc.status_code, headers=headers)
 
@@ -352,8 +363,17 @@ def create_app(service: StationService, *, listen_host: str | None = None) -> Fa
             if not EVENT_ID.fullmatch(last_event_id):
                 raise BadRequest("Last-Event-ID: expected the number of an event this daemon sent")
             last = int(last_event_id)
+        try:  # subscribed before the answer: a client over the bound gets a 503, not a stream
+            subscribed = service.hub.subscribe(last)
+        except HubFull:
+            raise Unavailable(
+                f"the daemon serves at most {service.hub.max_subscribers} event streams at "
+                "once ([daemon] max_event_clients); try again later",
+                retry_after_s=5,
+            ) from None
         stream = sse_stream(
-            service.hub, service.status, last, service.config.daemon.sse_keepalive_s
+            service.hub, service.status, last, service.config.daemon.sse_keepalive_s,
+            subscribed,
         )
         return StreamingResponse(
             stream,

@@ -86,9 +86,16 @@ class Subscription:
         self._hub.unsubscribe(self)
 
 
+class HubFull(Exception):
+    """As many clients as the hub takes are subscribed."""
+
+
 class EventHub:
-    def __init__(self, queue_size: int = 256, history_size: int = 512) -> None:
+    def __init__(
+        self, queue_size: int = 256, history_size: int = 512, max_subscribers: int = 64
+    ) -> None:
         self.queue_size = queue_size
+        self.max_subscribers = max_subscribers
         self._lock = threading.Lock()
         self._seq = 0
         self._history: collections.deque[Published] = collections.deque(maxlen=history_size)
@@ -109,9 +116,11 @@ class EventHub:
         """A new subscription on the running loop, the events after ``last_seen`` still in
         the history (none for a fresh client), and the last sequence number published.
         Atomic with ``publish``: nothing is missed or delivered twice between the backlog
-        and the live events."""
+        and the live events. ``HubFull`` when ``max_subscribers`` are subscribed."""
         sub = Subscription(self, asyncio.get_running_loop(), self.queue_size)
         with self._lock:
+            if not self.closed and len(self._subscribers) >= self.max_subscribers:
+                raise HubFull(f"{len(self._subscribers)} event-stream clients already")
             backlog = [] if last_seen is None else [e for e in self._history if e.seq > last_seen]
             if self.closed:
                 sub.offer(_CLOSED)
@@ -144,12 +153,13 @@ async def sse_stream(
     snapshot: Callable[[], Mapping[str, Any]],
     last_seen: int | None,
     keepalive_s: float,
+    subscribed: tuple[Subscription, list[Published], int] | None = None,
 ) -> AsyncIterator[str]:
     """The text of one SSE response: the backlog after ``last_seen`` (a reconnecting
     client), a ``status`` event with the state now, then live events, with a comment line
     every ``keepalive_s`` of silence (it keeps proxies from closing the connection and
     finds clients that went away)."""
-    sub, backlog, seq = hub.subscribe(last_seen)
+    sub, backlog, seq = subscribed or hub.subscribe(last_seen)
     try:
         yield "retry: 2000\n\n"
         for event in backlog:

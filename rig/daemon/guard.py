@@ -10,7 +10,12 @@ middleware, so nothing has been parsed yet):
    **``Content-Type: application/json``**, else 415 (a form or a ``text/plain`` POST that
    a browser sends cross-origin without asking never qualifies); a body of at most
    ``MAX_BODY_BYTES``, else 413 — read here, bounded, and handed on.
-3. Every answer gets ``X-Content-Type-Options: nosniff``, ``X-Frame-Options: DENY``,
+3. **Reading** from anywhere but loopback needs the token too (when one is configured),
+   unless ``[daemon] public_reads = true``: what the station does is not any peer's.
+4. **File descriptors.** A request that comes while fewer than ``[daemon] reserved_fds``
+   descriptors are left below the open-file limit is refused (503, ``Retry-After``): those
+   are the runs' records' (``raise_fd_limit`` lifts the soft limit at start).
+5. Every answer gets ``X-Content-Type-Options: nosniff``, ``X-Frame-Options: DENY``,
    ``Referrer-Policy: no-referrer`` and, unless the route set its own, a
    ``Content-Security-Policy`` that allows nothing and no framing.
 """
@@ -19,11 +24,13 @@ from __future__ import annotations
 
 import ipaddress
 import json
+import os
 import re
+import resource
 from collections.abc import Awaitable, Callable, Iterable, MutableMapping
 from typing import Any
 
-from rig.daemon.auth import token_matches
+from rig.daemon.auth import is_loopback, token_matches
 
 Scope = MutableMapping[str, Any]
 Message = MutableMapping[str, Any]
@@ -77,12 +84,41 @@ def _bearer(authorization: str | None) -> str | None:
     return credentials.strip() if scheme.lower() == "bearer" and credentials.strip() else None
 
 
+FD_LIMIT_WANTED = 65536  # the soft open-file limit `rig serve` asks for (systemd's is 1024)
+
+
+def raise_fd_limit(wanted: int = FD_LIMIT_WANTED) -> int:
+    """Lift the soft open-file limit towards ``wanted`` (as far as the hard limit allows);
+    returns the soft limit in force."""
+    soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
+    target = wanted if hard == resource.RLIM_INFINITY else min(wanted, hard)
+    if soft != resource.RLIM_INFINITY and soft < target:
+        try:
+            resource.setrlimit(resource.RLIMIT_NOFILE, (target, hard))
+            soft = target
+        except (ValueError, OSError):
+            pass
+    return soft
+
+
+def fds_left() -> int | None:
+    """Descriptors this process may still open (None: not known on this system)."""
+    soft, _ = resource.getrlimit(resource.RLIMIT_NOFILE)
+    try:
+        used = len(os.listdir("/proc/self/fd"))
+    except OSError:
+        return None
+    return None if soft == resource.RLIM_INFINITY else soft - used
+
+
 class Guard:
     def __init__(
         self, app: ASGIApp, *, hosts: frozenset[str], token: Callable[[], str | None],
-        max_body_bytes: int = MAX_BODY_BYTES,
+        max_body_bytes: int = MAX_BODY_BYTES, public_reads: bool = False,
+        reserved_fds: int = 0, fds_left: Callable[[], int | None] = fds_left,
     ) -> None:
         self.app, self.hosts, self.token, self.max_body_bytes = app, hosts, token, max_body_bytes
+        self.public_reads, self.reserved_fds, self.fds_left = public_reads, reserved_fds, fds_left
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http":
@@ -94,7 +130,22 @@ class Guard:
             await _answer(send, 400, "this daemon is not reached by that name (Host header); "
                           "add it to [daemon] allowed_hosts if it is one of the station's")
             return
-        if scope["method"] not in READING:
+        left = self.fds_left() if self.reserved_fds else None
+        if left is not None and left < self.reserved_fds:
+            await _answer(send, 503, f"the daemon is short of file descriptors ({left} left, "
+                          f"{self.reserved_fds} are kept for the records): try again later",
+                          {"retry-after": "5"})
+            return
+        if scope["method"] in READING:
+            client = (scope.get("client") or ("",))[0]
+            token = self.token()
+            if not self.public_reads and token is not None and not is_loopback(client) and \
+                    not token_matches(_bearer(headers.get("authorization")), token):
+                await _answer(send, 401, "reading from another machine needs the station token "
+                              "(Authorization: Bearer <token>), or [daemon] public_reads = true",
+                              {"www-authenticate": "Bearer"})
+                return
+        else:
             refusal = self._refusal(headers)
             if refusal is not None:
                 await _answer(send, *refusal)

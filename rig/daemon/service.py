@@ -208,7 +208,7 @@ class StationService:
         self.sim = sim
         self.token = token
         self.auto_start = config.daemon.auto_start if auto_start is None else auto_start
-        self.hub = hub or EventHub()
+        self.hub = hub or EventHub(max_subscribers=config.daemon.max_event_clients)
         self.store = RecordStore.of(config)  # with a central store, saves queue runs
         self.metrics = StationMetrics(self)
         self.sync: BackgroundSync | None = None
