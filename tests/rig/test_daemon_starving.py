@@ -9,8 +9,8 @@ import json
 import socket
 import time
 
+from rig.bench.daemon import serving
 from rig.daemon import StationService
-from rig.daemon.bench import serving
 from rig.daemon.guard import Guard, raise_fd_limit
 from tests.rig.test_daemon import AUTH, TOKEN, WAIT_S, fast_config
 
