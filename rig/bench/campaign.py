@@ -605,6 +605,8 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0, help="the faults drawn (default 0)")
     parser.add_argument("--dir", type=Path, default=None,
                         help="keep the records here (default: a temporary directory)")
+    parser.add_argument("--budget-s", type=float, default=None,
+                        help="start no run after this much wall time (then finish, report)")
     args = parser.parse_args()
     started = time.monotonic()
     with tempfile.TemporaryDirectory(prefix="rig-faults-") as tmp:
@@ -612,6 +614,9 @@ def main() -> None:
         root.mkdir(parents=True, exist_ok=True)
         campaign = Campaign(root.resolve(), args.seed)
         for k in range(args.runs):
+            if args.budget_s is not None and time.monotonic() - started > args.budget_s:
+                print(f"wall-time budget spent after {k} runs", file=sys.stderr, flush=True)
+                break
             seen = len(campaign.violations)
             campaign.run(k)
             for v in campaign.violations[seen:]:

@@ -28,6 +28,7 @@ with warnings.catch_warnings():
 TOKEN = "test-token-0123456789"
 AUTH = {"Authorization": f"Bearer {TOKEN}"}
 BASE = "http://127.0.0.1"  # the daemon answers only to the names it is reached by
+LOOPBACK = ("127.0.0.1", 50000)  # the client's address: reads on loopback need no token
 WAIT_S = 60.0  # wall: the longest anything here may take (an EOL is ~6 s)
 
 
@@ -50,7 +51,7 @@ def fast_config(tmp_path, stand_timeout_s=1.0, **daemon) -> StationConfig:
 @pytest.fixture
 def served(tmp_path):
     service = StationService(fast_config(tmp_path), sim=True, token=TOKEN)
-    with TestClient(create_app(service), base_url=BASE) as client:
+    with TestClient(create_app(service), base_url=BASE, client=LOOPBACK) as client:
         yield service, client
 
 
@@ -58,7 +59,7 @@ def served(tmp_path):
 def idle(tmp_path_factory):
     """One daemon for the tests of requests it refuses (they change nothing)."""
     service = StationService(fast_config(tmp_path_factory.mktemp("idle")), sim=True, token=TOKEN)
-    with TestClient(create_app(service), base_url=BASE) as client:
+    with TestClient(create_app(service), base_url=BASE, client=LOOPBACK) as client:
         yield service, client
 
 
@@ -211,7 +212,7 @@ def test_a_run_that_needs_a_probe_is_refused_while_the_fixture_is_empty(idle):
 def quick_to_fail(tmp_path):
     """A daemon whose stand driver gives up quickly on a silent stand."""
     service = StationService(fast_config(tmp_path, stand_timeout_s=0.3), sim=True, token=TOKEN)
-    with TestClient(create_app(service), base_url=BASE) as client:
+    with TestClient(create_app(service), base_url=BASE, client=LOOPBACK) as client:
         yield service, client
 
 
@@ -343,7 +344,7 @@ def test_the_simulator_refuses_a_second_probe_and_a_bad_serial(served):
 def test_the_station_is_locked_while_the_daemon_serves(tmp_path):
     config = fast_config(tmp_path)
     service = StationService(config, sim=True)
-    with TestClient(create_app(service), base_url=BASE):
+    with TestClient(create_app(service), base_url=BASE, client=LOOPBACK):
         with (
             pytest.raises(StationBusy, match=r"in use by rig serve \(pid \d+"),
             station_lock(config, "rig eol"),
@@ -357,7 +358,7 @@ def test_the_station_is_locked_while_the_daemon_serves(tmp_path):
 
 def test_auto_start_runs_the_eol_once_per_insertion(tmp_path):
     service = StationService(fast_config(tmp_path), sim=True, token=TOKEN, auto_start=True)
-    with TestClient(create_app(service), base_url=BASE) as client:
+    with TestClient(create_app(service), base_url=BASE, client=LOOPBACK) as client:
         wait_for(client, lambda s: s["state"] == "waiting-for-probe", "the empty fixture")
         with client.stream("GET", "/api/events") as stream:
             events = sse(stream)
@@ -422,7 +423,7 @@ def test_devices_that_cannot_be_opened_are_reported_and_runs_refused_with_why(tm
         ),
     )
     service = StationService(config, token=TOKEN)
-    with TestClient(create_app(service), base_url=BASE) as client:
+    with TestClient(create_app(service), base_url=BASE, client=LOOPBACK) as client:
         status = client.get("/api/status").json()
         assert status["state"] == "device-error"
         assert "cannot connect to the stand" in status["devices"]["stand"]["error"]
@@ -440,7 +441,7 @@ def test_a_prompt_is_in_the_status_and_answered_through_the_api(tmp_path):
     config = dataclasses.replace(config, operator=dataclasses.replace(
         config.operator, confirm_seated=True))
     service = StationService(config, sim=True, token=TOKEN)
-    with TestClient(create_app(service), base_url=BASE) as client:
+    with TestClient(create_app(service), base_url=BASE, client=LOOPBACK) as client:
         insert_probe(client)
         run_id = client.post("/api/runs", json={"procedure": "capture"}, headers=AUTH).json()[
             "run_id"]

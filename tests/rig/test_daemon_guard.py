@@ -29,7 +29,7 @@ def client(tmp_path_factory):
     )
     service = StationService(config, sim=True, token=TOKEN)
     with TestClient(create_app(service, listen_host="10.1.2.3"),
-                    base_url="http://127.0.0.1") as c:
+                    base_url="http://127.0.0.1", client=("127.0.0.1", 50000)) as c:
         yield c
 
 

@@ -45,7 +45,7 @@ def test_a_stale_station_refuses_the_eol_then_qualifies_through_the_api(tmp_path
         "seat": {"tilt_deg": [0.0, 0.0], "tilt_se_deg": [0.001, 0.001]},
     })
     service = StationService(config, sim=True, token=TOKEN)
-    with TestClient(create_app(service), base_url=BASE) as client:
+    with TestClient(create_app(service), base_url=BASE, client=("127.0.0.1", 50000)) as client:
         status = insert_probe(client)
         q = status["qualification"]
         assert q["state"] == "stale" and q["required"] and "30.0 h old" in q["reason"]

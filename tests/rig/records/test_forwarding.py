@@ -66,7 +66,7 @@ def test_the_daemon_runs_with_the_store_down_and_its_backlog_drains_when_it_is_b
     service = StationService(config, sim=True, token=TOKEN)
     pg_cluster.stop()  # the central store is down before the shift starts
     try:
-        with TestClient(create_app(service), base_url=BASE) as client:
+        with TestClient(create_app(service), base_url=BASE, client=("127.0.0.1", 50000)) as client:
             metrics = client.get("/metrics")
             assert metrics.status_code == 200
             assert metrics.headers["content-type"].startswith("text/plain")
