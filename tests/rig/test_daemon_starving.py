@@ -9,6 +9,7 @@ import json
 import socket
 import time
 
+from rig.bench.daemon import TOKEN as BENCH_TOKEN
 from rig.bench.daemon import serving
 from rig.daemon import StationService
 from rig.daemon.guard import Guard, raise_fd_limit
@@ -33,7 +34,7 @@ def open_stream(port: int) -> tuple[socket.socket, int]:
 def test_many_event_clients_beside_a_run_get_503_past_the_bound_and_the_run_is_recorded(
         tmp_path):
     service = StationService(fast_config(tmp_path, max_event_clients=BOUND), sim=True,
-                             token=TOKEN)
+                             token=BENCH_TOKEN)  # the token the bench's client sends
     with serving(service) as client:
         conn = client.connection()
         status, _ = client.request(conn, "POST", "/api/sim/probe", {"action": "insert"})
