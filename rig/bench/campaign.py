@@ -46,7 +46,7 @@ import numpy as np
 
 from rig.captures import CapturesError, parse_captures
 from rig.probe.block import BLOCK_SIZE, BlockError, block_crc_field, decode_block, power_up_slot
-from rig.records import RecordStore
+from rig.records import RUN_ID_PATTERN, RecordStore
 
 EXIT_OF = {"pass": {0}, "fail": {1}, "error": {2, 3}, "aborted": {4}}
 RUN_TIMEOUT_S = 300.0  # wall: a run that takes longer is a hang
@@ -283,20 +283,26 @@ class Campaign:
             journaled = bool(doc and doc.get("verdict") == "error"
                              and "could not be saved" in (doc.get("error") or ""))
             written_crc = self._check_answer(where, s, proc.returncode, out, run_dir, journaled)
-        if run_dir is not None:
-            self._check_files(where, run_dir, killed or journaled)
-            self._check_identify(where, run_dir, serial)
-            self._check_sequence(where, s, run_dir)
-        self._check_eeprom(where, eeprom, serial, previous, written_crc, killed, run_dir)
+        # a run whose first save the full disk refused has its directory and no run.json
+        # yet (its journal holds the record); one killed right after making its directory
+        # has nothing the next start could find
+        recorded = run_dir if run_dir is not None and (run_dir / "run.json").exists() else None
+        if recorded is not None:
+            self._check_files(where, recorded, killed or journaled)
+            self._check_identify(where, recorded, serial)
+            self._check_sequence(where, s, recorded)
+        self._check_eeprom(where, eeprom, serial, previous, written_crc, killed, recorded)
         if doc is not None and doc.get("run_id") is not None:
             self._check_truth(where, doc, eeprom, previous)
-        if killed and run_dir is not None:
-            self.killed.append((k, run_dir))
+        if killed and recorded is not None:
+            self.killed.append((k, recorded))
         if journaled and run_dir is not None and doc is not None:
             self.journaled.append((k, run_dir, doc))
 
     def _run_dirs(self) -> list[Path]:
-        return [p.parent for p in self.records.glob("*/*/run.json")]
+        """Every run directory, with its run.json or not yet."""
+        return [p for p in self.records.glob("*/*")
+                if RUN_ID_PATTERN.fullmatch(p.name) and p.is_dir()]
 
     def _act(self, proc: subprocess.Popen[str], s: Scenario, before: set[Path]) -> None:
         deadline = time.monotonic() + (RUN_TIMEOUT_S if s.at_step else s.delay_s)

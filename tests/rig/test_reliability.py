@@ -30,8 +30,14 @@ def real_disk():
     files.simulate_clock_step(0)
 
 
+# the simulated devices answer over real stacks whose timeouts are wall time: generous
+# ones, so that a loaded machine makes no device error of what these tests look at
+PATIENT = ("[stand]\ntimeout_s = 10\n[probe.can]\nsdo_timeout_s = 10\n"
+           "heartbeat_timeout_s = 30\n")
+
+
 def station(tmp_path, extra=""):
-    text = f'records_dir = "{tmp_path / "records"}"\n[sim]\ntime_scale = 0\n{extra}'
+    text = f'records_dir = "{tmp_path / "records"}"\n{PATIENT}[sim]\ntime_scale = 0\n{extra}'
     return station_config.loads(text, "station.toml")
 
 
@@ -58,7 +64,7 @@ def test_two_sigterms_during_the_write_say_the_probe_holds_the_new_calibration(
     with cancel_on_signals() as cancel:
         result = eol(station(tmp_path), cancel=cancel)
     record = on_disk(result)
-    assert result.status == "aborted" and record["status"] == "aborted"
+    assert result.status == "aborted" and record["status"] == "aborted", result.error
     assert record["summary"]["coefficients_written"] is True
     assert record["summary"]["probe_calibration"] == "written"
     words = reasons.instruction(record)
@@ -118,6 +124,7 @@ def test_a_disk_that_fills_at_any_step_ends_the_run_as_an_error_and_keeps_its_ou
     config = station(tmp_path, f'[sim.records]\nfull_at = "{full_at}"\n')
     result = eol(config)
     assert result.status == "error" and result.exit_code == 3
+    assert "could not be saved" in result.error, result.error
     record = result.record
     assert "traceback" not in record
     assert "could not be saved" in record["error"]["message"]
@@ -146,7 +153,7 @@ def test_the_cli_gives_exit_3_and_the_outcome_never_a_traceback(tmp_path):
     import sys
 
     toml = tmp_path / "station.toml"
-    toml.write_text(f'records_dir = "{tmp_path / "records"}"\n[sim]\ntime_scale = 0\n'
+    toml.write_text(f'records_dir = "{tmp_path / "records"}"\n{PATIENT}[sim]\ntime_scale = 0\n'
                     '[sim.records]\nfull_at = "write:end"\n')
     out = subprocess.run([sys.executable, "-m", "rig", "eol", "--sim", "--station", str(toml),
                           "--json"], capture_output=True, text=True, timeout=300)
