@@ -35,15 +35,19 @@ import threading
 from collections.abc import Mapping
 from contextlib import AbstractContextManager
 from dataclasses import dataclass
-from typing import Protocol
+from typing import TYPE_CHECKING, Protocol
 
-import numpy as np
-from numpy.typing import NDArray
-
-from calib.frames import Pose
-from calib.model import SERIAL_PATTERN, ProbeCoefficients
-from calib.tour import StandKinematics
+from calib.serial import SERIAL_PATTERN
 from rig.errors import BadInput, DeviceError
+
+if TYPE_CHECKING:  # only named here: importing the contract loads no numerics
+    import numpy as np
+    from numpy.typing import NDArray
+
+    from calib.frames import Pose
+    from calib.model import ProbeCoefficients
+    from calib.thermal import ThermalCoefficients
+    from calib.tour import StandKinematics
 
 # ---------------------------------------------------------------- the stand (Movable)
 
@@ -229,7 +233,8 @@ class ActiveCalibration:
     slot: int  # 0 none, 1 A, 2 B
     crc: int  # CRC32 of the active block, 0 if none
     sequence: int  # the active block's sequence number, 0 if none
-    coefficients: ProbeCoefficients | None  # decoded from the active block
+    coefficients: ProbeCoefficients | None  # decoded from the active block (layout 2: at T0)
+    thermal: ThermalCoefficients | None = None  # a layout-2 block: its polynomials
 
 
 @dataclass(frozen=True)
@@ -303,7 +308,13 @@ class Probe(Protocol):
         """What the probe applies now, decoded (``slot`` 0 and ``coefficients`` None: no
         calibration). A stored calibration that does not decode is ``ProbeError``."""
 
-    def write_calibration(self, coefficients: ProbeCoefficients) -> WriteReport:
+    def accepts_layout(self, layout: str) -> bool:
+        """Whether the probe at hand (its firmware, not only its family) can store
+        coefficients of ``layout`` (one of ``capabilities.layouts``)."""
+
+    def write_calibration(
+        self, coefficients: ProbeCoefficients | ThermalCoefficients
+    ) -> WriteReport:
         """Store ``coefficients`` and make them the active calibration, read back byte for
         byte and confirmed (P5). Refused with ``BadInput`` before anything is written when
         they are for another serial or cannot be stored (e.g. a layout not in
@@ -313,9 +324,10 @@ class Probe(Protocol):
         that passed verification in the same run, inside a section Ctrl-C cannot cut."""
 
     def present(self, timeout_s: float) -> bool:
-        """Whether a probe answers on the line within ``timeout_s`` (wall time); never
-        raises for an absent probe. The daemon's fixture watch: a driver opened with
-        ``require_present=False`` is asked this until a probe is put in."""
+        """Whether a probe was heard on the line within the last ``timeout_s`` or answers
+        within the next (wall time); never raises for an absent probe. The daemon's
+        fixture watch: a driver opened with ``require_present=False`` is asked this until
+        a probe is put in."""
 
     def close(self) -> None:
         """Stop any stream and release the line (P6; the module's rules for ``close``)."""

@@ -21,20 +21,6 @@ class SignalInterrupt(KeyboardInterrupt):
     signal, so the record says which one ended the run."""
 
 
-class Cancel(threading.Event):
-    """A run's cancellation flag that also says why it was set ("SIGTERM", "an API
-    request from 10.0.0.7"): the abort names it."""
-
-    def __init__(self) -> None:
-        super().__init__()
-        self.reason: str | None = None
-
-    def cancel(self, reason: str) -> None:
-        if not self.is_set():
-            self.reason = reason
-        self.set()
-
-
 def interrupted_by(signal_name: str) -> SignalInterrupt:
     return SignalInterrupt(f"interrupted by {signal_name} (a second one: the run was cut)")
 

@@ -27,7 +27,7 @@ from calib.model import json_safe
 from rig import __version__, reasons
 from rig.clock import Clock
 from rig.config import StationConfig
-from rig.devices import Probe, ProbeIdentity, Stand
+from rig.devices import Probe, ProbeError, ProbeIdentity, Stand
 from rig.errors import Aborted, BadInput, DeviceError, RecordsError, RigError
 from rig.interrupts import critical, interruptible
 from rig.prompts import Prompt, Prompts, PromptTimeout
@@ -66,6 +66,24 @@ class Event:
 
 
 EventSink = Callable[[Event], None]
+
+
+class Cancel(threading.Event):
+    """A run's cancellation flag that also says who asked for the abort and why (a plain
+    ``threading.Event`` works too: the abort is then the operator's, for the reason the
+    run gives)."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.by: str | None = None
+        self.reason: str | None = None
+        self.at: str | None = None
+
+    def request(self, by: str | None, reason: str | None) -> None:
+        """Ask the run to abort; the first request is the one recorded."""
+        if not self.is_set():
+            self.by, self.reason, self.at = by, reason, utc_now()
+        self.set()
 
 
 @dataclass(frozen=True)
@@ -182,13 +200,14 @@ class Context:
 
     def check_cancel(self) -> None:
         if self.cancel.is_set():
-            reason = getattr(self.cancel, "reason", None)
-            raise Aborted(f"run aborted by {reason}" if reason else "run aborted by request")
+            reason = getattr(self.cancel, "reason", None)  # a Cancel says why (a signal …)
+            raise Aborted(f"run aborted: {reason}" if reason else "run aborted by request")
 
     def check_budget(self) -> None:
-        """End a run that has used more stand time than ``capture.run_budget_s`` allows."""
+        """End a run that has used more stand time than ``capture.run_budget_s`` allows
+        (the thermal sleeve's soaks, ``chamber`` time, are not the stand's)."""
         budget = self.config.capture.run_budget_s
-        used = self.clock.now() - self.started_s
+        used = self.clock.now() - self.started_s - self.timing_s.get("chamber", 0.0)
         if budget and used > budget:
             raise RunBudgetExceeded(
                 f"the run has used {used:.0f} s of stand time, more than its budget of "
@@ -470,9 +489,14 @@ def _run(
         else:
             message = str(error) or type(error).__name__
         record["error"] = {
-            "type": type(error).__name__, "message": message, "exit_code": _exit_code(status, error)
+            "type": type(error).__name__, "message": message,
+            "exit_code": _exit_code(status, error), **_cause(error),
         }
+    if status == "aborted":
+        record["abort"] = _abort(ctx.cancel, record, record["error"]["message"])
     record.update(status=status, ended_at=utc_now())
+    if status == "pass" and options.procedure == "eol" and config.quality.require_release:
+        hold(record)
     _close_summary(record)
     cycle_s = clock.now() - started
     record["summary"]["cycle_time_s"] = round(cycle_s, 3)
@@ -531,6 +555,43 @@ def _unsaved(ctx: Context, exc: RecordsError) -> None:
 def _interrupt_text(exc: KeyboardInterrupt) -> str:
     # a signal the CLI handles names itself (rig.interrupts); a bare one is a Ctrl-C
     return str(exc) or "interrupted (Ctrl-C)"
+
+
+def _cause(error: BaseException) -> dict[str, Any]:
+    """What the operator's instruction follows (rig.reasons.instruction): which device
+    failed, and a stand's alarms (axis, code, meaning) when it is in alarm."""
+    from rig.stand.errors import StandError
+
+    cause: dict[str, Any] = {}
+    if isinstance(error, StandError):
+        cause["device"] = "stand"
+    elif isinstance(error, ProbeError):
+        cause["device"] = "probe"
+    alarms = getattr(error, "alarms", None)
+    if isinstance(alarms, tuple) and alarms:
+        cause["alarms"] = [{"axis": a.axis, "code": a.code, "meaning": a.meaning} for a in alarms]
+    return cause
+
+
+def _abort(cancel: threading.Event, record: Mapping[str, Any], message: str) -> dict[str, Any]:
+    """Who aborted the run and why: the request's (``Cancel``), else the operator's (a
+    Ctrl-C) or nobody's (no answer in time)."""
+    by = getattr(cancel, "by", None)
+    if by is None and cancel.is_set():
+        by = record.get("operator")
+    return {"by": by, "reason": getattr(cancel, "reason", None) or message,
+            "at": getattr(cancel, "at", None) or utc_now()}
+
+
+def hold(record: dict[str, Any]) -> None:
+    """A passed EOL's certificate awaits release by a second person (``[quality]
+    require_release``): the audit trail starts with the hold."""
+    record["release"] = {
+        "state": "awaiting", "trail": [
+            {"action": "held", "by": "rig", "at": utc_now(),
+             "reason": "[quality] require_release: released by a second, named person"}],
+    }
+    record["summary"]["release"] = "awaiting"
 
 
 def _exit_code(status: str, error: BaseException | None) -> int:

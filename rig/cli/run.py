@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import getpass
 import signal
 import sys
 import threading
@@ -38,11 +39,11 @@ from rig.cli.common import (
 from rig.config import StationConfig
 from rig.devices import validate_serial
 from rig.errors import Aborted, BadInput, RigError
-from rig.interrupts import Cancel, critical, interrupt
+from rig.interrupts import critical, interrupt
 from rig.prompts import Prompts
 from rig.records import validate_run_id
 from rig.records.outbox import spawn_background_sync
-from rig.runner import Event, RunOptions, RunResult
+from rig.runner import Cancel, Event, RunOptions, RunResult
 
 SIM_OPTION = typer.Option(
     False, "--sim", help="Run against a simulated bench in-process (no hardware needed)."
@@ -74,7 +75,9 @@ def cancel_on_signals() -> Iterator[Cancel]:
             finishing = interrupt(name)  # raises KeyboardInterrupt unless it must wait
             say("[yellow]{}: {} first…[/]", name, finishing, err=True)
             return
-        cancel.cancel(name)
+        # Ctrl-C is the operator's at the terminal; SIGTERM comes from the system
+        cancel.request(None if signum == signal.SIGINT else "system",
+                       f"{'Ctrl-C' if signum == signal.SIGINT else name} at the station")
         say("[yellow]{}: aborting the run safely…[/]", name, err=True)
 
     previous = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
@@ -154,10 +157,12 @@ class TerminalAnswers:
     def __init__(
         self, prompts: Prompts, cancel: threading.Event, view: ProgressView | None,
         stdin: TextIO | None = None, answered_by: str | None = None,
+        operator: str = "terminal",
     ) -> None:
         self.prompts, self.cancel, self.view = prompts, cancel, view
         self.stdin = stdin
         self.answered_by = answered_by  # someone else answers (the simulated operator)
+        self.operator = operator  # who answers at this terminal, for the record
         self._reader: threading.Thread | None = None
         self._closed = threading.Event()  # standard input is at its end
 
@@ -202,21 +207,22 @@ class TerminalAnswers:
                 continue
             typed = line.strip()
             if typed.lower() == "abort":
-                _cancel(self.cancel, "the operator at the terminal")
+                _request(self.cancel, self.operator, "aborted at the terminal")
                 continue
             try:
-                self.prompts.answer(prompt.id, _choice(typed, prompt.choices), "terminal")
+                self.prompts.answer(prompt.id, _choice(typed, prompt.choices), self.operator)
             except BadInput as exc:
                 print_error(str(exc))
 
     def _nobody(self) -> None:
         print_error("standard input is closed: nobody can answer; aborting the run")
-        _cancel(self.cancel, "standard input closed: nobody could answer")
+        _request(self.cancel, "nobody", "standard input closed: nobody could answer")
 
 
-def _cancel(cancel: threading.Event, reason: str) -> None:
+def _request(cancel: threading.Event, by: str | None, reason: str) -> None:
+    """Abort the run, saying who and why when the flag can hold it (``Cancel``)."""
     if isinstance(cancel, Cancel):
-        cancel.cancel(reason)
+        cancel.request(by, reason)
     else:
         cancel.set()
 
@@ -230,6 +236,13 @@ def _choice(text: str, choices: Sequence[str]) -> str:
         return choices[int(text) - 1]
     starting = [c for c in choices if c.lower().startswith(text.lower())] if text else []
     return starting[0] if len(starting) == 1 else text
+
+
+def _operator(name: str | None) -> str:
+    """Who runs it: ``--operator``, else the login name."""
+    from rig.records.release import check_name
+
+    return getpass.getuser() if name is None else check_name(name, "--operator")
 
 
 def _with_probe_interface(config: StationConfig, interface: str | None) -> StationConfig:
@@ -281,7 +294,8 @@ def _launch(
 
         SimOperator(prompts)
     answers = TerminalAnswers(prompts, cancel, view,
-                              answered_by="simulated operator" if unattended else None)
+                              answered_by="simulated operator" if unattended else None,
+                              operator=options.requested_by or "terminal")
     live = view is not None and err_console.is_terminal
     progress = view.progress if live else contextlib.nullcontext()  # type: ignore[union-attr]
     # From here to the printed outcome an interrupt cuts only what may be cut (opening the
@@ -348,6 +362,10 @@ def _result_json(result: RunResult, wall_s: float) -> dict[str, Any]:
         "parent_run": result.record.get("parent_run"),
         "run_dir": str(result.run_dir),
         "report": str(result.run_dir / "report.html"),
+        "certificate": str(result.run_dir / "certificate.pdf")
+        if result.record.get("certificate") else None,
+        "operator": result.record.get("operator"),
+        "release": summary.get("release"),
     }
 
 
@@ -391,6 +409,11 @@ def _print_result(result: RunResult, config: StationConfig, wall_s: float) -> No
         say("coefficients {}", result.run_dir / "coefficients.json", soft_wrap=True)
     say("record {}", result.run_dir, soft_wrap=True)
     say("report {}", doc["report"], soft_wrap=True)
+    if doc["certificate"]:
+        say("certificate {}", doc["certificate"], soft_wrap=True)
+    if doc["release"] == "awaiting":
+        say("[yellow]the certificate awaits release by a second person[/]: rig runs release {} "
+            "--by NAME --reason …", result.run_id, soft_wrap=True)
 
 
 def _probe_words(doc: dict[str, Any]) -> str:
@@ -441,9 +464,38 @@ def eol(
         with _refusals("eol", as_json):
             config = _with_probe_interface(station_config.load(station), probe)
             expected = None if serial is None else validate_serial(serial, "--serial")
-        options = RunOptions(
-            "eol", expected_serial=expected, method=_check_method(method), requested_by=operator
-        )
+            options = RunOptions(
+                "eol", expected_serial=expected, method=_check_method(method),
+                requested_by=_operator(operator),
+            )
+        _launch(options, config, sim, as_json, station, cancel)
+
+
+def thermal(
+    sim: bool = SIM_OPTION,
+    station: Path = STATION_OPTION,
+    serial: str = SERIAL_OPTION,
+    probe: str = PROBE_OPTION,
+    time_scale: float = typer.Option(
+        None, "--time-scale", min=0, max=1000,
+        help="With --sim: clock seconds per wall second at most (default 0: unpaced; the "
+        "chamber takes hours of clock time).",
+    ),
+    operator: str = OPERATOR_OPTION,
+    as_json: bool = JSON_OPTION,
+) -> None:
+    """Temperature calibration of the probe in the thermal sleeve: a tour at each
+    temperature of [thermal], the coefficients as polynomials in temperature, verified at
+    each validation temperature, written as a layout-2 block; the sleeve is left off."""
+    with cancel_on_signals() as cancel:
+        with _refusals("thermal", as_json):
+            config = _with_probe_interface(station_config.load(station), probe)
+            expected = None if serial is None else validate_serial(serial, "--serial")
+            if sim:
+                config = dataclasses.replace(config, sim=dataclasses.replace(
+                    config.sim, time_scale=time_scale or 0.0
+                ))
+        options = RunOptions("thermal", expected_serial=expected, requested_by=operator)
         _launch(options, config, sim, as_json, station, cancel)
 
 
@@ -473,7 +525,7 @@ def run(
                 method=_check_method(method),
                 parent_run=None if run_id is None else validate_run_id(run_id),
                 offline=offline,
-                requested_by=operator,
+                requested_by=_operator(operator),
             )
         _launch(options, config, sim, as_json, station, cancel)
 

@@ -15,6 +15,11 @@ handled: the next auto start needs the probe removed, or a different serial in t
 fixture, so a probe is never calibrated twice by accident. A probe already in the
 fixture when the daemon starts counts as handled too (it may be the one calibrated just
 before a restart): start it by hand, or insert it again.
+
+Started by hand, the same holds: a procedure that writes to the probe (``WRITING``) is
+refused on a probe whose last run in this insertion reached a verdict (pass or fail)
+unless the request says ``again`` — the operator page asks the operator first. After an
+error or an abort it may start again at once (that is what the instruction says).
 """
 
 from __future__ import annotations
@@ -23,6 +28,7 @@ import contextlib
 import dataclasses
 import logging
 import threading
+import time
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
@@ -35,11 +41,12 @@ from rig.daemon.events import EventHub
 from rig.daemon.metrics import StationMetrics
 from rig.devices import Probe, ProbeIdentity, ProbeTimeout
 from rig.errors import DeviceError, RigError
-from rig.interrupts import Cancel
 from rig.prompts import Prompts
 from rig.records import Interrupted, RecordStore, check_probe, reconcile, stats, utc_now
 from rig.records.qualification import station_state
-from rig.runner import Event, RunOptions, RunResult
+from rig.records.release import check_name
+from rig.records.seat_watch import seat_warning
+from rig.runner import Cancel, Event, RunOptions, RunResult
 from rig.sim.bench import SimBench
 from rig.station import station_lock
 
@@ -51,6 +58,8 @@ log = logging.getLogger("rig.daemon")
 AUTO_START_BY = "rig serve (auto start)"
 START_TIMEOUT_S = 60.0  # wall: for the devices to be free and the run's first event
 SHUTDOWN_WAIT_S = 30.0  # wall: for an aborted run to stop the stand and be recorded
+WRITING = ("eol", "write")  # procedures that change the probe's calibration
+VERDICTS = ("pass", "fail")  # a run that judged the unit
 STATES = (
     "starting", "waiting-for-probe", "ready", "running", "aborting", "finished",
     "device-error", "stopping",
@@ -102,6 +111,7 @@ class Fixture:
     since: str | None = None
     handled: bool = False  # no auto start for this insertion (it was run, or was there at start)
     ran: str | None = None  # the last run on this insertion
+    ran_status: str | None = None  # how it ended
     note: str | None = None
 
     def to_dict(self) -> dict[str, Any]:
@@ -130,9 +140,17 @@ class ActiveRun:
     progress: dict[str, Any] | None = None
     message: str | None = None
     prompt: dict[str, Any] | None = None  # the question waiting for the operator
+    prompt_deadline: float | None = None  # time.monotonic() when it times out (None: never)
     prompts: Prompts = field(default_factory=Prompts)
     start_error: BaseException | None = None
     thread: threading.Thread | None = None
+
+    def _prompt(self) -> dict[str, Any] | None:
+        """The waiting question, with the seconds left to answer it (``left_s``)."""
+        if self.prompt is None or self.prompt_deadline is None:
+            return self.prompt
+        left_s = max(0.0, self.prompt_deadline - time.monotonic())
+        return {**self.prompt, "left_s": round(left_s, 1)}
 
     def to_dict(self) -> dict[str, Any]:
         return {
@@ -143,7 +161,7 @@ class ActiveRun:
             "step": self.step,
             "progress": self.progress,
             "message": self.message,
-            "prompt": self.prompt,
+            "prompt": self._prompt(),
             "steps": list(procedures.get(self.options.procedure).step_names(self.options)),
             "aborting": self.cancel.is_set(),
         }
@@ -185,7 +203,7 @@ def result_summary(result: RunResult) -> dict[str, Any]:
             k: summary.get(k)
             for k in (
                 "max_inc_err_deg", "max_tf_err_deg", "max_az_err_deg", "cycle_time_s",
-                "coefficients_written", "coefficients_crc",
+                "coefficients_written", "coefficients_crc", "release",
             )
         },
         "report": f"/api/runs/{result.run_id}/report",
@@ -218,11 +236,13 @@ class StationService:
         self._fixture = Fixture()
         self._active: ActiveRun | None = None
         self._last: dict[str, Any] | None = None
+        self._seat_warning = seat_warning(config)  # again after each run
         self._looked = False  # the watcher has seen the fixture once
         self._started = self._stopping = self._closed = False
         self._wake = threading.Event()  # the watcher looks again at once
         self._watcher: threading.Thread | None = None
         self._interrupted: list[Interrupted] = []  # their probe not looked at yet
+        self._operator: dict[str, Any] | None = None  # who identified at the page
 
     # ------------------------------------------------------------ life
 
@@ -272,7 +292,7 @@ class StationService:
             self._stopping = True
             active = self._active
             if active is not None:
-                active.cancel.cancel("the daemon stopping")
+                active.cancel.request("rig serve", "the daemon stopped")
         self._wake.set()
         if first:
             self._publish_status()
@@ -336,8 +356,13 @@ class StationService:
                 "last_result": self._last,
                 "since": self.started_at,
                 "locale": self.config.daemon.locale,
+                "end_sound": self.config.daemon.end_sound,
                 "limits": dataclasses.asdict(self.config.limits),
                 "qualification": station_state(self.config).to_dict(),
+                "seat_warning": self._seat_warning,
+                "operator": {**(self._operator or {"name": None, "since": None}),
+                             "required": self.config.operator.require_identity},
+                "require_release": self.config.quality.require_release,
                 "event_clients": self.hub.subscribers,
                 "version": __version__,
             }
@@ -375,13 +400,64 @@ class StationService:
         except RigError:
             raise NotFound(f"no run {run_id}") from None  # the records' path is not for clients
 
+    # ------------------------------------------------------------ people
+
+    def identify(self, name: str | None) -> dict[str, Any]:
+        """The operator at the station (a badge scanned or a name typed at the page), who
+        runs, answers and aborts are recorded as when no one else is named; None: signed
+        out."""
+        with self._lock:
+            if name is None:
+                self._operator = None
+            else:
+                self._operator = {"name": check_name(name, "operator"), "since": utc_now()}
+            log.info("operator: %s", name or "signed out")
+            who = dict(self._operator or {"name": None, "since": None})
+        self._publish_status()
+        return who
+
+    def operator(self) -> str | None:
+        with self._lock:
+            return None if self._operator is None else self._operator["name"]
+
+    def who(self, named: str | None, client: str) -> str:
+        """Who does something: the name given, else the operator at the station, else the
+        API client — refused (``NotReady``) with ``[operator] require_identity``."""
+        if named is not None:
+            return check_name(named, "by")
+        if (operator := self.operator()) is not None:
+            return operator
+        if self.config.operator.require_identity:
+            raise NotReady("identify first: scan your badge or type your name "
+                           "([operator] require_identity)")
+        return f"API client {client}"
+
+    def release(self, run_id: str, by: str, reason: str) -> dict[str, Any]:
+        """Release a held certificate (rig.records.release), its report rendered again."""
+        from rig.records.release import release
+        from rig.report import rewrite_report
+
+        with self._lock:
+            active = self._active
+        if active is not None and active.run_id == run_id:
+            raise Busy(f"run {run_id} is still running", run_id=run_id)
+        record = release(self.store, run_id, by, reason,
+                         lambda files: rewrite_report(files, self.config.quality.pdf))
+        with self._lock:
+            if self._last is not None and self._last.get("run_id") == run_id:
+                self._last["release"] = "released"
+        self._publish_status()
+        return record["release"]
+
     # ------------------------------------------------------------ runs
 
-    def start_run(self, options: RunOptions) -> str:
+    def start_run(self, options: RunOptions, again: bool = False) -> str:
         """Start a procedure; returns its run id once the run has begun (its record
         exists). Refused while another run is active (``Busy``, naming it), while the
-        daemon stops, without a probe for a procedure that needs one, or when a device it
-        needs cannot be opened (``Unavailable``, saying why)."""
+        daemon stops, without a probe for a procedure that needs one, for a procedure that
+        writes to a probe whose last run in this insertion reached a verdict unless
+        ``again`` (``NotReady``), or when a device it needs cannot be opened
+        (``Unavailable``, saying why)."""
         info = procedures.get(options.procedure)
         needs_stand, needs_probe = info.devices(options)
         devices = self.devices
@@ -408,6 +484,12 @@ class StationService:
                 raise NotReady("the fixture has not been looked at yet: try again in a moment")
             if needs_probe and not self._fixture.present:
                 raise NotReady(f"no probe in the fixture: {info.name} needs one")
+            f = self._fixture
+            if info.name in WRITING and f.ran_status in VERDICTS and not again:
+                raise NotReady(
+                    f"probe {f.serial or '(unidentified)'} has a verdict already (run {f.ran}: "
+                    f"{f.ran_status}): remove it, or start with again = true to calibrate it "
+                    "again", run_id=f.ran, status=f.ran_status)
             active = ActiveRun(options, needs_stand, needs_probe)
             self._active = active
             if needs_probe:
@@ -417,7 +499,7 @@ class StationService:
             )
             active.thread.start()
         if not active.started.wait(START_TIMEOUT_S):
-            active.cancel.cancel("the run did not begin in time")
+            active.cancel.request("rig serve", f"did not begin within {START_TIMEOUT_S:g} s")
             raise Unavailable(f"the run did not begin within {START_TIMEOUT_S:g} s; cancelled")
         if active.start_error is not None:
             raise active.start_error
@@ -468,8 +550,10 @@ class StationService:
                     active.message = data.get("text")
                 elif event.kind == "prompt":
                     active.prompt = dict(data)
+                    timeout = data.get("timeout_s")
+                    active.prompt_deadline = None if not timeout else time.monotonic() + timeout
                 elif event.kind == "prompt_ended":
-                    active.prompt = None
+                    active.prompt = active.prompt_deadline = None
             self.hub.publish(event.kind, event.to_dict())
             if event.kind == "step_ended" and self.sync is not None:
                 self.sync.wake()  # a long run reaches the central store step by step
@@ -495,12 +579,13 @@ class StationService:
                 f = self._fixture
                 if active.needs_probe and f.present and f.serial in (None, serial):
                     f.serial = serial or f.serial
-                    f.ran, f.handled = result.run_id, True
+                    f.ran, f.ran_status, f.handled = result.run_id, result.status, True
         active.started.set()
         if result is not None:
             log.info("run %s: %s %s%s", result.run_id, result.record["procedure"],
                      result.status, f" ({result.error})" if result.error else "")
             device_error = result.status == "error" and result.exit_code == DeviceError.exit_code
+            self._seat_warning = seat_warning(self.config)
             try:
                 self.metrics.observe_run(result.record, device_error)
             except Exception:  # metrics never break the daemon
@@ -527,13 +612,14 @@ class StationService:
             raise NotFound(f"run {run_id} is not asking prompt {prompt_id}")
         return active.prompts.answer(prompt_id, answer, by)
 
-    def abort(self, run_id: str) -> str:
-        """Ask the active run to abort (the runner stops the stand and records it)."""
+    def abort(self, run_id: str, by: str | None = None, reason: str | None = None) -> str:
+        """Ask the active run to abort (the runner stops the stand and records it, with
+        who asked and why)."""
         with self._lock:
             active = self._active
             if active is not None and active.run_id == run_id:
-                active.cancel.cancel("an abort request from the API")
-                log.warning("run %s: abort requested", run_id)
+                active.cancel.request(by, reason or "aborted from the daemon")
+                log.warning("run %s: abort requested by %s", run_id, by)
             else:
                 active = None
         if active is None:
@@ -578,7 +664,11 @@ class StationService:
         serial = self._observe(seen, changed)
         if serial is not None:
             try:
-                options = RunOptions("eol", expected_serial=serial, requested_by=AUTO_START_BY)
+                by = self.operator()
+                if by is None and self.config.operator.require_identity:
+                    raise NotReady("nobody has identified at the station")
+                options = RunOptions("eol", expected_serial=serial,
+                                     requested_by=by or AUTO_START_BY)
                 self.start_run(options)
             except (DaemonError, RigError) as exc:
                 log.warning("auto start for %s refused: %s", serial, exc)

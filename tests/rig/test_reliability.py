@@ -75,12 +75,12 @@ def test_two_sigterms_during_the_write_say_the_probe_holds_the_new_calibration(
 
 
 def test_a_first_signal_names_itself_in_the_abort(tmp_path):
-    from rig.interrupts import Cancel
+    from rig.runner import Cancel
 
     cancel = Cancel()
-    cancel.cancel("SIGTERM")
+    cancel.request("system", "SIGTERM at the station")
     result = eol(station(tmp_path), cancel=cancel)
-    assert result.status == "aborted" and result.error == "run aborted by SIGTERM"
+    assert result.status == "aborted" and result.error == "run aborted: SIGTERM at the station"
     assert reasons.instruction(result.record) == \
         "nothing was written to the probe: start again when ready"
 
@@ -103,7 +103,7 @@ def test_what_the_probe_holds_comes_from_the_write_steps_own_account(data, state
         elif state == "restored":
             assert "previous calibration was put back" in words
         else:
-            assert "nothing" in words
+            assert "new calibration" not in words and "not known" not in words
 
 
 # ------------------------------------------------------------------ 2: a full disk

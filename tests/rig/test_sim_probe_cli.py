@@ -6,6 +6,7 @@ import signal
 import subprocess
 import sys
 
+import pytest
 from typer.testing import CliRunner
 
 from rig import config
@@ -40,7 +41,7 @@ def test_rig_sim_serves_the_probe_on_a_pty_to_another_process(tmp_path):
         with open_probe(config, WallClock()) as probe:
             ident = probe.identify()  # the two "busy" refusals are retried
             block = probe.capture(20)
-        assert ident.serial == "PR-000321" and ident.firmware == "2.4.1"
+        assert ident.serial == "PR-000321" and ident.firmware == "2.5.0"
         assert len(block) == 20 and block.dropped == 0
         proc.send_signal(signal.SIGINT)
         assert proc.wait(timeout=10) == 0
@@ -73,15 +74,20 @@ def test_devices_check_reports_the_probe_and_its_active_calibration(tmp_path):
     result = runner.invoke(app, ["devices", "check", "--sim", "--station", str(station), "--json"])
     assert result.exit_code == 0, result.output
     probe = json.loads(result.output)["probe"]
-    assert probe["ok"] and probe["serial"] == "PR-000123" and probe["firmware"] == "2.4.1"
+    assert probe["ok"] and probe["serial"] == "PR-000123" and probe["firmware"] == "2.5.0"
     assert probe["endpoint"].startswith("CAN virtual:")
-    assert probe["calibration"] == {"slot": "none", "sequence": 0, "crc": "0x00000000"}
+    assert probe["calibration"] == {
+        "slot": "none", "sequence": 0, "crc": "0x00000000", "layout": None, "temperature": None
+    }
+    assert probe["layouts_accepted"] == ["constant", "temperature-polynomial"]  # firmware 2.5
     # Calibrate the simulated probe (its EEPROM lives beside the records), check again.
     with SimBench(config.load(station)) as bench, open_probe(bench.config.probe, bench.clock) as p:
         report = p.write_calibration(bench.probe.truth.coefficients(58, 52, serial="PR-000123"))
     result = runner.invoke(app, ["devices", "check", "--sim", "--station", str(station), "--json"])
     probe = json.loads(result.output)["probe"]
-    assert probe["calibration"] == {"slot": "A", "sequence": 1, "crc": f"0x{report.crc:08X}"}
+    assert probe["calibration"] == {
+        "slot": "A", "sequence": 1, "crc": f"0x{report.crc:08X}", "layout": 1, "temperature": None
+    }
     human = runner.invoke(app, ["devices", "check", "--sim", "--station", str(station)])
     assert f"calibration slot A, sequence 1, CRC 0x{report.crc:08X}" in " ".join(
         human.output.split()
@@ -95,3 +101,21 @@ def test_devices_check_refuses_a_probe_with_an_invalid_serial(tmp_path):
     doc = json.loads(result.output)
     assert not doc["ok"] and doc["stand"]["ok"] and not doc["probe"]["ok"]
     assert "serial number 1234567 is outside 0 … 999999" in doc["probe"]["error"]
+
+
+def test_devices_check_and_exercise_cover_the_sleeve(tmp_path):
+    station = station_file(tmp_path)
+    result = runner.invoke(app, ["devices", "check", "--sim", "--station", str(station), "--json"])
+    assert result.exit_code == 0, result.output
+    sleeve = json.loads(result.output)["sleeve"]
+    assert sleeve["ok"] and sleeve["firmware"] == "1.3" and not sleeve["running"]
+    assert sleeve["endpoint"].startswith("modbus-tcp 127.0.0.1:") and sleeve["air_c"] == 25.0
+    result = runner.invoke(app, ["devices", "exercise", "--sim", "--sleeve", "10", "--station",
+                                 str(station), "--json"])
+    assert result.exit_code == 0, result.output
+    doc = json.loads(result.output)
+    heat, cool = doc["legs"]
+    assert heat["to_c"] == pytest.approx(35.0, abs=0.5) and cool["to_c"] == pytest.approx(
+        25.0, abs=0.5
+    )
+    assert heat["rate_c_per_min"] <= heat["rated_c_per_min"] and not doc["running_at_end"]
