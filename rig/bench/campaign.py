@@ -606,14 +606,19 @@ def _verdict(out: str) -> str | None:
 
 
 def main() -> None:
+    global RUN_TIMEOUT_S
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--runs", type=int, default=300, help="simulated EOLs (default 300)")
     parser.add_argument("--seed", type=int, default=0, help="the faults drawn (default 0)")
     parser.add_argument("--dir", type=Path, default=None,
                         help="keep the records here (default: a temporary directory)")
+    parser.add_argument("--run-timeout-s", type=float, default=RUN_TIMEOUT_S,
+                        help="wall time after which a run counts as hung (default "
+                        f"{RUN_TIMEOUT_S:g}; more on a loaded machine)")
     parser.add_argument("--budget-s", type=float, default=None,
                         help="start no run after this much wall time (then finish, report)")
     args = parser.parse_args()
+    RUN_TIMEOUT_S = args.run_timeout_s
     started = time.monotonic()
     with tempfile.TemporaryDirectory(prefix="rig-faults-") as tmp:
         root = args.dir or Path(tmp)
