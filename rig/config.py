@@ -569,6 +569,9 @@ class SimRecordsConfig:
     free_mb: float | None = field(default=None, metadata=_range(0, 1_000_000))
     full_at: str | None = None
     clock_step_s: float = field(default=0.0, metadata=_range(-10 * 365 * 86400, 10 * 365 * 86400))
+
+
+@dataclass(frozen=True)
 class SleeveFaults:
     """Faults the simulated sleeve injects (``[sim.sleeve.faults]``), at clock times after
     its first COMMAND 1 (run); 0: never."""
