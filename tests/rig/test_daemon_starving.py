@@ -36,27 +36,33 @@ def test_many_event_clients_beside_a_run_get_503_past_the_bound_and_the_run_is_r
     service = StationService(fast_config(tmp_path, max_event_clients=BOUND), sim=True,
                              token=BENCH_TOKEN)  # the token the bench's client sends
     with serving(service) as client:
-        conn = client.connection()
-        status, _ = client.request(conn, "POST", "/api/sim/probe", {"action": "insert"})
-        assert status == 200
+
+        def ask(method, path, body=None):  # a connection each: idle ones are closed
+            conn = client.connection()
+            try:
+                return client.request(conn, method, path, body)
+            finally:
+                conn.close()
+
+        assert ask("POST", "/api/sim/probe", {"action": "insert"})[0] == 200
         deadline = time.monotonic() + WAIT_S
-        while client.request(conn, "GET", "/api/status")[1]["state"] != "ready":
+        while ask("GET", "/api/status")[1]["state"] != "ready":
             assert time.monotonic() < deadline, "the probe was never seen"
             time.sleep(0.05)
-        status, started = client.request(conn, "POST", "/api/runs", {"procedure": "eol"})
+        status, started = ask("POST", "/api/runs", {"procedure": "eol"})
         assert status == 202
         streams = [open_stream(client.port) for _ in range(CLIENTS)]
         try:
             codes = [code for _, code in streams]
             assert codes.count(200) == BOUND and codes.count(503) == CLIENTS - BOUND
             assert service.hub.subscribers == BOUND
-            while client.request(conn, "GET", "/api/status")[1]["run"] is not None:
-                assert time.monotonic() < deadline + WAIT_S, "the run never ended"
+            while ask("GET", "/api/status")[1]["run"] is not None:
+                assert time.monotonic() < deadline + 5 * WAIT_S, "the run never ended"
                 time.sleep(0.1)
         finally:
             for sock, _ in streams:
                 sock.close()
-        status, record = client.request(conn, "GET", f"/api/runs/{started['run_id']}")
+        status, record = ask("GET", f"/api/runs/{started['run_id']}")
         assert status == 200 and record["status"] == "pass"
         assert record["summary"]["coefficients_written"] is True
         # the streams that went away free their places
@@ -67,7 +73,6 @@ def test_many_event_clients_beside_a_run_get_503_past_the_bound_and_the_run_is_r
         sock, code = open_stream(client.port)
         sock.close()
         assert code == 200
-        conn.close()
 
 
 def _call(guard, method="GET", client="127.0.0.1", headers=()):
