@@ -261,6 +261,14 @@ class DaemonConfig:
     auto_start: bool = False  # a probe newly seen in the fixture starts the EOL
     probe_poll_s: float = field(default=1.0, metadata=_range(0.05, 60))  # fixture look, idle
     sse_keepalive_s: float = field(default=15.0, metadata=_range(0.1, 300))  # event stream
+    # event-stream clients at once (over it: 503); each holds a socket for its life
+    max_event_clients: int = field(default=64, metadata=_range(1, 10_000))
+    # file descriptors kept free for the runs' records: a request that would eat into
+    # them is refused (503), so no number of clients can make a record unsavable
+    reserved_fds: int = field(default=128, metadata=_range(16, 100_000))
+    # reading (status, runs, reports, events, the page) from another machine without the
+    # token; off: only loopback reads without it
+    public_reads: bool = False
     # how the operator page writes times (BCP 47, e.g. "de-DE"; empty: the browser's), 24 h
     locale: str = field(default="", metadata={"check": _check_locale})
     # the sound the operator page plays when a run ends: "verdict" (a rising chime for a
@@ -334,6 +342,9 @@ class RecordsConfig:
     sync_interval_s: float = field(default=30.0, metadata=_range(1, 86400))  # rig serve, retry
     sync_budget_s: float = field(default=300.0, metadata=_range(1, 86400))  # one sync at most
     batch_runs: int = field(default=50, metadata=_range(1, 1000))  # runs per transaction
+    # a run starts only with this much room for its records (a run takes ~0.2 MB, 7 inodes)
+    min_free_mb: float = field(default=50.0, metadata=_range(0, 1_000_000))
+    min_free_inodes: int = field(default=200, metadata=_range(0, 10**9))
     # where ``central`` came from, for the errors libpq finds in it
     central_from: str = field(default="", metadata={"internal": True})
 
@@ -549,6 +560,18 @@ class SimStandConfig:
 
 
 @dataclass(frozen=True)
+class SimRecordsConfig:
+    """Faults of the records' disk and clock on a simulated bench (``[sim.records]``): the
+    records go to the real ``records_dir``, through a disk that has ``free_mb`` left (0:
+    full before the run) or fills when the step ``full_at`` starts ("capture") or ends
+    ("write:end"), and a wall clock stepped by ``clock_step_s`` (negative: back)."""
+
+    free_mb: float | None = field(default=None, metadata=_range(0, 1_000_000))
+    full_at: str | None = None
+    clock_step_s: float = field(default=0.0, metadata=_range(-10 * 365 * 86400, 10 * 365 * 86400))
+
+
+@dataclass(frozen=True)
 class SleeveFaults:
     """Faults the simulated sleeve injects (``[sim.sleeve.faults]``), at clock times after
     its first COMMAND 1 (run); 0: never."""
@@ -614,6 +637,7 @@ class SimConfig:
     time_scale: float = field(default=20.0, metadata=_range(0, 1000))
     probe: SimProbeConfig = field(default_factory=SimProbeConfig)
     stand: SimStandConfig = field(default_factory=SimStandConfig)
+    records: SimRecordsConfig = field(default_factory=SimRecordsConfig)
     sleeve: SimSleeveConfig = field(default_factory=SimSleeveConfig)
 
 

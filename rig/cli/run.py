@@ -64,7 +64,7 @@ METHOD_OPTION = typer.Option(
 
 
 @contextlib.contextmanager
-def cancel_on_signals() -> Iterator[threading.Event]:
+def cancel_on_signals() -> Iterator[Cancel]:
     """Ctrl-C and SIGTERM ask the run to abort safely (the stand is stopped, the run
     recorded); a second one interrupts at once — except the EEPROM write and the record
     keeping, which finish first (``rig.interrupts``)."""
@@ -73,7 +73,7 @@ def cancel_on_signals() -> Iterator[threading.Event]:
     def handler(signum: int, frame: Any) -> None:
         name = signal.Signals(signum).name
         if cancel.is_set():
-            finishing = interrupt()  # raises KeyboardInterrupt unless it must wait
+            finishing = interrupt(name)  # raises KeyboardInterrupt unless it must wait
             say("[yellow]{}: {} first…[/]", name, finishing, err=True)
             return
         # Ctrl-C is the operator's at the terminal; SIGTERM comes from the system
@@ -352,6 +352,7 @@ def _result_json(result: RunResult, wall_s: float) -> dict[str, Any]:
         "wall_time_s": round(wall_s, 2),
         "timing_s": result.record.get("timing_s"),
         "coefficients_written": summary.get("coefficients_written", False),
+        "probe_calibration": reasons.probe_state(result.record),
         "qualification": result.record.get("qualification")
         or summary.get("qualification"),
         "coefficients_crc": summary.get("coefficients_crc"),
@@ -400,9 +401,7 @@ def _print_result(result: RunResult, config: StationConfig, wall_s: float) -> No
     else:
         say("wall time {} s", f"{wall_s:.1f}")
     if result.record["procedure"] in ("eol", "write"):
-        written = (f"written, CRC 0x{doc['coefficients_crc']:08X}" if doc["coefficients_written"]
-                   else "NOT written: the probe keeps its previous calibration")
-        say("coefficients {}", written)
+        say("coefficients {}", _probe_words(doc))
     if (result.run_dir / "coefficients.json").exists() and result.record["procedure"] == "fit":
         say("coefficients {}", result.run_dir / "coefficients.json", soft_wrap=True)
     say("record {}", result.run_dir, soft_wrap=True)
@@ -412,6 +411,19 @@ def _print_result(result: RunResult, config: StationConfig, wall_s: float) -> No
     if doc["release"] == "awaiting":
         say("[yellow]the certificate awaits release by a second person[/]: rig runs release {} "
             "--by NAME --reason …", result.run_id, soft_wrap=True)
+
+
+def _probe_words(doc: dict[str, Any]) -> str:
+    """What the probe's EEPROM holds after the run, in words (``reasons.probe_state``)."""
+    state = doc["probe_calibration"]
+    if state == "written":
+        crc = doc["coefficients_crc"]
+        return "written" + (f", CRC 0x{crc:08X}" if isinstance(crc, int) else "")
+    if state == "restored":
+        return "NOT written: the failed write was rolled back to the previous calibration"
+    if state == "unknown":
+        return "UNKNOWN: the write did not end cleanly; check the probe (rig run identify)"
+    return "NOT written: the probe keeps its previous calibration"
 
 
 def _print_measurements(record: dict[str, Any]) -> None:
