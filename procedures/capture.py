@@ -28,6 +28,7 @@ import numpy as np
 
 from calib import tour as kinematic
 from calib.frames import Pose, wrap_deg
+from calib.noise import variance_factor
 from procedures.posesets import PoseSet, load_pose_set
 from procedures.tour import CALIBRATION, VALIDATION, Stop, file_tour, plan_tour, pose_array
 from rig.captures import CaptureLog, CaptureRow, SampleLog
@@ -72,10 +73,23 @@ def stillness(first: SampleBlock, second: SampleBlock) -> Stillness:
         return Stillness(False, math.inf)  # too few samples to tell
     a = np.hstack([first.acc, first.mag])
     b = np.hstack([second.acc, second.mag])
-    var = a.var(axis=0, ddof=1) / len(a) + b.var(axis=0, ddof=1) / len(b)
+    # each mean's error with its samples' correlation (a vibrating probe is still), the
+    # correlation judged about each half's own trend (a drift is movement, not noise)
+    fa, fb = (np.repeat([variance_factor(_detrended(x.acc)), variance_factor(_detrended(x.mag))],
+                        3) for x in (first, second))
+    var = a.var(axis=0, ddof=1) * fa / len(a) + b.var(axis=0, ddof=1) * fb / len(b)
     se = np.sqrt(var + 2 * QUANTISATION_COUNTS**2 / min(len(a), len(b)))
     worst = float(np.max(np.abs(a.mean(axis=0) - b.mean(axis=0)) / se))
     return Stillness(worst <= STILL_SIGMAS, worst)
+
+
+def _detrended(x: np.ndarray) -> np.ndarray:
+    """Samples (n, k) less each column's least-squares line."""
+    t = np.arange(len(x), dtype=float)
+    if len(x) < 3:
+        return x
+    coef = np.polyfit(t, x, 1)
+    return x - (np.outer(t, coef[0]) + coef[1])
 
 
 def window_stillness(block: SampleBlock) -> Stillness:

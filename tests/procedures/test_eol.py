@@ -341,8 +341,23 @@ def test_a_warming_probe_is_waited_for_and_the_temperature_span_recorded(tmp_pat
     result = procedures.execute(RunOptions("eol"), config, sim=True)
     capture = next(s for s in result.record["steps"] if s["name"] == "capture")
     waits = capture["data"]["thermal_waits"]
-    assert len(waits) == 1 and waits[0]["settled"], waits
-    assert abs(waits[0]["rate_c_per_min"]) > 0.2 >= abs(waits[0]["rate_after_c_per_min"])
-    assert 60.0 < waits[0]["waited_s"] <= 400.0
+    assert waits and all(abs(w["rate_c_per_min"]) > 0.2 for w in waits), waits
+    assert waits[-1]["settled"] and abs(waits[-1]["rate_after_c_per_min"]) <= 0.2, waits
+    assert 60.0 < sum(w["waited_s"] for w in waits) <= 400.0
     span = next(m for m in capture["measurements"] if m["name"] == "temperature_span_c")
     assert span["unit"] == "°C" and 0.0 < span["value"] < 10.0
+
+
+def test_a_vibrating_probe_is_calibrated_with_the_noise_its_samples_show(tmp_path):
+    # 0.5 mg of vibration correlated over 50 ms (five samples) beside 0.5 mg of white
+    # noise: the window means scatter three times σ/√n; the captures say so and the fit
+    # judges by it
+    config = _config(tmp_path)
+    config = dataclasses.replace(config, sim=dataclasses.replace(
+        config.sim, probe=dataclasses.replace(config.sim.probe, vibration_mg=0.5,
+                                              vibration_correlation_s=0.05)))
+    result = procedures.execute(RunOptions("eol"), config, sim=True)
+    assert result.status == "pass", result.record["summary"].get("reason")
+    caps = read_captures(result.run_dir / "captures.csv")
+    assert np.median(caps.acc_effective_samples) < 0.3 * config.capture.samples_per_pose
+    assert np.median(caps.mag_effective_samples) > 0.8 * config.capture.samples_per_pose
