@@ -933,7 +933,7 @@ def certificate_pdf(run_dir: Path, record: Mapping[str, Any], setting: str) -> P
 
 
 _BROWSERS = ("chromium", "chromium-browser", "google-chrome", "google-chrome-stable")
-PDF_TIMEOUT_S = 120.0  # wall: Chromium starting on a loaded station PC
+PDF_TIMEOUT_S = 180.0  # wall: Chromium on a loaded PC (2 s idle, 50 s at a load of 25)
 
 
 def pdf_renderer(setting: str) -> str | None:
@@ -954,7 +954,9 @@ def print_pdf(html_path: Path, pdf_path: Path, browser: str) -> Path:
     with tempfile.TemporaryDirectory(prefix="rig-pdf-") as profile:
         command = [
             browser, "--headless", "--disable-gpu", "--no-first-run", "--disable-extensions",
-            "--no-pdf-header-footer", f"--user-data-dir={profile}",
+            # the line has no Internet: nothing in the background tries to reach it
+            "--disable-background-networking", "--disable-component-update", "--disable-sync",
+            "--disable-default-apps", "--no-pdf-header-footer", f"--user-data-dir={profile}",
             f"--print-to-pdf={partial}", html_path.resolve().as_uri(),
         ]
         if os.geteuid() == 0:  # Chromium refuses root without it (a container, CI)

@@ -61,6 +61,9 @@ def release(
     files = RunFiles(store, record)
     files.dir = run_dir
     if render is not None:
-        render(files)
+        try:
+            render(files)
+        except Exception as exc:  # the release stands; the report is redrawn another time
+            record.setdefault("warnings", []).append(f"report not rewritten: {exc}")
     files.save()
     return record
