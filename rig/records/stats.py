@@ -80,12 +80,16 @@ class RunPoint:
     serial: str | None
     procedure: str
     status: str
-    started_at: str  # ISO 8601 UTC: runs are ordered by it
+    started_at: str  # ISO 8601 UTC: a line's runs are ordered by it (a station's: sequence)
     max_errors: Mapping[str, float] = field(default_factory=dict)  # MAX_ERRORS names
     pose_errors: Mapping[str, Sequence[float]] = field(default_factory=dict)  # POSE_ERRORS
     limits: Mapping[str, float] = field(default_factory=dict)  # the [limits] of the run
     coefficients: Mapping[str, float] = field(default_factory=dict)  # key coefficients
     stand_offsets: Mapping[str, float] = field(default_factory=dict)  # when estimated
+    # the station's own count of its runs (run.json ``sequence``): the order of a station's
+    # runs whatever its wall clock said (None: a run from before it was counted)
+    sequence: int | None = None
+    station: str | None = None
 
 
 def _finite(v: Any) -> bool:
@@ -116,7 +120,13 @@ def run_point(record: Mapping[str, Any], coefficients: Mapping[str, Any] | None)
         limits=_limits(verify or {}),
         coefficients=key_coefficients(coefficients, nominal) if coefficients else {},
         stand_offsets=stand_offsets(coefficients) if coefficients else {},
+        sequence=record["sequence"] if _is_count(record.get("sequence")) else None,
+        station=(record.get("station") or {}).get("name"),
     )
+
+
+def _is_count(v: Any) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool) and v >= 0
 
 
 def _limits(verify: Mapping[str, Any]) -> dict[str, float]:
@@ -168,8 +178,10 @@ def since_text(value: str, where: str = "since") -> str:
     try:
         moment = datetime.fromisoformat(value.replace("Z", "+00:00"))
     except (TypeError, ValueError):
+        shown = repr(value) if len(str(value)) <= 40 else (
+            f"{str(value)[:40]!r}… ({len(str(value))} characters)")
         raise BadInput(
-            f"{where}: {value!r} is not a date (YYYY-MM-DD) or an ISO date and time"
+            f"{where}: {shown} is not a date (YYYY-MM-DD) or an ISO date and time"
         ) from None
     if moment.tzinfo is not None:
         moment = moment.astimezone(UTC).replace(tzinfo=None)
@@ -193,7 +205,7 @@ class Yields:
 
 
 def yields(points: Sequence[RunPoint]) -> Yields:
-    eol = sorted((p for p in points if p.procedure == "eol" and p.serial), key=_order)
+    eol = in_order([p for p in points if p.procedure == "eol" and p.serial])
     verdicts: dict[str, list[str]] = {}
     for p in eol:
         if p.status in ("pass", "fail"):
@@ -444,7 +456,7 @@ def compute(points: Sequence[RunPoint]) -> Stats:
     runs that reached verification, in time order). Capability is against the latest
     run's limit, of the runs judged against that limit; the charts show every run against
     its own."""
-    ordered = sorted(points, key=_order)
+    ordered = in_order(points)
     eol = [p for p in ordered if p.procedure == "eol"]
     verified = [p for p in eol if p.max_errors]
     latest_limits = verified[-1].limits if verified else {}
@@ -484,8 +496,8 @@ def compute(points: Sequence[RunPoint]) -> Stats:
     signals = tuple(s for c in charts for s in c.signals) + ((shift,) if shift else ())
     return Stats(
         runs=len(ordered),
-        since=ordered[0].started_at if ordered else None,
-        until=ordered[-1].started_at if ordered else None,
+        since=min(p.started_at for p in ordered) if ordered else None,
+        until=max(p.started_at for p in ordered) if ordered else None,
         yields=yields(ordered),
         max_errors=tuple(max_errors),
         pose_errors=tuple(pose_errors),
@@ -499,7 +511,7 @@ def compute(points: Sequence[RunPoint]) -> Stats:
 def pooled_pose_errors(points: Sequence[RunPoint]) -> dict[str, list[float]]:
     """The signed per-pose errors by name, pooled over the verified EOL runs judged against
     the latest run's limit: the values of ``compute``'s per-pose capability."""
-    verified = [p for p in sorted(points, key=_order) if p.procedure == "eol" and p.max_errors]
+    verified = [p for p in in_order(points) if p.procedure == "eol" and p.max_errors]
     latest = verified[-1].limits if verified else {}
     return {
         name: [v for p in _same_limit(verified, key, latest.get(key))
@@ -533,8 +545,15 @@ def _charts(points: Sequence[RunPoint], attribute: str) -> tuple[tuple[str, Cont
     return tuple(out)
 
 
-def _order(p: RunPoint) -> tuple[str, str]:
-    return (p.started_at, p.run_id)
+def in_order(points: Sequence[RunPoint]) -> list[RunPoint]:
+    """The runs in the order they happened: one station's by its sequence number (a clock
+    that stepped back does not swap them; the uncounted runs from before come first), a
+    line's by their start time."""
+    one_station = len({p.station for p in points}) <= 1
+    if one_station and any(p.sequence is not None for p in points):
+        return sorted(points, key=lambda p: (p.sequence is not None, p.sequence or 0,
+                                             p.started_at, p.run_id))
+    return sorted(points, key=lambda p: (p.started_at, p.run_id))
 
 
 def _plain(value: Any) -> Any:
