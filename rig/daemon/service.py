@@ -224,7 +224,7 @@ class StationService:
         self.sim = sim
         self.token = token
         self.auto_start = config.daemon.auto_start if auto_start is None else auto_start
-        self.hub = hub or EventHub()
+        self.hub = hub or EventHub(max_subscribers=config.daemon.max_event_clients)
         self.store = RecordStore.of(config)  # with a central store, saves queue runs
         self.metrics = StationMetrics(self)
         self.sync: BackgroundSync | None = None
@@ -255,7 +255,7 @@ class StationService:
                 return self
             self._started = True
         try:
-            self._stack.enter_context(station_lock(self.config, "rig serve"))
+            self._stack.enter_context(station_lock(self.config, "rig serve", devices=not self.sim))
             found = reconcile(self.store, by="rig serve")
             for line in found.notes():
                 log.warning("records: %s", line)

@@ -18,6 +18,7 @@ never the end of the others) and ``reindex()`` rebuilds it.
 from __future__ import annotations
 
 import contextlib
+import errno
 import json
 import logging
 import os
@@ -28,11 +29,16 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from rig.devices import validate_serial
-from rig.errors import BadInput
+from rig.errors import BadInput, RecordsError
 from rig.records import stats
 from rig.records.files import (
     UNIDENTIFIED,
+    before_save,
     check_artifact_name,
+    consume,
+    records_io,
+    set_aside,
+    sqlite_damaged,
     validate_run_id,
     write_atomic,
 )
@@ -43,17 +49,18 @@ if TYPE_CHECKING:
     from rig.config import StationConfig
 
 log = logging.getLogger("rig.records")
+SEQUENCE_NAME = "sequence"  # the station's count of its runs
 
 _COLUMNS = (
     "run_id", "serial", "procedure", "status", "started_at", "ended_at", "station",
     "parent_run", "path", "max_inc_err_deg", "max_tf_err_deg", "max_az_err_deg",
-    "cycle_time_s", "coefficients_crc", "reason", "release",
+    "cycle_time_s", "coefficients_crc", "reason", "release", "sequence",
 )  # fmt: skip
 _RUNS_TABLE = (
     "CREATE TABLE runs (run_id TEXT PRIMARY KEY, serial TEXT, procedure TEXT, status TEXT,"
     " started_at TEXT, ended_at TEXT, station TEXT, parent_run TEXT, path TEXT UNIQUE,"
     " max_inc_err_deg REAL, max_tf_err_deg REAL, max_az_err_deg REAL, cycle_time_s REAL,"
-    " coefficients_crc INTEGER, reason TEXT, release TEXT)"
+    " coefficients_crc INTEGER, reason TEXT, release TEXT, sequence INTEGER)"
 )
 # what each run.json looked like when it was indexed (or why it was skipped: ``bad``)
 _SOURCES_TABLE = (
@@ -61,6 +68,10 @@ _SOURCES_TABLE = (
     " size INTEGER, run_id TEXT, bad TEXT, revision INTEGER)"
 )
 _SOURCES_COLUMNS = ("path", "inode", "mtime_ns", "size", "run_id", "bad", "revision")
+
+
+def _is_count(v: Any) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool) and v >= 0
 
 
 def _columns(con: sqlite3.Connection, table: str) -> tuple[str, ...]:
@@ -130,6 +141,7 @@ class RunSummary:
     coefficients_crc: int | None
     reason: str | None  # why it did not pass, in words (rig.reasons)
     release: str | None = None  # the certificate ([quality] require_release): awaiting, released
+    sequence: int | None = None  # the station's count of its runs (None: before it counted)
 
 
 class RecordStore:
@@ -140,6 +152,10 @@ class RecordStore:
         self.root = Path(root)
         self.db_path = self.root / "runs.db"
         self.outbox = outbox
+        self._checked = False  # the index file was looked at (``_check_index``)
+        self.warnings: list[str] = []  # damaged files set aside, for the person at the station
+        if outbox is not None:
+            outbox.warn = self.warn
         # eol_points: each run's trend point with the stamp of the files it was read from
         self._points: dict[Path, tuple[tuple[int, ...], stats.RunPoint]] = {}
 
@@ -154,14 +170,37 @@ class RecordStore:
     @contextlib.contextmanager
     def _db(self) -> Iterator[sqlite3.Connection]:
         self.root.mkdir(parents=True, exist_ok=True)
+        if not self._checked:
+            self._check_index()
         con = sqlite3.connect(self.db_path, timeout=10)
         try:
             if not _is_current(con):
                 self._rebuild(con)
             yield con
             con.commit()
+        except sqlite3.DatabaseError as exc:
+            if isinstance(exc, sqlite3.OperationalError):
+                raise
+            self._checked = False  # damaged meanwhile: looked at again on the next use
+            raise RecordsError(errno.EIO, f"the index {self.db_path} is damaged ({exc}); "
+                               "it is rebuilt from the run records on the next use") from exc
         finally:
             con.close()
+
+    def _check_index(self) -> None:
+        """The index is a cache of the run records: one that cannot be read is moved
+        aside (named in a warning) and rebuilt from them."""
+        why = sqlite_damaged(self.db_path)
+        if why is not None:
+            moved = set_aside(self.db_path, why)
+            self.warn(f"the index {self.db_path} could not be read ({why}): moved aside to "
+                      f"{moved.name}, rebuilt from the run records")
+        self._checked = True
+
+    def warn(self, text: str) -> None:
+        """A warning for the person at the station (reconcile hands them on)."""
+        log.warning("%s", text)
+        self.warnings.append(text)
 
     def _rebuild(self, con: sqlite3.Connection) -> None:
         """A new index, or one from an older rig (derived data): built from the run.json
@@ -248,6 +287,7 @@ class RecordStore:
             "parent_run": record.get("parent_run"),
             "path": rel,
             **{k: summary.get(k) for k in _COLUMNS[9:]},
+            "sequence": record.get("sequence") if _is_count(record.get("sequence")) else None,
         }
         con.execute(
             f"INSERT OR REPLACE INTO runs ({', '.join(_COLUMNS)})"
@@ -260,10 +300,15 @@ class RecordStore:
         )
 
     def index(self, record: Mapping[str, Any], run_dir: Path) -> None:
-        """Index a record just written to ``run_dir``/run.json."""
+        """Index a record just written to ``run_dir``/run.json (``RecordsError`` if the
+        index cannot take it: a full disk)."""
         stamp = _stamp((run_dir / "run.json").stat())
-        with self._db() as con:
-            self._upsert(con, record, run_dir, stamp)
+        try:
+            with self._db() as con:
+                self._upsert(con, record, run_dir, stamp)
+        except sqlite3.OperationalError as exc:  # "database or disk is full", read-only
+            raise RecordsError(errno.EIO, f"cannot index run {record['run_id']} in "
+                               f"{self.db_path}: {exc}") from exc
         if self.outbox is not None:
             rel = run_dir.relative_to(self.root).as_posix()
             try:
@@ -289,6 +334,31 @@ class RecordStore:
             con.execute("DELETE FROM runs")
             con.execute("DELETE FROM sources")
             return self._sync(con).indexed
+
+    def next_sequence(self, started_at: str) -> tuple[int, str | None]:
+        """The next run's number in this station's count (one more than any run's so far,
+        from ``<records>/sequence`` and the index, so losing either loses nothing), and a
+        warning if ``started_at`` is before the last run's start (the clock stepped
+        back). Call it holding the station lock."""
+        path = self.root / SEQUENCE_NAME
+        last, last_started = 0, None
+        with contextlib.suppress(OSError, ValueError, TypeError):
+            doc = json.loads(path.read_text("utf-8"))
+            last, last_started = int(doc["last"]), doc.get("started_at")
+        if self.root.is_dir():
+            with contextlib.suppress(sqlite3.Error, RecordsError):
+                with self._db() as con:
+                    row = con.execute("SELECT max(sequence) FROM runs").fetchone()
+                if row and row[0] is not None and row[0] > last:
+                    last, last_started = row[0], None
+        number = last + 1
+        write_atomic(path, json.dumps({"last": number, "started_at": started_at}) + "\n")
+        warning = None
+        if isinstance(last_started, str) and started_at < last_started:
+            warning = (f"the station's clock stepped back: this run started at {started_at}, "
+                       f"before the previous run (number {last}) at {last_started}; the runs "
+                       "are ordered by their numbers, not by the clock")
+        return number, warning
 
     def revisions(self) -> dict[str, tuple[str, int]]:
         """run id → (its directory, the revision of its run.json) for every indexed run."""
@@ -323,7 +393,8 @@ class RecordStore:
         if status is not None:
             query += " AND status = ?"
             args.append(status)
-        query += " ORDER BY started_at DESC, run_id DESC LIMIT ?"
+        # the station's count orders its runs, whatever its clock said (uncounted: older)
+        query += " ORDER BY sequence IS NULL, sequence DESC, started_at DESC, run_id DESC LIMIT ?"
         args.append(limit)
         if not self.root.is_dir():
             return []  # reading never creates a records root
@@ -372,7 +443,7 @@ class RecordStore:
             query += " AND serial LIKE ? ESCAPE '\\'"
             escaped = serial_prefix.replace("\\", "\\\\").replace("%", "\\%").replace("_", "\\_")
             args.append(escaped + "%")
-        query += " ORDER BY started_at, run_id"
+        query += " ORDER BY sequence IS NOT NULL, sequence, started_at, run_id"
         if not self.root.is_dir():
             return []
         with self._db() as con:
@@ -412,10 +483,19 @@ class RunFiles:
 
     def bind_serial(self, serial: str | None) -> Path:
         if self.dir is None:
-            folder = UNIDENTIFIED if serial is None else validate_serial(serial)
-            self.dir = self.store.root / folder / self.run_id
-            self.dir.mkdir(parents=True, exist_ok=False)
+            where = self.intended_dir(serial)
+            with records_io(where, "make the run directory"):
+                consume(where, 4096)  # a directory block (a full simulated disk has none)
+                where.mkdir(parents=True, exist_ok=False)
+            self.dir = where
         return self.dir
+
+    def intended_dir(self, serial: str | None) -> Path:
+        """Where this run's files are (or would be, once its directory can be made)."""
+        if self.dir is not None:
+            return self.dir
+        folder = UNIDENTIFIED if serial is None else validate_serial(serial)
+        return self.store.root / folder / self.run_id
 
     def path(self, name: str) -> Path:
         """Where an artifact of this run lives (the directory must exist)."""
@@ -434,6 +514,7 @@ class RunFiles:
         index (and the outbox)."""
         if self.dir is None:
             return  # nothing on disk yet; the runner saves again once there is a place
+        before_save(self.record)
         self.record["revision"] = (self.record.get("revision") or 0) + 1
         write_atomic(self.path("run.json"), json.dumps(self.record, indent=2, default=str) + "\n")
         self.store.index(self.record, self.dir)
