@@ -293,9 +293,11 @@ def faulty_capture(
     if fault.kind in SAMPLED:
         temps = 25.0 + (fault.size if fault.kind == "temperature" else 0.0) * np.linspace(
             0.0, 1.0, n)
-        acc, mag, *noise = sampled_readings(truth, rotations, settings, fault, temps, rng)
+        acc, mag, acc_std, mag_std, acc_se, mag_se = sampled_readings(
+            truth, rotations, settings, fault, temps, rng)
         return FaultyCapture(asked, readback, acc, mag, fault.offsets_deg, where, turn,
-                             fault.geometry, *noise, temps)
+                             fault.geometry, acc_std=acc_std, mag_std=mag_std, acc_se=acc_se,
+                             mag_se=mag_se, temperature_c=temps)
     acc, mag = readings(truth, rotations, settings, disturbance, rng)
     return FaultyCapture(
         asked, readback, acc, mag, fault.offsets_deg, where, turn, fault.geometry, seat
