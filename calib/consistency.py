@@ -25,7 +25,11 @@ inconsistent pose, not only the worst, by greedy exclusion with deletion statist
 - the χ² gate is of the poses kept: noise larger than the captures say inflates every
   pose alike, and is then reported as such rather than as a list of "bad" poses (the
   median of the kept poses' statistics, against the distribution of the median of n
-  χ²(6) values, is reported beside it);
+  independent χ²(6) values, is reported beside it, ``median_passed``, and not applied:
+  the poses' statistics share one fit of 27 parameters, so on a small set — 10 poses, 60
+  readings — they are far from independent and that gate fires much more often than its
+  false-alarm probability on clean probes (1 in 250 on the default set), while the χ² of
+  the whole fit, which judges the same thing, is calibrated);
 - each excluded pose is explained: the accelerometer, the magnetometer or both disagree;
   whether a wrong stand read-back (an error of its angles, fitted) explains the residual,
   or only the magnetometer's does not fit (a disturbance of the field).
@@ -187,7 +191,8 @@ class Screening:
     @property
     def consistent(self) -> bool:
         found = bool(self.findings) or self.change_point is not None or self.too_many
-        return not found and self.chi2_passed and self.median_passed
+        # the median gate is reported, not applied: see the module's doc
+        return not found and self.chi2_passed
 
     def to_dict(self) -> dict:
         r = self.refinement

@@ -573,11 +573,9 @@ def _refuse(
             details,
             recapturable=False,
         )
-    if not s.chi2_passed or not s.median_passed:
+    if not s.chi2_passed:
         # of the poses kept: what is left is not noise either
-        gate = (f"χ² {r.chi2:.0f} for {r.dof} degrees of freedom, limit {s.chi2_limit:.0f}"
-                if not s.chi2_passed else
-                f"the median pose's χ² {s.median_chi2:.1f}, limit {s.median_limit:.1f}")
+        gate = f"χ² {r.chi2:.0f} for {r.dof} degrees of freedom, limit {s.chi2_limit:.0f}"
         where = f"worst at poses {', '.join(worst)}"
         details.update(cause="vibration", poses=worst)
         raise MisfitError(
