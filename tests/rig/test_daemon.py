@@ -501,7 +501,7 @@ def test_an_unnamed_start_is_refused_with_require_identity_and_release_goes_thro
         quality=dataclasses.replace(c.quality, require_release=True),
     )
     service = StationService(config, sim=True, token=TOKEN)
-    with TestClient(create_app(service), base_url=BASE) as client:
+    with TestClient(create_app(service), base_url=BASE, client=LOOPBACK) as client:
         insert_probe(client)
         wait_for(client, lambda s: s["state"] == "ready", "the probe to be seen")
         refused = client.post("/api/runs", json={"procedure": "eol"}, headers=AUTH)
