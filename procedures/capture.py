@@ -397,26 +397,34 @@ def _progress(ctx: Context, step: Step, started: float, done: int, n: int, stop:
     )
 
 
-def pose_sets(ctx: Context, *roles: str) -> dict[str, PoseSet]:
-    """The station's pose sets of these roles, checked against the stand's travel."""
-    names = {
+def pose_set_names(ctx: Context) -> dict[str, str]:
+    """The station's pose set of each role ([calibration])."""
+    return {
         CALIBRATION: ctx.config.calibration.calibration_poses,
         VALIDATION: ctx.config.calibration.validation_poses,
     }
+
+
+def pose_sets(
+    ctx: Context, *roles: str, names: dict[str, str] | None = None
+) -> dict[str, PoseSet]:
+    """The pose sets of these roles (``names``: role → set; default the station's), checked
+    against the stand's travel."""
+    names = names or pose_set_names(ctx)
     sets = {role: load_pose_set(names[role], role) for role in roles}
     check_travel(ctx, *sets.values())
     return sets
 
 
-def plan(ctx: Context, sets: dict[str, PoseSet]) -> tuple[Stop, ...]:
-    """The tour of these sets from where the stand is: a pose-set file that holds them all
-    (with roles) gives its own order; otherwise it is planned with the stand's kinematics."""
+def plan(
+    ctx: Context, sets: dict[str, PoseSet], names: dict[str, str] | None = None
+) -> tuple[Stop, ...]:
+    """The tour of these sets (``names``: the set of each role, as for ``pose_sets``) from
+    where the stand is: a pose-set file that holds them all (with roles) gives its own
+    order; otherwise it is planned with the stand's kinematics."""
     stand = ctx.need_stand()
     start = stand.read_pose()
-    names = {
-        CALIBRATION: ctx.config.calibration.calibration_poses,
-        VALIDATION: ctx.config.calibration.validation_poses,
-    }
+    names = names or pose_set_names(ctx)
     if len({names[role] for role in sets}) == 1:
         whole = load_pose_set(names[next(iter(sets))])
         if whole.roles is not None:

@@ -4,8 +4,9 @@ validation temperature → write the layout-2 block → sleeve safe and off.
 
 - **Identify** refuses a probe whose firmware cannot take a layout-2 block (0x2304),
   before the sleeve is switched on.
-- **Temperatures**: the plateaus of ``[thermal] points_c`` (calibration poses) and the
-  ``validation_points_c`` (validation poses), visited in one sweep — ascending or
+- **Temperatures**: the plateaus of ``[thermal] points_c`` (the calibration poses of
+  ``[thermal] calibration_poses``) and the ``validation_points_c`` (the validation poses of
+  ``[calibration] validation_poses``), visited in one sweep — ascending or
   descending, whichever the sleeve's heating and cooling limits make shorter from where
   its air is, the way back to ``safe_c`` included (cold first, then up, from a room).
 - **Soak**: the sleeve's "at setpoint" speaks of its air; the run waits for the probe's own
@@ -52,6 +53,7 @@ from procedures.capture import (
     note_stand,
     plan,
     pose_set_digest,
+    pose_set_names,
     pose_sets,
     samples_for,
 )
@@ -108,7 +110,8 @@ def plan_points(
 
 
 def thermal(ctx: Context) -> None:
-    sets = pose_sets(ctx, CALIBRATION, VALIDATION)  # refused before anything moves or heats
+    names = thermal_pose_set_names(ctx)
+    sets = pose_sets(ctx, CALIBRATION, VALIDATION, names=names)  # before anything moves or heats
     summary = ctx.files.record["summary"]
     summary.update(coefficients_written=False, coefficients_crc=None)
     identify(ctx)
@@ -128,10 +131,17 @@ def thermal(ctx: Context) -> None:
     with contextlib.ExitStack() as stack:
         sleeve = stack.enter_context(open_sleeve(ctx.config, ctx.clock))
         stack.callback(_leave_sleeve, ctx, sleeve)  # whatever happens: safe and off
-        _run(ctx, sleeve, sets)
+        _run(ctx, sleeve, sets, names)
 
 
-def _run(ctx: Context, sleeve: ModbusSleeve, sets: dict) -> None:
+def thermal_pose_set_names(ctx: Context) -> dict[str, str]:
+    """The pose sets of a temperature calibration: its own calibration poses (with the EOL's
+    10 per plateau the polynomials' azimuth misses its limit at the range's ends), the
+    station's validation poses."""
+    return {**pose_set_names(ctx), CALIBRATION: ctx.config.thermal.calibration_poses}
+
+
+def _run(ctx: Context, sleeve: ModbusSleeve, sets: dict, names: dict[str, str]) -> None:
     cfg = ctx.config.thermal
     start = sleeve.check("read the sleeve before the run")
     if start.open:
@@ -170,7 +180,9 @@ def _run(ctx: Context, sleeve: ModbusSleeve, sets: dict) -> None:
                 if k == 1:  # the first ramp is under way: home the stand meanwhile
                     ensure_homed(ctx)
                     note_stand(ctx)
-                tour_s = _tour(ctx, step, sleeve, sets[point.role], point, logs[point.role])
+                tour_s = _tour(
+                    ctx, step, sleeve, sets[point.role], names, point, logs[point.role]
+                )
                 chamber.append({**soaked, "tour_s": round(tour_s, 1), "role": point.role})
                 previous_c = point.temperature_c
     _chamber_summary(ctx, chamber)
@@ -255,10 +267,10 @@ def _trace(history: list[tuple[float, float]], t0: float) -> list[list[float]]:
     return [[round(t - t0, 1), round(c, 3)] for t, c in history[::step]]
 
 
-def _tour(ctx: Context, step: Step, sleeve: ModbusSleeve, pose_set, point: Point,
-          log: CaptureLog) -> float:
+def _tour(ctx: Context, step: Step, sleeve: ModbusSleeve, pose_set, names: dict[str, str],
+          point: Point, log: CaptureLog) -> float:
     """The poses of one role at this temperature, the sleeve kept alive between them."""
-    stops = plan(ctx, {point.role: pose_set})
+    stops = plan(ctx, {point.role: pose_set}, names)
     t0, last_call = ctx.clock.now(), ctx.clock.now()
     temps = []
     for stop in stops:

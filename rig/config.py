@@ -611,6 +611,10 @@ class ThermalConfig:
     validation_points_c: tuple[float, ...] = field(
         default=(5.0, 80.0, 140.0), metadata=_range(-40, 175)
     )
+    # the poses toured at each plateau (a pose set name or a path, as [calibration]'s): the
+    # EOL's 10 leave the polynomials' azimuth out of its limit at the range's ends; the
+    # validation poses are [calibration] validation_poses
+    calibration_poses: str = "calibration-24"
     order: Literal["auto", "0", "1", "2", "3"] = "auto"  # of the polynomials in temperature
     # the probe has soaked when its own temperature is within this of the plateau and
     # changes by less than soak_rate_c_per_min; a soak that takes longer than soak_max_min

@@ -58,7 +58,7 @@ log = logging.getLogger("rig.daemon")
 AUTO_START_BY = "rig serve (auto start)"
 START_TIMEOUT_S = 60.0  # wall: for the devices to be free and the run's first event
 SHUTDOWN_WAIT_S = 30.0  # wall: for an aborted run to stop the stand and be recorded
-WRITING = ("eol", "write")  # procedures that change the probe's calibration
+WRITING = ("eol", "write", "thermal")  # procedures that change the probe's calibration
 VERDICTS = ("pass", "fail")  # a run that judged the unit
 STATES = (
     "starting", "waiting-for-probe", "ready", "running", "aborting", "finished",

@@ -70,12 +70,13 @@ def test_a_temperature_calibration_writes_a_layout_2_block_and_leaves_the_sleeve
                      "validate 55 °C", "plateau 70 °C", "fit", "verify", "write"]
     run_dir = tmp_path / "PR-000123" / result.run_id
     caps = read_captures(run_dir / "captures.csv")
-    assert caps.temperature_c is not None and len(caps) == 30
+    # [thermal] calibration_poses: calibration-24 at each plateau, not the EOL's 10
+    assert caps.temperature_c is not None and len(caps) == 3 * 24
     # each row at its plateau, within the soak tolerance
     for plateau in (10.0, 40.0, 70.0):
         rows = [t for pid, t in zip(caps.pose_ids, caps.temperature_c, strict=True)
                 if pid.endswith(f"@{plateau:g}")]
-        assert len(rows) == 10 and np.all(np.abs(np.array(rows) - plateau) <= 0.5)
+        assert len(rows) == 24 and np.all(np.abs(np.array(rows) - plateau) <= 0.5)
     coefficients = ThermalCoefficients.from_json((run_dir / "coefficients.json").read_text())
     np.testing.assert_allclose(after.thermal.terms, coefficients.terms, rtol=1e-6)
     verify = _step(result, "verify")
@@ -86,6 +87,13 @@ def test_a_temperature_calibration_writes_a_layout_2_block_and_leaves_the_sleeve
     thermal = result.record["summary"]["thermal"]
     assert len(thermal["temperatures"]) == 5 and thermal["soak_bound_s"] > 0
     assert 0.5 < thermal["soak_over_bound"] < 2.0
+
+
+def test_an_unknown_thermal_pose_set_is_refused_before_the_sleeve_runs(tmp_path):
+    config = _config(tmp_path, calibration_poses="no-such-set")
+    result, before, after, running, bench = _thermal(config)
+    assert result.status == "error" and "no-such-set" in result.error
+    assert after == before and not running and bench.sleeve.stats.commands == 0
 
 
 def test_old_firmware_is_refused_before_the_sleeve_runs(tmp_path):

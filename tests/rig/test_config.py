@@ -115,6 +115,18 @@ def test_rig_config_show(tmp_path: Path):
     assert good.exit_code == 0 and "[sim.stand.faults]" in good.stdout
 
 
+def test_the_thermal_calibration_has_its_own_pose_set():
+    c = config.loads("")
+    assert c.thermal.calibration_poses == "calibration-24" != c.calibration.calibration_poses
+    assert '[thermal]\npoints_c' in config.to_toml(c)
+    assert 'calibration_poses = "calibration-24"' in config.to_toml(c).split("[thermal]")[1]
+    own = config.loads('[thermal]\ncalibration_poses = "my-set.toml"\n', "station.toml")
+    assert own.thermal.calibration_poses == "my-set.toml"
+    assert own.calibration.calibration_poses == "default"
+    with pytest.raises(ConfigError, match=r"thermal\.calibration_poses: expected a string"):
+        config.loads("[thermal]\ncalibration_poses = 24\n", "station.toml")
+
+
 def test_the_simulated_stands_geometry_and_seat_field():
     c = config.loads(
         "[sim.stand]\nseat_field_ut = [0.3, 0, -0.1]\n[sim.stand.geometry]\n"

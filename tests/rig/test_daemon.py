@@ -13,7 +13,7 @@ import pytest
 from starlette.exceptions import StarletteDeprecationWarning
 
 from procedures.posesets import load_pose_set
-from rig.config import DaemonConfig, StandFaults, StationConfig
+from rig.config import DaemonConfig, StandFaults, StationConfig, ThermalConfig
 from rig.daemon import StationService, create_app
 from rig.daemon.service import Seen
 from rig.devices import ProbeIdentity
@@ -160,6 +160,44 @@ def test_an_eol_started_through_the_api_streams_to_its_end_and_files_its_record(
     client.post(f"/api/runs/{r.json()['run_id']}/abort", json={}, headers=AUTH)
     status = wait_for(client, lambda s: s["run"] is None, "the second run to end")
     assert status["last_result"]["status"] == "aborted"
+
+
+def test_a_thermal_run_started_through_the_api_reaches_a_verdict_and_leaves_the_sleeve_off(
+    tmp_path,
+):
+    c = fast_config(tmp_path)
+    config = dataclasses.replace(
+        c,
+        # hours of chamber time: the virtual clock unpaced, three plateaus, a quick probe
+        sim=dataclasses.replace(
+            c.sim, time_scale=0.0, probe=dataclasses.replace(c.sim.probe, thermal_tau_s=60.0)
+        ),
+        thermal=ThermalConfig(
+            points_c=(10.0, 40.0, 70.0), validation_points_c=(25.0, 55.0), soak_poll_s=10.0,
+            probe_tau_s=60.0, calibration_poses="default",
+        ),
+    )
+    service = StationService(config, sim=True, token=TOKEN)
+    with TestClient(create_app(service), base_url=BASE, client=LOOPBACK) as client:
+        insert_probe(client)
+        r = client.post("/api/runs", json={"procedure": "thermal"}, headers=AUTH)
+        assert r.status_code == 202, r.text
+        run_id = r.json()["run_id"]
+        status = wait_for(
+            client, lambda s: s["run"] is None, "the thermal run to end", timeout_s=4 * WAIT_S
+        )
+        assert status["last_result"]["run_id"] == run_id
+        assert status["last_result"]["status"] == "pass"
+        record = client.get(f"/api/runs/{run_id}").json()
+        assert record["procedure"] == "thermal" and record["summary"]["coefficients_written"]
+        assert [s["name"] for s in record["steps"]][-3:] == ["fit", "verify", "write"]
+        assert record["sleeve_left"]["off"] is True
+        sleeve = service.bench.sleeve
+        assert not sleeve.running and sleeve.stats.watchdog_trips == 0
+        assert len(record["summary"]["thermal"]["temperatures"]) == 5
+        # it wrote the probe's calibration: a second one only when the operator says so
+        again = client.post("/api/runs", json={"procedure": "thermal"}, headers=AUTH)
+        assert again.status_code == 409 and "has a verdict already" in again.json()["detail"]
 
 
 def test_openapi_describes_the_paths_the_line_relies_on(idle):
