@@ -117,8 +117,8 @@ class StartRun(BaseModel):
         "require_identity when nobody is identified).",
     )
     again: bool = Field(
-        False, description="eol, write: run on the probe in the fixture although its last run "
-        "in this insertion reached a verdict (pass or fail); refused (409) without it."
+        False, description="eol, write, thermal: run on the probe in the fixture although its "
+        "last run in this insertion reached a verdict (pass or fail); refused (409) without it."
     )
 
     @field_validator("procedure")
