@@ -27,7 +27,8 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from calib import frames
-from calib.qc import QUANTITIES, Limits
+from calib.qc import Limits
+from calib.quantities import QUANTITIES
 from calib.refine import (
     AZIMUTH_ZERO_PARAM,
     DIP_PARAM,
@@ -98,7 +99,7 @@ class Targets:
         return {k: 1.0 / v**2 for k, v in pairs if v}
 
 
-_LIMIT_FIELDS = {name: limit for name, _, limit, _ in QUANTITIES}
+_LIMIT_FIELDS = {q.key: q.limit_key for q in QUANTITIES}
 
 
 DEFAULT_LIMITS = Limits()

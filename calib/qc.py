@@ -26,6 +26,7 @@ from calib import frames, stand, uncertainty
 from calib.errors import InputDataError
 from calib.inputs import INTEGER16_LIMIT, observations
 from calib.model import ProbeCoefficients
+from calib.quantities import QUANTITIES
 from calib.uncertainty import COVERAGE_FACTOR, DECISION_RULES, Decision
 
 
@@ -104,16 +105,6 @@ def _max_abs(x: NDArray) -> float | None:
     return float(x.max()) if len(x) else None
 
 
-# (name in the report, PoseErrors field, the Limits field, unit)
-QUANTITIES = (
-    ("inc", "inc_err_deg", "inclination_deg", "°"),
-    ("tf", "tf_err_deg", "toolface_deg", "°"),
-    ("az", "az_err_deg", "azimuth_deg", "°"),
-    ("gravity", "gravity_err_g", "gravity_g", " g"),
-    ("field", "field_err", "field_fraction", " of the field"),
-    ("dip", "dip_err_deg", "dip_deg", "°"),
-)
-_LABELS = {"inc": "INC", "tf": "TF", "az": "AZ", "gravity": "|G|", "field": "|B|", "dip": "dip"}
 
 
 @dataclass(frozen=True, eq=False)
@@ -152,14 +143,14 @@ class CheckResult:
 
     def max_with_uncertainty(self, name: str) -> float | None:
         """Largest |error| + U of one quantity ("inc", "tf", …) over the checked poses."""
-        col = [q[0] for q in QUANTITIES].index(name)
-        e = np.abs(self._relative(QUANTITIES[col][1]))
+        col = [q.key for q in QUANTITIES].index(name)
+        e = np.abs(self._relative(QUANTITIES[col].error_field))
         return _max_abs(e + self.expanded_uncertainty[:, col])
 
     def max_uncertainty(self, name: str) -> float | None:
         """Largest U of one quantity over the poses where it is checked."""
-        col = [q[0] for q in QUANTITIES].index(name)
-        e = self._relative(QUANTITIES[col][1])
+        col = [q.key for q in QUANTITIES].index(name)
+        e = self._relative(QUANTITIES[col].error_field)
         return _max_abs(np.where(np.isnan(e), np.nan, self.expanded_uncertainty[:, col]))
 
     def to_dict(self) -> dict:
@@ -186,25 +177,20 @@ class CheckResult:
                     "field_err_fraction": field / fu if fu is not None else field,
                     "dip_err_deg": num(e.dip_err_deg[i]),
                     **{
-                        f"{q}_u": float(self.expanded_uncertainty[i, k])
-                        for k, (q, *_) in enumerate(QUANTITIES)
+                        f"{q.key}_u": float(self.expanded_uncertainty[i, k])
+                        for k, q in enumerate(QUANTITIES)
                     },
                     "pass": bool(self.pose_pass[i]),
                 }
             )
         return {
             "verdict": self.verdict,
-            "max_inc_err_deg": self.max_abs("inc_err_deg"),
-            "max_tf_err_deg": self.max_abs("tf_err_deg"),
-            "max_az_err_deg": self.max_abs("az_err_deg"),
-            "max_gravity_err_g": self.max_abs("gravity_err_g"),
-            "max_field_err_fraction": self.max_abs("field_err"),
-            "max_dip_err_deg": self.max_abs("dip_err_deg"),
+            **{q.max_key: self.max_abs(q.error_field) for q in QUANTITIES},
             "decision": self.limits.decision,
             "coverage_factor": COVERAGE_FACTOR,
             "uncertainty_sources": list(self.uncertainty_sources),
-            "max_u": {q: self.max_uncertainty(q) for q, *_ in QUANTITIES},
-            "max_err_plus_u": {q: self.max_with_uncertainty(q) for q, *_ in QUANTITIES},
+            "max_u": {q.key: self.max_uncertainty(q.key) for q in QUANTITIES},
+            "max_err_plus_u": {q.key: self.max_with_uncertainty(q.key) for q in QUANTITIES},
             "stand_offsets_applied_deg": dict(
                 zip(("azimuth_zero", "inclination_zero"), self.stand_offsets_deg, strict=True)
             ),
@@ -268,13 +254,14 @@ def check(
     failures = []
     rule = limits.decision
     for i in range(len(obs)):
-        for k, (q, attr, lim_name, unit) in enumerate(QUANTITIES):
-            err = getattr(e, attr)[i] / (total if attr == "field_err" else 1.0)
-            limit = getattr(limits, lim_name)
+        for k, q in enumerate(QUANTITIES):
+            err = getattr(e, q.error_field)[i] / (total if q.unit == "fraction" else 1.0)
+            limit = getattr(limits, q.limit_key)
+            unit = q.symbol
             if uncertainty.conforms(err, u[i, k], limit, rule):
                 continue
             ok[i] = False
-            name = _LABELS[q]
+            name = q.label
             if rule == "simple":
                 failures.append(
                     f"{obs.where(i)}: {name} error {err:+.4g}{unit} outside ±{limit:g}{unit}"

@@ -53,7 +53,6 @@ from calib.stand import N_GEOMETRY, StandGeometry
 COVERAGE_FACTOR = 2.0
 DECISION_RULES = ("simple", "guarded")
 Decision = Literal["simple", "guarded"]
-QUANTITIES = ("inc", "tf", "az", "gravity", "field", "dip")  # the columns of ``errors``
 MIN_EXCEEDING_DRAWS = 20  # fewer: report the union bound instead of the estimate
 
 

@@ -24,6 +24,7 @@ import numpy as np
 from calib import gauge as msa
 from calib import qc
 from calib.errors import CalibrationError
+from calib.quantities import QUANTITIES
 from procedures.capture import capture_sets, pose_sets
 from procedures.fit import fit_captures, probe_nominal, seat_correction
 from procedures.identify import identify
@@ -36,16 +37,7 @@ from rig.records import qualification as station
 from rig.records import utc_now
 from rig.runner import Context, Limit, Step
 
-# (short name, per-pose key in a verification, the limit's key, the unit of both)
-MEASUREMENTS = (
-    ("inc", "inc_err_deg", "inclination_deg", "deg"),
-    ("tf", "tf_err_deg", "toolface_deg", "deg"),
-    ("az", "az_err_deg", "azimuth_deg", "deg"),
-    ("gravity", "gravity_err_g", "gravity_g", "g"),
-    ("field", "field_err_fraction", "field_fraction", "fraction"),
-    ("dip", "dip_err_deg", "dip_deg", "deg"),
-)
-MAXIMA = ("max_inc_err_deg", "max_tf_err_deg", "max_az_err_deg")
+MAXIMA = tuple(q.max_key for q in QUANTITIES[:3])  # the largest INC, TF and AZ errors
 
 
 def repetitions(ctx: Context) -> int:
@@ -105,10 +97,9 @@ def _repeat(ctx: Context, step: Step, sets: dict, k: int) -> dict | None:
         verdict=report["verdict"], poses=report["poses"], limits=report["limits"],
         coefficients_sha256=coefficients_digest(coefficients),
     )
-    for _, name, limit_key, unit in MEASUREMENTS:  # as verify measures them
-        key = f"max_{name}"
-        step.measure(key, report[key], "" if unit == "fraction" else unit,
-                     Limit(high=getattr(limits, limit_key)))
+    for q in QUANTITIES:  # as verify measures them
+        step.measure(q.max_key, report[q.max_key], "" if q.unit == "fraction" else q.unit,
+                     Limit(high=getattr(limits, q.limit_key)))
     for failure in result.failures:
         step.fail(f"repetition {k}: {failure}")
     return report
@@ -123,12 +114,13 @@ def _study(ctx: Context, step: Step, reports: list[dict]) -> None:
         return
     poses = [p["pose"] for p in reports[0]["poses"]]
     study: dict[str, dict] = {}
-    for name, key, limit_key, unit in MEASUREMENTS:
+    for quantity in QUANTITIES:
+        name, key, unit = quantity.key, quantity.record_key, quantity.unit
         values = np.array([
             [_value(report, pid, key) for pid in poses] for report in reports
         ], dtype=float)
         r = msa.repeatability(values)
-        width = 2.0 * getattr(limits, limit_key)
+        width = 2.0 * getattr(limits, quantity.limit_key)
         grr = msa.grr_percent(r.sigma, width)
         ndc = msa.distinct_categories(values, r.sigma)
         step.measure(f"repeatability_{key}", None if np.isnan(r.sigma) else r.sigma, unit)
@@ -170,8 +162,7 @@ def describe(msa_summary: dict) -> str:
     if not known:
         return "measurement system not judged: no %GRR could be measured"
     worst = max(known, key=lambda k: known[k]["grr_percent"])
-    label = next(n for n, key, *_ in MEASUREMENTS if key == worst).upper().replace(
-        "GRAVITY", "|G|").replace("FIELD", "|B|").replace("DIP", "dip")
+    label = next(q.label for q in QUANTITIES if q.record_key == worst)
     return (f"measurement system {msa_summary['category']} (AIAG MSA): worst %GRR {label} "
             f"{known[worst]['grr_percent']:.1f} % (refused over "
             f"{msa_summary['grr_limit_percent']:g} %)")

@@ -13,27 +13,13 @@ import math
 from collections.abc import Mapping
 from typing import Any
 
-# per-pose quantities of the verify step: (key in a pose, limit key, words, unit)
-POSE_CHECKS = (
-    ("inc_err_deg", "inclination_deg", "inclination error", "°"),
-    ("tf_err_deg", "toolface_deg", "toolface error", "°"),
-    ("az_err_deg", "azimuth_deg", "azimuth error", "°"),
-    ("gravity_err_g", "gravity_g", "|G| error", " g"),
-    ("field_err_fraction", "field_fraction", "|B| error", ""),
-    ("dip_err_deg", "dip_deg", "dip error", "°"),
-)
+from calib.quantities import QUANTITIES
 
-_QUANTITY_WORDS = (("inc", "INC"), ("tf", "TF"), ("az", "AZ"), ("gravity", "|G|"),
-                   ("field", "|B|"), ("dip", "dip"))
+_QUANTITY_WORDS = tuple((q.key, q.label) for q in QUANTITIES)
 
 # measurement names → what a person calls them
 MEASUREMENT_WORDS = {
-    "max_inc_err_deg": "max inclination error",
-    "max_tf_err_deg": "max toolface error",
-    "max_az_err_deg": "max azimuth error",
-    "max_gravity_err_g": "max |G| error",
-    "max_field_err_fraction": "max |B| error",
-    "max_dip_err_deg": "max dip error",
+    **{q.max_key: f"max {q.name} error" for q in QUANTITIES},
     "check_gravity_g": "|G| read after the write",
     "poses_captured": "poses captured",
     "fit_rms_inc_err_deg": "fit residual INC (rms)",
@@ -88,15 +74,12 @@ MEASUREMENT_WORDS = {
     **{f"stand_encoder_scale_{a}_ppm": f"stand's {a} encoder scale error"
        for a in ("azimuth", "inclination", "toolface")},
     # the gauge study (procedures/gauge.py)
-    **{f"grr_{q}_percent": f"%GRR of the {w} error" for q, w in (
-        ("inc", "INC"), ("tf", "TF"), ("az", "AZ"), ("gravity", "|G|"), ("field", "|B|"),
-        ("dip", "dip"))},
+    **{f"grr_{q}_percent": f"%GRR of the {w} error" for q, w in _QUANTITY_WORDS},
     **{f"ndc_{q}": f"distinct categories of the {w} error (ndc)" for q, w in _QUANTITY_WORDS},
-    **{f"repeatability_{k}": f"repeatability of the {w} error" for k, w in (
-        ("inc_err_deg", "INC"), ("tf_err_deg", "TF"), ("az_err_deg", "AZ"),
-        ("gravity_err_g", "|G|"), ("field_err_fraction", "|B|"), ("dip_err_deg", "dip"),
-        ("max_inc_err_deg", "largest INC"), ("max_tf_err_deg", "largest TF"),
-        ("max_az_err_deg", "largest AZ"))},
+    **{f"repeatability_{q.record_key}": f"repeatability of the {q.label} error"
+       for q in QUANTITIES},
+    **{f"repeatability_{q.max_key}": f"repeatability of the largest {q.label} error"
+       for q in QUANTITIES[:3]},  # the gauge study's maxima: INC, TF, AZ
 }
 
 UNIT_SYMBOLS = {"deg": "°", "g": " g", "poses": " poses", "uT": " µT", "": ""}
@@ -167,16 +150,18 @@ def pose_violations(data: Mapping[str, Any]) -> list[tuple[float, str]]:
     if not isinstance(limits, Mapping) or not isinstance(poses, list):
         return found
     for pose in poses:
-        for key, limit_key, what, unit in POSE_CHECKS:
-            value, limit = pose.get(key), limits.get(limit_key)
+        for q in QUANTITIES:
+            value, limit = pose.get(q.record_key), limits.get(q.limit_key)
             if value is None or limit is None or not math.isfinite(value) or abs(value) <= limit:
                 continue
-            if key == "field_err_fraction":
+            if q.unit == "fraction":
                 shown, bound = f"{100 * value:+.3g} %", f"±{100 * limit:g} %"
             else:
-                shown, bound = f"{value:+.3g}{unit}", f"±{limit:g}{unit}"
+                shown, bound = f"{value:+.3g}{q.symbol}", f"±{limit:g}{q.symbol}"
             ratio = abs(value) / limit if limit > 0 else math.inf
-            found.append((ratio, f"{what} {shown} at pose {pose.get('pose')} exceeds {bound}"))
+            found.append(
+                (ratio, f"{q.name} error {shown} at pose {pose.get('pose')} exceeds {bound}")
+            )
     found.sort(key=lambda item: -item[0])
     return found
 

@@ -26,6 +26,7 @@ from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from calib.quantities import QUANTITIES
 from rig import charts, reasons
 from rig.charts import HLine, Series
 from rig.errors import BadInput
@@ -70,14 +71,6 @@ code.hash { font-size: .85em; word-break: break-all }
   .cols { grid-template-columns: 1fr 1fr }
 }
 """
-_LIMITS = (  # (limit key, measurement, words, unit)
-    ("inclination_deg", "max_inc_err_deg", "inclination (INC)", "deg"),
-    ("toolface_deg", "max_tf_err_deg", "toolface (TF)", "deg"),
-    ("azimuth_deg", "max_az_err_deg", "azimuth (AZ)", "deg"),
-    ("gravity_g", "max_gravity_err_g", "|G| − 1 g", "g"),
-    ("field_fraction", "max_field_err_fraction", "(|B| − F) / F", "fraction"),
-    ("dip_deg", "max_dip_err_deg", "dip", "deg"),
-)
 
 
 def _esc(value: Any) -> str:
@@ -138,14 +131,6 @@ def _outcome(ok: bool | None) -> str:
 
 
 CERTIFIED = ("eol", "verify")  # procedures whose concluded runs are certificates
-_QUANTITIES = (  # (key of max_u, measurement, limit key, words, unit)
-    ("inc", "max_inc_err_deg", "inclination_deg", "inclination (INC)", "deg"),
-    ("tf", "max_tf_err_deg", "toolface_deg", "toolface (TF)", "deg"),
-    ("az", "max_az_err_deg", "azimuth_deg", "azimuth (AZ)", "deg"),
-    ("gravity", "max_gravity_err_g", "gravity_g", "|G| − 1 g", "g"),
-    ("field", "max_field_err_fraction", "field_fraction", "(|B| − F) / F", "fraction"),
-    ("dip", "max_dip_err_deg", "dip_deg", "dip", "deg"),
-)
 DECISION_RULES = {
     "simple": "simple acceptance (ILAC-G8:09/2019, 4.2.1; shared risk): a result conforms "
               "when its error is within the limit; its expanded uncertainty is stated, not "
@@ -296,12 +281,12 @@ def _results(data: Mapping[str, Any], limits: Mapping[str, Any], rule: str
              ) -> list[str]:
     """One result's cells per quantity: largest |error|, largest U (k = 2), conformity."""
     rows = []
-    for q, name, limit_key, _, unit in _QUANTITIES:
-        value = data.get(name)
-        u = (data.get("max_u") or {}).get(q)
-        plus = (data.get("max_err_plus_u") or {}).get(q)
-        rows.append([_esc(reasons.number(value, unit, 4)), _esc(reasons.number(u, unit, 4)),
-                     _outcome(_conforms(value, plus, limits.get(limit_key), rule))])
+    for q in QUANTITIES:
+        value = data.get(q.max_key)
+        u = (data.get("max_u") or {}).get(q.key)
+        plus = (data.get("max_err_plus_u") or {}).get(q.key)
+        rows.append([_esc(reasons.number(value, q.unit, 4)), _esc(reasons.number(u, q.unit, 4)),
+                     _outcome(_conforms(value, plus, limits.get(q.limit_key), rule))])
     return rows
 
 
@@ -344,11 +329,11 @@ def _certificate(
     rows = []
     as_left = _results(vdata, limits, rule)
     as_found = _results(found, limits, rule) if found and found.get("verdict") else None
-    for i, (_, _, limit_key, words, unit) in enumerate(_QUANTITIES):
-        limit = limits.get(limit_key)
+    for i, q in enumerate(QUANTITIES):
+        limit = limits.get(q.limit_key)
         if limit is None:
             continue
-        rows.append([_esc(words), _esc(reasons.limit_text(-limit, limit, unit)),
+        rows.append([_esc(q.words), _esc(reasons.limit_text(-limit, limit, q.unit)),
                      *(as_found[i] if as_found else ["—", "—", ""]), *as_left[i]])
     results = _table(
         ["quantity", "limit", "as found: largest |error|", "U (k = 2)", "",
@@ -666,16 +651,16 @@ def _limits(verify: Mapping[str, Any]) -> str:
     limits = data.get("limits") or {}
     measured = {m["name"]: m for m in verify.get("measurements") or []}
     rows = []
-    for key, name, words, unit in _LIMITS:
-        limit = limits.get(key)
+    for q in QUANTITIES:
+        limit = limits.get(q.limit_key)
         if limit is None:
             continue
-        m = measured.get(name) or {}
-        value = m.get("value", data.get(name))
+        m = measured.get(q.max_key) or {}
+        value = m.get("value", data.get(q.max_key))
         ok = None if value is None else value <= limit
         used = f"{100 * value / limit:.0f} %" if value is not None and limit else "—"
-        rows.append([_esc(words), _esc(reasons.limit_text(-limit, limit, unit)),
-                     _esc(reasons.number(value, unit, 4)), used, _outcome(ok)])
+        rows.append([_esc(q.words), _esc(reasons.limit_text(-limit, limit, q.unit)),
+                     _esc(reasons.number(value, q.unit, 4)), used, _outcome(ok)])
     skip = limits.get("azimuth_max_inclination_deg")
     note = (f"<p class=muted>TF and AZ are not checked above |INC| {skip:g}° (undefined near "
             "vertical).</p>" if skip is not None else "")
@@ -687,14 +672,11 @@ def _verification(data: Mapping[str, Any]) -> str:
     poses, limits = data["poses"], data.get("limits") or {}
     labels = [str(p.get("pose")) for p in poses]
     parts = ["<h2>Verification at the validation poses</h2>"]
-    for key, name, limit_key in (
-        ("inc_err_deg", "Inclination error", "inclination_deg"),
-        ("tf_err_deg", "Toolface error", "toolface_deg"),
-        ("az_err_deg", "Azimuth error", "azimuth_deg"),
-    ):
-        if limits.get(limit_key) is not None:
-            parts.append(charts.bars(f"{name} per pose (limit ±{limits[limit_key]:g}°)",
-                                     labels, [p.get(key) for p in poses], limits[limit_key], "°"))
+    for q in QUANTITIES[:3]:  # the angles: INC, TF, AZ
+        limit = limits.get(q.limit_key)
+        if limit is not None:
+            parts.append(charts.bars(f"{q.name.capitalize()} error per pose (limit ±{limit:g}°)",
+                                     labels, [p.get(q.record_key) for p in poses], limit, "°"))
     parts.append(_coverage(poses, limits))
     parts.append(_magnitudes(poses, limits))
 

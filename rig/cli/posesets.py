@@ -21,6 +21,7 @@ from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
 from calib import design, information, qc, tour
+from calib.quantities import QUANTITIES
 from rig.cli.common import (
     JSON_OPTION,
     STATION_OPTION,
@@ -502,14 +503,7 @@ def _assessment_doc(
     }
 
 
-_LABELS = {
-    "inc": "INC",
-    "tf": "TF",
-    "az": "AZ",
-    "gravity": "|G|",
-    "field": "|B|",
-    "dip": "dip",
-}
+_LABELS = {q.key: q.label for q in QUANTITIES}
 
 
 def _value(x: float | None, unit: str) -> str:

@@ -16,20 +16,13 @@ import math
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from typing import Any
 
+from calib.quantities import QUANTITIES
 from rig.errors import BadInput
 
 Run = tuple[Mapping[str, Any], Mapping[str, Any] | None]
 WHAT = ("runs", "poses", "coefficients")
 _FORMULA = ("=", "+", "-", "@", "\t", "\r")
-# (the quantity in the verify step's data and limits, its unit)
-_Q = (("inc", "deg", "inclination_deg"), ("tf", "deg", "toolface_deg"),
-      ("az", "deg", "azimuth_deg"), ("gravity", "g", "gravity_g"),
-      ("field", "fraction", "field_fraction"), ("dip", "deg", "dip_deg"))
-_MAX = {"inc": "max_inc_err_deg", "tf": "max_tf_err_deg", "az": "max_az_err_deg",
-        "gravity": "max_gravity_err_g", "field": "max_field_err_fraction",
-        "dip": "max_dip_err_deg"}
-_POSE = {"inc": "inc_err_deg", "tf": "tf_err_deg", "az": "az_err_deg",
-         "gravity": "gravity_err_g", "field": "field_err_fraction", "dip": "dip_err_deg"}
+
 
 
 def _verify(record: Mapping[str, Any]) -> Mapping[str, Any]:
@@ -53,7 +46,7 @@ def _run_columns(record: Mapping[str, Any]) -> dict[str, Any]:
 
 def _limits(data: Mapping[str, Any]) -> dict[str, Any]:
     limits = data.get("limits") if isinstance(data.get("limits"), Mapping) else {}
-    out = {f"{q}_limit [{unit}]": limits.get(key) for q, unit, key in _Q}
+    out = {f"{q.key}_limit [{q.unit}]": limits.get(q.limit_key) for q in QUANTITIES}
     out["decision"] = data.get("decision") or limits.get("decision")
     return out
 
@@ -76,13 +69,13 @@ def run_rows(runs: Iterable[Run]) -> list[dict[str, Any]]:
             "firmware": (record.get("probe") or {}).get("firmware"),
             "reason": summary.get("reason"),
         }
-        for q, unit, _ in _Q:
-            row[f"max_{q}_err [{unit}]"] = data.get(_MAX[q], summary.get(_MAX[q]))
-            row[f"max_{q}_u [{unit}]"] = max_u.get(q)
+        for q in QUANTITIES:
+            row[f"max_{q.key}_err [{q.unit}]"] = data.get(q.max_key, summary.get(q.max_key))
+            row[f"max_{q.key}_u [{q.unit}]"] = max_u.get(q.key)
         row.update(_limits(data))
         row.update({
             "as_found": found.get("verdict") or ("none" if found.get("slot") == 0 else None),
-            **{f"as_found_max_{q}_err [deg]": found.get(_MAX[q]) for q in ("inc", "tf", "az")},
+            **{f"as_found_max_{q.key}_err [deg]": found.get(q.max_key) for q in QUANTITIES[:3]},
             "coefficients_written": summary.get("coefficients_written"),
             "coefficients_crc": None if not isinstance(crc, int) else f"0x{crc:08X}",
             "cycle_time [s]": summary.get("cycle_time_s"),
@@ -110,9 +103,9 @@ def pose_rows(runs: Iterable[Run]) -> list[dict[str, Any]]:
                    "azimuth [deg]": p.get("azimuth_deg"),
                    "inclination [deg]": p.get("inclination_deg"),
                    "toolface [deg]": p.get("toolface_deg")}
-            for q, unit, _ in _Q:
-                row[f"{q}_err [{unit}]"] = p.get(_POSE[q])
-                row[f"{q}_u [{unit}]"] = p.get(f"{q}_u")
+            for q in QUANTITIES:
+                row[f"{q.key}_err [{q.unit}]"] = p.get(q.record_key)
+                row[f"{q.key}_u [{q.unit}]"] = p.get(f"{q.key}_u")
             row.update(limits)
             row["pass"] = p.get("pass")
             rows.append(row)

@@ -46,29 +46,22 @@ from dataclasses import asdict, dataclass, field, replace
 from datetime import UTC, datetime
 from typing import Any
 
+from calib.quantities import QUANTITIES
 from rig.errors import BadInput
 
 D2 = 1.128  # the expected range of two normal values, in σ
 MIN_UNITS = 25  # fewer units than this: a Cpk is shown as "too few units"
 Z95 = 1.959964  # the two-sided 95 % normal quantile
 
+_CHART_UNITS = {"deg": "°", "g": "g", "fraction": "of F"}
 # the largest errors of a run's verification, with the limit key that bounds them
-MAX_ERRORS = (
-    ("max_inc_err_deg", "inclination_deg", "max INC error", "°"),
-    ("max_tf_err_deg", "toolface_deg", "max TF error", "°"),
-    ("max_az_err_deg", "azimuth_deg", "max AZ error", "°"),
-    ("max_gravity_err_g", "gravity_g", "max |G| error", "g"),
-    ("max_field_err_fraction", "field_fraction", "max |B| error", "of F"),
-    ("max_dip_err_deg", "dip_deg", "max dip error", "°"),
+MAX_ERRORS = tuple(
+    (q.max_key, q.limit_key, f"max {q.label} error", _CHART_UNITS[q.unit]) for q in QUANTITIES
 )
 # the signed per-pose errors, with their ± limit key
-POSE_ERRORS = (
-    ("inc_err_deg", "inclination_deg", "INC error at a pose", "°"),
-    ("tf_err_deg", "toolface_deg", "TF error at a pose", "°"),
-    ("az_err_deg", "azimuth_deg", "AZ error at a pose", "°"),
-    ("gravity_err_g", "gravity_g", "|G| error at a pose", "g"),
-    ("field_err_fraction", "field_fraction", "|B| error at a pose", "of F"),
-    ("dip_err_deg", "dip_deg", "dip error at a pose", "°"),
+POSE_ERRORS = tuple(
+    (q.record_key, q.limit_key, f"{q.label} error at a pose", _CHART_UNITS[q.unit])
+    for q in QUANTITIES
 )
 
 
