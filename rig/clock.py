@@ -28,9 +28,11 @@ from typing import Protocol
 
 # A virtual clock's waits look at their event (cancel, stop) at least this often, wall s.
 EVENT_POLL_S = 0.02
-# After a virtual clock has advanced to when data are due, the devices get this much wall
-# time to deliver them through the real stacks (threads, buses) before they count as lost.
-# Only a device that has really stopped (or a lost frame) ever waits it out.
+# After a virtual clock has advanced to when data are due, the devices deliver them through
+# the real stacks (threads, buses) in wall time, which a loaded host stretches without
+# bound (a jump of 10 s of samples is a burst of 1000): what is missing counts as lost once
+# this much wall time has passed without any delivery. Only a device that has really
+# stopped (or a lost frame) ever waits it out.
 GRACE_S = 1.0
 
 
@@ -245,7 +247,9 @@ class VirtualClock:
 
     def wait_for(self, cond: threading.Condition, ready: Callable[[], bool], until: float) -> bool:
         """Advance to ``until`` (``cond`` released meanwhile, so the devices can deliver),
-        then give the devices up to ``GRACE_S`` of wall time to have made ``ready()`` true."""
+        then wait in wall time while the devices deliver (each notifies ``cond``) until
+        ``ready()``, or until ``GRACE_S`` passes without a delivery. The clock stands
+        meanwhile, so only what is due by ``until`` is still to come: the wait ends."""
         if ready():
             return True
         cond.release()
@@ -253,7 +257,10 @@ class VirtualClock:
             self.sleep_until(until)
         finally:
             cond.acquire()
-        return cond.wait_for(ready, GRACE_S)
+        while not ready():
+            if not cond.wait(GRACE_S):
+                return ready()
+        return True
 
     def spent(self, seconds: float) -> None:
         self.sleep(seconds)

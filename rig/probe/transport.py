@@ -116,13 +116,14 @@ class SampleQueue:
 
     def saw(self, counter: int) -> None:
         """A frame of the sample with this counter arrived (whole or not): every sample
-        before it has arrived or is lost (the probe sends in order)."""
+        before it has arrived or is lost (the probe sends in order). The sample itself is
+        not over yet: its other frames may still be on their way."""
         with self._cond:
             if self._started:
                 step = (counter - self._last) % COUNTER_MODULO
                 if 0 < step < COUNTER_MODULO // 2:
-                    self._seen = max(self._seen, self._unwrapped + step)
-                    self._cond.notify_all()
+                    self._seen = max(self._seen, self._unwrapped + step - 1)
+                self._cond.notify_all()  # a delivery: the devices are still at it
 
     def _accept(self, sample: RawSample) -> None:
         step = (sample.counter - self._last) % COUNTER_MODULO
@@ -146,6 +147,12 @@ class SampleQueue:
         if len(self._items) > self._maxlen:
             self._items.popleft()
             self.overflowed += 1
+
+    @property
+    def taken_until(self) -> int:
+        """The last sample period (unwrapped counter) of the windows taken so far."""
+        with self._cond:
+            return self._next - 1
 
     def fail(self, error: ProbeError) -> None:
         """Wake the reader with ``error`` (the probe rebooted, the line died…)."""

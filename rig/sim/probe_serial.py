@@ -122,6 +122,8 @@ class SimSerialProbe(SimProbe):
                     _, ready, _ = select.select([], [self._master], [], _WRITE_STALL_S)
                     if not ready:
                         self.stats.line_overflows += 1
+                        if len(view) < len(data):  # a piece is out: the next frame runs into it
+                            self._merged = True
                         return False
                     continue
                 except OSError:

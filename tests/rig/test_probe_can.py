@@ -21,6 +21,7 @@ from rig.probe.can_transport import CanTransport
 from rig.probe.driver import open_probe
 from rig.sim.probe import SimCanProbe
 from rig.sim.world import FixedPose, World
+from tests.helpers import assert_window_accounted
 
 POSE = Pose(30.0, 10.0, 45.0)
 
@@ -275,12 +276,8 @@ def test_counter_wraps_and_is_unwrapped(bench):
 def test_dropped_frames_are_detected_from_counter_gaps(bench):
     sim, probe = bench.fresh(ProbeFaults(drop_rate=0.05))
     block = probe.capture(400)
-    lost = set(sim.lost_counters)
-    first, last = int(block.counter[0]), int(block.counter[-1])
-    missing = set(range(first, last + 1)) - {int(c) for c in block.counter}
-    assert missing == {c for c in lost if first < c < last}
-    assert block.dropped == len(missing) > 0
-    assert len(block) + block.dropped == 400  # the samples of 400 sample periods
+    assert_window_accounted(block, 400, probe, sim)
+    assert block.dropped > 0
     assert sim.stats.frames_dropped > block.dropped  # some were TPDO3s: samples still whole
 
 

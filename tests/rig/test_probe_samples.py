@@ -67,6 +67,19 @@ def test_a_partial_frame_shows_the_samples_before_it_are_over():
     assert counters(queue.take(2, 1.0, CLOCK)) == [10]
 
 
+def test_a_sample_whose_first_frame_arrived_is_waited_for():
+    # TPDO1 of the window's last sample shows the samples before it are over, not that
+    # one: its TPDO2 is still on its way (a reader woken in between must wait for it)
+    clock = VirtualClock()
+    queue = started(9, clock)
+    queue.put(sample(10))
+    queue.saw(11)
+    with pytest.raises(ProbeTimeout, match="1 of 2 samples"):
+        queue.take(2, 0.001, clock)
+    queue.put(sample(11))
+    assert counters(queue.take(2, 0.001, clock)) == [10, 11]
+
+
 def test_samples_from_before_the_stream_are_never_delivered():
     # Buffered in the OS or the bus, or in flight from the previous pose's stream: the
     # probe's latest sample when the stream was on was 500, so these are all older.

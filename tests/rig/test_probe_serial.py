@@ -26,6 +26,7 @@ from rig.probe.serial_transport import REPLY_QUEUE_SIZE, SerialTransport
 from rig.sim.probe import SimSerialProbe
 from rig.sim.ptypair import PtyPair
 from rig.sim.world import FixedPose, World
+from tests.helpers import assert_window_accounted
 
 POSE = Pose(120.0, -35.0, 200.0)
 h = bytes.fromhex
@@ -254,12 +255,21 @@ def test_streaming_delivers_every_sample_with_its_counter(bench):
 def test_lost_and_corrupted_samples_are_counted_as_dropped(bench, faults):
     sim, probe = bench.fresh(faults)
     block = probe.capture(400)  # corrupted replies are retried on the way
-    lost = set(sim.lost_counters)
-    first, last = int(block.counter[0]), int(block.counter[-1])
-    missing = set(range(first, last + 1)) - {int(c) for c in block.counter}
-    assert missing == {c for c in lost if first < c < last}
-    assert block.dropped == len(missing) > 0
-    assert len(block) + block.dropped == 400  # the samples of 400 sample periods
+    assert_window_accounted(block, 400, probe, sim)
+    assert block.dropped > 0
+
+
+def test_samples_lost_at_either_end_of_a_window_are_dropped_from_it(bench):
+    """Windows of one sample: every lost sample is its window's first and last (the
+    probe's losses are drawn in sample order, so some are lost whatever the timing)."""
+    sim, probe = bench.fresh(ProbeFaults(drop_rate=0.05))
+    ends_lost = 0
+    with probe.stream() as samples:
+        for _ in range(120):
+            block = samples.read(1)
+            assert_window_accounted(block, 1, probe, sim)
+            ends_lost += block.dropped
+    assert ends_lost > 0
 
 
 def test_reboot_mid_capture_times_out_and_the_probe_recovers(bench):
