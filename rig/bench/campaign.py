@@ -45,8 +45,9 @@ from typing import Any
 import numpy as np
 
 from rig.captures import CapturesError, parse_captures
-from rig.probe.block import BLOCK_SIZE, BlockError, block_crc_field, decode_block, power_up_slot
+from rig.probe.block import BlockError, block_crc_field, decode_block, power_up_slot
 from rig.records import RUN_ID_PATTERN, RecordStore
+from rig.sim.probe_core import Eeprom
 
 EXIT_OF = {"pass": {0}, "fail": {1}, "error": {2, 3}, "aborted": {4}}
 RUN_TIMEOUT_S = 300.0  # wall: a run that takes longer is a hang
@@ -188,8 +189,8 @@ def power_up_block(eeprom: Path) -> tuple[str, int, bytes | None]:
     """("ok" or why not, CRC of the block activated at power-up (0: none), its bytes)."""
     if not eeprom.exists():
         return "ok", 0, None
-    image = eeprom.read_bytes()
-    slots = {1: image[:BLOCK_SIZE], 2: image[BLOCK_SIZE : 2 * BLOCK_SIZE]}
+    image = Eeprom(eeprom)  # the simulator's own layout of the slots
+    slots = {1: image.slot(1), 2: image.slot(2)}
     slot = power_up_slot(slots)
     if slot is None:
         return "two different valid blocks with the same sequence", -1, None
