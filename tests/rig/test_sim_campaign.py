@@ -2,6 +2,8 @@
 checks and reports — here two short runs: one killed with SIGKILL, one that refuses the
 probe in the fixture (and so first reconciles the killed one)."""
 
+import pytest
+
 from rig.bench.campaign import Campaign, Scenario, report
 
 
@@ -18,6 +20,7 @@ def test_the_campaign_runs_checks_and_reports(tmp_path, capsys):
     assert "2 runs checked" in shown and "violations: 0" in shown
 
 
+@pytest.mark.timeout(900)  # three EOLs of its own, each a process: minutes on a busy CI
 def test_the_campaign_checks_full_disks_damaged_indexes_and_clock_steps(tmp_path):
     """Issue 20's faults: a disk that fills after the write (the outcome kept in the journal
     and written as the record by the next run), a damaged runs.db and sequence file, a
