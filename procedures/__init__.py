@@ -26,15 +26,15 @@ from rig.clock import Clock, WallClock
 from rig.config import StationConfig
 from rig.devices import Probe
 from rig.errors import BadInput, RigError
-from rig.interrupts import interruptible
-from rig.prompts import Prompts
-from rig.records import Interrupted, RecordStore, check_probe, reconcile
-from rig.records.files import (
+from rig.files import (
     SimulatedDisk,
     check_free_space,
     simulate_clock_step,
     simulate_disk,
 )
+from rig.interrupts import interruptible
+from rig.prompts import Prompts
+from rig.records import Interrupted, RecordStore, check_probe, reconcile
 from rig.records.journal import Journal
 from rig.records.reconcile import recover_journal
 from rig.report import write_report

@@ -42,8 +42,7 @@ from calib.frames import Pose
 from calib.noise import mean_standard_error, pooled_effective_samples, variance_factor
 from rig.devices import SampleBlock
 from rig.errors import BadInput
-from rig.records import fsync_dir, write_atomic
-from rig.records.files import consume, records_io
+from rig.files import consume, fsync_dir, records_io, write_atomic
 
 POSE_COLUMNS = ("azimuth_deg", "inclination_deg", "toolface_deg")
 ACC_COLUMNS = ("acc_x", "acc_y", "acc_z")

@@ -46,7 +46,7 @@ from rig.cli.common import (
 from rig.config import SimProbeConfig, StationConfig
 from rig.devices import validate_serial
 from rig.errors import BadInput
-from rig.records import write_atomic
+from rig.files import write_atomic
 from rig.records.qualification import BadQualification, Qualification, SeatCorrection
 
 app = command_group(

@@ -36,7 +36,7 @@ from rig.cli.common import (
 )
 from rig.config import StationConfig
 from rig.errors import BadInput
-from rig.records import write_atomic
+from rig.files import write_atomic
 from rig.sim.world import EarthField
 from rig.stand.map import RS3_SETTINGS, AxisSettings, kinematics, parse_map
 

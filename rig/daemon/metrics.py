@@ -11,7 +11,7 @@ from __future__ import annotations
 import math
 from collections.abc import Iterator, Mapping
 from datetime import UTC, datetime
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Protocol
 
 import prometheus_client
 from prometheus_client import CollectorRegistry, Counter, Histogram, generate_latest
@@ -26,7 +26,22 @@ from rig.records.qualification import station_state
 from rig.stand.errors import StandError
 
 if TYPE_CHECKING:
-    from rig.daemon.service import StationService
+    from rig.config import StationConfig
+    from rig.daemon.events import EventHub
+    from rig.records.store import RecordStore
+
+
+class Published(Protocol):
+    """What the station's service publishes that its metrics read (the service is one):
+    the metrics depend on this, not on the service, which builds them."""
+
+    config: StationConfig
+    store: RecordStore
+    hub: EventHub
+
+    def probe_present(self) -> bool: ...
+
+    def run_active(self) -> bool: ...
 
 CONTENT_TYPE = prometheus_client.CONTENT_TYPE_LATEST
 # stand time of a whole run and of one step, seconds (an EOL is ~3 min on the RS-3)
@@ -54,7 +69,7 @@ def device_of(error_type: str) -> str:
 
 
 class StationMetrics:
-    def __init__(self, service: StationService) -> None:
+    def __init__(self, service: Published) -> None:
         self.registry = CollectorRegistry(auto_describe=True)
         self.runs = Counter(
             "rig_runs", "Runs ended since the daemon started, by procedure and verdict.",
@@ -101,7 +116,7 @@ class StationMetrics:
 class _Live(Collector):
     """The gauges, read at each scrape."""
 
-    def __init__(self, service: StationService) -> None:
+    def __init__(self, service: Published) -> None:
         self.service = service
         self.outbox = Outbox(service.store.root) if service.config.records.central else None
 

@@ -1,6 +1,7 @@
 """Run records (DESIGN.md, "Run records"): the station's own files are the source of truth.
 
-- ``files``: names, run ids, UTC timestamps and atomic writes every record file follows;
+- (``rig.files``, below every room: names, run ids, UTC timestamps and atomic writes
+  every record file follows; re-exported here);
 - ``record``: reading a run.json that may be damaged (``read_run``, ``BadRecord``);
 - ``store``: the local store, one directory per run and the SQLite index (``runs.db``)
   that follows the files;
@@ -24,7 +25,7 @@ The names below are importable from ``rig.records`` itself; the central-store mo
 are imported by name (they load psycopg, which a calibration never needs).
 """
 
-from rig.records.files import (
+from rig.files import (
     ARTIFACT_PATTERN,
     RUN_FORMAT,
     RUN_ID_PATTERN,

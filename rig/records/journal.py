@@ -21,7 +21,7 @@ import os
 from pathlib import Path
 from typing import Any
 
-from rig.records.files import fsync_dir, records_io
+from rig.files import fsync_dir, records_io
 
 JOURNAL_NAME = "journal"
 JOURNAL_BYTES = 256 * 1024  # a run.json is ~25 kB; a larger one is kept without step data

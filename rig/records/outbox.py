@@ -24,7 +24,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from rig.records.files import set_aside, sqlite_damaged, utc_now
+from rig.files import set_aside, sqlite_damaged, utc_now
 
 if TYPE_CHECKING:
     from rig.config import StationConfig

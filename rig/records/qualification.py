@@ -36,7 +36,7 @@ from calib.seat import swing
 from calib.stand import N_GEOMETRY, StandGeometry
 from rig.config import QualificationConfig, StationConfig
 from rig.errors import BadInput
-from rig.records.files import validate_run_id, write_atomic
+from rig.files import validate_run_id, write_atomic
 
 FORMAT = "rig-qualification/1"
 DIRECTORY = "qualification"

@@ -21,7 +21,7 @@ from pathlib import Path
 from typing import Any
 
 from rig.devices import Probe
-from rig.records.files import (
+from rig.files import (
     UNIDENTIFIED,
     records_io,
     utc_now,

@@ -16,7 +16,7 @@ from typing import Any
 
 from rig.devices import validate_serial
 from rig.errors import BadInput
-from rig.records.files import RUN_FORMAT, RUN_ID_PATTERN, UNIDENTIFIED
+from rig.files import RUN_FORMAT, RUN_ID_PATTERN, UNIDENTIFIED
 
 RUN_STATUSES = ("running", "pass", "fail", "error", "aborted", "interrupted")
 MAX_RUN_JSON_BYTES = 16 * 1024 * 1024  # a real one is ~20 kB; raw samples live in CSV files

@@ -11,7 +11,7 @@ from collections.abc import Callable
 from typing import Any
 
 from rig.errors import BadInput
-from rig.records.files import utc_now
+from rig.files import utc_now
 from rig.records.store import RecordStore, RunFiles
 
 MAX_NAME = 64

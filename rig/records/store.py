@@ -30,8 +30,7 @@ from typing import TYPE_CHECKING, Any
 
 from rig.devices import validate_serial
 from rig.errors import BadInput, RecordsError
-from rig.records import stats
-from rig.records.files import (
+from rig.files import (
     UNIDENTIFIED,
     before_save,
     check_artifact_name,
@@ -42,6 +41,7 @@ from rig.records.files import (
     validate_run_id,
     write_atomic,
 )
+from rig.records import stats
 from rig.records.outbox import Outbox
 from rig.records.record import BadRecord, read_run
 

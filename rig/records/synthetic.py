@@ -14,7 +14,7 @@ from datetime import UTC, datetime, timedelta
 
 import numpy as np
 
-from rig.records.files import utc_now
+from rig.files import utc_now
 from rig.records.store import RecordStore
 
 _STEPS = ("identify", "capture", "fit", "verify", "write")

@@ -2,7 +2,7 @@
 never loses an outcome.
 
 The full disk is the project's own: ``[sim.records]`` puts a disk that fills under the
-records' atomic writes and appends (``rig.records.files.consume``), so a save fails with
+records' atomic writes and appends (``rig.files.consume``), so a save fails with
 ENOSPC where a real disk would; the signals are real (``signal.raise_signal``)."""
 
 import json

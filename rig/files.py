@@ -1,4 +1,6 @@
-"""The file-level rules every record follows: names, ids, UTC timestamps, atomic writes.
+"""The file-level rules every record follows: names, ids, UTC timestamps, atomic writes,
+free space and the simulated disk of the fault campaign. The bottom room: it imports
+nothing of rig but its errors, so the captures, the records and the reports all use it.
 
 Run ids and artifact names become path components only after these checks; every file of
 a record is written whole (temp file, fsync, rename, fsync of the directory), so a reader
