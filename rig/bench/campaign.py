@@ -349,7 +349,7 @@ class Campaign:
             sequence.write_bytes(b"{\"last\": \"ten\"")
         if "journal" in damage and not self.journaled:  # never a record it still holds
             (self.records / "journal").write_bytes(os.urandom(4096))
-        return len(list(self.records.glob("runs.db.damaged-*")))
+        return _set_aside(self.records)
 
     # ------------------------------------------------------------------ checks
 
@@ -533,7 +533,7 @@ class Campaign:
         """A damaged index file was set aside, named, and rebuilt (the run went on)."""
         self.tally["damaged index files"] += 1
         if "runs.db" in damage:
-            after = len(list(self.records.glob("runs.db.damaged-*")))
+            after = _set_aside(self.records)
             if after != before + 1 or "could not be read" not in err:
                 self.violations.append(f"{where}: the damaged runs.db was not set aside and "
                                        f"named ({after - before} set aside)")
@@ -589,6 +589,12 @@ class Campaign:
             if want is not None and seen != f"0x{want:08X}":
                 self.violations.append(f"{serial}: powered up at the end with {seen}, the "
                                        f"EEPROM says 0x{want:08X}")
+
+
+def _set_aside(records: Path) -> int:
+    """The damaged runs.db files set aside (not their -journal, -wal, -shm beside them)."""
+    return sum(1 for p in records.glob("runs.db.damaged-*")
+               if not p.name.endswith(("-journal", "-wal", "-shm")))
 
 
 def _answer(out: str) -> dict[str, Any] | None:
