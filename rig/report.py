@@ -558,6 +558,21 @@ def _thermal(record: Mapping[str, Any]) -> str:
                  for i, axis in enumerate("xyz")],
                 x_label="probe temperature, °C", y_label=unit,
             ))
+        mid = len(ts) // 2  # the scale's drift, from its value mid-range
+        for key, title in (
+            ("acc_matrix_diagonal", "Accelerometer scale against temperature"),
+            ("mag_matrix_diagonal", "Magnetometer scale against temperature"),
+        ):
+            rows = fit.get(key)
+            if not rows:
+                continue
+            out.append(charts.plot(
+                f"{title} (from its value at {ts[mid]:.0f} °C)",
+                [Series(axis, ts, [(float(r[i]) / float(rows[mid][i]) - 1.0) * 1e6
+                                   for r in rows], charts.PALETTE[i], line=True)
+                 for i, axis in enumerate("xyz")],
+                x_label="probe temperature, °C", y_label="ppm",
+            ))
     chamber = ((record.get("summary") or {}).get("thermal") or {})
     if chamber.get("temperatures"):
         out.append(_table(

@@ -83,7 +83,13 @@ def test_a_temperature_calibration_writes_a_layout_2_block_and_leaves_the_sleeve
     assert [round(t["temperature_c"]) for t in verify["data"]["per_temperature"]] == [25, 55]
     report = (run_dir / "report.html").read_text()
     assert "Temperature calibration" in report and "at each validation temperature" in report
-    assert report.count("<svg") >= 3 and "the sleeve was left off" in report
+    assert "the sleeve was left off" in report
+    # errors per validation temperature, bias and scale of each sensor against temperature,
+    # the temperature over the run
+    assert report.count("<svg") >= 6
+    for chart in ("Accelerometer bias against", "Magnetometer bias against",
+                  "Accelerometer scale against", "Magnetometer scale against"):
+        assert f"{chart} temperature" in report
     thermal = result.record["summary"]["thermal"]
     assert len(thermal["temperatures"]) == 5 and thermal["soak_bound_s"] > 0
     assert 0.5 < thermal["soak_over_bound"] < 2.0
