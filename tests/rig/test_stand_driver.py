@@ -309,7 +309,9 @@ def test_cannot_connect():
 
 def test_driver_basics_over_rtu():
     with SimBench(station(), modbus_port=None, rtu=True, time_scale=TIME_SCALE) as bench:
-        assert [e.kind for e in bench.endpoints] == ["modbus-rtu"]
+        # the stand only over RTU (the sleeve beside it keeps its own TCP port)
+        stand_kinds = [e.kind for e in bench.endpoints if not e.kind.startswith("sleeve")]
+        assert stand_kinds == ["modbus-rtu"]
         assert bench.config.stand.transport == "rtu"
         with connect(bench, "rtu", timeout_s=0.3) as stand:
             assert stand.firmware == "2.3"
