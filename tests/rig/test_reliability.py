@@ -13,11 +13,11 @@ import pytest
 
 import procedures
 from rig import config as station_config
-from rig import reasons
+from rig import files, reasons
 from rig.cli.run import cancel_on_signals
 from rig.errors import BadInput
 from rig.probe.driver import ProbeDriver
-from rig.records import RecordStore, files, reconcile
+from rig.records import RecordStore, reconcile
 from rig.records.journal import Journal
 from rig.records.outbox import Outbox
 from rig.runner import RunOptions
