@@ -172,6 +172,10 @@ def show_run(
 
 
 EXPORT_OUT = typer.Option(..., "--out", help="The CSV file to write (- : standard output).")
+SINCE_OPTION = typer.Option(None, "--since", help="Only runs started on or after this date "
+                            "(YYYY-MM-DD, UTC) or ISO date and time.")
+SERIAL_PREFIX_OPTION = typer.Option(None, "--serial-prefix",
+                                    help="Only probes whose serial starts so (PR-0001).")
 
 
 @app.command("export")
@@ -180,10 +184,8 @@ def export_command(
                              "coefficients: one row of each per EOL run."),
     out: Path = EXPORT_OUT,
     fmt: str = typer.Option("csv", "--format", help="csv (the only format)."),
-    since: str = typer.Option(None, "--since", help="Only runs started on or after this date "
-                              "(YYYY-MM-DD, UTC) or ISO date and time."),
-    serial_prefix: str = typer.Option(None, "--serial-prefix",
-                                      help="Only probes whose serial starts so (PR-0001)."),
+    since: str = SINCE_OPTION,
+    serial_prefix: str = SERIAL_PREFIX_OPTION,
     central: bool = CENTRAL_OPTION,
     station_name: str = STATION_NAME_OPTION,
     station: Path = STATION_OPTION,
@@ -287,10 +289,8 @@ def _people(record: dict) -> None:
 
 @app.command("stats")
 def stats_command(
-    since: str = typer.Option(None, "--since", help="Only runs started on or after this date "
-                              "(YYYY-MM-DD, UTC) or ISO date and time."),
-    serial_prefix: str = typer.Option(None, "--serial-prefix",
-                                      help="Only probes whose serial starts so (PR-0001)."),
+    since: str = SINCE_OPTION,
+    serial_prefix: str = SERIAL_PREFIX_OPTION,
     central: bool = CENTRAL_OPTION,
     station_name: str = STATION_NAME_OPTION,
     station: Path = STATION_OPTION,
