@@ -63,18 +63,12 @@ def fit_captures(
     station's ``seat`` correction the coefficients are against the probe's housing and
     their ``fit.seat`` names the qualification it came from; the stand's geometry that
     qualification measured is held by the fit (calib.stand), else the ideal stand's."""
-    earth = config.earth
     coefficients = fit_coefficients(
         caps.poses_deg,
         caps.acc,
         caps.mag,
         method=method,  # type: ignore[arg-type]
-        dip_deg=dip_deg if dip_deg is not None else earth.dip_deg,
-        total_field_ut=total_field_ut if total_field_ut is not None else earth.total_field_ut,
-        serial=serial,
-        pose_ids=caps.pose_ids,
-        acc_sigma_counts=caps.acc_sigma_counts(),
-        mag_sigma_counts=caps.mag_sigma_counts(),
+        **_shared_inputs(caps, config, serial, dip_deg, total_field_ut),
         acc_std_counts=caps.acc_std,
         mag_std_counts=caps.mag_std,
         expected_std_counts=expected_noise(config, nominal),
@@ -92,6 +86,27 @@ def fit_captures(
     stats = dict(coefficients.fit)
     stats["seat"] = {**stats["seat"], **seat.to_dict()}
     return dataclasses.replace(coefficients, fit=stats)
+
+
+def _shared_inputs(
+    caps: Captures,
+    config: StationConfig,
+    serial: str | None,
+    dip_deg: float | None,
+    total_field_ut: float | None,
+) -> dict[str, Any]:
+    """What calib.fit and calib.thermal both take from a captures file and the station:
+    the reference field (``dip_deg`` and ``total_field_ut`` override ``[earth]``), the
+    serial, the pose ids and each row's standard errors."""
+    earth = config.earth
+    return {
+        "dip_deg": dip_deg if dip_deg is not None else earth.dip_deg,
+        "total_field_ut": total_field_ut if total_field_ut is not None else earth.total_field_ut,
+        "serial": serial,
+        "pose_ids": caps.pose_ids,
+        "acc_sigma_counts": caps.acc_sigma_counts(),
+        "mag_sigma_counts": caps.mag_sigma_counts(),
+    }
 
 
 def expected_noise(
@@ -124,19 +139,13 @@ def fit_thermal_captures(
             f"{caps.source}: no temperature_c column; a temperature calibration needs the "
             "probe's temperature on every row"
         )
-    earth = config.earth
     return fit_thermal(
         caps.poses_deg,
         caps.acc,
         caps.mag,
         caps.temperature_c,
         order,
-        dip_deg=dip_deg if dip_deg is not None else earth.dip_deg,
-        total_field_ut=total_field_ut if total_field_ut is not None else earth.total_field_ut,
-        serial=serial,
-        pose_ids=caps.pose_ids,
-        acc_sigma_counts=caps.acc_sigma_counts(),
-        mag_sigma_counts=caps.mag_sigma_counts(),
+        **_shared_inputs(caps, config, serial, dip_deg, total_field_ut),
         nominal=nominal,
         tolerances=tolerances(config),
     )
