@@ -168,6 +168,14 @@ class ReferenceField:
     dip_deg: float
     total_field_ut: float | None  # None: the field was normalised to 1 (total unknown)
 
+    def to_dict(self) -> dict[str, Any]:
+        return {"dip_deg": self.dip_deg, "total_field_ut": self.total_field_ut}
+
+
+def coefficients_json(doc: Mapping[str, Any]) -> str:
+    """A coefficients document as written to a file: indented, strict JSON (no NaN)."""
+    return json.dumps(doc, indent=2, allow_nan=False) + "\n"
+
 
 @dataclass(frozen=True)
 class ProbeCoefficients:
@@ -184,16 +192,13 @@ class ProbeCoefficients:
             "probe": {"serial": self.serial},
             "accelerometer": self.accelerometer.to_dict(),
             "magnetometer": self.magnetometer.to_dict(),
-            "reference": {
-                "dip_deg": self.reference.dip_deg,
-                "total_field_ut": self.reference.total_field_ut,
-            },
+            "reference": self.reference.to_dict(),
             "method": self.method,
             "fit": json_safe(self.fit),
         }
 
     def to_json(self) -> str:
-        return json.dumps(self.to_dict(), indent=2, allow_nan=False) + "\n"
+        return coefficients_json(self.to_dict())
 
     @classmethod
     def from_dict(cls, doc: Any) -> ProbeCoefficients:

@@ -50,6 +50,7 @@ from calib.model import (
     _clip,
     _number,
     _numbers,
+    coefficients_json,
     json_safe,
 )
 from calib.refine import (
@@ -195,16 +196,13 @@ class ThermalCoefficients:
                 "max_c": self.max_c,
                 "order": k,
             },
-            "reference": {
-                "dip_deg": self.reference.dip_deg,
-                "total_field_ut": self.reference.total_field_ut,
-            },
+            "reference": self.reference.to_dict(),
             "method": self.method,
             "fit": json_safe(self.fit),
         }
 
     def to_json(self) -> str:
-        return json.dumps(self.to_dict(), indent=2, allow_nan=False) + "\n"
+        return coefficients_json(self.to_dict())
 
     @classmethod
     def from_dict(cls, doc: Any) -> ThermalCoefficients:
