@@ -28,8 +28,24 @@ from calib.refine import PoseNoise, RawModel, fisher_information
 from calib.synthetic import ACC_COUNTS_PER_G, MAG_COUNTS_PER_UT, ProbeTruth, draw_probe_truth
 
 
+class NoiseInCounts:
+    """The per-pose noise of a benchmark's settings in counts, as the fits take it."""
+
+    acc_noise_g: float  # per-pose mean, 1σ per axis
+    mag_noise_fraction: float  # of the total field
+    total_field_ut: float
+
+    @property
+    def acc_sigma_counts(self) -> float:
+        return self.acc_noise_g * ACC_COUNTS_PER_G
+
+    @property
+    def mag_sigma_counts(self) -> float:
+        return self.mag_noise_fraction * self.total_field_ut * MAG_COUNTS_PER_UT
+
+
 @dataclass(frozen=True)
-class BenchSettings:
+class BenchSettings(NoiseInCounts):
     probes: int = 100
     seed: int = 0
     dip_deg: float = 58.0  # the simulated site; the fits estimate the dip
@@ -39,14 +55,6 @@ class BenchSettings:
     azimuth_max_inclination_deg: float = 80.0  # TF and AZ scored up to this |inclination|
     stand_repeatability_deg: float = 0.0  # 1σ per axis and move, simulated and modelled
     samples_per_pose: int = 50  # behind each mean, where samples are simulated (calib.faults)
-
-    @property
-    def acc_sigma_counts(self) -> float:
-        return self.acc_noise_g * ACC_COUNTS_PER_G
-
-    @property
-    def mag_sigma_counts(self) -> float:
-        return self.mag_noise_fraction * self.total_field_ut * MAG_COUNTS_PER_UT
 
 
 def validation_grid() -> NDArray[np.float64]:

@@ -26,6 +26,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from calib import frames, qc
+from calib.bench import NoiseInCounts
 from calib.errors import CalibrationError
 from calib.fit import Nominal, fit
 from calib.synthetic import (
@@ -47,7 +48,7 @@ METHODS = ("auto", "order-0", "room-temperature")
 
 
 @dataclass(frozen=True)
-class ThermalBenchSettings:
+class ThermalBenchSettings(NoiseInCounts):
     probes: int = 200
     seed: int = 0
     plateaus_c: tuple[float, ...] = (-10.0, 25.0, 60.0, 95.0, 130.0, 150.0)
@@ -60,14 +61,6 @@ class ThermalBenchSettings:
     mag_noise_fraction: float = 2e-4  # of the total field
     azimuth_max_inclination_deg: float = 80.0
     bounds: DriftBounds = field(default_factory=DriftBounds)
-
-    @property
-    def acc_sigma_counts(self) -> float:
-        return self.acc_noise_g * ACC_COUNTS_PER_G
-
-    @property
-    def mag_sigma_counts(self) -> float:
-        return self.mag_noise_fraction * self.total_field_ut * MAG_COUNTS_PER_UT
 
 
 def score_grid() -> NDArray[np.float64]:
