@@ -34,11 +34,12 @@ units of the noise.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from scipy.optimize import least_squares
+from scipy.optimize import OptimizeResult, least_squares
 from scipy.spatial.transform import Rotation
 
 from calib import stand
@@ -351,6 +352,28 @@ def _inverse_normal(jac: NDArray) -> tuple[NDArray, NDArray, float]:
     return inv, jn @ (vec / np.sqrt(eig)), float(np.sqrt(eig[-1] / eig[0]))
 
 
+def solve_lm(
+    residuals: Callable[[NDArray], NDArray],
+    x0: NDArray,
+    jacobian: Callable[[NDArray], NDArray],
+    fit_name: str,
+    singular: str,
+    **tolerances: float,
+) -> OptimizeResult:
+    """Levenberg–Marquardt from ``x0`` (scaled by the Jacobian's columns), with a matrix
+    that becomes singular (``singular`` names it) or no convergence a FitFailedError that
+    names ``fit_name``; ``tolerances`` go to scipy (ftol, xtol, gtol)."""
+    try:
+        result = least_squares(
+            residuals, x0, jac=jacobian, method="lm", x_scale="jac", **tolerances
+        )
+    except np.linalg.LinAlgError as exc:
+        raise FitFailedError(f"{fit_name} failed: {singular} became singular ({exc})") from exc
+    if not result.success or not np.all(np.isfinite(result.x)):
+        raise FitFailedError(f"{fit_name} did not converge ({result.message})")
+    return result
+
+
 def refine(
     model: RawModel,
     theta0: NDArray,
@@ -387,16 +410,7 @@ def refine(
         jac = model.jacobian(full(x))[:, :, free]
         return (white @ jac).reshape(6 * n, -1)
 
-    try:
-        result = least_squares(
-            residuals, theta0[free], jac=jacobian, method="lm", x_scale="jac"
-        )
-    except np.linalg.LinAlgError as exc:
-        raise FitFailedError(
-            f"the joint fit failed: a calibration matrix became singular ({exc})"
-        ) from exc
-    if not result.success or not np.all(np.isfinite(result.x)):
-        raise FitFailedError(f"the joint fit did not converge ({result.message})")
+    result = solve_lm(residuals, theta0[free], jacobian, "the joint fit", "a calibration matrix")
     theta = full(result.x)
     jac = jacobian(result.x)
     inv, basis, condition = _inverse_normal(jac)

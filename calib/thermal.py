@@ -27,7 +27,6 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy import stats as scipy_stats
-from scipy.optimize import least_squares
 
 from calib import frames, qc
 from calib.errors import (
@@ -63,6 +62,7 @@ from calib.refine import (
     Refinement,
     direct_start,
     refine,
+    solve_lm,
     whitening,
 )
 
@@ -411,17 +411,10 @@ def _solve(model: ThermalModel, theta0: NDArray, observed: NDArray, white: NDArr
     def jacobian(x: NDArray) -> NDArray:
         return (white @ model.jacobian(full(x))[:, :, free]).reshape(observed.size, -1)
 
-    try:
-        result = least_squares(
-            residuals, theta0[free], jac=jacobian, method="lm", x_scale="jac",
-            ftol=1e-12, xtol=1e-12, gtol=1e-12,
-        )
-    except np.linalg.LinAlgError as exc:
-        raise FitFailedError(
-            f"the temperature fit failed: a matrix became singular ({exc})"
-        ) from exc
-    if not result.success or not np.all(np.isfinite(result.x)):
-        raise FitFailedError(f"the temperature fit did not converge ({result.message})")
+    result = solve_lm(
+        residuals, theta0[free], jacobian, "the temperature fit", "a matrix",
+        ftol=1e-12, xtol=1e-12, gtol=1e-12,
+    )
     jac = jacobian(result.x)
     scale = 1.0 / np.where((nrm := np.linalg.norm(jac, axis=0)) > 0, nrm, 1.0)
     inv = np.zeros((model.n_params, model.n_params))
