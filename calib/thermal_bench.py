@@ -64,13 +64,11 @@ class ThermalBenchSettings(NoiseInCounts):
 
 
 def score_grid() -> NDArray[np.float64]:
-    """648 validation poses: azimuth every 30° (offset 15°), inclination every 16° from
+    """648 validation poses: azimuth every 30° (offset 15°), inclination every 20° from
     −80° to 80°, toolface every 60° (offset 10°)."""
-    a, i, t = np.meshgrid(
-        np.arange(15.0, 360.0, 30.0), np.linspace(-80.0, 80.0, 9),
-        np.arange(10.0, 360.0, 60.0), indexing="ij",
+    return frames.orientation_grid(
+        30.0, 20.0, 60.0, max_inclination_deg=80.0, az_offset_deg=15.0, tf_offset_deg=10.0
     )
-    return np.column_stack([a.ravel(), i.ravel(), t.ravel()])
 
 
 @dataclass(frozen=True)
