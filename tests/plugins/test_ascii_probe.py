@@ -120,13 +120,21 @@ def test_the_daemon_watches_its_fixture_and_calibrates_it(tmp_path):
     """`rig serve --sim` with the ASCII-9: the fixture watch (present, identify) and an EOL
     through the API, on the driver's own simulator."""
     from rig.daemon import StationService, create_app
-    from tests.rig.test_daemon import AUTH, BASE, TOKEN, TestClient, fast_config, wait_for
+    from tests.rig.test_daemon import (
+        AUTH,
+        BASE,
+        LOOPBACK,
+        TOKEN,
+        TestClient,
+        fast_config,
+        wait_for,
+    )
 
     base = fast_config(tmp_path)
     config = dataclasses.replace(base, probe=dataclasses.replace(
         base.probe, driver="ascii", settings=drivers.probe("ascii").settings()))
     service = StationService(config, sim=True, token=TOKEN)
-    with TestClient(create_app(service), base_url=BASE) as client:
+    with TestClient(create_app(service), base_url=BASE, client=LOOPBACK) as client:
         wait_for(client, lambda s: s["state"] == "waiting-for-probe", "the empty fixture")
         r = client.post("/api/sim/probe", json={"action": "insert", "serial": "PR-000321"},
                         headers=AUTH)
