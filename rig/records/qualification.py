@@ -58,6 +58,19 @@ class BadQualification(ValueError):
     """A qualification document that cannot be used, with what is wrong with it."""
 
 
+def _document_run_id(doc: Any, fmt: str) -> str:
+    """The run id of a filed document, after its shape and format are checked."""
+    if not isinstance(doc, Mapping):
+        raise BadQualification("expected a JSON object")
+    if doc.get("format") != fmt:
+        raise BadQualification(f"format: expected {fmt!r}, got {doc.get('format')!r}")
+    try:
+        return validate_run_id(doc.get("run_id"))
+    except BadInput as exc:
+        raise BadQualification(f"run_id: {exc}") from None
+
+
+
 @dataclass(frozen=True)
 class Qualification:
     """One finished qualification, as its document says."""
@@ -99,14 +112,7 @@ class Qualification:
 
     @classmethod
     def from_dict(cls, doc: Any) -> Qualification:
-        if not isinstance(doc, Mapping):
-            raise BadQualification("expected a JSON object")
-        if doc.get("format") != FORMAT:
-            raise BadQualification(f"format: expected {FORMAT!r}, got {doc.get('format')!r}")
-        try:
-            run_id = validate_run_id(doc.get("run_id"))
-        except BadInput as exc:
-            raise BadQualification(f"run_id: {exc}") from None
+        run_id = _document_run_id(doc, FORMAT)
         verdict = doc.get("verdict")
         if verdict not in ("pass", "fail"):
             raise BadQualification(f"verdict: expected 'pass' or 'fail', got {verdict!r}")
@@ -430,14 +436,7 @@ def gauge_summary(doc: Any) -> dict[str, Any]:
     """A filed gauge study as the station's state shows it (``BadQualification`` saying
     what is wrong): its run, when, the station's AIAG MSA category, and per quantity its
     %GRR, category and number of distinct categories."""
-    if not isinstance(doc, Mapping):
-        raise BadQualification("expected a JSON object")
-    if doc.get("format") != GAUGE_FORMAT:
-        raise BadQualification(f"format: expected {GAUGE_FORMAT!r}, got {doc.get('format')!r}")
-    try:
-        run_id = validate_run_id(doc.get("run_id"))
-    except BadInput as exc:
-        raise BadQualification(f"run_id: {exc}") from None
+    run_id = _document_run_id(doc, GAUGE_FORMAT)
     category = doc.get("category")
     if category is not None and category not in MSA_CATEGORIES:
         raise BadQualification(f"category: expected one of {MSA_CATEGORIES}, got {category!r}")
