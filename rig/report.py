@@ -33,7 +33,7 @@ from rig.errors import BadInput
 
 if TYPE_CHECKING:  # rig.captures imports rig.records, which renders reports: no cycle
     from rig.captures import Captures
-    from rig.records import RunFiles
+    from rig.records.store import RunFiles
 
 _STYLE = """
 :root { --pass: #1b7f3b; --fail: #b3261e; --aborted: #8a5a00; --ink: #1d1f21; }

@@ -15,7 +15,7 @@ from rich.progress import Progress
 from rich.table import Table
 
 from calib.frames import Pose, wrap_deg
-from rig import drivers
+from rig import plugins
 from rig.cli.common import (
     JSON_OPTION,
     STATION_OPTION,
@@ -427,17 +427,17 @@ def list_drivers(as_json: bool = JSON_OPTION) -> None:
     """The probe and stand drivers installed (entry points rig.probes and rig.stands), the
     package and version each comes from, and whether it loads. Exit 2 if one fails."""
     rows = []
-    for group in (drivers.PROBE_GROUP, drivers.STAND_GROUP):
-        for name, entry in sorted(drivers.installed(group).items()):
+    for group in (plugins.PROBE_GROUP, plugins.STAND_GROUP):
+        for name, entry in sorted(plugins.installed(group).items()):
             row: dict[str, Any] = {
-                "kind": drivers.KIND[group], "name": name, "package": entry.package,
+                "kind": plugins.KIND[group], "name": name, "package": entry.package,
                 "version": entry.version, "entry_point": entry.value, "ok": True,
             }
             try:
-                plugin = drivers.find(group, name, "rig devices drivers")
+                plugin = plugins.find(group, name, "rig devices drivers")
                 # the Modbus stand's simulator is the bench's own RS-3
                 simulated = hasattr(plugin, "simulate") or (
-                    group == drivers.STAND_GROUP and name == drivers.DEFAULT_STAND
+                    group == plugins.STAND_GROUP and name == plugins.DEFAULT_STAND
                 )
                 row.update(title=plugin.title, simulator=simulated)
             except BadInput as exc:
@@ -494,8 +494,8 @@ def conform(
     reports = []
     with exits_on_error():
         for kind, name in targets:
-            plugin = drivers.find(
-                drivers.PROBE_GROUP if kind == "probe" else drivers.STAND_GROUP, name,
+            plugin = plugins.find(
+                plugins.PROBE_GROUP if kind == "probe" else plugins.STAND_GROUP, name,
                 f"--{kind}-driver",
             )
             cfg = _with_driver(config, kind, name, plugin)

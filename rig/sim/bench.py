@@ -23,7 +23,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Protocol
 
-from rig import drivers
+from rig import drivers, plugins
 from rig.clock import Clock, VirtualClock
 from rig.config import ProbeFaults, StandFaults, StationConfig
 from rig.errors import BadInput
@@ -83,10 +83,10 @@ class SimBench:
             k: v for k in ("dip_deg", "total_field_ut") if (v := getattr(site, k)) is not None
         }
         self.world = World(devices_clock, earth=EarthField(**earth))
-        if config.stand.driver != drivers.DEFAULT_STAND:
+        if config.stand.driver != plugins.DEFAULT_STAND:
             raise BadInput(
                 f"stand driver {config.stand.driver!r}: the simulated bench simulates the "
-                f"{drivers.DEFAULT_STAND!r} stand only; run this stand without --sim"
+                f"{plugins.DEFAULT_STAND!r} stand only; run this stand without --sim"
             )
         settings = config.sim.stand
         if stand_faults is not None:

@@ -20,7 +20,7 @@ except ImportError as exc:  # say how to get it, not just that it is missing
         " (as the quick start and .ci/run do)"
     ) from exc
 
-from rig import conform, drivers
+from rig import conform, drivers, plugins
 from rig.config import StationConfig
 from rig.devices import WriteBackError
 from rig.sim.bench import SimBench
@@ -28,7 +28,7 @@ from rig.station import open_probe
 
 
 def test_it_is_found_by_its_entry_point():
-    (ep,) = [e for e in md.entry_points(group=drivers.PROBE_GROUP) if e.name == "ascii"]
+    (ep,) = [e for e in md.entry_points(group=plugins.PROBE_GROUP) if e.name == "ascii"]
     assert ep.dist.name == "rig-probe-ascii" and ep.value == "rig_probe_ascii.plugin:DRIVER"
     assert drivers.probe("ascii").settings.__name__ == "AsciiSettings"
 

@@ -9,7 +9,7 @@ import json
 import pytest
 from typer.testing import CliRunner
 
-from rig import conform, drivers
+from rig import conform, drivers, plugins
 from rig.cli import app
 from rig.config import StationConfig
 from rig.devices import SampleBlock
@@ -61,8 +61,8 @@ class _Wrapped:
 class _Plugin:
     """The INC-3AM plugin, its opened driver wrapped by ``wrap``."""
 
-    def __init__(self, wrap, base="inc3am", group=drivers.PROBE_GROUP):
-        self._real = drivers.find(group, base)
+    def __init__(self, wrap, base="inc3am", group=plugins.PROBE_GROUP):
+        self._real = plugins.find(group, base)
         self._wrap = wrap
         self.name, self.title, self.settings = "broken", "broken on purpose", None
 
@@ -156,7 +156,7 @@ class _IgnoresCancel(_Wrapped):
 
 
 def test_a_stand_that_ignores_cancel_fails_s2():
-    plugin = _Plugin(_IgnoresCancel, "modbus", drivers.STAND_GROUP)
+    plugin = _Plugin(_IgnoresCancel, "modbus", plugins.STAND_GROUP)
     report = conform.conform_stand(plugin, StationConfig(), sim=True, only={"S2"})
     s2 = _by_id(report)["S2"]
     assert s2.status == "fail"

@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 from typer.testing import CliRunner
 
-from rig import config, drivers
+from rig import config, drivers, plugins
 from rig.cli import app
 from rig.errors import ConfigError
 
@@ -18,12 +18,12 @@ runner = CliRunner()
 
 
 def test_the_built_in_drivers_are_registered_by_entry_point():
-    probes = {ep.name: ep for ep in md.entry_points(group=drivers.PROBE_GROUP)}
-    stands = {ep.name: ep for ep in md.entry_points(group=drivers.STAND_GROUP)}
+    probes = {ep.name: ep for ep in md.entry_points(group=plugins.PROBE_GROUP)}
+    stands = {ep.name: ep for ep in md.entry_points(group=plugins.STAND_GROUP)}
     assert probes["inc3am"].value == "rig.probe.plugin:DRIVER"
     assert stands["modbus"].value == "rig.stand.plugin:DRIVER"
     assert probes["inc3am"].dist.name == "bench-rig"
-    entry = drivers.installed(drivers.PROBE_GROUP)["inc3am"]
+    entry = plugins.installed(plugins.PROBE_GROUP)["inc3am"]
     assert entry.note == ""  # found through its entry point, not the fallback
     assert drivers.probe("inc3am").name == "inc3am"
 
@@ -50,20 +50,20 @@ class FakePlugin:
 
 
 def _install(monkeypatch, group, name, load, package="rig-probe-fake"):
-    real = drivers.installed
+    real = plugins.installed
 
     def installed(g):
         found = real(g)
         if g == group:
-            found[name] = drivers.Installed(g, name, "fake:DRIVER", package, "9.9", load)
+            found[name] = plugins.Installed(g, name, "fake:DRIVER", package, "9.9", load)
         return found
 
-    monkeypatch.setattr(drivers, "installed", installed)
-    drivers._LOADED.clear()
+    monkeypatch.setattr(plugins, "installed", installed)
+    plugins._LOADED.clear()
 
 
 def test_a_drivers_own_table_is_validated_by_its_schema_and_shown(monkeypatch):
-    _install(monkeypatch, drivers.PROBE_GROUP, "fake", lambda: FakePlugin())
+    _install(monkeypatch, plugins.PROBE_GROUP, "fake", lambda: FakePlugin())
     c = config.loads('[probe]\ndriver = "fake"\n[probe.fake]\nport = "/dev/ttyS9"\n')
     assert c.probe.driver == "fake"
     assert c.probe.settings == FakeSettings(port="/dev/ttyS9")
@@ -104,7 +104,7 @@ def test_a_driver_that_fails_to_load_names_its_package(monkeypatch):
     def broken():
         raise ImportError("No module named 'serial_ascii_helpers'")
 
-    _install(monkeypatch, drivers.PROBE_GROUP, "fake", broken)
+    _install(monkeypatch, plugins.PROBE_GROUP, "fake", broken)
     with pytest.raises(ConfigError) as err:
         config.loads('[probe]\ndriver = "fake"\n')
     assert "failed to load: ImportError: No module named 'serial_ascii_helpers'" in str(err.value)
@@ -117,8 +117,8 @@ def test_a_driver_that_fails_to_load_names_its_package(monkeypatch):
 
 
 def test_an_object_that_is_not_a_driver_is_refused(monkeypatch):
-    _install(monkeypatch, drivers.PROBE_GROUP, "fake", lambda: object())
-    with pytest.raises(drivers.DriverMissing, match="is not a rig probe driver: it lacks name"):
+    _install(monkeypatch, plugins.PROBE_GROUP, "fake", lambda: object())
+    with pytest.raises(plugins.DriverMissing, match="is not a rig probe driver: it lacks name"):
         drivers.probe("fake")
 
 
@@ -155,7 +155,7 @@ def test_the_station_opens_the_probe_through_its_entry_point(monkeypatch, tmp_pa
         def simulate(self, world, cfg, **options):
             return real.simulate(world, cfg, **options)
 
-    _install(monkeypatch, drivers.PROBE_GROUP, "inc3am", lambda: Spy(), "bench-rig")
+    _install(monkeypatch, plugins.PROBE_GROUP, "inc3am", lambda: Spy(), "bench-rig")
     cfg = dataclasses.replace(config.StationConfig(), records_dir=tmp_path)
     with open_station(cfg, sim=True, stand=False) as station:
         assert station.probe.identify().serial == "PR-000123"
@@ -189,7 +189,7 @@ def test_a_stand_drivers_own_table(monkeypatch):
         def open(self, cfg, clock):
             raise NotImplementedError
 
-    _install(monkeypatch, drivers.STAND_GROUP, "gantry", lambda: Gantry(), "rig-stand-gantry")
+    _install(monkeypatch, plugins.STAND_GROUP, "gantry", lambda: Gantry(), "rig-stand-gantry")
     c = config.loads('[stand]\ndriver = "gantry"\n[stand.gantry]\nhost = "10.0.0.7"\n')
     assert c.stand.settings == GantrySettings("10.0.0.7")
     from rig.station import stand_endpoint
