@@ -53,17 +53,11 @@ import procedures
 from calib.fit import METHODS
 from rig import __version__
 from rig.daemon.auth import token_matches
+from rig.daemon.errors import BadRequest, DaemonError, NotFound, Unauthorized, Unavailable
 from rig.daemon.events import HubFull, sse_stream
 from rig.daemon.guard import Guard, allowed_hosts
 from rig.daemon.metrics import CONTENT_TYPE as METRICS_CONTENT_TYPE
-from rig.daemon.service import (
-    BadRequest,
-    DaemonError,
-    NotFound,
-    StationService,
-    Unauthorized,
-    Unavailable,
-)
+from rig.daemon.service import StationService
 from rig.daemon.stats_page import render as render_stats
 from rig.devices import SERIAL_PATTERN
 from rig.errors import BadInput

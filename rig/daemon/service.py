@@ -37,9 +37,17 @@ import procedures
 from rig import __version__, drivers, reasons
 from rig.config import StationConfig
 from rig.daemon.devices import Devices
+from rig.daemon.errors import (
+    Busy,
+    DaemonError,
+    NotFound,
+    NotReady,
+    Unavailable,
+)
 from rig.daemon.events import EventHub
+from rig.daemon.fixture import Fixture, Seen
 from rig.daemon.metrics import StationMetrics
-from rig.devices import Probe, ProbeIdentity, ProbeTimeout
+from rig.devices import Probe, ProbeTimeout
 from rig.errors import DeviceError, RigError
 from rig.prompts import Prompts
 from rig.records import Interrupted, RecordStore, check_probe, reconcile, stats, utc_now
@@ -64,67 +72,6 @@ STATES = (
     "starting", "waiting-for-probe", "ready", "running", "aborting", "finished",
     "device-error", "stopping",
 )  # fmt: skip
-
-
-class DaemonError(Exception):
-    """A request the daemon refuses; ``status_code`` is its HTTP status."""
-
-    status_code = 500
-
-    def __init__(self, message: str, **extra: Any) -> None:
-        super().__init__(message)
-        self.extra = extra
-
-
-class BadRequest(DaemonError):
-    status_code = 400
-
-
-class Unauthorized(DaemonError):
-    status_code = 401
-
-
-class Busy(DaemonError):
-    status_code = 409
-
-
-class NotReady(DaemonError):
-    status_code = 409
-
-
-class NotFound(DaemonError):
-    status_code = 404
-
-
-class Unavailable(DaemonError):
-    status_code = 503
-
-
-@dataclass
-class Fixture:
-    """What the watcher knows of the fixture. ``present`` None: not looked yet."""
-
-    present: bool | None = None
-    serial: str | None = None
-    firmware: str | None = None
-    error: str | None = None  # the probe answers but could not be identified
-    since: str | None = None
-    handled: bool = False  # no auto start for this insertion (it was run, or was there at start)
-    ran: str | None = None  # the last run on this insertion
-    ran_status: str | None = None  # how it ended
-    note: str | None = None
-
-    def to_dict(self) -> dict[str, Any]:
-        return {k: v for k, v in dataclasses.asdict(self).items() if k != "handled"}
-
-
-@dataclass(frozen=True)
-class Seen:
-    """One look at the fixture."""
-
-    present: bool
-    identity: ProbeIdentity | None = None
-    error: str | None = None
 
 
 @dataclass

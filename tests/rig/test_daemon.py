@@ -15,7 +15,7 @@ from starlette.exceptions import StarletteDeprecationWarning
 from procedures.posesets import load_pose_set
 from rig.config import DaemonConfig, StandFaults, StationConfig, ThermalConfig
 from rig.daemon import StationService, create_app
-from rig.daemon.service import Seen
+from rig.daemon.fixture import Seen
 from rig.devices import ProbeIdentity
 from rig.records import RecordStore
 from rig.station import StationBusy, station_lock
