@@ -9,8 +9,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import time
-from collections.abc import Iterator
-from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -30,20 +28,22 @@ from calib.model import ProbeCoefficients, SensorDecomposition
 from calib.synthetic import ACC_COUNTS_PER_G, MAG_COUNTS_PER_UT, draw_probe_truth
 from calib.thermal import ThermalCoefficients, check_thermal, load_coefficients
 from rig.captures import Captures, read_captures
+from rig.cli import calib_thermal
 from rig.cli.common import (
     JSON_OPTION,
     STATION_OPTION,
+    calibrator_input,
     cell,
     command_group,
     console,
     err_console,
-    exits_on_error,
+    fixed,
     load_station,
     print_json,
     say,
     text,
 )
-from rig.config import SimProbeConfig, StationConfig
+from rig.config import SimProbeConfig
 from rig.devices import validate_serial
 from rig.errors import BadInput
 from rig.files import write_atomic
@@ -58,20 +58,6 @@ OUT_OPTION = typer.Option(
     Path("coefficients.json"), "--out", help="Where to write the coefficients."
 )
 COEFFICIENTS_OPTION = typer.Option(..., "--coefficients", help="coefficients.json to check.")
-
-
-@contextmanager
-def _bad_input() -> Iterator[None]:
-    """The calibrator's refusals are bad input: exit 2 with the message on stderr."""
-    with exits_on_error():
-        try:
-            yield
-        except CalibrationError as exc:
-            raise BadInput(str(exc)) from exc
-
-
-def _fmt(value: float | None, spec: str = ".4f") -> str:
-    return "—" if value is None or not np.isfinite(value) else format(value, spec)
 
 
 # ---------------------------------------------------------------- fit
@@ -134,12 +120,12 @@ def fit_command(
 
     config = load_station(station)
     if temperature_order is not None:
-        _fit_thermal(
+        calib_thermal.fit_thermal(
             captures_path, out, temperature_order, dip, field_ut, serial,
             Nominal(acc_counts_per_g, mag_counts_per_ut), config, as_json,
         )
         return
-    with _bad_input():
+    with calibrator_input():
         method = method if method is not None else config.calibration.method
         if method not in METHODS:
             raise BadInput(f"--method: expected one of {', '.join(METHODS)}, got {method!r}")
@@ -203,79 +189,6 @@ def _qualified_stand(path: Path) -> SeatCorrection:
     return SeatCorrection.of(q)
 
 
-def _fit_thermal(
-    captures_path: Path, out: Path, order_text: str, dip: float | None,
-    field_ut: float | None, serial: str | None, nominal: Nominal, config: StationConfig,
-    as_json: bool,
-) -> None:
-    from procedures.fit import fit_thermal_captures
-
-    with _bad_input():
-        order = _temperature_order(order_text, "--temperature-order")
-        if serial is not None:
-            validate_serial(serial, "--serial")
-        captures = read_captures(captures_path)
-        total = field_ut if field_ut is not None else config.earth.total_field_ut
-        coefficients = fit_thermal_captures(
-            captures, config, order, serial=serial, nominal=nominal, dip_deg=dip,
-            total_field_ut=total,
-        )
-        try:
-            write_atomic(out, coefficients.to_json())
-        except OSError as exc:
-            raise BadInput(f"{out}: cannot write the coefficients ({exc.strerror})") from exc
-    if as_json:
-        print_json({"out": str(out), "captures": str(captures_path),
-                    "coefficients": coefficients.to_dict()})
-        return
-    print_thermal_fit(coefficients, text("{}", captures.source))
-    say("written: {}", str(out))
-
-
-def _temperature_order(value: str, where: str) -> int | str:
-    if value == "auto":
-        return value
-    if value in ("0", "1", "2", "3"):
-        return int(value)
-    raise BadInput(f"{where}: expected auto, 0, 1, 2 or 3, got {value!r}")
-
-
-def print_thermal_fit(c: ThermalCoefficients, source: Text) -> None:
-    """The order chosen, and the residuals against temperature (rig calib fit, rig thermal)."""
-    fit = c.fit
-    sel = fit.get("order_selection") or {}
-    say(
-        "temperature calibration of {}: order {} ({}), T0 {} °C, range {} … {} °C, "
-        "{} plateaus, {} poses",
-        source, c.order, sel.get("mode", "?"), f"{c.reference_c:g}", f"{c.min_c:.1f}",
-        f"{c.max_c:.1f}", fit.get("plateaus"), fit.get("poses"),
-    )
-    if sel.get("candidates"):
-        say(
-            "order test (F-test against the highest, keep the lowest with p > {}): {}",
-            f"{sel['significance']:g}",
-            ", ".join(f"K={s['order']} p={s['p_against_highest']:.3g}" for s in sel["candidates"]),
-        )
-    table = Table("plateau °C", "poses", "INC rms°", "INC max°", "AZ rms°", "AZ max°",
-                  "TF max°", "whitened rms acc/mag", title="residuals against temperature",
-                  title_justify="left", box=box.SIMPLE_HEAD)
-    for row in fit.get("residuals_vs_temperature") or []:
-        w = row["whitened_rms"]
-        table.add_row(
-            cell(f"{row['temperature_c']:.1f}"), cell(str(row["poses"])),
-            cell(_fmt(row["rms_inc_err_deg"])), cell(_fmt(row["max_inc_err_deg"])),
-            cell(_fmt(row["rms_az_err_deg"])), cell(_fmt(row["max_az_err_deg"])),
-            cell(_fmt(row["max_tf_err_deg"])),
-            cell(f"{w['accelerometer']:.2f} / {w['magnetometer']:.2f}"),
-        )
-    console.print(table)
-    stand = fit.get("stand") or {}
-    say("dip {}°, stand azimuth zero {}°, inclination zero {}°",
-        _fmt((fit.get("dip") or {}).get("value_deg"), ".3f"),
-        _fmt(stand.get("azimuth_zero_deg"), "+.4f"),
-        _fmt(stand.get("inclination_zero_deg"), "+.4f"))
-
-
 def _print_fit(
     captures: Captures,
     c: ProbeCoefficients,
@@ -318,12 +231,12 @@ def _print_fit(
     r = fit["residuals"]
     res = Table("at the calibration poses", "rms", "max", title_justify="left")
     for row in (
-        ("INC error (°)", _fmt(r["rms_inc_err_deg"]), _fmt(r["max_inc_err_deg"])),
-        ("TF error (°)", _fmt(r["rms_tf_err_deg"]), _fmt(r["max_tf_err_deg"])),
-        ("AZ error (°)", _fmt(r["rms_az_err_deg"]), _fmt(r["max_az_err_deg"])),
-        ("| |G| − 1 | (g)", "", _fmt(r["max_gravity_err_g"], ".2e")),
-        ("| |B| − F | / F", "", _fmt(r["max_field_err_fraction"], ".2e")),
-        ("dip deviation (°)", "", _fmt(r["max_dip_err_deg"])),
+        ("INC error (°)", fixed(r["rms_inc_err_deg"]), fixed(r["max_inc_err_deg"])),
+        ("TF error (°)", fixed(r["rms_tf_err_deg"]), fixed(r["max_tf_err_deg"])),
+        ("AZ error (°)", fixed(r["rms_az_err_deg"]), fixed(r["max_az_err_deg"])),
+        ("| |G| − 1 | (g)", "", fixed(r["max_gravity_err_g"], ".2e")),
+        ("| |B| − F | / F", "", fixed(r["max_field_err_fraction"], ".2e")),
+        ("dip deviation (°)", "", fixed(r["max_dip_err_deg"])),
     ):
         res.add_row(*map(cell, row))
     console.print(res)
@@ -427,7 +340,7 @@ def check_command(
     as_json: bool = JSON_OPTION,
 ) -> None:
     """Apply coefficients to captures and compare INC, TF, AZ and the field with limits."""
-    with _bad_input():
+    with calibrator_input():
         limits = _limits(station, inc_limit, az_limit, tf_limit)
         captures = read_captures(captures_path)
         try:
@@ -475,21 +388,8 @@ def check_command(
     else:
         _print_check(result, captures, coefficients_path)
         if thermal_result is not None:
-            _print_per_temperature(thermal_result.per_temperature())
+            calib_thermal.print_per_temperature(thermal_result.per_temperature())
     raise typer.Exit(0 if result.passed else 1)
-
-
-def _print_per_temperature(rows: list[dict]) -> None:
-    table = Table("°C", "poses", "INC max°", "AZ max°", "TF max°", "", title="per temperature",
-                  title_justify="left", box=box.SIMPLE_HEAD)
-    for r in rows:
-        table.add_row(
-            cell(f"{r['temperature_c']:.1f}"), cell(str(r["poses"])),
-            cell(_fmt(r["max_inc_err_deg"])), cell(_fmt(r["max_az_err_deg"])),
-            cell(_fmt(r["max_tf_err_deg"])),
-            text("[green]ok[/]" if r["pass"] else "[red]FAIL[/]"),
-        )
-    console.print(table)
 
 
 def _print_check(result: qc.CheckResult, captures: Captures, coefficients: Path) -> None:
@@ -540,16 +440,16 @@ def _print_check(result: qc.CheckResult, captures: Captures, coefficients: Path)
     say(
         "max |error|: INC {}° (±{}), TF {}° (±{}), AZ {}° (±{}); TF and AZ checked up to "
         "|INC| {}° and {}°",
-        _fmt(result.max_abs("inc_err_deg")), f"{lim.inclination_deg:g}",
-        _fmt(result.max_abs("tf_err_deg")), f"{lim.toolface_deg:g}",
-        _fmt(result.max_abs("az_err_deg")), f"{lim.azimuth_deg:g}",
+        fixed(result.max_abs("inc_err_deg")), f"{lim.inclination_deg:g}",
+        fixed(result.max_abs("tf_err_deg")), f"{lim.toolface_deg:g}",
+        fixed(result.max_abs("az_err_deg")), f"{lim.azimuth_deg:g}",
         f"{lim.toolface_max_inclination_deg:g}", f"{lim.azimuth_max_inclination_deg:g}",
     )
     say(
         "expanded uncertainty (k = 2) at the worst pose: INC ±{}°, TF ±{}°, AZ ±{}° (from {}); "
         "{} decision{}",
-        _fmt(result.max_uncertainty("inc")), _fmt(result.max_uncertainty("tf")),
-        _fmt(result.max_uncertainty("az")), ", ".join(result.uncertainty_sources) or "nothing",
+        fixed(result.max_uncertainty("inc")), fixed(result.max_uncertainty("tf")),
+        fixed(result.max_uncertainty("az")), ", ".join(result.uncertainty_sources) or "nothing",
         lim.decision, " (pass only if |error| + U ≤ limit)" if lim.decision == "guarded" else "",
     )
     off = result.stand_offsets_deg
@@ -634,12 +534,12 @@ def bench_command(
 
     noise = _bench_noise(samples, stand_mdeg, 3.0 if faults else 0.0)
     if thermal:
-        _thermal_bench(poses, seed, probes or 200, as_json)
+        calib_thermal.thermal_bench(poses, seed, probes or 200, as_json)
         return
     if faults:
         _fault_campaign(poses, seed, probes, fault_probes, noise, as_json, kinds)
         return
-    with _bad_input():
+    with calibrator_input():
         pose_set = load_pose_set(poses, "calibration")
         probes = probes if probes is not None else 100
         settings = calib_bench.BenchSettings(probes=probes, seed=seed, **noise)
@@ -668,50 +568,6 @@ def bench_command(
     _print_bench(result, pose_set.source, timing_captures, timings)
 
 
-def _thermal_bench(poses: str, seed: int, probes: int, as_json: bool) -> None:
-    from calib import thermal_bench
-    from procedures.posesets import load_pose_set
-
-    with _bad_input():
-        pose_set = load_pose_set(poses, "calibration")
-        settings = thermal_bench.ThermalBenchSettings(probes=probes, seed=seed)
-        with Progress(
-            TextColumn("simulated probe {task.completed}/{task.total}"), BarColumn(),
-            TimeRemainingColumn(), console=err_console, transient=True, disable=as_json,
-        ) as progress:
-            task = progress.add_task("bench", total=probes)
-            result = thermal_bench.run_thermal(
-                pose_set.as_array(), settings,
-                progress=lambda k, n: progress.update(task, completed=k),
-            )
-    doc = result.to_dict() | {"pose_set": pose_set.source}
-    if as_json:
-        print_json(doc)
-        return
-    say("temperature calibration bench: {} probes, {} poses at each of {} °C; scored on {} "
-        "poses at {} … {} °C every {} °C", probes, result.poses,
-        ", ".join(f"{t:g}" for t in settings.plateaus_c), result.score_poses,
-        f"{result.score_temperatures_c[0]:g}", f"{result.score_temperatures_c[-1]:g}",
-        f"{settings.score_step_c:g}")
-    table = Table("method", "max INC°", "max AZ°", "max TF°", "p95 INC°", "p95 AZ°",
-                  "acc bias m/s²", "acc scale", "mag bias nT", "mag scale", "within ISCWSA",
-                  "refused", box=box.SIMPLE_HEAD)
-    for m in result.methods:
-        table.add_row(*map(cell, (
-            m.method, f"{m.max_inc_err_deg:.4f}", f"{m.max_az_err_deg:.3f}",
-            f"{m.max_tf_err_deg:.3f}", f"{m.p95_inc_err_deg:.4f}", f"{m.p95_az_err_deg:.3f}",
-            f"{m.max_acc_bias_m_per_s2:.4f}", f"{m.max_acc_scale:.5f}",
-            f"{m.max_mag_bias_nt:.1f}", f"{m.max_mag_scale:.5f}",
-            f"{100 * m.within_iscwsa_fraction['all']:.0f} %", str(m.refused),
-        )))
-    console.print(table)
-    say("ISCWSA MWD 1σ: accelerometer bias {} m/s², scale {}; magnetometer bias {} nT, "
-        "scale {} (worst axis and temperature of each probe); orders chosen: {}",
-        f"{thermal_bench.ISCWSA_ACC_BIAS_M_PER_S2:g}", f"{thermal_bench.ISCWSA_ACC_SCALE:g}",
-        f"{thermal_bench.ISCWSA_MAG_BIAS_NT:g}", f"{thermal_bench.ISCWSA_MAG_SCALE:g}",
-        ", ".join(f"{k}: {v}" for k, v in sorted(result.orders.items())))
-
-
 def _bench_noise(
     samples: int | None, stand_mdeg: float | None, default_stand_mdeg: float
 ) -> dict[str, float]:
@@ -738,7 +594,7 @@ def _fault_campaign(
 ) -> None:
     from procedures.posesets import load_pose_set
 
-    with _bad_input():
+    with calibrator_input():
         pose_set = load_pose_set(poses, "calibration")
         settings = calib_bench.BenchSettings(seed=seed, **noise)
         cases = calib_faults.default_faults()
@@ -817,9 +673,9 @@ def print_campaign(doc: dict) -> None:
             pct(r["cause_right_rate"]),
             pct(r["refusal_rate_after_recapture"]),
             str(r["silently_bad"]),
-            _fmt(r["max_inc_err_deg"], ".3f"),
-            _fmt(r["max_az_err_deg"], ".3f"),
-            _fmt(r["az_rms_over_crb"], ".2f"),
+            fixed(r["max_inc_err_deg"], ".3f"),
+            fixed(r["max_az_err_deg"], ".3f"),
+            fixed(r["az_rms_over_crb"], ".2f"),
             str(r["refusals_naming_no_pose"]),
         )
     console.print(table)
@@ -896,13 +752,13 @@ def _print_bench(
             table.add_row(*map(cell, (
                 m.method if key == "inc" else "",
                 key.upper(),
-                _fmt(stats.median),
-                _fmt(stats.p95),
-                _fmt(stats.max),
-                _fmt(stats.rms),
-                _fmt(bound),
-                _fmt(ratio, ".2f"),
-                _fmt(m.noise_free_max_deg[key], ".1e"),
+                fixed(stats.median),
+                fixed(stats.p95),
+                fixed(stats.max),
+                fixed(stats.rms),
+                fixed(bound),
+                fixed(ratio, ".2f"),
+                fixed(m.noise_free_max_deg[key], ".1e"),
             )))
         table.add_section()
     console.print(table)

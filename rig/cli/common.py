@@ -13,6 +13,7 @@ characters shown as escapes (a file name cannot move the cursor or colour the te
 from __future__ import annotations
 
 import json
+import math
 import os
 import re
 import sys
@@ -29,7 +30,7 @@ from typer._click.exceptions import ClickException, NoArgsIsHelpError, UsageErro
 from typer.core import TyperCommand, TyperGroup, TyperOption
 
 from rig import config as station_config
-from rig.errors import RigError
+from rig.errors import BadInput, RigError
 
 T = TypeVar("T")
 
@@ -185,6 +186,23 @@ def exits_on_error() -> Iterator[None]:
     except RigError as exc:
         print_error(exc)
         raise typer.Exit(exc.exit_code) from None
+
+
+@contextmanager
+def calibrator_input() -> Iterator[None]:
+    """The calibrator's refusals are bad input: exit 2 with the message on stderr."""
+    from calib.errors import CalibrationError  # calib: only for the commands that fit
+
+    with exits_on_error():
+        try:
+            yield
+        except CalibrationError as exc:
+            raise BadInput(str(exc)) from exc
+
+
+def fixed(value: float | None, spec: str = ".4f") -> str:
+    """A number in a table: ``spec``, or — when there is none (None, NaN, infinite)."""
+    return "—" if value is None or not math.isfinite(value) else format(value, spec)
 
 
 def guarded(fn: Callable[[], T]) -> T:
