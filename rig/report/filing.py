@@ -1,0 +1,77 @@
+"""Writing a run's report.html (and certificate.pdf) into its directory: at the end of a
+run (the runner's ``finalize`` hook) and again after a release."""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable, Mapping
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+from rig.errors import BadInput
+from rig.report.certificate import is_certificate
+from rig.report.document import render
+from rig.report.pdf import pdf_renderer, print_pdf
+
+if TYPE_CHECKING:  # rig.captures imports rig.records, which renders reports: no cycle
+    from rig.captures import Captures
+    from rig.records import RunFiles
+
+
+def _read(path: Any) -> Captures | None:
+    from rig.captures import CapturesError, read_captures
+
+    try:
+        return read_captures(path) if path.exists() else None
+    except CapturesError:
+        return None  # the report of a broken run still shows everything else
+
+
+def write_report(ctx: Any) -> None:
+    """The runner's ``finalize`` hook: render the record into the run's report.html (the
+    captures of this run, or of the run it came from)."""
+    write_files(ctx.files, ctx.artifact, ctx.config.quality.pdf)
+
+
+def rewrite_report(files: RunFiles, pdf: str = "off") -> None:
+    """Render the report of a run that has ended again (after a release), its artifacts
+    from its own directory or the runs it came from."""
+    store = files.store
+
+    def artifact(name: str) -> Path:
+        record: Mapping[str, Any] | None = files.record
+        run_dir = files.dir
+        while record is not None and run_dir is not None:
+            if (run_dir / name).exists():
+                return run_dir / name
+            parent = record.get("parent_run")
+            if parent is None:
+                break
+            run_dir, record = store.find(parent), store.load(parent)
+        raise BadInput(f"{name} not found in run {files.run_id} or the runs it came from")
+
+    write_files(files, artifact, pdf)
+
+
+def write_files(files: RunFiles, artifact: Callable[[str], Path], pdf: str = "off") -> None:
+    """report.html of the record in ``files`` (and certificate.pdf, with a renderer)."""
+    coefficients = None
+    path = files.path("coefficients.json")
+    if path.exists():
+        coefficients = json.loads(path.read_text(encoding="utf-8"))
+    found = {}
+    for name in ("captures.csv", "validation.csv"):
+        try:
+            found[name] = _read(artifact(name))
+        except BadInput:  # not in this run's lineage: the report has no temperature
+            found[name] = None
+    files.record["report"] = "report.html"
+    report = files.write("report.html", render(
+        files.record, coefficients, found["captures.csv"], found["validation.csv"]))
+    browser = pdf_renderer(pdf)
+    if browser is not None and is_certificate(files.record):
+        try:
+            print_pdf(report, files.path("certificate.pdf"), browser)
+            files.record["certificate"] = "certificate.pdf"
+        except BadInput as exc:  # the HTML report stands; its print stylesheet does it
+            files.record.setdefault("warnings", []).append(str(exc))
