@@ -68,6 +68,7 @@ def write(ctx: Context) -> None:
         ):
             ctx.emit("message", text="|G| with the new coefficients is off: nothing was written")
             return
+        ctx.check_cancel()  # an abort asked meanwhile: nothing is written
         # an interrupt waits until the probe and the record agree on what was written
         with critical("writing the calibration into the probe"):
             # on disk before the EEPROM changes: a record left by a killed run says so

@@ -1,41 +1,46 @@
 """`python -m rig` and the `rig` command.
 
-Ctrl-C or SIGTERM while the command is still loading (its imports take a moment) ends it
-with exit code 4 and a line saying so — and, for `rig eol` and `rig run` with `--json`, the
-one JSON answer they always give — instead of a traceback or death by the signal. Once it
-is loaded the usual handling is back, and the commands that need more install their own
-(a run aborts safely); once the command has given its outcome, the process exits with its
-exit code whatever signal comes while Python shuts down.
+SIGINT and SIGTERM are rig's from this module's first lines (``rig.interrupts``): a signal
+while the command loads (its imports take a second or two), reads its config or does its
+work ends it with exit code 4 and a line saying so — and, with `--json`, one JSON answer
+(for `rig eol`, `rig run` and `rig thermal` the answer of a run that never began) —
+instead of a traceback or death by the signal. The commands that need more install their
+own handlers (a run aborts safely, the daemon shuts down); once the command has given its
+outcome, the process exits with its exit code whatever signal comes while Python shuts
+down. Only a signal before Python has run this module's first line (its own start-up,
+tens of milliseconds) still ends the process by the signal; nothing has been done then.
 """
 
-import json
 import signal
-import sys
+
+_early: list[int] = []  # a signal while this module itself loads: answered by main()
 
 
-def _interrupted(signum: int, frame: object) -> None:
-    for s in (signal.SIGINT, signal.SIGTERM):  # one answer, however many signals come
-        signal.signal(s, signal.SIG_IGN)
-    args = sys.argv[1:]
-    if args[:1] in (["eol"], ["run"]) and "--json" in args:
-        answer = {"run_id": None, "verdict": "aborted", "exit_code": 4,
-                  "error": "interrupted before the run began: nothing was done",
-                  "coefficients_written": False}
-        sys.stdout.write(json.dumps(answer) + "\n")
-    sys.stderr.write(f"{signal.Signals(signum).name}: interrupted\n")
-    raise SystemExit(4)
+def _noted(signum: int, frame: object) -> None:
+    _early.append(signum)
+
+
+for _s in (signal.SIGINT, signal.SIGTERM):  # first, before anything else is imported
+    signal.signal(_s, _noted)
+
+import sys  # noqa: E402
+
+from rig import interrupts  # noqa: E402
 
 
 def main() -> None:
-    usual = {s: signal.signal(s, _interrupted) for s in (signal.SIGINT, signal.SIGTERM)}
-    from rig.cli import main as cli  # the imports a signal may interrupt
-
-    for signum, handler in usual.items():
-        signal.signal(signum, handler)
+    interrupts.install()
     try:
+        if _early:
+            interrupts.on_signal(_early[0], None)  # raises its interrupt
+        from rig.cli import main as cli  # the imports a signal may interrupt
+
         cli()
+    except KeyboardInterrupt:  # one that came between the command's own layers
+        sys.exit(interrupts.answer(sys.argv[1:]))
     finally:  # the outcome is out and its exit code set: a signal now would only blur them
-        for signum in usual:
+        interrupts.answered()
+        for signum in interrupts.SIGNALS:
             signal.signal(signum, signal.SIG_IGN)
 
 

@@ -1,6 +1,15 @@
-"""Work that an interrupt must not cut in half: a second Ctrl-C / SIGTERM (which
-interrupts a run at once, see ``rig.cli.run.cancel_on_signals``) is deferred to the end of
-a ``critical`` section instead.
+"""Signals, from rig's first line to its exit.
+
+Until a command installs handlers of its own (a run's safe abort,
+``rig.cli.run.cancel_on_signals``; the daemon's shutdown), SIGINT and SIGTERM are
+``on_signal``'s, installed by ``rig.__main__`` before anything else is imported: the
+signal interrupts what is being done (loading the command, reading the config, the
+command's own work) and ``answer`` gives the one answer — exit code 4 and, with
+``--json``, one JSON object — unless the command's outcome is out already (``answered``),
+after which a signal changes nothing.
+
+Work that an interrupt must not cut in half: a second Ctrl-C / SIGTERM (which
+interrupts a run at once) is deferred to the end of a ``critical`` section instead.
 
 The sections are the calibration write into the probe's EEPROM (a write cut by an
 interrupt could leave the new block active with a record that says it was not) and the
@@ -12,8 +21,11 @@ thread count; elsewhere (the daemon's run threads) ``critical`` changes nothing.
 from __future__ import annotations
 
 import contextlib
+import json
+import signal
+import sys
 import threading
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 
 
 class SignalInterrupt(KeyboardInterrupt):
@@ -29,6 +41,8 @@ class _State:
     def __init__(self) -> None:
         self.sections: list[str] = []  # what the open sections protect, outermost first
         self.pending: str | None = None  # the signal that came during a section
+        self.signal: str | None = None  # the signal on_signal turned into an interrupt
+        self.answered = False  # the command's outcome is out: a signal changes nothing
 
 
 _state = _State()
@@ -86,3 +100,58 @@ def interrupt(signal_name: str = "SIGINT") -> str | None:
         _state.pending = signal_name
         return _state.sections[-1]
     raise interrupted_by(signal_name)
+
+
+# ------------------------------------------------------------------ until a command takes over
+
+RUN_COMMANDS = ("eol", "run", "thermal")  # their --json answer is a run's (run_id null)
+SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+
+def on_signal(signum: int, frame: object) -> None:
+    """rig's handler of SIGINT and SIGTERM while no command has its own: an interrupt
+    (``SignalInterrupt``, a ``KeyboardInterrupt``) that names the signal, answered at the
+    top (``answer``); nothing once the outcome is out."""
+    if _state.answered:
+        return
+    _state.signal = signal.Signals(signum).name
+    raise SignalInterrupt(f"interrupted by {_state.signal}")
+
+
+def install() -> None:
+    """``on_signal`` for SIGINT and SIGTERM (``rig.__main__``, before the command loads)."""
+    _state.signal, _state.answered = None, False
+    for s in SIGNALS:
+        signal.signal(s, on_signal)
+
+
+def answered() -> None:
+    """The command's outcome is out (its JSON answer, a run's verdict): from now on a
+    signal changes neither it nor the exit code."""
+    _state.answered = True
+
+
+def answer(argv: Sequence[str]) -> int:
+    """The answer to an interrupt no command handled, given once: a line on stderr and,
+    with ``--json``, one JSON object on stdout (for ``rig eol``/``run``/``thermal`` the
+    answer of a run that never began: ``run_id`` null). Returns the exit code, 4."""
+    if _state.answered:  # one answer, however many signals come
+        return 4
+    _state.answered = True  # first: a signal meanwhile cuts nothing (on_signal)
+    name = _state.signal or "SIGINT"  # a bare KeyboardInterrupt is a Ctrl-C
+    command = next((a for a in argv if not a.startswith("-")), None)
+    if command in RUN_COMMANDS:
+        message = f"interrupted by {name} before the run began: nothing was done"
+        doc: dict[str, object] = {
+            "run_id": None, "procedure": command if command != "run" else None,
+            "serial": None, "verdict": "aborted", "exit_code": 4, "error": message,
+            "reason": message, "coefficients_written": False}
+    else:
+        message = f"interrupted by {name}: the command stopped before it finished"
+        doc = {"error": message, "exit_code": 4, "interrupted_by": name}
+    if "--json" in argv:
+        sys.stdout.write(json.dumps(doc) + "\n")
+        sys.stdout.flush()
+    sys.stderr.write(f"error: {message}\n")
+    sys.stderr.flush()
+    return 4

@@ -473,6 +473,8 @@ def _run(
     try:
         with interruptible():
             procedure(ctx)
+        if not ctx.failed:  # an abort asked while the last step ran (the write) ends it so
+            ctx.check_cancel()
         status = "fail" if ctx.failed else "pass"
     except (Aborted, KeyboardInterrupt) as exc:
         status, error = "aborted", exc

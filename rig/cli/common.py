@@ -30,12 +30,14 @@ from typer._click.exceptions import ClickException, NoArgsIsHelpError, UsageErro
 from typer.core import TyperCommand, TyperGroup, TyperOption
 
 from rig import config as station_config
+from rig import interrupts
 from rig.errors import BadInput, RigError
 
 T = TypeVar("T")
 
 # Piped output is never wrapped at 80 columns: lines are as long as their sentence.
 PIPE_WIDTH = 200
+INTERRUPTED = 130  # the exit code typer gives a command cut by a KeyboardInterrupt
 
 
 def _console(stderr: bool = False) -> Console:
@@ -154,6 +156,9 @@ class RigGroup(_FlagsWithoutMetavar, TyperGroup):
         except typer.Abort:
             print_error("aborted")
             sys.exit(1)
+        if code == INTERRUPTED:  # typer's answer to a KeyboardInterrupt: a signal's
+            given = kwargs.get("args", args[0] if args else None)
+            sys.exit(interrupts.answer(sys.argv[1:] if given is None else list(given)))
         sys.exit(code if isinstance(code, int) else 0)
 
 
@@ -211,6 +216,8 @@ def guarded(fn: Callable[[], T]) -> T:
 
 
 def print_json(doc: Any) -> None:
+    """The command's one JSON answer (after it, a signal changes nothing)."""
     from calib.model import json_safe  # numpy: only for the commands that print JSON
 
+    interrupts.answered()
     sys.stdout.write(json.dumps(json_safe(doc), indent=2, allow_nan=False) + "\n")

@@ -2,7 +2,6 @@
 open (issue 12.5), a verify that errors mid-capture (12.4), a refusal before any run."""
 
 import json
-import signal
 import subprocess
 import sys
 
@@ -79,27 +78,6 @@ def test_the_report_of_an_old_record_with_a_pose_count_renders():
                          "error": {"type": "StandError", "message": "emergency stop"}}],
               "error": {"type": "StandError", "message": "emergency stop"}}
     assert "emergency stop" in report.render(record)
-
-
-def test_an_interrupt_while_rig_loads_is_exit_4_and_a_json_answer(monkeypatch, capsys):
-    import pytest
-
-    from rig import __main__ as entry
-
-    monkeypatch.setattr("sys.argv", ["rig", "eol", "--sim", "--json"])
-    # the handler ignores further signals; this test's process (and every process it
-    # starts later: ignored signals are inherited) must get its handlers back
-    usual = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
-    try:
-        with pytest.raises(SystemExit) as info:
-            entry._interrupted(signal.SIGINT, None)
-        assert signal.getsignal(signal.SIGINT) == signal.SIG_IGN  # one answer, however many
-    finally:
-        for signum, handler in usual.items():
-            signal.signal(signum, handler)
-    assert info.value.code == 4
-    out = capsys.readouterr()
-    assert json.loads(out.out)["verdict"] == "aborted" and "Traceback" not in out.err
 
 
 def test_an_interrupt_before_the_run_began_is_exit_4_and_a_json_answer(monkeypatch):
