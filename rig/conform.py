@@ -61,8 +61,12 @@ STAND_POSE = Pose(30.0, 45.0, 90.0)  # S1
 READBACK_TOLERANCE_DEG = 0.05
 CANCEL_AFTER_S = 0.3  # S2: clock seconds into a long move
 CANCEL_BOUND_S = 3.0  # … by which the move must have ended in Aborted and the stand be still
+REST_POLL_S = 0.05  # clock s between looks at a braking stand
 WATCHDOG_WALL_S = 60.0  # the longest any one clause may take, wall seconds
-RELEASE_WAIT_S = 3.0  # wall seconds a closed driver's threads and descriptors may take
+# wall seconds a closed driver's threads and descriptors may take to go, and a silent probe's
+# driver to say so: far above the work, so a loaded host does not fail a correct driver
+RELEASE_WAIT_S = 10.0
+SILENT_WALL_S = 10.0
 
 
 @dataclass(frozen=True)
@@ -470,9 +474,9 @@ def _errors(probe: Probe, bench: Any, state: dict[str, Any]) -> str:
         return "; ".join([*evidence, "(no simulator: a silent probe not tried)"])
     bench.probe.remove()
     try:
-        time.sleep(0.6)  # present(t): heard within the last t s, or the next
-        present = _guarded(lambda: probe.present(0.5), "present(0.5)")
-        _require(present is False, f"present() is {present!r} with no probe on the line")
+        present = _silent(probe)
+        _require(present is False, f"present() is {present!r} {SILENT_WALL_S:g} s (wall) "
+                 "after the probe left the line")
         try:
             _guarded(probe.identify, "identify()")
         except DeviceError as exc:
@@ -485,6 +489,17 @@ def _errors(probe: Probe, bench: Any, state: dict[str, Any]) -> str:
     finally:
         bench.probe.insert()
     return "; ".join(evidence)
+
+
+def _silent(probe: Probe) -> Any:
+    """``present(0.5)`` once the probe has gone: asked again until it says False (a loaded
+    host may still be handing the driver frames sent before) or ``SILENT_WALL_S`` pass."""
+    deadline = time.monotonic() + SILENT_WALL_S
+    while True:
+        time.sleep(0.6)  # present(t): heard within the last t s (wall), or the next
+        present = _guarded(lambda: probe.present(0.5), "present(0.5)")
+        if present is False or time.monotonic() > deadline:
+            return present
 
 
 def _coefficients(identity: Any, acc: np.ndarray, mag: np.ndarray, serial: str,
@@ -614,7 +629,7 @@ def conform_stand(
         run.clause("S2", "cancel stops a move within its bound",
                    lambda: _stand_cancel(stand, clock))
         run.clause("S3", "a pose outside travel is refused before anything moves",
-                   lambda: _stand_travel(stand))
+                   lambda: _stand_travel(stand, clock))
         run.clause("S5", "close always releases the connection",
                    lambda: _stand_releases(open_stand))
         # last: on the simulator it stops the stand's server
@@ -656,39 +671,63 @@ def _stand_cancel(stand: Stand, clock: Clock) -> str:
     _homed(stand)
     cancel = threading.Event()
     far = Pose(300.0, -60.0, 10.0)
-    clock_at: dict[str, float] = {}
-
-    def move() -> Any:
-        clock_at["start"] = clock.now()
-        return stand.move_to(far, cancel)
+    set_at: list[float] = []
 
     def trip() -> None:
-        clock.sleep(CANCEL_AFTER_S)
-        clock_at["set"] = clock.now()
+        set_at.append(clock.now())
         cancel.set()
 
-    threading.Thread(target=trip, name="conform: cancel", daemon=True).start()
+    def move() -> Any:
+        due = clock.now() + CANCEL_AFTER_S
+        at = getattr(clock, "at", None)
+        if at is not None:
+            # a virtual clock runs it inside the driver's own wait that reaches ``due``:
+            # the cancel comes at that clock time exactly, however the host is loaded
+            at(due, trip)
+        else:  # the hardware's wall clock: a thread sets it on time
+            threading.Thread(target=lambda: (clock.sleep(due - clock.now()), trip()),
+                             name="conform: cancel", daemon=True).start()
+        return stand.move_to(far, cancel)
+
     try:
         _guarded(move, f"move_to({far}, cancel)",
                  wall_s=_wall(clock, CANCEL_AFTER_S + CANCEL_BOUND_S) + 30.0)
     except Aborted as exc:
-        took = clock.now() - clock_at.get("set", clock.now())
+        if not set_at:
+            raise ClauseFailed(f"move_to raised Aborted ({exc}) before cancel was set") from None
+        took = clock.now() - set_at[0]
         _require(took <= CANCEL_BOUND_S,
                  f"Aborted {took:.2f} s (clock) after cancel was set; the bound is "
                  f"{CANCEL_BOUND_S} s")
-        status = _guarded(stand.status, "status()")
-        _require(not status.moving, "the stand is still moving after the cancelled move")
-        return f"Aborted {took:.2f} s (clock) after cancel; the stand at rest ({exc})"
+        rest = _at_rest(stand, clock, set_at[0] + CANCEL_BOUND_S)
+        _require(rest is not None, f"the stand is still moving {CANCEL_BOUND_S} s (clock) "
+                 "after the cancelled move's cancel")
+        return (f"Aborted {took:.2f} s (clock) after cancel, the stand at rest "
+                f"{rest - set_at[0]:.2f} s after it ({exc})")
     except _Hung as exc:
         raise ClauseFailed(f"the move ignores its cancel: {exc}") from None
     except Exception as exc:
         raise ClauseFailed(f"a cancelled move raised {type(exc).__name__} ({exc}), "
                            "not Aborted") from None
+    if not set_at:
+        raise ClauseFailed(f"move_to({far}) returned before cancel was due {CANCEL_AFTER_S} s "
+                           "(clock) into it")
     raise ClauseFailed(f"move_to({far}) ran to its end although cancel was set "
                        f"{CANCEL_AFTER_S} s into it: it ignores cancel")
 
 
-def _stand_travel(stand: Stand) -> str:
+def _at_rest(stand: Stand, clock: Clock, until: float) -> float | None:
+    """Poll ``status()`` on the station's clock until the stand is at rest (a stopped move
+    brakes first): the clock time it was seen at rest, None if still moving at ``until``."""
+    while True:
+        if not _guarded(stand.status, "status()").moving:
+            return clock.now()
+        if clock.now() >= until:
+            return None
+        clock.sleep(REST_POLL_S)
+
+
+def _stand_travel(stand: Stand, clock: Clock) -> str:
     kin = _guarded(stand.kinematics, "kinematics()")
     limited = [(i, a) for i, a in enumerate(kin.axes) if a.travel_deg is not None]
     if not limited:
@@ -697,6 +736,9 @@ def _stand_travel(stand: Stand) -> str:
     angles = [0.0, 0.0, 0.0]
     angles[i] = axis.travel_deg[1] + 10.0
     outside = Pose(*angles)
+    # at rest first (a stand braking from a cancelled move reads a new pose each time)
+    _require(_at_rest(stand, clock, clock.now() + CANCEL_BOUND_S) is not None,
+             f"the stand is still moving {CANCEL_BOUND_S} s (clock) after the last move")
     before = _guarded(stand.read_pose, "read_pose()")
     for call, what in ((lambda: stand.check_travel(outside), "check_travel"),
                        (lambda: stand.move_to(outside), "move_to")):

@@ -42,7 +42,11 @@ def test_the_modbus_driver_conforms_on_its_simulator():
     assert {c.id: c.status for c in report.clauses} == dict.fromkeys(
         ["S1", "S2", "S3", "S5", "S4"], "pass"
     ), report.to_dict()
-    assert "Aborted" in _by_id(report)["S2"].evidence
+    # the cancel comes at an exact clock time (a timer in the driver's own wait), so what
+    # the clause sees does not depend on how loaded the host is
+    assert _by_id(report)["S2"].evidence.startswith(
+        "Aborted 0.00 s (clock) after cancel, the stand at rest 0.30 s after it"
+    ), report.to_dict()
 
 
 # ---------------------------------------------------------------- broken on purpose
