@@ -10,11 +10,14 @@ which a test holds them to.
 
 from __future__ import annotations
 
+import difflib
 import functools
 import importlib
+from typing import Any
 
 import typer
 from typer._click import Command, Context, HelpFormatter
+from typer._click.exceptions import UsageError
 
 from rig import __version__
 from rig.cli.common import RigCommand, RigGroup, RigTyper
@@ -83,6 +86,18 @@ class LazyGroup(RigGroup):
         if self._listing:
             return RigCommand(cmd_name, help=COMMANDS[cmd_name][2])  # its words only
         return load(cmd_name)
+
+    def resolve_command(self, ctx: Context, args: list[str]) -> Any:
+        """A mistyped command gets the commands it may have meant (typer suggests only
+        from the commands loaded already, and this group loads none until one runs)."""
+        try:
+            return super().resolve_command(ctx, args)
+        except UsageError as exc:
+            matches = difflib.get_close_matches(args[0], list(COMMANDS)) if args else []
+            if matches and "Did you mean" not in exc.message:
+                exc.message = (f"{exc.message.rstrip('.')}. Did you mean "
+                               f"{', '.join(repr(m) for m in matches)}?")
+            raise
 
     def format_help(self, ctx: Context, formatter: HelpFormatter) -> None:
         self._listing = True

@@ -19,6 +19,7 @@ from rig.daemon import StationService, create_app
 from rig.daemon.auth import check_bind, is_loopback, resolve_token
 from rig.daemon.guard import allowed_hosts, raise_fd_limit
 from rig.errors import BadInput
+from rig.library_log import fold_library_logs
 
 LOG_LEVELS = ("critical", "error", "warning", "info", "debug")
 
@@ -93,6 +94,7 @@ def serve(
     # the daemon's own log at the level asked; the libraries' chatter only from warnings up
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s:     %(name)s: %(message)s")
     logging.getLogger("rig").setLevel(log_level.upper())
+    fold_library_logs()  # a silent stand: one warning per cause, not an ERROR per request
     with exits_on_error():
         token = resolve_token(config.daemon.token, os.environ)
         check_bind(host, token)

@@ -19,6 +19,7 @@ from pymodbus.pdu import ModbusPDU
 from rig.clock import Clock
 from rig.config import SleeveConfig, StationConfig
 from rig.errors import ConfigError
+from rig.library_log import speaking_for
 from rig.sleeve.errors import SleeveAlarm, SleeveError, SleeveNoAnswer
 from rig.stand.driver import endpoint, make_client
 
@@ -77,7 +78,9 @@ class ModbusSleeve:
         self.endpoint = f"{endpoint(config)} device {config.device_id}"
         self._client = make_client(config, where, "sleeve")
         self.requests = 0
-        if not self._client.connect():
+        with speaking_for(f"thermal sleeve at {self.endpoint}"):
+            connected = self._client.connect()
+        if not connected:
             raise SleeveNoAnswer(f"cannot connect to the thermal sleeve at {self.endpoint}")
         try:
             words = self._read_input(FIRMWARE, 3, "read the sleeve's firmware and limits")
@@ -185,7 +188,8 @@ class ModbusSleeve:
                 self.clock.spent(self.config.retry_backoff_s * attempt)
             self.requests += 1
             try:
-                reply = send()
+                with speaking_for(f"thermal sleeve at {self.endpoint}"):
+                    reply = send()
             except ConnectionException:
                 self._client.close()
                 failure = SleeveNoAnswer(

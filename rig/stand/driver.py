@@ -40,6 +40,7 @@ from rig.clock import Clock
 from rig.config import SleeveConfig, StandConfig, StationConfig
 from rig.devices import AxisStatus, MoveReport, StandStatus
 from rig.errors import Aborted, ConfigError
+from rig.library_log import speaking_for
 from rig.stand.errors import (
     AxisAlarm,
     BadReply,
@@ -57,7 +58,7 @@ from rig.stand.map import RS3, AxisMap, AxisSettings, StandMap, kinematics, pars
 
 # pymodbus logs every failed request (with a frame dump) at ERROR; this driver turns each
 # failure into a typed error instead. Its records still reach any handler the application
-# configures; without one they are not printed.
+# configures (rig serve folds them: rig.library_log); without one they are not printed.
 logging.getLogger("pymodbus").addHandler(logging.NullHandler())
 
 BUSY = 6
@@ -130,7 +131,9 @@ class ModbusStand:
         self.requests = 0  # requests sent, retries included (for diagnostics)
         self.last_move: MoveReport | None = None
         self._outcomes: collections.deque[bool] = collections.deque(maxlen=ERROR_WINDOW)
-        if not self._client.connect():
+        with speaking_for(f"stand at {self.endpoint}"):
+            connected = self._client.connect()
+        if not connected:
             raise ConnectionLost(f"cannot connect to the stand at {self.endpoint}")
         try:
             self.firmware = self._firmware()
@@ -560,7 +563,8 @@ class ModbusStand:
                 self.clock.spent(self.config.retry_backoff_s * attempt)
             self.requests += 1
             try:
-                reply = send()
+                with speaking_for(f"stand at {self.endpoint}"):
+                    reply = send()
             except ConnectionException:
                 self._client.close()  # the next attempt reconnects
                 failure = ConnectionLost(

@@ -27,3 +27,14 @@ def test_console_entry_point_runs():
         [sys.executable, "-m", "rig", "--version"], capture_output=True, text=True, check=True
     )
     assert out.stdout.strip() == f"rig {__version__}"
+
+
+def test_a_mistyped_command_is_told_what_it_may_have_meant():
+    # the root loads no command until one runs: its suggestions come from the table
+    result = runner.invoke(app, ["eoll"])
+    assert result.exit_code == 2
+    assert "No such command 'eoll'. Did you mean 'eol'?" in result.output
+    nested = runner.invoke(app, ["runs", "lst"])
+    assert nested.exit_code == 2 and "Did you mean 'list'?" in nested.output
+    nothing = runner.invoke(app, ["xyzzy"])
+    assert nothing.exit_code == 2 and "Did you mean" not in nothing.output
