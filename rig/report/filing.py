@@ -15,7 +15,7 @@ from rig.report.pdf import pdf_renderer, print_pdf
 
 if TYPE_CHECKING:  # rig.captures imports rig.records, which renders reports: no cycle
     from rig.captures import Captures
-    from rig.records import RunFiles
+    from rig.records.store import RunFiles
 
 
 def _read(path: Any) -> Captures | None:
