@@ -213,6 +213,12 @@ def reason(record: Mapping[str, Any]) -> str | None:
 PROBE_STATES = ("untouched", "written", "restored", "unknown")
 
 
+def _write_data(record: Mapping[str, Any]) -> Mapping[str, Any]:
+    """The data of the run's last write step ({} without one)."""
+    writes = [s for s in record.get("steps") or [] if s.get("name") == "write"]
+    return (writes[-1].get("data") or {}) if writes else {}
+
+
 def probe_state(record: Mapping[str, Any]) -> str:
     """What the probe's EEPROM holds after this run, from the write step's own account:
     ``untouched`` (nothing was written), ``written`` (this run's calibration, read back
@@ -253,6 +259,9 @@ def instruction(record: Mapping[str, Any]) -> str | None:
     if state == "written":
         crc = summary.get("coefficients_crc")
         which = f" (CRC 0x{crc:08X})" if isinstance(crc, int) else ""
+        if _write_data(record).get("verified") is False:  # found active after a lost run
+            return (f"the probe holds this run's new calibration{which}, written but not "
+                    "verified: set it aside for the line engineer")
         return (f"the probe holds this run's new calibration{which}, written and read back, "
                 "but the run did not end normally: set it aside for the line engineer")
     if state == "unknown":

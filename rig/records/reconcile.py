@@ -18,9 +18,11 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-from rig.devices import Probe
+from rig import reasons
+from rig.devices import ActiveCalibration, Probe
+from rig.errors import BadInput
 from rig.files import (
     UNIDENTIFIED,
     records_io,
@@ -32,6 +34,9 @@ from rig.records.journal import Journal
 from rig.records.record import BadRecord, check_record, read_run
 from rig.records.store import IndexSync, RecordStore
 from rig.report import render
+
+if TYPE_CHECKING:
+    from calib.model import ProbeCoefficients
 
 CAPTURE_FILES = ("captures.csv", "validation.csv")
 _LIMIT = 1_000_000
@@ -183,8 +188,12 @@ def check_probe(
     store: RecordStore, interrupted: Sequence[Interrupted], probe: Probe, by: str
 ) -> list[str]:
     """For the interrupted runs of the probe in the fixture, record what its active
-    calibration block is now against the one it had when the run identified it. Returns a
-    line per run for the person at the station."""
+    calibration block is now against the one it had when the run identified it — and, for
+    a run whose write had begun, let that reading decide what the record says the probe
+    holds (``probe_calibration``, ``coefficients_written``, the redrawn report): this
+    run's block (written, not verified by the run), its previous calibration (nothing
+    written), or neither (not known). Returns a line per run for the person at the
+    station."""
     serial = probe.identify().serial
     mine = [r for r in interrupted if r.serial == serial]
     if not mine:
@@ -205,7 +214,11 @@ def check_probe(
             ),
             None,
         )
-        if before is None:
+        holds = _holds(store, record, r.run_dir, active, before)
+        if holds == "this run's":
+            note = (f"probe {serial} has this run's new calibration active ({now_crc}), "
+                    "written but not verified: set it aside for the line engineer")
+        elif before is None:
             note = f"probe {serial} has the calibration {now_crc} active now"
         elif before == now_crc:
             note = f"probe {serial} still has the calibration it had before the run ({now_crc})"
@@ -222,11 +235,86 @@ def check_probe(
             "active_crc": now_crc,
             "crc_before_run": before,
             "same_as_before": None if before is None else before == now_crc,
+            "holds": holds,
             "note": note,
         }
+        _settle_write(record, active, holds, by)
         _save(store, record, r.run_dir)
         lines.append(f"run {r.run_id}: {note}")
     return lines
+
+
+def _holds(
+    store: RecordStore, record: dict[str, Any], run_dir: Path, active: ActiveCalibration,
+    before: str | None,
+) -> str | None:
+    """Which calibration the probe has active: "this run's" (the coefficients this run
+    was writing, or of the run it came from, to float32), "previous" (the CRC the run
+    identified), "other", or None (nothing to compare with)."""
+    mine = _coefficients_of(store, record, run_dir)
+    if mine is not None and active.coefficients is not None and _same_numbers(
+            mine, active.coefficients):
+        return "this run's"
+    if before is None:
+        return None
+    return "previous" if before == f"0x{active.crc:08X}" else "other"
+
+
+def _coefficients_of(
+    store: RecordStore, record: dict[str, Any], run_dir: Path
+) -> dict[str, Any] | None:
+    """The coefficients document this run fitted, or of the run it came from."""
+    seen: set[str] = set()
+    while True:
+        with contextlib.suppress(OSError, ValueError, RecursionError):
+            doc = json.loads((run_dir / "coefficients.json").read_text(encoding="utf-8"))
+            if isinstance(doc, dict):
+                return doc
+        parent = record.get("parent_run")
+        if not isinstance(parent, str) or parent in seen:
+            return None
+        seen.add(parent)
+        try:
+            run_dir = store.find(parent)
+            record = read_run(run_dir / "run.json", run_dir=run_dir)
+        except (BadInput, BadRecord):
+            return None
+
+
+def _same_numbers(doc: dict[str, Any], active: ProbeCoefficients) -> bool:
+    """Whether the block's numbers (float32) are the document's."""
+    import numpy as np  # only with a probe in the fixture: the devices have loaded it
+
+    try:
+        pairs = [(np.asarray(doc[sensor][key], dtype=float),
+                  np.asarray(getattr(getattr(active, sensor), key), dtype=float))
+                 for sensor in ("accelerometer", "magnetometer") for key in ("matrix", "bias")]
+        return all(a.shape == b.shape and np.allclose(a, b, rtol=1e-6, atol=1e-9)
+                   for a, b in pairs)
+    except (KeyError, TypeError, ValueError, AttributeError):
+        return False
+
+
+def _settle_write(
+    record: dict[str, Any], active: ActiveCalibration, holds: str | None, by: str
+) -> None:
+    """A write that began and never ended: what the probe holds now is its outcome."""
+    write = next((s for s in reversed(record.get("steps") or []) if s.get("name") == "write"),
+                 None)
+    data = None if write is None else write.setdefault("data", {})
+    if data is None or write["status"] != "interrupted" or data.get("eeprom") == "written":
+        return
+    summary = record.setdefault("summary", {})
+    if holds == "this run's":
+        data.update(eeprom="written", verified=False, found_by=by, slot=active.slot,
+                    sequence=active.sequence, crc=f"0x{active.crc:08X}")
+        summary.update(coefficients_written=True, coefficients_crc=active.crc)
+    elif holds == "previous":
+        data["eeprom"] = "untouched"
+        summary["coefficients_written"] = False
+    else:
+        data["eeprom"] = "unknown"
+    summary["probe_calibration"] = reasons.probe_state(record)
 
 
 def _write_state(record: dict[str, Any]) -> str:

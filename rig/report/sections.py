@@ -27,6 +27,22 @@ if TYPE_CHECKING:  # rig.captures imports rig.records, which renders reports: no
     from rig.captures import Captures
 
 
+def _after_the_run(record: Mapping[str, Any], write: Mapping[str, Any]) -> str:
+    """What the probe holds after the run (``reasons.probe_state``), in the report's words."""
+    state = reasons.probe_state(record)
+    if state == "written":
+        found = (" · found active after the run was lost: written but not verified"
+                 if write.get("verified") is False else "")
+        return (f"slot {esc(slot_name(write.get('slot')))}, sequence "
+                f"{esc(write.get('sequence'))}, CRC {esc(write.get('crc'))}{found}")
+    if state == "restored":
+        return "the previous calibration, put back after the write failed"
+    if state == "unknown":
+        return ('<span class="fail">not known: the write did not end cleanly (check the '
+                "probe's active calibration)</span>")
+    return "unchanged (nothing written)" if record.get("procedure") in ("eol", "write") else "—"
+
+
 def unit_and_station(record: Mapping[str, Any], coefficients: Mapping[str, Any] | None) -> str:
     probe = record.get("probe") or {}
     station = record.get("station") or {}
@@ -46,11 +62,7 @@ def unit_and_station(record: Mapping[str, Any], coefficients: Mapping[str, Any] 
         ("calibration before the run",
          "—" if not ident else f"slot {esc(slot_name(ident.get('active_slot')))}, sequence "
          f"{esc(ident.get('active_sequence'))}, CRC {esc(ident.get('active_crc'))}"),
-        ("calibration after the run",
-         f"slot {esc(slot_name(write.get('slot')))}, sequence {esc(write.get('sequence'))}, CRC "
-         f"{esc(write.get('crc'))}" if summary.get("coefficients_written")
-         else "unchanged (nothing written)" if record.get("procedure") in ("eol", "write")
-         else "—"),
+        ("calibration after the run", _after_the_run(record, write)),
         ("method", esc((coefficients or {}).get("method") or "—")),
         ("operator", esc(record.get("operator"))),
         *([("aborted by", f"{esc(record['abort'].get('by') or 'nobody')}: "

@@ -7,6 +7,9 @@ import signal
 import subprocess
 import sys
 
+import pytest
+
+from rig import reasons
 from rig.config import StationConfig
 from rig.records import RecordStore, check_probe, new_run_id, reconcile, write_atomic
 from rig.station import open_station
@@ -259,3 +262,76 @@ def test_the_daemon_reconciles_when_it_starts(tmp_path):
         assert _run_json(store, record["run_id"])["interrupted"]["found_by"] == "rig serve"
     finally:
         service.close()
+
+
+# a rig eol that a SIGKILL (a power cut) ends inside its EEPROM write, at the point AT:
+# just after the probe was told to activate the new block ("activated"), just before that
+# with the block whole in the inactive slot ("block written": the probe's power-up picks it
+# all the same, by its sequence), or before a byte of it was written ("block encoded")
+KILLED_IN_THE_WRITE = """
+import os, signal, sys
+import rig.probe.driver as driver
+import rig.probe.od as od
+
+real_write, real_encode = driver.ProbeDriver.write, driver.encode_block
+
+def write(self, index, sub, value):
+    if AT == "block written" and index == od.ACTIVE_SLOT:
+        os.kill(os.getpid(), signal.SIGKILL)
+    real_write(self, index, sub, value)
+    if AT == "activated" and index == od.ACTIVE_SLOT:
+        os.kill(os.getpid(), signal.SIGKILL)
+
+def encode_block(*args, **kwargs):
+    block = real_encode(*args, **kwargs)
+    if AT == "block encoded":
+        os.kill(os.getpid(), signal.SIGKILL)
+    return block
+
+driver.ProbeDriver.write, driver.encode_block = write, encode_block
+sys.argv = ["rig", "eol", "--sim", "--json"]
+from rig.__main__ import main
+main()
+"""
+
+
+@pytest.mark.parametrize("at", ["activated", "block written", "block encoded"])
+def test_a_power_loss_inside_the_write_is_recorded_as_what_the_probe_holds(
+        tmp_path, records_home, at):
+    """Issue 29.2: the next start's reading of the probe decides the record."""
+    from rig.bench.campaign import power_up_block
+
+    script = f"AT = {at!r}\n" + KILLED_IN_THE_WRITE
+    killed = subprocess.run([sys.executable, "-c", script], cwd=tmp_path, capture_output=True,
+                            text=True, timeout=300)
+    assert killed.returncode == -signal.SIGKILL, killed.stderr[-2000:]
+    run_dir = next(records_home.glob("rig/runs/PR-*/*/run.json")).parent
+    before = json.loads((run_dir / "run.json").read_text())
+    assert before["status"] == "running" and before["steps"][-1]["data"]["eeprom"] == "writing"
+
+    out = subprocess.run([*RIG, "run", "identify", "--sim", "--json"], cwd=tmp_path,
+                         capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr
+    record = json.loads((run_dir / "run.json").read_text())
+    assert record["status"] == "interrupted"
+    _, crc, _ = power_up_block(records_home / "rig" / "runs" / ".sim-probe" / "PR-000123.eeprom")
+    after = record["interrupted"]["probe_after"]
+    assert after["active_crc"] == f"0x{crc:08X}"  # what the EEPROM powers up with
+    summary, write = record["summary"], record["steps"][-1]["data"]
+    report = (run_dir / "report.html").read_text()
+    if at != "block encoded":  # the new block is active: the record says so, everywhere
+        assert after["holds"] == "this run's" and after["same_as_before"] is False
+        assert summary["coefficients_written"] is True and summary["coefficients_crc"] == crc
+        assert summary["probe_calibration"] == "written"
+        assert write["eeprom"] == "written" and write["verified"] is False
+        words = reasons.instruction(record)
+        assert "holds this run's new calibration" in words and "not verified" in words
+        assert "nothing was written" not in words
+        assert f"CRC 0x{crc:08X}" in report and "written but not verified" in report
+        assert "unchanged (nothing written)" not in report
+        assert "written but not verified" in out.stderr
+    else:  # nothing of it reached the EEPROM: the probe keeps its previous calibration
+        assert after["holds"] == "previous" and after["same_as_before"] is True
+        assert summary["coefficients_written"] is False
+        assert summary["probe_calibration"] == "untouched" and write["eeprom"] == "untouched"
+        assert "unchanged (nothing written)" in report
