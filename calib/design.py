@@ -487,5 +487,52 @@ def design(
     return assess(poses[order], tuple(roles[k] for k in order), kin, sampling, noise, model, limits)
 
 
+def choose(
+    u: NDArray,
+    m: NDArray | None,
+    candidates: NDArray,
+    kin: tour.StandKinematics,
+    size: int,
+    dwell_s: float,
+    *,
+    time_weights: tuple[float, ...] = DesignSettings.time_weights,
+    starts: int = 12,
+    seed: int = 0,
+    budget_s: float | None = None,
+) -> tuple[NDArray[np.intp], tour.Tour]:
+    """``size`` of the ``candidates`` for any model's information — ``u`` (N, p, r) per
+    candidate, its information ``UUᵀ`` — by the exchange ``design`` uses: the least
+    criterion (``trace(m·Cov)``; ``m`` None: D-optimal) × stand time, or within ``budget_s``
+    the least criterion whose tour fits. Their indices in the least-time visiting order
+    from home, and that tour."""
+    scale = 1.0 / np.sqrt(np.maximum(np.einsum("npr,npr->p", u, u) / len(candidates), 1e-300))
+    scaled_m = None if m is None else m / scale[:, None] / scale[None, :]
+    costs = _MoveCosts(candidates, kin)
+    attempts = []
+    for weight in time_weights:
+        problem = _Problem(u * scale[None, :, None], scaled_m, np.ones(len(candidates), bool),
+                           weight)
+        empty = _TourState(costs, np.full(len(candidates), dwell_s), [])
+        chosen, _ = _exchange(problem, size, empty, np.random.default_rng(seed), starts)
+        best = tour.best_order(candidates[chosen], kin)
+        cov, _ = covariance(sum(u[c] @ u[c].T for c in chosen))
+        value = (float(np.linalg.slogdet(cov)[1]) / len(cov) if m is None
+                 else float(np.trace(m @ cov)))
+        attempts.append((value, best.moves_s + size * dwell_s, chosen, best))
+    if budget_s is None:
+        pick = min(attempts, key=lambda a: _log_criterion(a[0], m is None) + np.log(a[1]))
+    else:
+        fitting = [a for a in attempts if a[1] <= budget_s]
+        if not fitting:
+            raise BudgetError(
+                f"no set of {size} poses fits {budget_s:g} s of stand time (the shortest "
+                f"found takes {min(a[1] for a in attempts):.1f} s): ask for fewer poses or "
+                "fewer samples, or a longer budget"
+            )
+        pick = min(fitting, key=lambda a: a[0])
+    _, _, chosen, best = pick
+    return np.array([chosen[k] for k in best.order], dtype=np.intp), best
+
+
 def _log_criterion(value: float, d_optimal: bool) -> float:
     return value if d_optimal else float(np.log(max(value, 1e-300)))

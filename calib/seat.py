@@ -153,7 +153,7 @@ def _jacobian(f: Callable[[NDArray], NDArray], x: NDArray) -> NDArray[np.float64
     return np.stack(cols, axis=-1)
 
 
-def _propagate(
+def propagate(
     f: Callable[[NDArray], NDArray], x: NDArray, cov: NDArray
 ) -> tuple[NDArray, NDArray]:
     """f(x) and its covariance, linearised."""
@@ -334,7 +334,7 @@ def roll_reversal(
     r = refine(model, theta0, np.hstack([acc, mag]), noise, free)
     rho = r.theta[SLIP_PARAMS]
     cov_rho = r.covariance[SLIP_PARAMS, SLIP_PARAMS]
-    tilt, cov_tilt = _propagate(_tilt_of_turn, rho, cov_rho)
+    tilt, cov_tilt = propagate(_tilt_of_turn, rho, cov_rho)
     axis, turn = turn_axis(rho)
     turn_se = float(np.sqrt(axis @ cov_rho @ axis))  # d|ρ|/dρ = ρ/|ρ|
     return Reversal(r, SeatTilt(tilt, cov_tilt), float(np.degrees(turn)),
@@ -411,7 +411,7 @@ def certificate_drift(
     def twist(x: NDArray) -> NDArray:
         return np.array([_twist(housing_coefficients(x)[0], c.s_acc)])
 
-    roll, var = _propagate(twist, th, cov)
+    roll, var = propagate(twist, th, cov)
     s_a, b_a, s_m, b_m = housing_coefficients(th)
     back = frames.rot_x(-roll[0])  # the certificate's frame: the twist taken out
     s_a, s_m = back @ s_a, back @ s_m
