@@ -10,6 +10,7 @@ from typing import TYPE_CHECKING, Any
 
 from calib.quantities import QUANTITIES
 from rig import reasons
+from rig.report import marks
 from rig.report.markup import (
     esc,
     find_step,
@@ -56,24 +57,21 @@ def is_certificate(record: Mapping[str, Any]) -> bool:
 
 
 def certificate_head(record: Mapping[str, Any], number: str) -> str:
+    """The certificate's number, issuer and people, and its state marks (rig.report.marks)."""
     station = record.get("station") or {}
     release = record.get("release") or {}
-    state = release.get("state")
-    if state == "awaiting":
-        released = ('<div class="fail">AWAITING RELEASE: not valid until a second person '
-                    "releases it (rig runs release)</div>")
-    elif state == "released":
+    released = ""
+    if release.get("state") == "released":
         released = (f"<div>released by <b>{esc(release.get('by'))}</b> at "
                     f"{esc(release.get('at'))} (UTC)</div>")
-    else:
-        released = ""
     return (
         "<div class=cert><h1>Calibration certificate</h1>"
         f"<div class=no>No. {esc(number)}</div>"
         f"<div>issued by calibration station {esc(station.get('name'))} "
         f"(host {esc(record.get('host'))}) · calibrated {esc(record.get('started_at'))} … "
         f"{esc(record.get('ended_at'))} (UTC) · performed by "
-        f"<b>{esc(record.get('operator'))}</b></div>{released}</div>"
+        f"<b>{esc(record.get('operator'))}</b></div>{released}"
+        f"{marks.head(marks.marks(record))}</div>"
     )
 
 

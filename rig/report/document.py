@@ -13,6 +13,7 @@ from rig.report.certificate import (
     certificate_number,
     is_certificate,
 )
+from rig.report.marks import banner, marks
 from rig.report.markup import STYLE, esc, find_step, page_boxes
 from rig.report.sections import (
     coefficients_table,
@@ -46,7 +47,7 @@ def render(
     out = [
         "<!doctype html><html lang=en><head><meta charset=utf-8>",
         f"<title>{esc(serial)} {esc(record.get('run_id'))} {esc(status.upper())}</title>",
-        f"<style>{STYLE}{page_boxes(title, serial)}</style></head><body>",
+        f"<style>{STYLE}{page_boxes(title, serial, banner(marks(record)))}</style></head><body>",
     ]
     if certificate:
         out.append(certificate_head(record, number))

@@ -147,14 +147,17 @@ def css_string(value: Any) -> str:
     return '"' + "".join(out) + '"'
 
 
-def page_boxes(title: str, serial: str) -> str:
-    """Every printed page names the document and the probe and says "page k of n" (CSS
-    page margin boxes: Chromium ≥ 131 prints them; the browser's own header and footer
-    give way to them)."""
+def page_boxes(title: str, serial: str, marks: str = "") -> str:
+    """Every printed page names the document and the probe, says "page k of n" and the
+    document's state ``marks`` (rig.report.marks; CSS page margin boxes: Chromium ≥ 131
+    prints them; the browser's own header and footer give way to them)."""
     font = "font: 8.5px system-ui, sans-serif; color: #333"
+    mark = ("" if not marks else f"@top-center {{ content: {css_string(marks)}; "
+            "font: 800 11px system-ui, sans-serif; color: #b3261e } ")
     return (
         "@page { "
         f"@top-left {{ content: {css_string(title)}; {font} }} "
+        f"{mark}"
         f"@top-right {{ content: {css_string('probe ' + serial)}; {font} }} "
         f'@bottom-right {{ content: "page " counter(page) " of " counter(pages); {font} }} '
         "}"

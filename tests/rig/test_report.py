@@ -118,3 +118,22 @@ def test_a_run_without_verification_still_reports_its_reason():
               "steps": [], "summary": {}}
     page = report.render(record)
     assert "probe &lt;PR-1&gt; [x]" in page and "ERROR" in page and "<svg" not in page
+
+
+def test_every_state_mark_is_in_the_certificates_head_and_on_every_page():
+    record = _record("pass")
+    record["steps"][2]["status"] = "pass"
+    page = report.render(record, COEFFICIENTS)
+    assert "@top-center" not in page and "UNDER REVIEW" not in page
+    record["release"] = {"state": "awaiting", "trail": []}
+    record["suspect"] = {"state": "open", "check_run": "20261214-080000-abcdef",
+                         "reason": "the seat's field changed by 300 nT <b>"}
+    page = report.render(record, COEFFICIENTS)
+    head = page.split("<div class=cert>", 1)[1].split("</div></div>", 1)[0]
+    # one mechanism for every state: each mark in the head, all of them on every page
+    assert "AWAITING RELEASE: not valid until a second person releases it" in head
+    assert ("UNDER REVIEW: the station&#x27;s check (run 20261214-080000-abcdef) failed "
+            "after this calibration: the seat&#x27;s field changed by 300 nT &lt;b&gt;") in head
+    assert '@top-center { content: "AWAITING RELEASE · UNDER REVIEW"' in page
+    record["suspect"]["state"] = "cleared"
+    assert "UNDER REVIEW" not in report.render(record, COEFFICIENTS)

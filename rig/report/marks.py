@@ -1,0 +1,62 @@
+"""A run's state marks: what its certificate says on every page about the state the run is
+in, derived from the record alone — "AWAITING RELEASE" while a second person has not
+released it, "UNDER REVIEW" while a failed check of the station has put it in doubt.
+
+One mechanism for every state: each mark is a function of the record (``MARKS``, in the
+order they are shown); the certificate prints every mark that applies in its head (its
+sentence) and in the top margin of every printed page (its banner), so no page on its own
+looks valid when the run is not. A new state is one more function in ``MARKS``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from typing import Any
+
+from rig.report.markup import esc
+
+
+@dataclass(frozen=True)
+class Mark:
+    key: str  # "awaiting-release"
+    banner: str  # on every page: "AWAITING RELEASE"
+    text: str  # in the certificate's head, the sentence after the banner
+
+
+def awaiting_release(record: Mapping[str, Any]) -> Mark | None:
+    """A passed EOL held until a second person releases it ([quality] require_release)."""
+    if (record.get("release") or {}).get("state") != "awaiting":
+        return None
+    return Mark("awaiting-release", "AWAITING RELEASE",
+                "not valid until a second person releases it (rig runs release)")
+
+
+def under_review(record: Mapping[str, Any]) -> Mark | None:
+    """A calibration a failed check of the station put in doubt, until it is cleared."""
+    suspect = record.get("suspect") or {}
+    if not isinstance(suspect, Mapping) or suspect.get("state") != "open":
+        return None
+    return Mark("under-review", "UNDER REVIEW",
+                f"the station's check (run {suspect.get('check_run')}) failed after this "
+                f"calibration: {suspect.get('reason')}; it is suspect until the probe is "
+                "calibrated again or the suspicion is cleared (rig runs clear-suspect)")
+
+
+MARKS: tuple[Callable[[Mapping[str, Any]], Mark | None], ...] = (awaiting_release, under_review)
+
+
+def marks(record: Mapping[str, Any]) -> list[Mark]:
+    """The marks that apply to this record, in ``MARKS`` order."""
+    return [m for found in MARKS if (m := found(record)) is not None]
+
+
+def head(found: list[Mark]) -> str:
+    """The marks in the certificate's head: the banner, then its sentence."""
+    return "".join(f'<div class="fail mark mark-{esc(m.key)}">{esc(m.banner)}: {esc(m.text)}'
+                   "</div>" for m in found)
+
+
+def banner(found: list[Mark]) -> str:
+    """What every printed page's top margin says of the marks ("" without any)."""
+    return " · ".join(m.banner for m in found)
