@@ -141,8 +141,10 @@ def check_free_space(root: Path, min_bytes: int, min_inodes: int) -> None:
 class SimulatedDisk:
     """The records' file system of a simulated bench that fills up (``[sim.records]``):
     it has ``free_bytes`` left, and none from the moment a step named ``full_at`` starts
-    (``"capture"``) or ends (``"capture:end"``). Every write of the records goes through
-    ``consume``, so a full disk fails where a real one would, with ENOSPC."""
+    (``"capture"``) or ends (``"capture:end"``), or the run's report is written
+    (``"report"``: the report does not fit, the record after it does). Every write of the
+    records goes through ``consume``, so a full disk fails where a real one would, with
+    ENOSPC."""
 
     free_bytes: int
     full_at: str | None = None
@@ -174,11 +176,16 @@ def simulate_clock_step(seconds: float) -> None:
     _clock_step = timedelta(seconds=seconds)
 
 
+REPORT_FILES = ("report.html", "certificate.pdf")
+
+
 def consume(path: Path, nbytes: int) -> None:
     """Account ``nbytes`` about to be written to ``path`` (the simulated disk refuses
     them once it is full, as a real one does)."""
     if _disk is None:
         return
+    if _disk.full_at == "report" and path.name in REPORT_FILES:
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(path))
     if nbytes > _disk.free_bytes:
         _disk.free_bytes = 0
         raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(path))

@@ -358,11 +358,13 @@ def _result_json(result: RunResult, wall_s: float) -> dict[str, Any]:
         "coefficients_crc": summary.get("coefficients_crc"),
         "parent_run": result.record.get("parent_run"),
         "run_dir": str(result.run_dir),
-        "report": str(result.run_dir / "report.html"),
+        # null when it could not be written (a full disk): drawn at the next start
+        "report": str(result.run_dir / "report.html") if result.record.get("report") else None,
         "certificate": str(result.run_dir / "certificate.pdf")
         if result.record.get("certificate") else None,
         "operator": result.record.get("operator"),
         "release": summary.get("release"),
+        "warnings": list(result.record.get("warnings") or []),
     }
 
 
@@ -405,7 +407,12 @@ def _print_result(result: RunResult, config: StationConfig, wall_s: float) -> No
     if (result.run_dir / "coefficients.json").exists() and result.record["procedure"] == "fit":
         say("coefficients {}", result.run_dir / "coefficients.json", soft_wrap=True)
     say("record {}", result.run_dir, soft_wrap=True)
-    say("report {}", doc["report"], soft_wrap=True)
+    if doc["report"] is not None:
+        say("report {}", doc["report"], soft_wrap=True)
+    else:
+        why = next((w for w in doc["warnings"] if w.startswith("report not written")),
+                   "report not written")
+        say("[yellow]no report: {}; it is drawn at the next start[/]", why, soft_wrap=True)
     if doc["certificate"]:
         say("certificate {}", doc["certificate"], soft_wrap=True)
     if doc["release"] == "awaiting":

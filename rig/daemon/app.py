@@ -371,7 +371,8 @@ def create_app(service: StationService, *, listen_host: str | None = None) -> Fa
         limit: Annotated[int, Query(ge=1, le=1000)] = 50,
     ) -> list[dict[str, Any]]:
         rows = service.store.list(serial=serial, status=verdict, limit=limit)
-        return [{**dataclasses.asdict(r), "report": f"/api/runs/{r.run_id}/report"} for r in rows]
+        return [{**dataclasses.asdict(r),
+                 "report": f"/api/runs/{r.run_id}/report" if r.report else None} for r in rows]
 
     @app.get("/api/stats", summary="Trends across units (as `rig runs stats --json`)")
     def get_stats(

@@ -153,7 +153,8 @@ def result_summary(result: RunResult) -> dict[str, Any]:
                 "coefficients_written", "coefficients_crc", "release",
             )
         },
-        "report": f"/api/runs/{result.run_id}/report",
+        # null while it is owed (it could not be written: drawn when there is room)
+        "report": f"/api/runs/{result.run_id}/report" if record.get("report") else None,
     }
 
 

@@ -22,7 +22,7 @@ from typing import TYPE_CHECKING, Any
 
 from rig import reasons
 from rig.devices import ActiveCalibration, Probe
-from rig.errors import BadInput
+from rig.errors import BadInput, RecordsError
 from rig.files import (
     UNIDENTIFIED,
     records_io,
@@ -32,7 +32,7 @@ from rig.files import (
 )
 from rig.records.journal import Journal
 from rig.records.record import BadRecord, check_record, read_run
-from rig.records.store import IndexSync, RecordStore
+from rig.records.store import IndexSync, RecordStore, RunFiles
 from rig.report import render
 
 if TYPE_CHECKING:
@@ -94,8 +94,45 @@ def reconcile(store: RecordStore, by: str) -> Reconciliation:
             continue  # it changed since the sync; the next start looks again
         if record["status"] == "running":
             found.append(_close(store, record, run_dir, by))
+    drawn = draw_owed_reports(store, by)
     store.catch_up()  # the central store gets what it has not seen (with an outbox)
-    return Reconciliation(tuple(found), index, tuple(recovered + store.warnings))
+    return Reconciliation(tuple(found), index, tuple(recovered + drawn + store.warnings))
+
+
+def draw_owed_reports(store: RecordStore, by: str) -> list[str]:
+    """Draw the reports the records owe (a report that could not be written when its run
+    ended: a full disk) from their records; a line for each. One that still cannot be
+    written stops the others (the disk is still full) and stays owed, as does one that
+    cannot be drawn from its record (named at every start)."""
+    from rig.report import rewrite_report
+
+    notes = []
+    for run_dir in store.owed_reports():
+        try:
+            record = read_run(run_dir / "run.json", run_dir=run_dir)
+        except BadRecord:
+            continue  # named by the index
+        files = RunFiles(store, record)
+        files.dir = run_dir
+        try:
+            rewrite_report(files)
+        except RecordsError as exc:
+            notes.append(f"run {record['run_id']}: its report is still owed ({exc})")
+            break
+        except Exception as exc:  # named at every start until someone looks at it
+            notes.append(f"run {record['run_id']}: its report cannot be drawn ({exc})")
+            continue
+        note = (f"run {record['run_id']}: its report, which could not be written when it "
+                f"ended, was drawn by {by} at {utc_now()}")
+        record.setdefault("warnings", []).append(note)
+        try:
+            files.save()
+        except RecordsError as exc:  # drawn, and owed again until its record says so
+            notes.append(f"run {record['run_id']}: its report is drawn, its record not "
+                         f"saved ({exc})")
+            break
+        notes.append(note)
+    return notes
 
 
 def recover_journal(store: RecordStore, by: str) -> list[str]:

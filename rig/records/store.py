@@ -50,17 +50,18 @@ if TYPE_CHECKING:
 
 log = logging.getLogger("rig.records")
 SEQUENCE_NAME = "sequence"  # the station's count of its runs
+REPORT_NAME = "report.html"
 
 _COLUMNS = (
     "run_id", "serial", "procedure", "status", "started_at", "ended_at", "station",
     "parent_run", "path", "max_inc_err_deg", "max_tf_err_deg", "max_az_err_deg",
-    "cycle_time_s", "coefficients_crc", "reason", "release", "sequence",
+    "cycle_time_s", "coefficients_crc", "reason", "release", "sequence", "report",
 )  # fmt: skip
 _RUNS_TABLE = (
     "CREATE TABLE runs (run_id TEXT PRIMARY KEY, serial TEXT, procedure TEXT, status TEXT,"
     " started_at TEXT, ended_at TEXT, station TEXT, parent_run TEXT, path TEXT UNIQUE,"
     " max_inc_err_deg REAL, max_tf_err_deg REAL, max_az_err_deg REAL, cycle_time_s REAL,"
-    " coefficients_crc INTEGER, reason TEXT, release TEXT, sequence INTEGER)"
+    " coefficients_crc INTEGER, reason TEXT, release TEXT, sequence INTEGER, report TEXT)"
 )
 # what each run.json looked like when it was indexed (or why it was skipped: ``bad``)
 _SOURCES_TABLE = (
@@ -107,6 +108,17 @@ def _read_eol(run_dir: Path) -> tuple[dict[str, Any], dict[str, Any] | None] | N
     return record, coefficients
 
 
+def _report_of(record: Mapping[str, Any], run_dir: Path) -> str | None:
+    """The index's ``report``: the report's file name; None (NULL) when it is owed — the
+    record says its report could not be written (``"report": null``), or the file it
+    names is not there; "" for a record that says nothing of one."""
+    if "report" not in record:
+        return ""
+    if record["report"] != REPORT_NAME or not (run_dir / REPORT_NAME).is_file():
+        return None
+    return REPORT_NAME
+
+
 def _is_current(con: sqlite3.Connection) -> bool:
     return _columns(con, "runs") == _COLUMNS and _columns(con, "sources") == _SOURCES_COLUMNS
 
@@ -142,6 +154,7 @@ class RunSummary:
     reason: str | None  # why it did not pass, in words (rig.reasons)
     release: str | None = None  # the certificate ([quality] require_release): awaiting, released
     sequence: int | None = None  # the station's count of its runs (None: before it counted)
+    report: str | None = None  # its report's file; None: owed (it could not be written)
 
 
 class RecordStore:
@@ -288,6 +301,7 @@ class RecordStore:
             "path": rel,
             **{k: summary.get(k) for k in _COLUMNS[9:]},
             "sequence": record.get("sequence") if _is_count(record.get("sequence")) else None,
+            "report": _report_of(record, run_dir),
         }
         con.execute(
             f"INSERT OR REPLACE INTO runs ({', '.join(_COLUMNS)})"
@@ -373,6 +387,16 @@ class RecordStore:
     def catch_up(self) -> int:
         """Queue for the central store what it has not acknowledged (no outbox: nothing)."""
         return 0 if self.outbox is None else self.outbox.catch_up(self.revisions())
+
+    def owed_reports(self) -> list[Path]:
+        """The directories of the ended runs whose report is owed: it could not be written
+        (a full disk) or is not the one drawn from their record, oldest first."""
+        if not self.db_path.exists():
+            return []
+        with self._db() as con:
+            rows = con.execute("SELECT path FROM runs WHERE report IS NULL AND status != "
+                               "'running' ORDER BY sequence, started_at").fetchall()
+        return [self.root / path for (path,) in rows]
 
     def skipped(self) -> list[tuple[str, str]]:
         """The records the index skipped: (run directory, why)."""

@@ -65,9 +65,12 @@ def write_files(files: RunFiles, artifact: Callable[[str], Path], pdf: str = "of
             found[name] = _read(artifact(name))
         except BadInput:  # not in this run's lineage: the report has no temperature
             found[name] = None
-    files.record["report"] = "report.html"
+    # "report" in the record says its report.html is the one drawn from it; null: it could
+    # not be written and is owed (the next start, or the daemon, draws it)
+    files.record["report"] = None
     report = files.write("report.html", render(
         files.record, coefficients, found["captures.csv"], found["validation.csv"]))
+    files.record["report"] = "report.html"
     browser = pdf_renderer(pdf)
     if browser is not None and is_certificate(files.record):
         try:
