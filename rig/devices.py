@@ -60,7 +60,7 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING, Protocol
 
 from calib.serial import SERIAL_PATTERN
-from rig.errors import BadInput, DeviceError
+from rig.errors import BadInput, DeviceError, quoted
 
 if TYPE_CHECKING:  # only named here: importing the contract loads no numerics
     import numpy as np
@@ -204,7 +204,8 @@ def validate_serial(text: str, source: str = "serial number") -> str:
     Serials become part of record paths, so this is the only gate they pass through.
     """
     if not isinstance(text, str) or not SERIAL_PATTERN.fullmatch(text):
-        raise BadInput(f"{source}: {text!r} is not a probe serial number of the form PR-nnnnnn")
+        raise BadInput(
+            f"{source}: {quoted(text)} is not a probe serial number of the form PR-nnnnnn")
     return text
 
 
@@ -216,7 +217,7 @@ def serial_from_number(number: int, source: str = "probe 0x1018:04") -> str:
     """Format the probe's numeric serial (0x1018:04) as PR-nnnnnn, refusing out-of-range ones."""
     if not isinstance(number, int) or not 0 <= number <= 999_999:
         raise SerialUnreadable(
-            f"{source}: serial number {number!r} is outside 0 … 999999 (PR-nnnnnn)"
+            f"{source}: serial number {quoted(number)} is outside 0 … 999999 (PR-nnnnnn)"
         )
     return f"PR-{number:06d}"
 

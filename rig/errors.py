@@ -47,3 +47,13 @@ class RecordsError(RigError, OSError):
 
     def __str__(self) -> str:
         return self.strerror or super().__str__()
+
+
+def quoted(value: object, limit: int = 64) -> str:
+    """``value`` as an error message echoes it: its ``repr``, clipped to ``limit``
+    characters with its length said (a 5,000-character run id is not echoed whole)."""
+    text = repr(value)
+    if len(text) <= limit:
+        return text
+    size = f" ({len(value)} characters)" if isinstance(value, str | bytes) else ""
+    return f"{text[:limit]}…{size}"

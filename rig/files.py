@@ -21,7 +21,7 @@ from datetime import UTC, datetime, timedelta
 from pathlib import Path
 from typing import Any
 
-from rig.errors import BadInput, RecordsError
+from rig.errors import BadInput, RecordsError, quoted
 
 RUN_FORMAT = "rig-run/1"
 RUN_ID_PATTERN = re.compile(r"[0-9]{8}-[0-9]{6}-[0-9a-f]{6}")  # ASCII: \d takes "１"
@@ -48,7 +48,7 @@ def new_run_id() -> str:
 
 def validate_run_id(text: str) -> str:
     if not isinstance(text, str) or not RUN_ID_PATTERN.fullmatch(text):
-        raise BadInput(f"run id {text!r} is not of the form YYYYMMDD-HHMMSS-xxxxxx")
+        raise BadInput(f"run id {quoted(text)} is not of the form YYYYMMDD-HHMMSS-xxxxxx")
     return text
 
 
@@ -116,7 +116,8 @@ def free_space(root: Path) -> FreeSpace:
     st = os.statvfs(where)
     free = FreeSpace(st.f_bavail * st.f_frsize, st.f_favail if st.f_files else 2**62)
     if _disk is not None:
-        free = FreeSpace(min(free.free_bytes, _disk.free_bytes), free.free_inodes)
+        left = 0 if _disk.report_refused else _disk.free_bytes
+        free = FreeSpace(min(free.free_bytes, left), free.free_inodes)
     return free
 
 
@@ -142,12 +143,14 @@ class SimulatedDisk:
     """The records' file system of a simulated bench that fills up (``[sim.records]``):
     it has ``free_bytes`` left, and none from the moment a step named ``full_at`` starts
     (``"capture"``) or ends (``"capture:end"``), or the run's report is written
-    (``"report"``: the report does not fit, the record after it does). Every write of the
-    records goes through ``consume``, so a full disk fails where a real one would, with
-    ENOSPC."""
+    (``"report"``: the report does not fit, the record after it does, and the disk then
+    has less room than a run needs). Every write of the records goes through ``consume``,
+    so a full disk fails where a real one would, with ENOSPC."""
 
     free_bytes: int
     full_at: str | None = None
+    report_refused: bool = False  # "report": refused, less room left than a run needs
+
 
     def before_save(self, record: Mapping[str, Any]) -> None:
         steps = record.get("steps") or []
@@ -185,6 +188,7 @@ def consume(path: Path, nbytes: int) -> None:
     if _disk is None:
         return
     if _disk.full_at == "report" and path.name in REPORT_FILES:
+        _disk.report_refused = True
         raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(path))
     if nbytes > _disk.free_bytes:
         _disk.free_bytes = 0
@@ -199,7 +203,7 @@ def before_save(record: Mapping[str, Any]) -> None:
 
 def check_artifact_name(name: str) -> str:
     if not ARTIFACT_PATTERN.fullmatch(name):
-        raise ValueError(f"artifact name {name!r} is not a plain file name")
+        raise ValueError(f"artifact name {quoted(name)} is not a plain file name")
     return name
 
 
@@ -219,7 +223,8 @@ def sqlite_damaged(path: Path) -> str | None:
         finally:
             con.close()
     except sqlite3.OperationalError as exc:
-        if "locked" in str(exc) or "busy" in str(exc):
+        # locked, busy, or not openable now (no descriptors left, no permission): not damage
+        if any(word in str(exc) for word in ("locked", "busy", "unable to open")):
             return None
         return str(exc)
     except sqlite3.DatabaseError as exc:

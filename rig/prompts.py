@@ -22,7 +22,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
-from rig.errors import Aborted, BadInput
+from rig.errors import Aborted, BadInput, quoted
 
 KEY_PATTERN = re.compile(r"[a-z0-9][a-z0-9-]{0,63}")
 
@@ -60,11 +60,11 @@ class Prompt:
     def check(self, answer: Any) -> str:
         """The answer as the procedure gets it, or BadInput saying what is expected."""
         if not isinstance(answer, str):
-            raise BadInput(f"answer to prompt {self.id}: expected text, got {answer!r}")
+            raise BadInput(f"answer to prompt {self.id}: expected text, got {quoted(answer)}")
         if self.choices:
             if answer not in self.choices:
                 raise BadInput(
-                    f"answer to prompt {self.id}: {answer!r} is not one of "
+                    f"answer to prompt {self.id}: {quoted(answer)} is not one of "
                     f"{', '.join(self.choices)}"
                 )
             return answer
@@ -72,7 +72,7 @@ class Prompt:
         assert self.pattern is not None
         if not re.fullmatch(self.pattern, text):
             what = self.placeholder or f"the pattern {self.pattern}"
-            raise BadInput(f"answer to prompt {self.id}: {text!r} does not look like {what}")
+            raise BadInput(f"answer to prompt {self.id}: {quoted(text)} does not look like {what}")
         return text
 
 
@@ -122,7 +122,7 @@ class Prompts:
         with self._lock:
             waiting = self._waiting.get(prompt_id)
             if waiting is None or waiting.answered.is_set():
-                raise BadInput(f"no prompt {prompt_id!r} is waiting for an answer")
+                raise BadInput(f"no prompt {quoted(prompt_id)} is waiting for an answer")
             waiting.answer = waiting.prompt.check(answer)
             waiting.by = by
             waiting.answered.set()

@@ -140,12 +140,15 @@ def _flock(path: Path, purpose: str, what: str, *, shared: bool = True) -> Itera
             "command": " ".join([Path(sys.argv[0]).name, *sys.argv[1:]]),
             "since": utc_now(),
         }
-        os.ftruncate(fd, 0)
-        os.pwrite(fd, (json.dumps(info) + "\n").encode(), 0)
+        # who holds it is a courtesy to the next one refused: a full disk keeps the lock
+        with contextlib.suppress(OSError):
+            os.ftruncate(fd, 0)
+            os.pwrite(fd, (json.dumps(info) + "\n").encode(), 0)
         try:
             yield path
         finally:
-            os.ftruncate(fd, 0)
+            with contextlib.suppress(OSError):
+                os.ftruncate(fd, 0)
     finally:
         os.close(fd)  # releases the flock
 

@@ -14,6 +14,7 @@ import argparse
 import contextlib
 import http.client
 import json
+import resource
 import statistics
 import tempfile
 import threading
@@ -25,7 +26,7 @@ from urllib.parse import urlsplit
 
 import uvicorn
 
-from rig.cli.serve import DaemonServer, listen, url_of
+from rig.cli.serve import DaemonServer, gate_for, listen, url_of
 from rig.config import StationConfig
 from rig.daemon import StationService, create_app
 
@@ -89,7 +90,8 @@ def serving(service: StationService) -> Iterator[Client]:
     serves it; a client of it. On leaving, the server stops and the service closes."""
     sock = listen("127.0.0.1", 0)
     server = DaemonServer(
-        uvicorn.Config(create_app(service), log_level="warning", lifespan="on"), service
+        uvicorn.Config(create_app(service), log_level="warning", lifespan="on"), service,
+        gate_for(service, resource.getrlimit(resource.RLIMIT_NOFILE)[0]),
     )
     thread = threading.Thread(target=server.run, kwargs={"sockets": [sock]}, daemon=True)
     thread.start()

@@ -35,6 +35,7 @@ from rig.cli.records import (
 )
 from rig.errors import BadInput
 from rig.records import RUN_STATUSES, RecordStore, stats, write_atomic
+from rig.records.store import bad_record_note
 
 app = command_group("List and show run records, and their trends across units.")
 
@@ -69,7 +70,7 @@ def list_runs(
         with exits_on_error():
             rows = store.list(serial=serial, status=verdict, limit=limit)
         for _, reason in store.skipped():  # named every time until someone deals with it
-            say("[yellow]record skipped: {}[/]", reason, err=True, soft_wrap=True)
+            say("[yellow]{}[/]", bad_record_note(reason), err=True, soft_wrap=True)
         where = str(config.records_dir)
     if as_json:
         print_json([dataclasses.asdict(r) for r in rows])

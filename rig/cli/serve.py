@@ -10,6 +10,7 @@ import os
 import signal
 import socket
 from pathlib import Path
+from typing import Any
 
 import typer
 import uvicorn
@@ -17,25 +18,50 @@ import uvicorn
 from rig.cli.common import STATION_OPTION, exits_on_error, load_station, say
 from rig.daemon import StationService, create_app
 from rig.daemon.auth import check_bind, is_loopback, resolve_token
-from rig.daemon.guard import allowed_hosts, raise_fd_limit
+from rig.daemon.gate import AcceptGate, connection_bound
+from rig.daemon.guard import allowed_hosts, fds_open, raise_fd_limit
 from rig.errors import BadInput
+from rig.interrupts import SIGNALS
 from rig.library_log import fold_library_logs
 
 LOG_LEVELS = ("critical", "error", "warning", "info", "debug")
 
 
 class DaemonServer(uvicorn.Server):
-    """uvicorn, with the station shut down first when it is asked to stop: the run in
-    progress is aborted and recorded and the event streams end, so that uvicorn's wait
-    for open connections ends too (an event stream never would by itself)."""
+    """uvicorn behind the accept gate (``rig.daemon.gate``: the sockets given are accepted
+    from only while there is room), with the station shut down first when it is asked to
+    stop: the run in progress is aborted and recorded and the event streams end, so that
+    uvicorn's wait for open connections ends too (an event stream never would by itself)."""
 
-    def __init__(self, config: uvicorn.Config, service: StationService) -> None:
+    def __init__(self, config: uvicorn.Config, service: StationService, gate: AcceptGate) -> None:
         super().__init__(config)
-        self.service = service
+        self.service, self.gate = service, gate
+
+    async def startup(self, sockets: list[socket.socket] | None = None) -> None:
+        await super().startup(sockets=[])  # the application's start; the gate accepts
+        config = self.config
+        counted = self.gate.counted(config.http_protocol_class)
+
+        def protocol() -> asyncio.Protocol:
+            return counted(config=config, server_state=self.server_state,
+                           app_state=self.lifespan.state)
+
+        for sock in sockets or []:
+            self.gate.start(sock, protocol)
 
     async def shutdown(self, sockets: list[socket.socket] | None = None) -> None:
+        self.gate.close()
         await asyncio.to_thread(self.service.shut_down)
         await super().shutdown(sockets)
+
+
+def gate_for(service: StationService, fd_limit: int | None) -> AcceptGate:
+    """The accept gate of ``service`` (started: its devices open), bounded below the
+    open-file limit ``fd_limit`` (``rig.daemon.gate.connection_bound``)."""
+    d = service.config.daemon
+    service.gate = AcceptGate(connection_bound(d.max_connections, fd_limit, fds_open(),
+                                               d.reserved_fds, d.max_event_clients))
+    return service.gate
 
 
 def listen(host: str, port: int) -> socket.socket:
@@ -103,15 +129,18 @@ def serve(
         service = StationService(config, sim=sim, token=token, auto_start=auto_start)
         try:
             service.start()
+            gate = gate_for(service, fd_limit)
         except BaseException:
+            service.close()
             sock.close()
             raise
+    previous: dict[int, Any] = {}
     try:
         url = url_of(sock)
         typer.echo(f"rig serve: listening on {url}", err=False)
         notes = [
             f"station {config.name!r}" + (" (simulated bench)" if sim else ""),
-            f"open files up to {fd_limit}",
+            f"open files up to {fd_limit}, connections up to {gate.bound}",
             f"records {config.records_dir}",
             "auto start on" if service.auto_start else "auto start off",
             "token required to change anything" if token else "no token (loopback only)",
@@ -126,16 +155,18 @@ def serve(
             # each request in the log only when debugging: at info the station's own lines
             uvicorn.Config(create_app(service, listen_host=host), log_level=log_level,
                            lifespan="on", access_log=log_level == "debug"),
-            service,
+            service, gate,
         )
-        # uvicorn hands SIGTERM on after its shutdown; by then the station is closed and
-        # the process ends normally (exit 0) instead of dying of the signal
-        previous = signal.signal(signal.SIGTERM, lambda signum, frame: None)
-        try:
-            with contextlib.suppress(KeyboardInterrupt):  # Ctrl-C is handed on the same way
-                server.run(sockets=[sock])
-        finally:
-            signal.signal(signal.SIGTERM, previous)
+        # uvicorn has SIGTERM and Ctrl-C while it serves and hands them on after its
+        # shutdown; from then until the station is closed (the run recorded, the lock
+        # released) they change nothing, and the process ends normally (exit 0)
+        previous = {s: signal.signal(s, lambda signum, frame: None) for s in SIGNALS}
+        with contextlib.suppress(KeyboardInterrupt):
+            server.run(sockets=[sock])
     finally:
-        service.close()
-        sock.close()
+        try:
+            service.close()
+            sock.close()
+        finally:
+            for s, handler in previous.items():
+                signal.signal(s, handler)

@@ -43,6 +43,9 @@ class DaemonConfig:
     sse_keepalive_s: float = field(default=15.0, metadata=bounds(0.1, 300))  # event stream
     # event-stream clients at once (over it: 503); each holds a socket for its life
     max_event_clients: int = field(default=64, metadata=bounds(1, 10_000))
+    # connections held at once (event streams included); more wait in the kernel's
+    # backlog before accept, so they take none of the descriptors the records need
+    max_connections: int = field(default=256, metadata=bounds(16, 100_000))
     # file descriptors kept free for the runs' records: a request that would eat into
     # them is refused (503), so no number of clients can make a record unsavable
     reserved_fds: int = field(default=128, metadata=bounds(16, 100_000))

@@ -60,7 +60,7 @@ from rig.daemon.metrics import CONTENT_TYPE as METRICS_CONTENT_TYPE
 from rig.daemon.service import StationService
 from rig.daemon.stats_page import render as render_stats
 from rig.devices import SERIAL_PATTERN
-from rig.errors import BadInput
+from rig.errors import BadInput, quoted
 from rig.records import RUN_ID_PATTERN, export, stats, validate_run_id
 from rig.records.stats import pooled_pose_errors
 from rig.runner import RUN_STATUSES, RunOptions
@@ -76,6 +76,7 @@ REPORT_POLICY = (
 )
 EVENT_ID = re.compile(r"[0-9]{1,18}")  # ASCII digits (str.isdigit takes "²" and "١")
 MAX_ERRORS = 20  # validation errors answered per request
+MAX_DETAIL = 1000  # characters of an error's detail: whatever it echoes is clipped
 BEARER = HTTPBearer(
     auto_error=False, description="The station token (RIG_TOKEN or [daemon] token)."
 )
@@ -83,7 +84,7 @@ BEARER = HTTPBearer(
 
 def _serial(value: str | None) -> str | None:
     if value is not None and not SERIAL_PATTERN.fullmatch(value):
-        raise ValueError(f"{value!r} is not a probe serial number of the form PR-nnnnnn")
+        raise ValueError(f"{quoted(value)} is not a probe serial number of the form PR-nnnnnn")
     return value
 
 
@@ -120,7 +121,7 @@ class StartRun(BaseModel):
     def _known(cls, value: str) -> str:
         if value not in procedures.PROCEDURES:
             known = ", ".join(procedures.PROCEDURES)
-            raise ValueError(f"unknown procedure {value!r} (expected one of: {known})")
+            raise ValueError(f"unknown procedure {quoted(value)} (expected one of: {known})")
         return value
 
     @field_validator("serial")
@@ -132,7 +133,7 @@ class StartRun(BaseModel):
     @classmethod
     def _run_id(cls, value: str | None) -> str | None:
         if value is not None and not RUN_ID_PATTERN.fullmatch(value):
-            raise ValueError(f"run id {value!r} is not of the form YYYYMMDD-HHMMSS-xxxxxx")
+            raise ValueError(f"run id {quoted(value)} is not of the form YYYYMMDD-HHMMSS-xxxxxx")
         return value
 
     @field_validator("requested_by")
@@ -328,14 +329,16 @@ def create_app(service: StationService, *, listen_host: str | None = None) -> Fa
         headers = {"WWW-Authenticate": "Bearer"} if exc.status_code == 401 else {}
         if "retry_after_s" in exc.extra:
             headers["Retry-After"] = str(exc.extra["retry_after_s"])
-        body = {"detail": str(exc), **exc.extra}
+        if exc.status_code == 503:  # its place at the accept gate goes to the next client
+            headers["Connection"] = "close"
+        body = {"detail": _clip(str(exc), MAX_DETAIL), **exc.extra}
         return JSONResponse(body, status_code=exc.status_code, headers=headers)
 
     @app.exception_handler(BadInput)
     async def _bad_input(request: Request, exc: BadInput) -> JSONResponse:
         # where the records are on this machine is not the client's business
         detail = str(exc).replace(str(service.store.root), "<records>")
-        return JSONResponse({"detail": detail}, status_code=422)
+        return JSONResponse({"detail": _clip(detail, MAX_DETAIL)}, status_code=422)
 
     @app.exception_handler(RequestValidationError)
     async def _invalid(request: Request, exc: RequestValidationError) -> JSONResponse:

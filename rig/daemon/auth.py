@@ -31,12 +31,17 @@ def resolve_token(configured: str | None, environ: Mapping[str, str]) -> str | N
 
 
 def is_loopback(host: str) -> bool:
+    """127.0.0.0/8, ::1, localhost — and an IPv4 loopback address mapped into IPv6
+    (``::ffff:127.0.0.1``: an IPv4 client of a dual-stack socket)."""
     if host == "localhost":
         return True
     try:
-        return ipaddress.ip_address(host).is_loopback
+        address = ipaddress.ip_address(host)
     except ValueError:
         return False  # a host name: it may resolve to anything
+    if isinstance(address, ipaddress.IPv6Address) and address.ipv4_mapped is not None:
+        address = address.ipv4_mapped
+    return address.is_loopback
 
 
 def check_bind(host: str, token: str | None) -> None:

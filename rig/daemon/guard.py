@@ -101,14 +101,19 @@ def raise_fd_limit(wanted: int = FD_LIMIT_WANTED) -> int:
     return soft
 
 
+def fds_open() -> int:
+    """Descriptors this process has open (0: not known on this system)."""
+    try:
+        return len(os.listdir("/proc/self/fd")) - 1  # less the one listing them
+    except OSError:
+        return 0
+
+
 def fds_left() -> int | None:
     """Descriptors this process may still open (None: not known on this system)."""
     soft, _ = resource.getrlimit(resource.RLIMIT_NOFILE)
-    try:
-        used = len(os.listdir("/proc/self/fd"))
-    except OSError:
-        return None
-    return None if soft == resource.RLIM_INFINITY else soft - used
+    used = fds_open()
+    return None if soft == resource.RLIM_INFINITY or not used else soft - used
 
 
 class Guard:
@@ -134,7 +139,7 @@ class Guard:
         if left is not None and left < self.reserved_fds:
             await _answer(send, 503, f"the daemon is short of file descriptors ({left} left, "
                           f"{self.reserved_fds} are kept for the records): try again later",
-                          {"retry-after": "5"})
+                          {"retry-after": "5", "connection": "close"})
             return
         if scope["method"] in READING:
             client = (scope.get("client") or ("",))[0]

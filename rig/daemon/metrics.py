@@ -28,6 +28,8 @@ from rig.stand.errors import StandError
 if TYPE_CHECKING:
     from rig.config import StationConfig
     from rig.daemon.events import EventHub
+    from rig.daemon.gate import AcceptGate
+    from rig.daemon.records_watch import RecordsWatch
     from rig.records.store import RecordStore
 
 
@@ -38,6 +40,8 @@ class Published(Protocol):
     config: StationConfig
     store: RecordStore
     hub: EventHub
+    records: RecordsWatch
+    gate: AcceptGate | None
 
     def probe_present(self) -> bool: ...
 
@@ -136,6 +140,22 @@ class _Live(Collector):
         yield GaugeMetricFamily("rig_event_stream_clients",
                                 "Clients connected to the event stream (/api/events).",
                                 value=float(s.hub.subscribers))
+        yield GaugeMetricFamily(
+            "rig_records_full", "1 while the records disk has less room than a run needs "
+            "(or refused a write since it was last looked at): starts are refused; else 0.",
+            value=1.0 if s.records.full else 0.0,
+        )  # fmt: skip
+        yield GaugeMetricFamily(
+            "rig_records_owed_reports", "Reports the records disk refused, drawn when it has "
+            "room again.", value=float(s.records.owed_reports),
+        )  # fmt: skip
+        if s.gate is not None:
+            yield GaugeMetricFamily("rig_connections_open", "Connections the daemon holds.",
+                                    value=float(s.gate.open))
+            yield GaugeMetricFamily(
+                "rig_connections_max", "The most it holds at once (more wait before accept).",
+                value=float(s.gate.bound),
+            )  # fmt: skip
         q = station_state(s.config)
         yield GaugeMetricFamily(
             "rig_qualification_valid",

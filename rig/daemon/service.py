@@ -47,11 +47,13 @@ from rig.daemon.errors import (
 from rig.daemon.events import EventHub
 from rig.daemon.fixture import Fixture, Seen
 from rig.daemon.metrics import StationMetrics
+from rig.daemon.records_watch import RecordsWatch
 from rig.devices import Probe, ProbeTimeout
-from rig.errors import DeviceError, RigError
+from rig.errors import DeviceError, RigError, quoted
 from rig.prompts import Prompts
-from rig.records import Interrupted, RecordStore, check_probe, reconcile, stats, utc_now
+from rig.records import Interrupted, RecordStore, check_probe, stats, utc_now
 from rig.records.qualification import station_state
+from rig.records.reconcile import close_unended
 from rig.records.release import check_name
 from rig.records.seat_watch import seat_warning
 from rig.runner import Cancel, Event, RunOptions, RunResult
@@ -59,6 +61,7 @@ from rig.sim.bench import SimBench
 from rig.station import station_lock
 
 if TYPE_CHECKING:
+    from rig.daemon.gate import AcceptGate
     from rig.records.sync import BackgroundSync
 
 log = logging.getLogger("rig.daemon")
@@ -175,6 +178,9 @@ class StationService:
         self.hub = hub or EventHub(max_subscribers=config.daemon.max_event_clients)
         self.store = RecordStore.of(config)  # with a central store, saves queue runs
         self.metrics = StationMetrics(self)
+        self.records = RecordsWatch(self.store, config.records.min_free_mb,
+                                    config.records.min_free_inodes)
+        self.gate: AcceptGate | None = None  # rig serve's connections (rig.daemon.gate)
         self.sync: BackgroundSync | None = None
         self.bench: SimBench | None = None
         self.devices: Devices | None = None
@@ -190,6 +196,7 @@ class StationService:
         self._wake = threading.Event()  # the watcher looks again at once
         self._watcher: threading.Thread | None = None
         self._interrupted: list[Interrupted] = []  # their probe not looked at yet
+        self._catching_up = False  # the records are being brought up to date: no run
         self._operator: dict[str, Any] | None = None  # who identified at the page
 
     # ------------------------------------------------------------ life
@@ -204,10 +211,11 @@ class StationService:
             self._started = True
         try:
             self._stack.enter_context(station_lock(self.config, "rig serve", devices=not self.sim))
-            found = reconcile(self.store, by="rig serve")
-            for line in found.notes():
+            self._stack.callback(self._record_unended_run)  # the last thing under the lock
+            self._interrupted, notes = self.records.reconcile()
+            for line in notes:
                 log.warning("records: %s", line)
-            self._interrupted = list(found.interrupted)
+            self.records.look()
             if self.config.records.central:
                 from rig.records.sync import BackgroundSync  # psycopg only when it is used
 
@@ -232,7 +240,7 @@ class StationService:
         self._publish_status()
         return self
 
-    def shut_down(self, timeout_s: float = SHUTDOWN_WAIT_S) -> None:
+    def shut_down(self, timeout_s: float | None = None) -> None:
         """Refuse new runs, abort the one in progress and wait (bounded) until it is
         recorded, then end the event streams. Safe to call more than once."""
         with self._lock:
@@ -247,6 +255,7 @@ class StationService:
         if active is not None and active.thread is not None:
             if first:
                 log.warning("stopping: aborting run %s", active.run_id)
+            timeout_s = SHUTDOWN_WAIT_S if timeout_s is None else timeout_s
             active.thread.join(timeout_s)
             if active.thread.is_alive():
                 log.error("run %s did not end within %g s of the abort", active.run_id, timeout_s)
@@ -312,6 +321,10 @@ class StationService:
                              "required": self.config.operator.require_identity},
                 "require_release": self.config.quality.require_release,
                 "event_clients": self.hub.subscribers,
+                "connections": None if self.gate is None else {
+                    "open": self.gate.open, "max": self.gate.bound},
+                "records": self.records.state,  # "full": starts are refused
+                "records_disk": self.records.to_dict(),
                 "version": __version__,
             }
 
@@ -419,6 +432,12 @@ class StationService:
         with self._lock:
             if self._stopping:
                 raise Unavailable("the daemon is stopping")
+            if self.records.full or self._catching_up:
+                raise Unavailable(
+                    f"the records disk is full ({self.records.problem}): free some space "
+                    "on it; starts are refused until it has room" if self.records.full else
+                    "the records are being brought up to date: try again in a moment",
+                    retry_after_s=5)
             if self._active is not None:
                 a = self._active
                 what = f"run {a.run_id}" if a.run_id else "a run"
@@ -530,6 +549,7 @@ class StationService:
                     f.ran, f.ran_status, f.handled = result.run_id, result.status, True
         active.started.set()
         if result is not None:
+            self.records.ran(dict(result.record))
             log.info("run %s: %s %s%s", result.run_id, result.record["procedure"],
                      result.status, f" ({result.error})" if result.error else "")
             device_error = result.status == "error" and result.exit_code == DeviceError.exit_code
@@ -557,7 +577,7 @@ class StationService:
             raise NotFound(f"run {run_id} is not running: it asks nothing")
         pending = active.prompts.pending()
         if pending is None or pending.id != prompt_id:
-            raise NotFound(f"run {run_id} is not asking prompt {prompt_id}")
+            raise NotFound(f"run {run_id} is not asking prompt {quoted(prompt_id)}")
         return active.prompts.answer(prompt_id, answer, by)
 
     def abort(self, run_id: str, by: str | None = None, reason: str | None = None) -> str:
@@ -599,6 +619,7 @@ class StationService:
         with self._lock:
             if self._active is not None or self._stopping:
                 return
+        self._look_at_records()
         if not devices.lock.acquire(blocking=False):
             return  # a run has the devices
         try:
@@ -620,6 +641,39 @@ class StationService:
                 self.start_run(options)
             except (DaemonError, RigError) as exc:
                 log.warning("auto start for %s refused: %s", serial, exc)
+
+    def _look_at_records(self) -> None:
+        """The records' disk (``RecordsWatch``): its state published when it changes, and
+        what the records owe done as soon as there is room, while no run can start."""
+        changed = self.records.look()
+        with self._lock:
+            if self._active is not None or self._stopping:
+                return
+            self._catching_up = True
+        try:
+            for line in self.records.catch_up(self._interrupted.extend):
+                log.warning("records: %s", line)
+        finally:
+            with self._lock:
+                self._catching_up = False
+        if changed:
+            self._publish_status()
+
+    def _record_unended_run(self) -> None:
+        """Closing (the devices closed, the lock still held): a run whose thread never
+        ended after the abort is recorded now, as the next start would find it, so that
+        its run.json never says running."""
+        active = self._active
+        if active is None or active.thread is None or active.run_id is None:
+            return
+        active.thread.join(5.0)
+        if not active.thread.is_alive():
+            return
+        why = (f"the run did not end within {SHUTDOWN_WAIT_S:g} s of its abort when the "
+               "daemon stopped")
+        with contextlib.suppress(RigError):
+            if close_unended(self.store, active.run_id, "rig serve", why):
+                log.error("run %s: %s; recorded as interrupted", active.run_id, why)
 
     def _check_interrupted(self, probe: Probe, serial: str) -> None:
         """The first time the probe of an interrupted run is in the fixture, record what

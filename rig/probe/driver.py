@@ -35,7 +35,7 @@ from rig.devices import (
     serial_from_number,
     validate_serial,
 )
-from rig.errors import BadInput
+from rig.errors import BadInput, quoted
 from rig.probe import od as odm
 from rig.probe.block import (
     BLOCK_SIZE,
@@ -141,7 +141,8 @@ class ProbeDriver:
     def _text(self, index: int) -> str:
         text = self.read(index)
         if not text.isprintable():
-            raise BadInput(f"{self.transport.name}: {odm.where(index, 0)}: {text!r} is not text")
+            raise BadInput(
+                f"{self.transport.name}: {odm.where(index, 0)}: {quoted(text)} is not text")
         return text
 
     def _apply_sample_rate(self) -> int:

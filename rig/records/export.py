@@ -17,7 +17,7 @@ from collections.abc import Callable, Iterable, Mapping, Sequence
 from typing import Any
 
 from calib.quantities import QUANTITIES
-from rig.errors import BadInput
+from rig.errors import BadInput, quoted
 
 Run = tuple[Mapping[str, Any], Mapping[str, Any] | None]
 WHAT = ("runs", "poses", "coefficients")
@@ -151,7 +151,7 @@ ROWS: dict[str, Callable[[Iterable[Run]], list[dict[str, Any]]]] = {
 
 def check_what(value: str, where: str = "--what") -> str:
     if value not in ROWS:
-        raise BadInput(f"{where}: {value!r} is not one of {', '.join(WHAT)}")
+        raise BadInput(f"{where}: {quoted(value)} is not one of {', '.join(WHAT)}")
     return value
 
 

@@ -15,6 +15,7 @@ anything else (all zeros: empty) holds no record.
 
 from __future__ import annotations
 
+import errno
 import hashlib
 import json
 import os
@@ -42,7 +43,11 @@ class Journal:
             fd = os.open(self.path, os.O_WRONLY | os.O_CREAT, 0o644)
             try:
                 size = os.fstat(fd).st_size
-                os.pwrite(fd, bytes(JOURNAL_BYTES - size), size)  # real blocks, not a hole
+                while size < JOURNAL_BYTES:  # real blocks, not a hole; a full disk takes part
+                    written = os.pwrite(fd, bytes(JOURNAL_BYTES - size), size)
+                    if written <= 0:
+                        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+                    size += written
                 os.fsync(fd)
             finally:
                 os.close(fd)

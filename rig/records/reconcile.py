@@ -32,7 +32,7 @@ from rig.files import (
 )
 from rig.records.journal import Journal
 from rig.records.record import BadRecord, check_record, read_run
-from rig.records.store import IndexSync, RecordStore, RunFiles
+from rig.records.store import IndexSync, RecordStore, RunFiles, bad_record_note
 from rig.report import render
 
 if TYPE_CHECKING:
@@ -72,7 +72,7 @@ class Reconciliation:
         """What a person should hear about, one line each."""
         lines = list(self.warnings)
         lines += [r.note() for r in self.interrupted]
-        lines += [f"record skipped: {reason}" for _, reason in self.index.bad]
+        lines += [bad_record_note(reason) for _, reason in self.index.bad]
         return lines
 
 
@@ -178,12 +178,25 @@ def recover_journal(store: RecordStore, by: str) -> list[str]:
     return [note]
 
 
-def _close(store: RecordStore, record: dict[str, Any], run_dir: Path, by: str) -> Interrupted:
+def close_unended(store: RecordStore, run_id: str, by: str, why: str) -> bool:
+    """Record a run whose holder is giving it up unended (its thread stuck past the abort as
+    the daemon stops) as the next start would find it: ``interrupted``, saying ``why``.
+    False if its record is not on disk or has ended meanwhile."""
+    run_dir = store.find(run_id)
+    record = read_run(run_dir / "run.json", run_dir=run_dir)
+    if record["status"] != "running":
+        return False
+    _close(store, record, run_dir, by, why)
+    return True
+
+
+def _close(
+    store: RecordStore, record: dict[str, Any], run_dir: Path, by: str,
+    why: str = "the run stopped without ending (killed, crashed or lost power)",
+) -> Interrupted:
     now = utc_now()
     last_written = datetime.fromtimestamp((run_dir / "run.json").stat().st_mtime, UTC)
-    found = (
-        f"the run stopped without ending (killed, crashed or lost power); {by} found it at {now}"
-    )
+    found = f"{why}; {by} found it at {now}"
     step = None
     for s in record["steps"]:
         if s["status"] == "running":

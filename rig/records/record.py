@@ -28,6 +28,15 @@ NUMERIC_SUMMARY = ("max_inc_err_deg", "max_tf_err_deg", "max_az_err_deg", "cycle
 class BadRecord(BadInput):
     """A run.json that cannot be used; the message names the file and the reason."""
 
+    damaged = True  # its content is wrong (not a passing read error)
+
+
+class UnreadableRecord(BadRecord):
+    """A run.json that could not be read now (a read error, no descriptors left): not
+    damage, it is read again next time."""
+
+    damaged = False
+
 
 def read_run(path: Path, *, run_dir: Path | None = None) -> dict[str, Any]:
     """Read and check ``path``; with ``run_dir``, its run id and probe serial must also
@@ -41,7 +50,7 @@ def read_run(path: Path, *, run_dir: Path | None = None) -> dict[str, Any]:
             )
         text = path.read_bytes().decode("utf-8")
     except OSError as exc:
-        raise BadRecord(f"{path}: cannot read it ({exc.strerror or exc})") from None
+        raise UnreadableRecord(f"{path}: cannot read it ({exc.strerror or exc})") from None
     except UnicodeDecodeError as exc:
         raise BadRecord(f"{path}: not UTF-8 text (byte {exc.start})") from None
     return parse_run(text, path, run_dir=run_dir)

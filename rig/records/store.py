@@ -51,6 +51,7 @@ if TYPE_CHECKING:
 log = logging.getLogger("rig.records")
 SEQUENCE_NAME = "sequence"  # the station's count of its runs
 REPORT_NAME = "report.html"
+SET_ASIDE = "set aside to"  # how the index names a damaged run.json it moved aside
 
 _COLUMNS = (
     "run_id", "serial", "procedure", "status", "started_at", "ended_at", "station",
@@ -119,6 +120,12 @@ def _report_of(record: Mapping[str, Any], run_dir: Path) -> str | None:
     return REPORT_NAME
 
 
+def bad_record_note(reason: str) -> str:
+    """How a person hears of a bad record the index names: skipped, or moved aside and its
+    run listed from its index row."""
+    return f"record {reason}" if reason.startswith(SET_ASIDE) else f"record skipped: {reason}"
+
+
 def _is_current(con: sqlite3.Connection) -> bool:
     return _columns(con, "runs") == _COLUMNS and _columns(con, "sources") == _SOURCES_COLUMNS
 
@@ -181,24 +188,45 @@ class RecordStore:
     # -------------------------------------------------------------- index
 
     @contextlib.contextmanager
-    def _db(self) -> Iterator[sqlite3.Connection]:
+    def _db(self, *, reading: bool = False) -> Iterator[sqlite3.Connection]:
+        """The index. ``reading``: a reader that finds it cannot be written where it must
+        be (rebuilt on a full or read-only disk) reads one built in memory from the run
+        records instead, with a warning; a writer gets ``RecordsError``."""
         self.root.mkdir(parents=True, exist_ok=True)
         if not self._checked:
             self._check_index()
-        con = sqlite3.connect(self.db_path, timeout=10)
+        con = None
         try:
+            con = sqlite3.connect(self.db_path, timeout=10)
             if not _is_current(con):
                 self._rebuild(con)
+        except sqlite3.OperationalError as exc:  # full, read-only, cannot be opened
+            if con is not None:
+                con.close()
+            if not reading:
+                raise RecordsError(errno.EIO, f"the index {self.db_path} cannot be written "
+                                   f"({exc})") from exc
+            con = self._in_memory(exc)
+        try:
             yield con
             con.commit()
         except sqlite3.DatabaseError as exc:
-            if isinstance(exc, sqlite3.OperationalError):
-                raise
+            if isinstance(exc, sqlite3.OperationalError):  # full, read-only, locked too long
+                raise RecordsError(errno.EIO, f"cannot use the index {self.db_path} ({exc})"
+                                   ) from exc
             self._checked = False  # damaged meanwhile: looked at again on the next use
             raise RecordsError(errno.EIO, f"the index {self.db_path} is damaged ({exc}); "
                                "it is rebuilt from the run records on the next use") from exc
         finally:
             con.close()
+
+    def _in_memory(self, why: Exception) -> sqlite3.Connection:
+        """An index built in memory from the run records, for reading only."""
+        self.warn(f"the index {self.db_path} cannot be written ({why}): the runs are read "
+                  "from their records (read-only) until it can")
+        con = sqlite3.connect(":memory:")
+        self._rebuild(con)
+        return con
 
     def _check_index(self) -> None:
         """The index is a cache of the run records: one that cannot be read is moved
@@ -229,10 +257,13 @@ class RecordStore:
             self._sync(con)
         con.commit()
 
-    def _sync(self, con: sqlite3.Connection) -> IndexSync:
+    def _sync(self, con: sqlite3.Connection, *, set_aside_damaged: bool = False) -> IndexSync:
         """Make the index say what the run.json files say. A file whose inode, mtime and
-        size are those last indexed is not read again; a bad one is skipped, named, and its row (if
-        any) dropped; the rows of files that are gone are dropped."""
+        size are those last indexed is not read again; a bad one is skipped, named, and
+        its row (if any) dropped — or, with ``set_aside_damaged``, a damaged one whose run
+        the index has is moved aside (``run.json.damaged-<time>``) and the run kept from
+        its row, named as such at every sync; the rows of files that are gone are
+        dropped."""
         known = {
             row[0]: row[1:]
             for row in con.execute("SELECT path, inode, mtime_ns, size, run_id, bad FROM sources")
@@ -262,6 +293,11 @@ class RecordStore:
                     stamp = (None, None, None)  # looked at again until the duplicate is gone
                     raise BadRecord(f"{run_json}: run {record['run_id']} is also in {other}/")
             except BadRecord as exc:
+                kept = (self._set_aside(con, run_json, rel, exc, previous)
+                        if set_aside_damaged else None)
+                if kept is not None:
+                    bad.append((rel, kept))
+                    continue
                 con.execute("DELETE FROM runs WHERE path = ?", (rel,))
                 con.execute(
                     "INSERT OR REPLACE INTO sources VALUES (?, ?, ?, ?, NULL, ?, NULL)",
@@ -274,11 +310,36 @@ class RecordStore:
             updated.append(record["run_id"])
         removed = []
         for rel in set(known) - seen:
+            why = known[rel][4]
+            if why is not None and why.startswith(SET_ASIDE) and \
+                    any((self.root / rel).glob("run.json.damaged-*")):
+                bad.append((rel, why))  # listed from its row until a good run.json is back
+                continue
             removed += [r for (r,) in con.execute("SELECT run_id FROM runs WHERE path = ?", (rel,))]
             con.execute("DELETE FROM runs WHERE path = ?", (rel,))
             con.execute("DELETE FROM sources WHERE path = ?", (rel,))
         count = con.execute("SELECT COUNT(*) FROM runs").fetchone()[0]
         return IndexSync(count, tuple(updated), tuple(sorted(removed)), tuple(bad))
+
+    def _set_aside(
+        self, con: sqlite3.Connection, run_json: Path, rel: str, exc: BadRecord,
+        previous: tuple[Any, ...] | None,
+    ) -> str | None:
+        """A damaged run.json of a run the index has: moved aside, the run kept from its
+        row; what to say of it (None: not damage, or no row to keep it from)."""
+        run_id = None if previous is None else previous[3]
+        if not exc.damaged or run_id is None or con.execute(
+                "SELECT 1 FROM runs WHERE path = ?", (rel,)).fetchone() is None:
+            return None
+        try:
+            moved = set_aside(run_json, str(exc))
+        except RecordsError:
+            return None  # left where it is, skipped and named
+        why = (f"{SET_ASIDE} {moved.name}: {exc}; run {run_id} is listed from its index "
+               "row")
+        con.execute("UPDATE sources SET inode = NULL, mtime_ns = NULL, size = NULL, bad = ? "
+                    "WHERE path = ?", (why, rel))
+        return why
 
     def _upsert(
         self,
@@ -336,10 +397,11 @@ class RecordStore:
                 )
 
     def sync(self) -> IndexSync:
-        """Bring the index up to date with the files (see ``_sync``)."""
+        """Bring the index up to date with the files (see ``_sync``); a damaged run.json
+        of an indexed run is set aside (call it holding the station lock)."""
         with self._db() as con:
             con.execute("BEGIN IMMEDIATE")
-            return self._sync(con)
+            return self._sync(con, set_aside_damaged=True)
 
     def reindex(self) -> int:
         """Rebuild the index from the run.json files; returns the number of runs."""
@@ -361,7 +423,7 @@ class RecordStore:
             last, last_started = int(doc["last"]), doc.get("started_at")
         if self.root.is_dir():
             with contextlib.suppress(sqlite3.Error, RecordsError):
-                with self._db() as con:
+                with self._db(reading=True) as con:
                     row = con.execute("SELECT max(sequence) FROM runs").fetchone()
                 if row and row[0] is not None and row[0] > last:
                     last, last_started = row[0], None
@@ -378,7 +440,7 @@ class RecordStore:
         """run id → (its directory, the revision of its run.json) for every indexed run."""
         if not self.root.is_dir():
             return {}
-        with self._db() as con:
+        with self._db(reading=True) as con:
             rows = con.execute(
                 "SELECT run_id, path, coalesce(revision, 0) FROM sources WHERE run_id IS NOT NULL"
             ).fetchall()
@@ -393,7 +455,7 @@ class RecordStore:
         (a full disk) or is not the one drawn from their record, oldest first."""
         if not self.db_path.exists():
             return []
-        with self._db() as con:
+        with self._db(reading=True) as con:
             rows = con.execute("SELECT path FROM runs WHERE report IS NULL AND status != "
                                "'running' ORDER BY sequence, started_at").fetchall()
         return [self.root / path for (path,) in rows]
@@ -402,7 +464,7 @@ class RecordStore:
         """The records the index skipped: (run directory, why)."""
         if not self.db_path.exists():
             return []
-        with self._db() as con:
+        with self._db(reading=True) as con:
             return list(
                 con.execute("SELECT path, bad FROM sources WHERE bad IS NOT NULL ORDER BY path")
             )
@@ -422,7 +484,7 @@ class RecordStore:
         args.append(limit)
         if not self.root.is_dir():
             return []  # reading never creates a records root
-        with self._db() as con:
+        with self._db(reading=True) as con:
             return [RunSummary(*row) for row in con.execute(query, args)]
 
     def eol_runs(
@@ -470,7 +532,7 @@ class RecordStore:
         query += " ORDER BY sequence IS NOT NULL, sequence, started_at, run_id"
         if not self.root.is_dir():
             return []
-        with self._db() as con:
+        with self._db(reading=True) as con:
             return [self.root / row[0] for row in con.execute(query, args)]
 
     def find(self, run_id: str) -> Path:
@@ -478,7 +540,7 @@ class RecordStore:
         validate_run_id(run_id)
         if not self.root.is_dir():
             raise BadInput(f"no run {run_id}: there are no records in {self.root}")
-        with self._db() as con:
+        with self._db(reading=True) as con:
             row = con.execute("SELECT path FROM runs WHERE run_id = ?", (run_id,)).fetchone()
         if row is None:
             raise BadInput(f"no run {run_id} in {self.root}")
@@ -487,6 +549,10 @@ class RecordStore:
     def load(self, run_id: str) -> dict[str, Any]:
         """The run.json of a run, checked (``BadRecord`` if it is damaged)."""
         run_dir = self.find(run_id)
+        aside = sorted(p.name for p in run_dir.glob("run.json.damaged-*"))
+        if aside and not (run_dir / "run.json").exists():
+            raise BadRecord(f"run {run_id}: its record was damaged and moved aside "
+                            f"({', '.join(aside)}); only its index row is left")
         return read_run(run_dir / "run.json", run_dir=run_dir)
 
     # -------------------------------------------------------------- runs

@@ -154,3 +154,65 @@ def test_every_answer_says_nosniff_and_no_framing(client, path):
     assert r.headers["x-content-type-options"] == "nosniff"
     assert r.headers["x-frame-options"] == "DENY"
     assert "frame-ancestors 'none'" in r.headers["content-security-policy"]
+
+
+@pytest.mark.parametrize(("method", "path"), [
+    ("GET", "/api/runs/" + "2" * 5_000),  # a run id in the URL
+    ("GET", "/api/runs/" + "2" * 5_000 + "/report"),
+    ("GET", "/api/runs?serial=" + "P" * 5_000),  # a serial in the query
+    ("POST", "/api/runs/20200101-000000-abcdef/prompts/" + "p" * 5_000),
+    ("POST", "/api/runs/" + "2" * 5_000 + "/abort"),
+])
+def test_no_answer_echoes_a_long_input_whole(client, method, path):
+    """Issue 29.6: a 5,000-character run id (serial, prompt id) is clipped where an error
+    echoes it."""
+    r = client.request(method, path, headers=AUTH, json={"answer": "OK"} if "prompts" in path
+                       else None)
+    assert 400 <= r.status_code < 500 and len(r.content) < 500, (r.status_code, len(r.content))
+    echoed = max(("2" * 70, "P" * 70, "p" * 70), key=lambda run: run in r.text)
+    assert echoed not in r.text  # clipped where it is echoed at all
+    if echoed[:40] in r.text:
+        assert "5000 characters" in r.text
+
+
+def test_the_cli_clips_a_long_run_id_too(tmp_path):
+    import subprocess
+    import sys
+
+    out = subprocess.run([sys.executable, "-m", "rig", "runs", "show", "2" * 5_000],
+                         cwd=tmp_path, capture_output=True, text=True, timeout=120)
+    assert out.returncode == 2 and len(out.stderr) < 300 and "5000 characters" in out.stderr
+
+
+@pytest.mark.parametrize(("client_address", "loopback"), [
+    ("::ffff:127.0.0.1", True),  # an IPv4 client of a dual-stack socket
+    ("::ffff:127.3.2.1", True),
+    ("::1", True),
+    ("::ffff:10.0.0.7", False),
+    ("10.0.0.7", False),
+])
+def test_an_ipv4_mapped_loopback_client_is_loopback(client_address, loopback):
+    """Issue 29.6: reading without the token is loopback's, however its address is written."""
+    from rig.daemon.auth import is_loopback
+
+    assert is_loopback(client_address) is loopback
+    seen = []
+
+    async def app(scope, receive, send):
+        seen.append(scope["path"])
+        await send({"type": "http.response.start", "status": 200, "headers": []})
+        await send({"type": "http.response.body", "body": b"{}"})
+
+    async def receive():
+        return {"type": "http.request", "body": b"", "more_body": False}
+
+    sent = []
+
+    async def send(message):
+        sent.append(message)
+
+    scope = {"type": "http", "method": "GET", "path": "/api/status", "headers": [
+        (b"host", b"127.0.0.1")], "client": (client_address, 50000)}
+    asyncio.run(Guard(app, hosts=frozenset({"127.0.0.1"}), token=lambda: TOKEN)(
+        scope, receive, send))
+    assert (sent[0]["status"] == 200) is loopback and bool(seen) is loopback

@@ -5,14 +5,18 @@ Every connection here is to 127.0.0.1; the other machine's address is only a str
 the ASGI scope, no traffic goes to it."""
 
 import asyncio
+import contextlib
 import json
+import signal
 import socket
 import time
+from pathlib import Path
 
 from rig.bench.daemon import TOKEN as BENCH_TOKEN
 from rig.bench.daemon import serving
 from rig.daemon import StationService
 from rig.daemon.guard import Guard, raise_fd_limit
+from tests.helpers import poll_until
 from tests.rig.test_daemon import AUTH, TOKEN, WAIT_S, fast_config
 
 CLIENTS = 60
@@ -126,3 +130,114 @@ def test_the_open_file_limit_is_raised_at_start():
         assert got == min(4096, hard) == resource.getrlimit(resource.RLIMIT_NOFILE)[0]
     finally:
         resource.setrlimit(resource.RLIMIT_NOFILE, (soft, hard))
+
+
+# ------------------------------------------------------------------ issue 29.1: the accept gate
+
+LIMIT = 1024  # systemd's default hard open-file limit
+HOLDERS = 1100  # more clients that connect, ask for the event stream and hold, than that
+
+
+def _hold_streams(port, n, timeout_s):
+    """``n`` sockets that connect to the daemon without blocking and, as each connection
+    completes (the kernel's backlog may keep some waiting), ask for the event stream."""
+    import select
+
+    pending, poll = {}, select.poll()
+    for _ in range(n):
+        sock = socket.socket()
+        sock.setblocking(False)
+        sock.connect_ex(("127.0.0.1", port))
+        pending[sock.fileno()] = sock
+        poll.register(sock, select.POLLOUT)
+    held = list(pending.values())
+    ask = f"GET /api/events HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\n\r\n".encode()
+    deadline = time.monotonic() + timeout_s
+    while pending and time.monotonic() < deadline:
+        for fd, _ in poll.poll(500):
+            sock = pending.pop(fd)
+            poll.unregister(fd)
+            if sock.getsockopt(socket.SOL_SOCKET, socket.SO_ERROR) == 0:
+                with contextlib.suppress(OSError):
+                    sock.send(ask)
+    return held
+
+
+def test_at_a_1024_file_limit_clients_that_connect_and_hold_starve_no_run(tmp_path):
+    """rig serve --sim in a process whose open-file limit is 1024 (soft and hard), 1,100
+    clients that connect and hold: the daemon never holds more connections than its bound,
+    its descriptors stay below the limit less the records' reserve, nothing in its log says
+    "Too many open files", the EOL started meanwhile passes and is recorded, and SIGTERM
+    ends it with exit 0."""
+    import resource
+    import subprocess
+    import sys
+    import urllib.request
+
+    soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
+    if soft < HOLDERS + 200:  # this process holds the clients' sockets
+        resource.setrlimit(resource.RLIMIT_NOFILE, (min(hard, 4096), hard))
+    station = tmp_path / "station.toml"
+    station.write_text(f'records_dir = "{tmp_path / "records"}"\n[sim]\ntime_scale = 0\n'
+                       "[stand]\ntimeout_s = 10\n[probe.can]\nsdo_timeout_s = 10\n"
+                       "heartbeat_timeout_s = 30\n")
+    log = tmp_path / "serve.log"
+
+    def limited():
+        resource.setrlimit(resource.RLIMIT_NOFILE, (LIMIT, LIMIT))
+
+    with log.open("w") as err:
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "rig", "serve", "--sim", "--port", "0", "--station",
+             str(station)], cwd=tmp_path, stdout=subprocess.PIPE, stderr=err, text=True,
+            preexec_fn=limited)
+    held = []
+    try:
+        url = proc.stdout.readline().split("listening on ")[1].strip()
+        port = int(url.rsplit(":", 1)[1].strip("/"))
+
+        def ask(method, path, body=None):
+            req = urllib.request.Request(
+                url + path.lstrip("/"), method=method,
+                data=None if body is None else json.dumps(body).encode(),
+                headers={"Content-Type": "application/json"})
+            with urllib.request.urlopen(req, timeout=WAIT_S) as answer:
+                return json.loads(answer.read())
+
+        def fds():
+            return len(list((Path("/proc") / str(proc.pid) / "fd").iterdir()))
+
+        poll_until(lambda: ask("GET", "/api/status")["state"], "the daemon to serve",
+                   accept=lambda s: s in ("waiting-for-probe", "device-error"),
+                   timeout_s=5 * WAIT_S)
+        ask("POST", "/api/sim/probe", {"action": "insert"})
+        poll_until(lambda: ask("GET", "/api/status")["state"], "the probe to be seen",
+                   accept=lambda s: s == "ready", timeout_s=5 * WAIT_S)
+        bound = ask("GET", "/api/status")["connections"]["max"]
+        assert bound < LIMIT - 128  # below the limit, with the records' reserve to spare
+        held = _hold_streams(port, HOLDERS, timeout_s=WAIT_S)
+        most = fds()
+        run_id = ask("POST", "/api/runs", {"procedure": "eol"})["run_id"]
+
+        def ended():
+            nonlocal most
+            most = max(most, fds())
+            return ask("GET", "/api/status")["run"] is None
+
+        poll_until(ended, "the run to end", timeout_s=10 * WAIT_S)
+        most = max(most, fds())
+        status = ask("GET", "/api/status")
+        assert status["connections"]["open"] <= bound
+        assert most <= LIMIT - 128, most  # the records' reserve was never touched
+        record = ask("GET", f"/api/runs/{run_id}")
+        assert record["status"] == "pass", record.get("error")
+        assert record["summary"]["coefficients_written"] is True
+    finally:
+        for sock in held:
+            sock.close()
+        proc.send_signal(signal.SIGTERM)
+        code = proc.wait(5 * WAIT_S)
+    assert code == 0
+    text = log.read_text()
+    assert "Too many open files" not in text and "Traceback" not in text, text[-3000:]
+    assert "connections up to" in text

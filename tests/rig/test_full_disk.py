@@ -85,3 +85,110 @@ def test_the_cli_never_prints_a_report_path_that_does_not_exist(tmp_path, as_jso
     assert again.returncode == 0, again.stderr[-2000:]
     assert "was drawn by rig identify" in again.stderr
     assert (run_dir / "report.html").exists()
+
+
+# ------------------------------------------------------------------ 4: a real full disk
+
+
+def on_a_tmpfs(records, size_kb, command, *, copy_from=None, fill=True):
+    """``command`` run with ``records`` a tmpfs of ``size_kb`` KiB of its own (a mount
+    namespace: nothing outside it sees the mount), holding a copy of ``copy_from`` and,
+    with ``fill``, filled to the last block."""
+    records.mkdir(parents=True, exist_ok=True)
+    script = f"mount -t tmpfs -o size={size_kb}k tmpfs '{records}'"
+    if copy_from is not None:
+        script += f" && cp -a '{copy_from}'/. '{records}'/"
+    if fill:
+        script += f" && (dd if=/dev/zero of='{records}/filler' bs=4k 2>/dev/null; true)"
+    return ["unshare", "--user", "--map-root-user", "--mount", "sh", "-c",
+            script + ' && exec "$@"', "sh", *command]
+
+
+def station_at(tmp_path, records, extra=""):
+    path = tmp_path / f"station-{records.name}.toml"
+    path.write_text(f'records_dir = "{records}"\n{PATIENT}[sim]\ntime_scale = 0\n{extra}')
+    return str(path)
+
+
+@pytest.fixture(scope="module")
+def a_run(tmp_path_factory):
+    """A records directory with one passed EOL in it."""
+    root = tmp_path_factory.mktemp("one-run")
+    src = root / "records"
+    done = subprocess.run([*RIG, "eol", "--sim", "--json", "--station", station_at(root, src)],
+                          cwd=root, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-2000:]
+    return src, json.loads(done.stdout)["run_id"]
+
+
+@pytest.mark.parametrize("size_kb", [200, 400])
+def test_rig_eol_on_a_tiny_disk_exits_3_naming_the_records_never_a_traceback(tmp_path, size_kb):
+    records = tmp_path / "records"
+    station = station_at(tmp_path, records, "[records]\nmin_free_mb = 0\nmin_free_inodes = 0\n")
+    done = subprocess.run(on_a_tmpfs(records, size_kb, [*RIG, "eol", "--sim", "--json",
+                                                        "--station", station], fill=False),
+                          cwd=tmp_path, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 3 and "Traceback" not in done.stderr, done.stderr[-3000:]
+    doc = json.loads(done.stdout)
+    assert doc["verdict"] == "error" and doc["exit_code"] == 3
+    assert (str(records) in doc["error"] and "No space left" in doc["error"] + \
+        " ".join(doc.get("warnings") or [])) or "disk is full" in doc["error"]
+    assert doc["coefficients_written"] is False
+
+
+def test_rig_runs_list_on_a_full_disk_that_must_rebuild_its_index_reads_read_only(
+        tmp_path, a_run):
+    src, run_id = a_run
+    copy = tmp_path / "copy"
+    subprocess.run(["cp", "-a", str(src), str(copy)], check=True)
+    (copy / "runs.db").unlink()  # it must be rebuilt, and the disk cannot take it
+    records = tmp_path / "records"
+    station = station_at(tmp_path, records)
+    for args in (["runs", "list", "--json"], ["runs", "show", run_id, "--json"]):
+        done = subprocess.run(on_a_tmpfs(records, 2048, [*RIG, *args, "--station", station],
+                                         copy_from=copy),
+                              cwd=tmp_path, capture_output=True, text=True, timeout=120)
+        assert done.returncode == 0 and "Traceback" not in done.stderr, done.stderr[-3000:]
+        doc = json.loads(done.stdout)
+        assert (doc[0] if isinstance(doc, list) else doc)["run_id"] == run_id
+        assert "cannot be written" in done.stderr and "read-only" in done.stderr
+
+
+def test_rig_serve_on_a_full_disk_stays_up_says_full_and_refuses_starts(tmp_path, a_run):
+    import signal
+    import urllib.error
+    import urllib.request
+
+    src, _ = a_run
+    records = tmp_path / "records"
+    station = station_at(tmp_path, records)
+    err = (tmp_path / "serve.log").open("w")
+    proc = subprocess.Popen(
+        on_a_tmpfs(records, 2048, [*RIG, "serve", "--sim", "--port", "0", "--station", station],
+                   copy_from=src), cwd=tmp_path, stdout=subprocess.PIPE, stderr=err, text=True)
+    try:
+        url = proc.stdout.readline().split("listening on ")[1].strip()
+
+        def ask(method, path, body=None):
+            req = urllib.request.Request(
+                url + path, method=method, headers={"Content-Type": "application/json"},
+                data=None if body is None else json.dumps(body).encode())
+            try:
+                with urllib.request.urlopen(req, timeout=60) as answer:
+                    return answer.status, answer.read().decode()
+            except urllib.error.HTTPError as exc:
+                return exc.code, exc.read().decode()
+
+        status = json.loads(ask("GET", "api/status")[1])
+        assert status["records"] == "full" and status["records_disk"]["free_mb"] < 1
+        assert "rig_records_full 1.0" in ask("GET", "metrics")[1]
+        assert ask("POST", "api/sim/probe", {"action": "insert"})[0] == 200
+        code, body = ask("POST", "api/runs", {"procedure": "identify"})
+        assert code == 503 and "records disk is full" in body
+        assert ask("GET", "api/runs")[0] == 200  # reading goes on
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        code = proc.wait(120)
+        err.close()
+    log = (tmp_path / "serve.log").read_text()
+    assert code == 0 and "Traceback" not in log, log[-3000:]

@@ -11,7 +11,14 @@ import pytest
 
 from rig import reasons
 from rig.config import StationConfig
-from rig.records import RecordStore, check_probe, new_run_id, reconcile, write_atomic
+from rig.records import (
+    BadRecord,
+    RecordStore,
+    check_probe,
+    new_run_id,
+    reconcile,
+    write_atomic,
+)
 from rig.station import open_station
 from tests.helpers import poll_until
 
@@ -335,3 +342,46 @@ def test_a_power_loss_inside_the_write_is_recorded_as_what_the_probe_holds(
         assert summary["coefficients_written"] is False
         assert summary["probe_calibration"] == "untouched" and write["eeprom"] == "untouched"
         assert "unchanged (nothing written)" in report
+
+
+def test_a_damaged_run_json_is_set_aside_and_its_run_listed_from_its_index_row(tmp_path):
+    """Issue 29.6: an old run's run.json garbled on disk neither vanishes from the list nor
+    is read again and again: the next start moves it aside and keeps the run's row."""
+    old, other = _record(new_run_id()), _record(new_run_id(), serial="PR-000002")
+    store = _store_with(tmp_path, old, other)
+    run_dir = store.find(old["run_id"])
+    (run_dir / "run.json").write_text('{"format": "rig-run/1", "run_id": "garbl')
+
+    notes = reconcile(store, by="rig eol").notes()
+    aside = list(run_dir.glob("run.json.damaged-*"))
+    assert len(aside) == 1 and not (run_dir / "run.json").exists()
+    assert aside[0].read_text().startswith('{"format": "rig-run/1", "run_id": "garbl')
+    said = [n for n in notes if old["run_id"] in n]
+    assert said and f"set aside to {aside[0].name}" in said[0]
+    assert "listed from its index row" in said[0] and "not valid JSON" in said[0]
+    for _ in range(2):  # and so at every start, until a good run.json is back
+        assert {r.run_id: r.status for r in store.list()} == {
+            old["run_id"]: "pass", other["run_id"]: "pass"}
+        again = reconcile(store, by="rig eol").notes()
+        assert any(old["run_id"] in n and "listed from its index row" in n for n in again)
+    with pytest.raises(BadRecord, match="damaged and moved aside"):
+        store.load(old["run_id"])
+    # a good run.json back in its place: read again, no longer named
+    (run_dir / "run.json").write_text(json.dumps({**old, "status": "fail"}))
+    assert not [n for n in reconcile(store, by="rig eol").notes() if old["run_id"] in n]
+    assert {r.run_id: r.status for r in store.list()}[old["run_id"]] == "fail"
+
+
+def test_rig_runs_list_lists_a_run_whose_record_was_set_aside_and_says_so(tmp_path):
+    station = tmp_path / "station.toml"
+    station.write_text('records_dir = "runs"\n')
+    old = _record(new_run_id())
+    store = _store_with(tmp_path / "runs", old)
+    (store.find(old["run_id"]) / "run.json").write_bytes(b"\x00" * 64)
+    store.sync()  # the next start's
+    out = subprocess.run([*RIG, "runs", "list", "--json", "--station", str(station)],
+                         cwd=tmp_path, capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    assert [r["run_id"] for r in json.loads(out.stdout)] == [old["run_id"]]
+    assert "record set aside to run.json.damaged-" in out.stderr
+    assert f"run {old['run_id']} is listed from its index row" in out.stderr
