@@ -61,7 +61,13 @@ from calib.thermal_coefficients import (
     ThermalCoefficients,
     load_coefficients,
 )
-from calib.thermal_rows import PLATEAU_GAP_C, plateau_labels
+from calib.thermal_rows import (
+    PLATEAU_GAP_C,
+    RATE_NEGLIGIBLE_C_PER_MIN,
+    lag_identifiable,
+    plateau_labels,
+    temperature_rates,
+)
 
 __all__ = [
     "FORMAT", "MAX_ORDER", "N_COEFFICIENTS", "ORDER_SIGNIFICANCE", "PLATEAU_GAP_C",
@@ -82,37 +88,55 @@ _NOMINAL, _TOLERANCES = Nominal(), Tolerances()
 class ThermalModel:
     """Predicted raw readings of poses at temperatures, as a function of the parameters:
     ``[terms (K+1)×24, k-major, per (τ)^k, τ = (T − T0)/scale_c; dip, azimuth_zero,
-    inclination_zero]`` (angles in radians)."""
+    inclination_zero (radians); the thermometer's lag (s), when it is fitted]``. With the
+    lag λ each row's temperature is its thermometer's plus λ times the thermometer's rate
+    (``rate``, τ per second): a first-order lag, undone."""
 
     base: RawModel
     tau: NDArray[np.float64]  # (n,)
     order: int
+    rate: NDArray[np.float64] | None = None  # (n,) dτ/dt of the thermometer; None: no lag
 
     @classmethod
     def build(cls, poses_deg: ArrayLike, temperature_c: ArrayLike, reference_c: float,
-              scale_c: float, order: int, total_field: float) -> ThermalModel:
+              scale_c: float, order: int, total_field: float,
+              rate_c_per_s: ArrayLike | None = None) -> ThermalModel:
         tau = (np.asarray(temperature_c, float) - reference_c) / scale_c
-        return cls(RawModel.for_poses(poses_deg, total_field), tau, order)
+        rate = None if rate_c_per_s is None else np.asarray(rate_c_per_s, float) / scale_c
+        return cls(RawModel.for_poses(poses_deg, total_field), tau, order, rate)
+
+    @property
+    def n_terms(self) -> int:
+        return N_COEFFICIENTS * (self.order + 1)
 
     @property
     def n_params(self) -> int:
-        return N_COEFFICIENTS * (self.order + 1) + 3
+        return self.n_terms + 3 + (self.rate is not None)
 
-    @property
-    def powers(self) -> NDArray[np.float64]:
-        return self.tau[:, None] ** np.arange(self.order + 1)
+    def angles(self, theta: NDArray) -> NDArray:
+        """dip, azimuth zero, inclination zero (radians)."""
+        return theta[self.n_terms : self.n_terms + 3]
+
+    def lag_s(self, theta: NDArray) -> float:
+        return 0.0 if self.rate is None else float(theta[self.n_terms + 3])
+
+    def row_tau(self, theta: NDArray) -> NDArray[np.float64]:
+        return self.tau if self.rate is None else self.tau + self.lag_s(theta) * self.rate
+
+    def powers(self, theta: NDArray) -> NDArray[np.float64]:
+        return self.row_tau(theta)[:, None] ** np.arange(self.order + 1)
 
     def per_row(self, theta: NDArray) -> NDArray[np.float64]:
         """The 24 coefficients of each row (n, 24)."""
-        return self.powers @ theta[:-3].reshape(self.order + 1, N_COEFFICIENTS)
+        return self.powers(theta) @ self._terms(theta)
+
+    def _terms(self, theta: NDArray) -> NDArray:
+        return theta[: self.n_terms].reshape(self.order + 1, N_COEFFICIENTS)
 
     def _geometry(self, theta: NDArray) -> NDArray:
         return RawModel.pack(np.eye(3), np.zeros(3), np.eye(3), np.zeros(3), 0.0) + np.concatenate(
-            [np.zeros(N_COEFFICIENTS), theta[-3:]]
+            [np.zeros(N_COEFFICIENTS), self.angles(theta)]
         )
-
-    def base_theta(self, theta: NDArray, row_coefficients: NDArray) -> NDArray:
-        return np.concatenate([row_coefficients, theta[-3:]])
 
     def _parts(self, theta: NDArray) -> tuple[NDArray, NDArray, NDArray, NDArray, NDArray]:
         c = self.per_row(theta)
@@ -137,19 +161,25 @@ class ThermalModel:
             d_s = w[:, :, :, None] * y[:, None, None, :]
             d_c[:, rows, start : start + 9] = -d_s.reshape(n, 3, 9)
             d_c[:, rows, start + 9 : start + 12] = np.eye(3)
-        jac = np.einsum("nrc,nk->nrkc", d_c, self.powers).reshape(n, 6, -1)
+        jac = np.einsum("nrc,nk->nrkc", d_c, self.powers(theta)).reshape(n, 6, -1)
         # the pose's vectors' derivatives before W: the base model's with W = I
         dv = self.base.jacobian(self._geometry(theta))[:, :, list(_ANGLES)]  # (n, 6, 3)
         d_angles = np.concatenate(
             [np.einsum("nij,njc->nic", wa, dv[:, :3]), np.einsum("nij,njc->nic", wm, dv[:, 3:])],
             axis=1,
         )
-        return np.concatenate([jac, d_angles], axis=2)
+        parts = [jac, d_angles]
+        if self.rate is not None:  # dτ_i/dλ = rate_i; d(τ^k)/dτ = k·τ^(k−1)
+            k = np.arange(self.order + 1)
+            d_powers = k * self.row_tau(theta)[:, None] ** np.maximum(k - 1, 0)
+            d_coefficients = (d_powers @ self._terms(theta)) * self.rate[:, None]
+            parts.append(np.einsum("nrc,nc->nr", d_c, d_coefficients)[:, :, None])
+        return np.concatenate(parts, axis=2)
 
 
 @dataclass(frozen=True, eq=False)
 class _Solution:
-    order: int
+    model: ThermalModel
     theta: NDArray
     covariance: NDArray  # of theta, τ units
     chi2: float
@@ -157,11 +187,15 @@ class _Solution:
     residuals: NDArray  # (n, 6) whitened
     iterations: int
 
+    @property
+    def order(self) -> int:
+        return self.model.order
+
 
 def _solve(model: ThermalModel, theta0: NDArray, observed: NDArray, white: NDArray,
            noise_known: bool, offsets_free: bool) -> _Solution:
     free = np.ones(model.n_params, bool)
-    free[-2:] = offsets_free
+    free[model.n_terms + 1 : model.n_terms + 3] = offsets_free
 
     def full(x: NDArray) -> NDArray:
         theta = theta0.copy()
@@ -189,7 +223,7 @@ def _solve(model: ThermalModel, theta0: NDArray, observed: NDArray, white: NDArr
     factor = chi2 / dof
     factor = max(1.0, factor) if noise_known else factor
     return _Solution(
-        model.order, full(result.x), inv * factor, chi2, dof, result.fun.reshape(-1, 6),
+        model, full(result.x), inv * factor, chi2, dof, result.fun.reshape(-1, 6),
         int(result.nfev),
     )
 
@@ -225,11 +259,19 @@ def fit_thermal(
     reference_c: float | None = None,
     nominal: Nominal = _NOMINAL,
     tolerances: Tolerances = _TOLERANCES,
+    time_s: ArrayLike | None = None,
+    thermometer_lag_s: float | None = None,
 ) -> ThermalCoefficients:
     """Fit the temperature-compensated coefficients of a probe from captures at several
     temperatures (every row's ``temperature_c``, the probe's own). ``order``: 0 … 3 or
-    "auto". Each plateau is fitted alone first (calib.fit, with its screening: a plateau
-    that is no calibration on its own is refused, naming it); the rest as calib.fit."""
+    "auto". Each plateau (or bin of a sweep) is fitted alone first (a plateau that is no
+    calibration on its own is refused, naming it); the rest as calib.fit.
+
+    ``time_s``: each row's time (its window's middle, s). Rows taken while the temperature
+    changed then have the thermometer's lag λ undone (``T + λ·dT/dt``): λ is estimated
+    when rows at one temperature were taken at different rates (up and down ramps, a ramp
+    and a hold), else taken as ``thermometer_lag_s`` when given, else left uncorrected and
+    the shift it could cause reported (``fit.thermometer_lag``)."""
     obs = observations(poses_deg, acc_raw, mag_raw, pose_ids, tolerances.saturation_counts)
     n = len(obs)
     temps = np.array(temperature_c, dtype=float)
@@ -243,6 +285,8 @@ def fit_thermal(
     if order != "auto" and (isinstance(order, bool) or order not in range(MAX_ORDER + 1)):
         raise InputDataError(f"temperature order: expected auto or 0 … {MAX_ORDER}, got {order!r}")
     labels = plateau_labels(temps, plateau)
+    rates = None if time_s is None else temperature_rates(temps, time_s)
+    lag = _lag_plan(temps, rates, thermometer_lag_s)
     n_plateaus = int(labels.max()) + 1
     supported = min(MAX_ORDER, n_plateaus - 1)
     if order != "auto" and order > supported:
@@ -282,13 +326,16 @@ def fit_thermal(
     solutions: dict[int, _Solution] = {}
     white = None
     for k in orders:
-        model = ThermalModel.build(obs.poses_deg, temps, t0, scale_c, k, total)
+        fitted_lag = lag["mode"] == "estimated" and k > 0  # order 0 cannot see a lag
+        shifted = temps if lag["mode"] != "given" else temps + lag["lag_s"] * rates
+        model = ThermalModel.build(obs.poses_deg, shifted, t0, scale_c, k, total,
+                                   rates if fitted_lag else None)
         tau_p = (plateau_t - t0) / scale_c
         vander = tau_p[:, None] ** np.arange(k + 1)
         terms, *_ = np.linalg.lstsq(vander, plateau_theta, rcond=None)
-        theta0 = np.concatenate([terms.ravel(), angles])
+        theta0 = np.concatenate([terms.ravel(), angles, [0.0] * fitted_lag])
         if stand_offsets is not None:
-            theta0[-2:] = np.radians(
+            theta0[model.n_terms + 1 : model.n_terms + 3] = np.radians(
                 [stand_offsets.azimuth_zero_deg, stand_offsets.inclination_zero_deg]
             )
         if white is None:  # the noise model at T0 (it depends on S only through the stand)
@@ -311,17 +358,61 @@ def fit_thermal(
         chosen = next(s["order"] for s in selection if s["p_against_highest"] > ORDER_SIGNIFICANCE)
     sol = solutions[chosen]
     _check_field(sol, scale_c, dip_deg, total_field_ut, nominal, tolerances)
+    lag = _lag_result(lag, sol, rates)
+    if rates is not None and lag["lag_s"]:  # the range the corrected temperatures cover
+        temps = temps + lag["lag_s"] * rates
+        t_min, t_max = float(temps.min()), float(temps.max())
     return _coefficients(
         sol, obs, temps, labels, t0, scale_c, t_min, t_max, total, total_field_ut, serial,
-        selection, singles, stand_offsets is None, noise_known, tolerances,
+        selection, singles, stand_offsets is None, noise_known, tolerances, lag,
     )
+
+
+def _lag_plan(temps: NDArray, rates: NDArray | None, given_s: float | None) -> dict[str, Any]:
+    """How the thermometer's lag is treated: not needed (no times, or every row soaked),
+    estimated (rows at one temperature at different rates), given, or not identifiable."""
+    if rates is None:
+        return {"mode": "no row times", "lag_s": 0.0}
+    fastest = float(np.max(np.abs(rates))) * 60.0
+    if fastest < RATE_NEGLIGIBLE_C_PER_MIN:
+        return {"mode": "not needed", "lag_s": 0.0, "max_rate_c_per_min": fastest}
+    if lag_identifiable(temps, rates):
+        return {"mode": "estimated", "lag_s": 0.0, "max_rate_c_per_min": fastest}
+    if given_s is not None:
+        return {"mode": "given", "lag_s": float(given_s), "max_rate_c_per_min": fastest}
+    return {"mode": "not identifiable", "lag_s": 0.0, "max_rate_c_per_min": fastest}
+
+
+def _lag_result(plan: dict[str, Any], sol: _Solution, rates: NDArray | None) -> dict[str, Any]:
+    """The lag block of the fit: its value and standard error when estimated, and the
+    hysteresis — the apparent temperature difference between the fastest rising and
+    falling rows that it makes (corrected), or, not identifiable, how far each second of
+    lag would shift the rows (uncorrected)."""
+    out = dict(plan)
+    model = sol.model
+    if model.rate is not None:
+        i = model.n_terms + 3
+        out["lag_s"] = float(sol.theta[i])
+        out["se_s"] = float(np.sqrt(max(sol.covariance[i, i], 0.0)))
+    elif plan["mode"] == "estimated":  # order 0 chosen: no temperature dependence to lag
+        out["mode"] = "not needed"
+    if rates is not None and out["mode"] in ("estimated", "given"):
+        out["hysteresis_c"] = float(out["lag_s"] * (rates.max() - rates.min()))
+    if out["mode"] == "not identifiable":
+        out["shift_c_per_lag_s"] = float(np.max(np.abs(rates)))
+        out["note"] = (
+            "every row was taken at about one rate: a thermometer lag would shift all "
+            "temperatures alike and cannot be told from the polynomials; capture up and "
+            "down ramps (or a hold) to estimate it"
+        )
+    return out
 
 
 def _check_field(sol: _Solution, scale_c: float, dip_ref: float | None,
                  total_ref: float | None, nominal: Nominal, tol: Tolerances) -> None:
     """The dip against the site's, the sensitivities at T0 against the nominal (calib.fit's
     checks, on the thermal fit)."""
-    dip = float(np.degrees(sol.theta[-3]))
+    dip = float(np.degrees(sol.model.angles(sol.theta)[0]))
     if dip_ref is not None and abs(dip - dip_ref) > tol.dip_tolerance_deg:
         raise FieldMismatchError(
             f"magnetometer: the data show a dip of {dip:.2f}° but the reference dip is "
@@ -394,15 +485,15 @@ def _coefficients(
     sol: _Solution, obs: Any, temps: NDArray, labels: NDArray, t0: float, scale_c: float,
     t_min: float, t_max: float, total: float, total_field_ut: float | None,
     serial: str | None, selection: list, singles: list, offsets_estimated: bool,
-    noise_known: bool, tol: Tolerances,
+    noise_known: bool, tol: Tolerances, lag: dict[str, Any],
 ) -> ThermalCoefficients:
-    k = sol.order
+    k, m = sol.order, sol.model.n_terms
     per_c = scale_c ** -np.arange(k + 1)  # τ^k terms → (T − T0)^k terms
-    terms = sol.theta[:-3].reshape(k + 1, N_COEFFICIENTS) * per_c[:, None]
+    terms = sol.theta[:m].reshape(k + 1, N_COEFFICIENTS) * per_c[:, None]
     se_all = np.sqrt(np.clip(np.diag(sol.covariance), 0.0, None))
-    se_terms = se_all[:-3].reshape(k + 1, N_COEFFICIENTS) * per_c[:, None]
-    dip, az0, inc0 = np.degrees(sol.theta[-3:])
-    dip_se, az0_se, inc0_se = np.degrees(se_all[-3:])
+    se_terms = se_all[:m].reshape(k + 1, N_COEFFICIENTS) * per_c[:, None]
+    dip, az0, inc0 = np.degrees(sol.theta[m : m + 3])
+    dip_se, az0_se, inc0_se = np.degrees(se_all[m : m + 3])
     for sensor, start in (("accelerometer", 0), ("magnetometer", 12)):
         if np.linalg.det(terms[0, start : start + 9].reshape(3, 3)) < 0:
             raise FitFailedError(f"{sensor}: the temperature fit gives a left-handed triad")
@@ -464,6 +555,7 @@ def _coefficients(
         "standard_errors": {"accelerometer": se_block(0), "magnetometer": se_block(12)},
         "residuals": peaks(e, np.arange(len(obs))),
         "residuals_vs_temperature": per_plateau,
+        "thermometer_lag": lag,
         "per_pose": {
             "pose": list(obs.pose_ids),
             "temperature_c": temps,

@@ -37,6 +37,7 @@ from calib.synthetic import (
     draw_thermal_truth,
 )
 from calib.thermal import ThermalCoefficients, fit_thermal
+from calib.thermal_sweep import Plant, Trajectory, setpoints, trajectory
 
 G_M_PER_S2 = 9.80665
 # ISCWSA MWD rev. 5 1σ terms (the error model's accelerometer and magnetometer terms)
@@ -45,6 +46,8 @@ ISCWSA_ACC_SCALE = 0.0005
 ISCWSA_MAG_BIAS_NT = 70.0
 ISCWSA_MAG_SCALE = 0.0016
 METHODS = ("auto", "order-0", "room-temperature")
+CAPTURE_METHODS = ("plateaus", "sweep")
+SLEEVE_SETPOINT_RANGE_C = (-40.0, 175.0)
 
 
 @dataclass(frozen=True)
@@ -61,6 +64,26 @@ class ThermalBenchSettings(NoiseInCounts):
     mag_noise_fraction: float = 2e-4  # of the total field
     azimuth_max_inclination_deg: float = 80.0
     bounds: DriftBounds = field(default_factory=DriftBounds)
+    # how the probe is taken through temperature: soaked plateaus, or a sweep (the
+    # plateaus' range, from room_c: cold end first, then up, at sweep_rate_c_per_min, the
+    # poses toured again and again, a row every pose_s)
+    capture: str = "plateaus"
+    thermometer_lag_s: float = 30.0  # the thermometer lags the sensors' dies (first order)
+    sweep_rate_c_per_min: float = 5.0
+    pose_s: float = 2.3
+    max_heat_c_per_min: float = 5.0
+    max_cool_c_per_min: float = 2.0
+    probe_tau_s: float = 420.0
+    safe_c: float = 40.0
+
+    def plant(self) -> Plant:
+        return Plant(self.max_heat_c_per_min, self.max_cool_c_per_min, self.probe_tau_s)
+
+    def sweep(self) -> Trajectory:
+        lo, hi = min(self.plateaus_c), max(self.plateaus_c)
+        sp = setpoints(lo, hi, self.safe_c, self.sweep_rate_c_per_min, self.plant(),
+                       SLEEVE_SETPOINT_RANGE_C)
+        return trajectory(self.room_c, lo, hi, sp, self.plant())
 
 
 def score_grid() -> NDArray[np.float64]:
@@ -99,6 +122,9 @@ class ThermalBenchResult:
     score_temperatures_c: tuple[float, ...]
     methods: tuple[MethodScore, ...]
     orders: dict[int, int]  # auto: how often each order was chosen
+    chamber_s: float | None = None  # a sweep's, from its start to its last row
+    lag_estimated_s: tuple[float, float] | None = None  # auto: the least and largest
+    sweep_rows: int | None = None
 
     def to_dict(self) -> dict:
         return {
@@ -111,19 +137,48 @@ class ThermalBenchResult:
                 "mag_bias_nt": ISCWSA_MAG_BIAS_NT, "mag_scale": ISCWSA_MAG_SCALE,
             },
             "orders_chosen": {str(k): v for k, v in sorted(self.orders.items())},
+            "chamber_s": self.chamber_s,
+            "sweep_rows": self.sweep_rows,
+            "thermometer_lag_estimated_s": (
+                None if self.lag_estimated_s is None else list(self.lag_estimated_s)),
             "methods": [asdict(m) | {"refusals": list(m.refusals)} for m in self.methods],
         }
 
 
 def _captures(truth: ThermalTruth, poses: NDArray, s: ThermalBenchSettings,
-              rng: np.random.Generator) -> tuple[NDArray, NDArray, NDArray, NDArray]:
-    p = np.vstack([poses] * len(s.plateaus_c))
-    temps = np.repeat(s.plateaus_c, len(poses)) + rng.normal(0.0, s.plateau_spread_c, len(p))
+              rng: np.random.Generator, sweep: tuple[NDArray, NDArray, NDArray] | None
+              ) -> tuple[NDArray, NDArray, NDArray, NDArray, NDArray | None]:
+    """(poses, acc, mag, the thermometer's temperature, each row's time or None): at every
+    plateau, or along the sweep (the sensors at the probe's temperature, the thermometer
+    lagging it)."""
+    if sweep is None:
+        p = np.vstack([poses] * len(s.plateaus_c))
+        temps = np.repeat(s.plateaus_c, len(poses)) + rng.normal(0.0, s.plateau_spread_c, len(p))
+        die, times = temps, None
+    else:
+        times, die, temps = sweep
+        p = poses[np.arange(len(times)) % len(poses)]
     acc, mag = truth.raw(frames.gravity_vector(*p.T),
-                         frames.field_vector(*p.T, s.dip_deg, s.total_field_ut), temps)
+                         frames.field_vector(*p.T, s.dip_deg, s.total_field_ut), die)
     acc = acc + rng.normal(0.0, s.acc_sigma_counts, acc.shape)
     mag = mag + rng.normal(0.0, s.mag_sigma_counts, mag.shape)
-    return p, acc, mag, temps
+    return p, acc, mag, temps, times
+
+
+def sweep_rows(s: ThermalBenchSettings) -> tuple[NDArray, NDArray, NDArray, float]:
+    """A sweep's rows: (time, the probe's temperature, its thermometer's), a row every
+    ``pose_s``, and the chamber time."""
+    tr = s.sweep()
+    t, die = np.asarray(tr.time_s), np.asarray(tr.probe_c)
+    thermometer = np.empty_like(die)  # the first-order lag, stepped at the trace's 1 s
+    thermometer[0] = die[0]
+    decay = np.exp(-np.diff(t) / s.thermometer_lag_s) if s.thermometer_lag_s else np.zeros(
+        len(t) - 1)
+    for i in range(1, len(t)):
+        mid = 0.5 * (die[i] + die[i - 1])
+        thermometer[i] = mid + (thermometer[i - 1] - mid) * decay[i - 1]
+    rows = np.arange(0.0, tr.end_s, s.pose_s)
+    return rows, np.interp(rows, t, die), np.interp(rows, t, thermometer), tr.end_s
 
 
 def _residual_terms(truth: ThermalTruth, c: ThermalCoefficients,
@@ -169,9 +224,15 @@ def run_thermal(
                      (len(score_t), 1))
     t_grid = np.repeat(score_t, len(grid))
     r_grid = np.tile(rotations, (len(score_t), 1, 1))
+    if s.capture not in CAPTURE_METHODS:
+        raise ValueError(f"capture {s.capture!r}: expected one of {', '.join(CAPTURE_METHODS)}")
+    sweep, chamber_s = None, None
+    if s.capture == "sweep":
+        *sweep, chamber_s = sweep_rows(s)
+    lags: list[float] = []
     for k in range(s.probes):
         truth = draw_thermal_truth(rng, s.bounds, reference_c=s.room_c)
-        p, acc, mag, temps = _captures(truth, poses, s, rng)
+        p, acc, mag, temps, times = _captures(truth, poses, s, rng, sweep)
         common = {"total_field_ut": s.total_field_ut, "nominal": nominal}
         sigma = {"acc_sigma_counts": np.full((len(p), 3), s.acc_sigma_counts),
                  "mag_sigma_counts": np.full((len(p), 3), s.mag_sigma_counts)}
@@ -185,11 +246,15 @@ def run_thermal(
                     fits[method] = ThermalCoefficients.constant(c1, lo, hi, s.room_c)
                 else:
                     order = "auto" if method == "auto" else 0
-                    fits[method] = fit_thermal(p, acc, mag, temps, order, **common, **sigma)
+                    fits[method] = fit_thermal(p, acc, mag, temps, order, **common, **sigma,
+                                               time_s=times)
             except CalibrationError as exc:
                 refusals[method].append(f"probe {k}: {exc}")
         if "auto" in fits:
             orders[fits["auto"].order] = orders.get(fits["auto"].order, 0) + 1
+            lag = fits["auto"].fit["thermometer_lag"]
+            if lag["mode"] == "estimated":
+                lags.append(lag["lag_s"])
         va, vm = truth.raw(g_grid, b_grid, t_grid)
         for method, c in fits.items():
             g, b = c.apply(va, vm, t_grid)
@@ -223,4 +288,6 @@ def run_thermal(
             len(refusals[method]), tuple(refusals[method][:3]),
         ))
     return ThermalBenchResult(s, len(poses), len(grid), tuple(float(x) for x in score_t),
-                              tuple(scores), orders)
+                              tuple(scores), orders, chamber_s,
+                              (min(lags), max(lags)) if lags else None,
+                              None if sweep is None else len(sweep[0]))
