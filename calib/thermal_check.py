@@ -17,7 +17,7 @@ from calib import qc
 from calib.errors import InputDataError
 from calib.inputs import INTEGER16_LIMIT, observations
 from calib.thermal_coefficients import ThermalCoefficients
-from calib.thermal_rows import plateau_labels
+from calib.thermal_rows import plateau_labels, temperature_rates
 
 _LIMITS = qc.Limits()
 
@@ -88,15 +88,21 @@ def check_thermal(
     acc_sigma_counts: ArrayLike | None = None,
     mag_sigma_counts: ArrayLike | None = None,
     stand_repeatability_deg: float = 0.0,
+    time_s: ArrayLike | None = None,
 ) -> ThermalCheck:
     """Judge captures against /2 coefficients at each row's temperature (calib.qc.check
-    of the equivalent raw readings at T0; the readings' own noise scaled with them)."""
+    of the equivalent raw readings at T0; the readings' own noise scaled with them). With
+    the rows' times (``time_s``) and a fit that estimated or was given the thermometer's
+    lag (``fit.thermometer_lag``), each row's temperature has that lag undone first."""
     obs = observations(poses_deg, acc_raw, mag_raw, pose_ids, saturation_counts)
     temps = np.array(temperature_c, dtype=float)
     if temps.shape != (len(obs),) or not np.all(np.isfinite(temps)):
         raise InputDataError(
             f"temperature_c: expected a finite temperature on each of the {len(obs)} rows"
         )
+    lag_s = float((coefficients.fit.get("thermometer_lag") or {}).get("lag_s") or 0.0)
+    if time_s is not None and lag_s:
+        temps = temps + lag_s * temperature_rates(temps, time_s)
     acc, mag = coefficients.equivalent_raw(obs.acc, obs.mag, temps)
     result = qc.check(
         coefficients.at(coefficients.reference_c), obs.poses_deg, acc, mag, limits,

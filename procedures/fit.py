@@ -148,7 +148,16 @@ def fit_thermal_captures(
         **_shared_inputs(caps, config, serial, dip_deg, total_field_ut),
         nominal=nominal,
         tolerances=tolerances(config),
+        time_s=row_times(caps),
     )
+
+
+def row_times(caps: Captures) -> Any:
+    """Each row's time, the middle of its window (None without ``t_start``): a sweep's
+    rows carry their thermometer's rate in them, and so its lag."""
+    if caps.t_start is None:
+        return None
+    return caps.t_start if caps.t_end is None else 0.5 * (caps.t_start + caps.t_end)
 
 
 def seat_correction(ctx: Context) -> SeatCorrection | None:

@@ -57,7 +57,7 @@ from procedures.capture import (
     pose_sets,
     samples_for,
 )
-from procedures.fit import fit_thermal_captures, probe_nominal
+from procedures.fit import fit_thermal_captures, probe_nominal, row_times
 from procedures.identify import identify
 from procedures.tour import CALIBRATION, VALIDATION
 from rig.captures import CaptureLog, read_captures
@@ -355,6 +355,7 @@ def _verify(ctx: Context, coefficients: ThermalCoefficients) -> bool:
             caps.pose_ids, acc_sigma_counts=caps.acc_sigma_counts(),
             mag_sigma_counts=caps.mag_sigma_counts(),
             stand_repeatability_deg=ctx.config.calibration.stand_repeatability_deg,
+            time_s=row_times(caps),
         )
         per = result.per_temperature()
         for row in per:

@@ -340,6 +340,8 @@ def check_command(
     as_json: bool = JSON_OPTION,
 ) -> None:
     """Apply coefficients to captures and compare INC, TF, AZ and the field with limits."""
+    from procedures.fit import row_times  # the CLI is where rig meets procedures
+
     with calibrator_input():
         limits = _limits(station, inc_limit, az_limit, tf_limit)
         captures = read_captures(captures_path)
@@ -366,7 +368,7 @@ def check_command(
                 captures.temperature_c, limits, captures.pose_ids,
                 acc_sigma_counts=captures.acc_sigma_counts(),
                 mag_sigma_counts=captures.mag_sigma_counts(),
-                stand_repeatability_deg=repeatability,
+                stand_repeatability_deg=repeatability, time_s=row_times(captures),
             )
             result = thermal_result.result
         else:
