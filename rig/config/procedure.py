@@ -159,5 +159,19 @@ class ThermalConfig:
     safe_tolerance_c: float = field(default=5.0, metadata=bounds(0.1, 50))
     safe_max_min: float = field(default=60.0, metadata=bounds(0, 1440))
     band_c: float = field(default=0.5, metadata=bounds(0.01, 10))  # the sleeve's BAND
-    # the probe's thermal time constant (the datasheet: 5 … 10 min), for the time bound
+    # the probe's thermal time constant (the datasheet: 5 … 10 min), for the time bound and
+    # a sweep's turns
     probe_tau_s: float = field(default=420.0, metadata=bounds(1, 1e5))
+    # "plateaus": soak at each of points_c and tour there; "sweep": the sleeve ramps over
+    # points_c's range (cold end first, then up) while the stand tours again and again
+    method: Literal["plateaus", "sweep"] = "plateaus"
+    # a sweep: the thermometer's expected lag behind the sensors (its control corrects the
+    # probe's reading with it; the fit estimates the lag itself), a full tour of the
+    # calibration poses every sweep_step_c, the lag's uncertainty leaving at most
+    # sweep_temperature_error_c in a row's temperature (these choose the heating rate),
+    # windows of sweep_samples_per_pose, over once the probe is sweep_return_c past its peak
+    thermometer_lag_s: float = field(default=30.0, metadata=bounds(0, 3600))
+    sweep_step_c: float = field(default=5.0, metadata=bounds(0.1, 100))
+    sweep_temperature_error_c: float = field(default=0.5, metadata=bounds(0.01, 20))
+    sweep_samples_per_pose: int = field(default=20, metadata=bounds(4, 100_000))
+    sweep_return_c: float = field(default=3.0, metadata=bounds(0, 50))

@@ -52,6 +52,9 @@ class SimProbeConfig:
     # the probe's own temperature follows the air around it (room: ambient_c; a simulated
     # sleeve's air) with this time constant; warmup_c is its self-heating on top
     thermal_tau_s: float = field(default=420.0, metadata=bounds(1, 1e5))
+    # the probe's thermometer (0x2000:07) lags its sensors' dies, which follow the probe's
+    # temperature: first order, this time constant (0: no lag)
+    thermometer_lag_s: float = field(default=30.0, metadata=bounds(0, 3600))
     # vibration: time-correlated noise on the accelerometer (1σ per axis, g-frame mg),
     # an Ornstein–Uhlenbeck process of this correlation time (0: off)
     vibration_mg: float = field(default=0.0, metadata=bounds(0, 1000))

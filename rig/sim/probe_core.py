@@ -306,11 +306,23 @@ class ProbeFirmware:
 
     # ------------------------------------------------------------------ sampling
 
-    def _temperature_c(self, t: float) -> float:
-        """The body's temperature (following the air) plus the self-heating since boot."""
+    def _temperatures_c(self, t: float) -> tuple[float, float]:
+        """(the sensors' dies, the thermometer): the body's temperature (following the air)
+        plus the self-heating since boot; the thermometer lags both by
+        ``thermometer_lag_s`` (first order: the self-heating's lag in closed form)."""
         s = self.hw.settings
-        heating = s.warmup_c * (1.0 - np.exp(-(t - self._boot_t) / s.warmup_tau_s))
-        return self.hw.body_temperature_c(t) + heating
+        body, thermometer_body = self.hw.temperatures_c(t)
+        x, tau, lag = t - self._boot_t, s.warmup_tau_s, s.thermometer_lag_s
+        heating = s.warmup_c * (1.0 - np.exp(-x / tau))
+        if lag <= 0:
+            lagged = heating
+        elif abs(tau - lag) < 1e-9:
+            lagged = s.warmup_c * (1.0 - np.exp(-x / tau) * (1.0 + x / tau))
+        else:
+            lagged = s.warmup_c * (
+                1.0 - (tau * np.exp(-x / tau) - lag * np.exp(-x / lag)) / (tau - lag)
+            )
+        return body + heating, thermometer_body + lagged
 
     def _vibration_g(self, t: float) -> np.ndarray:
         """The vibration at ``t`` (g, probe frame): an Ornstein–Uhlenbeck process,
@@ -328,7 +340,7 @@ class ProbeFirmware:
     def _take(self, t: float) -> SimSample:
         hw = self.hw
         gravity_g, field_ut = hw.world.probe_vectors(t)
-        temperature_c = self._temperature_c(t)
+        temperature_c, thermometer_c = self._temperatures_c(t)
         s = hw.settings
         acc_w, acc_b, mag_w, mag_b = hw.sensors_at(temperature_c)
         acc = acc_w @ gravity_g + acc_b
@@ -341,7 +353,7 @@ class ProbeFirmware:
             raw[hw.stuck_channel] = s.stuck_counts
         acc_i = np.clip(np.rint(raw[:3]), *INT16).astype(int)
         mag_i = np.clip(np.rint(raw[3:]), *INT16).astype(int)
-        temperature_raw = int(np.clip(round(temperature_c * 100), *INT16))
+        temperature_raw = int(np.clip(round(thermometer_c * 100), *INT16))
         return SimSample(
             self._counter, tuple(acc_i.tolist()), tuple(mag_i.tolist()), temperature_raw, t
         )
@@ -454,7 +466,7 @@ class SimProbe:
         self.thermal_truth = self._thermal_truth()
         self._sensors = self._sensor_polynomial()
         self._sensors_cache: tuple[int, tuple] | None = None
-        self._body: tuple[float, float] | None = None  # (clock time, °C)
+        self._body: tuple[float, float, float] | None = None  # (clock time, body, thermometer)
         if s.state_dir is None:
             raise BadInput("[sim.probe] state_dir: not set (SimBench puts it in the records dir)")
         self.eeprom = Eeprom(Path(s.state_dir) / f"{self.serial}.eeprom")
@@ -508,21 +520,31 @@ class SimProbe:
             cached = self._sensors_cache = (key, parts)
         return cached[1]
 
-    def body_temperature_c(self, t: float) -> float:
-        """The probe's body, following the air around it with ``thermal_tau_s`` (first
-        order, stepped at most 1 s at a time from where it was last asked)."""
+    def temperatures_c(self, t: float) -> tuple[float, float]:
+        """(the probe's body, its thermometer's reading of it): the body follows the air
+        around it with ``thermal_tau_s``, the thermometer the body with
+        ``thermometer_lag_s`` (first order, stepped at most 1 s at a time from where it
+        was last asked)."""
         s = self.settings
         with self._fault_lock:
             if self._body is None:
-                self._body = (t, self.world.air_temperature_c(t, s.ambient_c))
-            t_body, temp = self._body
+                air = self.world.air_temperature_c(t, s.ambient_c)
+                self._body = (t, air, air)
+            t_body, temp, thermometer = self._body
             while t_body < t:
                 step = min(1.0, t - t_body)
                 air = self.world.air_temperature_c(t_body + 0.5 * step, s.ambient_c)
+                before = temp
                 temp = air + (temp - air) * float(np.exp(-step / s.thermal_tau_s))
+                if s.thermometer_lag_s > 0:
+                    mid = 0.5 * (before + temp)
+                    thermometer = mid + (thermometer - mid) * float(
+                        np.exp(-step / s.thermometer_lag_s))
+                else:
+                    thermometer = temp
                 t_body += step
-            self._body = (max(t_body, self._body[0]), temp)
-            return temp
+            self._body = (max(t_body, self._body[0]), temp, thermometer)
+            return temp, thermometer
 
     # ------------------------------------------------------------------ faults
 

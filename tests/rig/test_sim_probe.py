@@ -179,6 +179,7 @@ def test_temperature_warms_up_and_drags_the_biases(tmp_path):
         acc_scale_ppm_per_c=0.0,  # the bias alone moves
         misalignment_mdeg_per_c=0.0,
         drift_curvature=0.0,
+        thermometer_lag_s=0.0,
     )
     with SimSerialProbe(World(clock, source=FixedPose(POSE)), s) as sim:
         acc0 = np.array([read(sim, odm.RAW, i) for i in (1, 2, 3)])
@@ -191,6 +192,31 @@ def test_temperature_warms_up_and_drags_the_biases(tmp_path):
     assert warm_c == pytest.approx(25 + 10 * (1 - np.exp(-2)), abs=0.01)
     assert np.allclose(acc1 - acc0, drift * (warm_c - 25), atol=1.0)
     assert np.all(np.abs(drift) <= 10.0) and np.any(np.abs(drift) > 1.0)  # 1 mg/°C per axis
+
+
+@pytest.mark.parametrize("lag_s", [2.0, 5.0])  # 5: the lag equal to the warm-up's tau
+def test_the_thermometer_lags_the_sensors_dies(tmp_path, lag_s):
+    clock = ManualClock()
+    s = settings(
+        tmp_path, acc_noise_mg=0, mag_noise_ut=0, warmup_c=10.0, warmup_tau_s=5.0,
+        acc_drift_mg_per_c=1.0, acc_scale_ppm_per_c=0.0, misalignment_mdeg_per_c=0.0,
+        drift_curvature=0.0, thermometer_lag_s=lag_s,
+    )
+    with SimSerialProbe(World(clock, source=FixedPose(POSE)), s) as sim:
+        acc0 = np.array([read(sim, odm.RAW, i) for i in (1, 2, 3)])
+        clock.t = 4.0
+        wait_for_samples(sim, 400)
+        read_c = read(sim, odm.RAW, 7) / 100
+        acc1 = np.array([read(sim, odm.RAW, i) for i in (1, 2, 3)])
+        drift = sim.acc_drift_counts_per_c
+    t = sim.firmware.latest.t if sim.firmware else 4.0
+    die_c = 25 + 10 * (1 - np.exp(-t / 5))
+    if lag_s == 5.0:
+        lagged = 25 + 10 * (1 - np.exp(-t / 5) * (1 + t / 5))
+    else:
+        lagged = 25 + 10 * (1 - (5 * np.exp(-t / 5) - lag_s * np.exp(-t / lag_s)) / (5 - lag_s))
+    assert read_c == pytest.approx(lagged, abs=0.01) and read_c < die_c - 0.5
+    assert np.allclose(acc1 - acc0, drift * (die_c - 25), atol=1.0)  # the dies' temperature
 
 
 def test_calibrated_output_uses_the_active_slot(tmp_path):
