@@ -510,6 +510,15 @@ def bench_command(
         "temperature calibration, and the residual bias and scale against the ISCWSA MWD "
         "1σ terms (default 200 probes).",
     ),
+    thermal_method: str = typer.Option(
+        "plateaus", "--method", help="--thermal: how the probes are taken through "
+        "temperature: plateaus (soaked at each) or sweep (ramped while the poses are "
+        "toured again and again).",
+    ),
+    lag_s: float = typer.Option(
+        30.0, "--thermometer-lag-s", min=0.0, help="--thermal: the probes' thermometer "
+        "lags their sensors by this (s, first order).",
+    ),
     kinds: str = typer.Option(
         None, "--kinds", help="--faults: only the cases of these kinds, comma-separated "
         f"({', '.join(calib_faults.KINDS)}; a qualified stand's cases count as clean).",
@@ -536,7 +545,7 @@ def bench_command(
 
     noise = _bench_noise(samples, stand_mdeg, 3.0 if faults else 0.0)
     if thermal:
-        calib_thermal.thermal_bench(poses, seed, probes or 200, as_json)
+        calib_thermal.thermal_bench(poses, seed, probes or 200, as_json, thermal_method, lag_s)
         return
     if faults:
         _fault_campaign(poses, seed, probes, fault_probes, noise, as_json, kinds)

@@ -117,13 +117,18 @@ def print_per_temperature(rows: list[dict]) -> None:
     console.print(table)
 
 
-def thermal_bench(poses: str, seed: int, probes: int, as_json: bool) -> None:
+def thermal_bench(poses: str, seed: int, probes: int, as_json: bool, method: str = "plateaus",
+                  lag_s: float = 30.0) -> None:
     from calib import thermal_bench as bench
     from procedures.posesets import load_pose_set
 
     with calibrator_input():
         pose_set = load_pose_set(poses, "calibration")
-        settings = bench.ThermalBenchSettings(probes=probes, seed=seed)
+        if method not in bench.CAPTURE_METHODS:
+            raise BadInput(f"--method: expected {' or '.join(bench.CAPTURE_METHODS)}, got "
+                           f"{method!r}")
+        settings = bench.ThermalBenchSettings(probes=probes, seed=seed, capture=method,
+                                              thermometer_lag_s=lag_s)
         with Progress(
             TextColumn("simulated probe {task.completed}/{task.total}"), BarColumn(),
             TimeRemainingColumn(), console=err_console, transient=True, disable=as_json,
@@ -142,6 +147,12 @@ def thermal_bench(poses: str, seed: int, probes: int, as_json: bool) -> None:
         ", ".join(f"{t:g}" for t in settings.plateaus_c), result.score_poses,
         f"{result.score_temperatures_c[0]:g}", f"{result.score_temperatures_c[-1]:g}",
         f"{settings.score_step_c:g}")
+    if result.chamber_s is not None:
+        lag = result.lag_estimated_s
+        say("sweep: {} rows over {} s of chamber time ({} h); thermometer lag {} s, estimated "
+            "{}", result.sweep_rows, f"{result.chamber_s:.0f}", f"{result.chamber_s / 3600:.2f}",
+            f"{settings.thermometer_lag_s:g}",
+            "—" if lag is None else f"{lag[0]:.1f} … {lag[1]:.1f} s")
     table = Table("method", "max INC°", "max AZ°", "max TF°", "p95 INC°", "p95 AZ°",
                   "acc bias m/s²", "acc scale", "mag bias nT", "mag scale", "within ISCWSA",
                   "refused", box=box.SIMPLE_HEAD)
