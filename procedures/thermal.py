@@ -1,6 +1,8 @@
 """Temperature calibration in the thermal sleeve: identify → firmware (layout 2?) → for each
 temperature: set the sleeve, wait for the probe, tour the poses → fit → verify at every
-validation temperature → write the layout-2 block → sleeve safe and off.
+validation temperature → write the layout-2 block → sleeve safe and off. With ``[thermal]
+method = "sweep"`` the temperatures are one continuous sweep instead, the poses toured
+again and again while the sleeve ramps (``procedures.thermal_sweep``); the rest is alike.
 
 - **Identify** refuses a probe whose firmware cannot take a layout-2 block (0x2304),
   before the sleeve is switched on.
@@ -59,6 +61,7 @@ from procedures.capture import (
 )
 from procedures.fit import fit_thermal_captures, probe_nominal, row_times
 from procedures.identify import identify
+from procedures.thermal_sweep import run_sweep
 from procedures.tour import CALIBRATION, VALIDATION
 from rig.captures import CaptureLog, read_captures
 from rig.devices import LAYOUT_TEMPERATURE_POLYNOMIAL, WriteBackError
@@ -169,6 +172,15 @@ def _run(ctx: Context, sleeve: ModbusSleeve, sets: dict, names: dict[str, str]) 
             role: logs_stack.enter_context(CaptureLog(ctx.files.path(FILES[role][0])))
             for role in (CALIBRATION, VALIDATION)
         }
+        if cfg.method == "sweep":
+            lo, hi = min(cfg.points_c), max(cfg.points_c)
+            with ctx.step(f"sweep {lo:g} … {hi:g} °C") as step:
+                done = run_sweep(ctx, step, sleeve, sets, names, logs, start.air_c)
+                for key in ("chamber_s", "bound_s", "rate_c_per_min", "rows"):
+                    step.measure(f"sweep_{key}", done[key], "")
+            ctx.files.record["summary"]["thermal"] = done
+            logs_stack.close()
+            return _fit_verify_write(ctx)
         previous_c = start.air_c
         for k, point in enumerate(points, start=1):
             kind = "plateau" if point.role == CALIBRATION else "validate"
@@ -186,6 +198,10 @@ def _run(ctx: Context, sleeve: ModbusSleeve, sets: dict, names: dict[str, str]) 
                 chamber.append({**soaked, "tour_s": round(tour_s, 1), "role": point.role})
                 previous_c = point.temperature_c
     _chamber_summary(ctx, chamber)
+    _fit_verify_write(ctx)
+
+
+def _fit_verify_write(ctx: Context) -> None:
     coefficients = _fit(ctx)
     if coefficients is None or not _verify(ctx, coefficients):
         ctx.emit("message", text="verification failed: nothing was written to the probe")
@@ -322,10 +338,14 @@ def _fit(ctx: Context) -> ThermalCoefficients | None:
         fit = coefficients.fit
         step.measure("temperature_order", coefficients.order, "")
         step.measure("plateaus", fit["plateaus"], "")
+        lag = fit.get("thermometer_lag") or {}
+        step.measure("thermometer_lag_s", lag.get("lag_s"), "s")
+        step.measure("thermometer_lag_se_s", lag.get("se_s"), "s")
         step.measure("fit_max_inc_err_deg", fit["residuals"]["max_inc_err_deg"], "deg")
         step.measure("fit_max_az_err_deg", fit["residuals"]["max_az_err_deg"], "deg")
         step.record["data"].update(
             order_selection=fit["order_selection"],
+            thermometer_lag=lag,
             residuals_vs_temperature=fit["residuals_vs_temperature"],
             coefficients_vs_temperature=_coefficients_vs_temperature(coefficients),
         )

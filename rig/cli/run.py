@@ -478,6 +478,11 @@ def thermal(
         help="With --sim: clock seconds per wall second at most (default 0: unpaced; the "
         "chamber takes hours of clock time).",
     ),
+    method: str = typer.Option(
+        None, "--method", help="plateaus (soak at each temperature and tour there) or "
+        "sweep (tour again and again while the sleeve ramps over the range); default "
+        "[thermal] method.",
+    ),
     operator: str = OPERATOR_OPTION,
     as_json: bool = JSON_OPTION,
 ) -> None:
@@ -491,6 +496,12 @@ def thermal(
             if sim:
                 config = dataclasses.replace(config, sim=dataclasses.replace(
                     config.sim, time_scale=time_scale or 0.0
+                ))
+            if method is not None:
+                if method not in ("plateaus", "sweep"):
+                    raise BadInput(f"--method: expected plateaus or sweep, got {method!r}")
+                config = dataclasses.replace(config, thermal=dataclasses.replace(
+                    config.thermal, method=method
                 ))
         options = RunOptions("thermal", expected_serial=expected, requested_by=operator)
         _launch(options, config, sim, as_json, station, cancel)
