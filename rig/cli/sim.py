@@ -1,7 +1,8 @@
 """``rig sim``: run the simulated bench on its own until Ctrl-C (or SIGTERM).
 
 It prints its endpoints, one per line (``modbus-tcp 127.0.0.1:PORT``, with ``--rtu`` also
-``modbus-rtu /dev/pts/N``, then the probe's: ``probe-serial /dev/pts/M`` or
+``modbus-rtu /dev/pts/N``: one bus, the stand and the thermal sleeve on it by device id;
+then the probe's: ``probe-serial /dev/pts/M`` or
 ``probe-can INTERFACE:CHANNEL``), or one JSON line with ``--json``, so that any client — the
 station on another machine, mbpoll, a few lines of pymodbus or pyserial — can drive it.
 """
@@ -108,8 +109,8 @@ def sim(
     station: Path = STATION_OPTION,
     as_json: bool = JSON_OPTION,
 ) -> None:
-    """Run the simulated bench (the RS-3 stand and the INC-3AM probe) until Ctrl-C,
-    printing its endpoints."""
+    """Run the simulated bench (the RS-3 stand and the thermal sleeve on one Modbus bus,
+    the INC-3AM probe) until Ctrl-C, printing its endpoints."""
     config = load_station(station)
     if probe_interface not in (None, "can", "serial"):
         raise typer.BadParameter(
@@ -192,6 +193,7 @@ def _announce(bench: SimBench, config: StationConfig, faults: StandFaults, as_js
             "time_scale": bench.clock.scale,
             "stand_map": bench.stand.map.name,
             "device_id": config.stand.device_id,
+            "sleeve_device_id": config.sleeve.device_id,
             "probe": {"serial": bench.probe.serial,
                       "node_id": getattr(bench.probe, "node_id", None)},
         }
@@ -205,7 +207,8 @@ def _announce(bench: SimBench, config: StationConfig, faults: StandFaults, as_js
     say(
         "{}",
         f"simulated bench: {bench.stand.map.name} stand, device id "
-        f"{config.stand.device_id}, time scale {bench.clock.scale:g}"
+        f"{config.stand.device_id}, thermal sleeve device id {config.sleeve.device_id}, "
+        f"time scale {bench.clock.scale:g}"
         + (f", faults {_describe(faults)}" if faults != StandFaults() else "")
         + f"; probe {probe.serial} on {probe.interface} {probe.endpoint}"
         + (" (in this process only)" if in_process else "")

@@ -2,8 +2,10 @@
 together (a context manager: whatever happens inside, every server stops).
 
 One clock, one ``World``, and the components
-that serve the simulated devices on real protocols: the stand (Modbus TCP on 127.0.0.1,
-RTU on a pty pair) and the probe (CANopen on a python-can bus — ``virtual``, in-process,
+that serve the simulated devices on real protocols: the stand and the thermal sleeve as
+devices 1 and 2 of one Modbus bus (``[stand] device_id``, ``[sleeve] device_id``) — RTU
+on a pty pair, and/or Modbus TCP on 127.0.0.1 as a gateway to that bus: one port, both
+devices behind it — and the probe (CANopen on a python-can bus — ``virtual``, in-process,
 by default — or the serial protocol on a pty, as ``probe.interface`` says). A component
 is anything with ``start()`` and ``stop()``; they start in list order and stop in
 reverse. ``bench.config`` is the station config pointed at the bench's endpoints, so the
@@ -26,11 +28,11 @@ from typing import Protocol
 from rig import drivers, plugins
 from rig.clock import Clock, VirtualClock
 from rig.config import ProbeFaults, StandFaults, StationConfig
-from rig.errors import BadInput
+from rig.errors import BadInput, ConfigError
 from rig.prompts import Prompt
+from rig.sim.bus_server import BusServer
 from rig.sim.sleeve import SimSleeve
 from rig.sim.stand import SimStand
-from rig.sim.stand_server import StandServer
 from rig.sim.world import EarthField, World
 from rig.stand.map import parse_map
 
@@ -93,13 +95,6 @@ class SimBench:
             settings = dataclasses.replace(settings, faults=stand_faults)
         self.stand = SimStand(devices_clock, settings, parse_map(config.stand.map, config.source))
         self.stand.attach_to(self.world)
-        self.stand_server = StandServer(
-            self.stand,
-            tcp_port=modbus_port,
-            rtu=rtu,
-            device_id=config.stand.device_id,
-            baudrate=config.stand.baudrate,
-        )
         probe_settings = config.sim.probe
         if probe_serial is not None:
             probe_settings = dataclasses.replace(probe_settings, serial=probe_serial)
@@ -118,14 +113,23 @@ class SimBench:
         self.probe = simulate(
             self.world, sim_config, can_interface=can_interface, can_channel=can_channel
         )
-        # the thermal sleeve around the probe's seat (its air is what the probe feels), on
-        # Modbus TCP as device 2 of its own server
+        # the thermal sleeve around the probe's seat (its air is what the probe feels)
         self.sleeve = SimSleeve(devices_clock, config.sim.sleeve, config.sim.probe.ambient_c)
         self.sleeve.attach_to(self.world)
-        self.sleeve_server = StandServer(
-            self.sleeve, tcp_port=0, device_id=config.sleeve.device_id
+        if config.sleeve.device_id == config.stand.device_id:
+            raise ConfigError(
+                config.source, "sleeve.device_id",
+                f"{config.sleeve.device_id} is stand.device_id too: the simulated bench "
+                "serves both on one bus, where each needs its own id",
+            )
+        # the stand's server is its bus's: the sleeve is on it too
+        self.stand_server = BusServer(
+            {config.stand.device_id: self.stand, config.sleeve.device_id: self.sleeve},
+            tcp_port=modbus_port,
+            rtu=rtu,
+            baudrate=config.stand.baudrate,
         )
-        self.components: list[Component] = [self.stand_server, self.sleeve_server, self.probe]
+        self.components: list[Component] = [self.stand_server, self.probe]
         self._started: list[Component] = []
         # what the operator's hands do when a prompt with this key is confirmed (answered
         # with its first choice): e.g. qualification asks to turn the probe in its seat
@@ -170,10 +174,6 @@ class SimBench:
             )
         if self.stand_server.rtu_path is not None:
             out.append(Endpoint("modbus-rtu", self.stand_server.rtu_path))
-        if self.sleeve_server.tcp_port is not None:
-            out.append(Endpoint(
-                "sleeve-modbus-tcp", f"{self.sleeve_server.host}:{self.sleeve_server.tcp_port}"
-            ))
         return out
 
     @property
@@ -184,7 +184,8 @@ class SimBench:
 
     @property
     def config(self) -> StationConfig:
-        """The station config pointed at this bench (Modbus TCP if served, else RTU)."""
+        """The station config pointed at this bench (Modbus TCP if served, else RTU): the
+        stand and the sleeve on its one bus."""
         return self.station_config("tcp" if self.stand_server.tcp_port is not None else "rtu")
 
     def station_config(self, transport: str) -> StationConfig:
@@ -205,8 +206,8 @@ class SimBench:
         else:
             raise ValueError(f"unknown transport {transport!r}")
         probe = self.probe.probe_config(self._probe_config)
+        link = ("transport", "host", "port", "serial_port", "baudrate", "parity", "stopbits")
         sleeve = dataclasses.replace(
-            base.sleeve, present=True, transport="tcp", host=self.sleeve_server.host,
-            port=self.sleeve_server.tcp_port or 0,
+            base.sleeve, present=True, **{key: getattr(stand, key) for key in link}
         )
         return dataclasses.replace(base, stand=stand, probe=probe, sleeve=sleeve)

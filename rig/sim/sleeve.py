@@ -15,7 +15,7 @@ Faults (``[sim.sleeve.faults]``) strike at clock times after the first run: an a
 sleeve that stops answering (its watchdog then holds it off), a weak heater or cooler.
 
 The register interface (``read_input``, ``read_holding``, ``write``, ``reply_delay``,
-``request_fate``, ``register_extents``) is what ``rig.sim.stand_server`` serves over
+``request_fate``, ``register_extents``) is what ``rig.sim.bus_server`` serves over
 pymodbus, as for the simulated stand.
 """
 

@@ -32,7 +32,7 @@ It is the World's orientation source (``true_rotation``): the simulated probe fe
 true orientation, errors included. It implements whatever ``StandMap`` it is given; the
 alarm codes it raises are the RS-3's (1 over-travel, 2 stall, 3 drive fault, 4 e-stop).
 
-``rig.sim.stand_server.StandServer`` puts it on the wire. Faults (``StandFaults``) cover
+``rig.sim.bus_server.BusServer`` puts it on the wire. Faults (``StandFaults``) cover
 the wire too: replies that never come, exception replies instead of execution.
 """
 

@@ -1,13 +1,22 @@
 """The thermal sleeve driver: a Modbus client (the stand driver's links: TCP, RTU on the
 stand's RS-485 bus as device 2, RTU over TCP), the registers of thermal-sleeve-modbus.md.
+On the stand's bus (or behind its gateway) it shares the stand's client (``rig.bus``),
+one request at a time.
 
 Every request is retried when the sleeve does not answer or is busy (``sleeve.retries``,
 wall-time back-off); what stays unanswered is ``SleeveNoAnswer``. Temperatures are INT16
 in 0.01 °C on the wire and °C here.
+
+Its watchdog holds it off 30 s after the last request it heard. While it runs the driver
+keeps it alive: a STATUS read whenever ``sleeve.keepalive_s`` has passed without a
+request, sent at the stand driver's waits (``rig.bus.give_turn``), so a long move or a
+homing never starves it. A keepalive that goes unanswered is the next request's to
+report (it is tried once: the stand's wait goes on).
 """
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import time
 from collections.abc import Callable
@@ -16,12 +25,13 @@ from dataclasses import asdict, dataclass
 from pymodbus.exceptions import ConnectionException, ModbusException, ModbusIOException
 from pymodbus.pdu import ModbusPDU
 
+from rig import bus
+from rig.bus import endpoint
 from rig.clock import Clock
 from rig.config import SleeveConfig, StationConfig
 from rig.errors import ConfigError
 from rig.library_log import speaking_for
 from rig.sleeve.errors import SleeveAlarm, SleeveError, SleeveNoAnswer
-from rig.stand.driver import endpoint, make_client
 
 logging.getLogger("pymodbus").addHandler(logging.NullHandler())
 
@@ -76,16 +86,19 @@ class ModbusSleeve:
     def __init__(self, config: SleeveConfig, clock: Clock, *, where: str = "station config"):
         self.config, self.clock = config, clock
         self.endpoint = f"{endpoint(config)} device {config.device_id}"
-        self._client = make_client(config, where, "sleeve")
+        self._bus: bus.Bus | None = bus.attach(config, where, "sleeve")
+        self._client = self._bus.client
         self.requests = 0
-        with speaking_for(f"thermal sleeve at {self.endpoint}"):
-            connected = self._client.connect()
-        if not connected:
-            raise SleeveNoAnswer(f"cannot connect to the thermal sleeve at {self.endpoint}")
+        self.keepalives = 0  # keepalive requests sent (for diagnostics)
+        self._last_request_s = clock.now()  # clock time of the last request sent
         try:
+            with speaking_for(f"thermal sleeve at {self.endpoint}"):
+                connected = self._bus.connect()
+            if not connected:
+                raise SleeveNoAnswer(f"cannot connect to the thermal sleeve at {self.endpoint}")
             words = self._read_input(FIRMWARE, 3, "read the sleeve's firmware and limits")
         except BaseException:
-            self._client.close()
+            self.close()
             raise
         self.firmware = f"{words[0] >> 8}.{words[0] & 0xFF}"
         self.max_heat_c_per_min = words[1] / 100.0
@@ -131,6 +144,7 @@ class ModbusSleeve:
     def run(self) -> None:
         """COMMAND 1: control to SETPOINT. A latched alarm or an open sleeve refuses it."""
         self._write(COMMAND, CMD_RUN, "switch the sleeve on")
+        bus.keep_alive(self.keepalive)
         s = self.status()
         if s.alarm:
             raise SleeveAlarm(s.alarm, s.alarm_text, "switch the sleeve on")
@@ -140,6 +154,7 @@ class ModbusSleeve:
     def hold_off(self) -> None:
         """COMMAND 0: heater and cooler off."""
         self._write(COMMAND, CMD_OFF, "switch the sleeve off")
+        bus.forget(self.keepalive)
 
     def reset_alarm(self) -> None:
         self._write(COMMAND, CMD_RESET, "reset the sleeve's alarm")
@@ -151,8 +166,20 @@ class ModbusSleeve:
             raise SleeveAlarm(s.alarm, s.alarm_text, what)
         return s
 
+    def keepalive(self) -> None:
+        """One STATUS read if ``keepalive_s`` has passed since the last request (a
+        ``rig.bus`` keepalive, while the sleeve runs)."""
+        if self.clock.now() - self._last_request_s < self.config.keepalive_s:
+            return
+        self.keepalives += 1
+        with contextlib.suppress(SleeveError):
+            self._read_input(STATUS, 1, "keep the sleeve alive", attempts=1)
+
     def close(self) -> None:
-        self._client.close()
+        bus.forget(self.keepalive)
+        if self._bus is not None:
+            self._bus.release("sleeve", self.config.device_id)
+            self._bus = None
 
     def __enter__(self) -> ModbusSleeve:
         return self
@@ -167,10 +194,12 @@ class ModbusSleeve:
             address, value, device_id=self.config.device_id
         ))
 
-    def _read_input(self, address: int, count: int, what: str) -> list[int]:
+    def _read_input(
+        self, address: int, count: int, what: str, attempts: int | None = None
+    ) -> list[int]:
         reply = self._execute(what, lambda: self._client.read_input_registers(
             address, count=count, device_id=self.config.device_id
-        ))
+        ), attempts)
         return _registers(reply, count, what)
 
     def _read_holding(self, address: int, count: int, what: str) -> list[int]:
@@ -179,19 +208,30 @@ class ModbusSleeve:
         ))
         return _registers(reply, count, what)
 
-    def _execute(self, what: str, send: Callable[[], ModbusPDU]) -> ModbusPDU:
-        attempts = self.config.retries + 1
+    def _execute(
+        self, what: str, send: Callable[[], ModbusPDU], attempts: int | None = None
+    ) -> ModbusPDU:
+        """Send one request, the bus held for it and its retries."""
+        if self._bus is None:
+            raise SleeveNoAnswer(f"{what}: the thermal sleeve at {self.endpoint} was closed")
+        with self._bus.turn(self.config.timeout_s):
+            return self._attempts(self._bus, what, send, attempts or self.config.retries + 1)
+
+    def _attempts(
+        self, line: bus.Bus, what: str, send: Callable[[], ModbusPDU], attempts: int
+    ) -> ModbusPDU:
         failure: SleeveError | None = None
         for attempt in range(attempts):
             if attempt:
                 time.sleep(self.config.retry_backoff_s * attempt)
                 self.clock.spent(self.config.retry_backoff_s * attempt)
             self.requests += 1
+            self._last_request_s = self.clock.now()
             try:
                 with speaking_for(f"thermal sleeve at {self.endpoint}"):
                     reply = send()
             except ConnectionException:
-                self._client.close()
+                line.reset()
                 failure = SleeveNoAnswer(
                     f"{what}: lost the connection to the thermal sleeve at {self.endpoint}"
                 )

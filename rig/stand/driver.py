@@ -1,8 +1,9 @@
 """The stand driver: a Modbus client implementing ``rig.devices.Stand``.
 
 One transport abstraction, three links (``stand.transport``): Modbus TCP, Modbus RTU on a
-serial port, or RTU framing over TCP (a serial-to-Ethernet gateway). Everything about the
-registers comes from the ``StandMap``.
+serial port, or RTU framing over TCP (a serial-to-Ethernet gateway), on a bus shared with
+the devices beside it (``rig.bus``: the thermal sleeve as device 2), one request at a time.
+Everything about the registers comes from the ``StandMap``.
 
 Timing: request timeouts and retry back-off are wall time (``stand.timeout_s``,
 ``stand.retry_backoff_s``); polling and move timeouts are clock time, so a dry run on a
@@ -14,7 +15,8 @@ settings (``calib.tour``) when the move should end and when every axis should be
 position: it looks at STAND_STATUS (one FC04 read) when the travel should be over — and
 every ``SUPERVISE_S`` of a longer move, for alarms — then reads the axis blocks when they
 should be in position; whatever is not done yet is polled every ``stand.poll_interval_s``.
-A homing, whose length is unknown, is polled throughout.
+A homing, whose length is unknown, is polled throughout. Each of these waits first gives
+the other devices' keepalives their turn (``rig.bus.give_turn``).
 """
 
 from __future__ import annotations
@@ -28,18 +30,18 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
-from pymodbus import FramerType
-from pymodbus.client import ModbusSerialClient, ModbusTcpClient
 from pymodbus.exceptions import ConnectionException, ModbusException, ModbusIOException
 from pymodbus.pdu import ModbusPDU
 
 from calib import tour
 from calib.frames import Pose
 from calib.tour import trapezoid_time_s
+from rig import bus
+from rig.bus import endpoint
 from rig.clock import Clock
-from rig.config import SleeveConfig, StandConfig, StationConfig
+from rig.config import StandConfig, StationConfig
 from rig.devices import AxisStatus, MoveReport, StandStatus
-from rig.errors import Aborted, ConfigError
+from rig.errors import Aborted
 from rig.library_log import speaking_for
 from rig.stand.errors import (
     AxisAlarm,
@@ -73,36 +75,6 @@ ERROR_WINDOW, ERROR_MIN_REQUESTS = 50, 20
 EXPECT_MARGIN_S = 0.005
 
 
-def endpoint(config: StandConfig | SleeveConfig) -> str:
-    """How the stand is reached, for messages: ``modbus-tcp 127.0.0.1:502``."""
-    if config.transport == "rtu":
-        frame = f"8{config.parity}{config.stopbits}"
-        return f"modbus-rtu {config.serial_port} {config.baudrate} {frame}"
-    kind = "modbus-tcp" if config.transport == "tcp" else "modbus-rtu-over-tcp"
-    return f"{kind} {config.host}:{config.port}"
-
-
-def make_client(
-    config: StandConfig | SleeveConfig, where: str = "station config", section: str = "stand"
-) -> ModbusTcpClient | ModbusSerialClient:
-    # retries=0: this driver retries itself, knowing which faults are transient
-    common = {"timeout": config.timeout_s, "retries": 0}
-    if config.transport == "tcp":
-        return ModbusTcpClient(config.host, port=config.port, **common)
-    if config.transport == "rtu-over-tcp":
-        return ModbusTcpClient(config.host, port=config.port, framer=FramerType.RTU, **common)
-    if not config.serial_port:
-        raise ConfigError(where, f"{section}.serial_port", "transport 'rtu' needs a serial port")
-    return ModbusSerialClient(
-        config.serial_port,
-        baudrate=config.baudrate,
-        bytesize=8,
-        parity=config.parity,
-        stopbits=config.stopbits,
-        **common,
-    )
-
-
 @dataclass(frozen=True)
 class AxisMotion:
     """An axis's motion settings as the stand holds them, in counts."""
@@ -126,19 +98,20 @@ class ModbusStand:
     ) -> None:
         self.config, self.map, self.clock = config, stand_map, clock
         self.endpoint = endpoint(config)
-        self._client = make_client(config, where)
+        self._bus: bus.Bus | None = bus.attach(config, where, "stand")
+        self._client = self._bus.client
         self._motion: dict[str, AxisMotion] | None = None
         self.requests = 0  # requests sent, retries included (for diagnostics)
         self.last_move: MoveReport | None = None
         self._outcomes: collections.deque[bool] = collections.deque(maxlen=ERROR_WINDOW)
-        with speaking_for(f"stand at {self.endpoint}"):
-            connected = self._client.connect()
-        if not connected:
-            raise ConnectionLost(f"cannot connect to the stand at {self.endpoint}")
         try:
+            with speaking_for(f"stand at {self.endpoint}"):
+                connected = self._bus.connect()
+            if not connected:
+                raise ConnectionLost(f"cannot connect to the stand at {self.endpoint}")
             self.firmware = self._firmware()
         except BaseException:
-            self._client.close()
+            self.close()
             raise
 
     # ------------------------------------------------------------ Stand protocol
@@ -272,7 +245,9 @@ class ModbusStand:
         self._raise_alarms(self._read_axes(what), f"{what}: still active after the reset")
 
     def close(self) -> None:
-        self._client.close()
+        if self._bus is not None:
+            self._bus.release("stand", self.config.device_id)
+            self._bus = None
 
     def __enter__(self) -> ModbusStand:
         return self
@@ -361,6 +336,7 @@ class ModbusStand:
                 )
 
     def _pause(self, cancel: threading.Event | None, what: str, interval: float) -> None:
+        bus.give_turn()  # the other devices' keepalives (the sleeve's watchdog), between ours
         if cancel is None:
             self.clock.sleep(interval)
         elif self.clock.wait(cancel, interval):
@@ -554,7 +530,21 @@ class ModbusStand:
         send: Callable[[], ModbusPDU],
         on_busy: Callable[[ExceptionReply], None] | None = None,
     ) -> ModbusPDU:
-        """Send one request; retry what is transient (no answer, busy, a lost connection)."""
+        """Send one request, the bus held for it and its retries (one request at a time on
+        a line the sleeve shares); retry what is transient (no answer, busy, a lost
+        connection)."""
+        if self._bus is None:
+            raise ConnectionLost(f"{what}: the stand at {self.endpoint} was closed")
+        with self._bus.turn(self.config.timeout_s):
+            return self._attempts(self._bus, what, send, on_busy)
+
+    def _attempts(
+        self,
+        line: bus.Bus,
+        what: str,
+        send: Callable[[], ModbusPDU],
+        on_busy: Callable[[ExceptionReply], None] | None,
+    ) -> ModbusPDU:
         attempts = self.config.retries + 1
         failure: StandError | None = None
         for attempt in range(attempts):
@@ -566,7 +556,7 @@ class ModbusStand:
                 with speaking_for(f"stand at {self.endpoint}"):
                     reply = send()
             except ConnectionException:
-                self._client.close()  # the next attempt reconnects
+                line.reset()  # the next attempt reconnects
                 failure = ConnectionLost(
                     f"{what}: lost the connection to the stand at "
                     f"{self.endpoint} and could not reopen it"

@@ -79,6 +79,9 @@ def test_rig_sim_serves_tcp_and_rtu_until_interrupted():
         try:
             assert tcp.connect()
             assert abs(drive_azimuth_by_the_datasheet(tcp, 45_000) - 45_000) <= 10
+            # the thermal sleeve behind the same port, device 2: FIRMWARE 1.3
+            assert doc["sleeve_device_id"] == 2
+            assert tcp.read_input_registers(3, count=1, device_id=2).registers == [0x0103]
         finally:
             tcp.close()
         rtu = ModbusSerialClient(doc["endpoints"]["modbus-rtu"], baudrate=115200, parity="N",
@@ -86,6 +89,7 @@ def test_rig_sim_serves_tcp_and_rtu_until_interrupted():
         try:
             assert rtu.connect()
             assert abs(drive_azimuth_by_the_datasheet(rtu, 300_000) - 300_000) <= 10
+            assert rtu.read_input_registers(3, count=1, device_id=2).registers == [0x0103]
         finally:
             rtu.close()
         proc.send_signal(signal.SIGINT)

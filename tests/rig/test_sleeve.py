@@ -8,8 +8,8 @@ import pytest
 from rig.clock import VirtualClock
 from rig.config import SimSleeveConfig, SleeveConfig, SleeveFaults, StationConfig
 from rig.errors import ConfigError
+from rig.sim.bus_server import BusServer
 from rig.sim.sleeve import SimSleeve
-from rig.sim.stand_server import StandServer
 from rig.sim.world import World
 from rig.sleeve import ModbusSleeve, SleeveAlarm, SleeveError, SleeveNoAnswer, open_sleeve
 
@@ -31,7 +31,7 @@ def rig_():
         world = World(clock.devices)
         sim = SimSleeve(clock.devices, SimSleeveConfig(**settings), room_c=25.0)
         sim.attach_to(world)
-        server = StandServer(sim, tcp_port=0, device_id=2)
+        server = BusServer({2: sim}, tcp_port=0)
         server.start()
         config = SleeveConfig(present=True, port=server.tcp_port, timeout_s=0.2, retries=1)
         sleeve = ModbusSleeve(config, clock)

@@ -195,9 +195,10 @@ def test_a_stand_that_never_answers(bench):
 
 
 def test_a_wrong_device_id_gets_no_answer(bench):
-    # a device on a bus ignores requests for other ids; so does the simulated stand
-    with pytest.raises(NoAnswer, match=r"read FIRMWARE: no answer from the stand \(device id 2\)"):
-        connect(bench, device_id=2, retries=0)
+    # a device on a bus ignores requests for other ids; so do the simulated stand and
+    # sleeve (devices 1 and 2 of the bench's bus)
+    with pytest.raises(NoAnswer, match=r"read FIRMWARE: no answer from the stand \(device id 3\)"):
+        connect(bench, device_id=3, retries=0)
 
 
 def test_busy_replies_are_retried(bench):
@@ -309,9 +310,9 @@ def test_cannot_connect():
 
 def test_driver_basics_over_rtu():
     with SimBench(station(), modbus_port=None, rtu=True, time_scale=TIME_SCALE) as bench:
-        # the stand only over RTU (the sleeve beside it keeps its own TCP port)
-        stand_kinds = [e.kind for e in bench.endpoints if not e.kind.startswith("sleeve")]
-        assert stand_kinds == ["modbus-rtu"]
+        # only RTU: the stand and the sleeve on one bus
+        assert [e.kind for e in bench.endpoints] == ["modbus-rtu"]
+        assert bench.config.sleeve.serial_port == bench.config.stand.serial_port
         assert bench.config.stand.transport == "rtu"
         with connect(bench, "rtu", timeout_s=0.3) as stand:
             assert stand.firmware == "2.3"

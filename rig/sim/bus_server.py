@@ -1,26 +1,29 @@
-"""The simulated stand (or sleeve) on the wire: pymodbus servers, Modbus TCP and/or RTU on
-a pty pair.
+"""The simulated bus on the wire: pymodbus servers for the devices on it by their ids (the
+stand as device 1, the thermal sleeve as device 2, as the sleeve's datasheet puts it on
+the stand's RS-485 bus), Modbus RTU on a pty pair and/or Modbus TCP (a gateway to that
+bus: one port, the devices behind it by id).
 
-A pymodbus ``SimDevice`` holds a register block for every address of the map; its action
-hook passes each request to the ``SimStand`` (which answers unknown addresses with
-exception 2 itself), at the clock time of the request. The request faults happen here:
-an exception reply instead of the execution, or a reply lost on its way back.
+A pymodbus ``SimDevice`` per device id holds a register block for every address of its
+map; its action hook passes each request to that device (``SimStand``, ``SimSleeve``,
+which answer unknown addresses with exception 2 themselves), at the clock time of the
+request. A request for an id no device has goes unanswered, as on a bus. The request
+faults happen here: an exception reply instead of the execution, or a reply lost on its
+way back.
 """
 
 from __future__ import annotations
 
 import asyncio
+import functools
 import threading
 from typing import Protocol
 
 from pymodbus.constants import ExcCodes
-from pymodbus.pdu import ModbusPDU
 from pymodbus.server import ModbusSerialServer, ModbusTcpServer
 from pymodbus.simulator import DataType, SimData, SimDevice
 
 from rig.errors import DeviceError
 from rig.sim.ptypair import PtyPair
-from rig.sim.stand import SimStand
 
 
 class SimRegisters(Protocol):
@@ -35,31 +38,32 @@ class SimRegisters(Protocol):
 
 
 class _Wire:
-    """One server's hook into the device: the SimDevice action and the reply filter."""
+    """One server's hooks into its devices: a SimDevice per device id, whose action passes
+    each request to that device, and the reply filter."""
 
-    def __init__(self, stand: SimRegisters, device_id: int) -> None:
-        self.stand, self.device_id = stand, device_id
+    def __init__(self, devices: dict[int, SimRegisters]) -> None:
         self.drop_reply = False
-        self.foreign = False  # the request in hand is for another device id
-        holding_end, input_end = stand.register_extents()
+        self.devices = [self._device(device_id, sim) for device_id, sim in devices.items()]
+
+    def _device(self, device_id: int, sim: SimRegisters) -> SimDevice:
+        holding_end, input_end = sim.register_extents()
         bits = [SimData(0, values=[False] * 16, datatype=DataType.BITS)]
         # every address the map uses exists; the action answers the unknown ones with
-        # exception 2 itself, so every request passes through it. The device takes every
-        # id (0) so that the action can leave requests for other ids unanswered, as a
-        # device on a bus does.
-        self.device = SimDevice(
-            id=0,
+        # exception 2 itself, so every request passes through it
+        return SimDevice(
+            id=device_id,
             simdata=(
                 bits,
                 list(bits),
                 [SimData(0, count=holding_end, datatype=DataType.REGISTERS)],
                 [SimData(0, count=input_end, datatype=DataType.REGISTERS)],
             ),
-            action=self.action,
+            action=functools.partial(self.action, sim),
         )
 
     async def action(
         self,
+        sim: SimRegisters,
         function_code: int,
         start_address: int,
         address: int,
@@ -69,19 +73,16 @@ class _Wire:
     ) -> ExcCodes | None:
         if values is None and function_code in (6, 16):
             return None  # pymodbus reads back what FC06 wrote, to echo it: leave it be
-        if self.foreign:
-            self.drop_reply = True
-            return None
-        self.stand.reply_delay()
-        code, self.drop_reply = self.stand.request_fate()
+        sim.reply_delay()
+        code, self.drop_reply = sim.request_fate()
         if code:
             return ExcCodes(code)
         if function_code == 4:
-            result = self.stand.read_input(address, count)
+            result = sim.read_input(address, count)
         elif function_code == 3:
-            result = self.stand.read_holding(address, count)
+            result = sim.read_holding(address, count)
         elif function_code in (6, 16) and values is not None:
-            result = self.stand.write(address, [int(v) for v in values])
+            result = sim.write(address, [int(v) for v in values])
         else:
             return ExcCodes.ILLEGAL_FUNCTION
         if isinstance(result, int):
@@ -91,11 +92,6 @@ class _Wire:
             registers[offset : offset + count] = result
         return None
 
-    def trace_pdu(self, sending: bool, pdu: ModbusPDU) -> ModbusPDU:
-        if not sending:
-            self.foreign = pdu.dev_id != self.device_id
-        return pdu
-
     def trace_packet(self, sending: bool, data: bytes) -> bytes:
         if sending and self.drop_reply:
             self.drop_reply = False
@@ -103,21 +99,21 @@ class _Wire:
         return data
 
 
-class StandServer:
-    """The stand on the wire: Modbus TCP on ``host`` (``tcp_port`` 0: a free port) and/or
-    Modbus RTU on a pty pair, served from a background thread with its own event loop."""
+class BusServer:
+    """The devices on the wire by id (``devices``: id → device): Modbus TCP on ``host``
+    (``tcp_port`` 0: a free port) and/or Modbus RTU on a pty pair, served from a background
+    thread with its own event loop."""
 
     def __init__(
         self,
-        stand: SimStand | SimRegisters,
+        devices: dict[int, SimRegisters],
         *,
         host: str = "127.0.0.1",
         tcp_port: int | None = 0,
         rtu: bool = False,
-        device_id: int = 1,
         baudrate: int = 115200,
     ) -> None:
-        self.stand, self.host, self.device_id, self.baudrate = stand, host, device_id, baudrate
+        self.devices, self.host, self.baudrate = dict(devices), host, baudrate
         self._want_tcp, self._want_rtu, self._tcp_port = tcp_port is not None, rtu, tcp_port or 0
         self.tcp_port: int | None = None
         self.rtu_path: str | None = None  # the client's end of the pty pair
@@ -130,13 +126,13 @@ class StandServer:
 
     def start(self) -> None:
         if self._want_rtu:
-            self._pty = PtyPair("sim-stand-pty")
-        self._thread = threading.Thread(target=self._run, name="sim-stand-server", daemon=True)
+            self._pty = PtyPair("sim-bus-pty")
+        self._thread = threading.Thread(target=self._run, name="sim-bus-server", daemon=True)
         self._thread.start()
         self._ready.wait(timeout=30)
         if self._error is not None or not self._ready.is_set():
             self.stop()
-            raise DeviceError(f"the simulated stand's server did not start: {self._error}")
+            raise DeviceError(f"the simulated bus's server did not start: {self._error}")
 
     def _run(self) -> None:
         loop = asyncio.new_event_loop()
@@ -151,26 +147,26 @@ class StandServer:
         servers = []
         try:
             if self._want_tcp:
-                wire = _Wire(self.stand, self.device_id)
+                wire = _Wire(self.devices)
                 tcp = ModbusTcpServer(
-                    wire.device,
+                    wire.devices,
                     address=(self.host, self._tcp_port),
+                    ignore_missing_devices=True,
                     trace_packet=wire.trace_packet,
-                    trace_pdu=wire.trace_pdu,
                 )
                 await tcp.serve_forever(background=True)
                 servers.append(tcp)
                 self.tcp_port = tcp.transport.sockets[0].getsockname()[1]  # type: ignore[union-attr]
             if self._pty is not None:
-                wire = _Wire(self.stand, self.device_id)
+                wire = _Wire(self.devices)
                 rtu = ModbusSerialServer(
-                    wire.device,
+                    wire.devices,
                     port=self._pty.device_path,
                     baudrate=self.baudrate,
                     parity="N",
                     stopbits=1,
+                    ignore_missing_devices=True,
                     trace_packet=wire.trace_packet,
-                    trace_pdu=wire.trace_pdu,
                 )
                 await rtu.serve_forever(background=True)
                 servers.append(rtu)
@@ -193,7 +189,7 @@ class StandServer:
             self._pty.close()
             self._pty = None
 
-    def __enter__(self) -> StandServer:
+    def __enter__(self) -> BusServer:
         self.start()
         return self
 
