@@ -38,9 +38,9 @@ from typing import Literal
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.spatial.transform import Rotation
-from scipy.stats import chi2, norm
 
 from calib import design, frames, tour
+from calib.distributions import chi2, norm
 from calib.errors import InputDataError
 from calib.information import Noise, covariance
 from calib.refine import PoseNoise, RawModel, solve_lm, whitening

@@ -53,10 +53,10 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.optimize import brentq, least_squares
 from scipy.special import gammaln, ndtri_exp
-from scipy.stats import binom
-from scipy.stats import chi2 as chi2_dist
 
 from calib import frames
+from calib.distributions import binom
+from calib.distributions import chi2 as chi2_dist
 from calib.errors import CalibrationError
 from calib.refine import N_PARAMS, PoseNoise, RawModel, Refinement, refine
 from calib.stand import StandGeometry

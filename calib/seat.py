@@ -33,9 +33,9 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.optimize import brentq, minimize_scalar
 from scipy.spatial.transform import Rotation
-from scipy.stats import chi2
 
 from calib import frames
+from calib.distributions import chi2
 from calib.errors import CalibrationError, DegenerateGeometryError, InputDataError
 from calib.refine import (
     AZIMUTH_ZERO_PARAM,

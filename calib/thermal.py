@@ -27,9 +27,8 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from scipy import stats as scipy_stats
 
-from calib import frames, qc
+from calib import distributions, frames, qc
 from calib.errors import (
     DegenerateGeometryError,
     FieldMismatchError,
@@ -238,7 +237,7 @@ def _f_test(low: _Solution, high: _Solution) -> float:
     if high.chi2 <= 1e-12 * gain:  # noise-free: the higher order is exact, the lower not
         return 0.0
     f = (gain / extra) / (high.chi2 / high.dof)
-    return float(scipy_stats.f.sf(f, extra, high.dof))
+    return float(distributions.f.sf(f, extra, high.dof))
 
 
 def fit_thermal(

@@ -35,9 +35,9 @@ from typing import Any, Literal
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from scipy.stats import norm
 
 from calib import frames, stand
+from calib.distributions import norm
 from calib.errors import InputDataError
 from calib.refine import (
     AZIMUTH_ZERO_PARAM,

@@ -346,7 +346,7 @@ def seat_shift(charts: Mapping[str, ControlChart]) -> Signal | None:
     T_s = Σ_axes (mean after − mean before)² / (σ̂²·(1/m + 1/(N − m))), χ²(3) when nothing
     shifted (σ̂ each chart's, from its moving range); the largest T_s, Bonferroni-corrected
     over the candidates, against ``SEAT_FALSE_ALARM``."""
-    from scipy.stats import chi2
+    from calib.distributions import chi2
 
     found = [charts[name] for name in SEAT_CHARTS if name in charts]
     if len(found) < 3 or len({c.run_ids for c in found}) != 1:

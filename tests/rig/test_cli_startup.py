@@ -59,3 +59,21 @@ def test_the_command_list_says_what_each_commands_own_help_says():
     shown = CliRunner().invoke(cli.app, ["--help"], env={"COLUMNS": "200"}).output
     for name in cli.COMMANDS:
         assert f" {name} " in shown
+
+
+def test_no_module_of_the_station_loads_scipy_stats():
+    """scipy.stats costs every process about half a second to import; calib.distributions
+    has what the station uses of it. Every module of the three packages, imported."""
+    script = """
+import importlib, pkgutil, sys
+import calib, procedures, rig
+for package in (calib, procedures, rig):
+    for info in pkgutil.walk_packages(package.__path__, package.__name__ + "."):
+        if info.name != "rig.__main__":
+            importlib.import_module(info.name)
+print(sorted(m for m in sys.modules if m == "scipy.stats" or m.startswith("scipy.stats.")))
+"""
+    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
+                          timeout=300)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.strip() == "[]"
