@@ -380,7 +380,8 @@ def _save(store: RecordStore, record: dict[str, Any], run_dir: Path) -> None:
     try:
         write_atomic(run_dir / "report.html", render(record, coefficients))
         record["report"] = "report.html"
-    except Exception as exc:  # the record matters more than its report
+    except Exception as exc:  # the record matters more than its report: it is owed
+        record["report"] = None
         record.setdefault("warnings", []).append(f"report not written: {exc}")
     record["revision"] = (record.get("revision") or 0) + 1
     write_atomic(run_dir / "run.json", json.dumps(record, indent=2, default=str) + "\n")

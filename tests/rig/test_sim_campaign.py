@@ -38,3 +38,29 @@ def test_the_campaign_checks_full_disks_damaged_indexes_and_clock_steps(tmp_path
     assert campaign.tally["clock steps back seen"] == 1
     assert campaign.tally["answers checked against the EEPROM"] == 3
     assert campaign.tally["sequence numbers checked"] == 3
+
+
+@pytest.mark.timeout(1200)  # five EOLs and a daemon of their own, each a process
+def test_the_campaign_checks_kills_inside_the_write_full_reports_start_up_and_the_daemon(
+        tmp_path):
+    """Issue 29's faults: a SIGKILL just after the new block was activated (the next start
+    reads the probe and the record must say it holds this run's block), a disk that
+    refuses the report (the answer says null, the next start draws it), a SIGTERM during
+    start-up, and rig serve at a 1,024-file limit among clients that connect and hold."""
+    campaign = Campaign(tmp_path, seed=0)
+    campaign.run(0, Scenario("write-kill", "SIGKILL activated", kill_at="activated"),
+                 "PR-000123")
+    assert campaign.outcomes["killed"] == 1 and campaign.follow == "PR-000123"
+    campaign.run(1, Scenario("clean", "clean"))  # the same probe, back in the fixture
+    assert campaign.tally["killed writes whose block was active"] == 1
+    campaign.run(2, Scenario("disk", "full at the report",
+                             toml={"sim.records": {"full_at": "report"}}), "PR-000124")
+    assert campaign.tally["reports the disk refused"] == 1
+    campaign.run(3, Scenario("startup", "sigterm during start-up", action="sigterm",
+                             delay_s=0.5), "PR-000124")
+    campaign.run(4, Scenario("daemon", "rig serve, 300 clients holding", holders=300),
+                 "PR-000123")
+    assert campaign.tally["owed reports drawn by the next start"] == 1
+    assert campaign.tally["daemon runs among clients that hold"] == 1
+    assert campaign.violations == []
+    assert campaign.outcomes["aborted"] == 1
