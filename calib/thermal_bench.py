@@ -14,6 +14,13 @@ against the truth at each temperature, in the units of the ISCWSA MWD error mode
 terms (accelerometer bias 0.004 m/s², scale 0.0005; magnetometer bias 70 nT, scale
 0.0016).
 
+Each probe is also verified as the station verifies it: the validation poses captured at
+the validation temperatures (soaked there, or toured as the sweep's probe passes each on
+its way up, the thermometer lagging), judged by calib.thermal's check against the limits
+— accepted or refused — and the verdict set against the truth (within the limits over the
+whole grid and range, or not): a probe accepted outside the limits is the outcome that
+must not happen.
+
 Pure: the caller chooses poses and seed, and times what it wants.
 """
 
@@ -27,7 +34,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from calib import frames, qc
 from calib.bench import NoiseInCounts
-from calib.errors import CalibrationError
+from calib.errors import CalibrationError, InputDataError
 from calib.fit import Nominal, fit
 from calib.synthetic import (
     ACC_COUNTS_PER_G,
@@ -36,7 +43,7 @@ from calib.synthetic import (
     ThermalTruth,
     draw_thermal_truth,
 )
-from calib.thermal import ThermalCoefficients, fit_thermal
+from calib.thermal import ThermalCoefficients, check_thermal, fit_thermal
 from calib.thermal_sweep import Plant, Trajectory, setpoints, trajectory
 
 G_M_PER_S2 = 9.80665
@@ -62,7 +69,10 @@ class ThermalBenchSettings(NoiseInCounts):
     total_field_ut: float = 52.0
     acc_noise_g: float = 0.2e-3  # per-pose mean, 1σ per axis
     mag_noise_fraction: float = 2e-4  # of the total field
-    azimuth_max_inclination_deg: float = 80.0
+    # the verification's limits (the station's [limits]: AZ and TF scored up to their
+    # inclination bounds on the grid too) and temperatures ([thermal] validation_points_c)
+    limits: qc.Limits = field(default_factory=qc.Limits)
+    validation_c: tuple[float, ...] = (5.0, 80.0, 140.0)
     bounds: DriftBounds = field(default_factory=DriftBounds)
     # how the probe is taken through temperature: soaked plateaus, or a sweep (the
     # plateaus' range, from room_c: cold end first, then up, at sweep_rate_c_per_min, the
@@ -110,7 +120,12 @@ class MethodScore:
     max_mag_scale: float
     within_iscwsa_fraction: dict[str, float]
     worst_temperature_c: float  # where the worst INC error was
-    refused: int
+    refused: int  # fits the calibrator refused (never verified)
+    # the station's verification of the others against the limits, and the truth
+    accepted: int = 0
+    refused_by_verification: int = 0
+    accepted_outside_limits: int = 0  # must be 0
+    refused_within_limits: int = 0
     refusals: tuple[str, ...] = ()
 
 
@@ -125,6 +140,9 @@ class ThermalBenchResult:
     chamber_s: float | None = None  # a sweep's, from its start to its last row
     lag_estimated_s: tuple[float, float] | None = None  # auto: the least and largest
     sweep_rows: int | None = None
+    # per probe and method: accepted by the verification, within the limits in truth
+    # (None: the fit was refused)
+    outcomes: tuple[dict[str, dict[str, bool | None]], ...] = ()
 
     def to_dict(self) -> dict:
         return {
@@ -142,6 +160,7 @@ class ThermalBenchResult:
             "thermometer_lag_estimated_s": (
                 None if self.lag_estimated_s is None else list(self.lag_estimated_s)),
             "methods": [asdict(m) | {"refusals": list(m.refusals)} for m in self.methods],
+            "probes": [{"probe": k, **o} for k, o in enumerate(self.outcomes)],
         }
 
 
@@ -165,9 +184,22 @@ def _captures(truth: ThermalTruth, poses: NDArray, s: ThermalBenchSettings,
     return p, acc, mag, temps, times
 
 
-def sweep_rows(s: ThermalBenchSettings) -> tuple[NDArray, NDArray, NDArray, float]:
-    """A sweep's rows: (time, the probe's temperature, its thermometer's), a row every
-    ``pose_s``, and the chamber time."""
+@dataclass(frozen=True)
+class SweepTrace:
+    """A sweep per second: the probe's (its dies') temperature and its thermometer's."""
+
+    time_s: NDArray[np.float64]
+    die_c: NDArray[np.float64]
+    thermometer_c: NDArray[np.float64]
+    cold_turn_s: float
+    end_s: float
+
+    def at(self, times: NDArray) -> tuple[NDArray, NDArray]:
+        return (np.interp(times, self.time_s, self.die_c),
+                np.interp(times, self.time_s, self.thermometer_c))
+
+
+def sweep_trace(s: ThermalBenchSettings) -> SweepTrace:
     tr = s.sweep()
     t, die = np.asarray(tr.time_s), np.asarray(tr.probe_c)
     thermometer = np.empty_like(die)  # the first-order lag, stepped at the trace's 1 s
@@ -177,8 +209,32 @@ def sweep_rows(s: ThermalBenchSettings) -> tuple[NDArray, NDArray, NDArray, floa
     for i in range(1, len(t)):
         mid = 0.5 * (die[i] + die[i - 1])
         thermometer[i] = mid + (thermometer[i - 1] - mid) * decay[i - 1]
-    rows = np.arange(0.0, tr.end_s, s.pose_s)
-    return rows, np.interp(rows, t, die), np.interp(rows, t, thermometer), tr.end_s
+    return SweepTrace(t, die, thermometer, float(tr.switched_s[0]), tr.end_s)
+
+
+def sweep_rows(s: ThermalBenchSettings) -> tuple[NDArray, NDArray, NDArray, float]:
+    """A sweep's rows: (time, the probe's temperature, its thermometer's), a row every
+    ``pose_s``, and the chamber time."""
+    trace = sweep_trace(s)
+    rows = np.arange(0.0, trace.end_s, s.pose_s)
+    return rows, *trace.at(rows), trace.end_s
+
+
+def _validation_rows(s: ThermalBenchSettings, n_poses: int, trace: SweepTrace | None
+                     ) -> tuple[NDArray, NDArray, NDArray | None]:
+    """Where the validation tours are: (the dies' temperature, the thermometer's, the
+    times or None) of each row, the poses in order at each validation temperature: soaked
+    there, or toured from when the sweep's probe passes it on its way up."""
+    lo, hi = min(s.plateaus_c), max(s.plateaus_c)
+    targets = [t for t in s.validation_c if lo <= t <= hi]
+    if trace is None:
+        temps = np.repeat(targets, n_poses)
+        return temps, temps, None
+    rising = trace.time_s >= trace.cold_turn_s
+    passed = [np.flatnonzero(rising & (trace.die_c >= t)) for t in targets]
+    times = np.concatenate([trace.time_s[i[0]] + s.pose_s * np.arange(n_poses)
+                            for i in passed if len(i)] or [np.zeros(0)])
+    return *trace.at(times), times
 
 
 def _residual_terms(truth: ThermalTruth, c: ThermalCoefficients,
@@ -202,6 +258,7 @@ def _residual_terms(truth: ThermalTruth, c: ThermalCoefficients,
 
 def run_thermal(
     poses_deg: ArrayLike,
+    validation_poses_deg: ArrayLike,
     settings: ThermalBenchSettings = ThermalBenchSettings(),
     progress: Callable[[int, int], None] | None = None,
 ) -> ThermalBenchResult:
@@ -211,8 +268,6 @@ def run_thermal(
     lo, hi = min(s.plateaus_c), max(s.plateaus_c)
     score_t = np.unique(np.append(np.arange(lo, hi, s.score_step_c), hi))
     rotations = frames.rotation_matrix(*grid.T)
-    limits = qc.Limits(azimuth_max_inclination_deg=s.azimuth_max_inclination_deg,
-                       toolface_max_inclination_deg=s.azimuth_max_inclination_deg)
     rng = np.random.default_rng(s.seed)
     nominal = Nominal(ACC_COUNTS_PER_G, MAG_COUNTS_PER_UT)
     errors: dict[str, list] = {m: [] for m in METHODS}
@@ -226,13 +281,23 @@ def run_thermal(
     r_grid = np.tile(rotations, (len(score_t), 1, 1))
     if s.capture not in CAPTURE_METHODS:
         raise ValueError(f"capture {s.capture!r}: expected one of {', '.join(CAPTURE_METHODS)}")
-    sweep, chamber_s = None, None
+    sweep, chamber_s, trace = None, None, None
     if s.capture == "sweep":
-        *sweep, chamber_s = sweep_rows(s)
+        trace = sweep_trace(s)
+        rows = np.arange(0.0, trace.end_s, s.pose_s)
+        sweep, chamber_s = (rows, *trace.at(rows)), trace.end_s
+    v_poses = np.asarray(validation_poses_deg, float)
+    v_die, v_thermometer, v_times = _validation_rows(s, len(v_poses), trace)
+    v_poses = np.tile(v_poses, (len(v_die) // max(len(v_poses), 1), 1))
     lags: list[float] = []
+    counts = {m: dict.fromkeys(("accepted", "refused_by_verification",
+                                "accepted_outside_limits", "refused_within_limits"), 0)
+              for m in METHODS}
+    outcomes: list[dict[str, dict[str, bool | None]]] = []
     for k in range(s.probes):
         truth = draw_thermal_truth(rng, s.bounds, reference_c=s.room_c)
         p, acc, mag, temps, times = _captures(truth, poses, s, rng, sweep)
+        v_acc, v_mag = _noisy(truth, v_poses, v_die, s, rng)
         common = {"total_field_ut": s.total_field_ut, "nominal": nominal}
         sigma = {"acc_sigma_counts": np.full((len(p), 3), s.acc_sigma_counts),
                  "mag_sigma_counts": np.full((len(p), 3), s.mag_sigma_counts)}
@@ -256,11 +321,21 @@ def run_thermal(
             if lag["mode"] == "estimated":
                 lags.append(lag["lag_s"])
         va, vm = truth.raw(g_grid, b_grid, t_grid)
+        outcome: dict[str, dict[str, bool | None]] = {
+            m: {"accepted": False, "within_limits": None} for m in METHODS}
         for method, c in fits.items():
             g, b = c.apply(va, vm, t_grid)
-            e = qc.pose_errors(g, b, r_grid, s.dip_deg, s.total_field_ut, limits)
+            e = qc.pose_errors(g, b, r_grid, s.dip_deg, s.total_field_ut, s.limits)
             errors[method].append((e.inc_err_deg, e.az_err_deg, e.tf_err_deg))
             terms[method].append(_residual_terms(truth, c, score_t).max(axis=0))
+            within = _within(e, s.limits)
+            accepted = _verified(c, v_poses, v_acc, v_mag, v_thermometer, v_times, s)
+            outcome[method] = {"accepted": accepted, "within_limits": within}
+            tally = counts[method]
+            tally["accepted" if accepted else "refused_by_verification"] += 1
+            tally["accepted_outside_limits"] += accepted and not within
+            tally["refused_within_limits"] += within and not accepted
+        outcomes.append(outcome)
         if progress is not None:
             progress(k + 1, s.probes)
     scores = []
@@ -285,9 +360,39 @@ def run_thermal(
                 ("acc_bias", "acc_scale", "mag_bias", "mag_scale", "all"),
                 (*within.mean(axis=0), np.all(within, axis=1).mean()), strict=True)},
             float(t_grid[worst % len(t_grid)]),
-            len(refusals[method]), tuple(refusals[method][:3]),
+            len(refusals[method]), **counts[method], refusals=tuple(refusals[method][:3]),
         ))
     return ThermalBenchResult(s, len(poses), len(grid), tuple(float(x) for x in score_t),
                               tuple(scores), orders, chamber_s,
                               (min(lags), max(lags)) if lags else None,
-                              None if sweep is None else len(sweep[0]))
+                              None if sweep is None else len(sweep[0]), tuple(outcomes))
+
+
+def _noisy(truth: ThermalTruth, poses: NDArray, die_c: NDArray, s: ThermalBenchSettings,
+           rng: np.random.Generator) -> tuple[NDArray, NDArray]:
+    acc, mag = truth.raw(frames.gravity_vector(*poses.T),
+                         frames.field_vector(*poses.T, s.dip_deg, s.total_field_ut), die_c)
+    return (acc + rng.normal(0.0, s.acc_sigma_counts, acc.shape),
+            mag + rng.normal(0.0, s.mag_sigma_counts, mag.shape))
+
+
+def _within(e: qc.PoseErrors, limits: qc.Limits) -> bool:
+    """The truth: every error on the grid within its limit (AZ and TF where judged)."""
+    return all(
+        not np.any(np.abs(x[~np.isnan(x)]) > limit)
+        for x, limit in ((e.inc_err_deg, limits.inclination_deg),
+                         (e.az_err_deg, limits.azimuth_deg),
+                         (e.tf_err_deg, limits.toolface_deg)))
+
+
+def _verified(c: ThermalCoefficients, poses: NDArray, acc: NDArray, mag: NDArray,
+              temps: NDArray, times: NDArray | None, s: ThermalBenchSettings) -> bool:
+    """The station's verification: the validation rows at their own (lag-corrected)
+    temperatures against the limits."""
+    sigma = {"acc_sigma_counts": np.full((len(poses), 3), s.acc_sigma_counts),
+             "mag_sigma_counts": np.full((len(poses), 3), s.mag_sigma_counts)}
+    try:
+        return check_thermal(c, poses, acc, mag, temps, s.limits, **sigma,
+                             time_s=times).passed
+    except (CalibrationError, InputDataError):
+        return False

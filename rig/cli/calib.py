@@ -519,6 +519,7 @@ def bench_command(
         30.0, "--thermometer-lag-s", min=0.0, help="--thermal: the probes' thermometer "
         "lags their sensors by this (s, first order).",
     ),
+    station: Path = STATION_OPTION,  # --thermal: each probe verified as its station would
     kinds: str = typer.Option(
         None, "--kinds", help="--faults: only the cases of these kinds, comma-separated "
         f"({', '.join(calib_faults.KINDS)}; a qualified stand's cases count as clean).",
@@ -545,7 +546,8 @@ def bench_command(
 
     noise = _bench_noise(samples, stand_mdeg, 3.0 if faults else 0.0)
     if thermal:
-        calib_thermal.thermal_bench(poses, seed, probes or 200, as_json, thermal_method, lag_s)
+        calib_thermal.thermal_bench(poses, seed, probes or 200, as_json, load_station(station),
+                                    thermal_method, lag_s)
         return
     if faults:
         _fault_campaign(poses, seed, probes, fault_probes, noise, as_json, kinds)

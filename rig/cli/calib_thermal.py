@@ -117,28 +117,38 @@ def print_per_temperature(rows: list[dict]) -> None:
     console.print(table)
 
 
-def thermal_bench(poses: str, seed: int, probes: int, as_json: bool, method: str = "plateaus",
-                  lag_s: float = 30.0) -> None:
+def thermal_bench(poses: str, seed: int, probes: int, as_json: bool, config: StationConfig,
+                  method: str = "plateaus", lag_s: float = 30.0) -> None:
+    """The bench; each probe verified as ``config``'s station would: its [limits], its
+    validation poses at its [thermal] validation temperatures."""
+    import dataclasses
+
+    from calib import qc
     from calib import thermal_bench as bench
     from procedures.posesets import load_pose_set
 
     with calibrator_input():
         pose_set = load_pose_set(poses, "calibration")
+        validation = load_pose_set(config.calibration.validation_poses, "validation")
         if method not in bench.CAPTURE_METHODS:
             raise BadInput(f"--method: expected {' or '.join(bench.CAPTURE_METHODS)}, got "
                            f"{method!r}")
-        settings = bench.ThermalBenchSettings(probes=probes, seed=seed, capture=method,
-                                              thermometer_lag_s=lag_s)
+        settings = bench.ThermalBenchSettings(
+            probes=probes, seed=seed, capture=method, thermometer_lag_s=lag_s,
+            limits=qc.Limits(**dataclasses.asdict(config.limits)),
+            validation_c=config.thermal.validation_points_c,
+        )
         with Progress(
             TextColumn("simulated probe {task.completed}/{task.total}"), BarColumn(),
             TimeRemainingColumn(), console=err_console, transient=True, disable=as_json,
         ) as progress:
             task = progress.add_task("bench", total=probes)
             result = bench.run_thermal(
-                pose_set.as_array(), settings,
+                pose_set.as_array(), validation.as_array(), settings,
                 progress=lambda k, n: progress.update(task, completed=k),
             )
-    doc = result.to_dict() | {"pose_set": pose_set.source}
+    doc = result.to_dict() | {"pose_set": pose_set.source,
+                              "validation_pose_set": validation.source}
     if as_json:
         print_json(doc)
         return
@@ -155,18 +165,40 @@ def thermal_bench(poses: str, seed: int, probes: int, as_json: bool, method: str
             "—" if lag is None else f"{lag[0]:.1f} … {lag[1]:.1f} s")
     table = Table("method", "max INC°", "max AZ°", "max TF°", "p95 INC°", "p95 AZ°",
                   "acc bias m/s²", "acc scale", "mag bias nT", "mag scale", "within ISCWSA",
-                  "refused", box=box.SIMPLE_HEAD)
+                  "fit refused", "accepted", "refused", "accepted outside", box=box.SIMPLE_HEAD)
     for m in result.methods:
         table.add_row(*map(cell, (
             m.method, f"{m.max_inc_err_deg:.4f}", f"{m.max_az_err_deg:.3f}",
             f"{m.max_tf_err_deg:.3f}", f"{m.p95_inc_err_deg:.4f}", f"{m.p95_az_err_deg:.3f}",
             f"{m.max_acc_bias_m_per_s2:.4f}", f"{m.max_acc_scale:.5f}",
             f"{m.max_mag_bias_nt:.1f}", f"{m.max_mag_scale:.5f}",
-            f"{100 * m.within_iscwsa_fraction['all']:.0f} %", str(m.refused),
+            f"{100 * m.within_iscwsa_fraction['all']:.0f} %", str(m.refused), str(m.accepted),
+            str(m.refused_by_verification), str(m.accepted_outside_limits),
         )))
     console.print(table)
+    lim = settings.limits
+    say("verified as the station does: {} ({} poses) at {} °C against INC ±{}°, AZ ±{}°, "
+        "TF ±{}° ({} decision); the truth over the whole grid and range", validation.source,
+        len(validation.as_array()), ", ".join(f"{t:g}" for t in settings.validation_c),
+        f"{lim.inclination_deg:g}", f"{lim.azimuth_deg:g}", f"{lim.toolface_deg:g}",
+        lim.decision)
+    for m in result.methods:
+        refused = [k for k, o in enumerate(result.outcomes) if not o[m.method]["accepted"]]
+        outside = [k for k, o in enumerate(result.outcomes)
+                   if o[m.method]["accepted"] and o[m.method]["within_limits"] is False]
+        say("{}: refused {}; accepted outside the limits: {} (target 0){}", m.method,
+            _probes(refused), _probes(outside),
+            f"; refused although within: {m.refused_within_limits}"
+            if m.refused_within_limits else "")
     say("ISCWSA MWD 1σ: accelerometer bias {} m/s², scale {}; magnetometer bias {} nT, "
         "scale {} (worst axis and temperature of each probe); orders chosen: {}",
         f"{bench.ISCWSA_ACC_BIAS_M_PER_S2:g}", f"{bench.ISCWSA_ACC_SCALE:g}",
         f"{bench.ISCWSA_MAG_BIAS_NT:g}", f"{bench.ISCWSA_MAG_SCALE:g}",
         ", ".join(f"{k}: {v}" for k, v in sorted(result.orders.items())))
+
+
+def _probes(ks: list[int]) -> str:
+    if not ks:
+        return "none"
+    shown = ", ".join(str(k) for k in ks[:12])
+    return f"{len(ks)} (probe {shown}{', …' if len(ks) > 12 else ''})"

@@ -88,3 +88,21 @@ def test_thermal_refusals(tmp_path):
     assert r.exit_code == 0, r.output
     r = runner.invoke(app, ["calib", "check", str(bare), "--coefficients", str(out)])
     assert r.exit_code == 2 and "temperature_c" in r.output
+
+
+def test_the_thermal_bench_verifies_each_probe_against_the_stations_limits(tmp_path):
+    station = tmp_path / "station.toml"
+    station.write_text("[limits]\ninclination_deg = 0.001\n[thermal]\n"
+                       "validation_points_c = [80]\n")
+    result = runner.invoke(app, ["calib", "bench", "--thermal", "--probes", "1", "--seed", "2",
+                                 "--json", "--station", str(station)])
+    assert result.exit_code == 0, result.output
+    doc = json.loads(result.output)
+    assert doc["settings"]["limits"]["inclination_deg"] == 0.001
+    assert doc["settings"]["validation_c"] == [80.0]
+    auto = next(m for m in doc["methods"] if m["method"] == "auto")
+    # no probe is within 0.001°: refused by the verification, never accepted outside
+    assert (auto["accepted"], auto["refused_by_verification"]) == (0, 1)
+    assert auto["accepted_outside_limits"] == 0
+    assert doc["probes"] == [{"probe": 0, **{m: {"accepted": False, "within_limits": False}
+                                             for m in ("auto", "order-0", "room-temperature")}}]
