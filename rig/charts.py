@@ -55,7 +55,8 @@ class Series:
     ``titles``: each point's tooltip (what run it is), ``links``: where clicking it goes
     (its report), ``bad``: points drawn red whatever ``flag`` says. ``step``: drawn as a
     dashed step line through the points (a limit that may change from one run to the
-    next), no markers."""
+    next), no markers. ``dots=False``: a line without its points' markers (a dense
+    trace)."""
 
     name: str
     xs: Sequence[float]
@@ -66,6 +67,7 @@ class Series:
     links: Sequence[str | None] | None = None
     bad: Sequence[bool] | None = None
     step: bool = False
+    dots: bool = True
 
 
 @dataclass(frozen=True)
@@ -230,7 +232,7 @@ def plot(
                 else:
                     run.append(f"{p[0]:.1f},{p[1]:.1f}")
         for i, p in enumerate(points):
-            if p is None:
+            if p is None or not s.dots:
                 continue
             px, py, y, clipped = p
             bad = (flag is not None and not flag[0] <= y <= flag[1]) or bool(

@@ -1,9 +1,12 @@
 """The sections of the station's studies and the temperature calibration: a
 qualification's measurements, a gauge study (AIAG MSA) and a thermal run's errors,
-coefficients and chamber time against temperature."""
+coefficients and chamber time against temperature (a sweep's: its temperature trace with
+the tours along it, and the chamber time against its bound)."""
 
 from __future__ import annotations
 
+import itertools
+import math
 from collections.abc import Mapping
 from typing import Any
 
@@ -88,6 +91,8 @@ def thermal_section(record: Mapping[str, Any]) -> str:
                 x_label="probe temperature, °C", y_label="ppm",
             ))
     chamber = ((record.get("summary") or {}).get("thermal") or {})
+    if chamber.get("method") == "sweep":
+        out += _sweep(chamber)
     if chamber.get("temperatures"):
         out.append(table(
             ("°C", "role", "probe °C", "soak s", "bound s", "tour s"),
@@ -105,6 +110,108 @@ def thermal_section(record: Mapping[str, Any]) -> str:
         out.append(f"<p>the sleeve was left {esc(off.get(left.get('off'), '?'))} at "
                    f"{num(left.get('air_c'), 1)} °C</p>")
     return "\n".join(out)
+
+
+def _sweep(chamber: Mapping[str, Any]) -> list[str]:
+    """The sweep's trace (the probe's temperature, its thermometer's lag undone, and the
+    air) over chamber time, each tour drawn along the probe's temperature where it was
+    taken, the turns and the bound marked; then the chamber time against its bound."""
+    out = []
+    trace = chamber.get("trace") or {}
+    columns = list(trace.get("columns") or [])
+    points = [p for p in trace.get("points") or [] if isinstance(p, list | tuple)
+              and len(p) == len(columns)]
+    chamber_s, bound_s = chamber.get("chamber_s"), chamber.get("bound_s")
+    if points and {"t_s", "probe_c", "air_c"} <= set(columns):
+        at = {c: i for i, c in enumerate(columns)}
+        minutes = [_number(p[at["t_s"]]) / 60.0 for p in points]
+        probe = [_number(p[at["probe_c"]]) for p in points]
+        known = [(t, c) for t, c in zip(minutes, probe, strict=True) if c is not None]
+        tours = chamber.get("tours") or []
+        series = [Series("air", minutes, [_number(p[at["air_c"]]) for p in points],
+                         charts.GREY, line=True, dots=False),
+                  Series("probe", minutes, probe, charts.PALETTE[0], line=True, dots=False),
+                  _tours(tours, "calibration", charts.PALETTE[3], known, line=False),
+                  _tours(tours, "validation", charts.PALETTE[1], known, line=True)]
+        span_s = max([x for x in (chamber_s, bound_s) if _number(x) is not None]
+                     + [minutes[-1] * 60.0])
+        markers = [(float(t) / 60.0, f"turned {way}")
+                   for t, way in zip(chamber.get("turns_s") or [], ("up", "down"), strict=False)]
+        if _number(bound_s) is not None:
+            markers.append((bound_s / 60.0, f"bound {bound_s / 60.0:.0f} min"))
+        out.append(charts.plot(
+            "Temperatures of the sweep and its tours",
+            [s for s in series if s.xs], x_label="chamber time, min", y_label="°C",
+            x_range=(0.0, span_s / 60.0 * 1.02),
+            markers=markers, height=280,
+        ))
+    tours = chamber.get("tours") or []
+    counts = {role: sum(t.get("role") == role for t in tours)
+              for role in ("calibration", "validation")}
+    probe_range = chamber.get("probe_range_c") or [None, None]
+    out.append(
+        f"<p>chamber time {num(chamber_s, 0)} s ({num(_hours(chamber_s), 2)} h) against a "
+        f"bound of {num(bound_s, 0)} s ({num(_hours(bound_s), 2)} h: the air at the "
+        f"sleeve's limits, {num(chamber.get('max_cool_c_per_min'), 1)} °C/min down and "
+        f"{num(chamber.get('max_heat_c_per_min'), 1)} °C/min up), ratio "
+        f"{num(chamber.get('over_bound'), 3)}; heated at "
+        f"{num(chamber.get('rate_c_per_min'), 2)} °C/min; the probe over "
+        f"{num(probe_range[0], 2)} … {num(probe_range[-1], 2)} °C; {esc(chamber.get('rows'))} "
+        f"rows in {_count(counts['calibration'], 'calibration tour')} and "
+        f"{_count(counts['validation'], 'validation tour')}</p>")
+    validation = [t for t in tours if t.get("role") == "validation"]
+    if validation:
+        out.append(table(
+            ("validation tour", "poses", "from s", "to s", "probe °C"),
+            [(str(i + 1), esc(t.get("poses")), num(t.get("t_start_s"), 0),
+              num(t.get("t_end_s"), 0), f"{num(t.get('min_c'), 2)} … {num(t.get('max_c'), 2)}")
+             for i, t in enumerate(validation)],
+        ))
+    return out
+
+
+def _tours(tours: list, role: str, colour: str, known: list[tuple[float, float]],
+           line: bool) -> Series:
+    """A role's tours on the probe's temperature: a point where each begins and ends, each
+    saying which tour it is, joined (``line``) into a segment per tour."""
+    xs: list[float | None] = []
+    ys: list[float | None] = []
+    titles: list[str] = []
+    for i, t in enumerate(x for x in tours if isinstance(x, Mapping) and x.get("role") == role):
+        start, end = _number(t.get("t_start_s")), _number(t.get("t_end_s"))
+        if start is None or end is None or not known:
+            continue
+        what = (f"{role} tour {i + 1}: {t.get('poses')} poses, {start:.0f} … {end:.0f} s, "
+                f"{_number(t.get('min_c')) or 0:.2f} … {_number(t.get('max_c')) or 0:.2f} °C")
+        for x in (start / 60.0, end / 60.0):
+            xs.append(x)
+            ys.append(_along(known, x))
+            titles.append(what)
+        xs.append(None)
+        ys.append(None)
+        titles.append("")
+    return Series(role, xs, ys, colour, line=line, titles=titles)  # type: ignore[arg-type]
+
+
+def _along(known: list[tuple[float, float]], x: float) -> float:
+    """The probe's temperature at ``x`` (linear between the trace's points)."""
+    for (x0, y0), (x1, y1) in itertools.pairwise(known):
+        if x0 <= x <= x1:
+            return y0 if x1 == x0 else y0 + (y1 - y0) * (x - x0) / (x1 - x0)
+    return known[0][1] if x < known[0][0] else known[-1][1]
+
+
+def _count(n: int, what: str) -> str:
+    return f"{n} {what}{'' if n == 1 else 's'}"
+
+
+def _number(value: Any) -> float | None:
+    return float(value) if isinstance(value, int | float) and math.isfinite(value) else None
+
+
+def _hours(seconds: Any) -> float | None:
+    n = _number(seconds)
+    return None if n is None else n / 3600.0
 
 
 def qualification_section(record: Mapping[str, Any]) -> str:

@@ -38,6 +38,8 @@ def test_a_sweep_tours_while_the_sleeve_ramps_and_the_fit_undoes_the_thermometer
     caps = read_captures(run_dir / "captures.csv")
     assert caps.t_start is not None and len(caps) == sweep["rows"] - len(
         read_captures(run_dir / "validation.csv"))
+    report = (run_dir / "report.html").read_text()
+    assert "Temperatures of the sweep and its tours" in report and "against a bound of" in report
     assert np.ptp(caps.temperature_c) > 28  # every row at its own temperature
     lag = _step(result, "fit")["data"]["thermometer_lag"]
     assert lag["mode"] == "estimated" and abs(lag["lag_s"] - 30.0) < max(3 * lag["se_s"], 3.0)

@@ -137,3 +137,38 @@ def test_every_state_mark_is_in_the_certificates_head_and_on_every_page():
     assert '@top-center { content: "AWAITING RELEASE · UNDER REVIEW"' in page
     record["suspect"]["state"] = "cleared"
     assert "UNDER REVIEW" not in report.render(record, COEFFICIENTS)
+
+
+def test_a_sweeps_report_draws_its_trace_with_the_tours_and_its_time_against_the_bound():
+    from rig.report.studies import thermal_section
+
+    points = [[t, -10.0 + t / 30.0 if t else None, -12.0 + t / 28.0, "heat"]
+              for t in range(0, 4801, 20)]
+    tours = [{"role": "calibration", "t_start_s": 60.0 * k, "t_end_s": 60.0 * k + 55.0,
+              "poses": 24, "min_c": 0.0, "max_c": 2.0} for k in range(1, 70)]
+    tours.insert(30, {"role": "validation", "t_start_s": 2500.0, "t_end_s": 2520.0,
+                      "poses": 8, "min_c": 73.2, "max_c": 73.9})
+    record = {"procedure": "thermal", "steps": [], "summary": {"thermal": {
+        "method": "sweep", "chamber_s": 4516.0, "bound_s": 2970.0, "over_bound": 1.521,
+        "rate_c_per_min": 5.0, "max_heat_c_per_min": 5.0, "max_cool_c_per_min": 2.0,
+        "turns_s": [1364.0, 3685.0], "probe_range_c": [-10.05, 150.45], "rows": 1855,
+        "tours": tours,
+        "trace": {"columns": ["t_s", "probe_c", "air_c", "phase"], "points": points}}}}
+    html = thermal_section(record)
+    chart = html[html.index("<svg"):html.index("</svg>")]
+    assert "Temperatures of the sweep and its tours" in chart
+    # the air and the probe as lines, the validation tour a segment; the calibration tours
+    # a point where each begins and ends, each saying which it is
+    assert chart.count("<polyline") == 3
+    assert "validation tour 1: 8 poses, 2500 … 2520 s, 73.20 … 73.90 °C" in chart
+    assert chart.count("<title>calibration tour ") == 2 * 69
+    assert "bound 50 min" in chart and "turned up" in chart and "turned down" in chart
+    assert ("chamber time 4516 s (1.25 h) against a bound of 2970 s (0.82 h" in html
+            and "ratio 1.521" in html and "69 calibration tours and 1 validation tour<" in html)
+    # the tours lie along the probe's temperature: the validation tour starts on its line
+    lines = re.findall(r'<polyline points="([^"]*)" fill="none" stroke="([^"]*)"', chart)
+    probe = lines[1][0].split()
+    validation = next(v for v, colour in lines if colour == charts.PALETTE[1]).split()
+    assert validation[0] in probe
+    assert thermal_section({**record, "summary": {"thermal": {"method": "sweep"}}}).count(
+        "<svg") == 0  # no trace, no chart (and no error)
