@@ -2,7 +2,14 @@
 station config) go to a per-user data directory, and the device locks to /run/lock/rig;
 here both are the test's own."""
 
+import os
+
 import pytest
+
+# pytest-xdist hands its workers the controller's terminal width as COLUMNS; the commands
+# a test runs must see what a plain run gives them (piped output: no COLUMNS, not wrapped)
+if "PYTEST_XDIST_WORKER" in os.environ:
+    os.environ.pop("COLUMNS", None)
 
 
 @pytest.fixture(autouse=True)

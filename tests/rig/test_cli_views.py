@@ -52,7 +52,8 @@ def test_runs_list_and_show_give_the_reason_in_words_literally(tmp_path):
     station.write_text(f'records_dir = "{store.root}"\n')
     r = runner.invoke(app, ["runs", "list", "--station", str(station)], env={"COLUMNS": "80"})
     assert r.exit_code == 0, r.output
-    lines = r.output.splitlines()
+    path, *lines = r.output.splitlines()  # a path is printed whole, however long
+    assert path == f"runs in {store.root}"
     assert all(len(line) <= 80 for line in lines), r.output
     assert "TF°" in r.output and "0.200" in r.output  # the toolface column
     assert "fail (1)" in r.output and "(1) azimuth [/x] at V07" in r.output

@@ -8,6 +8,8 @@ import pytest
 
 from rig.clock import ScaledClock, VirtualClock, WallClock
 
+pytestmark = pytest.mark.device_timing  # .ci/run runs these again under load
+
 
 @pytest.mark.parametrize("scale", [0.0, 200.0])
 def test_time_passes_only_while_the_station_waits(scale):

@@ -14,6 +14,8 @@ from rig.cli import app
 from rig.config import StationConfig
 from rig.devices import SampleBlock
 
+pytestmark = pytest.mark.device_timing  # .ci/run runs these again under load
+
 runner = CliRunner()
 
 

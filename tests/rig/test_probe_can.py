@@ -23,6 +23,8 @@ from rig.sim.probe import SimCanProbe
 from rig.sim.world import FixedPose, World
 from tests.helpers import assert_window_accounted
 
+pytestmark = pytest.mark.device_timing  # .ci/run runs these again under load
+
 POSE = Pose(30.0, 10.0, 45.0)
 
 

@@ -104,7 +104,8 @@ def test_codec_refusals(offset, value, problem):
 
 def test_the_probe_applies_a_layout_2_block_at_its_own_temperature(hot):
     sim, probe = hot.sim, hot.probe
-    hot.clock.sleep(30.0)  # warmed through: 120 °C
+    # warmed through, 120 °C, and its thermometer too: it lags the dies (thermometer_lag_s)
+    hot.clock.sleep(30.0 + 10 * SimProbeConfig().thermometer_lag_s)
     assert probe.read(odm.LARGEST_BLOCK) == 424 and probe.accepts_layout(
         LAYOUT_TEMPERATURE_POLYNOMIAL
     )

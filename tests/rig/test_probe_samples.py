@@ -12,6 +12,8 @@ from rig.probe.can_transport import ACC, MAG, TEMPERATURE, PdoPairer
 from rig.probe.errors import ProbeError, ProbeRebooted, ProbeTimeout
 from rig.probe.transport import RawSample, SampleQueue
 
+pytestmark = pytest.mark.device_timing  # .ci/run runs these again under load
+
 CLOCK = ScaledClock(1000.0)
 RATE_HZ = 100
 

@@ -28,6 +28,8 @@ from rig.sim.ptypair import PtyPair
 from rig.sim.world import FixedPose, World
 from tests.helpers import assert_window_accounted
 
+pytestmark = pytest.mark.device_timing  # .ci/run runs these again under load
+
 POSE = Pose(120.0, -35.0, 200.0)
 h = bytes.fromhex
 

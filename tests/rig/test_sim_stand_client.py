@@ -9,6 +9,7 @@ import sys
 import time
 from pathlib import Path
 
+import pytest
 from pymodbus.client import ModbusSerialClient, ModbusTcpClient
 from typer.testing import CliRunner
 
@@ -16,6 +17,8 @@ from rig.cli import app
 from rig.cli.devices import exercise_poses
 from rig.sim.bench import SimBench
 from rig.stand.map import RS3
+
+pytestmark = pytest.mark.device_timing  # .ci/run runs these again under load
 
 runner = CliRunner()
 

@@ -13,6 +13,8 @@ from rig.sim.sleeve import SimSleeve
 from rig.sim.world import World
 from rig.sleeve import ModbusSleeve, SleeveAlarm, SleeveError, SleeveNoAnswer, open_sleeve
 
+pytestmark = pytest.mark.device_timing  # .ci/run runs these again under load
+
 
 def keep_talking(clock, sleeve, seconds, every=10.0):
     """Let clock time pass as a station does: a request every 10 s (the watchdog is 30 s)."""

@@ -23,6 +23,8 @@ from rig.stand.errors import (
 )
 from rig.stand.map import RS3, RS3_SETTINGS, kinematics
 
+pytestmark = pytest.mark.device_timing  # .ci/run runs these again under load
+
 TIME_SCALE = 0.0  # unpaced: the clock runs only while the station waits
 INC_TARGET = 0x0200
 

@@ -14,6 +14,8 @@ from rig.config import StandConfig
 from rig.stand.driver import ModbusStand
 from rig.stand.errors import NoAnswer, StandAlarm
 
+pytestmark = pytest.mark.device_timing  # .ci/run runs these again under load
+
 
 class ScriptedStand:
     """Expects each request exactly and answers it with the prepared bytes (None: silence)."""
