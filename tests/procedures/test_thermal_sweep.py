@@ -1,6 +1,7 @@
 """rig thermal --method sweep end to end on the simulated bench, unpaced on the virtual
-clock: a short range, a fast sleeve and a fast probe (τ 60 s) keep it lean; the probe's
-thermometer lags its sensors by the simulator's default 30 s."""
+clock: a short range, a fast sleeve, a fast probe (τ 40 s) and a short return (over 1 °C
+past the peak) keep it lean — about 130 rows; the probe's thermometer lags its sensors by
+the simulator's default 30 s."""
 
 import dataclasses
 
@@ -16,10 +17,13 @@ from tests.procedures.test_thermal import _config, _step, _thermal
 def test_a_sweep_tours_while_the_sleeve_ramps_and_the_fit_undoes_the_thermometer_lag(tmp_path):
     config = _config(tmp_path, method="sweep", points_c=(15.0, 45.0),
                      validation_points_c=(30.0,), calibration_poses="default",
-                     sweep_temperature_error_c=2.0, sweep_step_c=20.0)
+                     sweep_temperature_error_c=2.0, sweep_step_c=20.0, sweep_return_c=1.0,
+                     probe_tau_s=40.0)
     fast = dataclasses.replace(config.sim.sleeve, max_heat_c_per_min=20.0,
                                max_cool_c_per_min=10.0)
-    config = dataclasses.replace(config, sim=dataclasses.replace(config.sim, sleeve=fast))
+    probe = dataclasses.replace(config.sim.probe, thermal_tau_s=40.0)
+    config = dataclasses.replace(config, sim=dataclasses.replace(config.sim, sleeve=fast,
+                                                                 probe=probe))
     result, before, after, running, bench = _thermal(config)
     assert result.status == "pass", result.error
     assert after.thermal is not None and after.crc != before.crc
