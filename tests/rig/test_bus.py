@@ -22,6 +22,8 @@ from rig.sleeve import ModbusSleeve
 from rig.stand.driver import SUPERVISE_S, ModbusStand, open_stand
 from tests.rig.test_stand_wire import crc
 
+pytestmark = pytest.mark.device_timing  # .ci/run runs these again under load
+
 
 class ScriptedBus:
     """The far end of the line: expects each frame exactly and answers it (None: silence).
@@ -70,7 +72,8 @@ SLEEVE_FIRMWARE = (rtu("02 04 0003 0003"), rtu("02 04 06 0103 01f4 00c8"))
 
 
 def on_the_line(line: ScriptedBus, **stand) -> tuple[StandConfig, SleeveConfig]:
-    link = dict(transport="rtu", serial_port=line.pty.client_path, parity="N", timeout_s=0.3,
+    # a reply takes milliseconds; the lost one costs one timeout of wall time
+    link = dict(transport="rtu", serial_port=line.pty.client_path, parity="N", timeout_s=1.0,
                 retry_backoff_s=0.0)
     return (StandConfig(**link, **stand),  # type: ignore[arg-type]
             SleeveConfig(present=True, **link))  # type: ignore[arg-type]
