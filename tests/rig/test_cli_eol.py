@@ -61,7 +61,7 @@ def test_sim_eol_json_then_list_show_and_refit(tmp_path, records_home):
 def test_ctrl_c_aborts_safely_with_exit_4(tmp_path, records_home):
     proc = subprocess.Popen([*RIG, "eol", "--sim", "--json", "--operator", "Lu Chen"], cwd=tmp_path,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    deadline = time.monotonic() + 60
+    deadline = time.monotonic() + 300  # wall: far above a loaded host's start-up
     captures = None
     while time.monotonic() < deadline:  # wait until two poses are on disk
         found = list(records_home.glob("rig/runs/PR-*/*/captures.csv"))

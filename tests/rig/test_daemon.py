@@ -29,10 +29,15 @@ TOKEN = "test-token-0123456789"
 AUTH = {"Authorization": f"Bearer {TOKEN}"}
 BASE = "http://127.0.0.1"  # the daemon answers only to the names it is reached by
 LOOPBACK = ("127.0.0.1", 50000)  # the client's address: reads on loopback need no token
-WAIT_S = 60.0  # wall: the longest anything here may take (an EOL is ~6 s)
+WAIT_S = 300.0  # wall: the longest anything here may take, far above the work (an EOL is
+# ~6 s unloaded, a minute at a load of 15)
 
 
-def fast_config(tmp_path, stand_timeout_s=1.0, **daemon) -> StationConfig:
+def fast_config(tmp_path, stand_timeout_s=5.0, **daemon) -> StationConfig:
+    """A quick simulated bench whose deadlines are far above what the stacks take on a
+    loaded host: a Modbus reply within 5 s; a probe silent for 10 s (20 heartbeats) has
+    left the fixture — a late heartbeat thread must not look like a removal and a second
+    insertion (which would start a second, unasked EOL)."""
     c = StationConfig()
     return dataclasses.replace(
         c,
@@ -40,7 +45,7 @@ def fast_config(tmp_path, stand_timeout_s=1.0, **daemon) -> StationConfig:
         stand=dataclasses.replace(c.stand, timeout_s=stand_timeout_s),
         probe=dataclasses.replace(
             c.probe, sample_rate_hz=50,
-            can=dataclasses.replace(c.probe.can, heartbeat_timeout_s=1.0),
+            can=dataclasses.replace(c.probe.can, heartbeat_timeout_s=10.0),
         ),
         capture=dataclasses.replace(c.capture, samples_per_pose=50, settle_window_samples=10),
         sim=dataclasses.replace(c.sim, time_scale=40.0),

@@ -33,7 +33,7 @@ records_dir = "records"
 [probe]
 sample_rate_hz = 50
 [probe.can]
-heartbeat_timeout_s = 1.0
+heartbeat_timeout_s = 10.0
 [capture]
 samples_per_pose = 50
 settle_window_samples = 10

@@ -61,7 +61,7 @@ def test_many_event_clients_beside_a_run_get_503_past_the_bound_and_the_run_is_r
             assert codes.count(200) == BOUND and codes.count(503) == CLIENTS - BOUND
             assert service.hub.subscribers == BOUND
             while ask("GET", "/api/status")[1]["run"] is not None:
-                assert time.monotonic() < deadline + 5 * WAIT_S, "the run never ended"
+                assert time.monotonic() < deadline + WAIT_S, "the run never ended"
                 time.sleep(0.1)
         finally:
             for sock, _ in streams:
@@ -209,13 +209,13 @@ def test_at_a_1024_file_limit_clients_that_connect_and_hold_starve_no_run(tmp_pa
 
         poll_until(lambda: ask("GET", "/api/status")["state"], "the daemon to serve",
                    accept=lambda s: s in ("waiting-for-probe", "device-error"),
-                   timeout_s=5 * WAIT_S)
+                   timeout_s=WAIT_S)
         ask("POST", "/api/sim/probe", {"action": "insert"})
         poll_until(lambda: ask("GET", "/api/status")["state"], "the probe to be seen",
-                   accept=lambda s: s == "ready", timeout_s=5 * WAIT_S)
+                   accept=lambda s: s == "ready", timeout_s=WAIT_S)
         bound = ask("GET", "/api/status")["connections"]["max"]
         assert bound < LIMIT - 128  # below the limit, with the records' reserve to spare
-        held = _hold_streams(port, HOLDERS, timeout_s=WAIT_S)
+        held = _hold_streams(port, HOLDERS, timeout_s=30.0)  # the rest wait in the backlog
         most = fds()
         run_id = ask("POST", "/api/runs", {"procedure": "eol"})["run_id"]
 
@@ -224,7 +224,7 @@ def test_at_a_1024_file_limit_clients_that_connect_and_hold_starve_no_run(tmp_pa
             most = max(most, fds())
             return ask("GET", "/api/status")["run"] is None
 
-        poll_until(ended, "the run to end", timeout_s=10 * WAIT_S)
+        poll_until(ended, "the run to end", timeout_s=WAIT_S)
         most = max(most, fds())
         status = ask("GET", "/api/status")
         assert status["connections"]["open"] <= bound
@@ -236,7 +236,7 @@ def test_at_a_1024_file_limit_clients_that_connect_and_hold_starve_no_run(tmp_pa
         for sock in held:
             sock.close()
         proc.send_signal(signal.SIGTERM)
-        code = proc.wait(5 * WAIT_S)
+        code = proc.wait(WAIT_S)
     assert code == 0
     text = log.read_text()
     assert "Too many open files" not in text and "Traceback" not in text, text[-3000:]

@@ -26,7 +26,7 @@ with warnings.catch_warnings():
     warnings.simplefilter("ignore", StarletteDeprecationWarning)
     from fastapi.testclient import TestClient
 
-WAIT_S = 60.0
+WAIT_S = 300.0  # wall: far above what a sync or a run takes on a loaded host
 
 
 def _metric(text: str, name: str, labels: str = "") -> float | None:
