@@ -22,6 +22,7 @@ except ImportError as exc:  # say how to get it, not just that it is missing
 
 from rig import conform, drivers, plugins
 from rig.config import StationConfig
+from rig.conform.probe_write import kit_coefficients
 from rig.devices import WriteBackError
 from rig.sim.bench import SimBench
 from rig.station import open_probe
@@ -82,7 +83,7 @@ def test_a_failed_first_write_leaves_the_probe_uncalibrated(tmp_path):
             assert not probe.accepts_layout("temperature-polynomial")
             block = probe.capture(20)
             acc, mag = block.acc.mean(axis=0), block.mag.mean(axis=0)
-            coefficients = conform._coefficients(probe.identify(), acc, mag, "PR-000123")
+            coefficients = kit_coefficients(probe.identify(), acc, mag, "PR-000123")
             bench.probe.fail_writes(True)
             with pytest.raises(WriteBackError) as err:
                 probe.write_calibration(coefficients)
