@@ -87,19 +87,28 @@ REVISIT_MAX_INCLINATION_DEG = 45.0
 def simulated_master(config: StationConfig) -> StationConfig:
     """The config a simulated bench qualifies with: the master probe of ``[qualification]``
     (or the simulator's, ``rig.sim.probe.SIM_MASTER_SERIAL``) and, when the config names no
-    certificate, the simulated probe's own, written beside its EEPROM image."""
-    from rig.sim.probe import SIM_MASTER_SERIAL, certificate
+    certificate, the simulated probe's own — from its driver's plugin (``certificate``:
+    the simulator's truth) — written beside its EEPROM image."""
+    from rig import drivers
+    from rig.sim.probe import SIM_MASTER_SERIAL
     from rig.sim.world import EarthField
 
     q = config.qualification
     serial = q.master_serial or SIM_MASTER_SERIAL
     path = q.certificate
     if path is None:
-        earth = {k: v for k, v in dataclasses.asdict(config.earth).items()
-                 if k in ("dip_deg", "total_field_ut") and v is not None}
+        plugin = drivers.probe(config.probe.driver)
+        issue = getattr(plugin, "certificate", None)
+        if issue is None:
+            raise BadInput(
+                f"probe driver {plugin.name!r} brings no certificate for its simulated master "
+                "probe (its plugin has no certificate()): give [qualification] certificate"
+            )
+        earth = EarthField(**{k: v for k, v in dataclasses.asdict(config.earth).items()
+                              if k in ("dip_deg", "total_field_ut") and v is not None})
         state = config.sim.probe.state_dir or Path(config.records_dir) / ".sim-probe"
         path = state / f"{serial}.certificate.json"
-        write_atomic(path, certificate(serial, EarthField(**earth)).to_json())
+        write_atomic(path, issue(serial, earth.dip_deg, earth.total_field_ut).to_json())
     return dataclasses.replace(
         config,
         qualification=dataclasses.replace(q, master_serial=serial, certificate=path),

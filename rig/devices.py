@@ -15,8 +15,11 @@ General rules, for every method of both protocols:
   and where (the endpoint). Untrusted input — a pose outside travel, an identity that is not
   valid, coefficients for another probe — raises ``BadInput`` (exit 2) before anything is
   sent. ``Aborted`` (exit 4) only on cancel. Nothing else escapes (no ``OSError``,
-  ``KeyError``, library exceptions): the station maps these three kinds to exit codes and
-  records.
+  ``TimeoutError``, ``KeyError``, library exceptions), and no method answers ``None`` for
+  a record: the station maps these three kinds to exit codes and records. The station
+  holds every driver behind ``rig.boundary``, which turns anything else a driver raises or
+  returns into a ``DeviceError`` naming the driver and the method (exit 3, a record, never
+  a traceback); the kit (P4) fails such a driver.
 - **Time.** Every wait is bounded. Waits on the device (polling, sample windows, settle
   timeouts) are measured on the station's ``Clock`` given to the driver (virtual on the
   simulated bench: use ``clock.sleep``/``clock.wait_for``, never ``time.sleep``); request
@@ -31,17 +34,30 @@ General rules, for every method of both protocols:
 What the station does with each answer:
 
 - ``Probe.identify``: the serial names the run's records and is checked against the run's
-  expected serial; the nominal sensitivities are what the fit checks the sensors against
-  (and what the conformance kit reads counts through); the rest is recorded.
+  expected serial; it is read twice at identify and again right before the write, and
+  must be the same each time (P12). The nominal sensitivities are what the fit checks the
+  sensors against (and what the conformance kit reads counts through); the rest is
+  recorded.
 - ``Probe.stream`` / ``SampleStream.read``: each window's samples are averaged into one
   capture row (counts); ``dropped`` against ``capture.max_drop_fraction`` and the
   stillness of the window's two halves decide whether the pose is captured again; the
-  temperature goes into the row (a temperature calibration fits against it).
+  temperature goes into the row (a temperature calibration fits against it). The
+  boundary refuses (a ``ProbeError``) a window with counts outside
+  ``capabilities.counts_range``, a temperature outside ``TEMPERATURE_RANGE_C``, counters
+  that do not increase, or a sample received before its stream was started (stale).
 - ``Probe.read_active_calibration``: recorded in the identify step, and read again when an
   interrupted run's probe comes back, to say what it holds.
 - ``Probe.write_calibration``: its ``WriteReport`` is the write step's record (slot named
   by ``capabilities.slot_name``); a ``WriteBackError``'s ``Rollback`` is recorded too, and
-  the run ends as a device error.
+  the run ends as a device error — what the probe holds afterwards is what the station
+  reads itself over a fresh connection, not the driver's account.
+- The as-left check after every write (``procedures.write``) never takes the driver's
+  word: with ``capabilities.calibrated_output`` the probe's own calibrated output at poses
+  of the tour is judged against gravity, the reference field and the stand's pose (the
+  verification limits) and against this run's coefficients applied to the same samples'
+  raw counts; without it the active block is read again over a fresh connection, after a
+  ``reset`` where ``capabilities.reset``. A mismatch is ``undo_write`` and a FAIL: the
+  unit does not apply what was written.
 - ``Stand.move_to``: the returned read-back is the pose of the capture row (the window's
   ``read_pose`` after it checks that nothing moved); ``last_move`` is the cycle-time
   account; ``kinematics`` plans the tour; ``check_travel`` vets a pose set before the first
@@ -185,6 +201,15 @@ LAYOUT_TEMPERATURE_POLYNOMIAL = "temperature-polynomial"
 LAYOUTS = (LAYOUT_CONSTANT, LAYOUT_TEMPERATURE_POLYNOMIAL)
 
 
+# What a probe's raw outputs span when its driver declares nothing else: INTEGER16 counts
+# (the INC-3AM's 0x2000, the ASCII-9's lines). A reading at either end is saturated.
+INTEGER16_RANGE = (-32768, 32767)
+# A probe's temperature in °C, as every driver reports it (``SampleBlock.temperature_c``):
+# a reading outside this range is no probe's temperature — kelvin, 0.01 °C counts, an
+# unconnected sensor — and is refused at the boundary and by the kit (P9).
+TEMPERATURE_RANGE_C = (-55.0, 200.0)
+
+
 @dataclass(frozen=True)
 class ProbeCapabilities:
     """What a probe family is and can hold, from its driver (no I/O)."""
@@ -192,10 +217,16 @@ class ProbeCapabilities:
     model: str  # "INC-3AM"
     layouts: tuple[str, ...]  # the coefficient layouts write_calibration can store (LAYOUTS)
     slots: Mapping[int, str]  # the names of ActiveCalibration.slot's values: {0: "none", …}
+    # the raw counts' range (P1): what the fit and the captures take as saturation
+    counts_range: tuple[int, int] = INTEGER16_RANGE
+    # the sample counter counts 0 … counter_modulo − 1, then wraps (P8): the driver unwraps
+    counter_modulo: int = 1 << 16
+    # Probe.calibrated_output exists: the probe reports its own calibrated output (P10)
+    calibrated_output: bool = False
+    reset: bool = False  # Probe.reset exists: the probe can be restarted from the host
 
     def slot_name(self, slot: int) -> str:
         return self.slots.get(slot, str(slot))
-
 
 
 def validate_serial(text: str, source: str = "serial number") -> str:
@@ -250,6 +281,22 @@ class SampleBlock:
         return len(self.counter)
 
 
+@dataclass(frozen=True, eq=False)
+class CalibratedBlock:
+    """Samples as the probe itself calibrates them (``Probe.calibrated_output``): each one's
+    raw counts beside the probe's own output for that very sample."""
+
+    counter: NDArray[np.int64]  # (n,) each sample's counter as the probe sent it
+    acc: NDArray[np.float64]  # (n, 3) raw counts
+    mag: NDArray[np.float64]  # (n, 3) raw counts
+    temperature_c: NDArray[np.float64]  # (n,) °C; NaN where the probe does not say
+    gravity_g: NDArray[np.float64]  # (n, 3) the probe's calibrated gravity, g
+    field_ut: NDArray[np.float64]  # (n, 3) the probe's calibrated field, µT
+
+    def __len__(self) -> int:
+        return len(self.counter)
+
+
 @dataclass(frozen=True)
 class ActiveCalibration:
     slot: int  # 0 none, 1 A, 2 B
@@ -296,7 +343,14 @@ class SampleStream(Protocol):
         after about ``n / sample_rate_hz`` of clock time; raises ``ProbeTimeout`` when the
         samples do not come within ``timeout_s`` (default: their own time and a margin) —
         this bound is how a capture is cancelled (P3: the runner checks its cancel between
-        windows, so a read must never wait unbounded). ``BadInput`` for ``n < 1``."""
+        windows, so a read must never wait unbounded). ``BadInput`` for ``n < 1``.
+
+        Fresh after a move (P7): the stream's first window holds only samples taken after
+        the stream was started — the station starts it once the stand is in position — so
+        nothing of the previous pose; ``host_time_s`` is the station clock at reception
+        (never before the stream started). Counters (P8) are the probe's, unwrapped across
+        its ``capabilities.counter_modulo``: a window past a wrap is as consecutive as any.
+        Temperature (P9) in °C, within ``TEMPERATURE_RANGE_C``."""
 
 
 class Probe(Protocol):
@@ -308,6 +362,12 @@ class Probe(Protocol):
     that a level probe (stand at inclination 0) reads about +1 g on z, and the field's
     magnitude is the site's total field. The fit, the verification and the write-back all
     rest on this: counts that are not counts (mg, g), or a flipped axis, calibrate wrong.
+    They are the counts the probe's own calibration applies to (P10), and the
+    sensitivities the device's: a driver that rescales its counts (a magnetometer in
+    0.1 µT or nT, its sensitivity reported to match) is self-consistent to every reading
+    and yet makes coefficients the probe applies wrong — the kit writes a calibration and
+    reads the probe's own output against gravity and the field to find it. Every count is
+    within ``capabilities.counts_range`` (at its ends: saturated).
     """
 
     sample_rate_hz: int  # of its stream, Hz
@@ -343,7 +403,28 @@ class Probe(Protocol):
         ``capabilities.layouts``). A failure after the first byte is written is rolled
         back — the previous calibration active now and after a power-up — and raised as
         ``WriteBackError`` with its ``Rollback``. The station writes only coefficients
-        that passed verification in the same run, inside a section Ctrl-C cannot cut."""
+        that passed verification in the same run, inside a section Ctrl-C cannot cut.
+        A layout it claims (``capabilities.layouts``, ``accepts_layout``) is stored as that
+        layout: read back, the active calibration is of that layout (P11)."""
+
+    def calibrated_output(self, n_samples: int) -> CalibratedBlock:
+        """(P10) Only where ``capabilities.calibrated_output``: ``n_samples`` distinct
+        samples, each as the probe itself calibrates it with its active calibration (the
+        probe's arithmetic, never the driver's: the INC-3AM's 0x2001) beside the raw counts
+        of that same sample. Streaming need not be on. No calibration active:
+        ``ProbeError``. The station's as-left check asks it after every write."""
+
+    def undo_write(self, report: WriteReport) -> Rollback:
+        """Put back the calibration that was active before the write ``report`` describes
+        — active now and after a power-up, as a failed write is rolled back — and confirm
+        it, from the report alone (another connection may have made the write): the
+        station calls it when its as-left check finds the probe does not apply what was
+        written (P5)."""
+
+    def reset(self) -> None:
+        """Only where ``capabilities.reset``: restart the probe (its reset command or a
+        power cycle) and return once it answers again; what it applies then is what its
+        non-volatile memory holds. Ends any stream."""
 
     def present(self, timeout_s: float) -> bool:
         """Whether a probe was heard on the line within the last ``timeout_s`` or answers

@@ -24,6 +24,7 @@ from rig.errors import BadInput
 from rig.plugins import PROBE_GROUP, STAND_GROUP, find
 
 if TYPE_CHECKING:
+    from calib.model import ProbeCoefficients
     from rig.clock import Clock
     from rig.config import ProbeConfig, StandConfig, StationConfig
     from rig.devices import Probe, Stand
@@ -57,6 +58,22 @@ class SimProbeDevice(SimDevice, Protocol):
         """While on, a calibration write is stored but then fails its check, so that the
         driver must roll it back (the conformance kit's rollback case)."""
 
+    def set_counter(self, value: int) -> None:
+        """Optional: the next sample's counter is ``value`` (modulo the device's own
+        counter): the kit's windows past a wrap without streaming a whole counter period
+        first (P8; without it the kit streams past one)."""
+
+
+class SimStandDevice(SimDevice, Protocol):
+    """A stand plugin's simulator: the World's orientation source (``World.attach``: the
+    simulated probe feels its true angles) on a real line."""
+
+    def stand_config(self, base: StandConfig) -> StandConfig:
+        """The station's stand config pointed at this simulator."""
+
+    def true_pose(self) -> Any:
+        """Where the simulated stand truly is (a ``calib.frames.Pose``; the kit's S1)."""
+
 
 class ProbePlugin(Protocol):
     """What a ``rig.probes`` entry point loads."""
@@ -81,6 +98,11 @@ class ProbePlugin(Protocol):
         """Its simulator on ``world`` (optional: without it, no ``--sim``). ``options``
         are the bench's extras a driver may use or ignore (``can_interface``…)."""
 
+    def certificate(self, serial: str, dip_deg: float, total_field_ut: float) -> ProbeCoefficients:
+        """Optional: the certificate of its simulated probe with this serial — the exact
+        coefficients of the simulator's truth, as a calibration lab issues them for a
+        master probe — so that ``rig qualify --sim`` can qualify with it."""
+
 
 class StandPlugin(Protocol):
     """What a ``rig.stands`` entry point loads."""
@@ -92,6 +114,10 @@ class StandPlugin(Protocol):
     def endpoint(self, config: StandConfig) -> str: ...
 
     def open(self, config: StationConfig, clock: Clock) -> Stand: ...
+
+    def simulate(self, world: World, config: StationConfig, clock: Clock) -> SimStandDevice:
+        """Optional: its simulator on ``world`` for ``--sim`` (the built-in Modbus stand's is
+        the bench's own RS-3). ``clock`` is the devices' view of the bench's clock."""
 
 
 def probe(name: str, where: str = "station config") -> ProbePlugin:

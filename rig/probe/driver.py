@@ -26,6 +26,7 @@ from rig.devices import (
     LAYOUT_CONSTANT,
     LAYOUT_TEMPERATURE_POLYNOMIAL,
     ActiveCalibration,
+    CalibratedBlock,
     ProbeCapabilities,
     ProbeIdentity,
     Rollback,
@@ -65,9 +66,11 @@ CHECK_GRAVITY_NORM_G = (0.9, 1.1)
 SAME_SAMPLE_ATTEMPTS = 5
 BUSY_BACKOFF_S = 0.05  # wall time, doubled on each retry
 
-# layout 2 needs firmware 2.5 (0x2304 says 424): ``accepts_layout`` asks the probe at hand
+# layout 2 needs firmware 2.5 (0x2304 says 424): ``accepts_layout`` asks the probe at hand;
+# 0x2001 is the probe's own calibrated output (INTEGER16 counts, a 16-bit counter)
 CAPABILITIES = ProbeCapabilities(
-    "INC-3AM", (LAYOUT_CONSTANT, LAYOUT_TEMPERATURE_POLYNOMIAL), odm.SLOT_NAMES
+    "INC-3AM", (LAYOUT_CONSTANT, LAYOUT_TEMPERATURE_POLYNOMIAL), odm.SLOT_NAMES,
+    calibrated_output=True,
 )
 
 
@@ -276,6 +279,79 @@ class ProbeDriver:
     ) -> WriteReport:
         return _WriteBack(self, coefficients).run()
 
+    def calibrated_output(self, n_samples: int) -> CalibratedBlock:
+        """``n_samples`` distinct samples, each read as raw output (0x2000) and as the probe
+        calibrates it (0x2001) — the same sample: its counter before and after the reads
+        agree — at the probe's slowest rate, so that the reads fit in one sample period."""
+        if n_samples < 1:
+            raise BadInput(f"sample count must be at least 1, got {n_samples}")
+        rate = self.read(odm.SAMPLE_RATE)
+        slowest = int(odm.variable(self._od, odm.SAMPLE_RATE, 0).min)
+        self.write(odm.SAMPLE_RATE, 0, slowest)
+        rows: list[tuple[int, NDArray[np.float64], NDArray[np.float64], float]] = []
+        try:
+            for _ in range(n_samples * SAME_SAMPLE_ATTEMPTS):
+                row = self._same_sample()
+                if row is not None and (not rows or row[0] != rows[-1][0]):
+                    rows.append(row)
+                    if len(rows) == n_samples:
+                        break
+                self._clock.sleep(1.0 / slowest)  # the next sample
+        finally:
+            self.write(odm.SAMPLE_RATE, 0, rate)
+        if len(rows) < n_samples:
+            raise ProbeError(
+                f"{self.transport.name}: {len(rows)} of {n_samples} samples of 0x2000 and "
+                f"0x2001 could be read whole (the probe took a new one during the reads)"
+            )
+        raw = np.array([r[1] for r in rows])
+        out = np.array([r[2] for r in rows])
+        return CalibratedBlock(
+            counter=np.array([r[0] for r in rows], dtype=np.int64), acc=raw[:, :3],
+            mag=raw[:, 3:], temperature_c=np.array([r[3] for r in rows]),
+            gravity_g=out[:, :3], field_ut=out[:, 3:],
+        )
+
+    def _same_sample(self) -> tuple[int, NDArray[np.float64], NDArray[np.float64], float] | None:
+        """One sample's counter, raw output (6), calibrated output (6) and temperature (°C);
+        None if the probe took a new sample during the reads."""
+        counter = self.read(odm.RAW, 8)
+        raw = [self.read(odm.RAW, i) for i in range(1, 8)]
+        out = [self.read(odm.CALIBRATED, i) for i in range(1, 7)]
+        if self.read(odm.RAW, 8) != counter:
+            return None
+        return counter, np.array(raw[:6], dtype=float), np.array(out, dtype=float), raw[6] / 100
+
+    def undo_write(self, report: WriteReport) -> Rollback:
+        """Put back what was active before the write ``report`` describes, as a failed write
+        is rolled back: from the probe's slots as they are now (the written slot's earlier
+        content is gone, so a copy of the previous block one sequence lower stands for it;
+        a probe that had no calibration gets the nominal block)."""
+        undo = _WriteBack(self, None)
+        with undo.step("identify"):
+            undo.identity = self.identify()
+            undo.before = {s: self.read_bytes(odm.SLOT_INDEX[s]) for s in odm.SLOT_INDEX}
+        previous_slot = report.previous_slot
+        sequence = 0
+        if previous_slot:
+            try:
+                kept = decode_block(undo.before[previous_slot])
+            except BlockError as exc:
+                raise ProbeError(f"{self.transport.name}: cannot undo the write: slot "
+                                 f"{odm.SLOT_NAMES[previous_slot]} no longer holds a valid "
+                                 f"block ({exc})") from None
+            if kept.crc != report.previous_crc:
+                raise ProbeError(
+                    f"{self.transport.name}: cannot undo the write: slot "
+                    f"{odm.SLOT_NAMES[previous_slot]} holds CRC 0x{kept.crc:08X}, not the "
+                    f"previous calibration's 0x{report.previous_crc:08X}"
+                )
+            sequence = kept.sequence
+        undo.previous = ActiveCalibration(previous_slot, report.previous_crc, sequence, None)
+        undo.target = report.slot
+        undo.before[report.slot] = b""  # what it held before the write is not known
+        return undo.roll_back()
+
     def close(self) -> None:
         self.transport.close()
 
@@ -333,7 +409,7 @@ class _WriteBack:
     """
 
     def __init__(
-        self, driver: ProbeDriver, coefficients: ProbeCoefficients | ThermalCoefficients
+        self, driver: ProbeDriver, coefficients: ProbeCoefficients | ThermalCoefficients | None
     ) -> None:
         self.driver, self.coefficients = driver, coefficients
         self.name = driver.transport.name
@@ -419,28 +495,8 @@ class _WriteBack:
 
     def same_sample(self) -> tuple[int, NDArray[np.float64], NDArray[np.float64], float]:
         """Raw (0x2000) and calibrated (0x2001) output and the temperature (°C) of one
-        sample: the counter read before and after the reads must agree. The probe samples
-        at its slowest rate meanwhile, so that the reads fit in one sample period."""
-        d = self.driver
-        rate = d.read(odm.SAMPLE_RATE)
-        slowest = int(odm.variable(d._od, odm.SAMPLE_RATE, 0).min)
-        d.write(odm.SAMPLE_RATE, 0, slowest)
-        try:
-            for _ in range(SAME_SAMPLE_ATTEMPTS):
-                counter = d.read(odm.RAW, 8)
-                raw = [d.read(odm.RAW, i) for i in range(1, 8)]
-                out = [d.read(odm.CALIBRATED, i) for i in range(1, 7)]
-                if d.read(odm.RAW, 8) == counter:
-                    return (
-                        counter, np.array(raw[:6], dtype=float), np.array(out, dtype=float),
-                        raw[6] / 100.0,
-                    )
-        finally:
-            d.write(odm.SAMPLE_RATE, 0, rate)
-        raise ProbeError(
-            f"{self.name}: the probe took a new sample during each of {SAME_SAMPLE_ATTEMPTS} "
-            "readings of 0x2000 and 0x2001 at its slowest rate"
-        )
+        sample, at the probe's slowest rate meanwhile."""
+        return _one(self.driver.calibrated_output(1))
 
     def sanity_check(
         self, block: CalibrationBlock
@@ -537,6 +593,12 @@ class _WriteBack:
                 if previous.slot else ": the probe stays uncalibrated"
             )
         return Rollback(ok, changed, action, *active)
+
+
+def _one(block: CalibratedBlock) -> tuple[int, NDArray[np.float64], NDArray[np.float64], float]:
+    raw = np.concatenate([block.acc[0], block.mag[0]])
+    out = np.concatenate([block.gravity_g[0], block.field_ut[0]])
+    return int(block.counter[0]), raw, out, float(block.temperature_c[0])
 
 
 def _diff(expected: bytes, got: bytes) -> str:

@@ -8,6 +8,7 @@ from __future__ import annotations
 from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
+    from calib.model import ProbeCoefficients
     from rig.clock import Clock
     from rig.config import ProbeConfig, StationConfig
     from rig.probe.driver import ProbeDriver
@@ -52,6 +53,12 @@ class Inc3amPlugin:
             world, config.probe, config.sim.probe, config.records_dir, can_interface,
             can_channel,
         )
+
+    def certificate(self, serial: str, dip_deg: float, total_field_ut: float) -> ProbeCoefficients:
+        from rig.sim.probe import certificate
+        from rig.sim.world import EarthField
+
+        return certificate(serial, EarthField(dip_deg=dip_deg, total_field_ut=total_field_ut))
 
 
 DRIVER = Inc3amPlugin()

@@ -21,7 +21,7 @@ COUNTER_MODULO = 1 << 16  # 0x2000:08 is UNSIGNED16 and wraps
 
 @dataclass(frozen=True)
 class RawSample:
-    """One whole sample as the probe sent it (counter still 16-bit)."""
+    """One whole sample as the probe sent it (its counter not unwrapped)."""
 
     counter: int
     acc: tuple[int, int, int]  # counts
@@ -65,14 +65,16 @@ class SampleQueue:
     many of them arrived: a dropped sample leaves its slot empty.
     """
 
-    def __init__(self, maxlen: int = 1 << 15) -> None:
+    def __init__(self, maxlen: int = 1 << 15, modulo: int = COUNTER_MODULO) -> None:
+        """``modulo``: the probe's counter wraps there (``ProbeCapabilities.counter_modulo``)."""
+        self._modulo = modulo
         self._items: collections.deque[tuple[int, RawSample]] = collections.deque()
         self._maxlen = maxlen
         self._cond = threading.Condition()
         self._early: list[RawSample] = []  # arrived before start(): sorted out by it
         self._started = False
         self._fresh = False  # a sample of this stream has arrived
-        self._last = 0  # the last counter accepted (16-bit) …
+        self._last = 0  # the last counter accepted (as sent) …
         self._unwrapped = 0  # … and unwrapped
         self._seen = 0  # the highest unwrapped counter any frame has shown
         self._next = 0  # the first counter of the next window
@@ -97,7 +99,7 @@ class SampleQueue:
         ``t_on``) are this stream's, one every 1 / ``rate_hz`` of clock time."""
         with self._cond:
             self._started, self._fresh = True, False
-            self._last = self._unwrapped = self._seen = self._base = base % COUNTER_MODULO
+            self._last = self._unwrapped = self._seen = self._base = base % self._modulo
             self._next = self._base + 1
             self._t_on, self._period_s = t_on, 1.0 / rate_hz
             early, self._early = self._early, []
@@ -120,20 +122,20 @@ class SampleQueue:
         not over yet: its other frames may still be on their way."""
         with self._cond:
             if self._started:
-                step = (counter - self._last) % COUNTER_MODULO
-                if 0 < step < COUNTER_MODULO // 2:
+                step = (counter - self._last) % self._modulo
+                if 0 < step < self._modulo // 2:
                     self._seen = max(self._seen, self._unwrapped + step - 1)
                 self._cond.notify_all()  # a delivery: the devices are still at it
 
     def _accept(self, sample: RawSample) -> None:
-        step = (sample.counter - self._last) % COUNTER_MODULO
-        if not self._fresh and (step == 0 or step >= COUNTER_MODULO // 2):
+        step = (sample.counter - self._last) % self._modulo
+        if not self._fresh and (step == 0 or step >= self._modulo // 2):
             self.stale += 1  # taken before this stream began
             return
         if step == 0:
             self.duplicates += 1
             return
-        if step >= COUNTER_MODULO // 2:
+        if step >= self._modulo // 2:
             self._error = ProbeError(
                 f"sample counter went back from {self._last} to {sample.counter}: "
                 "the probe restarted its counter (rebooted?)"

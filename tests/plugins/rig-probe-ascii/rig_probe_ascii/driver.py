@@ -25,6 +25,7 @@ from rig.clock import Clock
 from rig.devices import (
     LAYOUT_CONSTANT,
     ActiveCalibration,
+    CalibratedBlock,
     ProbeCapabilities,
     ProbeError,
     ProbeIdentity,
@@ -41,7 +42,10 @@ from rig.probe.transport import RawSample, SampleQueue
 from rig_probe_ascii import protocol as pr
 
 MODEL = "ASCII-9"
-CAPABILITIES = ProbeCapabilities(MODEL, (LAYOUT_CONSTANT,), {0: "none", 1: "active"})
+# INTEGER16 counts, a 16-bit counter; $OUT is the probe's own calibrated output; $RESET
+CAPABILITIES = ProbeCapabilities(MODEL, (LAYOUT_CONSTANT,), {0: "none", 1: "active"},
+                                 counter_modulo=pr.COUNTER_MODULO, calibrated_output=True,
+                                 reset=True)
 _READ_CHUNK_S = 0.02
 CHECK_GRAVITY_TOLERANCE_G = 1e-3  # the probe's calibrated output against the block's
 CHECK_FIELD_TOLERANCE_UT = 0.05
@@ -65,7 +69,7 @@ class AsciiLine:
         if not settings.port:
             raise BadInput("probe.ascii.port: no serial port configured (e.g. /dev/ttyUSB2)")
         self.name = f"ascii {settings.port}"
-        self.samples = SampleQueue()
+        self.samples = SampleQueue(modulo=CAPABILITIES.counter_modulo)
         self._settings, self._clock = settings, clock
         self._lock = threading.Lock()
         self._replies: queue.Queue[list[str]] = queue.Queue(64)
@@ -268,6 +272,46 @@ class AsciiProbe:
             )
         return _WriteBack(self, coefficients).run()
 
+    def calibrated_output(self, n_samples: int) -> CalibratedBlock:
+        """``n_samples`` distinct samples from ``OUT`` (the latest sample, raw and as the
+        probe calibrates it), one sample period apart."""
+        if n_samples < 1:
+            raise BadInput(f"sample count must be at least 1, got {n_samples}")
+        rows: list[tuple[int, np.ndarray]] = []
+        for _ in range(3 * n_samples):
+            counter, values = _out(self.line.name, self.line.request("OUT"))
+            if not rows or counter != rows[-1][0]:
+                rows.append((counter, values))
+                if len(rows) == n_samples:
+                    break
+            self._clock.sleep(1.0 / self.sample_rate_hz)
+        else:
+            raise ProbeError(f"{self.line.name}: OUT gave {len(rows)} distinct samples in "
+                             f"{3 * n_samples} requests, not {n_samples}")
+        v = np.array([r[1] for r in rows])
+        n = len(rows)
+        return CalibratedBlock(
+            counter=np.array([r[0] for r in rows], dtype=np.int64), acc=v[:, 0:3],
+            mag=v[:, 3:6], temperature_c=np.full(n, np.nan), gravity_g=v[:, 6:9],
+            field_ut=v[:, 9:12],
+        )
+
+    def undo_write(self, report: WriteReport) -> Rollback:
+        """``REVERT`` the calibration ``report`` committed: its backup (the one before it,
+        or none) becomes active again; confirmed with ``CAL``."""
+        crc = f"{report.crc:08X}"
+        previous = f"{report.previous_crc:08X}" if report.previous_slot else "0"
+        return _WriteBack.revert(self.line, self, crc, previous, bool(report.previous_slot))
+
+    def reset(self) -> None:
+        """``RESET``: the probe restarts (RAM lost, its memory kept) and answers again."""
+        self.line.streaming = False
+        self.line.request("RESET")
+        timeout_s = detect_timeout_s(self.line._settings)
+        if not self.present(timeout_s):
+            raise ProbeTimeout(f"{self.line.name}: no answer within {timeout_s:g} s after RESET")
+        self.sample_rate_hz = self._apply_rate()
+
     def close(self) -> None:
         if self._closed:
             return
@@ -392,14 +436,7 @@ class _WriteBack:
         )
 
     def sanity_check(self, cal: pr.Calibration) -> tuple[tuple, tuple, int]:
-        fields = self.probe.line.request("OUT")
-        try:
-            counter = int(fields[0])
-            values = np.array([float(x) for x in fields[1:]])
-        except (IndexError, ValueError):
-            raise ProbeError(f"{self.name}: OUT answered {fields}") from None
-        if values.shape != (12,):
-            raise ProbeError(f"{self.name}: OUT answered {fields}")
+        counter, values = _out(self.name, self.probe.line.request("OUT"))
         raw_acc, raw_mag, gravity, field_ut = values[0:3], values[3:6], values[6:9], values[9:12]
         expected_g, expected_b = cal.apply(raw_acc, raw_mag)
         problems = []
@@ -418,18 +455,34 @@ class _WriteBack:
         return tuple(gravity.tolist()), tuple(field_ut.tolist()), counter
 
     def roll_back(self, cal: pr.Calibration, previous: pr.Calibration | None) -> Rollback:
-        line = self.probe.line
         want = previous.crc if previous else "0"
+        return self.revert(self.probe.line, self.probe, cal.crc, want, previous is not None)
+
+    @staticmethod
+    def revert(line: AsciiLine, probe: AsciiProbe, crc: str, want: str, had: bool) -> Rollback:
+        """``REVERT,crc`` and confirm with ``CAL`` that ``want`` (a CRC, "0": none) is active."""
         try:
-            line.request("REVERT", cal.crc)
-            active = self.probe._calibration("CAL")
+            line.request("REVERT", crc)
+            active = probe._calibration("CAL")
         except ProbeError as exc:
             return Rollback(False, True, f"rollback: {exc}")
         now = active.crc if active else "0"
-        what = (f"reverted to the previous calibration (CRC {want})" if previous
+        what = (f"reverted to the previous calibration (CRC {want})" if had
                 else "reverted: the probe stays uncalibrated")
         return Rollback(now == want, True, what, 1 if active else 0,
                         int(now, 16) if active else 0)
+
+
+def _out(name: str, fields: list[str]) -> tuple[int, np.ndarray]:
+    """``OUT``'s counter and its 12 numbers: raw acc, raw mag (counts), gravity, field."""
+    try:
+        counter = int(fields[0])
+        values = np.array([float(x) for x in fields[1:]])
+    except (IndexError, ValueError):
+        raise ProbeError(f"{name}: OUT answered {fields}") from None
+    if values.shape != (12,) or not np.all(np.isfinite(values)):
+        raise ProbeError(f"{name}: OUT answered {fields}")
+    return counter, values
 
 
 def open_probe(settings: AsciiSettings, sample_rate_hz: int, clock: Clock,

@@ -10,6 +10,7 @@ from typing import TYPE_CHECKING, Any
 from rig_probe_ascii.driver import AsciiSettings
 
 if TYPE_CHECKING:
+    from calib.model import ProbeCoefficients
     from rig.clock import Clock
     from rig.config import ProbeConfig, StationConfig
     from rig.sim.world import World
@@ -47,6 +48,11 @@ class AsciiPlugin:
         settings = config.sim.probe  # serial, noise, ambient, state_dir, reply latency
         state = settings.state_dir or Path(config.records_dir) / ".sim-probe"
         return SimAsciiProbe(world, dataclasses.replace(settings, state_dir=state), state)
+
+    def certificate(self, serial: str, dip_deg: float, total_field_ut: float) -> ProbeCoefficients:
+        from rig_probe_ascii.sim import certificate
+
+        return certificate(serial, dip_deg, total_field_ut)
 
 
 DRIVER = AsciiPlugin()

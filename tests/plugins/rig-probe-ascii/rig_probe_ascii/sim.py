@@ -20,6 +20,7 @@ from typing import Any
 import numpy as np
 import serial
 
+from calib.model import ProbeCoefficients
 from calib.synthetic import ProbeTruth, draw_sensor_errors
 from rig.config import ProbeConfig, SimProbeConfig
 from rig.devices import validate_serial
@@ -35,6 +36,26 @@ RATES_HZ = (10, 200)
 FIRMWARE = "1.3.0"
 WRITE_STALL_S = 0.5  # wall time the host may leave the line unread before lines are lost
 FAULT_OFFSET_G = 0.05  # fail_writes: the calibrated output misapplies the calibration
+
+
+def truth(serial_number: str) -> ProbeTruth:
+    """The sensor errors of the simulated ASCII-9 with this serial (drawn from it)."""
+    rng = np.random.default_rng([int(validate_serial(serial_number)[3:]), 9])
+    return ProbeTruth(
+        draw_sensor_errors(rng, full_scale_counts=FULL_SCALE_G * ACC_COUNTS_PER_G),
+        draw_sensor_errors(rng, full_scale_counts=FULL_SCALE_UT * MAG_COUNTS_PER_UT),
+        ACC_COUNTS_PER_G, MAG_COUNTS_PER_UT,
+    )
+
+
+def certificate(serial_number: str, dip_deg: float, total_field_ut: float) -> ProbeCoefficients:
+    """A simulated ASCII-9's certificate: the exact coefficients of its truth, as a
+    calibration lab would issue them for a master probe (``rig qualify --sim``)."""
+    exact = truth(serial_number).coefficients(dip_deg, total_field_ut, serial_number)
+    return ProbeCoefficients(
+        exact.accelerometer, exact.magnetometer, exact.reference, "certificate",
+        serial_number, {"issued_by": "the simulated calibration lab (rig --sim)"},
+    )
 
 
 class SimAsciiProbe:
@@ -64,12 +85,7 @@ class SimAsciiProbe:
         """Become the probe with this serial: its truth and its memory file."""
         self.serial = validate_serial(serial_number, "[sim.probe] serial")
         number = int(self.serial[3:])
-        rng = np.random.default_rng([number, 9])
-        self.truth = ProbeTruth(
-            draw_sensor_errors(rng, full_scale_counts=FULL_SCALE_G * ACC_COUNTS_PER_G),
-            draw_sensor_errors(rng, full_scale_counts=FULL_SCALE_UT * MAG_COUNTS_PER_UT),
-            ACC_COUNTS_PER_G, MAG_COUNTS_PER_UT,
-        )
+        self.truth = truth(self.serial)
         self._noise = np.random.default_rng([number, 10])
         self.memory_path = self._state_dir / f"{self.serial}.ascii9.json"
 
@@ -221,6 +237,9 @@ class SimAsciiProbe:
                 raise _Refused("NOSTAGE")
             self._save({"active": self.staged, "backup": memory["active"]})
             return [self.staged.sequence, self.staged.crc]
+        if word == "RESET" and not args:
+            self._boot()  # answered, then up again at once: RAM lost, memory kept
+            return []
         if word == "REVERT" and len(args) == 1:
             memory = self._load()
             active = memory["active"]
@@ -278,6 +297,11 @@ class SimAsciiProbe:
 
     def fail_writes(self, on: bool) -> None:
         self.failing_writes = on
+
+    def set_counter(self, value: int) -> None:
+        """The next sample's counter is ``value`` (the kit's windows past a wrap, P8)."""
+        with self._lock:
+            self.counter = (value - 1) % pr.COUNTER_MODULO
 
 
 class _Refused(Exception):
