@@ -197,14 +197,20 @@ def open_station(
 
 
 def open_stand(config: StationConfig, clock: Clock) -> Stand:
-    """The stand through its driver's entry point (``[stand] driver``)."""
-    return drivers.stand(config.stand.driver).open(config, clock)
+    """The stand through its driver's entry point (``[stand] driver``), behind the driver
+    boundary (``rig.boundary``)."""
+    from rig.boundary import GuardedStand
+
+    return GuardedStand(drivers.stand(config.stand.driver), config, clock)
 
 
 def open_probe(config: StationConfig, clock: Clock, *, require_present: bool = True) -> Probe:
-    """The probe through its driver's entry point (``[probe] driver``)."""
-    plugin = drivers.probe(config.probe.driver)
-    return plugin.open(config.probe, clock, require_present=require_present)
+    """The probe through its driver's entry point (``[probe] driver``), behind the driver
+    boundary (``rig.boundary``: undocumented exceptions and answers are device errors)."""
+    from rig.boundary import GuardedProbe
+
+    return GuardedProbe(drivers.probe(config.probe.driver), config.probe, clock,
+                        require_present=require_present)
 
 
 def probe_endpoint(config: StationConfig) -> str:
