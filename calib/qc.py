@@ -100,6 +100,15 @@ def pose_errors(
     )
 
 
+def attitudes(state: uncertainty.FitState, poses_deg: ArrayLike) -> NDArray[np.float64]:
+    """The probe's true attitude (n, 3, 3) at stand read-backs, as the fit of ``state``
+    holds it: through the stand's geometry and zero offsets, then the seat it sat in."""
+    rotations = stand.rotation(np.asarray(poses_deg, float), state.geometry, *state.offsets_deg)
+    if state.seat is not None:  # fitted in a known seat: the probe sat at R·seat
+        rotations = rotations @ state.seat
+    return rotations
+
+
 def _max_abs(x: NDArray) -> float | None:
     x = np.abs(x[~np.isnan(x)])
     return float(x.max()) if len(x) else None
@@ -230,11 +239,7 @@ def check(
     )
     g = a.apply(obs.acc)
     b = m.apply(obs.mag)
-    # the probe's true attitude: the read-back through the stand the fit held
-    rotations = stand.rotation(obs.poses_deg, state.geometry, *state.offsets_deg)
-    if state.seat is not None:  # fitted in a known seat: the probe sat at R·seat
-        rotations = rotations @ state.seat
-    e = pose_errors(g, b, rotations, ref.dip_deg, total, limits)
+    e = pose_errors(g, b, attitudes(state, obs.poses_deg), ref.dip_deg, total, limits)
     sigma = None
     if acc_sigma_counts is not None and mag_sigma_counts is not None:
         sigma = np.hstack([np.asarray(acc_sigma_counts, float), np.asarray(mag_sigma_counts)])

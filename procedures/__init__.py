@@ -111,7 +111,8 @@ PROCEDURES = {
                       "(--offline: on its saved validation captures, no devices)",
                       True, True, "required", ("identify", "verify")),
         ProcedureInfo("write", _then(identify, write),
-                      "write the verified coefficients of --run to the probe", False, True,
+                      "write the verified coefficients of --run to the probe (the as-left "
+                      "check moves the stand)", True, True,
                       "required", ("identify", "write")),
         ProcedureInfo("qualify", qualify,
                       "qualify the station with its master probe: the seat's tilt by roll "

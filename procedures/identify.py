@@ -1,9 +1,11 @@
-"""Identify: who is in the fixture. Reads the probe's identity (its serial validated before
-it is used anywhere), refuses an unexpected probe, and notes its active calibration."""
+"""Identify: who is in the fixture. Reads the probe's identity twice (its serial validated
+before it is used anywhere, and the same both times: a serial that changes between reads
+would file the records under the wrong probe), refuses an unexpected probe, and notes its
+active calibration."""
 
 from __future__ import annotations
 
-from rig.devices import SERIAL_PATTERN, SerialUnreadable
+from rig.devices import SERIAL_PATTERN, ProbeError, SerialUnreadable
 from rig.errors import BadInput
 from rig.runner import Context
 
@@ -25,6 +27,12 @@ def identify(ctx: Context, expected_serial: str | None = None) -> None:
             )
             identity = probe.identify(label_serial=label)
             source = "label"
+        again = probe.identify(label_serial=identity.serial if source == "label" else None)
+        if again.serial != identity.serial:
+            raise ProbeError(
+                f"the probe's serial reads {identity.serial}, then {again.serial}: its "
+                "identity cannot be trusted; nothing was done to it"
+            )
         # a rerun works on one probe's artifacts: only that probe may be in the fixture
         parent_serial = ((ctx.parent or {}).get("probe") or {}).get("serial")
         expected = expected_serial or ctx.options.expected_serial or parent_serial

@@ -59,9 +59,11 @@ from procedures.capture import (
 )
 from procedures.fit import fit_thermal_captures, probe_nominal
 from procedures.identify import identify
+from procedures.posesets import PoseSet
 from procedures.tour import CALIBRATION, VALIDATION
+from procedures.write import as_left, same_probe, write_coefficients
 from rig.captures import CaptureLog, read_captures
-from rig.devices import LAYOUT_TEMPERATURE_POLYNOMIAL, WriteBackError
+from rig.devices import LAYOUT_TEMPERATURE_POLYNOMIAL
 from rig.errors import BadInput, DeviceError
 from rig.interrupts import critical
 from rig.runner import Context, Limit, Step
@@ -190,7 +192,7 @@ def _run(ctx: Context, sleeve: ModbusSleeve, sets: dict, names: dict[str, str]) 
     if coefficients is None or not _verify(ctx, coefficients):
         ctx.emit("message", text="verification failed: nothing was written to the probe")
         return
-    _write(ctx, coefficients)
+    _write(ctx, coefficients, sets[VALIDATION])
 
 
 def _soak(
@@ -376,25 +378,14 @@ def _verify(ctx: Context, coefficients: ThermalCoefficients) -> bool:
         return bool(ctx.results["verified"])
 
 
-def _write(ctx: Context, coefficients: ThermalCoefficients) -> None:
+def _write(ctx: Context, coefficients: ThermalCoefficients, candidates: PoseSet) -> None:
     probe = ctx.need_probe()
-    with ctx.step("write") as step, critical("writing the calibration into the probe"):
-        try:
-            report = probe.write_calibration(coefficients)
-        except WriteBackError as exc:
-            if exc.rollback is not None:
-                step.record["data"]["rollback"] = {
-                    "action": exc.rollback.action, "ok": exc.rollback.ok
-                }
-            raise
-        step.record["data"].update(
-            slot=report.slot, sequence=report.sequence, crc=f"0x{report.crc:08X}",
-            previous_crc=f"0x{report.previous_crc:08X}", layout=2,
-            check_gravity_g=report.check_gravity_g,
-        )
-        ctx.files.record["summary"].update(coefficients_written=True, coefficients_crc=report.crc)
+    with ctx.step("write") as step:
+        same_probe(ctx)
+        report = write_coefficients(ctx, step, coefficients, layout=2)
         ctx.emit("message", text=f"layout-2 block written, slot "
                  f"{probe.capabilities.slot_name(report.slot)}, CRC 0x{report.crc:08X}")
+        as_left(ctx, step, coefficients, report, candidates)
 
 
 def _leave_sleeve(ctx: Context, sleeve: ModbusSleeve) -> None:

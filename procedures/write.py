@@ -3,12 +3,24 @@
 them and takes one sanity reading (``rig.devices.Probe.write_calibration``).
 Refused unless these very
 coefficients passed verification in this run or the run they came from, and unless they
-were fitted for the probe in the fixture.
+were fitted for the probe in the fixture — whose serial is read again right before.
 
 |G| with the new coefficients is measured before anything is written (the probe's own
 samples, calibrated on the host), so a unit that fails it keeps its memory untouched. Any
 failure of the write-back itself is rolled back by the driver (the previous calibration
-active, also after a power-up) and the record says what was put back.
+active, also after a power-up); what the probe holds then is read over a fresh connection
+(the record says so, not the driver's account).
+
+Then the as-left check, through the probe itself (``as_left``): the driver's report of its
+own write is not taken for it. A probe that reports its calibrated output
+(``capabilities.calibrated_output``) is asked at ``AS_LEFT_POSES`` poses of the
+validation set chosen to show both sensors' scale and direction (``calib.as_left``): its
+output is judged against gravity, the reference field and the stand's pose with the
+verification limits, and against the written coefficients applied to the same samples'
+raw counts. A probe that cannot is reset (where it can) and its active calibration read
+again over a fresh connection. A mismatch: the write is undone (``undo_write``), what the
+probe then holds read over a fresh connection, and the unit FAILS — the probe does not
+apply what was written.
 """
 
 from __future__ import annotations
@@ -19,16 +31,29 @@ from typing import Any
 
 import numpy as np
 
+from calib import as_left as asl
+from calib import qc
+from calib.frames import Pose
+from calib.thermal_coefficients import ThermalCoefficients
+from procedures.capture import capture_pose, confirm_seated, ensure_homed
+from procedures.posesets import PoseSet
+from procedures.tour import pose_array
 from procedures.verify import coefficients_digest, run_coefficients
-from rig.devices import Rollback, WriteBackError
-from rig.errors import BadInput
+from rig.devices import ProbeError, Rollback, WriteBackError, WriteReport
+from rig.errors import BadInput, DeviceError
 from rig.interrupts import critical
-from rig.runner import Context, Limit
+from rig.runner import Context, Limit, Step
 
 # The sanity reading before the write: the mean of SANITY_SAMPLES samples at rest,
 # calibrated with the new coefficients, |G| within 1 % of 1 g.
 SANITY_GRAVITY_G = 0.01
 SANITY_SAMPLES = 20
+# The as-left check: at this many poses of the validation set, the probe's own output for
+# this many samples each (after a window that shows the stand has settled).
+AS_LEFT_POSES = 2
+AS_LEFT_SAMPLES = 10
+AS_LEFT_SETTLE_SAMPLES = 20
+NOT_APPLIED = "the probe does not apply what was written"
 
 
 def _passed_verification(ctx: Context, digest: str) -> tuple[str, Mapping[str, Any]] | None:
@@ -47,6 +72,7 @@ def _passed_verification(ctx: Context, digest: str) -> tuple[str, Mapping[str, A
 def write(ctx: Context) -> None:
     probe = ctx.need_probe()
     coefficients = run_coefficients(ctx)
+    candidates = _validation_poses(ctx)  # checked against the travel before anything is written
     with ctx.step("write") as step:
         verified = _passed_verification(ctx, coefficients_digest(coefficients))
         if verified is None:
@@ -61,6 +87,7 @@ def write(ctx: Context) -> None:
                 f"fixture is {serial}: nothing was written"
             )
         step.record["data"]["verified_in_run"] = verified[0]
+        same_probe(ctx)
         at_rest = probe.capture(SANITY_SAMPLES)
         gravity = float(np.linalg.norm(coefficients.accelerometer.apply(at_rest.acc.mean(axis=0))))
         if not step.measure(
@@ -68,35 +95,249 @@ def write(ctx: Context) -> None:
         ):
             ctx.emit("message", text="|G| with the new coefficients is off: nothing was written")
             return
-        # an interrupt waits until the probe and the record agree on what was written
-        with critical("writing the calibration into the probe"):
-            # on disk before the EEPROM changes: a record left by a killed run says so
-            data = step.record["data"]
-            data["eeprom"] = "writing"
-            ctx.files.save()
-            try:
-                report = probe.write_calibration(coefficients)
-            except WriteBackError as exc:
-                data["eeprom"] = _after_failure(exc.rollback)
-                if exc.rollback is not None:
-                    data["rollback"] = _rollback(exc.rollback)
-                raise
-            except Exception:
-                # refused before the first write (the probe's serial, the block): untouched
-                data["eeprom"] = "untouched"
-                raise
-            data["eeprom"] = "written"
-            step.record["data"].update(
-                {k: v for k, v in dataclasses.asdict(report).items() if not k.endswith("crc")},
-                crc=f"0x{report.crc:08X}",
-                previous_crc=f"0x{report.previous_crc:08X}",
-            )
-            ctx.files.record["summary"].update(
-                coefficients_written=True, coefficients_crc=report.crc
-            )
+        report = write_coefficients(ctx, step, coefficients)
         slot = probe.capabilities.slot_name(report.slot)
         ctx.emit("message", text=f"written to the probe, slot {slot} (sequence {report.sequence}), "
                  f"read back byte for byte, active; CRC 0x{report.crc:08X}")
+        as_left(ctx, step, coefficients, report, candidates)
+
+
+def _validation_poses(ctx: Context) -> PoseSet:
+    from procedures.capture import pose_sets
+    from procedures.tour import VALIDATION
+
+    return pose_sets(ctx, VALIDATION)[VALIDATION]
+
+
+def same_probe(ctx: Context) -> None:
+    """The serial, read again right before the write, must be the identify step's."""
+    expected = ctx.identity.serial if ctx.identity else None
+    now = ctx.need_probe().identify().serial
+    if expected is not None and now != expected:
+        raise ProbeError(
+            f"the probe's serial reads {now} now, {expected} at identify: another probe, or "
+            "an identity that cannot be trusted; nothing was written"
+        )
+
+
+def write_coefficients(
+    ctx: Context, step: Step, coefficients: Any, **record: Any
+) -> WriteReport:
+    """``write_calibration`` inside a section an interrupt cannot cut, with the record of
+    what the probe holds kept true (``data.eeprom``) at every moment; ``record``: more of
+    the write's data."""
+    probe = ctx.need_probe()
+    # an interrupt waits until the probe and the record agree on what was written
+    with critical("writing the calibration into the probe"):
+        # on disk before the EEPROM changes: a record left by a killed run says so
+        data = step.record["data"]
+        data["eeprom"] = "writing"
+        ctx.files.save()
+        try:
+            report = probe.write_calibration(coefficients)
+        except WriteBackError as exc:
+            data["eeprom"] = _after_failure(exc.rollback)
+            if exc.rollback is not None:
+                data["rollback"] = _rollback(exc.rollback)
+            _confirm(ctx, data, _previous(_as_found_crc(ctx), exc.rollback, None),
+                     "the failed write")
+            raise
+        except Exception:
+            # refused before the first write (the probe's serial, the block): untouched
+            data["eeprom"] = "untouched"
+            raise
+        data["eeprom"] = "written"
+        data.update(
+            {k: v for k, v in dataclasses.asdict(report).items() if not k.endswith("crc")},
+            crc=f"0x{report.crc:08X}",
+            previous_crc=f"0x{report.previous_crc:08X}",
+            **record,
+        )
+        ctx.files.record["summary"].update(
+            coefficients_written=True, coefficients_crc=report.crc
+        )
+    return report
+
+
+def _as_found_crc(ctx: Context) -> int | None:
+    found = ctx.results.get("as_found")
+    return None if found is None else found.crc
+
+
+def _previous(crc: int | None, rollback: Rollback | None, written: int | None) -> set[int]:
+    """The CRCs that are the probe's previous calibration: its own, and when it had none,
+    the block its driver's rollback says stands for none (the INC-3AM cannot go back to
+    none: it gets its nominal block) — never the written one."""
+    want = set() if crc is None else {crc}
+    if crc == 0 and rollback is not None and rollback.active_crc not in (None, 0, written):
+        want.add(rollback.active_crc)
+    return want
+
+
+def _confirm(ctx: Context, data: dict[str, Any], want: set[int], what: str) -> bool:
+    """Read what the probe holds over a fresh connection (the driver's state gone) and
+    set ``data.eeprom`` by it: "restored" only if it is the previous calibration (a CRC
+    of ``want``). Returns whether it was."""
+    probe = ctx.need_probe()
+    try:
+        if hasattr(probe, "reconnect"):  # the station's boundary (rig.boundary)
+            probe.reconnect()
+        active = probe.read_active_calibration()
+    except DeviceError as exc:
+        data["eeprom"] = "unknown"
+        data["eeprom_check"] = f"after {what}, the probe could not be read: {exc}"
+        return False
+    held = f"0x{active.crc:08X}" if active.slot else "no calibration"
+    if active.crc in want:
+        data["eeprom_check"] = (f"after {what}, read over a fresh connection: the previous "
+                                f"calibration ({held}) is active")
+        if data.get("eeprom") == "unknown":
+            data["eeprom"] = "restored"
+        return True
+    wanted = " or ".join(f"0x{c:08X}" for c in sorted(want)) or "unknown"
+    data["eeprom"] = "unknown"
+    data["eeprom_check"] = (f"after {what}, read over a fresh connection: the probe holds "
+                            f"{held}, not the previous calibration ({wanted})")
+    return False
+
+
+# ---------------------------------------------------------------- as left
+
+
+def as_left(
+    ctx: Context, step: Step, coefficients: Any, report: WriteReport, candidates: PoseSet
+) -> bool:
+    """The as-left check of the write ``report`` (see the module): recorded as the write
+    step's ``as_left``; a mismatch undoes the write and fails the step. Returns whether
+    the probe applies what was written."""
+    probe = ctx.need_probe()
+    data = step.record["data"]
+    active = probe.read_active_calibration()
+    problems = []
+    if (active.slot, active.crc) != (report.slot, report.crc):
+        problems.append(
+            f"{NOT_APPLIED}: its active calibration is slot {active.slot} CRC "
+            f"0x{active.crc:08X}, not the written slot {report.slot} CRC 0x{report.crc:08X}"
+        )
+        data["as_left"] = {"evidence": "the active calibration", "verdict": "fail",
+                           "failures": list(problems)}
+    elif probe.capabilities.calibrated_output:
+        result = _own_output(ctx, step, coefficients, candidates)
+        data["as_left"] = {"evidence": "the probe's own calibrated output", **result.to_dict()}
+        if result.failures:
+            head = NOT_APPLIED if not result.applies else (
+                "the probe's own output after the write is outside the limits")
+            problems.append(f"{head}: {result.failures[0]}")
+            problems.extend(result.failures[1:])
+    else:
+        problems = _stored_block(ctx, coefficients, report, data)
+    ctx.files.record["summary"]["as_left"] = data["as_left"]["verdict"]
+    if not problems:
+        ctx.emit("message", text=f"as left: {data['as_left']['evidence']} agrees with what "
+                 "was written")
+        return True
+    for problem in problems:
+        step.fail(problem)
+    ctx.emit("message", text=f"as left: {problems[0]}; putting the previous calibration back")
+    _undo(ctx, data, report)
+    return False
+
+
+def _own_output(
+    ctx: Context, step: Step, coefficients: Any, candidates: PoseSet
+) -> asl.AsLeft:
+    """Ask the probe for its own output at the chosen poses of ``candidates``."""
+    probe = ctx.need_probe()
+    dip = coefficients.reference.dip_deg
+    dip = dip if np.isfinite(dip) else 60.0  # a fit without a dip: any field direction does
+    chosen = asl.choose_poses(pose_array([p for _, p in candidates.poses]),
+                              dip, min(AS_LEFT_POSES, len(candidates.poses)))
+    confirm_seated(ctx)
+    ensure_homed(ctx)
+    ids, readbacks, blocks = [], [], []
+    for i in chosen:
+        pid, pose = candidates.poses[i]
+        row, _ = capture_pose(ctx, step, pid, pose, AS_LEFT_SETTLE_SAMPLES)
+        blocks.append(probe.calibrated_output(AS_LEFT_SAMPLES))
+        ids.append(pid)
+        readbacks.append(_angles(row.readback))
+    limits = qc.Limits(**dataclasses.asdict(ctx.config.limits))
+    return asl.judge(
+        coefficients, ids, readbacks, [b.gravity_g for b in blocks], [b.field_ut for b in blocks],
+        [b.acc for b in blocks], [b.mag for b in blocks], [b.temperature_c for b in blocks],
+        limits,
+    )
+
+
+def _angles(pose: Pose) -> list[float]:
+    return [pose.azimuth_deg, pose.inclination_deg, pose.toolface_deg]
+
+
+def _stored_block(
+    ctx: Context, coefficients: Any, report: WriteReport, data: dict[str, Any]
+) -> list[str]:
+    """A probe that cannot report its calibrated output: reset it (where it can) and read
+    its active calibration over a fresh connection; it must be what was written."""
+    probe = ctx.need_probe()
+    how = "a fresh connection"
+    if probe.capabilities.reset:
+        probe.reset()
+        how = "a reset and a fresh connection"
+    if hasattr(probe, "reconnect"):
+        probe.reconnect()
+    else:
+        how = "the same connection (the probe is not behind the station's boundary)"
+    active = probe.read_active_calibration()
+    problems = []
+    if (active.slot, active.crc) != (report.slot, report.crc):
+        problems.append(f"{NOT_APPLIED}: after {how} its active calibration is slot "
+                        f"{active.slot} CRC 0x{active.crc:08X}, not the written CRC "
+                        f"0x{report.crc:08X}")
+    elif not _same_numbers(coefficients, active):
+        problems.append(f"{NOT_APPLIED}: after {how} its active calibration reads back "
+                        "other numbers than were written")
+    data["as_left"] = {
+        "evidence": f"the active calibration re-read over {how}",
+        "verdict": "fail" if problems else "pass", "slot": active.slot,
+        "crc": f"0x{active.crc:08X}", "failures": list(problems),
+    }
+    return problems
+
+
+def _same_numbers(coefficients: Any, active: Any) -> bool:
+    """The written numbers and those read back, to the precision a block stores."""
+    if isinstance(coefficients, ThermalCoefficients):
+        got = getattr(active, "thermal", None)
+        return got is not None and got.terms.shape == coefficients.terms.shape and bool(
+            np.allclose(got.terms, coefficients.terms, rtol=1e-5, atol=1e-9))
+    got = active.coefficients
+    if got is None:
+        return False
+    pairs = ((got.accelerometer, coefficients.accelerometer),
+             (got.magnetometer, coefficients.magnetometer))
+    return all(np.allclose(a.matrix, b.matrix, rtol=1e-5, atol=1e-9)
+               and np.allclose(a.bias, b.bias, rtol=1e-5, atol=1e-6) for a, b in pairs)
+
+
+def _undo(ctx: Context, data: dict[str, Any], report: WriteReport) -> None:
+    """Put the previous calibration back (the driver's ``undo_write``) and record what the
+    probe holds then, read over a fresh connection: "restored" or "unknown"."""
+    probe = ctx.need_probe()
+    summary = ctx.files.record["summary"]
+    with critical("putting the previous calibration back into the probe"):
+        data["eeprom"] = "unknown"  # until the station has read what it holds
+        summary.update(coefficients_written=False, coefficients_crc=None)
+        ctx.files.save()
+        rollback = None
+        try:
+            rollback = probe.undo_write(report)
+        except DeviceError as exc:
+            data["rollback"] = {"ok": False, "changed": True, "action": f"undo failed: {exc}"}
+        else:
+            data["rollback"] = _rollback(rollback)
+        previous = report.previous_crc if report.previous_slot else 0
+        _confirm(ctx, data, _previous(previous, rollback, report.crc), "the undone write")
+        ctx.files.save()
 
 
 def _after_failure(rollback: Rollback | None) -> str:

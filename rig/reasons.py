@@ -247,6 +247,9 @@ def instruction(record: Mapping[str, Any]) -> str | None:
     if status == "fail":
         if state == "written":
             return "set the probe aside for the line engineer: its new calibration failed the check"
+        if state == "unknown":
+            return ("set the probe aside for the line engineer: what its calibration is now is "
+                    "not known (check its active calibration: rig run identify)")
         return "set the probe aside for rework: it keeps its previous calibration"
     if status not in ("aborted", "interrupted", "error"):
         return None
