@@ -255,12 +255,13 @@ def _own_output(
     confirm_seated(ctx)
     ensure_homed(ctx)
     ids, readbacks, blocks = [], [], []
-    for i in chosen:
-        pid, pose = candidates.poses[i]
-        row, _ = capture_pose(ctx, step, pid, pose, AS_LEFT_SETTLE_SAMPLES)
-        blocks.append(probe.calibrated_output(AS_LEFT_SAMPLES))
-        ids.append(pid)
-        readbacks.append(_angles(row.readback))
+    with ctx.time_as("as_left"):
+        for i in chosen:
+            pid, pose = candidates.poses[i]
+            row, _ = capture_pose(ctx, step, pid, pose, AS_LEFT_SETTLE_SAMPLES)
+            blocks.append(probe.calibrated_output(AS_LEFT_SAMPLES))
+            ids.append(pid)
+            readbacks.append(_angles(row.readback))
     limits = qc.Limits(**dataclasses.asdict(ctx.config.limits))
     return asl.judge(
         coefficients, ids, readbacks, [b.gravity_g for b in blocks], [b.field_ut for b in blocks],

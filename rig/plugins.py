@@ -7,8 +7,9 @@ so the station config can validate a driver's own table without importing the de
 
 from __future__ import annotations
 
+import contextlib
 import importlib.metadata as md
-from collections.abc import Callable
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass
 from typing import Any
 
@@ -58,9 +59,30 @@ class Installed:
         return f"{kind} driver {self.name!r} ({self.value} from {self.package} {self.version})"
 
 
+# drivers known to this process only (``registered``), by group: name → "module:object"
+_REGISTERED: dict[str, dict[str, str]] = {PROBE_GROUP: {}, STAND_GROUP: {}}
+
+
+@contextlib.contextmanager
+def registered(group: str, drivers: Mapping[str, str]) -> Iterator[None]:
+    """While the context lasts, ``drivers`` (name → "module:object", the module
+    importable) are drivers of ``group`` in this process, as if installed: a driver in
+    development tried without an install, the tests' drivers broken on purpose
+    (``tests/plugins/rig-probe-broken``). A name an installed package has is refused."""
+    clash = sorted(set(drivers) & set(installed(group)))
+    if clash:
+        raise ValueError(f"{KIND[group]} driver(s) {', '.join(clash)} are installed already")
+    _REGISTERED[group].update(drivers)
+    try:
+        yield
+    finally:
+        for name in drivers:
+            _REGISTERED[group].pop(name, None)
+
+
 def installed(group: str) -> dict[str, Installed]:
     """The drivers of ``group`` installed, by name (a name two packages claim is refused
-    when it is used, naming both)."""
+    when it is used, naming both), and those ``registered`` in this process."""
     found: dict[str, Installed] = {}
     clashes: dict[str, list[str]] = {}
     for ep in md.entry_points(group=group):
@@ -75,6 +97,9 @@ def installed(group: str) -> dict[str, Installed]:
         found[name] = Installed(
             group, name, "", " and ".join(packages), "?", _clash(group, name, packages)
         )
+    for name, value in _REGISTERED[group].items():
+        found.setdefault(name, Installed(group, name, value, "(registered in this process)",
+                                         "-", _import(value)))
     for name, value in BUILT_IN[group].items():
         if name not in found:
             from rig import __version__

@@ -183,6 +183,7 @@ class Context:
     timing_s: dict[str, float] = field(default_factory=dict)  # where the stand time went
     started_s: float = 0.0  # clock time the run began
     _steps: list[Step] = field(default_factory=list)
+    _time_as: list[str] = field(default_factory=list)  # shares that take all stand time now
 
     @property
     def run_id(self) -> str:
@@ -263,11 +264,26 @@ class Context:
         return answer
 
     def add_time(self, what: str, seconds: float) -> None:
-        """Account stand time to the run and to the step in progress."""
+        """Account stand time to the run and to the step in progress (inside ``time_as``,
+        to its share)."""
+        what = self._time_as[-1] if self._time_as else what
         self.timing_s[what] = self.timing_s.get(what, 0.0) + seconds
         if self._steps and self._steps[-1].record["status"] == "running":
             timing = self._steps[-1].record.setdefault("timing_s", {})
             timing[what] = round(timing.get(what, 0.0) + seconds, 3)
+
+    @contextlib.contextmanager
+    def time_as(self, what: str) -> Iterator[None]:
+        """All the stand time inside is one share, ``what`` (the as-left check's moves and
+        windows are not the tour's)."""
+        started, before = self.clock.now(), self.timing_s.get(what, 0.0)
+        self._time_as.append(what)
+        try:
+            yield
+        finally:
+            self._time_as.pop()
+            inside = self.timing_s.get(what, 0.0) - before
+            self.add_time(what, max(0.0, self.clock.now() - started - inside))
 
     def need_stand(self) -> Stand:
         if self.stand is None:

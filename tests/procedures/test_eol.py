@@ -13,6 +13,7 @@ import procedures
 from calib import tour
 from calib.frames import wrap_deg
 from calib.model import ProbeCoefficients
+from procedures.write import AS_LEFT_POSES
 from rig.captures import read_captures
 from rig.config import ProbeFaults, StandFaults, StationConfig
 from rig.errors import BadInput
@@ -121,8 +122,11 @@ def test_eol_passes_and_the_coefficients_are_in_the_eeprom(tmp_path, interface):
     best = tour.best_order(poses, kinematics(RS3)).moves_s + dwell
     bound = summary["kinematic_bound_s"]
     assert best <= bound + 1e-6
-    assert bound <= summary["cycle_time_s"] - timing.get("homing", 0) < 1.1 * bound
-    assert summary["stand_moves"] == n_cal + n_val
+    tour_s = summary["cycle_time_s"] - timing.get("homing", 0) - timing["as_left"]
+    assert bound <= tour_s < 1.1 * bound
+    # the as-left check's moves are the stand's too, their time a share of its own
+    assert summary["stand_moves"] == n_cal + n_val + AS_LEFT_POSES
+    assert 0 < timing["as_left"] < 0.5 * bound
     assert 0 < summary["modbus_requests_per_move"] < 30
     progress = [e for e in events if e.kind == "progress" and e.data["step"] == "capture"]
     assert progress[-1].data["k"] == progress[-1].data["n"] == n_cal + n_val

@@ -38,13 +38,14 @@ WRITE_STALL_S = 0.5  # wall time the host may leave the line unread before lines
 FAULT_OFFSET_G = 0.05  # fail_writes: the calibrated output misapplies the calibration
 
 
-def truth(serial_number: str) -> ProbeTruth:
+def truth(serial_number: str, acc_counts_per_g: int = ACC_COUNTS_PER_G,
+          mag_counts_per_ut: int = MAG_COUNTS_PER_UT) -> ProbeTruth:
     """The sensor errors of the simulated ASCII-9 with this serial (drawn from it)."""
     rng = np.random.default_rng([int(validate_serial(serial_number)[3:]), 9])
     return ProbeTruth(
-        draw_sensor_errors(rng, full_scale_counts=FULL_SCALE_G * ACC_COUNTS_PER_G),
-        draw_sensor_errors(rng, full_scale_counts=FULL_SCALE_UT * MAG_COUNTS_PER_UT),
-        ACC_COUNTS_PER_G, MAG_COUNTS_PER_UT,
+        draw_sensor_errors(rng, full_scale_counts=FULL_SCALE_G * acc_counts_per_g),
+        draw_sensor_errors(rng, full_scale_counts=FULL_SCALE_UT * mag_counts_per_ut),
+        acc_counts_per_g, mag_counts_per_ut,
     )
 
 
@@ -62,6 +63,9 @@ class SimAsciiProbe:
     """A ``rig.drivers.SimProbeDevice``: ``start()``/``stop()`` with the bench."""
 
     interface = "serial"
+    driver = "ascii"  # the driver the station config is pointed at it with
+    acc_counts_per_g, mag_counts_per_ut = ACC_COUNTS_PER_G, MAG_COUNTS_PER_UT
+    counter_modulo = pr.COUNTER_MODULO
 
     def __init__(self, world: World, settings: SimProbeConfig, state_dir: Path) -> None:
         self.world, self.settings = world, settings
@@ -85,7 +89,7 @@ class SimAsciiProbe:
         """Become the probe with this serial: its truth and its memory file."""
         self.serial = validate_serial(serial_number, "[sim.probe] serial")
         number = int(self.serial[3:])
-        self.truth = truth(self.serial)
+        self.truth = truth(self.serial, self.acc_counts_per_g, self.mag_counts_per_ut)
         self._noise = np.random.default_rng([number, 10])
         self.memory_path = self._state_dir / f"{self.serial}.ascii9.json"
 
@@ -119,8 +123,8 @@ class SimAsciiProbe:
         gravity_g, field_ut = self.world.probe_vectors(t)
         acc, mag = self.truth.raw(gravity_g, field_ut)
         s = self.settings
-        acc = acc + self._noise.normal(0.0, s.acc_noise_mg * 1e-3 * ACC_COUNTS_PER_G, 3)
-        mag = mag + self._noise.normal(0.0, s.mag_noise_ut * MAG_COUNTS_PER_UT, 3)
+        acc = acc + self._noise.normal(0.0, s.acc_noise_mg * 1e-3 * self.acc_counts_per_g, 3)
+        mag = mag + self._noise.normal(0.0, s.mag_noise_ut * self.mag_counts_per_ut, 3)
         return self.counter, np.rint(acc), np.rint(mag), round(s.ambient_c * 100)
 
     def _catch_up(self) -> list[bytes]:
@@ -129,7 +133,7 @@ class SimAsciiProbe:
         now = self.world.clock.now()
         lines = []
         while (t := self._t0 + self._k / self.rate_hz) <= now:
-            self.counter = (self.counter + 1) % pr.COUNTER_MODULO
+            self.counter = (self.counter + 1) % self.counter_modulo
             self.latest = self._take(t)
             self._k += 1
             if self.streaming and self.present:
@@ -194,7 +198,7 @@ class SimAsciiProbe:
 
     def _command(self, word: str, args: list[str]) -> list[Any]:
         if word == "ID" and not args:
-            return [self.serial, MODEL, FIRMWARE, ACC_COUNTS_PER_G, MAG_COUNTS_PER_UT]
+            return [self.serial, MODEL, FIRMWARE, self.acc_counts_per_g, self.mag_counts_per_ut]
         if word == "RATE":
             if args:
                 rate = _integer(args)
@@ -280,7 +284,7 @@ class SimAsciiProbe:
 
         settings = base.settings if isinstance(base.settings, AsciiSettings) else AsciiSettings()
         return dataclasses.replace(
-            base, driver="ascii", settings=dataclasses.replace(settings, port=self.endpoint)
+            base, driver=self.driver, settings=dataclasses.replace(settings, port=self.endpoint)
         )
 
     def remove(self) -> None:
@@ -301,7 +305,7 @@ class SimAsciiProbe:
     def set_counter(self, value: int) -> None:
         """The next sample's counter is ``value`` (the kit's windows past a wrap, P8)."""
         with self._lock:
-            self.counter = (value - 1) % pr.COUNTER_MODULO
+            self.counter = (value - 1) % self.counter_modulo
 
 
 class _Refused(Exception):
