@@ -22,6 +22,7 @@ from typing import Any
 from calib.errors import CalibrationError, InconsistentPoseError
 from calib.fit import KnownGeometry, Nominal, Tolerances
 from calib.fit import fit as fit_coefficients
+from calib.inputs import INTEGER16_LIMIT
 from calib.model import ProbeCoefficients
 from calib.thermal import ThermalCoefficients, fit_thermal
 from procedures.capture import recapture
@@ -34,9 +35,11 @@ from rig.runner import Context, Limit, Step
 RECAPTURES = "recaptures-{}.csv"
 
 
-def tolerances(config: StationConfig) -> Tolerances:
-    """The calibrator's tolerances from the station config."""
+def tolerances(config: StationConfig, saturation_counts: float = INTEGER16_LIMIT) -> Tolerances:
+    """The calibrator's tolerances from the station config; ``saturation_counts``: where
+    the probe's counts saturate (``probe_counts_limit``)."""
     return Tolerances(
+        saturation_counts=saturation_counts,
         false_alarm_probability=config.calibration.false_alarm_probability,
         stand_repeatability_deg=config.calibration.stand_repeatability_deg,
         dip_tolerance_deg=config.earth.dip_tolerance_deg,
@@ -57,6 +60,7 @@ def fit_captures(
     total_field_ut: float | None = None,
     refine: bool = True,
     seat: SeatCorrection | None = None,
+    saturation_counts: float = INTEGER16_LIMIT,
 ) -> ProbeCoefficients:
     """calib.fit on a captures file with the station's reference field and tolerances
     (``dip_deg`` and ``total_field_ut`` override the station's ``[earth]``); with the
@@ -77,7 +81,7 @@ def fit_captures(
         exclude=exclude,
         refine=refine,
         nominal=nominal,
-        tolerances=tolerances(config),
+        tolerances=tolerances(config, saturation_counts),
         seat=None if seat is None else seat.matrix(),
         stand=KnownGeometry() if seat is None else seat.known_geometry(),
     )
@@ -131,6 +135,7 @@ def fit_thermal_captures(
     nominal: Nominal,
     dip_deg: float | None = None,
     total_field_ut: float | None = None,
+    saturation_counts: float = INTEGER16_LIMIT,
 ) -> ThermalCoefficients:
     """calib.thermal on a captures file of a temperature calibration (``temperature_c`` on
     every row), with the station's reference field and tolerances: ``rig-coefficients/2``."""
@@ -147,7 +152,7 @@ def fit_thermal_captures(
         order,
         **_shared_inputs(caps, config, serial, dip_deg, total_field_ut),
         nominal=nominal,
-        tolerances=tolerances(config),
+        tolerances=tolerances(config, saturation_counts),
     )
 
 
@@ -172,6 +177,22 @@ def probe_nominal(ctx: Context) -> Nominal:
             if step.get("name") == "identify" and "acc_counts_per_g" in data:
                 return Nominal(data.get("acc_counts_per_g"), data.get("mag_counts_per_ut"))
     return Nominal()
+
+
+def probe_counts_limit(ctx: Context) -> float:
+    """|raw| at which the probe's counts saturate: the end of its driver's declared range
+    (``capabilities.counts_range``, recorded at identify), INTEGER16's when not known."""
+    ranges = []
+    if ctx.probe is not None:
+        ranges.append(ctx.probe.capabilities.counts_range)
+    for record, _ in ctx.lineage():
+        for step in record.get("steps", []):
+            if step.get("name") == "identify":
+                ranges.append((step.get("data") or {}).get("counts_range"))
+    for r in ranges:
+        if isinstance(r, list | tuple) and len(r) == 2 and all(isinstance(x, int) for x in r):
+            return float(min(-r[0], r[1]))
+    return float(INTEGER16_LIMIT)
 
 
 def _captures(path: Path) -> tuple[Captures, list[str]]:
@@ -203,7 +224,8 @@ def fit(ctx: Context) -> None:
             data.update(poses=len(caps), recaptures=used)
             try:
                 coefficients = fit_captures(
-                    caps, ctx.config, method, serial=ctx.serial, nominal=nominal, seat=seat
+                    caps, ctx.config, method, serial=ctx.serial, nominal=nominal, seat=seat,
+                    saturation_counts=probe_counts_limit(ctx),
                 )
             except InconsistentPoseError as exc:
                 data["attempts"].append(_attempt(exc))

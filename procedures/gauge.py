@@ -26,7 +26,7 @@ from calib import qc
 from calib.errors import CalibrationError
 from calib.quantities import QUANTITIES
 from procedures.capture import capture_sets, pose_sets
-from procedures.fit import fit_captures, probe_nominal, seat_correction
+from procedures.fit import fit_captures, probe_counts_limit, probe_nominal, seat_correction
 from procedures.identify import identify
 from procedures.qualify import station_correction
 from procedures.tour import CALIBRATION, VALIDATION
@@ -80,7 +80,8 @@ def _repeat(ctx: Context, step: Step, sets: dict, k: int) -> dict | None:
     method = ctx.options.method or ctx.config.calibration.method
     try:
         coefficients = fit_captures(caps, ctx.config, method, serial=ctx.serial,
-                                    nominal=probe_nominal(ctx), seat=seat_correction(ctx))
+                                    nominal=probe_nominal(ctx), seat=seat_correction(ctx),
+                                    saturation_counts=probe_counts_limit(ctx))
     except CalibrationError as exc:
         step.fail(f"repetition {k}: the captures cannot be calibrated: {exc}")
         return None
@@ -88,7 +89,8 @@ def _repeat(ctx: Context, step: Step, sets: dict, k: int) -> dict | None:
     limits = qc.Limits(**dataclasses.asdict(ctx.config.limits))
     result = qc.check(
         coefficients, val.poses_deg, val.acc, val.mag, limits, pose_ids=val.pose_ids,
-        acc_sigma_counts=val.acc_sigma_counts(), mag_sigma_counts=val.mag_sigma_counts(),
+        saturation_counts=probe_counts_limit(ctx), acc_sigma_counts=val.acc_sigma_counts(),
+        mag_sigma_counts=val.mag_sigma_counts(),
         stand_repeatability_deg=ctx.config.calibration.stand_repeatability_deg,
         exceedance=False,
     )

@@ -56,5 +56,6 @@ def identify(ctx: Context, expected_serial: str | None = None) -> None:
             active_slot=active.slot,
             active_sequence=active.sequence,
             active_crc=f"0x{active.crc:08X}",
+            counts_range=list(probe.capabilities.counts_range),
         )
         ctx.emit("message", text=f"probe {identity.serial}, firmware {identity.firmware}")

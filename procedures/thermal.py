@@ -57,7 +57,7 @@ from procedures.capture import (
     pose_sets,
     samples_for,
 )
-from procedures.fit import fit_thermal_captures, probe_nominal
+from procedures.fit import fit_thermal_captures, probe_counts_limit, probe_nominal
 from procedures.identify import identify
 from procedures.posesets import PoseSet
 from procedures.tour import CALIBRATION, VALIDATION
@@ -314,7 +314,8 @@ def _fit(ctx: Context) -> ThermalCoefficients | None:
         order: int | str = cfg.order if cfg.order == "auto" else int(cfg.order)
         try:
             coefficients = fit_thermal_captures(
-                caps, ctx.config, order, serial=ctx.serial, nominal=probe_nominal(ctx)
+                caps, ctx.config, order, serial=ctx.serial, nominal=probe_nominal(ctx),
+                saturation_counts=probe_counts_limit(ctx),
             )
         except ValueError as exc:  # calib's refusals: the step fails with the reason
             step.fail(str(exc))
@@ -354,7 +355,8 @@ def _verify(ctx: Context, coefficients: ThermalCoefficients) -> bool:
         caps = read_captures(ctx.files.path(FILES[VALIDATION][0]))
         result = check_thermal(
             coefficients, caps.poses_deg, caps.acc, caps.mag, caps.temperature_c, limits,
-            caps.pose_ids, acc_sigma_counts=caps.acc_sigma_counts(),
+            caps.pose_ids, saturation_counts=probe_counts_limit(ctx),
+            acc_sigma_counts=caps.acc_sigma_counts(),
             mag_sigma_counts=caps.mag_sigma_counts(),
             stand_repeatability_deg=ctx.config.calibration.stand_repeatability_deg,
         )

@@ -19,6 +19,7 @@ from calib import qc
 from calib.errors import CalibrationError
 from calib.model import ProbeCoefficients
 from procedures.capture import capture_sets, pose_sets
+from procedures.fit import probe_counts_limit
 from procedures.tour import VALIDATION
 from rig.captures import Captures, read_captures
 from rig.errors import BadInput
@@ -70,7 +71,8 @@ def _as_found(
     try:
         result = qc.check(
             found, caps.poses_deg, caps.acc, caps.mag, limits, pose_ids=caps.pose_ids,
-            acc_sigma_counts=caps.acc_sigma_counts(), mag_sigma_counts=caps.mag_sigma_counts(),
+            saturation_counts=probe_counts_limit(ctx), acc_sigma_counts=caps.acc_sigma_counts(),
+            mag_sigma_counts=caps.mag_sigma_counts(),
             stand_repeatability_deg=ctx.config.calibration.stand_repeatability_deg,
             exceedance=False,
         )
@@ -101,7 +103,8 @@ def verify(ctx: Context) -> None:
         caps = read_captures(source)
         result = qc.check(
             coefficients, caps.poses_deg, caps.acc, caps.mag, limits, pose_ids=caps.pose_ids,
-            acc_sigma_counts=caps.acc_sigma_counts(), mag_sigma_counts=caps.mag_sigma_counts(),
+            saturation_counts=probe_counts_limit(ctx), acc_sigma_counts=caps.acc_sigma_counts(),
+            mag_sigma_counts=caps.mag_sigma_counts(),
             stand_repeatability_deg=ctx.config.calibration.stand_repeatability_deg,
         )
         report = result.to_dict()

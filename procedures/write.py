@@ -222,13 +222,18 @@ def as_left(
         data["as_left"] = {"evidence": "the active calibration", "verdict": "fail",
                            "failures": list(problems)}
     elif probe.capabilities.calibrated_output:
-        result = _own_output(ctx, step, coefficients, candidates)
-        data["as_left"] = {"evidence": "the probe's own calibrated output", **result.to_dict()}
-        if result.failures:
-            head = NOT_APPLIED if not result.applies else (
-                "the probe's own output after the write is outside the limits")
-            problems.append(f"{head}: {result.failures[0]}")
-            problems.extend(result.failures[1:])
+        try:
+            result = _own_output(ctx, step, coefficients, candidates)
+        except _NoOutput as exc:  # no calibration active, or none that it applies
+            problems = _stored_block(ctx, coefficients, report, data, str(exc))
+        else:
+            data["as_left"] = {"evidence": "the probe's own calibrated output",
+                               **result.to_dict()}
+            if result.failures:
+                head = NOT_APPLIED if not result.applies else (
+                    "the probe's own output after the write is outside the limits")
+                problems.append(f"{head}: {result.failures[0]}")
+                problems.extend(result.failures[1:])
     else:
         problems = _stored_block(ctx, coefficients, report, data)
     ctx.files.record["summary"]["as_left"] = data["as_left"]["verdict"]
@@ -259,7 +264,10 @@ def _own_output(
         for i in chosen:
             pid, pose = candidates.poses[i]
             row, _ = capture_pose(ctx, step, pid, pose, AS_LEFT_SETTLE_SAMPLES)
-            blocks.append(probe.calibrated_output(AS_LEFT_SAMPLES))
+            try:
+                blocks.append(probe.calibrated_output(AS_LEFT_SAMPLES))
+            except ProbeError as exc:
+                raise _NoOutput(f"its own output could not be read at pose {pid}: {exc}") from exc
             ids.append(pid)
             readbacks.append(_angles(row.readback))
     limits = qc.Limits(**dataclasses.asdict(ctx.config.limits))
@@ -270,15 +278,20 @@ def _own_output(
     )
 
 
+class _NoOutput(Exception):
+    """The probe did not give its calibrated output (it says so: no calibration active)."""
+
+
 def _angles(pose: Pose) -> list[float]:
     return [pose.azimuth_deg, pose.inclination_deg, pose.toolface_deg]
 
 
 def _stored_block(
-    ctx: Context, coefficients: Any, report: WriteReport, data: dict[str, Any]
+    ctx: Context, coefficients: Any, report: WriteReport, data: dict[str, Any], why: str = ""
 ) -> list[str]:
-    """A probe that cannot report its calibrated output: reset it (where it can) and read
-    its active calibration over a fresh connection; it must be what was written."""
+    """A probe that cannot report its calibrated output (``why``: one that could not
+    now): reset it (where it can) and read its active calibration over a fresh
+    connection; it must be what was written."""
     probe = ctx.need_probe()
     how = "a fresh connection"
     if probe.capabilities.reset:
@@ -298,7 +311,8 @@ def _stored_block(
         problems.append(f"{NOT_APPLIED}: after {how} its active calibration reads back "
                         "other numbers than were written")
     data["as_left"] = {
-        "evidence": f"the active calibration re-read over {how}",
+        "evidence": f"the active calibration re-read over {how}"
+        + (f" ({why})" if why else ""),
         "verdict": "fail" if problems else "pass", "slot": active.slot,
         "crc": f"0x{active.crc:08X}", "failures": list(problems),
     }

@@ -66,12 +66,15 @@ MAX_SAMPLES = 10**9  # samples averaged in one pose
 # A number as the station writes it: ASCII digits, no "1_000" (float() reads that), no
 # Arabic-Indic or full-width digits, no "nan"/"inf".
 NUMBER = re.compile(r"[+-]?([0-9]+(\.[0-9]*)?|\.[0-9]+)([eE][+-]?[0-9]{1,3})?")
-# How large each column's values can be: degrees, INTEGER16 counts (means and sample
-# standard deviations), °C, clock seconds, samples (a sign or a fraction is checked apart).
+# How large each column's values can be: degrees, counts (means and sample standard
+# deviations) of any probe — a driver declares its own range (rig.devices
+# ProbeCapabilities.counts_range, INTEGER16 for the INC-3AM): 32-bit counts bound them
+# all — °C, clock seconds, samples (a sign or a fraction is checked apart).
+MAX_COUNTS = float(2**31)
 BOUNDS = {
     **dict.fromkeys(POSE_COLUMNS, (-1e4, 1e4)),
-    **dict.fromkeys(ACC_COLUMNS + MAG_COLUMNS, (-32768.0, 32767.0)),
-    **dict.fromkeys(ACC_STD_COLUMNS + MAG_STD_COLUMNS, (-65535.0, 65535.0)),
+    **dict.fromkeys(ACC_COLUMNS + MAG_COLUMNS, (-MAX_COUNTS, MAX_COUNTS)),
+    **dict.fromkeys(ACC_STD_COLUMNS + MAG_STD_COLUMNS, (-2 * MAX_COUNTS, 2 * MAX_COUNTS)),
     "temperature_c": (-273.15, 1000.0),
     **dict.fromkeys(EFFECTIVE_COLUMNS, (0.0, MAX_SAMPLES)),
     "t_start": (-1e12, 1e12),

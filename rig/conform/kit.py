@@ -87,9 +87,13 @@ class Run:
     """Collects the clauses; each runs in ``clause()`` and ends passed, failed or skipped.
     ``only``: run just these clauses (the others are left out of the report)."""
 
-    def __init__(self, only: Collection[str] | None = None) -> None:
+    def __init__(self, only: Collection[str] | None = None,
+                 after: Callable[[], None] | None = None) -> None:
+        """``after``: called after each clause (its errors ignored), e.g. to read the serial
+        over the whole run."""
         self.clauses: list[Clause] = []
         self.only = only
+        self._after = after
 
     def clause(self, cid: str, title: str, check: Callable[[], str]) -> None:
         if self.only is not None and cid not in self.only:
@@ -103,6 +107,9 @@ class Run:
         except Exception as exc:  # an undocumented exception is itself a breach
             status, evidence = "fail", f"raised {type(exc).__name__}: {exc}"
         self.clauses.append(Clause(cid, title, status, evidence))
+        if self._after is not None:
+            with contextlib.suppress(Exception, Hung):
+                self._after()
 
 
 class Skip(Exception):

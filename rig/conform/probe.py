@@ -17,6 +17,7 @@ from calib.frames import Pose
 from rig.clock import Clock, WallClock
 from rig.config import StationConfig
 from rig.conform.kit import (
+    WATCHDOG_WALL_S,
     ClauseFailed,
     Hung,
     Report,
@@ -31,8 +32,8 @@ from rig.conform.kit import (
     snapshot,
     wall_for,
 )
-from rig.conform.probe_write import LEVEL, kit_coefficients, mean_of, write_back
-from rig.devices import LAYOUT_CONSTANT, LAYOUTS, Probe, ProbeTimeout
+from rig.conform.probe_write import LEVEL, applies, kit_coefficients, layouts, mean_of, write_back
+from rig.devices import LAYOUT_CONSTANT, LAYOUTS, TEMPERATURE_RANGE_C, Probe, ProbeTimeout
 from rig.errors import BadInput, DeviceError, RigError
 
 # P1: raw counts through the nominal sensitivities against the true vectors. An
@@ -47,16 +48,51 @@ WINDOW = 40  # samples per window of P2
 TIMEOUT_S = 1.0  # P3: the read timeout asked for, clock seconds
 TIMEOUT_MARGIN_S = 1.0  # … and how much later than that the read may end
 SILENT_WALL_S = 10.0  # P4: wall seconds a silent probe's driver may take to say so
+MOVE_S = 2.0  # P7: clock seconds of a move between a stream and the next capture
+UPSIDE_DOWN = Pose(0.0, 0.0, 180.0)  # P7: gravity on −z, where the level pose has +z
+AMBIENT_TOLERANCE_C = 5.0  # P9: the simulated probe's temperature about its ambient
+
+
+class ProbeUnderTest:
+    """The driver the probe clauses run against, and what they share: the simulated bench
+    (None on hardware), the station's clock, ``hold`` (the probe in a pose: the simulated
+    world, or the station's stand), the identity P0 read and the serial after each clause."""
+
+    def __init__(self, open_probe: Callable[[], Probe], clock: Clock, bench: Any,
+                 hold: Callable[[Pose], None], allow_write: bool, config: StationConfig) -> None:
+        self.open_probe, self.clock, self.bench, self.hold = open_probe, clock, bench, hold
+        self.allow_write, self.config = allow_write, config
+        self.probe: Probe = open_probe()
+        self.identity: Any = None
+        self.serials: list[str] = []
+
+    def identify(self) -> Any:
+        if self.identity is None:
+            self.identity = guarded(self.probe.identify, "identify()")
+        return self.identity
+
+    def reopen(self) -> None:
+        """Close the driver and open it again: a fresh connection (no driver state left)."""
+        close_quietly(self.probe)
+        self.probe = self.open_probe()
+
+    def field_ut(self) -> float:
+        """The field's magnitude: the simulated world's, else the station's reference."""
+        if self.bench is not None:
+            return float(np.linalg.norm(self.bench.world.earth.vector_ut()))
+        return self.config.earth.total_field_ut or 50.0
+
+    def note_serial(self) -> None:
+        self.serials.append(guarded(self.probe.identify, "identify()").serial)
 
 
 def conform_probe(
     plugin: Any, config: StationConfig, *, sim: bool = False, allow_write: bool = False,
     only: Collection[str] | None = None, clock: Clock | None = None,
 ) -> Report:
-    """Run the probe clauses (P0 … P6) against the driver ``plugin`` (a ``rig.probes``
+    """Run the probe clauses (P0 … P12) against the driver ``plugin`` (a ``rig.probes``
     plugin object) on its simulator (``sim``) or on the probe ``config`` describes (on
     ``clock``, the wall clock by default)."""
-    run = Run(only)
     given_clock = clock
     with contextlib.ExitStack() as stack:
         # the kit makes the probe go silent on purpose: its stack's log lines are noise
@@ -96,27 +132,35 @@ def conform_probe(
                 guarded(stand.home, "stand home()")
 
         before = snapshot()
-        probe: Probe | None = None
-        with contextlib.suppress(Exception):
-            probe = open_probe()
-        if probe is None:
+        try:
+            dut = ProbeUnderTest(open_probe, clock, bench, hold, allow_write, config)
+        except Exception:
+            run = Run(only)
             run.clause("P0", "identity and capabilities", lambda: _open_fails(open_probe))
             return Report("probe", plugin.name, target, tuple(run.clauses))
-        stack.callback(close_quietly, probe)
-        state: dict[str, Any] = {}
-        run.clause("P0", "identity and capabilities", lambda: _identity(probe, state))
-        run.clause("P1", "units and frames: raw counts, probe frame (a level probe reads +1 g "
-                   "on z)", lambda: _units(probe, state, hold, bench))
-        run.clause("P2", "sample counters and windows", lambda: _windows(probe, clock))
+        stack.callback(lambda: close_quietly(dut.probe))
+        run = Run(only, after=dut.note_serial)
+        run.clause("P0", "identity and capabilities", lambda: _identity(dut))
+        run.clause("P1", "units and frames: raw counts in their declared range, probe frame "
+                   "(a level probe reads +1 g on z)", lambda: _units(dut))
+        run.clause("P2", "sample counters and windows", lambda: _windows(dut))
+        run.clause("P7", "samples are fresh after a move (simulated time between the move and "
+                   "the capture)", lambda: _fresh(dut))
+        run.clause("P8", "counters of the declared width wrap: windows past a wrap",
+                   lambda: _wrap(dut))
+        run.clause("P9", "temperature in °C, plausible", lambda: _temperature(dut))
         run.clause("P3", "a read ends within its timeout (how a capture is cancelled)",
-                   lambda: _timeout(probe, clock, bench))
-        run.clause("P4", "errors of the documented kinds", lambda: _errors(probe, bench, state))
-        run.clause("P5", "write-back: read back, active, rolled back on failure",
-                   lambda: write_back(probe, bench, state, hold, allow_write))
+                   lambda: _timeout(dut))
+        run.clause("P4", "errors of the documented kinds", lambda: _errors(dut))
+        run.clause("P5", "write-back: read back (also over a fresh connection), active, "
+                   "rolled back on failure, undone on request", lambda: write_back(dut))
+        run.clause("P10", "the probe applies its calibration to the counts the driver reports "
+                   "(its own output against gravity and the field)", lambda: applies(dut))
+        run.clause("P11", "every layout claimed is stored as written", lambda: layouts(dut))
+        run.clause("P12", "the same serial over the whole run", lambda: _serials(dut))
         run.clause("P6", "close always releases the line",
-                   lambda: _releases(probe, before, open_probe, simulator_modules(bench)))
+                   lambda: _releases(dut, before, simulator_modules(bench)))
     return Report("probe", plugin.name, target, tuple(run.clauses))
-
 
 
 def _open_fails(open_probe: Callable[[], Probe]) -> str:
@@ -127,9 +171,10 @@ def _open_fails(open_probe: Callable[[], Probe]) -> str:
     raise ClauseFailed("open() failed")  # pragma: no cover - it failed a moment ago
 
 
-def _identity(probe: Probe, state: dict[str, Any]) -> str:
+def _identity(dut: ProbeUnderTest) -> str:
     from rig.devices import validate_serial
 
+    probe = dut.probe
     identity = guarded(probe.identify, "identify()")
     validate_serial(identity.serial, "identify().serial")
     require(identity.acc_counts_per_g > 0 and identity.mag_counts_per_ut > 0,
@@ -148,16 +193,25 @@ def _identity(probe: Probe, state: dict[str, Any]) -> str:
                                                      "accepts_layout()")]
     require(LAYOUT_CONSTANT in accepted,
              f"accepts_layout({LAYOUT_CONSTANT!r}) is False: the probe can hold nothing")
-    state["identity"] = identity
+    lo, hi = caps.counts_range
+    require(isinstance(lo, int) and isinstance(hi, int) and lo < 0 < hi,
+            f"capabilities.counts_range is {caps.counts_range!r}: the raw counts' range")
+    require(isinstance(caps.counter_modulo, int) and caps.counter_modulo >= 2,
+            f"capabilities.counter_modulo is {caps.counter_modulo!r}: the counter's period")
+    dut.identity = identity
     return (f"{caps.model} {identity.serial} firmware {identity.firmware}, "
             f"{identity.acc_counts_per_g} counts/g, {identity.mag_counts_per_ut} counts/µT, "
             f"{rate} Hz, layouts {', '.join(caps.layouts)} (this one accepts "
-            f"{', '.join(accepted)})")
+            f"{', '.join(accepted)}), counts {lo} … {hi}, counter period {caps.counter_modulo}, "
+            f"calibrated output {'yes' if caps.calibrated_output else 'no'}, reset "
+            f"{'yes' if caps.reset else 'no'}")
 
 
-def _units(probe: Probe, state: dict[str, Any], hold: Callable[[Pose], None], bench: Any) -> str:
-    identity = state.get("identity") or guarded(probe.identify, "identify()")
+def _units(dut: ProbeUnderTest) -> str:
+    probe, hold, bench = dut.probe, dut.hold, dut.bench
+    identity = dut.identify()
     k_acc, k_mag = identity.acc_counts_per_g, identity.mag_counts_per_ut
+    lo, hi = probe.capabilities.counts_range
     poses = FRAME_POSES if bench is not None else (LEVEL,)
     evidence = []
     for pose in poses:
@@ -165,6 +219,11 @@ def _units(probe: Probe, state: dict[str, Any], hold: Callable[[Pose], None], be
         acc, mag, block = mean_of(probe)
         require(block.acc.shape[1:] == (3,) and block.mag.shape[1:] == (3,),
                  f"acc and mag must be (n, 3) arrays, got {block.acc.shape} and {block.mag.shape}")
+        counts = np.concatenate([block.acc, block.mag], axis=1)
+        require(bool(np.all((counts >= lo) & (counts <= hi))),
+                f"at {pose} raw counts from {counts.min():g} to {counts.max():g}, outside the "
+                f"declared range {lo} … {hi} (capabilities.counts_range): not the probe's "
+                "counts (a unit the driver adds?) or a range that is not the probe's")
         g = acc / k_acc
         expected = frames.rotation_matrix(pose.azimuth_deg, pose.inclination_deg,
                                           pose.toolface_deg)[2, :]
@@ -187,7 +246,8 @@ def _units(probe: Probe, state: dict[str, Any], hold: Callable[[Pose], None], be
     return "; ".join(evidence)
 
 
-def _windows(probe: Probe, clock: Clock) -> str:
+def _windows(dut: ProbeUnderTest) -> str:
+    probe, clock = dut.probe, dut.clock
     n, rate = WINDOW, probe.sample_rate_hz
     with guarded(probe.stream, "stream()") as stream:
         t0 = clock.now()
@@ -222,7 +282,95 @@ def _windows(probe: Probe, clock: Clock) -> str:
             f"(clock) for {expected:.3f} s at {rate} Hz; median spacing {spacing * 1e3:.1f} ms")
 
 
-def _timeout(probe: Probe, clock: Clock, bench: Any) -> str:
+def _fresh(dut: ProbeUnderTest) -> str:
+    """A stream read at one pose; the stand's move to the opposite pose takes simulated
+    time (the probe still where it was, as during a move); then a capture at the new pose
+    must hold its samples only, all received after it began."""
+    probe, clock = dut.probe, dut.clock
+    k_acc = dut.identify().acc_counts_per_g
+    dut.hold(LEVEL)
+    with guarded(probe.stream, "stream()") as stream:
+        guarded(lambda: stream.read(WINDOW), f"read({WINDOW})")
+    clock.sleep(MOVE_S)  # the stand on its way: samples of the old pose meanwhile
+    dut.hold(UPSIDE_DOWN)
+    started = clock.now()
+    block = guarded(lambda: probe.capture(WINDOW), f"capture({WINDOW})")
+    require(len(block) > 0, f"capture({WINDOW}) gave no samples")
+    z = block.acc[:, 2] / k_acc  # −1 g now, +1 g before the move
+    stale = int(np.sum(z > 0.0))
+    require(stale == 0,
+            f"{stale} of {len(block)} samples of the capture after the move read z "
+            f"{np.round(z[z > 0][:3], 2).tolist()} g, the pose before it ({UPSIDE_DOWN} reads "
+            "−1 g): stale samples (a capture holds only samples taken after its stream began)")
+    early = int(np.sum(block.host_time_s < started - 1e-9))
+    require(early == 0, f"{early} of {len(block)} samples were received (host_time_s) before "
+            "the capture began: stale samples of the previous pose")
+    return (f"{MOVE_S:g} s (clock) of a move after a stream, then {len(block)} samples at "
+            f"{UPSIDE_DOWN}: all of the new pose (z {np.mean(z):+.3f} g), all received after "
+            "the capture began")
+
+
+def _wrap(dut: ProbeUnderTest) -> str:
+    """Consecutive windows across the counter's wrap at ``counter_modulo``: with the
+    simulator's ``set_counter`` just before it, else streaming one whole period."""
+    probe = dut.probe
+    modulo = probe.capabilities.counter_modulo
+    set_counter = getattr(dut.bench.probe, "set_counter", None) if dut.bench else None
+    if set_counter is not None:
+        set_counter(modulo - WINDOW)
+        windows, size, how = 3, WINDOW, f"the simulator's counter set to {modulo - WINDOW}"
+    else:
+        size = 1000
+        windows = -(-(modulo + 2 * WINDOW) // size)
+        how = f"streaming a whole counter period ({modulo / probe.sample_rate_hz:.0f} s)"
+    blocks = []
+    with guarded(probe.stream, "stream()") as stream:
+        for _ in range(windows):
+            blocks.append(guarded(lambda: stream.read(size), f"read({size})",
+                                  wall_s=WATCHDOG_WALL_S * max(1, size // 100)))
+    taken = sum(len(b) for b in blocks)
+    dropped = sum(b.dropped for b in blocks)
+    counters = np.concatenate([np.asarray(b.counter) for b in blocks])
+    require(bool(np.all(np.diff(counters) > 0)),
+            f"counters across the wrap at {modulo} do not increase: "
+            f"{counters[np.argmin(np.diff(counters)):][:4].tolist()}… (unwrapped at another "
+            "width than the probe's counter has?)")
+    require(dropped <= 0.05 * windows * size,
+            f"{dropped} of {windows * size} sample periods dropped across the wrap at {modulo}")
+    return (f"{windows} windows of {size} across the counter's wrap at {modulo} ({how}): "
+            f"{taken} samples, {dropped} dropped, counters {int(counters[0])} … "
+            f"{int(counters[-1])} increasing")
+
+
+def _temperature(dut: ProbeUnderTest) -> str:
+    block = guarded(lambda: dut.probe.capture(WINDOW), f"capture({WINDOW})")
+    temps = np.asarray(block.temperature_c, float)
+    known = temps[np.isfinite(temps)]
+    require(len(known) > 0, "no sample has a temperature (temperature_c all NaN)")
+    lo, hi = TEMPERATURE_RANGE_C
+    t = float(np.mean(known))
+    require(lo <= known.min() and known.max() <= hi,
+            f"temperature {t:g} °C, outside {lo:g} … {hi:g} °C: not °C (kelvin? 0.01 °C?)")
+    if dut.bench is None:
+        return f"{t:.2f} °C, within {lo:g} … {hi:g} °C"
+    ambient = dut.bench.config.sim.probe.ambient_c
+    require(abs(t - ambient) <= AMBIENT_TOLERANCE_C,
+            f"temperature {t:.2f} °C, the simulator's ambient is {ambient:g} °C: not °C "
+            "(Fahrenheit? an offset?)")
+    return f"{t:.2f} °C, the simulator's ambient {ambient:g} °C"
+
+
+def _serials(dut: ProbeUnderTest) -> str:
+    for _ in range(2):
+        dut.note_serial()
+    seen = sorted(set(dut.serials))
+    require(len(seen) == 1, f"identify() gave {' and '.join(seen)} over the run: the serial "
+            "names the records and must not change")
+    return f"{seen[0]} at each of {len(dut.serials)} reads, after every clause"
+
+
+def _timeout(dut: ProbeUnderTest) -> str:
+    probe, clock, bench = dut.probe, dut.clock, dut.bench
     if bench is None or not hasattr(bench.probe, "remove"):
         raise Skip("needs the simulator (a probe that goes silent mid-stream)")
     with guarded(probe.stream, "stream()") as stream:
@@ -262,7 +410,8 @@ def _settle(probe: Probe, clock: Clock) -> None:
         clock.sleep(0.1)
 
 
-def _errors(probe: Probe, bench: Any, state: dict[str, Any]) -> str:
+def _errors(dut: ProbeUnderTest) -> str:
+    probe, bench = dut.probe, dut.bench
     evidence = []
     with guarded(probe.stream, "stream()") as stream:
         try:
@@ -273,7 +422,7 @@ def _errors(probe: Probe, bench: Any, state: dict[str, Any]) -> str:
             raise ClauseFailed(f"read(0) raised {type(exc).__name__}, not BadInput") from None
         else:
             raise ClauseFailed("read(0) was accepted: a sample count below 1 is BadInput")
-    identity = state.get("identity") or guarded(probe.identify, "identify()")
+    identity = dut.identify()
     other = "PR-999999" if identity.serial != "PR-999999" else "PR-999998"
     before = guarded(probe.read_active_calibration, "read_active_calibration()")
     foreign = kit_coefficients(identity, np.ones(3), np.ones(3), other)
@@ -331,15 +480,14 @@ def _closes(probe: Probe, what: str) -> None:
 
 
 def _releases(
-    probe: Probe, before: tuple[dict[str, str], set[int]], open_probe: Callable[[], Probe],
-    simulator: frozenset[str],
+    dut: ProbeUnderTest, before: tuple[dict[str, str], set[int]], simulator: frozenset[str],
 ) -> str:
     """The driver the other clauses used, closed; then one closed while it streams."""
-    _closes(probe, "after use")
+    _closes(dut.probe, "after use")
     held = leaks(before, simulator)
     require(not held, "after close() the driver still holds: " + "; ".join(held))
     before = snapshot()
-    probe = open_probe()
+    probe = dut.open_probe()
     stream = guarded(probe.stream, "stream()")
     reader = guarded(stream.__enter__, "stream().__enter__()")
     guarded(lambda: reader.read(5), "read(5)")

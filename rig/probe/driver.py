@@ -350,6 +350,16 @@ class ProbeDriver:
         undo.previous = ActiveCalibration(previous_slot, report.previous_crc, sequence, None)
         undo.target = report.slot
         undo.before[report.slot] = b""  # what it held before the write is not known
+        if not previous_slot:
+            # back to no calibration, as near as the INC-3AM comes: no other valid block may
+            # win at power-up over the nominal one (a copy a rollback left, say)
+            for slot in odm.SLOT_INDEX:
+                if slot != report.slot and power_up_slot({slot: undo.before[slot]}) == slot:
+                    with undo.step("undo"):
+                        data, _ = undo.replacement()
+                        self._call(lambda s=slot, d=data: self.transport.write_object(
+                            odm.SLOT_INDEX[s], 0, d))
+                        undo.before[slot] = self.read_bytes(odm.SLOT_INDEX[slot])
         return undo.roll_back()
 
     def close(self) -> None:

@@ -543,6 +543,17 @@ class SimProbe:
         conformance kit's rollback case, ``rig.drivers.SimProbeDevice``)."""
         self.inject(dataclasses.replace(self.faults, calibrated_offset_g=0.05 if on else 0.0))
 
+    def set_counter(self, value: int) -> None:
+        """The next sample's counter (0x2000:08) is ``value``: the conformance kit's windows
+        past the counter's wrap without a whole period of samples first (P8)."""
+        firmware = self.firmware
+        if firmware is not None:
+            with firmware._lock:
+                firmware.catch_up()
+                firmware._counter = (value - 1) % (1 << 16)
+                # the latest sample's counter too: what 0x2000:08 reads
+                firmware.latest = dataclasses.replace(firmware.latest, counter=firmware._counter)
+
     @property
     def reported_serial_number(self) -> int:
         """0x1018:04: the probe's own number unless a fault makes it report another."""

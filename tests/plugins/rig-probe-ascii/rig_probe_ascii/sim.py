@@ -305,8 +305,10 @@ class SimAsciiProbe:
     def set_counter(self, value: int) -> None:
         """The next sample's counter is ``value`` (the kit's windows past a wrap, P8)."""
         with self._lock:
+            lines = self._catch_up()  # what was due came first
             self.counter = (value - 1) % self.counter_modulo
-
+            self.latest = (self.counter, *self.latest[1:])  # what LAST answers
+        self._send(*lines)
 
 class _Refused(Exception):
     """A command the probe answers with $ERR,<word>,<code>."""
