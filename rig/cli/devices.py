@@ -460,6 +460,11 @@ def list_drivers(as_json: bool = JSON_OPTION) -> None:
         raise typer.Exit(BadInput.exit_code)
 
 
+CLAUSE_OPTION = typer.Option(
+    None, "--clause", help="Run only this clause (P0 … P12, S1 … S5); repeatable."
+)
+
+
 @app.command("conform")
 def conform(
     sim: bool = typer.Option(
@@ -473,8 +478,9 @@ def conform(
     ),
     allow_write: bool = typer.Option(
         False, "--allow-write",
-        help="On hardware: also write a calibration into the probe (it stays written).",
+        help="On hardware: also run the clauses that write a calibration (each undone).",
     ),
+    clauses: list[str] = CLAUSE_OPTION,
     station: Path = STATION_OPTION,
     as_json: bool = JSON_OPTION,
 ) -> None:
@@ -500,7 +506,8 @@ def conform(
             )
             cfg = _with_driver(config, kind, name, plugin)
             run = kit.conform_probe if kind == "probe" else kit.conform_stand
-            reports.append(run(plugin, cfg, sim=sim, allow_write=allow_write))
+            only = {c.upper() for c in clauses} if clauses else None
+            reports.append(run(plugin, cfg, sim=sim, allow_write=allow_write, only=only))
     ok = all(r.ok for r in reports)
     if as_json:
         print_json({"ok": ok, "reports": [r.to_dict() for r in reports]})

@@ -9,6 +9,9 @@ is anything with ``start()`` and ``stop()``; they start in list order and stop i
 reverse. ``bench.config`` is the station config pointed at the bench's endpoints, so the
 real drivers connect to it unchanged.
 
+A stand other than the built-in RS-3 (``[stand] driver``) brings its own simulator
+(``rig.drivers.SimStandDevice``, its plugin's ``simulate``), as a probe does.
+
 The clock: in-process (``rig eol --sim``, ``rig serve --sim``, the tests) a
 ``VirtualClock`` paced by ``config.sim.time_scale`` (0: unpaced), whose time passes only
 while the station waits; the station uses ``bench.clock``, the simulated devices its
@@ -26,7 +29,6 @@ from typing import Protocol
 from rig import drivers, plugins
 from rig.clock import Clock, VirtualClock
 from rig.config import ProbeFaults, StandFaults, StationConfig
-from rig.errors import BadInput
 from rig.prompts import Prompt
 from rig.sim.sleeve import SimSleeve
 from rig.sim.stand import SimStand
@@ -83,23 +85,27 @@ class SimBench:
             k: v for k in ("dip_deg", "total_field_ut") if (v := getattr(site, k)) is not None
         }
         self.world = World(devices_clock, earth=EarthField(**earth))
+        self.stand_plugin: object | None = None  # a stand plugin's simulator, if not the RS-3
         if config.stand.driver != plugins.DEFAULT_STAND:
-            raise BadInput(
-                f"stand driver {config.stand.driver!r}: the simulated bench simulates the "
-                f"{plugins.DEFAULT_STAND!r} stand only; run this stand without --sim"
+            # another stand's simulator is its driver's (the plugin's simulate()), as a probe's
+            plugin = drivers.stand(config.stand.driver)
+            self.stand = drivers.simulator(plugin, "stand")(self.world, config, devices_clock)
+            self.stand_server = self.stand  # started, stopped (and stopped by the kit) as one
+            self.stand_plugin = plugin
+        else:
+            settings = config.sim.stand
+            if stand_faults is not None:
+                settings = dataclasses.replace(settings, faults=stand_faults)
+            self.stand = SimStand(devices_clock, settings,
+                                  parse_map(config.stand.map, config.source))
+            self.stand.attach_to(self.world)
+            self.stand_server = StandServer(
+                self.stand,
+                tcp_port=modbus_port,
+                rtu=rtu,
+                device_id=config.stand.device_id,
+                baudrate=config.stand.baudrate,
             )
-        settings = config.sim.stand
-        if stand_faults is not None:
-            settings = dataclasses.replace(settings, faults=stand_faults)
-        self.stand = SimStand(devices_clock, settings, parse_map(config.stand.map, config.source))
-        self.stand.attach_to(self.world)
-        self.stand_server = StandServer(
-            self.stand,
-            tcp_port=modbus_port,
-            rtu=rtu,
-            device_id=config.stand.device_id,
-            baudrate=config.stand.baudrate,
-        )
         probe_settings = config.sim.probe
         if probe_serial is not None:
             probe_settings = dataclasses.replace(probe_settings, serial=probe_serial)
@@ -164,11 +170,13 @@ class SimBench:
     @property
     def endpoints(self) -> list[Endpoint]:
         out = []
-        if self.stand_server.tcp_port is not None:
+        if self.stand_plugin is not None:
+            out.append(Endpoint(f"stand-{self.stand.interface}", self.stand.endpoint))
+        elif self.stand_server.tcp_port is not None:
             out.append(
                 Endpoint("modbus-tcp", f"{self.stand_server.host}:{self.stand_server.tcp_port}")
             )
-        if self.stand_server.rtu_path is not None:
+        if getattr(self.stand_server, "rtu_path", None) is not None:
             out.append(Endpoint("modbus-rtu", self.stand_server.rtu_path))
         if self.sleeve_server.tcp_port is not None:
             out.append(Endpoint(
@@ -185,11 +193,14 @@ class SimBench:
     @property
     def config(self) -> StationConfig:
         """The station config pointed at this bench (Modbus TCP if served, else RTU)."""
-        return self.station_config("tcp" if self.stand_server.tcp_port is not None else "rtu")
+        tcp = getattr(self.stand_server, "tcp_port", None) is not None
+        return self.station_config("tcp" if tcp else "rtu")
 
     def station_config(self, transport: str) -> StationConfig:
         base, server = self.base_config, self.stand_server
-        if transport == "tcp":
+        if self.stand_plugin is not None:  # a plugin's simulator points the config itself
+            stand = self.stand.stand_config(base.stand)
+        elif transport == "tcp":
             if server.tcp_port is None:
                 raise ValueError("this bench serves no Modbus TCP")
             stand = dataclasses.replace(
