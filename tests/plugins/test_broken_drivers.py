@@ -14,7 +14,7 @@ import pytest
 from typer.testing import CliRunner
 
 import procedures
-from rig import conform, plugins
+from rig import conform, plugins, reasons
 from rig.cli import app
 from rig.config import StationConfig
 from rig.runner import RunOptions
@@ -135,8 +135,8 @@ def test_a_probe_that_does_not_apply_what_was_written_fails_and_is_put_back(tmp_
     assert data["as_left"]["verdict"] == "fail"
     assert "read over a fresh connection: the previous calibration (no calibration)" in \
         data["eeprom_check"]
-    assert summary["instruction"] == ("set the probe aside for rework: it keeps its previous "
-                                      "calibration")
+    assert reasons.instruction(result.record) == (
+        "set the probe aside for rework: it keeps its previous calibration")
 
 
 def test_the_rescaled_magnetometer_is_seen_in_the_probes_own_output(tmp_path):
@@ -144,8 +144,9 @@ def test_the_rescaled_magnetometer_is_seen_in_the_probes_own_output(tmp_path):
     as_left = _write_step(result)["data"]["as_left"]
     assert as_left["evidence"] == "the probe's own calibrated output"
     assert as_left["applies_what_was_written"] is False
-    # the probe applies the coefficients to its own counts, five times the driver's
-    assert as_left["max_field_err_fraction"] == pytest.approx(4.0, rel=0.02)
+    # the probe applies the coefficients to its own counts, five times the driver's (less
+    # the bias, fitted in the driver's): |B| some 4 times the field too many
+    assert 3.5 < as_left["max_field_err_fraction"] < 4.5
     assert len(as_left["poses"]) == 2
 
 
