@@ -127,6 +127,7 @@ def write_coefficients(
     what the probe holds kept true (``data.eeprom``) at every moment; ``record``: more of
     the write's data."""
     probe = ctx.need_probe()
+    ctx.check_cancel()  # an abort asked meanwhile: nothing is written
     # an interrupt waits until the probe and the record agree on what was written
     with critical("writing the calibration into the probe"):
         # on disk before the EEPROM changes: a record left by a killed run says so

@@ -71,7 +71,7 @@ def _config(tmp_path: Path) -> StationConfig:
 def test_it_passes_the_conformance_kit(tmp_path):
     report = conform.conform_probe(drivers.probe("ascii"), _config(tmp_path), sim=True)
     assert [(c.id, c.status) for c in report.clauses] == [
-        (f"P{i}", "pass") for i in range(7)
+        (f"P{i}", "pass") for i in (0, 1, 2, 7, 8, 9, 3, 4, 5, 10, 11, 12, 6)
     ], report.to_dict()
 
 
