@@ -158,8 +158,35 @@ def certificate_body(
     )
     return ("<section><h2>Item calibrated</h2>" + item
             + "<h2>Results: as found and as left</h2>" + results + notes
-            + _reference_equipment(record) + _conditions(captures, validation)
+            + as_left_in_probe(record) + _reference_equipment(record)
+            + _conditions(captures, validation)
             + _software(record, vdata) + _people(record) + "</section>")
+
+
+def as_left_in_probe(record: Mapping[str, Any]) -> str:
+    """The as-left evidence from the probe itself (the write step's ``as_left``): its own
+    calibrated output at the poses asked, against the limits and against the written
+    coefficients on the same samples — or its block re-read over a fresh connection."""
+    data = (find_step(record, "write") or {}).get("data") or {}
+    left = data.get("as_left")
+    if not isinstance(left, Mapping):
+        return ""
+    head = (f"<p>Evidence: {esc(left.get('evidence'))} — "
+            f"{pass_fail(left.get('verdict') == 'pass')}.</p>")
+    poses = left.get("poses") if isinstance(left.get("poses"), list) else []
+    if poses:
+        shown = [q for q in QUANTITIES if q.key != "dip"]
+        rows = [[esc(p.get("pose")), *(esc(reasons.number(p.get(q.record_key), q.unit, 4))
+                                       for q in shown),
+                 esc(reasons.number(p.get("gravity_disagreement_g"), "g", 2))]
+                for p in poses if isinstance(p, Mapping)]
+        head += table(["pose", *(f"{q.label} error" for q in shown),
+                       "its output − the written coefficients"], rows)
+    elif left.get("crc"):
+        head += kv([("active block re-read", f"slot {esc(slot_name(left.get('slot')))}, CRC "
+                                             f"{esc(left.get('crc'))}")])
+    failures = "".join(f'<p class="warn">{esc(f)}</p>' for f in left.get("failures") or [])
+    return "<h2>As left in the probe</h2>" + head + failures
 
 
 def _due(value: str | None, overdue: Sequence[str], what: str) -> str:

@@ -137,6 +137,9 @@ def test_a_probe_that_does_not_apply_what_was_written_fails_and_is_put_back(tmp_
         data["eeprom_check"]
     assert reasons.instruction(result.record) == (
         "set the probe aside for rework: it keeps its previous calibration")
+    report = (result.run_dir / "report.html").read_text()
+    assert "<h2>As left in the probe</h2>" in report
+    assert "the probe does not apply what was written" in report
 
 
 def test_the_rescaled_magnetometer_is_seen_in_the_probes_own_output(tmp_path):
@@ -215,6 +218,8 @@ def test_a_correct_probe_at_1000_counts_per_microtesla_passes_an_eol(tmp_path):
     assert result.status == "pass", result.error
     summary = result.record["summary"]
     assert active == summary["coefficients_crc"] and summary["as_left"] == "pass"
+    report = (result.run_dir / "report.html").read_text()
+    assert "As left in the probe</h2><p>Evidence: the probe&#x27;s own calibrated output" in report
     identify = next(s for s in result.record["steps"] if s["name"] == "identify")
     assert identify["data"]["mag_counts_per_ut"] == 1000
     assert identify["data"]["counts_range"] == [-(2**23), 2**23 - 1]
