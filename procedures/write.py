@@ -167,8 +167,8 @@ def _as_found_crc(ctx: Context) -> int | None:
 
 def _previous(crc: int | None, rollback: Rollback | None, written: int | None) -> set[int]:
     """The CRCs that are the probe's previous calibration: its own, and when it had none,
-    the block its driver's rollback says stands for none (the INC-3AM cannot go back to
-    none: it gets its nominal block) — never the written one."""
+    the block its driver's rollback says stands for none (a probe that cannot go back to
+    none gets its nominal block) — never the written one."""
     want = set() if crc is None else {crc}
     if crc == 0 and rollback is not None and rollback.active_crc not in (None, 0, written):
         want.add(rollback.active_crc)

@@ -150,3 +150,21 @@ def test_the_daemon_watches_its_fixture_and_calibrates_it(tmp_path):
         assert status["last_result"]["run_id"] == run_id
         assert status["last_result"]["status"] == "pass", status["last_result"]
         assert status["probe"]["serial"] == "PR-000321" and status["probe"]["ran"] == run_id
+
+
+def test_rig_qualify_sim_qualifies_with_it_as_the_master_probe(tmp_path):
+    """The master's certificate comes from the plugin (its simulator's truth), so the
+    qualification judges the simulated ASCII-9 against its own exact coefficients."""
+    from typer.testing import CliRunner
+
+    from rig.cli import app
+
+    station = tmp_path / "station.toml"
+    station.write_text('records_dir = "runs"\n[probe]\ndriver = "ascii"\n'
+                       '[probe.ascii]\ntimeout_s = 2.0\n')  # far above a loaded host's pauses
+    result = CliRunner().invoke(app, ["qualify", "--sim", "--station", str(station), "--json"])
+    assert result.exit_code == 0, result.output
+    doc = json.loads(result.output[result.output.index("{"):])
+    assert doc["verdict"] == "pass" and doc["qualification"]["verdict"] == "pass", doc
+    certificate = tmp_path / "runs" / ".sim-probe" / f"{doc['serial']}.certificate.json"
+    assert json.loads(certificate.read_text())["fit"]["issued_by"].startswith("the simulated")

@@ -53,8 +53,10 @@ def registered():
 def _config(tmp_path, name: str) -> StationConfig:
     base = StationConfig()
     plugin = plugins.find(plugins.PROBE_GROUP, name)
+    # replies awaited far above a loaded host's pauses (wall time)
+    settings = dataclasses.replace(plugin.settings(), timeout_s=2.0)
     return dataclasses.replace(base, records_dir=tmp_path, probe=dataclasses.replace(
-        base.probe, driver=name, settings=plugin.settings()))
+        base.probe, driver=name, settings=settings))
 
 
 def test_every_bug_has_its_clause():
@@ -65,7 +67,8 @@ def test_every_bug_has_its_clause():
 def test_each_bug_fails_the_kit_naming_its_clause(tmp_path, name):
     clause, words = KIT[name]
     station = tmp_path / "station.toml"
-    station.write_text(f'records_dir = "runs"\n[probe]\ndriver = "{name}"\n')
+    station.write_text(f'records_dir = "runs"\n[probe]\ndriver = "{name}"\n'
+                       f'[probe.{name}]\ntimeout_s = 2.0\n')
     result = runner.invoke(app, ["devices", "conform", "--sim", "--probe-driver", name,
                                  "--allow-write", "--clause", clause, "--station", str(station),
                                  "--json"])

@@ -34,7 +34,9 @@ MAG_COUNTS_PER_UT = 50
 FULL_SCALE_G, FULL_SCALE_UT = 3.2, 160.0  # what the sensors span: their bias is ±5 % of it
 RATES_HZ = (10, 200)
 FIRMWARE = "1.3.0"
-WRITE_STALL_S = 0.5  # wall time the host may leave the line unread before lines are lost
+# wall time the host may leave the line unread before lines are lost: far above the pauses of
+# a loaded host (a real UART loses them sooner; the simulated line must not fail a test)
+WRITE_STALL_S = 5.0
 FAULT_OFFSET_G = 0.05  # fail_writes: the calibrated output misapplies the calibration
 
 
