@@ -114,6 +114,8 @@ class GuardedProbe:
     def __getattr__(self, name: str) -> Any:
         """What the contract does not name (a driver's extras, e.g. ``capture_for``),
         with its exceptions translated."""
+        if name.startswith("_"):  # never the driver's privates (nor ours, half made)
+            raise AttributeError(name)
         value = getattr(self._inner, name)
         if not callable(value):
             return value
@@ -298,6 +300,8 @@ class GuardedStand:
         return getattr(self._inner, "last_move", None)
 
     def __getattr__(self, name: str) -> Any:
+        if name.startswith("_"):
+            raise AttributeError(name)
         value = getattr(self._inner, name)
         if not callable(value):
             return value
