@@ -8,8 +8,8 @@ import math
 from typing import Any
 
 from calib.frames import Pose
+from rig.sim.bus_server import BusServer
 from rig.sim.stand import SimStand
-from rig.sim.stand_server import StandServer
 from rig.stand.driver import ModbusStand
 from rig.stand.map import parse_map
 
@@ -24,7 +24,7 @@ class SimRS3:
         self.mechanics = SimStand(clock, config.sim.stand, parse_map(config.stand.map,
                                                                      config.source))
         self.mechanics.attach_to(world)
-        self.server = StandServer(self.mechanics, tcp_port=0, device_id=config.stand.device_id)
+        self.server = BusServer({config.stand.device_id: self.mechanics}, tcp_port=0)
         self.endpoint = ""
 
     def start(self) -> SimRS3:
