@@ -22,6 +22,7 @@ except ImportError as exc:  # say how to get it, not just that it is missing
 
 from rig import conform, drivers, plugins
 from rig.config import StationConfig
+from rig.conform.probe_write import kit_coefficients
 from rig.devices import WriteBackError
 from rig.sim.bench import SimBench
 from rig.station import open_probe
@@ -70,7 +71,7 @@ def _config(tmp_path: Path) -> StationConfig:
 def test_it_passes_the_conformance_kit(tmp_path):
     report = conform.conform_probe(drivers.probe("ascii"), _config(tmp_path), sim=True)
     assert [(c.id, c.status) for c in report.clauses] == [
-        (f"P{i}", "pass") for i in range(7)
+        (f"P{i}", "pass") for i in (0, 1, 2, 7, 8, 9, 3, 4, 5, 10, 11, 12, 6)
     ], report.to_dict()
 
 
@@ -82,7 +83,7 @@ def test_a_failed_first_write_leaves_the_probe_uncalibrated(tmp_path):
             assert not probe.accepts_layout("temperature-polynomial")
             block = probe.capture(20)
             acc, mag = block.acc.mean(axis=0), block.mag.mean(axis=0)
-            coefficients = conform._coefficients(probe.identify(), acc, mag, "PR-000123")
+            coefficients = kit_coefficients(probe.identify(), acc, mag, "PR-000123")
             bench.probe.fail_writes(True)
             with pytest.raises(WriteBackError) as err:
                 probe.write_calibration(coefficients)
@@ -149,3 +150,21 @@ def test_the_daemon_watches_its_fixture_and_calibrates_it(tmp_path):
         assert status["last_result"]["run_id"] == run_id
         assert status["last_result"]["status"] == "pass", status["last_result"]
         assert status["probe"]["serial"] == "PR-000321" and status["probe"]["ran"] == run_id
+
+
+def test_rig_qualify_sim_qualifies_with_it_as_the_master_probe(tmp_path):
+    """The master's certificate comes from the plugin (its simulator's truth), so the
+    qualification judges the simulated ASCII-9 against its own exact coefficients."""
+    from typer.testing import CliRunner
+
+    from rig.cli import app
+
+    station = tmp_path / "station.toml"
+    station.write_text('records_dir = "runs"\n[probe]\ndriver = "ascii"\n'
+                       '[probe.ascii]\ntimeout_s = 2.0\n')  # far above a loaded host's pauses
+    result = CliRunner().invoke(app, ["qualify", "--sim", "--station", str(station), "--json"])
+    assert result.exit_code == 0, result.output
+    doc = json.loads(result.output[result.output.index("{"):])
+    assert doc["verdict"] == "pass" and doc["qualification"]["verdict"] == "pass", doc
+    certificate = tmp_path / "runs" / ".sim-probe" / f"{doc['serial']}.certificate.json"
+    assert json.loads(certificate.read_text())["fit"]["issued_by"].startswith("the simulated")

@@ -32,8 +32,11 @@ def _by_id(report: conform.Report) -> dict[str, conform.Clause]:
 def test_the_inc3am_driver_conforms_on_its_simulator(config):
     report = conform.conform_probe(drivers.probe("inc3am"), config, sim=True)
     clauses = _by_id(report)
-    assert [c.status for c in report.clauses] == ["pass"] * 7, report.to_dict()
-    assert list(clauses) == ["P0", "P1", "P2", "P3", "P4", "P5", "P6"]
+    assert [c.status for c in report.clauses] == ["pass"] * 13, report.to_dict()
+    assert list(clauses) == ["P0", "P1", "P2", "P7", "P8", "P9", "P3", "P4", "P5", "P10",
+                             "P11", "P12", "P6"]
+    assert "across the counter's wrap at 65536" in clauses["P8"].evidence
+    assert "temperature-polynomial: written" in clauses["P11"].evidence
     assert "rolled back" in clauses["P5"].evidence or "re-activated" in clauses["P5"].evidence
     assert "ProbeTimeout" in clauses["P3"].evidence
     assert report.ok
@@ -197,10 +200,13 @@ def test_on_hardware_the_kit_is_read_only_unless_allowed(tmp_path):
     base = dataclasses.replace(StationConfig(), records_dir=tmp_path)
     with SimBench(base) as bench:
         plugin = drivers.probe("inc3am")
-        report = conform.conform_probe(plugin, bench.config, clock=bench.clock)
+        # P8 on hardware streams a whole counter period (11 min at 100 Hz): not here
+        every = {f"P{i}" for i in range(13)} - {"P8"}
+        report = conform.conform_probe(plugin, bench.config, clock=bench.clock, only=every)
         status = {c.id: c.status for c in report.clauses}
-        assert status == {"P0": "pass", "P1": "pass", "P2": "pass", "P3": "skip",
-                          "P4": "pass", "P5": "skip", "P6": "pass"}, report.to_dict()
+        assert status == {"P0": "pass", "P1": "pass", "P2": "pass", "P7": "pass", "P9": "pass",
+                          "P3": "skip", "P4": "pass", "P5": "skip", "P10": "skip",
+                          "P11": "skip", "P12": "pass", "P6": "pass"}, report.to_dict()
         assert report.ok and report.target.startswith("CAN virtual:")
         clauses = _by_id(report)
         assert "read-only on hardware (--allow-write" in clauses["P5"].evidence
