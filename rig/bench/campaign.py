@@ -76,7 +76,6 @@ class Campaign(Checks):
     def run(self, k: int, scenario: Scenario | None = None, serial: str | None = None) -> None:
         s = scenario or draw(self.rng)
         serial = serial or self.follow or self.rng.choice(SERIALS)
-        self.follow = None
         station = self.root / f"station-{k}.toml"
         station.write_text(station_toml(self.records, serial, s))
         eeprom = self.records / ".sim-probe" / f"{serial}.eeprom"
@@ -104,6 +103,8 @@ class Campaign(Checks):
             self.fail(k, s, f"hung for {RUN_TIMEOUT_S:g} s")
         new = sorted(set(self._run_dirs()) - before)
         run_dir = new[-1] if new else None
+        if run_dir is not None:  # it reconciled (and read the probe the kill left)
+            self.follow = None
         killed = proc.returncode == -signal.SIGKILL
         outcome = "killed" if killed else (answer_of(out) or {}).get("verdict") or \
             f"exit {proc.returncode}"

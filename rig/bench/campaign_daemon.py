@@ -145,6 +145,8 @@ def run(c: Campaign, k: int, s: Scenario, serial: str, station: Path, previous: 
         c.tally["most descriptors of a daemon among clients"], most)
     new = sorted(set(c._run_dirs()) - before)
     run_dir = new[-1] if new else None
+    if run_dir is not None:
+        c.follow = None
     recorded = run_dir if run_dir is not None and (run_dir / "run.json").exists() else None
     if recorded is not None:
         c._check_reconciled(k)  # its start reconciled the records, as any start does

@@ -12,6 +12,7 @@ characters shown as escapes (a file name cannot move the cursor or colour the te
 
 from __future__ import annotations
 
+import errno
 import json
 import math
 import os
@@ -156,10 +157,34 @@ class RigGroup(_FlagsWithoutMetavar, TyperGroup):
         except typer.Abort:
             print_error("aborted")
             sys.exit(1)
+        except Exception as exc:  # a disk that cannot take a write: said, never a traceback
+            problem = _disk_failure(exc)
+            if problem is None:
+                raise
+            print_error(problem)
+            sys.exit(3)
         if code == INTERRUPTED:  # typer's answer to a KeyboardInterrupt: a signal's
             given = kwargs.get("args", args[0] if args else None)
             sys.exit(interrupts.answer(sys.argv[1:] if given is None else list(given)))
         sys.exit(code if isinstance(code, int) else 0)
+
+
+_DISK_ERRNOS = (errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EIO)
+_SQLITE_DISK = ("disk is full", "readonly database", "disk I/O error", "unable to open")
+
+
+def _disk_failure(exc: BaseException) -> str | None:
+    """What a person reads of a write a full, read-only or failing disk refused, where no
+    command caught it (the records' own writes say more, as RecordsError): None for any
+    other exception, which is a bug and keeps its traceback."""
+    if isinstance(exc, OSError) and exc.errno in _DISK_ERRNOS:
+        where = f" {exc.filename}" if exc.filename else ""
+        return (f"cannot write{where}: {exc.strerror or exc} (the disk is full, read-only or "
+                "failing: free some space on it, or tell the line engineer)")
+    if type(exc).__module__ == "sqlite3" and any(w in str(exc) for w in _SQLITE_DISK):
+        return (f"a database could not be written ({exc}): the disk is full, read-only or "
+                "failing: free some space on it, or tell the line engineer")
+    return None
 
 
 class RigTyper(typer.Typer):

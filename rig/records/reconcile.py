@@ -211,7 +211,9 @@ def _close(
     if write_began:
         message += "; its write to the probe's EEPROM had begun"
     record["error"] = {"type": "Interrupted", "message": message}
-    record.setdefault("summary", {})["reason"] = message  # as rig.reasons words it
+    summary = record.setdefault("summary", {})
+    summary["reason"] = message  # as rig.reasons words it
+    summary["probe_calibration"] = reasons.probe_state(record)  # a write begun: unknown
     record["interrupted"] = {
         "found_at": now,
         "found_by": by,

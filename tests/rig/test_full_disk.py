@@ -192,3 +192,44 @@ def test_rig_serve_on_a_full_disk_stays_up_says_full_and_refuses_starts(tmp_path
         err.close()
     log = (tmp_path / "serve.log").read_text()
     assert code == 0 and "Traceback" not in log, log[-3000:]
+
+
+@pytest.mark.parametrize("failure", [
+    OSError(28, "No space left on device", "/var/lib/rig/out.csv"),
+    OSError(30, "Read-only file system", "/var/lib/rig/out.csv"),
+    __import__("sqlite3").OperationalError("database or disk is full"),
+])
+def test_a_write_no_command_caught_exits_3_saying_so_never_a_traceback(monkeypatch, failure):
+    """The last net under every command: a write a full (read-only, failing) disk refused
+    where nothing caught it ends with exit 3 and one line saying what."""
+    from typer.testing import CliRunner
+
+    import procedures
+    from rig.cli import app
+
+    class Failing(dict):
+        def values(self):
+            raise failure
+
+    monkeypatch.setattr(procedures, "PROCEDURES", Failing(procedures.PROCEDURES))
+    r = CliRunner().invoke(app, ["procedures", "--json"])
+    assert r.exit_code == 3 and not isinstance(r.exception, OSError | ValueError), r.output
+    assert "Traceback" not in r.output
+    assert "the disk is full, read-only or failing" in r.output
+    if isinstance(failure, OSError):
+        assert failure.filename in r.output
+
+
+def test_any_other_exception_keeps_its_traceback(monkeypatch):
+    from typer.testing import CliRunner
+
+    import procedures
+    from rig.cli import app
+
+    class Failing(dict):
+        def values(self):
+            raise ValueError("a bug")
+
+    monkeypatch.setattr(procedures, "PROCEDURES", Failing(procedures.PROCEDURES))
+    r = CliRunner().invoke(app, ["procedures", "--json"])
+    assert isinstance(r.exception, ValueError)  # a bug is not dressed up as a disk problem

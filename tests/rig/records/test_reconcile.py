@@ -207,12 +207,13 @@ def test_a_write_that_began_is_said_and_the_probe_active_block_recorded(tmp_path
         same = _record(new_run_id(), serial=serial, status="running", steps=steps)
         steps = [("identify", "pass", {"active_crc": "0x12345678"}), ("write", "running", {})]
         changed = _record(new_run_id(), serial=serial, status="running", steps=steps)
-        elsewhere = _record(new_run_id(), serial="PR-000777", status="running")
+        elsewhere = _record(new_run_id(), serial="PR-000777", status="running", steps=[
+            ("write", "running", {"eeprom": "writing"})])
         store = _store_with(tmp_path, same, changed, elsewhere)
 
         found = reconcile(store, by="rig eol")
         assert {r.run_id: r.write_began for r in found.interrupted} == {
-            same["run_id"]: True, changed["run_id"]: True, elsewhere["run_id"]: False}
+            same["run_id"]: True, changed["run_id"]: True, elsewhere["run_id"]: True}
         assert "its write to the probe had begun" in " ".join(found.notes())
         lines = check_probe(store, found.interrupted, st.probe, "rig eol")
 
@@ -223,7 +224,11 @@ def test_a_write_that_began_is_said_and_the_probe_active_block_recorded(tmp_path
     after = _run_json(store, changed["run_id"])["interrupted"]["probe_after"]
     assert after["same_as_before"] is False and after["crc_before_run"] == "0x12345678"
     assert _run_json(store, same["run_id"])["interrupted"]["write_step"] == "began, did not end"
-    assert "probe_after" not in _run_json(store, elsewhere["run_id"])["interrupted"]
+    away = _run_json(store, elsewhere["run_id"])
+    assert "probe_after" not in away["interrupted"]
+    # its probe not read: what it holds is not known, and the record and report say so
+    assert away["summary"]["probe_calibration"] == "unknown"
+    assert "not known" in (store.find(elsewhere["run_id"]) / "report.html").read_text()
 
 
 def test_a_killed_eol_is_interrupted_at_the_next_start_with_the_probe_checked(
