@@ -25,7 +25,7 @@ def _config(tmp_path, firmware="2.5.0", faults=None, **thermal):
         sleeve=SimSleeveConfig(faults=faults or SleeveFaults()),
     )
     settings = {"points_c": (10.0, 40.0, 70.0), "validation_points_c": (25.0, 55.0),
-                "soak_poll_s": 10.0, "probe_tau_s": 60.0, **thermal}
+                "soak_poll_s": 10.0, "probe_tau_s": 60.0, "method": "plateaus", **thermal}
     return dataclasses.replace(
         c, records_dir=tmp_path, sim=sim, thermal=ThermalConfig(**settings)
     )
@@ -39,8 +39,10 @@ def _thermal(config, first_calibration=True):
             station.probe.write_calibration(truth)
         before = station.probe.read_active_calibration()
         result = procedures.execute(RunOptions("thermal"), config, station=station)
-        bench.clock.sleep(31.0)  # a silent sleeve's own watchdog has had its 30 s
+        # read before the clock jumps: the simulated probe's SDO answers lag a jump of
+        # 31 s by seconds of wall time (more on a loaded host)
         after = station.probe.read_active_calibration()
+        bench.clock.sleep(31.0)  # a silent sleeve's own watchdog has had its 30 s
         running = bench.sleeve.air_temperature_c(bench.clock.now()) and bench.sleeve.running
     return result, before, after, running, bench
 

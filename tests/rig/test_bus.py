@@ -187,3 +187,13 @@ def test_the_simulated_bench_refuses_one_id_for_both_devices():
     config = dataclasses.replace(base, sleeve=dataclasses.replace(base.sleeve, device_id=1))
     with pytest.raises(ConfigError, match=r"sleeve.device_id: 1 is stand.device_id too"):
         SimBench(config)
+
+
+def test_behind_one_tcp_gateway_the_stand_and_the_sleeve_share_one_connection():
+    with SimBench(time_scale=0.0) as bench:
+        config, clock = bench.config, bench.clock
+        assert (config.sleeve.host, config.sleeve.port) == (config.stand.host, config.stand.port)
+        with open_stand(config, clock) as stand, ModbusSleeve(config.sleeve, clock) as sleeve:
+            assert stand._bus is sleeve._bus  # type: ignore[attr-defined]
+            assert sleeve.endpoint == f"modbus-tcp {config.stand.host}:{config.stand.port} device 2"
+            assert (sleeve.air_c(), stand.firmware, sleeve.firmware) == (25.0, "2.3", "1.3")

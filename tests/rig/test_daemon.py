@@ -179,7 +179,7 @@ def test_a_thermal_run_started_through_the_api_reaches_a_verdict_and_leaves_the_
         ),
         thermal=ThermalConfig(
             points_c=(10.0, 40.0, 70.0), validation_points_c=(25.0, 55.0), soak_poll_s=10.0,
-            probe_tau_s=60.0, calibration_poses="default",
+            probe_tau_s=60.0, calibration_poses="default", method="plateaus",
         ),
     )
     service = StationService(config, sim=True, token=TOKEN)
