@@ -17,6 +17,7 @@ from starlette.exceptions import StarletteDeprecationWarning
 from rig import files
 from rig.config import SimRecordsConfig
 from rig.daemon import StationService, create_app
+from tests.helpers import poll_until
 from tests.rig.test_daemon import AUTH, BASE, LOOPBACK, TOKEN, fast_config, insert_probe, wait_for
 
 with warnings.catch_warnings():
@@ -128,3 +129,37 @@ def test_a_run_that_never_ends_after_the_abort_is_recorded_when_the_daemon_stops
         assert [s["status"] for s in record["steps"]] == ["pass", "interrupted"]
     finally:
         release.set()
+
+
+def test_a_run_that_cannot_save_ends_error_and_its_journal_is_written_when_there_is_room(
+        tmp_path):
+    """Issue 29.1: a run whose record the disk refuses ends as an error (never running for
+    ever), the daemon says records: full and keeps it in the journal, and writes that as
+    the run's record as soon as there is room."""
+    config = fast_config(tmp_path)
+    config = dataclasses.replace(config, sim=dataclasses.replace(
+        config.sim, records=SimRecordsConfig(full_at="capture")))
+    service = StationService(config, sim=True, token=TOKEN)
+    with TestClient(create_app(service), base_url=BASE, client=LOOPBACK) as client:
+        insert_probe(client)
+        r = client.post("/api/runs", json={"procedure": "eol"}, headers=AUTH)
+        assert r.status_code == 202, r.text
+        run_id = r.json()["run_id"]
+        status = wait_for(client, lambda s: s["run"] is None and s["last_result"],
+                          "the run to end")
+        last = status["last_result"]
+        assert last["run_id"] == run_id and last["status"] == "error"
+        assert "could not be saved" in last["reason"]
+        status = wait_for(client, lambda s: s["records"] == "full", "records: full")
+        files.simulate_disk(None)  # room again: the journal becomes the run's record
+        wait_for(client, lambda s: s["records"] == "ok", "room again")
+        record = poll_until(lambda: _on_disk(tmp_path, run_id), "the journal written",
+                            accept=lambda rec: rec is not None and rec["status"] == "error")
+        assert any("kept in the journal and written as its run.json by rig serve" in w
+                   for w in record["warnings"])
+        assert client.get("/api/runs").json()[0]["status"] == "error"
+
+
+def _on_disk(root, run_id):
+    found = list(root.glob(f"*/{run_id}/run.json"))
+    return json.loads(found[0].read_text()) if found else None
