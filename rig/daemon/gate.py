@@ -18,6 +18,7 @@ import logging
 import resource
 import socket
 from collections.abc import Callable
+from ssl import SSLContext
 from typing import Any
 
 from rig.errors import BadInput
@@ -66,10 +67,18 @@ class AcceptGate:
         self._room = asyncio.Event()
         self._room.set()
         self._task: asyncio.Task[None] | None = None
+        self._ssl: SSLContext | None = None
+        self._handing: set[asyncio.Task[None]] = set()  # connections being handed over
 
-    def start(self, sock: socket.socket, factory: Callable[[], asyncio.Protocol]) -> None:
-        """Serve ``sock`` on the running loop (until ``close``)."""
+    def start(
+        self, sock: socket.socket, factory: Callable[[], asyncio.Protocol],
+        ssl: SSLContext | None = None,
+    ) -> None:
+        """Serve ``sock`` on the running loop (until ``close``), each connection through
+        ``ssl`` when there is one (its handshake on a task of its own: a slow client never
+        holds up the next accept)."""
         sock.setblocking(False)
+        self._ssl = ssl
         self._task = asyncio.get_running_loop().create_task(self._serve(sock, factory))
 
     def close(self) -> None:
@@ -138,7 +147,9 @@ class AcceptGate:
             self.accepted += 1
             if self.open >= self.bound:
                 self._room.clear()
-            await self._hand_over(loop, conn, factory)
+            task = loop.create_task(self._hand_over(loop, conn, factory))
+            self._handing.add(task)
+            task.add_done_callback(self._handing.discard)
 
     async def _hand_over(
         self, loop: asyncio.AbstractEventLoop, conn: socket.socket,
@@ -151,8 +162,10 @@ class AcceptGate:
             return made[-1]
 
         try:
-            await loop.connect_accepted_socket(protocol, conn)
-        except OSError:  # the client went away before its protocol took it
+            await loop.connect_accepted_socket(
+                protocol, conn, ssl=self._ssl,
+                ssl_handshake_timeout=FIRST_BYTES_S if self._ssl is not None else None)
+        except (OSError, TimeoutError, asyncio.CancelledError):  # gone before its protocol
             with contextlib.suppress(OSError):
                 conn.close()
             if not (made and getattr(made[0], "_made", False)):

@@ -241,3 +241,43 @@ def test_at_a_1024_file_limit_clients_that_connect_and_hold_starve_no_run(tmp_pa
     text = log.read_text()
     assert "Too many open files" not in text and "Traceback" not in text, text[-3000:]
     assert "connections up to" in text
+
+
+def test_the_accept_gate_serves_tls_when_the_server_is_configured_for_it(tmp_path):
+    """The gate accepts in uvicorn's place: a server configured with a certificate still
+    speaks TLS only (a plain request gets no HTTP answer), verified against its CA."""
+    import ssl
+    import threading
+    import urllib.request
+
+    import uvicorn
+
+    from rig.cli.serve import DaemonServer, gate_for, listen, url_of
+    from rig.daemon import create_app
+    from tests.rig.records.test_central_tls import certificate_authority, server_certificate
+
+    ca_file, ca = certificate_authority(tmp_path, "station-ca")
+    crt, key = server_certificate(tmp_path, ca)
+    service = StationService(fast_config(tmp_path), sim=True, token=TOKEN)
+    sock = listen("127.0.0.1", 0)
+    server = DaemonServer(
+        uvicorn.Config(create_app(service), log_level="warning", lifespan="on",
+                       ssl_certfile=str(crt), ssl_keyfile=str(key)),
+        service, gate_for(service, None))
+    thread = threading.Thread(target=server.run, kwargs={"sockets": [sock]}, daemon=True)
+    thread.start()
+    try:
+        poll_until(lambda: server.started, "the server to start", timeout_s=WAIT_S)
+        url = url_of(sock).replace("http://", "https://")
+        context = ssl.create_default_context(cafile=str(ca_file))
+        with urllib.request.urlopen(url + "api/status", context=context,
+                                    timeout=WAIT_S) as answer:
+            assert json.loads(answer.read())["station"] == service.config.name
+        plain = socket.create_connection(sock.getsockname()[:2], timeout=WAIT_S)
+        plain.sendall(b"GET /api/status HTTP/1.1\r\nHost: 127.0.0.1\r\n\r\n")
+        assert not plain.recv(1024).startswith(b"HTTP/")  # no plain-text answer
+        plain.close()
+    finally:
+        server.should_exit = True
+        thread.join(WAIT_S)
+        service.close()
