@@ -214,6 +214,8 @@ class Campaign(Checks):
         """A clean EOL reconciles the last killed runs; then each probe is powered up once
         more and asked what it activated."""
         self.run(10**6, Scenario("clean", "final"))
+        for j, _ in self.owed:  # a clean start with room draws every report still owed
+            self.violations.append(f"run {j}: its report was never drawn")
         for serial in SERIALS:
             station = self.root / "final.toml"
             station.write_text(station_toml(self.records, serial, Scenario("clean", "check")))
@@ -225,6 +227,17 @@ class Campaign(Checks):
             if want is not None and seen != f"0x{want:08X}":
                 self.violations.append(f"{serial}: powered up at the end with {seen}, the "
                                        f"EEPROM says 0x{want:08X}")
+
+
+def _handles(pid: int, signum: int) -> bool:
+    """Whether process ``pid`` has a handler of its own for ``signum`` (SigCgt)."""
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("SigCgt:"):
+                return bool(int(line.split()[1], 16) >> (signum - 1) & 1)
+    except (OSError, ValueError):
+        pass
+    return False
 
 
 def main() -> None:
@@ -277,13 +290,3 @@ if __name__ == "__main__":
     os.environ.setdefault("PYTHONUNBUFFERED", "1")
     main()
 
-
-def _handles(pid: int, signum: int) -> bool:
-    """Whether process ``pid`` has a handler of its own for ``signum`` (SigCgt)."""
-    try:
-        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-            if line.startswith("SigCgt:"):
-                return bool(int(line.split()[1], 16) >> (signum - 1) & 1)
-    except (OSError, ValueError):
-        pass
-    return False

@@ -260,6 +260,7 @@ class Checks:
             self.violations.append(f"{where}: a damaged {damage} stopped the run")
 
     def _check_reconciled(self, k: int) -> None:
+        owed, self.owed = self.owed, []  # those found now are owed until the next start
         for j, run_dir, doc in self.journaled:
             where = f"run {j} (its save failed; its journal written by run {k})"
             record = json.loads((run_dir / "run.json").read_text())
@@ -271,16 +272,22 @@ class Checks:
                 self.violations.append(f"{where}: its record says the probe is {state}, the "
                                        f"answer said {doc.get('probe_calibration')}")
             if not (run_dir / "report.html").exists():
-                self.violations.append(f"{where}: no report")
+                if "report" in record and record["report"] is None:  # refused: drawn next
+                    self.owed.append((j, run_dir))
+                    self.tally["reports the disk refused"] += 1
+                else:
+                    self.violations.append(f"{where}: no report")
             self.tally["journals written as records"] += 1
         self.journaled.clear()
 
-        for j, run_dir in self.owed:
+        for j, run_dir in owed:
             if not (run_dir / "report.html").exists():
+                if json.loads((run_dir / "run.json").read_text()).get("report", 0) is None:
+                    self.owed.append((j, run_dir))  # the disk refused it again: owed still
+                    continue
                 self.violations.append(f"run {j} (its report owed; reconciled by run {k}): "
                                        "the next start did not draw its report")
             self.tally["owed reports drawn by the next start"] += 1
-        self.owed.clear()
 
         for killed in self.killed:
             self._check_killed(k, killed)
