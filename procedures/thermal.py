@@ -1,8 +1,9 @@
-"""Temperature calibration in the thermal sleeve: identify → firmware (layout 2?) → for each
-temperature: set the sleeve, wait for the probe, tour the poses → fit → verify at every
-validation temperature → write the layout-2 block → sleeve safe and off. With ``[thermal]
-method = "sweep"`` the temperatures are one continuous sweep instead, the poses toured
-again and again while the sleeve ramps (``procedures.thermal_sweep``); the rest is alike.
+"""Temperature calibration in the thermal sleeve: identify → firmware (layout 2?) → the
+temperatures → fit → verify at every validation temperature → write the layout-2 block →
+sleeve safe and off. The temperatures: by default (``[thermal] method = "sweep"``) one
+continuous sweep, the poses toured again and again while the sleeve ramps
+(``procedures.thermal_sweep``); with ``"plateaus"``, for each temperature: set the sleeve,
+wait for the probe, tour the poses (below). The rest is alike.
 
 - **Identify** refuses a probe whose firmware cannot take a layout-2 block (0x2304),
   before the sleeve is switched on.

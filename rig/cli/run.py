@@ -493,9 +493,10 @@ def thermal(
     operator: str = OPERATOR_OPTION,
     as_json: bool = JSON_OPTION,
 ) -> None:
-    """Temperature calibration of the probe in the thermal sleeve: a tour at each
-    temperature of [thermal], the coefficients as polynomials in temperature, verified at
-    each validation temperature, written as a layout-2 block; the sleeve is left off."""
+    """Temperature calibration of the probe in the thermal sleeve: tours along one sweep
+    over the range of [thermal] (or, --method plateaus, a tour at each temperature), the
+    coefficients as polynomials in temperature, verified at each validation temperature,
+    written as a layout-2 block; the sleeve is left off."""
     with cancel_on_signals() as cancel:
         with _refusals("thermal", as_json):
             config = _with_probe_interface(station_config.load(station), probe)

@@ -162,9 +162,11 @@ class ThermalConfig:
     # the probe's thermal time constant (the datasheet: 5 … 10 min), for the time bound and
     # a sweep's turns
     probe_tau_s: float = field(default=420.0, metadata=bounds(1, 1e5))
-    # "plateaus": soak at each of points_c and tour there; "sweep": the sleeve ramps over
-    # points_c's range (cold end first, then up) while the stand tours again and again
-    method: Literal["plateaus", "sweep"] = "plateaus"
+    # "sweep": the sleeve ramps over points_c's range (cold end first, then up) while the
+    # stand tours again and again (a quarter of the plateaus' chamber time, as accurate or
+    # more: README, "Temperature calibration"); "plateaus": soak at each of points_c and
+    # tour there
+    method: Literal["plateaus", "sweep"] = "sweep"
     # a sweep: the thermometer's expected lag behind the sensors (its control corrects the
     # probe's reading with it; the fit estimates the lag itself), a full tour of the
     # calibration poses every sweep_step_c, the lag's uncertainty leaving at most
