@@ -737,6 +737,7 @@ class StationService:
                 and not f.handled
                 and self._active is None
                 and not self._stopping
+                and not self.records.full  # it starts once there is room again
             )
         for kind, data in events:
             log.info("%s %s", kind.replace("_", " "), data["serial"] or "(unidentified)")
