@@ -157,6 +157,8 @@ class RunOptions:
     offline: bool = False  # verify: use saved validation captures instead of the stand
     repeat: int | None = None  # gauge: how many times the EOL is repeated
     requested_by: str | None = None  # who asked (the CLI user, an API client)
+    operator_account: str | None = None  # their account (rig.people), when they have one
+    customer: str | None = None  # whose probe it is (the certificate names them)
 
     def to_dict(self) -> dict[str, Any]:
         return {k: v for k, v in self.__dict__.items() if v not in (None, False)}
@@ -440,6 +442,8 @@ def _run(
             "name": config.name, "config": config.source, "config_sha256": config.source_sha256,
         },
         "operator": options.requested_by or getpass.getuser(),
+        "operator_account": options.operator_account,
+        "customer": options.customer,
         "host": socket.gethostname(),
         "versions": software_versions(),
         "probe": dict(parent["probe"]) if parent and parent.get("probe") else None,

@@ -44,6 +44,8 @@ COMMANDS: dict[str, tuple[str, str, str]] = {
     "qualify": ("qualify", "app", "Qualify the station with its master probe; its state; a "
                 "gauge study."),
     "runs": ("runs", "app", "List and show run records, and their trends across units."),
+    "users": ("users", "app", "The station's accounts: who signs in at the page, with which "
+              "roles, and who signs releases."),
     "records": ("records", "app", "The station's records and the line's central store "
                 "(PostgreSQL)."),
     "probes": ("probes", "app", "A probe's history across the line."),

@@ -58,6 +58,9 @@ PROBE_OPTION = typer.Option(
 OPERATOR_OPTION = typer.Option(
     None, "--operator", help="Who runs it, for the record (default: the login name)."
 )
+CUSTOMER_OPTION = typer.Option(
+    None, "--customer", help="Whose probe it is (or the work order): on the certificate."
+)
 METHOD_OPTION = typer.Option(
     None, "--method", help="Calibration method: two-stage or paper (default: the station config)."
 )
@@ -235,11 +238,18 @@ def _choice(text: str, choices: Sequence[str]) -> str:
     return starting[0] if len(starting) == 1 else text
 
 
-def _operator(name: str | None) -> str:
-    """Who runs it: ``--operator``, else the login name."""
+def _operator(config: StationConfig, name: str | None, customer: str | None = None
+              ) -> dict[str, str | None]:
+    """Who runs it (``--operator``, else the login name) — the account with its name when
+    it names one of the station's (rig.people) — and for whom (``--customer``)."""
+    from rig.people import account_store
     from rig.records.release import check_name
 
-    return getpass.getuser() if name is None else check_name(name, "--operator")
+    who = getpass.getuser() if name is None else check_name(name, "--operator")
+    account = account_store(config).find(who)  # no accounts file: none
+    return {"requested_by": account.name if account else who,
+            "operator_account": account.id if account else None,
+            "customer": None if customer is None else check_name(customer, "--customer")}
 
 
 def _with_probe_interface(config: StationConfig, interface: str | None) -> StationConfig:
@@ -453,6 +463,7 @@ def eol(
     probe: str = PROBE_OPTION,
     method: str = METHOD_OPTION,
     operator: str = OPERATOR_OPTION,
+    customer: str = CUSTOMER_OPTION,
     as_json: bool = JSON_OPTION,
 ) -> None:
     """The whole end-of-line calibration of the probe in the fixture:
@@ -463,7 +474,7 @@ def eol(
             expected = None if serial is None else validate_serial(serial, "--serial")
             options = RunOptions(
                 "eol", expected_serial=expected, method=_check_method(method),
-                requested_by=_operator(operator),
+                **_operator(config, operator, customer),
             )
         _launch(options, config, sim, as_json, station, cancel)
 
@@ -479,6 +490,7 @@ def thermal(
         "chamber takes hours of clock time).",
     ),
     operator: str = OPERATOR_OPTION,
+    customer: str = CUSTOMER_OPTION,
     as_json: bool = JSON_OPTION,
 ) -> None:
     """Temperature calibration of the probe in the thermal sleeve: a tour at each
@@ -492,7 +504,8 @@ def thermal(
                 config = dataclasses.replace(config, sim=dataclasses.replace(
                     config.sim, time_scale=time_scale or 0.0
                 ))
-        options = RunOptions("thermal", expected_serial=expected, requested_by=operator)
+            options = RunOptions("thermal", expected_serial=expected,
+                                 **_operator(config, operator, customer))
         _launch(options, config, sim, as_json, station, cancel)
 
 
@@ -522,7 +535,7 @@ def run(
                 method=_check_method(method),
                 parent_run=None if run_id is None else validate_run_id(run_id),
                 offline=offline,
-                requested_by=_operator(operator),
+                **_operator(config, operator),
             )
         _launch(options, config, sim, as_json, station, cancel)
 

@@ -243,27 +243,37 @@ def certificate_command(
 @app.command("release")
 def release_run(
     run_id: str = typer.Argument(..., help="The run whose certificate awaits release."),
-    by: str = typer.Option(..., "--by", help="Who releases it (not who performed it)."),
+    by: str = typer.Option(..., "--by", help="Your account (user name or badge): a quality "
+                           "account, not the one that performed the run."),
     reason: str = typer.Option(..., "--reason", help="Why, for the audit trail."),
     station: Path = STATION_OPTION,
     as_json: bool = JSON_OPTION,
 ) -> None:
     """Release a passed EOL's certificate held "awaiting release" ([quality]
-    require_release): a second, named person, with a reason; recorded in the run's audit
-    trail (and the central store's copy), the report rendered again."""
+    require_release) by your electronic signature: your own credential, asked for now
+    (the first line of standard input when it is not a terminal); a quality account, not
+    the one that performed the run. Recorded in the run's audit trail (and the central
+    store's copy) with its meaning and time; the report and certificate.pdf are rendered
+    again."""
+    from rig.cli.users import read_credential
+    from rig.people import account_store
     from rig.records.release import release
     from rig.report import rewrite_report
 
     config = load_station(station)
     store = RecordStore.of(config)
     with exits_on_error():
-        record = release(store, run_id, by, reason,
+        store.load(run_id)  # an unknown run is said before a credential is asked for
+        credential = read_credential(f"credential of {by}")
+        record = release(store, run_id, account_store(config), by, credential, reason,
                          lambda files: rewrite_report(files, config.quality.pdf))
     if as_json:
         print_json(record["release"])
         return
-    say("[green]released[/] certificate of run {} (probe {}) by {}", run_id,
-        (record.get("probe") or {}).get("serial") or "unidentified", record["release"]["by"])
+    release = record["release"]
+    say("[green]released[/] certificate of run {} (probe {}), signed by {} ({}, {}) at {}",
+        run_id, (record.get("probe") or {}).get("serial") or "unidentified", release["by"],
+        release["account"], release["signature"]["role"], release["at"], soft_wrap=True)
 
 
 def _pct(x: float | None) -> str:
@@ -283,8 +293,9 @@ def _people(record: dict) -> None:
             say("[green]certificate released by {} at {}[/]", release.get("by"),
                 release.get("at"), soft_wrap=True)
         else:
-            say("[yellow]certificate awaiting release[/]: rig runs release {} --by NAME "
-                "--reason …", record["run_id"], soft_wrap=True)
+            say("[yellow]certificate awaiting release[/]: rig runs release {} --by ACCOUNT "
+                "--reason … (a quality account signs with its credential)", record["run_id"],
+                soft_wrap=True)
 
 
 @app.command("stats")

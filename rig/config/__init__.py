@@ -47,7 +47,9 @@ from rig.config.sim import (
 )
 from rig.config.station import (
     DaemonConfig,
+    LaboratoryConfig,
     OperatorConfig,
+    PeopleConfig,
     QualityConfig,
     RecordsConfig,
     StationInfoConfig,
@@ -57,7 +59,8 @@ from rig.errors import ConfigError
 
 __all__ = [
     "DATABASE_URL_ENV", "DEFAULT_FILE", "MAX_FILE_BYTES", "CalibrationConfig", "CanConfig",
-    "CaptureConfig", "DaemonConfig", "FieldConfig", "LimitsConfig", "OperatorConfig",
+    "CaptureConfig", "DaemonConfig", "FieldConfig", "LaboratoryConfig", "LimitsConfig",
+    "OperatorConfig", "PeopleConfig",
     "ProbeConfig", "ProbeFaults", "QualificationConfig", "QualityConfig", "RecordsConfig",
     "SerialConfig", "SimConfig", "SimEncoderScale", "SimProbeConfig", "SimRecordsConfig",
     "SimSleeveConfig", "SimStandConfig", "SimStandGeometry", "SleeveConfig", "SleeveFaults",
@@ -100,6 +103,7 @@ class StationConfig:
     qualification: QualificationConfig = field(default_factory=QualificationConfig)
     station: StationInfoConfig = field(default_factory=StationInfoConfig)
     quality: QualityConfig = field(default_factory=QualityConfig)
+    people: PeopleConfig = field(default_factory=PeopleConfig)
     thermal: ThermalConfig = field(default_factory=ThermalConfig)
     sim: SimConfig = field(default_factory=SimConfig)
     source: str = field(default=DEFAULT_FILE, metadata={"internal": True})
@@ -152,14 +156,16 @@ def loads(text: str, where: str = "station.toml", base_dir: Path | None = None) 
     except RecursionError:
         raise ConfigError(where, "", "not valid TOML: nested too deeply") from None
     config = section(StationConfig, doc, "", where)
-    records = config.records_dir
-    certificate = config.qualification.certificate
-    if base_dir is not None and not records.is_absolute():
-        records = base_dir / records
-    if base_dir is not None and certificate is not None and not certificate.is_absolute():
-        certificate = base_dir / certificate
+    def beside(path: Path | None) -> Path | None:  # a relative path: to the file
+        return path if base_dir is None or path is None or path.is_absolute() else base_dir / path
+
+    daemon = config.daemon
     digest = hashlib.sha256(text.encode("utf-8")).hexdigest()
     return dataclasses.replace(
-        config, records_dir=records, source=where, source_sha256=digest,
-        qualification=dataclasses.replace(config.qualification, certificate=certificate),
+        config, records_dir=beside(config.records_dir), source=where, source_sha256=digest,
+        qualification=dataclasses.replace(
+            config.qualification, certificate=beside(config.qualification.certificate)),
+        people=dataclasses.replace(config.people, accounts=beside(config.people.accounts)),
+        daemon=dataclasses.replace(daemon, tls_certificate=beside(daemon.tls_certificate),
+                                   tls_key=beside(daemon.tls_key)),
     )

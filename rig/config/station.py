@@ -6,6 +6,7 @@ from __future__ import annotations
 import datetime
 import re
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Literal
 
 from rig.config.schema import bounds
@@ -55,6 +56,11 @@ class DaemonConfig:
     # pass, a low double tone for a fail, a long low tone for an error or abort), "beep"
     # (one tone whatever the outcome), "off"
     end_sound: Literal["verdict", "beep", "off"] = "verdict"
+    # TLS: rig serve speaks HTTPS itself with this certificate (PEM, its chain after it)
+    # and key; relative paths are to the config file. Without them, credentials (a
+    # sign-in, a release, the token) are taken from loopback only
+    tls_certificate: Path | None = None
+    tls_key: Path | None = None
 
 
 @dataclass(frozen=True)
@@ -70,6 +76,18 @@ class OperatorConfig:
 
 
 @dataclass(frozen=True)
+class LaboratoryConfig:
+    """Who issues the certificates (``[station.laboratory]``, ISO/IEC 17025 §7.8.2.1 a):
+    the laboratory's name and address, its accreditation (optional) and the document
+    that describes the method (optional: the certificate names rig's own)."""
+
+    name: str = ""
+    address: str = ""
+    accreditation: str = ""  # e.g. "DAkkS D-K-12345-01-00"
+    method_document: str = ""  # e.g. "WI-CAL-017 rev. C"
+
+
+@dataclass(frozen=True)
 class StationInfoConfig:
     """The station's reference equipment, as its calibration certificates name it
     (``[station]``): the stand's asset number and calibration due date, the master
@@ -81,6 +99,11 @@ class StationInfoConfig:
     stand_calibration_due: datetime.date | None = None  # YYYY-MM-DD (a TOML date)
     master_calibration_due: datetime.date | None = None
     on_overdue: Literal["warn", "refuse"] = "warn"
+    # the stand's calibration certificate: its number and who issued it (traceability)
+    stand_certificate: str = ""
+    stand_certificate_issuer: str = ""
+    master_certificate_issuer: str = ""  # who calibrated the master probe
+    laboratory: LaboratoryConfig = field(default_factory=LaboratoryConfig)
 
 
 @dataclass(frozen=True)
@@ -93,6 +116,16 @@ class QualityConfig:
     # certificate.pdf beside report.html: "auto" with Chromium when one is found,
     # "off", or the path of a Chromium-compatible browser
     pdf: str = "off"
+
+
+@dataclass(frozen=True)
+class PeopleConfig:
+    """The station's accounts and sign-ins (``[people]``)."""
+
+    accounts: Path | None = None  # the accounts file; left out: people.db beside the records
+    session_h: float = field(default=12.0, metadata=bounds(0.05, 168))  # a sign-in lasts
+    max_failures: int = field(default=5, metadata=bounds(1, 100))  # wrong ones in a row …
+    lockout_s: float = field(default=300.0, metadata=bounds(1, 86400))  # … lock for this
 
 
 def central_url(value: str, path: str, where: str) -> None:

@@ -1,8 +1,10 @@
 """Releasing a certificate (``[quality] require_release``): a passed EOL's certificate is
-held "awaiting release" until a second, named person — not the one who performed the
-calibration — releases it, with a reason. Each action is appended to the record's
-``release.trail`` (who, when, why), the record is saved as a new revision (so the index
-and the central store follow) and the report is rendered again to say who released it.
+held "awaiting release" until it is released by an electronic signature
+(rig.people.signature): an account holding the quality role enters its own credential at
+that moment, and it is not the account that performed the calibration (nor its name in
+another spelling). The signature — account, name, role, meaning, time — is appended to the
+record's ``release.trail`` with the reason, the record is saved as a new revision (so the
+index and the central store follow) and the report and its PDF are rendered again.
 """
 
 from __future__ import annotations
@@ -11,7 +13,7 @@ from collections.abc import Callable
 from typing import Any
 
 from rig.errors import BadInput
-from rig.files import utc_now
+from rig.people import AccountStore, performed_by, sign
 from rig.records.store import RecordStore, RunFiles
 
 MAX_NAME = 64
@@ -29,13 +31,15 @@ def check_name(value: str | None, what: str) -> str:
 
 
 def release(
-    store: RecordStore, run_id: str, by: str, reason: str,
-    render: Callable[[RunFiles], None] | None = None,
+    store: RecordStore, run_id: str, accounts: AccountStore, login: str, credential: str,
+    reason: str, render: Callable[[RunFiles], None] | None = None,
 ) -> dict[str, Any]:
-    """Release the held certificate of ``run_id`` by ``by`` for ``reason``; returns the
-    record as saved. Refused (``BadInput``) for a run that awaits no release, or when the
-    person releasing it is the one who performed it. ``render`` writes the report anew."""
-    who = check_name(by, "--by")
+    """Release the held certificate of ``run_id``, signed by the account ``login`` names
+    with its ``credential``, for ``reason``; returns the record as saved. Refused
+    (``BadInput``) for a run that awaits no release, a wrong credential, an account
+    without the quality role, or the account that performed the run. ``render`` writes
+    the report (and its PDF) anew."""
+    check_name(login, "--by")
     why = (reason or "").strip()
     if not why or len(why) > MAX_REASON or not why.isprintable():
         raise BadInput(f"--reason: expected a printable reason of 1 … {MAX_REASON} characters")
@@ -47,16 +51,22 @@ def release(
             f"run {run_id} awaits no release"
             + (f" (it is {state})" if state else " (it was not held for release)")
         )
-    performer = str(record.get("operator") or "")
-    if who.casefold() == performer.strip().casefold():
+    signature = sign(accounts, login, credential, "released")
+    account = accounts.get(signature["account"])
+    assert account is not None
+    if performed_by(record, account):
         raise BadInput(
-            f"run {run_id} was performed by {performer}: a second person releases it"
+            f"run {run_id} was performed by {record.get('operator')}: {account.name} "
+            f"({account.id}) cannot release it; a second person releases it"
         )
-    at = utc_now()
-    record["release"]["trail"].append(
-        {"action": "released", "by": who, "at": at, "reason": why}
-    )
-    record["release"].update(state="released", by=who, at=at)
+    record["release"]["trail"].append({
+        "action": "released", "by": signature["name"], "account": signature["account"],
+        "role": signature["role"], "meaning": signature["meaning_words"],
+        "at": signature["at"], "reason": why,
+    })
+    record["release"].update(state="released", by=signature["name"],
+                             account=signature["account"], at=signature["at"],
+                             signature=signature)
     record.setdefault("summary", {})["release"] = "released"
     files = RunFiles(store, record)
     files.dir = run_dir

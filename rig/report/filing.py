@@ -35,7 +35,9 @@ def write_report(ctx: Any) -> None:
 
 def rewrite_report(files: RunFiles, pdf: str = "off") -> None:
     """Render the report of a run that has ended again (after a release), its artifacts
-    from its own directory or the runs it came from."""
+    from its own directory or the runs it came from — and its certificate.pdf, whenever
+    it has one (printed on request with ``pdf = "off"``): a PDF that Chromium cannot
+    print anew is removed, never left saying the state before."""
     store = files.store
 
     def artifact(name: str) -> Path:
@@ -50,7 +52,16 @@ def rewrite_report(files: RunFiles, pdf: str = "off") -> None:
             run_dir, record = store.find(parent), store.load(parent)
         raise BadInput(f"{name} not found in run {files.run_id} or the runs it came from")
 
-    write_files(files, artifact, pdf)
+    old_pdf = files.path("certificate.pdf")
+    had_pdf = old_pdf.exists()
+    write_files(files, artifact, "auto" if pdf == "off" and had_pdf else pdf)
+    html_path = files.path("report.html")
+    if had_pdf and old_pdf.stat().st_mtime_ns < html_path.stat().st_mtime_ns:
+        old_pdf.unlink()
+        files.record.pop("certificate", None)
+        files.record.setdefault("warnings", []).append(
+            "certificate.pdf removed: it showed the certificate before this change and could "
+            "not be printed anew (rig runs certificate prints it)")
 
 
 def write_files(files: RunFiles, artifact: Callable[[str], Path], pdf: str = "off") -> None:
