@@ -9,12 +9,14 @@ import logging
 import os
 import signal
 import socket
+import ssl
 from pathlib import Path
 
 import typer
 import uvicorn
 
 from rig.cli.common import STATION_OPTION, exits_on_error, load_station, say
+from rig.config import DaemonConfig
 from rig.daemon import StationService, create_app
 from rig.daemon.auth import check_bind, is_loopback, resolve_token
 from rig.daemon.guard import allowed_hosts, raise_fd_limit
@@ -56,9 +58,32 @@ def listen(host: str, port: int) -> socket.socket:
     return sock
 
 
-def url_of(sock: socket.socket) -> str:
+def url_of(sock: socket.socket, tls: bool = False) -> str:
     host, port = sock.getsockname()[:2]
-    return f"http://{f'[{host}]' if ':' in host else host}:{port}/"
+    return f"{'https' if tls else 'http'}://{f'[{host}]' if ':' in host else host}:{port}/"
+
+
+def tls_files(daemon: DaemonConfig) -> dict[str, str]:
+    """uvicorn's TLS settings from ``[daemon] tls_certificate`` and ``tls_key`` (both or
+    neither), each checked to be a readable PEM file, and the pair to belong together."""
+    cert, key = daemon.tls_certificate, daemon.tls_key
+    if cert is None and key is None:
+        return {}
+    if cert is None or key is None:
+        raise BadInput("[daemon] tls_certificate and tls_key: give both (the certificate "
+                       "and its private key, PEM) or neither")
+    for what, path in (("tls_certificate", cert), ("tls_key", key)):
+        try:
+            head = path.read_bytes()[:4096]
+        except OSError as exc:
+            raise BadInput(f"[daemon] {what} {path}: cannot read it ({exc.strerror})") from None
+        if b"-----BEGIN " not in head:
+            raise BadInput(f"[daemon] {what} {path}: not a PEM file")
+    try:
+        ssl.create_default_context(ssl.Purpose.CLIENT_AUTH).load_cert_chain(cert, key)
+    except (ssl.SSLError, ValueError) as exc:
+        raise BadInput(f"[daemon] tls_certificate {cert} and tls_key {key}: {exc}") from None
+    return {"ssl_certfile": str(cert), "ssl_keyfile": str(key)}
 
 
 def serve(
@@ -98,6 +123,7 @@ def serve(
     with exits_on_error():
         token = resolve_token(config.daemon.token, os.environ)
         check_bind(host, token)
+        tls = tls_files(config.daemon)
         fd_limit = raise_fd_limit()  # event-stream clients must never starve the records
         sock = listen(host, port)
         service = StationService(config, sim=sim, token=token, auto_start=auto_start)
@@ -107,7 +133,7 @@ def serve(
             sock.close()
             raise
     try:
-        url = url_of(sock)
+        url = url_of(sock, bool(tls))
         typer.echo(f"rig serve: listening on {url}", err=False)
         notes = [
             f"station {config.name!r}" + (" (simulated bench)" if sim else ""),
@@ -115,6 +141,7 @@ def serve(
             f"records {config.records_dir}",
             "auto start on" if service.auto_start else "auto start off",
             "token required to change anything" if token else "no token (loopback only)",
+            "TLS" if tls else "plain HTTP: credentials from this machine only",
             "clients may name it "
             + ", ".join(sorted(allowed_hosts(host, config.daemon.allowed_hosts))),
         ]
@@ -125,7 +152,7 @@ def serve(
         server = DaemonServer(
             # each request in the log only when debugging: at info the station's own lines
             uvicorn.Config(create_app(service, listen_host=host), log_level=log_level,
-                           lifespan="on", access_log=log_level == "debug"),
+                           lifespan="on", access_log=log_level == "debug", **tls),
             service,
         )
         # uvicorn hands SIGTERM on after its shutdown; by then the station is closed and

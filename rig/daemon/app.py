@@ -8,8 +8,11 @@
     GET  /api/runs/{id}/report      its HTML report (an EOL's: its calibration certificate)
     GET  /api/runs/{id}/certificate.pdf   the certificate as PDF
     POST /api/runs/{id}/abort       abort the active run → 202 (?by, reason)     (token)
-    POST /api/runs/{id}/release     release a certificate awaiting release       (token)
-    POST /api/operator              identify the operator at the station         (token)
+    POST /api/runs/{id}/release     release a held certificate: the signer's own credential
+    POST /api/operator              a machine names the operator at the station  (token)
+    POST /api/session               sign in (badge or user name, credential) → session cookie
+    GET  /api/session               who this browser is signed in as
+    POST /api/session/end           sign out
     POST /api/runs/{id}/prompts/{p} answer the run's question to the operator    (token)
     GET  /api/stats                 trends across units (?since=&serial_prefix=)
     GET  /api/export.csv            the EOL runs as CSV (?what=runs|poses|coefficients&since=…)
@@ -20,7 +23,9 @@
     GET  /                          the operator page
     GET  /stats                     the trends page
 
-Errors answer ``{"detail": "<what is wrong>"}``: 401 without the token, 404 unknown run,
+"(token)": the station token or a signed-in session (rig.daemon.signin), whose roles
+decide what it may do. Errors answer ``{"detail": "<what is wrong>"}``: 401 without the
+token or a sign-in, 403 not this account's to do, 404 unknown run,
 409 busy (naming the active run), no probe, or a probe with a verdict already (``again``),
 422 bad request, 503 devices unavailable.
 """
@@ -53,14 +58,23 @@ import procedures
 from calib.fit import METHODS
 from rig import __version__
 from rig.daemon.auth import token_matches
-from rig.daemon.errors import BadRequest, DaemonError, NotFound, Unauthorized, Unavailable
+from rig.daemon.errors import (
+    BadRequest,
+    DaemonError,
+    Forbidden,
+    NotFound,
+    Unauthorized,
+    Unavailable,
+)
 from rig.daemon.events import HubFull, sse_stream
 from rig.daemon.guard import Guard, allowed_hosts
 from rig.daemon.metrics import CONTENT_TYPE as METRICS_CONTENT_TYPE
 from rig.daemon.service import StationService
+from rig.daemon.signin import OPERATED, Actor, actor_of, add_routes, session_of
 from rig.daemon.stats_page import render as render_stats
 from rig.devices import SERIAL_PATTERN
 from rig.errors import BadInput
+from rig.people.accounts import MAX_CREDENTIAL
 from rig.records import RUN_ID_PATTERN, export, stats, validate_run_id
 from rig.records.stats import pooled_pose_errors
 from rig.runner import RUN_STATUSES, RunOptions
@@ -114,6 +128,10 @@ class StartRun(BaseModel):
         False, description="eol, write, thermal: run on the probe in the fixture although its "
         "last run in this insertion reached a verdict (pass or fail); refused (409) without it."
     )
+    customer: str | None = Field(
+        None, min_length=1, max_length=64,
+        description="Whose probe it is (or the work order): the certificate names them.",
+    )
 
     @field_validator("procedure")
     @classmethod
@@ -135,7 +153,7 @@ class StartRun(BaseModel):
             raise ValueError(f"run id {value!r} is not of the form YYYYMMDD-HHMMSS-xxxxxx")
         return value
 
-    @field_validator("requested_by")
+    @field_validator("requested_by", "customer")
     @classmethod
     def _printable(cls, value: str | None) -> str | None:
         if value is not None and not value.isprintable():
@@ -155,7 +173,7 @@ class StartRun(BaseModel):
             raise ValueError("repeat (2 … 100) is given with procedure gauge, and only with it")
         return self
 
-    def options(self, operator: str) -> RunOptions:
+    def options(self, operator: tuple[str, str | None]) -> RunOptions:
         return RunOptions(
             self.procedure,
             expected_serial=self.serial,
@@ -163,7 +181,9 @@ class StartRun(BaseModel):
             parent_run=self.parent_run,
             offline=self.offline,
             repeat=self.repeat,
-            requested_by=operator,
+            requested_by=operator[0],
+            operator_account=operator[1],
+            customer=self.customer,
         )
 
 
@@ -225,11 +245,14 @@ class Operator(BaseModel):
 
 
 class Release(BaseModel):
-    """A second, named person releases a held certificate, with a reason."""
+    """A release is an electronic signature: the signer's account (user name or badge),
+    their own credential, now, and the reason."""
 
     model_config = ConfigDict(extra="forbid", strict=True)
 
-    by: str = Field(min_length=1, max_length=64)
+    by: str = Field(min_length=1, max_length=64, description="The signer's account or badge.")
+    credential: str = Field(min_length=1, max_length=MAX_CREDENTIAL,
+                            description="The signer's own PIN or password.")
     reason: str = Field(min_length=1, max_length=500)
 
     @field_validator("by", "reason")
@@ -307,14 +330,16 @@ def create_app(service: StationService, *, listen_host: str | None = None) -> Fa
         token=lambda: service.token,
         public_reads=daemon.public_reads,
         reserved_fds=daemon.reserved_fds,
+        session=lambda cookie: service.sessions.get(cookie) is not None,
     )
 
     # The guard checks the token before the body is read; this declares it in the API
     # description (and checks it again).
     def authorized(
+        request: Request,
         credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(BEARER)],
     ) -> None:
-        if service.token is None:
+        if service.token is None or (credentials is None and session_of(request, service)):
             return
         given = None if credentials is None else credentials.credentials
         if not token_matches(given, service.token):
@@ -469,9 +494,12 @@ def create_app(service: StationService, *, listen_host: str | None = None) -> Fa
     @app.post("/api/runs", status_code=202, dependencies=[Depends(authorized)],
               summary="Start a procedure (eol or any single one); one run at a time")
     def start_run(body: StartRun, request: Request) -> Started:
-        client = request.client.host if request.client else "unknown"
-        run_id = service.start_run(body.options(service.who(body.requested_by, client)),
-                                   again=body.again)
+        actor = _acting(service, request, body.requested_by)
+        if actor.session is not None:
+            actor.require("operate" if body.procedure in OPERATED else "procedures",
+                          f"start {body.procedure}")
+        who = _person(service, actor, body.requested_by, request)
+        run_id = service.start_run(body.options(who), again=body.again)
         return Started(run_id=run_id, procedure=body.procedure, record=f"/api/runs/{run_id}",
                        report=f"/api/runs/{run_id}/report")
 
@@ -479,35 +507,46 @@ def create_app(service: StationService, *, listen_host: str | None = None) -> Fa
               summary="Abort the active run: the stand stops, the run is recorded as aborted")
     def abort_run(run_id: str, request: Request, body: Abort | None = None) -> dict[str, str]:
         body = body or Abort()
+        actor = _acting(service, request, body.by)
+        actor.require("operate", "abort a run")
         client = request.client.host if request.client else "unknown"
-        by = body.by or service.operator() or f"API client {client}"
+        by = actor.name or body.by or service.people.operator() or f"API client {client}"
         return {"run_id": service.abort(validate_run_id(run_id), by, body.reason),
                 "status": "aborting", "by": by}
 
     @app.post("/api/operator", dependencies=[Depends(authorized)],
-              summary="Identify the operator at the station (a badge or a name; null: sign out)")
-    def identify(body: Operator) -> dict[str, Any]:
-        return service.identify(body.name)
+              summary="A machine names the operator at the station (a badge or a name; null: "
+              "nobody); with accounts, one of theirs")
+    def identify(body: Operator, request: Request) -> dict[str, Any]:
+        if actor_of(request, service).session is not None:
+            raise Forbidden("signed in at the page: sign out to change who is at the station")
+        return service.people.identify(body.name)
 
-    @app.post("/api/runs/{run_id}/release", dependencies=[Depends(authorized)],
-              summary="Release a certificate awaiting release ([quality] require_release)")
+    @app.post("/api/runs/{run_id}/release",
+              summary="Release a certificate awaiting release ([quality] require_release): "
+              "an electronic signature — a quality account's own credential, not the "
+              "performer's account")
     def release_run(run_id: str, body: Release) -> dict[str, Any]:
-        return service.release(validate_run_id(run_id), body.by, body.reason)
+        return service.release(validate_run_id(run_id), body.by, body.credential, body.reason)
 
     @app.post("/api/runs/{run_id}/prompts/{prompt_id}", dependencies=[Depends(authorized)],
               summary="Answer the question the active run asks the operator")
     def answer_prompt(
         run_id: str, prompt_id: str, body: Answer, request: Request
     ) -> dict[str, str]:
-        client = request.client.host if request.client else "unknown"
-        by = service.who(body.by, client)
+        actor = _acting(service, request, body.by)
+        actor.require("operate", "answer the run's questions")
+        by = _person(service, actor, body.by, request)[0]
         answer = service.answer(validate_run_id(run_id), prompt_id, body.answer, by)
         return {"run_id": run_id, "prompt_id": prompt_id, "answer": answer, "by": by}
 
     @app.post("/api/sim/probe", dependencies=[Depends(authorized)],
               summary="--sim only: insert or remove the simulated probe")
-    def sim_probe(body: SimProbe) -> dict[str, Any]:
+    def sim_probe(body: SimProbe, request: Request) -> dict[str, Any]:
+        actor_of(request, service).require("operate", "use the simulated fixture")
         return service.sim_probe(body.action, body.serial)
+
+    add_routes(app, service)  # sign in and out
 
     # ------------------------------------------------------------------ the page
 
@@ -519,6 +558,24 @@ def create_app(service: StationService, *, listen_host: str | None = None) -> Fa
 
     app.mount("/static", StaticFiles(directory=STATIC), name="static")
     return app
+
+
+def _acting(service: StationService, request: Request, named: str | None) -> Actor:
+    """Who a change acts for; a signed-in person acts in their own name only."""
+    actor = actor_of(request, service)
+    if actor.session is not None and named is not None and \
+            service.people.named(named)[1] != actor.account:
+        raise Forbidden(f"signed in as {actor.name}: you act in your own name only")
+    return actor
+
+
+def _person(service: StationService, actor: Actor, named: str | None, request: Request
+            ) -> tuple[str, str | None]:
+    """The person (name, account) a change is recorded with."""
+    if actor.session is not None:
+        return actor.session.account.name, actor.session.account.id
+    client = request.client.host if request.client else "unknown"
+    return service.people.who(named, client)
 
 
 def _run_dir(service: StationService, run_id: str) -> Path:

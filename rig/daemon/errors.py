@@ -1,6 +1,8 @@
 """The requests the daemon refuses, each with its HTTP status (the API answers
-``{"detail": "<what is wrong>", …}``): 400 bad request, 401 no or a wrong token, 404 no
-such run or prompt, 409 busy or not ready, 503 unavailable (devices, records, stopping)."""
+``{"detail": "<what is wrong>", …}``): 400 bad request, 401 no or a wrong token, no
+sign-in or a refused one, 403 not this account's to do (its roles) or a credential over
+plain HTTP from another machine, 404 no such run or prompt, 409 busy or not ready, 503
+unavailable (devices, records, stopping)."""
 
 from __future__ import annotations
 
@@ -23,6 +25,10 @@ class BadRequest(DaemonError):
 
 class Unauthorized(DaemonError):
     status_code = 401
+
+
+class Forbidden(DaemonError):
+    status_code = 403
 
 
 class Busy(DaemonError):

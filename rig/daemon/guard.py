@@ -5,17 +5,23 @@ middleware, so nothing has been parsed yet):
    (``localhost``, ``127.0.0.1``, ``::1``), the address it listens on, and the names in
    ``[daemon] allowed_hosts`` — else 400. A web page elsewhere cannot then reach the
    daemon through a name it made resolve to this machine (DNS rebinding).
-2. For every request that changes anything (any method but GET, HEAD and OPTIONS):
-   **the token** (when one is configured) before a byte of the body is read, else 401;
+2. **Credentials never cross a network in clear**: from anywhere but loopback over plain
+   HTTP, a request carrying the token, a sign-in and a release (a signature) are refused
+   (403): ``[daemon] tls_certificate`` and ``tls_key`` make the daemon speak HTTPS.
+3. For every request that changes anything (any method but GET, HEAD and OPTIONS):
+   **the token** or **a signed-in session** (its cookie; when a token is configured)
+   before a byte of the body is read, else 401 — a sign-in and a release, which carry
+   their own credential, need neither;
    **``Content-Type: application/json``**, else 415 (a form or a ``text/plain`` POST that
    a browser sends cross-origin without asking never qualifies); a body of at most
    ``MAX_BODY_BYTES``, else 413 — read here, bounded, and handed on.
-3. **Reading** from anywhere but loopback needs the token too (when one is configured),
-   unless ``[daemon] public_reads = true``: what the station does is not any peer's.
-4. **File descriptors.** A request that comes while fewer than ``[daemon] reserved_fds``
+4. **Reading** from anywhere but loopback needs the token or a session too (when a token
+   is configured), unless ``[daemon] public_reads = true``: what the station does is not
+   any peer's. The page's event stream sends its session cookie as every request does.
+5. **File descriptors.** A request that comes while fewer than ``[daemon] reserved_fds``
    descriptors are left below the open-file limit is refused (503, ``Retry-After``): those
    are the runs' records' (``raise_fd_limit`` lifts the soft limit at start).
-5. Every answer gets ``X-Content-Type-Options: nosniff``, ``X-Frame-Options: DENY``,
+6. Every answer gets ``X-Content-Type-Options: nosniff``, ``X-Frame-Options: DENY``,
    ``Referrer-Policy: no-referrer`` and, unless the route set its own, a
    ``Content-Security-Policy`` that allows nothing and no framing.
 """
@@ -28,9 +34,11 @@ import os
 import re
 import resource
 from collections.abc import Awaitable, Callable, Iterable, MutableMapping
+from http.cookies import CookieError, SimpleCookie
 from typing import Any
 
 from rig.daemon.auth import is_loopback, token_matches
+from rig.people.sessions import COOKIE
 
 Scope = MutableMapping[str, Any]
 Message = MutableMapping[str, Any]
@@ -47,6 +55,7 @@ SECURITY_HEADERS = (
     (b"x-frame-options", b"DENY"),
     (b"referrer-policy", b"no-referrer"),
 )
+SIGNING = re.compile(r"/api/session|/api/runs/[^/]+/release")  # a credential in the body
 _NAME = re.compile(r"[a-z0-9]([a-z0-9-]{0,62}[a-z0-9])?(\.[a-z0-9]([a-z0-9-]{0,62}[a-z0-9])?)*")
 
 
@@ -77,6 +86,15 @@ def allowed_hosts(listen_host: str, configured: Iterable[str]) -> frozenset[str]
     if listen is not None and listen not in ("0.0.0.0", "::"):
         names.add(listen)
     return frozenset(n for n in map(normal_host, names) if n is not None)
+
+
+def session_cookie(header: str | None) -> str | None:
+    """The session cookie's value in a ``Cookie`` header (None: none, or not parsable)."""
+    try:
+        morsel = SimpleCookie(header or "").get(COOKIE)
+    except CookieError:
+        return None
+    return None if morsel is None else morsel.value
 
 
 def _bearer(authorization: str | None) -> str | None:
@@ -116,9 +134,11 @@ class Guard:
         self, app: ASGIApp, *, hosts: frozenset[str], token: Callable[[], str | None],
         max_body_bytes: int = MAX_BODY_BYTES, public_reads: bool = False,
         reserved_fds: int = 0, fds_left: Callable[[], int | None] = fds_left,
+        session: Callable[[str | None], bool] = lambda cookie: False,
     ) -> None:
         self.app, self.hosts, self.token, self.max_body_bytes = app, hosts, token, max_body_bytes
         self.public_reads, self.reserved_fds, self.fds_left = public_reads, reserved_fds, fds_left
+        self.session = session
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http":
@@ -136,17 +156,28 @@ class Guard:
                           f"{self.reserved_fds} are kept for the records): try again later",
                           {"retry-after": "5"})
             return
+        client = (scope.get("client") or ("",))[0]
+        if scope.get("scheme") != "https" and not is_loopback(client) and (
+                "authorization" in headers
+                or (scope["method"] == "POST" and SIGNING.fullmatch(scope["path"]))):
+            await _answer(send, 403, "credentials never cross the network in clear: this "
+                          "daemon speaks plain HTTP, so a token, a sign-in or a release is "
+                          "taken from this machine only (set [daemon] tls_certificate and "
+                          "tls_key, and use https://)")
+            return
+        signed_in = self.session(session_cookie(headers.get("cookie")))
         if scope["method"] in READING:
-            client = (scope.get("client") or ("",))[0]
             token = self.token()
             if not self.public_reads and token is not None and not is_loopback(client) and \
+                    not signed_in and \
                     not token_matches(_bearer(headers.get("authorization")), token):
-                await _answer(send, 401, "reading from another machine needs the station token "
-                              "(Authorization: Bearer <token>), or [daemon] public_reads = true",
-                              {"www-authenticate": "Bearer"})
+                await _answer(send, 401, "reading from another machine needs a sign-in or the "
+                              "station token (Authorization: Bearer <token>), or [daemon] "
+                              "public_reads = true", {"www-authenticate": "Bearer"})
                 return
         else:
-            refusal = self._refusal(headers)
+            # a sign-in and a release carry their own credential: no token is asked of them
+            refusal = self._refusal(headers, signed_in or bool(SIGNING.fullmatch(scope["path"])))
             if refusal is not None:
                 await _answer(send, *refusal)
                 return
@@ -157,12 +188,14 @@ class Guard:
             receive = _replay(body, receive)
         await self.app(scope, receive, send)
 
-    def _refusal(self, headers: dict[str, str]) -> tuple[int, str, dict[str, str]] | None:
+    def _refusal(self, headers: dict[str, str], person: bool
+                 ) -> tuple[int, str, dict[str, str]] | None:
         token = self.token()
         given = _bearer(headers.get("authorization"))
-        if token is not None and not token_matches(given, token):
-            message = ("this request needs the station token: Authorization: Bearer <token>"
-                       if given is None else "wrong token")
+        if token is not None and not (person and given is None) and \
+                not token_matches(given, token):
+            message = ("this request needs a sign-in or the station token: Authorization: "
+                       "Bearer <token>" if given is None else "wrong token")
             return 401, message, {"www-authenticate": "Bearer"}
         media_type = headers.get("content-type", "").partition(";")[0].strip().lower()
         if media_type != "application/json":

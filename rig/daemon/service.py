@@ -42,17 +42,19 @@ from rig.daemon.errors import (
     DaemonError,
     NotFound,
     NotReady,
+    Unauthorized,
     Unavailable,
 )
 from rig.daemon.events import EventHub
 from rig.daemon.fixture import Fixture, Seen
 from rig.daemon.metrics import StationMetrics
+from rig.daemon.people import StationPeople
 from rig.devices import Probe, ProbeTimeout
 from rig.errors import DeviceError, RigError
+from rig.people import SignInRefused
 from rig.prompts import Prompts
 from rig.records import Interrupted, RecordStore, check_probe, reconcile, stats, utc_now
 from rig.records.qualification import station_state
-from rig.records.release import check_name
 from rig.records.seat_watch import seat_warning
 from rig.runner import Cancel, Event, RunOptions, RunResult
 from rig.sim.bench import SimBench
@@ -189,7 +191,8 @@ class StationService:
         self._wake = threading.Event()  # the watcher looks again at once
         self._watcher: threading.Thread | None = None
         self._interrupted: list[Interrupted] = []  # their probe not looked at yet
-        self._operator: dict[str, Any] | None = None  # who identified at the page
+        self.people = StationPeople(config, self._publish_status)  # accounts, sign-ins
+        self.accounts, self.sessions = self.people.accounts, self.people.sessions
 
     # ------------------------------------------------------------ life
 
@@ -307,8 +310,7 @@ class StationService:
                 "limits": dataclasses.asdict(self.config.limits),
                 "qualification": station_state(self.config).to_dict(),
                 "seat_warning": self._seat_warning,
-                "operator": {**(self._operator or {"name": None, "since": None}),
-                             "required": self.config.operator.require_identity},
+                **self.people.status(),
                 "require_release": self.config.quality.require_release,
                 "event_clients": self.hub.subscribers,
                 "version": __version__,
@@ -349,38 +351,10 @@ class StationService:
 
     # ------------------------------------------------------------ people
 
-    def identify(self, name: str | None) -> dict[str, Any]:
-        """The operator at the station (a badge scanned or a name typed at the page), who
-        runs, answers and aborts are recorded as when no one else is named; None: signed
-        out."""
-        with self._lock:
-            if name is None:
-                self._operator = None
-            else:
-                self._operator = {"name": check_name(name, "operator"), "since": utc_now()}
-            log.info("operator: %s", name or "signed out")
-            who = dict(self._operator or {"name": None, "since": None})
-        self._publish_status()
-        return who
-
-    def operator(self) -> str | None:
-        with self._lock:
-            return None if self._operator is None else self._operator["name"]
-
-    def who(self, named: str | None, client: str) -> str:
-        """Who does something: the name given, else the operator at the station, else the
-        API client — refused (``NotReady``) with ``[operator] require_identity``."""
-        if named is not None:
-            return check_name(named, "by")
-        if (operator := self.operator()) is not None:
-            return operator
-        if self.config.operator.require_identity:
-            raise NotReady("identify first: scan your badge or type your name "
-                           "([operator] require_identity)")
-        return f"API client {client}"
-
-    def release(self, run_id: str, by: str, reason: str) -> dict[str, Any]:
-        """Release a held certificate (rig.records.release), its report rendered again."""
+    def release(self, run_id: str, login: str, credential: str, reason: str
+                ) -> dict[str, Any]:
+        """Release a held certificate by the signer's own credential (rig.records.release),
+        its report and PDF rendered again."""
         from rig.records.release import release
         from rig.report import rewrite_report
 
@@ -388,8 +362,12 @@ class StationService:
             active = self._active
         if active is not None and active.run_id == run_id:
             raise Busy(f"run {run_id} is still running", run_id=run_id)
-        record = release(self.store, run_id, by, reason,
-                         lambda files: rewrite_report(files, self.config.quality.pdf))
+        try:
+            record = release(self.store, run_id, self.accounts, login, credential, reason,
+                             lambda files: rewrite_report(files, self.config.quality.pdf))
+        except SignInRefused as exc:
+            raise Unauthorized(f"not signed: {exc}") from None
+        log.info("run %s: released by %s", run_id, record["release"]["account"])
         with self._lock:
             if self._last is not None and self._last.get("run_id") == run_id:
                 self._last["release"] = "released"
@@ -611,11 +589,12 @@ class StationService:
         serial = self._observe(seen, changed)
         if serial is not None:
             try:
-                by = self.operator()
-                if by is None and self.config.operator.require_identity:
-                    raise NotReady("nobody has identified at the station")
+                operator = self.people.at_station() or {}
+                if not operator and self.config.operator.require_identity:
+                    raise NotReady("nobody has signed in at the station")
                 options = RunOptions("eol", expected_serial=serial,
-                                     requested_by=by or AUTO_START_BY)
+                                     requested_by=operator.get("name") or AUTO_START_BY,
+                                     operator_account=operator.get("account"))
                 self.start_run(options)
             except (DaemonError, RigError) as exc:
                 log.warning("auto start for %s refused: %s", serial, exc)

@@ -1,8 +1,9 @@
 """Signed-in people at the daemon: a session is a random cookie value (never a name or
 an id) that the daemon maps to an account until it expires or its holder signs out.
 Sessions live in the daemon's memory only: a restart signs everyone out. Sign-ins are
-limited per client too: ``max_failures`` wrong ones from one address in ``lockout_s``
-make it wait, whichever accounts it tried."""
+limited per client too: ``CLIENT_FACTOR × max_failures`` wrong ones from one address in
+``lockout_s`` make it wait, whichever accounts (or unknown names) it tried — a station's
+tablet is shared, so one person's typos do not lock the next one out."""
 
 from __future__ import annotations
 
@@ -15,6 +16,7 @@ from dataclasses import dataclass
 from rig.people.accounts import Account, AccountStore, SignInRefused
 
 COOKIE = "rig_session"
+CLIENT_FACTOR = 3
 
 
 @dataclass(frozen=True)
@@ -39,7 +41,7 @@ class Sessions:
         with self._lock:
             recent = [t for t in self._failures.get(client, []) if now - t < self.lockout_s]
             self._failures[client] = recent
-            if len(recent) >= self.max_failures:
+            if len(recent) >= CLIENT_FACTOR * self.max_failures:
                 wait = self.lockout_s - (now - recent[0])
                 raise SignInRefused(f"too many wrong sign-ins from {client}: try again in "
                                     f"{wait:.0f} s")

@@ -20,6 +20,7 @@ from rig import report
 from rig.captures import read_captures
 from rig.config import QualityConfig, StationConfig, StationInfoConfig
 from rig.errors import BadInput
+from rig.people import account_store
 from rig.records import RecordStore
 from rig.records.release import release
 from rig.runner import RunOptions
@@ -111,35 +112,72 @@ def test_reference_equipment_overdue_is_a_warning_or_a_refusal(tmp_path):
     assert "on_overdue" in result.error and result.record["steps"] == []  # nothing moved
 
 
-def test_a_held_certificate_is_released_by_a_second_named_person(tmp_path):
+def _accounts(config):
+    accounts = account_store(config)
+    accounts.add("cop", "1111", ["operator"], name="C. Op")
+    accounts.add("bob", "bob-pass", ["quality"], name="Bob Byrne")
+    accounts.add("ann", "ann-pass", ["operator", "quality"], name="Ann")
+    return accounts
+
+
+def test_a_held_certificate_is_released_by_the_signature_of_a_second_account(tmp_path):
     config = _config(tmp_path, quality=QualityConfig(require_release=True))
     result = procedures.execute(RunOptions("eol", requested_by="Ann"), config, sim=True)
     assert result.status == "pass"
     assert result.record["release"]["state"] == "awaiting"
     assert "AWAITING RELEASE" in (result.run_dir / "report.html").read_text()
-    store = RecordStore(tmp_path)
+    store, accounts = RecordStore(tmp_path), _accounts(config)
     assert store.list()[0].release == "awaiting"
-    with pytest.raises(BadInput, match="performed by Ann: a second person"):
-        release(store, result.run_id, " ann ", "looks fine")
+    # the performer (a run by name only: compared in any spelling) cannot release it
+    with pytest.raises(BadInput, match="performed by Ann: Ann \\(ann\\) cannot release"):
+        release(store, result.run_id, accounts, " ANN ", "ann-pass", "looks fine")
+    with pytest.raises(BadInput, match="wrong name, badge or credential"):
+        release(store, result.run_id, accounts, "bob", "Bob Byrne", "typed his name")
+    with pytest.raises(BadInput, match="quality role"):
+        release(store, result.run_id, accounts, "cop", "1111", "not mine to sign")
     with pytest.raises(BadInput, match="--reason"):
-        release(store, result.run_id, "Bob", " ")
+        release(store, result.run_id, accounts, "bob", "bob-pass", " ")
     before = json.loads((result.run_dir / "run.json").read_text())["revision"]
-    record = release(store, result.run_id, "Bob", "results reviewed",
+    record = release(store, result.run_id, accounts, "bob", "bob-pass", "results reviewed",
                      lambda files: report.rewrite_report(files))
     saved = json.loads((result.run_dir / "run.json").read_text())
     assert saved == record and saved["revision"] == before + 1
-    assert saved["release"]["state"] == "released" and saved["release"]["by"] == "Bob"
+    assert saved["release"]["state"] == "released"
+    assert (saved["release"]["by"], saved["release"]["account"]) == ("Bob Byrne", "bob")
     assert [t["action"] for t in saved["release"]["trail"]] == ["held", "released"]
-    assert saved["release"]["trail"][1]["reason"] == "results reviewed"
+    signed = saved["release"]["trail"][1]
+    assert signed["reason"] == "results reviewed" and signed["role"] == "quality"
+    assert signed["meaning"].startswith("reviewed the results and released the certificate")
+    assert "bob-pass" not in json.dumps(saved) and "argon2" not in json.dumps(
+        saved).replace("(argon2id)", "")
     assert store.list()[0].release == "released"
     page = (result.run_dir / "report.html").read_text()
-    assert "AWAITING RELEASE" not in page and "released by <b>Bob</b>" in page
+    assert "AWAITING RELEASE" not in page and "Bob Byrne" in page
     with pytest.raises(BadInput, match="awaits no release"):
-        release(store, result.run_id, "Cy", "again")
+        release(store, result.run_id, accounts, "ann", "ann-pass", "again")
     # a failed or unheld run is never "released"
     other = procedures.execute(RunOptions("identify"), config, sim=True)
     with pytest.raises(BadInput, match="not held"):
-        release(store, other.run_id, "Bob", "x")
+        release(store, other.run_id, accounts, "bob", "bob-pass", "x")
+
+
+def test_the_performer_account_cannot_release_under_another_spelling(tmp_path):
+    config = _config(tmp_path, quality=QualityConfig(require_release=True))
+    accounts = _accounts(config)
+    result = procedures.execute(RunOptions("eol", requested_by="Ann", operator_account="ann"),
+                                config, sim=True)
+    store = RecordStore(tmp_path)
+    with pytest.raises(BadInput, match="cannot release it"):
+        release(store, result.run_id, accounts, "ANN", "ann-pass", "it is fine")
+    # by name only: "C. Op" performed it; the quality account "c.op" is him in another
+    # spelling (case, spaces and punctuation do not make another person)
+    by_name = procedures.execute(RunOptions("eol", requested_by="C. Op"), config, sim=True)
+    accounts.add("c.op", "2222", ["quality"], name="Carl Op")
+    for login in ("c.op", "C.OP"):
+        with pytest.raises(BadInput, match=r"Carl Op \(c\.op\) cannot release it"):
+            release(store, by_name.run_id, accounts, login, "2222", "x")
+    assert release(store, by_name.run_id, accounts, "bob", "bob-pass", "ok")["release"][
+        "state"] == "released"
 
 
 def _pages_text(pdf: Path) -> list[str]:

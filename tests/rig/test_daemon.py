@@ -17,6 +17,7 @@ from rig.config import DaemonConfig, StandFaults, StationConfig, ThermalConfig
 from rig.daemon import StationService, create_app
 from rig.daemon.fixture import Seen
 from rig.devices import ProbeIdentity
+from rig.people import account_store
 from rig.records import RecordStore
 from rig.station import StationBusy, station_lock
 from tests.helpers import poll_until
@@ -538,43 +539,67 @@ def test_an_unnamed_start_is_refused_with_require_identity_and_release_goes_thro
         c, operator=dataclasses.replace(c.operator, require_identity=True),
         quality=dataclasses.replace(c.quality, require_release=True),
     )
+    accounts = account_store(config)
+    accounts.add("alee", "4711", ["operator", "quality"], name="Ann Lee", badge="B-0042")
+    accounts.add("raj", "raj-secret", ["quality"], name="Raj Patel")
+    accounts.add("eve", "eve-secret", ["operator"], name="Eve Ross")
     service = StationService(config, sim=True, token=TOKEN)
     with TestClient(create_app(service), base_url=BASE, client=LOOPBACK) as client:
         insert_probe(client)
         wait_for(client, lambda s: s["state"] == "ready", "the probe to be seen")
         refused = client.post("/api/runs", json={"procedure": "eol"}, headers=AUTH)
-        assert refused.status_code == 409 and "identify first" in refused.json()["detail"]
+        assert refused.status_code == 409 and "sign in first" in refused.json()["detail"]
         assert client.post("/api/operator", json={"name": "Ann"}).status_code == 401
         blank = client.post("/api/operator", json={"name": "  "}, headers=AUTH)
         assert blank.status_code == 422
-        who = client.post("/api/operator", json={"name": "Ann Lee"}, headers=AUTH).json()
-        assert who["name"] == "Ann Lee" and who["since"]
+        # with accounts, a machine names one of them (its id or badge), never a free name
+        stranger = client.post("/api/operator", json={"name": "Ann Lee"}, headers=AUTH)
+        assert stranger.status_code == 403 and "not an account" in stranger.json()["detail"]
+        who = client.post("/api/operator", json={"name": "B-0042"}, headers=AUTH).json()
+        assert (who["name"], who["account"]) == ("Ann Lee", "alee") and who["since"]
         status = client.get("/api/status").json()
         assert status["operator"]["name"] == "Ann Lee" and status["operator"]["required"]
+        assert status["accounts"] is True and status["tls"] is False
         run_id = client.post("/api/runs", json={"procedure": "eol"}, headers=AUTH).json()[
             "run_id"]
         done = wait_for(client, lambda s: s["state"] == "finished", "the run to end")
         assert done["last_result"]["status"] == "pass"
         assert done["last_result"]["release"] == "awaiting"
         record = client.get(f"/api/runs/{run_id}").json()
-        assert record["operator"] == "Ann Lee" and record["release"]["state"] == "awaiting"
+        assert (record["operator"], record["operator_account"]) == ("Ann Lee", "alee")
+        assert record["release"]["state"] == "awaiting"
         assert client.get("/api/runs").json()[0]["release"] == "awaiting"
 
         url = f"/api/runs/{run_id}/release"
-        body = {"by": "Ann Lee", "reason": "ok"}
-        assert client.post(url, json=body).status_code == 401
-        mine = client.post(url, json=body, headers=AUTH)
-        assert mine.status_code == 422 and "a second person" in mine.json()["detail"]
-        assert client.post(url, json={"by": "Raj"}, headers=AUTH).status_code == 422
-        ok = client.post(url, json={"by": "Raj", "reason": "reviewed"}, headers=AUTH)
+        # a name typed without its credential signs nothing, with the token or without
+        assert client.post(url, json={"by": "raj", "reason": "ok"}).status_code == 422
+        assert client.post(url, json={"by": "raj", "reason": "ok"},
+                           headers=AUTH).status_code == 422
+        wrong = client.post(url, json={"by": "raj", "credential": "guess", "reason": "ok"})
+        assert wrong.status_code == 401 and "wrong name" in wrong.json()["detail"]
+        # the performer cannot release it, under their id or their badge
+        for login in ("alee", "B-0042", "ALEE"):
+            mine = client.post(url, json={"by": login, "credential": "4711", "reason": "ok"})
+            assert mine.status_code == 422 and "a second person" in mine.json()["detail"]
+        # an account without the quality role signs no release
+        eve = client.post(url, json={"by": "eve", "credential": "eve-secret", "reason": "ok"})
+        assert eve.status_code == 422 and "quality role" in eve.json()["detail"]
+        ok = client.post(url, json={"by": "raj", "credential": "raj-secret",
+                                    "reason": "reviewed"})
         assert ok.status_code == 200 and ok.json()["state"] == "released"
+        signature = ok.json()["signature"]
+        assert (signature["account"], signature["name"], signature["role"],
+                signature["meaning"]) == ("raj", "Raj Patel", "quality", "released")
+        assert "credential" not in json.dumps(record) + json.dumps(ok.json()).replace(
+            "own credential entered at signing", "")
         assert client.get("/api/status").json()["last_result"]["release"] == "released"
         report = client.get(f"/api/runs/{run_id}/report").text
-        assert "released by <b>Raj</b>" in report and "AWAITING RELEASE" not in report
-        again = client.post(url, json={"by": "Raj", "reason": "again"}, headers=AUTH)
+        assert "Raj Patel" in report and "AWAITING RELEASE" not in report
+        again = client.post(url, json={"by": "raj", "credential": "raj-secret",
+                                       "reason": "again"})
         assert again.status_code == 422 and "awaits no release" in again.json()["detail"]
-        unknown = client.post("/api/runs/20200101-000000-abcdef/release", headers=AUTH,
-                              json={"by": "Raj", "reason": "x"})
+        unknown = client.post("/api/runs/20200101-000000-abcdef/release",
+                              json={"by": "raj", "credential": "raj-secret", "reason": "x"})
         assert unknown.status_code == 422
 
         # the same run as CSV, as `rig runs export` writes it
@@ -583,7 +608,7 @@ def test_an_unnamed_start_is_refused_with_require_identity_and_release_goes_thro
         assert "attachment" in runs.headers["content-disposition"]
         lines = runs.text.splitlines()
         assert lines[0].startswith("run_id,station,serial,started_at [UTC],status")
-        assert len(lines) == 2 and run_id in lines[1] and "Raj" in lines[1]
+        assert len(lines) == 2 and run_id in lines[1] and "Raj Patel" in lines[1]
         poses = client.get("/api/export.csv?what=poses&since=2020-01-01").text.splitlines()
         assert len(poses) == 1 + len(record["steps"][-2]["data"]["poses"])
         assert client.get("/api/export.csv?what=all").status_code == 422

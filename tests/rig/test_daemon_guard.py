@@ -99,7 +99,7 @@ def _call(guard, headers, chunks):
         await send({"type": "http.response.start", "status": 204, "headers": []})
         await send({"type": "http.response.body", "body": b""})
 
-    scope = {"type": "http", "method": "POST", "path": "/api/runs",
+    scope = {"type": "http", "method": "POST", "path": "/api/runs", "client": ("127.0.0.1", 1),
              "headers": [(k.lower().encode(), v.encode()) for k, v in headers.items()]}
     asyncio.run(Guard(app, hosts=frozenset({"localhost"}), token=lambda: TOKEN)(
         scope, receive, send))

@@ -75,7 +75,7 @@ def test_many_event_clients_beside_a_run_get_503_past_the_bound_and_the_run_is_r
         assert code == 200
 
 
-def _call(guard, method="GET", client="127.0.0.1", headers=()):
+def _call(guard, method="GET", client="127.0.0.1", headers=(), scheme="http"):
     """One request through the guard alone; (status, what the app saw)."""
     seen, sent = [], []
 
@@ -91,6 +91,7 @@ def _call(guard, method="GET", client="127.0.0.1", headers=()):
         sent.append(message)
 
     scope = {"type": "http", "method": method, "path": "/api/status", "client": (client, 5000),
+             "scheme": scheme,
              "headers": [(b"host", b"127.0.0.1"), *headers]}
     asyncio.run(Guard(app, **guard)(scope, receive, send))
     return sent[0]["status"], seen, sent
@@ -104,7 +105,9 @@ def test_reads_from_another_machine_need_the_token_unless_public_reads():
     assert status == 401 and not seen
     assert "public_reads" in json.loads(sent[1]["body"])["detail"]
     bearer = [(b"authorization", AUTH["Authorization"].encode())]
-    assert _call(guard, client="10.0.0.7", headers=bearer)[0] == 200
+    assert _call(guard, client="10.0.0.7", headers=bearer, scheme="https")[0] == 200
+    # the token never crosses the network in clear: over plain HTTP it is refused
+    assert _call(guard, client="10.0.0.7", headers=bearer)[0] == 403
     assert _call({**guard, "public_reads": True}, client="10.0.0.7")[0] == 200
 
 

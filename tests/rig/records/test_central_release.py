@@ -11,6 +11,7 @@ from typer.testing import CliRunner
 
 from rig.cli import app
 from rig.config import RecordsConfig, StationConfig
+from rig.people import account_store
 from rig.records import RecordStore, RunFiles, central
 from rig.records.central import Settings
 from rig.records.sync import sync
@@ -48,15 +49,21 @@ def test_a_release_reaches_the_central_store_with_its_trail(tmp_path, pg_url):
     assert sync(config).error is None
     assert _central_release(pg_url, run_id)["state"] == "awaiting"
 
+    account_store(config).add("raj", "raj-secret", ["quality"], name="Raj")
     runner = CliRunner()
-    out = runner.invoke(app, ["runs", "release", run_id, "--by", "Raj", "--reason",
-                              "reviewed", "--station", str(path)])
+    out = runner.invoke(app, ["runs", "release", run_id, "--by", "raj", "--reason",
+                              "reviewed", "--station", str(path)], input="raj-secret\n")
     assert out.exit_code == 0, out.output
     assert store.outbox.backlog() == 1  # the released revision waits for the store
     assert sync(config).error is None
     release = _central_release(pg_url, run_id)
     assert release["state"] == "released" and release["by"] == "Raj"
     assert [t["action"] for t in release["trail"]] == ["held", "released"]
+    # the electronic signature: its account, role, meaning and time, in the line's copy
+    signed = release["trail"][1]
+    assert (signed["account"], signed["role"]) == ("raj", "quality")
+    assert signed["meaning"].startswith("reviewed the results") and signed["at"]
+    assert release["signature"]["at"] == signed["at"] == release["at"]
 
     listed = runner.invoke(app, ["runs", "list", "--central", "--json", "--station", str(path)])
     assert listed.exit_code == 0, listed.output
