@@ -17,9 +17,9 @@ CAUSES: dict[str, str] = {
     "magnetic disturbance": "keep magnetic objects away from the stand, then recapture the "
                             "poses named",
     "magnetic seat": "the seat may be magnetised: qualify the station",
-    "stuck axis": "set the probe aside for repair: a sensor axis does not respond",
-    "clipped axis": "set the probe aside for repair: a sensor axis is at its rail",
-    "noisy axis": "set the probe aside for repair: a sensor axis is far noisier than the others",
+    "stuck axis": "set the probe aside for rework: a sensor axis does not respond",
+    "clipped axis": "set the probe aside for rework: a sensor axis is at its rail",
+    "noisy axis": "set the probe aside for rework: a sensor axis is far noisier than the others",
     "temperature": "let the probe reach a steady temperature (warm-up), then calibrate it again",
     "vibration": "stop what shakes the stand (or the probe in its seat), then calibrate it again",
 }

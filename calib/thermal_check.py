@@ -22,6 +22,11 @@ from calib.thermal_rows import plateau_labels
 _LIMITS = qc.Limits()
 
 
+def _nanmax(x: NDArray) -> float | None:
+    x = x[~np.isnan(x)]
+    return float(np.max(x)) if len(x) else None
+
+
 def peaks(e: qc.PoseErrors, rows: NDArray) -> dict[str, float | None]:
     def peak(x: NDArray) -> float | None:
         x = x[rows]
@@ -58,11 +63,13 @@ class ThermalCheck:
         for p in range(int(self.labels.max()) + 1 if len(self.labels) else 0):
             rows = np.flatnonzero(self.labels == p)
             e = self.result.errors
+            u = self.result.expanded_uncertainty[rows, :3]  # INC, TF, AZ (k = 2)
             out.append({
                 "temperature_c": float(np.mean(self.temperature_c[rows])),
                 "poses": len(rows),
                 "pass": bool(np.all(self.result.pose_pass[rows])),
                 **peaks(e, rows),
+                "max_u": {key: _nanmax(u[:, k]) for k, key in enumerate(("inc", "tf", "az"))},
             })
         return out
 
@@ -90,12 +97,22 @@ def check_thermal(
     stand_repeatability_deg: float = 0.0,
 ) -> ThermalCheck:
     """Judge captures against /2 coefficients at each row's temperature (calib.qc.check
-    of the equivalent raw readings at T0; the readings' own noise scaled with them)."""
+    of the equivalent raw readings at T0; the readings' own noise scaled with them).
+    Rows outside the range the coefficients are valid for are refused: a calibration is
+    not judged where it was not made."""
     obs = observations(poses_deg, acc_raw, mag_raw, pose_ids, saturation_counts)
     temps = np.array(temperature_c, dtype=float)
     if temps.shape != (len(obs),) or not np.all(np.isfinite(temps)):
         raise InputDataError(
             f"temperature_c: expected a finite temperature on each of the {len(obs)} rows"
+        )
+    outside = np.flatnonzero((temps < coefficients.min_c) | (temps > coefficients.max_c))
+    if len(outside):
+        shown = ", ".join(f"{obs.pose_ids[i]} ({temps[i]:.1f} °C)" for i in outside[:5])
+        more = f" and {len(outside) - 5} more" if len(outside) > 5 else ""
+        raise InputDataError(
+            f"{len(outside)} row(s) outside the temperature range the coefficients are "
+            f"valid for, {coefficients.min_c:g} … {coefficients.max_c:g} °C: {shown}{more}"
         )
     acc, mag = coefficients.equivalent_raw(obs.acc, obs.mag, temps)
     result = qc.check(

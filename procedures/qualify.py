@@ -141,7 +141,7 @@ def master(config: StationConfig) -> tuple[str, ProbeCoefficients, Path]:
 # ---------------------------------------------------------------- the EOL's side
 
 
-def reference_equipment(ctx: Context) -> None:
+def reference_equipment(ctx: Context, sleeve: bool = False) -> None:
     """Before an EOL touches anything: the reference equipment the certificate names
     (``[station]``, the master probe of ``[qualification]``), recorded as
     ``reference_equipment``. A calibration due date that has passed is a warning, or with
@@ -153,12 +153,11 @@ def reference_equipment(ctx: Context) -> None:
     if certificate is not None:
         with contextlib.suppress(OSError):
             digest = hashlib.sha256(certificate.read_bytes()).hexdigest()
-    overdue = [
-        f"the {what} was due for calibration on {due.isoformat()}"
-        for what, due in (("stand", info.stand_calibration_due),
-                          ("master probe", info.master_calibration_due))
-        if due is not None and today > due
-    ]
+    dues = [("stand", info.stand_calibration_due), ("master probe", info.master_calibration_due)]
+    if sleeve:  # a temperature calibration: the sleeve is a reference too
+        dues.append(("thermal sleeve", info.sleeve_calibration_due))
+    overdue = [f"the {what} was due for calibration on {due.isoformat()}"
+               for what, due in dues if due is not None and today > due]
     ctx.files.record["reference_equipment"] = {
         "stand_asset": info.stand_asset or None,
         "stand_calibration_due": None if info.stand_calibration_due is None
@@ -168,8 +167,20 @@ def reference_equipment(ctx: Context) -> None:
         "master_certificate_sha256": digest,
         "master_calibration_due": None if info.master_calibration_due is None
         else info.master_calibration_due.isoformat(),
+        # traceability: each reference's certificate number and who issued it
+        "stand_certificate": info.stand_certificate or None,
+        "stand_certificate_issuer": info.stand_certificate_issuer or None,
+        "master_certificate_issuer": info.master_certificate_issuer or None,
         "overdue": overdue,
     }
+    if sleeve:
+        ctx.files.record["reference_equipment"].update({
+            "sleeve_asset": info.sleeve_asset or None,
+            "sleeve_certificate": info.sleeve_certificate or None,
+            "sleeve_certificate_issuer": info.sleeve_certificate_issuer or None,
+            "sleeve_calibration_due": None if info.sleeve_calibration_due is None
+            else info.sleeve_calibration_due.isoformat(),
+        })
     if overdue and info.on_overdue == "refuse":
         raise BadInput("; ".join(overdue) + " ([station] on_overdue = \"refuse\"): "
                        "nothing was done to the probe")

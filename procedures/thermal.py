@@ -59,6 +59,7 @@ from procedures.capture import (
 )
 from procedures.fit import fit_thermal_captures, probe_nominal
 from procedures.identify import identify
+from procedures.qualify import reference_equipment
 from procedures.tour import CALIBRATION, VALIDATION
 from rig.captures import CaptureLog, read_captures
 from rig.devices import LAYOUT_TEMPERATURE_POLYNOMIAL, WriteBackError
@@ -114,6 +115,7 @@ def thermal(ctx: Context) -> None:
     sets = pose_sets(ctx, CALIBRATION, VALIDATION, names=names)  # before anything moves or heats
     summary = ctx.files.record["summary"]
     summary.update(coefficients_written=False, coefficients_crc=None)
+    reference_equipment(ctx, sleeve=True)  # a due date that has passed: warned, or refused
     identify(ctx)
     if ctx.failed:
         return
@@ -155,7 +157,7 @@ def _run(ctx: Context, sleeve: ModbusSleeve, sets: dict, names: dict[str, str]) 
         "max_heat_c_per_min": sleeve.max_heat_c_per_min,
         "max_cool_c_per_min": sleeve.max_cool_c_per_min,
     }
-    ctx.results["pose_sets"] = {
+    ctx.results["pose_sets"] = ctx.files.record["pose_sets"] = {
         role: {"pose_set": s.name, "source": s.source, "poses_planned": len(s),
                "pose_set_sha256": pose_set_digest(s)}
         for role, s in sets.items()
@@ -365,7 +367,8 @@ def _verify(ctx: Context, coefficients: ThermalCoefficients) -> bool:
                          Limit.within(limits.azimuth_deg))
         for line in result.result.failures:
             step.fail(line)
-        step.record["data"].update(per_temperature=per, verdict=result.result.verdict)
+        step.record["data"].update(per_temperature=per, verdict=result.result.verdict,
+                                   limits=dataclasses.asdict(limits))
         summary = ctx.files.record["summary"]
         summary.update(
             max_inc_err_deg=result.result.max_abs("inc_err_deg"),

@@ -13,6 +13,7 @@ import math
 from collections.abc import Mapping
 from typing import Any
 
+from calib.errors import CAUSES
 from calib.quantities import QUANTITIES
 
 _QUANTITY_WORDS = tuple((q.key, q.label) for q in QUANTITIES)
@@ -247,6 +248,9 @@ def instruction(record: Mapping[str, Any]) -> str | None:
     if status == "fail":
         if state == "written":
             return "set the probe aside for the line engineer: its new calibration failed the check"
+        action = CAUSES.get(str(failure_cause(record)))
+        if action:  # the same words the reason's cause gives: never two different ones
+            return f"{action}; it keeps its previous calibration"
         return "set the probe aside for rework: it keeps its previous calibration"
     if status not in ("aborted", "interrupted", "error"):
         return None
@@ -276,6 +280,30 @@ def instruction(record: Mapping[str, Any]) -> str | None:
             return "nothing was written to the probe: tell the line engineer"
         return device_instruction(error)
     return None
+
+
+def failure_cause(record: Mapping[str, Any]) -> str | None:
+    """The likely cause the calibrator named for a failed run (calib.errors.CAUSES)."""
+    step = _step(record, "fail")
+    return None if step is None else (step.get("data") or {}).get("cause")
+
+
+AGAIN = ("calibrate it again", "recapture")  # an action that is this station's next run
+
+
+def next_step(record: Mapping[str, Any]) -> str:
+    """What the operator does next with the unit in the fixture: ``remove`` it (a verdict,
+    or a unit for rework), calibrate it ``again`` (a cause this station clears by itself:
+    a reseat, a warm-up) or ``start`` again (nothing was judged)."""
+    status = record.get("status")
+    if status == "pass":
+        return "remove"
+    if status == "fail":
+        if probe_state(record) == "written":
+            return "remove"
+        action = CAUSES.get(str(failure_cause(record)), "")
+        return "again" if any(word in action for word in AGAIN) else "remove"
+    return "start"
 
 
 # the stand's errors and the probe's, by type name (records written before run.json named

@@ -12,6 +12,7 @@ stops the stand before the record is closed.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import getpass
 import importlib.metadata
 import platform
@@ -444,6 +445,9 @@ def _run(
         "operator": options.requested_by or getpass.getuser(),
         "operator_account": options.operator_account,
         "customer": options.customer,
+        # who issues its certificate and against what (ISO/IEC 17025 §7.8.2.1, §7.8.6)
+        "laboratory": dataclasses.asdict(config.station.laboratory),
+        "specification": config.quality.specification or None,
         "host": socket.gethostname(),
         "versions": software_versions(),
         "probe": dict(parent["probe"]) if parent and parent.get("probe") else None,

@@ -419,8 +419,9 @@ def _print_result(result: RunResult, config: StationConfig, wall_s: float) -> No
     if doc["certificate"]:
         say("certificate {}", doc["certificate"], soft_wrap=True)
     if doc["release"] == "awaiting":
-        say("[yellow]the certificate awaits release by a second person[/]: rig runs release {} "
-            "--by NAME --reason …", result.run_id, soft_wrap=True)
+        say("[yellow]the certificate awaits release[/]: rig runs release {} --by ACCOUNT "
+            "--reason … (a quality account other than the performer's signs it)",
+            result.run_id, soft_wrap=True)
 
 
 def _probe_words(doc: dict[str, Any]) -> str:

@@ -103,6 +103,11 @@ class StationInfoConfig:
     stand_certificate: str = ""
     stand_certificate_issuer: str = ""
     master_certificate_issuer: str = ""  # who calibrated the master probe
+    # the thermal sleeve (rig thermal): its asset, calibration certificate and due date
+    sleeve_asset: str = ""
+    sleeve_certificate: str = ""
+    sleeve_certificate_issuer: str = ""
+    sleeve_calibration_due: datetime.date | None = None
     laboratory: LaboratoryConfig = field(default_factory=LaboratoryConfig)
 
 
@@ -116,6 +121,9 @@ class QualityConfig:
     # certificate.pdf beside report.html: "auto" with Chromium when one is found,
     # "off", or the path of a Chromium-compatible browser
     pdf: str = "off"
+    # the specification the statement of conformity is made against (the probe's data
+    # sheet, a customer's); left out: the station's own [limits]
+    specification: str = ""
 
 
 @dataclass(frozen=True)

@@ -146,6 +146,7 @@ def result_summary(result: RunResult) -> dict[str, Any]:
         "serial": (record.get("probe") or {}).get("serial"),
         "reason": summary.get("reason"),
         "instruction": reasons.instruction(record),
+        "next": reasons.next_step(record),
         "started_at": record.get("started_at"),
         "ended_at": record.get("ended_at"),
         **{

@@ -5,11 +5,12 @@ the decision rule, the reference equipment, the conditions, the software and the
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Mapping
 from typing import TYPE_CHECKING, Any
 
 from calib.quantities import QUANTITIES
 from rig import reasons
+from rig.report.issue import authoriser, conformity, issuer_block, traceability
 from rig.report.markup import (
     esc,
     find_step,
@@ -18,7 +19,6 @@ from rig.report.markup import (
     num,
     pass_fail,
     pose_set_text,
-    qualification_used,
     slot_name,
     table,
 )
@@ -27,7 +27,7 @@ if TYPE_CHECKING:  # rig.captures imports rig.records, which renders reports: no
     from rig.captures import Captures
 
 
-CERTIFIED = ("eol", "verify")  # procedures whose concluded runs are certificates
+CERTIFIED = ("eol", "verify", "thermal")  # procedures whose concluded runs are certificates
 
 
 DECISION_RULES = {
@@ -47,34 +47,18 @@ def certificate_number(record: Mapping[str, Any]) -> str:
 
 
 def is_certificate(record: Mapping[str, Any]) -> bool:
-    """A concluded EOL or verification with per-pose results is a calibration certificate;
+    """A concluded EOL or verification with per-pose results, or a temperature
+    calibration with results per validation temperature, is a calibration certificate;
     any other run has a report."""
-    verify = find_step(record, "verify")
-    poses = ((verify or {}).get("data") or {}).get("poses")
+    data = (find_step(record, "verify") or {}).get("data") or {}
+    results = data.get("per_temperature" if record.get("procedure") == "thermal" else "poses")
     return (record.get("procedure") in CERTIFIED and record.get("status") in ("pass", "fail")
-            and isinstance(poses, list) and bool(poses))
+            and isinstance(results, list) and bool(results))
 
 
-def certificate_head(record: Mapping[str, Any], number: str) -> str:
-    station = record.get("station") or {}
-    release = record.get("release") or {}
-    state = release.get("state")
-    if state == "awaiting":
-        released = ('<div class="fail">AWAITING RELEASE: not valid until a second person '
-                    "releases it (rig runs release)</div>")
-    elif state == "released":
-        released = (f"<div>released by <b>{esc(release.get('by'))}</b> at "
-                    f"{esc(release.get('at'))} (UTC)</div>")
-    else:
-        released = ""
-    return (
-        "<div class=cert><h1>Calibration certificate</h1>"
-        f"<div class=no>No. {esc(number)}</div>"
-        f"<div>issued by calibration station {esc(station.get('name'))} "
-        f"(host {esc(record.get('host'))}) · calibrated {esc(record.get('started_at'))} … "
-        f"{esc(record.get('ended_at'))} (UTC) · performed by "
-        f"<b>{esc(record.get('operator'))}</b></div>{released}</div>"
-    )
+def certificate_head(record: Mapping[str, Any], number: str,
+                     fit_method: str | None = None) -> str:
+    return issuer_block(record, number, "Calibration certificate", fit_method)
 
 
 def _conforms(value: float | None, plus_u: float | None, limit: float | None,
@@ -135,18 +119,32 @@ def certificate_body(
                    f"{esc((coefficients or {}).get('method') or '—')} fit; verification at "
                    f"{esc(len(vdata.get('poses') or []))} validation poses"),
     ])
-    rows = []
-    as_left = _results(vdata, limits, rule)
-    as_found = _results(found, limits, rule) if found and found.get("verdict") else None
+    # as left is what the probe holds: the new calibration once written, else the one it
+    # came with (a rejected calibration is shown apart, never as the probe's)
+    written = bool((record.get("summary") or {}).get("coefficients_written"))
+    judged = bool(found and found.get("verdict"))
+    new = _results(vdata, limits, rule)
+    as_found = _results(found, limits, rule) if judged else None
+    as_left = new if written else as_found
+    blank = ["—", "—", ""]
+    rows, rejected = [], []
     for i, q in enumerate(QUANTITIES):
         limit = limits.get(q.limit_key)
         if limit is None:
             continue
-        rows.append([esc(q.words), esc(reasons.limit_text(-limit, limit, q.unit)),
-                     *(as_found[i] if as_found else ["—", "—", ""]), *as_left[i]])
+        words = [esc(q.words), esc(reasons.limit_text(-limit, limit, q.unit))]
+        rows.append([*words, *(as_found[i] if as_found else blank),
+                     *(as_left[i] if as_left else blank)])
+        rejected.append([*words, *new[i]])
+    left = ("as left (the new calibration, written)" if written else
+            "as left (unchanged: the calibration it came with, nothing written)")
     results = table(
         ["quantity", "limit", "as found: largest |error|", "U (k = 2)", "",
-         "as left: largest |error|", "U (k = 2)", ""], rows)
+         f"{left}: largest |error|", "U (k = 2)", ""], rows)
+    if not written:
+        results += ("<h3>The calibration this run made, not written to the probe</h3>"
+                    + table(["quantity", "limit", "largest |error|", "U (k = 2)", ""],
+                            rejected))
     sources = vdata.get("uncertainty_sources") or []
     skip = limits.get("azimuth_max_inclination_deg")
     notes = (
@@ -158,39 +156,12 @@ def certificate_body(
         + (f" TF and AZ are not judged above |INC| {skip:g}°." if skip is not None else "")
         + "</p>"
     )
+    statement = conformity(record, limits, DECISION_RULES.get(rule, rule),
+                           f"probe {probe.get('serial')}")
     return ("<section><h2>Item calibrated</h2>" + item
-            + "<h2>Results: as found and as left</h2>" + results + notes
-            + _reference_equipment(record) + _conditions(captures, validation)
-            + _software(record, vdata) + _people(record) + "</section>")
-
-
-def _due(value: str | None, overdue: Sequence[str], what: str) -> str:
-    if not value:
-        return "—"
-    late = any(what in o for o in overdue)
-    return (f'<span class="warn">{esc(value)} — OVERDUE</span>' if late
-            else esc(value))
-
-
-def _reference_equipment(record: Mapping[str, Any]) -> str:
-    ref = record.get("reference_equipment") or {}
-    stand = record.get("stand") or {}
-    q = record.get("qualification") or {}
-    overdue = ref.get("overdue") or []
-    rows = [
-        ("stand", "—" if not stand else f"{esc(stand.get('map'))}, firmware "
-                  f"{esc(stand.get('firmware'))} at {esc(stand.get('endpoint'))}"),
-        ("stand asset number", esc(ref.get("stand_asset"))),
-        ("stand calibration due", _due(ref.get("stand_calibration_due"), overdue, "stand")),
-        ("master probe", esc(ref.get("master_serial"))),
-        ("master probe's certificate", "—" if not ref.get("master_certificate") else
-         f"{esc(ref['master_certificate'])} · {hash_code(ref.get('master_certificate_sha256'))}"),
-        ("master probe calibration due",
-         _due(ref.get("master_calibration_due"), overdue, "master probe")),
-        ("station qualification", qualification_used(q) if q else "—"),
-    ]
-    warning = "".join(f'<p class="warn">{esc(o)}</p>' for o in overdue)
-    return "<h2>Reference equipment and traceability</h2>" + kv(rows) + warning
+            + "<h2>Results: as found and as left</h2>" + results + notes + statement
+            + traceability(record) + _conditions(captures, validation)
+            + _software(record, vdata) + people_section(record) + "</section>")
 
 
 def _range_c(caps: Captures | None) -> str:
@@ -222,19 +193,27 @@ def _software(record: Mapping[str, Any], vdata: Mapping[str, Any]) -> str:
     return "<h2>Software and configuration</h2>" + kv(rows)
 
 
-def _people(record: Mapping[str, Any]) -> str:
+def people_section(record: Mapping[str, Any]) -> str:
+    """Who performed it, answered its questions and released it, and the audit trail of
+    the release (each signature's account, role and meaning)."""
     release = record.get("release") or {}
     answered = sorted({str(p.get("by")) for p in record.get("prompts") or [] if p.get("by")})
+    operator = esc(record.get("operator"))
+    if record.get("operator_account"):
+        operator += f" (account {esc(record['operator_account'])})"
     rows = [
-        ("performed by", esc(record.get("operator"))),
+        ("performed by", operator),
         ("prompts answered by", esc(", ".join(answered) or "—")),
         ("released by", "not required ([quality] require_release = false)" if not release
-         else f"{esc(release.get('by'))} at {esc(release.get('at'))}"
-         if release.get("state") == "released" else '<span class="fail">awaiting release</span>'),
+         else authoriser(record)),
     ]
-    trail = [[esc(t.get("at")), esc(t.get("action")), esc(t.get("by")), esc(t.get("reason"))]
+    trail = [[esc(t.get("at")), esc(t.get("action")),
+              esc(t.get("by")) + (f" ({esc(t['account'])}, {esc(t.get('role'))})"
+                                  if t.get("account") else ""),
+              esc(t.get("meaning") or "—"), esc(t.get("reason"))]
              for t in release.get("trail") or []]
     out = "<h2>Performed and released</h2>" + kv(rows)
     if trail:
-        out += table(["time (UTC)", "action", "by", "reason"], trail, text_columns=4)
+        out += table(["time (UTC)", "action", "by", "meaning", "reason"], trail,
+                     text_columns=5)
     return out

@@ -13,6 +13,7 @@ from rig.report.certificate import (
     certificate_number,
     is_certificate,
 )
+from rig.report.marks import banner, page_mark_css, state_marks
 from rig.report.markup import STYLE, esc, find_step, page_boxes
 from rig.report.sections import (
     coefficients_table,
@@ -25,6 +26,7 @@ from rig.report.sections import (
     verification,
 )
 from rig.report.studies import gauge_section, qualification_section, thermal_section
+from rig.report.thermal_certificate import thermal_certificate_body
 
 if TYPE_CHECKING:  # rig.captures imports rig.records, which renders reports: no cycle
     from rig.captures import Captures
@@ -40,16 +42,19 @@ def render(
     serial = (record.get("probe") or {}).get("serial") or "unidentified"
     why, todo = reasons.reason(record), reasons.instruction(record)
     certificate = is_certificate(record)
+    marks = state_marks(record) if certificate else []
     number = certificate_number(record)
     title = (f"Calibration certificate {number}" if certificate
              else f"Run report {number}")
     out = [
         "<!doctype html><html lang=en><head><meta charset=utf-8>",
         f"<title>{esc(serial)} {esc(record.get('run_id'))} {esc(status.upper())}</title>",
-        f"<style>{STYLE}{page_boxes(title, serial)}</style></head><body>",
+        f"<style>{STYLE}{page_boxes(title, serial)}{page_mark_css(marks)}</style></head>"
+        "<body>",
     ]
     if certificate:
-        out.append(certificate_head(record, number))
+        out.append(certificate_head(record, number, (coefficients or {}).get("method")))
+    out.append(banner(marks))  # above the verdict, and across every printed page
     out += [
         f"<h1>Probe {esc(serial)} — {esc(record.get('procedure'))} "
         f"<span class=muted>run {esc(record.get('run_id'))}</span></h1>",
@@ -57,7 +62,9 @@ def render(
         f"<div>{f'<div class=reason>{esc(why)}</div>' if why else ''}"
         f"{f'<div class=todo>{esc(todo)}</div>' if todo else ''}</div></div>",
     ]
-    if certificate:
+    if certificate and record.get("procedure") == "thermal":
+        out.append(thermal_certificate_body(record, coefficients, captures, validation))
+    elif certificate:
         out.append(certificate_body(record, coefficients, captures, validation))
     out.append(unit_and_station(record, coefficients))
     verify = find_step(record, "verify")

@@ -33,8 +33,10 @@ def unit_and_station(record: Mapping[str, Any], coefficients: Mapping[str, Any] 
     stand = record.get("stand") or {}
     summary = record.get("summary") or {}
     ident = ((find_step(record, "identify") or {}).get("data")) or {}
-    cal = ((find_step(record, "capture") or {}).get("data")) or {}
-    val = ((find_step(record, "verify") or {}).get("data")) or {}
+    sets = record.get("pose_sets") or {}  # a thermal run's, toured at each plateau
+    cal = ((find_step(record, "capture") or {}).get("data")) or sets.get("calibration") or {}
+    val = ({**sets.get("validation", {}), **((find_step(record, "verify") or {}).get("data")
+                                           or {})})
     write = ((find_step(record, "write") or {}).get("data")) or {}
     config = station.get("config")
     unit = [
@@ -49,7 +51,8 @@ def unit_and_station(record: Mapping[str, Any], coefficients: Mapping[str, Any] 
         ("calibration after the run",
          f"slot {esc(slot_name(write.get('slot')))}, sequence {esc(write.get('sequence'))}, CRC "
          f"{esc(write.get('crc'))}" if summary.get("coefficients_written")
-         else "unchanged (nothing written)" if record.get("procedure") in ("eol", "write")
+         else "unchanged (nothing written)" if record.get("procedure") in (
+             "eol", "write", "thermal")
          else "—"),
         ("method", esc((coefficients or {}).get("method") or "—")),
         ("operator", esc(record.get("operator"))),

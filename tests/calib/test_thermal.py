@@ -207,3 +207,28 @@ def test_bad_temperatures_are_refused():
         thermal.fit_thermal(poses, acc, mag, temps, "auto", total_field_ut=FIELD)
     with pytest.raises(InputDataError, match="temperature order"):
         thermal.fit_thermal(poses, acc, mag, np.zeros(len(poses)), 7, total_field_ut=FIELD)
+
+
+def test_rows_outside_the_valid_range_are_refused_and_u_is_given_per_temperature():
+    truth = draw_thermal_truth(np.random.default_rng(4))
+    poses, temps = tour()
+    g = frames.gravity_vector(*poses.T)
+    b = frames.field_vector(*poses.T, DIP, FIELD)
+    acc, mag = truth.raw(g, b, temps)
+    fit = thermal.fit_thermal(poses, acc, mag, temps, "auto", total_field_ut=FIELD)
+    assert (fit.min_c, fit.max_c) == (pytest.approx(temps.min()), pytest.approx(temps.max()))
+    hot = temps.copy()
+    hot[[3, 40]] = fit.max_c + 5.0
+    with pytest.raises(InputDataError, match=r"2 row\(s\) outside the temperature range"):
+        thermal.check_thermal(fit, poses, acc, mag, hot)
+    cold = temps.copy()
+    cold[0] = fit.min_c - 0.01  # by a hair: still not where it was made
+    with pytest.raises(InputDataError, match="valid for"):
+        thermal.check_thermal(fit, poses, acc, mag, cold)
+    # with the stand's repeatability as the only source, U (k = 2) of INC at every
+    # temperature is at least twice its 1σ (the sensors add to it, nothing takes away)
+    rows = thermal.check_thermal(fit, poses, acc, mag, temps,
+                                 stand_repeatability_deg=0.01).per_temperature()
+    assert len(rows) == len(PLATEAUS)
+    for row in rows:
+        assert row["max_u"]["inc"] >= 2 * 0.01 * 0.999 and row["max_u"]["az"] > 0

@@ -18,6 +18,7 @@ import pytest
 from playwright.sync_api import expect, sync_playwright
 
 from rig import config as station_config
+from rig.people import account_store
 from rig.records import RecordStore
 from rig.station import station_lock
 from tests.helpers import poll_until
@@ -58,14 +59,17 @@ def chromium() -> str:
 class Daemon:
     """`python -m rig serve --sim` as a child process."""
 
-    def __init__(self, tmp_path: Path, extra: str = "") -> None:
+    def __init__(self, tmp_path: Path, extra: str = "", people=(), args=()) -> None:
         self.station = tmp_path / "station.toml"
         self.station.write_text(STATION_TOML + extra)
+        accounts = account_store(station_config.load(self.station))
+        for account, credential, roles, name, badge in people:
+            accounts.add(account, credential, roles, name=name, badge=badge)
         self.log = tmp_path / "serve.log"
         self._lines: queue.Queue[str] = queue.Queue()
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "rig", "serve", "--sim", "--port", "0",
-             "--station", str(self.station)],
+             "--station", str(self.station), *args],
             stdout=subprocess.PIPE, stderr=self.log.open("w"), text=True,
             env={**os.environ, "RIG_TOKEN": TOKEN}, cwd=tmp_path,
         )
@@ -220,7 +224,7 @@ def test_a_prompt_is_answered_on_the_page_and_the_trends_page_shows(asking_daemo
             # the operator scans a badge (the scanner types it and presses Enter)
             page.fill("#operator", "Eve Ross")
             page.press("#operator", "Enter")
-            expect(page.locator("#who-name")).to_have_text("operator Eve Ross")
+            expect(page.locator("#who-name")).to_have_text("signed in: Eve Ross")
             page.click("#start")
             # the station asks before the stand moves: a dialog with big buttons
             dialog = page.locator("#prompt-dialog")
@@ -255,16 +259,30 @@ def test_a_prompt_is_answered_on_the_page_and_the_trends_page_shows(asking_daemo
     assert record["abort"]["reason"] == "aborted on the operator page"
 
 
+PEOPLE = (("alee", "4711", ["operator", "quality"], "Ann Lee", "B-0042"),
+          ("raj", "raj-secret", ["quality"], "Raj Patel", None))
+
+
 @pytest.fixture
 def signing_daemon(tmp_path):
-    d = Daemon(tmp_path, "[operator]\nrequire_identity = true\n[quality]\nrequire_release = true\n")
+    d = Daemon(tmp_path, "[operator]\nrequire_identity = true\n[quality]\nrequire_release = true\n",
+               people=PEOPLE, args=["--auto-start"])
     try:
         yield d
     finally:
         d.stop()
 
 
-def test_nobody_unnamed_starts_and_a_second_person_releases_on_the_page(signing_daemon):
+def sign_in(page, badge, pin):
+    # the badge scanner types the badge and presses Enter; then the PIN
+    page.fill("#operator", badge)
+    page.press("#operator", "Enter")
+    expect(page.locator("#pin")).to_be_focused()
+    page.fill("#pin", pin)
+    page.press("#pin", "Enter")
+
+
+def test_a_person_signs_in_to_start_and_another_signs_the_release(signing_daemon):
     executable = chromium()
     daemon = signing_daemon
     with sync_playwright() as pw:
@@ -273,43 +291,66 @@ def test_nobody_unnamed_starts_and_a_second_person_releases_on_the_page(signing_
             page = browser.new_page(viewport={"width": 1024, "height": 768})
             page.goto(daemon.url)
             expect(page.locator("#state")).to_have_text("INSERT PROBE", timeout=15_000)
-            page.click("#sim-insert")
-            page.fill("#token", TOKEN)
-            page.click("#token-ok")
-            expect(page.locator("#state")).to_have_text("READY", timeout=15_000)
+            # nobody signed in: the page says what it waits for, not "starts by itself"
+            expect(page.locator("#detail")).to_have_text("sign in, then insert the probe")
             expect(page.locator("#who")).to_have_class(re.compile(r"\bmissing\b"))
-            expect(page.locator("#start")).to_be_disabled()  # nobody is named yet
-            page.fill("#operator", "Ann Lee")
-            page.click("#who-ok")
-            expect(page.locator("#start")).to_be_enabled()
-            page.click("#start")
-            expect(page.locator("#state")).to_have_text("PASS", timeout=90_000)
+            sign_in(page, "B-0042", "0000")
+            expect(page.locator("#notice")).to_have_text("wrong name, badge or credential")
+            sign_in(page, "B-0042", "4711")
+            expect(page.locator("#who-name")).to_have_text("signed in: Ann Lee")
+            expect(page.locator("#notice")).to_have_text("")
+            # the session does what the token did: no token is asked for
+            page.click("#sim-insert")
+            expect(page.locator("#token-dialog")).not_to_be_visible()
+            expect(page.locator("#state")).to_have_text("PASS", timeout=90_000)  # auto start
             row = page.locator("#runs tr").first
             expect(row).to_contain_text("certificate (awaiting release)")
-            # the one who performed it cannot release it
+            # the performer cannot release it; a name without its credential signs nothing
             row.locator("button.release").click()
-            page.fill("#release-by", "Ann Lee")
-            page.fill("#release-reason", "mine")
+            release = page.locator("#release-dialog")
+            for login, credential, refusal in (("alee", "4711", "a second person"),
+                                               ("raj", "Raj Patel", "wrong name")):
+                page.fill("#release-by", login)
+                page.fill("#release-credential", credential)
+                page.fill("#release-reason", "results reviewed")
+                page.click("#release-ok")
+                expect(page.locator("#release-error")).to_contain_text(refusal)
+                expect(page.locator("#release-progress")).to_have_text("")
+            page.fill("#release-by", "raj")
+            page.fill("#release-credential", "raj-secret")
             page.click("#release-ok")
-            expect(page.locator("#release-error")).to_contain_text("a second person")
-            page.fill("#release-by", "Raj Patel")
-            page.fill("#release-reason", "results reviewed")
-            page.click("#release-ok")
-            expect(page.locator("#release-dialog")).not_to_be_visible()
+            expect(page.locator("#release-progress")).to_contain_text(
+                re.compile(r"^released: signed by Raj Patel \(raj\) at "), timeout=60_000)
+            expect(page.locator("#release-error")).to_have_text("")
+            expect(page.locator("#release-ok")).to_be_hidden()
+            page.click("#release-dialog button[value=cancel]")
+            expect(release).not_to_be_visible()
             expect(page.locator("#runs tr").first.locator("a")).to_have_text("report",
                                                                              timeout=15_000)
             href = page.locator("#runs tr").first.locator("a").get_attribute("href")
             certificate = page.request.get(daemon.url.rstrip("/") + href).text()
-            assert "released by <b>Raj Patel</b>" in certificate
+            assert "Raj Patel" in certificate and "AWAITING RELEASE" not in certificate
+            # signed out, the probe back in: READY waits for a person, Start with it
+            page.click("#who-out")
+            page.click("#sim-remove")
+            expect(page.locator("#token-dialog")).to_be_visible()  # no session: the token
+            page.fill("#token", TOKEN)
+            page.click("#token-ok")
+            expect(page.locator("#state")).to_have_text("INSERT PROBE", timeout=15_000)
+            page.click("#sim-insert")
+            expect(page.locator("#state")).to_have_text("READY", timeout=15_000)
+            expect(page.locator("#detail")).to_have_text("sign in to start")
+            expect(page.locator("#start")).to_be_disabled()
         finally:
             browser.close()
     config = station_config.load(daemon.station)
     (run,) = RecordStore(config.records_dir).list()
     record = json.loads((config.records_dir / run.path / "run.json").read_text())
-    assert record["operator"] == "Ann Lee" and run.release == "released"
+    assert (record["operator"], record["operator_account"]) == ("Ann Lee", "alee")
+    assert run.release == "released"
     trail = record["release"]["trail"]
     assert [(t["action"], t["by"]) for t in trail] == [("held", "rig"), ("released", "Raj Patel")]
-    assert trail[1]["reason"] == "results reviewed"
+    assert (trail[1]["account"], trail[1]["role"]) == ("raj", "quality")
 
 
 @pytest.fixture

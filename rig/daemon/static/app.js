@@ -105,10 +105,11 @@ function view(s) {
               (VERDICT_MEANS[last.status] ? ` · ${VERDICT_MEANS[last.status]}` : ""),
               last.reason || "", last.instruction || "remove the probe"];
     case "ready":
-      return ["idle", "READY", s.auto_start && !probe.note ? "starting…" : "press Start",
+      return ["idle", "READY", waitsForPerson(s) ? "sign in to start" :
+              s.auto_start && !probe.note ? "starting…" : "press Start",
               probe.error || probe.note || "", ""];
     case "waiting-for-probe":
-      return ["idle", "INSERT PROBE",
+      return ["idle", "INSERT PROBE", waitsForPerson(s) ? "sign in, then insert the probe" :
               s.auto_start ? "the calibration starts by itself" : "then press Start",
               last ? `last: ${last.serial || ""} ${last.status.toUpperCase()}` : "", ""];
     case "device-error": {
@@ -120,6 +121,11 @@ function view(s) {
     default:
       return ["idle", s.state.toUpperCase(), "", "", ""];
   }
+}
+
+function waitsForPerson(s) {
+  // [operator] require_identity and nobody at the station: nothing starts, by itself or not
+  return !!(s.operator && s.operator.required && !s.operator.name);
 }
 
 function standWarning(s) {
@@ -178,32 +184,77 @@ function startAgain(s) {
 
 // ------------------------------------------------------------------ who is at the station
 
+let you = {signed_in: false};  // who this browser is signed in as (GET /api/session)
+
 function operatorName() {
   return (status && status.operator && status.operator.name) || null;
 }
 
+function accounts() {
+  // the station has accounts: people sign in with their badge or name and a PIN
+  return !!(status && status.accounts);
+}
+
+async function loadYou() {
+  const response = await fetch("/api/session");
+  if (response.ok) you = await response.json();
+  render();
+}
+
 function renderOperator() {
-  const name = operatorName();
-  $("who-name").textContent = name ? `operator ${name}` : "";
-  $("operator").hidden = !!name;
-  $("who-ok").hidden = !!name;
-  $("who-out").hidden = !name;
-  $("who").classList.toggle("missing", !name && !!(status.operator && status.operator.required));
+  const signedIn = accounts() ? you.signed_in : !!operatorName();
+  const name = accounts() ? (you.signed_in ? you.name : null) : operatorName();
+  $("who-name").textContent = name ? `signed in: ${name}` :
+    accounts() && operatorName() ? `operator ${operatorName()}` : "";
+  $("operator").hidden = signedIn;
+  $("pin").hidden = signedIn || !accounts();
+  $("who-ok").hidden = signedIn;
+  $("who-out").hidden = !signedIn;
+  $("who").classList.toggle("missing", !operatorName() && !!(status.operator && status.operator.required));
 }
 
 function named(doc, key) {
-  // the operator's name with a request (none: the daemon names the client, or refuses)
+  // without accounts, the operator's name with a request; a session speaks for itself
+  if (you.signed_in) return doc;
   const name = operatorName();
   return name ? {...doc, [key]: name} : doc;
 }
 
 $("who").onsubmit = async (e) => {
   e.preventDefault();
-  const name = $("operator").value.trim();
-  if (!name) return;
-  if (await send("/api/operator", {name})) $("operator").value = "";
+  const login = $("operator").value.trim();
+  if (!login) return;
+  if (!accounts()) {
+    if (await send("/api/operator", {name: login})) $("operator").value = "";
+    return;
+  }
+  if (!$("pin").value) {  // a badge scanner presses Enter after the badge: the PIN next
+    $("pin").focus();
+    return;
+  }
+  const response = await fetch("/api/session", {
+    method: "POST", headers: {"Content-Type": "application/json"},
+    body: JSON.stringify({login, credential: $("pin").value})});
+  const doc = await response.json().catch(() => ({}));
+  $("pin").value = "";
+  if (!response.ok) {
+    $("notice").textContent = doc.detail || `error ${response.status}`;
+    return;
+  }
+  $("notice").textContent = "";
+  $("operator").value = "";
+  you = doc;
+  render();
 };
-$("who-out").onclick = () => send("/api/operator", {name: null});
+$("who-out").onclick = async () => {
+  if (!accounts()) {
+    send("/api/operator", {name: null});
+    return;
+  }
+  await send("/api/session/end", {});
+  you = {signed_in: false};
+  render();
+};
 
 function renderQualification(q, seatWarning) {
   // the station's qualification: why an EOL is refused (or warned), or how old it is;
@@ -355,28 +406,42 @@ async function loadResults() {
 }
 
 function releaseButton(r) {
-  // a second person releases a held certificate: their name and why
+  // a release is a signature: the signer's own account and credential, and why
   const button = document.createElement("button");
   button.type = "button";
   button.className = "release";
-  button.textContent = "Release";
+  button.textContent = "Release…";
   button.onclick = () => {
     const dialog = $("release-dialog");
     $("release-what").textContent =
       `Release the certificate of ${r.serial || "the probe"}, run ${r.run_id}`;
-    $("release-by").value = "";
+    $("release-by").value = you.signed_in && you.may_release ? you.account : "";
+    $("release-credential").value = "";
     $("release-reason").value = "";
     $("release-error").textContent = "";
+    $("release-progress").textContent = "";
+    $("release-ok").hidden = false;
+    $("release-ok").disabled = false;
     $("release-form").onsubmit = async (e) => {
       if (e.submitter && e.submitter.value === "cancel") return;
       e.preventDefault();
+      $("release-error").textContent = "";
+      $("release-ok").disabled = true;
+      $("release-progress").textContent = "signing, and printing the certificate anew…";
       const doc = await send(`/api/runs/${r.run_id}/release`, {
-        by: $("release-by").value.trim(), reason: $("release-reason").value.trim()});
+        by: $("release-by").value.trim(), credential: $("release-credential").value,
+        reason: $("release-reason").value.trim()}, {signing: true});
+      $("release-credential").value = "";
+      $("release-ok").disabled = false;
       if (!doc) {
+        $("release-progress").textContent = "";
         $("release-error").textContent = $("notice").textContent;
+        $("notice").textContent = "";
         return;
       }
-      dialog.close();
+      $("release-progress").textContent =
+        `released: signed by ${doc.by} (${doc.account}) at ${clock(doc.at)}`;
+      $("release-ok").hidden = true;
       loadResults();
     };
     dialog.showModal();
@@ -399,16 +464,24 @@ function askToken() {
   });
 }
 
-async function send(path, body) {
-  // POST with the station token; asks for it when the daemon needs one (again if refused)
+async function send(path, body, how = {}) {
+  // POST as the signed-in person (their session cookie), else with the station token,
+  // asked for when the daemon needs one (again if refused); a signature needs neither
   for (let attempt = 0; attempt < 2; attempt++) {
     let token = sessionStorage.getItem(TOKEN_KEY);
-    if (status && status.token_required && !token) token = await askToken();
-    if (status && status.token_required && !token) return null;
+    const person = you.signed_in || how.signing;
+    if (status && status.token_required && !token && !person) token = await askToken();
+    if (status && status.token_required && !token && !person) return null;
     const headers = {"Content-Type": "application/json"};
-    if (token) headers.Authorization = `Bearer ${token}`;
+    if (token && !how.signing) headers.Authorization = `Bearer ${token}`;
     const response = await fetch(path, {method: "POST", headers, body: JSON.stringify(body)});
-    if (response.status === 401) {
+    if (response.status === 401 && you.signed_in && !token && !how.signing) {
+      you = {signed_in: false};  // the session ended (expired, or signed out elsewhere)
+      render();
+      $("notice").textContent = "your sign-in has ended: sign in again";
+      return null;
+    }
+    if (response.status === 401 && !how.signing) {
       sessionStorage.removeItem(TOKEN_KEY);
       continue;
     }
@@ -551,4 +624,5 @@ function connect() {
 
 setInterval(render, 1000);  // the time left counts down between progress events
 connect();
+loadYou();
 loadResults();
