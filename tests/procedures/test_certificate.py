@@ -18,7 +18,7 @@ from calib import qc
 from calib.model import ProbeCoefficients
 from rig import report
 from rig.captures import read_captures
-from rig.config import QualityConfig, StationConfig, StationInfoConfig
+from rig.config import LaboratoryConfig, QualityConfig, StationConfig, StationInfoConfig
 from rig.errors import BadInput
 from rig.people import account_store
 from rig.records import RecordStore
@@ -251,3 +251,72 @@ def test_due_dates_are_toml_dates_or_iso_text_and_a_bad_one_is_named():
     for bad in ('"2027-13-01"', "2027-03-31T10:00:00", "20270331"):
         with pytest.raises(ConfigError, match=r"station\.stand_calibration_due: expected a date"):
             station_config.loads(f"[station]\nstand_calibration_due = {bad}\n")
+
+
+LAB = LaboratoryConfig(name="Acme Sensors GmbH, calibration laboratory",
+                       address="Werkstraße 5, 38100 Braunschweig", accreditation="D-K-12345-01-00",
+                       method_document="WI-CAL-017 rev. C")
+
+
+def test_the_certificate_names_its_laboratory_customer_method_issue_authoriser_and_traces(
+    tmp_path,
+):
+    info = StationInfoConfig(stand_asset="ST-0042", stand_certificate="DKD-K-0815/2026",
+                             stand_certificate_issuer="Kalibrierlabor Nord",
+                             stand_calibration_due=datetime.date(2099, 3, 31), laboratory=LAB)
+    config = _config(tmp_path, station=info, quality=QualityConfig(
+        require_release=True, specification="INC-3AM data sheet rev. B, table 4"))
+    accounts = _accounts(config)
+    result = procedures.execute(RunOptions("eol", requested_by="C. Op", operator_account="cop",
+                                           customer="Borehole Services, WO-4711"),
+                                config, sim=True)
+    assert result.status == "pass", result.error
+    page = (result.run_dir / "report.html").read_text()
+    for words in (LAB.name, LAB.address, "accreditation D-K-12345-01-00",
+                  "Borehole Services, WO-4711", "date of issue", "not issued yet",
+                  "rig-eol/two-stage, version ", "described in WI-CAL-017 rev. C",
+                  "C. Op (cop)", "awaiting release by a quality account",
+                  "conforms to INC-3AM data sheet rev. B, table 4: INC ±0.1°",
+                  "DKD-K-0815/2026", "Kalibrierlabor Nord", "2099-03-31"):
+        assert words in page, words
+    # the state mark: a banner above the verdict, every printed page's top, a watermark
+    assert page.index("AWAITING RELEASE — not valid until released") < page.index(
+        'class="verdict')
+    assert '@top-center { content: "AWAITING RELEASE' in page and "state-mark" in page
+    release(RecordStore(tmp_path), result.run_id, accounts, "bob", "bob-pass", "reviewed",
+            lambda files: report.rewrite_report(files))
+    page = (result.run_dir / "report.html").read_text()
+    today = json.loads((result.run_dir / "run.json").read_text())["release"]["at"][:10]
+    assert f"<td>date of issue</td><td>{today}</td>" in page
+    assert "<b>Bob Byrne</b> (bob), quality — electronic signature at" in page
+    assert "AWAITING RELEASE" not in page and "state-mark" not in page.split("</style>")[1]
+
+
+def test_a_failed_certificate_says_the_probe_holds_what_it_came_with(tmp_path):
+    c = StationConfig()
+    tight = dataclasses.replace(c.limits, inclination_deg=0.001)
+    config = _config(tmp_path, limits=tight)
+    first = procedures.execute(RunOptions("eol"), _config(tmp_path), sim=True)  # calibrated
+    result = procedures.execute(RunOptions("eol"), config, sim=True)
+    assert first.status == "pass" and result.status == "fail"
+    assert not result.record["summary"]["coefficients_written"]
+    page = (result.run_dir / "report.html").read_text()
+    assert "as left (unchanged: the calibration it came with, nothing written)" in page
+    assert "The calibration this run made, not written to the probe" in page
+    found = _step(result.record, "verify")["data"]["as_found"]
+    rows = page.split("as left (unchanged")[1].split("The calibration this run made")[0]
+    # the as-left column repeats the as-found results: what the probe holds
+    inc = f"{found['max_inc_err_deg']:.4g}°"
+    assert rows.count(inc) == 2, inc
+    assert "does not conform to" in page
+    assert "unchanged (nothing written)" in page  # the unit's table agrees
+
+
+def test_every_page_of_a_held_certificate_pdf_says_awaiting_release(tmp_path):
+    browser = shutil.which("chromium") or "/usr/bin/chromium"
+    config = _config(tmp_path, quality=QualityConfig(pdf=browser, require_release=True))
+    result = procedures.execute(RunOptions("eol"), config, sim=True)
+    pages = _pages_text(result.run_dir / "certificate.pdf")
+    assert len(pages) >= 3
+    for k, text in enumerate(pages, start=1):
+        assert "AWAITING RELEASE — not valid until released" in text, k

@@ -13,6 +13,7 @@ from procedures.thermal import plan_points, ramp_s
 from procedures.tour import CALIBRATION, VALIDATION
 from rig.captures import read_captures
 from rig.config import SimSleeveConfig, SleeveFaults, StationConfig, ThermalConfig
+from rig.report import is_certificate
 from rig.runner import RunOptions
 from rig.station import open_station
 
@@ -93,6 +94,22 @@ def test_a_temperature_calibration_writes_a_layout_2_block_and_leaves_the_sleeve
     thermal = result.record["summary"]["thermal"]
     assert len(thermal["temperatures"]) == 5 and thermal["soak_bound_s"] > 0
     assert 0.5 < thermal["soak_over_bound"] < 2.0
+
+    # a temperature calibration has a certificate: its number, results and U at each
+    # validation temperature with the decision rule, the range it is valid for, and the
+    # sleeve and the probe's thermometer among the references
+    assert is_certificate(result.record)
+    page = (run_dir / "report.html").read_text()
+    assert f"No. sim-bench-{result.run_id}" in page
+    assert "Results at each validation temperature" in page and "simple acceptance" in page
+    for row in verify["data"]["per_temperature"]:
+        assert row["max_u"]["inc"] > 0 and row["max_u"]["az"] > 0
+        assert f"{row['max_u']['inc']:.4g}°" in page  # U (k = 2) of INC at that temperature
+    assert (f"probe temperatures {coefficients.min_c:.1f} … {coefficients.max_c:.1f} °C"
+            in page)
+    assert "thermal sleeve" in page and "probe's thermometer" in page
+    assert "calibration-24 (24 poses)" in page  # the pose sets, not "—"
+    assert "Statement of conformity:</b> probe PR-000123 conforms to" in page
 
 
 def test_an_unknown_thermal_pose_set_is_refused_before_the_sleeve_runs(tmp_path):

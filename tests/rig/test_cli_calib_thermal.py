@@ -88,3 +88,9 @@ def test_thermal_refusals(tmp_path):
     assert r.exit_code == 0, r.output
     r = runner.invoke(app, ["calib", "check", str(bare), "--coefficients", str(out)])
     assert r.exit_code == 2 and "temperature_c" in r.output
+    # rows outside the range the coefficients are valid for (0 … 60 °C) are refused
+    hot = _captures(tmp_path / "hot.csv", "calibration-24", truth, (30, 75), rng)
+    r = runner.invoke(app, ["calib", "check", str(hot), "--coefficients", str(out)])
+    assert r.exit_code == 2, r.output
+    assert "24 row(s) outside the temperature range the coefficients are valid for, 0 … 60 °C" \
+        in " ".join(r.output.split())

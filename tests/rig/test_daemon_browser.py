@@ -306,8 +306,11 @@ def test_a_person_signs_in_to_start_and_another_signs_the_release(signing_daemon
             row = page.locator("#runs tr").first
             expect(row).to_contain_text("certificate (awaiting release)")
             # the performer cannot release it; a name without its credential signs nothing
+            assert row.locator("button.release").bounding_box()["height"] >= 44  # gloves
             row.locator("button.release").click()
             release = page.locator("#release-dialog")
+            for button in release.locator("button").all():
+                assert button.bounding_box()["height"] >= 44
             for login, credential, refusal in (("alee", "4711", "a second person"),
                                                ("raj", "Raj Patel", "wrong name")):
                 page.fill("#release-by", login)
@@ -428,19 +431,75 @@ def test_an_emergency_stop_is_an_error_in_its_own_colour_and_the_way_back(estop_
             expect(page.locator("#runs tr").first.locator(".v-error")).to_have_css(
                 "color", "rgb(106, 27, 154)")
             assert page.locator("body").get_attribute("data-end-sound") == "verdict:error"
-            # the instruction says start again, and Start does (the API agrees: no verdict)
+            # the e-stop is still latched: Start waits (and says why), whatever the verdict
             expect(page.locator("#start")).to_have_text("Start again")
-            expect(page.locator("#start")).to_be_enabled()
-            page.click("#start")
-            expect(page.locator("#again-dialog")).not_to_be_visible()
-            # a second run began (nobody reset the simulated stand's alarm: it ends as well)
-            expect(page.locator("#runs tr")).to_have_count(2, timeout=30_000)
-            expect(page.locator("#notice")).to_have_text("")
-            # the next probe: the idle stand's status still says the emergency stop is pressed
-            expect(page.locator("#state")).not_to_have_text("RUNNING", timeout=30_000)
+            expect(page.locator("#start")).to_be_disabled(timeout=15_000)
+            expect(page.locator("#qualify")).to_be_disabled()
+            expect(page.locator("#instruction")).to_contain_text("release the emergency stop")
+            expect(page.locator("#runs tr")).to_have_count(1)  # no second ERROR at once
+            # the next probe: the idle screen says the stand must be reset, not "by itself"
             page.click("#sim-remove")
             expect(page.locator("#state")).to_have_text("INSERT PROBE", timeout=15_000)
             expect(page.locator("#instruction")).to_contain_text(
                 "the emergency stop is pressed: release it", timeout=15_000)
+            expect(page.locator("#detail")).to_have_text("nothing starts until the stand is reset")
+            page.click("#sim-insert")
+            expect(page.locator("#state")).to_have_text("READY", timeout=15_000)
+            expect(page.locator("#start")).to_be_disabled()
+            expect(page.locator("#notice")).to_have_text("")
+        finally:
+            browser.close()
+
+
+@pytest.fixture
+def stuck_daemon(tmp_path):
+    d = Daemon(tmp_path, '[sim.probe]\nstuck_axis = "acc_y"\nstuck_counts = 1200\n')
+    try:
+        yield d
+    finally:
+        d.stop()
+
+
+READ_AT_2M = re.compile(r"^(5[6-9]|[6-9][0-9])(\.[0-9]+)?px$")  # ≥ 56 px on the tablet
+
+
+def test_a_unit_failed_for_rework_says_so_once_and_its_next_step_is_the_big_one(stuck_daemon):
+    daemon = stuck_daemon
+    with sync_playwright() as pw:
+        browser = pw.chromium.launch(executable_path=chromium(), args=CHROMIUM_FLAGS)
+        try:
+            page = browser.new_page(viewport={"width": 1024, "height": 768})
+            page.goto(daemon.url)
+            expect(page.locator("#state")).to_have_text("INSERT PROBE", timeout=15_000)
+            page.click("#sim-insert")
+            page.fill("#token", TOKEN)
+            page.click("#token-ok")
+            expect(page.locator("#state")).to_have_text("READY", timeout=15_000)
+            page.click("#start")
+            expect(page.locator("#state")).to_have_text("FAIL", timeout=60_000)
+            # reason and instruction from one source: the calibrator's cause, one action
+            expect(page.locator("#reason")).to_contain_text("is stuck")
+            expect(page.locator("#reason")).to_contain_text("set the probe aside for rework")
+            expect(page.locator("#instruction")).to_have_text(
+                "set the probe aside for rework: a sensor axis does not respond; it keeps its "
+                "previous calibration")
+            assert "repair" not in page.locator("#panel").inner_text()
+            # the unit goes to rework: calibrating it again is there, but not the big green one
+            start = page.locator("#start")
+            expect(start).to_have_text("Calibrate again anyway…")
+            expect(start).to_have_class(re.compile(r"\bsecondary\b"))
+            expect(start).not_to_have_css("background-color", "rgb(27, 127, 59)")
+            # read at 2 m; pressed with gloves on
+            for part in ("#detail", "#reason", "#instruction"):
+                expect(page.locator(part)).to_have_css("font-size", READ_AT_2M)
+            for control in ("#start", "#abort", "#qualify", "#who-ok", "#sim-insert",
+                            "#sim-remove"):
+                box = page.locator(control).bounding_box()
+                assert box["height"] >= 44 and box["width"] >= 44, control
+            start.click()
+            expect(page.locator("#again-dialog")).to_be_visible()
+            for button in page.locator("#again-dialog button").all():
+                assert button.bounding_box()["height"] >= 44
+            page.click("#again-dialog button[value=cancel]")
         finally:
             browser.close()

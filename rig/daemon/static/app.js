@@ -105,11 +105,14 @@ function view(s) {
               (VERDICT_MEANS[last.status] ? ` · ${VERDICT_MEANS[last.status]}` : ""),
               last.reason || "", last.instruction || "remove the probe"];
     case "ready":
-      return ["idle", "READY", waitsForPerson(s) ? "sign in to start" :
+      return ["idle", "READY", standWarning(s) ? "nothing starts until the stand is reset" :
+              waitsForPerson(s) ? "sign in to start" :
               s.auto_start && !probe.note ? "starting…" : "press Start",
               probe.error || probe.note || "", ""];
     case "waiting-for-probe":
-      return ["idle", "INSERT PROBE", waitsForPerson(s) ? "sign in, then insert the probe" :
+      return ["idle", "INSERT PROBE",
+              standWarning(s) ? "nothing starts until the stand is reset" :
+              waitsForPerson(s) ? "sign in, then insert the probe" :
               s.auto_start ? "the calibration starts by itself" : "then press Start",
               last ? `last: ${last.serial || ""} ${last.status.toUpperCase()}` : "", ""];
     case "device-error": {
@@ -165,9 +168,16 @@ function render() {
   // [operator] require_identity, Start waits for someone to be named too
   const again = startAgain(status);
   const unnamed = !operatorName() && status.operator && status.operator.required;
-  $("start").textContent = again === null ? "Start" : again ? "Calibrate again…" : "Start again";
-  $("start").disabled = (status.state !== "ready" && status.state !== "finished") || unnamed;
-  $("qualify").disabled = status.state !== "ready" && status.state !== "finished";
+  const idle = status.state === "ready" || status.state === "finished";
+  // an e-stop or an alarm still latched: nothing may start (the instruction says what to do)
+  const latched = !!standWarning(status);
+  // a verdict whose next step is another unit: "again" is there, but not the big green one
+  const aside = again && status.last_result.next === "remove";
+  $("start").textContent = again === null ? "Start" : aside ? "Calibrate again anyway…" :
+    again ? "Calibrate again…" : "Start again";
+  $("start").classList.toggle("secondary", !!aside);
+  $("start").disabled = !idle || unnamed || latched;
+  $("qualify").disabled = !idle || latched;
   $("abort").disabled = status.state !== "running";
   renderQualification(status.qualification, status.seat_warning);
   $("sim").hidden = !status.sim;
