@@ -10,6 +10,7 @@ from typing import TYPE_CHECKING, Any
 
 from calib.quantities import QUANTITIES
 from rig import reasons
+from rig.report import marks
 from rig.report.issue import authoriser, conformity, issuer_block, traceability
 from rig.report.markup import (
     esc,
@@ -58,7 +59,10 @@ def is_certificate(record: Mapping[str, Any]) -> bool:
 
 def certificate_head(record: Mapping[str, Any], number: str,
                      fit_method: str | None = None) -> str:
-    return issuer_block(record, number, "Calibration certificate", fit_method)
+    """The certificate's issuer, number, dates, method and people, and its state marks
+    (rig.report.marks)."""
+    return issuer_block(record, number, "Calibration certificate", fit_method,
+                        marks.head(marks.marks(record)))
 
 
 def _conforms(value: float | None, plus_u: float | None, limit: float | None,

@@ -13,7 +13,7 @@ from rig.report.certificate import (
     certificate_number,
     is_certificate,
 )
-from rig.report.marks import banner, page_mark_css, state_marks
+from rig.report.marks import PROMINENT_STYLE, banner, marks, prominent
 from rig.report.markup import STYLE, esc, find_step, page_boxes
 from rig.report.sections import (
     coefficients_table,
@@ -42,19 +42,19 @@ def render(
     serial = (record.get("probe") or {}).get("serial") or "unidentified"
     why, todo = reasons.reason(record), reasons.instruction(record)
     certificate = is_certificate(record)
-    marks = state_marks(record) if certificate else []
+    found = marks(record)
     number = certificate_number(record)
     title = (f"Calibration certificate {number}" if certificate
              else f"Run report {number}")
     out = [
         "<!doctype html><html lang=en><head><meta charset=utf-8>",
         f"<title>{esc(serial)} {esc(record.get('run_id'))} {esc(status.upper())}</title>",
-        f"<style>{STYLE}{page_boxes(title, serial)}{page_mark_css(marks)}</style></head>"
-        "<body>",
+        f"<style>{STYLE}{page_boxes(title, serial, banner(found))}"
+        f"{PROMINENT_STYLE if found else ''}</style></head><body>",
     ]
     if certificate:
         out.append(certificate_head(record, number, (coefficients or {}).get("method")))
-    out.append(banner(marks))  # above the verdict, and across every printed page
+    out.append(prominent(found))  # above the verdict, and across every printed page
     out += [
         f"<h1>Probe {esc(serial)} — {esc(record.get('procedure'))} "
         f"<span class=muted>run {esc(record.get('run_id'))}</span></h1>",

@@ -45,7 +45,7 @@ def authoriser(record: Mapping[str, Any]) -> str:
 
 
 def issuer_block(record: Mapping[str, Any], number: str, title: str,
-                 fit_method: str | None) -> str:
+                 fit_method: str | None, marks: str = "") -> str:
     """The certificate's head: the laboratory, the number, the customer, the dates, the
     method and the people."""
     lab = record.get("laboratory") or {}
@@ -75,7 +75,7 @@ def issuer_block(record: Mapping[str, Any], number: str, title: str,
         ("authorised by", authoriser(record)),
     ])
     return (f"<div class=cert>{''.join(head)}<h1>{esc(title)}</h1>"
-            f"<div class=no>No. {esc(number)}</div>{rows}</div>")
+            f"<div class=no>No. {esc(number)}</div>{rows}{marks}</div>")
 
 
 def specification(record: Mapping[str, Any], limits: Mapping[str, Any]) -> str:

@@ -280,7 +280,7 @@ def test_the_certificate_names_its_laboratory_customer_method_issue_authoriser_a
                   "DKD-K-0815/2026", "Kalibrierlabor Nord", "2099-03-31"):
         assert words in page, words
     # the state mark: a banner above the verdict, every printed page's top, a watermark
-    assert page.index("AWAITING RELEASE — not valid until released") < page.index(
+    assert page.index("<div class=state-banner role=alert>AWAITING RELEASE</div>") < page.index(
         'class="verdict')
     assert '@top-center { content: "AWAITING RELEASE' in page and "state-mark" in page
     release(RecordStore(tmp_path), result.run_id, accounts, "bob", "bob-pass", "reviewed",
@@ -319,4 +319,4 @@ def test_every_page_of_a_held_certificate_pdf_says_awaiting_release(tmp_path):
     pages = _pages_text(result.run_dir / "certificate.pdf")
     assert len(pages) >= 3
     for k, text in enumerate(pages, start=1):
-        assert "AWAITING RELEASE — not valid until released" in text, k
+        assert "AWAITING RELEASE" in text, k
