@@ -147,13 +147,32 @@ def _y_range(values: Sequence[float], refs: Sequence[float]) -> tuple[float, flo
     return lo - margin, hi + margin
 
 
+LABEL_GAP = 11.0  # px between two lines' labels (their font is 9.5 px): never on each other
+
+
+def _label_ys(f: _Frame, ys: Sequence[float]) -> list[float]:
+    """Each line's label just above it, moved apart where lines are close (UCL, centre,
+    LCL and a limit can be a pixel apart), kept inside the plot."""
+    order = sorted(range(len(ys)), key=lambda i: ys[i])
+    placed = [0.0] * len(ys)
+    last = -math.inf
+    for i in order:
+        last = placed[i] = max(ys[i] - 3.0, last + LABEL_GAP)
+    bottom = f.top + f.h - 2.0
+    for i in reversed(order):  # pushed past the bottom: back up, keeping the gaps
+        if placed[i] > bottom:
+            placed[i] = bottom
+        bottom = placed[i] - LABEL_GAP
+    return placed
+
+
 def _hlines(f: _Frame, lines: Sequence[HLine]) -> list[str]:
     out = []
-    for line in lines:
-        y = f.y(line.y)
+    ys = [f.y(line.y) for line in lines]
+    for line, y, label_y in zip(lines, ys, _label_ys(f, ys), strict=True):
         out.append(f'<line x1="{f.left}" x2="{f.left + f.w}" y1="{y:.1f}" y2="{y:.1f}" '
                    f'stroke="{line.colour}" stroke-width="1.3" stroke-dasharray="{line.dash}"/>')
-        out.append(f'<text x="{f.left + f.w - 3}" y="{y - 3:.1f}" font-size="9.5" '
+        out.append(f'<text x="{f.left + f.w - 3}" y="{label_y:.1f}" font-size="9.5" '
                    f'text-anchor="end" fill="{line.colour}">{_esc(line.label)}</text>')
     return out
 

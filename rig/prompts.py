@@ -82,6 +82,7 @@ class _Waiting:
     answered: threading.Event = field(default_factory=threading.Event)
     answer: str | None = None
     by: str | None = None
+    account: str | None = None  # the answerer's account (rig.people), when they have one
 
 
 AskListener = Callable[[Prompt], None]  # told of each question as it is asked
@@ -116,24 +117,25 @@ class Prompts:
                 (w.prompt for w in self._waiting.values() if not w.answered.is_set()), None
             )
 
-    def answer(self, prompt_id: str, answer: Any, by: str) -> str:
-        """Answer a waiting prompt (from any thread). Refused (BadInput) when no such
-        prompt waits or the answer is not one it takes."""
+    def answer(self, prompt_id: str, answer: Any, by: str, account: str | None = None) -> str:
+        """Answer a waiting prompt (from any thread), by a person (and their account).
+        Refused (BadInput) when no such prompt waits or the answer is not one it takes."""
         with self._lock:
             waiting = self._waiting.get(prompt_id)
             if waiting is None or waiting.answered.is_set():
                 raise BadInput(f"no prompt {prompt_id!r} is waiting for an answer")
             waiting.answer = waiting.prompt.check(answer)
-            waiting.by = by
+            waiting.by, waiting.account = by, account
             waiting.answered.set()
             return waiting.answer
 
     def wait(
         self, prompt: Prompt, cancel: threading.Event, on_posted: Callable[[], None]
-    ) -> tuple[str, str]:
-        """Post ``prompt`` and wait for its answer: (answer, who). ``on_posted`` runs once it
-        can be answered (the runner emits the event there). Raises Aborted when the run is
-        cancelled, PromptTimeout when nobody answers in time."""
+    ) -> tuple[str, str, str | None]:
+        """Post ``prompt`` and wait for its answer: (answer, who, their account).
+        ``on_posted`` runs once it can be answered (the runner emits the event there).
+        Raises Aborted when the run is cancelled, PromptTimeout when nobody answers in
+        time."""
         waiting = _Waiting(prompt)
         with self._lock:
             self._waiting[prompt.id] = waiting
@@ -155,4 +157,4 @@ class Prompts:
         assert waiting.answer is not None and waiting.by is not None
         for hook in self._hooks:
             hook(prompt, waiting.answer)
-        return waiting.answer, waiting.by
+        return waiting.answer, waiting.by, waiting.account

@@ -77,13 +77,14 @@ class Cancel(threading.Event):
     def __init__(self) -> None:
         super().__init__()
         self.by: str | None = None
+        self.account: str | None = None  # the account of who asked (rig.people)
         self.reason: str | None = None
         self.at: str | None = None
 
-    def request(self, by: str | None, reason: str | None) -> None:
+    def request(self, by: str | None, reason: str | None, account: str | None = None) -> None:
         """Ask the run to abort; the first request is the one recorded."""
         if not self.is_set():
-            self.by, self.reason, self.at = by, reason, utc_now()
+            self.by, self.reason, self.at, self.account = by, reason, utc_now(), account
         self.set()
 
 
@@ -252,7 +253,7 @@ class Context:
         entry: dict[str, Any] = {**prompt.to_dict(), "step": step, "asked_at": utc_now()}
         self.files.record.setdefault("prompts", []).append(entry)
         try:
-            answer, by = self.prompts.wait(
+            answer, by, account = self.prompts.wait(
                 prompt, self.cancel, lambda: self.emit("prompt", **entry)
             )
         except Aborted as exc:
@@ -260,7 +261,8 @@ class Context:
             entry.update(outcome=outcome, answered_at=utc_now())
             self.emit("prompt_ended", id=prompt.id, key=key, outcome=outcome, answer=None, by=None)
             raise
-        entry.update(outcome="answered", answer=answer, by=by, answered_at=utc_now())
+        entry.update(outcome="answered", answer=answer, by=by, by_account=account,
+                     answered_at=utc_now())
         self.emit("prompt_ended", id=prompt.id, key=key, outcome="answered", answer=answer, by=by)
         self.files.save()
         return answer
@@ -589,7 +591,10 @@ def _abort(cancel: threading.Event, record: Mapping[str, Any], message: str) -> 
     by = getattr(cancel, "by", None)
     if by is None and cancel.is_set():
         by = record.get("operator")
-    return {"by": by, "reason": getattr(cancel, "reason", None) or message,
+    account = getattr(cancel, "account", None)
+    if account is None and by is not None and by == record.get("operator"):
+        account = record.get("operator_account")
+    return {"by": by, "by_account": account, "reason": getattr(cancel, "reason", None) or message,
             "at": getattr(cancel, "at", None) or utc_now()}
 
 

@@ -366,7 +366,7 @@ def stats_command(
     if charts.row_count:
         console.print(charts)
     for signal in result.signals:
-        say("[yellow]signal[/] {}: {}", signal.message, ", ".join(signal.run_ids))
+        say("[yellow]signal[/] {}", signal.message)  # it names the runs that make it
     if result.seat_warning:
         say("[bold red]{}[/]", result.seat_warning)
 

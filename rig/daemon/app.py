@@ -63,6 +63,7 @@ from rig.daemon.errors import (
     DaemonError,
     Forbidden,
     NotFound,
+    NotReady,
     Unauthorized,
     Unavailable,
 )
@@ -510,9 +511,11 @@ def create_app(service: StationService, *, listen_host: str | None = None) -> Fa
         body = body or Abort()
         actor = _acting(service, request, body.by)
         actor.require("operate", "abort a run")
-        client = request.client.host if request.client else "unknown"
-        by = actor.name or body.by or service.people.operator() or f"API client {client}"
-        return {"run_id": service.abort(validate_run_id(run_id), by, body.reason),
+        try:  # an abort is never refused for want of a name: the client is named instead
+            by, account = _person(service, actor, body.by, request)
+        except NotReady:
+            by, account = f"API client {request.client.host if request.client else '?'}", None
+        return {"run_id": service.abort(validate_run_id(run_id), by, body.reason, account),
                 "status": "aborting", "by": by}
 
     @app.post("/api/operator", dependencies=[Depends(authorized)],
@@ -537,8 +540,8 @@ def create_app(service: StationService, *, listen_host: str | None = None) -> Fa
     ) -> dict[str, str]:
         actor = _acting(service, request, body.by)
         actor.require("operate", "answer the run's questions")
-        by = _person(service, actor, body.by, request)[0]
-        answer = service.answer(validate_run_id(run_id), prompt_id, body.answer, by)
+        by, account = _person(service, actor, body.by, request)
+        answer = service.answer(validate_run_id(run_id), prompt_id, body.answer, by, account)
         return {"run_id": run_id, "prompt_id": prompt_id, "answer": answer, "by": by}
 
     @app.post("/api/sim/probe", dependencies=[Depends(authorized)],

@@ -526,7 +526,8 @@ class StationService:
         self._publish_status()
         self._wake.set()
 
-    def answer(self, run_id: str, prompt_id: str, answer: Any, by: str) -> str:
+    def answer(self, run_id: str, prompt_id: str, answer: Any, by: str,
+               account: str | None = None) -> str:
         """Answer the active run's question to the operator; refused (NotFound) for a run
         that is not active or a question it is not asking, (BadInput) for an answer that
         is not one it takes."""
@@ -537,15 +538,16 @@ class StationService:
         pending = active.prompts.pending()
         if pending is None or pending.id != prompt_id:
             raise NotFound(f"run {run_id} is not asking prompt {prompt_id}")
-        return active.prompts.answer(prompt_id, answer, by)
+        return active.prompts.answer(prompt_id, answer, by, account)
 
-    def abort(self, run_id: str, by: str | None = None, reason: str | None = None) -> str:
+    def abort(self, run_id: str, by: str | None = None, reason: str | None = None,
+              account: str | None = None) -> str:
         """Ask the active run to abort (the runner stops the stand and records it, with
         who asked and why)."""
         with self._lock:
             active = self._active
             if active is not None and active.run_id == run_id:
-                active.cancel.request(by, reason or "aborted from the daemon")
+                active.cancel.request(by, reason or "aborted from the daemon", account)
                 log.warning("run %s: abort requested by %s", run_id, by)
             else:
                 active = None

@@ -196,8 +196,7 @@ def render(
         out.append(f"<p class=warn><b>{_esc(stats.seat_warning)}</b></p>")
     if stats.signals:
         out.append("<h2>Signals of the run rules</h2><ul>")
-        out += [f"<li>{_esc(s.message)}: {_esc(', '.join(s.run_ids))}</li>"
-                for s in stats.signals]
+        out += [f"<li>{_esc(s.message)}</li>" for s in stats.signals]  # it names its runs
         out.append("</ul>")
     if not stats.max_errors:
         out.append("<p class=none>No verified EOL runs in this window yet.</p>")

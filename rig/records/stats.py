@@ -102,6 +102,7 @@ def run_point(record: Mapping[str, Any], coefficients: Mapping[str, Any] | None)
     }
     identify = next((s for s in record.get("steps") or [] if s.get("name") == "identify"), None)
     nominal = ((identify or {}).get("data")) or {}
+    judged = bool(coefficients) and record.get("status") in ("pass", "fail")
     return RunPoint(
         run_id=str(record.get("run_id")),
         serial=(record.get("probe") or {}).get("serial"),
@@ -111,8 +112,11 @@ def run_point(record: Mapping[str, Any], coefficients: Mapping[str, Any] | None)
         max_errors=max_errors,
         pose_errors={k: v for k, v in pose_errors.items() if v},
         limits=_limits(verify or {}),
-        coefficients=key_coefficients(coefficients, nominal) if coefficients else {},
-        stand_offsets=stand_offsets(coefficients) if coefficients else {},
+        # a run's coefficients are its calibration's only when it was judged (a pass wrote
+        # them, a fail was refused them); an error's or an abort's were rolled back or never
+        # finished, and are not the process's output
+        coefficients=key_coefficients(coefficients, nominal) if judged else {},
+        stand_offsets=stand_offsets(coefficients) if judged else {},
         sequence=record["sequence"] if _is_count(record.get("sequence")) else None,
         station=(record.get("station") or {}).get("name"),
     )
@@ -292,13 +296,16 @@ class Signal:
     run_ids: tuple[str, ...]  # the runs since the shift, in time order
     sustained: bool  # a shift of several runs (rules 2–4), not one point out
     message: str
+    fired: tuple[str, ...] = ()  # the runs whose points make the rule fire
 
     @classmethod
-    def of(cls, chart: str, rule: int, words: str, side: str, ids: Sequence[str]) -> Signal:
-        n = len(ids)
-        message = (f"{chart or 'chart'}: {words} ({side}, rule {rule}) since run {ids[0]} "
-                   f"({n} run{'s' if n != 1 else ''})")
-        return cls(chart, rule, words, side, ids[0], tuple(ids), rule > 1, message)
+    def of(cls, chart: str, rule: int, words: str, side: str, ids: Sequence[str],
+           fired: Sequence[str] = ()) -> Signal:
+        fired = tuple(fired) or (ids[-1],)
+        since = "" if ids[0] in fired else f"; shifted since run {ids[0]}"
+        message = (f"{chart or 'chart'}: {words} ({side}, rule {rule}) at "
+                   f"run{'s' if len(fired) != 1 else ''} {', '.join(fired)}{since}")
+        return cls(chart, rule, words, side, ids[0], tuple(ids), rule > 1, message, fired)
 
 
 # rule → (points in the window, how many of them, beyond how many σ̂, words)
@@ -329,7 +336,8 @@ def run_rules(chart: ControlChart, name: str = "") -> tuple[Signal, ...]:
                 while first > 0 and sign * z[first - 1] > 0:
                     first -= 1
                 ids = chart.run_ids[first:]
-                out.append(Signal.of(name, rule, words, side, ids))
+                fired = [chart.run_ids[end - window + 1 + i] for i in hits]
+                out.append(Signal.of(name, rule, words, side, ids, fired))
                 break
     return tuple(out)
 
@@ -367,7 +375,7 @@ def seat_shift(charts: Mapping[str, ControlChart]) -> Signal | None:
     if at is None or chi2.sf(best, 3) * len(candidates) >= SEAT_FALSE_ALARM:
         return None
     words = "the magnetometer's biases shifted together"
-    return Signal.of("mag bias (x, y, z)", 0, words, "shift", ids[at:])
+    return Signal.of("mag bias (x, y, z)", 0, words, "shift", ids[at:], ids[at:])
 
 
 def seat_warning(shift: Signal | None) -> str | None:

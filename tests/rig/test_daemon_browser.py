@@ -154,8 +154,10 @@ def test_the_operator_page_runs_an_eol_live_to_pass_and_sigterm_aborts_a_run(dae
             expect(page.locator("#detail")).to_contain_text("PR-000123 · INC ")
             expect(page.locator("#detail")).to_contain_text("/ ±0.1° · TF ")
             expect(page.locator("#instruction")).to_have_text("calibrated: remove the probe")
-            # a verdict: the next probe, or this one again only when the operator says so
-            expect(page.locator("#start")).to_have_text("Calibrate again…")
+            # a verdict: the next probe (the big step), or this one again only when the
+            # operator says so (a small grey button, and it asks first)
+            expect(page.locator("#start")).to_have_text("Calibrate again anyway…")
+            expect(page.locator("#start")).to_have_class(re.compile(r"\bsecondary\b"))
             page.click("#start")
             expect(page.locator("#again-dialog")).to_be_visible()
             expect(page.locator("#again-message")).to_contain_text("PR-000123 has a verdict")
@@ -501,5 +503,27 @@ def test_a_unit_failed_for_rework_says_so_once_and_its_next_step_is_the_big_one(
             for button in page.locator("#again-dialog button").all():
                 assert button.bounding_box()["height"] >= 44
             page.click("#again-dialog button[value=cancel]")
+        finally:
+            browser.close()
+
+
+def test_a_temperature_calibration_starts_from_the_page(daemon):
+    with sync_playwright() as pw:
+        browser = pw.chromium.launch(executable_path=chromium(), args=CHROMIUM_FLAGS)
+        try:
+            page = browser.new_page(viewport={"width": 1024, "height": 768})
+            page.goto(daemon.url)
+            expect(page.locator("#state")).to_have_text("INSERT PROBE", timeout=15_000)
+            expect(page.locator("#thermal")).to_be_disabled()
+            page.click("#sim-insert")
+            page.fill("#token", TOKEN)
+            page.click("#token-ok")
+            expect(page.locator("#state")).to_have_text("READY", timeout=15_000)
+            page.click("#thermal")
+            expect(page.locator("#state")).to_have_text("RUNNING", timeout=15_000)
+            expect(page.locator("#detail")).to_contain_text("plateau", timeout=30_000)
+            expect(page.locator("#runs tr").first).to_contain_text("thermal")
+            page.click("#abort")
+            expect(page.locator("#state")).to_have_text("ABORTED", timeout=60_000)
         finally:
             browser.close()

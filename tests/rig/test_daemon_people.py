@@ -3,6 +3,7 @@ sign-out, attempt limits), what the session may do by its roles, reads by sessio
 another machine, and credentials never over plain HTTP from another machine — then
 `rig serve` speaking real TLS with a certificate made here."""
 
+import dataclasses
 import os
 import re
 import ssl
@@ -14,10 +15,12 @@ import httpx
 import pytest
 from starlette.exceptions import StarletteDeprecationWarning
 
-from rig.config import DaemonConfig, PeopleConfig, StationConfig
+from rig.config import DaemonConfig, OperatorConfig, PeopleConfig, StationConfig
 from rig.daemon import StationService, create_app
 from rig.people import account_store
+from rig.records import RecordStore
 from tests.certificates import certificate_authority, server_certificate
+from tests.helpers import poll_until
 
 with warnings.catch_warnings():
     warnings.simplefilter("ignore", StarletteDeprecationWarning)
@@ -170,3 +173,27 @@ def test_rig_serve_speaks_tls_with_the_configured_certificate(tmp_path):
     done = subprocess.run([sys.executable, "-m", "rig", "serve", "--sim", "--port", "0",
                            "--station", str(bad)], capture_output=True, text=True, timeout=60)
     assert done.returncode == 2 and "give both" in done.stderr
+
+
+def test_a_signed_in_operator_answers_and_aborts_as_their_account(tmp_path):
+    config = dataclasses.replace(station(tmp_path), operator=OperatorConfig(confirm_seated=True))
+    service = StationService(config, sim=True, token=TOKEN)
+    with client_of(service) as client:
+        assert sign_in(client, "alee", "4711").status_code == 200
+        client.post("/api/sim/probe", json={"action": "insert"})
+        poll_until(lambda: client.get("/api/status").json()["state"], "the probe to be seen",
+                   accept=lambda s: s == "ready")
+        run_id = client.post("/api/runs", json={"procedure": "eol"}).json()["run_id"]
+        prompt = poll_until(lambda: (client.get("/api/status").json()["run"] or {}).get(
+            "prompt"), "the question to be asked")
+        answered = client.post(f"/api/runs/{run_id}/prompts/{prompt['id']}",
+                               json={"answer": "seated"})
+        assert answered.status_code == 200 and answered.json()["by"] == "Ann Lee"
+        assert client.post(f"/api/runs/{run_id}/abort", json={}).status_code == 202
+        poll_until(lambda: client.get("/api/status").json()["state"], "the run to end",
+                   accept=lambda s: s == "finished")
+    record = RecordStore(config.records_dir).load(run_id)
+    assert (record["operator"], record["operator_account"]) == ("Ann Lee", "alee")
+    assert (record["prompts"][0]["by"], record["prompts"][0]["by_account"]) == ("Ann Lee",
+                                                                               "alee")
+    assert (record["abort"]["by"], record["abort"]["by_account"]) == ("Ann Lee", "alee")

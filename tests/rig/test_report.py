@@ -1,9 +1,11 @@
 """The report a quality department archives per unit: reason, identities, limits, plots
 with their limit lines, the coefficients in words; self-contained and escaped."""
 
+import itertools
 import re
 
 from rig import charts, report
+from rig.charts import HLine, Series
 
 
 def _record(status="fail"):
@@ -137,3 +139,15 @@ def test_every_state_mark_is_in_the_certificates_head_and_on_every_page():
     assert '@top-center { content: "AWAITING RELEASE · UNDER REVIEW"' in page
     record["suspect"]["state"] = "cleared"
     assert "UNDER REVIEW" not in report.render(record, COEFFICIENTS)
+
+
+def test_the_labels_of_close_lines_do_not_overlap():
+    # a control chart's UCL, centre and LCL a pixel apart, and a limit beside them
+    lines = [HLine(1.000, "UCL"), HLine(0.999, "centre"), HLine(0.998, "LCL"),
+             HLine(1.0005, "limit")]
+    svg = charts.plot("c", [Series("v", [0, 1, 2], [0.0, 1.0, 2.0])], x_label="x",
+                      y_label="y", lines=lines)
+    ys = sorted(float(y) for y in re.findall(r'<text x="[0-9.]+" y="([0-9.]+)" '
+                                             r'font-size="9.5"', svg))
+    assert len(ys) == 4
+    assert all(b - a >= 11.0 for a, b in itertools.pairwise(ys)), ys

@@ -178,6 +178,8 @@ function render() {
   $("start").classList.toggle("secondary", !!aside);
   $("start").disabled = !idle || unnamed || latched;
   $("qualify").disabled = !idle || latched;
+  // a temperature calibration writes the probe: a fresh insertion (or one not judged yet)
+  $("thermal").disabled = !idle || latched || unnamed || again === true;
   $("abort").disabled = status.state !== "running";
   renderQualification(status.qualification, status.seat_warning);
   $("sim").hidden = !status.sim;
@@ -523,6 +525,10 @@ $("again-dialog").onclose = () => {
 $("qualify").onclick = () => {
   unlockSound();
   send("/api/runs", named({procedure: "qualify"}, "requested_by"));
+};
+$("thermal").onclick = () => {
+  unlockSound();
+  send("/api/runs", named({procedure: "thermal"}, "requested_by"));
 };
 $("abort").onclick = () => {
   if (status && status.run && status.run.run_id) {

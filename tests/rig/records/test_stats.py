@@ -292,3 +292,25 @@ def test_the_seat_watch_reads_the_records_since_the_last_qualification(tmp_path)
     warning = seat_warning(config)
     assert warning is not None and warning.endswith("qualify the station")
     assert f"since run {later[0]}" in warning
+
+
+def test_a_signal_names_the_runs_that_make_it_not_every_later_one():
+    # 19 runs about 0, then 4 of 5 beyond 1σ high (r20, r21, r23, r24), then 10 more runs
+    values = [0.3, -0.3] * 10 + [3.0, 3.0, -0.2, 3.0, 3.0] + [0.3, -0.3] * 5
+    ids = [f"r{i:02d}" for i in range(len(values))]
+    chart = individuals_chart(values, ids, name="acc bias x (counts)")
+    rule3 = next(s for s in chart.signals if s.rule == 3 and s.side == "high")
+    assert set(rule3.fired) == {"r20", "r21", "r23", "r24"}
+    assert "at runs r20, r21, r23, r24" in rule3.message
+    assert "r34" not in rule3.message and "(15 runs)" not in rule3.message
+
+
+def test_an_error_runs_rolled_back_coefficients_are_not_the_process_output():
+    doc = {"accelerometer": {"matrix": [[1, 0, 0], [0, 1, 0], [0, 0, 1]], "bias": [1, 2, 3]},
+           "magnetometer": {"matrix": [[1, 0, 0], [0, 1, 0], [0, 0, 1]], "bias": [4, 5, 6]}}
+    record = {"run_id": "20261213-101010-abcdef", "procedure": "eol", "started_at": "x",
+              "steps": [], "summary": {}}
+    assert run_point({**record, "status": "pass"}, doc).coefficients
+    assert run_point({**record, "status": "fail"}, doc).coefficients  # refused, charted
+    for status in ("error", "aborted"):
+        assert run_point({**record, "status": status}, doc).coefficients == {}
