@@ -49,7 +49,7 @@ class DaemonServer(uvicorn.Server):
                            app_state=self.lifespan.state)
 
         for sock in sockets or []:
-            self.gate.start(sock, protocol)
+            self.gate.start(sock, protocol, config.ssl)
 
     async def shutdown(self, sockets: list[socket.socket] | None = None) -> None:
         self.gate.close()

@@ -17,6 +17,7 @@ import errno
 import logging
 import resource
 import socket
+import ssl
 from collections.abc import Callable
 from typing import Any
 
@@ -66,10 +67,14 @@ class AcceptGate:
         self._room = asyncio.Event()
         self._room.set()
         self._task: asyncio.Task[None] | None = None
+        self._tls: ssl.SSLContext | None = None
 
-    def start(self, sock: socket.socket, factory: Callable[[], asyncio.Protocol]) -> None:
-        """Serve ``sock`` on the running loop (until ``close``)."""
+    def start(self, sock: socket.socket, factory: Callable[[], asyncio.Protocol],
+              tls: ssl.SSLContext | None = None) -> None:
+        """Serve ``sock`` on the running loop (until ``close``); ``tls``: each connection
+        speaks TLS (``[daemon] tls_certificate``)."""
         sock.setblocking(False)
+        self._tls = tls
         self._task = asyncio.get_running_loop().create_task(self._serve(sock, factory))
 
     def close(self) -> None:
@@ -151,7 +156,7 @@ class AcceptGate:
             return made[-1]
 
         try:
-            await loop.connect_accepted_socket(protocol, conn)
+            await loop.connect_accepted_socket(protocol, conn, ssl=self._tls)
         except OSError:  # the client went away before its protocol took it
             with contextlib.suppress(OSError):
                 conn.close()
