@@ -254,6 +254,9 @@ def instruction(record: Mapping[str, Any]) -> str | None:
     if status == "fail":
         if state == "written":
             return "set the probe aside for the line engineer: its new calibration failed the check"
+        if state == "unknown":
+            return ("set the probe aside for the line engineer: what its calibration is now is "
+                    "not known (check its active calibration: rig run identify)")
         action = CAUSES.get(str(failure_cause(record)))
         if action:  # the same words the reason's cause gives: never two different ones
             return f"{action}; it keeps its previous calibration"

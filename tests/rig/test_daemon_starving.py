@@ -61,7 +61,7 @@ def test_many_event_clients_beside_a_run_get_503_past_the_bound_and_the_run_is_r
             assert codes.count(200) == BOUND and codes.count(503) == CLIENTS - BOUND
             assert service.hub.subscribers == BOUND
             while ask("GET", "/api/status")[1]["run"] is not None:
-                assert time.monotonic() < deadline + 5 * WAIT_S, "the run never ended"
+                assert time.monotonic() < deadline + WAIT_S, "the run never ended"
                 time.sleep(0.1)
         finally:
             for sock, _ in streams:
@@ -212,13 +212,13 @@ def test_at_a_1024_file_limit_clients_that_connect_and_hold_starve_no_run(tmp_pa
 
         poll_until(lambda: ask("GET", "/api/status")["state"], "the daemon to serve",
                    accept=lambda s: s in ("waiting-for-probe", "device-error"),
-                   timeout_s=5 * WAIT_S)
+                   timeout_s=WAIT_S)
         ask("POST", "/api/sim/probe", {"action": "insert"})
         poll_until(lambda: ask("GET", "/api/status")["state"], "the probe to be seen",
-                   accept=lambda s: s == "ready", timeout_s=5 * WAIT_S)
+                   accept=lambda s: s == "ready", timeout_s=WAIT_S)
         bound = ask("GET", "/api/status")["connections"]["max"]
         assert bound < LIMIT - 128  # below the limit, with the records' reserve to spare
-        held = _hold_streams(port, HOLDERS, timeout_s=WAIT_S)
+        held = _hold_streams(port, HOLDERS, timeout_s=30.0)  # the rest wait in the backlog
         most = fds()
         run_id = ask("POST", "/api/runs", {"procedure": "eol"})["run_id"]
 
@@ -227,7 +227,7 @@ def test_at_a_1024_file_limit_clients_that_connect_and_hold_starve_no_run(tmp_pa
             most = max(most, fds())
             return ask("GET", "/api/status")["run"] is None
 
-        poll_until(ended, "the run to end", timeout_s=10 * WAIT_S)
+        poll_until(ended, "the run to end", timeout_s=WAIT_S)
         most = max(most, fds())
         status = ask("GET", "/api/status")
         assert status["connections"]["open"] <= bound
@@ -239,8 +239,48 @@ def test_at_a_1024_file_limit_clients_that_connect_and_hold_starve_no_run(tmp_pa
         for sock in held:
             sock.close()
         proc.send_signal(signal.SIGTERM)
-        code = proc.wait(5 * WAIT_S)
+        code = proc.wait(WAIT_S)
     assert code == 0
     text = log.read_text()
     assert "Too many open files" not in text and "Traceback" not in text, text[-3000:]
     assert "connections up to" in text
+
+
+def test_the_accept_gate_serves_tls_when_the_server_is_configured_for_it(tmp_path):
+    """The gate accepts in uvicorn's place: a server configured with a certificate still
+    speaks TLS only (a plain request gets no HTTP answer), verified against its CA."""
+    import ssl
+    import threading
+    import urllib.request
+
+    import uvicorn
+
+    from rig.cli.serve import DaemonServer, gate_for, listen, url_of
+    from rig.daemon import create_app
+    from tests.rig.records.test_central_tls import certificate_authority, server_certificate
+
+    ca_file, ca = certificate_authority(tmp_path, "station-ca")
+    crt, key = server_certificate(tmp_path, ca)
+    service = StationService(fast_config(tmp_path), sim=True, token=TOKEN)
+    sock = listen("127.0.0.1", 0)
+    server = DaemonServer(
+        uvicorn.Config(create_app(service), log_level="warning", lifespan="on",
+                       ssl_certfile=str(crt), ssl_keyfile=str(key)),
+        service, gate_for(service, None))
+    thread = threading.Thread(target=server.run, kwargs={"sockets": [sock]}, daemon=True)
+    thread.start()
+    try:
+        poll_until(lambda: server.started, "the server to start", timeout_s=WAIT_S)
+        url = url_of(sock).replace("http://", "https://")
+        context = ssl.create_default_context(cafile=str(ca_file))
+        with urllib.request.urlopen(url + "api/status", context=context,
+                                    timeout=WAIT_S) as answer:
+            assert json.loads(answer.read())["station"] == service.config.name
+        plain = socket.create_connection(sock.getsockname()[:2], timeout=WAIT_S)
+        plain.sendall(b"GET /api/status HTTP/1.1\r\nHost: 127.0.0.1\r\n\r\n")
+        assert not plain.recv(1024).startswith(b"HTTP/")  # no plain-text answer
+        plain.close()
+    finally:
+        server.should_exit = True
+        thread.join(WAIT_S)
+        service.close()
