@@ -424,6 +424,7 @@ class _WriteBack:
     ) -> None:
         self.driver, self.coefficients = driver, coefficients
         self.name = driver.transport.name
+        self._replacement: tuple[bytes, str] | None = None
 
     @contextlib.contextmanager
     def step(self, name: str) -> Iterator[None]:
@@ -544,7 +545,13 @@ class _WriteBack:
         return counter, tuple(gravity.tolist()), tuple(field.tolist())
 
     def replacement(self) -> tuple[bytes, str]:
-        """What the written slot gets back, and the words for it."""
+        """What the written slot gets back, and the words for it (the same bytes each time
+        it is asked: a nominal block written into both slots must be one block)."""
+        if self._replacement is None:
+            self._replacement = self._replace()
+        return self._replacement
+
+    def _replace(self) -> tuple[bytes, str]:
         previous, label = self.previous, f"slot {odm.SLOT_NAMES[self.target]}"
         if previous.slot == 0:
             identity = self.identity

@@ -223,3 +223,22 @@ def test_power_up_slot_follows_the_datasheet(bench):
     assert power_up_slot({1: b"\xff" * 120, 2: b[:60] + b"\xff" * 60}) == 0
     assert power_up_slot({1: a, 2: encode_block(c, 3, n, 2)}) is None  # a tie, different
     assert power_up_slot({1: a, 2: a}) == 1
+
+
+def test_undoing_a_first_calibration_leaves_only_the_nominal_block(bench, monkeypatch):
+    """The as-left check's undo of a probe's first calibration, after a rejected write left
+    a copy of it in the other slot: every slot that would win at power-up gets the one
+    nominal block, however much time passes between the two slots' writes."""
+    sim, probe = bench.fresh()
+    first = probe.write_calibration(good(sim))  # A, sequence 1
+    with pytest.raises(WriteBackError):
+        probe.write_calibration(doubled(sim))  # rolled back: B holds A's block, sequence 0
+    seconds = itertools.count(1_700_000_000)
+    monkeypatch.setattr(probe, "_unix_time", lambda: next(seconds))  # a second per block
+    rollback = probe.undo_write(first)
+    assert rollback.ok and rollback.changed, rollback.action
+    after, slots = power_cycle(sim, probe)
+    assert slots[1] == slots[2] and decode_block(slots[1]).sequence == 0
+    assert after[1] == rollback.active_crc != first.crc
+    np.testing.assert_allclose(decode_block(slots[1]).acc_matrix,
+                               np.eye(3) / probe.identify().acc_counts_per_g, rtol=1e-6)
