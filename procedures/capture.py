@@ -49,6 +49,7 @@ STAND_STILL_DEG = 0.01
 MIN_WINDOW_SAMPLES = 4
 # The probe's temperature rate is judged over at least this much clock time (its raw
 # resolution is 0.01 °C: over 30 s that is 0.02 °C/min).
+THERMAL_POLL_S = 5.0  # clock seconds between the windows of a thermal wait
 THERMAL_SPAN_S = 30.0
 # Where each role's captures go (the file names of the records).
 FILES = {
@@ -211,20 +212,26 @@ def wait_for_temperature(ctx: Context, step: Step, before: str, rate: float) -> 
     times: list[float] = []
     temps: list[float] = []
     now_rate: float | None = rate
-    with ctx.need_probe().stream() as stream:
-        while True:
+    probe = ctx.need_probe()
+    while True:
+        ctx.check_cancel()
+        block = probe.capture(cfg.settle_window_samples)
+        if len(block):
+            times.append(float(np.mean(block.host_time_s)))
+            temps.append(float(np.mean(block.temperature_c)))
+        measured = temperature_rate_c_per_min(times, temps)
+        now_rate = measured if measured is not None else now_rate
+        waited = ctx.clock.now() - started
+        if measured is not None and abs(measured) <= cfg.max_temperature_rate_c_per_min:
+            break
+        if waited >= left:
+            break
+        # the temperature moves slowly: a window this often tells its rate as well as
+        # every sample would, at a small part of the probe's traffic
+        pause_until = ctx.clock.now() + min(THERMAL_POLL_S, left - waited)
+        while (now := ctx.clock.now()) < pause_until:
             ctx.check_cancel()
-            block = stream.read(ctx.config.capture.settle_window_samples)
-            if len(block):
-                times.append(float(np.mean(block.host_time_s)))
-                temps.append(float(np.mean(block.temperature_c)))
-            measured = temperature_rate_c_per_min(times, temps)
-            now_rate = measured if measured is not None else now_rate
-            waited = ctx.clock.now() - started
-            if measured is not None and abs(measured) <= cfg.max_temperature_rate_c_per_min:
-                break
-            if waited >= left:
-                break
+            ctx.clock.sleep(min(pause_until - now, 1.0))
     ctx.add_time("settling", waited)
     data.setdefault("thermal_waits", []).append({
         "before_pose": before, "rate_c_per_min": rate, "waited_s": round(waited, 3),

@@ -3,8 +3,15 @@ station config) go to a per-user data directory, and the device locks to /run/lo
 here both are the test's own."""
 
 import os
+import sys
 
 import pytest
+
+# Compile each module once and keep it: with PYTHONDONTWRITEBYTECODE set (some hosts and CI
+# images set it), every test worker and every `rig` a test starts would compile the whole
+# station and rewrite every test's asserts from source again (about 0.5 s a process)
+sys.dont_write_bytecode = False
+os.environ.pop("PYTHONDONTWRITEBYTECODE", None)
 
 # pytest-xdist hands its workers the controller's terminal width as COLUMNS; the commands
 # a test runs must see what a plain run gives them (piped output: no COLUMNS, not wrapped)
