@@ -42,19 +42,21 @@ from rig.daemon.errors import (
     DaemonError,
     NotFound,
     NotReady,
+    Unauthorized,
     Unavailable,
 )
 from rig.daemon.events import EventHub
 from rig.daemon.fixture import Fixture, Seen
 from rig.daemon.metrics import StationMetrics
+from rig.daemon.people import StationPeople
 from rig.daemon.records_watch import RecordsWatch
 from rig.devices import Probe, ProbeTimeout
 from rig.errors import DeviceError, RigError, quoted
+from rig.people import SignInRefused
 from rig.prompts import Prompts
 from rig.records import Interrupted, RecordStore, check_probe, stats, utc_now
 from rig.records.qualification import station_state
 from rig.records.reconcile import close_unended
-from rig.records.release import check_name
 from rig.records.seat_watch import seat_warning
 from rig.runner import Cancel, Event, RunOptions, RunResult
 from rig.sim.bench import SimBench
@@ -147,6 +149,7 @@ def result_summary(result: RunResult) -> dict[str, Any]:
         "serial": (record.get("probe") or {}).get("serial"),
         "reason": summary.get("reason"),
         "instruction": reasons.instruction(record),
+        "next": reasons.next_step(record),
         "started_at": record.get("started_at"),
         "ended_at": record.get("ended_at"),
         **{
@@ -196,8 +199,9 @@ class StationService:
         self._wake = threading.Event()  # the watcher looks again at once
         self._watcher: threading.Thread | None = None
         self._interrupted: list[Interrupted] = []  # their probe not looked at yet
+        self.people = StationPeople(config, self._publish_status)  # accounts, sign-ins
+        self.accounts, self.sessions = self.people.accounts, self.people.sessions
         self._catching_up = False  # the records are being brought up to date: no run
-        self._operator: dict[str, Any] | None = None  # who identified at the page
 
     # ------------------------------------------------------------ life
 
@@ -317,8 +321,7 @@ class StationService:
                 "limits": dataclasses.asdict(self.config.limits),
                 "qualification": station_state(self.config).to_dict(),
                 "seat_warning": self._seat_warning,
-                "operator": {**(self._operator or {"name": None, "since": None}),
-                             "required": self.config.operator.require_identity},
+                **self.people.status(),
                 "require_release": self.config.quality.require_release,
                 "event_clients": self.hub.subscribers,
                 "connections": None if self.gate is None else {
@@ -363,38 +366,10 @@ class StationService:
 
     # ------------------------------------------------------------ people
 
-    def identify(self, name: str | None) -> dict[str, Any]:
-        """The operator at the station (a badge scanned or a name typed at the page), who
-        runs, answers and aborts are recorded as when no one else is named; None: signed
-        out."""
-        with self._lock:
-            if name is None:
-                self._operator = None
-            else:
-                self._operator = {"name": check_name(name, "operator"), "since": utc_now()}
-            log.info("operator: %s", name or "signed out")
-            who = dict(self._operator or {"name": None, "since": None})
-        self._publish_status()
-        return who
-
-    def operator(self) -> str | None:
-        with self._lock:
-            return None if self._operator is None else self._operator["name"]
-
-    def who(self, named: str | None, client: str) -> str:
-        """Who does something: the name given, else the operator at the station, else the
-        API client — refused (``NotReady``) with ``[operator] require_identity``."""
-        if named is not None:
-            return check_name(named, "by")
-        if (operator := self.operator()) is not None:
-            return operator
-        if self.config.operator.require_identity:
-            raise NotReady("identify first: scan your badge or type your name "
-                           "([operator] require_identity)")
-        return f"API client {client}"
-
-    def release(self, run_id: str, by: str, reason: str) -> dict[str, Any]:
-        """Release a held certificate (rig.records.release), its report rendered again."""
+    def release(self, run_id: str, login: str, credential: str, reason: str
+                ) -> dict[str, Any]:
+        """Release a held certificate by the signer's own credential (rig.records.release),
+        its report and PDF rendered again."""
         from rig.records.release import release
         from rig.report import rewrite_report
 
@@ -402,8 +377,12 @@ class StationService:
             active = self._active
         if active is not None and active.run_id == run_id:
             raise Busy(f"run {run_id} is still running", run_id=run_id)
-        record = release(self.store, run_id, by, reason,
-                         lambda files: rewrite_report(files, self.config.quality.pdf))
+        try:
+            record = release(self.store, run_id, self.accounts, login, credential, reason,
+                             lambda files: rewrite_report(files, self.config.quality.pdf))
+        except SignInRefused as exc:
+            raise Unauthorized(f"not signed: {exc}") from None
+        log.info("run %s: released by %s", run_id, record["release"]["account"])
         with self._lock:
             if self._last is not None and self._last.get("run_id") == run_id:
                 self._last["release"] = "released"
@@ -567,7 +546,8 @@ class StationService:
         self._publish_status()
         self._wake.set()
 
-    def answer(self, run_id: str, prompt_id: str, answer: Any, by: str) -> str:
+    def answer(self, run_id: str, prompt_id: str, answer: Any, by: str,
+               account: str | None = None) -> str:
         """Answer the active run's question to the operator; refused (NotFound) for a run
         that is not active or a question it is not asking, (BadInput) for an answer that
         is not one it takes."""
@@ -578,15 +558,16 @@ class StationService:
         pending = active.prompts.pending()
         if pending is None or pending.id != prompt_id:
             raise NotFound(f"run {run_id} is not asking prompt {quoted(prompt_id)}")
-        return active.prompts.answer(prompt_id, answer, by)
+        return active.prompts.answer(prompt_id, answer, by, account)
 
-    def abort(self, run_id: str, by: str | None = None, reason: str | None = None) -> str:
+    def abort(self, run_id: str, by: str | None = None, reason: str | None = None,
+              account: str | None = None) -> str:
         """Ask the active run to abort (the runner stops the stand and records it, with
         who asked and why)."""
         with self._lock:
             active = self._active
             if active is not None and active.run_id == run_id:
-                active.cancel.request(by, reason or "aborted from the daemon")
+                active.cancel.request(by, reason or "aborted from the daemon", account)
                 log.warning("run %s: abort requested by %s", run_id, by)
             else:
                 active = None
@@ -633,11 +614,12 @@ class StationService:
         serial = self._observe(seen, changed)
         if serial is not None:
             try:
-                by = self.operator()
-                if by is None and self.config.operator.require_identity:
-                    raise NotReady("nobody has identified at the station")
+                operator = self.people.at_station() or {}
+                if not operator and self.config.operator.require_identity:
+                    raise NotReady("nobody has signed in at the station")
                 options = RunOptions("eol", expected_serial=serial,
-                                     requested_by=by or AUTO_START_BY)
+                                     requested_by=operator.get("name") or AUTO_START_BY,
+                                     operator_account=operator.get("account"))
                 self.start_run(options)
             except (DaemonError, RigError) as exc:
                 log.warning("auto start for %s refused: %s", serial, exc)
