@@ -12,6 +12,7 @@ stops the stand before the record is closed.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import getpass
 import importlib.metadata
 import platform
@@ -76,13 +77,14 @@ class Cancel(threading.Event):
     def __init__(self) -> None:
         super().__init__()
         self.by: str | None = None
+        self.account: str | None = None  # the account of who asked (rig.people)
         self.reason: str | None = None
         self.at: str | None = None
 
-    def request(self, by: str | None, reason: str | None) -> None:
+    def request(self, by: str | None, reason: str | None, account: str | None = None) -> None:
         """Ask the run to abort; the first request is the one recorded."""
         if not self.is_set():
-            self.by, self.reason, self.at = by, reason, utc_now()
+            self.by, self.reason, self.at, self.account = by, reason, utc_now(), account
         self.set()
 
 
@@ -157,6 +159,8 @@ class RunOptions:
     offline: bool = False  # verify: use saved validation captures instead of the stand
     repeat: int | None = None  # gauge: how many times the EOL is repeated
     requested_by: str | None = None  # who asked (the CLI user, an API client)
+    operator_account: str | None = None  # their account (rig.people), when they have one
+    customer: str | None = None  # whose probe it is (the certificate names them)
 
     def to_dict(self) -> dict[str, Any]:
         return {k: v for k, v in self.__dict__.items() if v not in (None, False)}
@@ -250,7 +254,7 @@ class Context:
         entry: dict[str, Any] = {**prompt.to_dict(), "step": step, "asked_at": utc_now()}
         self.files.record.setdefault("prompts", []).append(entry)
         try:
-            answer, by = self.prompts.wait(
+            answer, by, account = self.prompts.wait(
                 prompt, self.cancel, lambda: self.emit("prompt", **entry)
             )
         except Aborted as exc:
@@ -258,7 +262,8 @@ class Context:
             entry.update(outcome=outcome, answered_at=utc_now())
             self.emit("prompt_ended", id=prompt.id, key=key, outcome=outcome, answer=None, by=None)
             raise
-        entry.update(outcome="answered", answer=answer, by=by, answered_at=utc_now())
+        entry.update(outcome="answered", answer=answer, by=by, by_account=account,
+                     answered_at=utc_now())
         self.emit("prompt_ended", id=prompt.id, key=key, outcome="answered", answer=answer, by=by)
         self.files.save()
         return answer
@@ -456,6 +461,11 @@ def _run(
             "name": config.name, "config": config.source, "config_sha256": config.source_sha256,
         },
         "operator": options.requested_by or getpass.getuser(),
+        "operator_account": options.operator_account,
+        "customer": options.customer,
+        # who issues its certificate and against what (ISO/IEC 17025 §7.8.2.1, §7.8.6)
+        "laboratory": dataclasses.asdict(config.station.laboratory),
+        "specification": config.quality.specification or None,
         "host": socket.gethostname(),
         "versions": software_versions(),
         "probe": dict(parent["probe"]) if parent and parent.get("probe") else None,
@@ -597,7 +607,10 @@ def _abort(cancel: threading.Event, record: Mapping[str, Any], message: str) -> 
     by = getattr(cancel, "by", None)
     if by is None and cancel.is_set():
         by = record.get("operator")
-    return {"by": by, "reason": getattr(cancel, "reason", None) or message,
+    account = getattr(cancel, "account", None)
+    if account is None and by is not None and by == record.get("operator"):
+        account = record.get("operator_account")
+    return {"by": by, "by_account": account, "reason": getattr(cancel, "reason", None) or message,
             "at": getattr(cancel, "at", None) or utc_now()}
 
 

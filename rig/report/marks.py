@@ -60,3 +60,22 @@ def head(found: list[Mark]) -> str:
 def banner(found: list[Mark]) -> str:
     """What every printed page's top margin says of the marks ("" without any)."""
     return " · ".join(m.banner for m in found)
+
+
+def prominent(found: list[Mark]) -> str:
+    """The marks where nobody can miss them: a red band above the verdict and a watermark
+    across every page (a fixed element, which Chromium repeats on each printed page)."""
+    if not found:
+        return ""
+    return (f"<div class=state-banner role=alert>{esc(banner(found))}</div>"
+            f'<div class=state-mark aria-hidden="true">{esc(found[0].banner)}</div>')
+
+
+PROMINENT_STYLE = (
+    ".state-mark { position: fixed; top: 45%; left: 0; right: 0; text-align: center;"
+    " transform: rotate(-24deg); font-size: 44px; font-weight: 800; color: #b3261e;"
+    " opacity: .16; pointer-events: none; z-index: 9 }"
+    ".state-banner { background: #b3261e; color: #fff; font-size: 1.5em; font-weight: 800;"
+    " padding: .3em .6em; margin: 0 0 .6em; print-color-adjust: exact;"
+    " -webkit-print-color-adjust: exact }"
+)

@@ -40,7 +40,8 @@ def _after_the_run(record: Mapping[str, Any], write: Mapping[str, Any]) -> str:
     if state == "unknown":
         return ('<span class="fail">not known: the write did not end cleanly (check the '
                 "probe's active calibration)</span>")
-    return "unchanged (nothing written)" if record.get("procedure") in ("eol", "write") else "—"
+    return ("unchanged (nothing written)" if record.get("procedure") in ("eol", "write", "thermal")
+            else "—")
 
 
 def unit_and_station(record: Mapping[str, Any], coefficients: Mapping[str, Any] | None) -> str:
@@ -49,8 +50,10 @@ def unit_and_station(record: Mapping[str, Any], coefficients: Mapping[str, Any] 
     stand = record.get("stand") or {}
     summary = record.get("summary") or {}
     ident = ((find_step(record, "identify") or {}).get("data")) or {}
-    cal = ((find_step(record, "capture") or {}).get("data")) or {}
-    val = ((find_step(record, "verify") or {}).get("data")) or {}
+    sets = record.get("pose_sets") or {}  # a thermal run's, toured at each plateau
+    cal = ((find_step(record, "capture") or {}).get("data")) or sets.get("calibration") or {}
+    val = ({**sets.get("validation", {}), **((find_step(record, "verify") or {}).get("data")
+                                           or {})})
     write = ((find_step(record, "write") or {}).get("data")) or {}
     config = station.get("config")
     unit = [
