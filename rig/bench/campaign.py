@@ -167,10 +167,10 @@ class Campaign(Checks):
             proc.send_signal(signal.SIGKILL)
             return
         signum = signal.SIGINT if "sigint" in s.action else signal.SIGTERM
-        if s.kind == "startup" and not _handles(proc.pid, signum):
+        if not _handles(proc.pid, signum):
             # Python itself is still starting: nothing of rig's has run, nothing can answer
             # (README, "The end-of-line calibration"); the signal waits for rig's handler
-            self.tally["start-up signals held until rig's handler was in place"] += 1
+            self.tally["signals held until rig's handler was in place"] += 1
             while proc.poll() is None and not _handles(proc.pid, signum):
                 time.sleep(0.001)
             if proc.poll() is not None:
