@@ -76,6 +76,7 @@ from calib.noise import (
     pooled_effective_samples,
     variance_factor,
 )
+from calib.quantities import AZ, INC
 from calib.stand import IDEAL, StandGeometry
 from calib.stand import rotation as stand_rotation
 from calib.synthetic import ProbeTruth, draw_probe_truth
@@ -451,10 +452,10 @@ class CaseResult:
             "silently_bad_rate": self.accepted_bad / n,
             "silently_bad": self.accepted_bad,
             "accepted": self.accepted,
-            "max_inc_err_deg": self.max_inc_deg if self.accepted else None,
-            "max_az_err_deg": self.max_az_deg if self.accepted else None,
-            "rms_inc_err_deg": rms_inc,
-            "rms_az_err_deg": rms_az,
+            INC.max_key: self.max_inc_deg if self.accepted else None,
+            AZ.max_key: self.max_az_deg if self.accepted else None,
+            INC.rms_key: rms_inc,
+            AZ.rms_key: rms_az,
             "crb_rms_inc_deg": crb_inc,
             "crb_rms_az_deg": crb_az,
             "inc_rms_over_crb": None if not (crb_inc and rms_inc) else rms_inc / crb_inc,
@@ -574,8 +575,8 @@ def run_case(
             if bad and len(out.bad_examples) < 5:
                 out.bad_examples.append(
                     {
-                        "max_inc_err_deg": float(inc.max()),
-                        "max_az_err_deg": float(az.max()),
+                        INC.max_key: float(inc.max()),
+                        AZ.max_key: float(az.max()),
                         "faulty_row": cap.where,
                         "first_refusal": None if first is None else str(first),
                         "chi2": coefficients.fit["consistency"]["chi2"],

@@ -64,6 +64,7 @@ from calib.model import (
     SensorCalibration,
     decomposition_errors,
 )
+from calib.quantities import ANGLES, BY_KEY
 from calib.refine import (
     ACC_PARAMS,
     AZIMUTH_ZERO_PARAM,
@@ -275,14 +276,11 @@ def fit(
         total,
         qc.Limits(azimuth_max_inclination_deg=tolerances.azimuth_max_inclination_deg),
     )
-    stats["residuals"] = _residual_summary(errors, total)
+    stats["residuals"] = qc.error_summary(errors, total_field=total)
     stats["per_pose"] = {
         "pose": list(obs.pose_ids),
-        "inc_err_deg": errors.inc_err_deg,
-        "tf_err_deg": errors.tf_err_deg,
-        "az_err_deg": errors.az_err_deg,
-        "gravity_err_g": errors.gravity_err_g,
-        "field_err_fraction": errors.field_err / total,
+        **{q.record_key: getattr(errors, q.error_field) for q in (*ANGLES, BY_KEY["gravity"])},
+        BY_KEY["field"].record_key: errors.field_err / total,
         "consistency_sigma": joint.pose_sigma,
     }
     # the matrices in terms people read, with standard errors when the joint fit's
@@ -835,26 +833,3 @@ def _geometry(ell: ellipsoid.Ellipsoid) -> dict[str, float]:
 
 def _se_block(se: NDArray) -> dict[str, list]:
     return {"matrix": se[:9].reshape(3, 3).tolist(), "bias": se[9:12].tolist()}
-
-
-def _residual_summary(e: qc.PoseErrors, total: float) -> dict[str, Any]:
-    def rms(x: NDArray) -> float | None:
-        x = x[~np.isnan(x)]
-        return float(np.sqrt(np.mean(x**2))) if len(x) else None
-
-    def peak(x: NDArray) -> float | None:
-        x = x[~np.isnan(x)]
-        return float(np.max(np.abs(x))) if len(x) else None
-
-    return {
-        "rms_inc_err_deg": rms(e.inc_err_deg),
-        "max_inc_err_deg": peak(e.inc_err_deg),
-        "rms_tf_err_deg": rms(e.tf_err_deg),
-        "max_tf_err_deg": peak(e.tf_err_deg),
-        "rms_az_err_deg": rms(e.az_err_deg),
-        "max_az_err_deg": peak(e.az_err_deg),
-        "max_gravity_err_g": peak(e.gravity_err_g),
-        "max_field_err_fraction": peak(e.field_err / total),
-        "max_dip_err_deg": peak(e.dip_err_deg),
-    }
-

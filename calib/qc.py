@@ -26,7 +26,7 @@ from calib import frames, stand, uncertainty
 from calib.errors import InputDataError
 from calib.inputs import INTEGER16_LIMIT, observations
 from calib.model import ProbeCoefficients
-from calib.quantities import QUANTITIES
+from calib.quantities import ANGLES, BY_KEY, QUANTITIES
 from calib.uncertainty import COVERAGE_FACTOR, DECISION_RULES, Decision
 
 
@@ -114,6 +114,28 @@ def _max_abs(x: NDArray) -> float | None:
     return float(x.max()) if len(x) else None
 
 
+def _rms(x: NDArray) -> float | None:
+    x = x[~np.isnan(x)]
+    return float(np.sqrt(np.mean(x**2))) if len(x) else None
+
+
+def error_summary(e: PoseErrors, rows: ArrayLike | None = None,
+                  total_field: float | None = None) -> dict[str, float | None]:
+    """The angles' RMS and largest |error| over ``rows`` (all when None), keyed by the
+    quantities' table; with ``total_field`` the largest |G|, |B| (its fraction) and dip
+    errors too, as a fit's residuals are summarised."""
+    pick = slice(None) if rows is None else np.asarray(rows)
+    out: dict[str, float | None] = {}
+    for q in ANGLES:
+        x = getattr(e, q.error_field)[pick]
+        out[q.rms_key], out[q.max_key] = _rms(x), _max_abs(x)
+    if total_field is not None:
+        for q in (BY_KEY["gravity"], BY_KEY["field"], BY_KEY["dip"]):
+            x = getattr(e, q.error_field)[pick]
+            out[q.max_key] = _max_abs(x / total_field if q.key == "field" else x)
+    return out
+
+
 
 
 @dataclass(frozen=True, eq=False)
@@ -178,13 +200,11 @@ class CheckResult:
                     "azimuth_deg": float(self.poses_deg[i, 0]),
                     "inclination_deg": float(self.poses_deg[i, 1]),
                     "toolface_deg": float(self.poses_deg[i, 2]),
-                    "inc_err_deg": num(e.inc_err_deg[i]),
-                    "tf_err_deg": num(e.tf_err_deg[i]),
-                    "az_err_deg": num(e.az_err_deg[i]),
-                    "gravity_err_g": num(e.gravity_err_g[i]),
+                    **{q.record_key: num(getattr(e, q.error_field)[i])
+                       for q in (*ANGLES, BY_KEY["gravity"])},
                     "field_err_ut": field if fu is not None else None,
-                    "field_err_fraction": field / fu if fu is not None else field,
-                    "dip_err_deg": num(e.dip_err_deg[i]),
+                    BY_KEY["field"].record_key: field / fu if fu is not None else field,
+                    BY_KEY["dip"].record_key: num(e.dip_err_deg[i]),
                     **{
                         f"{q.key}_u": float(self.expanded_uncertainty[i, k])
                         for k, q in enumerate(QUANTITIES)

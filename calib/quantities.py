@@ -25,6 +25,11 @@ class Quantity:
         """The verification's measurement of the largest |error| over the poses."""
         return f"max_{self.record_key}"
 
+    @property
+    def rms_key(self) -> str:
+        """The root mean square of the errors over the poses (a fit's residuals)."""
+        return f"rms_{self.record_key}"
+
 
 QUANTITIES = (
     Quantity("inc", "INC", "inclination", "inclination (INC)", "inc_err_deg", "inc_err_deg",
@@ -40,3 +45,5 @@ QUANTITIES = (
     Quantity("dip", "dip", "dip", "dip", "dip_err_deg", "dip_err_deg", "dip_deg", "deg", "°"),
 )  # fmt: skip
 BY_KEY = {q.key: q for q in QUANTITIES}
+INC, TF, AZ = QUANTITIES[:3]
+ANGLES = (INC, TF, AZ)  # the three angles, in the records' order

@@ -38,6 +38,7 @@ from calib.errors import (
 from calib.fit import MAX_CONDITION_NUMBER, Nominal, StandOffsets, Tolerances
 from calib.inputs import observations
 from calib.model import ReferenceField
+from calib.quantities import ANGLES
 from calib.refine import (
     AZIMUTH_ZERO_PARAM,
     DIP_PARAM,
@@ -51,7 +52,7 @@ from calib.refine import (
     solve_lm,
     whitening,
 )
-from calib.thermal_check import ThermalCheck, check_thermal, peaks
+from calib.thermal_check import ThermalCheck, check_thermal
 from calib.thermal_coefficients import (
     FORMAT,
     MAX_ORDER,
@@ -516,7 +517,7 @@ def _coefficients(
                 "accelerometer": float(np.sqrt(np.mean(sol.residuals[rows, :3] ** 2))),
                 "magnetometer": float(np.sqrt(np.mean(sol.residuals[rows, 3:] ** 2))),
             },
-            **peaks(e, rows),
+            **qc.error_summary(e, rows),
             "alone_reduced_chi2": dict(zip(SENSORS, single.reduced_chi2, strict=True)),
         })
 
@@ -552,15 +553,13 @@ def _coefficients(
             "iterations": sol.iterations, "weighted": noise_known,
         },
         "standard_errors": {"accelerometer": se_block(0), "magnetometer": se_block(12)},
-        "residuals": peaks(e, np.arange(len(obs))),
+        "residuals": qc.error_summary(e),
         "residuals_vs_temperature": per_plateau,
         "thermometer_lag": lag,
         "per_pose": {
             "pose": list(obs.pose_ids),
             "temperature_c": temps,
-            "inc_err_deg": e.inc_err_deg,
-            "tf_err_deg": e.tf_err_deg,
-            "az_err_deg": e.az_err_deg,
+            **{q.record_key: getattr(e, q.error_field) for q in ANGLES},
         },
     }
     return replace(coefficients, fit=stats)

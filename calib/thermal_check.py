@@ -27,24 +27,6 @@ def _nanmax(x: NDArray) -> float | None:
     return float(np.max(x)) if len(x) else None
 
 
-def peaks(e: qc.PoseErrors, rows: NDArray) -> dict[str, float | None]:
-    def peak(x: NDArray) -> float | None:
-        x = x[rows]
-        x = x[~np.isnan(x)]
-        return float(np.max(np.abs(x))) if len(x) else None
-
-    def rms(x: NDArray) -> float | None:
-        x = x[rows]
-        x = x[~np.isnan(x)]
-        return float(np.sqrt(np.mean(x**2))) if len(x) else None
-
-    return {
-        "rms_inc_err_deg": rms(e.inc_err_deg), "max_inc_err_deg": peak(e.inc_err_deg),
-        "rms_tf_err_deg": rms(e.tf_err_deg), "max_tf_err_deg": peak(e.tf_err_deg),
-        "rms_az_err_deg": rms(e.az_err_deg), "max_az_err_deg": peak(e.az_err_deg),
-    }
-
-
 @dataclass(frozen=True, eq=False)
 class ThermalCheck:
     """calib.qc's check of every row at its own temperature, and its verdict per
@@ -68,7 +50,7 @@ class ThermalCheck:
                 "temperature_c": float(np.mean(self.temperature_c[rows])),
                 "poses": len(rows),
                 "pass": bool(np.all(self.result.pose_pass[rows])),
-                **peaks(e, rows),
+                **qc.error_summary(e, rows),
                 "max_u": {key: _nanmax(u[:, k]) for k, key in enumerate(("inc", "tf", "az"))},
             })
         return out

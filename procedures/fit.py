@@ -24,6 +24,7 @@ from calib.fit import KnownGeometry, Nominal, Tolerances
 from calib.fit import fit as fit_coefficients
 from calib.inputs import INTEGER16_LIMIT
 from calib.model import ProbeCoefficients
+from calib.quantities import ANGLES
 from calib.thermal import ThermalCoefficients, fit_thermal
 from procedures.capture import recapture
 from procedures.posesets import load_pose_set
@@ -313,8 +314,8 @@ def _measure(
 ) -> None:
     stats = coefficients.fit
     residuals = stats.get("residuals", {})
-    for name in ("rms_inc_err_deg", "rms_tf_err_deg", "rms_az_err_deg"):
-        step.measure(f"fit_{name}", residuals.get(name), "deg")
+    for q in ANGLES:
+        step.measure(f"fit_{q.rms_key}", residuals.get(q.rms_key), q.unit)
     dip = stats.get("dip", {})
     ref, tol = dip.get("reference_deg"), dip.get("tolerance_deg")
     step.measure(

@@ -41,6 +41,7 @@ from calib import qc
 from calib.errors import CalibrationError
 from calib.frames import Pose
 from calib.model import CoefficientsFormatError, ProbeCoefficients
+from calib.quantities import ANGLES
 from calib.refine import SLIP_PARAMS, PoseNoise
 from calib.seat import (
     Certificate,
@@ -394,12 +395,9 @@ def _measure(
         step, rev, drift, cert, certificate.reference.total_field_ut is not None, q
     )
     step.measure("toolface_zero_deg", drift.toolface_zero_deg, "deg")
-    step.measure("drift_max_inc_err_deg", drift.max_inc_err_deg, "deg",
-                 Limit(high=q.drift_inclination_deg))
-    step.measure("drift_max_tf_err_deg", drift.max_tf_err_deg, "deg",
-                 Limit(high=q.drift_toolface_deg))
-    step.measure("drift_max_az_err_deg", drift.max_az_err_deg, "deg",
-                 Limit(high=q.drift_azimuth_deg))
+    for angle in ANGLES:
+        step.measure(f"drift_{angle.max_key}", getattr(drift, angle.max_key), angle.unit,
+                     Limit(high=getattr(q, f"drift_{angle.name}_deg")))
     step.measure("drift_acc_bias_mg", float(np.linalg.norm(drift.acc_bias_drift_g)) * 1e3, "mg")
     step.measure("drift_acc_matrix_fraction", drift.acc_matrix_drift, "fraction")
     step.measure("drift_mag_matrix_fraction", drift.mag_matrix_drift, "fraction")
@@ -426,9 +424,7 @@ def _measure(
             "revisit_pairs": _axes(repeat.pairs),
         },
         "drift": {
-            "max_inc_err_deg": drift.max_inc_err_deg,
-            "max_tf_err_deg": drift.max_tf_err_deg,
-            "max_az_err_deg": drift.max_az_err_deg,
+            **{angle.max_key: getattr(drift, angle.max_key) for angle in ANGLES},
             "acc_bias_drift_mg": (drift.acc_bias_drift_g * 1e3).tolist(),
             "mag_bias_drift": drift.mag_bias_drift.tolist(),
             "acc_matrix_drift": drift.acc_matrix_drift,

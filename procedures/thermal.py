@@ -47,6 +47,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from calib import qc
+from calib.quantities import ANGLES, AZ, INC
 from calib.thermal import ThermalCoefficients, check_thermal
 from procedures.capture import (
     FILES,
@@ -347,8 +348,8 @@ def _fit(ctx: Context) -> ThermalCoefficients | None:
         lag = fit.get("thermometer_lag") or {}
         step.measure("thermometer_lag_s", lag.get("lag_s"), "s")
         step.measure("thermometer_lag_se_s", lag.get("se_s"), "s")
-        step.measure("fit_max_inc_err_deg", fit["residuals"]["max_inc_err_deg"], "deg")
-        step.measure("fit_max_az_err_deg", fit["residuals"]["max_az_err_deg"], "deg")
+        for q in (INC, AZ):
+            step.measure(f"fit_{q.max_key}", fit["residuals"][q.max_key], q.unit)
         step.record["data"].update(
             order_selection=fit["order_selection"],
             thermometer_lag=lag,
@@ -387,20 +388,15 @@ def _verify(ctx: Context, coefficients: ThermalCoefficients) -> bool:
         per = result.per_temperature()
         for row in per:
             t = f"{row['temperature_c']:.0f}c".replace("-", "minus")
-            step.measure(f"max_inc_err_deg_at_{t}", row["max_inc_err_deg"], "deg",
-                         Limit.within(limits.inclination_deg))
-            step.measure(f"max_az_err_deg_at_{t}", row["max_az_err_deg"], "deg",
-                         Limit.within(limits.azimuth_deg))
+            for q in (INC, AZ):
+                step.measure(f"{q.max_key}_at_{t}", row[q.max_key], q.unit,
+                             Limit.within(getattr(limits, q.limit_key)))
         for line in result.result.failures:
             step.fail(line)
         step.record["data"].update(per_temperature=per, verdict=result.result.verdict,
                                    limits=dataclasses.asdict(limits))
         summary = ctx.files.record["summary"]
-        summary.update(
-            max_inc_err_deg=result.result.max_abs("inc_err_deg"),
-            max_az_err_deg=result.result.max_abs("az_err_deg"),
-            max_tf_err_deg=result.result.max_abs("tf_err_deg"),
-        )
+        summary.update({q.max_key: result.result.max_abs(q.record_key) for q in ANGLES})
         ctx.results["verified"] = result.passed and not step.failed
         return bool(ctx.results["verified"])
 

@@ -18,6 +18,7 @@ from typing import Any
 from calib import qc
 from calib.errors import CalibrationError
 from calib.model import ProbeCoefficients
+from calib.quantities import ANGLES, QUANTITIES
 from procedures.capture import capture_sets, pose_sets
 from procedures.fit import probe_counts_limit
 from procedures.tour import VALIDATION
@@ -79,8 +80,7 @@ def _as_found(
     except CalibrationError as exc:
         return {"verdict": None, **where, "note": f"could not be judged: {exc}"}
     report = result.to_dict()
-    keep = ("verdict", "max_inc_err_deg", "max_tf_err_deg", "max_az_err_deg",
-            "max_gravity_err_g", "max_field_err_fraction", "max_dip_err_deg", "decision",
+    keep = ("verdict", *(q.max_key for q in QUANTITIES), "decision",
             "max_u", "max_err_plus_u", "failures", "poses")
     return {**where, **{k: report[k] for k in keep}}
 
@@ -112,20 +112,14 @@ def verify(ctx: Context) -> None:
             report, captures=str(source), coefficients_sha256=coefficients_digest(coefficients)
         )
         guarded = limits.decision == "guarded"
-        for q, name, unit, limit in (
-            ("inc", "max_inc_err_deg", "deg", limits.inclination_deg),
-            ("tf", "max_tf_err_deg", "deg", limits.toolface_deg),
-            ("az", "max_az_err_deg", "deg", limits.azimuth_deg),
-            ("gravity", "max_gravity_err_g", "g", limits.gravity_g),
-            ("field", "max_field_err_fraction", "", limits.field_fraction),
-            ("dip", "max_dip_err_deg", "deg", limits.dip_deg),
-        ):
-            step.measure(name, report[name], unit, Limit(high=limit))
+        for q in QUANTITIES:
+            limit = getattr(limits, q.limit_key)
+            step.measure(q.max_key, report[q.max_key], q.unit, Limit(high=limit))
             # the expanded uncertainty (k = 2) of the worst pose, and |error| + U: the
             # guarded decision's measurement
-            step.measure(f"max_{q}_u", report["max_u"][q], unit)
+            step.measure(f"max_{q.key}_u", report["max_u"][q.key], q.unit)
             step.measure(
-                f"max_{q}_err_plus_u", report["max_err_plus_u"][q], unit,
+                f"max_{q.key}_err_plus_u", report["max_err_plus_u"][q.key], q.unit,
                 Limit(high=limit) if guarded else None,
             )
         for q, chance in report["exceedance"].items():
@@ -137,7 +131,7 @@ def verify(ctx: Context) -> None:
             step.record["data"]["as_found"] = as_found
             ctx.files.record["summary"]["as_found"] = as_found.get("verdict")
         ctx.files.record["summary"].update(
-            {k: report[k] for k in ("max_inc_err_deg", "max_tf_err_deg", "max_az_err_deg")},
+            {q.max_key: report[q.max_key] for q in ANGLES},
             verification=result.verdict,
         )
         ctx.results["verified"] = result.passed

@@ -14,7 +14,7 @@ from collections.abc import Mapping
 from typing import Any
 
 from calib.errors import CAUSES
-from calib.quantities import QUANTITIES
+from calib.quantities import ANGLES, QUANTITIES
 
 _QUANTITY_WORDS = tuple((q.key, q.label) for q in QUANTITIES)
 
@@ -23,9 +23,7 @@ MEASUREMENT_WORDS = {
     **{q.max_key: f"max {q.name} error" for q in QUANTITIES},
     "check_gravity_g": "|G| read after the write",
     "poses_captured": "poses captured",
-    "fit_rms_inc_err_deg": "fit residual INC (rms)",
-    "fit_rms_tf_err_deg": "fit residual TF (rms)",
-    "fit_rms_az_err_deg": "fit residual AZ (rms)",
+    **{f"fit_{q.rms_key}": f"fit residual {q.label} (rms)" for q in ANGLES},
     "dip_deg": "dip",
     "reduced_chi2_accelerometer": "reduced χ² acc.",
     "reduced_chi2_magnetometer": "reduced χ² mag.",
@@ -62,9 +60,8 @@ MEASUREMENT_WORDS = {
     "stand_repeatability_inclination_mdeg": "stand repeatability, inclination",
     "stand_repeatability_toolface_mdeg": "stand repeatability, toolface",
     "toolface_zero_deg": "seat's toolface zero",
-    "drift_max_inc_err_deg": "master's INC error against its certificate",
-    "drift_max_tf_err_deg": "master's TF error against its certificate",
-    "drift_max_az_err_deg": "master's AZ error against its certificate",
+    **{f"drift_{q.max_key}": f"master's {q.label} error against its certificate"
+       for q in ANGLES},
     "drift_acc_bias_mg": "master's accelerometer bias drift",
     "drift_acc_matrix_fraction": "master's accelerometer matrix drift",
     "drift_mag_matrix_fraction": "master's magnetometer matrix drift",

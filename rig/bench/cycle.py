@@ -28,6 +28,8 @@ from typing import Any
 
 import typer
 
+from calib.quantities import AZ, INC
+
 
 @contextlib.contextmanager
 def cpu_load(loops: int) -> Iterator[None]:
@@ -66,8 +68,7 @@ def run_case(workdir: Path, scale: float, loops: int, seed: int, interface: str)
         "kinematic_bound_s": doc.get("kinematic_bound_s"),
         "timing_s": timing,
         "modbus_requests_per_move": doc.get("modbus_requests_per_move"),
-        "max_inc_err_deg": doc.get("max_inc_err_deg"),
-        "max_az_err_deg": doc.get("max_az_err_deg"),
+        **{q.max_key: doc.get(q.max_key) for q in (INC, AZ)},
         "wall_time_s": doc.get("wall_time_s"),
     }
 

@@ -23,6 +23,7 @@ from scipy.spatial.transform import Rotation
 
 from calib import frames, qc
 from calib.model import ProbeCoefficients
+from calib.quantities import ANGLES
 from calib.seat import DRIFT_POSES_DEG, swing_twist
 from calib.synthetic import ProbeTruth, draw_probe_truth
 from procedures import execute
@@ -48,11 +49,7 @@ def housing_accuracy(
         coefficients.accelerometer.apply(acc), coefficients.magnetometer.apply(mag), r,
         coefficients.reference.dip_deg, coefficients.reference.total_field_ut or 1.0,
     )
-    return {
-        "max_inc_err_deg": float(np.nanmax(np.abs(e.inc_err_deg))),
-        "max_tf_err_deg": float(np.nanmax(np.abs(e.tf_err_deg))),
-        "max_az_err_deg": float(np.nanmax(np.abs(e.az_err_deg))),
-    }
+    return {q.max_key: float(np.nanmax(np.abs(getattr(e, q.error_field)))) for q in ANGLES}
 
 
 def _run(procedure: str, config: StationConfig) -> RunResult:

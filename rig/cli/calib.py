@@ -25,6 +25,7 @@ from calib.errors import CalibrationError, InconsistentPoseError
 from calib.fit import METHODS, Nominal
 from calib.fit import fit as fit_coefficients
 from calib.model import ProbeCoefficients, SensorDecomposition
+from calib.quantities import ANGLES, AZ, BY_KEY, INC
 from calib.synthetic import ACC_COUNTS_PER_G, MAG_COUNTS_PER_UT, draw_probe_truth
 from calib.thermal import ThermalCoefficients, check_thermal, load_coefficients
 from rig.captures import Captures, read_captures
@@ -231,12 +232,10 @@ def _print_fit(
     r = fit["residuals"]
     res = Table("at the calibration poses", "rms", "max", title_justify="left")
     for row in (
-        ("INC error (°)", fixed(r["rms_inc_err_deg"]), fixed(r["max_inc_err_deg"])),
-        ("TF error (°)", fixed(r["rms_tf_err_deg"]), fixed(r["max_tf_err_deg"])),
-        ("AZ error (°)", fixed(r["rms_az_err_deg"]), fixed(r["max_az_err_deg"])),
-        ("| |G| − 1 | (g)", "", fixed(r["max_gravity_err_g"], ".2e")),
-        ("| |B| − F | / F", "", fixed(r["max_field_err_fraction"], ".2e")),
-        ("dip deviation (°)", "", fixed(r["max_dip_err_deg"])),
+        *((f"{q.label} error (°)", fixed(r[q.rms_key]), fixed(r[q.max_key])) for q in ANGLES),
+        ("| |G| − 1 | (g)", "", fixed(r[BY_KEY["gravity"].max_key], ".2e")),
+        ("| |B| − F | / F", "", fixed(r[BY_KEY["field"].max_key], ".2e")),
+        ("dip deviation (°)", "", fixed(r[BY_KEY["dip"].max_key])),
     ):
         res.add_row(*map(cell, row))
     console.print(res)
@@ -442,9 +441,8 @@ def _print_check(result: qc.CheckResult, captures: Captures, coefficients: Path)
     say(
         "max |error|: INC {}° (±{}), TF {}° (±{}), AZ {}° (±{}); TF and AZ checked up to "
         "|INC| {}° and {}°",
-        fixed(result.max_abs("inc_err_deg")), f"{lim.inclination_deg:g}",
-        fixed(result.max_abs("tf_err_deg")), f"{lim.toolface_deg:g}",
-        fixed(result.max_abs("az_err_deg")), f"{lim.azimuth_deg:g}",
+        *(part for q in ANGLES
+          for part in (fixed(result.max_abs(q.record_key)), f"{getattr(lim, q.limit_key):g}")),
         f"{lim.toolface_max_inclination_deg:g}", f"{lim.azimuth_max_inclination_deg:g}",
     )
     say(
@@ -686,8 +684,8 @@ def print_campaign(doc: dict) -> None:
             pct(r["cause_right_rate"]),
             pct(r["refusal_rate_after_recapture"]),
             str(r["silently_bad"]),
-            fixed(r["max_inc_err_deg"], ".3f"),
-            fixed(r["max_az_err_deg"], ".3f"),
+            fixed(r[INC.max_key], ".3f"),
+            fixed(r[AZ.max_key], ".3f"),
             fixed(r["az_rms_over_crb"], ".2f"),
             str(r["refusals_naming_no_pose"]),
         )

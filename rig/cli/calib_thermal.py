@@ -13,6 +13,7 @@ from rich.table import Table
 from rich.text import Text
 
 from calib.fit import Nominal
+from calib.quantities import AZ, INC, TF
 from calib.thermal import ThermalCoefficients
 from rig.captures import read_captures
 from rig.cli.common import (
@@ -91,9 +92,8 @@ def print_thermal_fit(c: ThermalCoefficients, source: Text) -> None:
         w = row["whitened_rms"]
         table.add_row(
             cell(f"{row['temperature_c']:.1f}"), cell(str(row["poses"])),
-            cell(fixed(row["rms_inc_err_deg"])), cell(fixed(row["max_inc_err_deg"])),
-            cell(fixed(row["rms_az_err_deg"])), cell(fixed(row["max_az_err_deg"])),
-            cell(fixed(row["max_tf_err_deg"])),
+            *(cell(fixed(row[key])) for key in (INC.rms_key, INC.max_key, AZ.rms_key,
+                                                AZ.max_key, TF.max_key)),
             cell(f"{w['accelerometer']:.2f} / {w['magnetometer']:.2f}"),
         )
     console.print(table)
@@ -110,8 +110,7 @@ def print_per_temperature(rows: list[dict]) -> None:
     for r in rows:
         table.add_row(
             cell(f"{r['temperature_c']:.1f}"), cell(str(r["poses"])),
-            cell(fixed(r["max_inc_err_deg"])), cell(fixed(r["max_az_err_deg"])),
-            cell(fixed(r["max_tf_err_deg"])),
+            *(cell(fixed(r[q.max_key])) for q in (INC, AZ, TF)),
             text("[green]ok[/]" if r["pass"] else "[red]FAIL[/]"),
         )
     console.print(table)

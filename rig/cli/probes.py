@@ -10,6 +10,7 @@ from typing import Any
 import typer
 from rich.table import Table
 
+from calib.quantities import AZ, INC
 from rig.cli.common import (
     JSON_OPTION,
     STATION_OPTION,
@@ -69,7 +70,7 @@ def show(
         table.add_row(
             cell(r["run_id"]), cell(r.get("station") or "—"), cell(r["procedure"]),
             text(f"[{colour}]{{}}[/]", r["status"]),
-            *map(cell, (_fmt(r.get("max_inc_err_deg")), _fmt(r.get("max_az_err_deg")), written)),
+            *map(cell, (_fmt(r.get(INC.max_key)), _fmt(r.get(AZ.max_key)), written)),
         )  # fmt: skip
     console.print(table)
 

@@ -22,6 +22,7 @@ from rich.table import Table
 
 import procedures
 from calib.fit import METHODS
+from calib.quantities import ANGLES
 from rig import config as station_config
 from rig import reasons
 from rig.cli.common import (
@@ -353,9 +354,7 @@ def _result_json(result: RunResult, wall_s: float) -> dict[str, Any]:
         "error": result.error,
         "reason": summary.get("reason"),
         "instruction": reasons.instruction(result.record),
-        "max_inc_err_deg": summary.get("max_inc_err_deg"),
-        "max_tf_err_deg": summary.get("max_tf_err_deg"),
-        "max_az_err_deg": summary.get("max_az_err_deg"),
+        **{q.max_key: summary.get(q.max_key) for q in ANGLES},
         "cycle_time_s": summary.get("cycle_time_s"),
         "kinematic_bound_s": summary.get("kinematic_bound_s"),
         "modbus_requests_per_move": summary.get("modbus_requests_per_move"),
@@ -391,11 +390,7 @@ def _print_result(result: RunResult, config: StationConfig, wall_s: float) -> No
         say("{}", doc["instruction"], soft_wrap=True)
     limits = config.limits
     table = Table("", "max error", "limit", show_header=True, box=None)
-    for name, key, limit in (
-        ("INC", "max_inc_err_deg", limits.inclination_deg),
-        ("TF", "max_tf_err_deg", limits.toolface_deg),
-        ("AZ", "max_az_err_deg", limits.azimuth_deg),
-    ):
+    for name, key, limit in ((q.label, q.max_key, getattr(limits, q.limit_key)) for q in ANGLES):
         if doc[key] is not None:
             ok = doc[key] <= limit
             table.add_row(

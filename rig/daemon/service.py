@@ -34,6 +34,7 @@ from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
 import procedures
+from calib.quantities import ANGLES
 from rig import __version__, drivers, reasons
 from rig.config import StationConfig
 from rig.daemon.devices import Devices
@@ -57,6 +58,7 @@ from rig.prompts import Prompts
 from rig.records import Interrupted, RecordStore, check_probe, stats, utc_now
 from rig.records.qualification import station_state
 from rig.records.reconcile import close_unended
+from rig.records.record import NUMERIC_SUMMARY
 from rig.records.seat_watch import seat_warning
 from rig.runner import Cancel, Event, RunOptions, RunResult
 from rig.sim.bench import SimBench
@@ -155,8 +157,7 @@ def result_summary(result: RunResult) -> dict[str, Any]:
         **{
             k: summary.get(k)
             for k in (
-                "max_inc_err_deg", "max_tf_err_deg", "max_az_err_deg", "cycle_time_s",
-                "coefficients_written", "coefficients_crc", "release",
+                *NUMERIC_SUMMARY, "coefficients_written", "coefficients_crc", "release",
             )
         },
         # null while it is owed (it could not be written: drawn when there is room)
@@ -319,6 +320,9 @@ class StationService:
                 "locale": self.config.daemon.locale,
                 "end_sound": self.config.daemon.end_sound,
                 "limits": dataclasses.asdict(self.config.limits),
+                # the angles' keys in a result and their limit's key, for the page
+                "angles": [{"label": q.label, "key": q.max_key, "limit": q.limit_key}
+                           for q in ANGLES],
                 "qualification": station_state(self.config).to_dict(),
                 "seat_warning": self._seat_warning,
                 **self.people.status(),

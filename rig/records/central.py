@@ -33,7 +33,7 @@ from psycopg.types.json import Jsonb
 from rig import __version__
 from rig.config import DATABASE_URL_ENV, StationConfig
 from rig.errors import BadInput, ConfigError, RigError
-from rig.records.record import BadRecord
+from rig.records.record import NUMERIC_SUMMARY, BadRecord
 from rig.records.url import check_url_shape, mask_url
 
 SCHEMA_TABLE = "rig_schema"
@@ -287,10 +287,7 @@ def run_payload(
         "operator": _text(record.get("operator")),
         "started_at": record["started_at"],
         "ended_at": record.get("ended_at"),
-        "cycle_time_s": _float(summary.get("cycle_time_s")),
-        "max_inc_err_deg": _float(summary.get("max_inc_err_deg")),
-        "max_tf_err_deg": _float(summary.get("max_tf_err_deg")),
-        "max_az_err_deg": _float(summary.get("max_az_err_deg")),
+        **{key: _float(summary.get(key)) for key in NUMERIC_SUMMARY},
         "coefficients_written": summary.get("coefficients_written") is True,
         "coefficients_crc": summary.get("coefficients_crc"),
         "error_type": _text(error.get("type")),

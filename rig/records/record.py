@@ -14,6 +14,7 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
+from calib.quantities import ANGLES
 from rig.devices import validate_serial
 from rig.errors import BadInput
 from rig.files import RUN_FORMAT, RUN_ID_PATTERN, UNIDENTIFIED
@@ -21,8 +22,11 @@ from rig.files import RUN_FORMAT, RUN_ID_PATTERN, UNIDENTIFIED
 RUN_STATUSES = ("running", "pass", "fail", "error", "aborted", "interrupted")
 MAX_RUN_JSON_BYTES = 16 * 1024 * 1024  # a real one is ~20 kB; raw samples live in CSV files
 MAX_DEPTH = 32  # a real one nests 6 deep
+# the verification's largest angle errors in a run's summary, as the index and the
+# central store hold them
+ANGLE_SUMMARY = tuple(q.max_key for q in ANGLES)
 # the summary keys the index and the central store hold as numbers
-NUMERIC_SUMMARY = ("max_inc_err_deg", "max_tf_err_deg", "max_az_err_deg", "cycle_time_s")
+NUMERIC_SUMMARY = (*ANGLE_SUMMARY, "cycle_time_s")
 
 
 class BadRecord(BadInput):

@@ -43,7 +43,7 @@ from rig.files import (
 )
 from rig.records import stats
 from rig.records.outbox import Outbox
-from rig.records.record import BadRecord, read_run
+from rig.records.record import ANGLE_SUMMARY, BadRecord, read_run
 
 if TYPE_CHECKING:
     from rig.config import StationConfig
@@ -55,8 +55,8 @@ SET_ASIDE = "set aside to"  # how the index names a damaged run.json it moved as
 
 _COLUMNS = (
     "run_id", "serial", "procedure", "status", "started_at", "ended_at", "station",
-    "parent_run", "path", "max_inc_err_deg", "max_tf_err_deg", "max_az_err_deg",
-    "cycle_time_s", "coefficients_crc", "reason", "release", "sequence", "report",
+    "parent_run", "path", *ANGLE_SUMMARY, "cycle_time_s", "coefficients_crc", "reason",
+    "release", "sequence", "report",
 )  # fmt: skip
 _RUNS_TABLE = (
     "CREATE TABLE runs (run_id TEXT PRIMARY KEY, serial TEXT, procedure TEXT, status TEXT,"

@@ -14,6 +14,7 @@ from datetime import UTC, datetime, timedelta
 
 import numpy as np
 
+from calib.quantities import AZ, INC, QUANTITIES, TF
 from rig.files import utc_now
 from rig.records.store import RecordStore
 
@@ -78,7 +79,7 @@ def eol_record(
         "steps": steps,
         "summary": {
             "coefficients_written": True, "coefficients_crc": int(rng.integers(0, 2**32)),
-            "max_inc_err_deg": inc, "max_tf_err_deg": tf, "max_az_err_deg": az,
+            INC.max_key: inc, TF.max_key: tf, AZ.max_key: az,
             "verification": "pass", "cycle_time_s": round(sum(durations), 3),
         },
         "timing_s": {"moves": 120.0, "settling": 30.0, "sampling": 20.0},
@@ -95,14 +96,14 @@ def _measurements(step: str, inc: float, tf: float, az: float) -> list[dict[str,
     if step == "capture":
         return [m("poses_captured", 24, "")]
     if step == "fit":
-        return [m("fit_rms_inc_err_deg", inc / 3, "deg"), m("fit_rms_az_err_deg", az / 3, "deg"),
+        return [m(f"fit_{INC.rms_key}", inc / 3, "deg"), m(f"fit_{AZ.rms_key}", az / 3, "deg"),
                 m("dip_deg", 58.0, "deg"), m("condition_number", 2.1, "")]  # fmt: skip
     if step == "verify":
-        return [m("poses_captured", 16, ""), m("max_inc_err_deg", inc, "deg", 0.1),
-                m("max_tf_err_deg", tf, "deg", 0.5), m("max_az_err_deg", az, "deg", 1.5),
-                m("max_gravity_err_g", 1e-4, "g", 0.005),
-                m("max_field_err_fraction", 2e-4, "", 0.01),
-                m("max_dip_err_deg", 0.02, "deg", 0.5)]  # fmt: skip
+        # (its largest error, its limit) per quantity, in the table's order
+        errors = ((inc, 0.1), (tf, 0.5), (az, 1.5), (1e-4, 0.005), (2e-4, 0.01), (0.02, 0.5))
+        return [m("poses_captured", 16, ""),
+                *(m(q.max_key, value, q.unit, limit)
+                  for q, (value, limit) in zip(QUANTITIES, errors, strict=True))]
     if step == "write":
         return [m("check_gravity_g", 0.9995, "g", 1.01, 0.99)]
     return []
@@ -113,8 +114,8 @@ def _data(rng: np.random.Generator, step: str) -> dict[str, object]:
         return {}
     poses = [
         {"pose": f"V{k:02d}", "azimuth_deg": 22.5 * k, "inclination_deg": -60.0 + 8 * k,
-         "toolface_deg": 45.0 * (k % 8), "inc_err_deg": float(rng.normal(0, 0.004)),
-         "tf_err_deg": float(rng.normal(0, 0.004)), "az_err_deg": float(rng.normal(0, 0.01)),
+         "toolface_deg": 45.0 * (k % 8), INC.record_key: float(rng.normal(0, 0.004)),
+         TF.record_key: float(rng.normal(0, 0.004)), AZ.record_key: float(rng.normal(0, 0.01)),
          "pass": True}
         for k in range(1, 17)
     ]  # fmt: skip

@@ -7,7 +7,7 @@ from __future__ import annotations
 from collections.abc import Mapping, Sequence
 from typing import TYPE_CHECKING, Any
 
-from calib.quantities import QUANTITIES
+from calib.quantities import ANGLES, BY_KEY, QUANTITIES
 from rig import charts, reasons
 from rig.charts import HLine, Series
 from rig.report.markup import (
@@ -25,6 +25,8 @@ from rig.report.markup import (
 
 if TYPE_CHECKING:  # rig.captures imports rig.records, which renders reports: no cycle
     from rig.captures import Captures
+
+GRAVITY, FIELD, DIP = (BY_KEY[k] for k in ("gravity", "field", "dip"))
 
 
 def _after_the_run(record: Mapping[str, Any], write: Mapping[str, Any]) -> str:
@@ -119,7 +121,7 @@ def verification(data: Mapping[str, Any]) -> str:
     poses, limits = data["poses"], data.get("limits") or {}
     labels = [str(p.get("pose")) for p in poses]
     parts = ["<h2>Verification at the validation poses</h2>"]
-    for q in QUANTITIES[:3]:  # the angles: INC, TF, AZ
+    for q in ANGLES:
         limit = limits.get(q.limit_key)
         if limit is not None:
             parts.append(charts.bars(f"{q.name.capitalize()} error per pose (limit ±{limit:g}°)",
@@ -141,11 +143,11 @@ def verification(data: Mapping[str, Any]) -> str:
     rows = [
         [
             esc(p.get("pose")), num(p.get("azimuth_deg"), 1), num(p.get("inclination_deg"), 1),
-            num(p.get("toolface_deg"), 1), cell(p, "inc_err_deg", "inclination_deg"),
-            cell(p, "tf_err_deg", "toolface_deg"), cell(p, "az_err_deg", "azimuth_deg"),
-            cell(p, "gravity_err_g", "gravity_g", 1000.0, 2),
-            cell(p, "field_err_fraction", "field_fraction", 100.0, 3),
-            cell(p, "dip_err_deg", "dip_deg"), pass_fail(p.get("pass")),
+            num(p.get("toolface_deg"), 1),
+            *(cell(p, q.record_key, q.limit_key) for q in ANGLES),
+            cell(p, GRAVITY.record_key, GRAVITY.limit_key, 1000.0, 2),
+            cell(p, FIELD.record_key, FIELD.limit_key, 100.0, 3),
+            cell(p, DIP.record_key, DIP.limit_key), pass_fail(p.get("pass")),
         ]
         for p in poses
     ]
@@ -163,9 +165,8 @@ def _relative(poses: Sequence[Mapping[str, Any]], key: str, limit: float | None)
 def _coverage(poses: Sequence[Mapping[str, Any]], limits: Mapping[str, Any]) -> str:
     """INC, TF and AZ errors as a percentage of their limits, against the pose's
     inclination and azimuth: where the verification looked and how close it came."""
-    quantities = (("INC", "inc_err_deg", "inclination_deg", charts.PALETTE[0]),
-                  ("TF", "tf_err_deg", "toolface_deg", charts.PALETTE[2]),
-                  ("AZ", "az_err_deg", "azimuth_deg", charts.PALETTE[4]))
+    quantities = [(q.label, q.record_key, q.limit_key, charts.PALETTE[colour])
+                  for q, colour in zip(ANGLES, (0, 2, 4), strict=True)]
     lines = [HLine(100.0, "+limit"), HLine(-100.0, "−limit")]
     out = []
     for x_key, x_label, x_range, ticks in (
@@ -189,8 +190,9 @@ def _magnitudes(poses: Sequence[Mapping[str, Any]], limits: Mapping[str, Any]) -
     idx = list(range(len(poses)))
     ticks = [(i, str(p.get("pose"))) for i, p in enumerate(poses)]
     out = []
-    g_lim = limits.get("gravity_g")
-    g = [None if p.get("gravity_err_g") is None else 1.0 + p["gravity_err_g"] for p in poses]
+    g_lim = limits.get(GRAVITY.limit_key)
+    g = [None if p.get(GRAVITY.record_key) is None else 1.0 + p[GRAVITY.record_key]
+         for p in poses]
     if any(v is not None for v in g):
         lines = [] if g_lim is None else [HLine(1 + g_lim, f"1 + {g_lim:g} g"),
                                           HLine(1 - g_lim, f"1 − {g_lim:g} g")]
@@ -200,8 +202,8 @@ def _magnitudes(poses: Sequence[Mapping[str, Any]], limits: Mapping[str, Any]) -
             band=None if g_lim is None else (1 - g_lim, 1 + g_lim),
             flag=None if g_lim is None else (1 - g_lim, 1 + g_lim), height=170,
         ))
-    b_lim = limits.get("field_fraction")
-    b = [None if p.get("field_err_fraction") is None else 100 * p["field_err_fraction"]
+    b_lim = limits.get(FIELD.limit_key)
+    b = [None if p.get(FIELD.record_key) is None else 100 * p[FIELD.record_key]
          for p in poses]
     if any(v is not None for v in b):
         lim = None if b_lim is None else 100 * b_lim
@@ -222,19 +224,16 @@ def fit_residuals(fit: Mapping[str, Any], limits: Mapping[str, Any]) -> str:
     r = fit.get("residuals") or {}
     parts = ["<section><h2>The fit at the calibration poses</h2>",
              f"<p>{esc(fit.get('method'))} fit of {esc(fit.get('poses'))} poses; residuals "
-             f"(rms / max): INC {num(r.get('rms_inc_err_deg'), 4)} / "
-             f"{num(r.get('max_inc_err_deg'), 4)}°, TF {num(r.get('rms_tf_err_deg'), 4)} / "
-             f"{num(r.get('max_tf_err_deg'), 4)}°, AZ {num(r.get('rms_az_err_deg'), 4)} / "
-             f"{num(r.get('max_az_err_deg'), 4)}°. The verification limits are drawn for "
-             "scale.</p>"]
-    for key, name, limit_key in (("inc_err_deg", "INC residual", "inclination_deg"),
-                                 ("tf_err_deg", "TF residual", "toolface_deg"),
-                                 ("az_err_deg", "AZ residual", "azimuth_deg")):
-        limit = limits.get(limit_key)
-        values = per.get(key)
+             "(rms / max): "
+             + ", ".join(f"{q.label} {num(r.get(q.rms_key), 4)} / {num(r.get(q.max_key), 4)}°"
+                         for q in ANGLES)
+             + ". The verification limits are drawn for scale.</p>"]
+    for q in ANGLES:
+        limit = limits.get(q.limit_key)
+        values = per.get(q.record_key)
         if values is not None and limit is not None:
-            parts.append(charts.bars(f"{name} per calibration pose (°)", labels, values,
-                                     limit, "°", height=200))
+            parts.append(charts.bars(f"{q.label} residual per calibration pose (°)", labels,
+                                     values, limit, "°", height=200))
     return "".join(parts) + "</section>"
 
 

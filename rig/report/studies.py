@@ -10,6 +10,7 @@ import math
 from collections.abc import Mapping
 from typing import Any
 
+from calib.quantities import ANGLES, AZ, INC, TF
 from rig import charts, reasons
 from rig.charts import HLine, Series
 from rig.report.markup import esc, find_step, num, pass_fail, table
@@ -39,26 +40,22 @@ def thermal_section(record: Mapping[str, Any]) -> str:
     verify = (vstep.get("data") or {}).get("per_temperature") or []
     limits = {}
     for m in vstep.get("measurements") or []:
-        for quantity in ("inc", "az"):
-            if m["name"].startswith(f"max_{quantity}_err_deg_at_") and m.get("high") is not None:
-                limits[f"{quantity.upper()} limit"] = float(m["high"])
+        for q in (INC, AZ):
+            if m["name"].startswith(f"{q.max_key}_at_") and m.get("high") is not None:
+                limits[f"{q.label} limit"] = float(m["high"])
     if verify:
         ts = [float(r["temperature_c"]) for r in verify]
         out.append(charts.plot(
             "Largest verification error at each validation temperature",
-            [Series("INC °", ts, [r.get("max_inc_err_deg") for r in verify], charts.PALETTE[0],
-                    line=True),
-             Series("AZ °", ts, [r.get("max_az_err_deg") for r in verify], charts.PALETTE[1],
-                    line=True),
-             Series("TF °", ts, [r.get("max_tf_err_deg") for r in verify], charts.PALETTE[2],
-                    line=True)],
+            [Series(f"{q.label} °", ts, [r.get(q.max_key) for r in verify], charts.PALETTE[i],
+                    line=True) for i, q in enumerate((INC, AZ, TF))],
             x_label="probe temperature, °C", y_label="|error|, °",
             lines=[HLine(v, k) for k, v in limits.items()],
         ))
         out.append(table(
             ("°C", "poses", "max INC °", "max AZ °", "max TF °", ""),
-            [(num(r["temperature_c"], 1), str(r["poses"]), num(r.get("max_inc_err_deg"), 4),
-              num(r.get("max_az_err_deg"), 3), num(r.get("max_tf_err_deg"), 3),
+            [(num(r["temperature_c"], 1), str(r["poses"]), num(r.get(INC.max_key), 4),
+              num(r.get(AZ.max_key), 3), num(r.get(TF.max_key), 3),
               pass_fail(r.get("pass"))) for r in verify],
         ))
     fit = ((find_step(record, "fit") or {}).get("data") or {}).get("coefficients_vs_temperature")
@@ -242,8 +239,7 @@ def gauge_section(record: Mapping[str, Any]) -> str:
     for s in repeats:
         m = {x["name"]: x.get("value") for x in s.get("measurements") or []}
         rows.append([esc(s["name"]), esc(s["status"]),
-                     *(num(m.get(k), 4) for k in ("max_inc_err_deg", "max_tf_err_deg",
-                                                   "max_az_err_deg"))])
+                     *(num(m.get(q.max_key), 4) for q in ANGLES)])
     out.append("<h2>Repetitions</h2>" + table(
         ["repetition", "status", "max INC °", "max TF °", "max AZ °"], rows, text_columns=2))
     return "".join(out)

@@ -9,6 +9,7 @@ from __future__ import annotations
 from collections.abc import Mapping
 from typing import TYPE_CHECKING, Any
 
+from calib.quantities import AZ, INC, TF
 from rig import reasons
 from rig.report.certificate import DECISION_RULES, people_section
 from rig.report.issue import conformity, traceability
@@ -17,9 +18,7 @@ from rig.report.markup import esc, find_step, hash_code, kv, num, pass_fail, slo
 if TYPE_CHECKING:
     from rig.captures import Captures
 
-ANGLES = (("inc", "max_inc_err_deg", "inclination_deg"),  # in the table's order
-          ("az", "max_az_err_deg", "azimuth_deg"),
-          ("tf", "max_tf_err_deg", "toolface_deg"))
+_TABLE_ANGLES = (INC, AZ, TF)  # in the table's order
 
 
 def valid_range(coefficients: Mapping[str, Any] | None) -> str:
@@ -63,10 +62,10 @@ def thermal_certificate_body(
     rows = []
     for r in per:
         cells = [num(r.get("temperature_c"), 1), esc(r.get("poses"))]
-        for key, value_key, limit_key in ANGLES:
-            limit = limits.get(limit_key)
-            cells += [esc(reasons.number(r.get(value_key), "deg", 4)),
-                      esc(reasons.number((r.get("max_u") or {}).get(key), "deg", 4)),
+        for q in _TABLE_ANGLES:
+            limit = limits.get(q.limit_key)
+            cells += [esc(reasons.number(r.get(q.max_key), q.unit, 4)),
+                      esc(reasons.number((r.get("max_u") or {}).get(q.key), q.unit, 4)),
                       esc("—" if limit is None else f"±{limit:g}°")]
         rows.append([*cells, pass_fail(r.get("pass"))])
     results = table(["°C", "poses", "INC |error|", "U (k = 2)", "limit", "AZ |error|",

@@ -66,9 +66,8 @@ function errorsAgainstLimits(last) {
   // "INC 0.007° / ±0.1° · TF 0.010° / ±0.5° · AZ 0.019° / ±1.5°"
   const limits = (status && status.limits) || {};
   const parts = [];
-  for (const [name, key, limit] of [["INC", "max_inc_err_deg", "inclination_deg"],
-                                    ["TF", "max_tf_err_deg", "toolface_deg"],
-                                    ["AZ", "max_az_err_deg", "azimuth_deg"]]) {
+  // the angles' keys come from the station (calib.quantities), in the records' order
+  for (const {label: name, key, limit} of (status && status.angles) || []) {
     const v = last[key];
     if (v === null || v === undefined) continue;
     const over = limits[limit] !== undefined && v > limits[limit];
