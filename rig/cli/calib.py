@@ -14,7 +14,6 @@ from pathlib import Path
 import numpy as np
 import typer
 from rich import box
-from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 from rich.table import Table
 from rich.text import Text
 
@@ -37,7 +36,7 @@ from rig.cli.common import (
     cell,
     command_group,
     console,
-    err_console,
+    counted_progress,
     fixed,
     load_station,
     print_json,
@@ -554,20 +553,8 @@ def bench_command(
         pose_set = load_pose_set(poses, "calibration")
         probes = probes if probes is not None else 100
         settings = calib_bench.BenchSettings(probes=probes, seed=seed, **noise)
-        with Progress(
-            TextColumn("simulated probe {task.completed}/{task.total}"),
-            BarColumn(),
-            TimeRemainingColumn(),
-            console=err_console,
-            transient=True,
-            disable=as_json,
-        ) as progress:
-            task = progress.add_task("bench", total=probes)
-            result = calib_bench.run(
-                pose_set.as_array(),
-                settings,
-                progress=lambda k, n: progress.update(task, completed=k),
-            )
+        with counted_progress("simulated probe", probes, as_json) as advance:
+            result = calib_bench.run(pose_set.as_array(), settings, progress=advance)
         timings = _time_fits(timing_captures, settings)
     doc = result.to_dict() | {
         "pose_set": pose_set.source,
@@ -617,22 +604,10 @@ def _fault_campaign(
                                f"(expected {', '.join(calib_faults.KINDS)})")
             cases = tuple(c for c in cases if c.kind in wanted)
         clean = probes if probes is not None else 1000
-        with Progress(
-            TextColumn("simulated probe {task.completed}/{task.total}"),
-            BarColumn(),
-            TimeRemainingColumn(),
-            console=err_console,
-            transient=True,
-            disable=as_json,
-        ) as progress:
-            task = progress.add_task("faults", total=1)
+        with counted_progress("simulated probe", 1, as_json) as advance:
             results = calib_faults.run_campaign(
-                pose_set.as_array(),
-                cases,
-                settings,
-                clean_probes=clean,
-                fault_probes=fault_probes,
-                progress=lambda k, n: progress.update(task, completed=k, total=n),
+                pose_set.as_array(), cases, settings, clean_probes=clean,
+                fault_probes=fault_probes, progress=advance,
             )
     doc = {
         "pose_set": pose_set.source,

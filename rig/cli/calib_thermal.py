@@ -8,7 +8,6 @@ from __future__ import annotations
 from pathlib import Path
 
 from rich import box
-from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 from rich.table import Table
 from rich.text import Text
 
@@ -20,7 +19,7 @@ from rig.cli.common import (
     calibrator_input,
     cell,
     console,
-    err_console,
+    counted_progress,
     fixed,
     print_json,
     say,
@@ -137,15 +136,9 @@ def thermal_bench(poses: str, seed: int, probes: int, as_json: bool, config: Sta
             limits=qc.Limits(**dataclasses.asdict(config.limits)),
             validation_c=config.thermal.validation_points_c,
         )
-        with Progress(
-            TextColumn("simulated probe {task.completed}/{task.total}"), BarColumn(),
-            TimeRemainingColumn(), console=err_console, transient=True, disable=as_json,
-        ) as progress:
-            task = progress.add_task("bench", total=probes)
-            result = bench.run_thermal(
-                pose_set.as_array(), validation.as_array(), settings,
-                progress=lambda k, n: progress.update(task, completed=k),
-            )
+        with counted_progress("simulated probe", probes, as_json) as advance:
+            result = bench.run_thermal(pose_set.as_array(), validation.as_array(), settings,
+                                       progress=advance)
     doc = result.to_dict() | {"pose_set": pose_set.source,
                               "validation_pose_set": validation.source}
     if as_json:

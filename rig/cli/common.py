@@ -25,6 +25,7 @@ from typing import Any, TypeVar
 
 import typer
 from rich.console import Console
+from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 from rich.text import Span, Text
 from typer._click import Context, Parameter  # typer ≥ 0.29 runs on its own copy of click
 from typer._click.exceptions import ClickException, NoArgsIsHelpError, UsageError
@@ -58,6 +59,29 @@ STATION_OPTION = typer.Option(
     None, "--station", help="Station config (station.toml); default: the built-in simulated bench."
 )
 JSON_OPTION = typer.Option(False, "--json", help="Print one JSON object for machines.")
+# the options of the procedures' commands (rig eol, run, qualify, thermal, check)
+SIM_OPTION = typer.Option(
+    False, "--sim", help="Run against a simulated bench in-process (no hardware needed)."
+)
+SERIAL_OPTION = typer.Option(
+    None, "--serial", help="Refuse any probe but this one (PR-nnnnnn)."
+)
+PROBE_OPTION = typer.Option(
+    None, "--probe", help="How to reach the probe: can or serial (default: the station config)."
+)
+OPERATOR_OPTION = typer.Option(
+    None, "--operator", help="Who runs it, for the record (default: the login name)."
+)
+CUSTOMER_OPTION = typer.Option(
+    None, "--customer", help="Whose probe it is (or the work order): on the certificate."
+)
+# the records' commands (rig runs, rig records)
+CENTRAL_OPTION = typer.Option(
+    False, "--central", help="The whole line's, from the central store ([records] central)."
+)
+STATION_NAME_OPTION = typer.Option(
+    None, "--station-name", help="With --central: only this station's runs (its config's name)."
+)
 
 
 _FIELD = "\x00"  # stands for a value while the template is parsed; no template has it
@@ -233,6 +257,19 @@ def calibrator_input() -> Iterator[None]:
 def fixed(value: float | None, spec: str = ".4f") -> str:
     """A number in a table: ``spec``, or — when there is none (None, NaN, infinite)."""
     return "—" if value is None or not math.isfinite(value) else format(value, spec)
+
+
+@contextmanager
+def counted_progress(
+    what: str, total: int | None, quiet: bool
+) -> Iterator[Callable[[int, int], None]]:
+    """A transient bar on stderr ("simulated probe 3/100"), none for --json; yields the
+    callback a bench reports to with (done, total)."""
+    with Progress(TextColumn(f"{what} {{task.completed}}/{{task.total}}"), BarColumn(),
+                  TimeRemainingColumn(), console=err_console, transient=True,
+                  disable=quiet) as progress:
+        task = progress.add_task(what, total=total)
+        yield lambda done, n: progress.update(task, completed=done, total=n)
 
 
 def guarded(fn: Callable[[], T]) -> T:

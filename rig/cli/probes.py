@@ -19,6 +19,7 @@ from rig.cli.common import (
     command_group,
     console,
     exits_on_error,
+    fixed,
     load_station,
     plural,
     print_json,
@@ -26,7 +27,6 @@ from rig.cli.common import (
     text,
 )
 from rig.cli.records import central_settings, read_central
-from rig.cli.runs import _fmt
 from rig.devices import validate_serial
 from rig.errors import BadInput, RigError
 from rig.records import RecordStore
@@ -70,7 +70,8 @@ def show(
         table.add_row(
             cell(r["run_id"]), cell(r.get("station") or "—"), cell(r["procedure"]),
             text(f"[{colour}]{{}}[/]", r["status"]),
-            *map(cell, (_fmt(r.get(INC.max_key)), _fmt(r.get(AZ.max_key)), written)),
+            *map(cell, (fixed(r.get(INC.max_key), ".3f"), fixed(r.get(AZ.max_key), ".3f"),
+                        written)),
         )  # fmt: skip
     console.print(table)
 

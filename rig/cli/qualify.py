@@ -14,6 +14,9 @@ from rich.table import Table
 from rig import config as station_config
 from rig.cli.common import (
     JSON_OPTION,
+    OPERATOR_OPTION,
+    PROBE_OPTION,
+    SIM_OPTION,
     STATION_OPTION,
     RigTyper,
     cell,
@@ -24,9 +27,6 @@ from rig.cli.common import (
     say,
 )
 from rig.cli.run import (
-    OPERATOR_OPTION,
-    PROBE_OPTION,
-    SIM_OPTION,
     _launch,
     _refusals,
     _with_probe_interface,

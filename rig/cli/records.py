@@ -31,12 +31,6 @@ from rig.records.record import check_record
 
 app = command_group("The station's records and the line's central store (PostgreSQL).")
 
-CENTRAL_OPTION = typer.Option(
-    False, "--central", help="The whole line's, from the central store ([records] central)."
-)
-STATION_NAME_OPTION = typer.Option(
-    None, "--station-name", help="With --central: only this station's runs (its config's name)."
-)
 
 
 def central_only(station_name: str | None, central: bool) -> None:

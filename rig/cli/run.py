@@ -26,7 +26,12 @@ from calib.quantities import ANGLES
 from rig import config as station_config
 from rig import reasons
 from rig.cli.common import (
+    CUSTOMER_OPTION,
     JSON_OPTION,
+    OPERATOR_OPTION,
+    PROBE_OPTION,
+    SERIAL_OPTION,
+    SIM_OPTION,
     STATION_OPTION,
     STATUS_STYLES,
     cell,
@@ -47,21 +52,6 @@ from rig.records import validate_run_id
 from rig.records.outbox import spawn_background_sync
 from rig.runner import Cancel, Event, RunOptions, RunResult
 
-SIM_OPTION = typer.Option(
-    False, "--sim", help="Run against a simulated bench in-process (no hardware needed)."
-)
-SERIAL_OPTION = typer.Option(
-    None, "--serial", help="Refuse any probe but this one (PR-nnnnnn)."
-)
-PROBE_OPTION = typer.Option(
-    None, "--probe", help="How to reach the probe: can or serial (default: the station config)."
-)
-OPERATOR_OPTION = typer.Option(
-    None, "--operator", help="Who runs it, for the record (default: the login name)."
-)
-CUSTOMER_OPTION = typer.Option(
-    None, "--customer", help="Whose probe it is (or the work order): on the certificate."
-)
 METHOD_OPTION = typer.Option(
     None, "--method", help="Calibration method: two-stage or paper (default: the station config)."
 )

@@ -12,13 +12,16 @@ from rich.table import Table
 
 from rig import reasons
 from rig.cli.common import (
+    CENTRAL_OPTION,
     JSON_OPTION,
+    STATION_NAME_OPTION,
     STATION_OPTION,
     STATUS_STYLES,
     cell,
     command_group,
     console,
     exits_on_error,
+    fixed,
     load_station,
     plural,
     print_json,
@@ -26,8 +29,6 @@ from rig.cli.common import (
     text,
 )
 from rig.cli.records import (
-    CENTRAL_OPTION,
-    STATION_NAME_OPTION,
     central_eol_runs,
     central_only,
     central_record,
@@ -38,10 +39,6 @@ from rig.records import RUN_STATUSES, RecordStore, stats, write_atomic
 from rig.records.store import bad_record_note
 
 app = command_group("List and show run records, and their trends across units.")
-
-
-def _fmt(value: float | None, digits: int = 3) -> str:
-    return "—" if value is None else f"{value:.{digits}f}"
 
 
 @app.command("list")
@@ -98,8 +95,8 @@ def list_runs(
             *([cell(r.station)] if central else []),
             cell(r.run_id), cell(r.serial or "—"), cell(r.procedure),
             text(f"[{STATUS_STYLES.get(r.status, 'default')}]{{}}[/]{{}}", r.status, note),
-            *map(cell, (_fmt(r.max_inc_err_deg), _fmt(r.max_tf_err_deg),
-                        _fmt(r.max_az_err_deg), _fmt(r.cycle_time_s, 1))),
+            *map(cell, (fixed(r.max_inc_err_deg, ".3f"), fixed(r.max_tf_err_deg, ".3f"),
+                        fixed(r.max_az_err_deg, ".3f"), fixed(r.cycle_time_s, ".1f"))),
         )
     console.print(table)
     for i, note in enumerate(notes, start=1):
