@@ -22,10 +22,10 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.optimize import OptimizeResult, least_squares, minimize_scalar
-from scipy.spatial.transform import Rotation
 
 from calib import frames
 from calib.errors import FitFailedError, LeftHandedSensorError
+from calib.frames import rotvec_matrix
 
 
 @dataclass(frozen=True, eq=False)
@@ -62,7 +62,7 @@ def _procrustes_score(correlation: NDArray) -> float:
 
 
 def _rotated(rotvec: NDArray, start: NDArray) -> NDArray:
-    return Rotation.from_rotvec(rotvec).as_matrix() @ start
+    return rotvec_matrix(rotvec) @ start
 
 
 def _checked(result: OptimizeResult, sensor: str) -> OptimizeResult:

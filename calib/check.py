@@ -37,11 +37,11 @@ from typing import Literal
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from scipy.spatial.transform import Rotation
 
 from calib import design, frames, tour
 from calib.distributions import chi2, norm
 from calib.errors import InputDataError
+from calib.frames import rotvec_matrix
 from calib.information import Noise, covariance
 from calib.refine import PoseNoise, RawModel, solve_lm, whitening
 from calib.seat import Certificate, propagate, swing_twist
@@ -266,7 +266,7 @@ class Estimate:
 def station_terms(phi: ArrayLike) -> NDArray[np.float64]:
     """The station's terms (QUANTITY_NAMES) of the check's parameters."""
     x = np.asarray(phi, float)
-    m = Rotation.from_rotvec(x[SEAT_ROTATION]).as_matrix()
+    m = rotvec_matrix(x[SEAT_ROTATION])
     tilt, twist = swing_twist(m)
     g = x[GEOMETRY]
     return np.concatenate([

@@ -52,7 +52,6 @@ from typing import Any, Literal
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.spatial.transform import Rotation
 
 from calib import frames
 from calib.bench import (
@@ -70,6 +69,7 @@ from calib.errors import (
     StandGeometryError,
 )
 from calib.fit import KnownGeometry, fit
+from calib.frames import rotvec_matrix
 from calib.noise import (
     ar1_variance_factor,
     mean_standard_error,
@@ -283,7 +283,7 @@ def faulty_capture(
         disturbance[where] = fault.size * _unit(rng)
     elif fault.kind == "slip":
         where = int(rng.integers(n // 4, 3 * n // 4 + 1))
-        turn = Rotation.from_rotvec(np.radians(fault.size) * _unit(rng)).as_matrix()
+        turn = rotvec_matrix(np.radians(fault.size) * _unit(rng))
     rotations = _attitudes(asked, fault.offsets_deg, settings, rng, fault.geometry)
     if fault.kind == "slip":
         rotations[where:] = rotations[where:] @ turn

@@ -88,6 +88,52 @@ def rotation_matrix(
     return rot_z(a) @ rot_y(i) @ rot_x(t)
 
 
+def rotvec_matrix(rotvec: ArrayLike) -> NDArray[np.float64]:
+    """Rotation vectors (..., 3) in radians (axis × angle) as matrices (..., 3, 3):
+    Rodrigues' formula, with its series below 1e-4 rad where sin θ/θ and (1 − cos θ)/θ²
+    lose digits. (scipy's Rotation does the same, at the cost of loading scipy.spatial
+    into every command.)"""
+    v = np.asarray(rotvec, float)
+    theta2 = np.sum(v * v, axis=-1)
+    theta = np.sqrt(theta2)
+    small = theta < 1e-4
+    safe = np.where(small, 1.0, theta)
+    a = np.where(small, 1.0 - theta2 / 6.0, np.sin(safe) / safe)
+    b = np.where(small, 0.5 - theta2 / 24.0, (1.0 - np.cos(safe)) / np.where(small, 1.0, theta2))
+    x, y, z = v[..., 0], v[..., 1], v[..., 2]
+    zero = np.zeros_like(x)
+    k = np.stack([zero, -z, y, z, zero, -x, -y, x, zero], axis=-1).reshape((*v.shape, 3))
+    return np.eye(3) + a[..., None, None] * k + b[..., None, None] * (k @ k)
+
+
+def matrix_rotvec(matrix: ArrayLike) -> NDArray[np.float64]:
+    """The rotation vector (3,) in radians of a rotation matrix (3, 3), angle in [0, π]:
+    through its unit quaternion (Shepperd's choice of the largest component, exact near
+    0 and π alike)."""
+    m = np.asarray(matrix, float)
+    tr = np.trace(m)
+    options = (tr, m[0, 0], m[1, 1], m[2, 2])
+    i = int(np.argmax(options))
+    if i == 0:
+        w = 0.5 * np.sqrt(1.0 + tr)
+        q = np.array([w, (m[2, 1] - m[1, 2]) / (4 * w), (m[0, 2] - m[2, 0]) / (4 * w),
+                      (m[1, 0] - m[0, 1]) / (4 * w)])
+    else:
+        j, k = (i % 3) + 1, ((i + 1) % 3) + 1  # the other two axes, cyclic (1-based)
+        a, b, c = i - 1, j - 1, k - 1
+        qa = 0.5 * np.sqrt(1.0 + 2.0 * m[a, a] - tr)
+        q = np.empty(4)
+        q[0] = (m[c, b] - m[b, c]) / (4 * qa)
+        q[i], q[j], q[k] = qa, (m[b, a] + m[a, b]) / (4 * qa), (m[c, a] + m[a, c]) / (4 * qa)
+    if q[0] < 0:  # the same rotation; this sign gives the angle in [0, π]
+        q = -q
+    vec = q[1:]
+    norm = float(np.linalg.norm(vec))
+    if norm < 1e-12:
+        return 2.0 * vec / q[0]  # the small-angle limit of 2·atan2(|v|, w)·v/|v|
+    return 2.0 * np.arctan2(norm, q[0]) * vec / norm
+
+
 def orientation_grid(
     step_az_deg: float,
     step_inc_deg: float,

@@ -17,9 +17,9 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from scipy.spatial.transform import Rotation
 
 from calib.errors import CalibrationError, LeftHandedSensorError
+from calib.frames import matrix_rotvec
 from calib.serial import SERIAL_PATTERN as SERIAL_PATTERN  # re-exported
 
 FORMAT = "rig-coefficients/1"
@@ -130,7 +130,7 @@ def decompose(matrix: ArrayLike) -> SensorDecomposition:
     alpha = np.arctan2(t[1, 0], t[1, 1])
     beta = np.arctan2(t[2, 1], t[2, 2])
     gamma = np.arctan2(t[2, 0], np.hypot(t[2, 1], t[2, 2]))
-    rotvec = Rotation.from_matrix(rotation).as_rotvec(degrees=True)
+    rotvec = np.degrees(matrix_rotvec(rotation))
     return SensorDecomposition(
         tuple(float(x) for x in sensitivity),  # type: ignore[arg-type]
         tuple(float(x) for x in np.degrees([alpha, beta, gamma])),  # type: ignore[arg-type]

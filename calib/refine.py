@@ -40,10 +40,10 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.optimize import OptimizeResult, least_squares
-from scipy.spatial.transform import Rotation
 
 from calib import stand
 from calib.errors import FitFailedError
+from calib.frames import rotvec_matrix
 from calib.stand import N_GEOMETRY
 
 ACC_PARAMS = slice(0, 12)
@@ -192,7 +192,7 @@ class RawModel:
     def _slip_rotation(self, theta: NDArray) -> NDArray | None:
         if self.slip is None:
             return None
-        return Rotation.from_rotvec(theta[SLIP_PARAMS]).as_matrix()
+        return rotvec_matrix(theta[SLIP_PARAMS])
 
     def _rotations(self, theta: NDArray) -> tuple[NDArray, NDArray]:
         return stand.rotation_derivatives(

@@ -32,11 +32,11 @@ from dataclasses import dataclass, replace
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.optimize import brentq, minimize_scalar
-from scipy.spatial.transform import Rotation
 
 from calib import frames
 from calib.distributions import chi2
 from calib.errors import CalibrationError, DegenerateGeometryError, InputDataError
+from calib.frames import matrix_rotvec, rotvec_matrix
 from calib.refine import (
     AZIMUTH_ZERO_PARAM,
     DIP_PARAM,
@@ -75,7 +75,7 @@ def swing(tilt_rad: ArrayLike) -> NDArray[np.float64]:
     """The seat's tilt as a rotation (3×3): about the axis (0, ty, tz) across the tool
     axis by |(ty, tz)| radians."""
     ty, tz = np.asarray(tilt_rad, float)
-    return Rotation.from_rotvec([0.0, ty, tz]).as_matrix()
+    return rotvec_matrix([0.0, ty, tz])
 
 
 def tilt_of_axis(u: ArrayLike) -> NDArray[np.float64]:
@@ -322,7 +322,7 @@ def roll_reversal(
         later[0:9].reshape(3, 3) @ np.linalg.inv(before[0:9].reshape(3, 3))
         + later[12:21].reshape(3, 3) @ np.linalg.inv(before[12:21].reshape(3, 3))
     )
-    u, angle = turn_axis(Rotation.from_matrix(p).as_rotvec())
+    u, angle = turn_axis(matrix_rotvec(p))
     if min(angle, 2 * np.pi - angle) < np.radians(MIN_TURN_DEG):
         raise NotTurnedError(float(np.degrees(angle if angle < np.pi else angle - 2 * np.pi)))
     model = replace(RawModel.for_poses(poses, total_field).with_slip(after),

@@ -23,8 +23,8 @@ from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from scipy.spatial.transform import Rotation
 
+from calib.frames import rotvec_matrix
 from calib.model import ProbeCoefficients, ReferenceField, SensorCalibration
 
 ACC_COUNTS_PER_G = 10_000  # the simulated bench's default probe's nominal sensitivities
@@ -56,7 +56,7 @@ class SensorErrors:
         """W: raw counts per unit of the physical vector (g or µT)."""
         d = np.diag(counts_per_unit * (1.0 + np.asarray(self.scale)))
         t = nonorthogonality_matrix(*self.nonorthogonality_deg)
-        r = Rotation.from_rotvec(np.radians(self.misalignment_deg)).as_matrix()
+        r = rotvec_matrix(np.radians(self.misalignment_deg))
         return d @ t @ r.T
 
     def calibration(self, counts_per_unit: float, unit: str) -> SensorCalibration:
@@ -150,21 +150,8 @@ class SensorDrift:
         rotvec = np.asarray(errors.misalignment_deg) + self._sum(self.misalignment_deg, dt)
         t = nonorthogonality_matrix(*errors.nonorthogonality_deg)
         d = counts_per_unit * (1.0 + scale)
-        w = d[:, :, None] * t[None] @ np.swapaxes(_rotations(np.radians(rotvec)), 1, 2)
+        w = d[:, :, None] * t[None] @ np.swapaxes(rotvec_matrix(np.radians(rotvec)), 1, 2)
         return w, np.asarray(errors.bias_counts) + self._sum(self.bias_counts, dt)
-
-
-def _rotations(rotvec: NDArray) -> NDArray:
-    """Rodrigues' formula for rotation vectors (n, 3): the matrices (n, 3, 3) (as
-    scipy's Rotation.from_rotvec, without its per-call overhead: the simulated probe asks
-    at every change of its temperature)."""
-    theta = np.linalg.norm(rotvec, axis=1)
-    safe = np.where(theta > 0, theta, 1.0)
-    x, y, z = (rotvec / safe[:, None]).T
-    zero = np.zeros_like(x)
-    k = np.stack([zero, -z, y, z, zero, -x, -y, x, zero], axis=1).reshape(-1, 3, 3)
-    s, c = np.sin(theta)[:, None, None], (1.0 - np.cos(theta))[:, None, None]
-    return np.eye(3) + s * k + c * (k @ k)
 
 
 @dataclass(frozen=True)

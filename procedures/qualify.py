@@ -35,11 +35,10 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from calib import qc
 from calib.errors import CalibrationError
-from calib.frames import Pose
+from calib.frames import Pose, rotvec_matrix
 from calib.model import CoefficientsFormatError, ProbeCoefficients
 from calib.quantities import ANGLES
 from calib.refine import SLIP_PARAMS, PoseNoise
@@ -502,7 +501,7 @@ def _repeatability(rev: Reversal, first: Captures, turned: Captures):
     th = rev.theta
     s_a, b_a, s_m, b_m = th[0:9].reshape(3, 3), th[9:12], th[12:21].reshape(3, 3), th[21:24]
     az0, _, inc0, _ = rev.stand_offsets_deg()
-    turn = Rotation.from_rotvec(th[SLIP_PARAMS]).as_matrix()
+    turn = rotvec_matrix(th[SLIP_PARAMS])
     pairs_1, pairs_2, noise_1, noise_2 = [], [], [], []
     for caps, slipped in ((first, False), (turned, True)):
         geometry = rev.geometry if rev.geometry is not None else np.zeros(5)

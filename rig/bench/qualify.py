@@ -19,9 +19,9 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from calib import frames, qc
+from calib.frames import rotvec_matrix
 from calib.model import ProbeCoefficients
 from calib.quantities import ANGLES
 from calib.seat import DRIFT_POSES_DEG, swing_twist
@@ -97,7 +97,7 @@ def run_bench(tilts_deg: list[float], seed: int = 0) -> list[dict[str, Any]]:
         doc_seat = next(s for s in qualified.record["steps"] if s["name"] == "qualify")
         measured = {m["name"]: m["value"] for m in doc_seat["measurements"]}
         # the simulator's mount (rig.sim.stand: a rotation vector), as a tilt
-        true_tilt, _ = swing_twist(Rotation.from_rotvec(np.radians([0.0, ty, tz])).as_matrix())
+        true_tilt, _ = swing_twist(rotvec_matrix(np.radians([0.0, ty, tz])))
         recovered = np.radians(seat["seat_tilt_deg"])
         rows.append({
             "tilt_deg": tilt,

@@ -46,9 +46,9 @@ from collections.abc import Callable
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.spatial.transform import Rotation
 
 from calib import frames
+from calib.frames import rotvec_matrix
 from rig.clock import Clock
 from rig.config import SimStandConfig, StandFaults
 from rig.sim.world import World
@@ -120,11 +120,11 @@ class SimStand:
         self._ring_amplitude = settings.ringing_mdeg * 1e-3 / unit
         self._decay_s = settings.ringing_decay_s
         self._omega = 2.0 * math.pi * settings.ringing_hz
-        self._seat = Rotation.from_rotvec(
+        self._seat = rotvec_matrix(
             np.radians(
                 [settings.mount_tilt_x_deg, settings.mount_tilt_y_deg, settings.mount_tilt_z_deg]
             )
-        ).as_matrix()
+        )
         self._tilt = self._seat  # the seat, and how the probe sits in it
         self.axes = [_Axis(spec, stand_map, self._power_up(spec)) for spec in stand_map.axes]
         self._events: list[tuple[float, int, Callable[[float], None]]] = []
@@ -141,8 +141,8 @@ class SimStand:
         tilt_1 = np.radians(g.inclination_axis_tilt_deg)
         tilt_2 = np.radians(g.toolface_axis_tilt_deg)
         self._joints = (  # between azimuth and inclination, inclination and toolface
-            Rotation.from_rotvec([tilt_1[0], 0.0, tilt_1[1]]).as_matrix(),
-            Rotation.from_rotvec([0.0, tilt_2[0], tilt_2[1]]).as_matrix(),
+            rotvec_matrix([tilt_1[0], 0.0, tilt_1[1]]),
+            rotvec_matrix([0.0, tilt_2[0], tilt_2[1]]),
         )
         scale = g.encoder_scale_ppm
         self._scale = {"azimuth": scale.azimuth * 1e-6, "inclination": scale.inclination * 1e-6,
@@ -242,7 +242,7 @@ class SimStand:
         """The operator turns the probe about its own axis in the mount (by hand): the seat
         stays as it is, the probe (and its own misalignment) turns with its housing."""
         with self._lock:
-            turn = Rotation.from_rotvec([math.radians(degrees), 0.0, 0.0]).as_matrix()
+            turn = rotvec_matrix([math.radians(degrees), 0.0, 0.0])
             self._tilt = self._tilt @ turn
             self._rotation = None
 
@@ -459,7 +459,7 @@ class SimStand:
             self._at_fraction(longest, self._emergency_stop)
         if f.slip_on_move == n:
             turn = np.radians([f.slip_x_deg, f.slip_y_deg, f.slip_z_deg])
-            self._tilt = self._tilt @ Rotation.from_rotvec(turn).as_matrix()
+            self._tilt = self._tilt @ rotvec_matrix(turn)
         self._disturb(n in f.disturbance_on_moves)
 
     def _disturb(self, on: bool) -> None:

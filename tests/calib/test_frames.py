@@ -118,3 +118,38 @@ def test_azimuth_defined_just_off_vertical():
 def test_wrap_deg():
     got = frames.wrap_deg([359.0, -181.0, 180.0, 0.5])
     np.testing.assert_allclose(got, [-1.0, 179.0, -180.0, 0.5])
+
+
+rotation_vectors = st.lists(st.floats(-3.0, 3.0), min_size=3, max_size=3).map(np.array)
+
+
+@given(rotation_vectors)
+@settings(max_examples=200, deadline=None)
+def test_rotation_vectors_and_matrices_agree_with_scipy(v):
+    from scipy.spatial.transform import Rotation
+
+    m = frames.rotvec_matrix(v)
+    np.testing.assert_allclose(m, Rotation.from_rotvec(v).as_matrix(), atol=1e-12)
+    np.testing.assert_allclose(frames.matrix_rotvec(m), Rotation.from_matrix(m).as_rotvec(),
+                               atol=1e-9)
+
+
+@pytest.mark.parametrize("angle", [0.0, 1e-9, 1e-5, 1e-3, np.pi - 1e-7, np.pi])
+@pytest.mark.parametrize("axis", [(1, 0, 0), (0, 1, 0), (0, 0, 1), (1, -2, 0.5)])
+def test_rotation_vectors_near_zero_and_half_a_turn(angle, axis):
+    v = angle * np.asarray(axis, float) / np.linalg.norm(axis)
+    m = frames.rotvec_matrix(v)
+    np.testing.assert_allclose(m @ m.T, np.eye(3), atol=1e-14)
+    assert np.linalg.det(m) == pytest.approx(1.0, abs=1e-14)
+    back = frames.matrix_rotvec(m)
+    if angle < np.pi - 1e-3:
+        np.testing.assert_allclose(back, v, atol=1e-12)
+    else:  # at half a turn ±v are the same rotation
+        np.testing.assert_allclose(frames.rotvec_matrix(back), m, atol=1e-12)
+
+
+def test_rotation_vectors_in_batches():
+    v = np.random.default_rng(1).normal(size=(4, 5, 3))
+    m = frames.rotvec_matrix(v)
+    assert m.shape == (4, 5, 3, 3)
+    np.testing.assert_allclose(m[2, 3], frames.rotvec_matrix(v[2, 3]), atol=0)
