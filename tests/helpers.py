@@ -30,3 +30,16 @@ def assert_window_accounted(block, n, probe, sim):
     assert window - received == lost
     assert block.dropped == len(lost)
     assert len(block) + block.dropped == n  # the samples of n sample periods
+
+
+# The accounts' argon2id hashes at OWASP's minimum ([people] argon2_* at their floor, about
+# 0.05 s of CPU a hash or a check instead of 0.3 s): still real argon2id, never weaker
+ARGON2_FLOOR = {"argon2_memory_kib": 19456, "argon2_time_cost": 2, "argon2_parallelism": 1}
+ARGON2_FLOOR_TOML = "".join(f"{k} = {v}\n" for k, v in ARGON2_FLOOR.items())
+
+
+def people_at_floor(**people):
+    """A ``[people]`` section whose hashes cost the floor (and ``people`` besides)."""
+    from rig.config import PeopleConfig
+
+    return PeopleConfig(**ARGON2_FLOOR, **people)

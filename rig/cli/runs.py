@@ -91,6 +91,9 @@ def list_runs(
     for r in rows:
         why = r.reason or ("its certificate awaits release: rig runs release "
                            f"{r.run_id} --by NAME --reason …" if r.release == "awaiting" else None)
+        if r.release == "withdrawn":
+            why = "its certificate is WITHDRAWN (rig runs show: by whom and why)" + (
+                f"; {why}" if why else "")
         if why:
             notes.append(why)
         note = f" ({len(notes)})" if why else ""
@@ -241,40 +244,83 @@ def certificate_command(
     say("certificate {}", path, soft_wrap=True)
 
 
+BY_SIGNER = typer.Option(..., "--by", help="Your account (user name or badge): a quality "
+                         "account; its credential or personal token is asked for.")
+REASON_OPTION = typer.Option(..., "--reason", help="Why, for the audit trail.")
+
+
 @app.command("release")
 def release_run(
     run_id: str = typer.Argument(..., help="The run whose certificate awaits release."),
-    by: str = typer.Option(..., "--by", help="Your account (user name or badge): a quality "
-                           "account, not the one that performed the run."),
-    reason: str = typer.Option(..., "--reason", help="Why, for the audit trail."),
+    by: str = BY_SIGNER,
+    reason: str = REASON_OPTION,
     station: Path = STATION_OPTION,
     as_json: bool = JSON_OPTION,
 ) -> None:
     """Release a passed EOL's certificate held "awaiting release" ([quality]
-    require_release) by your electronic signature: your own credential, asked for now
-    (the first line of standard input when it is not a terminal); a quality account, not
-    the one that performed the run. Recorded in the run's audit trail (and the central
-    store's copy) with its meaning and time; the report and certificate.pdf are rendered
-    again."""
+    require_release) by your electronic signature: your own credential or personal token,
+    asked for now (the first line of standard input when it is not a terminal); a quality
+    account, not the one that performed the run. Recorded in the run's audit trail (and
+    the central store's copy) with its meaning and time; the report and certificate.pdf
+    are rendered again."""
+    from rig.records.release import release
+
+    record = _signed(release, run_id, by, reason, station)
+    if as_json:
+        print_json(record["release"])
+        return
+    done = record["release"]
+    say("[green]released[/] certificate of run {} (probe {}), signed by {} ({}, {}) at {}",
+        run_id, (record.get("probe") or {}).get("serial") or "unidentified", done["by"],
+        done["account"], done["signature"]["role"], done["at"], soft_wrap=True)
+
+
+@app.command("withdraw")
+def withdraw_run(
+    run_id: str = typer.Argument(..., help="The run whose certificate is withdrawn."),
+    by: str = BY_SIGNER,
+    reason: str = REASON_OPTION,
+    station: Path = STATION_OPTION,
+    as_json: bool = JSON_OPTION,
+) -> None:
+    """Withdraw a run's certificate by your electronic signature (a quality account's own
+    credential or personal token, asked for now): a new revision of its record with the
+    withdrawal in its audit trail (and the central store's copy); report.html and
+    certificate.pdf are rendered again, WITHDRAWN on every page."""
+    from rig.records.release import withdraw
+
+    record = _signed(withdraw, run_id, by, reason, station)
+    if as_json:
+        print_json(record["release"])
+        return
+    w = record["release"]["withdrawal"]
+    say("[bold red]withdrawn[/] certificate of run {} (probe {}), signed by {} ({}, {}) at "
+        "{}", run_id, (record.get("probe") or {}).get("serial") or "unidentified", w["name"],
+        w["account"], w["role"], w["at"], soft_wrap=True)
+
+
+def _signed(act, run_id: str, by: str, reason: str, station: Path) -> dict:
+    """``act`` (rig.records.release's) signed by ``by`` with the secret read now."""
     from rig.cli.users import read_credential
     from rig.people import account_store
-    from rig.records.release import release
     from rig.report import rewrite_report
 
     config = load_station(station)
     store = RecordStore.of(config)
     with exits_on_error():
         store.load(run_id)  # an unknown run is said before a credential is asked for
-        credential = read_credential(f"credential of {by}")
-        record = release(store, run_id, account_store(config), by, credential, reason,
-                         lambda files: rewrite_report(files, config.quality.pdf))
-    if as_json:
-        print_json(record["release"])
-        return
-    release = record["release"]
-    say("[green]released[/] certificate of run {} (probe {}), signed by {} ({}, {}) at {}",
-        run_id, (record.get("probe") or {}).get("serial") or "unidentified", release["by"],
-        release["account"], release["signature"]["role"], release["at"], soft_wrap=True)
+        secret = read_credential(f"credential or personal token of {by}")
+        return act(store, run_id, account_store(config), by, secret, reason,
+                   lambda files: rewrite_report(files, config.quality.pdf))
+
+
+def withdrawn_note(record: dict) -> str | None:
+    """"certificate WITHDRAWN by … at …: reason" (None: it stands)."""
+    w = (record.get("release") or {}).get("withdrawal")
+    if not isinstance(w, dict):
+        return None
+    return (f"certificate WITHDRAWN by {w.get('name')} ({w.get('account')}, {w.get('role')}) "
+            f"at {w.get('at')}: {w.get('reason')}")
 
 
 def _pct(x: float | None) -> str:
@@ -290,13 +336,15 @@ def _people(record: dict) -> None:
             abort.get("reason") or "", soft_wrap=True)
     release = record.get("release")
     if isinstance(release, dict):
-        if release.get("state") == "released":
+        if release.get("signature"):
             say("[green]certificate released by {} at {}[/]", release.get("by"),
                 release.get("at"), soft_wrap=True)
-        else:
+        elif release.get("state") == "awaiting":
             say("[yellow]certificate awaiting release[/]: rig runs release {} --by ACCOUNT "
                 "--reason … (a quality account signs with its credential)", record["run_id"],
                 soft_wrap=True)
+        if (why := withdrawn_note(record)) is not None:
+            say("[bold red]{}[/]", why, soft_wrap=True)
 
 
 @app.command("stats")

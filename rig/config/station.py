@@ -137,6 +137,12 @@ class PeopleConfig:
     session_h: float = field(default=12.0, metadata=bounds(0.05, 168))  # a sign-in lasts
     max_failures: int = field(default=5, metadata=bounds(1, 100))  # wrong ones in a row …
     lockout_s: float = field(default=300.0, metadata=bounds(1, 86400))  # … lock for this
+    # the cost of each credential's argon2id hash (and of every check of it): argon2-cffi's
+    # defaults (RFC 9106's low-memory choice); never below OWASP's minimum for argon2id
+    # (19 MiB, 2 passes, 1 lane), the floor these bounds keep
+    argon2_memory_kib: int = field(default=65536, metadata=bounds(19456, 4194304))
+    argon2_time_cost: int = field(default=3, metadata=bounds(2, 64))
+    argon2_parallelism: int = field(default=4, metadata=bounds(1, 64))
 
 
 def central_url(value: str, path: str, where: str) -> None:

@@ -9,6 +9,7 @@
     GET  /api/runs/{id}/certificate.pdf   the certificate as PDF
     POST /api/runs/{id}/abort       abort the active run → 202 (?by, reason)     (token)
     POST /api/runs/{id}/release     release a held certificate: the signer's own credential
+    POST /api/runs/{id}/withdraw    withdraw a certificate: a quality account's signature
     POST /api/operator              a machine names the operator at the station  (token)
     POST /api/session               sign in (badge or user name, credential) → session cookie
     GET  /api/session               who this browser is signed in as
@@ -71,11 +72,11 @@ from rig.daemon.events import HubFull, sse_stream
 from rig.daemon.guard import Guard, allowed_hosts
 from rig.daemon.metrics import CONTENT_TYPE as METRICS_CONTENT_TYPE
 from rig.daemon.service import StationService
+from rig.daemon.signatures import add_routes as add_signature_routes
 from rig.daemon.signin import OPERATED, Actor, actor_of, add_routes, session_of
 from rig.daemon.stats_page import render as render_stats
 from rig.devices import SERIAL_PATTERN
 from rig.errors import BadInput, quoted
-from rig.people.accounts import MAX_CREDENTIAL
 from rig.records import RUN_ID_PATTERN, export, stats, validate_run_id
 from rig.records.stats import pooled_pose_errors
 from rig.runner import RUN_STATUSES, RunOptions
@@ -246,23 +247,6 @@ class Operator(BaseModel):
         return _name(value)
 
 
-class Release(BaseModel):
-    """A release is an electronic signature: the signer's account (user name or badge),
-    their own credential, now, and the reason."""
-
-    model_config = ConfigDict(extra="forbid", strict=True)
-
-    by: str = Field(min_length=1, max_length=64, description="The signer's account or badge.")
-    credential: str = Field(min_length=1, max_length=MAX_CREDENTIAL,
-                            description="The signer's own PIN or password.")
-    reason: str = Field(min_length=1, max_length=500)
-
-    @field_validator("by", "reason")
-    @classmethod
-    def _printable(cls, value: str | None) -> str | None:
-        return _name(value)
-
-
 class SimProbe(BaseModel):
     """Put a probe into the simulated fixture, or take it out."""
 
@@ -333,6 +317,7 @@ def create_app(service: StationService, *, listen_host: str | None = None) -> Fa
         public_reads=daemon.public_reads,
         reserved_fds=daemon.reserved_fds,
         session=lambda cookie: service.sessions.get(cookie) is not None,
+        personal=service.people.personal,
     )
 
     # The guard checks the token before the body is read; this declares it in the API
@@ -343,6 +328,8 @@ def create_app(service: StationService, *, listen_host: str | None = None) -> Fa
     ) -> None:
         if service.token is None or (credentials is None and session_of(request, service)):
             return
+        if credentials is not None and actor_of(request, service).person is not None:
+            return  # a personal token: its account's roles decide (401 if it is not valid)
         given = None if credentials is None else credentials.credentials
         if not token_matches(given, service.token):
             raise Unauthorized(
@@ -500,7 +487,7 @@ def create_app(service: StationService, *, listen_host: str | None = None) -> Fa
               summary="Start a procedure (eol or any single one); one run at a time")
     def start_run(body: StartRun, request: Request) -> Started:
         actor = _acting(service, request, body.requested_by)
-        if actor.session is not None:
+        if actor.person is not None:
             actor.require("operate" if body.procedure in OPERATED else "procedures",
                           f"start {body.procedure}")
         who = _person(service, actor, body.requested_by, request)
@@ -525,16 +512,10 @@ def create_app(service: StationService, *, listen_host: str | None = None) -> Fa
               summary="A machine names the operator at the station (a badge or a name; null: "
               "nobody); with accounts, one of theirs")
     def identify(body: Operator, request: Request) -> dict[str, Any]:
-        if actor_of(request, service).session is not None:
-            raise Forbidden("signed in at the page: sign out to change who is at the station")
+        if actor_of(request, service).person is not None:
+            raise Forbidden("a person acts in their own name: signed in at the page (sign "
+                            "out first) or by a personal token, nobody names the operator")
         return service.people.identify(body.name)
-
-    @app.post("/api/runs/{run_id}/release",
-              summary="Release a certificate awaiting release ([quality] require_release): "
-              "an electronic signature — a quality account's own credential, not the "
-              "performer's account")
-    def release_run(run_id: str, body: Release) -> dict[str, Any]:
-        return service.release(validate_run_id(run_id), body.by, body.credential, body.reason)
 
     @app.post("/api/runs/{run_id}/prompts/{prompt_id}", dependencies=[Depends(authorized)],
               summary="Answer the question the active run asks the operator")
@@ -554,6 +535,7 @@ def create_app(service: StationService, *, listen_host: str | None = None) -> Fa
         return service.sim_probe(body.action, body.serial)
 
     add_routes(app, service)  # sign in and out
+    add_signature_routes(app, service)  # release, withdraw
 
     # ------------------------------------------------------------------ the page
 
@@ -570,17 +552,18 @@ def create_app(service: StationService, *, listen_host: str | None = None) -> Fa
 def _acting(service: StationService, request: Request, named: str | None) -> Actor:
     """Who a change acts for; a signed-in person acts in their own name only."""
     actor = actor_of(request, service)
-    if actor.session is not None and named is not None and \
+    if actor.person is not None and named is not None and \
             service.people.named(named)[1] != actor.account:
-        raise Forbidden(f"signed in as {actor.name}: you act in your own name only")
+        raise Forbidden(f"you are {actor.name} ({actor.account}): you act in your own name "
+                        "only")
     return actor
 
 
 def _person(service: StationService, actor: Actor, named: str | None, request: Request
             ) -> tuple[str, str | None]:
     """The person (name, account) a change is recorded with."""
-    if actor.session is not None:
-        return actor.session.account.name, actor.session.account.id
+    if actor.person is not None:
+        return actor.person.name, actor.person.id
     client = request.client.host if request.client else "unknown"
     return service.people.who(named, client)
 

@@ -9,15 +9,18 @@ middleware, so nothing has been parsed yet):
    HTTP, a request carrying the token, a sign-in and a release (a signature) are refused
    (403): ``[daemon] tls_certificate`` and ``tls_key`` make the daemon speak HTTPS.
 3. For every request that changes anything (any method but GET, HEAD and OPTIONS):
-   **the token** or **a signed-in session** (its cookie; when a token is configured)
-   before a byte of the body is read, else 401 — a sign-in and a release, which carry
-   their own credential, need neither;
+   **the token**, **a signed-in session** (its cookie) or **a personal token** (an
+   account's own, as the bearer; when a token is configured) before a byte of the body is
+   read, else 401 — a sign-in and a signature (release, withdraw), which carry their own
+   credential, need none of them; a personal token that is not valid (unknown, revoked,
+   expired, its account disabled) is refused (401) whatever the request;
    **``Content-Type: application/json``**, else 415 (a form or a ``text/plain`` POST that
    a browser sends cross-origin without asking never qualifies); a body of at most
    ``MAX_BODY_BYTES``, else 413 — read here, bounded, and handed on.
-4. **Reading** from anywhere but loopback needs the token or a session too (when a token
-   is configured), unless ``[daemon] public_reads = true``: what the station does is not
-   any peer's. The page's event stream sends its session cookie as every request does.
+4. **Reading** from anywhere but loopback needs the token, a session or a personal token
+   too (when a token is configured), unless ``[daemon] public_reads = true``: what the
+   station does is not any peer's. The page's event stream sends its session cookie as
+   every request does.
 5. **File descriptors.** A request that comes while fewer than ``[daemon] reserved_fds``
    descriptors are left below the open-file limit is refused (503, ``Retry-After``): those
    are the runs' records' (``raise_fd_limit`` lifts the soft limit at start).
@@ -39,6 +42,7 @@ from typing import Any
 
 from rig.daemon.auth import is_loopback, token_matches
 from rig.people.sessions import COOKIE
+from rig.people.tokens import is_personal
 
 Scope = MutableMapping[str, Any]
 Message = MutableMapping[str, Any]
@@ -55,7 +59,8 @@ SECURITY_HEADERS = (
     (b"x-frame-options", b"DENY"),
     (b"referrer-policy", b"no-referrer"),
 )
-SIGNING = re.compile(r"/api/session|/api/runs/[^/]+/release")  # a credential in the body
+# a credential in the body: a sign-in, a signature on a run
+SIGNING = re.compile(r"/api/session|/api/runs/[^/]+/(release|withdraw)")
 _NAME = re.compile(r"[a-z0-9]([a-z0-9-]{0,62}[a-z0-9])?(\.[a-z0-9]([a-z0-9-]{0,62}[a-z0-9])?)*")
 
 
@@ -140,10 +145,11 @@ class Guard:
         max_body_bytes: int = MAX_BODY_BYTES, public_reads: bool = False,
         reserved_fds: int = 0, fds_left: Callable[[], int | None] = fds_left,
         session: Callable[[str | None], bool] = lambda cookie: False,
+        personal: Callable[[str | None], str | None] = lambda bearer: None,
     ) -> None:
         self.app, self.hosts, self.token, self.max_body_bytes = app, hosts, token, max_body_bytes
         self.public_reads, self.reserved_fds, self.fds_left = public_reads, reserved_fds, fds_left
-        self.session = session
+        self.session, self.personal = session, personal
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http":
@@ -171,11 +177,15 @@ class Guard:
                           "tls_key, and use https://)")
             return
         signed_in = self.session(session_cookie(headers.get("cookie")))
+        given = _bearer(headers.get("authorization"))
+        if (refused := self.personal(given)) is not None:  # a person's token, not valid
+            await _answer(send, 401, refused, {"www-authenticate": "Bearer"})
+            return
         if scope["method"] in READING:
             token = self.token()
             if not self.public_reads and token is not None and not is_loopback(client) and \
-                    not signed_in and \
-                    not token_matches(_bearer(headers.get("authorization")), token):
+                    not signed_in and not token_matches(given, token) and \
+                    not is_personal(given):
                 await _answer(send, 401, "reading from another machine needs a sign-in or the "
                               "station token (Authorization: Bearer <token>), or [daemon] "
                               "public_reads = true", {"www-authenticate": "Bearer"})
@@ -198,7 +208,7 @@ class Guard:
         token = self.token()
         given = _bearer(headers.get("authorization"))
         if token is not None and not (person and given is None) and \
-                not token_matches(given, token):
+                not token_matches(given, token) and not is_personal(given):
             message = ("this request needs a sign-in or the station token: Authorization: "
                        "Bearer <token>" if given is None else "wrong token")
             return 401, message, {"www-authenticate": "Bearer"}

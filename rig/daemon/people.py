@@ -16,6 +16,7 @@ from rig.errors import RigError
 from rig.files import utc_now
 from rig.people import Account, account_store
 from rig.people.sessions import Sessions
+from rig.people.tokens import PersonalTokens, is_personal
 from rig.records.release import check_name
 
 log = logging.getLogger("rig.daemon")
@@ -25,11 +26,23 @@ class StationPeople:
     def __init__(self, config: StationConfig, publish: Callable[[], None]) -> None:
         self.config, self._publish = config, publish
         self.accounts = account_store(config)
+        self.tokens = PersonalTokens(self.accounts)
         people = config.people
         self.sessions = Sessions(self.accounts, lifetime_s=people.session_h * 3600.0,
                                  max_failures=people.max_failures, lockout_s=people.lockout_s)
         self._lock = threading.Lock()
         self._operator: dict[str, Any] | None = None  # {"name", "account", "since"}
+
+    def personal(self, bearer: str | None) -> str | None:
+        """Why ``bearer``, a personal token, is refused (None: it is valid, or no personal
+        token) — the guard's question before anything is read."""
+        if not is_personal(bearer):
+            return None
+        try:
+            self.tokens.verify(bearer or "")
+        except RigError as exc:
+            return str(exc)
+        return None
 
     def known(self) -> bool:
         """Whether the station has accounts: then people sign in with their credential."""

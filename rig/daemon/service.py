@@ -29,7 +29,7 @@ import dataclasses
 import logging
 import threading
 import time
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
@@ -366,11 +366,11 @@ class StationService:
 
     # ------------------------------------------------------------ people
 
-    def release(self, run_id: str, login: str, credential: str, reason: str
-                ) -> dict[str, Any]:
-        """Release a held certificate by the signer's own credential (rig.records.release),
-        its report and PDF rendered again."""
-        from rig.records.release import release
+    def sign(self, run_id: str, act: Callable[..., dict[str, Any]], login: str, secret: str,
+             reason: str) -> dict[str, Any]:
+        """A signature on a run's record — ``act`` is rig.records.release's release or
+        withdraw — by the signer's own credential or personal token, the report and PDF
+        rendered again; returns the record as saved."""
         from rig.report import rewrite_report
 
         with self._lock:
@@ -378,16 +378,17 @@ class StationService:
         if active is not None and active.run_id == run_id:
             raise Busy(f"run {run_id} is still running", run_id=run_id)
         try:
-            record = release(self.store, run_id, self.accounts, login, credential, reason,
-                             lambda files: rewrite_report(files, self.config.quality.pdf))
+            record = act(self.store, run_id, self.accounts, login, secret, reason,
+                         lambda files: rewrite_report(files, self.config.quality.pdf))
         except SignInRefused as exc:
             raise Unauthorized(f"not signed: {exc}") from None
-        log.info("run %s: released by %s", run_id, record["release"]["account"])
+        state = (record.get("summary") or {}).get("release")
+        log.info("run %s: %s by %s", run_id, act.__name__, login)
         with self._lock:
             if self._last is not None and self._last.get("run_id") == run_id:
-                self._last["release"] = "released"
+                self._last["release"] = state
         self._publish_status()
-        return record["release"]
+        return record
 
     # ------------------------------------------------------------ runs
 

@@ -1,7 +1,8 @@
 """People at the daemon: the page's sign-in into a session cookie (HttpOnly,
-SameSite=Strict, Secure under TLS, expiring), who a request acts for, and what their roles
-let them do. A client holding the station token is a machine: it may do anything but sign
-(a release takes the signer's own credential, whoever asks).
+SameSite=Strict, Secure under TLS, expiring), who a request acts for — a session, or a
+personal API token (``Authorization: Bearer rigp_…``, rig.people.tokens) — and what their
+roles let them do. A client holding the station token is a machine: it may do anything
+but sign (a signature takes the signer's own credential or personal token).
 
     POST /api/session        sign in {"login": id or badge, "credential"} → the cookie
     GET  /api/session        who this browser is signed in as
@@ -18,9 +19,10 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from rig.daemon.errors import Forbidden, Unauthorized
 from rig.daemon.guard import session_cookie
-from rig.people import SignInRefused
+from rig.people import Account, SignInRefused
 from rig.people.accounts import MAX_CREDENTIAL
 from rig.people.sessions import COOKIE, Session
+from rig.people.tokens import is_personal
 
 if TYPE_CHECKING:
     from rig.daemon.service import StationService
@@ -35,17 +37,26 @@ OPERATED = ("eol", "thermal", "qualify")
 
 @dataclass(frozen=True)
 class Actor:
-    """Who a request acts for: a signed-in account, or (``session`` None) a machine or an
+    """Who a request acts for: an account — signed in at the page (``session``) or by
+    its personal token (``token``) — or (``person`` None) a machine or an
     unauthenticated local client, named by what it says."""
 
-    name: str | None
-    account: str | None = None
+    person: Account | None = None
     session: Session | None = None
+    token: str | None = None  # the personal token's id
+
+    @property
+    def name(self) -> str | None:
+        return None if self.person is None else self.person.name
+
+    @property
+    def account(self) -> str | None:
+        return None if self.person is None else self.person.id
 
     def may(self, right: str) -> bool:
-        if self.session is None:
+        if self.person is None:
             return True
-        return any(self.session.account.has(role) for role in RIGHTS[right])
+        return any(self.person.has(role) for role in RIGHTS[right])
 
     def require(self, right: str, what: str) -> None:
         if not self.may(right):
@@ -58,11 +69,25 @@ def session_of(request: Request, service: StationService) -> Session | None:
     return service.sessions.get(session_cookie(request.headers.get("cookie")))
 
 
+def bearer_of(request: Request) -> str | None:
+    scheme, _, given = request.headers.get("authorization", "").partition(" ")
+    return given.strip() or None if scheme.lower() == "bearer" else None
+
+
 def actor_of(request: Request, service: StationService) -> Actor:
+    """The request's account: its session, else its personal token (401 for one that is
+    not valid: unknown, revoked, expired, or its account disabled), else nobody."""
     session = session_of(request, service)
-    if session is None:
-        return Actor(None)
-    return Actor(session.account.name, session.account.id, session)
+    if session is not None:
+        return Actor(session.account, session=session)
+    given = bearer_of(request)
+    if is_personal(given):
+        try:
+            account, token = service.people.tokens.verify(given or "")
+        except SignInRefused as exc:
+            raise Unauthorized(str(exc)) from None
+        return Actor(account, token=token.id)
+    return Actor()
 
 
 class SignIn(BaseModel):

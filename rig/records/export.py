@@ -61,6 +61,9 @@ def run_rows(runs: Iterable[Run]) -> list[dict[str, Any]]:
         max_u = data.get("max_u") if isinstance(data.get("max_u"), Mapping) else {}
         found = data.get("as_found") if isinstance(data.get("as_found"), Mapping) else {}
         crc = summary.get("coefficients_crc")
+        release = record.get("release") if isinstance(record.get("release"), Mapping) else {}
+        withdrawal = release.get("withdrawal") if isinstance(release.get("withdrawal"),
+                                                             Mapping) else {}
         row = {
             **_run_columns(record),
             "ended_at [UTC]": record.get("ended_at"),
@@ -79,8 +82,11 @@ def run_rows(runs: Iterable[Run]) -> list[dict[str, Any]]:
             "coefficients_written": summary.get("coefficients_written"),
             "coefficients_crc": None if not isinstance(crc, int) else f"0x{crc:08X}",
             "cycle_time [s]": summary.get("cycle_time_s"),
-            "release": (record.get("release") or {}).get("state"),
-            "released_by": (record.get("release") or {}).get("by"),
+            "release": release.get("state"),
+            "released_by": release.get("by"),
+            "withdrawn_by": withdrawal.get("name"),
+            "withdrawn_at [UTC]": withdrawal.get("at"),
+            "withdrawn_reason": withdrawal.get("reason"),
         })
         rows.append(row)
     return rows

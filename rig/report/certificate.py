@@ -11,7 +11,13 @@ from typing import TYPE_CHECKING, Any
 from calib.quantities import QUANTITIES
 from rig import reasons
 from rig.report import marks
-from rig.report.issue import authoriser, conformity, issuer_block, traceability
+from rig.report.issue import (
+    authoriser,
+    conformity,
+    issuer_block,
+    traceability,
+    withdrawn_by,
+)
 from rig.report.markup import (
     esc,
     find_step,
@@ -230,6 +236,7 @@ def people_section(record: Mapping[str, Any]) -> str:
     """Who performed it, answered its questions and released it, and the audit trail of
     the release (each signature's account, role and meaning)."""
     release = record.get("release") or {}
+    held = any(t.get("action") == "held" for t in release.get("trail") or [])
     answered = sorted({str(p.get("by")) for p in record.get("prompts") or [] if p.get("by")})
     operator = esc(record.get("operator"))
     if record.get("operator_account"):
@@ -237,12 +244,14 @@ def people_section(record: Mapping[str, Any]) -> str:
     rows = [
         ("performed by", operator),
         ("prompts answered by", esc(", ".join(answered) or "—")),
-        ("released by", "not required ([quality] require_release = false)" if not release
-         else authoriser(record)),
+        ("released by", authoriser(record) if held else
+         "not required ([quality] require_release = false)"),
+        *([("withdrawn by", w)] if (w := withdrawn_by(record)) else []),
     ]
     trail = [[esc(t.get("at")), esc(t.get("action")),
               esc(t.get("by")) + (f" ({esc(t['account'])}, {esc(t.get('role'))})"
-                                  if t.get("account") else ""),
+                                  if t.get("account") else "")
+              + (f"<br><small>{esc(t['method'])}</small>" if t.get("method") else ""),
               esc(t.get("meaning") or "—"), esc(t.get("reason"))]
              for t in release.get("trail") or []]
     out = "<h2>Performed and released</h2>" + kv(rows)

@@ -22,26 +22,46 @@ def method_id(record: Mapping[str, Any], fit_method: str | None) -> str:
     return f"{kind}, version {rig}"
 
 
+def never_issued(release: Mapping[str, Any]) -> bool:
+    """A certificate held for release and withdrawn before anyone released it."""
+    return release.get("state") == "withdrawn" and not release.get("signature") and any(
+        t.get("action") == "held" for t in release.get("trail") or [])
+
+
 def issued(record: Mapping[str, Any]) -> str:
     """The date of issue: the release's, when it needs one, else the run's end."""
     release = record.get("release") or {}
     if release.get("state") == "awaiting":
         return "not issued yet: awaiting release"
-    at = release.get("at") if release.get("state") == "released" else record.get("ended_at")
+    if never_issued(release):
+        return "never issued: withdrawn before its release"
+    at = release.get("at") if release.get("signature") else record.get("ended_at")
     return str(at or "—")[:10]
 
 
 def authoriser(record: Mapping[str, Any]) -> str:
     release = record.get("release") or {}
-    if release.get("state") == "released":
-        signature = release.get("signature") or {}
+    if release.get("signature"):  # the release's
+        signature = release["signature"]
         return (f"<b>{esc(release.get('by'))}</b> ({esc(release.get('account'))}), "
                 f"{esc(signature.get('role') or 'quality')} — electronic signature at "
                 f"{esc(release.get('at'))} (UTC)")
     if release.get("state") == "awaiting":
         return '<span class="fail">awaiting release by a quality account</span>'
+    if never_issued(release):
+        return '<span class="fail">nobody: withdrawn before its release</span>'
     return (f"<b>{esc(record.get('operator'))}</b>, operator (performed and authorised it: "
             "[quality] require_release = false)")
+
+
+def withdrawn_by(record: Mapping[str, Any]) -> str | None:
+    """Who withdrew the certificate, when and why (None: it stands)."""
+    w = (record.get("release") or {}).get("withdrawal")
+    if not w:
+        return None
+    return (f'<span class="fail"><b>{esc(w.get("name"))}</b> ({esc(w.get("account"))}), '
+            f"{esc(w.get('role'))} — electronic signature at {esc(w.get('at'))} (UTC): "
+            f"{esc(w.get('reason'))}</span>")
 
 
 def issuer_block(record: Mapping[str, Any], number: str, title: str,
@@ -73,6 +93,7 @@ def issuer_block(record: Mapping[str, Any], number: str, title: str,
         ("method", method),
         ("performed by", operator),
         ("authorised by", authoriser(record)),
+        *([("withdrawn by", w)] if (w := withdrawn_by(record)) else []),
     ])
     return (f"<div class=cert>{''.join(head)}<h1>{esc(title)}</h1>"
             f"<div class=no>No. {esc(number)}</div>{rows}{marks}</div>")

@@ -1,6 +1,7 @@
 """A run's state marks: what its certificate says on every page about the state the run is
-in, derived from the record alone — "AWAITING RELEASE" while a second person has not
-released it, "UNDER REVIEW" while a failed check of the station has put it in doubt.
+in, derived from the record alone — "WITHDRAWN" once a quality account has withdrawn it,
+"AWAITING RELEASE" while a second person has not released it, "UNDER REVIEW" while a
+failed check of the station has put it in doubt.
 
 One mechanism for every state: each mark is a function of the record (``MARKS``, in the
 order they are shown); the certificate prints every mark that applies in its head (its
@@ -24,6 +25,17 @@ class Mark:
     text: str  # in the certificate's head, the sentence after the banner
 
 
+def withdrawn(record: Mapping[str, Any]) -> Mark | None:
+    """A certificate withdrawn by a quality account's signature (rig runs withdraw)."""
+    release = record.get("release") or {}
+    if release.get("state") != "withdrawn":
+        return None
+    w = release.get("withdrawal") or {}
+    return Mark("withdrawn", "WITHDRAWN",
+                f"withdrawn at {w.get('at')} (UTC) by {w.get('name')} ({w.get('account')}, "
+                f"{w.get('role')}): {w.get('reason')}; this certificate is no longer valid")
+
+
 def awaiting_release(record: Mapping[str, Any]) -> Mark | None:
     """A passed EOL held until a second person releases it ([quality] require_release)."""
     if (record.get("release") or {}).get("state") != "awaiting":
@@ -43,7 +55,8 @@ def under_review(record: Mapping[str, Any]) -> Mark | None:
                 "calibrated again or the suspicion is cleared (rig runs clear-suspect)")
 
 
-MARKS: tuple[Callable[[Mapping[str, Any]], Mark | None], ...] = (awaiting_release, under_review)
+MARKS: tuple[Callable[[Mapping[str, Any]], Mark | None], ...] = (
+    withdrawn, awaiting_release, under_review)
 
 
 def marks(record: Mapping[str, Any]) -> list[Mark]:

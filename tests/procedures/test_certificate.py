@@ -24,10 +24,12 @@ from rig.people import account_store
 from rig.records import RecordStore
 from rig.records.release import release
 from rig.runner import RunOptions
+from tests.helpers import people_at_floor
 
 
 def _config(tmp_path, **sections):
     c = StationConfig()
+    sections.setdefault("people", people_at_floor())
     return dataclasses.replace(
         c, name="EOL-3", records_dir=tmp_path,
         sim=dataclasses.replace(c.sim, time_scale=0.0,

@@ -20,7 +20,7 @@ from rig.devices import ProbeIdentity
 from rig.people import account_store
 from rig.records import RecordStore
 from rig.station import StationBusy, station_lock
-from tests.helpers import poll_until
+from tests.helpers import people_at_floor, poll_until
 
 with warnings.catch_warnings():
     warnings.simplefilter("ignore", StarletteDeprecationWarning)  # "install httpx2"
@@ -543,6 +543,7 @@ def test_an_unnamed_start_is_refused_with_require_identity_and_release_goes_thro
     config = dataclasses.replace(
         c, operator=dataclasses.replace(c.operator, require_identity=True),
         quality=dataclasses.replace(c.quality, require_release=True),
+        people=people_at_floor(),
     )
     accounts = account_store(config)
     accounts.add("alee", "4711", ["operator", "quality"], name="Ann Lee", badge="B-0042")
@@ -577,9 +578,10 @@ def test_an_unnamed_start_is_refused_with_require_identity_and_release_goes_thro
 
         url = f"/api/runs/{run_id}/release"
         # a name typed without its credential signs nothing, with the token or without
-        assert client.post(url, json={"by": "raj", "reason": "ok"}).status_code == 422
-        assert client.post(url, json={"by": "raj", "reason": "ok"},
-                           headers=AUTH).status_code == 422
+        bare = client.post(url, json={"by": "raj", "reason": "ok"})
+        assert bare.status_code == 401 and "not signed" in bare.json()["detail"]
+        machine = client.post(url, json={"by": "raj", "reason": "ok"}, headers=AUTH)
+        assert machine.status_code == 401 and "signs nothing" in machine.json()["detail"]
         wrong = client.post(url, json={"by": "raj", "credential": "guess", "reason": "ok"})
         assert wrong.status_code == 401 and "wrong name" in wrong.json()["detail"]
         # the performer cannot release it, under their id or their badge

@@ -15,12 +15,15 @@ import httpx
 import pytest
 from starlette.exceptions import StarletteDeprecationWarning
 
-from rig.config import DaemonConfig, OperatorConfig, PeopleConfig, StationConfig
+from rig.config import DaemonConfig, OperatorConfig, StationConfig
 from rig.daemon import StationService, create_app
 from rig.people import account_store
-from rig.records import RecordStore
+from rig.people.tokens import PersonalTokens
+from rig.records import RecordStore, RunFiles
+from rig.records.synthetic import make_runs
+from rig.runner import hold
 from tests.certificates import certificate_authority, server_certificate
-from tests.helpers import poll_until
+from tests.helpers import ARGON2_FLOOR_TOML, people_at_floor, poll_until
 
 with warnings.catch_warnings():
     warnings.simplefilter("ignore", StarletteDeprecationWarning)
@@ -36,7 +39,7 @@ PEOPLE = (("alee", "4711", ["operator"], "Ann Lee", "B-0042"),
 def station(tmp_path, **people) -> StationConfig:
     config = StationConfig(records_dir=tmp_path / "records",
                            daemon=DaemonConfig(probe_poll_s=60),
-                           people=PeopleConfig(max_failures=3, lockout_s=300, **people))
+                           people=people_at_floor(max_failures=3, lockout_s=300, **people))
     accounts = account_store(config)
     for account, credential, roles, name, badge in PEOPLE:
         accounts.add(account, credential, roles, name=name, badge=badge)
@@ -150,7 +153,7 @@ def test_rig_serve_speaks_tls_with_the_configured_certificate(tmp_path):
     config = station(tmp_path)
     (tmp_path / "station.toml").write_text(
         f'records_dir = "{config.records_dir}"\n[daemon]\ntls_certificate = "{crt.name}"\n'
-        f'tls_key = "{key.name}"\nprobe_poll_s = 0.2\n')
+        f'tls_key = "{key.name}"\nprobe_poll_s = 0.2\n[people]\n{ARGON2_FLOOR_TOML}')
     proc = subprocess.Popen(
         [sys.executable, "-m", "rig", "serve", "--sim", "--port", "0", "--station",
          str(tmp_path / "station.toml")], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
@@ -197,3 +200,80 @@ def test_a_signed_in_operator_answers_and_aborts_as_their_account(tmp_path):
     assert (record["prompts"][0]["by"], record["prompts"][0]["by_account"]) == ("Ann Lee",
                                                                                "alee")
     assert (record["abort"]["by"], record["abort"]["by_account"]) == ("Ann Lee", "alee")
+
+
+def _held_runs(service, n=2):
+    """``n`` passed EOLs held for release, as the runner files them."""
+    store = service.store
+    ids = make_runs(store, n, station=service.config.name, serials=1)
+    for run_id in ids:
+        record = store.load(run_id)
+        hold(record)
+        files = RunFiles(store, record)
+        files.dir = store.find(run_id)
+        files.save()
+    return ids
+
+
+def test_a_personal_token_acts_for_its_account_with_its_roles_and_the_station_token_signs_nothing(
+    service,
+):
+    tokens = PersonalTokens(account_store(service.config))
+    _, operator = tokens.issue("alee", "line tool")
+    quality, raj = tokens.issue("raj", "release script")
+    held, other = _held_runs(service)
+    with client_of(service) as client:
+        # the token is the account: it changes things in its roles, no station token
+        as_alee = {"Authorization": f"Bearer {operator}"}
+        assert client.post("/api/sim/probe", json={"action": "insert"},
+                           headers=as_alee).status_code == 200
+        assert client.post("/api/operator", json={"name": "raj"},
+                           headers=as_alee).status_code == 403  # a person names no one
+        as_raj = {"Authorization": f"Bearer {raj}"}
+        r = client.post("/api/sim/probe", json={"action": "remove"}, headers=as_raj)
+        assert r.status_code == 403 and "Raj Patel (raj) may not" in r.json()["detail"]
+        bogus = operator[:-4] + "AAAA"
+        for headers in ({"Authorization": f"Bearer {bogus}"}, {"Authorization": "Bearer x"}):
+            assert client.post("/api/sim/probe", json={"action": "insert"},
+                               headers=headers).status_code == 401
+        # a signature: the personal token as the bearer, no credential in the body
+        url = f"/api/runs/{held}/release"
+        r = client.post(url, json={"by": "raj", "reason": "x"}, headers=AUTH)
+        assert r.status_code == 401 and "station's token is a machine's" in r.json()["detail"]
+        r = client.post(url, json={"by": "alee", "reason": "x"}, headers=as_raj)
+        assert r.status_code == 401 and f"token {quality.id} is not alee's" in r.json()[
+            "detail"]
+        r = client.post(url, json={"by": "alee", "reason": "x"}, headers=as_alee)
+        assert r.status_code == 422 and "quality role" in r.json()["detail"]
+        r = client.post(url, json={"by": "raj", "reason": "reviewed"}, headers=as_raj)
+        assert r.status_code == 200, r.json()
+        assert r.json()["signature"]["method"] == (
+            f"personal API token {quality.id} (release script)")
+        # withdrawn by a quality account's credential; nobody releases it again
+        r = client.post(f"/api/runs/{other}/withdraw",
+                        json={"by": "eng", "credential": "eng-secret", "reason": "x"})
+        assert r.status_code == 422 and "quality role" in r.json()["detail"]
+        r = client.post(f"/api/runs/{other}/withdraw", json={
+            "by": "raj", "credential": "raj-secret", "reason": "the stand was out"})
+        assert r.status_code == 200 and r.json()["state"] == "withdrawn"
+        assert r.json()["withdrawal"]["account"] == "raj"
+        r = client.post(f"/api/runs/{other}/release",
+                        json={"by": "raj", "credential": "raj-secret", "reason": "x"})
+        assert r.status_code == 422 and "it is withdrawn" in r.json()["detail"]
+        listed = {row["run_id"]: row["release"] for row in client.get("/api/runs").json()}
+        assert listed == {held: "released", other: "withdrawn"}
+        tokens.revoke(quality.id)
+        r = client.get("/api/runs", headers=as_raj)
+        assert r.status_code == 401 and "is revoked" in r.json()["detail"]
+    record = service.store.load(other)
+    assert [t["action"] for t in record["release"]["trail"]] == ["held", "withdrawn"]
+    page = (service.store.find(other) / "report.html").read_text()
+    assert "<div class=state-banner role=alert>WITHDRAWN</div>" in page
+    assert "never issued: withdrawn before its release" in page
+    # from another machine a personal token is a credential: never over plain HTTP
+    with client_of(service, address="10.0.0.9") as plain:
+        r = plain.get("/api/status", headers={"Authorization": f"Bearer {operator}"})
+        assert r.status_code == 403 and "in clear" in r.json()["detail"]
+    with client_of(service, address="10.0.0.9", scheme="https") as tls:
+        assert tls.get("/api/status").status_code == 401
+        assert tls.get("/api/status", headers=as_alee).status_code == 200

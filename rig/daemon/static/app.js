@@ -44,6 +44,16 @@ function cell(row, text, cls) {
 
 // ------------------------------------------------------------------ the big state
 
+function progressOf(run) {
+  // how far the step is: poses counted, or (a thermal step: no poses) the probe's temperature
+  const p = run && run.progress;
+  if (!p || p.step !== run.step) return "";
+  if (p.k != null) return ` · pose ${p.k} of ${p.n}${timeLeft()}`;
+  if (p.probe_c == null) return "";
+  const target = p.target_c == null ? "" : ` → ${p.target_c} °C`;
+  return ` · probe ${p.probe_c.toFixed(1)} °C${target}`;
+}
+
 function timeLeft() {
   if (!etaAt) return "";
   const left = etaAt.wall_s - (Date.now() - etaAt.at) / 1000;
@@ -92,9 +102,7 @@ function view(s) {
   const run = s.run, last = s.last_result, probe = s.probe || {};
   switch (s.state) {
     case "running": {
-      const p = run && run.progress;
-      const detail = p && p.step === run.step
-        ? `${stepOf(run)} · pose ${p.k} of ${p.n}${timeLeft()}` : stepOf(run);
+      const detail = stepOf(run) + progressOf(run);
       return ["running", "RUNNING", detail + elapsed(run), (run && run.message) || "", ""];
     }
     case "aborting":
@@ -158,8 +166,9 @@ function render() {
   $("instruction").textContent = instruction;
   $("instruction").hidden = !instruction;
   const p = status.run && status.run.progress;
-  $("bar").hidden = !(status.state === "running" && p);
-  if (p) $("bar-fill").style.width = `${(100 * p.k) / p.n}%`;
+  const counted = p && p.k != null && p.n;
+  $("bar").hidden = !(status.state === "running" && counted);
+  if (counted) $("bar-fill").style.width = `${(100 * p.k) / p.n}%`;
   $("station").textContent = status.station + (status.sim ? " (simulated bench)" : "");
   $("probe").textContent = (status.probe && status.probe.serial) ||
     (status.probe && status.probe.present ? "unidentified" : "—");
@@ -257,6 +266,7 @@ $("who").onsubmit = async (e) => {
   $("operator").value = "";
   you = doc;
   render();
+  loadResults();  // what a row offers depends on who is signed in
 };
 $("who-out").onclick = async () => {
   if (!accounts()) {
@@ -266,6 +276,7 @@ $("who-out").onclick = async () => {
   await send("/api/session/end", {});
   you = {signed_in: false};
   render();
+  loadResults();
 };
 
 function renderQualification(q, seatWarning) {
@@ -406,27 +417,56 @@ async function loadResults() {
     const link = document.createElement("a");
     link.href = r.report;
     link.target = "_blank";
-    link.textContent = r.release === "awaiting" ? "certificate (awaiting release)" : "report";
+    link.textContent = r.release === "awaiting" ? "certificate (awaiting release)" :
+      r.release === "withdrawn" ? "certificate (WITHDRAWN)" : "report";
     if (r.status !== "running") {
       const td = row.insertCell();
       td.append(link);
-      if (r.release === "awaiting") td.append(" ", releaseButton(r));
+      if (r.release === "awaiting") td.append(" ", signButton(r, "release"));
+      // a quality account signed in may withdraw a certificate (it signs in the dialog)
+      if (you.signed_in && you.may_release && r.release !== "withdrawn" &&
+          CERTIFIED.includes(r.procedure) && ["pass", "fail"].includes(r.status)) {
+        td.append(" ", signButton(r, "withdraw"));
+      }
     } else {
       cell(row, "");
     }
   }
 }
 
-function releaseButton(r) {
-  // a release is a signature: the signer's own account and credential, and why
+const CERTIFIED = ["eol", "verify", "thermal"];  // their reports are certificates
+// what each signature on a run says; its dialog takes the signer's account, their own
+// credential and why (rig.daemon.signatures)
+const SIGNATURES = {
+  release: {
+    button: "Release…", ok: "Sign and release",
+    what: (r) => `Release the certificate of ${r.serial || "the probe"}, run ${r.run_id}`,
+    meaning: "Signing releases the certificate: you have reviewed the results, and it is " +
+      "valid from now. Your own account, not the one who calibrated it.",
+    done: (doc) => `released: signed by ${doc.by} (${doc.account}) at ${clock(doc.at)}`,
+  },
+  withdraw: {
+    button: "Withdraw…", ok: "Sign and withdraw",
+    what: (r) => `Withdraw the certificate of ${r.serial || "the probe"}, run ${r.run_id}`,
+    meaning: "Signing withdraws the certificate: it is no longer valid from now, and " +
+      "every page of it says WITHDRAWN. A quality account's signature, with the reason.",
+    done: (doc) => `withdrawn: signed by ${doc.withdrawal.name} ` +
+      `(${doc.withdrawal.account}) at ${clock(doc.withdrawal.at)}`,
+  },
+};
+
+function signButton(r, act) {
+  // a signature: the signer's own account and credential, and why
+  const sign = SIGNATURES[act];
   const button = document.createElement("button");
   button.type = "button";
-  button.className = "release";
-  button.textContent = "Release…";
+  button.className = `sign ${act}`;
+  button.textContent = sign.button;
   button.onclick = () => {
     const dialog = $("release-dialog");
-    $("release-what").textContent =
-      `Release the certificate of ${r.serial || "the probe"}, run ${r.run_id}`;
+    $("release-what").textContent = sign.what(r);
+    $("release-meaning").textContent = sign.meaning;
+    $("release-ok").textContent = sign.ok;
     $("release-by").value = you.signed_in && you.may_release ? you.account : "";
     $("release-credential").value = "";
     $("release-reason").value = "";
@@ -440,7 +480,7 @@ function releaseButton(r) {
       $("release-error").textContent = "";
       $("release-ok").disabled = true;
       $("release-progress").textContent = "signing, and printing the certificate anew…";
-      const doc = await send(`/api/runs/${r.run_id}/release`, {
+      const doc = await send(`/api/runs/${r.run_id}/${act}`, {
         by: $("release-by").value.trim(), credential: $("release-credential").value,
         reason: $("release-reason").value.trim()}, {signing: true});
       $("release-credential").value = "";
@@ -451,8 +491,7 @@ function releaseButton(r) {
         $("notice").textContent = "";
         return;
       }
-      $("release-progress").textContent =
-        `released: signed by ${doc.by} (${doc.account}) at ${clock(doc.at)}`;
+      $("release-progress").textContent = sign.done(doc);
       $("release-ok").hidden = true;
       loadResults();
     };
@@ -624,7 +663,7 @@ function connect() {
       status.run.progress = e.data;
       status.run.message = null;  // a message stands until the next pose is done
     }
-    etaAt = e.data.eta_wall_s === null ? null : {wall_s: e.data.eta_wall_s, at: Date.now()};
+    etaAt = e.data.eta_wall_s == null ? null : {wall_s: e.data.eta_wall_s, at: Date.now()};
   });
   on("message", (e) => {
     if (status && status.run) status.run.message = e.data.text;

@@ -17,14 +17,15 @@ from rig.records.central import Settings
 from rig.records.sync import sync
 from rig.records.synthetic import make_runs
 from rig.runner import hold
+from tests.helpers import ARGON2_FLOOR_TOML, people_at_floor
 
 
 def _station(tmp_path: Path, url: str) -> tuple[StationConfig, Path]:
     config = StationConfig(name="EOL-4", records_dir=tmp_path / "EOL-4",
-                           records=RecordsConfig(central=url))
+                           records=RecordsConfig(central=url), people=people_at_floor())
     path = tmp_path / "EOL-4.toml"
     path.write_text(f'name = "EOL-4"\nrecords_dir = "{config.records_dir}"\n'
-                    f'[records]\ncentral = "{url}"\n')
+                    f'[records]\ncentral = "{url}"\n[people]\n{ARGON2_FLOOR_TOML}')
     settings = Settings.of(config)
     with central.connect(settings) as conn:
         central.migrate(conn, settings.shown, "test")
