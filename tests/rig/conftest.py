@@ -1,0 +1,47 @@
+"""The browser tests' Chromium: one per test worker (a launch is seconds of CPU on a loaded
+host), each test in its own context (cookies, storage and pages of its own)."""
+
+import shutil
+from pathlib import Path
+
+import pytest
+
+CHROMIUM_FLAGS = [
+    "--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
+    "--disable-component-update", "--disable-sync", "--no-first-run",
+]
+
+
+def chromium() -> str:
+    path = shutil.which("chromium") or "/usr/bin/chromium"
+    if not Path(path).exists():
+        pytest.fail(
+            "Chromium is needed for the operator page test and was not found "
+            "(Debian/Ubuntu: apt-get install chromium)"
+        )
+    return path
+
+
+@pytest.fixture(scope="session")
+def chromium_browser():
+    """The worker's Chromium, launched at its first browser test and closed at its end."""
+    from playwright.sync_api import sync_playwright
+
+    executable = chromium()
+    with sync_playwright() as pw:
+        browser = pw.chromium.launch(executable_path=executable, args=CHROMIUM_FLAGS)
+        try:
+            yield browser
+        finally:
+            browser.close()
+
+
+@pytest.fixture
+def browser(chromium_browser):
+    """This test's browser context on the worker's Chromium (``new_page`` as a browser's),
+    its pages a 1024 × 768 tablet unless one is set to another size."""
+    context = chromium_browser.new_context(viewport={"width": 1024, "height": 768})
+    try:
+        yield context
+    finally:
+        context.close()
