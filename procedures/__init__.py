@@ -13,6 +13,7 @@ from dataclasses import dataclass
 from typing import Literal
 
 from procedures.capture import capture
+from procedures.check import check, simulated_standard
 from procedures.eol import eol
 from procedures.fit import fit
 from procedures.gauge import gauge
@@ -122,6 +123,11 @@ PROCEDURES = {
                       "gauge study: the master probe's EOL --repeat N times, nothing "
                       "written; the repeatability of each verification measurement (%GRR)",
                       True, True, "none", ("identify", "repeat-k", "gauge")),
+        ProcedureInfo("check", check,
+                      "intermediate check with the check standard: the seat's field and tilt, "
+                      "the stand's zero offsets and geometry against the qualification's; a "
+                      "failed check puts the calibrations since the last good one under review",
+                      True, True, "none", ("identify", "capture", "check")),
         ProcedureInfo("thermal", thermal,
                       "temperature calibration in the thermal sleeve: a tour at each "
                       "temperature → fit polynomials → verify at each validation "
@@ -131,8 +137,10 @@ PROCEDURES = {
                        "write")),
     )
 }
-# procedures of the station's master probe: on a simulated bench, the simulator's master
-MASTER_PROCEDURES = ("qualify", "gauge")
+# procedures of the station's reference probes: on a simulated bench, the config that puts
+# the simulator's master (or check standard) in the fixture
+SIMULATED_REFERENCE = {"qualify": simulated_master, "gauge": simulated_master,
+                       "check": simulated_standard}
 
 
 def get(name: str) -> ProcedureInfo:
@@ -211,11 +219,11 @@ def execute(
         for line in recover_journal(store, "rig serve"):
             (on_note or (lambda text: None))(line)
         config = station.config
-        if station.bench is not None and info.name in MASTER_PROCEDURES:
-            config = simulated_master(config)
+        if station.bench is not None and info.name in SIMULATED_REFERENCE:
+            config = SIMULATED_REFERENCE[info.name](config)
         return go(config, station.clock, station)
-    if sim and info.name in MASTER_PROCEDURES:
-        config = simulated_master(config)
+    if sim and info.name in SIMULATED_REFERENCE:
+        config = SIMULATED_REFERENCE[info.name](config)
     note = on_note or (lambda text: None)
     with station_lock(config, f"rig {info.name}", devices=not sim):
         found = reconcile(store, by=f"rig {info.name}")

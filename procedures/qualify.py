@@ -38,6 +38,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from calib import qc
+from calib.check import estimate, fit_check
 from calib.errors import CalibrationError
 from calib.frames import Pose
 from calib.model import CoefficientsFormatError, ProbeCoefficients
@@ -123,19 +124,26 @@ def master(config: StationConfig) -> tuple[str, ProbeCoefficients, Path]:
             "with its master probe and that probe's certificate (or use --sim)"
         )
     path = Path(q.certificate)
+    cert = read_certificate(path, q.master_serial, "master probe",
+                            "[qualification] master_serial")
+    return q.master_serial, cert, path
+
+
+def read_certificate(path: Path, serial: str, what: str, key: str) -> ProbeCoefficients:
+    """A reference probe's certificate (its coefficients against its housing), refused
+    naming the file when it cannot be read or is another probe's."""
     try:
         cert = ProbeCoefficients.from_json(path.read_text(encoding="utf-8"))
     except OSError as exc:
-        raise BadInput(f"{path}: cannot read the master probe's certificate "
+        raise BadInput(f"{path}: cannot read the {what}'s certificate "
                        f"({exc.strerror})") from exc
     except (UnicodeDecodeError, CoefficientsFormatError, ValueError) as exc:
         raise BadInput(f"{path}: not a certificate of coefficients: {exc}") from exc
-    if cert.serial is not None and cert.serial != q.master_serial:
+    if cert.serial is not None and cert.serial != serial:
         raise BadInput(
-            f"{path}: the certificate is of probe {cert.serial}, the master probe is "
-            f"{q.master_serial} ([qualification] master_serial)"
+            f"{path}: the certificate is of probe {cert.serial}, the {what} is {serial} ({key})"
         )
-    return q.master_serial, cert, path
+    return cert
 
 
 # ---------------------------------------------------------------- the EOL's side
@@ -370,9 +378,8 @@ def _measure(
                               config.limits.azimuth_max_inclination_deg,
                               field_scale_known=config.earth.total_field_ut is not None)
     stand_doc = _measure_stand(step, rev)
-    seat_field = _measure_seat_field(
-        step, rev, drift, cert, certificate.reference.total_field_ut is not None, q
-    )
+    certified_ut = certificate.reference.total_field_ut is not None
+    seat_field = _measure_seat_field(step, rev, drift, cert, certified_ut, q)
     step.measure("toolface_zero_deg", drift.toolface_zero_deg, "deg")
     step.measure("drift_max_inc_err_deg", drift.max_inc_err_deg, "deg",
                  Limit(high=q.drift_inclination_deg))
@@ -420,7 +427,26 @@ def _measure(
                                      strict=True)),
             "dip_deg": rev.dip_deg, "iterations": r.iterations,
         },
+        **({"check_baseline": found} if certified_ut and (
+            found := _check_baseline(ctx, first, cert)) else {}),
     }
+
+
+def _check_baseline(ctx: Context, first: Captures, cert: Certificate) -> dict[str, Any] | None:
+    """What a check with the master is judged against (rig check, calib.check): the same
+    model fitted to the master's captures before the turn, so its own drift since its
+    certificate cancels out of every later check's change (None: they do not fit it, and
+    checks are judged against the station's terms instead)."""
+    noise = PoseNoise.of(len(first), first.acc_sigma_counts(), first.mag_sigma_counts(),
+                         ctx.config.calibration.stand_repeatability_deg)
+    try:
+        fit = fit_check(first.poses_deg, first.acc, first.mag, noise, cert)
+    except CalibrationError as exc:
+        ctx.emit("message", text=f"no check baseline: {exc}")
+        return None
+    return {"standard": ctx.serial, "estimate": estimate(fit).to_dict(),
+            "fit": {"chi2": fit.chi2, "dof": fit.dof, "dip_deg": fit.dip_deg,
+                    "total_field_ut": fit.total_field_ut}}
 
 
 def _measure_stand(step: Step, rev: Reversal) -> dict[str, Any]:

@@ -73,6 +73,22 @@ MEASUREMENT_WORDS = {
     "stand_toolface_axis_tilt_deg": "stand's toolface axis off perpendicular",
     **{f"stand_encoder_scale_{a}_ppm": f"stand's {a} encoder scale error"
        for a in ("azimuth", "inclination", "toolface")},
+    # the intermediate check (procedures/check.py): the station's terms now, and each
+    # group's change since the qualification
+    **{f"seat_field_{a}_nt": f"magnetic field of the seat, {a} (probe frame)" for a in "xyz"},
+    "seat_field_change_nt": "change of the seat's magnetic field since the qualification",
+    "seat_tilt_change_deg": "change of the seat's tilt since the qualification",
+    "toolface_zero_change_deg": "change of the seat's toolface zero since the qualification",
+    "stand_azimuth_zero_change_deg": "change of the stand's azimuth zero since the "
+                                     "qualification",
+    "stand_inclination_zero_change_deg": "change of the stand's inclination zero since the "
+                                         "qualification",
+    "stand_axis_tilt_change_deg": "change of the stand's axes' tilts since the qualification",
+    "stand_encoder_scale_change_ppm": "change of the stand's encoder scales since the "
+                                      "qualification",
+    "seat_field_detectable_nt": "smallest seat field this check sees (99 %)",
+    "check_chi2": "check fit χ² (the standard against its certificate)",
+    "total_field_ut": "total field of the site",
     # the gauge study (procedures/gauge.py)
     **{f"grr_{q}_percent": f"%GRR of the {w} error" for q, w in _QUANTITY_WORDS},
     **{f"ndc_{q}": f"distinct categories of the {w} error (ndc)" for q, w in _QUANTITY_WORDS},
@@ -198,6 +214,8 @@ def reason(record: Mapping[str, Any]) -> str | None:
     if step is None:
         return "a limit was not met"
     data = step.get("data") or {}
+    if isinstance(data.get("reason"), str):  # a step that says in one sentence why it failed
+        return data["reason"]
     violations = pose_violations(data)
     missed = [m for m in step.get("measurements") or [] if m.get("outcome") == "fail"]
     if violations:
@@ -240,7 +258,7 @@ def instruction(record: Mapping[str, Any]) -> str | None:
     status = record.get("status")
     summary = record.get("summary") or {}
     state = probe_state(record)
-    if record.get("procedure") in ("qualify", "gauge") and status in ("pass", "fail"):
+    if record.get("procedure") in ("qualify", "gauge", "check") and status in ("pass", "fail"):
         return _station_instruction(record)
     if status == "pass":
         return "calibrated: remove the probe" if state == "written" else None
@@ -320,8 +338,14 @@ def device_instruction(error: Mapping[str, Any]) -> str:
 
 
 def _station_instruction(record: Mapping[str, Any]) -> str:
-    """What to do after a qualification or a gauge study (the unit is the station)."""
+    """What to do after a qualification, a gauge study or a check (the unit is the
+    station)."""
     passed = record.get("status") == "pass"
+    if record.get("procedure") == "check":
+        if passed:
+            return "the station passed its check: remove the check standard"
+        action = ((record.get("summary") or {}).get("check") or {}).get("action")
+        return action or "the station failed its check: EOLs are refused until a check passes"
     if record.get("procedure") == "qualify":
         if passed:
             return "the station is qualified: remove the master probe"

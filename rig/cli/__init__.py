@@ -43,6 +43,8 @@ COMMANDS: dict[str, tuple[str, str, str]] = {
               "is aborted and recorded."),
     "qualify": ("qualify", "app", "Qualify the station with its master probe; its state; a "
                 "gauge study."),
+    "check": ("check", "app", "Check the station with its check standard between "
+              "qualifications; what a check detects."),
     "runs": ("runs", "app", "List and show run records, and their trends across units."),
     "records": ("records", "app", "The station's records and the line's central store "
                 "(PostgreSQL)."),

@@ -202,6 +202,13 @@ def design_command(
         "qualify does: poses that determine it beside the coefficients (a qualification "
         "pose set, [qualification] poses).",
     ),
+    check: bool = typer.Option(
+        False,
+        "--check",
+        help="The intermediate check's pose set (rig check, [checks] poses): --calibration-"
+        "poses poses for the check standard's view of the seat and the stand (calib.check), "
+        "at --samples per pose (default: [checks] samples_per_pose); no validation poses.",
+    ),
     station: Path = STATION_OPTION,
     speed: float = SPEED_OPTION,
     accel: float = ACCEL_OPTION,
@@ -216,6 +223,11 @@ def design_command(
     traded against tour time) and validation poses (no blind direction), within the stand's
     travel, visited in one least-time tour from home; write them as a pose-set file."""
     config = load_station(station)
+    if check:
+        st = _station(config, speed, accel, window, inpos, acc_noise_mg, mag_noise_ut, stand_mdeg)
+        _design_check(out, name, calibration_poses, samples or config.checks.samples_per_pose,
+                      budget_s, starts, seed, grid_step_deg, config, st, as_json)
+        return
     with exits_on_error():
         if criterion not in ("i", "d"):
             raise BadInput(f"--criterion: expected i or d, got {criterion!r}")
@@ -281,6 +293,72 @@ def design_command(
         return
     say("[green]wrote {}[/]", out, soft_wrap=True)
     _print_assessment(doc, result)
+
+
+def _design_check(
+    out: Path, name: str | None, poses: int, samples: int, budget_s: float | None,
+    starts: int, seed: int, step_deg: float, config: StationConfig, st: _Station,
+    as_json: bool,
+) -> None:
+    """`rig posesets design --check`: the check's poses (calib.check.design_check)."""
+    from calib import check
+    from procedures.posesets import parse_pose_set
+    from rig.records.checks import limits
+
+    with exits_on_error():
+        if out.suffix != ".toml":
+            raise BadInput(f"--out {out}: a pose-set file must end in .toml")
+        set_name = out.stem if name is None else name
+        with err_console.status("designing the check's poses", spinner="line"):
+            try:
+                found = check.design_check(st.kin, st.noise, limits(config), poses, samples,
+                                           st.sample_rate_hz, budget_s, step_deg, starts, seed)
+            except ValueError as exc:
+                raise BadInput(str(exc)) from exc
+        se = dict(zip(check.QUANTITY_NAMES, found.bound.se(), strict=True))
+        notes = [
+            "Made by `rig posesets design --check`: the check standard's poses, chosen for "
+            "its view of the seat and the stand (calib.check: the seat's field and tilt, the "
+            "stand's zero offsets and geometry, each against its [checks] limit) against "
+            "tour time, visited in one least-time tour from home.",
+            f"Stand time from home {found.time.total_s:.1f} s ({samples} samples per pose at "
+            f"{st.sample_rate_hz:g} Hz).",
+            "Cramér–Rao bound (1σ) at a clean station: the seat's field "
+            f"{max(se[k] for k in check.QUANTITY_NAMES[:3]):.1f} nT per component, its tilt "
+            f"{max(se['seat_tilt_y_deg'], se['seat_tilt_z_deg']):.4f}°, the axes' tilts "
+            f"{max(se['stand_inclination_axis_tilt_deg'], se['stand_toolface_axis_tilt_deg']):.4f}°"
+            ", the encoders' scales "
+            f"{max(se[k] for k in check.QUANTITY_NAMES[10:]):.0f} ppm.",
+            f"Designed with {poses} poses, seed {seed}, starts {starts}, grid {step_deg:g}°"
+            + ("" if budget_s is None else f", budget {budget_s:g} s")
+            + f"; noise {st.noise.acc_g * 1e3:g} mg, {st.noise.mag_ut:g} µT per sample, stand "
+            f"{st.noise.stand_deg * 1e3:g} mdeg; dip {st.noise.dip_deg:g}°.",
+        ]
+        lines = ["# Pose set (rig-poseset/1; the format is described in procedures/posesets)."]
+        for note in notes:
+            lines += ["#", *(f"# {w}" for w in textwrap.wrap(note, 88))]
+        lines += ["", f"name = {json.dumps(set_name, ensure_ascii=False)}",
+                  f'description = "the intermediate check: {poses} poses in one tour of '
+                  f'{found.time.total_s:.1f} s ({samples} samples)"', "", "poses = ["]
+        for k, pose in enumerate(found.poses_deg, start=1):
+            a, i, tf = (_number(float(x)) for x in pose)
+            lines.append(f'  {{ id = "K{k:02d}", azimuth_deg = {a:>3}, inclination_deg = '
+                         f"{i:>3}, toolface_deg = {tf:>3} }},")
+        lines += ["]", "", "[design]", f"samples = {{ calibration = {samples} }}",
+                  f"sample_rate_hz = {st.sample_rate_hz:g}", ""]
+        body = "\n".join(lines)
+        parse_pose_set(body, str(out), set_name)  # what we write must load
+        write_atomic(out, body)
+    doc = {"name": set_name, "file": str(out), "poses": found.poses_deg.tolist(),
+           "samples": samples, "stand_time_s": found.time.total_s, "bound_se": se}
+    if as_json:
+        print_json(doc)
+        return
+    say("[green]wrote {}[/]: {} poses, {} s of stand time from home", out, poses,
+        f"{found.time.total_s:.1f}", soft_wrap=True)
+    for note in notes[2:3]:
+        say("{}", note.removeprefix("Cramér–Rao bound (1σ) at a clean station: "),
+            soft_wrap=True)
 
 
 def _number(x: float) -> str:

@@ -363,7 +363,18 @@ def _result_json(result: RunResult, wall_s: float) -> dict[str, Any]:
         if result.record.get("certificate") else None,
         "operator": result.record.get("operator"),
         "release": summary.get("release"),
+        **_check_json(summary),
     }
+
+
+def _check_json(summary: dict[str, Any]) -> dict[str, Any]:
+    """A check's findings (procedures.check): its cause, action, measurements, the seat's
+    field now and the runs it put under review."""
+    found = summary.get("check")
+    if not isinstance(found, dict):
+        return {}
+    return {k: found.get(k) for k in ("cause", "action", "seat_field_nt",
+                                      "seat_field_vector_nt", "suspects", "measurements")}
 
 
 def _print_result(result: RunResult, config: StationConfig, wall_s: float) -> None:
@@ -392,7 +403,7 @@ def _print_result(result: RunResult, config: StationConfig, wall_s: float) -> No
             )
     if table.row_count:
         console.print(table)
-    if result.record["procedure"] in ("qualify", "gauge"):
+    if result.record["procedure"] in ("qualify", "gauge", "check"):
         _print_measurements(result.record)
     if doc["timing_s"]:  # stand time: none for a procedure without devices
         where = ", ".join(f"{k} {v:.1f} s" for k, v in doc["timing_s"].items())

@@ -6,7 +6,7 @@ names the file, the key path and what was expected. ``StationConfig()`` with no 
 the built-in default: the simulated bench, so ``rig … --sim`` needs no file at all.
 
 The sections live by what they describe: ``devices`` (stand, sleeve, probe),
-``procedure`` (capture, limits, field, calibration, qualification, thermal), ``station``
+``procedure`` (capture, limits, field, calibration, qualification, checks, thermal), ``station``
 (daemon, operator, reference equipment, quality, central store) and ``sim`` (the
 simulated bench). To add a setting, add a field with a default (and
 ``metadata=bounds(lo, hi)`` for a range) to its section: the loader, the defaults and the
@@ -27,6 +27,7 @@ from rig.config.devices import CanConfig, ProbeConfig, SerialConfig, SleeveConfi
 from rig.config.procedure import (
     CalibrationConfig,
     CaptureConfig,
+    ChecksConfig,
     FieldConfig,
     LimitsConfig,
     QualificationConfig,
@@ -57,8 +58,9 @@ from rig.errors import ConfigError
 
 __all__ = [
     "DATABASE_URL_ENV", "DEFAULT_FILE", "MAX_FILE_BYTES", "CalibrationConfig", "CanConfig",
-    "CaptureConfig", "DaemonConfig", "FieldConfig", "LimitsConfig", "OperatorConfig",
-    "ProbeConfig", "ProbeFaults", "QualificationConfig", "QualityConfig", "RecordsConfig",
+    "CaptureConfig", "ChecksConfig", "DaemonConfig", "FieldConfig", "LimitsConfig",
+    "OperatorConfig", "ProbeConfig", "ProbeFaults", "QualificationConfig", "QualityConfig",
+    "RecordsConfig",
     "SerialConfig", "SimConfig", "SimEncoderScale", "SimProbeConfig", "SimRecordsConfig",
     "SimSleeveConfig", "SimStandConfig", "SimStandGeometry", "SleeveConfig", "SleeveFaults",
     "StandConfig", "StandFaults", "StationConfig", "StationInfoConfig", "ThermalConfig",
@@ -98,6 +100,7 @@ class StationConfig:
     operator: OperatorConfig = field(default_factory=OperatorConfig)
     records: RecordsConfig = field(default_factory=RecordsConfig)
     qualification: QualificationConfig = field(default_factory=QualificationConfig)
+    checks: ChecksConfig = field(default_factory=ChecksConfig)
     station: StationInfoConfig = field(default_factory=StationInfoConfig)
     quality: QualityConfig = field(default_factory=QualityConfig)
     thermal: ThermalConfig = field(default_factory=ThermalConfig)
@@ -153,13 +156,23 @@ def loads(text: str, where: str = "station.toml", base_dir: Path | None = None) 
         raise ConfigError(where, "", "not valid TOML: nested too deeply") from None
     config = section(StationConfig, doc, "", where)
     records = config.records_dir
-    certificate = config.qualification.certificate
     if base_dir is not None and not records.is_absolute():
         records = base_dir / records
-    if base_dir is not None and certificate is not None and not certificate.is_absolute():
-        certificate = base_dir / certificate
+
+    def relative(path: Path | None) -> Path | None:
+        if base_dir is None or path is None or path.is_absolute():
+            return path
+        return base_dir / path
+
+    # a station with a [checks] table checks itself, unless the table says otherwise
+    table = doc.get("checks")
+    checks = dataclasses.replace(
+        config.checks, standard_certificate=relative(config.checks.standard_certificate),
+        enabled=config.checks.enabled or (isinstance(table, Mapping) and "enabled" not in table),
+    )
     digest = hashlib.sha256(text.encode("utf-8")).hexdigest()
     return dataclasses.replace(
-        config, records_dir=records, source=where, source_sha256=digest,
-        qualification=dataclasses.replace(config.qualification, certificate=certificate),
+        config, records_dir=records, source=where, source_sha256=digest, checks=checks,
+        qualification=dataclasses.replace(
+            config.qualification, certificate=relative(config.qualification.certificate)),
     )

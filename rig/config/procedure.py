@@ -1,5 +1,5 @@
 """The procedures' sections: capture, limits, the Earth field, the calibration, the
-qualification and the temperature calibration."""
+qualification, the intermediate checks and the temperature calibration."""
 
 from __future__ import annotations
 
@@ -129,6 +129,51 @@ class QualificationConfig:
     max_seat_field_nt: float = field(default=50.0, metadata=bounds(0, 1e5))
     # gauge study (rig qualify --repeat N): repeatability of a measurement over its tolerance
     grr_limit_percent: float = field(default=30.0, metadata=bounds(0, 100))  # AIAG: > 30 % refused
+
+
+def _shift_start(value: tuple[str, ...], path: str, where: str) -> None:
+    for k, text in enumerate(value):
+        hours, sep, minutes = text.partition(":")
+        if not (sep and hours.isdigit() and minutes.isdigit() and len(minutes) == 2
+                and int(hours) < 24 and int(minutes) < 60 and text.isascii()):
+            raise ConfigError(where, f"{path}[{k}]", f"expected a time HH:MM, got {text!r}")
+
+
+@dataclass(frozen=True)
+class ChecksConfig:
+    """Intermediate checks with a check standard between qualifications (``[checks]``,
+    `rig check`). A station config with this table checks itself (``enabled``, unless it
+    says ``enabled = false``); without it nothing is checked, as before."""
+
+    enabled: bool = False
+    # the check standard: [qualification] master_serial unless a dedicated probe is named,
+    # with its coefficients against its housing (rig-coefficients/1 in µT; relative: to the
+    # station config; default: the master's certificate)
+    standard_serial: str | None = field(default=None, metadata={"check": probe_serial})
+    standard_certificate: Path | None = None
+    poses: str = "check"  # the check's pose set (procedures/posesets/check.toml)
+    samples_per_pose: int = field(default=100, metadata=_SAMPLES)
+    # when a check is due: after this many EOLs with a verdict (0: never by count), this
+    # long after the last one (0: never by time), at the first EOL after `rig serve`
+    # starts or a shift begins (local times "06:00"); always after a stand alarm or an
+    # emergency stop, a device reconnect or a seat warning
+    every_runs: int = field(default=25, metadata=bounds(0, 100_000))
+    every_hours: float = field(default=8.0, metadata=bounds(0, 8760))
+    at_start: bool = True
+    shift_starts: tuple[str, ...] = field(default=(), metadata={"check": _shift_start})
+    on_due: Literal["refuse", "warn"] = "refuse"  # an EOL that is due a check
+    # a clean station fails a check with this probability; a seat field this large must
+    # be seen (the check's own sensitivity is judged against it)
+    false_alarm_probability: float = field(default=0.01, metadata=bounds(1e-9, 0.5))
+    detect_seat_field_nt: float = field(default=100.0, metadata=bounds(0, 1e5))
+    # limits on the change since the qualification (left out: derived from the
+    # qualification's and the fit's limits, rig.records.checks.limits)
+    seat_field_nt: float | None = field(default=None, metadata=bounds(0, 1e5))
+    seat_tilt_deg: float | None = field(default=None, metadata=bounds(0, 10))
+    stand_azimuth_zero_deg: float | None = field(default=None, metadata=bounds(0, 180))
+    stand_inclination_zero_deg: float | None = field(default=None, metadata=bounds(0, 90))
+    stand_axis_tilt_deg: float | None = field(default=None, metadata=bounds(0, 10))
+    stand_encoder_scale_ppm: float | None = field(default=None, metadata=bounds(0, 1e5))
 
 
 @dataclass(frozen=True)

@@ -58,7 +58,7 @@ class BadQualification(ValueError):
     """A qualification document that cannot be used, with what is wrong with it."""
 
 
-def _document_run_id(doc: Any, fmt: str) -> str:
+def document_run_id(doc: Any, fmt: str) -> str:
     """The run id of a filed document, after its shape and format are checked."""
     if not isinstance(doc, Mapping):
         raise BadQualification("expected a JSON object")
@@ -112,7 +112,7 @@ class Qualification:
 
     @classmethod
     def from_dict(cls, doc: Any) -> Qualification:
-        run_id = _document_run_id(doc, FORMAT)
+        run_id = document_run_id(doc, FORMAT)
         verdict = doc.get("verdict")
         if verdict not in ("pass", "fail"):
             raise BadQualification(f"verdict: expected 'pass' or 'fail', got {verdict!r}")
@@ -124,7 +124,7 @@ class Qualification:
         return cls(
             run_id=run_id,
             station=_text(doc, "station"),
-            qualified_at=_time(doc.get("qualified_at")),
+            qualified_at=document_time(doc.get("qualified_at")),
             verdict=verdict,
             reason=doc.get("reason") if isinstance(doc.get("reason"), str) else None,
             master_serial=_text(doc.get("master") or {}, "serial", "master.serial"),
@@ -179,15 +179,16 @@ def _text(doc: Mapping[str, Any], key: str, path: str | None = None) -> str:
     return value
 
 
-def _time(value: Any) -> datetime:
+def document_time(value: Any, key: str = "qualified_at") -> datetime:
+    """A filed document's time (``key`` names it in the error), UTC."""
     if not isinstance(value, str):
-        raise BadQualification(f"qualified_at: expected an ISO time, got {value!r}")
+        raise BadQualification(f"{key}: expected an ISO time, got {value!r}")
     try:
         t = datetime.fromisoformat(value.replace("Z", "+00:00"))
     except ValueError:
-        raise BadQualification(f"qualified_at: not an ISO time: {value!r}") from None
+        raise BadQualification(f"{key}: not an ISO time: {value!r}") from None
     if t.tzinfo is None:
-        raise BadQualification(f"qualified_at: no time zone in {value!r}")
+        raise BadQualification(f"{key}: no time zone in {value!r}")
     return t.astimezone(UTC)
 
 
@@ -436,14 +437,14 @@ def gauge_summary(doc: Any) -> dict[str, Any]:
     """A filed gauge study as the station's state shows it (``BadQualification`` saying
     what is wrong): its run, when, the station's AIAG MSA category, and per quantity its
     %GRR, category and number of distinct categories."""
-    run_id = _document_run_id(doc, GAUGE_FORMAT)
+    run_id = document_run_id(doc, GAUGE_FORMAT)
     category = doc.get("category")
     if category is not None and category not in MSA_CATEGORIES:
         raise BadQualification(f"category: expected one of {MSA_CATEGORIES}, got {category!r}")
     quantities = doc.get("quantities")
     if not isinstance(quantities, Mapping):
         raise BadQualification("quantities: expected an object")
-    _time(doc.get("studied_at"))
+    document_time(doc.get("studied_at"), "studied_at")
     return {
         "run_id": run_id,
         "station": _text(doc, "station"),

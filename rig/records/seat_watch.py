@@ -12,13 +12,18 @@ from rig.records.qualification import station_state
 from rig.records.store import RecordStore
 
 
-def seat_warning(config: StationConfig) -> str | None:
-    """"the seat may be magnetised since run …: qualify the station", or None: over the EOL
-    runs since the latest qualification (all of them when there is none)."""
+def seat_shift(config: StationConfig) -> stats.Signal | None:
+    """The shift of the magnetometer biases over the EOL runs since the latest
+    qualification (all of them when there is none), or None."""
     try:
         latest = station_state(config).latest
         since = None if latest is None else stats.since_text(latest.qualified_at.isoformat())
         points = RecordStore(config.records_dir).eol_points(since)
     except (BadInput, OSError):
         return None  # the records say nothing usable: nothing to warn of
-    return stats.compute(points).seat_warning
+    return next((s for s in stats.compute(points).signals if s.rule == 0), None)
+
+
+def seat_warning(config: StationConfig) -> str | None:
+    """"the seat may be magnetised since run …: qualify the station", or None."""
+    return stats.seat_warning(seat_shift(config))

@@ -54,13 +54,13 @@ SEQUENCE_NAME = "sequence"  # the station's count of its runs
 _COLUMNS = (
     "run_id", "serial", "procedure", "status", "started_at", "ended_at", "station",
     "parent_run", "path", "max_inc_err_deg", "max_tf_err_deg", "max_az_err_deg",
-    "cycle_time_s", "coefficients_crc", "reason", "release", "sequence",
+    "cycle_time_s", "coefficients_crc", "reason", "release", "suspect", "sequence",
 )  # fmt: skip
 _RUNS_TABLE = (
     "CREATE TABLE runs (run_id TEXT PRIMARY KEY, serial TEXT, procedure TEXT, status TEXT,"
     " started_at TEXT, ended_at TEXT, station TEXT, parent_run TEXT, path TEXT UNIQUE,"
     " max_inc_err_deg REAL, max_tf_err_deg REAL, max_az_err_deg REAL, cycle_time_s REAL,"
-    " coefficients_crc INTEGER, reason TEXT, release TEXT, sequence INTEGER)"
+    " coefficients_crc INTEGER, reason TEXT, release TEXT, suspect TEXT, sequence INTEGER)"
 )
 # what each run.json looked like when it was indexed (or why it was skipped: ``bad``)
 _SOURCES_TABLE = (
@@ -141,6 +141,7 @@ class RunSummary:
     coefficients_crc: int | None
     reason: str | None  # why it did not pass, in words (rig.reasons)
     release: str | None = None  # the certificate ([quality] require_release): awaiting, released
+    suspect: str | None = None  # under review after a failed check: open, cleared
     sequence: int | None = None  # the station's count of its runs (None: before it counted)
 
 
@@ -400,6 +401,31 @@ class RecordStore:
             return []  # reading never creates a records root
         with self._db() as con:
             return [RunSummary(*row) for row in con.execute(query, args)]
+
+    def after(self, run_id: str | None, procedure: str | None = None) -> list[RunSummary]:
+        """The runs after ``run_id`` in the station's order (its count; a run it did not
+        count, by start time), oldest first, of one ``procedure`` or all; every run when
+        ``run_id`` is None."""
+        if not self.root.is_dir():
+            return []
+        query, args = f"SELECT {', '.join(_COLUMNS)} FROM runs WHERE 1=1", []
+        if procedure is not None:
+            query += " AND procedure = ?"
+            args.append(procedure)
+        with self._db() as con:
+            if run_id is not None:
+                row = con.execute("SELECT sequence, started_at FROM runs WHERE run_id = ?",
+                                  (validate_run_id(run_id),)).fetchone()
+                if row is None:
+                    raise BadInput(f"no run {run_id} in {self.root}")
+                if row[0] is not None:
+                    query += " AND sequence > ?"
+                    args.append(row[0])
+                else:
+                    query += " AND (sequence IS NOT NULL OR started_at > ?)"
+                    args.append(row[1])
+            query += " ORDER BY sequence IS NOT NULL, sequence, started_at, run_id"
+            return [RunSummary(*r) for r in con.execute(query, args)]
 
     def eol_runs(
         self, since: str | None = None, serial_prefix: str | None = None
