@@ -81,19 +81,51 @@ def qualify(
 def status(station: Path = STATION_OPTION, as_json: bool = JSON_OPTION) -> None:
     """What the station's qualification allows now (exit 0 valid, 1 otherwise), its
     correction and its latest qualifications."""
+    from rig.records.checks import check_state
+    from rig.records.seat_watch import seat_shift
+
     config = load_station(station)
     with exits_on_error():
         state = station_qualification.station_state(config)
         found, _ = station_qualification.history(config.records_dir)
+        shift = seat_shift(config)
+        checks = check_state(config, seat_since_run=None if shift is None else shift.since_run)
     own = [q for q in found if q.station == config.name]
     if as_json:
         print_json(state.to_dict() | {
             "history": [q.summary() for q in own],
             "skipped": [{"file": f, "problem": p} for f, p in state.skipped],
+            "checks": checks.to_dict(),
         })
     else:
         _print_status(config, state, own)
+        _print_checks(checks)
     raise typer.Exit(0 if state.state == "valid" else 1)
+
+
+def _print_checks(checks) -> None:
+    """The station's intermediate checks: why one is due, or when the next one is."""
+    if not checks.enabled:
+        return
+    doc = checks.to_dict()
+    if checks.state == "none":
+        say("checks: none before the station is qualified")
+        return
+    colour = {"ok": "green", "due": "yellow", "failed": "red"}[checks.state]
+    say(f"[bold {colour}]check {{}}[/]{{}}", {"ok": "not due", "due": "DUE",
+                                              "failed": "FAILED"}[checks.state],
+        f" — {checks.reason}" if checks.reason else "", soft_wrap=True)
+    if checks.state == "ok":
+        parts = []
+        if doc["runs_left"] is not None:
+            parts.append(f"after {doc['runs_left']} more EOLs")
+        if doc["next_due_at"]:
+            parts.append(f"at {doc['next_due_at']}")
+        say("next check due {} (since {} run {})", " or ".join(parts) or "when one is asked for",
+            checks.since.what, checks.since.run_id, soft_wrap=True)
+    if checks.last is not None:
+        say("last check: run {} {} at {}", checks.last.run_id, checks.last.verdict,
+            doc["last"]["checked_at"])
 
 
 def _print_status(

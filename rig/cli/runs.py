@@ -33,7 +33,7 @@ from rig.cli.records import (
     central_record,
     central_runs,
 )
-from rig.errors import BadInput
+from rig.errors import BadInput, RigError
 from rig.records import RUN_STATUSES, RecordStore, stats, write_atomic
 
 app = command_group("List and show run records, and their trends across units.")
@@ -90,6 +90,9 @@ def list_runs(
     for r in rows:
         why = r.reason or ("its certificate awaits release: rig runs release "
                            f"{r.run_id} --by NAME --reason …" if r.release == "awaiting" else None)
+        if r.suspect == "open":
+            why = ((f"{why}; " if why else "")
+                   + "under review after a failed check (rig runs suspects)")
         if why:
             notes.append(why)
         note = f" ({len(notes)})" if why else ""
@@ -266,12 +269,130 @@ def release_run(
         (record.get("probe") or {}).get("serial") or "unidentified", record["release"]["by"])
 
 
+SUSPECT_COLUMNS = (
+    "run_id", "serial", "started_at", "coefficients_crc", "state", "check_run", "since_run",
+    "since_at", "reason", "marked_at", "cleared_by", "cleared_at", "cleared_reason",
+    "last_seen_run", "last_seen_station", "last_seen_procedure", "last_seen_at",
+)  # fmt: skip
+
+
+def _suspect_row(s: dict) -> dict:
+    since, cleared, seen = s.get("since") or {}, s.get("cleared") or {}, s.get("last_seen") or {}
+    return {
+        **{k: s.get(k) for k in SUSPECT_COLUMNS[:6]},
+        "since_run": since.get("run_id"), "since_at": since.get("at"), "reason": s.get("reason"),
+        "marked_at": s.get("marked_at"), "cleared_by": cleared.get("by"),
+        "cleared_at": cleared.get("at"), "cleared_reason": cleared.get("reason"),
+        "last_seen_run": seen.get("run_id"), "last_seen_station": seen.get("station"),
+        "last_seen_procedure": seen.get("procedure"), "last_seen_at": seen.get("started_at"),
+    }
+
+
+def _where_seen(config, rows: list[dict]) -> None:
+    """Where each suspect probe was seen last across the line (the central store, when the
+    station has one): its latest run anywhere, if later than what this station knows."""
+    if not config.records.central or not rows:
+        return
+    from rig.cli.records import central_settings
+    from rig.records import central
+
+    settings = central_settings(config)
+    try:
+        with central.connect(settings) as conn:
+            central.check_schema(conn, settings.shown, writing=False)
+            for s in rows:
+                found = central.probe_history(conn, s["serial"]) if s["serial"] else None
+                later = [r for r in (found or {}).get("runs", [])
+                         if (r.get("started_at") or "") > (s.get("started_at") or "")]
+                if later and (later[-1].get("started_at") or "") > (
+                        (s.get("last_seen") or {}).get("started_at") or ""):
+                    last = later[-1]
+                    s["last_seen"] = {k: last.get(k) for k in (
+                        "run_id", "station", "procedure", "status", "started_at")}
+    except (RigError, central.psycopg.Error) as exc:
+        say("[yellow]the central store could not say where the probes went: {}[/]", exc,
+            err=True, soft_wrap=True)
+
+
+@app.command("suspects")
+def suspects_command(
+    fmt: str = typer.Option(None, "--format", help="csv: the list as CSV on standard output."),
+    include_cleared: bool = typer.Option(False, "--all", help="The cleared ones too."),
+    station: Path = STATION_OPTION,
+    as_json: bool = JSON_OPTION,
+) -> None:
+    """The recall list: the calibrations of this station a failed check put under review
+    (suspect), oldest first — the probe, the check, since when and why, and where the
+    probe was seen last (its later runs here; with a central store, across the line)."""
+    from rig.records import export, suspects
+
+    if fmt not in (None, "csv"):
+        raise typer.BadParameter("expected csv", param_hint="--format")
+    config = load_station(station)
+    with exits_on_error():
+        rows = suspects.listing(RecordStore(config.records_dir), include_cleared)
+    _where_seen(config, rows)
+    if as_json:
+        print_json(rows)
+        return
+    if fmt == "csv":
+        sys.stdout.write(export.to_csv([_suspect_row(s) for s in rows], "suspects",
+                                       SUSPECT_COLUMNS))
+        return
+    if not rows:
+        say("no calibration of {} is under review", config.name)
+        return
+    table = Table(title=text("{} under review in {}", plural(len(rows), "calibration"),
+                             config.records_dir), title_justify="left", box=None,
+                  pad_edge=False, padding=(0, 1, 0, 0), header_style="bold underline")
+    for name in ("run", "probe", "check", "state", "last seen"):
+        table.add_column(name, no_wrap=True)
+    for s in rows:
+        seen = s.get("last_seen") or {}
+        table.add_row(*map(cell, (
+            s["run_id"], s["serial"] or "—", s["check_run"], s["state"],
+            f"{seen['station']} {seen['run_id']} ({seen['procedure']})" if seen else "—")))
+    console.print(table)
+    for reason in dict.fromkeys(s["reason"] for s in rows):
+        say("why: {}", reason, soft_wrap=True)
+    say("clear one: rig runs clear-suspect RUN_ID --by NAME --reason …; calibrating the probe "
+        "again clears its own")
+
+
+@app.command("clear-suspect")
+def clear_suspect(
+    run_id: str = typer.Argument(..., help="The run under review (rig runs suspects)."),
+    by: str = typer.Option(..., "--by", help="Who clears it."),
+    reason: str = typer.Option(..., "--reason", help="Why, for the audit trail."),
+    station: Path = STATION_OPTION,
+    as_json: bool = JSON_OPTION,
+) -> None:
+    """Clear a calibration under review, named and with a reason: recorded in the run's
+    suspect trail (and the central store's copy), its certificate rendered again without
+    the UNDER REVIEW mark."""
+    from rig.records.suspects import clear
+    from rig.report import rewrite_report
+
+    config = load_station(station)
+    store = RecordStore.of(config)
+    with exits_on_error():
+        record = clear(store, run_id, by, reason,
+                       lambda files: rewrite_report(files, config.quality.pdf))
+    if as_json:
+        print_json(record["suspect"])
+        return
+    say("[green]cleared[/] run {} (probe {}) by {}", run_id,
+        (record.get("probe") or {}).get("serial") or "unidentified",
+        record["suspect"]["cleared"]["by"])
+
+
 def _pct(x: float | None) -> str:
     return "—" if x is None else f"{100 * x:.1f} %"
 
 
 def _people(record: dict) -> None:
-    """Who performed it, who aborted it and why, and the certificate's release."""
+    """Who performed it, who aborted it and why, the certificate's release and whether a
+    failed check put it under review."""
     say("operator {}", record.get("operator") or "—", soft_wrap=True)
     abort = record.get("abort")
     if isinstance(abort, dict):
@@ -285,6 +406,14 @@ def _people(record: dict) -> None:
         else:
             say("[yellow]certificate awaiting release[/]: rig runs release {} --by NAME "
                 "--reason …", record["run_id"], soft_wrap=True)
+    suspect = record.get("suspect")
+    if isinstance(suspect, dict) and suspect.get("state") == "open":
+        say("[bold red]UNDER REVIEW[/] since the failed check of run {}: {}",
+            suspect.get("check_run"), suspect.get("reason"), soft_wrap=True)
+    elif isinstance(suspect, dict) and isinstance(suspect.get("cleared"), dict):
+        cleared = suspect["cleared"]
+        say("[green]cleared of review by {} at {}[/]: {}", cleared.get("by"), cleared.get("at"),
+            cleared.get("reason"), soft_wrap=True)
 
 
 @app.command("stats")

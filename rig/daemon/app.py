@@ -381,6 +381,16 @@ def create_app(service: StationService, *, listen_host: str | None = None) -> Fa
         result, _ = service.trends(since, serial_prefix)
         return result.to_dict()
 
+    @app.get("/api/suspects", summary="The recall list: the calibrations a failed check put "
+             "under review (as `rig runs suspects --json`)")
+    def get_suspects(
+        include_cleared: Annotated[bool, Query(alias="all",
+                                               description="The cleared ones too.")] = False,
+    ) -> list[dict[str, Any]]:
+        from rig.records.suspects import listing
+
+        return listing(service.store, include_cleared)
+
     @app.get("/api/export.csv", summary="The EOL runs as CSV (as `rig runs export`)",
              response_class=Response)
     def export_csv(

@@ -52,10 +52,14 @@ class Devices:
         config: StationConfig,
         bench: SimBench | None,
         on_error: Callable[[str, BaseException], None] | None = None,
+        on_event: Callable[[str, str], None] | None = None,
     ) -> None:
         self._config = config
         self._bench = bench
         self._on_error = on_error or (lambda device, exc: None)  # for the metrics
+        # what makes the station's next check due (rig.records.checks): "reconnect" (a
+        # device open again after it was down), "alarm" (the idle stand in alarm)
+        self._on_event = on_event or (lambda kind, what: None)
         # what the runs see: pointed at the simulated bench when there is one
         self.config = (
             dataclasses.replace(bench.config, records_dir=config.records_dir) if bench else config
@@ -121,6 +125,8 @@ class Devices:
             self._on_error(plug.name, exc)
             return plug.error != before
         plug.stack, plug.error = stack, None
+        if before is not None:
+            self._on_event("reconnect", f"the {plug.name} ({plug.endpoint})")
         if plug.name == "stand":
             plug.device = station.stand
             plug.detail = {"firmware": getattr(station.stand, "firmware", "")}
@@ -164,4 +170,7 @@ class Devices:
             "homed": all(a.homed for a in status.axes),
             "alarms": [f"{a.name}: {a.alarm}" for a in status.axes if a.alarm_code],
         }
+        if (status.alarm or status.estop) and not (before.get("alarm") or before.get("estop")):
+            said = "the emergency stop" if status.estop else "; ".join(plug.detail["alarms"])
+            self._on_event("alarm", f"the idle stand's alarm ({said or 'alarm'})")
         return plug.detail != before

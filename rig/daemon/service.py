@@ -51,9 +51,10 @@ from rig.devices import Probe, ProbeTimeout
 from rig.errors import DeviceError, RigError
 from rig.prompts import Prompts
 from rig.records import Interrupted, RecordStore, check_probe, reconcile, stats, utc_now
+from rig.records.checks import check_state, note_event
 from rig.records.qualification import station_state
 from rig.records.release import check_name
-from rig.records.seat_watch import seat_warning
+from rig.records.seat_watch import seat_shift
 from rig.runner import Cancel, Event, RunOptions, RunResult
 from rig.sim.bench import SimBench
 from rig.station import station_lock
@@ -183,7 +184,7 @@ class StationService:
         self._fixture = Fixture()
         self._active: ActiveRun | None = None
         self._last: dict[str, Any] | None = None
-        self._seat_warning = seat_warning(config)  # again after each run
+        self._seat = seat_shift(config)  # the seat's watch, again after each run
         self._looked = False  # the watcher has seen the fixture once
         self._started = self._stopping = self._closed = False
         self._wake = threading.Event()  # the watcher looks again at once
@@ -215,7 +216,8 @@ class StationService:
             if self.sim:
                 self.bench = self._stack.enter_context(SimBench(self.config))
                 self.bench.probe.remove()  # on the line, probes are put in after start-up
-            devices = Devices(self.config, self.bench, on_error=self.metrics.device_failed)
+            devices = Devices(self.config, self.bench, on_error=self.metrics.device_failed,
+                              on_event=lambda kind, what: note_event(self.config, kind, what))
             self._stack.callback(self._close_devices, devices)
             with devices.lock:
                 devices.open_missing(force=True)
@@ -228,6 +230,7 @@ class StationService:
             self._stack.close()
             raise
         log.info("station %s: %s", self.config.name, devices_line(devices.status()))
+        note_event(self.config, "start", f"rig serve {__version__}")  # a check is due first
         self._publish_status()
         return self
 
@@ -306,7 +309,9 @@ class StationService:
                 "end_sound": self.config.daemon.end_sound,
                 "limits": dataclasses.asdict(self.config.limits),
                 "qualification": station_state(self.config).to_dict(),
-                "seat_warning": self._seat_warning,
+                "seat_warning": stats.seat_warning(self._seat),
+                "checks": check_state(self.config, self.store, seat_since_run=(
+                    None if self._seat is None else self._seat.since_run)).to_dict(),
                 "operator": {**(self._operator or {"name": None, "since": None}),
                              "required": self.config.operator.require_identity},
                 "require_release": self.config.quality.require_release,
@@ -532,7 +537,7 @@ class StationService:
             log.info("run %s: %s %s%s", result.run_id, result.record["procedure"],
                      result.status, f" ({result.error})" if result.error else "")
             device_error = result.status == "error" and result.exit_code == DeviceError.exit_code
-            self._seat_warning = seat_warning(self.config)
+            self._seat = seat_shift(self.config)
             try:
                 self.metrics.observe_run(result.record, device_error)
             except Exception:  # metrics never break the daemon

@@ -6,7 +6,8 @@ Files, under the records directory:
 - ``qualification/checks/<run id>.json`` (``rig-check/1``): every finished check, pass or
   fail, written once and never rewritten (the history is the directory);
 - ``qualification/checks/events.jsonl``: what makes a check due that no run records —
-  ``rig serve`` started, a device reconnected — one JSON object a line, appended.
+  ``rig serve`` started, a device reconnected, the idle stand in alarm — one JSON object a
+  line, appended.
 
 A check is judged against the station's latest passing qualification: its ``check_baseline``
 (the same model fitted to the master's captures at the qualification, calib.check) when
@@ -45,7 +46,7 @@ from rig.records.store import RecordStore, RunSummary
 FORMAT = "rig-check/1"
 DIRECTORY = "checks"  # under the qualifications' directory
 EVENTS = "events.jsonl"
-EVENT_KINDS = ("start", "reconnect")
+EVENT_KINDS = ("start", "reconnect", "alarm")
 MAX_DOCUMENT_BYTES = 1 << 20
 VERDICTS = ("pass", "fail")
 CAUSES = ("seat", "stand", "standard", "check")
@@ -444,8 +445,11 @@ def check_state(
         if shift is not None:
             due.append(f"a shift began at {shift:%H:%M}")
     due += _troubles(store, runs)
-    due += [f"{e.detail} reconnected at {_iso(e.at)}" for e in events(
-        config.records_dir, config.name) if e.kind == "reconnect" and e.at > since.at]
+    for e in events(config.records_dir, config.name):
+        if e.at > since.at and e.kind == "reconnect":
+            due.append(f"{e.detail} reconnected at {_iso(e.at)}")
+        elif e.at > since.at and e.kind == "alarm":
+            due.append(f"{e.detail} at {_iso(e.at)}")
     if seat_since_run is not None and seat_since_run in {r.run_id for r in runs}:
         due.append(f"the seat warning since run {seat_since_run}")
     how = f"check the station with its check standard{f' {serial}' if serial else ''} (rig check)"

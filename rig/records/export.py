@@ -166,10 +166,11 @@ def _cell(value: Any) -> str:
     return "'" + text if text.startswith(_FORMULA) else text
 
 
-def to_csv(rows: Sequence[Mapping[str, Any]], what: str) -> str:
+def to_csv(rows: Sequence[Mapping[str, Any]], what: str,
+           columns: Sequence[str] | None = None) -> str:
     """The rows as CSV (RFC 4180: comma, double quotes, CRLF), the header first — the
-    header of ``what`` even when there are no rows."""
-    header = list(rows[0]) if rows else _header(what)
+    header of ``what`` (or ``columns``) even when there are no rows."""
+    header = list(columns) if columns is not None else list(rows[0]) if rows else _header(what)
     out = io.StringIO()
     writer = csv.writer(out, lineterminator="\r\n")
     writer.writerow(header)

@@ -162,8 +162,10 @@ function render() {
   $("start").textContent = again === null ? "Start" : again ? "Calibrate again…" : "Start again";
   $("start").disabled = (status.state !== "ready" && status.state !== "finished") || unnamed;
   $("qualify").disabled = status.state !== "ready" && status.state !== "finished";
+  $("check").hidden = !(status.checks && status.checks.enabled);
+  $("check").disabled = $("qualify").disabled;
   $("abort").disabled = status.state !== "running";
-  renderQualification(status.qualification, status.seat_warning);
+  renderQualification(status.qualification, status.seat_warning, status.checks);
   $("sim").hidden = !status.sim;
   renderOperator();
   renderPrompt();
@@ -205,10 +207,18 @@ $("who").onsubmit = async (e) => {
 };
 $("who-out").onclick = () => send("/api/operator", {name: null});
 
-function renderQualification(q, seatWarning) {
+function renderQualification(q, seatWarning, checks) {
   // the station's qualification: why an EOL is refused (or warned), or how old it is;
-  // the seat's watch between qualifications (the magnetometer biases shifted) on top
+  // the seat's watch between qualifications (the magnetometer biases shifted) on top;
+  // its intermediate checks: a failed or due check first, else when the next one is due
   const banner = $("qualification");
+  if (checks && checks.enabled && (checks.state === "failed" || checks.state === "due")) {
+    banner.hidden = false;
+    banner.className = `qualification ${checks.refused ? "refused" : "warn"}`;
+    banner.textContent = (checks.state === "failed" ? "CHECK FAILED: the EOL is refused"
+      : checks.refused ? "CHECK DUE: the EOL is refused" : "check due") + ` — ${checks.reason}`;
+    return;
+  }
   if (seatWarning) {
     banner.hidden = false;
     banner.className = "qualification warn";
@@ -224,11 +234,20 @@ function renderQualification(q, seatWarning) {
   banner.className = `qualification ${q.state === "valid" ? "ok" : refused ? "refused" : "warn"}`;
   if (q.state === "valid") {
     banner.textContent = `station qualified ${duration(3600 * q.age_h)} ago` +
-      ` (run ${q.run_id}) · valid for ${q.max_age_h} h`;
+      ` (run ${q.run_id}) · valid for ${q.max_age_h} h` + nextCheck(checks);
   } else {
     banner.textContent = `${refused ? "NOT QUALIFIED: the EOL is refused" : "qualification"}` +
       ` — ${q.reason}`;
   }
+}
+
+function nextCheck(checks) {
+  // when the station's next intermediate check is due ("" without checks)
+  if (!checks || checks.state !== "ok") return "";
+  const when = [];
+  if (checks.runs_left !== null) when.push(`after ${checks.runs_left} more EOLs`);
+  if (checks.next_due_at) when.push(`at ${clock(checks.next_due_at)}`);
+  return when.length ? ` · next check due ${when.join(" or ")}` : "";
 }
 
 // ------------------------------------------------------------------ operator prompts
@@ -440,6 +459,19 @@ $("again-dialog").onclose = () => {
 $("qualify").onclick = () => {
   unlockSound();
   send("/api/runs", named({procedure: "qualify"}, "requested_by"));
+};
+$("check").onclick = () => {
+  // the page asks for the check standard: it is what the check identifies and measures
+  unlockSound();
+  const standard = (status && status.checks && status.checks.standard) || "";
+  $("check-message").textContent = `Put the check standard ${standard} in the fixture and ` +
+    "clamp it, then check the station (about a minute of stand time).";
+  $("check-dialog").showModal();
+};
+$("check-dialog").onclose = () => {
+  if ($("check-dialog").returnValue === "check") {
+    send("/api/runs", named({procedure: "check"}, "requested_by"));
+  }
 };
 $("abort").onclick = () => {
   if (status && status.run && status.run.run_id) {

@@ -1,0 +1,143 @@
+"""Intermediate checks on the simulated bench, through the real stacks: the issue's
+scenario end to end (a seat field appears after the qualification; the check that is due
+finds it, the EOLs since are put under review), and a dedicated check standard."""
+
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+import procedures
+from rig import config as station_config
+from rig.cli import app
+from rig.prompts import Prompts
+from rig.records import RecordStore
+from rig.runner import RunOptions
+from rig.sim.operator import SimOperator
+
+SEAT_FIELD_UT = (0.2, -0.1, 0.2)  # 0.3 µT, as the seat holds a probe
+
+STATION = """\
+name = "EOL-C"
+records_dir = "runs"
+[capture]
+samples_per_pose = 20
+validation_samples_per_pose = 10
+[stand]
+timeout_s = 0.2
+[qualification]
+samples_per_pose = 50
+revisits = 2
+max_repeatability_mdeg = 100.0  # not measurable at 50 samples: the flow is what is tested
+[checks]
+every_runs = 5
+[sim]
+time_scale = 0.0
+[sim.stand]
+seat_field_ut = {field}
+"""
+
+
+def _station(tmp_path, field=(0.0, 0.0, 0.0)):
+    path = tmp_path / "station.toml"
+    path.write_text(STATION.format(field=list(field)))
+    return path, station_config.load(path)
+
+
+def _probe(config, serial):
+    """The same station with another probe in the fixture."""
+    return dataclasses.replace(config, sim=dataclasses.replace(
+        config.sim, probe=dataclasses.replace(config.sim.probe, serial=serial)))
+
+
+def _run(procedure, config):
+    prompts = Prompts()
+    SimOperator(prompts)  # turns the master in its seat when the qualification asks
+    return procedures.execute(RunOptions(procedure), config, sim=True, prompts=prompts)
+
+
+def _cli(*args):
+    result = CliRunner().invoke(app, list(args))
+    return result.exit_code, result.stdout
+
+
+def test_a_seat_field_after_the_qualification_is_found_and_the_eols_since_are_suspect(
+        tmp_path):
+    path, clean = _station(tmp_path)
+    qualified = _run("qualify", clean)
+    assert qualified.status == "pass", qualified.record["summary"]["reason"]
+    assert "check_baseline" in json.loads((qualified.run_dir / "qualification.json").read_text())
+    eols = [_run("eol", _probe(clean, f"PR-00020{k}")) for k in (1, 2)]
+    _, magnetised = _station(tmp_path, SEAT_FIELD_UT)
+    # three more probes pass with the seat's field in their coefficients: unavoidable,
+    # nothing in one probe's captures can tell it from the probe's own bias
+    eols += [_run("eol", _probe(magnetised, f"PR-00020{k}")) for k in (3, 4, 5)]
+    assert [r.status for r in eols] == ["pass"] * 5
+    assert all(r.record["summary"]["coefficients_written"] for r in eols)
+
+    refused = _run("eol", _probe(magnetised, "PR-000206"))  # the sixth: a check is due
+    assert refused.status == "error" and refused.exit_code == 2
+    reason = refused.record["summary"]["reason"]
+    assert "a check is due (5 EOLs since the last qualification" in reason
+    assert "rig check" in reason and "nothing was done to the probe" in reason
+    assert refused.record["steps"] == []
+
+    code, out = _cli("check", "--sim", "--station", str(path), "--json")
+    doc = json.loads(out)
+    assert code == 1 and doc["verdict"] == "fail" and doc["cause"] == "seat"
+    assert doc["reason"].startswith("the magnetic field of the seat")
+    assert "rig runs suspects" in doc["action"]
+    check_doc = json.loads((tmp_path / "runs" / "qualification" / "checks" /
+                            f"{doc['run_id']}.json").read_text())
+    se = np.sqrt(np.diag(np.array(check_doc["estimate"]["covariance"])[:3, :3]))
+    measured = np.array(doc["seat_field_vector_nt"])
+    assert np.all(np.abs(measured - np.array(SEAT_FIELD_UT) * 1e3) <= 3 * se), (measured, se)
+    assert doc["seat_field_nt"] == pytest.approx(np.linalg.norm(measured))
+    assert doc["measurements"]["seat_field_change_nt"] > 250.0
+
+    ids = [r.run_id for r in eols]
+    code, out = _cli("runs", "suspects", "--json", "--station", str(path))
+    listed = json.loads(out)
+    assert code == 0 and [s["run_id"] for s in listed] == ids  # exactly the five, in order
+    assert all(s["check_run"] == doc["run_id"] and s["since"]["run_id"] == qualified.run_id
+               for s in listed)
+    store = RecordStore(tmp_path / "runs")
+    for run_id in ids:
+        record = store.load(run_id)
+        assert record["suspect"]["state"] == "open" and record["summary"]["suspect"] == "open"
+        assert record["revision"] > 1  # a new revision, for the index and the central store
+        report = (store.find(run_id) / "report.html").read_text()
+        assert "UNDER REVIEW" in report and "@top-center" in report
+
+    again = _run("eol", _probe(magnetised, "PR-000206"))
+    assert again.exit_code == 2 and "last check" in again.record["summary"]["reason"]
+
+    _station(tmp_path)  # the seat is demagnetised
+    code, out = _cli("check", "--sim", "--station", str(path), "--json")
+    assert code == 0 and json.loads(out)["verdict"] == "pass"
+    after = _run("eol", _probe(clean, "PR-000206"))
+    assert after.status == "pass", after.record["summary"]["reason"]
+    still = [s["run_id"] for s in json.loads(_cli("runs", "suspects", "--json", "--station",
+                                                  str(path))[1])]
+    assert still == ids  # a passing check clears nobody
+
+    # cleared by a named person with a reason, or by calibrating that probe again
+    code, out = _cli("runs", "clear-suspect", ids[0], "--by", "Q. Engineer", "--reason",
+                     "field found 0.02 µT at its calibration: within AZ limits", "--station",
+                     str(path), "--json")
+    assert code == 0 and json.loads(out)["cleared"]["by"] == "Q. Engineer"
+    assert _cli("runs", "clear-suspect", ids[0], "--by", "Q. Engineer", "--reason", "again",
+                "--station", str(path))[0] == 2  # not suspect any more: refused
+    recalibrated = _run("eol", _probe(clean, "PR-000202"))
+    assert recalibrated.record["summary"]["suspects_cleared"] == [ids[1]]
+    record = store.load(ids[1])
+    assert record["suspect"]["state"] == "cleared"
+    assert record["suspect"]["cleared"]["run"] == recalibrated.run_id
+    assert [t["action"] for t in record["suspect"]["trail"]] == ["marked", "cleared"]
+    assert "UNDER REVIEW" not in (store.find(ids[1]) / "report.html").read_text()
+    code, out = _cli("runs", "suspects", "--format", "csv", "--station", str(path))
+    lines = out.splitlines()
+    assert lines[0].startswith("run_id,serial,started_at") and len(lines) == 1 + 3
+    assert {line.split(",")[0] for line in lines[1:]} == set(ids[2:])
