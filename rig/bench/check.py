@@ -38,14 +38,22 @@ def clopper_pearson(k: int, n: int, level: float = 0.95) -> tuple[float, float]:
     return low, high
 
 
-def _run(procedure: str, config: StationConfig) -> RunResult:
-    prompts = Prompts()
-    SimOperator(prompts)  # answers at once; the bench turns the probe when asked to
-    result = execute(RunOptions(procedure), config, sim=True, prompts=prompts)
-    if result.status not in ("pass", "fail"):
-        raise RigError(f"{procedure} on the simulated bench: {result.status}: "
-                       f"{result.record['summary'].get('reason')}")
-    return result
+RETRIES = 2  # a run that ends in a device error (a loaded host's timeout) is run again
+
+
+def _run(procedure: str, config: StationConfig, errors: list[str]) -> RunResult:
+    """A run that reached a verdict; one that did not is noted in ``errors`` and run again
+    (up to ``RETRIES`` times): the station's troubles are not the check's findings."""
+    for _ in range(RETRIES + 1):
+        prompts = Prompts()
+        SimOperator(prompts)  # answers at once; the bench turns the probe when asked to
+        result = execute(RunOptions(procedure), config, sim=True, prompts=prompts)
+        if result.status in ("pass", "fail"):
+            return result
+        errors.append(f"{procedure} {result.run_id}: {result.status}: "
+                      f"{result.record['summary'].get('reason')}")
+    raise RigError(f"{procedure} on the simulated bench did not reach a verdict "
+                   f"{RETRIES + 1} times: {errors[-1]}")
 
 
 def _stand(config: StationConfig, **changes: Any) -> StationConfig:
@@ -68,7 +76,8 @@ def run_bench(
     started = time.monotonic()
     changes = [("seat", f) for f in fields_ut] + [("stand", t) for t in axis_tilts_deg]
     found: dict[int, list[dict[str, Any]]] = {k: [] for k in range(len(changes))}
-    qualify_s = []
+    qualify_s: list[float] = []
+    errors: list[str] = []
     for _ in range(qualifications):
         with tempfile.TemporaryDirectory() as tmp:
             config = StationConfig(
@@ -77,7 +86,7 @@ def run_bench(
                                     at_start=False),
                 sim=SimConfig(time_scale=0.0, stand=SimStandConfig()),
             )
-            qualified = _run("qualify", config)
+            qualified = _run("qualify", config, errors)
             if qualified.status != "pass":
                 raise RigError("the clean stand did not qualify: "
                                f"{qualified.record['summary'].get('reason')}")
@@ -91,9 +100,9 @@ def run_bench(
                     else:
                         changed = _stand(config, geometry=SimStandGeometry(
                             inclination_axis_tilt_deg=(size, 0.0)))
-                    found[k].append(_trial(_run("check", changed), truth))
-    return [_row(what, size, found[k], qualify_s, time.monotonic() - started)
-            for k, (what, size) in enumerate(changes)]
+                    found[k].append(_trial(_run("check", changed, errors), truth))
+    return [_row(what, size, found[k], qualify_s, time.monotonic() - started) | {
+        "runs_without_verdict": errors} for k, (what, size) in enumerate(changes)]
 
 
 def _trial(result: RunResult, truth_ut: np.ndarray) -> dict[str, Any]:

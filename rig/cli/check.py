@@ -113,3 +113,5 @@ def bench(
     console.print(table)
     say("qualification stand time {} s each; wall {} s", f"{rows[0]['qualify_stand_time_s']:.0f}",
         f"{rows[0]['wall_s']:.0f}")
+    for line in rows[0]["runs_without_verdict"]:
+        say("[yellow]run again (no verdict): {}[/]", line, soft_wrap=True)

@@ -69,6 +69,10 @@ dip_deg = 58.2
          "can never pass"),
         ("[capture]\nmax_drop_fraction = 0.9", "capture.max_drop_fraction", "0 … 0.5"),
         ("[sim]\ntime_scale = -1", "sim.time_scale", "0 … 1000"),
+        ("[checks]\nshift_starts = ['06:00', '25:00']", "checks.shift_starts[1]",
+         "expected a time HH:MM, got '25:00'"),
+        ("[checks]\non_due = 'maybe'", "checks.on_due", "'refuse', 'warn'"),
+        ("[checks]\nstandard_serial = 'X'", "checks.standard_serial", "PR-nnnnnn"),
     ],
 )
 def test_errors_name_file_key_and_expectation(tmp_path: Path, text, key, problem):
@@ -143,3 +147,14 @@ def test_the_simulated_stands_geometry_and_seat_field():
         config.loads("[sim.stand.geometry]\ninclination_axis_tilt_deg = [0.1]\n", "s.toml")
     with pytest.raises(ConfigError, match=r"seat_field_ut\[1\].*expected a value in"):
         config.loads("[sim.stand]\nseat_field_ut = [0, 1000, 0]\n", "s.toml")
+
+
+def test_a_station_with_a_checks_table_checks_itself(tmp_path: Path):
+    assert not config.StationConfig().checks.enabled  # the built-in bench: as before
+    f = tmp_path / "station.toml"
+    f.write_text("[checks]\nevery_runs = 5\nstandard_certificate = 'PR-000901.json'\n")
+    c = config.load(f).checks
+    assert c.enabled and c.every_runs == 5 and c.every_hours == 8.0 and c.on_due == "refuse"
+    assert c.standard_certificate == tmp_path / "PR-000901.json"  # relative: to the file
+    f.write_text("[checks]\nenabled = false\nevery_runs = 5\n")
+    assert not config.load(f).checks.enabled
