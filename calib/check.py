@@ -43,6 +43,7 @@ from scipy.stats import chi2, norm
 from calib import design, frames, tour
 from calib.errors import InputDataError
 from calib.information import Noise, covariance
+from calib.quantities import CHECK_TERMS
 from calib.refine import PoseNoise, RawModel, solve_lm, whitening
 from calib.seat import Certificate, propagate, swing_twist
 from calib.stand import N_GEOMETRY
@@ -63,14 +64,7 @@ PARAMETER_NAMES = (
 )  # fmt: skip
 
 # what a check reports, in the station's terms (the qualification's measurement names)
-QUANTITY_NAMES = (
-    "seat_field_x_nt", "seat_field_y_nt", "seat_field_z_nt",  # the probe's frame
-    "seat_tilt_y_deg", "seat_tilt_z_deg", "toolface_zero_deg",
-    "stand_azimuth_zero_deg", "stand_inclination_zero_deg",
-    "stand_inclination_axis_tilt_deg", "stand_toolface_axis_tilt_deg",
-    "stand_encoder_scale_azimuth_ppm", "stand_encoder_scale_inclination_ppm",
-    "stand_encoder_scale_toolface_ppm",
-)  # fmt: skip
+QUANTITY_NAMES = tuple(name for name, _ in CHECK_TERMS)
 N_QUANTITIES = len(QUANTITY_NAMES)
 POWER = 0.99  # a check's sensitivity: the change it detects this often
 

@@ -40,3 +40,16 @@ QUANTITIES = (
     Quantity("dip", "dip", "dip", "dip", "dip_err_deg", "dip_err_deg", "dip_deg", "deg", "°"),
 )  # fmt: skip
 BY_KEY = {q.key: q for q in QUANTITIES}
+
+
+# the station's terms an intermediate check reports (calib.check, procedures/check.py): the
+# seat's field (nT, the probe's frame) and tilt, its toolface zero, the stand's zero offsets
+# and geometry — the qualification's measurement names, each with its unit
+CHECK_TERMS = (
+    ("seat_field_x_nt", "nT"), ("seat_field_y_nt", "nT"), ("seat_field_z_nt", "nT"),
+    ("seat_tilt_y_deg", "deg"), ("seat_tilt_z_deg", "deg"), ("toolface_zero_deg", "deg"),
+    ("stand_azimuth_zero_deg", "deg"), ("stand_inclination_zero_deg", "deg"),
+    ("stand_inclination_axis_tilt_deg", "deg"), ("stand_toolface_axis_tilt_deg", "deg"),
+    ("stand_encoder_scale_azimuth_ppm", "ppm"), ("stand_encoder_scale_inclination_ppm", "ppm"),
+    ("stand_encoder_scale_toolface_ppm", "ppm"),
+)  # fmt: skip

@@ -21,13 +21,13 @@ from __future__ import annotations
 from procedures.capture import capture_all, pose_sets
 from procedures.check import check_due, recalibrated
 from procedures.fit import fit
+from procedures.history import compare
 from procedures.identify import identify
 from procedures.qualify import reference_equipment, station_correction
 from procedures.tour import CALIBRATION, VALIDATION
 from procedures.verify import verify
 from procedures.write import write
-from rig.records.seat_watch import seat_shift
-from rig.records.stats import seat_warning
+from rig.records.seat_watch import seat_shift, warning
 from rig.runner import Context
 
 
@@ -36,7 +36,7 @@ def eol(ctx: Context) -> None:
     station_correction(ctx)  # a station whose qualification does not allow it: refused
     shift = seat_shift(ctx.config)  # the probes calibrated here since it: the seat's watch
     check_due(ctx, shift)  # a station due a check, or whose last check failed: refused
-    seat = seat_warning(shift)
+    seat = warning(shift)
     if seat:
         ctx.files.record.setdefault("warnings", []).append(seat)
         ctx.emit("message", text=f"warning: {seat}")
@@ -47,6 +47,7 @@ def eol(ctx: Context) -> None:
     fit(ctx)
     if ctx.failed:
         return
+    compare(ctx)  # a probe that comes back: its hard iron against its calibration before
     verify(ctx)
     if not ctx.results.get("verified"):
         ctx.emit("message", text="verification failed: nothing was written to the probe")

@@ -437,7 +437,8 @@ def stats_command(
         found = central_eol_runs(config, start, serial_prefix, station_name)
     else:
         with exits_on_error():
-            found = RecordStore(config.records_dir).eol_runs(start, serial_prefix)
+            found = RecordStore(config.records_dir).eol_runs(start, serial_prefix,
+                                                             ("eol", "check"))
     result = stats.compute([stats.run_point(r, c) for r, c in found])
     if as_json:
         print_json(result.to_dict())
@@ -476,7 +477,7 @@ def stats_command(
     for name in ("quantity", "n", "centre", "LCL", "UCL", "last", "out of control"):
         charts.add_column(name, justify="left" if name == "quantity" else "right")
     for name, chart in (*[(m.words, m.chart) for m in result.max_errors if m.chart],
-                        *result.coefficients, *result.stand_offsets):
+                        *result.coefficients, *result.stand_offsets, *result.checks):
         charts.add_row(*map(cell, (name, len(chart.values), _g(chart.centre), _g(chart.lcl),
                                    _g(chart.ucl), _g(chart.values[-1] if chart.values else None),
                                    ", ".join(chart.run_ids[i] for i in chart.out_of_control)

@@ -54,7 +54,7 @@ from rig.records import Interrupted, RecordStore, check_probe, reconcile, stats,
 from rig.records.checks import check_state, note_event
 from rig.records.qualification import station_state
 from rig.records.release import check_name
-from rig.records.seat_watch import seat_shift
+from rig.records.seat_watch import seat_shift, warning
 from rig.runner import Cancel, Event, RunOptions, RunResult
 from rig.sim.bench import SimBench
 from rig.station import station_lock
@@ -310,7 +310,7 @@ class StationService:
                 "end_sound": self.config.daemon.end_sound,
                 "limits": dataclasses.asdict(self.config.limits),
                 "qualification": station_state(self.config).to_dict(),
-                "seat_warning": stats.seat_warning(self._seat),
+                "seat_warning": warning(self._seat),
                 "checks": check_state(self.config, self.store, seat_since_run=(
                     None if self._seat is None else self._seat.since_run)).to_dict(),
                 "operator": {**(self._operator or {"name": None, "since": None}),
@@ -336,7 +336,7 @@ class StationService:
     ) -> tuple[stats.Stats, list[stats.RunPoint]]:
         """The trends across units of this station's records (rig runs stats)."""
         start = None if since is None else stats.since_text(since, "since")
-        points = self.store.eol_points(start, serial_prefix)
+        points = self.store.eol_points(start, serial_prefix, ("eol", "check"))
         return stats.compute(points), points
 
     def record(self, run_id: str) -> dict[str, Any]:

@@ -217,7 +217,8 @@ def render(
                 out.append(f"<figure>{svg}</figure>")
         out.append("</section>")
     for heading, group in (("Control charts: key coefficients", stats.coefficients),
-                           ("Stand offsets per run", stats.stand_offsets)):
+                           ("Stand offsets per run", stats.stand_offsets),
+                           ("Intermediate checks: the station's terms", stats.checks)):
         if group:
             out.append(f"<h2>{_esc(heading)}</h2><section class=grid>")
             out += [f"<figure>{control_chart(name, chart)}</figure>" for name, chart in group]

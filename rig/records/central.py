@@ -527,6 +527,24 @@ def probe_history(conn: psycopg.Connection[Any], serial: str) -> dict[str, Any] 
     return {**probe, "runs": runs}
 
 
+def previous_calibration(
+    conn: psycopg.Connection[Any], serial: str, before: str
+) -> dict[str, Any] | None:
+    """The latest calibration written to ``serial`` anywhere on the line before ``before``
+    (an ISO time): its run, station, start and coefficients.json; None when there is none."""
+    with conn.cursor(row_factory=dict_row) as cur:
+        cur.execute(
+            "SELECT c.run_id, r.station, r.record->>'started_at' AS started_at, c.document"
+            " FROM coefficients c JOIN runs r USING (run_id)"
+            " WHERE c.serial = %s AND c.written AND r.started_at < %s::timestamptz"
+            " ORDER BY r.started_at DESC, r.run_id DESC LIMIT 1",
+            (serial, before),
+        )
+        row = cur.fetchone()
+    conn.rollback()
+    return row
+
+
 def eol_runs(
     conn: psycopg.Connection[Any],
     since: str | None = None,

@@ -46,7 +46,7 @@ from dataclasses import asdict, dataclass, field, replace
 from datetime import UTC, datetime
 from typing import Any
 
-from calib.quantities import QUANTITIES
+from calib.quantities import CHECK_TERMS, QUANTITIES
 from rig.errors import BadInput
 
 D2 = 1.128  # the expected range of two normal values, in σ
@@ -83,6 +83,11 @@ class RunPoint:
     # runs whatever its wall clock said (None: a run from before it was counted)
     sequence: int | None = None
     station: str | None = None
+    # an intermediate check's station terms (calib.quantities.CHECK_TERMS)
+    check_terms: Mapping[str, float] = field(default_factory=dict)
+    # a returning probe's hard-iron shift since its calibration before (run.json
+    # ``history``: ``shift``, ``shift_covariance`` and their ``unit``), for the seat's watch
+    hard_iron_shift: Mapping[str, Any] | None = None
 
 
 def _finite(v: Any) -> bool:
@@ -115,7 +120,32 @@ def run_point(record: Mapping[str, Any], coefficients: Mapping[str, Any] | None)
         stand_offsets=stand_offsets(coefficients) if coefficients else {},
         sequence=record["sequence"] if _is_count(record.get("sequence")) else None,
         station=(record.get("station") or {}).get("name"),
+        check_terms=_check_terms(record),
+        hard_iron_shift=_hard_iron_shift(record),
     )
+
+
+def _hard_iron_shift(record: Mapping[str, Any]) -> dict[str, Any] | None:
+    found = record.get("history")
+    if not isinstance(found, Mapping):
+        return None
+    change, cov = found.get("shift"), found.get("shift_covariance")
+    if (isinstance(change, list) and len(change) == 3 and all(map(_finite, change))
+            and isinstance(cov, list) and len(cov) == 3
+            and all(isinstance(r, list) and len(r) == 3 and all(map(_finite, r)) for r in cov)):
+        return {"shift": change, "shift_covariance": cov, "unit": str(found.get("unit"))}
+    return None
+
+
+def _check_terms(record: Mapping[str, Any]) -> dict[str, float]:
+    """A check's station terms, each charted as "check: <name> (<unit>)"."""
+    if record.get("procedure") != "check":
+        return {}
+    step = next((s for s in record.get("steps") or [] if s.get("name") == "check"), None)
+    units = dict(CHECK_TERMS)
+    return {f"check: {m['name']} ({units[m['name']]})": m["value"]
+            for m in (step or {}).get("measurements") or []
+            if m.get("name") in units and _finite(m.get("value"))}
 
 
 def _is_count(v: Any) -> bool:
@@ -438,6 +468,7 @@ class Stats:
     coefficients: tuple[tuple[str, ControlChart], ...]
     stand_offsets: tuple[tuple[str, ControlChart], ...]
     signals: tuple[Signal, ...] = ()  # of every chart, in chart order
+    checks: tuple[tuple[str, ControlChart], ...] = ()  # the intermediate checks' terms
     seat_warning: str | None = None
 
     def to_dict(self) -> dict[str, Any]:
@@ -484,7 +515,9 @@ def compute(points: Sequence[RunPoint]) -> Stats:
         ))
     coefficients = _charts(eol, "coefficients")
     offsets = _charts(eol, "stand_offsets")
-    charts = [m.chart for m in max_errors if m.chart] + [c for _, c in (*coefficients, *offsets)]
+    checks = _charts([p for p in ordered if p.procedure == "check"], "check_terms")
+    charts = [m.chart for m in max_errors if m.chart] + [
+        c for _, c in (*coefficients, *offsets, *checks)]
     shift = seat_shift(dict(coefficients))
     signals = tuple(s for c in charts for s in c.signals) + ((shift,) if shift else ())
     return Stats(
@@ -498,6 +531,7 @@ def compute(points: Sequence[RunPoint]) -> Stats:
         stand_offsets=offsets,
         signals=signals,
         seat_warning=seat_warning(shift),
+        checks=checks,
     )
 
 

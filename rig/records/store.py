@@ -453,27 +453,30 @@ class RecordStore:
             return [RunSummary(*r) for r in con.execute(query, args)]
 
     def eol_runs(
-        self, since: str | None = None, serial_prefix: str | None = None
+        self, since: str | None = None, serial_prefix: str | None = None,
+        procedures: tuple[str, ...] = ("eol",),
     ) -> list[tuple[dict[str, Any], dict[str, Any] | None]]:
         """The EOL runs (run.json, coefficients.json or None) started on or after ``since``
         (an ISO date or time, UTC) of serials starting with ``serial_prefix``, oldest
-        first: what the trends (rig.records.stats) are computed from. A damaged record is
-        left out (the index names it)."""
+        first: what the trends (rig.records.stats) are computed from (``procedures``: with
+        the intermediate checks too, for their charts). A damaged record is left out (the
+        index names it)."""
         out = []
-        for run_dir in self._eol_dirs(since, serial_prefix):
+        for run_dir in self._eol_dirs(since, serial_prefix, procedures):
             pair = _read_eol(run_dir)
             if pair is not None:
                 out.append(pair)
         return out
 
     def eol_points(
-        self, since: str | None = None, serial_prefix: str | None = None
+        self, since: str | None = None, serial_prefix: str | None = None,
+        procedures: tuple[str, ...] = ("eol",),
     ) -> list[stats.RunPoint]:
         """The trend points of ``eol_runs`` (``stats.run_point`` of each); a run whose
         files have not changed since this store last read them is not read again, so the
         daemon's /stats stays quick on a year of records."""
         out = []
-        for run_dir in self._eol_dirs(since, serial_prefix):
+        for run_dir in self._eol_dirs(since, serial_prefix, procedures):
             stamp = _files_stamp(run_dir)
             known = self._points.get(run_dir)
             if known is None or known[0] != stamp:
@@ -485,8 +488,11 @@ class RecordStore:
             out.append(known[1])
         return out
 
-    def _eol_dirs(self, since: str | None, serial_prefix: str | None) -> list[Path]:
-        query, args = "SELECT path FROM runs WHERE procedure = 'eol'", []
+    def _eol_dirs(
+        self, since: str | None, serial_prefix: str | None, procedures: tuple[str, ...]
+    ) -> list[Path]:
+        query = f"SELECT path FROM runs WHERE procedure IN ({', '.join('?' * len(procedures))})"
+        args: list[Any] = list(procedures)
         if since is not None:
             query += " AND started_at >= ?"
             args.append(since)

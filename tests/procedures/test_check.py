@@ -16,6 +16,7 @@ from rig.prompts import Prompts
 from rig.records import RecordStore
 from rig.runner import RunOptions
 from rig.sim.operator import SimOperator
+from rig.sim.world import EarthField
 
 SEAT_FIELD_UT = (0.2, -0.1, 0.2)  # 0.3 µT, as the seat holds a probe
 
@@ -130,14 +131,26 @@ def test_a_seat_field_after_the_qualification_is_found_and_the_eols_since_are_su
     assert code == 0 and json.loads(out)["cleared"]["by"] == "Q. Engineer"
     assert _cli("runs", "clear-suspect", ids[0], "--by", "Q. Engineer", "--reason", "again",
                 "--station", str(path))[0] == 2  # not suspect any more: refused
-    recalibrated = _run("eol", _probe(clean, "PR-000202"))
-    assert recalibrated.record["summary"]["suspects_cleared"] == [ids[1]]
-    record = store.load(ids[1])
+    # PR-000203 comes back: calibrated again in the clean seat, its hard iron is the seat's
+    # field less than when the magnetised seat calibrated it (the probe's own history)
+    recalibrated = _run("eol", _probe(clean, "PR-000203"))
+    assert recalibrated.record["summary"]["suspects_cleared"] == [ids[2]]
+    record = store.load(ids[2])
     assert record["suspect"]["state"] == "cleared"
     assert record["suspect"]["cleared"]["run"] == recalibrated.run_id
     assert [t["action"] for t in record["suspect"]["trail"]] == ["marked", "cleared"]
-    assert "UNDER REVIEW" not in (store.find(ids[1]) / "report.html").read_text()
+    assert "UNDER REVIEW" not in (store.find(ids[2]) / "report.html").read_text()
+    came_back = recalibrated.record["history"]
+    assert came_back["previous_run"] == ids[2] and came_back["significant"]
+    # the simulated bench's magnetometers are normalised to its field (52 µT)
+    assert came_back["unit"] == "of the field"
+    shift_se = np.sqrt(np.diag(came_back["shift_covariance"]))
+    expected = -np.array(SEAT_FIELD_UT) / EarthField().total_field_ut
+    assert np.all(np.abs(np.array(came_back["shift"]) - expected) <= 4 * shift_se), (
+        came_back["shift"], expected, shift_se)
+    assert any("came back with its hard iron shifted by" in w
+               for w in recalibrated.record["warnings"])
     code, out = _cli("runs", "suspects", "--format", "csv", "--station", str(path))
     lines = out.splitlines()
     assert lines[0].startswith("run_id,serial,started_at") and len(lines) == 1 + 3
-    assert {line.split(",")[0] for line in lines[1:]} == set(ids[2:])
+    assert {line.split(",")[0] for line in lines[1:]} == {ids[1], ids[3], ids[4]}

@@ -233,3 +233,44 @@ def test_suspects_are_marked_listed_and_cleared_with_a_trail(tmp_path):
     assert suspects.clear_recalibrated(store, serial, "20261201-120000-0e0e0e") == [ids[1]]
     assert suspects.listing(store) == []
     assert len(suspects.listing(store, include_cleared=True)) == 2
+
+
+def test_the_checks_terms_are_charted_with_run_rules():
+    from rig.records import stats
+
+    rng = np.random.default_rng(3)
+    field = [*rng.normal(0.0, 3.0, 12), *rng.normal(300.0, 3.0, 4)]  # a seat magnetised
+    points = [stats.run_point({
+        "run_id": f"20261201-{k:02d}0000-0c0c0c", "procedure": "check", "status": "pass",
+        "started_at": f"2026-12-01T{k:02d}:00:00Z", "sequence": k,
+        "station": {"name": "EOL-1"}, "probe": {"serial": "PR-000900"},
+        "steps": [{"name": "check", "measurements": [
+            {"name": "seat_field_x_nt", "value": v, "unit": "nT"},
+            {"name": "seat_field_change_nt", "value": abs(v), "unit": "nT"}]}],
+    }, None) for k, v in enumerate(field)]
+    found = stats.compute(points)
+    assert [name for name, _ in found.checks] == ["check: seat_field_x_nt (nT)"]
+    chart = found.checks[0][1]
+    assert chart.values == tuple(field) and chart.out_of_control
+    assert any(s.chart == "check: seat_field_x_nt (nT)" and s.rule == 1 for s in found.signals)
+    assert found.yields.runs == 0  # a check is no EOL: the yields are the units'
+
+
+def test_returning_probes_that_shifted_alike_are_a_seat_warning(tmp_path):
+    from rig.records import seat_watch, stats
+
+    def point(k, change):
+        return stats.RunPoint(f"20261201-{k:02d}0000-0e0e0e", f"PR-00030{k}", "eol", "pass",
+                              f"2026-12-01T{k:02d}:00:00Z", sequence=k, hard_iron_shift={
+                                  "shift": change, "unit": "nT",
+                                  "shift_covariance": (np.eye(3) * 25.0).tolist()})
+
+    alike = [point(k, [300.0 + k, -2.0 * k, 1.0]) for k in (1, 2)]
+    shift = seat_watch.returning_shift(alike, 1e-4)
+    assert shift is not None and shift.run_ids == tuple(p.run_id for p in alike)
+    words = seat_watch.warning(shift)
+    assert words.startswith("the seat may be magnetised: the hard iron of 2 returning probes "
+                            "shifted together by (+302, -3, +1) nT")
+    assert "rig check" in words
+    assert seat_watch.returning_shift([point(1, [300.0, 0.0, 0.0]), point(2, [0.0, 0.0, 0.0])],
+                                      1e-4) is None
