@@ -46,7 +46,6 @@ from rig.captures import read_captures
 from rig.config import StationConfig
 from rig.errors import BadInput
 from rig.records import checks, suspects
-from rig.records import qualification as station
 from rig.records.stats import Signal
 from rig.report import rewrite_report
 from rig.runner import Context, Limit, Step
@@ -147,12 +146,13 @@ def _stops(ctx: Context, pose_set: Any) -> tuple[Stop, ...]:
 
 def check(ctx: Context) -> None:
     serial, cert, cert_path = standard(ctx.config)  # refused before anything moves
-    state = checks.check_state(ctx.config, ctx.files.store)
-    ctx.files.record["checks"] = state.to_dict()
-    qualified = station.station_state(ctx.config).applied
-    if qualified is None or state.since is None:
+    reference = checks.since(ctx.config)
+    if reference is None:
         raise BadInput(f"station {ctx.config.name} has no passing qualification to check "
                        "against: qualify it first (rig qualify)")
+    qualified, since = reference
+    if ctx.config.checks.enabled:
+        ctx.files.record["checks"] = checks.check_state(ctx.config, ctx.files.store).to_dict()
     base = checks.baseline(qualified, serial)
     c = ctx.config.checks
     pose_set = load_pose_set(c.poses)
@@ -167,13 +167,13 @@ def check(ctx: Context) -> None:
                                    pose_set_sha256=pose_set_digest(pose_set))
         capture_tour(ctx, step, _stops(ctx, pose_set), FILES, c.samples_per_pose)
     with ctx.step("check") as step:
-        found = assess(ctx, step, cert, base, state.since)
+        found = assess(ctx, step, cert, base, since)
         document = checks.document(
             ctx.run_id, ctx.config, found["verdict"], found["cause"], found["reason"],
             found["action"], {"serial": serial, "certificate": str(cert_path),
                               "certificate_sha256": hashlib.sha256(
                                   cert_path.read_bytes()).hexdigest()},
-            qualification=qualified.run_id, since=state.since.to_dict(), baseline=base.how,
+            qualification=qualified.run_id, since=since.to_dict(), baseline=base.how,
             **{k: v for k, v in found.items()
                if k not in ("verdict", "cause", "reason", "action")},
             measurements=step.record["measurements"],

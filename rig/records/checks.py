@@ -24,6 +24,7 @@ review are rig.records.suspects'.
 from __future__ import annotations
 
 import json
+import logging
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
@@ -52,6 +53,7 @@ VERDICTS = ("pass", "fail")
 CAUSES = ("seat", "stand", "standard", "check")
 
 State = Literal["off", "none", "ok", "due", "failed"]
+log = logging.getLogger("rig.records")
 
 
 class NotChecked(BadInput):
@@ -274,10 +276,13 @@ def note_event(config: StationConfig, kind: str, detail: str) -> None:
     if not config.checks.enabled:
         return
     path = directory(config.records_dir) / EVENTS
-    path.parent.mkdir(parents=True, exist_ok=True)
     line = json.dumps({"kind": kind, "at": utc_now(), "detail": detail, "station": config.name})
-    with path.open("a", encoding="utf-8") as f:
-        f.write(line + "\n")
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with path.open("a", encoding="utf-8") as f:
+            f.write(line + "\n")
+    except OSError as exc:  # never the end of what noted it: said, and no check made due
+        log.warning("%s: the event %r (%s) not noted: %s", path, kind, detail, exc)
 
 
 def events(records_dir: Path, station_name: str) -> list[Event]:
@@ -400,6 +405,24 @@ def _shift_began(starts: Sequence[str], after: datetime, now: datetime) -> datet
     return found
 
 
+def _since(qualified: Qualification, checks: Sequence[Check]) -> tuple[Check | None, Since]:
+    """The latest check since the qualification, and what the count starts from."""
+    own = [k for k in checks if k.checked_at >= qualified.qualified_at]
+    passed = [k for k in own if k.passed]
+    since = (Since(passed[-1].run_id, passed[-1].checked_at, "check") if passed
+             else Since(qualified.run_id, qualified.qualified_at, "qualification"))
+    return (own[-1] if own else None), since
+
+
+def since(config: StationConfig) -> tuple[Qualification, Since] | None:
+    """The passing qualification a check is judged against and the last passing check or
+    that qualification, whichever is later (None: the station has no passing one)."""
+    qualified = station.station_state(config).applied
+    if qualified is None:
+        return None
+    return qualified, _since(qualified, history(config.records_dir, config.name)[0])[1]
+
+
 def check_state(
     config: StationConfig,
     store: RecordStore | None = None,
@@ -420,11 +443,7 @@ def check_state(
     if qualified is None:
         return CheckState(True, "none", qualification=None, last=None, since=None,
                           reason=None, skipped=tuple(bad), **base)
-    own = [k for k in checks if k.checked_at >= qualified.qualified_at]
-    last = own[-1] if own else None
-    passed = [k for k in own if k.passed]
-    since = (Since(passed[-1].run_id, passed[-1].checked_at, "check") if passed
-             else Since(qualified.run_id, qualified.qualified_at, "qualification"))
+    last, since = _since(qualified, checks)
     store = store or RecordStore(config.records_dir)
     runs = runs_after(store, since)
     eols = [r for r in runs if r.procedure == "eol" and r.status in VERDICTS]

@@ -140,7 +140,12 @@ def test_other_file_problems():
     assert issubclass(PoseSetError, BadInput)
 
 
-@pytest.mark.parametrize("name", sorted(available_pose_sets()))
+# the sets a calibration is fitted to (the intermediate check's set is for the check's
+# model, which holds the standard's coefficients: test_the_check_set_below)
+CALIBRATION_SETS = sorted(set(available_pose_sets()) - {"check"})
+
+
+@pytest.mark.parametrize("name", CALIBRATION_SETS)
 def test_the_stand_offsets_are_identifiable_on_every_shipped_set(name):
     # from the Fisher information of the joint model (calib.refine) at the bench's noise
     # and the sim stand's repeatability, for a few random probes: the stand's azimuth and
@@ -169,3 +174,20 @@ def test_the_stand_offsets_are_identifiable_on_every_shipped_set(name):
         assert abs(corr[a, i]) < 0.3 and abs(corr[a, DIP_PARAM]) < 0.3
         assert abs(corr[i, DIP_PARAM]) < 0.3
         assert np.abs(corr[[a, i], :24]).max() < 0.8
+
+
+def test_the_check_set_sees_every_judged_term_within_two_minutes():
+    from calib import check
+    from calib.information import Noise
+    from rig.config import StationConfig
+    from rig.records.checks import limits
+    from rig.stand.map import RS3, kinematics
+
+    shipped = load_pose_set("check")
+    assert shipped.roles is None and shipped.samples == {"calibration": 100}
+    found = check.assess_check(shipped.as_array(), 100, Noise(), kinematics(RS3), 100.0)
+    assert found.time.total_s < 60.0  # from home, in the file's order; homing aside
+    se, lim = found.bound.se(), limits(StationConfig())
+    for group in check.GROUPS:
+        if group.key in lim:  # each judged term determined to a fifth of its limit
+            assert se[group.rows].max() < lim[group.key] / 5, group.key

@@ -2,6 +2,7 @@
 (never a downloaded browser), against `rig serve --sim` started as a process on a free
 loopback port — then stopped with SIGTERM in the middle of a run, as systemd would."""
 
+import dataclasses
 import json
 import os
 import queue
@@ -403,3 +404,50 @@ def test_an_emergency_stop_is_an_error_in_its_own_colour_and_the_way_back(estop_
                 "the emergency stop is pressed: release it", timeout=15_000)
         finally:
             browser.close()
+
+
+@pytest.fixture
+def checking_daemon(tmp_path):
+    from tests.rig.test_daemon_checks import _qualified
+
+    config = station_config.loads('name = "sim-bench"\n', base_dir=tmp_path)
+    _qualified(dataclasses.replace(config, records_dir=tmp_path / "records"))
+    d = Daemon(tmp_path, '[qualification]\nmaster_serial = "PR-000900"\n'
+                         "[checks]\nsamples_per_pose = 20\n")
+    try:
+        yield d
+    finally:
+        d.stop()
+
+
+def test_a_check_due_at_the_start_is_run_from_the_page_with_the_check_standard(
+        checking_daemon):
+    executable = chromium()
+    daemon = checking_daemon
+    with sync_playwright() as pw:
+        browser = pw.chromium.launch(executable_path=executable, args=CHROMIUM_FLAGS)
+        try:
+            page = browser.new_page(viewport={"width": 1024, "height": 768})
+            page.goto(daemon.url)
+            banner = page.locator("#qualification")
+            expect(banner).to_contain_text("CHECK DUE: the EOL is refused", timeout=15_000)
+            expect(banner).to_contain_text("rig serve started")
+            expect(banner).to_have_class(re.compile(r"\brefused\b"))
+            page.fill("#sim-serial", "PR-000900")  # the check standard: the master
+            page.click("#sim-insert")
+            page.fill("#token", TOKEN)
+            page.click("#token-ok")
+            expect(page.locator("#state")).to_have_text("READY", timeout=15_000)
+            expect(page.locator("#check")).to_be_enabled()
+            page.click("#check")  # the page asks for the check standard first
+            expect(page.locator("#check-message")).to_contain_text(
+                "Put the check standard PR-000900 in the fixture")
+            page.click("#check-ok")
+            expect(page.locator("#state")).to_have_text("PASS", timeout=120_000)
+            expect(banner).to_contain_text("next check due after 25 more EOLs", timeout=15_000)
+            expect(banner).to_have_class(re.compile(r"\bok\b"))
+        finally:
+            browser.close()
+    config = station_config.load(daemon.station)
+    (run,) = RecordStore(config.records_dir).list()
+    assert (run.procedure, run.serial, run.status) == ("check", "PR-000900", "pass")
