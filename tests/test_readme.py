@@ -22,7 +22,7 @@ def test_every_config_example_is_a_valid_station_toml(block):
     config.loads(block, "README.md example")
 
 
-COMMANDS = sorted(set(re.findall(r"^\| `rig ([a-z]+(?: [a-z]+)?)", README, re.M)))
+COMMANDS = sorted(set(re.findall(r"^\| `rig ([a-z]+(?: [a-z][a-z-]*)?)", README, re.M)))
 
 
 @pytest.mark.parametrize("command", COMMANDS)

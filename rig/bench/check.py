@@ -16,6 +16,7 @@ import math
 import statistics
 import tempfile
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -68,17 +69,18 @@ def _direction(rng: np.random.Generator) -> np.ndarray:
 
 def run_bench(
     fields_ut: list[float], axis_tilts_deg: list[float], trials: int, qualifications: int,
-    seed: int = 0,
+    seed: int = 0, progress: Callable[[str], None] | None = None,
 ) -> list[dict[str, Any]]:
     """One row per change: the seat fields (µT), then the stand's inclination axis tilts
-    (degrees), each checked ``trials`` times after each of ``qualifications``."""
+    (degrees), each checked ``trials`` times after each of ``qualifications``; ``progress``
+    hears a line per check."""
     rng = np.random.default_rng(seed)
     started = time.monotonic()
     changes = [("seat", f) for f in fields_ut] + [("stand", t) for t in axis_tilts_deg]
     found: dict[int, list[dict[str, Any]]] = {k: [] for k in range(len(changes))}
     qualify_s: list[float] = []
     errors: list[str] = []
-    for _ in range(qualifications):
+    for q in range(qualifications):
         with tempfile.TemporaryDirectory() as tmp:
             config = StationConfig(
                 name="check-bench", records_dir=Path(tmp) / "runs",
@@ -101,6 +103,11 @@ def run_bench(
                         changed = _stand(config, geometry=SimStandGeometry(
                             inclination_axis_tilt_deg=(size, 0.0)))
                     found[k].append(_trial(_run("check", changed, errors), truth))
+                    if progress is not None:
+                        last = found[k][-1]
+                        progress(f"qualification {q + 1}/{qualifications} {what} {size:g}: "
+                                 f"{'FAIL ' + str(last['cause']) if last['failed'] else 'pass'}"
+                                 f" ({len(found[k])} of this change)")
     return [_row(what, size, found[k], qualify_s, time.monotonic() - started) | {
         "runs_without_verdict": errors} for k, (what, size) in enumerate(changes)]
 

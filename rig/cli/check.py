@@ -96,7 +96,8 @@ def bench(
 
     with exits_on_error():
         rows = run_bench(_floats(fields, "--fields"), _floats(axis_tilts, "--axis-tilts"),
-                         trials, qualifications, seed)
+                         trials, qualifications, seed,
+                         lambda line: say("{}", line, err=True, soft_wrap=True))
     if as_json:
         print_json({"changes": rows})
         return

@@ -13,9 +13,10 @@ prompts; the steps and where the stand time went. Built from the plain run recor
 coefficients and the captures only.
 
 The rooms: ``markup`` (HTML primitives), ``certificate`` (what a certificate adds),
-``sections`` (the run report's sections), ``studies`` (qualification, gauge study,
-thermal run), ``document`` (one document of them), ``filing`` (written into the run's
-directory) and ``pdf`` (printed by Chromium).
+``marks`` (the state marks on every page), ``sections`` (the run report's sections),
+``studies`` (qualification, gauge study, intermediate check, thermal run), ``document``
+(one document of them), ``filing`` (written into the run's directory) and ``pdf``
+(printed by Chromium).
 """
 
 from rig.report.certificate import (

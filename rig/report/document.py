@@ -25,7 +25,12 @@ from rig.report.sections import (
     unit_and_station,
     verification,
 )
-from rig.report.studies import gauge_section, qualification_section, thermal_section
+from rig.report.studies import (
+    check_section,
+    gauge_section,
+    qualification_section,
+    thermal_section,
+)
 
 if TYPE_CHECKING:  # rig.captures imports rig.records, which renders reports: no cycle
     from rig.captures import Captures
@@ -71,6 +76,8 @@ def render(
         out.append(qualification_section(record))
     if record.get("procedure") == "gauge":
         out.append(gauge_section(record))
+    if record.get("procedure") == "check":
+        out.append(check_section(record))
     if record.get("procedure") == "thermal":
         out.append(thermal_section(record))
     fit = (coefficients or {}).get("fit") or {}

@@ -120,6 +120,24 @@ def qualification_section(record: Mapping[str, Any]) -> str:
     return "".join(out)
 
 
+def check_section(record: Mapping[str, Any]) -> str:
+    """An intermediate check: the station's terms now and their changes since the
+    qualification against their limits, what it put under review, where it is filed."""
+    step = find_step(record, "check")
+    if step is None:
+        return ""
+    out = [_measurements(step, "The station's intermediate check")]
+    found = (record.get("summary") or {}).get("check") or {}
+    if found.get("action"):
+        out.append(f"<p><b>{esc(found['action'])}</b></p>")
+    if found.get("suspects"):
+        out.append("<p>under review: " + ", ".join(esc(r) for r in found["suspects"]) + "</p>")
+    data = step.get("data") or {}
+    if data.get("filed"):
+        out.append(f"<p class=muted>filed as the station's check: {esc(data['filed'])}</p>")
+    return "".join(out)
+
+
 def gauge_section(record: Mapping[str, Any]) -> str:
     """A gauge study: each measurement's repeatability over the repetitions and its %GRR,
     and the largest errors of each repetition."""

@@ -29,11 +29,12 @@ validation_samples_per_pose = 10
 [stand]
 timeout_s = 0.2
 [qualification]
-samples_per_pose = 50
+samples_per_pose = 30
 revisits = 2
-max_repeatability_mdeg = 100.0  # not measurable at 50 samples: the flow is what is tested
+max_repeatability_mdeg = 100.0  # not measurable at 30 samples: the flow is what is tested
 [checks]
 every_runs = 5
+samples_per_pose = 50
 [sim]
 time_scale = 0.0
 [sim.stand]
@@ -64,6 +65,7 @@ def _cli(*args):
     return result.exit_code, result.stdout
 
 
+@pytest.mark.timeout(900)  # a qualification, eight EOLs, two checks: minutes on a busy CI
 def test_a_seat_field_after_the_qualification_is_found_and_the_eols_since_are_suspect(
         tmp_path):
     path, clean = _station(tmp_path)
@@ -118,8 +120,6 @@ def test_a_seat_field_after_the_qualification_is_found_and_the_eols_since_are_su
     _station(tmp_path)  # the seat is demagnetised
     code, out = _cli("check", "--sim", "--station", str(path), "--json")
     assert code == 0 and json.loads(out)["verdict"] == "pass"
-    after = _run("eol", _probe(clean, "PR-000206"))
-    assert after.status == "pass", after.record["summary"]["reason"]
     still = [s["run_id"] for s in json.loads(_cli("runs", "suspects", "--json", "--station",
                                                   str(path))[1])]
     assert still == ids  # a passing check clears nobody
@@ -131,9 +131,11 @@ def test_a_seat_field_after_the_qualification_is_found_and_the_eols_since_are_su
     assert code == 0 and json.loads(out)["cleared"]["by"] == "Q. Engineer"
     assert _cli("runs", "clear-suspect", ids[0], "--by", "Q. Engineer", "--reason", "again",
                 "--station", str(path))[0] == 2  # not suspect any more: refused
-    # PR-000203 comes back: calibrated again in the clean seat, its hard iron is the seat's
-    # field less than when the magnetised seat calibrated it (the probe's own history)
+    # EOLs run again. PR-000203 comes back: calibrated again in the clean seat, its hard
+    # iron is the seat's field less than when the magnetised seat calibrated it (the
+    # probe's own history)
     recalibrated = _run("eol", _probe(clean, "PR-000203"))
+    assert recalibrated.status == "pass", recalibrated.record["summary"]["reason"]
     assert recalibrated.record["summary"]["suspects_cleared"] == [ids[2]]
     record = store.load(ids[2])
     assert record["suspect"]["state"] == "cleared"

@@ -137,3 +137,20 @@ def test_every_state_mark_is_in_the_certificates_head_and_on_every_page():
     assert '@top-center { content: "AWAITING RELEASE · UNDER REVIEW"' in page
     record["suspect"]["state"] = "cleared"
     assert "UNDER REVIEW" not in report.render(record, COEFFICIENTS)
+
+
+def test_a_checks_report_says_what_it_found_and_what_it_put_under_review():
+    record = {
+        "run_id": "20261214-080000-abcdef", "procedure": "check", "status": "fail",
+        "probe": {"serial": "PR-000900"}, "station": {"name": "EOL-1"},
+        "steps": [{"name": "check", "status": "fail", "measurements": [
+            {"name": "seat_field_change_nt", "value": 301.0, "unit": "nT", "low": None,
+             "high": 50.0, "outcome": "fail"}], "data": {"filed": "/r/q/checks/x.json"}}],
+        "summary": {"check": {"action": "find what magnetised the seat <now>",
+                              "suspects": ["20261213-101010-abcdef"]}},
+    }
+    page = report.render(record)
+    assert "The station&#x27;s intermediate check" in page
+    assert "change of the seat&#x27;s magnetic field since the qualification" in page
+    assert "find what magnetised the seat &lt;now&gt;" in page
+    assert "under review: 20261213-101010-abcdef" in page

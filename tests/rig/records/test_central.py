@@ -405,3 +405,21 @@ def test_a_station_without_central_store_says_how_to_set_one(tmp_path):
     f.write_text(f'records_dir = "{tmp_path}/runs"\n')
     out = rig("records", "sync", "--station", str(f), env={"RIG_DATABASE_URL": None})
     assert out.returncode == 2 and "RIG_DATABASE_URL" in out.stderr
+
+
+def test_a_probes_previous_calibration_anywhere_on_the_line(tmp_path, pg_url):
+    # what an EOL of a probe that comes back to another station compares with (procedures.
+    # history): the latest calibration written to it before, with its coefficients
+    config = station(tmp_path, "EOL-1", pg_url)
+    migrated(config)
+    store = RecordStore.of(config)
+    ids = make_runs(store, 6, station="EOL-1", serials=2)
+    assert sync(config).error is None
+    serial = store.load(ids[-1])["probe"]["serial"]
+    mine = [r for r in store.list(serial=serial)]  # newest first
+    with central.connect(Settings.of(config)) as conn:
+        found = central.previous_calibration(conn, serial, "2100-01-01T00:00:00Z")
+        assert found["run_id"] == mine[0].run_id and found["station"] == "EOL-1"
+        doc = json.loads((store.find(mine[0].run_id) / "coefficients.json").read_text())
+        assert found["document"] == doc
+        assert central.previous_calibration(conn, serial, mine[-1].started_at) is None
