@@ -20,8 +20,8 @@ from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from scipy.stats import chi2
 
+from calib.distributions import chi2
 from calib.information import covariance as inverse
 from calib.seat import propagate
 

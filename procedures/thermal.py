@@ -59,12 +59,14 @@ from procedures.capture import (
     pose_sets,
     samples_for,
 )
-from procedures.fit import fit_thermal_captures, probe_nominal, row_times
+from procedures.fit import fit_thermal_captures, probe_counts_limit, probe_nominal, row_times
 from procedures.identify import identify
+from procedures.posesets import PoseSet
 from procedures.thermal_sweep import run_sweep
 from procedures.tour import CALIBRATION, VALIDATION
+from procedures.write import as_left, same_probe, write_coefficients
 from rig.captures import CaptureLog, read_captures
-from rig.devices import LAYOUT_TEMPERATURE_POLYNOMIAL, WriteBackError
+from rig.devices import LAYOUT_TEMPERATURE_POLYNOMIAL
 from rig.errors import BadInput, DeviceError
 from rig.interrupts import critical
 from rig.runner import Context, Limit, Step
@@ -180,7 +182,7 @@ def _run(ctx: Context, sleeve: ModbusSleeve, sets: dict, names: dict[str, str]) 
                     step.measure(f"sweep_{key}", done[key], "")
             ctx.files.record["summary"]["thermal"] = done
             logs_stack.close()
-            return _fit_verify_write(ctx)
+            return _fit_verify_write(ctx, sets[VALIDATION])
         previous_c = start.air_c
         for k, point in enumerate(points, start=1):
             kind = "plateau" if point.role == CALIBRATION else "validate"
@@ -198,15 +200,15 @@ def _run(ctx: Context, sleeve: ModbusSleeve, sets: dict, names: dict[str, str]) 
                 chamber.append({**soaked, "tour_s": round(tour_s, 1), "role": point.role})
                 previous_c = point.temperature_c
     _chamber_summary(ctx, chamber)
-    _fit_verify_write(ctx)
+    _fit_verify_write(ctx, sets[VALIDATION])
 
 
-def _fit_verify_write(ctx: Context) -> None:
+def _fit_verify_write(ctx: Context, validation: PoseSet) -> None:
     coefficients = _fit(ctx)
     if coefficients is None or not _verify(ctx, coefficients):
         ctx.emit("message", text="verification failed: nothing was written to the probe")
         return
-    _write(ctx, coefficients)
+    _write(ctx, coefficients, validation)
 
 
 def _soak(
@@ -328,7 +330,8 @@ def _fit(ctx: Context) -> ThermalCoefficients | None:
         order: int | str = cfg.order if cfg.order == "auto" else int(cfg.order)
         try:
             coefficients = fit_thermal_captures(
-                caps, ctx.config, order, serial=ctx.serial, nominal=probe_nominal(ctx)
+                caps, ctx.config, order, serial=ctx.serial, nominal=probe_nominal(ctx),
+                saturation_counts=probe_counts_limit(ctx),
             )
         except ValueError as exc:  # calib's refusals: the step fails with the reason
             step.fail(str(exc))
@@ -372,7 +375,8 @@ def _verify(ctx: Context, coefficients: ThermalCoefficients) -> bool:
         caps = read_captures(ctx.files.path(FILES[VALIDATION][0]))
         result = check_thermal(
             coefficients, caps.poses_deg, caps.acc, caps.mag, caps.temperature_c, limits,
-            caps.pose_ids, acc_sigma_counts=caps.acc_sigma_counts(),
+            caps.pose_ids, saturation_counts=probe_counts_limit(ctx),
+            acc_sigma_counts=caps.acc_sigma_counts(),
             mag_sigma_counts=caps.mag_sigma_counts(),
             stand_repeatability_deg=ctx.config.calibration.stand_repeatability_deg,
             time_s=row_times(caps),
@@ -397,25 +401,14 @@ def _verify(ctx: Context, coefficients: ThermalCoefficients) -> bool:
         return bool(ctx.results["verified"])
 
 
-def _write(ctx: Context, coefficients: ThermalCoefficients) -> None:
+def _write(ctx: Context, coefficients: ThermalCoefficients, candidates: PoseSet) -> None:
     probe = ctx.need_probe()
-    with ctx.step("write") as step, critical("writing the calibration into the probe"):
-        try:
-            report = probe.write_calibration(coefficients)
-        except WriteBackError as exc:
-            if exc.rollback is not None:
-                step.record["data"]["rollback"] = {
-                    "action": exc.rollback.action, "ok": exc.rollback.ok
-                }
-            raise
-        step.record["data"].update(
-            slot=report.slot, sequence=report.sequence, crc=f"0x{report.crc:08X}",
-            previous_crc=f"0x{report.previous_crc:08X}", layout=2,
-            check_gravity_g=report.check_gravity_g,
-        )
-        ctx.files.record["summary"].update(coefficients_written=True, coefficients_crc=report.crc)
+    with ctx.step("write") as step:
+        same_probe(ctx)
+        report = write_coefficients(ctx, step, coefficients, layout=2)
         ctx.emit("message", text=f"layout-2 block written, slot "
                  f"{probe.capabilities.slot_name(report.slot)}, CRC 0x{report.crc:08X}")
+        as_left(ctx, step, coefficients, report, candidates)
 
 
 def _leave_sleeve(ctx: Context, sleeve: ModbusSleeve) -> None:

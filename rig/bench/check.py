@@ -21,7 +21,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from scipy.stats import beta
+from scipy.special import betaincinv
 
 from procedures import execute
 from rig.config import ChecksConfig, SimConfig, SimStandConfig, SimStandGeometry, StationConfig
@@ -34,8 +34,8 @@ from rig.sim.operator import SimOperator
 def clopper_pearson(k: int, n: int, level: float = 0.95) -> tuple[float, float]:
     """The exact (Clopper–Pearson) interval of a rate of ``k`` in ``n``."""
     a = (1.0 - level) / 2.0
-    low = 0.0 if k == 0 else float(beta.ppf(a, k, n - k + 1))
-    high = 1.0 if k == n else float(beta.ppf(1.0 - a, k + 1, n - k))
+    low = 0.0 if k == 0 else float(betaincinv(k, n - k + 1, a))  # the beta quantiles
+    high = 1.0 if k == n else float(betaincinv(k + 1, n - k, 1.0 - a))
     return low, high
 
 

@@ -2,12 +2,18 @@
 together (a context manager: whatever happens inside, every server stops).
 
 One clock, one ``World``, and the components
-that serve the simulated devices on real protocols: the stand (Modbus TCP on 127.0.0.1,
-RTU on a pty pair) and the probe (CANopen on a python-can bus — ``virtual``, in-process,
+that serve the simulated devices on real protocols: the stand and the thermal sleeve as
+devices 1 and 2 of one Modbus bus (``[stand] device_id``, ``[sleeve] device_id``) — RTU
+on a pty pair, and/or Modbus TCP on 127.0.0.1 as a gateway to that bus: one port, both
+devices behind it — and the probe (CANopen on a python-can bus — ``virtual``, in-process,
 by default — or the serial protocol on a pty, as ``probe.interface`` says). A component
 is anything with ``start()`` and ``stop()``; they start in list order and stop in
 reverse. ``bench.config`` is the station config pointed at the bench's endpoints, so the
 real drivers connect to it unchanged.
+
+A stand other than the built-in RS-3 (``[stand] driver``) brings its own simulator
+(``rig.drivers.SimStandDevice``, its plugin's ``simulate``), as a probe does; the sleeve
+is then on a bus of its own.
 
 The clock: in-process (``rig eol --sim``, ``rig serve --sim``, the tests) a
 ``VirtualClock`` paced by ``config.sim.time_scale`` (0: unpaced), whose time passes only
@@ -26,11 +32,11 @@ from typing import Protocol
 from rig import drivers, plugins
 from rig.clock import Clock, VirtualClock
 from rig.config import ProbeFaults, StandFaults, StationConfig
-from rig.errors import BadInput
+from rig.errors import ConfigError
 from rig.prompts import Prompt
+from rig.sim.bus_server import BusServer
 from rig.sim.sleeve import SimSleeve
 from rig.sim.stand import SimStand
-from rig.sim.stand_server import StandServer
 from rig.sim.world import EarthField, World
 from rig.stand.map import parse_map
 
@@ -83,23 +89,19 @@ class SimBench:
             k: v for k in ("dip_deg", "total_field_ut") if (v := getattr(site, k)) is not None
         }
         self.world = World(devices_clock, earth=EarthField(**earth))
+        self.stand_plugin: object | None = None  # a stand plugin's, when not the RS-3
         if config.stand.driver != plugins.DEFAULT_STAND:
-            raise BadInput(
-                f"stand driver {config.stand.driver!r}: the simulated bench simulates the "
-                f"{plugins.DEFAULT_STAND!r} stand only; run this stand without --sim"
-            )
-        settings = config.sim.stand
-        if stand_faults is not None:
-            settings = dataclasses.replace(settings, faults=stand_faults)
-        self.stand = SimStand(devices_clock, settings, parse_map(config.stand.map, config.source))
-        self.stand.attach_to(self.world)
-        self.stand_server = StandServer(
-            self.stand,
-            tcp_port=modbus_port,
-            rtu=rtu,
-            device_id=config.stand.device_id,
-            baudrate=config.stand.baudrate,
-        )
+            # another stand's simulator is its driver's (the plugin's simulate()), as a probe's
+            plugin = drivers.stand(config.stand.driver)
+            self.stand = drivers.simulator(plugin, "stand")(self.world, config, devices_clock)
+            self.stand_plugin = plugin
+        else:
+            settings = config.sim.stand
+            if stand_faults is not None:
+                settings = dataclasses.replace(settings, faults=stand_faults)
+            self.stand = SimStand(devices_clock, settings,
+                                  parse_map(config.stand.map, config.source))
+            self.stand.attach_to(self.world)
         probe_settings = config.sim.probe
         if probe_serial is not None:
             probe_settings = dataclasses.replace(probe_settings, serial=probe_serial)
@@ -118,14 +120,29 @@ class SimBench:
         self.probe = simulate(
             self.world, sim_config, can_interface=can_interface, can_channel=can_channel
         )
-        # the thermal sleeve around the probe's seat (its air is what the probe feels), on
-        # Modbus TCP as device 2 of its own server
+        # the thermal sleeve around the probe's seat (its air is what the probe feels)
         self.sleeve = SimSleeve(devices_clock, config.sim.sleeve, config.sim.probe.ambient_c)
         self.sleeve.attach_to(self.world)
-        self.sleeve_server = StandServer(
-            self.sleeve, tcp_port=0, device_id=config.sleeve.device_id
-        )
-        self.components: list[Component] = [self.stand_server, self.sleeve_server, self.probe]
+        if self.stand_plugin is not None:
+            # the plugin's stand is its own device: the sleeve gets a bus of its own
+            self.sleeve_server = BusServer({config.sleeve.device_id: self.sleeve}, tcp_port=0)
+            self.stand_server = self.stand  # started, stopped (and stopped by the kit) as one
+            self.components: list[Component] = [self.stand, self.sleeve_server, self.probe]
+        else:
+            if config.sleeve.device_id == config.stand.device_id:
+                raise ConfigError(
+                    config.source, "sleeve.device_id",
+                    f"{config.sleeve.device_id} is stand.device_id too: the simulated bench "
+                    "serves both on one bus, where each needs its own id",
+                )
+            # the stand's server is its bus's: the sleeve is on it too
+            self.stand_server = self.sleeve_server = BusServer(
+                {config.stand.device_id: self.stand, config.sleeve.device_id: self.sleeve},
+                tcp_port=modbus_port,
+                rtu=rtu,
+                baudrate=config.stand.baudrate,
+            )
+            self.components = [self.stand_server, self.probe]
         self._started: list[Component] = []
         # what the operator's hands do when a prompt with this key is confirmed (answered
         # with its first choice): e.g. qualification asks to turn the probe in its seat
@@ -164,16 +181,15 @@ class SimBench:
     @property
     def endpoints(self) -> list[Endpoint]:
         out = []
+        if self.stand_plugin is not None:
+            out.append(Endpoint(f"stand-{self.stand.interface}", self.stand.endpoint))
+            return out
         if self.stand_server.tcp_port is not None:
             out.append(
                 Endpoint("modbus-tcp", f"{self.stand_server.host}:{self.stand_server.tcp_port}")
             )
         if self.stand_server.rtu_path is not None:
             out.append(Endpoint("modbus-rtu", self.stand_server.rtu_path))
-        if self.sleeve_server.tcp_port is not None:
-            out.append(Endpoint(
-                "sleeve-modbus-tcp", f"{self.sleeve_server.host}:{self.sleeve_server.tcp_port}"
-            ))
         return out
 
     @property
@@ -184,11 +200,21 @@ class SimBench:
 
     @property
     def config(self) -> StationConfig:
-        """The station config pointed at this bench (Modbus TCP if served, else RTU)."""
-        return self.station_config("tcp" if self.stand_server.tcp_port is not None else "rtu")
+        """The station config pointed at this bench (Modbus TCP if served, else RTU): the
+        stand and the sleeve on its one bus."""
+        tcp = getattr(self.stand_server, "tcp_port", None) is not None
+        return self.station_config("tcp" if tcp else "rtu")
 
     def station_config(self, transport: str) -> StationConfig:
         base, server = self.base_config, self.stand_server
+        if self.stand_plugin is not None:  # a plugin's simulator points the config itself
+            sleeve_bus = self.sleeve_server
+            return dataclasses.replace(
+                base, stand=self.stand.stand_config(base.stand),
+                probe=self.probe.probe_config(self._probe_config),
+                sleeve=dataclasses.replace(base.sleeve, present=True, transport="tcp",
+                                           host=sleeve_bus.host, port=sleeve_bus.tcp_port),
+            )
         if transport == "tcp":
             if server.tcp_port is None:
                 raise ValueError("this bench serves no Modbus TCP")
@@ -205,8 +231,8 @@ class SimBench:
         else:
             raise ValueError(f"unknown transport {transport!r}")
         probe = self.probe.probe_config(self._probe_config)
+        link = ("transport", "host", "port", "serial_port", "baudrate", "parity", "stopbits")
         sleeve = dataclasses.replace(
-            base.sleeve, present=True, transport="tcp", host=self.sleeve_server.host,
-            port=self.sleeve_server.tcp_port or 0,
+            base.sleeve, present=True, **{key: getattr(stand, key) for key in link}
         )
         return dataclasses.replace(base, stand=stand, probe=probe, sleeve=sleeve)
