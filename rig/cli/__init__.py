@@ -34,8 +34,8 @@ COMMANDS: dict[str, tuple[str, str, str]] = {
     "run": ("run", "run", "Run one procedure alone. fit, verify and write take an earlier "
             "run's artifacts (--run) and make a new run that names the run it came from."),
     "procedures": ("run", "list_procedures", "The procedures `rig run` can run."),
-    "sim": ("sim", "sim", "Run the simulated bench (the RS-3 stand and the INC-3AM probe) "
-            "until Ctrl-C, printing its endpoints."),
+    "sim": ("sim", "sim", "Run the simulated bench (the RS-3 stand and the thermal sleeve on "
+            "one Modbus bus, the INC-3AM probe) until Ctrl-C, printing its endpoints."),
     "serve": ("serve", "serve", "Run the station daemon: it holds the station (a second `rig "
               "serve` or `rig eol` is refused), watches the fixture, runs one procedure at a "
               "time, and serves the API (/openapi.json), the event stream (/api/events) and "
