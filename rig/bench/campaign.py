@@ -76,7 +76,6 @@ class Campaign(Checks):
     def run(self, k: int, scenario: Scenario | None = None, serial: str | None = None) -> None:
         s = scenario or draw(self.rng)
         serial = serial or self.follow or self.rng.choice(SERIALS)
-        self.follow = None
         station = self.root / f"station-{k}.toml"
         station.write_text(station_toml(self.records, serial, s))
         eeprom = self.records / ".sim-probe" / f"{serial}.eeprom"
@@ -104,6 +103,8 @@ class Campaign(Checks):
             self.fail(k, s, f"hung for {RUN_TIMEOUT_S:g} s")
         new = sorted(set(self._run_dirs()) - before)
         run_dir = new[-1] if new else None
+        if run_dir is not None:  # it reconciled (and read the probe the kill left)
+            self.follow = None
         killed = proc.returncode == -signal.SIGKILL
         outcome = "killed" if killed else (answer_of(out) or {}).get("verdict") or \
             f"exit {proc.returncode}"
@@ -213,6 +214,8 @@ class Campaign(Checks):
         """A clean EOL reconciles the last killed runs; then each probe is powered up once
         more and asked what it activated."""
         self.run(10**6, Scenario("clean", "final"))
+        for j, _ in self.owed:  # a clean start with room draws every report still owed
+            self.violations.append(f"run {j}: its report was never drawn")
         for serial in SERIALS:
             station = self.root / "final.toml"
             station.write_text(station_toml(self.records, serial, Scenario("clean", "check")))
@@ -224,6 +227,17 @@ class Campaign(Checks):
             if want is not None and seen != f"0x{want:08X}":
                 self.violations.append(f"{serial}: powered up at the end with {seen}, the "
                                        f"EEPROM says 0x{want:08X}")
+
+
+def _handles(pid: int, signum: int) -> bool:
+    """Whether process ``pid`` has a handler of its own for ``signum`` (SigCgt)."""
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("SigCgt:"):
+                return bool(int(line.split()[1], 16) >> (signum - 1) & 1)
+    except (OSError, ValueError):
+        pass
+    return False
 
 
 def main() -> None:
@@ -276,13 +290,3 @@ if __name__ == "__main__":
     os.environ.setdefault("PYTHONUNBUFFERED", "1")
     main()
 
-
-def _handles(pid: int, signum: int) -> bool:
-    """Whether process ``pid`` has a handler of its own for ``signum`` (SigCgt)."""
-    try:
-        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-            if line.startswith("SigCgt:"):
-                return bool(int(line.split()[1], 16) >> (signum - 1) & 1)
-    except (OSError, ValueError):
-        pass
-    return False

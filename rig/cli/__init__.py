@@ -46,6 +46,8 @@ COMMANDS: dict[str, tuple[str, str, str]] = {
     "check": ("check", "app", "Check the station with its check standard between "
               "qualifications; what a check detects."),
     "runs": ("runs", "app", "List and show run records, and their trends across units."),
+    "users": ("users", "app", "The station's accounts: who signs in at the page, with which "
+              "roles, and who signs releases."),
     "records": ("records", "app", "The station's records and the line's central store "
                 "(PostgreSQL)."),
     "probes": ("probes", "app", "A probe's history across the line."),

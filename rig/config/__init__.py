@@ -48,7 +48,9 @@ from rig.config.sim import (
 )
 from rig.config.station import (
     DaemonConfig,
+    LaboratoryConfig,
     OperatorConfig,
+    PeopleConfig,
     QualityConfig,
     RecordsConfig,
     StationInfoConfig,
@@ -58,9 +60,9 @@ from rig.errors import ConfigError
 
 __all__ = [
     "DATABASE_URL_ENV", "DEFAULT_FILE", "MAX_FILE_BYTES", "CalibrationConfig", "CanConfig",
-    "CaptureConfig", "ChecksConfig", "DaemonConfig", "FieldConfig", "LimitsConfig",
-    "OperatorConfig", "ProbeConfig", "ProbeFaults", "QualificationConfig", "QualityConfig",
-    "RecordsConfig",
+    "CaptureConfig", "ChecksConfig", "DaemonConfig", "FieldConfig", "LaboratoryConfig",
+    "LimitsConfig", "OperatorConfig", "PeopleConfig",
+    "ProbeConfig", "ProbeFaults", "QualificationConfig", "QualityConfig", "RecordsConfig",
     "SerialConfig", "SimConfig", "SimEncoderScale", "SimProbeConfig", "SimRecordsConfig",
     "SimSleeveConfig", "SimStandConfig", "SimStandGeometry", "SleeveConfig", "SleeveFaults",
     "StandConfig", "StandFaults", "StationConfig", "StationInfoConfig", "ThermalConfig",
@@ -103,6 +105,7 @@ class StationConfig:
     checks: ChecksConfig = field(default_factory=ChecksConfig)
     station: StationInfoConfig = field(default_factory=StationInfoConfig)
     quality: QualityConfig = field(default_factory=QualityConfig)
+    people: PeopleConfig = field(default_factory=PeopleConfig)
     thermal: ThermalConfig = field(default_factory=ThermalConfig)
     sim: SimConfig = field(default_factory=SimConfig)
     source: str = field(default=DEFAULT_FILE, metadata={"internal": True})
@@ -155,24 +158,22 @@ def loads(text: str, where: str = "station.toml", base_dir: Path | None = None) 
     except RecursionError:
         raise ConfigError(where, "", "not valid TOML: nested too deeply") from None
     config = section(StationConfig, doc, "", where)
-    records = config.records_dir
-    if base_dir is not None and not records.is_absolute():
-        records = base_dir / records
+    def beside(path: Path | None) -> Path | None:  # a relative path: to the file
+        return path if base_dir is None or path is None or path.is_absolute() else base_dir / path
 
-    def relative(path: Path | None) -> Path | None:
-        if base_dir is None or path is None or path.is_absolute():
-            return path
-        return base_dir / path
-
+    daemon = config.daemon
     # a station with a [checks] table checks itself, unless the table says otherwise
     table = doc.get("checks")
     checks = dataclasses.replace(
-        config.checks, standard_certificate=relative(config.checks.standard_certificate),
+        config.checks, standard_certificate=beside(config.checks.standard_certificate),
         enabled=config.checks.enabled or (isinstance(table, Mapping) and "enabled" not in table),
     )
     digest = hashlib.sha256(text.encode("utf-8")).hexdigest()
     return dataclasses.replace(
-        config, records_dir=records, source=where, source_sha256=digest, checks=checks,
-        qualification=dataclasses.replace(
-            config.qualification, certificate=relative(config.qualification.certificate)),
+        config, records_dir=beside(config.records_dir), source=where, source_sha256=digest,
+        checks=checks, qualification=dataclasses.replace(
+            config.qualification, certificate=beside(config.qualification.certificate)),
+        people=dataclasses.replace(config.people, accounts=beside(config.people.accounts)),
+        daemon=dataclasses.replace(daemon, tls_certificate=beside(daemon.tls_certificate),
+                                   tls_key=beside(daemon.tls_key)),
     )

@@ -13,7 +13,7 @@ from rig.report.certificate import (
     certificate_number,
     is_certificate,
 )
-from rig.report.marks import banner, marks
+from rig.report.marks import PROMINENT_STYLE, banner, marks, prominent
 from rig.report.markup import STYLE, esc, find_step, page_boxes
 from rig.report.sections import (
     coefficients_table,
@@ -31,6 +31,7 @@ from rig.report.studies import (
     qualification_section,
     thermal_section,
 )
+from rig.report.thermal_certificate import thermal_certificate_body
 
 if TYPE_CHECKING:  # rig.captures imports rig.records, which renders reports: no cycle
     from rig.captures import Captures
@@ -46,16 +47,19 @@ def render(
     serial = (record.get("probe") or {}).get("serial") or "unidentified"
     why, todo = reasons.reason(record), reasons.instruction(record)
     certificate = is_certificate(record)
+    found = marks(record)
     number = certificate_number(record)
     title = (f"Calibration certificate {number}" if certificate
              else f"Run report {number}")
     out = [
         "<!doctype html><html lang=en><head><meta charset=utf-8>",
         f"<title>{esc(serial)} {esc(record.get('run_id'))} {esc(status.upper())}</title>",
-        f"<style>{STYLE}{page_boxes(title, serial, banner(marks(record)))}</style></head><body>",
+        f"<style>{STYLE}{page_boxes(title, serial, banner(found))}"
+        f"{PROMINENT_STYLE if found else ''}</style></head><body>",
     ]
     if certificate:
-        out.append(certificate_head(record, number))
+        out.append(certificate_head(record, number, (coefficients or {}).get("method")))
+    out.append(prominent(found))  # above the verdict, and across every printed page
     out += [
         f"<h1>Probe {esc(serial)} — {esc(record.get('procedure'))} "
         f"<span class=muted>run {esc(record.get('run_id'))}</span></h1>",
@@ -63,7 +67,9 @@ def render(
         f"<div>{f'<div class=reason>{esc(why)}</div>' if why else ''}"
         f"{f'<div class=todo>{esc(todo)}</div>' if todo else ''}</div></div>",
     ]
-    if certificate:
+    if certificate and record.get("procedure") == "thermal":
+        out.append(thermal_certificate_body(record, coefficients, captures, validation))
+    elif certificate:
         out.append(certificate_body(record, coefficients, captures, validation))
     out.append(unit_and_station(record, coefficients))
     verify = find_step(record, "verify")

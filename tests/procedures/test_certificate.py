@@ -18,8 +18,9 @@ from calib import qc
 from calib.model import ProbeCoefficients
 from rig import report
 from rig.captures import read_captures
-from rig.config import QualityConfig, StationConfig, StationInfoConfig
+from rig.config import LaboratoryConfig, QualityConfig, StationConfig, StationInfoConfig
 from rig.errors import BadInput
+from rig.people import account_store
 from rig.records import RecordStore
 from rig.records.release import release
 from rig.runner import RunOptions
@@ -111,35 +112,72 @@ def test_reference_equipment_overdue_is_a_warning_or_a_refusal(tmp_path):
     assert "on_overdue" in result.error and result.record["steps"] == []  # nothing moved
 
 
-def test_a_held_certificate_is_released_by_a_second_named_person(tmp_path):
+def _accounts(config):
+    accounts = account_store(config)
+    accounts.add("cop", "1111", ["operator"], name="C. Op")
+    accounts.add("bob", "bob-pass", ["quality"], name="Bob Byrne")
+    accounts.add("ann", "ann-pass", ["operator", "quality"], name="Ann")
+    return accounts
+
+
+def test_a_held_certificate_is_released_by_the_signature_of_a_second_account(tmp_path):
     config = _config(tmp_path, quality=QualityConfig(require_release=True))
     result = procedures.execute(RunOptions("eol", requested_by="Ann"), config, sim=True)
     assert result.status == "pass"
     assert result.record["release"]["state"] == "awaiting"
     assert "AWAITING RELEASE" in (result.run_dir / "report.html").read_text()
-    store = RecordStore(tmp_path)
+    store, accounts = RecordStore(tmp_path), _accounts(config)
     assert store.list()[0].release == "awaiting"
-    with pytest.raises(BadInput, match="performed by Ann: a second person"):
-        release(store, result.run_id, " ann ", "looks fine")
+    # the performer (a run by name only: compared in any spelling) cannot release it
+    with pytest.raises(BadInput, match="performed by Ann: Ann \\(ann\\) cannot release"):
+        release(store, result.run_id, accounts, " ANN ", "ann-pass", "looks fine")
+    with pytest.raises(BadInput, match="wrong name, badge or credential"):
+        release(store, result.run_id, accounts, "bob", "Bob Byrne", "typed his name")
+    with pytest.raises(BadInput, match="quality role"):
+        release(store, result.run_id, accounts, "cop", "1111", "not mine to sign")
     with pytest.raises(BadInput, match="--reason"):
-        release(store, result.run_id, "Bob", " ")
+        release(store, result.run_id, accounts, "bob", "bob-pass", " ")
     before = json.loads((result.run_dir / "run.json").read_text())["revision"]
-    record = release(store, result.run_id, "Bob", "results reviewed",
+    record = release(store, result.run_id, accounts, "bob", "bob-pass", "results reviewed",
                      lambda files: report.rewrite_report(files))
     saved = json.loads((result.run_dir / "run.json").read_text())
     assert saved == record and saved["revision"] == before + 1
-    assert saved["release"]["state"] == "released" and saved["release"]["by"] == "Bob"
+    assert saved["release"]["state"] == "released"
+    assert (saved["release"]["by"], saved["release"]["account"]) == ("Bob Byrne", "bob")
     assert [t["action"] for t in saved["release"]["trail"]] == ["held", "released"]
-    assert saved["release"]["trail"][1]["reason"] == "results reviewed"
+    signed = saved["release"]["trail"][1]
+    assert signed["reason"] == "results reviewed" and signed["role"] == "quality"
+    assert signed["meaning"].startswith("reviewed the results and released the certificate")
+    assert "bob-pass" not in json.dumps(saved) and "argon2" not in json.dumps(
+        saved).replace("(argon2id)", "")
     assert store.list()[0].release == "released"
     page = (result.run_dir / "report.html").read_text()
-    assert "AWAITING RELEASE" not in page and "released by <b>Bob</b>" in page
+    assert "AWAITING RELEASE" not in page and "Bob Byrne" in page
     with pytest.raises(BadInput, match="awaits no release"):
-        release(store, result.run_id, "Cy", "again")
+        release(store, result.run_id, accounts, "ann", "ann-pass", "again")
     # a failed or unheld run is never "released"
     other = procedures.execute(RunOptions("identify"), config, sim=True)
     with pytest.raises(BadInput, match="not held"):
-        release(store, other.run_id, "Bob", "x")
+        release(store, other.run_id, accounts, "bob", "bob-pass", "x")
+
+
+def test_the_performer_account_cannot_release_under_another_spelling(tmp_path):
+    config = _config(tmp_path, quality=QualityConfig(require_release=True))
+    accounts = _accounts(config)
+    result = procedures.execute(RunOptions("eol", requested_by="Ann", operator_account="ann"),
+                                config, sim=True)
+    store = RecordStore(tmp_path)
+    with pytest.raises(BadInput, match="cannot release it"):
+        release(store, result.run_id, accounts, "ANN", "ann-pass", "it is fine")
+    # by name only: "C. Op" performed it; the quality account "c.op" is him in another
+    # spelling (case, spaces and punctuation do not make another person)
+    by_name = procedures.execute(RunOptions("eol", requested_by="C. Op"), config, sim=True)
+    accounts.add("c.op", "2222", ["quality"], name="Carl Op")
+    for login in ("c.op", "C.OP"):
+        with pytest.raises(BadInput, match=r"Carl Op \(c\.op\) cannot release it"):
+            release(store, by_name.run_id, accounts, login, "2222", "x")
+    assert release(store, by_name.run_id, accounts, "bob", "bob-pass", "ok")["release"][
+        "state"] == "released"
 
 
 def _pages_text(pdf: Path) -> list[str]:
@@ -213,3 +251,72 @@ def test_due_dates_are_toml_dates_or_iso_text_and_a_bad_one_is_named():
     for bad in ('"2027-13-01"', "2027-03-31T10:00:00", "20270331"):
         with pytest.raises(ConfigError, match=r"station\.stand_calibration_due: expected a date"):
             station_config.loads(f"[station]\nstand_calibration_due = {bad}\n")
+
+
+LAB = LaboratoryConfig(name="Acme Sensors GmbH, calibration laboratory",
+                       address="Werkstraße 5, 38100 Braunschweig", accreditation="D-K-12345-01-00",
+                       method_document="WI-CAL-017 rev. C")
+
+
+def test_the_certificate_names_its_laboratory_customer_method_issue_authoriser_and_traces(
+    tmp_path,
+):
+    info = StationInfoConfig(stand_asset="ST-0042", stand_certificate="DKD-K-0815/2026",
+                             stand_certificate_issuer="Kalibrierlabor Nord",
+                             stand_calibration_due=datetime.date(2099, 3, 31), laboratory=LAB)
+    config = _config(tmp_path, station=info, quality=QualityConfig(
+        require_release=True, specification="INC-3AM data sheet rev. B, table 4"))
+    accounts = _accounts(config)
+    result = procedures.execute(RunOptions("eol", requested_by="C. Op", operator_account="cop",
+                                           customer="Borehole Services, WO-4711"),
+                                config, sim=True)
+    assert result.status == "pass", result.error
+    page = (result.run_dir / "report.html").read_text()
+    for words in (LAB.name, LAB.address, "accreditation D-K-12345-01-00",
+                  "Borehole Services, WO-4711", "date of issue", "not issued yet",
+                  "rig-eol/two-stage, version ", "described in WI-CAL-017 rev. C",
+                  "C. Op (cop)", "awaiting release by a quality account",
+                  "conforms to INC-3AM data sheet rev. B, table 4: INC ±0.1°",
+                  "DKD-K-0815/2026", "Kalibrierlabor Nord", "2099-03-31"):
+        assert words in page, words
+    # the state mark: a banner above the verdict, every printed page's top, a watermark
+    assert page.index("<div class=state-banner role=alert>AWAITING RELEASE</div>") < page.index(
+        'class="verdict')
+    assert '@top-center { content: "AWAITING RELEASE' in page and "state-mark" in page
+    release(RecordStore(tmp_path), result.run_id, accounts, "bob", "bob-pass", "reviewed",
+            lambda files: report.rewrite_report(files))
+    page = (result.run_dir / "report.html").read_text()
+    today = json.loads((result.run_dir / "run.json").read_text())["release"]["at"][:10]
+    assert f"<td>date of issue</td><td>{today}</td>" in page
+    assert "<b>Bob Byrne</b> (bob), quality — electronic signature at" in page
+    assert "AWAITING RELEASE" not in page and "state-mark" not in page.split("</style>")[1]
+
+
+def test_a_failed_certificate_says_the_probe_holds_what_it_came_with(tmp_path):
+    c = StationConfig()
+    tight = dataclasses.replace(c.limits, inclination_deg=0.001)
+    config = _config(tmp_path, limits=tight)
+    first = procedures.execute(RunOptions("eol"), _config(tmp_path), sim=True)  # calibrated
+    result = procedures.execute(RunOptions("eol"), config, sim=True)
+    assert first.status == "pass" and result.status == "fail"
+    assert not result.record["summary"]["coefficients_written"]
+    page = (result.run_dir / "report.html").read_text()
+    assert "as left (unchanged: the calibration it came with, nothing written)" in page
+    assert "The calibration this run made, not written to the probe" in page
+    found = _step(result.record, "verify")["data"]["as_found"]
+    rows = page.split("as left (unchanged")[1].split("The calibration this run made")[0]
+    # the as-left column repeats the as-found results: what the probe holds
+    inc = f"{found['max_inc_err_deg']:.4g}°"
+    assert rows.count(inc) == 2, inc
+    assert "does not conform to" in page
+    assert "unchanged (nothing written)" in page  # the unit's table agrees
+
+
+def test_every_page_of_a_held_certificate_pdf_says_awaiting_release(tmp_path):
+    browser = shutil.which("chromium") or "/usr/bin/chromium"
+    config = _config(tmp_path, quality=QualityConfig(pdf=browser, require_release=True))
+    result = procedures.execute(RunOptions("eol"), config, sim=True)
+    pages = _pages_text(result.run_dir / "certificate.pdf")
+    assert len(pages) >= 3
+    for k, text in enumerate(pages, start=1):
+        assert "AWAITING RELEASE" in text, k
