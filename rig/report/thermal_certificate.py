@@ -48,17 +48,14 @@ def thermal_certificate_body(
                 f"received with calibration slot {esc(slot_name(ident.get('active_slot')))}, "
                 f"sequence {esc(ident.get('active_sequence'))}, CRC "
                 f"{esc(ident.get('active_crc'))}")
-    plateaus = [c for c in ((record.get("summary") or {}).get("thermal") or {}).get(
-        "temperatures") or [] if c.get("role") == "calibration"]
     item = kv([
         ("item", f"inclinometer probe {esc(probe.get('device_name'))}, serial "
                  f"<b>{esc(probe.get('serial'))}</b>"),
         ("firmware", esc(probe.get("firmware"))),
         ("condition as received", received),
-        ("method", "temperature calibration in the thermal sleeve: a tour of the calibration "
-                   f"poses at each of {len(plateaus)} plateaus, the coefficients as "
-                   "polynomials in the probe's temperature, verified at "
-                   f"{len(per)} validation temperatures"),
+        ("method", "temperature calibration in the thermal sleeve: "
+                   f"{_captured(record)}, the coefficients as polynomials in the probe's "
+                   f"temperature, verified at {len(per)} validation temperatures"),
         ("valid temperature range", valid_range(coefficients)),
         ("as left", "the new layout-2 calibration, written" if written else
                     "unchanged: the calibration it came with (nothing written)"),
@@ -84,6 +81,19 @@ def thermal_certificate_body(
             + conformity(record, limits, DECISION_RULES.get(rule, rule), where)
             + traceability(record, thermal=True) + _software(record, coefficients)
             + people_section(record) + "</section>")
+
+
+def _captured(record: Mapping[str, Any]) -> str:
+    """How the calibration poses were taken through temperature (a sweep's or plateaus')."""
+    thermal = (record.get("summary") or {}).get("thermal") or {}
+    if thermal.get("method") == "sweep":
+        tours = sum(t.get("role") == "calibration" for t in thermal.get("tours") or [])
+        lo, hi = (thermal.get("range_c") or [None, None])[:2]
+        return (f"the calibration poses toured {tours} times while the sleeve swept the probe "
+                f"over {num(lo, 0)} … {num(hi, 0)} °C, each pose at its own temperature (the "
+                "thermometer's lag estimated and undone)")
+    plateaus = [c for c in thermal.get("temperatures") or [] if c.get("role") == "calibration"]
+    return f"a tour of the calibration poses at each of {len(plateaus)} plateaus"
 
 
 def _software(record: Mapping[str, Any], coefficients: Mapping[str, Any] | None) -> str:
