@@ -8,6 +8,7 @@ so the station config can validate a driver's own table without importing the de
 from __future__ import annotations
 
 import contextlib
+import functools
 import importlib.metadata as md
 from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass
@@ -83,6 +84,26 @@ def registered(group: str, drivers: Mapping[str, str]) -> Iterator[None]:
 def installed(group: str) -> dict[str, Installed]:
     """The drivers of ``group`` installed, by name (a name two packages claim is refused
     when it is used, naming both), and those ``registered`` in this process."""
+    found = dict(_entry_points(group))
+    for name, value in _REGISTERED[group].items():
+        found.setdefault(name, Installed(group, name, value, "(registered in this process)",
+                                         "-", _import(value)))
+    for name, value in BUILT_IN[group].items():
+        if name not in found:
+            from rig import __version__
+
+            found[name] = Installed(
+                group, name, value, "bench-rig", __version__, _import(value),
+                note="entry point missing from the install's metadata: pip install -e . again",
+            )
+    return found
+
+
+@functools.cache
+def _entry_points(group: str) -> dict[str, Installed]:
+    """The group's entry points, read once a process: reading every distribution's
+    metadata costs tens of milliseconds, and each station config and each driver lookup
+    asks (a package installed while a process runs is seen at its next start)."""
     found: dict[str, Installed] = {}
     clashes: dict[str, list[str]] = {}
     for ep in md.entry_points(group=group):
@@ -97,17 +118,6 @@ def installed(group: str) -> dict[str, Installed]:
         found[name] = Installed(
             group, name, "", " and ".join(packages), "?", _clash(group, name, packages)
         )
-    for name, value in _REGISTERED[group].items():
-        found.setdefault(name, Installed(group, name, value, "(registered in this process)",
-                                         "-", _import(value)))
-    for name, value in BUILT_IN[group].items():
-        if name not in found:
-            from rig import __version__
-
-            found[name] = Installed(
-                group, name, value, "bench-rig", __version__, _import(value),
-                note="entry point missing from the install's metadata: pip install -e . again",
-            )
     return found
 
 
