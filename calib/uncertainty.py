@@ -285,24 +285,31 @@ def exceedance(
     cov = state.covariance[:24, :24]
     eig, vec = np.linalg.eigh(cov)
     root = vec * np.sqrt(np.clip(eig, 0.0, None))  # cov = root·rootᵀ
-    z = np.random.default_rng(seed).standard_normal((24, draws))
+    z: NDArray | None = None
     out: dict[str, dict[str, Any]] = {}
     for name, limit in limits_deg.items():
         g = grads[name]
         sigma = np.sqrt(np.einsum("mi,ij,mj->m", g, cov, g))
-        gr = g @ root
-        worst = np.concatenate(  # the largest |error| of each draw, in chunks of draws
-            [np.max(np.abs(gr @ z[:, k : k + 500]), axis=0) for k in range(0, draws, 500)]
-        )
-        exceeding = int(np.sum(worst > limit))
         bound = float(min(1.0, np.sum(2.0 * norm.sf(limit / np.maximum(sigma, 1e-300)))))
+        # the draws can only report the bound when it expects at most 2 of them beyond the
+        # limit (they need MIN_EXCEEDING_DRAWS): then none are drawn (most runs, ~0.3 s each)
+        drawn = draws if bound * draws > 2.0 else 0
+        exceeding = 0
+        if drawn:
+            if z is None:
+                z = np.random.default_rng(seed).standard_normal((24, draws))
+            gr = g @ root
+            worst = np.concatenate(  # the largest |error| of each draw, in chunks of draws
+                [np.max(np.abs(gr @ z[:, k : k + 500]), axis=0) for k in range(0, draws, 500)]
+            )
+            exceeding = int(np.sum(worst > limit))
         estimated = exceeding >= MIN_EXCEEDING_DRAWS
         out[name] = {
             "limit_deg": float(limit),
             "probability": exceeding / draws if estimated else bound,
             "method": "monte carlo" if estimated else "union bound (an upper bound)",
             "union_bound": bound,
-            "draws": draws,
+            "draws": drawn,
             "draws_exceeding": exceeding,
             "max_sigma_deg": float(np.max(sigma)),
             "orientations": len(g),
