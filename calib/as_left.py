@@ -2,20 +2,18 @@
 physics of the poses it was taken at and against the coefficients that were written
 (``procedures.write`` asks the probe; this is the arithmetic).
 
-- ``choose_poses``: which poses of a tour to ask at, so that both sensors' scale and
-  direction show — each sensor axis well along gravity (or the field) at one of the poses,
-  and the poses' vectors far from parallel, so that a rescaled axis, a flipped one or a
-  rotated sensor cannot hide.
 - ``judge``: per pose, the mean of the probe's output against gravity, the reference field
   and the stand's pose (as the verification: ``calib.qc.pose_errors`` with the fit's stand
-  offsets and seat, the same limits), and each sample's output against the written
+  offsets and seat, the same limits, beyond which an error must also pass by more than
+  its own short window's noise to fail (``NOISE_FALSE_FAIL``): the verification
+  judged this calibration already, on longer windows, and a good probe near a limit must
+  not fail on the as-left window's noise), and each sample's output against the written
   coefficients applied to that same sample's raw counts (the probe applies what was
-  written: they differ by rounding only).
+  written: they differ by rounding only, whatever the noise).
 """
 
 from __future__ import annotations
 
-import itertools
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -23,8 +21,9 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
+from scipy import stats
 
-from calib import frames, qc, uncertainty
+from calib import qc, uncertainty
 from calib.model import ProbeCoefficients
 from calib.quantities import QUANTITIES
 from calib.thermal_coefficients import ThermalCoefficients
@@ -33,31 +32,11 @@ from calib.thermal_coefficients import ThermalCoefficients
 # differ by the probe's rounding (REAL32, or ten digits of text), far below these.
 AGREE_GRAVITY_G = 1e-3
 AGREE_FIELD_FRACTION = 1e-3
-
-
-def choose_poses(poses_deg: ArrayLike, dip_deg: float, k: int = 2) -> tuple[int, ...]:
-    """The indices of ``k`` poses (stand angles, (n, 3)) that best show both sensors: the
-    smallest, over the two sensors, of how well their axes are each seen (the largest
-    component along each axis over the chosen poses) and of how far apart the poses'
-    vectors are (the sine between them). Ties: the earlier poses."""
-    p = np.asarray(poses_deg, float)
-    if len(p) < k:
-        raise ValueError(f"{len(p)} poses to choose {k} from")
-    r = frames.rotation_matrix(p[:, 0], p[:, 1], p[:, 2])
-    g = r[:, 2, :]  # gravity in the probe frame
-    b = np.einsum("nji,j->ni", r, frames.reference_field(dip_deg, 1.0))
-    best, chosen = -math.inf, tuple(range(k))
-    for combo in itertools.combinations(range(len(p)), k):
-        score = min(_seen(g[list(combo)]), _seen(b[list(combo)]))
-        if score > best + 1e-12:
-            best, chosen = score, combo
-    return chosen
-
-
-def _seen(v: NDArray[np.float64]) -> float:
-    axes = float(np.min(np.max(np.abs(v), axis=0)))
-    apart = min(float(np.linalg.norm(np.cross(a, c))) for a, c in itertools.combinations(v, 2))
-    return min(axes, apart)
+# An error past its limit fails once it is past by more than the window's noise allows: the
+# standard error of its mean (the quantity's scatter over the window's own samples) times
+# Student's t for this chance — a good probe whose true error sits at a limit fails on
+# noise once in 1,000 windows per quantity; one well inside it, never.
+NOISE_FALSE_FAIL = 1e-3
 
 
 @dataclass(frozen=True, eq=False)
@@ -73,6 +52,7 @@ class AsLeft:
     total_field: float  # the reference field the field errors are fractions of
     gravity_disagreement_g: NDArray[np.float64]  # (n,) the largest |probe − coefficients|
     field_disagreement: NDArray[np.float64]  # (n,) the same, a fraction of the field
+    noise_allowance: NDArray[np.float64]  # (n, quantities) beyond a limit, before a fail
     applies: bool  # the probe's output is what the written coefficients give
     failures: tuple[str, ...]
 
@@ -94,6 +74,8 @@ class AsLeft:
                 "samples": self.samples[i],
                 "gravity_disagreement_g": float(self.gravity_disagreement_g[i]),
                 "field_disagreement_fraction": float(self.field_disagreement[i]),
+                "noise_allowance": {q.record_key: value(float(self.noise_allowance[i, k]))
+                                    for k, q in enumerate(QUANTITIES)},
             }
             for q in QUANTITIES:
                 entry[q.record_key] = value(self._error(q, i))
@@ -143,8 +125,13 @@ def judge(
     poses = np.asarray(poses_deg, float).reshape(-1, 3)
     g_mean = np.array([np.mean(np.asarray(x, float), axis=0) for x in gravity_g])
     b_mean = np.array([np.mean(np.asarray(x, float), axis=0) for x in field_ut])
-    errors = qc.pose_errors(g_mean, b_mean, qc.attitudes(state, poses), ref.dip_deg, total,
-                            limits)
+    rotations = qc.attitudes(state, poses)
+    errors = qc.pose_errors(g_mean, b_mean, rotations, ref.dip_deg, total, limits)
+    allowance = np.array([
+        _noise_allowance(np.asarray(g, float), np.asarray(b, float), rotations[i], ref.dip_deg,
+                         total, limits)
+        for i, (g, b) in enumerate(zip(gravity_g, field_ut, strict=True))
+    ])
     off_g, off_b = [], []
     for g, b, acc, mag, t in zip(gravity_g, field_ut, acc_raw, mag_raw, temperature_c,
                                  strict=True):
@@ -164,14 +151,36 @@ def judge(
                 f"applied to the same samples by up to {off_g[i]:.4g} g and "
                 f"{off_b[i]:.3%} of the field (it does not apply what was written)"
             )
-        for q in QUANTITIES:
+        for k, q in enumerate(QUANTITIES):
             err = float(getattr(errors, q.error_field)[i])
             err = err / total if q.unit == "fraction" else err
             limit = getattr(limits, q.limit_key)
-            if not math.isnan(err) and abs(err) > limit:
+            noise = float(np.nan_to_num(allowance[i, k]))
+            if not math.isnan(err) and abs(err) > limit + noise:
+                beyond = f" by more than its window's noise ({noise:.2g})" if noise else ""
                 failures.append(f"pose {pid}: the probe's own {q.label} error "
-                                f"{err:+.4g}{q.symbol} outside ±{limit:g}{q.symbol}")
+                                f"{err:+.4g}{q.symbol} outside ±{limit:g}{q.symbol}{beyond}")
     return AsLeft(
         tuple(pose_ids), poses, g_mean, b_mean, tuple(len(np.asarray(x)) for x in gravity_g),
-        errors, total, np.array(off_g), np.array(off_b), applies, tuple(failures),
+        errors, total, np.array(off_g), np.array(off_b), allowance, applies, tuple(failures),
     )
+
+
+def _noise_allowance(
+    g: NDArray[np.float64], b: NDArray[np.float64], rotation: NDArray[np.float64],
+    dip_deg: float, total: float, limits: qc.Limits,
+) -> NDArray[np.float64]:
+    """How far past its limit noise may take each quantity's mean over one pose's samples
+    (``g``, ``b`` (m, 3)), from the samples' own errors (``NOISE_FALSE_FAIL``); 0 with
+    fewer than 2 samples, NaN where the quantity is not checked."""
+    m = len(g)
+    if m < 2:
+        return np.zeros(len(QUANTITIES))
+    each = qc.pose_errors(g, b, np.repeat(rotation[None], m, axis=0), dip_deg, total, limits)
+    out = []
+    for q in QUANTITIES:
+        err = np.asarray(getattr(each, q.error_field), float)
+        err = err / total if q.unit == "fraction" else err
+        se = float(np.std(err, ddof=1)) / math.sqrt(m)  # NaN where not checked
+        out.append(float(stats.t.isf(NOISE_FALSE_FAIL, m - 1)) * se)
+    return np.array(out)

@@ -42,11 +42,13 @@ import contextlib
 import dataclasses
 import itertools
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
 
 from calib import qc
+from calib.frames import Pose
 from calib.thermal import ThermalCoefficients, check_thermal
 from procedures.capture import (
     FILES,
@@ -211,7 +213,7 @@ def _fit_verify_write(ctx: Context, validation: PoseSet) -> None:
     if coefficients is None or not _verify(ctx, coefficients):
         ctx.emit("message", text="verification failed: nothing was written to the probe")
         return
-    _write(ctx, coefficients, validation)
+    _write(ctx, coefficients, validation.poses)
 
 
 def _soak(
@@ -405,14 +407,16 @@ def _verify(ctx: Context, coefficients: ThermalCoefficients) -> bool:
         return bool(ctx.results["verified"])
 
 
-def _write(ctx: Context, coefficients: ThermalCoefficients, candidates: PoseSet) -> None:
+def _write(
+    ctx: Context, coefficients: ThermalCoefficients, known: Sequence[tuple[str, Pose]]
+) -> None:
     probe = ctx.need_probe()
     with ctx.step("write") as step:
         same_probe(ctx)
         report = write_coefficients(ctx, step, coefficients, layout=2)
         ctx.emit("message", text=f"layout-2 block written, slot "
                  f"{probe.capabilities.slot_name(report.slot)}, CRC 0x{report.crc:08X}")
-        as_left(ctx, step, coefficients, report, candidates)
+        as_left(ctx, step, coefficients, report, known)
 
 
 def _leave_sleeve(ctx: Context, sleeve: ModbusSleeve) -> None:

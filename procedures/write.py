@@ -13,33 +13,45 @@ active, also after a power-up); what the probe holds then is read over a fresh c
 
 Then the as-left check, through the probe itself (``as_left``): the driver's report of its
 own write is not taken for it. A probe that reports its calibrated output
-(``capabilities.calibrated_output``) is asked at ``AS_LEFT_POSES`` poses of the
-validation set chosen to show both sensors' scale and direction (``calib.as_left``): its
-output is judged against gravity, the reference field and the stand's pose with the
-verification limits, and against the written coefficients applied to the same samples'
-raw counts. A probe that cannot is reset (where it can) and its active calibration read
-again over a fresh connection. A mismatch: the write is undone (``undo_write``), what the
-probe then holds read over a fresh connection, and the unit FAILS — the probe does not
-apply what was written.
+(``capabilities.calibrated_output``) is asked where the stand stands — after an EOL's tour
+its last pose, where the stand has been at rest since that pose's window: no move, no
+settle — for ``AS_LEFT_SAMPLES`` samples: its output is judged against gravity, the
+reference field and the stand's pose with the verification limits (and the window's
+noise), and against the written coefficients applied to the same samples' raw counts. A
+probe that cannot is reset (where it can) and its active calibration read again over a
+fresh connection. A mismatch: the write is undone (``undo_write``), what the probe then
+holds read over a fresh connection, and the unit FAILS — the probe does not apply what was
+written.
 """
 
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 import numpy as np
 
 from calib import as_left as asl
 from calib import qc
-from calib.frames import Pose
+from calib.frames import Pose, wrap_deg
 from calib.thermal_coefficients import ThermalCoefficients
-from procedures.capture import capture_pose, confirm_seated, ensure_homed
-from procedures.posesets import PoseSet
-from procedures.tour import pose_array
+from procedures.capture import (
+    STAND_STILL_DEG,
+    CaptureFailed,
+    confirm_seated,
+    ensure_homed,
+    window_stillness,
+)
 from procedures.verify import coefficients_digest, run_coefficients
-from rig.devices import ProbeError, Rollback, WriteBackError, WriteReport
+from rig.devices import (
+    CalibratedBlock,
+    ProbeError,
+    Rollback,
+    SampleBlock,
+    WriteBackError,
+    WriteReport,
+)
 from rig.errors import BadInput, DeviceError
 from rig.interrupts import critical
 from rig.runner import Context, Limit, Step
@@ -48,11 +60,16 @@ from rig.runner import Context, Limit, Step
 # calibrated with the new coefficients, |G| within 1 % of 1 g.
 SANITY_GRAVITY_G = 0.01
 SANITY_SAMPLES = 20
-# The as-left check: at this many poses of the validation set, the probe's own output for
-# this many samples each (after a window that shows the stand has settled).
-AS_LEFT_POSES = 2
+# The as-left check: the probe's own output for this many samples where the stand stands.
+# The comparison with the written coefficients needs one; the window's stillness (its two
+# halves) four; the judgement against the limits a mean whose noise allowance (calib.as_left)
+# stays a fraction of the tightest limit: at 0.5 mg of noise INC's standard error over 10
+# samples is some 0.005°, its allowance some 0.02° beside ±0.1°. At the probe's slowest
+# rate (10 Hz: the INC-3AM's reads of 0x2000 and 0x2001 fit in a sample period), 1 s.
 AS_LEFT_SAMPLES = 10
-AS_LEFT_SETTLE_SAMPLES = 20
+# A read-back within this of a pose of the tour is that pose (the stand's in-position
+# window on the RS-3 is 10 mdeg; a move's repeatability, a few).
+POSE_MATCH_DEG = 0.05
 NOT_APPLIED = "the probe does not apply what was written"
 
 
@@ -72,7 +89,7 @@ def _passed_verification(ctx: Context, digest: str) -> tuple[str, Mapping[str, A
 def write(ctx: Context) -> None:
     probe = ctx.need_probe()
     coefficients = run_coefficients(ctx)
-    candidates = _validation_poses(ctx)  # checked against the travel before anything is written
+    known = _tour_poses(ctx)
     with ctx.step("write") as step:
         verified = _passed_verification(ctx, coefficients_digest(coefficients))
         if verified is None:
@@ -99,14 +116,15 @@ def write(ctx: Context) -> None:
         slot = probe.capabilities.slot_name(report.slot)
         ctx.emit("message", text=f"written to the probe, slot {slot} (sequence {report.sequence}), "
                  f"read back byte for byte, active; CRC 0x{report.crc:08X}")
-        as_left(ctx, step, coefficients, report, candidates)
+        as_left(ctx, step, coefficients, report, known)
 
 
-def _validation_poses(ctx: Context) -> PoseSet:
+def _tour_poses(ctx: Context) -> list[tuple[str, Pose]]:
+    """The poses of the station's calibration and validation sets, by id."""
     from procedures.capture import pose_sets
-    from procedures.tour import VALIDATION
+    from procedures.tour import CALIBRATION, VALIDATION
 
-    return pose_sets(ctx, VALIDATION)[VALIDATION]
+    return [pp for s in pose_sets(ctx, CALIBRATION, VALIDATION).values() for pp in s.poses]
 
 
 def same_probe(ctx: Context) -> None:
@@ -206,11 +224,13 @@ def _confirm(ctx: Context, data: dict[str, Any], want: set[int], what: str) -> b
 
 
 def as_left(
-    ctx: Context, step: Step, coefficients: Any, report: WriteReport, candidates: PoseSet
+    ctx: Context, step: Step, coefficients: Any, report: WriteReport,
+    known: Sequence[tuple[str, Pose]],
 ) -> bool:
     """The as-left check of the write ``report`` (see the module): recorded as the write
-    step's ``as_left``; a mismatch undoes the write and fails the step. Returns whether
-    the probe applies what was written."""
+    step's ``as_left``; a mismatch undoes the write and fails the step. ``known``: poses by
+    id, to name where the stand stands. Returns whether the probe applies what was
+    written."""
     probe = ctx.need_probe()
     data = step.record["data"]
     active = probe.read_active_calibration()
@@ -224,7 +244,7 @@ def as_left(
                            "failures": list(problems)}
     elif probe.capabilities.calibrated_output:
         try:
-            result = _own_output(ctx, step, coefficients, candidates)
+            result = _own_output(ctx, step, coefficients, known)
         except _NoOutput as exc:  # no calibration active, or none that it applies
             problems = _stored_block(ctx, coefficients, report, data, str(exc))
         else:
@@ -250,33 +270,67 @@ def as_left(
 
 
 def _own_output(
-    ctx: Context, step: Step, coefficients: Any, candidates: PoseSet
+    ctx: Context, step: Step, coefficients: Any, known: Sequence[tuple[str, Pose]]
 ) -> asl.AsLeft:
-    """Ask the probe for its own output at the chosen poses of ``candidates``."""
-    probe = ctx.need_probe()
-    dip = coefficients.reference.dip_deg
-    dip = dip if np.isfinite(dip) else 60.0  # a fit without a dip: any field direction does
-    chosen = asl.choose_poses(pose_array([p for _, p in candidates.poses]),
-                              dip, min(AS_LEFT_POSES, len(candidates.poses)))
+    """Ask the probe for its own output where the stand stands (named by the pose of
+    ``known`` it is at), the window still in itself and the stand not moved during it;
+    retried as a capture is."""
+    probe, stand = ctx.need_probe(), ctx.need_stand()
     confirm_seated(ctx)
     ensure_homed(ctx)
-    ids, readbacks, blocks = [], [], []
+    retries = ctx.config.capture.retries_per_pose
+    problems: list[str] = []
     with ctx.time_as("as_left"):
-        for i in chosen:
-            pid, pose = candidates.poses[i]
-            row, _ = capture_pose(ctx, step, pid, pose, AS_LEFT_SETTLE_SAMPLES)
+        for attempt in range(retries + 1):
+            ctx.check_cancel()
+            before = stand.read_pose()
             try:
-                blocks.append(probe.calibrated_output(AS_LEFT_SAMPLES))
+                block = probe.calibrated_output(AS_LEFT_SAMPLES)
             except ProbeError as exc:
-                raise _NoOutput(f"its own output could not be read at pose {pid}: {exc}") from exc
-            ids.append(pid)
-            readbacks.append(_angles(row.readback))
+                raise _NoOutput(f"its own output could not be read: {exc}") from exc
+            after = stand.read_pose()
+            pid = _pose_id(known, after)
+            problems = _unsteady(block, before, after)
+            if not problems:
+                break
+            step.record["data"].setdefault("retries", []).append(
+                {"pose": pid, "attempt": attempt + 1, "problems": problems, "as_left": True})
+            ctx.emit("message", text=f"as left at {pid}: {'; '.join(problems)}; retrying")
+        else:
+            raise CaptureFailed(f"the as-left window at {pid}: {'; '.join(problems)} — still "
+                                f"after {retries + 1} attempts")
     limits = qc.Limits(**dataclasses.asdict(ctx.config.limits))
     return asl.judge(
-        coefficients, ids, readbacks, [b.gravity_g for b in blocks], [b.field_ut for b in blocks],
-        [b.acc for b in blocks], [b.mag for b in blocks], [b.temperature_c for b in blocks],
-        limits,
+        coefficients, [pid], [_angles(after)], [block.gravity_g], [block.field_ut],
+        [block.acc], [block.mag], [block.temperature_c], limits,
     )
+
+
+def _pose_id(known: Sequence[tuple[str, Pose]], at: Pose) -> str:
+    """The id of the pose of ``known`` the stand is at, else its angles."""
+    for pid, pose in known:
+        if max(abs(wrap_deg(pose.azimuth_deg - at.azimuth_deg)),
+               abs(pose.inclination_deg - at.inclination_deg),
+               abs(wrap_deg(pose.toolface_deg - at.toolface_deg))) <= POSE_MATCH_DEG:
+            return pid
+    return f"AZ {at.azimuth_deg:.2f}° INC {at.inclination_deg:.2f}° TF {at.toolface_deg:.2f}°"
+
+
+def _unsteady(block: CalibratedBlock, before: Pose, after: Pose) -> list[str]:
+    """What makes an as-left window unfit to judge against the stand's pose (empty: fit)."""
+    raw = SampleBlock(counter=block.counter, acc=block.acc, mag=block.mag,
+                      temperature_c=block.temperature_c,
+                      host_time_s=np.zeros(len(block)), dropped=0)
+    problems = []
+    window = window_stillness(raw)
+    if not window.still:
+        problems.append(f"readings moved during the window ({window.worst_sigmas:.1f} σ)")
+    moved = max(abs(wrap_deg(after.azimuth_deg - before.azimuth_deg)),
+                abs(after.inclination_deg - before.inclination_deg),
+                abs(wrap_deg(after.toolface_deg - before.toolface_deg)))
+    if moved > STAND_STILL_DEG:
+        problems.append(f"the stand moved {moved:.3f}° during the window")
+    return problems
 
 
 class _NoOutput(Exception):

@@ -1,6 +1,7 @@
 """The as-left check's arithmetic (calib.as_left) against synthetic truth: a probe that
 applies the written coefficients passes exactly; one that applies them to other counts, or
-whose output is off, fails naming the pose; the poses chosen see every sensor axis."""
+whose output is off, fails naming the pose; one whose true error is at a limit does not
+fail on its window's noise."""
 
 import dataclasses
 
@@ -82,15 +83,44 @@ def test_an_output_off_by_more_than_a_limit_fails_naming_the_pose_and_quantity()
     assert "pose V0: the probe's own INC error -1.146° outside ±0.1°" in result.failures
 
 
-def test_the_poses_chosen_see_every_axis_of_both_sensors():
-    chosen = as_left.choose_poses(POSES, DIP)
-    assert len(chosen) == 2 and len(set(chosen)) == 2
-    r = frames.rotation_matrix(*POSES[list(chosen)].T)
-    g = r[:, 2, :]
-    b = np.einsum("nji,j->ni", r, frames.reference_field(DIP, 1.0))
-    for v in (g, b):
-        assert np.min(np.max(np.abs(v), axis=0)) > 0.3  # each axis well along one of them
-        assert np.linalg.norm(np.cross(v[0], v[1])) > 0.5  # far from parallel
-    # level poses alone see no gravity on x or y: any other pair does better
-    level = np.array([[0, 0, 0], [90, 0, 0], [180, 0, 0]], dtype=float)
-    assert as_left._seen(frames.rotation_matrix(*level[[0, 1]].T)[:, 2, :]) == 0.0
+def _off_by(coefficients, offset_g):
+    """The coefficients with every calibrated gravity moved by ``offset_g`` (3,): a
+    calibration whose error is known."""
+    a = coefficients.accelerometer
+    bias = a.bias - np.linalg.solve(a.matrix, np.asarray(offset_g, float))
+    return dataclasses.replace(coefficients, accelerometer=SensorCalibration(a.matrix, bias, "g"))
+
+
+def _noisy_windows(truth, coefficients, pose, n_windows, rng, samples=10):
+    """``n_windows`` windows at ``pose`` of a probe that applies ``coefficients`` to its
+    noisy counts (0.25 ‰ of each vector a sample and axis)."""
+    g_true = frames.gravity_vector(*pose)
+    b_true = frames.field_vector(*pose, DIP, FIELD)
+    acc0, mag0 = truth.raw(g_true, b_true)
+    for _ in range(n_windows):
+        acc = acc0 + rng.normal(0.0, 2.5e-4 * np.linalg.norm(acc0), (samples, 3))
+        mag = mag0 + rng.normal(0.0, 2.5e-4 * np.linalg.norm(mag0), (samples, 3))
+        yield as_left.judge(coefficients, ["V0"], [pose], [coefficients.accelerometer.apply(acc)],
+                            [coefficients.magnetometer.apply(mag)], [acc], [mag],
+                            [np.full(samples, 25.0)], qc.Limits())
+
+
+def test_a_probe_at_a_limit_is_not_failed_on_the_windows_noise_one_past_it_is():
+    truth = _truth()
+    exact = truth.coefficients(DIP, FIELD)
+    level = np.array([0.0, 0.0, 0.0])  # x along the tool axis: its offset is INC error
+    rng = np.random.default_rng(3)
+    limit = qc.Limits().inclination_deg
+    at_limit = _off_by(exact, [-np.sin(np.radians(limit)), 0, 0])
+    results = list(_noisy_windows(truth, at_limit, level, 200, rng))
+    inc = np.array([r.errors.inc_err_deg[0] for r in results])
+    assert np.mean(inc) == pytest.approx(limit, abs=0.003)  # at the limit, half of them past
+    assert np.mean(inc > limit) > 0.3
+    assert all(r.applies for r in results)
+    # NOISE_FALSE_FAIL: 1e-3 of the windows expected to fail, 0.2 of 200
+    assert sum(not r.passed for r in results) <= 2
+    allowance = results[0].to_dict()["poses"][0]["noise_allowance"]["inc_err_deg"]
+    assert 0.005 < allowance < 0.05
+    past = _off_by(exact, [-np.sin(np.radians(limit + 0.06)), 0, 0])  # 0.06° past it
+    failed = [not r.passed for r in _noisy_windows(truth, past, level, 50, rng)]
+    assert all(failed)

@@ -151,9 +151,10 @@ def test_the_rescaled_magnetometer_is_seen_in_the_probes_own_output(tmp_path):
     assert as_left["evidence"] == "the probe's own calibrated output"
     assert as_left["applies_what_was_written"] is False
     # the probe applies the coefficients to its own counts, five times the driver's (less
-    # the bias, fitted in the driver's): |B| some 4 times the field too many
-    assert 3.5 < as_left["max_field_err_fraction"] < 4.5
-    assert len(as_left["poses"]) == 2
+    # the bias, fitted in the driver's): |B| some 4 times the field too many, give or take
+    # what the bias makes of it at the pose
+    assert 3.5 < as_left["max_field_err_fraction"] < 5.0
+    assert len(as_left["poses"]) == 1  # where the tour left the stand
 
 
 def test_a_rollback_that_reports_success_unchecked_is_not_believed(tmp_path):

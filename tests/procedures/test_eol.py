@@ -13,7 +13,6 @@ import procedures
 from calib import tour
 from calib.frames import wrap_deg
 from calib.model import ProbeCoefficients
-from procedures.write import AS_LEFT_POSES
 from rig.captures import read_captures
 from rig.config import ProbeFaults, StandFaults, StationConfig
 from rig.errors import BadInput
@@ -124,9 +123,12 @@ def test_eol_passes_and_the_coefficients_are_in_the_eeprom(tmp_path, interface):
     assert best <= bound + 1e-6
     tour_s = summary["cycle_time_s"] - timing.get("homing", 0) - timing["as_left"]
     assert bound <= tour_s < 1.1 * bound
-    # the as-left check's moves are the stand's too, their time a share of its own
-    assert summary["stand_moves"] == n_cal + n_val + AS_LEFT_POSES
-    assert 0 < timing["as_left"] < 0.5 * bound
+    # the as-left check reads the probe where the tour left the stand: no move of its own,
+    # its window a share of its own
+    assert summary["stand_moves"] == n_cal + n_val
+    assert 0 < timing["as_left"] < 0.05 * bound
+    (left,) = steps[4]["data"]["as_left"]["poses"]
+    assert left["pose"] == tour_taken[-1][1]
     assert 0 < summary["modbus_requests_per_move"] < 30
     progress = [e for e in events if e.kind == "progress" and e.data["step"] == "capture"]
     assert progress[-1].data["k"] == progress[-1].data["n"] == n_cal + n_val
