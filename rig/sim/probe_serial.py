@@ -23,7 +23,13 @@ from rig.sim.probe_core import ABORT_RANGE, PowerLost, ProbeFirmware, SimProbe, 
 from rig.sim.world import World
 
 ABORT_UNKNOWN_COMMAND = 0x05040001
-_WRITE_STALL_S = 0.5  # wall time the host may leave the line unread before frames are lost
+# A host that leaves the line unread loses frames, as a real UART's buffer overflows —
+# judged only where the line's time is wall time (``rig sim``), and then far above a loaded
+# machine's pauses. On the virtual clock a full line waits for the host: the samples of a
+# window fall due at once (the station moves the clock to its end) and a loaded host reads
+# them late in wall time, which is no stand time at all.
+_WRITE_STALL_S = 5.0
+_WRITE_SLICE_S = 0.05  # how often a waiting write looks whether the line was stopped
 
 
 class SimSerialProbe(SimProbe):
@@ -115,12 +121,19 @@ class SimSerialProbe(SimProbe):
             intact = data == frame and not self._merged
             self._merged = data[-1] != 0  # no delimiter: the next frame runs into this one
             view = memoryview(data)
+            unread_s = 0.0  # wall time the line has been full
             while view:
                 try:
                     written = os.write(self._master, view)
                 except BlockingIOError:
-                    _, ready, _ = select.select([], [self._master], [], _WRITE_STALL_S)
-                    if not ready:
+                    _, ready, _ = select.select([], [self._master], [], _WRITE_SLICE_S)
+                    if ready:
+                        unread_s = 0.0
+                        continue
+                    unread_s += _WRITE_SLICE_S
+                    if self._stop.is_set() or (
+                        not self.world.clock.virtual and unread_s >= _WRITE_STALL_S
+                    ):
                         self.stats.line_overflows += 1
                         if len(view) < len(data):  # a piece is out: the next frame runs into it
                             self._merged = True

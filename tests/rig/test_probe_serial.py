@@ -129,6 +129,27 @@ def test_sim_answers_byte_exact(sim_line):
     assert (sample.type, sample.seq, len(sample.payload)) == (fr.SAMPLE, 0, 16)
 
 
+def test_a_full_line_waits_for_a_host_late_in_wall_time_on_the_virtual_clock(sim_line):
+    sim, line = sim_line
+    junk = b"\x01" * 4096  # fill the line as a burst of samples does that nobody reads yet
+    with sim._write_lock:
+        while True:
+            try:
+                os.write(sim._master, junk)
+            except BlockingIOError:
+                break
+    sent = []
+    frame = fr.encode_frame(fr.Frame(fr.SAMPLE, 0, bytes(16)))
+    writer = threading.Thread(target=lambda: sent.append(sim._send(frame)))
+    writer.start()
+    time.sleep(1.0)  # a loaded host that reads nothing for a second of wall time
+    got, deadline = b"", time.monotonic() + 60.0  # far above the work
+    while (writer.is_alive() or not got.endswith(frame)) and time.monotonic() < deadline:
+        got += line.port.read(65536)
+    writer.join()
+    assert sent == [True] and sim.stats.line_overflows == 0
+
+
 def test_sim_resynchronises_after_garbage(sim_line):
     sim, line = sim_line
     line.send(b"\x13\x37\x00\x42 noise" + READ_SERIAL_SEQ1[:4] + b"\x00" + READ_SERIAL_SEQ1)
