@@ -55,6 +55,7 @@ class BenchSettings(NoiseInCounts):
     azimuth_max_inclination_deg: float = 80.0  # TF and AZ scored up to this |inclination|
     stand_repeatability_deg: float = 0.0  # 1σ per axis and move, simulated and modelled
     samples_per_pose: int = 50  # behind each mean, where samples are simulated (calib.faults)
+    validation_samples_per_pose: int = 20  # behind each validation mean (the station's)
 
 
 def validation_grid() -> NDArray[np.float64]:

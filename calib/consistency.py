@@ -46,87 +46,22 @@ calib bench --faults`` measures it).
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass, replace
-from typing import Any, Literal
+from dataclasses import dataclass
 
 import numpy as np
-from numpy.typing import ArrayLike, NDArray
-from scipy.optimize import brentq, least_squares
-from scipy.special import gammaln, ndtri_exp
+from numpy.typing import NDArray
+from scipy.optimize import brentq
 from scipy.stats import binom
 from scipy.stats import chi2 as chi2_dist
 
-from calib import frames
-from calib.errors import CalibrationError
+from calib.diagnosis import PoseFinding, diagnose, log_sf, sigmas
 from calib.refine import N_PARAMS, PoseNoise, RawModel, Refinement, refine
-from calib.stand import StandGeometry
 
 DEFAULT_FALSE_ALARM = 1e-4
-# A pose's residual is "explained" by a hypothesis (a read-back error, one sensor alone)
-# when what is left of it is this likely as noise.
-EXPLAINED_P = 0.01
 # Below this no estimated noise is believed: the mean of 100,000 INTEGER16 samples.
 NOISE_FLOOR_COUNTS = 1e-3
 MAD_TO_SIGMA = 1.4826
-AXES = ("azimuth", "inclination", "toolface")
 SENSORS = ("accelerometer", "magnetometer")
-
-Cause = Literal["read-back", "magnetic", "accelerometer", "disturbed"]
-
-
-def log_sf(chi2: ArrayLike, dof: int) -> NDArray[np.float64]:
-    """log P(χ²(dof) > chi2), finite far into the tail (where scipy's underflows to −∞,
-    the leading term of the tail), so that gross faults still rank by size."""
-    t = np.asarray(chi2, float)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        log_p = chi2_dist.logsf(t, dof)
-        tail = -t / 2 + (dof / 2 - 1) * np.log(t / 2) - float(gammaln(dof / 2))
-    return np.where(np.isfinite(log_p), log_p, tail)
-
-
-def sigmas(chi2: ArrayLike, dof: int) -> Any:
-    """The χ² as the equivalent normal deviate: ``z`` with ``P(|Z| > z)`` its p-value
-    (a float for a float, an array for an array)."""
-    log_p = log_sf(chi2, dof) - np.log(2.0)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        y = -2.0 * log_p
-        # beyond ndtri_exp's range: the Mills-ratio asymptote
-        far = np.sqrt(np.abs(y - np.log(y) - np.log(2.0 * np.pi)))
-        z = np.where(log_p < -700.0, far, -ndtri_exp(np.maximum(log_p, -700.0)))
-    return float(z) if np.ndim(z) == 0 else z
-
-
-@dataclass(frozen=True)
-class PoseFinding:
-    """One inconsistent pose: which sensor, how far out, and the likely cause."""
-
-    pose: str
-    row: int  # 0-based row in the captures
-    sensor: Literal["accelerometer", "magnetometer", "both"]
-    sigma: float  # both sensors together, as an equivalent normal deviate
-    sensor_sigma: tuple[float, float]  # accelerometer, magnetometer alone
-    cause: Cause
-    readback_error_deg: tuple[float, float, float]  # the (A, I, T) error that fits best
-    observation: str  # what is wrong and its likely cause, in the operator's words
-
-    @property
-    def message(self) -> str:
-        """One sentence for the operator: the observation and what to do."""
-        return f"{self.observation}; recapture it"
-
-    def to_dict(self) -> dict:
-        return {
-            "pose": self.pose,
-            "row": self.row + 1,
-            "sensor": self.sensor,
-            "sigma": self.sigma,
-            "accelerometer_sigma": self.sensor_sigma[0],
-            "magnetometer_sigma": self.sensor_sigma[1],
-            "cause": self.cause,
-            "readback_error_deg": dict(zip(AXES, self.readback_error_deg, strict=True)),
-            "observation": self.observation,
-            "message": self.message,
-        }
 
 
 @dataclass(frozen=True)
@@ -288,27 +223,6 @@ def change_point_statistics(
     return stats, turns
 
 
-def temperature_statistic(r: Refinement, temperature_c: ArrayLike) -> tuple[float, int]:
-    """Do the residuals follow the probe's temperature? The score statistic of six more
-    parameters — each reading's bias changing linearly with the temperature of its pose
-    (°C from the tour's mean) — against the fit ``r`` (its rows' temperatures given):
-    χ²(6) when they do not follow it; and its degrees of freedom (0: no temperature
-    spread to test)."""
-    t = np.asarray(temperature_c, float)
-    dt = t - t.mean()
-    if not np.ptp(t) > 0:
-        return 0.0, 0
-    white = np.linalg.inv(np.linalg.cholesky(r.pose_covariance))
-    x = white * dt[:, None, None]  # whitened d(pred)/d(the six drift rates): (n, 6, 6)
-    u, w = r.hat_basis, r.whitened_residuals
-    xu = np.einsum("nik,nip->kp", x, u)
-    xr = np.einsum("nik,ni->k", x, w) - xu @ np.einsum("nip,ni->p", u, w)
-    m = np.einsum("nik,nil->kl", x, x) - xu @ xu.T
-    if np.linalg.cond(m) > 1e12:
-        return 0.0, 0
-    return float(xr @ np.linalg.solve(m, xr)), 6
-
-
 def worst_poses(r: Refinement, rows: NDArray, pose_ids: Sequence[str], k: int = 3) -> list[str]:
     """The ``k`` poses whose readings the fit ``r`` (of ``rows``) predicts worst: what a
     refusal of the whole fit points at (never none)."""
@@ -333,135 +247,10 @@ def estimate_noise(
     return out[0], out[1]
 
 
-# ---------------------------------------------------------------- diagnosis
-
-
-def _axis_words(delta_deg: NDArray) -> str:
-    """What was wrong with the stand's read-back (it read ``true − delta``), in words: its
-    dominant axis, or all three."""
-    wrong = -np.asarray(delta_deg)
-    size = np.abs(wrong)
-    k = int(np.argmax(size))
-    if size[k] ** 2 >= 0.8 * float(np.sum(size**2)):
-        return f"the stand's {AXES[k]} read-back were {size[k]:.2f}° too {_high(wrong[k])}"
-    parts = ", ".join(f"{AXES[i]} {wrong[i]:+.2f}°" for i in range(3))
-    return f"the stand's read-back were off by {parts}"
-
-
-def _wrapped_deg(x: NDArray) -> NDArray:
-    return np.degrees(np.angle(np.exp(1j * np.asarray(x, float))))
-
-
-def _high(value: float) -> str:
-    return "high" if value > 0 else "low"
-
-
-def readback_error(
-    model: RawModel, theta: NDArray, observed: NDArray, covariance: NDArray
-) -> tuple[NDArray, float]:
-    """The error of a pose's read-back (A, I, T, rad) that explains its readings best, and
-    the χ² left (3 degrees of freedom): exact, however large the error. ``model`` is the
-    one pose's, ``observed`` its six readings, ``covariance`` their covariance (6×6)."""
-    s_a, b_a = theta[0:9].reshape(3, 3), theta[9:12]
-    s_m, b_m = theta[12:21].reshape(3, 3), theta[21:24]
-    g = s_a @ (observed[:3] - b_a)
-    b = s_m @ (observed[3:] - b_m)
-    seen = np.radians([frames.azimuth_deg(g, b), frames.inclination_deg(g), frames.toolface_deg(g)])
-    g0, b0 = model.vectors(theta)
-    expected = np.radians(
-        [frames.azimuth_deg(g0[0], b0[0]), frames.inclination_deg(g0[0]),
-         frames.toolface_deg(g0[0])]
-    )
-    start = np.angle(np.exp(1j * np.nan_to_num(seen - expected)))
-    white = np.linalg.inv(np.linalg.cholesky(covariance))
-
-    def residual(delta: NDArray) -> NDArray:
-        moved = model.with_poses(model.poses_rad + delta[None, :])
-        return white @ (moved.predict(theta)[0] - observed)
-
-    result = least_squares(residual, start, method="lm")
-    return result.x, float(np.sum(result.fun**2))
-
-
-def diagnose(
-    pid: str,
-    row: int,
-    residual: NDArray,
-    covariance: NDArray,
-    model: RawModel,
-    theta: NDArray,
-    observed: NDArray,
-) -> PoseFinding:
-    """Why pose ``pid`` disagrees, from its prediction residual (observed − predicted, 6),
-    that residual's covariance (noise + the fit's own uncertainty, 6×6), the pose's model
-    and readings (to fit the read-back error that would explain them)."""
-    e = residual
-    vinv = np.linalg.inv(covariance)
-    t = float(e @ vinv @ e)
-    t_s = []
-    for cols in (slice(0, 3), slice(3, 6)):
-        c = covariance[cols, cols]
-        t_s.append(float(e[cols] @ np.linalg.solve(c, e[cols])))
-    p_s = [float(chi2_dist.sf(x, 3)) for x in t_s]
-    # the stand's angles that explain the readings best (the probe's true pose − read-back)
-    delta, left = readback_error(model, theta, observed, covariance)
-    p_rot = float(chi2_dist.sf(left, 3))
-    delta_deg = _wrapped_deg(delta)
-    acc_ok, mag_ok = p_s[0] >= 1e-3, p_s[1] >= 1e-3
-    sensor: Literal["accelerometer", "magnetometer", "both"] = (
-        "magnetometer" if acc_ok and not mag_ok else
-        "accelerometer" if mag_ok and not acc_ok else "both"
-    )
-    sigma = sigmas(t, 6)
-    z = (sigmas(t_s[0], 3), sigmas(t_s[1], 3))
-    where = f"pose {pid}"
-    cause: Cause
-    if sensor == "magnetometer":
-        cause = "magnetic"
-        also = (
-            f", or the stand's azimuth read-back was {abs(delta_deg[0]):.2f}° off"
-            if p_rot >= EXPLAINED_P
-            else ""
-        )
-        message = (
-            f"{where}: the magnetometer disagrees with the other poses by {z[1]:.1f} σ while "
-            f"the accelerometer agrees — a magnetic disturbance at this pose{also}"
-        )
-    elif p_rot >= EXPLAINED_P:
-        cause = "read-back"
-        message = (
-            f"{where}: the {_sensor_words(sensor)} by {sigma:.1f} σ, as if "
-            f"{_axis_words(delta_deg)} — the stand's read-back was likely wrong"
-        )
-    elif sensor == "accelerometer":
-        cause = "accelerometer"
-        message = (
-            f"{where}: the accelerometer disagrees with the other poses by {z[0]:.1f} σ while "
-            "the magnetometer agrees — the probe was likely knocked or vibrating during "
-            "this pose"
-        )
-    else:
-        cause = "disturbed"
-        message = (
-            f"{where}: both sensors disagree with the other poses by {sigma:.1f} σ in a way "
-            "no error of the stand's angles explains — the probe likely moved during this "
-            "pose or the field was disturbed"
-        )
-    return PoseFinding(
-        pid, row, sensor, sigma, z, cause, tuple(float(x) for x in delta_deg), message
-    )
-
-
-def _sensor_words(sensor: str) -> str:
-    if sensor == "both":
-        return "accelerometer and the magnetometer disagree with the other poses"
-    return f"{sensor} disagrees with the other poses"
-
-
 # ---------------------------------------------------------------- the screening
 
 
-def _fit(
+def fit_rows(
     model: RawModel,
     theta0: NDArray,
     observed: NDArray,
@@ -554,7 +343,7 @@ def _greedy(
         th = np.concatenate([r.theta[:N_PARAMS], r.theta[N_PARAMS:] if m.slip is not None
                              and len(r.theta) > N_PARAMS else np.zeros(m.n_params - N_PARAMS)])
         rows = np.array([i for i in range(n) if i not in excluded])
-        r = _fit(m, th, observed, noise, fr, noise_known, rows)
+        r = fit_rows(m, th, observed, noise, fr, noise_known, rows)
 
 
 def _penalised(path: tuple, n: int, alpha: float) -> float:
@@ -631,7 +420,7 @@ def screen(
         estimated = estimate_noise(model, theta0, observed, free)
         noise = PoseNoise.of(n, estimated[0], estimated[1])
     theta = np.asarray(theta0, float)
-    first = _fit(model, theta, observed, noise, free, noise_known, np.arange(n))
+    first = fit_rows(model, theta, observed, noise, free, noise_known, np.arange(n))
     paths = [_greedy(model, first, observed, noise, free, noise_known, order, [], limit,
                      false_alarm)]
     if first.chi2 / max(first.dof, 1) > GROSS_REDUCED_CHI2:
@@ -639,7 +428,7 @@ def screen(
         # it: start again from a robust fit, without the poses it puts far out
         far = _far_out(model, first, observed, noise, free, noise_known, false_alarm)
         if far and len(far) <= limit:
-            start = _fit(model, first.theta, observed, noise, free, noise_known,
+            start = fit_rows(model, first.theta, observed, noise, free, noise_known,
                          np.array([i for i in range(n) if i not in far]))
             paths.append(_greedy(model, start, observed, noise, free, noise_known, order,
                                  far, limit, false_alarm))
@@ -658,7 +447,7 @@ def screen(
     if readmit:
         excluded = [i for i in excluded if i not in readmit]
         rows = np.array([i for i in range(n) if i not in excluded])
-        r = _fit(m, theta, observed, noise, fr, noise_known, rows)
+        r = fit_rows(m, theta, observed, noise, fr, noise_known, rows)
         theta = r.theta
     findings = []
     for i in sorted(excluded, key=lambda i: int(np.flatnonzero(order == i)[0])):
@@ -737,126 +526,6 @@ def _change_point(
         f"{sigma:.1f} σ): reseat the probe and calibrate it again"
     )
     return ChangePoint(before, after, len(order) - at, deg, sigma, message)  # type: ignore[arg-type]
-
-
-# ---------------------------------------------------------------- the stand's geometry
-
-# what each geometry term is, in the operator's words (value in degrees or ppm)
-_GEOMETRY_WORDS = (
-    "the inclination axis {:+.3f}° off perpendicular to the azimuth axis",
-    "the toolface axis {:+.3f}° off perpendicular to the inclination axis",
-    "the azimuth encoder's scale {:+.0f} ppm off",
-    "the inclination encoder's scale {:+.0f} ppm off",
-    "the toolface encoder's scale {:+.0f} ppm off",
-)
-
-
-@dataclass(frozen=True, eq=False)
-class StandFinding:
-    """The stand's geometry as a probe's captures show it, against the geometry the fit
-    held (the station's qualification, or the ideal stand)."""
-
-    estimate: NDArray[np.float64]  # (5) calib.stand's vector: radians, fractions
-    held: NDArray[np.float64]  # (5)
-    covariance: NDArray[np.float64]  # (5, 5) of estimate − held (both uncertainties)
-    statistic: float  # the difference's Wald χ² (5 degrees of freedom)
-    false_alarm: float
-    refinement: Refinement  # the fit with the geometry free
-    chi2_limit: float  # that fit's χ² gate
-    qualified: bool  # the held geometry is a qualification's
-
-    @property
-    def sigma(self) -> float:
-        return float(sigmas(self.statistic, len(self.estimate)))
-
-    @property
-    def significant(self) -> bool:
-        return bool(chi2_dist.sf(self.statistic, len(self.estimate)) < self.false_alarm)
-
-    @property
-    def fits(self) -> bool:
-        """The captures fit within their noise once the geometry is free."""
-        return self.refinement.chi2 <= self.chi2_limit
-
-    def cost(self) -> float:
-        """χ² of the fit plus what the five terms cost (as calib.consistency's paths)."""
-        return self.refinement.chi2 + float(chi2_dist.isf(self.false_alarm, len(self.estimate)))
-
-    def terms(self) -> list[str]:
-        """The terms that differ (beyond 3 σ), the largest first, in words."""
-        d = self.estimate - self.held
-        se = np.sqrt(np.diag(self.covariance))
-        z = np.abs(d) / np.where(se > 0, se, np.inf)
-        shown = np.where(np.arange(len(d)) < 2, np.degrees(d), 1e6 * d)
-        out = [(z[k], _GEOMETRY_WORDS[k].format(shown[k])) for k in range(len(d)) if z[k] > 3]
-        return [text for _, text in sorted(out, reverse=True)]
-
-    @property
-    def message(self) -> str:
-        terms = self.terms() or ["its geometry"]
-        against = "its qualification" if self.qualified else "the ideal stand the fit assumes"
-        return (
-            f"the stand no longer matches its qualification: its captures show "
-            f"{', '.join(terms)} (against {against}, {self.sigma:.1f} σ) — "
-            "qualify the station (rig qualify), then calibrate the probe again"
-            if self.qualified else
-            f"the stand is not the ideal stand the fit assumes (no qualification applied): "
-            f"its captures show {', '.join(terms)} ({self.sigma:.1f} σ) — qualify the "
-            "station (rig qualify), then calibrate the probe again"
-        )
-
-    def to_dict(self) -> dict[str, Any]:
-        se = np.sqrt(np.diag(self.covariance))
-        return {
-            "estimate": StandGeometry.of_vector(self.estimate).to_dict(),
-            "held": StandGeometry.of_vector(self.held).to_dict(),
-            "difference_se": StandGeometry.of_vector(se).to_dict(),
-            "sigma": self.sigma,
-            "significant": self.significant,
-            "chi2": self.refinement.chi2,
-            "chi2_limit": self.chi2_limit,
-            "qualified": self.qualified,
-        }
-
-
-MAX_GEOMETRY_CONDITION = 1e5  # beyond: these poses do not determine the stand's geometry
-
-
-def stand_geometry_test(
-    model: RawModel,
-    theta: NDArray,
-    observed: NDArray,
-    noise: PoseNoise,
-    free: NDArray,
-    rows: NDArray,
-    held_covariance: NDArray | None = None,
-    false_alarm: float = DEFAULT_FALSE_ALARM,
-    qualified: bool = False,
-) -> StandFinding | None:
-    """The fit of ``rows`` with the stand's geometry free as well (from ``theta``, 27), its
-    geometry against the one ``model`` holds (with that one's ``held_covariance``); None
-    when these poses do not determine the geometry (or the fit fails)."""
-    free_model = replace(model, fit_geometry=True)
-    held = np.asarray(model.geometry, float)
-    th = np.concatenate([np.asarray(theta, float)[:N_PARAMS], held])
-    fr = np.concatenate([np.asarray(free, bool)[:N_PARAMS], np.ones(len(held), bool)])
-    try:
-        r = _fit(free_model, th, observed, noise, fr, True, rows)
-    except (CalibrationError, np.linalg.LinAlgError):
-        return None
-    if not np.isfinite(r.condition_number) or r.condition_number > MAX_GEOMETRY_CONDITION:
-        return None
-    g = free_model.geometry_params
-    d = r.theta[g] - held
-    cov = r.covariance[g, g] + (0.0 if held_covariance is None else held_covariance)
-    try:
-        t = float(d @ np.linalg.solve(cov, d))
-    except np.linalg.LinAlgError:
-        return None
-    return StandFinding(
-        r.theta[g], held, cov, t, false_alarm, r, float(chi2_dist.isf(false_alarm, r.dof)),
-        qualified,
-    )
 
 
 

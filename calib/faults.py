@@ -1,5 +1,6 @@
-"""Faults a line meets, on synthetic captures, and the campaign that measures how the
-calibrator handles them (``rig calib bench --faults``).
+"""Faults a line meets, simulated on synthetic captures with their truth hidden in the
+capture (the campaign that measures how the calibrator handles them is
+calib.fault_campaign, ``rig calib bench --faults``).
 
 Fault kinds (``Fault``):
 
@@ -7,69 +8,63 @@ Fault kinds (``Fault``):
   probe was where it should be);
 - ``slip``: the probe turns ``size`` degrees in its seat (about a random axis) before the
   k-th pose, k drawn from the middle half of the tour, and stays turned;
-- ``disturbance``: a magnetic disturbance of ``size`` µT (random direction) at one pose;
+- ``disturbance``: a magnetic disturbance of ``size`` µT (random direction) at ``poses``
+  poses, gone when they are captured again;
 - ``dip`` / ``field``: the station's reference dip given ``size`` degrees wrong, or its
   total field wrong by the fraction ``size``;
 - ``stand``: the stand's geometry off (calib.stand: an axis not perpendicular to the one
   before it, an encoder's scale): on a station whose qualification measured it
   (``qualified``: the fit holds the geometry, measured with a qualification's standard
   errors, ``QUALIFICATION_SE``) or on one without (the fit holds the ideal stand);
+- ``seat``: a magnetised seat, a field of ``size`` µT fixed in the probe's frame at every
+  pose: no EOL can tell it from the probe's own bias (only the qualification can, ``rig
+  qualify``), so what it passes is silently bad;
+- magnetic fields that are not the site's: ``tool`` — a magnetised tool on the bench, a
+  dipole ``TOOL_DISTANCE_M`` from the stand's centre whose field there is ``size`` µT,
+  seen by a magnetometer ``SENSOR_OFFSET_M`` along the probe from the centre (so its field
+  changes as the stand turns the probe); ``fixture`` — a steel part on the cradle, ``size``
+  µT across the tool axis fixed in the frame the toolface axis turns in (it turns with
+  azimuth and inclination, not with toolface); ``jump`` — the probe's magnetisation jumps
+  by ``size`` µT (its magnetometer bias) before the k-th pose and stays;
+- ``nonlinear``: the accelerometer's axes are nonlinear, each output off by a quadratic
+  term whose largest deviation from a straight line over the full scale is ``size`` of
+  the full scale (each axis 0.5 … 1 of it, random sign);
 - the probe's own noise, simulated sample by sample (``BenchSettings.samples_per_pose``,
   each pose's mean, sample std and standard error as the station computes them,
   calib.noise): ``vibration`` — the accelerometer's pose means scatter ``size`` times
   their independent-sample error (time-correlated noise, an AR(1) of correlation
-  ``VIBRATION_CORRELATION_SAMPLES``), which the probe should pass; ``stuck`` — the
-  ``axis`` (``acc_x`` … ``mag_z``) reads one value; ``clipped`` — it is clipped at a rail
-  a quarter of the poses are beyond; ``noisy`` — it is ``size`` times as noisy;
-  ``temperature`` — the probe warms by ``size`` °C over the tour, its biases drifting
-  (``DRIFT_MG_PER_C``, ``DRIFT_UT_PER_C``, random directions);
-- ``seat``: a magnetised seat, a field of ``size`` µT (random direction) fixed in the
-  probe's frame at every pose: no EOL can tell it from the probe's own bias (only the
-  qualification can, ``rig qualify``), so what it passes is silently bad;
+  ``VIBRATION_CORRELATION_SAMPLES``), which the probe should pass; ``slow`` — noise slower
+  than a window (a stand that sways, 1/f noise): every pose's means off by ``size`` times
+  a calibration window's standard error, constant within the window (invisible in its
+  samples), so the probe should pass; ``stuck`` — the ``axis`` (``acc_x`` … ``mag_z``)
+  reads one value at every pose, or with ``poses`` > 0 holds its last reading over that
+  many poses in a row (then works again); ``clipped`` — it is clipped at a rail a quarter
+  of the poses are beyond; ``noisy`` — it is ``size`` times as noisy; ``temperature`` —
+  the probe warms by ``size`` °C over the tour, its biases drifting (``drift_mg_per_c``,
+  ``drift_nt_per_c`` per axis, random directions);
 - ``clean``: none; any of them on a stand whose zero offsets are ``offsets_deg``.
 
-Each case also scores the refusals: whether the first names the right cause
-(``EXPECTED_CAUSE``) and how many name no pose (only a wrong reference field has none).
-
-For each simulated probe (``calib.synthetic``) the campaign captures the calibration
-poses with the fault, noise on each mean and the stand's repeatability, fits, and when
-the fit names inconsistent poses recaptures them (fresh noise, the one-off fault gone,
-a turn in the seat still there) and fits again, up to ``recaptures`` times — as the EOL
-does. Each accepted fit is scored on the bench's validation grid against the probe's
-truth (azimuth against magnetic north). Per case it reports the detection rate (the fit
-refused the faulty captures), how often the refusal named the right pose or change
-point, the rate of silently bad coefficients (accepted, and outside the accuracy targets
-``BAD_INC_DEG`` / ``BAD_AZ_DEG``), the false refusal rate on clean probes and the
-accuracy of what was accepted, after healing.
+A fault with ``windows`` (and every kind of the probe's own noise or of a field) is
+captured sample by sample, with the std columns a station writes; the others as noisy
+means the fit is told the noise of. A capture's truth (``FaultState``) is drawn once per
+probe and stays for its recaptures: a one-off fault (a misread, a disturbance, a stuck
+window, slow noise) is gone when a pose is captured again, a turn in the seat, a tool on
+the bench, a fixture, a jump of the magnetisation and a nonlinear sensor stay.
 """
 
 from __future__ import annotations
 
 import typing
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
-from typing import Any, Literal
+from typing import Literal
 
 import numpy as np
 from numpy.typing import NDArray
 from scipy.spatial.transform import Rotation
 
 from calib import frames
-from calib.bench import (
-    BenchSettings,
-    cramer_rao,
-    fit_options,
-    truth_errors,
-    validation_grid,
-)
-from calib.errors import (
-    CalibrationError,
-    FieldMismatchError,
-    InconsistentPoseError,
-    ProbeMovedError,
-    StandGeometryError,
-)
-from calib.fit import KnownGeometry, fit
+from calib.bench import BenchSettings
 from calib.noise import (
     ar1_variance_factor,
     mean_standard_error,
@@ -78,50 +73,48 @@ from calib.noise import (
 )
 from calib.stand import IDEAL, StandGeometry
 from calib.stand import rotation as stand_rotation
-from calib.synthetic import ProbeTruth, draw_probe_truth
+from calib.synthetic import FULL_SCALE_COUNTS, ProbeTruth
 
-BAD_INC_DEG = 0.03  # the clean-data accuracy targets: beyond them, coefficients are bad
-BAD_AZ_DEG = 0.15
 AXES = ("azimuth", "inclination", "toolface")
-
 Kind = Literal[
     "clean", "misread", "slip", "disturbance", "dip", "field", "stand", "seat",
-    "vibration", "stuck", "clipped", "noisy", "temperature",
+    "vibration", "slow", "stuck", "clipped", "noisy", "temperature",
+    "tool", "fixture", "jump", "nonlinear",
 ]
 KINDS: tuple[str, ...] = typing.get_args(Kind)
-SAMPLED = ("vibration", "stuck", "clipped", "noisy", "temperature")
+SAMPLED = ("vibration", "slow", "stuck", "clipped", "noisy", "temperature", "tool",
+           "fixture", "jump", "nonlinear")
 CHANNELS = ("acc_x", "acc_y", "acc_z", "mag_x", "mag_y", "mag_z")
 VIBRATION_CORRELATION_SAMPLES = 5.0  # e^(-1/5) from one sample to the next
 DRIFT_MG_PER_C = 0.2  # the temperature fault's bias drift, per axis
-DRIFT_UT_PER_C = 0.02
-# the cause a refusal of each fault should name (calib.errors.CAUSES; None: the reference
-# field's refusal, FieldMismatchError, which names no pose)
-EXPECTED_CAUSE = {
-    "misread": "stand read-back", "slip": "seat turn", "disturbance": "magnetic disturbance",
-    "stand": "stand geometry", "vibration": "vibration", "stuck": "stuck axis",
-    "clipped": "clipped axis", "noisy": "noisy axis", "temperature": "temperature",
-    "dip": None, "field": None, "seat": "magnetic seat",
-}
-# 1σ of a qualification's geometry (`rig qualify` on the default pose set, 200 samples per
-# pose, both halves): the inclination and toolface axis tilts (degrees), the encoder scales
-QUALIFICATION_SE = (0.001, 0.001, (20.0, 10.0, 10.0))
+DRIFT_NT_PER_C = 20.0
+TOOL_DISTANCE_M = 0.5  # a tool on the bench, from the stand's centre (and 0.2 m below it)
+SENSOR_OFFSET_M = 0.15  # the magnetometer, along the probe from the stand's centre
 
 
 @dataclass(frozen=True)
 class Fault:
     kind: Kind = "clean"
-    size: float = 0.0  # degrees (misread, slip, dip), µT (disturbance), fraction (field)
-    axis: str = ""  # misread: azimuth, inclination or toolface
+    size: float = 0.0  # degrees (misread, slip, dip), µT (disturbance, …), fraction (field)
+    axis: str = ""  # misread: azimuth, inclination or toolface; stuck …: acc_x … mag_z
     offsets_deg: tuple[float, float] = (0.0, 0.0)  # the stand's azimuth and inclination zero
     geometry: StandGeometry = IDEAL  # stand: the stand's true geometry
     qualified: bool = False  # stand: the fit holds the geometry a qualification measured
+    poses: int = 0  # disturbance: at this many poses (0: one); stuck: for this many (0: all)
+    windows: bool = False  # captured sample by sample, with std columns (the SAMPLED always)
+    drift_mg_per_c: float = DRIFT_MG_PER_C  # temperature: the biases' drift, per axis
+    drift_nt_per_c: float = DRIFT_NT_PER_C
 
     @property
     def faulty(self) -> bool:
         """A fault the fit should refuse (a qualified stand's probes are good ones, so are
-        those of a vibrating stand: their noise is what the captures say)."""
-        return self.kind not in ("clean", "vibration") and not (
+        those of a vibrating stand: their noise is what the captures say, or more)."""
+        return self.kind not in ("clean", "vibration", "slow") and not (
             self.kind == "stand" and self.qualified)
+
+    @property
+    def sampled(self) -> bool:
+        return self.windows or self.kind in SAMPLED
 
     @property
     def label(self) -> str:
@@ -135,23 +128,47 @@ class Fault:
                     if g.toolface_axis_tilt_deg else
                     f"{axis} encoder {max(g.encoder_scale_ppm, key=abs) / 1e4:g} %")
             return f"stand {what}, {'qualified' if self.qualified else 'unqualified'}"
+        where = f" at {self.poses} poses" if self.poses > 1 else ""
         text = {
             "clean": "clean",
             "misread": f"misread {axis} {self.size:g}°",
             "slip": f"slip {self.size:g}°",
-            "disturbance": f"disturbance {self.size:g} µT",
+            "disturbance": f"disturbance {self.size:g} µT{where}",
             "dip": f"dip given {self.size:+g}° off",
             "field": f"field given {100 * self.size:+g} %",
             "vibration": f"vibration {self.size:g}× the error",
-            "stuck": f"stuck {self.axis}",
+            "slow": f"slow vibration {self.size:g}× the error",
+            "stuck": f"stuck {self.axis}" + (f" for {self.poses} poses" if self.poses else ""),
             "clipped": f"clipped {self.axis}",
             "noisy": f"noisy {self.axis} {self.size:g}×",
-            "temperature": f"warming {self.size:g} °C",
+            "temperature": f"warming {self.size:g} °C"
+            + ("" if self.drift_mg_per_c == DRIFT_MG_PER_C
+               else f" ({self.drift_mg_per_c:g} mg/°C)"),
             "seat": f"magnetised seat {self.size:g} µT",
+            "tool": f"magnetised tool on the bench {1000 * self.size:g} nT",
+            "fixture": f"steel fixture on the cradle {1000 * self.size:g} nT",
+            "jump": f"magnetisation jump {1000 * self.size:g} nT",
+            "nonlinear": f"accelerometer nonlinearity {100 * self.size:g} % FS",
         }[self.kind]
         if any(self.offsets_deg):
             text += " +offsets"
         return text
+
+
+@dataclass(frozen=True, eq=False)
+class FaultState:
+    """A probe's fault as drawn: what the captures and their recaptures hold."""
+
+    where: int | None = None  # the faulty pose, the first after a turn or a jump, or a stuck run's
+    rows: tuple[int, ...] = ()  # disturbance: its poses; stuck: the poses it holds over
+    turn: NDArray[np.float64] = field(default_factory=lambda: np.eye(3))
+    disturbance_ut: NDArray[np.float64] | None = None  # (n, 3) world frame, one-off
+    seat_ut: NDArray[np.float64] | None = None  # (3) the probe's frame
+    fixture_ut: NDArray[np.float64] | None = None  # (3) the cradle's frame
+    tool: tuple[NDArray[np.float64], NDArray[np.float64]] | None = None  # position m, moment
+    jump_counts: NDArray[np.float64] | None = None  # (3) the magnetometer bias' step
+    nonlinear: NDArray[np.float64] | None = None  # (3) per accelerometer axis, 1/counts
+    drift_counts_per_c: NDArray[np.float64] | None = None  # (6) the readings' bias drift
 
 
 @dataclass(frozen=True, eq=False)
@@ -165,39 +182,164 @@ class FaultyCapture:
     turn: NDArray[np.float64]  # (3, 3) the turn in the seat of the poses from ``where`` on
     geometry: StandGeometry = IDEAL  # the stand's true geometry
     seat_field_ut: NDArray[np.float64] | None = None  # seat: the field fixed to the seat
-    # sampled kinds: each pose's sample std (n, 3), standard error of its mean (n, 3) and
+    # sampled captures: each pose's sample std (n, 3), standard error of its mean (n, 3) and
     # the probe's temperature (n,)
     acc_std: NDArray[np.float64] | None = None
     mag_std: NDArray[np.float64] | None = None
     acc_se: NDArray[np.float64] | None = None
     mag_se: NDArray[np.float64] | None = None
     temperature_c: NDArray[np.float64] | None = None
+    state: FaultState = field(default_factory=FaultState)
 
 
-def sampled_readings(
+def _unit(rng: np.random.Generator) -> NDArray:
+    v = rng.normal(size=3)
+    return v / np.linalg.norm(v)
+
+
+def dipole_field_ut(position_m: NDArray, moment: NDArray, at_m: NDArray) -> NDArray:
+    """The field (µT, world frame) of a dipole at ``position_m`` at points ``at_m`` (n, 3);
+    ``moment`` in µT·m³ (μ₀/4π folded in)."""
+    r = np.asarray(at_m, float) - position_m
+    d = np.linalg.norm(r, axis=1, keepdims=True)
+    u = r / d
+    return (3.0 * u * (u @ moment)[:, None] - moment) / d**3
+
+
+def draw_state(
+    fault: Fault, n: int, truth: ProbeTruth, rng: np.random.Generator
+) -> FaultState:
+    """What this fault is on this probe (``n`` poses): where it strikes, its direction."""
+    k = fault.kind
+    if k in ("misread", "disturbance"):
+        count = max(1, fault.poses) if k == "disturbance" else 1
+        rows = ((int(rng.integers(n)),) if count == 1
+                else tuple(sorted(int(i) for i in rng.choice(n, size=count, replace=False))))
+        disturbance = None
+        if k == "disturbance":
+            disturbance = np.zeros((n, 3))
+            for i in rows:
+                disturbance[i] = fault.size * _unit(rng)
+        return FaultState(where=rows[0], rows=rows, disturbance_ut=disturbance)
+    if k == "slip":
+        where = int(rng.integers(n // 4, 3 * n // 4 + 1))
+        turn = Rotation.from_rotvec(np.radians(fault.size) * _unit(rng)).as_matrix()
+        return FaultState(where=where, turn=turn)
+    if k == "jump":
+        where = int(rng.integers(n // 4, 3 * n // 4 + 1))
+        return FaultState(where=where, jump_counts=fault.size * truth.mag_counts_per_ut
+                          * _unit(rng))
+    if k == "seat":
+        return FaultState(seat_ut=fault.size * _unit(rng))
+    if k == "fixture":
+        phi = rng.uniform(0.0, 2.0 * np.pi)
+        return FaultState(fixture_ut=fault.size * np.array([0.0, np.cos(phi), np.sin(phi)]))
+    if k == "tool":
+        heading = rng.uniform(0.0, 2.0 * np.pi)
+        position = np.array([TOOL_DISTANCE_M * np.cos(heading),
+                             TOOL_DISTANCE_M * np.sin(heading), 0.2])
+        moment = _unit(rng)
+        scale = fault.size / np.linalg.norm(dipole_field_ut(position, moment, np.zeros((1, 3))))
+        return FaultState(tool=(position, moment * scale))
+    if k == "nonlinear":
+        shares = rng.uniform(0.5, 1.0, 3) * rng.choice([-1.0, 1.0], 3)
+        # x² deviates from its best line over ±1 by up to 1/2: q·FS²/2 = size·FS
+        return FaultState(nonlinear=shares * 2.0 * fault.size / FULL_SCALE_COUNTS)
+    if k == "temperature":
+        direction = rng.uniform(-1.0, 1.0, (2, 3))
+        rates = np.concatenate([
+            direction[0] * fault.drift_mg_per_c * 1e-3 * truth.acc_counts_per_g,
+            direction[1] * fault.drift_nt_per_c * 1e-3 * truth.mag_counts_per_ut,
+        ])
+        return FaultState(drift_counts_per_c=rates)
+    if k == "stuck" and fault.poses:
+        start = int(rng.integers(1, n - fault.poses + 1))
+        return FaultState(where=start, rows=tuple(range(start, start + fault.poses)))
+    return FaultState()
+
+
+def _moves(
+    asked: NDArray,
+    offsets: tuple[float, float],
+    settings: BenchSettings,
+    rng: np.random.Generator,
+    geometry: StandGeometry = IDEAL,
+) -> tuple[NDArray, NDArray]:
+    """The stand's true angles of each move (its repeatability about the asked) and the
+    attitudes they give."""
+    moved = np.array(asked, float)
+    if settings.stand_repeatability_deg:
+        moved = moved + rng.normal(0.0, settings.stand_repeatability_deg, moved.shape)
+    return moved, stand_rotation(moved, geometry, *offsets)
+
+
+def _turned(rotations: NDArray, rows: NDArray, state: FaultState) -> NDArray:
+    """The probe's attitudes with its turn in the seat from ``state.where`` on (``rows``: the
+    tour positions of ``rotations``; ``None`` positions are recaptures, after the tour)."""
+    if state.where is None or np.allclose(state.turn, np.eye(3)):
+        return rotations
+    out = rotations.copy()
+    after = rows >= state.where
+    out[after] = out[after] @ state.turn
+    return out
+
+
+def ideal_readings(
     truth: ProbeTruth,
     rotations: NDArray,
     settings: BenchSettings,
-    fault: Fault,
-    temperature_c: NDArray,
-    rng: np.random.Generator,
-) -> tuple[NDArray, ...]:
-    """Each pose's samples at true attitudes (n, 3, 3), with the fault of the probe's own
-    noise, rounded to counts as the probe sends them; returns each sensor's means, sample
-    std and standard error of the mean (std/√(effective samples), calib.noise)."""
-    m = settings.samples_per_pose
-    field_world = frames.reference_field(settings.dip_deg, settings.total_field_ut)
+    state: FaultState,
+    rows: NDArray,
+    recaptured: bool,
+    toolface_deg: NDArray | None = None,
+) -> NDArray:
+    """Noise-free raw readings (n, 6) of the probe at its true attitudes (n, 3, 3), with the
+    fields and the sensor faults of ``state`` at the tour positions ``rows`` (a one-off
+    field is gone when ``recaptured``); ``toolface_deg``: the stand's true toolface angle
+    of each move (where a fixture on the cradle is turned from)."""
+    field_world = np.broadcast_to(
+        frames.reference_field(settings.dip_deg, settings.total_field_ut), (len(rows), 3)
+    ).copy()
+    if state.disturbance_ut is not None and not recaptured:
+        field_world += state.disturbance_ut[rows]
+    if state.tool is not None:
+        sensor = rotations[:, :, 0] * SENSOR_OFFSET_M  # the probe's x axis in the world
+        field_world += dipole_field_ut(*state.tool, sensor)
+    b = np.einsum("nji,nj->ni", rotations, field_world)
+    if state.seat_ut is not None:
+        b = b + state.seat_ut
+    if state.fixture_ut is not None and toolface_deg is not None:
+        # the cradle's frame is the probe's turned back by the toolface axis: Rx(T)ᵀ·h
+        rx = frames.rot_x(np.radians(toolface_deg))
+        b = b + np.einsum("nji,j->ni", rx, state.fixture_ut)
     g = rotations[:, 2, :]
-    b = np.einsum("nji,j->ni", rotations, field_world)
     acc, mag = truth.raw(g, b)
-    base = np.hstack([acc, mag])
+    if state.nonlinear is not None:
+        bias = np.asarray(truth.accelerometer.bias_counts)
+        acc = acc + state.nonlinear * (acc - bias) ** 2
+    if state.jump_counts is not None:
+        after = np.ones(len(rows), bool) if recaptured else rows >= state.where
+        mag = mag + np.where(after[:, None], state.jump_counts, 0.0)
+    return np.hstack([acc, mag])
+
+
+def sampled_readings(
+    base: NDArray,
+    settings: BenchSettings,
+    fault: Fault,
+    rng: np.random.Generator,
+    samples: int | None = None,
+    stuck_rows: Sequence[int] = (),
+) -> tuple[NDArray, ...]:
+    """Each pose's samples about its noise-free readings ``base`` (n, 6), with the fault of
+    the probe's own noise, rounded to counts as the probe sends them; returns each
+    sensor's means, sample std and standard error of the mean (std/√(effective samples),
+    calib.noise). ``stuck_rows``: the poses (rows of ``base``) a partly stuck axis holds
+    its last reading over."""
+    m = samples or settings.samples_per_pose
     n = len(base)
-    if fault.kind == "temperature":
-        warm = (temperature_c - temperature_c[0])[:, None]
-        direction = rng.uniform(-1.0, 1.0, (2, 3))
-        base[:, :3] += warm * direction[0] * DRIFT_MG_PER_C * 1e-3 * truth.acc_counts_per_g
-        base[:, 3:] += warm * direction[1] * DRIFT_UT_PER_C * truth.mag_counts_per_ut
-    sigma = np.repeat([settings.acc_sigma_counts, settings.mag_sigma_counts], 3) * np.sqrt(m)
+    mean_sigma = np.repeat([settings.acc_sigma_counts, settings.mag_sigma_counts], 3)
+    sigma = mean_sigma * np.sqrt(settings.samples_per_pose)  # per sample
     k = CHANNELS.index(fault.axis) if fault.kind in ("stuck", "clipped", "noisy") else None
     if fault.kind == "noisy":
         sigma[k] *= fault.size
@@ -213,14 +355,18 @@ def sampled_readings(
         for j in range(1, m):
             v[:, j] = phi * v[:, j - 1] + np.sqrt(1.0 - phi**2) * e[:, j]
         x[:, :, :3] += v * sv
+    elif fault.kind == "slow":  # constant within a window: size× a calibration mean's error
+        x += rng.normal(size=(n, 1, 6)) * fault.size * mean_sigma
     x = np.rint(x)
-    if fault.kind == "stuck":
+    if fault.kind == "stuck" and not fault.poses:
         x[:, :, k] = np.rint(base[0, k])
+    elif fault.kind == "stuck":
+        for i in stuck_rows:  # holds the last sample it read before
+            x[i, :, k] = x[i - 1, -1, k] if i > 0 else np.rint(base[0, k])
     elif fault.kind == "clipped":
         x[:, :, k] = np.minimum(x[:, :, k], np.rint(np.percentile(base[:, k], 75)))
     mean, std = x.mean(axis=1), x.std(axis=1, ddof=1)
     se = np.empty_like(std)
-
     for cols in (slice(0, 3), slice(3, 6)):
         f = np.array([variance_factor(x[i, :, cols]) for i in range(n)])
         effective = pooled_effective_samples(np.clip(m * (m - f) / ((m - 1) * f), 1.0, m), m)
@@ -246,17 +392,37 @@ def readings(
     return acc, mag
 
 
-def _attitudes(
+def tour_temperatures(fault: Fault, n: int) -> NDArray:
+    """The probe's temperature at each of ``n`` poses of the tour."""
+    rise = fault.size if fault.kind == "temperature" else 0.0
+    return 25.0 + rise * np.linspace(0.0, 1.0, n)
+
+
+def _capture_rows(
+    truth: ProbeTruth,
     asked: NDArray,
-    offsets: tuple[float, float],
+    rows: NDArray,
+    fault: Fault,
+    state: FaultState,
     settings: BenchSettings,
     rng: np.random.Generator,
-    geometry: StandGeometry = IDEAL,
-) -> NDArray:
-    moved = np.array(asked, float)
-    if settings.stand_repeatability_deg:
-        moved = moved + rng.normal(0.0, settings.stand_repeatability_deg, moved.shape)
-    return stand_rotation(moved, geometry, *offsets)
+    temperature_c: NDArray,
+    recaptured: bool,
+    samples: int | None = None,
+) -> tuple[NDArray, ...]:
+    """The readings of the tour positions ``rows`` (poses ``asked``): means, std and errors
+    (sampled), or means alone."""
+    moved, r = _moves(asked, fault.offsets_deg, settings, rng, fault.geometry)
+    r = _turned(r, rows, state)
+    base = ideal_readings(truth, r, settings, state, rows, recaptured, moved[:, 2])
+    if state.drift_counts_per_c is not None:
+        base = base + (temperature_c - 25.0)[:, None] * state.drift_counts_per_c
+    if not fault.sampled:
+        acc = base[:, :3] + rng.normal(0.0, settings.acc_sigma_counts, (len(rows), 3))
+        return acc, base[:, 3:] + rng.normal(0.0, settings.mag_sigma_counts, (len(rows), 3))
+    stuck = () if recaptured else [j for j, i in enumerate(rows) if i in state.rows]
+    return sampled_readings(base, settings, fault, rng, samples,
+                            stuck if fault.kind == "stuck" else ())
 
 
 def faulty_capture(
@@ -266,47 +432,25 @@ def faulty_capture(
     settings: BenchSettings,
     rng: np.random.Generator,
 ) -> FaultyCapture:
-    """The captures of ``poses_deg`` with ``fault`` (and the stand's offsets and
-    repeatability)."""
+    """The captures of ``poses_deg`` (in capture order) with ``fault`` (and the stand's
+    offsets and repeatability)."""
     n = len(poses_deg)
     asked = np.array(poses_deg, float)
+    state = draw_state(fault, n, truth, rng)
     readback = asked.copy()
-    disturbance = np.zeros((n, 3))
-    turn = np.eye(3)
-    where = None
-    if fault.kind in ("misread", "disturbance"):
-        where = int(rng.integers(n))
     if fault.kind == "misread":
-        readback[where, AXES.index(fault.axis)] += fault.size * rng.choice([-1.0, 1.0])
-    elif fault.kind == "disturbance":
-        disturbance[where] = fault.size * _unit(rng)
-    elif fault.kind == "slip":
-        where = int(rng.integers(n // 4, 3 * n // 4 + 1))
-        turn = Rotation.from_rotvec(np.radians(fault.size) * _unit(rng)).as_matrix()
-    rotations = _attitudes(asked, fault.offsets_deg, settings, rng, fault.geometry)
-    if fault.kind == "slip":
-        rotations[where:] = rotations[where:] @ turn
-    seat = None
-    if fault.kind == "seat":  # fixed to the seat: the same field in the probe's frame
-        seat = fault.size * _unit(rng)
-        disturbance = rotations @ seat
-    if fault.kind in SAMPLED:
-        temps = 25.0 + (fault.size if fault.kind == "temperature" else 0.0) * np.linspace(
-            0.0, 1.0, n)
-        acc, mag, acc_std, mag_std, acc_se, mag_se = sampled_readings(
-            truth, rotations, settings, fault, temps, rng)
-        return FaultyCapture(asked, readback, acc, mag, fault.offsets_deg, where, turn,
-                             fault.geometry, acc_std=acc_std, mag_std=mag_std, acc_se=acc_se,
-                             mag_se=mag_se, temperature_c=temps)
-    acc, mag = readings(truth, rotations, settings, disturbance, rng)
-    return FaultyCapture(
-        asked, readback, acc, mag, fault.offsets_deg, where, turn, fault.geometry, seat
-    )
-
-
-def _unit(rng: np.random.Generator) -> NDArray:
-    v = rng.normal(size=3)
-    return v / np.linalg.norm(v)
+        readback[state.where, AXES.index(fault.axis)] += fault.size * rng.choice([-1.0, 1.0])
+    temps = tour_temperatures(fault, n)
+    got = _capture_rows(truth, asked, np.arange(n), fault, state, settings, rng, temps, False)
+    where = state.where if fault.kind in ("misread", "disturbance", "slip", "jump") else None
+    seat = state.seat_ut
+    if not fault.sampled:
+        return FaultyCapture(asked, readback, got[0], got[1], fault.offsets_deg, where,
+                             state.turn, fault.geometry, seat, state=state)
+    acc, mag, acc_std, mag_std, acc_se, mag_se = got
+    return FaultyCapture(asked, readback, acc, mag, fault.offsets_deg, where, state.turn,
+                         fault.geometry, seat, acc_std=acc_std, mag_std=mag_std,
+                         acc_se=acc_se, mag_se=mag_se, temperature_c=temps, state=state)
 
 
 def recapture(
@@ -317,303 +461,52 @@ def recapture(
     rng: np.random.Generator,
     fault: Fault = Fault(),
 ) -> FaultyCapture:
-    """The named rows captured again: a one-off fault is gone (the stand reads back
-    right, the disturbance has passed), a turn in the seat stays, so does a fault of the
-    probe's own noise (``fault``)."""
+    """The named rows captured again, after the tour: a one-off fault is gone (the stand
+    reads back right, the disturbance has passed, a stuck axis works again), a turn in
+    the seat, a magnetic tool or fixture, a jump and a sensor's own fault stay."""
     rows = np.asarray(rows, int)
-    r = _attitudes(cap.asked_deg[rows], cap.offsets_deg, settings, rng, cap.geometry)
-    if cap.where is not None:
-        after = rows >= cap.where
-        r[after] = r[after] @ cap.turn
-    if cap.acc_std is not None and cap.temperature_c is not None:
-        got = sampled_readings(truth, r, settings, fault, cap.temperature_c[rows], rng)
-        arrays = [a.copy() for a in (cap.acc, cap.mag, cap.acc_std, cap.mag_std, cap.acc_se,
-                                     cap.mag_se)]
-        for a, new in zip(arrays, got, strict=True):
-            a[rows] = new
-        readback = cap.readback_deg.copy()
-        readback[rows] = cap.asked_deg[rows]
-        return replace(cap, readback_deg=readback, acc=arrays[0], mag=arrays[1],
-                       acc_std=arrays[2], mag_std=arrays[3], acc_se=arrays[4],
-                       mag_se=arrays[5])
-    seat = np.zeros((len(rows), 3)) if cap.seat_field_ut is None else r @ cap.seat_field_ut
-    acc, mag = readings(truth, r, settings, seat, rng)
-    readback, new_acc, new_mag = cap.readback_deg.copy(), cap.acc.copy(), cap.mag.copy()
+    state = cap.state
+    if fault.kind == "seat" and cap.seat_field_ut is not None and state.seat_ut is None:
+        state = replace(state, seat_ut=cap.seat_field_ut)
+    if cap.where is not None and state.where is None and fault.kind == "slip":
+        state = replace(state, where=cap.where, turn=cap.turn)
+    temps = (cap.temperature_c[rows] if cap.temperature_c is not None
+             else np.full(len(rows), 25.0))
+    again = replace(fault, offsets_deg=cap.offsets_deg, geometry=cap.geometry,
+                    windows=cap.acc_std is not None)
+    got = _capture_rows(truth, cap.asked_deg[rows], rows, again, state, settings, rng, temps,
+                        True)
+    readback = cap.readback_deg.copy()
     readback[rows] = cap.asked_deg[rows]
-    new_acc[rows], new_mag[rows] = acc, mag
-    return replace(cap, readback_deg=readback, acc=new_acc, mag=new_mag)
+    arrays = {"acc": cap.acc, "mag": cap.mag, "acc_std": cap.acc_std, "mag_std": cap.mag_std,
+              "acc_se": cap.acc_se, "mag_se": cap.mag_se}
+    out = {}
+    for (name, old), new in zip(arrays.items(), got, strict=False):
+        a = old.copy()
+        a[rows] = new
+        out[name] = a
+    return replace(cap, readback_deg=readback, **out)
 
 
-# ---------------------------------------------------------------- the campaign
-
-
-def default_faults() -> tuple[Fault, ...]:
-    """The campaign of ``rig calib bench --faults``: every kind at sizes around the
-    thresholds that matter (a misread or a slip of 0.1° must never pass silently)."""
-    offsets = (0.5, 0.1)
-    return (
-        Fault("clean"),
-        Fault("clean", offsets_deg=offsets),
-        *(Fault("misread", s, "inclination") for s in (0.05, 0.1, 0.3, 1.0)),
-        *(Fault("misread", s, "azimuth") for s in (0.1, 0.3, 1.0)),
-        *(Fault("misread", s, "toolface") for s in (0.1, 0.3)),
-        *(Fault("slip", s) for s in (0.05, 0.1, 0.2, 0.5)),
-        Fault("slip", 0.2, offsets_deg=offsets),
-        *(Fault("disturbance", s) for s in (0.2, 0.5, 2.0)),
-        Fault("dip", 0.3),
-        Fault("field", -0.35),
-        *stand_faults(),
-        *(Fault("seat", s) for s in (0.3, 1.0)),
-        *noise_faults(),
-    )
-
-
-def noise_faults() -> tuple[Fault, ...]:
-    """The probe's own noise: vibration, a stuck, clipped or noisy axis, warming."""
-    return (
-        Fault("vibration", 3.0),
-        Fault("stuck", axis="mag_y"),
-        Fault("stuck", axis="acc_z"),
-        Fault("clipped", axis="mag_x"),
-        Fault("noisy", 10.0, axis="mag_z"),
-        Fault("noisy", 10.0, axis="acc_x"),
-        Fault("temperature", 5.0),
-    )
-
-
-def stand_faults() -> tuple[Fault, ...]:
-    """The stand's geometry off, on a qualified station and on one without."""
-    geometries = (
-        *(StandGeometry(inclination_axis_tilt_deg=t) for t in (0.05, 0.2)),
-        *(StandGeometry(toolface_axis_tilt_deg=t) for t in (0.05, 0.2)),
-        *(StandGeometry(encoder_scale_ppm=tuple(500.0 * (a == k) for a in range(3)))
-          for k in range(3)),
-    )
-    axes = ("", "", "", "", *AXES)
-    return tuple(
-        Fault("stand", axis=axis, geometry=g, qualified=q)
-        for q in (True, False) for g, axis in zip(geometries, axes, strict=True)
-    )
-
-
-def qualified_geometry(true: StandGeometry, rng: np.random.Generator) -> KnownGeometry:
-    """What a qualification measured of the stand: the truth within its standard errors."""
-    tilt_inc, tilt_tf, scale = QUALIFICATION_SE
-    se = StandGeometry(tilt_inc, tilt_tf, scale).vector()  # type: ignore[arg-type]
-    measured = true.vector() + rng.normal(0.0, se)
-    return KnownGeometry(StandGeometry.of_vector(measured), np.diag(se**2), True)
-
-
-@dataclass
-class CaseResult:
-    fault: Fault
-    probes: int = 0
-    refused_first: int = 0  # the first fit refused the captures
-    named_first: int = 0  # … naming the faulty pose, the turn or the field
-    refused: int = 0  # still refused after the recaptures
-    healed: int = 0  # refused at first, accepted after recapturing the named poses
-    accepted: int = 0
-    accepted_bad: int = 0  # accepted with coefficients outside the accuracy targets
-    max_inc_deg: float = 0.0  # of the accepted probes, on the validation grid
-    max_az_deg: float = 0.0
-    az_sum_sq: float = 0.0
-    inc_sum_sq: float = 0.0
-    points_az: int = 0
-    points_inc: int = 0
-    crb_var_az: list[float] = field(default_factory=list)
-    crb_var_inc: list[float] = field(default_factory=list)
-    reasons: dict[str, int] = field(default_factory=dict)
-    causes: dict[str, int] = field(default_factory=dict)  # of the first refusals
-    cause_right: int = 0  # first refusals naming the expected cause
-    no_poses: int = 0  # refusals (any round) that name no pose, the field's aside
-    examples: list[str] = field(default_factory=list)
-    bad_examples: list[dict[str, Any]] = field(default_factory=list)  # what was accepted
-
-    def to_dict(self) -> dict[str, Any]:
-        n = max(self.probes, 1)
-        faulty = self.fault.faulty
-        rms_az = np.sqrt(self.az_sum_sq / self.points_az) if self.points_az else None
-        rms_inc = np.sqrt(self.inc_sum_sq / self.points_inc) if self.points_inc else None
-        crb_az = float(np.sqrt(np.mean(self.crb_var_az))) if self.crb_var_az else None
-        crb_inc = float(np.sqrt(np.mean(self.crb_var_inc))) if self.crb_var_inc else None
-        return {
-            "fault": self.fault.label,
-            "kind": self.fault.kind,
-            "size": self.fault.size,
-            "axis": self.fault.axis,
-            "stand_offsets_deg": list(self.fault.offsets_deg),
-            "probes": self.probes,
-            "detection_rate": self.refused_first / n if faulty else None,
-            "named_rate": self.named_first / n if faulty else None,
-            "false_refusal_rate_first_fit": None if faulty else self.refused_first / n,
-            "refusal_rate_after_recapture": self.refused / n,
-            "healed_rate": self.healed / n,
-            "silently_bad_rate": self.accepted_bad / n,
-            "silently_bad": self.accepted_bad,
-            "accepted": self.accepted,
-            "max_inc_err_deg": self.max_inc_deg if self.accepted else None,
-            "max_az_err_deg": self.max_az_deg if self.accepted else None,
-            "rms_inc_err_deg": rms_inc,
-            "rms_az_err_deg": rms_az,
-            "crb_rms_inc_deg": crb_inc,
-            "crb_rms_az_deg": crb_az,
-            "inc_rms_over_crb": None if not (crb_inc and rms_inc) else rms_inc / crb_inc,
-            "az_rms_over_crb": None if not (crb_az and rms_az) else rms_az / crb_az,
-            "refusals": dict(self.reasons),
-            "causes": dict(self.causes),
-            "cause_right": self.cause_right,
-            "cause_right_rate": (self.cause_right / self.refused_first
-                                 if self.refused_first and faulty else None),
-            "refusals_naming_no_pose": self.no_poses,
-            "examples": list(self.examples),
-            "bad_examples": list(self.bad_examples),
-        }
-
-
-def _named(fault: Fault, cap: FaultyCapture, exc: CalibrationError, ids: Sequence[str]) -> bool:
-    if fault.kind in ("misread", "disturbance"):
-        return isinstance(exc, InconsistentPoseError) and any(
-            f.row == cap.where for f in exc.findings
-        )
-    if fault.kind == "slip":
-        change = (exc.details.get("consistency") or {}).get("change_point")
-        return isinstance(exc, ProbeMovedError) and change is not None and abs(
-            ids.index(change["after"]) - int(cap.where)  # type: ignore[arg-type]
-        ) <= 1
-    if fault.kind == "stand":
-        return isinstance(exc, StandGeometryError)
-    if fault.kind in SAMPLED:
-        return exc.cause == EXPECTED_CAUSE[fault.kind]
-    return fault.kind in ("dip", "field") and isinstance(exc, FieldMismatchError)
-
-
-def _noise_options(cap: FaultyCapture) -> dict[str, Any]:
-    """What the fit is told of sampled captures: their standard errors, sample std and
-    temperatures, as from a captures file."""
-    return {
-        "acc_sigma_counts": cap.acc_se, "mag_sigma_counts": cap.mag_se,
-        "acc_std_counts": cap.acc_std, "mag_std_counts": cap.mag_std,
-        "temperature_c": cap.temperature_c,
-    }
-
-
-def run_case(
+def validation_capture(
+    truth: ProbeTruth,
     poses_deg: NDArray,
     fault: Fault,
-    probes: int,
+    state: FaultState,
     settings: BenchSettings,
     rng: np.random.Generator,
-    recaptures: int = 2,
-    crb: bool = False,
-    progress: Callable[[], None] | None = None,
-) -> CaseResult:
-    """``probes`` simulated probes with one fault, fitted and healed as the EOL does."""
-    poses = np.asarray(poses_deg, float)
-    n = len(poses)
-    ids = [f"P{i + 1:02d}" for i in range(n)]
-    grid = validation_grid()
-    keep = np.abs(grid[:, 1]) <= settings.azimuth_max_inclination_deg
-    options = fit_options(settings, n)
-    if fault.kind == "field":
-        options["total_field_ut"] = settings.total_field_ut * (1.0 + fault.size)
-    dip_ref = settings.dip_deg + (fault.size if fault.kind == "dip" else 0.0)
-    out = CaseResult(fault)
-    base_options = dict(options)
-    for _ in range(probes):
-        truth = draw_probe_truth(rng)
-        if fault.kind == "stand" and fault.qualified:
-            options["stand"] = qualified_geometry(fault.geometry, rng)
-        cap = faulty_capture(truth, poses, fault, settings, rng)
-        coefficients = None
-        first: CalibrationError | None = None
-        last: CalibrationError | None = None
-        for round_ in range(recaptures + 1):
-            if cap.acc_se is not None:
-                options = base_options | _noise_options(cap) | (
-                    {"stand": options["stand"]} if "stand" in options else {})
-            try:
-                coefficients = fit(
-                    cap.readback_deg, cap.acc, cap.mag, dip_deg=dip_ref, pose_ids=ids, **options
-                )
-                break
-            except CalibrationError as exc:
-                first = exc if first is None else first
-                last = exc
-                out.no_poses += not exc.poses and not isinstance(exc, FieldMismatchError)
-                if not isinstance(exc, InconsistentPoseError) or round_ == recaptures:
-                    break
-                cap = recapture(truth, cap, [f.row for f in exc.findings], settings, rng, fault)
-        out.probes += 1
-        if first is not None:
-            out.refused_first += 1
-            out.named_first += _named(fault, cap, first, ids)
-            cause = first.cause or type(first).__name__
-            out.causes[cause] = out.causes.get(cause, 0) + 1
-            expected = EXPECTED_CAUSE.get(fault.kind)
-            out.cause_right += (first.cause == expected if expected is not None
-                                else isinstance(first, FieldMismatchError))
-        if coefficients is None:
-            out.refused += 1
-            name = type(last).__name__
-            out.reasons[name] = out.reasons.get(name, 0) + 1
-            if len(out.examples) < 3:
-                out.examples.append(str(last))
-        else:
-            out.accepted += 1
-            out.healed += first is not None
-            e = truth_errors(coefficients, truth, grid, settings.dip_deg, settings.total_field_ut)
-            inc, az = np.abs(e.inc_err_deg), np.abs(e.az_err_deg[keep])
-            out.max_inc_deg = max(out.max_inc_deg, float(inc.max()))
-            out.max_az_deg = max(out.max_az_deg, float(az.max()))
-            out.inc_sum_sq += float(np.sum(inc**2))
-            out.az_sum_sq += float(np.sum(az**2))
-            out.points_inc += len(inc)
-            out.points_az += len(az)
-            bad = bool(inc.max() > BAD_INC_DEG or az.max() > BAD_AZ_DEG)
-            out.accepted_bad += bad
-            if bad and len(out.bad_examples) < 5:
-                out.bad_examples.append(
-                    {
-                        "max_inc_err_deg": float(inc.max()),
-                        "max_az_err_deg": float(az.max()),
-                        "faulty_row": cap.where,
-                        "first_refusal": None if first is None else str(first),
-                        "chi2": coefficients.fit["consistency"]["chi2"],
-                    }
-                )
-            if crb:
-                vi, vz = cramer_rao(truth, poses, grid, settings)
-                out.crb_var_inc.append(float(np.mean(vi)))
-                out.crb_var_az.append(float(np.mean(vz[keep])))
-        if progress is not None:
-            progress()
-    return out
-
-
-def run_campaign(
-    poses_deg: NDArray,
-    faults: Sequence[Fault] = (),
-    settings: BenchSettings | None = None,
-    clean_probes: int = 1000,
-    fault_probes: int = 200,
-    recaptures: int = 2,
-    progress: Callable[[int, int], None] | None = None,
-) -> list[CaseResult]:
-    """Every case of ``faults`` (default: ``default_faults()``); clean cases with
-    ``clean_probes`` probes and their Cramér–Rao bound, the others ``fault_probes``."""
-    settings = settings or BenchSettings(stand_repeatability_deg=0.003)
-    faults = tuple(faults) or default_faults()
-    rng = np.random.default_rng(settings.seed)
-    sizes = [fault_probes if f.faulty else clean_probes for f in faults]
-    total, done = sum(sizes), 0
-
-    def tick() -> None:
-        nonlocal done
-        done += 1
-        if progress is not None:
-            progress(done, total)
-
-    return [
-        run_case(poses_deg, f, n, settings, rng, recaptures, crb=not f.faulty, progress=tick)
-        for f, n in zip(faults, sizes, strict=True)
-    ]
+    temperature_c: NDArray | None = None,
+) -> dict[str, NDArray]:
+    """Validation captures of ``poses_deg`` (``settings.validation_samples_per_pose`` each)
+    with the fault's lasting part and its noise, as verification sees them: the read-back,
+    the means and each mean's standard error."""
+    n = len(poses_deg)
+    asked = np.asarray(poses_deg, float)
+    temps = np.full(n, 25.0) if temperature_c is None else np.asarray(temperature_c, float)
+    sampled = replace(fault, windows=True) if fault.kind not in ("stuck", "clipped") else \
+        Fault(windows=True)
+    acc, mag, _, _, acc_se, mag_se = _capture_rows(
+        truth, asked, np.full(n, -1), sampled, replace(state, disturbance_ut=None, rows=()),
+        settings, rng, temps, True, settings.validation_samples_per_pose,
+    )
+    return {"poses_deg": asked, "acc": acc, "mag": mag, "acc_se": acc_se, "mag_se": mag_se}

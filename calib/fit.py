@@ -36,26 +36,26 @@ covariance (which calib.uncertainty propagates into the verdict).
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+import functools
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from calib import align, consistency, ellipsoid, frames, noise, paper, qc
+from calib import align, causes, consistency, ellipsoid, excess, frames, noise, paper, qc
+from calib.diagnosis import sigmas
 from calib.errors import (
     CAUSES,
+    CalibrationError,
     DegenerateGeometryError,
     FieldMismatchError,
     FitFailedError,
-    InconsistentPoseError,
     InputDataError,
     LeftHandedSensorError,
-    MisfitError,
     NotAnEllipsoidError,
-    ProbeMovedError,
-    StandGeometryError,
+    named,
 )
 from calib.inputs import INTEGER16_LIMIT, Observations, observations
 from calib.model import (
@@ -77,7 +77,6 @@ from calib.refine import (
     direct_start,
     whitening,
 )
-from calib.refine import refine as refine_joint
 from calib.seat import as_seat, housing_parameters
 from calib.stand import StandGeometry
 from calib.stand import rotation as stand_rotation
@@ -143,6 +142,38 @@ def _sigma(values: ArrayLike | None, n: int, name: str) -> NDArray | None:
     return s
 
 
+# numerical failures of numpy and scipy (a ValueError that is no refusal: "residuals are
+# not finite", …): each becomes a refusal of the fit, never a traceback
+NUMERICAL_FAILURES = (np.linalg.LinAlgError, FloatingPointError, ZeroDivisionError,
+                      OverflowError, ValueError)
+
+
+def _named_refusals(f: Callable[..., ProbeCoefficients]) -> Callable[..., ProbeCoefficients]:
+    """Every refusal of ``f`` names a cause and the poses it means (all of them for a
+    refusal of the whole set), and a numerical failure is a refusal of its own."""
+
+    @functools.wraps(f)
+    def wrapper(poses_deg: ArrayLike, *args: Any, **kwargs: Any) -> ProbeCoefficients:
+        try:
+            return f(poses_deg, *args, **kwargs)
+        except CalibrationError as exc:
+            raise named(exc, _all_ids(poses_deg, kwargs.get("pose_ids"))) from None
+        except NUMERICAL_FAILURES as exc:
+            refusal = FitFailedError(
+                f"the captures cannot be fitted: the fit failed numerically "
+                f"({type(exc).__name__}: {exc}) — " + CAUSES["fit failed"])
+            raise named(refusal, _all_ids(poses_deg, kwargs.get("pose_ids"))) from exc
+
+    return wrapper
+
+
+def _all_ids(poses_deg: ArrayLike, pose_ids: Sequence[str] | None) -> list[str]:
+    if pose_ids is not None:
+        return [str(p) for p in pose_ids]
+    return [str(i + 1) for i in range(len(np.atleast_2d(np.asarray(poses_deg, dtype=object))))]
+
+
+@_named_refusals
 def fit(
     poses_deg: ArrayLike,
     acc_raw: ArrayLike,
@@ -205,7 +236,8 @@ def fit(
     if acc_std_counts is not None and mag_std_counts is not None:
         stds = [np.asarray(x, float)[keep] for x in (acc_std_counts, mag_std_counts)]
         means = [obs.acc[keep], obs.mag[keep]]
-        found = noise.axis_faults(*stds, *means, expected_std_counts)
+        found = noise.axis_faults(*stds, *means, expected_std_counts,
+                                  np.argsort(rank[keep], kind="stable"))
         if found:
             raise noise.axis_refusal(found, [obs.pose_ids[i] for i in keep], means)
     if len(keep) < n:
@@ -263,7 +295,7 @@ def fit(
         rotations = rotations @ seat_matrix
         t = housing_parameters(seat_matrix)
         covariance = t @ covariance @ t.T
-        _housing_statistics(stats, covariance)
+        _housing_statistics(stats, covariance, t)
         stats["seat"] = {"matrix": seat_matrix, "coefficients": "against the probe's housing"}
     acc = SensorCalibration(s_a, b_a, "g")
     mag = SensorCalibration(s_m, b_m, "uT" if total_field_ut is not None else "normalised")
@@ -312,9 +344,10 @@ def fit(
     )
 
 
-def _housing_statistics(stats: dict[str, Any], covariance: NDArray) -> None:
+def _housing_statistics(stats: dict[str, Any], covariance: NDArray, seat_map: NDArray) -> None:
     """The joint fit's standard errors and covariance of the coefficients against the
-    housing (``covariance``, 27×27) in place of those against the seat."""
+    housing (``covariance``, 27×27; ``seat_map`` takes the parameters there, 27×27) in
+    place of those against the seat."""
     se = np.sqrt(np.diag(covariance))
     stats["standard_errors"] = {
         "accelerometer": _se_block(se[ACC_PARAMS]),
@@ -323,6 +356,10 @@ def _housing_statistics(stats: dict[str, Any], covariance: NDArray) -> None:
     block = stats["covariance"]
     idx = [PARAMETER_NAMES.index(name) for name in block["parameters"]]
     block["matrix"] = covariance[np.ix_(idx, idx)]
+    full = np.zeros((N_PARAMS, N_PARAMS))
+    for name, part in block["parts"].items():  # each part turned alike
+        full[np.ix_(idx, idx)] = part
+        block["parts"][name] = (seat_map @ full @ seat_map.T)[np.ix_(idx, idx)]
 
 
 def _capture_order(order: Sequence[int] | None, n: int) -> NDArray:
@@ -445,46 +482,29 @@ def _joint(
         PoseNoise.of(n, sig_a, sig_m, tol.stand_repeatability_deg) if noise_known else None
     )
     _check_identifiable(obs, model, theta0, free, total)
-    s = consistency.screen(
-        model,
-        theta0,
-        observed,
-        obs.pose_ids,
-        noise,
-        free,
-        order=capture_order,
-        false_alarm=tol.false_alarm_probability,
-    )
-    details: dict[str, Any] = {"consistency": s.to_dict()}
+    judged = causes.judge(causes.Captures(
+        model, theta0, observed, obs.pose_ids, noise, free, capture_order,
+        tol.false_alarm_probability, stand.covariance, stand.qualified, temperature_c,
+    ))
+    s, details, geometry = judged.screening, judged.details, judged.geometry
     r = s.refinement
-    geometry = None
-    if noise_known:
-        # the stand's geometry as these captures show it: with the poses the screening
-        # kept when it found nothing, else with all of them (a stand off its geometry
-        # puts every pose a little off, which the screening reads as many things)
-        rows = np.arange(n) if not s.consistent else s.retained
-        geometry = consistency.stand_geometry_test(
-            model, r.theta, observed, noise, free, rows, stand.covariance,
-            tol.false_alarm_probability, stand.qualified,
-        )
-    if geometry is not None:
-        details["consistency"]["stand_geometry"] = geometry.to_dict()
-        stand_wins = geometry.fits and geometry.cost() < consistency.screening_cost(s)
-        if geometry.significant and (s.consistent or stand_wins):
-            details.update(cause="stand geometry",
-                           poses=consistency.worst_poses(r, s.retained, obs.pose_ids))
-            raise StandGeometryError(geometry.message, details)
-    temperature = None
-    if temperature_c is not None and noise is not None and np.ptp(temperature_c) > 0:
-        # does the probe's temperature explain the captures better than what the
-        # screening found? judged on the fit of every pose (drift spares none)
-        everything = refine_joint(model, r.theta[:N_PARAMS], observed, noise, free, True)
-        t, dof = consistency.temperature_statistic(everything, temperature_c)
-        temperature = (t, float(np.ptp(temperature_c))) if dof else None
-    _refuse(s, n, obs.pose_ids, details, temperature)
+    covariance = r.covariance[:N_PARAMS, :N_PARAMS]
+    parts: dict[str, NDArray] = {}
+    if judged.excess is not None and judged.excess.applied:
+        # what the excess adds: against the same fit at the captures' stated noise
+        stated = _stated_covariance(model.take(s.retained), r.theta, noise.take(s.retained),
+                                    r.free)
+        parts["vibration"] = covariance - stated[:N_PARAMS, :N_PARAMS]
+    warm = None
+    if temperature_c is not None and judged.noise is not None:
+        warm = excess.warm_up(r, temperature_c[s.retained])
+    if warm is not None:
+        parts["warm-up"] = warm.covariance
+        covariance = covariance + warm.covariance
     t = consistency.deletion_statistics(r)
-    pose_sigma = [None if not np.isfinite(z) else float(z) for z in consistency.sigmas(t, 6)]
-    se = r.standard_errors()
+    pose_sigma = [None if not np.isfinite(z) else float(z) for z in sigmas(t, 6)]
+    se = np.sqrt(np.diag(covariance))
+    kept = np.flatnonzero(r.free[:N_PARAMS])
     stats: dict[str, Any] = {
         "consistency": details["consistency"],
         "stand": {
@@ -509,103 +529,30 @@ def _joint(
             "magnetometer": _se_block(se[MAG_PARAMS]),
         },
         "covariance": {
-            "parameters": [PARAMETER_NAMES[i] for i in np.flatnonzero(r.free[:N_PARAMS])],
-            "matrix": r.covariance[np.ix_(r.free[:N_PARAMS], r.free[:N_PARAMS])],
+            "parameters": [PARAMETER_NAMES[i] for i in kept],
+            "matrix": covariance[np.ix_(kept, kept)],
             "units": "counts, and radians for the angles",
+            "parts": {k: v[np.ix_(kept, kept)] for k, v in parts.items()},
         },
+        "excess_variance": None if judged.excess is None else judged.excess.to_dict(),
+        "warm_up": None if warm is None else warm.to_dict(),
     }
     return _Joint(
-        r.theta[:N_PARAMS], r.covariance[:N_PARAMS, :N_PARAMS],
-        float(np.degrees(se[DIP_PARAM])), stats, pose_sigma, s,
+        r.theta[:N_PARAMS], covariance, float(np.degrees(se[DIP_PARAM])), stats, pose_sigma, s,
     )
 
 
-# a pose finding's cause (calib.consistency) as the refusal names it
-FINDING_CAUSES = {
-    "read-back": "stand read-back",
-    "magnetic": "magnetic disturbance",
-    "accelerometer": "vibration",
-    "disturbed": "vibration",
-}
-
-
-def _refuse(
-    s: consistency.Screening,
-    n: int,
-    pose_ids: Sequence[str],
-    details: dict[str, Any],
-    temperature: tuple[float, float] | None,
-) -> None:
-    """Raise the refusal of a screening that did not pass, naming the poses it means, the
-    likely cause (calib.errors.CAUSES) and what to do; nothing when it passed.
-    ``temperature``: the score statistic (χ²(6)) of biases that follow the probe's
-    temperature, on the fit of every pose, and the temperature's span (°C)."""
-    r = s.refinement
-    findings = [f.pose for f in s.findings]
-    if s.consistent:
-        return
-    worst = consistency.worst_poses(r, s.retained, pose_ids)
-    if temperature is not None:
-        t, span = temperature
-        z = consistency.sigmas(t, 6)
-        # what else the screening found, as strongly: the worst pose, the turn
-        rival = max([f.sigma for f in s.findings]
-                    + ([s.change_point.sigma] if s.change_point is not None else [0.0]))
-        misfit = not s.findings and s.change_point is None and not s.too_many
-        level = 0.01 if misfit else s.false_alarm  # a misfit is already established
-        if consistency.log_sf(t, 6) < np.log(level) and z > rival:
-            details.update(cause="temperature", poses=findings or worst,
-                           temperature={"span_c": span, "sigma": z})
-            raise MisfitError(
-                f"the residuals follow the probe's temperature, which moved {span:.2f} °C "
-                f"during the tour ({z:.1f} σ; worst at poses "
-                f"{', '.join(findings or worst)}): " + CAUSES["temperature"],
-                details,
-            )
-    if s.too_many:
-        names = ", ".join(findings)
-        details.update(cause=_finding_cause(s), poses=findings)
-        raise InconsistentPoseError(
-            f"more than {len(findings)} of {n} poses disagree with the others ({names} "
-            "and more): too many to trust the rest — check that the probe sits firmly in "
-            "its mount and that nothing magnetic is near the stand, then calibrate it again",
-            s.findings,
-            details,
-            recapturable=False,
-        )
-    if not s.chi2_passed:
-        # of the poses kept: what is left is not noise either
-        gate = f"χ² {r.chi2:.0f} for {r.dof} degrees of freedom, limit {s.chi2_limit:.0f}"
-        where = f"worst at poses {', '.join(worst)}"
-        details.update(cause="vibration", poses=worst)
-        raise MisfitError(
-            f"the captures as a whole do not fit within their noise ({gate} at a "
-            f"false-alarm probability of {s.false_alarm:g}; {where}), alike at every pose: "
-            "the probe or the stand vibrates more slowly than a pose's window can show, the "
-            "stand repeats worse than the configured stand_repeatability_deg, or the probe "
-            "drifted during the captures; " + CAUSES["vibration"],
-            details,
-        )
-    if s.change_point is not None:
-        c = s.change_point
-        after = [str(p) for p in pose_ids if str(p) in _after(s, pose_ids, c.after)]
-        details.update(cause="seat turn", poses=after)
-        raise ProbeMovedError(c.message, details)
-    if s.findings:
-        details.update(cause=_finding_cause(s), poses=findings)
-        raise InconsistentPoseError(" ".join(f.message for f in s.findings), s.findings, details)
-
-
-def _finding_cause(s: consistency.Screening) -> str:
-    """The cause most of the findings share (the worst one's on a tie)."""
-    causes = [FINDING_CAUSES[f.cause] for f in sorted(s.findings, key=lambda f: -f.sigma)]
-    return max(causes, key=causes.count) if causes else "vibration"
-
-
-def _after(s: consistency.Screening, pose_ids: Sequence[str], first: str) -> set[str]:
-    """The poses captured from ``first`` on (the screening's capture order)."""
-    order = [str(pose_ids[i]) for i in s.order]
-    return set(order[order.index(first):])
+def _stated_covariance(
+    model: RawModel, theta: NDArray, noise: PoseNoise, free: NDArray
+) -> NDArray:
+    """The covariance of the parameters at ``theta`` that the captures' stated noise alone
+    gives: the inverse of the whitened normal matrix."""
+    jac = model.jacobian(theta)[:, :, free]
+    white = (whitening(model.covariance(theta, noise)) @ jac).reshape(-1, jac.shape[2])
+    out = np.zeros((len(free), len(free)))
+    idx = np.flatnonzero(free)
+    out[np.ix_(idx, idx)] = np.linalg.pinv(white.T @ white)
+    return out
 
 
 def _stand_block(theta: NDArray, cov: NDArray, estimated: bool) -> dict[str, Any]:
@@ -721,7 +668,7 @@ def _check_field(
                 f"accelerometer: the readings give {k_acc:.1f} counts/g against the nominal "
                 f"{nominal.acc_counts_per_g:g} ({100 * (ratio - 1):+.1f} %, tolerance "
                 f"±{100 * tol.sensitivity_tolerance:g} %): the sensor is not the nominal type "
-                "or is faulty"
+                "or is faulty", {"cause": "sensitivity"}
             )
     dip = float(np.degrees(joint.theta[DIP_PARAM]))
     if not -90.0 < dip < 90.0:

@@ -17,9 +17,11 @@ deviation and the standard error of its mean:
 
 ``axis_faults`` compares each axis's noise across the poses of a tour with the other
 axes of its sensor and with the sensor's expected noise: an axis whose samples do not
-move at all over most poses is stuck (dead), one that sits at the same extreme value
-with no noise at some poses is clipped at a rail there, one whose noise is
-``NOISY_RATIO`` times its sensor's other axes (or its expected noise) is noisy.
+move at all over most poses is stuck (dead); one that is alive elsewhere and holds one
+reading with no noise over some poses in a row is stuck there (partly stuck: it stopped
+answering and kept its last value); one that sits at the same extreme value with no noise
+at some poses is clipped at a rail there; one whose noise is ``NOISY_RATIO`` times its
+sensor's other axes (or its expected noise) is noisy.
 """
 
 from __future__ import annotations
@@ -42,6 +44,9 @@ NOISY_RATIO = 4.0
 # sensor with noise of a count or more never gives that over a window.
 STILL_STD_COUNTS = 0.05
 STUCK_FRACTION = 0.5  # of the poses with no noise: the axis is stuck
+# An axis whose typical sample std is this or more is alive: no window of it is still by
+# chance (INTEGER16 rounding stills a quieter one now and then).
+LIVE_STD_COUNTS = 1.0
 QUANTISATION_STD_COUNTS = 1.0 / np.sqrt(12.0)  # of INTEGER16 counts
 MAX_F = 1e4  # at most this variance factor (n/f ≥ 1 sample for any window in use)
 
@@ -149,22 +154,43 @@ class AxisFault:
         return f"{self.sensor} {self.axis}"
 
 
+def _held(rows: NDArray, mean: NDArray, std: NDArray, rank: NDArray) -> bool:
+    """Whether the still poses ``rows`` of one axis hold one reading: the same mean at
+    poses taken one after the other, the value the pose before them read (within its
+    noise) — an axis that stopped answering and kept its last value."""
+    if not len(rows):
+        return False
+    ranks = np.sort(rank[rows])
+    if np.any(np.diff(ranks) != 1) or np.ptp(mean[rows]) > 0.5:
+        return False
+    before = np.flatnonzero(rank == ranks[0] - 1)
+    return not len(before) or abs(mean[rows[0]] - mean[before[0]]) <= 4.0 * max(
+        std[before[0]], 1.0)
+
+
 def axis_faults(
     acc_std: ArrayLike,
     mag_std: ArrayLike,
     acc: ArrayLike,
     mag: ArrayLike,
     expected_std_counts: tuple[float | None, float | None] = (None, None),
+    order: ArrayLike | None = None,
 ) -> tuple[AxisFault, ...]:
     """Stuck, clipped and noisy axes from the captures' per-pose sample std (n, 3) and
     means (n, 3) of each sensor; ``expected_std_counts`` the per-sample noise each sensor
-    should have (the probe's datasheet, or what the station has seen of its model)."""
+    should have (the probe's datasheet, or what the station has seen of its model);
+    ``order``: the rows in capture order (default as given). An axis with no noise at
+    most poses is stuck; at some poses, it is stuck there when it holds one reading over
+    them and is alive elsewhere (noise of a count or more: rounding never stills it),
+    clipped when it sits at its extreme value."""
     out: list[AxisFault] = []
     for sensor, std, mean, expected in zip(
         SENSORS, (acc_std, mag_std), (acc, mag), expected_std_counts, strict=True
     ):
         std, mean = np.asarray(std, float), np.asarray(mean, float)
         n = len(std)
+        rank = np.empty(n, int)
+        rank[np.arange(n) if order is None else np.asarray(order)] = np.arange(n)
         dead = std < STILL_STD_COUNTS
         typical = np.median(std, axis=0)  # each axis's noise over the tour
         for k in range(3):
@@ -174,12 +200,21 @@ def axis_faults(
                                      0.0, "no noise at most poses"))
                 continue
             if len(rows):
+                alive = typical[k] >= LIVE_STD_COUNTS
+                if alive and _held(rows, mean[:, k], std[:, k], rank):
+                    out.append(AxisFault(sensor, AXES[k], "stuck", tuple(int(i) for i in rows),
+                                         0.0, "one reading held over poses in a row"))
+                    continue
                 # no noise at a pose and at the axis's extreme value: against a rail
                 lo, hi = mean[:, k].min(), mean[:, k].max()
                 rail = rows[(np.abs(mean[rows, k] - hi) < 0.5) | (np.abs(mean[rows, k] - lo) < 0.5)]
                 if len(rail):
                     out.append(AxisFault(sensor, AXES[k], "clipped",
                                          tuple(int(i) for i in rail), 0.0, "a rail"))
+                    continue
+                if alive:
+                    out.append(AxisFault(sensor, AXES[k], "stuck", tuple(int(i) for i in rows),
+                                         0.0, "no noise at these poses"))
                     continue
             others = float(np.max(np.delete(typical, k)))
             for ref, words in ((others, "the other axes"), (expected, "its expected noise")):
@@ -204,7 +239,8 @@ def axis_refusal(
             f" and {len(rows) - 6} more" if len(rows) > 6 else "")
         what = {
             "stuck": f"is stuck: its readings do not change within a pose ({len(rows)} of "
-                     f"{len(pose_ids)} poses)",
+                     f"{len(pose_ids)} poses"
+                     + (", one reading held over them)" if "held" in f.reference else ")"),
             "clipped": "is clipped at a rail: it reads "
                        f"{mean_counts[SENSORS.index(f.sensor)][rows[0], AXES.index(f.axis)]:.0f} "
                        "counts with no noise",

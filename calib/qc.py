@@ -43,6 +43,9 @@ class Limits:
     field_fraction: float = 0.01  # | |B| − F | / F
     dip_deg: float = 0.5  # against the coefficients' reference dip
     decision: Decision = "simple"  # or "guarded": |error| + U ≤ limit (calib.uncertainty)
+    # a quantity whose largest U is above this fraction of its limit cannot be judged: the
+    # verdict is "too uncertain" (0: no such rule)
+    max_u_fraction: float = 0.25
     # the fit step's: the stand's azimuth zero against magnetic north, its inclination zero
     stand_azimuth_zero_deg: float = 1.0
     stand_inclination_zero_deg: float = 0.25
@@ -105,6 +108,56 @@ def _max_abs(x: NDArray) -> float | None:
     return float(x.max()) if len(x) else None
 
 
+# A source of U (calib.uncertainty.SOURCE_WORDS) named as what inflated it past
+# ``max_u_fraction``, with what to do; a source is named when it is this share of U² or more
+INFLATED_SHARE = 0.2
+U_ACTIONS = {
+    "vibration": "stop what shakes the stand or the probe (noise slower than a capture "
+                 "window), then calibrate the probe again",
+    "warm-up": "let the probe reach a steady temperature, then calibrate it again",
+    "stand": "the stand repeats too coarsely for these limits: have it serviced and qualify "
+             "the station",
+    "fit": "average more samples per calibration pose ([capture] samples_per_pose)",
+    "validation": "average more samples per validation pose ([capture] "
+                  "validation_samples_per_pose)",
+}
+
+
+@dataclass(frozen=True)
+class TooUncertain:
+    """A quantity whose largest expanded uncertainty is above ``max_u_fraction`` of its
+    limit: what it is, where, and which sources make it (shares of U², largest first)."""
+
+    quantity: str  # calib.quantities key: "inc", "tf", …
+    pose: str
+    u: float  # expanded, k = 2
+    limit: float
+    fraction: float  # u / limit
+    shares: tuple[tuple[str, float], ...]  # (source, share of u²), largest first
+
+    @property
+    def causes(self) -> tuple[str, ...]:
+        """The sources that inflated U (at least the largest)."""
+        named = tuple(s for s, share in self.shares if share >= INFLATED_SHARE)
+        return named or (self.shares[0][0],)
+
+    def sentence(self, max_fraction: float) -> str:
+        q = QUANTITIES[[x.key for x in QUANTITIES].index(self.quantity)]
+        scale, unit = (100.0, " %") if q.unit == "fraction" else (1.0, q.symbol)
+        made = ", ".join(f"{uncertainty.SOURCE_WORDS[s]} {100 * share:.0f} %"
+                         for s, share in self.shares if share >= 0.05)
+        return (
+            f"too uncertain to judge: the {q.label} error's U (k = 2) is "
+            f"{scale * self.u:.3g}{unit} at pose {self.pose}, above {max_fraction:g} of its "
+            f"±{scale * self.limit:g}{unit} limit ({scale * max_fraction * self.limit:.3g}"
+            f"{unit}); U² is {made} — "
+            + "; ".join(U_ACTIONS[c] for c in self.causes)
+        )
+
+    def to_dict(self) -> dict:
+        return {"quantity": self.quantity, "pose": self.pose, "u": self.u,
+                "limit": self.limit, "fraction": self.fraction,
+                "shares": dict(self.shares), "causes": list(self.causes)}
 
 
 @dataclass(frozen=True, eq=False)
@@ -122,14 +175,37 @@ class CheckResult:
     uncertainty_sources: tuple[str, ...]
     exceedance: dict = field(default_factory=dict)
     seat_corrected: bool = False  # the coefficients' seat (fit.seat) applied to the poses
+    too_uncertain: tuple[TooUncertain, ...] = ()  # quantities U leaves unjudged
+    # per quantity at its largest U: each source's share of U² (calib.uncertainty keys)
+    budget: dict = field(default_factory=dict)
 
     @property
     def verdict(self) -> str:
+        """"pass", "fail", or "too uncertain" (a U above ``max_u_fraction`` of its limit:
+        neither a pass nor a fail is worth its word)."""
+        if self.too_uncertain:
+            return "too uncertain"
         return "pass" if not self.failures else "fail"
 
     @property
     def passed(self) -> bool:
-        return not self.failures
+        return self.verdict == "pass"
+
+    @property
+    def too_uncertain_causes(self) -> tuple[str, ...]:
+        """What inflated U where it is too large (calib.uncertainty's source keys)."""
+        return tuple(dict.fromkeys(c for t in self.too_uncertain for c in t.causes))
+
+    def too_uncertain_reasons(self) -> list[str]:
+        return [t.sentence(self.limits.max_u_fraction) for t in self.too_uncertain]
+
+    def max_u_fraction(self) -> float:
+        """The largest U over its limit of any quantity (0 when none is known)."""
+        ratios = [u / getattr(self.limits, q.limit_key)
+                  for q in QUANTITIES
+                  if (u := self.max_uncertainty(q.key)) is not None
+                  and getattr(self.limits, q.limit_key) > 0]
+        return max(ratios, default=0.0)
 
     def max_abs(self, name: str) -> float | None:
         """Largest |error| of one PoseErrors field over the checked poses."""
@@ -196,6 +272,11 @@ class CheckResult:
             ),
             "exceedance": self.exceedance,
             "seat_corrected": self.seat_corrected,
+            "max_u_fraction": self.limits.max_u_fraction,
+            "u_over_limit": self.max_u_fraction(),
+            "too_uncertain": [t.to_dict() for t in self.too_uncertain],
+            "too_uncertain_reasons": self.too_uncertain_reasons(),
+            "uncertainty_budget": self.budget,
             "limits": asdict(self.limits),
             "failures": list(self.failures),
             "poses": poses,
@@ -238,18 +319,13 @@ def check(
     sigma = None
     if acc_sigma_counts is not None and mag_sigma_counts is not None:
         sigma = np.hstack([np.asarray(acc_sigma_counts, float), np.asarray(mag_sigma_counts)])
-    u = COVERAGE_FACTOR * uncertainty.standard_uncertainty(
+    parts = uncertainty.uncertainty_budget(
         state, np.hstack([obs.acc, obs.mag]), obs.poses_deg, sigma, stand_repeatability_deg
     )
-    sources = tuple(
-        name
-        for name, present in (
-            ("the fit's covariance", state.has_covariance),
-            ("the validation captures' noise", sigma is not None),
-            ("the stand's repeatability", stand_repeatability_deg > 0),
-        )
-        if present
-    )
+    u = COVERAGE_FACTOR * np.sqrt(sum(parts.values(), np.zeros((len(obs), 6))))
+    sources = tuple(uncertainty.SOURCE_WORDS[k] for k in uncertainty.SOURCE_WORDS
+                    if k in parts)
+    budget, unjudged = _judge_uncertainty(obs.pose_ids, e, total, u, parts, limits)
     ok = np.ones(len(obs), dtype=bool)
     failures = []
     rule = limits.decision
@@ -281,5 +357,32 @@ def check(
         )
     return CheckResult(
         obs.pose_ids, obs.poses_deg, e, limits, ref.total_field_ut, ok, tuple(failures),
-        u, state.offsets_deg, sources, chances, state.seat is not None,
+        u, state.offsets_deg, sources, chances, state.seat is not None, unjudged, budget,
     )
+
+
+def _judge_uncertainty(
+    pose_ids: Sequence[str], e: PoseErrors, total: float, u: NDArray,
+    parts: dict[str, NDArray], limits: Limits,
+) -> tuple[dict, tuple[TooUncertain, ...]]:
+    """Per quantity, at the pose of its largest U: each source's share of U², and the
+    quantities whose U is above ``max_u_fraction`` of their limit."""
+    budget: dict = {}
+    unjudged = []
+    for k, q in enumerate(QUANTITIES):
+        err = getattr(e, q.error_field) / (total if q.unit == "fraction" else 1.0)
+        checked = np.flatnonzero(~np.isnan(err))
+        if not len(checked):
+            continue
+        i = int(checked[np.argmax(u[checked, k])])
+        var = {name: float(v[i, k]) for name, v in parts.items()}
+        whole = sum(var.values())
+        shares = tuple(sorted(((n, v / whole) for n, v in var.items() if whole > 0),
+                              key=lambda x: -x[1]))
+        budget[q.key] = {"pose": pose_ids[i], "u": float(u[i, k]), "shares": dict(shares)}
+        limit = getattr(limits, q.limit_key)
+        if limits.max_u_fraction > 0 and limit > 0 and shares and \
+                u[i, k] > limits.max_u_fraction * limit:
+            unjudged.append(TooUncertain(q.key, pose_ids[i], float(u[i, k]), float(limit),
+                                         float(u[i, k] / limit), shares))
+    return budget, tuple(unjudged)

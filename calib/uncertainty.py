@@ -56,6 +56,18 @@ Decision = Literal["simple", "guarded"]
 MIN_EXCEEDING_DRAWS = 20  # fewer: report the union bound instead of the estimate
 
 
+# The parts of a fit's covariance (``fit.covariance.parts``) beyond what the captures'
+# stated noise gives, and the words each source of U is named by
+COVARIANCE_PARTS = ("vibration", "warm-up")
+SOURCE_WORDS = {
+    "fit": "the fit's covariance",
+    "vibration": "vibration (noise slower than a capture window)",
+    "warm-up": "the probe's warm-up during the tour",
+    "validation": "the validation captures' noise",
+    "stand": "the stand's repeatability",
+}
+
+
 @dataclass(frozen=True, eq=False)
 class FitState:
     """The parameters of a fit (27, calib.refine) and their covariance (27×27; zero
@@ -70,6 +82,11 @@ class FitState:
     seat: NDArray[np.float64] | None = None
     # the stand's geometry the fit held (``fit.stand.geometry.held``, calib.stand's five)
     geometry: NDArray[np.float64] = field(default_factory=lambda: np.zeros(N_GEOMETRY))
+    # what of ``covariance`` the vibration and the warm-up add (COVARIANCE_PARTS, 27×27)
+    parts: Mapping[str, NDArray[np.float64]] = field(default_factory=dict)
+    # the noise the capture windows could not see (``fit.excess_variance``): 1σ added to
+    # every reading of each sensor (counts), which validation captures have as well
+    excess_sigma_counts: tuple[float, float] = (0.0, 0.0)
 
     @property
     def offsets_deg(self) -> tuple[float, float]:
@@ -89,8 +106,9 @@ def fit_state(
     fit: Mapping[str, Any],
 ) -> FitState:
     """The state of a coefficients document: the 24 numbers, its reference dip, the
-    stand's offsets of its ``fit`` block (0 when absent), its covariance (if any) and the
-    seat it was fitted in (``fit.seat.matrix``, if any)."""
+    stand's offsets of its ``fit`` block (0 when absent), its covariance (if any, with
+    its parts), the seat it was fitted in (``fit.seat.matrix``, if any) and the excess
+    noise it found (``fit.excess_variance``)."""
     stand = fit.get("stand") or {}
     seat = fit.get("seat")
     seat_matrix = None
@@ -108,24 +126,49 @@ def fit_state(
         _number(stand.get("inclination_zero_deg")),
     )
     cov = np.zeros((N_PARAMS, N_PARAMS))
+    parts: dict[str, NDArray] = {}
     block = fit.get("covariance")
     has = False
     if isinstance(block, Mapping):
         names = block.get("parameters")
-        matrix = np.asarray(block.get("matrix"), dtype=float)
-        if (
-            isinstance(names, list)
-            and all(n in PARAMETER_NAMES for n in names)
-            and matrix.shape == (len(names), len(names))
-            and np.all(np.isfinite(matrix))
-        ):
-            idx = [PARAMETER_NAMES.index(n) for n in names]
+        idx = _indices(names)
+        matrix = _square(block.get("matrix"), idx)
+        if idx is not None and matrix is not None:
             cov[np.ix_(idx, idx)] = matrix
             has = True
+            for name, part in (block.get("parts") or {}).items():
+                m = _square(part, idx)
+                if name in COVARIANCE_PARTS and m is not None:
+                    parts[name] = np.zeros((N_PARAMS, N_PARAMS))
+                    parts[name][np.ix_(idx, idx)] = m
     held = (stand.get("geometry") or {}).get("held") if isinstance(stand, Mapping) else None
     geometry = (np.zeros(N_GEOMETRY) if held is None
                 else StandGeometry.from_dict(held, "fit.stand.geometry.held").vector())
-    return FitState(theta, cov, total_field, has, seat_matrix, geometry)
+    excess = fit.get("excess_variance") or {}
+    sigma = excess.get("sigma_counts") if isinstance(excess, Mapping) else None
+    tau = (0.0, 0.0)
+    if isinstance(sigma, Mapping) and excess.get("applied"):
+        tau = (_number(sigma.get("accelerometer")), _number(sigma.get("magnetometer")))
+    return FitState(theta, cov, total_field, has, seat_matrix, geometry, parts, tau)
+
+
+def _indices(names: Any) -> list[int] | None:
+    if isinstance(names, list) and names and all(n in PARAMETER_NAMES for n in names):
+        return [PARAMETER_NAMES.index(n) for n in names]
+    return None
+
+
+def _square(matrix: Any, idx: list[int] | None) -> NDArray | None:
+    """A covariance block of the parameters ``idx``, checked (None when it is not one)."""
+    if idx is None:
+        return None
+    try:
+        m = np.asarray(matrix, dtype=float)
+    except (TypeError, ValueError):
+        return None
+    if m.shape != (len(idx), len(idx)) or not np.all(np.isfinite(m)):
+        return None
+    return m
 
 
 def _number(value: Any) -> float:
@@ -178,6 +221,64 @@ def _wrapped_difference(up: NDArray, down: NDArray) -> NDArray:
     return d
 
 
+def uncertainty_budget(
+    state: FitState,
+    raw: ArrayLike,
+    poses_deg: ArrayLike,
+    raw_sigma: ArrayLike | None,
+    stand_repeatability_deg: float,
+) -> dict[str, NDArray[np.float64]]:
+    """Each source's share of the variance of each verification error (n, 6), by
+    ``SOURCE_WORDS`` key: the fit's covariance without its parts (``fit``), the
+    vibration (its part of the covariance and the excess noise of these readings), the
+    warm-up's part, the readings' standard errors ``raw_sigma`` (n, 6 counts; None: not
+    known, left out) and the stand's repeatability (1σ per axis and move). Only the
+    sources present are keys."""
+    raw = np.asarray(raw, float)
+    poses = np.asarray(poses_deg, float)
+    th = state.theta
+
+    def err(theta: NDArray, x: NDArray, p: NDArray) -> NDArray:
+        return errors(theta, x, p, state.total_field, state.seat, state.geometry)
+
+    out: dict[str, NDArray] = {}
+    if state.has_covariance:
+        grads = np.zeros((len(raw), 6, N_PARAMS))
+        for k, h in enumerate(_steps(th)):
+            up, down = th.copy(), th.copy()
+            up[k] += h
+            down[k] -= h
+            grads[:, :, k] = _wrapped_difference(err(up, raw, poses), err(down, raw, poses)) / (
+                2 * h)
+        base = state.covariance - sum(state.parts.values(), np.zeros_like(state.covariance))
+        out["fit"] = np.einsum("nqi,ij,nqj->nq", grads, base, grads)
+        for name, part in state.parts.items():
+            out[name] = np.einsum("nqi,ij,nqj->nq", grads, part, grads)
+    tau = np.repeat(state.excess_sigma_counts, 3)
+    if raw_sigma is not None or np.any(tau > 0):
+        sig = np.zeros((len(raw), 6)) if raw_sigma is None else np.asarray(raw_sigma, float)
+        stated, excess = np.zeros((len(raw), 6)), np.zeros((len(raw), 6))
+        for c in range(6):
+            h = np.zeros_like(raw)
+            h[:, c] = 1e-3
+            d = _wrapped_difference(err(th, raw + h, poses), err(th, raw - h, poses)) / 2e-3
+            stated += (d * sig[:, c : c + 1]) ** 2
+            excess += (d * tau[c]) ** 2
+        if raw_sigma is not None:
+            out["validation"] = stated
+        if np.any(tau > 0):
+            out["vibration"] = out.get("vibration", 0.0) + excess
+    if stand_repeatability_deg > 0:
+        var = np.zeros((len(raw), 6))
+        for a in range(3):
+            h = np.zeros_like(poses)
+            h[:, a] = 1e-4
+            d = _wrapped_difference(err(th, raw, poses + h), err(th, raw, poses - h)) / 2e-4
+            var += (d * stand_repeatability_deg) ** 2
+        out["stand"] = var
+    return out
+
+
 def standard_uncertainty(
     state: FitState,
     raw: ArrayLike,
@@ -185,44 +286,11 @@ def standard_uncertainty(
     raw_sigma: ArrayLike | None,
     stand_repeatability_deg: float,
 ) -> NDArray[np.float64]:
-    """u of each verification error (n, 6), from the fit's covariance, the readings'
-    standard errors ``raw_sigma`` (n, 6 counts; None: not known, left out) and the stand's
-    repeatability (1σ per axis and move)."""
-    raw = np.asarray(raw, float)
-    poses = np.asarray(poses_deg, float)
-    th = state.theta
-    var = np.zeros((len(raw), 6))
-    if state.has_covariance:
-        grads = np.zeros((len(raw), 6, N_PARAMS))
-        for k, h in enumerate(_steps(th)):
-            up, down = th.copy(), th.copy()
-            up[k] += h
-            down[k] -= h
-            grads[:, :, k] = _wrapped_difference(
-                errors(up, raw, poses, state.total_field, state.seat, state.geometry),
-                errors(down, raw, poses, state.total_field, state.seat, state.geometry),
-            ) / (2 * h)
-        var += np.einsum("nqi,ij,nqj->nq", grads, state.covariance, grads)
-    if raw_sigma is not None:
-        sig = np.asarray(raw_sigma, float)
-        for c in range(6):
-            h = np.zeros_like(raw)
-            h[:, c] = 1e-3
-            d = _wrapped_difference(
-                errors(th, raw + h, poses, state.total_field, state.seat, state.geometry),
-                errors(th, raw - h, poses, state.total_field, state.seat, state.geometry),
-            ) / 2e-3
-            var += (d * sig[:, c : c + 1]) ** 2
-    if stand_repeatability_deg > 0:
-        for a in range(3):
-            h = np.zeros_like(poses)
-            h[:, a] = 1e-4
-            d = _wrapped_difference(
-                errors(th, raw, poses + h, state.total_field, state.seat, state.geometry),
-                errors(th, raw, poses - h, state.total_field, state.seat, state.geometry),
-            ) / 2e-4
-            var += (d * stand_repeatability_deg) ** 2
-    return np.sqrt(var)
+    """u of each verification error (n, 6): the square root of ``uncertainty_budget``'s
+    sum."""
+    budget = uncertainty_budget(state, raw, poses_deg, raw_sigma, stand_repeatability_deg)
+    n = len(np.asarray(raw))
+    return np.sqrt(sum(budget.values(), np.zeros((n, 6))))
 
 
 def conforms(error: ArrayLike, expanded: ArrayLike, limit: float, rule: Decision) -> NDArray:
@@ -247,10 +315,7 @@ def _angle_gradients(
     steep = np.abs(grid[:, 1]) > max_inclination_deg
 
     def angles(th: NDArray) -> NDArray:
-        g = (raw[:, :3] - th[9:12]) @ th[0:9].reshape(3, 3).T
-        b = (raw[:, 3:] - th[21:24]) @ th[12:21].reshape(3, 3).T
-        att = frames.attitude(g, b)
-        return np.column_stack([att.inclination_deg, att.toolface_deg, att.azimuth_deg])
+        return _calibrated_angles(th, raw)
 
     grads = np.zeros((len(grid), 3, 24))
     for k, h in enumerate(_steps(theta)[:24]):
@@ -265,6 +330,37 @@ def _angle_gradients(
         g = grads[~steep, col]
         out[name] = g[np.all(np.isfinite(g), axis=1)]
     return out
+
+
+def grid_sigmas(
+    state: FitState, grid: NDArray, max_inclination_deg: float = 80.0
+) -> dict[str, NDArray[np.float64]]:
+    """1σ of the calibrated INC, TF and AZ at each grid orientation (m,) from the fit's
+    covariance of the coefficients alone (TF and AZ NaN above ``max_inclination_deg``):
+    what the coefficients' own estimation error makes of each angle anywhere."""
+    grid = np.asarray(grid, float)
+    raw = RawModel.for_poses(grid, state.total_field).predict(state.theta)
+    cov = state.covariance[:24, :24]
+    th = state.theta
+    grads = np.zeros((len(grid), 3, 24))
+    for k, h in enumerate(_steps(th)[:24]):
+        up, down = th.copy(), th.copy()
+        up[k] += h
+        down[k] -= h
+        d = _calibrated_angles(up, raw) - _calibrated_angles(down, raw)
+        d[:, 1:] = frames.wrap_deg(d[:, 1:])
+        grads[:, :, k] = d / (2 * h)
+    sigma = np.sqrt(np.einsum("mqi,ij,mqj->mq", grads, cov, grads))
+    steep = np.abs(grid[:, 1]) > max_inclination_deg
+    sigma[steep, 1:] = np.nan
+    return {"inc": sigma[:, 0], "tf": sigma[:, 1], "az": sigma[:, 2]}
+
+
+def _calibrated_angles(theta: NDArray, raw: NDArray) -> NDArray:
+    g = (raw[:, :3] - theta[9:12]) @ theta[0:9].reshape(3, 3).T
+    b = (raw[:, 3:] - theta[21:24]) @ theta[12:21].reshape(3, 3).T
+    att = frames.attitude(g, b)
+    return np.column_stack([att.inclination_deg, att.toolface_deg, att.azimuth_deg])
 
 
 def exceedance(

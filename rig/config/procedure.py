@@ -56,6 +56,9 @@ class LimitsConfig:
     dip_deg: float = field(default=0.5, metadata=bounds(0, 90))  # against the reference dip
     # "simple": |error| ≤ limit; "guarded": |error| + U ≤ limit (U expanded, k = 2)
     decision: Literal["simple", "guarded"] = "simple"
+    # above this fraction of a limit, a quantity's U leaves it "too uncertain to judge"
+    # (never pass, never fail); 0.25 is the customary 4:1 of tolerance to uncertainty
+    max_u_fraction: float = field(default=0.25, metadata=bounds(0, 10))
     # the fit step's limits on the stand's zero offsets the fit estimates
     stand_azimuth_zero_deg: float = field(default=1.0, metadata=bounds(0, 180))
     stand_inclination_zero_deg: float = field(default=0.25, metadata=bounds(0, 90))

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from calib import bench, consistency, faults
+from calib import bench, consistency, diagnosis, faults
 from calib.errors import InconsistentPoseError, MisfitError, ProbeMovedError
 from calib.fit import Tolerances, fit
 from calib.refine import N_PARAMS, PoseNoise, RawModel, refine
@@ -22,9 +22,9 @@ def _fit(cap: faults.FaultyCapture, **kw):
 
 
 def test_sigmas_are_normal_deviates():
-    assert consistency.sigmas(9.0, 1) == pytest.approx(3.0)
-    assert consistency.sigmas(4.0, 1) == pytest.approx(2.0)
-    z = consistency.sigmas(np.array([6.0, 60.0, 600.0, 1e5]), 6)
+    assert diagnosis.sigmas(9.0, 1) == pytest.approx(3.0)
+    assert diagnosis.sigmas(4.0, 1) == pytest.approx(2.0)
+    z = diagnosis.sigmas(np.array([6.0, 60.0, 600.0, 1e5]), 6)
     assert np.all(np.diff(z) > 0) and np.all(np.isfinite(z))
     assert z[-1] == pytest.approx(np.sqrt(1e5), rel=0.05)  # far out, z ≈ √χ²
 
@@ -132,19 +132,38 @@ def test_without_std_columns_the_noise_is_estimated_and_faults_still_found(rng, 
     assert est["magnetometer"] == pytest.approx(SETTINGS.mag_sigma_counts, rel=0.5)
 
 
-def test_the_chi2_gate_refuses_captures_noisier_than_they_say(rng, poses):
+def test_noise_the_captures_do_not_state_is_estimated_and_carried_not_refused(rng, poses):
     truth = draw_probe_truth(rng)
     cap = faults.faulty_capture(truth, poses, faults.Fault(), SETTINGS, rng)
+    told = _fit(cap)  # told the truth about its noise: nothing in excess
+    block = told.fit["consistency"]
+    assert block["chi2_passed"] and block["dof"] == 6 * 24 - N_PARAMS
+    assert told.fit["excess_variance"] is None
     options = bench.fit_options(SETTINGS, 24)
     options["acc_sigma_counts"] = options["acc_sigma_counts"] / 2.5
     options["mag_sigma_counts"] = options["mag_sigma_counts"] / 2.5
     options["tolerances"] = Tolerances(stand_repeatability_deg=0.0)
-    with pytest.raises(MisfitError, match=r"as a whole do not fit within their noise \(χ²"):
+    c = fit(cap.readback_deg, cap.acc, cap.mag, pose_ids=IDS, **options)
+    excess = c.fit["excess_variance"]
+    assert excess["applied"] and excess["birge_ratio"] > 2.0
+    for sensor, sigma in (("accelerometer", SETTINGS.acc_sigma_counts),
+                          ("magnetometer", SETTINGS.mag_sigma_counts)):
+        lo, hi = excess["interval_68_counts"][sensor]
+        # the truth: σ² = (σ/2.5)² + τ²; within three of its 68 % half-widths
+        tau = sigma * np.sqrt(1 - 1 / 2.5**2)
+        assert lo - 2 * (hi - lo) < tau < hi + 2 * (hi - lo), sensor
+        assert excess["ratio"][sensor] == pytest.approx(2.5, rel=0.3)
+    # the covariance carries it: the standard errors are those of the true noise
+    se_told = np.array(told.fit["standard_errors"]["accelerometer"]["bias"])
+    se = np.array(c.fit["standard_errors"]["accelerometer"]["bias"])
+    assert se == pytest.approx(se_told, rel=0.35)
+    assert "vibration" in c.fit["covariance"]["parts"]
+    # noise five times what they say: the stand shakes, refused naming vibration
+    options["acc_sigma_counts"] = options["acc_sigma_counts"] / 2.0
+    options["mag_sigma_counts"] = options["mag_sigma_counts"] / 2.0
+    with pytest.raises(MisfitError, match=r"scatter \d\.\d times their stated noise") as e:
         fit(cap.readback_deg, cap.acc, cap.mag, pose_ids=IDS, **options)
-    c = _fit(cap)  # told the truth about its noise, the same captures pass the gate
-    block = c.fit["consistency"]
-    assert block["chi2_passed"] and block["chi2"] < block["chi2_limit"]
-    assert block["dof"] == 6 * 24 - N_PARAMS
+    assert e.value.cause == "vibration" and len(e.value.poses) == 3
 
 
 def test_many_bad_poses_are_all_named_and_too_many_are_refused_as_such(rng, poses):

@@ -4,7 +4,7 @@ and the axes that are not sensors, against synthetic samples of known structure.
 import numpy as np
 import pytest
 
-from calib import bench, faults, noise
+from calib import bench, fault_campaign, faults, noise
 from calib.errors import MisfitError, SensorAxisError
 from calib.fit import fit
 from calib.synthetic import draw_probe_truth
@@ -95,7 +95,7 @@ def test_the_fit_refuses_a_faulty_axis_by_name(rng, poses, kind, axis, size, cau
     cap = faults.faulty_capture(truth, poses, faults.Fault(kind, size, axis), SETTINGS, rng)
     with pytest.raises(SensorAxisError) as e:
         fit(cap.readback_deg, cap.acc, cap.mag,
-            **bench.fit_options(SETTINGS, len(poses)) | faults._noise_options(cap))
+            **bench.fit_options(SETTINGS, len(poses)) | fault_campaign.noise_options(cap))
     assert e.value.cause == cause and words in str(e.value)
     assert e.value.poses and "1967" not in str(e.value)
     assert e.value.to_dict()["action"].startswith("set the probe aside")
@@ -115,7 +115,7 @@ def test_a_warming_probe_is_refused_naming_the_temperature(rng):
                                     rng)
         try:
             fit(cap.readback_deg, cap.acc, cap.mag,
-                **bench.fit_options(settings, len(poses)) | faults._noise_options(cap))
+                **bench.fit_options(settings, len(poses)) | fault_campaign.noise_options(cap))
         except MisfitError as exc:
             assert exc.poses
             refused += 1

@@ -187,7 +187,7 @@ def test_the_fault_campaign_shows_a_magnetised_seat_passing_silently_and_a_stand
     """What only a qualification can see (a field fixed to the seat) passes an EOL with
     bad coefficients; a stand off its geometry is refused as the stand on a station
     without qualification and accepted, accurate, on one with."""
-    from calib import faults
+    from calib import fault_campaign, faults
 
     poses = np.array([
         ((r * 90 + k * 60) % 360, inc, (k * 60 + r * 30) % 360)
@@ -195,11 +195,11 @@ def test_the_fault_campaign_shows_a_magnetised_seat_passing_silently_and_a_stand
     ], float)
     s = bench.BenchSettings(stand_repeatability_deg=0.003)
     rng = np.random.default_rng(1)
-    seat = faults.run_case(poses, faults.Fault("seat", 1.0), 2, s, rng).to_dict()
+    seat = fault_campaign.run_case(poses, faults.Fault("seat", 1.0), 2, s, rng).to_dict()
     assert seat["accepted"] == 2 and seat["silently_bad"] == 2
     tilt = StandGeometry(inclination_axis_tilt_deg=0.2)
-    off = faults.run_case(poses, faults.Fault("stand", geometry=tilt), 2, s, rng).to_dict()
+    off = fault_campaign.run_case(poses, faults.Fault("stand", geometry=tilt), 2, s, rng).to_dict()
     assert off["refusal_rate_after_recapture"] == 1.0 and off["cause_right"] == 2
-    fine = faults.run_case(poses, faults.Fault("stand", geometry=tilt, qualified=True), 2, s,
+    fine = fault_campaign.run_case(poses, faults.Fault("stand", geometry=tilt, qualified=True), 2, s,
                            rng).to_dict()
     assert fine["accepted"] == 2 and fine["silently_bad"] == 0

@@ -13,11 +13,16 @@ SETTINGS = bench.BenchSettings(stand_repeatability_deg=0.003)
 REPEAT = SETTINGS.stand_repeatability_deg
 
 
+# the decision rules without the "too uncertain" rule (tested on its own): the bench's
+# noise (0.2 mg per pose) puts U near a 4:1 ratio to ±0.1°, tighter limits beyond it
+LIMITS = qc.Limits(max_u_fraction=0.0)
+
+
 def _validate(c, truth, poses, rng, limits=None, offsets=(0.0, 0.0)):
     acc, mag, _ = bench.capture(truth, poses, SETTINGS, rng, *offsets)
     n = len(poses)
     return qc.check(
-        c, poses, acc, mag, limits or qc.Limits(),
+        c, poses, acc, mag, limits or LIMITS,
         acc_sigma_counts=np.full((n, 3), SETTINGS.acc_sigma_counts),
         mag_sigma_counts=np.full((n, 3), SETTINGS.mag_sigma_counts),
         stand_repeatability_deg=REPEAT,
@@ -59,7 +64,7 @@ def test_the_guarded_rule_needs_the_uncertainty_inside_the_limit(rng, poses):
     u = simple.max_uncertainty("inc")
     assert 0 < u < 0.05 and simple.passed  # 0.2 mg of noise per pose is 0.011° of INC
     # a limit just above the worst error: the simple rule passes, the guarded one cannot
-    tight = qc.Limits(inclination_deg=worst * 1.01)
+    tight = dataclasses.replace(LIMITS, inclination_deg=worst * 1.01)
     assert _validate(c, truth, validation, np.random.default_rng(1), tight).passed
     guarded = _validate(
         c, truth, validation, np.random.default_rng(1),
