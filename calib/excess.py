@@ -18,8 +18,8 @@ per °C, the score of calib.hypotheses on the fit) and adds to the covariance wh
 leaves unknown about the probe anywhere in the tour's range of temperatures: what the
 drift pulled into the coefficients, ``B·δ`` (B the fit's response to the drift's
 columns), and the bias' own change ``δ·(T − T̄)`` for T uniform over the range — with
-``δδᵀ + Cov(δ)`` for the drift's second moment (an insignificant drift still carries its
-uncertainty).
+the estimate's ``δ̂·δ̂ᵀ`` for the drift's second moment (on average ``δ·δᵀ + Cov(δ̂)``: a
+drift the poses cannot resolve still carries its uncertainty).
 """
 
 from __future__ import annotations
@@ -181,7 +181,8 @@ def warm_up(r: Refinement, temperature_c: ArrayLike) -> WarmUp | None:
     p = np.zeros((N_PARAMS, 6))
     p[range(9, 12), range(3)] = 1.0  # the accelerometer's biases
     p[range(21, 24), range(3, 6)] = 1.0
-    d = np.outer(found.estimate, found.estimate) + found.covariance
+    # E[δ̂·δ̂ᵀ] = δ·δᵀ + Cov(δ̂): the drift's second moment with its own uncertainty
+    d = np.outer(found.estimate, found.estimate)
     lo, hi = float(t.min()), float(t.max())
     e1 = (lo + hi) / 2.0 - float(t.mean())
     e2 = (hi - lo) ** 2 / 12.0 + e1**2

@@ -204,6 +204,7 @@ def wait_for_temperature(ctx: Context, step: Step, before: str, rate: float) -> 
     data = step.record["data"]
     left = cfg.thermal_wait_max_s - sum(w["waited_s"] for w in data.get("thermal_waits", []))
     if left <= 0:
+        _warn_unsettled(ctx, before, rate, cfg.max_temperature_rate_c_per_min, None)
         return
     ctx.emit("message", text=f"the probe's temperature moves {rate:+.2f} °C/min: waiting "
                              f"(at most {left:.0f} s) before pose {before}")
@@ -226,11 +227,31 @@ def wait_for_temperature(ctx: Context, step: Step, before: str, rate: float) -> 
             if waited >= left:
                 break
     ctx.add_time("settling", waited)
+    settled = now_rate is not None and abs(now_rate) <= cfg.max_temperature_rate_c_per_min
     data.setdefault("thermal_waits", []).append({
         "before_pose": before, "rate_c_per_min": rate, "waited_s": round(waited, 3),
-        "rate_after_c_per_min": now_rate,
-        "settled": now_rate is not None and abs(now_rate) <= cfg.max_temperature_rate_c_per_min,
+        "rate_after_c_per_min": now_rate, "settled": settled,
     })
+    if not settled:
+        _warn_unsettled(ctx, before, now_rate, cfg.max_temperature_rate_c_per_min, waited)
+
+
+def _warn_unsettled(
+    ctx: Context, before: str, rate: float | None, limit: float, waited: float | None
+) -> None:
+    """The run's warning that the probe was captured still warming (the thermal wait ran
+    out): the run record's ``warnings`` and the certificate's conditions say so, and the
+    fit carries the warm-up in its uncertainty (calib.excess)."""
+    ended = ("no thermal wait was left" if waited is None
+             else f"the thermal wait ended after {waited:.0f} s")
+    moving = "" if rate is None else f" {rate:+.2f} °C/min"
+    warning = (f"captured while the probe's temperature still moved{moving} (limit "
+               f"{limit:g} °C/min) from pose {before} on: {ended} unsettled; its warm-up is "
+               "in the captures and in their uncertainty")
+    warnings = ctx.files.record.setdefault("warnings", [])
+    if not any(w.startswith("captured while the probe's temperature") for w in warnings):
+        warnings.append(warning)
+        ctx.emit("message", text=warning)
 
 
 def samples_for(ctx: Context, role: str) -> int:

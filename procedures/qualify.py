@@ -42,14 +42,19 @@ from calib.errors import CalibrationError
 from calib.frames import Pose
 from calib.model import CoefficientsFormatError, ProbeCoefficients
 from calib.refine import SLIP_PARAMS, PoseNoise
+from calib.repeatability import (
+    AXES,
+    StandScatter,
+    attitude_noise_deg,
+    revisit_repeatability,
+    stand_scatter,
+)
 from calib.seat import (
     Certificate,
     Drift,
     NotTurnedError,
     Reversal,
-    attitude_noise_deg,
     certificate_drift,
-    revisit_repeatability,
     roll_reversal,
 )
 from calib.stand import StandGeometry
@@ -315,7 +320,14 @@ def assess(
                    if k not in ("master_serial", "certificate")},
         "seat": {},
     }
+    scatter = None
     try:
+        rev = roll_reversal(poses, acc, mag, after, total, noise)
+        # the stand's repeatability from the whole fit, then the fit with it: its geometry
+        # and seat are as uncertain as the stand's own scatter makes them
+        scatter, _ = stand_scatter(rev.model, rev.theta, np.hstack([acc, mag]), noise,
+                                   rev.refinement.free)
+        noise = PoseNoise.of(len(poses), sig_a, sig_m, scatter.sigma_deg)
         rev = roll_reversal(poses, acc, mag, after, total, noise)
     except NotTurnedError as exc:  # the turn is what was measured
         step.measure("turn_deg", exc.turn_deg, "deg",
@@ -324,7 +336,7 @@ def assess(
     except CalibrationError as exc:
         step.fail(f"the qualification captures cannot be fitted: {exc}")
     else:
-        document.update(_measure(ctx, step, rev, first, turned, certificate))
+        document.update(_measure(ctx, step, rev, first, turned, certificate, scatter))
     document["measurements"] = step.record["measurements"]
     document["verdict"] = "fail" if step.failed else "pass"
     document["reason"] = (
@@ -337,7 +349,7 @@ def assess(
 
 def _measure(
     ctx: Context, step: Step, rev: Reversal, first: Captures, turned: Captures,
-    certificate: ProbeCoefficients,
+    certificate: ProbeCoefficients, scatter: StandScatter | None,
 ) -> dict[str, Any]:
     config, q = ctx.config, ctx.config.qualification
     tilt, se = rev.tilt.tilt_deg, rev.tilt.se_deg
@@ -357,11 +369,11 @@ def _measure(
     limit = rev.chi2_limit(config.calibration.false_alarm_probability)
     step.measure("qualification_chi2", r.chi2, "", Limit(high=limit))
     repeat = _repeatability(rev, first, turned)
-    for axis, sigma in zip(("azimuth", "inclination", "toolface"), repeat.sigma_deg, strict=True):
-        if repeat.pairs.sum():
-            value = None if not np.isfinite(sigma) else float(sigma) * 1000.0
-            step.measure(f"stand_repeatability_{axis}_mdeg", value, "mdeg",
+    if scatter is not None:
+        for axis, sigma, its_se in zip(AXES, scatter.sigma_deg, scatter.se_deg, strict=True):
+            step.measure(f"stand_repeatability_{axis}_mdeg", float(sigma) * 1000.0, "mdeg",
                          Limit(high=q.max_repeatability_mdeg))
+            step.measure(f"stand_repeatability_{axis}_se_mdeg", float(its_se) * 1000.0, "mdeg")
     cert = Certificate(
         certificate.accelerometer.matrix, certificate.accelerometer.bias,
         certificate.magnetometer.matrix, certificate.magnetometer.bias,
@@ -400,8 +412,15 @@ def _measure(
             **stand_doc,
             "azimuth_zero_deg": az0, "azimuth_zero_se_deg": az0_se,
             "inclination_zero_deg": inc0, "inclination_zero_se_deg": inc0_se,
-            "repeatability_mdeg": _axes(repeat.sigma_deg * 1000.0),
-            "repeatability_upper_mdeg": _axes(repeat.upper_deg * 1000.0),
+            **({} if scatter is None else {
+                "repeatability_mdeg": _axes(scatter.sigma_deg * 1000.0),
+                "repeatability_se_mdeg": _axes(scatter.se_deg * 1000.0),
+                "repeatability_interval_mdeg": {
+                    a: [float(lo), float(hi)] for a, (lo, hi) in
+                    zip(AXES, scatter.interval_deg * 1000.0, strict=True)},
+                "repeatability_upper_mdeg": _axes(scatter.upper_deg * 1000.0),
+            }),
+            "revisit_repeatability_mdeg": _axes(repeat.sigma_deg * 1000.0),
             "spread_mdeg": _axes(repeat.spread_deg * 1000.0),
             "revisit_pairs": _axes(repeat.pairs),
         },

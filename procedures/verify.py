@@ -2,10 +2,12 @@
 those this run took in its tour (an EOL), or saved ones of the run it came from
 (``--offline``), or else captured now (a rerun on the stand) — against the stand's
 read-back corrected by the coefficients' own stand offsets and against the limits, each
-error with its expanded uncertainty (k = 2: the fit's covariance, the validation
-captures' noise, the stand's repeatability) and decided by ``[limits] decision``
-(calib.qc, calib.uncertainty). The verdict decides whether anything may be written to
-the probe. Also measured: the probability that the calibrated probe exceeds each limit
+error with its expanded uncertainty (k = 2: the fit's covariance with what vibration and
+the warm-up add to it, the validation captures' noise, the stand's repeatability) and
+decided by ``[limits] decision`` (calib.qc, calib.uncertainty); a U above ``[limits]
+max_u_fraction`` of its limit leaves the probe "too uncertain" to judge (the step fails
+naming what inflated U, and nothing is written). The verdict decides whether anything may
+be written to the probe. Also measured: the probability that the calibrated probe exceeds each limit
 anywhere in orientation space."""
 
 from __future__ import annotations
@@ -127,8 +129,16 @@ def verify(ctx: Context) -> None:
             )
         for q, chance in report["exceedance"].items():
             step.measure(f"p_exceed_{q}", chance["probability"], "")
-        for failure in result.failures:
-            step.fail(failure)
+        # the 4:1 rule: a U above max_u_fraction of its limit leaves the probe unjudged
+        fraction = limits.max_u_fraction
+        step.measure("max_u_over_limit", report["u_over_limit"], "",
+                     Limit(high=fraction) if fraction > 0 else None)
+        if result.too_uncertain:  # the data's verdict says so: "too uncertain"
+            for sentence in result.too_uncertain_reasons():
+                step.fail(sentence)
+        else:
+            for failure in result.failures:
+                step.fail(failure)
         as_found = _as_found(ctx, coefficients, caps, limits)
         if as_found is not None:
             step.record["data"]["as_found"] = as_found

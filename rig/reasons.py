@@ -36,6 +36,7 @@ MEASUREMENT_WORDS = {
        for q, w in _QUANTITY_WORDS},
     **{f"p_exceed_{q}": f"chance the {w} error exceeds its limit somewhere"
        for q, w in _QUANTITY_WORDS},
+    "max_u_over_limit": "largest U as a fraction of its limit",
     # the capture and the fit
     "calibration_poses_captured": "calibration poses captured",
     "validation_poses_captured": "validation poses captured",
@@ -60,6 +61,8 @@ MEASUREMENT_WORDS = {
     "stand_repeatability_azimuth_mdeg": "stand repeatability, azimuth",
     "stand_repeatability_inclination_mdeg": "stand repeatability, inclination",
     "stand_repeatability_toolface_mdeg": "stand repeatability, toolface",
+    **{f"stand_repeatability_{a}_se_mdeg": f"stand repeatability, {a}: its standard uncertainty"
+       for a in ("azimuth", "inclination", "toolface")},
     "toolface_zero_deg": "seat's toolface zero",
     "drift_max_inc_err_deg": "master's INC error against its certificate",
     "drift_max_tf_err_deg": "master's TF error against its certificate",
@@ -198,6 +201,9 @@ def reason(record: Mapping[str, Any]) -> str | None:
     if step is None:
         return "a limit was not met"
     data = step.get("data") or {}
+    unjudged = data.get("too_uncertain_reasons") if data.get("verdict") == TOO_UNCERTAIN else None
+    if unjudged:  # neither a pass nor a fail: U leaves the probe unjudged
+        return _and_more(str(unjudged[0]), len(unjudged) - 1)
     violations = pose_violations(data)
     missed = [m for m in step.get("measurements") or [] if m.get("outcome") == "fail"]
     if violations:
@@ -211,6 +217,12 @@ def reason(record: Mapping[str, Any]) -> str | None:
 
 
 PROBE_STATES = ("untouched", "written", "restored", "unknown")
+TOO_UNCERTAIN = "too uncertain"  # calib.qc's verdict of a U above max_u_fraction of its limit
+
+
+def too_uncertain(record: Mapping[str, Any]) -> bool:
+    """The run's verification left the probe unjudged: its U was too large for its limits."""
+    return (record.get("summary") or {}).get("verification") == TOO_UNCERTAIN
 
 
 def probe_state(record: Mapping[str, Any]) -> str:
@@ -244,6 +256,9 @@ def instruction(record: Mapping[str, Any]) -> str | None:
         return _station_instruction(record)
     if status == "pass":
         return "calibrated: remove the probe" if state == "written" else None
+    if status == "fail" and too_uncertain(record) and state != "written":
+        return ("the probe was not judged and keeps its previous calibration: correct what "
+                "the reason says, then calibrate it again")
     if status == "fail":
         if state == "written":
             return "set the probe aside for the line engineer: its new calibration failed the check"

@@ -1,7 +1,10 @@
-"""The qualification benchmark (`rig qualify bench`): on the simulated bench, for each seat
+"""The qualification benchmarks (`rig qualify bench`): on the simulated bench, for each seat
 tilt, an EOL of a probe in the tilted seat, the station's qualification with its master
 probe, and the same EOL again — the recovered tilt against the simulator's, each EOL's
-accuracy against the probe's housing, and the stand time.
+accuracy against the probe's housing, and the stand time; and (``--stand N``) N
+qualifications of one ideal stand: its repeatability as each reads it, with its stated
+uncertainty, and its geometry terms against their truth (zero) in units of their
+standard errors.
 
 The accuracy against the housing is what the probe does in the field: its coefficients
 (coefficients.json) applied to what its sensors would read at 1728 housing orientations
@@ -13,6 +16,7 @@ tilt is in the coefficients; after it, only the calibration's own error is.
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 import tempfile
 from pathlib import Path
@@ -33,6 +37,7 @@ from rig.runner import RunOptions, RunResult
 from rig.sim.operator import SimOperator
 
 DIP_DEG, TOTAL_FIELD_UT = 58.0, 52.0  # the simulated site (rig.sim.world.EarthField)
+AXES = ("azimuth", "inclination", "toolface")
 
 
 def housing_accuracy(
@@ -117,3 +122,57 @@ def run_bench(tilts_deg: list[float], seed: int = 0) -> list[dict[str, Any]]:
         })
     return rows
 
+
+
+def run_stand_bench(qualifications: int, seed: int = 0) -> dict[str, Any]:
+    """``qualifications`` qualifications of one ideal simulated stand (no seat tilt, no
+    geometry error, the simulator's repeatability per move) with fresh draws each: per
+    axis the repeatability each read with its standard uncertainty, and each geometry
+    term in units of its standard error (the truth is zero) — how often within 1σ and 2σ."""
+    true_mdeg = SimStandConfig().repeatability_mdeg
+    reads: list[dict[str, Any]] = []
+    for k in range(qualifications):
+        with tempfile.TemporaryDirectory() as tmp:
+            config = StationConfig(
+                name="stand-bench", records_dir=Path(tmp) / "runs",
+                sim=dataclasses.replace(SimConfig(time_scale=0.0),
+                                        stand=SimStandConfig(seed=seed * 1000 + k)),
+            )
+            result = _run("qualify", config)
+            doc = json.loads((result.run_dir / "qualification.json").read_text("utf-8"))
+        stand = doc["stand"]
+        g, se = stand["geometry"], stand["geometry_se"]
+        z = {
+            "inclination_axis_tilt": g["inclination_axis_tilt_deg"]
+            / se["inclination_axis_tilt_deg"],
+            "toolface_axis_tilt": g["toolface_axis_tilt_deg"] / se["toolface_axis_tilt_deg"],
+            **{f"{a}_encoder_scale": g["encoder_scale_ppm"][a] / se["encoder_scale_ppm"][a]
+               for a in AXES},
+        }
+        reads.append({"repeatability_mdeg": stand["repeatability_mdeg"],
+                      "repeatability_se_mdeg": stand["repeatability_se_mdeg"],
+                      "interval_mdeg": stand["repeatability_interval_mdeg"],
+                      "revisit_repeatability_mdeg": stand["revisit_repeatability_mdeg"],
+                      "geometry_z": z, "run_id": result.run_id})
+    out: dict[str, Any] = {"qualifications": qualifications, "true_repeatability_mdeg":
+                           true_mdeg, "axes": {}, "geometry": {}, "runs": reads}
+    for a in AXES:
+        value = np.array([r["repeatability_mdeg"][a] for r in reads])
+        stated = np.array([r["repeatability_se_mdeg"][a] for r in reads])
+        lo_hi = np.array([r["interval_mdeg"][a] for r in reads])
+        revisit = np.array([r["revisit_repeatability_mdeg"][a] or np.nan for r in reads])
+        out["axes"][a] = {
+            "mean_mdeg": float(value.mean()), "sd_mdeg": float(value.std(ddof=1))
+            if len(value) > 1 else None, "min_mdeg": float(value.min()),
+            "max_mdeg": float(value.max()), "mean_stated_se_mdeg": float(stated.mean()),
+            "interval_covers_truth": float(np.mean((lo_hi[:, 0] <= true_mdeg)
+                                                   & (true_mdeg <= lo_hi[:, 1]))),
+            "revisits_mean_mdeg": float(np.nanmean(revisit)),
+            "revisits_sd_mdeg": float(np.nanstd(revisit, ddof=1)) if len(value) > 1 else None,
+        }
+    for name in reads[0]["geometry_z"]:
+        z = np.array([r["geometry_z"][name] for r in reads])
+        out["geometry"][name] = {"mean_z": float(z.mean()), "rms_z": float(np.sqrt(np.mean(
+            z**2))), "max_abs_z": float(np.max(np.abs(z))), "within_1_sigma": float(np.mean(
+                np.abs(z) <= 1.0)), "within_2_sigma": float(np.mean(np.abs(z) <= 2.0))}
+    return out

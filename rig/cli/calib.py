@@ -19,7 +19,7 @@ from rich.table import Table
 from rich.text import Text
 
 from calib import bench as calib_bench
-from calib import faults as calib_faults
+from calib import faults as faults_module
 from calib import qc
 from calib.errors import CalibrationError, InconsistentPoseError
 from calib.fit import METHODS, Nominal
@@ -28,7 +28,7 @@ from calib.model import ProbeCoefficients, SensorDecomposition
 from calib.synthetic import ACC_COUNTS_PER_G, MAG_COUNTS_PER_UT, draw_probe_truth
 from calib.thermal import ThermalCoefficients, check_thermal, load_coefficients
 from rig.captures import Captures, read_captures
-from rig.cli import calib_thermal
+from rig.cli import calib_faults, calib_thermal
 from rig.cli.common import (
     JSON_OPTION,
     STATION_OPTION,
@@ -492,9 +492,10 @@ def bench_command(
         False,
         "--faults",
         help="The fault campaign instead: misreads, slips in the seat, magnetic "
-        "disturbances, the stand's geometry, vibration, stuck, clipped and noisy axes, a "
-        "warming probe, wrong reference field, stand offsets; --probes clean probes per "
-        "clean case (default 1000).",
+        "disturbances, a magnetised tool, a magnetic fixture, a magnetisation jump, the "
+        "stand's geometry, vibration (in and slower than a window), stuck, clipped, noisy "
+        "and nonlinear axes, a warming probe, wrong reference field, stand offsets; each "
+        "accepted fit verified with its U; --probes good probes per good case (default 1000).",
     ),
     fault_probes: int = typer.Option(
         200, "--fault-probes", min=1, help="--faults: probes per faulty case."
@@ -510,7 +511,11 @@ def bench_command(
     ),
     kinds: str = typer.Option(
         None, "--kinds", help="--faults: only the cases of these kinds, comma-separated "
-        f"({', '.join(calib_faults.KINDS)}; a qualified stand's cases count as clean).",
+        f"({', '.join(faults_module.KINDS)}; a qualified stand's cases count as clean).",
+    ),
+    validation_poses: str = typer.Option(
+        None, "--validation-poses", help="--faults: where each accepted fit is verified "
+        "(default: the pose set's validation poses, or validation-16).",
     ),
     samples: int = typer.Option(
         None,
@@ -537,7 +542,8 @@ def bench_command(
         calib_thermal.thermal_bench(poses, seed, probes or 200, as_json)
         return
     if faults:
-        _fault_campaign(poses, seed, probes, fault_probes, noise, as_json, kinds)
+        calib_faults.run(poses, validation_poses, seed, probes, fault_probes, noise, as_json,
+                         kinds)
         return
     with calibrator_input():
         pose_set = load_pose_set(poses, "calibration")
@@ -581,112 +587,6 @@ def _bench_noise(
         noise["acc_noise_g"] = probe.acc_noise_mg * 1e-3 / np.sqrt(samples)
         noise["mag_noise_fraction"] = probe.mag_noise_ut / field_ut / np.sqrt(samples)
     return noise
-
-
-def _fault_campaign(
-    poses: str,
-    seed: int,
-    probes: int | None,
-    fault_probes: int,
-    noise: dict[str, float],
-    as_json: bool,
-    kinds: str | None = None,
-) -> None:
-    from procedures.posesets import load_pose_set
-
-    with calibrator_input():
-        pose_set = load_pose_set(poses, "calibration")
-        settings = calib_bench.BenchSettings(seed=seed, **noise)
-        cases = calib_faults.default_faults()
-        if kinds is not None:
-            wanted = {k.strip() for k in kinds.split(",") if k.strip()}
-            unknown = sorted(wanted - set(calib_faults.KINDS))
-            if unknown:
-                raise BadInput(f"--kinds: no fault kind {', '.join(map(repr, unknown))} "
-                               f"(expected {', '.join(calib_faults.KINDS)})")
-            cases = tuple(c for c in cases if c.kind in wanted)
-        clean = probes if probes is not None else 1000
-        with Progress(
-            TextColumn("simulated probe {task.completed}/{task.total}"),
-            BarColumn(),
-            TimeRemainingColumn(),
-            console=err_console,
-            transient=True,
-            disable=as_json,
-        ) as progress:
-            task = progress.add_task("faults", total=1)
-            results = calib_faults.run_campaign(
-                pose_set.as_array(),
-                cases,
-                settings,
-                clean_probes=clean,
-                fault_probes=fault_probes,
-                progress=lambda k, n: progress.update(task, completed=k, total=n),
-            )
-    doc = {
-        "pose_set": pose_set.source,
-        "poses": len(pose_set),
-        "settings": dataclasses.asdict(settings),
-        "bad_inc_deg": calib_faults.BAD_INC_DEG,
-        "bad_az_deg": calib_faults.BAD_AZ_DEG,
-        "cases": [r.to_dict() for r in results],
-    }
-    if as_json:
-        print_json(doc)
-        return
-    print_campaign(doc)
-
-
-def print_campaign(doc: dict) -> None:
-    """The fault campaign's table, from its ``--json`` document."""
-    s, rows = doc["settings"], doc["cases"]
-    say(
-        "fault campaign on {} poses ({}), seed {}: noise per pose {} mg and {} % of the {} µT "
-        "field, stand repeatability {}° per axis; bad = max INC > {}° or AZ > {}° on {} unseen "
-        "poses; named poses recaptured up to 2 times; +offsets: the stand's azimuth zero 0.5° "
-        "off magnetic north, its inclination zero 0.1°",
-        doc["poses"], doc["pose_set"], s["seed"], f"{s['acc_noise_g'] * 1e3:.3g}",
-        f"{100 * s['mag_noise_fraction']:.3g}", f"{s['total_field_ut']:g}",
-        f"{s['stand_repeatability_deg']:g}", f"{doc['bad_inc_deg']:g}", f"{doc['bad_az_deg']:g}",
-        len(calib_bench.validation_grid()),
-    )
-    table = Table(
-        "case", "n", "refused\n1st fit", "named", "right\ncause", "refused\nfinally", "bad",
-        "max\nINC°", "max\nAZ°", "AZ rms\n/CRB", "no\npose",
-        title="the calibrator against the faults a line meets (clean rows: false refusals)",
-        title_justify="left", box=box.SIMPLE_HEAD, collapse_padding=True, pad_edge=False,
-    )
-    table.columns[0].no_wrap = True
-    for column in table.columns[2:6]:
-        column.min_width = 6
-
-    def pct(x: float | None) -> str:
-        return "—" if x is None else f"{100 * x:.1f}%"
-
-    for r in rows:
-        first = r["detection_rate"]
-        table.add_row(
-            r["fault"],
-            str(r["probes"]),
-            pct(first if first is not None else r["false_refusal_rate_first_fit"]),
-            pct(r["named_rate"]),
-            pct(r["cause_right_rate"]),
-            pct(r["refusal_rate_after_recapture"]),
-            str(r["silently_bad"]),
-            fixed(r["max_inc_err_deg"], ".3f"),
-            fixed(r["max_az_err_deg"], ".3f"),
-            fixed(r["az_rms_over_crb"], ".2f"),
-            str(r["refusals_naming_no_pose"]),
-        )
-    console.print(table)
-    faulty = [r for r in rows if r["detection_rate"] is not None and r["cause_right_rate"]
-              is not None]
-    refused = sum(round(r["detection_rate"] * r["probes"]) for r in faulty)
-    right = sum(r["cause_right"] for r in faulty)
-    if refused:
-        say("the refusals of faulty captures named the right cause {} of {} times ({}); {} "
-            "refusals named no pose", right, refused, pct(right / refused),
-            sum(r["refusals_naming_no_pose"] for r in rows))
 
 
 def _time_fits(n: int, settings: calib_bench.BenchSettings) -> dict[str, float]:

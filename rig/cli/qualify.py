@@ -136,14 +136,24 @@ def bench(
         "0.05,0.1,0.2,0.35,0.5", "--tilts", help="Seat tilts to try, degrees (comma-separated)."
     ),
     seed: int = typer.Option(0, "--seed", help="Where each tilt points, and the stand's draws."),
+    stand: int = typer.Option(
+        None, "--stand", min=2, max=1000,
+        help="Instead: this many qualifications of one ideal stand; its repeatability as "
+        "each reads it (against the simulator's 3 mdeg) and its geometry terms in units of "
+        "their standard errors (against their truth, zero).",
+    ),
     as_json: bool = JSON_OPTION,
 ) -> None:
     """On the simulated bench, for each seat tilt (pointing a random way across the tool
     axis): qualify the station with the master probe, and calibrate a probe in that seat
     before and after; the recovered tilt against the simulator's, each EOL's accuracy
-    against the probe's housing (its true errors, over 1728 orientations), the stand time."""
+    against the probe's housing (its true errors, over 1728 orientations), the stand time.
+    With --stand N: how the qualification reads an ideal stand, N times."""
     from rig.bench.qualify import run_bench  # the CLI is where rig meets procedures
 
+    if stand is not None:
+        _stand_bench(stand, seed, as_json)
+        return
     with exits_on_error():
         values = [float(t) for t in tilts.split(",") if t.strip()]
         rows = run_bench(values, seed)
@@ -159,5 +169,34 @@ def bench(
             f"{r['after']['max_inc_err_deg']:.4f}", f"{r['before']['max_az_err_deg']:.3f}",
             f"{r['after']['max_az_err_deg']:.3f}", f"{r['after']['max_tf_err_deg']:.3f}",
             f"{r['qualify_stand_time_s']:.1f}", f"{r['eol_stand_time_s']:.1f}",
+        )))
+    console.print(table)
+
+
+def _stand_bench(qualifications: int, seed: int, as_json: bool) -> None:
+    from rig.bench.qualify import run_stand_bench
+
+    with exits_on_error():
+        doc = run_stand_bench(qualifications, seed)
+    if as_json:
+        print_json(doc)
+        return
+    say("{} qualifications of an ideal simulated stand (repeatability {} mdeg per move, "
+        "seed {})", doc["qualifications"], f"{doc['true_repeatability_mdeg']:g}", seed)
+    table = Table("axis", "read (mean)", "spread (sd)", "min … max", "stated u (mean)",
+                  "68 % interval covers the truth")
+    for axis, a in doc["axes"].items():
+        table.add_row(*map(cell, (
+            axis, f"{a['mean_mdeg']:.2f} mdeg", f"{a['sd_mdeg']:.2f} mdeg",
+            f"{a['min_mdeg']:.1f} … {a['max_mdeg']:.1f}", f"{a['mean_stated_se_mdeg']:.2f} mdeg",
+            f"{100 * a['interval_covers_truth']:.0f} %",
+        )))
+    console.print(table)
+    table = Table("geometry term", "mean z", "rms z", "largest |z|", "within 1σ", "within 2σ")
+    for name, g in doc["geometry"].items():
+        table.add_row(*map(cell, (
+            name.replace("_", " "), f"{g['mean_z']:+.2f}", f"{g['rms_z']:.2f}",
+            f"{g['max_abs_z']:.2f}", f"{100 * g['within_1_sigma']:.0f} %",
+            f"{100 * g['within_2_sigma']:.0f} %",
         )))
     console.print(table)

@@ -160,7 +160,7 @@ def certificate_body(
     )
     return ("<section><h2>Item calibrated</h2>" + item
             + "<h2>Results: as found and as left</h2>" + results + notes
-            + _reference_equipment(record) + _conditions(captures, validation)
+            + _reference_equipment(record) + _conditions(record, captures, validation)
             + _software(record, vdata) + _people(record) + "</section>")
 
 
@@ -200,11 +200,19 @@ def _range_c(caps: Captures | None) -> str:
     return f"{min(values):.1f} … {max(values):.1f} °C ({len(values)} poses)"
 
 
-def _conditions(captures: Captures | None, validation: Captures | None) -> str:
-    return "<h2>Conditions</h2>" + kv([
+def _conditions(
+    record: Mapping[str, Any], captures: Captures | None, validation: Captures | None
+) -> str:
+    rows = [
         ("probe temperature, calibration poses", esc(_range_c(captures))),
         ("probe temperature, validation poses", esc(_range_c(validation))),
-    ])
+    ]
+    # a thermal wait that ran out with the probe still warming (procedures.capture)
+    warm = [w for w in record.get("warnings") or [] if "thermal wait" in str(w)]
+    if warm:
+        rows.append(("warning", "<br>".join(f'<span class="warn">{esc(w)}</span>'
+                                            for w in warm)))
+    return "<h2>Conditions</h2>" + kv(rows)
 
 
 def _software(record: Mapping[str, Any], vdata: Mapping[str, Any]) -> str:

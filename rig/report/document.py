@@ -37,6 +37,8 @@ def render(
     validation: Captures | None = None,
 ) -> str:
     status = str(record.get("status", "running"))
+    # a verification U left unjudged is neither a pass nor a fail (calib.qc)
+    shown = "too uncertain" if reasons.too_uncertain(record) else status
     serial = (record.get("probe") or {}).get("serial") or "unidentified"
     why, todo = reasons.reason(record), reasons.instruction(record)
     certificate = is_certificate(record)
@@ -53,7 +55,8 @@ def render(
     out += [
         f"<h1>Probe {esc(serial)} — {esc(record.get('procedure'))} "
         f"<span class=muted>run {esc(record.get('run_id'))}</span></h1>",
-        f'<div class=head><div class="verdict v-{esc(status)}">{esc(status.upper())}</div>'
+        f'<div class=head><div class="verdict v-{esc(shown.replace(" ", "-"))}">'
+        f"{esc(shown.upper())}</div>"
         f"<div>{f'<div class=reason>{esc(why)}</div>' if why else ''}"
         f"{f'<div class=todo>{esc(todo)}</div>' if todo else ''}</div></div>",
     ]

@@ -26,7 +26,7 @@ table.kv td { text-align: left }
 .verdict { font-size: 2.4em; font-weight: 800; color: #fff; padding: .1em .5em;
            border-radius: .2em }
 .v-pass { background: var(--pass) } .v-fail, .v-error { background: var(--fail) }
-.v-aborted, .v-interrupted, .v-running { background: var(--aborted) }
+.v-aborted, .v-interrupted, .v-running, .v-too-uncertain { background: var(--aborted) }
 .reason { font-size: 1.25em; font-weight: 600 } .todo { font-size: 1.05em }
 .fail { color: var(--fail); font-weight: 700 } .pass { color: var(--pass) }
 .muted { color: #666 } .cols { display: grid; grid-template-columns: 1fr 1fr; gap: 0 1.5em }

@@ -7,7 +7,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
-from calib import frames, seat
+from calib import frames, repeatability, seat
 from calib.errors import DegenerateGeometryError
 from calib.refine import PoseNoise
 from calib.synthetic import ACC_COUNTS_PER_G, ProbeTruth, draw_probe_truth
@@ -184,7 +184,7 @@ def test_revisits_measure_the_stands_repeatability_without_the_sensors_noise():
     def visit():
         return offset + rng.normal(0, stand, (k, 3)) + rng.normal(0, noise)
 
-    r = seat.revisit_repeatability(visit(), visit(), noise, noise)
+    r = repeatability.revisit_repeatability(visit(), visit(), noise, noise)
     np.testing.assert_allclose(r.sigma_deg, stand, rtol=0.1)
     assert np.all(r.sigma_deg < r.upper_deg) and np.all(r.upper_deg < 1.1 * stand)
     assert list(r.pairs) == [k, k, k]
@@ -192,7 +192,7 @@ def test_revisits_measure_the_stands_repeatability_without_the_sensors_noise():
 
 def test_without_noise_the_repeatability_is_the_spread_of_the_revisits():
     d = np.array([[0.004, 0.002, -0.006], [-0.002, 0.002, 0.006]])
-    r = seat.revisit_repeatability(np.zeros_like(d), d)
+    r = repeatability.revisit_repeatability(np.zeros_like(d), d)
     np.testing.assert_allclose(r.sigma_deg, np.sqrt(np.mean(d**2, axis=0) / 2), rtol=1e-6)
 
 
@@ -207,14 +207,14 @@ def test_the_upper_bound_covers_the_repeatability_at_least_95_percent_of_the_tim
         covered = 0
         for _ in range(300):
             d = rng.normal(0, np.sqrt(2 * stand**2 + 2 * noise**2))
-            r = seat.revisit_repeatability(np.zeros_like(d), d, noise, noise)
+            r = repeatability.revisit_repeatability(np.zeros_like(d), d, noise, noise)
             covered += int(r.upper_deg[0] >= stand)
         assert low <= covered / 300 <= high, (noise_deg, covered)
 
 
 def test_an_axis_no_revisit_sees_is_not_measured():
     e = np.array([[np.nan, 0.01, np.nan], [np.nan, 0.02, np.nan]])
-    r = seat.revisit_repeatability(e, e + 0.001)
+    r = repeatability.revisit_repeatability(e, e + 0.001)
     assert np.isnan(r.sigma_deg[0]) and np.isnan(r.sigma_deg[2])
     assert r.sigma_deg[1] == pytest.approx(0.001 / np.sqrt(2), rel=1e-6)
     assert list(r.pairs) == [0, 2, 0]
@@ -226,7 +226,7 @@ def test_attitude_noise_is_what_noisy_readings_give(rng):
     poses = np.array([[30.0, 20.0, 60.0], [200.0, -50.0, 300.0]])
     acc, mag = _captures(truth, poses, np.eye(3))
     sigma_a, sigma_m = 3.0, 2.0
-    predicted = seat.attitude_noise_deg(
+    predicted = repeatability.attitude_noise_deg(
         exact.accelerometer.matrix, exact.accelerometer.bias, exact.magnetometer.matrix,
         exact.magnetometer.bias, acc, mag, np.full((2, 3), sigma_a), np.full((2, 3), sigma_m),
     )
