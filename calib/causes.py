@@ -151,8 +151,11 @@ def _weigh(
     explained = bool(s.findings) or s.change_point is not None
     costs = {"screening": consistency.screening_cost(s) if explained else np.inf}
     for name, (found, _, left) in alternatives.items():
-        # an explanation leaves at most what noise the windows missed could be
-        if left <= MAX_EXCESS_RATIO**2 * max(everything.dof - found.dof, 1):
+        # an explanation leaves at most what noise the windows missed could be, and stands
+        # out of the noise it leaves (noise larger than stated lifts every score alike)
+        scale = max(1.0, left / max(everything.dof - found.dof, 1))
+        taken = everything.chi2 - left
+        if scale <= MAX_EXCESS_RATIO**2 and taken / scale > found.price(c.false_alarm):
             costs[name] = left + found.price(c.false_alarm)
     if geometry is not None and geometry.significant and geometry.fits:
         costs["stand geometry"] = geometry.cost()

@@ -18,8 +18,11 @@ per °C, the score of calib.hypotheses on the fit) and adds to the covariance wh
 leaves unknown about the probe anywhere in the tour's range of temperatures: what the
 drift pulled into the coefficients, ``B·δ`` (B the fit's response to the drift's
 columns), and the bias' own change ``δ·(T − T̄)`` for T uniform over the range — with
-the estimate's ``δ̂·δ̂ᵀ`` for the drift's second moment (on average ``δ·δᵀ + Cov(δ̂)``: a
-drift the poses cannot resolve still carries its uncertainty).
+the drift's second moment ``μμᵀ + Σ`` of its estimate against a prior of what probes drift
+(``DRIFT_PRIOR_MG_PER_C``, ``DRIFT_PRIOR_NT_PER_C``, 1σ per axis; μ, Σ the posterior's
+mean and covariance): a drift the poses resolve counts as measured, with its uncertainty;
+one a short tour over a few tenths of a degree cannot resolve counts as such probes
+drift, over that short range.
 """
 
 from __future__ import annotations
@@ -41,6 +44,11 @@ SENSORS = ("accelerometer", "magnetometer")
 # Beyond this ratio of the readings' scatter to their stated noise the captures are not
 # taken for noisy ones: the stand or the probe shakes (refused, naming vibration).
 MAX_EXCESS_RATIO = 4.0
+# A bias drift a probe has before its captures tell (1σ per axis): twice the typical MEMS
+# accelerometer's and fluxgate's (calib.synthetic.DriftBounds: 0.05 mg/°C, 5 nT/°C)
+DRIFT_PRIOR_MG_PER_C = 0.1
+DRIFT_PRIOR_NT_PER_C = 10.0
+NORMALISED_FIELD_UT = 50.0  # the field a normalised fit is taken to be in, for the prior
 
 
 @dataclass(frozen=True, eq=False)
@@ -163,15 +171,34 @@ class WarmUp:
         }
 
 
-def warm_up(r: Refinement, temperature_c: ArrayLike) -> WarmUp | None:
+def drift_prior_counts_per_c(theta: NDArray, total_field: float) -> NDArray[np.float64]:
+    """1σ of a probe's bias drift per reading before its captures say anything (counts per
+    °C): ``DRIFT_PRIOR_MG_PER_C`` and ``DRIFT_PRIOR_NT_PER_C`` through the fitted
+    sensitivities (a normalised field taken as ``NORMALISED_FIELD_UT``)."""
+    k_acc = float(np.cbrt(abs(np.linalg.det(np.linalg.inv(theta[0:9].reshape(3, 3))))))
+    k_mag = float(np.cbrt(abs(np.linalg.det(np.linalg.inv(theta[12:21].reshape(3, 3))))))
+    per_ut = k_mag / NORMALISED_FIELD_UT if total_field == 1.0 else k_mag
+    return np.repeat([DRIFT_PRIOR_MG_PER_C * 1e-3 * k_acc,
+                      DRIFT_PRIOR_NT_PER_C * 1e-3 * per_ut], 3)
+
+
+def warm_up(
+    r: Refinement, temperature_c: ArrayLike, prior_counts_per_c: ArrayLike
+) -> WarmUp | None:
     """The drift of the fit ``r``'s readings with the temperatures of its rows, and the
     covariance it adds (None without a spread of temperatures, or when the poses cannot
-    tell a drift from the calibration)."""
+    tell a drift from the calibration). The drift is estimated against a prior of
+    ``prior_counts_per_c`` (1σ per reading): a tour over a few tenths of a degree cannot
+    resolve a drift, and then the drift is what such probes do, not what the poses could
+    not exclude."""
     t = np.asarray(temperature_c, float)
     x = temperature_columns(t)
     found = None if x is None else score(r, x)
     if found is None or x is None:
         return None
+    precision = np.linalg.inv(found.covariance)
+    posterior = np.linalg.inv(precision + np.diag(1.0 / np.asarray(prior_counts_per_c) ** 2))
+    mean = posterior @ precision @ found.estimate
     m = len(t)
     jac = r.whitened_jacobian.reshape(6 * m, -1)
     xw = whitened(r, x).reshape(6 * m, 6)
@@ -181,11 +208,9 @@ def warm_up(r: Refinement, temperature_c: ArrayLike) -> WarmUp | None:
     p = np.zeros((N_PARAMS, 6))
     p[range(9, 12), range(3)] = 1.0  # the accelerometer's biases
     p[range(21, 24), range(3, 6)] = 1.0
-    # E[δ̂·δ̂ᵀ] = δ·δᵀ + Cov(δ̂): the drift's second moment with its own uncertainty
-    d = np.outer(found.estimate, found.estimate)
+    d = np.outer(mean, mean) + posterior  # the drift's second moment, its uncertainty in it
     lo, hi = float(t.min()), float(t.max())
     e1 = (lo + hi) / 2.0 - float(t.mean())
     e2 = (hi - lo) ** 2 / 12.0 + e1**2
     part = b @ d @ b.T + e2 * (p @ d @ p.T) - e1 * (b @ d @ p.T + p @ d @ b.T)
-    return WarmUp(hi - lo, found.estimate, found.covariance, found.statistic,
-                  (part + part.T) / 2.0)
+    return WarmUp(hi - lo, mean, posterior, found.statistic, (part + part.T) / 2.0)

@@ -57,6 +57,8 @@ from calib.errors import (
     NotAnEllipsoidError,
     named,
 )
+from calib.identifiability import MAX_CONDITION_NUMBER as MAX_CONDITION_NUMBER
+from calib.identifiability import check_identifiable, degenerate
 from calib.inputs import INTEGER16_LIMIT, Observations, observations
 from calib.model import (
     ProbeCoefficients,
@@ -84,10 +86,6 @@ from calib.stand import rotation as stand_rotation
 METHODS = ("two-stage", "paper")
 SENSORS = ("accelerometer", "magnetometer")
 Method = Literal["two-stage", "paper"]
-# The joint problem is singular when its whitened, column-equilibrated Jacobian has a
-# condition number above this: a well spread pose set scores 2–5, a degenerate one 1e15.
-MAX_CONDITION_NUMBER = 1e6
-MIN_DIRECTION_SPREAD = 1e-3  # of the ideal vectors' covariance (1/3 when spread evenly)
 
 
 @dataclass(frozen=True)
@@ -404,7 +402,7 @@ def _start(obs: Observations, total: float) -> _Start:
         try:
             theta = direct_start(obs.poses_deg, obs.acc, obs.mag, total)
         except np.linalg.LinAlgError:
-            raise _degenerate(obs, total, None) from None
+            raise degenerate(obs, total, None) from None
         return _Start(theta, "direct", None, str(exc))
     s = _stage2(obs, obs.poses_deg, ells, total)
     return _Start(RawModel.pack(*s[:4], s[4]), "stages", ells, None)
@@ -481,7 +479,7 @@ def _joint(
     noise = (
         PoseNoise.of(n, sig_a, sig_m, tol.stand_repeatability_deg) if noise_known else None
     )
-    _check_identifiable(obs, model, theta0, free, total)
+    check_identifiable(obs, model, theta0, free, total)
     judged = causes.judge(causes.Captures(
         model, theta0, observed, obs.pose_ids, noise, free, capture_order,
         tol.false_alarm_probability, stand.covariance, stand.qualified, temperature_c,
@@ -497,7 +495,8 @@ def _joint(
         parts["vibration"] = covariance - stated[:N_PARAMS, :N_PARAMS]
     warm = None
     if temperature_c is not None and judged.noise is not None:
-        warm = excess.warm_up(r, temperature_c[s.retained])
+        warm = excess.warm_up(r, temperature_c[s.retained],
+                              excess.drift_prior_counts_per_c(r.theta, total))
     if warm is not None:
         parts["warm-up"] = warm.covariance
         covariance = covariance + warm.covariance
@@ -578,71 +577,6 @@ def _stand_block(theta: NDArray, cov: NDArray, estimated: bool) -> dict[str, Any
                 "parameter": PARAMETER_NAMES[j], "correlation": float(corr[k, j])
             }
     return block
-
-
-_GROUPS = (
-    (ACC_PARAMS, "the accelerometer's calibration"),
-    (MAG_PARAMS, "the magnetometer's calibration"),
-    (slice(DIP_PARAM, DIP_PARAM + 1), "the dip"),
-    (slice(AZIMUTH_ZERO_PARAM, AZIMUTH_ZERO_PARAM + 1), "the stand's azimuth zero"),
-    (slice(INCLINATION_ZERO_PARAM, INCLINATION_ZERO_PARAM + 1), "the stand's inclination zero"),
-)
-
-
-def _check_identifiable(
-    obs: Observations, model: RawModel, theta: NDArray, free: NDArray, total: float
-) -> None:
-    """Refuse a pose set for which the joint problem is singular, naming what it cannot
-    determine (the parameters of its null space) and what the poses lack."""
-    n = len(obs)
-    jac = model.jacobian(theta)[:, :, free]
-    white = whitening(model.covariance(theta, PoseNoise.of(n, 1.0, 1.0)))
-    j = (white @ jac).reshape(6 * n, -1)
-    norms = np.linalg.norm(j, axis=0)
-    jn = j / np.where(norms > 0, norms, 1.0)
-    eig, vec = np.linalg.eigh(jn.T @ jn)  # the squares of J's singular values, ascending
-    sv, vt = np.sqrt(np.clip(eig[::-1], 0.0, None)), vec[:, ::-1].T
-    null = np.flatnonzero(sv < sv[0] / MAX_CONDITION_NUMBER)
-    if not len(null) and np.all(norms > 0):
-        return
-    weight = np.zeros(N_PARAMS)
-    weight[free] = np.max(np.abs(vt[null]), axis=0) if len(null) else 0.0
-    weight[np.flatnonzero(free)[norms == 0]] = 1.0
-    names = [words for group, words in _GROUPS if np.max(weight[group]) > 0.1]
-    what = " and ".join([", ".join(names[:-1]), names[-1]] if len(names) > 1 else names)
-    raise _degenerate(obs, total, what or "the calibration")
-
-
-def _degenerate(obs: Observations, total: float, what: str | None) -> DegenerateGeometryError:
-    """The refusal of a singular pose set: ``what`` it cannot determine (None: the sensor
-    whose ideal vectors do not spread) and what the poses lack."""
-    model = RawModel.for_poses(obs.poses_deg, total)
-    g, b = model.vectors(RawModel.pack(np.eye(3), np.zeros(3), np.eye(3), np.zeros(3), 60.0))
-    if what is None:
-        what = (
-            "the accelerometer's calibration"
-            if _spread(g) < MIN_DIRECTION_SPREAD
-            else "the magnetometer's calibration"
-        )
-    if _spread(g) < MIN_DIRECTION_SPREAD:
-        hint = (
-            "the poses turn gravity through one plane of the probe only (e.g. all at one "
-            "toolface, one inclination, or toolfaces 180° apart): add poses at other "
-            "toolfaces and inclinations"
-        )
-    elif _spread(b) < MIN_DIRECTION_SPREAD:
-        hint = (
-            "the poses turn the magnetic field through one plane of the probe only: add "
-            "poses at other azimuths"
-        )
-    else:
-        hint = "add poses at other azimuths, inclinations and toolfaces"
-    return DegenerateGeometryError(f"the poses do not determine {what}: {hint}")
-
-
-def _spread(v: NDArray) -> float:
-    eig = np.linalg.eigvalsh(np.cov(v, rowvar=False, bias=True))
-    return float(eig[0] / max(eig[-1], 1e-300))
 
 
 # ---------------------------------------------------------------- checks

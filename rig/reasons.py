@@ -178,10 +178,10 @@ def _measurement_sentence(m: Mapping[str, Any]) -> str:
     return f"{what} {number(m['value'], unit)} is outside {bound}"
 
 
-def _and_more(sentence: str, more: int) -> str:
+def _and_more(sentence: str, more: int, what: str = "out of limits") -> str:
     if more <= 0:
         return sentence
-    return f"{sentence} (and {more} more out of limits)"
+    return f"{sentence} (and {more} more {what})"
 
 
 def reason(record: Mapping[str, Any]) -> str | None:
@@ -203,7 +203,7 @@ def reason(record: Mapping[str, Any]) -> str | None:
     data = step.get("data") or {}
     unjudged = data.get("too_uncertain_reasons") if data.get("verdict") == TOO_UNCERTAIN else None
     if unjudged:  # neither a pass nor a fail: U leaves the probe unjudged
-        return _and_more(str(unjudged[0]), len(unjudged) - 1)
+        return _and_more(str(unjudged[0]), len(unjudged) - 1, "too uncertain")
     violations = pose_violations(data)
     missed = [m for m in step.get("measurements") or [] if m.get("outcome") == "fail"]
     if violations:

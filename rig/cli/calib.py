@@ -1,7 +1,7 @@
 """``rig calib``: fit coefficients from captures, check them, benchmark the methods.
 
-Exit codes: 0 success / pass, 1 fail (``check`` outside limits), 2 bad input (the
-message on stderr, nothing written).
+Exit codes: 0 success / pass, 1 fail (``check`` outside limits, or too uncertain to
+judge), 2 bad input (the message on stderr, nothing written).
 """
 
 from __future__ import annotations
@@ -314,10 +314,12 @@ def _print_fit(
 
 
 def _limits(
-    station: Path | None, inc: float | None, az: float | None, tf: float | None
+    station: Path | None, inc: float | None, az: float | None, tf: float | None,
+    max_u: float | None = None,
 ) -> qc.Limits:
     values = dataclasses.asdict(load_station(station).limits)  # the same names as qc.Limits
-    for name, value in (("inclination_deg", inc), ("azimuth_deg", az), ("toolface_deg", tf)):
+    for name, value in (("inclination_deg", inc), ("azimuth_deg", az), ("toolface_deg", tf),
+                        ("max_u_fraction", max_u)):
         if value is not None:
             values[name] = value
     return qc.Limits(**values)
@@ -336,12 +338,17 @@ def check_command(
     tf_limit: float = typer.Option(
         None, "--tf-limit", min=0, help="± toolface limit, ° (default: the station's, 0.5)."
     ),
+    max_u_fraction: float = typer.Option(
+        None, "--max-u-fraction", min=0, help="Above this fraction of its limit a quantity's "
+        "U leaves the verdict 'too uncertain' (default: the station's, 0.25; 0: no such rule).",
+    ),
     station: Path = STATION_OPTION,
     as_json: bool = JSON_OPTION,
 ) -> None:
-    """Apply coefficients to captures and compare INC, TF, AZ and the field with limits."""
+    """Apply coefficients to captures and compare INC, TF, AZ and the field with limits
+    (exit 0 pass, 1 fail or too uncertain to judge)."""
     with calibrator_input():
-        limits = _limits(station, inc_limit, az_limit, tf_limit)
+        limits = _limits(station, inc_limit, az_limit, tf_limit, max_u_fraction)
         captures = read_captures(captures_path)
         try:
             text = coefficients_path.read_text(encoding="utf-8")
@@ -466,7 +473,9 @@ def _print_check(result: qc.CheckResult, captures: Captures, coefficients: Path)
         )
     for line in result.failures:
         say("[red]{}[/]", line)
-    colour = "green" if result.passed else "red"
+    for line in result.too_uncertain_reasons():
+        say("[yellow]{}[/]", line)
+    colour = {"pass": "green", "fail": "red"}.get(result.verdict, "yellow")
     say(f"verdict: [bold {colour}]{{}}[/]", result.verdict.upper())
 
 

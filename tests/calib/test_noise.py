@@ -84,6 +84,35 @@ def test_axis_faults_name_a_stuck_a_clipped_and_a_noisy_axis(rng):
     assert noise.axis_faults(acc_std, noisy, acc, mag) == ()
 
 
+def test_an_axis_that_holds_its_last_reading_over_some_poses_is_stuck_there(rng):
+    acc_std, mag_std = _std()
+    acc, mag = rng.normal(0, 5000, (10, 3)), rng.normal(0, 5000, (10, 3))
+    held, still = mag.copy(), mag_std.copy()
+    held[3, 1] = np.median(mag[:, 1])  # not at either end of the axis' readings
+    held[4:7, 1] = held[3, 1] + 3.0  # the last sample of pose 4, within its noise
+    still[4:7, 1] = 0.0
+    (f,) = noise.axis_faults(acc_std, still, acc, held)
+    assert (f.kind, f.axis, f.rows) == ("stuck", "y", (4, 5, 6))
+    assert "held" in f.reference
+    # in another capture order the same rows are no run: still no noise, not at a rail
+    order = np.array([0, 4, 1, 5, 2, 6, 3, 7, 8, 9])
+    (f,) = noise.axis_faults(acc_std, still, acc, held, order=order)
+    assert (f.kind, f.rows) == ("stuck", (4, 5, 6)) and "held" not in f.reference
+    # a clipped axis at its rail is clipped, not stuck
+    top = mag.copy()
+    rail = mag[:, 2].max() + 100.0
+    top[[2, 8], 2] = rail
+    clipped = mag_std.copy()
+    clipped[[2, 8], 2] = 0.0
+    (f,) = noise.axis_faults(acc_std, clipped, acc, top)
+    assert f.kind == "clipped"
+    # a quiet axis (well under a count) may round to no noise at a pose: nothing is wrong
+    quiet = mag_std.copy()
+    quiet[:, 0] = 0.3
+    quiet[5, 0] = 0.0
+    assert noise.axis_faults(acc_std, quiet, acc, mag) == ()
+
+
 @pytest.mark.parametrize(("kind", "axis", "size", "cause", "words"), [
     ("stuck", "mag_y", 0.0, "stuck axis", "magnetometer y axis is stuck"),
     ("clipped", "mag_x", 0.0, "clipped axis", "magnetometer x axis is clipped at a rail"),

@@ -200,6 +200,6 @@ def test_the_fault_campaign_shows_a_magnetised_seat_passing_silently_and_a_stand
     tilt = StandGeometry(inclination_axis_tilt_deg=0.2)
     off = fault_campaign.run_case(poses, faults.Fault("stand", geometry=tilt), 2, s, rng).to_dict()
     assert off["refusal_rate_after_recapture"] == 1.0 and off["cause_right"] == 2
-    fine = fault_campaign.run_case(poses, faults.Fault("stand", geometry=tilt, qualified=True), 2, s,
-                           rng).to_dict()
+    fine = fault_campaign.run_case(
+        poses, faults.Fault("stand", geometry=tilt, qualified=True), 2, s, rng).to_dict()
     assert fine["accepted"] == 2 and fine["silently_bad"] == 0

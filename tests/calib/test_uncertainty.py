@@ -137,3 +137,48 @@ def test_check_reports_exceedance_and_survives_a_json_round_trip(rng, poses):
     assert set(one["exceedance"]) == {"inc", "tf", "az"}
     assert one["uncertainty_sources"] == ["the fit's covariance"]
     assert all(p["inc_u"] > 0 for p in one["poses"])
+
+
+def test_the_budget_is_the_variance_and_a_large_u_leaves_the_probe_unjudged(rng, poses):
+    truth = draw_probe_truth(rng)
+    acc, mag, _ = bench.capture(truth, poses, SETTINGS, rng)
+    c = fit(poses, acc, mag, **bench.fit_options(SETTINGS, len(poses)))
+    validation = bench.random_poses(rng, 8)
+    validation = validation[np.abs(validation[:, 1]) < 70]
+    va, vm, _ = bench.capture(truth, validation, SETTINGS, rng)
+    n = len(validation)
+    sigma = {"acc_sigma_counts": np.full((n, 3), SETTINGS.acc_sigma_counts),
+             "mag_sigma_counts": np.full((n, 3), SETTINGS.mag_sigma_counts)}
+    a, m = c.accelerometer, c.magnetometer
+    state = uncertainty.fit_state(a.matrix, a.bias, m.matrix, m.bias, c.reference.dip_deg,
+                                  FIELD, c.fit)
+    raw = np.hstack([va, vm])
+    noise = np.hstack([sigma["acc_sigma_counts"], sigma["mag_sigma_counts"]])
+    parts = uncertainty.uncertainty_budget(state, raw, validation, noise, REPEAT)
+    assert set(parts) == {"fit", "validation", "stand"}
+    np.testing.assert_allclose(
+        sum(parts.values()),
+        uncertainty.standard_uncertainty(state, raw, validation, noise, REPEAT) ** 2)
+    loose = qc.check(c, validation, va, vm, qc.Limits(max_u_fraction=1.0), exceedance=False,
+                     stand_repeatability_deg=REPEAT, **sigma)
+    assert loose.verdict == "pass" and not loose.too_uncertain
+    shares = loose.budget["inc"]["shares"]
+    assert sum(shares.values()) == pytest.approx(1.0) and max(shares, key=shares.get) in parts
+    # vibration the windows could not see, stated in the fit: U grows by its share and the
+    # probe is not judged when U passes a quarter of the INC limit
+    block = dict(c.fit)
+    cov = block["covariance"]
+    block["covariance"] = {**cov, "matrix": 9 * np.asarray(cov["matrix"]),
+                           "parts": {"vibration": 8 * np.asarray(cov["matrix"])}}
+    shaken = dataclasses.replace(c, fit=block)
+    r = qc.check(shaken, validation, va, vm, qc.Limits(inclination_deg=0.05),
+                 exceedance=False, stand_repeatability_deg=REPEAT, **sigma)
+    assert r.verdict == "too uncertain" and not r.passed
+    assert r.too_uncertain_causes[0] == "vibration"
+    (sentence, *_) = r.too_uncertain_reasons()
+    assert sentence.startswith("too uncertain to judge: the INC error's U (k = 2) is ")
+    assert "above 0.25 of its ±0.05° limit" in sentence and "stop what shakes" in sentence
+    doc = r.to_dict()
+    assert doc["verdict"] == "too uncertain" and doc["u_over_limit"] > 0.25
+    assert doc["too_uncertain"][0]["quantity"] == "inc"
+    assert "vibration (noise slower than a capture window)" in doc["uncertainty_sources"]

@@ -213,3 +213,20 @@ def test_due_dates_are_toml_dates_or_iso_text_and_a_bad_one_is_named():
     for bad in ('"2027-13-01"', "2027-03-31T10:00:00", "20270331"):
         with pytest.raises(ConfigError, match=r"station\.stand_calibration_due: expected a date"):
             station_config.loads(f"[station]\nstand_calibration_due = {bad}\n")
+
+
+def test_a_thermal_wait_that_ran_out_is_a_warning_in_the_conditions(tmp_path):
+    from rig.config import CaptureConfig, SimProbeConfig
+
+    config = _config(tmp_path, capture=CaptureConfig(thermal_wait_max_s=5.0))
+    config = dataclasses.replace(config, sim=dataclasses.replace(
+        config.sim, probe=SimProbeConfig(warmup_c=2.0, warmup_tau_s=300.0)))
+    result = procedures.execute(RunOptions("eol"), config, sim=True)
+    assert result.status == "pass", result.record["summary"].get("reason")
+    (warning,) = [w for w in result.record["warnings"] if "thermal wait" in w]
+    assert "the thermal wait ended after 5 s unsettled" in warning
+    waits = _step(result.record, "capture")["data"]["thermal_waits"]
+    assert waits and not waits[0]["settled"]
+    page = (result.run_dir / "report.html").read_text()
+    conditions = page.split("<h2>Conditions</h2>")[1].split("<h2>")[0]
+    assert "thermal wait ended after 5 s unsettled" in conditions

@@ -147,3 +147,31 @@ def test_a_disturbance_that_stays_fails_the_fit_naming_the_pose(tmp_path):
     assert "still after 2 recaptures: nothing was written" in reason
     assert not (result.run_dir / "coefficients.json").exists()
     assert (after.slot, after.crc) == (before.slot, before.crc)
+
+
+def test_a_vibrating_warming_probe_is_too_uncertain_to_judge_never_passed(tmp_path):
+    """The audit's end to end: vibration 0.6 mg of 0.05 s correlation and a probe still
+    warming when its thermal wait runs out. Its U is far above a quarter of the INC limit:
+    the verdict is "too uncertain", naming what inflated U; nothing is written, and the
+    unsettled thermal wait is a warning in the record and on the report's conditions."""
+    from rig.config import SimProbeConfig
+    from rig.report import render
+
+    config = _config(tmp_path)
+    sim = dataclasses.replace(config.sim, probe=SimProbeConfig(
+        vibration_mg=0.6, vibration_correlation_s=0.05, warmup_c=6.0, warmup_tau_s=300.0))
+    config = dataclasses.replace(config, sim=sim)
+    result, _, before, after = _eol(config)
+    record = result.record
+    assert result.status == "fail" and record["summary"]["verification"] == "too uncertain"
+    verify = _step(result, "verify")
+    assert verify["data"]["verdict"] == "too uncertain"
+    assert _measured(verify, "max_u_over_limit")["value"] > 0.25
+    reason = record["summary"]["reason"]
+    assert reason.startswith("too uncertain to judge: the ") and "U (k = 2)" in reason
+    assert "out of limits" not in reason
+    assert before == after  # nothing was written
+    (warning,) = [w for w in record["warnings"] if "thermal wait" in w]
+    assert "still moved" in warning and "unsettled" in warning
+    html = render(record)
+    assert "TOO UNCERTAIN" in html and "FAIL</div>" not in html

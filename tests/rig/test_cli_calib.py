@@ -123,12 +123,21 @@ def test_check_passes_then_fails_on_tight_limits(files):
     tmp, cal, val = files
     out = tmp / "c.json"
     assert runner.invoke(app, ["calib", "fit", str(cal), "--out", str(out)]).exit_code == 0
-    r = runner.invoke(app, ["calib", "check", str(val), "--coefficients", str(out)])
+    # 0.2 mg per pose gives INC a U near a quarter of ±0.1°: judged at 2:1
+    r = runner.invoke(app, ["calib", "check", str(val), "--coefficients", str(out),
+                            "--max-u-fraction", "0.5"])
     assert r.exit_code == 0, r.output
     assert "verdict: PASS" in r.stdout and "V16" in r.stdout
+    r = runner.invoke(app, ["calib", "check", str(val), "--coefficients", str(out),
+                            "--max-u-fraction", "0.1", "--json"])
+    assert r.exit_code == 1
+    doc = json.loads(r.stdout)
+    assert doc["verdict"] == "too uncertain" and doc["too_uncertain"]
+    assert doc["too_uncertain_reasons"][0].startswith("too uncertain to judge: the INC")
     r = runner.invoke(
         app,
-        ["calib", "check", str(val), "--coefficients", str(out), "--inc-limit", "0.0001", "--json"],
+        ["calib", "check", str(val), "--coefficients", str(out), "--inc-limit", "0.0001",
+         "--max-u-fraction", "0", "--json"],
     )
     assert r.exit_code == 1
     doc = json.loads(r.stdout)
@@ -221,15 +230,16 @@ def test_check_reports_uncertainty_and_the_guarded_decision(files, tmp_path):
     tmp, cal, val = files
     out = tmp / "c.json"
     assert runner.invoke(app, ["calib", "fit", str(cal), "--out", str(out)]).exit_code == 0
-    r = runner.invoke(app, ["calib", "check", str(val), "--coefficients", str(out)])
+    args = ["calib", "check", str(val), "--coefficients", str(out), "--max-u-fraction", "0"]
+    r = runner.invoke(app, args)
     assert r.exit_code == 0, r.output
     assert "expanded uncertainty (k = 2)" in r.stdout and "simple decision" in r.stdout
     assert "anywhere in orientation space" in r.stdout
-    args = ["calib", "check", str(val), "--coefficients", str(out)]
     simple = json.loads(runner.invoke(app, [*args, "--json"]).stdout)
     limit = simple["max_inc_err_deg"] + 1e-4  # just outside the worst error
     station = tmp_path / "station.toml"
-    station.write_text(f'[limits]\ninclination_deg = {limit}\ndecision = "guarded"\n')
+    station.write_text(f'[limits]\ninclination_deg = {limit}\ndecision = "guarded"\n'
+                       "max_u_fraction = 0\n")
     r = runner.invoke(
         app, ["calib", "check", str(val), "--coefficients", str(out), "--station", str(station),
               "--json"],
