@@ -128,13 +128,21 @@ def run_stand_bench(qualifications: int, seed: int = 0) -> dict[str, Any]:
     """``qualifications`` qualifications of one ideal simulated stand (no seat tilt, no
     geometry error, the simulator's repeatability per move) with fresh draws each: per
     axis the repeatability each read with its standard uncertainty, and each geometry
-    term in units of its standard error (the truth is zero) — how often within 1σ and 2σ."""
+    term in units of its standard error (the truth is zero) — how often within 1σ and 2σ.
+
+    Each qualification has a master probe of its own (serial PR-9nnnnn): the simulated
+    probe draws its errors and its noise from its serial (and boot count), so one master
+    on a fresh simulator repeats one noise realisation, and the spread of its
+    qualifications would be the stand's draws alone."""
     true_mdeg = SimStandConfig().repeatability_mdeg
     reads: list[dict[str, Any]] = []
     for k in range(qualifications):
         with tempfile.TemporaryDirectory() as tmp:
+            base = StationConfig()
             config = StationConfig(
                 name="stand-bench", records_dir=Path(tmp) / "runs",
+                qualification=dataclasses.replace(
+                    base.qualification, master_serial=f"PR-{900000 + seed * 1000 + k:06d}"),
                 sim=dataclasses.replace(SimConfig(time_scale=0.0),
                                         stand=SimStandConfig(seed=seed * 1000 + k)),
             )
