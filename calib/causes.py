@@ -36,11 +36,11 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.stats import chi2 as chi2_dist
-from scipy.stats import f as f_dist
 
 from calib import consistency, hypotheses
 from calib.diagnosis import sigmas
+from calib.distributions import chi2 as chi2_dist
+from calib.distributions import f as f_dist
 from calib.errors import (
     CAUSES,
     InconsistentPoseError,
@@ -144,8 +144,8 @@ def _weigh(
     mag_bad = chi2_dist.sf(mag_chi2, mag_dof) < c.false_alarm
     # the magnetometer's misfit its own (F-test of the two reduced χ²): noise both
     # sensors share is not magnetic
-    magnetic = acc_ok and mag_bad and (mag_chi2 / mag_dof) / max(acc_chi2 / acc_dof, 1.0) > float(
-        f_dist.isf(c.false_alarm, mag_dof, acc_dof))
+    ratio = (mag_chi2 / mag_dof) / max(acc_chi2 / acc_dof, 1.0)
+    magnetic = acc_ok and mag_bad and float(f_dist.sf(ratio, mag_dof, acc_dof)) < c.false_alarm
     alternatives = _alternatives(c, everything, noise, acc_ok, mag_bad)
     # a screening that found nothing but failed its χ² gate explains nothing
     explained = bool(s.findings) or s.change_point is not None

@@ -51,10 +51,10 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 from scipy.optimize import brentq
-from scipy.stats import binom
-from scipy.stats import chi2 as chi2_dist
 
 from calib.diagnosis import PoseFinding, diagnose, log_sf, sigmas
+from calib.distributions import binom
+from calib.distributions import chi2 as chi2_dist
 from calib.refine import N_PARAMS, PoseNoise, RawModel, Refinement, refine
 
 DEFAULT_FALSE_ALARM = 1e-4

@@ -18,9 +18,9 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.optimize import least_squares
 from scipy.special import gammaln, ndtri_exp
-from scipy.stats import chi2 as chi2_dist
 
 from calib import frames
+from calib.distributions import chi2 as chi2_dist
 from calib.refine import RawModel
 
 # A pose's residual is "explained" by a hypothesis (a read-back error, one sensor alone)

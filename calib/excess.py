@@ -33,10 +33,10 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.optimize import brentq
-from scipy.stats import chi2 as chi2_dist
 
 from calib.consistency import fit_rows
 from calib.diagnosis import sigmas
+from calib.distributions import chi2 as chi2_dist
 from calib.hypotheses import score, sensor_chi2, temperature_columns, whitened
 from calib.refine import N_PARAMS, PoseNoise, RawModel, Refinement
 

@@ -21,11 +21,11 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from scipy.stats import chi2 as chi2_dist
 
 from calib import frames, stand
 from calib.consistency import DEFAULT_FALSE_ALARM, fit_rows
 from calib.diagnosis import sigmas
+from calib.distributions import chi2 as chi2_dist
 from calib.errors import CalibrationError
 from calib.refine import N_PARAMS, PoseNoise, RawModel, Refinement, refine
 from calib.stand import StandGeometry

@@ -25,9 +25,9 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.optimize import brentq, minimize, minimize_scalar
-from scipy.stats import chi2
 
 from calib import frames
+from calib.distributions import chi2
 from calib.errors import InputDataError
 from calib.refine import PoseNoise, RawModel, refine
 

@@ -347,6 +347,8 @@ def check_command(
 ) -> None:
     """Apply coefficients to captures and compare INC, TF, AZ and the field with limits
     (exit 0 pass, 1 fail or too uncertain to judge)."""
+    from procedures.fit import row_times  # the CLI is where rig meets procedures
+
     with calibrator_input():
         limits = _limits(station, inc_limit, az_limit, tf_limit, max_u_fraction)
         captures = read_captures(captures_path)
@@ -373,7 +375,7 @@ def check_command(
                 captures.temperature_c, limits, captures.pose_ids,
                 acc_sigma_counts=captures.acc_sigma_counts(),
                 mag_sigma_counts=captures.mag_sigma_counts(),
-                stand_repeatability_deg=repeatability,
+                stand_repeatability_deg=repeatability, time_s=row_times(captures),
             )
             result = thermal_result.result
         else:
@@ -518,6 +520,16 @@ def bench_command(
         "temperature calibration, and the residual bias and scale against the ISCWSA MWD "
         "1σ terms (default 200 probes).",
     ),
+    thermal_method: str = typer.Option(
+        "plateaus", "--method", help="--thermal: how the probes are taken through "
+        "temperature: plateaus (soaked at each) or sweep (ramped while the poses are "
+        "toured again and again).",
+    ),
+    lag_s: float = typer.Option(
+        30.0, "--thermometer-lag-s", min=0.0, help="--thermal: the probes' thermometer "
+        "lags their sensors by this (s, first order).",
+    ),
+    station: Path = STATION_OPTION,  # --thermal: each probe verified as its station would
     kinds: str = typer.Option(
         None, "--kinds", help="--faults: only the cases of these kinds, comma-separated "
         f"({', '.join(faults_module.KINDS)}; a qualified stand's cases count as clean).",
@@ -548,7 +560,8 @@ def bench_command(
 
     noise = _bench_noise(samples, stand_mdeg, 3.0 if faults else 0.0)
     if thermal:
-        calib_thermal.thermal_bench(poses, seed, probes or 200, as_json)
+        calib_thermal.thermal_bench(poses, seed, probes or 200, as_json, load_station(station),
+                                    thermal_method, lag_s)
         return
     if faults:
         calib_faults.run(poses, validation_poses, seed, probes, fault_probes, noise, as_json,
