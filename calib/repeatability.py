@@ -29,7 +29,7 @@ from scipy.optimize import brentq, minimize, minimize_scalar
 from calib import frames
 from calib.distributions import chi2
 from calib.errors import InputDataError
-from calib.refine import PoseNoise, RawModel, refine
+from calib.refine import PoseNoise, RawModel
 
 AXES = ("azimuth", "inclination", "toolface")
 
@@ -55,47 +55,57 @@ _INTERVAL = 1.0
 _UPPER = float(chi2.ppf(0.90, 1))
 
 
-def _restricted(
-    model: RawModel, theta: NDArray, e: NDArray, jac: NDArray, noise: PoseNoise,
-    variances: NDArray,
-) -> float:
-    """−2·log L of the residuals ``e`` (n, 6) with the fit's ``jac`` (n, 6, p) integrated
-    out, at stand variances (rad², three axes)."""
-    trial = PoseNoise(noise.acc_counts, noise.mag_counts, np.sqrt(np.maximum(variances, 0.0)))
-    cov = model.covariance(theta, trial)
-    chol = np.linalg.cholesky(cov)
-    white_e = np.linalg.solve(chol, e[:, :, None])[:, :, 0]
-    white_j = np.linalg.solve(chol, jac).reshape(-1, jac.shape[2])
-    logdet = 2.0 * float(np.sum(np.log(np.diagonal(chol, axis1=1, axis2=2))))
-    info = white_j.T @ white_j
-    scale = np.sqrt(np.diag(info))
-    _, logdet_info = np.linalg.slogdet(info / np.outer(scale, scale))
-    return logdet + float(np.sum(white_e**2)) + logdet_info + 2.0 * float(np.sum(np.log(scale)))
+@dataclass(frozen=True, eq=False)
+class _Residuals:
+    """What the restricted likelihood needs of a fit, computed once: each pose's residuals
+    (n, 6), the Jacobian of its free parameters (n, 6, p), the sensors' variances (n, 6)
+    and each stand axis' outer product of the readings' derivatives (n, 3, 6, 6)."""
+
+    e: NDArray[np.float64]
+    jac: NDArray[np.float64]
+    sensor: NDArray[np.float64]
+    axes: NDArray[np.float64]
+
+    @classmethod
+    def of(cls, model: RawModel, theta: NDArray, observed: NDArray, noise: PoseNoise,
+           free: NDArray) -> _Residuals:
+        d = model.pose_derivatives(theta)  # (n, 3, 6): by the true A, I, T
+        return cls(model.predict(theta) - observed, model.jacobian(theta)[:, :, free],
+                   np.hstack([noise.acc_counts, noise.mag_counts]) ** 2,
+                   np.einsum("nai,naj->naij", d, d))
+
+    def cost(self, variances: NDArray) -> float:
+        """−2·log L of the residuals with the fit's parameters integrated out, at stand
+        variances (rad², three axes)."""
+        cov = np.einsum("naij,a->nij", self.axes, np.maximum(variances, 0.0))
+        cov[:, range(6), range(6)] += self.sensor
+        chol = np.linalg.cholesky(cov)
+        white_e = np.linalg.solve(chol, self.e[:, :, None])[:, :, 0]
+        white_j = np.linalg.solve(chol, self.jac).reshape(-1, self.jac.shape[2])
+        logdet = 2.0 * float(np.sum(np.log(np.diagonal(chol, axis1=1, axis2=2))))
+        info = white_j.T @ white_j
+        scale = np.sqrt(np.diag(info))
+        _, logdet_info = np.linalg.slogdet(info / np.outer(scale, scale))
+        return (logdet + float(np.sum(white_e**2)) + logdet_info
+                + 2.0 * float(np.sum(np.log(scale))))
 
 
 def stand_scatter(
-    model: RawModel, theta: NDArray, observed: NDArray, noise: PoseNoise, free: NDArray,
-    rounds: int = 2,
-) -> tuple[StandScatter, NDArray]:
-    """The stand's repeatability from the fit of ``model`` to ``observed`` (from ``theta``,
-    the parameters ``free``), the sensors' noise being ``noise``'s; and the parameters
-    refitted with it."""
+    model: RawModel, theta: NDArray, observed: NDArray, noise: PoseNoise, free: NDArray
+) -> StandScatter:
+    """The stand's repeatability from the fit ``theta`` of ``model`` to ``observed`` (the
+    parameters ``free``), the sensors' noise being ``noise``'s (its stand part is where
+    the search starts)."""
     unit = np.radians(1e-3) ** 2  # the variances in mdeg², for the optimiser
-    v = np.maximum(noise.stand_rad**2, unit) / unit
-    th = np.asarray(theta, float)
-    for _ in range(rounds):
-        r = refine(model, th, observed, PoseNoise(noise.acc_counts, noise.mag_counts,
-                                                  np.sqrt(v * unit)), free, True)
-        th = r.theta
-        e = model.predict(th) - observed
-        jac = model.jacobian(th)[:, :, free]
+    fitted = _Residuals.of(model, np.asarray(theta, float), observed, noise, free)
 
-        def cost(x: NDArray, e: NDArray = e, jac: NDArray = jac, th: NDArray = th) -> float:
-            return _restricted(model, th, e, jac, noise, np.asarray(x) * unit)
+    def cost(x: NDArray) -> float:
+        return fitted.cost(np.asarray(x) * unit)
 
-        best = minimize(cost, v, method="L-BFGS-B", bounds=[(0.0, 1e6)] * 3,
-                        options={"ftol": 1e-12, "gtol": 1e-8})
-        v = np.maximum(best.x, 0.0)
+    start = np.maximum(noise.stand_rad**2, unit) / unit
+    best = minimize(cost, start, method="L-BFGS-B", bounds=[(0.0, 1e6)] * 3,
+                    options={"ftol": 1e-12, "gtol": 1e-8})
+    v = np.maximum(best.x, 0.0)
     floor = cost(v)
     interval = np.zeros((3, 2))
     upper = np.zeros(3)
@@ -108,10 +118,7 @@ def stand_scatter(
         interval[k] = (_edge(along, v[k], -_INTERVAL), _edge(along, v[k], _INTERVAL))
         upper[k] = _edge(along, v[k], _UPPER)
     to_deg = np.sqrt(np.maximum(np.column_stack([v, interval, upper]), 0.0)) * 1e-3
-    found = StandScatter(to_deg[:, 0], to_deg[:, 1:3], to_deg[:, 3], len(observed))
-    r = refine(model, th, observed, PoseNoise(noise.acc_counts, noise.mag_counts,
-                                              np.radians(found.sigma_deg)), free, True)
-    return found, r.theta
+    return StandScatter(to_deg[:, 0], to_deg[:, 1:3], to_deg[:, 3], len(observed))
 
 
 def _edge(rise: Any, at: float, level: float) -> float:

@@ -325,8 +325,8 @@ def assess(
         rev = roll_reversal(poses, acc, mag, after, total, noise)
         # the stand's repeatability from the whole fit, then the fit with it: its geometry
         # and seat are as uncertain as the stand's own scatter makes them
-        scatter, _ = stand_scatter(rev.model, rev.theta, np.hstack([acc, mag]), noise,
-                                   rev.refinement.free)
+        scatter = stand_scatter(rev.model, rev.theta, np.hstack([acc, mag]), noise,
+                                rev.refinement.free)
         noise = PoseNoise.of(len(poses), sig_a, sig_m, scatter.sigma_deg)
         rev = roll_reversal(poses, acc, mag, after, total, noise)
     except NotTurnedError as exc:  # the turn is what was measured

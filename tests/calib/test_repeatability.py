@@ -40,9 +40,9 @@ def test_the_stands_scatter_is_told_from_the_probes_noise_with_its_uncertainty()
     reads, covered = [], 0
     for _ in range(3):
         rev, observed, noise = _reversal(rng, stand)
-        found, theta = repeatability.stand_scatter(rev.model, rev.theta, observed, noise,
-                                                   rev.refinement.free)
-        assert theta.shape == rev.theta.shape and found.poses == len(observed)
+        found = repeatability.stand_scatter(rev.model, rev.theta, observed, noise,
+                                            rev.refinement.free)
+        assert found.poses == len(observed)
         assert np.all(found.interval_deg[:, 0] <= found.sigma_deg)
         assert np.all(found.sigma_deg <= found.interval_deg[:, 1])
         assert np.all(found.interval_deg[:, 1] <= found.upper_deg)
@@ -61,7 +61,7 @@ def test_the_stands_scatter_is_told_from_the_probes_noise_with_its_uncertainty()
 def test_no_scatter_reads_as_none_within_its_bound():
     rng = np.random.default_rng(8)
     rev, observed, noise = _reversal(rng, np.zeros(3))
-    found, _ = repeatability.stand_scatter(rev.model, rev.theta, observed, noise,
-                                           rev.refinement.free)
+    found = repeatability.stand_scatter(rev.model, rev.theta, observed, noise,
+                                        rev.refinement.free)
     assert np.all(found.interval_deg[:, 0] == 0.0) or np.all(found.sigma_deg < 0.0015)
     assert np.all(found.upper_deg < 0.006)

@@ -154,13 +154,15 @@ def test_a_vibrating_warming_probe_is_too_uncertain_to_judge_never_passed(tmp_pa
     warming when its thermal wait runs out. Its U is far above a quarter of the INC limit:
     the verdict is "too uncertain", naming what inflated U; nothing is written, and the
     unsettled thermal wait is a warning in the record and on the report's conditions."""
-    from rig.config import SimProbeConfig
+    from rig.config import CaptureConfig, SimProbeConfig
     from rig.report import render
 
     config = _config(tmp_path)
     sim = dataclasses.replace(config.sim, probe=SimProbeConfig(
         vibration_mg=0.6, vibration_correlation_s=0.05, warmup_c=6.0, warmup_tau_s=300.0))
-    config = dataclasses.replace(config, sim=sim)
+    # a short thermal budget: the wait runs out, as the audit's did after 120 s
+    config = dataclasses.replace(config, sim=sim,
+                                 capture=CaptureConfig(thermal_wait_max_s=10.0))
     result, _, before, after = _eol(config)
     record = result.record
     assert result.status == "fail" and record["summary"]["verification"] == "too uncertain"

@@ -92,6 +92,15 @@ def test_the_qualification_recovers_the_seats_tilt_within_its_standard_error(qua
     assert stand["revisit_pairs"] == {"azimuth": 12, "inclination": 12, "toolface": 12}
     assert all(v <= config.qualification.max_repeatability_mdeg
                for v in stand["repeatability_mdeg"].values())
+    # the simulator's 3 mdeg per move, told from the probe's noise by the whole fit: each
+    # axis with its interval; inclination and toolface, seen by both sensors, to ±0.5 mdeg
+    for axis, value in stand["repeatability_mdeg"].items():
+        lo, hi = stand["repeatability_interval_mdeg"][axis]
+        assert lo <= value <= hi <= stand["repeatability_upper_mdeg"][axis]
+        assert stand["repeatability_se_mdeg"][axis] > 0
+    for axis in ("inclination", "toolface"):
+        assert 1.5 <= stand["repeatability_mdeg"][axis] <= 4.5
+    assert stand["repeatability_upper_mdeg"]["azimuth"] >= 3.0
     assert doc["drift"]["max_inc_err_deg"] <= config.qualification.drift_inclination_deg
     # filed as the station's, never to be rewritten; the station is qualified now
     filed = config.records_dir / "qualification" / f"{result.run_id}.json"

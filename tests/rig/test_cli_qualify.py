@@ -7,6 +7,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 from rig.sim.probe import SIM_MASTER_SERIAL, certificate
 from rig.sim.world import EarthField
 
@@ -87,3 +89,39 @@ time_scale = 0.0
     assert gauge["grr_limit_percent"] == 30.0
     shown = rig("qualify", "status", *station, cwd=tmp_path)
     assert f"measurement system (AIAG MSA): {gauge['category']}" in shown.stdout
+
+
+def test_the_stand_bench_gathers_what_each_qualification_read(tmp_path, monkeypatch):
+    """rig qualify bench --stand N: each qualification's repeatability with its interval and
+    its geometry in units of its standard errors, gathered (the qualifications themselves
+    are the procedure's, tested there; here they are documents of known content)."""
+    import types
+
+    from rig.bench import qualify as bench
+
+    reads = iter([(2.0, 1.0), (4.0, 3.5)])  # (repeatability, toolface axis tilt in σ)
+
+    def qualification(procedure, config):
+        assert procedure == "qualify" and config.qualification.master_serial
+        value, z = next(reads)
+        run = tmp_path / config.qualification.master_serial
+        run.mkdir()
+        axes = {a: value for a in bench.AXES}
+        geometry = {"inclination_axis_tilt_deg": 0.0, "toolface_axis_tilt_deg": 0.001 * z,
+                    "encoder_scale_ppm": {a: 0.0 for a in bench.AXES}}
+        se = {"inclination_axis_tilt_deg": 0.001, "toolface_axis_tilt_deg": 0.001,
+              "encoder_scale_ppm": {a: 10.0 for a in bench.AXES}}
+        (run / "qualification.json").write_text(json.dumps({"stand": {
+            "repeatability_mdeg": axes, "repeatability_se_mdeg": {a: 0.5 for a in axes},
+            "repeatability_interval_mdeg": {a: [value - 0.5, value + 0.5] for a in axes},
+            "revisit_repeatability_mdeg": axes, "geometry": geometry, "geometry_se": se}}))
+        return types.SimpleNamespace(run_dir=run, run_id=run.name)
+
+    monkeypatch.setattr(bench, "_run", qualification)
+    doc = bench.run_stand_bench(2, seed=0)
+    a = doc["axes"]["inclination"]
+    assert (a["mean_mdeg"], a["min_mdeg"], a["max_mdeg"]) == (3.0, 2.0, 4.0)
+    assert a["interval_covers_truth"] == 0.0  # 3 mdeg lies in neither [1.5, 2.5] nor [3.5, 4.5]
+    g = doc["geometry"]["toolface_axis_tilt"]
+    assert g["mean_z"] == pytest.approx(2.25) and g["within_2_sigma"] == 0.5
+    assert [r["run_id"] for r in doc["runs"]] == ["PR-900000", "PR-900001"]
