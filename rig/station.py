@@ -140,12 +140,15 @@ def _flock(path: Path, purpose: str, what: str, *, shared: bool = True) -> Itera
             "command": " ".join([Path(sys.argv[0]).name, *sys.argv[1:]]),
             "since": utc_now(),
         }
-        os.ftruncate(fd, 0)
-        os.pwrite(fd, (json.dumps(info) + "\n").encode(), 0)
+        # who holds it is a courtesy to the next one refused: a full disk keeps the lock
+        with contextlib.suppress(OSError):
+            os.ftruncate(fd, 0)
+            os.pwrite(fd, (json.dumps(info) + "\n").encode(), 0)
         try:
             yield path
         finally:
-            os.ftruncate(fd, 0)
+            with contextlib.suppress(OSError):
+                os.ftruncate(fd, 0)
     finally:
         os.close(fd)  # releases the flock
 
@@ -197,14 +200,20 @@ def open_station(
 
 
 def open_stand(config: StationConfig, clock: Clock) -> Stand:
-    """The stand through its driver's entry point (``[stand] driver``)."""
-    return drivers.stand(config.stand.driver).open(config, clock)
+    """The stand through its driver's entry point (``[stand] driver``), behind the driver
+    boundary (``rig.boundary``)."""
+    from rig.boundary import GuardedStand
+
+    return GuardedStand(drivers.stand(config.stand.driver), config, clock)
 
 
 def open_probe(config: StationConfig, clock: Clock, *, require_present: bool = True) -> Probe:
-    """The probe through its driver's entry point (``[probe] driver``)."""
-    plugin = drivers.probe(config.probe.driver)
-    return plugin.open(config.probe, clock, require_present=require_present)
+    """The probe through its driver's entry point (``[probe] driver``), behind the driver
+    boundary (``rig.boundary``: undocumented exceptions and answers are device errors)."""
+    from rig.boundary import GuardedProbe
+
+    return GuardedProbe(drivers.probe(config.probe.driver), config.probe, clock,
+                        require_present=require_present)
 
 
 def probe_endpoint(config: StationConfig) -> str:

@@ -22,6 +22,8 @@ from rig.sleeve import ModbusSleeve
 from rig.stand.driver import SUPERVISE_S, ModbusStand, open_stand
 from tests.rig.test_stand_wire import crc
 
+pytestmark = pytest.mark.device_timing  # .ci/run runs these again under load
+
 
 class ScriptedBus:
     """The far end of the line: expects each frame exactly and answers it (None: silence).
@@ -70,7 +72,8 @@ SLEEVE_FIRMWARE = (rtu("02 04 0003 0003"), rtu("02 04 06 0103 01f4 00c8"))
 
 
 def on_the_line(line: ScriptedBus, **stand) -> tuple[StandConfig, SleeveConfig]:
-    link = dict(transport="rtu", serial_port=line.pty.client_path, parity="N", timeout_s=0.3,
+    # a reply takes milliseconds; the lost one costs one timeout of wall time
+    link = dict(transport="rtu", serial_port=line.pty.client_path, parity="N", timeout_s=1.0,
                 retry_backoff_s=0.0)
     return (StandConfig(**link, **stand),  # type: ignore[arg-type]
             SleeveConfig(present=True, **link))  # type: ignore[arg-type]
@@ -184,3 +187,13 @@ def test_the_simulated_bench_refuses_one_id_for_both_devices():
     config = dataclasses.replace(base, sleeve=dataclasses.replace(base.sleeve, device_id=1))
     with pytest.raises(ConfigError, match=r"sleeve.device_id: 1 is stand.device_id too"):
         SimBench(config)
+
+
+def test_behind_one_tcp_gateway_the_stand_and_the_sleeve_share_one_connection():
+    with SimBench(time_scale=0.0) as bench:
+        config, clock = bench.config, bench.clock
+        assert (config.sleeve.host, config.sleeve.port) == (config.stand.host, config.stand.port)
+        with open_stand(config, clock) as stand, ModbusSleeve(config.sleeve, clock) as sleeve:
+            assert stand._bus is sleeve._bus  # type: ignore[attr-defined]
+            assert sleeve.endpoint == f"modbus-tcp {config.stand.host}:{config.stand.port} device 2"
+            assert (sleeve.air_c(), stand.firmware, sleeve.firmware) == (25.0, "2.3", "1.3")
