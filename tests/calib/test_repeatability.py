@@ -63,5 +63,7 @@ def test_no_scatter_reads_as_none_within_its_bound():
     rev, observed, noise = _reversal(rng, np.zeros(3))
     found = repeatability.stand_scatter(rev.model, rev.theta, observed, noise,
                                         rev.refinement.free)
-    assert np.all(found.interval_deg[:, 0] == 0.0) or np.all(found.sigma_deg < 0.0015)
-    assert np.all(found.upper_deg < 0.006)
+    # none is read as scatter beyond what its own uncertainty allows, and the bounds are
+    # those of what the probe's noise can hide (azimuth the most, along one direction)
+    assert np.all(found.sigma_deg <= 2.5 * found.se_deg)
+    assert np.all(found.upper_deg < [0.006, 0.0025, 0.0025])
