@@ -355,13 +355,18 @@ def test_a_warming_probe_is_waited_for_and_the_temperature_span_recorded(tmp_pat
 def test_a_vibrating_probe_is_calibrated_with_the_noise_its_samples_show(tmp_path):
     # 0.5 mg of vibration correlated over 50 ms (five samples) beside 0.5 mg of white
     # noise: the window means scatter three times σ/√n; the captures say so and the fit
-    # judges by it
+    # judges by it — and so does verification: at 20 validation samples that noise puts
+    # the INC error's U far above a quarter of its limit, so the probe is not judged
     config = _config(tmp_path)
     config = dataclasses.replace(config, sim=dataclasses.replace(
         config.sim, probe=dataclasses.replace(config.sim.probe, vibration_mg=0.5,
                                               vibration_correlation_s=0.05)))
     result = procedures.execute(RunOptions("eol"), config, sim=True)
-    assert result.status == "pass", result.record["summary"].get("reason")
+    fit, verify = (next(s for s in result.record["steps"] if s["name"] == name)
+                   for name in ("fit", "verify"))
+    assert fit["status"] == "pass", result.record["summary"].get("reason")
+    assert verify["data"]["verdict"] == "too uncertain"
+    assert "the validation captures' noise" in result.record["summary"]["reason"]
     caps = read_captures(result.run_dir / "captures.csv")
     assert np.median(caps.acc_effective_samples) < 0.3 * config.capture.samples_per_pose
     assert np.median(caps.mag_effective_samples) > 0.8 * config.capture.samples_per_pose
