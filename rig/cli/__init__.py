@@ -43,6 +43,8 @@ COMMANDS: dict[str, tuple[str, str, str]] = {
               "is aborted and recorded."),
     "qualify": ("qualify", "app", "Qualify the station with its master probe; its state; a "
                 "gauge study."),
+    "check": ("check", "app", "Check the station with its check standard between "
+              "qualifications; what a check detects."),
     "runs": ("runs", "app", "List and show run records, and their trends across units."),
     "users": ("users", "app", "The station's accounts: who signs in at the page, with which "
               "roles, and who signs releases."),

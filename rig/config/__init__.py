@@ -6,7 +6,7 @@ names the file, the key path and what was expected. ``StationConfig()`` with no 
 the built-in default: the simulated bench, so ``rig … --sim`` needs no file at all.
 
 The sections live by what they describe: ``devices`` (stand, sleeve, probe),
-``procedure`` (capture, limits, field, calibration, qualification, thermal), ``station``
+``procedure`` (capture, limits, field, calibration, qualification, checks, thermal), ``station``
 (daemon, operator, reference equipment, quality, central store) and ``sim`` (the
 simulated bench). To add a setting, add a field with a default (and
 ``metadata=bounds(lo, hi)`` for a range) to its section: the loader, the defaults and the
@@ -27,6 +27,7 @@ from rig.config.devices import CanConfig, ProbeConfig, SerialConfig, SleeveConfi
 from rig.config.procedure import (
     CalibrationConfig,
     CaptureConfig,
+    ChecksConfig,
     FieldConfig,
     LimitsConfig,
     QualificationConfig,
@@ -59,8 +60,8 @@ from rig.errors import ConfigError
 
 __all__ = [
     "DATABASE_URL_ENV", "DEFAULT_FILE", "MAX_FILE_BYTES", "CalibrationConfig", "CanConfig",
-    "CaptureConfig", "DaemonConfig", "FieldConfig", "LaboratoryConfig", "LimitsConfig",
-    "OperatorConfig", "PeopleConfig",
+    "CaptureConfig", "ChecksConfig", "DaemonConfig", "FieldConfig", "LaboratoryConfig",
+    "LimitsConfig", "OperatorConfig", "PeopleConfig",
     "ProbeConfig", "ProbeFaults", "QualificationConfig", "QualityConfig", "RecordsConfig",
     "SerialConfig", "SimConfig", "SimEncoderScale", "SimProbeConfig", "SimRecordsConfig",
     "SimSleeveConfig", "SimStandConfig", "SimStandGeometry", "SleeveConfig", "SleeveFaults",
@@ -101,6 +102,7 @@ class StationConfig:
     operator: OperatorConfig = field(default_factory=OperatorConfig)
     records: RecordsConfig = field(default_factory=RecordsConfig)
     qualification: QualificationConfig = field(default_factory=QualificationConfig)
+    checks: ChecksConfig = field(default_factory=ChecksConfig)
     station: StationInfoConfig = field(default_factory=StationInfoConfig)
     quality: QualityConfig = field(default_factory=QualityConfig)
     people: PeopleConfig = field(default_factory=PeopleConfig)
@@ -160,10 +162,16 @@ def loads(text: str, where: str = "station.toml", base_dir: Path | None = None) 
         return path if base_dir is None or path is None or path.is_absolute() else base_dir / path
 
     daemon = config.daemon
+    # a station with a [checks] table checks itself, unless the table says otherwise
+    table = doc.get("checks")
+    checks = dataclasses.replace(
+        config.checks, standard_certificate=beside(config.checks.standard_certificate),
+        enabled=config.checks.enabled or (isinstance(table, Mapping) and "enabled" not in table),
+    )
     digest = hashlib.sha256(text.encode("utf-8")).hexdigest()
     return dataclasses.replace(
         config, records_dir=beside(config.records_dir), source=where, source_sha256=digest,
-        qualification=dataclasses.replace(
+        checks=checks, qualification=dataclasses.replace(
             config.qualification, certificate=beside(config.qualification.certificate)),
         people=dataclasses.replace(config.people, accounts=beside(config.people.accounts)),
         daemon=dataclasses.replace(daemon, tls_certificate=beside(daemon.tls_certificate),

@@ -56,13 +56,14 @@ SET_ASIDE = "set aside to"  # how the index names a damaged run.json it moved as
 _COLUMNS = (
     "run_id", "serial", "procedure", "status", "started_at", "ended_at", "station",
     "parent_run", "path", "max_inc_err_deg", "max_tf_err_deg", "max_az_err_deg",
-    "cycle_time_s", "coefficients_crc", "reason", "release", "sequence", "report",
+    "cycle_time_s", "coefficients_crc", "reason", "release", "suspect", "sequence", "report",
 )  # fmt: skip
 _RUNS_TABLE = (
     "CREATE TABLE runs (run_id TEXT PRIMARY KEY, serial TEXT, procedure TEXT, status TEXT,"
     " started_at TEXT, ended_at TEXT, station TEXT, parent_run TEXT, path TEXT UNIQUE,"
     " max_inc_err_deg REAL, max_tf_err_deg REAL, max_az_err_deg REAL, cycle_time_s REAL,"
-    " coefficients_crc INTEGER, reason TEXT, release TEXT, sequence INTEGER, report TEXT)"
+    " coefficients_crc INTEGER, reason TEXT, release TEXT, suspect TEXT, sequence INTEGER,"
+    " report TEXT)"
 )
 # what each run.json looked like when it was indexed (or why it was skipped: ``bad``)
 _SOURCES_TABLE = (
@@ -160,6 +161,7 @@ class RunSummary:
     coefficients_crc: int | None
     reason: str | None  # why it did not pass, in words (rig.reasons)
     release: str | None = None  # the certificate ([quality] require_release): awaiting, released
+    suspect: str | None = None  # under review after a failed check: open, cleared
     sequence: int | None = None  # the station's count of its runs (None: before it counted)
     report: str | None = None  # its report's file; None: owed (it could not be written)
 
@@ -487,28 +489,56 @@ class RecordStore:
         with self._db(reading=True) as con:
             return [RunSummary(*row) for row in con.execute(query, args)]
 
+    def after(self, run_id: str | None, procedure: str | None = None) -> list[RunSummary]:
+        """The runs after ``run_id`` in the station's order (its count; a run it did not
+        count, by start time), oldest first, of one ``procedure`` or all; every run when
+        ``run_id`` is None."""
+        if not self.root.is_dir():
+            return []
+        query, args = f"SELECT {', '.join(_COLUMNS)} FROM runs WHERE 1=1", []
+        if procedure is not None:
+            query += " AND procedure = ?"
+            args.append(procedure)
+        with self._db() as con:
+            if run_id is not None:
+                row = con.execute("SELECT sequence, started_at FROM runs WHERE run_id = ?",
+                                  (validate_run_id(run_id),)).fetchone()
+                if row is None:
+                    raise BadInput(f"no run {run_id} in {self.root}")
+                if row[0] is not None:
+                    query += " AND sequence > ?"
+                    args.append(row[0])
+                else:
+                    query += " AND (sequence IS NOT NULL OR started_at > ?)"
+                    args.append(row[1])
+            query += " ORDER BY sequence IS NOT NULL, sequence, started_at, run_id"
+            return [RunSummary(*r) for r in con.execute(query, args)]
+
     def eol_runs(
-        self, since: str | None = None, serial_prefix: str | None = None
+        self, since: str | None = None, serial_prefix: str | None = None,
+        procedures: tuple[str, ...] = ("eol",),
     ) -> list[tuple[dict[str, Any], dict[str, Any] | None]]:
         """The EOL runs (run.json, coefficients.json or None) started on or after ``since``
         (an ISO date or time, UTC) of serials starting with ``serial_prefix``, oldest
-        first: what the trends (rig.records.stats) are computed from. A damaged record is
-        left out (the index names it)."""
+        first: what the trends (rig.records.stats) are computed from (``procedures``: with
+        the intermediate checks too, for their charts). A damaged record is left out (the
+        index names it)."""
         out = []
-        for run_dir in self._eol_dirs(since, serial_prefix):
+        for run_dir in self._eol_dirs(since, serial_prefix, procedures):
             pair = _read_eol(run_dir)
             if pair is not None:
                 out.append(pair)
         return out
 
     def eol_points(
-        self, since: str | None = None, serial_prefix: str | None = None
+        self, since: str | None = None, serial_prefix: str | None = None,
+        procedures: tuple[str, ...] = ("eol",),
     ) -> list[stats.RunPoint]:
         """The trend points of ``eol_runs`` (``stats.run_point`` of each); a run whose
         files have not changed since this store last read them is not read again, so the
         daemon's /stats stays quick on a year of records."""
         out = []
-        for run_dir in self._eol_dirs(since, serial_prefix):
+        for run_dir in self._eol_dirs(since, serial_prefix, procedures):
             stamp = _files_stamp(run_dir)
             known = self._points.get(run_dir)
             if known is None or known[0] != stamp:
@@ -520,8 +550,11 @@ class RecordStore:
             out.append(known[1])
         return out
 
-    def _eol_dirs(self, since: str | None, serial_prefix: str | None) -> list[Path]:
-        query, args = "SELECT path FROM runs WHERE procedure = 'eol'", []
+    def _eol_dirs(
+        self, since: str | None, serial_prefix: str | None, procedures: tuple[str, ...]
+    ) -> list[Path]:
+        query = f"SELECT path FROM runs WHERE procedure IN ({', '.join('?' * len(procedures))})"
+        args: list[Any] = list(procedures)
         if since is not None:
             query += " AND started_at >= ?"
             args.append(since)
