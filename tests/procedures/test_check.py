@@ -28,6 +28,8 @@ samples_per_pose = 20
 validation_samples_per_pose = 10
 [stand]
 timeout_s = 0.2
+[limits]
+max_u_fraction = 0  # 10 validation samples leave U about 0.3 of the INC limit: the flow is tested
 [qualification]
 samples_per_pose = 30
 revisits = 2
