@@ -38,18 +38,24 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from calib import qc
+from calib.check import estimate, fit_check
 from calib.errors import CalibrationError
 from calib.frames import Pose
 from calib.model import CoefficientsFormatError, ProbeCoefficients
 from calib.refine import SLIP_PARAMS, PoseNoise
+from calib.repeatability import (
+    AXES,
+    StandScatter,
+    attitude_noise_deg,
+    revisit_repeatability,
+    stand_scatter,
+)
 from calib.seat import (
     Certificate,
     Drift,
     NotTurnedError,
     Reversal,
-    attitude_noise_deg,
     certificate_drift,
-    revisit_repeatability,
     roll_reversal,
 )
 from calib.stand import StandGeometry
@@ -132,19 +138,26 @@ def master(config: StationConfig) -> tuple[str, ProbeCoefficients, Path]:
             "with its master probe and that probe's certificate (or use --sim)"
         )
     path = Path(q.certificate)
+    cert = read_certificate(path, q.master_serial, "master probe",
+                            "[qualification] master_serial")
+    return q.master_serial, cert, path
+
+
+def read_certificate(path: Path, serial: str, what: str, key: str) -> ProbeCoefficients:
+    """A reference probe's certificate (its coefficients against its housing), refused
+    naming the file when it cannot be read or is another probe's."""
     try:
         cert = ProbeCoefficients.from_json(path.read_text(encoding="utf-8"))
     except OSError as exc:
-        raise BadInput(f"{path}: cannot read the master probe's certificate "
+        raise BadInput(f"{path}: cannot read the {what}'s certificate "
                        f"({exc.strerror})") from exc
     except (UnicodeDecodeError, CoefficientsFormatError, ValueError) as exc:
         raise BadInput(f"{path}: not a certificate of coefficients: {exc}") from exc
-    if cert.serial is not None and cert.serial != q.master_serial:
+    if cert.serial is not None and cert.serial != serial:
         raise BadInput(
-            f"{path}: the certificate is of probe {cert.serial}, the master probe is "
-            f"{q.master_serial} ([qualification] master_serial)"
+            f"{path}: the certificate is of probe {cert.serial}, the {what} is {serial} ({key})"
         )
-    return q.master_serial, cert, path
+    return cert
 
 
 # ---------------------------------------------------------------- the EOL's side
@@ -335,7 +348,14 @@ def assess(
                    if k not in ("master_serial", "certificate")},
         "seat": {},
     }
+    scatter = None
     try:
+        rev = roll_reversal(poses, acc, mag, after, total, noise)
+        # the stand's repeatability from the whole fit, then the fit with it: its geometry
+        # and seat are as uncertain as the stand's own scatter makes them
+        scatter = stand_scatter(rev.model, rev.theta, np.hstack([acc, mag]), noise,
+                                rev.refinement.free)
+        noise = PoseNoise.of(len(poses), sig_a, sig_m, scatter.sigma_deg)
         rev = roll_reversal(poses, acc, mag, after, total, noise)
     except NotTurnedError as exc:  # the turn is what was measured
         step.measure("turn_deg", exc.turn_deg, "deg",
@@ -344,7 +364,7 @@ def assess(
     except CalibrationError as exc:
         step.fail(f"the qualification captures cannot be fitted: {exc}")
     else:
-        document.update(_measure(ctx, step, rev, first, turned, certificate))
+        document.update(_measure(ctx, step, rev, first, turned, certificate, scatter))
     document["measurements"] = step.record["measurements"]
     document["verdict"] = "fail" if step.failed else "pass"
     document["reason"] = (
@@ -357,7 +377,7 @@ def assess(
 
 def _measure(
     ctx: Context, step: Step, rev: Reversal, first: Captures, turned: Captures,
-    certificate: ProbeCoefficients,
+    certificate: ProbeCoefficients, scatter: StandScatter | None,
 ) -> dict[str, Any]:
     config, q = ctx.config, ctx.config.qualification
     tilt, se = rev.tilt.tilt_deg, rev.tilt.se_deg
@@ -377,11 +397,11 @@ def _measure(
     limit = rev.chi2_limit(config.calibration.false_alarm_probability)
     step.measure("qualification_chi2", r.chi2, "", Limit(high=limit))
     repeat = _repeatability(rev, first, turned)
-    for axis, sigma in zip(("azimuth", "inclination", "toolface"), repeat.sigma_deg, strict=True):
-        if repeat.pairs.sum():
-            value = None if not np.isfinite(sigma) else float(sigma) * 1000.0
-            step.measure(f"stand_repeatability_{axis}_mdeg", value, "mdeg",
+    if scatter is not None:
+        for axis, sigma, its_se in zip(AXES, scatter.sigma_deg, scatter.se_deg, strict=True):
+            step.measure(f"stand_repeatability_{axis}_mdeg", float(sigma) * 1000.0, "mdeg",
                          Limit(high=q.max_repeatability_mdeg))
+            step.measure(f"stand_repeatability_{axis}_se_mdeg", float(its_se) * 1000.0, "mdeg")
     cert = Certificate(
         certificate.accelerometer.matrix, certificate.accelerometer.bias,
         certificate.magnetometer.matrix, certificate.magnetometer.bias,
@@ -390,9 +410,8 @@ def _measure(
                               config.limits.azimuth_max_inclination_deg,
                               field_scale_known=config.earth.total_field_ut is not None)
     stand_doc = _measure_stand(step, rev)
-    seat_field = _measure_seat_field(
-        step, rev, drift, cert, certificate.reference.total_field_ut is not None, q
-    )
+    certified_ut = certificate.reference.total_field_ut is not None
+    seat_field = _measure_seat_field(step, rev, drift, cert, certified_ut, q)
     step.measure("toolface_zero_deg", drift.toolface_zero_deg, "deg")
     step.measure("drift_max_inc_err_deg", drift.max_inc_err_deg, "deg",
                  Limit(high=q.drift_inclination_deg))
@@ -420,8 +439,15 @@ def _measure(
             **stand_doc,
             "azimuth_zero_deg": az0, "azimuth_zero_se_deg": az0_se,
             "inclination_zero_deg": inc0, "inclination_zero_se_deg": inc0_se,
-            "repeatability_mdeg": _axes(repeat.sigma_deg * 1000.0),
-            "repeatability_upper_mdeg": _axes(repeat.upper_deg * 1000.0),
+            **({} if scatter is None else {
+                "repeatability_mdeg": _axes(scatter.sigma_deg * 1000.0),
+                "repeatability_se_mdeg": _axes(scatter.se_deg * 1000.0),
+                "repeatability_interval_mdeg": {
+                    a: [float(lo), float(hi)] for a, (lo, hi) in
+                    zip(AXES, scatter.interval_deg * 1000.0, strict=True)},
+                "repeatability_upper_mdeg": _axes(scatter.upper_deg * 1000.0),
+            }),
+            "revisit_repeatability_mdeg": _axes(repeat.sigma_deg * 1000.0),
             "spread_mdeg": _axes(repeat.spread_deg * 1000.0),
             "revisit_pairs": _axes(repeat.pairs),
         },
@@ -440,7 +466,26 @@ def _measure(
                                      strict=True)),
             "dip_deg": rev.dip_deg, "iterations": r.iterations,
         },
+        **({"check_baseline": found} if certified_ut and (
+            found := _check_baseline(ctx, first, cert)) else {}),
     }
+
+
+def _check_baseline(ctx: Context, first: Captures, cert: Certificate) -> dict[str, Any] | None:
+    """What a check with the master is judged against (rig check, calib.check): the same
+    model fitted to the master's captures before the turn, so its own drift since its
+    certificate cancels out of every later check's change (None: they do not fit it, and
+    checks are judged against the station's terms instead)."""
+    noise = PoseNoise.of(len(first), first.acc_sigma_counts(), first.mag_sigma_counts(),
+                         ctx.config.calibration.stand_repeatability_deg)
+    try:
+        fit = fit_check(first.poses_deg, first.acc, first.mag, noise, cert)
+    except CalibrationError as exc:
+        ctx.emit("message", text=f"no check baseline: {exc}")
+        return None
+    return {"standard": ctx.serial, "estimate": estimate(fit).to_dict(),
+            "fit": {"chi2": fit.chi2, "dof": fit.dof, "dip_deg": fit.dip_deg,
+                    "total_field_ut": fit.total_field_ut}}
 
 
 def _measure_stand(step: Step, rev: Reversal) -> dict[str, Any]:

@@ -37,6 +37,7 @@ MEASUREMENT_WORDS = {
        for q, w in _QUANTITY_WORDS},
     **{f"p_exceed_{q}": f"chance the {w} error exceeds its limit somewhere"
        for q, w in _QUANTITY_WORDS},
+    "max_u_over_limit": "largest U as a fraction of its limit",
     # the capture and the fit
     "calibration_poses_captured": "calibration poses captured",
     "validation_poses_captured": "validation poses captured",
@@ -61,6 +62,8 @@ MEASUREMENT_WORDS = {
     "stand_repeatability_azimuth_mdeg": "stand repeatability, azimuth",
     "stand_repeatability_inclination_mdeg": "stand repeatability, inclination",
     "stand_repeatability_toolface_mdeg": "stand repeatability, toolface",
+    **{f"stand_repeatability_{a}_se_mdeg": f"stand repeatability, {a}: its standard uncertainty"
+       for a in ("azimuth", "inclination", "toolface")},
     "toolface_zero_deg": "seat's toolface zero",
     "drift_max_inc_err_deg": "master's INC error against its certificate",
     "drift_max_tf_err_deg": "master's TF error against its certificate",
@@ -74,6 +77,22 @@ MEASUREMENT_WORDS = {
     "stand_toolface_axis_tilt_deg": "stand's toolface axis off perpendicular",
     **{f"stand_encoder_scale_{a}_ppm": f"stand's {a} encoder scale error"
        for a in ("azimuth", "inclination", "toolface")},
+    # the intermediate check (procedures/check.py): the station's terms now, and each
+    # group's change since the qualification
+    **{f"seat_field_{a}_nt": f"magnetic field of the seat, {a} (probe frame)" for a in "xyz"},
+    "seat_field_change_nt": "change of the seat's magnetic field since the qualification",
+    "seat_tilt_change_deg": "change of the seat's tilt since the qualification",
+    "toolface_zero_change_deg": "change of the seat's toolface zero since the qualification",
+    "stand_azimuth_zero_change_deg": "change of the stand's azimuth zero since the "
+                                     "qualification",
+    "stand_inclination_zero_change_deg": "change of the stand's inclination zero since the "
+                                         "qualification",
+    "stand_axis_tilt_change_deg": "change of the stand's axes' tilts since the qualification",
+    "stand_encoder_scale_change_ppm": "change of the stand's encoder scales since the "
+                                      "qualification",
+    "seat_field_detectable_nt": "smallest seat field this check sees (99 %)",
+    "check_chi2": "check fit χ² (the standard against its certificate)",
+    "total_field_ut": "total field of the site",
     # the gauge study (procedures/gauge.py)
     **{f"grr_{q}_percent": f"%GRR of the {w} error" for q, w in _QUANTITY_WORDS},
     **{f"ndc_{q}": f"distinct categories of the {w} error (ndc)" for q, w in _QUANTITY_WORDS},
@@ -176,10 +195,10 @@ def _measurement_sentence(m: Mapping[str, Any]) -> str:
     return f"{what} {number(m['value'], unit)} is outside {bound}"
 
 
-def _and_more(sentence: str, more: int) -> str:
+def _and_more(sentence: str, more: int, what: str = "out of limits") -> str:
     if more <= 0:
         return sentence
-    return f"{sentence} (and {more} more out of limits)"
+    return f"{sentence} (and {more} more {what})"
 
 
 def reason(record: Mapping[str, Any]) -> str | None:
@@ -199,6 +218,11 @@ def reason(record: Mapping[str, Any]) -> str | None:
     if step is None:
         return "a limit was not met"
     data = step.get("data") or {}
+    unjudged = data.get("too_uncertain_reasons") if data.get("verdict") == TOO_UNCERTAIN else None
+    if unjudged:  # neither a pass nor a fail: U leaves the probe unjudged
+        return _and_more(str(unjudged[0]), len(unjudged) - 1, "too uncertain")
+    if isinstance(data.get("reason"), str):  # a step that says in one sentence why it failed
+        return data["reason"]
     violations = pose_violations(data)
     missed = [m for m in step.get("measurements") or [] if m.get("outcome") == "fail"]
     if violations:
@@ -212,6 +236,12 @@ def reason(record: Mapping[str, Any]) -> str | None:
 
 
 PROBE_STATES = ("untouched", "written", "restored", "unknown")
+TOO_UNCERTAIN = "too uncertain"  # calib.qc's verdict of a U above max_u_fraction of its limit
+
+
+def too_uncertain(record: Mapping[str, Any]) -> bool:
+    """The run's verification left the probe unjudged: its U was too large for its limits."""
+    return (record.get("summary") or {}).get("verification") == TOO_UNCERTAIN
 
 
 def _write_data(record: Mapping[str, Any]) -> Mapping[str, Any]:
@@ -247,10 +277,13 @@ def instruction(record: Mapping[str, Any]) -> str | None:
     status = record.get("status")
     summary = record.get("summary") or {}
     state = probe_state(record)
-    if record.get("procedure") in ("qualify", "gauge") and status in ("pass", "fail"):
+    if record.get("procedure") in ("qualify", "gauge", "check") and status in ("pass", "fail"):
         return _station_instruction(record)
     if status == "pass":
         return "calibrated: remove the probe" if state == "written" else None
+    if status == "fail" and too_uncertain(record) and state != "written":
+        return ("the probe was not judged and keeps its previous calibration: correct what "
+                "the reason says, then calibrate it again")
     if status == "fail":
         if state == "written":
             return "set the probe aside for the line engineer: its new calibration failed the check"
@@ -360,8 +393,14 @@ def device_instruction(error: Mapping[str, Any]) -> str:
 
 
 def _station_instruction(record: Mapping[str, Any]) -> str:
-    """What to do after a qualification or a gauge study (the unit is the station)."""
+    """What to do after a qualification, a gauge study or a check (the unit is the
+    station)."""
     passed = record.get("status") == "pass"
+    if record.get("procedure") == "check":
+        if passed:
+            return "the station passed its check: remove the check standard"
+        action = ((record.get("summary") or {}).get("check") or {}).get("action")
+        return action or "the station failed its check: EOLs are refused until a check passes"
     if record.get("procedure") == "qualify":
         if passed:
             return "the station is qualified: remove the master probe"

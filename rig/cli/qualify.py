@@ -81,19 +81,51 @@ def qualify(
 def status(station: Path = STATION_OPTION, as_json: bool = JSON_OPTION) -> None:
     """What the station's qualification allows now (exit 0 valid, 1 otherwise), its
     correction and its latest qualifications."""
+    from rig.records.checks import check_state
+    from rig.records.seat_watch import seat_shift
+
     config = load_station(station)
     with exits_on_error():
         state = station_qualification.station_state(config)
         found, _ = station_qualification.history(config.records_dir)
+        shift = seat_shift(config)
+        checks = check_state(config, seat_since_run=None if shift is None else shift.since_run)
     own = [q for q in found if q.station == config.name]
     if as_json:
         print_json(state.to_dict() | {
             "history": [q.summary() for q in own],
             "skipped": [{"file": f, "problem": p} for f, p in state.skipped],
+            "checks": checks.to_dict(),
         })
     else:
         _print_status(config, state, own)
+        _print_checks(checks)
     raise typer.Exit(0 if state.state == "valid" else 1)
+
+
+def _print_checks(checks) -> None:
+    """The station's intermediate checks: why one is due, or when the next one is."""
+    if not checks.enabled:
+        return
+    doc = checks.to_dict()
+    if checks.state == "none":
+        say("checks: none before the station is qualified")
+        return
+    colour = {"ok": "green", "due": "yellow", "failed": "red"}[checks.state]
+    say(f"[bold {colour}]check {{}}[/]{{}}", {"ok": "not due", "due": "DUE",
+                                              "failed": "FAILED"}[checks.state],
+        f" — {checks.reason}" if checks.reason else "", soft_wrap=True)
+    if checks.state == "ok":
+        parts = []
+        if doc["runs_left"] is not None:
+            parts.append(f"after {doc['runs_left']} more EOLs")
+        if doc["next_due_at"]:
+            parts.append(f"at {doc['next_due_at']}")
+        say("next check due {} (since {} run {})", " or ".join(parts) or "when one is asked for",
+            checks.since.what, checks.since.run_id, soft_wrap=True)
+    if checks.last is not None:
+        say("last check: run {} {} at {}", checks.last.run_id, checks.last.verdict,
+            doc["last"]["checked_at"])
 
 
 def _print_status(
@@ -136,14 +168,24 @@ def bench(
         "0.05,0.1,0.2,0.35,0.5", "--tilts", help="Seat tilts to try, degrees (comma-separated)."
     ),
     seed: int = typer.Option(0, "--seed", help="Where each tilt points, and the stand's draws."),
+    stand: int = typer.Option(
+        None, "--stand", min=2, max=1000,
+        help="Instead: this many qualifications of one ideal stand; its repeatability as "
+        "each reads it (against the simulator's 3 mdeg) and its geometry terms in units of "
+        "their standard errors (against their truth, zero).",
+    ),
     as_json: bool = JSON_OPTION,
 ) -> None:
     """On the simulated bench, for each seat tilt (pointing a random way across the tool
     axis): qualify the station with the master probe, and calibrate a probe in that seat
     before and after; the recovered tilt against the simulator's, each EOL's accuracy
-    against the probe's housing (its true errors, over 1728 orientations), the stand time."""
+    against the probe's housing (its true errors, over 1728 orientations), the stand time.
+    With --stand N: how the qualification reads an ideal stand, N times."""
     from rig.bench.qualify import run_bench  # the CLI is where rig meets procedures
 
+    if stand is not None:
+        _stand_bench(stand, seed, as_json)
+        return
     with exits_on_error():
         values = [float(t) for t in tilts.split(",") if t.strip()]
         rows = run_bench(values, seed)
@@ -159,5 +201,34 @@ def bench(
             f"{r['after']['max_inc_err_deg']:.4f}", f"{r['before']['max_az_err_deg']:.3f}",
             f"{r['after']['max_az_err_deg']:.3f}", f"{r['after']['max_tf_err_deg']:.3f}",
             f"{r['qualify_stand_time_s']:.1f}", f"{r['eol_stand_time_s']:.1f}",
+        )))
+    console.print(table)
+
+
+def _stand_bench(qualifications: int, seed: int, as_json: bool) -> None:
+    from rig.bench.qualify import run_stand_bench
+
+    with exits_on_error():
+        doc = run_stand_bench(qualifications, seed)
+    if as_json:
+        print_json(doc)
+        return
+    say("{} qualifications of an ideal simulated stand (repeatability {} mdeg per move, "
+        "seed {})", doc["qualifications"], f"{doc['true_repeatability_mdeg']:g}", seed)
+    table = Table("axis", "read (mean)", "spread (sd)", "min … max", "stated u (mean)",
+                  "68 % interval covers the truth")
+    for axis, a in doc["axes"].items():
+        table.add_row(*map(cell, (
+            axis, f"{a['mean_mdeg']:.2f} mdeg", f"{a['sd_mdeg']:.2f} mdeg",
+            f"{a['min_mdeg']:.1f} … {a['max_mdeg']:.1f}", f"{a['mean_stated_se_mdeg']:.2f} mdeg",
+            f"{100 * a['interval_covers_truth']:.0f} %",
+        )))
+    console.print(table)
+    table = Table("geometry term", "mean z", "rms z", "largest |z|", "within 1σ", "within 2σ")
+    for name, g in doc["geometry"].items():
+        table.add_row(*map(cell, (
+            name.replace("_", " "), f"{g['mean_z']:+.2f}", f"{g['rms_z']:.2f}",
+            f"{g['max_abs_z']:.2f}", f"{100 * g['within_1_sigma']:.0f} %",
+            f"{100 * g['within_2_sigma']:.0f} %",
         )))
     console.print(table)

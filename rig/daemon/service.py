@@ -29,7 +29,7 @@ import dataclasses
 import logging
 import threading
 import time
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
@@ -55,9 +55,10 @@ from rig.errors import DeviceError, RigError, quoted
 from rig.people import SignInRefused
 from rig.prompts import Prompts
 from rig.records import Interrupted, RecordStore, check_probe, stats, utc_now
+from rig.records.checks import check_state, note_event
 from rig.records.qualification import station_state
 from rig.records.reconcile import close_unended
-from rig.records.seat_watch import seat_warning
+from rig.records.seat_watch import seat_shift, warning
 from rig.runner import Cancel, Event, RunOptions, RunResult
 from rig.sim.bench import SimBench
 from rig.station import station_lock
@@ -193,7 +194,7 @@ class StationService:
         self._fixture = Fixture()
         self._active: ActiveRun | None = None
         self._last: dict[str, Any] | None = None
-        self._seat_warning = seat_warning(config)  # again after each run
+        self._seat = seat_shift(config)  # the seat's watch, again after each run
         self._looked = False  # the watcher has seen the fixture once
         self._started = self._stopping = self._closed = False
         self._wake = threading.Event()  # the watcher looks again at once
@@ -228,7 +229,8 @@ class StationService:
             if self.sim:
                 self.bench = self._stack.enter_context(SimBench(self.config))
                 self.bench.probe.remove()  # on the line, probes are put in after start-up
-            devices = Devices(self.config, self.bench, on_error=self.metrics.device_failed)
+            devices = Devices(self.config, self.bench, on_error=self.metrics.device_failed,
+                              on_event=lambda kind, what: note_event(self.config, kind, what))
             self._stack.callback(self._close_devices, devices)
             with devices.lock:
                 devices.open_missing(force=True)
@@ -241,6 +243,7 @@ class StationService:
             self._stack.close()
             raise
         log.info("station %s: %s", self.config.name, devices_line(devices.status()))
+        note_event(self.config, "start", f"rig serve {__version__}")  # a check is due first
         self._publish_status()
         return self
 
@@ -320,7 +323,9 @@ class StationService:
                 "end_sound": self.config.daemon.end_sound,
                 "limits": dataclasses.asdict(self.config.limits),
                 "qualification": station_state(self.config).to_dict(),
-                "seat_warning": self._seat_warning,
+                "seat_warning": warning(self._seat),
+                "checks": check_state(self.config, self.store, seat_since_run=(
+                    None if self._seat is None else self._seat.since_run)).to_dict(),
                 **self.people.status(),
                 "require_release": self.config.quality.require_release,
                 "event_clients": self.hub.subscribers,
@@ -347,7 +352,7 @@ class StationService:
     ) -> tuple[stats.Stats, list[stats.RunPoint]]:
         """The trends across units of this station's records (rig runs stats)."""
         start = None if since is None else stats.since_text(since, "since")
-        points = self.store.eol_points(start, serial_prefix)
+        points = self.store.eol_points(start, serial_prefix, ("eol", "check"))
         return stats.compute(points), points
 
     def record(self, run_id: str) -> dict[str, Any]:
@@ -366,11 +371,11 @@ class StationService:
 
     # ------------------------------------------------------------ people
 
-    def release(self, run_id: str, login: str, credential: str, reason: str
-                ) -> dict[str, Any]:
-        """Release a held certificate by the signer's own credential (rig.records.release),
-        its report and PDF rendered again."""
-        from rig.records.release import release
+    def sign(self, run_id: str, act: Callable[..., dict[str, Any]], login: str, secret: str,
+             reason: str) -> dict[str, Any]:
+        """A signature on a run's record — ``act`` is rig.records.release's release or
+        withdraw — by the signer's own credential or personal token, the report and PDF
+        rendered again; returns the record as saved."""
         from rig.report import rewrite_report
 
         with self._lock:
@@ -378,16 +383,17 @@ class StationService:
         if active is not None and active.run_id == run_id:
             raise Busy(f"run {run_id} is still running", run_id=run_id)
         try:
-            record = release(self.store, run_id, self.accounts, login, credential, reason,
-                             lambda files: rewrite_report(files, self.config.quality.pdf))
+            record = act(self.store, run_id, self.accounts, login, secret, reason,
+                         lambda files: rewrite_report(files, self.config.quality.pdf))
         except SignInRefused as exc:
             raise Unauthorized(f"not signed: {exc}") from None
-        log.info("run %s: released by %s", run_id, record["release"]["account"])
+        state = (record.get("summary") or {}).get("release")
+        log.info("run %s: %s by %s", run_id, act.__name__, login)
         with self._lock:
             if self._last is not None and self._last.get("run_id") == run_id:
-                self._last["release"] = "released"
+                self._last["release"] = state
         self._publish_status()
-        return record["release"]
+        return record
 
     # ------------------------------------------------------------ runs
 
@@ -532,7 +538,7 @@ class StationService:
             log.info("run %s: %s %s%s", result.run_id, result.record["procedure"],
                      result.status, f" ({result.error})" if result.error else "")
             device_error = result.status == "error" and result.exit_code == DeviceError.exit_code
-            self._seat_warning = seat_warning(self.config)
+            self._seat = seat_shift(self.config)
             try:
                 self.metrics.observe_run(result.record, device_error)
             except Exception:  # metrics never break the daemon

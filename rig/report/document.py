@@ -25,7 +25,12 @@ from rig.report.sections import (
     unit_and_station,
     verification,
 )
-from rig.report.studies import gauge_section, qualification_section, thermal_section
+from rig.report.studies import (
+    check_section,
+    gauge_section,
+    qualification_section,
+    thermal_section,
+)
 from rig.report.thermal_certificate import thermal_certificate_body
 
 if TYPE_CHECKING:  # rig.captures imports rig.records, which renders reports: no cycle
@@ -39,6 +44,8 @@ def render(
     validation: Captures | None = None,
 ) -> str:
     status = str(record.get("status", "running"))
+    # a verification U left unjudged is neither a pass nor a fail (calib.qc)
+    shown = "too uncertain" if reasons.too_uncertain(record) else status
     serial = (record.get("probe") or {}).get("serial") or "unidentified"
     why, todo = reasons.reason(record), reasons.instruction(record)
     certificate = is_certificate(record)
@@ -58,7 +65,8 @@ def render(
     out += [
         f"<h1>Probe {esc(serial)} — {esc(record.get('procedure'))} "
         f"<span class=muted>run {esc(record.get('run_id'))}</span></h1>",
-        f'<div class=head><div class="verdict v-{esc(status)}">{esc(status.upper())}</div>'
+        f'<div class=head><div class="verdict v-{esc(shown.replace(" ", "-"))}">'
+        f"{esc(shown.upper())}</div>"
         f"<div>{f'<div class=reason>{esc(why)}</div>' if why else ''}"
         f"{f'<div class=todo>{esc(todo)}</div>' if todo else ''}</div></div>",
     ]
@@ -77,6 +85,8 @@ def render(
         out.append(qualification_section(record))
     if record.get("procedure") == "gauge":
         out.append(gauge_section(record))
+    if record.get("procedure") == "check":
+        out.append(check_section(record))
     if record.get("procedure") == "thermal":
         out.append(thermal_section(record))
     fit = (coefficients or {}).get("fit") or {}
