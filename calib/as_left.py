@@ -25,6 +25,7 @@ from scipy import stats
 
 from calib import qc, uncertainty
 from calib.model import ProbeCoefficients
+from calib.noise import variance_factor
 from calib.quantities import QUANTITIES
 from calib.thermal_coefficients import ThermalCoefficients
 
@@ -171,7 +172,8 @@ def _noise_allowance(
     dip_deg: float, total: float, limits: qc.Limits,
 ) -> NDArray[np.float64]:
     """How far past its limit noise may take each quantity's mean over one pose's samples
-    (``g``, ``b`` (m, 3)), from the samples' own errors (``NOISE_FALSE_FAIL``); 0 with
+    (``g``, ``b`` (m, 3)), from the samples' own errors and their correlation
+    (``calib.noise.variance_factor``) (``NOISE_FALSE_FAIL``); 0 with
     fewer than 2 samples, NaN where the quantity is not checked."""
     m = len(g)
     if m < 2:
@@ -181,6 +183,8 @@ def _noise_allowance(
     for q in QUANTITIES:
         err = np.asarray(getattr(each, q.error_field), float)
         err = err / total if q.unit == "fraction" else err
-        se = float(np.std(err, ddof=1)) / math.sqrt(m)  # NaN where not checked
+        # NaN where not checked; samples that are correlated (vibration) count for fewer
+        f = variance_factor(err) if not np.isnan(err).any() else 1.0
+        se = float(np.std(err, ddof=1)) * math.sqrt(f / m)
         out.append(float(stats.t.isf(NOISE_FALSE_FAIL, m - 1)) * se)
     return np.array(out)
