@@ -412,35 +412,33 @@ def suspects_command(
     console.print(table)
     for reason in dict.fromkeys(s["reason"] for s in rows):
         say("why: {}", reason, soft_wrap=True)
-    say("clear one: rig runs clear-suspect RUN_ID --by NAME --reason …; calibrating the probe "
+    say("clear one: rig runs clear-suspect RUN_ID --by ACCOUNT --reason … (a quality "
+        "account signs with its credential); calibrating the probe "
         "again clears its own")
 
 
 @app.command("clear-suspect")
 def clear_suspect(
     run_id: str = typer.Argument(..., help="The run under review (rig runs suspects)."),
-    by: str = typer.Option(..., "--by", help="Who clears it."),
-    reason: str = typer.Option(..., "--reason", help="Why, for the audit trail."),
+    by: str = BY_SIGNER,
+    reason: str = REASON_OPTION,
     station: Path = STATION_OPTION,
     as_json: bool = JSON_OPTION,
 ) -> None:
-    """Clear a calibration under review, named and with a reason: recorded in the run's
+    """Clear a calibration under review by your electronic signature (a quality account's
+    own credential or personal token, asked for now), with a reason: recorded in the run's
     suspect trail (and the central store's copy), its certificate rendered again without
     the UNDER REVIEW mark."""
     from rig.records.suspects import clear
-    from rig.report import rewrite_report
 
-    config = load_station(station)
-    store = RecordStore.of(config)
-    with exits_on_error():
-        record = clear(store, run_id, by, reason,
-                       lambda files: rewrite_report(files, config.quality.pdf))
+    record = _signed(clear, run_id, by, reason, station)
     if as_json:
         print_json(record["suspect"])
         return
-    say("[green]cleared[/] run {} (probe {}) by {}", run_id,
-        (record.get("probe") or {}).get("serial") or "unidentified",
-        record["suspect"]["cleared"]["by"])
+    cleared = record["suspect"]["cleared"]
+    say("[green]cleared[/] run {} (probe {}), signed by {} ({}) at {}", run_id,
+        (record.get("probe") or {}).get("serial") or "unidentified", cleared["by"],
+        cleared["account"], cleared["at"], soft_wrap=True)
 
 
 def _pct(x: float | None) -> str:

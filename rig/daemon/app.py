@@ -10,6 +10,7 @@
     POST /api/runs/{id}/abort       abort the active run → 202 (?by, reason)     (token)
     POST /api/runs/{id}/release     release a held certificate: the signer's own credential
     POST /api/runs/{id}/withdraw    withdraw a certificate: a quality account's signature
+    POST /api/runs/{id}/clear-suspect   clear a calibration under review: the same
     POST /api/operator              a machine names the operator at the station  (token)
     POST /api/session               sign in (badge or user name, credential) → session cookie
     GET  /api/session               who this browser is signed in as
@@ -545,7 +546,7 @@ def create_app(service: StationService, *, listen_host: str | None = None) -> Fa
         return service.sim_probe(body.action, body.serial)
 
     add_routes(app, service)  # sign in and out
-    add_signature_routes(app, service)  # release, withdraw
+    add_signature_routes(app, service)  # release, withdraw, clear-suspect
 
     # ------------------------------------------------------------------ the page
 

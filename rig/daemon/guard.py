@@ -11,9 +11,9 @@ middleware, so nothing has been parsed yet):
 3. For every request that changes anything (any method but GET, HEAD and OPTIONS):
    **the token**, **a signed-in session** (its cookie) or **a personal token** (an
    account's own, as the bearer; when a token is configured) before a byte of the body is
-   read, else 401 — a sign-in and a signature (release, withdraw), which carry their own
-   credential, need none of them; a personal token that is not valid (unknown, revoked,
-   expired, its account disabled) is refused (401) whatever the request;
+   read, else 401 — a sign-in and a signature (release, withdraw, clear-suspect), which
+   carry their own credential, need none of them; a personal token that is not valid
+   (unknown, revoked, expired, its account disabled) is refused (401) whatever the request;
    **``Content-Type: application/json``**, else 415 (a form or a ``text/plain`` POST that
    a browser sends cross-origin without asking never qualifies); a body of at most
    ``MAX_BODY_BYTES``, else 413 — read here, bounded, and handed on.
@@ -60,7 +60,7 @@ SECURITY_HEADERS = (
     (b"referrer-policy", b"no-referrer"),
 )
 # a credential in the body: a sign-in, a signature on a run
-SIGNING = re.compile(r"/api/session|/api/runs/[^/]+/(release|withdraw)")
+SIGNING = re.compile(r"/api/session|/api/runs/[^/]+/(release|withdraw|clear-suspect)")
 _NAME = re.compile(r"[a-z0-9]([a-z0-9-]{0,62}[a-z0-9])?(\.[a-z0-9]([a-z0-9-]{0,62}[a-z0-9])?)*")
 
 

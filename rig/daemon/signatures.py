@@ -4,8 +4,9 @@ or their personal API token as the bearer (rig.people.tokens); the station's tok
 machine's and signs nothing. No station token is needed beside them (the guard lets a
 signature through as it does a sign-in; never over plain HTTP from another machine).
 
-    POST /api/runs/{id}/release    release a certificate awaiting release
-    POST /api/runs/{id}/withdraw   withdraw a certificate
+    POST /api/runs/{id}/release         release a certificate awaiting release
+    POST /api/runs/{id}/withdraw        withdraw a certificate
+    POST /api/runs/{id}/clear-suspect   clear a calibration a failed check put under review
 """
 
 from __future__ import annotations
@@ -22,6 +23,7 @@ from rig.people.accounts import MAX_CREDENTIAL
 from rig.people.tokens import is_personal
 from rig.records import validate_run_id
 from rig.records.release import release, withdraw
+from rig.records.suspects import clear
 
 if TYPE_CHECKING:
     from rig.daemon.service import StationService
@@ -62,23 +64,26 @@ def secret_of(body: Signature, request: Request) -> str:
         + ("; the station's token is a machine's and signs nothing" if bearer else ""))
 
 
-ACTS: dict[str, tuple[Callable[..., dict[str, Any]], str]] = {
-    "release": (release, "Release a certificate awaiting release ([quality] "
+# each act: what signs it, the part of the record it answers, what it does
+ACTS: dict[str, tuple[Callable[..., dict[str, Any]], str, str]] = {
+    "release": (release, "release", "Release a certificate awaiting release ([quality] "
                 "require_release): a quality account other than the performer's"),
-    "withdraw": (withdraw, "Withdraw a certificate: a quality account's signature and "
-                 "reason; every page of it says WITHDRAWN from then on"),
+    "withdraw": (withdraw, "release", "Withdraw a certificate: a quality account's "
+                 "signature and reason; every page of it says WITHDRAWN from then on"),
+    "clear-suspect": (clear, "suspect", "Clear a calibration a failed check put under "
+                      "review: a quality account's signature and reason"),
 }
 
 
 def add_routes(app: FastAPI, service: StationService) -> None:
-    for name, (act, summary) in ACTS.items():
-        _route(app, service, name, act, summary)
+    for name, (act, answer, summary) in ACTS.items():
+        _route(app, service, name, act, answer, summary)
 
 
 def _route(app: FastAPI, service: StationService, name: str,
-           act: Callable[..., dict[str, Any]], summary: str) -> None:
+           act: Callable[..., dict[str, Any]], answer: str, summary: str) -> None:
     @app.post(f"/api/runs/{{run_id}}/{name}", summary=summary, name=name)
     def signed(run_id: str, body: Signature, request: Request) -> dict[str, Any]:
         record = service.sign(validate_run_id(run_id), act, body.by, secret_of(body, request),
                               body.reason)
-        return record["release"]
+        return record[answer]

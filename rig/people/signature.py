@@ -19,6 +19,8 @@ from rig.people.tokens import PersonalTokens, is_personal
 MEANINGS = {
     "released": "reviewed the results and released the certificate: it is valid from now",
     "withdrawn": "withdrew the certificate: it is no longer valid from now",
+    "cleared-suspect": "reviewed the calibration a failed check put under review and "
+                       "cleared it: its certificate stands",
 }
 CREDENTIAL_METHOD = "own credential entered at signing (argon2id)"
 
@@ -32,6 +34,9 @@ def names(account: Account, login: str) -> bool:
 def authenticate(accounts: AccountStore, login: str, secret: str) -> tuple[Account, str]:
     """The account ``login`` names, if ``secret`` is its own credential or one of its
     personal tokens, and how it was proved; ``SignInRefused`` otherwise."""
+    if not accounts.exists():
+        raise SignInRefused("this station has no accounts: a signature takes a quality "
+                            "account's own credential (rig users add NAME --role quality)")
     if is_personal(secret):
         account, token = PersonalTokens(accounts).verify(secret)
         if not names(account, login):

@@ -7,8 +7,9 @@ probe is **suspect**: a new revision of its record with ``suspect`` (``state`` o
 index and the central store follow (``summary.suspect``), and its certificate rendered
 again with an "UNDER REVIEW" mark on every page (rig.report.marks). A later passing check
 does not clear a suspect: only a re-calibration of that probe (a later EOL of it that
-wrote, ``clear_recalibrated``) or a named person with a reason (``clear``), each appended
-to the trail as a release is.
+wrote, ``clear_recalibrated``) or a quality account's electronic signature with a reason
+(``clear``: its own credential or personal token, rig.people.signature), each appended to
+the trail as a release is.
 """
 
 from __future__ import annotations
@@ -18,8 +19,9 @@ from typing import Any
 
 from rig.errors import BadInput
 from rig.files import utc_now
+from rig.people import AccountStore, sign
 from rig.records.checks import Since
-from rig.records.release import MAX_REASON, check_name
+from rig.records.release import check_name, check_reason
 from rig.records.store import RecordStore, RunFiles, RunSummary
 
 Render = Callable[[RunFiles], None]
@@ -68,31 +70,40 @@ def mark(
     return marked
 
 
-def _close(record: dict[str, Any], by: str, reason: str, run: str | None) -> None:
-    at = utc_now()
+def _close(record: dict[str, Any], by: str, reason: str, run: str | None,
+           signature: Mapping[str, Any] | None = None) -> None:
+    at = signature["at"] if signature else utc_now()
+    signed = {} if signature is None else {
+        "account": signature["account"], "role": signature["role"],
+        "meaning": signature["meaning_words"], "method": signature["method"]}
     suspect = record["suspect"]
-    suspect["trail"].append({"action": "cleared", "by": by, "at": at, "reason": reason,
-                             **({"run": run} if run else {})})
-    suspect.update(state="cleared", cleared={"by": by, "at": at, "reason": reason, "run": run})
+    suspect["trail"].append({"action": "cleared", "by": by, **signed, "at": at,
+                             "reason": reason, **({"run": run} if run else {})})
+    suspect.update(state="cleared", cleared={
+        "by": by, "at": at, "reason": reason, "run": run,
+        **({"account": signature["account"], "signature": dict(signature)}
+           if signature else {})})
     record["summary"]["suspect"] = "cleared"
 
 
 def clear(
-    store: RecordStore, run_id: str, by: str, reason: str, render: Render | None = None
+    store: RecordStore, run_id: str, accounts: AccountStore, login: str, secret: str,
+    reason: str, render: Render | None = None,
 ) -> dict[str, Any]:
-    """Clear an open suspect by a named person for a reason (`rig runs clear-suspect`);
-    returns the record as saved. Refused (``BadInput``) for a run that is not suspect."""
-    who = check_name(by, "--by")
-    why = (reason or "").strip()
-    if not why or len(why) > MAX_REASON or not why.isprintable():
-        raise BadInput(f"--reason: expected a printable reason of 1 … {MAX_REASON} characters")
+    """Clear an open suspect by the electronic signature of a quality account (``login``
+    and its ``secret``: its own credential or personal token) for ``reason`` (`rig runs
+    clear-suspect`); returns the record as saved. Refused (``BadInput``) for a run that is
+    not suspect, a wrong secret or an account without the quality role."""
+    check_name(login, "--by")
+    why = check_reason(reason)
     record = store.load(run_id)
     state = (record.get("suspect") or {}).get("state")
     if state != "open":
         raise BadInput(f"run {run_id} is not suspect"
                        + (f" (it was cleared: {record['suspect']['cleared']['reason']})"
                           if state == "cleared" else ""))
-    _close(record, who, why, None)
+    signature = sign(accounts, login, secret, "cleared-suspect")
+    _close(record, signature["name"], why, None, signature)
     _save(store, record, render)
     return record
 

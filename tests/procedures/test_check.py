@@ -12,11 +12,13 @@ from typer.testing import CliRunner
 import procedures
 from rig import config as station_config
 from rig.cli import app
+from rig.people import account_store
 from rig.prompts import Prompts
 from rig.records import RecordStore
 from rig.runner import RunOptions
 from rig.sim.operator import SimOperator
 from rig.sim.world import EarthField
+from tests.helpers import ARGON2_FLOOR_TOML
 
 SEAT_FIELD_UT = (0.2, -0.1, 0.2)  # 0.3 µT, as the seat holds a probe
 
@@ -39,12 +41,13 @@ samples_per_pose = 50
 time_scale = 0.0
 [sim.stand]
 seat_field_ut = {field}
+[people]
 """
 
 
 def _station(tmp_path, field=(0.0, 0.0, 0.0)):
     path = tmp_path / "station.toml"
-    path.write_text(STATION.format(field=list(field)))
+    path.write_text(STATION.format(field=list(field)) + ARGON2_FLOOR_TOML)
     return path, station_config.load(path)
 
 
@@ -60,8 +63,8 @@ def _run(procedure, config):
     return procedures.execute(RunOptions(procedure), config, sim=True, prompts=prompts)
 
 
-def _cli(*args):
-    result = CliRunner().invoke(app, list(args))
+def _cli(*args, stdin=None):
+    result = CliRunner().invoke(app, list(args), input=stdin)
     return result.exit_code, result.stdout
 
 
@@ -124,13 +127,20 @@ def test_a_seat_field_after_the_qualification_is_found_and_the_eols_since_are_su
                                                   str(path))[1])]
     assert still == ids  # a passing check clears nobody
 
-    # cleared by a named person with a reason, or by calibrating that probe again
-    code, out = _cli("runs", "clear-suspect", ids[0], "--by", "Q. Engineer", "--reason",
-                     "field found 0.02 µT at its calibration: within AZ limits", "--station",
-                     str(path), "--json")
-    assert code == 0 and json.loads(out)["cleared"]["by"] == "Q. Engineer"
-    assert _cli("runs", "clear-suspect", ids[0], "--by", "Q. Engineer", "--reason", "again",
-                "--station", str(path))[0] == 2  # not suspect any more: refused
+    # cleared by a quality account's signature with a reason, or by calibrating that
+    # probe again; a name typed without its credential clears nothing
+    account_store(clean).add("qeng", "q-secret", ["quality"], name="Q. Engineer")
+    why = "field found 0.02 µT at its calibration: within AZ limits"
+    code, out = _cli("runs", "clear-suspect", ids[0], "--by", "Q. Engineer", "--reason", why,
+                     "--station", str(path), stdin="q-secret\n")
+    assert code == 2 and store.load(ids[0])["suspect"]["state"] == "open"
+    code, out = _cli("runs", "clear-suspect", ids[0], "--by", "qeng", "--reason", why,
+                     "--station", str(path), "--json", stdin="q-secret\n")
+    assert code == 0, out
+    cleared = json.loads(out)["cleared"]
+    assert (cleared["by"], cleared["account"]) == ("Q. Engineer", "qeng")
+    assert _cli("runs", "clear-suspect", ids[0], "--by", "qeng", "--reason", "again",
+                "--station", str(path), stdin="q-secret\n")[0] == 2  # not suspect: refused
     # EOLs run again. PR-000203 comes back: calibrated again in the clean seat, its hard
     # iron is the seat's field less than when the magnetised seat calibrated it (the
     # probe's own history)

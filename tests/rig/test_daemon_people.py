@@ -277,3 +277,36 @@ def test_a_personal_token_acts_for_its_account_with_its_roles_and_the_station_to
     with client_of(service, address="10.0.0.9", scheme="https") as tls:
         assert tls.get("/api/status").status_code == 401
         assert tls.get("/api/status", headers=as_alee).status_code == 200
+
+
+def test_a_calibration_under_review_is_cleared_through_the_api_by_a_quality_signature(
+    service,
+):
+    from datetime import UTC, datetime
+
+    from rig.records import suspects
+    from rig.records.checks import Since
+    from rig.report import rewrite_report
+
+    (run_id,) = make_runs(service.store, 1, station=service.config.name, serials=1)
+    since = Since("20261201-050000-0abcde", datetime(2026, 12, 1, 5, tzinfo=UTC),
+                  "qualification")
+    assert suspects.mark(service.store, service.store.after(None), "20261201-090000-0c0c0c",
+                         since, "the seat's field changed", rewrite_report) == [run_id]
+    assert "UNDER REVIEW" in (service.store.find(run_id) / "report.html").read_text()
+    _, raj = PersonalTokens(account_store(service.config)).issue("raj", "review script")
+    url = f"/api/runs/{run_id}/clear-suspect"
+    with client_of(service) as client:
+        r = client.post(url, json={"by": "raj", "reason": "within limits"}, headers=AUTH)
+        assert r.status_code == 401 and "signs nothing" in r.json()["detail"]
+        r = client.post(url, json={"by": "eng", "credential": "eng-secret", "reason": "x"})
+        assert r.status_code == 422 and "quality role" in r.json()["detail"]
+        r = client.post(url, json={"by": "raj", "reason": "within limits"},
+                        headers={"Authorization": f"Bearer {raj}"})
+        assert r.status_code == 200, r.json()
+        assert r.json()["state"] == "cleared"
+        assert (r.json()["cleared"]["by"], r.json()["cleared"]["account"]) == ("Raj Patel",
+                                                                              "raj")
+        r = client.post(url, json={"by": "raj", "credential": "raj-secret", "reason": "x"})
+        assert r.status_code == 422 and "is not suspect" in r.json()["detail"]
+    assert "UNDER REVIEW" not in (service.store.find(run_id) / "report.html").read_text()

@@ -11,10 +11,12 @@ import pytest
 from calib.check import N_QUANTITIES, Estimate
 from rig.config import ChecksConfig, StationConfig
 from rig.errors import BadInput
+from rig.people import SignInRefused, account_store
 from rig.records import RecordStore, suspects
 from rig.records import checks as station_checks
 from rig.records import qualification as station
 from rig.records.synthetic import make_runs
+from tests.helpers import people_at_floor
 
 T0 = datetime(2026, 12, 1, 6, 0, tzinfo=UTC)
 GEOMETRY = {"inclination_axis_tilt_deg": 0.001, "toolface_axis_tilt_deg": -0.002,
@@ -24,7 +26,7 @@ GEOMETRY = {"inclination_axis_tilt_deg": 0.001, "toolface_axis_tilt_deg": -0.002
 def _config(tmp_path, **checks):
     c = StationConfig()
     return dataclasses.replace(
-        c, name="EOL-1", records_dir=tmp_path,
+        c, name="EOL-1", records_dir=tmp_path, people=people_at_floor(),
         checks=ChecksConfig(**({"enabled": True} | checks)),
         qualification=dataclasses.replace(c.qualification, master_serial="PR-000900"),
     )
@@ -220,15 +222,35 @@ def test_suspects_are_marked_listed_and_cleared_with_a_trail(tmp_path):
     rows = suspects.listing(store)
     assert [r["run_id"] for r in rows] == ids[:2] and rows[0]["state"] == "open"
     assert {r.run_id for r in store.list() if r.suspect == "open"} == set(ids[:2])
-    record = suspects.clear(store, ids[0], "Q. Engineer", "reviewed: within limits")
-    assert record["suspect"]["cleared"]["by"] == "Q. Engineer"
-    assert [t["action"] for t in record["suspect"]["trail"]] == ["marked", "cleared"]
+    # a name alone clears nothing: a quality account's own credential at that moment
+    accounts = account_store(config)
+    with pytest.raises(SignInRefused, match="this station has no accounts"):
+        suspects.clear(store, ids[0], accounts, "Q. Engineer", "guess", "reviewed")
+    accounts.add("qeng", "q-secret", ["quality"], name="Q. Engineer")
+    accounts.add("op", "op-secret", ["operator"], name="O. Perator")
+    with pytest.raises(SignInRefused, match="wrong name, badge or credential"):
+        suspects.clear(store, ids[0], accounts, "Q. Engineer", "q-secret", "reviewed")
+    with pytest.raises(SignInRefused, match="wrong name, badge or credential"):
+        suspects.clear(store, ids[0], accounts, "qeng", "guess", "reviewed")
+    with pytest.raises(BadInput, match="does not hold the quality role"):
+        suspects.clear(store, ids[0], accounts, "op", "op-secret", "reviewed")
+    assert store.load(ids[0])["suspect"]["state"] == "open"
+    record = suspects.clear(store, ids[0], accounts, "qeng", "q-secret",
+                            "reviewed: within limits")
+    cleared = record["suspect"]["cleared"]
+    assert (cleared["by"], cleared["account"]) == ("Q. Engineer", "qeng")
+    assert cleared["signature"]["meaning"] == "cleared-suspect"
+    assert cleared["signature"]["role"] == "quality"
+    trail = record["suspect"]["trail"]
+    assert [t["action"] for t in trail] == ["marked", "cleared"]
+    assert (trail[1]["account"], trail[1]["role"]) == ("qeng", "quality")
+    assert "q-secret" not in json.dumps(record)
     with pytest.raises(BadInput, match=r"is not suspect \(it was cleared"):
-        suspects.clear(store, ids[0], "Q. Engineer", "again")
+        suspects.clear(store, ids[0], accounts, "qeng", "q-secret", "again")
     with pytest.raises(BadInput, match="a name is required"):
-        suspects.clear(store, ids[1], " ", "why")
+        suspects.clear(store, ids[1], accounts, " ", "q-secret", "why")
     with pytest.raises(BadInput, match="--reason"):
-        suspects.clear(store, ids[1], "Q. Engineer", "")
+        suspects.clear(store, ids[1], accounts, "qeng", "q-secret", "")
     serial = store.load(ids[1])["probe"]["serial"]
     assert suspects.clear_recalibrated(store, serial, "20261201-120000-0e0e0e") == [ids[1]]
     assert suspects.listing(store) == []
