@@ -443,6 +443,9 @@ def check_state(
     if qualified is None:
         return CheckState(True, "none", qualification=None, last=None, since=None,
                           reason=None, skipped=tuple(bad), **base)
+    # without a named standard or master the check's standard is the qualification's master
+    serial = serial or qualified.master_serial
+    base["standard"] = serial
     last, since = _since(qualified, checks)
     store = store or RecordStore(config.records_dir)
     runs = runs_after(store, since)

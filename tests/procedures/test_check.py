@@ -84,7 +84,9 @@ def test_a_seat_field_after_the_qualification_is_found_and_the_eols_since_are_su
     assert refused.status == "error" and refused.exit_code == 2
     reason = refused.record["summary"]["reason"]
     assert "a check is due (5 EOLs since the last qualification" in reason
-    assert "rig check" in reason and "nothing was done to the probe" in reason
+    # the qualification's master is the check standard when none is named
+    assert "with its check standard PR-000900 (rig check)" in reason
+    assert "nothing was done to the probe" in reason
     assert refused.record["steps"] == []
 
     code, out = _cli("check", "--sim", "--station", str(path), "--json")
