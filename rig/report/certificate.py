@@ -11,7 +11,13 @@ from typing import TYPE_CHECKING, Any
 from calib.quantities import QUANTITIES
 from rig import reasons
 from rig.report import marks
-from rig.report.issue import authoriser, conformity, issuer_block, traceability
+from rig.report.issue import (
+    authoriser,
+    conformity,
+    issuer_block,
+    traceability,
+    withdrawn_by,
+)
 from rig.report.markup import (
     esc,
     find_step,
@@ -165,7 +171,7 @@ def certificate_body(
     return ("<section><h2>Item calibrated</h2>" + item
             + "<h2>Results: as found and as left</h2>" + results + notes + statement
             + as_left_in_probe(record) + traceability(record)
-            + _conditions(captures, validation)
+            + _conditions(record, captures, validation)
             + _software(record, vdata) + people_section(record) + "</section>")
 
 
@@ -204,11 +210,19 @@ def _range_c(caps: Captures | None) -> str:
     return f"{min(values):.1f} … {max(values):.1f} °C ({len(values)} poses)"
 
 
-def _conditions(captures: Captures | None, validation: Captures | None) -> str:
-    return "<h2>Conditions</h2>" + kv([
+def _conditions(
+    record: Mapping[str, Any], captures: Captures | None, validation: Captures | None
+) -> str:
+    rows = [
         ("probe temperature, calibration poses", esc(_range_c(captures))),
         ("probe temperature, validation poses", esc(_range_c(validation))),
-    ])
+    ]
+    # a thermal wait that ran out with the probe still warming (procedures.capture)
+    warm = [w for w in record.get("warnings") or [] if "thermal wait" in str(w)]
+    if warm:
+        rows.append(("warning", "<br>".join(f'<span class="warn">{esc(w)}</span>'
+                                            for w in warm)))
+    return "<h2>Conditions</h2>" + kv(rows)
 
 
 def _software(record: Mapping[str, Any], vdata: Mapping[str, Any]) -> str:
@@ -230,6 +244,7 @@ def people_section(record: Mapping[str, Any]) -> str:
     """Who performed it, answered its questions and released it, and the audit trail of
     the release (each signature's account, role and meaning)."""
     release = record.get("release") or {}
+    held = any(t.get("action") == "held" for t in release.get("trail") or [])
     answered = sorted({str(p.get("by")) for p in record.get("prompts") or [] if p.get("by")})
     operator = esc(record.get("operator"))
     if record.get("operator_account"):
@@ -237,12 +252,14 @@ def people_section(record: Mapping[str, Any]) -> str:
     rows = [
         ("performed by", operator),
         ("prompts answered by", esc(", ".join(answered) or "—")),
-        ("released by", "not required ([quality] require_release = false)" if not release
-         else authoriser(record)),
+        ("released by", authoriser(record) if held else
+         "not required ([quality] require_release = false)"),
+        *([("withdrawn by", w)] if (w := withdrawn_by(record)) else []),
     ]
     trail = [[esc(t.get("at")), esc(t.get("action")),
               esc(t.get("by")) + (f" ({esc(t['account'])}, {esc(t.get('role'))})"
-                                  if t.get("account") else ""),
+                                  if t.get("account") else "")
+              + (f"<br><small>{esc(t['method'])}</small>" if t.get("method") else ""),
               esc(t.get("meaning") or "—"), esc(t.get("reason"))]
              for t in release.get("trail") or []]
     out = "<h2>Performed and released</h2>" + kv(rows)

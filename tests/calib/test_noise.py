@@ -4,7 +4,7 @@ and the axes that are not sensors, against synthetic samples of known structure.
 import numpy as np
 import pytest
 
-from calib import bench, faults, noise
+from calib import bench, fault_campaign, faults, noise
 from calib.errors import MisfitError, SensorAxisError
 from calib.fit import fit
 from calib.synthetic import draw_probe_truth
@@ -84,6 +84,35 @@ def test_axis_faults_name_a_stuck_a_clipped_and_a_noisy_axis(rng):
     assert noise.axis_faults(acc_std, noisy, acc, mag) == ()
 
 
+def test_an_axis_that_holds_its_last_reading_over_some_poses_is_stuck_there(rng):
+    acc_std, mag_std = _std()
+    acc, mag = rng.normal(0, 5000, (10, 3)), rng.normal(0, 5000, (10, 3))
+    held, still = mag.copy(), mag_std.copy()
+    held[3, 1] = np.median(mag[:, 1])  # not at either end of the axis' readings
+    held[4:7, 1] = held[3, 1] + 3.0  # the last sample of pose 4, within its noise
+    still[4:7, 1] = 0.0
+    (f,) = noise.axis_faults(acc_std, still, acc, held)
+    assert (f.kind, f.axis, f.rows) == ("stuck", "y", (4, 5, 6))
+    assert "held" in f.reference
+    # in another capture order the same rows are no run: still no noise, not at a rail
+    order = np.array([0, 4, 1, 5, 2, 6, 3, 7, 8, 9])
+    (f,) = noise.axis_faults(acc_std, still, acc, held, order=order)
+    assert (f.kind, f.rows) == ("stuck", (4, 5, 6)) and "held" not in f.reference
+    # a clipped axis at its rail is clipped, not stuck
+    top = mag.copy()
+    rail = mag[:, 2].max() + 100.0
+    top[[2, 8], 2] = rail
+    clipped = mag_std.copy()
+    clipped[[2, 8], 2] = 0.0
+    (f,) = noise.axis_faults(acc_std, clipped, acc, top)
+    assert f.kind == "clipped"
+    # a quiet axis (well under a count) may round to no noise at a pose: nothing is wrong
+    quiet = mag_std.copy()
+    quiet[:, 0] = 0.3
+    quiet[5, 0] = 0.0
+    assert noise.axis_faults(acc_std, quiet, acc, mag) == ()
+
+
 @pytest.mark.parametrize(("kind", "axis", "size", "cause", "words"), [
     ("stuck", "mag_y", 0.0, "stuck axis", "magnetometer y axis is stuck"),
     ("clipped", "mag_x", 0.0, "clipped axis", "magnetometer x axis is clipped at a rail"),
@@ -95,7 +124,7 @@ def test_the_fit_refuses_a_faulty_axis_by_name(rng, poses, kind, axis, size, cau
     cap = faults.faulty_capture(truth, poses, faults.Fault(kind, size, axis), SETTINGS, rng)
     with pytest.raises(SensorAxisError) as e:
         fit(cap.readback_deg, cap.acc, cap.mag,
-            **bench.fit_options(SETTINGS, len(poses)) | faults._noise_options(cap))
+            **bench.fit_options(SETTINGS, len(poses)) | fault_campaign.noise_options(cap))
     assert e.value.cause == cause and words in str(e.value)
     assert e.value.poses and "1967" not in str(e.value)
     assert e.value.to_dict()["action"].startswith("set the probe aside")
@@ -115,7 +144,7 @@ def test_a_warming_probe_is_refused_naming_the_temperature(rng):
                                     rng)
         try:
             fit(cap.readback_deg, cap.acc, cap.mag,
-                **bench.fit_options(settings, len(poses)) | faults._noise_options(cap))
+                **bench.fit_options(settings, len(poses)) | fault_campaign.noise_options(cap))
         except MisfitError as exc:
             assert exc.poses
             refused += 1
