@@ -23,6 +23,7 @@ from typing import Any
 import numpy as np
 from scipy.special import betaincinv
 
+from calib.check import QUANTITY_NAMES
 from procedures import execute
 from rig.config import ChecksConfig, SimConfig, SimStandConfig, SimStandGeometry, StationConfig
 from rig.errors import RigError
@@ -115,7 +116,8 @@ def run_bench(
 def _trial(result: RunResult, truth_ut: np.ndarray) -> dict[str, Any]:
     doc = json.loads((result.run_dir / "check.json").read_text(encoding="utf-8"))
     groups = {g["key"]: g for g in doc.get("groups", [])}
-    now = np.array([doc["now"][f"seat_field_{a}_nt"] for a in "xyz"]) if "now" in doc else None
+    # the seat's field, x y z: the first three of the check's terms (calib.quantities)
+    now = np.array([doc["now"][k] for k in QUANTITY_NAMES[:3]]) if "now" in doc else None
     se = None
     if "estimate" in doc:
         cov = np.array(doc["estimate"]["covariance"], float)[:3, :3]
