@@ -13,7 +13,6 @@ import procedures
 from calib import tour
 from calib.frames import wrap_deg
 from calib.model import ProbeCoefficients
-from procedures.write import AS_LEFT_POSES
 from rig.captures import read_captures
 from rig.config import ProbeFaults, StandFaults, StationConfig
 from rig.errors import BadInput
@@ -124,9 +123,12 @@ def test_eol_passes_and_the_coefficients_are_in_the_eeprom(tmp_path, interface):
     assert best <= bound + 1e-6
     tour_s = summary["cycle_time_s"] - timing.get("homing", 0) - timing["as_left"]
     assert bound <= tour_s < 1.1 * bound
-    # the as-left check's moves are the stand's too, their time a share of its own
-    assert summary["stand_moves"] == n_cal + n_val + AS_LEFT_POSES
-    assert 0 < timing["as_left"] < 0.5 * bound
+    # the as-left check reads the probe where the tour left the stand: no move of its own,
+    # its window a share of its own
+    assert summary["stand_moves"] == n_cal + n_val
+    assert 0 < timing["as_left"] < 0.05 * bound
+    (left,) = steps[4]["data"]["as_left"]["poses"]
+    assert left["pose"] == tour_taken[-1][1]
     assert 0 < summary["modbus_requests_per_move"] < 30
     progress = [e for e in events if e.kind == "progress" and e.data["step"] == "capture"]
     assert progress[-1].data["k"] == progress[-1].data["n"] == n_cal + n_val
@@ -355,13 +357,18 @@ def test_a_warming_probe_is_waited_for_and_the_temperature_span_recorded(tmp_pat
 def test_a_vibrating_probe_is_calibrated_with_the_noise_its_samples_show(tmp_path):
     # 0.5 mg of vibration correlated over 50 ms (five samples) beside 0.5 mg of white
     # noise: the window means scatter three times σ/√n; the captures say so and the fit
-    # judges by it
+    # judges by it — and so does verification: at 20 validation samples that noise puts
+    # the INC error's U far above a quarter of its limit, so the probe is not judged
     config = _config(tmp_path)
     config = dataclasses.replace(config, sim=dataclasses.replace(
         config.sim, probe=dataclasses.replace(config.sim.probe, vibration_mg=0.5,
                                               vibration_correlation_s=0.05)))
     result = procedures.execute(RunOptions("eol"), config, sim=True)
-    assert result.status == "pass", result.record["summary"].get("reason")
+    fit, verify = (next(s for s in result.record["steps"] if s["name"] == name)
+                   for name in ("fit", "verify"))
+    assert fit["status"] == "pass", result.record["summary"].get("reason")
+    assert verify["data"]["verdict"] == "too uncertain"
+    assert "the validation captures' noise" in result.record["summary"]["reason"]
     caps = read_captures(result.run_dir / "captures.csv")
     assert np.median(caps.acc_effective_samples) < 0.3 * config.capture.samples_per_pose
     assert np.median(caps.mag_effective_samples) > 0.8 * config.capture.samples_per_pose
