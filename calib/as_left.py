@@ -21,9 +21,9 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from scipy import stats
 
 from calib import qc, uncertainty
+from calib.distributions import t as student_t
 from calib.model import ProbeCoefficients
 from calib.noise import variance_factor
 from calib.quantities import QUANTITIES
@@ -186,5 +186,5 @@ def _noise_allowance(
         # NaN where not checked; samples that are correlated (vibration) count for fewer
         f = variance_factor(err) if not np.isnan(err).any() else 1.0
         se = float(np.std(err, ddof=1)) * math.sqrt(f / m)
-        out.append(float(stats.t.isf(NOISE_FALSE_FAIL, m - 1)) * se)
+        out.append(float(student_t.isf(NOISE_FALSE_FAIL, m - 1)) * se)
     return np.array(out)

@@ -1,5 +1,5 @@
-"""The distributions the calibrator's tests and bounds use — χ², normal, binomial, F — from
-scipy.special's incomplete gamma and beta functions.
+"""The distributions the calibrator's tests and bounds use — χ², normal, binomial, F,
+Student's t — from scipy.special's incomplete gamma and beta functions.
 
 scipy.stats gives the same numbers, but importing it costs every ``rig`` process about
 half a second before it does anything; these are its formulas, with its names
@@ -76,7 +76,16 @@ class _F:
         return special.fdtrc(d1, d2, np.maximum(x, 0.0))
 
 
+class _T:
+    """Student's t with ``dof`` degrees of freedom."""
+
+    @staticmethod
+    def isf(q, dof):
+        return -special.stdtrit(dof, q)  # symmetric: the upper q-quantile is −(lower)
+
+
 chi2 = _Chi2()
 norm = _Norm()
 binom = _Binom()
 f = _F()
+t = _T()

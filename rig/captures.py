@@ -401,7 +401,7 @@ def _parse_row(
         lo, hi = BOUNDS[column]
         if not lo <= value <= hi:  # also inf: "1e999"
             raise CapturesError(
-                f"{where}: {column}: {_clip(text)} is outside {lo:g} … {hi:g}"
+                f"{where}: {column}: {_clip(text)} is outside {lo:.10g} … {hi:.10g}"
             )
         return value
 

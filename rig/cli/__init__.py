@@ -28,8 +28,9 @@ COMMANDS: dict[str, tuple[str, str, str]] = {
     "eol": ("run", "eol", "The whole end-of-line calibration of the probe in the fixture: "
             "identify → capture → fit → verify → write, recorded with a report."),
     "thermal": ("run", "thermal", "Temperature calibration of the probe in the thermal "
-                "sleeve: a tour at each temperature of [thermal], the coefficients as "
-                "polynomials in temperature, verified at each validation temperature, written "
+                "sleeve: tours along one sweep over the range of [thermal] (or, --method "
+                "plateaus, a tour at each temperature), the coefficients as polynomials in "
+                "temperature, verified at each validation temperature, written "
                 "as a layout-2 block; the sleeve is left off."),
     "run": ("run", "run", "Run one procedure alone. fit, verify and write take an earlier "
             "run's artifacts (--run) and make a new run that names the run it came from."),

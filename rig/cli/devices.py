@@ -87,12 +87,14 @@ def check_stand(config: StationConfig, clock: Clock) -> dict[str, Any]:
         with contextlib.closing(open_stand(config, clock)) as stand:
             status = stand.status()
             ticking = True  # a stand without a heartbeat register answers or fails
-            if isinstance(stand, ModbusStand):
+            # the built-in Modbus stand's register map, read through the driver boundary
+            stand_map = getattr(stand, "map", None)
+            if isinstance(stand_map, StandMap):
                 beat = stand.heartbeat()
-                clock.sleep(3 * stand.map.heartbeat_period_s)
+                clock.sleep(3 * stand_map.heartbeat_period_s)
                 ticking = stand.heartbeat() != beat
             section.update(
-                map=stand.map.name if isinstance(stand, ModbusStand) else config.stand.driver,
+                map=stand_map.name if isinstance(stand_map, StandMap) else config.stand.driver,
                 firmware=status.firmware,
                 heartbeat="ticking" if ticking else "stopped",
                 ready=status.ready,

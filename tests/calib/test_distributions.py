@@ -51,3 +51,8 @@ def test_the_binomial_is_scipys(k, n, p):
 @given(st.floats(0, 50), st.integers(1, 30), st.integers(1, 200))
 def test_f_is_scipys(x, d1, d2):
     np.testing.assert_allclose(d.f.sf(x, d1, d2), stats.f.sf(x, d1, d2), rtol=1e-9, atol=1e-300)
+
+
+@given(st.floats(1e-9, 0.5), st.integers(1, 200))
+def test_students_t_upper_quantiles_are_scipys(q, dof):
+    assert np.isclose(d.t.isf(q, dof), stats.t.isf(q, dof), rtol=1e-9, atol=1e-12)

@@ -36,7 +36,7 @@ def row(**cells):
     [
         ({"samples": str(2**63)}, r"samples: 9223372036854775808 is outside"),
         ({"samples": "1e300"}, r"samples: 1e300 is outside"),
-        ({"acc_x": "1e300"}, r"acc_x: 1e300 is outside -32768 … 32767"),
+        ({"acc_x": "1e300"}, r"acc_x: 1e300 is outside -2147483648 … 2147483648"),
         ({"acc_x": "1e999"}, r"acc_x: 1e999 is outside"),
         ({"azimuth_deg": "1_000"}, r"azimuth_deg: '1_000' is not a number"),
         ({"acc_y": "١٢٣"}, r"acc_y: '١٢٣' is not a number"),
