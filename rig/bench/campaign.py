@@ -45,7 +45,7 @@ from rig.bench import campaign_daemon
 from rig.bench.campaign_checks import Checks, KilledRun, answer_of, is_block_of, power_up_block
 from rig.bench.campaign_checks import set_aside_count as _set_aside
 from rig.bench.campaign_faults import KILL_IN_THE_WRITE, Scenario, draw, station_toml
-from rig.records import RUN_ID_PATTERN, RecordStore
+from rig.records import RecordStore
 
 RUN_TIMEOUT_S = 300.0  # wall: a run that takes longer is a hang
 SERIALS = ("PR-000123", "PR-000124", "PR-000125")
@@ -148,11 +148,6 @@ class Campaign(Checks):
                 self.follow = serial  # the probe goes back in: its reading decides the record
         if journaled and run_dir is not None and doc is not None:
             self.journaled.append((k, run_dir, doc))
-
-    def _run_dirs(self) -> list[Path]:
-        """Every run directory, with its run.json or not yet."""
-        return [p for p in self.records.glob("*/*")
-                if RUN_ID_PATTERN.fullmatch(p.name) and p.is_dir()]
 
     def _act(self, proc: subprocess.Popen[str], s: Scenario, before: set[Path]) -> None:
         deadline = time.monotonic() + (RUN_TIMEOUT_S if s.at_step else s.delay_s)

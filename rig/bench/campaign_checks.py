@@ -18,6 +18,7 @@ import numpy as np
 
 from rig.bench.campaign_faults import Scenario
 from rig.captures import CapturesError, parse_captures
+from rig.files import RUN_ID_PATTERN
 from rig.probe.block import BlockError, block_crc_field, decode_block, power_up_slot
 from rig.sim.probe_core import Eeprom
 
@@ -71,6 +72,13 @@ class Checks:
     owed: list[tuple[int, Path]]
     journaled: list[tuple[int, Path, dict[str, Any]]]
     last_run: tuple[int, str] | None
+    root: Path  # the campaign's directory: station configs, logs, the records below it
+    follow: str | None  # the probe put back in the fixture after a kill in its write
+
+    def _run_dirs(self) -> list[Path]:
+        """Every run directory, with its run.json or not yet."""
+        return [p for p in self.records.glob("*/*")
+                if RUN_ID_PATTERN.fullmatch(p.name) and p.is_dir()]
 
     def fail(self, k: int, s: Scenario, what: str) -> None:
         self.violations.append(f"run {k} ({s.kind}: {s.name}): {what}")

@@ -21,12 +21,10 @@ import time
 import urllib.error
 import urllib.request
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
+from rig.bench.campaign_checks import Checks
 from rig.bench.campaign_faults import Scenario
-
-if TYPE_CHECKING:
-    from rig.bench.campaign import Campaign
 
 LIMIT = 1024  # systemd's default open-file limit
 RESERVED_FDS = 128  # [daemon] reserved_fds, the default
@@ -63,7 +61,7 @@ def hold(port: int, n: int, timeout_s: float = 60.0) -> list[socket.socket]:
     return held
 
 
-def run(c: Campaign, k: int, s: Scenario, serial: str, station: Path, previous: int,
+def run(c: Checks, k: int, s: Scenario, serial: str, station: Path, previous: int,
         before: set[Path]) -> None:
     log = c.root / f"serve-{k}.log"
     eeprom = c.records / ".sim-probe" / f"{serial}.eeprom"

@@ -21,8 +21,9 @@ from rig.config import DaemonConfig
 from rig.daemon import StationService, create_app
 from rig.daemon.auth import check_bind, is_loopback, resolve_token
 from rig.daemon.gate import AcceptGate, connection_bound
-from rig.daemon.guard import allowed_hosts, fds_open, raise_fd_limit
+from rig.daemon.guard import fds_open, raise_fd_limit
 from rig.errors import BadInput
+from rig.hosts import allowed_hosts
 from rig.interrupts import SIGNALS
 from rig.library_log import fold_library_logs
 

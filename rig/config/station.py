@@ -11,6 +11,7 @@ from typing import Literal
 
 from rig.config.schema import bounds
 from rig.errors import ConfigError
+from rig.hosts import normal_host
 
 
 def _check_locale(value: str, path: str, where: str) -> None:
@@ -19,8 +20,6 @@ def _check_locale(value: str, path: str, where: str) -> None:
 
 
 def _check_hosts(value: tuple[str, ...], path: str, where: str) -> None:
-    from rig.daemon.guard import normal_host
-
     for i, host in enumerate(value):
         if normal_host(host) is None:
             raise ConfigError(

@@ -16,6 +16,7 @@ from calib import frames
 from calib.frames import Pose
 from rig.clock import Clock, WallClock
 from rig.config import StationConfig
+from rig.conform.dut import ProbeUnderTest
 from rig.conform.kit import (
     WATCHDOG_WALL_S,
     ClauseFailed,
@@ -51,39 +52,6 @@ SILENT_WALL_S = 10.0  # P4: wall seconds a silent probe's driver may take to say
 MOVE_S = 2.0  # P7: clock seconds of a move between a stream and the next capture
 UPSIDE_DOWN = Pose(0.0, 0.0, 180.0)  # P7: gravity on −z, where the level pose has +z
 AMBIENT_TOLERANCE_C = 5.0  # P9: the simulated probe's temperature about its ambient
-
-
-class ProbeUnderTest:
-    """The driver the probe clauses run against, and what they share: the simulated bench
-    (None on hardware), the station's clock, ``hold`` (the probe in a pose: the simulated
-    world, or the station's stand), the identity P0 read and the serial after each clause."""
-
-    def __init__(self, open_probe: Callable[[], Probe], clock: Clock, bench: Any,
-                 hold: Callable[[Pose], None], allow_write: bool, config: StationConfig) -> None:
-        self.open_probe, self.clock, self.bench, self.hold = open_probe, clock, bench, hold
-        self.allow_write, self.config = allow_write, config
-        self.probe: Probe = open_probe()
-        self.identity: Any = None
-        self.serials: list[str] = []
-
-    def identify(self) -> Any:
-        if self.identity is None:
-            self.identity = guarded(self.probe.identify, "identify()")
-        return self.identity
-
-    def reopen(self) -> None:
-        """Close the driver and open it again: a fresh connection (no driver state left)."""
-        close_quietly(self.probe)
-        self.probe = self.open_probe()
-
-    def field_ut(self) -> float:
-        """The field's magnitude: the simulated world's, else the station's reference."""
-        if self.bench is not None:
-            return float(np.linalg.norm(self.bench.world.earth.vector_ut()))
-        return self.config.earth.total_field_ut or 50.0
-
-    def note_serial(self) -> None:
-        self.serials.append(guarded(self.probe.identify, "identify()").serial)
 
 
 def conform_probe(

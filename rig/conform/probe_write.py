@@ -4,13 +4,14 @@
 from __future__ import annotations
 
 import math
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
 from calib.frames import Pose
 from calib.model import ProbeCoefficients, ReferenceField, SensorCalibration
 from calib.thermal_coefficients import ThermalCoefficients
+from rig.conform.dut import ProbeUnderTest
 from rig.conform.kit import ClauseFailed, Skip, guarded, require
 from rig.devices import (
     LAYOUT_CONSTANT,
@@ -20,9 +21,6 @@ from rig.devices import (
     WriteBackError,
     WriteReport,
 )
-
-if TYPE_CHECKING:
-    from rig.conform.probe import ProbeUnderTest
 
 LEVEL = Pose(0.0, 0.0, 0.0)
 # P10: at these poses the probe's own output with the kit's calibration (the level pose's

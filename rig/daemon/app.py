@@ -70,7 +70,7 @@ from rig.daemon.errors import (
     Unavailable,
 )
 from rig.daemon.events import HubFull, sse_stream
-from rig.daemon.guard import Guard, allowed_hosts
+from rig.daemon.guard import Guard
 from rig.daemon.metrics import CONTENT_TYPE as METRICS_CONTENT_TYPE
 from rig.daemon.service import StationService
 from rig.daemon.signatures import add_routes as add_signature_routes
@@ -78,6 +78,7 @@ from rig.daemon.signin import OPERATED, Actor, actor_of, add_routes, session_of
 from rig.daemon.stats_page import render as render_stats
 from rig.devices import SERIAL_PATTERN
 from rig.errors import BadInput, quoted
+from rig.hosts import allowed_hosts
 from rig.records import RUN_ID_PATTERN, export, stats, validate_run_id
 from rig.records.stats import pooled_pose_errors
 from rig.runner import RUN_STATUSES, RunOptions

@@ -31,16 +31,16 @@ middleware, so nothing has been parsed yet):
 
 from __future__ import annotations
 
-import ipaddress
 import json
 import os
 import re
 import resource
-from collections.abc import Awaitable, Callable, Iterable, MutableMapping
+from collections.abc import Awaitable, Callable, MutableMapping
 from http.cookies import CookieError, SimpleCookie
 from typing import Any
 
 from rig.daemon.auth import is_loopback, token_matches
+from rig.hosts import host_of
 from rig.people.sessions import COOKIE
 from rig.people.tokens import is_personal
 
@@ -52,7 +52,6 @@ ASGIApp = Callable[[Scope, Receive, Send], Awaitable[None]]
 
 MAX_BODY_BYTES = 64 * 1024  # the largest request the API takes is a few hundred bytes
 READING = frozenset({"GET", "HEAD", "OPTIONS"})
-LOOPBACK_NAMES = ("localhost", "127.0.0.1", "::1")
 API_POLICY = "default-src 'none'; frame-ancestors 'none'"
 SECURITY_HEADERS = (
     (b"x-content-type-options", b"nosniff"),
@@ -61,36 +60,6 @@ SECURITY_HEADERS = (
 )
 # a credential in the body: a sign-in, a signature on a run
 SIGNING = re.compile(r"/api/session|/api/runs/[^/]+/(release|withdraw|clear-suspect)")
-_NAME = re.compile(r"[a-z0-9]([a-z0-9-]{0,62}[a-z0-9])?(\.[a-z0-9]([a-z0-9-]{0,62}[a-z0-9])?)*")
-
-
-def normal_host(text: str) -> str | None:
-    """A host name or address in the one form ``Host`` headers are compared in (lower
-    case, no trailing dot, IPv6 compressed without brackets); None if it is neither."""
-    name = text.strip().lower().removesuffix(".")
-    if name.startswith("[") and name.endswith("]"):
-        name = name[1:-1]
-    try:
-        return str(ipaddress.ip_address(name))
-    except ValueError:
-        pass
-    return name if len(name) <= 253 and _NAME.fullmatch(name) else None
-
-
-def host_of(header: str | None) -> str | None:
-    """The host part of a ``Host`` header (``name``, ``name:port``, ``[v6]:port``)."""
-    m = re.fullmatch(r"(\[[^\]]*\]|[^:\[\]]*)(:[0-9]{1,5})?", header or "")
-    return normal_host(m.group(1)) if m and m.group(1) else None
-
-
-def allowed_hosts(listen_host: str, configured: Iterable[str]) -> frozenset[str]:
-    """Loopback, the address the daemon listens on (unless it is a wildcard), and the
-    configured names."""
-    names = {*LOOPBACK_NAMES, *configured}
-    listen = normal_host(listen_host)
-    if listen is not None and listen not in ("0.0.0.0", "::"):
-        names.add(listen)
-    return frozenset(n for n in map(normal_host, names) if n is not None)
 
 
 def session_cookie(header: str | None) -> str | None:

@@ -10,7 +10,8 @@ from starlette.exceptions import StarletteDeprecationWarning
 
 from rig.config import DaemonConfig, StationConfig
 from rig.daemon import StationService, create_app
-from rig.daemon.guard import MAX_BODY_BYTES, Guard, allowed_hosts, host_of
+from rig.daemon.guard import MAX_BODY_BYTES, Guard
+from rig.hosts import allowed_hosts, host_of
 
 with warnings.catch_warnings():
     warnings.simplefilter("ignore", StarletteDeprecationWarning)
