@@ -48,34 +48,31 @@ class Attitude(NamedTuple):
     toolface_deg: NDArray[np.float64]
 
 
-def rot_x(angle_rad: ArrayLike) -> NDArray[np.float64]:
+def _plane_rotation(angle_rad: ArrayLike, i: int, j: int) -> NDArray[np.float64]:
+    """Rotations (..., 3, 3) by ``angle_rad`` in the plane of axes i → j, the third axis
+    fixed (filled in place: the simulated probe asks for one at every sample)."""
     a = np.asarray(angle_rad, dtype=float)
     c, s = np.cos(a), np.sin(a)
-    one, zero = np.ones_like(a), np.zeros_like(a)
-    return np.stack(
-        [np.stack([one, zero, zero], -1), np.stack([zero, c, -s], -1), np.stack([zero, s, c], -1)],
-        -2,
-    )
+    out = np.zeros((*a.shape, 3, 3))
+    k = 3 - i - j
+    out[..., k, k] = 1.0
+    out[..., i, i] = c
+    out[..., j, j] = c
+    out[..., i, j] = -s
+    out[..., j, i] = s
+    return out
+
+
+def rot_x(angle_rad: ArrayLike) -> NDArray[np.float64]:
+    return _plane_rotation(angle_rad, 1, 2)
 
 
 def rot_y(angle_rad: ArrayLike) -> NDArray[np.float64]:
-    a = np.asarray(angle_rad, dtype=float)
-    c, s = np.cos(a), np.sin(a)
-    one, zero = np.ones_like(a), np.zeros_like(a)
-    return np.stack(
-        [np.stack([c, zero, s], -1), np.stack([zero, one, zero], -1), np.stack([-s, zero, c], -1)],
-        -2,
-    )
+    return _plane_rotation(angle_rad, 2, 0)
 
 
 def rot_z(angle_rad: ArrayLike) -> NDArray[np.float64]:
-    a = np.asarray(angle_rad, dtype=float)
-    c, s = np.cos(a), np.sin(a)
-    one, zero = np.ones_like(a), np.zeros_like(a)
-    return np.stack(
-        [np.stack([c, -s, zero], -1), np.stack([s, c, zero], -1), np.stack([zero, zero, one], -1)],
-        -2,
-    )
+    return _plane_rotation(angle_rad, 0, 1)
 
 
 def rotation_matrix(

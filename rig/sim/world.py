@@ -9,6 +9,7 @@ gravity and field vectors in its own frame at the current clock time.
 
 from __future__ import annotations
 
+import functools
 import threading
 from dataclasses import dataclass, field
 from typing import Protocol
@@ -38,7 +39,16 @@ class EarthField:
     total_field_ut: float = 52.0
 
     def vector_ut(self) -> NDArray[np.float64]:
-        return frames.reference_field(self.dip_deg, self.total_field_ut)
+        return _reference_field(self.dip_deg, self.total_field_ut)
+
+
+@functools.lru_cache(maxsize=64)
+def _reference_field(dip_deg: float, total_field_ut: float) -> NDArray[np.float64]:
+    """The field's vector, once per field (the simulated probe asks at every sample);
+    read-only, so no caller can change what the next one gets."""
+    b = frames.reference_field(dip_deg, total_field_ut)
+    b.setflags(write=False)
+    return b
 
 
 class FixedPose:
