@@ -498,21 +498,23 @@ def capture_all(ctx: Context) -> None:
     ctx.results["validation_captured"] = ctx.files.path(FILES[VALIDATION][0])
 
 
-def recapture(ctx: Context, step: Step, pose_set: PoseSet, ids: list[str], filename: str) -> None:
-    """Capture the calibration poses ``ids`` of ``pose_set`` again (the fit named them
-    inconsistent), in the least-time order from where the stand is, into ``filename`` of
-    this run; their rows take the place of the first captures."""
+def recapture(ctx: Context, step: Step, pose_set: PoseSet, ids: list[str], filename: str,
+              role: str = CALIBRATION) -> None:
+    """Capture the poses ``ids`` of ``pose_set`` (of ``role``) again — the fit named them
+    inconsistent, or their windows left the verification too uncertain — in the least-time
+    order from where the stand is, into ``filename`` of this run; their rows take the place
+    of the first captures."""
     poses = dict(pose_set.poses)
     stand = ctx.need_stand()
     subset = PoseSet(
         pose_set.name, pose_set.description, tuple((pid, poses[pid]) for pid in ids),
         pose_set.source,
     )
-    stops = plan_tour({CALIBRATION: subset}, stand.kinematics(), stand.read_pose())
+    stops = plan_tour({role: subset}, stand.kinematics(), stand.read_pose())
     started = ctx.clock.now()
     with CaptureLog(ctx.files.path(filename)) as log:
         for k, stop in enumerate(stops, start=1):
             _progress(ctx, step, started, k - 1, len(stops), stop)
-            row, _ = capture_pose(ctx, step, stop.pose_id, stop.pose, samples_for(ctx, CALIBRATION))
+            row, _ = capture_pose(ctx, step, stop.pose_id, stop.pose, samples_for(ctx, role))
             log.append(row)
             _progress(ctx, step, started, k, len(stops), stop)

@@ -17,18 +17,21 @@ import hashlib
 import json
 from typing import Any
 
+import numpy as np
+
 from calib import qc
 from calib.errors import CalibrationError
 from calib.model import ProbeCoefficients
 from calib.quantities import ANGLES, QUANTITIES
-from procedures.capture import capture_sets, pose_sets
+from procedures.capture import capture_sets, pose_sets, recapture
 from procedures.fit import probe_counts_limit
 from procedures.tour import VALIDATION
-from rig.captures import Captures, read_captures
+from rig.captures import Captures, overlay, read_captures
 from rig.errors import BadInput
 from rig.runner import Context, Limit
 
 VALIDATION_FILE = "validation.csv"
+VALIDATION_RECAPTURES = "validation-recaptures-{}.csv"
 
 
 def coefficients_digest(coefficients: ProbeCoefficients) -> str:
@@ -87,6 +90,22 @@ def _as_found(
     return {**where, **{k: report[k] for k in keep}}
 
 
+NOISIER = 1.5  # a window's standard error this many times the tour's median: an outlier
+
+
+def _noisier_than_the_tour(caps: Captures) -> set[str]:
+    """The poses whose window mean is noisier, for either sensor, than NOISIER times the
+    median of the validation tour's windows."""
+    out: set[str] = set()
+    for sigma in (caps.acc_sigma_counts(), caps.mag_sigma_counts()):
+        if sigma is None:
+            continue
+        se = np.linalg.norm(sigma, axis=1)
+        out |= {p for p, s in zip(caps.pose_ids, se, strict=True)
+                if s > NOISIER * float(np.median(se))}
+    return out
+
+
 def verify(ctx: Context) -> None:
     coefficients = run_coefficients(ctx)
     limits = qc.Limits(**dataclasses.asdict(ctx.config.limits))
@@ -103,12 +122,35 @@ def verify(ctx: Context) -> None:
             capture_sets(ctx, step, sets)
             source = ctx.files.path(VALIDATION_FILE)
         caps = read_captures(source)
-        result = qc.check(
-            coefficients, caps.poses_deg, caps.acc, caps.mag, limits, pose_ids=caps.pose_ids,
-            saturation_counts=probe_counts_limit(ctx), acc_sigma_counts=caps.acc_sigma_counts(),
-            mag_sigma_counts=caps.mag_sigma_counts(),
-            stand_repeatability_deg=ctx.config.calibration.stand_repeatability_deg,
-        )
+
+        def judged(caps: Captures) -> qc.CheckResult:
+            return qc.check(
+                coefficients, caps.poses_deg, caps.acc, caps.mag, limits,
+                pose_ids=caps.pose_ids, saturation_counts=probe_counts_limit(ctx),
+                acc_sigma_counts=caps.acc_sigma_counts(),
+                mag_sigma_counts=caps.mag_sigma_counts(),
+                stand_repeatability_deg=ctx.config.calibration.stand_repeatability_deg,
+            )
+
+        result = judged(caps)
+        can_recapture = ctx.stand is not None and ctx.probe is not None and not ctx.options.offline
+        for attempt in range(ctx.config.calibration.recaptures if can_recapture else 0):
+            # a window noisier than the tour's others (a stand still ringing, a knock) makes
+            # U, not the probe: those poses are captured again before anything is judged (a
+            # noise every window has, vibration, is no better for capturing again)
+            outliers = _noisier_than_the_tour(caps)
+            noisy = sorted({t.pose for t in result.too_uncertain
+                            if "validation" in t.causes and t.pose in outliers})
+            if not noisy:
+                break
+            ctx.emit("message", text=f"recapturing {', '.join(noisy)}: "
+                                     f"{result.too_uncertain_reasons()[0]}")
+            name = VALIDATION_RECAPTURES.format(attempt + 1)
+            recapture(ctx, step, pose_sets(ctx, VALIDATION)[VALIDATION], noisy, name,
+                      role=VALIDATION)
+            caps = overlay(caps, read_captures(ctx.files.path(name)))
+            step.record["data"].setdefault("recaptured", []).append(noisy)
+            result = judged(caps)
         report = result.to_dict()
         step.record["data"].update(
             report, captures=str(source), coefficients_sha256=coefficients_digest(coefficients)

@@ -65,7 +65,7 @@ SANITY_SAMPLES = 20
 # halves) four; the judgement against the limits a mean whose noise allowance (calib.as_left)
 # stays a fraction of the tightest limit: at 0.5 mg of noise INC's standard error over 10
 # samples is some 0.005°, its allowance some 0.02° beside ±0.1°. At the probe's slowest
-# rate (10 Hz: the INC-3AM's reads of 0x2000 and 0x2001 fit in a sample period), 1 s.
+# rate (10 Hz: a probe that answers its raw and its calibrated output in one sample period), 1 s.
 AS_LEFT_SAMPLES = 10
 # A read-back within this of a pose of the tour is that pose (the stand's in-position
 # window on the RS-3 is 10 mdeg; a move's repeatability, a few).

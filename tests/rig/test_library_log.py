@@ -5,6 +5,7 @@ import logging
 import socket
 import threading
 
+import pymodbus.logging as pymodbus_log
 import pytest
 
 from rig.clock import VirtualClock
@@ -50,7 +51,12 @@ def silent_stand():
     server.close()
 
 
-def test_a_silent_stand_is_one_warning_per_cause_not_an_error_per_request(silent_stand):
+def test_a_silent_stand_is_one_warning_per_cause_not_an_error_per_request(silent_stand,
+                                                                          monkeypatch):
+    # pymodbus drops a line that repeats its last one, process-wide: a stand silent in an
+    # earlier test of this worker would leave this one with nothing to fold
+    monkeypatch.setattr(pymodbus_log.Log, "last_log_text", "")
+    monkeypatch.setattr(pymodbus_log.Log, "repeat_log", False)
     fold = FoldLibraryLog(window_s=1e9, clock=lambda: 0.0)
     lines = Lines(fold)
     root = logging.getLogger()
