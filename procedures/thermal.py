@@ -410,6 +410,8 @@ def _write(ctx: Context, coefficients: ThermalCoefficients, candidates: PoseSet)
     with ctx.step("write") as step:
         same_probe(ctx)
         report = write_coefficients(ctx, step, coefficients, layout=2)
+        if report is None:
+            return
         ctx.emit("message", text=f"layout-2 block written, slot "
                  f"{probe.capabilities.slot_name(report.slot)}, CRC 0x{report.crc:08X}")
         as_left(ctx, step, coefficients, report, candidates)

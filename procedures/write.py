@@ -20,7 +20,9 @@ verification limits, and against the written coefficients applied to the same sa
 raw counts. A probe that cannot is reset (where it can) and its active calibration read
 again over a fresh connection. A mismatch: the write is undone (``undo_write``), what the
 probe then holds read over a fresh connection, and the unit FAILS — the probe does not
-apply what was written.
+apply what was written. So does a unit whose driver's own sanity check after activation
+finds its calibrated output contradicting the block (``CalibrationMisapplied``): rolled
+back by the driver, it is the unit's fault (FAIL, set aside for rework), not the station's.
 """
 
 from __future__ import annotations
@@ -39,7 +41,7 @@ from procedures.capture import capture_pose, confirm_seated, ensure_homed
 from procedures.posesets import PoseSet
 from procedures.tour import pose_array
 from procedures.verify import coefficients_digest, run_coefficients
-from rig.devices import ProbeError, Rollback, WriteBackError, WriteReport
+from rig.devices import CalibrationMisapplied, ProbeError, Rollback, WriteBackError, WriteReport
 from rig.errors import BadInput, DeviceError
 from rig.interrupts import critical
 from rig.runner import Context, Limit, Step
@@ -96,6 +98,8 @@ def write(ctx: Context) -> None:
             ctx.emit("message", text="|G| with the new coefficients is off: nothing was written")
             return
         report = write_coefficients(ctx, step, coefficients)
+        if report is None:
+            return
         slot = probe.capabilities.slot_name(report.slot)
         ctx.emit("message", text=f"written to the probe, slot {slot} (sequence {report.sequence}), "
                  f"read back byte for byte, active; CRC 0x{report.crc:08X}")
@@ -122,10 +126,11 @@ def same_probe(ctx: Context) -> None:
 
 def write_coefficients(
     ctx: Context, step: Step, coefficients: Any, **record: Any
-) -> WriteReport:
+) -> WriteReport | None:
     """``write_calibration`` inside a section an interrupt cannot cut, with the record of
     what the probe holds kept true (``data.eeprom``) at every moment; ``record``: more of
-    the write's data."""
+    the write's data. None: the probe misapplied the block (its own output contradicts
+    it), the step failed and the driver rolled the write back."""
     probe = ctx.need_probe()
     ctx.check_cancel()  # an abort asked meanwhile: nothing is written
     # an interrupt waits until the probe and the record agree on what was written
@@ -142,6 +147,11 @@ def write_coefficients(
                 data["rollback"] = _rollback(exc.rollback)
             _confirm(ctx, data, _previous(_as_found_crc(ctx), exc.rollback, None),
                      "the failed write")
+            if isinstance(exc.__cause__, CalibrationMisapplied):  # the unit's fault
+                step.fail(f"{NOT_APPLIED}: {exc.problem}"
+                          + (f"; {exc.rollback.action}" if exc.rollback else ""))
+                ctx.emit("message", text=f"{NOT_APPLIED}: the write was rolled back")
+                return None
             raise
         except Exception:
             # refused before the first write (the probe's serial, the block): untouched

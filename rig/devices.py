@@ -175,6 +175,11 @@ class ProbeError(DeviceError):
     """The probe did not do what was asked, or answered something that makes no sense."""
 
 
+class CalibrationMisapplied(ProbeError):
+    """The probe's own calibrated output contradicts the block it holds and has activated:
+    its firmware misapplies the calibration — the unit's fault, not the station's."""
+
+
 class ProbeTimeout(ProbeError):
     """No answer (or no samples) from the probe in time, retries included."""
 

@@ -51,7 +51,13 @@ from rig.probe.block import (
     with_sequence,
 )
 from rig.probe.can_transport import CanTransport
-from rig.probe.errors import ProbeError, ProbeTimeout, SdoAbort, WriteBackError
+from rig.probe.errors import (
+    CalibrationMisapplied,
+    ProbeError,
+    ProbeTimeout,
+    SdoAbort,
+    WriteBackError,
+)
 from rig.probe.serial_transport import SerialTransport
 from rig.probe.transport import Transport
 
@@ -539,7 +545,7 @@ class _WriteBack:
                     f"{np.round(expected_b, 3).tolist()} µT for raw {raw[3:].tolist()}"
                 )
         if problems:
-            raise ProbeError(
+            raise CalibrationMisapplied(
                 f"{self.name}: calibrated output 0x2001 (sample {counter}): " + "; ".join(problems)
             )
         return counter, tuple(gravity.tolist()), tuple(field.tolist())

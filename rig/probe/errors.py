@@ -8,10 +8,11 @@ from __future__ import annotations
 
 from canopen.sdo.exceptions import SdoAbortedError
 
-from rig.devices import ProbeError, ProbeTimeout, WriteBackError
+from rig.devices import CalibrationMisapplied, ProbeError, ProbeTimeout, WriteBackError
 
 __all__ = [
-    "ProbeError", "ProbeRebooted", "ProbeTimeout", "SdoAbort", "WriteBackError", "abort_meaning"
+    "CalibrationMisapplied", "ProbeError", "ProbeRebooted", "ProbeTimeout", "SdoAbort",
+    "WriteBackError", "abort_meaning",
 ]
 
 

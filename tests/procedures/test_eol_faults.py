@@ -112,6 +112,31 @@ def test_a_probe_that_turns_in_its_seat_fails_the_fit_and_nothing_is_written(tmp
     assert (after.slot, after.crc) == (before.slot, before.crc)
 
 
+def test_a_probe_that_misapplies_its_calibration_fails_for_rework_and_keeps_its_own(tmp_path):
+    from rig import reasons
+    from rig.config import ProbeFaults
+
+    config = _config(tmp_path)
+    probe = dataclasses.replace(config.sim.probe, faults=ProbeFaults(calibrated_offset_g=0.05))
+    config = dataclasses.replace(config, sim=dataclasses.replace(config.sim, probe=probe))
+    result, _, before, after = _eol(config)
+    # the unit's fault, not the station's: FAIL, set aside for rework, its calibration back
+    assert (result.status, result.exit_code) == ("fail", 1)
+    write = _step(result, "write")
+    assert write["status"] == "fail" and write["data"]["eeprom"] == "restored"
+    (reason,) = write["data"]["failures"]
+    assert reason.startswith("the probe does not apply what was written: ")
+    assert "differs from the block's" in reason
+    assert result.record.get("error") is None and result.error is None
+    assert reasons.instruction(result.record) == (
+        "set the probe aside for rework: it keeps its previous calibration")
+    assert reasons.next_step(result.record) == "remove"
+    assert result.record["summary"]["coefficients_written"] is False
+    # it had no calibration: the driver gave it the nominal block that stands for none
+    assert before.slot == 0 and f"0x{after.crc:08X}" == write["data"]["rollback"]["active_crc"]
+    assert "the previous calibration (0x" in write["data"]["eeprom_check"]
+
+
 def test_the_stand_s_zero_offsets_are_estimated_and_the_probe_passes(tmp_path):
     config = _config(tmp_path, "can", azimuth_zero_deg=0.5, inclination_zero_deg=0.1)
     result, truth, _, _ = _eol(config)

@@ -488,6 +488,35 @@ def test_a_unit_failed_for_rework_says_so_once_and_its_next_step_is_the_big_one(
     page.click("#again-dialog button[value=cancel]")
 
 
+@pytest.fixture
+def misapplying_daemon(tmp_path):
+    d = Daemon(tmp_path, "[sim.probe.faults]\ncalibrated_offset_g = 0.05\n")
+    try:
+        yield d
+    finally:
+        d.stop()
+
+
+def test_a_probe_that_misapplies_its_calibration_is_the_unit_s_fail_not_an_error(
+    misapplying_daemon, browser
+):
+    page = browser.new_page()
+    page.goto(misapplying_daemon.url)
+    expect(page.locator("#state")).to_have_text("INSERT PROBE", timeout=15_000)
+    page.click("#sim-insert")
+    page.fill("#token", TOKEN)
+    page.click("#token-ok")
+    expect(page.locator("#state")).to_have_text("READY", timeout=15_000)
+    page.click("#start")
+    expect(page.locator("#state")).to_have_text("FAIL", timeout=60_000)
+    expect(page.locator("#detail")).not_to_contain_text("a station problem")
+    expect(page.locator("#reason")).to_contain_text("the probe does not apply what was written")
+    expect(page.locator("#instruction")).to_have_text(
+        "set the probe aside for rework: it keeps its previous calibration")
+    expect(page.locator("#start")).to_have_class(re.compile(r"\bsecondary\b"))
+    expect(page.locator("#runs tr").first.locator(".v-fail")).to_have_count(1)
+
+
 def test_a_temperature_calibration_starts_from_the_page(daemon, browser):
     page = browser.new_page()
     page.goto(daemon.url)
