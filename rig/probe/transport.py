@@ -17,6 +17,9 @@ from rig.clock import Clock
 from rig.probe.errors import ProbeError, ProbeTimeout
 
 COUNTER_MODULO = 1 << 16  # 0x2000:08 is UNSIGNED16 and wraps
+# samples older than a stream's start arrive with its first frames (in flight, buffered);
+# one still arriving this much clock time after the start is not stale: its counter is wrong
+STALE_WINDOW_S = 1.0
 
 
 @dataclass(frozen=True)
@@ -130,6 +133,16 @@ class SampleQueue:
     def _accept(self, sample: RawSample) -> None:
         step = (sample.counter - self._last) % self._modulo
         if not self._fresh and (step == 0 or step >= self._modulo // 2):
+            if sample.host_time_s - self._t_on > STALE_WINDOW_S:
+                # older than the stream's start, yet still coming: its counter does not
+                # count on from the latest sample (narrower than it claims, or restarted)
+                self._error = self._error or ProbeError(
+                    f"sample counter went back from {self._last} to {sample.counter} and "
+                    f"does not count on ({self.stale} samples since the stream started, all "
+                    "older than its start): a counter that wraps sooner than the probe "
+                    "claims, or the probe restarted it"
+                )
+                return
             self.stale += 1  # taken before this stream began
             return
         if step == 0:

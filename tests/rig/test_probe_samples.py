@@ -187,3 +187,28 @@ def test_pairer_across_the_counter_wrap():
         out += p.feed(ACC, c, (c, 0, 0)) + p.feed(MAG, c, (0, c, 0))
     out += p.feed(ACC, 2, (0, 0, 0))
     assert [s[0] for s in out] == [65534, 65535, 0, 1]
+
+
+def test_a_counter_that_wraps_sooner_than_claimed_is_an_error_not_a_stale_stream():
+    # an 8-bit counter whose stream starts at 255: every sample after it reads as older
+    # than the start; stale samples come with the first frames, these keep coming
+    clock = VirtualClock()
+    queue = SampleQueue()
+    queue.start(255, clock.now(), RATE_HZ)
+    for k in range(150):
+        queue.put(RawSample(k % 256, (k, 0, 0), (0, 0, 0), 2500, k / RATE_HZ))
+    with pytest.raises(ProbeError, match="sample counter went back from 255 to 101 and does "
+                                         "not count on"):
+        queue.take(20, 5.0, clock)
+
+
+def test_samples_older_than_the_start_that_come_with_its_first_frames_are_stale():
+    clock = VirtualClock()
+    queue = SampleQueue()
+    queue.start(1000, clock.now(), RATE_HZ)
+    for c in (996, 997, 998, 999, 1000):  # in flight when the stream began
+        queue.put(RawSample(c, (c, 0, 0), (0, 0, 0), 2500, 0.01))
+    for c in range(1001, 1021):
+        queue.put(RawSample(c, (c, 0, 0), (0, 0, 0), 2500, (c - 1000) / RATE_HZ))
+    assert counters(queue.take(20, 5.0, clock)) == list(range(1001, 1021))
+    assert queue.stale == 5
