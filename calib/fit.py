@@ -66,7 +66,7 @@ from calib.model import (
     SensorCalibration,
     decomposition_errors,
 )
-from calib.quantities import ANGLES, BY_KEY
+from calib.quantities import ANGLES, FIELD, GRAVITY
 from calib.refine import (
     ACC_PARAMS,
     AZIMUTH_ZERO_PARAM,
@@ -309,8 +309,8 @@ def fit(
     stats["residuals"] = qc.error_summary(errors, total_field=total)
     stats["per_pose"] = {
         "pose": list(obs.pose_ids),
-        **{q.record_key: getattr(errors, q.error_field) for q in (*ANGLES, BY_KEY["gravity"])},
-        BY_KEY["field"].record_key: errors.field_err / total,
+        **{q.record_key: getattr(errors, q.error_field) for q in (*ANGLES, GRAVITY)},
+        FIELD.record_key: errors.field_err / total,
         "consistency_sigma": joint.pose_sigma,
     }
     # the matrices in terms people read, with standard errors when the joint fit's

@@ -26,7 +26,7 @@ from calib import frames, stand, uncertainty
 from calib.errors import InputDataError
 from calib.inputs import INTEGER16_LIMIT, observations
 from calib.model import ProbeCoefficients
-from calib.quantities import ANGLES, BY_KEY, QUANTITIES
+from calib.quantities import ANGLES, DIP, FIELD, GRAVITY, QUANTITIES
 from calib.uncertainty import COVERAGE_FACTOR, DECISION_RULES, Decision
 
 
@@ -133,9 +133,9 @@ def error_summary(e: PoseErrors, rows: ArrayLike | None = None,
         x = getattr(e, q.error_field)[pick]
         out[q.rms_key], out[q.max_key] = _rms(x), _max_abs(x)
     if total_field is not None:
-        for q in (BY_KEY["gravity"], BY_KEY["field"], BY_KEY["dip"]):
+        for q in (GRAVITY, FIELD, DIP):
             x = getattr(e, q.error_field)[pick]
-            out[q.max_key] = _max_abs(x / total_field if q.key == "field" else x)
+            out[q.max_key] = _max_abs(x / total_field if q is FIELD else x)
     return out
 
 
@@ -277,10 +277,10 @@ class CheckResult:
                     "inclination_deg": float(self.poses_deg[i, 1]),
                     "toolface_deg": float(self.poses_deg[i, 2]),
                     **{q.record_key: num(getattr(e, q.error_field)[i])
-                       for q in (*ANGLES, BY_KEY["gravity"])},
+                       for q in (*ANGLES, GRAVITY)},
                     "field_err_ut": field if fu is not None else None,
-                    BY_KEY["field"].record_key: field / fu if fu is not None else field,
-                    BY_KEY["dip"].record_key: num(e.dip_err_deg[i]),
+                    FIELD.record_key: field / fu if fu is not None else field,
+                    DIP.record_key: num(e.dip_err_deg[i]),
                     **{
                         f"{q.key}_u": float(self.expanded_uncertainty[i, k])
                         for k, q in enumerate(QUANTITIES)

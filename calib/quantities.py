@@ -45,7 +45,7 @@ QUANTITIES = (
     Quantity("dip", "dip", "dip", "dip", "dip_err_deg", "dip_err_deg", "dip_deg", "deg", "°"),
 )  # fmt: skip
 BY_KEY = {q.key: q for q in QUANTITIES}
-INC, TF, AZ = QUANTITIES[:3]
+INC, TF, AZ, GRAVITY, FIELD, DIP = QUANTITIES
 ANGLES = (INC, TF, AZ)  # the three angles, in the records' order
 
 

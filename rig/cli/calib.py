@@ -24,7 +24,7 @@ from calib.errors import CalibrationError, InconsistentPoseError
 from calib.fit import METHODS, Nominal
 from calib.fit import fit as fit_coefficients
 from calib.model import ProbeCoefficients, SensorDecomposition
-from calib.quantities import ANGLES, BY_KEY
+from calib.quantities import ANGLES, DIP, FIELD, GRAVITY
 from calib.synthetic import ACC_COUNTS_PER_G, MAG_COUNTS_PER_UT, draw_probe_truth
 from calib.thermal import ThermalCoefficients, check_thermal, load_coefficients
 from rig.captures import Captures, read_captures
@@ -232,9 +232,9 @@ def _print_fit(
     res = Table("at the calibration poses", "rms", "max", title_justify="left")
     for row in (
         *((f"{q.label} error (°)", fixed(r[q.rms_key]), fixed(r[q.max_key])) for q in ANGLES),
-        ("| |G| − 1 | (g)", "", fixed(r[BY_KEY["gravity"].max_key], ".2e")),
-        ("| |B| − F | / F", "", fixed(r[BY_KEY["field"].max_key], ".2e")),
-        ("dip deviation (°)", "", fixed(r[BY_KEY["dip"].max_key])),
+        ("| |G| − 1 | (g)", "", fixed(r[GRAVITY.max_key], ".2e")),
+        ("| |B| − F | / F", "", fixed(r[FIELD.max_key], ".2e")),
+        ("dip deviation (°)", "", fixed(r[DIP.max_key])),
     ):
         res.add_row(*map(cell, row))
     console.print(res)

@@ -7,7 +7,7 @@ from __future__ import annotations
 from collections.abc import Mapping, Sequence
 from typing import TYPE_CHECKING, Any
 
-from calib.quantities import ANGLES, BY_KEY, QUANTITIES
+from calib.quantities import ANGLES, DIP, FIELD, GRAVITY, QUANTITIES
 from rig import charts, reasons
 from rig.charts import HLine, Series
 from rig.report.markup import (
@@ -25,9 +25,6 @@ from rig.report.markup import (
 
 if TYPE_CHECKING:  # rig.captures imports rig.records, which renders reports: no cycle
     from rig.captures import Captures
-
-GRAVITY, FIELD, DIP = (BY_KEY[k] for k in ("gravity", "field", "dip"))
-
 
 def _after_the_run(record: Mapping[str, Any], write: Mapping[str, Any]) -> str:
     """What the probe holds after the run (``reasons.probe_state``), in the report's words."""
