@@ -22,9 +22,11 @@ def chromium() -> str:
     return path
 
 
-@pytest.fixture(scope="session")
+@pytest.fixture(scope="module")
 def chromium_browser():
-    """The worker's Chromium, launched at its first browser test and closed at its end."""
+    """One Chromium for a test file's browser tests, closed at the file's end: Playwright's
+    sync API keeps an event loop running in the worker's thread while it is open, and a
+    later file's asyncio.run() cannot start beside it."""
     from playwright.sync_api import sync_playwright
 
     executable = chromium()
