@@ -31,7 +31,7 @@ from calib.frames import Pose, wrap_deg
 from calib.noise import variance_factor
 from procedures.posesets import PoseSet, load_pose_set
 from procedures.tour import CALIBRATION, VALIDATION, Stop, file_tour, plan_tour, pose_array
-from rig.captures import CaptureLog, CaptureRow, SampleLog
+from rig.captures import CaptureLog, CaptureRow, Captures, SampleLog
 from rig.devices import SampleBlock, SampleStream
 from rig.errors import BadInput, DeviceError
 from rig.runner import Context, Step
@@ -496,6 +496,22 @@ def capture_all(ctx: Context) -> None:
     with ctx.step("capture") as step:
         capture_sets(ctx, step, sets)
     ctx.results["validation_captured"] = ctx.files.path(FILES[VALIDATION][0])
+
+
+NOISIER = 1.5  # a window's standard error this many times the tour's median: an outlier
+
+
+def noisier_than_the_tour(caps: Captures) -> set[str]:
+    """The poses whose window mean is noisier, for either sensor, than NOISIER times the
+    median of the tour's windows (a stand still ringing, a knock: not the probe)."""
+    out: set[str] = set()
+    for sigma in (caps.acc_sigma_counts(), caps.mag_sigma_counts()):
+        if sigma is None:
+            continue
+        se = np.linalg.norm(sigma, axis=1)
+        out |= {p for p, s in zip(caps.pose_ids, se, strict=True)
+                if s > NOISIER * float(np.median(se))}
+    return out
 
 
 def recapture(ctx: Context, step: Step, pose_set: PoseSet, ids: list[str], filename: str,

@@ -42,7 +42,7 @@ import contextlib
 import dataclasses
 import itertools
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -56,6 +56,7 @@ from procedures.capture import (
     capture_pose,
     confirm_seated,
     ensure_homed,
+    noisier_than_the_tour,
     note_stand,
     plan,
     pose_set_digest,
@@ -70,7 +71,7 @@ from procedures.qualify import reference_equipment
 from procedures.thermal_sweep import run_sweep
 from procedures.tour import CALIBRATION, VALIDATION
 from procedures.write import as_left, same_probe, write_coefficients
-from rig.captures import CaptureLog, read_captures
+from rig.captures import CaptureLog, CaptureRow, Captures, overlay, read_captures
 from rig.devices import LAYOUT_TEMPERATURE_POLYNOMIAL
 from rig.errors import BadInput, DeviceError
 from rig.interrupts import critical
@@ -79,6 +80,9 @@ from rig.sleeve import ModbusSleeve, SleeveError, open_sleeve
 
 PROBE_TEMPERATURE_SAMPLES = 10  # averaged for each reading of the probe's temperature
 RATE_WINDOW_S = 60.0  # the probe's rate of change is judged over this much clock time
+# the validation windows a plateau's tour took again (every temperature's, in order)
+VALIDATION_RECAPTURES = "validation-recaptures.csv"
+RECAPTURES = "recaptures"  # its log among the run's capture logs
 
 
 class ProbeNotStable(DeviceError):
@@ -180,6 +184,13 @@ def _run(ctx: Context, sleeve: ModbusSleeve, sets: dict, names: dict[str, str]) 
             role: logs_stack.enter_context(CaptureLog(ctx.files.path(FILES[role][0])))
             for role in (CALIBRATION, VALIDATION)
         }
+
+        def recaptures() -> CaptureLog:  # the file made only when a window is taken again
+            if RECAPTURES not in logs:
+                logs[RECAPTURES] = logs_stack.enter_context(
+                    CaptureLog(ctx.files.path(VALIDATION_RECAPTURES)))
+            return logs[RECAPTURES]
+
         if cfg.method == "sweep":
             lo, hi = min(cfg.points_c), max(cfg.points_c)
             with ctx.step(f"sweep {lo:g} … {hi:g} °C") as step:
@@ -201,7 +212,8 @@ def _run(ctx: Context, sleeve: ModbusSleeve, sets: dict, names: dict[str, str]) 
                     ensure_homed(ctx)
                     note_stand(ctx)
                 tour_s = _tour(
-                    ctx, step, sleeve, sets[point.role], names, point, logs[point.role]
+                    ctx, step, sleeve, sets[point.role], names, point, logs[point.role],
+                    recaptures,
                 )
                 chamber.append({**soaked, "tour_s": round(tour_s, 1), "role": point.role})
                 previous_c = point.temperature_c
@@ -292,20 +304,39 @@ def _trace(history: list[tuple[float, float]], t0: float) -> list[list[float]]:
 
 
 def _tour(ctx: Context, step: Step, sleeve: ModbusSleeve, pose_set, names: dict[str, str],
-          point: Point, log: CaptureLog) -> float:
-    """The poses of one role at this temperature, the sleeve kept alive between them."""
+          point: Point, log: CaptureLog, recaptures: Callable[[], CaptureLog]) -> float:
+    """The poses of one role at this temperature, the sleeve kept alive between them; a
+    validation window noisier than the tour's others is captured again at once, while the
+    probe is at this temperature (verification has to judge it hours later)."""
     stops = plan(ctx, {point.role: pose_set}, names)
     t0, last_call = ctx.clock.now(), ctx.clock.now()
-    temps = []
+    where = f"tour at {point.temperature_c:g} °C"
+    rows: dict[str, CaptureRow] = {}
+    poses: dict[str, Pose] = {}
     for stop in stops:
         if ctx.clock.now() - last_call >= ctx.config.sleeve.keepalive_s / 2:
-            sleeve.check(f"tour at {point.temperature_c:g} °C")
+            sleeve.check(where)
             last_call = ctx.clock.now()
         pid = f"{stop.pose_id}@{point.temperature_c:g}"
         row, _ = capture_pose(ctx, step, pid, stop.pose, samples_for(ctx, point.role))
         log.append(row)
-        temps.append(row.temperature_c)
-    sleeve.check(f"tour at {point.temperature_c:g} °C")
+        rows[pid], poses[pid] = row, stop.pose
+    for _ in range(ctx.config.calibration.recaptures if point.role == VALIDATION else 0):
+        # as verification does on the EOL (procedures.verify): a stand still ringing or a
+        # knock makes U, not the probe; a noise every window shares stays
+        noisy = sorted(noisier_than_the_tour(Captures.from_rows(list(rows.values()), where)))
+        if not noisy:
+            break
+        ctx.emit("message", text=f"recapturing {', '.join(noisy)}: noisier than the "
+                                 f"{where}'s other windows")
+        step.record["data"].setdefault("recaptured", []).append(noisy)
+        sleeve.check(where)
+        for pid in noisy:
+            row, _ = capture_pose(ctx, step, pid, poses[pid], samples_for(ctx, VALIDATION))
+            recaptures().append(row)
+            rows[pid] = row
+    sleeve.check(where)
+    temps = [row.temperature_c for row in rows.values()]
     spent = ctx.clock.now() - t0
     t = np.array([x for x in temps if x is not None], float)
     step.measure(f"{point.role}_poses_captured", len(stops), "poses")
@@ -379,6 +410,9 @@ def _verify(ctx: Context, coefficients: ThermalCoefficients) -> bool:
     limits = qc.Limits(**dataclasses.asdict(ctx.config.limits))
     with ctx.step("verify") as step:
         caps = read_captures(ctx.files.path(FILES[VALIDATION][0]))
+        again = ctx.files.path(VALIDATION_RECAPTURES)
+        if again.exists():  # the windows captured again at their temperature take the place
+            caps = overlay(caps, read_captures(again))
         result = check_thermal(
             coefficients, caps.poses_deg, caps.acc, caps.mag, caps.temperature_c, limits,
             caps.pose_ids, saturation_counts=probe_counts_limit(ctx),
@@ -393,7 +427,8 @@ def _verify(ctx: Context, coefficients: ThermalCoefficients) -> bool:
             for q in (INC, AZ):
                 step.measure(f"{q.max_key}_at_{t}", row[q.max_key], q.unit,
                              Limit.within(getattr(limits, q.limit_key)))
-        for line in result.result.failures:
+        # a U above max_u_fraction of its limit leaves the probe unjudged (calib.qc)
+        for line in result.result.too_uncertain_reasons() or result.result.failures:
             step.fail(line)
         step.record["data"].update(per_temperature=per, verdict=result.result.verdict,
                                    limits=dataclasses.asdict(limits))

@@ -17,13 +17,11 @@ import hashlib
 import json
 from typing import Any
 
-import numpy as np
-
 from calib import qc
 from calib.errors import CalibrationError
 from calib.model import ProbeCoefficients
 from calib.quantities import ANGLES, QUANTITIES
-from procedures.capture import capture_sets, pose_sets, recapture
+from procedures.capture import capture_sets, noisier_than_the_tour, pose_sets, recapture
 from procedures.fit import probe_counts_limit
 from procedures.tour import VALIDATION
 from rig.captures import Captures, overlay, read_captures
@@ -90,22 +88,6 @@ def _as_found(
     return {**where, **{k: report[k] for k in keep}}
 
 
-NOISIER = 1.5  # a window's standard error this many times the tour's median: an outlier
-
-
-def _noisier_than_the_tour(caps: Captures) -> set[str]:
-    """The poses whose window mean is noisier, for either sensor, than NOISIER times the
-    median of the validation tour's windows."""
-    out: set[str] = set()
-    for sigma in (caps.acc_sigma_counts(), caps.mag_sigma_counts()):
-        if sigma is None:
-            continue
-        se = np.linalg.norm(sigma, axis=1)
-        out |= {p for p, s in zip(caps.pose_ids, se, strict=True)
-                if s > NOISIER * float(np.median(se))}
-    return out
-
-
 def verify(ctx: Context) -> None:
     coefficients = run_coefficients(ctx)
     limits = qc.Limits(**dataclasses.asdict(ctx.config.limits))
@@ -138,7 +120,7 @@ def verify(ctx: Context) -> None:
             # a window noisier than the tour's others (a stand still ringing, a knock) makes
             # U, not the probe: those poses are captured again before anything is judged (a
             # noise every window has, vibration, is no better for capturing again)
-            outliers = _noisier_than_the_tour(caps)
+            outliers = noisier_than_the_tour(caps)
             noisy = sorted({t.pose for t in result.too_uncertain
                             if "validation" in t.causes and t.pose in outliers})
             if not noisy:

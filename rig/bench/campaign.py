@@ -68,6 +68,7 @@ class Campaign(Checks):
         self.journaled: list[tuple[int, Path, dict[str, Any]]] = []
         self.owed: list[tuple[int, Path]] = []  # reports the disk refused: drawn next start
         self.last_run: tuple[int, str] | None = None  # (sequence, started_at) of the last run
+        self.unsequenced: list[tuple[str, Scenario, Path]] = []
         self.follow: str | None = None  # the probe put back after a kill in its write
         self.checked = 0
 
@@ -136,7 +137,8 @@ class Campaign(Checks):
         if recorded is not None:
             self._check_files(where, recorded, killed or journaled or owed)
             self._check_identify(where, recorded, serial)
-            self._check_sequence(where, s, recorded)
+        if run_dir is not None:
+            self._check_sequence(where, s, run_dir)
         self._check_eeprom(where, eeprom, serial, previous, written_crc, killed, recorded)
         if doc is not None and doc.get("run_id") is not None:
             self._check_truth(where, doc, eeprom, previous)
@@ -162,11 +164,11 @@ class Campaign(Checks):
             proc.send_signal(signal.SIGKILL)
             return
         signum = signal.SIGINT if "sigint" in s.action else signal.SIGTERM
-        if not _handles(proc.pid, signum):
+        if not _rig_handles_signals(proc.pid):
             # Python itself is still starting: nothing of rig's has run, nothing can answer
             # (README, "The end-of-line calibration"); the signal waits for rig's handler
             self.tally["signals held until rig's handler was in place"] += 1
-            while proc.poll() is None and not _handles(proc.pid, signum):
+            while proc.poll() is None and not _rig_handles_signals(proc.pid):
                 time.sleep(0.001)
             if proc.poll() is not None:
                 return
@@ -224,12 +226,14 @@ class Campaign(Checks):
                                        f"EEPROM says 0x{want:08X}")
 
 
-def _handles(pid: int, signum: int) -> bool:
-    """Whether process ``pid`` has a handler of its own for ``signum`` (SigCgt)."""
+def _rig_handles_signals(pid: int) -> bool:
+    """Whether process ``pid`` has run rig's first lines, which catch SIGINT and then
+    SIGTERM (``rig.__main__``). SIGTERM's bit of SigCgt tells: Python's own start-up
+    catches SIGINT already (its KeyboardInterrupt), long before rig has run."""
     try:
         for line in Path(f"/proc/{pid}/status").read_text().splitlines():
             if line.startswith("SigCgt:"):
-                return bool(int(line.split()[1], 16) >> (signum - 1) & 1)
+                return bool(int(line.split()[1], 16) >> (signal.SIGTERM - 1) & 1)
     except (OSError, ValueError):
         pass
     return False

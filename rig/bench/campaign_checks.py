@@ -72,6 +72,7 @@ class Checks:
     owed: list[tuple[int, Path]]
     journaled: list[tuple[int, Path, dict[str, Any]]]
     last_run: tuple[int, str] | None
+    unsequenced: list[tuple[str, Scenario, Path]]  # runs whose record was not yet written
     root: Path  # the campaign's directory: station configs, logs, the records below it
     follow: str | None  # the probe put back in the fixture after a kill in its write
 
@@ -231,11 +232,24 @@ class Checks:
 
     def _check_sequence(self, where: str, s: Scenario, run_dir: Path) -> None:
         """Each run has the next number of the station's count; one that starts before the
-        previous run (a clock stepped back) says so in its record."""
+        previous run (a clock stepped back) says so in its record. A run whose record is
+        still in its journal (the disk was full) is checked when the next start has written
+        it, before that run — it is the run the next one follows."""
+        if not (run_dir / "run.json").exists():
+            self.unsequenced.append((where, s, run_dir))
+            return
+        for earlier in self.unsequenced:  # none left has a record: killed before any save
+            if (earlier[2] / "run.json").exists():
+                self._check_next_in_sequence(*earlier)
+        self.unsequenced.clear()
+        self._check_next_in_sequence(where, s, run_dir)
+
+    def _check_next_in_sequence(self, where: str, s: Scenario, run_dir: Path) -> None:
         try:
             record = json.loads((run_dir / "run.json").read_text())
         except (OSError, ValueError):
-            return  # a run killed before its first save
+            self.violations.append(f"{where}: run.json cannot be read")
+            return
         number, started = record.get("sequence"), record.get("started_at")
         if not isinstance(number, int):
             self.violations.append(f"{where}: run.json has no sequence number ({number!r})")

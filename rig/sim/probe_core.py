@@ -146,6 +146,26 @@ def _abort(code: int) -> SdoAbortedError:
     return SdoAbortedError(code)
 
 
+class _Noise:
+    """A generator of sensor noise and its vibration (an Ornstein–Uhlenbeck process,
+    stationary from the first sample, exact over any gap between samples)."""
+
+    def __init__(self, rng: np.random.Generator) -> None:
+        self.rng = rng
+        self._vib, self._vib_t = np.zeros(3), None
+
+    def vibration_g(self, t: float, sigma_mg: float, correlation_s: float) -> np.ndarray:
+        """The vibration at ``t`` (g, probe frame) of 1σ ``sigma_mg`` per axis."""
+        sigma = sigma_mg * 1e-3
+        if self._vib_t is None:
+            self._vib = self.rng.normal(0.0, sigma, 3)
+        else:
+            rho = np.exp(-max(t - self._vib_t, 0.0) / correlation_s)
+            self._vib = rho * self._vib + np.sqrt(1.0 - rho**2) * self.rng.normal(0.0, sigma, 3)
+        self._vib_t = t
+        return self._vib
+
+
 class ProbeFirmware:
     """One power-on session of the INC-3AM: everything in RAM is lost at power-off.
 
@@ -163,9 +183,13 @@ class ProbeFirmware:
         self.sample_rate_hz = int(self.od[odm.SAMPLE_RATE].default)
         self.heartbeat_ms = int(self.od[odm.HEARTBEAT_TIME].default)
         self._boot_t = hw.world.clock.now()
-        self._rng = np.random.default_rng([hw.serial_number, hw.stats.boots])
+        # the streamed samples draw their noise from a generator of their own, so they are
+        # the same samples however late the sampling thread ran while the stream was off
+        # (it then takes a timing-dependent few of the samples due, only the latest seen)
+        self._noise = {on: _Noise(np.random.default_rng([hw.serial_number, hw.stats.boots,
+                                                         int(on)]))
+                       for on in (False, True)}
         self._counter = hw.counter_start
-        self._vib, self._vib_t = np.zeros(3), None
         self._blocks: dict[int, CalibrationBlock | None] = {s: self._valid(s) for s in (1, 2)}
         self.active = self._power_up_slot()
         self.latest = self._take(self._boot_t)
@@ -324,19 +348,6 @@ class ProbeFirmware:
             )
         return body + heating, thermometer_body + lagged
 
-    def _vibration_g(self, t: float) -> np.ndarray:
-        """The vibration at ``t`` (g, probe frame): an Ornstein–Uhlenbeck process,
-        stationary from the first sample, of 1σ ``vibration_mg`` per axis."""
-        s = self.hw.settings
-        sigma = s.vibration_mg * 1e-3
-        if self._vib_t is None:
-            self._vib = self._rng.normal(0.0, sigma, 3)
-        else:
-            rho = np.exp(-max(t - self._vib_t, 0.0) / s.vibration_correlation_s)
-            self._vib = rho * self._vib + np.sqrt(1.0 - rho**2) * self._rng.normal(0.0, sigma, 3)
-        self._vib_t = t
-        return self._vib
-
     def _take(self, t: float) -> SimSample:
         hw = self.hw
         gravity_g, field_ut = hw.world.probe_vectors(t)
@@ -345,9 +356,10 @@ class ProbeFirmware:
         acc_w, acc_b, mag_w, mag_b = hw.sensors_at(temperature_c)
         acc = acc_w @ gravity_g + acc_b
         mag = mag_w @ field_ut + mag_b
+        source = self._noise[self._streaming]
         if s.vibration_mg:
-            acc = acc + acc_w @ self._vibration_g(t)
-        noise = self._rng.normal(0.0, 1.0, 6) * hw.noise_counts
+            acc = acc + acc_w @ source.vibration_g(t, s.vibration_mg, s.vibration_correlation_s)
+        noise = source.rng.normal(0.0, 1.0, 6) * hw.noise_counts
         raw = np.concatenate([acc, mag]) + noise
         if hw.stuck_channel is not None:
             raw[hw.stuck_channel] = s.stuck_counts

@@ -3,6 +3,7 @@ TCP), unpaced on the virtual clock: hours of chamber time in seconds of wall tim
 refusal and fault leaves the sleeve off and the probe's previous calibration active."""
 
 import dataclasses
+import importlib
 
 import numpy as np
 import pytest
@@ -152,3 +153,51 @@ def test_a_probe_that_never_soaks_stops_the_run(tmp_path):
     step = _step(result, "plateau 10 °C")
     assert step["status"] == "error" and step["data"]["soak_trace"]
     assert after == before and not running
+
+
+def test_a_too_uncertain_verification_fails_the_run_with_its_reason_and_writes_nothing(
+        tmp_path, monkeypatch):
+    # a validation window noisier than its plateau's others is captured again there at once
+    # (here the first of each validation tour, once) and verification judges the new one;
+    # a U above max_u_fraction (here 1 %) of its limit leaves the probe unjudged: the run
+    # fails naming it, nothing is written — never a pass that leaves the probe as it was
+    thermal = importlib.import_module("procedures.thermal")
+    taken, judged = [], []
+
+    def first_pose_once(caps):
+        temperature = caps.pose_ids[0].split("@")[1]
+        if any(p.endswith(f"@{temperature}") for p in taken):
+            return set()
+        taken.append(caps.pose_ids[0])
+        return {caps.pose_ids[0]}
+
+    def check_thermal(coefficients, poses, acc, *args, **kw):
+        judged.append((args[3], acc))  # (mag, temperature_c, limits, pose_ids, …)
+        return real_check(coefficients, poses, acc, *args, **kw)
+
+    real_check = thermal.check_thermal
+    monkeypatch.setattr(thermal, "noisier_than_the_tour", first_pose_once)
+    monkeypatch.setattr(thermal, "check_thermal", check_thermal)
+    config = _config(tmp_path)
+    config = dataclasses.replace(
+        config, limits=dataclasses.replace(config.limits, max_u_fraction=0.01))
+    result, before, after, running, _ = _thermal(config)
+    verify = _step(result, "verify")
+    assert result.status == "fail" and verify["status"] == "fail", result.error
+    assert verify["data"]["verdict"] == "too uncertain"
+    assert result.record["summary"]["reason"].startswith("too uncertain to judge")
+    assert result.record["summary"]["coefficients_written"] is False
+    assert "write" not in [s["name"] for s in result.record["steps"]]
+    assert after.crc == before.crc and not running
+    run_dir = tmp_path / "PR-000123" / result.run_id
+    again = read_captures(run_dir / thermal.VALIDATION_RECAPTURES)
+    assert list(again.pose_ids) == taken and [p.split("@")[1] for p in taken] == ["25", "55"]
+    for pid in taken:
+        temperature = pid.split("@")[1]
+        assert _step(result, f"validate {temperature} °C")["data"]["recaptured"] == [[pid]]
+    (ids, acc), = judged  # the window taken again is the one judged, not the first
+    first = read_captures(run_dir / "validation.csv")
+    for pid in taken:
+        k, j = list(ids).index(pid), list(again.pose_ids).index(pid)
+        np.testing.assert_array_equal(acc[k], again.acc[j])
+        assert not np.array_equal(acc[k], first.acc[list(first.pose_ids).index(pid)])

@@ -5,6 +5,7 @@ import dataclasses
 import importlib
 
 import procedures
+from procedures.capture import noisier_than_the_tour
 from rig.captures import read_captures
 from rig.config import CaptureConfig
 from rig.runner import RunOptions
@@ -26,9 +27,9 @@ def _captures(tmp_path, acc_std):
 
 
 def test_only_a_window_noisier_than_the_tours_others_is_an_outlier(tmp_path):
-    assert verify._noisier_than_the_tour(_captures(tmp_path, [5, 5.5, 4.5, 5, 22, 5])) == {
+    assert noisier_than_the_tour(_captures(tmp_path, [5, 5.5, 4.5, 5, 22, 5])) == {
         "V05"}
-    assert verify._noisier_than_the_tour(_captures(tmp_path, [9, 10, 11, 10, 9, 10])) == set()
+    assert noisier_than_the_tour(_captures(tmp_path, [9, 10, 11, 10, 9, 10])) == set()
 
 
 def test_the_windows_the_rule_names_are_captured_again_and_judged(tmp_path, monkeypatch):
@@ -36,7 +37,7 @@ def test_the_windows_the_rule_names_are_captured_again_and_judged(tmp_path, monk
     # outliers (here: all) are captured again, twice at most, into files of the run
     config = dataclasses.replace(_config(tmp_path),
                                  capture=CaptureConfig(validation_samples_per_pose=6))
-    monkeypatch.setattr(verify, "_noisier_than_the_tour", lambda caps: set(caps.pose_ids))
+    monkeypatch.setattr(verify, "noisier_than_the_tour", lambda caps: set(caps.pose_ids))
     result = procedures.execute(RunOptions("eol"), config, sim=True)
     step = next(s for s in result.record["steps"] if s["name"] == "verify")
     again = step["data"]["recaptured"]

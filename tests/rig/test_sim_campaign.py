@@ -2,9 +2,12 @@
 checks and reports — here two short runs: one killed with SIGKILL, one that refuses the
 probe in the fixture (and so first reconciles the killed one)."""
 
+import subprocess
+import sys
+
 import pytest
 
-from rig.bench.campaign import Campaign, Scenario, report
+from rig.bench.campaign import Campaign, Scenario, _rig_handles_signals, report
 
 
 def test_the_campaign_runs_checks_and_reports(tmp_path, capsys):
@@ -20,24 +23,45 @@ def test_the_campaign_runs_checks_and_reports(tmp_path, capsys):
     assert "2 runs checked" in shown and "violations: 0" in shown
 
 
-@pytest.mark.timeout(900)  # three EOLs of its own, each a process: minutes on a busy CI
+def test_a_signal_waits_for_rig_s_own_handlers_not_python_s():
+    """Python catches SIGINT from its own start-up (its KeyboardInterrupt), long before
+    rig's first line has run; rig's first lines catch SIGTERM too, and only that tells the
+    campaign rig's handlers are in place (a SIGINT sent before then is Python's)."""
+    waiting = "import sys; print(flush=True); sys.stdin.read()"
+    for code, rig_s in ((waiting, False), ("import rig.__main__; " + waiting, True)):
+        proc = subprocess.Popen([sys.executable, "-c", code], stdin=subprocess.PIPE,
+                                stdout=subprocess.PIPE, text=True)
+        try:
+            proc.stdout.readline()  # past the imports: the handlers are what they will be
+            assert _rig_handles_signals(proc.pid) is rig_s, code
+        finally:
+            proc.communicate("")
+
+
+@pytest.mark.timeout(900)  # four EOLs of their own, each a process: minutes on a busy CI
 def test_the_campaign_checks_full_disks_damaged_indexes_and_clock_steps(tmp_path):
-    """Issue 20's faults: a disk that fills after the write (the outcome kept in the journal
+    """Issue 20's faults: a disk full from the first save (the outcome kept in the journal
     and written as the record by the next run), a damaged runs.db and sequence file, a
-    clock stepped back a day."""
+    clock stepped forward an hour and then back a day. The run whose record waited in the
+    journal started before the hour-ahead run: its record, once written, must say so, and
+    the run after it is judged against it, not against the run before."""
     campaign = Campaign(tmp_path, seed=0)
-    campaign.run(0, Scenario("disk", "full at write:end",
-                             toml={"sim.records": {"full_at": "write:end"}}), "PR-000123")
+    campaign.run(0, Scenario("clock", "clock +3600 s",
+                             toml={"sim.records": {"clock_step_s": 3600.0}}), "PR-000123")
+    campaign.run(1, Scenario("disk", "full at identify",
+                             toml={"sim.records": {"full_at": "identify"}}), "PR-000123")
     assert campaign.journaled and campaign.tally["failed saves kept in the journal"] == 1
-    campaign.run(1, Scenario("index", "runs.db and sequence garbage",
+    assert len(campaign.unsequenced) == 1  # no run.json yet: its journal holds the record
+    campaign.run(2, Scenario("index", "runs.db and sequence garbage",
                              damage="runs.db and sequence garbage"), "PR-000123")
     assert campaign.tally["journals written as records"] == 1
-    campaign.run(2, Scenario("clock", "clock -86400 s",
+    assert campaign.unsequenced == [] and campaign.tally["clock steps back seen"] == 1
+    campaign.run(3, Scenario("clock", "clock -86400 s",
                              toml={"sim.records": {"clock_step_s": -86400.0}}), "PR-000123")
     assert campaign.violations == []
-    assert campaign.tally["clock steps back seen"] == 1
-    assert campaign.tally["answers checked against the EEPROM"] == 3
-    assert campaign.tally["sequence numbers checked"] == 3
+    assert campaign.tally["clock steps back seen"] == 2
+    assert campaign.tally["answers checked against the EEPROM"] == 4
+    assert campaign.tally["sequence numbers checked"] == 4
 
 
 @pytest.mark.timeout(1200)  # five EOLs and a daemon of their own, each a process
