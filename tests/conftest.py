@@ -19,6 +19,13 @@ if "PYTEST_XDIST_WORKER" in os.environ:
     os.environ.pop("COLUMNS", None)
 
 
+def pytest_xdist_auto_num_workers(config):
+    """``-n auto``: a worker more than the cores. A third of the suite's wall time waits
+    (on daemons, Chromium, the `rig` processes it starts) with a core idle; on 2 cores the
+    suite took 650 s with 2 workers and 508 s with 3, every test passing both ways."""
+    return len(os.sched_getaffinity(0)) + 1
+
+
 @pytest.fixture(autouse=True)
 def records_home(tmp_path, monkeypatch):
     """$XDG_DATA_HOME for this test (and the processes it starts): its default records
