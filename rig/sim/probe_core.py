@@ -50,7 +50,7 @@ from rig.probe.block import (
     decode_block,
     largest_block,
 )
-from rig.sim.world import World
+from rig.sim.world import PastStates, World
 
 INT16 = (-32768, 32767)
 BOOT_TIME_S = 0.1  # clock seconds a reboot keeps the probe silent
@@ -479,6 +479,7 @@ class SimProbe:
         self._sensors = self._sensor_polynomial()
         self._sensors_cache: tuple[int, tuple] | None = None
         self._body: tuple[float, float, float] | None = None  # (clock time, body, thermometer)
+        self._past_body = PastStates()
         if s.state_dir is None:
             raise BadInput("[sim.probe] state_dir: not set (SimBench puts it in the records dir)")
         self.eeprom = Eeprom(Path(s.state_dir) / f"{self.serial}.eeprom")
@@ -542,6 +543,10 @@ class SimProbe:
             if self._body is None:
                 air = self.world.air_temperature_c(t, s.ambient_c)
                 self._body = (t, air, air)
+                self._past_body.add(t, (air, air))
+            past = self._past_body.at(t)
+            if past is not None:  # asked late: a sample the sampling thread still owed
+                return past[0], past[1]
             t_body, temp, thermometer = self._body
             while t_body < t:
                 step = min(1.0, t - t_body)
@@ -555,6 +560,7 @@ class SimProbe:
                 else:
                     thermometer = temp
                 t_body += step
+                self._past_body.add(t_body, (temp, thermometer))
             self._body = (max(t_body, self._body[0]), temp, thermometer)
             return temp, thermometer
 

@@ -27,7 +27,7 @@ from dataclasses import dataclass
 
 from rig.clock import Clock
 from rig.config import SimSleeveConfig
-from rig.sim.world import World
+from rig.sim.world import PastStates, World
 
 # holding registers
 SETPOINT, RAMP, COMMAND, BAND = 0, 1, 2, 3
@@ -89,6 +89,8 @@ class SimSleeve:
         self._first_run: float | None = None
         self.heating = self.cooling = False
         self.history: list[tuple[float, float, bool]] = []  # (t, air, running) per minute
+        self._past = PastStates()
+        self._past.add(self._t, (self.air_c,))
 
     # ------------------------------------------------------------------ physics
 
@@ -97,6 +99,9 @@ class SimSleeve:
 
     def air_temperature_c(self, t: float) -> float:
         with self._lock:
+            past = self._past.at(t)
+            if past is not None:  # asked late (a sample the probe's thread still owes)
+                return past[0]
             self._advance(t)
             return self.air_c
 
@@ -116,6 +121,7 @@ class SimSleeve:
                 self._raise(f.alarm_code)
             self._step(step)
             self._t += step
+            self._past.add(self._t, (self.air_c,))
             if self.air_c > CUT_OUT_C and not self.alarm:
                 self._raise(ALARM_OVER_TEMPERATURE)
             within = self.running and abs(self.air_c - self.setpoint_c) <= self.band_c

@@ -9,6 +9,7 @@ gravity and field vectors in its own frame at the current clock time.
 
 from __future__ import annotations
 
+import bisect
 import functools
 import threading
 from dataclasses import dataclass, field
@@ -19,6 +20,36 @@ from numpy.typing import NDArray
 
 from calib import frames
 from rig.clock import Clock
+
+
+class PastStates:
+    """What a model stepped lazily (from wherever it was last asked to now) was at each
+    time it was stepped to, so a question about an earlier time — a device thread that
+    runs late asks for the samples it owes, after the station's own questions moved the
+    model on — gets that time's state (linear in between), never the present's."""
+
+    def __init__(self, keep: int = 1 << 15) -> None:
+        self._keep = keep
+        self._t: list[float] = []
+        self._states: list[tuple[float, ...]] = []
+
+    def add(self, t: float, state: tuple[float, ...]) -> None:
+        self._t.append(t)
+        self._states.append(state)
+        if len(self._t) > 2 * self._keep:  # forget the oldest half: amortised O(1)
+            del self._t[: self._keep], self._states[: self._keep]
+
+    def at(self, t: float) -> tuple[float, ...] | None:
+        """The state at ``t`` if ``t`` is before the last state added (else None)."""
+        if not self._t or t >= self._t[-1]:
+            return None
+        k = bisect.bisect_right(self._t, t)
+        if k == 0:
+            return self._states[0]
+        t0, t1 = self._t[k - 1], self._t[k]
+        w = (t - t0) / (t1 - t0) if t1 > t0 else 1.0
+        return tuple(a + w * (b - a)
+                     for a, b in zip(self._states[k - 1], self._states[k], strict=True))
 
 
 class OrientationSource(Protocol):

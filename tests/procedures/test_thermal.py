@@ -22,8 +22,9 @@ from rig.station import open_station
 def _config(tmp_path, firmware="2.5.0", faults=None, **thermal):
     c = StationConfig()
     probe = dataclasses.replace(c.sim.probe, firmware=firmware, thermal_tau_s=60.0)
+    # the stand's power-up and repeatability drawn from a seed: every run the same run
     sim = dataclasses.replace(
-        c.sim, time_scale=0.0, probe=probe,
+        c.sim, time_scale=0.0, probe=probe, stand=dataclasses.replace(c.sim.stand, seed=11),
         sleeve=SimSleeveConfig(faults=faults or SleeveFaults()),
     )
     settings = {"points_c": (10.0, 40.0, 70.0), "validation_points_c": (25.0, 55.0),

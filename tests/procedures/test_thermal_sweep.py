@@ -47,10 +47,10 @@ def test_a_sweep_tours_while_the_sleeve_ramps_and_the_fit_undoes_the_thermometer
     assert "the calibration poses toured" in report and "swept the probe over 15 … 45 °C" in report
     assert np.ptp(caps.temperature_c) > 28  # every row at its own temperature
     lag = _step(result, "fit")["data"]["thermometer_lag"]
-    # estimated from this short sweep: 30 ± 2 s on a quiet host, up to 38 s beside two
-    # CPU-bound loops (the simulated bench's timing under load moves the turn and the rows
-    # a little; the calibrator's own accuracy is tests/calib/test_thermal_sweep.py's)
-    assert lag["mode"] == "estimated" and abs(lag["lag_s"] - 30.0) < max(3 * lag["se_s"], 10.0)
+    # estimated from this short sweep: 35.0 ± 1.8 s, quiet or beside two CPU-bound loops
+    # (the stand's seed makes every run the same run); the calibrator's own accuracy over
+    # a whole sweep is tests/calib/test_thermal_sweep.py's
+    assert lag["mode"] == "estimated" and abs(lag["lag_s"] - 30.0) < 3 * lag["se_s"]
     per = _step(result, "verify")["data"]["per_temperature"]
     # toured once as the probe passed 30 °C (heating at 20 °C/min: its mean a little on)
     assert len(per) == 1 and 29.0 < per[0]["temperature_c"] < 45.0 and per[0]["pass"]
