@@ -111,8 +111,10 @@ SIGNALS = (signal.SIGINT, signal.SIGTERM)
 def on_signal(signum: int, frame: object) -> None:
     """rig's handler of SIGINT and SIGTERM while no command has its own: an interrupt
     (``SignalInterrupt``, a ``KeyboardInterrupt``) that names the signal, answered at the
-    top (``answer``); nothing once the outcome is out."""
-    if _state.answered:
+    top (``answer``); nothing once one has been raised or the outcome is out."""
+    if _state.answered or _state.signal is not None:
+        # the outcome is out, or an interrupt is already on its way to ``answer`` (every
+        # handler on the way re-raises it): a second one would only cut that way short
         return
     _state.signal = signal.Signals(signum).name
     raise SignalInterrupt(f"interrupted by {_state.signal}")

@@ -101,6 +101,27 @@ def test_a_signal_after_the_answer_changes_nothing(capsys):
             signal.signal(s, handler)
 
 
+def test_a_second_signal_while_the_first_interrupt_unwinds_cuts_nothing(capsys):
+    """A double Ctrl-C while rig loads: the second signal comes while the first interrupt
+    is still on its way to ``answer`` (the fault campaign caught one in an import, with a
+    traceback and no answer). It is the same interrupt: one answer, naming the first."""
+    usual = {s: signal.getsignal(s) for s in interrupts.SIGNALS}
+    try:
+        interrupts.install()
+        with pytest.raises(KeyboardInterrupt, match="interrupted by SIGINT"):
+            try:
+                signal.raise_signal(signal.SIGINT)
+            finally:  # a handler on the way up (closing what was opened) …
+                signal.raise_signal(signal.SIGTERM)  # … is not cut short
+                signal.raise_signal(signal.SIGINT)
+        assert interrupts.answer(["eol", "--json"]) == 4
+        assert json.loads(capsys.readouterr().out)["error"].startswith(
+            "interrupted by SIGINT before the run began")
+    finally:
+        for s, handler in usual.items():
+            signal.signal(s, handler)
+
+
 @pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGINT])
 def test_one_signal_during_the_write_ends_the_run_aborted_with_the_write_done(
         tmp_path, monkeypatch, signum):
