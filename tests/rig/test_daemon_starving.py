@@ -141,9 +141,11 @@ LIMIT = 1024  # systemd's default hard open-file limit
 HOLDERS = 1100  # more clients that connect, ask for the event stream and hold, than that
 
 
-def _hold_streams(port, n, timeout_s):
+def _hold_streams(port, n, timeout_s, quiet_s=2.0):
     """``n`` sockets that connect to the daemon without blocking and, as each connection
-    completes (the kernel's backlog may keep some waiting), ask for the event stream."""
+    completes, ask for the event stream; done when ``quiet_s`` pass with none completing.
+    The kernel completes a handshake for the daemon's accepted connections and for its
+    listen backlog, whatever the daemon's load; the rest stay pending (a full backlog)."""
     import select
 
     pending, poll = {}, select.poll()
@@ -156,8 +158,10 @@ def _hold_streams(port, n, timeout_s):
     held = list(pending.values())
     ask = f"GET /api/events HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\n\r\n".encode()
     deadline = time.monotonic() + timeout_s
-    while pending and time.monotonic() < deadline:
-        for fd, _ in poll.poll(500):
+    last = time.monotonic()
+    while pending and time.monotonic() < min(deadline, last + quiet_s):
+        for fd, _ in poll.poll(200):
+            last = time.monotonic()
             sock = pending.pop(fd)
             poll.unregister(fd)
             if sock.getsockopt(socket.SOL_SOCKET, socket.SO_ERROR) == 0:
@@ -210,9 +214,9 @@ def test_at_a_1024_file_limit_clients_that_connect_and_hold_starve_no_run(tmp_pa
         def fds():
             return len(list((Path("/proc") / str(proc.pid) / "fd").iterdir()))
 
-        poll_until(lambda: ask("GET", "/api/status")["state"], "the daemon to serve",
-                   accept=lambda s: s in ("waiting-for-probe", "device-error"),
-                   timeout_s=WAIT_S)
+        # the probe put in as soon as the daemon answers (with the fixture empty it would
+        # listen heartbeat_timeout_s, 30 s here, before it said "waiting-for-probe")
+        poll_until(lambda: ask("GET", "/api/status")["state"], "the daemon to serve")
         ask("POST", "/api/sim/probe", {"action": "insert"})
         poll_until(lambda: ask("GET", "/api/status")["state"], "the probe to be seen",
                    accept=lambda s: s == "ready", timeout_s=WAIT_S)
