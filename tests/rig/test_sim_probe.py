@@ -158,6 +158,35 @@ def test_a_sample_taken_while_the_stream_was_off_is_never_sent_however_late_the_
     assert len(times) == 20 and min(times) > on_at  # only the stream's own 0.2 s
 
 
+def test_the_streamed_samples_are_the_same_however_the_thread_ran_while_the_stream_was_off(
+    tmp_path,
+):
+    # with the stream off the sampling thread takes only the latest of the samples due when
+    # it wakes, so how many it takes depends on the host; the streamed samples draw their
+    # noise (and vibration) from a generator of their own: a dry run is the same run
+    streamed, counted = [], []
+    for wakes in (1, 50):
+        clock = VirtualClock()
+        state = tmp_path / f"wakes-{wakes}"
+        state.mkdir()
+        probe = settings(state, vibration_mg=0.5, vibration_correlation_s=0.05)
+        with SimSerialProbe(World(clock.devices, source=FixedPose(POSE)), probe) as sim:
+            fw = sim.firmware
+            with fw._lock:  # the test is the sampling thread here
+                for _ in range(wakes):
+                    clock.sleep(1.0 / wakes)
+                    fw.catch_up()
+                taken_off = sim.stats.samples_taken
+                fw.set_streaming(True)
+                clock.sleep(0.2)
+                fw.catch_up()
+                fw.set_streaming(False)
+            streamed.append([(s.t, s.acc, s.mag) for s in sim.history if s.t > 1.0 + 1e-9])
+            counted.append(taken_off)
+    assert counted[0] == counted[1] == 100  # 1 s at 100 Hz, each counted, taken or skipped
+    assert len(streamed[0]) == 20 and streamed[0] == streamed[1]
+
+
 def test_outputs_are_rounded_and_clipped_to_integer16(tmp_path):
     world = World(ManualClock(), source=FixedPose(POSE), disturbance_ut=np.array([0, 0, 400.0]))
     with SimSerialProbe(world, settings(tmp_path, acc_noise_mg=0, mag_noise_ut=0)) as sim:
