@@ -82,7 +82,6 @@ PROBE_TEMPERATURE_SAMPLES = 10  # averaged for each reading of the probe's tempe
 RATE_WINDOW_S = 60.0  # the probe's rate of change is judged over this much clock time
 # the validation windows a plateau's tour took again (every temperature's, in order)
 VALIDATION_RECAPTURES = "validation-recaptures.csv"
-RECAPTURES = "recaptures"  # its log among the run's capture logs
 
 
 class ProbeNotStable(DeviceError):
@@ -184,12 +183,13 @@ def _run(ctx: Context, sleeve: ModbusSleeve, sets: dict, names: dict[str, str]) 
             role: logs_stack.enter_context(CaptureLog(ctx.files.path(FILES[role][0])))
             for role in (CALIBRATION, VALIDATION)
         }
+        opened: list[CaptureLog] = []
 
         def recaptures() -> CaptureLog:  # the file made only when a window is taken again
-            if RECAPTURES not in logs:
-                logs[RECAPTURES] = logs_stack.enter_context(
-                    CaptureLog(ctx.files.path(VALIDATION_RECAPTURES)))
-            return logs[RECAPTURES]
+            if not opened:
+                opened.append(logs_stack.enter_context(
+                    CaptureLog(ctx.files.path(VALIDATION_RECAPTURES))))
+            return opened[0]
 
         if cfg.method == "sweep":
             lo, hi = min(cfg.points_c), max(cfg.points_c)
