@@ -179,7 +179,13 @@ def test_a_rollback_that_reports_success_unchecked_is_not_believed(tmp_path):
     ("ascii-serial", "its identity cannot be trusted"),
 ])
 def test_a_driver_fault_ends_the_eol_as_a_device_error(tmp_path, name, words):
-    result, active = _eol(_config(tmp_path, name))
+    config = _config(tmp_path, name)
+    if name == "ascii-counter8":
+        # windows of 50 samples see the 8-bit wrap (every 2.56 s) only when one happens to
+        # straddle it, and one that does not is read right; 300 samples straddle it always
+        config = dataclasses.replace(config, capture=dataclasses.replace(
+            config.capture, samples_per_pose=300))
+    result, active = _eol(config)
     _never_a_false_pass(result, active)
     assert (result.status, result.exit_code) == ("error", 3)
     assert words in result.error
