@@ -85,8 +85,12 @@ class _Residuals:
         logdet = 2.0 * float(np.sum(np.log(np.diagonal(chol, axis1=1, axis2=2))))
         info = white_j.T @ white_j
         scale = np.sqrt(np.diag(info))
-        _, logdet_info = np.linalg.slogdet(info / np.outer(scale, scale))
-        return (logdet + float(np.sum(white_e**2)) + logdet_info
+        info_chol = np.linalg.cholesky(info / np.outer(scale, scale))
+        # the residuals of the fit weighted by these variances, not by the fit's own: the
+        # part of e the parameters take up under this weighting is no misfit
+        taken = np.linalg.solve(info_chol, (white_j.T @ white_e.ravel()) / scale)
+        logdet_info = 2.0 * float(np.sum(np.log(np.diagonal(info_chol))))
+        return (logdet + float(np.sum(white_e**2)) - float(np.sum(taken**2)) + logdet_info
                 + 2.0 * float(np.sum(np.log(scale))))
 
 
