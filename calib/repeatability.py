@@ -7,7 +7,11 @@ their stated noise plus the stand's repeatability seen through the pose
 (``C = N + D·diag(σ_A², σ_I², σ_T²)·Dᵀ``, D the readings' derivatives by the pose's true
 angles), and the three variances are those of greatest restricted likelihood (REML: the
 residuals' likelihood with the fit's own parameters integrated out, so what the fit
-absorbs of the scatter is not mistaken for its absence, nor its leverage for noise). An
+absorbs of the scatter is not mistaken for its absence, nor its leverage for noise). The
+misfit at trial variances is that of the fit weighted by them — the fit's residuals less
+what its parameters take up under that weighting — not of the fit as it was weighted (by
+the configured repeatability): otherwise the estimate leans towards the configured value
+(fits weighted by 10 mdeg read a 3 mdeg stand 7 % high on average). An
 azimuth error moves the field alone and only along one direction per pose, an
 inclination error gravity and the field: the structure, not the size of the residuals,
 tells the stand from the sensors. Each variance's 68 % interval is where the restricted

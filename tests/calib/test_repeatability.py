@@ -123,7 +123,7 @@ def test_it_reads_a_stand_at_its_true_scatter_within_the_monte_carlo_error():
     assert np.all(np.abs(v[:, 1:].mean(axis=0) - 9.0) <= 3.0 * mc_se[1:])
     lo = np.array([f.interval_deg[:, 0] for f in found])
     hi = np.array([f.interval_deg[:, 1] for f in found])
-    covered = np.mean((lo <= TRUE_DEG) & (TRUE_DEG <= hi))
+    covered = np.mean((lo <= TRUE_DEG) & (hi >= TRUE_DEG))
     # 48 intervals of 68 %: within 3 binomial standard errors (0.20)
     assert 0.48 <= covered <= 0.88
 
