@@ -47,7 +47,7 @@ def _config(records, **qualification):
         sim=dataclasses.replace(
             c.sim, time_scale=0.0,
             stand=dataclasses.replace(
-                c.sim.stand, mount_tilt_y_deg=TILT_DEG[0], mount_tilt_z_deg=TILT_DEG[1]
+                c.sim.stand, mount_tilt_y_deg=TILT_DEG[0], mount_tilt_z_deg=TILT_DEG[1], seed=5
             ),
         ),
     )
