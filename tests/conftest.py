@@ -26,6 +26,14 @@ def pytest_xdist_auto_num_workers(config):
     return len(os.sched_getaffinity(0)) + 1
 
 
+def pytest_collection_modifyitems(items):
+    """The test files marked ``long`` first (a stable sort: each file's own order kept).
+    Under ``--dist loadfile`` a worker that takes one of them last holds the whole suite
+    up for it, the other workers idle: the longest jobs first leave the short ones to
+    fill the end."""
+    items.sort(key=lambda item: item.get_closest_marker("long") is None)
+
+
 @pytest.fixture(autouse=True)
 def records_home(tmp_path, monkeypatch):
     """$XDG_DATA_HOME for this test (and the processes it starts): its default records

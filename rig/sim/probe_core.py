@@ -185,10 +185,10 @@ class ProbeFirmware:
         self._boot_t = hw.world.clock.now()
         # the streamed samples draw their noise from a generator of their own, so they are
         # the same samples however late the sampling thread ran while the stream was off
-        # (it then takes a timing-dependent few of the samples due, only the latest seen)
-        self._noise = {on: _Noise(np.random.default_rng([hw.serial_number, hw.stats.boots,
-                                                         int(on)]))
-                       for on in (False, True)}
+        # (it then takes a timing-dependent few of the samples due, only the latest seen;
+        # each of those draws from a generator of its own time: _take)
+        self._streamed_noise = _Noise(np.random.default_rng([hw.serial_number, hw.stats.boots,
+                                                             1]))
         self._counter = hw.counter_start
         self._blocks: dict[int, CalibrationBlock | None] = {s: self._valid(s) for s in (1, 2)}
         self.active = self._power_up_slot()
@@ -356,7 +356,15 @@ class ProbeFirmware:
         acc_w, acc_b, mag_w, mag_b = hw.sensors_at(temperature_c)
         acc = acc_w @ gravity_g + acc_b
         mag = mag_w @ field_ut + mag_b
-        source = self._noise[self._streaming]
+        source = self._streamed_noise
+        if not self._streaming:
+            # with the stream off only the latest sample is ever read, and how many were
+            # taken before it depends on how late the sampling thread ran: each draws from
+            # a generator of its own time (its vibration from the stationary distribution:
+            # such reads are far apart against the vibration's correlation), so what 0x2000
+            # and 0x2001 read is the same however late the thread ran
+            source = _Noise(np.random.default_rng(
+                [hw.serial_number, hw.stats.boots, 2, round(t * 1e6)]))
         if s.vibration_mg:
             acc = acc + acc_w @ source.vibration_g(t, s.vibration_mg, s.vibration_correlation_s)
         noise = source.rng.normal(0.0, 1.0, 6) * hw.noise_counts

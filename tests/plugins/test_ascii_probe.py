@@ -27,6 +27,8 @@ from rig.devices import WriteBackError
 from rig.sim.bench import SimBench
 from rig.station import open_probe
 
+pytestmark = pytest.mark.long  # a minute or more of a worker: scheduled first
+
 
 def test_it_is_found_by_its_entry_point():
     (ep,) = [e for e in md.entry_points(group=plugins.PROBE_GROUP) if e.name == "ascii"]

@@ -24,6 +24,8 @@ sys.path.insert(0, str(Path(__file__).parent / "rig-probe-broken"))
 import rig_probe_broken as broken
 from rig_probe_ascii import sim as ascii_sim
 
+pytestmark = pytest.mark.long  # a minute or more of a worker: scheduled first
+
 runner = CliRunner()
 
 # each bug: the clause that names it, and words of its evidence

@@ -26,6 +26,8 @@ from rig.records.release import release
 from rig.runner import RunOptions
 from tests.helpers import people_at_floor
 
+pytestmark = pytest.mark.long  # a minute or more of a worker: scheduled first
+
 
 def _config(tmp_path, **sections):
     c = StationConfig()

@@ -21,6 +21,8 @@ from rig.runner import RunOptions
 from rig.stand.map import RS3, kinematics
 from rig.station import open_station
 
+pytestmark = pytest.mark.long  # a minute or more of a worker: scheduled first
+
 
 def _config(tmp_path, interface="can", keep_samples=False):
     c = StationConfig()
@@ -124,9 +126,10 @@ def test_eol_passes_and_the_coefficients_are_in_the_eeprom(tmp_path, interface):
     tour_s = summary["cycle_time_s"] - timing.get("homing", 0) - timing["as_left"]
     assert bound <= tour_s < 1.1 * bound
     # the as-left check reads the probe where the tour left the stand: no move of its own,
-    # its window a share of its own
+    # each window (a retried one too) a share of its own
     assert summary["stand_moves"] == n_cal + n_val
-    assert 0 < timing["as_left"] < 0.05 * bound
+    windows = 1 + sum(1 for r in steps[4]["data"].get("retries", []) if r.get("as_left"))
+    assert 0 < timing["as_left"] < 0.05 * bound * windows
     (left,) = steps[4]["data"]["as_left"]["poses"]
     assert left["pose"] == tour_taken[-1][1]
     assert 0 < summary["modbus_requests_per_move"] < 30

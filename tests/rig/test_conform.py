@@ -14,7 +14,8 @@ from rig.cli import app
 from rig.config import StationConfig
 from rig.devices import SampleBlock
 
-pytestmark = pytest.mark.device_timing  # .ci/run runs these again under load
+# .ci/run runs these again under load; a minute or more of a worker: scheduled first
+pytestmark = [pytest.mark.device_timing, pytest.mark.long]
 
 runner = CliRunner()
 

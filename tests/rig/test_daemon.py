@@ -22,6 +22,8 @@ from rig.records import RecordStore
 from rig.station import StationBusy, station_lock
 from tests.helpers import people_at_floor, poll_until
 
+pytestmark = pytest.mark.long  # a minute or more of a worker: scheduled first
+
 with warnings.catch_warnings():
     warnings.simplefilter("ignore", StarletteDeprecationWarning)  # "install httpx2"
     from fastapi.testclient import TestClient

@@ -17,6 +17,8 @@ from rig import files
 from rig.records import RecordStore, reconcile
 from tests.rig.test_reliability import PATIENT, eol, on_disk, station
 
+pytestmark = pytest.mark.long  # a minute or more of a worker: scheduled first
+
 RIG = [sys.executable, "-m", "rig"]
 
 

@@ -9,6 +9,8 @@ import pytest
 
 from rig.bench.campaign import Campaign, Scenario, _rig_handles_signals, report
 
+pytestmark = pytest.mark.long  # a minute or more of a worker: scheduled first
+
 
 def test_the_campaign_runs_checks_and_reports(tmp_path, capsys):
     campaign = Campaign(tmp_path, seed=0)

@@ -163,8 +163,9 @@ def test_the_streamed_samples_are_the_same_however_the_thread_ran_while_the_stre
 ):
     # with the stream off the sampling thread takes only the latest of the samples due when
     # it wakes, so how many it takes depends on the host; the streamed samples draw their
-    # noise (and vibration) from a generator of their own: a dry run is the same run
-    streamed, counted = [], []
+    # noise (and vibration) from a generator of their own, the latest sample with the stream
+    # off (what 0x2000 and 0x2001 read) from one of its time: a dry run is the same run
+    streamed, counted, latest = [], [], []
     for wakes in (1, 50):
         clock = VirtualClock()
         state = tmp_path / f"wakes-{wakes}"
@@ -177,6 +178,7 @@ def test_the_streamed_samples_are_the_same_however_the_thread_ran_while_the_stre
                     clock.sleep(1.0 / wakes)
                     fw.catch_up()
                 taken_off = sim.stats.samples_taken
+                latest.append(fw.latest)
                 fw.set_streaming(True)
                 clock.sleep(0.2)
                 fw.catch_up()
@@ -185,6 +187,7 @@ def test_the_streamed_samples_are_the_same_however_the_thread_ran_while_the_stre
             counted.append(taken_off)
     assert counted[0] == counted[1] == 100  # 1 s at 100 Hz, each counted, taken or skipped
     assert len(streamed[0]) == 20 and streamed[0] == streamed[1]
+    assert latest[0].t == pytest.approx(1.0) and latest[0] == latest[1]
 
 
 def test_outputs_are_rounded_and_clipped_to_integer16(tmp_path):
@@ -357,7 +360,9 @@ def test_a_path_like_serial_in_the_station_config_is_refused():
 
 
 def _samples(sim, n=400, rate=100.0):
-    """The raw samples the probe's physics takes at n sample times (no stream needed)."""
+    """The raw samples the probe's physics takes at n sample times, as it streams them
+    (with the stream off each sample draws its noise afresh: only the latest is read)."""
+    sim.firmware._streaming = True  # not sent: only catch_up() sends
     s = [sim.firmware._take(k / rate) for k in range(1, n + 1)]
     return np.array([x.acc for x in s], float), np.array([x.mag for x in s], float)
 

@@ -22,6 +22,8 @@ from rig.records import (
 from rig.station import open_station
 from tests.helpers import poll_until
 
+pytestmark = pytest.mark.long  # a minute or more of a worker: scheduled first
+
 RIG = [sys.executable, "-m", "rig"]
 
 

@@ -1,0 +1,100 @@
+"""The operator page's daemon for the browser tests: `python -m rig serve --sim` started as a
+process on a free loopback port (stopped with SIGTERM in the middle of a run where a test
+says so, as systemd would), and what the tests wait for on the page."""
+
+import os
+import queue
+import re
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+from rig import config as station_config
+from rig.people import account_store
+from tests.helpers import ARGON2_FLOOR_TOML, poll_until
+
+TOKEN = "browser-test-token-0123456789"
+# as in test_daemon: an EOL in ~6 s of wall time at the default dry run's probe throughput
+STATION_TOML = """\
+records_dir = "records"
+[probe]
+sample_rate_hz = 50
+[probe.can]
+heartbeat_timeout_s = 10.0
+[capture]
+samples_per_pose = 50
+settle_window_samples = 10
+[daemon]
+probe_poll_s = 0.1
+sse_keepalive_s = 1.0
+[sim]
+time_scale = 40.0
+[people]
+""" + ARGON2_FLOOR_TOML
+
+
+class Daemon:
+    """`python -m rig serve --sim` as a child process."""
+
+    def __init__(self, tmp_path: Path, extra: str = "", people=(), args=()) -> None:
+        self.station = tmp_path / "station.toml"
+        self.station.write_text(STATION_TOML + extra)
+        accounts = account_store(station_config.load(self.station))
+        for account, credential, roles, name, badge in people:
+            accounts.add(account, credential, roles, name=name, badge=badge)
+        self.log = tmp_path / "serve.log"
+        self._lines: queue.Queue[str] = queue.Queue()
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "rig", "serve", "--sim", "--port", "0",
+             "--station", str(self.station), *args],
+            stdout=subprocess.PIPE, stderr=self.log.open("w"), text=True,
+            env={**os.environ, "RIG_TOKEN": TOKEN}, cwd=tmp_path,
+        )
+        threading.Thread(target=self._read, daemon=True).start()
+        self.url = self._wait_for_url()
+
+    def _read(self) -> None:
+        for line in self.proc.stdout:
+            self._lines.put(line)
+
+    def _wait_for_url(self, timeout_s: float = 60.0) -> str:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            try:
+                line = self._lines.get(timeout=0.2)
+            except queue.Empty:
+                if self.proc.poll() is not None:
+                    break
+                continue
+            if m := re.search(r"listening on (http://\S+)", line):
+                return m.group(1)
+        raise AssertionError(f"rig serve did not start:\n{self.log.read_text()}")
+
+    def stop(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.wait(10)
+
+
+    def __enter__(self) -> "Daemon":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
+
+
+def wait_for_pose(page, above: int, timeout_s: float = 30.0) -> int:
+    """Wait until the page shows "pose k of n" with k > ``above``; returns k. (Polled from
+    here: the page's Content-Security-Policy rightly forbids evaluating strings.)"""
+
+    def pose():
+        m = re.search(r"pose (\d+) of (\d+)", page.locator("#detail").inner_text())
+        return int(m.group(1)) if m else 0
+
+    return poll_until(
+        pose, f"the page to show a pose above {above}", accept=lambda k: k > above,
+        timeout_s=timeout_s, every_s=0.02,
+    )
+
