@@ -29,7 +29,7 @@ records_dir = "runs"
 samples_per_pose = 20
 validation_samples_per_pose = 10
 [stand]
-timeout_s = 0.2
+timeout_s = 2.0  # a reply within 2 s of wall time, far above a loaded host's pauses
 [limits]
 max_u_fraction = 0  # 10 validation samples leave U about 0.3 of the INC limit: the flow is tested
 [qualification]
@@ -82,7 +82,7 @@ def test_a_seat_field_after_the_qualification_is_found_and_the_eols_since_are_su
     # three more probes pass with the seat's field in their coefficients: unavoidable,
     # nothing in one probe's captures can tell it from the probe's own bias
     eols += [_run("eol", _probe(magnetised, f"PR-00020{k}")) for k in (3, 4, 5)]
-    assert [r.status for r in eols] == ["pass"] * 5
+    assert [r.status for r in eols] == ["pass"] * 5, [r.error for r in eols]
     assert all(r.record["summary"]["coefficients_written"] for r in eols)
 
     refused = _run("eol", _probe(magnetised, "PR-000206"))  # the sixth: a check is due

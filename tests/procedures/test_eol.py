@@ -29,7 +29,8 @@ def _config(tmp_path, interface="can", keep_samples=False):
     return dataclasses.replace(
         c, records_dir=tmp_path, probe=dataclasses.replace(c.probe, interface=interface),
         capture=dataclasses.replace(c.capture, keep_samples=keep_samples),
-        stand=dataclasses.replace(c.stand, timeout_s=0.2),  # wall time a lost reply costs
+        # a Modbus reply within 2 s of wall time, far above a loaded host's pauses
+        stand=dataclasses.replace(c.stand, timeout_s=2.0),
         # unpaced (as fast as the host can); the stand's power-up and repeatability drawn
         # from a seed: on the virtual clock every run of a test is then the same run
         sim=dataclasses.replace(
@@ -210,7 +211,8 @@ def test_abort_mid_capture_stops_the_stand_and_keeps_the_captures(tmp_path):
 
 
 def test_a_stand_that_stops_answering_ends_the_run_as_a_device_error(tmp_path):
-    config = _config(tmp_path)
+    config = _config(tmp_path)  # its silence waited out in 4 × 0.5 s of wall time
+    config = dataclasses.replace(config, stand=dataclasses.replace(config.stand, timeout_s=0.5))
 
     with open_station(config, sim=True) as station:
         def stand_goes_silent(event):

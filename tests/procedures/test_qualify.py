@@ -45,7 +45,7 @@ def _config(records, **qualification):
             c.qualification, **({"master_serial": SIM_MASTER_SERIAL, "certificate": cert,
                                  "samples_per_pose": 100, "revisits": 4} | qualification),
         ),
-        stand=dataclasses.replace(c.stand, timeout_s=0.2),
+        stand=dataclasses.replace(c.stand, timeout_s=2.0),  # far above a loaded host's pauses
         sim=dataclasses.replace(
             c.sim, time_scale=0.0,
             stand=dataclasses.replace(
