@@ -24,13 +24,14 @@ from rig.station import open_station
 pytestmark = pytest.mark.long  # a minute or more of a worker: scheduled first
 
 
-def _config(tmp_path, interface="can", keep_samples=False):
+def _config(tmp_path, interface="can", keep_samples=False, stand_timeout_s=2.0):
+    """``stand_timeout_s``: a Modbus reply's wait, wall time; far above a loaded host's
+    pauses, shorter (each lost reply waited out) where a test makes the stand lose them."""
     c = StationConfig()
     return dataclasses.replace(
         c, records_dir=tmp_path, probe=dataclasses.replace(c.probe, interface=interface),
         capture=dataclasses.replace(c.capture, keep_samples=keep_samples),
-        # a Modbus reply within 2 s of wall time, far above a loaded host's pauses
-        stand=dataclasses.replace(c.stand, timeout_s=2.0),
+        stand=dataclasses.replace(c.stand, timeout_s=stand_timeout_s),
         # unpaced (as fast as the host can); the stand's power-up and repeatability drawn
         # from a seed: on the virtual clock every run of a test is then the same run
         sim=dataclasses.replace(
@@ -211,8 +212,7 @@ def test_abort_mid_capture_stops_the_stand_and_keeps_the_captures(tmp_path):
 
 
 def test_a_stand_that_stops_answering_ends_the_run_as_a_device_error(tmp_path):
-    config = _config(tmp_path)  # its silence waited out in 4 × 0.5 s of wall time
-    config = dataclasses.replace(config, stand=dataclasses.replace(config.stand, timeout_s=0.5))
+    config = _config(tmp_path, stand_timeout_s=0.5)
 
     with open_station(config, sim=True) as station:
         def stand_goes_silent(event):
@@ -325,7 +325,8 @@ def test_a_few_dropped_samples_do_not_stop_the_run(tmp_path):
 
 def test_a_limping_stand_ends_the_run_with_the_reason(tmp_path):
     # every other reply lost: each request gets through on a retry, the run would limp on
-    config = _with(_config(tmp_path), stand_faults=StandFaults(no_reply_every=2))
+    config = _with(_config(tmp_path, stand_timeout_s=0.5),
+                   stand_faults=StandFaults(no_reply_every=2))
     result = procedures.execute(RunOptions("eol"), config, sim=True)
     assert (result.status, result.exit_code) == ("error", 3)
     assert result.record["error"]["type"] == "StandLimping"
