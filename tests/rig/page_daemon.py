@@ -11,6 +11,8 @@ import threading
 import time
 from pathlib import Path
 
+from playwright.sync_api import expect
+
 from rig import config as station_config
 from rig.people import account_store
 from tests.helpers import ARGON2_FLOOR_TOML, poll_until
@@ -98,3 +100,21 @@ def wait_for_pose(page, above: int, timeout_s: float = 30.0) -> int:
         timeout_s=timeout_s, every_s=0.02,
     )
 
+
+
+def insert_probe(page) -> None:
+    """Put the simulated probe in from the page (the token given when the dialog asks)
+    and wait for READY."""
+    page.click("#sim-insert")
+    page.fill("#token", TOKEN)
+    page.click("#token-ok")
+    expect(page.locator("#state")).to_have_text("READY", timeout=15_000)
+
+
+def ready_page(browser, daemon: Daemon):
+    """A page on ``daemon`` from its empty fixture to READY with the probe in."""
+    page = browser.new_page()
+    page.goto(daemon.url)
+    expect(page.locator("#state")).to_have_text("INSERT PROBE", timeout=15_000)
+    insert_probe(page)
+    return page

@@ -9,7 +9,7 @@ from playwright.sync_api import expect
 
 from rig import config as station_config
 from rig.records import RecordStore
-from tests.rig.page_daemon import TOKEN, Daemon
+from tests.rig.page_daemon import Daemon, insert_probe, ready_page
 
 pytestmark = pytest.mark.long  # a minute or more of a worker: scheduled first
 
@@ -28,10 +28,7 @@ def test_an_unqualified_station_says_so_and_is_qualified_from_the_page(unqualifi
     expect(banner).to_contain_text("NOT QUALIFIED: the EOL is refused", timeout=15_000)
     expect(banner).to_have_class(re.compile(r"\brefused\b"))
     page.fill("#sim-serial", "PR-000900")  # the station's master probe
-    page.click("#sim-insert")
-    page.fill("#token", TOKEN)
-    page.click("#token-ok")
-    expect(page.locator("#state")).to_have_text("READY", timeout=15_000)
+    insert_probe(page)
     expect(page.locator("#qualify")).to_be_enabled()
     page.click("#qualify")
     # half-way the operator turns the master in its seat and says so on the page
@@ -55,13 +52,7 @@ def estop_daemon(tmp_path):
 
 def test_an_emergency_stop_is_an_error_in_its_own_colour_and_the_way_back(estop_daemon, browser):
     daemon = estop_daemon
-    page = browser.new_page()
-    page.goto(daemon.url)
-    expect(page.locator("#state")).to_have_text("INSERT PROBE", timeout=15_000)
-    page.click("#sim-insert")
-    page.fill("#token", TOKEN)
-    page.click("#token-ok")
-    expect(page.locator("#state")).to_have_text("READY", timeout=15_000)
+    page = ready_page(browser, daemon)
     page.click("#start")
     expect(page.locator("#state")).to_have_text("ERROR", timeout=60_000)
     # not FAIL's words nor its red: the station's problem, and what to do first
@@ -105,13 +96,7 @@ def test_a_unit_failed_for_rework_says_so_once_and_its_next_step_is_the_big_one(
     stuck_daemon, browser
 ):
     daemon = stuck_daemon
-    page = browser.new_page()
-    page.goto(daemon.url)
-    expect(page.locator("#state")).to_have_text("INSERT PROBE", timeout=15_000)
-    page.click("#sim-insert")
-    page.fill("#token", TOKEN)
-    page.click("#token-ok")
-    expect(page.locator("#state")).to_have_text("READY", timeout=15_000)
+    page = ready_page(browser, daemon)
     page.click("#start")
     expect(page.locator("#state")).to_have_text("FAIL", timeout=60_000)
     # reason and instruction from one source: the calibrator's cause, one action
@@ -149,13 +134,7 @@ def misapplying_daemon(tmp_path):
 def test_a_probe_that_misapplies_its_calibration_is_the_unit_s_fail_not_an_error(
     misapplying_daemon, browser
 ):
-    page = browser.new_page()
-    page.goto(misapplying_daemon.url)
-    expect(page.locator("#state")).to_have_text("INSERT PROBE", timeout=15_000)
-    page.click("#sim-insert")
-    page.fill("#token", TOKEN)
-    page.click("#token-ok")
-    expect(page.locator("#state")).to_have_text("READY", timeout=15_000)
+    page = ready_page(browser, misapplying_daemon)
     page.click("#start")
     expect(page.locator("#state")).to_have_text("FAIL", timeout=60_000)
     expect(page.locator("#detail")).not_to_contain_text("a station problem")

@@ -14,7 +14,7 @@ from playwright.sync_api import expect
 from rig import config as station_config
 from rig.records import RecordStore
 from rig.station import station_lock
-from tests.rig.page_daemon import TOKEN, Daemon, wait_for_pose
+from tests.rig.page_daemon import TOKEN, Daemon, insert_probe, ready_page, wait_for_pose
 
 pytestmark = pytest.mark.long  # a minute or more of a worker: scheduled first
 
@@ -113,13 +113,7 @@ def test_a_prompt_is_answered_on_the_page_and_the_trends_page_shows(
     asking_daemon, tmp_path, browser
 ):
     daemon = asking_daemon
-    page = browser.new_page()
-    page.goto(daemon.url)
-    expect(page.locator("#state")).to_have_text("INSERT PROBE", timeout=15_000)
-    page.click("#sim-insert")
-    page.fill("#token", TOKEN)
-    page.click("#token-ok")
-    expect(page.locator("#state")).to_have_text("READY", timeout=15_000)
+    page = ready_page(browser, daemon)
     # the operator scans a badge (the scanner types it and presses Enter)
     page.fill("#operator", "Eve Ross")
     page.press("#operator", "Enter")
@@ -162,10 +156,7 @@ def test_a_temperature_calibration_starts_from_the_page(daemon, browser):
     page.goto(daemon.url)
     expect(page.locator("#state")).to_have_text("INSERT PROBE", timeout=15_000)
     expect(page.locator("#thermal")).to_be_disabled()
-    page.click("#sim-insert")
-    page.fill("#token", TOKEN)
-    page.click("#token-ok")
-    expect(page.locator("#state")).to_have_text("READY", timeout=15_000)
+    insert_probe(page)
     page.click("#thermal")
     expect(page.locator("#state")).to_have_text("RUNNING", timeout=15_000)
     # the sweep counts no poses: the page says the probe's temperature, never "pose null"
@@ -199,10 +190,7 @@ def test_a_check_due_at_the_start_is_run_from_the_page_with_the_check_standard(
     expect(banner).to_contain_text("rig serve started")
     expect(banner).to_have_class(re.compile(r"\brefused\b"))
     page.fill("#sim-serial", "PR-000900")  # the check standard: the master
-    page.click("#sim-insert")
-    page.fill("#token", TOKEN)
-    page.click("#token-ok")
-    expect(page.locator("#state")).to_have_text("READY", timeout=15_000)
+    insert_probe(page)
     expect(page.locator("#check")).to_be_enabled()
     page.click("#check")  # the page asks for the check standard first
     expect(page.locator("#check-message")).to_contain_text(
