@@ -19,6 +19,7 @@ rotation vector. Each axis has its own sensitivity ``k·(1 + scale)``. So
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -96,10 +97,15 @@ class ProbeTruth:
     acc_counts_per_g: float = ACC_COUNTS_PER_G
     mag_counts_per_ut: float = MAG_COUNTS_PER_UT
 
+    @functools.cached_property
+    def _matrices(self) -> tuple[NDArray, NDArray]:
+        """Both sensors' W, once per truth (a simulated probe asks at every sample)."""
+        return (self.accelerometer.matrix(self.acc_counts_per_g),
+                self.magnetometer.matrix(self.mag_counts_per_ut))
+
     def raw(self, gravity_g: ArrayLike, field_ut: ArrayLike) -> tuple[NDArray, NDArray]:
         """Noise-free raw counts (unrounded) for physical vectors of shape (..., 3)."""
-        wa = self.accelerometer.matrix(self.acc_counts_per_g)
-        wm = self.magnetometer.matrix(self.mag_counts_per_ut)
+        wa, wm = self._matrices
         acc = np.asarray(gravity_g, dtype=float) @ wa.T + np.asarray(self.accelerometer.bias_counts)
         mag = np.asarray(field_ut, dtype=float) @ wm.T + np.asarray(self.magnetometer.bias_counts)
         return acc, mag

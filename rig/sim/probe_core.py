@@ -371,11 +371,11 @@ class ProbeFirmware:
         raw = np.concatenate([acc, mag]) + noise
         if hw.stuck_channel is not None:
             raw[hw.stuck_channel] = s.stuck_counts
-        acc_i = np.clip(np.rint(raw[:3]), *INT16).astype(int)
-        mag_i = np.clip(np.rint(raw[3:]), *INT16).astype(int)
-        temperature_raw = int(np.clip(round(thermometer_c * 100), *INT16))
+        lo, hi = INT16  # clamped in Python: np.clip costs more than the rest of a sample
+        counts = [min(max(int(x), lo), hi) for x in np.rint(raw).tolist()]
+        temperature_raw = min(max(round(thermometer_c * 100), lo), hi)
         return SimSample(
-            self._counter, tuple(acc_i.tolist()), tuple(mag_i.tolist()), temperature_raw, t
+            self._counter, tuple(counts[:3]), tuple(counts[3:]), temperature_raw, t
         )
 
     @property

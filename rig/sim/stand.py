@@ -195,7 +195,7 @@ class SimStand:
                 ax.spec.name: (
                     ax.profile.position(t) + ax.repeat(t) + ax.ring(t, self._decay_s, self._omega)
                     # an encoder's scale error: the axis turns its read-back × (1 + k)
-                    + self._scale.get(ax.spec.name, 0.0) * self._actual(ax, t)
+                    + (k * self._actual(ax, t) if (k := self._scale.get(ax.spec.name)) else 0.0)
                 )
                 * unit
                 # the encoder that servo and read-back share is off: the axis truly is too

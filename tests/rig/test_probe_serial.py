@@ -337,7 +337,9 @@ def test_a_flood_of_answers_nobody_asked_for_stays_bounded():
         transport = SerialTransport(SerialConfig(port=pair.client_path), WallClock())
         try:
             with open(pair.device_path, "wb", buffering=0) as device:
-                device.write(frame * flood)
+                data = frame * flood
+                while data:  # a tty write interrupted by a signal writes only part
+                    data = data[device.write(data):]
             deadline = time.monotonic() + 30
             while transport.stale_replies < flood - REPLY_QUEUE_SIZE:
                 assert time.monotonic() < deadline, transport.stale_replies

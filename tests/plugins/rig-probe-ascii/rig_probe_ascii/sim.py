@@ -125,8 +125,13 @@ class SimAsciiProbe:
         gravity_g, field_ut = self.world.probe_vectors(t)
         acc, mag = self.truth.raw(gravity_g, field_ut)
         s = self.settings
-        acc = acc + self._noise.normal(0.0, s.acc_noise_mg * 1e-3 * self.acc_counts_per_g, 3)
-        mag = mag + self._noise.normal(0.0, s.mag_noise_ut * self.mag_counts_per_ut, 3)
+        # with the stream off only the latest sample is ever read, and how many were skipped
+        # before it depends on how late the sampling thread ran: it draws from a generator
+        # of its own time, so what LAST and OUT read is the same however late that was
+        noise = self._noise if self.streaming else np.random.default_rng(
+            [int(self.serial[3:]), 11, round(t * 1e6)])
+        acc = acc + noise.normal(0.0, s.acc_noise_mg * 1e-3 * self.acc_counts_per_g, 3)
+        mag = mag + noise.normal(0.0, s.mag_noise_ut * self.mag_counts_per_ut, 3)
         return self.counter, np.rint(acc), np.rint(mag), round(s.ambient_c * 100)
 
     def _catch_up(self) -> list[bytes]:
@@ -134,6 +139,13 @@ class SimAsciiProbe:
         while streaming, to send (outside the lock: the line may be slow)."""
         now = self.world.clock.now()
         lines = []
+        if not self.streaming:
+            # nobody sees the samples in between: skip to the last one due, its counter as
+            # if each had been taken
+            skip = int(np.floor((now - self._t0) * self.rate_hz)) - self._k
+            if skip > 0:
+                self.counter = (self.counter + skip) % self.counter_modulo
+                self._k += skip
         while (t := self._t0 + self._k / self.rate_hz) <= now:
             self.counter = (self.counter + 1) % self.counter_modulo
             self.latest = self._take(t)
