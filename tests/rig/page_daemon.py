@@ -1,6 +1,7 @@
 """The operator page's daemon for the browser tests: `python -m rig serve --sim` started as a
 process on a free loopback port (stopped with SIGTERM in the middle of a run where a test
-says so, as systemd would), and what the tests wait for on the page."""
+says so, as systemd would), or the same server in the test's own process where the process
+is not what a test is about, and what the tests wait for on the page."""
 
 import os
 import queue
@@ -11,9 +12,12 @@ import threading
 import time
 from pathlib import Path
 
+import uvicorn
 from playwright.sync_api import expect
 
 from rig import config as station_config
+from rig.cli.serve import DaemonServer, gate_for, listen, url_of
+from rig.daemon import StationService, create_app
 from rig.people import account_store
 from tests.helpers import ARGON2_FLOOR_TOML, poll_until
 
@@ -37,15 +41,22 @@ time_scale = 40.0
 """ + ARGON2_FLOOR_TOML
 
 
+def _station(tmp_path: Path, extra: str, people) -> Path:
+    """The station config the daemon serves, and its accounts."""
+    station = tmp_path / "station.toml"
+    station.write_text(STATION_TOML + extra)
+    accounts = account_store(station_config.load(station))
+    for account, credential, roles, name, badge in people:
+        accounts.add(account, credential, roles, name=name, badge=badge)
+    return station
+
+
 class Daemon:
-    """`python -m rig serve --sim` as a child process."""
+    """`python -m rig serve --sim` as a child process (for the tests of the process: its
+    SIGTERM, its exit code, the station lock it releases)."""
 
     def __init__(self, tmp_path: Path, extra: str = "", people=(), args=()) -> None:
-        self.station = tmp_path / "station.toml"
-        self.station.write_text(STATION_TOML + extra)
-        accounts = account_store(station_config.load(self.station))
-        for account, credential, roles, name, badge in people:
-            accounts.add(account, credential, roles, name=name, badge=badge)
+        self.station = _station(tmp_path, extra, people)
         self.log = tmp_path / "serve.log"
         self._lines: queue.Queue[str] = queue.Queue()
         self.proc = subprocess.Popen(
@@ -81,6 +92,49 @@ class Daemon:
 
 
     def __enter__(self) -> "Daemon":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
+
+
+class ServedDaemon:
+    """What `rig serve --sim --port 0` serves (rig.cli.serve: the station config, the
+    token, the accept gate, uvicorn over a loopback socket), in this process: a page test
+    that is not about the process pays no second interpreter's imports (~2 s of CPU)."""
+
+    def __init__(self, tmp_path: Path, extra: str = "", people=(), auto_start=None) -> None:
+        self.station = _station(tmp_path, extra, people)
+        config = station_config.load(self.station)
+        self.service = StationService(config, sim=True, token=TOKEN, auto_start=auto_start)
+        sock = listen("127.0.0.1", 0)
+        try:
+            self.service.start()
+            self.server = DaemonServer(
+                uvicorn.Config(create_app(self.service, listen_host="127.0.0.1"),
+                               log_level="warning", lifespan="on", access_log=False),
+                self.service, gate_for(self.service, None))
+        except BaseException:
+            self.service.close()
+            sock.close()
+            raise
+        self._sock = sock
+        self._thread = threading.Thread(target=self.server.run, kwargs={"sockets": [sock]},
+                                        name="served daemon", daemon=True)
+        self._thread.start()
+        poll_until(lambda: self.server.started or not self._thread.is_alive(),
+                   "the daemon to serve", timeout_s=60.0)
+        assert self.server.started, "the in-process daemon did not start"
+        self.url = url_of(sock)
+
+    def stop(self) -> None:
+        """As SIGTERM stops `rig serve`: the run in progress aborted, the station closed."""
+        self.server.should_exit = True
+        self._thread.join(60.0)
+        self.service.close()
+        self._sock.close()
+
+    def __enter__(self) -> "ServedDaemon":
         return self
 
     def __exit__(self, *exc) -> None:

@@ -72,9 +72,12 @@ def idle(tmp_path_factory):
 
 
 def wait_for(client, predicate, what, timeout_s=WAIT_S):
-    """The daemon's status once ``predicate`` holds for it."""
+    """The daemon's status once ``predicate`` holds for it. Looked at 5 times a second: a
+    status answered through the TestClient costs both threads CPU, and at 20 a second the
+    looks cost more than the run they wait for (a thermal run's 30 s of wall time)."""
     return poll_until(
-        lambda: client.get("/api/status").json(), what, accept=predicate, timeout_s=timeout_s
+        lambda: client.get("/api/status").json(), what, accept=predicate, timeout_s=timeout_s,
+        every_s=0.2,
     )
 
 

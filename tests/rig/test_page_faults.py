@@ -9,14 +9,19 @@ from playwright.sync_api import expect
 
 from rig import config as station_config
 from rig.records import RecordStore
-from tests.rig.page_daemon import Daemon, insert_probe, ready_page
+from tests.rig.page_daemon import ServedDaemon, insert_probe, ready_page
 
 pytestmark = pytest.mark.long  # a minute or more of a worker: scheduled first
 
 
 @pytest.fixture
 def unqualified_daemon(tmp_path):
-    with Daemon(tmp_path, '[qualification]\nmaster_serial = "PR-000900"\n') as d:
+    # 50 samples a pose and 2 revisits a half, not 200 and 6: the page's flow is what is
+    # tested here (the banner, the turn asked and answered, PASS, the station qualified);
+    # the qualification still passes its default limits (half the run's CPU)
+    qualification = ('[qualification]\nmaster_serial = "PR-000900"\nsamples_per_pose = 50\n'
+                     "revisits = 2\n")
+    with ServedDaemon(tmp_path, qualification) as d:
         yield d
 
 
@@ -46,7 +51,7 @@ def test_an_unqualified_station_says_so_and_is_qualified_from_the_page(unqualifi
 
 @pytest.fixture
 def estop_daemon(tmp_path):
-    with Daemon(tmp_path, "[sim.stand.faults]\nestop_on_move = 3\n") as d:
+    with ServedDaemon(tmp_path, "[sim.stand.faults]\nestop_on_move = 3\n") as d:
         yield d
 
 
@@ -85,7 +90,8 @@ def test_an_emergency_stop_is_an_error_in_its_own_colour_and_the_way_back(estop_
 
 @pytest.fixture
 def stuck_daemon(tmp_path):
-    with Daemon(tmp_path, '[sim.probe]\nstuck_axis = "acc_y"\nstuck_counts = 1200\n') as d:
+    stuck = '[sim.probe]\nstuck_axis = "acc_y"\nstuck_counts = 1200\n'
+    with ServedDaemon(tmp_path, stuck) as d:
         yield d
 
 
@@ -127,7 +133,7 @@ def test_a_unit_failed_for_rework_says_so_once_and_its_next_step_is_the_big_one(
 
 @pytest.fixture
 def misapplying_daemon(tmp_path):
-    with Daemon(tmp_path, "[sim.probe.faults]\ncalibrated_offset_g = 0.05\n") as d:
+    with ServedDaemon(tmp_path, "[sim.probe.faults]\ncalibrated_offset_g = 0.05\n") as d:
         yield d
 
 

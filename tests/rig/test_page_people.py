@@ -10,7 +10,7 @@ from playwright.sync_api import expect
 
 from rig import config as station_config
 from rig.records import RecordStore
-from tests.rig.page_daemon import TOKEN, Daemon
+from tests.rig.page_daemon import TOKEN, ServedDaemon
 
 PEOPLE = (("alee", "4711", ["operator", "quality"], "Ann Lee", "B-0042"),
           ("raj", "raj-secret", ["quality"], "Raj Patel", None))
@@ -19,7 +19,7 @@ PEOPLE = (("alee", "4711", ["operator", "quality"], "Ann Lee", "B-0042"),
 @pytest.fixture
 def signing_daemon(tmp_path):
     extra = "[operator]\nrequire_identity = true\n[quality]\nrequire_release = true\n"
-    with Daemon(tmp_path, extra, people=PEOPLE, args=["--auto-start"]) as d:
+    with ServedDaemon(tmp_path, extra, people=PEOPLE, auto_start=True) as d:
         yield d
 
 

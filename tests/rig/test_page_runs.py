@@ -1,7 +1,8 @@
 """The operator page in a real headless browser (Debian's Chromium driven by Playwright,
-never a downloaded browser) against `rig serve --sim` as a process: an EOL live to its
-verdict and SIGTERM in the middle of one, a prompt answered on the page, the trends page,
-a temperature calibration and a due check started from the page."""
+never a downloaded browser) against `rig serve --sim` (a process where the test stops it
+with SIGTERM, else the same server in the test's process): an EOL live to its verdict and
+SIGTERM in the middle of one, a prompt answered on the page, the trends page, a
+temperature calibration and a due check started from the page."""
 
 import dataclasses
 import json
@@ -14,14 +15,28 @@ from playwright.sync_api import expect
 from rig import config as station_config
 from rig.records import RecordStore
 from rig.station import station_lock
-from tests.rig.page_daemon import TOKEN, Daemon, insert_probe, ready_page, wait_for_pose
+from tests.rig.page_daemon import (
+    TOKEN,
+    Daemon,
+    ServedDaemon,
+    insert_probe,
+    ready_page,
+    wait_for_pose,
+)
 
 pytestmark = pytest.mark.long  # a minute or more of a worker: scheduled first
 
 
 @pytest.fixture
 def daemon(tmp_path):
+    """`rig serve --sim` as a process: the test stops it with SIGTERM."""
     with Daemon(tmp_path) as d:
+        yield d
+
+
+@pytest.fixture
+def served(tmp_path):
+    with ServedDaemon(tmp_path) as d:
         yield d
 
 
@@ -105,7 +120,7 @@ def test_the_operator_page_runs_an_eol_live_to_pass_and_sigterm_aborts_a_run(
 
 @pytest.fixture
 def asking_daemon(tmp_path):
-    with Daemon(tmp_path, "[operator]\nconfirm_seated = true\n") as d:
+    with ServedDaemon(tmp_path, "[operator]\nconfirm_seated = true\n") as d:
         yield d
 
 
@@ -151,9 +166,9 @@ def test_a_prompt_is_answered_on_the_page_and_the_trends_page_shows(
     assert record["abort"]["reason"] == "aborted on the operator page"
 
 
-def test_a_temperature_calibration_starts_from_the_page(daemon, browser):
+def test_a_temperature_calibration_starts_from_the_page(served, browser):
     page = browser.new_page()
-    page.goto(daemon.url)
+    page.goto(served.url)
     expect(page.locator("#state")).to_have_text("INSERT PROBE", timeout=15_000)
     expect(page.locator("#thermal")).to_be_disabled()
     insert_probe(page)
@@ -175,7 +190,7 @@ def checking_daemon(tmp_path):
 
     config = station_config.loads('name = "sim-bench"\n', base_dir=tmp_path)
     _qualified(dataclasses.replace(config, records_dir=tmp_path / "records"))
-    with Daemon(tmp_path, '[qualification]\nmaster_serial = "PR-000900"\n'
+    with ServedDaemon(tmp_path, '[qualification]\nmaster_serial = "PR-000900"\n'
                 "[checks]\nsamples_per_pose = 20\n") as d:
         yield d
 

@@ -135,6 +135,8 @@ def test_an_unreadable_serial_is_scanned_from_the_label_and_the_run_goes_on(tmp_
 
 def test_seat_the_probe_is_asked_once_before_the_stand_moves(tmp_path):
     c = _sim_config(tmp_path, confirm_seated=True)
+    # unpaced: the question is asked and answered in wall time whatever the bench's clock
+    c = dataclasses.replace(c, sim=dataclasses.replace(c.sim, time_scale=0.0))
     prompts = Prompts()
     operator = SimOperator(prompts)
     with open_station(c, sim=True) as station:
@@ -146,8 +148,11 @@ def test_seat_the_probe_is_asked_once_before_the_stand_moves(tmp_path):
 
 def test_rig_eol_asks_at_the_terminal(tmp_path):
     station = tmp_path / "station.toml"
+    # the bench's clock unpaced ([sim] time_scale = 0): what is tested is the terminal's
+    # question and answer, not how long the stand takes to move (10 s less of sim threads)
     station.write_text(f'records_dir = "{tmp_path / "runs"}"\n[operator]\nconfirm_seated = true\n'
-                       "[capture]\nsamples_per_pose = 20\nsettle_window_samples = 5\n")
+                       "[capture]\nsamples_per_pose = 20\nsettle_window_samples = 5\n"
+                       "[sim]\ntime_scale = 0\n")
     cmd = [sys.executable, "-m", "rig", "run", "capture", "--sim", "--station", str(station)]
     named = [*cmd, "--operator", "Dee Park"]
     out = subprocess.run(named, input="sea\n", capture_output=True, text=True, timeout=120)
