@@ -1,4 +1,8 @@
-"""`rig eol`, `rig run`, `rig runs` as a user runs them: real processes, real signals."""
+"""`rig eol`, `rig run`, `rig runs` as a user runs them. Where the process is what is
+looked at (a Ctrl-C, a station another process holds) it is a real `rig` process; the
+answers, records and errors of a command are the CLI's own, run in-process (typer's
+CliRunner: the same `RigGroup.main` that prints the errors and sets the exit code), so a
+test pays no `rig` start-up (~1.7 s CPU) per command."""
 
 import json
 import os
@@ -9,8 +13,10 @@ import time
 from pathlib import Path
 
 import pytest
+from typer.testing import CliRunner
 
 from rig import config
+from rig.cli import app
 from rig.station import station_lock
 
 RIG = [sys.executable, "-m", "rig"]
@@ -21,9 +27,25 @@ def rig(*args, cwd: Path, timeout=120) -> subprocess.CompletedProcess:
                           timeout=timeout)
 
 
-def test_sim_eol_json_then_list_show_and_refit(tmp_path, records_home):
-    out = rig("eol", "--sim", "--json", cwd=tmp_path)
-    assert out.returncode == 0, out.stderr
+@pytest.fixture
+def cli(monkeypatch):
+    """``cli(*args, cwd=…)``: the command run in-process from directory ``cwd``; its
+    result has ``exit_code``, ``stdout`` and ``stderr`` apart."""
+
+    def invoke(*args, cwd: Path):
+        monkeypatch.chdir(cwd)
+        result = CliRunner().invoke(app, list(args))
+        # an exception the CLI did not turn into an answer is a traceback for the user
+        assert result.exception is None or isinstance(result.exception, SystemExit), \
+            result.exc_info
+        return result
+
+    return invoke
+
+
+def test_sim_eol_json_then_list_show_and_refit(tmp_path, records_home, cli):
+    out = cli("eol", "--sim", "--json", cwd=tmp_path)
+    assert out.exit_code == 0, out.stderr
     doc = json.loads(out.stdout)
     # without --station the records go to the per-user data directory, not ./runs
     run_dir = Path(doc["run_dir"])
@@ -40,20 +62,20 @@ def test_sim_eol_json_then_list_show_and_refit(tmp_path, records_home):
     assert doc["coefficients_written"] is True and isinstance(doc["coefficients_crc"], int)
     assert Path(tmp_path / doc["run_dir"], "report.html").exists()
 
-    listed = json.loads(rig("runs", "list", "--json", cwd=tmp_path).stdout)
+    listed = json.loads(cli("runs", "list", "--json", cwd=tmp_path).stdout)
     assert [r["run_id"] for r in listed] == [doc["run_id"]]
     elsewhere = tmp_path / "elsewhere"
     elsewhere.mkdir()
-    shown = rig("runs", "show", doc["run_id"], cwd=elsewhere)
-    assert shown.returncode == 0 and "max azimuth error" in shown.stdout
+    shown = cli("runs", "show", doc["run_id"], cwd=elsewhere)
+    assert shown.exit_code == 0 and "max azimuth error" in shown.stdout
     assert "max_az_err_deg" not in shown.stdout and "True" not in shown.stdout
 
-    refit = rig("run", "fit", "--run", doc["run_id"], "--method", "paper", "--json",
+    refit = cli("run", "fit", "--run", doc["run_id"], "--method", "paper", "--json",
                 cwd=tmp_path)
-    assert refit.returncode == 0, refit.stderr
+    assert refit.exit_code == 0, refit.stderr
     refit_doc = json.loads(refit.stdout)
     assert refit_doc["parent_run"] == doc["run_id"] and refit_doc["verdict"] == "pass"
-    by_verdict = json.loads(rig("runs", "list", "--verdict", "pass", "--json",
+    by_verdict = json.loads(cli("runs", "list", "--verdict", "pass", "--json",
                                 cwd=tmp_path).stdout)
     assert {r["procedure"] for r in by_verdict} == {"eol", "fit"}
 
@@ -94,9 +116,10 @@ def test_ctrl_c_aborts_safely_with_exit_4(tmp_path, records_home):
         (["eol", "--sim", "--probe", "usb"], "expected can or serial"),
     ],
 )
-def test_bad_input_exits_2_and_creates_nothing(tmp_path, records_home, args, message):
-    out = rig(*args, cwd=tmp_path)
-    assert out.returncode == 2
+def test_bad_input_exits_2_and_creates_nothing(tmp_path, records_home, cli, args, message):
+    # the CLI's validation (the real binary's exit 2 and error line: the held-station test)
+    out = cli(*args, cwd=tmp_path)
+    assert out.exit_code == 2
     assert message in out.stderr and out.stderr.startswith("error: ")
     runs = records_home / "rig" / "runs"
     assert not runs.exists() or not list(runs.glob("PR-*"))
@@ -107,5 +130,5 @@ def test_a_held_station_is_refused_with_who_holds_it(tmp_path):
     station.write_text('name = "EOL-2"\nrecords_dir = "records"\n')
     with station_lock(config.load(station), "rig serve"):
         out = rig("eol", "--sim", "--station", str(station), cwd=tmp_path)
-    assert out.returncode == 2
+    assert out.returncode == 2 and out.stderr.startswith("error: ")
     assert "is in use by rig serve" in out.stderr and f"pid {os.getpid()}" in out.stderr
