@@ -10,10 +10,11 @@ as well."""
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
-from rig import files
+from rig import config, files
 from rig.records import RecordStore, reconcile
 from tests.rig.test_reliability import PATIENT, eol, on_disk, station
 
@@ -62,13 +63,29 @@ def test_a_report_the_disk_refused_is_owed_not_printed_and_drawn_at_the_next_sta
     assert reconcile(store, by="again").notes() == []  # drawn once
 
 
+def cli(*args):
+    """The command run in-process (the CLI's answer is what is looked at, not the process:
+    a real `rig eol` meets the simulated full report disk in the fault campaign's test,
+    tests/rig/test_sim_campaign.py, and a real full disk below)."""
+    from typer.testing import CliRunner
+
+    from rig.cli import app
+
+    result = CliRunner().invoke(app, list(args))
+    # an exception the CLI did not turn into its answer would be a traceback for the user
+    assert result.exception is None or isinstance(result.exception, SystemExit), \
+        result.exc_info
+    return result
+
+
 @pytest.mark.parametrize("as_json", [True, False])
-def test_the_cli_never_prints_a_report_path_that_does_not_exist(tmp_path, as_json):
-    args = [*RIG, "eol", "--sim", "--station", str(toml(tmp_path, '[sim.records]\n'
-                                                       'full_at = "report"\n'))]
-    done = subprocess.run([*args, *(["--json"] if as_json else [])], cwd=tmp_path,
-                          capture_output=True, text=True, timeout=300)
-    assert done.returncode == 0 and "Traceback" not in done.stderr, done.stderr[-2000:]
+def test_the_cli_never_prints_a_report_path_that_does_not_exist(tmp_path, monkeypatch,
+                                                                 as_json):
+    monkeypatch.chdir(tmp_path)
+    done = cli("eol", "--sim", "--station",
+               str(toml(tmp_path, '[sim.records]\nfull_at = "report"\n')),
+               *(["--json"] if as_json else []))
+    assert done.exit_code == 0 and "Traceback" not in done.stderr, done.stderr[-2000:]
     run_dir = next((tmp_path / "records").glob("PR-*/*/run.json")).parent
     assert not (run_dir / "report.html").exists()
     if as_json:
@@ -81,10 +98,8 @@ def test_the_cli_never_prints_a_report_path_that_does_not_exist(tmp_path, as_jso
         assert "no report: report not written" in done.stdout
         assert "drawn at the next start" in done.stdout
     # the next command that takes the station lock draws it
-    again = subprocess.run([*RIG, "run", "identify", "--sim", "--json", "--station",
-                            str(toml(tmp_path))], cwd=tmp_path, capture_output=True,
-                           text=True, timeout=300)
-    assert again.returncode == 0, again.stderr[-2000:]
+    again = cli("run", "identify", "--sim", "--json", "--station", str(toml(tmp_path)))
+    assert again.exit_code == 0, again.stderr[-2000:]
     assert "was drawn by rig identify" in again.stderr
     assert (run_dir / "report.html").exists()
 
@@ -114,13 +129,13 @@ def station_at(tmp_path, records, extra=""):
 
 @pytest.fixture(scope="module")
 def a_run(tmp_path_factory):
-    """A records directory with one passed EOL in it."""
+    """A records directory with one passed EOL in it (run in-process: what is tested is
+    the commands run on a copy of it)."""
     root = tmp_path_factory.mktemp("one-run")
     src = root / "records"
-    done = subprocess.run([*RIG, "eol", "--sim", "--json", "--station", station_at(root, src)],
-                          cwd=root, capture_output=True, text=True, timeout=300)
-    assert done.returncode == 0, done.stderr[-2000:]
-    return src, json.loads(done.stdout)["run_id"]
+    result = eol(config.load(Path(station_at(root, src))))
+    assert result.status == "pass", result.error
+    return src, result.run_id
 
 
 @pytest.mark.parametrize("size_kb", [200, 400])
