@@ -43,3 +43,20 @@ def people_at_floor(**people):
     from rig.config import PeopleConfig
 
     return PeopleConfig(**ARGON2_FLOOR, **people)
+
+
+def cli(*args):
+    """`rig ARGS` run in-process (typer's CliRunner, through the same ``RigGroup.main``
+    that prints a command's errors and sets its exit code), for tests of what a command
+    answers, prints and records rather than of the process (signals, kills, start-up):
+    no `rig` start-up (~1.7 s CPU of imports) per command. The result has ``exit_code``,
+    ``stdout`` and ``stderr`` apart."""
+    from typer.testing import CliRunner
+
+    from rig.cli import app
+
+    result = CliRunner().invoke(app, [str(a) for a in args])
+    # an exception the CLI let through would be a traceback for the user
+    assert result.exception is None or isinstance(result.exception, SystemExit), \
+        result.exc_info
+    return result

@@ -13,11 +13,10 @@ import time
 from pathlib import Path
 
 import pytest
-from typer.testing import CliRunner
 
 from rig import config
-from rig.cli import app
 from rig.station import station_lock
+from tests.helpers import cli as run_cli
 
 RIG = [sys.executable, "-m", "rig"]
 
@@ -29,16 +28,11 @@ def rig(*args, cwd: Path, timeout=120) -> subprocess.CompletedProcess:
 
 @pytest.fixture
 def cli(monkeypatch):
-    """``cli(*args, cwd=…)``: the command run in-process from directory ``cwd``; its
-    result has ``exit_code``, ``stdout`` and ``stderr`` apart."""
+    """``cli(*args, cwd=…)``: the command in-process (tests.helpers.cli) from ``cwd``."""
 
     def invoke(*args, cwd: Path):
         monkeypatch.chdir(cwd)
-        result = CliRunner().invoke(app, list(args))
-        # an exception the CLI did not turn into an answer is a traceback for the user
-        assert result.exception is None or isinstance(result.exception, SystemExit), \
-            result.exc_info
-        return result
+        return run_cli(*args)
 
     return invoke
 

@@ -16,6 +16,7 @@ import pytest
 
 from rig import config, files
 from rig.records import RecordStore, reconcile
+from tests.helpers import cli
 from tests.rig.test_reliability import PATIENT, eol, on_disk, station
 
 pytestmark = pytest.mark.long  # a minute or more of a worker: scheduled first
@@ -63,24 +64,11 @@ def test_a_report_the_disk_refused_is_owed_not_printed_and_drawn_at_the_next_sta
     assert reconcile(store, by="again").notes() == []  # drawn once
 
 
-def cli(*args):
-    """The command run in-process (the CLI's answer is what is looked at, not the process:
-    a real `rig eol` meets the simulated full report disk in the fault campaign's test,
-    tests/rig/test_sim_campaign.py, and a real full disk below)."""
-    from typer.testing import CliRunner
-
-    from rig.cli import app
-
-    result = CliRunner().invoke(app, list(args))
-    # an exception the CLI did not turn into its answer would be a traceback for the user
-    assert result.exception is None or isinstance(result.exception, SystemExit), \
-        result.exc_info
-    return result
-
-
 @pytest.mark.parametrize("as_json", [True, False])
 def test_the_cli_never_prints_a_report_path_that_does_not_exist(tmp_path, monkeypatch,
                                                                  as_json):
+    # in-process: the CLI's answer is what is looked at (a real `rig eol` meets the report
+    # disk in the fault campaign's test, tests/rig/test_sim_campaign.py)
     monkeypatch.chdir(tmp_path)
     done = cli("eol", "--sim", "--station",
                str(toml(tmp_path, '[sim.records]\nfull_at = "report"\n')),

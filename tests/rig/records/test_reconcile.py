@@ -20,7 +20,7 @@ from rig.records import (
     write_atomic,
 )
 from rig.station import open_station
-from tests.helpers import poll_until
+from tests.helpers import cli, poll_until
 
 pytestmark = pytest.mark.long  # a minute or more of a worker: scheduled first
 
@@ -161,9 +161,8 @@ def test_rig_runs_list_shows_the_good_runs_and_names_the_bad(tmp_path):
     bad.mkdir()
     (bad / "run.json").write_text('{"format": "rig-run/1"}')
     RecordStore(tmp_path / "runs").sync()
-    out = subprocess.run([*RIG, "runs", "list", "--json", "--station", str(station)],
-                         capture_output=True, text=True, timeout=60)
-    assert out.returncode == 0, out.stderr
+    out = cli("runs", "list", "--json", "--station", station)  # its answer: in-process
+    assert out.exit_code == 0, out.stderr
     assert [r["run_id"] for r in json.loads(out.stdout)] == [good["run_id"]]
     assert "record skipped" in out.stderr and "20261213-100000-abcdef" in out.stderr
 
@@ -234,8 +233,10 @@ def test_a_write_that_began_is_said_and_the_probe_active_block_recorded(tmp_path
 
 
 def test_a_killed_eol_is_interrupted_at_the_next_start_with_the_probe_checked(
-    tmp_path, records_home
+    tmp_path, records_home, monkeypatch
 ):
+    """The EOL is a real process killed with SIGKILL; the next start, whose answer and
+    records are looked at, runs in-process (tests.helpers.cli)."""
     proc = subprocess.Popen([*RIG, "eol", "--sim", "--json"], cwd=tmp_path,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
@@ -251,17 +252,16 @@ def test_a_killed_eol_is_interrupted_at_the_next_start_with_the_probe_checked(
     run_dir = captures.parent
     assert json.loads((run_dir / "run.json").read_text())["status"] == "running"
 
-    out = subprocess.run([*RIG, "run", "identify", "--sim", "--json"], cwd=tmp_path,
-                         capture_output=True, text=True, timeout=120)
-    assert out.returncode == 0, out.stderr
+    monkeypatch.chdir(tmp_path)
+    out = cli("run", "identify", "--sim", "--json")
+    assert out.exit_code == 0, out.stderr
     assert f"run {run_dir.name} (eol, probe PR-000123) never ended (in step capture)" in out.stderr
     assert "still has the calibration it had before the run" in out.stderr
     doc = json.loads((run_dir / "run.json").read_text())
     assert doc["status"] == "interrupted"
     assert doc["interrupted"]["captured_poses"]["captures.csv"] >= 2
     assert doc["interrupted"]["probe_after"]["same_as_before"] is True
-    listed = subprocess.run([*RIG, "runs", "list", "--verdict", "interrupted", "--json"],
-                            cwd=tmp_path, capture_output=True, text=True, timeout=60)
+    listed = cli("runs", "list", "--verdict", "interrupted", "--json")
     assert [r["run_id"] for r in json.loads(listed.stdout)] == [run_dir.name]
 
 
@@ -311,8 +311,9 @@ main()
 
 @pytest.mark.parametrize("at", ["activated", "block written", "block encoded"])
 def test_a_power_loss_inside_the_write_is_recorded_as_what_the_probe_holds(
-        tmp_path, records_home, at):
-    """Issue 29.2: the next start's reading of the probe decides the record."""
+        tmp_path, records_home, monkeypatch, at):
+    """Issue 29.2: the next start's reading of the probe decides the record. The power
+    loss is a real `rig eol` process's SIGKILL; the next start runs in-process."""
     from rig.bench.campaign import power_up_block
 
     script = f"AT = {at!r}\n" + KILLED_IN_THE_WRITE
@@ -323,9 +324,9 @@ def test_a_power_loss_inside_the_write_is_recorded_as_what_the_probe_holds(
     before = json.loads((run_dir / "run.json").read_text())
     assert before["status"] == "running" and before["steps"][-1]["data"]["eeprom"] == "writing"
 
-    out = subprocess.run([*RIG, "run", "identify", "--sim", "--json"], cwd=tmp_path,
-                         capture_output=True, text=True, timeout=300)
-    assert out.returncode == 0, out.stderr
+    monkeypatch.chdir(tmp_path)
+    out = cli("run", "identify", "--sim", "--json")
+    assert out.exit_code == 0, out.stderr
     record = json.loads((run_dir / "run.json").read_text())
     assert record["status"] == "interrupted"
     _, crc, _ = power_up_block(records_home / "rig" / "runs" / ".sim-probe" / "PR-000123.eeprom")
@@ -379,16 +380,17 @@ def test_a_damaged_run_json_is_set_aside_and_its_run_listed_from_its_index_row(t
     assert {r.run_id: r.status for r in store.list()}[old["run_id"]] == "fail"
 
 
-def test_rig_runs_list_lists_a_run_whose_record_was_set_aside_and_says_so(tmp_path):
+def test_rig_runs_list_lists_a_run_whose_record_was_set_aside_and_says_so(tmp_path,
+                                                                          monkeypatch):
     station = tmp_path / "station.toml"
     station.write_text('records_dir = "runs"\n')
     old = _record(new_run_id())
     store = _store_with(tmp_path / "runs", old)
     (store.find(old["run_id"]) / "run.json").write_bytes(b"\x00" * 64)
     store.sync()  # the next start's
-    out = subprocess.run([*RIG, "runs", "list", "--json", "--station", str(station)],
-                         cwd=tmp_path, capture_output=True, text=True, timeout=60)
-    assert out.returncode == 0, out.stderr
+    monkeypatch.chdir(tmp_path)
+    out = cli("runs", "list", "--json", "--station", station)  # its answer: in-process
+    assert out.exit_code == 0, out.stderr
     assert [r["run_id"] for r in json.loads(out.stdout)] == [old["run_id"]]
     assert "record set aside to run.json.damaged-" in out.stderr
     assert f"run {old['run_id']} is listed from its index row" in out.stderr
