@@ -149,15 +149,15 @@ def test_a_disk_that_fills_at_any_step_ends_the_run_as_an_error_and_keeps_its_ou
 
 
 def test_the_cli_gives_exit_3_and_the_outcome_never_a_traceback(tmp_path):
-    import subprocess
-    import sys
+    """The CLI's answer, in-process (tests.helpers.cli: an exception it let through
+    fails there); the real binary's exit 3 on a full disk: tests/rig/test_full_disk.py."""
+    from tests.helpers import cli
 
     toml = tmp_path / "station.toml"
     toml.write_text(f'records_dir = "{tmp_path / "records"}"\n{PATIENT}[sim]\ntime_scale = 0\n'
                     '[sim.records]\nfull_at = "write:end"\n')
-    out = subprocess.run([sys.executable, "-m", "rig", "eol", "--sim", "--station", str(toml),
-                          "--json"], capture_output=True, text=True, timeout=300)
-    assert out.returncode == 3 and "Traceback" not in out.stderr
+    out = cli("eol", "--sim", "--station", toml, "--json")
+    assert out.exit_code == 3 and "Traceback" not in out.stderr
     doc = json.loads(out.stdout)
     assert doc["verdict"] == "error" and doc["coefficients_written"] is True
     assert doc["probe_calibration"] == "written" and "new calibration" in doc["instruction"]
@@ -165,14 +165,24 @@ def test_the_cli_gives_exit_3_and_the_outcome_never_a_traceback(tmp_path):
 
 # ------------------------------------------------------------------ 4: index files are caches
 
-@pytest.mark.parametrize("damage", ["garbage", "truncated"])
-def test_a_damaged_index_and_outbox_are_set_aside_and_rebuilt(tmp_path, damage):
-    config = station(tmp_path)
-    first = eol(config)
+@pytest.fixture(scope="module")
+def one_pass(tmp_path_factory):
+    """Records of one passed EOL, for tests that damage a copy of them."""
+    made = tmp_path_factory.mktemp("one-pass")
+    first = eol(station(made))
     assert first.status == "pass"
+    return made / "records", first.run_id, first.record["revision"]
+
+
+@pytest.mark.parametrize("damage", ["garbage", "truncated"])
+def test_a_damaged_index_and_outbox_are_set_aside_and_rebuilt(tmp_path, one_pass, damage):
+    import shutil
+
+    records, run_id, revision = one_pass
     root = tmp_path / "records"
+    shutil.copytree(records, root)  # each damage its own copy of the one EOL's records
     outbox = Outbox(root)
-    outbox.done({first.run_id: first.record["revision"]})  # the central store has it
+    outbox.done({run_id: revision})  # the central store has it
     outbox._local.con.close()  # as the process that wrote it would, at its exit
     for name in ("runs.db", "outbox.db"):
         path = root / name
@@ -187,9 +197,9 @@ def test_a_damaged_index_and_outbox_are_set_aside_and_rebuilt(tmp_path, damage):
     assert "runs.db could not be read" in notes and "outbox.db could not be read" in notes
     assert len(list(root.glob("runs.db.damaged-*"))) == 1
     assert len(list(root.glob("outbox.db.damaged-*"))) == 1
-    assert [r.run_id for r in store.list()] == [first.run_id]  # rebuilt from run.json
+    assert [r.run_id for r in store.list()] == [run_id]  # rebuilt from run.json
     # the run the store had is owed again (its upsert is idempotent)
-    assert [e.run_id for e in store.outbox.pending(10)] == [first.run_id]
+    assert [e.run_id for e in store.outbox.pending(10)] == [run_id]
     with sqlite3.connect(root / "runs.db") as con:
         assert con.execute("PRAGMA quick_check").fetchone() == ("ok",)
 
