@@ -20,6 +20,7 @@ from rig.records import RecordStore
 from rig.runner import RunOptions
 from rig.stand.map import RS3, kinematics
 from rig.station import open_station
+from tests.shared_runs import copy_records, own_environment
 
 pytestmark = pytest.mark.long  # a minute or more of a worker: scheduled first
 
@@ -66,17 +67,35 @@ def _stand_moving(bench) -> bool:
     return bool(bench.stand.read_input(0x0000, 1)[0] & 0b10)  # STAND_STATUS bit 1
 
 
-@pytest.mark.parametrize("interface", ["can", "serial"])
-def test_eol_passes_and_the_coefficients_are_in_the_eeprom(tmp_path, interface):
+def _eol(records_dir, interface="can"):
+    """An EOL on a fresh probe: (config, result, its events, the probe's active block)."""
     keep_samples = interface == "serial"  # once is enough to see the raw samples kept
-    config = _config(tmp_path, interface, keep_samples)
+    config = _config(records_dir, interface, keep_samples)
     events = []
     with open_station(config, sim=True) as station:
         result = procedures.execute(
             RunOptions("eol"), config, station=station, on_event=events.append
         )
-        assert result.status == "pass", result.error
         active = station.probe.read_active_calibration()
+    return config, result, events, active
+
+
+@pytest.fixture(scope="module")
+def can_eol(tmp_path_factory):
+    """The EOL over CAN that the pass test checks and the reruns start from (they rerun on
+    a copy of its records)."""
+    directory = tmp_path_factory.mktemp("can-eol")
+    with own_environment(directory):
+        return _eol(directory / "records")
+
+
+@pytest.mark.parametrize("interface", ["can", "serial"])
+def test_eol_passes_and_the_coefficients_are_in_the_eeprom(tmp_path, interface, request):
+    if interface == "can":
+        config, result, events, active = request.getfixturevalue("can_eol")
+    else:
+        config, result, events, active = _eol(tmp_path, interface)
+    assert result.status == "pass", result.error
     assert result.exit_code == 0
     summary = result.record["summary"]
     # the accuracy the issue asks of a dry run with default noise and stand repeatability
@@ -107,7 +126,7 @@ def test_eol_passes_and_the_coefficients_are_in_the_eeprom(tmp_path, interface):
     assert steps[3]["data"]["captures"] == str(result.run_dir / "validation.csv")
     assert "timing_s" not in steps[3]  # verify judged what the tour took: no stand time
     assert "PASS" in (result.run_dir / "report.html").read_text()
-    if keep_samples:
+    if config.capture.keep_samples:
         lines = (result.run_dir / "samples.csv").read_text().splitlines()
         assert len(lines) == 1 + n_cal * config.capture.samples_per_pose
         lines = (result.run_dir / "validation-samples.csv").read_text().splitlines()
@@ -138,7 +157,7 @@ def test_eol_passes_and_the_coefficients_are_in_the_eeprom(tmp_path, interface):
     progress = [e for e in events if e.kind == "progress" and e.data["step"] == "capture"]
     assert progress[-1].data["k"] == progress[-1].data["n"] == n_cal + n_val
     assert {e.data["role"] for e in progress} == {"calibration", "validation"}
-    (row,) = RecordStore(tmp_path).list(serial="PR-000123")
+    (row,) = RecordStore(config.records_dir).list(serial="PR-000123")
     assert row.status == "pass" and row.coefficients_crc == active.crc
 
 
@@ -228,14 +247,17 @@ def test_a_stand_that_stops_answering_ends_the_run_as_a_device_error(tmp_path):
     assert _rows(result.run_dir) == 3
 
 
-def test_each_procedure_reruns_from_a_saved_run(tmp_path):
-    config = _config(tmp_path)
+def test_each_procedure_reruns_from_a_saved_run(tmp_path, can_eol):
+    # from the shared EOL (a pass over CAN with this config), on a copy of its records and
+    # the probe's EEPROM: the station opened again, as for a rerun on another day
+    shared, eol, _, _ = can_eol
+    assert eol.status == "pass", eol.error
+    records = copy_records(shared.records_dir, tmp_path / "records")
+    config = _config(records)
     with open_station(config, sim=True) as station:
         def run(procedure, **kw):
             return procedures.execute(RunOptions(procedure, **kw), config, station=station)
 
-        eol = run("eol")
-        assert eol.status == "pass", eol.error
         # refit the saved captures with the seed's method: a new run naming its parent
         refit = run("fit", parent_run=eol.run_id, method="paper")
         assert refit.status == "pass", refit.error
@@ -267,7 +289,7 @@ def test_each_procedure_reruns_from_a_saved_run(tmp_path):
         assert active.sequence == 2  # the EOL wrote sequence 1; the rewrite replaced it
         ident = run("identify")
         assert ident.record["steps"][0]["data"]["active_crc"] == f"0x{active.crc:08X}"
-    parents = {r.run_id: r.parent_run for r in RecordStore(tmp_path).list()}
+    parents = {r.run_id: r.parent_run for r in RecordStore(records).list()}
     assert parents[rewrite.run_id] == verify.run_id and parents[verify.run_id] == eol.run_id
 
 
