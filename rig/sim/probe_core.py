@@ -53,6 +53,7 @@ from rig.probe.block import (
 from rig.sim.world import PastStates, World
 
 INT16 = (-32768, 32767)
+BURST = 500  # samples taken in one go at most (a long gap is taken in bursts)
 BOOT_TIME_S = 0.1  # clock seconds a reboot keeps the probe silent
 TRUTH_RANGE_C = (-40.0, 175.0)  # the sensors' truth is defined (and held flat beyond)
 ABORT_NOT_IN_OD = 0x06020000
@@ -142,6 +143,11 @@ class Eeprom:
             raise
 
 
+def _apply(w: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """W·v for each of n vectors (n, 3): W one matrix (3, 3) or one per vector (n, 3, 3)."""
+    return (w @ v[..., None])[..., 0]
+
+
 def _abort(code: int) -> SdoAbortedError:
     return SdoAbortedError(code)
 
@@ -154,14 +160,16 @@ class _Noise:
         self.rng = rng
         self._vib, self._vib_t = np.zeros(3), None
 
-    def vibration_g(self, t: float, sigma_mg: float, correlation_s: float) -> np.ndarray:
-        """The vibration at ``t`` (g, probe frame) of 1σ ``sigma_mg`` per axis."""
+    def vibration_g(self, t: float, sigma_mg: float, correlation_s: float,
+                    z: np.ndarray) -> np.ndarray:
+        """The vibration at ``t`` (g, probe frame) of 1σ ``sigma_mg`` per axis, from three
+        standard normal draws ``z``."""
         sigma = sigma_mg * 1e-3
         if self._vib_t is None:
-            self._vib = self.rng.normal(0.0, sigma, 3)
+            self._vib = sigma * z
         else:
             rho = np.exp(-max(t - self._vib_t, 0.0) / correlation_s)
-            self._vib = rho * self._vib + np.sqrt(1.0 - rho**2) * self.rng.normal(0.0, sigma, 3)
+            self._vib = rho * self._vib + np.sqrt(1.0 - rho**2) * (sigma * z)
         self._vib_t = t
         return self._vib
 
@@ -349,34 +357,48 @@ class ProbeFirmware:
         return body + heating, thermometer_body + lagged
 
     def _take(self, t: float) -> SimSample:
-        hw = self.hw
-        gravity_g, field_ut = hw.world.probe_vectors(t)
-        temperature_c, thermometer_c = self._temperatures_c(t)
-        s = hw.settings
-        acc_w, acc_b, mag_w, mag_b = hw.sensors_at(temperature_c)
-        acc = acc_w @ gravity_g + acc_b
-        mag = mag_w @ field_ut + mag_b
-        source = self._streamed_noise
-        if not self._streaming:
+        return self._take_many([t], [self._counter])[0]
+
+    def _take_many(self, ts: list[float], counters: list[int]) -> list[SimSample]:
+        """The samples at clock times ``ts`` in one go (a burst the station waited for),
+        the same as taken one by one: each sample's draws in the same order."""
+        hw, s, n = self.hw, self.hw.settings, len(ts)
+        gravity_g, field_ut = hw.world.probe_vectors_many(ts)
+        temperatures = [self._temperatures_c(t) for t in ts]
+        sensors = [hw.sensors_at(c) for c, _ in temperatures]
+        # one temperature (to 0.01 °C) through a burst, as usual: its matrices as they are
+        acc_w, acc_b, mag_w, mag_b = (
+            sensors[0] if all(x is sensors[0] for x in sensors)
+            else (np.stack(m) for m in zip(*sensors, strict=True)))
+        acc = _apply(acc_w, gravity_g) + acc_b
+        mag = _apply(mag_w, field_ut) + mag_b
+        width = 9 if s.vibration_mg else 6  # per sample: the vibration's 3 draws, the noise's 6
+        if self._streaming:
+            sources = [self._streamed_noise] * n
+            draws = self._streamed_noise.rng.standard_normal((n, width))
+        else:
             # with the stream off only the latest sample is ever read, and how many were
             # taken before it depends on how late the sampling thread ran: each draws from
             # a generator of its own time (its vibration from the stationary distribution:
             # such reads are far apart against the vibration's correlation), so what 0x2000
             # and 0x2001 read is the same however late the thread ran
-            source = _Noise(np.random.default_rng(
-                [hw.serial_number, hw.stats.boots, 2, round(t * 1e6)]))
+            sources = [_Noise(np.random.default_rng(
+                [hw.serial_number, hw.stats.boots, 2, round(t * 1e6)])) for t in ts]
+            draws = np.array([x.rng.standard_normal(width) for x in sources])
         if s.vibration_mg:
-            acc = acc + acc_w @ source.vibration_g(t, s.vibration_mg, s.vibration_correlation_s)
-        noise = source.rng.normal(0.0, 1.0, 6) * hw.noise_counts
-        raw = np.concatenate([acc, mag]) + noise
+            vibration = np.array([
+                x.vibration_g(t, s.vibration_mg, s.vibration_correlation_s, z)
+                for x, t, z in zip(sources, ts, draws[:, :3], strict=True)])
+            acc = acc + _apply(acc_w, vibration)
+        raw = np.hstack([acc, mag]) + draws[:, width - 6:] * hw.noise_counts
         if hw.stuck_channel is not None:
-            raw[hw.stuck_channel] = s.stuck_counts
-        lo, hi = INT16  # clamped in Python: np.clip costs more than the rest of a sample
-        counts = [min(max(int(x), lo), hi) for x in np.rint(raw).tolist()]
-        temperature_raw = min(max(round(thermometer_c * 100), lo), hi)
-        return SimSample(
-            self._counter, tuple(counts[:3]), tuple(counts[3:]), temperature_raw, t
-        )
+            raw[:, hw.stuck_channel] = s.stuck_counts
+        lo, hi = INT16
+        counts = np.clip(np.rint(raw), lo, hi).astype(int).tolist()
+        return [
+            SimSample(c, tuple(x[:3]), tuple(x[3:]), min(max(round(th * 100), lo), hi), t)
+            for c, x, (_, th), t in zip(counters, counts, temperatures, ts, strict=True)
+        ]
 
     @property
     def streaming(self) -> bool:
@@ -402,14 +424,20 @@ class ProbeFirmware:
                 self._k += skip
                 self.hw.stats.samples_taken += skip
         while self.alive and (t := self._t0 + self._k / self._rate) <= now:
-            self._counter = (self._counter + 1) % (1 << 16)
-            self.latest = self._take(t)
-            self._k += 1
-            if self.sample_rate_hz != self._rate:  # written through 0x2200
-                self._t0, self._k, self._rate = t, 1, self.sample_rate_hz
-            self.hw.stats.samples_taken += 1
-            if self._streaming and not self.hw.stream_out(self.latest):
-                self.alive = self._streaming = False  # a fault rebooted the probe
+            ts = [t]  # a rate written through 0x2200 starts after one more at the old rate
+            while self.sample_rate_hz == self._rate and len(ts) < BURST and (
+                    u := self._t0 + (self._k + len(ts)) / self._rate) <= now:
+                ts.append(u)
+            counters = [(self._counter + 1 + i) % (1 << 16) for i in range(len(ts))]
+            for sample in self._take_many(ts, counters):
+                self._counter, self.latest = sample.counter, sample
+                self._k += 1
+                if self.sample_rate_hz != self._rate:
+                    self._t0, self._k, self._rate = sample.t, 1, self.sample_rate_hz
+                self.hw.stats.samples_taken += 1
+                if self._streaming and not self.hw.stream_out(sample):
+                    self.alive = self._streaming = False  # a fault rebooted the probe
+                    break
         return self.alive
 
     def _sampling(self) -> None:

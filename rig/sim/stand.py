@@ -212,24 +212,29 @@ class SimStand:
 
     def true_rotation(self, t: float) -> NDArray[np.float64]:
         """Probe-to-world rotation: the axes' true angles through the stand's geometry,
-        then the mount's tilt.
+        then the mount's tilt."""
+        return self.true_rotations([t])[0]
+
+    def true_rotations(self, ts: list[float]) -> NDArray[np.float64]:
+        """``true_rotation`` at each of the clock times ``ts`` (n, 3, 3), in one go.
 
         The probe asks at every sample; while the stand rests the answer does not change,
         so the last one is kept (read-only: a caller cannot alter what the next one gets)."""
-        a = self.true_angles_deg(t)
-        angles = (
-            a["azimuth"] + self._zero[0], a["inclination"] + self._zero[1], a["toolface"]
-        )
+        angles = []
+        for t in ts:
+            a = self.true_angles_deg(t)
+            angles.append(
+                (a["azimuth"] + self._zero[0], a["inclination"] + self._zero[1], a["toolface"]))
         with self._lock:
             tilt = self._tilt
         cached = self._rotation
-        if cached is not None and cached[0] == angles and cached[2] is tilt:
-            return cached[1]
-        a, i, x = np.radians(angles)
+        if cached is not None and cached[2] is tilt and all(a == cached[0] for a in angles):
+            return np.broadcast_to(cached[1], (len(ts), 3, 3))
+        a, i, x = np.radians(angles).T
         j1, j2 = self._joints
         r = frames.rot_z(a) @ j1 @ frames.rot_y(i) @ j2 @ frames.rot_x(x) @ tilt
         r.setflags(write=False)
-        self._rotation = (angles, r, tilt)
+        self._rotation = (angles[-1], r[-1], tilt)
         return r
 
     def seat_field_ut(self) -> NDArray[np.float64]:

@@ -130,9 +130,17 @@ class World:
         """What the probe's sensor axes feel at clock time ``t``: gravity (g) and the
         magnetic field (µT, disturbance included), from one orientation lookup (the
         simulated probe asks at every sample, and the lookup is the costly part)."""
+        gravity_g, field_ut = self.probe_vectors_many([self.clock.now() if t is None else t])
+        return gravity_g[0], field_ut[0]
+
+    def probe_vectors_many(
+        self, ts: list[float]
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """``probe_vectors`` at each of the clock times ``ts``, shape (n, 3) each."""
         with self.lock:
             source = self.source
-        r = source.true_rotation(self.clock.now() if t is None else t)
-        b = r.T @ (self.earth.vector_ut() + self.disturbance_ut)
+        many = getattr(source, "true_rotations", None)  # a stand's: the chain in one go
+        r = many(ts) if many else np.stack([source.true_rotation(t) for t in ts])
+        b = np.einsum("nji,j->ni", r, self.earth.vector_ut() + self.disturbance_ut)
         seat = getattr(source, "seat_field_ut", None)  # a stand's seat may be magnetised
-        return r[2, :], b if seat is None else b + seat()
+        return r[:, 2, :], b if seat is None else b + seat()
