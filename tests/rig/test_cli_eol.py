@@ -1,8 +1,10 @@
 """`rig eol`, `rig run`, `rig runs` as a user runs them. Where the process is what is
-looked at (a Ctrl-C, a station another process holds) it is a real `rig` process; the
-answers, records and errors of a command are the CLI's own, run in-process (typer's
-CliRunner: the same `RigGroup.main` that prints the errors and sets the exit code), so a
-test pays no `rig` start-up (~1.7 s CPU) per command."""
+looked at it is a real `rig` process: a Ctrl-C (exit 4), a station another process holds
+(exit 2 and the error line). The answers, records and errors of a command are the CLI's
+own, run in-process (tests.helpers.cli: the same `RigGroup.main` that prints the errors
+and sets the exit code), so a test pays no `rig` start-up (~1.7 s CPU) per command; a real
+`rig eol`'s exit code against its answer is checked by the fault campaign's runs
+(tests/rig/test_sim_campaign.py), a real full disk's exit 3 by tests/rig/test_full_disk.py."""
 
 import json
 import os

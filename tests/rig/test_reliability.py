@@ -176,11 +176,10 @@ def one_pass(tmp_path_factory):
 
 @pytest.mark.parametrize("damage", ["garbage", "truncated"])
 def test_a_damaged_index_and_outbox_are_set_aside_and_rebuilt(tmp_path, one_pass, damage):
-    import shutil
+    from tests.shared_runs import copy_records
 
     records, run_id, revision = one_pass
-    root = tmp_path / "records"
-    shutil.copytree(records, root)  # each damage its own copy of the one EOL's records
+    root = copy_records(records, tmp_path / "records")  # each damage its own copy
     outbox = Outbox(root)
     outbox.done({run_id: revision})  # the central store has it
     outbox._local.con.close()  # as the process that wrote it would, at its exit
