@@ -1,23 +1,26 @@
 """`rig qualify` and `rig qualify status` as a user runs them, and `rig eol` on a station
-that requires a qualification: real processes, the operator's answer typed at the
-terminal."""
+that requires a qualification. What is about the process — `rig qualify --sim` from a
+script, nobody at a terminal — runs as a real process; the flows around it run the same
+app in this one (typer's CliRunner: its exit code and its output, without a process's 2 s
+of imports each; its standard input is not a terminal either)."""
 
 import json
 import subprocess
 import sys
-from pathlib import Path
 
 import pytest
+from typer.testing import CliRunner
 
+from rig.cli import app
 from rig.sim.probe import SIM_MASTER_SERIAL, certificate
 from rig.sim.world import EarthField
 
 RIG = [sys.executable, "-m", "rig"]
 
 
-def rig(*args, cwd: Path, stdin: str = "", timeout=180) -> subprocess.CompletedProcess:
-    return subprocess.run([*RIG, *args], cwd=cwd, capture_output=True, text=True,
-                          input=stdin, timeout=timeout)
+def rig_here(*args, stdin: str = ""):
+    """A `rig` command in this process: its exit code, standard output and error."""
+    return CliRunner().invoke(app, list(args), input=stdin)
 
 
 def test_a_required_qualification_refuses_the_eol_until_the_station_is_qualified(tmp_path):
@@ -37,24 +40,26 @@ time_scale = 0.0
 [sim.stand]
 mount_tilt_z_deg = 0.3
 """)
-    station = ("--station", "station.toml")
-    status = rig("qualify", "status", *station, "--json", cwd=tmp_path)
-    assert status.returncode == 1
+    station = ("--station", str(tmp_path / "station.toml"))
+    status = rig_here("qualify", "status", *station, "--json")
+    assert status.exit_code == 1
     assert json.loads(status.stdout)["state"] == "none"
 
-    refused = rig("eol", "--sim", *station, cwd=tmp_path)
-    assert refused.returncode == 2
+    refused = rig_here("eol", "--sim", *station)
+    assert refused.exit_code == 2
     assert "has not been qualified" in refused.stdout and "rig qualify" in refused.stdout
 
-    done = rig("qualify", "--sim", *station, "--json", cwd=tmp_path, stdin="turned\n")
-    assert done.returncode == 0, done.stdout + done.stderr
+    # the answer typed into a pipe, which is not a terminal: the simulated operator turns
+    # the master, as in a real process (the next test's)
+    done = rig_here("qualify", "--sim", *station, "--json", stdin="turned\n")
+    assert done.exit_code == 0, done.stdout + done.stderr
     doc = json.loads(done.stdout)
     assert doc["verdict"] == "pass" and doc["serial"] == SIM_MASTER_SERIAL
     assert abs(doc["qualification"]["seat_tilt_deg"][1] - 0.3) < 0.02
-    assert "Turn the master probe" in done.stderr  # asked at the terminal
+    assert "Turn the master probe" in done.stderr  # asked on the terminal's stream
 
-    status = rig("qualify", "status", *station, cwd=tmp_path)
-    assert status.returncode == 0, status.stdout
+    status = rig_here("qualify", "status", *station)
+    assert status.exit_code == 0, status.stdout
     assert "VALID" in status.stdout and doc["run_id"] in status.stdout
     assert (tmp_path / "runs" / "qualification" / f"{doc['run_id']}.json").exists()
 
@@ -79,15 +84,15 @@ time_scale = 0.0
     assert "Turn the master probe" in done.stderr
     assert "answered by the simulated operator" in done.stderr
     assert "nobody can answer" not in done.stderr
-    study = subprocess.run([*RIG, "qualify", "--sim", "--repeat", "2", *station, "--json"],
-                           cwd=tmp_path, capture_output=True, text=True,
-                           stdin=subprocess.DEVNULL, timeout=300)
-    assert study.returncode in (0, 1), study.stdout + study.stderr
-    status = rig("qualify", "status", *station, "--json", cwd=tmp_path)
+    # the study in this process: its standard input is not a terminal either (CliRunner's)
+    here = ("--station", str(tmp_path / "station.toml"))
+    study = rig_here("qualify", "--sim", "--repeat", "2", *here, "--json")
+    assert study.exit_code in (0, 1), study.stdout + study.stderr
+    status = rig_here("qualify", "status", *here, "--json")
     gauge = json.loads(status.stdout)["gauge"]
     assert gauge["category"] in ("acceptable", "conditionally acceptable", "unacceptable")
     assert gauge["grr_limit_percent"] == 30.0
-    shown = rig("qualify", "status", *station, cwd=tmp_path)
+    shown = rig_here("qualify", "status", *here)
     assert f"measurement system (AIAG MSA): {gauge['category']}" in shown.stdout
 
 
