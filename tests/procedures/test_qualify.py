@@ -314,9 +314,12 @@ def test_the_qualification_measures_the_stands_geometry_and_every_eol_corrects_i
 
 
 def test_a_magnetised_seat_fails_the_qualification_naming_the_seat(tmp_path):
-    defaults = StationConfig().qualification
-    config = _config(tmp_path / "runs", samples_per_pose=defaults.samples_per_pose,
-                     revisits=defaults.revisits)
+    # 100 samples a pose (this module's), not the default 200 (half the CPU): the seat's
+    # 300 nT, six times its limit, is measured to about 1 nT (0.7 at 200), inside the 5 nT
+    # allowed below; the default revisits keep the stand's repeatability, judged before the
+    # seat, well within its limit (azimuth 2.4-6.6 mdeg over seeds 0-10; 7.3 at 200 samples,
+    # seed 2), so that the reason names the seat
+    config = _config(tmp_path / "runs", revisits=StationConfig().qualification.revisits)
     config = dataclasses.replace(config, sim=dataclasses.replace(
         config.sim, stand=dataclasses.replace(config.sim.stand, seat_field_ut=(0.1, 0.2, -0.2))))
     result, _ = _execute(RunOptions("qualify"), config, sim=True)
