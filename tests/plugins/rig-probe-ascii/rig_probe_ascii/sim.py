@@ -76,6 +76,7 @@ class SimAsciiProbe:
         self.endpoint = ""
         self._lock = threading.RLock()
         self._stop = threading.Event()
+        self._wake = threading.Event()  # the stream started, or the probe stops
         self._threads: list[threading.Thread] = []
         self._pair: PtyPair | None = None
         self._write_lock = threading.Lock()
@@ -102,9 +103,8 @@ class SimAsciiProbe:
         self.staged: pr.Calibration | None = None
         self.counter = 0
         self._t0 = self.world.clock.now()
-        self._k = 0
-        self.latest = self._take(self._t0)
         self._k = 1
+        self._unread = (0, self._t0)  # the boot sample (k = 0), taken when read
 
     def _load(self) -> dict[str, pr.Calibration | None]:
         try:
@@ -121,18 +121,25 @@ class SimAsciiProbe:
             json.dump(doc, f)
         os.replace(tmp, self.memory_path)
 
-    def _take(self, t: float) -> tuple[int, np.ndarray, np.ndarray, int]:
+    @property
+    def latest(self) -> tuple[int, np.ndarray, np.ndarray, int]:
+        """The latest sample (what OUT reads); one taken with the stream off is taken when
+        read, from a generator of its own time: the same whenever that is."""
+        if self._unread is not None:
+            counter, t = self._unread
+            self._unread = None
+            self._latest = self._take(
+                t, counter, np.random.default_rng([int(self.serial[3:]), 11, round(t * 1e6)]))
+        return self._latest
+
+    def _take(self, t: float, counter: int,
+              noise: np.random.Generator) -> tuple[int, np.ndarray, np.ndarray, int]:
         gravity_g, field_ut = self.world.probe_vectors(t)
         acc, mag = self.truth.raw(gravity_g, field_ut)
         s = self.settings
-        # with the stream off only the latest sample is ever read, and how many were skipped
-        # before it depends on how late the sampling thread ran: it draws from a generator
-        # of its own time, so what LAST and OUT read is the same however late that was
-        noise = self._noise if self.streaming else np.random.default_rng(
-            [int(self.serial[3:]), 11, round(t * 1e6)])
         acc = acc + noise.normal(0.0, s.acc_noise_mg * 1e-3 * self.acc_counts_per_g, 3)
         mag = mag + noise.normal(0.0, s.mag_noise_ut * self.mag_counts_per_ut, 3)
-        return self.counter, np.rint(acc), np.rint(mag), round(s.ambient_c * 100)
+        return counter, np.rint(acc), np.rint(mag), round(s.ambient_c * 100)
 
     def _catch_up(self) -> list[bytes]:
         """Take every sample due by now, each at its own time; the lines of those taken
@@ -140,18 +147,21 @@ class SimAsciiProbe:
         now = self.world.clock.now()
         lines = []
         if not self.streaming:
-            # nobody sees the samples in between: skip to the last one due, its counter as
-            # if each had been taken
-            skip = int(np.floor((now - self._t0) * self.rate_hz)) - self._k
-            if skip > 0:
-                self.counter = (self.counter + skip) % self.counter_modulo
-                self._k += skip
+            # only the latest sample is ever read (OUT, LAST): skip to the last one due, its
+            # counter as if each had been taken, and take it only when it is read (how many
+            # were skipped depends on how late this ran, what is read does not)
+            due = int(np.floor((now - self._t0) * self.rate_hz)) - self._k + 1
+            if due > 0:
+                self.counter = (self.counter + due) % self.counter_modulo
+                self._k += due
+                self._unread = (self.counter, self._t0 + (self._k - 1) / self.rate_hz)
+            return lines
         while (t := self._t0 + self._k / self.rate_hz) <= now:
             self.counter = (self.counter + 1) % self.counter_modulo
-            self.latest = self._take(t)
+            self._unread, self._latest = None, self._take(t, self.counter, self._noise)
             self._k += 1
-            if self.streaming and self.present:
-                c, acc, mag, temp = self.latest
+            if self.present:
+                c, acc, mag, temp = self._latest
                 lines.append(pr.encode("S", c, *(int(x) for x in acc),
                                        *(int(x) for x in mag), temp))
         return lines
@@ -178,8 +188,14 @@ class SimAsciiProbe:
             with self._lock:
                 lines = self._catch_up()
                 due = self._t0 + self._k / self.rate_hz
+                idle = not self.streaming
+                if idle:
+                    self._wake.clear()
             self._send(*lines)
-            if clock.virtual:
+            if idle:
+                # with the stream off nothing is sent: each command catches up what it reads
+                self._wake.wait()
+            elif clock.virtual:
                 clock.wait_until(self._stop, due)
             else:
                 clock.wait(self._stop, max(due - clock.now(), 0.002 * clock.scale))
@@ -224,9 +240,11 @@ class SimAsciiProbe:
             return [self.rate_hz]
         if word == "STREAM" and args in (["0"], ["1"]):
             self.streaming = args == ["1"]
+            if self.streaming:
+                self._wake.set()
             return args
         if word == "LAST" and not args:
-            return [self.latest[0]]
+            return [self.counter]
         if word == "OUT" and not args:
             active = self._load()["active"]
             if active is None:
@@ -284,6 +302,7 @@ class SimAsciiProbe:
 
     def stop(self) -> None:
         self._stop.set()
+        self._wake.set()
         for thread in self._threads:
             thread.join(timeout=2.0)
         if self._port is not None:
@@ -321,7 +340,11 @@ class SimAsciiProbe:
         with self._lock:
             lines = self._catch_up()  # what was due came first
             self.counter = (value - 1) % self.counter_modulo
-            self.latest = (self.counter, *self.latest[1:])  # what LAST answers
+            # what LAST answers (the latest's counter) and OUT, when it reads the latest
+            if self._unread is not None:
+                self._unread = (self.counter, self._unread[1])
+            else:
+                self._latest = (self.counter, *self._latest[1:])
         self._send(*lines)
 
 class _Refused(Exception):
