@@ -5,12 +5,11 @@ whole EOL through its entry point on the simulated bench."""
 import dataclasses
 import importlib.metadata as md
 import json
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
+from typer.testing import CliRunner
 
 try:
     from rig_probe_ascii import protocol as pr
@@ -21,6 +20,7 @@ except ImportError as exc:  # say how to get it, not just that it is missing
     ) from exc
 
 from rig import conform, drivers, plugins
+from rig.cli import app
 from rig.config import StationConfig
 from rig.conform.probe_write import kit_coefficients
 from rig.devices import WriteBackError
@@ -104,11 +104,12 @@ def test_a_failed_first_write_leaves_the_probe_uncalibrated(tmp_path):
 
 
 def test_rig_eol_calibrates_it_end_to_end(tmp_path):
+    """`rig eol --sim` with the station config naming the plugin's driver (the command in
+    this process: what is tested is the plugin through the command, not the process)."""
     station = tmp_path / "station.toml"
     station.write_text('records_dir = "runs"\n[probe]\ndriver = "ascii"\n')
-    out = subprocess.run([sys.executable, "-m", "rig", "eol", "--sim", "--station",
-                          str(station), "--json"], capture_output=True, text=True, timeout=300)
-    assert out.returncode == 0, out.stderr
+    out = CliRunner().invoke(app, ["eol", "--sim", "--station", str(station), "--json"])
+    assert out.exit_code == 0, out.output
     doc = json.loads(out.stdout)
     assert doc["verdict"] == "pass" and doc["coefficients_written"] is True
     record = json.loads((Path(doc["run_dir"]) / "run.json").read_text())
@@ -157,10 +158,6 @@ def test_the_daemon_watches_its_fixture_and_calibrates_it(tmp_path):
 def test_rig_qualify_sim_qualifies_with_it_as_the_master_probe(tmp_path):
     """The master's certificate comes from the plugin (its simulator's truth), so the
     qualification judges the simulated ASCII-9 against its own exact coefficients."""
-    from typer.testing import CliRunner
-
-    from rig.cli import app
-
     station = tmp_path / "station.toml"
     station.write_text('records_dir = "runs"\n[probe]\ndriver = "ascii"\n'
                        '[probe.ascii]\ntimeout_s = 2.0\n')  # far above a loaded host's pauses

@@ -117,6 +117,21 @@ def _eol(config, before=None):
     return result, None if active is None else int(active[-1], 16)
 
 
+@pytest.fixture(scope="module")
+def eol_of(tmp_path_factory):
+    """``eol_of(name)``: the EOL of the driver ``name`` with the default config (as
+    ``_eol``), run once for the module: the tests that judge the same driver's EOL share
+    that run and only read it."""
+    runs = {}
+
+    def run(name):
+        if name not in runs:
+            runs[name] = _eol(_config(tmp_path_factory.mktemp(name), name))
+        return runs[name]
+
+    return run
+
+
 def _write_step(result):
     return next(s for s in result.record["steps"] if s["name"] == "write")
 
@@ -128,8 +143,8 @@ def _never_a_false_pass(result, active_crc):
 
 
 @pytest.mark.parametrize("name", ["ascii-decitesla", "ascii-undone", "ascii-staged"])
-def test_a_probe_that_does_not_apply_what_was_written_fails_and_is_put_back(tmp_path, name):
-    result, active = _eol(_config(tmp_path, name))
+def test_a_probe_that_does_not_apply_what_was_written_fails_and_is_put_back(eol_of, name):
+    result, active = eol_of(name)
     _never_a_false_pass(result, active)
     assert (result.status, result.exit_code) == ("fail", 1), result.error
     summary = result.record["summary"]
@@ -147,8 +162,8 @@ def test_a_probe_that_does_not_apply_what_was_written_fails_and_is_put_back(tmp_
     assert "the probe does not apply what was written" in report
 
 
-def test_the_rescaled_magnetometer_is_seen_in_the_probes_own_output(tmp_path):
-    result, _ = _eol(_config(tmp_path, "ascii-decitesla"))
+def test_the_rescaled_magnetometer_is_seen_in_the_probes_own_output(eol_of):
+    result, _ = eol_of("ascii-decitesla")  # the EOL of the test above
     as_left = _write_step(result)["data"]["as_left"]
     assert as_left["evidence"] == "the probe's own calibrated output"
     assert as_left["applies_what_was_written"] is False
