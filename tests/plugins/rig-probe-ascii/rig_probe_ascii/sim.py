@@ -38,6 +38,7 @@ FIRMWARE = "1.3.0"
 # a loaded host (a real UART loses them sooner; the simulated line must not fail a test)
 WRITE_STALL_S = 5.0
 FAULT_OFFSET_G = 0.05  # fail_writes: the calibrated output misapplies the calibration
+BURST = 500  # samples taken in one go at most (a long gap is taken in bursts)
 
 
 def truth(serial_number: str, acc_counts_per_g: int = ACC_COUNTS_PER_G,
@@ -128,18 +129,24 @@ class SimAsciiProbe:
         if self._unread is not None:
             counter, t = self._unread
             self._unread = None
-            self._latest = self._take(
-                t, counter, np.random.default_rng([int(self.serial[3:]), 11, round(t * 1e6)]))
+            noise = np.random.default_rng([int(self.serial[3:]), 11, round(t * 1e6)])
+            self._latest = self._take([t], [counter], noise)[0][0]
         return self._latest
 
-    def _take(self, t: float, counter: int,
-              noise: np.random.Generator) -> tuple[int, np.ndarray, np.ndarray, int]:
-        gravity_g, field_ut = self.world.probe_vectors(t)
+    def _take(self, ts: list[float], counters: list[int], noise: np.random.Generator
+              ) -> tuple[list[tuple[int, np.ndarray, np.ndarray, int]], list[list[int]]]:
+        """The samples at clock times ``ts`` in one go (a burst the station waited for),
+        the same as taken one by one (each sample's draws in the same order: the
+        accelerometer's three, then the magnetometer's); and their counts as ints."""
+        gravity_g, field_ut = self.world.probe_vectors_many(ts)
         acc, mag = self.truth.raw(gravity_g, field_ut)
         s = self.settings
-        acc = acc + noise.normal(0.0, s.acc_noise_mg * 1e-3 * self.acc_counts_per_g, 3)
-        mag = mag + noise.normal(0.0, s.mag_noise_ut * self.mag_counts_per_ut, 3)
-        return counter, np.rint(acc), np.rint(mag), round(s.ambient_c * 100)
+        sigma = np.repeat([s.acc_noise_mg * 1e-3 * self.acc_counts_per_g,
+                           s.mag_noise_ut * self.mag_counts_per_ut], 3)
+        raw = np.rint(np.hstack([acc, mag]) + noise.standard_normal((len(ts), 6)) * sigma)
+        temperature = round(s.ambient_c * 100)
+        samples = [(c, r[:3], r[3:], temperature) for c, r in zip(counters, raw, strict=True)]
+        return samples, raw.astype(int).tolist()
 
     def _catch_up(self) -> list[bytes]:
         """Take every sample due by now, each at its own time; the lines of those taken
@@ -157,13 +164,18 @@ class SimAsciiProbe:
                 self._unread = (self.counter, self._t0 + (self._k - 1) / self.rate_hz)
             return lines
         while (t := self._t0 + self._k / self.rate_hz) <= now:
-            self.counter = (self.counter + 1) % self.counter_modulo
-            self._unread, self._latest = None, self._take(t, self.counter, self._noise)
-            self._k += 1
+            ts = [t]
+            while len(ts) < BURST and (
+                    u := self._t0 + (self._k + len(ts)) / self.rate_hz) <= now:
+                ts.append(u)
+            counters = [(self.counter + 1 + i) % self.counter_modulo for i in range(len(ts))]
+            samples, counts = self._take(ts, counters, self._noise)
+            self.counter, self._unread, self._latest = counters[-1], None, samples[-1]
+            self._k += len(ts)
             if self.present:
-                c, acc, mag, temp = self._latest
-                lines.append(pr.encode("S", c, *(int(x) for x in acc),
-                                       *(int(x) for x in mag), temp))
+                temperature = samples[0][3]
+                lines += [pr.encode("S", c, *x, temperature)
+                          for c, x in zip(counters, counts, strict=True)]
         return lines
 
     # ------------------------------------------------------------------ the line
