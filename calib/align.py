@@ -18,14 +18,18 @@ for the rotation Q found here, against the stand's read-back poses.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from scipy.optimize import OptimizeResult, least_squares, minimize_scalar
 
 from calib import frames
 from calib.errors import FitFailedError, LeftHandedSensorError
 from calib.frames import rotvec_matrix
+
+# scipy is imported by the functions that use it: importing it costs every rig process ~0.7 s
+if TYPE_CHECKING:
+    from scipy.optimize import OptimizeResult
 
 
 @dataclass(frozen=True, eq=False)
@@ -73,6 +77,7 @@ def _checked(result: OptimizeResult, sensor: str) -> OptimizeResult:
 
 def align_accelerometer(sphere_g: ArrayLike, gravity_ref: ArrayLike) -> Alignment:
     """Q for the accelerometer: ``Q·u`` against the poses' inclination and toolface."""
+    from scipy.optimize import least_squares
     u = np.asarray(sphere_g, float)
     g = np.asarray(gravity_ref, float)
     inc_ref = np.radians(frames.inclination_deg(g))
@@ -99,6 +104,7 @@ def align_accelerometer(sphere_g: ArrayLike, gravity_ref: ArrayLike) -> Alignmen
 
 def estimate_dip_deg(sphere_b: ArrayLike, rotations: ArrayLike) -> float:
     """The dip (−90° … 90°) for which the field vectors fit the poses best."""
+    from scipy.optimize import minimize_scalar
     u = np.asarray(sphere_b, float)
     r = np.asarray(rotations, float)
     # Rᵀ·(1,0,0) and Rᵀ·(0,0,1) in the probe frame: the field is cos D·north + sin D·down
@@ -126,6 +132,7 @@ def align_magnetometer(
     accelerometer readings (used to level the field, as the probe will), ``rotations``
     the poses' probe-to-world rotations.
     """
+    from scipy.optimize import least_squares
     u = np.asarray(sphere_b, float)
     g = np.asarray(gravity_cal, float)
     r = np.asarray(rotations, float)

@@ -21,7 +21,6 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from scipy.optimize import linprog
 
 from calib import frames
 from calib.information import (
@@ -33,6 +32,8 @@ from calib.information import (
     output_gradients,
 )
 from calib.qc import Limits
+
+# scipy is imported by the functions that use it: importing it costs every rig process ~0.7 s
 
 
 def validation_rows(
@@ -139,6 +140,7 @@ def blind_directions(
     an error vector, the grid gives the orientation where that vector is worst, until the
     value stops growing, from the ``starts`` orientations the ellipsoidal bound ranks worst.
     """
+    from scipy.optimize import linprog
     if not len(np.asarray(validation_deg, float).reshape(-1, 3)):
         raise ValueError("blind directions need at least one validation pose")
     rows, _ = validation_rows(validation_deg, noise, limits)

@@ -50,12 +50,13 @@ from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.optimize import brentq
 
 from calib.diagnosis import PoseFinding, diagnose, log_sf, sigmas
 from calib.distributions import binom
 from calib.distributions import chi2 as chi2_dist
 from calib.refine import N_PARAMS, PoseNoise, RawModel, Refinement, refine
+
+# scipy is imported by the functions that use it: importing it costs every rig process ~0.7 s
 
 DEFAULT_FALSE_ALARM = 1e-4
 # Below this no estimated noise is believed: the mean of 100,000 INTEGER16 samples.
@@ -180,6 +181,7 @@ def deletion_statistics(r: Refinement) -> NDArray[np.float64]:
 def median_limit(n: int, dof: int, false_alarm: float) -> float:
     """c with P(the ⌈n/2⌉-th smallest of n χ²(dof) values > c) = ``false_alarm``: the
     k-th order statistic exceeds c when fewer than k values are below it."""
+    from scipy.optimize import brentq
     k = (n + 1) // 2
     p = brentq(lambda q: binom.cdf(k - 1, n, q) - false_alarm, 1e-12, 1 - 1e-12)
     return float(chi2_dist.ppf(p, dof))

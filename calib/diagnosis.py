@@ -16,12 +16,12 @@ from typing import Any, Literal
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from scipy.optimize import least_squares
-from scipy.special import gammaln, ndtri_exp
 
 from calib import frames
 from calib.distributions import chi2 as chi2_dist
 from calib.refine import RawModel
+
+# scipy is imported by the functions that use it: importing it costs every rig process ~0.7 s
 
 # A pose's residual is "explained" by a hypothesis (a read-back error, one sensor alone)
 # when what is left of it is this likely as noise.
@@ -34,6 +34,7 @@ Cause = Literal["read-back", "magnetic", "accelerometer", "disturbed"]
 def log_sf(chi2: ArrayLike, dof: int) -> NDArray[np.float64]:
     """log P(χ²(dof) > chi2), finite far into the tail (where scipy's underflows to −∞,
     the leading term of the tail), so that gross faults still rank by size."""
+    from scipy.special import gammaln
     t = np.asarray(chi2, float)
     with np.errstate(divide="ignore", invalid="ignore"):
         log_p = chi2_dist.logsf(t, dof)
@@ -44,6 +45,7 @@ def log_sf(chi2: ArrayLike, dof: int) -> NDArray[np.float64]:
 def sigmas(chi2: ArrayLike, dof: int) -> Any:
     """The χ² as the equivalent normal deviate: ``z`` with ``P(|Z| > z)`` its p-value
     (a float for a float, an array for an array)."""
+    from scipy.special import ndtri_exp
     log_p = log_sf(chi2, dof) - np.log(2.0)
     with np.errstate(divide="ignore", invalid="ignore"):
         y = -2.0 * log_p
@@ -114,6 +116,7 @@ def readback_error(
     """The error of a pose's read-back (A, I, T, rad) that explains its readings best, and
     the χ² left (3 degrees of freedom): exact, however large the error. ``model`` is the
     one pose's, ``observed`` its six readings, ``covariance`` their covariance (6×6)."""
+    from scipy.optimize import least_squares
     s_a, b_a = theta[0:9].reshape(3, 3), theta[9:12]
     s_m, b_m = theta[12:21].reshape(3, 3), theta[21:24]
     g = s_a @ (observed[:3] - b_a)

@@ -9,7 +9,14 @@ half a second before it does anything; these are its formulas, with its names
 from __future__ import annotations
 
 import numpy as np
-from scipy import special
+
+
+def _special():
+    """scipy.special, imported when first used (by the functions below): importing it
+    costs every ``rig`` process that never uses it about a third of a second."""
+    from scipy import special
+
+    return special
 
 
 class _Chi2:
@@ -17,11 +24,11 @@ class _Chi2:
 
     @staticmethod
     def sf(x, dof):
-        return special.gammaincc(np.asarray(dof) / 2.0, np.maximum(x, 0.0) / 2.0)
+        return _special().gammaincc(np.asarray(dof) / 2.0, np.maximum(x, 0.0) / 2.0)
 
     @staticmethod
     def cdf(x, dof):
-        return special.gammainc(np.asarray(dof) / 2.0, np.maximum(x, 0.0) / 2.0)
+        return _special().gammainc(np.asarray(dof) / 2.0, np.maximum(x, 0.0) / 2.0)
 
     @staticmethod
     def logsf(x, dof):
@@ -32,11 +39,11 @@ class _Chi2:
 
     @staticmethod
     def isf(q, dof):
-        return 2.0 * special.gammainccinv(np.asarray(dof) / 2.0, q)
+        return 2.0 * _special().gammainccinv(np.asarray(dof) / 2.0, q)
 
     @staticmethod
     def ppf(p, dof):
-        return 2.0 * special.gammaincinv(np.asarray(dof) / 2.0, p)
+        return 2.0 * _special().gammaincinv(np.asarray(dof) / 2.0, p)
 
 
 class _Norm:
@@ -44,19 +51,19 @@ class _Norm:
 
     @staticmethod
     def cdf(x):
-        return special.ndtr(x)
+        return _special().ndtr(x)
 
     @staticmethod
     def sf(x):
-        return special.ndtr(-np.asarray(x))
+        return _special().ndtr(-np.asarray(x))
 
     @staticmethod
     def ppf(p):
-        return special.ndtri(p)
+        return _special().ndtri(p)
 
     @staticmethod
     def isf(q):
-        return -special.ndtri(q)
+        return -_special().ndtri(q)
 
 
 class _Binom:
@@ -65,7 +72,7 @@ class _Binom:
     @staticmethod
     def cdf(k, n, p):
         k = np.clip(np.floor(k), -1, n)  # bdtr is defined for 0 ≤ k ≤ n
-        return np.where(k < 0, 0.0, special.bdtr(np.maximum(k, 0), n, p))
+        return np.where(k < 0, 0.0, _special().bdtr(np.maximum(k, 0), n, p))
 
 
 class _F:
@@ -73,7 +80,7 @@ class _F:
 
     @staticmethod
     def sf(x, d1, d2):
-        return special.fdtrc(d1, d2, np.maximum(x, 0.0))
+        return _special().fdtrc(d1, d2, np.maximum(x, 0.0))
 
 
 class _T:
@@ -81,7 +88,7 @@ class _T:
 
     @staticmethod
     def isf(q, dof):
-        return -special.stdtrit(dof, q)  # symmetric: the upper q-quantile is −(lower)
+        return -_special().stdtrit(dof, q)  # symmetric: the upper q-quantile is −(lower)
 
 
 chi2 = _Chi2()

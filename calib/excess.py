@@ -32,13 +32,14 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from scipy.optimize import brentq
 
 from calib.consistency import fit_rows
 from calib.diagnosis import sigmas
 from calib.distributions import chi2 as chi2_dist
 from calib.hypotheses import score, sensor_chi2, temperature_columns, whitened
 from calib.refine import N_PARAMS, PoseNoise, RawModel, Refinement
+
+# scipy is imported by the functions that use it: importing it costs every rig process ~0.7 s
 
 SENSORS = ("accelerometer", "magnetometer")
 # Beyond this ratio of the readings' scatter to their stated noise the captures are not
@@ -94,6 +95,7 @@ def _sensor_sum(e: NDArray, cov: NDArray) -> tuple[NDArray, NDArray]:
 
 def _tau2(lam: NDArray, proj: NDArray, target: float) -> float:
     """τ² ≥ 0 with Σ proj/(λ + τ²) = target (0 when the sum is below it already)."""
+    from scipy.optimize import brentq
 
     def f(t2: float) -> float:
         return float(np.sum(proj / (lam + t2))) - target

@@ -32,11 +32,12 @@ from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.optimize import minimize
 
 from calib import frames
 from calib.ellipsoid import Ellipsoid
 from calib.errors import FitFailedError
+
+# scipy is imported by the functions that use it: importing it costs every rig process ~0.7 s
 
 
 @dataclass(frozen=True)
@@ -93,6 +94,7 @@ class Minimax:
 
 def minimax_angles(error_deg: Callable[[NDArray], NDArray], sensor: str) -> Minimax:
     """min over (φ, θ, δ) of max |error| by SLSQP on the epigraph, from zero (as fminimax)."""
+    from scipy.optimize import minimize
 
     def errors(x: NDArray) -> NDArray:
         return error_deg(small_rotation(*x[:3]))

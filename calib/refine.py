@@ -36,15 +36,19 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
+from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from scipy.optimize import OptimizeResult, least_squares
 
 from calib import stand
 from calib.errors import FitFailedError
 from calib.frames import rotvec_matrix
 from calib.stand import N_GEOMETRY
+
+# scipy is imported by the functions that use it: importing it costs every rig process ~0.7 s
+if TYPE_CHECKING:
+    from scipy.optimize import OptimizeResult
 
 ACC_PARAMS = slice(0, 12)
 MAG_PARAMS = slice(12, 24)
@@ -363,6 +367,7 @@ def solve_lm(
     """Levenberg–Marquardt from ``x0`` (scaled by the Jacobian's columns), with a matrix
     that becomes singular (``singular`` names it) or no convergence a FitFailedError that
     names ``fit_name``; ``tolerances`` go to scipy (ftol, xtol, gtol)."""
+    from scipy.optimize import least_squares
     try:
         result = least_squares(
             residuals, x0, jac=jacobian, method="lm", x_scale="jac", **tolerances

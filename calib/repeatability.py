@@ -28,12 +28,12 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from scipy.optimize import brentq, minimize, minimize_scalar
 
 from calib import frames
-from calib.distributions import chi2
 from calib.errors import InputDataError
 from calib.refine import PoseNoise, RawModel
+
+# scipy is imported by the functions that use it: importing it costs every rig process ~0.7 s
 
 AXES = ("azimuth", "inclination", "toolface")
 
@@ -56,7 +56,7 @@ class StandScatter:
 
 # -2·log L rises by this at the edges of a 68 % interval, and at a one-sided 95 % bound
 _INTERVAL = 1.0
-_UPPER = float(chi2.ppf(0.90, 1))
+_UPPER = 2.705543454095404  # chi2.ppf(0.90, 1) = z(0.95)²: a constant, not a scipy call at import
 
 
 @dataclass(frozen=True, eq=False)
@@ -104,6 +104,7 @@ def stand_scatter(
     """The stand's repeatability from the fit ``theta`` of ``model`` to ``observed`` (the
     parameters ``free``), the sensors' noise being ``noise``'s (its stand part is where
     the search starts)."""
+    from scipy.optimize import minimize
     unit = np.radians(1e-3) ** 2  # the variances in mdeg², for the optimiser
     fitted = _Residuals.of(model, np.asarray(theta, float), observed, noise, free)
 
@@ -132,6 +133,7 @@ def stand_scatter(
 def _edge(rise: Any, at: float, level: float) -> float:
     """Where ``rise`` (≥ 0, 0 at ``at``) reaches |level|: below ``at`` for a negative level
     (0 when it never does there), above it for a positive one."""
+    from scipy.optimize import brentq
     target = abs(level)
     if level < 0:
         if at <= 0 or rise(0.0) < target:
@@ -157,12 +159,13 @@ class Repeatability:
     pairs: NDArray[np.int64]  # (3,) revisits that measured each axis
 
 
-UPPER_BOUND_DELTA = chi2.ppf(0.90, 1) / 2  # one-sided 95 %: the likelihood 1.35 lower
+UPPER_BOUND_DELTA = _UPPER / 2  # one-sided 95 %: the likelihood 1.35 lower
 
 
 def _repeat_sigma(d: NDArray, noise2: NDArray) -> tuple[float, float]:
     """σ ≥ 0 maximising the likelihood of differences ``d`` ~ N(0, 2σ² + noise2), and
     the σ above it where the likelihood has fallen by ``UPPER_BOUND_DELTA``."""
+    from scipy.optimize import brentq, minimize_scalar
 
     def nll(s: float) -> float:
         v = 2 * s * s + noise2

@@ -56,3 +56,9 @@ def test_f_is_scipys(x, d1, d2):
 @given(st.floats(1e-9, 0.5), st.integers(1, 200))
 def test_students_t_upper_quantiles_are_scipys(q, dof):
     assert np.isclose(d.t.isf(q, dof), stats.t.isf(q, dof), rtol=1e-9, atol=1e-12)
+
+
+def test_the_repeatability_bounds_constant_is_the_chi2_quantile_it_stands_for():
+    from calib import repeatability
+
+    assert abs(repeatability._UPPER - stats.chi2.ppf(0.90, 1)) < 1e-14
