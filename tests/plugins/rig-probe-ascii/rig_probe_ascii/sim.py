@@ -38,6 +38,7 @@ FIRMWARE = "1.3.0"
 # a loaded host (a real UART loses them sooner; the simulated line must not fail a test)
 WRITE_STALL_S = 5.0
 FAULT_OFFSET_G = 0.05  # fail_writes: the calibrated output misapplies the calibration
+BURST = 500  # samples taken in one go at most (a long gap is taken in bursts)
 
 
 def truth(serial_number: str, acc_counts_per_g: int = ACC_COUNTS_PER_G,
@@ -76,6 +77,7 @@ class SimAsciiProbe:
         self.endpoint = ""
         self._lock = threading.RLock()
         self._stop = threading.Event()
+        self._wake = threading.Event()  # the stream started, or the probe stops
         self._threads: list[threading.Thread] = []
         self._pair: PtyPair | None = None
         self._write_lock = threading.Lock()
@@ -102,9 +104,8 @@ class SimAsciiProbe:
         self.staged: pr.Calibration | None = None
         self.counter = 0
         self._t0 = self.world.clock.now()
-        self._k = 0
-        self.latest = self._take(self._t0)
         self._k = 1
+        self._unread = (0, self._t0)  # the boot sample (k = 0), taken when read
 
     def _load(self) -> dict[str, pr.Calibration | None]:
         try:
@@ -121,18 +122,31 @@ class SimAsciiProbe:
             json.dump(doc, f)
         os.replace(tmp, self.memory_path)
 
-    def _take(self, t: float) -> tuple[int, np.ndarray, np.ndarray, int]:
-        gravity_g, field_ut = self.world.probe_vectors(t)
+    @property
+    def latest(self) -> tuple[int, np.ndarray, np.ndarray, int]:
+        """The latest sample (what OUT reads); one taken with the stream off is taken when
+        read, from a generator of its own time: the same whenever that is."""
+        if self._unread is not None:
+            counter, t = self._unread
+            self._unread = None
+            noise = np.random.default_rng([int(self.serial[3:]), 11, round(t * 1e6)])
+            self._latest = self._take([t], [counter], noise)[0][0]
+        return self._latest
+
+    def _take(self, ts: list[float], counters: list[int], noise: np.random.Generator
+              ) -> tuple[list[tuple[int, np.ndarray, np.ndarray, int]], list[list[int]]]:
+        """The samples at clock times ``ts`` in one go (a burst the station waited for),
+        the same as taken one by one (each sample's draws in the same order: the
+        accelerometer's three, then the magnetometer's); and their counts as ints."""
+        gravity_g, field_ut = self.world.probe_vectors_many(ts)
         acc, mag = self.truth.raw(gravity_g, field_ut)
         s = self.settings
-        # with the stream off only the latest sample is ever read, and how many were skipped
-        # before it depends on how late the sampling thread ran: it draws from a generator
-        # of its own time, so what LAST and OUT read is the same however late that was
-        noise = self._noise if self.streaming else np.random.default_rng(
-            [int(self.serial[3:]), 11, round(t * 1e6)])
-        acc = acc + noise.normal(0.0, s.acc_noise_mg * 1e-3 * self.acc_counts_per_g, 3)
-        mag = mag + noise.normal(0.0, s.mag_noise_ut * self.mag_counts_per_ut, 3)
-        return self.counter, np.rint(acc), np.rint(mag), round(s.ambient_c * 100)
+        sigma = np.repeat([s.acc_noise_mg * 1e-3 * self.acc_counts_per_g,
+                           s.mag_noise_ut * self.mag_counts_per_ut], 3)
+        raw = np.rint(np.hstack([acc, mag]) + noise.standard_normal((len(ts), 6)) * sigma)
+        temperature = round(s.ambient_c * 100)
+        samples = [(c, r[:3], r[3:], temperature) for c, r in zip(counters, raw, strict=True)]
+        return samples, raw.astype(int).tolist()
 
     def _catch_up(self) -> list[bytes]:
         """Take every sample due by now, each at its own time; the lines of those taken
@@ -140,20 +154,28 @@ class SimAsciiProbe:
         now = self.world.clock.now()
         lines = []
         if not self.streaming:
-            # nobody sees the samples in between: skip to the last one due, its counter as
-            # if each had been taken
-            skip = int(np.floor((now - self._t0) * self.rate_hz)) - self._k
-            if skip > 0:
-                self.counter = (self.counter + skip) % self.counter_modulo
-                self._k += skip
+            # only the latest sample is ever read (OUT, LAST): skip to the last one due, its
+            # counter as if each had been taken, and take it only when it is read (how many
+            # were skipped depends on how late this ran, what is read does not)
+            due = int(np.floor((now - self._t0) * self.rate_hz)) - self._k + 1
+            if due > 0:
+                self.counter = (self.counter + due) % self.counter_modulo
+                self._k += due
+                self._unread = (self.counter, self._t0 + (self._k - 1) / self.rate_hz)
+            return lines
         while (t := self._t0 + self._k / self.rate_hz) <= now:
-            self.counter = (self.counter + 1) % self.counter_modulo
-            self.latest = self._take(t)
-            self._k += 1
-            if self.streaming and self.present:
-                c, acc, mag, temp = self.latest
-                lines.append(pr.encode("S", c, *(int(x) for x in acc),
-                                       *(int(x) for x in mag), temp))
+            ts = [t]
+            while len(ts) < BURST and (
+                    u := self._t0 + (self._k + len(ts)) / self.rate_hz) <= now:
+                ts.append(u)
+            counters = [(self.counter + 1 + i) % self.counter_modulo for i in range(len(ts))]
+            samples, counts = self._take(ts, counters, self._noise)
+            self.counter, self._unread, self._latest = counters[-1], None, samples[-1]
+            self._k += len(ts)
+            if self.present:
+                temperature = samples[0][3]
+                lines += [pr.encode("S", c, *x, temperature)
+                          for c, x in zip(counters, counts, strict=True)]
         return lines
 
     # ------------------------------------------------------------------ the line
@@ -178,8 +200,14 @@ class SimAsciiProbe:
             with self._lock:
                 lines = self._catch_up()
                 due = self._t0 + self._k / self.rate_hz
+                idle = not self.streaming
+                if idle:
+                    self._wake.clear()
             self._send(*lines)
-            if clock.virtual:
+            if idle:
+                # with the stream off nothing is sent: each command catches up what it reads
+                self._wake.wait()
+            elif clock.virtual:
                 clock.wait_until(self._stop, due)
             else:
                 clock.wait(self._stop, max(due - clock.now(), 0.002 * clock.scale))
@@ -224,9 +252,11 @@ class SimAsciiProbe:
             return [self.rate_hz]
         if word == "STREAM" and args in (["0"], ["1"]):
             self.streaming = args == ["1"]
+            if self.streaming:
+                self._wake.set()
             return args
         if word == "LAST" and not args:
-            return [self.latest[0]]
+            return [self.counter]
         if word == "OUT" and not args:
             active = self._load()["active"]
             if active is None:
@@ -284,6 +314,7 @@ class SimAsciiProbe:
 
     def stop(self) -> None:
         self._stop.set()
+        self._wake.set()
         for thread in self._threads:
             thread.join(timeout=2.0)
         if self._port is not None:
@@ -321,7 +352,11 @@ class SimAsciiProbe:
         with self._lock:
             lines = self._catch_up()  # what was due came first
             self.counter = (value - 1) % self.counter_modulo
-            self.latest = (self.counter, *self.latest[1:])  # what LAST answers
+            # what LAST answers (the latest's counter) and OUT, when it reads the latest
+            if self._unread is not None:
+                self._unread = (self.counter, self._unread[1])
+            else:
+                self._latest = (self.counter, *self._latest[1:])
         self._send(*lines)
 
 class _Refused(Exception):
