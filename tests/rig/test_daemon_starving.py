@@ -6,7 +6,6 @@ the ASGI scope, no traffic goes to it."""
 
 import asyncio
 import contextlib
-import itertools
 import json
 import signal
 import socket
@@ -227,16 +226,12 @@ def test_at_a_1024_file_limit_clients_that_connect_and_hold_starve_no_run(tmp_pa
         most = fds()
         run_id = ask("POST", "/api/runs", {"procedure": "eol"})["run_id"]
 
-        looks = itertools.count(1)
-
         def ended():
-            # the descriptors counted 20 times a second, the status asked 4 times: each
-            # ask is a request the daemon answers (CPU of its own), the count is not
             nonlocal most
             most = max(most, fds())
-            return next(looks) % 5 == 0 and ask("GET", "/api/status")["run"] is None
+            return ask("GET", "/api/status")["run"] is None
 
-        poll_until(ended, "the run to end", timeout_s=WAIT_S, every_s=0.05)
+        poll_until(ended, "the run to end", timeout_s=WAIT_S)
         most = max(most, fds())
         status = ask("GET", "/api/status")
         assert status["connections"]["open"] <= bound
