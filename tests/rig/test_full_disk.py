@@ -17,7 +17,8 @@ import pytest
 from rig import config, files
 from rig.records import RecordStore, reconcile
 from tests.helpers import cli
-from tests.rig.test_reliability import PATIENT, eol, on_disk, station
+from tests.rig.test_reliability import PATIENT, eol
+from tests.shared_runs import copy_records, moved, own_environment
 
 pytestmark = pytest.mark.long  # a minute or more of a worker: scheduled first
 
@@ -41,38 +42,59 @@ def toml(tmp_path, extra=""):
 # ------------------------------------------------------------------ 3: the report
 
 
-def test_a_report_the_disk_refused_is_owed_not_printed_and_drawn_at_the_next_start(tmp_path):
-    result = eol(station(tmp_path, '[sim.records]\nfull_at = "report"\n'))
-    assert result.status == "pass" and result.exit_code == 0  # the unit passed
-    assert not (result.run_dir / "report.html").exists()
-    record = on_disk(result)
+FULL_AT_REPORT = '[sim.records]\nfull_at = "report"\n'
+
+
+@pytest.fixture(scope="module")
+def refused_report(tmp_path_factory):
+    """`rig eol --sim --json` (the CLI, in-process: its answer is what is looked at; a real
+    `rig eol` meets this disk in the fault campaign's test, tests/rig/test_sim_campaign.py)
+    on a disk that refuses the report: its records directory and its answer. The tests
+    that draw the report each work on a copy."""
+    root = tmp_path_factory.mktemp("report-refused")
+    with own_environment(root), pytest.MonkeyPatch.context() as here:
+        here.chdir(root)
+        done = cli("eol", "--sim", "--station", toml(root, FULL_AT_REPORT), "--json")
+    files.simulate_disk(None)
+    return root / "records", done
+
+
+def test_a_report_the_disk_refused_is_owed_not_printed_and_drawn_at_the_next_start(
+        tmp_path, refused_report):
+    records, done = refused_report
+    doc = json.loads(done.stdout)
+    root = copy_records(records, tmp_path / "records")
+    run_dir = moved(Path(doc["run_dir"]), records, root)
+    assert doc["verdict"] == "pass" and done.exit_code == 0  # the unit passed
+    assert not (run_dir / "report.html").exists()
+    record = json.loads((run_dir / "run.json").read_text())
     assert record["report"] is None
     assert any(w.startswith("report not written") and "No space left on device" in w
                for w in record["warnings"])
-    store = RecordStore(tmp_path / "records")
-    assert store.owed_reports() == [result.run_dir]
+    store = RecordStore(root)
+    assert store.owed_reports() == [run_dir]
     assert store.list()[0].report is None
 
     files.simulate_disk(None)  # room again: the next start draws it
     found = reconcile(store, by="the next start")
     assert any("its report, which could not be written when it ended, was drawn by the "
                "next start" in line for line in found.notes())
-    page = (result.run_dir / "report.html").read_text()
-    assert result.run_id in page and "PASS" in page
-    assert on_disk(result)["report"] == "report.html"
+    page = (run_dir / "report.html").read_text()
+    assert doc["run_id"] in page and "PASS" in page
+    assert json.loads((run_dir / "run.json").read_text())["report"] == "report.html"
     assert store.owed_reports() == [] and store.list()[0].report == "report.html"
     assert reconcile(store, by="again").notes() == []  # drawn once
 
 
 @pytest.mark.parametrize("as_json", [True, False])
 def test_the_cli_never_prints_a_report_path_that_does_not_exist(tmp_path, monkeypatch,
-                                                                 as_json):
-    # in-process: the CLI's answer is what is looked at (a real `rig eol` meets the report
-    # disk in the fault campaign's test, tests/rig/test_sim_campaign.py)
+                                                                 refused_report, as_json):
     monkeypatch.chdir(tmp_path)
-    done = cli("eol", "--sim", "--station",
-               str(toml(tmp_path, '[sim.records]\nfull_at = "report"\n')),
-               *(["--json"] if as_json else []))
+    if as_json:  # the module's run, on a copy of its records (this test draws the report)
+        records, done = refused_report
+        copy_records(records, tmp_path / "records")
+    else:  # in-process too (see refused_report)
+        done = cli("eol", "--sim", "--station", toml(tmp_path, FULL_AT_REPORT))
     assert done.exit_code == 0 and "Traceback" not in done.stderr, done.stderr[-2000:]
     run_dir = next((tmp_path / "records").glob("PR-*/*/run.json")).parent
     assert not (run_dir / "report.html").exists()
@@ -86,7 +108,7 @@ def test_the_cli_never_prints_a_report_path_that_does_not_exist(tmp_path, monkey
         assert "no report: report not written" in done.stdout
         assert "drawn at the next start" in done.stdout
     # the next command that takes the station lock draws it
-    again = cli("run", "identify", "--sim", "--json", "--station", str(toml(tmp_path)))
+    again = cli("run", "identify", "--sim", "--json", "--station", toml(tmp_path))
     assert again.exit_code == 0, again.stderr[-2000:]
     assert "was drawn by rig identify" in again.stderr
     assert (run_dir / "report.html").exists()
