@@ -12,12 +12,30 @@ from rig.daemon import StationService, create_app
 from rig.records import qualification as station
 from rig.sim.probe import SIM_MASTER_SERIAL, certificate
 from rig.sim.world import EarthField
-from tests.rig.test_daemon import AUTH, BASE, TOKEN, TestClient, fast_config, insert_probe, wait_for
+from tests.helpers import poll_until
+from tests.rig.test_daemon import (
+    AUTH,
+    BASE,
+    TOKEN,
+    WAIT_S,
+    TestClient,
+    fast_config,
+    insert_probe,
+    wait_for,
+)
 
 
 def _metric(text, name):
     line = next(x for x in text.splitlines() if x.startswith(name + " "))
     return float(line.split()[1])
+
+
+def _wait_long(client, predicate, what):
+    """``wait_for`` read every 0.25 s, for what takes seconds of wall time (a qualification's
+    half or all of it, the daemon seeing the fixture empty): each /api/status costs about
+    7 ms of CPU, and at every 0.05 s these polls were a third of this test's."""
+    return poll_until(lambda: client.get("/api/status").json(), what, accept=predicate,
+                      timeout_s=WAIT_S, every_s=0.25)
 
 
 def _config(tmp_path):
@@ -64,12 +82,12 @@ def test_a_stale_station_refuses_the_eol_then_qualifies_through_the_api(tmp_path
 
         # the operator puts the master probe in and qualifies the station from the page
         client.post("/api/sim/probe", json={"action": "remove"}, headers=AUTH)
-        wait_for(client, lambda s: s["state"] == "waiting-for-probe", "the empty fixture")
+        _wait_long(client, lambda s: s["state"] == "waiting-for-probe", "the empty fixture")
         insert_probe(client, SIM_MASTER_SERIAL)
         r = client.post("/api/runs", json={"procedure": "qualify"}, headers=AUTH)
         assert r.status_code == 202, r.text
         run_id = r.json()["run_id"]
-        asking = wait_for(client, lambda s: (s.get("run") or {}).get("prompt"), "the prompt")
+        asking = _wait_long(client, lambda s: (s.get("run") or {}).get("prompt"), "the prompt")
         prompt = asking["run"]["prompt"]
         assert prompt["key"] == "turn-probe-180" and asking["run"]["step"] == "turn"
         assert asking["run"]["steps"] == ["identify", "capture", "turn", "capture-turned",
@@ -77,8 +95,8 @@ def test_a_stale_station_refuses_the_eol_then_qualifies_through_the_api(tmp_path
         r = client.post(f"/api/runs/{run_id}/prompts/{prompt['id']}",
                         json={"answer": "turned", "by": "test"}, headers=AUTH)
         assert r.status_code == 200, r.text
-        done = wait_for(client, lambda s: (s["last_result"] or {}).get("run_id") == run_id,
-                        "the qualification")
+        done = _wait_long(client, lambda s: (s["last_result"] or {}).get("run_id") == run_id,
+                          "the qualification")
         assert done["last_result"]["status"] == "pass", done["last_result"]
         assert done["qualification"]["state"] == "valid"
         assert _metric(client.get("/metrics").text, "rig_qualification_valid") == 1.0
@@ -88,7 +106,7 @@ def test_a_stale_station_refuses_the_eol_then_qualifies_through_the_api(tmp_path
         # the next probe sits in the seat as the seat holds it, not turned like the master
         assert service.bench.actions_done == ["turn-probe-180"]
         client.post("/api/sim/probe", json={"action": "remove"}, headers=AUTH)
-        wait_for(client, lambda s: s["state"] == "waiting-for-probe", "the empty fixture")
+        _wait_long(client, lambda s: s["state"] == "waiting-for-probe", "the empty fixture")
         insert_probe(client)
         seat = Rotation.from_rotvec(np.radians([0.0, 0.2, 0.0])).as_matrix()
         np.testing.assert_allclose(service.bench.stand.mount_rotation(), seat, atol=1e-15)
