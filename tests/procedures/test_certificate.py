@@ -25,6 +25,7 @@ from rig.records import RecordStore
 from rig.records.release import release
 from rig.runner import RunOptions
 from tests.helpers import people_at_floor
+from tests.shared_runs import copy_records, moved, own_environment
 
 pytestmark = pytest.mark.long  # a minute or more of a worker: scheduled first
 
@@ -44,9 +45,30 @@ def _step(record, name):
     return next(s for s in record["steps"] if s["name"] == name)
 
 
-def test_as_found_is_the_previous_calibration_judged_on_this_runs_captures(tmp_path):
-    config = _config(tmp_path)
-    first = procedures.execute(RunOptions("eol", requested_by="Ann"), config, sim=True)
+BROWSER = shutil.which("chromium") or "/usr/bin/chromium"
+HELD = QualityConfig(require_release=True, pdf=BROWSER)
+
+
+@pytest.fixture(scope="module")
+def calibrated(tmp_path_factory):
+    """A probe's first EOL, by Ann (by name), its certificate held for a release and
+    printed to certificate.pdf: the PDF whose every page says so, the run released by a
+    second account, the calibration the as-found test's and the failed certificate's runs
+    find in the probe. A test that changes it works on a copy of its records and the
+    probe's EEPROM (``copy_records``)."""
+    directory = tmp_path_factory.mktemp("calibrated")
+    with own_environment(directory):
+        records = directory / "records"
+        first = procedures.execute(RunOptions("eol", requested_by="Ann"),
+                                   _config(records, quality=HELD), sim=True)
+    return records, first
+
+
+def test_as_found_is_the_previous_calibration_judged_on_this_runs_captures(
+    tmp_path, calibrated,
+):
+    shared, first = calibrated
+    config = _config(copy_records(shared, tmp_path / "records"))
     assert first.status == "pass", first.error
     found = _step(first.record, "verify")["data"]["as_found"]
     assert found == {"verdict": None, "slot": 0, "note": "the probe had no calibration"}
@@ -87,20 +109,42 @@ def config_digest(record):
     return _step(record, "verify")["data"]["coefficients_sha256"]
 
 
-def test_a_guarded_decision_is_stated_and_applied_as_found_and_as_left(tmp_path):
+YESTERDAY = datetime.datetime.now(datetime.UTC).date() - datetime.timedelta(days=1)
+OVERDUE = StationInfoConfig(stand_asset="ST-0042", stand_calibration_due=YESTERDAY,
+                            master_calibration_due=YESTERDAY + datetime.timedelta(days=400))
+
+
+@pytest.fixture(scope="module")
+def circumstances(tmp_path_factory):
+    """One EOL for four statements a certificate makes of the circumstances it was made
+    in, each independent of the others: the decision rule ([limits] decision = guarded:
+    this run's errors and their U are a third of the limits, it passes either way), the
+    reference equipment (the stand overdue), the conditions (a probe still warming when
+    its thermal wait of 5 s ran out) and a renderer that cannot print the PDF (a browser
+    that is not there). A test that changes it works on a copy."""
+    from rig.config import CaptureConfig, SimProbeConfig
+
+    directory = tmp_path_factory.mktemp("circumstances")
     c = StationConfig()
-    config = _config(tmp_path, limits=dataclasses.replace(c.limits, decision="guarded"))
-    result = procedures.execute(RunOptions("eol"), config, sim=True)
+    config = _config(directory / "records", station=OVERDUE,
+                     limits=dataclasses.replace(c.limits, decision="guarded"),
+                     quality=QualityConfig(pdf=str(directory / "no-such-browser")),
+                     capture=CaptureConfig(thermal_wait_max_s=5.0))
+    config = dataclasses.replace(config, sim=dataclasses.replace(
+        config.sim, probe=SimProbeConfig(warmup_c=2.0, warmup_tau_s=300.0)))
+    with own_environment(directory):
+        return config.records_dir, procedures.execute(RunOptions("eol"), config, sim=True)
+
+
+def test_a_guarded_decision_is_stated_and_applied_as_found_and_as_left(circumstances):
+    _, result = circumstances  # [limits] decision = "guarded"
     page = (result.run_dir / "report.html").read_text()
     assert "guarded acceptance (ILAC-G8" in page and "[limits] decision = guarded" in page
 
 
-def test_reference_equipment_overdue_is_a_warning_or_a_refusal(tmp_path):
-    yesterday = datetime.datetime.now(datetime.UTC).date() - datetime.timedelta(days=1)
-    info = StationInfoConfig(stand_asset="ST-0042", stand_calibration_due=yesterday,
-                             master_calibration_due=yesterday + datetime.timedelta(days=400))
-    result = procedures.execute(RunOptions("eol"), _config(tmp_path / "a", station=info),
-                                sim=True)
+def test_reference_equipment_overdue_is_a_warning_or_a_refusal(tmp_path, circumstances):
+    yesterday, info = YESTERDAY, OVERDUE
+    _, result = circumstances  # [station] as OVERDUE says
     assert result.status == "pass"
     ref = result.record["reference_equipment"]
     assert ref["stand_asset"] == "ST-0042" and ref["stand_calibration_due"] == str(yesterday)
@@ -124,13 +168,17 @@ def _accounts(config):
     return accounts
 
 
-def test_a_held_certificate_is_released_by_the_signature_of_a_second_account(tmp_path):
-    config = _config(tmp_path, quality=QualityConfig(require_release=True))
-    result = procedures.execute(RunOptions("eol", requested_by="Ann"), config, sim=True)
+def test_a_held_certificate_is_released_by_the_signature_of_a_second_account(
+    tmp_path, calibrated,
+):
+    shared, held = calibrated  # an EOL by Ann with this config, in a copy: released here
+    config = _config(copy_records(shared, tmp_path / "records"), quality=HELD)
+    result = dataclasses.replace(held, run_dir=moved(held.run_dir, shared,
+                                                     config.records_dir))
     assert result.status == "pass"
     assert result.record["release"]["state"] == "awaiting"
     assert "AWAITING RELEASE" in (result.run_dir / "report.html").read_text()
-    store, accounts = RecordStore(tmp_path), _accounts(config)
+    store, accounts = RecordStore(config.records_dir), _accounts(config)
     assert store.list()[0].release == "awaiting"
     # the performer (a run by name only: compared in any spelling) cannot release it
     with pytest.raises(BadInput, match="performed by Ann: Ann \\(ann\\) cannot release"):
@@ -191,7 +239,7 @@ def _pages_text(pdf: Path) -> list[str]:
 
 
 def test_certificate_pdf_has_number_serial_and_page_k_of_n_on_every_page(tmp_path):
-    browser = shutil.which("chromium") or "/usr/bin/chromium"
+    browser = BROWSER
     if not Path(browser).exists():
         pytest.fail("Chromium is needed to print certificate.pdf (apt-get install chromium)")
     config = _config(tmp_path, quality=QualityConfig(pdf=browser))
@@ -209,10 +257,8 @@ def test_certificate_pdf_has_number_serial_and_page_k_of_n_on_every_page(tmp_pat
         "- ", "-")  # a line may break after a hyphen
 
 
-def test_a_broken_renderer_leaves_the_html_certificate_and_says_why(tmp_path):
-    missing = tmp_path / "no-such-browser"
-    config = _config(tmp_path / "runs", quality=QualityConfig(pdf=str(missing)))
-    result = procedures.execute(RunOptions("eol"), config, sim=True)
+def test_a_broken_renderer_leaves_the_html_certificate_and_says_why(circumstances):
+    _, result = circumstances  # [quality] pdf: a browser that is not there
     assert result.status == "pass"
     assert not (result.run_dir / "certificate.pdf").exists()
     assert (result.run_dir / "report.html").exists()
@@ -220,7 +266,7 @@ def test_a_broken_renderer_leaves_the_html_certificate_and_says_why(tmp_path):
 
 
 def test_rig_runs_certificate_prints_one_on_demand_and_refuses_what_is_no_certificate(
-    tmp_path,
+    tmp_path, circumstances,
 ):
     from typer.testing import CliRunner
 
@@ -228,13 +274,16 @@ def test_rig_runs_certificate_prints_one_on_demand_and_refuses_what_is_no_certif
 
     station = tmp_path / "station.toml"
     station.write_text('name = "EOL-3"\nrecords_dir = "runs"\n[sim]\ntime_scale = 0\n')
-    config = _config(tmp_path / "runs")
-    result = procedures.execute(RunOptions("eol"), config, sim=True)
-    assert not (result.run_dir / "certificate.pdf").exists()  # [quality] pdf = "off"
+    # a certificate the EOL could not print (its renderer is missing), in a copy of its
+    # records: the command prints into its run directory
+    shared, result = circumstances
+    config = _config(copy_records(shared, tmp_path / "runs"))
+    run_dir = moved(result.run_dir, shared, config.records_dir)
+    assert not (run_dir / "certificate.pdf").exists()
     out = CliRunner().invoke(app, ["runs", "certificate", result.run_id, "--station",
                                    str(station)])
     assert out.exit_code == 0, out.output
-    pages = _pages_text(result.run_dir / "certificate.pdf")
+    pages = _pages_text(run_dir / "certificate.pdf")
     assert f"page 1 of {len(pages)}" in pages[0]
     other = procedures.execute(RunOptions("identify"), config, sim=True)
     out = CliRunner().invoke(app, ["runs", "certificate", other.run_id, "--station",
@@ -257,13 +306,8 @@ def test_due_dates_are_toml_dates_or_iso_text_and_a_bad_one_is_named():
             station_config.loads(f"[station]\nstand_calibration_due = {bad}\n")
 
 
-def test_a_thermal_wait_that_ran_out_is_a_warning_in_the_conditions(tmp_path):
-    from rig.config import CaptureConfig, SimProbeConfig
-
-    config = _config(tmp_path, capture=CaptureConfig(thermal_wait_max_s=5.0))
-    config = dataclasses.replace(config, sim=dataclasses.replace(
-        config.sim, probe=SimProbeConfig(warmup_c=2.0, warmup_tau_s=300.0)))
-    result = procedures.execute(RunOptions("eol"), config, sim=True)
+def test_a_thermal_wait_that_ran_out_is_a_warning_in_the_conditions(circumstances):
+    _, result = circumstances  # warmup_c 2 °C, warmup_tau_s 300 s, thermal_wait_max_s 5 s
     assert result.status == "pass", result.record["summary"].get("reason")
     (warning,) = [w for w in result.record["warnings"] if "thermal wait" in w]
     assert "the thermal wait ended after 5 s unsettled" in warning
@@ -313,11 +357,11 @@ def test_the_certificate_names_its_laboratory_customer_method_issue_authoriser_a
     assert "AWAITING RELEASE" not in page and "state-mark" not in page.split("</style>")[1]
 
 
-def test_a_failed_certificate_says_the_probe_holds_what_it_came_with(tmp_path):
+def test_a_failed_certificate_says_the_probe_holds_what_it_came_with(tmp_path, calibrated):
     c = StationConfig()
     tight = dataclasses.replace(c.limits, inclination_deg=0.001)
-    config = _config(tmp_path, limits=tight)
-    first = procedures.execute(RunOptions("eol"), _config(tmp_path), sim=True)  # calibrated
+    shared, first = calibrated  # the probe calibrated by an EOL that passed
+    config = _config(copy_records(shared, tmp_path / "records"), limits=tight)
     result = procedures.execute(RunOptions("eol"), config, sim=True)
     assert first.status == "pass" and result.status == "fail"
     assert not result.record["summary"]["coefficients_written"]
@@ -333,10 +377,8 @@ def test_a_failed_certificate_says_the_probe_holds_what_it_came_with(tmp_path):
     assert "unchanged (nothing written)" in page  # the unit's table agrees
 
 
-def test_every_page_of_a_held_certificate_pdf_says_awaiting_release(tmp_path):
-    browser = shutil.which("chromium") or "/usr/bin/chromium"
-    config = _config(tmp_path, quality=QualityConfig(pdf=browser, require_release=True))
-    result = procedures.execute(RunOptions("eol"), config, sim=True)
+def test_every_page_of_a_held_certificate_pdf_says_awaiting_release(calibrated):
+    _, result = calibrated  # [quality] pdf = Chromium, require_release = true
     pages = _pages_text(result.run_dir / "certificate.pdf")
     assert len(pages) >= 3
     for k, text in enumerate(pages, start=1):

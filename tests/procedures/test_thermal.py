@@ -181,7 +181,11 @@ def test_a_too_uncertain_verification_fails_the_run_with_its_reason_and_writes_n
     real_check = thermal.check_thermal
     monkeypatch.setattr(thermal, "noisier_than_the_tour", first_pose_once)
     monkeypatch.setattr(thermal, "check_thermal", check_thermal)
-    config = _config(tmp_path)
+    # the EOL's 10 calibration poses at each plateau, not calibration-24: the verdict needs
+    # only a fit that passes and a U above 1 % of its limit (any window's is: "too
+    # uncertain" is judged before the errors), not the accuracy 24 poses give at the
+    # range's ends (the pass test's); 50 fewer poses to tour
+    config = _config(tmp_path, calibration_poses="default")
     config = dataclasses.replace(
         config, limits=dataclasses.replace(config.limits, max_u_fraction=0.01))
     result, before, after, running, _ = _thermal(config)
