@@ -1,40 +1,25 @@
 """Every attempt leaves a record, a report and a --json answer: a device that fails at
 open (issue 12.5), a verify that errors mid-capture (12.4), a refusal before any run.
 
-The commands run in this process (typer's runner): what is checked is what a command
-answers and files, not the process (the real binary's exit codes, signals and start-up
-are tests/rig/test_cli_eol.py's and tests/rig/test_cli.py's); a `rig` process would pay
-its imports (~1.7 s of CPU) again for each."""
+The commands run in this process (tests.helpers.cli): what is checked is what a command
+answers and files, not the process (the real binary's signals and start-up are
+tests/rig/test_cli_eol.py's and tests/rig/test_cli.py's); a `rig` process would pay its
+imports (~1.7 s of CPU) again for each."""
 
 import json
-from dataclasses import dataclass
 
 import pytest
-from typer.testing import CliRunner
 
 from rig import report
-from rig.cli import app
-
-
-@dataclass(frozen=True)
-class Answer:
-    """What a command gave: its exit code, stdout and stderr (as a process's would be)."""
-
-    returncode: int
-    stdout: str
-    stderr: str
+from tests.helpers import cli
 
 
 @pytest.fixture
 def rig(tmp_path, monkeypatch):
-    """``rig(*args)``: the command run in ``tmp_path`` (relative paths as from there)."""
+    """``rig(*args)``: the command in-process from ``tmp_path`` (relative paths as from
+    there)."""
     monkeypatch.chdir(tmp_path)
-
-    def run(*args):
-        out = CliRunner().invoke(app, list(args))
-        return Answer(out.exit_code, out.stdout, out.stderr)
-
-    return run
+    return cli
 
 
 def test_devices_that_fail_at_open_still_give_a_record_and_a_json_answer(tmp_path, rig):
@@ -44,7 +29,7 @@ def test_devices_that_fail_at_open_still_give_a_record_and_a_json_answer(tmp_pat
         "[sim.stand.faults]\nno_reply_every = 1\n"
     )
     out = rig("eol", "--sim", "--station", str(station), "--json")
-    assert out.returncode == 3, out.stderr
+    assert out.exit_code == 3, out.stderr
     doc = json.loads(out.stdout)
     assert doc["verdict"] == "error" and doc["exit_code"] == 3
     assert "no answer" in doc["error"] and doc["coefficients_written"] is False
@@ -58,7 +43,7 @@ def test_devices_that_fail_at_open_still_give_a_record_and_a_json_answer(tmp_pat
 
 def test_a_refusal_before_any_run_is_a_json_answer_too(rig):
     out = rig("run", "fit", "--json")
-    assert out.returncode == 2
+    assert out.exit_code == 2
     doc = json.loads(out.stdout)
     assert doc["run_id"] is None and doc["verdict"] == "error" and doc["exit_code"] == 2
     assert "give --run RUN_ID" in doc["error"]
@@ -68,7 +53,7 @@ def test_a_bad_station_config_is_a_json_answer_too(tmp_path, rig):
     station = tmp_path / "station.toml"
     station.write_text("[stand]\ntimeout_s = nan\n")
     out = rig("eol", "--sim", "--station", str(station), "--json")
-    assert out.returncode == 2
+    assert out.exit_code == 2
     doc = json.loads(out.stdout)
     assert doc["run_id"] is None and "stand.timeout_s: expected a finite number" in doc["error"]
 
@@ -102,7 +87,10 @@ def test_the_report_of_an_old_record_with_a_pose_count_renders():
 
 
 def test_an_interrupt_before_the_run_began_is_exit_4_and_a_json_answer(monkeypatch):
+    from typer.testing import CliRunner
+
     from rig import config
+    from rig.cli import app
 
     def interrupted(path):
         raise KeyboardInterrupt  # a second Ctrl-C while the config loads
