@@ -109,7 +109,10 @@ def estimate_dip_deg(sphere_b: ArrayLike, rotations: ArrayLike) -> float:
         return -_procrustes_score(np.cos(d) * north + np.sin(d) * down)
 
     grid = np.arange(-89.0, 89.5, 1.0)
-    best = grid[np.argmin([score(x) for x in grid])]
+    # the whole 1° grid in one batched SVD (178 single calls cost a fifth of a fit)
+    d = np.radians(grid)[:, None, None]
+    best = grid[np.argmax(np.linalg.svd(np.cos(d) * north + np.sin(d) * down,
+                                        compute_uv=False).sum(axis=1))]
     lo, hi = max(best - 1.0, -90.0), min(best + 1.0, 90.0)
     return float(minimize_scalar(score, bounds=(lo, hi), method="bounded").x)
 

@@ -116,25 +116,35 @@ def decompose(matrix: ArrayLike) -> SensorDecomposition:
     of L are the sensitivities, L with unit rows is T(α, β, γ), and ``R = Qᵀ``. No angle
     is assumed small. A left-handed W (det < 0: an inverted axis) has no such form.
     """
-    w = np.linalg.inv(np.asarray(matrix, dtype=float))
-    if np.linalg.det(w) <= 0.0:
+    x = _decomposed(np.asarray(matrix, dtype=float)[None])[0]
+    return SensorDecomposition(
+        tuple(float(v) for v in x[0:3]),  # type: ignore[arg-type]
+        tuple(float(v) for v in x[3:6]),  # type: ignore[arg-type]
+        tuple(float(v) for v in x[6:9]),  # type: ignore[arg-type]
+    )
+
+
+def _decomposed(matrices: NDArray[np.float64]) -> NDArray[np.float64]:
+    """``decompose`` of a stack of S (k, 3, 3) at once, as (k, 9): sensitivities,
+    non-orthogonality (°), misalignment (°) — one batched inverse and QR for all k."""
+    w = np.linalg.inv(matrices)
+    if np.any(np.linalg.det(w) <= 0.0):
         raise LeftHandedSensorError(
             "the calibration matrix is left-handed (negative determinant): an axis is inverted"
         )
-    q, r = np.linalg.qr(w.T)
-    signs = np.sign(np.diag(r))
-    lower = r.T * signs  # flip columns of L and rows of Qᵀ together: L·Qᵀ is unchanged
-    rotation = q * signs  # = (signs·Qᵀ)ᵀ, the misalignment R
-    sensitivity = np.linalg.norm(lower, axis=1)
-    t = lower / sensitivity[:, None]
-    alpha = np.arctan2(t[1, 0], t[1, 1])
-    beta = np.arctan2(t[2, 1], t[2, 2])
-    gamma = np.arctan2(t[2, 0], np.hypot(t[2, 1], t[2, 2]))
-    rotvec = np.degrees(matrix_rotvec(rotation))
-    return SensorDecomposition(
-        tuple(float(x) for x in sensitivity),  # type: ignore[arg-type]
-        tuple(float(x) for x in np.degrees([alpha, beta, gamma])),  # type: ignore[arg-type]
-        tuple(float(x) for x in rotvec),  # type: ignore[arg-type]
+    q, r = np.linalg.qr(np.swapaxes(w, 1, 2))
+    signs = np.sign(np.diagonal(r, axis1=1, axis2=2))
+    # flip columns of L and rows of Qᵀ together: L·Qᵀ is unchanged
+    lower = np.swapaxes(r, 1, 2) * signs[:, None, :]
+    rotation = q * signs[:, None, :]  # = (signs·Qᵀ)ᵀ, the misalignment R
+    sensitivity = np.linalg.norm(lower, axis=2)
+    t = lower / sensitivity[:, :, None]
+    alpha = np.arctan2(t[:, 1, 0], t[:, 1, 1])
+    beta = np.arctan2(t[:, 2, 1], t[:, 2, 2])
+    gamma = np.arctan2(t[:, 2, 0], np.hypot(t[:, 2, 1], t[:, 2, 2]))
+    rotvec = np.array([matrix_rotvec(m) for m in rotation])
+    return np.column_stack(
+        [sensitivity, np.degrees(np.column_stack([alpha, beta, gamma])), np.degrees(rotvec)]
     )
 
 
@@ -146,13 +156,11 @@ def decomposition_errors(matrix: ArrayLike, covariance: ArrayLike) -> SensorDeco
     cov = np.asarray(covariance, dtype=float)
     if cov.shape != (9, 9):
         raise ValueError(f"expected a 9×9 covariance, got shape {cov.shape}")
-
-    def flat(x: NDArray[np.float64]) -> NDArray[np.float64]:
-        d = decompose(x.reshape(3, 3))
-        return np.array([*d.sensitivity, *d.nonorthogonality_deg, *d.misalignment_deg])
-
     h = 1e-6 * float(np.max(np.abs(m)))
-    jac = np.column_stack([(flat(m + h * e) - flat(m - h * e)) / (2 * h) for e in np.eye(9)])
+    steps = h * np.eye(9)
+    # the 18 stepped matrices decomposed together: row j + h·e_j, then row j − h·e_j
+    x = _decomposed(np.concatenate([m + steps, m - steps]).reshape(18, 3, 3))
+    jac = ((x[:9] - x[9:]) / (2 * h)).T
     se = np.sqrt(np.clip(np.einsum("ij,jk,ik->i", jac, cov, jac), 0.0, None))
     return SensorDecomposition(
         tuple(float(x) for x in se[0:3]),  # type: ignore[arg-type]
