@@ -127,20 +127,20 @@ def rotation(
     offsets at read-back poses (n, 3) (the seat aside)."""
     p = np.radians(np.asarray(poses_deg, float))
     g = geometry.vector() if isinstance(geometry, StandGeometry) else np.asarray(geometry, float)
-    return _chain(p, g, np.radians(azimuth_zero_deg), np.radians(inclination_zero_deg))[0]
+    rz, j1, ry, j2, rx = _factors(p, g, np.radians(azimuth_zero_deg),
+                                  np.radians(inclination_zero_deg))
+    return rz @ j1 @ ry @ j2 @ rx
 
 
-def _chain(
-    poses_rad: NDArray, g: NDArray, a0: float, i0: float
-) -> tuple[NDArray, tuple[NDArray, ...]]:
-    """R and its five factors (Rz, J₁, Ry, J₂, Rx) at read-back poses (radians)."""
+def _factors(poses_rad: NDArray, g: NDArray, a0: float, i0: float) -> tuple[NDArray, ...]:
+    """R's five factors (Rz, J₁, Ry, J₂, Rx) at read-back poses (radians)."""
     a, i, t = poses_rad.T
     rz = frames.rot_z(a * (1.0 + g[2]) + a0)
     j1 = frames.rot_x(g[0])
     ry = frames.rot_y(i * (1.0 + g[3]) + i0)
     j2 = frames.rot_z(g[1])
     rx = frames.rot_x(t * (1.0 + g[4]))
-    return rz @ j1 @ ry @ j2 @ rx, (rz, j1, ry, j2, rx)
+    return rz, j1, ry, j2, rx
 
 
 _KX, _KY, _KZ = (
@@ -157,13 +157,19 @@ def rotation_derivatives(
     and toolface angles (the zero offsets and the true angles of a move), then by the
     inclination axis' and the toolface axis' tilts. The scale errors' derivatives are the
     angles' times the read-back angle."""
-    r, (rz, j1, ry, j2, rx) = _chain(poses_rad, g, a0, i0)
+    rz, j1, ry, j2, rx = _factors(poses_rad, g, a0, i0)
+    # a rotation commutes with its own generator (Rz·Kz = Kz·Rz, J₁ = Rx(·) with Kx,
+    # J₂ = Rz(·) with Kz), so every derivative is R's two halves about one generator:
+    # 13 products of (n, 3, 3) where the chains written out took 23 (a fit asks ~30 times)
     left = rz @ j1
+    head, tail = left @ ry, j2 @ rx
+    inner = ry @ tail
+    r = head @ tail
     d = np.stack([
-        rz @ _KZ @ j1 @ ry @ j2 @ rx,
-        left @ ry @ _KY @ j2 @ rx,
+        _KZ @ r,  # Rz·Kz·J₁·Ry·J₂·Rx
+        head @ _KY @ tail,  # Rz·J₁·Ry·Ky·J₂·Rx
         r @ _KX,
-        rz @ j1 @ _KX @ ry @ j2 @ rx,
-        left @ ry @ j2 @ _KZ @ rx,
+        left @ _KX @ inner,  # Rz·J₁·Kx·Ry·J₂·Rx
+        head @ _KZ @ tail,  # Rz·J₁·Ry·J₂·Kz·Rx
     ], axis=1)
     return r, d
