@@ -476,15 +476,18 @@ def direct_start(
         x, *_ = np.linalg.lstsq(design, raw, rcond=None)
         return x[:3].T, x[3], float(np.sum((design @ x - raw) ** 2))
 
-    g, _ = model.vectors(theta)
+    g, north = model.vectors(theta)  # at dip 0 the field is F·north
     w_a, b_a, _ = solve(g, acc)
-    best = None
-    for dip in np.radians(np.arange(-89.0, 90.0, 1.0)):
-        theta[DIP_PARAM] = dip
-        _, b = model.vectors(theta)
-        w_m, b_m, cost = solve(b, mag)
-        if best is None or cost < best[0]:
-            best = (cost, w_m, b_m, dip)
-    _, w_m, b_m, dip = best
+    # every dip of the grid at once: the least-squares misfit of [b, 1] against the
+    # readings is what a batched QR's projection leaves (179 single solves, each with its
+    # own rotations, were most of a roll reversal)
+    dips = np.radians(np.arange(-89.0, 90.0, 1.0))
+    b = (np.cos(dips)[:, None, None] * north
+         + np.sin(dips)[:, None, None] * (model.total_field * g))
+    q, _ = np.linalg.qr(np.concatenate([b, np.ones((*b.shape[:2], 1))], axis=2))
+    misfit = mag - q @ (np.swapaxes(q, 1, 2) @ mag)
+    dip = dips[int(np.argmin(np.sum(misfit**2, axis=(1, 2))))]
+    theta[DIP_PARAM] = dip
+    w_m, b_m, _ = solve(model.vectors(theta)[1], mag)
     s_a, s_m = np.linalg.inv(w_a), np.linalg.inv(w_m)
     return RawModel.pack(s_a, b_a, s_m, b_m, np.degrees(dip))

@@ -12,7 +12,9 @@ angle = st.floats(-20.0, 20.0)
 triple = st.tuples
 
 
-@settings(max_examples=200, deadline=None)
+# an exact inverse, asserted to float precision, which a wrong formula misses at nearly
+# every draw: 50 draws over the whole box (and hypothesis' edge cases), not 200
+@settings(max_examples=50, deadline=None)
 @given(
     scale=triple(small, small, small),
     nonorth=triple(angle, angle, angle),

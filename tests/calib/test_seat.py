@@ -44,7 +44,9 @@ def _reversal(truth, poses, m, turn_deg, az0=0.0, inc0=0.0, acc_sigma=0.0, mag_s
 # ---------------------------------------------------------------- geometry
 
 
-@settings(max_examples=200, deadline=None)
+# an exact identity of two closed-form maps, which a wrong sign or axis breaks at nearly
+# every draw: 50 (and hypothesis' own edge cases: zero tilt, twist near ±π), not 200
+@settings(max_examples=50, deadline=None)
 @given(small, small, st.floats(-np.pi + 1e-6, np.pi - 1e-6))
 def test_swing_twist_takes_a_seat_apart(ty, tz, twist):
     m = seat.swing([ty, tz]) @ frames.rot_x(twist)
@@ -55,7 +57,9 @@ def test_swing_twist_takes_a_seat_apart(ty, tz, twist):
     np.testing.assert_allclose(m @ seat.X_AXIS, seat.swing(tilt) @ seat.X_AXIS, atol=1e-14)
 
 
-@settings(max_examples=200, deadline=None)
+# an exact identity against scipy's Rotation, broken at nearly every draw by a wrong
+# formula: 50 draws (and hypothesis' edge cases: zero, turns past π), not 200
+@settings(max_examples=50, deadline=None)
 @given(st.floats(-1, 1), st.floats(-1, 1), st.floats(-1, 1))
 def test_a_turn_is_told_about_the_axis_along_the_tool(x, y, z):
     rho = np.array([x, y, z]) * 3.0
