@@ -84,8 +84,11 @@ class _Residuals:
         cov = np.einsum("naij,a->nij", self.axes, np.maximum(variances, 0.0))
         cov[:, range(6), range(6)] += self.sensor
         chol = np.linalg.cholesky(cov)
-        white_e = np.linalg.solve(chol, self.e[:, :, None])[:, :, 0]
-        white_j = np.linalg.solve(chol, self.jac).reshape(-1, self.jac.shape[2])
+        # the residuals and the Jacobian whitened by L⁻¹ in one batched product (a search
+        # asks ~200 times: two general solves by the triangular L were most of it)
+        white = np.linalg.inv(chol) @ np.concatenate([self.e[:, :, None], self.jac], axis=2)
+        white_e = white[:, :, 0]
+        white_j = white[:, :, 1:].reshape(-1, self.jac.shape[2])
         logdet = 2.0 * float(np.sum(np.log(np.diagonal(chol, axis1=1, axis2=2))))
         info = white_j.T @ white_j
         scale = np.sqrt(np.diag(info))
