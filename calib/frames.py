@@ -16,6 +16,7 @@ vertical). Callers that check azimuth use a much wider bound (``qc``, default 80
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -91,6 +92,8 @@ def rotvec_matrix(rotvec: ArrayLike) -> NDArray[np.float64]:
     lose digits. (scipy's Rotation does the same, at the cost of loading scipy.spatial
     into every command.)"""
     v = np.asarray(rotvec, float)
+    if v.shape == (3,):  # one vector (stage 2 asks at every residual): in plain floats
+        return _rotvec_matrix_one(float(v[0]), float(v[1]), float(v[2]))
     theta2 = np.sum(v * v, axis=-1)
     theta = np.sqrt(theta2)
     small = theta < 1e-4
@@ -101,6 +104,24 @@ def rotvec_matrix(rotvec: ArrayLike) -> NDArray[np.float64]:
     zero = np.zeros_like(x)
     k = np.stack([zero, -z, y, z, zero, -x, -y, x, zero], axis=-1).reshape((*v.shape, 3))
     return np.eye(3) + a[..., None, None] * k + b[..., None, None] * (k @ k)
+
+
+def _rotvec_matrix_one(x: float, y: float, z: float) -> NDArray[np.float64]:
+    """``rotvec_matrix`` of one rotation vector: the same formula and series, without the
+    array machinery (a twentieth of the time for a single 3×3)."""
+    theta2 = x * x + y * y + z * z
+    if theta2 < 1e-8:  # θ < 1e-4
+        a, b = 1.0 - theta2 / 6.0, 0.5 - theta2 / 24.0
+    else:
+        theta = math.sqrt(theta2)
+        a, b = math.sin(theta) / theta, (1.0 - math.cos(theta)) / theta2
+    xx, yy, zz, xy, xz, yz = x * x, y * y, z * z, x * y, x * z, y * z
+    # I + a·K + b·K² with K = [v]×, K² = v·vᵀ − θ²·I
+    return np.array([
+        [1.0 - b * (yy + zz), b * xy - a * z, b * xz + a * y],
+        [b * xy + a * z, 1.0 - b * (xx + zz), b * yz - a * x],
+        [b * xz - a * y, b * yz + a * x, 1.0 - b * (xx + yy)],
+    ])
 
 
 def matrix_rotvec(matrix: ArrayLike) -> NDArray[np.float64]:
