@@ -183,10 +183,16 @@ def errors(
     (°) — of raw readings (n, 6) at read-back poses corrected by θ's stand offsets and the
     stand's ``geometry`` (calib.stand; None: the ideal stand), and the seat's rotation (the
     probe at R·seat)."""
-    s_a, b_a = theta[0:9].reshape(3, 3), theta[9:12]
-    s_m, b_m = theta[12:21].reshape(3, 3), theta[21:24]
-    g = (raw[:, :3] - b_a) @ s_a.T
-    b = (raw[:, 3:] - b_m) @ s_m.T
+    return _errors_against(theta, raw, _reference(theta, poses_deg, seat, geometry),
+                           total_field)
+
+
+def _reference(
+    theta: NDArray, poses_deg: NDArray, seat: NDArray | None, geometry: NDArray | None
+) -> NDArray[np.float64]:
+    """INC, TF and AZ (n, 3, °) of the read-back poses corrected by θ's stand offsets (and
+    the geometry and the seat): all ``errors`` takes of the poses, and of θ only its
+    offsets."""
     r = stand.rotation(
         poses_deg, np.zeros(N_GEOMETRY) if geometry is None else geometry,
         *np.degrees([theta[AZIMUTH_ZERO_PARAM], theta[INCLINATION_ZERO_PARAM]]),
@@ -194,12 +200,23 @@ def errors(
     if seat is not None:
         r = r @ seat
     g_ref, north = r[:, 2, :], r[:, 0, :]
+    return np.column_stack([frames.inclination_deg(g_ref), frames.toolface_deg(g_ref),
+                            frames.azimuth_deg(g_ref, north)])
+
+
+def _errors_against(
+    theta: NDArray, raw: NDArray, reference: NDArray, total_field: float
+) -> NDArray[np.float64]:
+    s_a, b_a = theta[0:9].reshape(3, 3), theta[9:12]
+    s_m, b_m = theta[12:21].reshape(3, 3), theta[21:24]
+    g = (raw[:, :3] - b_a) @ s_a.T
+    b = (raw[:, 3:] - b_m) @ s_m.T
     att = frames.attitude(g, b)
     return np.column_stack(
         [
-            att.inclination_deg - frames.inclination_deg(g_ref),
-            frames.wrap_deg(att.toolface_deg - frames.toolface_deg(g_ref)),
-            frames.wrap_deg(att.azimuth_deg - frames.azimuth_deg(g_ref, north)),
+            att.inclination_deg - reference[:, 0],
+            frames.wrap_deg(att.toolface_deg - reference[:, 1]),
+            frames.wrap_deg(att.azimuth_deg - reference[:, 2]),
             np.linalg.norm(g, axis=1) - 1.0,
             np.linalg.norm(b, axis=1) / total_field - 1.0,
             frames.dip_deg(g, b) - np.degrees(theta[DIP_PARAM]),
@@ -238,8 +255,16 @@ def uncertainty_budget(
     poses = np.asarray(poses_deg, float)
     th = state.theta
 
+    references: dict[tuple[bytes, float, float], NDArray] = {}
+
     def err(theta: NDArray, x: NDArray, p: NDArray) -> NDArray:
-        return errors(theta, x, p, state.total_field, state.seat, state.geometry)
+        # the reference angles of each pose set at each pair of stand offsets, once: the
+        # ~70 evaluations below see 11 such pairs (the poses' rotations and angles were
+        # half of each evaluation's time)
+        key = (p.tobytes(), float(theta[AZIMUTH_ZERO_PARAM]), float(theta[INCLINATION_ZERO_PARAM]))
+        if key not in references:
+            references[key] = _reference(theta, p, state.seat, state.geometry)
+        return _errors_against(theta, x, references[key], state.total_field)
 
     out: dict[str, NDArray] = {}
     if state.has_covariance:
