@@ -203,16 +203,17 @@ def test_without_noise_the_repeatability_is_the_spread_of_the_revisits():
 def test_the_upper_bound_covers_the_repeatability_at_least_95_percent_of_the_time():
     # 300 small studies of 12 pairs each: the bound is at or above the stand's 3 mdeg in
     # about 95 % of them when the stand dominates, in more when the noise does (the data
-    # cannot exclude much then)
+    # cannot exclude much then). Each axis of a call is a study of its own (its 12 pairs
+    # drawn independently, estimated alone), so 100 calls hold the 300 studies.
     rng = np.random.default_rng(11)
     stand = 0.003
     for noise_deg, low, high in ((0.001, 0.91, 0.99), (0.007, 0.95, 1.0)):
         noise = np.full((12, 3), noise_deg)
         covered = 0
-        for _ in range(300):
+        for _ in range(100):
             d = rng.normal(0, np.sqrt(2 * stand**2 + 2 * noise**2))
             r = repeatability.revisit_repeatability(np.zeros_like(d), d, noise, noise)
-            covered += int(r.upper_deg[0] >= stand)
+            covered += int(np.sum(r.upper_deg >= stand))
         assert low <= covered / 300 <= high, (noise_deg, covered)
 
 
