@@ -21,7 +21,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from scipy.optimize import linprog
+from scipy.optimize import OptimizeResult, linprog
 
 from calib import frames
 from calib.information import (
@@ -171,10 +171,16 @@ def blind_directions(
             continue
         ellipsoid = np.sqrt(np.maximum(np.einsum("np,pq,nq->n", g, gram_inv, g), 0.0))
         best_value, best_at, best_error = 0.0, int(keep[0]), np.zeros(27)
+        # the starts' alternations meet at the same orientations (the default validation
+        # set: 114 programs, 31 of them distinct): each orientation's program once
+        solved: dict[int, OptimizeResult] = {}
         for start in np.argsort(ellipsoid)[::-1][:starts]:
             at, value, error = int(start), -1.0, np.zeros(27)
             while True:
-                res = linprog(-g[at], A_ub=a_ub, b_ub=b_ub, bounds=(None, None), method="highs")
+                if at not in solved:
+                    solved[at] = linprog(-g[at], A_ub=a_ub, b_ub=b_ub, bounds=(None, None),
+                                         method="highs")
+                res = solved[at]
                 if res.status != 0:  # cannot happen once every output is seen; be safe
                     raise ValueError(f"blind-direction program failed: {res.message}")
                 if -res.fun <= value * (1 + 1e-9):
