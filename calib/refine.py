@@ -36,15 +36,19 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
+from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from scipy.optimize import OptimizeResult, least_squares
 
 from calib import stand
 from calib.errors import FitFailedError
 from calib.frames import rotvec_matrix
 from calib.stand import N_GEOMETRY
+
+# scipy is imported by the functions that use it: importing it costs every rig process ~0.7 s
+if TYPE_CHECKING:
+    from scipy.optimize import OptimizeResult
 
 ACC_PARAMS = slice(0, 12)
 MAG_PARAMS = slice(12, 24)
@@ -363,6 +367,7 @@ def solve_lm(
     """Levenberg–Marquardt from ``x0`` (scaled by the Jacobian's columns), with a matrix
     that becomes singular (``singular`` names it) or no convergence a FitFailedError that
     names ``fit_name``; ``tolerances`` go to scipy (ftol, xtol, gtol)."""
+    from scipy.optimize import least_squares
     try:
         result = least_squares(
             residuals, x0, jac=jacobian, method="lm", x_scale="jac", **tolerances
@@ -476,15 +481,18 @@ def direct_start(
         x, *_ = np.linalg.lstsq(design, raw, rcond=None)
         return x[:3].T, x[3], float(np.sum((design @ x - raw) ** 2))
 
-    g, _ = model.vectors(theta)
+    g, north = model.vectors(theta)  # at dip 0 the field is F·north
     w_a, b_a, _ = solve(g, acc)
-    best = None
-    for dip in np.radians(np.arange(-89.0, 90.0, 1.0)):
-        theta[DIP_PARAM] = dip
-        _, b = model.vectors(theta)
-        w_m, b_m, cost = solve(b, mag)
-        if best is None or cost < best[0]:
-            best = (cost, w_m, b_m, dip)
-    _, w_m, b_m, dip = best
+    # every dip of the grid at once: the least-squares misfit of [b, 1] against the
+    # readings is what a batched QR's projection leaves (179 single solves, each with its
+    # own rotations, were most of a roll reversal)
+    dips = np.radians(np.arange(-89.0, 90.0, 1.0))
+    b = (np.cos(dips)[:, None, None] * north
+         + np.sin(dips)[:, None, None] * (model.total_field * g))
+    q, _ = np.linalg.qr(np.concatenate([b, np.ones((*b.shape[:2], 1))], axis=2))
+    misfit = mag - q @ (np.swapaxes(q, 1, 2) @ mag)
+    dip = dips[int(np.argmin(np.sum(misfit**2, axis=(1, 2))))]
+    theta[DIP_PARAM] = dip
+    w_m, b_m, _ = solve(model.vectors(theta)[1], mag)
     s_a, s_m = np.linalg.inv(w_a), np.linalg.inv(w_m)
     return RawModel.pack(s_a, b_a, s_m, b_m, np.degrees(dip))

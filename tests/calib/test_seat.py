@@ -44,7 +44,9 @@ def _reversal(truth, poses, m, turn_deg, az0=0.0, inc0=0.0, acc_sigma=0.0, mag_s
 # ---------------------------------------------------------------- geometry
 
 
-@settings(max_examples=200, deadline=None)
+# an exact identity of two closed-form maps, which a wrong sign or axis breaks at nearly
+# every draw: 50 (and hypothesis' own edge cases: zero tilt, twist near ±π), not 200
+@settings(max_examples=50, deadline=None)
 @given(small, small, st.floats(-np.pi + 1e-6, np.pi - 1e-6))
 def test_swing_twist_takes_a_seat_apart(ty, tz, twist):
     m = seat.swing([ty, tz]) @ frames.rot_x(twist)
@@ -55,7 +57,9 @@ def test_swing_twist_takes_a_seat_apart(ty, tz, twist):
     np.testing.assert_allclose(m @ seat.X_AXIS, seat.swing(tilt) @ seat.X_AXIS, atol=1e-14)
 
 
-@settings(max_examples=200, deadline=None)
+# an exact identity against scipy's Rotation, broken at nearly every draw by a wrong
+# formula: 50 draws (and hypothesis' edge cases: zero, turns past π), not 200
+@settings(max_examples=50, deadline=None)
 @given(st.floats(-1, 1), st.floats(-1, 1), st.floats(-1, 1))
 def test_a_turn_is_told_about_the_axis_along_the_tool(x, y, z):
     rho = np.array([x, y, z]) * 3.0
@@ -199,16 +203,17 @@ def test_without_noise_the_repeatability_is_the_spread_of_the_revisits():
 def test_the_upper_bound_covers_the_repeatability_at_least_95_percent_of_the_time():
     # 300 small studies of 12 pairs each: the bound is at or above the stand's 3 mdeg in
     # about 95 % of them when the stand dominates, in more when the noise does (the data
-    # cannot exclude much then)
+    # cannot exclude much then). Each axis of a call is a study of its own (its 12 pairs
+    # drawn independently, estimated alone), so 100 calls hold the 300 studies.
     rng = np.random.default_rng(11)
     stand = 0.003
     for noise_deg, low, high in ((0.001, 0.91, 0.99), (0.007, 0.95, 1.0)):
         noise = np.full((12, 3), noise_deg)
         covered = 0
-        for _ in range(300):
+        for _ in range(100):
             d = rng.normal(0, np.sqrt(2 * stand**2 + 2 * noise**2))
             r = repeatability.revisit_repeatability(np.zeros_like(d), d, noise, noise)
-            covered += int(r.upper_deg[0] >= stand)
+            covered += int(np.sum(r.upper_deg >= stand))
         assert low <= covered / 300 <= high, (noise_deg, covered)
 
 
