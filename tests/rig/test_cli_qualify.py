@@ -1,26 +1,20 @@
 """`rig qualify` and `rig qualify status` as a user runs them, and `rig eol` on a station
 that requires a qualification. What is about the process — `rig qualify --sim` from a
 script, nobody at a terminal — runs as a real process; the flows around it run the same
-app in this one (typer's CliRunner: its exit code and its output, without a process's 2 s
-of imports each; its standard input is not a terminal either)."""
+app in this one (tests.helpers.cli: its exit code and its output, without a process's 2 s of
+imports each; its standard input is not a terminal either)."""
 
 import json
 import subprocess
 import sys
 
 import pytest
-from typer.testing import CliRunner
 
-from rig.cli import app
 from rig.sim.probe import SIM_MASTER_SERIAL, certificate
 from rig.sim.world import EarthField
+from tests.helpers import cli
 
 RIG = [sys.executable, "-m", "rig"]
-
-
-def rig_here(*args, stdin: str = ""):
-    """A `rig` command in this process: its exit code, standard output and error."""
-    return CliRunner().invoke(app, list(args), input=stdin)
 
 
 def test_a_required_qualification_refuses_the_eol_until_the_station_is_qualified(tmp_path):
@@ -41,24 +35,24 @@ time_scale = 0.0
 mount_tilt_z_deg = 0.3
 """)
     station = ("--station", str(tmp_path / "station.toml"))
-    status = rig_here("qualify", "status", *station, "--json")
+    status = cli("qualify", "status", *station, "--json")
     assert status.exit_code == 1
     assert json.loads(status.stdout)["state"] == "none"
 
-    refused = rig_here("eol", "--sim", *station)
+    refused = cli("eol", "--sim", *station)
     assert refused.exit_code == 2
     assert "has not been qualified" in refused.stdout and "rig qualify" in refused.stdout
 
-    # the answer typed into a pipe, which is not a terminal: the simulated operator turns
-    # the master, as in a real process (the next test's)
-    done = rig_here("qualify", "--sim", *station, "--json", stdin="turned\n")
+    # standard input is not a terminal (it was a pipe with the answer in it, never read):
+    # the simulated operator turns the master, as in a real process (the next test's)
+    done = cli("qualify", "--sim", *station, "--json")
     assert done.exit_code == 0, done.stdout + done.stderr
     doc = json.loads(done.stdout)
     assert doc["verdict"] == "pass" and doc["serial"] == SIM_MASTER_SERIAL
     assert abs(doc["qualification"]["seat_tilt_deg"][1] - 0.3) < 0.02
     assert "Turn the master probe" in done.stderr  # asked on the terminal's stream
 
-    status = rig_here("qualify", "status", *station)
+    status = cli("qualify", "status", *station)
     assert status.exit_code == 0, status.stdout
     assert "VALID" in status.stdout and doc["run_id"] in status.stdout
     assert (tmp_path / "runs" / "qualification" / f"{doc['run_id']}.json").exists()
@@ -86,13 +80,13 @@ time_scale = 0.0
     assert "nobody can answer" not in done.stderr
     # the study in this process: its standard input is not a terminal either (CliRunner's)
     here = ("--station", str(tmp_path / "station.toml"))
-    study = rig_here("qualify", "--sim", "--repeat", "2", *here, "--json")
+    study = cli("qualify", "--sim", "--repeat", "2", *here, "--json")
     assert study.exit_code in (0, 1), study.stdout + study.stderr
-    status = rig_here("qualify", "status", *here, "--json")
+    status = cli("qualify", "status", *here, "--json")
     gauge = json.loads(status.stdout)["gauge"]
     assert gauge["category"] in ("acceptable", "conditionally acceptable", "unacceptable")
     assert gauge["grr_limit_percent"] == 30.0
-    shown = rig_here("qualify", "status", *here)
+    shown = cli("qualify", "status", *here)
     assert f"measurement system (AIAG MSA): {gauge['category']}" in shown.stdout
 
 
