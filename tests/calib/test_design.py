@@ -1,6 +1,8 @@
 """Pose-set design: the fast updates against direct ones, the insertion price, the
 batched quadric margin, and a small design end to end."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -79,6 +81,8 @@ def test_a_small_design_end_to_end():
     dwell = [sampling.dwell_s(r) for r in a.roles]
     assert a.time == tour.tour_time(a.poses_deg, RS3, dwell)
     assert a.best.exact and a.time.moves_s == pytest.approx(a.best.moves_s)
-    # a budget it cannot meet is refused, naming the shortest
+    # a budget it cannot meet is refused, naming the shortest (without validation poses:
+    # the calibration poses alone take far more than 5 s, and their exchange is the same)
     with pytest.raises(design.BudgetError, match=r"fits 5 s .* shortest found takes \d+"):
-        design.design(RS3, sampling, settings=settings, budget_s=5.0)
+        design.design(RS3, sampling, settings=replace(settings, validation_poses=0),
+                      budget_s=5.0)

@@ -121,7 +121,10 @@ def test_list_names_the_shipped_sets():
     ("args", "message"),
     [
         (["design", "--out", "x.txt"], "must end in .toml"),
-        (["design", "--out", "x.toml", "--budget-s", "5", *FAST], "fits 5 s of stand time"),
+        # no validation poses: the refusal needs only a design that cannot fit (8 poses
+        # take 21 s), and a validation exchange was a third of the work
+        (["design", "--out", "x.toml", "--budget-s", "5", *FAST, "--validation-poses", "0"],
+         "fits 5 s of stand time"),
         (["design", "--out", "x.toml", "--criterion", "z"], "expected i or d"),
         (["show", "nonexistent"], "no such pose set"),
         (["show", "default", "--as", "other"], "expected calibration or validation"),
