@@ -186,6 +186,7 @@ class ProbeFirmware:
         self.od = odm.load_od(hw.node_id)
         self._lock = threading.RLock()
         self._stop = threading.Event()
+        self._stream_on = threading.Event()  # wakes the sampling thread (or its stop)
         self.alive = True
         self._streaming = False
         self.sample_rate_hz = int(self.od[odm.SAMPLE_RATE].default)
@@ -215,6 +216,7 @@ class ProbeFirmware:
         self.alive = False
         self._streaming = False
         self._stop.set()
+        self._stream_on.set()
         if self._thread.is_alive() and self._thread is not threading.current_thread():
             self._thread.join()
 
@@ -410,6 +412,8 @@ class ProbeFirmware:
         with self._lock:
             self.catch_up()
             self._streaming = on and self.alive
+            if self._streaming:
+                self._stream_on.set()
 
     def catch_up(self) -> bool:
         """Take every sample that is due by now, streaming those taken while streaming is
@@ -441,15 +445,21 @@ class ProbeFirmware:
         return self.alive
 
     def _sampling(self) -> None:
-        """Take the samples as they fall due (bursts when the thread runs late; each is
-        taken at its own clock time all the same)."""
+        """Stream the samples as they fall due (bursts when the thread runs late; each is
+        taken at its own clock time all the same). With the stream off nobody sees a
+        sample until it is read, and a read takes it then (``catch_up``): the thread sleeps
+        until the stream starts."""
         clock = self.hw.world.clock
         while not self._stop.is_set():
             with self._lock:
                 if not self.catch_up():
                     return
+                streaming = self._streaming
                 due = self._t0 + self._k / self._rate
-            if clock.virtual:
+            if not streaming:
+                self._stream_on.wait()
+                self._stream_on.clear()  # the loop looks at the stream again before it waits
+            elif clock.virtual:
                 clock.wait_until(self._stop, due)
             else:  # no more than one wake-up per 2 ms of wall time
                 clock.wait(self._stop, max(due - clock.now(), 0.002 * clock.scale))

@@ -59,13 +59,10 @@ def settings(tmp_path, **changes):
 
 
 def wait_for_samples(sim, n):
-    """Let the sampling thread catch up with a ManualClock that was moved."""
-    deadline = threading.Event()
-    for _ in range(400):
-        if sim.stats.samples_taken >= n:
-            return
-        deadline.wait(0.005)
-    raise AssertionError(f"{sim.stats.samples_taken} samples taken, expected {n}")
+    """The samples due by a ManualClock that was moved, taken as a read takes them (with the
+    stream off the sampling thread sleeps: nobody sees a sample until it is read)."""
+    read(sim, odm.RAW, 8)
+    assert sim.stats.samples_taken >= n, f"{sim.stats.samples_taken} samples taken, expected {n}"
 
 
 def read(sim, index, sub=0):
