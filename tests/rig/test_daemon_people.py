@@ -6,6 +6,7 @@ another machine, and credentials never over plain HTTP from another machine — 
 import dataclasses
 import os
 import re
+import shutil
 import ssl
 import subprocess
 import sys
@@ -17,7 +18,7 @@ from starlette.exceptions import StarletteDeprecationWarning
 
 from rig.config import DaemonConfig, OperatorConfig, StationConfig
 from rig.daemon import StationService, create_app
-from rig.people import account_store
+from rig.people import account_store, accounts_path
 from rig.people.tokens import PersonalTokens
 from rig.records import RecordStore, RunFiles
 from rig.records.synthetic import make_runs
@@ -36,19 +37,37 @@ PEOPLE = (("alee", "4711", ["operator"], "Ann Lee", "B-0042"),
           ("eng", "eng-secret", ["engineer"], "E. Ng", None))
 
 
-def station(tmp_path, **people) -> StationConfig:
-    config = StationConfig(records_dir=tmp_path / "records",
-                           daemon=DaemonConfig(probe_poll_s=60),
-                           people=people_at_floor(max_failures=3, lockout_s=300, **people))
+@pytest.fixture(scope="module")
+def people_db(tmp_path_factory):
+    """The accounts of PEOPLE, added once for the file (each credential's argon2id hash is
+    ~0.05 s of CPU): each test gets a copy of its own to change."""
+    config = StationConfig(records_dir=tmp_path_factory.mktemp("people"),
+                           people=people_at_floor())
     accounts = account_store(config)
     for account, credential, roles, name, badge in PEOPLE:
         accounts.add(account, credential, roles, name=name, badge=badge)
-    return config
+    return accounts_path(config)
 
 
 @pytest.fixture
-def service(tmp_path):
-    return StationService(station(tmp_path), sim=True, token=TOKEN)
+def station(tmp_path, people_db):
+    """A station config (``**people``: its [people] besides) with its own copy of the
+    accounts."""
+
+    def make(**people) -> StationConfig:
+        config = StationConfig(records_dir=tmp_path / "records",
+                               daemon=DaemonConfig(probe_poll_s=60),
+                               people=people_at_floor(max_failures=3, lockout_s=300, **people))
+        accounts_path(config).parent.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(people_db, accounts_path(config))
+        return config
+
+    return make
+
+
+@pytest.fixture
+def service(station):
+    return StationService(station(), sim=True, token=TOKEN)
 
 
 def client_of(service, address="127.0.0.1", scheme="http"):
@@ -147,10 +166,10 @@ def test_from_another_machine_credentials_need_tls_and_a_session_reads_without_p
         assert tls.get("/api/runs").status_code == 200 and tls.get("/").status_code == 200
 
 
-def test_rig_serve_speaks_tls_with_the_configured_certificate(tmp_path):
+def test_rig_serve_speaks_tls_with_the_configured_certificate(tmp_path, station):
     ca_file, ca = certificate_authority(tmp_path, "line-ca")
     crt, key = server_certificate(tmp_path, ca)
-    config = station(tmp_path)
+    config = station()
     (tmp_path / "station.toml").write_text(
         f'records_dir = "{config.records_dir}"\n[daemon]\ntls_certificate = "{crt.name}"\n'
         f'tls_key = "{key.name}"\nprobe_poll_s = 0.2\n[people]\n{ARGON2_FLOOR_TOML}')
@@ -178,8 +197,8 @@ def test_rig_serve_speaks_tls_with_the_configured_certificate(tmp_path):
     assert done.returncode == 2 and "give both" in done.stderr
 
 
-def test_a_signed_in_operator_answers_and_aborts_as_their_account(tmp_path):
-    config = dataclasses.replace(station(tmp_path), operator=OperatorConfig(confirm_seated=True))
+def test_a_signed_in_operator_answers_and_aborts_as_their_account(station):
+    config = dataclasses.replace(station(), operator=OperatorConfig(confirm_seated=True))
     service = StationService(config, sim=True, token=TOKEN)
     with client_of(service) as client:
         assert sign_in(client, "alee", "4711").status_code == 200
