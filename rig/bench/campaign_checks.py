@@ -20,7 +20,7 @@ from rig.bench.campaign_faults import Scenario
 from rig.captures import CapturesError, parse_captures
 from rig.files import RUN_ID_PATTERN
 from rig.probe.block import BlockError, block_crc_field, decode_block, power_up_slot
-from rig.sim.probe_core import Eeprom
+from rig.sim.eeprom import Eeprom
 
 EXIT_OF = {"pass": {0}, "fail": {1}, "error": {2, 3}, "aborted": {4}}
 
