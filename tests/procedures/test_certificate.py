@@ -64,16 +64,29 @@ def calibrated(tmp_path_factory):
     return records, first
 
 
+@pytest.fixture(scope="module")
+def recalibrated(tmp_path_factory, calibrated):
+    """The probe's second EOL, by Ann, not held and printed to certificate.pdf, on a copy
+    of the first's records and EEPROM: what it found in the probe, and the PDF's page
+    boxes. Read only: no test changes it."""
+    shared, _ = calibrated
+    directory = tmp_path_factory.mktemp("recalibrated")
+    config = _config(copy_records(shared, directory / "records"),
+                     quality=QualityConfig(pdf=BROWSER))
+    with own_environment(directory):
+        return config, procedures.execute(RunOptions("eol", requested_by="Ann"), config,
+                                          sim=True)
+
+
 def test_as_found_is_the_previous_calibration_judged_on_this_runs_captures(
-    tmp_path, calibrated,
+    calibrated, recalibrated,
 ):
-    shared, first = calibrated
-    config = _config(copy_records(shared, tmp_path / "records"))
+    _, first = calibrated
     assert first.status == "pass", first.error
     found = _step(first.record, "verify")["data"]["as_found"]
     assert found == {"verdict": None, "slot": 0, "note": "the probe had no calibration"}
 
-    second = procedures.execute(RunOptions("eol", requested_by="Ann"), config, sim=True)
+    config, second = recalibrated
     assert second.status == "pass", second.error
     data = _step(second.record, "verify")["data"]
     found = data["as_found"]
@@ -238,12 +251,10 @@ def _pages_text(pdf: Path) -> list[str]:
     return [unicodedata.normalize("NFKC", p.extract_text()) for p in pages]
 
 
-def test_certificate_pdf_has_number_serial_and_page_k_of_n_on_every_page(tmp_path):
-    browser = BROWSER
-    if not Path(browser).exists():
+def test_certificate_pdf_has_number_serial_and_page_k_of_n_on_every_page(recalibrated):
+    if not Path(BROWSER).exists():
         pytest.fail("Chromium is needed to print certificate.pdf (apt-get install chromium)")
-    config = _config(tmp_path, quality=QualityConfig(pdf=browser))
-    result = procedures.execute(RunOptions("eol"), config, sim=True)
+    _, result = recalibrated  # [quality] pdf = Chromium, not held
     assert result.status == "pass", result.error
     assert result.record["certificate"] == "certificate.pdf"
     pages = _pages_text(result.run_dir / "certificate.pdf")
