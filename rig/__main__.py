@@ -23,7 +23,13 @@ def _noted(signum: int, frame: object) -> None:
 for _s in (signal.SIGINT, signal.SIGTERM):  # first, before anything else is imported
     signal.signal(_s, _noted)
 
+import os  # noqa: E402
 import sys  # noqa: E402
+
+# One BLAS thread unless the station says otherwise, set before numpy loads: the calibrator's
+# matrices are small (tens of rows), and a thread pool spinning beside the device threads
+# costs more CPU than it saves (an EOL ~15 % more, a fit's batched solves up to twice)
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 from rig import interrupts  # noqa: E402
 

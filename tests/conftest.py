@@ -13,6 +13,11 @@ import pytest
 sys.dont_write_bytecode = False
 os.environ.pop("PYTHONDONTWRITEBYTECODE", None)
 
+# The tests' own numpy (the workers, the scripts they start) as the `rig` command has it
+# (rig/__main__.py): one BLAS thread; a thread pool per worker spinning on two cores took
+# the calibrator's tests a third more CPU
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
 # pytest-xdist hands its workers the controller's terminal width as COLUMNS; the commands
 # a test runs must see what a plain run gives them (piped output: no COLUMNS, not wrapped)
 if "PYTEST_XDIST_WORKER" in os.environ:
