@@ -367,15 +367,18 @@ class ProbeFirmware:
         """Take every sample that is due by now, streaming those taken while streaming is
         on; False once a fault rebooted the probe. Called with the lock held."""
         now = self.hw.world.clock.now()
-        if not self._streaming and self.sample_rate_hz == self._rate:
-            # nobody sees the samples in between (only the latest is read): skip to the
-            # last one due, its counter as if each had been taken (hours of soak are cheap)
-            skip = int(np.floor((now - self._t0) * self._rate)) - self._k
-            if skip > 0:
-                self._counter = (self._counter + skip) % (1 << 16)
-                self._k += skip
-                self.hw.stats.samples_taken += skip
-        while self.alive and (t := self._t0 + self._k / self._rate) <= now:
+        while self.alive and self._t0 + self._k / self._rate <= now:
+            if not self._streaming and self.sample_rate_hz == self._rate:
+                # nobody sees the samples in between (only the latest is read): skip to the
+                # last one due, its counter as if each had been taken (hours of soak are
+                # cheap, also after a rate written through 0x2200)
+                skip = int(np.floor((now - self._t0) * self._rate)) - self._k
+                if skip > 0:
+                    self._counter = (self._counter + skip) % (1 << 16)
+                    self._k += skip
+                    self.hw.stats.samples_taken += skip
+            if (t := self._t0 + self._k / self._rate) > now:
+                break  # the skip's floor met the clock's rounding
             ts = [t]  # a rate written through 0x2200 starts after one more at the old rate
             while self.sample_rate_hz == self._rate and len(ts) < BURST and (
                     u := self._t0 + (self._k + len(ts)) / self._rate) <= now:
