@@ -46,16 +46,15 @@ def _step(record, name):
 
 
 BROWSER = shutil.which("chromium") or "/usr/bin/chromium"
-HELD = QualityConfig(require_release=True, pdf=BROWSER)
+HELD = QualityConfig(require_release=True)
 
 
 @pytest.fixture(scope="module")
 def calibrated(tmp_path_factory):
-    """A probe's first EOL, by Ann (by name), its certificate held for a release and
-    printed to certificate.pdf: the PDF whose every page says so, the run released by a
-    second account, the calibration the as-found test's and the failed certificate's runs
-    find in the probe. A test that changes it works on a copy of its records and the
-    probe's EEPROM (``copy_records``)."""
+    """A probe's first EOL, by Ann (by name), its certificate held for a release: the run
+    released by a second account, the calibration the as-found test's and the failed
+    certificate's runs find in the probe. A test that changes it works on a copy of its
+    records and the probe's EEPROM (``copy_records``)."""
     directory = tmp_path_factory.mktemp("calibrated")
     with own_environment(directory):
         records = directory / "records"
@@ -226,12 +225,27 @@ def test_a_held_certificate_is_released_by_the_signature_of_a_second_account(
         release(store, other.run_id, accounts, "bob", "bob-pass", "x")
 
 
-def test_the_performer_account_cannot_release_under_another_spelling(tmp_path):
-    config = _config(tmp_path, quality=QualityConfig(require_release=True))
-    accounts = _accounts(config)
-    result = procedures.execute(RunOptions("eol", requested_by="Ann", operator_account="ann"),
-                                config, sim=True)
-    store = RecordStore(tmp_path)
+@pytest.fixture(scope="module")
+def held_by_account(tmp_path_factory):
+    """An EOL performed by the account ann (Ann), its certificate held for a release and
+    printed to certificate.pdf: the PDF whose every page says so, the run its performer
+    cannot release. A test that changes it works on a copy of its records (the accounts
+    are there too)."""
+    directory = tmp_path_factory.mktemp("held-by-account")
+    config = _config(directory / "records", quality=dataclasses.replace(HELD, pdf=BROWSER))
+    with own_environment(directory):
+        _accounts(config)
+        return config.records_dir, procedures.execute(
+            RunOptions("eol", requested_by="Ann", operator_account="ann"), config, sim=True)
+
+
+def test_the_performer_account_cannot_release_under_another_spelling(
+    tmp_path, held_by_account,
+):
+    shared, result = held_by_account  # in a copy: another run is made and released here
+    config = _config(copy_records(shared, tmp_path / "records"), quality=HELD)
+    accounts = account_store(config)  # _accounts', made before that run
+    store = RecordStore(config.records_dir)
     with pytest.raises(BadInput, match="cannot release it"):
         release(store, result.run_id, accounts, "ANN", "ann-pass", "it is fine")
     # by name only: "C. Op" performed it; the quality account "c.op" is him in another
@@ -388,8 +402,8 @@ def test_a_failed_certificate_says_the_probe_holds_what_it_came_with(tmp_path, c
     assert "unchanged (nothing written)" in page  # the unit's table agrees
 
 
-def test_every_page_of_a_held_certificate_pdf_says_awaiting_release(calibrated):
-    _, result = calibrated  # [quality] pdf = Chromium, require_release = true
+def test_every_page_of_a_held_certificate_pdf_says_awaiting_release(held_by_account):
+    _, result = held_by_account  # [quality] pdf = Chromium, require_release = true
     pages = _pages_text(result.run_dir / "certificate.pdf")
     assert len(pages) >= 3
     for k, text in enumerate(pages, start=1):
