@@ -25,10 +25,11 @@ if "PYTEST_XDIST_WORKER" in os.environ:
 
 
 def pytest_xdist_auto_num_workers(config):
-    """``-n auto``: a worker more than the cores. A third of the suite's wall time waits
-    (on daemons, Chromium, the `rig` processes it starts) with a core idle; on 2 cores the
-    suite took 650 s with 2 workers and 508 s with 3, every test passing both ways."""
-    return len(os.sched_getaffinity(0)) + 1
+    """``-n auto``: two workers more than the cores. Much of the suite's wall time waits
+    (on daemons, Chromium, devices' deadlines, the `rig` processes it starts) with a core
+    idle; on 2 cores, quiet, the suite took 352 s with 3 workers (the cores 30 % idle),
+    322 s with 4 and 318 s with 5, every test passing each way."""
+    return len(os.sched_getaffinity(0)) + 2
 
 
 def pytest_collection_modifyitems(items):
