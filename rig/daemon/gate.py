@@ -133,7 +133,7 @@ class AcceptGate:
         while True:
             await self._room.wait()
             try:
-                conn, _ = await loop.sock_accept(sock)
+                conn = await _accept(loop, sock)
             except ConnectionAbortedError:
                 continue  # the client gave up in the backlog
             except OSError as exc:
@@ -170,3 +170,29 @@ class AcceptGate:
                 conn.close()
             if not (made and getattr(made[0], "_made", False)):
                 self._release()
+
+
+async def _accept(loop: asyncio.AbstractEventLoop, sock: socket.socket) -> socket.socket:
+    """The next connection on ``sock``, accepted in this task once the socket is readable.
+    Not ``loop.sock_accept``: cancelled (the gate closing) while its reader callback was
+    already queued, Python 3.11's accepts a connection for nobody and logs an
+    InvalidStateError; here nothing is accepted once the wait is cancelled."""
+    while True:
+        try:
+            conn, _ = sock.accept()
+        except (BlockingIOError, InterruptedError):
+            pass
+        else:
+            conn.setblocking(False)
+            return conn
+        readable = loop.create_future()
+        loop.add_reader(sock.fileno(), _set_once, readable)
+        try:
+            await readable
+        finally:
+            loop.remove_reader(sock.fileno())
+
+
+def _set_once(readable: asyncio.Future[None]) -> None:
+    if not readable.done():  # cancelled meanwhile: the reader is being removed
+        readable.set_result(None)
