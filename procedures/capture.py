@@ -19,6 +19,7 @@ crash loses at most the pose in progress. The stand time goes to ``moves``,
 from __future__ import annotations
 
 import contextlib
+import functools
 import hashlib
 import json
 import math
@@ -27,6 +28,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from calib import tour as kinematic
+from calib.distributions import norm, t
 from calib.frames import Pose, wrap_deg
 from calib.noise import variance_factor
 from procedures.posesets import PoseSet, load_pose_set
@@ -38,7 +40,10 @@ from rig.runner import Context, Step
 from rig.station import stand_endpoint
 
 # Two windows whose means differ by more than this many standard errors are "moving".
-# Six channels are tested at once, so 4σ keeps false alarms on a still probe below 0.04 %.
+# Six channels are tested at once, so 4σ keeps false alarms on a still probe below 0.04 %
+# — for errors known exactly. They are estimated from the windows' own samples, so the
+# limit is Student's t at the same probability (``still_limit``): 4.4σ for windows of 25
+# samples, 7.6σ for 5 (at 4σ, a still probe's 10-sample window "moved" 2 % of the time).
 STILL_SIGMAS = 4.0
 # The noise of a mean never goes below INTEGER16 quantisation (a still probe may read one
 # constant value for a whole window).
@@ -66,6 +71,20 @@ class CaptureFailed(DeviceError):
 class Stillness:
     still: bool
     worst_sigmas: float  # the largest difference of means, in standard errors
+    limit_sigmas: float = math.inf  # still up to this (``still_limit`` of the windows)
+
+    def moved(self) -> str:
+        """What a window that is not still says of itself."""
+        return f"readings moved during the window ({self.worst_sigmas:.1f} σ, limit " \
+               f"{self.limit_sigmas:.1f} σ)"
+
+
+@functools.lru_cache(maxsize=None)
+def still_limit(dof: int) -> float:
+    """The difference of two means, in standard errors estimated with ``dof`` degrees of
+    freedom, that a still probe exceeds as rarely as an exact normal one exceeds
+    ``STILL_SIGMAS``."""
+    return float(t.isf(norm.sf(STILL_SIGMAS), dof))
 
 
 def stillness(first: SampleBlock, second: SampleBlock) -> Stillness:
@@ -81,7 +100,8 @@ def stillness(first: SampleBlock, second: SampleBlock) -> Stillness:
     var = a.var(axis=0, ddof=1) * fa / len(a) + b.var(axis=0, ddof=1) * fb / len(b)
     se = np.sqrt(var + 2 * QUANTISATION_COUNTS**2 / min(len(a), len(b)))
     worst = float(np.max(np.abs(a.mean(axis=0) - b.mean(axis=0)) / se))
-    return Stillness(worst <= STILL_SIGMAS, worst)
+    limit = still_limit(len(a) + len(b) - 2)
+    return Stillness(worst <= limit, worst, limit)
 
 
 def _detrended(x: np.ndarray) -> np.ndarray:
@@ -339,7 +359,7 @@ def window_problems(
     if len(block) < MIN_WINDOW_SAMPLES:
         problems.append(f"only {len(block)} samples arrived")
     elif not window.still:
-        problems.append(f"readings moved during the window ({window.worst_sigmas:.1f} σ)")
+        problems.append(window.moved())
     return problems
 
 

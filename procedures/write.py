@@ -335,7 +335,7 @@ def _unsteady(block: CalibratedBlock, before: Pose, after: Pose) -> list[str]:
     problems = []
     window = window_stillness(raw)
     if not window.still:
-        problems.append(f"readings moved during the window ({window.worst_sigmas:.1f} σ)")
+        problems.append(window.moved())
     moved = max(abs(wrap_deg(after.azimuth_deg - before.azimuth_deg)),
                 abs(after.inclination_deg - before.inclination_deg),
                 abs(wrap_deg(after.toolface_deg - before.toolface_deg)))

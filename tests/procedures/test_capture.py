@@ -7,7 +7,13 @@ import numpy as np
 import pytest
 
 from calib.frames import Pose
-from procedures.capture import STILL_SIGMAS, capture_pose, stillness, window_stillness
+from procedures.capture import (
+    STILL_SIGMAS,
+    capture_pose,
+    still_limit,
+    stillness,
+    window_stillness,
+)
 from rig import runner
 from rig.clock import VirtualClock
 from rig.config import StationConfig
@@ -32,6 +38,24 @@ def test_a_still_probe_is_still():
         not window_stillness(_block(rng, 100)).still for _ in range(500)
     )
     assert false_alarms <= 2  # 4σ on six channels: about one in 2500 windows
+
+
+def test_a_short_window_of_a_still_probe_is_as_rarely_taken_for_moving():
+    """The as-left's 10 samples: each half's error from its own 5 samples. Judged at 4σ
+    as if those errors were exact, a still probe "moved" in 2 % of such windows."""
+    rng = np.random.default_rng(3)
+    false_alarms = sum(not window_stillness(_block(rng, 10)).still for _ in range(5000))
+    assert false_alarms <= 8  # about 2 expected (6·6e-5 a window); 110 at a flat 4σ
+    assert still_limit(8) > 7.5 and abs(still_limit(10_000) - STILL_SIGMAS) < 0.01
+
+
+def test_a_bump_in_a_short_window_is_still_seen():
+    rng = np.random.default_rng(4)
+    block = _block(rng, 10)
+    block.acc[5:, 2] += 40.0  # 4 mg in the window's second half: ~13 standard errors
+    result = window_stillness(block)
+    assert not result.still and result.worst_sigmas > result.limit_sigmas > STILL_SIGMAS
+    assert "limit 7.6 σ" in result.moved()
 
 
 def test_drift_is_seen_within_a_window():
