@@ -79,7 +79,7 @@ class Stillness:
                f"{self.limit_sigmas:.1f} σ)"
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def still_limit(dof: int) -> float:
     """The difference of two means, in standard errors estimated with ``dof`` degrees of
     freedom, that a still probe exceeds as rarely as an exact normal one exceeds

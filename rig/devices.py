@@ -26,7 +26,9 @@ General rules, for every method of both protocols:
   timeouts on the wire may be wall time.
 - **Threads.** The station calls a device from one thread at a time (the daemon holds a
   lock), except ``Stand.stop``/``emergency_stop`` which may come from any thread at any
-  time. A driver's own receiving threads are its business, and ``close`` ends them.
+  time, and ``Probe.close`` while ``present`` waits (the daemon stopping): ``present``
+  then answers False, at once where it can. A driver's own receiving threads are its
+  business, and ``close`` ends them.
 - **close.** Always safe: idempotent, after any error, while streaming or moving, with the
   device gone. Afterwards the driver holds nothing: its port, socket or bus is closed and
   its threads have ended (the kit checks the process's file descriptors and threads).
@@ -434,9 +436,11 @@ class Probe(Protocol):
 
     def present(self, timeout_s: float) -> bool:
         """Whether a probe was heard on the line within the last ``timeout_s`` or answers
-        within the next (wall time); never raises for an absent probe. The daemon's
-        fixture watch: a driver opened with ``require_present=False`` is asked this until
-        a probe is put in."""
+        within the next (wall time); never raises for an absent probe. A driver that
+        listens (heartbeats) may answer from what it heard alone once it has listened for
+        ``timeout_s``. The daemon's fixture watch: a driver opened with
+        ``require_present=False`` is asked this until a probe is put in, and again while
+        it is there, to see it leave."""
 
     def close(self) -> None:
         """Stop any stream and release the line (P6; the module's rules for ``close``)."""

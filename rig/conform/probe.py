@@ -365,17 +365,20 @@ def _timeout(dut: ProbeUnderTest) -> str:
             raise ClauseFailed("a read returned although the probe had gone silent")
         finally:
             bench.probe.insert()
-            _settle(probe, clock)
+            _settle(probe)
 
 
 
-def _settle(probe: Probe, clock: Clock) -> None:
-    """Wait until the probe answers again (a reinserted probe boots)."""
-    for _ in range(50):
+def _settle(probe: Probe) -> None:
+    """Wait until the probe answers again (a reinserted probe boots), for at most
+    ``SILENT_WALL_S`` of wall time: a driver may answer ``present`` from what it heard
+    without waiting."""
+    deadline = time.monotonic() + SILENT_WALL_S
+    while time.monotonic() < deadline:
         with contextlib.suppress(Exception):
             if guarded(lambda: probe.present(1.0), "present()", 20.0):
                 return
-        clock.sleep(0.1)
+        time.sleep(0.1)
 
 
 def _errors(dut: ProbeUnderTest) -> str:

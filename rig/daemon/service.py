@@ -74,6 +74,10 @@ log = logging.getLogger("rig.daemon")
 AUTO_START_BY = "rig serve (auto start)"
 START_TIMEOUT_S = 60.0  # wall: for the devices to be free and the run's first event
 SHUTDOWN_WAIT_S = 30.0  # wall: for an aborted run to stop the stand and be recorded
+# wall, closing after a run that did not end at its abort: how long the devices it holds
+# are waited for, and then the run once more before it is recorded as interrupted
+DEVICES_WAIT_S = 10.0
+UNENDED_WAIT_S = 5.0
 WRITING = ("eol", "write", "thermal")  # procedures that change the probe's calibration
 VERDICTS = ("pass", "fail")  # a run that judged the unit
 STATES = (
@@ -200,6 +204,8 @@ class StationService:
         self._started = self._stopping = self._closed = False
         self._wake = threading.Event()  # the watcher looks again at once
         self._watcher: threading.Thread | None = None
+        self._looking: Probe | None = None  # the probe the watcher's presence look waits on
+        self._look_lock = threading.Lock()
         self._interrupted: list[Interrupted] = []  # their probe not looked at yet
         self.people = StationPeople(config, self._publish_status)  # accounts, sign-ins
         self.accounts, self.sessions = self.people.accounts, self.people.sessions
@@ -278,11 +284,22 @@ class StationService:
                 return
             self._closed = True
         if self._watcher is not None:
+            self._end_look()
             self._watcher.join(self._probe_timeout_s() + 5.0)
         self._stack.close()
 
+    def _end_look(self) -> None:
+        """Stopping: a presence look still waiting (an empty fixture, the line just
+        opened) ends now, its probe closed under it — the one call the contract allows
+        from another thread then (``rig.devices``, Threads); closing waits no heartbeat
+        timeout."""
+        with self._look_lock:
+            if self._looking is not None:
+                with contextlib.suppress(DeviceError):
+                    self._looking.close()
+
     def _close_devices(self, devices: Devices) -> None:
-        held = devices.lock.acquire(timeout=10.0)  # a run that would not end must not hang us
+        held = devices.lock.acquire(timeout=DEVICES_WAIT_S)  # a stuck run must not hang us
         try:
             devices.close_all("the daemon stopped")
         finally:
@@ -658,7 +675,7 @@ class StationService:
         active = self._active
         if active is None or active.thread is None or active.run_id is None:
             return
-        active.thread.join(5.0)
+        active.thread.join(UNENDED_WAIT_S)
         if not active.thread.is_alive():
             return
         why = (f"the run did not end within {SHUTDOWN_WAIT_S:g} s of its abort when the "
@@ -680,15 +697,27 @@ class StationService:
         except Exception as exc:
             log.warning("records: could not read the active calibration of %s: %s", serial, exc)
 
-    def _look(self, probe: Probe) -> Seen:
+    def _look(self, probe: Probe) -> Seen | None:
+        """What the fixture holds; None once the daemon is stopping (its look ended)."""
+        with self._look_lock:
+            if self._stopping:
+                return None
+            self._looking = probe
         try:
-            if not probe.present(self._probe_timeout_s()):
+            try:
+                present = probe.present(self._probe_timeout_s())
+            finally:
+                with self._look_lock:  # after _end_look's close, if there was one
+                    self._looking = None
+            if self._stopping:
+                return None
+            if not present:
                 return Seen(False)
             return Seen(True, identity=probe.identify())
-        except ProbeTimeout:
-            return Seen(False)  # its last heartbeat is recent, but it no longer answers
+        except ProbeTimeout:  # its last heartbeat is recent, but it no longer answers
+            return None if self._stopping else Seen(False)
         except Exception as exc:  # it answers, but not as its driver's probe with a valid serial
-            return Seen(True, error=str(exc) or type(exc).__name__)
+            return None if self._stopping else Seen(True, error=str(exc) or type(exc).__name__)
 
     def _observe(self, seen: Seen | None, changed: bool) -> str | None:
         """Update the fixture from one look; returns a serial to auto-start, if any."""

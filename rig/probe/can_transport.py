@@ -20,7 +20,6 @@ from typing import TypeVar
 
 import can
 import canopen
-from canopen.nmt import NmtError
 from canopen.objectdictionary import ObjectDictionary
 from canopen.pdo.base import PdoMap
 from canopen.sdo.exceptions import SdoAbortedError, SdoCommunicationError
@@ -91,6 +90,8 @@ class CanTransport:
         self.malformed_frames = 0
         self.boot_ups = 0
         self._last_heartbeat: float | None = None  # wall time
+        self._heard = threading.Event()  # a heartbeat since the line was opened, or closed
+        self._closed = False
         self._network = canopen.Network()
         self._network.NOTIFIER_CYCLE = 0.1  # how long closing waits for the receive thread
         try:
@@ -104,6 +105,7 @@ class CanTransport:
         self._node.sdo.RESPONSE_TIMEOUT = config.sdo_timeout_s
         self._node.sdo.MAX_RETRIES = config.retries + 1  # attempts, in canopen's terms
         self._node.nmt.add_heartbeat_callback(self._on_heartbeat)
+        self._listening_since = time.monotonic()  # every heartbeat from now on is heard
 
     @staticmethod
     def describe(config: CanConfig) -> str:
@@ -112,16 +114,19 @@ class CanTransport:
     # ------------------------------------------------------------------ objects
 
     def detect(self, timeout_s: float) -> bool:
-        """Heard within the last ``timeout_s`` (heartbeat or boot-up), or within the next:
-        the heartbeat consumer's view of presence."""
+        """Heard (heartbeat or boot-up) within the last ``timeout_s`` of listening: the
+        heartbeat consumer's view of presence. A line listened to for that long is
+        answered at once (silent that long, the probe has left); one opened more recently
+        is listened to for the rest of it."""
+        now = time.monotonic()
         last = self._last_heartbeat
-        if last is not None and time.monotonic() - last <= timeout_s:
+        if last is not None and now - last <= timeout_s:
             return True
-        try:
-            self._node.nmt.wait_for_heartbeat(timeout_s)
-        except NmtError:
+        remaining = timeout_s - (now - self._listening_since)
+        if remaining <= 0:
             return False
-        return True
+        # never heard (or it would have answered above): the first heartbeat, or close
+        return self._heard.wait(remaining) and not self._closed
 
     def read_object(self, index: int, subindex: int) -> bytes:
         return self._sdo(
@@ -241,6 +246,7 @@ class CanTransport:
 
     def _on_heartbeat(self, state: int) -> None:
         self._last_heartbeat = time.monotonic()
+        self._heard.set()
         if state == 0:  # boot-up: the probe restarted, streaming and settings are gone
             self.boot_ups += 1
             if self._streaming:
@@ -249,6 +255,8 @@ class CanTransport:
                 )
 
     def close(self) -> None:
+        self._closed = True
+        self._heard.set()  # a presence look in another thread ends now (the daemon stopping)
         try:
             with contextlib.suppress(ProbeError):  # best effort: the bus may be gone already
                 if self._streaming:

@@ -22,13 +22,17 @@ from rig.people import account_store
 from tests.helpers import ARGON2_FLOOR_TOML, poll_until
 
 TOKEN = "browser-test-token-0123456789"
-# as in test_daemon: an EOL in ~6 s of wall time at the default dry run's probe throughput
+# as in test_daemon: an EOL in ~6 s of wall time at the default dry run's probe throughput.
+# The fixture is empty for the daemon once it has heard no heartbeat for
+# heartbeat_timeout_s: each page waits that long for INSERT PROBE. 3 s is six heartbeats;
+# a daemon that starts EOLs on its own hears for 10 s, so that a late heartbeat thread
+# never looks like a removal and a second insertion (a second, unasked EOL).
 STATION_TOML = """\
 records_dir = "records"
 [probe]
 sample_rate_hz = 50
 [probe.can]
-heartbeat_timeout_s = 10.0
+heartbeat_timeout_s = {heartbeat_timeout_s}
 [capture]
 samples_per_pose = 50
 settle_window_samples = 10
@@ -41,10 +45,11 @@ time_scale = 40.0
 """ + ARGON2_FLOOR_TOML
 
 
-def _station(tmp_path: Path, extra: str, people) -> Path:
+def _station(tmp_path: Path, extra: str, people, auto_start=None) -> Path:
     """The station config the daemon serves, and its accounts."""
     station = tmp_path / "station.toml"
-    station.write_text(STATION_TOML + extra)
+    heard_s = 10.0 if auto_start else 3.0
+    station.write_text(STATION_TOML.format(heartbeat_timeout_s=heard_s) + extra)
     accounts = account_store(station_config.load(station))
     for account, credential, roles, name, badge in people:
         accounts.add(account, credential, roles, name=name, badge=badge)
@@ -104,7 +109,7 @@ class ServedDaemon:
     that is not about the process pays no second interpreter's imports (~2 s of CPU)."""
 
     def __init__(self, tmp_path: Path, extra: str = "", people=(), auto_start=None) -> None:
-        self.station = _station(tmp_path, extra, people)
+        self.station = _station(tmp_path, extra, people, auto_start)
         config = station_config.load(self.station)
         self.service = StationService(config, sim=True, token=TOKEN, auto_start=auto_start)
         sock = listen("127.0.0.1", 0)

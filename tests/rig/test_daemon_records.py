@@ -111,7 +111,8 @@ def test_a_run_that_never_ends_after_the_abort_is_recorded_when_the_daemon_stops
 
     monkeypatch.setitem(procedures.PROCEDURES, "identify",
                         dataclasses.replace(real, run=hangs))
-    monkeypatch.setattr(service_module, "SHUTDOWN_WAIT_S", 0.5)
+    for wait in ("SHUTDOWN_WAIT_S", "DEVICES_WAIT_S", "UNENDED_WAIT_S"):
+        monkeypatch.setattr(service_module, wait, 0.5)
     service = StationService(fast_config(tmp_path), sim=True, token=TOKEN)
     try:
         with TestClient(create_app(service), base_url=BASE, client=LOOPBACK) as client:
