@@ -33,11 +33,16 @@ def pytest_xdist_auto_num_workers(config):
 
 
 def pytest_collection_modifyitems(items):
-    """The test files marked ``long`` first (a stable sort: each file's own order kept).
-    Under ``--dist loadfile`` a worker that takes one of them last holds the whole suite
-    up for it, the other workers idle: the longest jobs first leave the short ones to
-    fill the end."""
-    items.sort(key=lambda item: item.get_closest_marker("long") is None)
+    """The test files marked ``long(seconds)`` first, the longest first (a stable sort:
+    each file's own order kept). Under ``--dist loadfile`` a worker that takes a long file
+    last holds the whole suite up for it, the other workers idle: the longest jobs first
+    leave the short ones to fill the end."""
+
+    def seconds(item):
+        marker = item.get_closest_marker("long")
+        return marker.args[0] if marker else 0
+
+    items.sort(key=lambda item: -seconds(item))
 
 
 @pytest.fixture(autouse=True)

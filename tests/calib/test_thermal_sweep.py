@@ -12,6 +12,8 @@ from calib.thermal import fit_thermal, plateau_labels
 from calib.thermal_rows import lag_identifiable, temperature_rates
 from tests.calib.design_sets import CALIBRATION
 
+pytestmark = pytest.mark.long(10)  # wall seconds of a worker: handed out first
+
 FIELD, DIP = 52.0, 58.0
 PLANT = thermal_sweep.Plant(5.0, 2.0, 420.0)
 

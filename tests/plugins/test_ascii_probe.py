@@ -27,7 +27,7 @@ from rig.devices import WriteBackError
 from rig.sim.bench import SimBench
 from rig.station import open_probe
 
-pytestmark = pytest.mark.long  # a minute or more of a worker: scheduled first
+pytestmark = pytest.mark.long(30)  # wall seconds of a worker: handed out first
 
 
 def test_it_is_found_by_its_entry_point():

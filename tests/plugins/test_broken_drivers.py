@@ -24,7 +24,7 @@ sys.path.insert(0, str(Path(__file__).parent / "rig-probe-broken"))
 import rig_probe_broken as broken
 from rig_probe_ascii import sim as ascii_sim
 
-pytestmark = pytest.mark.long  # a minute or more of a worker: scheduled first
+pytestmark = pytest.mark.long(70)  # wall seconds of a worker: handed out first
 
 runner = CliRunner()
 

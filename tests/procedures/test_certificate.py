@@ -27,7 +27,7 @@ from rig.runner import RunOptions
 from tests.helpers import people_at_floor
 from tests.shared_runs import copy_records, moved, own_environment
 
-pytestmark = pytest.mark.long  # a minute or more of a worker: scheduled first
+pytestmark = pytest.mark.long(35)  # wall seconds of a worker: handed out first
 
 
 def _config(tmp_path, **sections):

@@ -20,6 +20,8 @@ from rig.sim.operator import SimOperator
 from rig.sim.world import EarthField
 from tests.helpers import ARGON2_FLOOR_TOML
 
+pytestmark = pytest.mark.long(25)  # wall seconds of a worker: handed out first
+
 SEAT_FIELD_UT = (0.2, -0.1, 0.2)  # 0.3 µT, as the seat holds a probe
 
 STATION = """\

@@ -22,7 +22,7 @@ from rig.stand.map import RS3, kinematics
 from rig.station import open_station
 from tests.shared_runs import copy_records, own_environment
 
-pytestmark = pytest.mark.long  # a minute or more of a worker: scheduled first
+pytestmark = pytest.mark.long(40)  # wall seconds of a worker: handed out first
 
 
 def _config(tmp_path, interface="can", keep_samples=False, stand_timeout_s=2.0):

@@ -17,6 +17,8 @@ from rig.config import SimStandConfig, StandFaults, StationConfig
 from rig.runner import RunOptions
 from rig.station import open_station
 
+pytestmark = pytest.mark.long(15)  # wall seconds of a worker: handed out first
+
 # the EOL's one tour from home: the default set's file order, calibration and validation
 # poses interleaved; the stand counts its moves from power-up (homing is not a move)
 TOUR = [pid for pid, _ in load_pose_set("default").poses]

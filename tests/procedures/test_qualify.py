@@ -28,7 +28,7 @@ from rig.sim.probe import SIM_MASTER_SERIAL, certificate
 from rig.sim.world import EarthField
 from rig.station import open_station
 
-pytestmark = pytest.mark.long  # a minute or more of a worker: scheduled first
+pytestmark = pytest.mark.long(30)  # wall seconds of a worker: handed out first
 
 TILT_DEG = (0.16, -0.12)  # 0.2° across the tool axis
 

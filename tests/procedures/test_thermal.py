@@ -18,7 +18,7 @@ from rig.report import is_certificate
 from rig.runner import RunOptions
 from rig.station import open_station
 
-pytestmark = pytest.mark.long  # a minute or more of a worker: scheduled first
+pytestmark = pytest.mark.long(40)  # wall seconds of a worker: handed out first
 
 
 def _config(tmp_path, firmware="2.5.0", faults=None, **thermal):

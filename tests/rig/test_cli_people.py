@@ -13,6 +13,7 @@ import sqlite3
 import unicodedata
 
 import pypdf
+import pytest
 from typer.testing import CliRunner
 
 import procedures
@@ -21,6 +22,8 @@ from rig.cli import app
 from rig.people import account_store
 from rig.runner import RunOptions
 from tests.helpers import ARGON2_FLOOR_TOML
+
+pytestmark = pytest.mark.long(25)  # wall seconds of a worker: handed out first
 
 runner = CliRunner()
 

@@ -13,6 +13,8 @@ from rig.cli import app
 from rig.config import StationConfig
 from rig.stand.map import RS3, kinematics
 
+pytestmark = pytest.mark.long(15)  # wall seconds of a worker: handed out first
+
 runner = CliRunner()
 FAST = ["--grid-step-deg", "60", "--starts", "1", "--calibration-poses", "8",
         "--validation-poses", "6"]  # fmt: skip

@@ -14,6 +14,8 @@ from rig.sim.probe import SIM_MASTER_SERIAL, certificate
 from rig.sim.world import EarthField
 from tests.helpers import cli
 
+pytestmark = pytest.mark.long(20)  # wall seconds of a worker: handed out first
+
 RIG = [sys.executable, "-m", "rig"]
 
 

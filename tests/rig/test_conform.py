@@ -15,7 +15,7 @@ from rig.config import StationConfig
 from rig.devices import SampleBlock
 
 # .ci/run runs these again under load; a minute or more of a worker: scheduled first
-pytestmark = [pytest.mark.device_timing, pytest.mark.long]
+pytestmark = [pytest.mark.device_timing, pytest.mark.long(45)]
 
 runner = CliRunner()
 

@@ -22,7 +22,7 @@ from rig.records import RecordStore
 from rig.station import StationBusy, station_lock
 from tests.helpers import people_at_floor, poll_until
 
-pytestmark = pytest.mark.long  # a minute or more of a worker: scheduled first
+pytestmark = pytest.mark.long(60)  # wall seconds of a worker: handed out first
 
 with warnings.catch_warnings():
     warnings.simplefilter("ignore", StarletteDeprecationWarning)  # "install httpx2"

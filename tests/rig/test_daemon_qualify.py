@@ -6,6 +6,7 @@ import dataclasses
 from datetime import UTC, datetime, timedelta
 
 import numpy as np
+import pytest
 from scipy.spatial.transform import Rotation
 
 from rig.daemon import StationService, create_app
@@ -23,6 +24,8 @@ from tests.rig.test_daemon import (
     insert_probe,
     wait_for,
 )
+
+pytestmark = pytest.mark.long(15)  # wall seconds of a worker: handed out first
 
 
 def _metric(text, name):

@@ -12,12 +12,16 @@ import socket
 import time
 from pathlib import Path
 
+import pytest
+
 from rig.bench.daemon import TOKEN as BENCH_TOKEN
 from rig.bench.daemon import serving
 from rig.daemon import StationService
 from rig.daemon.guard import Guard, raise_fd_limit
 from tests.helpers import poll_until
 from tests.rig.test_daemon import AUTH, TOKEN, WAIT_S, fast_config
+
+pytestmark = pytest.mark.long(20)  # wall seconds of a worker: handed out first
 
 CLIENTS = 60
 BOUND = 16

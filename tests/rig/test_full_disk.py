@@ -20,7 +20,7 @@ from tests.helpers import cli
 from tests.rig.test_reliability import PATIENT, eol
 from tests.shared_runs import copy_records, moved, own_environment
 
-pytestmark = pytest.mark.long  # a minute or more of a worker: scheduled first
+pytestmark = pytest.mark.long(20)  # wall seconds of a worker: handed out first
 
 RIG = [sys.executable, "-m", "rig"]
 

@@ -11,7 +11,7 @@ from rig import config as station_config
 from rig.records import RecordStore
 from tests.rig.page_daemon import ServedDaemon, insert_probe, ready_page
 
-pytestmark = pytest.mark.long  # a minute or more of a worker: scheduled first
+pytestmark = pytest.mark.long(45)  # wall seconds of a worker: handed out first
 
 
 @pytest.fixture

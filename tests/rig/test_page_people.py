@@ -12,6 +12,8 @@ from rig import config as station_config
 from rig.records import RecordStore
 from tests.rig.page_daemon import TOKEN, ServedDaemon
 
+pytestmark = pytest.mark.long(25)  # wall seconds of a worker: handed out first
+
 PEOPLE = (("alee", "4711", ["operator", "quality"], "Ann Lee", "B-0042"),
           ("raj", "raj-secret", ["quality"], "Raj Patel", None))
 

@@ -24,7 +24,7 @@ from tests.rig.page_daemon import (
     wait_for_pose,
 )
 
-pytestmark = pytest.mark.long  # a minute or more of a worker: scheduled first
+pytestmark = pytest.mark.long(45)  # wall seconds of a worker: handed out first
 
 
 @pytest.fixture

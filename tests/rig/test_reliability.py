@@ -22,6 +22,8 @@ from rig.records.journal import Journal
 from rig.records.outbox import Outbox
 from rig.runner import RunOptions
 
+pytestmark = pytest.mark.long(20)  # wall seconds of a worker: handed out first
+
 
 @pytest.fixture(autouse=True)
 def real_disk():

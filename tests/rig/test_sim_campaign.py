@@ -9,7 +9,7 @@ import pytest
 
 from rig.bench.campaign import Campaign, Scenario, _rig_handles_signals, report
 
-pytestmark = pytest.mark.long  # a minute or more of a worker: scheduled first
+pytestmark = pytest.mark.long(75)  # wall seconds of a worker: handed out first
 
 
 def test_the_campaign_runs_checks_and_reports(tmp_path, capsys):

@@ -14,6 +14,7 @@ import time
 import warnings
 
 import psycopg
+import pytest
 from starlette.exceptions import StarletteDeprecationWarning
 
 from rig.config import RecordsConfig
@@ -21,6 +22,8 @@ from rig.daemon import StationService, create_app
 from rig.records import central
 from rig.records.central import Settings
 from tests.rig.test_daemon import AUTH, BASE, TOKEN, fast_config, insert_probe, wait_for
+
+pytestmark = pytest.mark.long(15)  # wall seconds of a worker: handed out first
 
 with warnings.catch_warnings():
     warnings.simplefilter("ignore", StarletteDeprecationWarning)

@@ -22,7 +22,7 @@ from rig.records import (
 from rig.station import open_station
 from tests.helpers import cli, poll_until
 
-pytestmark = pytest.mark.long  # a minute or more of a worker: scheduled first
+pytestmark = pytest.mark.long(30)  # wall seconds of a worker: handed out first
 
 RIG = [sys.executable, "-m", "rig"]
 
