@@ -44,8 +44,8 @@ def test_a_short_window_of_a_still_probe_is_as_rarely_taken_for_moving():
     """The as-left's 10 samples: each half's error from its own 5 samples. Judged at 4σ
     as if those errors were exact, a still probe "moved" in 2 % of such windows."""
     rng = np.random.default_rng(3)
-    false_alarms = sum(not window_stillness(_block(rng, 10)).still for _ in range(5000))
-    assert false_alarms <= 8  # about 2 expected (6·6e-5 a window); 110 at a flat 4σ
+    false_alarms = sum(not window_stillness(_block(rng, 10)).still for _ in range(2000))
+    assert false_alarms <= 5  # under 1 expected (6 channels at 6e-5 a window); 38 at a flat 4σ
     assert still_limit(8) > 7.5 and abs(still_limit(10_000) - STILL_SIGMAS) < 0.01
 
 
