@@ -41,8 +41,11 @@ def chromium_browser():
 @pytest.fixture
 def browser(chromium_browser):
     """This test's browser context on the worker's Chromium (``new_page`` as a browser's),
-    its pages a 1024 × 768 tablet unless one is set to another size."""
-    context = chromium_browser.new_context(viewport={"width": 1024, "height": 768})
+    its pages a 1024 × 768 tablet unless one is set to another size, asking for reduced
+    motion (the page's progress bar then jumps instead of gliding: Chromium redrew it
+    through every capture)."""
+    context = chromium_browser.new_context(viewport={"width": 1024, "height": 768},
+                                           reduced_motion="reduce")
     try:
         yield context
     finally:
