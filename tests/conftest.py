@@ -25,18 +25,19 @@ if "PYTEST_XDIST_WORKER" in os.environ:
 
 
 def pytest_xdist_auto_num_workers(config):
-    """``-n auto``: two workers more than the cores. Much of the suite's wall time waits
+    """``-n auto``: three workers more than the cores. Much of the suite's wall time waits
     (on daemons, Chromium, devices' deadlines, the `rig` processes it starts) with a core
-    idle; on 2 cores, quiet, the suite took 352 s with 3 workers (the cores 30 % idle),
-    322 s with 4 and 318 s with 5, every test passing each way."""
-    return len(os.sched_getaffinity(0)) + 2
+    idle; on 2 quiet cores, the long files handed out first, the suite took 282 s with 4
+    workers (the cores 11 % idle) and 250 s with 5 (7 %), every test passing each way."""
+    return len(os.sched_getaffinity(0)) + 3
 
 
 def pytest_collection_modifyitems(items):
     """The test files marked ``long(seconds)`` first, the longest first (a stable sort:
-    each file's own order kept). Under ``--dist loadfile`` a worker that takes a long file
-    last holds the whole suite up for it, the other workers idle: the longest jobs first
-    leave the short ones to fill the end."""
+    each file's own order kept; ``--no-loadscope-reorder`` keeps xdist from ordering the
+    files by their number of tests instead). Under ``--dist loadfile`` a worker that takes
+    a long file last holds the whole suite up for it, the other workers idle: the longest
+    jobs first leave the short ones to fill the end."""
 
     def seconds(item):
         marker = item.get_closest_marker("long")

@@ -230,6 +230,21 @@ def test_no_heartbeat_no_probe(clock):
         open_probe(config, clock)
 
 
+def test_a_presence_look_on_a_line_just_opened_ends_when_the_driver_is_closed(clock):
+    """The daemon stopping with an empty fixture: its watcher still listens for a first
+    heartbeat (a minute here) and the close from the daemon's thread ends that look."""
+    config = ProbeConfig(
+        can=CanConfig(interface="virtual", channel="test-closed-bus", heartbeat_timeout_s=60.0)
+    )
+    probe = open_probe(config, clock, require_present=False)
+    answers = []
+    looking = threading.Thread(target=lambda: answers.append(probe.present(60.0)))
+    looking.start()
+    probe.close()
+    looking.join(30.0)  # far below the look's own minute
+    assert not looking.is_alive() and answers == [False]
+
+
 def test_invalid_serial_from_the_probe_is_refused_before_use(bench):
     sim, probe = bench.fresh(ProbeFaults(serial_number=1_234_567))
     with pytest.raises(BadInput, match="1234567 is outside 0 … 999999"):
