@@ -128,13 +128,17 @@ def test_each_sample_is_taken_at_its_own_clock_time(tmp_path):
     clock = ManualClock()
     source = RecordingPose(POSE)
     with SimSerialProbe(World(clock, source=source), settings(tmp_path)) as sim:
-        source.times.clear()
-        clock.t = 0.505
-        wait_for_samples(sim, 50)
-        times = list(source.times)
+        fw = sim.firmware
+        with fw._lock:  # streaming: every sample is taken (off, only the latest is)
+            fw.set_streaming(True)
+            source.times.clear()
+            clock.t = 0.505
+            fw.catch_up()
+            fw.set_streaming(False)
+        times = sorted(set(source.times))
     # Gravity and field are both asked for at every sample time, 10 ms apart (100 Hz).
-    assert np.allclose(np.diff(sorted(set(times))), 0.01)
-    assert max(times) == pytest.approx(0.5)
+    assert len(times) == 50 and np.allclose(np.diff(times), 0.01)
+    assert times[-1] == pytest.approx(0.5)
 
 
 def test_a_sample_taken_while_the_stream_was_off_is_never_sent_however_late_the_thread(
