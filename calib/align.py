@@ -56,13 +56,14 @@ def wahba(body: ArrayLike, reference: ArrayLike, sensor: str) -> NDArray[np.floa
     return u @ np.diag([1.0, 1.0, d]) @ vt
 
 
-def _procrustes_score(correlation: NDArray) -> float:
-    """max over orthogonal R of Σ reference·(R·body), from ``Σ reference·bodyᵀ`` (3×3).
+def _procrustes_score(correlation: NDArray) -> NDArray[np.float64]:
+    """max over orthogonal R of Σ reference·(R·body), from ``Σ reference·bodyᵀ`` (3×3, or
+    a stack of them (…, 3, 3): a score each, in one batched SVD).
 
     Reflections included, so that a left-handed sensor is found at its true dip (and
     then refused by ``wahba``) rather than fitted by a rotation at some other dip.
     """
-    return float(np.sum(np.linalg.svd(correlation, compute_uv=False)))
+    return np.sum(np.linalg.svd(correlation, compute_uv=False), axis=-1)
 
 
 def _rotated(rotvec: NDArray, start: NDArray) -> NDArray:
@@ -110,15 +111,16 @@ def estimate_dip_deg(sphere_b: ArrayLike, rotations: ArrayLike) -> float:
     # Rᵀ·(1,0,0) and Rᵀ·(0,0,1) in the probe frame: the field is cos D·north + sin D·down
     north, down = r[:, 0, :].T @ u, r[:, 2, :].T @ u
 
+    def correlation(dip_deg: ArrayLike) -> NDArray:  # one dip (3, 3), or a grid (k, 3, 3)
+        d = np.radians(np.asarray(dip_deg, float))[..., None, None]
+        return np.cos(d) * north + np.sin(d) * down
+
     def score(dip_deg: float) -> float:
-        d = np.radians(dip_deg)
-        return -_procrustes_score(np.cos(d) * north + np.sin(d) * down)
+        return -float(_procrustes_score(correlation(dip_deg)))
 
     grid = np.arange(-89.0, 89.5, 1.0)
     # the whole 1° grid in one batched SVD (178 single calls cost a fifth of a fit)
-    d = np.radians(grid)[:, None, None]
-    best = grid[np.argmax(np.linalg.svd(np.cos(d) * north + np.sin(d) * down,
-                                        compute_uv=False).sum(axis=1))]
+    best = grid[np.argmax(_procrustes_score(correlation(grid)))]
     lo, hi = max(best - 1.0, -90.0), min(best + 1.0, 90.0)
     return float(minimize_scalar(score, bounds=(lo, hi), method="bounded").x)
 
