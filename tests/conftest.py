@@ -7,6 +7,8 @@ import sys
 
 import pytest
 
+from tests.shared_runs import own_environment
+
 # Compile each module once and keep it: with PYTHONDONTWRITEBYTECODE set (some hosts and CI
 # images set it), every test worker and every `rig` a test starts would compile the whole
 # station and rewrite every test's asserts from source again (about 0.5 s a process)
@@ -47,11 +49,8 @@ def pytest_collection_modifyitems(items):
 
 
 @pytest.fixture(autouse=True)
-def records_home(tmp_path, monkeypatch):
+def records_home(tmp_path):
     """$XDG_DATA_HOME for this test (and the processes it starts): its default records
-    directory is ``records_home / "rig" / "runs"``."""
-    home = tmp_path / "xdg-data"
-    monkeypatch.setenv("XDG_DATA_HOME", str(home))
-    # the device locks too: tests beside each other on one machine drive no shared bench
-    monkeypatch.setenv("RIG_LOCK_DIR", str(tmp_path / "device-locks"))
-    return home
+    directory is ``records_home / "rig" / "runs"``; its device locks are its own too."""
+    with own_environment(tmp_path):
+        yield tmp_path / "xdg-data"

@@ -12,8 +12,9 @@ import pytest
 
 @contextmanager
 def own_environment(directory: Path) -> Iterator[None]:
-    """What ``records_home`` (per test) gives a test, for a fixture wider than one: its
-    default records directory and its device locks in ``directory``, no other test's."""
+    """A test's environment (``records_home`` per test; a fixture wider than one test for
+    its runs): its default records directory and its device locks in ``directory``, no
+    other test's — tests beside each other on one machine drive no shared bench."""
     with pytest.MonkeyPatch.context() as env:
         env.setenv("XDG_DATA_HOME", str(directory / "xdg-data"))
         env.setenv("RIG_LOCK_DIR", str(directory / "device-locks"))
