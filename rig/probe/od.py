@@ -8,6 +8,8 @@ EDS entry's (``variable(od, index, sub).decode_raw``).
 
 from __future__ import annotations
 
+import copy
+import functools
 from importlib import resources
 
 import canopen
@@ -50,7 +52,14 @@ ABORT_NO_DATA = 0x08000024
 
 
 def load_od(node_id: int = DEFAULT_NODE_ID) -> ObjectDictionary:
-    """A fresh object dictionary parsed from the shipped EDS ($NODEID resolved)."""
+    """A fresh object dictionary of the shipped EDS ($NODEID resolved): a copy of the one
+    parsed once (a parse is 12 ms, a copy 3; every driver and simulated probe takes one,
+    and each may change its own)."""
+    return copy.deepcopy(_parsed_od(node_id))
+
+
+@functools.cache
+def _parsed_od(node_id: int) -> ObjectDictionary:
     with resources.files("rig.probe").joinpath(EDS_NAME).open("r", encoding="ascii") as f:
         return canopen.import_od(f, node_id)
 

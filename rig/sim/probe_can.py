@@ -8,6 +8,7 @@ SDO answers while stopped. Power-off leaves the bus (silence).
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import itertools
 import os
@@ -32,6 +33,13 @@ _SDO_INITIATE = (0x40, 0x20)  # upload / download initiate requests (CiA 301 ccs
 _GENERAL_ERROR = 0x08000000
 NMT_RESET_NODE, NMT_RESET_COMMUNICATION = 0x81, 0x82
 _channels = itertools.count(1)
+
+# python-can's virtual bus deep-copies every frame for each receiver. copy.deepcopy has no
+# copier for a bytearray (a frame's data) and falls back to __reduce_ex__, whose slot-name
+# lookup cannot be cached on a built-in type and walks its MRO each time: 13 µs of a
+# frame's 16. A bytearray's deep copy is bytearray(x), registered as copy registers the
+# other built-in types (a qualification streams some 20,000 frames).
+copy._deepcopy_dispatch.setdefault(bytearray, lambda x, memo: bytearray(x))  # type: ignore[attr-defined]
 
 
 class _ProbeSdoServer(SdoServer):
