@@ -137,6 +137,9 @@ class RawModel:
     geometry: NDArray[np.float64] = field(default_factory=lambda: np.zeros(N_GEOMETRY))
     fit_geometry: bool = False
     seat_field: bool = False
+    # the last θ's rotations: a step of the solver asks for the same ones up to three
+    # times (the residuals, then the Jacobian's vectors and derivatives)
+    _last_rotations: list = field(default_factory=list, init=False, repr=False)
 
     @classmethod
     def for_poses(
@@ -199,10 +202,18 @@ class RawModel:
         return rotvec_matrix(theta[SLIP_PARAMS])
 
     def _rotations(self, theta: NDArray) -> tuple[NDArray, NDArray]:
-        return stand.rotation_derivatives(
-            self.poses_rad, self.stand_geometry(theta),
-            theta[AZIMUTH_ZERO_PARAM], theta[INCLINATION_ZERO_PARAM],
-        )
+        """R and its derivatives (calib.stand.rotation_derivatives) at ``theta``: read-only,
+        and computed again only when the numbers they depend on changed."""
+        geometry = self.stand_geometry(theta)
+        key = (geometry.tobytes(), theta[AZIMUTH_ZERO_PARAM], theta[INCLINATION_ZERO_PARAM])
+        last = self._last_rotations
+        if last and last[0] == key:
+            return last[1]
+        r, d_r = stand.rotation_derivatives(self.poses_rad, geometry, key[1], key[2])
+        r.setflags(write=False)
+        d_r.setflags(write=False)
+        last[:] = [key, (r, d_r)]
+        return r, d_r
 
     def _turned(self, v: NDArray, theta: NDArray) -> NDArray:
         """Vectors (n, …, 3) of the stand's last frame as the probe sees them after a turn in
