@@ -27,7 +27,7 @@ import typer
 from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 from rich.text import Span, Text
-from typer._click import Context, Parameter  # typer ≥ 0.29 runs on its own copy of click
+from typer._click import Context, Parameter  # typer ≥ 0.26 runs on its own copy of click
 from typer._click.exceptions import ClickException, NoArgsIsHelpError, UsageError
 from typer.core import TyperCommand, TyperGroup, TyperOption
 
