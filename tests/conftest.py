@@ -2,8 +2,11 @@
 station config) go to a per-user data directory, and the device locks to /run/lock/rig;
 here both are the test's own."""
 
+import contextlib
+import importlib
 import os
 import sys
+from pathlib import Path
 
 import pytest
 
@@ -32,6 +35,30 @@ def pytest_xdist_auto_num_workers(config):
     idle; on 2 quiet cores, the long files handed out first, the suite took 282 s with 4
     workers (the cores 11 % idle) and 250 s with 5 (7 %), every test passing each way."""
     return len(os.sched_getaffinity(0)) + 3
+
+
+def pytest_sessionstart(session):
+    """On a fresh checkout no test module has been rewritten yet (pytest rewrites a test
+    file's asserts once and keeps the result beside it), and every worker would rewrite all
+    of them at once: about 9 s of CPU each. Each worker of a whole-suite run first imports
+    the test modules from its own share of the files on, so each file is rewritten about
+    once and the others find it done; collection then finds them imported (the same
+    imports, earlier)."""
+    worker = os.environ.get("PYTEST_XDIST_WORKER")
+    count = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1"))
+    tests = Path(__file__).parent
+    here = session.config.invocation_params.dir
+    whole = [(here / a).resolve() for a in session.config.args] == [tests]
+    if worker is None or count < 2 or not whole:
+        return
+    files = sorted(p for p in tests.rglob("test_*.py")
+                   if all((d / "__init__.py").is_file() for d in p.parents
+                          if d.is_relative_to(tests)))
+    start = len(files) * int(worker.removeprefix("gw")) // count
+    for path in files[start:] + files[:start]:
+        name = ".".join(path.relative_to(tests.parent).with_suffix("").parts)
+        with contextlib.suppress(Exception, pytest.skip.Exception):  # collection says why
+            importlib.import_module(name)
 
 
 def pytest_collection_modifyitems(items):
