@@ -4,6 +4,7 @@ from scipy.spatial.transform import Rotation
 
 from calib import bench, frames
 from calib.refine import (
+    AZIMUTH_ZERO_PARAM,
     N_PARAMS,
     PARAMETER_NAMES,
     PoseNoise,
@@ -50,6 +51,20 @@ def test_the_model_is_a_stand_with_zero_offsets_exactly(rng, poses):
     theta = bench.truth_theta(truth, DIP, FIELD, 0.5, 0.1)
     pred = RawModel.for_poses(poses, FIELD).predict(theta)
     np.testing.assert_allclose(pred, np.hstack([acc, mag]), atol=1e-9)
+
+
+def test_a_model_asked_at_one_theta_then_another_answers_each_as_a_fresh_one(rng, poses):
+    """The model keeps the last θ's rotations for the solver's repeated questions: a new
+    zero offset or stand geometry is computed anew, the same θ gets the same answer."""
+    model = RawModel.for_poses(poses, FIELD, geometry=[1e-3, -2e-3, 0.0, 0.0, 0.0])
+    base = bench.truth_theta(draw_probe_truth(rng), DIP, FIELD, 0.7, -0.2)
+    other = base.copy()
+    other[AZIMUTH_ZERO_PARAM] += 0.01  # other rotations
+    for theta in (base, other, base, other):
+        fresh = RawModel.for_poses(poses, FIELD, geometry=model.geometry)
+        np.testing.assert_array_equal(model.predict(theta), fresh.predict(theta))
+        np.testing.assert_array_equal(model.jacobian(theta), fresh.jacobian(theta))
+    assert not np.array_equal(model.predict(base), model.predict(other))
 
 
 def test_a_turn_in_the_seat_is_a_rotation_of_the_later_poses(rng, poses):

@@ -1,6 +1,7 @@
 """The probe driver over CANopen on python-can's virtual bus, against the simulated
 INC-3AM (a canopen LocalNode) — and byte-exact SDO frames as a third node sees them."""
 
+import copy
 import dataclasses
 import itertools
 import threading
@@ -94,6 +95,34 @@ def drain(bus: can.BusABC) -> list[tuple[int, bytes]]:
 
 def sdo_frames(frames, node_id=0x21):
     return [f for f in frames if f[0] in (0x600 + node_id, 0x580 + node_id)]
+
+
+# ---------------------------------------------------------------- the bus and the dictionary
+
+
+def test_a_frame_the_virtual_bus_copies_has_its_own_data():
+    """python-can's virtual bus deep-copies each frame for each receiver, and the simulator
+    registers a quicker deep copy of a bytearray: still a copy, equal and not shared."""
+    frame = can.Message(arbitration_id=0x1A1, data=[1, 2, 3, 4, 5, 6, 7, 8], is_extended_id=False)
+    copied = copy.deepcopy(frame)
+    assert copied.data == frame.data and copied.data is not frame.data
+    copied.data[0] = 0xFF
+    assert frame.data[0] == 1
+
+
+def test_each_object_dictionary_is_its_own():
+    """The EDS is parsed once; every load is a copy that a driver or a simulated probe may
+    change without changing another's."""
+    first, second = odm.load_od(), odm.load_od()
+    assert first is not second and set(first.keys()) == set(second.keys())
+    heartbeat = first[odm.HEARTBEAT_TIME]
+    assert heartbeat is not second[odm.HEARTBEAT_TIME]
+    default = second[odm.HEARTBEAT_TIME].default
+    heartbeat.default = default + 1
+    assert second[odm.HEARTBEAT_TIME].default == default
+    # $NODEID resolved for the node asked for, whichever was parsed first
+    tpdo1_cob_id = [odm.load_od(n)[0x1800][1].default & 0x7FF for n in (0x22, 0x21, 0x22)]
+    assert tpdo1_cob_id == [0x1A2, 0x1A1, 0x1A2]
 
 
 # ---------------------------------------------------------------- identity
