@@ -40,6 +40,7 @@ from __future__ import annotations
 
 import dataclasses
 import itertools
+import json
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass, field, replace
@@ -88,6 +89,21 @@ class RunPoint:
     # a returning probe's hard-iron shift since its calibration before (run.json
     # ``history``: ``shift``, ``shift_covariance`` and their ``unit``), for the seat's watch
     hard_iron_shift: Mapping[str, Any] | None = None
+
+
+# the form of a point the index keeps (RecordStore.eol_points): bump the number when
+# run_point reads a record differently, so that the points an older rig kept are read again
+POINT_FORM = "1 " + " ".join(f.name for f in dataclasses.fields(RunPoint))
+
+
+def point_text(point: RunPoint) -> str:
+    """A point as the index keeps it: JSON (a non-finite number as JSON's NaN)."""
+    return json.dumps(asdict(point), separators=(",", ":"))
+
+
+def point_of_text(text: str) -> RunPoint:
+    """The point ``point_text`` wrote (ValueError or TypeError if it is not one)."""
+    return RunPoint(**json.loads(text))
 
 
 def _finite(v: Any) -> bool:
@@ -393,12 +409,14 @@ def seat_shift(charts: Mapping[str, ControlChart]) -> Signal | None:
     n = len(ids)
     if any(c.sigma is None or not c.sigma > 0 for c in found):
         return None
-    z = [[v / c.sigma for v in c.values] for c in found]  # type: ignore[operator]
+    # each axis's running sums: every candidate's two means in O(1), a year's runs in O(N)
+    sums = [list(itertools.accumulate((v / c.sigma for v in c.values), initial=0.0))  # type: ignore[operator]
+            for c in found]
     candidates = range(SEAT_MIN_RUNS, n - SEAT_MIN_RUNS + 1)
     best, at = 0.0, None
     for start in candidates:
         m = n - start
-        t = sum((sum(a[start:]) / m - sum(a[:start]) / start) ** 2 for a in z)
+        t = sum(((a[n] - a[start]) / m - a[start] / start) ** 2 for a in sums)
         t /= 1.0 / m + 1.0 / start
         if t > best:
             best, at = t, start

@@ -71,6 +71,10 @@ _SOURCES_TABLE = (
     " size INTEGER, run_id TEXT, bad TEXT, revision INTEGER)"
 )
 _SOURCES_COLUMNS = ("path", "inode", "mtime_ns", "size", "run_id", "bad", "revision")
+# each run's trend point (eol_points), with the stamps of the run.json and coefficients.json
+# it was taken from and its form (stats.POINT_FORM): a new process reads only what changed
+_POINTS_TABLE = "CREATE TABLE points (path TEXT PRIMARY KEY, stamp TEXT, form TEXT, point TEXT)"
+_POINTS_COLUMNS = ("path", "stamp", "form", "point")
 
 
 def _is_count(v: Any) -> bool:
@@ -128,7 +132,23 @@ def bad_record_note(reason: str) -> str:
 
 
 def _is_current(con: sqlite3.Connection) -> bool:
-    return _columns(con, "runs") == _COLUMNS and _columns(con, "sources") == _SOURCES_COLUMNS
+    return (_columns(con, "runs") == _COLUMNS and _columns(con, "sources") == _SOURCES_COLUMNS
+            and _columns(con, "points") == _POINTS_COLUMNS)
+
+
+def _stamp_text(stamp: tuple[int, ...]) -> str:
+    return " ".join(map(str, stamp))
+
+
+def _kept_point(kept: tuple[Any, ...], stamp: tuple[int, ...]) -> stats.RunPoint | None:
+    """The point the index kept for a run (its ``points`` row: stamp, form, point), if it
+    was taken from these files by this form of the point; None: the files are read."""
+    if kept[0] != _stamp_text(stamp) or kept[1] != stats.POINT_FORM:
+        return None
+    try:
+        return stats.point_of_text(kept[2])
+    except (TypeError, ValueError):
+        return None  # a row no rig wrote: read again, and kept anew
 
 
 @dataclass(frozen=True)
@@ -252,10 +272,12 @@ class RecordStore:
         if not _is_current(con):
             con.execute("DROP TABLE IF EXISTS runs")
             con.execute("DROP TABLE IF EXISTS sources")
+            con.execute("DROP TABLE IF EXISTS points")
             con.execute(_RUNS_TABLE)
             con.execute("CREATE INDEX runs_serial ON runs(serial)")
             con.execute("CREATE INDEX runs_status ON runs(status)")
             con.execute(_SOURCES_TABLE)
+            con.execute(_POINTS_TABLE)
             self._sync(con)
         con.commit()
 
@@ -320,6 +342,7 @@ class RecordStore:
             removed += [r for (r,) in con.execute("SELECT run_id FROM runs WHERE path = ?", (rel,))]
             con.execute("DELETE FROM runs WHERE path = ?", (rel,))
             con.execute("DELETE FROM sources WHERE path = ?", (rel,))
+            con.execute("DELETE FROM points WHERE path = ?", (rel,))
         count = con.execute("SELECT COUNT(*) FROM runs").fetchone()[0]
         return IndexSync(count, tuple(updated), tuple(sorted(removed)), tuple(bad))
 
@@ -411,6 +434,7 @@ class RecordStore:
             con.execute("BEGIN IMMEDIATE")
             con.execute("DELETE FROM runs")
             con.execute("DELETE FROM sources")
+            con.execute("DELETE FROM points")
             return self._sync(con).indexed
 
     def next_sequence(self, started_at: str) -> tuple[int, str | None]:
@@ -524,7 +548,7 @@ class RecordStore:
         the intermediate checks too, for their charts). A damaged record is left out (the
         index names it)."""
         out = []
-        for run_dir in self._eol_dirs(since, serial_prefix, procedures):
+        for run_dir, _ in self._eol_dirs(since, serial_prefix, procedures):
             pair = _read_eol(run_dir)
             if pair is not None:
                 out.append(pair)
@@ -534,26 +558,40 @@ class RecordStore:
         self, since: str | None = None, serial_prefix: str | None = None,
         procedures: tuple[str, ...] = ("eol",),
     ) -> list[stats.RunPoint]:
-        """The trend points of ``eol_runs`` (``stats.run_point`` of each); a run whose
-        files have not changed since this store last read them is not read again, so the
-        daemon's /stats stays quick on a year of records."""
-        out = []
-        for run_dir in self._eol_dirs(since, serial_prefix, procedures):
+        """The trend points of ``eol_runs`` (``stats.run_point`` of each). A run whose
+        files have not changed since its point was taken is not read again: this store
+        remembers the points, and the index keeps them for the next process, so an EOL's
+        seat watch and the daemon's /stats stay quick on a year of records."""
+        out, taken = [], []
+        for run_dir, kept in self._eol_dirs(since, serial_prefix, procedures):
             stamp = _files_stamp(run_dir)
             known = self._points.get(run_dir)
             if known is None or known[0] != stamp:
-                pair = _read_eol(run_dir)
-                if pair is None:
-                    self._points.pop(run_dir, None)
-                    continue
-                known = self._points[run_dir] = (stamp, stats.run_point(*pair))
+                point = _kept_point(kept, stamp)
+                if point is None:
+                    pair = _read_eol(run_dir)
+                    if pair is None:
+                        self._points.pop(run_dir, None)
+                        continue
+                    point = stats.run_point(*pair)
+                    taken.append((run_dir.relative_to(self.root).as_posix(),
+                                  _stamp_text(stamp), stats.POINT_FORM, stats.point_text(point)))
+                known = self._points[run_dir] = (stamp, point)
             out.append(known[1])
+        if taken:
+            # a cache: one the disk cannot take now (full, read-only) is taken again later
+            with contextlib.suppress(RecordsError), self._db() as con:
+                con.executemany("INSERT OR REPLACE INTO points VALUES (?, ?, ?, ?)", taken)
         return out
 
     def _eol_dirs(
         self, since: str | None, serial_prefix: str | None, procedures: tuple[str, ...]
-    ) -> list[Path]:
-        query = f"SELECT path FROM runs WHERE procedure IN ({', '.join('?' * len(procedures))})"
+    ) -> list[tuple[Path, tuple[Any, ...]]]:
+        """The directories of the runs ``eol_runs`` reads, each with the point the index
+        kept for it (stamp, form, point; Nones when none)."""
+        query = ("SELECT runs.path, points.stamp, points.form, points.point FROM runs LEFT JOIN"
+                 " points ON points.path = runs.path"
+                 f" WHERE procedure IN ({', '.join('?' * len(procedures))})")
         args: list[Any] = list(procedures)
         if since is not None:
             query += " AND started_at >= ?"
@@ -566,7 +604,7 @@ class RecordStore:
         if not self.root.is_dir():
             return []
         with self._db(reading=True) as con:
-            return [self.root / row[0] for row in con.execute(query, args)]
+            return [(self.root / row[0], row[1:]) for row in con.execute(query, args)]
 
     def find(self, run_id: str) -> Path:
         """The directory of a run, from the index."""

@@ -154,6 +154,77 @@ def test_the_store_reads_each_run_for_the_trends_once_until_its_files_change(
     assert [p.run_id for p in store.eol_points()] == [i for i in ids if i != ids[4]]
 
 
+def test_a_point_the_index_keeps_reads_back_as_the_same_point():
+    from rig.records.stats import point_of_text, point_text
+
+    point = _p("PR-000001", "pass", 1, max_errors={"max_az_err_deg": 0.25},
+               pose_errors={"az_err_deg": [0.1, -0.2]}, limits={"az_err_deg": 1.5},
+               coefficients={"bias x": -1e-300, "scale": math.inf}, sequence=7,
+               station="EOL-1", check_terms={"seat field x": 0.5},
+               hard_iron_shift={"unit": "nT", "shift": [1.0, 2.0, 3.0],
+                                "shift_covariance": [[1.0, 0, 0], [0, 1.0, 0], [0, 0, 1.0]]})
+    assert point_of_text(point_text(point)) == point
+    nan = point_of_text(point_text(_p("PR-000001", "pass", 1, stand_offsets={"x": math.nan})))
+    assert math.isnan(nan.stand_offsets["x"])
+    for text in ("[]", '{"run_id": "x"}', "{", '{"run_id": "x", "what": 1}'):
+        with pytest.raises((TypeError, ValueError)):
+            point_of_text(text)
+
+
+def test_a_new_process_reads_only_the_runs_whose_files_changed_since_the_index_kept_their_points(
+    tmp_path, monkeypatch
+):
+    import sqlite3
+
+    from rig.records import RecordStore, stats
+    from rig.records import store as store_module
+    from rig.records.synthetic import make_runs
+
+    root = tmp_path / "runs"
+    ids = make_runs(RecordStore(root), 6, serials=3)
+    first = RecordStore(root).eol_points()
+    reads = []
+    real = store_module.read_run
+    monkeypatch.setattr(store_module, "read_run", lambda p, **kw: reads.append(p) or real(p, **kw))
+
+    # the next EOL's store (a new process): every point from the index, no record read
+    assert RecordStore(root).eol_points() == first and reads == []
+
+    # a run filed again, and another's coefficients rewritten: those two are read again
+    store = RecordStore(root)
+    files = store.new_run(store.load(ids[2]))
+    files.dir = store.find(ids[2])
+    files.record["status"] = "fail"
+    files.save()
+    coefficients = store.find(ids[3]) / "coefficients.json"
+    assert first[3].coefficients
+    coefficients.write_text("{", "utf-8")  # unreadable now: the run has no coefficients
+    reads.clear()
+    again = RecordStore(root).eol_points()
+    assert sorted(reads) == sorted([files.dir / "run.json", coefficients.parent / "run.json"])
+    assert again[2].status == "fail" and not again[3].coefficients
+    assert again[:2] == first[:2] and again[4:] == first[4:]
+    reads.clear()
+    assert RecordStore(root).eol_points() == again and reads == []
+
+    # the points another form of the point kept, or a row no rig wrote, are read again
+    monkeypatch.setattr(stats, "POINT_FORM", stats.POINT_FORM + " and more")
+    assert RecordStore(root).eol_points() == again and len(reads) == 6
+    with sqlite3.connect(root / "runs.db") as con:
+        con.execute("UPDATE points SET point = '[1, 2]' WHERE path LIKE ?", ("%" + ids[0],))
+    reads.clear()
+    assert RecordStore(root).eol_points() == again and len(reads) == 1
+    reads.clear()
+    assert RecordStore(root).eol_points() == again and reads == []
+
+    # a run whose record is gone drops out, its kept point with it
+    (store.find(ids[4]) / "run.json").unlink()
+    RecordStore(root).sync()
+    assert [p.run_id for p in RecordStore(root).eol_points()] == [i for i in ids if i != ids[4]]
+    with sqlite3.connect(root / "runs.db") as con:
+        assert con.execute("SELECT count(*) FROM points").fetchone() == (5,)
+
+
 def test_cpk_carries_bissells_interval_and_is_not_judged_from_too_few_units():
     values = [1.0, 2.0, 3.0, 4.0, 5.0]
     c = capability(values, None, 9.0)
