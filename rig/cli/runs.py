@@ -489,12 +489,13 @@ def stats_command(
     with exits_on_error():
         start = None if since is None else stats.since_text(since, "--since")
     if central:
-        found = central_eol_runs(config, start, serial_prefix, station_name)
+        points = [stats.run_point(r, c)
+                  for r, c in central_eol_runs(config, start, serial_prefix, station_name)]
     else:
         with exits_on_error():
-            found = RecordStore(config.records_dir).eol_runs(start, serial_prefix,
-                                                             ("eol", "check"))
-    result = stats.compute([stats.run_point(r, c) for r, c in found])
+            points = RecordStore(config.records_dir).eol_points(start, serial_prefix,
+                                                                ("eol", "check"))
+    result = stats.compute(points)
     if as_json:
         print_json(result.to_dict())
         return

@@ -23,8 +23,8 @@ def seat_shift(config: StationConfig) -> stats.Signal | None:
         points = RecordStore(config.records_dir).eol_points(since)
     except (BadInput, OSError):
         return None  # the records say nothing usable: nothing to warn of
-    found = next((s for s in stats.compute(points).signals if s.rule == 0), None)
-    return found or returning_shift(points, config.calibration.false_alarm_probability)
+    return stats.seat_signal(points) or returning_shift(
+        points, config.calibration.false_alarm_probability)
 
 
 RETURNING = "returning probes' hard iron"

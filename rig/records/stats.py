@@ -373,11 +373,13 @@ def run_rules(chart: ControlChart, name: str = "") -> tuple[Signal, ...]:
     out = []
     for rule, window, need, beyond, words in RUN_RULES:
         for side, sign in (("high", 1.0), ("low", -1.0)):
+            over = [sign * v > beyond for v in z]
+            count = sum(over[: window - 1])  # of the window ending at ``end``: kept as it slides
             for end in range(window - 1, len(z)):
-                part = [sign * v for v in z[end - window + 1 : end + 1]]
-                hits = [i for i, v in enumerate(part) if v > beyond]
-                if len(hits) < need or (rule == 1 and part[-1] <= beyond):
+                count += over[end] - (over[end - window] if end >= window else 0)
+                if count < need or (rule == 1 and not over[end]):
                     continue
+                hits = [i for i in range(window) if over[end - window + 1 + i]]
                 first = end - window + 1 + hits[0]
                 while first > 0 and sign * z[first - 1] > 0:
                     first -= 1
@@ -424,6 +426,13 @@ def seat_shift(charts: Mapping[str, ControlChart]) -> Signal | None:
         return None
     words = "the magnetometer's biases shifted together"
     return Signal.of("mag bias (x, y, z)", 0, words, "shift", ids[at:], ids[at:])
+
+
+def seat_signal(points: Sequence[RunPoint]) -> Signal | None:
+    """The seat's shift among ``points`` (``compute``'s rule-0 signal), from the charts of
+    the magnetometer biases alone: what an EOL asks before it captures."""
+    eol = [p for p in in_order(points) if p.procedure == "eol"]
+    return seat_shift(dict(_charts(eol, "coefficients", SEAT_CHARTS)))
 
 
 def seat_warning(shift: Signal | None) -> str | None:
@@ -585,10 +594,13 @@ def _judged(c: Capability, other_limits: int) -> Capability:
     return replace(c, other_limits=other_limits)
 
 
-def _charts(points: Sequence[RunPoint], attribute: str) -> tuple[tuple[str, ControlChart], ...]:
+def _charts(
+    points: Sequence[RunPoint], attribute: str, only: tuple[str, ...] | None = None
+) -> tuple[tuple[str, ControlChart], ...]:
     names: list[str] = []
     for p in points:
-        names += [n for n in getattr(p, attribute) if n not in names]
+        names += [n for n in getattr(p, attribute)
+                  if n not in names and (only is None or n in only)]
     out = []
     for name in names:
         runs = [p for p in points if name in getattr(p, attribute)]

@@ -95,7 +95,7 @@ def _files_stamp(run_dir: Path) -> tuple[int, ...]:
     out: tuple[int, ...] = ()
     for name in ("run.json", "coefficients.json"):
         try:
-            out += _stamp((run_dir / name).stat())
+            out += _stamp(os.stat(os.path.join(run_dir, name)))  # no Path: a year's runs
         except OSError:
             out += (0, 0, 0)
     return out

@@ -5,6 +5,8 @@ import math
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from rig.records.stats import (
     RunPoint,
@@ -298,6 +300,43 @@ def test_run_rules_name_the_chart_the_rule_and_the_runs_since_the_shift():
     assert individuals_chart([1.0] * 5).signals == ()  # no spread: no rule applies
 
 
+def _rules_by_definition(chart):
+    """Each rule and side's first window as the rule reads (rig.records.stats.RUN_RULES):
+    (rule, side, first run dated back, the runs that fired)."""
+    from rig.records.stats import RUN_RULES
+
+    z = [(v - chart.centre) / chart.sigma for v in chart.values]
+    out = []
+    for rule, window, need, beyond, _ in RUN_RULES:
+        for side, sign in (("high", 1.0), ("low", -1.0)):
+            for end in range(window - 1, len(z)):
+                part = [sign * v for v in z[end - window + 1 : end + 1]]
+                hits = [i for i, v in enumerate(part) if v > beyond]
+                fires = len(hits) >= need and (rule != 1 or part[-1] > beyond)
+                if fires:
+                    first = end - window + 1 + hits[0]
+                    while first > 0 and sign * z[first - 1] > 0:
+                        first -= 1
+                    out.append((rule, side, chart.run_ids[first],
+                                tuple(chart.run_ids[end - window + 1 + i] for i in hits)))
+                    break
+    return out
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.lists(st.sampled_from([-3.5, -2.5, -1.5, -0.5, 0.0, 0.5, 1.5, 2.5, 3.5]),
+                min_size=0, max_size=40),
+       st.floats(0.1, 2.0))
+def test_the_run_rules_fire_where_their_definition_does(levels, scale):
+    values = [v * scale for v in levels]
+    chart = individuals_chart(values, [f"r{i:02d}" for i in range(len(values))])
+    if chart.sigma is None or not chart.sigma > 0:
+        assert chart.signals == ()
+        return
+    assert [(s.rule, s.side, s.since_run, tuple(s.fired)) for s in chart.signals] == \
+        _rules_by_definition(chart)
+
+
 def _seat_points(shift_counts, before=30, after=10, spread=946.0, seed=0):
     """EOL runs whose magnetometer biases are those of random probes (uniform, the sim's
     spread), plus a seat field's ``shift_counts`` on every axis from run ``before`` on."""
@@ -328,6 +367,26 @@ def test_a_seat_field_after_qualification_warns_within_ten_probes_naming_the_run
     quiet = [compute(_seat_points(0.0, seed=s)).seat_warning for s in range(20)]
     assert sum(w is not None for w in quiet) <= 1
     assert "seat_warning" in compute(_seat_points(0.0)).to_dict()
+
+
+def test_the_seat_shift_is_the_largest_two_sample_statistic_by_its_definition():
+    from rig.records.stats import SEAT_CHARTS, SEAT_MIN_RUNS, seat_shift, seat_signal
+
+    for seed, shift in ((0, 1.5 * 946.0), (1, 2.0 * 946.0), (2, 0.0)):
+        points = _seat_points(shift, seed=seed)
+        charts = {name: individuals_chart([p.coefficients[name] for p in points],
+                                          [p.run_id for p in points]) for name in SEAT_CHARTS}
+        z = [np.array(charts[name].values) / charts[name].sigma for name in SEAT_CHARTS]
+        n = len(points)
+        t = {start: sum((a[start:].mean() - a[:start].mean()) ** 2 for a in z)
+             / (1 / (n - start) + 1 / start)
+             for start in range(SEAT_MIN_RUNS, n - SEAT_MIN_RUNS + 1)}
+        found = seat_shift(charts)
+        in_compute = next((s for s in compute(points).signals if s.rule == 0), None)
+        assert seat_signal(points) == found == in_compute
+        if found is not None:
+            assert found.since_run == points[max(t, key=t.get)].run_id
+    assert seed == 2 and found is None  # no shift: nothing found
 
 
 def test_the_stats_page_shows_the_seat_warning_and_the_signals():
