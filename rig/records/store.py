@@ -101,6 +101,30 @@ def _files_stamp(run_dir: Path) -> tuple[int, ...]:
     return out
 
 
+def _run_files(root: Path) -> list[tuple[str, os.stat_result]]:
+    """Each run's directory (``<serial>/<run id>``) with its run.json's stat, in path
+    order: what ``*/*/run.json`` finds, without listing every run's directory (a year of
+    runs is read at every start)."""
+    found = []
+    for top in _dirs(str(root)):
+        for run in _dirs(top.path):
+            try:
+                st = os.stat(os.path.join(run.path, "run.json"))
+            except OSError:
+                continue  # none (yet), or it went while we looked
+            found.append(((top.name, run.name), st))
+    return [(f"{top}/{run}", st) for (top, run), st in sorted(found, key=lambda f: f[0])]
+
+
+def _dirs(path: str) -> list[os.DirEntry[str]]:
+    """The directories in ``path`` (a symlink to one too), as pathlib's glob matches them."""
+    try:
+        with os.scandir(path) as entries:
+            return [e for e in entries if e.is_dir()]
+    except OSError:
+        return []
+
+
 def _read_eol(run_dir: Path) -> tuple[dict[str, Any], dict[str, Any] | None] | None:
     """A run's run.json (checked) and coefficients.json (None if missing or unreadable);
     None for a damaged record (the index names it)."""
@@ -296,13 +320,7 @@ class RecordStore:
         seen: set[str] = set()
         updated: list[str] = []
         bad: list[tuple[str, str]] = []
-        for run_json in sorted(self.root.glob("*/*/run.json")):
-            run_dir = run_json.parent
-            rel = run_dir.relative_to(self.root).as_posix()
-            try:
-                st = run_json.stat()
-            except OSError:
-                continue  # it went while we looked
+        for rel, st in _run_files(self.root):
             seen.add(rel)
             stamp = _stamp(st)
             previous = known.get(rel)
@@ -310,6 +328,8 @@ class RecordStore:
                 if previous[4] is not None:
                     bad.append((rel, previous[4]))
                 continue
+            run_dir = self.root / rel
+            run_json = run_dir / "run.json"
             try:
                 record = read_run(run_json, run_dir=run_dir)
                 other = paths.get(record["run_id"])

@@ -57,6 +57,28 @@ def test_index_is_rebuilt_from_run_files(tmp_path: Path):
     assert store.reindex() == 1
 
 
+def test_the_index_finds_the_run_files_a_glob_finds_in_its_order(tmp_path: Path):
+    from rig.records.store import _run_files
+
+    for rel in ("PR-000001/r2", "PR-000001/r1", "PR-000001-x/r0", "PR-0000010/r9",
+                "unidentified/u1", ".hidden/r3", "PR-000002/.r4", "PR-000003/r5/run.json"):
+        (tmp_path / rel).mkdir(parents=True)
+        if not rel.endswith("run.json"):
+            (tmp_path / rel / "run.json").write_text("{}")
+    (tmp_path / "PR-000002" / "no-record").mkdir()  # a run directory with no run.json yet
+    (tmp_path / "runs.db").write_text("")  # files beside the serials' directories
+    (tmp_path / "PR-000001" / "stray.txt").write_text("")
+    (tmp_path / "linked").symlink_to(tmp_path / "PR-000001")
+    by_glob = [p.parent.relative_to(tmp_path).as_posix()
+               for p in sorted(tmp_path.glob("*/*/run.json"))]
+    assert [rel for rel, _ in _run_files(tmp_path)] == by_glob
+    assert by_glob[:4] == [".hidden/r3", "PR-000001/r1", "PR-000001/r2", "PR-000001-x/r0"]
+    assert "linked/r1" in by_glob and "PR-000003/r5" in by_glob  # a run.json that is no file
+    stamps = dict(_run_files(tmp_path))
+    assert stamps["PR-000001/r1"].st_ino == (tmp_path / "PR-000001/r1/run.json").stat().st_ino
+    assert _run_files(tmp_path / "none") == []
+
+
 def test_run_without_serial_goes_to_unidentified(tmp_path: Path):
     f = RecordStore(tmp_path).new_run(_record(new_run_id(), serial=None))
     assert f.bind_serial(None).parent.name == "unidentified"
