@@ -291,8 +291,13 @@ class RecordStore:
 
     def _rebuild(self, con: sqlite3.Connection) -> None:
         """A new index, or one from an older rig (derived data): built from the run.json
-        files, under the write lock so that two processes do not build it at once."""
+        files, under the write lock so that two processes do not build it at once. One
+        from before the kept points only gains their table: a year of runs is not read
+        again at the first start after an upgrade."""
         con.execute("BEGIN IMMEDIATE")
+        if (_columns(con, "runs") == _COLUMNS and _columns(con, "sources") == _SOURCES_COLUMNS
+                and not _columns(con, "points")):
+            con.execute(_POINTS_TABLE)
         if not _is_current(con):
             con.execute("DROP TABLE IF EXISTS runs")
             con.execute("DROP TABLE IF EXISTS sources")

@@ -219,6 +219,14 @@ def test_a_new_process_reads_only_the_runs_whose_files_changed_since_the_index_k
     reads.clear()
     assert RecordStore(root).eol_points() == again and reads == []
 
+    # an index from before the kept points gains their table, and reads no record for it
+    with sqlite3.connect(root / "runs.db") as con:
+        con.execute("DROP TABLE points")
+    reads.clear()
+    assert [r.run_id for r in RecordStore(root).list(limit=10)] == list(reversed(ids))
+    assert reads == []
+    assert RecordStore(root).eol_points() == again and len(reads) == 6
+
     # a run whose record is gone drops out, its kept point with it
     (store.find(ids[4]) / "run.json").unlink()
     RecordStore(root).sync()
