@@ -199,7 +199,7 @@ class StationService:
         self._fixture = Fixture()
         self._active: ActiveRun | None = None
         self._last: dict[str, Any] | None = None
-        self._seat = seat_shift(config)  # the seat's watch, again after each run
+        self._seat = seat_shift(config, self.store)  # the seat's watch, again after each run
         self._looked = False  # the watcher has seen the fixture once
         self._started = self._stopping = self._closed = False
         self._wake = threading.Event()  # the watcher looks again at once
@@ -559,7 +559,7 @@ class StationService:
             log.info("run %s: %s %s%s", result.run_id, result.record["procedure"],
                      result.status, f" ({result.error})" if result.error else "")
             device_error = result.status == "error" and result.exit_code == DeviceError.exit_code
-            self._seat = seat_shift(self.config)
+            self._seat = seat_shift(self.config, self.store)
             try:
                 self.metrics.observe_run(result.record, device_error)
             except Exception:  # metrics never break the daemon

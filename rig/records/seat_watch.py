@@ -14,13 +14,14 @@ from rig.records.qualification import station_state
 from rig.records.store import RecordStore
 
 
-def seat_shift(config: StationConfig) -> stats.Signal | None:
+def seat_shift(config: StationConfig, store: RecordStore | None = None) -> stats.Signal | None:
     """The shift of the magnetometer biases over the EOL runs since the latest
-    qualification (all of them when there is none), or None."""
+    qualification (all of them when there is none), or None. ``store``: one that keeps
+    its points in memory between calls (the daemon's)."""
     try:
         latest = station_state(config).latest
         since = None if latest is None else stats.since_text(latest.qualified_at.isoformat())
-        points = RecordStore(config.records_dir).eol_points(since)
+        points = (store or RecordStore(config.records_dir)).eol_points(since)
     except (BadInput, OSError):
         return None  # the records say nothing usable: nothing to warn of
     return stats.seat_signal(points) or returning_shift(
