@@ -2,7 +2,6 @@ import re
 
 import numpy as np
 import pytest
-from scipy import stats
 
 from calib import bench, consistency, diagnosis, faults
 from calib.errors import InconsistentPoseError, MisfitError, ProbeMovedError
@@ -30,6 +29,8 @@ def test_sigmas_are_normal_deviates():
 
 
 def test_deletion_statistics_are_chi2_with_six_degrees_of_freedom(rng, poses):
+    from scipy import stats  # here, not in every worker's collection (0.6 s)
+
     # clean captures: each pose's statistic, whatever its leverage, is χ²(6)
     t = []
     for _ in range(40):
