@@ -26,6 +26,8 @@ from __future__ import annotations
 import json
 import logging
 import math
+import os
+import re
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from datetime import UTC, datetime, timedelta
@@ -243,17 +245,37 @@ def read(path: Path) -> Check:
     return found
 
 
-def history(records_dir: Path, station_name: str) -> tuple[list[Check], list[tuple[str, str]]]:
-    """The station's checks, oldest first, and the files that could not be read."""
+# a check filed this long before the qualification it is asked after is not read: its file
+# is named for its run, whose id begins with the UTC time it started (a check takes minutes)
+FILED_BEFORE = timedelta(days=1)
+_RUN_TIME = re.compile(r"\d{8}-\d{6}")  # how a run id begins: YYYYMMDD-HHMMSS, UTC
+
+
+def history(
+    records_dir: Path, station_name: str, since: datetime | None = None
+) -> tuple[list[Check], list[tuple[str, str]]]:
+    """The station's checks, oldest first, and the files that could not be read; with
+    ``since`` (a qualification's time), only the checks from it on: the files started
+    more than ``FILED_BEFORE`` earlier are not read, so an EOL does not read a year of
+    checks."""
     folder = directory(records_dir)
     found, bad = [], []
-    for path in sorted(folder.glob("*.json")) if folder.is_dir() else []:
+    # the names compare as the times they begin with
+    cutoff = None if since is None else f"{since.astimezone(UTC) - FILED_BEFORE:%Y%m%d-%H%M%S}"
+    try:
+        names = sorted(n for n in os.listdir(folder) if n.endswith(".json"))
+    except OSError:  # no folder yet: no checks (as a glob finds none)
+        names = []
+    for name in names:
+        if cutoff is not None and _RUN_TIME.match(name) and name[:15] < cutoff:
+            continue
+        path = folder / name
         try:
             check = read(path)
         except BadQualification as exc:
             bad.append((str(path), str(exc)))
             continue
-        if check.station == station_name:
+        if check.station == station_name and (since is None or check.checked_at >= since):
             found.append(check)
     found.sort(key=lambda c: (c.checked_at, c.run_id))
     return found, bad
@@ -420,7 +442,8 @@ def since(config: StationConfig) -> tuple[Qualification, Since] | None:
     qualified = station.station_state(config).applied
     if qualified is None:
         return None
-    return qualified, _since(qualified, history(config.records_dir, config.name)[0])[1]
+    checks = history(config.records_dir, config.name, qualified.qualified_at)[0]
+    return qualified, _since(qualified, checks)[1]
 
 
 def check_state(
@@ -439,7 +462,8 @@ def check_state(
         return CheckState(False, "off", qualification=None, last=None, since=None, **base)
     now = now or datetime.now(UTC)
     qualified = station.station_state(config, now).applied
-    checks, bad = history(config.records_dir, config.name)
+    checks, bad = history(config.records_dir, config.name,
+                          None if qualified is None else qualified.qualified_at)
     if qualified is None:
         return CheckState(True, "none", qualification=None, last=None, since=None,
                           reason=None, skipped=tuple(bad), **base)

@@ -204,6 +204,32 @@ def test_a_filed_check_is_read_back_checked(tmp_path):
         _check(config, T0)
 
 
+def test_the_checks_filed_long_before_the_qualification_are_not_read(tmp_path, monkeypatch):
+    config = _config(tmp_path, every_runs=5, on_due="warn", at_start=False)
+    for days in (400, 30, 2):  # a year of checks before the station was qualified again
+        _check(config, T0 - timedelta(days=days))
+    qualified_at = T0 + timedelta(days=1)
+    _qualify(config, at=qualified_at)
+    near = _check(config, qualified_at - timedelta(hours=2))  # within a day: read, not counted
+    after = _check(config, qualified_at + timedelta(hours=1), "fail")
+    (station_checks.directory(tmp_path) / "not-a-run.json").write_text("{")
+    reads = []
+    real = station_checks.read
+    monkeypatch.setattr(station_checks, "read", lambda p: reads.append(p.name) or real(p))
+
+    found, bad = station_checks.history(tmp_path, "EOL-1", qualified_at)
+    assert [c.run_id for c in found] == [after]
+    assert sorted(reads) == sorted([f"{near}.json", f"{after}.json", "not-a-run.json"])
+    assert [b[0].rsplit("/", 1)[-1] for b in bad] == ["not-a-run.json"]  # still named
+    assert len(station_checks.history(tmp_path, "EOL-1")[0]) == 5  # without a time: all
+
+    reads.clear()
+    state = station_checks.check_state(config, now=qualified_at + timedelta(hours=2))
+    assert state.state == "failed" and after in state.reason
+    assert f"{after}.json" in reads
+    assert set(reads) <= {f"{near}.json", f"{after}.json", "not-a-run.json"}
+
+
 def test_suspects_are_marked_listed_and_cleared_with_a_trail(tmp_path):
     config = _config(tmp_path)
     store = RecordStore(tmp_path)
