@@ -4,6 +4,7 @@ form that reloads it."""
 
 from __future__ import annotations
 
+import dataclasses
 import html
 from collections.abc import Sequence
 from urllib.parse import urlencode
@@ -86,10 +87,33 @@ def _point_title(chart: ControlChart, i: int, unit: str) -> str:
             f"{chart.values[i]:.4g}{unit}{judged}")
 
 
+CHART_RUNS = 500  # a chart draws the latest runs; its centre and limits are of all of them
+
+
+def latest(chart: ControlChart, n: int = CHART_RUNS) -> ControlChart:
+    """The chart's latest ``n`` runs, its centre, limits and signals those of all of them."""
+    skip = len(chart.values) - n
+    if skip <= 0:
+        return chart
+    return dataclasses.replace(
+        chart, run_ids=chart.run_ids[skip:], started_at=chart.started_at[skip:],
+        values=chart.values[skip:], limits=chart.limits[skip:],
+        out_of_control=tuple(i - skip for i in chart.out_of_control if i >= skip),
+        beyond_limit=tuple(i - skip for i in chart.beyond_limit if i >= skip),
+        limit_changes=tuple(i - skip for i in chart.limit_changes if i > skip),
+    )
+
+
 def control_chart(title: str, chart: ControlChart, unit: str = "") -> str:
-    """An individuals chart; each point names its run (tooltip, link to its report). A
-    largest error's chart also draws the limit each run was judged against (a dashed red
-    step), the points past their own limit red, and a marker where the limit changed."""
+    """An individuals chart of the latest ``CHART_RUNS`` runs (the title says so when
+    there are more); each point names its run (tooltip, link to its report). A largest
+    error's chart also draws the limit each run was judged against (a dashed red step),
+    the points past their own limit red, and a marker where the limit changed."""
+    y_label = title.split(" (")[-1].rstrip(")") if "(" in title else ""
+    heading = title
+    if len(chart.values) > CHART_RUNS:
+        heading = f"{title}: the last {CHART_RUNS:,} of {len(chart.values):,} runs"
+        chart = latest(chart)
     lines = []
     if chart.centre is not None:
         lines.append(HLine(chart.centre, f"centre {chart.centre:.4g}", charts.GREY, ""))
@@ -112,9 +136,8 @@ def control_chart(title: str, chart: ControlChart, unit: str = "") -> str:
         markers = [(i - 0.5, f"limit {_limit(chart.limits[i - 1])} → "
                              f"{_limit(chart.limits[i])}") for i in chart.limit_changes]
     return charts.plot(
-        title, series,
-        x_label="units in time order (UTC)", y_label=title.split(" (")[-1].rstrip(")")
-        if "(" in title else "", lines=lines, x_ticks=_ticks(chart),
+        heading, series,
+        x_label="units in time order (UTC)", y_label=y_label, lines=lines, x_ticks=_ticks(chart),
         x_range=(-0.5, max(len(chart.values) - 0.5, 0.5)), flag=flag, markers=markers,
         height=210,
     )

@@ -54,3 +54,29 @@ def test_one_label_per_tick():
     same_day = individuals_chart([1.0, 2.0], ["a", "b"], ["2026-01-01T10:05:00Z",
                                                             "2026-01-01T11:00:00Z"])
     assert [label for _, label in stats_page._ticks(same_day)] == ["10:05", "11:00"]
+
+
+def test_a_long_chart_draws_its_latest_runs_against_the_limits_of_all_of_them():
+    n = stats_page.CHART_RUNS + 700
+    values = [0.0, 1.0] * (n // 2)
+    values[100] = values[n - 3] = 50.0  # one out of control early, one among the latest
+    limits = [10.0] * 900 + [20.0] * (n - 900)  # the limit changed among the drawn runs
+    ids = [f"r{i:05d}" for i in range(n)]
+    times = [f"2026-01-01T00:00:{i % 60:02d}Z" for i in range(n)]
+    chart = individuals_chart(values, ids, times, lower_bound=0.0, limits=limits)
+    shown = stats_page.latest(chart)
+    skip = n - stats_page.CHART_RUNS
+    assert shown.run_ids == chart.run_ids[skip:] and shown.values == chart.values[skip:]
+    assert (shown.centre, shown.ucl, shown.lcl) == (chart.centre, chart.ucl, chart.lcl)
+    assert [shown.run_ids[i] for i in shown.out_of_control] == [ids[n - 3]]
+    assert [shown.run_ids[i] for i in shown.beyond_limit] == [ids[n - 3]]
+    assert [shown.run_ids[i] for i in shown.limit_changes] == [ids[900]]
+    assert shown.signals == chart.signals  # the run rules over all of them
+
+    svg = stats_page.control_chart("max inclination error (°)", chart, "°")
+    assert f"max inclination error (°): the last 500 of {n:,} runs" in svg
+    assert f"/api/runs/{ids[skip]}/report" in svg and f"/api/runs/{ids[skip - 1]}/" not in svg
+    assert "limit ≤ 10 → ≤ 20" in svg
+    short = individuals_chart(values[:10], ids[:10])
+    assert stats_page.latest(short) is short
+    assert "the last" not in stats_page.control_chart("x (°)", short, "°")
