@@ -27,7 +27,6 @@ import json
 import logging
 import math
 import os
-import re
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from datetime import UTC, datetime, timedelta
@@ -41,7 +40,7 @@ from calib.errors import InputDataError
 from calib.stand import N_GEOMETRY
 from rig.config import StationConfig
 from rig.errors import BadInput
-from rig.files import utc_now, write_atomic
+from rig.files import RUN_ID_PATTERN, utc_now, write_atomic
 from rig.records import qualification as station
 from rig.records.qualification import BadQualification, Qualification
 from rig.records.store import RecordStore, RunSummary
@@ -248,7 +247,6 @@ def read(path: Path) -> Check:
 # a check filed this long before the qualification it is asked after is not read: its file
 # is named for its run, whose id begins with the UTC time it started (a check takes minutes)
 FILED_BEFORE = timedelta(days=1)
-_RUN_TIME = re.compile(r"\d{8}-\d{6}")  # how a run id begins: YYYYMMDD-HHMMSS, UTC
 
 
 def history(
@@ -267,7 +265,8 @@ def history(
     except OSError:  # no folder yet: no checks (as a glob finds none)
         names = []
     for name in names:
-        if cutoff is not None and _RUN_TIME.match(name) and name[:15] < cutoff:
+        if (cutoff is not None and RUN_ID_PATTERN.fullmatch(name.removesuffix(".json"))
+                and name[:15] < cutoff):
             continue
         path = folder / name
         try:
