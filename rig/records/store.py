@@ -155,9 +155,12 @@ def bad_record_note(reason: str) -> str:
     return f"record {reason}" if reason.startswith(SET_ASIDE) else f"record skipped: {reason}"
 
 
+def _runs_current(con: sqlite3.Connection) -> bool:
+    return _columns(con, "runs") == _COLUMNS and _columns(con, "sources") == _SOURCES_COLUMNS
+
+
 def _is_current(con: sqlite3.Connection) -> bool:
-    return (_columns(con, "runs") == _COLUMNS and _columns(con, "sources") == _SOURCES_COLUMNS
-            and _columns(con, "points") == _POINTS_COLUMNS)
+    return _runs_current(con) and _columns(con, "points") == _POINTS_COLUMNS
 
 
 def _stamp_text(stamp: tuple[int, ...]) -> str:
@@ -295,8 +298,7 @@ class RecordStore:
         from before the kept points only gains their table: a year of runs is not read
         again at the first start after an upgrade."""
         con.execute("BEGIN IMMEDIATE")
-        if (_columns(con, "runs") == _COLUMNS and _columns(con, "sources") == _SOURCES_COLUMNS
-                and not _columns(con, "points")):
+        if _runs_current(con) and not _columns(con, "points"):
             con.execute(_POINTS_TABLE)
         if not _is_current(con):
             con.execute("DROP TABLE IF EXISTS runs")
@@ -573,7 +575,7 @@ class RecordStore:
         the intermediate checks too, for their charts). A damaged record is left out (the
         index names it)."""
         out = []
-        for run_dir, _ in self._eol_dirs(since, serial_prefix, procedures):
+        for run_dir, _ in self._eol_dirs(since, serial_prefix, procedures, kept=False):
             pair = _read_eol(run_dir)
             if pair is not None:
                 out.append(pair)
@@ -588,7 +590,7 @@ class RecordStore:
         remembers the points, and the index keeps them for the next process, so an EOL's
         seat watch and the daemon's /stats stay quick on a year of records."""
         out, taken = [], []
-        for run_dir, kept in self._eol_dirs(since, serial_prefix, procedures):
+        for run_dir, kept in self._eol_dirs(since, serial_prefix, procedures, kept=True):
             stamp = _files_stamp(run_dir)
             known = self._points.get(run_dir)
             if known is None or known[0] != stamp:
@@ -610,13 +612,14 @@ class RecordStore:
         return out
 
     def _eol_dirs(
-        self, since: str | None, serial_prefix: str | None, procedures: tuple[str, ...]
+        self, since: str | None, serial_prefix: str | None, procedures: tuple[str, ...], *,
+        kept: bool,
     ) -> list[tuple[Path, tuple[Any, ...]]]:
-        """The directories of the runs ``eol_runs`` reads, each with the point the index
-        kept for it (stamp, form, point; Nones when none)."""
+        """The directories of the runs ``eol_runs`` reads, each with (``kept``) the point
+        the index kept for it (stamp, form, point; Nones when none), else ()."""
         query = ("SELECT runs.path, points.stamp, points.form, points.point FROM runs LEFT JOIN"
-                 " points ON points.path = runs.path"
-                 f" WHERE procedure IN ({', '.join('?' * len(procedures))})")
+                 " points ON points.path = runs.path" if kept else "SELECT runs.path FROM runs")
+        query += f" WHERE procedure IN ({', '.join('?' * len(procedures))})"
         args: list[Any] = list(procedures)
         if since is not None:
             query += " AND started_at >= ?"
