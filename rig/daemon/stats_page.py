@@ -110,10 +110,10 @@ def control_chart(title: str, chart: ControlChart, unit: str = "") -> str:
     error's chart also draws the limit each run was judged against (a dashed red step),
     the points past their own limit red, and a marker where the limit changed."""
     y_label = title.split(" (")[-1].rstrip(")") if "(" in title else ""
-    heading = title
-    if len(chart.values) > CHART_RUNS:
-        heading = f"{title}: the last {CHART_RUNS:,} of {len(chart.values):,} runs"
-        chart = latest(chart)
+    shown = latest(chart)
+    heading = title if shown is chart else (
+        f"{title}: the last {len(shown.values):,} of {len(chart.values):,} runs")
+    chart = shown
     lines = []
     if chart.centre is not None:
         lines.append(HLine(chart.centre, f"centre {chart.centre:.4g}", charts.GREY, ""))
